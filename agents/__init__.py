@@ -1,0 +1,1 @@
+"""Robot brains: tasks, observer, controller and desired references (pure numpy)."""

@@ -1,0 +1,1 @@
+"""Scenario files, the reference simulator, metrics, figures and the `formation` CLI."""

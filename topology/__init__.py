@@ -1,0 +1,1 @@
+"""Communication graphs, schedules, deterministic loss, network keys and wire format."""

@@ -1,0 +1,1 @@
+"""Physics world: pymunk differential-drive bodies and their low-level motion control."""
