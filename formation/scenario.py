@@ -1,0 +1,470 @@
+"""Scenario files (TOML) and their validation.
+
+The schema is documented in README.md ("Scenario files"); the keys and their
+meanings are fixed because other tools read them. Unknown keys and bad values
+fail with a :class:`ScenarioError` that names the key and the file; a topology
+that breaks the paper's stability condition only warns (:class:`TopologyWarning`)
+so that it can be studied.
+"""
+
+from __future__ import annotations
+
+import tomllib
+import warnings
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from agents.controller import Desired, Gains
+from agents.references import (
+    CentroidPath,
+    CirclePath,
+    Formation,
+    OffsetFormation,
+    StaticPoint,
+    Waypoints,
+    circle_offsets,
+    desired,
+    u_path,
+)
+from agents.tasks import FloatArray
+from topology.graph import Graph, GraphError
+from topology.schedule import LinkFault, Schedule, Switch
+
+BUILTIN = ("paper",)
+ROBOT_MODELS = ("unicycle", "point")
+
+
+class ScenarioError(ValueError):
+    """A scenario file is malformed: names the file and the key."""
+
+
+class TopologyWarning(UserWarning):
+    """A topology in the schedule breaks the paper's condition (Remark 6.1)."""
+
+
+@dataclass(frozen=True)
+class ActuatorFault:
+    """A fault on robot ``agent``'s applied input while ``start <= t < end`` [s]."""
+
+    agent: int
+    start: float
+    end: float
+    kind: Literal["stuck", "bias"]
+    bias: tuple[float, ...] = ()
+
+    def active(self, t: float) -> bool:
+        return self.start <= t < self.end
+
+    def apply(self, u: FloatArray) -> FloatArray:
+        """The applied input of the faulty robot, from its commanded input ``u`` (n,)."""
+        if self.kind == "stuck":
+            return np.zeros_like(u)
+        return u + np.asarray(self.bias)
+
+
+@dataclass(frozen=True)
+class WorldSpec:
+    """``[world]``: the physics model used by ``formation run`` (not by ``formation sim``)."""
+
+    robot: Literal["unicycle", "point"] = "unicycle"
+    avoidance: bool | None = None  # default: on for unicycle, off for point
+    avoidance_threshold: float | None = None  # [m]; None: the module default
+    sensing_radius: float = 0.6  # [m] proximity ("laser") range
+    substeps: int = 10
+
+    @property
+    def avoidance_on(self) -> bool:
+        return self.robot == "unicycle" if self.avoidance is None else self.avoidance
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario. Robot ids in every user-facing field are 1-based."""
+
+    name: str
+    n_agents: int
+    dim: int
+    duration: float
+    dt: float
+    seed: int
+    tolerance: float
+    gains: Gains
+    schedule: Schedule
+    centroid: CentroidPath
+    formation: Formation
+    initial_positions: FloatArray
+    initial_estimates: Literal["zero", "own"]
+    position_std: float
+    actuator_faults: tuple[ActuatorFault, ...] = ()
+    world: WorldSpec = field(default_factory=WorldSpec)
+    source: str = "<memory>"
+    raw: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
+
+    @property
+    def n_steps(self) -> int:
+        """K = round(duration / dt); the trace holds t_0 .. t_K."""
+        return int(round(self.duration / self.dt))
+
+    def time(self, step: int) -> float:
+        """t_k = k dt, computed the same way everywhere."""
+        return step * self.dt
+
+    def times(self) -> FloatArray:
+        return np.arange(self.n_steps + 1) * self.dt
+
+    def desired(self, t: float | FloatArray) -> Desired:
+        return desired(self.centroid, self.formation, t)
+
+    def initial_estimate_array(self) -> FloatArray:
+        """(N, N, n): every robot's starting estimate (zeros, or each knowing its own position)."""
+        n, d = self.n_agents, self.dim
+        xhat = np.zeros((n, n, d))
+        if self.initial_estimates == "own":
+            xhat[np.arange(n), np.arange(n)] = self.initial_positions
+        return xhat
+
+    def applied_inputs(self, commands: FloatArray, t: float) -> FloatArray:
+        """Actuator faults act on the applied input only (the observers never see them)."""
+        out = commands
+        for f in self.actuator_faults:
+            if f.active(t):
+                if out is commands:
+                    out = commands.copy()
+                out[f.agent - 1] = f.apply(out[f.agent - 1])
+        return out
+
+    def check_topologies(self) -> list[str]:
+        """One message per topology in the schedule that breaks Remark 6.1's condition."""
+        out = []
+        for at, g in self.schedule.graphs():
+            bad = g.violations()
+            if bad:
+                kind = "directed" if g.directed else "undirected"
+                out.append(
+                    f"{self.source}: the {kind} topology in force at t={at:g} s is "
+                    f"{' and '.join(bad)}; the paper's convergence guarantee (Remark 6.1) "
+                    "does not hold"
+                )
+        return out
+
+
+# ---------------------------------------------------------------------------- parsing
+class _Table:
+    """A TOML table whose keys are checked: unknown keys and wrong types name the key."""
+
+    def __init__(self, data: Any, where: str, source: str) -> None:
+        if not isinstance(data, dict):
+            raise ScenarioError(f"{source}: {where} must be a table")
+        self.data, self.where, self.source = data, where, source
+        self.used: set[str] = set()
+
+    def _name(self, key: str) -> str:
+        return f"{self.where}.{key}" if self.where else key
+
+    def err(self, key: str, msg: str) -> ScenarioError:
+        return ScenarioError(f"{self.source}: '{self._name(key)}' {msg}")
+
+    def has(self, key: str) -> bool:
+        return key in self.data
+
+    def get(self, key: str, default: Any = ..., kind: type | tuple[type, ...] | None = None) -> Any:
+        self.used.add(key)
+        if key not in self.data:
+            if default is ...:
+                raise self.err(key, "is required")
+            return default
+        value = self.data[key]
+        if kind is not None:
+            ok = isinstance(value, kind) and not (isinstance(value, bool) and bool not in (
+                kind if isinstance(kind, tuple) else (kind,)))
+            if not ok:
+                raise self.err(key, f"must be of type {_typename(kind)}; got {value!r}")
+        return value
+
+    def number(self, key: str, default: Any = ..., positive: bool = False,
+               nonneg: bool = False) -> float:
+        value = self.get(key, default, (int, float))
+        if value is None:
+            return value
+        value = float(value)
+        if not np.isfinite(value):
+            raise self.err(key, f"must be finite; got {value}")
+        if positive and value <= 0:
+            raise self.err(key, f"must be > 0; got {value:g}")
+        if nonneg and value < 0:
+            raise self.err(key, f"must be >= 0; got {value:g}")
+        return value
+
+    def sub(self, key: str, required: bool = False) -> _Table:
+        self.used.add(key)
+        if key not in self.data:
+            if required:
+                raise self.err(key, "table is required")
+            return _Table({}, self._name(key), self.source)
+        return _Table(self.data[key], self._name(key), self.source)
+
+    def array(self, key: str, default: Any = ..., shape: tuple[int | None, ...] | None = None):
+        value = self.get(key, default)
+        if value is None:
+            return None
+        try:
+            arr = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise self.err(key, f"must be an array of numbers; got {value!r}") from exc
+        if shape is not None and (arr.ndim != len(shape) or any(
+                s is not None and s != a for s, a in zip(shape, arr.shape, strict=True))):
+            want = "x".join("?" if s is None else str(s) for s in shape)
+            raise self.err(key, f"must have shape {want}; got {list(arr.shape)}")
+        if not np.all(np.isfinite(arr)):
+            raise self.err(key, "must hold finite numbers")
+        return arr
+
+    def done(self) -> None:
+        extra = sorted(set(self.data) - self.used)
+        if extra:
+            names = ", ".join(f"'{self._name(k)}'" for k in extra)
+            raise ScenarioError(f"{self.source}: unknown key {names}")
+
+
+def _typename(kind: type | tuple[type, ...]) -> str:
+    kinds = kind if isinstance(kind, tuple) else (kind,)
+    return " or ".join(k.__name__ for k in kinds)
+
+
+def _edges(table: _Table, key: str, n_agents: int, directed: bool, at: str) -> Graph:
+    edges = table.get(key, kind=list)
+    try:
+        return Graph.from_edges(n_agents, edges, directed)
+    except (GraphError, TypeError, ValueError) as exc:
+        raise table.err(key, f"({at}): {exc}") from exc
+
+
+def _centroid(t: _Table, dim: int) -> CentroidPath:
+    kind = t.get("kind", kind=str)
+    try:
+        if kind == "static":
+            path: CentroidPath = StaticPoint(tuple(t.array("point", shape=(dim,))))
+        elif kind == "waypoints":
+            pts = t.array("points", shape=(None, dim))
+            path = Waypoints(tuple(map(tuple, pts)), t.number("cruise_speed", positive=True),
+                             t.number("accel", positive=True))
+        elif kind == "u_path":
+            if dim != 2:
+                raise t.err("kind", f"'u_path' is planar and needs dim = 2; got dim = {dim}")
+            path = u_path()
+        elif kind == "circle":
+            path = CirclePath(tuple(t.array("center", shape=(dim,))),
+                              t.number("radius", positive=True), t.number("period", positive=True))
+        else:
+            raise t.err("kind", f"must be one of 'static', 'waypoints', 'u_path', 'circle'; got {kind!r}")
+    except ScenarioError:
+        raise
+    except ValueError as exc:
+        raise ScenarioError(f"{t.source}: [{t.where}] {exc}") from exc
+    t.done()
+    return path
+
+
+def _formation(t: _Table, n_agents: int, dim: int) -> Formation:
+    kind = t.get("kind", kind=str)
+    if kind == "offsets":
+        offsets = t.get("offsets", kind=list)
+        try:
+            base = np.asarray(offsets, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise t.err("offsets", f"must be an array of numbers; got {offsets!r}") from exc
+        if base.ndim != 2 or base.shape != (n_agents, dim):
+            raise t.err("offsets", f"must hold {n_agents} offsets (one per robot) of dimension "
+                                   f"{dim}; got shape {list(base.shape)}")
+        if not np.all(np.isfinite(base)):
+            raise t.err("offsets", "must hold finite numbers")
+    elif kind == "circle":
+        if dim < 2:
+            raise t.err("kind", f"'circle' needs dim >= 2; got dim = {dim}")
+        base = circle_offsets(n_agents, t.number("radius", positive=True), dim)
+    else:
+        raise t.err("kind", f"must be 'offsets' or 'circle'; got {kind!r}")
+    rot = t.number("rotation_rate", 0.0)
+    if rot != 0.0 and dim < 2:
+        raise t.err("rotation_rate", "needs dim >= 2")
+    formation = OffsetFormation(base, rot, t.number("scale_rate", 0.0))
+    t.done()
+    return formation
+
+
+def _initial(t: _Table, n_agents: int, dim: int, seed: int) -> tuple[FloatArray, str]:
+    if t.has("positions") and t.has("random_box"):
+        raise t.err("positions", "and 'random_box' are exclusive; give one")
+    if t.has("positions"):
+        pos = t.array("positions", shape=(n_agents, dim))
+    elif t.has("random_box"):
+        box = t.array("random_box", shape=(2, dim))
+        if np.any(box[1] < box[0]):
+            raise t.err("random_box", "must be [[lo...], [hi...]] with lo <= hi")
+        pos = np.random.default_rng(seed).uniform(box[0], box[1], size=(n_agents, dim))
+    else:
+        raise t.err("positions", "(or 'random_box') is required")
+    est = t.get("estimates", "zero", str)
+    if est not in ("zero", "own"):
+        raise t.err("estimates", f"must be 'zero' or 'own'; got {est!r}")
+    t.done()
+    return pos, est
+
+
+def _int(table: _Table, key: str, default: Any = ...) -> int:
+    return table.get(key, default, int)
+
+
+def parse(data: dict[str, Any], source: str = "<memory>") -> Scenario:
+    """Validate a scenario given as a parsed TOML document."""
+    top = _Table(data, "", source)
+    name = top.get("name", Path(source).stem, str)
+    n_agents = _int(top, "n_agents")
+    if n_agents < 2:
+        raise top.err("n_agents", f"must be >= 2; got {n_agents}")
+    dim = _int(top, "dim", 2)
+    if dim < 1:
+        raise top.err("dim", f"must be >= 1; got {dim}")
+    duration = top.number("duration", positive=True)
+    dt = top.number("dt", positive=True)
+    if dt > duration:
+        raise top.err("dt", f"({dt:g} s) is longer than 'duration' ({duration:g} s)")
+    seed = _int(top, "seed", 0)
+    tolerance = top.number("tolerance", 0.01, positive=True)
+
+    g = top.sub("gains", required=True)
+    try:
+        gains = Gains(g.number("ko"), g.number("k1c"), g.number("k2c"))
+    except ValueError as exc:
+        if isinstance(exc, ScenarioError):
+            raise
+        raise ScenarioError(f"{source}: [gains] {exc}") from exc
+    g.done()
+
+    topo = top.sub("topology", required=True)
+    directed = topo.get("directed", False, bool)
+    graph = _edges(topo, "edges", n_agents, directed, "t=0")
+    switches = []
+    for k, sw in enumerate(topo.get("switch", [], list)):
+        st = _Table(sw, f"topology.switch[{k}]", source)
+        at = st.number("at", nonneg=True)
+        switches.append(Switch(at, _edges(st, "edges", n_agents, directed, f"t={at:g}")))
+        st.done()
+    topo.done()
+
+    centroid = _centroid(top.sub("centroid", required=True), dim)
+    if centroid.dim != dim:
+        raise top.err("centroid", f"has dimension {centroid.dim}, not dim = {dim}")
+    formation = _formation(top.sub("formation", required=True), n_agents, dim)
+    positions, estimates = _initial(top.sub("initial", required=True), n_agents, dim, seed)
+
+    noise = top.sub("noise")
+    position_std = noise.number("position_std", 0.0, nonneg=True)
+    noise.done()
+
+    faults = []
+    for k, f in enumerate(top.get("faults", [], list)):
+        ft = _Table(f, f"faults[{k}]", source)
+        link = ft.get("link", kind=list)
+        if len(link) != 2 or not all(isinstance(v, int) and not isinstance(v, bool) for v in link):
+            raise ft.err("link", f"must be [a, b] robot ids; got {link!r}")
+        for v in link:
+            if not 1 <= v <= n_agents:
+                raise ft.err("link", f"names robot {v}, which does not exist (robots are 1..{n_agents})")
+        kind = ft.get("kind", kind=str)
+        if kind not in ("drop", "loss"):
+            raise ft.err("kind", f"must be 'drop' or 'loss'; got {kind!r}")
+        start = ft.number("start", nonneg=True)
+        end = ft.number("end", duration + dt)
+        if end <= start:
+            raise ft.err("end", f"({end:g}) must be > 'start' ({start:g})")
+        p = ft.number("p") if kind == "loss" else 1.0
+        if not 0.0 <= p <= 1.0:
+            raise ft.err("p", f"must be in [0, 1]; got {p:g}")
+        faults.append(LinkFault((link[0], link[1]), start, end, kind, p))
+        ft.done()
+
+    actuator = []
+    for k, f in enumerate(top.get("actuator_faults", [], list)):
+        ft = _Table(f, f"actuator_faults[{k}]", source)
+        agent = _int(ft, "agent")
+        if not 1 <= agent <= n_agents:
+            raise ft.err("agent", f"names robot {agent}, which does not exist (robots are 1..{n_agents})")
+        start = ft.number("start", nonneg=True)
+        end = ft.number("end", float("inf"))
+        if end <= start:
+            raise ft.err("end", f"({end:g}) must be > 'start' ({start:g})")
+        kind = ft.get("kind", kind=str)
+        bias: tuple[float, ...] = ()
+        if kind == "bias":
+            bias = tuple(ft.array("bias", shape=(dim,)))
+        elif kind != "stuck":
+            raise ft.err("kind", f"must be 'stuck' or 'bias'; got {kind!r}")
+        actuator.append(ActuatorFault(agent, start, end, kind, bias))
+        ft.done()
+
+    w = top.sub("world")
+    robot = w.get("robot", "unicycle", str)
+    if robot not in ROBOT_MODELS:
+        raise w.err("robot", f"must be one of {', '.join(ROBOT_MODELS)}; got {robot!r}")
+    world = WorldSpec(
+        robot=robot,
+        avoidance=w.get("avoidance", None, bool),
+        avoidance_threshold=w.number("avoidance_threshold", None, positive=True),
+        sensing_radius=w.number("sensing_radius", 0.6, positive=True),
+        substeps=w.get("substeps", 10, int),
+    )
+    if world.substeps < 1:
+        raise w.err("substeps", f"must be >= 1; got {world.substeps}")
+    if robot == "unicycle" and dim != 2:
+        raise w.err("robot", f"'unicycle' is planar and needs dim = 2; got dim = {dim}")
+    w.done()
+    top.done()
+
+    try:
+        schedule = Schedule(graph, tuple(switches), tuple(faults))
+    except GraphError as exc:
+        raise ScenarioError(f"{source}: {exc}") from exc
+    scenario = Scenario(
+        name=name, n_agents=n_agents, dim=dim, duration=duration, dt=dt, seed=seed,
+        tolerance=tolerance, gains=gains, schedule=schedule, centroid=centroid,
+        formation=formation, initial_positions=positions, initial_estimates=estimates,
+        position_std=position_std, actuator_faults=tuple(actuator), world=world,
+        source=source, raw=data,
+    )
+    for msg in scenario.check_topologies():
+        warnings.warn(msg, TopologyWarning, stacklevel=2)
+    return scenario
+
+
+def load(name_or_path: str | Path | None = None) -> Scenario:
+    """Load a built-in scenario by name (default ``paper``) or a TOML file by path."""
+    spec = "paper" if name_or_path is None else str(name_or_path)
+    if spec in BUILTIN:
+        text = resources.files("formation.scenarios").joinpath(f"{spec}.toml").read_text()
+        source = f"<builtin:{spec}>"
+    else:
+        path = Path(spec)
+        if not path.is_file():
+            raise ScenarioError(
+                f"scenario {spec!r}: no such file, and not a built-in scenario "
+                f"({', '.join(BUILTIN)})"
+            )
+        text, source = path.read_text(), str(path)
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{source}: not valid TOML: {exc}") from exc
+    return parse(data, source)
+
+
+def loads(text: str, source: str = "<string>") -> Scenario:
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{source}: not valid TOML: {exc}") from exc
+    return parse(data, source)
