@@ -26,15 +26,19 @@ Measured on the 2-core development machine (Python 3.11, mcap 1.6.0), 200 000
 distinct 1 KiB payloads on 50 keys, ``Recorder.record`` in a tight loop including the
 periodic flushes and ``close``:
 
-=========== ===================== ===================== ===========
-compression  write, msgpack floats  write, random bytes   read back
-=========== ===================== ===================== ===========
-zstd          ~75 000 msg/s          ~85 000 msg/s       ~95 000 msg/s
-lz4           ~86 000 msg/s         ~110 000 msg/s       ~85 000 msg/s
-none         ~117 000 msg/s         ~120 000 msg/s      ~120 000 msg/s
-=========== ===================== ===================== ===========
+=========== ===================== ===================== ==============
+compression write, msgpack floats write, random bytes   read back
+=========== ===================== ===================== ==============
+zstd        ~75 000 msg/s         ~85 000 msg/s         ~95 000 msg/s
+lz4         ~86 000 msg/s         ~110 000 msg/s        ~85 000 msg/s
+none        ~117 000 msg/s        ~120 000 msg/s        ~120 000 msg/s
+=========== ===================== ===================== ==============
 
-A run of N = 50 robots at 20 Hz needs ~1 000-3 000 msg/s, a few % of one core.
+End to end, a :class:`ZenohRecorder` (default ring of 16 384, zstd) fed by another
+process publishing 1 KiB on 50 keys over loopback recorded every message at 2 000,
+5 000, 10 000 and 20 000 msg/s (3-4 s bursts); at 2 000 msg/s the recording process
+used ~0.15 core. An unpaced burst of 30 000 at ~68 000 msg/s overflowed the ring
+(25 391 recorded). A run of N = 50 robots at 20 Hz needs ~1 000-3 000 msg/s.
 """
 
 from __future__ import annotations

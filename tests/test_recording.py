@@ -276,3 +276,21 @@ def test_zenoh_recorder_stop_drains_queue(
     counts = keys_in(path)
     assert counts["testns/burst"] == 1000
     assert zrec.recorded == sum(counts.values())
+
+
+@pytest.mark.timeout(30)
+def test_zenoh_recorder_stop_after_session_closed(tmp_path: Path) -> None:
+    """Closing the session first ends the draining thread; stop() still closes the file."""
+    path = tmp_path / "recording.mcap"
+    session = zenoh.open(_peer_config())
+    try:
+        zrec = ZenohRecorder(session, "testns/**", Recorder(path))
+        zrec.start()
+        session.put("testns/local", b"\x01")
+        assert zrec.wait_for(1, timeout=5)
+    finally:
+        session.close()
+    zrec.stop()
+    reader = read_recording(path)
+    assert [(m.key, m.payload) for m in reader] == [("testns/local", b"\x01")]
+    assert not reader.truncated
