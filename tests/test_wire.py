@@ -1,0 +1,535 @@
+"""Tests of topology.wire: round trips, every rejection reason, fuzzing."""
+
+from __future__ import annotations
+
+import pickle
+import time
+from typing import Any
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from topology import wire
+from topology.wire import (
+    REASONS,
+    SCHEMA_VERSION,
+    Estimate,
+    MessageError,
+    decode,
+    decode_estimate,
+    encode_cmd,
+    encode_control,
+    encode_estimate,
+    encode_pose,
+    encode_proximity,
+    encode_status,
+    encode_tick,
+    encode_topology,
+)
+
+pytestmark = pytest.mark.timeout(30)
+
+N, DIM = 5, 2
+X = np.arange(N * DIM, dtype=float).reshape(N, DIM) / 7.0
+
+
+def _fields(**overrides: Any) -> dict[str, Any]:
+    msg: dict[str, Any] = {
+        "v": SCHEMA_VERSION,
+        "kind": "estimate",
+        "id": 3,
+        "step": 10,
+        "t": 0.5,
+        "epoch": 1,
+        "shape": [N, DIM],
+        "data": X.astype("<f8").tobytes(),
+    }
+    msg.update(overrides)
+    return msg
+
+
+def _raw(drop: tuple[str, ...] = (), **overrides: Any) -> bytes:
+    msg = _fields(**overrides)
+    for key in drop:
+        del msg[key]
+    return msgpack.packb(msg, use_bin_type=True)
+
+
+def _reject(payload: bytes, reason: str, **kwargs: Any) -> MessageError:
+    args: dict[str, Any] = {"sender": 3, "n_agents": N, "dim": DIM}
+    args.update(kwargs)
+    with pytest.raises(MessageError) as info:
+        decode_estimate(payload, **args)
+    assert info.value.reason == reason, str(info.value)
+    assert reason in REASONS
+    return info.value
+
+
+# --- round trips ------------------------------------------------------------
+
+
+def test_estimate_round_trip() -> None:
+    payload = encode_estimate(3, 10, 0.5, 1, X)
+    est = decode_estimate(payload, sender=3, n_agents=N, dim=DIM, last_step=9)
+    assert isinstance(est, Estimate)
+    assert (est.id, est.step, est.t, est.epoch) == (3, 10, 0.5, 1)
+    assert est.array.shape == (N, DIM) and est.array.dtype == np.float64
+    np.testing.assert_array_equal(est.array, X)
+    assert not est.array.flags.writeable  # documented: read-only view
+    copy = est.array.copy()
+    copy[0, 0] = 1.0  # the documented way to get a writable array
+
+
+def test_estimate_accepts_numpy_scalars_and_other_dtypes() -> None:
+    payload = encode_estimate(np.int64(2), np.int32(0), np.float64(1.25), np.uint8(0), X.T.T)
+    est = decode_estimate(payload, sender=2, n_agents=N, dim=DIM)
+    assert (est.id, est.step, est.t, est.epoch) == (2, 0, 1.25, 0)
+    fortran = np.asfortranarray(X.astype(np.float32))
+    est = decode_estimate(encode_estimate(2, 0, 0.0, 0, fortran), sender=2, n_agents=N, dim=DIM)
+    np.testing.assert_array_equal(est.array, fortran.astype(np.float64))
+
+
+def test_estimate_equal_step_is_accepted() -> None:
+    est = decode_estimate(_raw(), sender=3, n_agents=N, dim=DIM, last_step=10)
+    assert est.step == 10
+
+
+def test_estimate_via_generic_decode() -> None:
+    msg = decode(encode_estimate(3, 10, 0.5, 1, X), kind="estimate", sender=3, n_agents=N)
+    assert msg["shape"] == [N, DIM]
+    np.testing.assert_array_equal(np.frombuffer(msg["data"], "<f8").reshape(N, DIM), X)
+
+
+@pytest.mark.parametrize(
+    ("payload", "expected"),
+    [
+        (
+            encode_cmd(2, 7, 0.35, np.array([0.1, -0.2])),
+            {"kind": "cmd", "id": 2, "step": 7, "t": 0.35, "u": [0.1, -0.2]},
+        ),
+        (
+            encode_pose(4, 3, 1.0, [1.5, 2], 0.25),
+            {"kind": "pose", "id": 4, "step": 3, "t": 1.0, "pos": [1.5, 2.0], "theta": 0.25},
+        ),
+        (
+            encode_proximity(1, 2, 0.1, [(2, 0.5, -0.5), (5, 1.0, 0.0)]),
+            {
+                "kind": "proximity",
+                "id": 1,
+                "step": 2,
+                "t": 0.1,
+                "others": [[2, 0.5, -0.5], [5, 1.0, 0.0]],
+            },
+        ),
+        (encode_tick(0, 0.0), {"kind": "tick", "step": 0, "t": 0.0}),
+        (
+            encode_topology(2, 3.5, False, [(1, 2), (2, 3)], dropped=[(2, 3)], loss=[(1, 2, 0.1)]),
+            {
+                "kind": "topology",
+                "epoch": 2,
+                "t": 3.5,
+                "directed": False,
+                "edges": [[1, 2], [2, 3]],
+                "dropped": [[2, 3]],
+                "loss": [[1, 2, 0.1]],
+            },
+        ),
+        (encode_control("stop"), {"kind": "control", "cmd": "stop"}),
+        (
+            encode_control("start", t=0.0, step=0, reason="go", params={"seed": 42, "dt": 0.02}),
+            {
+                "kind": "control",
+                "cmd": "start",
+                "t": 0.0,
+                "step": 0,
+                "reason": "go",
+                "params": {"seed": 42, "dt": 0.02},
+            },
+        ),
+        (
+            encode_status(
+                3,
+                [2, 4],
+                ["formation/agent/2/estimate", "formation/agent/4/estimate"],
+                None,
+                {"received": 10, "rejected": {"sender": 1}, "stale": 0, "missing": 2},
+            ),
+            {
+                "kind": "status",
+                "id": 3,
+                "neighbours": [2, 4],
+                "subscriptions": ["formation/agent/2/estimate", "formation/agent/4/estimate"],
+                "last_step": None,
+                "counters": {"received": 10, "rejected": {"sender": 1}, "stale": 0, "missing": 2},
+            },
+        ),
+    ],
+    ids=lambda x: x["kind"] if isinstance(x, dict) else "",
+)
+def test_round_trip_other_kinds(payload: bytes, expected: dict[str, Any]) -> None:
+    msg = decode(payload, kind=expected["kind"], n_agents=N)
+    assert msg == {"v": SCHEMA_VERSION, **expected}
+
+
+def test_generic_decode_normalizes_int_floats() -> None:
+    raw = msgpack.packb({"v": 1, "kind": "tick", "step": 1, "t": 2})
+    msg = decode(raw)
+    assert msg["t"] == 2.0 and type(msg["t"]) is float
+
+
+# --- estimate rejections ----------------------------------------------------
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_random_bytes_rejected(seed: int) -> None:
+    payload = np.random.default_rng(seed).bytes(64)
+    with pytest.raises(MessageError) as info:
+        decode_estimate(payload, sender=3, n_agents=N, dim=DIM)
+    assert info.value.reason in {"decode", "schema", "kind"}
+
+
+@pytest.mark.parametrize("cut", [0, 1, 10, 50, -1])
+def test_truncated_rejected(cut: int) -> None:
+    payload = encode_estimate(3, 10, 0.5, 1, X)
+    _reject(payload[:cut], "decode")
+
+
+def test_trailing_bytes_rejected() -> None:
+    _reject(encode_estimate(3, 10, 0.5, 1, X) + b"\x00", "decode")
+
+
+@pytest.mark.parametrize("obj", [[1, 2], 3, "estimate", None, b"raw"])
+def test_not_a_map_rejected(obj: object) -> None:
+    _reject(msgpack.packb(obj, use_bin_type=True), "decode")
+
+
+def test_non_string_map_key_rejected() -> None:
+    _reject(b"\x81\x01\x02", "decode")  # {1: 2}
+
+
+@pytest.mark.parametrize("v", [0, 2, True, 1.0, "1", None])
+def test_wrong_schema_version(v: object) -> None:
+    _reject(_raw(v=v), "schema")
+
+
+def test_missing_schema_version() -> None:
+    _reject(_raw(drop=("v",)), "schema")
+
+
+@pytest.mark.parametrize("kind", ["cmd", "Estimate", "", 1, None])
+def test_wrong_kind(kind: object) -> None:
+    _reject(_raw(kind=kind), "kind")
+
+
+def test_missing_kind() -> None:
+    _reject(_raw(drop=("kind",)), "kind")
+
+
+@pytest.mark.parametrize("field", ["id", "step", "t", "epoch", "shape", "data"])
+def test_missing_field(field: str) -> None:
+    err = _reject(_raw(drop=(field,)), "field")
+    assert field in err.detail
+
+
+def test_extra_field_rejected() -> None:
+    err = _reject(_raw(extra=1), "field")
+    assert "extra" in err.detail
+
+
+def test_many_extra_fields_rejected() -> None:
+    # Beyond the msgpack map limit it is rejected while unpacking.
+    extras = {f"x{k}": k for k in range(40)}
+    _reject(_raw(**extras), "decode")
+
+
+@pytest.mark.parametrize("field", ["id", "step", "epoch"])
+def test_bool_is_not_an_int(field: str) -> None:
+    err = _reject(_raw(**{field: True}), "field")
+    assert field in err.detail
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("id", 3.0),
+        ("id", "3"),
+        ("step", -1),
+        ("step", 1.5),
+        ("epoch", -1),
+        ("t", "0.5"),
+        ("t", True),
+        ("t", None),
+        ("shape", [N]),
+        ("shape", [N, DIM, 1]),
+        ("shape", [float(N), DIM]),
+        ("shape", [True, DIM]),
+        ("shape", "5x2"),
+        ("data", list(X.ravel())),
+        ("data", "text"),
+    ],
+)
+def test_wrong_field_type(field: str, value: object) -> None:
+    err = _reject(_raw(**{field: value}), "field")
+    assert field in err.detail
+
+
+def test_int_time_accepted() -> None:
+    assert decode_estimate(_raw(t=2), sender=3, n_agents=N, dim=DIM).t == 2.0
+
+
+@pytest.mark.parametrize("rid", [0, -1, N + 1, 2**40])
+def test_id_out_of_range(rid: int) -> None:
+    _reject(_raw(id=rid), "id_range", sender=rid)
+
+
+def test_sender_mismatch() -> None:
+    err = _reject(_raw(id=4), "sender", sender=3)
+    assert "4" in err.detail
+
+
+@pytest.mark.parametrize("shape", [[N + 1, DIM], [N, DIM + 1], [DIM, N], [0, DIM]])
+def test_wrong_shape(shape: list[int]) -> None:
+    _reject(_raw(shape=shape), "shape")
+
+
+@pytest.mark.parametrize("nbytes", [0, 8, 8 * N * DIM - 1, 8 * N * DIM + 8])
+def test_data_length_mismatch(nbytes: int) -> None:
+    _reject(_raw(data=b"\x00" * nbytes), "shape")
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_nonfinite_values(bad: float) -> None:
+    x = X.copy()
+    x[2, 1] = bad
+    _reject(_raw(data=x.astype("<f8").tobytes()), "nonfinite")
+
+
+def test_large_finite_values_overflowing_the_sum_are_accepted() -> None:
+    x = np.full((N, DIM), 1.5e308)
+    est = decode_estimate(_raw(data=x.tobytes()), sender=3, n_agents=N, dim=DIM)
+    np.testing.assert_array_equal(est.array, x)
+
+
+@pytest.mark.parametrize("t", [float("nan"), float("inf")])
+def test_nonfinite_time(t: float) -> None:
+    _reject(_raw(t=t), "nonfinite")
+
+
+def test_step_backwards() -> None:
+    _reject(_raw(step=9), "step_backwards", last_step=10)
+
+
+def test_huge_payload_rejected_without_unpacking(monkeypatch: pytest.MonkeyPatch) -> None:
+    payload = b"\xc6" + (50 * 2**20).to_bytes(4, "big") + bytes(50 * 2**20)  # bin32, 50 MB
+
+    def boom(*_args: object, **_kwargs: object) -> None:
+        raise AssertionError("unpackb called on an oversized payload")
+
+    monkeypatch.setattr(wire.msgpack, "unpackb", boom)
+    start = time.perf_counter()
+    err = _reject(payload, "too_large")
+    assert time.perf_counter() - start < 0.05
+    assert str(50 * 2**20 + 5) in err.detail
+
+
+def test_max_bytes_override() -> None:
+    payload = encode_estimate(3, 10, 0.5, 1, X)
+    _reject(payload, "too_large", max_bytes=len(payload) - 1)
+    est = decode_estimate(payload, sender=3, n_agents=N, dim=DIM, max_bytes=len(payload))
+    assert est.id == 3
+
+
+def test_claimed_huge_bin_inside_small_payload() -> None:
+    # A bin header claiming 4 GB in a 40-byte payload must not allocate.
+    head = msgpack.packb({"v": 1, "kind": "estimate"})[:-1]
+    _reject(b"\x88" + head[1:] + b"\xc6\xff\xff\xff\xff", "decode")
+    _reject(b"\xdd\xff\xff\xff\xff", "decode")  # array32 claiming 4 G items
+
+
+def test_memoryview_and_bytearray_payloads() -> None:
+    payload = encode_estimate(3, 10, 0.5, 1, X)
+    for buf in (bytearray(payload), memoryview(payload)):
+        assert decode_estimate(buf, sender=3, n_agents=N, dim=DIM).step == 10
+
+
+def test_non_bytes_payload_is_a_type_error() -> None:
+    with pytest.raises(TypeError):
+        decode_estimate("text", sender=3, n_agents=N, dim=DIM)  # type: ignore[arg-type]
+
+
+def test_message_error_is_value_error_and_pickles() -> None:
+    err = MessageError("shape", "shape = [1, 2]")
+    assert isinstance(err, ValueError)
+    assert str(err) == "shape: shape = [1, 2]"
+    back = pickle.loads(pickle.dumps(err))
+    assert (back.reason, back.detail) == ("shape", "shape = [1, 2]")
+
+
+# --- encoder validation -----------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("args", "reason"),
+    [
+        ((3, 10, 0.5, 1, X.ravel()), "shape"),
+        ((3, 10, 0.5, 1, np.zeros((0, 2))), "shape"),
+        ((True, 10, 0.5, 1, X), "field"),
+        ((3, False, 0.5, 1, X), "field"),
+        ((3, -1, 0.5, 1, X), "field"),
+        ((3, 1.0, 0.5, 1, X), "field"),
+        ((0, 10, 0.5, 1, X), "id_range"),
+        ((N + 1, 10, 0.5, 1, X), "id_range"),
+        ((3, 10, float("nan"), 1, X), "nonfinite"),
+        ((3, 10, 0.5, 1, np.full((N, DIM), np.inf)), "nonfinite"),
+    ],
+)
+def test_encode_estimate_rejects(args: tuple[Any, ...], reason: str) -> None:
+    with pytest.raises(MessageError) as info:
+        encode_estimate(*args)
+    assert info.value.reason == reason
+
+
+def test_encoders_reject_invalid_messages() -> None:
+    cases = [
+        (lambda: encode_cmd(1, 0, 0.0, []), "field"),
+        (lambda: encode_cmd(1, 0, 0.0, [float("nan")]), "nonfinite"),
+        (lambda: encode_pose(0, 0, 0.0, [0.0, 0.0], 0.0), "id_range"),
+        (lambda: encode_proximity(2, 0, 0.0, [(2, 0.0, 0.0)]), "field"),
+        (lambda: encode_tick(-1, 0.0), "field"),
+        (lambda: encode_topology(0, 0.0, 1, [(1, 2)]), "field"),  # type: ignore[arg-type]
+        (lambda: encode_topology(0, 0.0, True, [(1, 1)]), "field"),
+        (lambda: encode_topology(0, 0.0, True, [], loss=[(1, 2, 1.5)]), "field"),
+        (lambda: encode_control("pause"), "field"),
+        (lambda: encode_control("start", params={"x": [1]}), "field"),  # type: ignore[dict-item]
+        (lambda: encode_status(1, [], [], 0, {"received": 0}), "field"),
+        (
+            lambda: encode_status(1, [], [], 0, {"received": 0, "rejected": {}, "stale": 0, "missing": 0, "x": 1}),
+            "field",
+        ),
+    ]
+    for make, reason in cases:
+        with pytest.raises(MessageError) as info:
+            make()
+        assert info.value.reason == reason, info.value
+
+
+# --- generic decode rejections ----------------------------------------------
+
+
+def _pack(**msg: Any) -> bytes:
+    return msgpack.packb({"v": SCHEMA_VERSION, **msg}, use_bin_type=True)
+
+
+@pytest.mark.parametrize(
+    ("payload", "reason", "name"),
+    [
+        (_pack(kind="cmd", id=1, step=0, t=0.0, u="fast"), "field", "u"),
+        (_pack(kind="cmd", id=1, step=0, t=0.0), "field", "u"),
+        (_pack(kind="cmd", id=1, step=0, t=0.0, u=[1.0], extra=1), "field", "extra"),
+        (_pack(kind="cmd", id=True, step=0, t=0.0, u=[1.0]), "field", "id"),
+        (_pack(kind="pose", id=1, step=0, t=0.0, pos=[0.0, 0.0], theta=None), "field", "theta"),
+        (_pack(kind="proximity", id=1, step=0, t=0.0, others=[[2, 0.0]]), "field", "others"),
+        (_pack(kind="tick", step=0, t=float("inf")), "nonfinite", "t"),
+        (
+            _pack(kind="topology", epoch=0, t=0.0, directed=1, edges=[], dropped=[], loss=[]),
+            "field",
+            "directed",
+        ),
+        (
+            _pack(kind="topology", epoch=0, t=0.0, directed=True, edges=[[1, 9]], dropped=[], loss=[]),
+            "id_range",
+            "edges",
+        ),
+        (_pack(kind="control", cmd="start", when=3), "field", "when"),
+        (_pack(kind="status", id=1), "field", "counters"),
+        (_pack(kind="world"), "kind", "world"),
+        (_pack(step=0, t=0.0), "kind", "None"),
+    ],
+)
+def test_generic_decode_rejects(payload: bytes, reason: str, name: str) -> None:
+    with pytest.raises(MessageError) as info:
+        decode(payload, n_agents=N)
+    assert info.value.reason == reason, str(info.value)
+    assert name in info.value.detail
+
+
+def test_generic_decode_kind_and_sender_checks() -> None:
+    payload = encode_cmd(2, 0, 0.0, [0.0, 0.0])
+    with pytest.raises(MessageError, match="kind"):
+        decode(payload, kind="pose")
+    with pytest.raises(MessageError) as info:
+        decode(payload, sender=3)
+    assert info.value.reason == "sender"
+    with pytest.raises(MessageError) as info:
+        decode(encode_tick(0, 0.0), sender=3)
+    assert info.value.reason == "sender"
+    with pytest.raises(MessageError) as info:
+        decode(payload, max_bytes=len(payload) - 1)
+    assert info.value.reason == "too_large"
+
+
+# --- fuzzing ----------------------------------------------------------------
+
+_FUZZ = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
+
+_scalars = (
+    st.none()
+    | st.booleans()
+    | st.integers(min_value=-(2**63), max_value=2**64 - 1)
+    | st.floats(allow_nan=True, allow_infinity=True)
+    | st.text(max_size=10)
+    | st.binary(max_size=100)
+)
+_objects = st.recursive(
+    _scalars,
+    lambda inner: (
+        st.lists(inner, max_size=5)
+        | st.dictionaries(st.sampled_from(sorted(wire._ESTIMATE_FIELDS) + ["x"]), inner, max_size=9)
+    ),
+    max_leaves=20,
+)
+
+
+def _only_message_errors(payload: bytes) -> None:
+    for call in (
+        lambda: decode_estimate(payload, sender=3, n_agents=N, dim=DIM, last_step=0),
+        lambda: decode(payload),
+        lambda: decode(payload, n_agents=N, sender=1),
+    ):
+        try:
+            call()
+        except MessageError as err:
+            assert err.reason in REASONS
+
+
+@_FUZZ
+@given(st.binary(max_size=512))
+def test_fuzz_arbitrary_bytes(payload: bytes) -> None:
+    _only_message_errors(payload)
+
+
+@_FUZZ
+@given(_objects)
+def test_fuzz_arbitrary_msgpack_objects(obj: object) -> None:
+    _only_message_errors(msgpack.packb(obj, use_bin_type=True))
+
+
+@_FUZZ
+@given(
+    st.dictionaries(st.sampled_from(sorted(wire._ESTIMATE_FIELDS)), _objects, min_size=6, max_size=8).map(
+        lambda d: {**_fields(), **d}
+    )
+)
+def test_fuzz_estimate_like_maps(msg: dict[str, Any]) -> None:
+    _only_message_errors(msgpack.packb(msg, use_bin_type=True))
+
+
+@_FUZZ
+@given(st.integers(min_value=0), st.integers(min_value=0, max_value=255))
+def test_fuzz_byte_flips(position: int, value: int) -> None:
+    payload = bytearray(encode_estimate(3, 10, 0.5, 1, X))
+    payload[position % len(payload)] = value
+    _only_message_errors(bytes(payload))

@@ -1,0 +1,770 @@
+"""Wire format of every message: msgpack maps with a schema version and a kind.
+
+Pure module: bytes in, Python objects out; no Zenoh, no clock.
+
+Every message is a msgpack map with at least ``"v"`` (:data:`SCHEMA_VERSION`)
+and ``"kind"``. The kinds and their fields:
+
+============  =================================================================
+kind          fields (besides ``v`` and ``kind``)
+============  =================================================================
+estimate      ``id`` int (1-based robot), ``step`` int >= 0, ``t`` float [s],
+              ``epoch`` int >= 0, ``shape`` [N, n], ``data`` bytes
+              (float64 little-endian, row-major, N n values)
+cmd           ``id``, ``step``, ``t``, ``u`` [n floats] (applied velocity)
+pose          ``id``, ``step``, ``t``, ``pos`` [n floats] [m], ``theta`` [rad]
+proximity     ``id``, ``step``, ``t``, ``others`` [[j, dx, dy], ...] [m]
+tick          ``step``, ``t``
+topology      ``epoch``, ``t``, ``directed`` bool, ``edges`` [[a, b], ...],
+              ``dropped`` [[a, b], ...], ``loss`` [[a, b, p], ...], p in [0, 1]
+control       ``cmd`` "start" | "stop"; optional ``t``, ``step``, ``reason``
+              str, ``params`` {str: int | float | str | bool | None}
+status        ``id``, ``neighbours`` [ids], ``subscriptions`` [key exprs],
+              ``last_step`` int >= 0 or None, ``counters`` {``received`` int,
+              ``rejected`` {reason: int}, ``stale`` int, ``missing`` int}
+============  =================================================================
+
+Decoders are strict: a missing, extra or wrong-typed field is an error, ``bool``
+is never accepted where an ``int`` is expected, floats must be finite. Every
+rejection raises :class:`MessageError` whose :attr:`~MessageError.reason` is one
+of :data:`REASONS`, short and stable so it can be used as a counter name.
+
+:func:`decode_estimate` is the hot path and the security boundary (any peer can
+publish on a robot's key): it checks the payload size before unpacking and
+unpacks with tight msgpack limits, so a hostile payload costs little memory.
+"""
+
+from __future__ import annotations
+
+import math
+import operator
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, Final
+
+import msgpack
+import numpy as np
+
+# encode_estimate / decode_estimate, n=2, 2-core dev box under load, min of 5 x 20k calls:
+# N=5 (142 B) 6-11 us / 8-11 us; N=1000 (16065 B) 12-15 us / 8-14 us (mostly fixed overhead).
+
+__all__ = [
+    "DEFAULT_MAX_BYTES",
+    "ESTIMATE_OVERHEAD_BYTES",
+    "KINDS",
+    "REASONS",
+    "SCHEMA_VERSION",
+    "Estimate",
+    "MessageError",
+    "decode",
+    "decode_estimate",
+    "encode_cmd",
+    "encode_control",
+    "encode_estimate",
+    "encode_pose",
+    "encode_proximity",
+    "encode_status",
+    "encode_tick",
+    "encode_topology",
+    "estimate_max_bytes",
+]
+
+SCHEMA_VERSION: Final = 1
+
+KINDS: Final = ("estimate", "cmd", "pose", "proximity", "tick", "topology", "control", "status")
+
+#: Every value :attr:`MessageError.reason` can take.
+REASONS: Final = frozenset(
+    {
+        "too_large",  # payload longer than the limit, rejected before unpacking
+        "decode",  # not msgpack, trailing bytes, over a msgpack limit, or not a map
+        "schema",  # missing or unsupported "v"
+        "kind",  # missing, unknown or unexpected "kind"
+        "field",  # missing, extra or wrong-typed field (name in the detail)
+        "id_range",  # robot id outside 1..N
+        "sender",  # id differs from the robot the key belongs to
+        "shape",  # estimate shape != [N, n] or data length mismatch
+        "nonfinite",  # NaN or infinity
+        "step_backwards",  # step < last accepted step
+    }
+)
+
+#: Upper bound of an estimate's bytes besides its data (the map, field names,
+#: ints, the float and the bin header take ~60 B; the rest is slack).
+ESTIMATE_OVERHEAD_BYTES: Final = 256
+
+#: Default size limit of :func:`decode` for the non-estimate kinds.
+DEFAULT_MAX_BYTES: Final = 1 << 20
+
+_F64: Final = np.dtype("<f8")
+_CONTROL_CMDS: Final = frozenset({"start", "stop"})
+
+# Field names per kind; `v` and `kind` are checked before the field sets.
+_REQUIRED: Final[dict[str, frozenset[str]]] = {
+    "estimate": frozenset({"v", "kind", "id", "step", "t", "epoch", "shape", "data"}),
+    "cmd": frozenset({"v", "kind", "id", "step", "t", "u"}),
+    "pose": frozenset({"v", "kind", "id", "step", "t", "pos", "theta"}),
+    "proximity": frozenset({"v", "kind", "id", "step", "t", "others"}),
+    "tick": frozenset({"v", "kind", "step", "t"}),
+    "topology": frozenset({"v", "kind", "epoch", "t", "directed", "edges", "dropped", "loss"}),
+    "control": frozenset({"v", "kind", "cmd"}),
+    "status": frozenset({"v", "kind", "id", "neighbours", "subscriptions", "last_step", "counters"}),
+}
+_OPTIONAL: Final[dict[str, frozenset[str]]] = {
+    "control": frozenset({"t", "step", "reason", "params"}),
+}
+_COUNTERS: Final = frozenset({"received", "rejected", "stale", "missing"})
+_ESTIMATE_FIELDS: Final = _REQUIRED["estimate"]
+
+# msgpack limits of an estimate besides the bin: field names are <= 8 chars,
+# the only array is `shape`, the map has 8 entries. Some slack so that an extra
+# field is reported as "field" rather than "decode".
+_EST_MAX_STR: Final = 64
+_EST_MAX_ARRAY: Final = 16
+_EST_MAX_MAP: Final = 16
+
+
+class MessageError(ValueError):
+    """A message was rejected.
+
+    Parameters
+    ----------
+    reason : str
+        Short stable code, one of :data:`REASONS` (use it as a counter name).
+    detail : str
+        Human-readable explanation, e.g. the offending field's name.
+    """
+
+    def __init__(self, reason: str, detail: str = "") -> None:
+        super().__init__(reason, detail)
+        self.reason = reason
+        self.detail = detail
+
+    def __str__(self) -> str:
+        return f"{self.reason}: {self.detail}" if self.detail else self.reason
+
+
+@dataclass(frozen=True, slots=True)
+class Estimate:
+    """A decoded estimate message.
+
+    Attributes
+    ----------
+    id : int
+        Sender robot id, 1-based.
+    step : int
+        Sender's step counter.
+    t : float
+        Sender's time [s].
+    epoch : int
+        Topology epoch the sender was in.
+    array : numpy.ndarray
+        Shape (N, n), float64. A **read-only view** of the received bytes (no
+        copy); call ``.copy()`` to get a writable array.
+    """
+
+    id: int
+    step: int
+    t: float
+    epoch: int
+    array: np.ndarray
+
+
+# ---------------------------------------------------------------------------
+# helpers shared by decoders and encoders
+
+
+def _describe(value: object) -> str:
+    text = repr(value)
+    if len(text) > 40:
+        text = text[:37] + "..."
+    return f"{type(value).__name__} {text}"
+
+
+def _int(name: str, value: object, minimum: int | None = None) -> int:
+    # `type(...) is int` on purpose: rejects bool (an int subclass).
+    if type(value) is not int:
+        raise MessageError("field", f"{name}: expected int, got {_describe(value)}")
+    if minimum is not None and value < minimum:
+        raise MessageError("field", f"{name}: must be >= {minimum}, got {value}")
+    return value
+
+
+def _float(name: str, value: object) -> float:
+    if type(value) is float:
+        out = value
+    elif type(value) is int:
+        out = float(value)
+    else:
+        raise MessageError("field", f"{name}: expected float, got {_describe(value)}")
+    if not math.isfinite(out):
+        raise MessageError("nonfinite", f"{name} = {out}")
+    return out
+
+
+def _robot(name: str, value: object, n_agents: int | None) -> int:
+    if type(value) is not int:
+        raise MessageError("field", f"{name}: expected int, got {_describe(value)}")
+    if value < 1 or (n_agents is not None and value > n_agents):
+        bound = f"1..{n_agents}" if n_agents is not None else ">= 1"
+        raise MessageError("id_range", f"{name} = {value} not in {bound}")
+    return value
+
+
+def _list(name: str, value: object) -> list[Any]:
+    if type(value) is not list:
+        raise MessageError("field", f"{name}: expected array, got {_describe(value)}")
+    return value
+
+
+def _floats(name: str, value: object) -> list[float]:
+    items = _list(name, value)
+    if not items:
+        raise MessageError("field", f"{name}: empty")
+    return [_float(f"{name}[{k}]", x) for k, x in enumerate(items)]
+
+
+def _pairs(name: str, value: object, n_agents: int | None) -> list[list[int]]:
+    out = []
+    for k, item in enumerate(_list(name, value)):
+        pair = _list(f"{name}[{k}]", item)
+        if len(pair) != 2:
+            raise MessageError("field", f"{name}[{k}]: expected [a, b], got {len(pair)} items")
+        a = _robot(f"{name}[{k}][0]", pair[0], n_agents)
+        b = _robot(f"{name}[{k}][1]", pair[1], n_agents)
+        if a == b:
+            raise MessageError("field", f"{name}[{k}]: self-loop {a}")
+        out.append([a, b])
+    return out
+
+
+def _check_fields(kind: str, obj: dict[Any, Any]) -> None:
+    required = _REQUIRED[kind]
+    keys = obj.keys()
+    if keys == required:
+        return
+    missing = required - keys
+    if missing:
+        raise MessageError("field", f"{kind}: missing {sorted(missing)}")
+    extra = keys - required - _OPTIONAL.get(kind, frozenset())
+    if extra:
+        raise MessageError("field", f"{kind}: unknown {sorted(map(repr, extra))}")
+
+
+def _unpack(payload: bytes, limit: int, *, max_str: int, max_array: int, max_map: int) -> Any:
+    try:
+        return msgpack.unpackb(
+            payload,
+            raw=False,
+            strict_map_key=True,
+            max_bin_len=limit,
+            max_str_len=max_str,
+            max_array_len=max_array,
+            max_map_len=max_map,
+            max_ext_len=0,
+        )
+    except Exception as exc:  # msgpack raises several unrelated types; all mean "decode"
+        raise MessageError("decode", f"{type(exc).__name__}: {exc}"[:200]) from None
+
+
+def _header(obj: object, expected_kind: str | None) -> str:
+    if type(obj) is not dict:
+        raise MessageError("decode", f"expected a map, got {type(obj).__name__}")
+    if "v" not in obj:
+        raise MessageError("schema", "missing 'v'")
+    v = obj["v"]
+    if type(v) is not int or v != SCHEMA_VERSION:
+        raise MessageError("schema", f"v = {_describe(v)}, supported: {SCHEMA_VERSION}")
+    kind = obj.get("kind")
+    if type(kind) is not str or kind not in _REQUIRED:
+        raise MessageError("kind", f"unknown kind {_describe(kind)}")
+    if expected_kind is not None and kind != expected_kind:
+        raise MessageError("kind", f"expected {expected_kind!r}, got {kind!r}")
+    return kind
+
+
+def _size_check(payload: bytes, limit: int) -> None:
+    if not isinstance(payload, bytes | bytearray | memoryview):
+        raise TypeError(f"payload must be bytes-like, got {type(payload).__name__}")
+    size = payload.nbytes if isinstance(payload, memoryview) else len(payload)
+    if size > limit:
+        raise MessageError("too_large", f"{size} bytes > limit {limit}")
+
+
+# ---------------------------------------------------------------------------
+# estimate: the hot path
+
+
+def estimate_max_bytes(n_agents: int, dim: int) -> int:
+    """Default size limit of an estimate: ``8 N n + ESTIMATE_OVERHEAD_BYTES``."""
+    return 8 * n_agents * dim + ESTIMATE_OVERHEAD_BYTES
+
+
+def encode_estimate(robot_id: int, step: int, t: float, epoch: int, estimate: np.ndarray) -> bytes:
+    """Encode robot `robot_id`'s estimate of all N agents.
+
+    Parameters
+    ----------
+    robot_id : int
+        Sender, 1-based.
+    step : int
+        Step counter, >= 0.
+    t : float
+        Time [s].
+    epoch : int
+        Topology epoch, >= 0.
+    estimate : numpy.ndarray
+        Shape (N, n), converted to float64.
+
+    Returns
+    -------
+    bytes
+        The msgpack message.
+
+    Raises
+    ------
+    MessageError
+        If an argument would make the message invalid (reason ``"field"``,
+        ``"id_range"``, ``"shape"`` or ``"nonfinite"``).
+    """
+    arr = np.ascontiguousarray(estimate, dtype=_F64)
+    if arr.ndim != 2 or arr.shape[0] < 1 or arr.shape[1] < 1:
+        raise MessageError("shape", f"estimate must be (N, n) with N, n >= 1, got {arr.shape}")
+    n_agents, dim = arr.shape
+    msg = {
+        "v": SCHEMA_VERSION,
+        "kind": "estimate",
+        "id": _robot("id", _index(robot_id, "id"), n_agents),
+        "step": _int("step", _index(step, "step"), 0),
+        "t": _float("t", _num(t, "t")),
+        "epoch": _int("epoch", _index(epoch, "epoch"), 0),
+        "shape": [int(n_agents), int(dim)],
+        "data": arr.tobytes(),
+    }
+    if not np.isfinite(arr).all():
+        raise MessageError("nonfinite", "estimate contains NaN or inf")
+    return msgpack.packb(msg, use_bin_type=True)
+
+
+def decode_estimate(
+    payload: bytes,
+    *,
+    sender: int,
+    n_agents: int,
+    dim: int,
+    last_step: int | None = None,
+    max_bytes: int | None = None,
+) -> Estimate:
+    """Decode and validate an estimate received on robot `sender`'s key.
+
+    Checks run in this order, cheapest first: size (before unpacking),
+    ``decode``, ``schema``, ``kind``, ``field`` (names and types of all fields),
+    ``id_range``, ``sender``, ``shape``, ``step_backwards``, ``nonfinite``
+    (``t`` and the data).
+
+    Parameters
+    ----------
+    payload : bytes
+        Received bytes (``sample.payload.to_bytes()``).
+    sender : int
+        Robot id implied by the key the sample arrived on.
+    n_agents, dim : int
+        Expected shape (N, n) of the estimate.
+    last_step : int or None
+        Step of the last accepted estimate from `sender`; a smaller step is
+        rejected, an equal one (a duplicate) is accepted.
+    max_bytes : int or None
+        Size limit; default :func:`estimate_max_bytes` ``(n_agents, dim)``.
+
+    Returns
+    -------
+    Estimate
+        With ``array`` a read-only (N, n) float64 view of the payload.
+
+    Raises
+    ------
+    MessageError
+        With ``reason`` one of :data:`REASONS`.
+    TypeError
+        If `payload` is not bytes-like (a bug in the caller, not a bad message).
+    """
+    limit = estimate_max_bytes(n_agents, dim) if max_bytes is None else max_bytes
+    _size_check(payload, limit)
+    obj = _unpack(payload, limit, max_str=_EST_MAX_STR, max_array=_EST_MAX_ARRAY, max_map=_EST_MAX_MAP)
+    _header(obj, "estimate")
+    if obj.keys() != _ESTIMATE_FIELDS:
+        _check_fields("estimate", obj)
+    rid, step, t, epoch = obj["id"], obj["step"], obj["t"], obj["epoch"]
+    shape, data = obj["shape"], obj["data"]
+    if type(rid) is not int:
+        raise MessageError("field", f"id: expected int, got {_describe(rid)}")
+    _int("step", step, 0)
+    _int("epoch", epoch, 0)
+    if type(t) is not float:
+        t = _float("t", t)  # an int is accepted; anything else raises "field"
+    if type(shape) is not list or len(shape) != 2 or any(type(x) is not int for x in shape):
+        raise MessageError("field", f"shape: expected [int, int], got {_describe(shape)}")
+    if type(data) is not bytes:
+        raise MessageError("field", f"data: expected bin, got {type(data).__name__}")
+    if not 1 <= rid <= n_agents:
+        raise MessageError("id_range", f"id = {rid} not in 1..{n_agents}")
+    if rid != sender:
+        raise MessageError("sender", f"id = {rid} on robot {sender}'s key")
+    if shape[0] != n_agents or shape[1] != dim:
+        raise MessageError("shape", f"shape = {shape}, expected [{n_agents}, {dim}]")
+    if len(data) != 8 * n_agents * dim:
+        raise MessageError("shape", f"data has {len(data)} bytes, expected {8 * n_agents * dim}")
+    if last_step is not None and step < last_step:
+        raise MessageError("step_backwards", f"step {step} < last step {last_step}")
+    if not math.isfinite(t):
+        raise MessageError("nonfinite", f"t = {t}")
+    arr = np.frombuffer(data, dtype=_F64).reshape(n_agents, dim)
+    # Not `math.isfinite(arr.sum())`: the sum of large finite values overflows
+    # (a false rejection, and a RuntimeWarning).
+    if not np.isfinite(arr).all():
+        raise MessageError("nonfinite", "estimate contains NaN or inf")
+    return Estimate(id=rid, step=step, t=t, epoch=epoch, array=arr)
+
+
+# ---------------------------------------------------------------------------
+# generic decoder for every kind
+
+
+def _validate_estimate(obj: dict[str, Any], n_agents: int | None) -> None:
+    _int("step", obj["step"], 0)
+    _int("epoch", obj["epoch"], 0)
+    obj["t"] = _float("t", obj["t"])
+    shape = obj["shape"]
+    if type(shape) is not list or len(shape) != 2 or any(type(x) is not int for x in shape):
+        raise MessageError("field", f"shape: expected [int, int], got {_describe(shape)}")
+    if shape[0] < 1 or shape[1] < 1 or (n_agents is not None and shape[0] != n_agents):
+        raise MessageError("shape", f"shape = {shape}")
+    data = obj["data"]
+    if type(data) is not bytes:
+        raise MessageError("field", f"data: expected bin, got {type(data).__name__}")
+    if len(data) != 8 * shape[0] * shape[1]:
+        raise MessageError("shape", f"data has {len(data)} bytes for shape {shape}")
+    if not np.isfinite(np.frombuffer(data, dtype=_F64)).all():
+        raise MessageError("nonfinite", "estimate contains NaN or inf")
+
+
+def _validate_stamp(obj: dict[str, Any]) -> None:
+    _int("step", obj["step"], 0)
+    obj["t"] = _float("t", obj["t"])
+
+
+def _validate_proximity(obj: dict[str, Any], n_agents: int | None) -> None:
+    others = []
+    for k, item in enumerate(_list("others", obj["others"])):
+        entry = _list(f"others[{k}]", item)
+        if len(entry) != 3:
+            raise MessageError("field", f"others[{k}]: expected [j, dx, dy]")
+        j = _robot(f"others[{k}][0]", entry[0], n_agents)
+        if j == obj["id"]:
+            raise MessageError("field", f"others[{k}]: robot {j} sees itself")
+        others.append([j, _float(f"others[{k}][1]", entry[1]), _float(f"others[{k}][2]", entry[2])])
+    obj["others"] = others
+
+
+def _validate_topology(obj: dict[str, Any], n_agents: int | None) -> None:
+    _int("epoch", obj["epoch"], 0)
+    obj["t"] = _float("t", obj["t"])
+    if type(obj["directed"]) is not bool:
+        raise MessageError("field", f"directed: expected bool, got {_describe(obj['directed'])}")
+    obj["edges"] = _pairs("edges", obj["edges"], n_agents)
+    obj["dropped"] = _pairs("dropped", obj["dropped"], n_agents)
+    loss = []
+    for k, item in enumerate(_list("loss", obj["loss"])):
+        entry = _list(f"loss[{k}]", item)
+        if len(entry) != 3:
+            raise MessageError("field", f"loss[{k}]: expected [a, b, p]")
+        (a, b), p = (
+            _pairs(f"loss[{k}]", [entry[:2]], n_agents)[0],
+            _float(f"loss[{k}][2]", entry[2]),
+        )
+        if not 0.0 <= p <= 1.0:
+            raise MessageError("field", f"loss[{k}][2]: probability {p} not in [0, 1]")
+        loss.append([a, b, p])
+    obj["loss"] = loss
+
+
+def _validate_control(obj: dict[str, Any]) -> None:
+    cmd = obj["cmd"]
+    if type(cmd) is not str or cmd not in _CONTROL_CMDS:
+        raise MessageError("field", f"cmd: expected 'start' or 'stop', got {_describe(cmd)}")
+    if "t" in obj:
+        obj["t"] = _float("t", obj["t"])
+    if "step" in obj:
+        _int("step", obj["step"], 0)
+    if "reason" in obj and type(obj["reason"]) is not str:
+        raise MessageError("field", f"reason: expected str, got {_describe(obj['reason'])}")
+    if "params" in obj:
+        params = obj["params"]
+        if type(params) is not dict:
+            raise MessageError("field", f"params: expected map, got {_describe(params)}")
+        for key, value in params.items():
+            if type(key) is not str:
+                raise MessageError("field", f"params: key {_describe(key)} is not a str")
+            if type(value) is float:
+                _float(f"params[{key!r}]", value)
+            elif value is not None and type(value) not in (int, str, bool):
+                raise MessageError("field", f"params[{key!r}]: {_describe(value)} not a scalar")
+
+
+def _validate_status(obj: dict[str, Any], n_agents: int | None) -> None:
+    obj["neighbours"] = [
+        _robot(f"neighbours[{k}]", j, n_agents) for k, j in enumerate(_list("neighbours", obj["neighbours"]))
+    ]
+    for k, key in enumerate(_list("subscriptions", obj["subscriptions"])):
+        if type(key) is not str:
+            raise MessageError("field", f"subscriptions[{k}]: expected str, got {_describe(key)}")
+    if obj["last_step"] is not None:
+        _int("last_step", obj["last_step"], 0)
+    counters = obj["counters"]
+    if type(counters) is not dict:
+        raise MessageError("field", f"counters: expected map, got {_describe(counters)}")
+    if counters.keys() != _COUNTERS:
+        raise MessageError("field", f"counters: keys {sorted(map(repr, counters))}")
+    for name in ("received", "stale", "missing"):
+        _int(f"counters.{name}", counters[name], 0)
+    rejected = counters["rejected"]
+    if type(rejected) is not dict:
+        raise MessageError("field", f"counters.rejected: expected map, got {_describe(rejected)}")
+    for reason, count in rejected.items():
+        if type(reason) is not str:
+            raise MessageError("field", f"counters.rejected: key {_describe(reason)}")
+        _int(f"counters.rejected[{reason!r}]", count, 0)
+
+
+def _validate(obj: dict[str, Any], kind: str, n_agents: int | None) -> None:
+    _check_fields(kind, obj)
+    if "id" in _REQUIRED[kind]:
+        _robot("id", obj["id"], n_agents)
+    if kind == "estimate":
+        _validate_estimate(obj, n_agents)
+    elif kind in ("cmd", "pose", "proximity", "tick"):
+        _validate_stamp(obj)
+        if kind == "cmd":
+            obj["u"] = _floats("u", obj["u"])
+        elif kind == "pose":
+            obj["pos"] = _floats("pos", obj["pos"])
+            obj["theta"] = _float("theta", obj["theta"])
+        elif kind == "proximity":
+            _validate_proximity(obj, n_agents)
+    elif kind == "topology":
+        _validate_topology(obj, n_agents)
+    elif kind == "control":
+        _validate_control(obj)
+    else:
+        _validate_status(obj, n_agents)
+
+
+def decode(
+    payload: bytes,
+    *,
+    kind: str | None = None,
+    sender: int | None = None,
+    n_agents: int | None = None,
+    max_bytes: int = DEFAULT_MAX_BYTES,
+) -> dict[str, Any]:
+    """Decode and validate a message of any kind.
+
+    Parameters
+    ----------
+    payload : bytes
+        Received bytes.
+    kind : str or None
+        If given, any other kind is rejected (reason ``"kind"``).
+    sender : int or None
+        If given, a message whose ``id`` differs is rejected (``"sender"``); use
+        it with the robot id implied by the key (e.g. ``cmd_key(ns, i)``).
+    n_agents : int or None
+        If given, every robot id in the message must be in 1..N (``"id_range"``)
+        and an estimate must have N rows.
+    max_bytes : int
+        Size limit checked before unpacking. msgpack containers are limited by
+        it too; a hostile payload can still expand ~60x in Python objects, so
+        keep it small.
+
+    Returns
+    -------
+    dict
+        The message; floats normalized to ``float``. An estimate keeps its raw
+        ``data`` bytes (use :func:`decode_estimate` for the array).
+
+    Raises
+    ------
+    MessageError
+        With ``reason`` one of :data:`REASONS`.
+    """
+    _size_check(payload, max_bytes)
+    obj = _unpack(payload, max_bytes, max_str=max_bytes, max_array=max_bytes, max_map=max_bytes // 2)
+    found = _header(obj, kind)
+    _validate(obj, found, n_agents)
+    if sender is not None:
+        if "id" not in obj:
+            raise MessageError("sender", f"{found} message carries no id")
+        if obj["id"] != sender:
+            raise MessageError("sender", f"id = {obj['id']} on robot {sender}'s key")
+    return obj
+
+
+# ---------------------------------------------------------------------------
+# encoders of the other kinds: each builds the map and runs the decoder's
+# validation on it, so an encoder never emits what a decoder would reject.
+
+
+def _index(value: object, name: str) -> int:
+    if isinstance(value, bool):
+        raise MessageError("field", f"{name}: expected int, got bool")
+    try:
+        return operator.index(value)  # accepts numpy integers
+    except TypeError:
+        raise MessageError("field", f"{name}: expected int, got {_describe(value)}") from None
+
+
+def _num(value: object, name: str) -> float:
+    if isinstance(value, bool):
+        raise MessageError("field", f"{name}: expected float, got bool")
+    try:
+        return float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise MessageError("field", f"{name}: expected float, got {_describe(value)}") from None
+
+
+def _pack(msg: dict[str, Any]) -> bytes:
+    _validate(msg, msg["kind"], None)
+    return msgpack.packb(msg, use_bin_type=True)
+
+
+def encode_cmd(robot_id: int, step: int, t: float, u: Sequence[float] | np.ndarray) -> bytes:
+    """Encode the velocity command `u` (n floats) robot `robot_id` applied at `step`."""
+    return _pack(
+        {
+            "v": SCHEMA_VERSION,
+            "kind": "cmd",
+            "id": _index(robot_id, "id"),
+            "step": _index(step, "step"),
+            "t": _num(t, "t"),
+            "u": [_num(x, "u") for x in np.asarray(u).ravel()],
+        }
+    )
+
+
+def encode_pose(robot_id: int, step: int, t: float, pos: Sequence[float] | np.ndarray, theta: float) -> bytes:
+    """Encode robot `robot_id`'s measured position `pos` [m] and heading `theta` [rad]."""
+    return _pack(
+        {
+            "v": SCHEMA_VERSION,
+            "kind": "pose",
+            "id": _index(robot_id, "id"),
+            "step": _index(step, "step"),
+            "t": _num(t, "t"),
+            "pos": [_num(x, "pos") for x in np.asarray(pos).ravel()],
+            "theta": _num(theta, "theta"),
+        }
+    )
+
+
+def encode_proximity(robot_id: int, step: int, t: float, others: Iterable[Sequence[float]]) -> bytes:
+    """Encode the robots robot `robot_id` senses: ``others`` = ``[(j, dx, dy), ...]`` [m]."""
+    rows = []
+    for row in others:
+        j, dx, dy = row
+        rows.append([_index(j, "others.j"), _num(dx, "others.dx"), _num(dy, "others.dy")])
+    return _pack(
+        {
+            "v": SCHEMA_VERSION,
+            "kind": "proximity",
+            "id": _index(robot_id, "id"),
+            "step": _index(step, "step"),
+            "t": _num(t, "t"),
+            "others": rows,
+        }
+    )
+
+
+def encode_tick(step: int, t: float) -> bytes:
+    """Encode the world clock's tick `step` at time `t` [s]."""
+    return _pack({"v": SCHEMA_VERSION, "kind": "tick", "step": _index(step, "step"), "t": _num(t, "t")})
+
+
+def encode_topology(
+    epoch: int,
+    t: float,
+    directed: bool,
+    edges: Iterable[Sequence[int]],
+    dropped: Iterable[Sequence[int]] = (),
+    loss: Iterable[Sequence[float]] = (),
+) -> bytes:
+    """Encode the graph in force from `epoch`: `edges`, `dropped` links, per-link `loss`.
+
+    ``loss`` rows are ``(a, b, p)`` with drop probability ``p`` in [0, 1].
+    """
+    if type(directed) is not bool:
+        raise MessageError("field", f"directed: expected bool, got {_describe(directed)}")
+    return _pack(
+        {
+            "v": SCHEMA_VERSION,
+            "kind": "topology",
+            "epoch": _index(epoch, "epoch"),
+            "t": _num(t, "t"),
+            "directed": directed,
+            "edges": [[_index(a, "edges"), _index(b, "edges")] for a, b in edges],
+            "dropped": [[_index(a, "dropped"), _index(b, "dropped")] for a, b in dropped],
+            "loss": [[_index(a, "loss"), _index(b, "loss"), _num(p, "loss")] for a, b, p in loss],
+        }
+    )
+
+
+def encode_control(
+    cmd: str,
+    *,
+    t: float | None = None,
+    step: int | None = None,
+    reason: str | None = None,
+    params: Mapping[str, int | float | str | bool | None] | None = None,
+) -> bytes:
+    """Encode a ``"start"`` or ``"stop"`` command; extra settings go in `params`."""
+    msg: dict[str, Any] = {"v": SCHEMA_VERSION, "kind": "control", "cmd": cmd}
+    if t is not None:
+        msg["t"] = _num(t, "t")
+    if step is not None:
+        msg["step"] = _index(step, "step")
+    if reason is not None:
+        msg["reason"] = reason
+    if params is not None:
+        msg["params"] = dict(params)
+    return _pack(msg)
+
+
+def encode_status(
+    robot_id: int,
+    neighbours: Iterable[int],
+    subscriptions: Iterable[str],
+    last_step: int | None,
+    counters: Mapping[str, Any],
+) -> bytes:
+    """Encode robot `robot_id`'s status reply.
+
+    ``counters`` = ``{"received": int, "rejected": {reason: int}, "stale": int,
+    "missing": int}``.
+    """
+    norm: dict[Any, Any] = {}
+    for key, value in counters.items():
+        if key == "rejected" and isinstance(value, Mapping):
+            norm[key] = {r: _index(c, f"counters.rejected[{r!r}]") for r, c in value.items()}
+        elif key in ("received", "stale", "missing"):
+            norm[key] = _index(value, f"counters.{key}")
+        else:
+            norm[key] = value  # rejected by the validation below
+    msg = {
+        "v": SCHEMA_VERSION,
+        "kind": "status",
+        "id": _index(robot_id, "id"),
+        "neighbours": [_index(j, "neighbours") for j in neighbours],
+        "subscriptions": list(subscriptions),
+        "last_step": None if last_step is None else _index(last_step, "last_step"),
+        "counters": norm,
+    }
+    return _pack(msg)
