@@ -1,0 +1,441 @@
+"""The one Zenoh helper shared by every process: agent, world, orchestrator, panel.
+
+Every program gets the same flags from :func:`zenoh_options`, turns them into a
+:class:`NetOptions`, and opens its session with :func:`open_session`::
+
+    @click.command()
+    @zenoh_options
+    @click.option("--id", "robot_id", type=int, required=True)
+    def cli(robot_id: int, **net_kwargs: object) -> None:
+        install_sigterm_handler()
+        main(robot_id, NetOptions.from_click(net_kwargs))
+
+    def main(robot_id: int, net: NetOptions) -> None:
+        with open_session(net) as session:
+            ...
+
+The session is a context manager: leaving the ``with`` block closes it, which
+is what keeps a process with callback subscribers or queryables from hanging at
+interpreter exit (see ``ZENOH.md``); :func:`install_sigterm_handler` makes
+SIGTERM leave the block too.
+
+Topology of the Zenoh network. Peers do not relay each other's data: two peers
+exchange samples only if they hold a direct connection. With gossip scouting (on
+by default) it is enough that every process connects to one known endpoint,
+e.g. the orchestrator's: the peers learn each other's locators from it and
+connect pairwise (a full mesh; checked with listeners on port 0, see
+``tests/test_net.py``). With ``gossip=False`` every pair that must talk needs an
+explicit ``--connect``.
+
+Listening locators of a session opened on port 0. ``session.info`` has no
+listener list in zenoh-python 1.10 (only ``zid``, ``peers_zid``,
+``routers_zid``, ``transports``, ``links``; a link's ``src`` shows the local
+locator only once a peer is connected). The session's admin space does have
+it: ``@/<zid>/peer`` replies ``{"locators": ["tcp/127.0.0.1:PORT"], ...}``, but
+only when ``adminspace/enabled`` is true, which is off by default. So
+:func:`listening_locators` works on sessions opened with ``adminspace=True``
+(a local query, ~0.3 ms). The admin space is then readable by every peer
+(zid, locators, sessions), hence off unless asked for. Without it, pick a port
+with :func:`free_tcp_port` and listen on :func:`local_endpoint` ``(port)``
+(racy in principle: another process can take the port in between).
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import signal
+import socket
+import threading
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, replace
+from types import FrameType
+from typing import Any, Final, TypeVar
+
+import click
+import zenoh
+
+from topology.keys import validate_namespace
+
+__all__ = [
+    "DEFAULT_LISTEN",
+    "NET_OPTION_NAMES",
+    "NetOptions",
+    "free_tcp_port",
+    "install_sigterm_handler",
+    "listening_locators",
+    "local_endpoint",
+    "make_config",
+    "open_session",
+    "wait_for_peers",
+    "wait_for_subscribers",
+    "zenoh_options",
+]
+
+#: Listen endpoints when neither a flag nor the config file gives any: loopback
+#: only, ephemeral port. (Zenoh's own peer default is ``tcp/[::]:0``, every
+#: interface.)
+DEFAULT_LISTEN: Final = ("tcp/127.0.0.1:0",)
+
+#: Keyword names :func:`zenoh_options` adds to a click command.
+NET_OPTION_NAMES: Final = ("namespace", "listen", "connect", "zenoh_config", "gossip")
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def _endpoints(name: str, values: Iterable[str]) -> tuple[str, ...]:
+    if isinstance(values, str):
+        raise ValueError(f"{name} must be a sequence of endpoints, not a single str {values!r}")
+    out = tuple(values)
+    for endpoint in out:
+        if not isinstance(endpoint, str) or "/" not in endpoint or endpoint != endpoint.strip():
+            raise ValueError(f"{name}: {endpoint!r} is not an endpoint like 'tcp/127.0.0.1:7447'")
+    return out
+
+
+@dataclass(frozen=True)
+class NetOptions:
+    """Network settings of one process.
+
+    Parameters
+    ----------
+    namespace : str
+        Prefix of every key (:mod:`topology.keys`); validated.
+    listen : tuple of str
+        Endpoints to listen on; empty means :data:`DEFAULT_LISTEN` unless the
+        config file sets ``listen/endpoints``.
+    connect : tuple of str
+        Endpoints to connect to (an unreachable one is retried in the
+        background; ``open()`` does not fail).
+    config_file : str or None
+        Zenoh JSON5 config loaded first; the fields above override it.
+    gossip : bool
+        ``False`` forces ``scouting/gossip/enabled: false``; ``True`` leaves
+        Zenoh's default (on) or the config file's choice.
+
+    Raises
+    ------
+    ValueError
+        On a bad namespace or endpoint.
+    """
+
+    namespace: str = "formation"
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    config_file: str | None = None
+    gossip: bool = True
+
+    def __post_init__(self) -> None:
+        validate_namespace(self.namespace)
+        # Lists are accepted and frozen into tuples so the options stay hashable.
+        object.__setattr__(self, "listen", _endpoints("listen", self.listen))
+        object.__setattr__(self, "connect", _endpoints("connect", self.connect))
+        if self.config_file is not None:
+            object.__setattr__(self, "config_file", os.fspath(self.config_file))
+        if type(self.gossip) is not bool:
+            raise ValueError(f"gossip must be a bool, got {self.gossip!r}")
+
+    @classmethod
+    def from_click(cls, kwargs: Mapping[str, Any]) -> NetOptions:
+        """Build from the keyword arguments a :func:`zenoh_options` command receives.
+
+        Only the keys in :data:`NET_OPTION_NAMES` are read; the command's own
+        arguments may be in `kwargs` too.
+        """
+        missing = [name for name in NET_OPTION_NAMES if name not in kwargs]
+        if missing:
+            raise KeyError(f"not a zenoh_options command, missing {missing}")
+        return cls(
+            namespace=kwargs["namespace"],
+            listen=tuple(kwargs["listen"]),
+            connect=tuple(kwargs["connect"]),
+            config_file=kwargs["zenoh_config"],
+            gossip=kwargs["gossip"],
+        )
+
+    def to_args(self) -> list[str]:
+        """Command-line flags that rebuild these options in a child process.
+
+        The config path is made absolute so the child may run elsewhere. The
+        listen endpoints are copied as they are: a child must not listen on its
+        parent's fixed port, see :meth:`for_child`.
+        """
+        args = ["--namespace", self.namespace]
+        for endpoint in self.listen:
+            args += ["--listen", endpoint]
+        for endpoint in self.connect:
+            args += ["--connect", endpoint]
+        if self.config_file is not None:
+            args += ["--zenoh-config", os.path.abspath(self.config_file)]
+        if not self.gossip:
+            args.append("--no-gossip")
+        return args
+
+    def for_child(self, connect: Iterable[str]) -> NetOptions:
+        """Same namespace, config file and gossip; default listen; connect to `connect`."""
+        return replace(self, listen=(), connect=tuple(connect))
+
+
+def _check_namespace(_ctx: click.Context, _param: click.Parameter, value: str) -> str:
+    try:
+        return validate_namespace(value)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc)) from None
+
+
+def zenoh_options(func: F) -> F:
+    """Click decorator adding the shared Zenoh flags to a command.
+
+    Adds ``--namespace``, ``--listen`` (repeatable), ``--connect``
+    (repeatable), ``--zenoh-config PATH`` and ``--gossip/--no-gossip``, passed
+    to the command as the keywords :data:`NET_OPTION_NAMES`; turn them into
+    :class:`NetOptions` with :meth:`NetOptions.from_click`.
+    """
+    options = [
+        click.option(
+            "--namespace",
+            default=NetOptions.namespace,
+            show_default=True,
+            callback=_check_namespace,
+            help="Prefix of every Zenoh key of this run.",
+        ),
+        click.option(
+            "--listen",
+            multiple=True,
+            metavar="ENDPOINT",
+            help=f"Endpoint to listen on (repeatable). Default {DEFAULT_LISTEN[0]}.",
+        ),
+        click.option(
+            "--connect",
+            multiple=True,
+            metavar="ENDPOINT",
+            help="Endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable).",
+        ),
+        click.option(
+            "--zenoh-config",
+            type=click.Path(exists=True, dir_okay=False),
+            default=None,
+            help="Zenoh JSON5 config file, loaded first; the flags above override it.",
+        ),
+        click.option(
+            "--gossip/--no-gossip",
+            default=True,
+            show_default=True,
+            help="Gossip scouting: peers sharing one known endpoint connect to each other.",
+        ),
+    ]
+    for option in reversed(options):
+        func = option(func)
+    return func
+
+
+def _insert(conf: zenoh.Config, key: str, value: object) -> None:
+    try:
+        conf.insert_json5(key, json.dumps(value))
+    except zenoh.ZError as exc:
+        raise ValueError(f"Zenoh config {key} = {value!r} refused: {exc}") from None
+
+
+def make_config(opts: NetOptions, *, adminspace: bool = False) -> zenoh.Config:
+    """Build the Zenoh config of a process.
+
+    Order: the config file (if any), then the keys the file leaves at Zenoh's
+    default are set: ``mode: "peer"``, ``scouting/multicast/enabled: false``,
+    ``listen/endpoints`` :data:`DEFAULT_LISTEN`; then explicit options override
+    the file: ``listen``, ``connect``, ``gossip=False``. The lease is left at
+    Zenoh's default (10 s).
+
+    Parameters
+    ----------
+    opts : NetOptions
+        The process's options.
+    adminspace : bool
+        Enable the read-only admin space, needed by :func:`listening_locators`.
+
+    Returns
+    -------
+    zenoh.Config
+
+    Raises
+    ------
+    ValueError
+        If the config file cannot be read or Zenoh refuses a value.
+    """
+    defaults = zenoh.Config()
+    if opts.config_file is not None:
+        try:
+            conf = zenoh.Config.from_file(opts.config_file)
+        except zenoh.ZError as exc:
+            raise ValueError(f"cannot load Zenoh config {opts.config_file!r}: {exc}") from None
+    else:
+        conf = zenoh.Config()
+
+    def unset(key: str) -> bool:
+        return conf.get_json(key) == defaults.get_json(key)
+
+    if unset("mode"):
+        _insert(conf, "mode", "peer")
+    if unset("scouting/multicast/enabled"):
+        _insert(conf, "scouting/multicast/enabled", False)
+    if opts.listen:
+        _insert(conf, "listen/endpoints", list(opts.listen))
+    elif unset("listen/endpoints"):
+        _insert(conf, "listen/endpoints", list(DEFAULT_LISTEN))
+    if opts.connect:
+        _insert(conf, "connect/endpoints", list(opts.connect))
+    if not opts.gossip:
+        _insert(conf, "scouting/gossip/enabled", False)
+    if adminspace:
+        _insert(conf, "adminspace/enabled", True)
+    return conf
+
+
+def open_session(opts: NetOptions, *, adminspace: bool = False) -> zenoh.Session:
+    """Open a Zenoh session; use it as ``with open_session(opts) as session:``.
+
+    Parameters
+    ----------
+    opts : NetOptions
+        See :func:`make_config`.
+    adminspace : bool
+        See :func:`make_config`.
+
+    Returns
+    -------
+    zenoh.Session
+        A context manager that closes the session on exit.
+
+    Raises
+    ------
+    ValueError
+        From :func:`make_config`.
+    zenoh.ZError
+        If Zenoh cannot open, e.g. the listen port is taken.
+    """
+    return zenoh.open(make_config(opts, adminspace=adminspace))
+
+
+def listening_locators(session: zenoh.Session, *, timeout: float = 1.0) -> list[str]:
+    """Locators the session listens on, e.g. ``["tcp/127.0.0.1:40123"]``.
+
+    Reads the session's own admin space (``@/<zid>/<whatami>``), so the session
+    must have been opened with ``adminspace=True`` (or a config file enabling
+    ``adminspace``); see the module docstring.
+
+    Parameters
+    ----------
+    session : zenoh.Session
+        An open session.
+    timeout : float
+        Query timeout [s]; the reply is local and takes well under 1 ms.
+
+    Returns
+    -------
+    list of str
+
+    Raises
+    ------
+    RuntimeError
+        If the admin space gave no answer (not enabled).
+    """
+    zid = str(session.zid())
+    for reply in session.get(f"@/{zid}/*", timeout=timeout):
+        if reply.ok is None:
+            continue
+        try:
+            info = json.loads(reply.ok.payload.to_string())
+        except (ValueError, UnicodeDecodeError):
+            continue  # e.g. the linkstate graph, which is not JSON
+        if isinstance(info, dict) and info.get("zid") == zid and "locators" in info:
+            return [str(loc) for loc in info["locators"]]
+    raise RuntimeError("no admin-space reply: open the session with adminspace=True")
+
+
+def wait_for_peers(session: zenoh.Session, count: int, *, timeout: float) -> bool:
+    """Block until the session has at least `count` peer transports open.
+
+    Event-driven (a transport events listener with history), no polling.
+
+    Returns
+    -------
+    bool
+        ``True`` if reached within `timeout` seconds.
+    """
+    lock = threading.Condition()
+    peers: set[str] = set()
+
+    def on_event(event: Any) -> None:
+        with lock:
+            zid = str(event.transport.zid)
+            if event.kind == zenoh.SampleKind.PUT:
+                peers.add(zid)
+            else:
+                peers.discard(zid)
+            lock.notify_all()
+
+    with session.info.declare_transport_events_listener(on_event, history=True):
+        with lock:
+            return lock.wait_for(lambda: len(peers) >= count, timeout=timeout)
+
+
+def wait_for_subscribers(publisher: zenoh.Publisher, *, timeout: float) -> bool:
+    """Block until at least one subscriber matches `publisher`'s key.
+
+    Useful before a first ``put`` that must not be lost (Zenoh drops samples
+    nobody subscribes to yet).
+
+    Returns
+    -------
+    bool
+        ``True`` if matched within `timeout` seconds.
+    """
+    matched = threading.Event()
+
+    def on_status(status: Any) -> None:
+        if status.matching:
+            matched.set()
+
+    with publisher.declare_matching_listener(on_status):
+        if publisher.matching_status.matching:
+            return True
+        return matched.wait(timeout)
+
+
+def _raise_system_exit(code: int, _signum: int, _frame: FrameType | None) -> None:
+    raise SystemExit(code)
+
+
+def install_sigterm_handler(exit_code: int = 128 + signal.SIGTERM) -> None:
+    """Turn SIGTERM into ``SystemExit(exit_code)``.
+
+    Without it SIGTERM kills the interpreter without unwinding, so ``with``
+    blocks never close the Zenoh session; with it they do. Blocking Zenoh calls
+    such as ``RingChannel.recv()`` are interrupted (checked). Call once from the
+    main thread.
+
+    Parameters
+    ----------
+    exit_code : int
+        Default 143, the shell's code for "terminated by SIGTERM", so a parent
+        can tell a requested stop from a run that finished (0).
+    """
+    signal.signal(signal.SIGTERM, functools.partial(_raise_system_exit, exit_code))
+
+
+def free_tcp_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago.
+
+    Bind port 0, read the port the kernel chose, close. Another process may take
+    it before you listen on it; prefer :func:`listening_locators` when possible.
+    """
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def local_endpoint(port: int) -> str:
+    """Zenoh endpoint ``tcp/127.0.0.1:<port>``."""
+    if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
+        raise ValueError(f"port must be an int in 0..65535, got {port!r}")
+    return f"tcp/127.0.0.1:{port}"
