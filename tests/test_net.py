@@ -32,6 +32,7 @@ from formation.net import (
     wait_for_subscribers,
     zenoh_options,
 )
+from topology import keys
 from topology.keys import estimate_key
 from topology.wire import decode_estimate, encode_estimate
 
@@ -358,3 +359,21 @@ def test_install_sigterm_handler_in_process() -> None:
         assert info.value.code == 7
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+@pytest.mark.parametrize("ns", ["formation", "lab/run-1", "a.b_c-d"])
+def test_every_key_is_a_valid_zenoh_key_expression(ns: str) -> None:
+    builders_i = [
+        keys.estimate_key,
+        keys.cmd_key,
+        keys.status_key,
+        keys.alive_key,
+        keys.pose_key,
+        keys.proximity_key,
+    ]
+    builders_ns = [keys.world_alive_key, keys.tick_key, keys.topology_key, keys.control_key, keys.all_key]
+    exprs = [b(ns, 17) for b in builders_i] + [b(ns) for b in builders_ns] + [keys.agent_alive_pattern(ns)]
+    for expr in exprs:
+        assert str(zenoh.KeyExpr(expr)) == expr
+    assert zenoh.KeyExpr(keys.all_key(ns)).intersects(zenoh.KeyExpr(keys.estimate_key(ns, 1)))
+    assert zenoh.KeyExpr(keys.agent_alive_pattern(ns)).intersects(zenoh.KeyExpr(keys.alive_key(ns, 2)))

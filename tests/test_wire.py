@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pickle
+import re
 import time
 from typing import Any
 
@@ -12,7 +13,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from topology import wire
+from topology import keys, wire
 from topology.wire import (
     REASONS,
     SCHEMA_VERSION,
@@ -533,3 +534,83 @@ def test_fuzz_byte_flips(position: int, value: int) -> None:
     payload = bytearray(encode_estimate(3, 10, 0.5, 1, X))
     payload[position % len(payload)] = value
     _only_message_errors(bytes(payload))
+
+
+# --- topology.keys (the keys the messages travel on) --------------------------
+
+_BUILDERS = {
+    "estimate": keys.estimate_key,
+    "cmd": keys.cmd_key,
+    "status": keys.status_key,
+    "alive": keys.alive_key,
+    "pose": keys.pose_key,
+    "proximity": keys.proximity_key,
+}
+
+
+def test_key_builders() -> None:
+    assert keys.estimate_key("formation", 3) == "formation/agent/3/estimate"
+    assert keys.cmd_key("f", 1) == "f/agent/1/cmd"
+    assert keys.status_key("f", 2) == "f/agent/2/status"
+    assert keys.alive_key("f", 4) == "f/alive/agent/4"
+    assert keys.world_alive_key("f") == "f/alive/world"
+    assert keys.pose_key("f", 5) == "f/world/pose/5"
+    assert keys.proximity_key("f", 6) == "f/world/proximity/6"
+    assert keys.tick_key("f") == "f/world/tick"
+    assert keys.topology_key("f") == "f/topology"
+    assert keys.control_key("f") == "f/control"
+    assert keys.all_key("f") == "f/**"
+    assert keys.estimate_key("f", np.int64(7)) == "f/agent/7/estimate"
+
+
+@pytest.mark.parametrize("kind", sorted(_BUILDERS))
+@pytest.mark.parametrize("ns", ["formation", "lab/run-1", "agent", "a/agent/1"])
+def test_parse_agent_key_round_trip(kind: str, ns: str) -> None:
+    assert keys.parse_agent_key(_BUILDERS[kind](ns, 12)) == (ns, 12, kind)
+
+
+@pytest.mark.parametrize(
+    "key",
+    [
+        "f/agent/0/estimate",
+        "f/agent/01/estimate",
+        "f/agent/+1/estimate",
+        "f/agent/x/estimate",
+        "f/agent/1/other",
+        "agent/1/estimate",
+        "f/world/tick",
+        "f/alive/world",
+        "f/agent/*/estimate",
+        "f//agent/1/cmd",
+        "",
+    ],
+)
+def test_parse_agent_key_rejects(key: str) -> None:
+    with pytest.raises(ValueError):
+        keys.parse_agent_key(key)
+
+
+@pytest.mark.parametrize(
+    ("ns", "problem"),
+    [
+        ("", "empty"),
+        ("a/*", "'*'"),
+        ("a$b", "'$'"),
+        ("a#b", "'#'"),
+        ("a?b", "'?'"),
+        ("/a", "leading"),
+        ("a/", "trailing"),
+        ("a//b", "empty chunk"),
+        ("@/a", "@"),
+        (3, "str"),
+    ],
+)
+def test_validate_namespace(ns: object, problem: str) -> None:
+    with pytest.raises(ValueError, match=re.escape(problem)):
+        keys.validate_namespace(ns)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("rid", [0, -1, True, 1.0, "1"])
+def test_key_builders_reject_bad_ids(rid: object) -> None:
+    with pytest.raises(ValueError):
+        keys.estimate_key("f", rid)  # type: ignore[arg-type]
