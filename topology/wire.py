@@ -45,8 +45,8 @@ from typing import Any, Final
 import msgpack
 import numpy as np
 
-# encode_estimate / decode_estimate, n=2, 2-core dev box under load, min of 5 x 20k calls:
-# N=5 (142 B) 6-11 us / 8-11 us; N=1000 (16065 B) 12-15 us / 8-14 us (mostly fixed overhead).
+# encode_estimate / decode_estimate, n=2, 2-core dev box, min of 5 x 20k calls: N=5 (142 B)
+# 4.1 us / 6.0 us; N=1000 (16065 B) 5.8 us / 7.2 us; up to ~2x that while other jobs ran.
 
 __all__ = [
     "DEFAULT_MAX_BYTES",
