@@ -21,7 +21,12 @@ control       ``cmd`` "start" | "stop"; optional ``t``, ``step``, ``reason``
               str, ``params`` {str: int | float | str | bool | None}
 status        ``id``, ``neighbours`` [ids], ``subscriptions`` [key exprs],
               ``last_step`` int >= 0 or None, ``counters`` {``received`` int,
-              ``rejected`` {reason: int}, ``stale`` int, ``missing`` int}
+              ``rejected`` {reason: int}, ``stale`` int, ``missing`` int, and
+              optionally ``lost``, ``deadline_missed``, ``queried`` int};
+              optional ``latency_us`` [p50, p99] of estimates received
+truth         ``step``, ``t``, ``shape`` [N, n], ``data`` bytes (the true
+              positions, float64 as in estimate), ``theta`` bytes (N float64
+              headings [rad]); world -> recorder, not used by the robots
 ============  =================================================================
 
 Decoders are strict: a missing, extra or wrong-typed field is an error, ``bool``
@@ -66,12 +71,14 @@ __all__ = [
     "encode_status",
     "encode_tick",
     "encode_topology",
+    "encode_truth",
     "estimate_max_bytes",
+    "truth_arrays",
 ]
 
 SCHEMA_VERSION: Final = 1
 
-KINDS: Final = ("estimate", "cmd", "pose", "proximity", "tick", "topology", "control", "status")
+KINDS: Final = ("estimate", "cmd", "pose", "proximity", "tick", "topology", "control", "status", "truth")
 
 #: Every value :attr:`MessageError.reason` can take.
 REASONS: Final = frozenset(
@@ -109,11 +116,14 @@ _REQUIRED: Final[dict[str, frozenset[str]]] = {
     "topology": frozenset({"v", "kind", "epoch", "t", "directed", "edges", "dropped", "loss"}),
     "control": frozenset({"v", "kind", "cmd"}),
     "status": frozenset({"v", "kind", "id", "neighbours", "subscriptions", "last_step", "counters"}),
+    "truth": frozenset({"v", "kind", "step", "t", "shape", "data", "theta"}),
 }
 _OPTIONAL: Final[dict[str, frozenset[str]]] = {
     "control": frozenset({"t", "step", "reason", "params"}),
+    "status": frozenset({"latency_us"}),
 }
 _COUNTERS: Final = frozenset({"received", "rejected", "stale", "missing"})
+_COUNTERS_OPTIONAL: Final = frozenset({"lost", "deadline_missed", "queried"})
 _ESTIMATE_FIELDS: Final = _REQUIRED["estimate"]
 
 # msgpack limits of an estimate besides the bin: field names are <= 8 chars,
@@ -523,10 +533,14 @@ def _validate_status(obj: dict[str, Any], n_agents: int | None) -> None:
     counters = obj["counters"]
     if type(counters) is not dict:
         raise MessageError("field", f"counters: expected map, got {_describe(counters)}")
-    if counters.keys() != _COUNTERS:
+    if not _COUNTERS <= counters.keys() <= _COUNTERS | _COUNTERS_OPTIONAL:
         raise MessageError("field", f"counters: keys {sorted(map(repr, counters))}")
-    for name in ("received", "stale", "missing"):
+    for name in ("received", "stale", "missing", *(_COUNTERS_OPTIONAL & counters.keys())):
         _int(f"counters.{name}", counters[name], 0)
+    if "latency_us" in obj:
+        obj["latency_us"] = _floats("latency_us", obj["latency_us"])
+        if len(obj["latency_us"]) not in (0, 2):
+            raise MessageError("field", "latency_us: expected [p50, p99] or []")
     rejected = counters["rejected"]
     if type(rejected) is not dict:
         raise MessageError("field", f"counters.rejected: expected map, got {_describe(rejected)}")
@@ -534,6 +548,30 @@ def _validate_status(obj: dict[str, Any], n_agents: int | None) -> None:
         if type(reason) is not str:
             raise MessageError("field", f"counters.rejected: key {_describe(reason)}")
         _int(f"counters.rejected[{reason!r}]", count, 0)
+
+
+def _validate_truth(obj: dict[str, Any], n_agents: int | None) -> None:
+    _validate_stamp(obj)
+    shape = obj["shape"]
+    if type(shape) is not list or len(shape) != 2 or any(type(x) is not int for x in shape):
+        raise MessageError("field", f"shape: expected [int, int], got {_describe(shape)}")
+    if shape[0] < 1 or shape[1] < 1 or (n_agents is not None and shape[0] != n_agents):
+        raise MessageError("shape", f"shape = {shape}")
+    for name, count in (("data", shape[0] * shape[1]), ("theta", shape[0])):
+        value = obj[name]
+        if type(value) is not bytes:
+            raise MessageError("field", f"{name}: expected bin, got {type(value).__name__}")
+        if len(value) != 8 * count:
+            raise MessageError("shape", f"{name} has {len(value)} bytes, expected {8 * count}")
+        if not np.isfinite(np.frombuffer(value, dtype=_F64)).all():
+            raise MessageError("nonfinite", f"truth {name} contains NaN or inf")
+
+
+def truth_arrays(msg: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """Positions (N, n) and headings (N,) of a decoded ``truth`` message (read-only views)."""
+    n_agents, dim = msg["shape"]
+    return (np.frombuffer(msg["data"], dtype=_F64).reshape(n_agents, dim),
+            np.frombuffer(msg["theta"], dtype=_F64))
 
 
 def _validate(obj: dict[str, Any], kind: str, n_agents: int | None) -> None:
@@ -555,6 +593,8 @@ def _validate(obj: dict[str, Any], kind: str, n_agents: int | None) -> None:
         _validate_topology(obj, n_agents)
     elif kind == "control":
         _validate_control(obj)
+    elif kind == "truth":
+        _validate_truth(obj, n_agents)
     else:
         _validate_status(obj, n_agents)
 
@@ -738,12 +778,25 @@ def encode_control(
     return _pack(msg)
 
 
+def encode_truth(step: int, t: float, positions: np.ndarray, theta: np.ndarray) -> bytes:
+    """Encode the world's true state at `step`: positions (N, n) [m] and headings (N,) [rad]."""
+    pos = np.ascontiguousarray(positions, dtype=_F64)
+    th = np.ascontiguousarray(theta, dtype=_F64)
+    if pos.ndim != 2 or th.shape != (pos.shape[0],):
+        raise MessageError("shape", f"positions {pos.shape} and theta {th.shape} do not match")
+    return _pack({
+        "v": SCHEMA_VERSION, "kind": "truth", "step": _index(step, "step"), "t": _num(t, "t"),
+        "shape": [int(pos.shape[0]), int(pos.shape[1])], "data": pos.tobytes(), "theta": th.tobytes(),
+    })
+
+
 def encode_status(
     robot_id: int,
     neighbours: Iterable[int],
     subscriptions: Iterable[str],
     last_step: int | None,
     counters: Mapping[str, Any],
+    latency_us: Sequence[float] | None = None,
 ) -> bytes:
     """Encode robot `robot_id`'s status reply.
 
@@ -754,7 +807,7 @@ def encode_status(
     for key, value in counters.items():
         if key == "rejected" and isinstance(value, Mapping):
             norm[key] = {r: _index(c, f"counters.rejected[{r!r}]") for r, c in value.items()}
-        elif key in ("received", "stale", "missing"):
+        elif key in ("received", "stale", "missing", *_COUNTERS_OPTIONAL):
             norm[key] = _index(value, f"counters.{key}")
         else:
             norm[key] = value  # rejected by the validation below
@@ -767,4 +820,6 @@ def encode_status(
         "last_step": None if last_step is None else _index(last_step, "last_step"),
         "counters": norm,
     }
+    if latency_us is not None:
+        msg["latency_us"] = [float(v) for v in latency_us]
     return _pack(msg)
