@@ -395,7 +395,9 @@ def parse(data: dict[str, Any], source: str = "<memory>") -> Scenario:
         if not 1 <= agent <= n_agents:
             raise ft.err("agent", f"names robot {agent}, which does not exist (robots are 1..{n_agents})")
         start = ft.number("start", nonneg=True)
-        end = ft.number("end", float("inf"))
+        end = ft.number("end", None)
+        if end is None:  # no end: the fault lasts to the end of the run (the finite check is for given values)
+            end = float("inf")
         if end <= start:
             raise ft.err("end", f"({end:g}) must be > 'start' ({start:g})")
         kind = ft.get("kind", kind=str)
