@@ -9,6 +9,7 @@ from pathlib import Path
 
 import click
 
+from formation.net import NetOptions, zenoh_options
 from formation.scenario import Scenario, ScenarioError, TopologyWarning, load
 from topology.graph import ko_bound, satisfies_bound
 
@@ -134,5 +135,55 @@ def plot(run_dir: Path) -> None:
 
 
 
-if __name__ == "__main__":
-    main()
+@main.command("run")
+@SCENARIO
+@click.option("--out", "out", type=click.Path(file_okay=False, path_type=Path), default=Path("runs/latest"),
+              show_default=True, help="Output directory (created).")
+@click.option("--clock", type=click.Choice(["sim", "real"]), default="real", show_default=True,
+              help="sim: lockstep, deterministic; real: wall-clock fixed-rate loops.")
+@click.option("--robot", type=click.Choice(["unicycle", "point"]), default=None,
+              help="Robot model (default: the scenario's [world] robot).")
+@click.option("--step-timeout", type=float, default=2.0, show_default=True,
+              help="Lockstep: longest wait for a neighbour's estimate or a command [s].")
+@click.option("--max-age", type=float, default=None, help="Real time: staleness limit of estimates [s].")
+@click.option("--startup-timeout", type=float, default=30.0, show_default=True)
+@click.option("--no-figures", is_flag=True, help="Skip the PNG figures.")
+@zenoh_options
+def run_cmd(scenario: str, out: Path, clock: str, robot: str | None, step_timeout: float,
+            max_age: float | None, startup_timeout: float, no_figures: bool, **net_kwargs: object) -> None:
+    """Run SCENARIO as a distributed system: a world process and one process per robot over Zenoh."""
+    from tqdm import tqdm
+
+    from formation.orchestrator import RunError, RunOptions, run
+
+    _load(scenario)  # report scenario errors and topology warnings before spawning anything
+    opts = RunOptions(clock=clock, robot=robot, step_timeout=step_timeout, startup_timeout=startup_timeout,
+                      max_age=max_age, figures=not no_figures)
+    bar = tqdm(desc=f"run ({clock} clock)", unit="step", file=sys.stderr, disable=None)
+
+    def progress(done: int, total: int) -> None:
+        bar.total = total
+        bar.update(done)
+
+    try:
+        summ = run(scenario, out, opts, NetOptions.from_click(net_kwargs), progress)
+    except RunError as exc:
+        bar.close()
+        raise click.ClickException(str(exc)) from exc
+    except KeyboardInterrupt:
+        bar.close()
+        click.echo("interrupted: every process stopped, recording closed", err=True)
+        sys.exit(130)
+    bar.close()
+    _print_summary(summ, out)
+
+
+def _register_runtime() -> None:
+    from agents.node import cli as agent_cli
+    from world.node import cli as world_cli
+
+    main.add_command(agent_cli, "agent")
+    main.add_command(world_cli, "world")
+
+
+_register_runtime()

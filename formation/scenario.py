@@ -75,6 +75,8 @@ class WorldSpec:
     avoidance_threshold: float | None = None  # [m]; None: the module default
     sensing_radius: float = 0.6  # [m] proximity ("laser") range
     substeps: int = 10
+    collisions: bool | None = None  # default: on for unicycle, off for point
+    initial_heading: float = 0.0  # [rad] of every robot at t = 0
 
     @property
     def avoidance_on(self) -> bool:
@@ -419,6 +421,8 @@ def parse(data: dict[str, Any], source: str = "<memory>") -> Scenario:
         avoidance_threshold=w.number("avoidance_threshold", None, positive=True),
         sensing_radius=w.number("sensing_radius", 0.6, positive=True),
         substeps=w.get("substeps", 10, int),
+        collisions=w.get("collisions", None, bool),
+        initial_heading=w.number("initial_heading", 0.0),
     )
     if world.substeps < 1:
         raise w.err("substeps", f"must be >= 1; got {world.substeps}")

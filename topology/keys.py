@@ -226,3 +226,8 @@ def parse_agent_key(key: str) -> tuple[str, int, str]:
     except ValueError as exc:
         raise ValueError(f"key {key!r}: {exc}") from None
     return ns, _parse_id(id_text, key), kind
+
+
+def truth_key(ns: str) -> str:
+    """``<ns>/world/truth``: the world's true state each step (for the recording)."""
+    return f"{ns}/world/truth"

@@ -1,0 +1,83 @@
+"""From a run's ``recording.mcap`` to the same ``trace.npz`` and ``summary.json`` as ``formation sim``."""
+
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from formation import metrics
+from formation.recording import read_recording
+from formation.scenario import Scenario
+from formation.sim import Trace, scenario_summary
+from topology import wire
+from topology.keys import parse_agent_key, truth_key
+
+
+def trace_from_recording(path: str | Path, scenario: Scenario, namespace: str) -> tuple[Trace, dict[str, Any]]:
+    """Rebuild a :class:`~formation.sim.Trace` from a recording.
+
+    ``x[k]`` is the world's true state of step k; ``xhat[k, i]`` robot i's
+    estimate of step k. A step with no message (real-time runs, a killed run)
+    holds the previous one (the initial estimate before the first). Messages
+    that fail validation are skipped and counted in the returned stats.
+    """
+    n, d, K = scenario.n_agents, scenario.dim, scenario.n_steps
+    x = np.full((K + 1, n, d), np.nan)
+    xhat = np.full((K + 1, n, n, d), np.nan)
+    stats: Counter[str] = Counter()
+    truth = truth_key(namespace)
+    reader = read_recording(path)
+    for m in reader:
+        if m.key == truth:
+            try:
+                msg = wire.decode(m.payload, kind="truth", n_agents=n)
+            except wire.MessageError:
+                stats["bad_truth"] += 1
+                continue
+            if msg["step"] <= K:
+                x[msg["step"]] = wire.truth_arrays(msg)[0]
+                stats["truth"] += 1
+        elif m.key.endswith("/estimate"):
+            try:
+                _, i, _ = parse_agent_key(m.key)
+                est = wire.decode_estimate(m.payload, sender=i, n_agents=n, dim=d)
+            except (ValueError, wire.MessageError):
+                stats["bad_estimate"] += 1
+                continue
+            if est.step <= K:
+                xhat[est.step, i - 1] = est.array
+                stats["estimate"] += 1
+    stats["truncated"] = int(getattr(reader, "truncated", False))
+    if np.isnan(x[0]).any():
+        x[0] = scenario.initial_positions
+    init = scenario.initial_estimate_array()
+    for i in range(n):
+        if np.isnan(xhat[0, i]).any():
+            xhat[0, i] = init[i]
+    _fill_forward(x)
+    _fill_forward(xhat)
+    t = scenario.times()
+    des = scenario.desired(t)
+    trace = Trace(
+        t=t, x=x, xhat=xhat, xhat_step=np.arange(K + 1),
+        estimation_error=metrics.estimation_error(x, xhat),
+        centroid_error=metrics.centroid_error(x, des),
+        formation_error=metrics.formation_error(x, des),
+        sigma1_d=des.sigma1, sigma2_d=des.sigma2,
+    )
+    return trace, dict(stats)
+
+
+def _fill_forward(a: np.ndarray) -> None:
+    """Replace NaN rows along axis 0 by the previous step's values, in place."""
+    for k in range(1, a.shape[0]):
+        missing = np.isnan(a[k])
+        if missing.any():
+            a[k][missing] = a[k - 1][missing]
+
+
+def summarize_run(scenario: Scenario, trace: Trace, wall_time: float, **extra: Any) -> dict[str, Any]:
+    return scenario_summary(scenario, trace, wall_time, **extra)

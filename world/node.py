@@ -1,0 +1,256 @@
+"""The world process: pymunk bodies, noisy poses, the lockstep clock.
+
+``formation world [SCENARIO]``. Publishes, for every robot i and step k, its
+measured position on ``<ns>/world/pose/<i>`` (true position plus the seeded
+noise of :func:`formation.sim.measured_positions`, the very function the
+reference simulator uses), the relative positions of the robots within the
+sensing radius on ``<ns>/world/proximity/<i>``, the true state of all robots
+on ``<ns>/world/truth`` (for the recording) and a tick on ``<ns>/world/tick``.
+It applies each robot's command from ``<ns>/agent/<i>/cmd`` (actuator faults
+act here, on the applied input only) and steps the physics.
+
+``sim`` clock: step k+1 starts once every robot's command of step k arrived
+(or after ``step_timeout``; the missing robot's command is zero and counted).
+``real`` clock: the world ticks at the scenario's dt on the wall clock, with
+``[world] substeps`` physics substeps per tick, and applies the newest command
+of each robot (zero if none arrived for ``cmd_timeout``).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections import Counter
+from dataclasses import dataclass, replace
+from typing import Literal
+
+import click
+import numpy as np
+import zenoh
+
+from formation.net import NetOptions, install_sigterm_handler, open_session, zenoh_options
+from formation.runtime import (
+    ORCHESTRATOR_ROLE,
+    WORLD_ROLE,
+    Mailbox,
+    ParentWatch,
+    TokenWatch,
+    agent_role,
+    alive_key,
+    done_key,
+    ready_key,
+)
+from formation.scenario import Scenario, ScenarioError, load
+from formation.sim import measured_positions
+from topology import keys, wire
+from world.physics import World
+
+
+class StopRun(Exception):
+    pass
+
+
+@dataclass(frozen=True)
+class WorldOptions:
+    clock: Literal["sim", "real"] = "sim"
+    step_timeout: float = 2.0
+    cmd_timeout: float | None = None  # real time: a command older than this is zero [s]; default 3 dt
+    startup_timeout: float = 30.0
+    parent_pid: int | None = None
+
+
+class WorldNode:
+    def __init__(self, session: zenoh.Session, sc: Scenario, opts: WorldOptions, ns: str) -> None:
+        self.s, self.sc, self.opts, self.ns = session, sc, opts, ns
+        self.n = sc.n_agents
+        self.world = World(sc.initial_positions, robot=sc.world.robot,
+                           initial_headings=np.full(self.n, sc.world.initial_heading),
+                           substeps=sc.world.substeps, collisions=sc.world.collisions)
+        self.mailbox = Mailbox()
+        self.parent = ParentWatch(opts.parent_pid)
+        self.rejected: Counter[str] = Counter()
+        self.missing = 0
+        self.cmds: dict[int, dict[int, np.ndarray]] = {i: {} for i in range(1, self.n + 1)}
+        self.cmd_time: dict[int, float] = {}
+        self.start: dict | None = None
+        self.stop_requested = False
+        self.subs = [
+            session.declare_subscriber(f"{ns}/agent/*/cmd", self.mailbox.handler("cmd", 4096)),
+            session.declare_subscriber(keys.control_key(ns), self.mailbox.handler("control", 65536)),
+        ]
+        congestion = (zenoh.CongestionControl.BLOCK if opts.clock == "sim"
+                      else zenoh.CongestionControl.DROP)
+
+        def pub(key: str) -> zenoh.Publisher:
+            return session.declare_publisher(key, congestion_control=congestion, express=True)
+
+        self.pub_pose = [pub(keys.pose_key(ns, i)) for i in range(1, self.n + 1)]
+        self.pub_prox = [pub(keys.proximity_key(ns, i)) for i in range(1, self.n + 1)]
+        self.pub_truth = pub(keys.truth_key(ns))
+        self.pub_tick = pub(keys.tick_key(ns))
+        self.token = session.liveliness().declare_token(alive_key(ns, WORLD_ROLE))
+        self.ready_token: zenoh.LivelinessToken | None = None
+        self.done_token: zenoh.LivelinessToken | None = None
+
+    def process_mail(self) -> None:
+        for m in self.mailbox.drain():
+            if m.source == "control":
+                try:
+                    msg = wire.decode(m.payload, kind="control")
+                except wire.MessageError as exc:
+                    self.rejected[f"control_{exc.reason}"] += 1
+                    continue
+                if msg["cmd"] == "start":
+                    self.start = msg
+                else:
+                    self.stop_requested = True
+                continue
+            self._on_cmd(m.payload)
+
+    def _on_cmd(self, payload: bytes) -> None:
+        try:
+            msg = wire.decode(payload, kind="cmd", n_agents=self.n, max_bytes=4096)
+            if len(msg["u"]) != self.sc.dim:
+                raise wire.MessageError("shape", f"u has {len(msg['u'])} components")
+        except wire.MessageError as exc:
+            self.rejected[exc.reason] += 1
+            return
+        i = msg["id"]
+        box = self.cmds[i]
+        box[msg["step"]] = np.asarray(msg["u"], dtype=np.float64)
+        self.cmd_time[i] = time.monotonic()
+        for old in [s for s in box if s < msg["step"] - 4]:
+            del box[old]
+
+    def wait_mail(self, timeout: float) -> None:
+        self.mailbox.wait(timeout)
+        self.process_mail()
+        if self.parent.gone():
+            raise StopRun("parent process is gone")
+        if self.stop_requested:
+            raise StopRun("stop requested")
+
+    def handshake(self) -> None:
+        want = [alive_key(self.ns, agent_role(i)) for i in range(1, self.n + 1)]
+        want.append(alive_key(self.ns, ORCHESTRATOR_ROLE))
+        watch = TokenWatch(self.s, f"{self.ns}/alive/**")
+        try:
+            missing = watch.wait_for(want, self.opts.startup_timeout, abort=self.parent.gone)
+        finally:
+            watch.close()
+        if missing:
+            raise RuntimeError(f"world: no sign of {', '.join(sorted(missing))}")
+        self.ready_token = self.s.liveliness().declare_token(ready_key(self.ns, WORLD_ROLE))
+        deadline = time.monotonic() + self.opts.startup_timeout
+        while self.start is None:
+            if time.monotonic() > deadline:
+                raise RuntimeError("world: no start command")
+            self.wait_mail(0.2)
+
+    def publish(self, k: int) -> None:
+        sc, t = self.sc, self.sc.time(k)
+        x = self.world.positions()
+        y = measured_positions(sc, x, k)
+        theta = self.world.headings()
+        self.pub_truth.put(wire.encode_truth(k, t, x, theta))
+        seen = self.world.proximity(sc.world.sensing_radius)
+        for i in range(self.n):
+            self.pub_pose[i].put(wire.encode_pose(i + 1, k, t, y[i], float(theta[i])))
+            self.pub_prox[i].put(wire.encode_proximity(i + 1, k, t, seen[i]))
+        self.pub_tick.put(wire.encode_tick(k, t))
+
+    def run(self) -> None:
+        self.handshake()
+        if self.opts.clock == "sim":
+            self.run_lockstep()
+        else:
+            self.run_realtime()
+        self.done_token = self.s.liveliness().declare_token(done_key(self.ns, WORLD_ROLE))
+        deadline = time.monotonic() + self.opts.startup_timeout
+        while time.monotonic() < deadline:
+            self.wait_mail(0.2)
+
+    def run_lockstep(self) -> None:
+        sc = self.sc
+        for k in range(sc.n_steps + 1):
+            self.publish(k)
+            if k == sc.n_steps:
+                break
+            start = time.monotonic()
+            self.process_mail()
+            while not all(k in self.cmds[i] for i in self.cmds):
+                waited = time.monotonic() - start
+                if waited > self.opts.step_timeout:
+                    break
+                self.wait_mail(self.opts.step_timeout - waited)
+            u = np.zeros((self.n, sc.dim))
+            for i, box in self.cmds.items():
+                if k in box:
+                    u[i - 1] = box[k]
+                else:
+                    self.missing += 1
+            self.world.step(sc.applied_inputs(u, sc.time(k)), sc.dt)
+
+    def run_realtime(self) -> None:
+        sc, dt = self.sc, self.sc.dt
+        t0 = float(self.start["t"])
+        max_age = 3 * dt if self.opts.cmd_timeout is None else self.opts.cmd_timeout
+        for k in range(sc.n_steps + 1):
+            slot = t0 + k * dt
+            while (remaining := slot - time.time()) > 0:
+                self.wait_mail(min(remaining, 0.05))
+            self.process_mail()
+            self.publish(k)
+            if k == sc.n_steps:
+                break
+            now = time.monotonic()
+            u = np.zeros((self.n, sc.dim))
+            for i, box in self.cmds.items():
+                if box and now - self.cmd_time[i] <= max_age:
+                    u[i - 1] = box[max(box)]
+            self.world.step(sc.applied_inputs(u, sc.time(k)), dt)
+
+    def close(self) -> None:
+        for sub in self.subs:
+            sub.undeclare()
+        for tok in (self.ready_token, self.done_token):
+            if tok is not None:
+                tok.undeclare()
+        self.token.undeclare()
+
+
+def main(sc: Scenario, opts: WorldOptions, net: NetOptions) -> int:
+    with open_session(net) as session:
+        node = WorldNode(session, sc, opts, net.namespace)
+        try:
+            node.run()
+        except StopRun as exc:
+            print(f"world: {exc}", file=sys.stderr)
+        finally:
+            print(f"world: missing commands {node.missing}, rejected {dict(node.rejected)}",
+                  file=sys.stderr)
+            node.close()
+    return 0
+
+
+@click.command("world")
+@click.argument("scenario", required=False, default="paper")
+@click.option("--clock", type=click.Choice(["sim", "real"]), default="sim", show_default=True)
+@click.option("--robot", type=click.Choice(["unicycle", "point"]), default=None,
+              help="Robot model (overrides the scenario's [world] robot).")
+@click.option("--step-timeout", type=float, default=2.0, show_default=True)
+@click.option("--startup-timeout", type=float, default=30.0, show_default=True)
+@click.option("--parent-pid", type=int, default=None, hidden=True)
+@zenoh_options
+def cli(scenario: str, clock: str, robot: str | None, step_timeout: float, startup_timeout: float,
+        parent_pid: int | None, **net_kwargs: object) -> None:
+    """The world process: pymunk bodies, noisy poses, the lockstep clock."""
+    install_sigterm_handler()
+    try:
+        sc = load(scenario)
+    except ScenarioError as exc:
+        raise click.ClickException(str(exc)) from exc
+    if robot is not None:
+        sc = replace(sc, world=replace(sc.world, robot=robot))
+    opts = WorldOptions(clock, step_timeout, None, startup_timeout, parent_pid)
+    sys.exit(main(sc, opts, NetOptions.from_click(net_kwargs)))
