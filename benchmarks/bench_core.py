@@ -1,0 +1,380 @@
+"""Core benchmarks: one robot's observer-controller step, and the reference simulator.
+
+A script that prints Markdown tables, not a test::
+
+    python benchmarks/bench_core.py            # full run (about a minute)
+    python benchmarks/bench_core.py --quick    # smoke run (a few seconds)
+    python benchmarks/bench_core.py --profile  # also cProfile the N = 100 simulation
+
+See ``benchmarks/README.md`` for what each column means.
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import ctypes
+import io
+import math
+import os
+import platform
+import pstats
+import statistics
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+if __package__ in (None, ""):  # run as a script: make the repository root importable
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from agents.controller import Desired, Gains  # noqa: E402
+from agents.observer import agent_step  # noqa: E402
+from agents.references import CirclePath, OffsetFormation, circle_offsets, desired  # noqa: E402
+from agents.tasks import FloatArray  # noqa: E402
+from benchmarks._dense import DenseAgentStep  # noqa: E402
+from formation import scenario as scenario_mod  # noqa: E402
+from formation.sim import simulate  # noqa: E402
+
+DIM = 2
+DT_S = 0.05
+GAINS = Gains(ko=0.6, k1c=0.5, k2c=0.5)  # the paper's experiment
+AGREEMENT_TOL = 1e-9  # max |fast - dense| allowed before timing
+
+FULL_SIZES = (5, 10, 20, 50, 100, 200, 500, 1000)
+QUICK_SIZES = (5, 100, 500)
+
+TARGET_STEP_N = 1000
+TARGET_STEP_US = 100.0
+TARGET_SPEEDUP = 100.0
+TARGET_SIM_N = 100
+TARGET_SIM_STEPS = 6000
+TARGET_SIM_S = 3.0
+
+
+class BenchmarkError(RuntimeError):
+    """The fast and dense implementations disagree: the timings would be meaningless."""
+
+
+# ----------------------------------------------------------------------------- machine
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def _openblas_runtime() -> dict[str, str]:
+    """Core type and thread count reported by the OpenBLAS that numpy has loaded, if any."""
+    path = None
+    try:
+        with open("/proc/self/maps", encoding="utf-8") as f:
+            for line in f:
+                if "openblas" in line.lower() and ".so" in line:
+                    path = line.split()[-1]
+                    break
+    except OSError:
+        return {}
+    if path is None:
+        return {}
+    try:
+        lib = ctypes.CDLL(path)
+    except OSError:
+        return {}
+    out: dict[str, str] = {}
+    for prefix, suffix in (("scipy_openblas", "64_"), ("openblas", "")):
+        try:
+            core = getattr(lib, f"{prefix}_get_corename{suffix}")
+            threads = getattr(lib, f"{prefix}_get_num_threads{suffix}")
+        except AttributeError:
+            continue
+        core.restype = ctypes.c_char_p
+        threads.restype = ctypes.c_int
+        out["core"] = core().decode()
+        out["threads"] = str(threads())
+        break
+    return out
+
+
+def _blas() -> str:
+    try:
+        config = np.show_config(mode="dicts")
+        blas = config["Build Dependencies"]["blas"]
+        text = f"{blas.get('name', '?')} {blas.get('version', '')}".strip()
+    except (TypeError, KeyError, AttributeError):
+        text = "unknown (numpy.show_config gave no dict)"
+    runtime = _openblas_runtime()
+    if runtime:
+        text += f" (runtime core {runtime['core']}, {runtime['threads']} threads)"
+    return text
+
+
+def machine_header() -> list[str]:
+    """Markdown lines describing the machine the numbers come from."""
+    load = " / ".join(f"{v:.2f}" for v in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
+    env = {k: os.environ.get(k, "(unset)") for k in ("OPENBLAS_CORETYPE", "OPENBLAS_NUM_THREADS",
+                                                       "OMP_NUM_THREADS")}
+    return [
+        "## Machine",
+        "",
+        f"- CPU: {_cpu_model()}",
+        f"- cores (os.cpu_count()): {os.cpu_count()}",
+        f"- load average (1/5/15 min) at start: {load}",
+        f"- Python {platform.python_version()} ({platform.python_implementation()}), numpy {np.__version__}",
+        f"- BLAS: {_blas()}",
+        "- " + ", ".join(f"{k}={v}" for k, v in env.items()),
+        "",
+    ]
+
+
+# ----------------------------------------------------------------------------- timing
+@dataclass(frozen=True)
+class Timing:
+    """Per-call times over ``reps`` repetitions of ``number`` calls each [us]."""
+
+    median_us: float
+    p90_us: float
+    reps: int
+    number: int
+
+
+def time_call(fn: Callable[[], object], budget_s: float, min_batch_s: float = 2e-4,
+              min_reps: int = 15, max_reps: int = 2000) -> Timing:
+    """timeit-style: warm up, pick a batch size, then time ``reps`` batches with perf_counter_ns.
+
+    Each repetition times ``number`` back-to-back calls (enough for ``min_batch_s``)
+    and records the mean call time of that batch; the median and 90th percentile
+    are over repetitions.
+    """
+    for _ in range(3):  # warm-up: caches, lazy imports, allocator
+        fn()
+    start = time.perf_counter_ns()
+    fn()
+    single_ns = max(time.perf_counter_ns() - start, 1)
+    number = max(1, math.ceil(min_batch_s * 1e9 / single_ns))
+    reps = int(min(max_reps, max(min_reps, budget_s * 1e9 / (single_ns * number))))
+    per_call = np.empty(reps)
+    for r in range(reps):
+        start = time.perf_counter_ns()
+        for _ in range(number):
+            fn()
+        per_call[r] = (time.perf_counter_ns() - start) / number
+    return Timing(float(np.median(per_call)) / 1e3, float(np.percentile(per_call, 90)) / 1e3, reps, number)
+
+
+# ----------------------------------------------------------------------------- agent step
+@dataclass(frozen=True)
+class StepRow:
+    n_agents: int
+    fast: Timing
+    dense: Timing
+    max_diff: float
+
+    @property
+    def speedup(self) -> float:
+        return self.dense.median_us / self.fast.median_us
+
+
+def step_inputs(n_agents: int, seed: int = 0) -> tuple[FloatArray, list[FloatArray], int, FloatArray, Desired]:
+    """One robot's inputs in a ring: its estimate, its two neighbours' estimates, its index, its position.
+
+    The centroid moves on a circle and the formation rotates, so every desired
+    term and derivative is non-zero and the agreement check covers all of them.
+    """
+    rng = np.random.default_rng(seed)
+    estimate = rng.uniform(-2.0, 2.0, (n_agents, DIM))
+    neighbours = [estimate + rng.normal(0.0, 0.1, estimate.shape) for _ in range(2)]
+    index = n_agents // 2
+    measured = estimate[index] + rng.normal(0.0, 0.1, DIM)
+    des = desired(CirclePath((1.0, 1.0), 1.0, 60.0),
+                  OffsetFormation(circle_offsets(n_agents, 1.0, DIM), 0.1, 0.0), 3.0)
+    return estimate, neighbours, index, measured, des
+
+
+def bench_one_size(n_agents: int, budget_s: float) -> StepRow:
+    """Check that fast and dense agree at ``n_agents``, then time both."""
+    estimate, neighbours, index, measured, des = step_inputs(n_agents)
+    dense = DenseAgentStep(n_agents, DIM, index)  # J1, J2, pinv(J2), Pi_i: not timed
+
+    fast_next, fast_cmd = agent_step(estimate, neighbours, index, measured, des, GAINS, DT_S)
+    dense_next, dense_cmd = dense.step(estimate, neighbours, measured, des, GAINS, DT_S)
+    diff = max(float(np.abs(fast_next - dense_next).max()), float(np.abs(fast_cmd - dense_cmd).max()))
+    if not diff <= AGREEMENT_TOL:
+        raise BenchmarkError(f"N={n_agents}: fast and dense steps differ by {diff:.3g} > {AGREEMENT_TOL:g}")
+
+    fast = time_call(lambda: agent_step(estimate, neighbours, index, measured, des, GAINS, DT_S), budget_s)
+    slow = time_call(lambda: dense.step(estimate, neighbours, measured, des, GAINS, DT_S), budget_s)
+    return StepRow(n_agents, fast, slow, diff)
+
+
+def bench_agent_step(sizes: Sequence[int], budget_s: float) -> list[StepRow]:
+    return [bench_one_size(n, budget_s) for n in sizes]
+
+
+def step_table(rows: Sequence[StepRow]) -> list[str]:
+    out = [
+        f"## One robot's observer+controller step (n = {DIM}, ring: 2 neighbours)",
+        "",
+        "| N | fast median us | fast p90 us | dense median us | speed-up |",
+        "|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        out.append(f"| {r.n_agents} | {r.fast.median_us:.1f} | {r.fast.p90_us:.1f} | "
+                   f"{r.dense.median_us:.1f} | {r.speedup:.1f}x |")
+    worst = max(r.max_diff for r in rows)
+    out += ["", f"Dense and fast agree before timing: max |difference| of next estimate and command "
+                f"= {worst:.1e} (tolerance {AGREEMENT_TOL:g}).", ""]
+    at = next((r for r in rows if r.n_agents == TARGET_STEP_N), None)
+    if at is None:
+        out.append(f"- Targets at N = {TARGET_STEP_N}: not measured in this run.")
+    else:
+        out.append(f"- Target: one robot's step at N = {TARGET_STEP_N} in <= {TARGET_STEP_US:g} us: "
+                   f"{_verdict(at.fast.median_us <= TARGET_STEP_US)} (median {at.fast.median_us:.1f} us, "
+                   f"p90 {at.fast.p90_us:.1f} us)")
+        out.append(f"- Target: >= {TARGET_SPEEDUP:g}x faster than dense at N = {TARGET_STEP_N}: "
+                   f"{_verdict(at.speedup >= TARGET_SPEEDUP)} ({at.speedup:.1f}x)")
+    out.append("")
+    return out
+
+
+# ----------------------------------------------------------------------------- simulator
+def ring_scenario(n_agents: int, duration_s: float = 300.0) -> scenario_mod.Scenario:
+    """Ring 1-2-...-N-1, static centroid, circle formation, robots in a random box."""
+    edges = [[i, i % n_agents + 1] for i in range(1, n_agents + 1)]
+    radius_m = max(0.3, 0.05 * n_agents)  # keep neighbours ~0.3 m apart
+    text = f"""
+name = "bench-ring-{n_agents}"
+n_agents = {n_agents}
+dim = {DIM}
+duration = {duration_s}
+dt = {DT_S}
+seed = 1
+
+[gains]
+ko = {GAINS.ko}
+k1c = {GAINS.k1c}
+k2c = {GAINS.k2c}
+
+[topology]
+directed = false
+edges = {edges}
+
+[centroid]
+kind = "static"
+point = [0.0, 0.0]
+
+[formation]
+kind = "circle"
+radius = {radius_m}
+
+[initial]
+random_box = [[-{radius_m * 2}, -{radius_m * 2}], [{radius_m * 2}, {radius_m * 2}]]
+
+[world]
+robot = "point"
+"""
+    return scenario_mod.loads(text, f"<bench ring N={n_agents}>")
+
+
+@dataclass(frozen=True)
+class SimRow:
+    label: str
+    n_agents: int
+    steps: int
+    times_s: tuple[float, ...]
+
+    @property
+    def min_s(self) -> float:
+        return min(self.times_s)
+
+    @property
+    def median_s(self) -> float:
+        return statistics.median(self.times_s)
+
+
+def bench_simulator(cases: Sequence[tuple[str, scenario_mod.Scenario]], reps: int) -> list[SimRow]:
+    rows = []
+    for label, sc in cases:
+        times = []
+        for _ in range(reps):
+            start = time.perf_counter()
+            simulate(sc)
+            times.append(time.perf_counter() - start)
+        rows.append(SimRow(label, sc.n_agents, sc.n_steps, tuple(times)))
+    return rows
+
+
+def sim_table(rows: Sequence[SimRow], reps: int) -> list[str]:
+    out = [
+        f"## Reference simulator wall time (formation.sim.simulate, dt = {DT_S} s, {reps} repetitions)",
+        "",
+        "| scenario | N | steps | min s | median s | steps/s |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        out.append(f"| {r.label} | {r.n_agents} | {r.steps} | {r.min_s:.3f} | {r.median_s:.3f} | "
+                   f"{r.steps / r.min_s:,.0f} |")
+    out.append("")
+    at = next((r for r in rows if r.n_agents == TARGET_SIM_N and r.steps == TARGET_SIM_STEPS), None)
+    if at is None:
+        out.append(f"- Target N = {TARGET_SIM_N}, {TARGET_SIM_STEPS} steps in <= {TARGET_SIM_S:g} s: "
+                   "not measured in this run.")
+    else:
+        out.append(f"- Target: N = {TARGET_SIM_N}, {TARGET_SIM_STEPS} steps in <= {TARGET_SIM_S:g} s: "
+                   f"{_verdict(at.min_s <= TARGET_SIM_S)} (min {at.min_s:.2f} s, median {at.median_s:.2f} s)")
+    out.append("")
+    return out
+
+
+def profile_simulator(sc: scenario_mod.Scenario, top: int = 12) -> list[str]:
+    """cProfile one simulation, the functions with the most own time first."""
+    prof = cProfile.Profile()
+    prof.enable()
+    simulate(sc)
+    prof.disable()
+    buf = io.StringIO()
+    pstats.Stats(prof, stream=buf).sort_stats("tottime").print_stats(top)
+    return [f"## cProfile: {sc.name}, {sc.n_steps} steps (sorted by own time)", "", "```",
+            *[line for line in buf.getvalue().splitlines() if line.strip()], "```", ""]
+
+
+# ----------------------------------------------------------------------------- main
+def _verdict(ok: bool) -> str:
+    return "**met**" if ok else "**MISSED**"
+
+
+def main(quick: bool = False, profile: bool = False) -> int:
+    """Run every benchmark and print the Markdown report; returns the exit code."""
+    lines = ["# zenoh-formation core benchmarks" + (" (--quick)" if quick else ""), "", *machine_header()]
+    print("\n".join(lines), flush=True)
+
+    sizes = QUICK_SIZES if quick else FULL_SIZES
+    print("\n".join(step_table(bench_agent_step(sizes, budget_s=0.05 if quick else 0.6))), flush=True)
+
+    reps = 1 if quick else 3
+    if quick:
+        cases = [("paper", scenario_mod.load("paper")), ("ring", ring_scenario(TARGET_SIM_N, 30.0))]
+    else:
+        cases = [("paper", scenario_mod.load("paper"))]
+        cases += [("ring", ring_scenario(n)) for n in (20, 50, TARGET_SIM_N)]
+    print("\n".join(sim_table(bench_simulator(cases, reps), reps)), flush=True)
+
+    if profile:
+        print("\n".join(profile_simulator(ring_scenario(TARGET_SIM_N, 30.0 if quick else 300.0))))
+    return 0
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="few sizes, few repetitions: a smoke run")
+    parser.add_argument("--profile", action="store_true",
+                        help="also cProfile the N = 100 ring simulation and print the top functions")
+    args = parser.parse_args()
+    sys.exit(main(quick=args.quick, profile=args.profile))
