@@ -196,7 +196,9 @@ class Agent:
             )
 
     def _on_status_query(self, query: zenoh.Query) -> None:
-        query.reply(query.key_expr, self._status_bytes())
+        # Reply on our own key: replies to a wildcard query that all carried the
+        # query's key expression would be consolidated into one.
+        query.reply(keys.status_key(self.ns, self.i), self._status_bytes())
 
     def _on_estimate_query(self, query: zenoh.Query) -> None:
         try:
@@ -205,7 +207,7 @@ class Agent:
             return
         payload = self.history.get(step)
         if payload is not None:
-            query.reply(query.key_expr, payload)
+            query.reply(keys.estimate_key(self.ns, self.i), payload)
 
     # ------------------------------------------------------------------ mailbox
     def _check_parent(self) -> None:

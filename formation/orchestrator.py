@@ -262,7 +262,7 @@ class Orchestrator:
 
     def _query_status(self, session: zenoh.Session) -> dict[str, Any]:
         out: dict[str, Any] = {}
-        for reply in session.get(f"{self.ns}/agent/*/status", timeout=3.0):
+        for reply in session.get(f"{self.ns}/agent/*/status", target=zenoh.QueryTarget.ALL, timeout=3.0):
             if reply.ok is None:
                 continue
             try:
