@@ -1,0 +1,228 @@
+"""End-to-end: `formation run` with real robot processes, a real pymunk world and real Zenoh peers."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from formation.net import NetOptions, free_tcp_port, local_endpoint, open_session
+from formation.scenario import load
+from formation.sim import Trace, simulate
+from topology import keys, wire
+
+pytestmark = pytest.mark.e2e
+
+SWITCHES_AND_FAULTS = """
+name = "faulty"
+n_agents = 5
+dim = 2
+duration = 8.0
+dt = 0.05
+seed = 7
+
+[gains]
+ko = 1.0
+k1c = 0.5
+k2c = 0.5
+
+[topology]
+edges = [[1, 2], [2, 3], [3, 4], [4, 5], [5, 1]]
+
+[[topology.switch]]
+at = 2.0
+edges = [[1, 2], [1, 3], [1, 4], [1, 5]]
+
+[[topology.switch]]
+at = 5.0
+edges = [[1, 2], [2, 3], [3, 4], [4, 5], [2, 4]]
+
+[centroid]
+kind = "circle"
+center = [0.0, 0.0]
+radius = 0.5
+period = 20.0
+
+[formation]
+kind = "circle"
+radius = 0.4
+
+[initial]
+random_box = [[-1.0, -1.0], [1.0, 1.0]]
+estimates = "own"
+
+[noise]
+position_std = 0.005
+
+[[faults]]
+link = [1, 2]
+start = 1.0
+end = 3.0
+kind = "drop"
+
+[[faults]]
+link = [3, 4]
+start = 0.5
+end = 7.0
+kind = "loss"
+p = 0.4
+
+[[actuator_faults]]
+agent = 2
+start = 3.0
+end = 4.0
+kind = "stuck"
+
+[world]
+robot = "point"
+"""
+
+
+def formation_run(scenario: str, out: Path, *args: str, timeout: float = 240) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, "-m", "formation", "run", scenario, "--out", str(out), "--no-figures",
+           "--namespace", f"t{uuid.uuid4().hex[:8]}", *args]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, start_new_session=True)
+    assert proc.returncode == 0, f"formation run failed ({proc.returncode}):\n{proc.stderr[-3000:]}"
+    return proc
+
+
+def write(tmp_path: Path, text: str, name: str = "scenario.toml") -> str:
+    path = tmp_path / name
+    path.write_text(text)
+    return str(path)
+
+
+@pytest.mark.timeout(240)
+def test_lockstep_equals_reference_simulator_with_switches_drops_and_loss(tmp_path: Path) -> None:
+    spec = write(tmp_path, SWITCHES_AND_FAULTS)
+    formation_run(spec, tmp_path / "run", "--clock", "sim")
+    ref = simulate(load(spec))
+    got = Trace.load(tmp_path / "run" / "trace.npz")
+    np.testing.assert_allclose(got.x, ref.x, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(got.xhat, ref.xhat, rtol=0, atol=1e-9)
+    status = json.loads((tmp_path / "run" / "status.json").read_text())
+    assert set(status) == {"1", "2", "3", "4", "5"}
+    # the 40 % loss on link 3-4 was applied by robots 3 and 4 only, with nothing missing
+    lost = {k: v["counters"]["lost"] for k, v in status.items()}
+    assert lost["3"] > 0 and lost["4"] > 0 and lost["1"] == lost["2"] == lost["5"] == 0
+    assert all(v["counters"]["missing"] == 0 for v in status.values())
+
+
+@pytest.mark.timeout(240)
+def test_lockstep_equals_reference_simulator_on_the_paper_scenario(tmp_path: Path) -> None:
+    formation_run("paper", tmp_path / "run", "--clock", "sim", "--robot", "point")
+    sc = load("paper")
+    ref = simulate(dataclasses.replace(sc, world=dataclasses.replace(sc.world, robot="point")))
+    got = Trace.load(tmp_path / "run" / "trace.npz")
+    np.testing.assert_allclose(got.x, ref.x, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(got.xhat, ref.xhat, rtol=0, atol=1e-9)
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert set(summary) == {"scenario", "n_agents", "dim", "duration", "dt", "tolerance", "lambda_m",
+                            "ko_bound", "final", "settling_time", "wall_time"}
+
+
+@pytest.mark.timeout(240)
+def test_paper_scenario_with_unicycles_and_1cm_noise_converges_in_lockstep(tmp_path: Path) -> None:
+    sc = load("paper")
+    assert sc.position_std == pytest.approx(0.01) and sc.world.robot == "unicycle"
+    formation_run("paper", tmp_path / "run", "--clock", "sim")
+    final = json.loads((tmp_path / "run" / "summary.json").read_text())["final"]
+    assert final["estimation_error"] < 0.02
+    assert final["centroid_error"] < 0.02
+    assert final["formation_error"] < 0.02
+
+
+SHORT_REAL_TIME = """
+name = "short"
+n_agents = 4
+duration = {duration}
+dt = 0.05
+seed = 3
+[gains]
+ko = 2.0
+k1c = 1.0
+k2c = 1.0
+[topology]
+edges = [[1, 2], [2, 3], [3, 4], [4, 1]]
+{switch}
+[centroid]
+kind = "static"
+point = [0.5, 0.5]
+[formation]
+kind = "circle"
+radius = 0.5
+[initial]
+positions = [[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]
+estimates = "own"
+[world]
+robot = "point"
+"""
+
+
+@pytest.mark.timeout(120)
+def test_short_real_time_run_converges(tmp_path: Path) -> None:
+    spec = write(tmp_path, SHORT_REAL_TIME.format(duration=12.0, switch=""))
+    formation_run(spec, tmp_path / "run", "--clock", "real")
+    final = json.loads((tmp_path / "run" / "summary.json").read_text())["final"]
+    assert final["estimation_error"] < 0.02
+    assert final["centroid_error"] < 0.02
+    assert final["formation_error"] < 0.02
+    status = json.loads((tmp_path / "run" / "status.json").read_text())
+    for robot in status.values():
+        assert robot["counters"]["received"] > 0.9 * 2 * 12.0 / 0.05
+
+
+def _statuses(session: zenoh.Session, ns: str) -> dict[int, dict]:
+    out = {}
+    for reply in session.get(f"{ns}/agent/*/status", target=zenoh.QueryTarget.ALL, timeout=3.0):
+        if reply.ok is not None:
+            msg = wire.decode(reply.ok.payload.to_bytes(), kind="status")
+            out[msg["id"]] = msg
+    return out
+
+
+@pytest.mark.timeout(120)
+def test_status_lists_exactly_the_neighbour_keys_before_and_after_a_switch(tmp_path: Path) -> None:
+    switch = "[[topology.switch]]\nat = 4.0\nedges = [[1, 2], [1, 3], [1, 4]]"
+    spec = write(tmp_path, SHORT_REAL_TIME.format(duration=8.0, switch=switch))
+    ns = f"t{uuid.uuid4().hex[:8]}"
+    port = free_tcp_port()
+    cmd = [sys.executable, "-m", "formation", "run", spec, "--out", str(tmp_path / "run"), "--no-figures",
+           "--clock", "real", "--namespace", ns, "--listen", local_endpoint(port)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    ring = {1: [2, 4], 2: [1, 3], 3: [2, 4], 4: [1, 3]}
+    star = {1: [2, 3, 4], 2: [1], 3: [1], 4: [1]}
+    try:
+        with open_session(NetOptions(namespace=ns, connect=(local_endpoint(port),))) as s:
+            ticks = s.declare_subscriber(keys.tick_key(ns), zenoh.handlers.RingChannel(4))
+            seen: list[dict[int, dict]] = []
+            for threshold, expect in ((20, ring), (110, star)):  # t = 1 s and 5.5 s
+                deadline = time.monotonic() + 60
+                while True:
+                    assert time.monotonic() < deadline, f"the run never reached step {threshold}"
+                    assert proc.poll() is None, proc.stderr.read()
+                    sample = ticks.recv()  # blocks until the world ticks (releases the GIL)
+                    if wire.decode(sample.payload.to_bytes(), kind="tick")["step"] >= threshold:
+                        break
+                statuses = _statuses(s, ns)
+                seen.append(statuses)
+                assert set(statuses) == {1, 2, 3, 4}
+                for i, st in statuses.items():
+                    assert st["neighbours"] == expect[i]
+                    assert st["subscriptions"] == [keys.estimate_key(ns, j) for j in expect[i]]
+            ticks.undeclare()
+        assert proc.wait(60) == 0, proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, 9)
+            proc.wait()
