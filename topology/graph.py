@@ -45,6 +45,9 @@ class Graph:
         for e in edges:
             if len(e) != 2:
                 raise GraphError(f"edge {list(e)} must have exactly two robot ids")
+            # int() would read 2.7 as robot 2 and "3" as robot 3; a typo must fail loudly
+            if any(isinstance(v, bool) or not isinstance(v, int | np.integer) for v in e):
+                raise GraphError(f"edge {list(e)}: robot ids must be integers")
             a, b = (int(v) for v in e)
             for v in (a, b):
                 if not 1 <= v <= n_agents:
