@@ -179,6 +179,13 @@ def test_edge_naming_missing_robot(edge: tuple[int, int]) -> None:
         Graph.from_edges(3, [(1, 2), edge])
 
 
+@pytest.mark.parametrize("edge", [(1, 2.5), (1.0, 2), ("1", 2), (True, 2)])
+def test_edge_ids_must_be_integers(edge: tuple[object, object]) -> None:
+    with pytest.raises(GraphError, match="robot ids must be integers"):
+        Graph.from_edges(3, [edge])  # type: ignore[list-item]
+    assert Graph.from_edges(3, [(np.int64(1), np.int64(3))]).edges == ((1, 3),)
+
+
 @pytest.mark.parametrize("directed", [False, True])
 def test_self_loop(directed: bool) -> None:
     with pytest.raises(GraphError, match="self loop"):

@@ -98,6 +98,7 @@ BAD: list[tuple[str, Any, str]] = [
     ("gains.k1c", -0.5, r"\[gains\] gain k1c must be a finite number > 0"),
     ("gains.k2c", 0, r"\[gains\] gain k2c must be a finite number > 0"),
     ("topology.edges", [[1, 2], [2, 5]], r"'topology\.edges' \(t=0\): edge \[2, 5\] names robot 5"),
+    ("topology.edges", [[1, 2.7], [2, 3]], r"'topology\.edges' \(t=0\): edge \[1, 2\.7\]: robot ids must be integers"),
     ("topology.edges", [[1, 1]], r"'topology\.edges' \(t=0\): edge \[1, 1\] is a self loop"),
     ("topology.switch", [{"at": 2.0, "edges": [[0, 1]]}],
      r"'topology\.switch\[0\]\.edges' \(t=2\): edge \[0, 1\] names robot 0"),
