@@ -25,6 +25,7 @@ older than ``max_age`` is left out of the consensus sum and counted ``stale``.
 
 from __future__ import annotations
 
+import functools
 import struct
 import sys
 import threading
@@ -50,6 +51,7 @@ from formation.runtime import (
     TokenWatch,
     agent_role,
     alive_key,
+    cpu_report,
     done_key,
     link_state_from_message,
     ready_key,
@@ -132,20 +134,23 @@ class Agent:
         self._status_lock = threading.Lock()
         self.avoidance = scenario.world.avoidance_on
         self.threshold = scenario.world.avoidance_threshold or AVOIDANCE_THRESHOLD_M
+        # References depend on t_k = k dt only: evaluate them once for every step.
+        self._desired = scenario.desired(scenario.times())
 
         congestion = (zenoh.CongestionControl.BLOCK if opts.clock == "sim"
                       else zenoh.CongestionControl.DROP)
-        self.pub_est = session.declare_publisher(keys.estimate_key(ns, self.i),
-                                                 congestion_control=congestion, express=True)
-        self.pub_cmd = session.declare_publisher(keys.cmd_key(ns, self.i),
-                                                 congestion_control=congestion, express=True)
+        # express=False: Zenoh batches what is queued; express cost ~0.3 ms of CPU per put here.
+        self.pub_est = session.declare_publisher(keys.estimate_key(ns, self.i), congestion_control=congestion)
+        self.pub_cmd = session.declare_publisher(keys.cmd_key(ns, self.i), congestion_control=congestion)
         self.subs: dict[str, zenoh.Subscriber] = {}
+        self._subscribed: frozenset[int] | None = None
         fixed = {
             "pose": keys.pose_key(ns, self.i),
-            "prox": keys.proximity_key(ns, self.i),
             "topology": keys.topology_key(ns),
             "control": keys.control_key(ns),
         }
+        if self.avoidance:
+            fixed["prox"] = keys.proximity_key(ns, self.i)
         for source, key in fixed.items():
             self.subs[key] = session.declare_subscriber(
                 key, self.mailbox.handler(source, wire.DEFAULT_MAX_BYTES))
@@ -161,8 +166,12 @@ class Agent:
         self.done_token: zenoh.LivelinessToken | None = None
 
     # ------------------------------------------------------------------ subscriptions
-    def set_subscriptions(self, senders: tuple[int, ...] | set[int]) -> None:
+    def set_subscriptions(self, senders: tuple[int, ...] | set[int] | frozenset[int]) -> None:
         """Declare exactly one subscriber per key of ``senders``, undeclaring the others."""
+        senders = frozenset(senders)
+        if senders == self._subscribed:
+            return
+        self._subscribed = senders
         want = {keys.estimate_key(self.ns, j): j for j in sorted(senders) if j != self.i}
         current = {k for k in self.subs if k.endswith("/estimate")}
         for key in current - set(want):
@@ -177,9 +186,10 @@ class Agent:
         return sorted(k for k in self.subs if k.endswith("/estimate"))
 
     @staticmethod
-    def _senders(state: LinkState, i: int) -> set[int]:
+    @functools.lru_cache(maxsize=256)
+    def _senders(state: LinkState, i: int) -> frozenset[int]:
         """Neighbours whose link is up (a dropped link carries nothing: no subscription)."""
-        return {j for j in state.senders(i) if undirected((i, j)) not in state.dropped}
+        return frozenset(j for j in state.senders(i) if undirected((i, j)) not in state.dropped)
 
     # ------------------------------------------------------------------ queryables
     def _status_bytes(self) -> bytes:
@@ -294,8 +304,8 @@ class Agent:
         else:
             self.stop_requested = True
 
-    def wait_mail(self, timeout: float) -> None:
-        self.mailbox.wait(timeout)
+    def wait_mail(self, timeout: float, wanted: dict[str, int] | None = None) -> None:
+        self.mailbox.wait(timeout, wanted)
         self.process_mail()
         self._check_parent()
         if self.stop_requested:
@@ -347,7 +357,7 @@ class Agent:
 
     # ------------------------------------------------------------------ loops
     def desired(self, step: int) -> Desired:
-        return self.sc.desired(self.sc.time(step))
+        return self._desired.at(step)
 
     def run(self) -> None:
         self.handshake()
@@ -418,7 +428,13 @@ class Agent:
                 queried = True
                 self._query_missing(k, [j for j in expected if j not in got])
                 continue
-            self.wait_mail(min(0.05, self.opts.step_timeout - waited))
+            wanted = {f"est/{j}": 1 for j in expected if j not in got}
+            if k not in self.pose:
+                wanted["pose"] = 1
+            if self.avoidance and k not in self.proximity:
+                wanted["prox"] = 1
+            limit = QUERY_AFTER_S if not queried else self.opts.step_timeout
+            self.wait_mail(max(min(limit, self.opts.step_timeout) - waited, 0.001), wanted)
 
     def _query_missing(self, k: int, missing: list[int]) -> None:
         """Ask the neighbours' queryables for step k (a subscription that came up late)."""
@@ -500,7 +516,7 @@ def main(scenario: Scenario, opts: AgentOptions, net: NetOptions) -> int:
         except StopRun as exc:
             print(f"robot {opts.robot_id}: {exc}", file=sys.stderr)
         finally:
-            print(f"robot {opts.robot_id}: step {agent.step}, counters {agent.counters.__dict__}",
+            print(f"robot {opts.robot_id}: step {agent.step}, counters {agent.counters.__dict__}; {cpu_report()}",
                   file=sys.stderr)
             agent.close()
     return 0

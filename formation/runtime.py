@@ -14,6 +14,7 @@ The orchestrator starts the run when every ready token is there.
 from __future__ import annotations
 
 import os
+import resource
 import threading
 import time
 from collections import Counter, deque
@@ -61,60 +62,91 @@ class Message:
     attachment: bytes | None
 
 
-@dataclass
 class Mailbox:
     """Per-source bounded queues filled by Zenoh callbacks that do no work.
 
     The callback only checks the payload size (no copy when it is too big),
-    copies the bytes and appends; decoding and validation happen on the
-    process's main thread. Waiters block on one condition variable.
+    copies the bytes and appends to a ``deque`` (thread-safe, no lock); decoding
+    and validation happen on the process's main thread.
+
+    Waking the main thread costs more than the rest of a lockstep step (a GIL
+    hand-off each time), so :meth:`wait` takes the numbers of messages still
+    needed per source and the callbacks wake the waiter only once they are all
+    queued (or at once for an ``urgent`` source such as ``control``). Queues only
+    grow while the waiter sleeps, so a message that lands while it arms is
+    never missed; a wake-up too early is harmless, the waiter checks again.
     """
 
-    max_bytes: dict[str, int] = field(default_factory=dict)
-    depth: int = MAILBOX_DEPTH
-    _queues: dict[str, deque[Message]] = field(default_factory=dict)
-    _cond: threading.Condition = field(default_factory=threading.Condition)
-    oversize: Counter[str] = field(default_factory=Counter)
+    def __init__(self, depth: int = MAILBOX_DEPTH, urgent: Iterable[str] = ("control",)) -> None:
+        self.depth = depth
+        self.urgent = frozenset(urgent)
+        self._queues: dict[str, deque[Message]] = {}
+        self._ready: Callable[[], bool] | None = None
+        self._event = threading.Event()
+        self.oversize: Counter[str] = Counter()
+
+    def _queue(self, source: str) -> deque[Message]:
+        return self._queues.setdefault(source, deque(maxlen=self.depth))
 
     def handler(self, source: str, max_bytes: int) -> Callable[[zenoh.Sample], None]:
-        self.max_bytes[source] = max_bytes
-        with self._cond:
-            self._queues.setdefault(source, deque(maxlen=self.depth))
+        q = self._queue(source)
+        urgent = source in self.urgent
 
         def on_sample(sample: zenoh.Sample) -> None:
             if sample.kind != zenoh.SampleKind.PUT:
                 return
             if len(sample.payload) > max_bytes:
-                with self._cond:
-                    self.oversize[source] += 1
+                self.oversize[source] += 1
                 return
             att = sample.attachment
-            msg = Message(source, sample.payload.to_bytes(), time.time_ns(),
-                          att.to_bytes() if att is not None else None)
-            with self._cond:
-                self._queues.setdefault(source, deque(maxlen=self.depth)).append(msg)
-                self._cond.notify_all()
+            q.append(Message(source, sample.payload.to_bytes(), time.time_ns(),
+                             att.to_bytes() if att is not None else None))
+            ready = self._ready
+            if urgent or (ready is not None and ready()):
+                self._event.set()
 
         return on_sample
 
     def drain(self) -> list[Message]:
-        """Everything received so far, in arrival order per source."""
-        with self._cond:
-            out = [m for q in self._queues.values() for m in q]
-            for q in self._queues.values():
-                q.clear()
+        """Everything received so far, in arrival order."""
+        out: list[Message] = []
+        for q in list(self._queues.values()):
+            while q:
+                out.append(q.popleft())
+        if len(out) > 1:
             out.sort(key=lambda m: m.recv_ns)
-            return out
+        return out
 
     def take_oversize(self) -> Counter[str]:
-        with self._cond:
-            out, self.oversize = self.oversize, Counter()
-            return out
+        out, self.oversize = self.oversize, Counter()
+        return out
 
-    def wait(self, timeout: float) -> bool:
-        """Block until some message is queued or ``timeout`` [s] passes."""
-        with self._cond:
-            return self._cond.wait_for(lambda: any(self._queues.values()), timeout=max(timeout, 0.0))
+    def wait(self, timeout: float, wanted: dict[str, int] | None = None) -> bool:
+        """Block until ``wanted`` messages are queued, or ``timeout`` [s] passes.
+
+        ``wanted`` maps a source to the number of messages needed from it; None
+        means any one message. Returns whether that many are queued.
+        """
+        if wanted:
+            queues = [(self._queue(src), n) for src, n in wanted.items()]
+
+            def ready() -> bool:
+                return all(len(q) >= n for q, n in queues)
+        else:
+            queues_all = self._queues
+
+            def ready() -> bool:
+                return any(queues_all.values())
+
+        self._event.clear()
+        self._ready = ready
+        try:
+            if ready():
+                return True
+            self._event.wait(max(timeout, 0.0))
+            return ready()
+        finally:
+            self._ready = None
 
 
 class TokenWatch:
@@ -207,3 +239,10 @@ class ParentWatch:
 
     def gone(self) -> bool:
         return self.parent_pid is not None and os.getppid() != self.parent_pid
+
+
+def cpu_report() -> str:
+    """This process's CPU time and peak RSS, for the end of its log."""
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return (f"cpu user {ru.ru_utime:.2f} s, sys {ru.ru_stime:.2f} s (main thread {time.thread_time():.2f} s), "
+            f"max rss {ru.ru_maxrss / 1024:.1f} MiB")

@@ -6,6 +6,8 @@ noise of :func:`formation.sim.measured_positions`, the very function the
 reference simulator uses), the relative positions of the robots within the
 sensing radius on ``<ns>/world/proximity/<i>``, the true state of all robots
 on ``<ns>/world/truth`` (for the recording) and a tick on ``<ns>/world/tick``.
+Proximity is published only when the scenario's collision avoidance is on
+(``[world] avoidance``), the one consumer of that sensor.
 It applies each robot's command from ``<ns>/agent/<i>/cmd`` (actuator faults
 act here, on the applied input only) and steps the physics.
 
@@ -37,6 +39,7 @@ from formation.runtime import (
     TokenWatch,
     agent_role,
     alive_key,
+    cpu_report,
     done_key,
     ready_key,
 )
@@ -82,9 +85,12 @@ class WorldNode:
                       else zenoh.CongestionControl.DROP)
 
         def pub(key: str) -> zenoh.Publisher:
-            return session.declare_publisher(key, congestion_control=congestion, express=True)
+            return session.declare_publisher(key, congestion_control=congestion)
 
         self.pub_pose = [pub(keys.pose_key(ns, i)) for i in range(1, self.n + 1)]
+        # The "laser" serves the robots' collision avoidance; with avoidance off
+        # nobody reads it, and each message costs every step on 2 cores.
+        self.proximity_on = sc.world.avoidance_on
         self.pub_prox = [pub(keys.proximity_key(ns, i)) for i in range(1, self.n + 1)]
         self.pub_truth = pub(keys.truth_key(ns))
         self.pub_tick = pub(keys.tick_key(ns))
@@ -122,8 +128,8 @@ class WorldNode:
         for old in [s for s in box if s < msg["step"] - 4]:
             del box[old]
 
-    def wait_mail(self, timeout: float) -> None:
-        self.mailbox.wait(timeout)
+    def wait_mail(self, timeout: float, wanted: dict[str, int] | None = None) -> None:
+        self.mailbox.wait(timeout, wanted)
         self.process_mail()
         if self.parent.gone():
             raise StopRun("parent process is gone")
@@ -153,10 +159,12 @@ class WorldNode:
         y = measured_positions(sc, x, k)
         theta = self.world.headings()
         self.pub_truth.put(wire.encode_truth(k, t, x, theta))
-        seen = self.world.proximity(sc.world.sensing_radius)
         for i in range(self.n):
             self.pub_pose[i].put(wire.encode_pose(i + 1, k, t, y[i], float(theta[i])))
-            self.pub_prox[i].put(wire.encode_proximity(i + 1, k, t, seen[i]))
+        if self.proximity_on:
+            seen = self.world.proximity(sc.world.sensing_radius)
+            for i in range(self.n):
+                self.pub_prox[i].put(wire.encode_proximity(i + 1, k, t, seen[i]))
         self.pub_tick.put(wire.encode_tick(k, t))
 
     def run(self) -> None:
@@ -182,7 +190,8 @@ class WorldNode:
                 waited = time.monotonic() - start
                 if waited > self.opts.step_timeout:
                     break
-                self.wait_mail(self.opts.step_timeout - waited)
+                short = sum(k not in box for box in self.cmds.values())
+                self.wait_mail(self.opts.step_timeout - waited, {"cmd": short})
             u = np.zeros((self.n, sc.dim))
             for i, box in self.cmds.items():
                 if k in box:
@@ -227,7 +236,7 @@ def main(sc: Scenario, opts: WorldOptions, net: NetOptions) -> int:
         except StopRun as exc:
             print(f"world: {exc}", file=sys.stderr)
         finally:
-            print(f"world: missing commands {node.missing}, rejected {dict(node.rejected)}",
+            print(f"world: missing commands {node.missing}, rejected {dict(node.rejected)}; {cpu_report()}",
                   file=sys.stderr)
             node.close()
     return 0
