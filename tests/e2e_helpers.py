@@ -1,0 +1,456 @@
+"""Shared helpers for end-to-end tests that run the real CLI as OS processes.
+
+Nothing here is a test. The pieces:
+
+* scenarios: :func:`scenario_doc` (a small valid document), :func:`to_toml`,
+  :func:`write_scenario`;
+* processes: :func:`start_formation` runs ``python -m formation ...`` in its own
+  process group with stdout/stderr in files (no pipe to fill up), returning a
+  :class:`FormationProcess`; :func:`run_cli` runs a short command to completion;
+* results: :func:`read_json`, :func:`read_status` (``status.json`` or
+  ``run.json["status"]``), :func:`rejections`, :func:`reference_trace`;
+* ``/proc`` without psutil: :func:`proc_stat`, :func:`descendants`,
+  :func:`cmdline`, :func:`processes_with_arg`, :func:`still_running`,
+  :func:`kill_tree`;
+* Zenoh: :func:`foreign_session` (a peer of our own on a run's endpoint),
+  :func:`alive_keys` (the liveliness tokens of a run's world and robots) and
+  :func:`wait_for_tokens` (with a :class:`formation.runtime.TokenWatch`),
+  :class:`TickWatch` (the newest tick of the run's world);
+* :func:`wait_until`: poll a condition with a deadline (never a bare sleep).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from formation.net import NetOptions, free_tcp_port, local_endpoint, open_session
+from formation.runtime import TokenWatch
+from formation.scenario import load
+from formation.sim import Trace
+from formation.sim import run as simulate_run
+from topology import keys, wire
+
+# --------------------------------------------------------------------------- scenarios
+
+_SMALL: dict[str, Any] = {
+    "name": "small",
+    "n_agents": 4,
+    "dim": 2,
+    "duration": 5.0,
+    "dt": 0.05,
+    "seed": 3,
+    "gains": {"ko": 1.0, "k1c": 0.5, "k2c": 0.8},
+    "topology": {"edges": [[1, 2], [2, 3], [3, 4], [4, 1]]},
+    "centroid": {"kind": "static", "point": [1.0, 1.0]},
+    "formation": {"kind": "circle", "radius": 0.5},
+    "initial": {"positions": [[0.0, 0.0], [2.0, 0.0], [2.0, 2.0], [0.0, 2.0]]},
+    "noise": {"position_std": 0.01},
+    "world": {"robot": "point"},
+}
+
+
+def scenario_doc(**overrides: Any) -> dict[str, Any]:
+    """A small valid scenario: 4 point robots on a ring, 5 s at dt = 0.05, 1 cm noise.
+
+    Top-level keys in `overrides` replace the defaults (a table replaces the
+    whole table).
+    """
+    doc = json.loads(json.dumps(_SMALL))  # deep copy
+    doc.update(json.loads(json.dumps(overrides)))
+    return doc
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            raise ValueError(f"TOML value {value!r} is not finite")
+        return repr(value)
+    if isinstance(value, str):
+        return json.dumps(value)  # a JSON string is a valid TOML basic string
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"cannot write {type(value).__name__} {value!r} as a TOML value")
+
+
+def _is_table_array(value: Any) -> bool:
+    return isinstance(value, list) and bool(value) and all(isinstance(v, dict) for v in value)
+
+
+def to_toml(doc: Mapping[str, Any], _prefix: str = "") -> str:
+    """Write a document of tables, arrays of tables and plain values as TOML."""
+    lines = [f"{k} = {_toml_value(v)}" for k, v in doc.items()
+             if not isinstance(v, dict) and not _is_table_array(v)]
+    for k, v in doc.items():
+        name = f"{_prefix}{k}"
+        if isinstance(v, dict):
+            lines += ["", f"[{name}]", to_toml(v, name + ".").rstrip("\n")]
+        elif _is_table_array(v):
+            for item in v:
+                lines += ["", f"[[{name}]]", to_toml(item, name + ".").rstrip("\n")]
+    return "\n".join(lines) + "\n"
+
+
+def write_scenario(path: Path, doc: Mapping[str, Any] | None = None, **overrides: Any) -> Path:
+    """Write `doc` (default :func:`scenario_doc` ``(**overrides)``) to `path`.
+
+    `path` may be a directory: the file is then ``path / "scenario.toml"``.
+    """
+    path = Path(path)
+    if path.is_dir():
+        path = path / "scenario.toml"
+    if doc is None:
+        doc = scenario_doc(**overrides)
+    elif overrides:
+        raise TypeError("give either doc or overrides")
+    path.write_text(to_toml(doc))
+    return path
+
+
+# --------------------------------------------------------------------------- processes
+
+FORMATION = (sys.executable, "-m", "formation")
+
+
+@dataclass
+class FormationProcess:
+    """A ``formation`` command running in its own process group (see :func:`start_formation`)."""
+
+    proc: subprocess.Popen[bytes]
+    args: list[str]
+    stdout_path: Path
+    stderr_path: Path
+    seen: dict[int, ProcStat] = field(default_factory=dict)  # every descendant ever listed
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def poll(self) -> int | None:
+        return self.proc.poll()
+
+    def wait(self, timeout: float) -> int:
+        """Exit code; raises :class:`subprocess.TimeoutExpired` with the stderr tail on timeout."""
+        try:
+            return self.proc.wait(timeout)
+        except subprocess.TimeoutExpired as exc:
+            exc.stderr = self.stderr().encode()[-4000:]
+            raise
+
+    def stdout(self) -> str:
+        return self.stdout_path.read_text(errors="replace")
+
+    def stderr(self) -> str:
+        return self.stderr_path.read_text(errors="replace")
+
+    def descendants(self) -> list[ProcStat]:
+        """The live descendants now; remembered in :attr:`seen` for :meth:`cleanup`."""
+        found = descendants(self.pid)
+        for p in found:
+            self.seen[p.pid] = p
+        return found
+
+    def describe(self) -> str:
+        return (f"{' '.join(self.args)}\nexit code {self.proc.returncode}\n"
+                f"--- stdout\n{self.stdout()[-3000:]}\n--- stderr\n{self.stderr()[-6000:]}")
+
+    def cleanup(self) -> None:
+        """SIGKILL the process and every descendant still running (by pid), then reap it."""
+        if self.proc.poll() is None:
+            self.descendants()
+        kill_tree(self.pid, extra=self.seen.values())
+        try:
+            self.proc.wait(10)
+        except subprocess.TimeoutExpired:
+            pass
+
+
+def start_formation(args: Sequence[str], log_dir: Path, *, name: str = "formation",
+                    env: Mapping[str, str] | None = None) -> FormationProcess:
+    """Start ``python -m formation ARGS`` with ``start_new_session=True``.
+
+    Its stdout and stderr go to ``log_dir/<name>.stdout`` / ``.stderr``. The
+    returned process's pid is the orchestrator's own (no shell in between).
+    Call :meth:`FormationProcess.cleanup` when done (e.g. in a fixture).
+    """
+    log_dir = Path(log_dir)
+    log_dir.mkdir(parents=True, exist_ok=True)
+    out_path, err_path = log_dir / f"{name}.stdout", log_dir / f"{name}.stderr"
+    full = [*FORMATION, *map(str, args)]
+    environ = dict(os.environ, PYTHONUNBUFFERED="1", **(env or {}))
+    with open(out_path, "wb") as out, open(err_path, "wb") as err:
+        proc = subprocess.Popen(full, stdout=out, stderr=err, stdin=subprocess.DEVNULL,
+                                env=environ, start_new_session=True)
+    return FormationProcess(proc, full, out_path, err_path)
+
+
+def run_cli(args: Sequence[str], *, timeout: float = 60.0, cwd: Path | None = None
+            ) -> subprocess.CompletedProcess[str]:
+    """Run ``python -m formation ARGS`` to completion; text stdout and stderr captured."""
+    return subprocess.run([*FORMATION, *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout, cwd=cwd, stdin=subprocess.DEVNULL, start_new_session=True)
+
+
+def run_args(scenario: Path | str, out: Path, *, clock: str = "sim", robot: str | None = "point",
+             namespace: str | None = None, listen: str | None = None,
+             connect: Iterable[str] = (), extra: Iterable[str] = ()) -> list[str]:
+    """Arguments of ``formation run`` (figures off)."""
+    args = ["run", str(scenario), "--out", str(out), "--clock", clock, "--no-figures"]
+    if robot is not None:
+        args += ["--robot", robot]
+    if namespace is not None:
+        args += ["--namespace", namespace]
+    if listen is not None:
+        args += ["--listen", listen]
+    for endpoint in connect:
+        args += ["--connect", endpoint]
+    return args + list(extra)
+
+
+def free_endpoint() -> str:
+    """``tcp/127.0.0.1:PORT`` with a port that was free a moment ago."""
+    return local_endpoint(free_tcp_port())
+
+
+# --------------------------------------------------------------------------- results
+
+def read_json(path: Path) -> Any:
+    return json.loads(Path(path).read_text())
+
+
+def read_status(out: Path) -> dict[str, Any]:
+    """Per-robot status of a finished run: ``status.json``, else ``run.json["status"]``."""
+    out = Path(out)
+    if (out / "status.json").is_file():
+        return read_json(out / "status.json")
+    return read_json(out / "run.json")["status"]
+
+
+def rejections(status: Mapping[str, Any]) -> Counter[str]:
+    """Rejected-message counters summed over every robot of a status document."""
+    total: Counter[str] = Counter()
+    for robot in status.values():
+        total.update(robot["counters"]["rejected"])
+    return total
+
+
+def reference_trace(scenario: Path | str, robot: str | None = "point") -> Trace:
+    """The reference simulator's trace of `scenario` (lockstep point robots match it exactly)."""
+    sc = load(scenario)
+    if robot is not None:
+        sc = replace(sc, world=replace(sc.world, robot=robot))
+    trace, _ = simulate_run(sc)
+    return trace
+
+
+def wait_until(condition: Callable[[], Any], timeout: float, *, interval: float = 0.02,
+               what: str = "condition") -> Any:
+    """Poll `condition` until it returns something truthy; raise ``TimeoutError`` after `timeout` s."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = condition()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"{what} not met within {timeout:g} s")
+        time.sleep(interval)
+
+
+# --------------------------------------------------------------------------- /proc
+
+@dataclass(frozen=True)
+class ProcStat:
+    """The fields of ``/proc/<pid>/stat`` we use; ``starttime`` tells a reused pid apart."""
+
+    pid: int
+    comm: str
+    state: str
+    ppid: int
+    pgid: int
+    sid: int
+    starttime: int
+
+
+def proc_stat(pid: int) -> ProcStat | None:
+    """``/proc/<pid>/stat`` parsed, or None if there is no such process."""
+    try:
+        text = Path(f"/proc/{pid}/stat").read_text()
+    except (FileNotFoundError, ProcessLookupError, PermissionError):
+        return None
+    # comm may hold spaces and parentheses: it ends at the last ')'.
+    left, right = text.index("("), text.rindex(")")
+    rest = text[right + 2:].split()
+    return ProcStat(pid=pid, comm=text[left + 1:right], state=rest[0], ppid=int(rest[1]),
+                    pgid=int(rest[2]), sid=int(rest[3]), starttime=int(rest[19]))
+
+
+def all_processes() -> list[ProcStat]:
+    out = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            st = proc_stat(int(entry))
+            if st is not None:
+                out.append(st)
+    return out
+
+
+def descendants(pid: int) -> list[ProcStat]:
+    """Every live descendant of `pid` (children, grandchildren...), by ppid, whatever their group."""
+    children: dict[int, list[ProcStat]] = {}
+    for st in all_processes():
+        children.setdefault(st.ppid, []).append(st)
+    out, todo = [], [pid]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            out.append(child)
+            todo.append(child.pid)
+    return out
+
+
+def cmdline(pid: int) -> list[str]:
+    """The process's argv ([] if it is gone or a zombie)."""
+    try:
+        raw = Path(f"/proc/{pid}/cmdline").read_bytes()
+    except (FileNotFoundError, ProcessLookupError, PermissionError):
+        return []
+    return [a.decode(errors="replace") for a in raw.split(b"\0") if a]
+
+
+def processes_with_arg(*values: str) -> list[ProcStat]:
+    """Live processes whose argv holds every one of `values` as consecutive arguments."""
+    want = list(values)
+    out = []
+    for st in all_processes():
+        if st.pid == os.getpid() or st.state == "Z":
+            continue
+        argv = cmdline(st.pid)
+        if any(argv[i:i + len(want)] == want for i in range(len(argv))):
+            out.append(st)
+    return out
+
+
+def is_running(st: ProcStat) -> bool:
+    """The very process of `st` (same pid and start time) still exists and is not a zombie."""
+    now = proc_stat(st.pid)
+    return now is not None and now.starttime == st.starttime and now.state != "Z"
+
+
+def still_running(procs: Iterable[ProcStat], timeout: float = 0.0) -> list[ProcStat]:
+    """The processes of `procs` still running after waiting up to `timeout` s for them to go."""
+    procs = list(procs)
+    deadline = time.monotonic() + timeout
+    while True:
+        alive = [p for p in procs if is_running(p)]
+        if not alive or time.monotonic() >= deadline:
+            return alive
+        time.sleep(0.05)
+
+
+def kill_tree(pid: int, extra: Iterable[ProcStat] = ()) -> None:
+    """SIGKILL `pid`'s descendants (and `extra`, e.g. ones seen earlier), then `pid`; by pid only."""
+    targets = {p.pid: p for p in extra}
+    targets.update({p.pid: p for p in descendants(pid)})
+    for st in targets.values():
+        if is_running(st):
+            try:
+                os.kill(st.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+    try:
+        os.kill(pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+
+
+# --------------------------------------------------------------------------- zenoh
+
+@contextmanager
+def foreign_session(endpoint: str, namespace: str = "formation") -> Iterator[zenoh.Session]:
+    """A Zenoh peer of our own connected to `endpoint` (loopback, multicast off, gossip on).
+
+    Gossip links it to every peer of the run, so it sees their liveliness tokens
+    and its puts reach their subscribers.
+    """
+    with open_session(NetOptions(namespace=namespace, connect=(endpoint,))) as session:
+        yield session
+
+
+def alive_keys(namespace: str, n_agents: int, *, world: bool = True) -> set[str]:
+    """Liveliness tokens of a run's robots 1..N (and its world)."""
+    out = {keys.alive_key(namespace, i) for i in range(1, n_agents + 1)}
+    if world:
+        out.add(keys.world_alive_key(namespace))
+    return out
+
+
+def wait_for_tokens(watch: TokenWatch, want: Iterable[str], timeout: float,
+                    proc: FormationProcess | None = None) -> None:
+    """Wait until every token of `want` is alive; fail early if `proc` exits meanwhile."""
+    want = set(want)
+    deadline = time.monotonic() + timeout
+    while True:
+        missing = watch.wait_for(want, 0.2)
+        if not missing:
+            return
+        if proc is not None and proc.poll() is not None:
+            raise AssertionError(f"exited before {sorted(missing)} came up:\n{proc.describe()}")
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"no sign of {sorted(missing)} within {timeout:g} s")
+
+
+class TickWatch:
+    """The newest lockstep/real-time tick of a run's world (``<ns>/world/tick``)."""
+
+    def __init__(self, session: zenoh.Session, namespace: str) -> None:
+        self._cond = threading.Condition()
+        self._last: bytes | None = None
+        self.count = 0
+        self._sub = session.declare_subscriber(keys.tick_key(namespace), self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        payload = sample.payload.to_bytes()  # decoded by the reader, not here
+        with self._cond:
+            self._last = payload
+            self.count += 1
+            self._cond.notify_all()
+
+    @property
+    def step(self) -> int:
+        """Step of the newest tick; -1 before the first."""
+        with self._cond:
+            last = self._last
+        return -1 if last is None else int(wire.decode(last, kind="tick")["step"])
+
+    def wait_for_step(self, step: int, timeout: float, proc: FormationProcess | None = None) -> int:
+        """Block until a tick of at least `step` arrived; fail early if `proc` exits."""
+        deadline = time.monotonic() + timeout
+        while True:
+            if self.step >= step:
+                return self.step
+            if proc is not None and proc.poll() is not None:
+                raise AssertionError(f"exited before tick {step}:\n{proc.describe()}")
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"no tick {step} within {timeout:g} s (newest {self.step})")
+            with self._cond:
+                self._cond.wait(0.2)
+
+    def close(self) -> None:
+        self._sub.undeclare()
