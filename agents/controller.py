@@ -12,7 +12,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike
 
-from agents.tasks import FloatArray, j2_pinv_apply, j2_pinv_row, sigma1, sigma2
+from agents.tasks import FloatArray, j2_pinv_apply, j2_pinv_row, sigma1
 
 
 class Desired(NamedTuple):
@@ -30,10 +30,17 @@ class Desired(NamedTuple):
     sigma1_dot: FloatArray
     sigma2: FloatArray
     sigma2_dot: FloatArray
+    #: Optional offsets p (..., N, n) with sum_i p_i = 0 and sigma2 = J2 p, and
+    #: their derivative: then J2+ sigma2 = p exactly, with no cumulative sum.
+    offsets: FloatArray | None = None
+    offsets_dot: FloatArray | None = None
 
     def at(self, k: int) -> Desired:
         """Instant ``k`` of a batch evaluated over many times."""
-        return Desired(self.sigma1[k], self.sigma1_dot[k], self.sigma2[k], self.sigma2_dot[k])
+        if self.offsets is None:
+            return Desired(self.sigma1[k], self.sigma1_dot[k], self.sigma2[k], self.sigma2_dot[k])
+        return Desired(self.sigma1[k], self.sigma1_dot[k], self.sigma2[k], self.sigma2_dot[k],
+                       self.offsets[k], self.offsets_dot[k])
 
 
 @dataclass(frozen=True)
@@ -51,11 +58,15 @@ class Gains:
                 raise ValueError(f"gain {name} must be a finite number > 0; got {value!r}")
 
 
-def _task_velocities(estimate: FloatArray, desired: Desired, gains: Gains):
-    # (18) without the J2+ part, and the argument of J2+ in (19)/(20)
-    v1 = desired.sigma1_dot + gains.k1c * (desired.sigma1 - sigma1(estimate))
-    v2 = desired.sigma2_dot + gains.k2c * (desired.sigma2 - sigma2(estimate))
-    return v1, v2
+def formation_feedforward(desired: Desired, gains: Gains) -> FloatArray:
+    r""":math:`W = J_2^\dagger(\dot\sigma_{2,d} + k_{2,c}\sigma_{2,d})`, shape (N, n), shared by every robot.
+
+    With offsets given, :math:`W = \dot p + k_{2,c} p` (EQUATIONS.md: :math:`J_2^\dagger J_2 p = p`
+    for mean-free p); otherwise (35)-(37) by cumulative sum.
+    """
+    if desired.offsets is not None:
+        return desired.offsets_dot + gains.k2c * desired.offsets
+    return j2_pinv_apply(desired.sigma2_dot + gains.k2c * desired.sigma2)
 
 
 def input_estimates(estimate: ArrayLike, desired: Desired, gains: Gains) -> FloatArray:
@@ -64,6 +75,11 @@ def input_estimates(estimate: ArrayLike, desired: Desired, gains: Gains) -> Floa
     .. math::
         u_j(t, {}^i\hat x) = \dot\sigma_{1,d} + k_{1,c}(\sigma_{1,d} - \sigma_1({}^i\hat x))
             + J^\dagger_{2,j}\big(\dot\sigma_{2,d} + k_{2,c}(\sigma_{2,d} - \sigma_2({}^i\hat x))\big)
+
+    computed as :math:`W_j + \dot\sigma_{1,d} + k_{1,c}(\sigma_{1,d} - m) - k_{2,c}({}^i\hat x_j - m)`,
+    with :math:`m = \sigma_1({}^i\hat x)` and :math:`W` of :func:`formation_feedforward`,
+    since :math:`J_2^\dagger J_2 y = y - \bar y` (EQUATIONS.md): a handful of
+    element-wise operations on the estimate, no cumulative sum over it.
 
     Parameters
     ----------
@@ -78,15 +94,25 @@ def input_estimates(estimate: ArrayLike, desired: Desired, gains: Gains) -> Floa
         :math:`{}^i\hat u`; row ``j`` is :math:`u_{j+1}(t, {}^i\hat x)` [m/s].
     """
     estimate = np.asarray(estimate, dtype=np.float64)
-    v1, v2 = _task_velocities(estimate, desired, gains)
-    return v1[..., None, :] + j2_pinv_apply(v2)
+    m = sigma1(estimate)
+    k2c = gains.k2c
+    shift = desired.sigma1_dot + gains.k1c * (desired.sigma1 - m) + k2c * m  # (..., n)
+    out = estimate * -k2c
+    out += formation_feedforward(desired, gains)
+    out += shift[..., None, :]
+    return out
 
 
 def control_input(estimate: ArrayLike, index: int, desired: Desired, gains: Gains) -> FloatArray:
     """Robot ``index`` (0-based)'s own command (17)-(19) from its estimate, shape (n,) [m/s]."""
     estimate = np.asarray(estimate, dtype=np.float64)
-    v1, v2 = _task_velocities(estimate, desired, gains)
-    return v1 + j2_pinv_row(v2, index)
+    m = sigma1(estimate)
+    if desired.offsets is not None:
+        w = desired.offsets_dot[index] + gains.k2c * desired.offsets[index]
+    else:
+        w = j2_pinv_row(desired.sigma2_dot + gains.k2c * desired.sigma2, index)
+    return (desired.sigma1_dot + gains.k1c * (desired.sigma1 - m)
+            + w - gains.k2c * (estimate[..., index, :] - m))
 
 
 def centralized_input(x: ArrayLike, desired: Desired, gains: Gains) -> FloatArray:

@@ -21,8 +21,8 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import ArrayLike
 
-from agents.controller import Desired, Gains, input_estimates
-from agents.tasks import FloatArray
+from agents.controller import Desired, Gains, formation_feedforward
+from agents.tasks import FloatArray, ones
 
 
 def consensus_sum(own: FloatArray, neighbours: Sequence[FloatArray] | FloatArray) -> FloatArray:
@@ -34,12 +34,18 @@ def consensus_sum(own: FloatArray, neighbours: Sequence[FloatArray] | FloatArray
     """
     if len(neighbours) == 0:
         return np.zeros_like(own)
-    nb = np.asarray(neighbours, dtype=np.float64)
-    return nb.sum(axis=0) - nb.shape[0] * own
+    out = own * -float(len(neighbours))
+    for nb in neighbours:
+        out += nb
+    return out
 
 
-def consensus_sum_graph(estimates: FloatArray, adjacency: FloatArray) -> FloatArray:
-    r"""The neighbour sum of (11) for every robot at once: :math:`-(L \otimes I_{Nn})\hat x^\star` (14).
+# Above this share of present links a dense product beats gathering neighbours.
+_DENSE_GRAPH_FILL = 0.25
+
+
+def neighbour_sum_graph(estimates: FloatArray, adjacency: FloatArray) -> tuple[FloatArray, np.ndarray]:
+    r"""For every robot i, :math:`\sum_{j \in N_i} {}^j\hat x` and :math:`|N_i|` from the adjacency.
 
     Parameters
     ----------
@@ -47,12 +53,42 @@ def consensus_sum_graph(estimates: FloatArray, adjacency: FloatArray) -> FloatAr
         ``[i, j]`` is robot i's estimate of robot j.
     adjacency : ndarray, shape (N, N)
         ``a_ij = 1`` if robot i receives from robot j at this step.
+
+    Returns
+    -------
+    sums : ndarray, shape (N, N, n)
+    degree : int ndarray, shape (N,)
+
+    Notes
+    -----
+    Sparse graphs gather each robot's neighbours' estimates (O(E N n), one
+    gather per neighbour slot); dense ones use one matrix product. Gathering
+    avoids multi-threaded BLAS on sparse graphs, which stalls when the machine
+    has more runnable processes than cores.
     """
     n_agents = estimates.shape[0]
-    flat = estimates.reshape(n_agents, -1)
-    # Dense A @ X costs O(N^2 Nn) but is one BLAS call; at N = 100 it is ~150 us.
-    out = adjacency @ flat - adjacency.sum(axis=1)[:, None] * flat
-    return out.reshape(estimates.shape)
+    recv, send = np.nonzero(adjacency)
+    deg = np.bincount(recv, minlength=n_agents)
+    if recv.size > _DENSE_GRAPH_FILL * n_agents * n_agents:
+        return (adjacency @ estimates.reshape(n_agents, -1)).reshape(estimates.shape), deg
+    out = np.zeros_like(estimates)
+    if recv.size == 0:
+        return out, deg
+    # Slot k of robot i holds its k-th neighbour; robots with fewer neighbours
+    # point past the end, at a block of zeros.
+    slot = np.arange(recv.size) - np.repeat(np.cumsum(deg) - deg, deg)
+    table = np.full((n_agents, int(deg.max())), n_agents)
+    table[recv, slot] = send
+    padded = np.concatenate([estimates, np.zeros((1,) + estimates.shape[1:])])
+    for k in range(table.shape[1]):
+        out += padded[table[:, k]]
+    return out, deg
+
+
+def consensus_sum_graph(estimates: FloatArray, adjacency: FloatArray) -> FloatArray:
+    r"""The neighbour sum of (11) for every robot at once: :math:`-(L \otimes I_{Nn})\hat x^\star` (14)."""
+    sums, deg = neighbour_sum_graph(estimates, adjacency)
+    return sums - deg[:, None, None] * estimates
 
 
 def observer_rate(
@@ -80,13 +116,84 @@ def observer_rate(
     ko : float
         Observer gain.
     """
-    rate = ko * consensus + uhat
+    rate = consensus * ko
+    rate += uhat
     if np.ndim(index) == 0:
         rate[..., index, :] += ko * (measured - estimate[..., index, :])
     else:
         rows = np.arange(np.shape(index)[0])
         rate[rows, index, :] += ko * (measured - estimate[rows, index, :])
     return rate
+
+
+def observer_controller_step(
+    estimate: FloatArray,
+    neighbour_sum: FloatArray,
+    n_neighbours: int | np.ndarray,
+    index: int | np.ndarray,
+    measured: FloatArray,
+    desired: Desired,
+    gains: Gains,
+    dt: float,
+) -> tuple[FloatArray, FloatArray]:
+    r"""One forward-Euler step of (11) with the input estimate (20), and the own command (17).
+
+    The shared core of :func:`agent_step` (one robot) and :func:`team_step`
+    (the reference simulator, batched over robots). With :math:`m = \sigma_1(\hat x)`,
+    :math:`W` of :func:`agents.controller.formation_feedforward` and
+    :math:`s = \dot\sigma_{1,d} + k_{1,c}(\sigma_{1,d} - m) + k_{2,c} m`, (20) is
+    :math:`\hat u = W + s - k_{2,c}\hat x` (:func:`agents.controller.input_estimates`), so
+
+    .. math::
+        \hat x^+ = \hat x\,(1 - dt(k_o d + k_{2,c})) + dt\,(W + s) + dt\,k_o \textstyle\sum_{j} {}^j\hat x
+            + dt\,k_o\,\Pi_i(y - \hat x)
+
+    with d the number of neighbour estimates received: a few element-wise
+    passes over the estimate, which is what makes a robot's step at N = 1000
+    cost tens of microseconds.
+
+    Parameters
+    ----------
+    estimate : ndarray, shape (..., N, n)
+    neighbour_sum : ndarray, shape like ``estimate``
+        Sum of the neighbour estimates received (zeros when none).
+    n_neighbours : int or int ndarray, shape (...)
+    index : int or int ndarray, shape (...)
+        0-based id of the robot owning each estimate.
+    measured : ndarray, shape (..., n)
+        The owner's measured position [m].
+
+    Returns
+    -------
+    next_estimate : ndarray, shape like ``estimate``
+    command : ndarray, shape (..., n)
+        The owner's own component of (20), i.e. (17) [m/s].
+    """
+    ko, k2c = gains.ko, gains.k2c
+    n_agents = estimate.shape[-2]
+    m = ones(n_agents) @ estimate / n_agents  # sigma1 (3), without re-validating the shape
+    shift = desired.sigma1_dot + gains.k1c * (desired.sigma1 - m) + k2c * m  # (..., n)
+    w = formation_feedforward(desired, gains)  # (N, n)
+    scalar = isinstance(index, int | np.integer)
+    if scalar:
+        own = estimate[..., index, :]
+    else:
+        rows = np.arange(np.shape(index)[0])
+        own = estimate[rows, index, :]
+    command = w[index] + shift - k2c * own
+    if isinstance(n_neighbours, int | np.integer):
+        nxt = estimate * (1.0 - dt * (ko * n_neighbours + k2c))
+    else:
+        nxt = estimate * (1.0 - dt * (ko * np.asarray(n_neighbours, dtype=np.float64) + k2c))[..., None, None]
+    nxt += dt * w
+    nxt += (dt * shift)[..., None, :]
+    nxt += (dt * ko) * neighbour_sum
+    correction = (dt * ko) * (measured - own)
+    if scalar:
+        nxt[..., index, :] += correction
+    else:
+        nxt[rows, index, :] += correction
+    return nxt, command
 
 
 def agent_step(
@@ -128,13 +235,16 @@ def agent_step(
         :math:`u_i(t_k, {}^i\hat x_k)` [m/s].
     """
     estimate = np.asarray(estimate, dtype=np.float64)
-    uhat = input_estimates(estimate, desired, gains)
-    command = uhat[index].copy()
-    rate = observer_rate(
-        estimate, consensus_sum(estimate, neighbours), index,
-        np.asarray(measured, dtype=np.float64), uhat, gains.ko,
-    )
-    return estimate + dt * rate, command
+    if len(neighbours) == 0:
+        total = np.zeros_like(estimate)
+    elif isinstance(neighbours, np.ndarray):
+        total = neighbours.sum(axis=0)
+    else:
+        total = neighbours[0].copy()
+        for nb in neighbours[1:]:
+            total += nb
+    return observer_controller_step(estimate, total, len(neighbours), index,
+                                    np.asarray(measured, dtype=np.float64), desired, gains, dt)
 
 
 def team_step(
@@ -160,11 +270,6 @@ def team_step(
     commands : ndarray, shape (N, n)
         Each robot's own command, the diagonal of the input estimates.
     """
-    n_agents = estimates.shape[0]
-    own = np.arange(n_agents)
-    uhat = input_estimates(estimates, desired, gains)
-    commands = uhat[own, own].copy()
-    rate = observer_rate(
-        estimates, consensus_sum_graph(estimates, adjacency), own, measured, uhat, gains.ko
-    )
-    return estimates + dt * rate, commands
+    sums, deg = neighbour_sum_graph(estimates, adjacency)
+    return observer_controller_step(estimates, sums, deg, np.arange(estimates.shape[0]), measured,
+                                    desired, gains, dt)

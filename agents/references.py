@@ -262,4 +262,4 @@ def desired(centroid: CentroidPath, formation: Formation, t: ArrayLike) -> Desir
     """
     s1, s1_dot = centroid(t)
     p, p_dot = formation(t)
-    return Desired(s1, s1_dot, np.diff(p, axis=-2), np.diff(p_dot, axis=-2))
+    return Desired(s1, s1_dot, np.diff(p, axis=-2), np.diff(p_dot, axis=-2), p, p_dot)

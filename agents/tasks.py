@@ -10,6 +10,8 @@ forms exist only for tests and benchmarks (:func:`j2_dense`, :func:`j2_pinv_dens
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -40,8 +42,18 @@ def sigma1(x: ArrayLike) -> FloatArray:
     ndarray, shape (..., n)
     """
     x = _positions(x)
-    # einsum: numpy's axis=-2 reduction with a short last axis is ~4x slower
-    return np.einsum("...ij->...j", x) / x.shape[-2]
+    n_agents = x.shape[-2]
+    # A product with ones: numpy's axis=-2 reduction with a short last axis is
+    # ~10x slower, einsum ~3x (N = 1000, n = 2: 1.8 us against 18 and 6 us).
+    return (ones(n_agents) @ x) / n_agents
+
+
+@functools.lru_cache(maxsize=64)
+def ones(n: int) -> FloatArray:
+    """A shared read-only vector of n ones (sums over robots as one BLAS product)."""
+    out = np.ones(n)
+    out.setflags(write=False)
+    return out
 
 
 def sigma2(x: ArrayLike) -> FloatArray:
@@ -81,7 +93,7 @@ def j2_pinv_apply(v: ArrayLike) -> FloatArray:
     y = np.empty(v.shape[:-2] + (v.shape[-2] + 1, v.shape[-1]))
     y[..., 0, :] = 0.0
     np.cumsum(v, axis=-2, out=y[..., 1:, :])
-    y -= (np.einsum("...ij->...j", y) / y.shape[-2])[..., None, :]
+    y -= (ones(y.shape[-2]) @ y / y.shape[-2])[..., None, :]
     return y
 
 
