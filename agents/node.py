@@ -26,6 +26,7 @@ older than ``max_age`` is left out of the consensus sum and counted ``stale``.
 from __future__ import annotations
 
 import functools
+import os
 import struct
 import sys
 import threading
@@ -48,6 +49,7 @@ from formation.runtime import (
     LinkStateBook,
     Mailbox,
     ParentWatch,
+    StepBuffer,
     TokenWatch,
     agent_role,
     alive_key,
@@ -120,13 +122,13 @@ class Agent:
         self.parent = ParentWatch(opts.parent_pid)
         self.est_limit = wire.estimate_max_bytes(n, scenario.dim)
         # per neighbour: step -> estimate array, and the last accepted step
-        self.inbox: dict[int, dict[int, np.ndarray]] = {}
+        self.inbox: dict[int, StepBuffer] = {}
         self.inbox_t: dict[int, float] = {}
         self.last_step: dict[int, int] = {}
         self.history: dict[int, bytes] = {}  # own encoded estimates by step, for the queryable
         self.step = 0
-        self.pose: dict[int, np.ndarray] = {}
-        self.proximity: dict[int, np.ndarray] = {}
+        self.pose = StepBuffer(MAX_STEP_AHEAD)
+        self.proximity = StepBuffer(MAX_STEP_AHEAD)
         self.start: dict | None = None
         self.stop_requested = False
         self.epoch = 0
@@ -227,8 +229,8 @@ class Agent:
     def process_mail(self) -> None:
         """Decode and validate everything received; bad messages are counted and dropped."""
         for source, count in self.mailbox.take_oversize().items():
-            if source.startswith("est/"):
-                self.counters.rejected["too_large"] += count
+            prefix = "" if source.startswith("est/") else f"{source}_"
+            self.counters.rejected[f"{prefix}too_large"] += count
         for m in self.mailbox.drain():
             if m.source.startswith("est/"):
                 self._on_estimate(int(m.source[4:]), m.payload, m.recv_ns, m.attachment)
@@ -246,18 +248,15 @@ class Agent:
         try:
             est = wire.decode_estimate(payload, sender=j, n_agents=n, dim=d,
                                        last_step=self.last_step.get(j))
-            if est.step > self.step + MAX_STEP_AHEAD:
-                raise wire.MessageError("step_ahead", f"step {est.step} while we are at {self.step}")
         except wire.MessageError as exc:
             self.counters.rejected[exc.reason] += 1
             return
+        if not self.inbox.setdefault(j, StepBuffer(MAX_STEP_AHEAD)).put(est.step, est.array, self.step):
+            self.counters.rejected["step_ahead"] += 1
+            return
         self.counters.received += 1
         self.last_step[j] = est.step
-        box = self.inbox.setdefault(j, {})
-        box[est.step] = est.array
         self.inbox_t[j] = est.t
-        for old in [s for s in box if s < self.step - 2]:
-            del box[old]
         if attachment is not None and len(attachment) == _SEND_TIME.size:
             self.latency_us.append((recv_ns - _SEND_TIME.unpack(attachment)[0]) / 1e3)
 
@@ -269,9 +268,8 @@ class Agent:
         except wire.MessageError as exc:
             self.counters.rejected[f"pose_{exc.reason}"] += 1
             return
-        self.pose[msg["step"]] = np.asarray(msg["pos"], dtype=np.float64)
-        for old in [s for s in self.pose if s < msg["step"] - 2]:
-            del self.pose[old]
+        if not self.pose.put(msg["step"], np.asarray(msg["pos"], dtype=np.float64), self.step):
+            self.counters.rejected["pose_step_ahead"] += 1
 
     def _on_proximity(self, payload: bytes) -> None:
         try:
@@ -280,9 +278,8 @@ class Agent:
             self.counters.rejected[f"proximity_{exc.reason}"] += 1
             return
         rel = np.asarray([o[1:] for o in msg["others"]], dtype=np.float64).reshape(-1, 2)
-        self.proximity[msg["step"]] = rel
-        for old in [s for s in self.proximity if s < msg["step"] - 2]:
-            del self.proximity[old]
+        if not self.proximity.put(msg["step"], rel, self.step):
+            self.counters.rejected["proximity_step_ahead"] += 1
 
     def _on_topology(self, payload: bytes) -> None:
         try:
@@ -320,7 +317,7 @@ class Agent:
 
     def command(self, u: np.ndarray, step: int) -> np.ndarray:
         if self.avoidance and self.sc.dim == 2:
-            rel = self.proximity.get(step)
+            rel = self.proximity[step] if step in self.proximity else None
             if rel is not None and len(rel):
                 u = u + repulsive_velocity(rel, self.threshold, AVOIDANCE_GAIN)
         return u
@@ -403,7 +400,7 @@ class Agent:
             self.pub_cmd.put(wire.encode_cmd(i, k, sc.time(k), self.command(u, k)))
 
     def _have(self, k: int, expected: list[int]) -> tuple[bool, list[int]]:
-        got = [j for j in expected if k in self.inbox.get(j, {})]
+        got = [j for j in expected if j in self.inbox and k in self.inbox[j]]
         ok = k in self.pose and len(got) == len(expected)
         if ok and self.avoidance:
             ok = k in self.proximity
@@ -418,12 +415,13 @@ class Agent:
             if ok:
                 return got
             waited = time.monotonic() - start
-            if waited > self.opts.step_timeout:
-                if k not in self.pose:
-                    raise RuntimeError(f"robot {self.i}: no pose for step {k} after "
-                                       f"{self.opts.step_timeout:g} s")
+            if waited > self.opts.step_timeout and k in self.pose:
                 self.counters.missing += len(expected) - len(got)
                 return got
+            # The world waits step_timeout for a missing command before it
+            # steps, so a robot waits longer than that for its pose.
+            if waited > 2 * self.opts.step_timeout + 1.0:
+                raise RuntimeError(f"robot {self.i}: no pose for step {k} after {waited:.1f} s")
             if not queried and waited > QUERY_AFTER_S:
                 queried = True
                 self._query_missing(k, [j for j in expected if j not in got])
@@ -433,8 +431,10 @@ class Agent:
                 wanted["pose"] = 1
             if self.avoidance and k not in self.proximity:
                 wanted["prox"] = 1
-            limit = QUERY_AFTER_S if not queried else self.opts.step_timeout
-            self.wait_mail(max(min(limit, self.opts.step_timeout) - waited, 0.001), wanted)
+            limit = QUERY_AFTER_S if not queried else (
+                self.opts.step_timeout if k in self.pose or "pose" not in wanted
+                else 2 * self.opts.step_timeout + 1.0)
+            self.wait_mail(max(limit - waited, 0.001), wanted)
 
     def _query_missing(self, k: int, missing: list[int]) -> None:
         """Ask the neighbours' queryables for step k (a subscription that came up late)."""
@@ -474,7 +474,7 @@ class Agent:
                 if not box:
                     self.counters.missing += 1
                     continue
-                s = max(box)
+                s = box.latest_step()
                 if not state.delivered(j, i, s, seed):
                     self.counters.lost += 1
                     continue
@@ -483,14 +483,15 @@ class Agent:
                     continue
                 neighbours.append(box[s])
             if self.pose:
-                last_pose = self.pose[max(self.pose)]
+                last_pose = self.pose.latest()
             if last_pose is None:
                 self.counters.missing += 1
                 k += 1
                 continue
             xhat, u = agent_step(xhat, neighbours, self.idx, last_pose, self.desired(k), sc.gains,
                                  dt * (1 + max(late_slots, 0)))
-            self.pub_cmd.put(wire.encode_cmd(i, k, sc.time(k), self.command(u, max(self.proximity, default=-1))))
+            seen = self.proximity.latest_step() if self.proximity else -1
+            self.pub_cmd.put(wire.encode_cmd(i, k, sc.time(k), self.command(u, seen)))
             k += 1
             self.publish_estimate(k, xhat)
             if time.time() > slot + 0.5 * dt:
@@ -509,6 +510,8 @@ class Agent:
 
 def main(scenario: Scenario, opts: AgentOptions, net: NetOptions) -> int:
     """Run one robot until the orchestrator says stop; returns the exit code."""
+    print(f"robot {opts.robot_id}: pid {os.getpid()}, scenario {scenario.name}, clock {opts.clock}, "
+          f"namespace {net.namespace}", file=sys.stderr, flush=True)
     with open_session(net) as session:
         agent = Agent(session, scenario, opts, net.namespace)
         try:

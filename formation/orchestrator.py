@@ -76,7 +76,7 @@ class Child:
             text = self.log.read_text(errors="replace").splitlines()
         except OSError:
             return "(no log)"
-        return "\n".join(text[-lines:])
+        return "\n".join(text[-lines:]) if text else "(log empty)"
 
 
 def _spawn(name: str, args: list[str], log: Path) -> Child:

@@ -14,6 +14,7 @@ from formation.scenario import Scenario
 from formation.sim import Trace, scenario_summary
 from topology import wire
 from topology.keys import parse_agent_key, truth_key
+from world.node import MAX_STEP_AHEAD
 
 
 def trace_from_recording(path: str | Path, scenario: Scenario, namespace: str) -> tuple[Trace, dict[str, Any]]:
@@ -29,6 +30,7 @@ def trace_from_recording(path: str | Path, scenario: Scenario, namespace: str) -
     xhat = np.full((K + 1, n, n, d), np.nan)
     stats: Counter[str] = Counter()
     truth = truth_key(namespace)
+    steps = {i: SenderSteps() for i in range(1, n + 1)}
     reader = read_recording(path)
     for m in reader:
         if m.key == truth:
@@ -47,9 +49,13 @@ def trace_from_recording(path: str | Path, scenario: Scenario, namespace: str) -
             except (ValueError, wire.MessageError):
                 stats["bad_estimate"] += 1
                 continue
-            if est.step <= K:
-                xhat[est.step, i - 1] = est.array
-                stats["estimate"] += 1
+            accepted = steps[i].accept(est.step, est.array)
+            if not accepted:
+                stats["bad_estimate"] += 1
+            for step, array in accepted:
+                if step <= K:
+                    xhat[step, i - 1] = array
+                    stats["estimate"] += 1
     stats["truncated"] = int(getattr(reader, "truncated", False))
     if np.isnan(x[0]).any():
         x[0] = scenario.initial_positions
@@ -69,6 +75,37 @@ def trace_from_recording(path: str | Path, scenario: Scenario, namespace: str) -
         sigma1_d=des.sigma1, sigma2_d=des.sigma2,
     )
     return trace, dict(stats)
+
+
+class SenderSteps:
+    """Which of one robot's recorded estimates to believe.
+
+    Zenoh keeps each publisher's order but not the order across publishers, so
+    a robot's estimates are checked against its own previous step only: never
+    backwards (a forged past step), at most :data:`MAX_STEP_AHEAD` ahead. A
+    larger jump (a real-time robot that fell behind skips slots) is accepted
+    once the sender's next estimate continues from it; a forged far-future
+    step is never continued.
+    """
+
+    def __init__(self) -> None:
+        self.last = -1
+        self.pending: tuple[int, np.ndarray] | None = None
+
+    def accept(self, step: int, array: np.ndarray) -> list[tuple[int, np.ndarray]]:
+        out: list[tuple[int, np.ndarray]] = []
+        if self.pending is not None and step == self.pending[0] + 1:
+            out.append(self.pending)
+            self.last = self.pending[0]
+        self.pending = None
+        if step < self.last:
+            return out
+        if step > self.last + MAX_STEP_AHEAD:
+            self.pending = (step, array)
+            return out
+        self.last = step
+        out.append((step, array))
+        return out
 
 
 def _fill_forward(a: np.ndarray) -> None:

@@ -246,3 +246,41 @@ def cpu_report() -> str:
     ru = resource.getrusage(resource.RUSAGE_SELF)
     return (f"cpu user {ru.ru_utime:.2f} s, sys {ru.ru_stime:.2f} s (main thread {time.thread_time():.2f} s), "
             f"max rss {ru.ru_maxrss / 1024:.1f} MiB")
+
+
+class StepBuffer:
+    """Values by step, kept in a window around the owner's own step.
+
+    A step more than ``ahead`` past the owner's is refused (a real peer is never
+    that far ahead; a forged one must not push real data out), and pruning is
+    relative to the owner's step, never to what arrived.
+    """
+
+    def __init__(self, ahead: int, keep: int = 2) -> None:
+        self.ahead, self.keep = ahead, keep
+        self.items: dict[int, Any] = {}
+
+    def put(self, step: int, value: Any, current: int) -> bool:
+        """Store ``value`` for ``step``; False (nothing stored) if it is too far ahead."""
+        if step > current + self.ahead:
+            return False
+        self.items[step] = value
+        if len(self.items) > self.ahead + self.keep + 1:
+            for old in [s for s in self.items if s < current - self.keep]:
+                del self.items[old]
+        return True
+
+    def __contains__(self, step: int) -> bool:
+        return step in self.items
+
+    def __getitem__(self, step: int) -> Any:
+        return self.items[step]
+
+    def __bool__(self) -> bool:
+        return bool(self.items)
+
+    def latest(self) -> Any:
+        return self.items[max(self.items)]
+
+    def latest_step(self) -> int:
+        return max(self.items)

@@ -311,15 +311,14 @@ def test_garbage_from_a_foreign_peer_is_rejected_and_changes_nothing(
     assert read_json(out / "run.json")["recording"].get("bad_estimate", 0) > 0
 
 
-# Valid-looking forgeries the runtime should reject but does not (see the report
-# of tests/test_runtime_faults.py): each breaks the run or its recorded trace.
-KNOWN_HOLES = {
-    "pose_far_ahead": "agents/node.py Agent._on_pose: a pose with a far-future step evicts "
-                      "the buffered poses; the robot then dies with 'no pose for step k'",
-    "cmd_on_wrong_key": "world/node.py WorldNode._on_cmd: a command's id is not checked against "
-                        "the key it came on, so robot 1's key can command robot 2",
-    "estimate_step_backwards": "formation/replay.py trace_from_recording: an estimate the robots "
-                               "reject as step_backwards still overwrites the recorded trace",
+# Valid-looking forgeries, each of which once broke the run or its recorded trace:
+FORGERIES = {
+    # a far-future pose evicted the buffered poses (the robot died: "no pose for step k")
+    "pose_far_ahead",
+    # a command's id was not checked against its key: robot 1's key could drive robot 2
+    "cmd_on_wrong_key",
+    # an estimate the robots reject as step_backwards still overwrote the recorded trace
+    "estimate_step_backwards",
 }
 
 
@@ -339,8 +338,7 @@ def _forge(hole: str) -> Callable[[Nemesis, int, int], None]:
 
 @pytest.mark.e2e
 @pytest.mark.timeout(90)
-@pytest.mark.parametrize("hole", [pytest.param(h, marks=pytest.mark.xfail(reason=why, strict=False))
-                                  for h, why in sorted(KNOWN_HOLES.items())])
+@pytest.mark.parametrize("hole", sorted(FORGERIES))
 def test_valid_looking_forgeries_are_rejected(launch: Callable[..., FormationProcess],
                                               tmp_path: Path, hole: str) -> None:
     scenario = write_scenario(tmp_path, duration=5.0)

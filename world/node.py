@@ -20,6 +20,7 @@ of each robot (zero if none arrived for ``cmd_timeout``).
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from collections import Counter
@@ -36,6 +37,7 @@ from formation.runtime import (
     WORLD_ROLE,
     Mailbox,
     ParentWatch,
+    StepBuffer,
     TokenWatch,
     agent_role,
     alive_key,
@@ -47,6 +49,11 @@ from formation.scenario import Scenario, ScenarioError, load
 from formation.sim import measured_positions
 from topology import keys, wire
 from world.physics import World
+
+# A command is a map of 6 fields and n floats: a few hundred bytes at most.
+CMD_MAX_BYTES = 4096
+# A robot is never more than this many steps ahead of the world.
+MAX_STEP_AHEAD = 4
 
 
 class StopRun(Exception):
@@ -73,14 +80,16 @@ class WorldNode:
         self.parent = ParentWatch(opts.parent_pid)
         self.rejected: Counter[str] = Counter()
         self.missing = 0
-        self.cmds: dict[int, dict[int, np.ndarray]] = {i: {} for i in range(1, self.n + 1)}
+        self.cmds = {i: StepBuffer(MAX_STEP_AHEAD) for i in range(1, self.n + 1)}
+        self.step = 0
         self.cmd_time: dict[int, float] = {}
         self.start: dict | None = None
         self.stop_requested = False
-        self.subs = [
-            session.declare_subscriber(f"{ns}/agent/*/cmd", self.mailbox.handler("cmd", 4096)),
-            session.declare_subscriber(keys.control_key(ns), self.mailbox.handler("control", 65536)),
-        ]
+        # One subscriber per robot, so the key a command came on is known and
+        # checked against the id inside it.
+        self.subs = [session.declare_subscriber(keys.cmd_key(ns, i), self.mailbox.handler(f"cmd/{i}", CMD_MAX_BYTES))
+                     for i in range(1, self.n + 1)]
+        self.subs.append(session.declare_subscriber(keys.control_key(ns), self.mailbox.handler("control", 65536)))
         congestion = (zenoh.CongestionControl.BLOCK if opts.clock == "sim"
                       else zenoh.CongestionControl.DROP)
 
@@ -99,6 +108,8 @@ class WorldNode:
         self.done_token: zenoh.LivelinessToken | None = None
 
     def process_mail(self) -> None:
+        for _, count in self.mailbox.take_oversize().items():
+            self.rejected["too_large"] += count
         for m in self.mailbox.drain():
             if m.source == "control":
                 try:
@@ -111,22 +122,20 @@ class WorldNode:
                 else:
                     self.stop_requested = True
                 continue
-            self._on_cmd(m.payload)
+            self._on_cmd(int(m.source[4:]), m.payload)
 
-    def _on_cmd(self, payload: bytes) -> None:
+    def _on_cmd(self, i: int, payload: bytes) -> None:
         try:
-            msg = wire.decode(payload, kind="cmd", n_agents=self.n, max_bytes=4096)
+            msg = wire.decode(payload, kind="cmd", sender=i, n_agents=self.n, max_bytes=CMD_MAX_BYTES)
             if len(msg["u"]) != self.sc.dim:
                 raise wire.MessageError("shape", f"u has {len(msg['u'])} components")
         except wire.MessageError as exc:
             self.rejected[exc.reason] += 1
             return
-        i = msg["id"]
-        box = self.cmds[i]
-        box[msg["step"]] = np.asarray(msg["u"], dtype=np.float64)
+        if not self.cmds[i].put(msg["step"], np.asarray(msg["u"], dtype=np.float64), self.step):
+            self.rejected["step_ahead"] += 1
+            return
         self.cmd_time[i] = time.monotonic()
-        for old in [s for s in box if s < msg["step"] - 4]:
-            del box[old]
 
     def wait_mail(self, timeout: float, wanted: dict[str, int] | None = None) -> None:
         self.mailbox.wait(timeout, wanted)
@@ -181,6 +190,7 @@ class WorldNode:
     def run_lockstep(self) -> None:
         sc = self.sc
         for k in range(sc.n_steps + 1):
+            self.step = k
             self.publish(k)
             if k == sc.n_steps:
                 break
@@ -190,8 +200,8 @@ class WorldNode:
                 waited = time.monotonic() - start
                 if waited > self.opts.step_timeout:
                     break
-                short = sum(k not in box for box in self.cmds.values())
-                self.wait_mail(self.opts.step_timeout - waited, {"cmd": short})
+                self.wait_mail(self.opts.step_timeout - waited,
+                               {f"cmd/{i}": 1 for i, box in self.cmds.items() if k not in box})
             u = np.zeros((self.n, sc.dim))
             for i, box in self.cmds.items():
                 if k in box:
@@ -206,6 +216,7 @@ class WorldNode:
         max_age = 3 * dt if self.opts.cmd_timeout is None else self.opts.cmd_timeout
         for k in range(sc.n_steps + 1):
             slot = t0 + k * dt
+            self.step = k
             while (remaining := slot - time.time()) > 0:
                 self.wait_mail(min(remaining, 0.05))
             self.process_mail()
@@ -216,7 +227,7 @@ class WorldNode:
             u = np.zeros((self.n, sc.dim))
             for i, box in self.cmds.items():
                 if box and now - self.cmd_time[i] <= max_age:
-                    u[i - 1] = box[max(box)]
+                    u[i - 1] = box.latest()
             self.world.step(sc.applied_inputs(u, sc.time(k)), dt)
 
     def close(self) -> None:
@@ -229,6 +240,8 @@ class WorldNode:
 
 
 def main(sc: Scenario, opts: WorldOptions, net: NetOptions) -> int:
+    print(f"world: pid {os.getpid()}, scenario {sc.name}, robot {sc.world.robot}, clock {opts.clock}, "
+          f"namespace {net.namespace}", file=sys.stderr, flush=True)
     with open_session(net) as session:
         node = WorldNode(session, sc, opts, net.namespace)
         try:
