@@ -32,7 +32,7 @@ import sys
 import threading
 import time
 from collections import Counter, deque
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Literal
 
 import click
@@ -50,15 +50,19 @@ from formation.runtime import (
     Mailbox,
     ParentWatch,
     StepBuffer,
+    StopRun,
     TokenWatch,
     agent_role,
     alive_key,
+    child_options,
     cpu_report,
     done_key,
     link_state_from_message,
+    load_child_scenario,
     ready_key,
+    undeclare_all,
 )
-from formation.scenario import Scenario, ScenarioError, load
+from formation.scenario import Scenario
 from topology import keys, wire
 from topology.schedule import LinkState, undirected
 
@@ -73,10 +77,6 @@ MAX_STEP_AHEAD = 4
 LATENCY_WINDOW = 4096
 
 _SEND_TIME = struct.Struct("<q")
-
-
-class StopRun(Exception):
-    """The orchestrator asked us to stop, or it is gone."""
 
 
 @dataclass(frozen=True)
@@ -498,14 +498,7 @@ class Agent:
                 self.counters.deadline_missed += 1
 
     def close(self) -> None:
-        for q in self.queryables:
-            q.undeclare()
-        for sub in self.subs.values():
-            sub.undeclare()
-        for tok in (self.ready_token, self.done_token):
-            if tok is not None:
-                tok.undeclare()
-        self.token.undeclare()
+        undeclare_all(*self.queryables, *self.subs.values(), self.ready_token, self.done_token, self.token)
 
 
 def main(scenario: Scenario, opts: AgentOptions, net: NetOptions) -> int:
@@ -526,27 +519,15 @@ def main(scenario: Scenario, opts: AgentOptions, net: NetOptions) -> int:
 
 
 @click.command("agent")
-@click.argument("scenario", required=False, default="paper")
+@child_options
 @click.option("--id", "robot_id", type=int, required=True, help="This robot's id, 1..N.")
-@click.option("--clock", type=click.Choice(["sim", "real"]), default="sim", show_default=True)
-@click.option("--robot", type=click.Choice(["unicycle", "point"]), default=None,
-              help="Robot model (overrides the scenario's [world] robot; sets the avoidance default).")
-@click.option("--step-timeout", type=float, default=2.0, show_default=True,
-              help="Lockstep: longest wait for a neighbour's estimate [s].")
 @click.option("--max-age", type=float, default=None, help="Real time: staleness limit [s] (default 3 dt).")
-@click.option("--startup-timeout", type=float, default=30.0, show_default=True)
-@click.option("--parent-pid", type=int, default=None, hidden=True)
 @zenoh_options
 def cli(scenario: str, robot_id: int, clock: str, robot: str | None, step_timeout: float,
         max_age: float | None, startup_timeout: float, parent_pid: int | None, **net_kwargs: object) -> None:
     """One robot process: its own Zenoh peer, observer (11) and controller (17)."""
     install_sigterm_handler()
-    try:
-        sc = load(scenario)
-    except ScenarioError as exc:
-        raise click.ClickException(str(exc)) from exc
-    if robot is not None:
-        sc = replace(sc, world=replace(sc.world, robot=robot))
+    sc = load_child_scenario(scenario, robot)
     if not 1 <= robot_id <= sc.n_agents:
         raise click.BadParameter(f"robot {robot_id} does not exist (robots are 1..{sc.n_agents})",
                                  param_hint="--id")

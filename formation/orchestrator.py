@@ -118,9 +118,7 @@ def _names(keys_: set[str], ns: str) -> str:
 class Orchestrator:
     def __init__(self, scenario_spec: str, out: Path, opts: RunOptions, net: NetOptions,
                  progress: Callable[[int, int], None] | None = None) -> None:
-        sc = load(scenario_spec)
-        if opts.robot is not None:
-            sc = replace(sc, world=replace(sc.world, robot=opts.robot))
+        sc = load(scenario_spec).with_robot(opts.robot)
         self.sc, self.out, self.opts, self.net = sc, Path(out), opts, net
         self.spec = scenario_spec if scenario_spec in BUILTIN else str(Path(scenario_spec).resolve())
         self.ns = net.namespace

@@ -22,8 +22,10 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
+import click
 import zenoh
 
+from formation.scenario import Scenario, ScenarioError, load
 from topology.graph import Graph
 from topology.schedule import LinkState, undirected
 
@@ -52,6 +54,42 @@ def agent_role(i: int) -> str:
 
 WORLD_ROLE = "world"
 ORCHESTRATOR_ROLE = "orchestrator"
+
+
+class StopRun(Exception):
+    """A child process was told to stop, or its parent is gone."""
+
+
+def child_options(func: Callable[..., Any]) -> Callable[..., Any]:
+    """The CLI options every child process (robot, world) shares, besides the Zenoh ones."""
+    options = [
+        click.argument("scenario", required=False, default="paper"),
+        click.option("--clock", type=click.Choice(["sim", "real"]), default="sim", show_default=True),
+        click.option("--robot", type=click.Choice(["unicycle", "point"]), default=None,
+                     help="Robot model (overrides the scenario's [world] robot and its defaults)."),
+        click.option("--step-timeout", type=float, default=2.0, show_default=True,
+                     help="Lockstep: longest wait for a message of the current step [s]."),
+        click.option("--startup-timeout", type=float, default=30.0, show_default=True),
+        click.option("--parent-pid", type=int, default=None, hidden=True),
+    ]
+    for option in reversed(options):
+        func = option(func)
+    return func
+
+
+def load_child_scenario(spec: str, robot: str | None) -> Scenario:
+    """A child's scenario, with the CLI's robot override; errors become click errors."""
+    try:
+        return load(spec).with_robot(robot)
+    except ScenarioError as exc:
+        raise click.ClickException(str(exc)) from exc
+
+
+def undeclare_all(*entities: Any) -> None:
+    """Undeclare subscribers, queryables and tokens, skipping the ones never declared (None)."""
+    for entity in entities:
+        if entity is not None:
+            entity.undeclare()
 
 
 @dataclass

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import tomllib
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any, Literal
@@ -138,6 +138,14 @@ class Scenario:
                     out = commands.copy()
                 out[f.agent - 1] = f.apply(out[f.agent - 1])
         return out
+
+    def with_robot(self, robot: str | None) -> Scenario:
+        """The same scenario with another ``[world] robot`` model (None: unchanged)."""
+        if robot is None:
+            return self
+        if robot not in ROBOT_MODELS:
+            raise ScenarioError(f"robot model must be one of {', '.join(ROBOT_MODELS)}; got {robot!r}")
+        return replace(self, world=replace(self.world, robot=robot))
 
     def check_topologies(self) -> list[str]:
         """One message per topology in the schedule that breaks Remark 6.1's condition."""

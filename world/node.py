@@ -24,7 +24,7 @@ import os
 import sys
 import time
 from collections import Counter
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Literal
 
 import click
@@ -38,14 +38,18 @@ from formation.runtime import (
     Mailbox,
     ParentWatch,
     StepBuffer,
+    StopRun,
     TokenWatch,
     agent_role,
     alive_key,
+    child_options,
     cpu_report,
     done_key,
+    load_child_scenario,
     ready_key,
+    undeclare_all,
 )
-from formation.scenario import Scenario, ScenarioError, load
+from formation.scenario import Scenario
 from formation.sim import measured_positions
 from topology import keys, wire
 from world.physics import World
@@ -54,10 +58,6 @@ from world.physics import World
 CMD_MAX_BYTES = 4096
 # A robot is never more than this many steps ahead of the world.
 MAX_STEP_AHEAD = 4
-
-
-class StopRun(Exception):
-    pass
 
 
 @dataclass(frozen=True)
@@ -231,12 +231,7 @@ class WorldNode:
             self.world.step(sc.applied_inputs(u, sc.time(k)), dt)
 
     def close(self) -> None:
-        for sub in self.subs:
-            sub.undeclare()
-        for tok in (self.ready_token, self.done_token):
-            if tok is not None:
-                tok.undeclare()
-        self.token.undeclare()
+        undeclare_all(*self.subs, self.ready_token, self.done_token, self.token)
 
 
 def main(sc: Scenario, opts: WorldOptions, net: NetOptions) -> int:
@@ -256,23 +251,12 @@ def main(sc: Scenario, opts: WorldOptions, net: NetOptions) -> int:
 
 
 @click.command("world")
-@click.argument("scenario", required=False, default="paper")
-@click.option("--clock", type=click.Choice(["sim", "real"]), default="sim", show_default=True)
-@click.option("--robot", type=click.Choice(["unicycle", "point"]), default=None,
-              help="Robot model (overrides the scenario's [world] robot).")
-@click.option("--step-timeout", type=float, default=2.0, show_default=True)
-@click.option("--startup-timeout", type=float, default=30.0, show_default=True)
-@click.option("--parent-pid", type=int, default=None, hidden=True)
+@child_options
 @zenoh_options
 def cli(scenario: str, clock: str, robot: str | None, step_timeout: float, startup_timeout: float,
         parent_pid: int | None, **net_kwargs: object) -> None:
     """The world process: pymunk bodies, noisy poses, the lockstep clock."""
     install_sigterm_handler()
-    try:
-        sc = load(scenario)
-    except ScenarioError as exc:
-        raise click.ClickException(str(exc)) from exc
-    if robot is not None:
-        sc = replace(sc, world=replace(sc.world, robot=robot))
+    sc = load_child_scenario(scenario, robot)
     opts = WorldOptions(clock, step_timeout, None, startup_timeout, parent_pid)
     sys.exit(main(sc, opts, NetOptions.from_click(net_kwargs)))
