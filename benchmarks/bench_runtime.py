@@ -1,0 +1,639 @@
+"""Runtime benchmarks: ``formation run`` end to end, one OS process and Zenoh peer per robot.
+
+A script that prints Markdown tables, not a test::
+
+    python benchmarks/bench_runtime.py                 # full run (several minutes)
+    python benchmarks/bench_runtime.py --quick         # smoke run: N = 5 only (+ paper), short (< 30 s)
+    python benchmarks/bench_runtime.py --sizes 5,20    # other sizes (lockstep and real time)
+
+Every configuration runs ``formation run`` once as a child process, on a
+generated ring scenario (point robots, static centroid, circle formation,
+``random_box`` initial positions, dt = 0.05 s). The numbers come from what a
+run leaves behind: the recording's tick log times, ``status.json``,
+``summary.json`` and the CPU / peak-RSS line each child prints at exit
+(``DIR/logs/*.log``). A watcher session (in this process) listens on its own
+loopback port; the children are told to ``--connect`` to it as well, so it
+sees their alive / ready liveliness tokens the moment they are declared.
+
+See ``benchmarks/README.md`` for what each column means.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import re
+import resource
+import shutil
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+if __package__ in (None, ""):  # run as a script: make the repository root importable
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import zenoh  # noqa: E402
+
+from benchmarks.bench_core import machine_header  # noqa: E402
+from formation import scenario as scenario_mod  # noqa: E402
+from formation.net import NetOptions, free_tcp_port, local_endpoint, open_session  # noqa: E402
+from formation.recording import read_recording  # noqa: E402
+from formation.sim import run as sim_run  # noqa: E402
+from topology import keys  # noqa: E402
+
+REPO = Path(__file__).resolve().parent.parent
+DT_S = 0.05
+NEIGHBOUR_GAP_M = 0.6  # chord between ring neighbours on the formation circle (> 0.5 m)
+
+FULL_LOCKSTEP_SIZES = (5, 10, 20, 50)
+FULL_REALTIME_SIZES = (5, 20, 50)
+LOCKSTEP_STEPS = 1000  # 50 s of simulated time at dt = 0.05
+REALTIME_S = 20.0
+QUICK_LOCKSTEP_STEPS = 200
+QUICK_REALTIME_S = 4.0
+
+TARGET_PAPER_STEPS_PER_S = 400.0
+TARGET_RT_N = 50
+TARGET_RT_MISSED_PCT = 1.0
+TARGET_RT_P99_MS = 5.0
+TARGET_RSS_MB = 80.0  # megabytes (1e6 bytes); logs print MiB
+
+STOP_GRACE_S = 15.0
+ERROR_TAIL_LINES = 15
+
+_CPU_RE = re.compile(r"cpu user ([\d.]+) s, sys ([\d.]+) s \(main thread ([\d.]+) s\), max rss ([\d.]+) MiB")
+
+
+# ----------------------------------------------------------------------------- scenarios
+def ring_scenario_text(n_agents: int, duration_s: float) -> str:
+    """Ring 1-2-...-N-1, point robots, static centroid, circle with neighbours NEIGHBOUR_GAP_M apart."""
+    edges = [[i, i % n_agents + 1] for i in range(1, n_agents + 1)]
+    radius = NEIGHBOUR_GAP_M / (2.0 * math.sin(math.pi / n_agents))
+    return f"""
+name = "bench-rt-ring-{n_agents}"
+n_agents = {n_agents}
+dim = 2
+duration = {duration_s}
+dt = {DT_S}
+seed = 1
+
+[gains]
+ko = 0.6
+k1c = 0.5
+k2c = 0.5
+
+[topology]
+directed = false
+edges = {edges}
+
+[centroid]
+kind = "static"
+point = [0.0, 0.0]
+
+[formation]
+kind = "circle"
+radius = {radius:.6f}
+
+[initial]
+random_box = [[{-radius:.6f}, {-radius:.6f}], [{radius:.6f}, {radius:.6f}]]
+
+[world]
+robot = "point"
+"""
+
+
+# ----------------------------------------------------------------------------- machine load
+class CpuSampler:
+    """Samples the machine-wide CPU counters of ``/proc/stat`` (every process, not only ours)."""
+
+    def __init__(self, interval_s: float = 0.25) -> None:
+        self.interval_s = interval_s
+        self.samples: list[tuple[int, int, int]] = []  # (time_ns, busy jiffies, total jiffies)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="cpu-sampler", daemon=True)
+
+    @staticmethod
+    def _read() -> tuple[int, int] | None:
+        try:
+            with open("/proc/stat", encoding="ascii") as f:
+                fields = [int(v) for v in f.readline().split()[1:]]
+        except (OSError, ValueError):
+            return None
+        idle = fields[3] + (fields[4] if len(fields) > 4 else 0)  # idle + iowait
+        total = sum(fields[:8])  # guest time is already counted in user
+        return total - idle, total
+
+    def _loop(self) -> None:
+        while True:
+            got = self._read()
+            if got is not None:
+                self.samples.append((time.time_ns(), *got))
+            if self._stop.wait(self.interval_s):
+                return
+
+    def __enter__(self) -> CpuSampler:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def busy_pct(self, start_ns: int, end_ns: int) -> float | None:
+        """Busy share of all cores between the samples nearest ``start_ns`` and ``end_ns`` [%]."""
+        inside = [s for s in self.samples if start_ns <= s[0] <= end_ns]
+        if len(inside) < 2 or inside[-1][2] == inside[0][2]:
+            return None
+        return 100.0 * (inside[-1][1] - inside[0][1]) / (inside[-1][2] - inside[0][2])
+
+
+# ----------------------------------------------------------------------------- watcher
+class TokenClock:
+    """A Zenoh session that notes when each alive / ready token of a namespace first appears."""
+
+    def __init__(self, ns: str) -> None:
+        self.ns = ns
+        self.endpoint = local_endpoint(free_tcp_port())
+        self.first_ns: dict[str, int] = {}
+        self._lock = threading.Lock()
+        self._session = open_session(NetOptions(namespace=ns, listen=(self.endpoint,)))
+        live = self._session.liveliness()
+        self._subs = [live.declare_subscriber(f"{ns}/{kind}/**", self._on, history=True)
+                      for kind in ("alive", "ready")]
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        now = time.time_ns()
+        key = str(sample.key_expr)
+        with self._lock:
+            self.first_ns.setdefault(key, now)
+
+    def times(self, kind: str, n_agents: int) -> list[int] | None:
+        """First-seen times of the world's and every robot's ``kind`` token; None if one never came."""
+        want = [f"{self.ns}/{kind}/world"] + [f"{self.ns}/{kind}/agent/{i}" for i in range(1, n_agents + 1)]
+        with self._lock:
+            got = [self.first_ns.get(k) for k in want]
+        return None if any(t is None for t in got) else sorted(t for t in got if t is not None)
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        self._session.close()
+
+
+# ----------------------------------------------------------------------------- one run
+@dataclass
+class ProcStats:
+    name: str
+    user_s: float
+    sys_s: float
+    main_s: float
+    rss_mib: float
+
+    @property
+    def cpu_s(self) -> float:
+        return self.user_s + self.sys_s
+
+
+@dataclass
+class RunResult:
+    label: str
+    n_agents: int
+    clock: str
+    steps: int  # K: the run publishes ticks 0..K
+    ok: bool = False
+    error: str = ""  # full text for the Failures section
+    brief: str = ""  # one line for the table cell
+    wall_s: float = math.nan  # launch to exit of `formation run`
+    ticks: list[int] = field(default_factory=list)  # log_time_ns of each distinct tick
+    first_alive_s: float | None = None  # all from the launch
+    all_alive_s: float | None = None
+    all_ready_s: float | None = None
+    first_tick_s: float | None = None
+    status: dict[str, Any] = field(default_factory=dict)
+    procs: list[ProcStats] = field(default_factory=list)
+    tree_cpu_s: float = math.nan  # orchestrator + every child (RUSAGE_CHILDREN delta)
+    busy_pct: float | None = None  # machine-wide CPU busy between the first and the last tick
+    final: dict[str, float] | None = None
+    ref_final: dict[str, float] | None = None
+
+    @property
+    def run_s(self) -> float:
+        return (self.ticks[-1] - self.ticks[0]) / 1e9 if len(self.ticks) > 1 else math.nan
+
+    @property
+    def steps_per_s(self) -> float:
+        return (len(self.ticks) - 1) / self.run_s if len(self.ticks) > 1 else math.nan
+
+    @property
+    def robots(self) -> list[ProcStats]:
+        return [p for p in self.procs if p.name != "world"]
+
+    @property
+    def world(self) -> ProcStats | None:
+        return next((p for p in self.procs if p.name == "world"), None)
+
+
+def _tail(path: Path, lines: int) -> str:
+    try:
+        text = path.read_text(errors="replace").splitlines()
+    except OSError:
+        return "(no output)"
+    return "\n".join(text[-lines:]) if text else "(no output)"
+
+
+def _proc_stats(logs: Path) -> list[ProcStats]:
+    out = []
+    for log in sorted(logs.glob("*.log")):
+        found = _CPU_RE.findall(log.read_text(errors="replace"))
+        if found:
+            out.append(ProcStats(log.stem.replace("agent_", "robot "), *(float(g) for g in found[-1])))
+    return out
+
+
+def _tick_times(recording: Path, ns: str) -> list[int]:
+    """log_time_ns of the first copy of each tick, in step order."""
+    tick = keys.tick_key(ns)
+    times = []
+    try:
+        for m in read_recording(recording):
+            if m.key == tick:
+                times.append(m.log_time_ns)
+    except (OSError, ValueError):
+        pass
+    return sorted(times)
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    """SIGTERM the orchestrator we started (it stops its children), then SIGKILL it."""
+    if proc.poll() is not None:
+        return
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(STOP_GRACE_S)
+    except subprocess.TimeoutExpired:
+        proc.kill()  # its children watch its pid and leave on their own
+        proc.wait()
+
+
+def run_once(label: str, scenario: str, sc: scenario_mod.Scenario, clock: str, out: Path, timeout_s: float,
+             ns: str, watch: bool = True) -> RunResult:
+    """``formation run SCENARIO --clock CLOCK --no-figures`` with a timeout; collect what it left."""
+    res = RunResult(label, sc.n_agents, clock, sc.n_steps)
+    out.mkdir(parents=True, exist_ok=True)
+    watcher = TokenClock(ns) if watch else None
+    sampler = CpuSampler()
+    args = [sys.executable, "-m", "formation", "run", scenario, "--clock", clock, "--robot", "point",
+            "--no-figures", "--out", str(out), "--namespace", ns]
+    if watcher is not None:
+        args += ["--connect", watcher.endpoint]
+    stdout, stderr = out / "bench_stdout.txt", out / "bench_stderr.txt"
+    cpu_before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    try:
+        with open(stdout, "wb") as fo, open(stderr, "wb") as fe, sampler:
+            launch_ns = time.time_ns()
+            start = time.perf_counter()
+            proc = subprocess.Popen(args, cwd=REPO, stdout=fo, stderr=fe, stdin=subprocess.DEVNULL,
+                                    env=dict(os.environ, PYTHONUNBUFFERED="1"))
+            try:
+                rc = proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                rc = None
+                _stop(proc)
+            except BaseException:
+                _stop(proc)
+                raise
+            res.wall_s = time.perf_counter() - start
+    finally:
+        if watcher is not None:
+            watcher.close()
+    cpu_after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    res.tree_cpu_s = (cpu_after.ru_utime + cpu_after.ru_stime) - (cpu_before.ru_utime + cpu_before.ru_stime)
+
+    if rc is None or rc != 0:
+        what = f"timed out after {timeout_s:g} s" if rc is None else f"exit code {rc}"
+        err_tail = _tail(stderr, ERROR_TAIL_LINES)
+        res.error = f"{what}; stderr tail:\n{err_tail}\nworld log tail:\n{_tail(out / 'logs' / 'world.log', 3)}"
+        last = [ln for ln in err_tail.splitlines() if ln.strip()]
+        res.brief = f"{what}: {last[-1][:160]}" if last else what
+    else:
+        res.ok = True
+
+    res.ticks = _tick_times(out / "recording.mcap", ns)
+    if res.ticks:
+        res.first_tick_s = (res.ticks[0] - launch_ns) / 1e9
+        res.busy_pct = sampler.busy_pct(res.ticks[0], res.ticks[-1])
+    if watcher is not None:
+        alive = watcher.times("alive", sc.n_agents)
+        ready = watcher.times("ready", sc.n_agents)
+        with watcher._lock:
+            firsts = [t for k, t in watcher.first_ns.items() if "/alive/" in k and "orchestrator" not in k]
+        res.first_alive_s = (min(firsts) - launch_ns) / 1e9 if firsts else None
+        res.all_alive_s = (alive[-1] - launch_ns) / 1e9 if alive else None
+        res.all_ready_s = (ready[-1] - launch_ns) / 1e9 if ready else None
+    for name, attr in (("status.json", "status"), ("summary.json", "final")):
+        try:
+            doc = json.loads((out / name).read_text())
+        except (OSError, ValueError):
+            continue
+        setattr(res, attr, doc if attr == "status" else doc.get("final"))
+    res.procs = _proc_stats(out / "logs")
+    try:
+        res.ref_final = sim_run(sc)[1]["final"]
+    except Exception as exc:  # noqa: BLE001 - a sanity column must not stop the benchmark
+        res.ref_final = None
+        print(f"<!-- reference simulation of {label} failed: {exc} -->", file=sys.stderr)
+    return res
+
+
+# ----------------------------------------------------------------------------- formatting
+def _f(v: float | None, fmt: str = ".2f", none: str = "-") -> str:
+    return none if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, fmt)
+
+
+def _errors(final: dict[str, float] | None) -> str:
+    if not final:
+        return "-"
+    vals = [final.get(k) for k in ("estimation_error", "centroid_error", "formation_error")]
+    return " / ".join("n/a" if v is None else f"{v:.1e}" for v in vals)
+
+
+def _cell(text: str) -> str:
+    return text.replace("|", "\\|").replace("\n", " ")
+
+
+def _state(r: RunResult) -> str:
+    if r.ok:
+        return "ok"
+    return _cell(f"**FAILED** ({r.brief or 'see Failures'})")
+
+
+def _verdict(ok: bool) -> str:
+    return "**met**" if ok else "**MISSED**"
+
+
+def _counter_sum(r: RunResult, name: str) -> int:
+    return sum(int(s.get("counters", {}).get(name, 0)) for s in r.status.values())
+
+
+def _latencies_ms(r: RunResult) -> tuple[list[float], list[float]]:
+    p50 = [s["latency_us"][0] / 1e3 for s in r.status.values() if len(s.get("latency_us", [])) == 2]
+    p99 = [s["latency_us"][1] / 1e3 for s in r.status.values() if len(s.get("latency_us", [])) == 2]
+    return p50, p99
+
+
+def _missed_pct(r: RunResult) -> float | None:
+    if not r.status:
+        return None
+    return 100.0 * _counter_sum(r, "deadline_missed") / (r.n_agents * r.steps)
+
+
+def _mib_to_mb(v: float) -> float:
+    return v * 1024 * 1024 / 1e6
+
+
+def lockstep_table(rows: Sequence[RunResult]) -> list[str]:
+    out = [
+        f"## Lockstep throughput (`formation run --clock sim`, point robots, dt = {DT_S} s)",
+        "",
+        "| scenario | N | steps | ticks recorded | launch-to-exit s | first-to-last tick s | steps/s | "
+        "x real time | machine CPU busy % | missing | final errors est / centroid / formation (run) | "
+        "same, simulator | result |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---|---|",
+    ]
+    for r in rows:
+        sps = r.steps_per_s
+        out.append(f"| {r.label} | {r.n_agents} | {r.steps} | {len(r.ticks)} | {_f(r.wall_s, '.1f')} | "
+                   f"{_f(r.run_s, '.2f')} | {_f(sps, ',.0f')} | {_f(sps * DT_S, '.1f')}x | "
+                   f"{_f(r.busy_pct, '.0f')} | {_counter_sum(r, 'missing') if r.status else '-'} | "
+                   f"{_errors(r.final)} | {_errors(r.ref_final)} | {_state(r)} |")
+    out.append("")
+    paper = next((r for r in rows if r.label == "paper"), None)
+    if paper is None:
+        out.append(f"- Target: paper scenario >= {TARGET_PAPER_STEPS_PER_S:g} steps/s: not measured in this run.")
+    else:
+        sps = paper.steps_per_s
+        ok = paper.ok and not math.isnan(sps) and sps >= TARGET_PAPER_STEPS_PER_S
+        out.append(f"- Target: paper scenario (`--robot point`) >= {TARGET_PAPER_STEPS_PER_S:g} steps/s "
+                   f"(20x real time): {_verdict(ok)} ({_f(sps, ',.0f')} steps/s)")
+    out.append("")
+    return out
+
+
+def realtime_table(rows: Sequence[RunResult]) -> list[str]:
+    out = [
+        f"## Real time at {1 / DT_S:g} Hz (`formation run --clock real`, point robots)",
+        "",
+        "| N | steps | deadline missed | estimate latency p50 ms (median robot) | p99 ms (median robot) | "
+        "p99 ms (worst robot) | stale | missing | lost | tick period p50 / max ms | machine CPU busy % | "
+        "final errors est / centroid / formation (run) | same, simulator | result |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---|---|---|",
+    ]
+    for r in rows:
+        p50, p99 = _latencies_ms(r)
+        missed = _missed_pct(r)
+        missed_txt = "-" if missed is None else f"{_counter_sum(r, 'deadline_missed')} ({missed:.2f} %)"
+        if len(r.ticks) > 2:
+            periods = [(b - a) / 1e6 for a, b in zip(r.ticks, r.ticks[1:], strict=False)]
+            period = f"{statistics.median(periods):.1f} / {max(periods):.1f}"
+        else:
+            period = "-"
+        have = bool(r.status)
+        out.append(
+            f"| {r.n_agents} | {r.steps} | {missed_txt} | "
+            f"{_f(statistics.median(p50) if p50 else None)} | {_f(statistics.median(p99) if p99 else None)} | "
+            f"{_f(max(p99) if p99 else None)} | {_counter_sum(r, 'stale') if have else '-'} | "
+            f"{_counter_sum(r, 'missing') if have else '-'} | {_counter_sum(r, 'lost') if have else '-'} | "
+            f"{period} | {_f(r.busy_pct, '.0f')} | {_errors(r.final)} | {_errors(r.ref_final)} | {_state(r)} |")
+    out.append("")
+    at = next((r for r in rows if r.n_agents == TARGET_RT_N), None)
+    if at is None:
+        out.append(f"- Targets at N = {TARGET_RT_N}: not measured in this run.")
+    else:
+        missed = _missed_pct(at)
+        _, p99 = _latencies_ms(at)
+        worst = max(p99) if p99 else None
+        med = statistics.median(p99) if p99 else None
+        out.append(f"- Target: N = {TARGET_RT_N} at {1 / DT_S:g} Hz with < {TARGET_RT_MISSED_PCT:g} % missed "
+                   f"deadlines: {_verdict(at.ok and missed is not None and missed < TARGET_RT_MISSED_PCT)} "
+                   f"({_f(missed)} %)")
+        out.append(f"- Target: p99 estimate latency < {TARGET_RT_P99_MS:g} ms at N = {TARGET_RT_N}: "
+                   f"worst robot {_verdict(worst is not None and worst < TARGET_RT_P99_MS)} ({_f(worst)} ms); "
+                   f"median robot {_verdict(med is not None and med < TARGET_RT_P99_MS)} ({_f(med)} ms)")
+    out.append("")
+    return out
+
+
+def resource_table(rows: Sequence[RunResult]) -> list[str]:
+    out = [
+        "## Processes: peak RSS and CPU (from each child's exit line in `DIR/logs/*.log`)",
+        "",
+        "| run | N | robot RSS MiB median / max | world RSS MiB | robot CPU s median / max (main thread median) | "
+        "world CPU s | orchestrator CPU s | all CPU s / launch-to-exit s |",
+        "|---|---:|---|---:|---|---:|---:|---:|",
+    ]
+    worst_mib = None
+    for r in rows:
+        robots, world = r.robots, r.world
+        if robots:
+            rss = [p.rss_mib for p in robots]
+            cpu = [p.cpu_s for p in robots]
+            rss_txt = f"{statistics.median(rss):.1f} / {max(rss):.1f}"
+            cpu_txt = (f"{statistics.median(cpu):.2f} / {max(cpu):.2f} "
+                       f"({statistics.median(p.main_s for p in robots):.2f})")
+            worst_mib = max(rss) if worst_mib is None else max(worst_mib, max(rss))
+        else:
+            rss_txt = cpu_txt = "-"
+        children_cpu = sum(p.cpu_s for p in r.procs)
+        orch = r.tree_cpu_s - children_cpu if r.procs and len(r.procs) == r.n_agents + 1 else math.nan
+        world_rss = _f(world.rss_mib if world else None, ".1f")
+        world_cpu = _f(world.cpu_s if world else None)
+        out.append(f"| {r.label} ({r.clock}) | {r.n_agents} | {rss_txt} | {world_rss} | {cpu_txt} | "
+                   f"{world_cpu} | {_f(orch)} | {_f(r.tree_cpu_s, '.1f')} / {_f(r.wall_s, '.1f')} = "
+                   f"{_f(r.tree_cpu_s / r.wall_s, '.2f')} cores |")
+    out.append("")
+    if worst_mib is None:
+        out.append(f"- Target: robot process peak RSS <= {TARGET_RSS_MB:g} MB: not measured.")
+    else:
+        mb = _mib_to_mb(worst_mib)
+        out.append(f"- Target: robot process peak RSS <= {TARGET_RSS_MB:g} MB "
+                   f"({TARGET_RSS_MB * 1e6 / 2**20:.1f} MiB), judged on the largest over all runs: "
+                   f"{_verdict(mb <= TARGET_RSS_MB)} ({worst_mib:.1f} MiB = {mb:.1f} MB)")
+    out.append("")
+    return out
+
+
+def startup_table(rows: Sequence[RunResult], child_start: tuple[float, float] | None) -> list[str]:
+    out = [
+        "## Start-up (seconds from launching `formation run`)",
+        "",
+        "| run | N | clock | first robot/world alive | all alive | all ready | first tick | ready to first tick |",
+        "|---|---:|---|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        gap = (r.first_tick_s - r.all_ready_s) if r.first_tick_s is not None and r.all_ready_s is not None else None
+        out.append(f"| {r.label} | {r.n_agents} | {r.clock} | {_f(r.first_alive_s)} | {_f(r.all_alive_s)} | "
+                   f"{_f(r.all_ready_s)} | {_f(r.first_tick_s)} | {_f(gap)} |")
+    out.append("")
+    out.append("- Real-time runs start 0.5 s after the start command by design (`t0 = now + 0.5`).")
+    if child_start is not None:
+        out.append(f"- One child's interpreter + imports alone (`python -m formation agent --help`, best of 3): "
+                   f"{child_start[0]:.2f} s wall, {child_start[1]:.2f} s CPU; N + 1 of them on "
+                   f"{os.cpu_count()} cores need at least (N + 1) x {child_start[1]:.2f} / {os.cpu_count()} s.")
+    out.append("")
+    return out
+
+
+def failures(rows: Sequence[RunResult]) -> list[str]:
+    bad = [r for r in rows if not r.ok]
+    if not bad:
+        return []
+    out = ["## Failures", ""]
+    for r in bad:
+        out += [f"### {r.label} ({r.clock}, N = {r.n_agents})", "", "```", *r.error.splitlines(), "```", ""]
+    return out
+
+
+def child_start_cost() -> tuple[float, float] | None:
+    """Wall and CPU seconds of one child interpreter that only imports the robot's modules."""
+    best: tuple[float, float] | None = None
+    for _ in range(3):
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        start = time.perf_counter()
+        done = subprocess.run([sys.executable, "-m", "formation", "agent", "--help"], cwd=REPO,
+                              capture_output=True, timeout=60, check=False)
+        wall = time.perf_counter() - start
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        if done.returncode != 0:
+            return None
+        cpu = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
+        if best is None or wall < best[0]:
+            best = (wall, cpu)
+    return best
+
+
+# ----------------------------------------------------------------------------- main
+def _timeout(sc: scenario_mod.Scenario, clock: str) -> float:
+    # lockstep: start-up + K steps at no less than 10 steps/s; real time: start-up + duration
+    return 120.0 + (sc.n_steps / 10.0 if clock == "sim" else sc.duration * 1.5)
+
+
+def main(quick: bool = False, sizes: Sequence[int] | None = None, keep: bool = False) -> int:
+    lockstep_sizes = tuple(sizes) if sizes else ((5,) if quick else FULL_LOCKSTEP_SIZES)
+    realtime_sizes = tuple(sizes) if sizes else ((5,) if quick else FULL_REALTIME_SIZES)
+    steps = QUICK_LOCKSTEP_STEPS if quick else LOCKSTEP_STEPS
+    rt_s = QUICK_REALTIME_S if quick else REALTIME_S
+
+    lines = ["# zenoh-formation runtime benchmarks" + (" (--quick)" if quick else ""), "", *machine_header()]
+    print("\n".join(lines), flush=True)
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench_runtime_"))
+    tag = f"bench-rt-{os.getpid()}"
+    lockstep: list[RunResult] = []
+    realtime: list[RunResult] = []
+    cases: list[tuple[str, str, str, float]] = []  # label, clock, scenario spec, timeout
+    specs: dict[str, scenario_mod.Scenario] = {}
+    for n in lockstep_sizes:
+        path = tmp / f"ring{n}_sim.toml"
+        path.write_text(ring_scenario_text(n, steps * DT_S))
+        specs[str(path)] = scenario_mod.load(path)
+        cases.append((f"ring {n}", "sim", str(path), _timeout(specs[str(path)], "sim")))
+    # The paper scenario (N = 5, 1200 steps) carries the lockstep target: run in every mode.
+    paper = scenario_mod.load("paper")
+    specs["paper"] = replace(paper, world=replace(paper.world, robot="point"))
+    cases.append(("paper", "sim", "paper", _timeout(specs["paper"], "sim")))
+    for n in realtime_sizes:
+        path = tmp / f"ring{n}_real.toml"
+        path.write_text(ring_scenario_text(n, rt_s))
+        specs[str(path)] = scenario_mod.load(path)
+        cases.append((f"ring {n}", "real", str(path), _timeout(specs[str(path)], "real")))
+
+    for k, (label, clock, spec, timeout) in enumerate(cases):
+        sc = specs[spec]
+        print(f"<!-- {label}, {clock} clock, N = {sc.n_agents}, {sc.n_steps} steps, "
+              f"load {os.getloadavg()[0]:.2f} -->", file=sys.stderr, flush=True)
+        res = run_once(label, spec, sc, clock, tmp / f"run{k}_{clock}_{sc.n_agents}", timeout, f"{tag}/{k}")
+        (lockstep if clock == "sim" else realtime).append(res)
+
+    child = child_start_cost()
+    load = " / ".join(f"{v:.2f}" for v in os.getloadavg())
+    out = [*lockstep_table(lockstep), *realtime_table(realtime), *resource_table(lockstep + realtime),
+           *startup_table(lockstep + realtime, child), *failures(lockstep + realtime),
+           f"Load average (1/5/15 min) at the end: {load}.", ""]
+    print("\n".join(out), flush=True)
+    if keep:
+        print(f"Run directories kept in {tmp}", flush=True)
+    else:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return 0
+
+
+def _sizes(text: str) -> list[int]:
+    try:
+        out = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected comma-separated integers like 5,20,50") from None
+    if not out or any(n < 3 for n in out):
+        raise argparse.ArgumentTypeError("sizes must be integers >= 3 (a ring)")
+    return out
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="N = 5 only, short runs: a smoke run (< 30 s)")
+    parser.add_argument("--sizes", type=_sizes, default=None,
+                        help="robot counts for both the lockstep and the real-time runs, e.g. 5,20,50")
+    parser.add_argument("--keep", action="store_true", help="keep the run directories (printed at the end)")
+    args = parser.parse_args()
+    sys.exit(main(quick=args.quick, sizes=args.sizes, keep=args.keep))
