@@ -105,6 +105,13 @@ class Counters:
         self.rejected: Counter[str] = Counter()
 
 
+def default_phase(robot_id: int, n_agents: int) -> float:
+    """Robot i acts at (0.1 + 0.7 (i-1)/(N-1)) dt after the world's tick: the robots' work is
+    spread over the period instead of N processes waking at once, and every command still
+    reaches the world before its next tick."""
+    return 0.1 + 0.7 * (robot_id - 1) / max(n_agents - 1, 1)
+
+
 class Agent:
     """One robot's Zenoh adapter around :func:`agents.observer.agent_step`."""
 
@@ -522,14 +529,20 @@ def main(scenario: Scenario, opts: AgentOptions, net: NetOptions) -> int:
 @child_options
 @click.option("--id", "robot_id", type=int, required=True, help="This robot's id, 1..N.")
 @click.option("--max-age", type=float, default=None, help="Real time: staleness limit [s] (default 3 dt).")
+@click.option("--phase", type=click.FloatRange(0.0, 0.95), default=None,
+              help="Real time: when the robot acts after the world's tick, as a fraction of dt "
+                   "(default: spread over 0.1..0.8 by robot id, so robots do not all wake at once).")
 @zenoh_options
 def cli(scenario: str, robot_id: int, clock: str, robot: str | None, step_timeout: float,
-        max_age: float | None, startup_timeout: float, parent_pid: int | None, **net_kwargs: object) -> None:
+        max_age: float | None, phase: float | None, startup_timeout: float, parent_pid: int | None,
+        **net_kwargs: object) -> None:
     """One robot process: its own Zenoh peer, observer (11) and controller (17)."""
     install_sigterm_handler()
     sc = load_child_scenario(scenario, robot)
     if not 1 <= robot_id <= sc.n_agents:
         raise click.BadParameter(f"robot {robot_id} does not exist (robots are 1..{sc.n_agents})",
                                  param_hint="--id")
-    opts = AgentOptions(robot_id, clock, step_timeout, max_age, startup_timeout, parent_pid=parent_pid)
+    if phase is None:
+        phase = default_phase(robot_id, sc.n_agents)
+    opts = AgentOptions(robot_id, clock, step_timeout, max_age, startup_timeout, phase, parent_pid)
     sys.exit(main(sc, opts, NetOptions.from_click(net_kwargs)))

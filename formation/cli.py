@@ -147,10 +147,14 @@ def plot(run_dir: Path) -> None:
               help="Lockstep: longest wait for a neighbour's estimate or a command [s].")
 @click.option("--max-age", type=float, default=None, help="Real time: staleness limit of estimates [s].")
 @click.option("--startup-timeout", type=float, default=30.0, show_default=True)
+@click.option("--links", type=click.Choice(["mesh", "neighbours"]), default="mesh", show_default=True,
+              help="mesh: gossip links every pair of processes; neighbours: each robot links only to the "
+                   "orchestrator, the world and its neighbours (gossip off).")
 @click.option("--no-figures", is_flag=True, help="Skip the PNG figures.")
 @zenoh_options
 def run_cmd(scenario: str, out: Path, clock: str, robot: str | None, step_timeout: float,
-            max_age: float | None, startup_timeout: float, no_figures: bool, **net_kwargs: object) -> None:
+            max_age: float | None, startup_timeout: float, links: str, no_figures: bool,
+            **net_kwargs: object) -> None:
     """Run SCENARIO as a distributed system: a world process and one process per robot over Zenoh."""
     from tqdm import tqdm
 
@@ -158,7 +162,7 @@ def run_cmd(scenario: str, out: Path, clock: str, robot: str | None, step_timeou
 
     _load(scenario)  # report scenario errors and topology warnings before spawning anything
     opts = RunOptions(clock=clock, robot=robot, step_timeout=step_timeout, startup_timeout=startup_timeout,
-                      max_age=max_age, figures=not no_figures)
+                      max_age=max_age, figures=not no_figures, links=links)
     bar = tqdm(desc=f"run ({clock} clock)", unit="step", file=sys.stderr, disable=None)
 
     def progress(done: int, total: int) -> None:

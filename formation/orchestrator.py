@@ -63,6 +63,7 @@ class RunOptions:
     max_age: float | None = None
     figures: bool = True
     stall_timeout: float = 30.0  # lockstep: no new tick for this long fails the run [s]
+    links: Literal["mesh", "neighbours"] = "mesh"
 
 
 @dataclass
@@ -127,25 +128,51 @@ class Orchestrator:
         self.stopping = False
 
     # ------------------------------------------------------------------ children
-    def _child_args(self, endpoint: str) -> list[str]:
-        child_net = self.net.for_child([endpoint, *self.net.connect])
+    def _child_args(self) -> list[str]:
         args = [self.spec, "--clock", self.opts.clock, "--step-timeout", str(self.opts.step_timeout),
                 "--startup-timeout", str(self.opts.startup_timeout), "--parent-pid", str(os.getpid())]
         if self.opts.robot is not None:
             args += ["--robot", self.opts.robot]
-        return args + child_net.to_args()
+        return args
+
+    def child_nets(self, endpoint: str) -> dict[str, NetOptions]:
+        """Each child's network options: ``"world"`` and ``"1"`` .. ``"N"``.
+
+        ``mesh``: every child connects to the orchestrator's endpoint and gossip
+        links all peers pairwise. ``neighbours``: every child listens on its own
+        port and connects to the orchestrator, the world and the neighbours it
+        ever has in the schedule (the lower id dials), with gossip off, so a
+        process keeps N_i + 2 links instead of N + 1.
+        """
+        extra = tuple(self.net.connect)
+        if self.opts.links == "mesh":
+            child = self.net.for_child([endpoint, *extra])
+            return {"world": child, **{str(i): child for i in range(1, self.sc.n_agents + 1)}}
+        n = self.sc.n_agents
+        ports = {name: local_endpoint(free_tcp_port()) for name in ["world", *map(str, range(1, n + 1))]}
+        peers: dict[int, set[int]] = {i: set() for i in range(1, n + 1)}
+        for _, g in self.sc.schedule.graphs():
+            for a, b in g.links():
+                peers[min(a, b)].add(max(a, b))
+        nets = {"world": replace(self.net, listen=(ports["world"],), connect=(endpoint, *extra), gossip=False)}
+        for i in range(1, n + 1):
+            dial = (endpoint, ports["world"], *(ports[str(j)] for j in sorted(peers[i])), *extra)
+            nets[str(i)] = replace(self.net, listen=(ports[str(i)],), connect=dial, gossip=False)
+        return nets
 
     def spawn_all(self, endpoint: str) -> None:
         logs = self.out / "logs"
         logs.mkdir(parents=True, exist_ok=True)
         base = [sys.executable, "-m", "formation"]
-        common = self._child_args(endpoint)
-        self.children.append(_spawn("world", base + ["world", *common], logs / "world.log"))
+        common = self._child_args()
+        nets = self.child_nets(endpoint)
+        self.children.append(_spawn("world", base + ["world", *common, *nets["world"].to_args()],
+                                    logs / "world.log"))
         for i in range(1, self.sc.n_agents + 1):
             extra = ["--id", str(i)]
             if self.opts.max_age is not None:
                 extra += ["--max-age", str(self.opts.max_age)]
-            self.children.append(_spawn(f"robot {i}", base + ["agent", *common, *extra],
+            self.children.append(_spawn(f"robot {i}", base + ["agent", *common, *extra, *nets[str(i)].to_args()],
                                         logs / f"agent_{i}.log"))
 
     def check_children(self) -> None:

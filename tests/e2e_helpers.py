@@ -402,12 +402,18 @@ def alive_keys(namespace: str, n_agents: int, *, world: bool = True) -> set[str]
 
 
 def wait_for_tokens(watch: TokenWatch, want: Iterable[str], timeout: float,
-                    proc: FormationProcess | None = None) -> None:
-    """Wait until every token of `want` is alive; fail early if `proc` exits meanwhile."""
+                    proc: FormationProcess | None = None, *, gone_counts: bool = False) -> None:
+    """Wait until every token of `want` is alive; fail early if `proc` exits meanwhile.
+
+    With ``gone_counts``, a token that was seen and has left since counts too
+    (a short run may end before the watcher looks for it).
+    """
     want = set(want)
     deadline = time.monotonic() + timeout
     while True:
         missing = watch.wait_for(want, 0.2)
+        if gone_counts:
+            missing -= set(watch.left)
         if not missing:
             return
         if proc is not None and proc.poll() is not None:

@@ -357,8 +357,9 @@ def test_two_runs_in_one_zenoh_network_do_not_interfere(launch: Callable[..., Fo
     (tmp_path / "a").mkdir()
     (tmp_path / "b").mkdir()
     # Different seeds and starts: a message crossing over would change a result.
-    sc_a = write_scenario(tmp_path / "a", duration=8.0, seed=3)
-    sc_b = write_scenario(tmp_path / "b", duration=8.0, seed=11,
+    # Long enough (600 lockstep steps) that the two runs overlap in time.
+    sc_a = write_scenario(tmp_path / "a", duration=30.0, seed=3)
+    sc_b = write_scenario(tmp_path / "b", duration=30.0, seed=11,
                           initial={"positions": [[0.5, 0.0], [1.5, 0.2], [1.8, 1.9], [0.1, 1.4]]})
     ns_a, ns_b = unique_ns("a"), unique_ns("b")
     ep_a, ep_b = free_endpoint(), free_endpoint()
@@ -371,8 +372,8 @@ def test_two_runs_in_one_zenoh_network_do_not_interfere(launch: Callable[..., Fo
     with foreign_session(ep_a, ns_a) as session:
         watch = TokenWatch(session, "*/alive/**")
         try:
-            wait_for_tokens(watch, alive_keys(ns_a, N), STARTUP_S, run_a)
-            wait_for_tokens(watch, alive_keys(ns_b, N), STARTUP_S, run_b)
+            wait_for_tokens(watch, alive_keys(ns_a, N), STARTUP_S, run_a, gone_counts=True)
+            wait_for_tokens(watch, alive_keys(ns_b, N), STARTUP_S, run_b, gone_counts=True)
         finally:
             watch.close()
 
