@@ -460,9 +460,11 @@ class Agent:
         last_pose: np.ndarray | None = None
         while k < K:
             slot = t0 + (k + self.opts.phase) * dt
-            while (remaining := slot - time.time()) > 0:
-                self.wait_mail(min(remaining, 0.05))
-            self.process_mail()
+            # Sleep through the period: waking for each message only to sleep
+            # again cost more CPU than the step itself; a stop is seen within dt.
+            if (remaining := slot - time.time()) > 0:
+                time.sleep(remaining)
+            self.wait_mail(0.0)
             now = time.time()
             late_slots = int((now - slot) // dt)
             if late_slots > 0:  # we fell behind: skip to the current slot

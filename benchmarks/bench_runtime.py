@@ -295,7 +295,7 @@ def run_once(label: str, scenario: str, sc: scenario_mod.Scenario, clock: str, o
     watcher = TokenClock(ns) if watch else None
     sampler = CpuSampler()
     args = [sys.executable, "-m", "formation", "run", scenario, "--clock", clock, "--robot", "point",
-            "--no-figures", "--out", str(out), "--namespace", ns]
+            "--no-figures", "--out", str(out), "--namespace", ns, "--links", LINKS]
     if watcher is not None:
         args += ["--connect", watcher.endpoint]
     stdout, stderr = out / "bench_stdout.txt", out / "bench_stderr.txt"
@@ -569,7 +569,12 @@ def _timeout(sc: scenario_mod.Scenario, clock: str) -> float:
     return 120.0 + (sc.n_steps / 10.0 if clock == "sim" else sc.duration * 1.5)
 
 
-def main(quick: bool = False, sizes: Sequence[int] | None = None, keep: bool = False) -> int:
+# `formation run --links`: "mesh" (gossip, every pair linked) or "neighbours".
+LINKS = "mesh"
+
+
+def main(quick: bool = False, sizes: Sequence[int] | None = None, keep: bool = False,
+         only: str | None = None) -> int:
     lockstep_sizes = tuple(sizes) if sizes else ((5,) if quick else FULL_LOCKSTEP_SIZES)
     realtime_sizes = tuple(sizes) if sizes else ((5,) if quick else FULL_REALTIME_SIZES)
     steps = QUICK_LOCKSTEP_STEPS if quick else LOCKSTEP_STEPS
@@ -584,15 +589,20 @@ def main(quick: bool = False, sizes: Sequence[int] | None = None, keep: bool = F
     realtime: list[RunResult] = []
     cases: list[tuple[str, str, str, float]] = []  # label, clock, scenario spec, timeout
     specs: dict[str, scenario_mod.Scenario] = {}
+    if only == "real":
+        lockstep_sizes = ()
+    if only == "sim":
+        realtime_sizes = ()
     for n in lockstep_sizes:
         path = tmp / f"ring{n}_sim.toml"
         path.write_text(ring_scenario_text(n, steps * DT_S))
         specs[str(path)] = scenario_mod.load(path)
         cases.append((f"ring {n}", "sim", str(path), _timeout(specs[str(path)], "sim")))
     # The paper scenario (N = 5, 1200 steps) carries the lockstep target: run in every mode.
-    paper = scenario_mod.load("paper")
-    specs["paper"] = replace(paper, world=replace(paper.world, robot="point"))
-    cases.append(("paper", "sim", "paper", _timeout(specs["paper"], "sim")))
+    if only != "real":
+        paper = scenario_mod.load("paper")
+        specs["paper"] = replace(paper, world=replace(paper.world, robot="point"))
+        cases.append(("paper", "sim", "paper", _timeout(specs["paper"], "sim")))
     for n in realtime_sizes:
         path = tmp / f"ring{n}_real.toml"
         path.write_text(ring_scenario_text(n, rt_s))
@@ -635,5 +645,9 @@ if __name__ == "__main__":
     parser.add_argument("--sizes", type=_sizes, default=None,
                         help="robot counts for both the lockstep and the real-time runs, e.g. 5,20,50")
     parser.add_argument("--keep", action="store_true", help="keep the run directories (printed at the end)")
+    parser.add_argument("--links", choices=("mesh", "neighbours"), default="mesh",
+                        help="formation run --links: gossip full mesh or neighbour links only")
+    parser.add_argument("--only", choices=("sim", "real"), default=None, help="only the lockstep or real-time runs")
     args = parser.parse_args()
-    sys.exit(main(quick=args.quick, sizes=args.sizes, keep=args.keep))
+    LINKS = args.links
+    sys.exit(main(quick=args.quick, sizes=args.sizes, keep=args.keep, only=args.only))

@@ -148,8 +148,9 @@ def plot(run_dir: Path) -> None:
 @click.option("--max-age", type=float, default=None, help="Real time: staleness limit of estimates [s].")
 @click.option("--startup-timeout", type=float, default=30.0, show_default=True)
 @click.option("--links", type=click.Choice(["mesh", "neighbours"]), default="mesh", show_default=True,
-              help="mesh: gossip links every pair of processes; neighbours: each robot links only to the "
-                   "orchestrator, the world and its neighbours (gossip off).")
+              help="mesh: gossip links every pair of processes (any peer joining at the orchestrator's "
+                   "endpoint reaches every robot); neighbours: each robot links only to the orchestrator, "
+                   "the world and its neighbours, gossip off (scales further: use it for large teams).")
 @click.option("--no-figures", is_flag=True, help="Skip the PNG figures.")
 @zenoh_options
 def run_cmd(scenario: str, out: Path, clock: str, robot: str | None, step_timeout: float,

@@ -45,6 +45,7 @@ from __future__ import annotations
 import functools
 import json
 import os
+import random
 import signal
 import socket
 import threading
@@ -432,6 +433,34 @@ def free_tcp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
         sock.bind(("127.0.0.1", 0))
         return int(sock.getsockname()[1])
+
+
+def listen_port() -> int:
+    """A free TCP port on 127.0.0.1 *below* the kernel's ephemeral range.
+
+    Ports chosen ahead of time for many processes (``formation run --links
+    neighbours``) must not come from the ephemeral range: an outgoing
+    connection made meanwhile may take one as its source port before its
+    process listens on it (seen with 52 processes). Random in
+    [10000, ephemeral low) and checked to be bindable; still racy against other
+    programs choosing the same way.
+    """
+    low = 32768
+    try:
+        with open("/proc/sys/net/ipv4/ip_local_port_range") as fh:
+            low = int(fh.read().split()[0])
+    except (OSError, ValueError, IndexError):
+        pass
+    rng = random.SystemRandom()
+    for _ in range(200):
+        port = rng.randrange(10000, max(low, 10001))
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+            try:
+                sock.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
+    return free_tcp_port()
 
 
 def local_endpoint(port: int) -> str:

@@ -31,7 +31,7 @@ from typing import Any, Literal
 
 import zenoh
 
-from formation.net import NetOptions, free_tcp_port, local_endpoint, open_session
+from formation.net import NetOptions, listen_port, local_endpoint, open_session
 from formation.recording import Recorder, ZenohRecorder
 from formation.runtime import (
     ORCHESTRATOR_ROLE,
@@ -149,7 +149,7 @@ class Orchestrator:
             child = self.net.for_child([endpoint, *extra])
             return {"world": child, **{str(i): child for i in range(1, self.sc.n_agents + 1)}}
         n = self.sc.n_agents
-        ports = {name: local_endpoint(free_tcp_port()) for name in ["world", *map(str, range(1, n + 1))]}
+        ports = {name: local_endpoint(listen_port()) for name in ["world", *map(str, range(1, n + 1))]}
         peers: dict[int, set[int]] = {i: set() for i in range(1, n + 1)}
         for _, g in self.sc.schedule.graphs():
             for a, b in g.links():
@@ -200,7 +200,7 @@ class Orchestrator:
         self.out.mkdir(parents=True, exist_ok=True)
         for stale in ("summary.json", "trace.npz", "status.json"):
             (self.out / stale).unlink(missing_ok=True)
-        listen = self.net.listen or (local_endpoint(free_tcp_port()),)
+        listen = self.net.listen or (local_endpoint(listen_port()),)
         net = replace(self.net, listen=listen, connect=())
         started = time.perf_counter()
         recorder = Recorder(self.out / "recording.mcap")

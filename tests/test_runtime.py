@@ -102,9 +102,10 @@ def write(tmp_path: Path, text: str, name: str = "scenario.toml") -> str:
 
 
 @pytest.mark.timeout(240)
-def test_lockstep_equals_reference_simulator_with_switches_drops_and_loss(tmp_path: Path) -> None:
+@pytest.mark.parametrize("links", ["mesh", "neighbours"])
+def test_lockstep_equals_reference_simulator_with_switches_drops_and_loss(tmp_path: Path, links: str) -> None:
     spec = write(tmp_path, SWITCHES_AND_FAULTS)
-    formation_run(spec, tmp_path / "run", "--clock", "sim")
+    formation_run(spec, tmp_path / "run", "--clock", "sim", "--links", links)
     ref = simulate(load(spec))
     got = Trace.load(tmp_path / "run" / "trace.npz")
     np.testing.assert_allclose(got.x, ref.x, rtol=0, atol=1e-9)

@@ -217,9 +217,11 @@ class WorldNode:
         for k in range(sc.n_steps + 1):
             slot = t0 + k * dt
             self.step = k
-            while (remaining := slot - time.time()) > 0:
-                self.wait_mail(min(remaining, 0.05))
-            self.process_mail()
+            # Sleep through the period: waking for each message only to sleep
+            # again cost more CPU than the step itself; a stop is seen within dt.
+            if (remaining := slot - time.time()) > 0:
+                time.sleep(remaining)
+            self.wait_mail(0.0)
             self.publish(k)
             if k == sc.n_steps:
                 break
