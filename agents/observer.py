@@ -8,10 +8,15 @@ Its rate is
         + \Pi_i (x - {}^i\hat x)\Big) + {}^i\hat u ,
 
 where :math:`\Pi_i` keeps only block ``i``: the correction uses the robot's own
-measured position. The neighbour sum is the only part that differs between one
-robot process (a list of received estimates) and the reference simulator (a
-graph over the whole estimate array), so it is computed by two small functions
-and everything else is shared.
+measured position.
+
+:func:`consensus_sum`, :func:`consensus_sum_graph` and :func:`observer_rate`
+state (11) term by term; they are the specification. Both the robot process
+(:func:`agent_step`) and the reference simulator (:func:`team_step`) run the
+fused :func:`observer_controller_step`. The only part that differs between them
+is how the neighbour estimates are summed: a list of received estimates for
+one robot, a graph over the whole estimate array for the simulator. The tests
+check the fused step against ``x + dt * observer_rate(...)``.
 """
 
 from __future__ import annotations

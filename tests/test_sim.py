@@ -420,3 +420,23 @@ def test_dimension_3_converges(scenario_doc: Doc) -> None:
     assert trace.x.shape == (sc.n_steps + 1, 5, 3) and trace.xhat.shape[-1] == 3
     _assert_converged(trace)
     np.testing.assert_allclose(trace.x[-1].mean(axis=0), [1.0, 0.5, 1.0], atol=1e-5)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_fused_step_equals_the_term_by_term_observer(dim: int) -> None:
+    """agent_step (what robots and the simulator run) is x + dt * (11) with (20), term by term."""
+    from agents.controller import input_estimates
+
+    rng = np.random.default_rng(dim)
+    n_agents, i, dt = 6, 2, 0.05
+    gains = Gains(0.7, 0.4, 0.9)
+    x = rng.normal(size=(n_agents, dim))
+    nbs = [rng.normal(size=(n_agents, dim)) for _ in range(3)]
+    y = rng.normal(size=dim)
+    des = Desired(rng.normal(size=dim), rng.normal(size=dim),
+                  rng.normal(size=(n_agents - 1, dim)), rng.normal(size=(n_agents - 1, dim)))
+    uhat = input_estimates(x, des, gains)
+    spec = x + dt * observer_rate(x, consensus_sum(x, nbs), i, y, uhat, gains.ko)
+    nxt, cmd = agent_step(x, nbs, i, y, des, gains, dt)
+    np.testing.assert_allclose(nxt, spec, atol=1e-13)
+    np.testing.assert_allclose(cmd, uhat[i], atol=1e-13)
