@@ -227,3 +227,62 @@ def test_status_lists_exactly_the_neighbour_keys_before_and_after_a_switch(tmp_p
         if proc.poll() is None:
             os.killpg(proc.pid, 9)
             proc.wait()
+
+
+HEAD_ON = """
+name = "head-on"
+n_agents = 2
+duration = 20.0
+dt = 0.05
+seed = 2
+[gains]
+ko = 2.0
+k1c = 1.0
+k2c = 0.5
+[topology]
+edges = [[1, 2]]
+[centroid]
+kind = "static"
+point = [0.0, 0.0]
+[formation]
+kind = "offsets"
+offsets = [[0.6, 0.0], [-0.6, 0.0]]
+[initial]
+positions = [[-0.6, 0.01], [0.6, -0.01]]
+estimates = "own"
+[world]
+robot = "unicycle"
+avoidance = {avoidance}
+"""
+
+
+def _closest_centres(recording: Path) -> float:
+    """Smallest distance between the two robots' body centres over a run, from the true poses."""
+    from formation.recording import read_recording
+    from world.motion import OFFSET_M
+
+    best = np.inf
+    for m in read_recording(recording):
+        if m.key.endswith("/world/truth"):
+            pos, theta = wire.truth_arrays(wire.decode(m.payload, kind="truth"))
+            centres = pos - OFFSET_M * np.stack([np.cos(theta), np.sin(theta)], axis=1)
+            best = min(best, float(np.linalg.norm(centres[0] - centres[1])))
+    return best
+
+
+@pytest.mark.timeout(120)
+def test_head_on_unicycles_keep_apart_with_avoidance_and_collide_without(tmp_path: Path) -> None:
+    """The formation makes two robots swap places head-on, through the robot and world processes."""
+    from world.motion import ROBOT_RADIUS_M
+
+    results = {}
+    for avoidance in ("true", "false"):
+        spec = write(tmp_path, HEAD_ON.format(avoidance=avoidance), f"head_on_{avoidance}.toml")
+        out = tmp_path / f"run_{avoidance}"
+        formation_run(spec, out, "--clock", "sim")
+        summary = json.loads((out / "summary.json").read_text())
+        results[avoidance] = (_closest_centres(out / "recording.mcap"), summary["final"]["formation_error"])
+    closest, formation_error = results["true"]
+    assert closest > 2 * ROBOT_RADIUS_M + 0.02, results  # avoidance on: never in contact
+    assert formation_error < 0.01, results  # and they still swap places
+    assert results["false"][0] < 2 * ROBOT_RADIUS_M + 0.005, results  # off: the bodies meet
