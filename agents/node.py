@@ -26,7 +26,6 @@ older than ``max_age`` is left out of the consensus sum and counted ``stale``.
 from __future__ import annotations
 
 import functools
-import os
 import struct
 import sys
 import threading
@@ -42,7 +41,7 @@ import zenoh
 from agents.avoidance import AVOIDANCE_GAIN, AVOIDANCE_THRESHOLD_M, repulsive_velocity
 from agents.controller import Desired
 from agents.observer import agent_step
-from formation.net import NetOptions, install_sigterm_handler, open_session, zenoh_options
+from formation.net import NetOptions, install_sigterm_handler, zenoh_options
 from formation.runtime import (
     ORCHESTRATOR_ROLE,
     WORLD_ROLE,
@@ -55,11 +54,11 @@ from formation.runtime import (
     agent_role,
     alive_key,
     child_options,
-    cpu_report,
     done_key,
     link_state_from_message,
     load_child_scenario,
     ready_key,
+    run_child,
     undeclare_all,
 )
 from formation.scenario import Scenario
@@ -506,25 +505,17 @@ class Agent:
             if time.time() > slot + 0.5 * dt:
                 self.counters.deadline_missed += 1
 
+    def report(self) -> str:
+        return f"step {self.step}, counters {self.counters.__dict__}"
+
     def close(self) -> None:
         undeclare_all(*self.queryables, *self.subs.values(), self.ready_token, self.done_token, self.token)
 
 
 def main(scenario: Scenario, opts: AgentOptions, net: NetOptions) -> int:
     """Run one robot until the orchestrator says stop; returns the exit code."""
-    print(f"robot {opts.robot_id}: pid {os.getpid()}, scenario {scenario.name}, clock {opts.clock}, "
-          f"namespace {net.namespace}", file=sys.stderr, flush=True)
-    with open_session(net) as session:
-        agent = Agent(session, scenario, opts, net.namespace)
-        try:
-            agent.run()
-        except StopRun as exc:
-            print(f"robot {opts.robot_id}: {exc}", file=sys.stderr)
-        finally:
-            print(f"robot {opts.robot_id}: step {agent.step}, counters {agent.counters.__dict__}; {cpu_report()}",
-                  file=sys.stderr)
-            agent.close()
-    return 0
+    return run_child(f"robot {opts.robot_id}", f"scenario {scenario.name}, clock {opts.clock}", net,
+                     lambda session: Agent(session, scenario, opts, net.namespace))
 
 
 @click.command("agent")

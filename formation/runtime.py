@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 import resource
+import sys
 import threading
 import time
 from collections import Counter, deque
@@ -83,6 +84,28 @@ def load_child_scenario(spec: str, robot: str | None) -> Scenario:
         return load(spec).with_robot(robot)
     except ScenarioError as exc:
         raise click.ClickException(str(exc)) from exc
+
+
+def run_child(label: str, about: str, net: Any, make_node: Callable[[zenoh.Session], Any]) -> int:
+    """A child process's life: log a first line, open the session, run the node, always close.
+
+    ``make_node(session)`` returns an object with ``run()``, ``report() -> str``
+    and ``close()``; a :class:`StopRun` is a normal end. The first line means a
+    crash report always has a log tail, the last one gives counters and CPU.
+    """
+    from formation.net import open_session
+
+    print(f"{label}: pid {os.getpid()}, {about}, namespace {net.namespace}", file=sys.stderr, flush=True)
+    with open_session(net) as session:
+        node = make_node(session)
+        try:
+            node.run()
+        except StopRun as exc:
+            print(f"{label}: {exc}", file=sys.stderr)
+        finally:
+            print(f"{label}: {node.report()}; {cpu_report()}", file=sys.stderr)
+            node.close()
+    return 0
 
 
 def undeclare_all(*entities: Any) -> None:

@@ -7,21 +7,10 @@ from collections.abc import Callable
 from typing import Any
 
 import pytest
+from e2e_helpers import SMALL_SCENARIO
 
-_BASE: dict[str, Any] = {
-    "name": "small",
-    "n_agents": 4,
-    "dim": 2,
-    "duration": 5.0,
-    "dt": 0.05,
-    "seed": 3,
-    "gains": {"ko": 1.0, "k1c": 0.5, "k2c": 0.8},
-    "topology": {"edges": [[1, 2], [2, 3], [3, 4], [4, 1]]},
-    "centroid": {"kind": "static", "point": [1.0, 1.0]},
-    "formation": {"kind": "circle", "radius": 0.5},
-    "initial": {"positions": [[0.0, 0.0], [2.0, 0.0], [2.0, 2.0], [0.0, 2.0]]},
-    "world": {"robot": "point"},
-}
+# The end-to-end tests' small scenario, noise off: the unit tests mutate it.
+_BASE: dict[str, Any] = {k: v for k, v in SMALL_SCENARIO.items() if k != "noise"}
 
 
 @pytest.fixture

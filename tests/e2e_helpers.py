@@ -47,7 +47,7 @@ from topology import keys, wire
 
 # --------------------------------------------------------------------------- scenarios
 
-_SMALL: dict[str, Any] = {
+SMALL_SCENARIO: dict[str, Any] = {
     "name": "small",
     "n_agents": 4,
     "dim": 2,
@@ -70,7 +70,7 @@ def scenario_doc(**overrides: Any) -> dict[str, Any]:
     Top-level keys in `overrides` replace the defaults (a table replaces the
     whole table).
     """
-    doc = json.loads(json.dumps(_SMALL))  # deep copy
+    doc = json.loads(json.dumps(SMALL_SCENARIO))  # deep copy
     doc.update(json.loads(json.dumps(overrides)))
     return doc
 

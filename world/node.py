@@ -20,7 +20,6 @@ of each robot (zero if none arrived for ``cmd_timeout``).
 
 from __future__ import annotations
 
-import os
 import sys
 import time
 from collections import Counter
@@ -31,7 +30,7 @@ import click
 import numpy as np
 import zenoh
 
-from formation.net import NetOptions, install_sigterm_handler, open_session, zenoh_options
+from formation.net import NetOptions, install_sigterm_handler, zenoh_options
 from formation.runtime import (
     ORCHESTRATOR_ROLE,
     WORLD_ROLE,
@@ -43,10 +42,10 @@ from formation.runtime import (
     agent_role,
     alive_key,
     child_options,
-    cpu_report,
     done_key,
     load_child_scenario,
     ready_key,
+    run_child,
     undeclare_all,
 )
 from formation.scenario import Scenario
@@ -232,24 +231,17 @@ class WorldNode:
                     u[i - 1] = box.latest()
             self.world.step(sc.applied_inputs(u, sc.time(k)), dt)
 
+    def report(self) -> str:
+        return f"missing commands {self.missing}, rejected {dict(self.rejected)}"
+
     def close(self) -> None:
         undeclare_all(*self.subs, self.ready_token, self.done_token, self.token)
 
 
 def main(sc: Scenario, opts: WorldOptions, net: NetOptions) -> int:
-    print(f"world: pid {os.getpid()}, scenario {sc.name}, robot {sc.world.robot}, clock {opts.clock}, "
-          f"namespace {net.namespace}", file=sys.stderr, flush=True)
-    with open_session(net) as session:
-        node = WorldNode(session, sc, opts, net.namespace)
-        try:
-            node.run()
-        except StopRun as exc:
-            print(f"world: {exc}", file=sys.stderr)
-        finally:
-            print(f"world: missing commands {node.missing}, rejected {dict(node.rejected)}; {cpu_report()}",
-                  file=sys.stderr)
-            node.close()
-    return 0
+    """Run the world until the orchestrator says stop; returns the exit code."""
+    return run_child("world", f"scenario {sc.name}, robot {sc.world.robot}, clock {opts.clock}", net,
+                     lambda session: WorldNode(session, sc, opts, net.namespace))
 
 
 @click.command("world")
