@@ -161,7 +161,8 @@ def observer_controller_step(
     ----------
     estimate : ndarray, shape (..., N, n)
     neighbour_sum : ndarray, shape like ``estimate``
-        Sum of the neighbour estimates received (zeros when none).
+        Sum of the neighbour estimates received (zeros when none). Scratch:
+        it is scaled in place.
     n_neighbours : int or int ndarray, shape (...)
     index : int or int ndarray, shape (...)
         0-based id of the robot owning each estimate.
@@ -178,21 +179,24 @@ def observer_controller_step(
     n_agents = estimate.shape[-2]
     m = ones(n_agents) @ estimate / n_agents  # sigma1 (3), without re-validating the shape
     shift = desired.sigma1_dot + gains.k1c * (desired.sigma1 - m) + k2c * m  # (..., n)
-    w = formation_feedforward(desired, gains)  # (N, n)
+    # drive = W + s: the input estimate (20) without its -k2c x^ term.
+    drive = formation_feedforward(desired, gains) + shift[..., None, :]
     scalar = isinstance(index, int | np.integer)
     if scalar:
         own = estimate[..., index, :]
+        command = drive[..., index, :] - k2c * own
     else:
         rows = np.arange(np.shape(index)[0])
         own = estimate[rows, index, :]
-    command = w[index] + shift - k2c * own
+        command = drive[rows, index, :] - k2c * own
     if isinstance(n_neighbours, int | np.integer):
         nxt = estimate * (1.0 - dt * (ko * n_neighbours + k2c))
     else:
         nxt = estimate * (1.0 - dt * (ko * np.asarray(n_neighbours, dtype=np.float64) + k2c))[..., None, None]
-    nxt += dt * w
-    nxt += (dt * shift)[..., None, :]
-    nxt += (dt * ko) * neighbour_sum
+    drive *= dt
+    nxt += drive
+    neighbour_sum *= dt * ko  # the caller's scratch sum, not an input estimate
+    nxt += neighbour_sum
     correction = (dt * ko) * (measured - own)
     if scalar:
         nxt[..., index, :] += correction
@@ -244,9 +248,11 @@ def agent_step(
         total = np.zeros_like(estimate)
     elif isinstance(neighbours, np.ndarray):
         total = neighbours.sum(axis=0)
-    else:
+    elif len(neighbours) == 1:
         total = neighbours[0].copy()
-        for nb in neighbours[1:]:
+    else:
+        total = neighbours[0] + neighbours[1]
+        for nb in neighbours[2:]:
             total += nb
     return observer_controller_step(estimate, total, len(neighbours), index,
                                     np.asarray(measured, dtype=np.float64), desired, gains, dt)
