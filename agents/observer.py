@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from agents.controller import Desired, Gains, formation_feedforward
-from agents.tasks import FloatArray, ones
+from agents.tasks import FloatArray, mean_weights
 
 
 def consensus_sum(own: FloatArray, neighbours: Sequence[FloatArray] | FloatArray) -> FloatArray:
@@ -177,8 +177,9 @@ def observer_controller_step(
     """
     ko, k2c = gains.ko, gains.k2c
     n_agents = estimate.shape[-2]
-    m = ones(n_agents) @ estimate / n_agents  # sigma1 (3), without re-validating the shape
-    shift = desired.sigma1_dot + gains.k1c * (desired.sigma1 - m) + k2c * m  # (..., n)
+    m = mean_weights(n_agents) @ estimate  # sigma1 (3), without re-validating the shape
+    # s = s1d' + k1c (s1d - m) + k2c m, with one small operation fewer
+    shift = (desired.sigma1_dot + gains.k1c * desired.sigma1) + (k2c - gains.k1c) * m  # (..., n)
     # drive = W + s: the input estimate (20) without its -k2c x^ term.
     drive = formation_feedforward(desired, gains) + shift[..., None, :]
     scalar = isinstance(index, int | np.integer)

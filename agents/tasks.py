@@ -49,6 +49,14 @@ def sigma1(x: ArrayLike) -> FloatArray:
 
 
 @functools.lru_cache(maxsize=64)
+def mean_weights(n: int) -> FloatArray:
+    """A shared read-only vector of n values 1/n: ``mean_weights(N) @ x`` is sigma1 (3)."""
+    out = np.full(n, 1.0 / n)
+    out.setflags(write=False)
+    return out
+
+
+@functools.lru_cache(maxsize=64)
 def ones(n: int) -> FloatArray:
     """A shared read-only vector of n ones (sums over robots as one BLAS product)."""
     out = np.ones(n)
