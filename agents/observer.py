@@ -45,6 +45,8 @@ def consensus_sum(own: FloatArray, neighbours: Sequence[FloatArray] | FloatArray
     return out
 
 
+_INTEGER = (int, np.integer)
+
 # Above this share of present links a dense product beats gathering neighbours.
 _DENSE_GRAPH_FILL = 0.25
 
@@ -159,7 +161,7 @@ def observer_controller_step(
 
     Parameters
     ----------
-    estimate : ndarray, shape (..., N, n)
+    estimate : ndarray, shape (N, n) with a scalar ``index``, (R, N, n) with an index array
     neighbour_sum : ndarray, shape like ``estimate``
         Sum of the neighbour estimates received (zeros when none). Scratch:
         it is scaled in place.
@@ -182,15 +184,15 @@ def observer_controller_step(
     shift = (desired.sigma1_dot + gains.k1c * desired.sigma1) + (k2c - gains.k1c) * m  # (..., n)
     # drive = W + s: the input estimate (20) without its -k2c x^ term.
     drive = formation_feedforward(desired, gains) + shift[..., None, :]
-    scalar = isinstance(index, int | np.integer)
-    if scalar:
-        own = estimate[..., index, :]
-        command = drive[..., index, :] - k2c * own
+    scalar = isinstance(index, _INTEGER)
+    if scalar:  # one robot: estimate is (N, n), plain row indexing is the cheap kind
+        own = estimate[index]
+        command = drive[index] - k2c * own
     else:
         rows = np.arange(np.shape(index)[0])
         own = estimate[rows, index, :]
         command = drive[rows, index, :] - k2c * own
-    if isinstance(n_neighbours, int | np.integer):
+    if isinstance(n_neighbours, _INTEGER):
         nxt = estimate * (1.0 - dt * (ko * n_neighbours + k2c))
     else:
         nxt = estimate * (1.0 - dt * (ko * np.asarray(n_neighbours, dtype=np.float64) + k2c))[..., None, None]
@@ -200,7 +202,7 @@ def observer_controller_step(
     nxt += neighbour_sum
     correction = (dt * ko) * (measured - own)
     if scalar:
-        nxt[..., index, :] += correction
+        nxt[index] += correction
     else:
         nxt[rows, index, :] += correction
     return nxt, command
