@@ -43,15 +43,12 @@ from agents.controller import Desired
 from agents.observer import agent_step
 from formation.net import NetOptions, install_sigterm_handler, zenoh_options
 from formation.runtime import (
-    ORCHESTRATOR_ROLE,
-    WORLD_ROLE,
     LinkStateBook,
     Mailbox,
     ParentWatch,
     StepBuffer,
     StopRun,
     TokenWatch,
-    agent_role,
     alive_key,
     child_options,
     done_key,
@@ -63,6 +60,7 @@ from formation.runtime import (
 )
 from formation.scenario import Scenario
 from topology import keys, wire
+from topology.keys import ORCHESTRATOR_ROLE, WORLD_ROLE, agent_role
 from topology.schedule import LinkState, undirected
 
 # Lockstep: subscribe to a new neighbour this many steps before its link

@@ -34,17 +34,15 @@ import zenoh
 from formation.net import NetOptions, listen_port, local_endpoint, open_session
 from formation.recording import Recorder, ZenohRecorder
 from formation.runtime import (
-    ORCHESTRATOR_ROLE,
-    WORLD_ROLE,
     Mailbox,
     TokenWatch,
-    agent_role,
     alive_key,
     done_key,
     link_state_fields,
 )
 from formation.scenario import BUILTIN, load
 from topology import keys, wire
+from topology.keys import ORCHESTRATOR_ROLE, WORLD_ROLE, agent_role
 
 LOG_TAIL_LINES = 25
 STOP_GRACE_S = 5.0

@@ -28,6 +28,7 @@ import zenoh
 
 from formation.scenario import Scenario, ScenarioError, load
 from topology.graph import Graph
+from topology.keys import token_key
 from topology.schedule import LinkState, undirected
 
 # A mailbox keeps at most this many messages per source; older ones are dropped
@@ -36,25 +37,19 @@ from topology.schedule import LinkState, undirected
 MAILBOX_DEPTH = 64
 
 
-def ready_key(ns: str, role: str) -> str:
-    return f"{ns}/ready/{role}"
-
-
 def alive_key(ns: str, role: str) -> str:
-    return f"{ns}/alive/{role}"
+    """Token of a process whose subscribers are declared (role: ``agent/<i>``, ``world``, ...)."""
+    return token_key(ns, "alive", role)
+
+
+def ready_key(ns: str, role: str) -> str:
+    """Token of a process that sees every peer it talks to."""
+    return token_key(ns, "ready", role)
 
 
 def done_key(ns: str, role: str) -> str:
     """Token a child declares once it has published its last step."""
-    return f"{ns}/done/{role}"
-
-
-def agent_role(i: int) -> str:
-    return f"agent/{i}"
-
-
-WORLD_ROLE = "world"
-ORCHESTRATOR_ROLE = "orchestrator"
+    return token_key(ns, "done", role)
 
 
 class StopRun(Exception):

@@ -125,9 +125,28 @@ def status_key(ns: str, i: int) -> str:
     return f"{validate_namespace(ns)}/agent/{_robot(i)}/status"
 
 
+#: Roles of the runtime's processes in liveliness token keys.
+WORLD_ROLE = "world"
+ORCHESTRATOR_ROLE = "orchestrator"
+#: The three tokens of the start-up handshake (``formation.runtime``).
+TOKEN_STATES = ("alive", "ready", "done")
+
+
+def agent_role(i: int) -> str:
+    """Role of robot `i` in token keys: ``agent/<i>``."""
+    return f"agent/{_robot(i)}"
+
+
+def token_key(ns: str, state: str, role: str) -> str:
+    """Liveliness token ``<ns>/<state>/<role>``: state alive, ready or done; role e.g. ``agent/3``."""
+    if state not in TOKEN_STATES:
+        raise ValueError(f"token state must be one of {TOKEN_STATES}; got {state!r}")
+    return f"{validate_namespace(ns)}/{state}/{role}"
+
+
 def alive_key(ns: str, i: int) -> str:
     """Key of robot `i`'s liveliness token: ``<ns>/alive/agent/<i>``."""
-    return f"{validate_namespace(ns)}/alive/agent/{_robot(i)}"
+    return token_key(ns, "alive", agent_role(i))
 
 
 def agent_alive_pattern(ns: str) -> str:
@@ -137,7 +156,7 @@ def agent_alive_pattern(ns: str) -> str:
 
 def world_alive_key(ns: str) -> str:
     """Key of the world's liveliness token: ``<ns>/alive/world``."""
-    return f"{validate_namespace(ns)}/alive/world"
+    return token_key(ns, "alive", WORLD_ROLE)
 
 
 def pose_key(ns: str, i: int) -> str:

@@ -32,14 +32,11 @@ import zenoh
 
 from formation.net import NetOptions, install_sigterm_handler, zenoh_options
 from formation.runtime import (
-    ORCHESTRATOR_ROLE,
-    WORLD_ROLE,
     Mailbox,
     ParentWatch,
     StepBuffer,
     StopRun,
     TokenWatch,
-    agent_role,
     alive_key,
     child_options,
     done_key,
@@ -51,6 +48,7 @@ from formation.runtime import (
 from formation.scenario import Scenario
 from formation.sim import measured_positions
 from topology import keys, wire
+from topology.keys import ORCHESTRATOR_ROLE, WORLD_ROLE, agent_role
 from world.physics import World
 
 # A command is a map of 6 fields and n floats: a few hundred bytes at most.
