@@ -245,12 +245,13 @@ def step_table(rows: Sequence[StepRow]) -> list[str]:
 
 
 # ----------------------------------------------------------------------------- simulator
-def ring_scenario(n_agents: int, duration_s: float = 300.0) -> scenario_mod.Scenario:
-    """Ring 1-2-...-N-1, static centroid, circle formation, robots in a random box."""
+def ring_scenario_text(n_agents: int, duration_s: float, radius_m: float, box_half_m: float,
+                       name: str) -> str:
+    """TOML of a ring 1-2-...-N-1 of point robots: static centroid at 0, circle formation of
+    ``radius_m``, starts drawn in the box [-box_half_m, box_half_m]^2, the paper's gains."""
     edges = [[i, i % n_agents + 1] for i in range(1, n_agents + 1)]
-    radius_m = max(0.3, 0.05 * n_agents)  # keep neighbours ~0.3 m apart
-    text = f"""
-name = "bench-ring-{n_agents}"
+    return f"""
+name = "{name}"
 n_agents = {n_agents}
 dim = {DIM}
 duration = {duration_s}
@@ -272,14 +273,20 @@ point = [0.0, 0.0]
 
 [formation]
 kind = "circle"
-radius = {radius_m}
+radius = {radius_m:.6f}
 
 [initial]
-random_box = [[-{radius_m * 2}, -{radius_m * 2}], [{radius_m * 2}, {radius_m * 2}]]
+random_box = [[{-box_half_m:.6f}, {-box_half_m:.6f}], [{box_half_m:.6f}, {box_half_m:.6f}]]
 
 [world]
 robot = "point"
 """
+
+
+def ring_scenario(n_agents: int, duration_s: float = 300.0) -> scenario_mod.Scenario:
+    """Ring 1-2-...-N-1, static centroid, circle formation, robots in a random box."""
+    radius_m = max(0.3, 0.05 * n_agents)  # keep neighbours ~0.3 m apart
+    text = ring_scenario_text(n_agents, duration_s, radius_m, 2 * radius_m, f"bench-ring-{n_agents}")
     return scenario_mod.loads(text, f"<bench ring N={n_agents}>")
 
 

@@ -45,6 +45,7 @@ if __package__ in (None, ""):  # run as a script: make the repository root impor
 import zenoh  # noqa: E402
 
 from benchmarks.bench_core import machine_header  # noqa: E402
+from benchmarks.bench_core import ring_scenario_text as core_ring_text  # noqa: E402
 from formation import scenario as scenario_mod  # noqa: E402
 from formation.net import NetOptions, free_tcp_port, local_endpoint, open_session  # noqa: E402
 from formation.recording import read_recording  # noqa: E402
@@ -77,39 +78,8 @@ _CPU_RE = re.compile(r"cpu user ([\d.]+) s, sys ([\d.]+) s \(main thread ([\d.]+
 # ----------------------------------------------------------------------------- scenarios
 def ring_scenario_text(n_agents: int, duration_s: float) -> str:
     """Ring 1-2-...-N-1, point robots, static centroid, circle with neighbours NEIGHBOUR_GAP_M apart."""
-    edges = [[i, i % n_agents + 1] for i in range(1, n_agents + 1)]
     radius = NEIGHBOUR_GAP_M / (2.0 * math.sin(math.pi / n_agents))
-    return f"""
-name = "bench-rt-ring-{n_agents}"
-n_agents = {n_agents}
-dim = 2
-duration = {duration_s}
-dt = {DT_S}
-seed = 1
-
-[gains]
-ko = 0.6
-k1c = 0.5
-k2c = 0.5
-
-[topology]
-directed = false
-edges = {edges}
-
-[centroid]
-kind = "static"
-point = [0.0, 0.0]
-
-[formation]
-kind = "circle"
-radius = {radius:.6f}
-
-[initial]
-random_box = [[{-radius:.6f}, {-radius:.6f}], [{radius:.6f}, {radius:.6f}]]
-
-[world]
-robot = "point"
-"""
+    return core_ring_text(n_agents, duration_s, radius, radius, f"bench-rt-ring-{n_agents}")
 
 
 # ----------------------------------------------------------------------------- machine load
