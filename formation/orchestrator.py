@@ -199,7 +199,7 @@ class Orchestrator:
         for stale in ("summary.json", "trace.npz", "status.json"):
             (self.out / stale).unlink(missing_ok=True)
         listen = self.net.listen or (local_endpoint(listen_port()),)
-        net = replace(self.net, listen=listen, connect=())
+        net = replace(self.net, listen=listen)  # --connect: the orchestrator dials it too, like its children
         started = time.perf_counter()
         recorder = Recorder(self.out / "recording.mcap")
         with open_session(net) as session:

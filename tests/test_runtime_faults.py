@@ -2,7 +2,8 @@
 
 Every test runs the real CLI as OS processes on loopback. A test that needs to
 see the run from inside joins its Zenoh network with a peer of its own
-(:func:`e2e_helpers.foreign_session`) and waits on liveliness tokens and ticks,
+(:func:`e2e_helpers.listening_peer`, which the run dials from its start,
+or :func:`e2e_helpers.foreign_session`, which dials the run) and waits on liveliness tokens and ticks,
 never on a sleep. Lockstep runs of point robots equal the reference simulator
 exactly, so "the result is unchanged" is checked against ``formation.sim``.
 """
@@ -34,6 +35,7 @@ from e2e_helpers import (
     cmdline,
     foreign_session,
     free_endpoint,
+    listening_peer,
     processes_with_arg,
     read_json,
     read_status,
@@ -219,12 +221,12 @@ def attack_run(launch: Callable[..., FormationProcess], tmp_path: Path, scenario
     markers in the recording. Returns the finished process, its output
     directory and its namespace.
     """
-    ns, endpoint, out = unique_ns("g"), free_endpoint(), tmp_path / "run"
-    proc = launch(run_args(scenario, out, namespace=ns, listen=endpoint))
-    with foreign_session(endpoint, ns) as session:
+    ns, out = unique_ns("g"), tmp_path / "run"
+    with listening_peer(ns) as (session, endpoint):
         watch = TokenWatch(session, f"{ns}/alive/**")
         ticks = TickWatch(session, ns)
         nemesis = Nemesis(session, ns)
+        proc = launch(run_args(scenario, out, namespace=ns, connect=[endpoint]))
         # Tokens of processes the run does not know must not disturb its handshake.
         intruders = [session.liveliness().declare_token(f"{ns}/{kind}/{role}")
                      for kind in ("alive", "ready") for role in ("intruder", f"agent/{N + 9}")]
@@ -394,11 +396,11 @@ def start_and_wait_running(launch: Callable[..., FormationProcess], tmp_path: Pa
                            duration: float) -> tuple[FormationProcess, str, Path, list]:
     """Start a run; return once its world ticks and every child is alive, with the children listed."""
     scenario = write_scenario(tmp_path, duration=duration)
-    ns, endpoint, out = unique_ns(clock), free_endpoint(), tmp_path / "run"
-    proc = launch(run_args(scenario, out, clock=clock, namespace=ns, listen=endpoint))
-    with foreign_session(endpoint, ns) as session:
+    ns, out = unique_ns(clock), tmp_path / "run"
+    with listening_peer(ns) as (session, endpoint):
         watch = TokenWatch(session, f"{ns}/alive/**")
         ticks = TickWatch(session, ns)
+        proc = launch(run_args(scenario, out, clock=clock, namespace=ns, connect=[endpoint]))
         try:
             wait_for_tokens(watch, alive_keys(ns, N), STARTUP_S, proc)
             ticks.wait_for_step(1, STARTUP_S, proc)
