@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from agents.controller import Desired, Gains, formation_feedforward
-from agents.tasks import FloatArray, mean_weights
+from agents.tasks import FloatArray, mean_weights, row_tiling
 
 
 def consensus_sum(own: FloatArray, neighbours: Sequence[FloatArray] | FloatArray) -> FloatArray:
@@ -177,34 +177,88 @@ def observer_controller_step(
     command : ndarray, shape (..., n)
         The owner's own component of (20), i.e. (17) [m/s].
     """
-    ko, k2c = gains.ko, gains.k2c
+    if isinstance(index, _INTEGER):
+        return _one_robot_step(estimate, neighbour_sum, n_neighbours, int(index), measured, desired,
+                               gains, dt)
+    ko, k1c, k2c = gains.ko, gains.k1c, gains.k2c
     n_agents = estimate.shape[-2]
     m = mean_weights(n_agents) @ estimate  # sigma1 (3), without re-validating the shape
     # s = s1d' + k1c (s1d - m) + k2c m, with one small operation fewer
-    shift = (desired.sigma1_dot + gains.k1c * desired.sigma1) + (k2c - gains.k1c) * m  # (..., n)
-    # drive = W + s: the input estimate (20) without its -k2c x^ term.
-    drive = formation_feedforward(desired, gains) + shift[..., None, :]
-    scalar = isinstance(index, _INTEGER)
-    if scalar:  # one robot: estimate is (N, n), plain row indexing is the cheap kind
-        own = estimate[index]
-        command = drive[index] - k2c * own
-    else:
-        rows = np.arange(np.shape(index)[0])
-        own = estimate[rows, index, :]
-        command = drive[rows, index, :] - k2c * own
-    if isinstance(n_neighbours, _INTEGER):
-        nxt = estimate * (1.0 - dt * (ko * n_neighbours + k2c))
-    else:
-        nxt = estimate * (1.0 - dt * (ko * np.asarray(n_neighbours, dtype=np.float64) + k2c))[..., None, None]
-    drive *= dt
-    nxt += drive
+    shift = (desired.sigma1_dot + k1c * desired.sigma1) + (k2c - k1c) * m  # (R, n)
+    feed = formation_feedforward(desired, gains)  # W (N, n), a fresh array
+    rows = np.arange(np.shape(index)[0])
+    own = estimate[rows, index, :]
+    command = (feed[index] + shift) - k2c * own
+    deg = np.asarray(n_neighbours, dtype=np.float64)
+    nxt = estimate * (1.0 - dt * (ko * deg + k2c))[..., None, None]
+    feed *= dt
+    nxt += feed
+    _add_on_every_row(nxt, dt * shift)
     neighbour_sum *= dt * ko  # the caller's scratch sum, not an input estimate
     nxt += neighbour_sum
-    correction = (dt * ko) * (measured - own)
-    if scalar:
-        nxt[index] += correction
+    nxt[rows, index, :] += (dt * ko) * (measured - own)
+    return nxt, command
+
+
+def _add_on_every_row(out: FloatArray, v: FloatArray) -> None:
+    """``out[..., j, :] += v`` for every row j; out (..., N, n) C-contiguous, v (..., n).
+
+    A plain broadcast runs numpy's inner loop n elements at a time, several
+    times slower than a contiguous pass. For n = 2 the rows are viewed as
+    complex numbers (the same two additions per row, bit for bit); otherwise
+    v is repeated on every row by one BLAS product.
+    """
+    n_rows, dim = out.shape[-2:]
+    if dim == 2 and out.flags.c_contiguous:
+        rows = out.view(np.complex128)  # (..., N, 1)
+        rows += (v[..., 0] + 1j * v[..., 1])[..., None, None]
     else:
-        nxt[rows, index, :] += correction
+        out += (v @ row_tiling(n_rows, dim)).reshape(out.shape)
+
+
+def _floats(v: ArrayLike) -> list[float]:
+    return v.tolist() if isinstance(v, np.ndarray) else [float(a) for a in v]
+
+
+def _one_robot_step(
+    estimate: FloatArray,
+    neighbour_sum: FloatArray,
+    n_neighbours: int,
+    index: int,
+    measured: ArrayLike,
+    desired: Desired,
+    gains: Gains,
+    dt: float,
+) -> tuple[FloatArray, FloatArray]:
+    """:func:`observer_controller_step` for one robot (estimate (N, n)): what a robot process runs.
+
+    The same operations in the same order as the batched path, but the
+    n-vectors (sigma1, the shift s, the own row, the command, the correction)
+    are Python floats: on (n,) arrays numpy's per-call cost (~0.5 us) would
+    outweigh the whole N x n passes even at N = 1000.
+    """
+    ko, k1c, k2c = gains.ko, gains.k1c, gains.k2c
+    n_agents = estimate.shape[0]
+    m = (mean_weights(n_agents) @ estimate).tolist()  # sigma1 (3)
+    kk = k2c - k1c
+    shift = [(sd + k1c * s1) + kk * mi
+             for sd, s1, mi in zip(_floats(desired.sigma1_dot), _floats(desired.sigma1), m, strict=True)]
+    feed = formation_feedforward(desired, gains)  # W (N, n), a fresh array
+    own = estimate[index].tolist()
+    command = np.array([(w + s) - k2c * o for w, s, o in zip(feed[index].tolist(), shift, own, strict=True)])
+    nxt = estimate * (1.0 - dt * (ko * n_neighbours + k2c))
+    feed *= dt
+    nxt += feed
+    if len(shift) == 2 and nxt.flags.c_contiguous:  # as in _add_on_every_row, with a Python complex
+        rows = nxt.view(np.complex128)
+        rows += complex(dt * shift[0], dt * shift[1])
+    else:
+        _add_on_every_row(nxt, np.array([dt * s for s in shift]))
+    neighbour_sum *= dt * ko  # the caller's scratch sum, not an input estimate
+    nxt += neighbour_sum
+    c = dt * ko
+    own_row = nxt[index]
+    own_row += [c * (y - o) for y, o in zip(_floats(measured), own, strict=True)]
     return nxt, command
 
 

@@ -64,6 +64,20 @@ def ones(n: int) -> FloatArray:
     return out
 
 
+@functools.lru_cache(maxsize=64)
+def row_tiling(n: int, dim: int) -> FloatArray:
+    r"""A shared read-only (dim, n dim) matrix :math:`1_n^T \otimes I_{dim}`.
+
+    ``(v @ row_tiling(n, dim)).reshape(n, dim)`` repeats the vector v on every
+    one of n rows, also for a stack of vectors (shape (..., dim)). One BLAS
+    product does it several times faster than a broadcast ``x + v[..., None, :]``,
+    whose inner loop is only ``dim`` long.
+    """
+    out = np.kron(np.ones((1, n)), np.eye(dim))
+    out.setflags(write=False)
+    return out
+
+
 def sigma2(x: ArrayLike) -> FloatArray:
     r"""Formation task (5): :math:`\sigma_2(x) = [x_2 - x_1; \dots; x_N - x_{N-1}] = J_2 x`.
 
