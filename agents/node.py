@@ -381,27 +381,36 @@ class Agent:
             raise RuntimeError(f"robot {self.i}: no topology in force at t = {t:g} s")
         return state
 
+    def _enter_step(self, k: int) -> tuple[LinkState, frozenset[int]]:
+        """Step k's link state and senders; subscriptions for it and a few steps ahead."""
+        sc = self.sc
+        with self._status_lock:
+            self.step = k
+        state = self._state(sc.time(k))
+        self.epoch = state.epoch
+        senders = self._senders(state, self.i)
+        ahead = self.book.at_time(sc.time(min(k + SUBSCRIBE_LOOKAHEAD_STEPS, sc.n_steps)))
+        self.set_subscriptions(senders | (self._senders(ahead, self.i) if ahead else set()))
+        return state, senders
+
     def run_lockstep(self, xhat: np.ndarray) -> None:
         sc, i, seed = self.sc, self.i, self.sc.seed
         K = sc.n_steps
-        for k in range(K + 1):
-            with self._status_lock:
-                self.step = k
-            state = self._state(sc.time(k))
-            self.epoch = state.epoch
-            senders = self._senders(state, i)
-            ahead = self.book.at_time(sc.time(min(k + SUBSCRIBE_LOOKAHEAD_STEPS, K)))
-            self.set_subscriptions(senders | (self._senders(ahead, i) if ahead else set()))
-            self.publish_estimate(k, xhat)
-            if k == K:
-                break
+        state, senders = self._enter_step(0)
+        self.publish_estimate(0, xhat)
+        for k in range(K):
             expected = [j for j in sorted(senders) if state.delivered(j, i, k, seed)]
             self.counters.lost += len(senders) - len(expected)
             got = self._wait_step(k, expected)
             neighbours = [self.inbox[j][k] for j in got]
             xhat, u = agent_step(xhat, neighbours, self.idx, self.pose[k], self.desired(k),
                                  sc.gains, sc.dt)
-            self.pub_cmd.put(wire.encode_cmd(i, k, sc.time(k), self.command(u, k)))
+            cmd = wire.encode_cmd(i, k, sc.time(k), self.command(u, k))
+            state, senders = self._enter_step(k + 1)
+            # The command and the next estimate go out back to back: puts in a
+            # burst share Zenoh's wake-ups of its sending thread.
+            self.pub_cmd.put(cmd)
+            self.publish_estimate(k + 1, xhat)
 
     def _have(self, k: int, expected: list[int]) -> tuple[bool, list[int]]:
         got = [j for j in expected if j in self.inbox and k in self.inbox[j]]

@@ -34,7 +34,6 @@ import zenoh
 from formation.net import NetOptions, listen_port, local_endpoint, open_session
 from formation.recording import Recorder, ZenohRecorder
 from formation.runtime import (
-    Mailbox,
     TokenWatch,
     alive_key,
     done_key,
@@ -210,8 +209,9 @@ class Orchestrator:
                                                  congestion_control=zenoh.CongestionControl.BLOCK)
             pub_ctl = session.declare_publisher(keys.control_key(ns),
                                                 congestion_control=zenoh.CongestionControl.BLOCK)
-            ticks = Mailbox()
-            tick_sub = session.declare_subscriber(keys.tick_key(ns), ticks.handler("tick", 1024))
+            # Progress needs only the newest tick: a native ring of one, polled by the
+            # monitor, runs no Python per tick (the recorder has every one).
+            tick_sub = session.declare_subscriber(keys.tick_key(ns), zenoh.handlers.RingChannel(1))
             alive = TokenWatch(session, f"{ns}/alive/**")
             ready = TokenWatch(session, f"{ns}/ready/**")
             done = TokenWatch(session, f"{ns}/done/**")
@@ -220,7 +220,7 @@ class Orchestrator:
                 self._wait_tokens(alive, "alive", "come alive", self.opts.startup_timeout)
                 self._wait_tokens(ready, "ready", "get ready", self.opts.startup_timeout)
                 self._start(pub_topo, pub_ctl)
-                self._monitor(pub_topo, ticks, done)
+                self._monitor(pub_topo, tick_sub.handler, done)
                 status = self._query_status(session)
                 (self.out / "status.json").write_text(json.dumps(status, indent=2) + "\n")
             finally:
@@ -257,7 +257,8 @@ class Orchestrator:
         pub_ctl.put(wire.encode_control("start", t=self.t0, params={"clock": self.opts.clock,
                                                                      "epochs": epochs}))
 
-    def _monitor(self, pub_topo: zenoh.Publisher, ticks: Mailbox, done: TokenWatch) -> None:
+    def _monitor(self, pub_topo: zenoh.Publisher, ticks: zenoh.handlers.Handler[zenoh.Sample],
+                 done: TokenWatch) -> None:
         sc, ns = self.sc, self.ns
         want_done = {done_key(ns, WORLD_ROLE)} | {done_key(ns, agent_role(i))
                                                    for i in range(1, sc.n_agents + 1)}
@@ -268,11 +269,12 @@ class Orchestrator:
             if self.pending and time.time() - self.t0 >= self.pending[0][0]:
                 t, st = self.pending.pop(0)
                 pub_topo.put(wire.encode_topology(t=t, **link_state_fields(st)))
-            for m in ticks.drain():
+            sample = ticks.try_recv()
+            if sample is not None:
                 try:
-                    step = wire.decode(m.payload, kind="tick")["step"]
+                    step = wire.decode(sample.payload.to_bytes(), kind="tick")["step"]
                 except wire.MessageError:
-                    continue
+                    step = last_step
                 if step > last_step:
                     if self.progress is not None:
                         self.progress(step - max(last_step, 0), sc.n_steps)

@@ -62,6 +62,7 @@ from mcap.writer import CompressionType, Writer
 __all__ = [
     "DEFAULT_CAPACITY",
     "DEFAULT_FLUSH_INTERVAL_S",
+    "DEFAULT_POLL_INTERVAL_S",
     "InvalidRecordingError",
     "RecordedMessage",
     "Recorder",
@@ -76,6 +77,7 @@ __all__ = [
 DEFAULT_FLUSH_INTERVAL_S = 0.2
 #: Samples a :class:`ZenohRecorder` channel holds: ~16 s of backlog at 1 000 msg/s.
 DEFAULT_CAPACITY = 16384
+DEFAULT_POLL_INTERVAL_S = 0.004
 MESSAGE_ENCODING = MessageEncoding.MessagePack  # "msgpack"
 NO_SCHEMA_ID = 0
 LIBRARY = "zenoh-formation/recording"
@@ -461,7 +463,11 @@ class ZenohRecorder:
 
     One subscriber with a :class:`zenoh.handlers.RingChannel` (or ``FifoChannel``)
     takes the samples off Zenoh's network thread without running Python there
-    (ZENOH.md, "head-of-line blocking"); a draining thread writes them.
+    (ZENOH.md, "head-of-line blocking"); a draining thread empties the channel
+    every ``poll_interval_s`` and writes what it holds. Polling, not a blocking
+    ``recv()`` per sample: a lockstep run delivers ~17 samples a step to the
+    recorder, and waking a Python thread for each one cost the 2-core machine
+    about a tenth of its lockstep throughput.
 
     Parameters
     ----------
@@ -473,6 +479,8 @@ class ZenohRecorder:
         Destination; :meth:`stop` closes it (the adapter takes ownership).
     capacity : int, optional
         Samples the channel holds while the draining thread is behind.
+    poll_interval_s : float, optional
+        How long the draining thread sleeps when the channel is empty [s].
     channel : {"ring", "fifo"}, optional
         ``"ring"`` (default) drops the oldest samples when full and never slows the
         network. Drops are not observable through zenoh-python's API, so they are
@@ -481,9 +489,11 @@ class ZenohRecorder:
 
     Notes
     -----
-    ``log_time`` is the time the draining thread took the sample off the channel,
-    normally well under a millisecond after its arrival. DELETE samples carry no
+    ``log_time`` is the time the draining thread took the sample off the channel:
+    up to ``poll_interval_s`` after its arrival. DELETE samples carry no
     message and are counted in :attr:`deletes_skipped`, not recorded.
+    :meth:`stop` records what the channel holds before it undeclares the
+    subscriber (zenoh-python drops a channel's queued samples on undeclare).
     """
 
     def __init__(
@@ -494,9 +504,12 @@ class ZenohRecorder:
         *,
         capacity: int = DEFAULT_CAPACITY,
         channel: Literal["ring", "fifo"] = "ring",
+        poll_interval_s: float = DEFAULT_POLL_INTERVAL_S,
     ) -> None:
         if capacity <= 0:
             raise ValueError(f"capacity must be > 0, got {capacity!r}")
+        if not poll_interval_s > 0:
+            raise ValueError(f"poll_interval_s must be > 0, got {poll_interval_s!r}")
         if channel not in ("ring", "fifo"):
             raise ValueError(f"channel must be 'ring' or 'fifo', got {channel!r}")
         self._session = session
@@ -513,6 +526,8 @@ class ZenohRecorder:
         self._counts: dict[str, int] = {}
         self._error: BaseException | None = None
         self._stopped = False
+        self._poll_s = float(poll_interval_s)
+        self._stopping = threading.Event()
 
     def __enter__(self) -> ZenohRecorder:
         self.start()
@@ -559,7 +574,7 @@ class ZenohRecorder:
         else:
             handler = zenoh.handlers.FifoChannel(self._capacity)
         self._subscriber = self._session.declare_subscriber(self.key_expr, handler)
-        # The thread blocks on the handler, not on the subscriber: a blocked
+        # The thread polls the handler, not the subscriber: a blocked
         # Subscriber.recv() borrows the subscriber and makes undeclare() fail.
         self._thread = threading.Thread(
             target=self._drain,
@@ -573,9 +588,14 @@ class ZenohRecorder:
         try:
             while True:
                 try:
-                    sample = handler.recv()
+                    sample = handler.try_recv()
                 except zenoh.ZError:
-                    return  # "channel is empty and closed": undeclared, all drained
+                    return  # the channel was closed under us (the session went first)
+                if sample is None:
+                    if self._stopping.is_set():
+                        return  # stop(): everything queued has been recorded
+                    self._stopping.wait(self._poll_s)
+                    continue
                 log_time_ns = time.time_ns()
                 if sample.kind != zenoh.SampleKind.PUT:
                     with self._cond:
@@ -622,7 +642,7 @@ class ZenohRecorder:
             ) and self._recorded >= count
 
     def stop(self) -> None:
-        """Undeclare the subscriber, record what is still queued, close the recorder.
+        """Record what is still queued, undeclare the subscriber, close the recorder.
 
         Idempotent. Re-raises an error the draining thread met while recording.
         """
@@ -630,13 +650,14 @@ class ZenohRecorder:
             return
         self._stopped = True
         try:
+            self._stopping.set()
+            if self._thread is not None:
+                self._thread.join()
             if self._subscriber is not None:
                 try:
                     self._subscriber.undeclare()
                 except zenoh.ZError:
                     pass  # the session was closed first: already undeclared
-            if self._thread is not None:
-                self._thread.join()
         finally:
             self.recorder.close()
         if self._error is not None:

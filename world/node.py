@@ -160,17 +160,23 @@ class WorldNode:
             self.wait_mail(0.2)
 
     def publish(self, k: int) -> None:
+        """Step k's poses (and proximity) for the robots, then truth and tick for the recorder.
+
+        What the robots wait for goes first, encoded before the first put: puts
+        in a burst share Zenoh's wake-ups of its sending thread (~12 us a put
+        instead of ~50 us for a lone one on this machine).
+        """
         sc, t = self.sc, self.sc.time(k)
         x = self.world.positions()
         y = measured_positions(sc, x, k)
         theta = self.world.headings()
-        self.pub_truth.put(wire.encode_truth(k, t, x, theta))
-        for i in range(self.n):
-            self.pub_pose[i].put(wire.encode_pose(i + 1, k, t, y[i], float(theta[i])))
+        out = [(self.pub_pose[i], wire.encode_pose(i + 1, k, t, y[i], float(theta[i]))) for i in range(self.n)]
         if self.proximity_on:
             seen = self.world.proximity(sc.world.sensing_radius)
-            for i in range(self.n):
-                self.pub_prox[i].put(wire.encode_proximity(i + 1, k, t, seen[i]))
+            out += [(self.pub_prox[i], wire.encode_proximity(i + 1, k, t, seen[i])) for i in range(self.n)]
+        for pub, payload in out:
+            pub.put(payload)
+        self.pub_truth.put(wire.encode_truth(k, t, x, theta))
         self.pub_tick.put(wire.encode_tick(k, t))
 
     def run(self) -> None:
