@@ -249,16 +249,20 @@ def _one_robot_step(
     nxt = estimate * (1.0 - dt * (ko * n_neighbours + k2c))
     feed *= dt
     nxt += feed
-    if len(shift) == 2 and nxt.flags.c_contiguous:  # as in _add_on_every_row, with a Python complex
-        rows = nxt.view(np.complex128)
+    rows = nxt.view(np.complex128) if len(shift) == 2 and nxt.flags.c_contiguous else None
+    if rows is not None:  # as in _add_on_every_row, with a Python complex
         rows += complex(dt * shift[0], dt * shift[1])
     else:
         _add_on_every_row(nxt, np.array([dt * s for s in shift]))
     neighbour_sum *= dt * ko  # the caller's scratch sum, not an input estimate
     nxt += neighbour_sum
     c = dt * ko
-    own_row = nxt[index]
-    own_row += [c * (y - o) for y, o in zip(_floats(measured), own, strict=True)]
+    correction = [c * (y - o) for y, o in zip(_floats(measured), own, strict=True)]
+    if rows is not None:  # one complex element: no list-to-array conversion
+        rows[index, 0] += complex(correction[0], correction[1])
+    else:
+        own_row = nxt[index]
+        own_row += correction
     return nxt, command
 
 

@@ -145,28 +145,38 @@ class Timing:
     number: int
 
 
-def time_call(fn: Callable[[], object], budget_s: float, min_batch_s: float = 2e-4,
-              min_reps: int = 15, max_reps: int = 2000) -> Timing:
-    """timeit-style: warm up, pick a batch size, then time ``reps`` batches with perf_counter_ns.
+def time_pair(fast: Callable[[], object], slow: Callable[[], object], budget_s: float,
+              min_batch_s: float = 0.02, min_reps: int = 15, max_reps: int = 2000) -> tuple[Timing, Timing]:
+    """timeit-style per-call times [us] of two functions, their batches alternating.
 
-    Each repetition times ``number`` back-to-back calls (enough for ``min_batch_s``)
-    and records the mean call time of that batch; the median and 90th percentile
-    are over repetitions.
+    Each function is warmed up and given a batch size (enough calls for
+    ``min_batch_s``); then every repetition times one batch of each and records
+    the mean call time of the batch. Medians and 90th percentiles are over
+    repetitions. Alternating puts both medians in the same stretch of time: a
+    slow phase of this shared VM (Python-bound code sometimes runs ~2x slower
+    for seconds) hits both sides of the speed-up instead of one.
     """
-    for _ in range(3):  # warm-up: caches, lazy imports, allocator
-        fn()
-    start = time.perf_counter_ns()
-    fn()
-    single_ns = max(time.perf_counter_ns() - start, 1)
-    number = max(1, math.ceil(min_batch_s * 1e9 / single_ns))
-    reps = int(min(max_reps, max(min_reps, budget_s * 1e9 / (single_ns * number))))
-    per_call = np.empty(reps)
-    for r in range(reps):
-        start = time.perf_counter_ns()
-        for _ in range(number):
+    numbers, singles = [], []
+    for fn in (fast, slow):
+        for _ in range(3):  # warm-up: caches, lazy imports, allocator
             fn()
-        per_call[r] = (time.perf_counter_ns() - start) / number
-    return Timing(float(np.median(per_call)) / 1e3, float(np.percentile(per_call, 90)) / 1e3, reps, number)
+        start = time.perf_counter_ns()
+        fn()
+        single_ns = max(time.perf_counter_ns() - start, 1)
+        numbers.append(max(1, math.ceil(min_batch_s * 1e9 / single_ns)))
+        singles.append(single_ns)
+    per_rep_ns = sum(n * t for n, t in zip(numbers, singles, strict=True))
+    reps = int(min(max_reps, max(min_reps, budget_s * 1e9 / per_rep_ns)))
+    per_call = np.empty((2, reps))
+    for r in range(reps):
+        for side, (fn, number) in enumerate(zip((fast, slow), numbers, strict=True)):
+            start = time.perf_counter_ns()
+            for _ in range(number):
+                fn()
+            per_call[side, r] = (time.perf_counter_ns() - start) / number
+    a, b = (Timing(float(np.median(row)) / 1e3, float(np.percentile(row, 90)) / 1e3, reps, number)
+            for row, number in zip(per_call, numbers, strict=True))
+    return a, b
 
 
 # ----------------------------------------------------------------------------- agent step
@@ -209,8 +219,8 @@ def bench_one_size(n_agents: int, budget_s: float) -> StepRow:
     if not diff <= AGREEMENT_TOL:
         raise BenchmarkError(f"N={n_agents}: fast and dense steps differ by {diff:.3g} > {AGREEMENT_TOL:g}")
 
-    fast = time_call(lambda: agent_step(estimate, neighbours, index, measured, des, GAINS, DT_S), budget_s)
-    slow = time_call(lambda: dense.step(estimate, neighbours, measured, des, GAINS, DT_S), budget_s)
+    fast, slow = time_pair(lambda: agent_step(estimate, neighbours, index, measured, des, GAINS, DT_S),
+                           lambda: dense.step(estimate, neighbours, measured, des, GAINS, DT_S), 2 * budget_s)
     return StepRow(n_agents, fast, slow, diff)
 
 
