@@ -232,37 +232,48 @@ def _one_robot_step(
 ) -> tuple[FloatArray, FloatArray]:
     """:func:`observer_controller_step` for one robot (estimate (N, n)): what a robot process runs.
 
-    The same operations in the same order as the batched path, but the
-    n-vectors (sigma1, the shift s, the own row, the command, the correction)
-    are Python floats: on (n,) arrays numpy's per-call cost (~0.5 us) would
-    outweigh the whole N x n passes even at N = 1000.
+    The same operations in the same order as the batched path, so a robot and
+    the simulator agree to the bit, but the n-vectors (sigma1, the shift s, the
+    own row, the command, the correction) are Python floats: on (n,) arrays
+    numpy's per-call cost (~0.5 us) would outweigh the whole N x n passes even
+    at N = 1000. The planar case (n = 2, the paper's) unpacks them as pairs and
+    adds them through a complex view of the rows.
     """
     ko, k1c, k2c = gains.ko, gains.k1c, gains.k2c
-    n_agents = estimate.shape[0]
-    m = (mean_weights(n_agents) @ estimate).tolist()  # sigma1 (3)
+    n_agents, dim = estimate.shape
+    feed = formation_feedforward(desired, gains)  # W (N, n), a fresh array
+    nxt = estimate * (1.0 - dt * (ko * n_neighbours + k2c))
+    c = dt * ko
     kk = k2c - k1c
+    if dim == 2 and nxt.flags.c_contiguous:
+        mx, my = (mean_weights(n_agents) @ estimate).tolist()  # sigma1 (3)
+        sdx, sdy = _floats(desired.sigma1_dot)
+        s1x, s1y = _floats(desired.sigma1)
+        shx, shy = (sdx + k1c * s1x) + kk * mx, (sdy + k1c * s1y) + kk * my
+        wx, wy = feed[index].tolist()
+        ox, oy = estimate[index].tolist()
+        command = np.array([(wx + shx) - k2c * ox, (wy + shy) - k2c * oy])
+        feed *= dt
+        nxt += feed
+        rows = nxt.view(np.complex128)  # (N, 1): row j is x_j + i y_j
+        rows += complex(dt * shx, dt * shy)
+        neighbour_sum *= c  # the caller's scratch sum, not an input estimate
+        nxt += neighbour_sum
+        yx, yy = _floats(measured)
+        rows[index, 0] += complex(c * (yx - ox), c * (yy - oy))
+        return nxt, command
+    m = (mean_weights(n_agents) @ estimate).tolist()
     shift = [(sd + k1c * s1) + kk * mi
              for sd, s1, mi in zip(_floats(desired.sigma1_dot), _floats(desired.sigma1), m, strict=True)]
-    feed = formation_feedforward(desired, gains)  # W (N, n), a fresh array
     own = estimate[index].tolist()
     command = np.array([(w + s) - k2c * o for w, s, o in zip(feed[index].tolist(), shift, own, strict=True)])
-    nxt = estimate * (1.0 - dt * (ko * n_neighbours + k2c))
     feed *= dt
     nxt += feed
-    rows = nxt.view(np.complex128) if len(shift) == 2 and nxt.flags.c_contiguous else None
-    if rows is not None:  # as in _add_on_every_row, with a Python complex
-        rows += complex(dt * shift[0], dt * shift[1])
-    else:
-        _add_on_every_row(nxt, np.array([dt * s for s in shift]))
-    neighbour_sum *= dt * ko  # the caller's scratch sum, not an input estimate
+    _add_on_every_row(nxt, np.array([dt * s for s in shift]))
+    neighbour_sum *= c
     nxt += neighbour_sum
-    c = dt * ko
-    correction = [c * (y - o) for y, o in zip(_floats(measured), own, strict=True)]
-    if rows is not None:  # one complex element: no list-to-array conversion
-        rows[index, 0] += complex(correction[0], correction[1])
-    else:
-        own_row = nxt[index]
-        own_row += correction
+    own_row = nxt[index]
+    own_row += [c * (y - o) for y, o in zip(_floats(measured), own, strict=True)]
     return nxt, command
 
 
@@ -315,8 +326,7 @@ def agent_step(
         total = neighbours[0] + neighbours[1]
         for nb in neighbours[2:]:
             total += nb
-    return observer_controller_step(estimate, total, len(neighbours), index,
-                                    np.asarray(measured, dtype=np.float64), desired, gains, dt)
+    return _one_robot_step(estimate, total, len(neighbours), int(index), measured, desired, gains, dt)
 
 
 def team_step(
