@@ -13,10 +13,13 @@ measured position.
 :func:`consensus_sum`, :func:`consensus_sum_graph` and :func:`observer_rate`
 state (11) term by term; they are the specification. Both the robot process
 (:func:`agent_step`) and the reference simulator (:func:`team_step`) run the
-fused :func:`observer_controller_step`. The only part that differs between them
-is how the neighbour estimates are summed: a list of received estimates for
-one robot, a graph over the whole estimate array for the simulator. The tests
-check the fused step against ``x + dt * observer_rate(...)``.
+fused :func:`observer_controller_step`: batched over robots for the simulator,
+in its one-robot form (the same operations in the same order, with the
+n-vectors as Python floats) for a robot. Besides that, they differ only in how
+the neighbour estimates are summed: a list of received estimates for one robot,
+a graph over the whole estimate array for the simulator. The tests check the
+fused step against ``x + dt * observer_rate(...)`` and a robot's step against
+its row of the simulator's.
 """
 
 from __future__ import annotations
