@@ -422,7 +422,9 @@ class Agent:
     def _wait_step(self, k: int, expected: list[int]) -> list[int]:
         start = time.monotonic()
         queried = False
-        self.process_mail()
+        # No process_mail() first: the wait below returns at once when the
+        # messages are already queued, and one decoding pass per step is
+        # cheaper than two (each costs ~0.1 ms here with cold caches).
         while True:
             ok, got = self._have(k, expected)
             if ok:

@@ -198,7 +198,8 @@ class WorldNode:
             if k == sc.n_steps:
                 break
             start = time.monotonic()
-            self.process_mail()
+            # No process_mail() first: the wait returns at once for commands
+            # already queued, and one decoding pass per step is cheaper than two.
             while not all(k in self.cmds[i] for i in self.cmds):
                 waited = time.monotonic() - start
                 if waited > self.opts.step_timeout:
