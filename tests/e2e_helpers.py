@@ -12,8 +12,7 @@ Nothing here is a test. The pieces:
 * ``/proc`` without psutil: :func:`proc_stat`, :func:`descendants`,
   :func:`cmdline`, :func:`processes_with_arg`, :func:`still_running`,
   :func:`kill_tree`;
-* Zenoh: :func:`listening_peer` (a peer of our own that a run dials) and
-  :func:`foreign_session` (a peer of our own that dials a run's endpoint),
+* Zenoh: :func:`listening_peer` (a peer of our own that a run dials),
   :func:`alive_keys` (the liveliness tokens of a run's world and robots) and
   :func:`wait_for_tokens` (with a :class:`formation.runtime.TokenWatch`),
   :class:`TickWatch` (the newest tick of the run's world);
@@ -384,26 +383,15 @@ def kill_tree(pid: int, extra: Iterable[ProcStat] = ()) -> None:
 # --------------------------------------------------------------------------- zenoh
 
 @contextmanager
-def foreign_session(endpoint: str, namespace: str = "formation") -> Iterator[zenoh.Session]:
-    """A Zenoh peer of our own connected to `endpoint` (loopback, multicast off, gossip on).
-
-    Gossip links it to every peer of the run, so it sees their liveliness tokens
-    and its puts reach their subscribers.
-    """
-    with open_session(NetOptions(namespace=namespace, connect=(endpoint,))) as session:
-        yield session
-
-
-@contextmanager
 def listening_peer(namespace: str = "formation") -> Iterator[tuple[zenoh.Session, str]]:
     """A Zenoh peer of our own listening on a free loopback endpoint: ``(session, endpoint)``.
 
     Open it *before* the run and pass the endpoint as the run's ``--connect``:
     every child then dials it when its session opens, so the peer is linked to
     the world and to every robot (and its subscribers are declared to them)
-    before any of them can start. A peer that dials the run instead races the
-    run: ``open()`` retries an endpoint that is not up yet only every 1-4 s,
-    and a short lockstep run can be over by then.
+    before any of them can start. A peer that dialled the run instead would
+    race it: ``open()`` retries an endpoint that is not up yet only every
+    1-4 s, and a short lockstep run can be over by then.
     """
     endpoint = free_endpoint()
     with open_session(NetOptions(namespace=namespace, listen=(endpoint,))) as session:

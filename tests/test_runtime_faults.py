@@ -2,9 +2,8 @@
 
 Every test runs the real CLI as OS processes on loopback. A test that needs to
 see the run from inside joins its Zenoh network with a peer of its own
-(:func:`e2e_helpers.listening_peer`, which the run dials from its start,
-or :func:`e2e_helpers.foreign_session`, which dials the run) and waits on liveliness tokens and ticks,
-never on a sleep. Lockstep runs of point robots equal the reference simulator
+(:func:`e2e_helpers.listening_peer`, which the run dials from its start)
+and waits on liveliness tokens and ticks, never on a sleep. Lockstep runs of point robots equal the reference simulator
 exactly, so "the result is unchanged" is checked against ``formation.sim``.
 """
 
@@ -33,7 +32,6 @@ from e2e_helpers import (
     TickWatch,
     alive_keys,
     cmdline,
-    foreign_session,
     free_endpoint,
     listening_peer,
     processes_with_arg,
@@ -366,13 +364,13 @@ def test_two_runs_in_one_zenoh_network_do_not_interfere(launch: Callable[..., Fo
     ns_a, ns_b = unique_ns("a"), unique_ns("b")
     ep_a, ep_b = free_endpoint(), free_endpoint()
     out_a, out_b = tmp_path / "a" / "run", tmp_path / "b" / "run"
-    run_a = launch(run_args(sc_a, out_a, namespace=ns_a, listen=ep_a), name="a")
-    # B's processes also connect to A's endpoint: gossip then meshes both runs into one network.
-    run_b = launch(run_args(sc_b, out_b, namespace=ns_b, listen=ep_b, connect=[ep_a]), name="b")
-
-    # A peer that knows only A's endpoint sees B's robots: the networks did merge.
-    with foreign_session(ep_a, ns_a) as session:
+    # A peer that only run A dials (it dials nobody itself) sees B's robots: the
+    # networks did merge. It listens before the runs start, so it cannot miss them.
+    with listening_peer(ns_a) as (session, peer):
         watch = TokenWatch(session, "*/alive/**")
+        run_a = launch(run_args(sc_a, out_a, namespace=ns_a, listen=ep_a, connect=[peer]), name="a")
+        # B's processes connect to A's endpoint: gossip then meshes both runs into one network.
+        run_b = launch(run_args(sc_b, out_b, namespace=ns_b, listen=ep_b, connect=[ep_a]), name="b")
         try:
             wait_for_tokens(watch, alive_keys(ns_a, N), STARTUP_S, run_a, gone_counts=True)
             wait_for_tokens(watch, alive_keys(ns_b, N), STARTUP_S, run_b, gone_counts=True)
