@@ -77,6 +77,7 @@ __all__ = [
 DEFAULT_FLUSH_INTERVAL_S = 0.2
 #: Samples a :class:`ZenohRecorder` channel holds: ~16 s of backlog at 1 000 msg/s.
 DEFAULT_CAPACITY = 16384
+#: How long a :class:`ZenohRecorder` sleeps when its channel is empty [s].
 DEFAULT_POLL_INTERVAL_S = 0.004
 MESSAGE_ENCODING = MessageEncoding.MessagePack  # "msgpack"
 NO_SCHEMA_ID = 0
@@ -466,8 +467,8 @@ class ZenohRecorder:
     (ZENOH.md, "head-of-line blocking"); a draining thread empties the channel
     every ``poll_interval_s`` and writes what it holds. Polling, not a blocking
     ``recv()`` per sample: a lockstep run delivers ~17 samples a step to the
-    recorder, and waking a Python thread for each one cost the 2-core machine
-    about a tenth of its lockstep throughput.
+    recorder, and a blocking receive wakes a Python thread (and hands over the
+    GIL) for each one, on a machine whose 2 cores the run already keeps busy.
 
     Parameters
     ----------
