@@ -148,8 +148,9 @@ def observer_controller_step(
 ) -> tuple[FloatArray, FloatArray]:
     r"""One forward-Euler step of (11) with the input estimate (20), and the own command (17).
 
-    The shared core of :func:`agent_step` (one robot) and :func:`team_step`
-    (the reference simulator, batched over robots). With :math:`m = \sigma_1(\hat x)`,
+    The shared core of :func:`team_step` (the reference simulator, batched
+    over robots) and, in its one-robot form :func:`_one_robot_step` (a scalar
+    ``index``; the same operations in the same order), of :func:`agent_step`. With :math:`m = \sigma_1(\hat x)`,
     :math:`W` of :func:`agents.controller.formation_feedforward` and
     :math:`s = \dot\sigma_{1,d} + k_{1,c}(\sigma_{1,d} - m) + k_{2,c} m`, (20) is
     :math:`\hat u = W + s - k_{2,c}\hat x` (:func:`agents.controller.input_estimates`), so
@@ -214,7 +215,7 @@ def _add_on_every_row(out: FloatArray, v: FloatArray) -> None:
     n_rows, dim = out.shape[-2:]
     if dim == 2 and out.flags.c_contiguous:
         rows = out.view(np.complex128)  # (..., N, 1)
-        rows += (v[..., 0] + 1j * v[..., 1])[..., None, None]
+        rows += np.ascontiguousarray(v).view(np.complex128)[..., None, :]  # (..., 1, 1)
     else:
         out += (v @ row_tiling(n_rows, dim)).reshape(out.shape)
 
