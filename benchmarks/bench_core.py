@@ -36,7 +36,7 @@ from agents.observer import agent_step  # noqa: E402
 from agents.references import CirclePath, OffsetFormation, circle_offsets, desired  # noqa: E402
 from agents.tasks import FloatArray  # noqa: E402
 from benchmarks._dense import DenseAgentStep  # noqa: E402
-from formation import scenario as scenario_mod  # noqa: E402
+from experiment import scenario as scenario_mod  # noqa: E402
 from formation.sim import simulate  # noqa: E402
 
 DIM = 2

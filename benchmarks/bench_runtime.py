@@ -46,11 +46,11 @@ import zenoh  # noqa: E402
 
 from benchmarks.bench_core import machine_header  # noqa: E402
 from benchmarks.bench_core import ring_scenario_text as core_ring_text  # noqa: E402
-from formation import scenario as scenario_mod  # noqa: E402
-from formation.net import NetOptions, free_tcp_port, local_endpoint, open_session  # noqa: E402
-from formation.recording import read_recording  # noqa: E402
+from bus import keys  # noqa: E402
+from bus.net import NetOptions, free_tcp_port, local_endpoint, open_session  # noqa: E402
+from bus.recording import read_recording  # noqa: E402
+from experiment import scenario as scenario_mod  # noqa: E402
 from formation.sim import run as sim_run  # noqa: E402
-from topology import keys  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 DT_S = 0.05

@@ -9,8 +9,8 @@ from pathlib import Path
 
 import click
 
-from formation.net import NetOptions, zenoh_options
-from formation.scenario import Scenario, ScenarioError, TopologyWarning, load
+from bus.net import NetOptions, zenoh_options
+from experiment.scenario import Scenario, ScenarioError, TopologyWarning, load
 from topology.graph import ko_bound, satisfies_bound
 
 SCENARIO = click.argument("scenario", required=False, default="paper")

@@ -31,17 +31,13 @@ from typing import Any, Literal
 
 import zenoh
 
-from formation.net import NetOptions, listen_port, local_endpoint, open_session
-from formation.recording import Recorder, ZenohRecorder
-from formation.runtime import (
-    TokenWatch,
-    alive_key,
-    done_key,
-    link_state_fields,
-)
-from formation.scenario import BUILTIN, load
-from topology import keys, wire
-from topology.keys import ORCHESTRATOR_ROLE, WORLD_ROLE, agent_role
+from bus import keys, wire
+from bus.keys import ORCHESTRATOR_ROLE, WORLD_ROLE, agent_role, token_key
+from bus.liveliness import TokenWatch
+from bus.net import NetOptions, listen_port, local_endpoint, open_session
+from bus.recording import Recorder, ZenohRecorder
+from bus.wire import link_state_fields
+from experiment.scenario import BUILTIN, load
 
 LOG_TAIL_LINES = 25
 STOP_GRACE_S = 5.0
@@ -116,7 +112,7 @@ def _names(keys_: set[str], ns: str) -> str:
 class Orchestrator:
     def __init__(self, scenario_spec: str, out: Path, opts: RunOptions, net: NetOptions,
                  progress: Callable[[int, int], None] | None = None) -> None:
-        sc = load(scenario_spec).with_robot(opts.robot)
+        sc = load(scenario_spec, robot=opts.robot)
         self.sc, self.out, self.opts, self.net = sc, Path(out), opts, net
         self.spec = scenario_spec if scenario_spec in BUILTIN else str(Path(scenario_spec).resolve())
         self.ns = net.namespace
@@ -204,7 +200,7 @@ class Orchestrator:
         with open_session(net) as session:
             zrec = ZenohRecorder(session, keys.all_key(ns), recorder)
             zrec.start()
-            token = session.liveliness().declare_token(alive_key(ns, ORCHESTRATOR_ROLE))
+            token = session.liveliness().declare_token(token_key(ns, "alive", ORCHESTRATOR_ROLE))
             pub_topo = session.declare_publisher(keys.topology_key(ns),
                                                  congestion_control=zenoh.CongestionControl.BLOCK)
             pub_ctl = session.declare_publisher(keys.control_key(ns),
@@ -260,7 +256,7 @@ class Orchestrator:
     def _monitor(self, pub_topo: zenoh.Publisher, ticks: zenoh.handlers.Handler[zenoh.Sample],
                  done: TokenWatch) -> None:
         sc, ns = self.sc, self.ns
-        want_done = {done_key(ns, WORLD_ROLE)} | {done_key(ns, agent_role(i))
+        want_done = {token_key(ns, "done", WORLD_ROLE)} | {token_key(ns, "done", agent_role(i))
                                                    for i in range(1, sc.n_agents + 1)}
         last_step, last_change = -1, time.monotonic()
         limit = self.opts.stall_timeout + (sc.duration if self.opts.clock == "real" else 0.0)

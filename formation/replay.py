@@ -8,13 +8,12 @@ from typing import Any
 
 import numpy as np
 
+from bus import wire
+from bus.keys import parse_agent_key, truth_key
+from bus.recording import read_recording
+from experiment.scenario import Scenario
 from formation import metrics
-from formation.recording import read_recording
-from formation.scenario import Scenario
 from formation.sim import Trace, scenario_summary
-from topology import wire
-from topology.keys import parse_agent_key, truth_key
-from world.node import MAX_STEP_AHEAD
 
 
 def trace_from_recording(path: str | Path, scenario: Scenario, namespace: str) -> tuple[Trace, dict[str, Any]]:
@@ -82,7 +81,7 @@ class SenderSteps:
 
     Zenoh keeps each publisher's order but not the order across publishers, so
     a robot's estimates are checked against its own previous step only: never
-    backwards (a forged past step), at most :data:`MAX_STEP_AHEAD` ahead. A
+    backwards (a forged past step), at most :data:`wire.MAX_STEP_AHEAD` ahead. A
     larger jump (a real-time robot that fell behind skips slots) is accepted
     once the sender's next estimate continues from it; a forged far-future
     step is never continued.
@@ -100,7 +99,7 @@ class SenderSteps:
         self.pending = None
         if step < self.last:
             return out
-        if step > self.last + MAX_STEP_AHEAD:
+        if step > self.last + wire.MAX_STEP_AHEAD:
             self.pending = (step, array)
             return out
         self.last = step

@@ -1,5 +1,7 @@
 """The reference simulator: the whole closed loop of N robots, every observer included.
 
+Floor 5 (the application). No Zenoh, no processes: the same maths as the robots.
+
 Vectorized over robots: one ``(N, N, n)`` estimate array and no Python loop over
 robots or neighbours in a step. Forward Euler with the scenario's ``dt``; at each
 :math:`t_k = k\\,dt`:
@@ -29,9 +31,8 @@ import numpy as np
 from agents.controller import centralized_input
 from agents.observer import team_step
 from agents.tasks import FloatArray
+from experiment.scenario import Scenario
 from formation import metrics
-from formation.scenario import Scenario
-from topology.crng import position_noise
 from topology.graph import ko_bound
 
 # Estimates kept in the trace at most (floats): beyond this xhat is decimated in time.
@@ -74,14 +75,6 @@ class Trace:
             return cls(**{k: data[k] for k in cls.__dataclass_fields__})
 
 
-def measured_positions(scenario: Scenario, x: FloatArray, step: int) -> FloatArray:
-    """What the robots' localization reports at ``step``: true position plus seeded noise."""
-    if scenario.position_std == 0.0:
-        return x
-    robots = np.arange(1, scenario.n_agents + 1)
-    return x + position_noise(scenario.seed, robots, step, scenario.dim, scenario.position_std)
-
-
 def xhat_stride(scenario: Scenario) -> int:
     per_step = scenario.n_agents**2 * scenario.dim
     return max(1, int(np.ceil((scenario.n_steps + 1) * per_step / XHAT_BUDGET_FLOATS)))
@@ -119,7 +112,7 @@ def simulate(
     report_every = max(1, K // 100)
 
     for k in range(K + 1):
-        y = measured_positions(scenario, x[k], k)
+        y = scenario.measured(x[k], k)
         if centralized:
             xhat = np.broadcast_to(y, (n, n, d))
         diff = xhat - x[k]

@@ -14,7 +14,7 @@ Nothing here is a test. The pieces:
   :func:`kill_tree`;
 * Zenoh: :func:`listening_peer` (a peer of our own that a run dials),
   :func:`alive_keys` (the liveliness tokens of a run's world and robots) and
-  :func:`wait_for_tokens` (with a :class:`formation.runtime.TokenWatch`),
+  :func:`wait_for_tokens` (with a :class:`bus.liveliness.TokenWatch`),
   :class:`TickWatch` (the newest tick of the run's world);
 * :func:`wait_until`: poll a condition with a deadline (never a bare sleep).
 """
@@ -38,12 +38,12 @@ from typing import Any
 
 import zenoh
 
-from formation.net import NetOptions, free_tcp_port, local_endpoint, open_session
-from formation.runtime import TokenWatch
-from formation.scenario import load
+from bus import keys, wire
+from bus.liveliness import TokenWatch
+from bus.net import NetOptions, free_tcp_port, local_endpoint, open_session
+from experiment.scenario import load
 from formation.sim import Trace
 from formation.sim import run as simulate_run
-from topology import keys, wire
 
 # --------------------------------------------------------------------------- scenarios
 
@@ -400,9 +400,9 @@ def listening_peer(namespace: str = "formation") -> Iterator[tuple[zenoh.Session
 
 def alive_keys(namespace: str, n_agents: int, *, world: bool = True) -> set[str]:
     """Liveliness tokens of a run's robots 1..N (and its world)."""
-    out = {keys.alive_key(namespace, i) for i in range(1, n_agents + 1)}
+    out = {keys.token_key(namespace, "alive", keys.agent_role(i)) for i in range(1, n_agents + 1)}
     if world:
-        out.add(keys.world_alive_key(namespace))
+        out.add(keys.token_key(namespace, "alive", keys.WORLD_ROLE))
     return out
 
 

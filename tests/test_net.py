@@ -19,7 +19,9 @@ import pytest
 import zenoh
 from click.testing import CliRunner
 
-from formation.net import (
+from bus import keys
+from bus.keys import estimate_key
+from bus.net import (
     DEFAULT_LISTEN,
     NetOptions,
     free_tcp_port,
@@ -32,9 +34,7 @@ from formation.net import (
     wait_for_subscribers,
     zenoh_options,
 )
-from topology import keys
-from topology.keys import estimate_key
-from topology.wire import decode_estimate, encode_estimate
+from bus.wire import decode_estimate, encode_estimate
 
 pytestmark = pytest.mark.timeout(30)
 
@@ -314,7 +314,7 @@ def test_port_in_use_fails_to_open() -> None:
 _CHILD = """
 import sys
 import zenoh
-from formation.net import NetOptions, install_sigterm_handler, open_session
+from bus.net import NetOptions, install_sigterm_handler, open_session
 
 install_sigterm_handler()
 try:
@@ -367,13 +367,19 @@ def test_every_key_is_a_valid_zenoh_key_expression(ns: str) -> None:
         keys.estimate_key,
         keys.cmd_key,
         keys.status_key,
-        keys.alive_key,
         keys.pose_key,
         keys.proximity_key,
     ]
-    builders_ns = [keys.world_alive_key, keys.tick_key, keys.topology_key, keys.control_key, keys.all_key]
-    exprs = [b(ns, 17) for b in builders_i] + [b(ns) for b in builders_ns] + [keys.agent_alive_pattern(ns)]
+    builders_ns = [keys.tick_key, keys.truth_key, keys.topology_key, keys.control_key, keys.all_key,
+                   keys.status_pattern]
+    tokens = [keys.token_key(ns, state, role) for state in keys.TOKEN_STATES
+              for role in (keys.agent_role(17), keys.WORLD_ROLE, keys.ORCHESTRATOR_ROLE)]
+    patterns = [keys.token_pattern(ns, state) for state in keys.TOKEN_STATES]
+    exprs = [b(ns, 17) for b in builders_i] + [b(ns) for b in builders_ns] + tokens + patterns
     for expr in exprs:
         assert str(zenoh.KeyExpr(expr)) == expr
     assert zenoh.KeyExpr(keys.all_key(ns)).intersects(zenoh.KeyExpr(keys.estimate_key(ns, 1)))
-    assert zenoh.KeyExpr(keys.agent_alive_pattern(ns)).intersects(zenoh.KeyExpr(keys.alive_key(ns, 2)))
+    alive_2 = keys.token_key(ns, "alive", keys.agent_role(2))
+    assert zenoh.KeyExpr(keys.token_pattern(ns, "alive")).intersects(zenoh.KeyExpr(alive_2))
+    assert not zenoh.KeyExpr(keys.token_pattern(ns, "ready")).intersects(zenoh.KeyExpr(alive_2))
+    assert zenoh.KeyExpr(keys.status_pattern(ns)).intersects(zenoh.KeyExpr(keys.status_key(ns, 3)))

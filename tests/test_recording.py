@@ -16,7 +16,7 @@ import msgpack
 import pytest
 import zenoh
 
-from formation.recording import (
+from bus.recording import (
     InvalidRecordingError,
     Recorder,
     RecorderClosedError,
@@ -123,7 +123,7 @@ def test_rejects_bad_input(tmp_path: Path) -> None:
 _CHILD = textwrap.dedent(
     """
     import sys, time
-    from formation.recording import Recorder
+    from bus.recording import Recorder
 
     rec = Recorder(sys.argv[1], flush_interval_s=0.05)
     last = -1

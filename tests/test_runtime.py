@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 import zenoh
 
-from formation.net import NetOptions, free_tcp_port, local_endpoint, open_session
-from formation.scenario import load
+from bus import keys, wire
+from bus.net import NetOptions, free_tcp_port, local_endpoint, open_session
+from experiment.scenario import load
 from formation.sim import Trace, simulate
-from topology import keys, wire
 
 pytestmark = pytest.mark.e2e
 
@@ -258,7 +258,7 @@ avoidance = {avoidance}
 
 def _closest_centres(recording: Path) -> float:
     """Smallest distance between the two robots' body centres over a run, from the true poses."""
-    from formation.recording import read_recording
+    from bus.recording import read_recording
     from world.motion import OFFSET_M
 
     best = np.inf

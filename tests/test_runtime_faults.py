@@ -48,10 +48,10 @@ from e2e_helpers import (
     write_scenario,
 )
 
-from formation.recording import keys_in, read_recording
-from formation.runtime import TokenWatch
+from bus import keys, wire
+from bus.liveliness import TokenWatch
+from bus.recording import keys_in, read_recording
 from formation.sim import Trace
-from topology import keys, wire
 
 STARTUP_S = 40.0  # spawning 5-6 Python processes on 2 busy cores
 N = 4

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from agents.references import Waypoints
+from experiment.scenario import ScenarioError, TopologyWarning, load, loads, parse
 from formation import sim
-from formation.scenario import ScenarioError, TopologyWarning, load, loads, parse
 from topology.generators import ring
 from topology.schedule import LinkFault
 
@@ -46,7 +46,8 @@ def test_parse_fields(scenario_doc: Doc) -> None:
     sc = parse(doc, "doc.toml")
     assert sc.source == "doc.toml" and sc.position_std == 0.01 and sc.seed == 3
     assert sc.tolerance == 0.01  # default
-    assert sc.schedule.faults == (LinkFault((2, 1), 1.0, 2.0, "drop"), LinkFault((3, 4), 0.5, 5.05, "loss", 0.25))
+    assert sc.schedule.faults == (LinkFault((2, 1), 1.0, 2.0, "drop"),
+                                  LinkFault((3, 4), 0.5, float("inf"), "loss", 0.25))
     assert [at for at, _ in sc.schedule.graphs()] == [0.0, 2.5]
     assert sc.schedule.graph_at(3.0).edges == ((1, 2), (2, 3), (3, 4))
     (f,) = sc.actuator_faults
@@ -161,7 +162,7 @@ def test_bad_toml() -> None:
 
 
 def test_errors_from_a_file_name_the_file(tmp_path: Path) -> None:
-    text = (Path(__file__).parent.parent / "formation" / "scenarios" / "paper.toml").read_text()
+    text = (Path(__file__).parent.parent / "experiment" / "scenarios" / "paper.toml").read_text()
     bad = tmp_path / "typo.toml"
     bad.write_text(text.replace("\nk2c = 0.5", "\nk2c = 0.5\nkx = 1.0"))
     with pytest.raises(ScenarioError, match=re.escape(str(bad)) + r": unknown key 'gains\.kx'"):
@@ -193,31 +194,32 @@ def _still_runs(sc) -> None:
 
 def test_warning_disconnected_at_start(scenario_doc: Doc) -> None:
     doc = scenario_doc(topology={"edges": [[1, 2], [3, 4]]})
-    sc = _parse_warning(doc, r"warn\.toml: the undirected topology in force at t=0 s is not connected.*Remark 6\.1")
+    sc = _parse_warning(
+        doc, r"warn\.toml: the undirected graph in force from t = 0 s to the end is not connected.*Remark 6\.1")
     _still_runs(sc)
 
 
 def test_warning_disconnected_at_switch(scenario_doc: Doc) -> None:
     doc = scenario_doc()
     doc["topology"]["switch"] = [{"at": 2.5, "edges": [[1, 2], [3, 4]]}, {"at": 4.0, "edges": [[1, 2], [2, 3], [3, 4]]}]
-    sc = _parse_warning(doc, r"undirected topology in force at t=2\.5 s is not connected.*Remark 6\.1")
+    sc = _parse_warning(doc, r"undirected graph in force from t = 2\.5 s to 4 s is not connected.*Remark 6\.1")
     _still_runs(sc)
 
 
 def test_warning_directed_unbalanced_at_start(scenario_doc: Doc) -> None:
     doc = scenario_doc(topology={"directed": True, "edges": [[1, 2], [2, 3], [3, 4]]})
     sc = _parse_warning(
-        doc, r"directed topology in force at t=0 s is not strongly connected and not balanced.*Remark 6\.1")
+        doc, r"directed graph in force from t = 0 s to the end is not strongly connected and not balanced.*Remark 6\.1")
     _still_runs(sc)
     doc = scenario_doc(topology={"directed": True, "edges": [[1, 2], [2, 3], [3, 4], [4, 1], [1, 3]]})
-    sc = _parse_warning(doc, r"directed topology in force at t=0 s is not balanced.*Remark 6\.1")
+    sc = _parse_warning(doc, r"directed graph in force from t = 0 s to the end is not balanced.*Remark 6\.1")
     _still_runs(sc)
 
 
 def test_warning_directed_unbalanced_at_switch(scenario_doc: Doc) -> None:
     doc = scenario_doc(topology={"directed": True, "edges": [[1, 2], [2, 3], [3, 4], [4, 1]],
                                  "switch": [{"at": 1.5, "edges": [[1, 2], [2, 3], [3, 4], [4, 1], [2, 4]]}]})
-    sc = _parse_warning(doc, r"directed topology in force at t=1\.5 s is not balanced.*Remark 6\.1")
+    sc = _parse_warning(doc, r"directed graph in force from t = 1\.5 s to the end is not balanced.*Remark 6\.1")
     _still_runs(sc)
 
 

@@ -17,8 +17,8 @@ from hypothesis import strategies as st
 from agents.controller import Desired, Gains, control_input
 from agents.observer import agent_step, consensus_sum, consensus_sum_graph, observer_rate, team_step
 from agents.tasks import j2_dense
+from experiment.scenario import Scenario, load, loads, parse
 from formation import metrics, sim
-from formation.scenario import Scenario, load, loads, parse
 from topology.generators import line, random_connected, ring, star
 from topology.schedule import Schedule
 

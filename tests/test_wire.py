@@ -1,4 +1,4 @@
-"""Tests of topology.wire: round trips, every rejection reason, fuzzing."""
+"""Tests of bus.wire: round trips, every rejection reason, fuzzing."""
 
 from __future__ import annotations
 
@@ -13,8 +13,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from topology import keys, wire
-from topology.wire import (
+from bus import keys, wire
+from bus.wire import (
     REASONS,
     SCHEMA_VERSION,
     Estimate,
@@ -536,13 +536,13 @@ def test_fuzz_byte_flips(position: int, value: int) -> None:
     _only_message_errors(bytes(payload))
 
 
-# --- topology.keys (the keys the messages travel on) --------------------------
+# --- bus.keys (the keys the messages travel on) --------------------------
 
 _BUILDERS = {
     "estimate": keys.estimate_key,
     "cmd": keys.cmd_key,
     "status": keys.status_key,
-    "alive": keys.alive_key,
+    "alive": lambda ns, i: keys.token_key(ns, "alive", keys.agent_role(i)),
     "pose": keys.pose_key,
     "proximity": keys.proximity_key,
 }
@@ -552,8 +552,19 @@ def test_key_builders() -> None:
     assert keys.estimate_key("formation", 3) == "formation/agent/3/estimate"
     assert keys.cmd_key("f", 1) == "f/agent/1/cmd"
     assert keys.status_key("f", 2) == "f/agent/2/status"
-    assert keys.alive_key("f", 4) == "f/alive/agent/4"
-    assert keys.world_alive_key("f") == "f/alive/world"
+    assert keys.token_key("f", "alive", keys.agent_role(4)) == "f/alive/agent/4"
+    assert keys.token_key("f", "done", keys.WORLD_ROLE) == "f/done/world"
+    assert keys.token_pattern("f", "ready") == "f/ready/**"
+    assert keys.estimate_selector("f", 2, 7) == "f/agent/2/estimate?step=7"
+    assert keys.status_pattern("f") == "f/agent/*/status"
+    assert keys.truth_key("f") == "f/world/truth"
+    assert keys.role_of_token("lab/a", "lab/a/ready/agent/12") == "agent/12"
+    assert keys.role_label(keys.role_of_token("f", "f/alive/world")) == "world"
+    assert keys.role_label("agent/3") == "robot 3"
+    with pytest.raises(ValueError, match="token state"):
+        keys.token_key("f", "gone", "world")
+    with pytest.raises(ValueError, match="not in namespace"):
+        keys.role_of_token("g", "f/alive/world")
     assert keys.pose_key("f", 5) == "f/world/pose/5"
     assert keys.proximity_key("f", 6) == "f/world/proximity/6"
     assert keys.tick_key("f") == "f/world/tick"

@@ -1,5 +1,7 @@
 r"""Communication graphs, their Laplacian, the paper's conditions and the gain bound (33).
 
+Floor 1 (pure): numpy in, numpy out.
+
 Robots are 1-based wherever a user sees them (edges, ids); arrays are 0-based.
 Edge ``[a, b]``: undirected, a and b exchange estimates; directed, information
 flows from a to b (b receives from a), so :math:`a_{ba} = 1`.
@@ -78,6 +80,17 @@ class Graph:
         recv, send = np.nonzero(a)
         edges = [(int(j) + 1, int(i) + 1) for i, j in zip(recv, send, strict=True)]
         return cls.from_edges(a.shape[0], edges, directed)
+
+    def without(self, links: Iterable[Sequence[int]]) -> Graph:
+        """The same graph with the given links removed, both directions (a link fault acts on both).
+
+        ``links`` are ``[a, b]`` pairs in any order; pairs that are not edges are ignored.
+        """
+        cut = {(min(int(a), int(b)), max(int(a), int(b))) for a, b in links}
+        if not cut:
+            return self
+        kept = [e for e in self.edges if (min(e), max(e)) not in cut]
+        return Graph(self.n_agents, self.directed, tuple(kept))
 
     def adjacency(self) -> NDArray[np.float64]:
         """``A`` (N, N): ``a_ij = 1`` iff robot i receives from robot j (a fresh copy)."""

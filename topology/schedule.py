@@ -1,5 +1,7 @@
 """Time-varying link state: topology switches, link drop windows and seeded message loss.
 
+Floor 1 (pure): no Zenoh, no clock; times are arguments.
+
 The reference simulator and every robot process decide with the same functions
 whether a message crosses a link at a step, so a distributed run reproduces the
 simulator's losses exactly.
@@ -97,6 +99,14 @@ class LinkState:
         p = self.loss_p(sender, receiver)
         return not (p > 0.0 and bool(message_lost(seed, sender, receiver, step, p)))
 
+    def effective_graph(self) -> Graph:
+        """The graph whose links can carry messages in this epoch: dropped links (and loss p = 1) removed.
+
+        A lossy link with p < 1 stays: it carries a message at some steps.
+        """
+        cut = set(self.dropped) | {link for link, _ in self.loss if self.loss_p(*link) >= 1.0}
+        return self.graph.without(cut)
+
     def adjacency(self, step: int, seed: int) -> NDArray[np.float64]:
         """``a_ij = 1`` iff robot i receives robot j's estimate of ``step`` (vectorized :meth:`delivered`)."""
         a = self.graph.adjacency()
@@ -136,7 +146,7 @@ class Schedule:
         object.__setattr__(self, "switches", switches)
         edges = {0.0} | {s.at for s in switches} | {f.start for f in self.faults} | {
             f.end for f in self.faults}
-        times = tuple(sorted(t for t in edges if t >= 0.0))
+        times = tuple(sorted(t for t in edges if 0.0 <= t < np.inf))
         states = tuple(self._build(epoch, t) for epoch, t in enumerate(times))
         object.__setattr__(self, "_times", times)
         object.__setattr__(self, "_states", states)
@@ -165,6 +175,12 @@ class Schedule:
     def change_times(self) -> tuple[float, ...]:
         """Start time of every epoch."""
         return self._times
+
+    def windows(self, until: float) -> list[tuple[float, float, LinkState]]:
+        """``(start, end, state)`` of every epoch that begins before ``until`` [s], its end clipped to it."""
+        starts = [t for t in self._times if t < until] or [0.0]
+        ends = [*starts[1:], until]
+        return [(a, b, self.state_at(a)) for a, b in zip(starts, ends, strict=True)]
 
     def state_at(self, t: float) -> LinkState:
         """The link state in force at ``t`` (epoch 0 before the first change)."""

@@ -1,15 +1,18 @@
 """The world process: pymunk bodies, noisy poses, the lockstep clock.
 
-``formation world [SCENARIO]``. Publishes, for every robot i and step k, its
-measured position on ``<ns>/world/pose/<i>`` (true position plus the seeded
-noise of :func:`formation.sim.measured_positions`, the very function the
-reference simulator uses), the relative positions of the robots within the
-sensing radius on ``<ns>/world/proximity/<i>``, the true state of all robots
-on ``<ns>/world/truth`` (for the recording) and a tick on ``<ns>/world/tick``.
+Floor 4 (a process): the one module of ``world/`` that touches Zenoh, on the
+lifecycle of :class:`bus.node.Node`. ``formation world [SCENARIO]``.
+
+Publishes, for every robot i and step k, its measured position on
+``<ns>/world/pose/<i>`` (true position plus the seeded noise of
+:func:`world.sensing.measured_positions`, the very function the reference
+simulator uses), the relative positions of the robots within the sensing
+radius on ``<ns>/world/proximity/<i>``, the true state of all robots on
+``<ns>/world/truth`` (for the recording) and a tick on ``<ns>/world/tick``.
 Proximity is published only when the scenario's collision avoidance is on
-(``[world] avoidance``), the one consumer of that sensor.
-It applies each robot's command from ``<ns>/agent/<i>/cmd`` (actuator faults
-act here, on the applied input only) and steps the physics.
+(``[world] avoidance``), the one consumer of that sensor. It applies each
+robot's command from ``<ns>/agent/<i>/cmd`` (actuator faults act here, on the
+applied input only) and steps the physics.
 
 ``sim`` clock: step k+1 starts once every robot's command of step k arrived
 (or after ``step_timeout``; the missing robot's command is zero and counted).
@@ -22,108 +25,73 @@ from __future__ import annotations
 
 import sys
 import time
-from collections import Counter
 from dataclasses import dataclass
-from typing import Literal
 
 import click
 import numpy as np
 import zenoh
 
-from formation.net import NetOptions, install_sigterm_handler, zenoh_options
-from formation.runtime import (
-    Mailbox,
-    ParentWatch,
-    StepBuffer,
-    StopRun,
-    TokenWatch,
-    alive_key,
-    child_options,
-    done_key,
-    load_child_scenario,
-    ready_key,
-    run_child,
-    undeclare_all,
-)
-from formation.scenario import Scenario
-from formation.sim import measured_positions
-from topology import keys, wire
-from topology.keys import ORCHESTRATOR_ROLE, WORLD_ROLE, agent_role
+from bus import keys, wire
+from bus.mailbox import Message, StepBuffer
+from bus.net import NetOptions, install_sigterm_handler, zenoh_options
+from bus.node import Node, NodeOptions, child_options, load_child_scenario, run_node
+from experiment.scenario import Scenario
 from world.physics import World
 
-# A command is a map of 6 fields and n floats: a few hundred bytes at most.
-CMD_MAX_BYTES = 4096
-# A robot is never more than this many steps ahead of the world.
-MAX_STEP_AHEAD = 4
+
+@dataclass(frozen=True, kw_only=True)
+class WorldOptions(NodeOptions):
+    """Settings of the world process besides the scenario and the network.
+
+    Parameters
+    ----------
+    cmd_timeout : float or None
+        Real time: a robot whose newest command is older than this gets zero [s]; default 3 dt.
+    """
+
+    cmd_timeout: float | None = None
 
 
-@dataclass(frozen=True)
-class WorldOptions:
-    clock: Literal["sim", "real"] = "sim"
-    step_timeout: float = 2.0
-    cmd_timeout: float | None = None  # real time: a command older than this is zero [s]; default 3 dt
-    startup_timeout: float = 30.0
-    parent_pid: int | None = None
+class WorldNode(Node):
+    """The world's Zenoh adapter around :class:`world.physics.World`."""
 
-
-class WorldNode:
     def __init__(self, session: zenoh.Session, sc: Scenario, opts: WorldOptions, ns: str) -> None:
-        self.s, self.sc, self.opts, self.ns = session, sc, opts, ns
+        super().__init__(session, ns, opts, role=keys.WORLD_ROLE)
+        self.sc, self.opts = sc, opts
         self.n = sc.n_agents
         self.world = World(sc.initial_positions, robot=sc.world.robot,
                            initial_headings=np.full(self.n, sc.world.initial_heading),
-                           substeps=sc.world.substeps, collisions=sc.world.collisions)
-        self.mailbox = Mailbox()
-        self.parent = ParentWatch(opts.parent_pid)
-        self.rejected: Counter[str] = Counter()
+                           substeps=sc.world.substeps, collisions=sc.world.collisions, dim=sc.dim)
         self.missing = 0
-        self.cmds = {i: StepBuffer(MAX_STEP_AHEAD) for i in range(1, self.n + 1)}
-        self.step = 0
+        self.cmds = {i: StepBuffer(wire.MAX_STEP_AHEAD) for i in range(1, self.n + 1)}
         self.cmd_time: dict[int, float] = {}
-        self.start: dict | None = None
-        self.stop_requested = False
         # One subscriber per robot, so the key a command came on is known and
         # checked against the id inside it.
-        self.subs = [session.declare_subscriber(keys.cmd_key(ns, i), self.mailbox.handler(f"cmd/{i}", CMD_MAX_BYTES))
-                     for i in range(1, self.n + 1)]
-        self.subs.append(session.declare_subscriber(keys.control_key(ns), self.mailbox.handler("control", 65536)))
-        congestion = (zenoh.CongestionControl.BLOCK if opts.clock == "sim"
-                      else zenoh.CongestionControl.DROP)
-
-        def pub(key: str) -> zenoh.Publisher:
-            return session.declare_publisher(key, congestion_control=congestion)
-
-        self.pub_pose = [pub(keys.pose_key(ns, i)) for i in range(1, self.n + 1)]
+        for i in range(1, self.n + 1):
+            self.subscribe(keys.cmd_key(ns, i), f"cmd/{i}", wire.CMD_MAX_BYTES)
+        self.pub_pose = [self.publisher(keys.pose_key(ns, i)) for i in range(1, self.n + 1)]
         # The "laser" serves the robots' collision avoidance; with avoidance off
-        # nobody reads it, and each message costs every step on 2 cores.
+        # nobody reads it, and each message costs every step.
         self.proximity_on = sc.world.avoidance_on
-        self.pub_prox = [pub(keys.proximity_key(ns, i)) for i in range(1, self.n + 1)]
-        self.pub_truth = pub(keys.truth_key(ns))
-        self.pub_tick = pub(keys.tick_key(ns))
-        self.token = session.liveliness().declare_token(alive_key(ns, WORLD_ROLE))
-        self.ready_token: zenoh.LivelinessToken | None = None
-        self.done_token: zenoh.LivelinessToken | None = None
+        self.pub_prox = ([self.publisher(keys.proximity_key(ns, i)) for i in range(1, self.n + 1)]
+                         if self.proximity_on else [])
+        self.pub_truth = self.publisher(keys.truth_key(ns))
+        self.pub_tick = self.publisher(keys.tick_key(ns))
 
-    def process_mail(self) -> None:
-        for _, count in self.mailbox.take_oversize().items():
-            self.rejected["too_large"] += count
-        for m in self.mailbox.drain():
-            if m.source == "control":
-                try:
-                    msg = wire.decode(m.payload, kind="control")
-                except wire.MessageError as exc:
-                    self.rejected[f"control_{exc.reason}"] += 1
-                    continue
-                if msg["cmd"] == "start":
-                    self.start = msg
-                else:
-                    self.stop_requested = True
-                continue
+    # ------------------------------------------------------------------ mail
+    def peers(self) -> list[str]:
+        return [*(keys.agent_role(i) for i in range(1, self.n + 1)), keys.ORCHESTRATOR_ROLE]
+
+    def reason_prefix(self, source: str) -> str:
+        return "" if source.startswith("cmd/") else f"{source}_"
+
+    def on_message(self, m: Message) -> None:
+        if m.source.startswith("cmd/"):
             self._on_cmd(int(m.source[4:]), m.payload)
 
     def _on_cmd(self, i: int, payload: bytes) -> None:
         try:
-            msg = wire.decode(payload, kind="cmd", sender=i, n_agents=self.n, max_bytes=CMD_MAX_BYTES)
+            msg = wire.decode(payload, kind="cmd", sender=i, n_agents=self.n, max_bytes=wire.CMD_MAX_BYTES)
             if len(msg["u"]) != self.sc.dim:
                 raise wire.MessageError("shape", f"u has {len(msg['u'])} components")
         except wire.MessageError as exc:
@@ -134,41 +102,16 @@ class WorldNode:
             return
         self.cmd_time[i] = time.monotonic()
 
-    def wait_mail(self, timeout: float, wanted: dict[str, int] | None = None) -> None:
-        self.mailbox.wait(timeout, wanted)
-        self.process_mail()
-        if self.parent.gone():
-            raise StopRun("parent process is gone")
-        if self.stop_requested:
-            raise StopRun("stop requested")
-
-    def handshake(self) -> None:
-        want = [alive_key(self.ns, agent_role(i)) for i in range(1, self.n + 1)]
-        want.append(alive_key(self.ns, ORCHESTRATOR_ROLE))
-        watch = TokenWatch(self.s, f"{self.ns}/alive/**")
-        try:
-            missing = watch.wait_for(want, self.opts.startup_timeout, abort=self.parent.gone)
-        finally:
-            watch.close()
-        if missing:
-            raise RuntimeError(f"world: no sign of {', '.join(sorted(missing))}")
-        self.ready_token = self.s.liveliness().declare_token(ready_key(self.ns, WORLD_ROLE))
-        deadline = time.monotonic() + self.opts.startup_timeout
-        while self.start is None:
-            if time.monotonic() > deadline:
-                raise RuntimeError("world: no start command")
-            self.wait_mail(0.2)
-
+    # ------------------------------------------------------------------ publishing
     def publish(self, k: int) -> None:
         """Step k's poses (and proximity) for the robots, then truth and tick for the recorder.
 
-        What the robots wait for goes first, encoded before the first put: puts
-        in a burst share Zenoh's wake-ups of its sending thread (~12 us a put
-        instead of ~50 us for a lone one on this machine).
+        What the robots wait for goes first, encoded before the first put:
+        puts in a burst share Zenoh's wake-ups of its sending thread.
         """
         sc, t = self.sc, self.sc.time(k)
         x = self.world.positions()
-        y = measured_positions(sc, x, k)
+        y = sc.measured(x, k)
         theta = self.world.headings()
         out = [(self.pub_pose[i], wire.encode_pose(i + 1, k, t, y[i], float(theta[i]))) for i in range(self.n)]
         if self.proximity_on:
@@ -179,19 +122,15 @@ class WorldNode:
         self.pub_truth.put(wire.encode_truth(k, t, x, theta))
         self.pub_tick.put(wire.encode_tick(k, t))
 
-    def run(self) -> None:
-        self.handshake()
-        if self.opts.clock == "sim":
+    # ------------------------------------------------------------------ loops
+    def loop(self) -> None:
+        if self.options.clock == "sim":
             self.run_lockstep()
         else:
             self.run_realtime()
-        self.done_token = self.s.liveliness().declare_token(done_key(self.ns, WORLD_ROLE))
-        deadline = time.monotonic() + self.opts.startup_timeout
-        while time.monotonic() < deadline:
-            self.wait_mail(0.2)
 
     def run_lockstep(self) -> None:
-        sc = self.sc
+        sc, step_timeout = self.sc, self.options.step_timeout
         for k in range(sc.n_steps + 1):
             self.step = k
             self.publish(k)
@@ -202,9 +141,9 @@ class WorldNode:
             # already queued, and one decoding pass per step is cheaper than two.
             while not all(k in self.cmds[i] for i in self.cmds):
                 waited = time.monotonic() - start
-                if waited > self.opts.step_timeout:
+                if waited > step_timeout:
                     break
-                self.wait_mail(self.opts.step_timeout - waited,
+                self.wait_mail(step_timeout - waited,
                                {f"cmd/{i}": 1 for i, box in self.cmds.items() if k not in box})
             u = np.zeros((self.n, sc.dim))
             for i, box in self.cmds.items():
@@ -219,13 +158,8 @@ class WorldNode:
         t0 = float(self.start["t"])
         max_age = 3 * dt if self.opts.cmd_timeout is None else self.opts.cmd_timeout
         for k in range(sc.n_steps + 1):
-            slot = t0 + k * dt
             self.step = k
-            # Sleep through the period: waking for each message only to sleep
-            # again cost more CPU than the step itself; a stop is seen within dt.
-            if (remaining := slot - time.time()) > 0:
-                time.sleep(remaining)
-            self.wait_mail(0.0)
+            self.sleep_until(t0 + k * dt)
             self.publish(k)
             if k == sc.n_steps:
                 break
@@ -239,14 +173,11 @@ class WorldNode:
     def report(self) -> str:
         return f"missing commands {self.missing}, rejected {dict(self.rejected)}"
 
-    def close(self) -> None:
-        undeclare_all(*self.subs, self.ready_token, self.done_token, self.token)
-
 
 def main(sc: Scenario, opts: WorldOptions, net: NetOptions) -> int:
     """Run the world until the orchestrator says stop; returns the exit code."""
-    return run_child("world", f"scenario {sc.name}, robot {sc.world.robot}, clock {opts.clock}", net,
-                     lambda session: WorldNode(session, sc, opts, net.namespace))
+    return run_node("world", f"scenario {sc.name}, robot {sc.world.robot}, clock {opts.clock}", net,
+                    lambda session: WorldNode(session, sc, opts, net.namespace))
 
 
 @click.command("world")
@@ -257,5 +188,6 @@ def cli(scenario: str, clock: str, robot: str | None, step_timeout: float, start
     """The world process: pymunk bodies, noisy poses, the lockstep clock."""
     install_sigterm_handler()
     sc = load_child_scenario(scenario, robot)
-    opts = WorldOptions(clock, step_timeout, None, startup_timeout, parent_pid)
+    opts = WorldOptions(clock=clock, step_timeout=step_timeout, startup_timeout=startup_timeout,
+                        parent_pid=parent_pid)
     sys.exit(main(sc, opts, NetOptions.from_click(net_kwargs)))

@@ -1,7 +1,8 @@
 """Pure physics core of the world process: robots as bodies in a pymunk space.
 
-No Zenoh and no clock: :meth:`World.step` takes the time step as an argument,
-so the world process, a lockstep test and a replay all advance it the same way.
+Floor 1 (pure): numpy and pymunk, no Zenoh and no clock. :meth:`World.step`
+takes the time step as an argument, so the world process, a lockstep test and
+a replay all advance it the same way.
 
 Two robot models are offered:
 
@@ -15,7 +16,8 @@ Two robot models are offered:
     Ideal single integrators (1), :math:`x_i^+ = x_i + \\Delta t\\, u_i`.
     Without collisions the positions are integrated here in numpy, so the
     result is bit-for-bit the explicit Euler step a pure-numpy reference
-    simulator computes.
+    simulator computes; they may then live in any dimension n >= 1 (pymunk,
+    which is planar, only mirrors them when n = 2).
 
 Robots are numbered from 1 for users (messages, logs, :meth:`World.proximity`)
 and from 0 in the arrays returned by the methods.
@@ -77,7 +79,7 @@ class World:
 
     Parameters
     ----------
-    initial_positions : array_like, shape (N, 2)
+    initial_positions : array_like, shape (N, dim)
         Initial *state points* in metres: offset points for ``"unicycle"``,
         centres for ``"point"``.
     robot : {"unicycle", "point"}, optional
@@ -92,7 +94,8 @@ class World:
         Whether robots collide. Default: on for ``"unicycle"``, off for
         ``"point"`` (the paper's model has no bodies).
     dim : int, optional
-        Dimension of the workspace; only 2 is supported.
+        Dimension of the workspace: 2, or any n >= 1 for ``"point"`` robots
+        without collisions.
     offset : float, optional
         Offset distance d of the unicycle state point, metres.
     wheel_base : float, optional
@@ -104,7 +107,7 @@ class World:
     ------
     ValueError
         On a bad shape, non-finite value, unknown robot model, ``substeps < 1``
-        or ``dim != 2``; the message names the argument.
+        or a ``dim`` the model cannot live in; the message names the argument.
     """
 
     def __init__(
@@ -120,10 +123,10 @@ class World:
         wheel_base: float = WHEEL_BASE_M,
         max_wheel_speed: float = MAX_WHEEL_SPEED_M_S,
     ) -> None:
-        if dim != 2:
-            raise ValueError(f"dim must be 2 (planar robots), got {dim!r}")
         if robot not in get_args(RobotModel):
             raise ValueError(f"robot must be one of {get_args(RobotModel)}, got {robot!r}")
+        if isinstance(dim, bool) or not isinstance(dim, int | np.integer) or dim < 1:
+            raise ValueError(f"dim must be an integer >= 1, got {dim!r}")
         if isinstance(substeps, bool) or not isinstance(substeps, int | np.integer):
             raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
         if substeps < 1:
@@ -138,7 +141,7 @@ class World:
 
         pos = np.asarray(initial_positions, dtype=float)
         if pos.ndim != 2 or pos.shape[0] < 1:
-            raise ValueError(f"initial_positions must have shape (N, 2), got {pos.shape}")
+            raise ValueError(f"initial_positions must have shape (N, {dim}), got {pos.shape}")
         if pos.shape[1] != dim:
             raise ValueError(
                 f"initial_positions must have shape (N, {dim}) for dim={dim}, got {pos.shape}"
@@ -157,22 +160,29 @@ class World:
 
         self._robot: RobotModel = robot
         self._n = n
+        self._dim = int(dim)
         self._substeps = int(substeps)
         self._collisions = bool(robot == "unicycle" if collisions is None else collisions)
+        if dim != 2 and (robot == "unicycle" or self._collisions):
+            what = "unicycle robots" if robot == "unicycle" else "robot-robot collisions"
+            raise ValueError(f"dim must be 2 for {what} (pymunk is planar), got {dim}")
         self._offset = float(offset)
         self._wheel_base = float(wheel_base)
         self._max_wheel_speed = float(max_wheel_speed)
-        self._commands = np.zeros((n, 2))
+        self._commands = np.zeros((n, self._dim))
         # Point robots without contacts are integrated here, exactly; pymunk
-        # only mirrors their positions (for queries and drawing).
+        # only mirrors their positions (for drawing) when they are planar.
         self._manual = robot == "point" and not self._collisions
+        self._x = pos.copy() if self._manual else None
 
         centres = axle_from_offset(pos, theta, self._offset) if robot == "unicycle" else pos
         self._space = pymunk.Space()
+        self._bodies: list[pymunk.Body] = []
+        if self._dim != 2:
+            return
         self._space.gravity = (0.0, 0.0)
         self._space.damping = 1.0
         self._space.collision_slop = COLLISION_SLOP_M
-        self._bodies: list[pymunk.Body] = []
         for i in range(n):
             body = self._make_body(i)
             body.position = (float(centres[i, 0]), float(centres[i, 1]))
@@ -238,6 +248,11 @@ class World:
         return self._robot
 
     @property
+    def dim(self) -> int:
+        """Dimension n of the positions."""
+        return self._dim
+
+    @property
     def collisions(self) -> bool:
         """Whether robot-robot contacts are simulated."""
         return self._collisions
@@ -254,7 +269,7 @@ class World:
 
         Parameters
         ----------
-        commands : array_like, shape (N, 2)
+        commands : array_like, shape (N, dim)
             Single-integrator velocities of the state points, m/s (row i is
             robot i+1's output of the controller (17)).
         dt : float
@@ -269,8 +284,8 @@ class World:
         :mod:`world.motion`), and then corrected by the contact solver.
         """
         u = np.asarray(commands, dtype=float)
-        if u.shape != (self._n, 2):
-            raise ValueError(f"commands must have shape ({self._n}, 2), got {u.shape}")
+        if u.shape != (self._n, self._dim):
+            raise ValueError(f"commands must have shape ({self._n}, {self._dim}), got {u.shape}")
         if not np.all(np.isfinite(u)):
             raise ValueError("commands must be finite (no NaN or inf)")
         dt = float(dt)
@@ -279,7 +294,8 @@ class World:
         self._commands = u.copy()
 
         if self._manual:
-            for body, x in zip(self._bodies, self.centres() + dt * u, strict=True):
+            self._x = self._x + dt * u
+            for body, x in zip(self._bodies, self._x, strict=True):
                 body.position = (float(x[0]), float(x[1]))
             return
 
@@ -308,15 +324,19 @@ class World:
     # -- observation ------------------------------------------------------
 
     def centres(self) -> NDArray[np.float64]:
-        """Body centres (wheel-axle centres for unicycles), shape (N, 2), metres."""
+        """Body centres (wheel-axle centres for unicycles), shape (N, dim), metres."""
+        if self._x is not None:
+            return self._x.copy()
         return np.array([tuple(b.position) for b in self._bodies], dtype=float)
 
     def headings(self) -> NDArray[np.float64]:
-        """Headings in radians, wrapped to [-pi, pi), shape (N,)."""
+        """Headings in radians, wrapped to [-pi, pi), shape (N,); 0 for robots off the plane."""
+        if not self._bodies:
+            return np.zeros(self._n)
         return _wrap_angle(np.array([b.angle for b in self._bodies], dtype=float))
 
     def positions(self) -> NDArray[np.float64]:
-        """State points the formation controller sees, shape (N, 2), metres.
+        """State points the formation controller sees, shape (N, dim), metres.
 
         Offset points for ``"unicycle"``, centres for ``"point"``.
         """
@@ -342,6 +362,8 @@ class World:
             robot j (1-based id) in range, with :math:`(dx, dy) = x_j - x_i`,
             in increasing j. Noise-free.
         """
+        if self._dim != 2:
+            raise ValueError(f"proximity readings are planar (dim = 2); this world has dim = {self._dim}")
         r = float(sensing_radius)
         if not (math.isfinite(r) and r > 0.0):
             raise ValueError(f"sensing_radius must be a positive finite number, got {r!r}")

@@ -1,5 +1,7 @@
 """The one Zenoh helper shared by every process: agent, world, orchestrator, panel.
 
+Floor 3 (plumbing): Zenoh session options and the command-line flags for them.
+
 Every program gets the same flags from :func:`zenoh_options`, turns them into a
 :class:`NetOptions`, and opens its session with :func:`open_session`::
 
@@ -16,7 +18,7 @@ Every program gets the same flags from :func:`zenoh_options`, turns them into a
 
 The session is a context manager: leaving the ``with`` block closes it, which
 is what keeps a process with callback subscribers or queryables from hanging at
-interpreter exit (see ``ZENOH.md``); :func:`install_sigterm_handler` makes
+interpreter exit (``docs/zenoh.md``); :func:`install_sigterm_handler` makes
 SIGTERM leave the block too.
 
 Topology of the Zenoh network. Peers do not relay each other's data: two peers
@@ -57,7 +59,7 @@ from typing import Any, Final, TypeVar
 import click
 import zenoh
 
-from topology.keys import validate_namespace
+from bus.keys import adminspace_pattern, validate_namespace
 
 __all__ = [
     "DEFAULT_LISTEN",
@@ -102,7 +104,7 @@ class NetOptions:
     Parameters
     ----------
     namespace : str
-        Prefix of every key (:mod:`topology.keys`); validated.
+        Prefix of every key (:mod:`bus.keys`); validated.
     listen : tuple of str
         Endpoints to listen on; empty means :data:`DEFAULT_LISTEN` unless the
         config file sets ``listen/endpoints``.
@@ -341,7 +343,7 @@ def listening_locators(session: zenoh.Session, *, timeout: float = 1.0) -> list[
         If the admin space gave no answer (not enabled).
     """
     zid = str(session.zid())
-    for reply in session.get(f"@/{zid}/*", timeout=timeout):
+    for reply in session.get(adminspace_pattern(zid), timeout=timeout):
         if reply.ok is None:
             continue
         try:

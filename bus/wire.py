@@ -1,6 +1,7 @@
 """Wire format of every message: msgpack maps with a schema version and a kind.
 
-Pure module: bytes in, Python objects out; no Zenoh, no clock.
+Floor 3 (the communication contract): bytes in, Python objects out; no Zenoh
+session, no clock. ``docs/protocol.md`` is the prose version of this module.
 
 Every message is a msgpack map with at least ``"v"`` (:data:`SCHEMA_VERSION`)
 and ``"kind"``. The kinds and their fields:
@@ -23,7 +24,8 @@ status        ``id``, ``neighbours`` [ids], ``subscriptions`` [key exprs],
               ``last_step`` int >= 0 or None, ``counters`` {``received`` int,
               ``rejected`` {reason: int}, ``stale`` int, ``missing`` int, and
               optionally ``lost``, ``deadline_missed``, ``queried`` int};
-              optional ``latency_us`` [p50, p99] of estimates received
+              optional ``latency_us`` {``p50``, ``p99``} float [us] of
+              the estimates received (publish to decode)
 truth         ``step``, ``t``, ``shape`` [N, n], ``data`` bytes (the true
               positions, float64 as in estimate), ``theta`` bytes (N float64
               headings [rad]); world -> recorder, not used by the robots
@@ -50,13 +52,18 @@ from typing import Any, Final
 import msgpack
 import numpy as np
 
+from topology.graph import Graph
+from topology.schedule import LinkState, undirected
+
 # encode_estimate / decode_estimate, n=2, 2-core dev box, min of 5 x 20k calls: N=5 (142 B)
 # 4.1 us / 6.0 us; N=1000 (16065 B) 5.8 us / 7.2 us; up to ~2x that while other jobs ran.
 
 __all__ = [
+    "CMD_MAX_BYTES",
     "DEFAULT_MAX_BYTES",
     "ESTIMATE_OVERHEAD_BYTES",
     "KINDS",
+    "MAX_STEP_AHEAD",
     "REASONS",
     "SCHEMA_VERSION",
     "Estimate",
@@ -73,6 +80,8 @@ __all__ = [
     "encode_topology",
     "encode_truth",
     "estimate_max_bytes",
+    "link_state_fields",
+    "link_state_from_message",
     "truth_arrays",
 ]
 
@@ -103,6 +112,14 @@ ESTIMATE_OVERHEAD_BYTES: Final = 256
 #: Default size limit of :func:`decode` for the non-estimate kinds.
 DEFAULT_MAX_BYTES: Final = 1 << 20
 
+#: A command is a map of 6 fields and n floats: a few hundred bytes at most.
+CMD_MAX_BYTES: Final = 4096
+
+#: A message whose step is more than this far ahead of the receiver's own step
+#: is refused (``step_ahead``): no real peer runs that far ahead in lockstep, and
+#: a forged far-future step must not push real data out of a receiver's window.
+MAX_STEP_AHEAD: Final = 4
+
 _F64: Final = np.dtype("<f8")
 _CONTROL_CMDS: Final = frozenset({"start", "stop"})
 
@@ -124,6 +141,7 @@ _OPTIONAL: Final[dict[str, frozenset[str]]] = {
 }
 _COUNTERS: Final = frozenset({"received", "rejected", "stale", "missing"})
 _COUNTERS_OPTIONAL: Final = frozenset({"lost", "deadline_missed", "queried"})
+_LATENCY_KEYS: Final = frozenset({"p50", "p99"})
 _ESTIMATE_FIELDS: Final = _REQUIRED["estimate"]
 
 # msgpack limits of an estimate besides the bin: field names are <= 8 chars,
@@ -538,9 +556,10 @@ def _validate_status(obj: dict[str, Any], n_agents: int | None) -> None:
     for name in ("received", "stale", "missing", *(_COUNTERS_OPTIONAL & counters.keys())):
         _int(f"counters.{name}", counters[name], 0)
     if "latency_us" in obj:
-        obj["latency_us"] = _floats("latency_us", obj["latency_us"])
-        if len(obj["latency_us"]) not in (0, 2):
-            raise MessageError("field", "latency_us: expected [p50, p99] or []")
+        lat = obj["latency_us"]
+        if type(lat) is not dict or lat.keys() != _LATENCY_KEYS:
+            raise MessageError("field", f"latency_us: expected {{'p50', 'p99'}}, got {_describe(lat)}")
+        obj["latency_us"] = {q: _float(f"latency_us.{q}", lat[q]) for q in sorted(_LATENCY_KEYS)}
     rejected = counters["rejected"]
     if type(rejected) is not dict:
         raise MessageError("field", f"counters.rejected: expected map, got {_describe(rejected)}")
@@ -796,7 +815,7 @@ def encode_status(
     subscriptions: Iterable[str],
     last_step: int | None,
     counters: Mapping[str, Any],
-    latency_us: Sequence[float] | None = None,
+    latency_us: Mapping[str, float] | None = None,
 ) -> bytes:
     """Encode robot `robot_id`'s status reply.
 
@@ -821,5 +840,36 @@ def encode_status(
         "counters": norm,
     }
     if latency_us is not None:
-        msg["latency_us"] = [float(v) for v in latency_us]
+        msg["latency_us"] = {q: float(v) for q, v in latency_us.items()}
     return _pack(msg)
+
+
+# ---------------------------------------------------------------------------
+# link state <-> topology message
+
+
+def link_state_fields(state: LinkState) -> dict[str, Any]:
+    """Keyword arguments of :func:`encode_topology` for ``state`` (all but ``t``)."""
+    return {
+        "epoch": state.epoch,
+        "directed": state.graph.directed,
+        "edges": [list(e) for e in state.graph.edges],
+        "dropped": [list(link) for link in sorted(state.dropped)],
+        "loss": [[a, b, p] for (a, b), p in state.loss],
+    }
+
+
+def link_state_from_message(msg: Mapping[str, Any], n_agents: int) -> LinkState:
+    """A decoded ``topology`` message as a :class:`~topology.schedule.LinkState`.
+
+    Raises
+    ------
+    ValueError
+        If the edges do not form a graph over robots 1..`n_agents`.
+    """
+    graph = Graph.from_edges(n_agents, msg["edges"], msg["directed"])
+    return LinkState(
+        epoch=msg["epoch"], graph=graph,
+        dropped=frozenset(undirected(link) for link in msg["dropped"]),
+        loss=tuple((undirected((a, b)), float(p)) for a, b, p in msg["loss"]),
+    )

@@ -1,17 +1,20 @@
-"""Scenario files (TOML) and their validation.
+"""Scenario files (TOML) and their validation: the experiment.
 
-The schema is documented in README.md ("Scenario files"); the keys and their
-meanings are fixed because other tools read them. Unknown keys and bad values
-fail with a :class:`ScenarioError` that names the key and the file; a topology
-that breaks the paper's stability condition only warns (:class:`TopologyWarning`)
-so that it can be studied.
+Floor 2: it knows the agents' references, the topology's schedules and the
+world's sensing model (floor 1), nothing above; no Zenoh, no files but the
+scenario itself. The schema is documented in README.md ("Scenario files"); the
+keys and their meanings are fixed because other tools read them. Unknown keys
+and bad values fail with a :class:`ScenarioError` that names the key and the
+file; a topology that breaks the paper's stability condition only warns
+(:class:`TopologyWarning`) so that it can be studied.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import tomllib
 import warnings
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any, Literal
@@ -32,7 +35,8 @@ from agents.references import (
 )
 from agents.tasks import FloatArray
 from topology.graph import Graph, GraphError
-from topology.schedule import LinkFault, Schedule, Switch
+from topology.schedule import LinkFault, LinkState, Schedule, Switch
+from world.sensing import measured_positions
 
 BUILTIN = ("paper",)
 ROBOT_MODELS = ("unicycle", "point")
@@ -105,6 +109,8 @@ class Scenario:
     world: WorldSpec = field(default_factory=WorldSpec)
     source: str = "<memory>"
     raw: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
+    #: The TOML text it was parsed from ("" when built from a document).
+    text: str = field(default="", repr=False, compare=False)
 
     @property
     def n_steps(self) -> int:
@@ -120,6 +126,10 @@ class Scenario:
 
     def desired(self, t: float | FloatArray) -> Desired:
         return desired(self.centroid, self.formation, t)
+
+    def measured(self, x: FloatArray, step: int) -> FloatArray:
+        """What every robot's localization reports at ``step`` (:func:`world.sensing.measured_positions`)."""
+        return measured_positions(x, step, seed=self.seed, std=self.position_std)
 
     def initial_estimate_array(self) -> FloatArray:
         """(N, N, n): every robot's starting estimate (zeros, or each knowing its own position)."""
@@ -139,27 +149,40 @@ class Scenario:
                 out[f.agent - 1] = f.apply(out[f.agent - 1])
         return out
 
-    def with_robot(self, robot: str | None) -> Scenario:
-        """The same scenario with another ``[world] robot`` model (None: unchanged)."""
-        if robot is None:
-            return self
-        if robot not in ROBOT_MODELS:
-            raise ScenarioError(f"robot model must be one of {', '.join(ROBOT_MODELS)}; got {robot!r}")
-        return replace(self, world=replace(self.world, robot=robot))
+    def windows(self) -> list[tuple[float, float, LinkState]]:
+        """``(start, end, state)`` of every link-state window of the run, switches and link faults together."""
+        return self.schedule.windows(self.duration + self.dt / 2)
 
     def check_topologies(self) -> list[str]:
-        """One message per topology in the schedule that breaks Remark 6.1's condition."""
+        """One message per window of the schedule whose graph in force breaks Remark 6.1's condition.
+
+        The graph in force is the topology of the window minus the links its
+        faults drop (:meth:`topology.schedule.LinkState.effective_graph`).
+        """
         out = []
-        for at, g in self.schedule.graphs():
+        for start, end, state in self.windows():
+            g = state.effective_graph()
             bad = g.violations()
             if bad:
-                kind = "directed" if g.directed else "undirected"
                 out.append(
-                    f"{self.source}: the {kind} topology in force at t={at:g} s is "
+                    f"{self.source}: {describe_window(start, end, state, self.duration)} is "
                     f"{' and '.join(bad)}; the paper's convergence guarantee (Remark 6.1) "
                     "does not hold"
                 )
         return out
+
+
+def describe_window(start: float, end: float, state: LinkState, duration: float) -> str:
+    """``"the undirected graph in force from t = 5 to 8 s (links dropped: [1, 2])"``."""
+    kind = "directed" if state.graph.directed else "undirected"
+    until = "the end" if end >= duration else f"{end:g} s"
+    text = f"the {kind} graph in force from t = {start:g} s to {until}"
+    notes = []
+    if state.dropped:
+        notes.append("links dropped: " + ", ".join(f"[{a}, {b}]" for a, b in sorted(state.dropped)))
+    if state.loss:
+        notes.append("lossy: " + ", ".join(f"[{a}, {b}] p = {p:g}" for (a, b), p in state.loss))
+    return text + (f" ({'; '.join(notes)})" if notes else "")
 
 
 # ---------------------------------------------------------------------------- parsing
@@ -329,8 +352,13 @@ def _int(table: _Table, key: str, default: Any = ...) -> int:
     return table.get(key, default, int)
 
 
-def parse(data: dict[str, Any], source: str = "<memory>") -> Scenario:
-    """Validate a scenario given as a parsed TOML document."""
+def parse(data: dict[str, Any], source: str = "<memory>", robot: str | None = None) -> Scenario:
+    """Validate a scenario given as a parsed TOML document.
+
+    ``robot`` overrides ``[world] robot`` (the command line's ``--robot``),
+    before the world's defaults and checks are applied.
+    """
+    robot_override = robot
     top = _Table(data, "", source)
     name = top.get("name", Path(source).stem, str)
     n_agents = _int(top, "n_agents")
@@ -389,7 +417,9 @@ def parse(data: dict[str, Any], source: str = "<memory>") -> Scenario:
         if kind not in ("drop", "loss"):
             raise ft.err("kind", f"must be 'drop' or 'loss'; got {kind!r}")
         start = ft.number("start", nonneg=True)
-        end = ft.number("end", duration + dt)
+        end = ft.number("end", None)
+        if end is None:  # no end: the fault lasts to the end of the run
+            end = float("inf")
         if end <= start:
             raise ft.err("end", f"({end:g}) must be > 'start' ({start:g})")
         p = ft.number("p") if kind == "loss" else 1.0
@@ -420,9 +450,14 @@ def parse(data: dict[str, Any], source: str = "<memory>") -> Scenario:
         ft.done()
 
     w = top.sub("world")
-    robot = w.get("robot", "unicycle", str)
+    # Unicycles live on the plane: the default robot follows the dimension.
+    robot = w.get("robot", "unicycle" if dim == 2 else "point", str)
     if robot not in ROBOT_MODELS:
         raise w.err("robot", f"must be one of {', '.join(ROBOT_MODELS)}; got {robot!r}")
+    if robot_override is not None:
+        if robot_override not in ROBOT_MODELS:
+            raise ScenarioError(f"robot model must be one of {', '.join(ROBOT_MODELS)}; got {robot_override!r}")
+        robot = robot_override
     world = WorldSpec(
         robot=robot,
         avoidance=w.get("avoidance", None, bool),
@@ -434,8 +469,14 @@ def parse(data: dict[str, Any], source: str = "<memory>") -> Scenario:
     )
     if world.substeps < 1:
         raise w.err("substeps", f"must be >= 1; got {world.substeps}")
-    if robot == "unicycle" and dim != 2:
-        raise w.err("robot", f"'unicycle' is planar and needs dim = 2; got dim = {dim}")
+    if dim != 2:
+        where = "--robot" if robot_override == "unicycle" else "'world.robot'"
+        if robot == "unicycle":
+            raise ScenarioError(f"{source}: {where} 'unicycle' is planar and needs dim = 2; got dim = {dim}")
+        if world.collisions:
+            raise w.err("collisions", f"needs dim = 2 (robot bodies live in a planar pymunk space); got dim = {dim}")
+        if world.avoidance_on:
+            raise w.err("avoidance", f"needs dim = 2 (the range sensor is planar); got dim = {dim}")
     w.done()
     top.done()
 
@@ -455,30 +496,35 @@ def parse(data: dict[str, Any], source: str = "<memory>") -> Scenario:
     return scenario
 
 
-def load(name_or_path: str | Path | None = None) -> Scenario:
-    """Load a built-in scenario by name (default ``paper``) or a TOML file by path."""
+def read_text(name_or_path: str | Path | None = None) -> tuple[str, str]:
+    """The text of a built-in scenario (by name, default ``paper``) or of a TOML file, and its source name."""
     spec = "paper" if name_or_path is None else str(name_or_path)
     if spec in BUILTIN:
-        text = resources.files("formation.scenarios").joinpath(f"{spec}.toml").read_text()
-        source = f"<builtin:{spec}>"
-    else:
-        path = Path(spec)
-        if not path.is_file():
-            raise ScenarioError(
-                f"scenario {spec!r}: no such file, and not a built-in scenario "
-                f"({', '.join(BUILTIN)})"
-            )
-        text, source = path.read_text(), str(path)
+        return resources.files("experiment.scenarios").joinpath(f"{spec}.toml").read_text(), f"<builtin:{spec}>"
+    path = Path(spec)
+    if not path.is_file():
+        raise ScenarioError(
+            f"scenario {spec!r}: no such file, and not a built-in scenario ({', '.join(BUILTIN)})"
+        )
+    try:
+        return path.read_text(), str(path)
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError(f"scenario {spec!r}: cannot read it: {exc}") from exc
+
+
+def load(name_or_path: str | Path | None = None, robot: str | None = None) -> Scenario:
+    """Load a built-in scenario by name (default ``paper``) or a TOML file by path.
+
+    ``robot`` overrides ``[world] robot`` (see :func:`parse`).
+    """
+    text, source = read_text(name_or_path)
+    return loads(text, source, robot)
+
+
+def loads(text: str, source: str = "<string>", robot: str | None = None) -> Scenario:
+    """Parse and validate a scenario given as TOML text (``robot``: see :func:`parse`)."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{source}: not valid TOML: {exc}") from exc
-    return parse(data, source)
-
-
-def loads(text: str, source: str = "<string>") -> Scenario:
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"{source}: not valid TOML: {exc}") from exc
-    return parse(data, source)
+    return dataclasses.replace(parse(data, source, robot), text=text)

@@ -1,0 +1,386 @@
+"""The node base: one lifecycle for every runtime process (the robot and the world).
+
+Floor 3 (plumbing). A process of the runtime is a :class:`Node` subclass that
+declares its own subscribers, publishers and queryables in ``__init__`` and
+implements :meth:`Node.peers`, :meth:`Node.on_message` and :meth:`Node.loop`;
+everything else lives here, once:
+
+1. :func:`run_node` logs a first line (so a crash report always has a log
+   tail), opens the Zenoh session and builds the node;
+2. :meth:`Node.run` declares the *alive* token ``<ns>/alive/<role>`` (after
+   the subscribers: seeing the token means they are declared), waits for the
+   alive tokens of every peer the node talks to, declares *ready*, and waits
+   for the orchestrator's ``start`` on ``<ns>/control``;
+3. the node's :meth:`Node.loop` runs the steps (lockstep or real time; a
+   real-time loop sleeps through its period with :meth:`Node.sleep_until`);
+4. :meth:`Node.linger` declares *done* (its last message went out before the
+   token, on the same link) and stays until the orchestrator says ``stop``;
+5. the node reports its counters and CPU, undeclares what it declared and the
+   session closes.
+
+Peers do not relay (``docs/zenoh.md``), hence the handshake: before a run
+starts every pair that talks must hold a direct link and know each other's
+subscriptions (``docs/protocol.md``).
+
+Ends: a ``stop`` command, the parent process gone or SIGTERM end a node
+normally (:class:`StopRun`, exit code 0, or 143 for SIGTERM). An expected
+failure (:class:`NodeError`: a peer never came, no start command, no pose) ends
+it with one line naming the cause and exit code 1. Only a bug prints a
+traceback.
+"""
+
+from __future__ import annotations
+
+import os
+import resource
+import sys
+import time
+from collections import Counter
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import click
+import zenoh
+
+from bus import keys, wire
+from bus.liveliness import TokenWatch
+from bus.mailbox import Mailbox, Message
+from bus.net import NetOptions, open_session
+from experiment.scenario import Scenario, ScenarioError, load
+
+__all__ = [
+    "CONTROL_MAX_BYTES",
+    "Clock",
+    "Node",
+    "NodeError",
+    "NodeOptions",
+    "ParentWatch",
+    "StopRun",
+    "child_options",
+    "cpu_report",
+    "load_child_scenario",
+    "run_node",
+]
+
+Clock = Literal["sim", "real"]
+
+#: Size limit of a control message (start carries a few parameters).
+CONTROL_MAX_BYTES = 65536
+
+
+class StopRun(Exception):
+    """A node was told to stop, or its parent is gone: a normal end."""
+
+
+class NodeError(RuntimeError):
+    """An expected failure of a node, reported in one line (exit code 1)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class NodeOptions:
+    """Settings every node has.
+
+    Parameters
+    ----------
+    clock : {"sim", "real"}
+        ``sim``: lockstep, deterministic; ``real``: fixed-rate loops on the wall clock.
+    step_timeout : float
+        Lockstep: longest wait for a message of the current step [s].
+    startup_timeout : float
+        Longest wait for the peers, the start command, and for ``stop`` after the last step [s].
+    parent_pid : int or None
+        The process that spawned this one; the node stops when it is gone.
+    """
+
+    clock: Clock = "real"
+    step_timeout: float = 2.0
+    startup_timeout: float = 30.0
+    parent_pid: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.clock not in ("sim", "real"):
+            raise ValueError(f"clock must be 'sim' or 'real'; got {self.clock!r}")
+        for name in ("step_timeout", "startup_timeout"):
+            value = getattr(self, name)
+            if not value > 0:
+                raise ValueError(f"{name} must be > 0 s; got {value!r}")
+
+
+class ParentWatch:
+    """Notices when the process that spawned us is gone (so a SIGKILLed orchestrator leaves no orphans)."""
+
+    def __init__(self, parent_pid: int | None) -> None:
+        self.parent_pid = parent_pid
+
+    def gone(self) -> bool:
+        return self.parent_pid is not None and os.getppid() != self.parent_pid
+
+
+def cpu_report() -> str:
+    """This process's CPU time and peak RSS, for the end of its log."""
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return (f"cpu user {ru.ru_utime:.2f} s, sys {ru.ru_stime:.2f} s (main thread {time.thread_time():.2f} s), "
+            f"max rss {ru.ru_maxrss / 1024:.1f} MiB")
+
+
+class Node:
+    """Base of the robot and world processes: declarations, mail, handshake, linger, close.
+
+    Parameters
+    ----------
+    session : zenoh.Session
+        The process's open session (:func:`run_node` opens and closes it).
+    namespace : str
+        Prefix of every key.
+    options : NodeOptions
+    role : str
+        The node's role in token keys (``"agent/3"``, ``"world"``).
+
+    Attributes
+    ----------
+    mailbox : Mailbox
+        Filled by the node's subscribers; drained by :meth:`process_mail`.
+    rejected : collections.Counter
+        Messages dropped by reason (``docs/protocol.md``, validation).
+    start : dict or None
+        The orchestrator's decoded ``start`` command once it arrived.
+    """
+
+    def __init__(self, session: zenoh.Session, namespace: str, options: NodeOptions, *, role: str) -> None:
+        self.session, self.ns, self.options, self.role = session, namespace, options, role
+        self.label = keys.role_label(role)
+        self.mailbox = Mailbox()
+        self.parent = ParentWatch(options.parent_pid)
+        self.rejected: Counter[str] = Counter()
+        self.start: dict[str, Any] | None = None
+        self.stop_requested = False
+        self.step = 0
+        # express=False (the default): Zenoh batches what is queued back to back.
+        self.congestion = (zenoh.CongestionControl.BLOCK if options.clock == "sim"
+                           else zenoh.CongestionControl.DROP)
+        self._entities: list[Any] = []  # undeclared by close(), newest first
+        self.subscribe(keys.control_key(namespace), "control", CONTROL_MAX_BYTES)
+
+    # ------------------------------------------------------------------ declarations
+    def subscribe(self, key: str, source: str, max_bytes: int) -> zenoh.Subscriber:
+        """A subscriber whose samples go to the mailbox queue ``source`` (larger ones are counted, not queued)."""
+        sub = self.session.declare_subscriber(key, self.mailbox.handler(source, max_bytes))
+        self._entities.append(sub)
+        return sub
+
+    def unsubscribe(self, sub: zenoh.Subscriber) -> None:
+        self._entities.remove(sub)
+        sub.undeclare()
+
+    def publisher(self, key: str) -> zenoh.Publisher:
+        """A publisher whose congestion control follows the clock: BLOCK in lockstep, DROP in real time."""
+        pub = self.session.declare_publisher(key, congestion_control=self.congestion)
+        self._entities.append(pub)
+        return pub
+
+    def queryable(self, key: str, handler: Callable[[zenoh.Query], None]) -> zenoh.Queryable:
+        q = self.session.declare_queryable(key, handler)
+        self._entities.append(q)
+        return q
+
+    def declare_token(self, state: str) -> zenoh.LivelinessToken:
+        """Declare this node's liveliness token of ``state`` (alive, ready, done)."""
+        token = self.session.liveliness().declare_token(keys.token_key(self.ns, state, self.role))
+        self._entities.append(token)
+        return token
+
+    # ------------------------------------------------------------------ what subclasses provide
+    def peers(self) -> Iterable[str]:
+        """Roles of every process this node talks to during the run (the handshake waits for them)."""
+        raise NotImplementedError
+
+    def on_message(self, message: Message) -> None:
+        """Decode and validate one queued message (any source but ``control``)."""
+        raise NotImplementedError
+
+    def loop(self) -> None:
+        """The run's steps, from the start command to the last step."""
+        raise NotImplementedError
+
+    def ready_to_start(self) -> bool:
+        """Whether everything the loop needs besides ``start`` has arrived (checked after ``start``)."""
+        return True
+
+    def reason_prefix(self, source: str) -> str:
+        """Prefix of the rejection reasons of a mailbox source (``"pose_"`` for ``pose``)."""
+        return f"{source}_"
+
+    def report(self) -> str:
+        """The node's counters, for the last line of its log."""
+        return f"step {self.step}, rejected {dict(self.rejected)}"
+
+    # ------------------------------------------------------------------ mail
+    def process_mail(self) -> None:
+        """Decode and validate everything received; bad messages are counted and dropped."""
+        for source, count in self.mailbox.take_oversize().items():
+            self.rejected[f"{self.reason_prefix(source)}too_large"] += count
+        for m in self.mailbox.drain():
+            if m.source == "control":
+                self._on_control(m.payload)
+            else:
+                self.on_message(m)
+
+    def _on_control(self, payload: bytes) -> None:
+        try:
+            msg = wire.decode(payload, kind="control", max_bytes=CONTROL_MAX_BYTES)
+        except wire.MessageError as exc:
+            self.rejected[f"control_{exc.reason}"] += 1
+            return
+        if msg["cmd"] == "start":
+            self.start = msg
+        else:
+            self.stop_requested = True
+
+    def check_parent(self) -> None:
+        if self.parent.gone():
+            raise StopRun("parent process is gone")
+
+    def wait_mail(self, timeout: float, wanted: dict[str, int] | None = None) -> None:
+        """Wait for mail (see :meth:`bus.mailbox.Mailbox.wait`), process it, stop if told to.
+
+        Raises
+        ------
+        StopRun
+            On a stop command or when the parent process is gone.
+        """
+        self.mailbox.wait(timeout, wanted)
+        self.process_mail()
+        self.check_parent()
+        if self.stop_requested:
+            raise StopRun("stop requested")
+
+    def sleep_until(self, wall_time: float) -> None:
+        """Real time: sleep until ``wall_time`` (Unix seconds), then process the mail.
+
+        Sleeping through the period costs less CPU than waking for each
+        message only to sleep again; a stop is still seen within one period.
+        """
+        remaining = wall_time - time.time()
+        if remaining > 0:
+            time.sleep(remaining)
+        self.wait_mail(0.0)
+
+    # ------------------------------------------------------------------ lifecycle
+    def run(self) -> None:
+        """Alive, handshake, the loop, linger (module docstring)."""
+        self.declare_token("alive")
+        self.handshake()
+        self.loop()
+        self.linger()
+
+    def handshake(self) -> None:
+        """Wait for every peer's alive token, declare ready, wait for ``start``.
+
+        Raises
+        ------
+        NodeError
+            When a peer or the start command does not come within ``startup_timeout``.
+        """
+        timeout = self.options.startup_timeout
+        want = {keys.token_key(self.ns, "alive", role) for role in self.peers()}
+        watch = TokenWatch(self.session, keys.token_pattern(self.ns, "alive"))
+        try:
+            missing = watch.wait_for(want, timeout, abort=self.parent.gone)
+        finally:
+            watch.close()
+        self.check_parent()
+        if missing:
+            names = ", ".join(sorted(keys.role_label(keys.role_of_token(self.ns, k)) for k in missing))
+            raise NodeError(f"no sign of {names} after {timeout:g} s (namespace {self.ns!r})")
+        self.declare_token("ready")
+        deadline = time.monotonic() + timeout
+        while self.start is None or not self.ready_to_start():
+            if time.monotonic() > deadline:
+                what = "no start command" if self.start is None else self.waiting_for()
+                raise NodeError(f"{what} after {timeout:g} s")
+            self.wait_mail(0.2)
+
+    def waiting_for(self) -> str:
+        """What :meth:`ready_to_start` still waits for, for the timeout message."""
+        return "not ready to start"
+
+    def linger(self) -> None:
+        """Declare *done*, then stay until the orchestrator says stop (at most ``startup_timeout``)."""
+        self.declare_token("done")
+        deadline = time.monotonic() + self.options.startup_timeout
+        while time.monotonic() < deadline:
+            self.wait_mail(0.2)
+
+    def close(self) -> None:
+        """Undeclare everything this node declared, newest first."""
+        while self._entities:
+            entity = self._entities.pop()
+            try:
+                entity.undeclare()
+            except zenoh.ZError:
+                pass  # already gone with the session
+
+
+def run_node(label: str, about: str, net: NetOptions, make_node: Callable[[zenoh.Session], Node]) -> int:
+    """A node process's life: first log line, session, run, report, close; returns the exit code.
+
+    0 when the node was told to stop (or its parent went), 1 on a
+    :class:`NodeError` or when the session cannot open, 130 on Ctrl-C; each
+    expected end is one line on stderr.
+    """
+    print(f"{label}: pid {os.getpid()}, {about}, namespace {net.namespace}", file=sys.stderr, flush=True)
+    try:
+        session = open_session(net)
+    except (ValueError, zenoh.ZError) as exc:
+        print(f"{label}: error: cannot open the Zenoh session: {exc}", file=sys.stderr)
+        return 1
+    code = 0
+    with session:
+        node = make_node(session)
+        try:
+            node.run()
+        except StopRun as exc:
+            print(f"{label}: {exc}", file=sys.stderr)
+        except NodeError as exc:
+            print(f"{label}: error: {exc}", file=sys.stderr)
+            code = 1
+        except KeyboardInterrupt:
+            print(f"{label}: interrupted", file=sys.stderr)
+            code = 130
+        finally:
+            print(f"{label}: {node.report()}; {cpu_report()}", file=sys.stderr, flush=True)
+            node.close()
+    return code
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def child_options(func: Callable[..., Any]) -> Callable[..., Any]:
+    """The command-line options every node (robot, world) shares, besides the Zenoh ones."""
+    options = [
+        click.argument("scenario", required=False, default="paper"),
+        click.option("--clock", type=click.Choice(["sim", "real"]), default="real", show_default=True,
+                     help="sim: lockstep, deterministic; real: wall-clock fixed-rate loops (as `formation run`)."),
+        click.option("--robot", type=click.Choice(["unicycle", "point"]), default=None,
+                     help="Robot model (overrides the scenario's [world] robot and its defaults)."),
+        click.option("--step-timeout", type=click.FloatRange(min=0.0, min_open=True), default=2.0,
+                     show_default=True, help="Lockstep: longest wait for a message of the current step [s]."),
+        click.option("--startup-timeout", type=click.FloatRange(min=0.0, min_open=True), default=30.0,
+                     show_default=True,
+                     help="Longest wait for the other processes and the start command, and for stop "
+                          "after the last step [s]."),
+        click.option("--parent-pid", type=int, default=None, hidden=True),
+    ]
+    for option in reversed(options):
+        func = option(func)
+    return func
+
+
+def load_child_scenario(spec: str, robot: str | None) -> Scenario:
+    """A node's scenario, with the command line's robot override; errors become one-line click errors."""
+    try:
+        return load(spec, robot=robot)
+    except ScenarioError as exc:
+        raise click.ClickException(str(exc)) from exc
