@@ -1,4 +1,4 @@
-"""``python -m agents --id I [SCENARIO]``: one robot process (same as ``formation agent``)."""
+"""``python -m agents --id I [SCENARIO]``: one robot process (same as ``formation agent``). Floor 4."""
 
 from agents.node import cli
 

@@ -1,5 +1,7 @@
 """Reactive collision avoidance, run by each robot on what its range finder sees.
 
+Floor 1 (pure): numpy in, numpy out; no Zenoh, no clock.
+
 The paper adds "a reactive collision avoidance [that] acts when two robots
 come closer than a threshold" (section VII) on top of the controller (17).
 Here it is a repulsive velocity added to the robot's command :math:`u_i`,

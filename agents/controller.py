@@ -1,5 +1,7 @@
 r"""Decentralized control law (17)-(20) and the centralized baseline (7)-(8).
 
+Floor 1 (pure): numpy in, numpy out; no Zenoh, no clock.
+
 The desired task values and their derivatives at one instant are passed in as a
 :class:`Desired`; the time itself never enters here.
 """

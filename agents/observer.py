@@ -1,5 +1,7 @@
 r"""The distributed observer (11), one forward-Euler step at a time.
 
+Floor 1 (pure): numpy in, numpy out; no Zenoh, no clock.
+
 Agent ``i`` keeps :math:`{}^i\hat x \in \mathbb{R}^{Nn}` as an array ``(N, n)``.
 Its rate is
 
@@ -239,7 +241,7 @@ def _one_robot_step(
     The same operations in the same order as the batched path, so a robot and
     the simulator agree to the bit, but the n-vectors (sigma1, the shift s, the
     own row, the command, the correction) are Python floats: on (n,) arrays
-    numpy's per-call cost (~0.5 us) would outweigh the whole N x n passes even
+    numpy's fixed per-call cost would outweigh the whole N x n passes even
     at N = 1000. The planar case (n = 2, the paper's) unpacks them as pairs and
     adds them through a complex view of the rows.
     """

@@ -1,5 +1,7 @@
 r"""Desired centroid paths and formations with exact time derivatives.
 
+Floor 1 (pure): numpy in, numpy out; time is an argument, no clock.
+
 Every reference is a pure function of time ``t`` (a float or an array of times,
 shape ``(T,)``); nothing reads a clock. A centroid path returns
 :math:`\sigma_{1,d}(t), \dot\sigma_{1,d}(t)` of shape ``(..., n)``; a formation

@@ -1,5 +1,7 @@
 r"""Task functions of the paper and the closed-form pseudoinverse :math:`J_2^\dagger`.
 
+Floor 1 (pure): numpy in, numpy out.
+
 Every function works on positions laid out as an array of shape ``(..., N, n)``
 (robot-major, the stacked vector :math:`x \in \mathbb{R}^{Nn}` reshaped), so the
 same code serves one robot's estimate ``(N, n)`` and the reference simulator's
@@ -44,7 +46,7 @@ def sigma1(x: ArrayLike) -> FloatArray:
     x = _positions(x)
     n_agents = x.shape[-2]
     # A product with ones: numpy's axis=-2 reduction with a short last axis is
-    # ~10x slower, einsum ~3x (N = 1000, n = 2: 1.8 us against 18 and 6 us).
+    # an order of magnitude slower, einsum a few times slower.
     return (ones(n_agents) @ x) / n_agents
 
 

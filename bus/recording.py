@@ -1,5 +1,7 @@
 """Record every Zenoh message of a run to an MCAP file, and read it back.
 
+Floor 3 (plumbing): the MCAP recorder and reader.
+
 The orchestrator records ``<ns>/**`` to ``DIR/recording.mcap``:
 
 * one MCAP channel per Zenoh key expression (topic = the key), message encoding
@@ -22,23 +24,9 @@ does. The tail of a killed file may end inside a record and has no summary or fo
 
 Throughput
 ----------
-Measured on the 2-core development machine (Python 3.11, mcap 1.6.0), 200 000
-distinct 1 KiB payloads on 50 keys, ``Recorder.record`` in a tight loop including the
-periodic flushes and ``close``:
-
-=========== ===================== ===================== ==============
-compression write, msgpack floats write, random bytes   read back
-=========== ===================== ===================== ==============
-zstd        ~75 000 msg/s         ~85 000 msg/s         ~95 000 msg/s
-lz4         ~86 000 msg/s         ~110 000 msg/s        ~85 000 msg/s
-none        ~117 000 msg/s        ~120 000 msg/s        ~120 000 msg/s
-=========== ===================== ===================== ==============
-
-End to end, a :class:`ZenohRecorder` (default ring of 16 384, zstd) fed by another
-process publishing 1 KiB on 50 keys over loopback recorded every message at 2 000,
-5 000, 10 000 and 20 000 msg/s (3-4 s bursts); at 2 000 msg/s the recording process
-used ~0.15 core. An unpaced burst of 30 000 at ~68 000 msg/s overflowed the ring
-(25 391 recorded). A run of N = 50 robots at 20 Hz needs ~1 000-3 000 msg/s.
+``benchmarks/README.md`` ("Recorder throughput") has the figures measured
+when the recorder was written: tens of thousands of messages a second, far
+above what a run of N = 50 robots at 20 Hz needs (1 000-3 000 msg/s).
 """
 
 from __future__ import annotations
@@ -75,7 +63,7 @@ __all__ = [
 
 #: Upper bound (s) on how long a recorded message may sit in user-space buffers.
 DEFAULT_FLUSH_INTERVAL_S = 0.2
-#: Samples a :class:`ZenohRecorder` channel holds: ~16 s of backlog at 1 000 msg/s.
+#: Samples a :class:`ZenohRecorder` channel holds: 16 s of backlog at 1 000 msg/s.
 DEFAULT_CAPACITY = 16384
 #: How long a :class:`ZenohRecorder` sleeps when its channel is empty [s].
 DEFAULT_POLL_INTERVAL_S = 0.004

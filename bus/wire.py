@@ -55,9 +55,6 @@ import numpy as np
 from topology.graph import Graph
 from topology.schedule import LinkState, undirected
 
-# encode_estimate / decode_estimate, n=2, 2-core dev box, min of 5 x 20k calls: N=5 (142 B)
-# 4.1 us / 6.0 us; N=1000 (16065 B) 5.8 us / 7.2 us; up to ~2x that while other jobs ran.
-
 __all__ = [
     "CMD_MAX_BYTES",
     "DEFAULT_MAX_BYTES",

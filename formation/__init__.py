@@ -1,1 +1,1 @@
-"""Scenario files, the reference simulator, metrics, figures and the `formation` CLI."""
+"""The application (floor 5): the `formation` CLI, orchestrator, reference simulator, metrics, figures, replay."""

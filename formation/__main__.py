@@ -1,3 +1,5 @@
+"""``python -m formation``: the CLI. Floor 5."""
+
 from formation.cli import main
 
 main()

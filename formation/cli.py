@@ -1,4 +1,8 @@
-"""The ``formation`` command line: ``check``, ``sim``, ``plot`` (and the runtime's commands)."""
+"""The ``formation`` command line: ``check``, ``sim``, ``plot``, ``run``, and the processes ``agent`` and ``world``.
+
+Floor 5 (the application). Every expected failure ends with one line naming
+its cause (a click error, exit code 1 or 2); a traceback means a bug.
+"""
 
 from __future__ import annotations
 
@@ -10,13 +14,13 @@ from pathlib import Path
 import click
 
 from bus.net import NetOptions, zenoh_options
-from experiment.scenario import Scenario, ScenarioError, TopologyWarning, load
+from experiment.scenario import Scenario, ScenarioError, TopologyWarning, describe_window, load
 from topology.graph import ko_bound, satisfies_bound
 
 SCENARIO = click.argument("scenario", required=False, default="paper")
 
 
-def _load(spec: str) -> Scenario:
+def _load(spec: str, robot: str | None = None) -> Scenario:
     def show(message, category, filename, lineno, file=None, line=None):  # noqa: ANN001
         click.secho(f"warning: {message}", fg="yellow", err=True)
 
@@ -25,18 +29,25 @@ def _load(spec: str) -> Scenario:
         old = warnings.showwarning
         warnings.showwarning = show
         try:
-            return load(spec)
+            return load(spec, robot=robot)
         except ScenarioError as exc:
             raise click.ClickException(str(exc)) from exc
         finally:
             warnings.showwarning = old
 
 
-def write_json(path: Path, doc: dict) -> None:
-    path.write_text(json.dumps(doc, indent=2) + "\n")
+def _prepare(out: Path, sc: Scenario) -> None:
+    from formation.results import OutDirError, prepare_out_dir, write_scenario
+
+    try:
+        prepare_out_dir(out)
+    except OutDirError as exc:
+        raise click.ClickException(str(exc)) from exc
+    write_scenario(out, sc)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(package_name="zenoh-formation", prog_name="formation")
 def main() -> None:
     """zenoh-formation: decentralized observer-controller for multi-robot centroid and formation tracking.
 
@@ -47,16 +58,18 @@ def main() -> None:
 @main.command()
 @SCENARIO
 def check(scenario: str) -> None:
-    """Graph properties of every topology in the schedule, lambda_m, the bound (33)."""
+    """The graph in force in every window of the schedule (switches and link faults): the paper's
+    conditions (Remark 6.1), lambda_m, the bound (33)."""
     sc = _load(scenario)
     g = sc.gains
     click.echo(f"scenario {sc.name}: N = {sc.n_agents}, n = {sc.dim}, "
-               f"ko = {g.ko:g}, k1c = {g.k1c:g}, k2c = {g.k2c:g}")
-    for at, graph in sc.schedule.graphs():
+               f"ko = {g.ko:g}, k1c = {g.k1c:g}, k2c = {g.k2c:g}; {sc.n_steps} steps of {sc.dt:g} s")
+    windows = sc.windows()
+    for start, end, state in windows:
+        graph = state.effective_graph()
         lam = graph.lambda_m()
         bound = ko_bound(lam, sc.n_agents, g.k1c, g.k2c)
-        kind = "directed" if graph.directed else "undirected"
-        click.echo(f"\ntopology at t = {at:g} s ({kind}, {len(graph.edges)} edges)")
+        click.echo(f"\n{describe_window(start, end, state, sc.duration)}: {len(graph.edges)} edges")
         if graph.directed:
             click.echo(f"  strongly connected: {graph.is_strongly_connected()}")
             click.echo(f"  balanced:           {graph.is_balanced()}")
@@ -66,45 +79,50 @@ def check(scenario: str) -> None:
         click.echo("  paper's condition:  " + ("holds" if not bad else
                                               f"BROKEN ({', '.join(bad)}; Remark 6.1)"))
         click.echo(f"  lambda_m:           {lam:.6g}")
-        click.echo(f"  bound (33):         ko > {bound:.6g}  -> ko = {g.ko:g} "
-                   + ("meets it" if satisfies_bound(g.ko, lam, sc.n_agents, g.k1c, g.k2c)
-                      else "does not meet it (the bound is sufficient, not necessary)"))
+        if lam > 0:
+            click.echo(f"  bound (33):         ko > {bound:.6g}  -> ko = {g.ko:g} "
+                       + ("meets it" if satisfies_bound(g.ko, lam, sc.n_agents, g.k1c, g.k2c)
+                          else "does not meet it (the bound is sufficient, not necessary)"))
+        else:
+            click.echo("  bound (33):         none (lambda_m <= 0: the Lyapunov argument does not apply)")
         click.echo(f"  slowest decay rate of the estimation error: {graph.slowest_decay_rate(g.ko):.6g} 1/s")
-    if sc.schedule.faults:
-        click.echo(f"\n{len(sc.schedule.faults)} link fault(s); link state changes at t = "
-                   + ", ".join(f"{t:g}" for t in sc.schedule.change_times) + " s")
+    n_faults, n_switches = len(sc.schedule.faults), len(sc.schedule.switches)
+    if n_faults or n_switches:
+        click.echo(f"\n{n_switches} topology switch(es), {n_faults} link fault(s): {len(windows)} window(s)")
 
 
 @main.command()
 @SCENARIO
-@click.option("--out", "out", type=click.Path(file_okay=False, path_type=Path), required=True,
-              help="Output directory (created).")
+@click.option("--out", "out", type=click.Path(path_type=Path), required=True,
+              help="Output directory: created, or cleared if it holds an earlier sim or run.")
 @click.option("--centralized", is_flag=True, help="Run the centralized baseline (7)-(8) instead.")
 @click.option("--no-figures", is_flag=True, help="Skip the PNG figures.")
 def sim(scenario: str, out: Path, centralized: bool, no_figures: bool) -> None:
     """Run the reference simulator; write summary.json, trace.npz and the figures."""
-    from tqdm import tqdm
-
-    from formation import figures
+    from formation.progress import Progress
+    from formation.results import draw_figures, write_json
     from formation.sim import run
 
     sc = _load(scenario)
-    out.mkdir(parents=True, exist_ok=True)
-    with tqdm(total=sc.n_steps, desc=f"sim {sc.name}", unit="step", file=sys.stderr,
-              disable=None) as bar:
-        trace, summ = run(sc, centralized=centralized, progress=bar.update)
+    _prepare(out, sc)
+    try:
+        with Progress(f"sim {sc.name}", sc.n_steps) as bar:
+            trace, summ = run(sc, centralized=centralized, progress=bar.update)
+    except KeyboardInterrupt:
+        click.echo(f"interrupted after {bar.done} of {sc.n_steps} steps: nothing written", err=True)
+        sys.exit(130)
     trace.save(out / "trace.npz")
     write_json(out / "summary.json", summ)
     if not no_figures:
-        figures.draw_all(trace, out, sc.tolerance)
-    _print_summary(summ, out)
+        draw_figures(trace, out, sc, sc.tolerance)
+    _print_summary(summ, out, figures=not no_figures)
 
 
-def _print_summary(summ: dict, out: Path) -> None:
+def _print_summary(summ: dict, out: Path, figures: bool) -> None:
     f, s = summ["final"], summ["settling_time"]
 
     def fmt(v: float | None) -> str:
-        return "never" if v is None else f"{v:.2f} s"
+        return "never" if v is None else f"{v:g} s"
 
     def err(v: float | None) -> str:
         return "n/a" if v is None else f"{v:.3g} m"
@@ -113,40 +131,59 @@ def _print_summary(summ: dict, out: Path) -> None:
                f"centroid {err(f['centroid_error'])}, formation {err(f['formation_error'])}")
     click.echo(f"settled below {summ['tolerance']:g} m: estimation {fmt(s['estimation'])}, "
                f"centroid {fmt(s['centroid'])}, formation {fmt(s['formation'])}")
-    click.echo(f"wrote {out}/summary.json, trace.npz and figures ({summ['wall_time']:.2f} s)")
+    what = "summary.json, trace.npz" + (" and figures" if figures else "")
+    click.echo(f"wrote {what} to {out} ({summ['wall_time']:.2f} s)")
 
 
 @main.command()
 @click.argument("run_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
 def plot(run_dir: Path) -> None:
-    """Redraw the figures of a `formation sim` or `formation run` directory."""
-    from formation import figures
+    """Redraw the figures of a `formation sim` or `formation run` directory.
+
+    A run that never wrote its results (interrupted, crashed, orchestrator
+    killed) gets them rebuilt from whatever its recording.mcap holds.
+    """
+    from formation.results import OutDirError, draw_figures, load_dir_scenario, read_json, rebuild
     from formation.sim import Trace
 
     trace_path = run_dir / "trace.npz"
-    if not trace_path.is_file():
-        raise click.ClickException(f"{run_dir}: no trace.npz (is it a sim or run directory?)")
-    tol = None
-    if (run_dir / "summary.json").is_file():
-        tol = json.loads((run_dir / "summary.json").read_text()).get("tolerance")
-    for p in figures.draw_all(Trace.load(trace_path), run_dir, tol):
-        click.echo(p)
-
-
+    try:
+        if not trace_path.is_file():
+            summ, info = rebuild(run_dir)
+            n_steps = info.get("n_steps", "?")
+            how = (f"reached step {info['last_step']} of {n_steps}" if "partial" in summ
+                   else f"complete, {n_steps} steps")
+            cut = "; the recording was cut short" if info["recording"].get("truncated") else ""
+            click.echo(f"rebuilt trace.npz, summary.json and figures from {run_dir / 'recording.mcap'} "
+                       f"(the run {how}{cut})")
+            return
+        info = read_json(run_dir / "run.json") if (run_dir / "run.json").is_file() else None
+        sc = load_dir_scenario(run_dir, info) if (run_dir / "scenario.toml").is_file() else None
+        tol = sc.tolerance if sc is not None else None
+        if sc is None and (run_dir / "summary.json").is_file():
+            tol = json.loads((run_dir / "summary.json").read_text()).get("tolerance")
+        for p in draw_figures(Trace.load(trace_path), run_dir, sc, tol):
+            click.echo(p)
+    except (OutDirError, ScenarioError) as exc:
+        raise click.ClickException(str(exc)) from exc
 
 
 @main.command("run")
 @SCENARIO
-@click.option("--out", "out", type=click.Path(file_okay=False, path_type=Path), default=Path("runs/latest"),
-              show_default=True, help="Output directory (created).")
+@click.option("--out", "out", type=click.Path(path_type=Path), default=Path("runs/latest"),
+              show_default=True, help="Output directory: created, or cleared if it holds an earlier sim or run.")
 @click.option("--clock", type=click.Choice(["sim", "real"]), default="real", show_default=True,
               help="sim: lockstep, deterministic; real: wall-clock fixed-rate loops.")
 @click.option("--robot", type=click.Choice(["unicycle", "point"]), default=None,
               help="Robot model (default: the scenario's [world] robot).")
-@click.option("--step-timeout", type=float, default=2.0, show_default=True,
+@click.option("--step-timeout", type=click.FloatRange(min=0.0, min_open=True), default=2.0, show_default=True,
               help="Lockstep: longest wait for a neighbour's estimate or a command [s].")
-@click.option("--max-age", type=float, default=None, help="Real time: staleness limit of estimates [s].")
-@click.option("--startup-timeout", type=float, default=30.0, show_default=True)
+@click.option("--max-age", type=click.FloatRange(min=0.0, min_open=True), default=None,
+              help="Real time: staleness limit of estimates [s] (default 3 dt).")
+@click.option("--startup-timeout", type=click.FloatRange(min=0.0, min_open=True), default=30.0,
+              show_default=True,
+              help="Longest wait for every process to come alive and get ready [s]; the error names the "
+                   "ones missing.")
 @click.option("--links", type=click.Choice(["mesh", "neighbours"]), default="mesh", show_default=True,
               help="mesh: gossip links every pair of processes (any peer joining at the orchestrator's "
                    "endpoint reaches every robot); neighbours: each robot links only to the orchestrator, "
@@ -157,33 +194,40 @@ def run_cmd(scenario: str, out: Path, clock: str, robot: str | None, step_timeou
             max_age: float | None, startup_timeout: float, links: str, no_figures: bool,
             **net_kwargs: object) -> None:
     """Run SCENARIO as a distributed system: a world process and one process per robot over Zenoh."""
-    from tqdm import tqdm
+    from formation.orchestrator import RunError, RunOptions, describe_partial, run
+    from formation.progress import Progress
+    from formation.results import OutDirError
 
-    from formation.orchestrator import RunError, RunOptions, run
-
-    _load(scenario)  # report scenario errors and topology warnings before spawning anything
+    _load(scenario, robot)  # report scenario errors and topology warnings before spawning anything
     opts = RunOptions(clock=clock, robot=robot, step_timeout=step_timeout, startup_timeout=startup_timeout,
                       max_age=max_age, figures=not no_figures, links=links)
-    bar = tqdm(desc=f"run ({clock} clock)", unit="step", file=sys.stderr, disable=None)
+    bar = Progress(f"run ({clock} clock)")
 
     def progress(done: int, total: int) -> None:
-        bar.total = total
+        bar.set_total(total)
         bar.update(done)
 
     try:
-        summ = run(scenario, out, opts, NetOptions.from_click(net_kwargs), progress)
-    except RunError as exc:
+        orch = run(scenario, out, opts, NetOptions.from_click(net_kwargs), progress)
+    except OutDirError as exc:
         bar.close()
         raise click.ClickException(str(exc)) from exc
-    except KeyboardInterrupt:
+    except RunError as exc:
         bar.close()
-        click.echo("interrupted: every process stopped, recording closed", err=True)
-        sys.exit(130)
+        click.echo(f"Error: {exc}", err=True)
+        click.echo(f"the run failed; {describe_partial(exc.orchestrator)}", err=True)  # type: ignore[attr-defined]
+        sys.exit(1)
+    except (KeyboardInterrupt, SystemExit) as exc:
+        bar.close()
+        orch = getattr(exc, "orchestrator", None)
+        what = f"; {describe_partial(orch)}" if orch is not None and orch.outcome is not None else ""
+        click.echo(f"interrupted: every process stopped, recording closed{what}", err=True)
+        sys.exit(130 if isinstance(exc, KeyboardInterrupt) else exc.code)
     bar.close()
-    _print_summary(summ, out)
+    _print_summary(orch.outcome.summary, out, figures=not no_figures)
 
 
-def _register_runtime() -> None:
+def _register_processes() -> None:
     from agents.node import cli as agent_cli
     from world.node import cli as world_cli
 
@@ -191,4 +235,4 @@ def _register_runtime() -> None:
     main.add_command(world_cli, "world")
 
 
-_register_runtime()
+_register_processes()

@@ -1,4 +1,7 @@
-"""Error series, settling times and ``summary.json``, shared by ``formation sim`` and ``formation run``."""
+"""Error series, settling times and ``summary.json``, shared by ``formation sim`` and ``formation run``.
+
+Floor 5 (the application): pure numpy on traces.
+"""
 
 from __future__ import annotations
 
@@ -40,6 +43,13 @@ def settling_time(t: FloatArray, err: FloatArray, tolerance: float) -> float | N
     return float(t[last + 1])
 
 
+def on_grid(t: float | None, dt: float) -> float | None:
+    """A time t_k = k dt as the shortest float that prints as k dt (32.55, not 32.550000000000004)."""
+    if t is None:
+        return None
+    return float(f"{round(t / dt) * dt:.12g}")
+
+
 def summary(
     scenario_name: str,
     n_agents: int,
@@ -74,11 +84,11 @@ def summary(
             "formation_error": final("formation_error"),
         },
         "settling_time": {
-            "estimation": settling_time(t, errors["estimation_error"], tolerance),
-            "centroid": settling_time(t, errors["centroid_error"], tolerance),
-            "formation": settling_time(t, errors["formation_error"], tolerance),
+            "estimation": on_grid(settling_time(t, errors["estimation_error"], tolerance), dt),
+            "centroid": on_grid(settling_time(t, errors["centroid_error"], tolerance), dt),
+            "formation": on_grid(settling_time(t, errors["formation_error"], tolerance), dt),
         },
-        "wall_time": wall_time,
+        "wall_time": round(wall_time, 3),
     }
     doc.update(extra)
     return doc

@@ -1,5 +1,7 @@
 """``formation run``: spawn the world and N robot processes, record the run, write its results.
 
+Floor 5 (the application): the one module of ``formation/`` that opens a Zenoh session.
+
 Every child is a separate OS process (``subprocess``, never ``fork``: a forked
 Zenoh session hangs) with its own Zenoh session, connected to the
 orchestrator's listening endpoint; gossip scouting then links the peers
@@ -9,22 +11,26 @@ pairwise. The orchestrator records every message on ``<ns>/**`` to
 with ``<ns>/control``, and afterwards rebuilds ``trace.npz`` and
 ``summary.json`` from the recording alone.
 
-A child that exits before it is told to stop fails the run: its name, exit code
-and the tail of its log are reported, the others are stopped. Ctrl-C / SIGTERM
-stops every child (SIGTERM, then SIGKILL after a grace period) and closes the
-recording. Children also watch their parent's pid, so even a SIGKILLed
-orchestrator leaves no orphan.
+Before it spawns anything it writes ``DIR/scenario.toml`` and a first
+``DIR/run.json`` (``state: running``). A child that exits before it is told to
+stop fails the run: its name, exit code and the tail of its log are reported,
+the others are stopped. Ctrl-C / SIGTERM stops every child (SIGTERM, then
+SIGKILL after a grace period) and closes the recording. Either way the
+results are then rebuilt from what the recording holds, up to the step the run
+reached (:func:`formation.results.write_results`); after a SIGKILL of the
+orchestrator itself ``formation plot DIR`` does the same. Children also watch
+their parent's pid, so even a SIGKILLed orchestrator leaves no orphan.
 """
 
 from __future__ import annotations
 
-import json
+import datetime
 import os
 import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
@@ -32,12 +38,14 @@ from typing import Any, Literal
 import zenoh
 
 from bus import keys, wire
-from bus.keys import ORCHESTRATOR_ROLE, WORLD_ROLE, agent_role, token_key
 from bus.liveliness import TokenWatch
 from bus.net import NetOptions, listen_port, local_endpoint, open_session
 from bus.recording import Recorder, ZenohRecorder
-from bus.wire import link_state_fields
 from experiment.scenario import BUILTIN, load
+from formation import results
+from formation.results import OutDirError
+
+__all__ = ["Orchestrator", "Outcome", "RunError", "RunOptions", "describe_partial", "role_names", "run"]
 
 LOG_TAIL_LINES = 25
 STOP_GRACE_S = 5.0
@@ -47,8 +55,10 @@ class RunError(RuntimeError):
     """The run failed: a child crashed, did not come up, or the run stalled."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class RunOptions:
+    """Settings of ``formation run`` besides the scenario, the directory and the network."""
+
     clock: Literal["sim", "real"] = "real"
     robot: Literal["unicycle", "point"] | None = None
     step_timeout: float = 2.0
@@ -71,6 +81,17 @@ class Child:
         except OSError:
             return "(no log)"
         return "\n".join(text[-lines:]) if text else "(log empty)"
+
+
+@dataclass
+class Outcome:
+    """How a run ended, for ``run.json`` and the command line."""
+
+    state: Literal["completed", "interrupted", "failed"]
+    summary: dict[str, Any] | None = None
+    last_step: int = -1
+    error: str | None = None
+    note: str | None = None  # why no partial results could be written
 
 
 def _spawn(name: str, args: list[str], log: Path) -> Child:
@@ -100,13 +121,10 @@ def _stop_children(children: list[Child], grace: float = STOP_GRACE_S) -> None:
             c.proc.wait()
 
 
-def _names(keys_: set[str], ns: str) -> str:
-    out = []
-    for k in sorted(keys_, key=lambda s: (len(s), s)):
-        role = k.split("/", 2)[-1] if k.startswith(ns + "/") else k
-        role = role.split("/", 1)[1] if "/" in role else role
-        out.append(role.replace("agent/", "robot "))
-    return ", ".join(out)
+def role_names(ns: str, token_keys: Iterable[str]) -> str:
+    """``"world, robot 2, robot 10"`` for a set of token keys of namespace ``ns``."""
+    roles = sorted((keys.role_of_token(ns, k) for k in token_keys), key=lambda r: (len(r), r))
+    return ", ".join(keys.role_label(r) for r in roles)
 
 
 class Orchestrator:
@@ -119,6 +137,9 @@ class Orchestrator:
         self.progress = progress
         self.children: list[Child] = []
         self.stopping = False
+        self.last_step = -1
+        self.run_info: dict[str, Any] = {}
+        self.outcome: Outcome | None = None
 
     # ------------------------------------------------------------------ children
     def _child_args(self) -> list[str]:
@@ -175,9 +196,11 @@ class Orchestrator:
                 raise RunError(f"{c.name} (pid {c.proc.pid}) exited with code {rc} before the run "
                                f"ended; last lines of {c.log}:\n{c.tail()}")
 
-    def _wait_tokens(self, watch: TokenWatch, role_prefix: str, what: str, timeout: float) -> None:
-        want = {f"{self.ns}/{role_prefix}/{WORLD_ROLE}"} | {
-            f"{self.ns}/{role_prefix}/{agent_role(i)}" for i in range(1, self.sc.n_agents + 1)}
+    def _roles(self) -> list[str]:
+        return [keys.WORLD_ROLE, *(keys.agent_role(i) for i in range(1, self.sc.n_agents + 1))]
+
+    def _wait_tokens(self, watch: TokenWatch, state: str, what: str, timeout: float) -> None:
+        want = {keys.token_key(self.ns, state, role) for role in self._roles()}
         deadline = time.monotonic() + timeout
         while True:
             missing = watch.wait_for(want, 0.2)
@@ -185,22 +208,72 @@ class Orchestrator:
                 return
             self.check_children()
             if time.monotonic() > deadline:
-                raise RunError(f"{_names(missing, self.ns)} did not {what} within {timeout:g} s")
+                raise RunError(f"{role_names(self.ns, missing)} did not {what} within {timeout:g} s "
+                               f"(see the logs in {self.out / 'logs'})")
 
     # ------------------------------------------------------------------ run
+    def _begin(self) -> None:
+        """The directory, ``scenario.toml`` and a first ``run.json``, before anything is spawned."""
+        results.prepare_out_dir(self.out)
+        results.write_scenario(self.out, self.sc)
+        self.run_info = {
+            "state": "running", "scenario": self.sc.name, "clock": self.opts.clock, "robot": self.sc.world.robot,
+            "namespace": self.ns, "links": self.opts.links, "n_agents": self.sc.n_agents,
+            "n_steps": self.sc.n_steps, "started": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+            "command": sys.argv, "orchestrator_pid": os.getpid(),
+        }
+        results.write_json(self.out / "run.json", self.run_info)
+
     def run(self) -> dict[str, Any]:
+        """Run the scenario; returns its summary.
+
+        Raises
+        ------
+        RunError
+            The run failed; :attr:`outcome` says how far it got.
+        KeyboardInterrupt, SystemExit
+            Interrupted (Ctrl-C, SIGTERM); partial results were written first when possible.
+        """
+        self._begin()
+        started = time.perf_counter()
+        try:
+            status = self._run_processes()
+        except BaseException as exc:
+            state = "failed" if isinstance(exc, RunError) else "interrupted"
+            self.outcome = self._salvage(state, time.perf_counter() - started, exc)
+            raise
+        wall = time.perf_counter() - started
+        info = {**self.run_info, "state": "completed", "wall_time": round(wall, 3), "status": status}
+        summ, _ = results.write_results(self.out, self.sc, self.ns, wall_time=wall, run_info=info,
+                                        draw=self.opts.figures)
+        self.outcome = Outcome("completed", summ, self.sc.n_steps)
+        return summ
+
+    def _salvage(self, state: Literal["interrupted", "failed"], wall: float, exc: BaseException) -> Outcome:
+        """After a failure or an interrupt: results from what the recording holds, up to where the run got."""
+        error = str(exc) if isinstance(exc, RunError) else None
+        info = {**self.run_info, "state": state, "wall_time": round(wall, 3), "error": error}
+        try:
+            summ, stats = results.write_results(self.out, self.sc, self.ns, wall_time=wall, run_info=info,
+                                                draw=self.opts.figures, partial=True)
+        except OutDirError as why:  # nothing recorded yet
+            results.write_json(self.out / "run.json", {**info, "last_step": -1})
+            return Outcome(state, None, -1, error, str(why))
+        except KeyboardInterrupt:  # a second Ctrl-C: leave the recording for `formation plot`
+            results.write_json(self.out / "run.json", info)
+            return Outcome(state, None, self.last_step, error,
+                           f"interrupted again; `formation plot {self.out}` rebuilds the results")
+        return Outcome(state, summ, stats["last_step"], error)
+
+    def _run_processes(self) -> dict[str, Any]:
         ns = self.ns
-        self.out.mkdir(parents=True, exist_ok=True)
-        for stale in ("summary.json", "trace.npz", "status.json"):
-            (self.out / stale).unlink(missing_ok=True)
         listen = self.net.listen or (local_endpoint(listen_port()),)
         net = replace(self.net, listen=listen)  # --connect: the orchestrator dials it too, like its children
-        started = time.perf_counter()
         recorder = Recorder(self.out / "recording.mcap")
         with open_session(net) as session:
             zrec = ZenohRecorder(session, keys.all_key(ns), recorder)
             zrec.start()
-            token = session.liveliness().declare_token(token_key(ns, "alive", ORCHESTRATOR_ROLE))
+            token = session.liveliness().declare_token(keys.token_key(ns, "alive", keys.ORCHESTRATOR_ROLE))
             pub_topo = session.declare_publisher(keys.topology_key(ns),
                                                  congestion_control=zenoh.CongestionControl.BLOCK)
             pub_ctl = session.declare_publisher(keys.control_key(ns),
@@ -208,9 +281,9 @@ class Orchestrator:
             # Progress needs only the newest tick: a native ring of one, polled by the
             # monitor, runs no Python per tick (the recorder has every one).
             tick_sub = session.declare_subscriber(keys.tick_key(ns), zenoh.handlers.RingChannel(1))
-            alive = TokenWatch(session, f"{ns}/alive/**")
-            ready = TokenWatch(session, f"{ns}/ready/**")
-            done = TokenWatch(session, f"{ns}/done/**")
+            alive = TokenWatch(session, keys.token_pattern(ns, "alive"))
+            ready = TokenWatch(session, keys.token_pattern(ns, "ready"))
+            done = TokenWatch(session, keys.token_pattern(ns, "done"))
             try:
                 self.spawn_all(listen[0])
                 self._wait_tokens(alive, "alive", "come alive", self.opts.startup_timeout)
@@ -218,7 +291,7 @@ class Orchestrator:
                 self._start(pub_topo, pub_ctl)
                 self._monitor(pub_topo, tick_sub.handler, done)
                 status = self._query_status(session)
-                (self.out / "status.json").write_text(json.dumps(status, indent=2) + "\n")
+                results.write_json(self.out / "status.json", status)
             finally:
                 self.stopping = True
                 try:
@@ -231,8 +304,7 @@ class Orchestrator:
                 tick_sub.undeclare()
                 token.undeclare()
                 zrec.stop()
-        wall = time.perf_counter() - started
-        return self._results(wall, status)
+        return status
 
     def _start(self, pub_topo: zenoh.Publisher, pub_ctl: zenoh.Publisher) -> None:
         sched = self.sc.schedule
@@ -241,12 +313,12 @@ class Orchestrator:
             self.pending: list[tuple[float, Any]] = []
             for t, st in zip(sched.change_times, (sched.state_at(t) for t in sched.change_times),
                              strict=True):
-                pub_topo.put(wire.encode_topology(t=t, **link_state_fields(st)))
+                pub_topo.put(wire.encode_topology(t=t, **wire.link_state_fields(st)))
             epochs = len(sched.change_times)
             self.t0 = time.time()
         else:
             first = sched.state_at(0.0)
-            pub_topo.put(wire.encode_topology(t=0.0, **link_state_fields(first)))
+            pub_topo.put(wire.encode_topology(t=0.0, **wire.link_state_fields(first)))
             self.pending = [(t, sched.state_at(t)) for t in sched.change_times[1:]]
             epochs = 1
             self.t0 = time.time() + 0.5
@@ -256,34 +328,33 @@ class Orchestrator:
     def _monitor(self, pub_topo: zenoh.Publisher, ticks: zenoh.handlers.Handler[zenoh.Sample],
                  done: TokenWatch) -> None:
         sc, ns = self.sc, self.ns
-        want_done = {token_key(ns, "done", WORLD_ROLE)} | {token_key(ns, "done", agent_role(i))
-                                                   for i in range(1, sc.n_agents + 1)}
-        last_step, last_change = -1, time.monotonic()
+        want_done = {keys.token_key(ns, "done", role) for role in self._roles()}
+        last_change = time.monotonic()
         limit = self.opts.stall_timeout + (sc.duration if self.opts.clock == "real" else 0.0)
         while True:
             self.check_children()
             if self.pending and time.time() - self.t0 >= self.pending[0][0]:
                 t, st = self.pending.pop(0)
-                pub_topo.put(wire.encode_topology(t=t, **link_state_fields(st)))
+                pub_topo.put(wire.encode_topology(t=t, **wire.link_state_fields(st)))
             sample = ticks.try_recv()
             if sample is not None:
                 try:
                     step = wire.decode(sample.payload.to_bytes(), kind="tick")["step"]
                 except wire.MessageError:
-                    step = last_step
-                if step > last_step:
+                    step = self.last_step
+                if step > self.last_step:
                     if self.progress is not None:
-                        self.progress(step - max(last_step, 0), sc.n_steps)
-                    last_step, last_change = step, time.monotonic()
+                        self.progress(step - max(self.last_step, 0), sc.n_steps)
+                    self.last_step, last_change = step, time.monotonic()
             if not done.wait_for(want_done, 0.05):
                 return
             if time.monotonic() - last_change > limit:
-                raise RunError(f"the run stalled at step {last_step} (no tick for {limit:g} s); "
+                raise RunError(f"the run stalled at step {self.last_step} (no tick for {limit:g} s); "
                                "see the logs in " + str(self.out / "logs"))
 
     def _query_status(self, session: zenoh.Session) -> dict[str, Any]:
         out: dict[str, Any] = {}
-        for reply in session.get(f"{self.ns}/agent/*/status", target=zenoh.QueryTarget.ALL, timeout=3.0):
+        for reply in session.get(keys.status_pattern(self.ns), target=zenoh.QueryTarget.ALL, timeout=3.0):
             if reply.ok is None:
                 continue
             try:
@@ -294,32 +365,36 @@ class Orchestrator:
             out[str(msg["id"])] = msg
         return dict(sorted(out.items(), key=lambda kv: int(kv[0])))
 
-    def _results(self, wall: float, status: dict[str, Any]) -> dict[str, Any]:
-        from formation import figures
-        from formation.replay import trace_from_recording
-        from formation.sim import scenario_summary
-
-        trace, stats = trace_from_recording(self.out / "recording.mcap", self.sc, self.ns)
-        trace.save(self.out / "trace.npz")
-        summ = scenario_summary(self.sc, trace, wall)
-        (self.out / "summary.json").write_text(json.dumps(summ, indent=2) + "\n")
-        run_info = {"clock": self.opts.clock, "robot": self.sc.world.robot, "recording": stats,
-                    "status": status}
-        (self.out / "run.json").write_text(json.dumps(run_info, indent=2) + "\n")
-        if self.opts.figures:
-            figures.draw_all(trace, self.out, self.sc.tolerance)
-        return summ
-
 
 def run(scenario_spec: str, out: Path, opts: RunOptions, net: NetOptions,
-        progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
-    """Run the scenario as a distributed system; returns its summary (see :class:`Orchestrator`)."""
+        progress: Callable[[int, int], None] | None = None) -> Orchestrator:
+    """Run the scenario as a distributed system (see :class:`Orchestrator`).
+
+    Returns the orchestrator, whose ``outcome`` holds the summary. On a
+    :class:`RunError`, Ctrl-C or SIGTERM the exception carries the
+    orchestrator as ``exc.orchestrator`` (its ``outcome`` says how far the run
+    got and what was written).
+    """
     def on_term(_signum: int, _frame: object) -> None:
         raise SystemExit(128 + signal.SIGTERM)
 
     old = signal.signal(signal.SIGTERM, on_term)
+    orch = Orchestrator(scenario_spec, out, opts, net, progress)
     try:
-        return Orchestrator(scenario_spec, out, opts, net, progress).run()
+        orch.run()
+        return orch
+    except BaseException as exc:
+        exc.orchestrator = orch  # type: ignore[attr-defined]
+        raise
     finally:
         signal.signal(signal.SIGTERM, old)
 
+
+def describe_partial(orch: Orchestrator) -> str:
+    """One line on what an interrupted or failed run left in its directory."""
+    o, sc, out = orch.outcome, orch.sc, orch.out
+    if o.summary is None:
+        return f"no results written ({o.note})" if o.note else "no results written"
+    t = o.summary["partial"]["t"]
+    what = "trace.npz, summary.json" + (" and figures" if orch.opts.figures else "")
+    return f"reached step {o.last_step} of {sc.n_steps} (t = {t:g} s): partial {what} in {out}"

@@ -1,4 +1,7 @@
-"""From a run's ``recording.mcap`` to the same ``trace.npz`` and ``summary.json`` as ``formation sim``."""
+"""From a run's ``recording.mcap`` to the same ``trace.npz`` and ``summary.json`` as ``formation sim``.
+
+Floor 5 (the application).
+"""
 
 from __future__ import annotations
 
@@ -13,16 +16,23 @@ from bus.keys import parse_agent_key, truth_key
 from bus.recording import read_recording
 from experiment.scenario import Scenario
 from formation import metrics
-from formation.sim import Trace, scenario_summary
+from formation.sim import Trace
 
 
-def trace_from_recording(path: str | Path, scenario: Scenario, namespace: str) -> tuple[Trace, dict[str, Any]]:
+def trace_from_recording(path: str | Path, scenario: Scenario, namespace: str, *,
+                         truncate: bool = False) -> tuple[Trace, dict[str, Any]]:
     """Rebuild a :class:`~formation.sim.Trace` from a recording.
 
     ``x[k]`` is the world's true state of step k; ``xhat[k, i]`` robot i's
     estimate of step k. A step with no message (real-time runs, a killed run)
     holds the previous one (the initial estimate before the first). Messages
-    that fail validation are skipped and counted in the returned stats.
+    that fail validation are skipped and counted in the returned stats, whose
+    ``last_step`` is the last step of the world's truth in the recording (-1
+    when there is none) and ``truncated`` whether the file ended without its
+    summary (a killed writer).
+
+    With ``truncate`` the trace ends at ``last_step`` (at least step 0): what
+    an interrupted run's recording holds, without steps it never reached.
     """
     n, d, K = scenario.n_agents, scenario.dim, scenario.n_steps
     x = np.full((K + 1, n, d), np.nan)
@@ -30,6 +40,7 @@ def trace_from_recording(path: str | Path, scenario: Scenario, namespace: str) -
     stats: Counter[str] = Counter()
     truth = truth_key(namespace)
     steps = {i: SenderSteps() for i in range(1, n + 1)}
+    last_step = -1
     reader = read_recording(path)
     for m in reader:
         if m.key == truth:
@@ -41,6 +52,7 @@ def trace_from_recording(path: str | Path, scenario: Scenario, namespace: str) -
             if msg["step"] <= K:
                 x[msg["step"]] = wire.truth_arrays(msg)[0]
                 stats["truth"] += 1
+                last_step = max(last_step, msg["step"])
         elif m.key.endswith("/estimate"):
             try:
                 _, i, _ = parse_agent_key(m.key)
@@ -56,6 +68,10 @@ def trace_from_recording(path: str | Path, scenario: Scenario, namespace: str) -
                     xhat[step, i - 1] = array
                     stats["estimate"] += 1
     stats["truncated"] = int(getattr(reader, "truncated", False))
+    stats["last_step"] = last_step
+    if truncate:
+        end = max(last_step, 0) + 1
+        x, xhat = x[:end], xhat[:end]
     if np.isnan(x[0]).any():
         x[0] = scenario.initial_positions
     init = scenario.initial_estimate_array()
@@ -64,10 +80,10 @@ def trace_from_recording(path: str | Path, scenario: Scenario, namespace: str) -
             xhat[0, i] = init[i]
     _fill_forward(x)
     _fill_forward(xhat)
-    t = scenario.times()
+    t = scenario.times()[: x.shape[0]]
     des = scenario.desired(t)
     trace = Trace(
-        t=t, x=x, xhat=xhat, xhat_step=np.arange(K + 1),
+        t=t, x=x, xhat=xhat, xhat_step=np.arange(t.size),
         estimation_error=metrics.estimation_error(x, xhat),
         centroid_error=metrics.centroid_error(x, des),
         formation_error=metrics.formation_error(x, des),
@@ -113,7 +129,3 @@ def _fill_forward(a: np.ndarray) -> None:
         missing = np.isnan(a[k])
         if missing.any():
             a[k][missing] = a[k - 1][missing]
-
-
-def summarize_run(scenario: Scenario, trace: Trace, wall_time: float, **extra: Any) -> dict[str, Any]:
-    return scenario_summary(scenario, trace, wall_time, **extra)

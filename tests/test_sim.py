@@ -217,8 +217,19 @@ def test_summary_json_keys(paper_run) -> None:
     assert doc["ko_bound"] > 0.6 and doc["wall_time"] >= 0.0
     for name, key in [("estimation_error", "estimation"), ("centroid_error", "centroid"),
                       ("formation_error", "formation")]:
-        assert doc["settling_time"][key] == metrics.settling_time(trace.t, trace.errors[name], sc.tolerance)
+        exact = metrics.settling_time(trace.t, trace.errors[name], sc.tolerance)
+        assert doc["settling_time"][key] == pytest.approx(exact, abs=1e-12)
         assert 0.0 < doc["settling_time"][key] < 60.0
+        # rounded to the step: it prints as k dt, not 28.650000000000002
+        text = json.dumps(doc["settling_time"][key])
+        assert len(text.split(".")[-1]) <= 2, text
+
+
+def test_times_on_the_grid_print_short() -> None:
+    assert metrics.on_grid(651 * 0.05, 0.05) == 32.55 and repr(metrics.on_grid(651 * 0.05, 0.05)) == "32.55"
+    assert repr(651 * 0.05) != "32.55"  # the float noise on_grid removes
+    assert metrics.on_grid(None, 0.05) is None
+    assert metrics.on_grid(0.0, 0.01) == 0.0 and metrics.on_grid(3 * 0.1, 0.1) == 0.3
 
 
 def test_trace_shapes(paper_run, tmp_path: Path) -> None:

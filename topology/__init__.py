@@ -1,1 +1,1 @@
-"""Communication graphs, schedules, deterministic loss, network keys and wire format."""
+"""Communication graphs, link-state schedules, generators and counter-based random numbers (floor 1, pure)."""

@@ -1,5 +1,7 @@
 """Counter-based random numbers: a pure function of integer keys.
 
+Floor 1 (pure): numpy in, numpy out.
+
 A distributed run must reproduce exactly the losses and the measurement noise of
 the reference simulator, whatever process draws them and in whatever order, so
 each draw is a hash (splitmix64 finalizer) of ``(seed, stream, a, b, step)``

@@ -1,4 +1,7 @@
-"""Standard communication graphs. Robot ids are 1-based."""
+"""Standard communication graphs. Robot ids are 1-based.
+
+Floor 1 (pure).
+"""
 
 from __future__ import annotations
 

@@ -1,1 +1,5 @@
-"""Physics world: pymunk differential-drive bodies and their low-level motion control."""
+"""The world (floor 1, pure) and the world process (floor 4, ``world.node``).
+
+pymunk bodies, low-level motion control and sensing are pure; ``node`` is the
+one module here that touches Zenoh.
+"""

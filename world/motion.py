@@ -1,5 +1,7 @@
 """Low-level motion controller of a differential-drive robot (Khepera III).
 
+Floor 1 (pure): numpy in, numpy out; no Zenoh, no clock.
+
 The formation controller (17) treats every robot as a single integrator
 :math:`\\dot x_i = u_i`. A differential-drive robot is a unicycle, so the
 state point :math:`x_i` is taken to be the *offset point* at distance

@@ -1,0 +1,175 @@
+"""A run or sim directory: what goes in it, and the results rebuilt from what a run recorded.
+
+Floor 5 (the application). Both ``formation sim`` and ``formation run`` write
+into ``DIR``; :func:`prepare_out_dir` treats a non-empty ``DIR`` the same way
+for both: it clears the files this project writes and refuses a directory
+that holds anything else. A run writes ``DIR/scenario.toml`` and a first
+``DIR/run.json`` before it spawns anything, so that whatever happens next
+(Ctrl-C, a crash, SIGKILL of the orchestrator) :func:`rebuild` can turn the
+recording into ``trace.npz``, ``summary.json`` and the figures.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+from typing import Any
+
+from experiment.scenario import Scenario, loads
+from formation import figures
+from formation.replay import trace_from_recording
+from formation.sim import Trace, scenario_summary
+
+__all__ = [
+    "KNOWN_OUTPUTS",
+    "OutDirError",
+    "figure_windows",
+    "prepare_out_dir",
+    "read_json",
+    "rebuild",
+    "write_json",
+    "write_results",
+]
+
+#: Every name ``formation sim`` and ``formation run`` write into their directory.
+KNOWN_OUTPUTS = frozenset({
+    "summary.json", "trace.npz", "status.json", "run.json", "recording.mcap", "scenario.toml", "logs",
+    "faults.jsonl", "replay.toml", *figures.FIGURES,
+})
+
+
+class OutDirError(ValueError):
+    """The output directory cannot be used (it holds files this project did not write, or is a file)."""
+
+
+def write_json(path: Path, doc: dict[str, Any]) -> None:
+    path.write_text(json.dumps(doc, indent=2) + "\n")
+
+
+def read_json(path: Path) -> dict[str, Any]:
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise OutDirError(f"{path}: cannot read it: {exc}") from exc
+    if not isinstance(doc, dict):
+        raise OutDirError(f"{path}: not a JSON object")
+    return doc
+
+
+def prepare_out_dir(out: Path) -> None:
+    """Make ``out`` ready for a new sim or run: create it, or clear what an earlier one wrote.
+
+    Raises
+    ------
+    OutDirError
+        If ``out`` is a file, or holds anything that is not an output of this
+        project (nothing is deleted then).
+    """
+    if out.exists() and not out.is_dir():
+        raise OutDirError(f"{out} is a file, not a directory")
+    if out.is_dir():
+        foreign = sorted(p.name for p in out.iterdir() if p.name not in KNOWN_OUTPUTS)
+        if foreign:
+            shown = ", ".join(foreign[:5]) + (", ..." if len(foreign) > 5 else "")
+            raise OutDirError(f"{out} holds files that formation did not write ({shown}); "
+                              "give a new or empty --out directory")
+        for p in out.iterdir():
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p)
+            else:
+                p.unlink()
+    out.mkdir(parents=True, exist_ok=True)
+
+
+def write_scenario(out: Path, scenario: Scenario) -> None:
+    """``DIR/scenario.toml``: the exact text the run or sim was given (for :func:`rebuild` and replays)."""
+    if scenario.text:
+        (out / "scenario.toml").write_text(scenario.text)
+
+
+def figure_windows(scenario: Scenario) -> list[tuple[float, float, str]]:
+    """The windows the figures shade: topology switches (instants), link and actuator faults."""
+    end = scenario.duration
+    out: list[tuple[float, float, str]] = [(sw.at, sw.at, "switch") for sw in scenario.schedule.switches]
+    for f in scenario.schedule.faults:
+        out.append((f.start, min(f.end, end), f"link {f.kind}"))
+    for f in scenario.actuator_faults:
+        out.append((f.start, min(f.end, end), f"actuator {f.kind}"))
+    return out
+
+
+def draw_figures(trace: Trace, out: Path, scenario: Scenario | None, tolerance: float | None) -> list[Path]:
+    windows = figure_windows(scenario) if scenario is not None else []
+    return figures.draw_all(trace, out, tolerance, windows=windows)
+
+
+def write_results(out: Path, scenario: Scenario, namespace: str, *, wall_time: float,
+                  run_info: dict[str, Any], draw: bool = True,
+                  partial: bool | None = False) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``trace.npz``, ``summary.json``, ``run.json`` and the figures from ``DIR/recording.mcap``.
+
+    With ``partial`` (an interrupted run; ``None``: whether the recording
+    stops before the last step) the trace ends at the last step the recording
+    holds and ``summary.json`` gets a ``partial`` entry saying how far the run
+    got. Returns the summary and the recording's statistics.
+
+    Raises
+    ------
+    OutDirError
+        If a partial recording holds no step at all.
+    """
+    trace, stats = trace_from_recording(out / "recording.mcap", scenario, namespace, truncate=partial is not False)
+    if partial is None:
+        partial = stats["last_step"] < scenario.n_steps
+    extra: dict[str, Any] = {}
+    if partial:
+        if stats["last_step"] < 0:
+            raise OutDirError(f"{out}/recording.mcap holds no step of the run: nothing to rebuild")
+        extra["partial"] = {"last_step": stats["last_step"], "n_steps": scenario.n_steps,
+                            "t": float(trace.t[-1])}
+    trace.save(out / "trace.npz")
+    summ = scenario_summary(scenario, trace, wall_time, **extra)
+    write_json(out / "summary.json", summ)
+    write_json(out / "run.json", {**run_info, "recording": stats,
+                                  "last_step": stats["last_step"], "completed": not partial})
+    if draw:
+        draw_figures(trace, out, scenario, scenario.tolerance)
+    return summ, stats
+
+
+def load_dir_scenario(out: Path, run_info: dict[str, Any] | None = None) -> Scenario:
+    """The scenario of a run or sim directory, from its ``scenario.toml`` (with the run's robot model)."""
+    path = out / "scenario.toml"
+    if not path.is_file():
+        raise OutDirError(f"{out}: no scenario.toml")
+    robot = (run_info or {}).get("robot")
+    return loads(path.read_text(), str(path), robot if robot in ("unicycle", "point") else None)
+
+
+def rebuild(out: Path, draw: bool = True) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Results of a run that never wrote them (interrupted, crashed, orchestrator killed).
+
+    Reads ``run.json`` (namespace, robot model), ``scenario.toml`` and
+    whatever ``recording.mcap`` holds, also a file cut short without its
+    summary section. Returns the summary and the updated run info.
+
+    Raises
+    ------
+    OutDirError
+        If ``out`` is not a run directory, or the recording holds no step.
+    """
+    run_info = read_json(out / "run.json") if (out / "run.json").is_file() else None
+    if run_info is None or not (out / "recording.mcap").is_file():
+        raise OutDirError(f"{out}: no trace.npz, and no recording.mcap with run.json to rebuild it from "
+                          "(is it a sim or run directory?)")
+    scenario = load_dir_scenario(out, run_info)
+    namespace = run_info.get("namespace")
+    if not isinstance(namespace, str):
+        raise OutDirError(f"{out}/run.json: no namespace")
+    info = {**run_info, "rebuilt": True}
+    if info.get("state") in ("running", None):
+        info["state"] = "interrupted"  # the orchestrator never wrote its end
+    summ, stats = write_results(out, scenario, namespace, wall_time=float(run_info.get("wall_time", 0.0)),
+                                run_info=info, draw=draw, partial=None)
+    return summ, {**info, "recording": stats, "last_step": stats["last_step"]}
