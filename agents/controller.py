@@ -63,7 +63,7 @@ class Gains:
 def formation_feedforward(desired: Desired, gains: Gains) -> FloatArray:
     r""":math:`W = J_2^\dagger(\dot\sigma_{2,d} + k_{2,c}\sigma_{2,d})`, shape (N, n), shared by every robot.
 
-    With offsets given, :math:`W = \dot p + k_{2,c} p` (EQUATIONS.md: :math:`J_2^\dagger J_2 p = p`
+    With offsets given, :math:`W = \dot p + k_{2,c} p` (``docs/equations.md``: :math:`J_2^\dagger J_2 p = p`
     for mean-free p); otherwise (35)-(37) by cumulative sum.
     """
     if desired.offsets is not None:
@@ -80,7 +80,7 @@ def input_estimates(estimate: ArrayLike, desired: Desired, gains: Gains) -> Floa
 
     computed as :math:`W_j + \dot\sigma_{1,d} + k_{1,c}(\sigma_{1,d} - m) - k_{2,c}({}^i\hat x_j - m)`,
     with :math:`m = \sigma_1({}^i\hat x)` and :math:`W` of :func:`formation_feedforward`,
-    since :math:`J_2^\dagger J_2 y = y - \bar y` (EQUATIONS.md): a handful of
+    since :math:`J_2^\dagger J_2 y = y - \bar y` (``docs/equations.md``): a handful of
     element-wise operations on the estimate, no cumulative sum over it.
 
     Parameters
@@ -118,9 +118,12 @@ def control_input(estimate: ArrayLike, index: int, desired: Desired, gains: Gain
 
 
 def centralized_input(x: ArrayLike, desired: Desired, gains: Gains) -> FloatArray:
-    r"""Centralized law (7)-(8) on the true state, shape (N, n).
+    r"""Centralized law (7)-(8) on the state ``x`` it is given, shape (N, n).
 
     With :math:`J_1^\dagger = 1_N \otimes I_n` it is (20) evaluated on ``x``
-    itself, so the two tasks decay as :math:`\dot{\tilde\sigma}_l = -k_{l,c}\tilde\sigma_l` (10).
+    itself, so on the true state the two tasks decay as
+    :math:`\dot{\tilde\sigma}_l = -k_{l,c}\tilde\sigma_l` (10). The reference
+    simulator gives it the measured positions, so with measurement noise on
+    the errors settle at the noise level instead.
     """
     return input_estimates(x, desired, gains)

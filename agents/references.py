@@ -7,7 +7,7 @@ shape ``(T,)``); nothing reads a clock. A centroid path returns
 :math:`\sigma_{1,d}(t), \dot\sigma_{1,d}(t)` of shape ``(..., n)``; a formation
 returns offsets :math:`p_i(t)` from the centroid and their derivatives, shape
 ``(..., N, n)``, with :math:`\sum_i p_i = 0`, so :math:`\sigma_{2,d} = J_2 p` and
-:math:`J_2^\dagger\sigma_{2,d} = p` (EQUATIONS.md).
+:math:`J_2^\dagger\sigma_{2,d} = p` (``docs/equations.md``).
 """
 
 from __future__ import annotations

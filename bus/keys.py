@@ -50,6 +50,7 @@ __all__ = [
     "pose_key",
     "proximity_key",
     "role_label",
+    "role_order",
     "role_of_token",
     "status_key",
     "status_pattern",
@@ -240,6 +241,14 @@ def role_of_token(ns: str, key: str) -> str:
     if state not in TOKEN_STATES or not role:
         raise ValueError(f"key {key!r} is not a liveliness token key")
     return role
+
+
+def role_order(role: str) -> tuple[int, int, str]:
+    """Sort key of roles: the world, the orchestrator, then the robots by id."""
+    kind, _, rest = role.partition("/")
+    if kind == "agent" and rest.isdigit():
+        return (2, int(rest), "")
+    return (0 if role == WORLD_ROLE else 1 if role == ORCHESTRATOR_ROLE else 3, 0, role)
 
 
 def role_label(role: str) -> str:

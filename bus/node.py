@@ -291,7 +291,8 @@ class Node:
             watch.close()
         self.check_parent()
         if missing:
-            names = ", ".join(sorted(keys.role_label(keys.role_of_token(self.ns, k)) for k in missing))
+            roles = sorted((keys.role_of_token(self.ns, k) for k in missing), key=keys.role_order)
+            names = ", ".join(keys.role_label(r) for r in roles)
             raise NodeError(f"no sign of {names} after {timeout:g} s (namespace {self.ns!r})")
         self.declare_token("ready")
         deadline = time.monotonic() + timeout
@@ -349,7 +350,8 @@ def run_node(label: str, about: str, net: NetOptions, make_node: Callable[[zenoh
             print(f"{label}: interrupted", file=sys.stderr)
             code = 130
         finally:
-            print(f"{label}: {node.report()}; {cpu_report()}", file=sys.stderr, flush=True)
+            if node.start is not None:  # counters mean something once the run started
+                print(f"{label}: {node.report()}; {cpu_report()}", file=sys.stderr, flush=True)
             node.close()
     return code
 

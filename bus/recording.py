@@ -452,7 +452,7 @@ class ZenohRecorder:
 
     One subscriber with a :class:`zenoh.handlers.RingChannel` (or ``FifoChannel``)
     takes the samples off Zenoh's network thread without running Python there
-    (ZENOH.md, "head-of-line blocking"); a draining thread empties the channel
+    (``docs/zenoh.md``, head-of-line blocking); a draining thread empties the channel
     every ``poll_interval_s`` and writes what it holds. Polling, not a blocking
     ``recv()`` per sample: a lockstep run delivers ~17 samples a step to the
     recorder, and a blocking receive wakes a Python thread (and hands over the

@@ -25,7 +25,8 @@ status        ``id``, ``neighbours`` [ids], ``subscriptions`` [key exprs],
               ``rejected`` {reason: int}, ``stale`` int, ``missing`` int, and
               optionally ``lost``, ``deadline_missed``, ``queried`` int};
               optional ``latency_us`` {``p50``, ``p99``} float [us] of
-              the estimates received (publish to decode)
+              the estimates received (publish to arrival in
+              the callback)
 truth         ``step``, ``t``, ``shape`` [N, n], ``data`` bytes (the true
               positions, float64 as in estimate), ``theta`` bytes (N float64
               headings [rad]); world -> recorder, not used by the robots

@@ -131,7 +131,7 @@ def _print_summary(summ: dict, out: Path, figures: bool) -> None:
                f"centroid {err(f['centroid_error'])}, formation {err(f['formation_error'])}")
     click.echo(f"settled below {summ['tolerance']:g} m: estimation {fmt(s['estimation'])}, "
                f"centroid {fmt(s['centroid'])}, formation {fmt(s['formation'])}")
-    what = "summary.json, trace.npz" + (" and figures" if figures else "")
+    what = "summary.json, trace.npz and figures" if figures else "summary.json and trace.npz"
     click.echo(f"wrote {what} to {out} ({summ['wall_time']:.2f} s)")
 
 

@@ -1,124 +1,410 @@
-"""The paper's figures from a trace, as PNG: Fig. 2, 3 and 4 (section VII)."""
+"""The paper's figures from a trace, as PNG: Fig. 2, 3 and 4 (section VII).
+
+Floor 5 (the application): a trace in, PNG files out.
+
+Every figure has a ``build_*`` function (trace in, :class:`matplotlib.figure.Figure`
+out, no pyplot state) and a wrapper of the old name that saves it as PNG.
+Any dimension n >= 1 is drawn: for n = 1 paths are positions against time, for
+n = 2 they are drawn in the plane, for n = 3 in a 3-D axes, and for n > 3 the
+first three coordinates are drawn (the titles say it is a projection). A trace
+may be as short as one step, and its ``xhat`` may hold fewer steps than ``t``
+(``xhat_step``).
+
+Time windows (topology switches, link faults, ...) are ``(start, end, label)``
+tuples in seconds: :func:`error_norms` and :func:`fig4_task_errors` shade each
+one (clipped to the trace), one colour and one legend entry per distinct label,
+plus a thin vertical line at the start of each window whose label starts with
+"switch" (a window of zero width, an instant, is only that line).
+"""
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
+import mpl_toolkits.mplot3d  # noqa: E402, F401  (registers projection="3d")
 import numpy as np  # noqa: E402
+from matplotlib.artist import Artist  # noqa: E402
+from matplotlib.axes import Axes  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
+from matplotlib.patches import Patch  # noqa: E402
 
 from formation.sim import Trace  # noqa: E402
 
 # Fig. 2 draws one row per robot; past this many robots only the first ones are drawn.
 FIG2_MAX_ROBOTS = 10
 FIGURES = ("fig2_estimates.png", "fig3_paths.png", "fig4_task_errors.png", "errors.png")
+DPI = 110
+# Fig. 4 gives every line of a panel its own legend entry up to this many lines.
+LEGEND_MAX_LINES = 12
+# Fig. 3 writes robot ids next to the desired positions up to this many robots.
+ID_LABEL_MAX_ROBOTS = 20
+# Colours of the shaded windows, one per distinct label (cycled).
+WINDOW_COLOURS = ("tab:purple", "tab:red", "tab:olive", "tab:cyan", "tab:brown", "tab:pink",
+                  "tab:gray", "gold")
+WINDOW_ALPHA = 0.15
+
+Window = tuple[float, float | None, str]
 
 
-def fig2_estimates(trace: Trace, path: Path) -> None:
-    """Every robot's estimate of every robot's position against the truth (Fig. 2)."""
+# ------------------------------------------------------------------------ helpers
+def _coord_name(c: int) -> str:
+    return "xyz"[c] if c < 3 else f"q{c + 1}"
+
+
+def _projection_note(dim: int) -> str:
+    return f"projection onto (x, y, z) of the {dim}-D positions" if dim > 3 else ""
+
+
+def _estimates(trace: Trace) -> tuple[np.ndarray, np.ndarray]:
+    """``(times, xhat)`` of the steps the trace's ``xhat`` holds (tolerates a bad ``xhat_step``)."""
+    m = min(len(trace.xhat), len(np.atleast_1d(trace.xhat_step)))
+    steps = np.clip(np.asarray(np.atleast_1d(trace.xhat_step)[:m], dtype=np.int64), 0, len(trace.t) - 1)
+    return trace.t[steps], trace.xhat[:m]
+
+
+def _line_kw(points: int) -> dict[str, Any]:
+    """Markers on lines too short to show as lines."""
+    return {"marker": ".", "ms": 3} if points < 3 else {}
+
+
+def _desired_positions(trace: Trace) -> np.ndarray:
+    """(K+1, N, n): sigma1_d plus the mean-free offsets whose successive differences are sigma2_d."""
+    s2 = trace.sigma2_d
+    offsets = np.concatenate([np.zeros((s2.shape[0], 1, s2.shape[2])), np.cumsum(s2, axis=1)], axis=1)
+    offsets -= offsets.mean(axis=1, keepdims=True)
+    return trace.sigma1_d[:, None, :] + offsets
+
+
+def _snapshot_steps(trace: Trace) -> list[int]:
+    """Three steps spread over the part of the run where the desired centroid moves (fewer if equal)."""
+    last = len(trace.t) - 1
+    moving = np.nonzero(np.any(np.abs(trace.sigma1_d - trace.sigma1_d[-1]) > 1e-9, axis=1))[0]
+    k_end = min(int(moving[-1]) + 1, last) if moving.size else last
+    return sorted({int(round(frac * k_end)) for frac in (0.0, 0.5, 1.0)})
+
+
+def _spokes(centre: np.ndarray, points: np.ndarray) -> list[np.ndarray]:
+    """Per coordinate, one NaN-separated polyline of the segments centre -> every point."""
+    n_pts, d = points.shape
+    seg = np.full((n_pts, 3, d), np.nan)
+    seg[:, 0] = centre
+    seg[:, 1] = points
+    flat = seg.reshape(-1, d)
+    return [flat[:, c] for c in range(d)]
+
+
+def _normalize_windows(windows: Sequence[Window], t0: float, t1: float) -> list[tuple[float, float, str, float]]:
+    """``(start, end, label, raw_start)`` of every window that overlaps [t0, t1], clipped to it."""
+    out = []
+    for w in windows:
+        try:
+            start, end, label = w
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"a window must be (start, end, label); got {w!r}") from exc
+        start = float(start)
+        end = math.inf if end is None else float(end)
+        if math.isnan(start) or math.isnan(end) or end < start:
+            raise ValueError(f"window {w!r}: needs start <= end")
+        if start > t1 or end < t0:
+            continue
+        out.append((max(start, t0), min(end, t1), str(label), start))
+    return out
+
+
+def _window_colours(windows: Sequence[Window]) -> dict[str, str]:
+    colours: dict[str, str] = {}
+    for w in windows:
+        label = str(w[2])
+        if label not in colours:
+            colours[label] = WINDOW_COLOURS[len(colours) % len(WINDOW_COLOURS)]
+    return colours
+
+
+def _shade(ax: Axes, trace: Trace, windows: Sequence[Window]) -> list[Artist]:
+    """Shade ``windows`` on ``ax`` (clipped to the trace); one legend handle per distinct label shown.
+
+    A window of zero width (an instant, e.g. a switch given as ``(at, at, "switch")``)
+    is a thin vertical line, and so is the start of every window labelled "switch...".
+    """
+    t0, t1 = float(trace.t[0]), float(trace.t[-1])
+    colours = _window_colours(windows)
+    spans: dict[str, bool] = {}  # label -> whether any of its windows is shaded (not just a line)
+    for start, end, label, raw_start in _normalize_windows(windows, t0, t1):
+        colour = colours[label]
+        shaded = end > start
+        if shaded:
+            ax.axvspan(start, end, color=colour, alpha=WINDOW_ALPHA, lw=0, gid="window")
+        if (label.lower().startswith("switch") or not shaded) and t0 <= raw_start <= t1:
+            ax.axvline(raw_start, color=colour, lw=0.8, alpha=0.9, gid="window-line")
+        spans[label] = spans.get(label, False) or shaded
+    return [Patch(facecolor=colours[label], alpha=max(WINDOW_ALPHA, 0.3), label=label) if shaded
+            else Line2D([], [], color=colours[label], lw=0.8, label=label)
+            for label, shaded in spans.items()]
+
+
+def _save(fig: Figure, path: str | Path) -> None:
+    fig.savefig(path, dpi=DPI)
+
+
+# --------------------------------------------------------------------------- Fig. 2
+def build_fig2_estimates(trace: Trace) -> Figure:
+    """Every robot's estimate of every robot's coordinates against the truth (Fig. 2)."""
     n_agents, dim = trace.x.shape[1], trace.x.shape[2]
-    rows = min(n_agents, FIG2_MAX_ROBOTS)
-    th = trace.t[trace.xhat_step]
-    fig, axes = plt.subplots(rows, dim, figsize=(4.0 * dim, 1.6 * rows + 0.8), sharex=True,
-                             squeeze=False)
-    labels = "xyz"
+    rows, cols = min(n_agents, FIG2_MAX_ROBOTS), min(dim, 3)
+    th, xhat = _estimates(trace)
+    fig = Figure(figsize=(max(4.0 * cols, 7.0), 1.6 * rows + 0.9), layout="constrained")
+    axes = fig.subplots(rows, cols, sharex=True, squeeze=False)
     for j in range(rows):
-        for c in range(dim):
+        for c in range(cols):
             ax = axes[j, c]
             for k in range(n_agents):
-                ax.plot(th, trace.xhat[:, k, j, c], lw=0.9,
+                ax.plot(th, xhat[:, k, j, c], lw=0.9, **_line_kw(len(th)),
                         label=f"robot {k + 1}" if (j == 0 and c == 0 and n_agents <= 10) else None)
-            ax.plot(trace.t, trace.x[:, j, c], "k--", lw=1.2, label="true" if j == c == 0 else None)
-            coord = labels[c] if c < 3 else f"q{c + 1}"
-            ax.set_ylabel(f"{coord}$_{{{j + 1}}}$ [m]")
-    for c in range(dim):
+            ax.plot(trace.t, trace.x[:, j, c], "k--", lw=1.2, **_line_kw(len(trace.t)),
+                    label="true" if j == c == 0 else None)
+            ax.set_ylabel(f"{_coord_name(c)}$_{{{j + 1}}}$ [m]")
+    for c in range(cols):
         axes[-1, c].set_xlabel("t [s]")
     axes[0, 0].legend(fontsize=6, ncol=3, loc="best")
-    fig.suptitle("Fig. 2: estimates $^k\\hat x_j$ of every robot k against the true $x_j$ (dashed)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    title = "Fig. 2: estimates $^k\\hat x_j$ of every robot k against the true $x_j$ (dashed)"
+    notes = []
+    if rows < n_agents:
+        notes.append(f"robots 1-{rows} of {n_agents}")
+    if cols < dim:
+        notes.append(f"coordinates x, y, z of {dim}")
+    fig.suptitle(title + (f"\n({'; '.join(notes)})" if notes else ""), fontsize=10)
+    return fig
 
 
-def fig3_paths(trace: Trace, path: Path, estimator: int = 1) -> None:
-    """Desired centroid and formation (left); real paths and one robot's estimated paths (right)."""
+def fig2_estimates(trace: Trace, path: str | Path) -> None:
+    """Save :func:`build_fig2_estimates` as PNG."""
+    _save(build_fig2_estimates(trace), path)
+
+
+# --------------------------------------------------------------------------- Fig. 3
+def _draw_desired(ax: Axes, trace: Trace, mode: str) -> None:
+    """Desired centroid path, and at a few times each robot's desired position with spokes from the centroid."""
+    des = _desired_positions(trace)
+    n_agents = des.shape[1]
+    d = 1 if mode == "time" else (2 if mode == "plane" else 3)
+    s1 = trace.sigma1_d
+    if mode == "time":
+        ax.plot(trace.t, s1[:, 0], "k-", lw=1, label="desired centroid", **_line_kw(len(trace.t)))
+        ax.plot(trace.t, des[:, :, 0], color="0.6", lw=0.6, alpha=0.7)
+        ax.plot([], [], color="0.6", lw=0.6, label="desired positions")
+    else:
+        ax.plot(*(s1[:, c] for c in range(d)), "k-", lw=1, label="desired centroid", **_line_kw(len(trace.t)))
+    colours = ("tab:blue", "tab:orange", "tab:green")
+    for k, colour in zip(_snapshot_steps(trace), colours, strict=False):
+        if mode == "time":
+            centre = np.array([trace.t[k], s1[k, 0]])
+            pts = np.column_stack([np.full(n_agents, trace.t[k]), des[k, :, 0]])
+        else:
+            centre, pts = s1[k, :d], des[k, :, :d]
+        ax.plot(*_spokes(centre, pts), "-", color=colour, lw=0.6, alpha=0.7)
+        ax.plot(*(pts[:, c] for c in range(pts.shape[1])), "o", ls="none", color=colour, ms=4,
+                label=f"t = {trace.t[k]:.1f} s")
+        ax.plot(*([v] for v in centre), "+", color=colour, ms=7)
+        if n_agents <= ID_LABEL_MAX_ROBOTS:
+            for i in range(n_agents):
+                if d == 3:
+                    ax.text(*pts[i], f" {i + 1}", color=colour, fontsize=7)
+                else:
+                    ax.annotate(str(i + 1), pts[i], xytext=(3, 3), textcoords="offset points",
+                                color=colour, fontsize=7)
+
+
+def _draw_paths(ax: Axes, trace: Trace, mode: str, estimator: int) -> None:
+    """True paths (dotted, start and end marked) and one robot's estimates of them (solid)."""
     x, n_agents = trace.x, trace.x.shape[1]
-    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 5))
-    left.plot(trace.sigma1_d[:, 0], trace.sigma1_d[:, 1], "k-", lw=1, label="desired centroid")
-    offsets = np.concatenate(
-        [np.zeros((trace.sigma2_d.shape[0], 1, x.shape[2])), np.cumsum(trace.sigma2_d, axis=1)], axis=1)
-    offsets -= offsets.mean(axis=1, keepdims=True)
-    # Snapshots spread over the part of the run where the desired centroid moves.
-    moving = np.nonzero(np.any(np.abs(trace.sigma1_d - trace.sigma1_d[-1]) > 1e-9, axis=1))[0]
-    k_end = int(moving[-1]) + 1 if moving.size else len(trace.t) - 1
-    for frac, colour in zip((0.0, 0.5, 1.0), ("tab:blue", "tab:orange", "tab:green"), strict=True):
-        k = int(round(frac * k_end))
-        pts = trace.sigma1_d[k] + offsets[k]
-        ring = np.vstack([pts, pts[:1]])
-        left.plot(ring[:, 0], ring[:, 1], "o-", color=colour, ms=4, label=f"t = {trace.t[k]:.1f} s")
-    left.set_title("Desired centroid and formation")
-    left.axis("equal")
-    left.legend(fontsize=8)
+    th, xhat = _estimates(trace)
     e = estimator - 1
     for j in range(n_agents):
         colour = f"C{j % 10}"
-        right.plot(x[:, j, 0], x[:, j, 1], ":", color=colour, lw=1.4)
-        right.plot(trace.xhat[:, e, j, 0], trace.xhat[:, e, j, 1], "-", color=colour, lw=0.9,
-                   label=f"robot {j + 1}" if n_agents <= 10 else None)
-        right.plot(x[0, j, 0], x[0, j, 1], "s", color=colour, ms=4)
-    right.set_title(f"Real paths (dotted) and as estimated by robot {estimator} (solid)")
-    right.axis("equal")
-    if n_agents <= 10:
-        right.legend(fontsize=7)
+        if mode == "time":
+            true_xy: tuple[np.ndarray, ...] = (trace.t, x[:, j, 0])
+            est_xy: tuple[np.ndarray, ...] = (th, xhat[:, e, j, 0])
+        else:
+            d = 2 if mode == "plane" else 3
+            true_xy = tuple(x[:, j, c] for c in range(d))
+            est_xy = tuple(xhat[:, e, j, c] for c in range(d))
+        ax.plot(*true_xy, ":", color=colour, lw=1.4, **_line_kw(len(trace.t)))
+        if len(th):
+            ax.plot(*est_xy, "-", color=colour, lw=0.9, **_line_kw(len(th)),
+                    label=f"robot {j + 1}" if n_agents <= 10 else None)
+        ax.plot(*([v[0]] for v in true_xy), "s", color=colour, ms=5, mec="k", mew=0.5)
+        ax.plot(*([v[-1]] for v in true_xy), "o", color=colour, ms=5, mec="k", mew=0.5)
+    handles, _ = ax.get_legend_handles_labels()
+    handles += [
+        Line2D([], [], ls=":", color="k", lw=1.4, label="true path"),
+        Line2D([], [], ls="-", color="k", lw=0.9, label=f"estimated by robot {estimator}"),
+        Line2D([], [], ls="none", marker="s", color="0.5", mec="k", mew=0.5, ms=5, label="start"),
+        Line2D([], [], ls="none", marker="o", color="0.5", mec="k", mew=0.5, ms=5, label="end"),
+    ]
+    ax.legend(handles=handles, **_fig3_legend_kw(mode, len(handles)))
+
+
+def _fig3_legend_kw(mode: str, entries: int) -> dict[str, Any]:
+    """Inside the axes in 1-D and 2-D; under a 3-D axes, where it would hide the view."""
+    if mode != "space":
+        return {"fontsize": 7}
+    return {"fontsize": 7, "loc": "upper center", "bbox_to_anchor": (0.5, 0.0),
+            "ncol": max(1, min(4, (entries + 1) // 2))}
+
+
+def build_fig3_paths(trace: Trace, estimator: int = 1) -> Figure:
+    """Desired centroid and formation (left); real paths and one robot's estimated paths (right).
+
+    n = 1: positions against time; n = 2: the plane; n >= 3: a 3-D axes (for
+    n > 3, the first three coordinates, and the titles say so).
+    """
+    n_agents, dim = trace.x.shape[1], trace.x.shape[2]
+    if not 1 <= estimator <= n_agents:
+        raise ValueError(f"estimator must be a robot id in 1..{n_agents}; got {estimator}")
+    mode = "time" if dim == 1 else ("plane" if dim == 2 else "space")
+    if mode == "space":  # constrained layout misjudges 3-D axes: place them by hand
+        fig = Figure(figsize=(12, 6.5))
+        fig.subplots_adjust(left=0.0, right=0.95, bottom=0.1, top=0.93, wspace=0.08)
+    else:
+        fig = Figure(figsize=(11, 5), layout="constrained")
+    kw = {"projection": "3d"} if mode == "space" else {}
+    left = fig.add_subplot(1, 2, 1, **kw)
+    right = fig.add_subplot(1, 2, 2, **kw)
+    _draw_desired(left, trace, mode)
+    _draw_paths(right, trace, mode, estimator)
+    left_title = "Desired centroid and formation"
+    right_title = f"Real paths (dotted) and as estimated by robot {estimator} (solid)"
+    if mode == "time":
+        left_title = "Desired centroid and positions (1-D: against time)"
+        right_title = f"Real positions (dotted) and as estimated by robot {estimator} (solid)"
+    note = _projection_note(dim)
+    if note:
+        left_title += f"\n({note})"
+        right_title += f"\n({note})"
+    left.set_title(left_title, fontsize=10)
+    right.set_title(right_title, fontsize=10)
+    handles, _ = left.get_legend_handles_labels()
+    left.legend(**{**_fig3_legend_kw(mode, len(handles)), "fontsize": 8 if mode != "space" else 7})
     for ax in (left, right):
-        ax.set_xlabel("x [m]")
-        ax.set_ylabel("y [m]")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+        if mode == "time":
+            ax.set_xlabel("t [s]")
+            ax.set_ylabel("x [m]")
+        else:
+            ax.set_xlabel("x [m]")
+            ax.set_ylabel("y [m]")
+        if mode == "plane":
+            ax.axis("equal")
+        elif mode == "space":
+            ax.set_zlabel("z [m]")
+            ax.set_aspect("equal")
+            ax.set_box_aspect(None, zoom=0.9)  # room for the z label
+    return fig
 
 
-def fig4_task_errors(trace: Trace, path: Path) -> None:
-    r"""Components of :math:`\tilde\sigma_1` and :math:`\tilde\sigma_2` over time (Fig. 4)."""
+def fig3_paths(trace: Trace, path: str | Path, estimator: int = 1) -> None:
+    """Save :func:`build_fig3_paths` as PNG."""
+    _save(build_fig3_paths(trace, estimator), path)
+
+
+# --------------------------------------------------------------------------- Fig. 4
+def _pair_style(pairs: int, dim: int, j: int, c: int) -> dict[str, Any]:
+    cmap = matplotlib.colormaps["tab10" if pairs <= 10 else "tab20"]
+    return {"color": cmap(j % cmap.N), "ls": ("-", "--", ":", "-.")[min(c, 3)]}
+
+
+def build_fig4_task_errors(trace: Trace, *, windows: Sequence[Window] = ()) -> Figure:
+    r"""Components of :math:`\tilde\sigma_1` and :math:`\tilde\sigma_2` over time (Fig. 4), windows shaded."""
+    n_agents, dim = trace.x.shape[1], trace.x.shape[2]
     s1 = trace.sigma1_d - trace.x.mean(axis=1)
-    s2 = (trace.sigma2_d - np.diff(trace.x, axis=1)).reshape(len(trace.t), -1)
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
-    a1.plot(trace.t, s1)
+    s2 = trace.sigma2_d - np.diff(trace.x, axis=1)  # (K+1, N-1, n)
+    kw = _line_kw(len(trace.t))
+    fig = Figure(figsize=(9.5, 6), layout="constrained")
+    a1, a2 = fig.subplots(2, 1, sharex=True)
+    for c in range(dim):
+        a1.plot(trace.t, s1[:, c], **kw, label=rf"$\tilde\sigma_1$ {_coord_name(c)}")
     a1.set_ylabel(r"$\tilde\sigma_1$ [m]")
-    a2.plot(trace.t, s2, lw=0.8)
-    a2.set_ylabel(r"$\tilde\sigma_2$ [m]")
+    pairs, lines = n_agents - 1, (n_agents - 1) * dim
+    title = "Fig. 4: task errors"
+    if lines <= LEGEND_MAX_LINES:
+        for j in range(pairs):
+            for c in range(dim):
+                a2.plot(trace.t, s2[:, j, c], lw=0.9, **kw, **_pair_style(pairs, dim, j, c),
+                        label=rf"$\tilde\sigma_{{2,{j + 1}}}$ {_coord_name(c)}")
+    elif lines:
+        a2.plot(trace.t, s2.reshape(len(trace.t), -1), lw=0.6, **kw)
+        a2.plot([], [], color="0.4", lw=0.6,
+                label=rf"all {lines} components of $\tilde\sigma_2$" f"\n({pairs} pairs × {dim} coordinates)")
+        title += rf" ($\tilde\sigma_2$: all {lines} components drawn)"
+    a2.set_ylabel(r"$\tilde\sigma_2$ [m]" + "\n" + r"($\tilde\sigma_{2,j}$: error of $x_{j+1} - x_j$)")
     a2.set_xlabel("t [s]")
-    fig.suptitle("Fig. 4: task errors")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    shade_handles: list[Artist] = []
+    for ax in (a1, a2):
+        shade_handles = _shade(ax, trace, windows)
+        ax.grid(True, alpha=0.3)
+    legend_kw: dict[str, Any] = {"fontsize": 7, "loc": "upper left", "bbox_to_anchor": (1.01, 1.0)}
+    h1, _ = a1.get_legend_handles_labels()
+    if h1 or shade_handles:
+        a1.legend(handles=h1 + shade_handles, **legend_kw)
+    h2, _ = a2.get_legend_handles_labels()
+    if h2:
+        a2.legend(handles=h2, ncol=2 if len(h2) > 6 else 1, **legend_kw)
+    fig.suptitle(title)
+    return fig
 
 
-def error_norms(trace: Trace, path: Path, tolerance: float | None = None) -> None:
-    """The three error series of summary.json, log scale."""
-    fig, ax = plt.subplots(figsize=(8, 4))
+def fig4_task_errors(trace: Trace, path: str | Path, *, windows: Sequence[Window] = ()) -> None:
+    """Save :func:`build_fig4_task_errors` as PNG."""
+    _save(build_fig4_task_errors(trace, windows=windows), path)
+
+
+# --------------------------------------------------------------------------- errors
+def build_error_norms(trace: Trace, tolerance: float | None = None, *,
+                      windows: Sequence[Window] = ()) -> Figure:
+    """The three error series of summary.json, log scale, windows shaded."""
+    fig = Figure(figsize=(9.5, 4), layout="constrained")
+    ax = fig.subplots()
+    kw = _line_kw(len(trace.t))
     for name, series in trace.errors.items():
-        ax.semilogy(trace.t, np.maximum(series, 1e-16), label=name.replace("_", " "))
+        ax.semilogy(trace.t, np.maximum(series, 1e-16), **kw, label=name.replace("_", " "))
     if tolerance is not None:
         ax.axhline(tolerance, color="k", ls=":", lw=1, label="tolerance")
+    shade_handles = _shade(ax, trace, windows)
     ax.set_xlabel("t [s]")
     ax.set_ylabel("[m]")
-    ax.legend()
+    handles, _ = ax.get_legend_handles_labels()
+    ax.legend(handles=handles + shade_handles, fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.grid(True, which="both", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    ax.set_title("Error norms")
+    return fig
 
 
-def draw_all(trace: Trace, out: str | Path, tolerance: float | None = None) -> list[Path]:
-    """Write every figure into ``out``; returns the paths."""
+def error_norms(trace: Trace, path: str | Path, tolerance: float | None = None, *,
+                windows: Sequence[Window] = ()) -> None:
+    """Save :func:`build_error_norms` as PNG."""
+    _save(build_error_norms(trace, tolerance, windows=windows), path)
+
+
+def draw_all(trace: Trace, out: str | Path, tolerance: float | None = None, *,
+             windows: Sequence[Window] = ()) -> list[Path]:
+    """Write every figure (:data:`FIGURES`) into ``out``; returns the paths.
+
+    ``windows``: ``(start, end, label)`` tuples [s] shaded on Fig. 4 and the
+    error norms; ``end`` may be past the trace's end or ``None`` (clipped).
+    """
     out = Path(out)
+    windows = list(windows)
+    _normalize_windows(windows, -math.inf, math.inf)  # a bad window fails before any file is written
+    out.mkdir(parents=True, exist_ok=True)
     paths = [out / name for name in FIGURES]
     fig2_estimates(trace, paths[0])
     fig3_paths(trace, paths[1])
-    fig4_task_errors(trace, paths[2])
-    error_norms(trace, paths[3], tolerance)
+    fig4_task_errors(trace, paths[2], windows=windows)
+    error_norms(trace, paths[3], tolerance, windows=windows)
     return paths

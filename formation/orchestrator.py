@@ -123,7 +123,7 @@ def _stop_children(children: list[Child], grace: float = STOP_GRACE_S) -> None:
 
 def role_names(ns: str, token_keys: Iterable[str]) -> str:
     """``"world, robot 2, robot 10"`` for a set of token keys of namespace ``ns``."""
-    roles = sorted((keys.role_of_token(ns, k) for k in token_keys), key=lambda r: (len(r), r))
+    roles = sorted((keys.role_of_token(ns, k) for k in token_keys), key=keys.role_order)
     return ", ".join(keys.role_label(r) for r in roles)
 
 

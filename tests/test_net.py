@@ -270,7 +270,7 @@ def test_gossip_connects_peers_sharing_one_endpoint() -> None:
 
 
 def test_without_gossip_peers_do_not_relay() -> None:
-    """ZENOH.md: with gossip off, B's samples do not reach C through A."""
+    """docs/zenoh.md: with gossip off, B's samples do not reach C through A."""
     seed = NetOptions(namespace=NS, listen=(local_endpoint(free_tcp_port()),), gossip=False)
     child = seed.for_child(seed.listen)
     with open_session(seed) as a, open_session(child) as b, open_session(child) as c:

@@ -121,6 +121,30 @@ def test_point_robots_move_exactly_dt_times_u() -> None:
 
 
 @pytest.mark.timeout(60)
+@pytest.mark.parametrize("dim", [1, 3, 4])
+def test_point_robots_live_in_any_dimension_without_collisions(dim: int) -> None:
+    rng = np.random.default_rng(dim)
+    x0 = rng.uniform(0, 3, size=(4, dim))
+    world = World(x0, robot="point", dim=dim)
+    assert world.dim == dim and not world.collisions
+    reference = x0.copy()
+    for _ in range(50):
+        u = rng.normal(scale=0.3, size=(4, dim))
+        world.step(u, DT)
+        reference = reference + DT * u
+    np.testing.assert_array_equal(world.positions(), reference)  # exactly the Euler step, bit for bit
+    np.testing.assert_array_equal(world.headings(), np.zeros(4))
+    with pytest.raises(ValueError, match="commands must have shape"):
+        world.step(np.zeros((4, 2)), DT)
+    with pytest.raises(ValueError, match="proximity readings are planar"):
+        world.proximity(1.0)
+    with pytest.raises(ValueError, match="dim must be 2 for robot-robot collisions"):
+        World(x0, robot="point", dim=dim, collisions=True)
+    with pytest.raises(ValueError, match="dim must be 2 for unicycle robots"):
+        World(x0, robot="unicycle", dim=dim)
+
+
+@pytest.mark.timeout(60)
 def test_point_robots_without_collisions_pass_through_each_other() -> None:
     world = World([[0.0, 0.0], [1.0, 0.0]], robot="point")
     u = np.array([[0.2, 0.0], [-0.2, 0.0]])

@@ -295,7 +295,7 @@ class World:
 
         if self._manual:
             self._x = self._x + dt * u
-            for body, x in zip(self._bodies, self._x, strict=True):
+            for body, x in zip(self._bodies, self._x, strict=False):  # no bodies off the plane
                 body.position = (float(x[0]), float(x[1]))
             return
 

@@ -1,0 +1,190 @@
+"""The command line as a new user meets it: help, version, errors in one line, directories, progress.
+
+In-process (click's CliRunner) where nothing is spawned; ``run`` and the
+process commands are exercised end to end in ``test_runtime*.py``.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from e2e_helpers import scenario_doc, to_toml, write_scenario
+
+from experiment.scenario import ScenarioError, parse
+from formation.cli import main
+from formation.progress import Progress
+from formation.results import KNOWN_OUTPUTS, OutDirError, prepare_out_dir
+
+
+def invoke(*args: object) -> tuple[int, str, str]:
+    result = CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
+    return result.exit_code, result.stdout, result.stderr
+
+
+def commands() -> list[list[str]]:
+    return [[], *([name] for name in main.commands)]
+
+
+# --------------------------------------------------------------------------- help and version
+
+@pytest.mark.parametrize("command", commands(), ids=lambda c: " ".join(c) or "formation")
+def test_every_help_works_and_every_option_has_help(command: list[str]) -> None:
+    code, out, _ = invoke(*command, "--help")
+    assert code == 0 and "Usage:" in out
+    cmd = main if not command else main.commands[command[0]]
+    for param in cmd.params:
+        if getattr(param, "hidden", False) or param.param_type_name != "option" or param.name == "help":
+            continue
+        assert param.help, f"formation {' '.join(command)}: option {param.opts} has no help"
+
+
+def test_version() -> None:
+    code, out, _ = invoke("--version")
+    assert code == 0 and re.fullmatch(r"formation, version \d+\.\d+\.\d+\S*\n", out), out
+
+
+def test_processes_default_to_the_same_clock_as_run() -> None:
+    defaults = {name: next(p.default for p in main.commands[name].params if p.name == "clock")
+                for name in ("run", "agent", "world")}
+    assert set(defaults.values()) == {"real"}, defaults
+
+
+# --------------------------------------------------------------------------- scenarios in other dimensions
+
+@pytest.mark.parametrize("dim", [1, 3])
+def test_the_default_robot_follows_the_dimension(scenario_doc, dim: int) -> None:
+    doc = scenario_doc(dim=dim, centroid={"kind": "static", "point": [1.0] * dim},
+                       formation={"kind": "offsets", "offsets": [[float(i)] * dim for i in range(4)]},
+                       initial={"positions": [[float(i), 0.5] + [0.0] * (dim - 2) if dim > 1 else [float(i)]
+                                              for i in range(4)]})
+    doc.pop("world")
+    sc = parse(doc, "dim.toml")
+    assert sc.world.robot == "point" and not sc.world.avoidance_on and not sc.world.collisions
+    with pytest.raises(ScenarioError, match=r"'world.robot' 'unicycle' is planar and needs dim = 2"):
+        parse({**doc, "world": {"robot": "unicycle"}}, "dim.toml")
+    with pytest.raises(ScenarioError, match=r"--robot 'unicycle' is planar"):
+        parse(doc, "dim.toml", robot="unicycle")
+    assert parse({**doc, "world": {"robot": "unicycle"}}, "dim.toml", robot="point").world.robot == "point"
+    with pytest.raises(ScenarioError, match=r"'world.collisions' needs dim = 2"):
+        parse({**doc, "world": {"collisions": True}}, "dim.toml")
+    with pytest.raises(ScenarioError, match=r"'world.avoidance' needs dim = 2"):
+        parse({**doc, "world": {"avoidance": True}}, "dim.toml")
+
+
+def _dim3(tmp_path: Path) -> Path:
+    doc = scenario_doc(dim=3, centroid={"kind": "static", "point": [1.0, 1.0, 1.0]},
+                       formation={"kind": "circle", "radius": 0.5},
+                       initial={"positions": [[0, 0, 0], [2, 0, 1], [2, 2, 0], [0, 2, 1]]})
+    doc.pop("world")
+    return write_scenario(tmp_path / "dim3.toml", doc)
+
+
+def test_check_and_sim_take_a_3d_scenario_without_a_world_section(tmp_path: Path) -> None:
+    path = _dim3(tmp_path)
+    code, out, err = invoke("check", path)
+    assert code == 0 and "n = 3" in out, (out, err)
+    code, out, err = invoke("sim", path, "--out", tmp_path / "out")
+    assert code == 0, err
+    assert (tmp_path / "out" / "fig3_paths.png").is_file()
+    assert json.loads((tmp_path / "out" / "summary.json").read_text())["dim"] == 3
+
+
+# --------------------------------------------------------------------------- check sees link faults
+
+def test_check_judges_the_graph_with_its_faults(tmp_path: Path) -> None:
+    doc = scenario_doc(topology={"directed": True, "edges": [[1, 2], [2, 3], [3, 4], [4, 1]]},
+                       faults=[{"link": [1, 2], "kind": "drop", "start": 0.0}])
+    code, out, err = invoke("check", write_scenario(tmp_path / "s.toml", doc))
+    assert code == 0
+    assert "directed graph in force from t = 0 s to the end (links dropped: [1, 2])" in out, out
+    assert "strongly connected: False" in out and "BROKEN" in out and "Remark 6.1" in out, out
+    assert "warning:" in err and "not strongly connected" in err and "Remark 6.1" in err, err
+    assert "60.05" not in out and "5.05" not in out  # no change after the end
+
+    # a drop window in the middle of an undirected ring: three windows, the middle one still connected
+    doc = scenario_doc(faults=[{"link": [1, 2], "kind": "drop", "start": 1.0, "end": 2.0}])
+    code, out, err = invoke("check", write_scenario(tmp_path / "s2.toml", doc))
+    windows = re.findall(r"^the undirected graph in force from t = (\S+) s to (.+?)(?: \(|:)", out, re.M)
+    assert windows == [("0", "1 s"), ("1", "2 s"), ("2", "the end")], out
+    assert "BROKEN" not in out and not err
+
+
+# --------------------------------------------------------------------------- output directories
+
+def test_a_directory_with_foreign_files_is_refused_and_kept(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    (out / "summary.json").write_text("{}")
+    code, _, err = invoke("sim", write_scenario(tmp_path / "s.toml"), "--out", out)
+    assert code == 1 and "notes.txt" in err and "formation did not write" in err, err
+    assert len(err.strip().splitlines()) == 1, err
+    assert (out / "notes.txt").read_text() == "mine" and (out / "summary.json").read_text() == "{}"
+
+
+def test_a_rerun_replaces_every_output_of_the_earlier_run(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    (out / "logs").mkdir(parents=True)
+    for name in KNOWN_OUTPUTS - {"logs"}:
+        (out / name).write_text("old")
+    (out / "logs" / "agent_1.log").write_text("old")
+    code, _, err = invoke("sim", write_scenario(tmp_path / "s.toml"), "--out", out, "--no-figures")
+    assert code == 0, err
+    assert sorted(p.name for p in out.iterdir()) == ["scenario.toml", "summary.json", "trace.npz"]
+
+
+def test_prepare_out_dir_refuses_a_file(tmp_path: Path) -> None:
+    (tmp_path / "f").write_text("")
+    with pytest.raises(OutDirError, match="is a file"):
+        prepare_out_dir(tmp_path / "f")
+
+
+def test_no_figures_does_not_claim_figures(tmp_path: Path) -> None:
+    code, out, _ = invoke("sim", write_scenario(tmp_path / "s.toml"), "--out", tmp_path / "o", "--no-figures")
+    assert code == 0 and "wrote summary.json and trace.npz to" in out and "figures" not in out.split(" to ")[0], out
+    code, out, _ = invoke("sim", write_scenario(tmp_path / "s.toml"), "--out", tmp_path / "p")
+    assert code == 0 and "and figures" in out, out
+
+
+# --------------------------------------------------------------------------- progress and summaries
+
+def test_progress_prints_lines_without_a_terminal() -> None:
+    stream = io.StringIO()
+    bar = Progress("run (sim clock)", 1200, stream=stream, every_s=0.0)
+    for _ in range(3):
+        bar.update(400)
+    bar.close()
+    lines = stream.getvalue().splitlines()
+    assert lines[-1].startswith("run (sim clock): step 1200 of 1200 (100 %)"), lines
+    assert len(lines) == 3
+
+
+def test_summary_times_are_rounded_to_the_step(tmp_path: Path) -> None:
+    code, _, err = invoke("sim", "paper", "--out", tmp_path / "o", "--no-figures")
+    assert code == 0, err
+    text = (tmp_path / "o" / "summary.json").read_text()
+    settling = json.loads(text)["settling_time"]
+    for value in settling.values():
+        assert value is not None and np.isclose(value / 0.05, round(value / 0.05))
+        assert re.search(rf"\b{re.escape(repr(value))}\b", text) and len(repr(value)) <= 6, text
+
+
+def test_plot_of_a_directory_that_is_not_a_run_says_so(tmp_path: Path) -> None:
+    (tmp_path / "empty").mkdir()
+    code, _, err = invoke("plot", tmp_path / "empty")
+    assert code == 1 and "no trace.npz" in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_scenario_written_beside_the_results_is_the_input(tmp_path: Path) -> None:
+    src = write_scenario(tmp_path / "s.toml")
+    code, _, _ = invoke("sim", src, "--out", tmp_path / "o", "--no-figures")
+    assert code == 0 and (tmp_path / "o" / "scenario.toml").read_text() == src.read_text()
+    assert to_toml(scenario_doc()) == src.read_text()
+    assert not os.path.exists(tmp_path / "o" / "run.json")
