@@ -187,6 +187,13 @@ def _check_namespace(_ctx: click.Context, _param: click.Parameter, value: str) -
         raise click.BadParameter(str(exc)) from None
 
 
+def _check_endpoints(_ctx: click.Context, param: click.Parameter, value: tuple[str, ...]) -> tuple[str, ...]:
+    try:
+        return _endpoints(param.name or "endpoint", value)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc)) from None
+
+
 def zenoh_options(func: F) -> F:
     """Click decorator adding the shared Zenoh flags to a command.
 
@@ -207,12 +214,14 @@ def zenoh_options(func: F) -> F:
             "--listen",
             multiple=True,
             metavar="ENDPOINT",
+            callback=_check_endpoints,
             help=f"Endpoint to listen on (repeatable). Default {DEFAULT_LISTEN[0]}.",
         ),
         click.option(
             "--connect",
             multiple=True,
             metavar="ENDPOINT",
+            callback=_check_endpoints,
             help="Endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable).",
         ),
         click.option(

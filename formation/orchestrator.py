@@ -259,6 +259,10 @@ class Orchestrator:
         except OutDirError as why:  # nothing recorded yet
             results.write_json(self.out / "run.json", {**info, "last_step": -1})
             return Outcome(state, None, -1, error, str(why))
+        except Exception as why:  # noqa: BLE001 - never mask the run's own error with this one
+            results.write_json(self.out / "run.json", info)
+            return Outcome(state, None, self.last_step, error,
+                           f"rebuilding them failed: {type(why).__name__}: {why}")
         except KeyboardInterrupt:  # a second Ctrl-C: leave the recording for `formation plot`
             results.write_json(self.out / "run.json", info)
             return Outcome(state, None, self.last_step, error,
@@ -269,8 +273,12 @@ class Orchestrator:
         ns = self.ns
         listen = self.net.listen or (local_endpoint(listen_port()),)
         net = replace(self.net, listen=listen)  # --connect: the orchestrator dials it too, like its children
+        try:
+            session = open_session(net)
+        except (ValueError, zenoh.ZError) as exc:
+            raise RunError(f"cannot open the orchestrator's Zenoh session: {exc}") from exc
         recorder = Recorder(self.out / "recording.mcap")
-        with open_session(net) as session:
+        with session:
             zrec = ZenohRecorder(session, keys.all_key(ns), recorder)
             zrec.start()
             token = session.liveliness().declare_token(keys.token_key(ns, "alive", keys.ORCHESTRATOR_ROLE))

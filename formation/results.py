@@ -66,6 +66,13 @@ def prepare_out_dir(out: Path) -> None:
         If ``out`` is a file, or holds anything that is not an output of this
         project (nothing is deleted then).
     """
+    try:
+        _prepare(out)
+    except OSError as exc:
+        raise OutDirError(f"{out}: cannot use it as the output directory: {exc.strerror or exc}") from exc
+
+
+def _prepare(out: Path) -> None:
     if out.exists() and not out.is_dir():
         raise OutDirError(f"{out} is a file, not a directory")
     if out.is_dir():
@@ -119,6 +126,8 @@ def write_results(out: Path, scenario: Scenario, namespace: str, *, wall_time: f
     OutDirError
         If a partial recording holds no step at all.
     """
+    if not (out / "recording.mcap").is_file():
+        raise OutDirError(f"{out}: no recording.mcap")
     trace, stats = trace_from_recording(out / "recording.mcap", scenario, namespace, truncate=partial is not False)
     if partial is None:
         partial = stats["last_step"] < scenario.n_steps

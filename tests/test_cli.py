@@ -188,3 +188,12 @@ def test_scenario_written_beside_the_results_is_the_input(tmp_path: Path) -> Non
     assert code == 0 and (tmp_path / "o" / "scenario.toml").read_text() == src.read_text()
     assert to_toml(scenario_doc()) == src.read_text()
     assert not os.path.exists(tmp_path / "o" / "run.json")
+
+
+def test_bad_endpoints_and_unusable_directories_are_one_line_errors(tmp_path: Path) -> None:
+    code, _, err = invoke("agent", "--id", "1", "--connect", "foo")
+    assert code == 2 and "Invalid value for '--connect'" in err and "'foo' is not an endpoint" in err, err
+    (tmp_path / "file").write_text("")
+    code, _, err = invoke("sim", "paper", "--out", tmp_path / "file" / "sub")
+    assert code == 1 and "cannot use it as the output directory" in err, err
+    assert len(err.strip().splitlines()) == 1, err

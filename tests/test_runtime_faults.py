@@ -221,7 +221,7 @@ def attack_run(launch: Callable[..., FormationProcess], tmp_path: Path, scenario
     """
     ns, out = unique_ns("g"), tmp_path / "run"
     with listening_peer(ns) as (session, endpoint):
-        watch = TokenWatch(session, f"{ns}/alive/**")
+        watch = TokenWatch(session, keys.token_pattern(ns, "alive"))
         ticks = TickWatch(session, ns)
         nemesis = Nemesis(session, ns)
         proc = launch(run_args(scenario, out, namespace=ns, connect=[endpoint]))
@@ -396,7 +396,7 @@ def start_and_wait_running(launch: Callable[..., FormationProcess], tmp_path: Pa
     scenario = write_scenario(tmp_path, duration=duration)
     ns, out = unique_ns(clock), tmp_path / "run"
     with listening_peer(ns) as (session, endpoint):
-        watch = TokenWatch(session, f"{ns}/alive/**")
+        watch = TokenWatch(session, keys.token_pattern(ns, "alive"))
         ticks = TickWatch(session, ns)
         proc = launch(run_args(scenario, out, clock=clock, namespace=ns, connect=[endpoint]))
         try:

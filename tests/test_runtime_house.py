@@ -206,3 +206,18 @@ def test_a_lone_process_that_times_out_says_why_in_one_line(command: list[str]) 
                 else "orchestrator, robot 1, robot 2, robot 3, robot 4, robot 5")
     assert lines[1].startswith(f"{label}: error: no sign of {expected}"), lines
     assert f"after 1 s (namespace '{ns}')" in lines[1], lines
+
+
+@pytest.mark.timeout(60)
+def test_a_listen_port_in_use_is_one_line(tmp_path: Path) -> None:
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        r = run_cli(["run", "paper", "--clock", "sim", "--out", tmp_path / "run", "--namespace", unique_ns("p"),
+                     "--listen", f"tcp/127.0.0.1:{port}"], timeout=40)
+    assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
+    first = r.stderr.strip().splitlines()[0]
+    assert first.startswith("Error: cannot open the orchestrator's Zenoh session") and "in use" in first, r.stderr
