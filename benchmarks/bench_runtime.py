@@ -138,7 +138,7 @@ class TokenClock:
         self._lock = threading.Lock()
         self._session = open_session(NetOptions(namespace=ns, listen=(self.endpoint,)))
         live = self._session.liveliness()
-        self._subs = [live.declare_subscriber(f"{ns}/{kind}/**", self._on, history=True)
+        self._subs = [live.declare_subscriber(keys.token_pattern(ns, kind), self._on, history=True)
                       for kind in ("alive", "ready")]
 
     def _on(self, sample: zenoh.Sample) -> None:
@@ -151,7 +151,8 @@ class TokenClock:
 
     def times(self, kind: str, n_agents: int) -> list[int] | None:
         """First-seen times of the world's and every robot's ``kind`` token; None if one never came."""
-        want = [f"{self.ns}/{kind}/world"] + [f"{self.ns}/{kind}/agent/{i}" for i in range(1, n_agents + 1)]
+        want = [keys.token_key(self.ns, kind, keys.WORLD_ROLE)] + [
+            keys.token_key(self.ns, kind, keys.agent_role(i)) for i in range(1, n_agents + 1)]
         with self._lock:
             got = [self.first_ns.get(k) for k in want]
         return None if any(t is None for t in got) else sorted(t for t in got if t is not None)
@@ -261,14 +262,15 @@ def run_once(label: str, scenario: str, sc: scenario_mod.Scenario, clock: str, o
              ns: str, watch: bool = True) -> RunResult:
     """``formation run SCENARIO --clock CLOCK --no-figures`` with a timeout; collect what it left."""
     res = RunResult(label, sc.n_agents, clock, sc.n_steps)
-    out.mkdir(parents=True, exist_ok=True)
+    out.parent.mkdir(parents=True, exist_ok=True)
     watcher = TokenClock(ns) if watch else None
     sampler = CpuSampler()
     args = [sys.executable, "-m", "formation", "run", scenario, "--clock", clock, "--robot", "point",
             "--no-figures", "--out", str(out), "--namespace", ns, "--links", LINKS]
     if watcher is not None:
         args += ["--connect", watcher.endpoint]
-    stdout, stderr = out / "bench_stdout.txt", out / "bench_stderr.txt"
+    # beside the run directory: formation run refuses a directory holding files it did not write
+    stdout, stderr = out.with_name(out.name + ".stdout"), out.with_name(out.name + ".stderr")
     cpu_before = resource.getrusage(resource.RUSAGE_CHILDREN)
     try:
         with open(stdout, "wb") as fo, open(stderr, "wb") as fe, sampler:
@@ -358,8 +360,8 @@ def _counter_sum(r: RunResult, name: str) -> int:
 
 
 def _latencies_ms(r: RunResult) -> tuple[list[float], list[float]]:
-    p50 = [s["latency_us"][0] / 1e3 for s in r.status.values() if len(s.get("latency_us", [])) == 2]
-    p99 = [s["latency_us"][1] / 1e3 for s in r.status.values() if len(s.get("latency_us", [])) == 2]
+    p50 = [s["latency_us"]["p50"] / 1e3 for s in r.status.values() if s.get("latency_us")]
+    p99 = [s["latency_us"]["p99"] / 1e3 for s in r.status.values() if s.get("latency_us")]
     return p50, p99
 
 

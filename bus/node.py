@@ -117,11 +117,28 @@ class ParentWatch:
         return self.parent_pid is not None and os.getppid() != self.parent_pid
 
 
+def peak_rss_mib() -> float:
+    """This process's peak resident set size [MiB], since its program started.
+
+    ``VmHWM`` of ``/proc/self/status``. Not ``getrusage().ru_maxrss``: Linux
+    carries that across ``exec``, so a child would report its parent's size
+    at the fork if the parent was larger.
+    """
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def cpu_report() -> str:
     """This process's CPU time and peak RSS, for the end of its log."""
     ru = resource.getrusage(resource.RUSAGE_SELF)
     return (f"cpu user {ru.ru_utime:.2f} s, sys {ru.ru_stime:.2f} s (main thread {time.thread_time():.2f} s), "
-            f"max rss {ru.ru_maxrss / 1024:.1f} MiB")
+            f"max rss {peak_rss_mib():.1f} MiB")
 
 
 class Node:

@@ -17,7 +17,6 @@ from pathlib import Path
 from typing import Any
 
 from experiment.scenario import Scenario, loads
-from formation import figures
 from formation.replay import trace_from_recording
 from formation.sim import Trace, scenario_summary
 
@@ -32,10 +31,14 @@ __all__ = [
     "write_results",
 ]
 
+#: The figure files (``formation.figures.FIGURES``, not imported here: matplotlib is
+#: large, and the orchestrator forks every process of a run from its own image).
+FIGURE_FILES = ("fig2_estimates.png", "fig3_paths.png", "fig4_task_errors.png", "errors.png")
+
 #: Every name ``formation sim`` and ``formation run`` write into their directory.
 KNOWN_OUTPUTS = frozenset({
     "summary.json", "trace.npz", "status.json", "run.json", "recording.mcap", "scenario.toml", "logs",
-    "faults.jsonl", "replay.toml", *figures.FIGURES,
+    "faults.jsonl", "replay.toml", *FIGURE_FILES,
 })
 
 
@@ -107,6 +110,8 @@ def figure_windows(scenario: Scenario) -> list[tuple[float, float, str]]:
 
 
 def draw_figures(trace: Trace, out: Path, scenario: Scenario | None, tolerance: float | None) -> list[Path]:
+    from formation import figures
+
     windows = figure_windows(scenario) if scenario is not None else []
     return figures.draw_all(trace, out, tolerance, windows=windows)
 

@@ -315,3 +315,9 @@ def test_instant_windows_are_lines() -> None:
     handles = {t.get_text(): h for t, h in zip(legend.get_texts(), legend.legend_handles, strict=True)}
     assert isinstance(handles["switch"], Line2D)
     assert isinstance(handles["link drop"], Patch)
+
+
+def test_the_results_module_names_every_figure_file() -> None:
+    from formation.results import FIGURE_FILES
+
+    assert tuple(FIGURE_FILES) == tuple(figures.FIGURES)
