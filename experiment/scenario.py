@@ -12,6 +12,7 @@ file; a topology that breaks the paper's stability condition only warns
 from __future__ import annotations
 
 import dataclasses
+import json
 import tomllib
 import warnings
 from dataclasses import dataclass, field
@@ -35,7 +36,7 @@ from agents.references import (
 )
 from agents.tasks import FloatArray
 from topology.graph import Graph, GraphError
-from topology.schedule import LinkFault, LinkState, Schedule, Switch
+from topology.schedule import LINK_FAULT_KINDS, Crash, LinkFault, LinkState, Schedule, Switch
 from world.sensing import measured_positions
 
 BUILTIN = ("paper",)
@@ -140,14 +141,80 @@ class Scenario:
         return xhat
 
     def applied_inputs(self, commands: FloatArray, t: float) -> FloatArray:
-        """Actuator faults act on the applied input only (the observers never see them)."""
+        """The inputs the bodies get: actuator faults act here only (the observers never see them),
+        and a crashed robot's input is 0 (its body stops)."""
         out = commands
         for f in self.actuator_faults:
             if f.active(t):
                 if out is commands:
                     out = commands.copy()
                 out[f.agent - 1] = f.apply(out[f.agent - 1])
+        if self.schedule.crashes:
+            down = self.schedule.state_at(t).down
+            if down:
+                if out is commands:
+                    out = commands.copy()
+                out[[i - 1 for i in down]] = 0.0
         return out
+
+    def with_fault_tables(self, doc: dict[str, Any], source: str = "<fault tables>") -> Scenario:
+        """The same scenario with its ``[[faults]]``, ``[[crashes]]`` and ``[[actuator_faults]]`` replaced by ``doc``'s.
+
+        ``doc`` holds those three tables (any may be missing: none), in the
+        scenario schema; they are validated as in a scenario file.
+
+        Raises
+        ------
+        ScenarioError
+            On a bad entry (naming the table, the entry and the key).
+        """
+        top = _Table(doc, "", source)
+        faults, crashes, actuator = parse_fault_tables(top, self.n_agents, self.dim)
+        top.done()
+        try:
+            schedule = Schedule(self.schedule.initial, self.schedule.switches, tuple(faults), tuple(crashes))
+        except GraphError as exc:
+            raise ScenarioError(f"{source}: {exc}") from exc
+        return dataclasses.replace(self, schedule=schedule, actuator_faults=tuple(actuator))
+
+    def fault_tables(self) -> dict[str, list[dict[str, Any]]]:
+        """The scenario's fault tables in its own schema (what :meth:`with_fault_tables` reads back)."""
+        def finite(entry: dict[str, Any], key: str, value: float) -> None:
+            if np.isfinite(value):
+                entry[key] = value
+
+        faults = []
+        for f in self.schedule.faults:
+            entry: dict[str, Any] = {"link": list(f.link), "kind": f.kind, "start": f.start}
+            finite(entry, "end", f.end)
+            if f.kind == "loss":
+                entry["p"] = f.p
+            elif f.kind == "delay":
+                entry["steps"] = f.steps
+            faults.append(entry)
+        crashes = []
+        for c in self.schedule.crashes:
+            entry = {"agent": c.agent, "at": c.at}
+            finite(entry, "restart", c.restart)
+            entry["warm"] = c.warm
+            crashes.append(entry)
+        actuator = []
+        for a in self.actuator_faults:
+            entry = {"agent": a.agent, "kind": a.kind, "start": a.start}
+            finite(entry, "end", a.end)
+            if a.kind == "bias":
+                entry["bias"] = list(a.bias)
+            actuator.append(entry)
+        return {"faults": faults, "crashes": crashes, "actuator_faults": actuator}
+
+    def to_doc(self) -> dict[str, Any]:
+        """The scenario as a TOML document: its source document with the fault tables and robot model in force."""
+        doc = {k: v for k, v in self.raw.items() if k not in FAULT_TABLES}
+        doc.update({k: v for k, v in self.fault_tables().items() if v})
+        world = dict(doc.get("world", {}))
+        world["robot"] = self.world.robot
+        doc["world"] = world
+        return doc
 
     def windows(self) -> list[tuple[float, float, LinkState]]:
         """``(start, end, state)`` of every link-state window of the run, switches and link faults together."""
@@ -157,12 +224,13 @@ class Scenario:
         """One message per window of the schedule whose graph in force breaks Remark 6.1's condition.
 
         The graph in force is the topology of the window minus the links its
-        faults drop (:meth:`topology.schedule.LinkState.effective_graph`).
+        faults drop, among the robots that are up
+        (:meth:`topology.schedule.LinkState.up_graph`).
         """
         out = []
         for start, end, state in self.windows():
-            g = state.effective_graph()
-            bad = g.violations()
+            _, g = state.up_graph()
+            bad = g.violations() if g is not None else []
             if bad:
                 out.append(
                     f"{self.source}: {describe_window(start, end, state, self.duration)} is "
@@ -182,6 +250,11 @@ def describe_window(start: float, end: float, state: LinkState, duration: float)
         notes.append("links dropped: " + ", ".join(f"[{a}, {b}]" for a, b in sorted(state.dropped)))
     if state.loss:
         notes.append("lossy: " + ", ".join(f"[{a}, {b}] p = {p:g}" for (a, b), p in state.loss))
+    if state.delays:
+        notes.append("delayed: " + ", ".join(f"{a} -> {b} by {m} step{'s' if m > 1 else ''}"
+                                             for (a, b), m in state.delays))
+    if state.down:
+        notes.append("down: " + ", ".join(f"robot {i}" for i in sorted(state.down)))
     return text + (f" ({'; '.join(notes)})" if notes else "")
 
 
@@ -352,6 +425,87 @@ def _int(table: _Table, key: str, default: Any = ...) -> int:
     return table.get(key, default, int)
 
 
+def _robot_id(table: _Table, key: str, n_agents: int) -> int:
+    value = _int(table, key)
+    if not 1 <= value <= n_agents:
+        raise table.err(key, f"names robot {value}, which does not exist (robots are 1..{n_agents})")
+    return value
+
+
+def _end(table: _Table, start: float, key: str = "end") -> float:
+    end = table.number(key, None)
+    if end is None:  # no end: it lasts to the end of the run (the finite check is for given values)
+        return float("inf")
+    if end <= start:
+        raise table.err(key, f"({end:g}) must be > {'at' if key == 'restart' else 'start'!r} ({start:g})")
+    return end
+
+
+def _link_fault(ft: _Table, n_agents: int) -> LinkFault:
+    link = ft.get("link", kind=list)
+    if len(link) != 2 or not all(isinstance(v, int) and not isinstance(v, bool) for v in link):
+        raise ft.err("link", f"must be [a, b] robot ids; got {link!r}")
+    for v in link:
+        if not 1 <= v <= n_agents:
+            raise ft.err("link", f"names robot {v}, which does not exist (robots are 1..{n_agents})")
+    if link[0] == link[1]:
+        raise ft.err("link", f"is a self loop [{link[0]}, {link[1]}]")
+    kind = ft.get("kind", kind=str)
+    if kind not in LINK_FAULT_KINDS:
+        raise ft.err("kind", f"must be 'drop', 'loss' or 'delay'; got {kind!r}")
+    start = ft.number("start", nonneg=True)
+    end = _end(ft, start)
+    p = ft.number("p") if kind == "loss" else 1.0
+    if not 0.0 <= p <= 1.0:
+        raise ft.err("p", f"must be in [0, 1]; got {p:g}")
+    steps = 0
+    if kind == "delay":
+        steps = _int(ft, "steps")
+        if steps < 1:
+            raise ft.err("steps", f"must be an integer >= 1; got {steps}")
+    ft.done()
+    return LinkFault((link[0], link[1]), start, end, kind, p, steps)
+
+
+def _crash(ct: _Table, n_agents: int) -> Crash:
+    agent = _robot_id(ct, "agent", n_agents)
+    at = ct.number("at", nonneg=True)
+    restart = _end(ct, at, "restart")
+    warm = ct.get("warm", True, bool)
+    ct.done()
+    return Crash(agent, at, restart, warm)
+
+
+def _actuator_fault(ft: _Table, n_agents: int, dim: int) -> ActuatorFault:
+    agent = _robot_id(ft, "agent", n_agents)
+    start = ft.number("start", nonneg=True)
+    end = _end(ft, start)
+    kind = ft.get("kind", kind=str)
+    bias: tuple[float, ...] = ()
+    if kind == "bias":
+        bias = tuple(ft.array("bias", shape=(dim,)))
+    elif kind != "stuck":
+        raise ft.err("kind", f"must be 'stuck' or 'bias'; got {kind!r}")
+    ft.done()
+    return ActuatorFault(agent, start, end, kind, bias)
+
+
+#: The tables of a scenario that schedule faults, in the order they are parsed.
+FAULT_TABLES = ("faults", "crashes", "actuator_faults")
+
+
+def parse_fault_tables(top: _Table, n_agents: int, dim: int
+                       ) -> tuple[list[LinkFault], list[Crash], list[ActuatorFault]]:
+    """The ``[[faults]]``, ``[[crashes]]`` and ``[[actuator_faults]]`` of a scenario, a script or a schedule."""
+    faults = [_link_fault(_Table(f, f"faults[{k}]", top.source), n_agents)
+              for k, f in enumerate(top.get("faults", [], list))]
+    crashes = [_crash(_Table(c, f"crashes[{k}]", top.source), n_agents)
+               for k, c in enumerate(top.get("crashes", [], list))]
+    actuator = [_actuator_fault(_Table(f, f"actuator_faults[{k}]", top.source), n_agents, dim)
+                for k, f in enumerate(top.get("actuator_faults", [], list))]
+    return faults, crashes, actuator
+
+
 def parse(data: dict[str, Any], source: str = "<memory>", robot: str | None = None) -> Scenario:
     """Validate a scenario given as a parsed TOML document.
 
@@ -404,50 +558,7 @@ def parse(data: dict[str, Any], source: str = "<memory>", robot: str | None = No
     position_std = noise.number("position_std", 0.0, nonneg=True)
     noise.done()
 
-    faults = []
-    for k, f in enumerate(top.get("faults", [], list)):
-        ft = _Table(f, f"faults[{k}]", source)
-        link = ft.get("link", kind=list)
-        if len(link) != 2 or not all(isinstance(v, int) and not isinstance(v, bool) for v in link):
-            raise ft.err("link", f"must be [a, b] robot ids; got {link!r}")
-        for v in link:
-            if not 1 <= v <= n_agents:
-                raise ft.err("link", f"names robot {v}, which does not exist (robots are 1..{n_agents})")
-        kind = ft.get("kind", kind=str)
-        if kind not in ("drop", "loss"):
-            raise ft.err("kind", f"must be 'drop' or 'loss'; got {kind!r}")
-        start = ft.number("start", nonneg=True)
-        end = ft.number("end", None)
-        if end is None:  # no end: the fault lasts to the end of the run
-            end = float("inf")
-        if end <= start:
-            raise ft.err("end", f"({end:g}) must be > 'start' ({start:g})")
-        p = ft.number("p") if kind == "loss" else 1.0
-        if not 0.0 <= p <= 1.0:
-            raise ft.err("p", f"must be in [0, 1]; got {p:g}")
-        faults.append(LinkFault((link[0], link[1]), start, end, kind, p))
-        ft.done()
-
-    actuator = []
-    for k, f in enumerate(top.get("actuator_faults", [], list)):
-        ft = _Table(f, f"actuator_faults[{k}]", source)
-        agent = _int(ft, "agent")
-        if not 1 <= agent <= n_agents:
-            raise ft.err("agent", f"names robot {agent}, which does not exist (robots are 1..{n_agents})")
-        start = ft.number("start", nonneg=True)
-        end = ft.number("end", None)
-        if end is None:  # no end: the fault lasts to the end of the run (the finite check is for given values)
-            end = float("inf")
-        if end <= start:
-            raise ft.err("end", f"({end:g}) must be > 'start' ({start:g})")
-        kind = ft.get("kind", kind=str)
-        bias: tuple[float, ...] = ()
-        if kind == "bias":
-            bias = tuple(ft.array("bias", shape=(dim,)))
-        elif kind != "stuck":
-            raise ft.err("kind", f"must be 'stuck' or 'bias'; got {kind!r}")
-        actuator.append(ActuatorFault(agent, start, end, kind, bias))
-        ft.done()
+    faults, crashes, actuator = parse_fault_tables(top, n_agents, dim)
 
     w = top.sub("world")
     # Unicycles live on the plane: the default robot follows the dimension.
@@ -481,7 +592,7 @@ def parse(data: dict[str, Any], source: str = "<memory>", robot: str | None = No
     top.done()
 
     try:
-        schedule = Schedule(graph, tuple(switches), tuple(faults))
+        schedule = Schedule(graph, tuple(switches), tuple(faults), tuple(crashes))
     except GraphError as exc:
         raise ScenarioError(f"{source}: {exc}") from exc
     scenario = Scenario(
@@ -528,3 +639,40 @@ def loads(text: str, source: str = "<string>", robot: str | None = None) -> Scen
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{source}: not valid TOML: {exc}") from exc
     return dataclasses.replace(parse(data, source, robot), text=text)
+
+
+# ---------------------------------------------------------------------------- writing
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        if not np.isfinite(value):
+            raise ValueError(f"TOML value {value!r} is not finite")
+        return repr(value)
+    if isinstance(value, str):
+        return json.dumps(value)  # a JSON string is a valid TOML basic string
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"cannot write {type(value).__name__} {value!r} as a TOML value")
+
+
+def _is_table_array(value: Any) -> bool:
+    return isinstance(value, list) and bool(value) and all(isinstance(v, dict) for v in value)
+
+
+def dumps(doc: dict[str, Any], _prefix: str = "") -> str:
+    """A document of tables, arrays of tables and plain values as TOML text (floats exactly: ``repr``)."""
+    lines = [f"{k} = {_toml_value(v)}" for k, v in doc.items()
+             if not isinstance(v, dict) and not _is_table_array(v)]
+    for k, v in doc.items():
+        name = f"{_prefix}{k}"
+        if isinstance(v, dict):
+            lines += ["", f"[{name}]", dumps(v, name + ".").rstrip("\n")]
+        elif _is_table_array(v):
+            for item in v:
+                lines += ["", f"[[{name}]]", dumps(item, name + ".").rstrip("\n")]
+    return "\n".join(lines) + "\n"

@@ -66,10 +66,14 @@ def check(scenario: str) -> None:
                f"ko = {g.ko:g}, k1c = {g.k1c:g}, k2c = {g.k2c:g}; {sc.n_steps} steps of {sc.dt:g} s")
     windows = sc.windows()
     for start, end, state in windows:
-        graph = state.effective_graph()
+        up, graph = state.up_graph()
+        if graph is None:
+            click.echo(f"\n{describe_window(start, end, state, sc.duration)}: no robot is up")
+            continue
         lam = graph.lambda_m()
-        bound = ko_bound(lam, sc.n_agents, g.k1c, g.k2c)
-        click.echo(f"\n{describe_window(start, end, state, sc.duration)}: {len(graph.edges)} edges")
+        bound = ko_bound(lam, len(up), g.k1c, g.k2c)
+        among = "" if len(up) == sc.n_agents else f" among the {len(up)} robots up"
+        click.echo(f"\n{describe_window(start, end, state, sc.duration)}: {len(graph.edges)} edges{among}")
         if graph.directed:
             click.echo(f"  strongly connected: {graph.is_strongly_connected()}")
             click.echo(f"  balanced:           {graph.is_balanced()}")
@@ -81,14 +85,15 @@ def check(scenario: str) -> None:
         click.echo(f"  lambda_m:           {lam:.6g}")
         if lam > 0:
             click.echo(f"  bound (33):         ko > {bound:.6g}  -> ko = {g.ko:g} "
-                       + ("meets it" if satisfies_bound(g.ko, lam, sc.n_agents, g.k1c, g.k2c)
+                       + ("meets it" if satisfies_bound(g.ko, lam, len(up), g.k1c, g.k2c)
                           else "does not meet it (the bound is sufficient, not necessary)"))
         else:
             click.echo("  bound (33):         none (lambda_m <= 0: the Lyapunov argument does not apply)")
         click.echo(f"  slowest decay rate of the estimation error: {graph.slowest_decay_rate(g.ko):.6g} 1/s")
-    n_faults, n_switches = len(sc.schedule.faults), len(sc.schedule.switches)
-    if n_faults or n_switches:
-        click.echo(f"\n{n_switches} topology switch(es), {n_faults} link fault(s): {len(windows)} window(s)")
+    n_faults, n_switches, n_crashes = len(sc.schedule.faults), len(sc.schedule.switches), len(sc.schedule.crashes)
+    if n_faults or n_switches or n_crashes:
+        click.echo(f"\n{n_switches} topology switch(es), {n_faults} link fault(s), {n_crashes} crash(es): "
+                   f"{len(windows)} window(s)")
 
 
 @main.command()

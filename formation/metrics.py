@@ -14,9 +14,15 @@ from agents.tasks import FloatArray
 
 
 def estimation_error(x: FloatArray, xhat: FloatArray) -> FloatArray:
-    r"""``max_i ||ix^ - x||`` in :math:`\mathbb{R}^{Nn}`; x (T, N, n), xhat (T, N, N, n) -> (T,)."""
+    r"""``max_i ||ix^ - x||`` in :math:`\mathbb{R}^{Nn}`; x (T, N, n), xhat (T, N, N, n) -> (T,).
+
+    A robot whose estimate is NaN at a step (it was down) is left out of that
+    step's maximum; a step with every robot down is NaN.
+    """
     diff = xhat - x[:, None, :, :]
-    return np.sqrt((diff**2).sum(axis=(2, 3))).max(axis=1)
+    per_robot = np.sqrt((diff**2).sum(axis=(2, 3)))
+    worst = np.where(np.isnan(per_robot), -np.inf, per_robot).max(axis=1)
+    return np.where(worst >= 0, worst, np.nan)
 
 
 def centroid_error(x: FloatArray, des: Desired) -> FloatArray:

@@ -29,11 +29,12 @@ from typing import Any
 import numpy as np
 
 from agents.controller import centralized_input
-from agents.observer import team_step
+from agents.observer import neighbour_sum_graph, observer_controller_step, team_step
 from agents.tasks import FloatArray
 from experiment.scenario import Scenario
 from formation import metrics
 from topology.graph import ko_bound
+from topology.schedule import Schedule
 
 # Estimates kept in the trace at most (floats): beyond this xhat is decimated in time.
 XHAT_BUDGET_FLOATS = 20_000_000
@@ -95,6 +96,16 @@ def simulate(
         "estimate" of every robot is then the measured state itself.
     progress : callable, optional
         Called with the number of steps done since the last call.
+
+    Notes
+    -----
+    Faults follow :mod:`topology.schedule`: a delayed link carries the
+    sender's estimate of ``k - m``; a crashed robot sends and receives nothing,
+    its applied input is 0, its estimate is frozen (NaN in the trace) and left
+    out of the estimation error; at its restart step, before anything else of
+    that step, its estimate becomes the warm source's estimate of that step
+    (:meth:`topology.schedule.Schedule.warm_source`) or, cold or without a
+    source, the scenario's initial rule.
     """
     n, d, K, dt = scenario.n_agents, scenario.dim, scenario.n_steps, scenario.dt
     t = scenario.times()
@@ -109,24 +120,47 @@ def simulate(
     x[0] = scenario.initial_positions
     xhat = scenario.initial_estimate_array()
     sched, seed = scenario.schedule, scenario.seed
+    crashes, max_delay = bool(sched.crashes), sched.max_delay
+    history: dict[int, FloatArray] = {}  # step -> estimates of that step, for delayed links
+    rows = np.arange(n)
     report_every = max(1, K // 100)
 
     for k in range(K + 1):
         y = scenario.measured(x[k], k)
+        state = sched.state_at(t[k])
+        down = sorted(i - 1 for i in state.down) if crashes else []
+        if crashes and k > 0:
+            _restart(scenario, xhat, y, k)
         if centralized:
             xhat = np.broadcast_to(y, (n, n, d))
         diff = xhat - x[k]
-        est_err[k] = np.sqrt(np.einsum("ijk,ijk->i", diff, diff).max())
+        per_robot = np.einsum("ijk,ijk->i", diff, diff)
+        if down:
+            per_robot[down] = -np.inf  # left out of the error while down
+        worst = per_robot.max()
+        est_err[k] = np.sqrt(worst) if worst >= 0 else np.nan
         if k % stride == 0:
             xhat_keep[k // stride] = xhat
+            if down:
+                xhat_keep[k // stride, down] = np.nan
         if k == K:
             break
         dk = des.at(k)
         if centralized:
             u = centralized_input(y, dk, gains)
         else:
-            adjacency = sched.state_at(t[k]).adjacency(k, seed)
-            xhat, u = team_step(xhat, adjacency, y, dk, gains, dt)
+            adjacency = state.adjacency(k, seed)
+            if max_delay:
+                history[k] = xhat.copy()
+                history.pop(k - max_delay - 1, None)
+            if state.delays:
+                sums, deg = _delayed_sums(sched, xhat, adjacency, history, k, dt, seed)
+                nxt, u = observer_controller_step(xhat, sums, deg, rows, y, dk, gains, dt)
+            else:
+                nxt, u = team_step(xhat, adjacency, y, dk, gains, dt)
+            if down:
+                nxt[down] = xhat[down]  # a crashed robot's estimate does not move
+            xhat = nxt
         x[k + 1] = x[k] + dt * scenario.applied_inputs(u, t[k])
         if progress is not None and (k + 1) % report_every == 0:
             progress(report_every)
@@ -140,6 +174,50 @@ def simulate(
         formation_error=metrics.formation_error(x, des),
         sigma1_d=des.sigma1, sigma2_d=des.sigma2,
     )
+
+
+def restart_estimate(scenario: Scenario, agent: int, warm: bool, step: int, estimates: FloatArray,
+                     measured: FloatArray) -> FloatArray:
+    """Robot ``agent``'s estimate at its restart ``step`` (1-based id), shape (N, n).
+
+    Warm: a copy of the warm source's estimate of that step (``estimates[j - 1]``);
+    cold, or warm with no source: the scenario's initial rule, with the robot's
+    own block its measured position ``measured[agent - 1]`` under ``"own"``.
+    """
+    source = scenario.schedule.warm_source(agent, step, scenario.dt) if warm else None
+    if source is not None:
+        return estimates[source - 1].copy()
+    fresh = np.zeros((scenario.n_agents, scenario.dim))
+    if scenario.initial_estimates == "own":
+        fresh[agent - 1] = measured[agent - 1]
+    return fresh
+
+
+def _restart(scenario: Scenario, xhat: FloatArray, y: FloatArray, k: int) -> None:
+    """Every restart of step k, in place; all read the estimates as they were (sources never restart)."""
+    restarting = scenario.schedule.restarts(k, scenario.dt)
+    fresh = {i: restart_estimate(scenario, i, warm, k, xhat, y) for i, warm in restarting.items()}
+    for i, estimate in fresh.items():
+        xhat[i - 1] = estimate
+
+
+def _delayed_sums(sched: Schedule, xhat: FloatArray, adjacency: FloatArray, history: dict[int, FloatArray],
+                  k: int, dt: float, seed: int) -> tuple[FloatArray, np.ndarray]:
+    """Neighbour sums of step k when some links carry older estimates (the delayed links are few)."""
+    now = adjacency.copy()
+    late: list[tuple[int, int, int]] = []
+    for (sender, receiver), _m in sched.state_at(k * dt).delays:
+        if now[receiver - 1, sender - 1]:
+            now[receiver - 1, sender - 1] = 0.0
+            source = sched.crossing(sender, receiver, k, dt, seed)
+            if source is not None:
+                late.append((receiver - 1, sender - 1, source))
+    sums, deg = neighbour_sum_graph(xhat, now)
+    deg = deg.copy()
+    for receiver, sender, source in late:
+        sums[receiver] += history[source][sender]
+        deg[receiver] += 1
+    return sums, deg
 
 
 def scenario_summary(scenario: Scenario, trace: Trace, wall_time: float,

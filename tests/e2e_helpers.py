@@ -22,7 +22,6 @@ Nothing here is a test. The pieces:
 from __future__ import annotations
 
 import json
-import math
 import os
 import signal
 import subprocess
@@ -41,7 +40,7 @@ import zenoh
 from bus import keys, wire
 from bus.liveliness import TokenWatch
 from bus.net import NetOptions, free_tcp_port, local_endpoint, open_session
-from experiment.scenario import load
+from experiment.scenario import dumps, load
 from formation.sim import Trace
 from formation.sim import run as simulate_run
 
@@ -75,38 +74,7 @@ def scenario_doc(**overrides: Any) -> dict[str, Any]:
     return doc
 
 
-def _toml_value(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int):
-        return str(value)
-    if isinstance(value, float):
-        if not math.isfinite(value):
-            raise ValueError(f"TOML value {value!r} is not finite")
-        return repr(value)
-    if isinstance(value, str):
-        return json.dumps(value)  # a JSON string is a valid TOML basic string
-    if isinstance(value, list | tuple):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    raise TypeError(f"cannot write {type(value).__name__} {value!r} as a TOML value")
-
-
-def _is_table_array(value: Any) -> bool:
-    return isinstance(value, list) and bool(value) and all(isinstance(v, dict) for v in value)
-
-
-def to_toml(doc: Mapping[str, Any], _prefix: str = "") -> str:
-    """Write a document of tables, arrays of tables and plain values as TOML."""
-    lines = [f"{k} = {_toml_value(v)}" for k, v in doc.items()
-             if not isinstance(v, dict) and not _is_table_array(v)]
-    for k, v in doc.items():
-        name = f"{_prefix}{k}"
-        if isinstance(v, dict):
-            lines += ["", f"[{name}]", to_toml(v, name + ".").rstrip("\n")]
-        elif _is_table_array(v):
-            for item in v:
-                lines += ["", f"[[{name}]]", to_toml(item, name + ".").rstrip("\n")]
-    return "\n".join(lines) + "\n"
+to_toml = dumps
 
 
 def write_scenario(path: Path, doc: Mapping[str, Any] | None = None, **overrides: Any) -> Path:

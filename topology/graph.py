@@ -92,6 +92,12 @@ class Graph:
         kept = [e for e in self.edges if (min(e), max(e)) not in cut]
         return Graph(self.n_agents, self.directed, tuple(kept))
 
+    def induced(self, keep: Sequence[int]) -> Graph:
+        """The subgraph on robots ``keep`` (1-based ids), relabelled 1..len(keep) in that order."""
+        index = {int(v): k + 1 for k, v in enumerate(keep)}
+        edges = [(index[a], index[b]) for a, b in self.edges if a in index and b in index]
+        return Graph.from_edges(len(index), edges, self.directed)
+
     def adjacency(self) -> NDArray[np.float64]:
         """``A`` (N, N): ``a_ij = 1`` iff robot i receives from robot j (a fresh copy)."""
         return self._adjacency.copy()

@@ -1,20 +1,31 @@
-"""Time-varying link state: topology switches, link drop windows and seeded message loss.
+"""Time-varying link state: topology switches, link faults (drop, loss, delay) and robot crashes.
 
 Floor 1 (pure): no Zenoh, no clock; times are arguments.
 
 The reference simulator and every robot process decide with the same functions
-whether a message crosses a link at a step, so a distributed run reproduces the
-simulator's losses exactly.
+whether a message crosses a link at a step and which step's estimate it
+carries, so a distributed run reproduces the simulator's losses exactly.
 
 Rules
 -----
 - The graph in force at ``t`` is the last one whose ``at <= t`` (the initial one at ``at = 0``).
-- A link fault on ``[a, b]`` acts on both directions while ``start <= t < end``.
-  ``drop``: nothing crosses. ``loss``: each message ``sender -> receiver`` at step
-  ``k`` is lost with probability ``p``, decided by
+- A link fault on ``[a, b]`` acts while ``start <= t < end``. ``drop``: nothing
+  crosses, both directions. ``loss``: each message ``sender -> receiver`` at
+  step ``k`` is lost with probability ``p``, both directions, decided by
   :func:`topology.crng.message_lost` from ``(seed, sender, receiver, k)``.
-- The link state changes only at switch times and fault edges; between two such
-  instants it is constant and carries one ``epoch`` number (0, 1, ...).
+  ``delay``: the estimate that crosses at step ``k`` is the one its sender
+  published at step ``k - m`` (``m`` = ``steps``); nothing crosses if
+  ``k - m < 0`` or the sender was down at step ``k - m``. On an undirected
+  graph it acts on both directions, on a directed one on ``a -> b`` only. Drop
+  and loss on the same link still decide whether anything crosses at step k;
+  of two delays on one direction the longer one holds.
+- A crash of robot ``i`` holds while ``at <= t < restart``: robot i sends and
+  receives nothing (every link of i, both directions, carries nothing). At the
+  restart step (the first ``t_k >= restart``) it comes back, warm or cold
+  (:meth:`Schedule.restarts`).
+- The link state changes only at switch times, fault edges and crash edges;
+  between two such instants it is constant and carries one ``epoch`` number
+  (0, 1, ...).
 """
 
 from __future__ import annotations
@@ -46,39 +57,73 @@ class Switch:
     graph: Graph
 
 
+LINK_FAULT_KINDS = ("drop", "loss", "delay")
+
+
 @dataclass(frozen=True)
 class LinkFault:
-    """A fault on link ``[a, b]`` (both directions) while ``start <= t < end`` [s]."""
+    """A fault on link ``[a, b]`` while ``start <= t < end`` [s] (module docstring: rules).
+
+    ``p`` is the loss probability (``loss``), ``steps`` the delay m >= 1 (``delay``).
+    """
 
     link: Link
     start: float
     end: float
-    kind: Literal["drop", "loss"]
+    kind: Literal["drop", "loss", "delay"]
     p: float = 1.0
+    steps: int = 0
 
     def __post_init__(self) -> None:
-        if self.kind not in ("drop", "loss"):
-            raise ValueError(f"link fault kind must be 'drop' or 'loss'; got {self.kind!r}")
+        if self.kind not in LINK_FAULT_KINDS:
+            raise ValueError(f"link fault kind must be one of {', '.join(LINK_FAULT_KINDS)}; got {self.kind!r}")
         if not self.end > self.start:
             raise ValueError(f"link fault on {list(self.link)}: end {self.end} must be > start {self.start}")
         if not 0.0 <= self.p <= 1.0:
             raise ValueError(f"link fault on {list(self.link)}: loss p must be in [0, 1]; got {self.p}")
+        if self.kind == "delay" and (isinstance(self.steps, bool) or not isinstance(self.steps, int)
+                                     or self.steps < 1):
+            raise ValueError(f"delay on link {list(self.link)}: steps must be an integer >= 1; got {self.steps!r}")
 
     def active(self, t: float) -> bool:
         return self.start <= t < self.end
 
 
 @dataclass(frozen=True)
+class Crash:
+    """Robot ``agent`` is down while ``at <= t < restart`` [s]; then it restarts, warm or cold.
+
+    ``restart = inf``: it stays down. Warm: it takes the estimate of a robot it
+    receives from; cold: the scenario's initial rule (:meth:`Schedule.restarts`).
+    """
+
+    agent: int
+    at: float
+    restart: float = float("inf")
+    warm: bool = True
+
+    def __post_init__(self) -> None:
+        if not self.restart > self.at:
+            raise ValueError(f"crash of robot {self.agent}: restart {self.restart} must be > at {self.at}")
+
+    def down(self, t: float) -> bool:
+        return self.at <= t < self.restart
+
+
+@dataclass(frozen=True)
 class LinkState:
     """Everything a robot needs to know about its links during one epoch.
 
-    This is what the orchestrator publishes on ``<ns>/topology``.
+    ``delays`` holds ``((sender, receiver), m)`` per delayed direction;
+    ``down`` the robots that are crashed.
     """
 
     epoch: int
     graph: Graph
     dropped: frozenset[Link] = frozenset()
     loss: tuple[tuple[Link, float], ...] = ()
+    delays: tuple[tuple[Link, int], ...] = ()
+    down: frozenset[int] = frozenset()
 
     def loss_p(self, sender: int, receiver: int) -> float:
         key = undirected((sender, receiver))
@@ -92,9 +137,17 @@ class LinkState:
         """Robots whose estimates ``receiver`` subscribes to: its neighbours in the graph."""
         return self.graph.neighbours(receiver)
 
+    def delay(self, sender: int, receiver: int) -> int:
+        """Steps by which the estimates ``sender -> receiver`` are delayed (0: none)."""
+        return max((m for link, m in self.delays if link == (sender, receiver)), default=0)
+
     def delivered(self, sender: int, receiver: int, step: int, seed: int) -> bool:
-        """Whether the message ``sender -> receiver`` of ``step`` crosses the link (1-based ids)."""
-        if undirected((sender, receiver)) in self.dropped:
+        """Whether anything crosses the link ``sender -> receiver`` at ``step`` (1-based ids).
+
+        Down robots, drop and loss decide it; a delay changes which estimate
+        crosses, not whether (:meth:`Schedule.crossing`).
+        """
+        if sender in self.down or receiver in self.down or undirected((sender, receiver)) in self.dropped:
             return False
         p = self.loss_p(sender, receiver)
         return not (p > 0.0 and bool(message_lost(seed, sender, receiver, step, p)))
@@ -103,15 +156,27 @@ class LinkState:
         """The graph whose links can carry messages in this epoch: dropped links (and loss p = 1) removed.
 
         A lossy link with p < 1 stays: it carries a message at some steps.
+        Links of down robots are removed too (:meth:`up_graph` drops the robots).
         """
         cut = set(self.dropped) | {link for link, _ in self.loss if self.loss_p(*link) >= 1.0}
+        cut |= {e for e in self.graph.edges if e[0] in self.down or e[1] in self.down}
         return self.graph.without(cut)
+
+    def up_graph(self) -> tuple[tuple[int, ...], Graph | None]:
+        """The robots that are up, and the graph in force among them (relabelled 1..len(up)); None if none is up."""
+        up = tuple(i for i in range(1, self.graph.n_agents + 1) if i not in self.down)
+        if not up:
+            return up, None
+        return up, self.effective_graph().induced(up)
 
     def adjacency(self, step: int, seed: int) -> NDArray[np.float64]:
         """``a_ij = 1`` iff robot i receives robot j's estimate of ``step`` (vectorized :meth:`delivered`)."""
         a = self.graph.adjacency()
         for link in self.dropped:
             a[link[0] - 1, link[1] - 1] = a[link[1] - 1, link[0] - 1] = 0.0
+        for i in self.down:
+            a[i - 1, :] = 0.0
+            a[:, i - 1] = 0.0
         if self.loss:
             ends = np.array([link for link, _ in self.loss]).T
             recv = np.concatenate([ends[0], ends[1]])
@@ -124,11 +189,12 @@ class LinkState:
 
 @dataclass(frozen=True)
 class Schedule:
-    """The whole link-state history of a run."""
+    """The whole link-state history of a run: switches, link faults and crashes."""
 
     initial: Graph
     switches: tuple[Switch, ...] = ()
     faults: tuple[LinkFault, ...] = ()
+    crashes: tuple[Crash, ...] = ()
     _times: tuple[float, ...] = field(init=False, repr=False, compare=False)
     _states: tuple[LinkState, ...] = field(init=False, repr=False, compare=False)
 
@@ -142,10 +208,22 @@ class Schedule:
                 if not 1 <= v <= n:
                     raise GraphError(f"fault on link {list(f.link)} names robot {v}, which does not "
                                      f"exist (robots are 1..{n})")
+        for c in self.crashes:
+            if not 1 <= c.agent <= n:
+                raise GraphError(f"crash names robot {c.agent}, which does not exist (robots are 1..{n})")
+        by_agent: dict[int, list[Crash]] = {}
+        for c in self.crashes:
+            by_agent.setdefault(c.agent, []).append(c)
+        for agent, crashes in by_agent.items():
+            crashes.sort(key=lambda c: c.at)
+            for a, b in zip(crashes, crashes[1:], strict=False):
+                if b.at < a.restart:
+                    raise GraphError(f"crashes of robot {agent} overlap: one at {a.at:g} s until "
+                                     f"{a.restart:g} s, another at {b.at:g} s")
         switches = tuple(sorted(self.switches, key=lambda s: s.at))
         object.__setattr__(self, "switches", switches)
-        edges = {0.0} | {s.at for s in switches} | {f.start for f in self.faults} | {
-            f.end for f in self.faults}
+        edges = ({0.0} | {s.at for s in switches} | {f.start for f in self.faults} | {f.end for f in self.faults}
+                 | {c.at for c in self.crashes} | {c.restart for c in self.crashes})
         times = tuple(sorted(t for t in edges if 0.0 <= t < np.inf))
         states = tuple(self._build(epoch, t) for epoch, t in enumerate(times))
         object.__setattr__(self, "_times", times)
@@ -164,17 +242,30 @@ class Schedule:
 
     def _build(self, epoch: int, t: float) -> LinkState:
         active = [f for f in self.faults if f.active(t)]
+        delays: dict[Link, int] = {}
+        for f in active:
+            if f.kind == "delay":
+                a, b = int(f.link[0]), int(f.link[1])
+                for direction in ([(a, b)] if self.initial.directed else [(a, b), (b, a)]):
+                    delays[direction] = max(delays.get(direction, 0), f.steps)
         return LinkState(
             epoch=epoch,
             graph=self.graph_at(t),
             dropped=frozenset(undirected(f.link) for f in active if f.kind == "drop"),
             loss=tuple((undirected(f.link), f.p) for f in active if f.kind == "loss"),
+            delays=tuple(sorted(delays.items())),
+            down=frozenset(c.agent for c in self.crashes if c.down(t)),
         )
 
     @property
     def change_times(self) -> tuple[float, ...]:
         """Start time of every epoch."""
         return self._times
+
+    @property
+    def max_delay(self) -> int:
+        """The longest delay of any link fault, in steps (0: none)."""
+        return max((f.steps for f in self.faults if f.kind == "delay"), default=0)
 
     def windows(self, until: float) -> list[tuple[float, float, LinkState]]:
         """``(start, end, state)`` of every epoch that begins before ``until`` [s], its end clipped to it."""
@@ -185,6 +276,50 @@ class Schedule:
     def state_at(self, t: float) -> LinkState:
         """The link state in force at ``t`` (epoch 0 before the first change)."""
         return self._states[max(bisect.bisect_right(self._times, t) - 1, 0)]
+
+    def crossing(self, sender: int, receiver: int, step: int, dt: float, seed: int) -> int | None:
+        """The step whose estimate of ``sender`` reaches ``receiver`` at ``step``, or None if nothing crosses.
+
+        Drop, loss and crashes at ``step`` decide whether anything crosses; a
+        delay m makes it the estimate of ``step - m``, and nothing crosses if
+        that step is before 0 or the sender was down then.
+        """
+        state = self.state_at(step * dt)
+        if not state.delivered(sender, receiver, step, seed):
+            return None
+        m = state.delay(sender, receiver)
+        if m == 0:
+            return step
+        source = step - m
+        if source < 0 or sender in self.state_at(source * dt).down:
+            return None
+        return source
+
+    def restarts(self, step: int, dt: float) -> dict[int, bool]:
+        """Robots that restart at ``step`` (down at step - 1, up at step), each with its warm flag."""
+        if step <= 0 or not self.crashes:
+            return {}
+        t_prev, t = (step - 1) * dt, step * dt
+        before, now = self.state_at(t_prev).down, self.state_at(t).down
+        out = {}
+        for agent in sorted(before - now):
+            ending = [c for c in self.crashes if c.agent == agent and t_prev < c.restart <= t]
+            out[agent] = ending[0].warm if ending else True
+        return out
+
+    def warm_source(self, agent: int, step: int, dt: float) -> int | None:
+        """Whose estimate a warm restart of ``agent`` at ``step`` takes: the lowest-id robot it receives from.
+
+        Graph in force, link not dropped, that robot up and not itself
+        restarting at ``step``; loss does not apply to this one query. None if
+        there is none (the restart is then cold).
+        """
+        state = self.state_at(step * dt)
+        restarting = self.restarts(step, dt)
+        for j in state.graph.neighbours(agent):
+            if (undirected((agent, j)) not in state.dropped and j not in state.down and j not in restarting):
+                return j
+        return None
 
     @classmethod
     def static(cls, graph: Graph) -> Schedule:
