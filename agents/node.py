@@ -10,19 +10,27 @@ Each step the robot publishes its estimate on ``<ns>/agent/<i>/estimate``,
 reads its neighbours' estimates from one subscriber per neighbour key (the
 neighbours of the link state in force, never a wildcard), reads its measured
 pose from ``<ns>/world/pose/<i>``, and publishes its command on
-``<ns>/agent/<i>/cmd``.
+``<ns>/agent/<i>/cmd``. The link state at step k comes from the schedule in
+force (:attr:`bus.node.Node.sc`), the same function the simulator calls:
+which neighbours send, which step's estimate a delayed link carries, who is
+down. A robot that the schedule takes down parks until the orchestrator
+kills it; its restart is a fresh process that joins the team (``--join-step``).
 
 Clocks
 ------
-``sim`` (lockstep): step k waits for the pose of step k and the estimates of
-step k of every neighbour whose link carries a message at k (the same
-(seed, link, step) loss rule as the simulator), for at most ``step_timeout``
-seconds; a neighbour still absent then is left out of the sum and counted as
-``missing``. Deterministic.
+``sim`` (lockstep): step k waits for the orchestrator's permit of step k, the
+pose of step k and, from every neighbour whose link carries a message at k
+(the same (seed, link, step) loss rule as the simulator), its estimate of step
+k (k - m on a link delayed by m), for at most ``step_timeout`` seconds (at
+the neighbour's restart step, ``startup_timeout``: the team waits for it); a
+neighbour still absent then, or whose alive token went, is left out of the
+sum and counted as ``missing`` or ``down``. Deterministic.
 
 ``real``: a fixed-rate loop at the scenario's ``dt`` on the wall clock, offset
 by ``phase * dt`` after the world's tick; it never waits. A neighbour estimate
-older than ``max_age`` is left out of the consensus sum and counted ``stale``.
+older than ``max_age`` is left out of the consensus sum and counted ``stale``;
+a neighbour that is down (the schedule, or its alive token gone) is left out
+and counted ``down``.
 """
 
 from __future__ import annotations
@@ -34,7 +42,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import click
 import numpy as np
@@ -46,7 +54,7 @@ from agents.observer import agent_step
 from bus import keys, wire
 from bus.mailbox import Message, StepBuffer
 from bus.net import NetOptions, install_sigterm_handler, zenoh_options
-from bus.node import Node, NodeError, NodeOptions, child_options, load_child_scenario, run_node
+from bus.node import Node, NodeError, NodeOptions, StopRun, child_options, load_child_scenario, run_node
 from experiment.scenario import Scenario
 from topology.schedule import LinkState, undirected
 
@@ -92,31 +100,7 @@ class Counters:
     lost: int = 0
     deadline_missed: int = 0
     queried: int = 0
-
-
-@dataclass
-class LinkStateBook:
-    """Every link state a robot was told about, with the time each took effect.
-
-    Lockstep selects the state in force at ``t_k`` exactly as
-    :meth:`topology.schedule.Schedule.state_at` does (the last whose start is
-    ``<= t_k``); real time uses the newest epoch received.
-    """
-
-    states: dict[int, tuple[float, LinkState]] = field(default_factory=dict)
-
-    def add(self, t: float, state: LinkState) -> None:
-        self.states[state.epoch] = (t, state)
-
-    def at_time(self, t: float) -> LinkState | None:
-        best = None
-        for start, state in self.states.values():
-            if start <= t and (best is None or state.epoch > best.epoch):
-                best = state
-        return best
-
-    def latest(self) -> LinkState | None:
-        return self.states[max(self.states)][1] if self.states else None
+    down: int = 0
 
 
 def default_phase(robot_id: int, n_agents: int) -> float:
@@ -133,14 +117,13 @@ class Agent(Node):
         n = scenario.n_agents
         if not 1 <= opts.robot_id <= n:
             raise ValueError(f"robot id {opts.robot_id}: the scenario has robots 1..{n}")
-        super().__init__(session, ns, opts, role=keys.agent_role(opts.robot_id))
+        super().__init__(session, scenario, ns, opts, role=keys.agent_role(opts.robot_id))
         self.sc, self.opts = scenario, opts
         self.i, self.idx = opts.robot_id, opts.robot_id - 1
         self.max_age = 3 * scenario.dt if opts.max_age is None else opts.max_age
         self.phase = default_phase(self.i, n) if opts.phase is None else opts.phase
         self.counters = Counters()
         self.latency_us: deque[float] = deque(maxlen=LATENCY_WINDOW)
-        self.book = LinkStateBook()
         self.est_limit = wire.estimate_max_bytes(n, scenario.dim)
         # per neighbour: step -> estimate array, and the last accepted step
         self.inbox: dict[int, StepBuffer] = {}
@@ -160,16 +143,15 @@ class Agent(Node):
         self.pub_est = self.publisher(keys.estimate_key(ns, self.i))
         self.pub_cmd = self.publisher(keys.cmd_key(ns, self.i))
         self.subscribe(keys.pose_key(ns, self.i), "pose", wire.DEFAULT_MAX_BYTES)
-        self.subscribe(keys.topology_key(ns), "topology", wire.DEFAULT_MAX_BYTES)
         if self.avoidance:
             self.subscribe(keys.proximity_key(ns, self.i), "proximity", wire.DEFAULT_MAX_BYTES)
         self.queryable(keys.status_key(ns, self.i), self._on_status_query)
         self.queryable(keys.estimate_key(ns, self.i), self._on_estimate_query)
         self.est_subs: dict[int, zenoh.Subscriber] = {}
         self._subscribed: frozenset[int] | None = None
-        # Subscribe to the neighbours of the scenario's initial graph right away,
-        # so they are declared before our alive token (bus.node).
-        self.set_subscriptions(scenario.schedule.initial.neighbours(self.i))
+        # Subscribe to the neighbours of the first step right away, so they are
+        # declared before our alive token (bus.node).
+        self.set_subscriptions(self._senders(self._state(opts.join_step or 0), self.i))
 
     # ------------------------------------------------------------------ subscriptions
     def set_subscriptions(self, senders: Iterable[int]) -> None:
@@ -216,11 +198,17 @@ class Agent(Node):
         query.reply(keys.status_key(self.ns, self.i), self._status_bytes())
 
     def _on_estimate_query(self, query: zenoh.Query) -> None:
-        try:
-            step = int(query.parameters.get("step"))
-        except (TypeError, ValueError):
-            return
-        payload = self.history.get(step)
+        """``?step=k``: our estimate of step k if we still hold it; no parameter: the newest."""
+        history = self.history
+        text = query.parameters.get("step")
+        if text is None:
+            step = max(history, default=None)
+        else:
+            try:
+                step = int(text)
+            except (TypeError, ValueError):
+                return
+        payload = history.get(step) if step is not None else None
         if payload is not None:
             query.reply(keys.estimate_key(self.ns, self.i), payload)
 
@@ -235,8 +223,6 @@ class Agent(Node):
             self._on_pose(m.payload)
         elif m.source == "proximity":
             self._on_proximity(m.payload)
-        elif m.source == "topology":
-            self._on_topology(m.payload)
 
     def _on_estimate(self, j: int, payload: bytes, recv_ns: int, attachment: bytes | None) -> None:
         n, d = self.sc.n_agents, self.sc.dim
@@ -246,7 +232,10 @@ class Agent(Node):
         except wire.MessageError as exc:
             self.rejected[exc.reason] += 1
             return
-        if not self.inbox.setdefault(j, StepBuffer(wire.MAX_STEP_AHEAD)).put(est.step, est.array, self.step):
+        box = self.inbox.get(j)
+        if box is None:
+            box = self.inbox[j] = StepBuffer(wire.MAX_STEP_AHEAD, keep=self.sc.schedule.max_delay + 2)
+        if not box.put(est.step, est.array, self.step):
             self.rejected["step_ahead"] += 1
             return
         self.counters.received += 1
@@ -276,20 +265,11 @@ class Agent(Node):
         if not self.proximity.put(msg["step"], rel, self.step):
             self.rejected["proximity_step_ahead"] += 1
 
-    def _on_topology(self, payload: bytes) -> None:
-        try:
-            msg = wire.decode(payload, kind="topology", n_agents=self.sc.n_agents)
-            state = wire.link_state_from_message(msg, self.sc.n_agents)
-        except (wire.MessageError, ValueError) as exc:
-            self.rejected[f"topology_{getattr(exc, 'reason', 'field')}"] += 1
-            return
-        self.book.add(msg["t"], state)
-
     # ------------------------------------------------------------------ publishing
     def publish_estimate(self, step: int, xhat: np.ndarray) -> None:
         payload = wire.encode_estimate(self.i, step, self.sc.time(step), self.epoch, xhat)
         self.history[step] = payload
-        self.history.pop(step - HISTORY_STEPS, None)
+        self.history.pop(step - HISTORY_STEPS - self.sc.schedule.max_delay, None)
         self.pub_est.put(payload, attachment=_SEND_TIME.pack(time.time_ns()))
 
     def command(self, u: np.ndarray, step: int) -> np.ndarray:
@@ -307,118 +287,229 @@ class Agent(Node):
             others |= {b for a, b in g.links() if a == self.i} | {a for a, b in g.links() if b == self.i}
         return [keys.WORLD_ROLE, keys.ORCHESTRATOR_ROLE, *(keys.agent_role(j) for j in sorted(others))]
 
-    def _epochs_wanted(self) -> int:
-        return int((self.start or {}).get("params", {}).get("epochs", 1))
+    def join_peers(self) -> list[str]:
+        """A restarted robot waits for the world, the orchestrator and, in lockstep, its neighbours that are up."""
+        out = [keys.WORLD_ROLE, keys.ORCHESTRATOR_ROLE]
+        if self.options.clock == "sim" and self.options.join_step is not None:
+            state = self._state(self.options.join_step)
+            out += [keys.agent_role(j) for j in sorted(self._senders(state, self.i)) if j not in state.down]
+        return out
 
-    def ready_to_start(self) -> bool:
-        # The link states are published before start, on the same link.
-        return len(self.book.states) >= self._epochs_wanted()
-
-    def waiting_for(self) -> str:
-        return f"got {len(self.book.states)} of {self._epochs_wanted()} topology epochs"
+    def on_schedule(self) -> None:
+        keep = self.sc.schedule.max_delay + 2  # a delayed link needs the estimates of k - m
+        for box in self.inbox.values():
+            box.keep = keep
 
     # ------------------------------------------------------------------ loops
     def desired(self, step: int) -> Desired:
         return self._desired.at(step)
 
     def loop(self) -> None:
-        xhat = self.sc.initial_estimate_array()[self.idx]
-        if self.options.clock == "sim":
-            self.run_lockstep(xhat)
+        if self.options.join_step is None:
+            k0, xhat = 0, self.sc.initial_estimate_array()[self.idx]
         else:
-            self.run_realtime(xhat)
+            k0 = self.options.join_step if self.options.clock == "sim" else self._current_step() + 1
+            xhat = self._restart_estimate(k0)
+        if self.options.clock == "sim":
+            self.run_lockstep(xhat, k0)
+        else:
+            self.run_realtime(xhat, k0)
 
-    def _state(self, t: float) -> LinkState:
-        state = self.book.at_time(t)
-        if state is None:
-            raise NodeError(f"no topology in force at t = {t:g} s")
-        return state
+    def _state(self, k: int) -> LinkState:
+        return self.sc.schedule.state_at(self.sc.time(k))
 
-    def _enter_step(self, k: int) -> tuple[LinkState, frozenset[int]]:
-        """Step k's link state and senders; subscriptions for it and a few steps ahead."""
+    def _down(self, k: int) -> bool:
+        return self.i in self._state(k).down
+
+    def park(self, k: int) -> None:
+        """Down by the schedule from step k: publish nothing more, wait to be killed (or stopped)."""
+        print(f"{self.label}: down from step {k} by the schedule; waiting to be stopped", file=sys.stderr, flush=True)
+        deadline = time.monotonic() + self.options.startup_timeout
+        while time.monotonic() < deadline:
+            self.wait_mail(0.5)
+        raise StopRun(f"down from step {k} by the schedule, and nobody stopped this process")
+
+    def _enter_step(self, k: int) -> None:
+        """Step k: subscriptions for it and a few steps ahead."""
         sc = self.sc
         with self._status_lock:
             self.step = k
-        state = self._state(sc.time(k))
+        state = self._state(k)
         self.epoch = state.epoch
         senders = self._senders(state, self.i)
-        ahead = self.book.at_time(sc.time(min(k + SUBSCRIBE_LOOKAHEAD_STEPS, sc.n_steps)))
-        self.set_subscriptions(senders | (self._senders(ahead, self.i) if ahead else set()))
-        return state, senders
+        ahead = self._state(min(k + SUBSCRIBE_LOOKAHEAD_STEPS, sc.n_steps))
+        self.set_subscriptions(senders | self._senders(ahead, self.i))
 
-    def run_lockstep(self, xhat: np.ndarray) -> None:
-        sc, i, seed = self.sc, self.i, self.sc.seed
+    def _expected(self, k: int) -> dict[int, int]:
+        """Neighbour -> the step of its estimate that crosses to us at step k (the schedule's rule)."""
+        sc, state = self.sc, self._state(k)
+        out = {}
+        for j in sorted(self._senders(state, self.i)):
+            if j in state.down:
+                self.counters.down += 1
+                continue
+            source = sc.schedule.crossing(j, self.i, k, sc.dt, sc.seed)
+            if source is None:
+                self.counters.lost += 1
+            else:
+                out[j] = source
+        return out
+
+    def run_lockstep(self, xhat: np.ndarray, k0: int = 0) -> None:
+        sc, i = self.sc, self.i
         K = sc.n_steps
-        state, senders = self._enter_step(0)
-        self.publish_estimate(0, xhat)
-        for k in range(K):
-            expected = [j for j in sorted(senders) if state.delivered(j, i, k, seed)]
-            self.counters.lost += len(senders) - len(expected)
-            got = self._wait_step(k, expected)
-            neighbours = [self.inbox[j][k] for j in got]
+        self.wait_permit(k0)
+        self._enter_step(k0)
+        if self._down(k0):
+            self.park(k0)
+        self.publish_estimate(k0, xhat)
+        for k in range(k0, K):
+            got = self._wait_step(k, self._expected(k))
+            neighbours = [got[j] for j in sorted(got)]
             xhat, u = agent_step(xhat, neighbours, self.idx, self.pose[k], self.desired(k),
-                                 sc.gains, sc.dt)
+                                 self.sc.gains, sc.dt)
             cmd = wire.encode_cmd(i, k, sc.time(k), self.command(u, k))
-            state, senders = self._enter_step(k + 1)
+            self.wait_permit(k + 1)
+            self._enter_step(k + 1)
             # The command and the next estimate go out back to back: puts in a
             # burst share Zenoh's wake-ups of its sending thread.
             self.pub_cmd.put(cmd)
+            if self._down(k + 1):
+                self.park(k + 1)
             self.publish_estimate(k + 1, xhat)
 
-    def _have(self, k: int, expected: list[int]) -> tuple[bool, list[int]]:
-        got = [j for j in expected if j in self.inbox and k in self.inbox[j]]
+    def _have(self, k: int, expected: dict[int, int]) -> tuple[bool, dict[int, np.ndarray]]:
+        got = {j: self.inbox[j][src] for j, src in expected.items() if j in self.inbox and src in self.inbox[j]}
         ok = k in self.pose and len(got) == len(expected)
         if ok and self.avoidance:
             ok = k in self.proximity
         return ok, got
 
-    def _wait_step(self, k: int, expected: list[int]) -> list[int]:
-        step_timeout = self.options.step_timeout
+    def _wait_step(self, k: int, expected: dict[int, int]) -> dict[int, np.ndarray]:
+        """Wait for what step k needs; returns the neighbour estimates that came (``expected`` may shrink)."""
+        # At a neighbour's restart step the team waits for the new process, asking again now and then.
+        restarting = set(self.sc.schedule.restarts(k, self.sc.dt)) & set(expected)
+        patience = self.options.startup_timeout if restarting else self.options.step_timeout
         start = time.monotonic()
-        queried = False
+        next_query = start + QUERY_AFTER_S
         # No process_mail() first: the wait below returns at once when the
         # messages are already queued, and one decoding pass per step is
         # cheaper than two.
         while True:
+            for j in [j for j in expected if j not in restarting and not self.peer_alive(keys.agent_role(j))]:
+                del expected[j]  # it died: its alive token is gone
+                self.counters.down += 1
             ok, got = self._have(k, expected)
             if ok:
                 return got
-            waited = time.monotonic() - start
-            if waited > step_timeout and k in self.pose:
+            now = time.monotonic()
+            waited = now - start
+            if waited > patience and k in self.pose:
                 self.counters.missing += len(expected) - len(got)
                 return got
             # The world waits step_timeout for a missing command before it
             # steps, so a robot waits longer than that for its pose.
-            if waited > 2 * step_timeout + 1.0:
+            if waited > 2 * patience + 1.0:
                 raise NodeError(f"no pose for step {k} after {waited:.1f} s (is the world running?)")
-            if not queried and waited > QUERY_AFTER_S:
-                queried = True
-                self._query_missing(k, [j for j in expected if j not in got])
+            if now >= next_query:
+                self._query_missing(k, {j: src for j, src in expected.items() if j not in got})
+                next_query = now + QUERY_AFTER_S if restarting else float("inf")
                 continue
             wanted = {f"est/{j}": 1 for j in expected if j not in got}
             if k not in self.pose:
                 wanted["pose"] = 1
             if self.avoidance and k not in self.proximity:
                 wanted["proximity"] = 1
-            limit = QUERY_AFTER_S if not queried else (
-                step_timeout if k in self.pose or "pose" not in wanted
-                else 2 * step_timeout + 1.0)
-            self.wait_mail(max(limit - waited, 0.001), wanted)
+            give_up = start + (patience if k in self.pose else 2 * patience + 1.0)
+            self.wait_mail(max(min(next_query, give_up) - now, 0.001), wanted)
 
-    def _query_missing(self, k: int, missing: list[int]) -> None:
-        """Ask the neighbours' queryables for step k (a subscription that came up late)."""
-        for j in missing:
-            for reply in self.session.get(keys.estimate_selector(self.ns, j, k), timeout=0.5):
+    def _query_missing(self, k: int, missing: dict[int, int]) -> None:
+        """Ask the queryables for what step k still lacks (a subscription that came up late, a joiner)."""
+        for j, src in missing.items():
+            for reply in self.session.get(keys.estimate_selector(self.ns, j, src), timeout=0.5):
                 if reply.ok is not None:
                     self.counters.queried += 1
                     self._on_estimate(j, reply.ok.payload.to_bytes(), time.time_ns(), None)
+        wants_pose = k not in self.pose
+        wants_prox = self.avoidance and k not in self.proximity
+        for selector, on_reply in ((keys.pose_selector(self.ns, self.i, k), self._on_pose) if wants_pose else (),
+                                   (keys.proximity_selector(self.ns, self.i, k), self._on_proximity)
+                                   if wants_prox else ()):
+            for reply in self.session.get(selector, timeout=0.5):
+                if reply.ok is not None:
+                    on_reply(reply.ok.payload.to_bytes())
 
-    def run_realtime(self, xhat: np.ndarray) -> None:
+    # ------------------------------------------------------------------ restarts
+    def _current_step(self) -> int:
+        return max(int((time.time() - float(self.start["t"])) // self.sc.dt), 0)
+
+    def _restart_estimate(self, k: int) -> np.ndarray:
+        """A restarted robot's estimate at step k: a neighbour's (warm) or the initial rule (cold)."""
+        sc = self.sc
+        source = None
+        if self.options.warm:
+            if self.options.clock == "sim":
+                source = sc.schedule.warm_source(self.i, k, sc.dt)
+            else:
+                state = self._state(k)
+                source = next((j for j in sorted(state.graph.neighbours(self.i))
+                               if undirected((self.i, j)) not in state.dropped
+                               and self.peer_alive(keys.agent_role(j))), None)
+        if source is not None:
+            estimate = self._warm_from(source, k if self.options.clock == "sim" else None)
+            if estimate is not None:
+                print(f"{self.label}: warm restart at step {k} from robot {source}'s estimate",
+                      file=sys.stderr, flush=True)
+                return estimate
+        fresh = np.zeros((sc.n_agents, sc.dim))
+        if sc.initial_estimates == "own":
+            fresh[self.idx] = self._pose_of(k)
+        print(f"{self.label}: cold restart at step {k}", file=sys.stderr, flush=True)
+        return fresh
+
+    def _warm_from(self, j: int, step: int | None) -> np.ndarray | None:
+        """Robot j's estimate of ``step`` (lockstep: wait for it) or its newest (real time)."""
+        deadline = time.monotonic() + self.options.startup_timeout
+        selector = keys.estimate_selector(self.ns, j, step) if step is not None else keys.estimate_key(self.ns, j)
+        while True:
+            if step is not None and j in self.inbox and step in self.inbox[j]:
+                return self.inbox[j][step].copy()
+            for reply in self.session.get(selector, timeout=0.5):
+                if reply.ok is None:
+                    continue
+                try:
+                    est = wire.decode_estimate(reply.ok.payload.to_bytes(), sender=j, n_agents=self.sc.n_agents,
+                                               dim=self.sc.dim)
+                except wire.MessageError as exc:
+                    self.rejected[exc.reason] += 1
+                    continue
+                if step is None or est.step == step:
+                    self.counters.queried += 1
+                    return est.array.copy()
+            if step is None or time.monotonic() > deadline:
+                return None  # real time: no answer now; cold it is
+            self.wait_mail(0.05, {f"est/{j}": 1})
+
+    def _pose_of(self, k: int) -> np.ndarray:
+        deadline = time.monotonic() + self.options.startup_timeout
+        while True:
+            if k in self.pose:
+                return self.pose[k]
+            if self.options.clock == "real" and self.pose:
+                return self.pose.latest()
+            for reply in self.session.get(keys.pose_selector(self.ns, self.i, k), timeout=0.5):
+                if reply.ok is not None:
+                    self._on_pose(reply.ok.payload.to_bytes())
+            if time.monotonic() > deadline:
+                raise NodeError(f"no pose for step {k} after {self.options.startup_timeout:g} s")
+            self.wait_mail(0.05, {"pose": 1})
+
+    def run_realtime(self, xhat: np.ndarray, k0: int = 0) -> None:
         sc, i, seed, dt = self.sc, self.i, self.sc.seed, self.sc.dt
         t0 = float(self.start["t"])
         K = sc.n_steps
-        self.publish_estimate(0, xhat)
-        k = 0
+        self.publish_estimate(k0, xhat)
+        k = k0
         last_pose: np.ndarray | None = None
         while k < K:
             slot = t0 + (k + self.phase) * dt
@@ -430,13 +521,19 @@ class Agent(Node):
                 k = min(k + late_slots, K - 1)
             with self._status_lock:
                 self.step = k
-            state = self.book.latest()
+            sc = self.sc  # the schedule in force may have changed
+            state = self._state(k)
+            if i in state.down:
+                self.park(k)
             self.epoch = state.epoch
             senders = self._senders(state, i)
             self.set_subscriptions(senders)
             t_now = now - t0
             neighbours = []
             for j in sorted(senders):
+                if j in state.down or not self.peer_alive(keys.agent_role(j)):
+                    self.counters.down += 1
+                    continue
                 box = self.inbox.get(j)
                 if not box:
                     self.counters.missing += 1
@@ -448,7 +545,11 @@ class Agent(Node):
                 if t_now - self.inbox_t[j] > self.max_age:
                     self.counters.stale += 1
                     continue
-                neighbours.append(box[s])
+                delayed = s - state.delay(j, i)
+                if delayed not in box:
+                    self.counters.missing += 1
+                    continue
+                neighbours.append(box[delayed])
             if self.pose:
                 last_pose = self.pose.latest()
             if last_pose is None:
@@ -485,13 +586,17 @@ def main(scenario: Scenario, opts: AgentOptions, net: NetOptions) -> int:
 @zenoh_options
 def cli(scenario: str, robot_id: int, clock: str, robot: str | None, step_timeout: float,
         max_age: float | None, phase: float | None, startup_timeout: float, parent_pid: int | None,
-        **net_kwargs: object) -> None:
+        join_step: int | None, cold: bool, **net_kwargs: object) -> None:
     """One robot process: its own Zenoh peer, observer (11) and controller (17)."""
     install_sigterm_handler()
     sc = load_child_scenario(scenario, robot)
     if not 1 <= robot_id <= sc.n_agents:
         raise click.BadParameter(f"robot {robot_id} does not exist (robots are 1..{sc.n_agents})",
                                  param_hint="--id")
+    if join_step is not None and join_step >= sc.n_steps:
+        raise click.BadParameter(f"step {join_step} is not before the last step ({sc.n_steps})",
+                                 param_hint="--join-step")
     opts = AgentOptions(robot_id=robot_id, clock=clock, step_timeout=step_timeout, max_age=max_age,
-                        startup_timeout=startup_timeout, phase=phase, parent_pid=parent_pid)
+                        startup_timeout=startup_timeout, phase=phase, parent_pid=parent_pid,
+                        join_step=join_step, warm=not cold)
     sys.exit(main(sc, opts, NetOptions.from_click(net_kwargs)))

@@ -17,8 +17,12 @@ key                                    content
 ``<ns>/world/proximity/<i>``           robots seen by robot *i*'s range sensor
 ``<ns>/world/truth``                   true state of every robot (recorder)
 ``<ns>/world/tick``                    the world's clock
-``<ns>/topology``                      link state in force (orchestrator)
-``<ns>/control``                       start / stop (orchestrator)
+``<ns>/schedule``                      the fault tables in force (orchestrator)
+``<ns>/faults``                        every applied fault, for the record
+``<ns>/control``                       start / stop / permit (orchestrator)
+``<ns>/panel``                         the orchestrator's queryable for panels
+``<ns>/run/*``                         the orchestrator's queryable for
+                                       processes joining a running team
 ``<ns>/<state>/<role>``                liveliness tokens: state ``alive``,
                                        ``ready`` or ``done``; role
                                        ``agent/<i>``, ``world``,
@@ -46,18 +50,25 @@ __all__ = [
     "control_key",
     "estimate_key",
     "estimate_selector",
+    "faults_key",
+    "panel_key",
     "parse_agent_key",
     "pose_key",
+    "pose_selector",
     "proximity_key",
+    "proximity_selector",
     "role_label",
     "role_order",
+    "RUN_ITEMS",
+    "run_item_key",
+    "run_key",
+    "schedule_key",
     "role_of_token",
     "status_key",
     "status_pattern",
     "tick_key",
     "token_key",
     "token_pattern",
-    "topology_key",
     "truth_key",
     "validate_namespace",
 ]
@@ -174,6 +185,16 @@ def proximity_key(ns: str, i: int) -> str:
     return f"{_ns(ns)}/world/proximity/{_robot(i)}"
 
 
+def pose_selector(ns: str, i: int, step: int) -> str:
+    """Query for robot `i`'s pose of `step` (the world's queryable): ``<ns>/world/pose/<i>?step=<k>``."""
+    return f"{pose_key(ns, i)}?step={operator.index(step)}"
+
+
+def proximity_selector(ns: str, i: int, step: int) -> str:
+    """Query for robot `i`'s proximity reading of `step`: ``<ns>/world/proximity/<i>?step=<k>``."""
+    return f"{proximity_key(ns, i)}?step={operator.index(step)}"
+
+
 def truth_key(ns: str) -> str:
     """The world's true state each step (for the recording): ``<ns>/world/truth``."""
     return f"{_ns(ns)}/world/truth"
@@ -187,9 +208,38 @@ def tick_key(ns: str) -> str:
 # --------------------------------------------------------------------------- orchestrator
 
 
-def topology_key(ns: str) -> str:
-    """The link state in force: ``<ns>/topology``."""
-    return f"{_ns(ns)}/topology"
+def schedule_key(ns: str) -> str:
+    """The fault tables in force, versioned: ``<ns>/schedule``."""
+    return f"{_ns(ns)}/schedule"
+
+
+def faults_key(ns: str) -> str:
+    """Every applied fault and its end, for the record: ``<ns>/faults``."""
+    return f"{_ns(ns)}/faults"
+
+
+def panel_key(ns: str) -> str:
+    """The orchestrator's queryable that takes a panel's requests: ``<ns>/panel``."""
+    return f"{_ns(ns)}/panel"
+
+
+#: What the orchestrator's ``<ns>/run/*`` queryable answers, one reply each.
+RUN_ITEMS: Final = ("start", "schedule", "permit")
+
+
+def run_key(ns: str) -> str:
+    """The orchestrator's queryable for joining processes: ``<ns>/run/*``."""
+    return f"{_ns(ns)}/run/*"
+
+
+def run_item_key(ns: str, item: str) -> str:
+    """One reply of :func:`run_key`: ``<ns>/run/<item>``, item start, schedule or permit.
+
+    Distinct keys: replies to one query that share a key would be consolidated into one.
+    """
+    if item not in RUN_ITEMS:
+        raise ValueError(f"run item must be one of {RUN_ITEMS}; got {item!r}")
+    return f"{_ns(ns)}/run/{item}"
 
 
 def control_key(ns: str) -> str:

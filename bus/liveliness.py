@@ -19,10 +19,12 @@ __all__ = ["TokenWatch"]
 class TokenWatch:
     """The set of liveliness tokens currently alive under a pattern (history included)."""
 
-    def __init__(self, session: zenoh.Session, pattern: str) -> None:
+    def __init__(self, session: zenoh.Session, pattern: str,
+                 on_change: Callable[[], None] | None = None) -> None:
         self._cond = threading.Condition()
         self.alive: set[str] = set()
         self.left: list[str] = []
+        self._on_change = on_change
         self._sub = session.liveliness().declare_subscriber(pattern, self._on, history=True)
 
     def _on(self, sample: zenoh.Sample) -> None:
@@ -34,6 +36,11 @@ class TokenWatch:
                 self.alive.discard(key)
                 self.left.append(key)
             self._cond.notify_all()
+        if self._on_change is not None:
+            self._on_change()  # e.g. wake a waiting main thread; it must not do more
+
+    def __contains__(self, key: str) -> bool:
+        return key in self.alive
 
     def wait_for(self, keys: Iterable[str], timeout: float,
                  abort: Callable[[], bool] | None = None) -> set[str]:

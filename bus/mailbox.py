@@ -78,6 +78,10 @@ class Mailbox:
 
         return on_sample
 
+    def poke(self) -> None:
+        """Wake the waiter now (something it may be waiting for changed elsewhere, e.g. a peer left)."""
+        self._event.set()
+
     def drain(self) -> list[Message]:
         """Everything received so far, in arrival order."""
         out: list[Message] = []

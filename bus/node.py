@@ -12,7 +12,9 @@ everything else lives here, once:
    alive tokens of every peer the node talks to, declares *ready*, and waits
    for the orchestrator's ``start`` on ``<ns>/control``;
 3. the node's :meth:`Node.loop` runs the steps (lockstep or real time; a
-   real-time loop sleeps through its period with :meth:`Node.sleep_until`);
+   real-time loop sleeps through its period with :meth:`Node.sleep_until`;
+   a lockstep loop enters step k only once the orchestrator's permit reaches
+   k, :meth:`Node.wait_permit`);
 4. :meth:`Node.linger` declares *done* (its last message went out before the
    token, on the same link) and stays until the orchestrator says ``stop``;
 5. the node reports its counters and CPU, undeclares what it declared and the
@@ -21,6 +23,15 @@ everything else lives here, once:
 Peers do not relay (``docs/zenoh.md``), hence the handshake: before a run
 starts every pair that talks must hold a direct link and know each other's
 subscriptions (``docs/protocol.md``).
+
+Faults: every node holds the scenario it was given and, in :attr:`Node.sc`,
+the same scenario with the fault tables in force: the orchestrator's newest
+``<ns>/schedule`` message (scenario faults plus live ones from a panel, a
+script or the supervisor). A restarted robot joins a running team instead of
+starting with it (``NodeOptions.join_step``): it takes the start, the schedule
+and the permit from the orchestrator's ``<ns>/run`` queryable. Every node also
+watches its peers' alive tokens, so a peer that dies is noticed at once
+(:meth:`Node.peer_alive`).
 
 Ends: a ``stop`` command, the parent process gone or SIGTERM end a node
 normally (:class:`StopRun`, exit code 0, or 143 for SIGTERM). An expected
@@ -91,12 +102,19 @@ class NodeOptions:
         Longest wait for the peers, the start command, and for ``stop`` after the last step [s].
     parent_pid : int or None
         The process that spawned this one; the node stops when it is gone.
+    join_step : int or None
+        A restarted process: join the running team at this step (lockstep; in
+        real time at the current step) instead of waiting for the start.
+    warm : bool
+        With ``join_step``: start from a neighbour's estimate (else the scenario's initial rule).
     """
 
     clock: Clock = "real"
     step_timeout: float = 2.0
     startup_timeout: float = 30.0
     parent_pid: int | None = None
+    join_step: int | None = None
+    warm: bool = True
 
     def __post_init__(self) -> None:
         if self.clock not in ("sim", "real"):
@@ -148,6 +166,8 @@ class Node:
     ----------
     session : zenoh.Session
         The process's open session (:func:`run_node` opens and closes it).
+    scenario : Scenario
+        The scenario as loaded; :attr:`sc` adds the schedule in force.
     namespace : str
         Prefix of every key.
     options : NodeOptions
@@ -162,10 +182,18 @@ class Node:
         Messages dropped by reason (``docs/protocol.md``, validation).
     start : dict or None
         The orchestrator's decoded ``start`` command once it arrived.
+    sc : Scenario
+        The scenario with the fault tables of the newest schedule.
+    permit : int
+        Lockstep: the last step the orchestrator allows (:meth:`wait_permit`).
     """
 
-    def __init__(self, session: zenoh.Session, namespace: str, options: NodeOptions, *, role: str) -> None:
+    def __init__(self, session: zenoh.Session, scenario: Scenario, namespace: str, options: NodeOptions, *,
+                 role: str) -> None:
         self.session, self.ns, self.options, self.role = session, namespace, options, role
+        self.base, self.sc = scenario, scenario
+        self.schedule_version = 0  # version 0 is the scenario's own tables
+        self.permit = -1
         self.label = keys.role_label(role)
         self.mailbox = Mailbox()
         self.parent = ParentWatch(options.parent_pid)
@@ -178,6 +206,11 @@ class Node:
                            else zenoh.CongestionControl.DROP)
         self._entities: list[Any] = []  # undeclared by close(), newest first
         self.subscribe(keys.control_key(namespace), "control", CONTROL_MAX_BYTES)
+        self.subscribe(keys.schedule_key(namespace), "schedule", wire.DEFAULT_MAX_BYTES)
+        # Every peer's alive token, for the whole run: the handshake waits on it,
+        # and a peer whose token goes (it died) wakes a waiting main thread.
+        self.alive = TokenWatch(session, keys.token_pattern(namespace, "alive"), on_change=self.mailbox.poke)
+        self._entities.append(self.alive)
 
     # ------------------------------------------------------------------ declarations
     def subscribe(self, key: str, source: str, max_bytes: int) -> zenoh.Subscriber:
@@ -224,6 +257,9 @@ class Node:
         """Whether everything the loop needs besides ``start`` has arrived (checked after ``start``)."""
         return True
 
+    def on_schedule(self) -> None:
+        """Called after :attr:`sc` took a new schedule."""
+
     def reason_prefix(self, source: str) -> str:
         """Prefix of the rejection reasons of a mailbox source (``"pose_"`` for ``pose``)."""
         return f"{source}_"
@@ -240,6 +276,8 @@ class Node:
         for m in self.mailbox.drain():
             if m.source == "control":
                 self._on_control(m.payload)
+            elif m.source == "schedule":
+                self._on_schedule(m.payload)
             else:
                 self.on_message(m)
 
@@ -251,8 +289,47 @@ class Node:
             return
         if msg["cmd"] == "start":
             self.start = msg
+        elif msg["cmd"] == "permit":
+            self.permit = max(self.permit, msg["step"])
         else:
             self.stop_requested = True
+
+    def _on_schedule(self, payload: bytes) -> None:
+        try:
+            msg = wire.decode(payload, kind="schedule")
+        except wire.MessageError as exc:
+            self.rejected[f"schedule_{exc.reason}"] += 1
+            return
+        if msg["version"] <= self.schedule_version:
+            return  # an old or repeated version
+        try:
+            sc = self.base.with_fault_tables(msg["tables"], f"schedule {msg['version']}")
+        except ScenarioError:
+            self.rejected["schedule_entry"] += 1
+            return
+        self.sc, self.schedule_version = sc, msg["version"]
+        self.on_schedule()
+
+    def peer_alive(self, role: str) -> bool:
+        """Whether the peer of ``role`` holds its alive token now (a process that died loses it at once)."""
+        return keys.token_key(self.ns, "alive", role) in self.alive
+
+    def wait_permit(self, step: int) -> None:
+        """Lockstep: block until the orchestrator permits ``step`` (its live faults before it are known).
+
+        Raises
+        ------
+        NodeError
+            When no permit for ``step`` comes within ``startup_timeout``.
+        """
+        if self.permit >= step:
+            return
+        deadline = time.monotonic() + self.options.startup_timeout
+        while self.permit < step:
+            if time.monotonic() > deadline:
+                raise NodeError(f"no permit for step {step} after {self.options.startup_timeout:g} s "
+                                f"(the orchestrator allows up to step {self.permit})")
+            self.wait_mail(0.2, {"control": 1})
 
     def check_parent(self) -> None:
         if self.parent.gone():
@@ -285,11 +362,54 @@ class Node:
 
     # ------------------------------------------------------------------ lifecycle
     def run(self) -> None:
-        """Alive, handshake, the loop, linger (module docstring)."""
+        """Alive, handshake (or join), the loop, linger (module docstring)."""
         self.declare_token("alive")
-        self.handshake()
+        if self.options.join_step is None:
+            self.handshake()
+        else:
+            self.join()
         self.loop()
         self.linger()
+
+    def join_peers(self) -> Iterable[str]:
+        """Roles a joining process waits for: by default every peer."""
+        return self.peers()
+
+    def join(self) -> None:
+        """A restarted process: wait for the peers that are up, then take start, schedule and permit.
+
+        Raises
+        ------
+        NodeError
+            When a peer or the orchestrator's answer does not come within ``startup_timeout``.
+        """
+        timeout = self.options.startup_timeout
+        self._wait_alive(self.join_peers(), timeout)
+        deadline = time.monotonic() + timeout
+        while self.start is None:
+            for reply in self.session.get(keys.run_key(self.ns), timeout=min(2.0, timeout)):
+                if reply.ok is None:
+                    continue
+                payload = reply.ok.payload.to_bytes()
+                if str(reply.ok.key_expr) == keys.run_item_key(self.ns, "schedule"):
+                    self._on_schedule(payload)
+                else:
+                    self._on_control(payload)  # start and permit
+            if self.start is None:
+                if time.monotonic() > deadline:
+                    raise NodeError(f"the orchestrator did not answer on {keys.run_key(self.ns)} "
+                                    f"after {timeout:g} s")
+                self.wait_mail(0.2)
+        self.declare_token("ready")
+
+    def _wait_alive(self, roles: Iterable[str], timeout: float) -> None:
+        want = {keys.token_key(self.ns, "alive", role) for role in roles}
+        missing = self.alive.wait_for(want, timeout, abort=self.parent.gone)
+        self.check_parent()
+        if missing:
+            ordered = sorted((keys.role_of_token(self.ns, k) for k in missing), key=keys.role_order)
+            names = ", ".join(keys.role_label(r) for r in ordered)
+            raise NodeError(f"no sign of {names} after {timeout:g} s (namespace {self.ns!r})")
 
     def handshake(self) -> None:
         """Wait for every peer's alive token, declare ready, wait for ``start``.
@@ -300,17 +420,7 @@ class Node:
             When a peer or the start command does not come within ``startup_timeout``.
         """
         timeout = self.options.startup_timeout
-        want = {keys.token_key(self.ns, "alive", role) for role in self.peers()}
-        watch = TokenWatch(self.session, keys.token_pattern(self.ns, "alive"))
-        try:
-            missing = watch.wait_for(want, timeout, abort=self.parent.gone)
-        finally:
-            watch.close()
-        self.check_parent()
-        if missing:
-            roles = sorted((keys.role_of_token(self.ns, k) for k in missing), key=keys.role_order)
-            names = ", ".join(keys.role_label(r) for r in roles)
-            raise NodeError(f"no sign of {names} after {timeout:g} s (namespace {self.ns!r})")
+        self._wait_alive(self.peers(), timeout)
         self.declare_token("ready")
         deadline = time.monotonic() + timeout
         while self.start is None or not self.ready_to_start():
@@ -335,7 +445,7 @@ class Node:
         while self._entities:
             entity = self._entities.pop()
             try:
-                entity.undeclare()
+                entity.close() if isinstance(entity, TokenWatch) else entity.undeclare()
             except zenoh.ZError:
                 pass  # already gone with the session
 
@@ -391,6 +501,11 @@ def child_options(func: Callable[..., Any]) -> Callable[..., Any]:
                      help="Longest wait for the other processes and the start command, and for stop "
                           "after the last step [s]."),
         click.option("--parent-pid", type=int, default=None, hidden=True),
+        click.option("--join-step", type=click.IntRange(min=0), default=None,
+                     help="Join a running team (a restarted process) at this step instead of waiting for "
+                          "the start: lockstep joins at that step, real time at the current one."),
+        click.option("--cold", is_flag=True,
+                     help="With --join-step: start from the scenario's initial estimate, not a neighbour's."),
     ]
     for option in reversed(options):
         func = option(func)

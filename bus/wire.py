@@ -16,10 +16,20 @@ cmd           ``id``, ``step``, ``t``, ``u`` [n floats] (applied velocity)
 pose          ``id``, ``step``, ``t``, ``pos`` [n floats] [m], ``theta`` [rad]
 proximity     ``id``, ``step``, ``t``, ``others`` [[j, dx, dy], ...] [m]
 tick          ``step``, ``t``
-topology      ``epoch``, ``t``, ``directed`` bool, ``edges`` [[a, b], ...],
-              ``dropped`` [[a, b], ...], ``loss`` [[a, b, p], ...], p in [0, 1]
-control       ``cmd`` "start" | "stop"; optional ``t``, ``step``, ``reason``
-              str, ``params`` {str: int | float | str | bool | None}
+schedule      ``version`` int >= 0, ``tables`` {``faults``, ``crashes``,
+              ``actuator_faults``: [entry, ...]}: the fault tables in force,
+              in the scenario's schema (orchestrator -> every process)
+fault         ``serial`` int (the fault's number in the run), ``event``
+              "apply" | "end", ``source`` str,
+              ``table`` one of the three, ``entry`` {...}, ``step`` int,
+              ``t`` float [s], ``wall`` float [s since the epoch]: one
+              applied fault, for the record
+control       ``cmd`` "start" | "stop" | "permit"; optional ``t``, ``step``
+              (required by permit), ``reason`` str, ``params`` {str: int |
+              float | str | bool | None}
+request       ``op`` str, ``args`` {str: value}: a panel's request
+reply         ``ok`` bool; optional ``reason`` str, ``step`` int, ``data``
+              {str: value}: the orchestrator's answer
 status        ``id``, ``neighbours`` [ids], ``subscriptions`` [key exprs],
               ``last_step`` int >= 0 or None, ``counters`` {``received`` int,
               ``rejected`` {reason: int}, ``stale`` int, ``missing`` int, and
@@ -53,9 +63,6 @@ from typing import Any, Final
 import msgpack
 import numpy as np
 
-from topology.graph import Graph
-from topology.schedule import LinkState, undirected
-
 __all__ = [
     "CMD_MAX_BYTES",
     "DEFAULT_MAX_BYTES",
@@ -75,17 +82,23 @@ __all__ = [
     "encode_proximity",
     "encode_status",
     "encode_tick",
-    "encode_topology",
+    "encode_fault",
+    "encode_reply",
+    "encode_request",
+    "encode_schedule",
     "encode_truth",
     "estimate_max_bytes",
-    "link_state_fields",
-    "link_state_from_message",
+    "FAULT_TABLES",
     "truth_arrays",
 ]
 
 SCHEMA_VERSION: Final = 1
 
-KINDS: Final = ("estimate", "cmd", "pose", "proximity", "tick", "topology", "control", "status", "truth")
+KINDS: Final = ("estimate", "cmd", "pose", "proximity", "tick", "schedule", "fault", "control", "status", "truth",
+                "request", "reply")
+
+#: The tables of a fault schedule (``experiment.scenario.FAULT_TABLES``).
+FAULT_TABLES: Final = ("faults", "crashes", "actuator_faults")
 
 #: Every value :attr:`MessageError.reason` can take.
 REASONS: Final = frozenset(
@@ -119,7 +132,8 @@ CMD_MAX_BYTES: Final = 4096
 MAX_STEP_AHEAD: Final = 4
 
 _F64: Final = np.dtype("<f8")
-_CONTROL_CMDS: Final = frozenset({"start", "stop"})
+_CONTROL_CMDS: Final = frozenset({"start", "stop", "permit"})
+_FAULT_EVENTS: Final = frozenset({"apply", "end"})
 
 # Field names per kind; `v` and `kind` are checked before the field sets.
 _REQUIRED: Final[dict[str, frozenset[str]]] = {
@@ -128,7 +142,10 @@ _REQUIRED: Final[dict[str, frozenset[str]]] = {
     "pose": frozenset({"v", "kind", "id", "step", "t", "pos", "theta"}),
     "proximity": frozenset({"v", "kind", "id", "step", "t", "others"}),
     "tick": frozenset({"v", "kind", "step", "t"}),
-    "topology": frozenset({"v", "kind", "epoch", "t", "directed", "edges", "dropped", "loss"}),
+    "schedule": frozenset({"v", "kind", "version", "tables"}),
+    "fault": frozenset({"v", "kind", "serial", "event", "source", "table", "entry", "step", "t", "wall"}),
+    "request": frozenset({"v", "kind", "op", "args"}),
+    "reply": frozenset({"v", "kind", "ok"}),
     "control": frozenset({"v", "kind", "cmd"}),
     "status": frozenset({"v", "kind", "id", "neighbours", "subscriptions", "last_step", "counters"}),
     "truth": frozenset({"v", "kind", "step", "t", "shape", "data", "theta"}),
@@ -136,9 +153,10 @@ _REQUIRED: Final[dict[str, frozenset[str]]] = {
 _OPTIONAL: Final[dict[str, frozenset[str]]] = {
     "control": frozenset({"t", "step", "reason", "params"}),
     "status": frozenset({"latency_us"}),
+    "reply": frozenset({"reason", "step", "data"}),
 }
 _COUNTERS: Final = frozenset({"received", "rejected", "stale", "missing"})
-_COUNTERS_OPTIONAL: Final = frozenset({"lost", "deadline_missed", "queried"})
+_COUNTERS_OPTIONAL: Final = frozenset({"lost", "deadline_missed", "queried", "down"})
 _LATENCY_KEYS: Final = frozenset({"p50", "p99"})
 _ESTIMATE_FIELDS: Final = _REQUIRED["estimate"]
 
@@ -248,20 +266,6 @@ def _floats(name: str, value: object) -> list[float]:
     if not items:
         raise MessageError("field", f"{name}: empty")
     return [_float(f"{name}[{k}]", x) for k, x in enumerate(items)]
-
-
-def _pairs(name: str, value: object, n_agents: int | None) -> list[list[int]]:
-    out = []
-    for k, item in enumerate(_list(name, value)):
-        pair = _list(f"{name}[{k}]", item)
-        if len(pair) != 2:
-            raise MessageError("field", f"{name}[{k}]: expected [a, b], got {len(pair)} items")
-        a = _robot(f"{name}[{k}][0]", pair[0], n_agents)
-        b = _robot(f"{name}[{k}][1]", pair[1], n_agents)
-        if a == b:
-            raise MessageError("field", f"{name}[{k}]: self-loop {a}")
-        out.append([a, b])
-    return out
 
 
 def _check_fields(kind: str, obj: dict[Any, Any]) -> None:
@@ -492,36 +496,90 @@ def _validate_proximity(obj: dict[str, Any], n_agents: int | None) -> None:
     obj["others"] = others
 
 
-def _validate_topology(obj: dict[str, Any], n_agents: int | None) -> None:
-    _int("epoch", obj["epoch"], 0)
+def _value(name: str, value: object, depth: int = 0) -> object:
+    """A plain value of a fault entry or a request: scalar, list, or (in data) nested map."""
+    if value is None or type(value) in (bool, int, str):
+        return value
+    if type(value) is float:
+        return _float(name, value)
+    if type(value) is list:
+        return [_value(f"{name}[{k}]", v, depth) for k, v in enumerate(value)]
+    if type(value) is dict and depth < 8:
+        return _map(name, value, depth + 1)
+    raise MessageError("field", f"{name}: {_describe(value)} is not a plain value")
+
+
+def _map(name: str, value: object, depth: int = 0) -> dict[str, object]:
+    if type(value) is not dict:
+        raise MessageError("field", f"{name}: expected map, got {_describe(value)}")
+    out = {}
+    for key, item in value.items():
+        if type(key) is not str:
+            raise MessageError("field", f"{name}: key {_describe(key)} is not a str")
+        out[key] = _value(f"{name}.{key}", item, depth)
+    return out
+
+
+def _validate_tables(name: str, tables: object) -> dict[str, list[dict[str, object]]]:
+    tables = _map(name, tables)
+    unknown = set(tables) - set(FAULT_TABLES)
+    if unknown:
+        raise MessageError("field", f"{name}: unknown table(s) {sorted(unknown)}")
+    out = {}
+    for table, entries in tables.items():
+        rows = _list(f"{name}.{table}", entries)
+        if not all(type(row) is dict for row in rows):
+            raise MessageError("field", f"{name}.{table}: every entry must be a map")
+        out[table] = rows
+    return out
+
+
+def _validate_schedule(obj: dict[str, Any]) -> None:
+    _int("version", obj["version"], 0)
+    obj["tables"] = _validate_tables("tables", obj["tables"])
+
+
+def _validate_fault(obj: dict[str, Any]) -> None:
+    _int("serial", obj["serial"], 0)
+    _int("step", obj["step"], 0)
     obj["t"] = _float("t", obj["t"])
-    if type(obj["directed"]) is not bool:
-        raise MessageError("field", f"directed: expected bool, got {_describe(obj['directed'])}")
-    obj["edges"] = _pairs("edges", obj["edges"], n_agents)
-    obj["dropped"] = _pairs("dropped", obj["dropped"], n_agents)
-    loss = []
-    for k, item in enumerate(_list("loss", obj["loss"])):
-        entry = _list(f"loss[{k}]", item)
-        if len(entry) != 3:
-            raise MessageError("field", f"loss[{k}]: expected [a, b, p]")
-        (a, b), p = (
-            _pairs(f"loss[{k}]", [entry[:2]], n_agents)[0],
-            _float(f"loss[{k}][2]", entry[2]),
-        )
-        if not 0.0 <= p <= 1.0:
-            raise MessageError("field", f"loss[{k}][2]: probability {p} not in [0, 1]")
-        loss.append([a, b, p])
-    obj["loss"] = loss
+    obj["wall"] = _float("wall", obj["wall"])
+    if obj["event"] not in _FAULT_EVENTS:
+        raise MessageError("field", f"event: expected 'apply' or 'end', got {_describe(obj['event'])}")
+    if type(obj["source"]) is not str:
+        raise MessageError("field", f"source: expected str, got {_describe(obj['source'])}")
+    if obj["table"] not in FAULT_TABLES:
+        raise MessageError("field", f"table: expected one of {FAULT_TABLES}, got {_describe(obj['table'])}")
+    obj["entry"] = _map("entry", obj["entry"])
+
+
+def _validate_request(obj: dict[str, Any]) -> None:
+    if type(obj["op"]) is not str or not obj["op"]:
+        raise MessageError("field", f"op: expected a non-empty str, got {_describe(obj['op'])}")
+    obj["args"] = _map("args", obj["args"])
+
+
+def _validate_reply(obj: dict[str, Any]) -> None:
+    if type(obj["ok"]) is not bool:
+        raise MessageError("field", f"ok: expected bool, got {_describe(obj['ok'])}")
+    if "reason" in obj and type(obj["reason"]) is not str:
+        raise MessageError("field", f"reason: expected str, got {_describe(obj['reason'])}")
+    if "step" in obj:
+        _int("step", obj["step"], 0)
+    if "data" in obj:
+        obj["data"] = _map("data", obj["data"])
 
 
 def _validate_control(obj: dict[str, Any]) -> None:
     cmd = obj["cmd"]
     if type(cmd) is not str or cmd not in _CONTROL_CMDS:
-        raise MessageError("field", f"cmd: expected 'start' or 'stop', got {_describe(cmd)}")
+        raise MessageError("field", f"cmd: expected 'start', 'stop' or 'permit', got {_describe(cmd)}")
     if "t" in obj:
         obj["t"] = _float("t", obj["t"])
     if "step" in obj:
         _int("step", obj["step"], 0)
+    elif cmd == "permit":
+        raise MessageError("field", "permit: missing 'step'")
     if "reason" in obj and type(obj["reason"]) is not str:
         raise MessageError("field", f"reason: expected str, got {_describe(obj['reason'])}")
     if "params" in obj:
@@ -606,8 +664,14 @@ def _validate(obj: dict[str, Any], kind: str, n_agents: int | None) -> None:
             obj["theta"] = _float("theta", obj["theta"])
         elif kind == "proximity":
             _validate_proximity(obj, n_agents)
-    elif kind == "topology":
-        _validate_topology(obj, n_agents)
+    elif kind == "schedule":
+        _validate_schedule(obj)
+    elif kind == "fault":
+        _validate_fault(obj)
+    elif kind == "request":
+        _validate_request(obj)
+    elif kind == "reply":
+        _validate_reply(obj)
     elif kind == "control":
         _validate_control(obj)
     elif kind == "truth":
@@ -746,32 +810,36 @@ def encode_tick(step: int, t: float) -> bytes:
     return _pack({"v": SCHEMA_VERSION, "kind": "tick", "step": _index(step, "step"), "t": _num(t, "t")})
 
 
-def encode_topology(
-    epoch: int,
-    t: float,
-    directed: bool,
-    edges: Iterable[Sequence[int]],
-    dropped: Iterable[Sequence[int]] = (),
-    loss: Iterable[Sequence[float]] = (),
-) -> bytes:
-    """Encode the graph in force from `epoch`: `edges`, `dropped` links, per-link `loss`.
+def encode_schedule(version: int, tables: Mapping[str, Sequence[Mapping[str, Any]]]) -> bytes:
+    """The fault tables in force (the scenario's schema), as version ``version`` of the run's schedule."""
+    return _pack({"v": SCHEMA_VERSION, "kind": "schedule", "version": _index(version, "version"),
+                  "tables": {name: list(entries) for name, entries in tables.items()}})
 
-    ``loss`` rows are ``(a, b, p)`` with drop probability ``p`` in [0, 1].
-    """
-    if type(directed) is not bool:
-        raise MessageError("field", f"directed: expected bool, got {_describe(directed)}")
-    return _pack(
-        {
-            "v": SCHEMA_VERSION,
-            "kind": "topology",
-            "epoch": _index(epoch, "epoch"),
-            "t": _num(t, "t"),
-            "directed": directed,
-            "edges": [[_index(a, "edges"), _index(b, "edges")] for a, b in edges],
-            "dropped": [[_index(a, "dropped"), _index(b, "dropped")] for a, b in dropped],
-            "loss": [[_index(a, "loss"), _index(b, "loss"), _num(p, "loss")] for a, b, p in loss],
-        }
-    )
+
+def encode_fault(fault_id: int, event: str, source: str, table: str, entry: Mapping[str, Any], step: int,
+                 t: float, wall: float) -> bytes:
+    """One applied fault (``event`` "apply") or its end (``"end"``), for the record."""
+    return _pack({"v": SCHEMA_VERSION, "kind": "fault", "serial": _index(fault_id, "serial"), "event": event,
+                  "source": source, "table": table, "entry": dict(entry), "step": _index(step, "step"),
+                  "t": _num(t, "t"), "wall": _num(wall, "wall")})
+
+
+def encode_request(op: str, **args: Any) -> bytes:
+    """A panel's request ``op`` with its arguments."""
+    return _pack({"v": SCHEMA_VERSION, "kind": "request", "op": op, "args": args})
+
+
+def encode_reply(ok: bool, *, reason: str | None = None, step: int | None = None,
+                 data: Mapping[str, Any] | None = None) -> bytes:
+    """The orchestrator's answer to a request: acknowledged (``ok``) or refused with a ``reason``."""
+    msg: dict[str, Any] = {"v": SCHEMA_VERSION, "kind": "reply", "ok": ok}
+    if reason is not None:
+        msg["reason"] = reason
+    if step is not None:
+        msg["step"] = _index(step, "step")
+    if data is not None:
+        msg["data"] = dict(data)
+    return _pack(msg)
 
 
 def encode_control(
@@ -840,34 +908,3 @@ def encode_status(
     if latency_us is not None:
         msg["latency_us"] = {q: float(v) for q, v in latency_us.items()}
     return _pack(msg)
-
-
-# ---------------------------------------------------------------------------
-# link state <-> topology message
-
-
-def link_state_fields(state: LinkState) -> dict[str, Any]:
-    """Keyword arguments of :func:`encode_topology` for ``state`` (all but ``t``)."""
-    return {
-        "epoch": state.epoch,
-        "directed": state.graph.directed,
-        "edges": [list(e) for e in state.graph.edges],
-        "dropped": [list(link) for link in sorted(state.dropped)],
-        "loss": [[a, b, p] for (a, b), p in state.loss],
-    }
-
-
-def link_state_from_message(msg: Mapping[str, Any], n_agents: int) -> LinkState:
-    """A decoded ``topology`` message as a :class:`~topology.schedule.LinkState`.
-
-    Raises
-    ------
-    ValueError
-        If the edges do not form a graph over robots 1..`n_agents`.
-    """
-    graph = Graph.from_edges(n_agents, msg["edges"], msg["directed"])
-    return LinkState(
-        epoch=msg["epoch"], graph=graph,
-        dropped=frozenset(undirected(link) for link in msg["dropped"]),
-        loss=tuple((undirected((a, b)), float(p)) for a, b, p in msg["loss"]),
-    )

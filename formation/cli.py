@@ -193,11 +193,17 @@ def plot(run_dir: Path) -> None:
               help="mesh: gossip links every pair of processes (any peer joining at the orchestrator's "
                    "endpoint reaches every robot); neighbours: each robot links only to the orchestrator, "
                    "the world and its neighbours, gossip off (scales further: use it for large teams).")
+@click.option("--restart", "restart", type=click.Choice(["never", "on-failure"]), default="never",
+              show_default=True,
+              help="on-failure: a robot process that dies on its own (kill -9 from outside, an exception) is "
+                   "restarted warm and the run goes on; never: it fails the run.")
+@click.option("--max-restarts", type=click.IntRange(min=0), default=3, show_default=True,
+              help="With --restart on-failure: restarts per robot at most.")
 @click.option("--no-figures", is_flag=True, help="Skip the PNG figures.")
 @zenoh_options
 def run_cmd(scenario: str, out: Path, clock: str, robot: str | None, step_timeout: float,
-            max_age: float | None, startup_timeout: float, links: str, no_figures: bool,
-            **net_kwargs: object) -> None:
+            max_age: float | None, startup_timeout: float, links: str, restart: str, max_restarts: int,
+            no_figures: bool, **net_kwargs: object) -> None:
     """Run SCENARIO as a distributed system: a world process and one process per robot over Zenoh."""
     from formation.orchestrator import RunError, RunOptions, describe_partial, run
     from formation.progress import Progress
@@ -205,7 +211,8 @@ def run_cmd(scenario: str, out: Path, clock: str, robot: str | None, step_timeou
 
     _load(scenario, robot)  # report scenario errors and topology warnings before spawning anything
     opts = RunOptions(clock=clock, robot=robot, step_timeout=step_timeout, startup_timeout=startup_timeout,
-                      max_age=max_age, figures=not no_figures, links=links)
+                      max_age=max_age, figures=not no_figures, links=links, restart=restart,
+                      max_restarts=max_restarts)
     bar = Progress(f"run ({clock} clock)")
 
     def progress(done: int, total: int) -> None:

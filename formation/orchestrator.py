@@ -6,10 +6,20 @@ Every child is a separate OS process (``subprocess``, never ``fork``: a forked
 Zenoh session hangs) with its own Zenoh session, connected to the
 orchestrator's listening endpoint; gossip scouting then links the peers
 pairwise. The orchestrator records every message on ``<ns>/**`` to
-``DIR/recording.mcap`` as it goes, publishes the link state on
-``<ns>/topology`` (the scenario's switches and link faults), starts the run
-with ``<ns>/control``, and afterwards rebuilds ``trace.npz`` and
-``summary.json`` from the recording alone.
+``DIR/recording.mcap`` as it goes, starts the run with ``<ns>/control``, and
+afterwards rebuilds ``trace.npz`` and ``summary.json`` from the recording alone.
+
+It is the single owner of the run's faults (:class:`formation.faultdesk.FaultDesk`):
+it publishes the fault tables in force on ``<ns>/schedule`` (the scenario's,
+then each change a panel, a script, chaos or the supervisor makes), every
+applied fault on ``<ns>/faults`` and in ``DIR/faults.jsonl``, and keeps
+``DIR/replay.toml`` (the scenario with every applied fault written in) up to
+date. In lockstep it permits the team a window of steps ahead
+(``<ns>/control`` ``permit``) and applies a live request beyond it, so the
+run stays reproducible. It carries out crashes for real: SIGKILL when the run
+reaches the crash step, and a fresh process (``--join-step``) for a restart.
+With ``--restart on-failure`` it supervises the robots: one that dies on its
+own is restarted warm, at most ``--max-restarts`` times.
 
 Before it spawns anything it writes ``DIR/scenario.toml`` and a first
 ``DIR/run.json`` (``state: running``). A child that exits before it is told to
@@ -25,6 +35,7 @@ their parent's pid, so even a SIGKILLed orchestrator leaves no orphan.
 from __future__ import annotations
 
 import datetime
+import json
 import os
 import signal
 import subprocess
@@ -35,20 +46,29 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
+import numpy as np
 import zenoh
 
 from bus import keys, wire
 from bus.liveliness import TokenWatch
 from bus.net import NetOptions, listen_port, local_endpoint, open_session
 from bus.recording import Recorder, ZenohRecorder
-from experiment.scenario import BUILTIN, load
+from experiment.scenario import BUILTIN, dumps, load
 from formation import results
+from formation.faultdesk import Event, FaultDesk, Refused
 from formation.results import OutDirError
 
 __all__ = ["Orchestrator", "Outcome", "RunError", "RunOptions", "describe_partial", "role_names", "run"]
 
 LOG_TAIL_LINES = 25
 STOP_GRACE_S = 5.0
+#: Lockstep: steps the orchestrator permits ahead of the newest tick, and how
+#: few it lets remain before it permits more. A live request takes effect just
+#: past the permit, so at most PERMIT_WINDOW + 1 steps after the tick it came in.
+PERMIT_WINDOW = 50
+PERMIT_LOW = 40
+#: Real time: a live request takes effect this many steps after the newest tick.
+REAL_TIME_LEAD_STEPS = 2
 
 
 class RunError(RuntimeError):
@@ -67,6 +87,8 @@ class RunOptions:
     figures: bool = True
     stall_timeout: float = 30.0  # lockstep: no new tick for this long fails the run [s]
     links: Literal["mesh", "neighbours"] = "mesh"
+    restart: Literal["never", "on-failure"] = "never"
+    max_restarts: int = 3
 
 
 @dataclass
@@ -74,6 +96,7 @@ class Child:
     name: str
     proc: subprocess.Popen
     log: Path
+    killed: bool = False  # SIGKILLed by the orchestrator (a crash of the schedule): not a failure
 
     def tail(self, lines: int = LOG_TAIL_LINES) -> str:
         try:
@@ -135,11 +158,19 @@ class Orchestrator:
         self.spec = scenario_spec if scenario_spec in BUILTIN else str(Path(scenario_spec).resolve())
         self.ns = net.namespace
         self.progress = progress
-        self.children: list[Child] = []
+        self.children: dict[str, Child] = {}  # by name: "world", "robot 1", ...
+        self.gone: list[Child] = []  # processes that ended during the run (crashed, killed)
         self.stopping = False
         self.last_step = -1
         self.run_info: dict[str, Any] = {}
         self.outcome: Outcome | None = None
+        self.desk = FaultDesk(sc)
+        self.permit = -1
+        self.restarts: dict[int, int] = {}
+        self.deaths: list[dict[str, Any]] = []  # robots that died on their own
+        self._pending = self.desk.scenario_events()  # the scenario's faults, recorded as the run reaches them
+        self._spawned_for: set[tuple[int, float]] = set()  # (robot, restart time) already spawned
+        self._nets: dict[str, NetOptions] = {}
 
     # ------------------------------------------------------------------ children
     def _child_args(self) -> list[str]:
@@ -174,27 +205,63 @@ class Orchestrator:
             nets[str(i)] = replace(self.net, listen=(ports[str(i)],), connect=dial, gossip=False)
         return nets
 
-    def spawn_all(self, endpoint: str) -> None:
-        logs = self.out / "logs"
-        logs.mkdir(parents=True, exist_ok=True)
+    def _spawn_robot(self, i: int, *, join_step: int | None = None, warm: bool = True) -> None:
         base = [sys.executable, "-m", "formation"]
-        common = self._child_args()
-        nets = self.child_nets(endpoint)
-        self.children.append(_spawn("world", base + ["world", *common, *nets["world"].to_args()],
-                                    logs / "world.log"))
+        extra = ["--id", str(i)]
+        if self.opts.max_age is not None:
+            extra += ["--max-age", str(self.opts.max_age)]
+        log = self.out / "logs" / f"agent_{i}.log"
+        if join_step is not None:
+            extra += ["--join-step", str(join_step)] + ([] if warm else ["--cold"])
+            n = self.restarts.get(i, 0) + sum(1 for c in self.gone if c.name == f"robot {i}")
+            log = self.out / "logs" / f"agent_{i}.restart{n}.log"
+        self.children[f"robot {i}"] = _spawn(
+            f"robot {i}", base + ["agent", *self._child_args(), *extra, *self._nets[str(i)].to_args()], log)
+
+    def spawn_all(self, endpoint: str) -> None:
+        (self.out / "logs").mkdir(parents=True, exist_ok=True)
+        self._nets = self.child_nets(endpoint)
+        self.children["world"] = _spawn(
+            "world", [sys.executable, "-m", "formation", "world", *self._child_args(),
+                      *self._nets["world"].to_args()], self.out / "logs" / "world.log")
         for i in range(1, self.sc.n_agents + 1):
-            extra = ["--id", str(i)]
-            if self.opts.max_age is not None:
-                extra += ["--max-age", str(self.opts.max_age)]
-            self.children.append(_spawn(f"robot {i}", base + ["agent", *common, *extra, *nets[str(i)].to_args()],
-                                        logs / f"agent_{i}.log"))
+            self._spawn_robot(i)
 
     def check_children(self) -> None:
-        for c in self.children:
+        """A child that ended: expected (killed by a crash), supervised (restarted), or the run fails."""
+        for name, c in list(self.children.items()):
             rc = c.proc.poll()
-            if rc is not None and not self.stopping:
-                raise RunError(f"{c.name} (pid {c.proc.pid}) exited with code {rc} before the run "
-                               f"ended; last lines of {c.log}:\n{c.tail()}")
+            if rc is None or self.stopping:
+                continue
+            del self.children[name]
+            self.gone.append(c)
+            if c.killed:
+                continue
+            robot = int(name.split()[1]) if name.startswith("robot ") else None
+            if (robot is not None and self.opts.restart == "on-failure"
+                    and self.restarts.get(robot, 0) < self.opts.max_restarts and self._supervise(robot, rc)):
+                continue
+            raise RunError(f"{c.name} (pid {c.proc.pid}) exited with code {rc} before the run "
+                           f"ended; last lines of {c.log}:\n{c.tail()}")
+
+    def _supervise(self, i: int, rc: int) -> bool:
+        """Robot i died on its own: down from the step it was noticed at, restarted warm."""
+        noticed = max(self.last_step, 0)
+        restart = (max(self.permit, noticed) + 1) if self.opts.clock == "sim" else noticed + 1
+        if restart >= self.sc.n_steps:
+            return False
+        try:
+            applied = self.desk.request("crashed", {"robot": i, "at_step": noticed}, step=restart,
+                                        source="supervisor")
+        except Refused:
+            return False
+        self.restarts[i] = self.restarts.get(i, 0) + 1
+        self.deaths.append({"robot": i, "exit_code": rc, "step": noticed, "restart_step": restart,
+                            "wall": time.time()})
+        print(f"supervisor: robot {i} exited with code {rc} at step {noticed}; restarting it warm at step "
+              f"{restart} ({self.restarts[i]} of {self.opts.max_restarts})", file=sys.stderr, flush=True)
+        self._publish_changes(applied.events)
+        return True
 
     def _roles(self) -> list[str]:
         return [keys.WORLD_ROLE, *(keys.agent_role(i) for i in range(1, self.sc.n_agents + 1))]
@@ -220,9 +287,18 @@ class Orchestrator:
             "state": "running", "scenario": self.sc.name, "clock": self.opts.clock, "robot": self.sc.world.robot,
             "namespace": self.ns, "links": self.opts.links, "n_agents": self.sc.n_agents,
             "n_steps": self.sc.n_steps, "started": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-            "command": sys.argv, "orchestrator_pid": os.getpid(),
+            "command": sys.argv, "orchestrator_pid": os.getpid(), "restart_policy": self.opts.restart,
         }
         results.write_json(self.out / "run.json", self.run_info)
+        self._write_replay()
+
+    def _write_replay(self) -> None:
+        """``DIR/replay.toml``: the scenario with every fault applied so far written in (``formation sim`` reads it)."""
+        (self.out / "replay.toml").write_text(dumps(self.desk.scenario.to_doc()))
+
+    def _end_info(self) -> dict[str, Any]:
+        return {"restarts": {str(i): n for i, n in sorted(self.restarts.items())}, "deaths": self.deaths,
+                "schedule_version": self.desk.version, "faults": len(self.desk.records())}
 
     def run(self) -> dict[str, Any]:
         """Run the scenario; returns its summary.
@@ -243,8 +319,9 @@ class Orchestrator:
             self.outcome = self._salvage(state, time.perf_counter() - started, exc)
             raise
         wall = time.perf_counter() - started
-        info = {**self.run_info, "state": "completed", "wall_time": round(wall, 3), "status": status}
-        summ, _ = results.write_results(self.out, self.sc, self.ns, wall_time=wall, run_info=info,
+        info = {**self.run_info, "state": "completed", "wall_time": round(wall, 3), **self._end_info(),
+                "status": status}
+        summ, _ = results.write_results(self.out, self.desk.scenario, self.ns, wall_time=wall, run_info=info,
                                         draw=self.opts.figures)
         self.outcome = Outcome("completed", summ, self.sc.n_steps)
         return summ
@@ -252,21 +329,21 @@ class Orchestrator:
     def _salvage(self, state: Literal["interrupted", "failed"], wall: float, exc: BaseException) -> Outcome:
         """After a failure or an interrupt: results from what the recording holds, up to where the run got."""
         error = str(exc) if isinstance(exc, RunError) else None
-        info = {**self.run_info, "state": state, "wall_time": round(wall, 3), "error": error}
+        info = {**self.run_info, "state": state, "wall_time": round(wall, 3), "error": error, **self._end_info()}
         try:
-            summ, stats = results.write_results(self.out, self.sc, self.ns, wall_time=wall, run_info=info,
-                                                draw=self.opts.figures, partial=True)
+            summ, stats = results.write_results(self.out, self.desk.scenario, self.ns, wall_time=wall,
+                                                run_info=info, draw=self.opts.figures, partial=True)
         except OutDirError as why:  # nothing recorded yet
             results.write_json(self.out / "run.json", {**info, "last_step": -1})
             return Outcome(state, None, -1, error, str(why))
-        except Exception as why:  # noqa: BLE001 - never mask the run's own error with this one
-            results.write_json(self.out / "run.json", info)
-            return Outcome(state, None, self.last_step, error,
-                           f"rebuilding them failed: {type(why).__name__}: {why}")
         except KeyboardInterrupt:  # a second Ctrl-C: leave the recording for `formation plot`
             results.write_json(self.out / "run.json", info)
             return Outcome(state, None, self.last_step, error,
                            f"interrupted again; `formation plot {self.out}` rebuilds the results")
+        except Exception as why:  # noqa: BLE001 - never mask the run's own error with this one
+            results.write_json(self.out / "run.json", info)
+            return Outcome(state, None, self.last_step, error,
+                           f"rebuilding them failed: {type(why).__name__}: {why}")
         return Outcome(state, summ, stats["last_step"], error)
 
     def _run_processes(self) -> dict[str, Any]:
@@ -277,18 +354,26 @@ class Orchestrator:
             session = open_session(net)
         except (ValueError, zenoh.ZError) as exc:
             raise RunError(f"cannot open the orchestrator's Zenoh session: {exc}") from exc
+        self.run_info["endpoint"] = listen[0]
+        results.write_json(self.out / "run.json", self.run_info)
         recorder = Recorder(self.out / "recording.mcap")
+        self._faults_log = open(self.out / "faults.jsonl", "a")  # noqa: SIM115 - closed in finally
         with session:
+            self.session = session
             zrec = ZenohRecorder(session, keys.all_key(ns), recorder)
             zrec.start()
             token = session.liveliness().declare_token(keys.token_key(ns, "alive", keys.ORCHESTRATOR_ROLE))
-            pub_topo = session.declare_publisher(keys.topology_key(ns),
-                                                 congestion_control=zenoh.CongestionControl.BLOCK)
-            pub_ctl = session.declare_publisher(keys.control_key(ns),
-                                                congestion_control=zenoh.CongestionControl.BLOCK)
+            block = zenoh.CongestionControl.BLOCK
+            self.pub_ctl = session.declare_publisher(keys.control_key(ns), congestion_control=block)
+            self.pub_schedule = session.declare_publisher(keys.schedule_key(ns), congestion_control=block)
+            self.pub_faults = session.declare_publisher(keys.faults_key(ns), congestion_control=block)
             # Progress needs only the newest tick: a native ring of one, polled by the
             # monitor, runs no Python per tick (the recorder has every one).
             tick_sub = session.declare_subscriber(keys.tick_key(ns), zenoh.handlers.RingChannel(1))
+            # Panel requests wait in a channel for the monitor loop (callbacks do no work).
+            self.panel_q = session.declare_queryable(keys.panel_key(ns), zenoh.handlers.FifoChannel(64))
+            self._run_replies: dict[str, bytes] = {}
+            run_q = session.declare_queryable(keys.run_key(ns), self._on_run_query)
             alive = TokenWatch(session, keys.token_pattern(ns, "alive"))
             ready = TokenWatch(session, keys.token_pattern(ns, "ready"))
             done = TokenWatch(session, keys.token_pattern(ns, "done"))
@@ -296,54 +381,174 @@ class Orchestrator:
                 self.spawn_all(listen[0])
                 self._wait_tokens(alive, "alive", "come alive", self.opts.startup_timeout)
                 self._wait_tokens(ready, "ready", "get ready", self.opts.startup_timeout)
-                self._start(pub_topo, pub_ctl)
-                self._monitor(pub_topo, tick_sub.handler, done)
+                self._start()
+                self._monitor(tick_sub.handler, done)
                 status = self._query_status(session)
                 results.write_json(self.out / "status.json", status)
             finally:
                 self.stopping = True
                 try:
-                    pub_ctl.put(wire.encode_control("stop", reason="run ended"))
+                    self.pub_ctl.put(wire.encode_control("stop", reason="run ended"))
                 except zenoh.ZError:
                     pass
-                _stop_children(self.children)
+                _stop_children([*self.children.values()])
                 for w in (alive, ready, done):
                     w.close()
-                tick_sub.undeclare()
-                token.undeclare()
+                for entity in (tick_sub, self.panel_q, run_q, token):
+                    entity.undeclare()
                 zrec.stop()
+                self._faults_log.close()
+                self._write_replay()
         return status
 
-    def _start(self, pub_topo: zenoh.Publisher, pub_ctl: zenoh.Publisher) -> None:
-        sched = self.sc.schedule
+    # ------------------------------------------------------------------ faults
+    def _on_run_query(self, query: zenoh.Query) -> None:
+        # Cached bytes only: a callback does no work.
+        for item, payload in list(self._run_replies.items()):
+            query.reply(keys.run_item_key(self.ns, item), payload)
+
+    def _publish_schedule(self) -> None:
+        payload = wire.encode_schedule(self.desk.version, self.desk.tables())
+        self._run_replies["schedule"] = payload
+        self.pub_schedule.put(payload)
+        self._write_replay()
+
+    def _grant(self, step: int) -> None:
+        self.permit = step
+        payload = wire.encode_control("permit", step=step)
+        self._run_replies["permit"] = payload
+        self.pub_ctl.put(payload)
+
+    def _record(self, events: list[Event]) -> None:
+        wall = time.time()
+        for e in events:
+            self.pub_faults.put(wire.encode_fault(e.id, e.event, e.source, e.table, e.entry, e.step, e.t, wall))
+            self._faults_log.write(json.dumps(e.record(wall)) + "\n")
+        self._faults_log.flush()
+
+    def _publish_changes(self, events: list[Event]) -> None:
+        if events:
+            self._publish_schedule()
+            self._record(events)
+
+    def apply_step(self) -> int:
+        """The first step a live request may change: past the permit in lockstep, just ahead in real time."""
         if self.opts.clock == "sim":
-            # Lockstep: every scheduled link state up front; robots pick by t_k.
-            self.pending: list[tuple[float, Any]] = []
-            for t, st in zip(sched.change_times, (sched.state_at(t) for t in sched.change_times),
-                             strict=True):
-                pub_topo.put(wire.encode_topology(t=t, **wire.link_state_fields(st)))
-            epochs = len(sched.change_times)
+            return self.permit + 1
+        return max(self.last_step, 0) + REAL_TIME_LEAD_STEPS
+
+    def handle_request(self, op: str, args: dict[str, Any], source: str = "panel") -> bytes:
+        """One request: applied (``ok`` with the step it takes effect at) or refused with its reason."""
+        if op == "status":
+            return wire.encode_reply(True, step=max(self.last_step, 0), data=self.status_doc())
+        step = self.apply_step()
+        if step > self.sc.n_steps and op != "schedule":
+            return wire.encode_reply(False, reason=f"the run ends at step {self.sc.n_steps}; nothing left to change")
+        try:
+            applied = self.desk.request(op, args, step=step, source=source)
+        except Refused as exc:
+            return wire.encode_reply(False, reason=str(exc))
+        self._publish_changes(applied.events)
+        return wire.encode_reply(True, step=min((e.step for e in applied.events), default=step),
+                                 data={"events": [e.record(time.time()) for e in applied.events],
+                                       "version": self.desk.version})
+
+    def _serve_panel(self) -> None:
+        while (query := self.panel_q.try_recv()) is not None:
+            try:
+                msg = wire.decode(query.payload.to_bytes() if query.payload is not None else b"", kind="request")
+                source = msg["args"].pop("source", "panel")
+                reply = self.handle_request(msg["op"], msg["args"],
+                                            source if source in ("panel", "script", "chaos") else "panel")
+            except wire.MessageError as exc:
+                reply = wire.encode_reply(False, reason=f"bad request: {exc}")
+            query.reply(keys.panel_key(self.ns), reply)
+            query.drop()
+
+    def status_doc(self) -> dict[str, Any]:
+        """What ``formation panel status`` shows: per robot, links, faults in force."""
+        sc = self.desk.scenario
+        step = max(self.last_step, 0)
+        state = sc.schedule.state_at(sc.time(step))
+        robots = {}
+        status = self._query_status(self.session, timeout=1.0)
+        for i in range(1, sc.n_agents + 1):
+            child = self.children.get(f"robot {i}")
+            robots[str(i)] = {"down": i in state.down, "process": child.proc.pid if child else None,
+                              "restarts": self.restarts.get(i, 0), **status.get(str(i), {})}
+        links = []
+        for a, b in sorted({(min(e), max(e)) for _, g in sc.schedule.graphs() for e in g.edges}):
+            in_graph = (a, b) in {(min(e), max(e)) for e in state.graph.edges}
+            what = "up" if in_graph else "absent"
+            if (a, b) in state.dropped:
+                what = "dropped"
+            elif state.loss_p(a, b) > 0:
+                what = f"lossy p={state.loss_p(a, b):g}"
+            elif max(state.delay(a, b), state.delay(b, a)):
+                what = f"delayed {max(state.delay(a, b), state.delay(b, a))}"
+            if a in state.down or b in state.down:
+                what += ", robot down"
+            links.append({"a": a, "b": b, "state": what})
+        return {"step": step, "n_steps": sc.n_steps, "permit": self.permit, "clock": self.opts.clock,
+                "t": sc.time(step), "robots": robots, "links": links,
+                "faults": [r for r in self.desk.records()], "version": self.desk.version}
+
+    def _carry_out(self) -> None:
+        """Process-level faults at the newest tick: SIGKILL robots the schedule takes down, spawn restarts."""
+        sc = self.desk.scenario
+        k = max(self.last_step, 0)
+        state = sc.schedule.state_at(sc.time(k))
+        for i in range(1, sc.n_agents + 1):
+            child = self.children.get(f"robot {i}")
+            if i in state.down and child is not None and not child.killed:
+                child.killed = True
+                child.proc.kill()
+                print(f"orchestrator: robot {i} crashed at step {k} (SIGKILL, pid {child.proc.pid})",
+                      file=sys.stderr, flush=True)
+            crash = next((c for c in sc.schedule.crashes if c.agent == i and c.down(sc.time(k))), None)
+            if (crash is not None and np.isfinite(crash.restart) and (i, crash.restart) not in self._spawned_for
+                    and f"robot {i}" not in self.children):
+                join = next(step for step in range(k, sc.n_steps + 2) if sc.time(step) >= crash.restart)
+                if join < sc.n_steps:
+                    self._spawned_for.add((i, crash.restart))
+                    self._spawn_robot(i, join_step=join, warm=crash.warm)
+                    print(f"orchestrator: robot {i} restarts {'warm' if crash.warm else 'cold'} at step {join} "
+                          f"(pid {self.children[f'robot {i}'].proc.pid})", file=sys.stderr, flush=True)
+        due = [e for e in self._pending if e.step <= k]
+        if due:
+            self._pending = [e for e in self._pending if e.step > k]
+            self._record(due)
+
+    def _start(self) -> None:
+        self._publish_schedule()
+        if self.opts.clock == "sim":
+            self._grant(PERMIT_WINDOW)
             self.t0 = time.time()
         else:
-            first = sched.state_at(0.0)
-            pub_topo.put(wire.encode_topology(t=0.0, **wire.link_state_fields(first)))
-            self.pending = [(t, sched.state_at(t)) for t in sched.change_times[1:]]
-            epochs = 1
             self.t0 = time.time() + 0.5
-        pub_ctl.put(wire.encode_control("start", t=self.t0, params={"clock": self.opts.clock,
-                                                                     "epochs": epochs}))
+        start = wire.encode_control("start", t=self.t0, params={"clock": self.opts.clock})
+        self._run_replies["start"] = start
+        self.pub_ctl.put(start)
 
-    def _monitor(self, pub_topo: zenoh.Publisher, ticks: zenoh.handlers.Handler[zenoh.Sample],
-                 done: TokenWatch) -> None:
-        sc, ns = self.sc, self.ns
-        want_done = {keys.token_key(ns, "done", role) for role in self._roles()}
+    def _want_done(self) -> set[str]:
+        """Done tokens to wait for: the world and every robot up at the last step."""
+        down = self.desk.down_at(self.sc.n_steps)
+        return {keys.token_key(self.ns, "done", keys.WORLD_ROLE)} | {
+            keys.token_key(self.ns, "done", keys.agent_role(i)) for i in range(1, self.sc.n_agents + 1)
+            if i not in down}
+
+    def _monitor(self, ticks: zenoh.handlers.Handler[zenoh.Sample], done: TokenWatch) -> None:
+        sc = self.sc
         last_change = time.monotonic()
+        next_children = 0.0
         limit = self.opts.stall_timeout + (sc.duration if self.opts.clock == "real" else 0.0)
+        # Lockstep grants permits as the ticks come: poll often; real time needs no permits.
+        poll = 0.002 if self.opts.clock == "sim" else 0.02
         while True:
-            self.check_children()
-            if self.pending and time.time() - self.t0 >= self.pending[0][0]:
-                t, st = self.pending.pop(0)
-                pub_topo.put(wire.encode_topology(t=t, **wire.link_state_fields(st)))
+            now = time.monotonic()
+            if now >= next_children:
+                self.check_children()
+                next_children = now + 0.05
             sample = ticks.try_recv()
             if sample is not None:
                 try:
@@ -353,16 +558,20 @@ class Orchestrator:
                 if step > self.last_step:
                     if self.progress is not None:
                         self.progress(step - max(self.last_step, 0), sc.n_steps)
-                    self.last_step, last_change = step, time.monotonic()
-            if not done.wait_for(want_done, 0.05):
+                    self.last_step, last_change = step, now
+            if self.opts.clock == "sim" and self.permit - max(self.last_step, 0) < PERMIT_LOW:
+                self._grant(max(self.last_step, 0) + PERMIT_WINDOW)
+            self._serve_panel()
+            self._carry_out()
+            if not done.wait_for(self._want_done(), poll):
                 return
             if time.monotonic() - last_change > limit:
                 raise RunError(f"the run stalled at step {self.last_step} (no tick for {limit:g} s); "
                                "see the logs in " + str(self.out / "logs"))
 
-    def _query_status(self, session: zenoh.Session) -> dict[str, Any]:
+    def _query_status(self, session: zenoh.Session, timeout: float = 3.0) -> dict[str, Any]:
         out: dict[str, Any] = {}
-        for reply in session.get(keys.status_pattern(self.ns), target=zenoh.QueryTarget.ALL, timeout=3.0):
+        for reply in session.get(keys.status_pattern(self.ns), target=zenoh.QueryTarget.ALL, timeout=timeout):
             if reply.ok is None:
                 continue
             try:

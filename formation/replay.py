@@ -25,7 +25,8 @@ def trace_from_recording(path: str | Path, scenario: Scenario, namespace: str, *
 
     ``x[k]`` is the world's true state of step k; ``xhat[k, i]`` robot i's
     estimate of step k. A step with no message (real-time runs, a killed run)
-    holds the previous one (the initial estimate before the first). Messages
+    holds the previous one (the initial estimate before the first); a step at
+    which the scenario's schedule has robot i down is NaN, as in the simulator. Messages
     that fail validation are skipped and counted in the returned stats, whose
     ``last_step`` is the last step of the world's truth in the recording (-1
     when there is none) and ``truncated`` whether the file ended without its
@@ -80,6 +81,11 @@ def trace_from_recording(path: str | Path, scenario: Scenario, namespace: str, *
             xhat[0, i] = init[i]
     _fill_forward(x)
     _fill_forward(xhat)
+    if scenario.schedule.crashes:  # a robot that was down has no estimate then (as in the simulator)
+        for k in range(x.shape[0]):
+            down = scenario.schedule.state_at(scenario.time(k)).down
+            for i in down:
+                xhat[k, i - 1] = np.nan
     t = scenario.times()[: x.shape[0]]
     des = scenario.desired(t)
     trace = Trace(

@@ -106,6 +106,8 @@ def figure_windows(scenario: Scenario) -> list[tuple[float, float, str]]:
         out.append((f.start, min(f.end, end), f"link {f.kind}"))
     for f in scenario.actuator_faults:
         out.append((f.start, min(f.end, end), f"actuator {f.kind}"))
+    for c in scenario.schedule.crashes:
+        out.append((c.at, min(c.restart, end), "robot down"))
     return out
 
 
@@ -153,10 +155,12 @@ def write_results(out: Path, scenario: Scenario, namespace: str, *, wall_time: f
 
 
 def load_dir_scenario(out: Path, run_info: dict[str, Any] | None = None) -> Scenario:
-    """The scenario of a run or sim directory, from its ``scenario.toml`` (with the run's robot model)."""
-    path = out / "scenario.toml"
+    """The scenario of a run or sim directory with every fault it applied: ``replay.toml``, else ``scenario.toml``."""
+    path = out / "replay.toml"
     if not path.is_file():
-        raise OutDirError(f"{out}: no scenario.toml")
+        path = out / "scenario.toml"
+    if not path.is_file():
+        raise OutDirError(f"{out}: no scenario.toml (nor replay.toml)")
     robot = (run_info or {}).get("robot")
     return loads(path.read_text(), str(path), robot if robot in ("unicycle", "point") else None)
 

@@ -370,7 +370,8 @@ def test_every_key_is_a_valid_zenoh_key_expression(ns: str) -> None:
         keys.pose_key,
         keys.proximity_key,
     ]
-    builders_ns = [keys.tick_key, keys.truth_key, keys.topology_key, keys.control_key, keys.all_key,
+    builders_ns = [keys.tick_key, keys.truth_key, keys.schedule_key, keys.faults_key, keys.panel_key,
+                   keys.run_key, keys.control_key, keys.all_key,
                    keys.status_pattern]
     tokens = [keys.token_key(ns, state, role) for state in keys.TOKEN_STATES
               for role in (keys.agent_role(17), keys.WORLD_ROLE, keys.ORCHESTRATOR_ROLE)]

@@ -87,7 +87,7 @@ def assert_same_as_reference(out: Path, scenario: Path) -> None:
 def world_log(out: Path) -> tuple[int, Counter[str]]:
     """``(missing commands, rejected by reason)`` from the world's last log line."""
     text = (out / "logs" / "world.log").read_text()
-    found = re.findall(r"world: missing commands (\d+), rejected (\{[^}]*\})", text)
+    found = re.findall(r"world: missing commands (\d+), watchdog stops \d+, rejected (\{[^}]*\})", text)
     assert found, f"no summary line in world.log:\n{text[-2000:]}"
     missing, rejected = found[-1]
     return int(missing), Counter(ast.literal_eval(rejected))

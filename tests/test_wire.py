@@ -24,11 +24,14 @@ from bus.wire import (
     encode_cmd,
     encode_control,
     encode_estimate,
+    encode_fault,
     encode_pose,
     encode_proximity,
+    encode_reply,
+    encode_request,
+    encode_schedule,
     encode_status,
     encode_tick,
-    encode_topology,
 )
 
 pytestmark = pytest.mark.timeout(30)
@@ -127,17 +130,29 @@ def test_estimate_via_generic_decode() -> None:
         ),
         (encode_tick(0, 0.0), {"kind": "tick", "step": 0, "t": 0.0}),
         (
-            encode_topology(2, 3.5, False, [(1, 2), (2, 3)], dropped=[(2, 3)], loss=[(1, 2, 0.1)]),
+            encode_schedule(3, {"faults": [{"link": [1, 2], "kind": "drop", "start": 2.5}],
+                                "crashes": [{"agent": 2, "at": 1.0, "restart": 2.0, "warm": False}]}),
             {
-                "kind": "topology",
-                "epoch": 2,
-                "t": 3.5,
-                "directed": False,
-                "edges": [[1, 2], [2, 3]],
-                "dropped": [[2, 3]],
-                "loss": [[1, 2, 0.1]],
+                "kind": "schedule",
+                "version": 3,
+                "tables": {"faults": [{"link": [1, 2], "kind": "drop", "start": 2.5}],
+                           "crashes": [{"agent": 2, "at": 1.0, "restart": 2.0, "warm": False}]},
             },
         ),
+        (
+            encode_fault(4, "apply", "panel", "faults", {"link": [1, 2], "kind": "delay", "steps": 3,
+                                                          "start": 1.0}, 20, 1.0, 1.7e9),
+            {"kind": "fault", "serial": 4, "event": "apply", "source": "panel", "table": "faults",
+             "entry": {"link": [1, 2], "kind": "delay", "steps": 3, "start": 1.0}, "step": 20, "t": 1.0,
+             "wall": 1.7e9},
+        ),
+        (encode_control("permit", step=50), {"kind": "control", "cmd": "permit", "step": 50}),
+        (encode_request("partition", groups=[[1, 2], [3]]),
+         {"kind": "request", "op": "partition", "args": {"groups": [[1, 2], [3]]}}),
+        (encode_reply(False, reason="robot 9 does not exist"),
+         {"kind": "reply", "ok": False, "reason": "robot 9 does not exist"}),
+        (encode_reply(True, step=7, data={"robots": {"1": {"down": False}}}),
+         {"kind": "reply", "ok": True, "step": 7, "data": {"robots": {"1": {"down": False}}}}),
         (encode_control("stop"), {"kind": "control", "cmd": "stop"}),
         (
             encode_control("start", t=0.0, step=0, reason="go", params={"seed": 42, "dt": 0.02}),
@@ -400,9 +415,15 @@ def test_encoders_reject_invalid_messages() -> None:
         (lambda: encode_pose(0, 0, 0.0, [0.0, 0.0], 0.0), "id_range"),
         (lambda: encode_proximity(2, 0, 0.0, [(2, 0.0, 0.0)]), "field"),
         (lambda: encode_tick(-1, 0.0), "field"),
-        (lambda: encode_topology(0, 0.0, 1, [(1, 2)]), "field"),  # type: ignore[arg-type]
-        (lambda: encode_topology(0, 0.0, True, [(1, 1)]), "field"),
-        (lambda: encode_topology(0, 0.0, True, [], loss=[(1, 2, 1.5)]), "field"),
+        (lambda: encode_schedule(0, {"faults": [["drop"]]}), "field"),  # type: ignore[list-item]
+        (lambda: encode_schedule(0, {"links": []}), "field"),
+        (lambda: encode_schedule(-1, {}), "field"),
+        (lambda: encode_fault(0, "begin", "panel", "faults", {}, 0, 0.0, 0.0), "field"),
+        (lambda: encode_fault(0, "apply", "panel", "switches", {}, 0, 0.0, 0.0), "field"),
+        (lambda: encode_fault(0, "apply", "panel", "faults", {"p": float("nan")}, 0, 0.0, 0.0), "nonfinite"),
+        (lambda: encode_request(""), "field"),
+        (lambda: encode_reply(True, step=-1), "field"),
+        (lambda: encode_control("permit"), "field"),
         (lambda: encode_control("pause"), "field"),
         (lambda: encode_control("start", params={"x": [1]}), "field"),  # type: ignore[dict-item]
         (lambda: encode_status(1, [], [], 0, {"received": 0}), "field"),
@@ -434,16 +455,11 @@ def _pack(**msg: Any) -> bytes:
         (_pack(kind="pose", id=1, step=0, t=0.0, pos=[0.0, 0.0], theta=None), "field", "theta"),
         (_pack(kind="proximity", id=1, step=0, t=0.0, others=[[2, 0.0]]), "field", "others"),
         (_pack(kind="tick", step=0, t=float("inf")), "nonfinite", "t"),
-        (
-            _pack(kind="topology", epoch=0, t=0.0, directed=1, edges=[], dropped=[], loss=[]),
-            "field",
-            "directed",
-        ),
-        (
-            _pack(kind="topology", epoch=0, t=0.0, directed=True, edges=[[1, 9]], dropped=[], loss=[]),
-            "id_range",
-            "edges",
-        ),
+        (_pack(kind="schedule", version=0, tables={"faults": "all"}), "field", "tables.faults"),
+        (_pack(kind="schedule", version=0, tables={"faults": [{1: 2}]}), "decode", "map key"),
+        (_pack(kind="schedule", version=True, tables={}), "field", "version"),
+        (_pack(kind="topology", epoch=0, t=0.0, directed=True, edges=[], dropped=[], loss=[]), "kind", "topology"),
+        (_pack(kind="reply", ok=1), "field", "ok"),
         (_pack(kind="control", cmd="start", when=3), "field", "when"),
         (_pack(kind="status", id=1), "field", "counters"),
         (_pack(kind="world"), "kind", "world"),
@@ -568,7 +584,10 @@ def test_key_builders() -> None:
     assert keys.pose_key("f", 5) == "f/world/pose/5"
     assert keys.proximity_key("f", 6) == "f/world/proximity/6"
     assert keys.tick_key("f") == "f/world/tick"
-    assert keys.topology_key("f") == "f/topology"
+    assert keys.schedule_key("f") == "f/schedule" and keys.faults_key("f") == "f/faults"
+    assert keys.panel_key("f") == "f/panel" and keys.run_key("f") == "f/run/*"
+    assert keys.run_item_key("f", "permit") == "f/run/permit"
+    assert keys.pose_selector("f", 2, 9) == "f/world/pose/2?step=9"
     assert keys.control_key("f") == "f/control"
     assert keys.all_key("f") == "f/**"
     assert keys.estimate_key("f", np.int64(7)) == "f/agent/7/estimate"

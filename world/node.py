@@ -14,11 +14,19 @@ Proximity is published only when the scenario's collision avoidance is on
 robot's command from ``<ns>/agent/<i>/cmd`` (actuator faults act here, on the
 applied input only) and steps the physics.
 
-``sim`` clock: step k+1 starts once every robot's command of step k arrived
-(or after ``step_timeout``; the missing robot's command is zero and counted).
+``sim`` clock: step k starts once the orchestrator permits it; step k+1 once
+every command of step k from the robots that are up arrived (or after
+``step_timeout``; the missing robot's command is zero and counted; at a
+robot's restart step the world waits ``startup_timeout`` for the new process).
 ``real`` clock: the world ticks at the scenario's dt on the wall clock, with
 ``[world] substeps`` physics substeps per tick, and applies the newest command
-of each robot (zero if none arrived for ``cmd_timeout``).
+of each robot; a robot whose newest command is older than ``cmd_timeout``
+(default 3 dt) gets zero, its body stops (a motor watchdog, counted).
+
+Either clock: the fault schedule in force decides the applied inputs
+(actuator faults, and zero for a crashed robot). The world keeps its last
+poses (and proximity readings) for a few steps and answers a robot that asks
+for one (``<ns>/world/pose/<i>?step=k``: a restarted robot that joined late).
 """
 
 from __future__ import annotations
@@ -52,17 +60,23 @@ class WorldOptions(NodeOptions):
     cmd_timeout: float | None = None
 
 
+#: Steps of poses and proximity readings the world keeps for its queryables.
+HISTORY_STEPS = 8
+
+
 class WorldNode(Node):
     """The world's Zenoh adapter around :class:`world.physics.World`."""
 
     def __init__(self, session: zenoh.Session, sc: Scenario, opts: WorldOptions, ns: str) -> None:
-        super().__init__(session, ns, opts, role=keys.WORLD_ROLE)
+        super().__init__(session, sc, ns, opts, role=keys.WORLD_ROLE)
         self.sc, self.opts = sc, opts
         self.n = sc.n_agents
         self.world = World(sc.initial_positions, robot=sc.world.robot,
                            initial_headings=np.full(self.n, sc.world.initial_heading),
                            substeps=sc.world.substeps, collisions=sc.world.collisions, dim=sc.dim)
         self.missing = 0
+        self.watchdog = 0  # real time: bodies stopped because their command went stale
+        self._stale: set[int] = set()
         self.cmds = {i: StepBuffer(wire.MAX_STEP_AHEAD) for i in range(1, self.n + 1)}
         self.cmd_time: dict[int, float] = {}
         # One subscriber per robot, so the key a command came on is known and
@@ -77,6 +91,27 @@ class WorldNode(Node):
                          if self.proximity_on else [])
         self.pub_truth = self.publisher(keys.truth_key(ns))
         self.pub_tick = self.publisher(keys.tick_key(ns))
+        # step -> encoded message, per robot, for the queryables
+        self.sent_pose: dict[int, dict[int, bytes]] = {i: {} for i in range(1, self.n + 1)}
+        self.sent_prox: dict[int, dict[int, bytes]] = {i: {} for i in range(1, self.n + 1)}
+        for i in range(1, self.n + 1):
+            self.queryable(keys.pose_key(ns, i), self._replay_handler(keys.pose_key(ns, i), self.sent_pose[i]))
+            if self.proximity_on:
+                self.queryable(keys.proximity_key(ns, i),
+                               self._replay_handler(keys.proximity_key(ns, i), self.sent_prox[i]))
+
+    @staticmethod
+    def _replay_handler(key: str, sent: dict[int, bytes]):  # noqa: ANN205
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                step = int(query.parameters.get("step"))
+            except (TypeError, ValueError):
+                return
+            payload = sent.get(step)
+            if payload is not None:
+                query.reply(key, payload)
+
+        return on_query
 
     # ------------------------------------------------------------------ mail
     def peers(self) -> list[str]:
@@ -119,6 +154,12 @@ class WorldNode(Node):
             out += [(self.pub_prox[i], wire.encode_proximity(i + 1, k, t, seen[i])) for i in range(self.n)]
         for pub, payload in out:
             pub.put(payload)
+        for i in range(1, self.n + 1):
+            self.sent_pose[i][k] = out[i - 1][1]
+            self.sent_pose[i].pop(k - HISTORY_STEPS, None)
+            if self.proximity_on:
+                self.sent_prox[i][k] = out[self.n + i - 1][1]
+                self.sent_prox[i].pop(k - HISTORY_STEPS, None)
         self.pub_truth.put(wire.encode_truth(k, t, x, theta))
         self.pub_tick.put(wire.encode_tick(k, t))
 
@@ -130,28 +171,36 @@ class WorldNode(Node):
             self.run_realtime()
 
     def run_lockstep(self) -> None:
-        sc, step_timeout = self.sc, self.options.step_timeout
-        for k in range(sc.n_steps + 1):
+        K = self.sc.n_steps
+        for k in range(K + 1):
             self.step = k
+            self.wait_permit(k)
             self.publish(k)
-            if k == sc.n_steps:
+            if k == K:
                 break
+            sc = self.sc  # the schedule in force, up to the permit
+            state = sc.schedule.state_at(sc.time(k))
+            up = [i for i in self.cmds if i not in state.down]
+            restarting = set(sc.schedule.restarts(k, sc.dt))
+            patience = self.options.startup_timeout if restarting & set(up) else self.options.step_timeout
             start = time.monotonic()
             # No process_mail() first: the wait returns at once for commands
             # already queued, and one decoding pass per step is cheaper than two.
-            while not all(k in self.cmds[i] for i in self.cmds):
+            while True:
+                # a robot that died (its alive token went) sends nothing more
+                waiting = [i for i in up if k not in self.cmds[i]
+                           and (i in restarting or self.peer_alive(keys.agent_role(i)))]
                 waited = time.monotonic() - start
-                if waited > step_timeout:
+                if not waiting or waited > patience:
                     break
-                self.wait_mail(step_timeout - waited,
-                               {f"cmd/{i}": 1 for i, box in self.cmds.items() if k not in box})
+                self.wait_mail(patience - waited, {f"cmd/{i}": 1 for i in waiting})
             u = np.zeros((self.n, sc.dim))
-            for i, box in self.cmds.items():
-                if k in box:
-                    u[i - 1] = box[k]
+            for i in up:
+                if k in self.cmds[i]:
+                    u[i - 1] = self.cmds[i][k]
                 else:
                     self.missing += 1
-            self.world.step(sc.applied_inputs(u, sc.time(k)), sc.dt)
+            self.world.step(self.sc.applied_inputs(u, sc.time(k)), sc.dt)
 
     def run_realtime(self) -> None:
         sc, dt = self.sc, self.sc.dt
@@ -168,10 +217,14 @@ class WorldNode(Node):
             for i, box in self.cmds.items():
                 if box and now - self.cmd_time[i] <= max_age:
                     u[i - 1] = box.latest()
-            self.world.step(sc.applied_inputs(u, sc.time(k)), dt)
+                    self._stale.discard(i)
+                elif box and i not in self._stale:  # the motor watchdog stops this body
+                    self._stale.add(i)
+                    self.watchdog += 1
+            self.world.step(self.sc.applied_inputs(u, sc.time(k)), dt)
 
     def report(self) -> str:
-        return f"missing commands {self.missing}, rejected {dict(self.rejected)}"
+        return f"missing commands {self.missing}, watchdog stops {self.watchdog}, rejected {dict(self.rejected)}"
 
 
 def main(sc: Scenario, opts: WorldOptions, net: NetOptions) -> int:
@@ -184,9 +237,12 @@ def main(sc: Scenario, opts: WorldOptions, net: NetOptions) -> int:
 @child_options
 @zenoh_options
 def cli(scenario: str, clock: str, robot: str | None, step_timeout: float, startup_timeout: float,
-        parent_pid: int | None, **net_kwargs: object) -> None:
+        parent_pid: int | None, join_step: int | None, cold: bool, **net_kwargs: object) -> None:
     """The world process: pymunk bodies, noisy poses, the lockstep clock."""
     install_sigterm_handler()
+    if join_step is not None or cold:
+        raise click.BadParameter("the world cannot join a running team: it starts with it",
+                                 param_hint="--join-step/--cold")
     sc = load_child_scenario(scenario, robot)
     opts = WorldOptions(clock=clock, step_timeout=step_timeout, startup_timeout=startup_timeout,
                         parent_pid=parent_pid)

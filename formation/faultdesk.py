@@ -1,0 +1,387 @@
+"""The orchestrator's fault desk: the live fault tables of a run, and the panel's requests turned into entries.
+
+Floor 5 (the application); pure: no Zenoh, no clock (the steps and wall times
+are arguments). The orchestrator is the single owner of a run's faults. It
+starts from the scenario's own ``[[faults]]``, ``[[crashes]]`` and
+``[[actuator_faults]]``; every request (from a panel, a script, chaos or the
+supervisor) adds entries or ends open ones, at a step the caller chooses (in
+lockstep beyond every step already permitted, so the run stays reproducible).
+After each change the whole tables go out as the next version of the run's
+schedule (``<ns>/schedule``), and each applied fault goes on the record
+(``<ns>/faults``, ``DIR/faults.jsonl``).
+
+Requests (``op`` and ``args``), as ``formation panel`` sends them:
+
+=========================  =====================================================
+``drop a b``               link a-b carries nothing (both directions)
+``restore a b``            end every panel fault on link a-b
+``loss a b p``             each message on a-b is lost with probability p
+``delay a b steps``        a-b carries the estimates of ``steps`` steps before
+``partition groups``       drop every link between groups (robots not listed
+                           form one more group)
+``isolate i``              drop every link of robot i
+``heal``                   end every panel fault; restart robots a panel killed
+``kill i``                 crash robot i (its process is SIGKILLed)
+``restart i [cold]``       restart a down robot (warm unless ``cold``)
+``stuck i`` / ``bias i v`` actuator faults on robot i's applied input
+``release i``              end the panel's actuator faults on robot i
+``schedule table entry``   an entry in the scenario's schema with its own
+                           times (scripts, chaos); its start must be ahead
+=========================  =====================================================
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+from experiment.scenario import FAULT_TABLES, Scenario, ScenarioError
+from topology.schedule import undirected
+
+__all__ = ["Applied", "Event", "FaultDesk", "Refused", "panel_link_kinds"]
+
+
+class Refused(ValueError):
+    """A request the desk cannot apply; the message is the one-line reason."""
+
+
+@dataclass(frozen=True)
+class Event:
+    """One applied fault or its end, for the record (``<ns>/faults``, ``faults.jsonl``)."""
+
+    id: int
+    event: str  # "apply" or "end"
+    source: str
+    table: str
+    entry: dict[str, Any]
+    step: int
+    t: float
+
+    def record(self, wall: float) -> dict[str, Any]:
+        """The ``faults.jsonl`` line: wall time, t, step, kind, targets, parameters, source."""
+        entry = self.entry
+        if self.table == "faults":
+            kind, targets = entry["kind"], list(entry["link"])
+            params = {k: entry[k] for k in ("p", "steps") if k in entry}
+        elif self.table == "crashes":
+            kind, targets = ("crash" if self.event == "apply" else "restart"), [entry["agent"]]
+            params = {"warm": entry.get("warm", True)} if self.event == "end" else {}
+        else:
+            kind, targets = entry["kind"], [entry["agent"]]
+            params = {"bias": entry["bias"]} if "bias" in entry else {}
+        return {"wall": wall, "t": self.t, "step": self.step, "event": self.event, "kind": kind,
+                "targets": targets, "params": params, "source": self.source, "id": self.id, "table": self.table}
+
+
+@dataclass
+class Applied:
+    """What a request did: the events it caused and the step they take effect at."""
+
+    step: int
+    events: list[Event] = field(default_factory=list)
+
+    @property
+    def changed(self) -> bool:
+        return bool(self.events)
+
+
+@dataclass
+class _Record:
+    id: int
+    table: str
+    entry: dict[str, Any]
+    source: str
+
+
+def panel_link_kinds() -> tuple[str, ...]:
+    return ("drop", "loss", "delay")
+
+
+class FaultDesk:
+    """The live fault tables of a run (module docstring).
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The run's scenario; its fault tables are the desk's first ones (source ``"scenario"``).
+    """
+
+    def __init__(self, scenario: Scenario) -> None:
+        self.base = scenario
+        self.version = 0
+        self._records: list[_Record] = []
+        self._next_id = 0
+        for table, entries in scenario.fault_tables().items():
+            for entry in entries:
+                self._add(table, entry, "scenario")
+        self.scenario = scenario
+
+    # ------------------------------------------------------------------ state
+    def tables(self) -> dict[str, list[dict[str, Any]]]:
+        """The fault tables in force, in the scenario's schema (what ``<ns>/schedule`` carries)."""
+        out: dict[str, list[dict[str, Any]]] = {table: [] for table in FAULT_TABLES}
+        for r in self._records:
+            out[r.table].append(dict(r.entry))
+        return out
+
+    def records(self) -> list[dict[str, Any]]:
+        return [{"id": r.id, "table": r.table, "entry": dict(r.entry), "source": r.source} for r in self._records]
+
+    def scenario_events(self) -> list[Event]:
+        """Apply and end events of the scenario's own entries, for the record as the run reaches them."""
+        dt = self.base.dt
+        out = []
+        for r in self._records:
+            if r.source != "scenario":
+                continue
+            start, end = _times(r.table, r.entry)
+            out.append(Event(r.id, "apply", "scenario", r.table, dict(r.entry), _step(start, dt), start))
+            if math.isfinite(end):
+                out.append(Event(r.id, "end", "scenario", r.table, dict(r.entry), _step(end, dt), end))
+        return sorted(out, key=lambda e: (e.step, e.id, e.event != "apply"))
+
+    def down_at(self, step: int) -> frozenset[int]:
+        return self.scenario.schedule.state_at(self.scenario.time(step)).down
+
+    # ------------------------------------------------------------------ requests
+    def request(self, op: str, args: dict[str, Any], *, step: int, source: str = "panel") -> Applied:
+        """Apply request ``op`` from ``step`` on; returns what changed.
+
+        Raises
+        ------
+        Refused
+            With the one-line reason (unknown robot, a link that does not
+            exist, a robot that is not down, a bad entry, ...).
+        """
+        handler = getattr(self, f"_op_{op.replace('-', '_')}", None)
+        if handler is None:
+            raise Refused(f"unknown request {op!r}")
+        t = self.base.time(step)
+        before = self._snapshot()
+        try:
+            events = handler(args, step, t, source)
+            self._rebuild()
+        except Refused:
+            self._restore(before)
+            raise
+        except ScenarioError as exc:
+            self._restore(before)
+            raise Refused(str(exc)) from exc
+        if events:
+            self.version += 1
+        return Applied(step, events)
+
+    def _snapshot(self) -> tuple[list[_Record], int]:
+        return [dataclasses.replace(r, entry=dict(r.entry)) for r in self._records], self._next_id
+
+    def _restore(self, snap: tuple[list[_Record], int]) -> None:
+        self._records, self._next_id = snap
+        self._rebuild()
+
+    def _rebuild(self) -> None:
+        self.scenario = self.base.with_fault_tables(self.tables(), "the run's schedule")
+
+    def _add(self, table: str, entry: dict[str, Any], source: str) -> _Record:
+        r = _Record(self._next_id, table, dict(entry), source)
+        self._next_id += 1
+        self._records.append(r)
+        return r
+
+    def _apply(self, table: str, entry: dict[str, Any], step: int, t: float, source: str) -> Event:
+        r = self._add(table, entry, source)
+        return Event(r.id, "apply", source, table, dict(r.entry), step, t)
+
+    def _end(self, r: _Record, step: int, t: float, source: str, **extra: Any) -> Event:
+        start, _ = _times(r.table, r.entry)
+        if t <= start:  # it began at this very step: it ends one step later
+            step = _step(start, self.base.dt) + 1
+            t = self.base.time(step)
+        key = "restart" if r.table == "crashes" else "end"
+        r.entry[key] = t
+        r.entry.update(extra)
+        return Event(r.id, "end", source, r.table, dict(r.entry), step, t)
+
+    def _open(self, table: str, t: float, *, source: str | None = None) -> list[_Record]:
+        """Entries of ``table`` in force at ``t`` (started, not ended), optionally of one source."""
+        out = []
+        for r in self._records:
+            if r.table != table or (source is not None and r.source != source):
+                continue
+            start, end = _times(table, r.entry)
+            if start <= t < end:
+                out.append(r)
+        return out
+
+    # -- checks
+    def _robot(self, value: Any, name: str = "robot") -> int:
+        n = self.base.n_agents
+        if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= n:
+            raise Refused(f"{name} {value!r} does not exist (robots are 1..{n})")
+        return value
+
+    def _links(self) -> set[tuple[int, int]]:
+        """Every link of any graph of the schedule, as undirected pairs."""
+        out: set[tuple[int, int]] = set()
+        for _, g in self.base.schedule.graphs():
+            out |= {undirected(e) for e in g.edges}
+        return out
+
+    def _link(self, args: dict[str, Any]) -> tuple[int, int]:
+        a, b = self._robot(args.get("a")), self._robot(args.get("b"))
+        if undirected((a, b)) not in self._links():
+            raise Refused(f"there is no link {a}-{b} in any graph of the scenario")
+        return (a, b)
+
+    # -- link faults
+    def _link_fault(self, args: dict[str, Any], t: float, kind: str, **params: Any) -> dict[str, Any]:
+        a, b = self._link(args)
+        return {"link": [a, b], "kind": kind, "start": t, **params}
+
+    def _op_drop(self, args: dict[str, Any], step: int, t: float, source: str) -> list[Event]:
+        return [self._apply("faults", self._link_fault(args, t, "drop"), step, t, source)]
+
+    def _op_loss(self, args: dict[str, Any], step: int, t: float, source: str) -> list[Event]:
+        p = args.get("p")
+        if isinstance(p, bool) or not isinstance(p, int | float) or not 0.0 <= p <= 1.0:
+            raise Refused(f"loss probability {p!r} is not a number in [0, 1]")
+        return [self._apply("faults", self._link_fault(args, t, "loss", p=float(p)), step, t, source)]
+
+    def _op_delay(self, args: dict[str, Any], step: int, t: float, source: str) -> list[Event]:
+        m = args.get("steps")
+        if isinstance(m, bool) or not isinstance(m, int) or m < 1:
+            raise Refused(f"delay {m!r} is not a whole number of steps >= 1")
+        return [self._apply("faults", self._link_fault(args, t, "delay", steps=m), step, t, source)]
+
+    def _op_restore(self, args: dict[str, Any], step: int, t: float, source: str) -> list[Event]:
+        link = undirected(self._link(args))
+        open_ = [r for r in self._open("faults", t) if r.source != "scenario" and undirected(r.entry["link"]) == link]
+        if not open_:
+            raise Refused(f"no panel fault is in force on link {link[0]}-{link[1]}")
+        return [self._end(r, step, t, source) for r in open_]
+
+    def _op_partition(self, args: dict[str, Any], step: int, t: float, source: str) -> list[Event]:
+        groups = args.get("groups")
+        if not isinstance(groups, list) or not groups or not all(isinstance(g, list) and g for g in groups):
+            raise Refused("a partition needs groups of robots, e.g. 1,2 3,4,5")
+        seen: dict[int, int] = {}
+        for k, group in enumerate(groups):
+            for i in group:
+                self._robot(i)
+                if i in seen:
+                    raise Refused(f"robot {i} is in two groups")
+                seen[i] = k
+        rest = [i for i in range(1, self.base.n_agents + 1) if i not in seen]
+        for i in rest:
+            seen[i] = len(groups)
+        cut = sorted(link for link in self._links() if seen[link[0]] != seen[link[1]])
+        if not cut:
+            raise Refused("no link crosses these groups")
+        return [self._apply("faults", {"link": list(link), "kind": "drop", "start": t}, step, t, source)
+                for link in cut]
+
+    def _op_isolate(self, args: dict[str, Any], step: int, t: float, source: str) -> list[Event]:
+        i = self._robot(args.get("robot"))
+        cut = sorted(link for link in self._links() if i in link)
+        return [self._apply("faults", {"link": list(link), "kind": "drop", "start": t}, step, t, source)
+                for link in cut]
+
+    # -- crashes
+    def _op_kill(self, args: dict[str, Any], step: int, t: float, source: str) -> list[Event]:
+        i = self._robot(args.get("robot"))
+        if i in self.down_at(step) or any(r.entry["agent"] == i and r.entry["at"] >= t
+                                          for r in self._records if r.table == "crashes"):
+            raise Refused(f"robot {i} is already down (or going down) at step {step}")
+        return [self._apply("crashes", {"agent": i, "at": t}, step, t, source)]
+
+    def _op_restart(self, args: dict[str, Any], step: int, t: float, source: str) -> list[Event]:
+        i = self._robot(args.get("robot"))
+        warm = not bool(args.get("cold", False))
+        crash = [r for r in self._open("crashes", t) if r.entry["agent"] == i]
+        if not crash:
+            raise Refused(f"robot {i} is not down at step {step}: nothing to restart")
+        return [self._end(crash[0], step, t, source, warm=warm)]
+
+    def _op_crashed(self, args: dict[str, Any], step: int, t: float, source: str) -> list[Event]:
+        """The supervisor: robot i's process died on its own at step ``at_step``; it restarts at ``step``."""
+        i = self._robot(args.get("robot"))
+        at_step = args.get("at_step")
+        if isinstance(at_step, bool) or not isinstance(at_step, int) or not 0 <= at_step < step:
+            raise Refused(f"a crash noticed at step {at_step!r} must come before its restart at step {step}")
+        for r in self._open("crashes", self.base.time(at_step)):
+            if r.entry["agent"] == i:
+                raise Refused(f"robot {i} is already down at step {at_step}")
+        at = self.base.time(at_step)
+        event = self._apply("crashes", {"agent": i, "at": at}, at_step, at, source)
+        return [event, self._end(self._records[-1], step, t, source, warm=True)]
+
+    # -- actuator faults
+    def _op_stuck(self, args: dict[str, Any], step: int, t: float, source: str) -> list[Event]:
+        i = self._robot(args.get("robot"))
+        return [self._apply("actuator_faults", {"agent": i, "kind": "stuck", "start": t}, step, t, source)]
+
+    def _op_bias(self, args: dict[str, Any], step: int, t: float, source: str) -> list[Event]:
+        i = self._robot(args.get("robot"))
+        bias = args.get("bias")
+        if not isinstance(bias, list) or len(bias) != self.base.dim or not all(
+                isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in bias):
+            raise Refused(f"a bias needs {self.base.dim} finite numbers (the scenario's dim); got {bias!r}")
+        entry = {"agent": i, "kind": "bias", "start": t, "bias": [float(v) for v in bias]}
+        return [self._apply("actuator_faults", entry, step, t, source)]
+
+    def _op_release(self, args: dict[str, Any], step: int, t: float, source: str) -> list[Event]:
+        i = self._robot(args.get("robot"))
+        open_ = [r for r in self._open("actuator_faults", t) if r.source != "scenario" and r.entry["agent"] == i]
+        if not open_:
+            raise Refused(f"no panel actuator fault is in force on robot {i}")
+        return [self._end(r, step, t, source) for r in open_]
+
+    def _op_heal(self, args: dict[str, Any], step: int, t: float, source: str) -> list[Event]:
+        events = []
+        for table in ("faults", "actuator_faults"):
+            events += [self._end(r, step, t, source) for r in self._open(table, t) if r.source != "scenario"]
+        events += [self._end(r, step, t, source, warm=True) for r in self._open("crashes", t)
+                   if r.source != "scenario"]
+        # entries a panel scheduled to start later are dropped: after heal nothing of the panel's remains
+        for r in [r for r in self._records if r.source != "scenario" and _times(r.table, r.entry)[0] > t]:
+            self._records.remove(r)
+        return events
+
+    # -- scheduled entries (scripts, chaos)
+    def _op_schedule(self, args: dict[str, Any], step: int, t: float, source: str) -> list[Event]:
+        table, entry = args.get("table"), args.get("entry")
+        if table not in FAULT_TABLES or not isinstance(entry, dict):
+            raise Refused(f"a scheduled fault needs a table ({', '.join(FAULT_TABLES)}) and an entry")
+        start, _ = _times(table, entry)
+        if not start >= t:
+            raise Refused(f"it starts at t = {start:g} s, before the first step still open to changes "
+                          f"(t = {t:g} s, step {step})")
+        return [self._apply(table, entry, _step(start, self.base.dt), start, source)]
+
+
+def _times(table: str, entry: dict[str, Any]) -> tuple[float, float]:
+    """(start, end) of an entry of ``table`` [s]; end ``inf`` when open."""
+    if table == "crashes":
+        start, end = entry.get("at"), entry.get("restart", math.inf)
+    else:
+        start, end = entry.get("start"), entry.get("end", math.inf)
+    if isinstance(start, bool) or not isinstance(start, int | float):
+        raise Refused(f"{table} entry {entry!r} has no start time")
+    return float(start), float(end) if isinstance(end, int | float) and not isinstance(end, bool) else math.inf
+
+
+def _step(t: float, dt: float) -> int:
+    """The first step k with k dt >= t (the one a fault starting at t first acts on)."""
+    k = max(int(math.floor(t / dt)), 0)
+    while k * dt < t:
+        k += 1
+    while k > 0 and (k - 1) * dt >= t:
+        k -= 1
+    return k
+
+
+def events_in(events: Iterable[Event], low: int, high: int) -> list[Event]:
+    """The events whose step is in ``(low, high]``."""
+    return [e for e in events if low < e.step <= high]
