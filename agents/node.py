@@ -188,7 +188,7 @@ class Agent(Node):
                 self.i, self.neighbours, self.subscribed_keys(), self.step,
                 {"received": c.received, "rejected": dict(self.rejected), "stale": c.stale,
                  "missing": c.missing, "lost": c.lost, "deadline_missed": c.deadline_missed,
-                 "queried": c.queried},
+                 "queried": c.queried, "down": c.down},
                 q,
             )
 
@@ -224,11 +224,20 @@ class Agent(Node):
         elif m.source == "proximity":
             self._on_proximity(m.payload)
 
-    def _on_estimate(self, j: int, payload: bytes, recv_ns: int, attachment: bytes | None) -> None:
+    def _on_estimate(self, j: int, payload: bytes, recv_ns: int, attachment: bytes | None,
+                     asked: int | None = None) -> None:
+        """A neighbour's estimate, from its key or (``asked``: the step we asked for) from its queryable.
+
+        An answer to our own query may be older than what the subscription
+        already brought (we asked because that step was missed); it is taken
+        if it is the step we asked for, and never moves ``last_step`` back.
+        """
         n, d = self.sc.n_agents, self.sc.dim
         try:
             est = wire.decode_estimate(payload, sender=j, n_agents=n, dim=d,
-                                       last_step=self.last_step.get(j))
+                                       last_step=self.last_step.get(j) if asked is None else None)
+            if asked is not None and est.step != asked:
+                raise wire.MessageError("field", f"asked for step {asked}, got {est.step}")
         except wire.MessageError as exc:
             self.rejected[exc.reason] += 1
             return
@@ -239,8 +248,9 @@ class Agent(Node):
             self.rejected["step_ahead"] += 1
             return
         self.counters.received += 1
-        self.last_step[j] = est.step
-        self.inbox_t[j] = est.t
+        if est.step >= self.last_step.get(j, -1):
+            self.last_step[j] = est.step
+            self.inbox_t[j] = est.t
         if attachment is not None and len(attachment) == _SEND_TIME.size:
             self.latency_us.append((recv_ns - _SEND_TIME.unpack(attachment)[0]) / 1e3)
 
@@ -308,7 +318,9 @@ class Agent(Node):
         if self.options.join_step is None:
             k0, xhat = 0, self.sc.initial_estimate_array()[self.idx]
         else:
-            k0 = self.options.join_step if self.options.clock == "sim" else self._current_step() + 1
+            k0 = self.options.join_step
+            if self.options.clock == "real":  # at its restart step, or now if that has passed
+                k0 = max(k0, self._current_step() + 1)
             xhat = self._restart_estimate(k0)
         if self.options.clock == "sim":
             self.run_lockstep(xhat, k0)
@@ -429,12 +441,13 @@ class Agent(Node):
             for reply in self.session.get(keys.estimate_selector(self.ns, j, src), timeout=0.5):
                 if reply.ok is not None:
                     self.counters.queried += 1
-                    self._on_estimate(j, reply.ok.payload.to_bytes(), time.time_ns(), None)
-        wants_pose = k not in self.pose
-        wants_prox = self.avoidance and k not in self.proximity
-        for selector, on_reply in ((keys.pose_selector(self.ns, self.i, k), self._on_pose) if wants_pose else (),
-                                   (keys.proximity_selector(self.ns, self.i, k), self._on_proximity)
-                                   if wants_prox else ()):
+                    self._on_estimate(j, reply.ok.payload.to_bytes(), time.time_ns(), None, asked=src)
+        asks = []
+        if k not in self.pose:
+            asks.append((keys.pose_selector(self.ns, self.i, k), self._on_pose))
+        if self.avoidance and k not in self.proximity:
+            asks.append((keys.proximity_selector(self.ns, self.i, k), self._on_proximity))
+        for selector, on_reply in asks:
             for reply in self.session.get(selector, timeout=0.5):
                 if reply.ok is not None:
                     on_reply(reply.ok.payload.to_bytes())

@@ -200,7 +200,8 @@ class Node:
         self.rejected: Counter[str] = Counter()
         self.start: dict[str, Any] | None = None
         self.stop_requested = False
-        self.step = 0
+        # A joiner's step counts from where it joins: messages of the team's steps are not "ahead".
+        self.step = options.join_step or 0
         # express=False (the default): Zenoh batches what is queued back to back.
         self.congestion = (zenoh.CongestionControl.BLOCK if options.clock == "sim"
                            else zenoh.CongestionControl.DROP)
@@ -400,6 +401,8 @@ class Node:
                     raise NodeError(f"the orchestrator did not answer on {keys.run_key(self.ns)} "
                                     f"after {timeout:g} s")
                 self.wait_mail(0.2)
+        if self.options.clock == "real":
+            self.step = max(self.step, int((time.time() - float(self.start["t"])) // self.sc.dt))
         self.declare_token("ready")
 
     def _wait_alive(self, roles: Iterable[str], timeout: float) -> None:

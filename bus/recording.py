@@ -513,6 +513,7 @@ class ZenohRecorder:
         self._recorded = 0
         self._deletes_skipped = 0
         self._counts: dict[str, int] = {}
+        self._latest: dict[str, bytes] = {}
         self._error: BaseException | None = None
         self._stopped = False
         self._poll_s = float(poll_interval_s)
@@ -539,6 +540,10 @@ class ZenohRecorder:
     def deletes_skipped(self) -> int:
         """Number of DELETE samples seen and not recorded."""
         return self._deletes_skipped
+
+    def latest(self, key: str) -> bytes | None:
+        """The newest payload recorded on ``key`` (a live view for free: no second subscriber)."""
+        return self._latest.get(key)
 
     def counts(self) -> dict[str, int]:
         """Return a snapshot of the number of samples recorded per key."""
@@ -597,9 +602,9 @@ class ZenohRecorder:
                     if timestamp is not None
                     else log_time_ns
                 )
-                self.recorder.record(
-                    key, sample.payload.to_bytes(), log_time_ns, publish_time_ns
-                )
+                payload = sample.payload.to_bytes()
+                self.recorder.record(key, payload, log_time_ns, publish_time_ns)
+                self._latest[key] = payload
                 with self._cond:
                     self._recorded += 1
                     self._counts[key] = self._counts.get(key, 0) + 1

@@ -203,7 +203,7 @@ class Scenario:
             entry = {"agent": a.agent, "kind": a.kind, "start": a.start}
             finite(entry, "end", a.end)
             if a.kind == "bias":
-                entry["bias"] = list(a.bias)
+                entry["bias"] = [float(v) for v in a.bias]
             actuator.append(entry)
         return {"faults": faults, "crashes": crashes, "actuator_faults": actuator}
 
@@ -645,6 +645,8 @@ def loads(text: str, source: str = "<string>", robot: str | None = None) -> Scen
 
 
 def _toml_value(value: Any) -> str:
+    if isinstance(value, np.generic):
+        value = value.item()
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, int):

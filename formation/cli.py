@@ -241,10 +241,12 @@ def run_cmd(scenario: str, out: Path, clock: str, robot: str | None, step_timeou
 
 def _register_processes() -> None:
     from agents.node import cli as agent_cli
+    from formation.panel import cli as panel_cli
     from world.node import cli as world_cli
 
     main.add_command(agent_cli, "agent")
     main.add_command(world_cli, "world")
+    main.add_command(panel_cli, "panel")
 
 
 _register_processes()

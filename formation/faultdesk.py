@@ -72,7 +72,8 @@ class Event:
         else:
             kind, targets = entry["kind"], [entry["agent"]]
             params = {"bias": entry["bias"]} if "bias" in entry else {}
-        return {"wall": wall, "t": self.t, "step": self.step, "event": self.event, "kind": kind,
+        t = float(f"{self.t:.12g}")  # for reading; the entry keeps the exact t_k the runtime compares
+        return {"wall": wall, "t": t, "step": self.step, "event": self.event, "kind": kind,
                 "targets": targets, "params": params, "source": self.source, "id": self.id, "table": self.table}
 
 
@@ -351,14 +352,25 @@ class FaultDesk:
 
     # -- scheduled entries (scripts, chaos)
     def _op_schedule(self, args: dict[str, Any], step: int, t: float, source: str) -> list[Event]:
-        table, entry = args.get("table"), args.get("entry")
-        if table not in FAULT_TABLES or not isinstance(entry, dict):
-            raise Refused(f"a scheduled fault needs a table ({', '.join(FAULT_TABLES)}) and an entry")
-        start, _ = _times(table, entry)
-        if not start >= t:
-            raise Refused(f"it starts at t = {start:g} s, before the first step still open to changes "
-                          f"(t = {t:g} s, step {step})")
-        return [self._apply(table, entry, _step(start, self.base.dt), start, source)]
+        """Entries with their own times: ``table`` and ``entry``, or ``entries`` [[table, entry], ...], all or none."""
+        pairs = args.get("entries")
+        if pairs is None:
+            pairs = [[args.get("table"), args.get("entry")]]
+        if not isinstance(pairs, list) or not pairs:
+            raise Refused("a schedule request needs entries")
+        events = []
+        for k, pair in enumerate(pairs):
+            if not isinstance(pair, list) or len(pair) != 2:
+                raise Refused(f"entry {k}: expected [table, entry]")
+            table, entry = pair
+            if table not in FAULT_TABLES or not isinstance(entry, dict):
+                raise Refused(f"entry {k}: a scheduled fault needs a table ({', '.join(FAULT_TABLES)}) and an entry")
+            start, _ = _times(table, entry)
+            if not start >= t:
+                raise Refused(f"{table} entry {k} starts at t = {start:g} s, before the first step still open "
+                              f"to changes (t = {t:g} s, step {step})")
+            events.append(self._apply(table, entry, _step(start, self.base.dt), start, source))
+        return events
 
 
 def _times(table: str, entry: dict[str, Any]) -> tuple[float, float]:

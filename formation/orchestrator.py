@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import datetime
 import json
+import math
 import os
 import signal
 import subprocess
@@ -69,6 +70,9 @@ PERMIT_WINDOW = 50
 PERMIT_LOW = 40
 #: Real time: a live request takes effect this many steps after the newest tick.
 REAL_TIME_LEAD_STEPS = 2
+#: Real time: a robot that died on its own is down this long before its restart [s]
+#: (about what a new robot process takes to start and join on a busy 2-core machine).
+REAL_TIME_RESTART_S = 1.5
 
 
 class RunError(RuntimeError):
@@ -97,6 +101,7 @@ class Child:
     proc: subprocess.Popen
     log: Path
     killed: bool = False  # SIGKILLed by the orchestrator (a crash of the schedule): not a failure
+    since: float = 0.0  # [s] the restart it was spawned for (0: the start); crashes before it are not its own
 
     def tail(self, lines: int = LOG_TAIL_LINES) -> str:
         try:
@@ -213,7 +218,7 @@ class Orchestrator:
         log = self.out / "logs" / f"agent_{i}.log"
         if join_step is not None:
             extra += ["--join-step", str(join_step)] + ([] if warm else ["--cold"])
-            n = self.restarts.get(i, 0) + sum(1 for c in self.gone if c.name == f"robot {i}")
+            n = sum(1 for c in self.gone if c.name == f"robot {i}")  # the processes of robot i before this one
             log = self.out / "logs" / f"agent_{i}.restart{n}.log"
         self.children[f"robot {i}"] = _spawn(
             f"robot {i}", base + ["agent", *self._child_args(), *extra, *self._nets[str(i)].to_args()], log)
@@ -247,7 +252,10 @@ class Orchestrator:
     def _supervise(self, i: int, rc: int) -> bool:
         """Robot i died on its own: down from the step it was noticed at, restarted warm."""
         noticed = max(self.last_step, 0)
-        restart = (max(self.permit, noticed) + 1) if self.opts.clock == "sim" else noticed + 1
+        if self.opts.clock == "sim":  # the team waits for the new process at the restart step
+            restart = max(self.permit, noticed) + 1
+        else:  # the new process joins when it is up: give it the time a process takes to start
+            restart = noticed + math.ceil(REAL_TIME_RESTART_S / self.sc.dt)
         if restart >= self.sc.n_steps:
             return False
         try:
@@ -360,7 +368,7 @@ class Orchestrator:
         self._faults_log = open(self.out / "faults.jsonl", "a")  # noqa: SIM115 - closed in finally
         with session:
             self.session = session
-            zrec = ZenohRecorder(session, keys.all_key(ns), recorder)
+            zrec = self.zrec = ZenohRecorder(session, keys.all_key(ns), recorder)
             zrec.start()
             token = session.liveliness().declare_token(keys.token_key(ns, "alive", keys.ORCHESTRATOR_ROLE))
             block = zenoh.CongestionControl.BLOCK
@@ -472,10 +480,12 @@ class Orchestrator:
         state = sc.schedule.state_at(sc.time(step))
         robots = {}
         status = self._query_status(self.session, timeout=1.0)
+        errors = self._live_errors()
         for i in range(1, sc.n_agents + 1):
             child = self.children.get(f"robot {i}")
             robots[str(i)] = {"down": i in state.down, "process": child.proc.pid if child else None,
-                              "restarts": self.restarts.get(i, 0), **status.get(str(i), {})}
+                              "alive": child is not None and child.proc.poll() is None,
+                              "restarts": self.restarts.get(i, 0), "error": errors.get(i), **status.get(str(i), {})}
         links = []
         for a, b in sorted({(min(e), max(e)) for _, g in sc.schedule.graphs() for e in g.edges}):
             in_graph = (a, b) in {(min(e), max(e)) for e in state.graph.edges}
@@ -489,31 +499,65 @@ class Orchestrator:
             if a in state.down or b in state.down:
                 what += ", robot down"
             links.append({"a": a, "b": b, "state": what})
-        return {"step": step, "n_steps": sc.n_steps, "permit": self.permit, "clock": self.opts.clock,
-                "t": sc.time(step), "robots": robots, "links": links,
+        return {"step": step, "n_steps": sc.n_steps, "permit": self.permit, "permit_window": PERMIT_WINDOW,
+                "clock": self.opts.clock,
+                "t": sc.time(step), "dt": sc.dt, "robots": robots, "links": links,
                 "faults": [r for r in self.desk.records()], "version": self.desk.version}
 
+    def _live_errors(self) -> dict[int, float]:
+        """Each robot's newest estimate against the world's newest truth [m] (from the recorder's live view)."""
+        sc = self.sc
+        truth = self.zrec.latest(keys.truth_key(self.ns))
+        if truth is None:
+            return {}
+        try:
+            x = wire.truth_arrays(wire.decode(truth, kind="truth", n_agents=sc.n_agents))[0]
+        except wire.MessageError:
+            return {}
+        out = {}
+        for i in range(1, sc.n_agents + 1):
+            payload = self.zrec.latest(keys.estimate_key(self.ns, i))
+            if payload is None:
+                continue
+            try:
+                est = wire.decode_estimate(payload, sender=i, n_agents=sc.n_agents, dim=sc.dim)
+            except wire.MessageError:
+                continue
+            out[i] = float(np.linalg.norm(est.array - x))
+        return out
+
     def _carry_out(self) -> None:
-        """Process-level faults at the newest tick: SIGKILL robots the schedule takes down, spawn restarts."""
+        """Process-level faults at the newest tick: SIGKILL robots the schedule takes down, spawn restarts.
+
+        Judged by crash times, not by the state at the tick: a short crash may
+        be over by the time the monitor looks (the team then waits at the
+        restart step for the new process).
+        """
         sc = self.desk.scenario
         k = max(self.last_step, 0)
-        state = sc.schedule.state_at(sc.time(k))
+        t = sc.time(k)
         for i in range(1, sc.n_agents + 1):
             child = self.children.get(f"robot {i}")
-            if i in state.down and child is not None and not child.killed:
+            crashes = [c for c in sc.schedule.crashes if c.agent == i and c.at <= t]
+            if child is not None and not child.killed and any(c.at >= child.since for c in crashes):
                 child.killed = True
                 child.proc.kill()
                 print(f"orchestrator: robot {i} crashed at step {k} (SIGKILL, pid {child.proc.pid})",
                       file=sys.stderr, flush=True)
-            crash = next((c for c in sc.schedule.crashes if c.agent == i and c.down(sc.time(k))), None)
-            if (crash is not None and np.isfinite(crash.restart) and (i, crash.restart) not in self._spawned_for
-                    and f"robot {i}" not in self.children):
-                join = next(step for step in range(k, sc.n_steps + 2) if sc.time(step) >= crash.restart)
+            if child is not None:
+                continue  # a restart waits until the old process is gone
+            for c in crashes:
+                if not np.isfinite(c.restart) or (i, c.at) in self._spawned_for:
+                    continue
+                join = next(step for step in range(k, sc.n_steps + 2) if sc.time(step) >= c.restart) \
+                    if c.restart > t else next(step for step in range(0, k + 1) if sc.time(step) >= c.restart)
+                self._spawned_for.add((i, c.at))
                 if join < sc.n_steps:
-                    self._spawned_for.add((i, crash.restart))
-                    self._spawn_robot(i, join_step=join, warm=crash.warm)
-                    print(f"orchestrator: robot {i} restarts {'warm' if crash.warm else 'cold'} at step {join} "
+                    self._spawn_robot(i, join_step=join, warm=c.warm)
+                    self.children[f"robot {i}"].since = c.restart
+                    print(f"orchestrator: robot {i} restarts {'warm' if c.warm else 'cold'} at step {join} "
                           f"(pid {self.children[f'robot {i}'].proc.pid})", file=sys.stderr, flush=True)
+                break
         due = [e for e in self._pending if e.step <= k]
         if due:
             self._pending = [e for e in self._pending if e.step > k]

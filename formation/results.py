@@ -47,7 +47,10 @@ class OutDirError(ValueError):
 
 
 def write_json(path: Path, doc: dict[str, Any]) -> None:
-    path.write_text(json.dumps(doc, indent=2) + "\n")
+    """Write ``doc`` to ``path`` atomically: a reader (a panel reading run.json) sees the old or the new file."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=2) + "\n")
+    tmp.replace(path)
 
 
 def read_json(path: Path) -> dict[str, Any]:

@@ -1,0 +1,330 @@
+"""``formation panel``: inject faults into a running team, from a script or a live terminal panel.
+
+Floor 5 (the application). The panel is a Zenoh peer of its own that talks
+only to the orchestrator, the single owner of a run's faults: each request
+goes to the orchestrator's ``<ns>/panel`` queryable, which acknowledges it
+(with the step it takes effect at) or refuses it with a reason
+(:mod:`formation.faultdesk`). The panel never talks to the robots.
+
+Finding the run: ``--run DIR`` (default ``runs/latest``) reads the namespace
+and the orchestrator's endpoint from ``DIR/run.json``; ``--connect ENDPOINT``
+and ``--namespace NS`` name them directly.
+
+- one-shot commands (exit 0 when acknowledged, 1 with one line when refused):
+  ``drop A B``, ``restore A B``, ``loss A B P``, ``delay A B STEPS``,
+  ``partition 1,2 3,4,5``, ``isolate I``, ``heal``, ``kill I``,
+  ``restart I [--cold]``, ``stuck I``, ``bias I BX BY ...``, ``release I``,
+  ``status``, ``wait-step K``;
+- ``--script FILE.toml``: ``[[faults]]``, ``[[crashes]]`` and
+  ``[[actuator_faults]]`` in the scenario's own schema, times counted from the
+  run's start, each submitted as a scheduled fault;
+- ``chaos``: a seeded random fault schedule, one fault at a time, each healed
+  before the next, everything healed at the end (Jepsen's nemesis);
+- no command: the live terminal panel (:mod:`formation.panel_tui`).
+"""
+
+from __future__ import annotations
+
+import json
+import random
+import sys
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import click
+
+from bus import wire
+from bus.net import NetOptions, zenoh_options
+from formation.panel_client import REQUEST_TIMEOUT_S, PanelClient, PanelError, connect, parse_groups
+
+__all__ = ["CHAOS_KINDS", "chaos_schedule", "cli", "format_status"]
+
+# --------------------------------------------------------------------------- chaos
+
+
+def chaos_schedule(*, seed: int, start: float, interval: float, duration: float, kinds: list[str],
+                   links: list[tuple[int, int]], n_agents: int, dt: float) -> list[tuple[str, dict[str, Any]]]:
+    """A seeded fault schedule: ``(table, entry)`` in the scenario's schema, one fault per ``interval``.
+
+    Each fault lasts 70 % of its interval (healed before the next starts);
+    the last one ends by ``start + duration``. Times are run times [s],
+    rounded to the step ``dt``.
+    """
+    rng = random.Random(seed)
+    out: list[tuple[str, dict[str, Any]]] = []
+
+    def on_grid(t: float) -> float:
+        return float(f"{round(t / dt) * dt:.12g}")
+
+    k = 0
+    while start + (k + 1) * interval <= start + duration + 1e-9:
+        t0, t1 = on_grid(start + k * interval), on_grid(start + (k + 0.7) * interval)
+        kind = rng.choice(kinds)
+        if kind == "drop":
+            a, b = rng.choice(links)
+            out.append(("faults", {"link": [a, b], "kind": "drop", "start": t0, "end": t1}))
+        elif kind == "loss":
+            a, b = rng.choice(links)
+            out.append(("faults", {"link": [a, b], "kind": "loss", "p": round(rng.uniform(0.2, 0.6), 2),
+                                   "start": t0, "end": t1}))
+        elif kind == "delay":
+            a, b = rng.choice(links)
+            out.append(("faults", {"link": [a, b], "kind": "delay", "steps": rng.randint(1, 5),
+                                   "start": t0, "end": t1}))
+        elif kind == "partition":
+            robots = list(range(1, n_agents + 1))
+            rng.shuffle(robots)
+            cut = rng.randint(1, n_agents - 1)
+            group = set(robots[:cut])
+            for a, b in links:
+                if (a in group) != (b in group):
+                    out.append(("faults", {"link": [a, b], "kind": "drop", "start": t0, "end": t1}))
+        elif kind == "kill":
+            out.append(("crashes", {"agent": rng.randint(1, n_agents), "at": t0, "restart": t1, "warm": True}))
+        else:
+            raise PanelError(f"unknown chaos kind {kind!r} (drop, loss, delay, partition, kill)")
+        k += 1
+    return out
+
+
+CHAOS_KINDS = ("drop", "loss", "delay", "partition", "kill")
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def _acknowledge(reply: dict[str, Any], what: str) -> None:
+    if not reply["ok"]:
+        raise PanelError(f"refused: {reply.get('reason', 'no reason given')}")
+    events = (reply.get("data") or {}).get("events", [])
+    click.echo(f"{what}: acknowledged, takes effect at step {reply.get('step')} "
+               f"({len(events)} fault event{'s' if len(events) != 1 else ''})")
+
+
+def _send(ctx: click.Context, op: str, what: str, **args: Any) -> None:
+    with connect(ctx.obj["net"], ctx.obj["run"], ctx.obj["timeout"]) as client:
+        _acknowledge(client.request(op, **args), what)
+
+
+class _PanelGroup(click.Group):
+    """Turns :class:`PanelError` into one line and exit code 1."""
+
+    def invoke(self, ctx: click.Context) -> Any:
+        try:
+            return super().invoke(ctx)
+        except PanelError as exc:
+            raise click.ClickException(str(exc)) from exc
+
+
+@click.group("panel", cls=_PanelGroup, invoke_without_command=True)
+@click.option("--run", "run_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="The run's directory: namespace and endpoint from its run.json (default runs/latest).")
+@click.option("--script", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
+              help="Play the [[faults]], [[crashes]] and [[actuator_faults]] of this TOML file "
+                   "(the scenario's schema, times from the run's start).")
+@click.option("--timeout", type=click.FloatRange(min=0.0, min_open=True), default=REQUEST_TIMEOUT_S,
+              show_default=True, help="Longest wait for the run and for each answer [s].")
+@zenoh_options
+@click.pass_context
+def cli(ctx: click.Context, run_dir: Path | None, script: Path | None, timeout: float,
+        **net_kwargs: object) -> None:
+    """Inject faults into a running `formation run`: one-shot commands, a script, chaos, or (no command) a live panel.
+
+    The panel talks only to the run's orchestrator, which applies each request
+    at a coming step (in lockstep beyond every step already permitted, so the
+    run stays reproducible) or refuses it with a reason.
+    """
+    ctx.ensure_object(dict)
+    ctx.obj.update(net=NetOptions.from_click(net_kwargs), run=run_dir, timeout=timeout)
+    if ctx.invoked_subcommand is not None:
+        if script is not None:
+            raise click.UsageError("--script plays a file; it takes no command")
+        return
+    if script is not None:
+        _play_script(ctx, script)
+        return
+    from formation.panel_tui import run_tui
+
+    with connect(ctx.obj["net"], run_dir, timeout) as client:
+        run_tui(client)
+
+
+def _play_script(ctx: click.Context, script: Path) -> None:
+    try:
+        doc = tomllib.loads(script.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise PanelError(f"{script}: cannot read it as TOML: {exc}") from exc
+    unknown = sorted(set(doc) - set(wire.FAULT_TABLES))
+    if unknown:
+        raise PanelError(f"{script}: unknown key(s) {', '.join(repr(k) for k in unknown)} "
+                         f"(a script holds {', '.join(wire.FAULT_TABLES)})")
+    entries = [(table, entry) for table in wire.FAULT_TABLES for entry in doc.get(table, [])]
+    if not entries:
+        raise PanelError(f"{script}: no [[faults]], [[crashes]] or [[actuator_faults]] to play")
+    with connect(ctx.obj["net"], ctx.obj["run"], ctx.obj["timeout"]) as client:
+        _submit(client, entries, "script", str(script))
+
+
+def _submit(client: PanelClient, entries: list[tuple[str, dict[str, Any]]], source: str, what: str) -> None:
+    """Every entry in one request: all are scheduled, or none (with the reason)."""
+    reply = client.request("schedule", entries=[[table, entry] for table, entry in entries], source=source)
+    if not reply["ok"]:
+        raise PanelError(f"refused: {reply.get('reason')} (nothing of {what} was scheduled)")
+    click.echo(f"{what}: {len(entries)} faults scheduled, the first at step {reply.get('step')}")
+
+
+def _link_cmd(name: str, op: str, help_text: str) -> None:
+    @cli.command(name, help=help_text)
+    @click.argument("a", type=int)
+    @click.argument("b", type=int)
+    @click.pass_context
+    def command(ctx: click.Context, a: int, b: int) -> None:
+        _send(ctx, op, f"{name} {a} {b}", a=a, b=b)
+
+
+_link_cmd("drop", "drop", "Drop link A-B: nothing crosses, both directions, until restore or heal.")
+_link_cmd("restore", "restore", "End every panel fault on link A-B.")
+
+
+@cli.command("loss", help="Lose each message on link A-B with probability P (seeded, as in a scenario).")
+@click.argument("a", type=int)
+@click.argument("b", type=int)
+@click.argument("p", type=click.FloatRange(0.0, 1.0))
+@click.pass_context
+def loss_cmd(ctx: click.Context, a: int, b: int, p: float) -> None:
+    _send(ctx, "loss", f"loss {a} {b} {p:g}", a=a, b=b, p=p)
+
+
+@cli.command("delay", help="Delay link A-B by STEPS steps: it carries the estimates of STEPS steps before.")
+@click.argument("a", type=int)
+@click.argument("b", type=int)
+@click.argument("steps", type=click.IntRange(min=1))
+@click.pass_context
+def delay_cmd(ctx: click.Context, a: int, b: int, steps: int) -> None:
+    _send(ctx, "delay", f"delay {a} {b} {steps}", a=a, b=b, steps=steps)
+
+
+@cli.command("partition", help="Drop every link between the groups, e.g. `partition 1,2 3,4,5` "
+                               "(robots not listed form one more group).")
+@click.argument("groups", nargs=-1, required=True)
+@click.pass_context
+def partition_cmd(ctx: click.Context, groups: tuple[str, ...]) -> None:
+    _send(ctx, "partition", f"partition {' '.join(groups)}", groups=parse_groups(groups))
+
+
+def _robot_cmd(name: str, help_text: str) -> None:
+    @cli.command(name, help=help_text)
+    @click.argument("robot", type=int)
+    @click.pass_context
+    def command(ctx: click.Context, robot: int) -> None:
+        _send(ctx, name, f"{name} {robot}", robot=robot)
+
+
+_robot_cmd("isolate", "Drop every link of robot I.")
+_robot_cmd("kill", "Crash robot I: it is down from the coming step (its process is SIGKILLed).")
+_robot_cmd("stuck", "Stick robot I's actuators: its applied input is 0 (its observer does not know).")
+_robot_cmd("release", "End the panel's actuator faults on robot I.")
+
+
+@cli.command("restart", help="Restart down robot I: warm (a neighbour's estimate) unless --cold.")
+@click.argument("robot", type=int)
+@click.option("--cold", is_flag=True, help="Start from the scenario's initial estimate instead.")
+@click.pass_context
+def restart_cmd(ctx: click.Context, robot: int, cold: bool) -> None:
+    _send(ctx, "restart", f"restart {robot}{' --cold' if cold else ''}", robot=robot, cold=cold)
+
+
+@cli.command("bias", help="Add a bias BX BY ... [m/s] to robot I's applied input (one number per dimension).")
+@click.argument("robot", type=int)
+@click.argument("bias", type=float, nargs=-1, required=True)
+@click.pass_context
+def bias_cmd(ctx: click.Context, robot: int, bias: tuple[float, ...]) -> None:
+    _send(ctx, "bias", f"bias {robot} {' '.join(f'{b:g}' for b in bias)}", robot=robot, bias=list(bias))
+
+
+@cli.command("heal", help="End every panel fault, and restart (warm) every robot a panel killed.")
+@click.pass_context
+def heal_cmd(ctx: click.Context) -> None:
+    _send(ctx, "heal", "heal")
+
+
+@cli.command("status", help="Per-robot table, link states and the faults in force.")
+@click.option("--json", "as_json", is_flag=True, help="The orchestrator's status document as JSON.")
+@click.pass_context
+def status_cmd(ctx: click.Context, as_json: bool) -> None:
+    with connect(ctx.obj["net"], ctx.obj["run"], ctx.obj["timeout"]) as client:
+        doc = client.status()
+    if as_json:
+        click.echo(json.dumps(doc, indent=2))
+        return
+    click.echo("\n".join(format_status(doc)))
+
+
+@cli.command("wait-step", help="Block until the run reaches step K (for scripts).")
+@click.argument("step", type=click.IntRange(min=0))
+@click.pass_context
+def wait_step_cmd(ctx: click.Context, step: int) -> None:
+    with connect(ctx.obj["net"], ctx.obj["run"], ctx.obj["timeout"]) as client:
+        n_steps = client.status()["n_steps"]
+        if step > n_steps:
+            raise PanelError(f"the run ends at step {n_steps}; it never reaches step {step}")
+        now = client.wait_step(step, timeout=max(ctx.obj["timeout"], 3600.0))
+    click.echo(f"the run is at step {now}")
+
+
+@cli.command("chaos", help="A seeded random fault schedule from now on: one fault at a time, each healed "
+                           "before the next, everything healed at the end.")
+@click.option("--seed", type=int, required=True, help="Seed of the schedule (the same seed, the same faults).")
+@click.option("--interval", type=click.FloatRange(min=0.0, min_open=True), default=5.0, show_default=True,
+              help="Seconds of run time between two faults; each lasts 70 % of it.")
+@click.option("--kinds", default="drop,partition,delay,kill", show_default=True,
+              help=f"Comma-separated fault kinds among {', '.join(CHAOS_KINDS)}.")
+@click.option("--duration", type=click.FloatRange(min=0.0, min_open=True), required=True,
+              help="Seconds of run time the chaos lasts, from the coming step.")
+@click.pass_context
+def chaos_cmd(ctx: click.Context, seed: int, interval: float, kinds: str, duration: float) -> None:
+    chosen = [k.strip() for k in kinds.split(",") if k.strip()]
+    bad = [k for k in chosen if k not in CHAOS_KINDS]
+    if bad or not chosen:
+        raise click.BadParameter(f"unknown kind(s) {bad}; choose among {', '.join(CHAOS_KINDS)}",
+                                 param_hint="--kinds")
+    with connect(ctx.obj["net"], ctx.obj["run"], ctx.obj["timeout"]) as client:
+        doc = client.status()
+        dt, links, n_agents = doc["dt"], [(link["a"], link["b"]) for link in doc["links"]], len(doc["robots"])
+        # past the steps the orchestrator may permit before the request lands (lockstep), 0.5 s ahead (real time)
+        start = (doc["permit"] + 2 * doc["permit_window"]) * dt if doc["clock"] == "sim" else doc["t"] + 0.5
+        entries = chaos_schedule(seed=seed, start=start, interval=interval, duration=duration, kinds=chosen,
+                                 links=links, n_agents=n_agents, dt=dt)
+        if not entries:
+            raise PanelError(f"--duration {duration:g} s holds no whole --interval of {interval:g} s")
+        _submit(client, entries, "chaos", f"chaos (seed {seed})")
+
+
+def format_status(doc: dict[str, Any]) -> list[str]:
+    """The status document as a few lines of text: robots, links, faults."""
+    lines = [f"step {doc['step']} of {doc['n_steps']} (t = {doc['t']:g} s, {doc['clock']} clock, "
+             f"schedule version {doc['version']})", "",
+             f"{'robot':>5} {'state':<6} {'step':>6} {'neighbours':<12} {'recv':>7} {'miss':>5} {'stale':>5} "
+             f"{'lost':>5} {'down':>5} {'rej':>4} {'p50 ms':>7} {'p99 ms':>7} {'error m':>8}"]
+    for rid, r in doc["robots"].items():
+        c = r.get("counters", {})
+        lat = r.get("latency_us") or {}
+        state = "down" if r["down"] else ("up" if r.get("alive") else "gone")
+        err = r.get("error")
+        lines.append(
+            f"{rid:>5} {state:<6} {r.get('last_step', '-')!s:>6} "
+            f"{','.join(map(str, r.get('neighbours', []))):<12} {c.get('received', '-')!s:>7} "
+            f"{c.get('missing', '-')!s:>5} {c.get('stale', '-')!s:>5} {c.get('lost', '-')!s:>5} "
+            f"{c.get('down', '-')!s:>5} {sum(c.get('rejected', {}).values()) if c else '-'!s:>4} "
+            f"{lat.get('p50', 0) / 1e3 if lat else 0:>7.2f} {lat.get('p99', 0) / 1e3 if lat else 0:>7.2f} "
+            f"{'-' if err is None else f'{err:.4f}':>8}")
+    lines += ["", "links: " + ", ".join(f"{link['a']}-{link['b']} {link['state']}" for link in doc["links"])]
+    live = [f for f in doc["faults"] if f["source"] != "scenario"]
+    lines.append(f"faults: {len(doc['faults'])} in the schedule, {len(live)} from panels, scripts, chaos "
+                 "or the supervisor")
+    return lines
+
+
+if __name__ == "__main__":  # pragma: no cover
+    cli(sys.argv[1:])

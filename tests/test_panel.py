@@ -1,0 +1,308 @@
+"""End-to-end: the fault panel against real runs, and every applied fault replayable by the simulator.
+
+Each test runs ``formation run`` as real processes on loopback and drives it
+with ``formation panel`` commands (real CLI processes) or the textual panel
+under its headless pilot. Lockstep runs with live faults must be reproduced
+by ``formation sim DIR/replay.toml``: the orchestrator applies every live
+request beyond the steps it has already permitted, so the run is
+deterministic whatever the wall-clock timing of the requests.
+"""
+
+from __future__ import annotations
+
+import html
+import json
+import os
+import signal
+import uuid
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from e2e_helpers import (
+    FormationProcess,
+    cmdline,
+    run_cli,
+    scenario_doc,
+    start_formation,
+    wait_until,
+    write_scenario,
+)
+
+from bus.net import NetOptions
+from experiment.scenario import load
+from formation.panel import chaos_schedule
+from formation.panel_client import PanelClient, PanelError, connect
+from formation.panel_tui import PanelApp, parse_command
+from formation.sim import Trace, simulate
+
+pytestmark = [pytest.mark.e2e, pytest.mark.filterwarnings("ignore::experiment.scenario.TopologyWarning")]
+
+STARTUP_S = 40.0
+N = 4
+
+
+@pytest.fixture
+def launch(tmp_path: Path) -> Iterator[Callable[..., FormationProcess]]:
+    started: list[FormationProcess] = []
+
+    def start(args: list[str], name: str = "formation") -> FormationProcess:
+        proc = start_formation(args, tmp_path / "proc", name=name)
+        started.append(proc)
+        return proc
+
+    yield start
+    for proc in started:
+        proc.cleanup()
+
+
+def unique_ns(tag: str) -> str:
+    return f"p{tag}{uuid.uuid4().hex[:8]}"
+
+
+def start_run(launch: Callable[..., FormationProcess], tmp_path: Path, *, duration: float, clock: str = "sim",
+              extra: list[str] = (), **overrides: object) -> tuple[FormationProcess, Path, Path]:
+    scenario = write_scenario(tmp_path / "s.toml", scenario_doc(duration=duration, **overrides))
+    out = tmp_path / "run"
+    proc = launch(["run", scenario, "--out", out, "--clock", clock, "--no-figures", "--namespace",
+                   unique_ns(clock), *extra])
+    # The run is reachable once run.json names its endpoint and its orchestrator answers.
+    wait_until(lambda: json.loads((out / "run.json").read_text()).get("endpoint")
+               if (out / "run.json").is_file() else None, STARTUP_S, what="run.json with the endpoint")
+    return proc, scenario, out
+
+
+def panel(out: Path, *args: object, timeout: float = 60.0):
+    return run_cli(["panel", "--run", out, *args], timeout=timeout)
+
+
+def assert_replay_reproduces(out: Path) -> None:
+    """formation sim DIR/replay.toml gives the run's own trace and summary (lockstep point robots)."""
+    got = Trace.load(out / "trace.npz")
+    ref = simulate(load(out / "replay.toml"))
+    np.testing.assert_allclose(got.x, ref.x, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(got.xhat, ref.xhat, rtol=0, atol=1e-9)
+    run_summary = json.loads((out / "summary.json").read_text())
+    sim_out = out.parent / "replayed"
+    r = run_cli(["sim", out / "replay.toml", "--out", sim_out, "--no-figures"], timeout=120)
+    assert r.returncode == 0, r.stderr
+    sim_summary = json.loads((sim_out / "summary.json").read_text())
+    for key in ("estimation_error", "centroid_error", "formation_error"):
+        assert abs(run_summary["final"][key] - sim_summary["final"][key]) <= 1e-9, key
+    assert run_summary["settling_time"] == sim_summary["settling_time"]
+
+
+@pytest.mark.timeout(240)
+def test_a_lockstep_run_driven_by_panel_commands_is_reproduced_by_its_replay(
+        launch: Callable[..., FormationProcess], tmp_path: Path) -> None:
+    proc, _, out = start_run(launch, tmp_path, duration=250.0)
+    for args in (["drop", 1, 2], ["wait-step", 600], ["restore", 1, 2], ["partition", "1,2", "3,4"],
+                 ["wait-step", 1200], ["heal"], ["kill", 3], ["wait-step", 1600], ["restart", 3],
+                 ["delay", 2, 3, 4], ["loss", 3, 4, 0.5], ["stuck", 1], ["wait-step", 2200], ["release", 1],
+                 ["heal"]):
+        r = panel(out, *args)
+        assert r.returncode == 0, (args, r.stdout, r.stderr)
+        if args[0] != "wait-step":
+            assert "acknowledged, takes effect at step" in r.stdout, r.stdout
+    assert proc.wait(180) == 0, proc.describe()
+
+    lines = [json.loads(line) for line in (out / "faults.jsonl").read_text().splitlines()]
+    kinds = [(f["event"], f["kind"]) for f in lines]
+    for expected in [("apply", "drop"), ("end", "drop"), ("apply", "crash"), ("end", "restart"),
+                     ("apply", "delay"), ("apply", "loss"), ("apply", "stuck"), ("end", "stuck")]:
+        assert expected in kinds, (expected, kinds)
+    assert all(f["source"] == "panel" for f in lines)
+    assert all(set(f) >= {"wall", "t", "step", "kind", "targets", "params", "source"} for f in lines)
+    # robot 3 really died (SIGKILL) and a fresh process joined at its restart step
+    assert (out / "logs" / "agent_3.restart1.log").is_file()
+    assert "warm restart at step" in (out / "logs" / "agent_3.restart1.log").read_text()
+    replay = load(out / "replay.toml")
+    assert len(replay.schedule.crashes) == 1 and replay.schedule.crashes[0].agent == 3
+    assert_replay_reproduces(out)
+
+
+CRASHES = [{"agent": 3, "at": 1.0, "restart": 2.0},
+           {"agent": 2, "at": 2.5, "restart": 3.5, "warm": False},
+           {"agent": 4, "at": 4.0}]
+
+
+@pytest.mark.timeout(180)
+@pytest.mark.parametrize("estimates", ["zero", "own"])
+def test_scheduled_crashes_with_warm_and_cold_restarts_equal_the_simulator(tmp_path: Path, estimates: str) -> None:
+    doc = scenario_doc(duration=6.0, crashes=CRASHES,
+                       faults=[{"link": [1, 2], "kind": "delay", "steps": 3, "start": 0.5, "end": 4.0}])
+    doc["initial"]["estimates"] = estimates
+    scenario = write_scenario(tmp_path / "s.toml", doc)
+    out = tmp_path / "run"
+    r = run_cli(["run", scenario, "--out", out, "--clock", "sim", "--no-figures", "--namespace", unique_ns("c")],
+                timeout=150)
+    assert r.returncode == 0, r.stderr
+    got, ref = Trace.load(out / "trace.npz"), simulate(load(scenario))
+    np.testing.assert_allclose(got.x, ref.x, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(got.xhat, ref.xhat, rtol=0, atol=1e-9)  # NaN while down, in both
+    assert np.isnan(got.xhat[25, 2]).all() and np.isnan(got.xhat[-1, 3]).all()
+    logs = out / "logs"
+    assert "warm restart at step 40 from robot" in (logs / "agent_3.restart1.log").read_text()
+    assert "cold restart at step 70" in (logs / "agent_2.restart1.log").read_text()
+    assert "down from step 80 by the schedule" in (logs / "agent_4.log").read_text()
+    assert not (logs / "agent_4.restart1.log").exists()
+    status = json.loads((out / "status.json").read_text())
+    assert set(status) == {"1", "2", "3"}  # robot 4 is down at the end: no process to answer
+    recorded = [json.loads(line) for line in (out / "faults.jsonl").read_text().splitlines()]
+    assert {(f["kind"], f["event"], f["source"]) for f in recorded} == {
+        ("delay", "apply", "scenario"), ("delay", "end", "scenario"), ("crash", "apply", "scenario"),
+        ("restart", "end", "scenario")}
+
+
+@pytest.mark.timeout(180)
+def test_a_robot_killed_from_outside_is_restarted_and_the_run_converges(
+        launch: Callable[..., FormationProcess], tmp_path: Path) -> None:
+    proc, _, out = start_run(launch, tmp_path, duration=12.0, clock="real",
+                             extra=["--restart", "on-failure", "--max-restarts", "2"])
+    with connect(NetOptions(), out) as client:
+        client.wait_step(60, STARTUP_S)
+        victim = next(c for c in proc.descendants()
+                      if "agent" in (argv := cmdline(c.pid)) and argv[argv.index("--id") + 1] == "2")
+        os.kill(victim.pid, signal.SIGKILL)
+        # noticed through its liveliness token and the supervisor: robot 2 down, then a new process
+        wait_until(lambda: client.status()["robots"]["2"]["restarts"] == 1, 20.0, what="the restart of robot 2")
+    assert proc.wait(120) == 0, proc.describe()
+    run = json.loads((out / "run.json").read_text())
+    assert run["restarts"] == {"2": 1}
+    assert run["deaths"][0]["robot"] == 2 and run["deaths"][0]["exit_code"] in (-9, 137)
+    supervisor = [json.loads(line) for line in (out / "faults.jsonl").read_text().splitlines()]
+    assert {(f["kind"], f["source"]) for f in supervisor} == {("crash", "supervisor"), ("restart", "supervisor")}
+    assert "warm restart at step" in (out / "logs" / "agent_2.restart1.log").read_text()
+    # it converges as the simulator of the same schedule does (real time: a few percent apart)
+    trace, ref = Trace.load(out / "trace.npz"), simulate(load(out / "replay.toml"))
+    for name in ("estimation_error", "centroid_error", "formation_error"):
+        got, want = trace.errors[name], ref.errors[name]
+        assert got[-1] < 0.2 * got.max() and got[-1] < 1.5 * want[-1] + 0.01, (name, got[-1], want[-1], got.max())
+    crash = load(out / "replay.toml").schedule.crashes[0]
+    assert crash.agent == 2 and crash.warm and crash.restart - crash.at == pytest.approx(1.5)
+    status = json.loads((out / "status.json").read_text())
+    assert status["1"]["counters"]["down"] > 0 or status["3"]["counters"]["down"] > 0  # its neighbours noticed
+
+
+@pytest.mark.timeout(120)
+def test_refused_requests_say_why_in_one_line(launch: Callable[..., FormationProcess], tmp_path: Path) -> None:
+    proc, _, out = start_run(launch, tmp_path, duration=100.0)
+    for args, reason in [(["kill", 9], "robot 9 does not exist (robots are 1..4)"),
+                         (["drop", 1, 3], "there is no link 1-3 in any graph of the scenario"),
+                         (["restart", 2], "robot 2 is not down"),
+                         (["restore", 1, 2], "no panel fault is in force on link 1-2"),
+                         (["bias", 1, 0.1], "a bias needs 2 finite numbers")]:
+        r = panel(out, *args)
+        assert r.returncode == 1, (args, r.stdout, r.stderr)
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("Error: refused: ") and reason in lines[0], (args, lines)
+    r = panel(tmp_path / "nowhere", "status")
+    assert r.returncode == 1 and "run.json" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    proc.proc.send_signal(signal.SIGINT)
+    assert proc.wait(60) == 130
+    r = panel(out, "status")
+    assert r.returncode == 1 and "not running" in r.stderr, r.stderr
+
+
+@pytest.mark.timeout(240)
+def test_scripts_and_chaos_are_scheduled_and_replayable(launch: Callable[..., FormationProcess],
+                                                         tmp_path: Path) -> None:
+    proc, _, out = start_run(launch, tmp_path, duration=150.0)
+    script = tmp_path / "faults.toml"
+    script.write_text('[[faults]]\nlink = [2, 3]\nkind = "loss"\np = 0.4\nstart = 60.0\nend = 70.0\n\n'
+                      '[[crashes]]\nagent = 4\nat = 72.0\nrestart = 75.0\nwarm = false\n\n'
+                      '[[actuator_faults]]\nagent = 1\nkind = "bias"\nbias = [0.05, 0.0]\nstart = 76.0\nend = 80.0\n')
+    r = panel(out, "--script", script)
+    assert r.returncode == 0 and "3 faults scheduled" in r.stdout, (r.stdout, r.stderr)
+    r = panel(out, "chaos", "--seed", 7, "--interval", 5, "--duration", 40, "--kinds", "drop,partition,delay,kill")
+    assert r.returncode == 0 and "faults scheduled" in r.stdout, (r.stdout, r.stderr)
+    # a fault in the past is refused with its reason
+    late = tmp_path / "late.toml"
+    late.write_text('[[faults]]\nlink = [1, 2]\nkind = "drop"\nstart = 0.5\n')
+    r = panel(out, "--script", late)
+    assert r.returncode == 1 and "before the first step still open to changes" in r.stderr, r.stderr
+    assert proc.wait(180) == 0, proc.describe()
+    recorded = [json.loads(line) for line in (out / "faults.jsonl").read_text().splitlines()]
+    assert {f["source"] for f in recorded} == {"script", "chaos"}
+    assert_replay_reproduces(out)
+
+
+def test_chaos_schedules_are_seeded_one_at_a_time_and_healed() -> None:
+    links = [(1, 2), (2, 3), (3, 4), (1, 4)]
+    a = chaos_schedule(seed=3, start=10.0, interval=5.0, duration=30.0, kinds=["drop", "kill", "delay"],
+                       links=links, n_agents=4, dt=0.05)
+    b = chaos_schedule(seed=3, start=10.0, interval=5.0, duration=30.0, kinds=["drop", "kill", "delay"],
+                       links=links, n_agents=4, dt=0.05)
+    assert a == b and len(a) == 6
+    windows = sorted((e.get("start", e.get("at")), e.get("end", e.get("restart"))) for _, e in a)
+    assert all(end <= nxt for (_, end), (nxt, _) in zip(windows, windows[1:], strict=False))  # one at a time
+    assert max(end for _, end in windows) <= 40.0  # healed by the end
+    assert chaos_schedule(seed=4, start=10.0, interval=5.0, duration=30.0, kinds=["drop", "kill", "delay"],
+                          links=links, n_agents=4, dt=0.05) != a
+
+
+def test_the_panel_command_line_parses_every_fault() -> None:
+    assert parse_command("drop 1 2") == ("drop", {"a": 1, "b": 2}, "drop 1 2")
+    assert parse_command("partition 1,2 3,4") == ("partition", {"groups": [[1, 2], [3, 4]]}, "partition 1,2 3,4")
+    assert parse_command("restart 3 --cold")[1] == {"robot": 3, "cold": True}
+    assert parse_command("bias 2 0.1 -0.2")[1] == {"robot": 2, "bias": [0.1, -0.2]}
+    assert parse_command("loss 1 2 0.3")[1] == {"a": 1, "b": 2, "p": 0.3}
+    assert parse_command("delay 1 2 4")[1] == {"a": 1, "b": 2, "steps": 4}
+    for bad, why in [("drop 1", "takes 2 robot ids"), ("fly 1", "unknown command 'fly'"),
+                     ("kill x", "are not robot ids"), ("", "empty command")]:
+        with pytest.raises(ValueError, match=why):
+            parse_command(bad)
+
+
+@pytest.mark.timeout(180)
+def test_the_live_panel_applies_keys_and_commands_and_shows_them(
+        launch: Callable[..., FormationProcess], tmp_path: Path) -> None:
+    import asyncio
+
+    proc, _, out = start_run(launch, tmp_path, duration=30.0, clock="real")
+    shot = {}
+
+    async def drive(client: PanelClient) -> None:
+        app = PanelApp(client, refresh_s=0.2)
+        async with app.run_test(size=(130, 36)) as pilot:
+            async def until(condition, what: str, timeout: float = 20.0) -> None:
+                deadline = asyncio.get_running_loop().time() + timeout
+                while not condition():
+                    if asyncio.get_running_loop().time() > deadline:
+                        raise AssertionError(f"the panel never showed {what}")
+                    await pilot.pause(0.1)
+
+            await until(lambda: app.doc is not None, "a status")
+            await pilot.press("colon", *"drop 1 2", "enter")
+            await until(lambda: any(link["state"] == "dropped" for link in (app.doc or {}).get("links", [])),
+                        "link 1-2 dropped")
+            app.query_one("#robots").focus()
+            await pilot.press("down", "down", "k")  # robot 3, kill
+            await until(lambda: app.doc["robots"]["3"]["down"], "robot 3 down")
+            await pilot.press("colon", *"kill 9", "enter")
+            log = app.query_one("#log")
+            await until(lambda: any("robot 9 does not exist" in str(line) for line in log.lines), "the refusal")
+            shot["svg"] = app.export_screenshot()
+            app.query_one("#robots").focus()
+            await pilot.press("r")  # restart robot 3 (the cursor is still on it)
+            await until(lambda: not app.doc["robots"]["3"]["down"], "robot 3 back up")
+            await pilot.press("h")  # heal: link 1-2 comes back
+            await until(lambda: all(link["state"] != "dropped" for link in app.doc["links"]), "every link up")
+
+    with connect(NetOptions(), out) as client:
+        asyncio.run(drive(client))
+    shown = html.unescape(shot["svg"]).replace("\xa0", " ")  # the SVG writes spaces as &#160;
+    assert "drop 1 2" in shown and "refused: robot 9 does not exist" in shown and "down" in shown
+    proc.proc.send_signal(signal.SIGINT)
+    proc.wait(60)
+    recorded = [json.loads(line) for line in (out / "faults.jsonl").read_text().splitlines()]
+    assert [(f["event"], f["kind"]) for f in recorded if f["source"] == "panel"][:3] == [
+        ("apply", "drop"), ("apply", "crash"), ("end", "restart")]
+
+
+def test_the_panel_without_a_run_fails_in_one_line(tmp_path: Path) -> None:
+    (tmp_path / "run.json").write_text(json.dumps({"state": "completed"}))
+    with pytest.raises(PanelError, match="not running"):
+        with connect(NetOptions(), tmp_path):
+            pass
