@@ -485,7 +485,8 @@ class Orchestrator:
             child = self.children.get(f"robot {i}")
             robots[str(i)] = {"down": i in state.down, "process": child.proc.pid if child else None,
                               "alive": child is not None and child.proc.poll() is None,
-                              "restarts": self.restarts.get(i, 0), "error": errors.get(i), **status.get(str(i), {})}
+                              "restarts": self.restarts.get(i, 0),
+                              "error": None if i in state.down else errors.get(i), **status.get(str(i), {})}
         links = []
         for a, b in sorted({(min(e), max(e)) for _, g in sc.schedule.graphs() for e in g.edges}):
             in_graph = (a, b) in {(min(e), max(e)) for e in state.graph.edges}
