@@ -17,6 +17,7 @@ key                                    content
 ``<ns>/world/proximity/<i>``           robots seen by robot *i*'s range sensor
 ``<ns>/world/truth``                   true state of every robot (recorder)
 ``<ns>/world/tick``                    the world's clock
+``<ns>/world/status``                  the world's status queryable
 ``<ns>/schedule``                      the fault tables in force (orchestrator)
 ``<ns>/faults``                        every applied fault, for the record
 ``<ns>/control``                       start / stop / permit (orchestrator)
@@ -71,6 +72,7 @@ __all__ = [
     "token_pattern",
     "truth_key",
     "validate_namespace",
+    "world_status_key",
 ]
 
 # Characters with a meaning in Zenoh key expressions or selectors:
@@ -198,6 +200,11 @@ def proximity_selector(ns: str, i: int, step: int) -> str:
 def truth_key(ns: str) -> str:
     """The world's true state each step (for the recording): ``<ns>/world/truth``."""
     return f"{_ns(ns)}/world/truth"
+
+
+def world_status_key(ns: str) -> str:
+    """The world's status queryable (its counters): ``<ns>/world/status``."""
+    return f"{_ns(ns)}/world/status"
 
 
 def tick_key(ns: str) -> str:

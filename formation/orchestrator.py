@@ -306,7 +306,19 @@ class Orchestrator:
 
     def _end_info(self) -> dict[str, Any]:
         return {"restarts": {str(i): n for i, n in sorted(self.restarts.items())}, "deaths": self.deaths,
-                "schedule_version": self.desk.version, "faults": len(self.desk.records())}
+                "schedule_version": self.desk.version, "faults": len(self.desk.records()),
+                "world": getattr(self, "world_status", None)}
+
+    def _query_world(self, session: zenoh.Session) -> dict[str, Any] | None:
+        """The world's counters (missing commands, motor-watchdog stops, rejections), or None if it did not answer."""
+        for reply in session.get(keys.world_status_key(self.ns), timeout=3.0):
+            if reply.ok is None:
+                continue
+            try:
+                return wire.decode(reply.ok.payload.to_bytes(), kind="reply").get("data")
+            except wire.MessageError:
+                continue
+        return None
 
     def run(self) -> dict[str, Any]:
         """Run the scenario; returns its summary.
@@ -393,6 +405,7 @@ class Orchestrator:
                 self._monitor(tick_sub.handler, done)
                 status = self._query_status(session)
                 results.write_json(self.out / "status.json", status)
+                self.world_status = self._query_world(session)
             finally:
                 self.stopping = True
                 try:

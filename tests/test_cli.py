@@ -197,3 +197,15 @@ def test_bad_endpoints_and_unusable_directories_are_one_line_errors(tmp_path: Pa
     code, _, err = invoke("sim", "paper", "--out", tmp_path / "file" / "sub")
     assert code == 1 and "cannot use it as the output directory" in err, err
     assert len(err.strip().splitlines()) == 1, err
+
+
+def test_check_names_crashes_and_delays_window_by_window(tmp_path: Path) -> None:
+    doc = scenario_doc(crashes=[{"agent": 3, "at": 1.0, "restart": 2.0}],
+                       faults=[{"link": [1, 2], "kind": "delay", "steps": 3, "start": 0.5, "end": 4.0}])
+    code, out, err = invoke("check", write_scenario(tmp_path / "s.toml", doc))
+    assert code == 0, err
+    assert "from t = 1 s to 2 s (delayed: 1 -> 2 by 3 steps, 2 -> 1 by 3 steps; down: robot 3): 2 edges among " \
+           "the 3 robots up" in out, out
+    assert "1 link fault(s), 1 crash(es)" in out
+    # robots 1, 2, 4 on the ring without 3 are the path 4-1-2: still connected
+    assert "BROKEN" not in out and not err

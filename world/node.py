@@ -91,6 +91,7 @@ class WorldNode(Node):
                          if self.proximity_on else [])
         self.pub_truth = self.publisher(keys.truth_key(ns))
         self.pub_tick = self.publisher(keys.tick_key(ns))
+        self.queryable(keys.world_status_key(ns), self._on_status_query)
         # step -> encoded message, per robot, for the queryables
         self.sent_pose: dict[int, dict[int, bytes]] = {i: {} for i in range(1, self.n + 1)}
         self.sent_prox: dict[int, dict[int, bytes]] = {i: {} for i in range(1, self.n + 1)}
@@ -222,6 +223,12 @@ class WorldNode(Node):
                     self._stale.add(i)
                     self.watchdog += 1
             self.world.step(self.sc.applied_inputs(u, sc.time(k)), dt)
+
+    def _on_status_query(self, query: zenoh.Query) -> None:
+        query.reply(keys.world_status_key(self.ns), wire.encode_reply(True, step=self.step, data=self.counters()))
+
+    def counters(self) -> dict[str, object]:
+        return {"missing_commands": self.missing, "watchdog_stops": self.watchdog, "rejected": dict(self.rejected)}
 
     def report(self) -> str:
         return f"missing commands {self.missing}, watchdog stops {self.watchdog}, rejected {dict(self.rejected)}"
