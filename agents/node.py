@@ -54,7 +54,16 @@ from agents.observer import agent_step
 from bus import keys, wire
 from bus.mailbox import Message, StepBuffer
 from bus.net import NetOptions, install_sigterm_handler, zenoh_options
-from bus.node import Node, NodeError, NodeOptions, StopRun, child_options, load_child_scenario, run_node
+from bus.node import (
+    Node,
+    NodeError,
+    NodeOptions,
+    StopRun,
+    child_options,
+    load_child_scenario,
+    resolve_scenario,
+    run_node,
+)
 from experiment.scenario import Scenario
 from topology.schedule import LinkState, undirected
 
@@ -63,8 +72,10 @@ from topology.schedule import LinkState, undirected
 SUBSCRIBE_LOOKAHEAD_STEPS = 5
 # Lockstep: ask a neighbour's queryable for a step still missing after this long [s].
 QUERY_AFTER_S = 0.25
-# Own encoded estimates kept for the queryable (steps).
-HISTORY_STEPS = 8
+# Own encoded estimates kept for the queryable, and neighbours' estimates kept
+# besides the delays of the schedule (steps): a live delay may start at any step
+# (formation.faultdesk.MAX_LIVE_DELAY_STEPS) and needs the estimates of k - m.
+HISTORY_STEPS = 24
 LATENCY_WINDOW = 4096
 
 _SEND_TIME = struct.Struct("<q")
@@ -152,6 +163,7 @@ class Agent(Node):
         # Subscribe to the neighbours of the first step right away, so they are
         # declared before our alive token (bus.node).
         self.set_subscriptions(self._senders(self._state(opts.join_step or 0), self.i))
+        self._auto_warm: bool | None = None  # a restart's warm flag when joining on our own
 
     # ------------------------------------------------------------------ subscriptions
     def set_subscriptions(self, senders: Iterable[int]) -> None:
@@ -243,7 +255,8 @@ class Agent(Node):
             return
         box = self.inbox.get(j)
         if box is None:
-            box = self.inbox[j] = StepBuffer(wire.MAX_STEP_AHEAD, keep=self.sc.schedule.max_delay + 2)
+            box = self.inbox[j] = StepBuffer(wire.MAX_STEP_AHEAD, keep=max(self.sc.schedule.max_delay,
+                                                                           HISTORY_STEPS) + 2)
         if not box.put(est.step, est.array, self.step):
             self.rejected["step_ahead"] += 1
             return
@@ -300,13 +313,39 @@ class Agent(Node):
     def join_peers(self) -> list[str]:
         """A restarted robot waits for the world, the orchestrator and, in lockstep, its neighbours that are up."""
         out = [keys.WORLD_ROLE, keys.ORCHESTRATOR_ROLE]
-        if self.options.clock == "sim" and self.options.join_step is not None:
-            state = self._state(self.options.join_step)
+        if self.options.clock == "sim" and self.join_step is not None:
+            state = self._state(self.join_step)
             out += [keys.agent_role(j) for j in sorted(self._senders(state, self.i)) if j not in state.down]
         return out
 
+    def auto_join_step(self) -> int:
+        """Started after the run began (a container or host that came back): the step to join at.
+
+        At the restart step of this robot's newest crash in the schedule (the
+        team waits there in lockstep); in real time, the coming step if that
+        has passed. In lockstep with no crash of ours in the schedule, wait for
+        the orchestrator's supervisor to schedule one.
+        """
+        deadline = time.monotonic() + self.options.startup_timeout
+        while True:
+            crashes = [c for c in self.sc.schedule.crashes if c.agent == self.i and c.restart < float("inf")]
+            if crashes:
+                latest = max(crashes, key=lambda c: c.at)
+                self._auto_warm = latest.warm
+                step = next(k for k in range(self.sc.n_steps + 2) if self.sc.time(k) >= latest.restart)
+                if self.options.clock == "real":
+                    step = max(step, self._current_step() + 1)
+                return step
+            if self.options.clock == "real":
+                return self._current_step() + 1
+            if time.monotonic() > deadline:
+                raise NodeError("the run has already started and no restart of this robot is scheduled "
+                                "(start the orchestrator with --restart on-failure)")
+            self.wait_mail(0.2)
+            self.query_run()
+
     def on_schedule(self) -> None:
-        keep = self.sc.schedule.max_delay + 2  # a delayed link needs the estimates of k - m
+        keep = max(self.sc.schedule.max_delay, HISTORY_STEPS) + 2  # a delayed link needs the estimates of k - m
         for box in self.inbox.values():
             box.keep = keep
 
@@ -315,10 +354,10 @@ class Agent(Node):
         return self._desired.at(step)
 
     def loop(self) -> None:
-        if self.options.join_step is None:
+        if self.join_step is None:
             k0, xhat = 0, self.sc.initial_estimate_array()[self.idx]
         else:
-            k0 = self.options.join_step
+            k0 = self.join_step
             if self.options.clock == "real":  # at its restart step, or now if that has passed
                 k0 = max(k0, self._current_step() + 1)
             xhat = self._restart_estimate(k0)
@@ -460,7 +499,8 @@ class Agent(Node):
         """A restarted robot's estimate at step k: a neighbour's (warm) or the initial rule (cold)."""
         sc = self.sc
         source = None
-        if self.options.warm:
+        warm = self.options.warm if self._auto_warm is None else self._auto_warm
+        if warm:
             if self.options.clock == "sim":
                 source = sc.schedule.warm_source(self.i, k, sc.dt)
             else:
@@ -582,10 +622,19 @@ class Agent(Node):
         return f"step {self.step}, counters {self.counters.__dict__}, rejected {dict(self.rejected)}"
 
 
-def main(scenario: Scenario, opts: AgentOptions, net: NetOptions) -> int:
-    """Run one robot until the orchestrator says stop; returns the exit code."""
-    return run_node(f"robot {opts.robot_id}", f"scenario {scenario.name}, clock {opts.clock}", net,
-                    lambda session: Agent(session, scenario, opts, net.namespace))
+def main(spec: str | None, robot: str | None, opts: AgentOptions, net: NetOptions) -> int:
+    """Run one robot until the orchestrator says stop; returns the exit code.
+
+    ``spec`` None: the scenario comes from the orchestrator (``<ns>/scenario``);
+    a file or a built-in name is checked against it.
+    """
+    def make(session: zenoh.Session) -> Agent:
+        sc = resolve_scenario(session, net.namespace, spec, robot, opts.startup_timeout)
+        if not 1 <= opts.robot_id <= sc.n_agents:
+            raise NodeError(f"robot {opts.robot_id} does not exist (robots are 1..{sc.n_agents})")
+        return Agent(session, sc, opts, net.namespace)
+
+    return run_node(f"robot {opts.robot_id}", net, make)
 
 
 @click.command("agent")
@@ -597,19 +646,23 @@ def main(scenario: Scenario, opts: AgentOptions, net: NetOptions) -> int:
               help="Real time: when the robot acts after the world's tick, as a fraction of dt "
                    "(default: spread over 0.1..0.8 by robot id, so robots do not all wake at once).")
 @zenoh_options
-def cli(scenario: str, robot_id: int, clock: str, robot: str | None, step_timeout: float,
+def cli(scenario: str | None, robot_id: int, clock: str, robot: str | None, step_timeout: float,
         max_age: float | None, phase: float | None, startup_timeout: float, parent_pid: int | None,
         join_step: int | None, cold: bool, **net_kwargs: object) -> None:
-    """One robot process: its own Zenoh peer, observer (11) and controller (17)."""
+    """One robot process: its own Zenoh peer, observer (11) and controller (17).
+
+    SCENARIO is a built-in name or a TOML file; without it the robot takes the
+    scenario the orchestrator serves (a robot on another host).
+    """
     install_sigterm_handler()
-    sc = load_child_scenario(scenario, robot)
-    if not 1 <= robot_id <= sc.n_agents:
+    sc = load_child_scenario(scenario, robot)  # a bad file or id fails here, before any session
+    if sc is not None and not 1 <= robot_id <= sc.n_agents:
         raise click.BadParameter(f"robot {robot_id} does not exist (robots are 1..{sc.n_agents})",
                                  param_hint="--id")
-    if join_step is not None and join_step >= sc.n_steps:
+    if sc is not None and join_step is not None and join_step >= sc.n_steps:
         raise click.BadParameter(f"step {join_step} is not before the last step ({sc.n_steps})",
                                  param_hint="--join-step")
     opts = AgentOptions(robot_id=robot_id, clock=clock, step_timeout=step_timeout, max_age=max_age,
                         startup_timeout=startup_timeout, phase=phase, parent_pid=parent_pid,
                         join_step=join_step, warm=not cold)
-    sys.exit(main(sc, opts, NetOptions.from_click(net_kwargs)))
+    sys.exit(main(scenario, robot, opts, NetOptions.from_click(net_kwargs)))

@@ -22,6 +22,8 @@ key                                    content
 ``<ns>/faults``                        every applied fault, for the record
 ``<ns>/control``                       start / stop / permit (orchestrator)
 ``<ns>/panel``                         the orchestrator's queryable for panels
+``<ns>/scenario``                      the orchestrator's queryable serving the
+                                       scenario (text, sha256, robot model)
 ``<ns>/run/*``                         the orchestrator's queryable for
                                        processes joining a running team
 ``<ns>/<state>/<role>``                liveliness tokens: state ``alive``,
@@ -63,6 +65,7 @@ __all__ = [
     "RUN_ITEMS",
     "run_item_key",
     "run_key",
+    "scenario_key",
     "schedule_key",
     "role_of_token",
     "status_key",
@@ -223,6 +226,11 @@ def schedule_key(ns: str) -> str:
 def faults_key(ns: str) -> str:
     """Every applied fault and its end, for the record: ``<ns>/faults``."""
     return f"{_ns(ns)}/faults"
+
+
+def scenario_key(ns: str) -> str:
+    """The orchestrator's queryable serving the run's scenario (text, hash, robot model): ``<ns>/scenario``."""
+    return f"{_ns(ns)}/scenario"
 
 
 def panel_key(ns: str) -> str:

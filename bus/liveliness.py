@@ -24,6 +24,7 @@ class TokenWatch:
         self._cond = threading.Condition()
         self.alive: set[str] = set()
         self.left: list[str] = []
+        self._left_at: dict[str, float] = {}
         self._on_change = on_change
         self._sub = session.liveliness().declare_subscriber(pattern, self._on, history=True)
 
@@ -32,15 +33,22 @@ class TokenWatch:
         with self._cond:
             if sample.kind == zenoh.SampleKind.PUT:
                 self.alive.add(key)
+                self._left_at.pop(key, None)
             else:
                 self.alive.discard(key)
                 self.left.append(key)
+                self._left_at[key] = time.monotonic()
             self._cond.notify_all()
         if self._on_change is not None:
             self._on_change()  # e.g. wake a waiting main thread; it must not do more
 
     def __contains__(self, key: str) -> bool:
         return key in self.alive
+
+    def gone_since(self, key: str) -> float | None:
+        """When ``key`` left (``time.monotonic()``), if it was seen and is gone now; else None."""
+        with self._cond:
+            return self._left_at.get(key)
 
     def wait_for(self, keys: Iterable[str], timeout: float,
                  abort: Callable[[], bool] | None = None) -> set[str]:

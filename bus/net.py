@@ -63,6 +63,7 @@ from bus.keys import adminspace_pattern, validate_namespace
 
 __all__ = [
     "DEFAULT_LISTEN",
+    "LEASE_MS",
     "NET_OPTION_NAMES",
     "NetOptions",
     "free_tcp_port",
@@ -80,6 +81,12 @@ __all__ = [
 #: only, ephemeral port. (Zenoh's own peer default is ``tcp/[::]:0``, every
 #: interface.)
 DEFAULT_LISTEN: Final = ("tcp/127.0.0.1:0",)
+
+#: Session lease [ms] unless the config file sets one: a peer silent this long is
+#: dropped, its liveliness tokens with it. Zenoh sends keep-alives every lease / 4
+#: (``transport/link/tx/keep_alive``, default 4), so a peer that stops (a killed
+#: host, a partition) is noticed within 1.5-2 s; Zenoh's default is 10 s.
+LEASE_MS: Final = 2000
 
 #: Keyword names :func:`zenoh_options` adds to a click command.
 NET_OPTION_NAMES: Final = ("namespace", "listen", "connect", "zenoh_config", "gossip")
@@ -255,8 +262,8 @@ def make_config(opts: NetOptions, *, adminspace: bool = False) -> zenoh.Config:
     Order: the config file (if any), then the keys the file leaves at Zenoh's
     default are set: ``mode: "peer"``, ``scouting/multicast/enabled: false``,
     ``listen/endpoints`` :data:`DEFAULT_LISTEN`; then explicit options override
-    the file: ``listen``, ``connect``, ``gossip=False``. The lease is left at
-    Zenoh's default (10 s).
+    the file: ``listen``, ``connect``, ``gossip=False``. The lease is
+    :data:`LEASE_MS` unless the file sets it.
 
     Parameters
     ----------
@@ -290,6 +297,9 @@ def make_config(opts: NetOptions, *, adminspace: bool = False) -> zenoh.Config:
         _insert(conf, "mode", "peer")
     if unset("scouting/multicast/enabled"):
         _insert(conf, "scouting/multicast/enabled", False)
+    if unset("transport/link/tx/lease"):
+        # A vanished peer (a killed host, a cut network) is noticed in 1-2 s, not Zenoh's default 10 s.
+        _insert(conf, "transport/link/tx/lease", LEASE_MS)
     if opts.listen:
         _insert(conf, "listen/endpoints", list(opts.listen))
     elif unset("listen/endpoints"):

@@ -42,6 +42,7 @@ traceback.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import resource
 import sys
@@ -58,7 +59,7 @@ from bus import keys, wire
 from bus.liveliness import TokenWatch
 from bus.mailbox import Mailbox, Message
 from bus.net import NetOptions, open_session
-from experiment.scenario import Scenario, ScenarioError, load
+from experiment.scenario import Scenario, ScenarioError, load, loads
 
 __all__ = [
     "CONTROL_MAX_BYTES",
@@ -70,14 +71,21 @@ __all__ = [
     "StopRun",
     "child_options",
     "cpu_report",
+    "fetch_scenario",
     "load_child_scenario",
+    "resolve_scenario",
     "run_node",
+    "scenario_digest",
 ]
 
 Clock = Literal["sim", "real"]
 
 #: Size limit of a control message (start carries a few parameters).
 CONTROL_MAX_BYTES = 65536
+
+#: A node with no parent process (on another host) stops once the orchestrator's
+#: alive token has been gone this long [s]: a little more than the session lease.
+ORCHESTRATOR_GRACE_S = 2.5
 
 
 class StopRun(Exception):
@@ -194,6 +202,7 @@ class Node:
         self.base, self.sc = scenario, scenario
         self.schedule_version = 0  # version 0 is the scenario's own tables
         self.permit = -1
+        self.permit_version = 0  # the schedule version a permit needs
         self.label = keys.role_label(role)
         self.mailbox = Mailbox()
         self.parent = ParentWatch(options.parent_pid)
@@ -201,6 +210,7 @@ class Node:
         self.start: dict[str, Any] | None = None
         self.stop_requested = False
         # A joiner's step counts from where it joins: messages of the team's steps are not "ahead".
+        self.join_step = options.join_step
         self.step = options.join_step or 0
         # express=False (the default): Zenoh batches what is queued back to back.
         self.congestion = (zenoh.CongestionControl.BLOCK if options.clock == "sim"
@@ -265,6 +275,12 @@ class Node:
         """Prefix of the rejection reasons of a mailbox source (``"pose_"`` for ``pose``)."""
         return f"{source}_"
 
+    def describe(self) -> str:
+        """The second line of the node's log: what it runs."""
+        sc = self.base
+        digest = scenario_digest(sc.text)[:12] + "..." if sc.text else "no text"
+        return f"scenario {sc.name} (sha256 {digest}), robot {sc.world.robot}, clock {self.options.clock}"
+
     def report(self) -> str:
         """The node's counters, for the last line of its log."""
         return f"step {self.step}, rejected {dict(self.rejected)}"
@@ -291,7 +307,10 @@ class Node:
         if msg["cmd"] == "start":
             self.start = msg
         elif msg["cmd"] == "permit":
-            self.permit = max(self.permit, msg["step"])
+            if msg["step"] > self.permit:
+                self.permit = msg["step"]
+                version = msg.get("params", {}).get("schedule", 0)
+                self.permit_version = version if isinstance(version, int) else 0
         else:
             self.stop_requested = True
 
@@ -323,18 +342,24 @@ class Node:
         NodeError
             When no permit for ``step`` comes within ``startup_timeout``.
         """
-        if self.permit >= step:
+        if self.permit >= step and self.schedule_version >= self.permit_version:
             return
         deadline = time.monotonic() + self.options.startup_timeout
-        while self.permit < step:
+        while self.permit < step or self.schedule_version < self.permit_version:
             if time.monotonic() > deadline:
                 raise NodeError(f"no permit for step {step} after {self.options.startup_timeout:g} s "
-                                f"(the orchestrator allows up to step {self.permit})")
-            self.wait_mail(0.2, {"control": 1})
+                                f"(the orchestrator allows up to step {self.permit}, schedule version "
+                                f"{self.permit_version}; this process has version {self.schedule_version})")
+            self.wait_mail(0.2, {"control": 1} if self.permit < step else {"schedule": 1})
 
     def check_parent(self) -> None:
+        """Stop when the process that spawned us is gone, or (no parent: another host) the orchestrator is."""
         if self.parent.gone():
             raise StopRun("parent process is gone")
+        if self.parent.parent_pid is None:
+            left = self.alive.gone_since(keys.token_key(self.ns, "alive", keys.ORCHESTRATOR_ROLE))
+            if left is not None and time.monotonic() - left > ORCHESTRATOR_GRACE_S:
+                raise StopRun(f"the orchestrator is gone (no sign of it for {ORCHESTRATOR_GRACE_S:g} s)")
 
     def wait_mail(self, timeout: float, wanted: dict[str, int] | None = None) -> None:
         """Wait for mail (see :meth:`bus.mailbox.Mailbox.wait`), process it, stop if told to.
@@ -365,12 +390,28 @@ class Node:
     def run(self) -> None:
         """Alive, handshake (or join), the loop, linger (module docstring)."""
         self.declare_token("alive")
-        if self.options.join_step is None:
+        if self.join_step is None:
             self.handshake()
         else:
             self.join()
         self.loop()
         self.linger()
+
+    def query_run(self, timeout: float = 2.0) -> bool:
+        """Take start, schedule and permit from the orchestrator's ``<ns>/run/*``; whether the run has started."""
+        for reply in self.session.get(keys.run_key(self.ns), timeout=timeout):
+            if reply.ok is None:
+                continue
+            payload = reply.ok.payload.to_bytes()
+            if str(reply.ok.key_expr) == keys.run_item_key(self.ns, "schedule"):
+                self._on_schedule(payload)
+            else:
+                self._on_control(payload)  # start and permit
+        return self.start is not None
+
+    def auto_join_step(self) -> int:
+        """A process that finds the run already started joins it at this step (:meth:`handshake`)."""
+        raise NodeError("the run has already started, and this process cannot join a running team")
 
     def join_peers(self) -> Iterable[str]:
         """Roles a joining process waits for: by default every peer."""
@@ -385,22 +426,15 @@ class Node:
             When a peer or the orchestrator's answer does not come within ``startup_timeout``.
         """
         timeout = self.options.startup_timeout
-        self._wait_alive(self.join_peers(), timeout)
+        self._wait_alive([keys.ORCHESTRATOR_ROLE], timeout)
         deadline = time.monotonic() + timeout
-        while self.start is None:
-            for reply in self.session.get(keys.run_key(self.ns), timeout=min(2.0, timeout)):
-                if reply.ok is None:
-                    continue
-                payload = reply.ok.payload.to_bytes()
-                if str(reply.ok.key_expr) == keys.run_item_key(self.ns, "schedule"):
-                    self._on_schedule(payload)
-                else:
-                    self._on_control(payload)  # start and permit
-            if self.start is None:
-                if time.monotonic() > deadline:
-                    raise NodeError(f"the orchestrator did not answer on {keys.run_key(self.ns)} "
-                                    f"after {timeout:g} s")
-                self.wait_mail(0.2)
+        while not self.query_run(min(2.0, timeout)):
+            if time.monotonic() > deadline:
+                raise NodeError(f"the orchestrator did not answer on {keys.run_key(self.ns)} "
+                                f"after {timeout:g} s")
+            self.wait_mail(0.2)
+        # the peers that are up by the schedule in force now (not the scenario's: a panel may have killed one)
+        self._wait_alive(self.join_peers(), max(deadline - time.monotonic(), 1.0))
         if self.options.clock == "real":
             self.step = max(self.step, int((time.time() - float(self.start["t"])) // self.sc.dt))
         self.declare_token("ready")
@@ -424,6 +458,15 @@ class Node:
         """
         timeout = self.options.startup_timeout
         self._wait_alive(self.peers(), timeout)
+        if self.query_run(min(2.0, timeout)):
+            # Started by hand or by a container runtime after the run began (a host that
+            # came back): join the running team instead of waiting for a start.
+            self.join_step = self.auto_join_step()
+            self.step = max(self.step, self.join_step)
+            print(f"{self.label}: the run has already started; joining it at step {self.join_step}",
+                  file=sys.stderr, flush=True)
+            self.declare_token("ready")
+            return
         self.declare_token("ready")
         deadline = time.monotonic() + timeout
         while self.start is None or not self.ready_to_start():
@@ -453,23 +496,85 @@ class Node:
                 pass  # already gone with the session
 
 
-def run_node(label: str, about: str, net: NetOptions, make_node: Callable[[zenoh.Session], Node]) -> int:
+def scenario_digest(text: str) -> str:
+    """The sha256 of a scenario's text: how processes on other hosts agree they run the same scenario."""
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def fetch_scenario(session: zenoh.Session, namespace: str, timeout: float, *, have_file: bool = False
+                   ) -> dict[str, Any]:
+    """The scenario the orchestrator serves on ``<ns>/scenario``: ``{"text", "sha256", "robot", "source"}``.
+
+    Raises
+    ------
+    NodeError
+        When no orchestrator answers within ``timeout`` or the answer is malformed.
+    """
+    deadline = time.monotonic() + timeout
+    while True:
+        for reply in session.get(keys.scenario_key(namespace), timeout=min(2.0, timeout)):
+            if reply.ok is None:
+                continue
+            try:
+                data = wire.decode(reply.ok.payload.to_bytes(), kind="reply").get("data") or {}
+            except wire.MessageError as exc:
+                raise NodeError(f"the orchestrator's scenario is not a valid reply: {exc}") from exc
+            if not all(isinstance(data.get(k), str) for k in ("text", "sha256", "source")):
+                raise NodeError("the orchestrator's scenario reply lacks text, sha256 or source")
+            if scenario_digest(data["text"]) != data["sha256"]:
+                raise NodeError("the orchestrator's scenario does not match its own sha256")
+            return data
+        if time.monotonic() > deadline:
+            hint = "" if have_file else "; give SCENARIO, or --connect to the orchestrator"
+            raise NodeError(f"no sign of the orchestrator after {timeout:g} s (nothing answered on "
+                            f"{keys.scenario_key(namespace)}{hint})")
+        time.sleep(0.2)
+
+
+def resolve_scenario(session: zenoh.Session, namespace: str, spec: str | None, robot: str | None,
+                     timeout: float) -> Scenario:
+    """A node's scenario: fetched from the orchestrator (``spec`` None), or ``spec`` checked against it.
+
+    Raises
+    ------
+    NodeError
+        When none is served, it does not parse, or ``spec`` differs from the orchestrator's.
+    """
+    served = fetch_scenario(session, namespace, timeout, have_file=spec is not None)
+    try:
+        if spec is None:
+            model = robot or (served.get("robot") if served.get("robot") in ("unicycle", "point") else None)
+            return loads(served["text"], f"{served['source']} (from the orchestrator)", model)
+        sc = load(spec, robot=robot)
+    except ScenarioError as exc:
+        raise NodeError(str(exc)) from exc
+    mine = scenario_digest(sc.text)
+    if mine != served["sha256"]:
+        raise NodeError(f"{spec} is not the scenario the orchestrator runs (sha256 {mine[:12]}... here, "
+                        f"{served['sha256'][:12]}... there); give no SCENARIO to take the orchestrator's")
+    return sc
+
+
+def run_node(label: str, net: NetOptions, make_node: Callable[[zenoh.Session], Node]) -> int:
     """A node process's life: first log line, session, run, report, close; returns the exit code.
 
-    0 when the node was told to stop (or its parent went), 1 on a
-    :class:`NodeError` or when the session cannot open, 130 on Ctrl-C; each
-    expected end is one line on stderr.
+    ``make_node(session)`` builds the node (it may fetch the scenario first,
+    :func:`resolve_scenario`). 0 when the node was told to stop (or its
+    parent, or the orchestrator, went), 1 on a :class:`NodeError` or when the
+    session cannot open, 130 on Ctrl-C; each expected end is one line on stderr.
     """
-    print(f"{label}: pid {os.getpid()}, {about}, namespace {net.namespace}", file=sys.stderr, flush=True)
+    print(f"{label}: pid {os.getpid()}, namespace {net.namespace}", file=sys.stderr, flush=True)
     try:
         session = open_session(net)
     except (ValueError, zenoh.ZError) as exc:
         print(f"{label}: error: cannot open the Zenoh session: {exc}", file=sys.stderr)
         return 1
     code = 0
+    node: Node | None = None
     with session:
-        node = make_node(session)
         try:
+            node = make_node(session)
+            print(f"{label}: {node.describe()}", file=sys.stderr, flush=True)
             node.run()
         except StopRun as exc:
             print(f"{label}: {exc}", file=sys.stderr)
@@ -480,9 +585,10 @@ def run_node(label: str, about: str, net: NetOptions, make_node: Callable[[zenoh
             print(f"{label}: interrupted", file=sys.stderr)
             code = 130
         finally:
-            if node.start is not None:  # counters mean something once the run started
-                print(f"{label}: {node.report()}; {cpu_report()}", file=sys.stderr, flush=True)
-            node.close()
+            if node is not None:
+                if node.start is not None:  # counters mean something once the run started
+                    print(f"{label}: {node.report()}; {cpu_report()}", file=sys.stderr, flush=True)
+                node.close()
     return code
 
 
@@ -492,7 +598,7 @@ def run_node(label: str, about: str, net: NetOptions, make_node: Callable[[zenoh
 def child_options(func: Callable[..., Any]) -> Callable[..., Any]:
     """The command-line options every node (robot, world) shares, besides the Zenoh ones."""
     options = [
-        click.argument("scenario", required=False, default="paper"),
+        click.argument("scenario", required=False, default=None),
         click.option("--clock", type=click.Choice(["sim", "real"]), default="real", show_default=True,
                      help="sim: lockstep, deterministic; real: wall-clock fixed-rate loops (as `formation run`)."),
         click.option("--robot", type=click.Choice(["unicycle", "point"]), default=None,
@@ -515,8 +621,11 @@ def child_options(func: Callable[..., Any]) -> Callable[..., Any]:
     return func
 
 
-def load_child_scenario(spec: str, robot: str | None) -> Scenario:
-    """A node's scenario, with the command line's robot override; errors become one-line click errors."""
+def load_child_scenario(spec: str | None, robot: str | None) -> Scenario | None:
+    """A node's scenario file, with the command line's robot override, read before anything opens (None:
+    it will come from the orchestrator); errors become one-line click errors."""
+    if spec is None:
+        return None
     try:
         return load(spec, robot=robot)
     except ScenarioError as exc:

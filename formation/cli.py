@@ -173,6 +173,30 @@ def plot(run_dir: Path) -> None:
         raise click.ClickException(str(exc)) from exc
 
 
+@main.command()
+@click.argument("run_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--out", "out", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="The file to write (default RUN_DIR/foxglove.mcap).")
+def export(run_dir: Path, out: Path | None) -> None:
+    """Write a run's or a sim's channels as Foxglove decodes them (3-D scene, errors, faults) to an MCAP file.
+
+    Open the file in Foxglove with docs/foxglove-layout.json. Every channel has
+    a schema (protobuf foxglove.* messages, or JSON with a JSON schema), and
+    every message is decoded back before the command says it is done.
+    """
+    from formation.foxglove import check
+    from formation.foxglove import export as export_run
+    from formation.results import OutDirError
+
+    try:
+        path = export_run(run_dir, out)
+        counts = check(path)
+    except (OutDirError, ScenarioError, ValueError) as exc:
+        raise click.ClickException(str(exc)) from exc
+    click.echo(f"wrote {path}: {sum(counts.values())} messages on {len(counts)} channels, every one decoded "
+               "with its schema")
+
+
 @main.command("run")
 @SCENARIO
 @click.option("--out", "out", type=click.Path(path_type=Path), default=Path("runs/latest"),
@@ -199,11 +223,14 @@ def plot(run_dir: Path) -> None:
                    "restarted warm and the run goes on; never: it fails the run.")
 @click.option("--max-restarts", type=click.IntRange(min=0), default=3, show_default=True,
               help="With --restart on-failure: restarts per robot at most.")
+@click.option("--spawn", type=click.Choice(["local", "none"]), default="local", show_default=True,
+              help="local: spawn the world and the robots here; none: spawn nothing, serve the scenario and wait "
+                   "for them to come from any host (it prints the command for each).")
 @click.option("--no-figures", is_flag=True, help="Skip the PNG figures.")
 @zenoh_options
 def run_cmd(scenario: str, out: Path, clock: str, robot: str | None, step_timeout: float,
             max_age: float | None, startup_timeout: float, links: str, restart: str, max_restarts: int,
-            no_figures: bool, **net_kwargs: object) -> None:
+            spawn: str, no_figures: bool, **net_kwargs: object) -> None:
     """Run SCENARIO as a distributed system: a world process and one process per robot over Zenoh."""
     from formation.orchestrator import RunError, RunOptions, describe_partial, run
     from formation.progress import Progress
@@ -212,7 +239,7 @@ def run_cmd(scenario: str, out: Path, clock: str, robot: str | None, step_timeou
     _load(scenario, robot)  # report scenario errors and topology warnings before spawning anything
     opts = RunOptions(clock=clock, robot=robot, step_timeout=step_timeout, startup_timeout=startup_timeout,
                       max_age=max_age, figures=not no_figures, links=links, restart=restart,
-                      max_restarts=max_restarts)
+                      max_restarts=max_restarts, spawn=spawn)
     bar = Progress(f"run ({clock} clock)")
 
     def progress(done: int, total: int) -> None:

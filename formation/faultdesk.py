@@ -14,17 +14,18 @@ Requests (``op`` and ``args``), as ``formation panel`` sends them:
 
 =========================  =====================================================
 ``drop a b``               link a-b carries nothing (both directions)
-``restore a b``            end every panel fault on link a-b
+``restore a b``            end every live fault on link a-b (any not from the
+                           scenario: a panel's, a script's, chaos's)
 ``loss a b p``             each message on a-b is lost with probability p
 ``delay a b steps``        a-b carries the estimates of ``steps`` steps before
 ``partition groups``       drop every link between groups (robots not listed
                            form one more group)
 ``isolate i``              drop every link of robot i
-``heal``                   end every panel fault; restart robots a panel killed
+``heal``                   end every live fault; restart robots killed live
 ``kill i``                 crash robot i (its process is SIGKILLed)
 ``restart i [cold]``       restart a down robot (warm unless ``cold``)
 ``stuck i`` / ``bias i v`` actuator faults on robot i's applied input
-``release i``              end the panel's actuator faults on robot i
+``release i``              end the live actuator faults on robot i
 ``schedule table entry``   an entry in the scenario's schema with its own
                            times (scripts, chaos); its start must be ahead
 =========================  =====================================================
@@ -41,7 +42,15 @@ from typing import Any
 from experiment.scenario import FAULT_TABLES, Scenario, ScenarioError
 from topology.schedule import undirected
 
-__all__ = ["Applied", "Event", "FaultDesk", "Refused", "panel_link_kinds"]
+__all__ = ["MAX_LIVE_DELAY_STEPS", "PANEL_OPS", "Applied", "Event", "FaultDesk", "Refused"]
+
+#: The requests a panel, a script or chaos may send (``crashed`` is the supervisor's own).
+PANEL_OPS = frozenset({"drop", "restore", "loss", "delay", "partition", "isolate", "heal", "kill", "restart",
+                       "stuck", "bias", "release", "schedule"})
+
+#: The longest delay a live request may set [steps]: the robots keep this many steps of
+#: their own and their neighbours' estimates, so a delay that starts now finds what it needs.
+MAX_LIVE_DELAY_STEPS = 20
 
 
 class Refused(ValueError):
@@ -95,10 +104,6 @@ class _Record:
     table: str
     entry: dict[str, Any]
     source: str
-
-
-def panel_link_kinds() -> tuple[str, ...]:
-    return ("drop", "loss", "delay")
 
 
 class FaultDesk:
@@ -171,9 +176,12 @@ class FaultDesk:
         except ScenarioError as exc:
             self._restore(before)
             raise Refused(str(exc)) from exc
-        if events:
+        if events or self._records_changed(before):
             self.version += 1
         return Applied(step, events)
+
+    def _records_changed(self, before: tuple[list[_Record], int]) -> bool:
+        return [(r.id, r.entry) for r in before[0]] != [(r.id, r.entry) for r in self._records]
 
     def _snapshot(self) -> tuple[list[_Record], int]:
         return [dataclasses.replace(r, entry=dict(r.entry)) for r in self._records], self._next_id
@@ -252,8 +260,8 @@ class FaultDesk:
 
     def _op_delay(self, args: dict[str, Any], step: int, t: float, source: str) -> list[Event]:
         m = args.get("steps")
-        if isinstance(m, bool) or not isinstance(m, int) or m < 1:
-            raise Refused(f"delay {m!r} is not a whole number of steps >= 1")
+        if isinstance(m, bool) or not isinstance(m, int) or not 1 <= m <= MAX_LIVE_DELAY_STEPS:
+            raise Refused(f"delay {m!r} is not a whole number of steps in 1..{MAX_LIVE_DELAY_STEPS}")
         return [self._apply("faults", self._link_fault(args, t, "delay", steps=m), step, t, source)]
 
     def _op_restore(self, args: dict[str, Any], step: int, t: float, source: str) -> list[Event]:
@@ -345,9 +353,12 @@ class FaultDesk:
             events += [self._end(r, step, t, source) for r in self._open(table, t) if r.source != "scenario"]
         events += [self._end(r, step, t, source, warm=True) for r in self._open("crashes", t)
                    if r.source != "scenario"]
-        # entries a panel scheduled to start later are dropped: after heal nothing of the panel's remains
+        # entries a panel scheduled to start later are cancelled: after heal nothing of the panel's remains
         for r in [r for r in self._records if r.source != "scenario" and _times(r.table, r.entry)[0] > t]:
             self._records.remove(r)
+            start, _ = _times(r.table, r.entry)
+            events.append(Event(r.id, "end", source, r.table, {**r.entry, "cancelled": True},
+                                _step(start, self.base.dt), start))
         return events
 
     # -- scheduled entries (scripts, chaos)

@@ -53,10 +53,11 @@ import zenoh
 from bus import keys, wire
 from bus.liveliness import TokenWatch
 from bus.net import NetOptions, listen_port, local_endpoint, open_session
+from bus.node import scenario_digest
 from bus.recording import Recorder, ZenohRecorder
 from experiment.scenario import BUILTIN, dumps, load
 from formation import results
-from formation.faultdesk import Event, FaultDesk, Refused
+from formation.faultdesk import PANEL_OPS, Event, FaultDesk, Refused
 from formation.results import OutDirError
 
 __all__ = ["Orchestrator", "Outcome", "RunError", "RunOptions", "describe_partial", "role_names", "run"]
@@ -93,6 +94,7 @@ class RunOptions:
     links: Literal["mesh", "neighbours"] = "mesh"
     restart: Literal["never", "on-failure"] = "never"
     max_restarts: int = 3
+    spawn: Literal["local", "none"] = "local"
 
 
 @dataclass
@@ -173,7 +175,7 @@ class Orchestrator:
         self.permit = -1
         self.restarts: dict[int, int] = {}
         self.deaths: list[dict[str, Any]] = []  # robots that died on their own
-        self._pending = self.desk.scenario_events()  # the scenario's faults, recorded as the run reaches them
+        self._recorded_scenario: set[tuple[int, str]] = set()  # scenario events already on the record
         self._spawned_for: set[tuple[int, float]] = set()  # (robot, restart time) already spawned
         self._nets: dict[str, NetOptions] = {}
 
@@ -390,15 +392,23 @@ class Orchestrator:
             # Progress needs only the newest tick: a native ring of one, polled by the
             # monitor, runs no Python per tick (the recorder has every one).
             tick_sub = session.declare_subscriber(keys.tick_key(ns), zenoh.handlers.RingChannel(1))
-            # Panel requests wait in a channel for the monitor loop (callbacks do no work).
-            self.panel_q = session.declare_queryable(keys.panel_key(ns), zenoh.handlers.FifoChannel(64))
+            # Panel requests wait in a ring for the monitor loop (callbacks do no work; a
+            # ring never blocks Zenoh's network thread, a flood of requests only drops the oldest).
+            self.panel_q = session.declare_queryable(keys.panel_key(ns), zenoh.handlers.RingChannel(64))
             self._run_replies: dict[str, bytes] = {}
             run_q = session.declare_queryable(keys.run_key(ns), self._on_run_query)
+            self._scenario_reply = wire.encode_reply(True, data={
+                "text": self.sc.text, "sha256": scenario_digest(self.sc.text), "robot": self.sc.world.robot,
+                "source": self.sc.source})
+            scenario_q = session.declare_queryable(keys.scenario_key(ns), self._on_scenario_query)
             alive = TokenWatch(session, keys.token_pattern(ns, "alive"))
             ready = TokenWatch(session, keys.token_pattern(ns, "ready"))
             done = TokenWatch(session, keys.token_pattern(ns, "done"))
             try:
-                self.spawn_all(listen[0])
+                if self.opts.spawn == "local":
+                    self.spawn_all(listen[0])
+                else:
+                    self._announce(listen)
                 self._wait_tokens(alive, "alive", "come alive", self.opts.startup_timeout)
                 self._wait_tokens(ready, "ready", "get ready", self.opts.startup_timeout)
                 self._start()
@@ -415,7 +425,7 @@ class Orchestrator:
                 _stop_children([*self.children.values()])
                 for w in (alive, ready, done):
                     w.close()
-                for entity in (tick_sub, self.panel_q, run_q, token):
+                for entity in (tick_sub, self.panel_q, run_q, scenario_q, token):
                     entity.undeclare()
                 zrec.stop()
                 self._faults_log.close()
@@ -423,6 +433,21 @@ class Orchestrator:
         return status
 
     # ------------------------------------------------------------------ faults
+    def _on_scenario_query(self, query: zenoh.Query) -> None:
+        query.reply(keys.scenario_key(self.ns), self._scenario_reply)
+
+    def _announce(self, listen: tuple[str, ...]) -> None:
+        """--spawn none: say how to start each process (on this host or any other)."""
+        shown = ", ".join(listen)
+        reach = listen[0].replace("0.0.0.0", "THIS-HOST").replace("[::]", "THIS-HOST")
+        common = f"--connect {reach} --namespace {self.ns} --clock {self.opts.clock}"
+        lines = [f"orchestrator: listening on {shown}, namespace {self.ns}; spawning nothing. Start, on any host:",
+                 f"  formation world {common}"]
+        lines += [f"  formation agent --id {i} {common}" for i in range(1, self.sc.n_agents + 1)]
+        lines.append("(each takes the scenario from the orchestrator; add --listen tcp/0.0.0.0:PORT on a host "
+                     "that other peers must reach)")
+        print("\n".join(lines), file=sys.stderr, flush=True)
+
     def _on_run_query(self, query: zenoh.Query) -> None:
         # Cached bytes only: a callback does no work.
         for item, payload in list(self._run_replies.items()):
@@ -436,7 +461,9 @@ class Orchestrator:
 
     def _grant(self, step: int) -> None:
         self.permit = step
-        payload = wire.encode_control("permit", step=step)
+        # The schedule version the permit was granted under: a process holds the
+        # permit back until it has that version (the two travel on separate keys).
+        payload = wire.encode_control("permit", step=step, params={"schedule": self.desk.version})
         self._run_replies["permit"] = payload
         self.pub_ctl.put(payload)
 
@@ -462,6 +489,10 @@ class Orchestrator:
         """One request: applied (``ok`` with the step it takes effect at) or refused with its reason."""
         if op == "status":
             return wire.encode_reply(True, step=max(self.last_step, 0), data=self.status_doc())
+        if op == "record":
+            return self._record_network(args)
+        if op not in PANEL_OPS:
+            return wire.encode_reply(False, reason=f"unknown request {op!r}")
         step = self.apply_step()
         if step > self.sc.n_steps and op != "schedule":
             return wire.encode_reply(False, reason=f"the run ends at step {self.sc.n_steps}; nothing left to change")
@@ -485,6 +516,24 @@ class Orchestrator:
                 reply = wire.encode_reply(False, reason=f"bad request: {exc}")
             query.reply(keys.panel_key(self.ns), reply)
             query.drop()
+
+    def _record_network(self, args: dict[str, Any]) -> bytes:
+        """A fault a panel applied to the real network or containers (``--backend docker``): record it only."""
+        event, kind, targets = args.get("event"), args.get("kind"), args.get("targets")
+        if event not in ("apply", "end") or not isinstance(kind, str) or not isinstance(targets, list):
+            return wire.encode_reply(False, reason="a record needs event (apply or end), kind and targets")
+        step = max(self.last_step, 0)
+        entry = {"kind": kind, "targets": targets, "params": args.get("params") or {}, "level": "network"}
+        self._network_serial = getattr(self, "_network_serial", 10**6) + 1
+        wall = time.time()
+        self.pub_faults.put(wire.encode_fault(self._network_serial, event, "panel", "network", entry, step,
+                                              self.sc.time(step), wall))
+        line = {"wall": wall, "t": float(f"{self.sc.time(step):.12g}"), "step": step, "event": event, "kind": kind,
+                "targets": targets, "params": entry["params"], "source": "panel", "id": self._network_serial,
+                "table": "network", "level": "network"}
+        self._faults_log.write(json.dumps(line) + "\n")
+        self._faults_log.flush()
+        return wire.encode_reply(True, step=step)
 
     def status_doc(self) -> dict[str, Any]:
         """What ``formation panel status`` shows: per robot, links, faults in force."""
@@ -572,9 +621,11 @@ class Orchestrator:
                     print(f"orchestrator: robot {i} restarts {'warm' if c.warm else 'cold'} at step {join} "
                           f"(pid {self.children[f'robot {i}'].proc.pid})", file=sys.stderr, flush=True)
                 break
-        due = [e for e in self._pending if e.step <= k]
+        # The scenario's own faults go on the record as the run reaches them (their
+        # times as they are now: a panel may have ended one early).
+        due = [e for e in self.desk.scenario_events() if e.step <= k and (e.id, e.event) not in self._recorded_scenario]
         if due:
-            self._pending = [e for e in self._pending if e.step > k]
+            self._recorded_scenario |= {(e.id, e.event) for e in due}
             self._record(due)
 
     def _start(self) -> None:

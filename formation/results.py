@@ -38,7 +38,7 @@ FIGURE_FILES = ("fig2_estimates.png", "fig3_paths.png", "fig4_task_errors.png", 
 #: Every name ``formation sim`` and ``formation run`` write into their directory.
 KNOWN_OUTPUTS = frozenset({
     "summary.json", "trace.npz", "status.json", "run.json", "recording.mcap", "scenario.toml", "logs",
-    "faults.jsonl", "replay.toml", *FIGURE_FILES,
+    "faults.jsonl", "replay.toml", "foxglove.mcap", "foxglove.mcap.tmp", *FIGURE_FILES,
 })
 
 

@@ -23,6 +23,7 @@ from bus import keys
 from bus.keys import estimate_key
 from bus.net import (
     DEFAULT_LISTEN,
+    LEASE_MS,
     NetOptions,
     free_tcp_port,
     install_sigterm_handler,
@@ -74,7 +75,7 @@ def test_make_config_defaults() -> None:
     assert _json(conf, "listen/endpoints") == list(DEFAULT_LISTEN)
     assert _json(conf, "connect/endpoints") == []
     assert _json(conf, "scouting/gossip/enabled") is None  # Zenoh default: on
-    assert _json(conf, "transport/link/tx/lease") == 10000  # no short lease by default
+    assert _json(conf, "transport/link/tx/lease") == LEASE_MS == 2000  # a vanished peer is noticed in ~2 s
     assert _json(conf, "adminspace/enabled") is False
 
 
@@ -123,6 +124,7 @@ def test_config_file_without_listen_gets_loopback_default(tmp_path: Path) -> Non
     conf = make_config(NetOptions(config_file=str(path)))
     assert _json(conf, "listen/endpoints") == list(DEFAULT_LISTEN)
     assert _json(conf, "scouting/multicast/enabled") is False
+    assert _json(conf, "transport/link/tx/lease") == 3000  # the file's lease is kept
 
 
 def test_config_file_errors(tmp_path: Path) -> None:

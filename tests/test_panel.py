@@ -96,7 +96,7 @@ def assert_replay_reproduces(out: Path) -> None:
 @pytest.mark.timeout(240)
 def test_a_lockstep_run_driven_by_panel_commands_is_reproduced_by_its_replay(
         launch: Callable[..., FormationProcess], tmp_path: Path) -> None:
-    proc, _, out = start_run(launch, tmp_path, duration=250.0)
+    proc, _, out = start_run(launch, tmp_path, duration=400.0)  # 8000 steps: the commands land well before the end
     for args in (["drop", 1, 2], ["wait-step", 600], ["restore", 1, 2], ["partition", "1,2", "3,4"],
                  ["wait-step", 1200], ["heal"], ["kill", 3], ["wait-step", 1600], ["restart", 3],
                  ["delay", 2, 3, 4], ["loss", 3, 4, 0.5], ["stuck", 1], ["wait-step", 2200], ["release", 1],
@@ -187,7 +187,7 @@ def test_a_robot_killed_from_outside_is_restarted_and_the_run_converges(
 
 @pytest.mark.timeout(120)
 def test_refused_requests_say_why_in_one_line(launch: Callable[..., FormationProcess], tmp_path: Path) -> None:
-    proc, _, out = start_run(launch, tmp_path, duration=100.0)
+    proc, _, out = start_run(launch, tmp_path, duration=1000.0)  # long: it is interrupted below
     for args, reason in [(["kill", 9], "robot 9 does not exist (robots are 1..4)"),
                          (["drop", 1, 3], "there is no link 1-3 in any graph of the scenario"),
                          (["restart", 2], "robot 2 is not down"),

@@ -202,10 +202,9 @@ def test_a_lone_process_that_times_out_says_why_in_one_line(command: list[str]) 
     lines = r.stderr.strip().splitlines()
     label = "robot 2" if command[0] == "agent" else "world"
     assert lines[0].startswith(f"{label}: pid ") and len(lines) == 2, lines
-    expected = ("world, orchestrator, robot 1, robot 3" if label == "robot 2"
-                else "orchestrator, robot 1, robot 2, robot 3, robot 4, robot 5")
-    assert lines[1].startswith(f"{label}: error: no sign of {expected}"), lines
-    assert f"after 1 s (namespace '{ns}')" in lines[1], lines
+    # the first thing a process asks for is the orchestrator's scenario (to check its own against it)
+    assert lines[1] == (f"{label}: error: no sign of the orchestrator after 1 s (nothing answered on "
+                        f"{ns}/scenario)"), lines
 
 
 @pytest.mark.timeout(60)

@@ -42,7 +42,7 @@ import zenoh
 from bus import keys, wire
 from bus.mailbox import Message, StepBuffer
 from bus.net import NetOptions, install_sigterm_handler, zenoh_options
-from bus.node import Node, NodeOptions, child_options, load_child_scenario, run_node
+from bus.node import Node, NodeOptions, child_options, load_child_scenario, resolve_scenario, run_node
 from experiment.scenario import Scenario
 from world.physics import World
 
@@ -234,23 +234,30 @@ class WorldNode(Node):
         return f"missing commands {self.missing}, watchdog stops {self.watchdog}, rejected {dict(self.rejected)}"
 
 
-def main(sc: Scenario, opts: WorldOptions, net: NetOptions) -> int:
-    """Run the world until the orchestrator says stop; returns the exit code."""
-    return run_node("world", f"scenario {sc.name}, robot {sc.world.robot}, clock {opts.clock}", net,
-                    lambda session: WorldNode(session, sc, opts, net.namespace))
+def main(spec: str | None, robot: str | None, opts: WorldOptions, net: NetOptions) -> int:
+    """Run the world until the orchestrator says stop; returns the exit code (``spec``: see agents.node.main)."""
+    def make(session: zenoh.Session) -> WorldNode:
+        return WorldNode(session, resolve_scenario(session, net.namespace, spec, robot, opts.startup_timeout),
+                         opts, net.namespace)
+
+    return run_node("world", net, make)
 
 
 @click.command("world")
 @child_options
 @zenoh_options
-def cli(scenario: str, clock: str, robot: str | None, step_timeout: float, startup_timeout: float,
+def cli(scenario: str | None, clock: str, robot: str | None, step_timeout: float, startup_timeout: float,
         parent_pid: int | None, join_step: int | None, cold: bool, **net_kwargs: object) -> None:
-    """The world process: pymunk bodies, noisy poses, the lockstep clock."""
+    """The world process: pymunk bodies, noisy poses, the lockstep clock.
+
+    SCENARIO is a built-in name or a TOML file; without it the world takes the
+    scenario the orchestrator serves (a world on another host).
+    """
     install_sigterm_handler()
     if join_step is not None or cold:
         raise click.BadParameter("the world cannot join a running team: it starts with it",
                                  param_hint="--join-step/--cold")
-    sc = load_child_scenario(scenario, robot)
+    load_child_scenario(scenario, robot)  # a bad file fails here, before any session
     opts = WorldOptions(clock=clock, step_timeout=step_timeout, startup_timeout=startup_timeout,
                         parent_pid=parent_pid)
-    sys.exit(main(sc, opts, NetOptions.from_click(net_kwargs)))
+    sys.exit(main(scenario, robot, opts, NetOptions.from_click(net_kwargs)))
