@@ -63,6 +63,7 @@ from bus.node import (
     load_child_scenario,
     resolve_scenario,
     run_node,
+    tee_stderr,
 )
 from experiment.scenario import Scenario
 from topology.schedule import LinkState, undirected
@@ -648,13 +649,14 @@ def main(spec: str | None, robot: str | None, opts: AgentOptions, net: NetOption
 @zenoh_options
 def cli(scenario: str | None, robot_id: int, clock: str, robot: str | None, step_timeout: float,
         max_age: float | None, phase: float | None, startup_timeout: float, parent_pid: int | None,
-        join_step: int | None, cold: bool, **net_kwargs: object) -> None:
+        join_step: int | None, cold: bool, log_file: str | None, **net_kwargs: object) -> None:
     """One robot process: its own Zenoh peer, observer (11) and controller (17).
 
     SCENARIO is a built-in name or a TOML file; without it the robot takes the
     scenario the orchestrator serves (a robot on another host).
     """
     install_sigterm_handler()
+    tee_stderr(log_file)
     sc = load_child_scenario(scenario, robot)  # a bad file or id fails here, before any session
     if sc is not None and not 1 <= robot_id <= sc.n_agents:
         raise click.BadParameter(f"robot {robot_id} does not exist (robots are 1..{sc.n_agents})",

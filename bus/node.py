@@ -76,6 +76,7 @@ __all__ = [
     "resolve_scenario",
     "run_node",
     "scenario_digest",
+    "tee_stderr",
 ]
 
 Clock = Literal["sim", "real"]
@@ -83,13 +84,22 @@ Clock = Literal["sim", "real"]
 #: Size limit of a control message (start carries a few parameters).
 CONTROL_MAX_BYTES = 65536
 
+#: After ``stop``, a node with no parent waits at most this long for the orchestrator to leave [s].
+STOP_WAIT_S = 60.0
+
 #: A node with no parent process (on another host) stops once the orchestrator's
-#: alive token has been gone this long [s]: a little more than the session lease.
-ORCHESTRATOR_GRACE_S = 2.5
+#: alive token has been gone this long [s]. The token goes one lease (2 s) after
+#: the orchestrator does; waiting longer lets a host that was cut off from the
+#: network for a while (a partition) rejoin instead of leaving the run.
+ORCHESTRATOR_GRACE_S = 15.0
 
 
 class StopRun(Exception):
     """A node was told to stop, or its parent is gone: a normal end."""
+
+    def __init__(self, message: str, *, requested: bool = False) -> None:
+        super().__init__(message)
+        self.requested = requested  # the orchestrator said stop (rather than going away)
 
 
 class NodeError(RuntimeError):
@@ -373,7 +383,7 @@ class Node:
         self.process_mail()
         self.check_parent()
         if self.stop_requested:
-            raise StopRun("stop requested")
+            raise StopRun("stop requested", requested=True)
 
     def sleep_until(self, wall_time: float) -> None:
         """Real time: sleep until ``wall_time`` (Unix seconds), then process the mail.
@@ -486,6 +496,18 @@ class Node:
         while time.monotonic() < deadline:
             self.wait_mail(0.2)
 
+    def outlive_orchestrator(self, timeout: float = STOP_WAIT_S) -> None:
+        """On another host (no parent): after ``stop``, stay until the orchestrator leaves (at most ``timeout``).
+
+        The orchestrator writes the results after it said stop; a container
+        runtime that stops everything when one container ends (``docker compose
+        up --abort-on-container-exit``) must see the orchestrator end first.
+        """
+        key = keys.token_key(self.ns, "alive", keys.ORCHESTRATOR_ROLE)
+        deadline = time.monotonic() + timeout
+        while key in self.alive and time.monotonic() < deadline:
+            time.sleep(0.05)
+
     def close(self) -> None:
         """Undeclare everything this node declared, newest first."""
         while self._entities:
@@ -494,6 +516,40 @@ class Node:
                 entity.close() if isinstance(entity, TokenWatch) else entity.undeclare()
             except zenoh.ZError:
                 pass  # already gone with the session
+
+
+class _Tee:
+    """A text stream that writes to two: stderr and a log file."""
+
+    def __init__(self, first: Any, second: Any) -> None:
+        self.first, self.second = first, second
+
+    def write(self, text: str) -> int:
+        self.first.write(text)
+        self.second.write(text)
+        return len(text)
+
+    def flush(self) -> None:
+        self.first.flush()
+        self.second.flush()
+
+    def isatty(self) -> bool:
+        return False
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.first, name)
+
+
+def tee_stderr(path: str | os.PathLike[str] | None) -> None:
+    """Also write everything this process prints on stderr to ``path`` (truncated; its folder created).
+
+    For processes whose stderr is not kept (a container's): their log lands beside the run's results.
+    """
+    if path is None:
+        return
+    target = os.fspath(path)
+    os.makedirs(os.path.dirname(target) or ".", exist_ok=True)
+    sys.stderr = _Tee(sys.stderr, open(target, "w", buffering=1))  # noqa: SIM115 - lives as long as the process
 
 
 def scenario_digest(text: str) -> str:
@@ -578,6 +634,8 @@ def run_node(label: str, net: NetOptions, make_node: Callable[[zenoh.Session], N
             node.run()
         except StopRun as exc:
             print(f"{label}: {exc}", file=sys.stderr)
+            if exc.requested and node is not None and node.parent.parent_pid is None:
+                node.outlive_orchestrator()
         except NodeError as exc:
             print(f"{label}: error: {exc}", file=sys.stderr)
             code = 1
@@ -615,6 +673,8 @@ def child_options(func: Callable[..., Any]) -> Callable[..., Any]:
                           "the start: lockstep joins at that step, real time at the current one."),
         click.option("--cold", is_flag=True,
                      help="With --join-step: start from the scenario's initial estimate, not a neighbour's."),
+        click.option("--log-file", type=click.Path(dir_okay=False), default=None,
+                     help="Also write this process's log to this file (in a container: beside the results)."),
     ]
     for option in reversed(options):
         func = option(func)

@@ -226,12 +226,17 @@ def export(run_dir: Path, out: Path | None) -> None:
 @click.option("--spawn", type=click.Choice(["local", "none"]), default="local", show_default=True,
               help="local: spawn the world and the robots here; none: spawn nothing, serve the scenario and wait "
                    "for them to come from any host (it prints the command for each).")
+@click.option("--log-file", type=click.Path(dir_okay=False), default=None,
+              help="Also write the orchestrator's log to this file (in a container: beside the results).")
 @click.option("--no-figures", is_flag=True, help="Skip the PNG figures.")
 @zenoh_options
 def run_cmd(scenario: str, out: Path, clock: str, robot: str | None, step_timeout: float,
             max_age: float | None, startup_timeout: float, links: str, restart: str, max_restarts: int,
-            spawn: str, no_figures: bool, **net_kwargs: object) -> None:
+            spawn: str, log_file: str | None, no_figures: bool, **net_kwargs: object) -> None:
     """Run SCENARIO as a distributed system: a world process and one process per robot over Zenoh."""
+    from bus.node import tee_stderr
+
+    tee_stderr(log_file)
     from formation.orchestrator import RunError, RunOptions, describe_partial, run
     from formation.progress import Progress
     from formation.results import OutDirError
@@ -264,6 +269,75 @@ def run_cmd(scenario: str, out: Path, clock: str, robot: str | None, step_timeou
         sys.exit(130 if isinstance(exc, KeyboardInterrupt) else exc.code)
     bar.close()
     _print_summary(orch.outcome.summary, out, figures=not no_figures)
+
+
+@main.command()
+@click.option("--base", default=None, metavar="IMAGE",
+              help="Base image with Python 3.11 and venv (default: a Debian bookworm image made here with "
+                   "debootstrap, unless one is present or a registry answers).")
+@click.option("--tag", default="zenoh-formation:latest", show_default=True, help="The image's tag.")
+def image(base: str | None, tag: str) -> None:
+    """Build the one image of every role (orchestrator, world, robot, panel) with no registry needed."""
+    from formation.containers import ContainerError, build_image
+
+    try:
+        built = build_image(base, tag, log=lambda line: click.echo(line, err=True))
+    except ContainerError as exc:
+        raise click.ClickException(str(exc)) from exc
+    click.echo(f"built {built}")
+
+
+@main.command()
+@SCENARIO
+@click.option("--out", "out", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="Host directory for the results and every container's log.")
+@click.option("--clock", type=click.Choice(["sim", "real"]), default="real", show_default=True)
+@click.option("--robot", type=click.Choice(["unicycle", "point"]), default=None,
+              help="Robot model (default: the scenario's [world] robot).")
+@click.option("--namespace", default="formation", show_default=True, help="Prefix of every Zenoh key of the run.")
+@click.option("--image", "image_tag", default="zenoh-formation:latest", show_default=True)
+@click.option("-o", "output", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Write the compose file here (default: standard output).")
+def compose(scenario: str, out: Path, clock: str, robot: str | None, namespace: str, image_tag: str,
+            output: Path | None) -> None:
+    """A compose file that runs SCENARIO as separate containers: the orchestrator (--spawn none), the world,
+    one robot per container, and the panel under the `panel` profile.
+
+    `docker compose up --abort-on-container-exit` (or `docker-compose up ...`) then
+    writes summary.json, trace.npz, recording.mcap, figures and every container's
+    log to OUT on the host.
+    """
+    import os
+
+    from experiment.scenario import BUILTIN
+    from formation.containers import compose_doc, dump_yaml
+
+    sc = _load(scenario, robot)
+    base = (output.resolve().parent if output is not None else Path.cwd())
+
+    def rel(path: Path) -> str:
+        text = os.path.relpath(path.resolve(), base)
+        return text if text.startswith("..") or text.startswith("/") else "./" + text
+
+    if scenario in BUILTIN:
+        inside, mount = scenario, None
+    else:
+        inside, mount = f"/scenario/{Path(scenario).name}", rel(Path(scenario))
+    doc = compose_doc(inside, sc.n_agents, rel(out), clock=clock, robot=robot, image=image_tag,
+                      namespace=namespace, scenario_mount=mount)
+    args = [scenario, "--out", str(out), "--clock", clock, *(["--robot", robot] if robot else []),
+            *(["--namespace", namespace] if namespace != "formation" else []),
+            *(["--image", image_tag] if image_tag != "zenoh-formation:latest" else []),
+            *(["-o", str(output)] if output is not None else [])]
+    text = (f"# Written by `formation compose {' '.join(args)}`; regenerate it rather than edit it.\n"
+            "# Build the image first: `formation image`. Then: docker compose up --abort-on-container-exit\n"
+            "# (or docker-compose up ...). The panel: docker compose run --rm panel.\n"
+            + dump_yaml(doc) + "\n")
+    if output is None:
+        click.echo(text, nl=False)
+    else:
+        output.write_text(text)
+        click.echo(f"wrote {output}: {len(doc['services']) - 1} containers (and the panel)")
 
 
 def _register_processes() -> None:

@@ -137,9 +137,15 @@ __all__ = [
     "MAX_STEPS",
     "OUTPUT",
     "ROBOTS_TOPIC",
+    "DESIRED_TOPIC",
+    "ERRORS_TOPIC",
+    "FAULTS_TOPIC",
+    "LINKS_TOPIC",
     "check",
+    "desired_places",
     "desired_positions",
     "draw_scene",
+    "estimate_topic",
     "export",
     "exported_steps",
     "iter_messages",
@@ -154,6 +160,11 @@ OUTPUT = "foxglove.mcap"
 FRAME = "world"
 #: The topic of the robots' bodies.
 ROBOTS_TOPIC = "/world/robots"
+#: The topics of the desired centroid and formation, the links, the error norms and the faults.
+DESIRED_TOPIC = "/desired"
+LINKS_TOPIC = "/links"
+ERRORS_TOPIC = "/errors"
+FAULTS_TOPIC = "/faults"
 #: At most this many steps (plus the last one) are exported.
 MAX_STEPS = 2000
 ROBOT_DIAMETER_M = 2 * ROBOT_RADIUS_M  # 0.12 m
@@ -274,6 +285,11 @@ def link_states(state: LinkState) -> dict[tuple[int, int], str]:
     return out
 
 
+def estimate_topic(i: int) -> str:
+    """The topic of robot ``i``'s estimate of everyone (1-based): ``/robots/<i>/estimate``."""
+    return f"/robots/{int(i)}/estimate"
+
+
 def _ns(t: float) -> int:
     return int(round(float(t) * 1e9))
 
@@ -303,6 +319,10 @@ def _pose(p: np.ndarray) -> Pose:
     return Pose(position=_vec(p), orientation=_IDENTITY)
 
 
+def _pose_at(x: float, y: float, z: float) -> Pose:
+    return Pose(position=Vector3(x=x, y=y, z=z), orientation=_IDENTITY)
+
+
 def _color(rgb: Sequence[float], a: float) -> Color:
     return Color(r=float(rgb[0]), g=float(rgb[1]), b=float(rgb[2]), a=float(a))
 
@@ -324,12 +344,31 @@ def _json_bytes(doc: dict[str, Any]) -> bytes:
     return json.dumps(_finite_json(doc), allow_nan=False, separators=(",", ":")).encode()
 
 
+def desired_places(sigma1: np.ndarray, sigma2: np.ndarray) -> np.ndarray:
+    """(..., N, n): every robot's desired place from sigma1_d (..., n) and sigma2_d (..., N-1, n).
+
+    sigma1_d plus the mean-free offsets whose consecutive differences are sigma2_d.
+    """
+    s1, s2 = np.asarray(sigma1, dtype=np.float64), np.asarray(sigma2, dtype=np.float64)
+    offsets = np.concatenate([np.zeros((*s2.shape[:-2], 1, s2.shape[-1])), np.cumsum(s2, axis=-2)], axis=-2)
+    offsets -= offsets.mean(axis=-2, keepdims=True)
+    return s1[..., None, :] + offsets
+
+
 def desired_positions(trace: Trace) -> np.ndarray:
     """(K+1, N, n): the desired place of every robot, sigma1_d plus the mean-free offsets of sigma2_d."""
-    s2 = trace.sigma2_d
-    offsets = np.concatenate([np.zeros((s2.shape[0], 1, s2.shape[2])), np.cumsum(s2, axis=1)], axis=1)
-    offsets -= offsets.mean(axis=1, keepdims=True)
-    return trace.sigma1_d[:, None, :] + offsets
+    return desired_places(trace.sigma1_d, trace.sigma2_d)
+
+
+def errors_json(t: float, estimation: float, centroid: float, formation: float) -> bytes:
+    """One ``/errors`` message (:data:`ERRORS_SCHEMA`); a non-finite error becomes null."""
+    return _json_bytes({"t": float(t), "estimation_error": float(estimation), "centroid_error": float(centroid),
+                        "formation_error": float(formation)})
+
+
+def fault_log(ns: int, text: str, file: str, line: int) -> Log:
+    """One ``/faults`` message: an INFO log named ``faults`` at ``ns`` [ns]."""
+    return Log(timestamp=_stamp(ns), level=LogLevel.Info, message=text, name="faults", file=file, line=line)
 
 
 # --------------------------------------------------------------------------- faults as logs
@@ -427,11 +466,16 @@ def scenario_fault_events(scenario: Scenario) -> list[tuple[float, str]]:
 
 
 class _Scene:
-    """Builds the SceneUpdates of one trace (positions in, foxglove messages out)."""
+    """Builds the SceneUpdates of one team (positions in, foxglove messages out): the export's and the live view's.
 
-    def __init__(self, scenario: Scenario, trace: Trace) -> None:
+    Built for speed (the live view calls it rate_hz times a second): finiteness is checked once per
+    message with numpy, coordinates are converted to floats once (``tolist``), and what does not
+    change between messages (sizes, colours, ids, metadata) is made once here.
+    """
+
+    def __init__(self, scenario: Scenario, dim: int) -> None:
         self.n = scenario.n_agents
-        self.dim = int(trace.x.shape[-1])
+        self.dim = int(dim)
         self.lift = PLANAR_Z if self.dim <= 2 else 0.0
         self.rgb = [robot_colour(i, self.n) for i in range(1, self.n + 1)]
         self.body_colour = [_color(c, 0.9) for c in self.rgb]
@@ -440,100 +484,122 @@ class _Scene:
         self.desired_colour = [_color(c, 0.2) for c in self.rgb]
         self.text_colour = _color((1.0, 1.0, 1.0), 1.0)
         self.link_colour = {k: _color(v[:3], v[3]) for k, v in LINK_COLOURS.items()}
+        d, e = ROBOT_DIAMETER_M, ESTIMATE_DIAMETER_M
+        self._body_size = Vector3(x=d, y=d, z=d) if self.dim >= 3 else Vector3(x=d, y=d, z=BODY_HEIGHT_M)
+        self._place_size = Vector3(x=d, y=d, z=d)
+        self._estimate_size = Vector3(x=e, y=e, z=e)
+        self._robot_ids = [f"robot-{i}" for i in range(1, self.n + 1)]
+        self._estimate_ids = [f"estimate-{j}" for j in range(1, self.n + 1)]
+        self._robot_meta = [KeyValuePair(key="robot", value=str(i)) for i in range(1, self.n + 1)]
+        self._estimate_meta = [KeyValuePair(key="of_robot", value=str(j)) for j in range(1, self.n + 1)]
+        self._down_meta = {True: KeyValuePair(key="down", value="true"), False: KeyValuePair(key="down", value="false")}
+        self._origin = _pose(np.zeros(3))
 
     def points(self, p: np.ndarray) -> np.ndarray:
         return _xyz(np.asarray(p, dtype=np.float64), self.lift)
 
-    def _body(self, p: np.ndarray, colour: Color) -> dict[str, list[Any]]:
-        d = ROBOT_DIAMETER_M
-        if self.dim >= 3:
-            return {"spheres": [SpherePrimitive(pose=_pose(p), size=Vector3(x=d, y=d, z=d), color=colour)]}
-        return {"cylinders": [CylinderPrimitive(pose=_pose(p), size=Vector3(x=d, y=d, z=BODY_HEIGHT_M),
-                                                bottom_scale=1.0, top_scale=1.0, color=colour)]}
+    def _rows(self, p: np.ndarray) -> tuple[list[list[float]], list[bool]]:
+        """The scene points of (N, n) positions as float triples, and which are finite."""
+        pts = self.points(p)
+        return pts.tolist(), np.isfinite(pts).all(axis=1).tolist()
 
     def robots(self, x: np.ndarray, down: frozenset[int], stamp: Timestamp) -> SceneUpdate:
-        pts = self.points(x)
+        rows, ok = self._rows(x)
         entities, deletions = [], []
         for i in range(1, self.n + 1):
-            eid = f"robot-{i}"
-            p = pts[i - 1]
-            if not np.all(np.isfinite(p)):
+            eid = self._robot_ids[i - 1]
+            if not ok[i - 1]:
                 deletions.append(SceneEntityDeletion(timestamp=stamp, type=SceneEntityDeletionType.MatchingId,
                                                      id=eid))
                 continue
+            px, py, pz = rows[i - 1]
             is_down = i in down
-            label = TextPrimitive(pose=_pose(p + np.array([0.0, 0.0, TEXT_HEIGHT_M])), billboard=True,
+            label = TextPrimitive(pose=_pose_at(px, py, pz + TEXT_HEIGHT_M), billboard=True,
                                   font_size=14.0, scale_invariant=True, color=self.text_colour,
                                   text=f"{i} down" if is_down else str(i))
             colour = self.faint_body_colour[i - 1] if is_down else self.body_colour[i - 1]
+            pose = _pose_at(px, py, pz)
+            if self.dim >= 3:
+                body = {"spheres": [SpherePrimitive(pose=pose, size=self._body_size, color=colour)]}
+            else:
+                body = {"cylinders": [CylinderPrimitive(pose=pose, size=self._body_size, bottom_scale=1.0,
+                                                        top_scale=1.0, color=colour)]}
             entities.append(SceneEntity(timestamp=stamp, frame_id=FRAME, id=eid, texts=[label],
-                                        metadata=[KeyValuePair(key="robot", value=str(i)),
-                                                  KeyValuePair(key="down", value=str(is_down).lower())],
-                                        **self._body(p, colour)))
+                                        metadata=[self._robot_meta[i - 1], self._down_meta[is_down]], **body))
         return SceneUpdate(deletions=deletions, entities=entities)
 
     def estimate(self, xhat_i: np.ndarray | None, stamp: Timestamp) -> SceneUpdate:
         """One robot's estimate of everyone (N, n); None or all NaN: delete every marker."""
         if xhat_i is None or not np.any(np.isfinite(xhat_i)):
             return SceneUpdate(deletions=[SceneEntityDeletion(timestamp=stamp, type=SceneEntityDeletionType.All)])
-        pts = self.points(xhat_i)
-        d = ESTIMATE_DIAMETER_M
+        rows, ok = self._rows(xhat_i)
         entities, deletions = [], []
-        for j in range(1, self.n + 1):
-            eid = f"estimate-{j}"
-            p = pts[j - 1]
-            if not np.all(np.isfinite(p)):
+        for j in range(self.n):
+            eid = self._estimate_ids[j]
+            if not ok[j]:
                 deletions.append(SceneEntityDeletion(timestamp=stamp, type=SceneEntityDeletionType.MatchingId,
                                                      id=eid))
                 continue
-            sphere = SpherePrimitive(pose=_pose(p), size=Vector3(x=d, y=d, z=d), color=self.estimate_colour[j - 1])
+            px, py, pz = rows[j]
+            sphere = SpherePrimitive(pose=_pose_at(px, py, pz), size=self._estimate_size,
+                                     color=self.estimate_colour[j])
             entities.append(SceneEntity(timestamp=stamp, frame_id=FRAME, id=eid, spheres=[sphere],
-                                        metadata=[KeyValuePair(key="of_robot", value=str(j))]))
+                                        metadata=[self._estimate_meta[j]]))
         return SceneUpdate(deletions=deletions, entities=entities)
 
     def path(self, sigma1: np.ndarray, stamp: Timestamp) -> SceneEntity:
         pts = self.points(sigma1)
         pts = pts[np.all(np.isfinite(pts), axis=1)]
-        line = LinePrimitive(type=LinePrimitiveLineType.LineStrip, pose=_pose(np.zeros(3)),
-                             thickness=PATH_PIXELS, scale_invariant=True, points=[_point(p) for p in pts],
+        line = LinePrimitive(type=LinePrimitiveLineType.LineStrip, pose=self._origin,
+                             thickness=PATH_PIXELS, scale_invariant=True,
+                             points=[Point3(x=px, y=py, z=pz) for px, py, pz in pts.tolist()],
                              color=_color((1.0, 1.0, 1.0), 0.6))
         return SceneEntity(timestamp=stamp, frame_id=FRAME, id="centroid-path", lines=[line])
 
     def formation(self, sigma1: np.ndarray, places: np.ndarray, stamp: Timestamp) -> list[SceneEntity]:
         """Entities ``centroid`` (the desired centroid now) and ``formation`` (desired places, spokes)."""
         c = self.points(sigma1)
-        pts = self.points(places)
-        d = ROBOT_DIAMETER_M
+        rows, ok = self._rows(places)
         out = []
         centre_ok = bool(np.all(np.isfinite(c)))
         if centre_ok:
             dot = SpherePrimitive(pose=_pose(c), size=Vector3(x=0.04, y=0.04, z=0.04),
                                   color=_color((1.0, 1.0, 1.0), 0.9))
             out.append(SceneEntity(timestamp=stamp, frame_id=FRAME, id="centroid", spheres=[dot]))
+        centre = _point(c) if centre_ok else None
         spheres, spokes = [], []
         for i in range(self.n):
-            if not np.all(np.isfinite(pts[i])):
+            if not ok[i]:
                 continue
-            spheres.append(SpherePrimitive(pose=_pose(pts[i]), size=Vector3(x=d, y=d, z=d),
+            px, py, pz = rows[i]
+            spheres.append(SpherePrimitive(pose=_pose_at(px, py, pz), size=self._place_size,
                                            color=self.desired_colour[i]))
-            if centre_ok:
-                spokes += [_point(c), _point(pts[i])]
-        lines = [LinePrimitive(type=LinePrimitiveLineType.LineList, pose=_pose(np.zeros(3)),
+            if centre is not None:
+                spokes += [centre, Point3(x=px, y=py, z=pz)]
+        lines = [LinePrimitive(type=LinePrimitiveLineType.LineList, pose=self._origin,
                                thickness=SPOKE_PIXELS, scale_invariant=True, points=spokes,
                                color=_color((1.0, 1.0, 1.0), 0.5))] if spokes else []
         out.append(SceneEntity(timestamp=stamp, frame_id=FRAME, id="formation", spheres=spheres, lines=lines))
         return out
 
+    def desired(self, sigma1: np.ndarray, places: np.ndarray, stamp: Timestamp,
+                path: np.ndarray | None = None) -> SceneUpdate:
+        """A ``/desired`` message; with ``path`` (the centroid path's points, (S, n)), entity ``centroid-path`` too."""
+        entities = self.formation(sigma1, places, stamp)
+        if path is not None:
+            entities.insert(0, self.path(path, stamp))
+        return SceneUpdate(entities=entities)
+
     def links(self, x: np.ndarray, state: LinkState, stamp: Timestamp) -> SceneUpdate:
-        pts = self.points(x)
+        rows, ok = self._rows(x)
+        points = [Point3(x=px, y=py, z=pz) for px, py, pz in rows]
         by_state: dict[str, list[Point3]] = {}
         meta = []
         for (a, b), what in sorted(link_states(state).items()):
-            pa, pb = pts[a - 1], pts[b - 1]
             meta.append(KeyValuePair(key=f"{a}-{b}", value=what))
-            if np.all(np.isfinite(pa)) and np.all(np.isfinite(pb)):
-                by_state.setdefault(what, []).extend([_point(pa), _point(pb)])
-        lines = [LinePrimitive(type=LinePrimitiveLineType.LineList, pose=_pose(np.zeros(3)),
+            if ok[a - 1] and ok[b - 1]:
+                by_state.setdefault(what, []).extend([points[a - 1], points[b - 1]])
+        lines = [LinePrimitive(type=LinePrimitiveLineType.LineList, pose=self._origin,
                                thickness=LINK_PIXELS, scale_invariant=True, points=pts_,
                                color=self.link_colour[what])
                  for what, pts_ in by_state.items()]
@@ -605,7 +671,7 @@ def _write(path: Path, run_dir: Path, scenario: Scenario, trace: Trace,
            faults: list[tuple[int, str, str, int]], status: dict[str, Any] | None) -> None:
     n = scenario.n_agents
     steps = exported_steps(len(trace.t))
-    scene = _Scene(scenario, trace)
+    scene = _Scene(scenario, int(trace.x.shape[-1]))
     places = desired_positions(trace)
     xhat_step = np.atleast_1d(np.asarray(trace.xhat_step, dtype=np.int64))[: len(trace.xhat)]
     errors = trace.errors
@@ -613,11 +679,11 @@ def _write(path: Path, run_dir: Path, scenario: Scenario, trace: Trace,
     ctx = foxglove.Context()  # a context of our own: nothing else logs into this file, nor we elsewhere
     with foxglove.open_mcap(path, allow_overwrite=True, context=ctx) as writer:
         robots_ch = SceneUpdateChannel(ROBOTS_TOPIC, context=ctx)
-        estimate_ch = [SceneUpdateChannel(f"/robots/{i}/estimate", context=ctx) for i in range(1, n + 1)]
-        desired_ch = SceneUpdateChannel("/desired", context=ctx)
-        links_ch = SceneUpdateChannel("/links", context=ctx)
-        errors_ch = foxglove.Channel("/errors", schema=ERRORS_SCHEMA, message_encoding="json", context=ctx)
-        faults_ch = LogChannel("/faults", context=ctx)
+        estimate_ch = [SceneUpdateChannel(estimate_topic(i), context=ctx) for i in range(1, n + 1)]
+        desired_ch = SceneUpdateChannel(DESIRED_TOPIC, context=ctx)
+        links_ch = SceneUpdateChannel(LINKS_TOPIC, context=ctx)
+        errors_ch = foxglove.Channel(ERRORS_TOPIC, schema=ERRORS_SCHEMA, message_encoding="json", context=ctx)
+        faults_ch = LogChannel(FAULTS_TOPIC, context=ctx)
         pending = iter(faults)
         next_fault = next(pending, None)
 
@@ -625,8 +691,7 @@ def _write(path: Path, run_dir: Path, scenario: Scenario, trace: Trace,
             nonlocal next_fault
             while next_fault is not None and next_fault[0] <= until_ns:
                 ns, text, file, line = next_fault
-                faults_ch.log(Log(timestamp=_stamp(ns), level=LogLevel.Info, message=text, name="faults",
-                                  file=file, line=line), log_time=ns)
+                faults_ch.log(fault_log(ns, text, file, line), log_time=ns)
                 next_fault = next(pending, None)
 
         ns = 0
@@ -640,13 +705,11 @@ def _write(path: Path, run_dir: Path, scenario: Scenario, trace: Trace,
             m = int(np.searchsorted(xhat_step, k, side="right")) - 1
             for i in range(n):
                 estimate_ch[i].log(scene.estimate(trace.xhat[m, i] if m >= 0 else None, stamp), log_time=ns)
-            entities = scene.formation(trace.sigma1_d[k], places[k], stamp)
-            if count == 0:
-                entities.insert(0, scene.path(trace.sigma1_d[steps], stamp))
-            desired_ch.log(SceneUpdate(entities=entities), log_time=ns)
+            desired_ch.log(scene.desired(trace.sigma1_d[k], places[k], stamp,
+                                         trace.sigma1_d[steps] if count == 0 else None), log_time=ns)
             links_ch.log(scene.links(trace.x[k], state, stamp), log_time=ns)
-            errors_ch.log(_json_bytes({"t": float(trace.t[k]), **{name: float(v[k]) for name, v in errors.items()}}),
-                          log_time=ns)
+            errors_ch.log(errors_json(trace.t[k], errors["estimation_error"][k], errors["centroid_error"][k],
+                                      errors["formation_error"][k]), log_time=ns)
         log_faults(math.inf)
 
         if status is not None:
@@ -903,8 +966,8 @@ def draw_scene(mcap_path: str | os.PathLike[str], png: str | os.PathLike[str], *
     from matplotlib.lines import Line2D
     from matplotlib.patches import Circle
 
-    estimate_topic = f"/robots/{observer}/estimate"
-    frames: dict[str, list[tuple[int, Any]]] = {t: [] for t in ("/world/robots", estimate_topic, "/desired", "/links")}
+    observer_topic = estimate_topic(observer)
+    frames: dict[str, list[tuple[int, Any]]] = {t: [] for t in ("/world/robots", observer_topic, "/desired", "/links")}
     centroid: list[tuple[int, np.ndarray]] = []
     path_xy = np.zeros((0, 2))
     for topic, t, msg in iter_messages(mcap_path):
@@ -943,7 +1006,7 @@ def draw_scene(mcap_path: str | os.PathLike[str], png: str | os.PathLike[str], *
     for _, msg in frames["/world/robots"]:
         xy.append(np.array([[body(e).pose.position.x, body(e).pose.position.y] for e in msg.entities]).reshape(-1, 2))
     for idx in picks:
-        est = newest(estimate_topic, idx)
+        est = newest(observer_topic, idx)
         if est is not None:
             xy.append(np.array([[e.spheres[0].pose.position.x, e.spheres[0].pose.position.y]
                                 for e in est.entities]).reshape(-1, 2))
@@ -986,7 +1049,7 @@ def draw_scene(mcap_path: str | os.PathLike[str], png: str | os.PathLike[str], *
             if e.texts:
                 ax.annotate(e.texts[0].text, (p.x, p.y), xytext=(6, 6), textcoords="offset points",
                             color="white", fontsize=10, fontweight="bold", zorder=6)
-        est = newest(estimate_topic, idx)
+        est = newest(observer_topic, idx)
         marks = np.array([[e.spheres[0].pose.position.x, e.spheres[0].pose.position.y]
                           for e in (est.entities if est is not None else [])]).reshape(-1, 2)
         for e in est.entities if est is not None else []:

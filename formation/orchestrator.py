@@ -34,6 +34,7 @@ their parent's pid, so even a SIGKILLed orchestrator leaves no orphan.
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import json
 import math
@@ -291,7 +292,8 @@ class Orchestrator:
     # ------------------------------------------------------------------ run
     def _begin(self) -> None:
         """The directory, ``scenario.toml`` and a first ``run.json``, before anything is spawned."""
-        results.prepare_out_dir(self.out)
+        # --spawn none: the processes (containers) write their own logs into DIR/logs, maybe already
+        results.prepare_out_dir(self.out, keep=frozenset({"logs"}) if self.opts.spawn == "none" else frozenset())
         results.write_scenario(self.out, self.sc)
         self.run_info = {
             "state": "running", "scenario": self.sc.name, "clock": self.opts.clock, "robot": self.sc.world.robot,
@@ -334,17 +336,21 @@ class Orchestrator:
         """
         self._begin()
         started = time.perf_counter()
-        try:
-            status = self._run_processes()
-        except BaseException as exc:
-            state = "failed" if isinstance(exc, RunError) else "interrupted"
-            self.outcome = self._salvage(state, time.perf_counter() - started, exc)
-            raise
-        wall = time.perf_counter() - started
-        info = {**self.run_info, "state": "completed", "wall_time": round(wall, 3), **self._end_info(),
-                "status": status}
-        summ, _ = results.write_results(self.out, self.desk.scenario, self.ns, wall_time=wall, run_info=info,
-                                        draw=self.opts.figures)
+        # The session (and the orchestrator's alive token) outlives the results: processes on
+        # other hosts leave once the token goes, and a container runtime that stops everything
+        # when one container ends must see the orchestrator end last.
+        with contextlib.ExitStack() as stack:
+            try:
+                status = self._run_processes(stack)
+            except BaseException as exc:
+                state = "failed" if isinstance(exc, RunError) else "interrupted"
+                self.outcome = self._salvage(state, time.perf_counter() - started, exc)
+                raise
+            wall = time.perf_counter() - started
+            info = {**self.run_info, "state": "completed", "wall_time": round(wall, 3), **self._end_info(),
+                    "status": status}
+            summ, _ = results.write_results(self.out, self.desk.scenario, self.ns, wall_time=wall,
+                                            run_info=info, draw=self.opts.figures)
         self.outcome = Outcome("completed", summ, self.sc.n_steps)
         return summ
 
@@ -368,7 +374,7 @@ class Orchestrator:
                            f"rebuilding them failed: {type(why).__name__}: {why}")
         return Outcome(state, summ, stats["last_step"], error)
 
-    def _run_processes(self) -> dict[str, Any]:
+    def _run_processes(self, stack: contextlib.ExitStack) -> dict[str, Any]:
         ns = self.ns
         listen = self.net.listen or (local_endpoint(listen_port()),)
         net = replace(self.net, listen=listen)  # --connect: the orchestrator dials it too, like its children
@@ -380,56 +386,57 @@ class Orchestrator:
         results.write_json(self.out / "run.json", self.run_info)
         recorder = Recorder(self.out / "recording.mcap")
         self._faults_log = open(self.out / "faults.jsonl", "a")  # noqa: SIM115 - closed in finally
-        with session:
-            self.session = session
-            zrec = self.zrec = ZenohRecorder(session, keys.all_key(ns), recorder)
-            zrec.start()
-            token = session.liveliness().declare_token(keys.token_key(ns, "alive", keys.ORCHESTRATOR_ROLE))
-            block = zenoh.CongestionControl.BLOCK
-            self.pub_ctl = session.declare_publisher(keys.control_key(ns), congestion_control=block)
-            self.pub_schedule = session.declare_publisher(keys.schedule_key(ns), congestion_control=block)
-            self.pub_faults = session.declare_publisher(keys.faults_key(ns), congestion_control=block)
-            # Progress needs only the newest tick: a native ring of one, polled by the
-            # monitor, runs no Python per tick (the recorder has every one).
-            tick_sub = session.declare_subscriber(keys.tick_key(ns), zenoh.handlers.RingChannel(1))
-            # Panel requests wait in a ring for the monitor loop (callbacks do no work; a
-            # ring never blocks Zenoh's network thread, a flood of requests only drops the oldest).
-            self.panel_q = session.declare_queryable(keys.panel_key(ns), zenoh.handlers.RingChannel(64))
-            self._run_replies: dict[str, bytes] = {}
-            run_q = session.declare_queryable(keys.run_key(ns), self._on_run_query)
-            self._scenario_reply = wire.encode_reply(True, data={
-                "text": self.sc.text, "sha256": scenario_digest(self.sc.text), "robot": self.sc.world.robot,
-                "source": self.sc.source})
-            scenario_q = session.declare_queryable(keys.scenario_key(ns), self._on_scenario_query)
-            alive = TokenWatch(session, keys.token_pattern(ns, "alive"))
-            ready = TokenWatch(session, keys.token_pattern(ns, "ready"))
-            done = TokenWatch(session, keys.token_pattern(ns, "done"))
+        stack.enter_context(session)
+        self.session = session
+        zrec = self.zrec = ZenohRecorder(session, keys.all_key(ns), recorder)
+        zrec.start()
+        # held until the session closes (run() keeps it open past the results)
+        self._alive_token = session.liveliness().declare_token(keys.token_key(ns, "alive", keys.ORCHESTRATOR_ROLE))
+        block = zenoh.CongestionControl.BLOCK
+        self.pub_ctl = session.declare_publisher(keys.control_key(ns), congestion_control=block)
+        self.pub_schedule = session.declare_publisher(keys.schedule_key(ns), congestion_control=block)
+        self.pub_faults = session.declare_publisher(keys.faults_key(ns), congestion_control=block)
+        # Progress needs only the newest tick: a native ring of one, polled by the
+        # monitor, runs no Python per tick (the recorder has every one).
+        tick_sub = session.declare_subscriber(keys.tick_key(ns), zenoh.handlers.RingChannel(1))
+        # Panel requests wait in a ring for the monitor loop (callbacks do no work; a
+        # ring never blocks Zenoh's network thread, a flood of requests only drops the oldest).
+        self.panel_q = session.declare_queryable(keys.panel_key(ns), zenoh.handlers.RingChannel(64))
+        self._run_replies: dict[str, bytes] = {}
+        run_q = session.declare_queryable(keys.run_key(ns), self._on_run_query)
+        self._scenario_reply = wire.encode_reply(True, data={
+            "text": self.sc.text, "sha256": scenario_digest(self.sc.text), "robot": self.sc.world.robot,
+            "source": self.sc.source})
+        scenario_q = session.declare_queryable(keys.scenario_key(ns), self._on_scenario_query)
+        alive = TokenWatch(session, keys.token_pattern(ns, "alive"))
+        ready = TokenWatch(session, keys.token_pattern(ns, "ready"))
+        done = TokenWatch(session, keys.token_pattern(ns, "done"))
+        try:
+            if self.opts.spawn == "local":
+                self.spawn_all(listen[0])
+            else:
+                self._announce(listen)
+            self._wait_tokens(alive, "alive", "come alive", self.opts.startup_timeout)
+            self._wait_tokens(ready, "ready", "get ready", self.opts.startup_timeout)
+            self._start()
+            self._monitor(tick_sub.handler, done)
+            status = self._query_status(session)
+            results.write_json(self.out / "status.json", status)
+            self.world_status = self._query_world(session)
+        finally:
+            self.stopping = True
             try:
-                if self.opts.spawn == "local":
-                    self.spawn_all(listen[0])
-                else:
-                    self._announce(listen)
-                self._wait_tokens(alive, "alive", "come alive", self.opts.startup_timeout)
-                self._wait_tokens(ready, "ready", "get ready", self.opts.startup_timeout)
-                self._start()
-                self._monitor(tick_sub.handler, done)
-                status = self._query_status(session)
-                results.write_json(self.out / "status.json", status)
-                self.world_status = self._query_world(session)
-            finally:
-                self.stopping = True
-                try:
-                    self.pub_ctl.put(wire.encode_control("stop", reason="run ended"))
-                except zenoh.ZError:
-                    pass
-                _stop_children([*self.children.values()])
-                for w in (alive, ready, done):
-                    w.close()
-                for entity in (tick_sub, self.panel_q, run_q, scenario_q, token):
-                    entity.undeclare()
-                zrec.stop()
-                self._faults_log.close()
-                self._write_replay()
+                self.pub_ctl.put(wire.encode_control("stop", reason="run ended"))
+            except zenoh.ZError:
+                pass
+            _stop_children([*self.children.values()])
+            for w in (alive, ready, done):
+                w.close()
+            for entity in (tick_sub, self.panel_q, run_q, scenario_q):
+                entity.undeclare()  # the alive token stays: see run()
+            zrec.stop()
+            self._faults_log.close()
+            self._write_replay()
         return status
 
     # ------------------------------------------------------------------ faults

@@ -63,8 +63,8 @@ def read_json(path: Path) -> dict[str, Any]:
     return doc
 
 
-def prepare_out_dir(out: Path) -> None:
-    """Make ``out`` ready for a new sim or run: create it, or clear what an earlier one wrote.
+def prepare_out_dir(out: Path, keep: frozenset[str] = frozenset()) -> None:
+    """Make ``out`` ready for a new sim or run: create it, or clear what an earlier one wrote (but ``keep``).
 
     Raises
     ------
@@ -73,12 +73,12 @@ def prepare_out_dir(out: Path) -> None:
         project (nothing is deleted then).
     """
     try:
-        _prepare(out)
+        _prepare(out, keep)
     except OSError as exc:
         raise OutDirError(f"{out}: cannot use it as the output directory: {exc.strerror or exc}") from exc
 
 
-def _prepare(out: Path) -> None:
+def _prepare(out: Path, keep: frozenset[str]) -> None:
     if out.exists() and not out.is_dir():
         raise OutDirError(f"{out} is a file, not a directory")
     if out.is_dir():
@@ -88,6 +88,8 @@ def _prepare(out: Path) -> None:
             raise OutDirError(f"{out} holds files that formation did not write ({shown}); "
                               "give a new or empty --out directory")
         for p in out.iterdir():
+            if p.name in keep:
+                continue
             if p.is_dir() and not p.is_symlink():
                 shutil.rmtree(p)
             else:

@@ -42,7 +42,15 @@ import zenoh
 from bus import keys, wire
 from bus.mailbox import Message, StepBuffer
 from bus.net import NetOptions, install_sigterm_handler, zenoh_options
-from bus.node import Node, NodeOptions, child_options, load_child_scenario, resolve_scenario, run_node
+from bus.node import (
+    Node,
+    NodeOptions,
+    child_options,
+    load_child_scenario,
+    resolve_scenario,
+    run_node,
+    tee_stderr,
+)
 from experiment.scenario import Scenario
 from world.physics import World
 
@@ -247,13 +255,15 @@ def main(spec: str | None, robot: str | None, opts: WorldOptions, net: NetOption
 @child_options
 @zenoh_options
 def cli(scenario: str | None, clock: str, robot: str | None, step_timeout: float, startup_timeout: float,
-        parent_pid: int | None, join_step: int | None, cold: bool, **net_kwargs: object) -> None:
+        parent_pid: int | None, join_step: int | None, cold: bool, log_file: str | None,
+        **net_kwargs: object) -> None:
     """The world process: pymunk bodies, noisy poses, the lockstep clock.
 
     SCENARIO is a built-in name or a TOML file; without it the world takes the
     scenario the orchestrator serves (a world on another host).
     """
     install_sigterm_handler()
+    tee_stderr(log_file)
     if join_step is not None or cold:
         raise click.BadParameter("the world cannot join a running team: it starts with it",
                                  param_hint="--join-step/--cold")

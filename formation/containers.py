@@ -1,0 +1,435 @@
+"""Containers: the one image of every role, the compose file of a run, and faults on real networks.
+
+Floor 5 (the application). Three jobs:
+
+- :func:`build_image` (``formation image``) builds ``zenoh-formation:latest``
+  from the top-level ``Dockerfile`` with no registry: the project and its
+  dependencies go into the build context as a wheelhouse built on the host
+  (``pip wheel``), and pip installs from it with ``--no-index``. The base is
+  an image with Python 3.11 and venv: given, present, pulled, or (no
+  registry answers) made here from Debian's packages with ``debootstrap``
+  (bookworm, minbase, python3, python3-venv, iptables, iproute2; the mirror
+  taken from this machine's own apt sources) and ``docker import``.
+- :func:`compose_doc` (``formation compose``) writes a compose file: one
+  service per process (the orchestrator with ``--spawn none``, the world,
+  robot-1..robot-N, and the panel under the ``panel`` profile), each its own
+  container on one network, listening on ``tcp/0.0.0.0:7447`` inside it; the
+  world and the robots connect to ``tcp/orchestrator:7447`` and take the
+  scenario from the orchestrator; results and every container's log land in
+  the host's results directory.
+- :class:`DockerBackend` (``formation panel --backend docker``) applies
+  faults to the real network and containers of a compose project: iptables
+  rules in the containers' network namespaces (entered from the host with
+  ``nsenter -n``), ``-m statistic --mode random`` for loss, and ``docker
+  kill``/``start``/``pause``/``unpause``. (``tc netem`` is not available on
+  these machines' kernels: no delay at the network level.) Over TCP a dropped
+  packet is retransmitted: loss shows up as delay, not as lost estimates.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    "BASE_IMAGE",
+    "IMAGE",
+    "ContainerError",
+    "DockerBackend",
+    "apt_mirror",
+    "build_base",
+    "build_image",
+    "compose_command",
+    "compose_doc",
+    "docker_problem",
+    "dump_yaml",
+]
+
+#: The image every service runs.
+IMAGE = "zenoh-formation:latest"
+#: The base :func:`build_base` makes from Debian's packages.
+BASE_IMAGE = "zenoh-formation-base:bookworm"
+#: A registry's base image, used when present or pullable.
+REGISTRY_BASE = "python:3.11-slim-bookworm"
+#: Every process listens on this port inside its own container.
+PORT = 7447
+#: The iptables chain the network faults live in, in each container's namespace.
+CHAIN = "FORMATION"
+
+
+class ContainerError(RuntimeError):
+    """A container operation failed; the message is one line naming the cause."""
+
+
+def docker() -> str:
+    return os.environ.get("FORMATION_DOCKER", "docker")
+
+
+def _run(cmd: Sequence[str], *, timeout: float = 600.0, check: bool = True, input_bytes: bytes | None = None,
+         what: str | None = None) -> subprocess.CompletedProcess[bytes]:
+    try:
+        proc = subprocess.run(list(cmd), capture_output=True, timeout=timeout, input=input_bytes)
+    except FileNotFoundError as exc:
+        raise ContainerError(f"{cmd[0]}: not found (install it; see README, 'Containers and multiple hosts')") from exc
+    except subprocess.TimeoutExpired as exc:
+        raise ContainerError(f"{what or ' '.join(cmd[:3])}: no answer within {timeout:g} s") from exc
+    if check and proc.returncode != 0:
+        tail = proc.stderr.decode(errors="replace").strip().splitlines()
+        raise ContainerError(f"{what or ' '.join(cmd[:3])} failed ({proc.returncode}): "
+                             f"{tail[-1] if tail else 'no message'}")
+    return proc
+
+
+def docker_problem() -> str | None:
+    """Why containers cannot run here (no docker client, no daemon), or None if they can."""
+    if shutil.which(docker()) is None:
+        return f"no {docker()} client on PATH"
+    try:
+        proc = subprocess.run([docker(), "info", "--format", "{{.ServerVersion}}"], capture_output=True,
+                              timeout=20)
+    except subprocess.TimeoutExpired:
+        return "the docker daemon does not answer"
+    if proc.returncode != 0:
+        return f"the docker daemon does not answer: {proc.stderr.decode(errors='replace').strip()[-200:]}"
+    return None
+
+
+def compose_command() -> list[str]:
+    """``docker compose`` (v2) if it works here, else Debian's ``docker-compose`` (1.29)."""
+    try:
+        if subprocess.run([docker(), "compose", "version"], capture_output=True, timeout=20).returncode == 0:
+            return [docker(), "compose"]
+    except (FileNotFoundError, subprocess.TimeoutExpired):
+        pass
+    if shutil.which("docker-compose"):
+        return ["docker-compose"]
+    raise ContainerError("neither `docker compose` nor `docker-compose` is installed")
+
+
+def image_exists(tag: str) -> bool:
+    return _run([docker(), "image", "inspect", tag], check=False, timeout=60).returncode == 0
+
+
+# --------------------------------------------------------------------------- the image
+
+
+def apt_mirror(sources: Iterable[Path] | None = None) -> str:
+    """The Debian mirror this machine's apt uses (``deb.debian.org`` style URL), for debootstrap.
+
+    Reads ``/etc/apt/sources.list`` (one-line format) and ``/etc/apt/sources.list.d/*.sources``
+    (deb822), and takes the first source of the ``bookworm`` suite that is not the security archive.
+    """
+    if sources is None:
+        root = Path("/etc/apt")
+        sources = [root / "sources.list", *sorted((root / "sources.list.d").glob("*.list")),
+                   *sorted((root / "sources.list.d").glob("*.sources"))]
+    for path in sources:
+        try:
+            text = path.read_text()
+        except OSError:
+            continue
+        if path.suffix == ".sources":
+            for stanza in re.split(r"\n\s*\n", text):
+                fields = dict(re.findall(r"^([A-Za-z-]+):\s*(.+)$", stanza, re.M))
+                uris, suites = fields.get("URIs", "").split(), fields.get("Suites", "").split()
+                if "bookworm" in suites and uris and "security" not in uris[0]:
+                    return uris[0]
+        else:
+            for line in text.splitlines():
+                words = re.sub(r"\[[^]]*]", "", line).split()
+                if len(words) >= 3 and words[0] == "deb" and words[2] == "bookworm" and "security" not in words[1]:
+                    return words[1]
+    raise ContainerError("no Debian bookworm mirror in this machine's apt sources (needed by debootstrap)")
+
+
+def build_base(tag: str = BASE_IMAGE, log: Callable[[str], None] = print) -> str:
+    """A Debian bookworm base image made here: debootstrap (minbase, python3, venv, iptables, iproute2), import."""
+    if shutil.which("debootstrap") is None:
+        raise ContainerError("debootstrap is not installed (apt-get install debootstrap)")
+    if os.geteuid() != 0:
+        raise ContainerError("debootstrap needs root to build the base image")
+    mirror = apt_mirror()
+    with tempfile.TemporaryDirectory(prefix="formation-rootfs-") as tmp:
+        rootfs = Path(tmp) / "rootfs"
+        log(f"building {tag} with debootstrap from {mirror} (about a minute)")
+        _run(["debootstrap", "--variant=minbase", "--include=python3,python3-venv,iptables,iproute2",
+              "bookworm", str(rootfs), mirror], timeout=1800, what="debootstrap")
+        tar = subprocess.Popen(["tar", "-C", str(rootfs), "-c", "."], stdout=subprocess.PIPE)
+        try:
+            imported = subprocess.run([docker(), "import", "-", tag], stdin=tar.stdout, capture_output=True,
+                                      timeout=600)
+        finally:
+            tar.stdout.close()
+            tar.wait()
+        if imported.returncode != 0:
+            raise ContainerError(f"docker import failed: {imported.stderr.decode(errors='replace').strip()[-200:]}")
+    return tag
+
+
+def choose_base(base: str | None, log: Callable[[str], None] = print) -> str:
+    """The base image: ``base`` if given; else ours if present, a registry's if present or pullable, else made here."""
+    if base is not None:
+        if not image_exists(base):
+            _run([docker(), "pull", base], timeout=300, what=f"docker pull {base}")
+        return base
+    for candidate in (BASE_IMAGE, REGISTRY_BASE):
+        if image_exists(candidate):
+            return candidate
+    pulled = _run([docker(), "pull", REGISTRY_BASE], check=False, timeout=60)
+    if pulled.returncode == 0:
+        return REGISTRY_BASE
+    log(f"no registry answers ({REGISTRY_BASE} cannot be pulled): building a base image here")
+    return build_base(log=log)
+
+
+def project_root() -> Path:
+    """The repository this package runs from (it holds the Dockerfile and pyproject.toml)."""
+    root = Path(__file__).resolve().parent.parent
+    if not (root / "Dockerfile").is_file() or not (root / "pyproject.toml").is_file():
+        raise ContainerError(f"{root}: no Dockerfile and pyproject.toml here: build the image from a "
+                             "clone of the repository (pip install -e .)")
+    return root
+
+
+def wheel_cache() -> Path:
+    return Path(os.environ.get("FORMATION_WHEELHOUSE", Path.home() / ".cache" / "zenoh-formation" / "wheelhouse"))
+
+
+def build_image(base: str | None = None, tag: str = IMAGE, log: Callable[[str], None] = print) -> str:
+    """Build the image of every role (module docstring); returns its tag."""
+    problem = docker_problem()
+    if problem:
+        raise ContainerError(f"cannot build the image: {problem}")
+    root = project_root()
+    base = choose_base(base, log)
+    cache = wheel_cache()
+    cache.mkdir(parents=True, exist_ok=True)
+    log(f"wheelhouse: the project and its dependencies into {cache}")
+    for old in cache.glob("zenoh_formation-*.whl"):  # same version, other code: always build ours anew
+        old.unlink()
+    _run([sys.executable, "-m", "pip", "wheel", "--quiet", "--find-links", str(cache), "--wheel-dir", str(cache),
+          str(root)], timeout=1800, what="pip wheel")
+    with tempfile.TemporaryDirectory(prefix="formation-image-") as ctx:
+        shutil.copy(root / "Dockerfile", Path(ctx) / "Dockerfile")
+        shutil.copytree(cache, Path(ctx) / "wheelhouse")
+        log(f"docker build {tag} from {base}")
+        _run([docker(), "build", "--build-arg", f"BASE={base}", "-t", tag, ctx], timeout=1800,
+             what="docker build")
+    return tag
+
+
+# --------------------------------------------------------------------------- compose
+
+
+def compose_doc(scenario: str, n_agents: int, out: str, *, clock: str = "real", robot: str | None = None,
+                image: str = IMAGE, namespace: str = "formation", scenario_mount: str | None = None,
+                extra_run_args: Sequence[str] = ()) -> dict[str, Any]:
+    """The compose document of a run (module docstring).
+
+    Parameters
+    ----------
+    scenario : str
+        What the orchestrator runs: a built-in name, or the path it sees inside its container.
+    n_agents : int
+        Robots, one service each.
+    out : str
+        The host directory for the results and the logs, as the compose file names it.
+    scenario_mount : str or None
+        The host path of a scenario file, mounted read-only at ``scenario``.
+    """
+    net = ["--namespace", namespace, "--clock", clock]
+    connect = ["--connect", f"tcp/orchestrator:{PORT}", "--listen", f"tcp/0.0.0.0:{PORT}"]
+    results = f"{out}:/results"
+
+    def service(command: list[str], *, volumes: list[str] | None = None, depends: bool = True) -> dict[str, Any]:
+        svc: dict[str, Any] = {"image": image, "command": command, "networks": ["formation"],
+                               "volumes": volumes if volumes is not None else [results]}
+        if depends:
+            svc["depends_on"] = ["orchestrator"]
+        return svc
+
+    run = ["run", scenario, "--spawn", "none", "--listen", f"tcp/0.0.0.0:{PORT}", "--out", "/results",
+           *net, "--log-file", "/results/logs/orchestrator.log", *extra_run_args]
+    if robot is not None:
+        run += ["--robot", robot]
+    volumes = [results] + ([f"{scenario_mount}:{scenario}:ro"] if scenario_mount else [])
+    services = {"orchestrator": service(run, volumes=volumes, depends=False)}
+    services["world"] = service(["world", *connect, *net, "--log-file", "/results/logs/world.log"])
+    for i in range(1, n_agents + 1):
+        services[f"robot-{i}"] = service(["agent", "--id", str(i), *connect, *net,
+                                          "--log-file", f"/results/logs/agent_{i}.log"])
+    panel = service(["panel", "--connect", f"tcp/orchestrator:{PORT}", "--namespace", namespace], volumes=[])
+    panel["profiles"] = ["panel"]
+    panel["stdin_open"] = True
+    panel["tty"] = True
+    services["panel"] = panel
+    return {"services": services, "networks": {"formation": {}}}
+
+
+def dump_yaml(doc: Any, indent: int = 0) -> str:
+    """A document of maps, lists, strings, numbers and booleans as YAML (strings quoted the JSON way)."""
+    pad = "  " * indent
+    lines: list[str] = []
+    if isinstance(doc, dict):
+        for key, value in doc.items():
+            if isinstance(value, list) and all(not isinstance(v, dict | list) for v in value):
+                lines.append(f"{pad}{key}: [{', '.join(_scalar(v) for v in value)}]")  # a flow sequence
+            elif isinstance(value, dict | list) and value:
+                lines.append(f"{pad}{key}:")
+                lines.append(dump_yaml(value, indent + 1))
+            else:
+                lines.append(f"{pad}{key}: {_scalar(value)}")
+    elif isinstance(doc, list):
+        for value in doc:
+            if isinstance(value, dict | list) and value:
+                lines.append(f"{pad}-")
+                lines.append(dump_yaml(value, indent + 1))
+            else:
+                lines.append(f"{pad}- {_scalar(value)}")
+    else:
+        lines.append(pad + _scalar(doc))
+    return "\n".join(lines)
+
+
+def _scalar(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        return repr(value)
+    if isinstance(value, dict):
+        return "{}"
+    if isinstance(value, list):
+        return "[]"
+    return json.dumps(str(value))
+
+
+# --------------------------------------------------------------------------- faults on real networks
+
+
+class DockerBackend:
+    """Faults on the containers of one compose project (module docstring).
+
+    Targets are robot ids (services ``robot-<i>``) or ``"world"``/``"orchestrator"``.
+    """
+
+    def __init__(self, project: str) -> None:
+        self.project = project
+        self._prepared: set[str] = set()
+
+    # -- containers
+    def service(self, target: int | str) -> str:
+        return f"robot-{target}" if isinstance(target, int) else str(target)
+
+    def container(self, target: int | str) -> str:
+        service = self.service(target)
+        proc = _run([docker(), "ps", "-a", "-q", "--filter", f"label=com.docker.compose.project={self.project}",
+                     "--filter", f"label=com.docker.compose.service={service}"], timeout=60)
+        ids = proc.stdout.decode().split()
+        if not ids:
+            raise ContainerError(f"no container of service {service!r} in compose project {self.project!r}")
+        return ids[0]
+
+    def services(self) -> list[str]:
+        proc = _run([docker(), "ps", "-q", "--filter", f"label=com.docker.compose.project={self.project}"],
+                    timeout=60)
+        out = []
+        for cid in proc.stdout.decode().split():
+            label = _run([docker(), "inspect", "-f", '{{index .Config.Labels "com.docker.compose.service"}}', cid],
+                         timeout=60).stdout.decode().strip()
+            out.append(label)
+        return sorted(out)
+
+    def _inspect(self, target: int | str, template: str) -> str:
+        return _run([docker(), "inspect", "-f", template, self.container(target)], timeout=60).stdout.decode().strip()
+
+    def ip(self, target: int | str) -> str:
+        ip = self._inspect(target, "{{range .NetworkSettings.Networks}}{{.IPAddress}} {{end}}").split()
+        if not ip:
+            raise ContainerError(f"{self.service(target)} has no IP address (is it running?)")
+        return ip[0]
+
+    def pid(self, target: int | str) -> int:
+        pid = int(self._inspect(target, "{{.State.Pid}}") or 0)
+        if pid <= 0:
+            raise ContainerError(f"{self.service(target)} is not running")
+        return pid
+
+    # -- iptables in a container's network namespace
+    def _iptables(self, target: int | str, *args: str, check: bool = True) -> subprocess.CompletedProcess[bytes]:
+        return _run(["nsenter", "-t", str(self.pid(target)), "-n", "iptables", "-w", *args], check=check,
+                    timeout=60, what=f"iptables in {self.service(target)}")
+
+    def _prepare(self, target: int | str) -> None:
+        """Our own chain, jumped to from INPUT and OUTPUT, so heal is one flush."""
+        if self.service(target) in self._prepared:
+            return
+        if self._iptables(target, "-L", CHAIN, "-n", check=False).returncode != 0:
+            self._iptables(target, "-N", CHAIN)
+        for hook in ("INPUT", "OUTPUT"):
+            if self._iptables(target, "-C", hook, "-j", CHAIN, check=False).returncode != 0:
+                self._iptables(target, "-I", hook, "-j", CHAIN)
+        self._prepared.add(self.service(target))
+
+    def _rules(self, target: int | str, peer_ip: str, p: float | None) -> list[list[str]]:
+        extra = [] if p is None else ["-m", "statistic", "--mode", "random", "--probability", f"{p:g}"]
+        return [["-s", peer_ip, *extra, "-j", "DROP"], ["-d", peer_ip, *extra, "-j", "DROP"]]
+
+    def cut(self, a: int | str, b: int | str, p: float | None = None) -> None:
+        """Drop (``p`` None) or randomly lose (probability ``p``) every packet between ``a`` and ``b``, both ways."""
+        ip_a, ip_b = self.ip(a), self.ip(b)
+        for target, peer in ((a, ip_b), (b, ip_a)):
+            self._prepare(target)
+            for rule in self._rules(target, peer, p):
+                self._iptables(target, "-A", CHAIN, *rule)
+
+    def uncut(self, a: int | str, b: int | str) -> None:
+        """Remove every rule between ``a`` and ``b``."""
+        ip_a, ip_b = self.ip(a), self.ip(b)
+        for target, peer in ((a, ip_b), (b, ip_a)):
+            self._prepare(target)
+            listed = self._iptables(target, "-S", CHAIN).stdout.decode().splitlines()
+            for line in listed:
+                if f" {peer}/32 " in f"{line} " and line.startswith(f"-A {CHAIN} "):
+                    self._iptables(target, "-D", *line.split()[1:])
+
+    def lossy(self, target: int | str, p: float, peers: Iterable[int | str]) -> None:
+        """Lose each packet between ``target`` and each of ``peers`` with probability ``p``."""
+        for peer in peers:
+            self.cut(target, peer, p)
+
+    def heal(self, targets: Iterable[int | str]) -> None:
+        """Flush our chain everywhere, unpause what is paused, start what is stopped."""
+        for target in targets:
+            state = self._inspect(target, "{{.State.Status}}")
+            if state == "paused":
+                self.docker("unpause", target)
+            elif state in ("exited", "created"):
+                self.docker("start", target)
+                continue
+            self._prepared.discard(self.service(target))
+            self._prepare(target)
+            self._iptables(target, "-F", CHAIN)
+
+    def docker(self, verb: str, target: int | str) -> None:
+        """``docker kill|start|pause|unpause`` of a target's container."""
+        if verb not in ("kill", "start", "pause", "unpause", "stop"):
+            raise ContainerError(f"unknown container operation {verb!r}")
+        _run([docker(), verb, self.container(target)], timeout=120, what=f"docker {verb} {self.service(target)}")
+        if verb in ("kill", "start", "stop"):
+            self._prepared.discard(self.service(target))  # a new network namespace once it runs again
+
+    def wait_running(self, target: int | str, timeout: float = 60.0) -> None:
+        deadline = time.monotonic() + timeout
+        while self._inspect(target, "{{.State.Status}}") != "running":
+            if time.monotonic() > deadline:
+                raise ContainerError(f"{self.service(target)} is not running after {timeout:g} s")
+            time.sleep(0.2)

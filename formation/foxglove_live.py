@@ -1,0 +1,489 @@
+"""A live Foxglove view of a running team: a WebSocket server streaming the export's derived channels.
+
+Floor 5 (the application): the recorder's cache of newest payloads in, Foxglove messages out.
+
+:class:`LiveView` serves, while ``formation run`` runs, the channels that
+:func:`formation.foxglove.export` writes after it (see that module for their
+content and conventions): ``/world/robots``, ``/robots/<i>/estimate``,
+``/desired``, ``/links``, ``/errors`` and ``/faults``, with the same schemas
+(Foxglove's protobuf ``SceneUpdate`` and ``Log``, JSON ``formation.Errors``)
+and the same message builders. Open it in Foxglove with "Open connection",
+Foxglove WebSocket, ``ws://127.0.0.1:8765`` (:attr:`LiveView.url`).
+
+It must not slow the run down:
+
+* It has no Zenoh subscriber of its own and runs no Python on Zenoh's threads:
+  a daemon thread of its own wakes ``rate_hz`` times a second and reads the
+  newest payloads through ``latest(key)`` (``ZenohRecorder.latest``, a dict
+  look-up): the truth (``keys.truth_key``) and every robot's estimate
+  (``keys.estimate_key``). What arrived between two ticks is never looked at.
+* A tick whose payloads are all the same objects as the previous tick's is
+  skipped (``stats["dropped"]``); a tick with no client subscribed to any
+  channel decodes nothing (``stats["idle"]``). A message is built only for a
+  channel that a client subscribes to (``Channel.has_sinks()``: foxglove-sdk
+  counts a WebSocket client's subscription as a sink, and a channel nobody
+  subscribes to has none), and a robot's estimate channel is rebuilt only when
+  its payload or its down state changed. A tick's work is therefore bounded:
+  N + 1 decodes (each payload once), four messages of O(N) entities, estimate
+  messages of at most :data:`MAX_ESTIMATE_ENTITIES_PER_TICK` markers in all
+  (beyond that the estimate channels take turns) and at most
+  :data:`MAX_FAULTS_PER_TICK` fault logs.
+* :meth:`LiveView.add_fault` only appends to a queue; the thread logs it.
+
+Differences from the export, all because the view sees only the newest
+messages: every message is stamped with the truth message's run time
+``round(t * 1e9)`` ns (a fault with its own step's time); the estimate shown
+for robot i is its newest one, whatever step it is of; the estimation error
+is the maximum over the robots that have published an estimate and are not
+down at the truth's step (null when there is none), the centroid and
+formation errors use the truth and ``scenario.desired(t)``. The desired
+centroid path (entity ``centroid-path`` on ``/desired``) is sent with the
+first ``/desired`` message after each new subscription to it, and a new
+subscriber to ``/faults`` gets the last :data:`MAX_FAULT_HISTORY` fault
+logs again (Foxglove's WebSocket protocol keeps no message for late
+subscribers). Every message that fails :mod:`bus.wire`'s validation is
+skipped and counted (``stats["rejected"]``).
+
+The server listens on loopback by default. foxglove-sdk's server speaks the
+Foxglove WebSocket protocol under the subprotocol name ``foxglove.sdk.v1``
+(the same protocol as ``foxglove.websocket.v1``, renamed; a client that offers
+only the old name is refused with HTTP 400): current Foxglove apps offer both.
+"""
+
+from __future__ import annotations
+
+import errno
+import math
+import socket
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from typing import Any
+
+import foxglove
+import numpy as np
+from foxglove.channels import LogChannel, SceneUpdateChannel
+
+from bus import keys, wire
+from experiment.scenario import Scenario
+from formation import metrics
+from formation.foxglove import (
+    DESIRED_TOPIC,
+    ERRORS_SCHEMA,
+    ERRORS_TOPIC,
+    FAULTS_TOPIC,
+    LINKS_TOPIC,
+    ROBOTS_TOPIC,
+    _fault_text,
+    _ns,
+    _Scene,
+    _stamp,
+    desired_places,
+    errors_json,
+    estimate_topic,
+    exported_steps,
+    fault_log,
+)
+
+__all__ = ["MAX_ESTIMATE_ENTITIES_PER_TICK", "MAX_FAULTS_PER_TICK", "MAX_FAULT_HISTORY", "LiveView"]
+
+#: At most this many queued faults are logged per tick (the rest wait for the next ticks).
+MAX_FAULTS_PER_TICK = 256
+#: At most this many estimate markers (N per ``/robots/<i>/estimate`` message) are built per tick: up to
+#: N = 22 every estimate channel is sent every tick; beyond, they take turns (N = 50: 10 a tick, each at 2 Hz).
+MAX_ESTIMATE_ENTITIES_PER_TICK = 500
+#: The fault logs a new ``/faults`` subscriber gets again (the newest ones).
+MAX_FAULT_HISTORY = 1000
+#: stop() waits this long for the thread to finish its tick [s].
+_JOIN_TIMEOUT_S = 5.0
+#: ... and this long for the listening socket to close [s].
+_CLOSE_TIMEOUT_S = 2.0
+
+
+def _listening(host: str, port: int) -> bool:
+    """Whether something still listens on ``host:port``: a bind there fails with EADDRINUSE (no connection made)."""
+    try:
+        addrs = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except OSError:
+        return False
+    for family, kind, proto, _, addr in addrs:
+        with socket.socket(family, kind, proto) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                s.bind(addr)
+            except OSError as exc:
+                if exc.errno == errno.EADDRINUSE:
+                    return True
+    return False
+
+
+class _Listener:
+    """foxglove-sdk's server listener: notes new subscriptions (called on the SDK's threads: no other work).
+
+    An unsubscription needs no note: a channel nobody subscribes to has no sink and is not served
+    (but the SDK calls ``on_unsubscribe`` and logs an error when it is missing).
+    """
+
+    def __init__(self, view: LiveView) -> None:
+        self._view = view
+
+    def on_subscribe(self, client: Any, channel: Any) -> None:
+        self._view._subscribed(str(channel.topic))
+
+    def on_unsubscribe(self, client: Any, channel: Any) -> None:
+        pass
+
+
+class LiveView:
+    """A Foxglove WebSocket server streaming a running team's derived channels.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The run's scenario: N, n, dt, the desired centroid and formation.
+    namespace : str
+        The run's Zenoh namespace (the keys are built with :mod:`bus.keys`).
+    latest : callable
+        ``latest(key) -> bytes | None``: the newest payload recorded on a key
+        (``ZenohRecorder.latest``). Called from the view's thread only.
+    schedule : callable, optional
+        ``schedule() -> Scenario``: the scenario with the fault tables in force
+        (the orchestrator's ``desk.scenario``); the link states and the down
+        robots come from its schedule at the truth's step. Default: ``scenario``.
+    host, port : str, int
+        Where the server listens (default loopback, 8765); ``port=0`` picks a
+        free port (:attr:`port` tells which).
+    rate_hz : float
+        Ticks per second (> 0).
+
+    Call :meth:`start` once, :meth:`stop` when the run ends (idempotent),
+    :meth:`add_fault` for each ``faults.jsonl`` record. :attr:`stats` counts
+    ticks and messages.
+    """
+
+    def __init__(self, scenario: Scenario, namespace: str, latest: Callable[[str], bytes | None],
+                 schedule: Callable[[], Scenario] | None = None, *, host: str = "127.0.0.1", port: int = 8765,
+                 rate_hz: float = 10.0) -> None:
+        if not (isinstance(rate_hz, int | float) and math.isfinite(rate_hz) and rate_hz > 0):
+            raise ValueError(f"rate_hz must be a finite number > 0; got {rate_hz!r}")
+        if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
+            raise ValueError(f"port must be an int in 0..65535; got {port!r}")
+        self.scenario = scenario
+        self.namespace = keys.validate_namespace(namespace)
+        self.host = host
+        self._requested_port = port
+        self._port = port
+        self.rate_hz = float(rate_hz)
+        self._latest = latest
+        self._schedule = schedule
+        n = scenario.n_agents
+        self._n, self._dim = n, scenario.dim
+        self._truth_key = keys.truth_key(namespace)
+        self._estimate_keys = [keys.estimate_key(namespace, i) for i in range(1, n + 1)]
+        self._scene = _Scene(scenario, scenario.dim)
+        self._path = scenario.desired(scenario.times()[exported_steps(scenario.n_steps + 1)]).sigma1
+        self._topics = [ROBOTS_TOPIC, *(estimate_topic(i) for i in range(1, n + 1)), DESIRED_TOPIC, LINKS_TOPIC,
+                        ERRORS_TOPIC, FAULTS_TOPIC]
+
+        self._lock = threading.Lock()  # start / stop, and the subscriptions the listener notes
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._server: Any = None
+        self._started = False
+        self._stopped = False
+        # Topics subscribed to since the view last sent them everything, with a count of subscriptions
+        # (a subscription during a tick is not taken as served by it).
+        self._fresh: dict[str, int] = {}
+
+        self._faults: deque[dict[str, Any]] = deque()
+        self._fault_history: deque[tuple[int, str, int]] = deque(maxlen=MAX_FAULT_HISTORY)
+        self._fault_lines = 0
+
+        # The previous tick's payloads (compared by identity: the recorder stores a new bytes per sample).
+        self._last_truth: bytes | None = None
+        self._last_estimates: list[bytes | None] = [None] * n
+        self._truth_cache: tuple[bytes, tuple[int, float, np.ndarray] | None] | None = None
+        self._estimate_cache: list[tuple[bytes, np.ndarray | None] | None] = [None] * n
+        self._sent_estimate: list[tuple[bytes | None, bool] | None] = [None] * n
+        self._estimate_cursor = 0  # where the next tick's round of estimate channels starts
+        self._estimates_deferred = False  # the budget left estimate channels for the next tick
+
+        self._counts: dict[str, int] = dict.fromkeys(
+            ("ticks", "dropped", "idle", "deferred", "rejected", "faults", "faults_rejected", "errors"), 0)
+        self._messages: dict[str, int] = dict.fromkeys(self._topics, 0)
+        self._cpu_s = 0.0
+        self._started_at: float | None = None
+        self.last_error: str | None = None
+
+    # ------------------------------------------------------------------ public
+
+    def start(self) -> None:
+        """Start the server and the thread.
+
+        Raises
+        ------
+        RuntimeError
+            If started before, or the server cannot listen (the port is in use).
+        """
+        with self._lock:
+            if self._started or self._stopped:
+                raise RuntimeError("LiveView can be started once, and not after stop()")
+            self._started = True
+            # A context of our own (nothing else logs to the view, nor the view elsewhere), kept alive with
+            # the view: the server advertises nothing once its Python context object is gone.
+            ctx = self._ctx = foxglove.Context()
+            try:
+                self._server = foxglove.start_server(name=f"zenoh-formation {self.scenario.name}", host=self.host,
+                                                     port=self._requested_port, server_listener=_Listener(self),
+                                                     context=ctx)
+            except RuntimeError as exc:
+                self._stopped = True
+                raise RuntimeError(f"cannot start the Foxglove server on {self.host}:{self._requested_port}: "
+                                   f"{exc}") from exc
+            self._port = int(self._server.port)
+            self._robots_ch = SceneUpdateChannel(ROBOTS_TOPIC, context=ctx)
+            self._estimate_ch = [SceneUpdateChannel(estimate_topic(i), context=ctx) for i in range(1, self._n + 1)]
+            self._desired_ch = SceneUpdateChannel(DESIRED_TOPIC, context=ctx)
+            self._links_ch = SceneUpdateChannel(LINKS_TOPIC, context=ctx)
+            self._errors_ch = foxglove.Channel(ERRORS_TOPIC, schema=ERRORS_SCHEMA, message_encoding="json",
+                                               context=ctx)
+            self._faults_ch = LogChannel(FAULTS_TOPIC, context=ctx)
+            self._channels: list[tuple[str, Any]] = [
+                (ROBOTS_TOPIC, self._robots_ch), *zip(self._topics[1:self._n + 1], self._estimate_ch, strict=True),
+                (DESIRED_TOPIC, self._desired_ch), (LINKS_TOPIC, self._links_ch), (ERRORS_TOPIC, self._errors_ch),
+                (FAULTS_TOPIC, self._faults_ch)]
+            self._started_at = time.monotonic()
+            self._thread = threading.Thread(target=self._loop, name="foxglove-live", daemon=True)
+            self._thread.start()
+
+    def stop(self) -> None:
+        """Stop the thread and the server; the port is closed when it returns. Idempotent.
+
+        foxglove-sdk's ``WebSocketServer.stop()`` returns before its listening
+        socket is closed, so this waits (at most 2 s) until the port can be bound again.
+        """
+        with self._lock:
+            if self._stopped:
+                return
+            self._stopped = True
+            self._stop.set()
+            thread, server = self._thread, self._server
+        if thread is not None:
+            thread.join(_JOIN_TIMEOUT_S)
+        if server is not None:
+            server.stop()
+            deadline = time.monotonic() + _CLOSE_TIMEOUT_S
+            while _listening(self.host, self._port) and time.monotonic() < deadline:
+                self._stop.wait(0.005)  # set: a bounded poll, not a wait for the event
+
+    def add_fault(self, record: dict[str, Any]) -> None:
+        """Queue one ``faults.jsonl`` record for ``/faults`` (cheap: any thread may call it)."""
+        if not self._stopped:
+            self._faults.append(record)
+
+    @property
+    def port(self) -> int:
+        """The port the server listens on (after :meth:`start`; the requested one before)."""
+        return self._port
+
+    @property
+    def url(self) -> str:
+        """The address to open in Foxglove: ``ws://HOST:PORT``."""
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"ws://{host}:{self._port}"
+
+    @property
+    def stats(self) -> dict[str, Any]:
+        """A snapshot of the counters.
+
+        ``ticks`` run; ``dropped``: ticks skipped because no payload had changed; ``idle``: ticks with no
+        subscriber or no truth yet; ``rejected``: payloads that failed validation; ``faults``: records taken
+        from the queue (``faults_rejected``: those without a usable time); ``errors``: ticks that raised
+        (:attr:`last_error`); ``messages``: messages logged per topic; ``cpu_s``: the thread's CPU time
+        spent in ticks; ``elapsed_s``: wall time since :meth:`start` [s].
+        """
+        out: dict[str, Any] = dict(self._counts)
+        out["messages"] = dict(self._messages)
+        out["cpu_s"] = self._cpu_s
+        out["elapsed_s"] = time.monotonic() - self._started_at if self._started_at is not None else 0.0
+        return out
+
+    # ------------------------------------------------------------------ the listener's side
+
+    def _subscribed(self, topic: str) -> None:
+        with self._lock:
+            self._fresh[topic] = self._fresh.get(topic, 0) + 1
+
+    def _served(self, fresh: dict[str, int], topics: set[str]) -> None:
+        """Forget ``topics`` of a tick's ``fresh``, unless subscribed to again since."""
+        with self._lock:
+            for topic in topics:
+                if topic in fresh and self._fresh.get(topic) == fresh[topic]:
+                    del self._fresh[topic]
+
+    # ------------------------------------------------------------------ the thread
+
+    def _loop(self) -> None:
+        period = 1.0 / self.rate_hz
+        deadline = time.monotonic()
+        while True:
+            deadline += period
+            now = time.monotonic()
+            if deadline < now:  # a slow tick: go on from now, do not burst to catch up
+                deadline = now
+            if self._stop.wait(deadline - now):
+                return
+            t0 = time.thread_time()
+            try:
+                self._tick()
+            except Exception as exc:  # a bug must not end the view, nor the run: counted and kept
+                self._counts["errors"] += 1
+                self.last_error = f"{type(exc).__name__}: {exc}"
+            self._cpu_s += time.thread_time() - t0
+
+    def _log(self, channel: Any, topic: str, msg: Any, ns: int) -> None:
+        channel.log(msg, log_time=ns)
+        self._messages[topic] += 1
+
+    def _tick(self) -> None:
+        self._counts["ticks"] += 1
+        subscribed = {topic for topic, ch in self._channels if ch.has_sinks()}
+        with self._lock:
+            fresh = {topic: count for topic, count in self._fresh.items() if topic in subscribed}
+        self._log_faults(FAULTS_TOPIC in subscribed, FAULTS_TOPIC in fresh)
+        self._served(fresh, {FAULTS_TOPIC})
+
+        truth = self._latest(self._truth_key)
+        estimates = [self._latest(k) for k in self._estimate_keys]
+        changed = truth is not self._last_truth or any(
+            p is not q for p, q in zip(estimates, self._last_estimates, strict=True))
+        self._last_truth, self._last_estimates = truth, estimates
+        data_topics = subscribed - {FAULTS_TOPIC}
+        if not changed and not (fresh.keys() - {FAULTS_TOPIC}) and not self._estimates_deferred:
+            self._counts["dropped"] += 1
+            return
+        if not data_topics or truth is None:
+            self._counts["idle"] += 1
+            return
+        decoded = self._decode_truth(truth)
+        if decoded is None:
+            return
+        step, t, x = decoded
+        ns = _ns(t)
+        stamp = _stamp(ns)
+        sc = self.scenario
+        state = (self._schedule() if self._schedule is not None else sc).schedule.state_at(sc.time(step))
+        down = state.down
+        arrays = [self._decode_estimate(i, p) for i, p in enumerate(estimates)]
+
+        scene = self._scene
+        if ROBOTS_TOPIC in data_topics:
+            self._log(self._robots_ch, ROBOTS_TOPIC, scene.robots(x, down, stamp), ns)
+        self._log_estimates(estimates, arrays, down, data_topics, fresh, stamp, ns)
+        if DESIRED_TOPIC in data_topics or ERRORS_TOPIC in data_topics:
+            des = sc.desired(t)
+            if DESIRED_TOPIC in data_topics:
+                path = self._path if DESIRED_TOPIC in fresh else None
+                self._log(self._desired_ch, DESIRED_TOPIC,
+                          scene.desired(des.sigma1, desired_places(des.sigma1, des.sigma2), stamp, path), ns)
+            if ERRORS_TOPIC in data_topics:
+                live = [a for i, a in enumerate(arrays) if a is not None and (i + 1) not in down]
+                est_err = max(float(np.linalg.norm(a - x)) for a in live) if live else math.nan
+                cen_err = float(metrics.centroid_error(x[None], des)[0])
+                form_err = float(metrics.formation_error(x[None], des)[0])
+                self._log(self._errors_ch, ERRORS_TOPIC, errors_json(t, est_err, cen_err, form_err), ns)
+        if LINKS_TOPIC in data_topics:
+            self._log(self._links_ch, LINKS_TOPIC, scene.links(x, state, stamp), ns)
+        self._served(fresh, data_topics)
+
+    def _log_estimates(self, estimates: list[bytes | None], arrays: list[np.ndarray | None], down: frozenset[int],
+                       subscribed: set[str], fresh: dict[str, int], stamp: Any, ns: int) -> None:
+        """The estimate channels whose payload or down state changed (or newly subscribed), round robin.
+
+        At most :data:`MAX_ESTIMATE_ENTITIES_PER_TICK` markers (N per channel, at least one channel) a tick;
+        the channels left over stay changed and go first on the next ticks.
+        """
+        n = self._n
+        for idx in range(n):
+            if self._topics[1 + idx] in fresh:
+                self._sent_estimate[idx] = None  # a new subscriber: send it whatever it shows
+        budget = max(1, MAX_ESTIMATE_ENTITIES_PER_TICK // n)
+        start = self._estimate_cursor
+        for offset in range(n):
+            idx = (start + offset) % n
+            topic = self._topics[1 + idx]
+            if topic not in subscribed:
+                continue
+            is_down = (idx + 1) in down
+            prev = self._sent_estimate[idx]
+            if prev is not None and prev[0] is estimates[idx] and prev[1] == is_down:
+                continue
+            if budget == 0:
+                self._estimate_cursor = idx
+                self._estimates_deferred = True
+                self._counts["deferred"] += 1
+                return
+            budget -= 1
+            self._sent_estimate[idx] = (estimates[idx], is_down)
+            self._log(self._estimate_ch[idx], topic, self._scene.estimate(None if is_down else arrays[idx], stamp),
+                      ns)
+        self._estimate_cursor = start
+        self._estimates_deferred = False
+
+    def _decode_truth(self, payload: bytes) -> tuple[int, float, np.ndarray] | None:
+        cached = self._truth_cache
+        if cached is not None and cached[0] is payload:
+            return cached[1]
+        try:
+            msg = wire.decode(payload, kind="truth", n_agents=self._n)
+            x = wire.truth_arrays(msg)[0]
+            if x.shape[1] != self._dim:
+                raise wire.MessageError("shape", f"truth of dimension {x.shape[1]}, the scenario's is {self._dim}")
+        except wire.MessageError:
+            self._counts["rejected"] += 1  # once per payload: the failure is cached too
+            self._truth_cache = (payload, None)
+            return None
+        out = (int(msg["step"]), float(msg["t"]), x)
+        self._truth_cache = (payload, out)
+        return out
+
+    def _decode_estimate(self, idx: int, payload: bytes | None) -> np.ndarray | None:
+        if payload is None:
+            return None
+        cached = self._estimate_cache[idx]
+        if cached is not None and cached[0] is payload:
+            return cached[1]
+        try:
+            array: np.ndarray | None = wire.decode_estimate(payload, sender=idx + 1, n_agents=self._n,
+                                                            dim=self._dim).array
+        except wire.MessageError:
+            self._counts["rejected"] += 1
+            array = None
+        self._estimate_cache[idx] = (payload, array)
+        return array
+
+    def _log_faults(self, subscribed: bool, fresh: bool) -> None:
+        if fresh:  # a new subscriber: the history first (the queued ones follow, as new)
+            for ns, text, line in list(self._fault_history):
+                self._log(self._faults_ch, FAULTS_TOPIC, fault_log(ns, text, "faults.jsonl", line), ns)
+        for _ in range(min(len(self._faults), MAX_FAULTS_PER_TICK)):
+            rec = self._faults.popleft()
+            self._fault_lines += 1
+            try:
+                step = rec.get("step")
+                if isinstance(step, int) and not isinstance(step, bool):
+                    t = self.scenario.time(step)
+                else:
+                    t = float(rec["t"])
+                if not math.isfinite(t) or t < 0:
+                    raise ValueError(f"bad time {t!r}")
+                text = _fault_text(rec)
+            except (AttributeError, KeyError, TypeError, ValueError):
+                self._counts["faults_rejected"] += 1
+                continue
+            ns = _ns(t)
+            self._fault_history.append((ns, text, self._fault_lines))
+            self._counts["faults"] += 1
+            if subscribed:
+                self._log(self._faults_ch, FAULTS_TOPIC, fault_log(ns, text, "faults.jsonl", self._fault_lines), ns)

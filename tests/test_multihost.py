@@ -1,0 +1,142 @@
+"""End-to-end: processes that are not the orchestrator's children, as on other hosts.
+
+`formation run --spawn none` spawns nothing and serves the scenario; the world
+and the robots are started by hand (here: as separate process trees on
+loopback, with no parent pid and no scenario argument). The containerised
+versions of these tests are in test_docker.py.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import uuid
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from e2e_helpers import (
+    FormationProcess,
+    free_endpoint,
+    reference_trace,
+    run_cli,
+    scenario_doc,
+    start_formation,
+    wait_until,
+    write_scenario,
+)
+
+from formation.sim import Trace
+
+pytestmark = pytest.mark.e2e
+
+N = 4
+
+
+@pytest.fixture
+def launch(tmp_path: Path) -> Iterator[Callable[..., FormationProcess]]:
+    started: list[FormationProcess] = []
+
+    def start(args: list[str], name: str = "formation") -> FormationProcess:
+        proc = start_formation(args, tmp_path / "proc", name=name)
+        started.append(proc)
+        return proc
+
+    yield start
+    for proc in started:
+        proc.cleanup()
+
+
+def team(launch: Callable[..., FormationProcess], endpoint: str, ns: str, clock: str,
+         robots: range = range(1, N + 1)) -> dict[str, FormationProcess]:
+    """The world and the robots, each its own process tree, no scenario argument, no parent pid."""
+    common = ["--connect", endpoint, "--namespace", ns, "--clock", clock]
+    procs = {"world": launch(["world", *common], name="world")}
+    for i in robots:
+        procs[f"robot {i}"] = launch(["agent", "--id", str(i), *common], name=f"robot{i}")
+    return procs
+
+
+def orchestrator(launch: Callable[..., FormationProcess], tmp_path: Path, scenario: Path, endpoint: str,
+                 ns: str, clock: str, *extra: str) -> FormationProcess:
+    return launch(["run", scenario, "--spawn", "none", "--listen", endpoint, "--out", tmp_path / "run",
+                   "--clock", clock, "--no-figures", "--namespace", ns, *extra], name="orchestrator")
+
+
+@pytest.mark.timeout(180)
+def test_spawn_none_serves_the_scenario_and_hand_started_processes_equal_the_simulator(
+        launch: Callable[..., FormationProcess], tmp_path: Path) -> None:
+    scenario = write_scenario(tmp_path / "s.toml", scenario_doc(duration=4.0))
+    endpoint, ns = free_endpoint(), f"m{uuid.uuid4().hex[:8]}"
+    orch = orchestrator(launch, tmp_path, scenario, endpoint, ns, "sim")
+    wait_until(lambda: "spawning nothing" in orch.stderr(), 30.0, what="the orchestrator's announcement")
+    err = orch.stderr()
+    assert f"formation agent --id 3 --connect {endpoint} --namespace {ns} --clock sim" in err, err
+    procs = team(launch, endpoint, ns, "sim")
+    assert orch.wait(120) == 0, orch.describe()
+    for p in procs.values():
+        assert p.wait(30) == 0, p.describe()
+        assert "scenario small (sha256 " in p.stderr(), p.stderr()
+    got, ref = Trace.load(tmp_path / "run" / "trace.npz"), reference_trace(scenario)
+    np.testing.assert_allclose(got.x, ref.x, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(got.xhat, ref.xhat, rtol=0, atol=1e-9)
+
+
+@pytest.mark.timeout(120)
+def test_a_process_with_another_scenario_is_refused_in_one_line(
+        launch: Callable[..., FormationProcess], tmp_path: Path) -> None:
+    scenario = write_scenario(tmp_path / "s.toml", scenario_doc(duration=4.0))
+    other = write_scenario(tmp_path / "other.toml", scenario_doc(duration=5.0))
+    endpoint, ns = free_endpoint(), f"m{uuid.uuid4().hex[:8]}"
+    orch = orchestrator(launch, tmp_path, scenario, endpoint, ns, "sim", "--startup-timeout", "60")
+    wait_until(lambda: "spawning nothing" in orch.stderr(), 30.0, what="the orchestrator's announcement")
+    r = run_cli(["agent", "--id", "1", other, "--connect", endpoint, "--namespace", ns], timeout=60)
+    assert r.returncode == 1, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 2 and "is not the scenario the orchestrator runs (sha256" in lines[1], lines
+    orch.proc.send_signal(signal.SIGINT)
+    assert orch.wait(30) == 130
+
+
+@pytest.mark.timeout(120)
+def test_processes_without_a_parent_leave_when_the_orchestrator_is_gone(
+        launch: Callable[..., FormationProcess], tmp_path: Path) -> None:
+    scenario = write_scenario(tmp_path / "s.toml", scenario_doc(duration=300.0))
+    endpoint, ns = free_endpoint(), f"m{uuid.uuid4().hex[:8]}"
+    orch = orchestrator(launch, tmp_path, scenario, endpoint, ns, "real")
+    procs = team(launch, endpoint, ns, "real")
+    wait_until(lambda: "run (real clock): step" in orch.stderr() or None, 60.0, interval=0.2,
+               what="the run going")
+    orch.proc.send_signal(signal.SIGKILL)
+    for name, p in procs.items():
+        assert p.wait(40) == 0, p.describe()  # leave cleanly, rc 0, after the grace of bus.node
+        assert "the orchestrator is gone" in p.stderr(), (name, p.stderr())
+
+
+@pytest.mark.timeout(180)
+def test_a_robot_started_again_joins_the_running_team(launch: Callable[..., FormationProcess],
+                                                       tmp_path: Path) -> None:
+    scenario = write_scenario(tmp_path / "s.toml", scenario_doc(duration=10.0))
+    endpoint, ns = free_endpoint(), f"m{uuid.uuid4().hex[:8]}"
+    orch = orchestrator(launch, tmp_path, scenario, endpoint, ns, "real")
+    procs = team(launch, endpoint, ns, "real")
+    wait_until(lambda: "run (real clock): step" in orch.stderr() or None, 60.0, interval=0.2, what="the run going")
+    procs["robot 2"].proc.send_signal(signal.SIGKILL)
+    procs["robot 2"].wait(10)
+    again = launch(["agent", "--id", "2", "--connect", endpoint, "--namespace", ns, "--clock", "real"],
+                   name="robot2-again")
+    assert orch.wait(120) == 0, orch.describe()
+    assert again.wait(30) == 0, again.describe()
+    err = again.stderr()
+    assert "the run has already started; joining it at step" in err and "warm restart at step" in err, err
+    status = json.loads((tmp_path / "run" / "status.json").read_text())
+    assert status["2"]["last_step"] == status["1"]["last_step"] >= 199  # it ran to the end with the others
+
+
+def test_formation_help_lists_the_spawn_option() -> None:
+    r = subprocess.run([sys.executable, "-m", "formation", "run", "--help"], capture_output=True, text=True,
+                       timeout=30)
+    assert "--spawn [local|none]" in r.stdout
