@@ -228,11 +228,15 @@ def export(run_dir: Path, out: Path | None) -> None:
                    "for them to come from any host (it prints the command for each).")
 @click.option("--log-file", type=click.Path(dir_okay=False), default=None,
               help="Also write the orchestrator's log to this file (in a container: beside the results).")
+@click.option("--foxglove", "foxglove", default=None, metavar="[HOST:]PORT", is_flag=False,
+              flag_value="127.0.0.1:8765",
+              help="Serve a live Foxglove WebSocket view of the run (default 127.0.0.1:8765 when given alone).")
 @click.option("--no-figures", is_flag=True, help="Skip the PNG figures.")
 @zenoh_options
 def run_cmd(scenario: str, out: Path, clock: str, robot: str | None, step_timeout: float,
             max_age: float | None, startup_timeout: float, links: str, restart: str, max_restarts: int,
-            spawn: str, log_file: str | None, no_figures: bool, **net_kwargs: object) -> None:
+            spawn: str, log_file: str | None, foxglove: str | None, no_figures: bool,
+            **net_kwargs: object) -> None:
     """Run SCENARIO as a distributed system: a world process and one process per robot over Zenoh."""
     from bus.node import tee_stderr
 
@@ -244,7 +248,7 @@ def run_cmd(scenario: str, out: Path, clock: str, robot: str | None, step_timeou
     _load(scenario, robot)  # report scenario errors and topology warnings before spawning anything
     opts = RunOptions(clock=clock, robot=robot, step_timeout=step_timeout, startup_timeout=startup_timeout,
                       max_age=max_age, figures=not no_figures, links=links, restart=restart,
-                      max_restarts=max_restarts, spawn=spawn)
+                      max_restarts=max_restarts, spawn=spawn, foxglove=_host_port(foxglove))
     bar = Progress(f"run ({clock} clock)")
 
     def progress(done: int, total: int) -> None:
@@ -338,6 +342,20 @@ def compose(scenario: str, out: Path, clock: str, robot: str | None, namespace: 
     else:
         output.write_text(text)
         click.echo(f"wrote {output}: {len(doc['services']) - 1} containers (and the panel)")
+
+
+def _host_port(text: str | None) -> tuple[str, int] | None:
+    """``"8765"`` or ``"0.0.0.0:8765"`` -> (host, port); loopback unless a host is given."""
+    if text is None:
+        return None
+    host, _, port = text.rpartition(":")
+    try:
+        number = int(port)
+    except ValueError:
+        raise click.BadParameter(f"{text!r} is not [HOST:]PORT", param_hint="--foxglove") from None
+    if not 0 <= number <= 65535:
+        raise click.BadParameter(f"port {number} is not in 0..65535", param_hint="--foxglove")
+    return (host or "127.0.0.1", number)
 
 
 def _register_processes() -> None:

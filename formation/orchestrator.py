@@ -96,6 +96,7 @@ class RunOptions:
     restart: Literal["never", "on-failure"] = "never"
     max_restarts: int = 3
     spawn: Literal["local", "none"] = "local"
+    foxglove: tuple[str, int] | None = None  # (host, port) of the live Foxglove WebSocket view
 
 
 @dataclass
@@ -390,6 +391,20 @@ class Orchestrator:
         self.session = session
         zrec = self.zrec = ZenohRecorder(session, keys.all_key(ns), recorder)
         zrec.start()
+        self.live = None
+        if self.opts.foxglove is not None:
+            from formation.foxglove_live import LiveView
+
+            host, port = self.opts.foxglove
+            self.live = LiveView(self.sc, ns, zrec.latest, schedule=lambda: self.desk.scenario, host=host, port=port)
+            try:
+                self.live.start()
+            except RuntimeError as exc:
+                zrec.stop()
+                raise RunError(str(exc)) from exc
+            self.run_info["foxglove"] = self.live.url
+            print(f"orchestrator: Foxglove live view on {self.live.url} (open it in Foxglove: "
+                  "Open connection, Foxglove WebSocket)", file=sys.stderr, flush=True)
         # held until the session closes (run() keeps it open past the results)
         self._alive_token = session.liveliness().declare_token(keys.token_key(ns, "alive", keys.ORCHESTRATOR_ROLE))
         block = zenoh.CongestionControl.BLOCK
@@ -434,6 +449,8 @@ class Orchestrator:
                 w.close()
             for entity in (tick_sub, self.panel_q, run_q, scenario_q):
                 entity.undeclare()  # the alive token stays: see run()
+            if self.live is not None:
+                self.live.stop()
             zrec.stop()
             self._faults_log.close()
             self._write_replay()
@@ -478,7 +495,10 @@ class Orchestrator:
         wall = time.time()
         for e in events:
             self.pub_faults.put(wire.encode_fault(e.id, e.event, e.source, e.table, e.entry, e.step, e.t, wall))
-            self._faults_log.write(json.dumps(e.record(wall)) + "\n")
+            record = e.record(wall)
+            self._faults_log.write(json.dumps(record) + "\n")
+            if self.live is not None:
+                self.live.add_fault(record)
         self._faults_log.flush()
 
     def _publish_changes(self, events: list[Event]) -> None:
@@ -539,6 +559,8 @@ class Orchestrator:
                 "targets": targets, "params": entry["params"], "source": "panel", "id": self._network_serial,
                 "table": "network", "level": "network"}
         self._faults_log.write(json.dumps(line) + "\n")
+        if self.live is not None:
+            self.live.add_fault(line)
         self._faults_log.flush()
         return wire.encode_reply(True, step=step)
 
