@@ -1,6 +1,8 @@
 # Written by `formation compose paper --out runs/compose --clock real -o docker-compose.yml`; regenerate it rather than edit it.
-# Build the image first: `formation image`. Then: docker compose up --abort-on-container-exit
-# (or docker-compose up ...). The panel: docker compose run --rm panel.
+# Build the image first: `formation image`. Then: docker-compose up (or docker compose up);
+# every container leaves once the orchestrator has written the results to the volume.
+# The panel: docker-compose run --rm panel status (faults on the containers' network:
+# formation panel --backend docker --project <compose project> on the host).
 services:
   orchestrator:
     image: "zenoh-formation:latest"
@@ -15,31 +17,31 @@ services:
     depends_on: ["orchestrator"]
   robot-1:
     image: "zenoh-formation:latest"
-    command: ["agent", "--id", "1", "--connect", "tcp/orchestrator:7447", "--listen", "tcp/0.0.0.0:7447", "--namespace", "formation", "--clock", "real", "--log-file", "/results/logs/agent_1.log"]
+    command: ["agent", "--id", "1", "--connect", "tcp/orchestrator:7447", "--connect", "tcp/world:7447", "--listen", "tcp/0.0.0.0:7447", "--namespace", "formation", "--clock", "real", "--log-file", "/results/logs/agent_1.log"]
     networks: ["formation"]
     volumes: ["./runs/compose:/results"]
     depends_on: ["orchestrator"]
   robot-2:
     image: "zenoh-formation:latest"
-    command: ["agent", "--id", "2", "--connect", "tcp/orchestrator:7447", "--listen", "tcp/0.0.0.0:7447", "--namespace", "formation", "--clock", "real", "--log-file", "/results/logs/agent_2.log"]
+    command: ["agent", "--id", "2", "--connect", "tcp/orchestrator:7447", "--connect", "tcp/world:7447", "--connect", "tcp/robot-1:7447", "--listen", "tcp/0.0.0.0:7447", "--namespace", "formation", "--clock", "real", "--log-file", "/results/logs/agent_2.log"]
     networks: ["formation"]
     volumes: ["./runs/compose:/results"]
     depends_on: ["orchestrator"]
   robot-3:
     image: "zenoh-formation:latest"
-    command: ["agent", "--id", "3", "--connect", "tcp/orchestrator:7447", "--listen", "tcp/0.0.0.0:7447", "--namespace", "formation", "--clock", "real", "--log-file", "/results/logs/agent_3.log"]
+    command: ["agent", "--id", "3", "--connect", "tcp/orchestrator:7447", "--connect", "tcp/world:7447", "--connect", "tcp/robot-1:7447", "--connect", "tcp/robot-2:7447", "--listen", "tcp/0.0.0.0:7447", "--namespace", "formation", "--clock", "real", "--log-file", "/results/logs/agent_3.log"]
     networks: ["formation"]
     volumes: ["./runs/compose:/results"]
     depends_on: ["orchestrator"]
   robot-4:
     image: "zenoh-formation:latest"
-    command: ["agent", "--id", "4", "--connect", "tcp/orchestrator:7447", "--listen", "tcp/0.0.0.0:7447", "--namespace", "formation", "--clock", "real", "--log-file", "/results/logs/agent_4.log"]
+    command: ["agent", "--id", "4", "--connect", "tcp/orchestrator:7447", "--connect", "tcp/world:7447", "--connect", "tcp/robot-1:7447", "--connect", "tcp/robot-2:7447", "--connect", "tcp/robot-3:7447", "--listen", "tcp/0.0.0.0:7447", "--namespace", "formation", "--clock", "real", "--log-file", "/results/logs/agent_4.log"]
     networks: ["formation"]
     volumes: ["./runs/compose:/results"]
     depends_on: ["orchestrator"]
   robot-5:
     image: "zenoh-formation:latest"
-    command: ["agent", "--id", "5", "--connect", "tcp/orchestrator:7447", "--listen", "tcp/0.0.0.0:7447", "--namespace", "formation", "--clock", "real", "--log-file", "/results/logs/agent_5.log"]
+    command: ["agent", "--id", "5", "--connect", "tcp/orchestrator:7447", "--connect", "tcp/world:7447", "--connect", "tcp/robot-1:7447", "--connect", "tcp/robot-2:7447", "--connect", "tcp/robot-3:7447", "--connect", "tcp/robot-4:7447", "--listen", "tcp/0.0.0.0:7447", "--namespace", "formation", "--clock", "real", "--log-file", "/results/logs/agent_5.log"]
     networks: ["formation"]
     volumes: ["./runs/compose:/results"]
     depends_on: ["orchestrator"]

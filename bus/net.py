@@ -44,14 +44,16 @@ with :func:`free_tcp_port` and listen on :func:`local_endpoint` ``(port)``
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import os
 import random
 import signal
 import socket
+import sys
 import threading
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, replace
 from types import FrameType
 from typing import Any, Final, TypeVar
@@ -62,10 +64,12 @@ import zenoh
 from bus.keys import adminspace_pattern, validate_namespace
 
 __all__ = [
+    "closing",
     "DEFAULT_LISTEN",
     "LEASE_MS",
     "NET_OPTION_NAMES",
     "NetOptions",
+    "closing",
     "free_tcp_port",
     "install_sigterm_handler",
     "listening_locators",
@@ -336,6 +340,23 @@ def open_session(opts: NetOptions, *, adminspace: bool = False) -> zenoh.Session
         If Zenoh cannot open, e.g. the listen port is taken.
     """
     return zenoh.open(make_config(opts, adminspace=adminspace))
+
+
+@contextlib.contextmanager
+def closing(session: zenoh.Session, label: str) -> Iterator[zenoh.Session]:
+    """``with closing(session, label):`` yields the session and closes it on exit.
+
+    Unlike ``with session:``, a close that fails (it times out when a peer sits
+    behind a lossy link and the goodbye is not acknowledged) is one warning
+    line on stderr naming ``label``, not an exception: the work is done by then.
+    """
+    try:
+        yield session
+    finally:
+        try:
+            session.close()
+        except zenoh.ZError as exc:
+            print(f"{label}: warning: the Zenoh session did not close cleanly: {exc}", file=sys.stderr)
 
 
 def listening_locators(session: zenoh.Session, *, timeout: float = 1.0) -> list[str]:

@@ -58,7 +58,7 @@ import zenoh
 from bus import keys, wire
 from bus.liveliness import TokenWatch
 from bus.mailbox import Mailbox, Message
-from bus.net import NetOptions, open_session
+from bus.net import NetOptions, closing, open_session
 from experiment.scenario import Scenario, ScenarioError, load, loads
 
 __all__ = [
@@ -541,7 +541,7 @@ class _Tee:
 
 
 def tee_stderr(path: str | os.PathLike[str] | None) -> None:
-    """Also write everything this process prints on stderr to ``path`` (truncated; its folder created).
+    """Also write everything this process prints on stderr to ``path`` (appended; its folder created).
 
     For processes whose stderr is not kept (a container's): their log lands beside the run's results.
     """
@@ -549,7 +549,10 @@ def tee_stderr(path: str | os.PathLike[str] | None) -> None:
         return
     target = os.fspath(path)
     os.makedirs(os.path.dirname(target) or ".", exist_ok=True)
-    sys.stderr = _Tee(sys.stderr, open(target, "w", buffering=1))  # noqa: SIM115 - lives as long as the process
+    # Appended: a container started again (a restart) keeps its earlier process's lines.
+    log = open(target, "a", buffering=1)  # noqa: SIM115 - lives as long as the process
+    log.write(f"--- pid {os.getpid()}, started {time.strftime('%Y-%m-%dT%H:%M:%S')}\n")
+    sys.stderr = _Tee(sys.stderr, log)
 
 
 def scenario_digest(text: str) -> str:
@@ -627,7 +630,7 @@ def run_node(label: str, net: NetOptions, make_node: Callable[[zenoh.Session], N
         return 1
     code = 0
     node: Node | None = None
-    with session:
+    with closing(session, label):
         try:
             node = make_node(session)
             print(f"{label}: {node.describe()}", file=sys.stderr, flush=True)

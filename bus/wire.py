@@ -89,6 +89,7 @@ __all__ = [
     "encode_truth",
     "estimate_max_bytes",
     "FAULT_TABLES",
+    "RECORD_TABLES",
     "truth_arrays",
 ]
 
@@ -99,6 +100,10 @@ KINDS: Final = ("estimate", "cmd", "pose", "proximity", "tick", "schedule", "fau
 
 #: The tables of a fault schedule (``experiment.scenario.FAULT_TABLES``).
 FAULT_TABLES: Final = ("faults", "crashes", "actuator_faults")
+
+#: The tables a ``fault`` record may name: a schedule's, and ``network`` for a fault a panel applied to the
+#: real network or containers (``formation panel --backend docker``), recorded but not scheduled.
+RECORD_TABLES: Final = (*FAULT_TABLES, "network")
 
 #: Every value :attr:`MessageError.reason` can take.
 REASONS: Final = frozenset(
@@ -548,8 +553,8 @@ def _validate_fault(obj: dict[str, Any]) -> None:
         raise MessageError("field", f"event: expected 'apply' or 'end', got {_describe(obj['event'])}")
     if type(obj["source"]) is not str:
         raise MessageError("field", f"source: expected str, got {_describe(obj['source'])}")
-    if obj["table"] not in FAULT_TABLES:
-        raise MessageError("field", f"table: expected one of {FAULT_TABLES}, got {_describe(obj['table'])}")
+    if obj["table"] not in RECORD_TABLES:
+        raise MessageError("field", f"table: expected one of {RECORD_TABLES}, got {_describe(obj['table'])}")
     obj["entry"] = _map("entry", obj["entry"])
 
 

@@ -295,11 +295,13 @@ def image(base: str | None, tag: str) -> None:
 @SCENARIO
 @click.option("--out", "out", type=click.Path(file_okay=False, path_type=Path), required=True,
               help="Host directory for the results and every container's log.")
-@click.option("--clock", type=click.Choice(["sim", "real"]), default="real", show_default=True)
+@click.option("--clock", type=click.Choice(["sim", "real"]), default="real", show_default=True,
+              help="sim: lockstep, deterministic; real: the wall clock (as `formation run`).")
 @click.option("--robot", type=click.Choice(["unicycle", "point"]), default=None,
               help="Robot model (default: the scenario's [world] robot).")
 @click.option("--namespace", default="formation", show_default=True, help="Prefix of every Zenoh key of the run.")
-@click.option("--image", "image_tag", default="zenoh-formation:latest", show_default=True)
+@click.option("--image", "image_tag", default="zenoh-formation:latest", show_default=True,
+              help="The image every service runs (built by `formation image`).")
 @click.option("-o", "output", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Write the compose file here (default: standard output).")
 def compose(scenario: str, out: Path, clock: str, robot: str | None, namespace: str, image_tag: str,
@@ -307,41 +309,22 @@ def compose(scenario: str, out: Path, clock: str, robot: str | None, namespace: 
     """A compose file that runs SCENARIO as separate containers: the orchestrator (--spawn none), the world,
     one robot per container, and the panel under the `panel` profile.
 
-    `docker compose up --abort-on-container-exit` (or `docker-compose up ...`) then
-    writes summary.json, trace.npz, recording.mcap, figures and every container's
-    log to OUT on the host.
+    `docker-compose up` (or `docker compose up`) then writes summary.json,
+    trace.npz, recording.mcap, figures and every container's log to OUT on the
+    host; every container leaves by itself once the orchestrator has written the
+    results. (Not --abort-on-container-exit: a robot container killed on purpose
+    would end the whole run.)
     """
-    import os
-
-    from experiment.scenario import BUILTIN
-    from formation.containers import compose_doc, dump_yaml
+    from formation.containers import compose_file_text
 
     sc = _load(scenario, robot)
-    base = (output.resolve().parent if output is not None else Path.cwd())
-
-    def rel(path: Path) -> str:
-        text = os.path.relpath(path.resolve(), base)
-        return text if text.startswith("..") or text.startswith("/") else "./" + text
-
-    if scenario in BUILTIN:
-        inside, mount = scenario, None
-    else:
-        inside, mount = f"/scenario/{Path(scenario).name}", rel(Path(scenario))
-    doc = compose_doc(inside, sc.n_agents, rel(out), clock=clock, robot=robot, image=image_tag,
-                      namespace=namespace, scenario_mount=mount)
-    args = [scenario, "--out", str(out), "--clock", clock, *(["--robot", robot] if robot else []),
-            *(["--namespace", namespace] if namespace != "formation" else []),
-            *(["--image", image_tag] if image_tag != "zenoh-formation:latest" else []),
-            *(["-o", str(output)] if output is not None else [])]
-    text = (f"# Written by `formation compose {' '.join(args)}`; regenerate it rather than edit it.\n"
-            "# Build the image first: `formation image`. Then: docker compose up --abort-on-container-exit\n"
-            "# (or docker-compose up ...). The panel: docker compose run --rm panel.\n"
-            + dump_yaml(doc) + "\n")
+    text, n_containers = compose_file_text(scenario, sc.n_agents, out, clock=clock, robot=robot, image=image_tag,
+                                           namespace=namespace, output=output)
     if output is None:
         click.echo(text, nl=False)
     else:
         output.write_text(text)
-        click.echo(f"wrote {output}: {len(doc['services']) - 1} containers (and the panel)")
+        click.echo(f"wrote {output}: {n_containers} containers (and the panel)")
 
 
 def _host_port(text: str | None) -> tuple[str, int] | None:

@@ -13,10 +13,12 @@ Floor 5 (the application). Three jobs:
 - :func:`compose_doc` (``formation compose``) writes a compose file: one
   service per process (the orchestrator with ``--spawn none``, the world,
   robot-1..robot-N, and the panel under the ``panel`` profile), each its own
-  container on one network, listening on ``tcp/0.0.0.0:7447`` inside it; the
-  world and the robots connect to ``tcp/orchestrator:7447`` and take the
-  scenario from the orchestrator; results and every container's log land in
-  the host's results directory.
+  container on one network, listening on ``tcp/0.0.0.0:7447`` inside it;
+  each process dials every service listed before it (the world
+  ``tcp/orchestrator:7447``, robot 2 the orchestrator, the world and robot 1,
+  ...), so every link is configured and dialled again after a fault closed it;
+  the world and the robots take the scenario from the orchestrator; results
+  and every container's log land in the host's results directory.
 - :class:`DockerBackend` (``formation panel --backend docker``) applies
   faults to the real network and containers of a compose project: iptables
   rules in the containers' network namespaces (entered from the host with
@@ -39,6 +41,8 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
+
+from experiment.scenario import BUILTIN
 
 __all__ = [
     "BASE_IMAGE",
@@ -247,8 +251,19 @@ def compose_doc(scenario: str, n_agents: int, out: str, *, clock: str = "real", 
         The host path of a scenario file, mounted read-only at ``scenario``.
     """
     net = ["--namespace", namespace, "--clock", clock]
-    connect = ["--connect", f"tcp/orchestrator:{PORT}", "--listen", f"tcp/0.0.0.0:{PORT}"]
     results = f"{out}:/results"
+    listed: list[str] = ["orchestrator"]  # the services so far, each a host name on the compose network
+
+    def connect() -> list[str]:
+        """Endpoints of every service listed before this one: each pair of processes has one named link.
+
+        Gossip alone would find the peers too, but a link that the lease closed
+        (a robot behind a lossy or cut link for longer than the lease) is only
+        dialled again if it is configured: without these, the world and a robot
+        whose own link to the orchestrator survived stay apart for good.
+        """
+        return [*(a for name in listed for a in ("--connect", f"tcp/{name}:{PORT}")),
+                "--listen", f"tcp/0.0.0.0:{PORT}"]
 
     def service(command: list[str], *, volumes: list[str] | None = None, depends: bool = True) -> dict[str, Any]:
         svc: dict[str, Any] = {"image": image, "command": command, "networks": ["formation"],
@@ -263,16 +278,53 @@ def compose_doc(scenario: str, n_agents: int, out: str, *, clock: str = "real", 
         run += ["--robot", robot]
     volumes = [results] + ([f"{scenario_mount}:{scenario}:ro"] if scenario_mount else [])
     services = {"orchestrator": service(run, volumes=volumes, depends=False)}
-    services["world"] = service(["world", *connect, *net, "--log-file", "/results/logs/world.log"])
+    services["world"] = service(["world", *connect(), *net, "--log-file", "/results/logs/world.log"])
+    listed.append("world")
     for i in range(1, n_agents + 1):
-        services[f"robot-{i}"] = service(["agent", "--id", str(i), *connect, *net,
+        services[f"robot-{i}"] = service(["agent", "--id", str(i), *connect(), *net,
                                           "--log-file", f"/results/logs/agent_{i}.log"])
+        listed.append(f"robot-{i}")
     panel = service(["panel", "--connect", f"tcp/orchestrator:{PORT}", "--namespace", namespace], volumes=[])
     panel["profiles"] = ["panel"]
     panel["stdin_open"] = True
     panel["tty"] = True
     services["panel"] = panel
     return {"services": services, "networks": {"formation": {}}}
+
+
+def compose_file_text(scenario: str, n_agents: int, out: Path, *, clock: str = "real", robot: str | None = None,
+                      image: str = IMAGE, namespace: str = "formation", output: Path | None = None,
+                      ) -> tuple[str, int]:
+    """What ``formation compose`` writes, and how many containers it runs (the panel not counted).
+
+    ``scenario`` is a built-in name or a file (mounted read-only into every
+    container); ``out`` and the file are written relative to ``output``'s
+    folder (the working directory when ``output`` is None), so the compose
+    file works from wherever it lies. The header names the command that wrote it.
+    """
+    base = output.resolve().parent if output is not None else Path.cwd()
+
+    def rel(path: Path) -> str:
+        text = os.path.relpath(path.resolve(), base)
+        return text if text.startswith("..") or text.startswith("/") else "./" + text
+
+    if scenario in BUILTIN:
+        inside, mount = scenario, None
+    else:
+        inside, mount = f"/scenario/{Path(scenario).name}", rel(Path(scenario))
+    doc = compose_doc(inside, n_agents, rel(out), clock=clock, robot=robot, image=image,
+                      namespace=namespace, scenario_mount=mount)
+    args = [scenario, "--out", str(out), "--clock", clock, *(["--robot", robot] if robot else []),
+            *(["--namespace", namespace] if namespace != "formation" else []),
+            *(["--image", image] if image != IMAGE else []),
+            *(["-o", str(output)] if output is not None else [])]
+    text = (f"# Written by `formation compose {' '.join(args)}`; regenerate it rather than edit it.\n"
+            "# Build the image first: `formation image`. Then: docker-compose up (or docker compose up);\n"
+            "# every container leaves once the orchestrator has written the results to the volume.\n"
+            "# The panel: docker-compose run --rm panel status (faults on the containers' network:\n"
+            "# formation panel --backend docker --project <compose project> on the host).\n"
+            + dump_yaml(doc) + "\n")
+    return text, len(doc["services"]) - 1
 
 
 def dump_yaml(doc: Any, indent: int = 0) -> str:
@@ -379,16 +431,24 @@ class DockerBackend:
                 self._iptables(target, "-I", hook, "-j", CHAIN)
         self._prepared.add(self.service(target))
 
-    def _rules(self, target: int | str, peer_ip: str, p: float | None) -> list[list[str]]:
+    @staticmethod
+    def rules(peer_ip: str, p: float | None) -> list[list[str]]:
+        """The two rules (in, out) of our chain that drop, or lose with probability ``p``, a peer's packets."""
         extra = [] if p is None else ["-m", "statistic", "--mode", "random", "--probability", f"{p:g}"]
         return [["-s", peer_ip, *extra, "-j", "DROP"], ["-d", peer_ip, *extra, "-j", "DROP"]]
 
     def cut(self, a: int | str, b: int | str, p: float | None = None) -> None:
-        """Drop (``p`` None) or randomly lose (probability ``p``) every packet between ``a`` and ``b``, both ways."""
+        """Drop (``p`` None) or randomly lose (probability ``p``) every packet between ``a`` and ``b``, both ways.
+
+        A drop is ruled in both namespaces; a loss only in ``a``'s, so a packet
+        meets the random rule once on its way (in both, a to b would be lost with
+        ``1 - (1 - p)**2``, 36 % for a 20 % loss).
+        """
         ip_a, ip_b = self.ip(a), self.ip(b)
-        for target, peer in ((a, ip_b), (b, ip_a)):
+        ends = ((a, ip_b), (b, ip_a)) if p is None else ((a, ip_b),)
+        for target, peer in ends:
             self._prepare(target)
-            for rule in self._rules(target, peer, p):
+            for rule in self.rules(peer, p):
                 self._iptables(target, "-A", CHAIN, *rule)
 
     def uncut(self, a: int | str, b: int | str) -> None:

@@ -390,6 +390,9 @@ def _fault_text(rec: dict[str, Any]) -> str:
     elif table == "actuator_faults":
         robot = targets[0] if targets else "?"
         what = f"robot {robot}: actuator {kind}{extra} {'starts' if event == 'apply' else 'ends'}"
+    elif table == "network":
+        done = "applied" if event == "apply" else "ended"
+        what = f"network: {kind} {list(targets)}{extra} ({done} in the containers)"
     else:
         what = f"{event} {kind} {targets}{extra}"
     where = [f"source {rec['source']}" if "source" in rec else None,

@@ -53,7 +53,7 @@ import zenoh
 
 from bus import keys, wire
 from bus.liveliness import TokenWatch
-from bus.net import NetOptions, listen_port, local_endpoint, open_session
+from bus.net import NetOptions, closing, listen_port, local_endpoint, open_session
 from bus.node import scenario_digest
 from bus.recording import Recorder, ZenohRecorder
 from experiment.scenario import BUILTIN, dumps, load
@@ -387,7 +387,7 @@ class Orchestrator:
         results.write_json(self.out / "run.json", self.run_info)
         recorder = Recorder(self.out / "recording.mcap")
         self._faults_log = open(self.out / "faults.jsonl", "a")  # noqa: SIM115 - closed in finally
-        stack.enter_context(session)
+        stack.enter_context(closing(session, "run"))
         self.session = session
         zrec = self.zrec = ZenohRecorder(session, keys.all_key(ns), recorder)
         zrec.start()

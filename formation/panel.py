@@ -29,6 +29,7 @@ import json
 import random
 import sys
 import tomllib
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -102,9 +103,94 @@ def _acknowledge(reply: dict[str, Any], what: str) -> None:
                f"({len(events)} fault event{'s' if len(events) != 1 else ''})")
 
 
+#: What ``--backend docker`` applies to the real network and containers (the rest stays logical).
+NETWORK_OPS = frozenset({"drop", "restore", "loss", "lossy", "partition", "isolate", "heal", "kill", "restart",
+                         "pause", "unpause"})
+
+
 def _send(ctx: click.Context, op: str, what: str, **args: Any) -> None:
+    if ctx.obj["backend"] == "docker":
+        if op in NETWORK_OPS:
+            _send_docker(ctx, op, what, args)
+            return
+        if op == "delay":
+            raise PanelError("a delay at the network level needs tc netem, which these machines' kernels lack; "
+                             "without --backend docker it is a logical delay the robots apply")
+    elif op in ("pause", "unpause", "lossy"):
+        raise PanelError(f"{op} acts on a container: it needs --backend docker")
     with connect(ctx.obj["net"], ctx.obj["run"], ctx.obj["timeout"]) as client:
         _acknowledge(client.request(op, **args), what)
+
+
+def _send_docker(ctx: click.Context, op: str, what: str, args: dict[str, Any]) -> None:
+    """Apply a fault to the compose project's network and containers, then put it on the run's record."""
+    from formation.containers import ContainerError, DockerBackend
+
+    backend = DockerBackend(ctx.obj["project"])
+    try:
+        robots = sorted(int(s.split("-", 1)[1]) for s in backend.services() if s.startswith("robot-"))
+        others: list[int | str] = ["orchestrator", "world"]
+        everyone: list[int | str] = [*others, *robots]
+        event, kind, targets, params = "apply", op, [], {}
+        if op in ("drop", "restore", "loss"):
+            a, b = args["a"], args["b"]
+            for i in (a, b):
+                if i not in robots:
+                    raise PanelError(f"robot {i} has no container in compose project {backend.project!r}")
+            targets = [a, b]
+            if op == "restore":
+                backend.uncut(a, b)
+                event, kind = "end", "drop"
+            else:
+                backend.cut(a, b, args.get("p"))
+                params = {"p": args["p"]} if op == "loss" else {}
+        elif op == "partition":
+            groups = [list(g) for g in args["groups"]]
+            listed = {i for g in groups for i in g}
+            if not listed <= set(robots):
+                raise PanelError(f"robots {sorted(listed - set(robots))} have no container")
+            sides: list[list[int | str]] = [*groups, [*others, *(i for i in robots if i not in listed)]]
+            for k, side in enumerate(sides):
+                for other in sides[k + 1:]:
+                    for x in side:
+                        for y in other:
+                            backend.cut(x, y)
+            targets = groups
+        elif op == "lossy":
+            target, p = args["target"], args["p"]
+            for other in everyone:
+                if other != target:
+                    backend.cut(target, other, p)
+            kind, targets, params = "loss", [target], {"p": p}
+        elif op == "isolate":
+            i = args["robot"]
+            for other in everyone:
+                if other != i:
+                    backend.cut(i, other)
+            targets = [i]
+        elif op == "heal":
+            backend.heal(everyone)
+            event, targets = "end", everyone
+        else:  # kill, restart, pause, unpause
+            target = args.get("robot", args.get("target"))
+            verb = {"kill": "kill", "restart": "start", "pause": "pause", "unpause": "unpause"}[op]
+            backend.docker(verb, target)
+            event = "end" if op in ("restart", "unpause") else "apply"
+            kind = {"kill": "crash", "restart": "restart"}.get(op, "pause")
+            targets = [target]
+    except ContainerError as exc:
+        raise PanelError(str(exc)) from exc
+    click.echo(f"{what}: applied to the containers of {backend.project!r}")
+    try:
+        net = ctx.obj["net"]
+        if not net.connect:
+            net = replace(net, connect=(f"tcp/{backend.ip('orchestrator')}:7447",))
+        with connect(net, None, ctx.obj["timeout"]) as client:
+            reply = client.request("record", event=event, kind=kind, targets=targets, params=params)
+        if not reply["ok"]:
+            raise PanelError(reply.get("reason", "refused"))
+    except (PanelError, ContainerError) as exc:
+        click.echo(f"warning: applied, but not on the run's record: {exc}", err=True)
 
 
 class _PanelGroup(click.Group):
@@ -125,10 +211,15 @@ class _PanelGroup(click.Group):
                    "(the scenario's schema, times from the run's start).")
 @click.option("--timeout", type=click.FloatRange(min=0.0, min_open=True), default=REQUEST_TIMEOUT_S,
               show_default=True, help="Longest wait for the run and for each answer [s].")
+@click.option("--backend", type=click.Choice(["zenoh", "docker"]), default="zenoh", show_default=True,
+              help="zenoh: faults the processes apply (logical, replayable); docker: faults on the real network "
+                   "and containers of a compose project (iptables, docker kill/start/pause), put on the record.")
+@click.option("--project", default=None, envvar="COMPOSE_PROJECT_NAME",
+              help="With --backend docker: the compose project (default $COMPOSE_PROJECT_NAME).")
 @zenoh_options
 @click.pass_context
-def cli(ctx: click.Context, run_dir: Path | None, script: Path | None, timeout: float,
-        **net_kwargs: object) -> None:
+def cli(ctx: click.Context, run_dir: Path | None, script: Path | None, timeout: float, backend: str,
+        project: str | None, **net_kwargs: object) -> None:
     """Inject faults into a running `formation run`: one-shot commands, a script, chaos, or (no command) a live panel.
 
     The panel talks only to the run's orchestrator, which applies each request
@@ -136,7 +227,10 @@ def cli(ctx: click.Context, run_dir: Path | None, script: Path | None, timeout: 
     run stays reproducible) or refuses it with a reason.
     """
     ctx.ensure_object(dict)
-    ctx.obj.update(net=NetOptions.from_click(net_kwargs), run=run_dir, timeout=timeout)
+    if backend == "docker" and not project:
+        raise click.UsageError("--backend docker needs --project (or COMPOSE_PROJECT_NAME)")
+    ctx.obj.update(net=NetOptions.from_click(net_kwargs), run=run_dir, timeout=timeout, backend=backend,
+                   project=project)
     if ctx.invoked_subcommand is not None:
         if script is not None:
             raise click.UsageError("--script plays a file; it takes no command")
@@ -225,6 +319,28 @@ _robot_cmd("isolate", "Drop every link of robot I.")
 _robot_cmd("kill", "Crash robot I: it is down from the coming step (its process is SIGKILLed).")
 _robot_cmd("stuck", "Stick robot I's actuators: its applied input is 0 (its observer does not know).")
 _robot_cmd("release", "End the panel's actuator faults on robot I.")
+
+
+@cli.command("pause", help="--backend docker: pause TARGET's container (a robot id, world or orchestrator).")
+@click.argument("target")
+@click.pass_context
+def pause_cmd(ctx: click.Context, target: str) -> None:
+    _send(ctx, "pause", f"pause {target}", target=int(target) if target.isdigit() else target)
+
+
+@cli.command("lossy", help="--backend docker: lose P of the packets to and from TARGET's container, every peer.")
+@click.argument("target")
+@click.argument("p", type=click.FloatRange(0.0, 1.0))
+@click.pass_context
+def lossy_cmd(ctx: click.Context, target: str, p: float) -> None:
+    _send(ctx, "lossy", f"lossy {target} {p:g}", target=int(target) if target.isdigit() else target, p=p)
+
+
+@cli.command("unpause", help="--backend docker: unpause TARGET's container.")
+@click.argument("target")
+@click.pass_context
+def unpause_cmd(ctx: click.Context, target: str) -> None:
+    _send(ctx, "unpause", f"unpause {target}", target=int(target) if target.isdigit() else target)
 
 
 @cli.command("restart", help="Restart down robot I: warm (a neighbour's estimate) unless --cold.")

@@ -21,7 +21,7 @@ import zenoh
 
 from bus import keys, wire
 from bus.liveliness import TokenWatch
-from bus.net import NetOptions, open_session
+from bus.net import NetOptions, closing, open_session
 
 __all__ = ["REQUEST_TIMEOUT_S", "PanelClient", "PanelError", "connect", "parse_groups"]
 
@@ -105,7 +105,7 @@ def connect(net: NetOptions, run_dir: Path | None = None, timeout: float = REQUE
         session = open_session(target)
     except (ValueError, zenoh.ZError) as exc:
         raise PanelError(f"cannot open the panel's Zenoh session: {exc}") from exc
-    with session:
+    with closing(session, "panel"):
         watch = TokenWatch(session, keys.token_pattern(target.namespace, "alive"))
         try:
             orchestrator = keys.token_key(target.namespace, "alive", keys.ORCHESTRATOR_ROLE)

@@ -348,6 +348,8 @@ def test_faults_jsonl_lines_become_logs(tmp_path: Path, dirs) -> None:
          "source": "panel", "id": 1, "table": "crashes"},
         {"wall": 1.7e9, "t": 2.5, "step": 50, "event": "end", "kind": "restart", "targets": [2],
          "params": {"warm": False}, "source": "panel", "id": 1, "table": "crashes"},
+        {"wall": 1.7e9, "t": 2.5, "step": 50, "event": "apply", "kind": "isolate", "targets": [3], "params": {},
+         "source": "panel", "id": 1000001, "table": "network", "level": "network"},
     ]
     text = "".join(json.dumps(rec) + "\n" for rec in lines) + '{"wall": 1.7e9, "t": 3.0, "st'  # killed mid-line
     (run_dir / "faults.jsonl").write_text(text)
@@ -355,13 +357,14 @@ def test_faults_jsonl_lines_become_logs(tmp_path: Path, dirs) -> None:
     assert out == run_dir / "foxglove.mcap"
     logs = messages(out)["/faults"]
     assert [t for t, _ in logs] == [round(sc.time(rec["step"]) * 1e9) for rec in lines]
-    assert [msg.line for _t, msg in logs] == [1, 2, 3, 4]
+    assert [msg.line for _t, msg in logs] == [1, 2, 3, 4, 5]
     assert all(msg.level == LOG_INFO and msg.name == "faults" and msg.file == "faults.jsonl" for _t, msg in logs)
     assert [msg.message for _t, msg in logs] == [
         "link [1, 2]: drop starts (source scenario, fault #0, step 10)",
         "link [1, 2]: drop ends (source scenario, fault #0, step 20)",
         "robot 2: crash (source panel, fault #1, step 40)",
         "robot 2: restart (cold) (source panel, fault #1, step 50)",
+        "network: isolate [3] (applied in the containers) (source panel, fault #1000001, step 50)",
     ]
     # a bad line that is not the cut last one is an error naming the file and the line
     (run_dir / "faults.jsonl").write_text("not json\n" + text)

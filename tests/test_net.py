@@ -25,6 +25,7 @@ from bus.net import (
     DEFAULT_LISTEN,
     LEASE_MS,
     NetOptions,
+    closing,
     free_tcp_port,
     install_sigterm_handler,
     listening_locators,
@@ -386,3 +387,24 @@ def test_every_key_is_a_valid_zenoh_key_expression(ns: str) -> None:
     assert zenoh.KeyExpr(keys.token_pattern(ns, "alive")).intersects(zenoh.KeyExpr(alive_2))
     assert not zenoh.KeyExpr(keys.token_pattern(ns, "ready")).intersects(zenoh.KeyExpr(alive_2))
     assert zenoh.KeyExpr(keys.status_pattern(ns)).intersects(zenoh.KeyExpr(keys.status_key(ns, 3)))
+
+
+def test_closing_turns_a_failed_close_into_one_warning(capsys: pytest.CaptureFixture[str]) -> None:
+    class Stuck:
+        """A session whose goodbye is never acknowledged (a peer behind a lossy link)."""
+
+        closed = 0
+
+        def close(self) -> None:
+            self.closed += 1
+            raise zenoh.ZError("close operation timed out!")
+
+    stuck = Stuck()
+    with closing(stuck, "robot 2") as got:  # type: ignore[arg-type]
+        assert got is stuck
+    assert stuck.closed == 1
+    assert capsys.readouterr().err == ("robot 2: warning: the Zenoh session did not close cleanly: "
+                                       "close operation timed out!\n")
+    with open_session(NetOptions()) as real, closing(real, "x"):
+        pass  # a real session closes quietly, and closing it twice is harmless
+    assert capsys.readouterr().err == ""

@@ -146,6 +146,13 @@ def test_estimate_via_generic_decode() -> None:
              "entry": {"link": [1, 2], "kind": "delay", "steps": 3, "start": 1.0}, "step": 20, "t": 1.0,
              "wall": 1.7e9},
         ),
+        (
+            encode_fault(1000001, "apply", "panel", "network", {"kind": "isolate", "targets": [3], "params": {},
+                                                                 "level": "network"}, 200, 10.0, 1.7e9),
+            {"kind": "fault", "serial": 1000001, "event": "apply", "source": "panel", "table": "network",
+             "entry": {"kind": "isolate", "targets": [3], "params": {}, "level": "network"}, "step": 200,
+             "t": 10.0, "wall": 1.7e9},
+        ),
         (encode_control("permit", step=50), {"kind": "control", "cmd": "permit", "step": 50}),
         (encode_request("partition", groups=[[1, 2], [3]]),
          {"kind": "request", "op": "partition", "args": {"groups": [[1, 2], [3]]}}),
