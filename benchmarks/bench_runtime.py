@@ -259,14 +259,14 @@ def _stop(proc: subprocess.Popen) -> None:
 
 
 def run_once(label: str, scenario: str, sc: scenario_mod.Scenario, clock: str, out: Path, timeout_s: float,
-             ns: str, watch: bool = True) -> RunResult:
-    """``formation run SCENARIO --clock CLOCK --no-figures`` with a timeout; collect what it left."""
+             ns: str, watch: bool = True, extra: Sequence[str] = ()) -> RunResult:
+    """``formation run SCENARIO --clock CLOCK --no-figures [EXTRA...]`` with a timeout; collect what it left."""
     res = RunResult(label, sc.n_agents, clock, sc.n_steps)
     out.parent.mkdir(parents=True, exist_ok=True)
     watcher = TokenClock(ns) if watch else None
     sampler = CpuSampler()
     args = [sys.executable, "-m", "formation", "run", scenario, "--clock", clock, "--robot", "point",
-            "--no-figures", "--out", str(out), "--namespace", ns, "--links", LINKS]
+            "--no-figures", "--out", str(out), "--namespace", ns, "--links", LINKS, *extra]
     if watcher is not None:
         args += ["--connect", watcher.endpoint]
     # beside the run directory: formation run refuses a directory holding files it did not write

@@ -468,8 +468,9 @@ class Orchestrator:
         lines = [f"orchestrator: listening on {shown}, namespace {self.ns}; spawning nothing. Start, on any host:",
                  f"  formation world {common}"]
         lines += [f"  formation agent --id {i} {common}" for i in range(1, self.sc.n_agents + 1)]
-        lines.append("(each takes the scenario from the orchestrator; add --listen tcp/0.0.0.0:PORT on a host "
-                     "that other peers must reach)")
+        lines.append("(each takes the scenario from the orchestrator; give each one --listen tcp/0.0.0.0:PORT "
+                     "and a --connect to every process started before it, so that a link a network fault "
+                     "closed is dialled again)")
         print("\n".join(lines), file=sys.stderr, flush=True)
 
     def _on_run_query(self, query: zenoh.Query) -> None:
