@@ -51,7 +51,7 @@ import zenoh
 from agents.avoidance import AVOIDANCE_GAIN, AVOIDANCE_THRESHOLD_M, repulsive_velocity
 from agents.controller import Desired
 from agents.observer import agent_step
-from bus import keys, wire
+from bus import keys, security, wire
 from bus.mailbox import Message, StepBuffer
 from bus.net import NetOptions, install_sigterm_handler, zenoh_options
 from bus.node import (
@@ -635,7 +635,8 @@ def main(spec: str | None, robot: str | None, opts: AgentOptions, net: NetOption
             raise NodeError(f"robot {opts.robot_id} does not exist (robots are 1..{sc.n_agents})")
         return Agent(session, sc, opts, net.namespace)
 
-    return run_node(f"robot {opts.robot_id}", net, make)
+    return run_node(f"robot {opts.robot_id}", net, make, identity=security.agent_identity(opts.robot_id),
+                    spec=spec, robot=robot, timeout=opts.startup_timeout)
 
 
 @click.command("agent")

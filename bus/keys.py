@@ -54,6 +54,7 @@ __all__ = [
     "estimate_key",
     "estimate_selector",
     "faults_key",
+    "orchestrator_status_key",
     "panel_key",
     "parse_agent_key",
     "pose_key",
@@ -75,6 +76,7 @@ __all__ = [
     "token_pattern",
     "truth_key",
     "validate_namespace",
+    "world_pattern",
     "world_status_key",
 ]
 
@@ -205,6 +207,11 @@ def truth_key(ns: str) -> str:
     return f"{_ns(ns)}/world/truth"
 
 
+def world_pattern(ns: str) -> str:
+    """Every key the world publishes or serves: ``<ns>/world/**``."""
+    return f"{_ns(ns)}/world/**"
+
+
 def world_status_key(ns: str) -> str:
     """The world's status queryable (its counters): ``<ns>/world/status``."""
     return f"{_ns(ns)}/world/status"
@@ -231,6 +238,11 @@ def faults_key(ns: str) -> str:
 def scenario_key(ns: str) -> str:
     """The orchestrator's queryable serving the run's scenario (text, hash, robot model): ``<ns>/scenario``."""
     return f"{_ns(ns)}/scenario"
+
+
+def orchestrator_status_key(ns: str) -> str:
+    """The orchestrator's read-only queryable of the run's status document: ``<ns>/status``."""
+    return f"{_ns(ns)}/status"
 
 
 def panel_key(ns: str) -> str:

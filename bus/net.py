@@ -55,6 +55,7 @@ import sys
 import threading
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, replace
+from pathlib import Path
 from types import FrameType
 from typing import Any, Final, TypeVar
 
@@ -62,6 +63,7 @@ import click
 import zenoh
 
 from bus.keys import adminspace_pattern, validate_namespace
+from bus.security import SecurityError, TlsIdentity
 
 __all__ = [
     "closing",
@@ -93,7 +95,7 @@ DEFAULT_LISTEN: Final = ("tcp/127.0.0.1:0",)
 LEASE_MS: Final = 2000
 
 #: Keyword names :func:`zenoh_options` adds to a click command.
-NET_OPTION_NAMES: Final = ("namespace", "listen", "connect", "zenoh_config", "gossip")
+NET_OPTION_NAMES: Final = ("namespace", "listen", "connect", "zenoh_config", "gossip", "secure")
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -127,6 +129,10 @@ class NetOptions:
     gossip : bool
         ``False`` forces ``scouting/gossip/enabled: false``; ``True`` leaves
         Zenoh's default (on) or the config file's choice.
+    secure : str or None
+        A ``formation certs`` directory: TLS links only, mutual TLS with this
+        process's identity, its own access-control list (:mod:`bus.security`).
+        Every endpoint must then be ``tls/...``.
 
     Raises
     ------
@@ -139,6 +145,7 @@ class NetOptions:
     connect: tuple[str, ...] = ()
     config_file: str | None = None
     gossip: bool = True
+    secure: str | None = None
 
     def __post_init__(self) -> None:
         validate_namespace(self.namespace)
@@ -149,24 +156,41 @@ class NetOptions:
             object.__setattr__(self, "config_file", os.fspath(self.config_file))
         if type(self.gossip) is not bool:
             raise ValueError(f"gossip must be a bool, got {self.gossip!r}")
+        if self.secure is not None:
+            object.__setattr__(self, "secure", os.fspath(self.secure))
+            for name in ("listen", "connect"):
+                for endpoint in getattr(self, name):
+                    if not endpoint.startswith("tls/"):
+                        raise ValueError(f"{name} {endpoint!r}: a secure run (--secure) takes tls/ endpoints only, "
+                                         f"e.g. tls/{endpoint.split('/', 1)[-1]}")
+
+    @property
+    def scheme(self) -> str:
+        """``"tls"`` in a secure run, else ``"tcp"``: the protocol of every endpoint."""
+        return "tls" if self.secure is not None else "tcp"
 
     @classmethod
     def from_click(cls, kwargs: Mapping[str, Any]) -> NetOptions:
         """Build from the keyword arguments a :func:`zenoh_options` command receives.
 
         Only the keys in :data:`NET_OPTION_NAMES` are read; the command's own
-        arguments may be in `kwargs` too.
+        arguments may be in `kwargs` too. Options that disagree raise
+        :class:`click.UsageError` (one line, exit code 2).
         """
         missing = [name for name in NET_OPTION_NAMES if name not in kwargs]
         if missing:
             raise KeyError(f"not a zenoh_options command, missing {missing}")
-        return cls(
-            namespace=kwargs["namespace"],
-            listen=tuple(kwargs["listen"]),
-            connect=tuple(kwargs["connect"]),
-            config_file=kwargs["zenoh_config"],
-            gossip=kwargs["gossip"],
-        )
+        try:
+            return cls(
+                namespace=kwargs["namespace"],
+                listen=tuple(kwargs["listen"]),
+                connect=tuple(kwargs["connect"]),
+                config_file=kwargs["zenoh_config"],
+                gossip=kwargs["gossip"],
+                secure=kwargs["secure"],
+            )
+        except ValueError as exc:  # options that disagree (a tcp/ endpoint in a secure run): a usage error
+            raise click.UsageError(str(exc)) from None
 
     def to_args(self) -> list[str]:
         """Command-line flags that rebuild these options in a child process.
@@ -184,10 +208,12 @@ class NetOptions:
             args += ["--zenoh-config", os.path.abspath(self.config_file)]
         if not self.gossip:
             args.append("--no-gossip")
+        if self.secure is not None:
+            args += ["--secure", os.path.abspath(self.secure)]
         return args
 
     def for_child(self, connect: Iterable[str]) -> NetOptions:
-        """Same namespace, config file and gossip; default listen; connect to `connect`."""
+        """Same namespace, config file, gossip and security; default listen; connect to `connect`."""
         return replace(self, listen=(), connect=tuple(connect))
 
 
@@ -209,7 +235,8 @@ def zenoh_options(func: F) -> F:
     """Click decorator adding the shared Zenoh flags to a command.
 
     Adds ``--namespace``, ``--listen`` (repeatable), ``--connect``
-    (repeatable), ``--zenoh-config PATH`` and ``--gossip/--no-gossip``, passed
+    (repeatable), ``--zenoh-config PATH``, ``--gossip/--no-gossip`` and
+    ``--secure DIR``, passed
     to the command as the keywords :data:`NET_OPTION_NAMES`; turn them into
     :class:`NetOptions` with :meth:`NetOptions.from_click`.
     """
@@ -226,7 +253,7 @@ def zenoh_options(func: F) -> F:
             multiple=True,
             metavar="ENDPOINT",
             callback=_check_endpoints,
-            help=f"Endpoint to listen on (repeatable). Default {DEFAULT_LISTEN[0]}.",
+            help=f"Endpoint to listen on (repeatable). Default {DEFAULT_LISTEN[0]} (tls/ with --secure).",
         ),
         click.option(
             "--connect",
@@ -247,6 +274,14 @@ def zenoh_options(func: F) -> F:
             show_default=True,
             help="Gossip scouting: peers sharing one known endpoint connect to each other.",
         ),
+        click.option(
+            "--secure",
+            type=click.Path(exists=True, file_okay=False),
+            default=None,
+            metavar="DIR",
+            help="Secure mode: mutual TLS with this process's identity from DIR (`formation certs`) and its "
+                 "own access-control list; endpoints are tls/HOST:PORT.",
+        ),
     ]
     for option in reversed(options):
         func = option(func)
@@ -260,14 +295,17 @@ def _insert(conf: zenoh.Config, key: str, value: object) -> None:
         raise ValueError(f"Zenoh config {key} = {value!r} refused: {exc}") from None
 
 
-def make_config(opts: NetOptions, *, adminspace: bool = False) -> zenoh.Config:
+def make_config(opts: NetOptions, *, adminspace: bool = False, identity: str | None = None,
+                access: Mapping[str, Any] | None = None) -> zenoh.Config:
     """Build the Zenoh config of a process.
 
     Order: the config file (if any), then the keys the file leaves at Zenoh's
     default are set: ``mode: "peer"``, ``scouting/multicast/enabled: false``,
     ``listen/endpoints`` :data:`DEFAULT_LISTEN`; then explicit options override
     the file: ``listen``, ``connect``, ``gossip=False``. The lease is
-    :data:`LEASE_MS` unless the file sets it.
+    :data:`LEASE_MS` unless the file sets it. With ``opts.secure``: TLS links
+    only, this identity's certificate and key for both ends, mutual TLS, and
+    ``access`` as the ``access_control`` section (:mod:`bus.security`).
 
     Parameters
     ----------
@@ -275,6 +313,10 @@ def make_config(opts: NetOptions, *, adminspace: bool = False) -> zenoh.Config:
         The process's options.
     adminspace : bool
         Enable the read-only admin space, needed by :func:`listening_locators`.
+    identity : str or None
+        The process's identity in ``opts.secure`` (required there).
+    access : mapping or None
+        Its access-control list (secure mode; None: no list, e.g. a bootstrap).
 
     Returns
     -------
@@ -307,24 +349,36 @@ def make_config(opts: NetOptions, *, adminspace: bool = False) -> zenoh.Config:
     if opts.listen:
         _insert(conf, "listen/endpoints", list(opts.listen))
     elif unset("listen/endpoints"):
-        _insert(conf, "listen/endpoints", list(DEFAULT_LISTEN))
+        _insert(conf, "listen/endpoints", [local_endpoint(0, opts.scheme)])
     if opts.connect:
         _insert(conf, "connect/endpoints", list(opts.connect))
     if not opts.gossip:
         _insert(conf, "scouting/gossip/enabled", False)
     if adminspace:
         _insert(conf, "adminspace/enabled", True)
+    if opts.secure is not None:
+        if identity is None:
+            raise ValueError("a secure session needs the process's identity")
+        try:
+            tls = TlsIdentity(Path(opts.secure), identity).tls()
+        except SecurityError as exc:
+            raise ValueError(str(exc)) from None
+        _insert(conf, "transport/link/protocols", ["tls"])  # no plain-TCP locator is tried, even from gossip
+        _insert(conf, "transport/link/tls", tls)
+        if access is not None:
+            _insert(conf, "access_control", dict(access))
     return conf
 
 
-def open_session(opts: NetOptions, *, adminspace: bool = False) -> zenoh.Session:
+def open_session(opts: NetOptions, *, adminspace: bool = False, identity: str | None = None,
+                 access: Mapping[str, Any] | None = None) -> zenoh.Session:
     """Open a Zenoh session; use it as ``with open_session(opts) as session:``.
 
     Parameters
     ----------
     opts : NetOptions
         See :func:`make_config`.
-    adminspace : bool
+    adminspace, identity, access
         See :func:`make_config`.
 
     Returns
@@ -339,7 +393,7 @@ def open_session(opts: NetOptions, *, adminspace: bool = False) -> zenoh.Session
     zenoh.ZError
         If Zenoh cannot open, e.g. the listen port is taken.
     """
-    return zenoh.open(make_config(opts, adminspace=adminspace))
+    return zenoh.open(make_config(opts, adminspace=adminspace, identity=identity, access=access))
 
 
 @contextlib.contextmanager
@@ -505,8 +559,8 @@ def listen_port() -> int:
     return free_tcp_port()
 
 
-def local_endpoint(port: int) -> str:
-    """Zenoh endpoint ``tcp/127.0.0.1:<port>``."""
+def local_endpoint(port: int, scheme: str = "tcp") -> str:
+    """Zenoh endpoint ``tcp/127.0.0.1:<port>`` (``tls/...`` with ``scheme="tls"``)."""
     if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
         raise ValueError(f"port must be an int in 0..65535, got {port!r}")
-    return f"tcp/127.0.0.1:{port}"
+    return f"{scheme}/127.0.0.1:{port}"

@@ -49,16 +49,16 @@ import sys
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Literal
 
 import click
 import zenoh
 
-from bus import keys, wire
+from bus import keys, security, wire
 from bus.liveliness import TokenWatch
 from bus.mailbox import Mailbox, Message
-from bus.net import NetOptions, closing, open_session
+from bus.net import NetOptions, closing, local_endpoint, open_session
 from experiment.scenario import Scenario, ScenarioError, load, loads
 
 __all__ = [
@@ -560,8 +560,8 @@ def scenario_digest(text: str) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def fetch_scenario(session: zenoh.Session, namespace: str, timeout: float, *, have_file: bool = False
-                   ) -> dict[str, Any]:
+def fetch_scenario(session: zenoh.Session, namespace: str, timeout: float, *, have_file: bool = False,
+                   secure: bool = False) -> dict[str, Any]:
     """The scenario the orchestrator serves on ``<ns>/scenario``: ``{"text", "sha256", "robot", "source"}``.
 
     Raises
@@ -585,6 +585,9 @@ def fetch_scenario(session: zenoh.Session, namespace: str, timeout: float, *, ha
             return data
         if time.monotonic() > deadline:
             hint = "" if have_file else "; give SCENARIO, or --connect to the orchestrator"
+            if secure:
+                hint += ("; in a secure run a TLS handshake that fails is retried silently: check that the "
+                         "endpoint is tls/ and that this identity's certificate comes from the run's CA")
             raise NodeError(f"no sign of the orchestrator after {timeout:g} s (nothing answered on "
                             f"{keys.scenario_key(namespace)}{hint})")
         time.sleep(0.2)
@@ -614,17 +617,60 @@ def resolve_scenario(session: zenoh.Session, namespace: str, spec: str | None, r
     return sc
 
 
-def run_node(label: str, net: NetOptions, make_node: Callable[[zenoh.Session], Node]) -> int:
+def node_access(net: NetOptions, identity: str, spec: str | None, robot: str | None, timeout: float,
+                label: str) -> dict[str, Any] | None:
+    """A secure node's access-control list (None when the run is not secure).
+
+    The list comes from the scenario: the given file, or (no SCENARIO) the
+    orchestrator's, fetched first over a session that may only ask for it
+    (:func:`bus.security.bootstrap_acl`).
+
+    Raises
+    ------
+    NodeError
+        When the file does not load, or the scenario cannot be fetched.
+    """
+    if net.secure is None:
+        return None
+    if spec is not None:
+        try:
+            sc = load(spec, robot=robot)
+        except ScenarioError as exc:
+            raise NodeError(str(exc)) from exc
+    else:
+        boot_net = replace(net, listen=(local_endpoint(0, net.scheme),), gossip=False)
+        try:
+            boot = open_session(boot_net, identity=identity, access=security.bootstrap_acl(net.namespace))
+        except (ValueError, zenoh.ZError) as exc:
+            raise NodeError(f"cannot open the Zenoh session: {exc}") from exc
+        with closing(boot, label):
+            served = fetch_scenario(boot, net.namespace, timeout, secure=True)
+        try:
+            sc = loads(served["text"], f"{served['source']} (from the orchestrator)", robot)
+        except ScenarioError as exc:
+            raise NodeError(str(exc)) from exc
+    return security.acl(identity, net.namespace, security.receivers(sc))
+
+
+def run_node(label: str, net: NetOptions, make_node: Callable[[zenoh.Session], Node], *, identity: str,
+             spec: str | None = None, robot: str | None = None, timeout: float = 30.0) -> int:
     """A node process's life: first log line, session, run, report, close; returns the exit code.
 
     ``make_node(session)`` builds the node (it may fetch the scenario first,
     :func:`resolve_scenario`). 0 when the node was told to stop (or its
     parent, or the orchestrator, went), 1 on a :class:`NodeError` or when the
     session cannot open, 130 on Ctrl-C; each expected end is one line on stderr.
+    In a secure run (``net.secure``) the session carries ``identity``'s
+    certificate and the access-control list of ``spec`` (or of the
+    orchestrator's scenario, :func:`node_access`).
     """
     print(f"{label}: pid {os.getpid()}, namespace {net.namespace}", file=sys.stderr, flush=True)
     try:
-        session = open_session(net)
+        access = node_access(net, identity, spec, robot, timeout, label)
+        session = open_session(net, identity=identity, access=access)
+    except NodeError as exc:
+        print(f"{label}: error: {exc}", file=sys.stderr)
+        return 1
     except (ValueError, zenoh.ZError) as exc:
         print(f"{label}: error: cannot open the Zenoh session: {exc}", file=sys.stderr)
         return 1

@@ -276,6 +276,54 @@ def run_cmd(scenario: str, out: Path, clock: str, robot: str | None, step_timeou
 
 
 @main.command()
+@click.argument("directory", type=click.Path(file_okay=False, path_type=Path))
+@SCENARIO
+@click.option("--host", "hosts", multiple=True, metavar="NAME",
+              help="Also name this host in every certificate (repeatable): a container's or machine's name.")
+@click.option("--days", type=click.IntRange(min=1), default=365, show_default=True,
+              help="How long the certificates are valid.")
+@click.option("--force", is_flag=True, help="Mint new identities over the files of an earlier run of this command.")
+@click.option("--ca-key", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Also keep the CA's private key in this file (mode 0600), outside DIR: by default it is "
+                   "thrown away, so no identity can be added later.")
+@click.option("--show-acl", "show_acl", metavar="IDENTITY", default=None,
+              help="Print the access-control list that IDENTITY's process builds for SCENARIO "
+                   "(JSON, Zenoh's access_control section), and write nothing.")
+@click.option("--namespace", default="formation", show_default=True, help="The run's namespace (for --show-acl).")
+def certs(directory: Path, scenario: str, hosts: tuple[str, ...], days: int, force: bool, ca_key: Path | None,
+          show_acl: str | None, namespace: str) -> None:
+    """Mint the identities of a secure run of SCENARIO into DIRECTORY: a CA and a key and certificate each.
+
+    DIRECTORY/ca.pem, and DIRECTORY/NAME.pem + NAME.key for orchestrator,
+    world, agent-1 .. agent-N, panel (may inject faults) and observer (may only
+    read). Keys are written with mode 0600. Then: `formation run --secure
+    DIRECTORY` (and `--secure` on every process started by hand).
+    """
+    import json
+
+    from bus import security
+    from bus.keys import validate_namespace
+
+    sc = _load(scenario)
+    if show_acl is not None:
+        try:
+            validate_namespace(namespace)
+            doc = security.acl(show_acl, namespace, security.receivers(sc))
+        except (ValueError, security.SecurityError) as exc:
+            raise click.BadParameter(str(exc), param_hint="--show-acl/--namespace") from None
+        click.echo(json.dumps(doc, indent=2))
+        return
+    from formation.certs import CertError, mint
+
+    try:
+        minted = mint(directory, sc.n_agents, hosts=hosts, days=days, force=force, ca_key=ca_key)
+    except CertError as exc:
+        raise click.ClickException(str(exc)) from exc
+    click.echo(f"wrote {directory}: ca.pem and {len(minted.names)} identities ({', '.join(minted.names)}), "
+               f"valid until {minted.not_after:%Y-%m-%d}")
+
+
+@main.command()
 @click.option("--base", default=None, metavar="IMAGE",
               help="Base image with Python 3.11 and venv (default: a Debian bookworm image made here with "
                    "debootstrap, unless one is present or a registry answers).")
@@ -304,8 +352,11 @@ def image(base: str | None, tag: str) -> None:
               help="The image every service runs (built by `formation image`).")
 @click.option("-o", "output", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Write the compose file here (default: standard output).")
+@click.option("--secure", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
+              metavar="DIR", help="A `formation certs` directory: mounted read-only in every container, every "
+                                  "process in secure mode (mutual TLS, its own access-control list).")
 def compose(scenario: str, out: Path, clock: str, robot: str | None, namespace: str, image_tag: str,
-            output: Path | None) -> None:
+            output: Path | None, secure: Path | None) -> None:
     """A compose file that runs SCENARIO as separate containers: the orchestrator (--spawn none), the world,
     one robot per container, and the panel under the `panel` profile.
 
@@ -318,8 +369,16 @@ def compose(scenario: str, out: Path, clock: str, robot: str | None, namespace: 
     from formation.containers import compose_file_text
 
     sc = _load(scenario, robot)
+    if secure is not None:
+        from bus.security import TlsIdentity, identities
+
+        for name in identities(sc.n_agents):
+            try:
+                TlsIdentity(secure, name).check()
+            except ValueError as exc:
+                raise click.BadParameter(str(exc), param_hint="--secure") from None
     text, n_containers = compose_file_text(scenario, sc.n_agents, out, clock=clock, robot=robot, image=image_tag,
-                                           namespace=namespace, output=output)
+                                           namespace=namespace, output=output, secure=secure)
     if output is None:
         click.echo(text, nl=False)
     else:

@@ -236,7 +236,7 @@ def build_image(base: str | None = None, tag: str = IMAGE, log: Callable[[str], 
 
 def compose_doc(scenario: str, n_agents: int, out: str, *, clock: str = "real", robot: str | None = None,
                 image: str = IMAGE, namespace: str = "formation", scenario_mount: str | None = None,
-                extra_run_args: Sequence[str] = ()) -> dict[str, Any]:
+                extra_run_args: Sequence[str] = (), secure: str | None = None) -> dict[str, Any]:
     """The compose document of a run (module docstring).
 
     Parameters
@@ -249,9 +249,15 @@ def compose_doc(scenario: str, n_agents: int, out: str, *, clock: str = "real", 
         The host directory for the results and the logs, as the compose file names it.
     scenario_mount : str or None
         The host path of a scenario file, mounted read-only at ``scenario``.
+    secure : str or None
+        The host path of a ``formation certs`` directory: mounted read-only at
+        ``/certs`` in every container, every process run with ``--secure
+        /certs`` and TLS endpoints.
     """
-    net = ["--namespace", namespace, "--clock", clock]
+    scheme = "tls" if secure else "tcp"
+    net = ["--namespace", namespace, "--clock", clock, *(["--secure", "/certs"] if secure else [])]
     results = f"{out}:/results"
+    certs = [f"{secure}:/certs:ro"] if secure else []
     listed: list[str] = ["orchestrator"]  # the services so far, each a host name on the compose network
 
     def connect() -> list[str]:
@@ -262,17 +268,17 @@ def compose_doc(scenario: str, n_agents: int, out: str, *, clock: str = "real", 
         dialled again if it is configured: without these, the world and a robot
         whose own link to the orchestrator survived stay apart for good.
         """
-        return [*(a for name in listed for a in ("--connect", f"tcp/{name}:{PORT}")),
-                "--listen", f"tcp/0.0.0.0:{PORT}"]
+        return [*(a for name in listed for a in ("--connect", f"{scheme}/{name}:{PORT}")),
+                "--listen", f"{scheme}/0.0.0.0:{PORT}"]
 
     def service(command: list[str], *, volumes: list[str] | None = None, depends: bool = True) -> dict[str, Any]:
         svc: dict[str, Any] = {"image": image, "command": command, "networks": ["formation"],
-                               "volumes": volumes if volumes is not None else [results]}
+                               "volumes": [*(volumes if volumes is not None else [results]), *certs]}
         if depends:
             svc["depends_on"] = ["orchestrator"]
         return svc
 
-    run = ["run", scenario, "--spawn", "none", "--listen", f"tcp/0.0.0.0:{PORT}", "--out", "/results",
+    run = ["run", scenario, "--spawn", "none", "--listen", f"{scheme}/0.0.0.0:{PORT}", "--out", "/results",
            *net, "--log-file", "/results/logs/orchestrator.log", *extra_run_args]
     if robot is not None:
         run += ["--robot", robot]
@@ -284,7 +290,8 @@ def compose_doc(scenario: str, n_agents: int, out: str, *, clock: str = "real", 
         services[f"robot-{i}"] = service(["agent", "--id", str(i), *connect(), *net,
                                           "--log-file", f"/results/logs/agent_{i}.log"])
         listed.append(f"robot-{i}")
-    panel = service(["panel", "--connect", f"tcp/orchestrator:{PORT}", "--namespace", namespace], volumes=[])
+    panel = service(["panel", "--connect", f"{scheme}/orchestrator:{PORT}", "--namespace", namespace,
+                     *(["--secure", "/certs"] if secure else [])], volumes=[])
     panel["profiles"] = ["panel"]
     panel["stdin_open"] = True
     panel["tty"] = True
@@ -294,7 +301,7 @@ def compose_doc(scenario: str, n_agents: int, out: str, *, clock: str = "real", 
 
 def compose_file_text(scenario: str, n_agents: int, out: Path, *, clock: str = "real", robot: str | None = None,
                       image: str = IMAGE, namespace: str = "formation", output: Path | None = None,
-                      ) -> tuple[str, int]:
+                      secure: Path | None = None) -> tuple[str, int]:
     """What ``formation compose`` writes, and how many containers it runs (the panel not counted).
 
     ``scenario`` is a built-in name or a file (mounted read-only into every
@@ -313,9 +320,10 @@ def compose_file_text(scenario: str, n_agents: int, out: Path, *, clock: str = "
     else:
         inside, mount = f"/scenario/{Path(scenario).name}", rel(Path(scenario))
     doc = compose_doc(inside, n_agents, rel(out), clock=clock, robot=robot, image=image,
-                      namespace=namespace, scenario_mount=mount)
+                      namespace=namespace, scenario_mount=mount, secure=rel(secure) if secure else None)
     args = [scenario, "--out", str(out), "--clock", clock, *(["--robot", robot] if robot else []),
             *(["--namespace", namespace] if namespace != "formation" else []),
+            *(["--secure", str(secure)] if secure else []),
             *(["--image", image] if image != IMAGE else []),
             *(["-o", str(output)] if output is not None else [])]
     text = (f"# Written by `formation compose {' '.join(args)}`; regenerate it rather than edit it.\n"

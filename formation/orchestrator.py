@@ -51,7 +51,7 @@ from typing import Any, Literal
 import numpy as np
 import zenoh
 
-from bus import keys, wire
+from bus import keys, security, wire
 from bus.liveliness import TokenWatch
 from bus.net import NetOptions, closing, listen_port, local_endpoint, open_session
 from bus.node import scenario_digest
@@ -203,7 +203,7 @@ class Orchestrator:
             child = self.net.for_child([endpoint, *extra])
             return {"world": child, **{str(i): child for i in range(1, self.sc.n_agents + 1)}}
         n = self.sc.n_agents
-        ports = {name: local_endpoint(listen_port()) for name in ["world", *map(str, range(1, n + 1))]}
+        ports = {name: local_endpoint(listen_port(), self.net.scheme) for name in ["world", *map(str, range(1, n + 1))]}
         peers: dict[int, set[int]] = {i: set() for i in range(1, n + 1)}
         for _, g in self.sc.schedule.graphs():
             for a, b in g.links():
@@ -287,8 +287,11 @@ class Orchestrator:
                 return
             self.check_children()
             if time.monotonic() > deadline:
+                tls = ("; in a secure run a process whose TLS handshake fails (a certificate of another CA, "
+                       "a tcp/ endpoint) is retried silently and never comes alive: check its certificate"
+                       if self.net.secure is not None else "")
                 raise RunError(f"{role_names(self.ns, missing)} did not {what} within {timeout:g} s "
-                               f"(see the logs in {self.out / 'logs'})")
+                               f"(see the logs in {self.out / 'logs'}){tls}")
 
     # ------------------------------------------------------------------ run
     def _begin(self) -> None:
@@ -301,6 +304,7 @@ class Orchestrator:
             "namespace": self.ns, "links": self.opts.links, "n_agents": self.sc.n_agents,
             "n_steps": self.sc.n_steps, "started": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
             "command": sys.argv, "orchestrator_pid": os.getpid(), "restart_policy": self.opts.restart,
+            "secure": os.path.abspath(self.net.secure) if self.net.secure is not None else None,
         }
         results.write_json(self.out / "run.json", self.run_info)
         self._write_replay()
@@ -377,10 +381,12 @@ class Orchestrator:
 
     def _run_processes(self, stack: contextlib.ExitStack) -> dict[str, Any]:
         ns = self.ns
-        listen = self.net.listen or (local_endpoint(listen_port()),)
+        listen = self.net.listen or (local_endpoint(listen_port(), self.net.scheme),)
         net = replace(self.net, listen=listen)  # --connect: the orchestrator dials it too, like its children
+        access = (security.acl(security.ORCHESTRATOR, ns, security.receivers(self.sc))
+                  if net.secure is not None else None)
         try:
-            session = open_session(net)
+            session = open_session(net, identity=security.ORCHESTRATOR, access=access)
         except (ValueError, zenoh.ZError) as exc:
             raise RunError(f"cannot open the orchestrator's Zenoh session: {exc}") from exc
         self.run_info["endpoint"] = listen[0]
@@ -417,6 +423,9 @@ class Orchestrator:
         # Panel requests wait in a ring for the monitor loop (callbacks do no work; a
         # ring never blocks Zenoh's network thread, a flood of requests only drops the oldest).
         self.panel_q = session.declare_queryable(keys.panel_key(ns), zenoh.handlers.RingChannel(64))
+        # The status document alone, read-only: for the panel's status and for an observer, which may not
+        # send requests (in a secure run its list allows it this queryable, not <ns>/panel).
+        self.status_q = session.declare_queryable(keys.orchestrator_status_key(ns), zenoh.handlers.RingChannel(16))
         self._run_replies: dict[str, bytes] = {}
         run_q = session.declare_queryable(keys.run_key(ns), self._on_run_query)
         self._scenario_reply = wire.encode_reply(True, data={
@@ -447,7 +456,7 @@ class Orchestrator:
             _stop_children([*self.children.values()])
             for w in (alive, ready, done):
                 w.close()
-            for entity in (tick_sub, self.panel_q, run_q, scenario_q):
+            for entity in (tick_sub, self.panel_q, self.status_q, run_q, scenario_q):
                 entity.undeclare()  # the alive token stays: see run()
             if self.live is not None:
                 self.live.stop()
@@ -465,12 +474,16 @@ class Orchestrator:
         shown = ", ".join(listen)
         reach = listen[0].replace("0.0.0.0", "THIS-HOST").replace("[::]", "THIS-HOST")
         common = f"--connect {reach} --namespace {self.ns} --clock {self.opts.clock}"
+        if self.net.secure is not None:
+            common += " --secure CERTS-DIR"
         lines = [f"orchestrator: listening on {shown}, namespace {self.ns}; spawning nothing. Start, on any host:",
                  f"  formation world {common}"]
         lines += [f"  formation agent --id {i} {common}" for i in range(1, self.sc.n_agents + 1)]
-        lines.append("(each takes the scenario from the orchestrator; give each one --listen tcp/0.0.0.0:PORT "
-                     "and a --connect to every process started before it, so that a link a network fault "
-                     "closed is dialled again)")
+        lines.append(f"(each takes the scenario from the orchestrator; give each one --listen "
+                     f"{self.net.scheme}/0.0.0.0:PORT and a --connect to every process started before it, so that "
+                     "a link a network fault closed is dialled again"
+                     + ("; CERTS-DIR holds ca.pem and the process's own identity, from `formation certs`)"
+                        if self.net.secure is not None else ")"))
         print("\n".join(lines), file=sys.stderr, flush=True)
 
     def _on_run_query(self, query: zenoh.Query) -> None:
@@ -534,6 +547,10 @@ class Orchestrator:
                                        "version": self.desk.version})
 
     def _serve_panel(self) -> None:
+        while (query := self.status_q.try_recv()) is not None:
+            query.reply(keys.orchestrator_status_key(self.ns),
+                        wire.encode_reply(True, step=max(self.last_step, 0), data=self.status_doc()))
+            query.drop()
         while (query := self.panel_q.try_recv()) is not None:
             try:
                 msg = wire.decode(query.payload.to_bytes() if query.payload is not None else b"", kind="request")

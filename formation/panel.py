@@ -35,7 +35,7 @@ from typing import Any
 
 import click
 
-from bus import wire
+from bus import security, wire
 from bus.net import NetOptions, zenoh_options
 from formation.panel_client import REQUEST_TIMEOUT_S, PanelClient, PanelError, connect, parse_groups
 
@@ -118,7 +118,7 @@ def _send(ctx: click.Context, op: str, what: str, **args: Any) -> None:
                              "without --backend docker it is a logical delay the robots apply")
     elif op in ("pause", "unpause", "lossy"):
         raise PanelError(f"{op} acts on a container: it needs --backend docker")
-    with connect(ctx.obj["net"], ctx.obj["run"], ctx.obj["timeout"]) as client:
+    with connect(ctx.obj["net"], ctx.obj["run"], ctx.obj["timeout"], ctx.obj["identity"]) as client:
         _acknowledge(client.request(op, **args), what)
 
 
@@ -184,8 +184,8 @@ def _send_docker(ctx: click.Context, op: str, what: str, args: dict[str, Any]) -
     try:
         net = ctx.obj["net"]
         if not net.connect:
-            net = replace(net, connect=(f"tcp/{backend.ip('orchestrator')}:7447",))
-        with connect(net, None, ctx.obj["timeout"]) as client:
+            net = replace(net, connect=(f"{net.scheme}/{backend.ip('orchestrator')}:7447",))
+        with connect(net, None, ctx.obj["timeout"], ctx.obj["identity"]) as client:
             reply = client.request("record", event=event, kind=kind, targets=targets, params=params)
         if not reply["ok"]:
             raise PanelError(reply.get("reason", "refused"))
@@ -216,10 +216,12 @@ class _PanelGroup(click.Group):
                    "and containers of a compose project (iptables, docker kill/start/pause), put on the record.")
 @click.option("--project", default=None, envvar="COMPOSE_PROJECT_NAME",
               help="With --backend docker: the compose project (default $COMPOSE_PROJECT_NAME).")
+@click.option("--identity", type=click.Choice([security.PANEL, security.OBSERVER]), default=security.PANEL,
+              show_default=True, help="With --secure: panel may inject faults; observer may only read the status.")
 @zenoh_options
 @click.pass_context
 def cli(ctx: click.Context, run_dir: Path | None, script: Path | None, timeout: float, backend: str,
-        project: str | None, **net_kwargs: object) -> None:
+        project: str | None, identity: str, **net_kwargs: object) -> None:
     """Inject faults into a running `formation run`: one-shot commands, a script, chaos, or (no command) a live panel.
 
     The panel talks only to the run's orchestrator, which applies each request
@@ -230,7 +232,7 @@ def cli(ctx: click.Context, run_dir: Path | None, script: Path | None, timeout: 
     if backend == "docker" and not project:
         raise click.UsageError("--backend docker needs --project (or COMPOSE_PROJECT_NAME)")
     ctx.obj.update(net=NetOptions.from_click(net_kwargs), run=run_dir, timeout=timeout, backend=backend,
-                   project=project)
+                   project=project, identity=identity)
     if ctx.invoked_subcommand is not None:
         if script is not None:
             raise click.UsageError("--script plays a file; it takes no command")
@@ -240,7 +242,7 @@ def cli(ctx: click.Context, run_dir: Path | None, script: Path | None, timeout: 
         return
     from formation.panel_tui import run_tui
 
-    with connect(ctx.obj["net"], run_dir, timeout) as client:
+    with connect(ctx.obj["net"], run_dir, timeout, identity) as client:
         run_tui(client)
 
 
@@ -256,7 +258,7 @@ def _play_script(ctx: click.Context, script: Path) -> None:
     entries = [(table, entry) for table in wire.FAULT_TABLES for entry in doc.get(table, [])]
     if not entries:
         raise PanelError(f"{script}: no [[faults]], [[crashes]] or [[actuator_faults]] to play")
-    with connect(ctx.obj["net"], ctx.obj["run"], ctx.obj["timeout"]) as client:
+    with connect(ctx.obj["net"], ctx.obj["run"], ctx.obj["timeout"], ctx.obj["identity"]) as client:
         _submit(client, entries, "script", str(script))
 
 
@@ -369,7 +371,7 @@ def heal_cmd(ctx: click.Context) -> None:
 @click.option("--json", "as_json", is_flag=True, help="The orchestrator's status document as JSON.")
 @click.pass_context
 def status_cmd(ctx: click.Context, as_json: bool) -> None:
-    with connect(ctx.obj["net"], ctx.obj["run"], ctx.obj["timeout"]) as client:
+    with connect(ctx.obj["net"], ctx.obj["run"], ctx.obj["timeout"], ctx.obj["identity"]) as client:
         doc = client.status()
     if as_json:
         click.echo(json.dumps(doc, indent=2))
@@ -381,7 +383,7 @@ def status_cmd(ctx: click.Context, as_json: bool) -> None:
 @click.argument("step", type=click.IntRange(min=0))
 @click.pass_context
 def wait_step_cmd(ctx: click.Context, step: int) -> None:
-    with connect(ctx.obj["net"], ctx.obj["run"], ctx.obj["timeout"]) as client:
+    with connect(ctx.obj["net"], ctx.obj["run"], ctx.obj["timeout"], ctx.obj["identity"]) as client:
         n_steps = client.status()["n_steps"]
         if step > n_steps:
             raise PanelError(f"the run ends at step {n_steps}; it never reaches step {step}")
@@ -405,7 +407,7 @@ def chaos_cmd(ctx: click.Context, seed: int, interval: float, kinds: str, durati
     if bad or not chosen:
         raise click.BadParameter(f"unknown kind(s) {bad}; choose among {', '.join(CHAOS_KINDS)}",
                                  param_hint="--kinds")
-    with connect(ctx.obj["net"], ctx.obj["run"], ctx.obj["timeout"]) as client:
+    with connect(ctx.obj["net"], ctx.obj["run"], ctx.obj["timeout"], ctx.obj["identity"]) as client:
         doc = client.status()
         dt, links, n_agents = doc["dt"], [(link["a"], link["b"]) for link in doc["links"]], len(doc["robots"])
         # past the steps the orchestrator may permit before the request lands (lockstep), 0.5 s ahead (real time)

@@ -19,9 +19,10 @@ from typing import Any
 import click
 import zenoh
 
-from bus import keys, wire
+from bus import keys, security, wire
 from bus.liveliness import TokenWatch
 from bus.net import NetOptions, closing, open_session
+from bus.node import NodeError, node_access
 
 __all__ = ["REQUEST_TIMEOUT_S", "PanelClient", "PanelError", "connect", "parse_groups"]
 
@@ -37,8 +38,9 @@ class PanelError(Exception):
 class PanelClient:
     """Requests to a run's orchestrator over its ``<ns>/panel`` queryable."""
 
-    def __init__(self, session: zenoh.Session, namespace: str, timeout: float = REQUEST_TIMEOUT_S) -> None:
-        self.session, self.ns, self.timeout = session, namespace, timeout
+    def __init__(self, session: zenoh.Session, namespace: str, timeout: float = REQUEST_TIMEOUT_S,
+                 identity: str = security.PANEL) -> None:
+        self.session, self.ns, self.timeout, self.identity = session, namespace, timeout, identity
 
     def request(self, op: str, **args: Any) -> dict[str, Any]:
         """The orchestrator's decoded reply (``ok``, ``reason``, ``step``, ``data``).
@@ -48,6 +50,9 @@ class PanelClient:
         PanelError
             If nothing answers within the timeout, or the answer is not a reply.
         """
+        if self.identity == security.OBSERVER:
+            raise PanelError(f"{op}: the observer identity may only read the status (the orchestrator's "
+                             "access-control list denies it every request); use the panel identity")
         payload = wire.encode_request(op, **args)
         for reply in self.session.get(keys.panel_key(self.ns), payload=payload, timeout=self.timeout):
             if reply.ok is None:
@@ -60,10 +65,17 @@ class PanelClient:
                          f"within {self.timeout:g} s (is the run still going?)")
 
     def status(self) -> dict[str, Any]:
-        reply = self.request("status")
-        if not reply["ok"]:
-            raise PanelError(reply.get("reason", "status refused"))
-        return reply["data"]
+        """The orchestrator's status document, from its read-only ``<ns>/status`` queryable."""
+        key = keys.orchestrator_status_key(self.ns)
+        for reply in self.session.get(key, timeout=self.timeout):
+            if reply.ok is None:
+                continue
+            try:
+                return wire.decode(reply.ok.payload.to_bytes(), kind="reply")["data"]
+            except wire.MessageError as exc:
+                raise PanelError(f"the orchestrator's status is not a reply: {exc}") from exc
+        raise PanelError(f"no answer from the orchestrator on {key} within {self.timeout:g} s "
+                         "(is the run still going?)")
 
     def wait_step(self, step: int, timeout: float, poll: float = 0.1) -> int:
         """Block until the run reaches ``step``; returns the step it is at."""
@@ -90,6 +102,9 @@ def _run_target(run_dir: Path | None, net: NetOptions) -> NetOptions:
                          "`formation run`, or --connect ENDPOINT and --namespace") from exc
     if info.get("state") != "running":
         raise PanelError(f"{run_dir}: the run is not running (state {info.get('state')!r})")
+    if info.get("secure") and net.secure is None:
+        raise PanelError(f"{run_dir}: the run is secure: give --secure DIR, a directory holding ca.pem and "
+                         "the panel's identity (panel.pem, panel.key)")
     endpoint, namespace = info.get("endpoint"), info.get("namespace")
     if not isinstance(endpoint, str) or not isinstance(namespace, str):
         raise PanelError(f"{info_path}: no endpoint or namespace yet (the run is starting; try again)")
@@ -97,12 +112,20 @@ def _run_target(run_dir: Path | None, net: NetOptions) -> NetOptions:
 
 
 @contextmanager
-def connect(net: NetOptions, run_dir: Path | None = None, timeout: float = REQUEST_TIMEOUT_S
-            ) -> Iterator[PanelClient]:
-    """A session joined to the run, once its orchestrator is seen; yields a :class:`PanelClient`."""
+def connect(net: NetOptions, run_dir: Path | None = None, timeout: float = REQUEST_TIMEOUT_S,
+            identity: str = security.PANEL) -> Iterator[PanelClient]:
+    """A session joined to the run, once its orchestrator is seen; yields a :class:`PanelClient`.
+
+    In a secure run the session holds ``identity`` (``panel``, or ``observer``:
+    status only) and its access-control list, built from the scenario the
+    orchestrator serves.
+    """
     target = _run_target(run_dir, net)
     try:
-        session = open_session(target)
+        access = node_access(target, identity, None, None, timeout, "panel")
+        session = open_session(target, identity=identity, access=access)
+    except NodeError as exc:
+        raise PanelError(str(exc)) from exc
     except (ValueError, zenoh.ZError) as exc:
         raise PanelError(f"cannot open the panel's Zenoh session: {exc}") from exc
     with closing(session, "panel"):
@@ -110,11 +133,13 @@ def connect(net: NetOptions, run_dir: Path | None = None, timeout: float = REQUE
         try:
             orchestrator = keys.token_key(target.namespace, "alive", keys.ORCHESTRATOR_ROLE)
             if watch.wait_for({orchestrator}, timeout):
+                tls = ("; in a secure run a failed TLS handshake is retried silently: is the endpoint tls/ and "
+                       f"is {identity}.pem from the run's CA?" if target.secure is not None else "")
                 raise PanelError(f"no run's orchestrator in namespace {target.namespace!r} at "
-                                 f"{', '.join(target.connect)} within {timeout:g} s")
+                                 f"{', '.join(target.connect)} within {timeout:g} s{tls}")
         finally:
             watch.close()
-        yield PanelClient(session, target.namespace, timeout)
+        yield PanelClient(session, target.namespace, timeout, identity)
 
 
 def parse_groups(groups: tuple[str, ...]) -> list[list[int]]:

@@ -130,13 +130,16 @@ class Deployment:
 def deploy(tmp_path: Path) -> Iterator[callable]:
     made: list[Deployment] = []
 
-    def make(scenario: str | Path, *, clock: str, robot: str | None = None) -> Deployment:
+    def make(scenario: str | Path, *, clock: str, robot: str | None = None, secure: Path | None = None
+             ) -> Deployment:
         project = f"ft{uuid.uuid4().hex[:8]}"
         out = tmp_path / "out"
         compose_file = tmp_path / "compose.yml"
         args = ["compose", scenario, "--out", out, "--clock", clock, "--namespace", project, "-o", compose_file]
         if robot:
             args += ["--robot", robot]
+        if secure:
+            args += ["--secure", secure]
         r = formation(*args)
         assert r.returncode == 0, r.stderr
         d = Deployment(project, compose_file, out, project)
@@ -175,6 +178,25 @@ def test_a_lockstep_run_across_containers_equals_the_simulator(deploy) -> None:
     assert logs == ["agent_1.log", "agent_2.log", "agent_3.log", "agent_4.log", "agent_5.log", "orchestrator.log",
                     "world.log"], logs
     assert "scenario paper (sha256 " in (d.out / "logs" / "agent_3.log").read_text()  # from the orchestrator
+
+
+@pytest.mark.timeout(600)
+def test_a_secure_lockstep_run_across_containers_equals_the_simulator(deploy, tmp_path: Path) -> None:
+    certs = tmp_path / "certs"
+    r = formation("certs", certs, "paper", *(a for h in ("orchestrator", "world", "robot-1", "robot-2", "robot-3",
+                                                          "robot-4", "robot-5") for a in ("--host", h)))
+    assert r.returncode == 0, r.stderr
+    d = deploy("paper", clock="sim", robot="point", secure=certs)
+    compose = d.compose_file.read_text()
+    assert '"--secure", "/certs"' in compose and "tls/orchestrator:7447" in compose and "tcp/" not in compose
+    d.start()
+    assert d.wait(400) == 0, d.log()[-3000:]
+    got = Trace.load(d.out / "trace.npz")
+    ref = reference_trace("paper", robot="point")
+    np.testing.assert_allclose(got.x, ref.x, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(got.xhat, ref.xhat, rtol=0, atol=1e-9)
+    run = json.loads((d.out / "run.json").read_text())
+    assert run["secure"] == "/certs" and run["endpoint"] == "tls/0.0.0.0:7447"
 
 
 @pytest.mark.timeout(600)

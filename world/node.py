@@ -39,7 +39,7 @@ import click
 import numpy as np
 import zenoh
 
-from bus import keys, wire
+from bus import keys, security, wire
 from bus.mailbox import Message, StepBuffer
 from bus.net import NetOptions, install_sigterm_handler, zenoh_options
 from bus.node import (
@@ -248,7 +248,8 @@ def main(spec: str | None, robot: str | None, opts: WorldOptions, net: NetOption
         return WorldNode(session, resolve_scenario(session, net.namespace, spec, robot, opts.startup_timeout),
                          opts, net.namespace)
 
-    return run_node("world", net, make)
+    return run_node("world", net, make, identity=security.WORLD, spec=spec, robot=robot,
+                    timeout=opts.startup_timeout)
 
 
 @click.command("world")

@@ -1,0 +1,291 @@
+"""Secure mode: every session mutually authenticated by its own certificate, with its own access-control list.
+
+Floor 3 (contract and plumbing). ``--secure DIR`` (a directory written by
+``formation certs``) makes a process open its Zenoh session with
+
+- TLS links only (``transport/link/protocols: ["tls"]``), its own key and
+  certificate for both ends of a link, ``DIR/ca.pem`` as the only root, and
+  mutual TLS (``enable_mtls``): a peer without a certificate of that CA is
+  refused at the handshake. Names are not verified on connect
+  (``verify_name_on_connect: false``): peers dial each other at addresses
+  learnt by gossip (a container's IP), which no certificate can list in
+  advance; who the peer is comes from its certificate instead, which the CA
+  signed and the access-control list checks by common name;
+- an access-control list of its own (:func:`acl`) with
+  ``default_permission: "deny"``, generated from the scenario: Zenoh's ACL
+  cannot change while the session lives, so it covers every graph of the
+  schedule at once. In peer mode every process enforces its own list (links
+  are direct; no third peer filters for it).
+
+What each identity may do, as seen by the receiving process (ingress; a
+process sends what its own code sends, egress is allowed to every identity of
+the run):
+
+==============  ===========================================================
+identity        may
+==============  ===========================================================
+orchestrator    put ``schedule``, ``control``, ``faults``; serve ``run/*``,
+                ``scenario``, ``panel``, ``status``; subscribe to everything
+                (the recorder); query every status
+world           put ``world/**``; serve ``world/pose/*``, ``world/proximity/*``,
+                ``world/status``; subscribe to every ``cmd``
+agent-i         put ``agent/i/estimate`` (taken only by the robots that ever
+                receive from i) and ``agent/i/cmd`` (the world); serve
+                ``agent/i/estimate``, ``agent/i/status``; subscribe to and
+                query the estimates it ever receives, its own pose and
+                proximity
+panel           query ``panel``, ``status`` and ``scenario`` on the orchestrator
+observer        subscribe to everything; query ``status``, ``scenario``,
+                ``agent/*/status``, ``world/status``; put nothing
+==============  ===========================================================
+
+Every identity but the panel and the observer declares liveliness tokens,
+each only under its own role (``alive/agent/3`` only from ``agent-3``); anyone
+of the run may watch the tokens. Keys are written ``<ns>/...``.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Final
+
+from bus import keys
+from experiment.scenario import Scenario
+
+__all__ = [
+    "OBSERVER",
+    "ORCHESTRATOR",
+    "PANEL",
+    "WORLD",
+    "SecurityError",
+    "TlsIdentity",
+    "acl",
+    "agent_identity",
+    "bootstrap_acl",
+    "identities",
+    "identity_of_role",
+    "receivers",
+    "receivers_from_links",
+]
+
+ORCHESTRATOR: Final = "orchestrator"
+WORLD: Final = "world"
+PANEL: Final = "panel"
+OBSERVER: Final = "observer"
+
+#: Every message type Zenoh's access control knows.
+ALL_MESSAGES: Final = ("put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
+                       "liveliness_token", "declare_liveliness_subscriber", "liveliness_query")
+
+
+class SecurityError(ValueError):
+    """A secure-mode setting is missing or wrong; the message names the file or the identity."""
+
+
+def agent_identity(i: int) -> str:
+    """Robot ``i``'s identity: ``"agent-3"``."""
+    return "agent-" + str(int(i))
+
+
+def identities(n_agents: int) -> tuple[str, ...]:
+    """Every identity of a team of ``n_agents`` robots, in the order certificates are minted."""
+    if n_agents < 1:
+        raise SecurityError(f"a team needs at least one robot, got {n_agents}")
+    return (ORCHESTRATOR, WORLD, *(agent_identity(i) for i in range(1, n_agents + 1)), PANEL, OBSERVER)
+
+
+def identity_of_role(role: str) -> str:
+    """The identity a process of liveliness role ``role`` holds: ``agent/3`` -> ``agent-3``."""
+    return role.replace("/", "-")
+
+
+@dataclass(frozen=True)
+class TlsIdentity:
+    """One identity's files in a ``formation certs`` directory."""
+
+    directory: Path
+    name: str
+
+    @property
+    def ca(self) -> Path:
+        return self.directory / "ca.pem"
+
+    @property
+    def certificate(self) -> Path:
+        return self.directory / f"{self.name}.pem"
+
+    @property
+    def key(self) -> Path:
+        return self.directory / f"{self.name}.key"
+
+    def check(self) -> None:
+        """Raise :class:`SecurityError` naming the first file that is missing or unreadable."""
+        for path in (self.ca, self.certificate, self.key):
+            if not path.is_file():
+                raise SecurityError(f"--secure {self.directory}: no {path.name} (the identity {self.name!r}; "
+                                    "mint the directory with `formation certs`)")
+            if not os.access(path, os.R_OK):
+                raise SecurityError(f"--secure {self.directory}: {path.name} is not readable by this user")
+
+    def tls(self) -> dict[str, Any]:
+        """The ``transport/link/tls`` section of this identity's Zenoh config."""
+        self.check()
+        ca, cert, key = (str(p.resolve()) for p in (self.ca, self.certificate, self.key))
+        return {"root_ca_certificate": ca, "listen_certificate": cert, "listen_private_key": key,
+                "connect_certificate": cert, "connect_private_key": key, "enable_mtls": True,
+                "verify_name_on_connect": False}
+
+
+def receivers_from_links(n_agents: int, links: Iterable[tuple[int, int]]) -> dict[int, frozenset[int]]:
+    """``{i: robots that ever receive i's estimate}`` from ``(receiver, sender)`` pairs."""
+    out: dict[int, set[int]] = {i: set() for i in range(1, n_agents + 1)}
+    for receiver, sender in links:
+        out[sender].add(receiver)
+    return {i: frozenset(v) for i, v in out.items()}
+
+
+def receivers(sc: Scenario) -> dict[int, frozenset[int]]:
+    """``{i: robots that ever receive i's estimate}`` over every graph of the scenario's schedule.
+
+    Live faults only ever drop links (a panel cannot add one), so this covers a
+    whole run, panel included.
+    """
+    links = {(r, s) for _start, _end, state in sc.windows() for r in range(1, sc.n_agents + 1)
+             for s in state.graph.neighbours(r)}
+    return receivers_from_links(sc.n_agents, links)
+
+
+def bootstrap_acl(namespace: str) -> dict[str, Any]:
+    """The list of a session that only fetches the scenario (``<ns>/scenario``) from the orchestrator.
+
+    A process started with no SCENARIO needs the scenario to build its own
+    list (:func:`acl`); it asks with this one first, then opens its real session.
+    """
+    ns = namespace
+    rules = [_rule("bootstrap", ("declare_queryable", "reply"), [keys.scenario_key(ns)]),
+             _rule("bootstrap-watch", ("liveliness_token",), [keys.token_key(ns, "alive", keys.ORCHESTRATOR_ROLE)]),
+             _rule("egress", ALL_MESSAGES, [keys.all_key(ns)], flow="egress")]
+    return {"enabled": True, "default_permission": "deny", "rules": rules,
+            "subjects": [{"id": ORCHESTRATOR, "cert_common_names": [ORCHESTRATOR]}],
+            "policies": [{"rules": [r["id"] for r in rules], "subjects": [ORCHESTRATOR]}]}
+
+
+def _rule(rid: str, messages: Iterable[str], key_exprs: Iterable[str], flow: str = "ingress") -> dict[str, Any]:
+    return {"id": rid, "messages": list(messages), "flows": [flow], "permission": "allow",
+            "key_exprs": sorted(set(key_exprs))}
+
+
+def acl(identity: str, namespace: str, receivers: Mapping[int, frozenset[int]]) -> dict[str, Any]:
+    """The ``access_control`` section of ``identity``'s Zenoh config (module docstring).
+
+    Parameters
+    ----------
+    identity : str
+        Whose list this is (the process that enforces it).
+    namespace : str
+        The run's namespace.
+    receivers : mapping
+        ``{i: robots that ever receive robot i's estimate}``, over every graph
+        of the schedule (:func:`receivers_from_links`).
+    """
+    ns = namespace
+    n = len(receivers)
+    names = identities(n)
+    if identity not in names:
+        raise SecurityError(f"identity {identity!r} is not one of this run's ({', '.join(names)})")
+    senders = {i: frozenset(j for j in receivers if i in receivers[j]) for i in receivers}  # i hears from
+    everything = keys.all_key(ns)
+    token_roles = {ORCHESTRATOR: keys.ORCHESTRATOR_ROLE, WORLD: keys.WORLD_ROLE,
+                   **{agent_identity(i): keys.agent_role(i) for i in receivers}}
+    rules: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+
+    def allow(subject: str, *grants: tuple[Iterable[str], Iterable[str]]) -> None:
+        rids = []
+        for k, (messages, key_exprs) in enumerate(grants):
+            exprs = list(key_exprs)
+            if exprs:
+                rid = f"{subject}-{k}"
+                rules.append(_rule(rid, messages, exprs))
+                rids.append(rid)
+        if rids:
+            policies.append({"rules": rids, "subjects": [subject]})
+
+    # Liveliness: every identity may watch every token; each declares tokens under its own role only.
+    watch = (("declare_liveliness_subscriber", "liveliness_query"),
+             [keys.token_pattern(ns, s) for s in ("alive", "ready", "done")])
+
+    def own_tokens(subject: str) -> tuple[tuple[str, ...], list[str]]:
+        role = token_roles.get(subject)
+        return (("liveliness_token",), [] if role is None else
+                [keys.token_key(ns, s, role) for s in ("alive", "ready", "done")])
+
+    serve = ("declare_queryable", "reply")
+    if identity.startswith("agent-"):
+        i = int(identity.split("-", 1)[1])
+        me_estimate = keys.estimate_key(ns, i)
+        for j in receivers:
+            if j == i:
+                continue
+            grants: list[tuple[Iterable[str], Iterable[str]]] = [watch, own_tokens(agent_identity(j))]
+            if j in senders[i]:  # i takes j's estimates, live or by query
+                grants.append((("put", *serve), [keys.estimate_key(ns, j)]))
+            if j in receivers[i]:  # j takes i's estimates
+                grants.append((("declare_subscriber", "query"), [me_estimate]))
+            allow(agent_identity(j), *grants)
+        allow(WORLD, watch, own_tokens(WORLD),
+              (("put", *serve), [keys.pose_key(ns, i), keys.proximity_key(ns, i)]),
+              (("declare_subscriber",), [keys.cmd_key(ns, i)]))
+        allow(ORCHESTRATOR, watch, own_tokens(ORCHESTRATOR),
+              (("put",), [keys.schedule_key(ns), keys.control_key(ns)]),
+              (serve, [keys.run_key(ns), keys.scenario_key(ns)]),
+              (("declare_subscriber",), [everything]),
+              (("query",), [me_estimate, keys.status_key(ns, i), keys.status_pattern(ns)]))
+        allow(OBSERVER, watch, (("declare_subscriber",), [everything]),
+              (("query",), [keys.status_key(ns, i), keys.status_pattern(ns)]))
+        allow(PANEL, watch)
+    elif identity == WORLD:
+        for i in receivers:
+            allow(agent_identity(i), watch, own_tokens(agent_identity(i)),
+                  (("put",), [keys.cmd_key(ns, i)]),
+                  (("declare_subscriber", "query"), [keys.pose_key(ns, i), keys.proximity_key(ns, i)]))
+        allow(ORCHESTRATOR, watch, own_tokens(ORCHESTRATOR),
+              (("put",), [keys.schedule_key(ns), keys.control_key(ns)]),
+              (serve, [keys.run_key(ns), keys.scenario_key(ns)]),
+              (("declare_subscriber",), [everything]),
+              (("query",), [keys.world_status_key(ns)]))
+        allow(OBSERVER, watch, (("declare_subscriber",), [everything]), (("query",), [keys.world_status_key(ns)]))
+        allow(PANEL, watch)
+    elif identity == ORCHESTRATOR:
+        for i in receivers:
+            allow(agent_identity(i), watch, own_tokens(agent_identity(i)),
+                  (("put", *serve), [keys.estimate_key(ns, i), keys.cmd_key(ns, i), keys.status_key(ns, i)]),
+                  (("query",), [keys.run_key(ns), keys.scenario_key(ns)]),
+                  (("declare_subscriber",), [keys.schedule_key(ns), keys.control_key(ns)]))
+        allow(WORLD, watch, own_tokens(WORLD),
+              (("put", *serve), [keys.world_pattern(ns)]),
+              (("query",), [keys.run_key(ns), keys.scenario_key(ns)]),
+              (("declare_subscriber",), [keys.schedule_key(ns), keys.control_key(ns)]))
+        allow(PANEL, watch, (("query",), [keys.panel_key(ns), keys.orchestrator_status_key(ns),
+                                          keys.scenario_key(ns)]))
+        allow(OBSERVER, watch, (("declare_subscriber",), [everything]),
+              (("query",), [keys.orchestrator_status_key(ns), keys.scenario_key(ns)]))
+    elif identity in (PANEL, OBSERVER):
+        allow(ORCHESTRATOR, watch, own_tokens(ORCHESTRATOR),
+              (serve, [keys.panel_key(ns), keys.orchestrator_status_key(ns)]),
+              (("put",), [keys.schedule_key(ns), keys.control_key(ns), keys.faults_key(ns)]))
+        if identity == OBSERVER:  # it reads everyone
+            allow(WORLD, watch, own_tokens(WORLD),
+                  (("put", *serve), [keys.world_pattern(ns)]))
+            for i in receivers:
+                allow(agent_identity(i), watch, own_tokens(agent_identity(i)),
+                      (("put", *serve), [keys.estimate_key(ns, i), keys.cmd_key(ns, i), keys.status_key(ns, i)]))
+    # Egress: what this process sends goes to any identity of the run (the receiver's list decides).
+    rules.append(_rule("egress", ALL_MESSAGES, [everything], flow="egress"))
+    policies.append({"rules": ["egress"], "subjects": [s for s in names]})
+    subjects = [{"id": s, "cert_common_names": [s]} for s in names]
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
