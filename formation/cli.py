@@ -355,8 +355,11 @@ def image(base: str | None, tag: str) -> None:
 @click.option("--secure", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
               metavar="DIR", help="A `formation certs` directory: mounted read-only in every container, every "
                                   "process in secure mode (mutual TLS, its own access-control list).")
+@click.option("--foxglove", type=click.IntRange(1, 65535), default=None, metavar="PORT",
+              help="Serve the live Foxglove view from the orchestrator's container, published on the host at "
+                   "127.0.0.1:PORT.")
 def compose(scenario: str, out: Path, clock: str, robot: str | None, namespace: str, image_tag: str,
-            output: Path | None, secure: Path | None) -> None:
+            output: Path | None, secure: Path | None, foxglove: int | None) -> None:
     """A compose file that runs SCENARIO as separate containers: the orchestrator (--spawn none), the world,
     one robot per container, and the panel under the `panel` profile.
 
@@ -378,7 +381,7 @@ def compose(scenario: str, out: Path, clock: str, robot: str | None, namespace: 
             except ValueError as exc:
                 raise click.BadParameter(str(exc), param_hint="--secure") from None
     text, n_containers = compose_file_text(scenario, sc.n_agents, out, clock=clock, robot=robot, image=image_tag,
-                                           namespace=namespace, output=output, secure=secure)
+                                           namespace=namespace, output=output, secure=secure, foxglove=foxglove)
     if output is None:
         click.echo(text, nl=False)
     else:

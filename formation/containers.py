@@ -42,6 +42,7 @@ from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
+from bus.security import agent_identity
 from experiment.scenario import BUILTIN
 
 __all__ = [
@@ -66,6 +67,8 @@ BASE_IMAGE = "zenoh-formation-base:bookworm"
 REGISTRY_BASE = "python:3.11-slim-bookworm"
 #: Every process listens on this port inside its own container.
 PORT = 7447
+#: The live Foxglove view's port inside the orchestrator's container (``formation compose --foxglove``).
+FOXGLOVE_PORT = 8765
 #: The iptables chain the network faults live in, in each container's namespace.
 CHAIN = "FORMATION"
 
@@ -236,7 +239,8 @@ def build_image(base: str | None = None, tag: str = IMAGE, log: Callable[[str], 
 
 def compose_doc(scenario: str, n_agents: int, out: str, *, clock: str = "real", robot: str | None = None,
                 image: str = IMAGE, namespace: str = "formation", scenario_mount: str | None = None,
-                extra_run_args: Sequence[str] = (), secure: str | None = None) -> dict[str, Any]:
+                extra_run_args: Sequence[str] = (), secure: str | None = None,
+                foxglove: int | None = None) -> dict[str, Any]:
     """The compose document of a run (module docstring).
 
     Parameters
@@ -250,14 +254,24 @@ def compose_doc(scenario: str, n_agents: int, out: str, *, clock: str = "real", 
     scenario_mount : str or None
         The host path of a scenario file, mounted read-only at ``scenario``.
     secure : str or None
-        The host path of a ``formation certs`` directory: mounted read-only at
-        ``/certs`` in every container, every process run with ``--secure
-        /certs`` and TLS endpoints.
+        The host path of a ``formation certs`` directory: each container gets
+        ``ca.pem`` and its own identity's certificate and key in ``/certs``
+        (read-only; no other identity's key), every process runs with
+        ``--secure /certs`` and TLS endpoints.
+    foxglove : int or None
+        A host port for the live Foxglove view: the orchestrator serves it on
+        ``0.0.0.0:8765`` inside its container, published on the host's
+        loopback only (``127.0.0.1:PORT``).
     """
     scheme = "tls" if secure else "tcp"
     net = ["--namespace", namespace, "--clock", clock, *(["--secure", "/certs"] if secure else [])]
     results = f"{out}:/results"
-    certs = [f"{secure}:/certs:ro"] if secure else []
+
+    def certs(identity: str) -> list[str]:
+        """Only the CA and the service's own identity: a container never holds another's key."""
+        if not secure:
+            return []
+        return [f"{secure}/{name}:/certs/{name}:ro" for name in ("ca.pem", f"{identity}.pem", f"{identity}.key")]
     listed: list[str] = ["orchestrator"]  # the services so far, each a host name on the compose network
 
     def connect() -> list[str]:
@@ -271,9 +285,10 @@ def compose_doc(scenario: str, n_agents: int, out: str, *, clock: str = "real", 
         return [*(a for name in listed for a in ("--connect", f"{scheme}/{name}:{PORT}")),
                 "--listen", f"{scheme}/0.0.0.0:{PORT}"]
 
-    def service(command: list[str], *, volumes: list[str] | None = None, depends: bool = True) -> dict[str, Any]:
+    def service(command: list[str], identity: str, *, volumes: list[str] | None = None, depends: bool = True
+                ) -> dict[str, Any]:
         svc: dict[str, Any] = {"image": image, "command": command, "networks": ["formation"],
-                               "volumes": [*(volumes if volumes is not None else [results]), *certs]}
+                               "volumes": [*(volumes if volumes is not None else [results]), *certs(identity)]}
         if depends:
             svc["depends_on"] = ["orchestrator"]
         return svc
@@ -282,16 +297,20 @@ def compose_doc(scenario: str, n_agents: int, out: str, *, clock: str = "real", 
            *net, "--log-file", "/results/logs/orchestrator.log", *extra_run_args]
     if robot is not None:
         run += ["--robot", robot]
+    if foxglove is not None:
+        run += ["--foxglove", f"0.0.0.0:{FOXGLOVE_PORT}"]
     volumes = [results] + ([f"{scenario_mount}:{scenario}:ro"] if scenario_mount else [])
-    services = {"orchestrator": service(run, volumes=volumes, depends=False)}
-    services["world"] = service(["world", *connect(), *net, "--log-file", "/results/logs/world.log"])
+    services = {"orchestrator": service(run, "orchestrator", volumes=volumes, depends=False)}
+    if foxglove is not None:
+        services["orchestrator"]["ports"] = [f"127.0.0.1:{foxglove}:{FOXGLOVE_PORT}"]
+    services["world"] = service(["world", *connect(), *net, "--log-file", "/results/logs/world.log"], "world")
     listed.append("world")
     for i in range(1, n_agents + 1):
         services[f"robot-{i}"] = service(["agent", "--id", str(i), *connect(), *net,
-                                          "--log-file", f"/results/logs/agent_{i}.log"])
+                                          "--log-file", f"/results/logs/agent_{i}.log"], agent_identity(i))
         listed.append(f"robot-{i}")
     panel = service(["panel", "--connect", f"{scheme}/orchestrator:{PORT}", "--namespace", namespace,
-                     *(["--secure", "/certs"] if secure else [])], volumes=[])
+                     *(["--secure", "/certs"] if secure else [])], "panel", volumes=[])
     panel["profiles"] = ["panel"]
     panel["stdin_open"] = True
     panel["tty"] = True
@@ -301,7 +320,7 @@ def compose_doc(scenario: str, n_agents: int, out: str, *, clock: str = "real", 
 
 def compose_file_text(scenario: str, n_agents: int, out: Path, *, clock: str = "real", robot: str | None = None,
                       image: str = IMAGE, namespace: str = "formation", output: Path | None = None,
-                      secure: Path | None = None) -> tuple[str, int]:
+                      secure: Path | None = None, foxglove: int | None = None) -> tuple[str, int]:
     """What ``formation compose`` writes, and how many containers it runs (the panel not counted).
 
     ``scenario`` is a built-in name or a file (mounted read-only into every
@@ -320,10 +339,12 @@ def compose_file_text(scenario: str, n_agents: int, out: Path, *, clock: str = "
     else:
         inside, mount = f"/scenario/{Path(scenario).name}", rel(Path(scenario))
     doc = compose_doc(inside, n_agents, rel(out), clock=clock, robot=robot, image=image,
-                      namespace=namespace, scenario_mount=mount, secure=rel(secure) if secure else None)
+                      namespace=namespace, scenario_mount=mount, secure=rel(secure) if secure else None,
+                      foxglove=foxglove)
     args = [scenario, "--out", str(out), "--clock", clock, *(["--robot", robot] if robot else []),
             *(["--namespace", namespace] if namespace != "formation" else []),
             *(["--secure", str(secure)] if secure else []),
+            *(["--foxglove", str(foxglove)] if foxglove is not None else []),
             *(["--image", image] if image != IMAGE else []),
             *(["-o", str(output)] if output is not None else [])]
     text = (f"# Written by `formation compose {' '.join(args)}`; regenerate it rather than edit it.\n"

@@ -142,3 +142,32 @@ def test_without_docker_the_problem_is_named_and_the_panel_says_it_in_one_line(
                         "isolate", "3"], capture_output=True, text=True, timeout=60, env=env)
     assert r.returncode == 1
     assert r.stderr.strip().count("\n") == 0 and "no-such-docker" in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_a_secure_compose_file_gives_each_container_only_its_own_identity(tmp_path: Path) -> None:
+    certs = tmp_path / "certs"
+    r = CliRunner().invoke(main, ["certs", str(certs)])
+    assert r.exit_code == 0, r.output
+    text, _ = compose_file_text("paper", 5, tmp_path / "out", secure=certs, output=tmp_path / "c.yml")
+    doc = yaml.safe_load(text)
+    identity = {"orchestrator": "orchestrator", "world": "world", "panel": "panel",
+                **{f"robot-{i}": f"agent-{i}" for i in range(1, 6)}}
+    for name, svc in doc["services"].items():
+        mounts = [v for v in svc["volumes"] if ":/certs/" in v]
+        assert mounts == [f"./certs/{f}:/certs/{f}:ro" for f in ("ca.pem", f"{identity[name]}.pem",
+                                                                 f"{identity[name]}.key")], (name, mounts)
+        cmd = svc["command"]
+        assert cmd[cmd.index("--secure") + 1] == "/certs"
+        assert all(cmd[k + 1].startswith("tls/") for k, w in enumerate(cmd) if w in ("--listen", "--connect"))
+    (certs / "agent-4.key").unlink()
+    r = CliRunner().invoke(main, ["compose", "paper", "--out", str(tmp_path / "o"), "--secure", str(certs)])
+    assert r.exit_code == 2 and "no agent-4.key" in r.output, r.output
+
+
+def test_the_live_foxglove_view_is_published_on_the_hosts_loopback_only() -> None:
+    doc = yaml.safe_load(compose_file_text("paper", 5, Path("out"), foxglove=8800)[0])
+    orchestrator = doc["services"]["orchestrator"]
+    assert orchestrator["ports"] == ["127.0.0.1:8800:8765"]
+    cmd = orchestrator["command"]
+    assert cmd[cmd.index("--foxglove") + 1] == "0.0.0.0:8765"  # inside its own container
+    assert all("ports" not in svc for name, svc in doc["services"].items() if name != "orchestrator")

@@ -11,6 +11,7 @@ missing docker a failure.
 
 from __future__ import annotations
 
+import asyncio
 import json
 import os
 import subprocess
@@ -23,7 +24,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from e2e_helpers import reference_trace, scenario_doc, wait_until, write_scenario
+import websockets
+from e2e_helpers import free_tcp_port, reference_trace, scenario_doc, wait_until, write_scenario
+from test_foxglove_live import SUBPROTOCOLS, Client
 
 from bus.recording import read_recording
 from formation.containers import (
@@ -130,8 +133,8 @@ class Deployment:
 def deploy(tmp_path: Path) -> Iterator[callable]:
     made: list[Deployment] = []
 
-    def make(scenario: str | Path, *, clock: str, robot: str | None = None, secure: Path | None = None
-             ) -> Deployment:
+    def make(scenario: str | Path, *, clock: str, robot: str | None = None, secure: Path | None = None,
+             foxglove: int | None = None) -> Deployment:
         project = f"ft{uuid.uuid4().hex[:8]}"
         out = tmp_path / "out"
         compose_file = tmp_path / "compose.yml"
@@ -140,6 +143,8 @@ def deploy(tmp_path: Path) -> Iterator[callable]:
             args += ["--robot", robot]
         if secure:
             args += ["--secure", secure]
+        if foxglove:
+            args += ["--foxglove", foxglove]
         r = formation(*args)
         assert r.returncode == 0, r.stderr
         d = Deployment(project, compose_file, out, project)
@@ -151,6 +156,21 @@ def deploy(tmp_path: Path) -> Iterator[callable]:
         if d.up is not None and d.up.poll() is None:
             d.up.kill()
         d.compose("down", "--volumes", "--remove-orphans", "--timeout", "5")
+
+
+def watch_foxglove(port: int) -> int:
+    """Connect to a live view on 127.0.0.1:port as Foxglove does; the /world/robots messages seen in 3 s."""
+    async def watch() -> int:
+        async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=SUBPROTOCOLS, proxy=None) as ws:
+            client = Client(ws)
+            await client.handshake({"/world/robots", "/errors"})
+            await client.subscribe("/world/robots")
+            deadline, seen = time.monotonic() + 3.0, 0
+            while time.monotonic() < deadline - 0.5:
+                topic, _, _ = await client.next_message(deadline)
+                seen += topic == "/world/robots"
+            return seen
+    return asyncio.run(watch())
 
 
 def assert_converged(d: Deployment, limit: float = 0.02) -> dict:
@@ -241,9 +261,12 @@ def test_a_robot_container_killed_and_started_again_rejoins_warm(deploy) -> None
 @pytest.mark.timeout(600)
 def test_the_world_paused_for_2_s_crashes_no_robot(deploy, tmp_path: Path) -> None:
     scenario = write_scenario(tmp_path / "s.toml", scenario_doc(duration=20.0))
-    d = deploy(scenario, clock="real")
+    port = free_tcp_port()
+    d = deploy(scenario, clock="real", foxglove=port)
     d.start()
     d.wait_step(100)
+    # the live Foxglove view of the orchestrator's container, published on the host's loopback
+    assert watch_foxglove(port) >= 3
     assert d.panel("pause", "world").returncode == 0
     # while the world is frozen the run's clock stands still: sample it for 2 s of wall clock
     steps = []
