@@ -177,7 +177,10 @@ def plot(run_dir: Path) -> None:
 @click.argument("run_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.option("--out", "out", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="The file to write (default RUN_DIR/foxglove.mcap).")
-def export(run_dir: Path, out: Path | None) -> None:
+@click.option("--png", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Also draw the 3-D scene seen from above at three instants, read back from the file, "
+                   "to this PNG (what Foxglove shows, without Foxglove).")
+def export(run_dir: Path, out: Path | None, png: Path | None) -> None:
     """Write a run's or a sim's channels as Foxglove decodes them (3-D scene, errors, faults) to an MCAP file.
 
     Open the file in Foxglove with docs/foxglove-layout.json. Every channel has
@@ -195,6 +198,10 @@ def export(run_dir: Path, out: Path | None) -> None:
         raise click.ClickException(str(exc)) from exc
     click.echo(f"wrote {path}: {sum(counts.values())} messages on {len(counts)} channels, every one decoded "
                "with its schema")
+    if png is not None:
+        from formation.foxglove import draw_scene
+
+        click.echo(f"wrote {draw_scene(path, png, title=run_dir.resolve().name)}")
 
 
 @main.command("run")

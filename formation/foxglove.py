@@ -22,8 +22,11 @@ topic                         schema (encoding)           content
                                                           sphere in 3-D) in the robot's colour at its
                                                           true position, and its id as text ("3 down"
                                                           while the schedule has it crashed; its body
-                                                          is then faint). Headings are not in the
-                                                          trace: bodies carry no orientation.
+                                                          is then faint). A unicycle's body also has
+                                                          a white arrow along its true heading (from
+                                                          the run's ``world/truth`` messages in
+                                                          ``recording.mcap``; live, from the newest
+                                                          one); point robots and sims have none.
 ``/robots/<i>/estimate``      ``foxglove.SceneUpdate``    robot i's estimate of every robot j: entity
                                                           ``estimate-<j>``, a semi-transparent 8 cm
                                                           sphere in robot j's colour. A robot that is
@@ -99,6 +102,7 @@ import foxglove
 import numpy as np
 from foxglove.channels import LogChannel, SceneUpdateChannel
 from foxglove.messages import (
+    ArrowPrimitive,
     Color,
     CylinderPrimitive,
     KeyValuePair,
@@ -123,6 +127,8 @@ from google.protobuf.descriptor import FieldDescriptor
 from google.protobuf.message import DecodeError, Message
 from mcap.reader import make_reader
 
+from bus import wire
+from bus.recording import read_recording
 from experiment.scenario import Scenario
 from formation.results import OutDirError, load_dir_scenario, read_json
 from formation.sim import Trace
@@ -173,6 +179,7 @@ BODY_HEIGHT_M = 0.06
 PLANAR_Z = BODY_HEIGHT_M / 2
 ESTIMATE_DIAMETER_M = 0.08
 TEXT_HEIGHT_M = 0.12  # the id label floats this far above a body's centre
+HEADING_SHAFT_M = 0.07  # a unicycle's heading arrow, from its centre (with a 3 cm head: 10 cm long)
 
 #: ``/links`` colours (r, g, b, a) by link state (:func:`link_states`).
 LINK_COLOURS: dict[str, tuple[float, float, float, float]] = {
@@ -506,8 +513,11 @@ class _Scene:
         pts = self.points(p)
         return pts.tolist(), np.isfinite(pts).all(axis=1).tolist()
 
-    def robots(self, x: np.ndarray, down: frozenset[int], stamp: Timestamp) -> SceneUpdate:
+    def robots(self, x: np.ndarray, down: frozenset[int], stamp: Timestamp,
+               theta: np.ndarray | None = None) -> SceneUpdate:
+        """The bodies at ``x`` (N, n); with ``theta`` (N,) headings [rad] (unicycles), each gets an arrow."""
         rows, ok = self._rows(x)
+        heads = None if theta is None or self.dim != 2 else np.asarray(theta, dtype=np.float64).tolist()
         entities, deletions = [], []
         for i in range(1, self.n + 1):
             eid = self._robot_ids[i - 1]
@@ -527,6 +537,13 @@ class _Scene:
             else:
                 body = {"cylinders": [CylinderPrimitive(pose=pose, size=self._body_size, bottom_scale=1.0,
                                                         top_scale=1.0, color=colour)]}
+            if heads is not None and math.isfinite(heads[i - 1]):
+                h = 0.5 * heads[i - 1]  # the heading as a rotation about z: the arrow's +x points along it
+                body["arrows"] = [ArrowPrimitive(
+                    pose=Pose(position=Vector3(x=px, y=py, z=pz + 0.5 * BODY_HEIGHT_M),
+                              orientation=Quaternion(x=0.0, y=0.0, z=math.sin(h), w=math.cos(h))),
+                    shaft_length=HEADING_SHAFT_M, shaft_diameter=0.012, head_length=0.03, head_diameter=0.03,
+                    color=self.text_colour)]
             entities.append(SceneEntity(timestamp=stamp, frame_id=FRAME, id=eid, texts=[label],
                                         metadata=[self._robot_meta[i - 1], self._down_meta[is_down]], **body))
         return SceneUpdate(deletions=deletions, entities=entities)
@@ -610,6 +627,34 @@ class _Scene:
                                                  metadata=meta)])
 
 
+def recorded_headings(recording: Path, n_steps: int, n_agents: int) -> np.ndarray | None:
+    """Every robot's true heading per step, (n_steps, N) [rad], from a run's ``world/truth`` messages.
+
+    NaN where a step has no truth; None when there is no recording (a sim: the
+    reference simulator has no headings) or it holds no truth at all.
+    """
+    if not recording.is_file():
+        return None
+    out = np.full((n_steps, n_agents), np.nan)
+    found = False
+    try:
+        for m in read_recording(recording):
+            if not m.key.endswith("/world/truth"):
+                continue
+            try:
+                msg = wire.decode(m.payload, kind="truth", n_agents=n_agents)
+            except wire.MessageError:
+                continue
+            k = int(msg["step"])
+            theta = wire.truth_arrays(msg)[1]
+            if 0 <= k < n_steps and theta.shape == (n_agents,):
+                out[k] = theta
+                found = True
+    except (OSError, ValueError):
+        return None
+    return out if found else None
+
+
 def _load(run_dir: Path) -> tuple[Scenario, Trace, dict[str, Any] | None]:
     if not run_dir.is_dir():
         raise OutDirError(f"{run_dir}: not a directory")
@@ -678,6 +723,8 @@ def _write(path: Path, run_dir: Path, scenario: Scenario, trace: Trace,
     places = desired_positions(trace)
     xhat_step = np.atleast_1d(np.asarray(trace.xhat_step, dtype=np.int64))[: len(trace.xhat)]
     errors = trace.errors
+    headings = recorded_headings(run_dir / "recording.mcap", len(trace.t), n) if scenario.world.robot == "unicycle" \
+        else None
 
     ctx = foxglove.Context()  # a context of our own: nothing else logs into this file, nor we elsewhere
     with foxglove.open_mcap(path, allow_overwrite=True, context=ctx) as writer:
@@ -704,7 +751,8 @@ def _write(path: Path, run_dir: Path, scenario: Scenario, trace: Trace,
             stamp = _stamp(ns)
             log_faults(ns)
             state = scenario.schedule.state_at(scenario.time(k))
-            robots_ch.log(scene.robots(trace.x[k], state.down, stamp), log_time=ns)
+            robots_ch.log(scene.robots(trace.x[k], state.down, stamp,
+                                       None if headings is None else headings[k]), log_time=ns)
             m = int(np.searchsorted(xhat_step, k, side="right")) - 1
             for i in range(n):
                 estimate_ch[i].log(scene.estimate(trace.xhat[m, i] if m >= 0 else None, stamp), log_time=ns)
@@ -1049,6 +1097,12 @@ def draw_scene(mcap_path: str | os.PathLike[str], png: str | os.PathLike[str], *
             p = prim.pose.position
             ax.add_patch(Circle((p.x, p.y), prim.size.x / 2, facecolor=(prim.color.r, prim.color.g, prim.color.b),
                                 alpha=prim.color.a, edgecolor="white", lw=0.8, zorder=4))
+            for arrow in e.arrows:  # a unicycle's heading
+                q = arrow.pose.orientation
+                th = 2.0 * math.atan2(q.z, q.w)
+                length = arrow.shaft_length + arrow.head_length
+                ax.annotate("", xy=(p.x + length * math.cos(th), p.y + length * math.sin(th)), xytext=(p.x, p.y),
+                            arrowprops={"arrowstyle": "-|>", "color": "white", "lw": 1.2}, zorder=6)
             if e.texts:
                 ax.annotate(e.texts[0].text, (p.x, p.y), xytext=(6, 6), textcoords="offset points",
                             color="white", fontsize=10, fontweight="bold", zorder=6)

@@ -179,6 +179,7 @@ class LiveView:
         self._schedule = schedule
         n = scenario.n_agents
         self._n, self._dim = n, scenario.dim
+        self._unicycle = scenario.world.robot == "unicycle"  # headings matter (point robots carry zeros)
         self._truth_key = keys.truth_key(namespace)
         self._estimate_keys = [keys.estimate_key(namespace, i) for i in range(1, n + 1)]
         self._scene = _Scene(scenario, scenario.dim)
@@ -203,7 +204,7 @@ class LiveView:
         # The previous tick's payloads (compared by identity: the recorder stores a new bytes per sample).
         self._last_truth: bytes | None = None
         self._last_estimates: list[bytes | None] = [None] * n
-        self._truth_cache: tuple[bytes, tuple[int, float, np.ndarray] | None] | None = None
+        self._truth_cache: tuple[bytes, tuple[int, float, np.ndarray, np.ndarray] | None] | None = None
         self._estimate_cache: list[tuple[bytes, np.ndarray | None] | None] = [None] * n
         self._sent_estimate: list[tuple[bytes | None, bool] | None] = [None] * n
         self._estimate_cursor = 0  # where the next tick's round of estimate channels starts
@@ -369,7 +370,7 @@ class LiveView:
         decoded = self._decode_truth(truth)
         if decoded is None:
             return
-        step, t, x = decoded
+        step, t, x, theta = decoded
         ns = _ns(t)
         stamp = _stamp(ns)
         sc = self.scenario
@@ -379,7 +380,8 @@ class LiveView:
 
         scene = self._scene
         if ROBOTS_TOPIC in data_topics:
-            self._log(self._robots_ch, ROBOTS_TOPIC, scene.robots(x, down, stamp), ns)
+            self._log(self._robots_ch, ROBOTS_TOPIC,
+                      scene.robots(x, down, stamp, theta if self._unicycle else None), ns)
         self._log_estimates(estimates, arrays, down, data_topics, fresh, stamp, ns)
         if DESIRED_TOPIC in data_topics or ERRORS_TOPIC in data_topics:
             des = sc.desired(t)
@@ -431,20 +433,20 @@ class LiveView:
         self._estimate_cursor = start
         self._estimates_deferred = False
 
-    def _decode_truth(self, payload: bytes) -> tuple[int, float, np.ndarray] | None:
+    def _decode_truth(self, payload: bytes) -> tuple[int, float, np.ndarray, np.ndarray] | None:
         cached = self._truth_cache
         if cached is not None and cached[0] is payload:
             return cached[1]
         try:
             msg = wire.decode(payload, kind="truth", n_agents=self._n)
-            x = wire.truth_arrays(msg)[0]
+            x, theta = wire.truth_arrays(msg)
             if x.shape[1] != self._dim:
                 raise wire.MessageError("shape", f"truth of dimension {x.shape[1]}, the scenario's is {self._dim}")
         except wire.MessageError:
             self._counts["rejected"] += 1  # once per payload: the failure is cached too
             self._truth_cache = (payload, None)
             return None
-        out = (int(msg["step"]), float(msg["t"]), x)
+        out = (int(msg["step"]), float(msg["t"]), x, theta)
         self._truth_cache = (payload, out)
         return out
 

@@ -60,6 +60,11 @@ def team_step(sc: Scenario, k: int, rng: np.random.Generator, publishing: range)
     return x, est
 
 
+def headings(sc: Scenario, k: int) -> np.ndarray:
+    """The unicycles' true headings at step ``k`` [rad]: each robot its own, turning with k."""
+    return np.linspace(-2.5, 2.5, sc.n_agents) + 0.1 * k
+
+
 def put_step(cache: Cache, sc: Scenario, k: int, x: np.ndarray, est: dict[int, np.ndarray],
              garbage: dict[int, bytes] | None = None) -> None:
     """Estimates first, the truth last: a tick that reads the new truth (it reads the truth first) sees them all."""
@@ -68,7 +73,7 @@ def put_step(cache: Cache, sc: Scenario, k: int, x: np.ndarray, est: dict[int, n
         cache.data[keys.estimate_key(NS, i)] = wire.encode_estimate(i, k, t, 0, a)
     for i, payload in (garbage or {}).items():
         cache.data[keys.estimate_key(NS, i)] = payload
-    cache.data[keys.truth_key(NS)] = wire.encode_truth(k, t, x, np.zeros(sc.n_agents))
+    cache.data[keys.truth_key(NS)] = wire.encode_truth(k, t, x, headings(sc, k))
 
 
 def protobuf_class(channel: dict[str, Any]) -> Callable[[bytes], Any]:
@@ -210,6 +215,9 @@ def test_live_view_streams_the_derived_channels(paper: Scenario) -> None:
                             body = msg.entities[0].cylinders[0].pose.position
                             assert (body.x, body.y) == pytest.approx(tuple(x[0]))
                             assert body.z == pytest.approx(fx.PLANAR_Z)
+                            for e, th in zip(msg.entities, headings(sc, k), strict=True):  # unicycles: headings
+                                q = e.arrows[0].pose.orientation
+                                assert (q.x, q.y, q.z, q.w) == pytest.approx((0, 0, np.sin(th / 2), np.cos(th / 2)))
                         elif topic == "/links":
                             states = {kv.key: kv.value for kv in scene_update(payload).entities[0].metadata}
                             assert states["3-4"] == "dropped" and states["1-2"] == "down"

@@ -8,6 +8,7 @@ import time
 import uuid
 from pathlib import Path
 
+import numpy as np
 import pytest
 import websockets
 from e2e_helpers import free_tcp_port, run_cli, scenario_doc, start_formation, wait_until, write_scenario
@@ -61,3 +62,31 @@ def test_a_running_team_streams_to_a_foxglove_client_and_exports_afterwards(tmp_
     assert r.returncode == 0 and "every one decoded with its schema" in r.stdout, (r.stdout, r.stderr)
     counts = fx.check(out / "foxglove.mcap")
     assert counts["/world/robots"] == 161 and counts["/robots/4/estimate"] == 161, counts
+
+
+@pytest.mark.timeout(120)
+def test_an_exported_unicycle_run_shows_every_true_heading(tmp_path: Path) -> None:
+    from bus import wire
+    from bus.recording import read_recording
+
+    scenario = write_scenario(tmp_path / "s.toml", scenario_doc(duration=3.0, world={"robot": "unicycle"}))
+    out = tmp_path / "run"
+    r = run_cli(["run", scenario, "--out", out, "--clock", "sim", "--no-figures", "--namespace",
+                 f"h{uuid.uuid4().hex[:8]}"], timeout=90)
+    assert r.returncode == 0, r.stderr
+    truth = {}
+    for m in read_recording(out / "recording.mcap"):
+        if m.key.endswith("/world/truth"):
+            msg = wire.decode(m.payload, kind="truth")
+            truth[round(msg["t"] * 1e9)] = wire.truth_arrays(msg)[1].copy()
+    assert run_cli(["export", out], timeout=60).returncode == 0
+    scenes = [(t, msg) for topic, t, msg in fx.iter_messages(out / "foxglove.mcap") if topic == fx.ROBOTS_TOPIC]
+    assert len(scenes) == 61
+    turned = 0
+    for t, msg in scenes:
+        theta = truth[t]
+        for e, th in zip(msg.entities, theta, strict=True):
+            q = e.arrows[0].pose.orientation
+            assert (q.z, q.w) == pytest.approx((np.sin(th / 2), np.cos(th / 2)), abs=1e-12)
+        turned += bool(np.any(np.abs(theta - truth[0]) > 0.05))
+    assert turned > 10  # the headings change during the run: the arrows follow
