@@ -46,7 +46,7 @@ import zenoh  # noqa: E402
 
 from benchmarks.bench_core import machine_header  # noqa: E402
 from benchmarks.bench_core import ring_scenario_text as core_ring_text  # noqa: E402
-from bus import keys  # noqa: E402
+from bus import keys, security  # noqa: E402
 from bus.net import NetOptions, free_tcp_port, local_endpoint, open_session  # noqa: E402
 from bus.recording import read_recording  # noqa: E402
 from experiment import scenario as scenario_mod  # noqa: E402
@@ -131,12 +131,17 @@ class CpuSampler:
 class TokenClock:
     """A Zenoh session that notes when each alive / ready token of a namespace first appears."""
 
-    def __init__(self, ns: str) -> None:
+    def __init__(self, ns: str, secure: str | None = None, sc: scenario_mod.Scenario | None = None) -> None:
+        """``secure``: a secure run's certificates; the watcher then joins it as its observer."""
         self.ns = ns
-        self.endpoint = local_endpoint(free_tcp_port())
+        self.endpoint = local_endpoint(free_tcp_port(), "tls" if secure else "tcp")
         self.first_ns: dict[str, int] = {}
         self._lock = threading.Lock()
-        self._session = open_session(NetOptions(namespace=ns, listen=(self.endpoint,)))
+        net = NetOptions(namespace=ns, listen=(self.endpoint,), secure=secure)
+        access = None
+        if secure is not None and sc is not None:
+            access = security.acl(security.OBSERVER, ns, security.receivers(sc))
+        self._session = open_session(net, identity=security.OBSERVER, access=access)
         live = self._session.liveliness()
         self._subs = [live.declare_subscriber(keys.token_pattern(ns, kind), self._on, history=True)
                       for kind in ("alive", "ready")]
@@ -263,7 +268,8 @@ def run_once(label: str, scenario: str, sc: scenario_mod.Scenario, clock: str, o
     """``formation run SCENARIO --clock CLOCK --no-figures [EXTRA...]`` with a timeout; collect what it left."""
     res = RunResult(label, sc.n_agents, clock, sc.n_steps)
     out.parent.mkdir(parents=True, exist_ok=True)
-    watcher = TokenClock(ns) if watch else None
+    secure = extra[list(extra).index("--secure") + 1] if "--secure" in extra else None
+    watcher = TokenClock(ns, secure, sc) if watch else None
     sampler = CpuSampler()
     args = [sys.executable, "-m", "formation", "run", scenario, "--clock", clock, "--robot", "point",
             "--no-figures", "--out", str(out), "--namespace", ns, "--links", LINKS, *extra]
