@@ -182,3 +182,17 @@ def test_position_noise_deterministic_and_scaled() -> None:
     assert len({tuple(row) for row in a}) == 5  # robots draw independently
     many = crng.position_noise(4, 1, np.arange(50_000)[:, None], 2, 0.1)  # type: ignore[arg-type]
     assert abs(many.std() - 0.1) < 0.002
+
+
+def test_measured_positions_drawn_in_blocks_equal_one_step_draws() -> None:
+    """The world's block of noise is, element for element, what one step's draw gives (across block edges)."""
+    from world.sensing import NOISE_BLOCK_STEPS, measured_positions
+
+    rng = np.random.default_rng(0)
+    for n_agents, dim in ((1, 2), (5, 2), (7, 3)):
+        x = rng.normal(size=(n_agents, dim))
+        for k in (0, 1, NOISE_BLOCK_STEPS - 1, NOISE_BLOCK_STEPS, 5 * NOISE_BLOCK_STEPS + 3, 0):
+            got = measured_positions(x, k, seed=9, std=0.03)
+            np.testing.assert_array_equal(got, x + crng.position_noise(9, np.arange(1, n_agents + 1), k, dim, 0.03))
+    x = rng.normal(size=(4, 2))
+    assert measured_positions(x, 3, seed=9, std=0.0) is x
