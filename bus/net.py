@@ -53,7 +53,7 @@ import signal
 import socket
 import sys
 import threading
-from collections.abc import Callable, Iterable, Iterator, Mapping
+from collections.abc import Callable, Collection, Iterable, Iterator, Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
 from types import FrameType
@@ -531,15 +531,18 @@ def free_tcp_port() -> int:
         return int(sock.getsockname()[1])
 
 
-def listen_port() -> int:
-    """A free TCP port on 127.0.0.1 *below* the kernel's ephemeral range.
+def listen_port(exclude: Collection[int] = ()) -> int:
+    """A free TCP port on 127.0.0.1 *below* the kernel's ephemeral range, not in ``exclude``.
 
     Ports chosen ahead of time for many processes (``formation run --links
     neighbours``) must not come from the ephemeral range: an outgoing
     connection made meanwhile may take one as its source port before its
     process listens on it (seen with 52 processes). Random in
     [10000, ephemeral low) and checked to be bindable; still racy against other
-    programs choosing the same way.
+    programs choosing the same way. A caller choosing ports for several
+    processes passes the ones it already chose as ``exclude``: a port chosen
+    but not yet listened on is still bindable, and 101 random draws from this
+    range repeat one about one time in five.
     """
     low = 32768
     try:
@@ -550,6 +553,8 @@ def listen_port() -> int:
     rng = random.SystemRandom()
     for _ in range(200):
         port = rng.randrange(10000, max(low, 10001))
+        if port in exclude:
+            continue
         with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
             try:
                 sock.bind(("127.0.0.1", port))

@@ -203,7 +203,15 @@ class Orchestrator:
             child = self.net.for_child([endpoint, *extra])
             return {"world": child, **{str(i): child for i in range(1, self.sc.n_agents + 1)}}
         n = self.sc.n_agents
-        ports = {name: local_endpoint(listen_port(), self.net.scheme) for name in ["world", *map(str, range(1, n + 1))]}
+        taken: set[int] = set()  # every child gets its own port (random draws repeat: see listen_port)
+        tail = endpoint.rsplit(":", 1)[-1]
+        if tail.isdigit():
+            taken.add(int(tail))
+        ports = {}
+        for name in ["world", *map(str, range(1, n + 1))]:
+            port = listen_port(taken)
+            taken.add(port)
+            ports[name] = local_endpoint(port, self.net.scheme)
         peers: dict[int, set[int]] = {i: set() for i in range(1, n + 1)}
         for _, g in self.sc.schedule.graphs():
             for a, b in g.links():

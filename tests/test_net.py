@@ -408,3 +408,35 @@ def test_closing_turns_a_failed_close_into_one_warning(capsys: pytest.CaptureFix
     with open_session(NetOptions()) as real, closing(real, "x"):
         pass  # a real session closes quietly, and closing it twice is harmless
     assert capsys.readouterr().err == ""
+
+
+def test_listen_port_skips_the_excluded_ports(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A port chosen for one child but not yet listened on is still bindable: the caller's exclude set decides."""
+    import random as random_mod
+
+    from bus import net as net_mod
+
+    draws = iter([12345, 12345, 23456])
+    monkeypatch.setattr(random_mod.SystemRandom, "randrange", lambda self, a, b: next(draws))
+    assert net_mod.listen_port() == 12345
+    draws = iter([12345, 12345, 23456])
+    assert net_mod.listen_port({12345}) == 23456
+
+
+def test_neighbour_links_give_every_child_its_own_port(tmp_path: Path) -> None:
+    """101 random draws below the ephemeral range repeat a port about one time in five: none may repeat."""
+    from e2e_helpers import write_scenario
+
+    from formation.orchestrator import Orchestrator, RunOptions
+
+    n = 100
+    ring = {"edges": [[i, i % n + 1] for i in range(1, n + 1)]}
+    circle = {"kind": "circle", "radius": 9.6}
+    spec = write_scenario(tmp_path / "ring.toml", n_agents=n, topology=ring, formation=circle,
+                          initial={"random_box": [[-3.0, -3.0], [3.0, 3.0]]})
+    orch = Orchestrator(str(spec), tmp_path / "out", RunOptions(links="neighbours"), NetOptions())
+    for _ in range(5):
+        nets = orch.child_nets("tcp/127.0.0.1:17447")
+        ports = [net.listen[0] for net in nets.values()]
+        assert len(ports) == n + 1 and len(set(ports)) == n + 1
+        assert "tcp/127.0.0.1:17447" not in ports
