@@ -44,6 +44,7 @@ if __package__ in (None, ""):  # run as a script: make the repository root impor
 
 import zenoh  # noqa: E402
 
+from benchmarks.bare import BareResult, run_bare  # noqa: E402
 from benchmarks.bench_core import machine_header  # noqa: E402
 from benchmarks.bench_core import ring_scenario_text as core_ring_text  # noqa: E402
 from bus import keys, security  # noqa: E402
@@ -56,9 +57,10 @@ REPO = Path(__file__).resolve().parent.parent
 DT_S = 0.05
 NEIGHBOUR_GAP_M = 0.6  # chord between ring neighbours on the formation circle (> 0.5 m)
 
-FULL_LOCKSTEP_SIZES = (5, 10, 20, 50)
-FULL_REALTIME_SIZES = (5, 20, 50)
+FULL_LOCKSTEP_SIZES = (5, 20, 50, 100)
+FULL_REALTIME_SIZES = (5, 20, 50, 100)
 LOCKSTEP_STEPS = 1000  # 50 s of simulated time at dt = 0.05
+LOCKSTEP_STEPS_LARGE = 300  # N > 20: fewer steps, the same per-step figures
 REALTIME_S = 20.0
 QUICK_LOCKSTEP_STEPS = 200
 QUICK_REALTIME_S = 4.0
@@ -67,7 +69,12 @@ TARGET_PAPER_STEPS_PER_S = 400.0
 TARGET_RT_N = 50
 TARGET_RT_MISSED_PCT = 1.0
 TARGET_RT_P99_MS = 5.0
-TARGET_RSS_MB = 80.0  # megabytes (1e6 bytes); logs print MiB
+TARGET_RSS_MB = 60.0  # megabytes (1e6 bytes); logs print MiB
+# Against the bare-Zenoh bound, measured in the same invocation (benchmarks/bare.py).
+TARGET_BOUND_LOCKSTEP = 0.8  # the paper scenario's steps/s over the bare pattern's
+TARGET_BOUND_ROBOT_CPU = 1.3  # a robot process's CPU per second over a bare robot's, at 20 Hz
+TARGET_BOUND_N = 100
+TARGET_BOUND_P99 = 1.5  # at N = TARGET_BOUND_N: the median robot's p99 over the bare pattern's
 
 STOP_GRACE_S = 15.0
 ERROR_TAIL_LINES = 15
@@ -125,6 +132,82 @@ class CpuSampler:
         if len(inside) < 2 or inside[-1][2] == inside[0][2]:
             return None
         return 100.0 * (inside[-1][1] - inside[0][1]) / (inside[-1][2] - inside[0][2])
+
+
+class ProcCpu:
+    """CPU of each process of one run, from ``/proc/<pid>/stat``, sampled; the same for a run and its bare twin.
+
+    A process belongs to the run when its command line holds ``--namespace NS``
+    or ``--ns NS`` (the bare pattern). :meth:`per_second` gives each one's CPU
+    seconds per wall second between two instants (the first and the last
+    tick), so start-up and the writing of results are left out on both sides.
+    """
+
+    def __init__(self, ns: str, interval_s: float = 0.2) -> None:
+        self.ns, self.interval_s = ns, interval_s
+        self.samples: list[tuple[int, dict[str, int]]] = []  # (time_ns, role -> utime + stime ticks)
+        self._roles: dict[int, str | None] = {}
+        self._hz = os.sysconf("SC_CLK_TCK")
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="proc-cpu", daemon=True)
+
+    def _role(self, pid: int) -> str | None:
+        if pid in self._roles:
+            return self._roles[pid]
+        try:
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                argv = f.read().decode(errors="replace").split("\0")
+        except OSError:
+            return None
+        role = None
+        if any(a in ("--namespace", "--ns") and b == self.ns for a, b in zip(argv, argv[1:], strict=False)):
+            ident = argv[argv.index("--id") + 1] if "--id" in argv else None
+            if "--child" in argv:  # the bare pattern: bare.py --child ROLE ...
+                kind = argv[argv.index("--child") + 1]
+            else:
+                kind = next((a for a in ("agent", "world", "run") if a in argv), "?")
+            role = {"agent": f"robot {ident}", "robot": f"robot {ident}", "run": "orchestrator"}.get(kind, kind)
+        self._roles[pid] = role
+        return role
+
+    def _sample(self) -> dict[str, int]:
+        out: dict[str, int] = {}
+        for name in os.listdir("/proc"):
+            if not name.isdigit():
+                continue
+            role = self._role(int(name))
+            if role is None:
+                continue
+            try:
+                with open(f"/proc/{name}/stat", "rb") as f:
+                    fields = f.read().rsplit(b")", 1)[1].split()
+            except (OSError, IndexError):
+                continue
+            out[role] = out.get(role, 0) + int(fields[11]) + int(fields[12])  # utime, stime
+        return out
+
+    def _loop(self) -> None:
+        while True:
+            self.samples.append((time.time_ns(), self._sample()))
+            if self._stop.wait(self.interval_s):
+                return
+
+    def __enter__(self) -> ProcCpu:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def per_second(self, start_ns: int, end_ns: int) -> dict[str, float]:
+        """Role -> CPU seconds per second between the samples nearest inside ``[start_ns, end_ns]``."""
+        inside = [s for s in self.samples if start_ns <= s[0] <= end_ns]
+        if len(inside) < 2:
+            return {}
+        (t0, a), (t1, b) = inside[0], inside[-1]
+        span = (t1 - t0) / 1e9
+        return {role: (b[role] - a.get(role, 0)) / self._hz / span for role in b if role in a}
 
 
 # ----------------------------------------------------------------------------- watcher
@@ -203,6 +286,9 @@ class RunResult:
     busy_pct: float | None = None  # machine-wide CPU busy between the first and the last tick
     final: dict[str, float] | None = None
     ref_final: dict[str, float] | None = None
+    cpu_per_s: dict[str, float] = field(default_factory=dict)  # role -> CPU s per s, first to last tick
+    bare: BareResult | None = None  # the bare-Zenoh pattern of the same case, run just before
+    bare_cpu_per_s: dict[str, float] = field(default_factory=dict)
 
     @property
     def run_s(self) -> float:
@@ -271,6 +357,7 @@ def run_once(label: str, scenario: str, sc: scenario_mod.Scenario, clock: str, o
     secure = extra[list(extra).index("--secure") + 1] if "--secure" in extra else None
     watcher = TokenClock(ns, secure, sc) if watch else None
     sampler = CpuSampler()
+    procs = ProcCpu(ns)
     args = [sys.executable, "-m", "formation", "run", scenario, "--clock", clock, "--robot", "point",
             "--no-figures", "--out", str(out), "--namespace", ns, "--links", LINKS, *extra]
     if watcher is not None:
@@ -279,7 +366,7 @@ def run_once(label: str, scenario: str, sc: scenario_mod.Scenario, clock: str, o
     stdout, stderr = out.with_name(out.name + ".stdout"), out.with_name(out.name + ".stderr")
     cpu_before = resource.getrusage(resource.RUSAGE_CHILDREN)
     try:
-        with open(stdout, "wb") as fo, open(stderr, "wb") as fe, sampler:
+        with open(stdout, "wb") as fo, open(stderr, "wb") as fe, sampler, procs:
             launch_ns = time.time_ns()
             start = time.perf_counter()
             proc = subprocess.Popen(args, cwd=REPO, stdout=fo, stderr=fe, stdin=subprocess.DEVNULL,
@@ -312,6 +399,7 @@ def run_once(label: str, scenario: str, sc: scenario_mod.Scenario, clock: str, o
     if res.ticks:
         res.first_tick_s = (res.ticks[0] - launch_ns) / 1e9
         res.busy_pct = sampler.busy_pct(res.ticks[0], res.ticks[-1])
+        res.cpu_per_s = procs.per_second(res.ticks[0], res.ticks[-1])
     if watcher is not None:
         alive = watcher.times("alive", sc.n_agents)
         ready = watcher.times("ready", sc.n_agents)
@@ -513,6 +601,121 @@ def startup_table(rows: Sequence[RunResult], child_start: tuple[float, float] | 
     return out
 
 
+def run_bare_case(res: RunResult, sc: scenario_mod.Scenario, clock: str, ns: str, timeout_s: float) -> None:
+    """The bare pattern of ``res``'s case (same N, steps, clock, graph, links), run just before it."""
+    state = sc.schedule.state_at(0.0)
+    neighbours = {i: sorted(state.senders(i)) for i in range(1, sc.n_agents + 1)}
+    procs = ProcCpu(ns)
+    with procs:
+        bare = run_bare(sc.n_agents, sc.n_steps, clock, neighbours, dt=sc.dt, links=LINKS, ns=ns,
+                        timeout_s=timeout_s, dim=sc.dim)
+    res.bare = bare
+    if len(bare.ticks) > 1:
+        res.bare_cpu_per_s = procs.per_second(bare.ticks[0], bare.ticks[-1])
+
+
+def _ratio(a: float | None, b: float | None) -> float | None:
+    if a is None or b is None or math.isnan(a) or math.isnan(b) or b == 0:
+        return None
+    return a / b
+
+
+def _robot_cpu_ms(cpu: dict[str, float]) -> float | None:
+    vals = [v for k, v in cpu.items() if k.startswith("robot")]
+    return 1e3 * statistics.median(vals) if vals else None
+
+
+def _all_cpu_ms_per_step(cpu: dict[str, float], steps_per_s: float) -> float | None:
+    return 1e3 * sum(cpu.values()) / steps_per_s if cpu and steps_per_s > 0 else None
+
+
+def _bare_latency_ms(b: BareResult) -> tuple[float | None, float | None]:
+    lat = [r["latency_us"] for r in b.robots() if r.get("latency_us")]
+    if not lat:
+        return None, None
+    return statistics.median(v["p50"] for v in lat) / 1e3, statistics.median(v["p99"] for v in lat) / 1e3
+
+
+def _bare_missed_pct(b: BareResult) -> float | None:
+    robots = b.robots()
+    return 100.0 * sum(r["deadline_missed"] for r in robots) / (b.n_agents * b.steps) if robots else None
+
+
+def _max_gap_ms(ticks: Sequence[int]) -> float | None:
+    return max((b - a) / 1e6 for a, b in zip(ticks, ticks[1:], strict=False)) if len(ticks) > 2 else None
+
+
+def bound_tables(lockstep: Sequence[RunResult], realtime: Sequence[RunResult]) -> list[str]:
+    """The runtime beside the bare-Zenoh pattern of the same case, and their ratios (issue targets)."""
+    out = [f"## Against the bare-Zenoh bound (`benchmarks/bare.py`, the same message pattern, links "
+           f"`{LINKS}`, run just before each case)", "",
+           "Lockstep, point robots:", "",
+           "| case | N | steps | bare steps/s | runtime steps/s | ratio | CPU ms per step, all processes: bare | "
+           "runtime | bare result |",
+           "|---|---:|---:|---:|---:|---:|---:|---:|---|"]
+    for r in lockstep:
+        b = r.bare
+        if b is None:
+            continue
+        out.append(f"| {r.label} | {r.n_agents} | {r.steps} | {_f(b.steps_per_s, ',.0f')} | "
+                   f"{_f(r.steps_per_s, ',.0f')} | {_f(_ratio(r.steps_per_s, b.steps_per_s))} | "
+                   f"{_f(_all_cpu_ms_per_step(r.bare_cpu_per_s, b.steps_per_s))} | "
+                   f"{_f(_all_cpu_ms_per_step(r.cpu_per_s, r.steps_per_s))} | "
+                   f"{'ok' if b.ok else _cell('FAILED: ' + b.error)} |")
+    out.append("")
+    paper = next((r for r in lockstep if r.label == "paper" and r.bare is not None), None)
+    if paper is not None:
+        ratio = _ratio(paper.steps_per_s, paper.bare.steps_per_s)
+        out.append(f"- Target: paper scenario >= {TARGET_BOUND_LOCKSTEP:g} x the bound: "
+                   f"{_verdict(ratio is not None and ratio >= TARGET_BOUND_LOCKSTEP)} ({_f(ratio)} x)")
+        out.append("")
+    out += [f"Real time at {1 / DT_S:g} Hz, point robots (CPU per second between the first and the last tick, "
+            "from `/proc`; latency and misses as `status.json` counts them):", "",
+            "| N | robot CPU ms/s (median): bare | runtime | ratio | world ms/s: bare / runtime | "
+            "recorder / orchestrator ms/s | latency p50 ms: bare / runtime | p99 ms (median robot): bare | "
+            "runtime | ratio | missed %: bare / runtime | longest tick gap ms: bare / runtime |",
+            "|---:|---:|---:|---:|---|---|---|---:|---:|---:|---|---|"]
+    for r in realtime:
+        b = r.bare
+        if b is None:
+            continue
+        bc, rc = _robot_cpu_ms(r.bare_cpu_per_s), _robot_cpu_ms(r.cpu_per_s)
+        bp50, bp99 = _bare_latency_ms(b)
+        p50, p99 = _latencies_ms(r)
+        rp50 = statistics.median(p50) if p50 else None
+        rp99 = statistics.median(p99) if p99 else None
+        world = f"{_f(1e3 * r.bare_cpu_per_s.get('world', math.nan), '.1f')} / " \
+                f"{_f(1e3 * r.cpu_per_s.get('world', math.nan), '.1f')}"
+        rec = f"{_f(1e3 * r.bare_cpu_per_s.get('recorder', math.nan), '.1f')} / " \
+              f"{_f(1e3 * r.cpu_per_s.get('orchestrator', math.nan), '.1f')}"
+        out.append(f"| {r.n_agents} | {_f(bc, '.1f')} | {_f(rc, '.1f')} | {_f(_ratio(rc, bc))} | {world} | {rec} | "
+                   f"{_f(bp50)} / {_f(rp50)} | {_f(bp99)} | {_f(rp99)} | {_f(_ratio(rp99, bp99))} | "
+                   f"{_f(_bare_missed_pct(b))} / {_f(_missed_pct(r))} | "
+                   f"{_f(_max_gap_ms(b.ticks), '.0f')} / {_f(_max_gap_ms(r.ticks), '.0f')} |")
+    out.append("")
+    for r in [*lockstep, *realtime]:
+        if r.bare is not None and not r.bare.ok:
+            out.append(f"- The bare pattern of {r.label} ({r.clock}) failed: {_cell(r.bare.error)}")
+    for r in realtime:
+        if r.bare is None:
+            continue
+        ratio = _ratio(_robot_cpu_ms(r.cpu_per_s), _robot_cpu_ms(r.bare_cpu_per_s))
+        out.append(f"- Target: N = {r.n_agents}, robot CPU <= {TARGET_BOUND_ROBOT_CPU:g} x bare: "
+                   f"{_verdict(ratio is not None and ratio <= TARGET_BOUND_ROBOT_CPU)} ({_f(ratio)} x)")
+    at = next((r for r in realtime if r.n_agents == TARGET_BOUND_N and r.bare is not None), None)
+    if at is not None:
+        missed, gap = _missed_pct(at), _max_gap_ms(at.ticks)
+        _, p99 = _latencies_ms(at)
+        ratio = _ratio(statistics.median(p99) if p99 else None, _bare_latency_ms(at.bare)[1])
+        out.append(f"- Target: N = {TARGET_BOUND_N}: < 1 % missed deadlines "
+                   f"{_verdict(missed is not None and missed < 1.0)} ({_f(missed)} %); no tick gap over 2 dt "
+                   f"{_verdict(gap is not None and gap <= 2e3 * DT_S)} ({_f(gap, '.0f')} ms); p99 <= "
+                   f"{TARGET_BOUND_P99:g} x bare {_verdict(ratio is not None and ratio <= TARGET_BOUND_P99)} "
+                   f"({_f(ratio)} x)")
+    out.append("")
+    return out
+
+
 def failures(rows: Sequence[RunResult]) -> list[str]:
     bad = [r for r in rows if not r.ok]
     if not bad:
@@ -552,7 +755,7 @@ LINKS = "mesh"
 
 
 def main(quick: bool = False, sizes: Sequence[int] | None = None, keep: bool = False,
-         only: str | None = None) -> int:
+         only: str | None = None, bound: bool = True) -> int:
     lockstep_sizes = tuple(sizes) if sizes else ((5,) if quick else FULL_LOCKSTEP_SIZES)
     realtime_sizes = tuple(sizes) if sizes else ((5,) if quick else FULL_REALTIME_SIZES)
     steps = QUICK_LOCKSTEP_STEPS if quick else LOCKSTEP_STEPS
@@ -573,7 +776,7 @@ def main(quick: bool = False, sizes: Sequence[int] | None = None, keep: bool = F
         realtime_sizes = ()
     for n in lockstep_sizes:
         path = tmp / f"ring{n}_sim.toml"
-        path.write_text(ring_scenario_text(n, steps * DT_S))
+        path.write_text(ring_scenario_text(n, (steps if quick or n <= 20 else LOCKSTEP_STEPS_LARGE) * DT_S))
         specs[str(path)] = scenario_mod.load(path)
         cases.append((f"ring {n}", "sim", str(path), _timeout(specs[str(path)], "sim")))
     # The paper scenario (N = 5, 1200 steps) carries the lockstep target: run in every mode.
@@ -591,12 +794,17 @@ def main(quick: bool = False, sizes: Sequence[int] | None = None, keep: bool = F
         sc = specs[spec]
         print(f"<!-- {label}, {clock} clock, N = {sc.n_agents}, {sc.n_steps} steps, "
               f"load {os.getloadavg()[0]:.2f} -->", file=sys.stderr, flush=True)
+        holder = RunResult(label, sc.n_agents, clock, sc.n_steps)
+        if bound:
+            run_bare_case(holder, sc, clock, f"{tag}/{k}/bare", timeout)
         res = run_once(label, spec, sc, clock, tmp / f"run{k}_{clock}_{sc.n_agents}", timeout, f"{tag}/{k}")
+        res.bare, res.bare_cpu_per_s = holder.bare, holder.bare_cpu_per_s
         (lockstep if clock == "sim" else realtime).append(res)
 
     child = child_start_cost()
     load = " / ".join(f"{v:.2f}" for v in os.getloadavg())
-    out = [*lockstep_table(lockstep), *realtime_table(realtime), *resource_table(lockstep + realtime),
+    out = [*(bound_tables(lockstep, realtime) if bound else []),
+           *lockstep_table(lockstep), *realtime_table(realtime), *resource_table(lockstep + realtime),
            *startup_table(lockstep + realtime, child), *failures(lockstep + realtime),
            f"Load average (1/5/15 min) at the end: {load}.", ""]
     print("\n".join(out), flush=True)
@@ -626,6 +834,8 @@ if __name__ == "__main__":
     parser.add_argument("--links", choices=("mesh", "neighbours"), default="mesh",
                         help="formation run --links: gossip full mesh or neighbour links only")
     parser.add_argument("--only", choices=("sim", "real"), default=None, help="only the lockstep or real-time runs")
+    parser.add_argument("--no-bound", action="store_true",
+                        help="skip the bare-Zenoh pattern that runs before each case (benchmarks/bare.py)")
     args = parser.parse_args()
     LINKS = args.links
-    sys.exit(main(quick=args.quick, sizes=args.sizes, keep=args.keep, only=args.only))
+    sys.exit(main(quick=args.quick, sizes=args.sizes, keep=args.keep, only=args.only, bound=not args.no_bound))

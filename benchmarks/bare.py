@@ -1,0 +1,485 @@
+"""The bare-Zenoh bound: the runtime's message pattern and nothing else.
+
+``formation run`` moves, per step, N poses, a truth and a tick from the world,
+one command and one estimate from each robot, and a recorder (the
+orchestrator) receives every one of them. This program does exactly that with
+the same keys, the same payload sizes, the same session configuration
+(``bus.net.make_config``: peer mode, loopback, the same links and lease) and
+the same congestion control (BLOCK in lockstep, DROP in real time), but no
+maths, no validation, no recording to disk: each subscriber callback puts the
+payload into a ``queue.SimpleQueue`` and the main thread takes it out. What
+the runtime does on top of this is its own cost; the ratio of the two is the
+figure that survives a change of machine (``bench_runtime.py`` runs both in
+one invocation).
+
+Processes (each its own interpreter and Zenoh session, as in a run)::
+
+    recorder   listens; subscribes to <ns>/**; notes each tick's arrival time;
+               starts the run when every other process has declared `ready`
+    world      lockstep: for k = 0..K put N poses, truth, tick, then wait for
+               the N commands of step k. Real time: the same puts at t0 + k dt
+    robot i    lockstep: put estimate 0; for each k wait for its pose of k and
+               its neighbours' estimates of k, put command k and estimate k+1.
+               Real time: at t0 + (k + phase_i) dt take what arrived, put
+               command k and estimate k+1; count missed deadlines as the
+               runtime does
+
+A payload's first 8 bytes are its step (little-endian int64), the rest zeros
+up to the real message's size; estimates carry the runtime's 8-byte send-time
+attachment and receivers turn it into latency samples the same way. At exit
+every process prints one JSON line (CPU, peak RSS, latencies, misses).
+
+Run one pattern by hand::
+
+    python benchmarks/bare.py --n 5 --steps 1000 --clock sim
+    python benchmarks/bare.py --n 20 --steps 400 --clock real --links neighbours
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import queue
+import resource
+import statistics
+import struct
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+if __package__ in (None, ""):  # run as a script: make the repository root importable
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import zenoh  # noqa: E402
+
+from bus import keys  # noqa: E402
+from bus.net import NetOptions, listen_port, local_endpoint, open_session  # noqa: E402
+
+REPO = Path(__file__).resolve().parent.parent
+STEP = struct.Struct("<q")
+READY_TIMEOUT_S = 120.0
+WAIT_TIMEOUT_S = 10.0  # lockstep: a message this late means the pattern is broken, not slow
+SETTLE_S = 0.5  # between all ready and start: subscriptions propagate (the runtime queries instead)
+START_LEAD_S = 0.5  # real time: t0 = start + this, as `formation run`
+
+
+def _cpu() -> dict[str, float]:
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return {"user_s": ru.ru_utime, "sys_s": ru.ru_stime, "rss_mib": ru.ru_maxrss / 1024}
+
+
+def _payload(step: int, size: int) -> bytes:
+    return STEP.pack(step) + bytes(max(size - STEP.size, 0))
+
+
+def _step_of(payload: bytes) -> int:
+    return STEP.unpack_from(payload)[0]
+
+
+def _percentiles(samples: Sequence[float]) -> dict[str, float] | None:
+    if not samples:
+        return None
+    s = sorted(samples)
+    return {"p50": s[len(s) // 2], "p99": s[min(len(s) - 1, int(0.99 * len(s)))]}
+
+
+DIRECT = os.environ.get("BARE_DIRECT") == "1"  # experiment: callbacks on Zenoh's own thread (indirect=False)
+
+
+def _cb(f: Any) -> Any:
+    return zenoh.handlers.Callback(f, indirect=False) if DIRECT else f
+
+
+class Inbox:
+    """Plain Zenoh callbacks into one queue; the main thread takes (key, payload, attachment, recv_ns)."""
+
+    def __init__(self) -> None:
+        self.q: queue.SimpleQueue[tuple[str, bytes, bytes | None, int]] = queue.SimpleQueue()
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        att = sample.attachment
+        self.q.put((str(sample.key_expr), sample.payload.to_bytes(), None if att is None else att.to_bytes(),
+                    time.time_ns()))
+
+
+class Control:
+    """The recorder's ``<ns>/control`` messages: ``{"t0"}`` (start) and ``{"stop"}`` (it has every tick)."""
+
+    def __init__(self, session: zenoh.Session, ns: str, role: str, peers: Sequence[str]) -> None:
+        """Declare ``alive/<role>``; once every one of ``peers`` is alive (a direct link to each: peers do not
+        relay), declare ``ready/<role>``, which the recorder counts before it starts the run."""
+        self.q: queue.SimpleQueue[dict[str, Any]] = queue.SimpleQueue()
+        self._sub = session.declare_subscriber(f"{ns}/control", lambda s: self.q.put(json.loads(s.payload.to_bytes())))
+        live = session.liveliness()
+        self._alive = live.declare_token(f"{ns}/alive/{role}")
+        wanted, seen, linked = {f"{ns}/alive/{p}" for p in peers}, set(), threading.Event()
+
+        def on_token(sample: zenoh.Sample) -> None:
+            if sample.kind == zenoh.SampleKind.PUT and str(sample.key_expr) in wanted:
+                seen.add(str(sample.key_expr))
+                if seen >= wanted:
+                    linked.set()
+
+        watch = live.declare_subscriber(f"{ns}/alive/**", on_token, history=True)
+        if wanted and not linked.wait(READY_TIMEOUT_S):
+            raise SystemExit(f"bare {role}: no link to {sorted(wanted - seen)}")
+        watch.undeclare()
+        self._token = live.declare_token(f"{ns}/ready/{role}")
+
+    def start(self) -> dict[str, Any]:
+        """Wait for the start (its t0)."""
+        return self.q.get(timeout=READY_TIMEOUT_S)
+
+    def wait_stop(self, timeout: float = WAIT_TIMEOUT_S) -> None:
+        """Keep the session open until the recorder has everything (a closing session drops what it has queued)."""
+        end = time.monotonic() + timeout
+        while (left := end - time.monotonic()) > 0:
+            try:
+                if "stop" in self.q.get(timeout=left):
+                    return
+            except queue.Empty:
+                return
+
+
+def _sleep_until(t: float) -> None:
+    while (left := t - time.time()) > 0:
+        time.sleep(left)
+
+
+# ----------------------------------------------------------------------------- the processes
+def world(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
+    ns, n, steps = args.ns, args.n, args.steps
+    cc = zenoh.CongestionControl.BLOCK if args.clock == "sim" else zenoh.CongestionControl.DROP
+    poses = [session.declare_publisher(keys.pose_key(ns, i), congestion_control=cc) for i in range(1, n + 1)]
+    truth = session.declare_publisher(keys.truth_key(ns), congestion_control=cc)
+    tick = session.declare_publisher(keys.tick_key(ns), congestion_control=cc)
+    inbox = Inbox()
+    subs = [session.declare_subscriber(keys.cmd_key(ns, i), _cb(inbox)) for i in range(1, n + 1)]
+    control = Control(session, ns, "world", [f"agent/{i}" for i in range(1, n + 1)])
+    start = control.start()
+    t0 = start["t0"]
+    got = 0
+    for k in range(steps + 1):
+        if args.clock == "real":
+            _sleep_until(t0 + k * args.dt)
+            while True:  # what the robots sent since the last tick (the runtime takes the newest per robot)
+                try:
+                    inbox.q.get_nowait()
+                    got += 1
+                except queue.Empty:
+                    break
+        pose = _payload(k, args.pose_bytes)
+        for p in poses:
+            p.put(pose)
+        truth.put(_payload(k, args.truth_bytes))
+        tick.put(_payload(k, args.tick_bytes))
+        if k == steps or args.clock == "real":
+            continue
+        need = n
+        while need:
+            _key, payload, _att, _t = inbox.q.get(timeout=WAIT_TIMEOUT_S)
+            if _step_of(payload) == k:
+                need -= 1
+                got += 1
+    control.wait_stop()
+    del subs
+    return {"role": "world", "commands": got, **_cpu()}
+
+
+def robot(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
+    ns, me, steps = args.ns, args.id, args.steps
+    cc = zenoh.CongestionControl.BLOCK if args.clock == "sim" else zenoh.CongestionControl.DROP
+    cmd = session.declare_publisher(keys.cmd_key(ns, me), congestion_control=cc)
+    est = session.declare_publisher(keys.estimate_key(ns, me), congestion_control=cc)
+    inbox = Inbox()
+    pose_key = keys.pose_key(ns, me)
+    subs = [session.declare_subscriber(pose_key, _cb(inbox))]
+    subs += [session.declare_subscriber(keys.estimate_key(ns, j), _cb(inbox)) for j in args.neighbours]
+    control = Control(session, ns, f"agent/{me}", ["world", *(f"agent/{j}" for j in args.neighbours)])
+    start = control.start()
+    t0 = start["t0"]
+    latencies: list[float] = []
+    missed = 0
+
+    def take(item: tuple[str, bytes, bytes | None, int]) -> None:
+        key, _payload_, att, recv_ns = item
+        if key != pose_key and att is not None and len(att) == 8:
+            latencies.append((recv_ns - STEP.unpack(att)[0]) / 1e3)
+
+    def put_estimate(k: int) -> None:
+        est.put(_payload(k, args.estimate_bytes), attachment=STEP.pack(time.time_ns()))
+
+    if args.clock == "sim":
+        put_estimate(0)
+        early: dict[int, int] = {}  # messages of a later step, counted ahead
+        for k in range(steps):
+            need = 1 + len(args.neighbours) - early.pop(k, 0)
+            while need:
+                item = inbox.q.get(timeout=WAIT_TIMEOUT_S)
+                take(item)
+                s = _step_of(item[1])
+                if s == k:
+                    need -= 1
+                elif s > k:
+                    early[s] = early.get(s, 0) + 1
+            cmd.put(_payload(k, args.cmd_bytes))
+            put_estimate(k + 1)
+    else:
+        phase = args.phase
+        k = 0
+        while k < steps:
+            slot = t0 + (k + phase) * args.dt
+            _sleep_until(slot)
+            late = int((time.time() - slot) / args.dt)
+            if late >= 1:
+                missed += late
+                k = min(k + late, steps - 1)
+                slot = t0 + (k + phase) * args.dt
+            while True:
+                try:
+                    take(inbox.q.get_nowait())
+                except queue.Empty:
+                    break
+            cmd.put(_payload(k, args.cmd_bytes))
+            put_estimate(k + 1)
+            if time.time() > slot + 0.5 * args.dt:
+                missed += 1
+            k += 1
+    control.wait_stop()
+    del subs
+    return {"role": f"robot {me}", "latency_us": _percentiles(latencies), "deadline_missed": missed,
+            "received_estimates": len(latencies), **_cpu()}
+
+
+def recorder(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
+    ns, n = args.ns, args.n
+    inbox = Inbox()
+    # --record world: what a design with a local record per process would leave on the network (the
+    # recorder hears the world's tick and truth only; each process would append its own puts to a file)
+    sub = session.declare_subscriber(f"{ns}/**" if args.record == "all" else f"{ns}/world/*", inbox)
+    ready: set[str] = set()
+    all_ready = threading.Event()
+
+    def on_token(sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            ready.add(str(sample.key_expr))
+            if len(ready) >= n + 1:
+                all_ready.set()
+
+    tokens = session.liveliness().declare_subscriber(f"{ns}/ready/**", on_token, history=True)
+    if not all_ready.wait(READY_TIMEOUT_S):
+        raise SystemExit(f"bare recorder: only {len(ready)} of {n + 1} processes ready")
+    time.sleep(SETTLE_S)
+    control = session.declare_publisher(f"{ns}/control", congestion_control=zenoh.CongestionControl.BLOCK)
+    control.put(json.dumps({"t0": time.time() + START_LEAD_S}).encode())
+    tick_key = keys.tick_key(ns)
+    ticks: list[int] = []
+    deliveries = 0
+    deadline = time.monotonic() + args.timeout
+    while len(ticks) < args.steps + 1:
+        try:  # a stalled pattern (a robot gave up after WAIT_TIMEOUT_S) ends the recording too
+            key, payload, _att, recv_ns = inbox.q.get(
+                timeout=min(3 * WAIT_TIMEOUT_S, max(0.0, deadline - time.monotonic())))
+        except queue.Empty:
+            break
+        deliveries += 1
+        if key == tick_key:
+            ticks.append(recv_ns)
+    control.put(json.dumps({"stop": True}).encode())
+    time.sleep(0.2)  # the last commands and estimates, still on their way, are counted too
+    while True:
+        try:
+            inbox.q.get_nowait()
+            deliveries += 1
+        except queue.Empty:
+            break
+    sub.undeclare()
+    tokens.undeclare()
+    return {"role": "recorder", "ticks": ticks, "deliveries": deliveries, **_cpu()}
+
+
+def child_main(argv: Sequence[str]) -> int:
+    p = argparse.ArgumentParser(prog="bare.py child")
+    p.add_argument("role", choices=("world", "robot", "recorder"))
+    p.add_argument("--ns", required=True)
+    p.add_argument("--n", type=int, required=True)
+    p.add_argument("--steps", type=int, required=True)
+    p.add_argument("--clock", choices=("sim", "real"), required=True)
+    p.add_argument("--dt", type=float, default=0.05)
+    p.add_argument("--id", type=int, default=0)
+    p.add_argument("--phase", type=float, default=0.0)
+    p.add_argument("--neighbours", type=lambda s: [int(v) for v in s.split(",") if v], default=[])
+    p.add_argument("--listen", action="append", default=[])
+    p.add_argument("--connect", action="append", default=[])
+    p.add_argument("--no-gossip", action="store_true")
+    p.add_argument("--timeout", type=float, default=600.0)
+    p.add_argument("--record", choices=("all", "world"), default="all")
+    for name in ("pose", "truth", "tick", "cmd", "estimate"):
+        p.add_argument(f"--{name}-bytes", type=int, default=64)
+    args = p.parse_args(argv)
+    net = NetOptions(namespace=args.ns, listen=tuple(args.listen), connect=tuple(args.connect),
+                     gossip=not args.no_gossip)
+    with open_session(net) as session:
+        out = {"world": world, "robot": robot, "recorder": recorder}[args.role](args, session)
+    print(json.dumps(out), flush=True)
+    return 0
+
+
+# ----------------------------------------------------------------------------- the driver
+def message_sizes(n_agents: int, dim: int = 2) -> dict[str, int]:
+    """The byte sizes of the runtime's messages of one step (the wire encoders' own output)."""
+    import numpy as np
+
+    from bus import wire
+
+    x = np.zeros((n_agents, dim))
+    return {
+        "pose": len(wire.encode_pose(n_agents, 123456, 6172.8, [1.234567, -2.345678], 0.5)),
+        "truth": len(wire.encode_truth(123456, 6172.8, x, np.zeros(n_agents))),
+        "tick": len(wire.encode_tick(123456, 6172.8)),
+        "cmd": len(wire.encode_cmd(n_agents, 123456, 6172.8, [0.123456, -0.234567])),
+        "estimate": len(wire.encode_estimate(n_agents, 123456, 6172.8, 3, x)),
+    }
+
+
+def default_phase(i: int, n: int) -> float:
+    """The runtime's real-time phases (robot i of n), spread over the period."""
+    return 0.1 + 0.7 * (i - 1) / (n - 1) if n > 1 else 0.1
+
+
+@dataclass
+class BareResult:
+    n_agents: int
+    clock: str
+    steps: int
+    ok: bool = False
+    error: str = ""
+    wall_s: float = float("nan")
+    ticks: list[int] = field(default_factory=list)
+    procs: dict[str, dict[str, Any]] = field(default_factory=dict)  # role -> its exit line
+
+    @property
+    def run_s(self) -> float:
+        return (self.ticks[-1] - self.ticks[0]) / 1e9 if len(self.ticks) > 1 else float("nan")
+
+    @property
+    def steps_per_s(self) -> float:
+        return (len(self.ticks) - 1) / self.run_s if len(self.ticks) > 1 else float("nan")
+
+    def robots(self) -> list[dict[str, Any]]:
+        return [v for k, v in self.procs.items() if k.startswith("robot")]
+
+
+def run_bare(n_agents: int, steps: int, clock: str, neighbours: Mapping[int, Sequence[int]], *,
+             dt: float = 0.05, links: str = "mesh", ns: str | None = None, timeout_s: float = 600.0,
+             dim: int = 2, record: str = "all") -> BareResult:
+    """Run the pattern once (recorder, world, N robots, each its own process); collect their exit lines."""
+    ns = ns or f"bare-{os.getpid()}-{time.monotonic_ns()}"
+    res = BareResult(n_agents, clock, steps)
+    sizes = message_sizes(n_agents, dim)
+    common = ["--ns", ns, "--n", str(n_agents), "--steps", str(steps), "--clock", clock, "--dt", str(dt),
+              "--timeout", str(timeout_s), "--record", record,
+              *(a for k, v in sizes.items() for a in (f"--{k}-bytes", str(v)))]
+    taken: set[int] = set()
+
+    def endpoint() -> str:  # below the ephemeral range, every process its own (bus.net.listen_port)
+        port = listen_port(taken)
+        taken.add(port)
+        return local_endpoint(port)
+
+    rec_ep = endpoint()
+    roles: list[tuple[str, list[str]]] = [("recorder", ["recorder", "--listen", rec_ep])]
+    if links == "mesh":  # every process dials the recorder; gossip links the rest pairwise
+        roles.append(("world", ["world", "--connect", rec_ep]))
+        for i in range(1, n_agents + 1):
+            roles.append((f"robot {i}", ["robot", "--id", str(i), "--connect", rec_ep]))
+    else:  # neighbours: each listens; dials the recorder, the world and its lower-id neighbours
+        eps = {i: endpoint() for i in range(0, n_agents + 1)}  # 0: the world
+        roles.append(("world", ["world", "--listen", eps[0], "--connect", rec_ep, "--no-gossip"]))
+        for i in range(1, n_agents + 1):
+            dial = [rec_ep, eps[0], *(eps[j] for j in neighbours[i] if j < i)]
+            roles.append((f"robot {i}", ["robot", "--id", str(i), "--listen", eps[i], "--no-gossip",
+                                         *(a for e in dial for a in ("--connect", e))]))
+    procs: list[tuple[str, subprocess.Popen[bytes], Any]] = []
+    start = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="bare_") as tmp:
+        try:
+            for role, argv in roles:
+                extra: list[str] = []
+                if argv[0] == "robot":
+                    i = int(argv[2])
+                    extra = ["--neighbours", ",".join(map(str, neighbours[i])),
+                             "--phase", str(default_phase(i, n_agents))]
+                out = open(Path(tmp) / f"{role}.out", "w+b")  # noqa: SIM115 - closed below
+                proc = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--child", *argv, *common,
+                                         *extra], cwd=REPO, stdout=out, stderr=subprocess.STDOUT,
+                                        stdin=subprocess.DEVNULL)
+                procs.append((role, proc, out))
+            deadline = time.monotonic() + timeout_s
+            for _role, proc, _out in procs:
+                proc.wait(max(0.1, deadline - time.monotonic()))
+            res.ok = all(p.returncode == 0 for _r, p, _o in procs)
+        except subprocess.TimeoutExpired:
+            res.error = f"timed out after {timeout_s:g} s"
+        finally:
+            for _role, proc, _out in procs:
+                if proc.poll() is None:
+                    proc.kill()
+                    proc.wait()
+            res.wall_s = time.perf_counter() - start
+            for role, proc, out in procs:
+                out.seek(0)
+                text = out.read().decode(errors="replace")
+                out.close()
+                lines = [ln for ln in text.splitlines() if ln.startswith("{")]
+                if lines:
+                    res.procs[role] = json.loads(lines[-1])
+                elif not res.error:
+                    res.error = f"{role} exited {proc.returncode}: {text.strip().splitlines()[-1:] or '(no output)'}"
+                    res.ok = False
+    res.ticks = res.procs.get("recorder", {}).get("ticks", [])
+    if res.ok and len(res.ticks) != steps + 1:
+        res.ok, res.error = False, f"the recorder saw {len(res.ticks)} of {steps + 1} ticks"
+    return res
+
+
+def ring_neighbours(n: int) -> dict[int, list[int]]:
+    return {i: sorted({(i - 2) % n + 1, i % n + 1}) for i in range(1, n + 1)}
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--n", type=int, default=5)
+    p.add_argument("--steps", type=int, default=1000)
+    p.add_argument("--clock", choices=("sim", "real"), default="sim")
+    p.add_argument("--links", choices=("mesh", "neighbours"), default="mesh")
+    p.add_argument("--record", choices=("all", "world"), default="all",
+                   help="the recorder hears every put (as formation run's does), or only the world's tick and "
+                        "truth (what a local record per process would leave on the network)")
+    args = p.parse_args()
+    res = run_bare(args.n, args.steps, args.clock, ring_neighbours(args.n), links=args.links, record=args.record)
+    if not res.ok:
+        print(f"bare pattern failed: {res.error}", file=sys.stderr)
+        return 1
+    robots = res.robots()
+    cpu = [r["user_s"] + r["sys_s"] for r in robots]
+    lat = [r["latency_us"] for r in robots if r.get("latency_us")]
+    print(f"N = {args.n}, {args.clock}: {res.steps_per_s:,.0f} steps/s over {res.run_s:.2f} s; "
+          f"robot CPU median {statistics.median(cpu):.2f} s; "
+          f"latency p50 {statistics.median(v['p50'] for v in lat) / 1e3:.2f} ms, "
+          f"p99 {statistics.median(v['p99'] for v in lat) / 1e3:.2f} ms (median robot); "
+          f"missed {sum(r['deadline_missed'] for r in robots)}")
+    return 0
+
+
+if __name__ == "__main__":
+    if len(sys.argv) > 1 and sys.argv[1] == "--child":
+        sys.exit(child_main(sys.argv[2:]))
+    sys.exit(main())
