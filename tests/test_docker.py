@@ -185,15 +185,20 @@ def network_records(d: Deployment) -> list[dict]:
             if json.loads(line).get("level") == "network"]
 
 
-@pytest.mark.timeout(600)
-def test_a_lockstep_run_across_containers_equals_the_simulator(deploy) -> None:
-    d = deploy("paper", clock="sim", robot="point")
+def _run_equals_the_simulator(d) -> None:
+    """Start the paper's lockstep deployment; its trace equals `formation sim` of the paper to 1e-9."""
     d.start()
     assert d.wait(400) == 0, d.log()[-3000:]
     got = Trace.load(d.out / "trace.npz")
     ref = reference_trace("paper", robot="point")
     np.testing.assert_allclose(got.x, ref.x, rtol=0, atol=1e-9)
     np.testing.assert_allclose(got.xhat, ref.xhat, rtol=0, atol=1e-9)
+
+
+@pytest.mark.timeout(600)
+def test_a_lockstep_run_across_containers_equals_the_simulator(deploy) -> None:
+    d = deploy("paper", clock="sim", robot="point")
+    _run_equals_the_simulator(d)
     logs = sorted(p.name for p in (d.out / "logs").iterdir())
     assert logs == ["agent_1.log", "agent_2.log", "agent_3.log", "agent_4.log", "agent_5.log", "orchestrator.log",
                     "world.log"], logs
@@ -209,12 +214,7 @@ def test_a_secure_lockstep_run_across_containers_equals_the_simulator(deploy, tm
     d = deploy("paper", clock="sim", robot="point", secure=certs)
     compose = d.compose_file.read_text()
     assert '"--secure", "/certs"' in compose and "tls/orchestrator:7447" in compose and "tcp/" not in compose
-    d.start()
-    assert d.wait(400) == 0, d.log()[-3000:]
-    got = Trace.load(d.out / "trace.npz")
-    ref = reference_trace("paper", robot="point")
-    np.testing.assert_allclose(got.x, ref.x, rtol=0, atol=1e-9)
-    np.testing.assert_allclose(got.xhat, ref.xhat, rtol=0, atol=1e-9)
+    _run_equals_the_simulator(d)
     run = json.loads((d.out / "run.json").read_text())
     assert run["secure"] == "/certs" and run["endpoint"] == "tls/0.0.0.0:7447"
 

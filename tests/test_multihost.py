@@ -13,7 +13,7 @@ import signal
 import subprocess
 import sys
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +24,6 @@ from e2e_helpers import (
     reference_trace,
     run_cli,
     scenario_doc,
-    start_formation,
     wait_until,
     write_scenario,
 )
@@ -36,18 +35,6 @@ pytestmark = pytest.mark.e2e
 N = 4
 
 
-@pytest.fixture
-def launch(tmp_path: Path) -> Iterator[Callable[..., FormationProcess]]:
-    started: list[FormationProcess] = []
-
-    def start(args: list[str], name: str = "formation") -> FormationProcess:
-        proc = start_formation(args, tmp_path / "proc", name=name)
-        started.append(proc)
-        return proc
-
-    yield start
-    for proc in started:
-        proc.cleanup()
 
 
 def team(launch: Callable[..., FormationProcess], endpoint: str, ns: str, clock: str,

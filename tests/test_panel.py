@@ -15,7 +15,7 @@ import json
 import os
 import signal
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +25,6 @@ from e2e_helpers import (
     cmdline,
     run_cli,
     scenario_doc,
-    start_formation,
     wait_until,
     write_scenario,
 )
@@ -43,18 +42,6 @@ STARTUP_S = 40.0
 N = 4
 
 
-@pytest.fixture
-def launch(tmp_path: Path) -> Iterator[Callable[..., FormationProcess]]:
-    started: list[FormationProcess] = []
-
-    def start(args: list[str], name: str = "formation") -> FormationProcess:
-        proc = start_formation(args, tmp_path / "proc", name=name)
-        started.append(proc)
-        return proc
-
-    yield start
-    for proc in started:
-        proc.cleanup()
 
 
 def unique_ns(tag: str) -> str:

@@ -19,7 +19,7 @@ import subprocess
 import time
 import uuid
 from collections import Counter
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -42,7 +42,6 @@ from e2e_helpers import (
     run_args,
     run_cli,
     scenario_doc,
-    start_formation,
     still_running,
     wait_for_tokens,
     write_scenario,
@@ -58,19 +57,6 @@ N = 4
 DIM = 2
 
 
-@pytest.fixture
-def launch(tmp_path: Path) -> Iterator[Callable[..., FormationProcess]]:
-    """Start ``formation`` commands; whatever still runs at teardown is SIGKILLed by pid."""
-    started: list[FormationProcess] = []
-
-    def start(args: list[str], name: str = "formation") -> FormationProcess:
-        proc = start_formation(args, tmp_path / "proc", name=name)
-        started.append(proc)
-        return proc
-
-    yield start
-    for proc in started:
-        proc.cleanup()
 
 
 def unique_ns(tag: str) -> str:

@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 import signal
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +22,6 @@ from e2e_helpers import (
     run_args,
     run_cli,
     scenario_doc,
-    start_formation,
     still_running,
     write_scenario,
 )
@@ -35,18 +34,6 @@ pytestmark = pytest.mark.e2e
 STARTUP_S = 40.0
 
 
-@pytest.fixture
-def launch(tmp_path: Path) -> Iterator[Callable[..., FormationProcess]]:
-    started: list[FormationProcess] = []
-
-    def start(args: list[str], name: str = "formation") -> FormationProcess:
-        proc = start_formation(args, tmp_path / "proc", name=name)
-        started.append(proc)
-        return proc
-
-    yield start
-    for proc in started:
-        proc.cleanup()
 
 
 def unique_ns(tag: str) -> str:
