@@ -464,6 +464,8 @@ def main() -> int:
                    help="the recorder hears every put (as formation run's does), or only the world's tick and "
                         "truth (what a local record per process would leave on the network)")
     args = p.parse_args()
+    if args.n < 2 or args.steps < 1:
+        p.error(f"--n must be >= 2 (a ring) and --steps >= 1, got --n {args.n} --steps {args.steps}")
     res = run_bare(args.n, args.steps, args.clock, ring_neighbours(args.n), links=args.links, record=args.record)
     if not res.ok:
         print(f"bare pattern failed: {res.error}", file=sys.stderr)
@@ -480,6 +482,10 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    if len(sys.argv) > 1 and sys.argv[1] == "--child":
-        sys.exit(child_main(sys.argv[2:]))
-    sys.exit(main())
+    try:
+        if len(sys.argv) > 1 and sys.argv[1] == "--child":
+            sys.exit(child_main(sys.argv[2:]))
+        sys.exit(main())
+    except KeyboardInterrupt:  # the driver's finally has killed the children
+        print("bare.py: interrupted", file=sys.stderr)
+        sys.exit(130)
