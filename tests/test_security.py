@@ -372,9 +372,13 @@ def test_peers_without_the_runs_certificate_cannot_join(certs: Path, other_ca: P
     n_steps = load(scenario).n_steps
     for i, s in status.items():  # every robot heard its two ring neighbours each step, and nothing else
         c = s["counters"]
-        # A step asked of a neighbour's queryable (a late one, on this loaded machine) is counted once more,
-        # and its live copy, arriving after a later step, is dropped as step_backwards: nothing else.
-        assert 2 * (n_steps + 1) <= c["received"] <= 2 * (n_steps + 1) + c["queried"], (i, c)
+        # Every estimate the run needs (steps 0..K-1 of both neighbours) came, none was missing. The last
+        # ones (step K, put after the last command) may arrive after the orchestrator's stop, which travels
+        # on another link, and then are not counted. A step asked of a neighbour's queryable (a late one,
+        # on this loaded machine) is counted once more, and its live copy, arriving after a later step, is
+        # dropped as step_backwards: nothing else.
+        assert c["missing"] == 0, (i, c)
+        assert 2 * n_steps <= c["received"] <= 2 * (n_steps + 1) + c["queried"], (i, c)
         assert set(c["rejected"]) <= {"step_backwards"}, (i, c)
 
 
