@@ -323,11 +323,21 @@ _robot_cmd("stuck", "Stick robot I's actuators: its applied input is 0 (its obse
 _robot_cmd("release", "End the panel's actuator faults on robot I.")
 
 
-@cli.command("pause", help="--backend docker: pause TARGET's container (a robot id, world or orchestrator).")
-@click.argument("target")
-@click.pass_context
-def pause_cmd(ctx: click.Context, target: str) -> None:
-    _send(ctx, "pause", f"pause {target}", target=int(target) if target.isdigit() else target)
+def _target(text: str) -> int | str:
+    """A container target: a robot id, or a service name (world, orchestrator)."""
+    return int(text) if text.isdigit() else text
+
+
+def _target_cmd(name: str, help_text: str) -> None:
+    @cli.command(name, help=help_text)
+    @click.argument("target")
+    @click.pass_context
+    def command(ctx: click.Context, target: str) -> None:
+        _send(ctx, name, f"{name} {target}", target=_target(target))
+
+
+_target_cmd("pause", "--backend docker: pause TARGET's container (a robot id, world or orchestrator).")
+_target_cmd("unpause", "--backend docker: unpause TARGET's container.")
 
 
 @cli.command("lossy", help="--backend docker: lose P of the packets to and from TARGET's container, every peer.")
@@ -335,14 +345,7 @@ def pause_cmd(ctx: click.Context, target: str) -> None:
 @click.argument("p", type=click.FloatRange(0.0, 1.0))
 @click.pass_context
 def lossy_cmd(ctx: click.Context, target: str, p: float) -> None:
-    _send(ctx, "lossy", f"lossy {target} {p:g}", target=int(target) if target.isdigit() else target, p=p)
-
-
-@cli.command("unpause", help="--backend docker: unpause TARGET's container.")
-@click.argument("target")
-@click.pass_context
-def unpause_cmd(ctx: click.Context, target: str) -> None:
-    _send(ctx, "unpause", f"unpause {target}", target=int(target) if target.isdigit() else target)
+    _send(ctx, "lossy", f"lossy {target} {p:g}", target=_target(target), p=p)
 
 
 @cli.command("restart", help="Restart down robot I: warm (a neighbour's estimate) unless --cold.")
