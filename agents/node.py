@@ -66,7 +66,7 @@ from bus.node import (
     tee_stderr,
 )
 from experiment.scenario import Scenario
-from topology.schedule import LinkState, undirected
+from topology.schedule import LinkState, first_step, undirected
 
 # Lockstep: subscribe to a new neighbour this many steps before its link
 # starts, so the declaration has reached it before it publishes that step.
@@ -333,7 +333,7 @@ class Agent(Node):
             if crashes:
                 latest = max(crashes, key=lambda c: c.at)
                 self._auto_warm = latest.warm
-                step = next(k for k in range(self.sc.n_steps + 2) if self.sc.time(k) >= latest.restart)
+                step = first_step(latest.restart, self.sc.dt)
                 if self.options.clock == "real":
                     step = max(step, self._current_step() + 1)
                 return step

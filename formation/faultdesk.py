@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from experiment.scenario import FAULT_TABLES, Scenario, ScenarioError
-from topology.schedule import undirected
+from topology.schedule import first_step, undirected
 
 __all__ = ["MAX_LIVE_DELAY_STEPS", "PANEL_OPS", "Applied", "Event", "FaultDesk", "Refused"]
 
@@ -144,9 +144,9 @@ class FaultDesk:
             if r.source != "scenario":
                 continue
             start, end = _times(r.table, r.entry)
-            out.append(Event(r.id, "apply", "scenario", r.table, dict(r.entry), _step(start, dt), start))
+            out.append(Event(r.id, "apply", "scenario", r.table, dict(r.entry), first_step(start, dt), start))
             if math.isfinite(end):
-                out.append(Event(r.id, "end", "scenario", r.table, dict(r.entry), _step(end, dt), end))
+                out.append(Event(r.id, "end", "scenario", r.table, dict(r.entry), first_step(end, dt), end))
         return sorted(out, key=lambda e: (e.step, e.id, e.event != "apply"))
 
     def down_at(self, step: int) -> frozenset[int]:
@@ -206,7 +206,7 @@ class FaultDesk:
     def _end(self, r: _Record, step: int, t: float, source: str, **extra: Any) -> Event:
         start, _ = _times(r.table, r.entry)
         if t <= start:  # it began at this very step: it ends one step later
-            step = _step(start, self.base.dt) + 1
+            step = first_step(start, self.base.dt) + 1
             t = self.base.time(step)
         key = "restart" if r.table == "crashes" else "end"
         r.entry[key] = t
@@ -358,7 +358,7 @@ class FaultDesk:
             self._records.remove(r)
             start, _ = _times(r.table, r.entry)
             events.append(Event(r.id, "end", source, r.table, {**r.entry, "cancelled": True},
-                                _step(start, self.base.dt), start))
+                                first_step(start, self.base.dt), start))
         return events
 
     # -- scheduled entries (scripts, chaos)
@@ -380,7 +380,7 @@ class FaultDesk:
             if not start >= t:
                 raise Refused(f"{table} entry {k} starts at t = {start:g} s, before the first step still open "
                               f"to changes (t = {t:g} s, step {step})")
-            events.append(self._apply(table, entry, _step(start, self.base.dt), start, source))
+            events.append(self._apply(table, entry, first_step(start, self.base.dt), start, source))
         return events
 
 
@@ -393,16 +393,6 @@ def _times(table: str, entry: dict[str, Any]) -> tuple[float, float]:
     if isinstance(start, bool) or not isinstance(start, int | float):
         raise Refused(f"{table} entry {entry!r} has no start time")
     return float(start), float(end) if isinstance(end, int | float) and not isinstance(end, bool) else math.inf
-
-
-def _step(t: float, dt: float) -> int:
-    """The first step k with k dt >= t (the one a fault starting at t first acts on)."""
-    k = max(int(math.floor(t / dt)), 0)
-    while k * dt < t:
-        k += 1
-    while k > 0 and (k - 1) * dt >= t:
-        k -= 1
-    return k
 
 
 def events_in(events: Iterable[Event], low: int, high: int) -> list[Event]:

@@ -60,6 +60,7 @@ from experiment.scenario import BUILTIN, dumps, load
 from formation import results
 from formation.faultdesk import PANEL_OPS, Event, FaultDesk, Refused
 from formation.results import OutDirError
+from topology.schedule import first_step
 
 __all__ = ["Orchestrator", "Outcome", "RunError", "RunOptions", "describe_partial", "role_names", "run"]
 
@@ -667,8 +668,7 @@ class Orchestrator:
             for c in crashes:
                 if not np.isfinite(c.restart) or (i, c.at) in self._spawned_for:
                     continue
-                join = next(step for step in range(k, sc.n_steps + 2) if sc.time(step) >= c.restart) \
-                    if c.restart > t else next(step for step in range(0, k + 1) if sc.time(step) >= c.restart)
+                join = first_step(c.restart, sc.dt)
                 self._spawned_for.add((i, c.at))
                 if join < sc.n_steps:
                     self._spawn_robot(i, join_step=join, warm=c.warm)

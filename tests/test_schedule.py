@@ -196,3 +196,13 @@ def test_measured_positions_drawn_in_blocks_equal_one_step_draws() -> None:
             np.testing.assert_array_equal(got, x + crng.position_noise(9, np.arange(1, n_agents + 1), k, dim, 0.03))
     x = rng.normal(size=(4, 2))
     assert measured_positions(x, 3, seed=9, std=0.0) is x
+
+
+def test_first_step_is_the_first_t_k_at_or_after_t() -> None:
+    """What a crash's restart, a fault's start and a joiner use: the naive scan over t_k = k dt, exactly."""
+    from topology.schedule import first_step
+
+    for dt in (0.05, 0.1, 0.033, 1.0):
+        for t in (0.0, -1.0, dt, 3 * dt, 25.0, 25.0 + 1e-12, 7.3, 0.15, 59.95, 1e-300):
+            naive = next(k for k in range(10**5) if k * dt >= t)
+            assert first_step(t, dt) == naive, (t, dt)

@@ -31,6 +31,7 @@ Rules
 from __future__ import annotations
 
 import bisect
+import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
@@ -324,6 +325,16 @@ class Schedule:
     @classmethod
     def static(cls, graph: Graph) -> Schedule:
         return cls(graph)
+
+
+def first_step(t: float, dt: float) -> int:
+    """The first step k >= 0 with ``k * dt >= t`` (t_k as ``Scenario.time`` computes it): where an event at t acts."""
+    k = max(int(math.floor(t / dt)), 0)
+    while k * dt < t:
+        k += 1
+    while k > 0 and (k - 1) * dt >= t:
+        k -= 1
+    return k
 
 
 def fault_links(faults: Iterable[LinkFault]) -> set[Link]:
