@@ -78,12 +78,17 @@ class Event:
         elif self.table == "crashes":
             kind, targets = ("crash" if self.event == "apply" else "restart"), [entry["agent"]]
             params = {"warm": entry.get("warm", True)} if self.event == "end" else {}
+        elif self.table == "network":  # applied by a panel to the real network or containers: recorded only
+            kind, targets, params = entry["kind"], list(entry["targets"]), dict(entry["params"])
         else:
             kind, targets = entry["kind"], [entry["agent"]]
             params = {"bias": entry["bias"]} if "bias" in entry else {}
         t = float(f"{self.t:.12g}")  # for reading; the entry keeps the exact t_k the runtime compares
-        return {"wall": wall, "t": t, "step": self.step, "event": self.event, "kind": kind,
-                "targets": targets, "params": params, "source": self.source, "id": self.id, "table": self.table}
+        out = {"wall": wall, "t": t, "step": self.step, "event": self.event, "kind": kind,
+               "targets": targets, "params": params, "source": self.source, "id": self.id, "table": self.table}
+        if self.table == "network":
+            out["level"] = "network"
+        return out
 
 
 @dataclass

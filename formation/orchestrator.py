@@ -181,6 +181,8 @@ class Orchestrator:
         self._recorded_scenario: set[tuple[int, str]] = set()  # scenario events already on the record
         self._spawned_for: set[tuple[int, float]] = set()  # (robot, restart time) already spawned
         self._nets: dict[str, NetOptions] = {}
+        self.world_status: dict[str, Any] | None = None  # the world's counters, queried after the run
+        self._network_serial = 10**6  # ids of network faults (recorded only), apart from the desk's
 
     # ------------------------------------------------------------------ children
     def _child_args(self) -> list[str]:
@@ -325,7 +327,7 @@ class Orchestrator:
     def _end_info(self) -> dict[str, Any]:
         return {"restarts": {str(i): n for i, n in sorted(self.restarts.items())}, "deaths": self.deaths,
                 "schedule_version": self.desk.version, "faults": len(self.desk.records()),
-                "world": getattr(self, "world_status", None)}
+                "world": self.world_status}
 
     def _query_world(self, session: zenoh.Session) -> dict[str, Any] | None:
         """The world's counters (missing commands, motor-watchdog stops, rejections), or None if it did not answer."""
@@ -578,17 +580,8 @@ class Orchestrator:
             return wire.encode_reply(False, reason="a record needs event (apply or end), kind and targets")
         step = max(self.last_step, 0)
         entry = {"kind": kind, "targets": targets, "params": args.get("params") or {}, "level": "network"}
-        self._network_serial = getattr(self, "_network_serial", 10**6) + 1
-        wall = time.time()
-        self.pub_faults.put(wire.encode_fault(self._network_serial, event, "panel", "network", entry, step,
-                                              self.sc.time(step), wall))
-        line = {"wall": wall, "t": float(f"{self.sc.time(step):.12g}"), "step": step, "event": event, "kind": kind,
-                "targets": targets, "params": entry["params"], "source": "panel", "id": self._network_serial,
-                "table": "network", "level": "network"}
-        self._faults_log.write(json.dumps(line) + "\n")
-        if self.live is not None:
-            self.live.add_fault(line)
-        self._faults_log.flush()
+        self._network_serial += 1
+        self._record([Event(self._network_serial, event, "panel", "network", entry, step, self.sc.time(step))])
         return wire.encode_reply(True, step=step)
 
     def status_doc(self) -> dict[str, Any]:

@@ -293,3 +293,13 @@ def test_the_panel_without_a_run_fails_in_one_line(tmp_path: Path) -> None:
     with pytest.raises(PanelError, match="not running"):
         with connect(NetOptions(), tmp_path):
             pass
+
+
+def test_a_network_fault_is_recorded_as_the_docker_backend_reads_it() -> None:
+    """``--backend docker`` faults go on the record like the schedule's, with their targets and level."""
+    from formation.faultdesk import Event
+
+    entry = {"kind": "isolate", "targets": [3], "params": {"p": 0.2}, "level": "network"}
+    line = Event(1000001, "apply", "panel", "network", entry, 200, 200 * 0.05).record(1.7e9)
+    assert line == {"wall": 1.7e9, "t": 10.0, "step": 200, "event": "apply", "kind": "isolate", "targets": [3],
+                    "params": {"p": 0.2}, "source": "panel", "id": 1000001, "table": "network", "level": "network"}
