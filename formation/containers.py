@@ -490,10 +490,11 @@ class DockerBackend:
                 if f" {peer}/32 " in f"{line} " and line.startswith(f"-A {CHAIN} "):
                     self._iptables(target, "-D", *line.split()[1:])
 
-    def lossy(self, target: int | str, p: float, peers: Iterable[int | str]) -> None:
-        """Lose each packet between ``target`` and each of ``peers`` with probability ``p``."""
+    def isolate(self, target: int | str, peers: Iterable[int | str], p: float | None = None) -> None:
+        """Cut ``target`` from each of ``peers`` (:meth:`cut`: every packet dropped, or lost with ``p``)."""
         for peer in peers:
-            self.cut(target, peer, p)
+            if peer != target:
+                self.cut(target, peer, p)
 
     def heal(self, targets: Iterable[int | str]) -> None:
         """Flush our chain everywhere, unpause what is paused, start what is stopped."""

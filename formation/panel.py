@@ -158,16 +158,11 @@ def _send_docker(ctx: click.Context, op: str, what: str, args: dict[str, Any]) -
             targets = groups
         elif op == "lossy":
             target, p = args["target"], args["p"]
-            for other in everyone:
-                if other != target:
-                    backend.cut(target, other, p)
+            backend.isolate(target, everyone, p)
             kind, targets, params = "loss", [target], {"p": p}
         elif op == "isolate":
-            i = args["robot"]
-            for other in everyone:
-                if other != i:
-                    backend.cut(i, other)
-            targets = [i]
+            backend.isolate(args["robot"], everyone)
+            targets = [args["robot"]]
         elif op == "heal":
             backend.heal(everyone)
             event, targets = "end", everyone
