@@ -53,27 +53,21 @@ class PanelClient:
         if self.identity == security.OBSERVER:
             raise PanelError(f"{op}: the observer identity may only read the status (the orchestrator's "
                              "access-control list denies it every request); use the panel identity")
-        payload = wire.encode_request(op, **args)
-        for reply in self.session.get(keys.panel_key(self.ns), payload=payload, timeout=self.timeout):
+        return self._ask(keys.panel_key(self.ns), "answer", wire.encode_request(op, **args))
+
+    def status(self) -> dict[str, Any]:
+        """The orchestrator's status document, from its read-only ``<ns>/status`` queryable."""
+        return self._ask(keys.orchestrator_status_key(self.ns), "status")["data"]
+
+    def _ask(self, key: str, what: str, payload: bytes | None = None) -> dict[str, Any]:
+        """The orchestrator's decoded reply on ``key``; one-line errors name ``what`` was asked."""
+        for reply in self.session.get(key, payload=payload, timeout=self.timeout):
             if reply.ok is None:
                 continue
             try:
                 return wire.decode(reply.ok.payload.to_bytes(), kind="reply")
             except wire.MessageError as exc:
-                raise PanelError(f"the orchestrator's answer is not a reply: {exc}") from exc
-        raise PanelError(f"no answer from the orchestrator on {keys.panel_key(self.ns)} "
-                         f"within {self.timeout:g} s (is the run still going?)")
-
-    def status(self) -> dict[str, Any]:
-        """The orchestrator's status document, from its read-only ``<ns>/status`` queryable."""
-        key = keys.orchestrator_status_key(self.ns)
-        for reply in self.session.get(key, timeout=self.timeout):
-            if reply.ok is None:
-                continue
-            try:
-                return wire.decode(reply.ok.payload.to_bytes(), kind="reply")["data"]
-            except wire.MessageError as exc:
-                raise PanelError(f"the orchestrator's status is not a reply: {exc}") from exc
+                raise PanelError(f"the orchestrator's {what} is not a reply: {exc}") from exc
         raise PanelError(f"no answer from the orchestrator on {key} within {self.timeout:g} s "
                          "(is the run still going?)")
 
