@@ -39,6 +39,8 @@ FIGURE_FILES = ("fig2_estimates.png", "fig3_paths.png", "fig4_task_errors.png", 
 KNOWN_OUTPUTS = frozenset({
     "summary.json", "trace.npz", "status.json", "run.json", "recording.mcap", "scenario.toml", "logs",
     "faults.jsonl", "replay.toml", "foxglove.mcap", "foxglove.mcap.tmp", *FIGURE_FILES,
+    # what write_json leaves if it is killed between writing and renaming
+    "summary.json.tmp", "run.json.tmp", "status.json.tmp",
 })
 
 
