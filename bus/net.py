@@ -66,7 +66,6 @@ from bus.keys import adminspace_pattern, validate_namespace
 from bus.security import SecurityError, TlsIdentity
 
 __all__ = [
-    "closing",
     "DEFAULT_LISTEN",
     "LEASE_MS",
     "NET_OPTION_NAMES",
