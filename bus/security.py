@@ -66,7 +66,6 @@ __all__ = [
     "agent_identity",
     "bootstrap_acl",
     "identities",
-    "identity_of_role",
     "receivers",
     "receivers_from_links",
 ]
@@ -95,11 +94,6 @@ def identities(n_agents: int) -> tuple[str, ...]:
     if n_agents < 1:
         raise SecurityError(f"a team needs at least one robot, got {n_agents}")
     return (ORCHESTRATOR, WORLD, *(agent_identity(i) for i in range(1, n_agents + 1)), PANEL, OBSERVER)
-
-
-def identity_of_role(role: str) -> str:
-    """The identity a process of liveliness role ``role`` holds: ``agent/3`` -> ``agent-3``."""
-    return role.replace("/", "-")
 
 
 @dataclass(frozen=True)
