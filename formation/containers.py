@@ -37,7 +37,6 @@ import shutil
 import subprocess
 import sys
 import tempfile
-import time
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
@@ -517,9 +516,3 @@ class DockerBackend:
         if verb in ("kill", "start", "stop"):
             self._prepared.discard(self.service(target))  # a new network namespace once it runs again
 
-    def wait_running(self, target: int | str, timeout: float = 60.0) -> None:
-        deadline = time.monotonic() + timeout
-        while self._inspect(target, "{{.State.Status}}") != "running":
-            if time.monotonic() > deadline:
-                raise ContainerError(f"{self.service(target)} is not running after {timeout:g} s")
-            time.sleep(0.2)

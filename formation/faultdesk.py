@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -398,8 +397,3 @@ def _times(table: str, entry: dict[str, Any]) -> tuple[float, float]:
     if isinstance(start, bool) or not isinstance(start, int | float):
         raise Refused(f"{table} entry {entry!r} has no start time")
     return float(start), float(end) if isinstance(end, int | float) and not isinstance(end, bool) else math.inf
-
-
-def events_in(events: Iterable[Event], low: int, high: int) -> list[Event]:
-    """The events whose step is in ``(low, high]``."""
-    return [e for e in events if low < e.step <= high]
