@@ -90,17 +90,51 @@ def ring_scenario_text(n_agents: int, duration_s: float) -> str:
 
 
 # ----------------------------------------------------------------------------- machine load
-class CpuSampler:
+class _Sampler:
+    """A daemon thread that appends ``(time.time_ns(), self._read())`` every ``interval_s``; ``with`` runs it."""
+
+    def __init__(self, interval_s: float, name: str) -> None:
+        self.interval_s = interval_s
+        self.samples: list[tuple[int, Any]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name=name, daemon=True)
+
+    def _read(self) -> Any:
+        """One sample, or None to skip this one."""
+        raise NotImplementedError
+
+    def _loop(self) -> None:
+        while True:
+            got = self._read()
+            if got is not None:
+                self.samples.append((time.time_ns(), got))
+            if self._stop.wait(self.interval_s):
+                return
+
+    def __enter__(self) -> Any:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def between(self, start_ns: int, end_ns: int) -> tuple[Any, Any, float] | None:
+        """The first and the last sample inside ``[start_ns, end_ns]`` and the seconds between them."""
+        inside = [s for s in self.samples if start_ns <= s[0] <= end_ns]
+        if len(inside) < 2:
+            return None
+        (t0, a), (t1, b) = inside[0], inside[-1]
+        return a, b, (t1 - t0) / 1e9
+
+
+class CpuSampler(_Sampler):
     """Samples the machine-wide CPU counters of ``/proc/stat`` (every process, not only ours)."""
 
     def __init__(self, interval_s: float = 0.25) -> None:
-        self.interval_s = interval_s
-        self.samples: list[tuple[int, int, int]] = []  # (time_ns, busy jiffies, total jiffies)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._loop, name="cpu-sampler", daemon=True)
+        super().__init__(interval_s, "cpu-sampler")  # samples: (busy jiffies, total jiffies)
 
-    @staticmethod
-    def _read() -> tuple[int, int] | None:
+    def _read(self) -> tuple[int, int] | None:
         try:
             with open("/proc/stat", encoding="ascii") as f:
                 fields = [int(v) for v in f.readline().split()[1:]]
@@ -110,31 +144,16 @@ class CpuSampler:
         total = sum(fields[:8])  # guest time is already counted in user
         return total - idle, total
 
-    def _loop(self) -> None:
-        while True:
-            got = self._read()
-            if got is not None:
-                self.samples.append((time.time_ns(), *got))
-            if self._stop.wait(self.interval_s):
-                return
-
-    def __enter__(self) -> CpuSampler:
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self._stop.set()
-        self._thread.join()
-
     def busy_pct(self, start_ns: int, end_ns: int) -> float | None:
         """Busy share of all cores between the samples nearest ``start_ns`` and ``end_ns`` [%]."""
-        inside = [s for s in self.samples if start_ns <= s[0] <= end_ns]
-        if len(inside) < 2 or inside[-1][2] == inside[0][2]:
+        got = self.between(start_ns, end_ns)
+        if got is None or got[1][1] == got[0][1]:
             return None
-        return 100.0 * (inside[-1][1] - inside[0][1]) / (inside[-1][2] - inside[0][2])
+        (busy0, total0), (busy1, total1), _ = got
+        return 100.0 * (busy1 - busy0) / (total1 - total0)
 
 
-class ProcCpu:
+class ProcCpu(_Sampler):
     """CPU of each process of one run, from ``/proc/<pid>/stat``, sampled; the same for a run and its bare twin.
 
     A process belongs to the run when its command line holds ``--namespace NS``
@@ -144,12 +163,10 @@ class ProcCpu:
     """
 
     def __init__(self, ns: str, interval_s: float = 0.2) -> None:
-        self.ns, self.interval_s = ns, interval_s
-        self.samples: list[tuple[int, dict[str, int]]] = []  # (time_ns, role -> utime + stime ticks)
+        super().__init__(interval_s, "proc-cpu")  # samples: role -> utime + stime ticks
+        self.ns = ns
         self._roles: dict[int, str | None] = {}
         self._hz = os.sysconf("SC_CLK_TCK")
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._loop, name="proc-cpu", daemon=True)
 
     def _role(self, pid: int) -> str | None:
         if pid in self._roles:
@@ -170,7 +187,7 @@ class ProcCpu:
         self._roles[pid] = role
         return role
 
-    def _sample(self) -> dict[str, int]:
+    def _read(self) -> dict[str, int]:
         out: dict[str, int] = {}
         for name in os.listdir("/proc"):
             if not name.isdigit():
@@ -186,27 +203,12 @@ class ProcCpu:
             out[role] = out.get(role, 0) + int(fields[11]) + int(fields[12])  # utime, stime
         return out
 
-    def _loop(self) -> None:
-        while True:
-            self.samples.append((time.time_ns(), self._sample()))
-            if self._stop.wait(self.interval_s):
-                return
-
-    def __enter__(self) -> ProcCpu:
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self._stop.set()
-        self._thread.join()
-
     def per_second(self, start_ns: int, end_ns: int) -> dict[str, float]:
         """Role -> CPU seconds per second between the samples nearest inside ``[start_ns, end_ns]``."""
-        inside = [s for s in self.samples if start_ns <= s[0] <= end_ns]
-        if len(inside) < 2:
+        got = self.between(start_ns, end_ns)
+        if got is None:
             return {}
-        (t0, a), (t1, b) = inside[0], inside[-1]
-        span = (t1 - t0) / 1e9
+        a, b, span = got
         return {role: (b[role] - a.get(role, 0)) / self._hz / span for role in b if role in a}
 
 
