@@ -121,6 +121,15 @@ def j2_pinv_apply(v: ArrayLike) -> FloatArray:
     return y
 
 
+def positions_of_tasks(s1: ArrayLike, s2: ArrayLike) -> FloatArray:
+    r"""The positions whose tasks are ``s1`` and ``s2``: :math:`1 \otimes \sigma_1 + J_2^\dagger \sigma_2`.
+
+    Mean ``s1``, consecutive differences ``s2``: for the desired tasks, every
+    robot's desired place. ``s1`` (..., n), ``s2`` (..., N-1, n) -> (..., N, n).
+    """
+    return np.asarray(s1, dtype=np.float64)[..., None, :] + j2_pinv_apply(s2)
+
+
 def j2_pinv_row(v: ArrayLike, i: int) -> FloatArray:
     r"""Row block ``i`` (0-based) of :math:`J_2^\dagger v`, i.e. :math:`J^\dagger_{2,i+1} v` (35)-(37)."""
     v = np.asarray(v, dtype=np.float64)

@@ -35,6 +35,7 @@ from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 
+from agents.tasks import positions_of_tasks  # noqa: E402
 from formation.sim import Trace  # noqa: E402
 
 # Fig. 2 draws one row per robot; past this many robots only the first ones are drawn.
@@ -75,11 +76,8 @@ def _line_kw(points: int) -> dict[str, Any]:
 
 
 def _desired_positions(trace: Trace) -> np.ndarray:
-    """(K+1, N, n): sigma1_d plus the mean-free offsets whose successive differences are sigma2_d."""
-    s2 = trace.sigma2_d
-    offsets = np.concatenate([np.zeros((s2.shape[0], 1, s2.shape[2])), np.cumsum(s2, axis=1)], axis=1)
-    offsets -= offsets.mean(axis=1, keepdims=True)
-    return trace.sigma1_d[:, None, :] + offsets
+    """(K+1, N, n): every robot's desired place, sigma1_d plus the mean-free offsets of sigma2_d."""
+    return positions_of_tasks(trace.sigma1_d, trace.sigma2_d)
 
 
 def _snapshot_steps(trace: Trace) -> list[int]:

@@ -127,6 +127,7 @@ from google.protobuf.descriptor import FieldDescriptor
 from google.protobuf.message import DecodeError, Message
 from mcap.reader import make_reader
 
+from agents.tasks import positions_of_tasks
 from bus import wire
 from bus.recording import read_recording
 from experiment.scenario import Scenario
@@ -148,7 +149,6 @@ __all__ = [
     "FAULTS_TOPIC",
     "LINKS_TOPIC",
     "check",
-    "desired_places",
     "desired_positions",
     "draw_scene",
     "estimate_topic",
@@ -351,20 +351,9 @@ def _json_bytes(doc: dict[str, Any]) -> bytes:
     return json.dumps(_finite_json(doc), allow_nan=False, separators=(",", ":")).encode()
 
 
-def desired_places(sigma1: np.ndarray, sigma2: np.ndarray) -> np.ndarray:
-    """(..., N, n): every robot's desired place from sigma1_d (..., n) and sigma2_d (..., N-1, n).
-
-    sigma1_d plus the mean-free offsets whose consecutive differences are sigma2_d.
-    """
-    s1, s2 = np.asarray(sigma1, dtype=np.float64), np.asarray(sigma2, dtype=np.float64)
-    offsets = np.concatenate([np.zeros((*s2.shape[:-2], 1, s2.shape[-1])), np.cumsum(s2, axis=-2)], axis=-2)
-    offsets -= offsets.mean(axis=-2, keepdims=True)
-    return s1[..., None, :] + offsets
-
-
 def desired_positions(trace: Trace) -> np.ndarray:
     """(K+1, N, n): the desired place of every robot, sigma1_d plus the mean-free offsets of sigma2_d."""
-    return desired_places(trace.sigma1_d, trace.sigma2_d)
+    return positions_of_tasks(trace.sigma1_d, trace.sigma2_d)
 
 
 def errors_json(t: float, estimation: float, centroid: float, formation: float) -> bytes:

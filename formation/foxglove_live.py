@@ -65,6 +65,7 @@ import foxglove
 import numpy as np
 from foxglove.channels import LogChannel, SceneUpdateChannel
 
+from agents.tasks import positions_of_tasks
 from bus import keys, wire
 from experiment.scenario import Scenario
 from formation import metrics
@@ -79,7 +80,6 @@ from formation.foxglove import (
     _ns,
     _Scene,
     _stamp,
-    desired_places,
     errors_json,
     estimate_topic,
     exported_steps,
@@ -388,7 +388,7 @@ class LiveView:
             if DESIRED_TOPIC in data_topics:
                 path = self._path if DESIRED_TOPIC in fresh else None
                 self._log(self._desired_ch, DESIRED_TOPIC,
-                          scene.desired(des.sigma1, desired_places(des.sigma1, des.sigma2), stamp, path), ns)
+                          scene.desired(des.sigma1, positions_of_tasks(des.sigma1, des.sigma2), stamp, path), ns)
             if ERRORS_TOPIC in data_topics:
                 live = [a for i, a in enumerate(arrays) if a is not None and (i + 1) not in down]
                 est_err = max(float(np.linalg.norm(a - x)) for a in live) if live else math.nan

@@ -146,3 +146,17 @@ def test_gains_must_be_positive_and_finite(bad: dict[str, float]) -> None:
     name = next(iter(bad))
     with pytest.raises(ValueError, match=name):
         Gains(**values)
+
+
+def test_positions_of_tasks_have_those_tasks() -> None:
+    """sigma1 and sigma2 of the positions built from (s1, s2) give back s1 and s2 (any batch shape, n = 1..3)."""
+    from agents.tasks import positions_of_tasks, sigma1, sigma2
+
+    rng = np.random.default_rng(7)
+    for n_agents, dim in ((2, 1), (5, 2), (7, 3)):
+        s1, s2 = rng.normal(size=(4, dim)), rng.normal(size=(4, n_agents - 1, dim))
+        x = positions_of_tasks(s1, s2)
+        assert x.shape == (4, n_agents, dim)
+        for k in range(4):
+            np.testing.assert_allclose(sigma1(x[k]), s1[k], atol=1e-12)
+            np.testing.assert_allclose(sigma2(x[k]).reshape(n_agents - 1, dim), s2[k], atol=1e-12)
