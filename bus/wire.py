@@ -74,11 +74,14 @@ __all__ = [
     "Estimate",
     "MessageError",
     "decode",
+    "decode_cmd",
     "decode_estimate",
+    "decode_pose",
     "encode_cmd",
     "encode_control",
     "encode_estimate",
     "encode_pose",
+    "encode_poses",
     "encode_proximity",
     "encode_status",
     "encode_tick",
@@ -164,6 +167,8 @@ _COUNTERS: Final = frozenset({"received", "rejected", "stale", "missing"})
 _COUNTERS_OPTIONAL: Final = frozenset({"lost", "deadline_missed", "queried", "down"})
 _LATENCY_KEYS: Final = frozenset({"p50", "p99"})
 _ESTIMATE_FIELDS: Final = _REQUIRED["estimate"]
+_CMD_FIELDS: Final = _REQUIRED["cmd"]
+_POSE_FIELDS: Final = _REQUIRED["pose"]
 
 # msgpack limits of an estimate besides the bin: field names are <= 8 chars,
 # the only array is `shape`, the map has 8 entries. Some slack so that an extra
@@ -459,6 +464,72 @@ def decode_estimate(
     if not np.isfinite(arr).all():
         raise MessageError("nonfinite", "estimate contains NaN or inf")
     return Estimate(id=rid, step=step, t=t, epoch=epoch, array=arr)
+
+
+# ---------------------------------------------------------------------------
+# cmd and pose: the other per-step messages
+#
+# A well-formed message is taken on a short path of inline checks; anything
+# else (and only then) goes through the generic validation, which names the
+# problem. The short path accepts a subset of what the generic one accepts, so
+# the verdict and the reason are the generic decoder's either way.
+
+
+def _finite_floats(value: object, dim: int) -> bool:
+    return (type(value) is list and len(value) == dim and all(type(x) is float for x in value)
+            and all(map(math.isfinite, value)))
+
+
+def _decode_stamped(obj: Any, kind: str, sender: int, n_agents: int) -> dict[str, Any]:
+    """The generic path of :func:`decode_cmd` and :func:`decode_pose` (after the short one failed)."""
+    _header(obj, kind)
+    _validate(obj, kind, n_agents)
+    if obj["id"] != sender:
+        raise MessageError("sender", f"id = {obj['id']} on robot {sender}'s key")
+    return obj
+
+
+def decode_cmd(payload: bytes, *, sender: int, n_agents: int, dim: int,
+               max_bytes: int = CMD_MAX_BYTES) -> dict[str, Any]:
+    """A command received on robot `sender`'s key: :func:`decode` (kind ``cmd``) plus ``len(u) == dim``.
+
+    Raises
+    ------
+    MessageError
+        As :func:`decode`; ``"shape"`` when ``u`` has not ``dim`` components.
+    """
+    _size_check(payload, max_bytes)
+    obj = _unpack(payload, max_bytes, max_str=max_bytes, max_array=max_bytes, max_map=max_bytes // 2)
+    if not (type(obj) is dict and obj.keys() == _CMD_FIELDS and type(obj["v"]) is int
+            and obj["v"] == SCHEMA_VERSION and obj["kind"] == "cmd" and type(obj["id"]) is int
+            and obj["id"] == sender and 1 <= sender <= n_agents and type(obj["step"]) is int and obj["step"] >= 0
+            and type(obj["t"]) is float and math.isfinite(obj["t"]) and _finite_floats(obj["u"], dim)):
+        obj = _decode_stamped(obj, "cmd", sender, n_agents)
+        if len(obj["u"]) != dim:
+            raise MessageError("shape", f"u has {len(obj['u'])} components, expected {dim}")
+    return obj
+
+
+def decode_pose(payload: bytes, *, sender: int, n_agents: int, dim: int,
+                max_bytes: int = DEFAULT_MAX_BYTES) -> dict[str, Any]:
+    """A pose received on robot `sender`'s key: :func:`decode` (kind ``pose``) plus ``len(pos) == dim``.
+
+    Raises
+    ------
+    MessageError
+        As :func:`decode`; ``"shape"`` when ``pos`` has not ``dim`` coordinates.
+    """
+    _size_check(payload, max_bytes)
+    obj = _unpack(payload, max_bytes, max_str=max_bytes, max_array=max_bytes, max_map=max_bytes // 2)
+    if not (type(obj) is dict and obj.keys() == _POSE_FIELDS and type(obj["v"]) is int
+            and obj["v"] == SCHEMA_VERSION and obj["kind"] == "pose" and type(obj["id"]) is int
+            and obj["id"] == sender and 1 <= sender <= n_agents and type(obj["step"]) is int and obj["step"] >= 0
+            and type(obj["t"]) is float and math.isfinite(obj["t"]) and type(obj["theta"]) is float
+            and math.isfinite(obj["theta"]) and _finite_floats(obj["pos"], dim)):
+        obj = _decode_stamped(obj, "pose", sender, n_agents)
+        if len(obj["pos"]) != dim:
+            raise MessageError("shape", f"pose has {len(obj['pos'])} coordinates, expected {dim}")
+    return obj
 
 
 # ---------------------------------------------------------------------------
@@ -763,33 +834,70 @@ def _pack(msg: dict[str, Any]) -> bytes:
     return msgpack.packb(msg, use_bin_type=True)
 
 
+def _stamp(robot_id: object, step: object, t: object) -> tuple[int, int, float]:
+    """An encoder's id (>= 1), step (>= 0) and finite t, with the decoders' reasons."""
+    rid, k, tf = _index(robot_id, "id"), _index(step, "step"), _num(t, "t")
+    if rid < 1:
+        raise MessageError("id_range", f"id = {rid} not in >= 1")
+    if k < 0:
+        raise MessageError("field", f"step: must be >= 0, got {k}")
+    if not math.isfinite(tf):
+        raise MessageError("nonfinite", f"t = {tf}")
+    return rid, k, tf
+
+
+def _vector(name: str, value: Sequence[float] | np.ndarray) -> list[float]:
+    """A non-empty list of finite floats from a vector (a float64 array goes through one ``tolist``)."""
+    if type(value) is np.ndarray and value.dtype == _F64 and value.ndim == 1:
+        out = value.tolist()
+    else:
+        out = [_num(x, name) for x in np.asarray(value).ravel()]
+    if not out:
+        raise MessageError("field", f"{name}: empty")
+    if not all(map(math.isfinite, out)):
+        raise MessageError("nonfinite", f"{name} = {out}")
+    return out
+
+
+# The hot encoders (cmd, pose, tick, truth, every step) check their fields
+# inline, with the decoders' rules and reasons, instead of building the map and
+# running the generic validation on it: tests/test_wire.py decodes what they emit.
+
+
 def encode_cmd(robot_id: int, step: int, t: float, u: Sequence[float] | np.ndarray) -> bytes:
     """Encode the velocity command `u` (n floats) robot `robot_id` applied at `step`."""
-    return _pack(
-        {
-            "v": SCHEMA_VERSION,
-            "kind": "cmd",
-            "id": _index(robot_id, "id"),
-            "step": _index(step, "step"),
-            "t": _num(t, "t"),
-            "u": [_num(x, "u") for x in np.asarray(u).ravel()],
-        }
-    )
+    rid, k, tf = _stamp(robot_id, step, t)
+    return msgpack.packb({"v": SCHEMA_VERSION, "kind": "cmd", "id": rid, "step": k, "t": tf, "u": _vector("u", u)},
+                         use_bin_type=True)
 
 
 def encode_pose(robot_id: int, step: int, t: float, pos: Sequence[float] | np.ndarray, theta: float) -> bytes:
     """Encode robot `robot_id`'s measured position `pos` [m] and heading `theta` [rad]."""
-    return _pack(
-        {
-            "v": SCHEMA_VERSION,
-            "kind": "pose",
-            "id": _index(robot_id, "id"),
-            "step": _index(step, "step"),
-            "t": _num(t, "t"),
-            "pos": [_num(x, "pos") for x in np.asarray(pos).ravel()],
-            "theta": _num(theta, "theta"),
-        }
-    )
+    rid, k, tf = _stamp(robot_id, step, t)
+    th = _num(theta, "theta")
+    if not math.isfinite(th):
+        raise MessageError("nonfinite", f"theta = {th}")
+    return msgpack.packb({"v": SCHEMA_VERSION, "kind": "pose", "id": rid, "step": k, "t": tf,
+                          "pos": _vector("pos", pos), "theta": th}, use_bin_type=True)
+
+
+def encode_poses(step: int, t: float, positions: np.ndarray, theta: np.ndarray) -> list[bytes]:
+    """Every robot's pose of one step at once: ``[encode_pose(i, step, t, positions[i-1], theta[i-1]), ...]``.
+
+    The same bytes as N calls of :func:`encode_pose`, with one finiteness check
+    and one conversion of the arrays instead of N.
+    """
+    pos = np.asarray(positions, dtype=_F64)
+    th = np.asarray(theta, dtype=_F64)
+    if pos.ndim != 2 or pos.shape[1] < 1 or th.shape != (pos.shape[0],):
+        raise MessageError("shape", f"positions {pos.shape} and theta {th.shape} do not match")
+    _, k, tf = _stamp(1, step, t)
+    if not (np.isfinite(pos).all() and np.isfinite(th).all()):
+        raise MessageError("nonfinite", "a pose contains NaN or inf")
+    pack = msgpack.packb
+    return [pack({"v": SCHEMA_VERSION, "kind": "pose", "id": i, "step": k, "t": tf, "pos": p, "theta": h},
+                 use_bin_type=True)
+            for i, (p, h) in enumerate(zip(pos.tolist(), th.tolist(), strict=True), start=1)]
 
 
 def encode_proximity(robot_id: int, step: int, t: float, others: Iterable[Sequence[float]]) -> bytes:
@@ -812,7 +920,8 @@ def encode_proximity(robot_id: int, step: int, t: float, others: Iterable[Sequen
 
 def encode_tick(step: int, t: float) -> bytes:
     """Encode the world clock's tick `step` at time `t` [s]."""
-    return _pack({"v": SCHEMA_VERSION, "kind": "tick", "step": _index(step, "step"), "t": _num(t, "t")})
+    _, k, tf = _stamp(1, step, t)
+    return msgpack.packb({"v": SCHEMA_VERSION, "kind": "tick", "step": k, "t": tf}, use_bin_type=True)
 
 
 def encode_schedule(version: int, tables: Mapping[str, Sequence[Mapping[str, Any]]]) -> bytes:
@@ -872,12 +981,16 @@ def encode_truth(step: int, t: float, positions: np.ndarray, theta: np.ndarray) 
     """Encode the world's true state at `step`: positions (N, n) [m] and headings (N,) [rad]."""
     pos = np.ascontiguousarray(positions, dtype=_F64)
     th = np.ascontiguousarray(theta, dtype=_F64)
-    if pos.ndim != 2 or th.shape != (pos.shape[0],):
+    if pos.ndim != 2 or pos.shape[0] < 1 or pos.shape[1] < 1 or th.shape != (pos.shape[0],):
         raise MessageError("shape", f"positions {pos.shape} and theta {th.shape} do not match")
-    return _pack({
-        "v": SCHEMA_VERSION, "kind": "truth", "step": _index(step, "step"), "t": _num(t, "t"),
-        "shape": [int(pos.shape[0]), int(pos.shape[1])], "data": pos.tobytes(), "theta": th.tobytes(),
-    })
+    _, k, tf = _stamp(1, step, t)
+    if not np.isfinite(pos).all():
+        raise MessageError("nonfinite", "truth data contains NaN or inf")
+    if not np.isfinite(th).all():
+        raise MessageError("nonfinite", "truth theta contains NaN or inf")
+    return msgpack.packb({"v": SCHEMA_VERSION, "kind": "truth", "step": k, "t": tf,
+                          "shape": [int(pos.shape[0]), int(pos.shape[1])], "data": pos.tobytes(),
+                          "theta": th.tobytes()}, use_bin_type=True)
 
 
 def encode_status(

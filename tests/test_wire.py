@@ -651,3 +651,92 @@ def test_validate_namespace(ns: object, problem: str) -> None:
 def test_key_builders_reject_bad_ids(rid: object) -> None:
     with pytest.raises(ValueError):
         keys.estimate_key("f", rid)  # type: ignore[arg-type]
+
+
+# --- the per-step fast paths: the generic decoder's verdict, reason for reason ---
+
+
+def _generic_stamped(payload: bytes, kind: str, sender: int, dim: int, max_bytes: int) -> dict[str, Any]:
+    """What the robot and the world did before decode_pose/decode_cmd: decode() plus the length check."""
+    msg = decode(payload, kind=kind, sender=sender, n_agents=N, max_bytes=max_bytes)
+    name = "u" if kind == "cmd" else "pos"
+    if len(msg[name]) != dim:
+        raise MessageError("shape", f"{name} has {len(msg[name])} entries")
+    return msg
+
+
+_GOOD = {
+    "cmd": {"v": 1, "kind": "cmd", "id": 2, "step": 7, "t": 0.35, "u": [0.5, -0.25]},
+    "pose": {"v": 1, "kind": "pose", "id": 2, "step": 7, "t": 0.35, "pos": [1.0, 2.0], "theta": 0.1},
+}
+_MUTATIONS: list[tuple[str, Any]] = [
+    ("v", 2), ("v", True), ("v", 1.0), ("kind", "tick"), ("kind", None), ("id", 3), ("id", 0), ("id", N + 1),
+    ("id", True), ("id", 2.0), ("step", -1), ("step", True), ("step", 1.5), ("t", 1), ("t", float("nan")),
+    ("t", "0"), ("t", float("inf")), ("theta", 0), ("theta", float("nan")), ("theta", None), ("u", [1.0]),
+    ("u", [1, 2]), ("u", [1.0, float("nan")]), ("u", []), ("u", [True, 1.0]), ("u", "ab"), ("u", [1.0, 2.0, 3.0]),
+    ("pos", [1.0]), ("pos", [0, 0]), ("pos", [float("inf"), 0.0]), ("pos", []), ("pos", None), ("extra", 1),
+]
+
+
+@pytest.mark.parametrize("kind", ["cmd", "pose"])
+@pytest.mark.parametrize("mutation", [*_MUTATIONS, ("drop", "t"), ("drop", "v"), ("drop", "u"), ("drop", "pos")],
+                         ids=repr)
+def test_fast_decoders_agree_with_the_generic_one(kind: str, mutation: tuple[str, Any]) -> None:
+    fast = wire.decode_cmd if kind == "cmd" else wire.decode_pose
+    limit = wire.CMD_MAX_BYTES if kind == "cmd" else wire.DEFAULT_MAX_BYTES
+    obj = dict(_GOOD[kind])
+    field, value = mutation
+    if field == "drop":
+        obj.pop(value, None)
+    elif field in obj or field == "extra":
+        obj[field] = value
+    payloads = [msgpack.packb(obj, use_bin_type=True), b"\xc1", msgpack.packb([1, 2]), b"x" * (limit + 1)]
+    for payload in payloads:
+        try:
+            expected: Any = _generic_stamped(payload, kind, 2, DIM, limit)
+        except MessageError as exc:
+            expected = exc.reason
+        try:
+            got: Any = fast(payload, sender=2, n_agents=N, dim=DIM)
+        except MessageError as exc:
+            got = exc.reason
+        assert got == expected, (obj, payload[:20])
+
+
+def test_encode_poses_is_every_encode_pose() -> None:
+    pos, theta = X * 3.0, np.linspace(-3.0, 3.0, N)
+    assert wire.encode_poses(4, 0.2, pos, theta) == [encode_pose(i + 1, 4, 0.2, pos[i], float(theta[i]))
+                                                     for i in range(N)]
+    for i, payload in enumerate(wire.encode_poses(4, 0.2, pos, theta)):
+        msg = wire.decode_pose(payload, sender=i + 1, n_agents=N, dim=DIM)
+        assert msg["pos"] == pos[i].tolist() and msg["theta"] == theta[i]
+    bad = pos.copy()
+    bad[1, 0] = np.nan
+    with pytest.raises(MessageError, match="nonfinite"):
+        wire.encode_poses(4, 0.2, bad, theta)
+    with pytest.raises(MessageError, match="shape"):
+        wire.encode_poses(4, 0.2, pos, theta[:-1])
+    with pytest.raises(MessageError, match="field"):
+        wire.encode_poses(-1, 0.2, pos, theta)
+
+
+def test_hot_encoders_emit_what_the_decoders_accept() -> None:
+    u = np.array([0.5, -0.25])
+    assert wire.decode_cmd(encode_cmd(2, 7, 0.35, u), sender=2, n_agents=N, dim=DIM) == {**_GOOD["cmd"]}
+    assert wire.decode_cmd(encode_cmd(2, 7, 0.35, [0.5, -0.25]), sender=2, n_agents=N, dim=DIM) == _GOOD["cmd"]
+    assert decode(encode_tick(np.int64(3), 0.15)) == {"v": 1, "kind": "tick", "step": 3, "t": 0.15}
+    truth = decode(wire.encode_truth(3, 0.15, X, np.zeros(N)), n_agents=N)
+    assert np.array_equal(wire.truth_arrays(truth)[0], X)
+    for make, reason in [
+        (lambda: encode_cmd(2, 7, 0.35, u[:0]), "field"),
+        (lambda: encode_cmd(2, 7, float("inf"), u), "nonfinite"),
+        (lambda: encode_cmd(True, 7, 0.35, u), "field"),
+        (lambda: encode_cmd(2, 7.5, 0.35, u), "field"),
+        (lambda: encode_pose(2, 7, 0.35, [1.0, 2.0], float("nan")), "nonfinite"),
+        (lambda: encode_pose(2, 7, 0.35, ["a", 2.0], 0.0), "field"),
+        (lambda: wire.encode_truth(3, 0.15, X, np.full(N, np.inf)), "nonfinite"),
+        (lambda: wire.encode_truth(3, 0.15, X[:0], np.zeros(0)), "shape"),
+    ]:
+        with pytest.raises(MessageError) as info:
+            make()
+        assert info.value.reason == reason, info.value
