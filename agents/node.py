@@ -160,6 +160,7 @@ class Agent(Node):
         self.queryable(keys.status_key(ns, self.i), self._on_status_query)
         self.queryable(keys.estimate_key(ns, self.i), self._on_estimate_query)
         self.est_subs: dict[int, zenoh.Subscriber] = {}
+        self._entered_states: tuple[LinkState, LinkState] | None = None  # _enter_step's last two states
         self._subscribed: frozenset[int] | None = None
         # Subscribe to the neighbours of the first step right away, so they are
         # declared before our alive token (bus.node).
@@ -270,9 +271,7 @@ class Agent(Node):
 
     def _on_pose(self, payload: bytes) -> None:
         try:
-            msg = wire.decode(payload, kind="pose", sender=self.i, n_agents=self.sc.n_agents)
-            if len(msg["pos"]) != self.sc.dim:
-                raise wire.MessageError("shape", f"pose has {len(msg['pos'])} coordinates")
+            msg = wire.decode_pose(payload, sender=self.i, n_agents=self.sc.n_agents, dim=self.sc.dim)
         except wire.MessageError as exc:
             self.rejected[f"pose_{exc.reason}"] += 1
             return
@@ -388,13 +387,18 @@ class Agent(Node):
             self.step = k
         state = self._state(k)
         self.epoch = state.epoch
-        senders = self._senders(state, self.i)
         ahead = self._state(min(k + SUBSCRIBE_LOOKAHEAD_STEPS, sc.n_steps))
-        self.set_subscriptions(senders | self._senders(ahead, self.i))
+        last = self._entered_states
+        if last is None or state is not last[0] or ahead is not last[1]:  # a link state (immutable) changed
+            self._entered_states = (state, ahead)
+            self.set_subscriptions(self._senders(state, self.i) | self._senders(ahead, self.i))
 
     def _expected(self, k: int) -> dict[int, int]:
         """Neighbour -> the step of its estimate that crosses to us at step k (the schedule's rule)."""
         sc, state = self.sc, self._state(k)
+        if not (state.down or state.loss or state.delays):
+            # Nothing is down, lost or delayed: every neighbour's estimate of k crosses.
+            return dict.fromkeys(sorted(self._senders(state, self.i)), k)
         out = {}
         for j in sorted(self._senders(state, self.i)):
             if j in state.down:
@@ -448,7 +452,7 @@ class Agent(Node):
         # messages are already queued, and one decoding pass per step is
         # cheaper than two.
         while True:
-            for j in [j for j in expected if j not in restarting and not self.peer_alive(keys.agent_role(j))]:
+            for j in [j for j in expected if j not in restarting and not self.robot_alive(j)]:
                 del expected[j]  # it died: its alive token is gone
                 self.counters.down += 1
             ok, got = self._have(k, expected)
@@ -508,7 +512,7 @@ class Agent(Node):
                 state = self._state(k)
                 source = next((j for j in sorted(state.graph.neighbours(self.i))
                                if undirected((self.i, j)) not in state.dropped
-                               and self.peer_alive(keys.agent_role(j))), None)
+                               and self.robot_alive(j)), None)
         if source is not None:
             estimate = self._warm_from(source, k if self.options.clock == "sim" else None)
             if estimate is not None:
@@ -583,9 +587,10 @@ class Agent(Node):
             senders = self._senders(state, i)
             self.set_subscriptions(senders)
             t_now = now - t0
+            plain = not (state.down or state.loss or state.delays)  # every link delivers, undelayed
             neighbours = []
             for j in sorted(senders):
-                if j in state.down or not self.peer_alive(keys.agent_role(j)):
+                if j in state.down or not self.robot_alive(j):
                     self.counters.down += 1
                     continue
                 box = self.inbox.get(j)
@@ -593,11 +598,14 @@ class Agent(Node):
                     self.counters.missing += 1
                     continue
                 s = box.latest_step()
-                if not state.delivered(j, i, s, seed):
+                if not plain and not state.delivered(j, i, s, seed):
                     self.counters.lost += 1
                     continue
                 if t_now - self.inbox_t[j] > self.max_age:
                     self.counters.stale += 1
+                    continue
+                if plain:
+                    neighbours.append(box[s])
                     continue
                 delayed = s - state.delay(j, i)
                 if delayed not in box:

@@ -25,12 +25,16 @@ __all__ = ["MAILBOX_DEPTH", "Mailbox", "Message", "StepBuffer"]
 MAILBOX_DEPTH = 64
 
 
-@dataclass
+@dataclass(slots=True)
 class Message:
     source: str
     payload: bytes
     recv_ns: int
     attachment: bytes | None
+
+
+def _arrival(m: Message) -> int:
+    return m.recv_ns
 
 
 class Mailbox:
@@ -85,11 +89,14 @@ class Mailbox:
     def drain(self) -> list[Message]:
         """Everything received so far, in arrival order."""
         out: list[Message] = []
+        filled = 0
         for q in list(self._queues.values()):
-            while q:
-                out.append(q.popleft())
-        if len(out) > 1:
-            out.sort(key=lambda m: m.recv_ns)
+            if q:
+                filled += 1
+                while q:
+                    out.append(q.popleft())
+        if filled > 1:  # one queue is in arrival order already
+            out.sort(key=_arrival)
         return out
 
     def take_oversize(self) -> Counter[str]:
@@ -102,6 +109,8 @@ class Mailbox:
         ``wanted`` maps a source to the number of messages needed from it; None
         means any one message. Returns whether that many are queued.
         """
+        if timeout <= 0 and not wanted:  # a poll (real time, each period): nothing to arm
+            return any(self._queues.values())
         if wanted:
             queues = [(self._queue(src), n) for src, n in wanted.items()]
 

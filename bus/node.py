@@ -231,6 +231,7 @@ class Node:
         # Every peer's alive token, for the whole run: the handshake waits on it,
         # and a peer whose token goes (it died) wakes a waiting main thread.
         self.alive = TokenWatch(session, keys.token_pattern(namespace, "alive"), on_change=self.mailbox.poke)
+        self._robot_alive_keys: dict[int, str] = {}
         self._entities.append(self.alive)
 
     # ------------------------------------------------------------------ declarations
@@ -298,8 +299,9 @@ class Node:
     # ------------------------------------------------------------------ mail
     def process_mail(self) -> None:
         """Decode and validate everything received; bad messages are counted and dropped."""
-        for source, count in self.mailbox.take_oversize().items():
-            self.rejected[f"{self.reason_prefix(source)}too_large"] += count
+        if self.mailbox.oversize:
+            for source, count in self.mailbox.take_oversize().items():
+                self.rejected[f"{self.reason_prefix(source)}too_large"] += count
         for m in self.mailbox.drain():
             if m.source == "control":
                 self._on_control(m.payload)
@@ -343,6 +345,14 @@ class Node:
     def peer_alive(self, role: str) -> bool:
         """Whether the peer of ``role`` holds its alive token now (a process that died loses it at once)."""
         return keys.token_key(self.ns, "alive", role) in self.alive
+
+    def robot_alive(self, i: int) -> bool:
+        """:meth:`peer_alive` of robot ``i``, with its token key built once (the loops ask it for every
+        neighbour at every step)."""
+        key = self._robot_alive_keys.get(i)
+        if key is None:
+            key = self._robot_alive_keys[i] = keys.token_key(self.ns, "alive", keys.agent_role(i))
+        return key in self.alive
 
     def wait_permit(self, step: int) -> None:
         """Lockstep: block until the orchestrator permits ``step`` (its live faults before it are known).

@@ -135,9 +135,7 @@ class WorldNode(Node):
 
     def _on_cmd(self, i: int, payload: bytes) -> None:
         try:
-            msg = wire.decode(payload, kind="cmd", sender=i, n_agents=self.n, max_bytes=wire.CMD_MAX_BYTES)
-            if len(msg["u"]) != self.sc.dim:
-                raise wire.MessageError("shape", f"u has {len(msg['u'])} components")
+            msg = wire.decode_cmd(payload, sender=i, n_agents=self.n, dim=self.sc.dim)
         except wire.MessageError as exc:
             self.rejected[exc.reason] += 1
             return
@@ -157,7 +155,7 @@ class WorldNode(Node):
         x = self.world.positions()
         y = sc.measured(x, k)
         theta = self.world.headings()
-        out = [(self.pub_pose[i], wire.encode_pose(i + 1, k, t, y[i], float(theta[i]))) for i in range(self.n)]
+        out = list(zip(self.pub_pose, wire.encode_poses(k, t, y, theta), strict=True))
         if self.proximity_on:
             seen = self.world.proximity(sc.world.sensing_radius)
             out += [(self.pub_prox[i], wire.encode_proximity(i + 1, k, t, seen[i])) for i in range(self.n)]
@@ -198,7 +196,7 @@ class WorldNode(Node):
             while True:
                 # a robot that died (its alive token went) sends nothing more
                 waiting = [i for i in up if k not in self.cmds[i]
-                           and (i in restarting or self.peer_alive(keys.agent_role(i)))]
+                           and (i in restarting or self.robot_alive(i))]
                 waited = time.monotonic() - start
                 if not waiting or waited > patience:
                     break
