@@ -176,6 +176,7 @@ class Orchestrator:
         self.outcome: Outcome | None = None
         self.desk = FaultDesk(sc)
         self.permit = -1
+        self._done_keys: tuple[int, set[str]] | None = None  # _want_done: (schedule version, keys)
         self.restarts: dict[int, int] = {}
         self.deaths: list[dict[str, Any]] = []  # robots that died on their own
         self._recorded_scenario: set[tuple[int, str]] = set()  # scenario events already on the record
@@ -648,7 +649,8 @@ class Orchestrator:
         sc = self.desk.scenario
         k = max(self.last_step, 0)
         t = sc.time(k)
-        for i in range(1, sc.n_agents + 1):
+        # Nothing to kill or restart without crashes (the common case: the monitor runs this every poll).
+        for i in range(1, sc.n_agents + 1) if sc.schedule.crashes else ():
             child = self.children.get(f"robot {i}")
             crashes = [c for c in sc.schedule.crashes if c.agent == i and c.at <= t]
             if child is not None and not child.killed and any(c.at >= child.since for c in crashes):
@@ -688,19 +690,26 @@ class Orchestrator:
         self.pub_ctl.put(start)
 
     def _want_done(self) -> set[str]:
-        """Done tokens to wait for: the world and every robot up at the last step."""
+        """Done tokens to wait for: the world and every robot up at the last step (built once per schedule
+        version: the monitor asks at every poll)."""
+        cached = self._done_keys
+        if cached is not None and cached[0] == self.desk.version:
+            return cached[1]
         down = self.desk.down_at(self.sc.n_steps)
-        return {keys.token_key(self.ns, "done", keys.WORLD_ROLE)} | {
+        want = {keys.token_key(self.ns, "done", keys.WORLD_ROLE)} | {
             keys.token_key(self.ns, "done", keys.agent_role(i)) for i in range(1, self.sc.n_agents + 1)
             if i not in down}
+        self._done_keys = (self.desk.version, want)
+        return want
 
     def _monitor(self, ticks: zenoh.handlers.Handler[zenoh.Sample], done: TokenWatch) -> None:
         sc = self.sc
         last_change = time.monotonic()
         next_children = 0.0
         limit = self.opts.stall_timeout + (sc.duration if self.opts.clock == "real" else 0.0)
-        # Lockstep grants permits as the ticks come: poll often; real time needs no permits.
-        poll = 0.002 if self.opts.clock == "sim" else 0.02
+        # Lockstep grants permits as the ticks come: poll often enough that the team never uses up
+        # the PERMIT_LOW steps left (10 ms: 4,000 steps/s); real time needs no permits.
+        poll = 0.01 if self.opts.clock == "sim" else 0.02
         while True:
             now = time.monotonic()
             if now >= next_children:
