@@ -702,6 +702,12 @@ def bound_tables(lockstep: Sequence[RunResult], realtime: Sequence[RunResult]) -
         if r.bare is None:
             continue
         ratio = _ratio(_robot_cpu_ms(r.cpu_per_s), _robot_cpu_ms(r.bare_cpu_per_s))
+        missed = _missed_pct(r)
+        if missed is not None and missed >= 1.0 and ratio is not None and ratio <= TARGET_BOUND_ROBOT_CPU:
+            # Robots that skip periods do less work per second: a low ratio then says nothing.
+            out.append(f"- Target: N = {r.n_agents}, robot CPU <= {TARGET_BOUND_ROBOT_CPU:g} x bare: **not judged** "
+                       f"({_f(ratio)} x, but the robots skipped {_f(missed)} % of their periods)")
+            continue
         out.append(f"- Target: N = {r.n_agents}, robot CPU <= {TARGET_BOUND_ROBOT_CPU:g} x bare: "
                    f"{_verdict(ratio is not None and ratio <= TARGET_BOUND_ROBOT_CPU)} ({_f(ratio)} x)")
     at = next((r for r in realtime if r.n_agents == TARGET_BOUND_N and r.bare is not None), None)
