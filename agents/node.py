@@ -61,6 +61,7 @@ from bus.node import (
     StopRun,
     child_options,
     load_child_scenario,
+    lower_priority,
     resolve_scenario,
     run_node,
     tee_stderr,
@@ -80,6 +81,15 @@ HISTORY_STEPS = 24
 LATENCY_WINDOW = 4096
 
 _SEND_TIME = struct.Struct("<q")
+
+#: Real time: a robot spawned by the orchestrator (``--parent-pid``, so beside the world and the
+#: recorder on one machine) runs at this nice (:func:`bus.node.lower_priority`): when N robots want
+#: more CPU than the machine has, the world's clock and the recording keep their pace and the robots
+#: fall behind (missed deadlines, counted) instead of starving both. Measured at N = 100, 20 Hz on 2
+#: cores: with equal shares the world got ~4 % of a core and published 348 of 601 ticks; at nice 15,
+#: all 601 on time. Not in lockstep, where the world waits for the robots anyway (ring 20 measured
+#: 107 -> 60 steps/s with it).
+ROBOT_NICE = 15
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -666,6 +676,8 @@ def cli(scenario: str | None, robot_id: int, clock: str, robot: str | None, step
     """
     install_sigterm_handler()
     tee_stderr(log_file)
+    if parent_pid is not None and clock == "real":  # lockstep has no deadline: the world waits for us
+        lower_priority(ROBOT_NICE)
     sc = load_child_scenario(scenario, robot)  # a bad file or id fails here, before any session
     if sc is not None and not 1 <= robot_id <= sc.n_agents:
         raise click.BadParameter(f"robot {robot_id} does not exist (robots are 1..{sc.n_agents})",

@@ -182,8 +182,9 @@ class ProcCpu(_Sampler):
             if "--child" in argv:  # the bare pattern: bare.py --child ROLE ...
                 kind = argv[argv.index("--child") + 1]
             else:
-                kind = next((a for a in ("agent", "world", "run") if a in argv), "?")
-            role = {"agent": f"robot {ident}", "robot": f"robot {ident}", "run": "orchestrator"}.get(kind, kind)
+                kind = next((a for a in ("agent", "agents", "world", "run") if a in argv), "?")  # -m agents, -m world
+            role = {"agent": f"robot {ident}", "agents": f"robot {ident}", "robot": f"robot {ident}",
+                    "run": "orchestrator"}.get(kind, kind)
         self._roles[pid] = role
         return role
 
@@ -503,10 +504,10 @@ def realtime_table(rows: Sequence[RunResult]) -> list[str]:
     out = [
         f"## Real time at {1 / DT_S:g} Hz (`formation run --clock real`, point robots)",
         "",
-        "| N | steps | deadline missed | estimate latency p50 ms (median robot) | p99 ms (median robot) | "
-        "p99 ms (worst robot) | stale | missing | lost | tick period p50 / max ms | machine CPU busy % | "
-        "final errors est / centroid / formation (run) | same, simulator | result |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---|---|---|",
+        "| N | steps | ticks recorded | deadline missed | estimate latency p50 ms (median robot) | "
+        "p99 ms (median robot) | p99 ms (worst robot) | stale | missing | lost | tick period p50 / max ms | "
+        "machine CPU busy % | final errors est / centroid / formation (run) | same, simulator | result |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---|---|---|",
     ]
     for r in rows:
         p50, p99 = _latencies_ms(r)
@@ -519,7 +520,7 @@ def realtime_table(rows: Sequence[RunResult]) -> list[str]:
             period = "-"
         have = bool(r.status)
         out.append(
-            f"| {r.n_agents} | {r.steps} | {missed_txt} | "
+            f"| {r.n_agents} | {r.steps} | {len(r.ticks)} | {missed_txt} | "
             f"{_f(statistics.median(p50) if p50 else None)} | {_f(statistics.median(p99) if p99 else None)} | "
             f"{_f(max(p99) if p99 else None)} | {_counter_sum(r, 'stale') if have else '-'} | "
             f"{_counter_sum(r, 'missing') if have else '-'} | {_counter_sum(r, 'lost') if have else '-'} | "
@@ -596,7 +597,8 @@ def startup_table(rows: Sequence[RunResult], child_start: tuple[float, float] | 
     out.append("")
     out.append("- Real-time runs start 0.5 s after the start command by design (`t0 = now + 0.5`).")
     if child_start is not None:
-        out.append(f"- One child's interpreter + imports alone (`python -m formation agent --help`, best of 3): "
+        out.append("- One child's interpreter + imports alone (`python -m agents --help`, as `run` spawns a robot, "
+                   f"best of 3): "
                    f"{child_start[0]:.2f} s wall, {child_start[1]:.2f} s CPU; N + 1 of them on "
                    f"{os.cpu_count()} cores need at least (N + 1) x {child_start[1]:.2f} / {os.cpu_count()} s.")
     out.append("")
@@ -720,6 +722,9 @@ def bound_tables(lockstep: Sequence[RunResult], realtime: Sequence[RunResult]) -
                    f"{_verdict(gap is not None and gap <= 2e3 * DT_S)} ({_f(gap, '.0f')} ms); p99 <= "
                    f"{TARGET_BOUND_P99:g} x bare {_verdict(ratio is not None and ratio <= TARGET_BOUND_P99)} "
                    f"({_f(ratio)} x)")
+        if len(at.ticks) < at.steps + 1:  # the tick gap is then over the ticks the recording holds
+            out.append(f"- At N = {TARGET_BOUND_N} the recording holds {len(at.ticks)} of the {at.steps + 1} ticks "
+                       "(the world fell behind, or the recorder's channel dropped the oldest)")
     out.append("")
     return out
 
@@ -740,7 +745,8 @@ def child_start_cost() -> tuple[float, float] | None:
     for _ in range(3):
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
         start = time.perf_counter()
-        done = subprocess.run([sys.executable, "-m", "formation", "agent", "--help"], cwd=REPO,
+        done = subprocess.run([sys.executable, "-m", "agents", "--help"], cwd=REPO,  # as `run` spawns a robot
+                              env=dict(os.environ, OPENBLAS_NUM_THREADS=os.environ.get("OPENBLAS_NUM_THREADS", "1")),
                               capture_output=True, timeout=60, check=False)
         wall = time.perf_counter() - start
         after = resource.getrusage(resource.RUSAGE_CHILDREN)

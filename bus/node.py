@@ -73,6 +73,7 @@ __all__ = [
     "cpu_report",
     "fetch_scenario",
     "load_child_scenario",
+    "lower_priority",
     "resolve_scenario",
     "run_node",
     "scenario_digest",
@@ -170,6 +171,27 @@ def peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
+def lower_priority(nice: int) -> None:
+    """Run this process at ``nice`` (0..19) against the others of the machine, before any thread starts.
+
+    Linux's scheduler shares the CPU between *autogroups* (one per session:
+    the orchestrator starts every child in its own), so a plain ``nice`` only
+    orders threads inside the process; the autogroup's nice
+    (``/proc/self/autogroup``) is what ranks it against the world and the
+    orchestrator. Both are set; either may be unavailable (no autogroups, a
+    container's read-only /proc), which changes nothing else.
+    """
+    try:
+        with open("/proc/self/autogroup", "w") as fh:
+            fh.write(str(nice))
+    except OSError:
+        pass
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, max(nice, os.getpriority(os.PRIO_PROCESS, 0)))
+    except OSError:
+        pass
+
+
 def cpu_report() -> str:
     """This process's CPU time and peak RSS, for the end of its log."""
     ru = resource.getrusage(resource.RUSAGE_SELF)
@@ -240,6 +262,14 @@ class Node:
         sub = self.session.declare_subscriber(key, self.mailbox.handler(source, max_bytes))
         self._entities.append(sub)
         return sub
+
+    def subscribe_polled(self, key: str, capacity: int) -> zenoh.handlers.Handler[zenoh.Sample]:
+        """A subscriber with no Python thread behind it: Zenoh keeps its newest ``capacity`` samples and
+        the node takes them from the returned handler (``try_recv``) at its own pace. For keys the loop
+        reads once a period anyway: N such keys cost no thread wake-ups per message."""
+        sub = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
+        self._entities.append(sub)
+        return sub.handler
 
     def unsubscribe(self, sub: zenoh.Subscriber) -> None:
         self._entities.remove(sub)

@@ -128,7 +128,10 @@ class Outcome:
 
 
 def _spawn(name: str, args: list[str], log: Path) -> Child:
+    # A robot's or the world's arrays are N x n: BLAS threads would only add
+    # threads to start and wake in each of N + 1 processes.
     env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env.setdefault("OPENBLAS_NUM_THREADS", "1")
     with open(log, "wb") as fh:
         proc = subprocess.Popen(args, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                 env=env, start_new_session=True)
@@ -227,7 +230,9 @@ class Orchestrator:
         return nets
 
     def _spawn_robot(self, i: int, *, join_step: int | None = None, warm: bool = True) -> None:
-        base = [sys.executable, "-m", "formation"]
+        # `python -m agents` is `formation agent` without the rest of the CLI's imports
+        # (the world's pymunk, the panel): N processes start faster.
+        base = [sys.executable, "-m", "agents"]
         extra = ["--id", str(i)]
         if self.opts.max_age is not None:
             extra += ["--max-age", str(self.opts.max_age)]
@@ -237,13 +242,13 @@ class Orchestrator:
             n = sum(1 for c in self.gone if c.name == f"robot {i}")  # the processes of robot i before this one
             log = self.out / "logs" / f"agent_{i}.restart{n}.log"
         self.children[f"robot {i}"] = _spawn(
-            f"robot {i}", base + ["agent", *self._child_args(), *extra, *self._nets[str(i)].to_args()], log)
+            f"robot {i}", base + [*self._child_args(), *extra, *self._nets[str(i)].to_args()], log)
 
     def spawn_all(self, endpoint: str) -> None:
         (self.out / "logs").mkdir(parents=True, exist_ok=True)
         self._nets = self.child_nets(endpoint)
         self.children["world"] = _spawn(
-            "world", [sys.executable, "-m", "formation", "world", *self._child_args(),
+            "world", [sys.executable, "-m", "world", *self._child_args(),
                       *self._nets["world"].to_args()], self.out / "logs" / "world.log")
         for i in range(1, self.sc.n_agents + 1):
             self._spawn_robot(i)

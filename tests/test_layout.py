@@ -20,7 +20,7 @@ ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("agents", "world", "topology", "experiment", "bus", "formation")
 
 # Modules of agents/ and world/ that are processes; the rest of those packages is pure.
-PROCESSES = {"agents.node", "agents.__main__", "world.node"}
+PROCESSES = {"agents.node", "agents.__main__", "world.node", "world.__main__"}
 FLOOR_OF_PACKAGE = {"agents": 1, "world": 1, "topology": 1, "experiment": 2, "bus": 3, "formation": 5}
 
 # What a pure module may not import: no network, no CLI, no wire encoding, no files, no clock.

@@ -150,7 +150,7 @@ def test_a_robot_killed_from_outside_is_restarted_and_the_run_converges(
     with connect(NetOptions(), out) as client:
         client.wait_step(60, STARTUP_S)
         victim = next(c for c in proc.descendants()
-                      if "agent" in (argv := cmdline(c.pid)) and argv[argv.index("--id") + 1] == "2")
+                      if "--id" in (argv := cmdline(c.pid)) and argv[argv.index("--id") + 1] == "2")
         os.kill(victim.pid, signal.SIGKILL)
         # noticed through its liveliness token and the supervisor: robot 2 down, then a new process
         wait_until(lambda: client.status()["robots"]["2"]["restarts"] == 1, 20.0, what="the restart of robot 2")

@@ -50,6 +50,8 @@ from e2e_helpers import (
 from bus import keys, wire
 from bus.liveliness import TokenWatch
 from bus.recording import keys_in, read_recording
+from experiment.scenario import load as load_scenario
+from formation.metrics import formation_error
 from formation.sim import Trace
 
 STARTUP_S = 40.0  # spawning 5-6 Python processes on 2 busy cores
@@ -195,8 +197,9 @@ def cmd_garbage(i: int, rng: random.Random) -> list[bytes]:
 
 def attack_run(launch: Callable[..., FormationProcess], tmp_path: Path, scenario: Path,
                n_steps: int, attack: Callable[[Nemesis, int, int], None],
-               start_at_tick: int = -1, pace: float = 0.03) -> tuple[FormationProcess, Path, str]:
-    """Run `scenario` in lockstep while a foreign peer calls ``attack(nemesis, round, tick)``.
+               start_at_tick: int = -1, pace: float = 0.03,
+               clock: str = "sim") -> tuple[FormationProcess, Path, str]:
+    """Run `scenario` (lockstep unless `clock`) while a foreign peer calls ``attack(nemesis, round, tick)``.
 
     The foreign peer also declares liveliness tokens of roles the run does not
     have. The attack starts once every robot's and the world's token is seen
@@ -210,7 +213,7 @@ def attack_run(launch: Callable[..., FormationProcess], tmp_path: Path, scenario
         watch = TokenWatch(session, keys.token_pattern(ns, "alive"))
         ticks = TickWatch(session, ns)
         nemesis = Nemesis(session, ns)
-        proc = launch(run_args(scenario, out, namespace=ns, connect=[endpoint]))
+        proc = launch(run_args(scenario, out, clock=clock, namespace=ns, connect=[endpoint]))
         # Tokens of processes the run does not know must not disturb its handshake.
         intruders = [session.liveliness().declare_token(f"{ns}/{kind}/{role}")
                      for kind in ("alive", "ready") for role in ("intruder", f"agent/{N + 9}")]
@@ -295,6 +298,32 @@ def test_garbage_from_a_foreign_peer_is_rejected_and_changes_nothing(
 
     # The recorder kept the garbage; the replay skipped it.
     assert read_json(out / "run.json")["recording"].get("bad_estimate", 0) > 0
+
+
+@pytest.mark.e2e
+@pytest.mark.timeout(120)
+def test_garbage_commands_in_real_time_are_rejected_by_the_world(
+        launch: Callable[..., FormationProcess], tmp_path: Path) -> None:
+    """In real time the world takes the commands from Zenoh's queues once a period, not from callbacks:
+    the same checks, in the same order, count every kind of bad command."""
+    scenario = write_scenario(tmp_path, duration=8.0)
+    rng = random.Random(7)
+
+    def attack(nemesis: Nemesis, rnd: int, _tick: int) -> None:
+        i = rnd % N + 1
+        for payload in [*cmd_garbage(i, rng), b"\x00" * (wire.CMD_MAX_BYTES + 1)]:
+            nemesis.put(keys.cmd_key(nemesis.ns, i), payload)
+
+    proc, out, ns = attack_run(launch, tmp_path, scenario, 160, attack, pace=0.05, clock="real")
+    assert proc.poll() == 0, proc.describe()
+    _, world_rejected = world_log(out)
+    for reason in ("decode", "kind", "field", "shape", "nonfinite", "id_range", "too_large"):
+        assert world_rejected[reason] > 0, f"no command rejected as {reason!r}: {dict(world_rejected)}"
+    # The good commands still drove the bodies: the run ends where the simulator does.
+    sc = load_scenario(str(scenario), robot="point")
+    ref = formation_error(reference_trace(scenario).x, sc.desired(sc.times()))[-1]
+    final = read_json(out / "summary.json")["final"]
+    assert final["formation_error"] < ref + 0.05, (final, ref)
 
 
 # Valid-looking forgeries, each of which once broke the run or its recorded trace:
@@ -394,7 +423,8 @@ def start_and_wait_running(launch: Callable[..., FormationProcess], tmp_path: Pa
     children = proc.descendants()
     argv = [cmdline(c.pid) for c in children]
     assert len(children) == N + 1, f"expected the world and {N} robots, got {argv}"
-    assert sum("world" in a for a in argv) == 1 and sum("agent" in a for a in argv) == N, argv
+    assert sum(a[1:3] == ["-m", "world"] for a in argv) == 1, argv  # spawned as `python -m world`
+    assert sum(a[1:3] == ["-m", "agents"] and "--id" in a for a in argv) == N, argv  # `python -m agents --id i`
     assert all(a[a.index("--namespace") + 1] == ns for a in argv), argv
     return proc, ns, out, children
 
@@ -437,7 +467,7 @@ def test_a_signal_to_the_orchestrator_stops_everything_and_closes_the_recording(
 def test_a_killed_robot_fails_the_run_and_is_named(launch: Callable[..., FormationProcess],
                                                    tmp_path: Path) -> None:
     proc, ns, out, children = start_and_wait_running(launch, tmp_path, "sim", duration=60.0)
-    robot3 = [c for c in children if "agent" in (argv := cmdline(c.pid))
+    robot3 = [c for c in children if "--id" in (argv := cmdline(c.pid))
               and argv[argv.index("--id") + 1] == "3"]
     assert len(robot3) == 1, [cmdline(c.pid) for c in children]
     os.kill(robot3[0].pid, signal.SIGKILL)

@@ -70,6 +70,8 @@ class WorldOptions(NodeOptions):
 
 #: Steps of poses and proximity readings the world keeps for its queryables.
 HISTORY_STEPS = 8
+#: Real time: commands of one robot Zenoh keeps between two periods (the newest; one comes a period).
+CMD_QUEUE = 16
 
 
 class WorldNode(Node):
@@ -88,9 +90,16 @@ class WorldNode(Node):
         self.cmds = {i: StepBuffer(wire.MAX_STEP_AHEAD) for i in range(1, self.n + 1)}
         self.cmd_time: dict[int, float] = {}
         # One subscriber per robot, so the key a command came on is known and
-        # checked against the id inside it.
+        # checked against the id inside it. In real time the loop takes the
+        # commands once a period: they wait in Zenoh's queue, with no Python
+        # thread woken per command (at N = 100, 2,000 a second that fought the
+        # loop for the interpreter lock); lockstep waits for them in the mailbox.
+        self._cmd_handlers: list[tuple[int, zenoh.handlers.Handler[zenoh.Sample]]] = []
         for i in range(1, self.n + 1):
-            self.subscribe(keys.cmd_key(ns, i), f"cmd/{i}", wire.CMD_MAX_BYTES)
+            if opts.clock == "real":
+                self._cmd_handlers.append((i, self.subscribe_polled(keys.cmd_key(ns, i), CMD_QUEUE)))
+            else:
+                self.subscribe(keys.cmd_key(ns, i), f"cmd/{i}", wire.CMD_MAX_BYTES)
         self.pub_pose = [self.publisher(keys.pose_key(ns, i)) for i in range(1, self.n + 1)]
         # The "laser" serves the robots' collision avoidance; with avoidance off
         # nobody reads it, and each message costs every step.
@@ -143,6 +152,19 @@ class WorldNode(Node):
             self.rejected["step_ahead"] += 1
             return
         self.cmd_time[i] = time.monotonic()
+
+    def take_commands(self) -> None:
+        """Real time: every command queued since the last period, in order per robot."""
+        put = zenoh.SampleKind.PUT
+        for i, handler in self._cmd_handlers:
+            while (sample := handler.try_recv()) is not None:
+                if sample.kind != put:
+                    continue
+                payload = sample.payload
+                if len(payload) > wire.CMD_MAX_BYTES:
+                    self.rejected["too_large"] += 1
+                    continue
+                self._on_cmd(i, payload.to_bytes())
 
     # ------------------------------------------------------------------ publishing
     def publish(self, k: int) -> None:
@@ -216,6 +238,7 @@ class WorldNode(Node):
         for k in range(sc.n_steps + 1):
             self.step = k
             self.sleep_until(t0 + k * dt)
+            self.take_commands()
             self.publish(k)
             if k == sc.n_steps:
                 break
