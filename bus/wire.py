@@ -167,8 +167,6 @@ _COUNTERS: Final = frozenset({"received", "rejected", "stale", "missing"})
 _COUNTERS_OPTIONAL: Final = frozenset({"lost", "deadline_missed", "queried", "down"})
 _LATENCY_KEYS: Final = frozenset({"p50", "p99"})
 _ESTIMATE_FIELDS: Final = _REQUIRED["estimate"]
-_CMD_FIELDS: Final = _REQUIRED["cmd"]
-_POSE_FIELDS: Final = _REQUIRED["pose"]
 
 # msgpack limits of an estimate besides the bin: field names are <= 8 chars,
 # the only array is `shape`, the map has 8 entries. Some slack so that an extra
@@ -480,12 +478,24 @@ def _finite_floats(value: object, dim: int) -> bool:
             and all(map(math.isfinite, value)))
 
 
-def _decode_stamped(obj: Any, kind: str, sender: int, n_agents: int) -> dict[str, Any]:
-    """The generic path of :func:`decode_cmd` and :func:`decode_pose` (after the short one failed)."""
+def _decode_stamped(payload: bytes, kind: str, vector: str, scalars: tuple[str, ...], *, sender: int,
+                    n_agents: int, dim: int, max_bytes: int) -> dict[str, Any]:
+    """Decode a ``cmd`` or ``pose`` on robot `sender`'s key: `vector` has `dim` floats, `scalars` are floats."""
+    _size_check(payload, max_bytes)
+    obj = _unpack(payload, max_bytes, max_str=max_bytes, max_array=max_bytes, max_map=max_bytes // 2)
+    if (type(obj) is dict and obj.keys() == _REQUIRED[kind] and type(obj["v"]) is int
+            and obj["v"] == SCHEMA_VERSION and obj["kind"] == kind and type(obj["id"]) is int
+            and obj["id"] == sender and 1 <= sender <= n_agents and type(obj["step"]) is int and obj["step"] >= 0
+            and type(obj["t"]) is float and math.isfinite(obj["t"]) and _finite_floats(obj[vector], dim)
+            and all(type(obj[f]) is float and math.isfinite(obj[f]) for f in scalars)):
+        return obj
+    # The generic path: it names the problem.
     _header(obj, kind)
     _validate(obj, kind, n_agents)
     if obj["id"] != sender:
         raise MessageError("sender", f"id = {obj['id']} on robot {sender}'s key")
+    if len(obj[vector]) != dim:
+        raise MessageError("shape", f"{vector} has {len(obj[vector])} entries, expected {dim}")
     return obj
 
 
@@ -498,16 +508,7 @@ def decode_cmd(payload: bytes, *, sender: int, n_agents: int, dim: int,
     MessageError
         As :func:`decode`; ``"shape"`` when ``u`` has not ``dim`` components.
     """
-    _size_check(payload, max_bytes)
-    obj = _unpack(payload, max_bytes, max_str=max_bytes, max_array=max_bytes, max_map=max_bytes // 2)
-    if not (type(obj) is dict and obj.keys() == _CMD_FIELDS and type(obj["v"]) is int
-            and obj["v"] == SCHEMA_VERSION and obj["kind"] == "cmd" and type(obj["id"]) is int
-            and obj["id"] == sender and 1 <= sender <= n_agents and type(obj["step"]) is int and obj["step"] >= 0
-            and type(obj["t"]) is float and math.isfinite(obj["t"]) and _finite_floats(obj["u"], dim)):
-        obj = _decode_stamped(obj, "cmd", sender, n_agents)
-        if len(obj["u"]) != dim:
-            raise MessageError("shape", f"u has {len(obj['u'])} components, expected {dim}")
-    return obj
+    return _decode_stamped(payload, "cmd", "u", (), sender=sender, n_agents=n_agents, dim=dim, max_bytes=max_bytes)
 
 
 def decode_pose(payload: bytes, *, sender: int, n_agents: int, dim: int,
@@ -519,17 +520,8 @@ def decode_pose(payload: bytes, *, sender: int, n_agents: int, dim: int,
     MessageError
         As :func:`decode`; ``"shape"`` when ``pos`` has not ``dim`` coordinates.
     """
-    _size_check(payload, max_bytes)
-    obj = _unpack(payload, max_bytes, max_str=max_bytes, max_array=max_bytes, max_map=max_bytes // 2)
-    if not (type(obj) is dict and obj.keys() == _POSE_FIELDS and type(obj["v"]) is int
-            and obj["v"] == SCHEMA_VERSION and obj["kind"] == "pose" and type(obj["id"]) is int
-            and obj["id"] == sender and 1 <= sender <= n_agents and type(obj["step"]) is int and obj["step"] >= 0
-            and type(obj["t"]) is float and math.isfinite(obj["t"]) and type(obj["theta"]) is float
-            and math.isfinite(obj["theta"]) and _finite_floats(obj["pos"], dim)):
-        obj = _decode_stamped(obj, "pose", sender, n_agents)
-        if len(obj["pos"]) != dim:
-            raise MessageError("shape", f"pose has {len(obj['pos'])} coordinates, expected {dim}")
-    return obj
+    return _decode_stamped(payload, "pose", "pos", ("theta",), sender=sender, n_agents=n_agents, dim=dim,
+                           max_bytes=max_bytes)
 
 
 # ---------------------------------------------------------------------------
