@@ -59,8 +59,10 @@ if __package__ in (None, ""):  # run as a script: make the repository root impor
 
 import zenoh  # noqa: E402
 
+from agents.node import default_phase  # noqa: E402  (the runtime's real-time phases)
 from bus import keys  # noqa: E402
 from bus.net import NetOptions, listen_port, local_endpoint, open_session  # noqa: E402
+from bus.node import peak_rss_mib  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 STEP = struct.Struct("<q")
@@ -72,7 +74,8 @@ START_LEAD_S = 0.5  # real time: t0 = start + this, as `formation run`
 
 def _cpu() -> dict[str, float]:
     ru = resource.getrusage(resource.RUSAGE_SELF)
-    return {"user_s": ru.ru_utime, "sys_s": ru.ru_stime, "rss_mib": ru.ru_maxrss / 1024}
+    # peak_rss_mib, not ru_maxrss: Linux carries that across exec from the (larger) benchmark process.
+    return {"user_s": ru.ru_utime, "sys_s": ru.ru_stime, "rss_mib": peak_rss_mib()}
 
 
 def _payload(step: int, size: int) -> bytes:
@@ -347,11 +350,6 @@ def message_sizes(n_agents: int, dim: int = 2) -> dict[str, int]:
         "cmd": len(wire.encode_cmd(n_agents, 123456, 6172.8, [0.123456, -0.234567])),
         "estimate": len(wire.encode_estimate(n_agents, 123456, 6172.8, 3, x)),
     }
-
-
-def default_phase(i: int, n: int) -> float:
-    """The runtime's real-time phases (robot i of n), spread over the period."""
-    return 0.1 + 0.7 * (i - 1) / (n - 1) if n > 1 else 0.1
 
 
 @dataclass

@@ -500,6 +500,11 @@ def lockstep_table(rows: Sequence[RunResult]) -> list[str]:
     return out
 
 
+def _periods_ms(ticks: Sequence[int]) -> list[float]:
+    """The periods between consecutive recorded ticks [ms]; none for fewer than three ticks."""
+    return [(b - a) / 1e6 for a, b in zip(ticks, ticks[1:], strict=False)] if len(ticks) > 2 else []
+
+
 def realtime_table(rows: Sequence[RunResult]) -> list[str]:
     out = [
         f"## Real time at {1 / DT_S:g} Hz (`formation run --clock real`, point robots)",
@@ -513,11 +518,8 @@ def realtime_table(rows: Sequence[RunResult]) -> list[str]:
         p50, p99 = _latencies_ms(r)
         missed = _missed_pct(r)
         missed_txt = "-" if missed is None else f"{_counter_sum(r, 'deadline_missed')} ({missed:.2f} %)"
-        if len(r.ticks) > 2:
-            periods = [(b - a) / 1e6 for a, b in zip(r.ticks, r.ticks[1:], strict=False)]
-            period = f"{statistics.median(periods):.1f} / {max(periods):.1f}"
-        else:
-            period = "-"
+        periods = _periods_ms(r.ticks)
+        period = f"{statistics.median(periods):.1f} / {max(periods):.1f}" if periods else "-"
         have = bool(r.status)
         out.append(
             f"| {r.n_agents} | {r.steps} | {len(r.ticks)} | {missed_txt} | "
@@ -646,7 +648,8 @@ def _bare_missed_pct(b: BareResult) -> float | None:
 
 
 def _max_gap_ms(ticks: Sequence[int]) -> float | None:
-    return max((b - a) / 1e6 for a, b in zip(ticks, ticks[1:], strict=False)) if len(ticks) > 2 else None
+    periods = _periods_ms(ticks)
+    return max(periods) if periods else None
 
 
 def bound_tables(lockstep: Sequence[RunResult], realtime: Sequence[RunResult]) -> list[str]:
