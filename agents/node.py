@@ -50,7 +50,8 @@ import zenoh
 
 from agents.avoidance import AVOIDANCE_GAIN, AVOIDANCE_THRESHOLD_M, repulsive_velocity
 from agents.controller import Desired
-from agents.observer import agent_step
+from agents.fdi import ArmClock, Detector, FdiEvent, all_up, residual
+from agents.observer import agent_step, excluding_step, observer_controller_step, sum_neighbours
 from bus import keys, security, wire
 from bus.mailbox import Message, StepBuffer
 from bus.net import NetOptions, install_sigterm_handler, zenoh_options
@@ -132,6 +133,20 @@ def default_phase(robot_id: int, n_agents: int) -> float:
     return 0.1 + 0.7 * (robot_id - 1) / max(n_agents - 1, 1)
 
 
+_TRUE, _FALSE = np.array([True]), np.array([False])
+
+
+@functools.lru_cache(maxsize=64)
+def _up_mask(state: LinkState) -> np.ndarray:
+    """(N,) bool: the robots up in a link state (read-only; one per state)."""
+    if not state.down:
+        return all_up(state.graph.n_agents)
+    up = np.ones(state.graph.n_agents, dtype=bool)
+    up[[i - 1 for i in state.down]] = False
+    up.setflags(write=False)
+    return up
+
+
 class Agent(Node):
     """One robot's Zenoh adapter around :func:`agents.observer.agent_step`."""
 
@@ -146,7 +161,7 @@ class Agent(Node):
         self.phase = default_phase(self.i, n) if opts.phase is None else opts.phase
         self.counters = Counters()
         self.latency_us: deque[float] = deque(maxlen=LATENCY_WINDOW)
-        self.est_limit = wire.estimate_max_bytes(n, scenario.dim)
+        self.est_limit = wire.estimate_max_bytes(n, scenario.dim, fdi=scenario.fdi is not None)
         # per neighbour: step -> estimate array, and the last accepted step
         self.inbox: dict[int, StepBuffer] = {}
         self.inbox_t: dict[int, float] = {}
@@ -161,9 +176,19 @@ class Agent(Node):
         self.threshold = scenario.world.avoidance_threshold or AVOIDANCE_THRESHOLD_M
         # References depend on t_k = k dt only: evaluate them once for every step.
         self._desired = scenario.desired(scenario.times())
+        # Fault detection (agents.fdi): this robot's detector, the exclusions its neighbours' estimates
+        # carried (neighbour -> step -> exclusions), and the re-planned tasks of each team it saw.
+        self.det = (Detector(scenario.fdi, n, scenario.dim, [self.idx], scenario.dt)
+                    if scenario.fdi is not None else None)
+        self.arm = ArmClock(scenario.schedule, scenario.dt) if self.det is not None else None
+        self._carried: dict[int, dict[int, tuple[tuple[int, int], ...]]] = {}
+        self._desired_team: dict[frozenset[int], Desired] = {}
+        self._start_step = 0  # where this process (re)started: its detector arms from there
+        self._z_prev = np.zeros(n)  # the z of the step before the estimate being published
 
         self.pub_est = self.publisher(keys.estimate_key(ns, self.i))
         self.pub_cmd = self.publisher(keys.cmd_key(ns, self.i))
+        self.pub_fdi = self.publisher(keys.fdi_key(ns, self.i)) if self.det is not None else None
         self.subscribe(keys.pose_key(ns, self.i), "pose", wire.DEFAULT_MAX_BYTES)
         if self.avoidance:
             self.subscribe(keys.proximity_key(ns, self.i), "proximity", wire.DEFAULT_MAX_BYTES)
@@ -213,8 +238,17 @@ class Agent(Node):
                 {"received": c.received, "rejected": dict(self.rejected), "stale": c.stale,
                  "missing": c.missing, "lost": c.lost, "deadline_missed": c.deadline_missed,
                  "queried": c.queried, "down": c.down},
-                q,
+                q, self._fdi_status(),
             )
+
+    def _fdi_status(self) -> dict[str, object] | None:
+        det = self.det
+        if det is None:
+            return None
+        off = det.command_offset(0)
+        return {"isolated": (np.flatnonzero(det.isolated[0]) + 1).tolist(),
+                "excluded": (np.flatnonzero(det.excluded[0]) + 1).tolist(),
+                "fhat": None if off is None else off.tolist()}
 
     def _on_status_query(self, query: zenoh.Query) -> None:
         # Reply on our own key: replies to a wildcard query that all carried the
@@ -273,6 +307,12 @@ class Agent(Node):
             self.rejected["step_ahead"] += 1
             return
         self.counters.received += 1
+        if self.det is not None:
+            carried = self._carried.setdefault(j, {})
+            carried[est.step] = (() if est.fdi is None else
+                                 tuple((target - 1, effect) for target, effect in est.fdi.excl))
+            for old in [s for s in carried if s < self.step - box.keep]:
+                del carried[old]
         if est.step >= self.last_step.get(j, -1):
             self.last_step[j] = est.step
             self.inbox_t[j] = est.t
@@ -300,7 +340,11 @@ class Agent(Node):
 
     # ------------------------------------------------------------------ publishing
     def publish_estimate(self, step: int, xhat: np.ndarray) -> None:
-        payload = wire.encode_estimate(self.i, step, self.sc.time(step), self.epoch, xhat)
+        fdi = None
+        if self.det is not None:
+            fdi = wire.EstimateFdi(self._z_prev, tuple((target + 1, effect) for target, effect in self.det.carried(0)),
+                                   self.det.command_offset(0))
+        payload = wire.encode_estimate(self.i, step, self.sc.time(step), self.epoch, xhat, fdi)
         self.history[step] = payload
         self.history.pop(step - HISTORY_STEPS - self.sc.schedule.max_delay, None)
         self.pub_est.put(payload, attachment=_SEND_TIME.pack(time.time_ns()))
@@ -358,6 +402,8 @@ class Agent(Node):
         keep = max(self.sc.schedule.max_delay, HISTORY_STEPS) + 2  # a delayed link needs the estimates of k - m
         for box in self.inbox.values():
             box.keep = keep
+        if self.det is not None:
+            self.arm = ArmClock(self.sc.schedule, self.sc.dt)  # restarts in the schedule re-arm the detector
 
     # ------------------------------------------------------------------ loops
     def desired(self, step: int) -> Desired:
@@ -371,6 +417,7 @@ class Agent(Node):
             if self.options.clock == "real":  # at its restart step, or now if that has passed
                 k0 = max(k0, self._current_step() + 1)
             xhat = self._restart_estimate(k0)
+        self._start_step = k0
         if self.options.clock == "sim":
             self.run_lockstep(xhat, k0)
         else:
@@ -430,10 +477,9 @@ class Agent(Node):
             self.park(k0)
         self.publish_estimate(k0, xhat)
         for k in range(k0, K):
-            got = self._wait_step(k, self._expected(k))
-            neighbours = [got[j] for j in sorted(got)]
-            xhat, u = agent_step(xhat, neighbours, self.idx, self.pose[k], self.desired(k),
-                                 self.sc.gains, sc.dt)
+            expected = self._expected(k)
+            got = self._wait_step(k, expected)
+            xhat, u = self.advance(k, xhat, got, expected, self.pose[k], sc.dt)
             cmd = wire.encode_cmd(i, k, sc.time(k), self.command(u, k))
             self.wait_permit(k + 1)
             self._enter_step(k + 1)
@@ -443,6 +489,66 @@ class Agent(Node):
             if self._down(k + 1):
                 self.park(k + 1)
             self.publish_estimate(k + 1, xhat)
+
+    def advance(self, k: int, xhat: np.ndarray, got: dict[int, np.ndarray], sources: dict[int, int],
+                pose: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """Step k of (11) and (17) with the neighbour estimates ``got`` (of the steps ``sources``).
+
+        Without FDI, :func:`agents.observer.agent_step`. With it, in the order
+        of :class:`formation.sim.SimFdi`: merge the exclusions the estimates
+        carry, bring those due into force, run the detector on the innovation,
+        then step with this robot's team and command less its compensation (0
+        once it is excluded itself).
+        """
+        neighbours = [got[j] for j in sorted(got)]
+        det, sc = self.det, self.sc
+        if det is None:
+            return agent_step(xhat, neighbours, self.idx, pose, self.desired(k), sc.gains, dt)
+        for j in sorted(got):
+            carried = self._carried.get(j, {}).get(sources[j])
+            if carried:
+                det.merge(0, carried)
+        events = det.enter(k)
+        total = sum_neighbours(xhat, neighbours)
+        gains = sc.gains
+        r = residual(xhat, total, len(neighbours), self.idx, pose, gains.ko)
+        judging = self.arm.judging(k, sc.fdi.arm_after, self._start_step)
+        events += det.judge(k, r[None], _up_mask(self._state(k)), _TRUE if judging else _FALSE)
+        self._z_prev = det.z[0]  # a fresh array each step (Detector._judge_one)
+        excluded = det.excluded_set(0)
+        if excluded:
+            team = np.ones(sc.n_agents, dtype=bool)
+            team[sorted(excluded)] = False
+            nxt, u = excluding_step(xhat, r, self.idx, team, self.desired_team(excluded, k), gains, dt)
+        else:
+            nxt, u = observer_controller_step(xhat, total, len(neighbours), self.idx, pose, self.desired(k),
+                                              gains, dt)
+        if self.idx in excluded:
+            u = np.zeros_like(u)  # out of the team: it parks
+        else:
+            off = det.command_offset(0)
+            if off is not None:
+                u = u - off
+        if events:
+            self.report_fdi(events)
+        return nxt, u
+
+    def desired_team(self, excluded: frozenset[int], k: int) -> Desired:
+        """The desired tasks at step k of the team without ``excluded`` (re-planned once per team)."""
+        got = self._desired_team.get(excluded)
+        if got is None:
+            got = self._desired_team[excluded] = self.sc.desired_team(self.sc.times(), excluded)
+        return got.at(k)
+
+    def report_fdi(self, events: list[FdiEvent]) -> None:
+        """Each event on ``<ns>/agent/<i>/fdi`` (for the record, the panel and the live view), and a log line."""
+        for e in events:
+            self.pub_fdi.put(wire.encode_fdi(self.i, e.step, self.sc.time(e.step), e.event, e.target, e.z,
+                                             e.residual, e.fhat or None))
+            what = {"isolated": f"isolated robot {e.target}", "excluded": f"excludes robot {e.target} from the team",
+                    "compensating": "compensates its own fault", "recovered": f"robot {e.target} recovered"}[e.event]
+            print(f"{self.label}: fdi: {what} at step {e.step} (t = {self.sc.time(e.step):.2f} s, z = {e.z:.2f})",
+                  file=sys.stderr, flush=True)
 
     def _have(self, k: int, expected: dict[int, int]) -> tuple[bool, dict[int, np.ndarray]]:
         got = {j: self.inbox[j][src] for j, src in expected.items() if j in self.inbox and src in self.inbox[j]}
@@ -526,6 +632,8 @@ class Agent(Node):
         if source is not None:
             estimate = self._warm_from(source, k if self.options.clock == "sim" else None)
             if estimate is not None:
+                if self.det is not None:  # and the exclusions it knew (agents.fdi: a warm restart's knowledge)
+                    self.det.merge(0, self._warm_knowledge)
                 print(f"{self.label}: warm restart at step {k} from robot {source}'s estimate",
                       file=sys.stderr, flush=True)
                 return estimate
@@ -539,8 +647,10 @@ class Agent(Node):
         """Robot j's estimate of ``step`` (lockstep: wait for it) or its newest (real time)."""
         deadline = time.monotonic() + self.options.startup_timeout
         selector = keys.estimate_selector(self.ns, j, step) if step is not None else keys.estimate_key(self.ns, j)
+        self._warm_knowledge: tuple[tuple[int, int], ...] = ()
         while True:
             if step is not None and j in self.inbox and step in self.inbox[j]:
+                self._warm_knowledge = self._carried.get(j, {}).get(step, ())
                 return self.inbox[j][step].copy()
             for reply in self.session.get(selector, timeout=0.5):
                 if reply.ok is None:
@@ -553,6 +663,8 @@ class Agent(Node):
                     continue
                 if step is None or est.step == step:
                     self.counters.queried += 1
+                    if est.fdi is not None:
+                        self._warm_knowledge = tuple((target - 1, effect) for target, effect in est.fdi.excl)
                     return est.array.copy()
             if step is None or time.monotonic() > deadline:
                 return None  # real time: no answer now; cold it is
@@ -598,7 +710,8 @@ class Agent(Node):
             self.set_subscriptions(senders)
             t_now = now - t0
             plain = not (state.down or state.loss or state.delays)  # every link delivers, undelayed
-            neighbours = []
+            got: dict[int, np.ndarray] = {}
+            sources: dict[int, int] = {}
             for j in sorted(senders):
                 if j in state.down or not self.robot_alive(j):
                     self.counters.down += 1
@@ -614,22 +727,19 @@ class Agent(Node):
                 if t_now - self.inbox_t[j] > self.max_age:
                     self.counters.stale += 1
                     continue
-                if plain:
-                    neighbours.append(box[s])
-                    continue
-                delayed = s - state.delay(j, i)
-                if delayed not in box:
-                    self.counters.missing += 1
-                    continue
-                neighbours.append(box[delayed])
+                if not plain:
+                    s -= state.delay(j, i)
+                    if s not in box:
+                        self.counters.missing += 1
+                        continue
+                got[j], sources[j] = box[s], s
             if self.pose:
                 last_pose = self.pose.latest()
             if last_pose is None:
                 self.counters.missing += 1
                 k += 1
                 continue
-            xhat, u = agent_step(xhat, neighbours, self.idx, last_pose, self.desired(k), sc.gains,
-                                 dt * (1 + max(late_slots, 0)))
+            xhat, u = self.advance(k, xhat, got, sources, last_pose, dt * (1 + max(late_slots, 0)))
             seen = self.proximity.latest_step() if self.proximity else -1
             self.pub_cmd.put(wire.encode_cmd(i, k, sc.time(k), self.command(u, seen)))
             k += 1

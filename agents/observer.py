@@ -322,16 +322,7 @@ def agent_step(
         :math:`u_i(t_k, {}^i\hat x_k)` [m/s].
     """
     estimate = np.asarray(estimate, dtype=np.float64)
-    if len(neighbours) == 0:
-        total = np.zeros_like(estimate)
-    elif isinstance(neighbours, np.ndarray):
-        total = neighbours.sum(axis=0)
-    elif len(neighbours) == 1:
-        total = neighbours[0].copy()
-    else:
-        total = neighbours[0] + neighbours[1]
-        for nb in neighbours[2:]:
-            total += nb
+    total = sum_neighbours(estimate, neighbours)
     return _one_robot_step(estimate, total, len(neighbours), int(index), measured, desired, gains, dt)
 
 
@@ -361,3 +352,71 @@ def team_step(
     sums, deg = neighbour_sum_graph(estimates, adjacency)
     return observer_controller_step(estimates, sums, deg, np.arange(estimates.shape[0]), measured,
                                     desired, gains, dt)
+
+
+def sum_neighbours(estimate: FloatArray, neighbours: Sequence[FloatArray] | FloatArray) -> FloatArray:
+    """The sum of the neighbour estimates that arrived, in the order given (zeros when none): what
+    :func:`agent_step` adds up before its step (a fresh array)."""
+    if len(neighbours) == 0:
+        return np.zeros_like(estimate)
+    if isinstance(neighbours, np.ndarray):
+        return neighbours.sum(axis=0)
+    if len(neighbours) == 1:
+        return neighbours[0].copy()
+    total = neighbours[0] + neighbours[1]
+    for nb in neighbours[2:]:
+        total += nb
+    return total
+
+
+def excluding_step(
+    estimate: FloatArray,
+    innovation: FloatArray,
+    index: int | np.ndarray,
+    team: np.ndarray,
+    desired: Desired,
+    gains: Gains,
+    dt: float,
+) -> tuple[FloatArray, FloatArray]:
+    r"""One step of (11) and (17)-(20) with some robots excluded from the team (fault accommodation).
+
+    The controller is the paper's over the team T (the robots of ``team``):
+    :math:`\sigma_1` is the mean over T, the formation is ``desired`` (already
+    re-planned over T: the excluded robots' offsets are 0), and the input
+    estimate of an excluded robot is 0 (it parks):
+
+    .. math::
+        {}^i\hat u_j = [j \in T]\,\big(W_j + \dot\sigma_{1,d} + k_{1,c}(\sigma_{1,d} - m_T)
+            - k_{2,c}({}^i\hat x_j - m_T)\big), \qquad
+        {}^i\hat x^+ = {}^i\hat x + dt\,(r^i + {}^i\hat u)
+
+    with :math:`m_T` the mean of the team's rows and :math:`r^i` the innovation
+    of (11) (:func:`agents.fdi.residual`), so the observer still estimates all N.
+
+    Parameters
+    ----------
+    estimate : ndarray, shape (N, n) with a scalar ``index``, (R, N, n) with an index array
+    innovation : ndarray, shape like ``estimate``
+    index : int or int ndarray (R,)
+    team : ndarray, shape (N,) or (R, N), bool
+        Who is in the team, as each robot sees it.
+    desired : Desired
+        With ``offsets`` re-planned over the team (:meth:`experiment.scenario.Scenario.desired_team`).
+
+    Returns
+    -------
+    next_estimate, command : as :func:`observer_controller_step` (the command of an excluded robot is 0)
+    """
+    k1c, k2c = gains.k1c, gains.k2c
+    member = np.asarray(team, dtype=np.float64)
+    size = member.sum(axis=-1)
+    weights = member / np.maximum(size, 1.0)[..., None]
+    m = (estimate * weights[..., :, None]).sum(axis=-2)  # sigma1 over the team, (..., n)
+    shift = (desired.sigma1_dot + k1c * desired.sigma1) + (k2c - k1c) * m
+    uhat = formation_feedforward(desired, gains) - k2c * estimate
+    uhat += shift[..., None, :]
+    uhat *= member[..., :, None]
+    nxt = estimate + dt * (innovation + uhat)
+    if np.ndim(index) == 0:
+        return nxt, uhat[index].copy()
+    return nxt, uhat[np.arange(np.shape(index)[0]), index]

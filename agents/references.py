@@ -208,6 +208,9 @@ class OffsetFormation:
     base: FloatArray
     rotation_rate: float = 0.0
     scale_rate: float = 0.0
+    #: The radius when the base is the circle of :func:`circle_offsets` (a team re-planned over fewer
+    #: robots then takes the M-robot circle, :meth:`for_team`); None for offsets given one by one.
+    circle_radius: float | None = None
 
     def __post_init__(self) -> None:
         base = np.asarray(self.base, dtype=np.float64)
@@ -224,6 +227,26 @@ class OffsetFormation:
     @property
     def dim(self) -> int:
         return int(self.base.shape[1])
+
+    def for_team(self, team: ArrayLike) -> OffsetFormation:
+        """The formation re-planned over the robots of ``team`` ((N,) bool), the others' offsets 0.
+
+        A circle gives the M team robots, in id order, the slots of the M-robot
+        circle of the same radius; offsets given one by one keep the team's,
+        re-centred on their mean. Rotation and scale rates carry over.
+        """
+        team = np.asarray(team, dtype=bool)
+        if team.shape != (self.n_agents,):
+            raise ValueError(f"team must be {self.n_agents} booleans; got shape {team.shape}")
+        base = np.zeros_like(self.base)
+        m = int(team.sum())
+        if m:
+            if self.circle_radius is not None:
+                part = circle_offsets(m, self.circle_radius, self.dim)
+            else:
+                part = self.base[team]
+            base[team] = part - part.mean(axis=0)
+        return OffsetFormation(base, self.rotation_rate, self.scale_rate, self.circle_radius)
 
     def __call__(self, t: ArrayLike) -> tuple[FloatArray, FloatArray]:
         t = _times(t)

@@ -13,6 +13,7 @@ key                                    content
                                        queryable: ``?step=k`` replays step k)
 ``<ns>/agent/<i>/cmd``                 velocity command of robot *i*
 ``<ns>/agent/<i>/status``              robot *i*'s status queryable
+``<ns>/agent/<i>/fdi``                 robot *i*'s fault-detection events
 ``<ns>/world/pose/<i>``                measured pose of robot *i*
 ``<ns>/world/proximity/<i>``           robots seen by robot *i*'s range sensor
 ``<ns>/world/truth``                   true state of every robot (recorder)
@@ -54,6 +55,8 @@ __all__ = [
     "estimate_key",
     "estimate_selector",
     "faults_key",
+    "fdi_key",
+    "fdi_pattern",
     "orchestrator_status_key",
     "panel_key",
     "parse_agent_key",
@@ -177,6 +180,16 @@ def status_key(ns: str, i: int) -> str:
 def status_pattern(ns: str) -> str:
     """Every robot's status queryable: ``<ns>/agent/*/status``."""
     return f"{_ns(ns)}/agent/*/status"
+
+
+def fdi_key(ns: str, i: int) -> str:
+    """Robot `i`'s fault-detection events (``fdi`` messages): ``<ns>/agent/<i>/fdi``."""
+    return f"{_ns(ns)}/agent/{_robot(i)}/fdi"
+
+
+def fdi_pattern(ns: str) -> str:
+    """Every robot's fault-detection events: ``<ns>/agent/*/fdi``."""
+    return f"{_ns(ns)}/agent/*/fdi"
 
 
 # --------------------------------------------------------------------------- world
@@ -356,7 +369,7 @@ def parse_agent_key(key: str) -> tuple[str, int, str]:
     """Split a per-robot key into ``(ns, i, kind)``.
 
     Accepts every key built by :func:`estimate_key`, :func:`cmd_key`,
-    :func:`status_key` (kind ``"estimate"``, ``"cmd"``, ``"status"``), a
+    :func:`status_key`, :func:`fdi_key` (kind ``"estimate"``, ``"cmd"``, ``"status"``, ``"fdi"``), a
     robot's alive token :func:`token_key` ``(ns, "alive", agent_role(i))``
     (kind ``"alive"``), :func:`pose_key` and :func:`proximity_key` (kind
     ``"pose"``, ``"proximity"``). The key is read
@@ -388,7 +401,7 @@ def parse_agent_key(key: str) -> tuple[str, int, str]:
     if not isinstance(key, str):
         raise ValueError(f"key must be a str, got {type(key).__name__}")
     parts = key.split("/")
-    if len(parts) >= 4 and parts[-3] == "agent" and parts[-1] in ("estimate", "cmd", "status"):
+    if len(parts) >= 4 and parts[-3] == "agent" and parts[-1] in ("estimate", "cmd", "status", "fdi"):
         ns_parts, id_text, kind = parts[:-3], parts[-2], parts[-1]
     elif len(parts) >= 4 and parts[-3] == "alive" and parts[-2] == "agent":
         ns_parts, id_text, kind = parts[:-3], parts[-1], "alive"

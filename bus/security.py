@@ -30,7 +30,8 @@ orchestrator    put ``schedule``, ``control``, ``faults``; serve ``run/*``,
 world           put ``world/**``; serve ``world/pose/*``, ``world/proximity/*``,
                 ``world/status``; subscribe to every ``cmd``
 agent-i         put ``agent/i/estimate`` (taken only by the robots that ever
-                receive from i) and ``agent/i/cmd`` (the world); serve
+                receive from i), ``agent/i/cmd`` (the world) and
+                ``agent/i/fdi`` (the orchestrator and observers); serve
                 ``agent/i/estimate``, ``agent/i/status``; subscribe to and
                 query the estimates it ever receives, its own pose and
                 proximity
@@ -256,7 +257,8 @@ def acl(identity: str, namespace: str, receivers: Mapping[int, frozenset[int]]) 
     elif identity == ORCHESTRATOR:
         for i in receivers:
             allow(agent_identity(i), watch, own_tokens(agent_identity(i)),
-                  (("put", *serve), [keys.estimate_key(ns, i), keys.cmd_key(ns, i), keys.status_key(ns, i)]),
+                  (("put", *serve), [keys.estimate_key(ns, i), keys.cmd_key(ns, i), keys.status_key(ns, i),
+                                     keys.fdi_key(ns, i)]),
                   (("query",), [keys.run_key(ns), keys.scenario_key(ns)]),
                   (("declare_subscriber",), [keys.schedule_key(ns), keys.control_key(ns)]))
         allow(WORLD, watch, own_tokens(WORLD),
@@ -276,7 +278,8 @@ def acl(identity: str, namespace: str, receivers: Mapping[int, frozenset[int]]) 
                   (("put", *serve), [keys.world_pattern(ns)]))
             for i in receivers:
                 allow(agent_identity(i), watch, own_tokens(agent_identity(i)),
-                      (("put", *serve), [keys.estimate_key(ns, i), keys.cmd_key(ns, i), keys.status_key(ns, i)]))
+                      (("put", *serve), [keys.estimate_key(ns, i), keys.cmd_key(ns, i), keys.status_key(ns, i),
+                                         keys.fdi_key(ns, i)]))
     # Egress: what this process sends goes to any identity of the run (the receiver's list decides).
     rules.append(_rule("egress", ALL_MESSAGES, [everything], flow="egress"))
     policies.append({"rules": ["egress"], "subjects": [s for s in names]})

@@ -11,7 +11,15 @@ kind          fields (besides ``v`` and ``kind``)
 ============  =================================================================
 estimate      ``id`` int (1-based robot), ``step`` int >= 0, ``t`` float [s],
               ``epoch`` int >= 0, ``shape`` [N, n], ``data`` bytes
-              (float64 little-endian, row-major, N n values)
+              (float64 little-endian, row-major, N n values); optional
+              ``fdi`` {``z`` bytes (N float64 >= 0: the sender's z of every
+              robot at the step before), ``excl`` bytes (int64 pairs
+              [robot, effect step]: the exclusions it knows), and optionally
+              ``fhat`` bytes (n float64: its own compensation [m/s])}
+fdi           ``id``, ``step``, ``t``, ``event`` "isolated" | "excluded" |
+              "compensating" | "recovered", ``target`` int (robot), ``z``
+              float >= 0, ``residual`` float >= 0 [m/s]; optional ``fhat``
+              [n floats]: one FDI event of the sender's
 cmd           ``id``, ``step``, ``t``, ``u`` [n floats] (applied velocity)
 pose          ``id``, ``step``, ``t``, ``pos`` [n floats] [m], ``theta`` [rad]
 proximity     ``id``, ``step``, ``t``, ``others`` [[j, dx, dy], ...] [m]
@@ -36,7 +44,8 @@ status        ``id``, ``neighbours`` [ids], ``subscriptions`` [key exprs],
               optionally ``lost``, ``deadline_missed``, ``queried`` int};
               optional ``latency_us`` {``p50``, ``p99``} float [us] of
               the estimates received (publish to arrival in
-              the callback)
+              the callback); optional ``fdi`` {``isolated``, ``excluded``
+              [ids], ``fhat`` [n floats] or None}
 truth         ``step``, ``t``, ``shape`` [N, n], ``data`` bytes (the true
               positions, float64 as in estimate), ``theta`` bytes (N float64
               headings [rad]); world -> recorder, not used by the robots
@@ -58,7 +67,7 @@ import math
 import operator
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Final
+from typing import Any, Final, NamedTuple
 
 import msgpack
 import numpy as np
@@ -72,6 +81,8 @@ __all__ = [
     "REASONS",
     "SCHEMA_VERSION",
     "Estimate",
+    "EstimateFdi",
+    "FDI_EVENTS",
     "MessageError",
     "decode",
     "decode_cmd",
@@ -80,6 +91,7 @@ __all__ = [
     "encode_cmd",
     "encode_control",
     "encode_estimate",
+    "encode_fdi",
     "encode_pose",
     "encode_poses",
     "encode_proximity",
@@ -99,7 +111,10 @@ __all__ = [
 SCHEMA_VERSION: Final = 1
 
 KINDS: Final = ("estimate", "cmd", "pose", "proximity", "tick", "schedule", "fault", "control", "status", "truth",
-                "request", "reply")
+                "request", "reply", "fdi")
+
+#: The events of an ``fdi`` message (``agents.fdi.EVENTS``).
+FDI_EVENTS: Final = ("isolated", "excluded", "compensating", "recovered")
 
 #: The tables of a fault schedule (``experiment.scenario.FAULT_TABLES``).
 FAULT_TABLES: Final = ("faults", "crashes", "actuator_faults")
@@ -127,6 +142,11 @@ REASONS: Final = frozenset(
 #: Upper bound of an estimate's bytes besides its data (the map, field names,
 #: ints, the float and the bin header take ~60 B; the rest is slack).
 ESTIMATE_OVERHEAD_BYTES: Final = 256
+
+#: What an estimate's optional ``fdi`` field may add: z (8 N), exclusions (16 N), fhat (8 n) and the map.
+def _fdi_extra(n_agents: int, dim: int) -> int:
+    return 24 * n_agents + 8 * dim + 64
+
 
 #: Default size limit of :func:`decode` for the non-estimate kinds.
 DEFAULT_MAX_BYTES: Final = 1 << 20
@@ -157,10 +177,13 @@ _REQUIRED: Final[dict[str, frozenset[str]]] = {
     "control": frozenset({"v", "kind", "cmd"}),
     "status": frozenset({"v", "kind", "id", "neighbours", "subscriptions", "last_step", "counters"}),
     "truth": frozenset({"v", "kind", "step", "t", "shape", "data", "theta"}),
+    "fdi": frozenset({"v", "kind", "id", "step", "t", "event", "target", "z", "residual"}),
 }
 _OPTIONAL: Final[dict[str, frozenset[str]]] = {
+    "estimate": frozenset({"fdi"}),
+    "fdi": frozenset({"fhat"}),
     "control": frozenset({"t", "step", "reason", "params"}),
-    "status": frozenset({"latency_us"}),
+    "status": frozenset({"latency_us", "fdi"}),
     "reply": frozenset({"reason", "step", "data"}),
 }
 _COUNTERS: Final = frozenset({"received", "rejected", "stale", "missing"})
@@ -220,6 +243,25 @@ class Estimate:
     t: float
     epoch: int
     array: np.ndarray
+    fdi: EstimateFdi | None = None
+
+
+class EstimateFdi(NamedTuple):
+    """The optional ``fdi`` field of an estimate (``agents.fdi``): what the sender's detector holds.
+
+    Attributes
+    ----------
+    z : numpy.ndarray
+        (N,) the sender's z of every robot at the step before the estimate's (read-only).
+    excl : tuple of (int, int)
+        The exclusions it knows: (robot, 1-based; effect step), by robot.
+    fhat : numpy.ndarray or None
+        (n,) its compensation of its own fault [m/s], when it compensates.
+    """
+
+    z: np.ndarray
+    excl: tuple[tuple[int, int], ...] = ()
+    fhat: np.ndarray | None = None
 
 
 # ---------------------------------------------------------------------------
@@ -333,12 +375,59 @@ def _size_check(payload: bytes, limit: int) -> None:
 # estimate: the hot path
 
 
-def estimate_max_bytes(n_agents: int, dim: int) -> int:
-    """Default size limit of an estimate: ``8 N n + ESTIMATE_OVERHEAD_BYTES``."""
-    return 8 * n_agents * dim + ESTIMATE_OVERHEAD_BYTES
+def estimate_max_bytes(n_agents: int, dim: int, fdi: bool = True) -> int:
+    """Default size limit of an estimate: ``8 N n + ESTIMATE_OVERHEAD_BYTES``, plus ``24 N + 8 n + 64`` for
+    the optional ``fdi`` field unless ``fdi`` is False (a robot of a run without FDI expects none)."""
+    return 8 * n_agents * dim + ESTIMATE_OVERHEAD_BYTES + (_fdi_extra(n_agents, dim) if fdi else 0)
 
 
-def encode_estimate(robot_id: int, step: int, t: float, epoch: int, estimate: np.ndarray) -> bytes:
+_I64: Final = np.dtype("<i8")
+
+
+def _encode_estimate_fdi(fdi: EstimateFdi, n_agents: int, dim: int) -> dict[str, bytes]:
+    z = np.ascontiguousarray(fdi.z, dtype=_F64)
+    if z.shape != (n_agents,):
+        raise MessageError("shape", f"fdi.z must have {n_agents} values, got shape {z.shape}")
+    out = {"z": z.tobytes(), "excl": np.asarray(fdi.excl, dtype=_I64).reshape(-1, 2).tobytes()}
+    if fdi.fhat is not None:
+        fhat = np.ascontiguousarray(fdi.fhat, dtype=_F64)
+        if fhat.shape != (dim,):
+            raise MessageError("shape", f"fdi.fhat must have {dim} values, got shape {fhat.shape}")
+        out["fhat"] = fhat.tobytes()
+    return out
+
+
+def _decode_estimate_fdi(value: object, n_agents: int, dim: int) -> EstimateFdi:
+    """An estimate's ``fdi`` field, checked: z finite and >= 0, exclusions of robots 1..N at steps >= 0."""
+    if type(value) is not dict or not {"z", "excl"} <= value.keys() <= {"z", "excl", "fhat"}:
+        raise MessageError("field", f"fdi: expected a map of z, excl and optionally fhat, got {_describe(value)}")
+    z, excl, fhat = value["z"], value["excl"], value.get("fhat")
+    if type(z) is not bytes or type(excl) is not bytes or (fhat is not None and type(fhat) is not bytes):
+        raise MessageError("field", "fdi: z, excl and fhat must be bin")
+    if len(z) != 8 * n_agents:
+        raise MessageError("shape", f"fdi.z has {len(z)} bytes, expected {8 * n_agents}")
+    if len(excl) % 16 or len(excl) > 16 * n_agents:
+        raise MessageError("shape", f"fdi.excl has {len(excl)} bytes, not pairs of int64 for at most N robots")
+    zs = np.frombuffer(z, dtype=_F64)
+    if not (np.isfinite(zs).all() and (zs >= 0).all()):
+        raise MessageError("nonfinite", "fdi.z must hold finite values >= 0")
+    pairs = np.frombuffer(excl, dtype=_I64).reshape(-1, 2)
+    if pairs.size and not ((pairs[:, 0] >= 1).all() and (pairs[:, 0] <= n_agents).all()):
+        raise MessageError("id_range", f"fdi.excl names a robot outside 1..{n_agents}")
+    if pairs.size and ((pairs[:, 1] < 0).any() or np.unique(pairs[:, 0]).size != pairs.shape[0]):
+        raise MessageError("field", "fdi.excl: steps must be >= 0 and each robot named once")
+    comp = None
+    if fhat is not None:
+        if len(fhat) != 8 * dim:
+            raise MessageError("shape", f"fdi.fhat has {len(fhat)} bytes, expected {8 * dim}")
+        comp = np.frombuffer(fhat, dtype=_F64)
+        if not np.isfinite(comp).all():
+            raise MessageError("nonfinite", "fdi.fhat contains NaN or inf")
+    return EstimateFdi(zs, tuple((int(a), int(b)) for a, b in pairs.tolist()), comp)
+
+
+def encode_estimate(robot_id: int, step: int, t: float, epoch: int, estimate: np.ndarray,
+                    fdi: EstimateFdi | None = None) -> bytes:
     """Encode robot `robot_id`'s estimate of all N agents.
 
     Parameters
@@ -353,6 +442,8 @@ def encode_estimate(robot_id: int, step: int, t: float, epoch: int, estimate: np
         Topology epoch, >= 0.
     estimate : numpy.ndarray
         Shape (N, n), converted to float64.
+    fdi : EstimateFdi, optional
+        The sender's FDI state (a run with fault detection on).
 
     Returns
     -------
@@ -381,6 +472,9 @@ def encode_estimate(robot_id: int, step: int, t: float, epoch: int, estimate: np
     }
     if not np.isfinite(arr).all():
         raise MessageError("nonfinite", "estimate contains NaN or inf")
+    if fdi is not None:
+        msg["fdi"] = _encode_estimate_fdi(fdi, n_agents, dim)
+        _decode_estimate_fdi(msg["fdi"], n_agents, dim)  # never emit what a receiver rejects
     return msgpack.packb(msg, use_bin_type=True)
 
 
@@ -461,7 +555,8 @@ def decode_estimate(
     # (a false rejection, and a RuntimeWarning).
     if not np.isfinite(arr).all():
         raise MessageError("nonfinite", "estimate contains NaN or inf")
-    return Estimate(id=rid, step=step, t=t, epoch=epoch, array=arr)
+    fdi = _decode_estimate_fdi(obj["fdi"], n_agents, dim) if "fdi" in obj else None
+    return Estimate(id=rid, step=step, t=t, epoch=epoch, array=arr, fdi=fdi)
 
 
 # ---------------------------------------------------------------------------
@@ -544,6 +639,31 @@ def _validate_estimate(obj: dict[str, Any], n_agents: int | None) -> None:
         raise MessageError("shape", f"data has {len(data)} bytes for shape {shape}")
     if not np.isfinite(np.frombuffer(data, dtype=_F64)).all():
         raise MessageError("nonfinite", "estimate contains NaN or inf")
+    if "fdi" in obj:
+        _decode_estimate_fdi(obj["fdi"], shape[0], shape[1])
+
+
+def _validate_fdi(obj: dict[str, Any], n_agents: int | None) -> None:
+    _validate_stamp(obj)
+    if obj["event"] not in FDI_EVENTS:
+        raise MessageError("field", f"event: expected one of {FDI_EVENTS}, got {_describe(obj['event'])}")
+    _robot("target", obj["target"], n_agents)
+    for name in ("z", "residual"):
+        obj[name] = _float(name, obj[name])
+        if obj[name] < 0:
+            raise MessageError("field", f"{name}: expected >= 0, got {obj[name]!r}")
+    if "fhat" in obj:
+        obj["fhat"] = _floats("fhat", obj["fhat"])
+
+
+def _validate_status_fdi(value: object, n_agents: int | None) -> dict[str, Any]:
+    if type(value) is not dict or value.keys() != {"isolated", "excluded", "fhat"}:
+        raise MessageError("field", f"fdi: expected {{'isolated', 'excluded', 'fhat'}}, got {_describe(value)}")
+    out: dict[str, Any] = {}
+    for name in ("isolated", "excluded"):
+        out[name] = [_robot(f"fdi.{name}[{k}]", j, n_agents) for k, j in enumerate(_list(f"fdi.{name}", value[name]))]
+    out["fhat"] = None if value["fhat"] is None else _floats("fdi.fhat", value["fhat"])
+    return out
 
 
 def _validate_stamp(obj: dict[str, Any]) -> None:
@@ -684,6 +804,8 @@ def _validate_status(obj: dict[str, Any], n_agents: int | None) -> None:
         if type(lat) is not dict or lat.keys() != _LATENCY_KEYS:
             raise MessageError("field", f"latency_us: expected {{'p50', 'p99'}}, got {_describe(lat)}")
         obj["latency_us"] = {q: _float(f"latency_us.{q}", lat[q]) for q in sorted(_LATENCY_KEYS)}
+    if "fdi" in obj:
+        obj["fdi"] = _validate_status_fdi(obj["fdi"], n_agents)
     rejected = counters["rejected"]
     if type(rejected) is not dict:
         raise MessageError("field", f"counters.rejected: expected map, got {_describe(rejected)}")
@@ -744,6 +866,8 @@ def _validate(obj: dict[str, Any], kind: str, n_agents: int | None) -> None:
         _validate_control(obj)
     elif kind == "truth":
         _validate_truth(obj, n_agents)
+    elif kind == "fdi":
+        _validate_fdi(obj, n_agents)
     else:
         _validate_status(obj, n_agents)
 
@@ -985,6 +1109,18 @@ def encode_truth(step: int, t: float, positions: np.ndarray, theta: np.ndarray) 
                           "theta": th.tobytes()}, use_bin_type=True)
 
 
+def encode_fdi(robot_id: int, step: int, t: float, event: str, target: int, z: float, residual: float,
+               fhat: Sequence[float] | np.ndarray | None = None) -> bytes:
+    """Encode one FDI event of robot `robot_id` (``agents.fdi.FdiEvent``) for ``<ns>/agent/<i>/fdi``."""
+    rid, k, tt = _stamp(robot_id, step, t)
+    msg: dict[str, Any] = {"v": SCHEMA_VERSION, "kind": "fdi", "id": rid, "step": k, "t": tt, "event": event,
+                           "target": _index(target, "target"), "z": _num(z, "z"),
+                           "residual": _num(residual, "residual")}
+    if fhat is not None and len(fhat):
+        msg["fhat"] = _vector("fhat", fhat)
+    return _pack(msg)
+
+
 def encode_status(
     robot_id: int,
     neighbours: Iterable[int],
@@ -992,11 +1128,12 @@ def encode_status(
     last_step: int | None,
     counters: Mapping[str, Any],
     latency_us: Mapping[str, float] | None = None,
+    fdi: Mapping[str, Any] | None = None,
 ) -> bytes:
     """Encode robot `robot_id`'s status reply.
 
     ``counters`` = ``{"received": int, "rejected": {reason: int}, "stale": int,
-    "missing": int}``.
+    "missing": int}``; ``fdi`` = ``{"isolated": [ids], "excluded": [ids], "fhat": [floats] | None}``.
     """
     norm: dict[Any, Any] = {}
     for key, value in counters.items():
@@ -1017,4 +1154,8 @@ def encode_status(
     }
     if latency_us is not None:
         msg["latency_us"] = {q: float(v) for q, v in latency_us.items()}
+    if fdi is not None:
+        msg["fdi"] = {"isolated": [_index(j, "fdi.isolated") for j in fdi["isolated"]],
+                      "excluded": [_index(j, "fdi.excluded") for j in fdi["excluded"]],
+                      "fhat": None if fdi.get("fhat") is None else [float(v) for v in fdi["fhat"]]}
     return _pack(msg)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import tomllib
 import warnings
 from dataclasses import dataclass, field
@@ -23,6 +24,8 @@ from typing import Any, Literal
 import numpy as np
 
 from agents.controller import Desired, Gains
+from agents.fdi import ACTIONS as FDI_ACTIONS
+from agents.fdi import FdiParams, default_horizon, diameter_steps
 from agents.references import (
     CentroidPath,
     CirclePath,
@@ -108,6 +111,8 @@ class Scenario:
     position_std: float
     actuator_faults: tuple[ActuatorFault, ...] = ()
     world: WorldSpec = field(default_factory=WorldSpec)
+    #: Fault detection and isolation (``[fdi]``); None: off.
+    fdi: FdiParams | None = None
     source: str = "<memory>"
     raw: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
     #: The TOML text it was parsed from ("" when built from a document).
@@ -127,6 +132,28 @@ class Scenario:
 
     def desired(self, t: float | FloatArray) -> Desired:
         return desired(self.centroid, self.formation, t)
+
+    def desired_team(self, t: float | FloatArray, excluded: frozenset[int] | set[int]) -> Desired:
+        """The desired tasks with the robots ``excluded`` (0-based) out of the team: the centroid path
+        as it is, the formation re-planned over the others (:meth:`OffsetFormation.for_team`); their
+        offsets are 0."""
+        if not excluded:
+            return self.desired(t)
+        team = np.ones(self.n_agents, dtype=bool)
+        team[sorted(excluded)] = False
+        return desired(self.centroid, self.formation.for_team(team), t)
+
+    def with_fdi(self, action: str) -> Scenario:
+        """The same scenario with fault detection on and ``[fdi] action`` set (the table's other keys, or
+        their defaults, kept): what ``--fdi ACTION`` runs. Its text is the document written out."""
+        if action not in FDI_ACTIONS:
+            raise ScenarioError(f"fdi action must be one of {', '.join(FDI_ACTIONS)}; got {action!r}")
+        doc = dict(self.raw)
+        table = dict(doc.get("fdi", {})) if isinstance(doc.get("fdi"), dict) else {}
+        table["action"] = action
+        doc["fdi"] = table
+        out = parse(doc, self.source, self.world.robot)
+        return dataclasses.replace(out, text=dumps(doc))
 
     def measured(self, x: FloatArray, step: int) -> FloatArray:
         """What every robot's localization reports at ``step`` (:func:`world.sensing.measured_positions`)."""
@@ -377,6 +404,7 @@ def _centroid(t: _Table, dim: int) -> CentroidPath:
 
 def _formation(t: _Table, n_agents: int, dim: int) -> Formation:
     kind = t.get("kind", kind=str)
+    radius = None
     if kind == "offsets":
         offsets = t.get("offsets", kind=list)
         try:
@@ -391,13 +419,14 @@ def _formation(t: _Table, n_agents: int, dim: int) -> Formation:
     elif kind == "circle":
         if dim < 2:
             raise t.err("kind", f"'circle' needs dim >= 2; got dim = {dim}")
-        base = circle_offsets(n_agents, t.number("radius", positive=True), dim)
+        radius = t.number("radius", positive=True)
+        base = circle_offsets(n_agents, radius, dim)
     else:
         raise t.err("kind", f"must be 'offsets' or 'circle'; got {kind!r}")
     rot = t.number("rotation_rate", 0.0)
     if rot != 0.0 and dim < 2:
         raise t.err("rotation_rate", "needs dim >= 2")
-    formation = OffsetFormation(base, rot, t.number("scale_rate", 0.0))
+    formation = OffsetFormation(base, rot, t.number("scale_rate", 0.0), circle_radius=radius)
     t.done()
     return formation
 
@@ -488,6 +517,49 @@ def _actuator_fault(ft: _Table, n_agents: int, dim: int) -> ActuatorFault:
         raise ft.err("kind", f"must be 'stuck' or 'bias'; got {kind!r}")
     ft.done()
     return ActuatorFault(agent, start, end, kind, bias)
+
+
+def fdi_defaults(dt: float, schedule: Schedule, gains: Gains, position_std: float) -> dict[str, Any]:
+    """The ``[fdi]`` keys a scenario leaves out (``docs/equations.md``, "Fault detection and isolation").
+
+    The thresholds stand above the filtered residual's floor under the
+    measurement noise: the own block carries the correction ``ko (y - x^)``,
+    whose white noise of std ``position_std`` per coordinate a filter of time
+    constant tau leaves at ``ko std sqrt(n dt / (2 tau))``; the other blocks see it only through the
+    consensus, damped by the graph.
+    """
+    tau = 1.0
+    noise = gains.ko * position_std * math.sqrt(dt / (2 * tau))
+    return {
+        "action": "report", "filter": tau,
+        "threshold_own": max(0.01, 12.0 * noise), "threshold_other": max(0.005, 6.0 * noise),
+        "persistence": max(1, int(round(0.5 / dt))), "dominance": 2.0, "arm_after": 20.0, "give_up": 5.0,
+        "compensation_gain": 1.0, "max_compensation": 0.3, "horizon": default_horizon(schedule),
+    }
+
+
+def _fdi(t: _Table, dt: float, schedule: Schedule, gains: Gains, position_std: float) -> FdiParams:
+    d = fdi_defaults(dt, schedule, gains, position_std)
+    action = t.get("action", d["action"], str)
+    if action not in FDI_ACTIONS:
+        raise t.err("action", f"must be one of {', '.join(repr(a) for a in FDI_ACTIONS)}; got {action!r}")
+    values: dict[str, Any] = {"action": action}
+    for key in ("filter", "threshold_own", "threshold_other", "compensation_gain", "max_compensation"):
+        values[key] = t.number(key, d[key], positive=True)
+    for key in ("arm_after", "give_up"):
+        values[key] = t.number(key, d[key], nonneg=True)
+    values["dominance"] = t.number("dominance", d["dominance"])
+    if values["dominance"] < 1:
+        raise t.err("dominance", f"must be >= 1; got {values['dominance']:g}")
+    for key in ("persistence", "horizon"):
+        values[key] = _int(t, key, d[key])
+        if values[key] < 1:
+            raise t.err(key, f"must be an integer >= 1; got {values[key]}")
+    if values["horizon"] < diameter_steps(schedule):
+        raise t.err("horizon", f"({values['horizon']} steps) must be at least the graph's diameter "
+                               f"({diameter_steps(schedule)} hops): an exclusion must reach every robot first")
+    t.done()
+    return FdiParams(**values)
 
 
 #: The tables of a scenario that schedule faults, in the order they are parsed.
@@ -589,17 +661,18 @@ def parse(data: dict[str, Any], source: str = "<memory>", robot: str | None = No
         if world.avoidance_on:
             raise w.err("avoidance", f"needs dim = 2 (the range sensor is planar); got dim = {dim}")
     w.done()
-    top.done()
 
     try:
         schedule = Schedule(graph, tuple(switches), tuple(faults), tuple(crashes))
     except GraphError as exc:
         raise ScenarioError(f"{source}: {exc}") from exc
+    fdi = _fdi(top.sub("fdi"), dt, schedule, gains, position_std) if "fdi" in data else None
+    top.done()
     scenario = Scenario(
         name=name, n_agents=n_agents, dim=dim, duration=duration, dt=dt, seed=seed,
         tolerance=tolerance, gains=gains, schedule=schedule, centroid=centroid,
         formation=formation, initial_positions=positions, initial_estimates=estimates,
-        position_std=position_std, actuator_faults=tuple(actuator), world=world,
+        position_std=position_std, actuator_faults=tuple(actuator), world=world, fdi=fdi,
         source=source, raw=data,
     )
     for msg in scenario.check_topologies():

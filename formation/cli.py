@@ -18,9 +18,15 @@ from experiment.scenario import Scenario, ScenarioError, TopologyWarning, descri
 from topology.graph import ko_bound, satisfies_bound
 
 SCENARIO = click.argument("scenario", required=False, default="paper")
+FDI_ACTIONS = ("report", "exclude", "accommodate")
+FDI_OPTION = click.option(
+    "--fdi", type=click.Choice(FDI_ACTIONS), default=None,
+    help="Fault detection and isolation in every robot, with this action (report: events only; exclude: the "
+         "team drops the faulty robot and re-plans its formation; accommodate: a faulty robot compensates its "
+         "own fault, one that cannot is excluded), from the scenario's [fdi] table or its defaults.")
 
 
-def _load(spec: str, robot: str | None = None) -> Scenario:
+def _load(spec: str, robot: str | None = None, fdi: str | None = None) -> Scenario:
     def show(message, category, filename, lineno, file=None, line=None):  # noqa: ANN001
         click.secho(f"warning: {message}", fg="yellow", err=True)
 
@@ -29,7 +35,8 @@ def _load(spec: str, robot: str | None = None) -> Scenario:
         old = warnings.showwarning
         warnings.showwarning = show
         try:
-            return load(spec, robot=robot)
+            sc = load(spec, robot=robot)
+            return sc.with_fdi(fdi) if fdi is not None else sc
         except ScenarioError as exc:
             raise click.ClickException(str(exc)) from exc
         finally:
@@ -101,25 +108,35 @@ def check(scenario: str) -> None:
 @click.option("--out", "out", type=click.Path(path_type=Path), required=True,
               help="Output directory: created, or cleared if it holds an earlier sim or run.")
 @click.option("--centralized", is_flag=True, help="Run the centralized baseline (7)-(8) instead.")
+@FDI_OPTION
 @click.option("--no-figures", is_flag=True, help="Skip the PNG figures.")
-def sim(scenario: str, out: Path, centralized: bool, no_figures: bool) -> None:
+def sim(scenario: str, out: Path, centralized: bool, fdi: str | None, no_figures: bool) -> None:
     """Run the reference simulator; write summary.json, trace.npz and the figures."""
     from formation.progress import Progress
     from formation.results import draw_figures, write_json
-    from formation.sim import run
+    from formation.sim import run_fdi
 
-    sc = _load(scenario)
+    sc = _load(scenario, fdi=fdi)
+    if centralized and sc.fdi is not None:
+        raise click.UsageError("--centralized runs no observer, so there is nothing to detect faults with; "
+                               "drop --fdi (or the scenario's [fdi] table)")
     _prepare(out, sc)
     try:
         with Progress(f"sim {sc.name}", sc.n_steps) as bar:
-            trace, summ = run(sc, centralized=centralized, progress=bar.update)
+            trace, summ, detector = run_fdi(sc, centralized=centralized, progress=bar.update)
     except KeyboardInterrupt:
         click.echo(f"interrupted after {bar.done} of {sc.n_steps} steps: nothing written", err=True)
         sys.exit(130)
     trace.save(out / "trace.npz")
     write_json(out / "summary.json", summ)
+    events = None
+    if detector is not None:
+        from formation.detection import write_fdi_jsonl
+
+        events = detector.events
+        write_fdi_jsonl(out / "fdi.jsonl", sc, events)
     if not no_figures:
-        draw_figures(trace, out, sc, sc.tolerance)
+        draw_figures(trace, out, sc, sc.tolerance, events)
     _print_summary(summ, out, figures=not no_figures)
 
 
@@ -136,8 +153,27 @@ def _print_summary(summ: dict, out: Path, figures: bool) -> None:
                f"centroid {err(f['centroid_error'])}, formation {err(f['formation_error'])}")
     click.echo(f"settled below {summ['tolerance']:g} m: estimation {fmt(s['estimation'])}, "
                f"centroid {fmt(s['centroid'])}, formation {fmt(s['formation'])}")
+    if summ.get("fdi") is not None:
+        click.echo(_fdi_line(summ["fdi"], summ["dt"]))
     what = "summary.json, trace.npz and figures" if figures else "summary.json and trace.npz"
     click.echo(f"wrote {what} to {out} ({summ['wall_time']:.2f} s)")
+
+
+def _fdi_line(fdi: dict, dt: float) -> str:
+    """``fdi (exclude): robot 3 isolated by 1, 2, 4, 5 (first at 19.6 s); robot 3 excluded from 20.4 s``."""
+    by: dict[int, list[int]] = {}
+    first: dict[int, int] = {}
+    for observer, target, step in fdi["isolations"]:
+        by.setdefault(target, []).append(observer)
+        first.setdefault(target, step)
+    parts = [f"robot {t} isolated by {', '.join(map(str, sorted(set(o))))} (first at {first[t] * dt:.2f} s)"
+             for t, o in sorted(by.items())] or ["nobody isolated"]
+    parts += [f"robot {t} excluded from {s * dt:.2f} s" for t, s in fdi["excluded"].items()]
+    parts += [f"robot {t} recovered" for t in fdi["recovered"]]
+    parts += [f"robot {r} compensates {', '.join(f'{v:.4f}' for v in c)} m/s" for r, c in fdi["compensation"].items()]
+    if fdi["false_isolations"]:
+        parts.append(f"{len(fdi['false_isolations'])} isolation(s) no actuator fault explains")
+    return f"fdi ({fdi['action']}): " + "; ".join(parts)
 
 
 @main.command()
@@ -238,11 +274,12 @@ def export(run_dir: Path, out: Path | None, png: Path | None) -> None:
 @click.option("--foxglove", "foxglove", default=None, metavar="[HOST:]PORT", is_flag=False,
               flag_value="127.0.0.1:8765",
               help="Serve a live Foxglove WebSocket view of the run (default 127.0.0.1:8765 when given alone).")
+@FDI_OPTION
 @click.option("--no-figures", is_flag=True, help="Skip the PNG figures.")
 @zenoh_options
 def run_cmd(scenario: str, out: Path, clock: str, robot: str | None, step_timeout: float,
             max_age: float | None, startup_timeout: float, links: str, restart: str, max_restarts: int,
-            spawn: str, log_file: str | None, foxglove: str | None, no_figures: bool,
+            spawn: str, log_file: str | None, foxglove: str | None, fdi: str | None, no_figures: bool,
             **net_kwargs: object) -> None:
     """Run SCENARIO as a distributed system: a world process and one process per robot over Zenoh."""
     from bus.node import tee_stderr
@@ -252,10 +289,10 @@ def run_cmd(scenario: str, out: Path, clock: str, robot: str | None, step_timeou
     from formation.progress import Progress
     from formation.results import OutDirError
 
-    _load(scenario, robot)  # report scenario errors and topology warnings before spawning anything
+    _load(scenario, robot, fdi)  # report scenario errors and topology warnings before spawning anything
     opts = RunOptions(clock=clock, robot=robot, step_timeout=step_timeout, startup_timeout=startup_timeout,
                       max_age=max_age, figures=not no_figures, links=links, restart=restart,
-                      max_restarts=max_restarts, spawn=spawn, foxglove=_host_port(foxglove))
+                      max_restarts=max_restarts, spawn=spawn, foxglove=_host_port(foxglove), fdi=fdi)
     bar = Progress(f"run ({clock} clock)")
 
     def progress(done: int, total: int) -> None:

@@ -35,7 +35,7 @@ from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 
-from agents.tasks import positions_of_tasks  # noqa: E402
+from formation.metrics import desired_positions, task_deviations  # noqa: E402
 from formation.sim import Trace  # noqa: E402
 
 # Fig. 2 draws one row per robot; past this many robots only the first ones are drawn.
@@ -76,8 +76,9 @@ def _line_kw(points: int) -> dict[str, Any]:
 
 
 def _desired_positions(trace: Trace) -> np.ndarray:
-    """(K+1, N, n): every robot's desired place, sigma1_d plus the mean-free offsets of sigma2_d."""
-    return positions_of_tasks(trace.sigma1_d, trace.sigma2_d)
+    """(K+1, N, n): every robot's desired place, sigma1_d plus the mean-free offsets of sigma2_d
+    (NaN for a robot excluded from the team)."""
+    return desired_positions(trace.sigma1_d, trace.sigma2_d, trace.team)
 
 
 def _snapshot_steps(trace: Trace) -> list[int]:
@@ -320,8 +321,7 @@ def _pair_style(pairs: int, dim: int, j: int, c: int) -> dict[str, Any]:
 def build_fig4_task_errors(trace: Trace, *, windows: Sequence[Window] = ()) -> Figure:
     r"""Components of :math:`\tilde\sigma_1` and :math:`\tilde\sigma_2` over time (Fig. 4), windows shaded."""
     n_agents, dim = trace.x.shape[1], trace.x.shape[2]
-    s1 = trace.sigma1_d - trace.x.mean(axis=1)
-    s2 = trace.sigma2_d - np.diff(trace.x, axis=1)  # (K+1, N-1, n)
+    s1, s2 = task_deviations(trace.x, trace.sigma1_d, trace.sigma2_d, trace.team)  # (K+1, n), (K+1, N-1, n)
     kw = _line_kw(len(trace.t))
     fig = Figure(figsize=(9.5, 6), layout="constrained")
     a1, a2 = fig.subplots(2, 1, sharex=True)
@@ -406,3 +406,72 @@ def draw_all(trace: Trace, out: str | Path, tolerance: float | None = None, *,
     fig4_task_errors(trace, paths[2], windows=windows)
     error_norms(trace, paths[3], tolerance, windows=windows)
     return paths
+
+
+# --------------------------------------------------------------------------- Fig. 5 (fault detection)
+#: Fig. 5 draws every robot up to this many; beyond, the robots someone isolated (at most FIG5_MAX_PANELS).
+FIG5_ALL_ROBOTS = 6
+FIG5_MAX_PANELS = 8
+_EVENT_MARKERS = {"isolated": ("v", "k"), "excluded": ("X", "tab:red"), "compensating": ("P", "tab:green"),
+                  "recovered": ("o", "tab:blue")}
+
+
+def build_fig5_residuals(trace: Trace, params: Any, events: Sequence[Any] = (), *,
+                         windows: Sequence[Window] = ()) -> Figure:
+    """For each target robot, every observer's z of it over time (``agents.fdi``): the threshold at z = 1,
+    fault windows shaded, each observer's isolations (and exclusions, compensations, recoveries) marked."""
+    if trace.fdi_z is None:
+        raise ValueError("the trace holds no fault-detection residuals (the run had no [fdi])")
+    th, z = _estimates_z(trace)
+    n_agents = z.shape[1]
+    isolated = sorted({e.target for e in events if e.event == "isolated"})
+    if n_agents <= FIG5_ALL_ROBOTS:
+        targets = list(range(1, n_agents + 1))
+    elif isolated:
+        targets = isolated[:FIG5_MAX_PANELS]
+    else:  # nobody isolated: the robots whose residual came closest
+        targets = (np.argsort(-np.nanmax(z, axis=(0, 1)))[:3] + 1).tolist()
+    fig = Figure(figsize=(9.5, 1.7 * len(targets) + 1.0), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(len(targets), 1, sharex=True, squeeze=False)[:, 0])
+    cmap = matplotlib.colormaps["tab10" if n_agents <= 10 else "tab20"]
+    kw = _line_kw(len(th))
+    shade_handles: list[Artist] = []
+    for ax, target in zip(axes, targets, strict=True):
+        for i in range(n_agents):
+            own = i == target - 1
+            ax.plot(th, np.maximum(z[:, i, target - 1], 1e-3), color=cmap(i % cmap.N), lw=1.4 if own else 0.8,
+                    ls="-" if own else "--", label=f"robot {i + 1}" + (" (own)" if own else ""), **kw)
+        ax.axhline(1.0, color="k", lw=0.8, ls=":")
+        for e in events:
+            if e.target == target and e.event in _EVENT_MARKERS:
+                marker, colour = _EVENT_MARKERS[e.event]
+                ax.plot([trace.t[min(e.step, len(trace.t) - 1)]], [max(e.z, 1e-3)], marker, color=colour,
+                        mec=cmap((e.observer - 1) % cmap.N), mew=1.2, ms=7, ls="none")
+        ax.set_yscale("log")
+        ax.set_ylabel(f"z of robot {target}")
+        ax.grid(True, which="both", alpha=0.3)
+        shade_handles = _shade(ax, trace, windows)
+    axes[-1].set_xlabel("t [s]")
+    handles, _ = axes[0].get_legend_handles_labels()
+    marks = [Line2D([], [], ls="none", marker=m, color=c, label=name) for name, (m, c) in _EVENT_MARKERS.items()
+             if any(e.event == name for e in events)]
+    extra = [Line2D([], [], color="k", lw=0.8, ls=":", label="threshold (z = 1)")]
+    axes[0].legend(handles=handles + extra + marks + shade_handles, fontsize=7, loc="upper left",
+                   bbox_to_anchor=(1.01, 1.0))
+    fig.suptitle(f"Fig. 5: fault-detection residuals, z = |filtered residual| / threshold "
+                 f"(own {params.threshold_own:g}, others {params.threshold_other:g} m/s; "
+                 f"armed after {params.arm_after:g} s; action {params.action})", fontsize=9)
+    return fig
+
+
+def _estimates_z(trace: Trace) -> tuple[np.ndarray, np.ndarray]:
+    m = min(len(trace.fdi_z), len(np.atleast_1d(trace.xhat_step)))
+    steps = np.clip(np.asarray(np.atleast_1d(trace.xhat_step)[:m], dtype=np.int64), 0, len(trace.t) - 1)
+    return trace.t[steps], trace.fdi_z[:m]
+
+
+def fig5_residuals(trace: Trace, path: str | Path, params: Any, events: Sequence[Any] = (), *,
+                   windows: Sequence[Window] = ()) -> Path:
+    """Save :func:`build_fig5_residuals` as PNG; returns the path."""
+    _save(build_fig5_residuals(trace, params, events, windows=windows), path)
+    return Path(path)

@@ -127,10 +127,10 @@ from google.protobuf.descriptor import FieldDescriptor
 from google.protobuf.message import DecodeError, Message
 from mcap.reader import make_reader
 
-from agents.tasks import positions_of_tasks
 from bus import wire
 from bus.recording import read_recording
 from experiment.scenario import Scenario
+from formation.metrics import desired_positions as metrics_desired_positions
 from formation.results import OutDirError, load_dir_scenario, read_json
 from formation.sim import Trace
 from topology.schedule import LinkState
@@ -353,7 +353,7 @@ def _json_bytes(doc: dict[str, Any]) -> bytes:
 
 def desired_positions(trace: Trace) -> np.ndarray:
     """(K+1, N, n): the desired place of every robot, sigma1_d plus the mean-free offsets of sigma2_d."""
-    return positions_of_tasks(trace.sigma1_d, trace.sigma2_d)
+    return metrics_desired_positions(trace.sigma1_d, trace.sigma2_d, trace.team)
 
 
 def errors_json(t: float, estimation: float, centroid: float, formation: float) -> bytes:

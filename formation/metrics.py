@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from agents.controller import Desired
-from agents.tasks import FloatArray
+from agents.tasks import FloatArray, positions_of_tasks
 
 
 def estimation_error(x: FloatArray, xhat: FloatArray) -> FloatArray:
@@ -33,6 +33,99 @@ def centroid_error(x: FloatArray, des: Desired) -> FloatArray:
 def formation_error(x: FloatArray, des: Desired) -> FloatArray:
     r""":math:`\|\sigma_{2,d} - \sigma_2(x)\|` in :math:`\mathbb{R}^{(N-1)n}`, (T,)."""
     return np.sqrt(((des.sigma2 - np.diff(x, axis=1)) ** 2).sum(axis=(1, 2)))
+
+
+def team_from_exclusions(n_steps: int, n_agents: int, excluded: dict[int, int]) -> np.ndarray | None:
+    """(K+1, N) bool: who is in the team at each step, from ``{robot (1-based): step its exclusion took
+    effect}``; None when nobody was excluded (everyone, always)."""
+    if not excluded:
+        return None
+    team = np.ones((n_steps + 1, n_agents), dtype=bool)
+    for robot, step in excluded.items():
+        team[max(step, 0):, robot - 1] = False
+    return team
+
+
+def team_segments(team: np.ndarray | None, steps: int) -> list[tuple[int, int, np.ndarray | None]]:
+    """``(start, end, members)`` of every run of steps with the same team (members None: everyone)."""
+    if team is None:
+        return [(0, steps, None)]
+    team = team[:steps]
+    change = np.flatnonzero((team[1:] != team[:-1]).any(axis=1)) + 1
+    bounds = [0, *change.tolist(), steps]
+    return [(a, b, team[a]) for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]
+
+
+def team_sigma2(p: FloatArray, members: np.ndarray | None) -> FloatArray:
+    """Consecutive differences of positions ``p`` (T, N, n) over the team's robots in id order,
+    padded with NaN to N-1 rows: the formation task of the team."""
+    if members is None or members.all():
+        return np.diff(p, axis=1)
+    out = np.full((p.shape[0], p.shape[1] - 1, p.shape[2]), np.nan)
+    part = np.diff(p[:, members], axis=1)
+    out[:, : part.shape[1]] = part
+    return out
+
+
+def desired_positions(sigma1_d: FloatArray, sigma2_d: FloatArray, team: np.ndarray | None = None) -> FloatArray:
+    """(T, N, n): every robot's desired place, sigma1_d plus the mean-free offsets of sigma2_d; with a team
+    (``sigma2_d`` then the team's, :func:`team_sigma2`), the team's places and NaN for the robots out of it."""
+    if team is None:
+        return positions_of_tasks(sigma1_d, sigma2_d)
+    out = np.full(sigma2_d.shape[:1] + (sigma2_d.shape[1] + 1, sigma2_d.shape[2]), np.nan)
+    for a, b, members in team_segments(team, sigma2_d.shape[0]):
+        if members is None:
+            out[a:b] = positions_of_tasks(sigma1_d[a:b], sigma2_d[a:b])
+        elif members.any():
+            m = int(members.sum())
+            out[a:b, members] = positions_of_tasks(sigma1_d[a:b], sigma2_d[a:b, : m - 1])
+    return out
+
+
+def task_deviations(x: FloatArray, sigma1_d: FloatArray, sigma2_d: FloatArray,
+                    team: np.ndarray | None = None) -> tuple[FloatArray, FloatArray]:
+    r"""The task errors :math:`\tilde\sigma_1` (T, n) and :math:`\tilde\sigma_2` (T, N-1, n) on true
+    positions, over the team (``team``; :math:`\tilde\sigma_2` NaN-padded when robots are out of it)."""
+    s1 = np.empty_like(sigma1_d)
+    s2 = np.empty_like(sigma2_d)
+    for a, b, members in team_segments(team, x.shape[0]):
+        if members is not None and not members.any():
+            s1[a:b] = s2[a:b] = np.nan
+            continue
+        xt = x[a:b] if members is None else x[a:b][:, members]
+        s1[a:b] = sigma1_d[a:b] - xt.mean(axis=1)
+        s2[a:b] = sigma2_d[a:b] - team_sigma2(x[a:b], members)
+    return s1, s2
+
+
+def team_errors(x: FloatArray, xhat: FloatArray, sigma1_d: FloatArray, sigma2_d: FloatArray,
+                team: np.ndarray | None) -> dict[str, FloatArray]:
+    """The three error series over the team: the robots not excluded at each step.
+
+    With nobody excluded, :func:`estimation_error`, :func:`centroid_error` and
+    :func:`formation_error` exactly. With exclusions, the estimation error is
+    the worst team robot's estimate of the team's robots, the centroid the
+    team's mean, the formation the team's consecutive differences against
+    ``sigma2_d`` (already the team's, NaN-padded: :func:`team_sigma2`).
+    """
+    steps = x.shape[0]
+    est, cen, form = np.empty(steps), np.empty(steps), np.empty(steps)
+    for a, b, members in team_segments(team, steps):
+        if members is None:
+            est[a:b] = estimation_error(x[a:b], xhat[a:b])
+            cen[a:b] = np.linalg.norm(sigma1_d[a:b] - x[a:b].mean(axis=1), axis=-1)
+            form[a:b] = np.sqrt(((sigma2_d[a:b] - np.diff(x[a:b], axis=1)) ** 2).sum(axis=(1, 2)))
+            continue
+        if not members.any():
+            est[a:b] = cen[a:b] = form[a:b] = np.nan
+            continue
+        xt = x[a:b][:, members]
+        est[a:b] = estimation_error(xt, xhat[a:b][:, members][:, :, members])
+        cen[a:b] = np.linalg.norm(sigma1_d[a:b] - xt.mean(axis=1), axis=-1)
+        m = int(members.sum())
+        dev = sigma2_d[a:b, : m - 1] - np.diff(xt, axis=1)
+        form[a:b] = np.sqrt((dev**2).sum(axis=(1, 2)))
+    return {"estimation_error": est, "centroid_error": cen, "formation_error": form}
 
 
 def settling_time(t: FloatArray, err: FloatArray, tolerance: float) -> float | None:

@@ -98,6 +98,7 @@ class RunOptions:
     max_restarts: int = 3
     spawn: Literal["local", "none"] = "local"
     foxglove: tuple[str, int] | None = None  # (host, port) of the live Foxglove WebSocket view
+    fdi: Literal["report", "exclude", "accommodate"] | None = None  # --fdi: the scenario with [fdi] action set
 
 
 @dataclass
@@ -167,6 +168,8 @@ class Orchestrator:
     def __init__(self, scenario_spec: str, out: Path, opts: RunOptions, net: NetOptions,
                  progress: Callable[[int, int], None] | None = None) -> None:
         sc = load(scenario_spec, robot=opts.robot)
+        if opts.fdi is not None:  # the children run the scenario written to DIR/scenario.toml (_begin)
+            sc = sc.with_fdi(opts.fdi)
         self.sc, self.out, self.opts, self.net = sc, Path(out), opts, net
         self.spec = scenario_spec if scenario_spec in BUILTIN else str(Path(scenario_spec).resolve())
         self.ns = net.namespace
@@ -316,12 +319,15 @@ class Orchestrator:
         # --spawn none: the processes (containers) write their own logs into DIR/logs, maybe already
         results.prepare_out_dir(self.out, keep=frozenset({"logs"}) if self.opts.spawn == "none" else frozenset())
         results.write_scenario(self.out, self.sc)
+        if self.opts.fdi is not None:
+            self.spec = str((self.out / "scenario.toml").resolve())
         self.run_info = {
             "state": "running", "scenario": self.sc.name, "clock": self.opts.clock, "robot": self.sc.world.robot,
             "namespace": self.ns, "links": self.opts.links, "n_agents": self.sc.n_agents,
             "n_steps": self.sc.n_steps, "started": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
             "command": sys.argv, "orchestrator_pid": os.getpid(), "restart_policy": self.opts.restart,
             "secure": os.path.abspath(self.net.secure) if self.net.secure is not None else None,
+            "fdi": self.sc.fdi.action if self.sc.fdi is not None else None,
         }
         results.write_json(self.out / "run.json", self.run_info)
         self._write_replay()

@@ -6,21 +6,39 @@ Floor 5 (the application).
 from __future__ import annotations
 
 from collections import Counter
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from agents.fdi import FdiEvent
 from bus import wire
 from bus.keys import parse_agent_key, truth_key
 from bus.recording import read_recording
 from experiment.scenario import Scenario
 from formation import metrics
-from formation.sim import Trace
+from formation.sim import Trace, team_desired_sigma2
+
+
+@dataclass
+class RecordedFdi:
+    """What the robots' fault detection left in a recording: their events and final compensations."""
+
+    events: list[FdiEvent] = field(default_factory=list)
+    compensation: dict[int, list[float]] = field(default_factory=dict)  # robot -> its newest fhat [m/s]
+
+    def excluded_steps(self) -> dict[int, int]:
+        """``{robot: the first step any robot excluded it}`` (the team of the error metrics)."""
+        out: dict[int, int] = {}
+        for e in self.events:
+            if e.event == "excluded" and e.step < out.get(e.target, e.step + 1):
+                out[e.target] = e.step
+        return dict(sorted(out.items()))
 
 
 def trace_from_recording(path: str | Path, scenario: Scenario, namespace: str, *,
-                         truncate: bool = False) -> tuple[Trace, dict[str, Any]]:
+                         truncate: bool = False) -> tuple[Trace, dict[str, Any], RecordedFdi | None]:
     """Rebuild a :class:`~formation.sim.Trace` from a recording.
 
     ``x[k]`` is the world's true state of step k; ``xhat[k, i]`` robot i's
@@ -34,6 +52,11 @@ def trace_from_recording(path: str | Path, scenario: Scenario, namespace: str, *
 
     With ``truncate`` the trace ends at ``last_step`` (at least step 0): what
     an interrupted run's recording holds, without steps it never reached.
+
+    With fault detection on (``[fdi]``), also every robot's z (carried by its
+    estimates: the estimate of step k holds the z of step k - 1), its FDI
+    events (``<ns>/agent/<i>/fdi``) and compensations; the errors are then over
+    the team (robots excluded from the step they were first excluded).
     """
     n, d, K = scenario.n_agents, scenario.dim, scenario.n_steps
     x = np.full((K + 1, n, d), np.nan)
@@ -42,6 +65,8 @@ def trace_from_recording(path: str | Path, scenario: Scenario, namespace: str, *
     truth = truth_key(namespace)
     steps = {i: SenderSteps() for i in range(1, n + 1)}
     last_step = -1
+    fdi = RecordedFdi() if scenario.fdi is not None else None
+    z = np.full((K + 1, n, n), np.nan) if fdi is not None else None
     reader = read_recording(path)
     for m in reader:
         if m.key == truth:
@@ -68,11 +93,27 @@ def trace_from_recording(path: str | Path, scenario: Scenario, namespace: str, *
                 if step <= K:
                     xhat[step, i - 1] = array
                     stats["estimate"] += 1
+            if fdi is not None and est.fdi is not None and accepted and 1 <= est.step <= K + 1:
+                z[est.step - 1, i - 1] = est.fdi.z
+                if est.fdi.fhat is not None:
+                    fdi.compensation[i] = est.fdi.fhat.tolist()
+        elif fdi is not None and m.key.endswith("/fdi"):
+            try:
+                _, i, _ = parse_agent_key(m.key)
+                msg = wire.decode(m.payload, kind="fdi", sender=i, n_agents=n)
+            except (ValueError, wire.MessageError):
+                stats["bad_fdi"] += 1
+                continue
+            fdi.events.append(FdiEvent(msg["step"], i, msg["event"], msg["target"], msg["z"], msg["residual"],
+                                       tuple(msg.get("fhat", ()))))
+            stats["fdi"] += 1
     stats["truncated"] = int(getattr(reader, "truncated", False))
     stats["last_step"] = last_step
     if truncate:
         end = max(last_step, 0) + 1
         x, xhat = x[:end], xhat[:end]
+        if z is not None:
+            z = z[:end]
     if np.isnan(x[0]).any():
         x[0] = scenario.initial_positions
     init = scenario.initial_estimate_array()
@@ -81,6 +122,9 @@ def trace_from_recording(path: str | Path, scenario: Scenario, namespace: str, *
             xhat[0, i] = init[i]
     _fill_forward(x)
     _fill_forward(xhat)
+    if z is not None:  # a step with no z (the last one, a slot a robot skipped) holds the one before
+        z[0][np.isnan(z[0])] = 0.0
+        _fill_forward(z)
     if scenario.schedule.crashes:  # a robot that was down has no estimate then (as in the simulator)
         for k in range(x.shape[0]):
             down = scenario.schedule.state_at(scenario.time(k)).down
@@ -88,14 +132,17 @@ def trace_from_recording(path: str | Path, scenario: Scenario, namespace: str, *
                 xhat[k, i - 1] = np.nan
     t = scenario.times()[: x.shape[0]]
     des = scenario.desired(t)
+    team = None
+    if fdi is not None:
+        fdi.events.sort(key=lambda e: (e.step, e.observer, e.target, e.event))
+        team = metrics.team_from_exclusions(t.size - 1, n, fdi.excluded_steps())
+    sigma2_d = des.sigma2 if team is None else team_desired_sigma2(scenario, t, team)
+    errors = metrics.team_errors(x, xhat, des.sigma1, sigma2_d, team)
     trace = Trace(
-        t=t, x=x, xhat=xhat, xhat_step=np.arange(t.size),
-        estimation_error=metrics.estimation_error(x, xhat),
-        centroid_error=metrics.centroid_error(x, des),
-        formation_error=metrics.formation_error(x, des),
-        sigma1_d=des.sigma1, sigma2_d=des.sigma2,
+        t=t, x=x, xhat=xhat, xhat_step=np.arange(t.size), **errors,
+        sigma1_d=des.sigma1, sigma2_d=sigma2_d, team=team, fdi_z=z,
     )
-    return trace, dict(stats)
+    return trace, dict(stats), fdi
 
 
 class SenderSteps:

@@ -34,11 +34,14 @@ __all__ = [
 #: The figure files (``formation.figures.FIGURES``, not imported here: matplotlib is
 #: large, and the orchestrator forks every process of a run from its own image).
 FIGURE_FILES = ("fig2_estimates.png", "fig3_paths.png", "fig4_task_errors.png", "errors.png")
+#: Drawn when the run had fault detection on (``formation.figures.fig5_residuals``).
+FDI_FIGURE = "fig5_residuals.png"
 
 #: Every name ``formation sim`` and ``formation run`` write into their directory.
 KNOWN_OUTPUTS = frozenset({
     "summary.json", "trace.npz", "status.json", "run.json", "recording.mcap", "scenario.toml", "logs",
-    "faults.jsonl", "replay.toml", "foxglove.mcap", "foxglove.mcap.tmp", *FIGURE_FILES,
+    "faults.jsonl", "fdi.jsonl", "replay.toml", "foxglove.mcap", "foxglove.mcap.tmp", *FIGURE_FILES,
+    FDI_FIGURE,
     # what write_json leaves if it is killed between writing and renaming
     "summary.json.tmp", "run.json.tmp", "status.json.tmp",
 })
@@ -118,11 +121,44 @@ def figure_windows(scenario: Scenario) -> list[tuple[float, float, str]]:
     return out
 
 
-def draw_figures(trace: Trace, out: Path, scenario: Scenario | None, tolerance: float | None) -> list[Path]:
+def write_fdi(out: Path, scenario: Scenario, events: list, compensation: dict[int, list[float]]) -> dict[str, Any]:
+    """``DIR/fdi.jsonl`` and the ``fdi`` entry of ``summary.json`` (:mod:`formation.detection`)."""
+    from formation.detection import fdi_summary, write_fdi_jsonl
+
+    write_fdi_jsonl(out / "fdi.jsonl", scenario, events)
+    return fdi_summary(scenario, events, compensation)
+
+
+def draw_figures(trace: Trace, out: Path, scenario: Scenario | None, tolerance: float | None,
+                 fdi_events: list | None = None) -> list[Path]:
     from formation import figures
 
     windows = figure_windows(scenario) if scenario is not None else []
-    return figures.draw_all(trace, out, tolerance, windows=windows)
+    paths = figures.draw_all(trace, out, tolerance, windows=windows)
+    if trace.fdi_z is not None and scenario is not None and scenario.fdi is not None:
+        if fdi_events is None:
+            fdi_events = read_fdi_jsonl(out / "fdi.jsonl")
+        paths.append(figures.fig5_residuals(trace, out / FDI_FIGURE, scenario.fdi, fdi_events, windows=windows))
+    return paths
+
+
+def read_fdi_jsonl(path: Path) -> list:
+    """The events of a ``fdi.jsonl`` (none when it is missing or unreadable: the figure then shows no marks)."""
+    from agents.fdi import FdiEvent
+
+    try:
+        lines = path.read_text().splitlines()
+    except OSError:
+        return []
+    out = []
+    for line in lines:
+        try:
+            d = json.loads(line)
+            out.append(FdiEvent(int(d["step"]), int(d["robot"]), str(d["event"]), int(d["target"]),
+                                float(d["z"]), float(d["residual"]), tuple(d.get("fhat", ()))))
+        except (ValueError, KeyError, TypeError):
+            continue
+    return out
 
 
 def write_results(out: Path, scenario: Scenario, namespace: str, *, wall_time: float,
@@ -142,7 +178,8 @@ def write_results(out: Path, scenario: Scenario, namespace: str, *, wall_time: f
     """
     if not (out / "recording.mcap").is_file():
         raise OutDirError(f"{out}: no recording.mcap")
-    trace, stats = trace_from_recording(out / "recording.mcap", scenario, namespace, truncate=partial is not False)
+    trace, stats, fdi = trace_from_recording(out / "recording.mcap", scenario, namespace,
+                                             truncate=partial is not False)
     if partial is None:
         partial = stats["last_step"] < scenario.n_steps
     extra: dict[str, Any] = {}
@@ -152,12 +189,14 @@ def write_results(out: Path, scenario: Scenario, namespace: str, *, wall_time: f
         extra["partial"] = {"last_step": stats["last_step"], "n_steps": scenario.n_steps,
                             "t": float(trace.t[-1])}
     trace.save(out / "trace.npz")
+    if fdi is not None:
+        extra["fdi"] = write_fdi(out, scenario, fdi.events, fdi.compensation)
     summ = scenario_summary(scenario, trace, wall_time, **extra)
     write_json(out / "summary.json", summ)
     write_json(out / "run.json", {**run_info, "recording": stats,
                                   "last_step": stats["last_step"], "completed": not partial})
     if draw:
-        draw_figures(trace, out, scenario, scenario.tolerance)
+        draw_figures(trace, out, scenario, scenario.tolerance, fdi.events if fdi is not None else None)
     return summ, stats
 
 

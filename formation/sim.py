@@ -28,11 +28,13 @@ from typing import Any
 
 import numpy as np
 
-from agents.controller import centralized_input
-from agents.observer import neighbour_sum_graph, observer_controller_step, team_step
+from agents.controller import Desired, centralized_input
+from agents.fdi import ArmClock, Detector, FdiEvent, residual
+from agents.observer import excluding_step, neighbour_sum_graph, observer_controller_step
 from agents.tasks import FloatArray
 from experiment.scenario import Scenario
 from formation import metrics
+from formation.detection import fdi_summary
 from topology.graph import ko_bound
 from topology.schedule import Schedule
 
@@ -58,6 +60,11 @@ class Trace:
     formation_error: FloatArray
     sigma1_d: FloatArray
     sigma2_d: FloatArray
+    #: (K+1, N) bool: who is in the team at each step (None: everyone, always). With robots excluded
+    #: (fault accommodation) ``sigma2_d`` is the team's formation, NaN-padded (``metrics.team_sigma2``).
+    team: np.ndarray | None = None
+    #: (M, N, N): ``[m, i, j]`` robot i's z of robot j at step ``xhat_step[m]`` (fault detection on; else None).
+    fdi_z: FloatArray | None = None
 
     @property
     def errors(self) -> dict[str, FloatArray]:
@@ -68,12 +75,12 @@ class Trace:
         }
 
     def save(self, path: str | Path) -> None:
-        np.savez_compressed(path, **self.__dict__)
+        np.savez_compressed(path, **{k: v for k, v in self.__dict__.items() if v is not None})
 
     @classmethod
     def load(cls, path: str | Path) -> Trace:
         with np.load(path) as data:
-            return cls(**{k: data[k] for k in cls.__dataclass_fields__})
+            return cls(**{k: data[k] for k in cls.__dataclass_fields__ if k in data})
 
 
 def xhat_stride(scenario: Scenario) -> int:
@@ -106,7 +113,21 @@ def simulate(
     that step, its estimate becomes the warm source's estimate of that step
     (:meth:`topology.schedule.Schedule.warm_source`) or, cold or without a
     source, the scenario's initial rule.
+
+    With ``[fdi]`` every robot runs :class:`agents.fdi.Detector` on its
+    innovation, as a robot process does (:class:`SimFdi`); its events are in
+    :attr:`SimFdi.events` of the trace's ``fdi`` attribute.
     """
+    return _simulate(scenario, centralized, progress)[0]
+
+
+def simulate_fdi(scenario: Scenario, progress: Callable[[int], None] | None = None) -> tuple[Trace, SimFdi | None]:
+    """:func:`simulate`, and the FDI of every robot (None when the scenario has no ``[fdi]``)."""
+    return _simulate(scenario, False, progress)
+
+
+def _simulate(scenario: Scenario, centralized: bool, progress: Callable[[int], None] | None
+              ) -> tuple[Trace, SimFdi | None]:
     n, d, K, dt = scenario.n_agents, scenario.dim, scenario.n_steps, scenario.dt
     t = scenario.times()
     des = scenario.desired(t)
@@ -124,40 +145,65 @@ def simulate(
     history: dict[int, FloatArray] = {}  # step -> estimates of that step, for delayed links
     rows = np.arange(n)
     report_every = max(1, K // 100)
+    fdi = SimFdi(scenario) if scenario.fdi is not None and not centralized else None
+    z_keep = np.zeros((xhat_step.size, n, n)) if fdi is not None else None
+    up = np.ones(n, dtype=bool)
 
     for k in range(K + 1):
         y = scenario.measured(x[k], k)
         state = sched.state_at(t[k])
         down = sorted(i - 1 for i in state.down) if crashes else []
+        if crashes:
+            up[:] = True
+            up[down] = False
         if crashes and k > 0:
-            _restart(scenario, xhat, y, k)
+            _restart(scenario, xhat, y, k, fdi)
         if centralized:
             xhat = np.broadcast_to(y, (n, n, d))
+        else:
+            adjacency = state.adjacency(k, seed)
+            if state.delays:
+                now, late = _delayed_links(sched, adjacency, k, dt, seed)
+            else:
+                now, late = adjacency, []
+            if fdi is not None:
+                fdi.begin(k, now, late, up)
         diff = xhat - x[k]
+        members = fdi.members if fdi is not None else None
+        if members is not None:
+            diff = diff[:, members]  # the team's blocks; its robots below
         per_robot = np.einsum("ijk,ijk->i", diff, diff)
         if down:
             per_robot[down] = -np.inf  # left out of the error while down
-        worst = per_robot.max()
+        if members is not None:
+            per_robot = per_robot[members]
+        worst = per_robot.max(initial=-np.inf)
         est_err[k] = np.sqrt(worst) if worst >= 0 else np.nan
         if k % stride == 0:
             xhat_keep[k // stride] = xhat
             if down:
                 xhat_keep[k // stride, down] = np.nan
         if k == K:
+            if fdi is not None and k % stride == 0:
+                z_keep[k // stride] = fdi.det.z
             break
         dk = des.at(k)
         if centralized:
             u = centralized_input(y, dk, gains)
         else:
-            adjacency = state.adjacency(k, seed)
             if max_delay:
                 history[k] = xhat.copy()
                 history.pop(k - max_delay - 1, None)
-            if state.delays:
-                sums, deg = _delayed_sums(sched, xhat, adjacency, history, k, dt, seed)
+            if late or state.delays:
+                sums, deg = _delayed_sums(xhat, now, late, history)
+            else:
+                sums, deg = neighbour_sum_graph(xhat, adjacency)
+            if fdi is None:
                 nxt, u = observer_controller_step(xhat, sums, deg, rows, y, dk, gains, dt)
             else:
-                nxt, u = team_step(xhat, adjacency, y, dk, gains, dt)
+                nxt, u = fdi.step(k, xhat, sums, deg, y, dk, up)
+                if k % stride == 0:
+                    z_keep[k // stride] = fdi.det.z
             if down:
                 nxt[down] = xhat[down]  # a crashed robot's estimate does not move
             xhat = nxt
@@ -167,13 +213,131 @@ def simulate(
 
     if progress is not None:
         progress(K - (K // report_every) * report_every)
+    team = fdi.team(K) if fdi is not None else None
+    if team is None:
+        sigma2_d = des.sigma2
+        cen, form = metrics.centroid_error(x, des), metrics.formation_error(x, des)
+    else:
+        sigma2_d = team_desired_sigma2(scenario, t, team)
+        errs = metrics.team_errors(x, np.zeros((K + 1, n, n, d)), des.sigma1, sigma2_d, team)
+        cen, form = errs["centroid_error"], errs["formation_error"]
     return Trace(
         t=t, x=x, xhat=xhat_keep, xhat_step=xhat_step,
-        estimation_error=est_err,
-        centroid_error=metrics.centroid_error(x, des),
-        formation_error=metrics.formation_error(x, des),
-        sigma1_d=des.sigma1, sigma2_d=des.sigma2,
-    )
+        estimation_error=est_err, centroid_error=cen, formation_error=form,
+        sigma1_d=des.sigma1, sigma2_d=sigma2_d, team=team, fdi_z=z_keep,
+    ), fdi
+
+
+def team_desired_sigma2(scenario: Scenario, t: FloatArray, team: np.ndarray) -> FloatArray:
+    """The desired formation task of the team at every t_k (``metrics.team_sigma2`` of the re-planned offsets)."""
+    out = np.empty((t.size, scenario.n_agents - 1, scenario.dim))
+    for a, b, members in metrics.team_segments(team, t.size):
+        excluded = frozenset() if members is None else frozenset(np.flatnonzero(~members).tolist())
+        offsets = scenario.desired_team(t[a:b], excluded).offsets
+        out[a:b] = metrics.team_sigma2(offsets, members)
+    return out
+
+
+class SimFdi:
+    """Every robot's fault detection in the reference simulator: what each robot process does, batched.
+
+    The same :class:`agents.fdi.Detector` methods as a robot process, in the
+    same order at every step k (``docs/equations.md``): the exclusions carried
+    by the estimates that cross at k are merged, those due come into force,
+    the innovation goes through the detector, and the observer-controller step
+    runs with each robot's team (:func:`agents.observer.excluding_step` for a robot
+    that excludes someone), the command less its compensation.
+    """
+
+    def __init__(self, scenario: Scenario) -> None:
+        self.sc = scenario
+        self.params = p = scenario.fdi
+        n = scenario.n_agents
+        self.det = Detector(p, n, scenario.dim, range(n), scenario.dt)
+        self.arm = ArmClock(scenario.schedule, scenario.dt)
+        self.events: list[FdiEvent] = []
+        self._carried_history: dict[int, list[tuple[tuple[int, int], ...]]] = {}
+        self._desired: dict[frozenset[int], Desired] = {}
+        self._excluded_at: dict[int, int] = {}  # target (0-based) -> the first step any robot excluded it
+        self.members: np.ndarray | None = None  # the team of the error metrics at this step (None: everyone)
+        self._judging = np.zeros(n, dtype=bool)
+
+    def restart(self, agent: int, source: int | None) -> None:
+        """Robot ``agent`` (1-based) restarts: a fresh detector, knowing what its warm source knew."""
+        knowledge = dict(self.det.knowledge[source - 1]) if source is not None else {}
+        self.det.reset(agent - 1, knowledge)
+
+    def begin(self, k: int, adjacency: FloatArray, late: list[tuple[int, int, int]], up: np.ndarray) -> None:
+        """Step k before the errors: merge what the crossing estimates carry, bring due exclusions into force."""
+        det = self.det
+        max_delay = self.sc.schedule.max_delay
+        carried = [det.carried(j) for j in range(det.n)] if any(det.knowledge) else None
+        if max_delay:
+            self._carried_history[k] = carried
+            self._carried_history.pop(k - max_delay - 1, None)
+        if carried is not None:
+            recv, send = np.nonzero(adjacency)
+            for i, j in zip(recv.tolist(), send.tolist(), strict=True):
+                if carried[j]:
+                    det.merge(i, carried[j])
+        for receiver, sender, source in late:
+            old = self._carried_history.get(source)
+            if old is not None and old[sender]:
+                det.merge(receiver, old[sender])
+        for e in det.enter(k, up):
+            self.events.append(e)
+            self._excluded_at.setdefault(e.target - 1, e.step)
+        if self._excluded_at:
+            members = np.ones(det.n, dtype=bool)
+            members[list(self._excluded_at)] = False
+            self.members = members
+
+    def step(self, k: int, xhat: FloatArray, sums: FloatArray, deg: np.ndarray, y: FloatArray, dk: Desired,
+             up: np.ndarray) -> tuple[FloatArray, FloatArray]:
+        """Step k after the errors: the detector, then every robot's observer-controller step."""
+        sc, det = self.sc, self.det
+        n = det.n
+        rows = np.arange(n)
+        r = residual(xhat, sums, deg, rows, y, sc.gains.ko)
+        self._judging[:] = self.arm.judging(k, self.params.arm_after)
+        self.events += det.judge(k, r, up, self._judging, up)
+        if not det.excluded.any():
+            nxt, u = observer_controller_step(xhat, sums, deg, rows, y, dk, sc.gains, sc.dt)
+        else:
+            nxt, u = np.empty_like(xhat), np.empty((n, sc.dim))
+            views: dict[frozenset[int], list[int]] = {}
+            for i in range(n):
+                views.setdefault(det.excluded_set(i), []).append(i)
+            for excluded, group in views.items():
+                g = np.asarray(group)
+                if not excluded:
+                    nxt[g], u[g] = observer_controller_step(xhat[g], sums[g], deg[g], g, y[g], dk, sc.gains, sc.dt)
+                    continue
+                team = np.ones(n, dtype=bool)
+                team[sorted(excluded)] = False
+                nxt[g], u[g] = excluding_step(xhat[g], r[g], g, team, self.desired(excluded, k), sc.gains, sc.dt)
+        comp = det.compensating & ~det.excluded[rows, det.obs]  # an excluded robot parks: command 0
+        if comp.any():
+            u = u - np.where(comp[:, None], det.fhat, 0.0)
+        return nxt, u
+
+    def desired(self, excluded: frozenset[int], k: int) -> Desired:
+        """The desired tasks at step k of a team that leaves ``excluded`` out (cached over every step)."""
+        got = self._desired.get(excluded)
+        if got is None:
+            got = self._desired[excluded] = self.sc.desired_team(self.sc.times(), excluded)
+        return got.at(k)
+
+    def excluded_steps(self) -> dict[int, int]:
+        """``{robot (1-based): the first step any robot excluded it}``."""
+        return {j + 1: s for j, s in sorted(self._excluded_at.items())}
+
+    def compensation(self) -> dict[int, list[float]]:
+        """``{robot (1-based): its compensation at the end}`` of the robots that compensate."""
+        return {i + 1: self.det.fhat[i].tolist() for i in np.flatnonzero(self.det.compensating)}
+
+    def team(self, n_steps: int) -> np.ndarray | None:
+        return metrics.team_from_exclusions(n_steps, self.det.n, self.excluded_steps())
 
 
 def restart_estimate(scenario: Scenario, agent: int, warm: bool, step: int, estimates: FloatArray,
@@ -193,17 +357,24 @@ def restart_estimate(scenario: Scenario, agent: int, warm: bool, step: int, esti
     return fresh
 
 
-def _restart(scenario: Scenario, xhat: FloatArray, y: FloatArray, k: int) -> None:
-    """Every restart of step k, in place; all read the estimates as they were (sources never restart)."""
+def _restart(scenario: Scenario, xhat: FloatArray, y: FloatArray, k: int, fdi: SimFdi | None = None) -> None:
+    """Every restart of step k, in place; all read the estimates as they were (sources never restart).
+
+    With FDI the restarted robot's detector starts afresh, knowing the exclusions its warm source knew.
+    """
     restarting = scenario.schedule.restarts(k, scenario.dt)
     fresh = {i: restart_estimate(scenario, i, warm, k, xhat, y) for i, warm in restarting.items()}
+    if fdi is not None:
+        for i, warm in restarting.items():
+            fdi.restart(i, scenario.schedule.warm_source(i, k, scenario.dt) if warm else None)
     for i, estimate in fresh.items():
         xhat[i - 1] = estimate
 
 
-def _delayed_sums(sched: Schedule, xhat: FloatArray, adjacency: FloatArray, history: dict[int, FloatArray],
-                  k: int, dt: float, seed: int) -> tuple[FloatArray, np.ndarray]:
-    """Neighbour sums of step k when some links carry older estimates (the delayed links are few)."""
+def _delayed_links(sched: Schedule, adjacency: FloatArray, k: int, dt: float, seed: int
+                   ) -> tuple[FloatArray, list[tuple[int, int, int]]]:
+    """The links of step k that carry the estimate of step k, and ``(receiver, sender, source step)``
+    (0-based robots) of the delayed ones that carry an older one."""
     now = adjacency.copy()
     late: list[tuple[int, int, int]] = []
     for (sender, receiver), _m in sched.state_at(k * dt).delays:
@@ -212,6 +383,12 @@ def _delayed_sums(sched: Schedule, xhat: FloatArray, adjacency: FloatArray, hist
             source = sched.crossing(sender, receiver, k, dt, seed)
             if source is not None:
                 late.append((receiver - 1, sender - 1, source))
+    return now, late
+
+
+def _delayed_sums(xhat: FloatArray, now: FloatArray, late: list[tuple[int, int, int]],
+                  history: dict[int, FloatArray]) -> tuple[FloatArray, np.ndarray]:
+    """Neighbour sums of step k when some links carry older estimates (the delayed links are few)."""
     sums, deg = neighbour_sum_graph(xhat, now)
     deg = deg.copy()
     for receiver, sender, source in late:
@@ -236,6 +413,17 @@ def scenario_summary(scenario: Scenario, trace: Trace, wall_time: float,
 def run(scenario: Scenario, centralized: bool = False,
         progress: Callable[[int], None] | None = None) -> tuple[Trace, dict[str, Any]]:
     """Simulate and summarize; the summary's ``wall_time`` is the simulation's [s]."""
+    trace, summ, _ = run_fdi(scenario, centralized, progress)
+    return trace, summ
+
+
+def run_fdi(scenario: Scenario, centralized: bool = False, progress: Callable[[int], None] | None = None
+            ) -> tuple[Trace, dict[str, Any], SimFdi | None]:
+    """:func:`run`, and the robots' fault detection (None without ``[fdi]``); the summary holds its ``fdi``."""
     start = time.perf_counter()
-    trace = simulate(scenario, centralized, progress)
-    return trace, scenario_summary(scenario, trace, time.perf_counter() - start)
+    trace, fdi = _simulate(scenario, centralized, progress)
+    wall = time.perf_counter() - start
+    extra = {}
+    if fdi is not None:
+        extra["fdi"] = fdi_summary(scenario, fdi.events, fdi.compensation())
+    return trace, scenario_summary(scenario, trace, wall, **extra), fdi

@@ -1,0 +1,111 @@
+"""Fault-free reference runs for fault detection: the residual floors behind ``formation check`` and
+``formation calibrate``.
+
+Floor 5 (the application). A false isolation can only come from what a
+fault-free run does: noise, link faults, switches, delays and the observer's
+own transient. These functions run the scenario with its actuator faults and
+crashes removed and report the largest filtered residuals after arming, which
+is how thresholds are set (:func:`suggest_table`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from agents.fdi import FdiParams
+from experiment.scenario import Scenario, dumps, parse
+
+__all__ = ["FloorReport", "fault_free", "floors_from_z", "reference_floors", "suggest_table", "table_text"]
+
+
+
+
+def fault_free(scenario: Scenario, seed: int | None = None, action: str = "report") -> Scenario:
+    """The scenario with its actuator faults and crashes removed (link faults and switches kept), FDI on in
+    ``action`` mode, and another ``seed`` if given: what a false alarm would have to come from."""
+    doc = dict(scenario.raw)
+    doc.pop("actuator_faults", None)
+    doc.pop("crashes", None)
+    table = dict(doc.get("fdi") or {})
+    table["action"] = action
+    doc["fdi"] = table
+    if seed is not None:
+        doc["seed"] = seed
+    out = parse(doc, scenario.source, scenario.world.robot)
+    return dataclasses.replace(out, text=dumps(doc))
+
+
+@dataclass
+class FloorReport:
+    """The largest filtered residuals of fault-free runs after arming [m/s], and what they mean for ``[fdi]``."""
+
+    params: FdiParams
+    runs: int
+    own_max: float  # a robot's own block
+    other_max: float  # the other blocks
+    z_max: float  # the largest z against the thresholds in force
+    isolations: list[tuple[int, list[list[int]]]]  # (seed, isolations) of the runs that isolated someone
+
+    @property
+    def margin(self) -> float:
+        """How far below 1 the largest z stayed (thresholds / floor); inf when no residual at all."""
+        return math.inf if self.z_max <= 0 else 1.0 / self.z_max
+
+
+def floors_from_z(z: np.ndarray, steps: np.ndarray, params: FdiParams, arm_step: int,
+                  up: np.ndarray | None = None) -> tuple[float, float, float]:
+    """Own-block and other-block maxima of the filtered residual and the largest z, from z (M, N, N) of
+    the steps ``steps``, from ``arm_step`` on (``up``: (M, N) who ran, default everyone)."""
+    keep = steps >= arm_step
+    if not keep.any():
+        return 0.0, 0.0, 0.0
+    zk = z[keep]
+    if up is not None:
+        zk = np.where(up[keep][:, :, None], zk, 0.0)
+    n = zk.shape[1]
+    own = np.einsum("kii->ki", zk)
+    others = zk.copy()
+    others[:, np.arange(n), np.arange(n)] = 0.0
+    own_max = float(own.max()) * params.threshold_own
+    other_max = float(others.max()) * params.threshold_other
+    return own_max, other_max, float(max(own.max(), others.max()))
+
+
+def reference_floors(scenario: Scenario, seeds: Sequence[int]) -> FloorReport:
+    """Fault-free reference simulations (:func:`fault_free`) over ``seeds``: the floors after arming."""
+    from formation.sim import simulate_fdi
+
+    own = other = zmax = 0.0
+    bad = []
+    params = None
+    for seed in seeds:
+        sc = fault_free(scenario, seed)
+        params = sc.fdi
+        trace, fdi = simulate_fdi(sc)
+        arm = int(math.ceil(params.arm_after / sc.dt - 1e-9))
+        o, x, zm = floors_from_z(trace.fdi_z, trace.xhat_step, params, arm)
+        own, other, zmax = max(own, o), max(other, x), max(zmax, zm)
+        iso = [[e.observer, e.target, e.step] for e in fdi.events if e.event == "isolated"]
+        if iso:
+            bad.append((seed, iso))
+    assert params is not None
+    return FloorReport(params, len(seeds), own, other, zmax, bad)
+
+
+def suggest_table(params: FdiParams, own_max: float, other_max: float, margin: float) -> dict[str, Any]:
+    """An ``[fdi]`` table with thresholds ``margin`` times the floors seen (the rest as ``params``)."""
+    table = {k: v for k, v in dataclasses.asdict(params).items()}
+    table["threshold_own"] = float(f"{max(own_max * margin, 1e-6):.3g}")
+    table["threshold_other"] = float(f"{max(other_max * margin, 1e-6):.3g}")
+    return table
+
+
+def table_text(table: dict[str, Any]) -> str:
+    """``[fdi]`` and its keys as TOML."""
+    return dumps({"fdi": table}).lstrip("\n")
