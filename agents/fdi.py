@@ -538,12 +538,18 @@ def diameter_steps(schedule: Schedule) -> int:
     return worst
 
 
-def default_horizon(schedule: Schedule) -> int:
-    """The agreement horizon's default: 2 D + 4 steps, D the largest diameter of the schedule's topologies.
+#: The agreement horizon is at least this long [s]: time for the robots far from the faulty one, whose
+#: residual rises later, to isolate it too before the team drops it.
+MIN_HORIZON_S = 2.0
+
+
+def default_horizon(schedule: Schedule, dt: float) -> int:
+    """The agreement horizon's default: 2 D + 4 steps (D the largest diameter of the schedule's topologies),
+    and at least :data:`MIN_HORIZON_S`.
 
     An announcement crosses one hop a step in lockstep (a robot merges what its
     neighbours' estimates of step k carry and its own estimate of k + 1 carries
-    the result), so D steps reach everyone; the rest is the margin for lost and
-    delayed messages.
+    the result), so D steps reach everyone; 2 D + 4 leaves a margin for lost
+    and delayed messages.
     """
-    return 2 * diameter_steps(schedule) + 4
+    return max(2 * diameter_steps(schedule) + 4, int(math.ceil(MIN_HORIZON_S / dt - 1e-9)))

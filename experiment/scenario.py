@@ -534,7 +534,7 @@ def fdi_defaults(dt: float, schedule: Schedule, gains: Gains, position_std: floa
         "action": "report", "filter": tau,
         "threshold_own": max(0.01, 12.0 * noise), "threshold_other": max(0.005, 6.0 * noise),
         "persistence": max(1, int(round(0.5 / dt))), "dominance": 2.0, "arm_after": 20.0, "give_up": 5.0,
-        "compensation_gain": 1.0, "max_compensation": 0.3, "horizon": default_horizon(schedule),
+        "compensation_gain": 1.0, "max_compensation": 0.3, "horizon": default_horizon(schedule, dt),
     }
 
 

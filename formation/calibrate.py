@@ -21,7 +21,8 @@ import numpy as np
 from agents.fdi import FdiParams
 from experiment.scenario import Scenario, dumps, parse
 
-__all__ = ["FloorReport", "fault_free", "floors_from_z", "reference_floors", "suggest_table", "table_text"]
+__all__ = ["Calibration", "FloorReport", "calibrate", "fault_free", "floors_from_z", "reference_floors",
+           "suggest_table", "table_text"]
 
 
 
@@ -96,6 +97,83 @@ def reference_floors(scenario: Scenario, seeds: Sequence[int]) -> FloorReport:
             bad.append((seed, iso))
     assert params is not None
     return FloorReport(params, len(seeds), own, other, zmax, bad)
+
+
+@dataclass
+class Calibration:
+    """Fault-free runs of a scenario and the residual floors they showed, by arming time."""
+
+    scenario: Scenario  # the fault-free scenario of the first run (its [fdi] as in force)
+    how: str  # "reference simulator", "lockstep runs (unicycle robots)", ...
+    runs: list[tuple[int, np.ndarray, np.ndarray, list[list[int]]]]  # (seed, z, steps, isolations)
+
+    def floors(self, arm_after: float) -> tuple[float, float]:
+        """The largest own-block and other-block filtered residual after ``arm_after`` over every run [m/s]."""
+        p, dt = self.scenario.fdi, self.scenario.dt
+        arm = int(math.ceil(arm_after / dt - 1e-9))
+        own = other = 0.0
+        for _, z, steps, _ in self.runs:
+            o, x, _ = floors_from_z(z, steps, p, arm)
+            own, other = max(own, o), max(other, x)
+        return own, other
+
+
+def calibrate(scenario: Scenario, *, clock: str = "sim", robot: str | None = None, runs: int = 3,
+              out: Any = None, progress: Any = None) -> Calibration:
+    """``runs`` fault-free runs of ``scenario`` (seeds ``seed``, ``seed + 1``, ...) with FDI reporting.
+
+    ``clock`` "sim" with point robots is the reference simulator (a lockstep
+    run of point robots equals it); "sim" with unicycles runs the runtime in
+    lockstep and "real" in real time (``formation run``), each in a directory
+    under ``out``.
+    """
+    from formation.sim import simulate_fdi
+
+    base = scenario.seed
+    model = robot or scenario.world.robot
+    results = []
+    if clock == "sim" and model == "point":
+        how = "reference simulator (what a lockstep run of point robots gives)"
+        for k in range(runs):
+            sc = fault_free(scenario, base + k)
+            trace, fdi = simulate_fdi(sc)
+            results.append((sc.seed, trace.fdi_z, trace.xhat_step, _isolations(fdi.events)))
+            if progress is not None:
+                progress(k + 1, runs)
+        return Calibration(fault_free(scenario, base), how, results)
+    how = f"{'lockstep' if clock == 'sim' else 'real-time'} runs of the runtime ({model} robots)"
+    for k in range(runs):
+        sc = fault_free(scenario, base + k)
+        trace, events = _runtime_run(sc, clock, robot, out, k)
+        results.append((sc.seed, trace.fdi_z, trace.xhat_step, _isolations(events)))
+        if progress is not None:
+            progress(k + 1, runs)
+    return Calibration(fault_free(scenario, base), how, results)
+
+
+def _isolations(events: Sequence[Any]) -> list[list[int]]:
+    return [[e.observer, e.target, e.step] for e in events if e.event == "isolated"]
+
+
+def _runtime_run(sc: Scenario, clock: str, robot: str | None, out: Any, k: int) -> tuple[Any, list[Any]]:
+    """One fault-free ``formation run`` of ``sc`` (its file written beside the run's directory)."""
+    import os
+    from pathlib import Path
+
+    from bus.net import NetOptions
+    from formation.orchestrator import RunOptions, run
+    from formation.replay import trace_from_recording
+
+    root = Path(out)
+    root.mkdir(parents=True, exist_ok=True)
+    spec = root / f"fault-free-{k + 1}.toml"
+    spec.write_text(sc.text)
+    run_dir = root / f"run-{k + 1}"
+    ns = f"calibrate{os.getpid()}x{k}"
+    opts = RunOptions(clock=clock, robot=robot, figures=False)  # type: ignore[arg-type]
+    orch = run(str(spec), run_dir, opts, NetOptions(namespace=ns))
+    trace, _, fdi = trace_from_recording(run_dir / "recording.mcap", orch.desk.scenario, ns)
+    return trace, fdi.events if fdi is not None else []
 
 
 def suggest_table(params: FdiParams, own_max: float, other_max: float, margin: float) -> dict[str, Any]:

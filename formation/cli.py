@@ -64,10 +64,14 @@ def main() -> None:
 
 @main.command()
 @SCENARIO
-def check(scenario: str) -> None:
+@FDI_OPTION
+@click.option("--seeds", type=click.IntRange(min=1), default=3, show_default=True,
+              help="With fault detection: fault-free reference simulations to judge its thresholds by.")
+def check(scenario: str, fdi: str | None, seeds: int) -> None:
     """The graph in force in every window of the schedule (switches and link faults): the paper's
-    conditions (Remark 6.1), lambda_m, the bound (33)."""
-    sc = _load(scenario)
+    conditions (Remark 6.1), lambda_m, the bound (33); with fault detection, its settings and how far
+    fault-free runs stay below its thresholds."""
+    sc = _load(scenario, fdi=fdi)
     g = sc.gains
     click.echo(f"scenario {sc.name}: N = {sc.n_agents}, n = {sc.dim}, "
                f"ko = {g.ko:g}, k1c = {g.k1c:g}, k2c = {g.k2c:g}; {sc.n_steps} steps of {sc.dt:g} s")
@@ -101,6 +105,40 @@ def check(scenario: str) -> None:
     if n_faults or n_switches or n_crashes:
         click.echo(f"\n{n_switches} topology switch(es), {n_faults} link fault(s), {n_crashes} crash(es): "
                    f"{len(windows)} window(s)")
+    _check_fdi(sc, seeds)
+
+
+def _fdi_settings(sc: Scenario) -> str:
+    from agents.fdi import diameter_steps
+
+    p = sc.fdi
+    return (f"action {p.action}; filter {p.filter:g} s; thresholds own {p.threshold_own:g} m/s, others "
+            f"{p.threshold_other:g} m/s; persistence {p.persistence} steps ({p.persistence * sc.dt:g} s); "
+            f"dominance {p.dominance:g}; armed {p.arm_after:g} s after the start and after every restart; "
+            f"horizon {p.horizon} steps ({p.horizon * sc.dt:g} s; the graphs' diameter is "
+            f"{diameter_steps(sc.schedule)} hops)"
+            + (f"; give up after {p.give_up:g} s, compensation gain {p.compensation_gain:g} 1/s, at most "
+               f"{p.max_compensation:g} m/s" if p.action == "accommodate" else ""))
+
+
+def _check_fdi(sc: Scenario, seeds: int) -> None:
+    if sc.fdi is None:
+        click.echo("\nfault detection: off (an [fdi] table in the scenario, or --fdi ACTION, turns it on)")
+        return
+    from formation.calibrate import reference_floors
+
+    click.echo(f"\nfault detection ([fdi]): {_fdi_settings(sc)}")
+    rep = reference_floors(sc, [sc.seed + k for k in range(seeds)])
+    seeds_text = ", ".join(str(sc.seed + k) for k in range(seeds))
+    click.echo(f"  fault-free reference simulations (actuator faults and crashes removed; seeds {seeds_text}): "
+               f"after arming, the largest filtered residual is {rep.own_max:.3g} m/s on a robot's own block and "
+               f"{rep.other_max:.3g} m/s on the others; the largest z is {rep.z_max:.3g} "
+               + (f"(thresholds {rep.margin:.2f} x above it)" if rep.z_max < 1 else "(above the threshold)"))
+    for seed, iso in rep.isolations:
+        shown = "; ".join(f"robot {o} isolates robot {t} at step {k} (t = {k * sc.dt:.2f} s)" for o, t, k in iso[:5])
+        more = f" and {len(iso) - 5} more" if len(iso) > 5 else ""
+        click.secho(f"warning: a fault-free run (seed {seed}) would isolate: {shown}{more}; raise the thresholds "
+                    "or arm_after (`formation calibrate` suggests them)", fg="yellow", err=True)
 
 
 @main.command()
@@ -431,6 +469,66 @@ def compose(scenario: str, out: Path, clock: str, robot: str | None, namespace: 
     else:
         output.write_text(text)
         click.echo(f"wrote {output}: {n_containers} containers (and the panel)")
+
+
+@main.command()
+@SCENARIO
+@click.option("--clock", type=click.Choice(["sim", "real"]), default="sim", show_default=True,
+              help="sim: lockstep (point robots: the reference simulator, which a lockstep run equals); real: "
+                   "real-time runs of the runtime, as `formation run`.")
+@click.option("--robot", type=click.Choice(["unicycle", "point"]), default=None,
+              help="Robot model (default: the scenario's [world] robot).")
+@click.option("--runs", type=click.IntRange(min=1), default=3, show_default=True,
+              help="Fault-free runs, with seeds from the scenario's seed up.")
+@click.option("--margin", type=click.FloatRange(min=1.0), default=1.5, show_default=True,
+              help="Thresholds are this many times the largest filtered residual seen after arming.")
+@click.option("--arm-after", type=click.FloatRange(min=0.0), default=None,
+              help="Arm the detector this long after the start [s] (default: the scenario's [fdi] arm_after).")
+@click.option("--out", "out", type=click.Path(file_okay=False, path_type=Path), default=Path("runs/calibrate"),
+              show_default=True, help="Where the runtime runs go (not used by the reference simulator).")
+@click.option("-o", "output", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Also write the suggested [fdi] table to this file.")
+def calibrate(scenario: str, clock: str, robot: str | None, runs: int, margin: float, arm_after: float | None,
+              out: Path, output: Path | None) -> None:
+    """Fault-free runs of SCENARIO with fault detection reporting, and an [fdi] table whose thresholds stand
+    MARGIN times above the largest filtered residual they showed after arming: how to set the thresholds
+    for a team (and, with --clock real, for its real timing)."""
+    import dataclasses
+
+    from formation.calibrate import calibrate as run_calibration
+    from formation.calibrate import suggest_table, table_text
+    from formation.orchestrator import RunError
+
+    sc = _load(scenario, robot, fdi="report")
+    if arm_after is not None:
+        sc = dataclasses.replace(sc, fdi=dataclasses.replace(sc.fdi, arm_after=arm_after))
+    try:
+        cal = run_calibration(sc, clock=clock, robot=robot, runs=runs, out=out,
+                              progress=lambda k, n: click.echo(f"  fault-free run {k} of {n} done", err=True))
+    except RunError as exc:
+        raise click.ClickException(f"a calibration run failed: {exc}") from exc
+    p = sc.fdi
+    click.echo(f"calibration of {sc.name}: {runs} fault-free run(s), {cal.how}; [fdi] armed after "
+               f"{p.arm_after:g} s, filter {p.filter:g} s")
+    for seed, _z, _steps, iso in cal.runs:
+        if iso:
+            click.echo(f"  seed {seed}: with the thresholds in force it isolated "
+                       + ", ".join(f"robot {t} (by robot {o} at {k * sc.dt:.2f} s)" for o, t, k in iso[:4]))
+    click.echo("largest filtered residual after arming [m/s]:")
+    click.echo("  armed after   own block   other blocks")
+    for arm in sorted({max(p.arm_after + d, 0.0) for d in (-10.0, -5.0, 0.0, 5.0, 10.0)}):
+        if arm < sc.duration:
+            own, other = cal.floors(arm)
+            mark = "  <- arm_after" if arm == p.arm_after else ""
+            click.echo(f"  {arm:9.1f} s   {own:9.4f}   {other:12.4f}{mark}")
+    own, other = cal.floors(p.arm_after)
+    table = suggest_table(p, own, other, margin)
+    text = table_text(table)
+    click.echo(f"\nsuggested table (thresholds {margin:g} x the residuals above):\n")
+    click.echo(text, nl=False)
+    if output is not None:
+        output.write_text(text)
+        click.echo(f"\nwrote {output}")
 
 
 def _host_port(text: str | None) -> tuple[str, int] | None:

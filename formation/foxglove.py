@@ -58,6 +58,18 @@ topic                         schema (encoding)           content
                                                           end (file ``scenario``).
 ``/robots/<i>/counters``      ``formation.RobotCounters`` with ``DIR/status.json`` only: robot i's final
                               (jsonschema)                counters, once, at the last step.
+``/fdi``                      ``formation.Fdi``           with fault detection on: ``{"t", "observers":
+                              (jsonschema)                [{"robot", "z": [N]}], "isolated": [ids],
+                                                          "excluded": [ids]}``: every robot's z of every
+                                                          robot (Plot ``/fdi.observers[0].z[2]``: robot
+                                                          1's z of robot 3; the threshold is z = 1),
+                                                          and who is isolated (by anyone) or excluded
+                                                          so far. On ``/world/robots`` such a robot gets
+                                                          a red ring and "isolated"/"excluded" in its
+                                                          label.
+``/fdi/events``               ``foxglove.Log``            one WARNING log per line of ``fdi.jsonl``
+                              (protobuf)                  (isolated, excluded, compensating,
+                                                          recovered) at its step's time.
 ============================  ==========================  ===========================================
 
 A channel that carries no message (``/faults`` of a run without faults) is
@@ -131,7 +143,7 @@ from bus import wire
 from bus.recording import read_recording
 from experiment.scenario import Scenario
 from formation.metrics import desired_positions as metrics_desired_positions
-from formation.results import OutDirError, load_dir_scenario, read_json
+from formation.results import OutDirError, load_dir_scenario, read_fdi_jsonl, read_json
 from formation.sim import Trace
 from topology.schedule import LinkState
 from world.motion import ROBOT_RADIUS_M
@@ -171,6 +183,11 @@ DESIRED_TOPIC = "/desired"
 LINKS_TOPIC = "/links"
 ERRORS_TOPIC = "/errors"
 FAULTS_TOPIC = "/faults"
+FDI_TOPIC = "/fdi"
+FDI_EVENTS_TOPIC = "/fdi/events"
+#: The ring drawn around an isolated or excluded robot's body (r, g, b, a).
+FLAG_COLOUR = (0.95, 0.1, 0.1, 0.45)
+FLAG_RING_SCALE = 1.8
 #: At most this many steps (plus the last one) are exported.
 MAX_STEPS = 2000
 ROBOT_DIAMETER_M = 2 * ROBOT_RADIUS_M  # 0.12 m
@@ -234,6 +251,24 @@ COUNTERS_SCHEMA: dict[str, Any] = {
                        "properties": {"p50": _NUMBER_OR_NULL, "p99": _NUMBER_OR_NULL}},
     },
     "required": ["robot", "last_step", "counters"],
+}
+
+#: JSON schema of ``/fdi``.
+FDI_SCHEMA: dict[str, Any] = {
+    "title": "formation.Fdi",
+    "description": "Fault detection at step k: every robot's z (filtered residual / threshold) of every robot; "
+                   "a robot stands out when its z > 1 and dominates the others'.",
+    "type": "object",
+    "properties": {
+        "t": {"type": "number", "description": "t_k [s]"},
+        "observers": {"type": "array", "items": {
+            "type": "object",
+            "properties": {"robot": {"type": "integer"}, "z": {"type": "array", "items": _NUMBER_OR_NULL}},
+            "required": ["robot", "z"]}},
+        "isolated": {"type": "array", "items": {"type": "integer"}},
+        "excluded": {"type": "array", "items": {"type": "integer"}},
+    },
+    "required": ["t", "observers", "isolated", "excluded"],
 }
 
 _IDENTITY = Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)
@@ -367,6 +402,41 @@ def fault_log(ns: int, text: str, file: str, line: int) -> Log:
     return Log(timestamp=_stamp(ns), level=LogLevel.Info, message=text, name="faults", file=file, line=line)
 
 
+def fdi_json(t: float, z: np.ndarray, isolated: Iterable[int], excluded: Iterable[int]) -> bytes:
+    """One ``/fdi`` message (:data:`FDI_SCHEMA`) from z (N, N): ``[i, j]`` robot i+1's z of robot j+1."""
+    rows = np.asarray(z, dtype=np.float64).tolist()
+    return _json_bytes({"t": float(t), "observers": [{"robot": i + 1, "z": row} for i, row in enumerate(rows)],
+                        "isolated": sorted(isolated), "excluded": sorted(excluded)})
+
+
+def fdi_event_text(e: Any) -> str:
+    """An FDI event as one sentence (``/fdi/events``, the live view)."""
+    what = {"isolated": f"robot {e.observer} isolates robot {e.target}",
+            "excluded": f"robot {e.observer} excludes robot {e.target} from the team",
+            "compensating": f"robot {e.observer} compensates its own fault",
+            "recovered": f"robot {e.observer}: robot {e.target} recovered"}.get(e.event, f"{e.event} {e.target}")
+    return f"{what} (z = {e.z:.2f}, filtered residual {e.residual:.4f} m/s, step {e.step})"
+
+
+def fdi_log(ns: int, text: str, line: int) -> Log:
+    """One ``/fdi/events`` message: a WARNING log named ``fdi`` at ``ns`` [ns]."""
+    return Log(timestamp=_stamp(ns), level=LogLevel.Warning, message=text, name="fdi", file="fdi.jsonl", line=line)
+
+
+def fdi_flags(events: Iterable[Any], step: int) -> dict[int, str]:
+    """``{robot: "isolated" | "excluded"}`` for the robots someone isolated or excluded at or before ``step``."""
+    flags: dict[int, str] = {}
+    for e in events:
+        if e.step <= step:
+            if e.event == "excluded":
+                flags[e.target] = "excluded"
+            elif e.event == "isolated":
+                flags.setdefault(e.target, "isolated")
+            elif e.event == "recovered" and flags.get(e.target) == "isolated":
+                del flags[e.target]
+    return flags
+
+
 # --------------------------------------------------------------------------- faults as logs
 
 
@@ -493,6 +563,8 @@ class _Scene:
         self._estimate_meta = [KeyValuePair(key="of_robot", value=str(j)) for j in range(1, self.n + 1)]
         self._down_meta = {True: KeyValuePair(key="down", value="true"), False: KeyValuePair(key="down", value="false")}
         self._origin = _pose(np.zeros(3))
+        self._ring_size = Vector3(x=FLAG_RING_SCALE * d, y=FLAG_RING_SCALE * d, z=0.1 * BODY_HEIGHT_M)
+        self._flag_colour = _color(FLAG_COLOUR[:3], FLAG_COLOUR[3])
 
     def points(self, p: np.ndarray) -> np.ndarray:
         return _xyz(np.asarray(p, dtype=np.float64), self.lift)
@@ -503,8 +575,9 @@ class _Scene:
         return pts.tolist(), np.isfinite(pts).all(axis=1).tolist()
 
     def robots(self, x: np.ndarray, down: frozenset[int], stamp: Timestamp,
-               theta: np.ndarray | None = None) -> SceneUpdate:
-        """The bodies at ``x`` (N, n); with ``theta`` (N,) headings [rad] (unicycles), each gets an arrow."""
+               theta: np.ndarray | None = None, flags: dict[int, str] | None = None) -> SceneUpdate:
+        """The bodies at ``x`` (N, n); with ``theta`` (N,) headings [rad] (unicycles), each gets an arrow;
+        a robot in ``flags`` (fault detection: "isolated" or "excluded") gets a red ring and its label says so."""
         rows, ok = self._rows(x)
         heads = None if theta is None or self.dim != 2 else np.asarray(theta, dtype=np.float64).tolist()
         entities, deletions = [], []
@@ -516,9 +589,12 @@ class _Scene:
                 continue
             px, py, pz = rows[i - 1]
             is_down = i in down
+            flag = flags.get(i) if flags else None
+            text = f"{i} down" if is_down else str(i)
+            if flag is not None:
+                text += f" {flag}"
             label = TextPrimitive(pose=_pose_at(px, py, pz + TEXT_HEIGHT_M), billboard=True,
-                                  font_size=14.0, scale_invariant=True, color=self.text_colour,
-                                  text=f"{i} down" if is_down else str(i))
+                                  font_size=14.0, scale_invariant=True, color=self.text_colour, text=text)
             colour = self.faint_body_colour[i - 1] if is_down else self.body_colour[i - 1]
             pose = _pose_at(px, py, pz)
             if self.dim >= 3:
@@ -526,6 +602,10 @@ class _Scene:
             else:
                 body = {"cylinders": [CylinderPrimitive(pose=pose, size=self._body_size, bottom_scale=1.0,
                                                         top_scale=1.0, color=colour)]}
+            if flag is not None:
+                ring = CylinderPrimitive(pose=_pose_at(px, py, pz - 0.45 * BODY_HEIGHT_M), size=self._ring_size,
+                                         bottom_scale=1.0, top_scale=1.0, color=self._flag_colour)
+                body.setdefault("cylinders", []).append(ring)
             if heads is not None and math.isfinite(heads[i - 1]):
                 h = 0.5 * heads[i - 1]  # the heading as a rotation about z: the arrow's +x points along it
                 body["arrows"] = [ArrowPrimitive(
@@ -692,11 +772,12 @@ def export(run_dir: Path, out: Path | None = None) -> Path:
     else:
         faults = [(_ns(t), text, "scenario", 0) for t, text in scenario_fault_events(scenario)]
     status = read_json(run_dir / "status.json") if (run_dir / "status.json").is_file() else None
+    fdi_events = read_fdi_jsonl(run_dir / "fdi.jsonl") if scenario.fdi is not None else []
 
     tmp = out.with_name(out.name + ".tmp")
     tmp.unlink(missing_ok=True)
     try:
-        _write(tmp, run_dir, scenario, trace, faults, status)
+        _write(tmp, run_dir, scenario, trace, faults, status, fdi_events)
         tmp.replace(out)
     except BaseException:
         tmp.unlink(missing_ok=True)
@@ -705,7 +786,8 @@ def export(run_dir: Path, out: Path | None = None) -> Path:
 
 
 def _write(path: Path, run_dir: Path, scenario: Scenario, trace: Trace,
-           faults: list[tuple[int, str, str, int]], status: dict[str, Any] | None) -> None:
+           faults: list[tuple[int, str, str, int]], status: dict[str, Any] | None,
+           fdi_events: Sequence[Any] = ()) -> None:
     n = scenario.n_agents
     steps = exported_steps(len(trace.t))
     scene = _Scene(scenario, int(trace.x.shape[-1]))
@@ -723,6 +805,12 @@ def _write(path: Path, run_dir: Path, scenario: Scenario, trace: Trace,
         links_ch = SceneUpdateChannel(LINKS_TOPIC, context=ctx)
         errors_ch = foxglove.Channel(ERRORS_TOPIC, schema=ERRORS_SCHEMA, message_encoding="json", context=ctx)
         faults_ch = LogChannel(FAULTS_TOPIC, context=ctx)
+        fdi_on = trace.fdi_z is not None and scenario.fdi is not None
+        fdi_ch = (foxglove.Channel(FDI_TOPIC, schema=FDI_SCHEMA, message_encoding="json", context=ctx)
+                  if fdi_on else None)
+        fdi_events_ch = LogChannel(FDI_EVENTS_TOPIC, context=ctx) if fdi_on and fdi_events else None
+        pending_fdi = iter(enumerate(sorted(fdi_events, key=lambda e: e.step), 1))
+        next_fdi = next(pending_fdi, None)
         pending = iter(faults)
         next_fault = next(pending, None)
 
@@ -733,6 +821,14 @@ def _write(path: Path, run_dir: Path, scenario: Scenario, trace: Trace,
                 faults_ch.log(fault_log(ns, text, file, line), log_time=ns)
                 next_fault = next(pending, None)
 
+        def log_fdi(until_step: float) -> None:
+            nonlocal next_fdi
+            while next_fdi is not None and next_fdi[1].step <= until_step:
+                line, e = next_fdi
+                t_ns = _ns(scenario.time(e.step))
+                fdi_events_ch.log(fdi_log(t_ns, fdi_event_text(e), line), log_time=t_ns)
+                next_fdi = next(pending_fdi, None)
+
         ns = 0
         for count, k in enumerate(steps):
             k = int(k)
@@ -740,9 +836,16 @@ def _write(path: Path, run_dir: Path, scenario: Scenario, trace: Trace,
             stamp = _stamp(ns)
             log_faults(ns)
             state = scenario.schedule.state_at(scenario.time(k))
+            flags = fdi_flags(fdi_events, k) if fdi_on else None
             robots_ch.log(scene.robots(trace.x[k], state.down, stamp,
-                                       None if headings is None else headings[k]), log_time=ns)
+                                       None if headings is None else headings[k], flags), log_time=ns)
             m = int(np.searchsorted(xhat_step, k, side="right")) - 1
+            if fdi_ch is not None:
+                if fdi_events_ch is not None:
+                    log_fdi(k)
+                fdi_ch.log(fdi_json(trace.t[k], trace.fdi_z[max(m, 0)],
+                                    [j for j, f in flags.items() if f == "isolated"],
+                                    [j for j, f in flags.items() if f == "excluded"]), log_time=ns)
             for i in range(n):
                 estimate_ch[i].log(scene.estimate(trace.xhat[m, i] if m >= 0 else None, stamp), log_time=ns)
             desired_ch.log(scene.desired(trace.sigma1_d[k], places[k], stamp,
@@ -751,6 +854,8 @@ def _write(path: Path, run_dir: Path, scenario: Scenario, trace: Trace,
             errors_ch.log(errors_json(trace.t[k], errors["estimation_error"][k], errors["centroid_error"][k],
                                       errors["formation_error"][k]), log_time=ns)
         log_faults(math.inf)
+        if fdi_events_ch is not None:
+            log_fdi(math.inf)
 
         if status is not None:
             for key, robot in sorted(status.items(), key=lambda kv: int(kv[0]) if str(kv[0]).isdigit() else 0):

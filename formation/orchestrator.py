@@ -623,8 +623,14 @@ class Orchestrator:
             if a in state.down or b in state.down:
                 what += ", robot down"
             links.append({"a": a, "b": b, "state": what})
+        if sc.fdi is not None:  # who names whom (each robot's status carries what its detector holds)
+            for j in range(1, sc.n_agents + 1):
+                robots[str(j)]["isolated_by"] = [i for i in range(1, sc.n_agents + 1)
+                                                 if j in (robots[str(i)].get("fdi") or {}).get("isolated", ())]
+                robots[str(j)]["excluded"] = any(j in (robots[str(i)].get("fdi") or {}).get("excluded", ())
+                                                 for i in range(1, sc.n_agents + 1))
         return {"step": step, "n_steps": sc.n_steps, "permit": self.permit, "permit_window": PERMIT_WINDOW,
-                "clock": self.opts.clock,
+                "clock": self.opts.clock, "fdi": sc.fdi.action if sc.fdi is not None else None,
                 "t": sc.time(step), "dt": sc.dt, "robots": robots, "links": links,
                 "faults": [r for r in self.desk.records()], "version": self.desk.version}
 

@@ -37,7 +37,7 @@ import click
 
 from bus import security, wire
 from bus.net import NetOptions, zenoh_options
-from formation.panel_client import REQUEST_TIMEOUT_S, PanelClient, PanelError, connect, parse_groups
+from formation.panel_client import REQUEST_TIMEOUT_S, PanelClient, PanelError, connect, isolated_text, parse_groups
 
 __all__ = ["CHAOS_KINDS", "chaos_schedule", "cli", "format_status"]
 
@@ -422,7 +422,8 @@ def format_status(doc: dict[str, Any]) -> list[str]:
     lines = [f"step {doc['step']} of {doc['n_steps']} (t = {doc['t']:g} s, {doc['clock']} clock, "
              f"schedule version {doc['version']})", "",
              f"{'robot':>5} {'state':<6} {'step':>6} {'neighbours':<12} {'recv':>7} {'miss':>5} {'stale':>5} "
-             f"{'lost':>5} {'down':>5} {'rej':>4} {'p50 ms':>7} {'p99 ms':>7} {'error m':>8}"]
+             f"{'lost':>5} {'down':>5} {'rej':>4} {'p50 ms':>7} {'p99 ms':>7} {'error m':>8}"
+             + ("  isolated" if doc.get("fdi") else "")]
     for rid, r in doc["robots"].items():
         c = r.get("counters", {})
         lat = r.get("latency_us") or {}
@@ -434,7 +435,7 @@ def format_status(doc: dict[str, Any]) -> list[str]:
             f"{c.get('missing', '-')!s:>5} {c.get('stale', '-')!s:>5} {c.get('lost', '-')!s:>5} "
             f"{c.get('down', '-')!s:>5} {sum(c.get('rejected', {}).values()) if c else '-'!s:>4} "
             f"{lat.get('p50', 0) / 1e3 if lat else 0:>7.2f} {lat.get('p99', 0) / 1e3 if lat else 0:>7.2f} "
-            f"{'-' if err is None else f'{err:.4f}':>8}")
+            f"{'-' if err is None else f'{err:.4f}':>8}" + (f"  {isolated_text(r)}" if doc.get("fdi") else ""))
     lines += ["", "links: " + ", ".join(f"{link['a']}-{link['b']} {link['state']}" for link in doc["links"])]
     live = [f for f in doc["faults"] if f["source"] != "scenario"]
     lines.append(f"faults: {len(doc['faults'])} in the schedule, {len(live)} from panels, scripts, chaos "

@@ -24,7 +24,7 @@ from bus.liveliness import TokenWatch
 from bus.net import NetOptions, closing, open_session
 from bus.node import NodeError, node_access
 
-__all__ = ["REQUEST_TIMEOUT_S", "PanelClient", "PanelError", "connect", "parse_groups"]
+__all__ = ["REQUEST_TIMEOUT_S", "PanelClient", "PanelError", "connect", "isolated_text", "parse_groups"]
 
 
 #: How long a one-shot command waits for the orchestrator to answer [s].
@@ -145,3 +145,11 @@ def parse_groups(groups: tuple[str, ...]) -> list[list[int]]:
         except ValueError as exc:
             raise click.BadParameter(f"{text!r} is not a comma-separated list of robot ids") from exc
     return out
+
+
+def isolated_text(robot: dict[str, Any]) -> str:
+    """A robot's fault-detection state for the panel: ``excluded``, ``by 1,2,4`` (who isolated it) or ``-``."""
+    if robot.get("excluded"):
+        return "excluded"
+    by = robot.get("isolated_by") or []
+    return f"by {','.join(map(str, by))}" if by else "-"

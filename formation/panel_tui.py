@@ -24,7 +24,7 @@ from textual.binding import Binding
 from textual.containers import Horizontal, Vertical
 from textual.widgets import DataTable, Footer, Header, Input, RichLog, Static
 
-from formation.panel_client import PanelClient, PanelError, parse_groups
+from formation.panel_client import PanelClient, PanelError, isolated_text, parse_groups
 
 __all__ = ["PanelApp", "parse_command", "run_tui"]
 
@@ -168,7 +168,7 @@ class PanelApp(App[None]):
     def on_mount(self) -> None:
         table = self.query_one("#robots", DataTable)
         table.add_columns("robot", "state", "step", "nbrs", "recv", "miss", "stale", "lost", "down",
-                          "rej", "p50 ms", "p99 ms", "err m")
+                          "rej", "p50 ms", "p99 ms", "err m", "isolated")
         self.log_line("[b]connected[/b]; type a command below, or select a robot and press k/r/i/t/u")
         self.refresh_status()
         self.set_interval(self.refresh_s, self.refresh_status)
@@ -201,7 +201,9 @@ class PanelApp(App[None]):
                           str(c.get("lost", "-")), str(c.get("down", "-")),
                           str(sum(c.get("rejected", {}).values())) if c else "-",
                           f"{lat['p50'] / 1e3:.2f}" if lat else "-", f"{lat['p99'] / 1e3:.2f}" if lat else "-",
-                          "-" if err is None else f"{err:.4f}", key=rid)
+                          "-" if err is None else f"{err:.4f}",
+                          Text(isolated_text(r), style="bold red" if r.get("isolated_by") or r.get("excluded")
+                               else "") if doc.get("fdi") else "", key=rid)
         if cursor is not None and 0 <= cursor < table.row_count:
             table.move_cursor(row=cursor)
         self.query_one("#matrix", Static).update(link_matrix(doc))
