@@ -540,7 +540,7 @@ def diameter_steps(schedule: Schedule) -> int:
 
 #: The agreement horizon is at least this long [s]: time for the robots far from the faulty one, whose
 #: residual rises later, to isolate it too before the team drops it.
-MIN_HORIZON_S = 2.0
+MIN_HORIZON_S = 3.0
 
 
 def default_horizon(schedule: Schedule, dt: float) -> int:

@@ -145,13 +145,17 @@ class Scenario:
 
     def with_fdi(self, action: str) -> Scenario:
         """The same scenario with fault detection on and ``[fdi] action`` set (the table's other keys, or
-        their defaults, kept): what ``--fdi ACTION`` runs. Its text is the document written out."""
-        if action not in FDI_ACTIONS:
-            raise ScenarioError(f"fdi action must be one of {', '.join(FDI_ACTIONS)}; got {action!r}")
+        their defaults, kept), or with ``"off"`` without its ``[fdi]``: what ``--fdi ACTION`` runs. Its text
+        is the document written out."""
+        if action not in (*FDI_ACTIONS, "off"):
+            raise ScenarioError(f"fdi action must be one of {', '.join(FDI_ACTIONS)} or off; got {action!r}")
         doc = dict(self.raw)
-        table = dict(doc.get("fdi", {})) if isinstance(doc.get("fdi"), dict) else {}
-        table["action"] = action
-        doc["fdi"] = table
+        if action == "off":
+            doc.pop("fdi", None)
+        else:
+            table = dict(doc.get("fdi", {})) if isinstance(doc.get("fdi"), dict) else {}
+            table["action"] = action
+            doc["fdi"] = table
         out = parse(doc, self.source, self.world.robot)
         return dataclasses.replace(out, text=dumps(doc))
 

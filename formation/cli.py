@@ -20,10 +20,11 @@ from topology.graph import ko_bound, satisfies_bound
 SCENARIO = click.argument("scenario", required=False, default="paper")
 FDI_ACTIONS = ("report", "exclude", "accommodate")
 FDI_OPTION = click.option(
-    "--fdi", type=click.Choice(FDI_ACTIONS), default=None,
+    "--fdi", type=click.Choice([*FDI_ACTIONS, "off"]), default=None,
     help="Fault detection and isolation in every robot, with this action (report: events only; exclude: the "
          "team drops the faulty robot and re-plans its formation; accommodate: a faulty robot compensates its "
-         "own fault, one that cannot is excluded), from the scenario's [fdi] table or its defaults.")
+         "own fault, one that cannot is excluded), from the scenario's [fdi] table or its defaults; off: none "
+         "(default: as the scenario says; the built-in paper scenario reports).")
 
 
 def _load(spec: str, robot: str | None = None, fdi: str | None = None) -> Scenario:

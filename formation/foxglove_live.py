@@ -74,6 +74,9 @@ from formation.foxglove import (
     ERRORS_SCHEMA,
     ERRORS_TOPIC,
     FAULTS_TOPIC,
+    FDI_EVENTS_TOPIC,
+    FDI_SCHEMA,
+    FDI_TOPIC,
     LINKS_TOPIC,
     ROBOTS_TOPIC,
     _fault_text,
@@ -84,6 +87,9 @@ from formation.foxglove import (
     estimate_topic,
     exported_steps,
     fault_log,
+    fdi_event_text,
+    fdi_json,
+    fdi_log,
 )
 
 __all__ = ["MAX_ESTIMATE_ENTITIES_PER_TICK", "MAX_FAULTS_PER_TICK", "MAX_FAULT_HISTORY", "LiveView"]
@@ -186,6 +192,15 @@ class LiveView:
         self._path = scenario.desired(scenario.times()[exported_steps(scenario.n_steps + 1)]).sigma1
         self._topics = [ROBOTS_TOPIC, *(estimate_topic(i) for i in range(1, n + 1)), DESIRED_TOPIC, LINKS_TOPIC,
                         ERRORS_TOPIC, FAULTS_TOPIC]
+        # Fault detection: the robots' z from their newest estimates on /fdi, their events on /fdi/events
+        # (queued by add_fdi, as faults are) and who is isolated or excluded on the scene.
+        self._fdi_on = scenario.fdi is not None
+        if self._fdi_on:
+            self._topics += [FDI_TOPIC, FDI_EVENTS_TOPIC]
+        self._fdi_events: deque[Any] = deque()
+        self._fdi_history: deque[tuple[int, str, int]] = deque(maxlen=MAX_FAULT_HISTORY)
+        self._flags: dict[int, str] = {}
+        self._z_cache: list[np.ndarray | None] = [None] * n
 
         self._lock = threading.Lock()  # start / stop, and the subscriptions the listener notes
         self._stop = threading.Event()
@@ -254,6 +269,10 @@ class LiveView:
                 (ROBOTS_TOPIC, self._robots_ch), *zip(self._topics[1:self._n + 1], self._estimate_ch, strict=True),
                 (DESIRED_TOPIC, self._desired_ch), (LINKS_TOPIC, self._links_ch), (ERRORS_TOPIC, self._errors_ch),
                 (FAULTS_TOPIC, self._faults_ch)]
+            if self._fdi_on:
+                self._fdi_ch = foxglove.Channel(FDI_TOPIC, schema=FDI_SCHEMA, message_encoding="json", context=ctx)
+                self._fdi_events_ch = LogChannel(FDI_EVENTS_TOPIC, context=ctx)
+                self._channels += [(FDI_TOPIC, self._fdi_ch), (FDI_EVENTS_TOPIC, self._fdi_events_ch)]
             self._started_at = time.monotonic()
             self._thread = threading.Thread(target=self._loop, name="foxglove-live", daemon=True)
             self._thread.start()
@@ -282,6 +301,11 @@ class LiveView:
         """Queue one ``faults.jsonl`` record for ``/faults`` (cheap: any thread may call it)."""
         if not self._stopped:
             self._faults.append(record)
+
+    def add_fdi(self, event: Any) -> None:
+        """Queue one FDI event (``agents.fdi.FdiEvent``) for ``/fdi/events`` and the scene (cheap)."""
+        if not self._stopped and self._fdi_on:
+            self._fdi_events.append(event)
 
     @property
     def port(self) -> int:
@@ -354,14 +378,17 @@ class LiveView:
             fresh = {topic: count for topic, count in self._fresh.items() if topic in subscribed}
         self._log_faults(FAULTS_TOPIC in subscribed, FAULTS_TOPIC in fresh)
         self._served(fresh, {FAULTS_TOPIC})
+        if self._fdi_on:
+            self._log_fdi_events(FDI_EVENTS_TOPIC in subscribed, FDI_EVENTS_TOPIC in fresh)
+            self._served(fresh, {FDI_EVENTS_TOPIC})
 
         truth = self._latest(self._truth_key)
         estimates = [self._latest(k) for k in self._estimate_keys]
         changed = truth is not self._last_truth or any(
             p is not q for p, q in zip(estimates, self._last_estimates, strict=True))
         self._last_truth, self._last_estimates = truth, estimates
-        data_topics = subscribed - {FAULTS_TOPIC}
-        if not changed and not (fresh.keys() - {FAULTS_TOPIC}) and not self._estimates_deferred:
+        data_topics = subscribed - {FAULTS_TOPIC, FDI_EVENTS_TOPIC}
+        if not changed and not (fresh.keys() - {FAULTS_TOPIC, FDI_EVENTS_TOPIC}) and not self._estimates_deferred:
             self._counts["dropped"] += 1
             return
         if not data_topics or truth is None:
@@ -379,22 +406,36 @@ class LiveView:
         arrays = [self._decode_estimate(i, p) for i, p in enumerate(estimates)]
 
         scene = self._scene
+        flags = self._flags if self._fdi_on else None
+        excluded = frozenset(j - 1 for j, f in self._flags.items() if f == "excluded")
         if ROBOTS_TOPIC in data_topics:
             self._log(self._robots_ch, ROBOTS_TOPIC,
-                      scene.robots(x, down, stamp, theta if self._unicycle else None), ns)
+                      scene.robots(x, down, stamp, theta if self._unicycle else None, flags), ns)
         self._log_estimates(estimates, arrays, down, data_topics, fresh, stamp, ns)
         if DESIRED_TOPIC in data_topics or ERRORS_TOPIC in data_topics:
-            des = sc.desired(t)
+            des = sc.desired_team(t, excluded)
+            members = None
+            if excluded:
+                members = np.ones(self._n, dtype=bool)
+                members[sorted(excluded)] = False
             if DESIRED_TOPIC in data_topics:
                 path = self._path if DESIRED_TOPIC in fresh else None
-                self._log(self._desired_ch, DESIRED_TOPIC,
-                          scene.desired(des.sigma1, positions_of_tasks(des.sigma1, des.sigma2), stamp, path), ns)
+                places = positions_of_tasks(des.sigma1, des.sigma2) if members is None else \
+                    np.where(members[:, None], des.sigma1 + des.offsets, np.nan)
+                self._log(self._desired_ch, DESIRED_TOPIC, scene.desired(des.sigma1, places, stamp, path), ns)
             if ERRORS_TOPIC in data_topics:
-                live = [a for i, a in enumerate(arrays) if a is not None and (i + 1) not in down]
-                est_err = max(float(np.linalg.norm(a - x)) for a in live) if live else math.nan
-                cen_err = float(metrics.centroid_error(x[None], des)[0])
-                form_err = float(metrics.formation_error(x[None], des)[0])
-                self._log(self._errors_ch, ERRORS_TOPIC, errors_json(t, est_err, cen_err, form_err), ns)
+                team = range(self._n) if members is None else np.flatnonzero(members)
+                live = [a for i, a in enumerate(arrays) if a is not None and (i + 1) not in down and i in team]
+                est_err = (max(float(np.linalg.norm(a[team] - x[team])) for a in live) if live else math.nan)
+                s2 = des.sigma2 if members is None else metrics.team_sigma2(des.offsets[None], members)[0]
+                errs = metrics.team_errors(x[None], np.zeros((1, self._n, self._n, self._dim)), des.sigma1[None],
+                                           s2[None], None if members is None else members[None])
+                self._log(self._errors_ch, ERRORS_TOPIC, errors_json(t, est_err, float(errs["centroid_error"][0]),
+                                                                     float(errs["formation_error"][0])), ns)
+        if self._fdi_on and FDI_TOPIC in data_topics:
+            z = np.array([zi if zi is not None else np.full(self._n, np.nan) for zi in self._z_cache])
+            self._log(self._fdi_ch, FDI_TOPIC, fdi_json(t, z, [j for j, f in self._flags.items() if f == "isolated"],
+                                                        [j for j, f in self._flags.items() if f == "excluded"]), ns)
         if LINKS_TOPIC in data_topics:
             self._log(self._links_ch, LINKS_TOPIC, scene.links(x, state, stamp), ns)
         self._served(fresh, data_topics)
@@ -457,13 +498,33 @@ class LiveView:
         if cached is not None and cached[0] is payload:
             return cached[1]
         try:
-            array: np.ndarray | None = wire.decode_estimate(payload, sender=idx + 1, n_agents=self._n,
-                                                            dim=self._dim).array
+            est = wire.decode_estimate(payload, sender=idx + 1, n_agents=self._n, dim=self._dim)
+            array: np.ndarray | None = est.array
+            if est.fdi is not None:
+                self._z_cache[idx] = est.fdi.z
         except wire.MessageError:
             self._counts["rejected"] += 1
             array = None
         self._estimate_cache[idx] = (payload, array)
         return array
+
+    def _log_fdi_events(self, subscribed: bool, fresh: bool) -> None:
+        if fresh:  # a new subscriber: the history first
+            for ns, text, line in list(self._fdi_history):
+                self._log(self._fdi_events_ch, FDI_EVENTS_TOPIC, fdi_log(ns, text, line), ns)
+        for _ in range(min(len(self._fdi_events), MAX_FAULTS_PER_TICK)):
+            e = self._fdi_events.popleft()
+            if e.event == "excluded":
+                self._flags[e.target] = "excluded"
+            elif e.event == "isolated":
+                self._flags.setdefault(e.target, "isolated")
+            elif e.event == "recovered" and self._flags.get(e.target) == "isolated":
+                del self._flags[e.target]
+            ns = _ns(self.scenario.time(e.step))
+            text = fdi_event_text(e)
+            self._fdi_history.append((ns, text, len(self._fdi_history) + 1))
+            if subscribed:
+                self._log(self._fdi_events_ch, FDI_EVENTS_TOPIC, fdi_log(ns, text, len(self._fdi_history)), ns)
 
     def _log_faults(self, subscribed: bool, fresh: bool) -> None:
         if fresh:  # a new subscriber: the history first (the queued ones follow, as new)

@@ -98,7 +98,7 @@ class RunOptions:
     max_restarts: int = 3
     spawn: Literal["local", "none"] = "local"
     foxglove: tuple[str, int] | None = None  # (host, port) of the live Foxglove WebSocket view
-    fdi: Literal["report", "exclude", "accommodate"] | None = None  # --fdi: the scenario with [fdi] action set
+    fdi: Literal["report", "exclude", "accommodate", "off"] | None = None  # --fdi: [fdi] action set, or removed
 
 
 @dataclass
@@ -443,6 +443,10 @@ class Orchestrator:
         # Progress needs only the newest tick: a native ring of one, polled by the
         # monitor, runs no Python per tick (the recorder has every one).
         tick_sub = session.declare_subscriber(keys.tick_key(ns), zenoh.handlers.RingChannel(1))
+        # The robots' FDI events, for the terminal and the live view (the recorder has them for the results).
+        self._fdi_sub = (session.declare_subscriber(keys.fdi_pattern(ns), zenoh.handlers.RingChannel(1024))
+                         if self.sc.fdi is not None else None)
+        self._fdi_named: set[tuple[str, int]] = set()
         # Panel requests wait in a ring for the monitor loop (callbacks do no work; a
         # ring never blocks Zenoh's network thread, a flood of requests only drops the oldest).
         self.panel_q = session.declare_queryable(keys.panel_key(ns), zenoh.handlers.RingChannel(64))
@@ -479,8 +483,9 @@ class Orchestrator:
             _stop_children([*self.children.values()])
             for w in (alive, ready, done):
                 w.close()
-            for entity in (tick_sub, self.panel_q, self.status_q, run_q, scenario_q):
-                entity.undeclare()  # the alive token stays: see run()
+            for entity in (tick_sub, self.panel_q, self.status_q, run_q, scenario_q, self._fdi_sub):
+                if entity is not None:
+                    entity.undeclare()  # the alive token stays: see run()
             if self.live is not None:
                 self.live.stop()
             zrec.stop()
@@ -656,6 +661,27 @@ class Orchestrator:
             out[i] = float(np.linalg.norm(est.array - x))
         return out
 
+    def _take_fdi(self) -> None:
+        """The robots' FDI events heard since the last poll: to the live view, and a line on the terminal the
+        first time a robot is isolated or excluded."""
+        from agents.fdi import FdiEvent
+
+        while (sample := self._fdi_sub.handler.try_recv()) is not None:
+            try:
+                _, i, _ = keys.parse_agent_key(str(sample.key_expr))
+                msg = wire.decode(sample.payload.to_bytes(), kind="fdi", sender=i, n_agents=self.sc.n_agents)
+            except (ValueError, wire.MessageError):
+                continue
+            e = FdiEvent(msg["step"], i, msg["event"], msg["target"], msg["z"], msg["residual"],
+                         tuple(msg.get("fhat", ())))
+            if self.live is not None:
+                self.live.add_fdi(e)
+            if e.event in ("isolated", "excluded") and (e.event, e.target) not in self._fdi_named:
+                self._fdi_named.add((e.event, e.target))
+                what = "isolated robot" if e.event == "isolated" else "excludes robot"
+                print(f"fdi: robot {i} {what} {e.target} at step {e.step} (t = {self.sc.time(e.step):.2f} s, "
+                      f"z = {e.z:.2f}); later events in fdi.jsonl", file=sys.stderr, flush=True)
+
     def _carry_out(self) -> None:
         """Process-level faults at the newest tick: SIGKILL robots the schedule takes down, spawn restarts.
 
@@ -746,6 +772,8 @@ class Orchestrator:
                 self._grant(max(self.last_step, 0) + PERMIT_WINDOW)
             self._serve_panel()
             self._carry_out()
+            if self._fdi_sub is not None:
+                self._take_fdi()
             if not done.wait_for(self._want_done(), poll):
                 return
             if time.monotonic() - last_change > limit:

@@ -130,12 +130,16 @@ def test_every_channel_has_a_schema_and_every_message_decodes(dirs, name: str) -
     expected |= {f"/robots/{i}/estimate": steps for i in range(1, sc.n_agents + 1)}
     if fx.scenario_fault_events(sc):
         expected["/faults"] = len(fx.scenario_fault_events(sc))
+    if sc.fdi is not None:  # the paper's scenario reports fault detection: z of every robot, every step
+        expected["/fdi"] = steps
     assert counts == dict(sorted(expected.items()))
 
     schemas = channel_schemas(out)
     for topic, (encoding, schema, schema_encoding) in schemas.items():
         if topic == "/errors":
             assert (encoding, schema, schema_encoding) == ("json", "formation.Errors", SchemaEncoding.JSONSchema)
+        elif topic == "/fdi":
+            assert (encoding, schema, schema_encoding) == ("json", "formation.Fdi", SchemaEncoding.JSONSchema)
         elif topic == "/faults":
             assert (encoding, schema, schema_encoding) == ("protobuf", "foxglove.Log", SchemaEncoding.Protobuf)
         else:
@@ -175,7 +179,7 @@ def test_one_body_per_robot_in_frame_world_at_the_true_position(dirs, name: str)
             assert math.isclose(prim.size.x, 0.12) and math.isclose(prim.size.y, 0.12)
             assert (len(e.spheres) == 1) == (sc.dim == 3)  # a sphere in 3-D, a cylinder on the plane
     for topic, items in msgs.items():
-        if topic in ("/errors", "/faults"):
+        if topic in ("/errors", "/faults", "/fdi", "/fdi/events"):
             continue
         for _t, update in items:
             assert all(e.frame_id == fx.FRAME == "world" for e in update.entities), topic
@@ -194,15 +198,15 @@ def test_log_times_are_the_run_time_and_increase(dirs, name: str) -> None:
         log = [t for t, _ in times]
         assert log == sorted(log), topic
         assert all(lt == pt for lt, pt in times), topic
-        if topic != "/faults":
+        if topic not in ("/faults", "/fdi/events"):
             assert log == want, topic  # one message per exported step, at t_k in ns since 0
             assert np.all(np.diff(log) > 0), topic
     # the timestamps inside the messages agree with the log times
     for topic, items in messages(path / fx.OUTPUT).items():
         for t, msg in items:
-            if topic == "/errors":
+            if topic in ("/errors", "/fdi"):
                 assert round(msg["t"] * 1e9) == t
-            elif topic == "/faults":
+            elif topic in ("/faults", "/fdi/events"):
                 assert msg.timestamp.seconds * 10**9 + msg.timestamp.nanos == t
             else:
                 for e in msg.entities:

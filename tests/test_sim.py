@@ -208,7 +208,10 @@ def test_paper_scenario_converges(paper_run) -> None:
 def test_summary_json_keys(paper_run) -> None:
     sc, trace, summ = paper_run
     doc = json.loads(json.dumps(summ))
-    assert set(doc) == SUMMARY_KEYS
+    assert set(doc) == SUMMARY_KEYS | {"fdi"}  # the paper's scenario reports fault detection
+    assert set(doc["fdi"]) == {"action", "isolations", "excluded", "recovered", "compensation", "detection_delay_s",
+                               "false_isolations"}
+    assert doc["fdi"]["isolations"] == [] and doc["fdi"]["action"] == "report"
     assert set(doc["final"]) == {"estimation_error", "centroid_error", "formation_error"}
     assert set(doc["settling_time"]) == {"estimation", "centroid", "formation"}
     assert (doc["scenario"], doc["n_agents"], doc["dim"], doc["duration"], doc["dt"], doc["tolerance"]) == (
