@@ -523,7 +523,8 @@ def _actuator_fault(ft: _Table, n_agents: int, dim: int) -> ActuatorFault:
     return ActuatorFault(agent, start, end, kind, bias)
 
 
-def fdi_defaults(dt: float, schedule: Schedule, gains: Gains, position_std: float) -> dict[str, Any]:
+def fdi_defaults(dt: float, schedule: Schedule, gains: Gains, position_std: float, tau: float = 1.0
+                 ) -> dict[str, Any]:
     """The ``[fdi]`` keys a scenario leaves out (``docs/equations.md``, "Fault detection and isolation").
 
     The thresholds stand above the filtered residual's floor under the
@@ -532,18 +533,18 @@ def fdi_defaults(dt: float, schedule: Schedule, gains: Gains, position_std: floa
     constant tau leaves at ``ko std sqrt(n dt / (2 tau))``; the other blocks see it only through the
     consensus, damped by the graph.
     """
-    tau = 1.0
     noise = gains.ko * position_std * math.sqrt(dt / (2 * tau))
     return {
         "action": "report", "filter": tau,
         "threshold_own": max(0.01, 12.0 * noise), "threshold_other": max(0.005, 6.0 * noise),
         "persistence": max(1, int(round(0.5 / dt))), "dominance": 2.0, "arm_after": 20.0, "give_up": 5.0,
-        "compensation_gain": 1.0, "max_compensation": 0.3, "horizon": default_horizon(schedule, dt),
+        "compensation_gain": 0.5, "max_compensation": 0.3, "horizon": default_horizon(schedule, dt),
     }
 
 
 def _fdi(t: _Table, dt: float, schedule: Schedule, gains: Gains, position_std: float) -> FdiParams:
-    d = fdi_defaults(dt, schedule, gains, position_std)
+    tau = t.number("filter", 1.0, positive=True)
+    d = fdi_defaults(dt, schedule, gains, position_std, tau)
     action = t.get("action", d["action"], str)
     if action not in FDI_ACTIONS:
         raise t.err("action", f"must be one of {', '.join(repr(a) for a in FDI_ACTIONS)}; got {action!r}")

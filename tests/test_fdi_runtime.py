@@ -109,7 +109,7 @@ def test_lockstep_equals_the_simulator_with_a_stuck_robot_from_the_panel(
 @pytest.mark.parametrize("action", ["report", "exclude", "accommodate"])
 def test_lockstep_equals_the_simulator_with_a_biased_robot(launch: Callable[..., FormationProcess],
                                                             tmp_path: Path, action: str) -> None:
-    scenario = paper_file(tmp_path / "paper.toml", duration=45.0,
+    scenario = paper_file(tmp_path / "paper.toml", duration=60.0,  # the compensation settles in ~30 s
                           actuator=[{"agent": 3, "start": 18.0, "kind": "bias", "bias": [0.04, 0.0]}])
     out = tmp_path / "run"
     proc = launch(["run", scenario, "--out", out, "--clock", "sim", "--robot", "point", "--no-figures",
