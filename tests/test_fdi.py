@@ -448,3 +448,42 @@ def test_a_restart_starts_a_fresh_detector_that_knows_its_sources_exclusions() -
     assert [e.step for e in excl if e.observer == 1] == [min(e.step for e in excl), restart_step]
     assert fdi.det.excluded[0, 2] and fdi.det.rbar[0].any()
     assert not any(e.event == "isolated" and e.observer == 1 and e.step >= restart_step for e in fdi.events)
+
+
+# --------------------------------------------------------------------------- the command line
+
+
+def test_check_judges_the_thresholds_by_fault_free_simulations(tmp_path) -> None:
+    from e2e_helpers import run_cli
+
+    r = run_cli(["check"], timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "fault detection ([fdi]): action report" in r.stdout
+    assert "fault-free reference simulations" in r.stdout and "x above it" in r.stdout
+    assert "warning" not in r.stderr
+    doc = copy.deepcopy(load("paper").raw)
+    doc["fdi"].update(threshold_own=0.002, threshold_other=0.001)  # below the noise floor
+    path = tmp_path / "touchy.toml"
+    path.write_text(__import__("experiment.scenario", fromlist=["dumps"]).dumps(doc))
+    r = run_cli(["check", path, "--seeds", "1"], timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "warning: a fault-free run (seed 1) would isolate: robot" in r.stderr
+    r = run_cli(["check", "--fdi", "off"], timeout=60)
+    assert "fault detection: off" in r.stdout
+
+
+def test_calibrate_suggests_a_table_that_loads(tmp_path) -> None:
+    from e2e_helpers import run_cli
+
+    out = tmp_path / "fdi.toml"
+    r = run_cli(["calibrate", "--robot", "point", "--runs", "2", "--margin", "2", "-o", out], timeout=100)
+    assert r.returncode == 0, r.stderr
+    assert "reference simulator" in r.stdout and "<- arm_after" in r.stdout
+    table = __import__("tomllib").loads(out.read_text())["fdi"]
+    doc = copy.deepcopy(load("paper").raw)
+    doc["fdi"] = table
+    sc = parse(doc, str(out))
+    floors = [float(line.split()[2]) for line in r.stdout.splitlines() if line.strip().endswith("<- arm_after")]
+    assert sc.fdi.threshold_own == pytest.approx(2 * floors[0], rel=0.02)
+    _, summ, _ = sim.run_fdi(sc)
+    assert summ["fdi"]["isolations"] == []

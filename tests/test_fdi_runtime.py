@@ -121,3 +121,35 @@ def test_lockstep_equals_the_simulator_with_a_biased_robot(launch: Callable[...,
     if action == "accommodate":  # it compensates its own bias: nobody drops it
         assert fdi["excluded"] == {} and "3" in fdi["compensation"]
         assert summary["final"]["formation_error"] < 0.01
+
+
+@pytest.mark.timeout(240)
+def test_in_real_time_the_team_names_a_stuck_unicycle_and_re_forms_without_it(
+        launch: Callable[..., FormationProcess], tmp_path: Path) -> None:
+    """The paper's experiment as the README runs it (five unicycles, real time), ``--fdi exclude``, robot 3
+    stuck from the panel at about 18 s, while the team still moves along the U: every other robot names
+    robot 3 within 10 s, nobody names anyone before, and the four re-form."""
+    out = tmp_path / "run"
+    proc = launch(["run", "paper", "--out", out, "--no-figures", "--fdi", "exclude", "--namespace", _ns("rt")])
+    wait_endpoint(out)
+    with connect(NetOptions(), out) as client:
+        client.wait_step(360, STARTUP_S + 30.0)
+        reply = client.request("stuck", robot=3)
+        assert reply["ok"], reply
+        fault_step = reply["step"]
+        # while it runs, the panel shows who named robot 3
+        wait_until(lambda: len(client.status()["robots"]["3"].get("isolated_by", [])) >= 2
+                   or client.status()["robots"]["3"].get("excluded"), 20.0, what="robot 3 isolated in the status")
+    assert proc.wait(120) == 0, proc.describe()
+    summary = read_json(out / "summary.json")
+    fdi = summary["fdi"]
+    iso = fdi["isolations"]
+    assert all(step >= fault_step for _, _, step in iso), iso  # nobody isolates anyone before the fault
+    assert {t for _, t, _ in iso} == {3}, iso
+    first = {o: step for o, t, step in reversed(iso)}
+    sc = load("paper")
+    named = {o for o, step in first.items() if (step - fault_step) * sc.dt <= 10.0}
+    assert named >= {1, 2, 4, 5}, (named, iso)
+    assert "3" in fdi["excluded"]
+    for key in ("estimation_error", "centroid_error", "formation_error"):
+        assert summary["final"][key] < 0.05, (key, summary["final"])

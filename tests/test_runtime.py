@@ -128,7 +128,8 @@ def test_lockstep_equals_reference_simulator_on_the_paper_scenario(tmp_path: Pat
     np.testing.assert_allclose(got.xhat, ref.xhat, rtol=0, atol=1e-9)
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert set(summary) == {"scenario", "n_agents", "dim", "duration", "dt", "tolerance", "lambda_m",
-                            "ko_bound", "final", "settling_time", "wall_time"}
+                            "ko_bound", "final", "settling_time", "wall_time", "fdi"}  # the paper reports FDI
+    assert summary["fdi"]["isolations"] == [] and summary["fdi"]["action"] == "report"
 
 
 @pytest.mark.timeout(240)
