@@ -36,6 +36,7 @@ and counted ``down``.
 from __future__ import annotations
 
 import functools
+import math
 import struct
 import sys
 import threading
@@ -185,6 +186,9 @@ class Agent(Node):
         self._desired_team: dict[frozenset[int], Desired] = {}
         self._start_step = 0  # where this process (re)started: its detector arms from there
         self._z_prev = np.zeros(n)  # the z of the step before the estimate being published
+        self._quiet_until = 0  # real time: no judging before this step (an overloaded stretch: _hold_judging)
+        self.fdi_held = 0  # real time: steps at which judging was held for it
+        self._warm_knowledge: tuple[tuple[int, int], ...] = ()
 
         self.pub_est = self.publisher(keys.estimate_key(ns, self.i))
         self.pub_cmd = self.publisher(keys.cmd_key(ns, self.i))
@@ -512,7 +516,7 @@ class Agent(Node):
         total = sum_neighbours(xhat, neighbours)
         gains = sc.gains
         r = residual(xhat, total, len(neighbours), self.idx, pose, gains.ko)
-        judging = self.arm.judging(k, sc.fdi.arm_after, self._start_step)
+        judging = k >= self._quiet_until and self.arm.judging(k, sc.fdi.arm_after, self._start_step)
         events += det.judge(k, r[None], _up_mask(self._state(k)), _TRUE if judging else _FALSE)
         self._z_prev = det.z[0]  # a fresh array each step (Detector._judge_one)
         excluded = det.excluded_set(0)
@@ -710,6 +714,7 @@ class Agent(Node):
             self.set_subscriptions(senders)
             t_now = now - t0
             plain = not (state.down or state.loss or state.delays)  # every link delivers, undelayed
+            left_out = self.counters.stale + self.counters.missing
             got: dict[int, np.ndarray] = {}
             sources: dict[int, int] = {}
             for j in sorted(senders):
@@ -739,6 +744,9 @@ class Agent(Node):
                 self.counters.missing += 1
                 k += 1
                 continue
+            if (self.det is not None and (late_slots > 0 or self.counters.stale + self.counters.missing > left_out
+                                          or self.pose.latest_step() < k - 1)):
+                self._hold_judging(k)
             xhat, u = self.advance(k, xhat, got, sources, last_pose, dt * (1 + max(late_slots, 0)))
             seen = self.proximity.latest_step() if self.proximity else -1
             self.pub_cmd.put(wire.encode_cmd(i, k, sc.time(k), self.command(u, seen)))
@@ -746,9 +754,19 @@ class Agent(Node):
             self.publish_estimate(k, xhat)
             if time.time() > slot + 0.5 * dt:
                 self.counters.deadline_missed += 1
+                if self.det is not None:
+                    self._hold_judging(k)
+
+    def _hold_judging(self, k: int) -> None:
+        """Real time: this robot ran late, or left a neighbour's estimate out as stale or missing, or its pose is
+        old: its residual then measures the machine, not the team. It does not judge until two filter time
+        constants after (``docs/protocol.md``, "Fault detection"); lockstep never gets here."""
+        self._quiet_until = max(self._quiet_until, k + int(math.ceil(2 * self.sc.fdi.filter / self.sc.dt)))
+        self.fdi_held += 1
 
     def report(self) -> str:
-        return f"step {self.step}, counters {self.counters.__dict__}, rejected {dict(self.rejected)}"
+        held = f", fdi judging held {self.fdi_held} times" if self.det is not None and self.fdi_held else ""
+        return f"step {self.step}, counters {self.counters.__dict__}, rejected {dict(self.rejected)}{held}"
 
 
 def main(spec: str | None, robot: str | None, opts: AgentOptions, net: NetOptions) -> int:
