@@ -7,6 +7,7 @@ its cause (a click error, exit code 1 or 2); a traceback means a bug.
 from __future__ import annotations
 
 import json
+import os
 import sys
 import warnings
 from pathlib import Path
@@ -530,6 +531,71 @@ def calibrate(scenario: str, clock: str, robot: str | None, runs: int, margin: f
     if output is not None:
         output.write_text(text)
         click.echo(f"\nwrote {output}")
+
+
+@main.command("sweep")
+@click.argument("scenario", required=False, default=None)
+@click.option("--out", "out", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="The sweep's directory (required unless --report); a rerun with the same arguments resumes it.")
+@click.option("--seeds", default=None, metavar="A-B|A,B,...",
+              help="Seeds of every combination (default: the scenario's seed).")
+@click.option("--set", "sets", multiple=True, metavar="KEY=V1,V2,...",
+              help="A scenario key by its dotted path (gains.ko, noise.position_std, faults[0].p) and its values "
+                   "(TOML: numbers, strings, [arrays]); repeatable: the cases are the cartesian product.")
+@click.option("--clock", type=click.Choice(["sim", "lockstep"]), default="sim", show_default=True,
+              help="sim: the reference simulator; lockstep: a lockstep run of the runtime's processes "
+                   "(point robots: slower, the real thing).")
+@click.option("--jobs", type=click.IntRange(min=1), default=os.cpu_count() or 1, show_default="the cores",
+              help="Cases at once on the local process pool.")
+@click.option("--scheduler", default=None, metavar="tcp://HOST:8786",
+              help="Run the cases on this Dask distributed cluster instead (pip install -e '.[sweep]').")
+@click.option("--report", "report_dir", type=click.Path(exists=True, file_okay=False, path_type=Path),
+              default=None, help="Print a sweep directory's table (median, p10, p90 per value) and exit.")
+@click.option("--no-figures", is_flag=True, help="Skip sweep.png.")
+def sweep_cmd(scenario: str | None, out: Path | None, seeds: str | None, sets: tuple[str, ...], clock: str,
+              jobs: int, scheduler: str | None, report_dir: Path | None, no_figures: bool) -> None:
+    """Run SCENARIO over seeds and parameter values (the cartesian product of every --set, times --seeds),
+    on a local process pool or a Dask cluster; write DIR/sweep.csv, sweep.json and sweep.png.
+
+    An interrupted sweep keeps what finished; the same command resumes it.
+    """
+    from formation.progress import Progress
+    from formation.sweep import SweepError, parse_seeds, parse_set, report, sweep
+
+    try:
+        if report_dir is not None:
+            click.echo(report(report_dir))
+            return
+        if out is None:
+            raise click.UsageError("give --out DIR (or --report DIR)")
+        spec = scenario or "paper"
+        sc = _load(spec)
+        specs = [parse_set(text) for text in sets]
+        seed_list = parse_seeds(seeds, sc.seed)
+        bar = Progress(f"sweep {sc.name}", None)
+
+        def progress(done: int, total: int) -> None:
+            bar.set_total(total)
+            bar.update(done - bar.done)
+
+        try:
+            result = sweep(spec, out, specs, seed_list, clock=clock, jobs=jobs, scheduler=scheduler,
+                           figures=not no_figures, progress=progress)
+        except KeyboardInterrupt:
+            bar.close()
+            click.echo(f"interrupted: the finished cases are in {out}/cases and {out}/sweep.csv; the same command "
+                       "resumes the sweep", err=True)
+            sys.exit(130)
+        bar.close()
+    except SweepError as exc:
+        raise click.ClickException(str(exc)) from None
+    failed = result.failed
+    click.echo(f"{len(result.cases)} cases ({result.resumed} from an earlier run, {result.ran} run now on "
+               f"{result.engine}){f', {len(failed)} failed' if failed else ''}: wrote {out}/sweep.csv"
+               + ("" if no_figures else f" and {out}/sweep.png"))
+    for row in failed[:5]:
+        case = ", ".join(f"{k}={row[k]}" for k in [*(s.key for s in specs), "seed"])
+        click.echo(f"  failed: {case}: {row['error']}", err=True)
 
 
 def _host_port(text: str | None) -> tuple[str, int] | None:

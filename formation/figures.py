@@ -364,8 +364,9 @@ def fig4_task_errors(trace: Trace, path: str | Path, *, windows: Sequence[Window
 
 # --------------------------------------------------------------------------- errors
 def build_error_norms(trace: Trace, tolerance: float | None = None, *,
-                      windows: Sequence[Window] = ()) -> Figure:
-    """The three error series of summary.json, log scale, windows shaded."""
+                      windows: Sequence[Window] = (), recoveries: Sequence[float] = ()) -> Figure:
+    """The three error series of summary.json, log scale, windows shaded; ``recoveries``: the times [s] at
+    which the estimation error is back under the tolerance after a fault window (marked)."""
     fig = Figure(figsize=(9.5, 4), layout="constrained")
     ax = fig.subplots()
     kw = _line_kw(len(trace.t))
@@ -373,6 +374,11 @@ def build_error_norms(trace: Trace, tolerance: float | None = None, *,
         ax.semilogy(trace.t, np.maximum(series, 1e-16), **kw, label=name.replace("_", " "))
     if tolerance is not None:
         ax.axhline(tolerance, color="k", ls=":", lw=1, label="tolerance")
+    shown = [t for t in recoveries if trace.t[0] <= t <= trace.t[-1]]
+    if shown:
+        level = tolerance if tolerance is not None else float(np.nanmin(trace.estimation_error))
+        ax.plot(shown, [level] * len(shown), "^", color="k", ms=6, ls="none",
+                label="recovered (estimation under the tolerance after a fault)")
     shade_handles = _shade(ax, trace, windows)
     ax.set_xlabel("t [s]")
     ax.set_ylabel("[m]")
@@ -384,13 +390,13 @@ def build_error_norms(trace: Trace, tolerance: float | None = None, *,
 
 
 def error_norms(trace: Trace, path: str | Path, tolerance: float | None = None, *,
-                windows: Sequence[Window] = ()) -> None:
+                windows: Sequence[Window] = (), recoveries: Sequence[float] = ()) -> None:
     """Save :func:`build_error_norms` as PNG."""
-    _save(build_error_norms(trace, tolerance, windows=windows), path)
+    _save(build_error_norms(trace, tolerance, windows=windows, recoveries=recoveries), path)
 
 
 def draw_all(trace: Trace, out: str | Path, tolerance: float | None = None, *,
-             windows: Sequence[Window] = ()) -> list[Path]:
+             windows: Sequence[Window] = (), recoveries: Sequence[float] = ()) -> list[Path]:
     """Write every figure (:data:`FIGURES`) into ``out``; returns the paths.
 
     ``windows``: ``(start, end, label)`` tuples [s] shaded on Fig. 4 and the
@@ -404,7 +410,7 @@ def draw_all(trace: Trace, out: str | Path, tolerance: float | None = None, *,
     fig2_estimates(trace, paths[0])
     fig3_paths(trace, paths[1])
     fig4_task_errors(trace, paths[2], windows=windows)
-    error_norms(trace, paths[3], tolerance, windows=windows)
+    error_norms(trace, paths[3], tolerance, windows=windows, recoveries=recoveries)
     return paths
 
 

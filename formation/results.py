@@ -18,7 +18,7 @@ from typing import Any
 
 from experiment.scenario import Scenario, loads
 from formation.replay import trace_from_recording
-from formation.sim import Trace, scenario_summary
+from formation.sim import Trace, fault_windows_entry, scenario_summary
 
 __all__ = [
     "KNOWN_OUTPUTS",
@@ -134,7 +134,13 @@ def draw_figures(trace: Trace, out: Path, scenario: Scenario | None, tolerance: 
     from formation import figures
 
     windows = figure_windows(scenario) if scenario is not None else []
-    paths = figures.draw_all(trace, out, tolerance, windows=windows)
+    recoveries = []
+    if scenario is not None and scenario.n_agents == trace.x.shape[1]:
+        from formation.recovery import window_report
+
+        recoveries = [w["end"] + w["recovery_s"] for w in window_report(scenario, trace.t, trace.errors)
+                      if w["recovery_s"] is not None]
+    paths = figures.draw_all(trace, out, tolerance, windows=windows, recoveries=recoveries)
     if trace.fdi_z is not None and scenario is not None and scenario.fdi is not None:
         if fdi_events is None:
             fdi_events = read_fdi_jsonl(out / "fdi.jsonl")
@@ -191,6 +197,9 @@ def write_results(out: Path, scenario: Scenario, namespace: str, *, wall_time: f
     trace.save(out / "trace.npz")
     if fdi is not None:
         extra["fdi"] = write_fdi(out, scenario, fdi.events, fdi.compensation)
+    windows = fault_windows_entry(scenario, trace)
+    if windows:
+        extra["windows"] = windows
     summ = scenario_summary(scenario, trace, wall_time, **extra)
     write_json(out / "summary.json", summ)
     write_json(out / "run.json", {**run_info, "recording": stats,

@@ -35,6 +35,7 @@ from agents.tasks import FloatArray
 from experiment.scenario import Scenario
 from formation import metrics
 from formation.detection import fdi_summary
+from formation.recovery import fault_free_twin, fault_windows, window_report
 from topology.graph import ko_bound
 from topology.schedule import Schedule
 
@@ -423,7 +424,22 @@ def run_fdi(scenario: Scenario, centralized: bool = False, progress: Callable[[i
     start = time.perf_counter()
     trace, fdi = _simulate(scenario, centralized, progress)
     wall = time.perf_counter() - start
-    extra = {}
+    extra: dict[str, Any] = {}
     if fdi is not None:
         extra["fdi"] = fdi_summary(scenario, fdi.events, fdi.compensation())
+    windows = fault_windows_entry(scenario, trace, twin=not centralized)
+    if windows:
+        extra["windows"] = windows
     return trace, scenario_summary(scenario, trace, wall, **extra), fdi
+
+
+def fault_windows_entry(scenario: Scenario, trace: Trace, twin: bool = True) -> list[dict[str, Any]]:
+    """``summary.json``'s ``windows`` (:mod:`formation.recovery`): per fault window its peak errors, recovery
+    time and, with ``twin``, the extra formation error over the fault-free reference run of the same seed."""
+    if not fault_windows(scenario):
+        return []
+    twin_formation = None
+    if twin:
+        twin_trace, _ = _simulate(fault_free_twin(scenario), False, None)
+        twin_formation = twin_trace.formation_error[: trace.t.size]
+    return window_report(scenario, trace.t, trace.errors, twin_formation)
