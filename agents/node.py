@@ -69,7 +69,7 @@ from bus.node import (
     tee_stderr,
 )
 from experiment.scenario import Scenario
-from topology.schedule import LinkState, first_step, undirected
+from topology.schedule import LinkState, first_step, jitter_s, undirected
 
 # Lockstep: subscribe to a new neighbour this many steps before its link
 # starts, so the declaration has reached it before it publishes that step.
@@ -187,6 +187,8 @@ class Agent(Node):
         self._start_step = 0  # where this process (re)started: its detector arms from there
         self._z_prev = np.zeros(n)  # the z of the step before the estimate being published
         self._quiet_until = 0  # real time: no judging before this step (an overloaded stretch: _hold_judging)
+        self._arrival: dict[int, dict[int, int]] = {}  # neighbour -> step -> arrival [ns], for jittery links
+        self._jitter_links = any(f.kind == "jitter" for f in scenario.schedule.faults)
         self.fdi_held = 0  # real time: steps at which judging was held for it
         self._warm_knowledge: tuple[tuple[int, int], ...] = ()
 
@@ -311,6 +313,11 @@ class Agent(Node):
             self.rejected["step_ahead"] += 1
             return
         self.counters.received += 1
+        if self._jitter_links:  # real time, a jittery link: when each estimate arrived
+            arrived = self._arrival.setdefault(j, {})
+            arrived[est.step] = recv_ns
+            for old in [s for s in arrived if s < self.step - box.keep]:
+                del arrived[old]
         if self.det is not None:
             carried = self._carried.setdefault(j, {})
             carried[est.step] = (() if est.fdi is None else
@@ -348,7 +355,8 @@ class Agent(Node):
         if self.det is not None:
             fdi = wire.EstimateFdi(self._z_prev, tuple((target + 1, effect) for target, effect in self.det.carried(0)),
                                    self.det.command_offset(0))
-        payload = wire.encode_estimate(self.i, step, self.sc.time(step), self.epoch, xhat, fdi)
+        sent = self.sc.published(xhat, self.i, step) if self.sc.robot_faults else xhat  # a lie (robot_faults)
+        payload = wire.encode_estimate(self.i, step, self.sc.time(step), self.epoch, sent, fdi)
         self.history[step] = payload
         self.history.pop(step - HISTORY_STEPS - self.sc.schedule.max_delay, None)
         self.pub_est.put(payload, attachment=_SEND_TIME.pack(time.time_ns()))
@@ -408,6 +416,7 @@ class Agent(Node):
             box.keep = keep
         if self.det is not None:
             self.arm = ArmClock(self.sc.schedule, self.sc.dt)  # restarts in the schedule re-arm the detector
+        self._jitter_links = any(f.kind == "jitter" for f in self.sc.schedule.faults)
 
     # ------------------------------------------------------------------ loops
     def desired(self, step: int) -> Desired:
@@ -457,7 +466,7 @@ class Agent(Node):
     def _expected(self, k: int) -> dict[int, int]:
         """Neighbour -> the step of its estimate that crosses to us at step k (the schedule's rule)."""
         sc, state = self.sc, self._state(k)
-        if not (state.down or state.loss or state.delays):
+        if not (state.down or state.loss or state.delays or state.bursts):
             # Nothing is down, lost or delayed: every neighbour's estimate of k crosses.
             return dict.fromkeys(sorted(self._senders(state, self.i)), k)
         out = {}
@@ -713,7 +722,7 @@ class Agent(Node):
             senders = self._senders(state, i)
             self.set_subscriptions(senders)
             t_now = now - t0
-            plain = not (state.down or state.loss or state.delays)  # every link delivers, undelayed
+            plain = not (state.down or state.loss or state.delays or state.bursts)  # every link delivers, undelayed
             left_out = self.counters.stale + self.counters.missing
             got: dict[int, np.ndarray] = {}
             sources: dict[int, int] = {}
@@ -726,10 +735,17 @@ class Agent(Node):
                     self.counters.missing += 1
                     continue
                 s = box.latest_step()
+                sent_t = self.inbox_t[j]
+                if state.jitter and (jit := state.jitter_ms(j, i)):
+                    s = self._jittered_step(j, s, jit, now)
+                    if s is None:
+                        self.counters.missing += 1
+                        continue
+                    sent_t = sc.time(s)
                 if not plain and not state.delivered(j, i, s, seed):
                     self.counters.lost += 1
                     continue
-                if t_now - self.inbox_t[j] > self.max_age:
+                if t_now - sent_t > self.max_age:
                     self.counters.stale += 1
                     continue
                 if not plain:
@@ -756,6 +772,18 @@ class Agent(Node):
                 self.counters.deadline_missed += 1
                 if self.det is not None:
                     self._hold_judging(k)
+
+    def _jittered_step(self, j: int, newest: int, max_ms: float, now: float) -> int | None:
+        """Real time, a jittery link: the newest estimate of j that arrived at least its jitter ago
+        (``topology.schedule.jitter_s``), or None."""
+        arrived = self._arrival.get(j, {})
+        box = self.inbox[j]
+        now_ns = int(now * 1e9)
+        for s in range(newest, newest - box.keep - 1, -1):
+            at = arrived.get(s)
+            if at is not None and s in box and at + int(jitter_s(self.sc.seed, j, self.i, s, max_ms) * 1e9) <= now_ns:
+                return s
+        return None
 
     def _hold_judging(self, k: int) -> None:
         """Real time: this robot ran late, or left a neighbour's estimate out as stale or missing, or its pose is

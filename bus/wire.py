@@ -25,7 +25,7 @@ pose          ``id``, ``step``, ``t``, ``pos`` [n floats] [m], ``theta`` [rad]
 proximity     ``id``, ``step``, ``t``, ``others`` [[j, dx, dy], ...] [m]
 tick          ``step``, ``t``
 schedule      ``version`` int >= 0, ``tables`` {``faults``, ``crashes``,
-              ``actuator_faults``: [entry, ...]}: the fault tables in force,
+              ``actuator_faults``, ``robot_faults``: [entry, ...]}: the fault tables in force,
               in the scenario's schema (orchestrator -> every process)
 fault         ``serial`` int (the fault's number in the run), ``event``
               "apply" | "end", ``source`` str,
@@ -117,7 +117,7 @@ KINDS: Final = ("estimate", "cmd", "pose", "proximity", "tick", "schedule", "fau
 FDI_EVENTS: Final = ("isolated", "excluded", "compensating", "recovered")
 
 #: The tables of a fault schedule (``experiment.scenario.FAULT_TABLES``).
-FAULT_TABLES: Final = ("faults", "crashes", "actuator_faults")
+FAULT_TABLES: Final = ("faults", "crashes", "actuator_faults", "robot_faults")
 
 #: The tables a ``fault`` record may name: a schedule's, and ``network`` for a fault a panel applied to the
 #: real network or containers (``formation panel --backend docker``), recorded but not scheduled.

@@ -38,6 +38,7 @@ from agents.references import (
     u_path,
 )
 from agents.tasks import FloatArray
+from topology.crng import STREAM_SENSOR_NOISE, normal
 from topology.graph import Graph, GraphError
 from topology.schedule import LINK_FAULT_KINDS, Crash, LinkFault, LinkState, Schedule, Switch
 from world.sensing import measured_positions
@@ -72,6 +73,41 @@ class ActuatorFault:
         if self.kind == "stuck":
             return np.zeros_like(u)
         return u + np.asarray(self.bias)
+
+
+ROBOT_FAULT_KINDS = ("sensor_bias", "sensor_drift", "noise_burst", "lie")
+
+
+@dataclass(frozen=True)
+class RobotFault:
+    """A fault of robot ``agent`` besides its actuators, while ``start <= t < end`` [s].
+
+    ``sensor_bias``: its measured position is off by ``vector`` [m];
+    ``sensor_drift``: off by ``vector`` [m/s] times the time since ``start``;
+    ``noise_burst``: more Gaussian noise, ``std`` [m] per coordinate (counter-based,
+    as the scenario's own noise); the robot's observer sees these, the truth
+    does not. ``lie``: the estimate it publishes is off by ``vector`` [m] on
+    the blocks of the robots ``blocks``; its own estimate is not.
+    """
+
+    agent: int
+    start: float
+    end: float
+    kind: Literal["sensor_bias", "sensor_drift", "noise_burst", "lie"]
+    vector: tuple[float, ...] = ()
+    std: float = 0.0
+    blocks: tuple[int, ...] = ()
+
+    def active(self, t: float) -> bool:
+        return self.start <= t < self.end
+
+    def measurement_offset(self, t: float, step: int, seed: int, dim: int) -> FloatArray:
+        """What a sensor fault adds to the robot's measured position at ``t`` = t_step [m]."""
+        if self.kind == "sensor_bias":
+            return np.asarray(self.vector)
+        if self.kind == "sensor_drift":
+            return np.asarray(self.vector) * (t - self.start)
+        return self.std * normal(seed, STREAM_SENSOR_NOISE, self.agent, step, np.arange(dim))
 
 
 @dataclass(frozen=True)
@@ -113,6 +149,8 @@ class Scenario:
     world: WorldSpec = field(default_factory=WorldSpec)
     #: Fault detection and isolation (``[fdi]``); None: off.
     fdi: FdiParams | None = None
+    #: Sensor faults and lies (``[[robot_faults]]``).
+    robot_faults: tuple[RobotFault, ...] = ()
     source: str = "<memory>"
     raw: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
     #: The TOML text it was parsed from ("" when built from a document).
@@ -160,8 +198,44 @@ class Scenario:
         return dataclasses.replace(out, text=dumps(doc))
 
     def measured(self, x: FloatArray, step: int) -> FloatArray:
-        """What every robot's localization reports at ``step`` (:func:`world.sensing.measured_positions`)."""
-        return measured_positions(x, step, seed=self.seed, std=self.position_std)
+        """What every robot's localization reports at ``step`` (:func:`world.sensing.measured_positions`),
+        with the sensor faults in force (``[[robot_faults]]``; the world and the simulator both call this)."""
+        y = measured_positions(x, step, seed=self.seed, std=self.position_std)
+        if not self.robot_faults:
+            return y
+        t = self.time(step)
+        out = None
+        for f in self.robot_faults:
+            if f.kind != "lie" and f.active(t):
+                if out is None:
+                    out = np.array(y, dtype=np.float64)
+                out[f.agent - 1] += f.measurement_offset(t, step, self.seed, self.dim)
+        return y if out is None else out
+
+    def lies(self, step: int) -> list[RobotFault]:
+        """The lies in force at ``step``."""
+        t = self.time(step)
+        return [f for f in self.robot_faults if f.kind == "lie" and f.active(t)]
+
+    def published(self, estimate: FloatArray, agent: int, step: int) -> FloatArray:
+        """What robot ``agent`` (1-based) publishes at ``step``: its estimate, off on the blocks it lies about."""
+        lies = [f for f in self.lies(step) if f.agent == agent] if self.robot_faults else []
+        if not lies:
+            return estimate
+        out = np.array(estimate, dtype=np.float64)
+        for f in lies:
+            out[[b - 1 for b in f.blocks]] += np.asarray(f.vector)
+        return out
+
+    def published_all(self, estimates: FloatArray, step: int) -> FloatArray:
+        """Every robot's published estimate at ``step`` (N, N, n): ``estimates`` itself when nobody lies."""
+        lies = self.lies(step) if self.robot_faults else []
+        if not lies:
+            return estimates
+        out = estimates.copy()
+        for f in lies:
+            out[f.agent - 1, [b - 1 for b in f.blocks]] += np.asarray(f.vector)
+        return out
 
     def initial_estimate_array(self) -> FloatArray:
         """(N, N, n): every robot's starting estimate (zeros, or each knowing its own position)."""
@@ -200,13 +274,14 @@ class Scenario:
             On a bad entry (naming the table, the entry and the key).
         """
         top = _Table(doc, "", source)
-        faults, crashes, actuator = parse_fault_tables(top, self.n_agents, self.dim)
+        faults, crashes, actuator, robot = parse_fault_tables(top, self.n_agents, self.dim)
         top.done()
         try:
             schedule = Schedule(self.schedule.initial, self.schedule.switches, tuple(faults), tuple(crashes))
         except GraphError as exc:
             raise ScenarioError(f"{source}: {exc}") from exc
-        return dataclasses.replace(self, schedule=schedule, actuator_faults=tuple(actuator))
+        return dataclasses.replace(self, schedule=schedule, actuator_faults=tuple(actuator),
+                                   robot_faults=tuple(robot))
 
     def fault_tables(self) -> dict[str, list[dict[str, Any]]]:
         """The scenario's fault tables in its own schema (what :meth:`with_fault_tables` reads back)."""
@@ -222,6 +297,10 @@ class Scenario:
                 entry["p"] = f.p
             elif f.kind == "delay":
                 entry["steps"] = f.steps
+            elif f.kind == "burst":
+                entry.update(zip(BURST_KEYS, f.burst, strict=True))
+            elif f.kind == "jitter":
+                entry["max_ms"] = f.max_ms
             faults.append(entry)
         crashes = []
         for c in self.schedule.crashes:
@@ -236,7 +315,18 @@ class Scenario:
             if a.kind == "bias":
                 entry["bias"] = [float(v) for v in a.bias]
             actuator.append(entry)
-        return {"faults": faults, "crashes": crashes, "actuator_faults": actuator}
+        robot = []
+        for r in self.robot_faults:
+            entry = {"agent": r.agent, "kind": r.kind, "start": r.start}
+            finite(entry, "end", r.end)
+            if r.kind == "noise_burst":
+                entry["std"] = r.std
+            else:
+                entry[_ROBOT_FAULT_VECTOR[r.kind]] = [float(v) for v in r.vector]
+            if r.kind == "lie":
+                entry["blocks"] = list(r.blocks)
+            robot.append(entry)
+        return {"faults": faults, "crashes": crashes, "actuator_faults": actuator, "robot_faults": robot}
 
     def to_doc(self) -> dict[str, Any]:
         """The scenario as a TOML document: its source document with the fault tables and robot model in force."""
@@ -284,6 +374,10 @@ def describe_window(start: float, end: float, state: LinkState, duration: float)
     if state.delays:
         notes.append("delayed: " + ", ".join(f"{a} -> {b} by {m} step{'s' if m > 1 else ''}"
                                              for (a, b), m in state.delays))
+    if state.bursts:
+        notes.append("bursty loss: " + ", ".join(f"[{a}, {b}]" for (a, b), _ in state.bursts))
+    if state.jitter:
+        notes.append("jitter: " + ", ".join(f"[{a}, {b}] up to {m:g} ms" for (a, b), m in state.jitter))
     if state.down:
         notes.append("down: " + ", ".join(f"robot {i}" for i in sorted(state.down)))
     return text + (f" ({'; '.join(notes)})" if notes else "")
@@ -485,7 +579,7 @@ def _link_fault(ft: _Table, n_agents: int) -> LinkFault:
         raise ft.err("link", f"is a self loop [{link[0]}, {link[1]}]")
     kind = ft.get("kind", kind=str)
     if kind not in LINK_FAULT_KINDS:
-        raise ft.err("kind", f"must be 'drop', 'loss' or 'delay'; got {kind!r}")
+        raise ft.err("kind", f"must be one of {', '.join(repr(k) for k in LINK_FAULT_KINDS)}; got {kind!r}")
     start = ft.number("start", nonneg=True)
     end = _end(ft, start)
     p = ft.number("p") if kind == "loss" else 1.0
@@ -496,8 +590,20 @@ def _link_fault(ft: _Table, n_agents: int) -> LinkFault:
         steps = _int(ft, "steps")
         if steps < 1:
             raise ft.err("steps", f"must be an integer >= 1; got {steps}")
+    burst: tuple[float, ...] = ()
+    if kind == "burst":
+        burst = (ft.number("p_good_to_bad"), ft.number("p_bad_to_good"), ft.number("loss_good", 0.0),
+                 ft.number("loss_bad", 1.0))
+        for key, value in zip(BURST_KEYS, burst, strict=True):
+            if not 0.0 <= value <= 1.0:
+                raise ft.err(key, f"must be in [0, 1]; got {value:g}")
+    max_ms = ft.number("max_ms", positive=True) if kind == "jitter" else 0.0
     ft.done()
-    return LinkFault((link[0], link[1]), start, end, kind, p, steps)
+    return LinkFault((link[0], link[1]), start, end, kind, p, steps, burst, max_ms)  # type: ignore[arg-type]
+
+
+#: The keys of a bursty link fault, in ``LinkFault.burst``'s order.
+BURST_KEYS = ("p_good_to_bad", "p_bad_to_good", "loss_good", "loss_bad")
 
 
 def _crash(ct: _Table, n_agents: int) -> Crash:
@@ -567,20 +673,55 @@ def _fdi(t: _Table, dt: float, schedule: Schedule, gains: Gains, position_std: f
     return FdiParams(**values)
 
 
+#: The key of each robot fault's vector.
+_ROBOT_FAULT_VECTOR = {"sensor_bias": "bias", "sensor_drift": "rate", "lie": "offset"}
+
+
+def _robot_fault(ft: _Table, n_agents: int, dim: int) -> RobotFault:
+    agent = _robot_id(ft, "agent", n_agents)
+    start = ft.number("start", nonneg=True)
+    end = _end(ft, start)
+    kind = ft.get("kind", kind=str)
+    if kind not in ROBOT_FAULT_KINDS:
+        raise ft.err("kind", f"must be one of {', '.join(repr(k) for k in ROBOT_FAULT_KINDS)}; got {kind!r}")
+    vector: tuple[float, ...] = ()
+    std = 0.0
+    blocks: tuple[int, ...] = ()
+    if kind == "noise_burst":
+        std = ft.number("std", positive=True)
+    else:
+        vector = tuple(ft.array(_ROBOT_FAULT_VECTOR[kind], shape=(dim,)))
+    if kind == "lie":
+        given = ft.get("blocks", [agent], list)
+        if not given or not all(isinstance(b, int) and not isinstance(b, bool) for b in given):
+            raise ft.err("blocks", f"must be a non-empty list of robot ids; got {given!r}")
+        for b in given:
+            if not 1 <= b <= n_agents:
+                raise ft.err("blocks", f"names robot {b}, which does not exist (robots are 1..{n_agents})")
+        if len(set(given)) != len(given):
+            raise ft.err("blocks", f"names a robot twice: {given!r}")
+        blocks = tuple(given)
+    ft.done()
+    return RobotFault(agent, start, end, kind, vector, std, blocks)  # type: ignore[arg-type]
+
+
 #: The tables of a scenario that schedule faults, in the order they are parsed.
-FAULT_TABLES = ("faults", "crashes", "actuator_faults")
+FAULT_TABLES = ("faults", "crashes", "actuator_faults", "robot_faults")
 
 
 def parse_fault_tables(top: _Table, n_agents: int, dim: int
-                       ) -> tuple[list[LinkFault], list[Crash], list[ActuatorFault]]:
-    """The ``[[faults]]``, ``[[crashes]]`` and ``[[actuator_faults]]`` of a scenario, a script or a schedule."""
+                       ) -> tuple[list[LinkFault], list[Crash], list[ActuatorFault], list[RobotFault]]:
+    """The ``[[faults]]``, ``[[crashes]]``, ``[[actuator_faults]]`` and ``[[robot_faults]]`` of a scenario, a
+    script or a schedule."""
     faults = [_link_fault(_Table(f, f"faults[{k}]", top.source), n_agents)
               for k, f in enumerate(top.get("faults", [], list))]
     crashes = [_crash(_Table(c, f"crashes[{k}]", top.source), n_agents)
                for k, c in enumerate(top.get("crashes", [], list))]
     actuator = [_actuator_fault(_Table(f, f"actuator_faults[{k}]", top.source), n_agents, dim)
                 for k, f in enumerate(top.get("actuator_faults", [], list))]
-    return faults, crashes, actuator
+    robot = [_robot_fault(_Table(f, f"robot_faults[{k}]", top.source), n_agents, dim)
+             for k, f in enumerate(top.get("robot_faults", [], list))]
+    return faults, crashes, actuator, robot
 
 
 def parse(data: dict[str, Any], source: str = "<memory>", robot: str | None = None) -> Scenario:
@@ -635,7 +776,7 @@ def parse(data: dict[str, Any], source: str = "<memory>", robot: str | None = No
     position_std = noise.number("position_std", 0.0, nonneg=True)
     noise.done()
 
-    faults, crashes, actuator = parse_fault_tables(top, n_agents, dim)
+    faults, crashes, actuator, robot_faults = parse_fault_tables(top, n_agents, dim)
 
     w = top.sub("world")
     # Unicycles live on the plane: the default robot follows the dimension.
@@ -678,7 +819,7 @@ def parse(data: dict[str, Any], source: str = "<memory>", robot: str | None = No
         tolerance=tolerance, gains=gains, schedule=schedule, centroid=centroid,
         formation=formation, initial_positions=positions, initial_estimates=estimates,
         position_std=position_std, actuator_faults=tuple(actuator), world=world, fdi=fdi,
-        source=source, raw=data,
+        robot_faults=tuple(robot_faults), source=source, raw=data,
     )
     for msg in scenario.check_topologies():
         warnings.warn(msg, TopologyWarning, stacklevel=2)

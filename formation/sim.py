@@ -149,6 +149,7 @@ def _simulate(scenario: Scenario, centralized: bool, progress: Callable[[int], N
     fdi = SimFdi(scenario) if scenario.fdi is not None and not centralized else None
     z_keep = np.zeros((xhat_step.size, n, n)) if fdi is not None else None
     up = np.ones(n, dtype=bool)
+    lies = any(f.kind == "lie" for f in scenario.robot_faults)
 
     for k in range(K + 1):
         y = scenario.measured(x[k], k)
@@ -169,7 +170,10 @@ def _simulate(scenario: Scenario, centralized: bool, progress: Callable[[int], N
                 now, late = adjacency, []
             if fdi is not None:
                 fdi.begin(k, now, late, up)
-        diff = xhat - x[k]
+        # What every robot publishes (a lying robot's estimate is off on the blocks it lies about): what its
+        # neighbours sum and what the trace holds, as a run's recording does. Its own estimate is not changed.
+        pub = scenario.published_all(xhat, k) if lies else xhat
+        diff = pub - x[k]
         members = fdi.members if fdi is not None else None
         if members is not None:
             diff = diff[:, members]  # the team's blocks; its robots below
@@ -181,7 +185,7 @@ def _simulate(scenario: Scenario, centralized: bool, progress: Callable[[int], N
         worst = per_robot.max(initial=-np.inf)
         est_err[k] = np.sqrt(worst) if worst >= 0 else np.nan
         if k % stride == 0:
-            xhat_keep[k // stride] = xhat
+            xhat_keep[k // stride] = pub
             if down:
                 xhat_keep[k // stride, down] = np.nan
         if k == K:
@@ -193,12 +197,12 @@ def _simulate(scenario: Scenario, centralized: bool, progress: Callable[[int], N
             u = centralized_input(y, dk, gains)
         else:
             if max_delay:
-                history[k] = xhat.copy()
+                history[k] = pub.copy()
                 history.pop(k - max_delay - 1, None)
             if late or state.delays:
-                sums, deg = _delayed_sums(xhat, now, late, history)
+                sums, deg = _delayed_sums(pub, now, late, history)
             else:
-                sums, deg = neighbour_sum_graph(xhat, adjacency)
+                sums, deg = neighbour_sum_graph(pub, adjacency)
             if fdi is None:
                 nxt, u = observer_controller_step(xhat, sums, deg, rows, y, dk, gains, dt)
             else:
@@ -364,7 +368,8 @@ def _restart(scenario: Scenario, xhat: FloatArray, y: FloatArray, k: int, fdi: S
     With FDI the restarted robot's detector starts afresh, knowing the exclusions its warm source knew.
     """
     restarting = scenario.schedule.restarts(k, scenario.dt)
-    fresh = {i: restart_estimate(scenario, i, warm, k, xhat, y) for i, warm in restarting.items()}
+    published = scenario.published_all(xhat, k)  # a warm start takes what its source publishes
+    fresh = {i: restart_estimate(scenario, i, warm, k, published, y) for i, warm in restarting.items()}
     if fdi is not None:
         for i, warm in restarting.items():
             fdi.restart(i, scenario.schedule.warm_source(i, k, scenario.dt) if warm else None)

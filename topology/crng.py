@@ -19,6 +19,10 @@ _GOLD = np.uint64(0x9E3779B97F4A7C15)
 
 STREAM_LOSS = 1
 STREAM_NOISE = 2
+STREAM_BURST_STATE = 3  # the Gilbert-Elliott chain of a bursty link: its state transitions
+STREAM_BURST_LOSS = 4  # ... and the loss drawn in its state
+STREAM_SENSOR_NOISE = 5  # a noise burst on a robot's measured position
+STREAM_JITTER = 6  # real time: a message's extra delay on a jittery link
 
 
 def _mix(z: NDArray[np.uint64]) -> NDArray[np.uint64]:

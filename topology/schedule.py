@@ -19,6 +19,18 @@ Rules
   graph it acts on both directions, on a directed one on ``a -> b`` only. Drop
   and loss on the same link still decide whether anything crosses at step k;
   of two delays on one direction the longer one holds.
+  ``burst``: bursty loss, both directions, each with its own two-state
+  Gilbert-Elliott chain (:func:`burst_lost`): good and bad, a transition at
+  every step (good to bad with ``p_good_to_bad``, bad to good with
+  ``p_bad_to_good``), a message lost with ``loss_good`` or ``loss_bad`` by the
+  state of its step. The chain of a link direction runs from step 0 on the
+  counter-based numbers of ``(seed, sender, receiver, step)``, whatever the
+  window, so it is the same in every process; while the fault is in force its
+  state decides the loss.
+  ``jitter``: real time only, a per-message extra delay on both directions,
+  uniform in ``[0, max_ms]`` from ``(seed, sender, receiver, step)``: the
+  receiver takes an estimate only that long after it arrived. In lockstep and
+  in the simulator it changes nothing.
 - A crash of robot ``i`` holds while ``at <= t < restart``: robot i sends and
   receives nothing (every link of i, both directions, carries nothing). At the
   restart step (the first ``t_k >= restart``) it comes back, warm or cold
@@ -31,6 +43,7 @@ Rules
 from __future__ import annotations
 
 import bisect
+import functools
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -39,7 +52,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from topology.crng import message_lost
+from topology.crng import STREAM_BURST_LOSS, STREAM_BURST_STATE, STREAM_JITTER, message_lost, uniform
 from topology.graph import Graph, GraphError
 
 Link = tuple[int, int]
@@ -58,22 +71,26 @@ class Switch:
     graph: Graph
 
 
-LINK_FAULT_KINDS = ("drop", "loss", "delay")
+LINK_FAULT_KINDS = ("drop", "loss", "delay", "burst", "jitter")
 
 
 @dataclass(frozen=True)
 class LinkFault:
     """A fault on link ``[a, b]`` while ``start <= t < end`` [s] (module docstring: rules).
 
-    ``p`` is the loss probability (``loss``), ``steps`` the delay m >= 1 (``delay``).
+    ``p`` is the loss probability (``loss``), ``steps`` the delay m >= 1 (``delay``),
+    ``burst`` the chain ``(p_good_to_bad, p_bad_to_good, loss_good, loss_bad)``
+    (``burst``), ``max_ms`` the largest extra delay [ms] (``jitter``).
     """
 
     link: Link
     start: float
     end: float
-    kind: Literal["drop", "loss", "delay"]
+    kind: Literal["drop", "loss", "delay", "burst", "jitter"]
     p: float = 1.0
     steps: int = 0
+    burst: tuple[float, float, float, float] = ()  # type: ignore[assignment]
+    max_ms: float = 0.0
 
     def __post_init__(self) -> None:
         if self.kind not in LINK_FAULT_KINDS:
@@ -85,6 +102,11 @@ class LinkFault:
         if self.kind == "delay" and (isinstance(self.steps, bool) or not isinstance(self.steps, int)
                                      or self.steps < 1):
             raise ValueError(f"delay on link {list(self.link)}: steps must be an integer >= 1; got {self.steps!r}")
+        if self.kind == "burst" and (len(self.burst) != 4 or not all(0.0 <= v <= 1.0 for v in self.burst)):
+            raise ValueError(f"burst on link {list(self.link)}: p_good_to_bad, p_bad_to_good, loss_good and "
+                             f"loss_bad must be in [0, 1]; got {self.burst!r}")
+        if self.kind == "jitter" and not (math.isfinite(self.max_ms) and self.max_ms > 0):
+            raise ValueError(f"jitter on link {list(self.link)}: max_ms must be > 0; got {self.max_ms!r}")
 
     def active(self, t: float) -> bool:
         return self.start <= t < self.end
@@ -125,6 +147,8 @@ class LinkState:
     loss: tuple[tuple[Link, float], ...] = ()
     delays: tuple[tuple[Link, int], ...] = ()
     down: frozenset[int] = frozenset()
+    bursts: tuple[tuple[Link, tuple[float, float, float, float]], ...] = ()
+    jitter: tuple[tuple[Link, float], ...] = ()
 
     def loss_p(self, sender: int, receiver: int) -> float:
         key = undirected((sender, receiver))
@@ -151,7 +175,18 @@ class LinkState:
         if sender in self.down or receiver in self.down or undirected((sender, receiver)) in self.dropped:
             return False
         p = self.loss_p(sender, receiver)
-        return not (p > 0.0 and bool(message_lost(seed, sender, receiver, step, p)))
+        if p > 0.0 and bool(message_lost(seed, sender, receiver, step, p)):
+            return False
+        if self.bursts:
+            key = undirected((sender, receiver))
+            return not any(link == key and burst_lost(seed, chain, sender, receiver, step)
+                           for link, chain in self.bursts)
+        return True
+
+    def jitter_ms(self, sender: int, receiver: int) -> float:
+        """The largest extra delay [ms] of the messages ``sender -> receiver`` in real time (0: none)."""
+        key = undirected((sender, receiver))
+        return max((m for link, m in self.jitter if link == key), default=0.0)
 
     def effective_graph(self) -> Graph:
         """The graph whose links can carry messages in this epoch: dropped links (and loss p = 1) removed.
@@ -160,6 +195,7 @@ class LinkState:
         Links of down robots are removed too (:meth:`up_graph` drops the robots).
         """
         cut = set(self.dropped) | {link for link, _ in self.loss if self.loss_p(*link) >= 1.0}
+        cut |= {link for link, chain in self.bursts if chain[2] >= 1.0 and chain[3] >= 1.0}
         cut |= {e for e in self.graph.edges if e[0] in self.down or e[1] in self.down}
         return self.graph.without(cut)
 
@@ -185,6 +221,10 @@ class LinkState:
             p = np.array([self.loss_p(s, r) for s, r in zip(send, recv, strict=True)])
             lost = message_lost(seed, send, recv, step, p)
             a[recv[lost] - 1, send[lost] - 1] = 0.0
+        for (u, v), chain in self.bursts:
+            for sender, receiver in ((u, v), (v, u)):
+                if a[receiver - 1, sender - 1] and burst_lost(seed, chain, sender, receiver, step):
+                    a[receiver - 1, sender - 1] = 0.0
         return a
 
 
@@ -256,6 +296,8 @@ class Schedule:
             loss=tuple((undirected(f.link), f.p) for f in active if f.kind == "loss"),
             delays=tuple(sorted(delays.items())),
             down=frozenset(c.agent for c in self.crashes if c.down(t)),
+            bursts=tuple((undirected(f.link), f.burst) for f in active if f.kind == "burst"),
+            jitter=tuple((undirected(f.link), f.max_ms) for f in active if f.kind == "jitter"),
         )
 
     @property
@@ -325,6 +367,56 @@ class Schedule:
     @classmethod
     def static(cls, graph: Graph) -> Schedule:
         return cls(graph)
+
+
+#: Steps of a bursty link's chain drawn at a time (the chain is a scan; its numbers come in blocks).
+BURST_BLOCK_STEPS = 512
+
+
+class _BurstChain:
+    """The Gilbert-Elliott chain of one link direction from step 0: its bad steps, grown on demand."""
+
+    def __init__(self, seed: int, p_good_to_bad: float, p_bad_to_good: float, sender: int, receiver: int) -> None:
+        self.key = (seed, sender, receiver)
+        self.pgb, self.pbg = p_good_to_bad, p_bad_to_good
+        self.bad = np.zeros(0, dtype=bool)
+
+    def state(self, step: int) -> bool:
+        """Whether the chain is bad at ``step`` (it starts good before step 0 and moves at every step)."""
+        while step >= self.bad.size:
+            start = self.bad.size
+            seed, sender, receiver = self.key
+            u = uniform(seed, STREAM_BURST_STATE, sender, receiver, np.arange(start, start + BURST_BLOCK_STEPS))
+            bad = bool(self.bad[-1]) if start else False
+            out = np.empty(BURST_BLOCK_STEPS, dtype=bool)
+            for i, x in enumerate(u.tolist()):
+                bad = (x >= self.pbg) if bad else (x < self.pgb)
+                out[i] = bad
+            self.bad = np.concatenate([self.bad, out])
+        return bool(self.bad[step])
+
+
+@functools.lru_cache(maxsize=1024)
+def _chain(seed: int, pgb: float, pbg: float, sender: int, receiver: int) -> _BurstChain:
+    return _BurstChain(seed, pgb, pbg, sender, receiver)
+
+
+def burst_lost(seed: int, chain: tuple[float, float, float, float], sender: int, receiver: int, step: int) -> bool:
+    """Whether the message ``sender -> receiver`` of ``step`` is lost on a bursty link (module docstring).
+
+    ``chain`` = ``(p_good_to_bad, p_bad_to_good, loss_good, loss_bad)``. A pure
+    function of its arguments (the chain is memoized, not a generator's state):
+    every process and the simulator agree.
+    """
+    pgb, pbg, loss_good, loss_bad = chain
+    bad = _chain(int(seed), float(pgb), float(pbg), int(sender), int(receiver)).state(int(step))
+    p = loss_bad if bad else loss_good
+    return p > 0.0 and float(uniform(seed, STREAM_BURST_LOSS, sender, receiver, step)) < p
+
+
+def jitter_s(seed: int, sender: int, receiver: int, step: int, max_ms: float) -> float:
+    """Real time: the extra delay [s] of the estimate ``sender -> receiver`` of ``step`` on a jittery link."""
+    return float(uniform(seed, STREAM_JITTER, sender, receiver, step)) * max_ms / 1e3
 
 
 def first_step(t: float, dt: float) -> int:
