@@ -456,6 +456,9 @@ def _fault_text(rec: dict[str, Any]) -> str:
     elif table == "actuator_faults":
         robot = targets[0] if targets else "?"
         what = f"robot {robot}: actuator {kind}{extra} {'starts' if event == 'apply' else 'ends'}"
+    elif table == "robot_faults":
+        robot = targets[0] if targets else "?"
+        what = f"robot {robot}: {kind}{extra} {'starts' if event == 'apply' else 'ends'}"
     elif table == "network":
         done = "applied" if event == "apply" else "ended"
         what = f"network: {kind} {list(targets)}{extra} ({done} in the containers)"
@@ -528,6 +531,12 @@ def scenario_fault_events(scenario: Scenario) -> list[tuple[float, str]]:
         out.append((c.at, f"robot {c.agent}: crash"))
         if c.restart <= end_of_run:
             out.append((c.restart, f"robot {c.agent}: restart ({'warm' if c.warm else 'cold'})"))
+    for r in scenario.robot_faults:
+        what = f"robot {r.agent}: {r.kind}" + (f" std={r.std:g}" if r.kind == "noise_burst" else
+                                               f" {[float(v) for v in r.vector]}")
+        out.append((r.start, f"{what} starts"))
+        if r.end <= end_of_run:
+            out.append((r.end, f"{what} ends"))
     return sorted(out, key=lambda e: e[0])
 
 

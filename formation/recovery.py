@@ -3,7 +3,7 @@
 Floor 5 (the application): pure numpy on a trace's error series and the
 scenario's fault tables. ``summary.json`` gets one entry per window of the
 schedule (``"windows"``, README "Outputs"): link faults, crashes (the robot
-down) and actuator faults, in the order of their starts.
+down), actuator faults and robot faults (sensors, lies), in the order of their starts.
 
 * ``peak``: the largest of each error series over the steps of the window
   ``start <= t_k < end``.
@@ -43,6 +43,8 @@ def fault_windows(scenario: Scenario) -> list[dict[str, Any]]:
     for a in scenario.actuator_faults:
         out.append({"table": "actuator_faults", "kind": a.kind, "targets": [a.agent], "start": a.start,
                     "end": a.end})
+    for r in scenario.robot_faults:
+        out.append({"table": "robot_faults", "kind": r.kind, "targets": [r.agent], "start": r.start, "end": r.end})
     for w in out:
         if not math.isfinite(w["end"]) or w["end"] >= scenario.duration:
             w["end"] = None

@@ -118,6 +118,8 @@ def figure_windows(scenario: Scenario) -> list[tuple[float, float, str]]:
         out.append((f.start, min(f.end, end), f"actuator {f.kind}"))
     for c in scenario.schedule.crashes:
         out.append((c.at, min(c.restart, end), "robot down"))
+    for r in scenario.robot_faults:
+        out.append((r.start, min(r.end, end), r.kind.replace("_", " ")))
     return out
 
 
