@@ -109,7 +109,7 @@ def test_a_lie_reaches_the_neighbours_and_the_trace_but_not_the_liars_own_estima
     k = 600  # the lie starts at 30 s
     np.testing.assert_allclose(lying.xhat[k - 100:k, 2] - honest.xhat[k - 100:k, 2], 0.0, atol=1e-12)  # before
     assert abs(lying.xhat[k, 2, 2, 0] - honest.xhat[k, 2, 2, 0]) > 0.05  # the trace holds what robot 3 published
-    assert np.abs(lying.x[k + 10] - honest.x[k + 10]).max() > 1e-3  # and the team moved on it
+    assert np.abs(lying.x[k + 100] - honest.x[k + 100]).max() > 5e-3  # and the team moved on it
 
 
 @pytest.mark.parametrize(("table", "message"), [
