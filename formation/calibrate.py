@@ -28,11 +28,11 @@ __all__ = ["Calibration", "FloorReport", "calibrate", "fault_free", "floors_from
 
 
 def fault_free(scenario: Scenario, seed: int | None = None, action: str = "report") -> Scenario:
-    """The scenario with its actuator faults and crashes removed (link faults and switches kept), FDI on in
-    ``action`` mode, and another ``seed`` if given: what a false alarm would have to come from."""
+    """The scenario with its actuator faults, robot faults and crashes removed (link faults and switches kept),
+    FDI on in ``action`` mode, and another ``seed`` if given: what a false alarm would have to come from."""
     doc = dict(scenario.raw)
-    doc.pop("actuator_faults", None)
-    doc.pop("crashes", None)
+    for table in ("actuator_faults", "robot_faults", "crashes"):
+        doc.pop(table, None)
     table = dict(doc.get("fdi") or {})
     table["action"] = action
     doc["fdi"] = table

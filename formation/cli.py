@@ -107,7 +107,25 @@ def check(scenario: str, fdi: str | None, seeds: int) -> None:
     if n_faults or n_switches or n_crashes:
         click.echo(f"\n{n_switches} topology switch(es), {n_faults} link fault(s), {n_crashes} crash(es): "
                    f"{len(windows)} window(s)")
+    _list_fault_windows(sc)
     _check_fdi(sc, seeds)
+
+
+def _list_fault_windows(sc: Scenario) -> None:
+    """Every fault window of the schedule, with its kind (the ones ``summary.json``'s ``windows`` reports on)."""
+    from formation.recovery import fault_windows
+
+    rows = fault_windows(sc)
+    if not rows:
+        return
+    click.echo(f"\nfault windows ({len(rows)}):")
+    what = {"faults": "link", "crashes": "robot", "actuator_faults": "robot", "robot_faults": "robot"}
+    for w in rows:
+        targets = (f"[{', '.join(map(str, w['targets']))}]" if w["table"] == "faults"
+                   else ", ".join(map(str, w["targets"])))
+        until = "the end" if w["end"] is None else f"{w['end']:g} s"
+        table = {"actuator_faults": "actuator ", "robot_faults": ""}.get(w["table"], "")
+        click.echo(f"  {w['start']:g} s to {until}: {what[w['table']]} {targets} {table}{w['kind']}")
 
 
 def _fdi_settings(sc: Scenario) -> str:
@@ -132,9 +150,9 @@ def _check_fdi(sc: Scenario, seeds: int) -> None:
     click.echo(f"\nfault detection ([fdi]): {_fdi_settings(sc)}")
     rep = reference_floors(sc, [sc.seed + k for k in range(seeds)])
     seeds_text = ", ".join(str(sc.seed + k) for k in range(seeds))
-    click.echo(f"  fault-free reference simulations (actuator faults and crashes removed; seeds {seeds_text}): "
-               f"after arming, the largest filtered residual is {rep.own_max:.3g} m/s on a robot's own block and "
-               f"{rep.other_max:.3g} m/s on the others; the largest z is {rep.z_max:.3g} "
+    click.echo(f"  fault-free reference simulations (actuator faults, robot faults and crashes removed; seeds "
+               f"{seeds_text}): after arming, the largest filtered residual is {rep.own_max:.3g} m/s on a robot's "
+               f"own block and {rep.other_max:.3g} m/s on the others; the largest z is {rep.z_max:.3g} "
                + (f"(thresholds {rep.margin:.2f} x above it)" if rep.z_max < 1 else "(above the threshold)"))
     for seed, iso in rep.isolations:
         shown = "; ".join(f"robot {o} isolates robot {t} at step {k} (t = {k * sc.dt:.2f} s)" for o, t, k in iso[:5])
