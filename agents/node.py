@@ -93,6 +93,13 @@ _SEND_TIME = struct.Struct("<q")
 #: 107 -> 60 steps/s with it).
 ROBOT_NICE = 15
 
+#: Real time, fault detection: a robot whose steps were troubled (late, a neighbour left out as stale, an old
+#: pose) more than this share of the last OVERLOAD_WINDOW_S does not judge (Agent._note_trouble). Measured at
+#: 20 Hz on 2 cores: at a load average of 12 (55 % of the periods missed) the residuals rose in every block
+#: and every robot isolated healthy robots; at 6-9 (15-25 % missed) they stayed clean.
+OVERLOAD_SHARE = 0.3
+OVERLOAD_WINDOW_S = 2.0
+
 
 @dataclass(frozen=True, kw_only=True)
 class AgentOptions(NodeOptions):
@@ -186,7 +193,9 @@ class Agent(Node):
         self._desired_team: dict[frozenset[int], Desired] = {}
         self._start_step = 0  # where this process (re)started: its detector arms from there
         self._z_prev = np.zeros(n)  # the z of the step before the estimate being published
-        self._quiet_until = 0  # real time: no judging before this step (an overloaded stretch: _hold_judging)
+        self._quiet_until = 0  # real time: no judging before this step (an overloaded stretch: _note_trouble)
+        self._trouble: deque[bool] = deque(maxlen=max(2, int(round(OVERLOAD_WINDOW_S / scenario.dt))) + 1)
+        self._troubled = 0
         self._arrival: dict[int, dict[int, int]] = {}  # neighbour -> step -> arrival [ns], for jittery links
         self._jitter_links = any(f.kind == "jitter" for f in scenario.schedule.faults)
         self.fdi_held = 0  # real time: steps at which judging was held for it
@@ -704,6 +713,7 @@ class Agent(Node):
         self.publish_estimate(k0, xhat)
         k = k0
         last_pose: np.ndarray | None = None
+        late_end = False  # the step before ended past half its period
         while k < K:
             slot = t0 + (k + self.phase) * dt
             self.sleep_until(slot)
@@ -760,18 +770,17 @@ class Agent(Node):
                 self.counters.missing += 1
                 k += 1
                 continue
-            if (self.det is not None and (late_slots > 0 or self.counters.stale + self.counters.missing > left_out
-                                          or self.pose.latest_step() < k - 1)):
-                self._hold_judging(k)
+            if self.det is not None:
+                self._note_trouble(k, late_slots > 0 or self.counters.stale + self.counters.missing > left_out
+                                   or self.pose.latest_step() < k - 1 or late_end)
             xhat, u = self.advance(k, xhat, got, sources, last_pose, dt * (1 + max(late_slots, 0)))
             seen = self.proximity.latest_step() if self.proximity else -1
             self.pub_cmd.put(wire.encode_cmd(i, k, sc.time(k), self.command(u, seen)))
             k += 1
             self.publish_estimate(k, xhat)
-            if time.time() > slot + 0.5 * dt:
+            late_end = time.time() > slot + 0.5 * dt
+            if late_end:
                 self.counters.deadline_missed += 1
-                if self.det is not None:
-                    self._hold_judging(k)
 
     def _jittered_step(self, j: int, newest: int, max_ms: float, now: float) -> int | None:
         """Real time, a jittery link: the newest estimate of j that arrived at least its jitter ago
@@ -785,12 +794,20 @@ class Agent(Node):
                 return s
         return None
 
-    def _hold_judging(self, k: int) -> None:
-        """Real time: this robot ran late, or left a neighbour's estimate out as stale or missing, or its pose is
-        old: its residual then measures the machine, not the team. It does not judge until two filter time
-        constants after (``docs/protocol.md``, "Fault detection"); lockstep never gets here."""
-        self._quiet_until = max(self._quiet_until, k + int(math.ceil(2 * self.sc.fdi.filter / self.sc.dt)))
-        self.fdi_held += 1
+    def _note_trouble(self, k: int, troubled: bool) -> None:
+        """Real time: whether this step ran late (a skipped slot, or the step before ended past half its period),
+        left a neighbour's estimate out as stale or missing, or had only an old pose. When more than
+        :data:`OVERLOAD_SHARE` of the last :data:`OVERLOAD_WINDOW_S` of steps were, the machine is overloaded:
+        the residual then measures the machine, not the team, and the robot does not judge until two filter
+        time constants after (``docs/protocol.md``, "Fault detection"). Lockstep never gets here."""
+        window = self._trouble
+        window.append(troubled)
+        self._troubled += troubled
+        if len(window) > window.maxlen - 1:
+            self._troubled -= window[0]
+        if self._troubled > OVERLOAD_SHARE * len(window):
+            self._quiet_until = max(self._quiet_until, k + int(math.ceil(2 * self.sc.fdi.filter / self.sc.dt)))
+            self.fdi_held += 1
 
     def report(self) -> str:
         held = f", fdi judging held {self.fdi_held} times" if self.det is not None and self.fdi_held else ""
