@@ -772,7 +772,7 @@ class Agent(Node):
                 continue
             if self.det is not None:
                 self._note_trouble(k, late_slots > 0 or self.counters.stale + self.counters.missing > left_out
-                                   or self.pose.latest_step() < k - 1 or late_end)
+                                   or not self.pose or self.pose.latest_step() < k - 1 or late_end)
             xhat, u = self.advance(k, xhat, got, sources, last_pose, dt * (1 + max(late_slots, 0)))
             seen = self.proximity.latest_step() if self.proximity else -1
             self.pub_cmd.put(wire.encode_cmd(i, k, sc.time(k), self.command(u, seen)))
