@@ -282,9 +282,9 @@ def test_draw_all_is_backward_compatible(tmp_path: Path, monkeypatch: pytest.Mon
     trace = make_trace(steps=10)
     paths = figures.draw_all(trace, tmp_path / "new", 0.01)  # tolerance third and positional
     assert paths == [tmp_path / "new" / name for name in figures.FIGURES]
-    assert calls["error_norms"] == (paths[3], (0.01,), {"windows": []})
-    figures.draw_all(trace, tmp_path, None, windows=tuple(WINDOWS))
-    assert calls["error_norms"][2] == {"windows": WINDOWS}
+    assert calls["error_norms"] == (paths[3], (0.01,), {"windows": [], "recoveries": ()})
+    figures.draw_all(trace, tmp_path, None, windows=tuple(WINDOWS), recoveries=[12.5])
+    assert calls["error_norms"][2] == {"windows": WINDOWS, "recoveries": [12.5]}
     assert calls["fig4_task_errors"] == (tmp_path / "fig4_task_errors.png", (), {"windows": WINDOWS})
     with pytest.raises(TypeError):
         figures.draw_all(trace, tmp_path, 0.01, WINDOWS)  # type: ignore[misc]
