@@ -22,7 +22,10 @@ Floor 5 (the application). Three jobs:
 - :class:`DockerBackend` (``formation panel --backend docker``) applies
   faults to the real network and containers of a compose project: iptables
   rules in the containers' network namespaces (entered from the host with
-  ``nsenter -n``), ``-m statistic --mode random`` for loss, and ``docker
+  ``nsenter -n``: the project's containers looked up once, then one batch
+  per namespace, every namespace at once; in place in 0.3-0.6 s for 7
+  containers on a loaded 2-core machine, ``benchmarks/bench_docker_faults.py``),
+  ``-m statistic --mode random`` for loss, and ``docker
   kill``/``start``/``pause``/``unpause``. (``tc netem`` is not available on
   these machines' kernels: no delay at the network level.) Over TCP a dropped
   packet is retransmitted: loss shows up as delay, not as lost estimates.
@@ -37,7 +40,9 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import time
 from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -47,8 +52,10 @@ from experiment.scenario import BUILTIN
 __all__ = [
     "BASE_IMAGE",
     "IMAGE",
+    "Container",
     "ContainerError",
     "DockerBackend",
+    "NetworkChange",
     "apt_mirror",
     "build_base",
     "build_image",
@@ -395,124 +402,222 @@ def _scalar(value: Any) -> str:
 # --------------------------------------------------------------------------- faults on real networks
 
 
+@dataclass(frozen=True)
+class Container:
+    """One container of a compose project, as one ``docker inspect`` of the project saw it."""
+
+    id: str
+    service: str
+    state: str  # running, paused, exited, created, ...
+    pid: int  # its init process on the host (0 when not running): the way into its network namespace
+    ips: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class NetworkChange:
+    """What a network fault did: the namespaces it changed and when the last of them had its rules.
+
+    ``wall`` is the Unix time at which every rule was in place (or removed) in
+    every namespace, which is when the fault began (or ended) for the
+    processes; ``seconds`` is how long that took from the call.
+    """
+
+    namespaces: tuple[str, ...]
+    wall: float
+    seconds: float
+
+
+@dataclass
+class _Edit:
+    """The changes to one namespace's chain: flushed, rules of some peers removed, rules added."""
+
+    flush: bool = False
+    remove: list[str] = field(default_factory=list)  # peer addresses whose rules go
+    add: list[list[str]] = field(default_factory=list)  # rule specs appended to the chain
+
+
 class DockerBackend:
     """Faults on the containers of one compose project (module docstring).
 
     Targets are robot ids (services ``robot-<i>``) or ``"world"``/``"orchestrator"``.
+    The project's containers (id, state, pid, addresses) are looked up once, with
+    one ``docker inspect`` (:meth:`containers`), and again only after a container
+    was started or killed. A network fault enters each namespace it changes once:
+    one ``nsenter -n`` running a short shell that makes sure our chain and its
+    jumps exist and hands the rules to ``iptables-restore --noflush`` in one
+    batch, every namespace at the same time; the call returns when the rules are
+    in place everywhere (a :class:`NetworkChange`).
     """
 
     def __init__(self, project: str) -> None:
         self.project = project
-        self._prepared: set[str] = set()
+        self._containers: dict[str, Container] | None = None
 
     # -- containers
     def service(self, target: int | str) -> str:
         return f"robot-{target}" if isinstance(target, int) else str(target)
 
-    def container(self, target: int | str) -> str:
+    def containers(self) -> dict[str, Container]:
+        """The project's containers by service (one ``docker ps`` and one ``docker inspect``, then cached)."""
+        if self._containers is None:
+            ids = _run([docker(), "ps", "-a", "-q", "--filter", f"label=com.docker.compose.project={self.project}"],
+                       timeout=60).stdout.decode().split()
+            found: dict[str, Container] = {}
+            if ids:
+                proc = _run([docker(), "inspect", *ids], timeout=60, what="docker inspect")
+                try:
+                    docs = json.loads(proc.stdout)
+                except ValueError as exc:
+                    raise ContainerError(f"docker inspect: not JSON ({exc})") from exc
+                for d in docs:
+                    service = (d.get("Config", {}).get("Labels") or {}).get("com.docker.compose.service")
+                    if not service or service in found and found[service].state == "running":
+                        continue  # one container per service; a running one wins over an old one-off
+                    state = d.get("State", {})
+                    nets = (d.get("NetworkSettings", {}).get("Networks") or {}).values()
+                    found[service] = Container(d["Id"][:12], service, state.get("Status", "?"),
+                                               int(state.get("Pid") or 0),
+                                               tuple(n["IPAddress"] for n in nets if n.get("IPAddress")))
+            self._containers = found
+        return self._containers
+
+    def _get(self, target: int | str) -> Container:
         service = self.service(target)
-        proc = _run([docker(), "ps", "-a", "-q", "--filter", f"label=com.docker.compose.project={self.project}",
-                     "--filter", f"label=com.docker.compose.service={service}"], timeout=60)
-        ids = proc.stdout.decode().split()
-        if not ids:
+        c = self.containers().get(service)
+        if c is None:  # created since the lookup?
+            self._containers = None
+            c = self.containers().get(service)
+        if c is None:
             raise ContainerError(f"no container of service {service!r} in compose project {self.project!r}")
-        return ids[0]
+        return c
+
+    def container(self, target: int | str) -> str:
+        return self._get(target).id
 
     def services(self) -> list[str]:
-        proc = _run([docker(), "ps", "-q", "--filter", f"label=com.docker.compose.project={self.project}"],
-                    timeout=60)
-        out = []
-        for cid in proc.stdout.decode().split():
-            label = _run([docker(), "inspect", "-f", '{{index .Config.Labels "com.docker.compose.service"}}', cid],
-                         timeout=60).stdout.decode().strip()
-            out.append(label)
-        return sorted(out)
-
-    def _inspect(self, target: int | str, template: str) -> str:
-        return _run([docker(), "inspect", "-f", template, self.container(target)], timeout=60).stdout.decode().strip()
+        """The services whose container runs (or is paused)."""
+        return sorted(s for s, c in self.containers().items() if c.state in ("running", "paused"))
 
     def ip(self, target: int | str) -> str:
-        ip = self._inspect(target, "{{range .NetworkSettings.Networks}}{{.IPAddress}} {{end}}").split()
-        if not ip:
-            raise ContainerError(f"{self.service(target)} has no IP address (is it running?)")
-        return ip[0]
+        c = self._get(target)
+        if not c.ips:
+            raise ContainerError(f"{c.service} has no IP address (is it running?)")
+        return c.ips[0]
 
     def pid(self, target: int | str) -> int:
-        pid = int(self._inspect(target, "{{.State.Pid}}") or 0)
-        if pid <= 0:
-            raise ContainerError(f"{self.service(target)} is not running")
-        return pid
+        c = self._get(target)
+        if c.pid <= 0 or c.state not in ("running", "paused"):
+            raise ContainerError(f"{c.service} is not running")
+        return c.pid
 
-    # -- iptables in a container's network namespace
-    def _iptables(self, target: int | str, *args: str, check: bool = True) -> subprocess.CompletedProcess[bytes]:
-        return _run(["nsenter", "-t", str(self.pid(target)), "-n", "iptables", "-w", *args], check=check,
-                    timeout=60, what=f"iptables in {self.service(target)}")
-
-    def _prepare(self, target: int | str) -> None:
-        """Our own chain, jumped to from INPUT and OUTPUT, so heal is one flush."""
-        if self.service(target) in self._prepared:
-            return
-        if self._iptables(target, "-L", CHAIN, "-n", check=False).returncode != 0:
-            self._iptables(target, "-N", CHAIN)
-        for hook in ("INPUT", "OUTPUT"):
-            if self._iptables(target, "-C", hook, "-j", CHAIN, check=False).returncode != 0:
-                self._iptables(target, "-I", hook, "-j", CHAIN)
-        self._prepared.add(self.service(target))
-
+    # -- iptables in the containers' network namespaces
     @staticmethod
     def rules(peer_ip: str, p: float | None) -> list[list[str]]:
         """The two rules (in, out) of our chain that drop, or lose with probability ``p``, a peer's packets."""
         extra = [] if p is None else ["-m", "statistic", "--mode", "random", "--probability", f"{p:g}"]
         return [["-s", peer_ip, *extra, "-j", "DROP"], ["-d", peer_ip, *extra, "-j", "DROP"]]
 
-    def cut(self, a: int | str, b: int | str, p: float | None = None) -> None:
+    @staticmethod
+    def script(edit: _Edit) -> str:
+        """The shell one namespace runs: our chain and its jumps from INPUT and OUTPUT, then one batch.
+
+        ``iptables-restore --noflush`` applies the batch at once; a chain line
+        (``:FORMATION``) in it empties our chain first (a heal), ``-D`` lines
+        (the rules of the peers whose rules go, as ``iptables -S`` lists them)
+        delete, ``-A`` lines append.
+        """
+        lines = [f"iptables -w -N {CHAIN} 2>/dev/null || true",
+                 *(f"iptables -w -C {hook} -j {CHAIN} 2>/dev/null || iptables -w -I {hook} -j {CHAIN} || exit 1"
+                   for hook in ("INPUT", "OUTPUT"))]
+        batch = ["echo '*filter'"]
+        if edit.flush:
+            batch.append(f"echo ':{CHAIN} - [0:0]'")
+        if edit.remove:
+            pattern = " ".join(f"-e ' {ip}/32 '" for ip in edit.remove)
+            batch.append(f"{{ iptables -w -S {CHAIN} | grep -F {pattern} || true; }} | sed 's/^-A /-D /'")
+        batch += [f"echo '-A {CHAIN} {' '.join(rule)}'" for rule in edit.add]
+        batch.append("echo COMMIT")
+        lines.append("{ " + "; ".join(batch) + "; } | iptables-restore -w --noflush")
+        return "\n".join(lines)
+
+    def _edit(self, edits: dict[str, _Edit]) -> NetworkChange:
+        """Run every namespace's script at once; returns when each has its rules (or names the one that failed)."""
+        start, wall0 = time.perf_counter(), time.time()
+        procs = []
+        for service, edit in edits.items():
+            pid = self.pid(service)
+            procs.append((service, subprocess.Popen(["nsenter", "-t", str(pid), "-n", "sh", "-c", self.script(edit)],
+                                                    stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)))
+        failed = []
+        for service, proc in procs:
+            try:
+                _, err = proc.communicate(timeout=60)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.communicate()
+                failed.append(f"{service}: no answer within 60 s")
+                continue
+            if proc.returncode != 0:
+                tail = err.decode(errors="replace").strip().splitlines()
+                failed.append(f"{service}: {tail[-1] if tail else f'exit code {proc.returncode}'}")
+        if failed:
+            raise ContainerError(f"iptables failed in {'; '.join(failed)}")
+        seconds = time.perf_counter() - start
+        return NetworkChange(tuple(edits), wall0 + seconds, seconds)
+
+    def _cuts(self, pairs: Iterable[tuple[int | str, int | str]], p: float | None = None) -> dict[str, _Edit]:
+        """The edits that drop (``p`` None: in both namespaces) or lose (``p``: in the first's only) each pair."""
+        edits: dict[str, _Edit] = {}
+        for a, b in pairs:
+            ends = ((a, b), (b, a)) if p is None else ((a, b),)
+            for target, peer in ends:
+                edits.setdefault(self.service(target), _Edit()).add += self.rules(self.ip(peer), p)
+        return edits
+
+    def cut(self, a: int | str, b: int | str, p: float | None = None) -> NetworkChange:
         """Drop (``p`` None) or randomly lose (probability ``p``) every packet between ``a`` and ``b``, both ways.
 
         A drop is ruled in both namespaces; a loss only in ``a``'s, so a packet
         meets the random rule once on its way (in both, a to b would be lost with
         ``1 - (1 - p)**2``, 36 % for a 20 % loss).
         """
-        ip_a, ip_b = self.ip(a), self.ip(b)
-        ends = ((a, ip_b), (b, ip_a)) if p is None else ((a, ip_b),)
-        for target, peer in ends:
-            self._prepare(target)
-            for rule in self.rules(peer, p):
-                self._iptables(target, "-A", CHAIN, *rule)
+        return self._edit(self._cuts([(a, b)], p))
 
-    def uncut(self, a: int | str, b: int | str) -> None:
+    def uncut(self, a: int | str, b: int | str) -> NetworkChange:
         """Remove every rule between ``a`` and ``b``."""
-        ip_a, ip_b = self.ip(a), self.ip(b)
-        for target, peer in ((a, ip_b), (b, ip_a)):
-            self._prepare(target)
-            listed = self._iptables(target, "-S", CHAIN).stdout.decode().splitlines()
-            for line in listed:
-                if f" {peer}/32 " in f"{line} " and line.startswith(f"-A {CHAIN} "):
-                    self._iptables(target, "-D", *line.split()[1:])
+        return self._edit({self.service(a): _Edit(remove=[self.ip(b)]), self.service(b): _Edit(remove=[self.ip(a)])})
 
-    def isolate(self, target: int | str, peers: Iterable[int | str], p: float | None = None) -> None:
+    def isolate(self, target: int | str, peers: Iterable[int | str], p: float | None = None) -> NetworkChange:
         """Cut ``target`` from each of ``peers`` (:meth:`cut`: every packet dropped, or lost with ``p``)."""
-        for peer in peers:
-            if peer != target:
-                self.cut(target, peer, p)
+        return self._edit(self._cuts([(target, peer) for peer in peers if peer != target], p))
 
-    def heal(self, targets: Iterable[int | str]) -> None:
-        """Flush our chain everywhere, unpause what is paused, start what is stopped."""
-        for target in targets:
-            state = self._inspect(target, "{{.State.Status}}")
-            if state == "paused":
-                self.docker("unpause", target)
-            elif state in ("exited", "created"):
-                self.docker("start", target)
-                continue
-            self._prepared.discard(self.service(target))
-            self._prepare(target)
-            self._iptables(target, "-F", CHAIN)
+    def partition(self, sides: Sequence[Sequence[int | str]]) -> NetworkChange:
+        """Cut every member of each side from every member of the other sides."""
+        pairs = [(x, y) for k, side in enumerate(sides) for other in sides[k + 1:] for x in side for y in other]
+        return self._edit(self._cuts(pairs))
 
-    def docker(self, verb: str, target: int | str) -> None:
+    def heal(self, targets: Iterable[int | str]) -> NetworkChange:
+        """Unpause what is paused, start what is stopped, and empty our chain in every other namespace."""
+        services = [self.service(t) for t in targets]
+        by_state: dict[str, list[str]] = {}
+        for s in services:
+            by_state.setdefault(self._get(s).state, []).append(s)
+        for verb, state in (("unpause", "paused"), ("start", "exited"), ("start", "created")):
+            if by_state.get(state):
+                _run([docker(), verb, *(self.container(s) for s in by_state[state])], timeout=120,
+                     what=f"docker {verb}")
+        flush = [s for s in services if self._get(s).state in ("running", "paused")]
+        if by_state.get("exited") or by_state.get("created"):
+            self._containers = None  # started: new processes, new namespaces (with no rules)
+        return self._edit({s: _Edit(flush=True) for s in flush})
+
+    def docker(self, verb: str, target: int | str) -> NetworkChange:
         """``docker kill|start|pause|unpause`` of a target's container."""
         if verb not in ("kill", "start", "pause", "unpause", "stop"):
             raise ContainerError(f"unknown container operation {verb!r}")
+        start = time.perf_counter()
         _run([docker(), verb, self.container(target)], timeout=120, what=f"docker {verb} {self.service(target)}")
         if verb in ("kill", "start", "stop"):
-            self._prepared.discard(self.service(target))  # a new network namespace once it runs again
-
+            self._containers = None  # a new network namespace once it runs again
+        seconds = time.perf_counter() - start
+        return NetworkChange((self.service(target),), time.time(), seconds)

@@ -123,14 +123,21 @@ def _send(ctx: click.Context, op: str, what: str, **args: Any) -> None:
 
 
 def _send_docker(ctx: click.Context, op: str, what: str, args: dict[str, Any]) -> None:
-    """Apply a fault to the compose project's network and containers, then put it on the run's record."""
+    """Apply a fault to the compose project's network and containers, then put it on the run's record.
+
+    The record carries the time at which the rules were in place in every
+    namespace (the fault's true start or end); the orchestrator turns it into
+    the step the run was at then, which is printed.
+    """
     from formation.containers import ContainerError, DockerBackend
 
     backend = DockerBackend(ctx.obj["project"])
     try:
-        robots = sorted(int(s.split("-", 1)[1]) for s in backend.services() if s.startswith("robot-"))
-        others: list[int | str] = ["orchestrator", "world"]
-        everyone: list[int | str] = [*others, *robots]
+        present = backend.containers()
+        robots = sorted(int(s.split("-", 1)[1]) for s in present if s.startswith("robot-"))
+        running = set(backend.services())
+        # the peers of a cut: the processes' containers that run (a killed one has no namespace to change)
+        everyone: list[int | str] = [t for t in ["orchestrator", "world", *robots] if backend.service(t) in running]
         event, kind, targets, params = "apply", op, [], {}
         if op in ("drop", "restore", "loss"):
             a, b = args["a"], args["b"]
@@ -139,53 +146,56 @@ def _send_docker(ctx: click.Context, op: str, what: str, args: dict[str, Any]) -
                     raise PanelError(f"robot {i} has no container in compose project {backend.project!r}")
             targets = [a, b]
             if op == "restore":
-                backend.uncut(a, b)
+                change = backend.uncut(a, b)
                 event, kind = "end", "drop"
             else:
-                backend.cut(a, b, args.get("p"))
+                change = backend.cut(a, b, args.get("p"))
                 params = {"p": args["p"]} if op == "loss" else {}
         elif op == "partition":
             groups = [list(g) for g in args["groups"]]
             listed = {i for g in groups for i in g}
             if not listed <= set(robots):
                 raise PanelError(f"robots {sorted(listed - set(robots))} have no container")
-            sides: list[list[int | str]] = [*groups, [*others, *(i for i in robots if i not in listed)]]
-            for k, side in enumerate(sides):
-                for other in sides[k + 1:]:
-                    for x in side:
-                        for y in other:
-                            backend.cut(x, y)
+            rest = [t for t in everyone if t not in listed]
+            change = backend.partition([[i for i in g if i in everyone] for g in groups] + [rest])
             targets = groups
-        elif op == "lossy":
-            target, p = args["target"], args["p"]
-            backend.isolate(target, everyone, p)
-            kind, targets, params = "loss", [target], {"p": p}
-        elif op == "isolate":
-            backend.isolate(args["robot"], everyone)
-            targets = [args["robot"]]
+        elif op in ("isolate", "lossy"):
+            target = args["robot"] if op == "isolate" else args["target"]
+            if backend.service(target) not in present:
+                raise PanelError(f"{backend.service(target)} has no container in compose project "
+                                 f"{backend.project!r}")
+            change = backend.isolate(target, everyone, args.get("p"))
+            targets = [target]
+            if op == "lossy":
+                kind, params = "loss", {"p": args["p"]}
         elif op == "heal":
-            backend.heal(everyone)
+            change = backend.heal(["orchestrator", "world", *robots])
             event, targets = "end", everyone
         else:  # kill, restart, pause, unpause
             target = args.get("robot", args.get("target"))
             verb = {"kill": "kill", "restart": "start", "pause": "pause", "unpause": "unpause"}[op]
-            backend.docker(verb, target)
+            change = backend.docker(verb, target)
             event = "end" if op in ("restart", "unpause") else "apply"
             kind = {"kill": "crash", "restart": "restart"}.get(op, "pause")
             targets = [target]
     except ContainerError as exc:
         raise PanelError(str(exc)) from exc
-    click.echo(f"{what}: applied to the containers of {backend.project!r}")
+    done = (f"{len(change.namespaces)} namespace{'s' if len(change.namespaces) != 1 else ''} of compose project "
+            f"{backend.project!r} in {change.seconds:.2f} s")
     try:
         net = ctx.obj["net"]
         if not net.connect:
             net = replace(net, connect=(f"{net.scheme}/{backend.ip('orchestrator')}:7447",))
         with connect(net, None, ctx.obj["timeout"], ctx.obj["identity"]) as client:
-            reply = client.request("record", event=event, kind=kind, targets=targets, params=params)
+            reply = client.request("record", event=event, kind=kind, targets=targets, params=params,
+                                   wall=change.wall)
         if not reply["ok"]:
             raise PanelError(reply.get("reason", "refused"))
     except (PanelError, ContainerError) as exc:
+        click.echo(f"{what}: in place ({done})")
         click.echo(f"warning: applied, but not on the run's record: {exc}", err=True)
+        return
+    click.echo(f"{what}: in place at step {reply.get('step')} ({done})")
 
 
 class _PanelGroup(click.Group):
@@ -312,7 +322,18 @@ def _robot_cmd(name: str, help_text: str) -> None:
         _send(ctx, name, f"{name} {robot}", robot=robot)
 
 
-_robot_cmd("isolate", "Drop every link of robot I.")
+@cli.command("isolate", help="Drop every link of robot I (TARGET); with --backend docker, TARGET may also be "
+                             "world or orchestrator: its container is cut from every other.")
+@click.argument("target")
+@click.pass_context
+def isolate_cmd(ctx: click.Context, target: str) -> None:
+    chosen = _target(target)
+    if isinstance(chosen, str) and ctx.obj["backend"] != "docker":
+        raise PanelError(f"isolate {target}: only a robot id can be isolated without --backend docker "
+                         "(the world and the orchestrator are isolated in their containers' network)")
+    _send(ctx, "isolate", f"isolate {target}", robot=chosen)
+
+
 _robot_cmd("kill", "Crash robot I: it is down from the coming step (its process is SIGKILLed).")
 _robot_cmd("stuck", "Stick robot I's actuators: its applied input is 0 (its observer does not know).")
 _robot_cmd("release", "End the panel's actuator faults on robot I.")
