@@ -1,8 +1,9 @@
 # Written by `formation compose paper --out runs/compose --clock real -o docker-compose.yml`; regenerate it rather than edit it.
 # Build the image first: `formation image`. Then: docker-compose up (or docker compose up);
 # every container leaves once the orchestrator has written the results to the volume.
-# The panel: docker-compose run --rm panel status (faults on the containers' network:
-# formation panel --backend docker --project <compose project> on the host).
+# The panel: docker-compose run --rm panel status (or any panel command; none: the live panel).
+# Faults on the containers' network: formation panel --backend docker --project <compose project>,
+# on the host.
 services:
   orchestrator:
     image: "zenoh-formation:latest"
@@ -47,7 +48,7 @@ services:
     depends_on: ["orchestrator"]
   panel:
     image: "zenoh-formation:latest"
-    command: ["panel", "--connect", "tcp/orchestrator:7447", "--namespace", "formation"]
+    entrypoint: ["formation", "panel", "--connect", "tcp/orchestrator:7447", "--namespace", "formation"]
     networks: ["formation"]
     volumes: []
     depends_on: ["orchestrator"]

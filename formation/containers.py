@@ -315,8 +315,13 @@ def compose_doc(scenario: str, n_agents: int, out: str, *, clock: str = "real", 
         services[f"robot-{i}"] = service(["agent", "--id", str(i), *connect(), *net,
                                           "--log-file", f"/results/logs/agent_{i}.log"], agent_identity(i))
         listed.append(f"robot-{i}")
-    panel = service(["panel", "--connect", f"{scheme}/orchestrator:{PORT}", "--namespace", namespace,
-                     *(["--secure", "/certs"] if secure else [])], "panel", volumes=[])
+    # The panel's own arguments are its entrypoint, so that `docker-compose run --rm panel status` (or any
+    # other panel command, or none: the live panel) appends the command to them.
+    panel = service([], "panel", volumes=[])
+    del panel["command"]
+    panel = {"image": image, "entrypoint": ["formation", "panel", "--connect", f"{scheme}/orchestrator:{PORT}",
+                                            "--namespace", namespace, *(["--secure", "/certs"] if secure else [])],
+             **panel}
     panel["profiles"] = ["panel"]
     panel["stdin_open"] = True
     panel["tty"] = True
@@ -356,8 +361,9 @@ def compose_file_text(scenario: str, n_agents: int, out: Path, *, clock: str = "
     text = (f"# Written by `formation compose {' '.join(args)}`; regenerate it rather than edit it.\n"
             "# Build the image first: `formation image`. Then: docker-compose up (or docker compose up);\n"
             "# every container leaves once the orchestrator has written the results to the volume.\n"
-            "# The panel: docker-compose run --rm panel status (faults on the containers' network:\n"
-            "# formation panel --backend docker --project <compose project> on the host).\n"
+            "# The panel: docker-compose run --rm panel status (or any panel command; none: the live panel).\n"
+            "# Faults on the containers' network: formation panel --backend docker --project <compose project>,\n"
+            "# on the host.\n"
             + dump_yaml(doc) + "\n")
     return text, len(doc["services"]) - 1
 

@@ -64,14 +64,18 @@ def test_the_compose_document_has_one_container_per_process_and_reads_back_as_ya
     # every pair of processes has exactly one configured link (so a link the lease closed is dialled again)
     dialled = []
     for name, svc in services.items():
-        cmd = svc["command"]
         if name != "panel":
+            cmd = svc["command"]
             dialled += [frozenset((name, cmd[k + 1].split("/")[1].split(":")[0]))
                         for k, word in enumerate(cmd) if word == "--connect"]
     processes = [name for name in services if name != "panel"]
     assert sorted(map(sorted, dialled)) == sorted(sorted((a, b)) for k, a in enumerate(processes)
                                                   for b in processes[k + 1:])
     assert services["panel"]["profiles"] == ["panel"]  # not started by `up`
+    # `docker-compose run --rm panel status` appends `status` to the panel's entrypoint (no command of its own)
+    assert "command" not in services["panel"]
+    assert services["panel"]["entrypoint"] == ["formation", "panel", "--connect", "tcp/orchestrator:7447",
+                                               "--namespace", "formation"]
     assert doc["networks"] == {"formation": {}}
 
 
@@ -156,7 +160,7 @@ def test_a_secure_compose_file_gives_each_container_only_its_own_identity(tmp_pa
         mounts = [v for v in svc["volumes"] if ":/certs/" in v]
         assert mounts == [f"./certs/{f}:/certs/{f}:ro" for f in ("ca.pem", f"{identity[name]}.pem",
                                                                  f"{identity[name]}.key")], (name, mounts)
-        cmd = svc["command"]
+        cmd = svc["entrypoint"] if name == "panel" else svc["command"]
         assert cmd[cmd.index("--secure") + 1] == "/certs"
         assert all(cmd[k + 1].startswith("tls/") for k, w in enumerate(cmd) if w in ("--listen", "--connect"))
     (certs / "agent-4.key").unlink()
