@@ -34,6 +34,7 @@ their parent's pid, so even a SIGKILLed orchestrator leaves no orphan.
 
 from __future__ import annotations
 
+import bisect
 import contextlib
 import datetime
 import json
@@ -43,6 +44,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -76,6 +78,10 @@ REAL_TIME_LEAD_STEPS = 2
 #: Real time: a robot that died on its own is down this long before its restart [s]
 #: (about what a new robot process takes to start and join on a busy 2-core machine).
 REAL_TIME_RESTART_S = 1.5
+#: A network fault's record may say when it was in place (``wall``) at most this far from now [s].
+RECORD_WALL_SLACK_S = 600.0
+#: Lockstep: (Unix time, step) of the ticks the monitor saw, to place a network fault's time at a step.
+TICK_HISTORY = 4096
 
 
 class RunError(RuntimeError):
@@ -187,6 +193,8 @@ class Orchestrator:
         self._nets: dict[str, NetOptions] = {}
         self.world_status: dict[str, Any] | None = None  # the world's counters, queried after the run
         self._network_serial = 10**6  # ids of network faults (recorded only), apart from the desk's
+        self.t0: float | None = None  # the start (Unix time), once the run started
+        self._tick_walls: deque[tuple[float, int]] = deque(maxlen=TICK_HISTORY)  # (wall, step) as ticks came
 
     # ------------------------------------------------------------------ children
     def _child_args(self) -> list[str]:
@@ -522,8 +530,8 @@ class Orchestrator:
         self._run_replies["permit"] = payload
         self.pub_ctl.put(payload)
 
-    def _record(self, events: list[Event]) -> None:
-        wall = time.time()
+    def _record(self, events: list[Event], wall: float | None = None) -> None:
+        wall = time.time() if wall is None else wall
         for e in events:
             self.pub_faults.put(wire.encode_fault(e.id, e.event, e.source, e.table, e.entry, e.step, e.t, wall))
             record = e.record(wall)
@@ -584,11 +592,27 @@ class Orchestrator:
         event, kind, targets = args.get("event"), args.get("kind"), args.get("targets")
         if event not in ("apply", "end") or not isinstance(kind, str) or not isinstance(targets, list):
             return wire.encode_reply(False, reason="a record needs event (apply or end), kind and targets")
-        step = max(self.last_step, 0)
+        now = time.time()
+        wall = args.get("wall")
+        # when the rules were in place everywhere (the panel measured it); the moment of the request otherwise
+        if isinstance(wall, bool) or not isinstance(wall, int | float) or not abs(now - wall) < RECORD_WALL_SLACK_S:
+            wall = now
+        step = self._step_at(float(wall))
         entry = {"kind": kind, "targets": targets, "params": args.get("params") or {}, "level": "network"}
         self._network_serial += 1
-        self._record([Event(self._network_serial, event, "panel", "network", entry, step, self.sc.time(step))])
-        return wire.encode_reply(True, step=step)
+        self._record([Event(self._network_serial, event, "panel", "network", entry, step, self.sc.time(step))],
+                     wall=float(wall))
+        return wire.encode_reply(True, step=step, data={"t": self.sc.time(step)})
+
+    def _step_at(self, wall: float) -> int:
+        """The step the run was at at Unix time ``wall``: real time by the clock (the first step at or after
+        it), lockstep by the ticks seen (the newest at or before it)."""
+        if self.t0 is None:
+            return 0
+        if self.opts.clock == "real":
+            return min(max(first_step(wall - self.t0, self.sc.dt), 0), self.sc.n_steps)
+        k = bisect.bisect_right(self._tick_walls, (wall, math.inf)) - 1
+        return self._tick_walls[k][1] if k >= 0 else 0
 
     def status_doc(self) -> dict[str, Any]:
         """What ``formation panel status`` shows: per robot, links, faults in force."""
@@ -730,6 +754,7 @@ class Orchestrator:
                     if self.progress is not None:
                         self.progress(step - max(self.last_step, 0), sc.n_steps)
                     self.last_step, last_change = step, now
+                    self._tick_walls.append((time.time(), step))
             if self.opts.clock == "sim" and self.permit - max(self.last_step, 0) < PERMIT_LOW:
                 self._grant(max(self.last_step, 0) + PERMIT_WINDOW)
             self._serve_panel()
