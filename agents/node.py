@@ -21,10 +21,12 @@ Clocks
 ``sim`` (lockstep): step k waits for the orchestrator's permit of step k, the
 pose of step k and, from every neighbour whose link carries a message at k
 (the same (seed, link, step) loss rule as the simulator), its estimate of step
-k (k - m on a link delayed by m), for at most ``step_timeout`` seconds (at
-the neighbour's restart step, ``startup_timeout``: the team waits for it); a
-neighbour still absent then, or whose alive token went, is left out of the
-sum and counted as ``missing`` or ``down``. Deterministic.
+k (k - m on a link delayed by m). It waits as long as that takes: a neighbour
+that is slow, restarting or cut off by a partition (its alive token gone) is
+asked for again on its queryable and waited for, and only the schedule takes
+one out (counted ``down``): a partition holds the team at the step, and the
+run stays deterministic. A wait longer than ``step_timeout`` is said in the
+log (:meth:`bus.node.Node.holding`).
 
 ``real``: a fixed-rate loop at the scenario's ``dt`` on the wall clock, offset
 by ``phase * dt`` after the world's tick; it never waits. A neighbour estimate
@@ -55,6 +57,7 @@ from bus import keys, security, wire
 from bus.mailbox import Message, StepBuffer
 from bus.net import NetOptions, install_sigterm_handler, zenoh_options
 from bus.node import (
+    HOLD_QUERY_S,
     Node,
     NodeError,
     NodeOptions,
@@ -78,6 +81,10 @@ QUERY_AFTER_S = 0.25
 # besides the delays of the schedule (steps): a live delay may start at any step
 # (formation.faultdesk.MAX_LIVE_DELAY_STEPS) and needs the estimates of k - m.
 HISTORY_STEPS = 24
+# Own estimates and commands kept for the queryables (steps): also what a recorder cut off by a
+# partition asks for again when it is back, and in lockstep the team may run up to the orchestrator's
+# permit window (50 steps) ahead of the newest tick it saw.
+OWN_HISTORY_STEPS = 64
 LATENCY_WINDOW = 4096
 
 _SEND_TIME = struct.Struct("<q")
@@ -152,6 +159,7 @@ class Agent(Node):
         self.inbox_t: dict[int, float] = {}
         self.last_step: dict[int, int] = {}
         self.history: dict[int, bytes] = {}  # own encoded estimates by step, for the queryable
+        self.sent_cmds: dict[int, bytes] = {}  # lockstep: own encoded commands by step, for the world's queries
         self.pose = StepBuffer(wire.MAX_STEP_AHEAD)
         self.proximity = StepBuffer(wire.MAX_STEP_AHEAD)
         self.epoch = 0
@@ -169,6 +177,8 @@ class Agent(Node):
             self.subscribe(keys.proximity_key(ns, self.i), "proximity", wire.DEFAULT_MAX_BYTES)
         self.queryable(keys.status_key(ns, self.i), self._on_status_query)
         self.queryable(keys.estimate_key(ns, self.i), self._on_estimate_query)
+        if opts.clock == "sim":  # a command lost to a partition: the world asks for it (real time: the next)
+            self.queryable(keys.cmd_key(ns, self.i), self._on_cmd_query)
         self.est_subs: dict[int, zenoh.Subscriber] = {}
         self._entered_states: tuple[LinkState, LinkState] | None = None  # _enter_step's last two states
         self._subscribed: frozenset[int] | None = None
@@ -236,6 +246,16 @@ class Agent(Node):
         if payload is not None:
             query.reply(keys.estimate_key(self.ns, self.i), payload)
 
+    def _on_cmd_query(self, query: zenoh.Query) -> None:
+        """``?step=k``: our command of step k if we still hold it (lockstep)."""
+        try:
+            step = int(query.parameters.get("step"))
+        except (TypeError, ValueError):
+            return
+        payload = self.sent_cmds.get(step)
+        if payload is not None:
+            query.reply(keys.cmd_key(self.ns, self.i), payload)
+
     # ------------------------------------------------------------------ mail
     def reason_prefix(self, source: str) -> str:
         return "" if source.startswith("est/") else f"{source}_"
@@ -302,7 +322,7 @@ class Agent(Node):
     def publish_estimate(self, step: int, xhat: np.ndarray) -> None:
         payload = wire.encode_estimate(self.i, step, self.sc.time(step), self.epoch, xhat)
         self.history[step] = payload
-        self.history.pop(step - HISTORY_STEPS - self.sc.schedule.max_delay, None)
+        self.history.pop(step - OWN_HISTORY_STEPS - self.sc.schedule.max_delay, None)
         self.pub_est.put(payload, attachment=_SEND_TIME.pack(time.time_ns()))
 
     def command(self, u: np.ndarray, step: int) -> np.ndarray:
@@ -321,10 +341,12 @@ class Agent(Node):
         return [keys.WORLD_ROLE, keys.ORCHESTRATOR_ROLE, *(keys.agent_role(j) for j in sorted(others))]
 
     def join_peers(self) -> list[str]:
-        """A restarted robot waits for the world, the orchestrator and, in lockstep, its neighbours that are up."""
+        """A joining robot waits (a little: :meth:`bus.node.Node.join`) for the world, the orchestrator and its
+        neighbours up at its join step (real time: now), the warm start's sources."""
         out = [keys.WORLD_ROLE, keys.ORCHESTRATOR_ROLE]
-        if self.options.clock == "sim" and self.join_step is not None:
-            state = self._state(self.join_step)
+        k = self.join_step if self.options.clock == "sim" or self.start is None else self._current_step()
+        if k is not None:
+            state = self._state(min(k, self.sc.n_steps))
             out += [keys.agent_role(j) for j in sorted(self._senders(state, self.i)) if j not in state.down]
         return out
 
@@ -440,6 +462,8 @@ class Agent(Node):
             # The command and the next estimate go out back to back: puts in a
             # burst share Zenoh's wake-ups of its sending thread.
             self.pub_cmd.put(cmd)
+            self.sent_cmds[k] = cmd
+            self.sent_cmds.pop(k - OWN_HISTORY_STEPS, None)
             if self._down(k + 1):
                 self.park(k + 1)
             self.publish_estimate(k + 1, xhat)
@@ -452,42 +476,55 @@ class Agent(Node):
         return ok, got
 
     def _wait_step(self, k: int, expected: dict[int, int]) -> dict[int, np.ndarray]:
-        """Wait for what step k needs; returns the neighbour estimates that came (``expected`` may shrink)."""
-        # At a neighbour's restart step the team waits for the new process, asking again now and then.
+        """Wait for what step k needs; returns the neighbour estimates (``expected`` shrinks only by the schedule).
+
+        Lockstep leaves a neighbour out only when the schedule says so: one
+        whose estimate does not come (cut off, its token gone, restarting,
+        slow) is waited for, and asked for again on its queryable, however
+        long that takes (:meth:`bus.node.Node.holding` says so in the log).
+        A crash the supervisor records for a robot that died arrives as a new
+        schedule, which takes it out.
+        """
         restarting = set(self.sc.schedule.restarts(k, self.sc.dt)) & set(expected)
-        patience = self.options.startup_timeout if restarting else self.options.step_timeout
         start = time.monotonic()
         next_query = start + QUERY_AFTER_S
+        version = self.schedule_version
         # No process_mail() first: the wait below returns at once when the
         # messages are already queued, and one decoding pass per step is
         # cheaper than two.
         while True:
-            for j in [j for j in expected if j not in restarting and not self.robot_alive(j)]:
-                del expected[j]  # it died: its alive token is gone
-                self.counters.down += 1
+            if self.schedule_version != version:  # the supervisor's crash of a robot that died
+                version = self.schedule_version
+                down = self._state(k).down
+                for j in [j for j in expected if j in down]:
+                    del expected[j]
+                    self.counters.down += 1
             ok, got = self._have(k, expected)
             if ok:
+                self.resumed(k, time.monotonic() - start)
                 return got
             now = time.monotonic()
-            waited = now - start
-            if waited > patience and k in self.pose:
-                self.counters.missing += len(expected) - len(got)
-                return got
-            # The world waits step_timeout for a missing command before it
-            # steps, so a robot waits longer than that for its pose.
-            if waited > 2 * patience + 1.0:
-                raise NodeError(f"no pose for step {k} after {waited:.1f} s (is the world running?)")
+            self.holding(k, now - start, lambda got=got: self._lacking(k, expected, got))
             if now >= next_query:
                 self._query_missing(k, {j: src for j, src in expected.items() if j not in got})
-                next_query = now + QUERY_AFTER_S if restarting else float("inf")
+                next_query = time.monotonic() + (QUERY_AFTER_S if restarting else HOLD_QUERY_S)
                 continue
             wanted = {f"est/{j}": 1 for j in expected if j not in got}
             if k not in self.pose:
                 wanted["pose"] = 1
             if self.avoidance and k not in self.proximity:
                 wanted["proximity"] = 1
-            give_up = start + (patience if k in self.pose else 2 * patience + 1.0)
-            self.wait_mail(max(min(next_query, give_up) - now, 0.001), wanted)
+            self.wait_mail(max(next_query - now, 0.001), wanted)
+
+    def _lacking(self, k: int, expected: dict[int, int], got: dict[int, np.ndarray]) -> str:
+        """What step k still lacks, for the hold's log line."""
+        what = [f"robot {j}'s estimate" + ("" if self.robot_alive(j) else " (no sign of it)")
+                for j in sorted(expected) if j not in got]
+        if k not in self.pose:
+            what.append("its pose" + ("" if self.peer_alive(keys.WORLD_ROLE) else " (no sign of the world)"))
+        if self.avoidance and k not in self.proximity:
+            what.append("its proximity reading")
+        return "waiting for " + ", ".join(what)
 
     def _query_missing(self, k: int, missing: dict[int, int]) -> None:
         """Ask the queryables for what step k still lacks (a subscription that came up late, a joiner)."""
@@ -668,7 +705,8 @@ def main(spec: str | None, robot: str | None, opts: AgentOptions, net: NetOption
 @zenoh_options
 def cli(scenario: str | None, robot_id: int, clock: str, robot: str | None, step_timeout: float,
         max_age: float | None, phase: float | None, startup_timeout: float, parent_pid: int | None,
-        join_step: int | None, cold: bool, log_file: str | None, **net_kwargs: object) -> None:
+        join_step: int | None, cold: bool, log_file: str | None, orphan_timeout: float | None,
+        **net_kwargs: object) -> None:
     """One robot process: its own Zenoh peer, observer (11) and controller (17).
 
     SCENARIO is a built-in name or a TOML file; without it the robot takes the
@@ -687,5 +725,5 @@ def cli(scenario: str | None, robot_id: int, clock: str, robot: str | None, step
                                  param_hint="--join-step")
     opts = AgentOptions(robot_id=robot_id, clock=clock, step_timeout=step_timeout, max_age=max_age,
                         startup_timeout=startup_timeout, phase=phase, parent_pid=parent_pid,
-                        join_step=join_step, warm=not cold)
+                        join_step=join_step, warm=not cold, orphan_timeout=orphan_timeout)
     sys.exit(main(scenario, robot, opts, NetOptions.from_click(net_kwargs)))

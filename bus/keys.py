@@ -50,6 +50,7 @@ __all__ = [
     "agent_role",
     "all_key",
     "cmd_key",
+    "cmd_selector",
     "control_key",
     "estimate_key",
     "estimate_selector",
@@ -75,6 +76,7 @@ __all__ = [
     "token_key",
     "token_pattern",
     "truth_key",
+    "truth_selector",
     "validate_namespace",
     "world_pattern",
     "world_status_key",
@@ -169,6 +171,11 @@ def cmd_key(ns: str, i: int) -> str:
     return f"{_ns(ns)}/agent/{_robot(i)}/cmd"
 
 
+def cmd_selector(ns: str, i: int, step: int) -> str:
+    """Query for robot `i`'s command of `step` (lockstep; its queryable): ``<ns>/agent/<i>/cmd?step=<k>``."""
+    return f"{cmd_key(ns, i)}?step={operator.index(step)}"
+
+
 def status_key(ns: str, i: int) -> str:
     """Robot `i`'s status queryable: ``<ns>/agent/<i>/status``."""
     return f"{_ns(ns)}/agent/{_robot(i)}/status"
@@ -205,6 +212,11 @@ def proximity_selector(ns: str, i: int, step: int) -> str:
 def truth_key(ns: str) -> str:
     """The world's true state each step (for the recording): ``<ns>/world/truth``."""
     return f"{_ns(ns)}/world/truth"
+
+
+def truth_selector(ns: str, step: int) -> str:
+    """Query for the world's true state of `step` (lockstep; its queryable): ``<ns>/world/truth?step=<k>``."""
+    return f"{truth_key(ns)}?step={operator.index(step)}"
 
 
 def world_pattern(ns: str) -> str:

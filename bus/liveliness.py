@@ -13,7 +13,7 @@ from collections.abc import Callable, Iterable
 
 import zenoh
 
-__all__ = ["TokenWatch"]
+__all__ = ["Presence", "TokenWatch"]
 
 
 class TokenWatch:
@@ -25,6 +25,7 @@ class TokenWatch:
         self.alive: set[str] = set()
         self.left: list[str] = []
         self._left_at: dict[str, float] = {}
+        self.version = 0  # counts changes: a reader compares it to see whether anything happened
         self._on_change = on_change
         self._sub = session.liveliness().declare_subscriber(pattern, self._on, history=True)
 
@@ -38,6 +39,7 @@ class TokenWatch:
                 self.alive.discard(key)
                 self.left.append(key)
                 self._left_at[key] = time.monotonic()
+            self.version += 1
             self._cond.notify_all()
         if self._on_change is not None:
             self._on_change()  # e.g. wake a waiting main thread; it must not do more
@@ -65,3 +67,49 @@ class TokenWatch:
 
     def close(self) -> None:
         self._sub.undeclare()
+
+
+class Presence:
+    """Which of some peers' tokens are present, and since when (at which step) the others have been away.
+
+    A peer cut off by a partition loses its token one lease after the cut and
+    gets it back once a link is dialled again; :meth:`update` reports both
+    changes, so a process can say in its log whom it lost and whom it has back.
+
+    Parameters
+    ----------
+    watch : TokenWatch
+    labels : dict
+        Token key -> the peer's name in messages (``"robot 3"``).
+    """
+
+    def __init__(self, watch: TokenWatch, labels: dict[str, str]) -> None:
+        self.watch, self.labels = watch, dict(labels)
+        self._seen: set[str] = set()  # present at the last update
+        self.away: dict[str, tuple[int, float]] = {}  # key -> (step, time.monotonic()) it went at
+        self._version = -1
+
+    def update(self, step: int) -> tuple[list[str], list[tuple[str, int, float]]]:
+        """Changes since the last call: peers gone (seen before, absent now) and peers back (label, step they
+        went at, seconds away). Peers never seen are neither."""
+        if self.watch.version == self._version:
+            return [], []
+        self._version = self.watch.version
+        now = time.monotonic()
+        present = {k for k in self.labels if k in self.watch}
+        gone = sorted(self._seen - present, key=list(self.labels).index)
+        back = []
+        for k in sorted(present - self._seen, key=list(self.labels).index):
+            if k in self.away:
+                went, at = self.away.pop(k)
+                back.append((self.labels[k], went, now - at))
+        for k in gone:
+            self.away[k] = (step, now)
+        self._seen = present
+        return [self.labels[k] for k in gone], back
+
+    def absent(self) -> dict[str, tuple[int, float]]:
+        """Label -> (step it went at, seconds away) of every peer seen once and absent now."""
+        now = time.monotonic()
+        return {self.labels[k]: (step, now - at) for k, (step, at) in self.away.items()}
+

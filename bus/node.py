@@ -33,11 +33,21 @@ and the permit from the orchestrator's ``<ns>/run`` queryable. Every node also
 watches its peers' alive tokens, so a peer that dies is noticed at once
 (:meth:`Node.peer_alive`).
 
-Ends: a ``stop`` command, the parent process gone or SIGTERM end a node
-normally (:class:`StopRun`, exit code 0, or 143 for SIGTERM). An expected
-failure (:class:`NodeError`: a peer never came, no start command, no pose) ends
-it with one line naming the cause and exit code 1. Only a bug prints a
-traceback.
+Partitions: a peer out of sight (its alive token gone: crashed, or cut off
+by a partition) is said in the log once, and again when it is back; it is
+never a reason to leave. In real time the loops go on without it; in
+lockstep a node waits for what a step needs however long it takes
+(:meth:`Node.holding`), asking the senders' queryables again, since a
+partition longer than the lease loses what was in flight. A node with no
+parent process leaves only once the orchestrator has been out of sight for
+the orphan timeout (:func:`orphan_timeout`: by default longer than what is
+left of the run).
+
+Ends: a ``stop`` command, the parent process gone, the orphan timeout or
+SIGTERM end a node normally (:class:`StopRun`, exit code 0, or 143 for
+SIGTERM). An expected failure (:class:`NodeError`: a peer never came at
+start-up, no start command) ends it with one line naming the cause and exit
+code 1. Only a bug prints a traceback.
 """
 
 from __future__ import annotations
@@ -56,13 +66,14 @@ import click
 import zenoh
 
 from bus import keys, security, wire
-from bus.liveliness import TokenWatch
+from bus.liveliness import Presence, TokenWatch
 from bus.mailbox import Mailbox, Message
 from bus.net import NetOptions, closing, local_endpoint, open_session
 from experiment.scenario import Scenario, ScenarioError, load, loads
 
 __all__ = [
     "CONTROL_MAX_BYTES",
+    "ORPHAN_MARGIN_S",
     "Clock",
     "Node",
     "NodeError",
@@ -74,6 +85,7 @@ __all__ = [
     "fetch_scenario",
     "load_child_scenario",
     "lower_priority",
+    "orphan_timeout",
     "resolve_scenario",
     "run_node",
     "scenario_digest",
@@ -88,11 +100,31 @@ CONTROL_MAX_BYTES = 65536
 #: After ``stop``, a node with no parent waits at most this long for the orchestrator to leave [s].
 STOP_WAIT_S = 60.0
 
-#: A node with no parent process (on another host) stops once the orchestrator's
-#: alive token has been gone this long [s]. The token goes one lease (2 s) after
-#: the orchestrator does; waiting longer lets a host that was cut off from the
-#: network for a while (a partition) rejoin instead of leaving the run.
-ORCHESTRATOR_GRACE_S = 15.0
+#: The orphan timeout's margin beyond the time left in the scenario [s] (:func:`orphan_timeout`).
+ORPHAN_MARGIN_S = 60.0
+#: Lockstep: while a step's messages do not come, ask for them again this often [s] (a partition
+#: longer than the lease loses what was in flight; the senders keep it for their queryables).
+HOLD_QUERY_S = 1.0
+#: A process joining a running team waits this long for the peers it talks to [s]; the absent ones
+#: (cut off, crashed) are treated as down until they come back. After JOIN_PEERS_QUICK_S, the world,
+#: the orchestrator and one other peer (a warm start's source) are enough.
+JOIN_PEERS_WAIT_S = 5.0
+JOIN_PEERS_QUICK_S = 1.0
+
+
+def orphan_timeout(sc: Scenario, step: int, given: float | None = None) -> float:
+    """How long a process waits for a peer it lost before it gives up on it [s]: ``given``, else the time
+    left in the scenario after ``step`` plus :data:`ORPHAN_MARGIN_S`.
+
+    A node with no parent process (on another host, in a container) leaves
+    once the orchestrator's alive token has been gone this long; the
+    orchestrator fails the run once no tick has come for this long. By
+    default it outlasts the run, so a partition of any length within the run
+    ends with everyone still there (``docs/protocol.md``, "Partitions").
+    """
+    if given is not None:
+        return given
+    return max(sc.n_steps - max(step, 0), 0) * sc.dt + ORPHAN_MARGIN_S
 
 
 class StopRun(Exception):
@@ -116,7 +148,8 @@ class NodeOptions:
     clock : {"sim", "real"}
         ``sim``: lockstep, deterministic; ``real``: fixed-rate loops on the wall clock.
     step_timeout : float
-        Lockstep: longest wait for a message of the current step [s].
+        Lockstep: a wait for a message of the current step longer than this is said in the log (a hold:
+        the wait goes on until the message comes or the schedule takes its sender out) [s].
     startup_timeout : float
         Longest wait for the peers, the start command, and for ``stop`` after the last step [s].
     parent_pid : int or None
@@ -126,6 +159,9 @@ class NodeOptions:
         real time at the current step) instead of waiting for the start.
     warm : bool
         With ``join_step``: start from a neighbour's estimate (else the scenario's initial rule).
+    orphan_timeout : float or None
+        With no parent process: leave once the orchestrator has been gone this long [s]; None: the
+        orchestrator's (its start command carries it), else :func:`orphan_timeout`'s default.
     """
 
     clock: Clock = "real"
@@ -134,6 +170,7 @@ class NodeOptions:
     parent_pid: int | None = None
     join_step: int | None = None
     warm: bool = True
+    orphan_timeout: float | None = None
 
     def __post_init__(self) -> None:
         if self.clock not in ("sim", "real"):
@@ -142,6 +179,8 @@ class NodeOptions:
             value = getattr(self, name)
             if not value > 0:
                 raise ValueError(f"{name} must be > 0 s; got {value!r}")
+        if self.orphan_timeout is not None and not self.orphan_timeout > 0:
+            raise ValueError(f"orphan_timeout must be > 0 s; got {self.orphan_timeout!r}")
 
 
 class ParentWatch:
@@ -255,6 +294,10 @@ class Node:
         self.alive = TokenWatch(session, keys.token_pattern(namespace, "alive"), on_change=self.mailbox.poke)
         self._robot_alive_keys: dict[int, str] = {}
         self._entities.append(self.alive)
+        self._orchestrator_key = keys.token_key(namespace, "alive", keys.ORCHESTRATOR_ROLE)
+        self._orphan: tuple[float, float] | None = None  # the orchestrator lost: (when, the timeout then)
+        self._presence: Presence | None = None  # the peers' tokens, once the run started (run())
+        self._held: int | None = None  # lockstep: the step a hold was reported at (:meth:`holding`)
 
     # ------------------------------------------------------------------ declarations
     def subscribe(self, key: str, source: str, max_bytes: int) -> zenoh.Subscriber:
@@ -387,29 +430,86 @@ class Node:
     def wait_permit(self, step: int) -> None:
         """Lockstep: block until the orchestrator permits ``step`` (its live faults before it are known).
 
-        Raises
-        ------
-        NodeError
-            When no permit for ``step`` comes within ``startup_timeout``.
+        It waits as long as it takes: an orchestrator cut off by a partition
+        holds the team at the permit it gave, and once it is back its newest
+        permit and schedule come from ``<ns>/run/*`` (asked every
+        :data:`HOLD_QUERY_S` while the wait lasts; what was put during the
+        partition is lost). Only :meth:`check_parent` ends the wait.
         """
         if self.permit >= step and self.schedule_version >= self.permit_version:
             return
-        deadline = time.monotonic() + self.options.startup_timeout
+        start = time.monotonic()
+        next_query = start + self.options.step_timeout
         while self.permit < step or self.schedule_version < self.permit_version:
-            if time.monotonic() > deadline:
-                raise NodeError(f"no permit for step {step} after {self.options.startup_timeout:g} s "
-                                f"(the orchestrator allows up to step {self.permit}, schedule version "
-                                f"{self.permit_version}; this process has version {self.schedule_version})")
-            self.wait_mail(0.2, {"control": 1} if self.permit < step else {"schedule": 1})
+            now = time.monotonic()
+            self.holding(step, now - start, lambda: (
+                f"no permit yet (the orchestrator allows up to step {self.permit}, schedule version "
+                f"{self.permit_version}; this process has version {self.schedule_version})"))
+            if now >= next_query:
+                if self.peer_alive(keys.ORCHESTRATOR_ROLE):
+                    self.query_run(min(HOLD_QUERY_S, 2.0))
+                next_query = time.monotonic() + HOLD_QUERY_S
+                continue
+            self.wait_mail(min(next_query - now, 0.2), {"control": 1} if self.permit < step else {"schedule": 1})
+        self.resumed(step, time.monotonic() - start)
+
+    def holding(self, step: int, waited: float, what: Callable[[], str]) -> None:
+        """Lockstep: a wait at ``step`` that has lasted ``waited`` s; past ``step_timeout``, say once what it
+        waits for (a partition holds the team; the wait goes on)."""
+        if waited > self.options.step_timeout and self._held != step:
+            self._held = step
+            print(f"{self.label}: holding at step {step}: {what()}", file=sys.stderr, flush=True)
+
+    def resumed(self, step: int, waited: float) -> None:
+        """Lockstep: the wait at ``step`` ended; if it was reported as a hold, say how long it lasted."""
+        if self._held == step:
+            self._held = None
+            print(f"{self.label}: step {step} goes on after {waited:.1f} s", file=sys.stderr, flush=True)
+
+    def orphan_limit(self) -> float:
+        """The orphan timeout now: this node's own, the orchestrator's (its start), or the default."""
+        given = self.options.orphan_timeout
+        if given is None and self.start is not None:
+            value = self.start.get("params", {}).get("orphan_timeout")
+            given = float(value) if isinstance(value, int | float) and not isinstance(value, bool) else None
+        return orphan_timeout(self.sc, self.step, given)
 
     def check_parent(self) -> None:
-        """Stop when the process that spawned us is gone, or (no parent: another host) the orchestrator is."""
+        """Stop when the process that spawned us is gone, or (no parent: another host) the orchestrator is.
+
+        A node with no parent watches the orchestrator's alive token: when it
+        goes (the orchestrator ended, or a partition cut it off) the node says
+        so, keeps going, and leaves only once the token has been gone for the
+        orphan timeout (:meth:`orphan_limit`, fixed when the token went).
+        """
         if self.parent.gone():
             raise StopRun("parent process is gone")
-        if self.parent.parent_pid is None:
-            left = self.alive.gone_since(keys.token_key(self.ns, "alive", keys.ORCHESTRATOR_ROLE))
-            if left is not None and time.monotonic() - left > ORCHESTRATOR_GRACE_S:
-                raise StopRun(f"the orchestrator is gone (no sign of it for {ORCHESTRATOR_GRACE_S:g} s)")
+        if self.parent.parent_pid is not None:
+            return
+        left = self.alive.gone_since(self._orchestrator_key)
+        if left is None:
+            if self._orphan is not None:
+                print(f"{self.label}: the orchestrator is back after {time.monotonic() - self._orphan[0]:.1f} s",
+                      file=sys.stderr, flush=True)
+                self._orphan = None
+            return
+        if self._orphan is None or self._orphan[0] != left:
+            self._orphan = (left, self.orphan_limit())
+            print(f"{self.label}: no sign of the orchestrator since step {self.step}; waiting for it up to "
+                  f"{self._orphan[1]:.0f} s (the orphan timeout)", file=sys.stderr, flush=True)
+        if time.monotonic() - left > self._orphan[1]:
+            raise StopRun(f"the orchestrator is gone (no sign of it for {self._orphan[1]:.0f} s, the orphan timeout)")
+
+    def report_presence(self) -> None:
+        """Say in the log which peers were lost (no token: crashed, or cut off) and which are back."""
+        if self._presence is None:
+            return
+        gone, back = self._presence.update(self.step)
+        if gone:
+            print(f"{self.label}: no sign of {', '.join(gone)} since step {self.step}", file=sys.stderr, flush=True)
+        for label, went, away in back:
+            print(f"{self.label}: {label} back at step {self.step} after {away:.1f} s (gone since step {went})",
+                  file=sys.stderr, flush=True)
 
     def wait_mail(self, timeout: float, wanted: dict[str, int] | None = None) -> None:
         """Wait for mail (see :meth:`bus.mailbox.Mailbox.wait`), process it, stop if told to.
@@ -422,6 +522,7 @@ class Node:
         self.mailbox.wait(timeout, wanted)
         self.process_mail()
         self.check_parent()
+        self.report_presence()
         if self.stop_requested:
             raise StopRun("stop requested", requested=True)
 
@@ -444,6 +545,9 @@ class Node:
             self.handshake()
         else:
             self.join()
+        others = [r for r in self.peers() if r != keys.ORCHESTRATOR_ROLE]  # the orchestrator: check_parent
+        self._presence = Presence(self.alive, {keys.token_key(self.ns, "alive", r): keys.role_label(r)
+                                               for r in others})
         self.loop()
         self.linger()
 
@@ -468,12 +572,17 @@ class Node:
         return self.peers()
 
     def join(self) -> None:
-        """A restarted process: wait for the peers that are up, then take start, schedule and permit.
+        """A restarted process: wait for the orchestrator, take start, schedule and permit, join.
+
+        The peers it talks to are waited for a little (:meth:`join_peers`);
+        one that is absent (cut off, crashed) is treated as down, never as a
+        reason to leave: in real time it is left out (counted ``down``), in
+        lockstep the team holds for it.
 
         Raises
         ------
         NodeError
-            When a peer or the orchestrator's answer does not come within ``startup_timeout``.
+            When the orchestrator or its answer does not come within ``startup_timeout``.
         """
         timeout = self.options.startup_timeout
         self._wait_alive([keys.ORCHESTRATOR_ROLE], timeout)
@@ -483,11 +592,32 @@ class Node:
                 raise NodeError(f"the orchestrator did not answer on {keys.run_key(self.ns)} "
                                 f"after {timeout:g} s")
             self.wait_mail(0.2)
-        # the peers that are up by the schedule in force now (not the scenario's: a panel may have killed one)
-        self._wait_alive(self.join_peers(), max(deadline - time.monotonic(), 1.0))
+        self._join_peers()
         if self.options.clock == "real":
             self.step = max(self.step, int((time.time() - float(self.start["t"])) // self.sc.dt))
         self.declare_token("ready")
+
+    def _join_peers(self) -> None:
+        """Wait a little for the peers a joiner talks to (by the schedule in force now); name the absent.
+
+        Every one of them for :data:`JOIN_PEERS_WAIT_S` at most; once
+        :data:`JOIN_PEERS_QUICK_S` has passed, the world, the orchestrator and
+        one other (a warm start's source) are enough.
+        """
+        roles = list(self.join_peers())
+        want = {keys.token_key(self.ns, "alive", role) for role in roles}
+        needed = {keys.token_key(self.ns, "alive", r) for r in (keys.WORLD_ROLE, keys.ORCHESTRATOR_ROLE)} & want
+        others = want - needed
+        wait = min(JOIN_PEERS_WAIT_S, self.options.startup_timeout)
+        missing = self.alive.wait_for(want, min(JOIN_PEERS_QUICK_S, wait), abort=self.parent.gone)
+        if missing and (missing & needed or not others - missing):
+            missing = self.alive.wait_for(want, wait - JOIN_PEERS_QUICK_S, abort=self.parent.gone)
+        self.check_parent()
+        if missing:
+            ordered = sorted((keys.role_of_token(self.ns, k) for k in missing), key=keys.role_order)
+            print(f"{self.label}: joining without {', '.join(keys.role_label(r) for r in ordered)} (no sign of "
+                  f"{'it' if len(ordered) == 1 else 'them'}: treated as down until back)", file=sys.stderr,
+                  flush=True)
 
     def _wait_alive(self, roles: Iterable[str], timeout: float) -> None:
         want = {keys.token_key(self.ns, "alive", role) for role in roles}
@@ -507,7 +637,9 @@ class Node:
             When a peer or the start command does not come within ``startup_timeout``.
         """
         timeout = self.options.startup_timeout
-        self._wait_alive(self.peers(), timeout)
+        # The orchestrator first: if the run has started, this process joins it with whoever is
+        # there (a peer cut off must not keep a restarted process out); if not, everyone must come.
+        self._wait_alive([keys.ORCHESTRATOR_ROLE], timeout)
         if self.query_run(min(2.0, timeout)):
             # Started by hand or by a container runtime after the run began (a host that
             # came back): join the running team instead of waiting for a start.
@@ -515,8 +647,10 @@ class Node:
             self.step = max(self.step, self.join_step)
             print(f"{self.label}: the run has already started; joining it at step {self.join_step}",
                   file=sys.stderr, flush=True)
+            self._join_peers()
             self.declare_token("ready")
             return
+        self._wait_alive(self.peers(), timeout)
         self.declare_token("ready")
         deadline = time.monotonic() + timeout
         while self.start is None or not self.ready_to_start():
@@ -530,9 +664,15 @@ class Node:
         return "not ready to start"
 
     def linger(self) -> None:
-        """Declare *done*, then stay until the orchestrator says stop (at most ``startup_timeout``)."""
+        """Declare *done*, then stay until the orchestrator says stop.
+
+        At most the orphan timeout at the last step (:meth:`orphan_limit`,
+        never less than ``startup_timeout``): a done process cut off from the
+        orchestrator at the end is still there when the partition heals, and
+        in lockstep the others may hold for a partition before they are done.
+        """
         self.declare_token("done")
-        deadline = time.monotonic() + self.options.startup_timeout
+        deadline = time.monotonic() + max(self.options.startup_timeout, self.orphan_limit())
         while time.monotonic() < deadline:
             self.wait_mail(0.2)
 
@@ -751,7 +891,8 @@ def child_options(func: Callable[..., Any]) -> Callable[..., Any]:
         click.option("--robot", type=click.Choice(["unicycle", "point"]), default=None,
                      help="Robot model (overrides the scenario's [world] robot and its defaults)."),
         click.option("--step-timeout", type=click.FloatRange(min=0.0, min_open=True), default=2.0,
-                     show_default=True, help="Lockstep: longest wait for a message of the current step [s]."),
+                     show_default=True, help="Lockstep: a wait for the current step's messages longer than this "
+                                             "is said in the log (the wait goes on) [s]."),
         click.option("--startup-timeout", type=click.FloatRange(min=0.0, min_open=True), default=30.0,
                      show_default=True,
                      help="Longest wait for the other processes and the start command, and for stop "
@@ -764,6 +905,10 @@ def child_options(func: Callable[..., Any]) -> Callable[..., Any]:
                      help="With --join-step: start from the scenario's initial estimate, not a neighbour's."),
         click.option("--log-file", type=click.Path(dir_okay=False), default=None,
                      help="Also write this process's log to this file (in a container: beside the results)."),
+        click.option("--orphan-timeout", type=click.FloatRange(min=0.0, min_open=True), default=None,
+                     help="With no parent process: leave once the orchestrator has been out of sight this long "
+                          "[s] (default: the orchestrator's, else the time left in the scenario + "
+                          f"{ORPHAN_MARGIN_S:g} s, so a partition never makes a process leave)."),
     ]
     for option in reversed(options):
         func = option(func)

@@ -545,6 +545,19 @@ class ZenohRecorder:
         """The newest payload recorded on ``key`` (a live view for free: no second subscriber)."""
         return self._latest.get(key)
 
+    def record_fetched(self, key: str, payload: bytes) -> None:
+        """Record a message the subscription missed and a query fetched afterwards (a partition's loss).
+
+        It goes into the file now, after newer messages of its key; the
+        replay places it by its step (:class:`formation.replay.SenderSteps`).
+        ``latest`` keeps the newest message of the key.
+        """
+        self.recorder.record(key, payload)
+        with self._cond:
+            self._recorded += 1
+            self._counts[key] = self._counts.get(key, 0) + 1
+            self._cond.notify_all()
+
     def counts(self) -> dict[str, int]:
         """Return a snapshot of the number of samples recorded per key."""
         with self._cond:

@@ -26,12 +26,13 @@ identity        may
 ==============  ===========================================================
 orchestrator    put ``schedule``, ``control``, ``faults``; serve ``run/*``,
                 ``scenario``, ``panel``, ``status``; subscribe to everything
-                (the recorder); query every status
+                (the recorder); query every status, the estimates and the
+                world's truth (what the recorder missed in a partition)
 world           put ``world/**``; serve ``world/pose/*``, ``world/proximity/*``,
-                ``world/status``; subscribe to every ``cmd``
+                ``world/truth``, ``world/status``; subscribe to and query every ``cmd``
 agent-i         put ``agent/i/estimate`` (taken only by the robots that ever
                 receive from i) and ``agent/i/cmd`` (the world); serve
-                ``agent/i/estimate``, ``agent/i/status``; subscribe to and
+                ``agent/i/estimate``, ``agent/i/cmd``, ``agent/i/status``; subscribe to and
                 query the estimates it ever receives, its own pose and
                 proximity
 panel           query ``panel``, ``status`` and ``scenario`` on the orchestrator
@@ -232,7 +233,7 @@ def acl(identity: str, namespace: str, receivers: Mapping[int, frozenset[int]]) 
             allow(agent_identity(j), *grants)
         allow(WORLD, watch, own_tokens(WORLD),
               (("put", *serve), [keys.pose_key(ns, i), keys.proximity_key(ns, i)]),
-              (("declare_subscriber",), [keys.cmd_key(ns, i)]))
+              (("declare_subscriber", "query"), [keys.cmd_key(ns, i)]))
         allow(ORCHESTRATOR, watch, own_tokens(ORCHESTRATOR),
               (("put",), [keys.schedule_key(ns), keys.control_key(ns)]),
               (serve, [keys.run_key(ns), keys.scenario_key(ns)]),
@@ -244,13 +245,13 @@ def acl(identity: str, namespace: str, receivers: Mapping[int, frozenset[int]]) 
     elif identity == WORLD:
         for i in receivers:
             allow(agent_identity(i), watch, own_tokens(agent_identity(i)),
-                  (("put",), [keys.cmd_key(ns, i)]),
+                  (("put", *serve), [keys.cmd_key(ns, i)]),
                   (("declare_subscriber", "query"), [keys.pose_key(ns, i), keys.proximity_key(ns, i)]))
         allow(ORCHESTRATOR, watch, own_tokens(ORCHESTRATOR),
               (("put",), [keys.schedule_key(ns), keys.control_key(ns)]),
               (serve, [keys.run_key(ns), keys.scenario_key(ns)]),
               (("declare_subscriber",), [everything]),
-              (("query",), [keys.world_status_key(ns)]))
+              (("query",), [keys.world_status_key(ns), keys.truth_key(ns)]))
         allow(OBSERVER, watch, (("declare_subscriber",), [everything]), (("query",), [keys.world_status_key(ns)]))
         allow(PANEL, watch)
     elif identity == ORCHESTRATOR:

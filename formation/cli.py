@@ -213,7 +213,8 @@ def export(run_dir: Path, out: Path | None, png: Path | None) -> None:
 @click.option("--robot", type=click.Choice(["unicycle", "point"]), default=None,
               help="Robot model (default: the scenario's [world] robot).")
 @click.option("--step-timeout", type=click.FloatRange(min=0.0, min_open=True), default=2.0, show_default=True,
-              help="Lockstep: longest wait for a neighbour's estimate or a command [s].")
+              help="Lockstep: a wait for a step's messages longer than this is said in the log (a hold: the "
+                   "team waits for a process cut off, however long) [s].")
 @click.option("--max-age", type=click.FloatRange(min=0.0, min_open=True), default=None,
               help="Real time: staleness limit of estimates [s] (default 3 dt).")
 @click.option("--startup-timeout", type=click.FloatRange(min=0.0, min_open=True), default=30.0,
@@ -238,12 +239,17 @@ def export(run_dir: Path, out: Path | None, png: Path | None) -> None:
 @click.option("--foxglove", "foxglove", default=None, metavar="[HOST:]PORT", is_flag=False,
               flag_value="127.0.0.1:8765",
               help="Serve a live Foxglove WebSocket view of the run (default 127.0.0.1:8765 when given alone).")
+@click.option("--orphan-timeout", type=click.FloatRange(min=0.0, min_open=True), default=None,
+              help="How long a process cut off from the others waits for them [s]: a process with no parent "
+                   "leaves once the orchestrator has been out of sight this long, and the run fails once no tick "
+                   "has come for this long (default: the time left in the scenario + 60 s, so a partition never "
+                   "ends the run).")
 @click.option("--no-figures", is_flag=True, help="Skip the PNG figures.")
 @zenoh_options
 def run_cmd(scenario: str, out: Path, clock: str, robot: str | None, step_timeout: float,
             max_age: float | None, startup_timeout: float, links: str, restart: str, max_restarts: int,
-            spawn: str, log_file: str | None, foxglove: str | None, no_figures: bool,
-            **net_kwargs: object) -> None:
+            spawn: str, log_file: str | None, foxglove: str | None, orphan_timeout: float | None,
+            no_figures: bool, **net_kwargs: object) -> None:
     """Run SCENARIO as a distributed system: a world process and one process per robot over Zenoh."""
     from bus.node import tee_stderr
 
@@ -255,7 +261,8 @@ def run_cmd(scenario: str, out: Path, clock: str, robot: str | None, step_timeou
     _load(scenario, robot)  # report scenario errors and topology warnings before spawning anything
     opts = RunOptions(clock=clock, robot=robot, step_timeout=step_timeout, startup_timeout=startup_timeout,
                       max_age=max_age, figures=not no_figures, links=links, restart=restart,
-                      max_restarts=max_restarts, spawn=spawn, foxglove=_host_port(foxglove))
+                      max_restarts=max_restarts, spawn=spawn, foxglove=_host_port(foxglove),
+                      orphan_timeout=orphan_timeout)
     bar = Progress(f"run ({clock} clock)")
 
     def progress(done: int, total: int) -> None:

@@ -54,9 +54,9 @@ import numpy as np
 import zenoh
 
 from bus import keys, security, wire
-from bus.liveliness import TokenWatch
+from bus.liveliness import Presence, TokenWatch
 from bus.net import NetOptions, closing, listen_port, local_endpoint, open_session
-from bus.node import scenario_digest
+from bus.node import HOLD_QUERY_S, orphan_timeout, scenario_digest
 from bus.recording import Recorder, ZenohRecorder
 from experiment.scenario import BUILTIN, dumps, load
 from formation import results
@@ -78,6 +78,9 @@ REAL_TIME_LEAD_STEPS = 2
 #: Real time: a robot that died on its own is down this long before its restart [s]
 #: (about what a new robot process takes to start and join on a busy 2-core machine).
 REAL_TIME_RESTART_S = 1.5
+#: After the world's last step, how long the robots' done tokens are waited for before the run
+#: ends without them (state completed, with a ``degraded`` entry naming them) [s].
+END_GRACE_S = 10.0
 #: A network fault's record may say when it was in place (``wall``) at most this far from now [s].
 RECORD_WALL_SLACK_S = 600.0
 #: Lockstep: (Unix time, step) of the ticks the monitor saw, to place a network fault's time at a step.
@@ -98,12 +101,13 @@ class RunOptions:
     startup_timeout: float = 30.0
     max_age: float | None = None
     figures: bool = True
-    stall_timeout: float = 30.0  # lockstep: no new tick for this long fails the run [s]
+    stall_timeout: float = 30.0  # no new tick for this long: say the run holds, and for whom [s]
     links: Literal["mesh", "neighbours"] = "mesh"
     restart: Literal["never", "on-failure"] = "never"
     max_restarts: int = 3
     spawn: Literal["local", "none"] = "local"
     foxglove: tuple[str, int] | None = None  # (host, port) of the live Foxglove WebSocket view
+    orphan_timeout: float | None = None  # [s] see bus.node.orphan_timeout; None: its default
 
 
 @dataclass
@@ -194,6 +198,9 @@ class Orchestrator:
         self.world_status: dict[str, Any] | None = None  # the world's counters, queried after the run
         self._network_serial = 10**6  # ids of network faults (recorded only), apart from the desk's
         self.t0: float | None = None  # the start (Unix time), once the run started
+        self.alive_watch: TokenWatch | None = None  # the world's and robots' alive tokens
+        self.presence: Presence | None = None  # which of them the orchestrator has lost sight of, since when
+        self.degraded: list[dict[str, Any]] = []  # what was missing when the run ended at its last step
         self._tick_walls: deque[tuple[float, int]] = deque(maxlen=TICK_HISTORY)  # (wall, step) as ticks came
 
     # ------------------------------------------------------------------ children
@@ -340,6 +347,7 @@ class Orchestrator:
 
     def _end_info(self) -> dict[str, Any]:
         return {"restarts": {str(i): n for i, n in sorted(self.restarts.items())}, "deaths": self.deaths,
+                "degraded": self.degraded,
                 "schedule_version": self.desk.version, "faults": len(self.desk.records()),
                 "world": self.world_status}
 
@@ -457,7 +465,8 @@ class Orchestrator:
             "text": self.sc.text, "sha256": scenario_digest(self.sc.text), "robot": self.sc.world.robot,
             "source": self.sc.source})
         scenario_q = session.declare_queryable(keys.scenario_key(ns), self._on_scenario_query)
-        alive = TokenWatch(session, keys.token_pattern(ns, "alive"))
+        alive = self.alive_watch = TokenWatch(session, keys.token_pattern(ns, "alive"))
+        self.presence = Presence(alive, {keys.token_key(ns, "alive", r): keys.role_label(r) for r in self._roles()})
         ready = TokenWatch(session, keys.token_pattern(ns, "ready"))
         done = TokenWatch(session, keys.token_pattern(ns, "done"))
         try:
@@ -468,7 +477,7 @@ class Orchestrator:
             self._wait_tokens(alive, "alive", "come alive", self.opts.startup_timeout)
             self._wait_tokens(ready, "ready", "get ready", self.opts.startup_timeout)
             self._start()
-            self._monitor(tick_sub.handler, done)
+            self.degraded = self._monitor(tick_sub.handler, done)
             status = self._query_status(session)
             results.write_json(self.out / "status.json", status)
             self.world_status = self._query_world(session)
@@ -622,10 +631,15 @@ class Orchestrator:
         robots = {}
         status = self._query_status(self.session, timeout=1.0)
         errors = self._live_errors()
+        absent = self.presence.absent() if self.presence is not None else {}
         for i in range(1, sc.n_agents + 1):
             child = self.children.get(f"robot {i}")
+            token = keys.token_key(self.ns, "alive", keys.agent_role(i))
+            gone = absent.get(f"robot {i}")
             robots[str(i)] = {"down": i in state.down, "process": child.proc.pid if child else None,
-                              "alive": child is not None and child.proc.poll() is None,
+                              # its alive token: a process on another host or in a container counts too
+                              "alive": self.alive_watch is not None and token in self.alive_watch,
+                              "absent_since_step": gone[0] if gone else None,
                               "restarts": self.restarts.get(i, 0),
                               "error": None if i in state.down else errors.get(i), **status.get(str(i), {})}
         links = []
@@ -687,8 +701,8 @@ class Orchestrator:
                 child.proc.kill()
                 print(f"orchestrator: robot {i} crashed at step {k} (SIGKILL, pid {child.proc.pid})",
                       file=sys.stderr, flush=True)
-            if child is not None:
-                continue  # a restart waits until the old process is gone
+            if child is not None or self.opts.spawn != "local":
+                continue  # a restart waits until the old process is gone; --spawn none starts none
             for c in crashes:
                 if not np.isfinite(c.restart) or (i, c.at) in self._spawned_for:
                     continue
@@ -714,7 +728,10 @@ class Orchestrator:
             self.t0 = time.time()
         else:
             self.t0 = time.time() + 0.5
-        start = wire.encode_control("start", t=self.t0, params={"clock": self.opts.clock})
+        params: dict[str, str | float] = {"clock": self.opts.clock}
+        if self.opts.orphan_timeout is not None:  # processes with no parent follow it (bus.node.Node.orphan_limit)
+            params["orphan_timeout"] = self.opts.orphan_timeout
+        start = wire.encode_control("start", t=self.t0, params=params)
         self._run_replies["start"] = start
         self.pub_ctl.put(start)
 
@@ -731,11 +748,23 @@ class Orchestrator:
         self._done_keys = (self.desk.version, want)
         return want
 
-    def _monitor(self, ticks: zenoh.handlers.Handler[zenoh.Sample], done: TokenWatch) -> None:
+    def _monitor(self, ticks: zenoh.handlers.Handler[zenoh.Sample], done: TokenWatch) -> list[dict[str, Any]]:
+        """Watch the run to its last step; returns what was missing at the end (empty: nothing).
+
+        The run ends when the world and every robot up at the last step are
+        done, or :data:`END_GRACE_S` after the world is done without some
+        robots (the run completes, degraded: :meth:`_degraded`). No tick for
+        ``stall_timeout`` is said once, naming whom the orchestrator has lost
+        sight of (a partition holds a lockstep team; the world's clock may be
+        cut off in real time); the run fails only once no tick has come for
+        the orphan timeout (:func:`bus.node.orphan_timeout`).
+        """
         sc = self.sc
         last_change = time.monotonic()
-        next_children = 0.0
-        limit = self.opts.stall_timeout + (sc.duration if self.opts.clock == "real" else 0.0)
+        next_children = next_world_query = 0.0
+        ended: float | None = None  # when the world was done
+        held = False  # the hold was reported
+        world_done = keys.token_key(self.ns, "done", keys.WORLD_ROLE)
         # Lockstep grants permits as the ticks come: poll often enough that the team never uses up
         # the PERMIT_LOW steps left (10 ms: 4,000 steps/s); real time needs no permits.
         poll = 0.01 if self.opts.clock == "sim" else 0.02
@@ -744,26 +773,154 @@ class Orchestrator:
             if now >= next_children:
                 self.check_children()
                 next_children = now + 0.05
+            step = None
             sample = ticks.try_recv()
             if sample is not None:
                 try:
                     step = wire.decode(sample.payload.to_bytes(), kind="tick")["step"]
                 except wire.MessageError:
-                    step = self.last_step
-                if step > self.last_step:
-                    if self.progress is not None:
-                        self.progress(step - max(self.last_step, 0), sc.n_steps)
-                    self.last_step, last_change = step, now
-                    self._tick_walls.append((time.time(), step))
+                    step = None
+            elif (self.opts.clock == "sim" and now - last_change > HOLD_QUERY_S and now >= next_world_query
+                    and self.alive_watch is not None and keys.token_key(self.ns, "alive", keys.WORLD_ROLE)
+                    in self.alive_watch):
+                # Ticks put while the orchestrator was cut off are lost: without the newest the
+                # team would wait for a permit the orchestrator sees no reason to grant.
+                next_world_query = now + HOLD_QUERY_S
+                step = self._world_tick()
+            if step is not None and step > self.last_step:
+                if self.progress is not None:
+                    self.progress(step - max(self.last_step, 0), sc.n_steps)
+                if held:
+                    print(f"orchestrator: the run goes on at step {step} after {now - last_change:.1f} s "
+                          "without a tick", file=sys.stderr, flush=True)
+                    held = False
+                self.last_step, last_change = step, now
+                self._tick_walls.append((time.time(), step))
             if self.opts.clock == "sim" and self.permit - max(self.last_step, 0) < PERMIT_LOW:
                 self._grant(max(self.last_step, 0) + PERMIT_WINDOW)
             self._serve_panel()
             self._carry_out()
-            if not done.wait_for(self._want_done(), poll):
-                return
-            if time.monotonic() - last_change > limit:
-                raise RunError(f"the run stalled at step {self.last_step} (no tick for {limit:g} s); "
-                               "see the logs in " + str(self.out / "logs"))
+            self._report_presence()
+            missing = done.wait_for(self._want_done(), poll)
+            if not missing:
+                return []
+            if world_done not in missing:  # the world ran its last step: the run is over
+                ended = now if ended is None else ended
+                if now - ended > END_GRACE_S:
+                    return self._degraded(missing)
+            quiet = time.monotonic() - last_change
+            if quiet > self.opts.stall_timeout and not held:
+                held = True
+                print(f"orchestrator: no tick for {quiet:.0f} s at step {self.last_step}; {self._absent_text()}",
+                      file=sys.stderr, flush=True)
+            limit = orphan_timeout(sc, self.last_step, self.opts.orphan_timeout)
+            if quiet > limit:
+                raise RunError(self._stall_message(quiet, limit))
+
+    def _world_tick(self) -> int | None:
+        """The newest step the world has put (one before the step its status says it is at), if it answers."""
+        for reply in self.session.get(keys.world_status_key(self.ns), timeout=0.5):
+            if reply.ok is None:
+                continue
+            try:
+                step = wire.decode(reply.ok.payload.to_bytes(), kind="reply").get("step")
+            except wire.MessageError:
+                continue
+            if isinstance(step, int) and not isinstance(step, bool):
+                return step - 1
+        return None
+
+    def _report_presence(self) -> None:
+        """Say whom the orchestrator lost sight of (their alive token went) and who is back."""
+        if self.presence is None:
+            return
+        k = max(self.last_step, 0)
+        gone, back = self.presence.update(k)
+        if gone:
+            print(f"orchestrator: no sign of {', '.join(gone)} since step {k} (t = {self.sc.time(k):g} s)",
+                  file=sys.stderr, flush=True)
+        for label, went, away in back:
+            print(f"orchestrator: {label} back at step {k} after {away:.1f} s (gone since step {went})",
+                  file=sys.stderr, flush=True)
+            if self.opts.clock == "sim":
+                self._refetch(label)
+
+    def _refetch(self, label: str) -> None:
+        """Lockstep: ask a process back in sight for what it put while the recorder could not hear it.
+
+        What was in flight when the link was cut, and in lockstep up to the
+        permit window of steps, never reached the recording; the world keeps
+        its truth and a robot its estimates for a while
+        (``world.node.TRUTH_HISTORY_STEPS``, ``agents.node.OWN_HISTORY_STEPS``).
+        The steps after the newest recorded one are asked for until one is
+        not held (the process has not put it yet: it will come live).
+        """
+        n, ns = self.sc.n_agents, self.ns
+        i = None if label == keys.role_label(keys.WORLD_ROLE) else int(label.split()[1])
+        key = keys.truth_key(ns) if i is None else keys.estimate_key(ns, i)
+
+        def step_of(payload: bytes) -> int:
+            if i is None:
+                return wire.decode(payload, kind="truth", n_agents=n)["step"]
+            return wire.decode_estimate(payload, sender=i, n_agents=n, dim=self.sc.dim).step
+
+        newest = self.zrec.latest(key)
+        try:
+            step = step_of(newest) + 1 if newest is not None else 0
+        except wire.MessageError:
+            return
+        fetched = 0
+        while step <= self.sc.n_steps:
+            selector = keys.truth_selector(ns, step) if i is None else keys.estimate_selector(ns, i, step)
+            payload = next((r.ok.payload.to_bytes() for r in self.session.get(selector, timeout=0.5)
+                            if r.ok is not None), None)
+            try:
+                if payload is None or step_of(payload) != step:
+                    break
+            except wire.MessageError:
+                break
+            self.zrec.record_fetched(key, payload)
+            fetched += 1
+            step += 1
+        if fetched:
+            print(f"orchestrator: recorded {fetched} message{'s' if fetched != 1 else ''} of {label} that the "
+                  "partition had kept from the recording", file=sys.stderr, flush=True)
+
+    def _absent_text(self) -> str:
+        """Whom the orchestrator has no sign of now, and since when, for a log line."""
+        absent = self.presence.absent() if self.presence is not None else {}
+        if not absent:
+            return "every process is there (some may be cut off from each other)"
+        return "no sign of " + ", ".join(f"{label} since step {step} ({away:.0f} s)"
+                                         for label, (step, away) in absent.items())
+
+    def _stall_message(self, quiet: float, limit: float) -> str:
+        absent = self.presence.absent() if self.presence is not None else {}
+        where = f"see the logs in {self.out / 'logs'}"
+        if keys.role_label(keys.WORLD_ROLE) in absent:
+            step, away = absent[keys.role_label(keys.WORLD_ROLE)]
+            return (f"the world is gone: no tick since step {self.last_step}, no sign of the world since step "
+                    f"{step} ({away:.0f} s; the orphan timeout is {limit:.0f} s); {where}")
+        return (f"the run stalled at step {self.last_step}: no tick for {quiet:.0f} s (the orphan timeout) "
+                f"although the world is there; {self._absent_text()}; {where}")
+
+    def _degraded(self, missing: set[str]) -> list[dict[str, Any]]:
+        """The run reached its last step without some robots' done tokens: name them and since when."""
+        absent = self.presence.absent() if self.presence is not None else {}
+        out = []
+        for role in sorted((keys.role_of_token(self.ns, k) for k in missing), key=keys.role_order):
+            label = keys.role_label(role)
+            if label in absent:
+                step, away = absent[label]
+                out.append({"process": label, "since_step": step, "since_t": self.sc.time(step),
+                            "reason": f"no sign of it since step {step} (t = {self.sc.time(step):g} s)"})
+            else:
+                out.append({"process": label, "since_step": None, "since_t": None,
+                            "reason": "there, but not done by the end"})
+        print(f"orchestrator: the run reached its last step (step {self.sc.n_steps}) without "
+              + "; ".join(f"{d['process']} ({d['reason']})" for d in out)
+              + ": it completes degraded, with what was recorded", file=sys.stderr, flush=True)
+        return out
 
     def _query_status(self, session: zenoh.Session, timeout: float = 3.0) -> dict[str, Any]:
         out: dict[str, Any] = {}

@@ -98,12 +98,19 @@ def trace_from_recording(path: str | Path, scenario: Scenario, namespace: str, *
     return trace, dict(stats)
 
 
+#: A recorded estimate older than its sender's newest may fill a hole this many steps back (a message
+#: a partition took from the recorder, fetched from the sender's queryable once it was back).
+HOLE_WINDOW_STEPS = 128
+
+
 class SenderSteps:
     """Which of one robot's recorded estimates to believe.
 
     Zenoh keeps each publisher's order but not the order across publishers, so
     a robot's estimates are checked against its own previous step only: never
-    backwards (a forged past step), at most :data:`wire.MAX_STEP_AHEAD` ahead. A
+    backwards (a forged past step), except into a hole (a step of the last
+    :data:`HOLE_WINDOW_STEPS` with no estimate yet: what the orchestrator
+    fetched after a partition), at most :data:`wire.MAX_STEP_AHEAD` ahead. A
     larger jump (a real-time robot that fell behind skips slots) is accepted
     once the sender's next estimate continues from it; a forged far-future
     step is never continued.
@@ -112,14 +119,22 @@ class SenderSteps:
     def __init__(self) -> None:
         self.last = -1
         self.pending: tuple[int, np.ndarray] | None = None
+        self.seen: set[int] = set()
 
     def accept(self, step: int, array: np.ndarray) -> list[tuple[int, np.ndarray]]:
+        out = self._accept(step, array)
+        self.seen.update(s for s, _ in out)
+        return out
+
+    def _accept(self, step: int, array: np.ndarray) -> list[tuple[int, np.ndarray]]:
         out: list[tuple[int, np.ndarray]] = []
         if self.pending is not None and step == self.pending[0] + 1:
             out.append(self.pending)
             self.last = self.pending[0]
         self.pending = None
         if step < self.last:
+            if step not in self.seen and step >= self.last - HOLE_WINDOW_STEPS:
+                out.append((step, array))  # a hole filled afterwards
             return out
         if step > self.last + wire.MAX_STEP_AHEAD:
             self.pending = (step, array)

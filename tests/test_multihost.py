@@ -12,6 +12,7 @@ import json
 import signal
 import subprocess
 import sys
+import time
 import uuid
 from collections.abc import Callable
 from pathlib import Path
@@ -28,6 +29,8 @@ from e2e_helpers import (
     write_scenario,
 )
 
+from bus.node import ORPHAN_MARGIN_S, orphan_timeout
+from experiment.scenario import load
 from formation.sim import Trace
 
 pytestmark = pytest.mark.e2e
@@ -89,18 +92,31 @@ def test_a_process_with_another_scenario_is_refused_in_one_line(
 
 
 @pytest.mark.timeout(120)
-def test_processes_without_a_parent_leave_when_the_orchestrator_is_gone(
+def test_processes_without_a_parent_leave_only_after_the_orphan_timeout(
         launch: Callable[..., FormationProcess], tmp_path: Path) -> None:
     scenario = write_scenario(tmp_path / "s.toml", scenario_doc(duration=300.0))
     endpoint, ns = free_endpoint(), f"m{uuid.uuid4().hex[:8]}"
-    orch = orchestrator(launch, tmp_path, scenario, endpoint, ns, "real")
+    # the processes have no --orphan-timeout of their own: the orchestrator's start command carries its
+    orch = orchestrator(launch, tmp_path, scenario, endpoint, ns, "real", "--orphan-timeout", "6")
     procs = team(launch, endpoint, ns, "real")
     wait_until(lambda: "run (real clock): step" in orch.stderr() or None, 60.0, interval=0.2,
                what="the run going")
     orch.proc.send_signal(signal.SIGKILL)
+    killed = time.monotonic()
     for name, p in procs.items():
-        assert p.wait(40) == 0, p.describe()  # leave cleanly, rc 0, after the grace of bus.node
-        assert "the orchestrator is gone" in p.stderr(), (name, p.stderr())
+        assert p.wait(40) == 0, p.describe()  # leave cleanly, rc 0, once the orphan timeout is over
+        err = p.stderr()
+        assert "no sign of the orchestrator since step" in err, (name, err)
+        assert "the orchestrator is gone (no sign of it for 6 s, the orphan timeout)" in err, (name, err)
+    assert time.monotonic() - killed >= 6.0
+
+
+def test_the_orphan_timeout_outlasts_the_run_unless_given() -> None:
+    sc = load("paper")  # 1200 steps of 0.05 s
+    assert orphan_timeout(sc, 0) == pytest.approx(60.0 + ORPHAN_MARGIN_S)
+    assert orphan_timeout(sc, 1000) == pytest.approx(10.0 + ORPHAN_MARGIN_S)
+    assert orphan_timeout(sc, 1200) == orphan_timeout(sc, 5000) == pytest.approx(ORPHAN_MARGIN_S)
+    assert orphan_timeout(sc, 1000, 7.5) == 7.5
 
 
 @pytest.mark.timeout(180)

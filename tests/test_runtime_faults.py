@@ -73,12 +73,12 @@ def assert_same_as_reference(out: Path, scenario: Path) -> None:
 
 
 def world_log(out: Path) -> tuple[int, Counter[str]]:
-    """``(missing commands, rejected by reason)`` from the world's last log line."""
+    """``(queried commands, rejected by reason)`` from the world's last log line."""
     text = (out / "logs" / "world.log").read_text()
-    found = re.findall(r"world: missing commands (\d+), watchdog stops \d+, rejected (\{[^}]*\})", text)
+    found = re.findall(r"world: queried commands (\d+), watchdog stops \d+, rejected (\{[^}]*\})", text)
     assert found, f"no summary line in world.log:\n{text[-2000:]}"
-    missing, rejected = found[-1]
-    return int(missing), Counter(ast.literal_eval(rejected))
+    queried, rejected = found[-1]
+    return int(queried), Counter(ast.literal_eval(rejected))
 
 
 # --------------------------------------------------------------------------- a hostile peer
@@ -291,8 +291,7 @@ def test_garbage_from_a_foreign_peer_is_rejected_and_changes_nothing(
     for reason in ("decode", "kind", "field", "shape", "nonfinite", "sender", "id_range"):
         assert rejected[f"pose_{reason}"] > 0, f"no pose rejected as {reason!r}: {dict(rejected)}"
 
-    missing_cmds, world_rejected = world_log(out)
-    assert missing_cmds == 0
+    _, world_rejected = world_log(out)  # no command went missing: the trace equals the simulator's (above)
     for reason in ("decode", "kind", "field", "shape", "nonfinite", "id_range"):
         assert world_rejected[reason] > 0, f"no command rejected as {reason!r}: {dict(world_rejected)}"
 

@@ -15,9 +15,10 @@ robot's command from ``<ns>/agent/<i>/cmd`` (actuator faults act here, on the
 applied input only) and steps the physics.
 
 ``sim`` clock: step k starts once the orchestrator permits it; step k+1 once
-every command of step k from the robots that are up arrived (or after
-``step_timeout``; the missing robot's command is zero and counted; at a
-robot's restart step the world waits ``startup_timeout`` for the new process).
+every command of step k from the robots the schedule has up arrived, however
+long that takes (a robot cut off by a partition holds the team; its command
+is asked for again on its queryable, ``<ns>/agent/<i>/cmd?step=k``, and
+counted as queried).
 ``real`` clock: the world ticks at the scenario's dt on the wall clock, with
 ``[world] substeps`` physics substeps per tick, and applies the newest command
 of each robot; a robot whose newest command is older than ``cmd_timeout``
@@ -43,6 +44,7 @@ from bus import keys, security, wire
 from bus.mailbox import Message, StepBuffer
 from bus.net import NetOptions, install_sigterm_handler, zenoh_options
 from bus.node import (
+    HOLD_QUERY_S,
     Node,
     NodeOptions,
     child_options,
@@ -70,8 +72,14 @@ class WorldOptions(NodeOptions):
 
 #: Steps of poses and proximity readings the world keeps for its queryables.
 HISTORY_STEPS = 8
+#: Steps of true states the world keeps for its truth queryable: what a recorder cut off by a
+#: partition asks for again when it is back (in lockstep the team may run up to the orchestrator's
+#: permit window, 50 steps, past the newest tick the orchestrator saw).
+TRUTH_HISTORY_STEPS = 64
 #: Real time: commands of one robot Zenoh keeps between two periods (the newest; one comes a period).
 CMD_QUEUE = 16
+#: Lockstep: ask a robot's queryable for a command still missing after this long [s].
+QUERY_AFTER_S = 0.25
 
 
 class WorldNode(Node):
@@ -84,7 +92,7 @@ class WorldNode(Node):
         self.world = World(sc.initial_positions, robot=sc.world.robot,
                            initial_headings=np.full(self.n, sc.world.initial_heading),
                            substeps=sc.world.substeps, collisions=sc.world.collisions, dim=sc.dim)
-        self.missing = 0
+        self.queried = 0  # lockstep: commands asked for on a robot's queryable (lost to a partition)
         self.watchdog = 0  # real time: bodies stopped because their command went stale
         self._stale: set[int] = set()
         self.cmds = {i: StepBuffer(wire.MAX_STEP_AHEAD) for i in range(1, self.n + 1)}
@@ -112,6 +120,9 @@ class WorldNode(Node):
         # step -> encoded message, per robot, for the queryables
         self.sent_pose: dict[int, dict[int, bytes]] = {i: {} for i in range(1, self.n + 1)}
         self.sent_prox: dict[int, dict[int, bytes]] = {i: {} for i in range(1, self.n + 1)}
+        self.sent_truth: dict[int, bytes] = {}  # lockstep: for the recorder's queries after a partition
+        if opts.clock == "sim":
+            self.queryable(keys.truth_key(ns), self._replay_handler(keys.truth_key(ns), self.sent_truth))
         for i in range(1, self.n + 1):
             self.queryable(keys.pose_key(ns, i), self._replay_handler(keys.pose_key(ns, i), self.sent_pose[i]))
             if self.proximity_on:
@@ -189,8 +200,12 @@ class WorldNode(Node):
             if self.proximity_on:
                 self.sent_prox[i][k] = out[self.n + i - 1][1]
                 self.sent_prox[i].pop(k - HISTORY_STEPS, None)
-        self.pub_truth.put(wire.encode_truth(k, t, x, theta))
+        truth = wire.encode_truth(k, t, x, theta)
+        self.pub_truth.put(truth)
         self.pub_tick.put(wire.encode_tick(k, t))
+        if self.options.clock == "sim":
+            self.sent_truth[k] = truth
+            self.sent_truth.pop(k - TRUTH_HISTORY_STEPS, None)
 
     # ------------------------------------------------------------------ loops
     def loop(self) -> None:
@@ -207,29 +222,54 @@ class WorldNode(Node):
             self.publish(k)
             if k == K:
                 break
+            self._wait_commands(k)
             sc = self.sc  # the schedule in force, up to the permit
             state = sc.schedule.state_at(sc.time(k))
-            up = [i for i in self.cmds if i not in state.down]
-            restarting = set(sc.schedule.restarts(k, sc.dt))
-            patience = self.options.startup_timeout if restarting & set(up) else self.options.step_timeout
-            start = time.monotonic()
-            # No process_mail() first: the wait returns at once for commands
-            # already queued, and one decoding pass per step is cheaper than two.
-            while True:
-                # a robot that died (its alive token went) sends nothing more
-                waiting = [i for i in up if k not in self.cmds[i]
-                           and (i in restarting or self.robot_alive(i))]
-                waited = time.monotonic() - start
-                if not waiting or waited > patience:
-                    break
-                self.wait_mail(patience - waited, {f"cmd/{i}": 1 for i in waiting})
             u = np.zeros((self.n, sc.dim))
-            for i in up:
-                if k in self.cmds[i]:
+            for i in self.cmds:
+                if i not in state.down:
                     u[i - 1] = self.cmds[i][k]
-                else:
-                    self.missing += 1
             self.world.step(self.sc.applied_inputs(u, sc.time(k)), sc.dt)
+
+    def _wait_commands(self, k: int) -> None:
+        """Lockstep: wait for the command of step k of every robot the schedule has up, however long it takes.
+
+        A robot cut off (its alive token gone), restarting or slow is waited
+        for, and its command asked for again on its queryable (a partition
+        longer than the lease loses what was in flight); only the schedule
+        (a crash, also one the supervisor records for a robot that died)
+        takes a robot out.
+        """
+        start = time.monotonic()
+        next_query = start + QUERY_AFTER_S
+        version = -1
+        while True:
+            if self.schedule_version != version:
+                version = self.schedule_version
+                down = self.sc.schedule.state_at(self.sc.time(k)).down
+                up = [i for i in self.cmds if i not in down]
+            waiting = [i for i in up if k not in self.cmds[i]]
+            if not waiting:
+                self.resumed(k, time.monotonic() - start)
+                return
+            now = time.monotonic()
+            self.holding(k, now - start, lambda waiting=waiting: "waiting for the command of " + ", ".join(
+                f"robot {i}" + ("" if self.robot_alive(i) else " (no sign of it)") for i in waiting))
+            if now >= next_query:
+                self._query_commands(k, waiting)
+                next_query = time.monotonic() + HOLD_QUERY_S
+                continue
+            self.wait_mail(max(next_query - now, 0.001), {f"cmd/{i}": 1 for i in waiting})
+
+    def _query_commands(self, k: int, robots: list[int]) -> None:
+        """Ask the robots' queryables for their commands of step k (those not heard of yet)."""
+        for i in robots:
+            if not self.robot_alive(i):
+                continue
+            for reply in self.session.get(keys.cmd_selector(self.ns, i, k), timeout=0.5):
+                if reply.ok is not None and k not in self.cmds[i]:
+                    self.queried += 1
+                    self._on_cmd(i, reply.ok.payload.to_bytes())
 
     def run_realtime(self) -> None:
         sc, dt = self.sc, self.sc.dt
@@ -257,10 +297,10 @@ class WorldNode(Node):
         query.reply(keys.world_status_key(self.ns), wire.encode_reply(True, step=self.step, data=self.counters()))
 
     def counters(self) -> dict[str, object]:
-        return {"missing_commands": self.missing, "watchdog_stops": self.watchdog, "rejected": dict(self.rejected)}
+        return {"queried_commands": self.queried, "watchdog_stops": self.watchdog, "rejected": dict(self.rejected)}
 
     def report(self) -> str:
-        return f"missing commands {self.missing}, watchdog stops {self.watchdog}, rejected {dict(self.rejected)}"
+        return f"queried commands {self.queried}, watchdog stops {self.watchdog}, rejected {dict(self.rejected)}"
 
 
 def main(spec: str | None, robot: str | None, opts: WorldOptions, net: NetOptions) -> int:
@@ -278,7 +318,7 @@ def main(spec: str | None, robot: str | None, opts: WorldOptions, net: NetOption
 @zenoh_options
 def cli(scenario: str | None, clock: str, robot: str | None, step_timeout: float, startup_timeout: float,
         parent_pid: int | None, join_step: int | None, cold: bool, log_file: str | None,
-        **net_kwargs: object) -> None:
+        orphan_timeout: float | None, **net_kwargs: object) -> None:
     """The world process: pymunk bodies, noisy poses, the lockstep clock.
 
     SCENARIO is a built-in name or a TOML file; without it the world takes the
@@ -291,5 +331,5 @@ def cli(scenario: str | None, clock: str, robot: str | None, step_timeout: float
                                  param_hint="--join-step/--cold")
     load_child_scenario(scenario, robot)  # a bad file fails here, before any session
     opts = WorldOptions(clock=clock, step_timeout=step_timeout, startup_timeout=startup_timeout,
-                        parent_pid=parent_pid)
+                        parent_pid=parent_pid, orphan_timeout=orphan_timeout)
     sys.exit(main(scenario, robot, opts, NetOptions.from_click(net_kwargs)))
