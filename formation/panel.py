@@ -447,7 +447,9 @@ def format_status(doc: dict[str, Any]) -> list[str]:
     for rid, r in doc["robots"].items():
         c = r.get("counters", {})
         lat = r.get("latency_us") or {}
-        state = "down" if r["down"] else ("up" if r.get("alive") else "gone")
+        # up: its alive token is there; absent: it was, and is out of sight (cut off, or ended) since a step
+        state = "down" if r["down"] else ("up" if r.get("alive") else
+                                          "absent" if r.get("absent_since_step") is not None else "gone")
         err = r.get("error")
         lines.append(
             f"{rid:>5} {state:<6} {r.get('last_step', '-')!s:>6} "

@@ -29,6 +29,8 @@ from e2e_helpers import free_tcp_port, reference_trace, scenario_doc, wait_until
 from test_foxglove_live import SUBPROTOCOLS, Client
 
 from bus.recording import read_recording
+from experiment.scenario import dumps
+from experiment.scenario import load as load_scenario
 from formation.containers import (
     IMAGE,
     ContainerError,
@@ -39,10 +41,13 @@ from formation.containers import (
     image_exists,
 )
 from formation.sim import Trace
+from formation.sim import run as simulate
 
 pytestmark = pytest.mark.docker
 
 REQUIRED = os.environ.get("FORMATION_REQUIRE_DOCKER") == "1"
+#: Compose projects (and namespaces) start with this; on a machine shared with others' containers, set your own.
+PROJECT_PREFIX = os.environ.get("FORMATION_TEST_PROJECT_PREFIX", "ft")
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -128,6 +133,27 @@ class Deployment:
     def results(self) -> dict:
         return json.loads((self.out / "summary.json").read_text())
 
+    def status(self) -> dict:
+        """The orchestrator's status document (the panel from the host)."""
+        r = self.panel("status", "--json", docker=False)
+        assert r.returncode == 0, r.stderr
+        return json.loads(r.stdout)
+
+    def orchestrator_log(self) -> str:
+        path = self.out / "logs" / "orchestrator.log"
+        return path.read_text(errors="replace") if path.is_file() else ""
+
+    def going(self) -> None:
+        """The deployment still runs (compose's `up` has not returned)."""
+        assert self.up is not None and self.up.poll() is None, self.log()[-3000:]
+
+    def hold_until(self, wall: float) -> None:
+        """Let the run go on until Unix time ``wall`` (a fault that lasts), failing at once if it ends."""
+        def over() -> bool:
+            self.going()
+            return time.time() >= wall
+        wait_until(over, max(wall - time.time(), 0.0) + 30.0, interval=0.5, what=f"Unix time {wall:.1f}")
+
 
 @pytest.fixture
 def deploy(tmp_path: Path) -> Iterator[callable]:
@@ -135,7 +161,7 @@ def deploy(tmp_path: Path) -> Iterator[callable]:
 
     def make(scenario: str | Path, *, clock: str, robot: str | None = None, secure: Path | None = None,
              foxglove: int | None = None) -> Deployment:
-        project = f"ft{uuid.uuid4().hex[:8]}"
+        project = f"{PROJECT_PREFIX}{uuid.uuid4().hex[:8]}"
         out = tmp_path / "out"
         compose_file = tmp_path / "compose.yml"
         args = ["compose", scenario, "--out", out, "--clock", clock, "--namespace", project, "-o", compose_file]
@@ -185,6 +211,44 @@ def network_records(d: Deployment) -> list[dict]:
             if json.loads(line).get("level") == "network"]
 
 
+def paper_for(tmp_path: Path, duration: float) -> Path:
+    """The paper's scenario (still named paper) lasting ``duration`` s: after its U the centroid stays put."""
+    doc = load_scenario("paper").to_doc()
+    doc["duration"] = duration
+    path = tmp_path / f"paper_{duration:g}s.toml"
+    path.write_text(dumps(doc))
+    return path
+
+
+def absent_in_log(text: str) -> set[str]:
+    """Whom the orchestrator's log says it has no sign of now ("no sign of A, B since ...", "A back at ...")."""
+    absent: set[str] = set()
+    for line in text.splitlines():
+        if line.startswith("orchestrator: no sign of ") and " since step " in line:
+            absent |= set(line[len("orchestrator: no sign of "):].split(" since step ")[0].split(", "))
+        elif line.startswith("orchestrator: ") and " back at step " in line:
+            absent.discard(line[len("orchestrator: "):].split(" back at step ")[0])
+    return absent
+
+
+def compose_status(d: Deployment) -> dict[str, str]:
+    """`docker-compose run --rm panel status` (the README's command; -T: the test has no terminal): each
+    robot's state."""
+    r = d.compose("run", "--rm", "-T", "panel", "status", timeout=120)
+    out = r.stdout.decode(errors="replace")
+    assert r.returncode == 0, (out, r.stderr.decode(errors="replace"))
+    rows = [line.split() for line in out.splitlines() if line.strip()[:1].isdigit() and len(line.split()) > 2]
+    return {row[0]: row[1] for row in rows}
+
+
+def first_after(d: Deployment, wall: float, key_end: str) -> float | None:
+    """Seconds after ``wall`` (Unix time) of the first recorded message whose key ends with ``key_end``."""
+    for m in read_recording(d.out / "recording.mcap"):
+        if m.key.endswith(key_end) and m.log_time_ns / 1e9 > wall:
+            return m.log_time_ns / 1e9 - wall
+    return None
+
+
 def _run_equals_the_simulator(d) -> None:
     """Start the paper's lockstep deployment; its trace equals `formation sim` of the paper to 1e-9."""
     d.start()
@@ -196,13 +260,44 @@ def _run_equals_the_simulator(d) -> None:
 
 
 @pytest.mark.timeout(600)
-def test_a_lockstep_run_across_containers_equals_the_simulator(deploy) -> None:
-    d = deploy("paper", clock="sim", robot="point")
-    _run_equals_the_simulator(d)
+def test_a_lockstep_team_holds_while_a_robot_is_cut_off_and_still_equals_the_simulator(deploy,
+                                                                                     tmp_path: Path) -> None:
+    """Robot 3's container cut from everyone for 35 s in lockstep (longer than the lease, the step timeout and
+    the orchestrator's 30 s without a tick): the team holds at the step, resumes at the heal, and the run is
+    still `formation sim DIR/replay.toml` to 1e-9."""
+    d = deploy(paper_for(tmp_path, 200.0), clock="sim", robot="point")  # 4000 steps
+    d.start()
+    d.wait_step(300)
+    r = d.panel("isolate", 3)
+    assert r.returncode == 0 and "in place at step" in r.stdout, (r.stdout, r.stderr)
+    cut = network_records(d)[-1]
+    d.hold_until(cut["wall"] + 5.0)  # two leases: whoever waits for robot 3 has lost sight of it
+    held = d.step()
+    assert held < 4000, "the run ended before the cut: make the scenario longer"
+    d.hold_until(cut["wall"] + 35.0)
+    assert d.step() == held  # nobody went on without robot 3
+    r = d.panel("heal")
+    assert r.returncode == 0, r.stderr
+    heal = network_records(d)[-1]
+    d.wait_step(held + 100, timeout=120.0)
+    assert d.wait(400) == 0, d.log()[-3000:]
+    print(f"lockstep: held at step {held} for {heal['wall'] - cut['wall']:.1f} s; the next tick recorded "
+          f"{first_after(d, heal['wall'], '/world/tick'):.1f} s after the heal")
+    run = json.loads((d.out / "run.json").read_text())
+    assert run["state"] == "completed" and run["degraded"] == [], run
+    got, ref = Trace.load(d.out / "trace.npz"), simulate(load_scenario(d.out / "replay.toml"))[0]
+    np.testing.assert_allclose(got.x, ref.x, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(got.xhat, ref.xhat, rtol=0, atol=1e-9)
     logs = sorted(p.name for p in (d.out / "logs").iterdir())
     assert logs == ["agent_1.log", "agent_2.log", "agent_3.log", "agent_4.log", "agent_5.log", "orchestrator.log",
                     "world.log"], logs
     assert "scenario paper (sha256 " in (d.out / "logs" / "agent_3.log").read_text()  # from the orchestrator
+    world = (d.out / "logs" / "world.log").read_text()
+    assert "holding at step" in world and "goes on after" in world, world  # the hold is said, and its end
+    assert "no tick for" in d.orchestrator_log()  # past its 30 s: said, and the run went on
+    for i in range(1, 6):
+        text = (d.out / "logs" / f"agent_{i}.log").read_text()
+        assert text.count("--- pid ") == 1 and "Traceback" not in text and "error" not in text, text
 
 
 @pytest.mark.timeout(600)
@@ -219,43 +314,96 @@ def test_a_secure_lockstep_run_across_containers_equals_the_simulator(deploy, tm
     assert run["secure"] == "/certs" and run["endpoint"] == "tls/0.0.0.0:7447"
 
 
+#: Isolations of the long real-time run, one after the other: (target, seconds, its name in the logs).
+ISOLATIONS = ((3, 60.0, "robot 3"), ("world", 30.0, "world"), ("orchestrator", 30.0, None))
+
+
+@pytest.mark.timeout(900)
+def test_isolations_of_60_and_30_s_end_with_everyone_back_and_the_run_complete(deploy, tmp_path: Path) -> None:
+    """Robot 3's container cut from everyone for 60 s, then the world's for 30 s, then the orchestrator's for
+    30 s, each healed: nobody leaves, everyone is back after each heal, the run completes and converges."""
+    d = deploy(paper_for(tmp_path, 200.0), clock="real")
+    d.start()
+    d.wait_step(100)  # t = 5 s
+    # the panel inside the network, as the README writes it: every robot that runs is up
+    assert compose_status(d) == dict.fromkeys("12345", "up")
+    rejoin: dict[str, float] = {}
+    for target, seconds, label in ISOLATIONS:
+        r = d.panel("isolate", target)
+        assert r.returncode == 0 and "in place at step" in r.stdout, (r.stdout, r.stderr)
+        cut = network_records(d)[-1]
+        assert (cut["event"], cut["kind"], cut["targets"]) == ("apply", "isolate", [target]), cut
+        if target == 3:
+            d.hold_until(cut["wall"] + 8.0)  # four leases
+            assert compose_status(d) == {"1": "up", "2": "up", "3": "absent", "4": "up", "5": "up"}
+        d.hold_until(cut["wall"] + seconds)
+        # the cut was real: the orchestrator lost sight of the target (or, cut itself, of everyone)
+        seen = d.orchestrator_log()
+        assert f"no sign of {label or 'world'}" in seen, seen[-2000:]
+        r = d.panel("heal")
+        assert r.returncode == 0 and "in place at step" in r.stdout, (r.stdout, r.stderr)
+        heal = network_records(d)[-1]
+        assert heal["event"] == "end" and heal["wall"] - cut["wall"] >= seconds, (cut, heal)
+
+        def everyone_back() -> bool:
+            d.going()
+            return not absent_in_log(d.orchestrator_log())
+        wait_until(everyone_back, 60.0, interval=0.2, what=f"everyone back after the heal of {target}")
+        back = time.time() - heal["wall"]
+        rejoin[str(target)] = back
+        doc = d.status()  # and the panel's status says so
+        assert all(r["alive"] and r["absent_since_step"] is None for r in doc["robots"].values()), doc["robots"]
+        print(f"isolated {target} for {heal['wall'] - cut['wall']:.1f} s (steps {cut['step']}-{heal['step']}); "
+              f"the orchestrator saw everyone back {back:.1f} s after the heal")
+        assert heal["step"] < 3800, "the machine is too slow for this timeline: make the scenario longer"
+    assert d.wait(600) == 0, d.log()[-3000:]
+    run = json.loads((d.out / "run.json").read_text())
+    assert run["state"] == "completed" and run["degraded"] == [], run
+    summary = assert_converged(d)
+    print(f"final errors after the three isolations: {summary['final']}")
+    for i in range(1, 6):
+        log = (d.out / "logs" / f"agent_{i}.log").read_text()
+        assert log.count("--- pid ") == 1 and "Traceback" not in log, log  # one process each: nobody left
+        assert "the orchestrator is gone" not in log, log
+    robot3 = (d.out / "logs" / "agent_3.log").read_text()
+    assert "no sign of the orchestrator since step" in robot3 and "the orchestrator is back after" in robot3
+    # the recording holds each target's messages again after its heal
+    heals = [f for f in network_records(d) if f["event"] == "end"]
+    assert len(heals) == 3
+    after = {"robot 3": first_after(d, heals[0]["wall"], "/agent/3/estimate"),
+             "world": first_after(d, heals[1]["wall"], "/world/truth"),
+             "orchestrator": first_after(d, heals[2]["wall"], "/agent/1/estimate")}
+    print(f"first recorded message after each heal [s]: {after}; everyone up in the status [s]: {rejoin}")
+    assert all(v is not None and v < 30.0 for v in after.values()), after
+
+
 @pytest.mark.timeout(600)
-def test_a_robot_partitioned_for_10_s_rejoins_and_the_team_reconverges(deploy) -> None:
-    d = deploy("paper", clock="real")
+def test_a_robot_killed_while_its_neighbour_is_cut_off_is_started_again_and_joins(deploy, tmp_path: Path) -> None:
+    """Robot 3 isolated; robot 2 (its neighbour) killed and started again meanwhile: robot 2 joins without
+    robot 3 (absent: treated as down), robot 3 rejoins at the heal, the team converges."""
+    d = deploy(paper_for(tmp_path, 80.0), clock="real")
     d.start()
     d.wait_step(200)  # t = 10 s
-    r = d.panel("isolate", 3)
-    assert r.returncode == 0, r.stderr
-    d.wait_step(400)  # 10 s later
-    r = d.panel("heal")
-    assert r.returncode == 0, r.stderr
-    assert d.wait(400) == 0, d.log()[-3000:]
-    assert_converged(d)
-    status = json.loads((d.out / "status.json").read_text())
-    counters = {i: s["counters"] for i, s in status.items()}
-    # robot 3's neighbours (2 and 4 on the ring) went without it, and robot 3 without them
-    assert all(counters[i]["down"] + counters[i]["stale"] + counters[i]["missing"] > 0 for i in ("2", "3", "4"))
-    kinds = [(f["event"], f["kind"]) for f in network_records(d)]
-    assert kinds == [("apply", "isolate"), ("end", "heal")], kinds
-    recorded = [m for m in read_recording(d.out / "recording.mcap") if m.key.endswith("/faults")]
-    assert len(recorded) >= 2  # the partition is in the recording too
-
-
-@pytest.mark.timeout(600)
-def test_a_robot_container_killed_and_started_again_rejoins_warm(deploy) -> None:
-    d = deploy("paper", clock="real")
-    d.start()
-    d.wait_step(400)  # t = 20 s
+    assert d.panel("isolate", 3).returncode == 0
+    cut = network_records(d)[-1]
+    d.hold_until(cut["wall"] + 4.0)  # two leases: every process lost sight of robot 3
     assert d.panel("kill", 2).returncode == 0
-    d.wait_step(440)
+    d.wait_step(cut["step"] + 140)
     r = d.panel("restart", 2)
     assert r.returncode == 0, r.stderr
+    log = d.out / "logs" / "agent_2.log"
+    wait_until(lambda: d.going() or "warm restart at step" in log.read_text(), 60.0, interval=0.5,
+               what="robot 2 joined")
+    assert d.panel("heal").returncode == 0
     assert d.wait(400) == 0, d.log()[-3000:]
-    log = (d.out / "logs" / "agent_2.log").read_text()
-    assert log.count("--- pid ") == 2, log  # two processes of robot 2, one after the other
-    assert "the run has already started; joining it at step" in log and "warm restart at step" in log, log
+    text = log.read_text()
+    assert text.count("--- pid ") == 2, text  # two processes of robot 2, one after the other
+    assert "the run has already started; joining it at step" in text and "warm restart at step" in text, text
+    assert "joining without robot 3" in text, text  # absent, not a reason to leave
+    assert "error" not in text.split("--- pid ")[2], text
     assert_converged(d)
-    assert [(f["event"], f["kind"]) for f in network_records(d)] == [("apply", "crash"), ("end", "restart")]
+    assert [(f["event"], f["kind"]) for f in network_records(d)] == [
+        ("apply", "isolate"), ("apply", "crash"), ("end", "restart"), ("end", "heal")]
 
 
 @pytest.mark.timeout(600)
