@@ -143,12 +143,18 @@ def main(repeats: int, project: str) -> int:
         print(f"| {name} | 7 | {statistics.median(times):.2f} | {max(times):.2f} |")
     for name, why in failed.items():
         print(f"\n{name}: failed {len(why)} time(s): {why[0]}")
+    if EXAMPLES:
+        print("\nwhat the last panel commands printed:\n" + "\n".join(EXAMPLES[-2:]))
     return 0
+
+
+EXAMPLES: list[str] = []  # what the panel commands printed
 
 
 def _check(proc: subprocess.CompletedProcess[str]) -> None:
     if proc.returncode != 0:
         raise RuntimeError(f"{' '.join(proc.args[3:])}: {proc.stderr.strip()[-300:]}")
+    EXAMPLES.append(proc.stdout.strip())
 
 
 if __name__ == "__main__":
