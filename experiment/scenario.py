@@ -12,7 +12,9 @@ file; a topology that breaks the paper's stability condition only warns
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import json
+import re
 import tomllib
 import warnings
 from dataclasses import dataclass, field
@@ -168,9 +170,7 @@ class Scenario:
         ScenarioError
             On a bad entry (naming the table, the entry and the key).
         """
-        top = _Table(doc, "", source)
-        faults, crashes, actuator = parse_fault_tables(top, self.n_agents, self.dim)
-        top.done()
+        faults, crashes, actuator = check_fault_tables(doc, source, self.n_agents, self.dim)
         try:
             schedule = Schedule(self.schedule.initial, self.schedule.switches, tuple(faults), tuple(crashes))
         except GraphError as exc:
@@ -259,20 +259,58 @@ def describe_window(start: float, end: float, state: LinkState, duration: float)
 
 
 # ---------------------------------------------------------------------------- parsing
+#: Every key each table may hold (for every kind of it), by the table's place with its indices
+#: dropped: what a misspelt key is told apart from, and where its nearest valid name comes from.
+TABLE_KEYS: dict[str, frozenset[str]] = {
+    "": frozenset({"name", "n_agents", "dim", "duration", "dt", "seed", "tolerance", "gains", "topology",
+                   "centroid", "formation", "initial", "noise", "faults", "crashes", "actuator_faults", "world"}),
+    "gains": frozenset({"ko", "k1c", "k2c"}),
+    "topology": frozenset({"directed", "edges", "switch"}),
+    "topology.switch[]": frozenset({"at", "edges"}),
+    "centroid": frozenset({"kind", "point", "points", "cruise_speed", "accel", "center", "radius", "period"}),
+    "formation": frozenset({"kind", "offsets", "radius", "rotation_rate", "scale_rate"}),
+    "initial": frozenset({"positions", "random_box", "estimates"}),
+    "noise": frozenset({"position_std"}),
+    "world": frozenset({"robot", "avoidance", "avoidance_threshold", "sensing_radius", "substeps", "collisions",
+                        "initial_heading"}),
+    "faults[]": frozenset({"link", "kind", "start", "end", "p", "steps"}),
+    "crashes[]": frozenset({"agent", "at", "restart", "warm"}),
+    "actuator_faults[]": frozenset({"agent", "kind", "start", "end", "bias"}),
+}
+
+
 class _Table:
-    """A TOML table whose keys are checked: unknown keys and wrong types name the key."""
+    """A TOML table whose keys are checked: unknown keys and wrong types name the key.
+
+    A misspelt required key is reported as the unknown key it is, with the
+    nearest valid name (``unknown key 'gains.k1cc' (did you mean 'k1c'?)``),
+    not as the valid key that is missing.
+    """
 
     def __init__(self, data: Any, where: str, source: str) -> None:
         if not isinstance(data, dict):
             raise ScenarioError(f"{source}: {where} must be a table")
         self.data, self.where, self.source = data, where, source
         self.used: set[str] = set()
+        self.keys = TABLE_KEYS.get(re.sub(r"\[\d+\]", "[]", where), frozenset())
 
     def _name(self, key: str) -> str:
         return f"{self.where}.{key}" if self.where else key
 
     def err(self, key: str, msg: str) -> ScenarioError:
         return ScenarioError(f"{self.source}: '{self._name(key)}' {msg}")
+
+    def unknown(self, key: str) -> ScenarioError:
+        """``unknown key 'gains.k1cc' (did you mean 'k1c'?)``."""
+        near = difflib.get_close_matches(key, sorted((self.keys | self.used) - {key}), n=1)
+        hint = f" (did you mean '{near[0]}'?)" if near else ""
+        return ScenarioError(f"{self.source}: unknown key '{self._name(key)}'{hint}")
+
+    def missing(self, key: str, what: str = "is required") -> ScenarioError:
+        """A required key is absent: a key of the table that is no valid one and reads like it is the error."""
+        strangers = [k for k in self.data if k not in self.keys and k not in self.used]
+        typo = difflib.get_close_matches(key, strangers, n=1)
+        return self.unknown(typo[0]) if typo else self.err(key, what)
 
     def has(self, key: str) -> bool:
         return key in self.data
@@ -281,7 +319,7 @@ class _Table:
         self.used.add(key)
         if key not in self.data:
             if default is ...:
-                raise self.err(key, "is required")
+                raise self.missing(key)
             return default
         value = self.data[key]
         if kind is not None:
@@ -309,7 +347,7 @@ class _Table:
         self.used.add(key)
         if key not in self.data:
             if required:
-                raise self.err(key, "table is required")
+                raise self.missing(key, "table is required")
             return _Table({}, self._name(key), self.source)
         return _Table(self.data[key], self._name(key), self.source)
 
@@ -331,9 +369,11 @@ class _Table:
 
     def done(self) -> None:
         extra = sorted(set(self.data) - self.used)
+        if len(extra) == 1:
+            raise self.unknown(extra[0])
         if extra:
             names = ", ".join(f"'{self._name(k)}'" for k in extra)
-            raise ScenarioError(f"{self.source}: unknown key {names}")
+            raise ScenarioError(f"{self.source}: unknown keys {names}")
 
 
 def _typename(kind: type | tuple[type, ...]) -> str:
@@ -504,6 +544,22 @@ def parse_fault_tables(top: _Table, n_agents: int, dim: int
     actuator = [_actuator_fault(_Table(f, f"actuator_faults[{k}]", top.source), n_agents, dim)
                 for k, f in enumerate(top.get("actuator_faults", [], list))]
     return faults, crashes, actuator
+
+
+def check_fault_tables(doc: Any, source: str, n_agents: int, dim: int
+                       ) -> tuple[list[LinkFault], list[Crash], list[ActuatorFault]]:
+    """A document holding only fault tables (a panel's script, a run's schedule), validated as in a scenario.
+
+    Raises
+    ------
+    ScenarioError
+        On an unknown key (with the nearest valid name) or a bad entry, naming the table, the entry and the key.
+    """
+    top = _Table(doc, "", source)
+    top.keys = frozenset(FAULT_TABLES)
+    tables = parse_fault_tables(top, n_agents, dim)
+    top.done()
+    return tables
 
 
 def parse(data: dict[str, Any], source: str = "<memory>", robot: str | None = None) -> Scenario:

@@ -619,7 +619,7 @@ class Orchestrator:
             links.append({"a": a, "b": b, "state": what})
         return {"step": step, "n_steps": sc.n_steps, "permit": self.permit, "permit_window": PERMIT_WINDOW,
                 "clock": self.opts.clock,
-                "t": sc.time(step), "dt": sc.dt, "robots": robots, "links": links,
+                "t": sc.time(step), "dt": sc.dt, "dim": sc.dim, "robots": robots, "links": links,
                 "faults": [r for r in self.desk.records()], "version": self.desk.version}
 
     def _live_errors(self) -> dict[int, float]:

@@ -37,6 +37,7 @@ import click
 
 from bus import security, wire
 from bus.net import NetOptions, zenoh_options
+from experiment.scenario import ScenarioError, check_fault_tables
 from formation.panel_client import REQUEST_TIMEOUT_S, PanelClient, PanelError, connect, parse_groups
 
 __all__ = ["CHAOS_KINDS", "chaos_schedule", "cli", "format_status"]
@@ -246,14 +247,15 @@ def _play_script(ctx: click.Context, script: Path) -> None:
         doc = tomllib.loads(script.read_text())
     except (OSError, tomllib.TOMLDecodeError) as exc:
         raise PanelError(f"{script}: cannot read it as TOML: {exc}") from exc
-    unknown = sorted(set(doc) - set(wire.FAULT_TABLES))
-    if unknown:
-        raise PanelError(f"{script}: unknown key(s) {', '.join(repr(k) for k in unknown)} "
-                         f"(a script holds {', '.join(wire.FAULT_TABLES)})")
-    entries = [(table, entry) for table in wire.FAULT_TABLES for entry in doc.get(table, [])]
-    if not entries:
-        raise PanelError(f"{script}: no [[faults]], [[crashes]] or [[actuator_faults]] to play")
     with connect(ctx.obj["net"], ctx.obj["run"], ctx.obj["timeout"], ctx.obj["identity"]) as client:
+        status = client.status()
+        try:  # here, so that the error names the script's own entries and keys
+            check_fault_tables(doc, str(script), len(status["robots"]), status["dim"])
+        except ScenarioError as exc:
+            raise PanelError(str(exc)) from exc
+        entries = [(table, entry) for table in wire.FAULT_TABLES for entry in doc.get(table, [])]
+        if not entries:
+            raise PanelError(f"{script}: no [[faults]], [[crashes]] or [[actuator_faults]] to play")
         _submit(client, entries, "script", str(script))
 
 

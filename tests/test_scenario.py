@@ -231,3 +231,52 @@ def test_no_warning_for_good_topologies(scenario_doc: Doc) -> None:
         for doc in docs:
             assert parse(doc).check_topologies() == []
         load("paper")
+
+
+# ------------------------------------------------------------------ misspelt keys (what a new user met)
+TYPOS: list[tuple[str, str, str]] = [
+    # (dotted key to rename, its misspelling, the one line expected)
+    ("gains.k1c", "k1cc", "unknown key 'gains.k1cc' (did you mean 'k1c'?)"),
+    ("n_agents", "n_agnets", "unknown key 'n_agnets' (did you mean 'n_agents'?)"),
+    ("gains", "gain", "unknown key 'gain' (did you mean 'gains'?)"),
+    ("centroid.point", "piont", "unknown key 'centroid.piont' (did you mean 'point'?)"),
+    ("topology.edges", "edgse", "unknown key 'topology.edgse' (did you mean 'edges'?)"),
+]
+
+
+@pytest.mark.parametrize(("key", "typo", "message"), TYPOS, ids=[t for _, t, _ in TYPOS])
+def test_a_misspelt_required_key_is_the_unknown_key_with_the_nearest_valid_name(
+        scenario_doc: Doc, key: str, typo: str, message: str) -> None:
+    doc = scenario_doc()
+    *heads, last = key.split(".")
+    table = doc
+    for h in heads:
+        table = table[h]
+    table[typo] = table.pop(last)
+    with pytest.raises(ScenarioError) as err:
+        parse(doc, "typo.toml")
+    assert str(err.value) == f"typo.toml: {message}"
+
+
+def test_a_missing_key_beside_a_valid_one_is_still_missing(scenario_doc: Doc) -> None:
+    # k2c reads like k1c, but it is a valid key: k1c is what is missing
+    doc = scenario_doc()
+    del doc["gains"]["k1c"]
+    with pytest.raises(ScenarioError, match=r"^x\.toml: 'gains\.k1c' is required$"):
+        parse(doc, "x.toml")
+    doc = scenario_doc()
+    doc["gains"]["kx"] = 1.0  # nothing it could stand for: the nearest name, if any, is not made up
+    with pytest.raises(ScenarioError, match=r"^x\.toml: unknown key 'gains\.kx'$"):
+        parse(doc, "x.toml")
+
+
+def test_a_script_misspelling_names_its_own_entry() -> None:
+    from experiment.scenario import check_fault_tables
+
+    with pytest.raises(ScenarioError) as err:
+        check_fault_tables({"crashes": [{"agnet": 4, "at": 2.0}]}, "faults.toml", 5, 2)
+    assert str(err.value) == "faults.toml: unknown key 'crashes[0].agnet' (did you mean 'agent'?)"
+    with pytest.raises(ScenarioError, match=r"unknown key 'fault' \(did you mean 'faults'\?\)"):
+        check_fault_tables({"fault": []}, "faults.toml", 5, 2)
+    faults, crashes, _ = check_fault_tables({"crashes": [{"agent": 4, "at": 2.0}]}, "faults.toml", 5, 2)
+    assert not faults and crashes[0].agent == 4
