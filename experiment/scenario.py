@@ -38,10 +38,12 @@ from agents.references import (
 )
 from agents.tasks import FloatArray
 from topology.graph import Graph, GraphError
-from topology.schedule import LINK_FAULT_KINDS, Crash, LinkFault, LinkState, Schedule, Switch
+from topology.schedule import LINK_FAULT_KINDS, Crash, LinkFault, LinkState, Schedule, Switch, grid_time
 from world.sensing import measured_positions
 
 BUILTIN = ("paper",)
+#: The keys of the fault tables' entries that hold times [s].
+_TIME_KEYS = ("start", "end", "at", "restart")
 ROBOT_MODELS = ("unicycle", "point")
 
 
@@ -208,9 +210,17 @@ class Scenario:
         return {"faults": faults, "crashes": crashes, "actuator_faults": actuator}
 
     def to_doc(self) -> dict[str, Any]:
-        """The scenario as a TOML document: its source document with the fault tables and robot model in force."""
+        """The scenario as a TOML document: its source document with the fault tables and robot model in force.
+
+        Fault times are written short (:func:`topology.schedule.grid_time`: ``26.4``, not the
+        ``26.400000000000002`` of 528 x 0.05), each acting at the very step it acts at here.
+        """
         doc = {k: v for k, v in self.raw.items() if k not in FAULT_TABLES}
-        doc.update({k: v for k, v in self.fault_tables().items() if v})
+        for table, entries in self.fault_tables().items():
+            for entry in entries:
+                entry.update({k: grid_time(entry[k], self.dt) for k in _TIME_KEYS if k in entry})
+            if entries:
+                doc[table] = entries
         world = dict(doc.get("world", {}))
         world["robot"] = self.world.robot
         doc["world"] = world

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from experiment.scenario import Scenario, loads
+from formation.metrics import on_grid
 from formation.replay import trace_from_recording
 from formation.sim import Trace, scenario_summary
 
@@ -150,7 +151,7 @@ def write_results(out: Path, scenario: Scenario, namespace: str, *, wall_time: f
         if stats["last_step"] < 0:
             raise OutDirError(f"{out}/recording.mcap holds no step of the run: nothing to rebuild")
         extra["partial"] = {"last_step": stats["last_step"], "n_steps": scenario.n_steps,
-                            "t": float(trace.t[-1])}
+                            "t": on_grid(float(trace.t[-1]), scenario.dt)}
     trace.save(out / "trace.npz")
     summ = scenario_summary(scenario, trace, wall_time, **extra)
     write_json(out / "summary.json", summ)

@@ -233,3 +233,12 @@ def test_generator_shapes() -> None:
         generators.ring(2)
     with pytest.raises(GraphError):
         generators.line(1)
+
+
+@pytest.mark.parametrize("edges", [[[1, 2], [2, 3]], [[1, 2], [2, 3], [3, 1]], [[2, 3], [3, 4], [4, 2]]])
+def test_a_disconnected_graph_has_exactly_zero_rate_not_float_noise(edges: list[list[int]]) -> None:
+    # LAPACK gives -6.7e-17 or 2e-17 here: `check` printed "slowest decay rate ... -1.33227e-16 1/s"
+    g = Graph.from_edges(5, edges, False)
+    assert g.lambda_m() == 0.0 and g.slowest_decay_rate(0.6) == 0.0
+    assert ko_bound(g.lambda_m(), 5, 0.5, 0.5) == float("inf")
+    assert Graph.from_edges(5, edges, True).slowest_decay_rate(0.6) == 0.0  # robots 4 and 5 (or 1, 5) hear nobody

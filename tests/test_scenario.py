@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from agents.references import Waypoints
-from experiment.scenario import ScenarioError, TopologyWarning, load, loads, parse
+from experiment.scenario import ScenarioError, TopologyWarning, dumps, load, loads, parse
 from formation import sim
 from topology.generators import ring
 from topology.schedule import LinkFault
@@ -280,3 +280,18 @@ def test_a_script_misspelling_names_its_own_entry() -> None:
         check_fault_tables({"fault": []}, "faults.toml", 5, 2)
     faults, crashes, _ = check_fault_tables({"crashes": [{"agent": 4, "at": 2.0}]}, "faults.toml", 5, 2)
     assert not faults and crashes[0].agent == 4
+
+
+@pytest.mark.filterwarnings("ignore::experiment.scenario.TopologyWarning")
+def test_replay_times_are_written_short_and_act_at_the_same_steps(scenario_doc: Doc) -> None:
+    sc = parse(scenario_doc(duration=60.0))
+    k_start, k_end = 528, 981  # 528 x 0.05 = 26.400000000000002
+    sc = sc.with_fault_tables({"faults": [{"link": [1, 2], "kind": "drop", "start": k_start * sc.dt,
+                                           "end": k_end * sc.dt}],
+                               "crashes": [{"agent": 3, "at": k_start * sc.dt, "restart": k_end * sc.dt}]})
+    text = dumps(sc.to_doc())
+    assert "start = 26.4\n" in text and "end = 49.05\n" in text and "at = 26.4\n" in text, text
+    assert "restart = 49.05\n" in text and not re.search(r"\d\.\d{10,}", text), text
+    again = loads(text)
+    for t in (k_start - 1, k_start, k_end - 1, k_end):
+        assert again.schedule.state_at(again.time(t)) == sc.schedule.state_at(sc.time(t)), t

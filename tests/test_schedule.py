@@ -6,11 +6,13 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from topology import crng
 from topology.generators import complete, line, ring, star
 from topology.graph import GraphError
-from topology.schedule import LinkFault, LinkState, Schedule, Switch
+from topology.schedule import LinkFault, LinkState, Schedule, Switch, first_step
 
 
 def test_graph_in_force_is_last_with_at_le_t() -> None:
@@ -206,3 +208,21 @@ def test_first_step_is_the_first_t_k_at_or_after_t() -> None:
         for t in (0.0, -1.0, dt, 3 * dt, 25.0, 25.0 + 1e-12, 7.3, 0.15, 59.95, 1e-300):
             naive = next(k for k in range(10**5) if k * dt >= t)
             assert first_step(t, dt) == naive, (t, dt)
+
+
+@settings(max_examples=300, deadline=None)
+@given(k=st.integers(0, 10**6), dt=st.sampled_from([0.05, 0.01, 0.1, 0.02, 0.001, 1 / 3, 0.07, 0.25]))
+def test_grid_times_are_short_and_act_at_the_same_step(k: int, dt: float) -> None:
+    from topology.schedule import grid_time
+
+    t = k * dt
+    short = grid_time(t, dt)
+    assert first_step(short, dt) == k == first_step(t, dt)
+    assert len(repr(short)) <= max(len(repr(t)), 17)
+
+
+def test_grid_times_as_people_read_them() -> None:
+    from topology.schedule import grid_time
+
+    assert repr(528 * 0.05) == "26.400000000000002" and repr(grid_time(528 * 0.05, 0.05)) == "26.4"
+    assert repr(grid_time(981 * 0.05, 0.05)) == "49.05" and grid_time(math.inf, 0.05) == math.inf

@@ -181,7 +181,7 @@ class Graph:
             m = sym.copy()
             m[j, j] += 1.0
             best = min(best, float(np.linalg.eigvalsh(m)[0]))
-        return best
+        return _exact_zero(best, lap)
 
     def slowest_decay_rate(self, ko: float) -> float:
         r"""Smallest decay rate of the linear estimation-error dynamics :math:`-k_o(L\otimes I + \Pi^\star)`.
@@ -195,7 +195,17 @@ class Graph:
             m = lap.copy()
             m[j, j] += 1.0
             best = min(best, float(np.linalg.eigvals(m).real.min()))
-        return ko * best
+        return ko * _exact_zero(best, lap)
+
+
+#: Eigenvalues this close to 0, relative to the matrix's size, are 0: a disconnected graph's
+#: smallest one comes out of LAPACK as -6.7e-17 or 2e-17, which would read as a (tiny) rate.
+EIGENVALUE_ZERO_TOL = 1e-12
+
+
+def _exact_zero(value: float, lap: np.ndarray) -> float:
+    scale = max(1.0, float(np.abs(lap).sum(axis=1).max()) + 1.0)  # bounds every eigenvalue of L + e_j e_j^T
+    return 0.0 if abs(value) <= EIGENVALUE_ZERO_TOL * scale else value
 
 
 def ko_bound(lambda_m: float, n_agents: int, k1c: float, k2c: float) -> float:

@@ -337,5 +337,23 @@ def first_step(t: float, dt: float) -> int:
     return k
 
 
+def grid_time(t: float, dt: float) -> float:
+    """``t`` written short for people (``26.4``, not ``26.400000000000002``), acting at the same step.
+
+    The fewest significant digits (12, 15, then all 17) whose value has the
+    same :func:`first_step` as ``t``: a schedule that holds it behaves exactly
+    as one holding ``t`` (every comparison is ``start <= t_k``). Infinite
+    values are returned as they are.
+    """
+    if not math.isfinite(t):
+        return t
+    k = first_step(t, dt)
+    for digits in (12, 15):
+        short = float(f"{t:.{digits}g}")
+        if first_step(short, dt) == k:
+            return short
+    return t
+
+
 def fault_links(faults: Iterable[LinkFault]) -> set[Link]:
     return {undirected(f.link) for f in faults}
