@@ -6,10 +6,13 @@ its cause (a click error, exit code 1 or 2); a traceback means a bug.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import click
 
@@ -20,20 +23,41 @@ from topology.graph import ko_bound, satisfies_bound
 SCENARIO = click.argument("scenario", required=False, default="paper")
 
 
-def _load(spec: str, robot: str | None = None) -> Scenario:
+@contextlib.contextmanager
+def clean_warnings() -> Iterator[None]:
+    """Every warning while a command runs as one line, ``warning: ...``, each message once.
+
+    Not Python's ``file.py:641: TopologyWarning: ...`` and the source line: a
+    scenario loaded twice (``run`` checks it, then the orchestrator loads it)
+    warns once.
+    """
+    shown: set[str] = set()
+
     def show(message, category, filename, lineno, file=None, line=None):  # noqa: ANN001
-        click.secho(f"warning: {message}", fg="yellow", err=True)
+        text = str(message)
+        if text not in shown:
+            shown.add(text)
+            click.secho(f"warning: {text}", fg="yellow", err=True)
 
     with warnings.catch_warnings():
-        warnings.simplefilter("always", TopologyWarning)
-        old = warnings.showwarning
+        warnings.simplefilter("always", TopologyWarning)  # each window's own warning, every time it is loaded
         warnings.showwarning = show
-        try:
-            return load(spec, robot=robot)
-        except ScenarioError as exc:
-            raise click.ClickException(str(exc)) from exc
-        finally:
-            warnings.showwarning = old
+        yield
+
+
+class _Main(click.Group):
+    """The ``formation`` group: every command's warnings are printed by :func:`clean_warnings`."""
+
+    def invoke(self, ctx: click.Context) -> Any:
+        with clean_warnings():
+            return super().invoke(ctx)
+
+
+def _load(spec: str, robot: str | None = None) -> Scenario:
+    try:
+        return load(spec, robot=robot)
+    except ScenarioError as exc:
+        raise click.ClickException(str(exc)) from exc
 
 
 def _prepare(out: Path, sc: Scenario) -> None:
@@ -46,7 +70,7 @@ def _prepare(out: Path, sc: Scenario) -> None:
     write_scenario(out, sc)
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(cls=_Main, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(package_name="zenoh-formation", prog_name="formation")
 def main() -> None:
     """zenoh-formation: decentralized observer-controller for multi-robot centroid and formation tracking.

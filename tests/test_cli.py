@@ -209,3 +209,24 @@ def test_check_names_crashes_and_delays_window_by_window(tmp_path: Path) -> None
     assert "1 link fault(s), 1 crash(es)" in out
     # robots 1, 2, 4 on the ring without 3 are the path 4-1-2: still connected
     assert "BROKEN" not in out and not err
+
+
+# --------------------------------------------------------------------------- warnings, the same clean way everywhere
+
+@pytest.mark.timeout(120)
+def test_every_command_prints_warnings_as_one_clean_line(tmp_path: Path) -> None:
+    from e2e_helpers import run_cli
+
+    scenario = write_scenario(tmp_path / "s.toml", scenario_doc(topology={"edges": [[1, 2], [3, 4]]}, duration=1.0))
+    sim_dir = tmp_path / "sim"
+    want = "warning: " + str(scenario) + ": the undirected graph in force from t = 0 s to the end is not connected"
+    for args in (["check", scenario], ["sim", scenario, "--out", sim_dir, "--no-figures"], ["export", sim_dir],
+                 ["plot", sim_dir], ["compose", scenario, "--out", tmp_path / "c"]):
+        r = run_cli(args, timeout=60)
+        assert r.returncode == 0, (args, r.stderr)
+        lines = r.stderr.strip().splitlines()
+        warned = [line for line in lines if "not connected" in line]
+        assert len(warned) == 1 and warned[0].startswith("warning: "), (args, lines)  # once, clean
+        assert want.split(": ", 2)[2] in warned[0], (args, warned)
+        assert "TopologyWarning" not in r.stderr and ".py:" not in r.stderr, (args, r.stderr)
+    assert "slowest decay rate of the estimation error: 0 1/s" in run_cli(["check", scenario]).stdout
