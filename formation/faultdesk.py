@@ -108,6 +108,7 @@ class _Record:
     table: str
     entry: dict[str, Any]
     source: str
+    recorded: set[str] = field(default_factory=set)  # "apply", "end": which of its events are on the record
 
 
 class FaultDesk:
@@ -124,6 +125,7 @@ class FaultDesk:
         self.version = 0
         self._records: list[_Record] = []
         self._next_id = 0
+        self._due_from: float | None = None  # the first step at which due() has something (None: not known)
         for table, entries in scenario.fault_tables().items():
             for entry in entries:
                 self._add(table, entry, "scenario")
@@ -140,18 +142,34 @@ class FaultDesk:
     def records(self) -> list[dict[str, Any]]:
         return [{"id": r.id, "table": r.table, "entry": dict(r.entry), "source": r.source} for r in self._records]
 
-    def scenario_events(self) -> list[Event]:
-        """Apply and end events of the scenario's own entries, for the record as the run reaches them."""
-        dt = self.base.dt
+    def due(self, step: int) -> list[Event]:
+        """The applies and ends the run has reached by ``step`` that are not on the record yet, each once.
+
+        A request's own events are on the record when it is applied (the
+        orchestrator records what :meth:`request` returns). What comes later
+        by itself is returned here as the run reaches it: the scenario's
+        entries, and the end of every entry given with its end (a script's, a
+        chaos fault, the scenario's), at the times in force (a panel may have
+        ended one early).
+        """
+        if self._due_from is None:
+            self._due_from = min((k for r in self._records for k in self._pending_steps(r)), default=math.inf)
+        if step < self._due_from:
+            return []  # the common case: the monitor asks at every poll
         out = []
         for r in self._records:
-            if r.source != "scenario":
-                continue
             start, end = _times(r.table, r.entry)
-            out.append(Event(r.id, "apply", "scenario", r.table, dict(r.entry), first_step(start, dt), start))
-            if math.isfinite(end):
-                out.append(Event(r.id, "end", "scenario", r.table, dict(r.entry), first_step(end, dt), end))
+            for event, t in (("apply", start), ("end", end)):
+                if event not in r.recorded and math.isfinite(t) and first_step(t, self.base.dt) <= step:
+                    r.recorded.add(event)
+                    out.append(Event(r.id, event, r.source, r.table, dict(r.entry), first_step(t, self.base.dt), t))
+        self._due_from = None
         return sorted(out, key=lambda e: (e.step, e.id, e.event != "apply"))
+
+    def _pending_steps(self, r: _Record) -> list[int]:
+        start, end = _times(r.table, r.entry)
+        return [first_step(t, self.base.dt) for event, t in (("apply", start), ("end", end))
+                if event not in r.recorded and math.isfinite(t)]
 
     def down_at(self, step: int) -> frozenset[int]:
         return self.scenario.schedule.state_at(self.scenario.time(step)).down
@@ -188,7 +206,8 @@ class FaultDesk:
         return [(r.id, r.entry) for r in before[0]] != [(r.id, r.entry) for r in self._records]
 
     def _snapshot(self) -> tuple[list[_Record], int]:
-        return [dataclasses.replace(r, entry=dict(r.entry)) for r in self._records], self._next_id
+        return [dataclasses.replace(r, entry=dict(r.entry), recorded=set(r.recorded)) for r in self._records], \
+            self._next_id
 
     def _restore(self, snap: tuple[list[_Record], int]) -> None:
         self._records, self._next_id = snap
@@ -196,6 +215,7 @@ class FaultDesk:
 
     def _rebuild(self) -> None:
         self.scenario = self.base.with_fault_tables(self.tables(), "the run's schedule")
+        self._due_from = None
 
     def _add(self, table: str, entry: dict[str, Any], source: str) -> _Record:
         r = _Record(self._next_id, table, dict(entry), source)
@@ -205,6 +225,7 @@ class FaultDesk:
 
     def _apply(self, table: str, entry: dict[str, Any], step: int, t: float, source: str) -> Event:
         r = self._add(table, entry, source)
+        r.recorded.add("apply")
         return Event(r.id, "apply", source, table, dict(r.entry), step, t)
 
     def _end(self, r: _Record, step: int, t: float, source: str, **extra: Any) -> Event:
@@ -215,6 +236,7 @@ class FaultDesk:
         key = "restart" if r.table == "crashes" else "end"
         r.entry[key] = t
         r.entry.update(extra)
+        r.recorded.add("end")
         return Event(r.id, "end", source, r.table, dict(r.entry), step, t)
 
     def _open(self, table: str, t: float, *, source: str | None = None) -> list[_Record]:

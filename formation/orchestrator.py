@@ -182,7 +182,6 @@ class Orchestrator:
         self._done_keys: tuple[int, set[str]] | None = None  # _want_done: (schedule version, keys)
         self.restarts: dict[int, int] = {}
         self.deaths: list[dict[str, Any]] = []  # robots that died on their own
-        self._recorded_scenario: set[tuple[int, str]] = set()  # scenario events already on the record
         self._spawned_for: set[tuple[int, float]] = set()  # (robot, restart time) already spawned
         self._nets: dict[str, NetOptions] = {}
         self.world_status: dict[str, Any] | None = None  # the world's counters, queried after the run
@@ -658,10 +657,13 @@ class Orchestrator:
         for i in range(1, sc.n_agents + 1) if sc.schedule.crashes else ():
             child = self.children.get(f"robot {i}")
             crashes = [c for c in sc.schedule.crashes if c.agent == i and c.at <= t]
-            if child is not None and not child.killed and any(c.at >= child.since for c in crashes):
+            own = [c.at for c in crashes if c.at >= child.since] if child is not None else []
+            if own and not child.killed:
                 child.killed = True
                 child.proc.kill()
-                print(f"orchestrator: robot {i} crashed at step {k} (SIGKILL, pid {child.proc.pid})",
+                at = first_step(max(own), sc.dt)  # the crash's own step, as faults.jsonl has it
+                late = f", seen at the tick of step {k}" if k != at else ""
+                print(f"orchestrator: robot {i} crashed at step {at} (SIGKILL, pid {child.proc.pid}{late})",
                       file=sys.stderr, flush=True)
             if child is not None:
                 continue  # a restart waits until the old process is gone
@@ -676,11 +678,10 @@ class Orchestrator:
                     print(f"orchestrator: robot {i} restarts {'warm' if c.warm else 'cold'} at step {join} "
                           f"(pid {self.children[f'robot {i}'].proc.pid})", file=sys.stderr, flush=True)
                 break
-        # The scenario's own faults go on the record as the run reaches them (their
-        # times as they are now: a panel may have ended one early).
-        due = [e for e in self.desk.scenario_events() if e.step <= k and (e.id, e.event) not in self._recorded_scenario]
+        # The scenario's own faults, and the ends of scheduled ones (scripts, chaos), go on the
+        # record as the run reaches them.
+        due = self.desk.due(k)
         if due:
-            self._recorded_scenario |= {(e.id, e.event) for e in due}
             self._record(due)
 
     def _start(self) -> None:

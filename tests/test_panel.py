@@ -13,6 +13,7 @@ from __future__ import annotations
 import html
 import json
 import os
+import re
 import signal
 import uuid
 from collections.abc import Callable
@@ -101,6 +102,12 @@ def test_a_lockstep_run_driven_by_panel_commands_is_reproduced_by_its_replay(
         assert expected in kinds, (expected, kinds)
     assert all(f["source"] == "panel" for f in lines)
     assert all(set(f) >= {"wall", "t", "step", "kind", "targets", "params", "source"} for f in lines)
+    # the orchestrator names the crash's step as the record does (not the tick it saw it at)
+    crash = next(f for f in lines if f["kind"] == "crash")
+    assert f"robot 3 crashed at step {crash['step']} (" in proc.stderr(), proc.stderr()
+    # times written for people: 26.4, not 26.400000000000002 (and the replay below still reproduces the run)
+    noisy = re.findall(r"= (\d+\.\d{10,})$", (out / "replay.toml").read_text(), re.M)
+    assert not noisy, noisy
     # robot 3 really died (SIGKILL) and a fresh process joined at its restart step
     assert (out / "logs" / "agent_3.restart1.log").is_file()
     assert "warm restart at step" in (out / "logs" / "agent_3.restart1.log").read_text()
@@ -202,6 +209,11 @@ def test_scripts_and_chaos_are_scheduled_and_replayable(launch: Callable[..., Fo
                       '[[actuator_faults]]\nagent = 1\nkind = "bias"\nbias = [0.05, 0.0]\nstart = 76.0\nend = 80.0\n')
     r = panel(out, "--script", script)
     assert r.returncode == 0 and "3 faults scheduled" in r.stdout, (r.stdout, r.stderr)
+    typo = tmp_path / "typo.toml"  # a misspelt required key is the unknown key it is, in the script's own terms
+    typo.write_text('[[crashes]]\nagnet = 4\nat = 90.0\n')
+    r = panel(out, "--script", typo)
+    assert r.returncode == 1 and r.stderr.strip().splitlines() == [
+        f"Error: {typo}: unknown key 'crashes[0].agnet' (did you mean 'agent'?)"], r.stderr
     r = panel(out, "chaos", "--seed", 7, "--interval", 5, "--duration", 40, "--kinds", "drop,partition,delay,kill")
     assert r.returncode == 0 and "faults scheduled" in r.stdout, (r.stdout, r.stderr)
     # a fault in the past is refused with its reason
@@ -212,6 +224,17 @@ def test_scripts_and_chaos_are_scheduled_and_replayable(launch: Callable[..., Fo
     assert proc.wait(180) == 0, proc.describe()
     recorded = [json.loads(line) for line in (out / "faults.jsonl").read_text().splitlines()]
     assert {f["source"] for f in recorded} == {"script", "chaos"}
+    # every fault of a script or of chaos ends within the run: a line for each end, at the end's own step
+    ends = {f["id"]: f for f in recorded if f["event"] == "end"}
+    replayed = load(out / "replay.toml")
+    applied = [f for f in recorded if f["event"] == "apply"]
+    assert applied and all(f["id"] in ends for f in applied), (applied, ends)
+    assert len(ends) == len(applied) and len(recorded) == 2 * len(applied)
+    script_end = {(f["kind"], f["step"]) for f in ends.values() if f["source"] == "script"}
+    assert script_end == {("loss", 1400), ("restart", 1500), ("bias", 1600)}, script_end
+    assert {f["kind"] for f in ends.values() if f["source"] == "chaos"} <= {"drop", "delay", "restart"}
+    assert len(replayed.schedule.crashes) + len(replayed.schedule.faults) + len(replayed.actuator_faults) \
+        == len(applied)
     assert_replay_reproduces(out)
 
 
