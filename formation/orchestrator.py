@@ -73,6 +73,11 @@ PERMIT_WINDOW = 50
 PERMIT_LOW = 40
 #: Real time: a live request takes effect this many steps after the newest tick.
 REAL_TIME_LEAD_STEPS = 2
+#: A panel's status is answered from the robots' answers of at most this long ago [s]; older, the
+#: orchestrator asks the robots again (without waiting in its loop) and answers when they have.
+STATUS_FRESH_S = 0.3
+#: The longest the orchestrator waits for the robots' status answers of one round [s].
+STATUS_QUERY_S = 1.0
 #: Real time: a robot that died on its own is down this long before its restart [s]
 #: (about what a new robot process takes to start and join on a busy 2-core machine).
 REAL_TIME_RESTART_S = 1.5
@@ -185,6 +190,11 @@ class Orchestrator:
         self._spawned_for: set[tuple[int, float]] = set()  # (robot, restart time) already spawned
         self._nets: dict[str, NetOptions] = {}
         self.world_status: dict[str, Any] | None = None  # the world's counters, queried after the run
+        # Robots' status for panels (_poll_robot_status): the newest answer of each, the round in flight.
+        self.robot_status: dict[str, dict[str, Any]] = {}
+        self._status_round: tuple[zenoh.handlers.Handler[zenoh.Reply], float, dict[str, Any]] | None = None
+        self._status_at = -math.inf  # monotonic time the newest complete round started
+        self._status_waiting: list[zenoh.Query] = []  # status queries answered when a round completes
         self._network_serial = 10**6  # ids of network faults (recorded only), apart from the desk's
 
     # ------------------------------------------------------------------ children
@@ -465,8 +475,13 @@ class Orchestrator:
             self.world_status = self._query_world(session)
         finally:
             self.stopping = True
-            try:
-                self.pub_ctl.put(wire.encode_control("stop", reason="run ended"))
+            ending = sys.exc_info()[1]
+            if ending is not None:
+                self._salvage_status(session)
+            for query in self._status_waiting:
+                query.drop()
+            try:  # the reason says how it ended (a panel shows it)
+                self.pub_ctl.put(wire.encode_control("stop", reason=_end_reason(ending)))
             except zenoh.ZError:
                 pass
             _stop_children([*self.children.values()])
@@ -563,10 +578,8 @@ class Orchestrator:
                                        "version": self.desk.version})
 
     def _serve_panel(self) -> None:
-        while (query := self.status_q.try_recv()) is not None:
-            query.reply(keys.orchestrator_status_key(self.ns),
-                        wire.encode_reply(True, step=max(self.last_step, 0), data=self.status_doc()))
-            query.drop()
+        """Panel requests, then status queries; nothing here waits (a robot slow to answer its status
+        would hold the loop, the permits and every request behind it)."""
         while (query := self.panel_q.try_recv()) is not None:
             try:
                 msg = wire.decode(query.payload.to_bytes() if query.payload is not None else b"", kind="request")
@@ -577,6 +590,44 @@ class Orchestrator:
                 reply = wire.encode_reply(False, reason=f"bad request: {exc}")
             query.reply(keys.panel_key(self.ns), reply)
             query.drop()
+        while (query := self.status_q.try_recv()) is not None:
+            self._status_waiting.append(query)
+        if self._status_waiting and (time.monotonic() - self._status_at <= STATUS_FRESH_S
+                                     or self._poll_robot_status()):
+            payload = wire.encode_reply(True, step=max(self.last_step, 0), data=self.status_doc())
+            for query in self._status_waiting:
+                query.reply(keys.orchestrator_status_key(self.ns), payload)
+                query.drop()
+            self._status_waiting.clear()
+
+    def _poll_robot_status(self) -> bool:
+        """One round of the robots' status, without waiting: start it, or take what has come; True once done."""
+        if self._status_round is None:
+            handler = self.session.get(keys.status_pattern(self.ns), target=zenoh.QueryTarget.ALL,
+                                       timeout=STATUS_QUERY_S,
+                                       handler=zenoh.handlers.FifoChannel(max(64, 2 * self.sc.n_agents)))
+            self._status_round = (handler, time.monotonic(), {})
+        handler, started, got = self._status_round
+        try:
+            while (reply := handler.try_recv()) is not None:
+                got.update(self._status_of(reply))
+        except zenoh.ZError:  # the channel closed: every robot answered, or the round timed out
+            self.robot_status.update(got)
+            self._status_round, self._status_at = None, started
+            return True
+        return False
+
+    def _salvage_status(self, session: zenoh.Session) -> None:
+        """An interrupted or failed run: ``status.json`` with what the robots still up answer now, and
+        for the others the newest answer the orchestrator has (from a panel's status)."""
+        try:
+            status = {**self.robot_status, **self._query_status(session, timeout=STATUS_QUERY_S)}
+            if not status:  # no robot ever answered (it failed before they came up)
+                return
+            results.write_json(self.out / "status.json", dict(sorted(status.items(), key=lambda kv: int(kv[0]))))
+            self.run_info["status"] = status
+        except (KeyboardInterrupt, SystemExit, zenoh.ZError, OSError):  # a second Ctrl-C: go on stopping
+            pass
 
     def _record_network(self, args: dict[str, Any]) -> bytes:
         """A fault a panel applied to the real network or containers (``--backend docker``): record it only."""
@@ -595,7 +646,7 @@ class Orchestrator:
         step = max(self.last_step, 0)
         state = sc.schedule.state_at(sc.time(step))
         robots = {}
-        status = self._query_status(self.session, timeout=1.0)
+        status = self.robot_status  # _poll_robot_status keeps it fresh while panels ask
         errors = self._live_errors()
         for i in range(1, sc.n_agents + 1):
             child = self.children.get(f"robot {i}")
@@ -744,15 +795,19 @@ class Orchestrator:
     def _query_status(self, session: zenoh.Session, timeout: float = 3.0) -> dict[str, Any]:
         out: dict[str, Any] = {}
         for reply in session.get(keys.status_pattern(self.ns), target=zenoh.QueryTarget.ALL, timeout=timeout):
-            if reply.ok is None:
-                continue
-            try:
-                msg = wire.decode(reply.ok.payload.to_bytes(), kind="status", n_agents=self.sc.n_agents)
-            except wire.MessageError:
-                continue
-            msg.pop("v"), msg.pop("kind")
-            out[str(msg["id"])] = msg
+            out.update(self._status_of(reply))
         return dict(sorted(out.items(), key=lambda kv: int(kv[0])))
+
+    def _status_of(self, reply: zenoh.Reply) -> dict[str, Any]:
+        """``{"<id>": status}`` of one robot's status answer ({} for an error or a malformed one)."""
+        if reply.ok is None:
+            return {}
+        try:
+            msg = wire.decode(reply.ok.payload.to_bytes(), kind="status", n_agents=self.sc.n_agents)
+        except wire.MessageError:
+            return {}
+        msg.pop("v"), msg.pop("kind")
+        return {str(msg["id"]): msg}
 
 
 def run(scenario_spec: str, out: Path, opts: RunOptions, net: NetOptions,
@@ -777,6 +832,15 @@ def run(scenario_spec: str, out: Path, opts: RunOptions, net: NetOptions,
         raise
     finally:
         signal.signal(signal.SIGTERM, old)
+
+
+def _end_reason(exc: BaseException | None) -> str:
+    """The ``stop`` command's reason: ``completed``, ``interrupted`` or ``failed: <the error's first line>``."""
+    if exc is None:
+        return "completed"
+    if isinstance(exc, RunError):
+        return "failed: " + (str(exc).splitlines() or [""])[0][:300]
+    return "interrupted"
 
 
 def describe_partial(orch: Orchestrator) -> str:

@@ -130,6 +130,11 @@ def test_an_interrupted_run_leaves_partial_results_and_says_how_far_it_got(
     np.testing.assert_allclose(trace.x, ref.x[: last + 1], rtol=0, atol=1e-9)
     run = json.loads((out / "run.json").read_text())
     assert run["state"] == "interrupted" and run["last_step"] == last and run["completed"] is False
+    assert summary["partial"]["t"] == float(f"{last * 0.05:.12g}")  # on the step grid, no float noise
+    # the robots' counters are kept: what they answered when the run was stopped
+    status = json.loads((out / "status.json").read_text())
+    assert set(status) == {"1", "2", "3", "4"} and status == run["status"], status
+    assert all(r["last_step"] >= 100 and r["counters"]["received"] > 0 for r in status.values()), status
 
 
 @pytest.mark.timeout(120)
