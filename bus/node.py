@@ -658,12 +658,13 @@ def resolve_scenario(session: zenoh.Session, namespace: str, spec: str | None, r
 
 
 def node_access(net: NetOptions, identity: str, spec: str | None, robot: str | None, timeout: float,
-                label: str) -> dict[str, Any] | None:
+                label: str, *, takes_scenario: bool = True) -> dict[str, Any] | None:
     """A secure node's access-control list (None when the run is not secure).
 
     The list comes from the scenario: the given file, or (no SCENARIO) the
     orchestrator's, fetched first over a session that may only ask for it
-    (:func:`bus.security.bootstrap_acl`).
+    (:func:`bus.security.bootstrap_acl`). ``takes_scenario`` False (the
+    panel): a fetch that fails does not suggest giving a SCENARIO.
 
     Raises
     ------
@@ -684,7 +685,7 @@ def node_access(net: NetOptions, identity: str, spec: str | None, robot: str | N
         except (ValueError, zenoh.ZError) as exc:
             raise NodeError(f"cannot open the Zenoh session: {exc}") from exc
         with closing(boot, label):
-            served = fetch_scenario(boot, net.namespace, timeout, secure=True)
+            served = fetch_scenario(boot, net.namespace, timeout, have_file=not takes_scenario, secure=True)
         try:
             sc = loads(served["text"], f"{served['source']} (from the orchestrator)", robot)
         except ScenarioError as exc:

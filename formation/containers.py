@@ -395,6 +395,15 @@ def _scalar(value: Any) -> str:
 # --------------------------------------------------------------------------- faults on real networks
 
 
+def default_project(folder: Path) -> str:
+    """The compose project docker-compose gives a file in ``folder`` (``$COMPOSE_PROJECT_NAME`` aside): the
+    folder's name, lower-case, without the characters a project name cannot hold."""
+    name = re.sub(r"[^a-z0-9_-]", "", folder.resolve().name.lower()).lstrip("_-")
+    if not name:
+        raise ContainerError(f"{folder}: its name gives no compose project name; give --project")
+    return name
+
+
 class DockerBackend:
     """Faults on the containers of one compose project (module docstring).
 

@@ -25,10 +25,12 @@ and ``--namespace NS`` name them directly.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import random
 import sys
 import tomllib
+from contextlib import AbstractContextManager
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -109,6 +111,25 @@ NETWORK_OPS = frozenset({"drop", "restore", "loss", "lossy", "partition", "isola
                          "pause", "unpause"})
 
 
+def _client(ctx: click.Context) -> AbstractContextManager[PanelClient]:
+    """A session joined to the run: ``--connect``; with ``--backend docker`` (and no ``--connect``) the
+    project's orchestrator container, at its address on the compose network (its run.json names the
+    container's own 0.0.0.0); else ``--run DIR`` or the newest running run under runs/."""
+    net, run_dir = ctx.obj["net"], ctx.obj["run"]
+    if ctx.obj["backend"] == "docker" and not net.connect:
+        from formation.containers import PORT, ContainerError, DockerBackend
+
+        if run_dir is not None and (run_dir / "run.json").is_file():  # the namespace it ran in
+            with contextlib.suppress(OSError, ValueError):
+                net = replace(net, namespace=str(json.loads((run_dir / "run.json").read_text())["namespace"]))
+        try:
+            address = DockerBackend(ctx.obj["project"]).ip("orchestrator")
+        except ContainerError as exc:
+            raise PanelError(str(exc)) from exc
+        net, run_dir = replace(net, connect=(f"{net.scheme}/{address}:{PORT}",)), None
+    return connect(net, run_dir, ctx.obj["timeout"], ctx.obj["identity"])
+
+
 def _send(ctx: click.Context, op: str, what: str, **args: Any) -> None:
     if ctx.obj["backend"] == "docker":
         if op in NETWORK_OPS:
@@ -119,7 +140,7 @@ def _send(ctx: click.Context, op: str, what: str, **args: Any) -> None:
                              "without --backend docker it is a logical delay the robots apply")
     elif op in ("pause", "unpause", "lossy"):
         raise PanelError(f"{op} acts on a container: it needs --backend docker")
-    with connect(ctx.obj["net"], ctx.obj["run"], ctx.obj["timeout"], ctx.obj["identity"]) as client:
+    with _client(ctx) as client:
         _acknowledge(client.request(op, **args), what)
 
 
@@ -178,10 +199,7 @@ def _send_docker(ctx: click.Context, op: str, what: str, args: dict[str, Any]) -
         raise PanelError(str(exc)) from exc
     click.echo(f"{what}: applied to the containers of {backend.project!r}")
     try:
-        net = ctx.obj["net"]
-        if not net.connect:
-            net = replace(net, connect=(f"{net.scheme}/{backend.ip('orchestrator')}:7447",))
-        with connect(net, None, ctx.obj["timeout"], ctx.obj["identity"]) as client:
+        with _client(ctx) as client:
             reply = client.request("record", event=event, kind=kind, targets=targets, params=params)
         if not reply["ok"]:
             raise PanelError(reply.get("reason", "refused"))
@@ -190,13 +208,55 @@ def _send_docker(ctx: click.Context, op: str, what: str, args: dict[str, Any]) -
 
 
 class _PanelGroup(click.Group):
-    """Turns :class:`PanelError` into one line and exit code 1."""
+    """Turns :class:`PanelError` into one line and exit code 1; takes its options after the command too.
+
+    ``formation panel drop 1 2 --run DIR`` is ``formation panel --run DIR drop 1 2``: every option of
+    the panel itself (``--run``, ``--timeout``, the Zenoh flags, ...) found after the command is moved
+    before it (the commands' own options, ``--json``, ``--cold``, ``--seed``, ... do not clash with them).
+    """
+
+    def parse_args(self, ctx: click.Context, args: list[str]) -> list[str]:
+        return super().parse_args(ctx, _own_options_first(self, args))
 
     def invoke(self, ctx: click.Context) -> Any:
         try:
             return super().invoke(ctx)
         except PanelError as exc:
             raise click.ClickException(str(exc)) from exc
+
+
+def _own_options_first(group: click.Group, args: list[str]) -> list[str]:
+    """``args`` with the group's own options (and their values) that follow the command moved before it."""
+    takes_value: dict[str, bool] = {}
+    for param in group.params:
+        if isinstance(param, click.Option) and param.name != "help":
+            for name in param.opts:
+                takes_value[name] = not param.is_flag
+            for name in param.secondary_opts:
+                takes_value[name] = False
+    k = 0
+    while k < len(args) and args[k] not in group.commands:  # the command: the first word not an option's value
+        if args[k] == "--":
+            return args
+        k += 2 if takes_value.get(args[k]) else 1
+    if k >= len(args):
+        return args
+    before, command, after, rest = list(args[:k]), args[k], [], args[k + 1:]
+    j = 0
+    while j < len(rest):
+        word = rest[j]
+        if word == "--":
+            after += rest[j:]
+            break
+        name = word.split("=", 1)[0]
+        if name in takes_value:
+            width = 2 if takes_value[name] and "=" not in word else 1
+            before += rest[j:j + width]
+            j += width
+        else:
+            after.append(word)
+            j += 1
+    return [*before, command, *after]
 
 
 @click.group("panel", cls=_PanelGroup, invoke_without_command=True)
@@ -211,7 +271,8 @@ class _PanelGroup(click.Group):
               help="zenoh: faults the processes apply (logical, replayable); docker: faults on the real network "
                    "and containers of a compose project (iptables, docker kill/start/pause), put on the record.")
 @click.option("--project", default=None, envvar="COMPOSE_PROJECT_NAME",
-              help="With --backend docker: the compose project (default $COMPOSE_PROJECT_NAME).")
+              help="With --backend docker: the compose project (default $COMPOSE_PROJECT_NAME, else the "
+                   "current folder's name, as docker-compose names it).")
 @click.option("--identity", type=click.Choice([security.PANEL, security.OBSERVER]), default=security.PANEL,
               show_default=True, help="With --secure: panel may inject faults; observer may only read the status.")
 @zenoh_options
@@ -226,7 +287,12 @@ def cli(ctx: click.Context, run_dir: Path | None, script: Path | None, timeout: 
     """
     ctx.ensure_object(dict)
     if backend == "docker" and not project:
-        raise click.UsageError("--backend docker needs --project (or COMPOSE_PROJECT_NAME)")
+        from formation.containers import ContainerError, default_project
+
+        try:
+            project = default_project(Path.cwd())
+        except ContainerError as exc:
+            raise click.UsageError(str(exc)) from exc
     ctx.obj.update(net=NetOptions.from_click(net_kwargs), run=run_dir, timeout=timeout, backend=backend,
                    project=project, identity=identity)
     if ctx.invoked_subcommand is not None:
@@ -238,7 +304,7 @@ def cli(ctx: click.Context, run_dir: Path | None, script: Path | None, timeout: 
         return
     from formation.panel_tui import run_tui
 
-    with connect(ctx.obj["net"], run_dir, timeout, identity) as client:
+    with _client(ctx) as client:
         run_tui(client)
 
 
@@ -247,7 +313,7 @@ def _play_script(ctx: click.Context, script: Path) -> None:
         doc = tomllib.loads(script.read_text())
     except (OSError, tomllib.TOMLDecodeError) as exc:
         raise PanelError(f"{script}: cannot read it as TOML: {exc}") from exc
-    with connect(ctx.obj["net"], ctx.obj["run"], ctx.obj["timeout"], ctx.obj["identity"]) as client:
+    with _client(ctx) as client:
         status = client.status()
         try:  # here, so that the error names the script's own entries and keys
             check_fault_tables(doc, str(script), len(status["robots"]), status["dim"])
@@ -267,10 +333,15 @@ def _submit(client: PanelClient, entries: list[tuple[str, dict[str, Any]]], sour
     click.echo(f"{what}: {len(entries)} faults scheduled, the first at step {reply.get('step')}")
 
 
+#: A command that takes numbers: ``-3`` is a value (refused with its reason, or a negative bias), not an option.
+NUMBERS = {"ignore_unknown_options": True}
+ROBOT_ID = click.IntRange(min=1)
+
+
 def _link_cmd(name: str, op: str, help_text: str) -> None:
-    @cli.command(name, help=help_text)
-    @click.argument("a", type=int)
-    @click.argument("b", type=int)
+    @cli.command(name, help=help_text, context_settings=NUMBERS)
+    @click.argument("a", type=ROBOT_ID)
+    @click.argument("b", type=ROBOT_ID)
     @click.pass_context
     def command(ctx: click.Context, a: int, b: int) -> None:
         _send(ctx, op, f"{name} {a} {b}", a=a, b=b)
@@ -280,26 +351,29 @@ _link_cmd("drop", "drop", "Drop link A-B: nothing crosses, both directions, unti
 _link_cmd("restore", "restore", "End every panel fault on link A-B.")
 
 
-@cli.command("loss", help="Lose each message on link A-B with probability P (seeded, as in a scenario).")
-@click.argument("a", type=int)
-@click.argument("b", type=int)
+@cli.command("loss", help="Lose each message on link A-B with probability P (seeded, as in a scenario).",
+             context_settings=NUMBERS)
+@click.argument("a", type=ROBOT_ID)
+@click.argument("b", type=ROBOT_ID)
 @click.argument("p", type=click.FloatRange(0.0, 1.0))
 @click.pass_context
 def loss_cmd(ctx: click.Context, a: int, b: int, p: float) -> None:
     _send(ctx, "loss", f"loss {a} {b} {p:g}", a=a, b=b, p=p)
 
 
-@cli.command("delay", help="Delay link A-B by STEPS steps: it carries the estimates of STEPS steps before.")
-@click.argument("a", type=int)
-@click.argument("b", type=int)
+@cli.command("delay", help="Delay link A-B by STEPS steps: it carries the estimates of STEPS steps before.",
+             context_settings=NUMBERS)
+@click.argument("a", type=ROBOT_ID)
+@click.argument("b", type=ROBOT_ID)
 @click.argument("steps", type=click.IntRange(min=1))
 @click.pass_context
 def delay_cmd(ctx: click.Context, a: int, b: int, steps: int) -> None:
     _send(ctx, "delay", f"delay {a} {b} {steps}", a=a, b=b, steps=steps)
 
 
-@cli.command("partition", help="Drop every link between the groups, e.g. `partition 1,2 3,4,5` "
-                               "(robots not listed form one more group).")
+@cli.command("partition", help="Drop every link between the groups, for instance `partition 1,2 3,4,5` "
+                               "(robots not listed form one more group).",
+             short_help="Drop every link between groups of robots: partition 1,2 3,4,5.")
 @click.argument("groups", nargs=-1, required=True)
 @click.pass_context
 def partition_cmd(ctx: click.Context, groups: tuple[str, ...]) -> None:
@@ -307,8 +381,8 @@ def partition_cmd(ctx: click.Context, groups: tuple[str, ...]) -> None:
 
 
 def _robot_cmd(name: str, help_text: str) -> None:
-    @cli.command(name, help=help_text)
-    @click.argument("robot", type=int)
+    @cli.command(name, help=help_text, context_settings=NUMBERS)
+    @click.argument("robot", type=ROBOT_ID, metavar="I")
     @click.pass_context
     def command(ctx: click.Context, robot: int) -> None:
         _send(ctx, name, f"{name} {robot}", robot=robot)
@@ -337,7 +411,8 @@ _target_cmd("pause", "--backend docker: pause TARGET's container (a robot id, wo
 _target_cmd("unpause", "--backend docker: unpause TARGET's container.")
 
 
-@cli.command("lossy", help="--backend docker: lose P of the packets to and from TARGET's container, every peer.")
+@cli.command("lossy", help="--backend docker: lose P of the packets to and from TARGET's container, every peer.",
+             context_settings=NUMBERS)
 @click.argument("target")
 @click.argument("p", type=click.FloatRange(0.0, 1.0))
 @click.pass_context
@@ -345,17 +420,19 @@ def lossy_cmd(ctx: click.Context, target: str, p: float) -> None:
     _send(ctx, "lossy", f"lossy {target} {p:g}", target=_target(target), p=p)
 
 
-@cli.command("restart", help="Restart down robot I: warm (a neighbour's estimate) unless --cold.")
-@click.argument("robot", type=int)
+@cli.command("restart", help="Restart down robot I: warm (a neighbour's estimate) unless --cold.",
+             context_settings=NUMBERS)
+@click.argument("robot", type=ROBOT_ID, metavar="I")
 @click.option("--cold", is_flag=True, help="Start from the scenario's initial estimate instead.")
 @click.pass_context
 def restart_cmd(ctx: click.Context, robot: int, cold: bool) -> None:
     _send(ctx, "restart", f"restart {robot}{' --cold' if cold else ''}", robot=robot, cold=cold)
 
 
-@cli.command("bias", help="Add a bias BX BY ... [m/s] to robot I's applied input (one number per dimension).")
-@click.argument("robot", type=int)
-@click.argument("bias", type=float, nargs=-1, required=True)
+@cli.command("bias", help="Add a bias BX BY ... [m/s] to robot I's applied input (one number per dimension).",
+             short_help="Add a bias [m/s] to robot I's applied input.", context_settings=NUMBERS)
+@click.argument("robot", type=ROBOT_ID, metavar="I")
+@click.argument("bias", type=float, nargs=-1, required=True, metavar="BX BY ...")
 @click.pass_context
 def bias_cmd(ctx: click.Context, robot: int, bias: tuple[float, ...]) -> None:
     _send(ctx, "bias", f"bias {robot} {' '.join(f'{b:g}' for b in bias)}", robot=robot, bias=list(bias))
@@ -371,7 +448,7 @@ def heal_cmd(ctx: click.Context) -> None:
 @click.option("--json", "as_json", is_flag=True, help="The orchestrator's status document as JSON.")
 @click.pass_context
 def status_cmd(ctx: click.Context, as_json: bool) -> None:
-    with connect(ctx.obj["net"], ctx.obj["run"], ctx.obj["timeout"], ctx.obj["identity"]) as client:
+    with _client(ctx) as client:
         doc = client.status()
     if as_json:
         click.echo(json.dumps(doc, indent=2))
@@ -379,11 +456,11 @@ def status_cmd(ctx: click.Context, as_json: bool) -> None:
     click.echo("\n".join(format_status(doc)))
 
 
-@cli.command("wait-step", help="Block until the run reaches step K (for scripts).")
-@click.argument("step", type=click.IntRange(min=0))
+@cli.command("wait-step", help="Block until the run reaches step K (for scripts).", context_settings=NUMBERS)
+@click.argument("step", type=click.IntRange(min=0), metavar="K")
 @click.pass_context
 def wait_step_cmd(ctx: click.Context, step: int) -> None:
-    with connect(ctx.obj["net"], ctx.obj["run"], ctx.obj["timeout"], ctx.obj["identity"]) as client:
+    with _client(ctx) as client:
         n_steps = client.status()["n_steps"]
         if step > n_steps:
             raise PanelError(f"the run ends at step {n_steps}; it never reaches step {step}")
@@ -407,7 +484,7 @@ def chaos_cmd(ctx: click.Context, seed: int, interval: float, kinds: str, durati
     if bad or not chosen:
         raise click.BadParameter(f"unknown kind(s) {bad}; choose among {', '.join(CHAOS_KINDS)}",
                                  param_hint="--kinds")
-    with connect(ctx.obj["net"], ctx.obj["run"], ctx.obj["timeout"], ctx.obj["identity"]) as client:
+    with _client(ctx) as client:
         doc = client.status()
         dt, links, n_agents = doc["dt"], [(link["a"], link["b"]) for link in doc["links"]], len(doc["robots"])
         # past the steps the orchestrator may permit before the request lands (lockstep), 0.5 s ahead (real time)

@@ -24,7 +24,7 @@ from bus.liveliness import TokenWatch
 from bus.net import NetOptions, closing, open_session
 from bus.node import NodeError, node_access
 
-__all__ = ["REQUEST_TIMEOUT_S", "PanelClient", "PanelError", "connect", "parse_groups"]
+__all__ = ["REQUEST_TIMEOUT_S", "PanelClient", "PanelError", "connect", "find_run", "parse_groups"]
 
 
 #: How long a one-shot command waits for the orchestrator to answer [s].
@@ -83,16 +83,33 @@ class PanelClient:
             time.sleep(poll)
 
 
+def find_run(runs: Path = Path("runs")) -> Path:
+    """The run a panel given no ``--run`` joins: of ``runs/latest`` and every ``runs/*/``, the one started last
+    that is still running (``formation run --out runs/secure`` is found too); ``runs/latest`` when none is."""
+    latest = runs / "latest"
+    running = []
+    for d in [latest, *(p for p in sorted(runs.glob("*/")) if p.name != "latest")] if runs.is_dir() else []:
+        try:
+            info = json.loads((d / "run.json").read_text())
+        except (OSError, ValueError):
+            continue
+        if isinstance(info, dict) and info.get("state") == "running":
+            running.append((str(info.get("started", "")), d))
+    return max(running)[1] if running else latest
+
+
 def _run_target(run_dir: Path | None, net: NetOptions) -> NetOptions:
     """The panel's network options: the run's namespace and the orchestrator's endpoint."""
     if net.connect:
         return replace(net, gossip=False)
-    run_dir = run_dir if run_dir is not None else Path("runs/latest")
+    found = run_dir is None
+    run_dir = run_dir if run_dir is not None else find_run()
     info_path = run_dir / "run.json"
     try:
         info = json.loads(info_path.read_text())
     except (OSError, ValueError) as exc:
-        raise PanelError(f"{info_path}: cannot read it ({exc}); give --run DIR of a running "
+        where = "no run under runs/ is running, and " if found else ""
+        raise PanelError(f"{where}{info_path}: cannot read it ({exc}); give --run DIR of a running "
                          "`formation run`, or --connect ENDPOINT and --namespace") from exc
     if info.get("state") != "running":
         raise PanelError(f"{run_dir}: the run is not running (state {info.get('state')!r})")
@@ -116,7 +133,7 @@ def connect(net: NetOptions, run_dir: Path | None = None, timeout: float = REQUE
     """
     target = _run_target(run_dir, net)
     try:
-        access = node_access(target, identity, None, None, timeout, "panel")
+        access = node_access(target, identity, None, None, timeout, "panel", takes_scenario=False)
         session = open_session(target, identity=identity, access=access)
     except NodeError as exc:
         raise PanelError(str(exc)) from exc

@@ -406,10 +406,10 @@ def _intruder_configs(plain: str, tls: str, other_ca: Path) -> list[tuple[str, z
 
 @pytest.mark.e2e
 @pytest.mark.timeout(180)
-def test_the_panel_needs_the_panel_identity(certs: Path, tmp_path: Path) -> None:
+def test_the_panel_needs_the_panel_identity(certs: Path, other_ca: Path, tmp_path: Path) -> None:
     scenario = write_scenario(tmp_path / "s.toml", scenario_doc(duration=30.0))
     ns = f"{NS_PREFIX}{uuid.uuid4().hex[:6]}"
-    run_dir = tmp_path / "run"
+    run_dir = tmp_path / "runs" / "secure"  # as the README's example: --out runs/secure, then a panel with no --run
     proc = start_formation(run_args(scenario, run_dir, clock="real", namespace=ns, extra=["--secure", certs]),
                            tmp_path / "proc")
     robot_host = tmp_path / "robot-host"  # what a robot's host holds: no panel identity
@@ -431,7 +431,13 @@ def test_the_panel_needs_the_panel_identity(certs: Path, tmp_path: Path) -> None
         assert r.returncode == 1 and "observer identity may only read" in r.stderr, r.stderr
         r = run_cli(["panel", "--run", run_dir, "--secure", certs, "--identity", "observer", "status"])
         assert r.returncode == 0 and "robot state" in r.stdout, r.stderr
-        r = run_cli(["panel", "--run", run_dir, "--secure", certs, "drop", "1", "2"])
+        # another CA's panel identity: one line about the certificate, no SCENARIO (the panel takes none)
+        r = run_cli(["panel", "--run", run_dir, "--secure", other_ca, "--timeout", "3", "status"])
+        assert r.returncode == 1 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+        assert "comes from the run's CA" in r.stderr and "SCENARIO" not in r.stderr, r.stderr
+        # the README's `formation panel --secure certs/ drop 1 2` finds the newest running run under runs/,
+        # and the panel's options may come after the command
+        r = run_cli(["panel", "drop", "1", "2", "--secure", certs], cwd=tmp_path)
         assert r.returncode == 0 and "drop 1 2: acknowledged" in r.stdout, r.stderr
         # the observer's own session cannot send a request either: the orchestrator's list denies it
         receivers = security.receivers(load(scenario))
