@@ -75,7 +75,7 @@ def _prepare(out: Path, sc: Scenario) -> None:
 def main() -> None:
     """zenoh-formation: decentralized observer-controller for multi-robot centroid and formation tracking.
 
-    SCENARIO is a built-in name (``paper``, the default) or a TOML file.
+    SCENARIO is a built-in name ("paper", the default) or a TOML file.
     """
 
 
@@ -122,7 +122,7 @@ def check(scenario: str) -> None:
 
 @main.command()
 @SCENARIO
-@click.option("--out", "out", type=click.Path(path_type=Path), required=True,
+@click.option("--out", "out", type=click.Path(path_type=Path), default=Path("runs/sim"), show_default=True,
               help="Output directory: created, or cleared if it holds an earlier sim or run.")
 @click.option("--centralized", is_flag=True, help="Run the centralized baseline (7)-(8) instead.")
 @click.option("--no-figures", is_flag=True, help="Skip the PNG figures.")

@@ -230,3 +230,77 @@ def test_every_command_prints_warnings_as_one_clean_line(tmp_path: Path) -> None
         assert want.split(": ", 2)[2] in warned[0], (args, warned)
         assert "TopologyWarning" not in r.stderr and ".py:" not in r.stderr, (args, r.stderr)
     assert "slowest decay rate of the estimation error: 0 1/s" in run_cli(["check", scenario]).stdout
+
+
+# --------------------------------------------------------------------------- the panel's arguments, the help texts
+
+def test_the_panels_options_may_follow_its_command_and_numbers_are_values(tmp_path: Path) -> None:
+    nowhere = tmp_path / "nowhere"
+    for args in (["panel", "drop", "1", "2", "--run", nowhere], ["panel", "--run", nowhere, "drop", "1", "2"],
+                 ["panel", "status", "--json", f"--run={nowhere}", "--timeout", "1"],
+                 ["panel", "bias", "1", "-0.1", "0.2", "--run", nowhere]):  # a negative bias is a number
+        code, _, err = invoke(*args)
+        assert code == 1 and err.strip().splitlines() == [
+            f"Error: {nowhere}/run.json: cannot read it ([Errno 2] No such file or directory: "
+            f"'{nowhere}/run.json'); give --run DIR of a running `formation run`, or --connect ENDPOINT and "
+            "--namespace"], (args, err)
+    code, _, err = invoke("panel", "delay", "1", "2", "-3")
+    assert code == 2 and "Invalid value for 'STEPS': -3 is not in the range x>=1" in err, err
+    code, _, err = invoke("panel", "kill", "0")
+    assert code == 2 and "Invalid value for 'I': 0 is not in the range x>=1" in err, err
+
+
+def test_a_panel_without_run_finds_the_newest_running_run(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from formation.panel_client import find_run
+
+    monkeypatch.chdir(tmp_path)
+    assert find_run() == Path("runs/latest")  # nothing: its error says so
+    for name, state, started in [("latest", "completed", "2026-12-15T10:00:00+00:00"),
+                                 ("secure", "running", "2026-12-15T10:05:00+00:00"),
+                                 ("old", "running", "2026-12-15T09:00:00+00:00")]:
+        (tmp_path / "runs" / name).mkdir(parents=True)
+        (tmp_path / "runs" / name / "run.json").write_text(json.dumps({"state": state, "started": started}))
+    assert find_run() == Path("runs/secure")
+    code, _, err = invoke("panel", "status")
+    assert code == 1 and "runs/secure/run.json: no endpoint or namespace yet" in err, err
+
+
+def test_the_docker_backends_project_is_the_folders_name_as_compose_names_it(tmp_path: Path) -> None:
+    from formation.containers import ContainerError, default_project
+
+    (tmp_path / "My Proj.2").mkdir()
+    assert default_project(tmp_path / "My Proj.2") == "myproj2"
+    (tmp_path / "__").mkdir()
+    with pytest.raises(ContainerError, match="give --project"):
+        default_project(tmp_path / "__")
+
+
+def _all_commands() -> list[tuple[str, object]]:
+    import click
+
+    out = []
+
+    def walk(cmd: click.Command, path: str) -> None:
+        out.append((path, cmd))
+        for name, sub in getattr(cmd, "commands", {}).items():
+            walk(sub, f"{path} {name}")
+    walk(main, "formation")
+    return out
+
+
+def test_help_texts_read_as_plain_text_and_usage_lines_use_the_texts_names() -> None:
+    for path, _cmd in _all_commands():
+        code, out, _ = invoke(*path.split()[1:], "--help")
+        assert code == 0 and "``" not in out, (path, out)
+    for command, usage in [("kill", "kill [OPTIONS] I\n"), ("restart", "restart [OPTIONS] I\n"),
+                           ("wait-step", "wait-step [OPTIONS] K\n"), ("bias", "bias [OPTIONS] I BX BY ...\n")]:
+        assert usage in invoke("panel", command, "--help")[1], command
+    _, listing, _ = invoke("panel", "--help")
+    partition = next(line for line in listing.splitlines() if line.strip().startswith("partition "))
+    assert "e.g." not in partition and "1,2 3,4,5" in partition, partition
+
+
+def test_sim_and_run_both_have_a_default_out() -> None:
+    defaults = {name: next(p.default for p in main.commands[name].params if p.name == "out")
+                for name in ("sim", "run")}
+    assert defaults == {"sim": Path("runs/sim"), "run": Path("runs/latest")}, defaults
