@@ -22,6 +22,7 @@ from __future__ import annotations
 import datetime as dt
 import ipaddress
 import os
+import subprocess
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,7 +34,7 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from bus.security import identities
 
-__all__ = ["CertError", "Minted", "expiry", "mint"]
+__all__ = ["CertError", "Minted", "expiry", "mint", "unignored_in_git"]
 
 #: How long the certificates are valid unless asked otherwise [days].
 DEFAULT_DAYS = 365
@@ -143,6 +144,34 @@ def mint(directory: Path, n_agents: int, *, hosts: Sequence[str] = (), days: int
         _write(directory / f"{name}.pem", cert.public_bytes(serialization.Encoding.PEM), 0o644)
         _write(directory / f"{name}.key", _key_pem(key), 0o600)
     return Minted(directory, names, end)
+
+
+def unignored_in_git(paths: Iterable[Path]) -> tuple[Path, list[Path]] | None:
+    """``(work tree, the paths of it git does not ignore)`` when some of ``paths`` would show in ``git status``.
+
+    None when none would: outside any git work tree, every one ignored, or no ``git`` to ask.
+    """
+    paths = [Path(p).resolve() for p in paths]
+    if not paths:
+        return None
+    try:
+        top = subprocess.run(["git", "-C", str(paths[0].parent), "rev-parse", "--show-toplevel"],
+                             capture_output=True, text=True, timeout=10)
+        if top.returncode != 0:
+            return None
+        tree = Path(top.stdout.strip())
+        inside = [p for p in paths if p.is_relative_to(tree)]
+        if not inside:
+            return None
+        ignored = subprocess.run(["git", "-C", str(tree), "check-ignore", "--stdin"], input="\n".join(
+            str(p) for p in inside), capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    if ignored.returncode not in (0, 1):  # 0: some ignored, 1: none
+        return None
+    shown = {Path(line).resolve() for line in ignored.stdout.splitlines() if line}
+    exposed = [p for p in inside if p not in shown]
+    return (tree, exposed) if exposed else None
 
 
 def expiry(path: Path) -> dt.datetime:

@@ -344,7 +344,7 @@ def certs(directory: Path, scenario: str, hosts: tuple[str, ...], days: int, for
             raise click.BadParameter(str(exc), param_hint="--show-acl/--namespace") from None
         click.echo(json.dumps(doc, indent=2))
         return
-    from formation.certs import CertError, mint
+    from formation.certs import CertError, mint, unignored_in_git
 
     try:
         minted = mint(directory, sc.n_agents, hosts=hosts, days=days, force=force, ca_key=ca_key)
@@ -352,6 +352,13 @@ def certs(directory: Path, scenario: str, hosts: tuple[str, ...], days: int, for
         raise click.ClickException(str(exc)) from exc
     click.echo(f"wrote {directory}: ca.pem and {len(minted.names)} identities ({', '.join(minted.names)}), "
                f"valid until {minted.not_after:%Y-%m-%d}")
+    exposed = unignored_in_git([*(directory / f"{name}.key" for name in minted.names),
+                                *([ca_key] if ca_key is not None else [])])
+    if exposed is not None:
+        tree, keys_shown = exposed
+        where = directory if any(p.parent == directory.resolve() for p in keys_shown) else keys_shown[0]
+        click.secho(f"warning: {where} is in the git work tree {tree} and git does not ignore it: its private "
+                    f"keys would show in `git status` (add it to {tree / '.gitignore'})", fg="yellow", err=True)
 
 
 @main.command()

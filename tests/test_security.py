@@ -15,6 +15,7 @@ import ipaddress
 import json
 import shutil
 import stat
+import subprocess
 import threading
 import uuid
 from collections.abc import Iterator
@@ -109,6 +110,26 @@ def test_certs_cli_one_line_errors_and_the_acl_it_shows(tmp_path: Path) -> None:
     assert doc == security.acl("agent-1", "ns", security.receivers(load("paper")))
     wrong = run_cli(["certs", tmp_path / "e", "--show-acl", "agent-9"])
     assert wrong.returncode == 2 and "agent-9" in wrong.stderr and "Traceback" not in wrong.stderr
+
+
+@pytest.mark.timeout(60)
+def test_certs_warns_when_its_private_keys_would_show_in_git_status(tmp_path: Path) -> None:
+    repo = tmp_path / "clone"
+    repo.mkdir()
+    subprocess.run(["git", "init", "-q", str(repo)], check=True, timeout=30)
+    r = run_cli(["certs", "certs/"], cwd=repo)  # as the README says, in a fresh clone
+    assert r.returncode == 0, r.stderr
+    assert r.stderr.strip().splitlines() == [
+        f"warning: certs is in the git work tree {repo} and git does not ignore it: its private keys would show "
+        f"in `git status` (add it to {repo / '.gitignore'})"], r.stderr
+    (repo / ".gitignore").write_text("certs/\n")
+    r = run_cli(["certs", "certs/", "--force"], cwd=repo)
+    assert r.returncode == 0 and r.stderr == "", r.stderr
+    r = run_cli(["certs", tmp_path / "outside"], cwd=tmp_path)  # not in any work tree: nothing to say
+    assert r.returncode == 0 and r.stderr == "", r.stderr
+    # and this repository ignores the README's certs/ itself
+    ours = Path(__file__).resolve().parent.parent
+    assert subprocess.run(["git", "-C", str(ours), "check-ignore", "-q", "certs/panel.key"], timeout=30).returncode == 0
 
 
 # --------------------------------------------------------------------------- the generated lists
