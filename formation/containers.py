@@ -125,6 +125,32 @@ def image_exists(tag: str) -> bool:
     return _run([docker(), "image", "inspect", tag], check=False, timeout=60).returncode == 0
 
 
+def image_id(tag: str) -> str | None:
+    """The id of the image ``tag`` names now (None: no such image)."""
+    proc = _run([docker(), "image", "inspect", "-f", "{{.Id}}", tag], check=False, timeout=60)
+    if proc.returncode != 0:
+        return None
+    return proc.stdout.decode().strip() or None
+
+
+def remove_replaced(tag: str, before: str | None, log: Callable[[str], None] = print) -> bool:
+    """After a build retagged ``tag``: remove the image it named ``before``, now untagged (``<none>``).
+
+    Not when the tag still names it (nothing changed), another tag names it,
+    or a container uses it (docker refuses: it is kept, and the log says why).
+    Returns whether it was removed.
+    """
+    if before is None or image_id(tag) == before:
+        return False
+    proc = _run([docker(), "rmi", before], check=False, timeout=120)  # never --force: a container may use it
+    if proc.returncode == 0:
+        log(f"removed the image {tag} replaced ({before[:19]})")
+        return True
+    tail = proc.stderr.decode(errors="replace").strip().splitlines()
+    log(f"kept the image {tag} replaced ({before[:19]}): {tail[-1] if tail else 'docker rmi refused'}")
+    return False
+
+
 # --------------------------------------------------------------------------- the image
 
 
@@ -224,12 +250,14 @@ def build_image(base: str | None = None, tag: str = IMAGE, log: Callable[[str], 
         old.unlink()
     _run([sys.executable, "-m", "pip", "wheel", "--quiet", "--find-links", str(cache), "--wheel-dir", str(cache),
           str(root)], timeout=1800, what="pip wheel")
+    before = image_id(tag)
     with tempfile.TemporaryDirectory(prefix="formation-image-") as ctx:
         shutil.copy(root / "Dockerfile", Path(ctx) / "Dockerfile")
         shutil.copytree(cache, Path(ctx) / "wheelhouse")
         log(f"docker build {tag} from {base}")
         _run([docker(), "build", "--build-arg", f"BASE={base}", "-t", tag, ctx], timeout=1800,
              what="docker build")
+    remove_replaced(tag, before, log)  # each build would otherwise leave the last one as a <none> image
     return tag
 
 

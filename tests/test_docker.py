@@ -319,3 +319,35 @@ def test_a_link_cut_for_longer_than_the_lease_is_dialled_again(deploy, tmp_path:
     moved = [float(np.linalg.norm(x[k + 20] - x[k])) for k in range(healed_at, len(x) - 20, 20)]
     assert max(moved[:10]) > 0.01, (cut_at, healed_at, moved)  # it drives again within ~10 s of the heal
     assert_converged(d, limit=0.05)
+
+
+@pytest.mark.timeout(120)
+def test_a_rebuilt_image_removes_the_one_it_replaced(tmp_path: Path) -> None:
+    """`formation image` left each earlier build as a 733 MB <none> image; now the one it retags goes."""
+    import tarfile
+
+    from formation.containers import image_id, remove_replaced
+
+    tag = f"w20-replaced-{uuid.uuid4().hex[:8]}:latest"
+
+    def make(content: str) -> str:  # a one-file image, imported: no registry, no build
+        (tmp_path / "f").write_text(content)
+        with tarfile.open(tmp_path / "img.tar", "w") as tar:
+            tar.add(tmp_path / "f", arcname="f")
+        subprocess.run([docker(), "import", str(tmp_path / "img.tar"), tag], check=True, capture_output=True,
+                       timeout=60)
+        made = image_id(tag)
+        assert made is not None
+        return made
+
+    first = make("one")
+    try:
+        assert remove_replaced(tag, first, log=lambda _: None) is False  # the tag still names it: kept
+        second = make("two")
+        said: list[str] = []
+        assert second != first and remove_replaced(tag, first, log=said.append) is True, said
+        assert image_id(first) is None and image_id(tag) == second
+        assert said == [f"removed the image {tag} replaced ({first[:19]})"]
+    finally:
+        subprocess.run([docker(), "rmi", "-f", tag], capture_output=True, timeout=60)
+        subprocess.run([docker(), "rmi", "-f", first], capture_output=True, timeout=60)
