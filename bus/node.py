@@ -347,6 +347,11 @@ class Node:
             self.rejected[f"control_{exc.reason}"] += 1
             return
         if msg["cmd"] == "start":
+            if self.start is None and isinstance(msg.get("t"), int | float):
+                # The run's identity in a log that several runs append to (a container's): every process
+                # of one run prints the same time, a later `docker-compose up` another.
+                print(f"{self.label}: --- the run started at {utc_time(msg['t'])} (namespace {self.ns})",
+                      file=sys.stderr, flush=True)
             self.start = msg
         elif msg["cmd"] == "permit":
             if msg["step"] > self.permit:
@@ -589,10 +594,16 @@ def tee_stderr(path: str | os.PathLike[str] | None) -> None:
         return
     target = os.fspath(path)
     os.makedirs(os.path.dirname(target) or ".", exist_ok=True)
-    # Appended: a container started again (a restart) keeps its earlier process's lines.
+    # Appended: a container started again (a restart) keeps its earlier process's lines; each process's
+    # lines start with this one, and once it knows its run, with the run's start (Node._on_control).
     log = open(target, "a", buffering=1)  # noqa: SIM115 - lives as long as the process
-    log.write(f"--- pid {os.getpid()}, started {time.strftime('%Y-%m-%dT%H:%M:%S')}\n")
+    log.write(f"--- pid {os.getpid()}, started {utc_time(time.time())}\n")
     sys.stderr = _Tee(sys.stderr, log)
+
+
+def utc_time(t: float) -> str:
+    """A Unix time as ``2026-12-15T10:02:03.250Z``."""
+    return time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(t)) + f".{int(t * 1000) % 1000:03d}Z"
 
 
 def scenario_digest(text: str) -> str:

@@ -742,6 +742,7 @@ class Orchestrator:
             self.t0 = time.time()
         else:
             self.t0 = time.time() + 0.5
+        self.run_info["t0"] = self.t0  # the run's start, as every process's log names it
         start = wire.encode_control("start", t=self.t0, params={"clock": self.opts.clock})
         self._run_replies["start"] = start
         self.pub_ctl.put(start)

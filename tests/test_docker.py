@@ -14,6 +14,7 @@ from __future__ import annotations
 import asyncio
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -253,6 +254,8 @@ def test_a_robot_container_killed_and_started_again_rejoins_warm(deploy) -> None
     assert d.wait(400) == 0, d.log()[-3000:]
     log = (d.out / "logs" / "agent_2.log").read_text()
     assert log.count("--- pid ") == 2, log  # two processes of robot 2, one after the other
+    runs = re.findall(r"--- the run started at (\S+) ", log)
+    assert len(runs) == 2 and runs[0] == runs[1], log  # of one run: another `up` would name another start
     assert "the run has already started; joining it at step" in log and "warm restart at step" in log, log
     assert_converged(d)
     assert [(f["event"], f["kind"]) for f in network_records(d)] == [("apply", "crash"), ("end", "restart")]

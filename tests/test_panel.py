@@ -31,6 +31,7 @@ from e2e_helpers import (
 )
 
 from bus.net import NetOptions
+from bus.node import utc_time
 from experiment.scenario import load
 from formation.panel import chaos_schedule
 from formation.panel_client import PanelClient, PanelError, connect
@@ -141,6 +142,11 @@ def test_scheduled_crashes_with_warm_and_cold_restarts_equal_the_simulator(tmp_p
     assert "cold restart at step 70" in (logs / "agent_2.restart1.log").read_text()
     assert "down from step 80 by the schedule" in (logs / "agent_4.log").read_text()
     assert not (logs / "agent_4.restart1.log").exists()
+    # each process names the run it joined by its start, the same for a restart: a log that several runs
+    # append to (a container's) shows where each run begins
+    started = f"--- the run started at {utc_time(json.loads((out / 'run.json').read_text())['t0'])} "
+    for name in ("agent_1.log", "agent_3.log", "agent_3.restart1.log", "world.log"):
+        assert (logs / name).read_text().count(started) == 1, name
     status = json.loads((out / "status.json").read_text())
     assert set(status) == {"1", "2", "3"}  # robot 4 is down at the end: no process to answer
     recorded = [json.loads(line) for line in (out / "faults.jsonl").read_text().splitlines()]
