@@ -172,7 +172,7 @@ def plot(run_dir: Path) -> None:
     A run that never wrote its results (interrupted, crashed, orchestrator
     killed) gets them rebuilt from whatever its recording.mcap holds.
     """
-    from formation.results import OutDirError, draw_figures, load_dir_scenario, read_json, rebuild
+    from formation.results import OutDirError, draw_figures, load_dir_scenario, partial_note, read_json, rebuild
     from formation.sim import Trace
 
     trace_path = run_dir / "trace.npz"
@@ -188,10 +188,9 @@ def plot(run_dir: Path) -> None:
             return
         info = read_json(run_dir / "run.json") if (run_dir / "run.json").is_file() else None
         sc = load_dir_scenario(run_dir, info) if (run_dir / "scenario.toml").is_file() else None
-        tol = sc.tolerance if sc is not None else None
-        if sc is None and (run_dir / "summary.json").is_file():
-            tol = json.loads((run_dir / "summary.json").read_text()).get("tolerance")
-        for p in draw_figures(Trace.load(trace_path), run_dir, sc, tol):
+        summ = read_json(run_dir / "summary.json") if (run_dir / "summary.json").is_file() else {}
+        tol = sc.tolerance if sc is not None else summ.get("tolerance")
+        for p in draw_figures(Trace.load(trace_path), run_dir, sc, tol, partial_note(summ, info)):
             click.echo(p)
     except (OutDirError, ScenarioError) as exc:
         raise click.ClickException(str(exc)) from exc
@@ -223,9 +222,13 @@ def export(run_dir: Path, out: Path | None, png: Path | None) -> None:
     click.echo(f"wrote {path}: {sum(counts.values())} messages on {len(counts)} channels, every one decoded "
                "with its schema")
     if png is not None:
-        from formation.foxglove import draw_scene
+        from formation.foxglove import draw_scene, fault_instants
+        from formation.results import load_dir_scenario
 
-        click.echo(f"wrote {draw_scene(path, png, title=run_dir.resolve().name)}")
+        info = json.loads((run_dir / "run.json").read_text()) if (run_dir / "run.json").is_file() else None
+        around = fault_instants(load_dir_scenario(run_dir, info))  # a run with faults: before, during, after
+        times, captions = around if around is not None else (None, None)
+        click.echo(f"wrote {draw_scene(path, png, title=run_dir.resolve().name, times_s=times, captions=captions)}")
 
 
 @main.command("run")
@@ -330,8 +333,6 @@ def certs(directory: Path, scenario: str, hosts: tuple[str, ...], days: int, for
     read). Keys are written with mode 0600. Then: `formation run --secure
     DIRECTORY` (and `--secure` on every process started by hand).
     """
-    import json
-
     from bus import security
     from bus.keys import validate_namespace
 

@@ -12,14 +12,21 @@ may be as short as one step, and its ``xhat`` may hold fewer steps than ``t``
 
 Time windows (topology switches, link faults, ...) are ``(start, end, label)``
 tuples in seconds: :func:`error_norms` and :func:`fig4_task_errors` shade each
-one (clipped to the trace), one colour and one legend entry per distinct label,
-plus a thin vertical line at the start of each window whose label starts with
-"switch" (a window of zero width, an instant, is only that line).
+one (clipped to the trace), plus a thin vertical line at the start of each
+window whose label starts with "switch" (a window of zero width, an instant,
+is only that line). A label ``"KIND: TARGET"`` (``"link drop: 1-2"``,
+``"robot down: 3"``) names what the window acts on: the colour is the kind's
+own (:data:`KIND_COLOURS`, the same in every run), the shaded span is marked
+with the target, and the legend has one entry per kind listing its targets.
+
+:func:`draw_all` ``note``: a line every figure's title ends with (an
+interrupted run says so); every PNG also carries its title as metadata.
 """
 
 from __future__ import annotations
 
 import math
+import zlib
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -46,10 +53,16 @@ DPI = 110
 LEGEND_MAX_LINES = 12
 # Fig. 3 writes robot ids next to the desired positions up to this many robots.
 ID_LABEL_MAX_ROBOTS = 20
-# Colours of the shaded windows, one per distinct label (cycled).
-WINDOW_COLOURS = ("tab:purple", "tab:red", "tab:olive", "tab:cyan", "tab:brown", "tab:pink",
-                  "tab:gray", "gold")
+#: The colour of each kind of window, the same in every run (a fault kind looks the same in every figure).
+KIND_COLOURS = {"switch": "tab:gray", "link drop": "tab:red", "link loss": "gold", "link delay": "tab:cyan",
+                "robot down": "tab:purple", "actuator stuck": "tab:brown", "actuator bias": "tab:pink"}
+# A kind not listed above gets one of these, chosen by its name (also the same in every run).
+WINDOW_COLOURS = ("tab:olive", "tab:blue", "tab:green", "tab:orange", "darkslategray", "peru")
 WINDOW_ALPHA = 0.15
+# The legend lists at most this many targets per kind ("link drop: 1-2, 2-3, ... (+4)").
+LEGEND_MAX_TARGETS = 4
+# Shaded spans are marked with their target up to this many windows on an axes.
+SPAN_LABEL_MAX = 16
 
 Window = tuple[float, float | None, str]
 
@@ -116,39 +129,65 @@ def _normalize_windows(windows: Sequence[Window], t0: float, t1: float) -> list[
     return out
 
 
-def _window_colours(windows: Sequence[Window]) -> dict[str, str]:
-    colours: dict[str, str] = {}
-    for w in windows:
-        label = str(w[2])
-        if label not in colours:
-            colours[label] = WINDOW_COLOURS[len(colours) % len(WINDOW_COLOURS)]
-    return colours
+def window_kind(label: str) -> tuple[str, str]:
+    """``"link drop: 1-2"`` -> ``("link drop", "1-2")``; a label without a target is its own kind."""
+    kind, sep, target = label.partition(": ")
+    return (kind, target) if sep else (label, "")
 
 
-def _shade(ax: Axes, trace: Trace, windows: Sequence[Window]) -> list[Artist]:
-    """Shade ``windows`` on ``ax`` (clipped to the trace); one legend handle per distinct label shown.
+def kind_colour(kind: str) -> str:
+    """The colour of a kind of window: :data:`KIND_COLOURS`, else one of the spare ones by the kind's name."""
+    if kind in KIND_COLOURS:
+        return KIND_COLOURS[kind]
+    return WINDOW_COLOURS[zlib.crc32(kind.encode()) % len(WINDOW_COLOURS)]
+
+
+def _shade(ax: Axes, trace: Trace, windows: Sequence[Window], *, mark: bool = True) -> list[Artist]:
+    """Shade ``windows`` on ``ax`` (clipped to the trace); one legend handle per kind shown, naming its targets.
 
     A window of zero width (an instant, e.g. a switch given as ``(at, at, "switch")``)
     is a thin vertical line, and so is the start of every window labelled "switch...".
+    With ``mark``, each shaded span is labelled with its target at the top of the axes.
     """
     t0, t1 = float(trace.t[0]), float(trace.t[-1])
-    colours = _window_colours(windows)
-    spans: dict[str, bool] = {}  # label -> whether any of its windows is shaded (not just a line)
-    for start, end, label, raw_start in _normalize_windows(windows, t0, t1):
-        colour = colours[label]
+    shown = _normalize_windows(windows, t0, t1)
+    kinds: dict[str, tuple[bool, list[str]]] = {}  # kind -> (any window shaded, its targets in order)
+    for start, end, label, raw_start in shown:
+        kind, target = window_kind(label)
+        colour = kind_colour(kind)
         shaded = end > start
         if shaded:
             ax.axvspan(start, end, color=colour, alpha=WINDOW_ALPHA, lw=0, gid="window")
-        if (label.lower().startswith("switch") or not shaded) and t0 <= raw_start <= t1:
+            if mark and target and len(shown) <= SPAN_LABEL_MAX:
+                ax.text(start, 0.99, f" {target}", transform=ax.get_xaxis_transform(), rotation=90, va="top",
+                        ha="left", fontsize=6, color=colour, gid="window-label")
+        if (kind.lower().startswith("switch") or not shaded) and t0 <= raw_start <= t1:
             ax.axvline(raw_start, color=colour, lw=0.8, alpha=0.9, gid="window-line")
-        spans[label] = spans.get(label, False) or shaded
-    return [Patch(facecolor=colours[label], alpha=max(WINDOW_ALPHA, 0.3), label=label) if shaded
-            else Line2D([], [], color=colours[label], lw=0.8, label=label)
-            for label, shaded in spans.items()]
+        any_shaded, targets = kinds.get(kind, (False, []))
+        if target and target not in targets:
+            targets.append(target)
+        kinds[kind] = (any_shaded or shaded, targets)
+    handles: list[Artist] = []
+    for kind, (shaded, targets) in kinds.items():
+        more = len(targets) - LEGEND_MAX_TARGETS
+        label = kind if not targets else (f"{kind}: {', '.join(targets[:LEGEND_MAX_TARGETS])}"
+                                          + (f", ... (+{more})" if more > 0 else ""))
+        handles.append(Patch(facecolor=kind_colour(kind), alpha=max(WINDOW_ALPHA, 0.3), label=label) if shaded
+                       else Line2D([], [], color=kind_colour(kind), lw=0.8, label=label))
+    return handles
 
 
-def _save(fig: Figure, path: str | Path) -> None:
-    fig.savefig(path, dpi=DPI)
+def _title(fig: Figure) -> str:
+    """The figure's title: its suptitle, else its axes' titles."""
+    return fig.get_suptitle() or " | ".join(t for ax in fig.axes if (t := ax.get_title()))
+
+
+def _save(fig: Figure, path: str | Path, note: str | None = None) -> None:
+    """Save as PNG, the title (with ``note`` appended, e.g. an interrupted run's) also in the PNG's metadata."""
+    if note:
+        title = fig.get_suptitle()
+        fig.suptitle(f"{title}\n({note})" if title else f"({note})", fontsize=10)
+    fig.savefig(path, dpi=DPI, metadata={"Title": _title(fig)})
 
 
 # --------------------------------------------------------------------------- Fig. 2
@@ -181,9 +220,9 @@ def build_fig2_estimates(trace: Trace) -> Figure:
     return fig
 
 
-def fig2_estimates(trace: Trace, path: str | Path) -> None:
-    """Save :func:`build_fig2_estimates` as PNG."""
-    _save(build_fig2_estimates(trace), path)
+def fig2_estimates(trace: Trace, path: str | Path, *, note: str | None = None) -> None:
+    """Save :func:`build_fig2_estimates` as PNG (``note``: see :func:`draw_all`)."""
+    _save(build_fig2_estimates(trace), path, note)
 
 
 # --------------------------------------------------------------------------- Fig. 3
@@ -306,9 +345,9 @@ def build_fig3_paths(trace: Trace, estimator: int = 1) -> Figure:
     return fig
 
 
-def fig3_paths(trace: Trace, path: str | Path, estimator: int = 1) -> None:
-    """Save :func:`build_fig3_paths` as PNG."""
-    _save(build_fig3_paths(trace, estimator), path)
+def fig3_paths(trace: Trace, path: str | Path, estimator: int = 1, *, note: str | None = None) -> None:
+    """Save :func:`build_fig3_paths` as PNG (``note``: see :func:`draw_all`)."""
+    _save(build_fig3_paths(trace, estimator), path, note)
 
 
 # --------------------------------------------------------------------------- Fig. 4
@@ -357,9 +396,10 @@ def build_fig4_task_errors(trace: Trace, *, windows: Sequence[Window] = ()) -> F
     return fig
 
 
-def fig4_task_errors(trace: Trace, path: str | Path, *, windows: Sequence[Window] = ()) -> None:
-    """Save :func:`build_fig4_task_errors` as PNG."""
-    _save(build_fig4_task_errors(trace, windows=windows), path)
+def fig4_task_errors(trace: Trace, path: str | Path, *, windows: Sequence[Window] = (),
+                     note: str | None = None) -> None:
+    """Save :func:`build_fig4_task_errors` as PNG (``note``: see :func:`draw_all`)."""
+    _save(build_fig4_task_errors(trace, windows=windows), path, note)
 
 
 # --------------------------------------------------------------------------- errors
@@ -384,25 +424,28 @@ def build_error_norms(trace: Trace, tolerance: float | None = None, *,
 
 
 def error_norms(trace: Trace, path: str | Path, tolerance: float | None = None, *,
-                windows: Sequence[Window] = ()) -> None:
-    """Save :func:`build_error_norms` as PNG."""
-    _save(build_error_norms(trace, tolerance, windows=windows), path)
+                windows: Sequence[Window] = (), note: str | None = None) -> None:
+    """Save :func:`build_error_norms` as PNG (``note``: see :func:`draw_all`)."""
+    _save(build_error_norms(trace, tolerance, windows=windows), path, note)
 
 
 def draw_all(trace: Trace, out: str | Path, tolerance: float | None = None, *,
-             windows: Sequence[Window] = ()) -> list[Path]:
+             windows: Sequence[Window] = (), note: str | None = None) -> list[Path]:
     """Write every figure (:data:`FIGURES`) into ``out``; returns the paths.
 
     ``windows``: ``(start, end, label)`` tuples [s] shaded on Fig. 4 and the
     error norms; ``end`` may be past the trace's end or ``None`` (clipped).
+    ``note``: a line every figure's title ends with (e.g. that the run was
+    interrupted, and where).
     """
     out = Path(out)
     windows = list(windows)
     _normalize_windows(windows, -math.inf, math.inf)  # a bad window fails before any file is written
     out.mkdir(parents=True, exist_ok=True)
     paths = [out / name for name in FIGURES]
-    fig2_estimates(trace, paths[0])
-    fig3_paths(trace, paths[1])
-    fig4_task_errors(trace, paths[2], windows=windows)
-    error_norms(trace, paths[3], tolerance, windows=windows)
+    extra: dict[str, Any] = {"note": note} if note else {}
+    fig2_estimates(trace, paths[0], **extra)
+    fig3_paths(trace, paths[1], **extra)
+    fig4_task_errors(trace, paths[2], windows=windows, **extra)
+    error_norms(trace, paths[3], tolerance, windows=windows, **extra)
     return paths

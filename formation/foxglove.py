@@ -131,7 +131,7 @@ from agents.tasks import positions_of_tasks
 from bus import wire
 from bus.recording import read_recording
 from experiment.scenario import Scenario
-from formation.results import OutDirError, load_dir_scenario, read_json
+from formation.results import OutDirError, figure_windows, load_dir_scenario, read_json
 from formation.sim import Trace
 from topology.schedule import LinkState
 from world.motion import ROBOT_RADIUS_M
@@ -173,6 +173,8 @@ ERRORS_TOPIC = "/errors"
 FAULTS_TOPIC = "/faults"
 #: At most this many steps (plus the last one) are exported.
 MAX_STEPS = 2000
+#: ``export --png`` of a run with faults: its instants this long before the first fault and after it [s].
+FAULT_MARGIN_S = 0.5
 ROBOT_DIAMETER_M = 2 * ROBOT_RADIUS_M  # 0.12 m
 BODY_HEIGHT_M = 0.06
 #: z of everything drawn for a planar (n <= 2) scenario [m]: bodies stand on z = 0.
@@ -986,8 +988,29 @@ def _snapshot_indices(times: Sequence[int], centroid: Sequence[tuple[int, np.nda
     return sorted({0, last // 2, last})
 
 
+def fault_instants(scenario: Scenario) -> tuple[list[float], list[str]] | None:
+    """Three instants around the run's first fault [s], with what each shows; None when nothing is faulty.
+
+    Just before it starts, in the middle of it, and just after it ends (or the
+    run's end, when it lasts to the end): what ``formation export --png``
+    draws for a run with faults, instead of the start, middle and end.
+    """
+    spans = [w for w in figure_windows(scenario) if w[1] > w[0]]  # faults and crashes; switches are instants
+    if not spans:
+        return None
+    start, end, label = min(spans)
+    kind, _, target = label.partition(": ")
+    what = {"robot down": f"robot {target} down"}.get(kind, f"{kind} {target}" if kind.startswith("link")
+                                                      else f"{kind} of robot {target}")
+    lasts = end >= scenario.duration
+    return ([max(0.0, start - FAULT_MARGIN_S), (start + end) / 2,
+             scenario.duration if lasts else min(end + FAULT_MARGIN_S, scenario.duration)],
+            [f"just before {what}", f"during {what}", f"the end, {what} still on" if lasts else f"just after {what}"])
+
+
 def draw_scene(mcap_path: str | os.PathLike[str], png: str | os.PathLike[str], *, observer: int = 1,
-               times_s: Sequence[float] | None = None, title: str | None = None) -> Path:
+               times_s: Sequence[float] | None = None, title: str | None = None,
+               captions: Sequence[str] | None = None) -> Path:
     """Draw an exported file's 3-D scene, seen from above (x, y), at a few instants side by side.
 
     Everything is read back with :func:`iter_messages`, so the picture shows
@@ -996,8 +1019,9 @@ def draw_scene(mcap_path: str | os.PathLike[str], png: str | os.PathLike[str], *
     desired centroid path, centroid and formation (``/desired``) and the links
     coloured by state (``/links``). ``times_s``: the instants [s] (the
     newest message at or before each is drawn); default: the start, the middle
-    of the desired centroid's motion, and the end. ``title``: the figure's
-    title (default: the file's name).
+    of the desired centroid's motion, and the end (:func:`fault_instants` picks
+    them around a fault). ``captions``: a line under each instant's time.
+    ``title``: the figure's title (default: the file's name).
     """
     import matplotlib
 
@@ -1109,7 +1133,8 @@ def draw_scene(mcap_path: str | os.PathLike[str], png: str | os.PathLike[str], *
         ax.set_xlim(lo[0], hi[0])
         ax.set_ylim(lo[1], hi[1])
         ax.set_aspect("equal")
-        ax.set_title(f"t = {times[idx] / 1e9:.4g} s")
+        caption = captions[picks.index(idx)] if captions is not None and picks.count(idx) == 1 else None
+        ax.set_title(f"t = {times[idx] / 1e9:.4g} s" + (f"\n{caption}" if caption else ""))
         ax.set_xlabel("x [m]")
         ax.grid(True, color="#45454a", lw=0.5)
         ax.set_axisbelow(True)

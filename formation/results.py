@@ -25,6 +25,7 @@ __all__ = [
     "KNOWN_OUTPUTS",
     "OutDirError",
     "figure_windows",
+    "partial_note",
     "prepare_out_dir",
     "read_json",
     "rebuild",
@@ -107,23 +108,36 @@ def write_scenario(out: Path, scenario: Scenario) -> None:
 
 
 def figure_windows(scenario: Scenario) -> list[tuple[float, float, str]]:
-    """The windows the figures shade: topology switches (instants), link and actuator faults."""
+    """The windows the figures shade, each ``"KIND: TARGET"``: topology switches (instants), link faults
+    (``"link drop: 1-2"``), actuator faults (``"actuator stuck: 3"``) and crashes (``"robot down: 3"``)."""
     end = scenario.duration
     out: list[tuple[float, float, str]] = [(sw.at, sw.at, "switch") for sw in scenario.schedule.switches]
     for f in scenario.schedule.faults:
-        out.append((f.start, min(f.end, end), f"link {f.kind}"))
+        out.append((f.start, min(f.end, end), f"link {f.kind}: {f.link[0]}-{f.link[1]}"))
     for f in scenario.actuator_faults:
-        out.append((f.start, min(f.end, end), f"actuator {f.kind}"))
+        out.append((f.start, min(f.end, end), f"actuator {f.kind}: {f.agent}"))
     for c in scenario.schedule.crashes:
-        out.append((c.at, min(c.restart, end), "robot down"))
+        out.append((c.at, min(c.restart, end), f"robot down: {c.agent}"))
     return out
 
 
-def draw_figures(trace: Trace, out: Path, scenario: Scenario | None, tolerance: float | None) -> list[Path]:
+def partial_note(summary: dict[str, Any], run_info: dict[str, Any] | None) -> str | None:
+    """What the figures of a run that did not complete say in their titles (None for a complete one)."""
+    partial = summary.get("partial")
+    if not isinstance(partial, dict):
+        return None
+    state = (run_info or {}).get("state")
+    how = "failed" if state == "failed" else "was interrupted"
+    return (f"the run {how} at step {partial.get('last_step')} of {partial.get('n_steps')}, "
+            f"t = {partial.get('t')} s: these figures end there")
+
+
+def draw_figures(trace: Trace, out: Path, scenario: Scenario | None, tolerance: float | None,
+                 note: str | None = None) -> list[Path]:
     from formation import figures
 
     windows = figure_windows(scenario) if scenario is not None else []
-    return figures.draw_all(trace, out, tolerance, windows=windows)
+    return figures.draw_all(trace, out, tolerance, windows=windows, note=note)
 
 
 def write_results(out: Path, scenario: Scenario, namespace: str, *, wall_time: float,
@@ -158,7 +172,7 @@ def write_results(out: Path, scenario: Scenario, namespace: str, *, wall_time: f
     write_json(out / "run.json", {**run_info, "recording": stats,
                                   "last_step": stats["last_step"], "completed": not partial})
     if draw:
-        draw_figures(trace, out, scenario, scenario.tolerance)
+        draw_figures(trace, out, scenario, scenario.tolerance, partial_note(summ, run_info))
     return summ, stats
 
 

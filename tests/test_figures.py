@@ -321,3 +321,80 @@ def test_the_results_module_names_every_figure_file() -> None:
     from formation.results import FIGURE_FILES
 
     assert tuple(FIGURE_FILES) == tuple(figures.FIGURES)
+
+
+# ------------------------------------------------------------ fault windows: fixed colours, targets, notes
+def png_title(path: Path) -> str:
+    """The Title of a PNG's tEXt chunks (what _save writes), without an image library."""
+    data, at = path.read_bytes(), 8
+    while at < len(data):
+        length, kind = int.from_bytes(data[at:at + 4], "big"), data[at + 4:at + 8]
+        body = data[at + 8:at + 8 + length]
+        if kind == b"tEXt" and body.startswith(b"Title\0"):
+            return body[6:].decode("latin-1")
+        at += 12 + length
+    raise AssertionError(f"{path}: no Title")
+
+
+def test_a_fault_kind_has_one_colour_in_every_run_and_the_legend_names_its_targets() -> None:
+    trace = make_trace(steps=50, dt=0.1)
+    one = [(1.0, 2.0, "link drop: 1-2"), (2.5, 3.0, "robot down: 3"), (3.5, 4.0, "link drop: 3-4")]
+    other = [(0.5, 1.0, "robot down: 2"), (1.0, 1.5, "link loss: 2-3"), (2.0, 4.0, "link drop: 1-4")]
+    colour = {}
+    for windows in (one, other):
+        ax = figures.build_error_norms(trace, windows=windows).axes[0]
+        for p in window_patches(ax):
+            kind = next(figures.window_kind(w[2])[0] for w in windows if w[0] == p.get_x())
+            assert colour.setdefault(kind, tuple(p.get_facecolor()[:3])) == tuple(p.get_facecolor()[:3]), kind
+    assert len(set(colour.values())) == len(colour) == 3
+    legend = legend_texts(figures.build_error_norms(trace, windows=one).axes[0])
+    assert legend[-2:] == ["link drop: 1-2, 3-4", "robot down: 3"], legend
+    labels = [t.get_text().strip() for t in figures.build_fig4_task_errors(trace, windows=one).axes[0].texts
+              if t.get_gid() == "window-label"]
+    assert labels == ["1-2", "3", "3-4"], labels
+
+
+def test_the_results_windows_name_their_link_or_robot(scenario_doc: Doc) -> None:
+    from formation.results import figure_windows
+
+    sc = parse(scenario_doc(faults=[{"link": [1, 2], "kind": "delay", "steps": 2, "start": 1.0, "end": 2.0}],
+                            crashes=[{"agent": 3, "at": 2.0, "restart": 3.0}],
+                            actuator_faults=[{"agent": 4, "kind": "stuck", "start": 0.5}]))
+    assert sorted(w[2] for w in figure_windows(sc)) == ["actuator stuck: 4", "link delay: 1-2", "robot down: 3"]
+
+
+def test_the_figures_of_an_interrupted_run_say_so_in_their_titles(tmp_path: Path) -> None:
+    from formation.results import partial_note
+
+    summary = {"partial": {"last_step": 300, "n_steps": 1200, "t": 15.0}}
+    note = partial_note(summary, {"state": "interrupted"})
+    assert note == "the run was interrupted at step 300 of 1200, t = 15.0 s: these figures end there"
+    assert partial_note({}, None) is None and "failed at step 300" in partial_note(summary, {"state": "failed"})
+    for path in figures.draw_all(make_trace(steps=20), tmp_path, 0.01, windows=WINDOWS[:2], note=note):
+        assert note in png_title(path), path
+    for path in figures.draw_all(make_trace(steps=20), tmp_path / "whole", 0.01):
+        assert "interrupted" not in png_title(path)
+
+
+@pytest.mark.filterwarnings("ignore::experiment.scenario.TopologyWarning")
+def test_export_png_draws_the_instants_around_the_first_fault(tmp_path: Path, scenario_doc: Doc,
+                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    from click.testing import CliRunner
+    from e2e_helpers import write_scenario
+
+    from formation import foxglove
+    from formation.cli import main
+
+    doc = scenario_doc(duration=5.0, faults=[{"link": [1, 2], "kind": "drop", "start": 2.0, "end": 3.0}],
+                       crashes=[{"agent": 3, "at": 4.0}])
+    scenario = write_scenario(tmp_path / "s.toml", doc)
+    assert CliRunner().invoke(main, ["sim", str(scenario), "--out", str(tmp_path / "s"), "--no-figures"]).exit_code == 0
+    drawn: dict[str, Any] = {}
+    monkeypatch.setattr(foxglove, "draw_scene", lambda path, png, **kw: drawn.update(kw) or Path(png))
+    r = CliRunner().invoke(main, ["export", str(tmp_path / "s"), "--png", str(tmp_path / "scene.png")])
+    assert r.exit_code == 0, r.output
+    assert drawn["times_s"] == [1.5, 2.5, 3.5], drawn
+    assert drawn["captions"] == ["just before link drop 1-2", "during link drop 1-2", "just after link drop 1-2"]
+    assert foxglove.fault_instants(parse(scenario_doc(crashes=[{"agent": 2, "at": 4.0}]))) == (
+        [3.5, 4.5, 5.0], ["just before robot 2 down", "during robot 2 down", "the end, robot 2 down still on"])
+    assert foxglove.fault_instants(parse(scenario_doc())) is None  # no fault: the start, middle and end

@@ -25,6 +25,7 @@ from e2e_helpers import (
     still_running,
     write_scenario,
 )
+from test_figures import png_title
 
 from bus.recording import read_recording
 from formation.sim import Trace
@@ -158,6 +159,10 @@ def test_a_killed_orchestrator_leaves_a_recording_that_plot_rebuilds(
     assert f"reached step {last} of 2400" in r.stdout and "cut short" in r.stdout, r.stdout
     assert Trace.load(out / "trace.npz").x.shape[0] == last + 1
     assert (out / "errors.png").is_file()
+    # the figures say the run did not complete, and where they end (also when drawn again)
+    assert f"the run was interrupted at step {last} of 2400" in png_title(out / "errors.png")
+    assert run_cli(["plot", out], timeout=60).returncode == 0
+    assert f"interrupted at step {last} of 2400" in png_title(out / "fig3_paths.png")
     run = json.loads((out / "run.json").read_text())
     assert run["state"] == "interrupted" and run["rebuilt"] is True
 
