@@ -147,7 +147,7 @@ def sim(scenario: str, out: Path, centralized: bool, no_figures: bool) -> None:
     _print_summary(summ, out, figures=not no_figures)
 
 
-def _print_summary(summ: dict, out: Path, figures: bool) -> None:
+def _print_summary(summ: dict, out: Path, figures: bool, foxglove: bool = False) -> None:
     f, s = summ["final"], summ["settling_time"]
 
     def fmt(v: float | None) -> str:
@@ -160,8 +160,9 @@ def _print_summary(summ: dict, out: Path, figures: bool) -> None:
                f"centroid {err(f['centroid_error'])}, formation {err(f['formation_error'])}")
     click.echo(f"settled below {summ['tolerance']:g} m: estimation {fmt(s['estimation'])}, "
                f"centroid {fmt(s['centroid'])}, formation {fmt(s['formation'])}")
-    what = "summary.json, trace.npz and figures" if figures else "summary.json and trace.npz"
-    click.echo(f"wrote {what} to {out} ({summ['wall_time']:.2f} s)")
+    what = ["summary.json", "trace.npz", *(["figures"] if figures else []),
+            *(["foxglove.mcap (open it in Foxglove)"] if foxglove else [])]
+    click.echo(f"wrote {', '.join(what[:-1])} and {what[-1]} to {out} ({summ['wall_time']:.2f} s)")
 
 
 @main.command()
@@ -266,10 +267,12 @@ def export(run_dir: Path, out: Path | None, png: Path | None) -> None:
               flag_value="127.0.0.1:8765",
               help="Serve a live Foxglove WebSocket view of the run (default 127.0.0.1:8765 when given alone).")
 @click.option("--no-figures", is_flag=True, help="Skip the PNG figures.")
+@click.option("--no-export", is_flag=True,
+              help="Skip DIR/foxglove.mcap (the run as Foxglove decodes it; `formation export DIR` writes it later).")
 @zenoh_options
 def run_cmd(scenario: str, out: Path, clock: str, robot: str | None, step_timeout: float,
             max_age: float | None, startup_timeout: float, links: str, restart: str, max_restarts: int,
-            spawn: str, log_file: str | None, foxglove: str | None, no_figures: bool,
+            spawn: str, log_file: str | None, foxglove: str | None, no_figures: bool, no_export: bool,
             **net_kwargs: object) -> None:
     """Run SCENARIO as a distributed system: a world process and one process per robot over Zenoh."""
     from bus.node import tee_stderr
@@ -282,7 +285,7 @@ def run_cmd(scenario: str, out: Path, clock: str, robot: str | None, step_timeou
     _load(scenario, robot)  # report scenario errors and topology warnings before spawning anything
     opts = RunOptions(clock=clock, robot=robot, step_timeout=step_timeout, startup_timeout=startup_timeout,
                       max_age=max_age, figures=not no_figures, links=links, restart=restart,
-                      max_restarts=max_restarts, spawn=spawn, foxglove=_host_port(foxglove))
+                      max_restarts=max_restarts, spawn=spawn, foxglove=_host_port(foxglove), export=not no_export)
     bar = Progress(f"run ({clock} clock)")
 
     def progress(done: int, total: int) -> None:
@@ -306,7 +309,8 @@ def run_cmd(scenario: str, out: Path, clock: str, robot: str | None, step_timeou
         click.echo(f"interrupted: every process stopped, recording closed{what}", err=True)
         sys.exit(130 if isinstance(exc, KeyboardInterrupt) else exc.code)
     bar.close()
-    _print_summary(orch.outcome.summary, out, figures=not no_figures)
+    _print_summary(orch.outcome.summary, out, figures=not no_figures,
+                   foxglove=(out / "foxglove.mcap").is_file() and not no_export)
 
 
 @main.command()

@@ -103,6 +103,7 @@ class RunOptions:
     max_restarts: int = 3
     spawn: Literal["local", "none"] = "local"
     foxglove: tuple[str, int] | None = None  # (host, port) of the live Foxglove WebSocket view
+    export: bool = True  # write DIR/foxglove.mcap with the results (what Foxglove decodes)
 
 
 @dataclass
@@ -383,7 +384,24 @@ class Orchestrator:
             summ, _ = results.write_results(self.out, self.desk.scenario, self.ns, wall_time=wall,
                                             run_info=info, draw=self.opts.figures)
         self.outcome = Outcome("completed", summ, self.sc.n_steps)
+        self._export()  # after the session: processes on other hosts need not wait for it
         return summ
+
+    def _export(self) -> None:
+        """``DIR/foxglove.mcap``: the run as Foxglove decodes it, to open as it is. A failure only warns:
+        the results are written (``formation export DIR`` tries again)."""
+        if not self.opts.export:
+            return
+        try:
+            from formation.foxglove import export
+
+            export(self.out)
+        except KeyboardInterrupt:
+            print(f"orchestrator: foxglove.mcap not written (interrupted); `formation export {self.out}` "
+                  "writes it", file=sys.stderr, flush=True)
+        except Exception as exc:  # noqa: BLE001 - never fail a run whose results are written
+            print(f"orchestrator: warning: foxglove.mcap not written: {type(exc).__name__}: {exc}",
+                  file=sys.stderr, flush=True)
 
     def _salvage(self, state: Literal["interrupted", "failed"], wall: float, exc: BaseException) -> Outcome:
         """After a failure or an interrupt: results from what the recording holds, up to where the run got."""
@@ -403,6 +421,7 @@ class Orchestrator:
             results.write_json(self.out / "run.json", info)
             return Outcome(state, None, self.last_step, error,
                            f"rebuilding them failed: {type(why).__name__}: {why}")
+        self._export()
         return Outcome(state, summ, stats["last_step"], error)
 
     def _run_processes(self, stack: contextlib.ExitStack) -> dict[str, Any]:

@@ -180,8 +180,8 @@ def run_cli(args: Sequence[str], *, timeout: float = 60.0, cwd: Path | None = No
 def run_args(scenario: Path | str, out: Path, *, clock: str = "sim", robot: str | None = "point",
              namespace: str | None = None, listen: str | None = None,
              connect: Iterable[str] = (), extra: Iterable[str] = ()) -> list[str]:
-    """Arguments of ``formation run`` (figures off)."""
-    args = ["run", str(scenario), "--out", str(out), "--clock", clock, "--no-figures"]
+    """Arguments of ``formation run`` (figures and foxglove.mcap off: tests that want them say so)."""
+    args = ["run", str(scenario), "--out", str(out), "--clock", clock, "--no-figures", "--no-export"]
     if robot is not None:
         args += ["--robot", robot]
     if namespace is not None:

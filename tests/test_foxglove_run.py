@@ -58,8 +58,7 @@ def test_a_running_team_streams_to_a_foxglove_client_and_exports_afterwards(tmp_
     run = json.loads((out / "run.json").read_text())
     assert run["foxglove"] == f"ws://127.0.0.1:{port}"
 
-    r = run_cli(["export", out], timeout=60)
-    assert r.returncode == 0 and "every one decoded with its schema" in r.stdout, (r.stdout, r.stderr)
+    # the run wrote foxglove.mcap itself: a run directory opens in Foxglove as it is
     counts = fx.check(out / "foxglove.mcap")
     assert counts["/world/robots"] == 161 and counts["/robots/4/estimate"] == 161, counts
 
@@ -74,12 +73,12 @@ def test_an_exported_unicycle_run_shows_every_true_heading(tmp_path: Path) -> No
     r = run_cli(["run", scenario, "--out", out, "--clock", "sim", "--no-figures", "--namespace",
                  f"h{uuid.uuid4().hex[:8]}"], timeout=90)
     assert r.returncode == 0, r.stderr
+    assert "foxglove.mcap (open it in Foxglove)" in r.stdout, r.stdout
     truth = {}
     for m in read_recording(out / "recording.mcap"):
         if m.key.endswith("/world/truth"):
             msg = wire.decode(m.payload, kind="truth")
             truth[round(msg["t"] * 1e9)] = wire.truth_arrays(msg)[1].copy()
-    assert run_cli(["export", out], timeout=60).returncode == 0
     scenes = [(t, msg) for topic, t, msg in fx.iter_messages(out / "foxglove.mcap") if topic == fx.ROBOTS_TOPIC]
     assert len(scenes) == 61
     turned = 0

@@ -54,7 +54,7 @@ def start_run(launch: Callable[..., FormationProcess], tmp_path: Path, *, durati
               extra: list[str] = (), **overrides: object) -> tuple[FormationProcess, Path, Path]:
     scenario = write_scenario(tmp_path / "s.toml", scenario_doc(duration=duration, **overrides))
     out = tmp_path / "run"
-    proc = launch(["run", scenario, "--out", out, "--clock", clock, "--no-figures", "--namespace",
+    proc = launch(["run", scenario, "--out", out, "--clock", clock, "--no-figures", "--no-export", "--namespace",
                    unique_ns(clock), *extra])
     # The run is reachable once run.json names its endpoint and its orchestrator answers.
     wait_until(lambda: json.loads((out / "run.json").read_text()).get("endpoint")
@@ -130,7 +130,8 @@ def test_scheduled_crashes_with_warm_and_cold_restarts_equal_the_simulator(tmp_p
     doc["initial"]["estimates"] = estimates
     scenario = write_scenario(tmp_path / "s.toml", doc)
     out = tmp_path / "run"
-    r = run_cli(["run", scenario, "--out", out, "--clock", "sim", "--no-figures", "--namespace", unique_ns("c")],
+    r = run_cli(["run", scenario, "--out", out, "--clock", "sim", "--no-figures", "--no-export", "--namespace",
+                 unique_ns("c")],
                 timeout=150)
     assert r.returncode == 0, r.stderr
     got, ref = Trace.load(out / "trace.npz"), simulate(load(scenario))

@@ -88,7 +88,7 @@ robot = "point"
 
 
 def formation_run(scenario: str, out: Path, *args: str, timeout: float = 240) -> subprocess.CompletedProcess:
-    cmd = [sys.executable, "-m", "formation", "run", scenario, "--out", str(out), "--no-figures",
+    cmd = [sys.executable, "-m", "formation", "run", scenario, "--out", str(out), "--no-figures", "--no-export",
            "--namespace", f"t{uuid.uuid4().hex[:8]}", *args]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, start_new_session=True)
     assert proc.returncode == 0, f"formation run failed ({proc.returncode}):\n{proc.stderr[-3000:]}"
@@ -198,7 +198,7 @@ def test_status_lists_exactly_the_neighbour_keys_before_and_after_a_switch(tmp_p
     ns = f"t{uuid.uuid4().hex[:8]}"
     port = free_tcp_port()
     cmd = [sys.executable, "-m", "formation", "run", spec, "--out", str(tmp_path / "run"), "--no-figures",
-           "--clock", "real", "--namespace", ns, "--listen", local_endpoint(port)]
+           "--no-export", "--clock", "real", "--namespace", ns, "--listen", local_endpoint(port)]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
     ring = {1: [2, 4], 2: [1, 3], 3: [2, 4], 4: [1, 3]}

@@ -67,6 +67,7 @@ def test_point_robots_off_the_plane_run_in_lockstep_and_equal_the_simulator(tmp_
     np.testing.assert_allclose(got.x, ref.x, rtol=0, atol=1e-9)
     np.testing.assert_allclose(got.xhat, ref.xhat, rtol=0, atol=1e-9)
     assert json.loads((out / "run.json").read_text())["robot"] == "point"
+    assert not (out / "foxglove.mcap").exists()  # --no-export
 
 
 @pytest.mark.timeout(120)
@@ -79,6 +80,9 @@ def test_point_robots_in_3d_run_in_real_time(tmp_path: Path) -> None:
     assert trace.x.shape == (61, 4, 3) and np.isfinite(trace.x).all()
     assert trace.formation_error[-1] < 0.5 * trace.formation_error[0]
     assert (out / "fig3_paths.png").is_file()
+    from formation.foxglove import check
+
+    assert check(out / "foxglove.mcap")["/world/robots"] == 61  # written by the run, every message decodes
 
 
 @pytest.mark.timeout(60)
