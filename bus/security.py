@@ -264,7 +264,8 @@ def acl(identity: str, namespace: str, receivers: Mapping[int, frozenset[int]]) 
               (("query",), [keys.run_key(ns), keys.scenario_key(ns)]),
               (("declare_subscriber",), [keys.schedule_key(ns), keys.control_key(ns)]))
         allow(PANEL, watch, (("query",), [keys.panel_key(ns), keys.orchestrator_status_key(ns),
-                                          keys.scenario_key(ns)]))
+                                          keys.scenario_key(ns)]),
+              (("declare_subscriber",), [keys.control_key(ns)]))  # the live panel sees the run's stop
         allow(OBSERVER, watch, (("declare_subscriber",), [everything]),
               (("query",), [keys.orchestrator_status_key(ns), keys.scenario_key(ns)]))
     elif identity in (PANEL, OBSERVER):

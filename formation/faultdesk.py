@@ -41,7 +41,7 @@ from typing import Any
 from experiment.scenario import FAULT_TABLES, Scenario, ScenarioError
 from topology.schedule import first_step, undirected
 
-__all__ = ["MAX_LIVE_DELAY_STEPS", "PANEL_OPS", "Applied", "Event", "FaultDesk", "Refused"]
+__all__ = ["MAX_LIVE_DELAY_STEPS", "PANEL_OPS", "Applied", "Event", "FaultDesk", "Refused", "phase"]
 
 #: The requests a panel, a script or chaos may send (``crashed`` is the supervisor's own).
 PANEL_OPS = frozenset({"drop", "restore", "loss", "delay", "partition", "isolate", "heal", "kill", "restart",
@@ -408,6 +408,12 @@ class FaultDesk:
                               f"to changes (t = {t:g} s, step {step})")
             events.append(self._apply(table, entry, first_step(start, self.base.dt), start, source))
         return events
+
+
+def phase(table: str, entry: dict[str, Any], t: float) -> str:
+    """Where an entry of ``table`` stands at run time ``t`` [s]: ``"in force"``, ``"scheduled"`` or ``"ended"``."""
+    start, end = _times(table, entry)
+    return "scheduled" if t < start else "in force" if t < end else "ended"
 
 
 def _times(table: str, entry: dict[str, Any]) -> tuple[float, float]:

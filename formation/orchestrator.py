@@ -313,6 +313,7 @@ class Orchestrator:
             if not missing:
                 return
             self.check_children()
+            self._serve_status()  # a panel watching the start-up sees it (requests wait for the run)
             if time.monotonic() > deadline:
                 tls = ("; in a secure run a process whose TLS handshake fails (a certificate of another CA, "
                        "a tcp/ endpoint) is retried silently and never comes alive: check its certificate"
@@ -497,8 +498,9 @@ class Orchestrator:
             ending = sys.exc_info()[1]
             if ending is not None:
                 self._salvage_status(session)
-            for query in self._status_waiting:
-                query.drop()
+            while (query := self.status_q.try_recv()) is not None:  # what it has: a panel waiting is answered,
+                self._status_waiting.append(query)  # not left to time out while the run ends
+            self._answer_status()
             try:  # the reason says how it ended (a panel shows it)
                 self.pub_ctl.put(wire.encode_control("stop", reason=_end_reason(ending)))
             except zenoh.ZError:
@@ -599,6 +601,10 @@ class Orchestrator:
     def _serve_panel(self) -> None:
         """Panel requests, then status queries; nothing here waits (a robot slow to answer its status
         would hold the loop, the permits and every request behind it)."""
+        self._serve_requests()
+        self._serve_status()
+
+    def _serve_requests(self) -> None:
         while (query := self.panel_q.try_recv()) is not None:
             try:
                 msg = wire.decode(query.payload.to_bytes() if query.payload is not None else b"", kind="request")
@@ -609,15 +615,26 @@ class Orchestrator:
                 reply = wire.encode_reply(False, reason=f"bad request: {exc}")
             query.reply(keys.panel_key(self.ns), reply)
             query.drop()
+
+    def _serve_status(self) -> None:
         while (query := self.status_q.try_recv()) is not None:
             self._status_waiting.append(query)
         if self._status_waiting and (time.monotonic() - self._status_at <= STATUS_FRESH_S
                                      or self._poll_robot_status()):
-            payload = wire.encode_reply(True, step=max(self.last_step, 0), data=self.status_doc())
-            for query in self._status_waiting:
+            self._answer_status()
+
+    def _answer_status(self) -> None:
+        """Answer every parked status query with the status document as it is now."""
+        if not self._status_waiting:
+            return
+        payload = wire.encode_reply(True, step=max(self.last_step, 0), data=self.status_doc())
+        for query in self._status_waiting:
+            try:
                 query.reply(keys.orchestrator_status_key(self.ns), payload)
-                query.drop()
-            self._status_waiting.clear()
+            except zenoh.ZError:  # its asker gave up
+                pass
+            query.drop()
+        self._status_waiting.clear()
 
     def _poll_robot_status(self) -> bool:
         """One round of the robots' status, without waiting: start it, or take what has come; True once done."""

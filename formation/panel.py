@@ -40,7 +40,15 @@ import click
 from bus import security, wire
 from bus.net import NetOptions, zenoh_options
 from experiment.scenario import ScenarioError, check_fault_tables
-from formation.panel_client import REQUEST_TIMEOUT_S, PanelClient, PanelError, connect, parse_groups
+from formation.panel_client import (
+    REQUEST_TIMEOUT_S,
+    PanelClient,
+    PanelError,
+    connect,
+    fault_lines,
+    parse_groups,
+    rejections,
+)
 
 __all__ = ["CHAOS_KINDS", "chaos_schedule", "cli", "format_status"]
 
@@ -497,28 +505,26 @@ def chaos_cmd(ctx: click.Context, seed: int, interval: float, kinds: str, durati
 
 
 def format_status(doc: dict[str, Any]) -> list[str]:
-    """The status document as a few lines of text: robots, links, faults."""
+    """The status document as a few lines of text: robots, links, the faults in force and scheduled."""
     lines = [f"step {doc['step']} of {doc['n_steps']} (t = {doc['t']:g} s, {doc['clock']} clock, "
              f"schedule version {doc['version']})", "",
              f"{'robot':>5} {'state':<6} {'step':>6} {'neighbours':<12} {'recv':>7} {'miss':>5} {'stale':>5} "
-             f"{'lost':>5} {'down':>5} {'rej':>4} {'p50 ms':>7} {'p99 ms':>7} {'error m':>8}"]
+             f"{'lost':>5} {'down':>5} {'ahead':>5} {'invalid':>7} {'p50 ms':>7} {'p99 ms':>7} {'error m':>8}"]
     for rid, r in doc["robots"].items():
         c = r.get("counters", {})
         lat = r.get("latency_us") or {}
         state = "down" if r["down"] else ("up" if r.get("alive") else "gone")
         err = r.get("error")
+        ahead, invalid = rejections(c) if c else ("-", "-")
         lines.append(
             f"{rid:>5} {state:<6} {r.get('last_step', '-')!s:>6} "
             f"{','.join(map(str, r.get('neighbours', []))):<12} {c.get('received', '-')!s:>7} "
             f"{c.get('missing', '-')!s:>5} {c.get('stale', '-')!s:>5} {c.get('lost', '-')!s:>5} "
-            f"{c.get('down', '-')!s:>5} {sum(c.get('rejected', {}).values()) if c else '-'!s:>4} "
+            f"{c.get('down', '-')!s:>5} {ahead!s:>5} {invalid!s:>7} "
             f"{lat.get('p50', 0) / 1e3 if lat else 0:>7.2f} {lat.get('p99', 0) / 1e3 if lat else 0:>7.2f} "
             f"{'-' if err is None else f'{err:.4f}':>8}")
     lines += ["", "links: " + ", ".join(f"{link['a']}-{link['b']} {link['state']}" for link in doc["links"])]
-    live = [f for f in doc["faults"] if f["source"] != "scenario"]
-    lines.append(f"faults: {len(doc['faults'])} in the schedule, {len(live)} from panels, scripts, chaos "
-                 "or the supervisor")
-    return lines
+    return lines + fault_lines(doc)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -12,7 +12,7 @@ import json
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -22,9 +22,11 @@ import zenoh
 from bus import keys, security, wire
 from bus.liveliness import TokenWatch
 from bus.net import NetOptions, closing, open_session
-from bus.node import NodeError, node_access
+from bus.node import CONTROL_MAX_BYTES, NodeError, node_access
+from formation.faultdesk import phase
 
-__all__ = ["REQUEST_TIMEOUT_S", "PanelClient", "PanelError", "connect", "find_run", "parse_groups"]
+__all__ = ["REQUEST_TIMEOUT_S", "PanelClient", "PanelError", "RunEnd", "connect", "describe_fault", "fault_lines",
+           "find_run", "parse_groups", "rejections"]
 
 
 #: How long a one-shot command waits for the orchestrator to answer [s].
@@ -35,12 +37,77 @@ class PanelError(Exception):
     """An expected failure of the panel (no run, refused request): one line."""
 
 
+@dataclass(frozen=True)
+class RunEnd:
+    """How a watched run ended: the orchestrator's ``stop`` reason (``completed``, ``interrupted``,
+    ``failed: ...``; None if it was not seen), and whether its orchestrator has left since."""
+
+    reason: str | None
+    gone: bool
+
+    def describe(self, run_dir: Path | None = None, n_steps: int | None = None, last_step: int | None = None
+                 ) -> str:
+        """``the run completed at step 1200 of 1200``, ``the run was interrupted at step 566 of 1200``, ...
+
+        Once the orchestrator has left, ``run_dir``'s run.json (when known) gives the final state and step.
+        """
+        reason, step = self.reason, last_step
+        if self.gone and run_dir is not None:
+            try:
+                info = json.loads((run_dir / "run.json").read_text())
+                reason = reason or info.get("state")
+                step = info.get("last_step", step)
+            except (OSError, ValueError):
+                pass
+        if reason == "completed" and n_steps is not None:
+            step = n_steps
+        how = ("completed" if reason == "completed" else "was interrupted" if reason == "interrupted"
+               else f"failed ({reason.removeprefix('failed: ')})" if reason and reason.startswith("failed")
+               else "ended (its orchestrator left without a word)" if reason is None else f"ended ({reason})")
+        where = f" at step {step} of {n_steps}" if step is not None and n_steps is not None else ""
+        return f"the run {how}{where}"
+
+
 class PanelClient:
     """Requests to a run's orchestrator over its ``<ns>/panel`` queryable."""
 
     def __init__(self, session: zenoh.Session, namespace: str, timeout: float = REQUEST_TIMEOUT_S,
-                 identity: str = security.PANEL) -> None:
+                 identity: str = security.PANEL, run_dir: Path | None = None) -> None:
         self.session, self.ns, self.timeout, self.identity = session, namespace, timeout, identity
+        self.run_dir = run_dir  # the run's directory when known (its run.json says how it ended)
+        self._control: Any = None  # watch_run(): the orchestrator's control messages, and its alive token
+        self._alive: TokenWatch | None = None
+        self._stop_reason: str | None = None
+
+    def watch_run(self) -> None:
+        """Start noticing the run's end (:meth:`run_end`): the orchestrator's ``stop``, its alive token."""
+        if self._control is None:
+            self._control = self.session.declare_subscriber(keys.control_key(self.ns),
+                                                            zenoh.handlers.RingChannel(8))
+            self._alive = TokenWatch(self.session, keys.token_key(self.ns, "alive", keys.ORCHESTRATOR_ROLE))
+
+    def run_end(self) -> RunEnd | None:
+        """None while the run goes on (after :meth:`watch_run`); else how it ended."""
+        if self._control is None or self._alive is None:
+            return None
+        while (sample := self._control.handler.try_recv()) is not None:
+            try:
+                msg = wire.decode(sample.payload.to_bytes(), kind="control", max_bytes=CONTROL_MAX_BYTES)
+            except wire.MessageError:
+                continue
+            if msg["cmd"] == "stop":
+                self._stop_reason = str(msg.get("reason") or "stopped")
+        gone = bool(self._alive.left)
+        return RunEnd(self._stop_reason, gone) if self._stop_reason is not None or gone else None
+
+    def close(self) -> None:
+        """Undeclare what :meth:`watch_run` declared (before the session closes)."""
+        if self._control is not None:
+            self._control.undeclare()
+            self._control = None
+        if self._alive is not None:
+            self._alive.close()
+            self._alive = None
 
     def request(self, op: str, **args: Any) -> dict[str, Any]:
         """The orchestrator's decoded reply (``ok``, ``reason``, ``step``, ``data``).
@@ -55,20 +122,22 @@ class PanelClient:
                              "access-control list denies it every request); use the panel identity")
         return self._ask(keys.panel_key(self.ns), "answer", wire.encode_request(op, **args))
 
-    def status(self) -> dict[str, Any]:
+    def status(self, timeout: float | None = None) -> dict[str, Any]:
         """The orchestrator's status document, from its read-only ``<ns>/status`` queryable."""
-        return self._ask(keys.orchestrator_status_key(self.ns), "status")["data"]
+        return self._ask(keys.orchestrator_status_key(self.ns), "status", timeout=timeout)["data"]
 
-    def _ask(self, key: str, what: str, payload: bytes | None = None) -> dict[str, Any]:
+    def _ask(self, key: str, what: str, payload: bytes | None = None, timeout: float | None = None
+             ) -> dict[str, Any]:
         """The orchestrator's decoded reply on ``key``; one-line errors name ``what`` was asked."""
-        for reply in self.session.get(key, payload=payload, timeout=self.timeout):
+        timeout = self.timeout if timeout is None else timeout
+        for reply in self.session.get(key, payload=payload, timeout=timeout):
             if reply.ok is None:
                 continue
             try:
                 return wire.decode(reply.ok.payload.to_bytes(), kind="reply")
             except wire.MessageError as exc:
                 raise PanelError(f"the orchestrator's {what} is not a reply: {exc}") from exc
-        raise PanelError(f"no answer from the orchestrator on {key} within {self.timeout:g} s "
+        raise PanelError(f"no answer from the orchestrator on {key} within {timeout:g} s "
                          "(is the run still going?)")
 
     def wait_step(self, step: int, timeout: float, poll: float = 0.1) -> int:
@@ -150,7 +219,12 @@ def connect(net: NetOptions, run_dir: Path | None = None, timeout: float = REQUE
                                  f"{', '.join(target.connect)} within {timeout:g} s{tls}")
         finally:
             watch.close()
-        yield PanelClient(session, target.namespace, timeout, identity)
+        client = PanelClient(session, target.namespace, timeout, identity,
+                             run_dir=None if net.connect else (run_dir or find_run()))
+        try:
+            yield client
+        finally:
+            client.close()
 
 
 def parse_groups(groups: tuple[str, ...]) -> list[list[int]]:
@@ -162,3 +236,48 @@ def parse_groups(groups: tuple[str, ...]) -> list[list[int]]:
         except ValueError as exc:
             raise click.BadParameter(f"{text!r} is not a comma-separated list of robot ids") from exc
     return out
+
+
+def rejections(counters: dict[str, Any]) -> tuple[int, int]:
+    """A robot's rejected messages as ``(ahead, invalid)``.
+
+    ``ahead``: refused because their step was more than ``wire.MAX_STEP_AHEAD``
+    past the robot's own (``step_ahead``, ``pose_step_ahead``, ...): the robot
+    fell behind its world or its neighbours, as on a machine short of CPU.
+    ``invalid``: refused for what they hold (malformed, forged, out of order,
+    too large), by reason in ``status --json``.
+    """
+    rejected = counters.get("rejected", {}) or {}
+    ahead = sum(n for reason, n in rejected.items() if reason.endswith("step_ahead"))
+    return ahead, sum(rejected.values()) - ahead
+
+
+def fault_lines(doc: dict[str, Any], width: int | None = None) -> list[str]:
+    """The faults pane: a count line, then every fault in force and every one scheduled, each one line."""
+    t = doc["t"]
+    by_phase: dict[str, list[dict[str, Any]]] = {"in force": [], "scheduled": [], "ended": []}
+    for f in doc["faults"]:
+        by_phase[phase(f["table"], f["entry"], t)].append(f)
+    counts = ", ".join(f"{len(v)} {k}" for k, v in by_phase.items() if v) or "none"
+    lines = [f"faults: {counts} (schedule v{doc['version']})"]
+    for name in ("in force", "scheduled"):
+        for f in by_phase[name]:
+            note = f["source"] if name == "in force" else f"{f['source']}, scheduled"
+            lines.append(f" #{f['id']} {describe_fault(f['table'], f['entry'])} ({note})")
+    if width is None:
+        return lines
+    return [line if len(line) <= width else line[:max(width - 1, 1)] + "…" for line in lines]
+
+
+def describe_fault(table: str, entry: dict[str, Any]) -> str:
+    """``drop 1-2 from 4.95 s``, ``crash 3 17-24.35 s``, ``loss 2-3 p=0.4 60-70 s``."""
+    if "link" in entry:
+        extra = f" p={entry['p']:g}" if "p" in entry else f" {entry['steps']} steps" if "steps" in entry else ""
+        what = f"{entry['kind']} {entry['link'][0]}-{entry['link'][1]}{extra}"
+    elif table == "crashes":
+        what = f"crash {entry['agent']}"
+    else:
+        what = f"{entry['kind']} {entry['agent']}"
+    start = entry.get("start", entry.get("at"))
+    end = entry.get("end", entry.get("restart"))
+    return f"{what} {start:.4g}-{end:.4g} s" if end is not None else f"{what} from {start:.4g} s"

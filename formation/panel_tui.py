@@ -2,41 +2,73 @@
 
 Floor 5 (the application). It shows, refreshed twice a second from the
 orchestrator's status: per robot whether it is up or down, its step,
-neighbours, counters (received, missing, stale, lost, down, rejected), the
-latency p50/p99 of the estimates it receives and its own estimation error
-against the world's truth; the link matrix coloured by state; and a log of
-every request and its answer. Faults are injected from the command line at
-the bottom (the one-shot commands' syntax: ``drop 1 2``, ``partition 1,2
-3,4,5``, ``kill 3``, ``restart 3 --cold``, ...) or by keys on the robot the
-table's cursor is on. Like the one-shot commands, it talks only to the
-orchestrator.
+neighbours, counters (received, missing, stale, lost, down, rejected: too far
+ahead or invalid), the latency p50/p99 of the estimates it receives and its
+own estimation error against the world's truth; the link matrix coloured by
+state; the faults in force and scheduled; and a log of every request and its
+answer. Faults are injected from the command line at the bottom (the
+one-shot commands' syntax: ``drop 1 2``, ``partition 1,2 3,4,5``, ``kill 3``,
+``restart 3 --cold``, ...) or by keys on the robot the table's cursor is on.
+Like the one-shot commands, it talks only to the orchestrator.
+
+Nothing that waits for the network runs on the UI's event loop: one thread
+polls the status (one query in flight at a time, never a pile of them), one
+thread sends the requests in the order they were made, each shown as pending
+until it is answered; both hand their results to the UI as messages. When the
+run ends (the orchestrator's ``stop``, then its alive token going) the header
+says so and how, and polling stops. The layout follows the terminal: from 80
+columns the robot table drops its least needed columns (and says which)
+rather than cut them, and below 120 columns the matrix and the faults go under
+the table.
 """
 
 from __future__ import annotations
 
+import queue
 import shlex
+import threading
+import time
 from typing import Any
 
 from rich.text import Text
-from textual import work
+from textual import events
 from textual.app import App, ComposeResult
 from textual.binding import Binding
 from textual.containers import Horizontal, Vertical
+from textual.message import Message
 from textual.widgets import DataTable, Footer, Header, Input, RichLog, Static
 
-from formation.panel_client import PanelClient, PanelError, parse_groups
+from formation.panel_client import PanelClient, PanelError, RunEnd, fault_lines, parse_groups, rejections
 
 __all__ = ["PanelApp", "parse_command", "run_tui"]
 
 #: Seconds between two status refreshes.
 REFRESH_S = 0.5
+#: The longest a status query waits for the orchestrator [s]; longer, the header says how long it has been silent.
+STATUS_TIMEOUT_S = 3.0
+#: The orchestrator is said to be silent once it has not answered for this long [s] (a run that ends
+#: stops answering a moment before its stop arrives: that is not silence).
+SILENT_AFTER_S = 3.0
+#: Below this many columns the matrix and the faults go under the robot table.
+WIDE_MIN_COLUMNS = 120
 
 USAGE = ("drop A B | restore A B | loss A B P | delay A B STEPS | partition 1,2 3,4 | isolate I | heal | "
          "kill I | restart I [--cold] | stuck I | bias I BX BY.. | release I")
+#: The command line's placeholder, the longest that fits.
+PLACEHOLDERS = (USAGE,
+                "drop A B | loss A B P | delay A B N | partition 1,2 3,4 | isolate I | kill I | restart I | "
+                "stuck I | bias I BX BY | release I | heal | help",
+                "a command: drop 1 2, kill 3, heal, ... (help lists them)",
+                "a command (help)")
 
 # Link states as the matrix shows them: (character, style).
 _CELL = {"up": ("●", "green"), "dropped": ("✕", "bold red"), "lossy": ("◐", "yellow"),
          "delayed": ("◔", "cyan"), "absent": ("·", "grey42"), "down": ("○", "grey50")}
+
+#: The robot table's columns: (header, priority); the lowest priorities go first when the table is too wide.
+COLUMNS = (("robot", 99), ("state", 98), ("step", 97), ("nbrs", 80), ("recv", 85), ("miss", 70),
+           ("stale", 60), ("lost", 40), ("down", 65), ("ahead", 45), ("invalid", 55), ("p50 ms", 30),
+           ("p99 ms", 90), ("err m", 95))
 
 
 def parse_command(text: str) -> tuple[str, dict[str, Any], str]:
@@ -104,8 +136,11 @@ def parse_command(text: str) -> tuple[str, dict[str, Any], str]:
     raise ValueError(f"unknown command {op!r}; {USAGE}")
 
 
-def link_matrix(doc: dict[str, Any]) -> Text:
-    """The links of the status document as a coloured N x N matrix (rows and columns are robots)."""
+def link_matrix(doc: dict[str, Any], narrow: bool = False) -> Text:
+    """The links of the status document as a coloured N x N matrix (rows and columns are robots).
+
+    Its legend takes two short lines, three when ``narrow`` (beside the faults under the table).
+    """
     n = len(doc["robots"])
     state = {}
     for link in doc["links"]:
@@ -121,30 +156,108 @@ def link_matrix(doc: dict[str, Any]) -> Text:
             char, style = ("─", "grey30") if i == j else _CELL[state.get((i, j), "absent")]
             out.append(f"{char:>3}", style=style)
         out.append("\n")
-    out.append("  ● up  ✕ dropped  ◐ lossy  ◔ delayed  ○ robot down  · no link", style="grey62")
+    legend = ("● up  ✕ dropped\n◐ lossy  ◔ delayed\n○ down  · no link" if narrow
+              else "● up  ✕ dropped  ◐ lossy\n◔ delayed  ○ robot down  · no link")
+    out.append(legend, style="grey62")  # short lines: the legend never wraps
     return out
+
+
+def robot_cells(doc: dict[str, Any]) -> list[tuple[str, dict[str, str | Text]]]:
+    """Every robot's cells of the table, by column header."""
+    rows = []
+    for rid, r in doc["robots"].items():
+        c = r.get("counters", {})
+        lat = r.get("latency_us") or {}
+        ahead, invalid = rejections(c) if c else ("-", "-")
+        err = r.get("error")
+        rows.append((rid, {
+            "robot": rid,
+            "state": Text("down", style="bold red") if r["down"] else (
+                Text("up", style="green") if r.get("alive") else Text("gone", style="yellow")),
+            "step": str(r.get("last_step", "-")), "nbrs": ",".join(map(str, r.get("neighbours", []))),
+            "recv": str(c.get("received", "-")), "miss": str(c.get("missing", "-")),
+            "stale": str(c.get("stale", "-")), "lost": str(c.get("lost", "-")), "down": str(c.get("down", "-")),
+            "ahead": str(ahead), "invalid": str(invalid),
+            "p50 ms": f"{lat['p50'] / 1e3:.2f}" if lat else "-", "p99 ms": f"{lat['p99'] / 1e3:.2f}" if lat else "-",
+            "err m": "-" if err is None else f"{err:.4f}"}))
+    return rows
+
+
+def fitting_columns(rows: list[tuple[str, dict[str, Any]]], width: int, padding: int = 1) -> list[str]:
+    """The columns (in table order) that fit ``width`` cells, dropping the least needed first."""
+    need = {h: max([len(h), *(len(str(cells[h])) for _, cells in rows)]) + 2 * padding for h, _ in COLUMNS}
+    chosen: set[str] = set()
+    used = 0
+    for header, _ in sorted(COLUMNS, key=lambda c: -c[1]):
+        if used + need[header] <= width:
+            chosen.add(header)
+            used += need[header]
+    return [h for h, _ in COLUMNS if h in chosen]
+
+
+class StatusArrived(Message):
+    """The status thread's newest status document."""
+
+    def __init__(self, doc: dict[str, Any]) -> None:
+        super().__init__()
+        self.doc = doc
+
+
+class Silent(Message):
+    """The orchestrator did not answer a status query (``since``: the monotonic time of its last answer)."""
+
+    def __init__(self, since: float, error: str) -> None:
+        super().__init__()
+        self.since, self.error = since, error
+
+
+class RunEnded(Message):
+    """The run has ended (the orchestrator's stop), or its orchestrator has left (``end.gone``)."""
+
+    def __init__(self, end: RunEnd) -> None:
+        super().__init__()
+        self.end = end
+
+
+class Answered(Message):
+    """The request thread's answer to one request."""
+
+    def __init__(self, label: str, text: str) -> None:
+        super().__init__()
+        self.label, self.text = label, text
 
 
 class PanelApp(App[None]):
     """The live panel of one run (see the module docstring)."""
 
     TITLE = "formation panel"
+    ENABLE_COMMAND_PALETTE = False  # its footer key would cover the panel's own at 80 columns
     CSS = """
-    #top { height: 1fr; }
-    #robots { width: 2fr; }
-    #side { width: 38; }
-    #matrix { height: auto; padding: 0 1; }
+    #columns { height: 1fr; }
+    #main { width: 1fr; }
+    #robots { height: 1fr; }
+    #hidden { height: 1; color: $text-muted; display: none; }
+    #side { width: 58; }
+    #matrix { height: auto; width: auto; padding: 0 1; }
     #faults { height: 1fr; padding: 0 1; }
     #log { height: 10; border-top: solid $accent; }
+    PanelApp.narrow #columns { layout: vertical; height: auto; max-height: 75%; }
+    PanelApp.narrow #main { width: 1fr; height: auto; }
+    PanelApp.narrow #robots { height: auto; max-height: 12; }
+    PanelApp.narrow #side { width: 1fr; height: auto; layout: horizontal; }
+    PanelApp.narrow #faults { width: 1fr; height: auto; }
+    PanelApp.narrow #log { height: 1fr; min-height: 3; }
     """
     BINDINGS = [
-        Binding("h", "heal", "heal all"),
-        Binding("k", "robot('kill')", "kill robot"),
-        Binding("r", "robot('restart')", "restart robot"),
-        Binding("i", "robot('isolate')", "isolate robot"),
-        Binding("t", "robot('stuck')", "stick robot"),
-        Binding("u", "robot('release')", "release robot"),
-        Binding("colon", "command", "command"),
+        Binding("h", "heal", "heal"),
+        Binding("k", "robot('kill')", "kill"),
+        Binding("r", "robot('restart')", "restart"),
+        Binding("i", "robot('isolate')", "isolate"),
+        Binding("t", "robot('stuck')", "stick"),
+        Binding("u", "robot('release')", "release"),
+        Binding("colon", "command", "cmd"),
+        Binding("question_mark", "help", "help"),
+        Binding("escape", "table", "back to the table", show=False),
         Binding("q", "quit", "quit"),
     ]
 
@@ -152,72 +265,234 @@ class PanelApp(App[None]):
         super().__init__()
         self.client, self.refresh_s = client, refresh_s
         self.doc: dict[str, Any] | None = None
-        self.sub_title = f"namespace {client.ns}"
+        self.ended: RunEnd | None = None  # how the run ended, once it has
+        self.pending: list[str] = []  # the requests sent and not answered yet, oldest (in flight) first
+        self._requests: queue.Queue[tuple[str, dict[str, Any], str] | None] = queue.Queue()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._silent: tuple[float, str] | None = None  # the orchestrator has not answered since (time, error)
+        self._columns: list[str] = []  # the table as built: its columns, rows and cells
+        self._row_keys: list[str] = []
+        self._cells: dict[str, dict[str, Any]] = {}
+        self._shown: dict[str, str] = {}  # what each pane shows now
+        self._status_line = ""
+        self.sub_title = client.ns
 
     def compose(self) -> ComposeResult:
         yield Header()
-        with Horizontal(id="top"):
-            yield DataTable(id="robots", cursor_type="row", zebra_stripes=True)
+        with Horizontal(id="columns"):
+            with Vertical(id="main"):
+                yield DataTable(id="robots", cursor_type="row", zebra_stripes=True)
+                yield Static("", id="hidden")
             with Vertical(id="side"):
                 yield Static("", id="matrix")
                 yield Static("", id="faults")
         yield RichLog(id="log", markup=True, wrap=True)
-        yield Input(placeholder=USAGE, id="command")
+        yield Input(placeholder=PLACEHOLDERS[-1], id="command")
         yield Footer()
 
     def on_mount(self) -> None:
-        table = self.query_one("#robots", DataTable)
-        table.add_columns("robot", "state", "step", "nbrs", "recv", "miss", "stale", "lost", "down",
-                          "rej", "p50 ms", "p99 ms", "err m")
-        self.log_line("[b]connected[/b]; type a command below, or select a robot and press k/r/i/t/u")
-        self.refresh_status()
-        self.set_interval(self.refresh_s, self.refresh_status)
+        self._layout_for(self.size.width)
+        # once laid out: a line written before wraps at a width of its own
+        self.call_after_refresh(self.log_line, "[b]connected[/b]; type a command (help lists them), or select a "
+                                               "robot: k r i t u")
+        for target in (self._poll_status, self._send_requests):
+            thread = threading.Thread(target=target, name=f"panel-{target.__name__}", daemon=True)
+            thread.start()
+            self._threads.append(thread)
 
-    # ------------------------------------------------------------------ status
-    @work(thread=True, exclusive=True, group="status")
-    def refresh_status(self) -> None:
-        try:
-            doc = self.client.status()
-        except PanelError as exc:
-            self.call_from_thread(self.log_line, f"[red]{exc}[/red]")
+    def on_unmount(self) -> None:
+        self.stop_threads()
+
+    def stop_threads(self, timeout: float = STATUS_TIMEOUT_S + 0.5) -> None:
+        """Stop the status and request threads (a query in flight ends by its timeout)."""
+        self._stop.set()
+        self._requests.put(None)
+        for thread in self._threads:
+            thread.join(timeout)
+
+    def on_resize(self, event: events.Resize) -> None:
+        if not self._showing():
             return
-        self.call_from_thread(self.show, doc)
+        self._layout_for(event.size.width)
+        if self.doc is not None:
+            self._show(self.doc)
 
-    def show(self, doc: dict[str, Any]) -> None:
-        self.doc = doc
-        self.title = (f"formation panel: step {doc['step']} of {doc['n_steps']} (t = {doc['t']:.2f} s, "
-                      f"{doc['clock']} clock)")
+    def _layout_for(self, width: int) -> None:
+        self.set_class(width < WIDE_MIN_COLUMNS, "narrow")
+        box = self.query_one("#command", Input)
+        room = max(width - 6, 1)  # borders and padding of the input
+        box.placeholder = next((p for p in PLACEHOLDERS if len(p) <= room), PLACEHOLDERS[-1])
+
+    # ------------------------------------------------------------------ threads (no UI work here)
+    def _poll_status(self) -> None:
+        """The status thread: one query at a time; after the run's end, only the end."""
+        try:
+            self.client.watch_run()
+        except Exception as exc:  # noqa: BLE001 - a closed session: the panel still shows what it has
+            self.post_message(Silent(time.monotonic(), f"cannot watch the run: {exc}"))
+        last = time.monotonic()
+        while not self._stop.is_set():
+            try:
+                end = self.client.run_end()
+                if end is not None:
+                    self.post_message(RunEnded(end))
+                    if end.gone:
+                        return
+                else:
+                    self.post_message(StatusArrived(self.client.status(timeout=min(STATUS_TIMEOUT_S,
+                                                                             self.client.timeout))))
+                    last = time.monotonic()
+            except PanelError as exc:
+                end = self.client.run_end()  # an ending run stops answering a moment before its stop lands
+                if end is not None:
+                    continue
+                if time.monotonic() - last >= SILENT_AFTER_S:
+                    self.post_message(Silent(last, str(exc)))
+            except Exception as exc:  # noqa: BLE001 - the session closed under us (the app is quitting)
+                if not self._stop.is_set():
+                    self.post_message(Silent(last, f"{type(exc).__name__}: {exc}"))
+                return
+            self._stop.wait(self.refresh_s)
+
+    def _send_requests(self) -> None:
+        """The request thread: one request at a time, in the order they were made."""
+        while (item := self._requests.get()) is not None:
+            op, args, label = item
+            started = time.monotonic()
+            try:
+                reply = self.client.request(op, **args)
+            except PanelError as exc:
+                text = f"[red]{label}: {exc}[/red]"
+            except Exception as exc:  # noqa: BLE001 - the session closed under us
+                text = f"[red]{label}: {type(exc).__name__}: {exc}[/red]"
+            else:
+                took = f" ({time.monotonic() - started:.1f} s)"
+                if reply["ok"]:
+                    events = (reply.get("data") or {}).get("events", [])
+                    text = (f"[green]{label}[/green]: applied at step {reply.get('step')} "
+                            f"({len(events)} fault event{'s' if len(events) != 1 else ''}){took}")
+                else:
+                    text = f"[red]{label}: refused: {reply.get('reason')}[/red]{took}"
+            self.post_message(Answered(label, text))
+
+    # ------------------------------------------------------------------ what the threads report
+    def on_status_arrived(self, message: StatusArrived) -> None:
+        if not self._showing():
+            return
+        if self._silent is not None:
+            self.log_line("the orchestrator answers again")
+            self._silent = None
+        if self.ended is None:
+            self.doc = message.doc
+            self._show(message.doc)
+
+    def on_silent(self, message: Silent) -> None:
+        if not self._showing():
+            return
+        if self.ended is not None:
+            return
+        if self._silent is None:  # one line when it goes quiet, not one per poll
+            self.log_line(f"[yellow]{message.error}[/yellow]")
+        self._silent = (message.since, message.error)
+        self._update_header()
+
+    def on_run_ended(self, message: RunEnded) -> None:
+        if not self._showing():
+            return
+        first = self.ended is None
+        self.ended = message.end
+        doc = self.doc or {}
+        text = message.end.describe(self.client.run_dir, doc.get("n_steps"), doc.get("step"))
+        if first:
+            self.log_line(f"[b]{text}[/b]" + ("" if message.end.gone else "; the orchestrator is writing the results"))
+        if message.end.gone:
+            where = f"; results in {self.client.run_dir}" if self.client.run_dir is not None else ""
+            self.log_line(f"the orchestrator has left{where}")
+        self._update_header()
+
+    def on_answered(self, message: Answered) -> None:
+        if not self._showing():
+            return
+        if message.label in self.pending:
+            self.pending.remove(message.label)
+        self.log_line(message.text)
+        self._update_header()
+
+    # ------------------------------------------------------------------ showing
+    def _showing(self) -> bool:
+        """Whether the widgets are there (a thread's message may land while the app closes)."""
+        return bool(self.query("#log"))
+
+    def _update_header(self) -> None:
+        if self.ended is not None:
+            doc = self.doc or {}
+            self.title = self.ended.describe(self.client.run_dir, doc.get("n_steps"), doc.get("step"))
+            self.sub_title = ("results written" + (f" to {self.client.run_dir}" if self.client.run_dir else "")
+                              if self.ended.gone else "writing the results")
+            return
+        title = self._status_line or "waiting for the run's status"
+        if self._silent is not None:
+            title += f" · no answer for {time.monotonic() - self._silent[0]:.0f} s"
+        self.title = title
+        pending = ""
+        if self.pending:
+            pending = f" · pending: {self.pending[0]}" + (f" (+{len(self.pending) - 1} queued)"
+                                                          if len(self.pending) > 1 else "")
+        self.sub_title = f"{self.client.ns}{pending}"
+
+    def _show(self, doc: dict[str, Any]) -> None:
+        self._status_line = f"step {doc['step']}/{doc['n_steps']} · t = {doc['t']:.2f} s · {doc['clock']} clock"
+        self._update_header()
         table = self.query_one("#robots", DataTable)
-        cursor = table.cursor_row
-        table.clear()
-        for rid, r in doc["robots"].items():
-            c = r.get("counters", {})
-            lat = r.get("latency_us") or {}
-            state = Text("down", style="bold red") if r["down"] else (
-                Text("up", style="green") if r.get("alive") else Text("gone", style="yellow"))
-            err = r.get("error")
-            table.add_row(rid, state, str(r.get("last_step", "-")), ",".join(map(str, r.get("neighbours", []))),
-                          str(c.get("received", "-")), str(c.get("missing", "-")), str(c.get("stale", "-")),
-                          str(c.get("lost", "-")), str(c.get("down", "-")),
-                          str(sum(c.get("rejected", {}).values())) if c else "-",
-                          f"{lat['p50'] / 1e3:.2f}" if lat else "-", f"{lat['p99'] / 1e3:.2f}" if lat else "-",
-                          "-" if err is None else f"{err:.4f}", key=rid)
-        if cursor is not None and 0 <= cursor < table.row_count:
-            table.move_cursor(row=cursor)
-        self.query_one("#matrix", Static).update(link_matrix(doc))
-        live = [f for f in doc["faults"] if f["source"] != "scenario"]
-        lines = [f"schedule version {doc['version']}: {len(doc['faults'])} faults, {len(live)} live"]
-        lines += [f"  #{f['id']} {f['table']} {_describe(f['entry'])} ({f['source']})" for f in live[-8:]]
-        self.query_one("#faults", Static).update("\n".join(lines))
+        rows = robot_cells(doc)
+        width = (table.size.width or self.size.width) - 2  # room for the vertical scrollbar
+        columns = fitting_columns(rows, width, table.cell_padding)
+        keys = [rid for rid, _ in rows]
+        if columns != self._columns or keys != self._row_keys:  # the table's shape changed: build it again
+            cursor = table.cursor_row
+            table.clear(columns=columns != self._columns)
+            if columns != self._columns:
+                for header in columns:
+                    table.add_column(header, key=header)
+                hidden = [h for h, _ in COLUMNS if h not in columns]
+                note = self.query_one("#hidden", Static)
+                note.update(f"not shown at this width: {', '.join(hidden)}" if hidden else "")
+                note.display = bool(hidden)
+            for rid, cells in rows:
+                table.add_row(*(cells[h] for h in columns), key=rid)
+            if cursor is not None and 0 <= cursor < table.row_count:
+                table.move_cursor(row=cursor)
+            self._columns, self._row_keys, self._cells = columns, keys, dict(rows)
+        else:  # the same rows: only the cells that changed (cheap, and the cursor stays where it is)
+            for rid, cells in rows:
+                before = self._cells.get(rid, {})
+                for header in columns:
+                    if str(cells[header]) != str(before.get(header)):
+                        table.update_cell(rid, header, cells[header])
+                self._cells[rid] = cells
+        self._update_static("#matrix", link_matrix(doc, narrow=self.has_class("narrow")))
+        faults = self.query_one("#faults", Static)
+        self._update_static("#faults", "\n".join(fault_lines(doc, max((faults.size.width or 40) - 2, 20))))
+
+    def _update_static(self, selector: str, content: str | Text) -> None:
+        """Update a pane only when what it shows changed."""
+        key = content.plain + str(content.spans) if isinstance(content, Text) else content
+        if self._shown.get(selector) != key:
+            self._shown[selector] = key
+            self.query_one(selector, Static).update(content)
 
     def log_line(self, text: str) -> None:
         self.query_one("#log", RichLog).write(text)
 
     # ------------------------------------------------------------------ requests
     def on_input_submitted(self, event: Input.Submitted) -> None:
-        text = event.value.strip()
+        text = event.value.strip().removeprefix(":").strip()  # ":kill 3", as after the key that focuses it
         event.input.value = ""
         if not text:
+            return
+        if text in ("help", "?"):
+            self.action_help()
             return
         try:
             op, args, label = parse_command(text)
@@ -226,21 +501,16 @@ class PanelApp(App[None]):
             return
         self.send(op, args, label)
 
-    @work(thread=True, group="requests")
     def send(self, op: str, args: dict[str, Any], label: str) -> None:
-        try:
-            reply = self.client.request(op, **args)
-        except PanelError as exc:
-            self.call_from_thread(self.log_line, f"[red]{label}: {exc}[/red]")
+        """Queue a request for the request thread; it shows as pending until answered."""
+        if self.ended is not None:
+            self.log_line(f"[red]{label}: the run has ended; nothing to change[/red]")
             return
-        if reply["ok"]:
-            events = (reply.get("data") or {}).get("events", [])
-            text = (f"[green]{label}[/green]: applied at step {reply.get('step')} "
-                    f"({len(events)} fault event{'s' if len(events) != 1 else ''})")
-        else:
-            text = f"[red]{label}: refused: {reply.get('reason')}[/red]"
-        self.call_from_thread(self.log_line, text)
-        self.call_from_thread(self.refresh_status)
+        self.pending.append(label)
+        self.log_line(f"{label}: pending" + (f" (after {len(self.pending) - 1} more)" if len(self.pending) > 1
+                                              else ""))
+        self._update_header()
+        self._requests.put((op, args, label))
 
     def selected_robot(self) -> int | None:
         table = self.query_one("#robots", DataTable)
@@ -261,20 +531,19 @@ class PanelApp(App[None]):
     def action_command(self) -> None:
         self.query_one("#command", Input).focus()
 
+    def action_table(self) -> None:
+        self.query_one("#robots", DataTable).focus()
 
-def _describe(entry: dict[str, Any]) -> str:
-    if "link" in entry:
-        extra = f" p={entry['p']:g}" if "p" in entry else f" {entry['steps']} steps" if "steps" in entry else ""
-        what = f"{entry['kind']} {entry['link'][0]}-{entry['link'][1]}{extra}"
-    elif "at" in entry:
-        what = f"crash {entry['agent']}"
-    else:
-        what = f"{entry['kind']} {entry['agent']}"
-    start = entry.get("start", entry.get("at"))
-    end = entry.get("end", entry.get("restart"))
-    return f"{what} from {start:.2f} s" + (f" to {end:.2f} s" if end is not None else "")
+    def action_help(self) -> None:
+        self.log_line("commands: " + USAGE.replace(" | ", ", "))
+        self.log_line("keys on the selected robot: k kill, r restart, i isolate, t stick, u release; h heals all, "
+                      ": types a command, q quits")
 
 
 def run_tui(client: PanelClient) -> None:
     """Run the live panel until the user quits."""
-    PanelApp(client).run()
+    app = PanelApp(client)
+    try:
+        app.run()
+    finally:
+        app.stop_threads()

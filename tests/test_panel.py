@@ -306,13 +306,23 @@ def test_the_live_panel_applies_keys_and_commands_and_shows_them(
             await until(lambda: not app.doc["robots"]["3"]["down"], "robot 3 back up")
             await pilot.press("h")  # heal: link 1-2 comes back
             await until(lambda: all(link["state"] != "dropped" for link in app.doc["links"]), "every link up")
+            faults = str(app.query_one("#faults").render())
+            await until(lambda: "in force" not in str(app.query_one("#faults").render()), "no fault in force")
+            faults = str(app.query_one("#faults").render())
+            assert faults.startswith("faults: 2 ended"), faults  # the drop and the crash, not listed
+            # the run ends while the panel watches: the header says how, and nothing keeps asking
+            proc.proc.send_signal(signal.SIGINT)
+            await until(lambda: app.ended is not None and app.ended.gone, "the run's end", timeout=60.0)
+            assert app.title.startswith("the run was interrupted at step "), app.title
+            assert app.sub_title == f"results written to {out}", app.sub_title
+            lines = [line.text for line in log.lines]
+            assert not any("no answer" in line for line in lines), "\n".join(lines)
 
     with connect(NetOptions(), out) as client:
         asyncio.run(drive(client))
     shown = html.unescape(shot["svg"]).replace("\xa0", " ")  # the SVG writes spaces as &#160;
     assert "drop 1 2" in shown and "refused: robot 9 does not exist" in shown and "down" in shown
-    proc.proc.send_signal(signal.SIGINT)
-    proc.wait(60)
+    assert proc.wait(60) == 130
     recorded = [json.loads(line) for line in (out / "faults.jsonl").read_text().splitlines()]
     assert [(f["event"], f["kind"]) for f in recorded if f["source"] == "panel"][:3] == [
         ("apply", "drop"), ("apply", "crash"), ("end", "restart")]
