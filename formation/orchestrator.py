@@ -191,6 +191,7 @@ class Orchestrator:
         self._spawned_for: set[tuple[int, float]] = set()  # (robot, restart time) already spawned
         self._nets: dict[str, NetOptions] = {}
         self.world_status: dict[str, Any] | None = None  # the world's counters, queried after the run
+        self._alive_watch: TokenWatch | None = None  # every process's alive token, while the run goes
         # Robots' status for panels (_poll_robot_status): the newest answer of each, the round in flight.
         self.robot_status: dict[str, dict[str, Any]] = {}
         self._status_round: tuple[zenoh.handlers.Handler[zenoh.Reply], float, dict[str, Any]] | None = None
@@ -478,7 +479,7 @@ class Orchestrator:
             "text": self.sc.text, "sha256": scenario_digest(self.sc.text), "robot": self.sc.world.robot,
             "source": self.sc.source})
         scenario_q = session.declare_queryable(keys.scenario_key(ns), self._on_scenario_query)
-        alive = TokenWatch(session, keys.token_pattern(ns, "alive"))
+        alive = self._alive_watch = TokenWatch(session, keys.token_pattern(ns, "alive"))
         ready = TokenWatch(session, keys.token_pattern(ns, "ready"))
         done = TokenWatch(session, keys.token_pattern(ns, "done"))
         try:
@@ -687,7 +688,7 @@ class Orchestrator:
         for i in range(1, sc.n_agents + 1):
             child = self.children.get(f"robot {i}")
             robots[str(i)] = {"down": i in state.down, "process": child.proc.pid if child else None,
-                              "alive": child is not None and child.proc.poll() is None,
+                              "alive": self._robot_alive(i, child),
                               "restarts": self.restarts.get(i, 0),
                               "error": None if i in state.down else errors.get(i), **status.get(str(i), {})}
         links = []
@@ -707,6 +708,14 @@ class Orchestrator:
                 "clock": self.opts.clock,
                 "t": sc.time(step), "dt": sc.dt, "dim": sc.dim, "robots": robots, "links": links,
                 "faults": [r for r in self.desk.records()], "version": self.desk.version}
+
+    def _robot_alive(self, i: int, child: Child | None) -> bool:
+        """Whether robot i's process runs: its child process's, or (--spawn none: another host's, a container's)
+        its alive token."""
+        if child is not None:
+            return child.proc.poll() is None
+        return (self.opts.spawn == "none" and self._alive_watch is not None
+                and keys.token_key(self.ns, "alive", keys.agent_role(i)) in self._alive_watch)
 
     def _live_errors(self) -> dict[int, float]:
         """Each robot's newest estimate against the world's newest truth [m] (from the recorder's live view)."""

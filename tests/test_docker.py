@@ -44,6 +44,11 @@ from formation.sim import Trace
 pytestmark = pytest.mark.docker
 
 REQUIRED = os.environ.get("FORMATION_REQUIRE_DOCKER") == "1"
+#: The image the deployments run: FORMATION_TEST_IMAGE names another tag (a machine whose zenoh-formation:latest
+#: is someone else's build), built here if missing.
+TEST_IMAGE = os.environ.get("FORMATION_TEST_IMAGE", IMAGE)
+#: Compose projects (and namespaces) start with this (FORMATION_TEST_PROJECT_PREFIX: apart from others' on one daemon).
+PROJECT_PREFIX = os.environ.get("FORMATION_TEST_PROJECT_PREFIX", "ft")
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -51,11 +56,11 @@ def docker_ready() -> None:
     problem = docker_problem()
     if problem is None and os.geteuid() != 0:
         problem = "network faults need root (nsenter into the containers' namespaces)"
-    if problem is None and not image_exists(IMAGE):
-        build = subprocess.run([sys.executable, "-m", "formation", "image"], capture_output=True, text=True,
-                               timeout=1800)
+    if problem is None and not image_exists(TEST_IMAGE):
+        build = subprocess.run([sys.executable, "-m", "formation", "image", "--tag", TEST_IMAGE], capture_output=True,
+                               text=True, timeout=1800)
         if build.returncode != 0:
-            problem = f"cannot build {IMAGE}: {build.stderr.strip()[-300:]}"
+            problem = f"cannot build {TEST_IMAGE}: {build.stderr.strip()[-300:]}"
     if problem is not None:
         if REQUIRED:
             pytest.fail(f"FORMATION_REQUIRE_DOCKER=1 but {problem}")
@@ -136,10 +141,11 @@ def deploy(tmp_path: Path) -> Iterator[callable]:
 
     def make(scenario: str | Path, *, clock: str, robot: str | None = None, secure: Path | None = None,
              foxglove: int | None = None) -> Deployment:
-        project = f"ft{uuid.uuid4().hex[:8]}"
+        project = f"{PROJECT_PREFIX}{uuid.uuid4().hex[:8]}"
         out = tmp_path / "out"
         compose_file = tmp_path / "compose.yml"
-        args = ["compose", scenario, "--out", out, "--clock", clock, "--namespace", project, "-o", compose_file]
+        args = ["compose", scenario, "--out", out, "--clock", clock, "--namespace", project, "-o", compose_file,
+                "--image", TEST_IMAGE]
         if robot:
             args += ["--robot", robot]
         if secure:
@@ -225,6 +231,15 @@ def test_a_robot_partitioned_for_10_s_rejoins_and_the_team_reconverges(deploy) -
     d = deploy("paper", clock="real")
     d.start()
     d.wait_step(200)  # t = 10 s
+    # as the README says: from the compose file's folder, the project is the folder's name, and the panel
+    # finds the orchestrator's container without --run; the robots in their containers are up
+    folder = d.compose_file.parent / d.project
+    folder.mkdir()
+    r = subprocess.run([sys.executable, "-m", "formation", "panel", "--backend", "docker", "--namespace", d.namespace,
+                        "status"], cwd=folder, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "robot state" in r.stdout, r.stderr
+    states = [line.split()[1] for line in r.stdout.splitlines() if line[:5].strip().isdigit()]
+    assert states == ["up"] * 5, r.stdout
     r = d.panel("isolate", 3)
     assert r.returncode == 0, r.stderr
     d.wait_step(400)  # 10 s later

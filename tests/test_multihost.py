@@ -50,7 +50,7 @@ def team(launch: Callable[..., FormationProcess], endpoint: str, ns: str, clock:
 def orchestrator(launch: Callable[..., FormationProcess], tmp_path: Path, scenario: Path, endpoint: str,
                  ns: str, clock: str, *extra: str) -> FormationProcess:
     return launch(["run", scenario, "--spawn", "none", "--listen", endpoint, "--out", tmp_path / "run",
-                   "--clock", clock, "--no-figures", "--namespace", ns, *extra], name="orchestrator")
+                   "--clock", clock, "--no-figures", "--no-export", "--namespace", ns, *extra], name="orchestrator")
 
 
 @pytest.mark.timeout(180)
@@ -111,6 +111,11 @@ def test_a_robot_started_again_joins_the_running_team(launch: Callable[..., Form
     orch = orchestrator(launch, tmp_path, scenario, endpoint, ns, "real")
     procs = team(launch, endpoint, ns, "real")
     wait_until(lambda: "run (real clock): step" in orch.stderr() or None, 60.0, interval=0.2, what="the run going")
+    # robots on other hosts are up by their tokens, not "gone" for want of a child process of the orchestrator
+    r = run_cli(["panel", "--connect", endpoint, "--namespace", ns, "status", "--json"], timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert {rid: robot["alive"] for rid, robot in json.loads(r.stdout)["robots"].items()} == {
+        str(i): True for i in range(1, N + 1)}, r.stdout
     procs["robot 2"].proc.send_signal(signal.SIGKILL)
     procs["robot 2"].wait(10)
     again = launch(["agent", "--id", "2", "--connect", endpoint, "--namespace", ns, "--clock", "real"],
