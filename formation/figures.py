@@ -152,21 +152,25 @@ def _shade(ax: Axes, trace: Trace, windows: Sequence[Window], *, mark: bool = Tr
     t0, t1 = float(trace.t[0]), float(trace.t[-1])
     shown = _normalize_windows(windows, t0, t1)
     kinds: dict[str, tuple[bool, list[str]]] = {}  # kind -> (any window shaded, its targets in order)
+    marks: dict[tuple[float, str], list[str]] = {}  # (start, kind) -> targets: one mark where windows start together
     for start, end, label, raw_start in shown:
         kind, target = window_kind(label)
         colour = kind_colour(kind)
         shaded = end > start
         if shaded:
             ax.axvspan(start, end, color=colour, alpha=WINDOW_ALPHA, lw=0, gid="window")
-            if mark and target and len(shown) <= SPAN_LABEL_MAX:
-                ax.text(start, 0.99, f" {target}", transform=ax.get_xaxis_transform(), rotation=90, va="top",
-                        ha="left", fontsize=6, color=colour, gid="window-label")
+            if target:
+                marks.setdefault((start, kind), []).append(target)
         if (kind.lower().startswith("switch") or not shaded) and t0 <= raw_start <= t1:
             ax.axvline(raw_start, color=colour, lw=0.8, alpha=0.9, gid="window-line")
         any_shaded, targets = kinds.get(kind, (False, []))
         if target and target not in targets:
             targets.append(target)
         kinds[kind] = (any_shaded or shaded, targets)
+    if mark and len(marks) <= SPAN_LABEL_MAX:
+        for (start, kind), targets in marks.items():
+            ax.text(start, 0.99, f" {', '.join(targets)}", transform=ax.get_xaxis_transform(), rotation=90,
+                    va="top", ha="left", fontsize=6, color=kind_colour(kind), gid="window-label")
     handles: list[Artist] = []
     for kind, (shaded, targets) in kinds.items():
         more = len(targets) - LEGEND_MAX_TARGETS

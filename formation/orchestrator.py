@@ -78,6 +78,9 @@ REAL_TIME_LEAD_STEPS = 2
 STATUS_FRESH_S = 0.3
 #: The longest the orchestrator waits for the robots' status answers of one round [s].
 STATUS_QUERY_S = 1.0
+#: A panel is shown a robot's status answer for at most this long after it came [s]: a robot that stopped
+#: answering (killed, restarting) shows no counters rather than those of a process that is gone.
+STATUS_KEEP_S = 3.0
 #: Real time: a robot that died on its own is down this long before its restart [s]
 #: (about what a new robot process takes to start and join on a busy 2-core machine).
 REAL_TIME_RESTART_S = 1.5
@@ -194,6 +197,7 @@ class Orchestrator:
         self._alive_watch: TokenWatch | None = None  # every process's alive token, while the run goes
         # Robots' status for panels (_poll_robot_status): the newest answer of each, the round in flight.
         self.robot_status: dict[str, dict[str, Any]] = {}
+        self._status_came: dict[str, float] = {}  # monotonic time of each robot's newest answer
         self._status_round: tuple[zenoh.handlers.Handler[zenoh.Reply], float, dict[str, Any]] | None = None
         self._status_at = -math.inf  # monotonic time the newest complete round started
         self._status_waiting: list[zenoh.Query] = []  # status queries answered when a round completes
@@ -650,6 +654,7 @@ class Orchestrator:
                 got.update(self._status_of(reply))
         except zenoh.ZError:  # the channel closed: every robot answered, or the round timed out
             self.robot_status.update(got)
+            self._status_came.update(dict.fromkeys(got, time.monotonic()))
             self._status_round, self._status_at = None, started
             return True
         return False
@@ -683,7 +688,9 @@ class Orchestrator:
         step = max(self.last_step, 0)
         state = sc.schedule.state_at(sc.time(step))
         robots = {}
-        status = self.robot_status  # _poll_robot_status keeps it fresh while panels ask
+        now = time.monotonic()  # _poll_robot_status keeps it fresh while panels ask
+        status = {rid: msg for rid, msg in self.robot_status.items()
+                  if now - self._status_came.get(rid, -math.inf) <= STATUS_KEEP_S}
         errors = self._live_errors()
         for i in range(1, sc.n_agents + 1):
             child = self.children.get(f"robot {i}")

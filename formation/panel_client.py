@@ -259,7 +259,7 @@ def fault_lines(doc: dict[str, Any], width: int | None = None) -> list[str]:
     for f in doc["faults"]:
         by_phase[phase(f["table"], f["entry"], t)].append(f)
     counts = ", ".join(f"{len(v)} {k}" for k, v in by_phase.items() if v) or "none"
-    lines = [f"faults: {counts} (schedule v{doc['version']})"]
+    lines = [f"faults: {counts}"]
     for name in ("in force", "scheduled"):
         for f in by_phase[name]:
             note = f["source"] if name == "in force" else f"{f['source']}, scheduled"

@@ -49,6 +49,8 @@ STATUS_TIMEOUT_S = 3.0
 #: The orchestrator is said to be silent once it has not answered for this long [s] (a run that ends
 #: stops answering a moment before its stop arrives: that is not silence).
 SILENT_AFTER_S = 3.0
+#: Beside the table, the matrix and the faults take between these many columns, as their lines need.
+SIDE_MIN_COLUMNS, SIDE_MAX_COLUMNS = 30, 58
 #: Below this many columns the matrix and the faults go under the robot table.
 WIDE_MIN_COLUMNS = 120
 
@@ -320,6 +322,8 @@ class PanelApp(App[None]):
 
     def _layout_for(self, width: int) -> None:
         self.set_class(width < WIDE_MIN_COLUMNS, "narrow")
+        if width < WIDE_MIN_COLUMNS:
+            self.query_one("#side").styles.width = None  # the stylesheet's: under the table, all the width
         box = self.query_one("#command", Input)
         room = max(width - 6, 1)  # borders and padding of the input
         box.placeholder = next((p for p in PLACEHOLDERS if len(p) <= room), PLACEHOLDERS[-1])
@@ -471,8 +475,12 @@ class PanelApp(App[None]):
                     if str(cells[header]) != str(before.get(header)):
                         table.update_cell(rid, header, cells[header])
                 self._cells[rid] = cells
-        self._update_static("#matrix", link_matrix(doc, narrow=self.has_class("narrow")))
+        matrix = link_matrix(doc, narrow=self.has_class("narrow"))
+        self._update_static("#matrix", matrix)
         faults = self.query_one("#faults", Static)
+        if not self.has_class("narrow"):  # beside the table: as wide as its lines need, the table gets the rest
+            widest = max(len(line) for line in [*matrix.plain.splitlines(), *fault_lines(doc)])
+            self.query_one("#side").styles.width = min(max(widest + 4, SIDE_MIN_COLUMNS), SIDE_MAX_COLUMNS)
         self._update_static("#faults", "\n".join(fault_lines(doc, max((faults.size.width or 40) - 2, 20))))
 
     def _update_static(self, selector: str, content: str | Text) -> None:

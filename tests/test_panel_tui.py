@@ -227,7 +227,7 @@ def test_it_fits_the_terminal_cuts_no_column_and_wraps_nothing(size: tuple[int, 
             assert longest <= widget.content_region.width, (pane, longest, widget.content_region.width)
             assert widget.size.height >= len(text.splitlines()), pane  # every line on its own row: no wrap
         faults = str(app.query_one("#faults", Static).render())
-        assert faults.splitlines()[0] == "faults: 3 in force, 1 scheduled, 1 ended (schedule v7)", faults
+        assert faults.splitlines()[0] == "faults: 3 in force, 1 scheduled, 1 ended", faults
         assert "#1 " not in faults  # the crash that ended is not listed as in force
         box = app.query_one("#command", Input)
         assert len(box.placeholder) <= box.content_region.width, (box.placeholder, box.content_region.width)
