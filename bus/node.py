@@ -42,13 +42,15 @@ traceback.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import resource
 import sys
 import time
+import warnings
 from collections import Counter
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, replace
 from typing import Any, Literal
 
@@ -59,7 +61,7 @@ from bus import keys, security, wire
 from bus.liveliness import TokenWatch
 from bus.mailbox import Mailbox, Message
 from bus.net import NetOptions, closing, local_endpoint, open_session
-from experiment.scenario import Scenario, ScenarioError, load, loads
+from experiment.scenario import Scenario, ScenarioError, TopologyWarning, load, loads
 
 __all__ = [
     "CONTROL_MAX_BYTES",
@@ -70,6 +72,7 @@ __all__ = [
     "ParentWatch",
     "StopRun",
     "child_options",
+    "clean_warnings",
     "cpu_report",
     "fetch_scenario",
     "load_child_scenario",
@@ -78,6 +81,7 @@ __all__ = [
     "run_node",
     "scenario_digest",
     "tee_stderr",
+    "utc_time",
 ]
 
 Clock = Literal["sim", "real"]
@@ -599,6 +603,29 @@ def tee_stderr(path: str | os.PathLike[str] | None) -> None:
     log = open(target, "a", buffering=1)  # noqa: SIM115 - lives as long as the process
     log.write(f"--- pid {os.getpid()}, started {utc_time(time.time())}\n")
     sys.stderr = _Tee(sys.stderr, log)
+
+
+@contextlib.contextmanager
+def clean_warnings() -> Iterator[None]:
+    """Every warning while a command runs as one line, ``warning: ...``, each message once.
+
+    Not Python's ``file.py:641: TopologyWarning: ...`` and the source line: a
+    scenario loaded twice (``run`` checks it, then the orchestrator loads it)
+    warns once. Every ``formation`` command runs in it, and so do the robot and
+    world processes ``formation run`` spawns (``python -m agents``, ``python -m world``).
+    """
+    shown: set[str] = set()
+
+    def show(message, category, filename, lineno, file=None, line=None):  # noqa: ANN001
+        text = str(message)
+        if text not in shown:
+            shown.add(text)
+            click.secho(f"warning: {text}", fg="yellow", err=True)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", TopologyWarning)  # each window's own warning, every time it is loaded
+        warnings.showwarning = show
+        yield
 
 
 def utc_time(t: float) -> str:

@@ -6,43 +6,19 @@ its cause (a click error, exit code 1 or 2); a traceback means a bug.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import sys
-import warnings
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import click
 
 from bus.net import NetOptions, zenoh_options
-from experiment.scenario import Scenario, ScenarioError, TopologyWarning, describe_window, load
+from bus.node import clean_warnings
+from experiment.scenario import Scenario, ScenarioError, describe_window, load
 from topology.graph import ko_bound, satisfies_bound
 
 SCENARIO = click.argument("scenario", required=False, default="paper")
-
-
-@contextlib.contextmanager
-def clean_warnings() -> Iterator[None]:
-    """Every warning while a command runs as one line, ``warning: ...``, each message once.
-
-    Not Python's ``file.py:641: TopologyWarning: ...`` and the source line: a
-    scenario loaded twice (``run`` checks it, then the orchestrator loads it)
-    warns once.
-    """
-    shown: set[str] = set()
-
-    def show(message, category, filename, lineno, file=None, line=None):  # noqa: ANN001
-        text = str(message)
-        if text not in shown:
-            shown.add(text)
-            click.secho(f"warning: {text}", fg="yellow", err=True)
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("always", TopologyWarning)  # each window's own warning, every time it is loaded
-        warnings.showwarning = show
-        yield
 
 
 class _Main(click.Group):
@@ -224,10 +200,13 @@ def export(run_dir: Path, out: Path | None, png: Path | None) -> None:
                "with its schema")
     if png is not None:
         from formation.foxglove import draw_scene, fault_instants
-        from formation.results import load_dir_scenario
+        from formation.results import load_dir_scenario, read_json
 
-        info = json.loads((run_dir / "run.json").read_text()) if (run_dir / "run.json").is_file() else None
-        around = fault_instants(load_dir_scenario(run_dir, info))  # a run with faults: before, during, after
+        try:
+            info = read_json(run_dir / "run.json") if (run_dir / "run.json").is_file() else None
+            around = fault_instants(load_dir_scenario(run_dir, info))  # a run with faults: before, during, after
+        except (OutDirError, ScenarioError) as exc:
+            raise click.ClickException(str(exc)) from exc
         times, captions = around if around is not None else (None, None)
         click.echo(f"wrote {draw_scene(path, png, title=run_dir.resolve().name, times_s=times, captions=captions)}")
 

@@ -323,8 +323,9 @@ def _play_script(ctx: click.Context, script: Path) -> None:
         raise PanelError(f"{script}: cannot read it as TOML: {exc}") from exc
     with _client(ctx) as client:
         status = client.status()
-        try:  # here, so that the error names the script's own entries and keys
-            check_fault_tables(doc, str(script), len(status["robots"]), status["dim"])
+        try:  # here, so that the error names the script's own entries and keys (the desk checks them again)
+            if "dim" in status:  # an orchestrator of before 2026-12-16 does not say: only the desk checks then
+                check_fault_tables(doc, str(script), len(status["robots"]), status["dim"])
         except ScenarioError as exc:
             raise PanelError(str(exc)) from exc
         entries = [(table, entry) for table in wire.FAULT_TABLES for entry in doc.get(table, [])]

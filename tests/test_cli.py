@@ -230,6 +230,13 @@ def test_every_command_prints_warnings_as_one_clean_line(tmp_path: Path) -> None
         assert want.split(": ", 2)[2] in warned[0], (args, warned)
         assert "TopologyWarning" not in r.stderr and ".py:" not in r.stderr, (args, r.stderr)
     assert "slowest decay rate of the estimation error: 0 1/s" in run_cli(["check", scenario]).stdout
+    # and the robots and the world a run spawns (python -m agents / world) write it the same way in their logs
+    r = run_cli(["run", scenario, "--out", tmp_path / "run", "--clock", "sim", "--no-figures", "--no-export",
+                 "--namespace", f"w{os.getpid()}"], timeout=100)
+    assert r.returncode == 0 and r.stderr.count("warning: ") == 1, r.stderr
+    for log in (tmp_path / "run" / "logs").glob("*.log"):
+        text = log.read_text()
+        assert "warning: " in text and "TopologyWarning" not in text and ".py:" not in text, (log, text)
 
 
 # --------------------------------------------------------------------------- the panel's arguments, the help texts

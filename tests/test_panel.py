@@ -314,6 +314,7 @@ def test_the_live_panel_applies_keys_and_commands_and_shows_them(
             proc.proc.send_signal(signal.SIGINT)
             await until(lambda: app.ended is not None and app.ended.gone, "the run's end", timeout=60.0)
             assert app.title.startswith("the run was interrupted at step "), app.title
+            assert app.ended.reason == "interrupted"  # the orchestrator's stop said how
             assert app.sub_title == f"results written to {out}", app.sub_title
             lines = [line.text for line in log.lines]
             assert not any("no answer" in line for line in lines), "\n".join(lines)
