@@ -6,9 +6,11 @@ goes to the orchestrator's ``<ns>/panel`` queryable, which acknowledges it
 (with the step it takes effect at) or refuses it with a reason
 (:mod:`formation.faultdesk`). The panel never talks to the robots.
 
-Finding the run: ``--run DIR`` (default ``runs/latest``) reads the namespace
-and the orchestrator's endpoint from ``DIR/run.json``; ``--connect ENDPOINT``
-and ``--namespace NS`` name them directly.
+Finding the run: ``--run DIR`` reads the namespace and the orchestrator's
+endpoint from ``DIR/run.json`` (default: the run under ``runs/`` started last
+that is still running, :func:`formation.panel_client.find_run`);
+``--connect ENDPOINT`` and ``--namespace NS`` name them directly. The panel's
+options may come before or after the command.
 
 - one-shot commands (exit 0 when acknowledged, 1 with one line when refused):
   ``drop A B``, ``restore A B``, ``loss A B P``, ``delay A B STEPS``,
@@ -269,7 +271,8 @@ def _own_options_first(group: click.Group, args: list[str]) -> list[str]:
 
 @click.group("panel", cls=_PanelGroup, invoke_without_command=True)
 @click.option("--run", "run_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
-              help="The run's directory: namespace and endpoint from its run.json (default runs/latest).")
+              help="The run's directory: namespace and endpoint from its run.json (default: the run under runs/ "
+                   "started last that is still running).")
 @click.option("--script", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
               help="Play the [[faults]], [[crashes]] and [[actuator_faults]] of this TOML file "
                    "(the scenario's schema, times from the run's start).")
@@ -291,7 +294,8 @@ def cli(ctx: click.Context, run_dir: Path | None, script: Path | None, timeout: 
 
     The panel talks only to the run's orchestrator, which applies each request
     at a coming step (in lockstep beyond every step already permitted, so the
-    run stays reproducible) or refuses it with a reason.
+    run stays reproducible) or refuses it with a reason. Its options may come
+    before or after the command.
     """
     ctx.ensure_object(dict)
     if backend == "docker" and not project:
