@@ -85,7 +85,9 @@ def assert_replay_reproduces(out: Path) -> None:
 @pytest.mark.timeout(240)
 def test_a_lockstep_run_driven_by_panel_commands_is_reproduced_by_its_replay(
         launch: Callable[..., FormationProcess], tmp_path: Path) -> None:
-    proc, _, out = start_run(launch, tmp_path, duration=400.0)  # 8000 steps: the commands land well before the end
+    # 12000 steps: the commands land well before the end, also when 15 panel processes take ~3 s each on a loaded
+    # machine while the run goes at ~170 steps/s (8000 steps were not always enough)
+    proc, _, out = start_run(launch, tmp_path, duration=600.0)
     for args in (["drop", 1, 2], ["wait-step", 600], ["restore", 1, 2], ["partition", "1,2", "3,4"],
                  ["wait-step", 1200], ["heal"], ["kill", 3], ["wait-step", 1600], ["restart", 3],
                  ["delay", 2, 3, 4], ["loss", 3, 4, 0.5], ["stuck", 1], ["wait-step", 2200], ["release", 1],
