@@ -52,13 +52,15 @@ code 1. Only a bug prints a traceback.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import resource
 import sys
 import time
+import warnings
 from collections import Counter
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, replace
 from typing import Any, Literal
 
@@ -69,7 +71,7 @@ from bus import keys, security, wire
 from bus.liveliness import Presence, TokenWatch
 from bus.mailbox import Mailbox, Message
 from bus.net import NetOptions, closing, local_endpoint, open_session
-from experiment.scenario import Scenario, ScenarioError, load, loads
+from experiment.scenario import Scenario, ScenarioError, TopologyWarning, load, loads
 
 __all__ = [
     "CONTROL_MAX_BYTES",
@@ -81,6 +83,7 @@ __all__ = [
     "ParentWatch",
     "StopRun",
     "child_options",
+    "clean_warnings",
     "cpu_report",
     "fetch_scenario",
     "load_child_scenario",
@@ -90,6 +93,7 @@ __all__ = [
     "run_node",
     "scenario_digest",
     "tee_stderr",
+    "utc_time",
 ]
 
 Clock = Literal["sim", "real"]
@@ -390,6 +394,11 @@ class Node:
             self.rejected[f"control_{exc.reason}"] += 1
             return
         if msg["cmd"] == "start":
+            if self.start is None and isinstance(msg.get("t"), int | float):
+                # The run's identity in a log that several runs append to (a container's): every process
+                # of one run prints the same time, a later `docker-compose up` another.
+                print(f"{self.label}: --- the run started at {utc_time(msg['t'])} (namespace {self.ns})",
+                      file=sys.stderr, flush=True)
             self.start = msg
         elif msg["cmd"] == "permit":
             if msg["step"] > self.permit:
@@ -729,10 +738,39 @@ def tee_stderr(path: str | os.PathLike[str] | None) -> None:
         return
     target = os.fspath(path)
     os.makedirs(os.path.dirname(target) or ".", exist_ok=True)
-    # Appended: a container started again (a restart) keeps its earlier process's lines.
+    # Appended: a container started again (a restart) keeps its earlier process's lines; each process's
+    # lines start with this one, and once it knows its run, with the run's start (Node._on_control).
     log = open(target, "a", buffering=1)  # noqa: SIM115 - lives as long as the process
-    log.write(f"--- pid {os.getpid()}, started {time.strftime('%Y-%m-%dT%H:%M:%S')}\n")
+    log.write(f"--- pid {os.getpid()}, started {utc_time(time.time())}\n")
     sys.stderr = _Tee(sys.stderr, log)
+
+
+@contextlib.contextmanager
+def clean_warnings() -> Iterator[None]:
+    """Every warning while a command runs as one line, ``warning: ...``, each message once.
+
+    Not Python's ``file.py:641: TopologyWarning: ...`` and the source line: a
+    scenario loaded twice (``run`` checks it, then the orchestrator loads it)
+    warns once. Every ``formation`` command runs in it, and so do the robot and
+    world processes ``formation run`` spawns (``python -m agents``, ``python -m world``).
+    """
+    shown: set[str] = set()
+
+    def show(message, category, filename, lineno, file=None, line=None):  # noqa: ANN001
+        text = str(message)
+        if text not in shown:
+            shown.add(text)
+            click.secho(f"warning: {text}", fg="yellow", err=True)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", TopologyWarning)  # each window's own warning, every time it is loaded
+        warnings.showwarning = show
+        yield
+
+
+def utc_time(t: float) -> str:
+    """A Unix time as ``2026-12-15T10:02:03.250Z``."""
+    return time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(t)) + f".{int(t * 1000) % 1000:03d}Z"
 
 
 def scenario_digest(text: str) -> str:
@@ -798,12 +836,13 @@ def resolve_scenario(session: zenoh.Session, namespace: str, spec: str | None, r
 
 
 def node_access(net: NetOptions, identity: str, spec: str | None, robot: str | None, timeout: float,
-                label: str) -> dict[str, Any] | None:
+                label: str, *, takes_scenario: bool = True) -> dict[str, Any] | None:
     """A secure node's access-control list (None when the run is not secure).
 
     The list comes from the scenario: the given file, or (no SCENARIO) the
     orchestrator's, fetched first over a session that may only ask for it
-    (:func:`bus.security.bootstrap_acl`).
+    (:func:`bus.security.bootstrap_acl`). ``takes_scenario`` False (the
+    panel): a fetch that fails does not suggest giving a SCENARIO.
 
     Raises
     ------
@@ -824,7 +863,7 @@ def node_access(net: NetOptions, identity: str, spec: str | None, robot: str | N
         except (ValueError, zenoh.ZError) as exc:
             raise NodeError(f"cannot open the Zenoh session: {exc}") from exc
         with closing(boot, label):
-            served = fetch_scenario(boot, net.namespace, timeout, secure=True)
+            served = fetch_scenario(boot, net.namespace, timeout, have_file=not takes_scenario, secure=True)
         try:
             sc = loads(served["text"], f"{served['source']} (from the orchestrator)", robot)
         except ScenarioError as exc:

@@ -9,13 +9,14 @@ from __future__ import annotations
 import json
 import os
 import sys
-import warnings
 from pathlib import Path
+from typing import Any
 
 import click
 
 from bus.net import NetOptions, zenoh_options
-from experiment.scenario import Scenario, ScenarioError, TopologyWarning, describe_window, load
+from bus.node import clean_warnings
+from experiment.scenario import Scenario, ScenarioError, describe_window, load
 from topology.graph import ko_bound, satisfies_bound
 
 SCENARIO = click.argument("scenario", required=False, default="paper")
@@ -28,21 +29,20 @@ FDI_OPTION = click.option(
          "(default: as the scenario says; the built-in paper scenario reports).")
 
 
-def _load(spec: str, robot: str | None = None, fdi: str | None = None) -> Scenario:
-    def show(message, category, filename, lineno, file=None, line=None):  # noqa: ANN001
-        click.secho(f"warning: {message}", fg="yellow", err=True)
+class _Main(click.Group):
+    """The ``formation`` group: every command's warnings are printed by :func:`clean_warnings`."""
 
-    with warnings.catch_warnings():
-        warnings.simplefilter("always", TopologyWarning)
-        old = warnings.showwarning
-        warnings.showwarning = show
-        try:
-            sc = load(spec, robot=robot)
-            return sc.with_fdi(fdi) if fdi is not None else sc
-        except ScenarioError as exc:
-            raise click.ClickException(str(exc)) from exc
-        finally:
-            warnings.showwarning = old
+    def invoke(self, ctx: click.Context) -> Any:
+        with clean_warnings():
+            return super().invoke(ctx)
+
+
+def _load(spec: str, robot: str | None = None, fdi: str | None = None) -> Scenario:
+    try:
+        sc = load(spec, robot=robot)
+        return sc.with_fdi(fdi) if fdi is not None else sc
+    except ScenarioError as exc:
+        raise click.ClickException(str(exc)) from exc
 
 
 def _prepare(out: Path, sc: Scenario) -> None:
@@ -55,12 +55,12 @@ def _prepare(out: Path, sc: Scenario) -> None:
     write_scenario(out, sc)
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(cls=_Main, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(package_name="zenoh-formation", prog_name="formation")
 def main() -> None:
     """zenoh-formation: decentralized observer-controller for multi-robot centroid and formation tracking.
 
-    SCENARIO is a built-in name (``paper``, the default) or a TOML file.
+    SCENARIO is a built-in name ("paper", the default) or a TOML file.
     """
 
 
@@ -163,7 +163,7 @@ def _check_fdi(sc: Scenario, seeds: int) -> None:
 
 @main.command()
 @SCENARIO
-@click.option("--out", "out", type=click.Path(path_type=Path), required=True,
+@click.option("--out", "out", type=click.Path(path_type=Path), default=Path("runs/sim"), show_default=True,
               help="Output directory: created, or cleared if it holds an earlier sim or run.")
 @click.option("--centralized", is_flag=True, help="Run the centralized baseline (7)-(8) instead.")
 @FDI_OPTION
@@ -198,7 +198,7 @@ def sim(scenario: str, out: Path, centralized: bool, fdi: str | None, no_figures
     _print_summary(summ, out, figures=not no_figures)
 
 
-def _print_summary(summ: dict, out: Path, figures: bool) -> None:
+def _print_summary(summ: dict, out: Path, figures: bool, foxglove: bool = False) -> None:
     f, s = summ["final"], summ["settling_time"]
 
     def fmt(v: float | None) -> str:
@@ -213,8 +213,9 @@ def _print_summary(summ: dict, out: Path, figures: bool) -> None:
                f"centroid {fmt(s['centroid'])}, formation {fmt(s['formation'])}")
     if summ.get("fdi") is not None:
         click.echo(_fdi_line(summ["fdi"], summ["dt"]))
-    what = "summary.json, trace.npz and figures" if figures else "summary.json and trace.npz"
-    click.echo(f"wrote {what} to {out} ({summ['wall_time']:.2f} s)")
+    what = ["summary.json", "trace.npz", *(["figures"] if figures else []),
+            *(["foxglove.mcap (open it in Foxglove)"] if foxglove else [])]
+    click.echo(f"wrote {', '.join(what[:-1])} and {what[-1]} to {out} ({summ['wall_time']:.2f} s)")
 
 
 def _fdi_line(fdi: dict, dt: float) -> str:
@@ -242,7 +243,7 @@ def plot(run_dir: Path) -> None:
     A run that never wrote its results (interrupted, crashed, orchestrator
     killed) gets them rebuilt from whatever its recording.mcap holds.
     """
-    from formation.results import OutDirError, draw_figures, load_dir_scenario, read_json, rebuild
+    from formation.results import OutDirError, draw_figures, load_dir_scenario, partial_note, read_json, rebuild
     from formation.sim import Trace
 
     trace_path = run_dir / "trace.npz"
@@ -258,10 +259,9 @@ def plot(run_dir: Path) -> None:
             return
         info = read_json(run_dir / "run.json") if (run_dir / "run.json").is_file() else None
         sc = load_dir_scenario(run_dir, info) if (run_dir / "scenario.toml").is_file() else None
-        tol = sc.tolerance if sc is not None else None
-        if sc is None and (run_dir / "summary.json").is_file():
-            tol = json.loads((run_dir / "summary.json").read_text()).get("tolerance")
-        for p in draw_figures(Trace.load(trace_path), run_dir, sc, tol):
+        summ = read_json(run_dir / "summary.json") if (run_dir / "summary.json").is_file() else {}
+        tol = sc.tolerance if sc is not None else summ.get("tolerance")
+        for p in draw_figures(Trace.load(trace_path), run_dir, sc, tol, partial_note(summ, info)):
             click.echo(p)
     except (OutDirError, ScenarioError) as exc:
         raise click.ClickException(str(exc)) from exc
@@ -293,9 +293,16 @@ def export(run_dir: Path, out: Path | None, png: Path | None) -> None:
     click.echo(f"wrote {path}: {sum(counts.values())} messages on {len(counts)} channels, every one decoded "
                "with its schema")
     if png is not None:
-        from formation.foxglove import draw_scene
+        from formation.foxglove import draw_scene, fault_instants
+        from formation.results import load_dir_scenario, read_json
 
-        click.echo(f"wrote {draw_scene(path, png, title=run_dir.resolve().name)}")
+        try:
+            info = read_json(run_dir / "run.json") if (run_dir / "run.json").is_file() else None
+            around = fault_instants(load_dir_scenario(run_dir, info))  # a run with faults: before, during, after
+        except (OutDirError, ScenarioError) as exc:
+            raise click.ClickException(str(exc)) from exc
+        times, captions = around if around is not None else (None, None)
+        click.echo(f"wrote {draw_scene(path, png, title=run_dir.resolve().name, times_s=times, captions=captions)}")
 
 
 @main.command("run")
@@ -340,11 +347,13 @@ def export(run_dir: Path, out: Path | None, png: Path | None) -> None:
                    "has come for this long (default: the time left in the scenario + 60 s, so a partition never "
                    "ends the run).")
 @click.option("--no-figures", is_flag=True, help="Skip the PNG figures.")
+@click.option("--no-export", is_flag=True,
+              help="Skip DIR/foxglove.mcap (the run as Foxglove decodes it; `formation export DIR` writes it later).")
 @zenoh_options
 def run_cmd(scenario: str, out: Path, clock: str, robot: str | None, step_timeout: float,
             max_age: float | None, startup_timeout: float, links: str, restart: str, max_restarts: int,
             spawn: str, log_file: str | None, foxglove: str | None, fdi: str | None,
-            orphan_timeout: float | None, no_figures: bool, **net_kwargs: object) -> None:
+            orphan_timeout: float | None, no_figures: bool, no_export: bool, **net_kwargs: object) -> None:
     """Run SCENARIO as a distributed system: a world process and one process per robot over Zenoh."""
     from bus.node import tee_stderr
 
@@ -357,7 +366,7 @@ def run_cmd(scenario: str, out: Path, clock: str, robot: str | None, step_timeou
     opts = RunOptions(clock=clock, robot=robot, step_timeout=step_timeout, startup_timeout=startup_timeout,
                       max_age=max_age, figures=not no_figures, links=links, restart=restart,
                       max_restarts=max_restarts, spawn=spawn, foxglove=_host_port(foxglove), fdi=fdi,
-                      orphan_timeout=orphan_timeout)
+                      orphan_timeout=orphan_timeout, export=not no_export)
     bar = Progress(f"run ({clock} clock)")
 
     def progress(done: int, total: int) -> None:
@@ -381,7 +390,8 @@ def run_cmd(scenario: str, out: Path, clock: str, robot: str | None, step_timeou
         click.echo(f"interrupted: every process stopped, recording closed{what}", err=True)
         sys.exit(130 if isinstance(exc, KeyboardInterrupt) else exc.code)
     bar.close()
-    _print_summary(orch.outcome.summary, out, figures=not no_figures)
+    _print_summary(orch.outcome.summary, out, figures=not no_figures,
+                   foxglove=(out / "foxglove.mcap").is_file() and not no_export)
 
 
 @main.command()
@@ -408,8 +418,6 @@ def certs(directory: Path, scenario: str, hosts: tuple[str, ...], days: int, for
     read). Keys are written with mode 0600. Then: `formation run --secure
     DIRECTORY` (and `--secure` on every process started by hand).
     """
-    import json
-
     from bus import security
     from bus.keys import validate_namespace
 
@@ -422,7 +430,7 @@ def certs(directory: Path, scenario: str, hosts: tuple[str, ...], days: int, for
             raise click.BadParameter(str(exc), param_hint="--show-acl/--namespace") from None
         click.echo(json.dumps(doc, indent=2))
         return
-    from formation.certs import CertError, mint
+    from formation.certs import CertError, mint, unignored_in_git
 
     try:
         minted = mint(directory, sc.n_agents, hosts=hosts, days=days, force=force, ca_key=ca_key)
@@ -430,6 +438,13 @@ def certs(directory: Path, scenario: str, hosts: tuple[str, ...], days: int, for
         raise click.ClickException(str(exc)) from exc
     click.echo(f"wrote {directory}: ca.pem and {len(minted.names)} identities ({', '.join(minted.names)}), "
                f"valid until {minted.not_after:%Y-%m-%d}")
+    exposed = unignored_in_git([*(directory / f"{name}.key" for name in minted.names),
+                                *([ca_key] if ca_key is not None else [])])
+    if exposed is not None:
+        tree, keys_shown = exposed
+        where = directory if any(p.parent == directory.resolve() for p in keys_shown) else keys_shown[0]
+        click.secho(f"warning: {where} is in the git work tree {tree} and git does not ignore it: its private "
+                    f"keys would show in `git status` (add it to {tree / '.gitignore'})", fg="yellow", err=True)
 
 
 @main.command()

@@ -75,6 +75,14 @@ PERMIT_WINDOW = 50
 PERMIT_LOW = 40
 #: Real time: a live request takes effect this many steps after the newest tick.
 REAL_TIME_LEAD_STEPS = 2
+#: A panel's status is answered from the robots' answers of at most this long ago [s]; older, the
+#: orchestrator asks the robots again (without waiting in its loop) and answers when they have.
+STATUS_FRESH_S = 0.3
+#: The longest the orchestrator waits for the robots' status answers of one round [s].
+STATUS_QUERY_S = 1.0
+#: A panel is shown a robot's status answer for at most this long after it came [s]: a robot that stopped
+#: answering (killed, restarting) shows no counters rather than those of a process that is gone.
+STATUS_KEEP_S = 3.0
 #: Real time: a robot that died on its own is down this long before its restart [s]
 #: (about what a new robot process takes to start and join on a busy 2-core machine).
 REAL_TIME_RESTART_S = 1.5
@@ -109,6 +117,7 @@ class RunOptions:
     foxglove: tuple[str, int] | None = None  # (host, port) of the live Foxglove WebSocket view
     fdi: Literal["report", "exclude", "accommodate", "off"] | None = None  # --fdi: [fdi] action set, or removed
     orphan_timeout: float | None = None  # [s] see bus.node.orphan_timeout; None: its default
+    export: bool = True  # write DIR/foxglove.mcap with the results (what Foxglove decodes)
 
 
 @dataclass
@@ -195,10 +204,15 @@ class Orchestrator:
         self._done_keys: tuple[int, set[str]] | None = None  # _want_done: (schedule version, keys)
         self.restarts: dict[int, int] = {}
         self.deaths: list[dict[str, Any]] = []  # robots that died on their own
-        self._recorded_scenario: set[tuple[int, str]] = set()  # scenario events already on the record
         self._spawned_for: set[tuple[int, float]] = set()  # (robot, restart time) already spawned
         self._nets: dict[str, NetOptions] = {}
         self.world_status: dict[str, Any] | None = None  # the world's counters, queried after the run
+        # Robots' status for panels (_poll_robot_status): the newest answer of each, the round in flight.
+        self.robot_status: dict[str, dict[str, Any]] = {}
+        self._status_came: dict[str, float] = {}  # monotonic time of each robot's newest answer
+        self._status_round: tuple[zenoh.handlers.Handler[zenoh.Reply], float, dict[str, Any]] | None = None
+        self._status_at = -math.inf  # monotonic time the newest complete round started
+        self._status_waiting: list[zenoh.Query] = []  # status queries answered when a round completes
         self._network_serial = 10**6  # ids of network faults (recorded only), apart from the desk's
         self.t0: float | None = None  # the start (Unix time), once the run started
         self.alive_watch: TokenWatch | None = None  # the world's and robots' alive tokens
@@ -321,6 +335,7 @@ class Orchestrator:
             if not missing:
                 return
             self.check_children()
+            self._serve_status()  # a panel watching the start-up sees it (requests wait for the run)
             if time.monotonic() > deadline:
                 tls = ("; in a secure run a process whose TLS handshake fails (a certificate of another CA, "
                        "a tcp/ endpoint) is retried silently and never comes alive: check its certificate"
@@ -396,7 +411,24 @@ class Orchestrator:
             summ, _ = results.write_results(self.out, self.desk.scenario, self.ns, wall_time=wall,
                                             run_info=info, draw=self.opts.figures)
         self.outcome = Outcome("completed", summ, self.sc.n_steps)
+        self._export()  # after the session: processes on other hosts need not wait for it
         return summ
+
+    def _export(self) -> None:
+        """``DIR/foxglove.mcap``: the run as Foxglove decodes it, to open as it is. A failure only warns:
+        the results are written (``formation export DIR`` tries again)."""
+        if not self.opts.export:
+            return
+        try:
+            from formation.foxglove import export
+
+            export(self.out)
+        except KeyboardInterrupt:
+            print(f"orchestrator: foxglove.mcap not written (interrupted); `formation export {self.out}` "
+                  "writes it", file=sys.stderr, flush=True)
+        except Exception as exc:  # noqa: BLE001 - never fail a run whose results are written
+            print(f"orchestrator: warning: foxglove.mcap not written: {type(exc).__name__}: {exc}",
+                  file=sys.stderr, flush=True)
 
     def _salvage(self, state: Literal["interrupted", "failed"], wall: float, exc: BaseException) -> Outcome:
         """After a failure or an interrupt: results from what the recording holds, up to where the run got."""
@@ -416,6 +448,7 @@ class Orchestrator:
             results.write_json(self.out / "run.json", info)
             return Outcome(state, None, self.last_step, error,
                            f"rebuilding them failed: {type(why).__name__}: {why}")
+        self._export()
         return Outcome(state, summ, stats["last_step"], error)
 
     def _run_processes(self, stack: contextlib.ExitStack) -> dict[str, Any]:
@@ -493,8 +526,14 @@ class Orchestrator:
             self.world_status = self._query_world(session)
         finally:
             self.stopping = True
-            try:
-                self.pub_ctl.put(wire.encode_control("stop", reason="run ended"))
+            ending = sys.exc_info()[1]
+            if ending is not None:
+                self._salvage_status(session)
+            while (query := self.status_q.try_recv()) is not None:  # what it has: a panel waiting is answered,
+                self._status_waiting.append(query)  # not left to time out while the run ends
+            self._answer_status()
+            try:  # the reason says how it ended (a panel shows it)
+                self.pub_ctl.put(wire.encode_control("stop", reason=_end_reason(ending)))
             except zenoh.ZError:
                 pass
             _stop_children([*self.children.values()])
@@ -592,10 +631,12 @@ class Orchestrator:
                                        "version": self.desk.version})
 
     def _serve_panel(self) -> None:
-        while (query := self.status_q.try_recv()) is not None:
-            query.reply(keys.orchestrator_status_key(self.ns),
-                        wire.encode_reply(True, step=max(self.last_step, 0), data=self.status_doc()))
-            query.drop()
+        """Panel requests, then status queries; nothing here waits (a robot slow to answer its status
+        would hold the loop, the permits and every request behind it)."""
+        self._serve_requests()
+        self._serve_status()
+
+    def _serve_requests(self) -> None:
         while (query := self.panel_q.try_recv()) is not None:
             try:
                 msg = wire.decode(query.payload.to_bytes() if query.payload is not None else b"", kind="request")
@@ -606,6 +647,56 @@ class Orchestrator:
                 reply = wire.encode_reply(False, reason=f"bad request: {exc}")
             query.reply(keys.panel_key(self.ns), reply)
             query.drop()
+
+    def _serve_status(self) -> None:
+        while (query := self.status_q.try_recv()) is not None:
+            self._status_waiting.append(query)
+        if self._status_waiting and (time.monotonic() - self._status_at <= STATUS_FRESH_S
+                                     or self._poll_robot_status()):
+            self._answer_status()
+
+    def _answer_status(self) -> None:
+        """Answer every parked status query with the status document as it is now."""
+        if not self._status_waiting:
+            return
+        payload = wire.encode_reply(True, step=max(self.last_step, 0), data=self.status_doc())
+        for query in self._status_waiting:
+            try:
+                query.reply(keys.orchestrator_status_key(self.ns), payload)
+            except zenoh.ZError:  # its asker gave up
+                pass
+            query.drop()
+        self._status_waiting.clear()
+
+    def _poll_robot_status(self) -> bool:
+        """One round of the robots' status, without waiting: start it, or take what has come; True once done."""
+        if self._status_round is None:
+            handler = self.session.get(keys.status_pattern(self.ns), target=zenoh.QueryTarget.ALL,
+                                       timeout=STATUS_QUERY_S,
+                                       handler=zenoh.handlers.FifoChannel(max(64, 2 * self.sc.n_agents)))
+            self._status_round = (handler, time.monotonic(), {})
+        handler, started, got = self._status_round
+        try:
+            while (reply := handler.try_recv()) is not None:
+                got.update(self._status_of(reply))
+        except zenoh.ZError:  # the channel closed: every robot answered, or the round timed out
+            self.robot_status.update(got)
+            self._status_came.update(dict.fromkeys(got, time.monotonic()))
+            self._status_round, self._status_at = None, started
+            return True
+        return False
+
+    def _salvage_status(self, session: zenoh.Session) -> None:
+        """An interrupted or failed run: ``status.json`` with what the robots still up answer now, and
+        for the others the newest answer the orchestrator has (from a panel's status)."""
+        try:
+            status = {**self.robot_status, **self._query_status(session, timeout=STATUS_QUERY_S)}
+            if not status:  # no robot ever answered (it failed before they came up)
+                return
+            results.write_json(self.out / "status.json", dict(sorted(status.items(), key=lambda kv: int(kv[0]))))
+            self.run_info["status"] = status
+        except (KeyboardInterrupt, SystemExit, zenoh.ZError, OSError):  # a second Ctrl-C: go on stopping
+            pass
 
     def _record_network(self, args: dict[str, Any]) -> bytes:
         """A fault a panel applied to the real network or containers (``--backend docker``): record it only."""
@@ -640,7 +731,9 @@ class Orchestrator:
         step = max(self.last_step, 0)
         state = sc.schedule.state_at(sc.time(step))
         robots = {}
-        status = self._query_status(self.session, timeout=1.0)
+        now = time.monotonic()  # _poll_robot_status keeps it fresh while panels ask
+        status = {rid: msg for rid, msg in self.robot_status.items()
+                  if now - self._status_came.get(rid, -math.inf) <= STATUS_KEEP_S}
         errors = self._live_errors()
         absent = self.presence.absent() if self.presence is not None else {}
         for i in range(1, sc.n_agents + 1):
@@ -674,7 +767,7 @@ class Orchestrator:
                                                  for i in range(1, sc.n_agents + 1))
         return {"step": step, "n_steps": sc.n_steps, "permit": self.permit, "permit_window": PERMIT_WINDOW,
                 "clock": self.opts.clock, "fdi": sc.fdi.action if sc.fdi is not None else None,
-                "t": sc.time(step), "dt": sc.dt, "robots": robots, "links": links,
+                "t": sc.time(step), "dt": sc.dt, "dim": sc.dim, "robots": robots, "links": links,
                 "faults": [r for r in self.desk.records()], "version": self.desk.version}
 
     def _live_errors(self) -> dict[int, float]:
@@ -734,10 +827,13 @@ class Orchestrator:
         for i in range(1, sc.n_agents + 1) if sc.schedule.crashes else ():
             child = self.children.get(f"robot {i}")
             crashes = [c for c in sc.schedule.crashes if c.agent == i and c.at <= t]
-            if child is not None and not child.killed and any(c.at >= child.since for c in crashes):
+            own = [c.at for c in crashes if c.at >= child.since] if child is not None else []
+            if own and not child.killed:
                 child.killed = True
                 child.proc.kill()
-                print(f"orchestrator: robot {i} crashed at step {k} (SIGKILL, pid {child.proc.pid})",
+                at = first_step(max(own), sc.dt)  # the crash's own step, as faults.jsonl has it
+                late = f", seen at the tick of step {k}" if k != at else ""
+                print(f"orchestrator: robot {i} crashed at step {at} (SIGKILL, pid {child.proc.pid}{late})",
                       file=sys.stderr, flush=True)
             if child is not None or self.opts.spawn != "local":
                 continue  # a restart waits until the old process is gone; --spawn none starts none
@@ -752,11 +848,10 @@ class Orchestrator:
                     print(f"orchestrator: robot {i} restarts {'warm' if c.warm else 'cold'} at step {join} "
                           f"(pid {self.children[f'robot {i}'].proc.pid})", file=sys.stderr, flush=True)
                 break
-        # The scenario's own faults go on the record as the run reaches them (their
-        # times as they are now: a panel may have ended one early).
-        due = [e for e in self.desk.scenario_events() if e.step <= k and (e.id, e.event) not in self._recorded_scenario]
+        # The scenario's own faults, and the ends of scheduled ones (scripts, chaos), go on the
+        # record as the run reaches them.
+        due = self.desk.due(k)
         if due:
-            self._recorded_scenario |= {(e.id, e.event) for e in due}
             self._record(due)
 
     def _start(self) -> None:
@@ -769,6 +864,7 @@ class Orchestrator:
         params: dict[str, str | float] = {"clock": self.opts.clock}
         if self.opts.orphan_timeout is not None:  # processes with no parent follow it (bus.node.Node.orphan_limit)
             params["orphan_timeout"] = self.opts.orphan_timeout
+        self.run_info["t0"] = self.t0  # the run's start, as every process's log names it
         start = wire.encode_control("start", t=self.t0, params=params)
         self._run_replies["start"] = start
         self.pub_ctl.put(start)
@@ -965,15 +1061,19 @@ class Orchestrator:
     def _query_status(self, session: zenoh.Session, timeout: float = 3.0) -> dict[str, Any]:
         out: dict[str, Any] = {}
         for reply in session.get(keys.status_pattern(self.ns), target=zenoh.QueryTarget.ALL, timeout=timeout):
-            if reply.ok is None:
-                continue
-            try:
-                msg = wire.decode(reply.ok.payload.to_bytes(), kind="status", n_agents=self.sc.n_agents)
-            except wire.MessageError:
-                continue
-            msg.pop("v"), msg.pop("kind")
-            out[str(msg["id"])] = msg
+            out.update(self._status_of(reply))
         return dict(sorted(out.items(), key=lambda kv: int(kv[0])))
+
+    def _status_of(self, reply: zenoh.Reply) -> dict[str, Any]:
+        """``{"<id>": status}`` of one robot's status answer ({} for an error or a malformed one)."""
+        if reply.ok is None:
+            return {}
+        try:
+            msg = wire.decode(reply.ok.payload.to_bytes(), kind="status", n_agents=self.sc.n_agents)
+        except wire.MessageError:
+            return {}
+        msg.pop("v"), msg.pop("kind")
+        return {str(msg["id"]): msg}
 
 
 def run(scenario_spec: str, out: Path, opts: RunOptions, net: NetOptions,
@@ -998,6 +1098,15 @@ def run(scenario_spec: str, out: Path, opts: RunOptions, net: NetOptions,
         raise
     finally:
         signal.signal(signal.SIGTERM, old)
+
+
+def _end_reason(exc: BaseException | None) -> str:
+    """The ``stop`` command's reason: ``completed``, ``interrupted`` or ``failed: <the error's first line>``."""
+    if exc is None:
+        return "completed"
+    if isinstance(exc, RunError):
+        return "failed: " + (str(exc).splitlines() or [""])[0][:300]
+    return "interrupted"
 
 
 def describe_partial(orch: Orchestrator) -> str:

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from experiment.scenario import Scenario, loads
+from formation.metrics import on_grid
 from formation.replay import trace_from_recording
 from formation.sim import Trace, fault_windows_entry, scenario_summary
 
@@ -24,6 +25,7 @@ __all__ = [
     "KNOWN_OUTPUTS",
     "OutDirError",
     "figure_windows",
+    "partial_note",
     "prepare_out_dir",
     "read_json",
     "rebuild",
@@ -109,18 +111,31 @@ def write_scenario(out: Path, scenario: Scenario) -> None:
 
 
 def figure_windows(scenario: Scenario) -> list[tuple[float, float, str]]:
-    """The windows the figures shade: topology switches (instants), link and actuator faults."""
+    """The windows the figures shade, each ``"KIND: TARGET"``: topology switches (instants), link faults
+    (``"link drop: 1-2"``), actuator faults (``"actuator stuck: 3"``), crashes (``"robot down: 3"``) and robot
+    faults (``"sensor bias: 2"``, ``"lie: 3"``)."""
     end = scenario.duration
     out: list[tuple[float, float, str]] = [(sw.at, sw.at, "switch") for sw in scenario.schedule.switches]
     for f in scenario.schedule.faults:
-        out.append((f.start, min(f.end, end), f"link {f.kind}"))
+        out.append((f.start, min(f.end, end), f"link {f.kind}: {f.link[0]}-{f.link[1]}"))
     for f in scenario.actuator_faults:
-        out.append((f.start, min(f.end, end), f"actuator {f.kind}"))
+        out.append((f.start, min(f.end, end), f"actuator {f.kind}: {f.agent}"))
     for c in scenario.schedule.crashes:
-        out.append((c.at, min(c.restart, end), "robot down"))
+        out.append((c.at, min(c.restart, end), f"robot down: {c.agent}"))
     for r in scenario.robot_faults:
-        out.append((r.start, min(r.end, end), r.kind.replace("_", " ")))
+        out.append((r.start, min(r.end, end), f"{r.kind.replace('_', ' ')}: {r.agent}"))
     return out
+
+
+def partial_note(summary: dict[str, Any], run_info: dict[str, Any] | None) -> str | None:
+    """What the figures of a run that did not complete say in their titles (None for a complete one)."""
+    partial = summary.get("partial")
+    if not isinstance(partial, dict):
+        return None
+    state = (run_info or {}).get("state")
+    how = "failed" if state == "failed" else "was interrupted"
+    return (f"the run {how} at step {partial.get('last_step')} of {partial.get('n_steps')}, "
+            f"t = {partial.get('t')} s: these figures end there")
 
 
 def write_fdi(out: Path, scenario: Scenario, events: list, compensation: dict[int, list[float]]) -> dict[str, Any]:
@@ -132,7 +147,7 @@ def write_fdi(out: Path, scenario: Scenario, events: list, compensation: dict[in
 
 
 def draw_figures(trace: Trace, out: Path, scenario: Scenario | None, tolerance: float | None,
-                 fdi_events: list | None = None) -> list[Path]:
+                 fdi_events: list | None = None, note: str | None = None) -> list[Path]:
     from formation import figures
 
     windows = figure_windows(scenario) if scenario is not None else []
@@ -142,11 +157,12 @@ def draw_figures(trace: Trace, out: Path, scenario: Scenario | None, tolerance: 
 
         recoveries = [w["end"] + w["recovery_s"] for w in window_report(scenario, trace.t, trace.errors)
                       if w["recovery_s"] is not None]
-    paths = figures.draw_all(trace, out, tolerance, windows=windows, recoveries=recoveries)
+    paths = figures.draw_all(trace, out, tolerance, windows=windows, recoveries=recoveries, note=note)
     if trace.fdi_z is not None and scenario is not None and scenario.fdi is not None:
         if fdi_events is None:
             fdi_events = read_fdi_jsonl(out / "fdi.jsonl")
-        paths.append(figures.fig5_residuals(trace, out / FDI_FIGURE, scenario.fdi, fdi_events, windows=windows))
+        paths.append(figures.fig5_residuals(trace, out / FDI_FIGURE, scenario.fdi, fdi_events, windows=windows,
+                                            note=note))
     return paths
 
 
@@ -195,7 +211,7 @@ def write_results(out: Path, scenario: Scenario, namespace: str, *, wall_time: f
         if stats["last_step"] < 0:
             raise OutDirError(f"{out}/recording.mcap holds no step of the run: nothing to rebuild")
         extra["partial"] = {"last_step": stats["last_step"], "n_steps": scenario.n_steps,
-                            "t": float(trace.t[-1])}
+                            "t": on_grid(float(trace.t[-1]), scenario.dt)}
     trace.save(out / "trace.npz")
     if fdi is not None:
         extra["fdi"] = write_fdi(out, scenario, fdi.events, fdi.compensation)
@@ -207,7 +223,8 @@ def write_results(out: Path, scenario: Scenario, namespace: str, *, wall_time: f
     write_json(out / "run.json", {**run_info, "recording": stats,
                                   "last_step": stats["last_step"], "completed": not partial})
     if draw:
-        draw_figures(trace, out, scenario, scenario.tolerance, fdi.events if fdi is not None else None)
+        draw_figures(trace, out, scenario, scenario.tolerance, fdi.events if fdi is not None else None,
+                     partial_note(summ, run_info))
     return summ, stats
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import asyncio
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -46,7 +47,10 @@ from formation.sim import run as simulate
 pytestmark = pytest.mark.docker
 
 REQUIRED = os.environ.get("FORMATION_REQUIRE_DOCKER") == "1"
-#: Compose projects (and namespaces) start with this; on a machine shared with others' containers, set your own.
+#: The image the deployments run: FORMATION_TEST_IMAGE names another tag (a machine whose zenoh-formation:latest
+#: is someone else's build), built here if missing.
+TEST_IMAGE = os.environ.get("FORMATION_TEST_IMAGE", IMAGE)
+#: Compose projects (and namespaces) start with this (FORMATION_TEST_PROJECT_PREFIX: apart from others' on one daemon).
 PROJECT_PREFIX = os.environ.get("FORMATION_TEST_PROJECT_PREFIX", "ft")
 
 
@@ -55,11 +59,11 @@ def docker_ready() -> None:
     problem = docker_problem()
     if problem is None and os.geteuid() != 0:
         problem = "network faults need root (nsenter into the containers' namespaces)"
-    if problem is None and not image_exists(IMAGE):
-        build = subprocess.run([sys.executable, "-m", "formation", "image"], capture_output=True, text=True,
-                               timeout=1800)
+    if problem is None and not image_exists(TEST_IMAGE):
+        build = subprocess.run([sys.executable, "-m", "formation", "image", "--tag", TEST_IMAGE], capture_output=True,
+                               text=True, timeout=1800)
         if build.returncode != 0:
-            problem = f"cannot build {IMAGE}: {build.stderr.strip()[-300:]}"
+            problem = f"cannot build {TEST_IMAGE}: {build.stderr.strip()[-300:]}"
     if problem is not None:
         if REQUIRED:
             pytest.fail(f"FORMATION_REQUIRE_DOCKER=1 but {problem}")
@@ -164,7 +168,8 @@ def deploy(tmp_path: Path) -> Iterator[callable]:
         project = f"{PROJECT_PREFIX}{uuid.uuid4().hex[:8]}"
         out = tmp_path / "out"
         compose_file = tmp_path / "compose.yml"
-        args = ["compose", scenario, "--out", out, "--clock", clock, "--namespace", project, "-o", compose_file]
+        args = ["compose", scenario, "--out", out, "--clock", clock, "--namespace", project, "-o", compose_file,
+                "--image", TEST_IMAGE]
         if robot:
             args += ["--robot", robot]
         if secure:
@@ -327,6 +332,15 @@ def test_isolations_of_60_and_30_s_end_with_everyone_back_and_the_run_complete(d
     d.wait_step(100)  # t = 5 s
     # the panel inside the network, as the README writes it: every robot that runs is up
     assert compose_status(d) == dict.fromkeys("12345", "up")
+    # and from the host, as the README says: from the compose file's folder the project is the folder's name,
+    # and the panel finds the orchestrator's container without --run
+    folder = d.compose_file.parent / d.project
+    folder.mkdir()
+    r = subprocess.run([sys.executable, "-m", "formation", "panel", "--backend", "docker", "--namespace", d.namespace,
+                        "status"], cwd=folder, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "robot state" in r.stdout, r.stderr
+    states = [line.split()[1] for line in r.stdout.splitlines() if line[:5].strip().isdigit()]
+    assert states == ["up"] * 5, r.stdout
     rejoin: dict[str, float] = {}
     for target, seconds, label in ISOLATIONS:
         r = d.panel("isolate", target)
@@ -396,11 +410,13 @@ def test_a_robot_killed_while_its_neighbour_is_cut_off_is_started_again_and_join
                what="robot 2 joined")
     assert d.panel("heal").returncode == 0
     assert d.wait(400) == 0, d.log()[-3000:]
-    text = log.read_text()
-    assert text.count("--- pid ") == 2, text  # two processes of robot 2, one after the other
-    assert "the run has already started; joining it at step" in text and "warm restart at step" in text, text
-    assert "joining without robot 3" in text, text  # absent, not a reason to leave
-    assert "error" not in text.split("--- pid ")[2], text
+    log = (d.out / "logs" / "agent_2.log").read_text()
+    assert log.count("--- pid ") == 2, log  # two processes of robot 2, one after the other
+    runs = re.findall(r"--- the run started at (\S+) ", log)
+    assert len(runs) == 2 and runs[0] == runs[1], log  # of one run: another `up` would name another start
+    assert "the run has already started; joining it at step" in log and "warm restart at step" in log, log
+    assert "joining without robot 3" in log, log  # absent, not a reason to leave
+    assert "error" not in log.split("--- pid ")[2], log
     assert_converged(d)
     assert [(f["event"], f["kind"]) for f in network_records(d)] == [
         ("apply", "isolate"), ("apply", "crash"), ("end", "restart"), ("end", "heal")]
@@ -467,3 +483,35 @@ def test_a_link_cut_for_longer_than_the_lease_is_dialled_again(deploy, tmp_path:
     moved = [float(np.linalg.norm(x[k + 20] - x[k])) for k in range(healed_at, len(x) - 20, 20)]
     assert max(moved[:10]) > 0.01, (cut_at, healed_at, moved)  # it drives again within ~10 s of the heal
     assert_converged(d, limit=0.05)
+
+
+@pytest.mark.timeout(120)
+def test_a_rebuilt_image_removes_the_one_it_replaced(tmp_path: Path) -> None:
+    """`formation image` left each earlier build as a 733 MB <none> image; now the one it retags goes."""
+    import tarfile
+
+    from formation.containers import image_id, remove_replaced
+
+    tag = f"w20-replaced-{uuid.uuid4().hex[:8]}:latest"
+
+    def make(content: str) -> str:  # a one-file image, imported: no registry, no build
+        (tmp_path / "f").write_text(content)
+        with tarfile.open(tmp_path / "img.tar", "w") as tar:
+            tar.add(tmp_path / "f", arcname="f")
+        subprocess.run([docker(), "import", str(tmp_path / "img.tar"), tag], check=True, capture_output=True,
+                       timeout=60)
+        made = image_id(tag)
+        assert made is not None
+        return made
+
+    first = make("one")
+    try:
+        assert remove_replaced(tag, first, log=lambda _: None) is False  # the tag still names it: kept
+        second = make("two")
+        said: list[str] = []
+        assert second != first and remove_replaced(tag, first, log=said.append) is True, said
+        assert image_id(first) is None and image_id(tag) == second
+        assert said == [f"removed the image {tag} replaced ({first[:19]})"]
+    finally:
+        subprocess.run([docker(), "rmi", "-f", tag], capture_output=True, timeout=60)
+        subprocess.run([docker(), "rmi", "-f", first], capture_output=True, timeout=60)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import html
 import json
 import os
+import re
 import signal
 import uuid
 from collections.abc import Callable
@@ -30,6 +31,7 @@ from e2e_helpers import (
 )
 
 from bus.net import NetOptions
+from bus.node import utc_time
 from experiment.scenario import load
 from formation.panel import chaos_schedule
 from formation.panel_client import PanelClient, PanelError, connect
@@ -52,7 +54,7 @@ def start_run(launch: Callable[..., FormationProcess], tmp_path: Path, *, durati
               extra: list[str] = (), **overrides: object) -> tuple[FormationProcess, Path, Path]:
     scenario = write_scenario(tmp_path / "s.toml", scenario_doc(duration=duration, **overrides))
     out = tmp_path / "run"
-    proc = launch(["run", scenario, "--out", out, "--clock", clock, "--no-figures", "--namespace",
+    proc = launch(["run", scenario, "--out", out, "--clock", clock, "--no-figures", "--no-export", "--namespace",
                    unique_ns(clock), *extra])
     # The run is reachable once run.json names its endpoint and its orchestrator answers.
     wait_until(lambda: json.loads((out / "run.json").read_text()).get("endpoint")
@@ -83,7 +85,9 @@ def assert_replay_reproduces(out: Path) -> None:
 @pytest.mark.timeout(240)
 def test_a_lockstep_run_driven_by_panel_commands_is_reproduced_by_its_replay(
         launch: Callable[..., FormationProcess], tmp_path: Path) -> None:
-    proc, _, out = start_run(launch, tmp_path, duration=400.0)  # 8000 steps: the commands land well before the end
+    # 12000 steps: the commands land well before the end, also when 15 panel processes take ~3 s each on a loaded
+    # machine while the run goes at ~170 steps/s (8000 steps were not always enough)
+    proc, _, out = start_run(launch, tmp_path, duration=600.0)
     for args in (["drop", 1, 2], ["wait-step", 600], ["restore", 1, 2], ["partition", "1,2", "3,4"],
                  ["wait-step", 1200], ["heal"], ["kill", 3], ["wait-step", 1600], ["restart", 3],
                  ["delay", 2, 3, 4], ["loss", 3, 4, 0.5], ["stuck", 1], ["wait-step", 2200], ["release", 1],
@@ -101,6 +105,12 @@ def test_a_lockstep_run_driven_by_panel_commands_is_reproduced_by_its_replay(
         assert expected in kinds, (expected, kinds)
     assert all(f["source"] == "panel" for f in lines)
     assert all(set(f) >= {"wall", "t", "step", "kind", "targets", "params", "source"} for f in lines)
+    # the orchestrator names the crash's step as the record does (not the tick it saw it at)
+    crash = next(f for f in lines if f["kind"] == "crash")
+    assert f"robot 3 crashed at step {crash['step']} (" in proc.stderr(), proc.stderr()
+    # times written for people: 26.4, not 26.400000000000002 (and the replay below still reproduces the run)
+    noisy = re.findall(r"= (\d+\.\d{10,})$", (out / "replay.toml").read_text(), re.M)
+    assert not noisy, noisy
     # robot 3 really died (SIGKILL) and a fresh process joined at its restart step
     assert (out / "logs" / "agent_3.restart1.log").is_file()
     assert "warm restart at step" in (out / "logs" / "agent_3.restart1.log").read_text()
@@ -122,7 +132,8 @@ def test_scheduled_crashes_with_warm_and_cold_restarts_equal_the_simulator(tmp_p
     doc["initial"]["estimates"] = estimates
     scenario = write_scenario(tmp_path / "s.toml", doc)
     out = tmp_path / "run"
-    r = run_cli(["run", scenario, "--out", out, "--clock", "sim", "--no-figures", "--namespace", unique_ns("c")],
+    r = run_cli(["run", scenario, "--out", out, "--clock", "sim", "--no-figures", "--no-export", "--namespace",
+                 unique_ns("c")],
                 timeout=150)
     assert r.returncode == 0, r.stderr
     got, ref = Trace.load(out / "trace.npz"), simulate(load(scenario))
@@ -134,6 +145,11 @@ def test_scheduled_crashes_with_warm_and_cold_restarts_equal_the_simulator(tmp_p
     assert "cold restart at step 70" in (logs / "agent_2.restart1.log").read_text()
     assert "down from step 80 by the schedule" in (logs / "agent_4.log").read_text()
     assert not (logs / "agent_4.restart1.log").exists()
+    # each process names the run it joined by its start, the same for a restart: a log that several runs
+    # append to (a container's) shows where each run begins
+    started = f"--- the run started at {utc_time(json.loads((out / 'run.json').read_text())['t0'])} "
+    for name in ("agent_1.log", "agent_3.log", "agent_3.restart1.log", "world.log"):
+        assert (logs / name).read_text().count(started) == 1, name
     status = json.loads((out / "status.json").read_text())
     assert set(status) == {"1", "2", "3"}  # robot 4 is down at the end: no process to answer
     recorded = [json.loads(line) for line in (out / "faults.jsonl").read_text().splitlines()]
@@ -202,6 +218,11 @@ def test_scripts_and_chaos_are_scheduled_and_replayable(launch: Callable[..., Fo
                       '[[actuator_faults]]\nagent = 1\nkind = "bias"\nbias = [0.05, 0.0]\nstart = 76.0\nend = 80.0\n')
     r = panel(out, "--script", script)
     assert r.returncode == 0 and "3 faults scheduled" in r.stdout, (r.stdout, r.stderr)
+    typo = tmp_path / "typo.toml"  # a misspelt required key is the unknown key it is, in the script's own terms
+    typo.write_text('[[crashes]]\nagnet = 4\nat = 90.0\n')
+    r = panel(out, "--script", typo)
+    assert r.returncode == 1 and r.stderr.strip().splitlines() == [
+        f"Error: {typo}: unknown key 'crashes[0].agnet' (did you mean 'agent'?)"], r.stderr
     r = panel(out, "chaos", "--seed", 7, "--interval", 5, "--duration", 40, "--kinds", "drop,partition,delay,kill")
     assert r.returncode == 0 and "faults scheduled" in r.stdout, (r.stdout, r.stderr)
     # a fault in the past is refused with its reason
@@ -212,6 +233,17 @@ def test_scripts_and_chaos_are_scheduled_and_replayable(launch: Callable[..., Fo
     assert proc.wait(180) == 0, proc.describe()
     recorded = [json.loads(line) for line in (out / "faults.jsonl").read_text().splitlines()]
     assert {f["source"] for f in recorded} == {"script", "chaos"}
+    # every fault of a script or of chaos ends within the run: a line for each end, at the end's own step
+    ends = {f["id"]: f for f in recorded if f["event"] == "end"}
+    replayed = load(out / "replay.toml")
+    applied = [f for f in recorded if f["event"] == "apply"]
+    assert applied and all(f["id"] in ends for f in applied), (applied, ends)
+    assert len(ends) == len(applied) and len(recorded) == 2 * len(applied)
+    script_end = {(f["kind"], f["step"]) for f in ends.values() if f["source"] == "script"}
+    assert script_end == {("loss", 1400), ("restart", 1500), ("bias", 1600)}, script_end
+    assert {f["kind"] for f in ends.values() if f["source"] == "chaos"} <= {"drop", "delay", "restart"}
+    assert len(replayed.schedule.crashes) + len(replayed.schedule.faults) + len(replayed.actuator_faults) \
+        == len(applied)
     assert_replay_reproduces(out)
 
 
@@ -276,13 +308,24 @@ def test_the_live_panel_applies_keys_and_commands_and_shows_them(
             await until(lambda: not app.doc["robots"]["3"]["down"], "robot 3 back up")
             await pilot.press("h")  # heal: link 1-2 comes back
             await until(lambda: all(link["state"] != "dropped" for link in app.doc["links"]), "every link up")
+            faults = str(app.query_one("#faults").render())
+            await until(lambda: "in force" not in str(app.query_one("#faults").render()), "no fault in force")
+            faults = str(app.query_one("#faults").render())
+            assert faults.startswith("faults: 2 ended"), faults  # the drop and the crash, not listed
+            # the run ends while the panel watches: the header says how, and nothing keeps asking
+            proc.proc.send_signal(signal.SIGINT)
+            await until(lambda: app.ended is not None and app.ended.gone, "the run's end", timeout=60.0)
+            assert app.title.startswith("the run was interrupted at step "), app.title
+            assert app.ended.reason == "interrupted"  # the orchestrator's stop said how
+            assert app.sub_title == f"results written to {out}", app.sub_title
+            lines = [line.text for line in log.lines]
+            assert not any("no answer" in line for line in lines), "\n".join(lines)
 
     with connect(NetOptions(), out) as client:
         asyncio.run(drive(client))
     shown = html.unescape(shot["svg"]).replace("\xa0", " ")  # the SVG writes spaces as &#160;
     assert "drop 1 2" in shown and "refused: robot 9 does not exist" in shown and "down" in shown
-    proc.proc.send_signal(signal.SIGINT)
-    proc.wait(60)
+    assert proc.wait(60) == 130
     recorded = [json.loads(line) for line in (out / "faults.jsonl").read_text().splitlines()]
     assert [(f["event"], f["kind"]) for f in recorded if f["source"] == "panel"][:3] == [
         ("apply", "drop"), ("apply", "crash"), ("end", "restart")]

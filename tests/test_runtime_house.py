@@ -25,6 +25,7 @@ from e2e_helpers import (
     still_running,
     write_scenario,
 )
+from test_figures import png_title
 
 from bus.recording import read_recording
 from formation.sim import Trace
@@ -66,6 +67,7 @@ def test_point_robots_off_the_plane_run_in_lockstep_and_equal_the_simulator(tmp_
     np.testing.assert_allclose(got.x, ref.x, rtol=0, atol=1e-9)
     np.testing.assert_allclose(got.xhat, ref.xhat, rtol=0, atol=1e-9)
     assert json.loads((out / "run.json").read_text())["robot"] == "point"
+    assert not (out / "foxglove.mcap").exists()  # --no-export
 
 
 @pytest.mark.timeout(120)
@@ -78,6 +80,9 @@ def test_point_robots_in_3d_run_in_real_time(tmp_path: Path) -> None:
     assert trace.x.shape == (61, 4, 3) and np.isfinite(trace.x).all()
     assert trace.formation_error[-1] < 0.5 * trace.formation_error[0]
     assert (out / "fig3_paths.png").is_file()
+    from formation.foxglove import check
+
+    assert check(out / "foxglove.mcap")["/world/robots"] == 61  # written by the run, every message decodes
 
 
 @pytest.mark.timeout(60)
@@ -130,6 +135,11 @@ def test_an_interrupted_run_leaves_partial_results_and_says_how_far_it_got(
     np.testing.assert_allclose(trace.x, ref.x[: last + 1], rtol=0, atol=1e-9)
     run = json.loads((out / "run.json").read_text())
     assert run["state"] == "interrupted" and run["last_step"] == last and run["completed"] is False
+    assert summary["partial"]["t"] == float(f"{last * 0.05:.12g}")  # on the step grid, no float noise
+    # the robots' counters are kept: what they answered when the run was stopped
+    status = json.loads((out / "status.json").read_text())
+    assert set(status) == {"1", "2", "3", "4"} and status == run["status"], status
+    assert all(r["last_step"] >= 100 and r["counters"]["received"] > 0 for r in status.values()), status
 
 
 @pytest.mark.timeout(120)
@@ -153,6 +163,10 @@ def test_a_killed_orchestrator_leaves_a_recording_that_plot_rebuilds(
     assert f"reached step {last} of 2400" in r.stdout and "cut short" in r.stdout, r.stdout
     assert Trace.load(out / "trace.npz").x.shape[0] == last + 1
     assert (out / "errors.png").is_file()
+    # the figures say the run did not complete, and where they end (also when drawn again)
+    assert f"the run was interrupted at step {last} of 2400" in png_title(out / "errors.png")
+    assert run_cli(["plot", out], timeout=60).returncode == 0
+    assert f"interrupted at step {last} of 2400" in png_title(out / "fig3_paths.png")
     run = json.loads((out / "run.json").read_text())
     assert run["state"] == "interrupted" and run["rebuilt"] is True
 

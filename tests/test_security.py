@@ -15,6 +15,7 @@ import ipaddress
 import json
 import shutil
 import stat
+import subprocess
 import threading
 import uuid
 from collections.abc import Iterator
@@ -109,6 +110,26 @@ def test_certs_cli_one_line_errors_and_the_acl_it_shows(tmp_path: Path) -> None:
     assert doc == security.acl("agent-1", "ns", security.receivers(load("paper")))
     wrong = run_cli(["certs", tmp_path / "e", "--show-acl", "agent-9"])
     assert wrong.returncode == 2 and "agent-9" in wrong.stderr and "Traceback" not in wrong.stderr
+
+
+@pytest.mark.timeout(60)
+def test_certs_warns_when_its_private_keys_would_show_in_git_status(tmp_path: Path) -> None:
+    repo = tmp_path / "clone"
+    repo.mkdir()
+    subprocess.run(["git", "init", "-q", str(repo)], check=True, timeout=30)
+    r = run_cli(["certs", "certs/"], cwd=repo)  # as the README says, in a fresh clone
+    assert r.returncode == 0, r.stderr
+    assert r.stderr.strip().splitlines() == [
+        f"warning: certs is in the git work tree {repo} and git does not ignore it: its private keys would show "
+        f"in `git status` (add it to {repo / '.gitignore'})"], r.stderr
+    (repo / ".gitignore").write_text("certs/\n")
+    r = run_cli(["certs", "certs/", "--force"], cwd=repo)
+    assert r.returncode == 0 and r.stderr == "", r.stderr
+    r = run_cli(["certs", tmp_path / "outside"], cwd=tmp_path)  # not in any work tree: nothing to say
+    assert r.returncode == 0 and r.stderr == "", r.stderr
+    # and this repository ignores the README's certs/ itself
+    ours = Path(__file__).resolve().parent.parent
+    assert subprocess.run(["git", "-C", str(ours), "check-ignore", "-q", "certs/panel.key"], timeout=30).returncode == 0
 
 
 # --------------------------------------------------------------------------- the generated lists
@@ -406,10 +427,10 @@ def _intruder_configs(plain: str, tls: str, other_ca: Path) -> list[tuple[str, z
 
 @pytest.mark.e2e
 @pytest.mark.timeout(180)
-def test_the_panel_needs_the_panel_identity(certs: Path, tmp_path: Path) -> None:
+def test_the_panel_needs_the_panel_identity(certs: Path, other_ca: Path, tmp_path: Path) -> None:
     scenario = write_scenario(tmp_path / "s.toml", scenario_doc(duration=30.0))
     ns = f"{NS_PREFIX}{uuid.uuid4().hex[:6]}"
-    run_dir = tmp_path / "run"
+    run_dir = tmp_path / "runs" / "secure"  # as the README's example: --out runs/secure, then a panel with no --run
     proc = start_formation(run_args(scenario, run_dir, clock="real", namespace=ns, extra=["--secure", certs]),
                            tmp_path / "proc")
     robot_host = tmp_path / "robot-host"  # what a robot's host holds: no panel identity
@@ -431,7 +452,13 @@ def test_the_panel_needs_the_panel_identity(certs: Path, tmp_path: Path) -> None
         assert r.returncode == 1 and "observer identity may only read" in r.stderr, r.stderr
         r = run_cli(["panel", "--run", run_dir, "--secure", certs, "--identity", "observer", "status"])
         assert r.returncode == 0 and "robot state" in r.stdout, r.stderr
-        r = run_cli(["panel", "--run", run_dir, "--secure", certs, "drop", "1", "2"])
+        # another CA's panel identity: one line about the certificate, no SCENARIO (the panel takes none)
+        r = run_cli(["panel", "--run", run_dir, "--secure", other_ca, "--timeout", "3", "status"])
+        assert r.returncode == 1 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+        assert "comes from the run's CA" in r.stderr and "SCENARIO" not in r.stderr, r.stderr
+        # the README's `formation panel --secure certs/ drop 1 2` finds the newest running run under runs/,
+        # and the panel's options may come after the command
+        r = run_cli(["panel", "drop", "1", "2", "--secure", certs], cwd=tmp_path)
         assert r.returncode == 0 and "drop 1 2: acknowledged" in r.stdout, r.stderr
         # the observer's own session cannot send a request either: the orchestrator's list denies it
         receivers = security.receivers(load(scenario))
