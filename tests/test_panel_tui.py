@@ -47,8 +47,11 @@ def status_doc(step: int = 566, n: int = 5) -> dict[str, Any]:
          "source": "script"},
         {"id": 4, "table": "actuator_faults", "entry": {"agent": 1, "kind": "bias", "bias": [0.05, 0.0],
                                                         "start": 60.0, "end": 65.0}, "source": "script"}]
+    for i, r in robots.items():  # fault detection (the paper's scenario reports it): 2 and 4 named robot 5
+        r["isolated_by"] = [2, 4] if i == "5" else []
+        r["excluded"] = False
     return {"step": step, "n_steps": 1200, "permit": -1, "permit_window": 50, "clock": "real", "t": step * 0.05,
-            "dt": 0.05, "dim": 2, "robots": robots, "links": links, "faults": faults, "version": 7}
+            "dt": 0.05, "dim": 2, "robots": robots, "links": links, "faults": faults, "version": 7, "fdi": "exclude"}
 
 
 class FakeClient:
