@@ -278,7 +278,7 @@ def test_a_script_misspelling_names_its_own_entry() -> None:
     assert str(err.value) == "faults.toml: unknown key 'crashes[0].agnet' (did you mean 'agent'?)"
     with pytest.raises(ScenarioError, match=r"unknown key 'fault' \(did you mean 'faults'\?\)"):
         check_fault_tables({"fault": []}, "faults.toml", 5, 2)
-    faults, crashes, _ = check_fault_tables({"crashes": [{"agent": 4, "at": 2.0}]}, "faults.toml", 5, 2)
+    faults, crashes, _, _ = check_fault_tables({"crashes": [{"agent": 4, "at": 2.0}]}, "faults.toml", 5, 2)
     assert not faults and crashes[0].agent == 4
 
 
