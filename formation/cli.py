@@ -194,7 +194,7 @@ def sim(scenario: str, out: Path, centralized: bool, fdi: str | None, no_figures
         events = detector.events
         write_fdi_jsonl(out / "fdi.jsonl", sc, events)
     if not no_figures:
-        draw_figures(trace, out, sc, sc.tolerance, events)
+        draw_figures(trace, out, sc, sc.tolerance, fdi_events=events)
     _print_summary(summ, out, figures=not no_figures)
 
 
@@ -261,7 +261,7 @@ def plot(run_dir: Path) -> None:
         sc = load_dir_scenario(run_dir, info) if (run_dir / "scenario.toml").is_file() else None
         summ = read_json(run_dir / "summary.json") if (run_dir / "summary.json").is_file() else {}
         tol = sc.tolerance if sc is not None else summ.get("tolerance")
-        for p in draw_figures(Trace.load(trace_path), run_dir, sc, tol, partial_note(summ, info)):
+        for p in draw_figures(Trace.load(trace_path), run_dir, sc, tol, note=partial_note(summ, info)):
             click.echo(p)
     except (OutDirError, ScenarioError) as exc:
         raise click.ClickException(str(exc)) from exc

@@ -65,8 +65,8 @@ def fdi_summary(scenario: Scenario, events: Sequence[FdiEvent],
                 explained.add((e.observer, e.target, e.step))
                 if first[e.observer] is None:
                     first[e.observer] = on_grid(max(e.step * dt - f.start, 0.0), dt)
-        delays.append({"agent": f.agent, "kind": f.kind, "start": f.start,
-                       "end": f.end if math.isfinite(f.end) else None,
+        delays.append({"agent": f.agent, "kind": f.kind, "start": on_grid(f.start, dt),
+                       "end": on_grid(f.end, dt) if math.isfinite(f.end) else None,
                        "delays": {str(o): v for o, v in first.items()}})
     return {
         "action": scenario.fdi.action if scenario.fdi is not None else None,

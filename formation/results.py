@@ -146,7 +146,7 @@ def write_fdi(out: Path, scenario: Scenario, events: list, compensation: dict[in
     return fdi_summary(scenario, events, compensation)
 
 
-def draw_figures(trace: Trace, out: Path, scenario: Scenario | None, tolerance: float | None,
+def draw_figures(trace: Trace, out: Path, scenario: Scenario | None, tolerance: float | None, *,
                  fdi_events: list | None = None, note: str | None = None) -> list[Path]:
     from formation import figures
 
@@ -223,8 +223,8 @@ def write_results(out: Path, scenario: Scenario, namespace: str, *, wall_time: f
     write_json(out / "run.json", {**run_info, "recording": stats,
                                   "last_step": stats["last_step"], "completed": not partial})
     if draw:
-        draw_figures(trace, out, scenario, scenario.tolerance, fdi.events if fdi is not None else None,
-                     partial_note(summ, run_info))
+        draw_figures(trace, out, scenario, scenario.tolerance,
+                     fdi_events=fdi.events if fdi is not None else None, note=partial_note(summ, run_info))
     return summ, stats
 
 
