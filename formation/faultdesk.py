@@ -24,11 +24,24 @@ Requests (``op`` and ``args``), as ``formation panel`` sends them:
 ``heal``                   end every live fault; restart robots killed live
 ``kill i``                 crash robot i (its process is SIGKILLed)
 ``restart i [cold]``       restart a down robot (warm unless ``cold``)
+``burst a b g2b b2g ...``  bursty loss on a-b (Gilbert-Elliott: p_good_to_bad,
+                           p_bad_to_good, loss_good, loss_bad)
+``jitter a b ms``          real time: each message on a-b taken up to ms later
 ``stuck i`` / ``bias i v`` actuator faults on robot i's applied input
-``release i``              end the live actuator faults on robot i
+``sensor i v``             robot i's measured position off by v [m]
+``drift i v``              ... off by v [m/s] times the time since the start
+``noise i std``            ... with more Gaussian noise, std [m]
+``lie i v [blocks]``       robot i publishes its estimate plus v (its own block,
+                           or the blocks given)
+``release i``              end the live actuator and sensor faults and lies of
+                           robot i
 ``schedule table entry``   an entry in the scenario's schema with its own
                            times (scripts, chaos); its start must be ahead
 =========================  =====================================================
+
+Every request that applies a fault (all but ``restore``, ``release``,
+``heal``, ``restart`` and ``schedule``) takes ``for`` [s]: the fault ends by
+itself that long after it starts (at least one step), and its record says when.
 """
 
 from __future__ import annotations
@@ -38,14 +51,20 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from experiment.scenario import FAULT_TABLES, Scenario, ScenarioError
+from experiment.scenario import BURST_KEYS, FAULT_TABLES, Scenario, ScenarioError
 from topology.schedule import first_step, undirected
 
-__all__ = ["MAX_LIVE_DELAY_STEPS", "PANEL_OPS", "Applied", "Event", "FaultDesk", "Refused", "phase"]
+__all__ = ["MAX_LIVE_DELAY_STEPS", "PANEL_OPS", "TIMED_OPS", "Applied", "Event", "FaultDesk", "Refused", "phase"]
+
+#: The requests that apply a fault, and so take ``for`` (a duration [s] after which it ends by itself).
+TIMED_OPS = frozenset({"drop", "loss", "delay", "burst", "jitter", "partition", "isolate", "kill", "stuck", "bias",
+                       "sensor", "drift", "noise", "lie"})
 
 #: The requests a panel, a script or chaos may send (``crashed`` is the supervisor's own).
-PANEL_OPS = frozenset({"drop", "restore", "loss", "delay", "partition", "isolate", "heal", "kill", "restart",
-                       "stuck", "bias", "release", "schedule"})
+PANEL_OPS = TIMED_OPS | {"restore", "heal", "restart", "release", "schedule"}
+
+#: The parameters of a fault entry that go on its record, besides its kind and targets.
+_PARAMS = ("p", "steps", *BURST_KEYS, "max_ms", "bias", "rate", "std", "offset", "blocks")
 
 #: The longest delay a live request may set [steps]: the robots keep this many steps of
 #: their own and their neighbours' estimates, so a delay that starts now finds what it needs.
@@ -73,7 +92,7 @@ class Event:
         entry = self.entry
         if self.table == "faults":
             kind, targets = entry["kind"], list(entry["link"])
-            params = {k: entry[k] for k in ("p", "steps") if k in entry}
+            params = {k: entry[k] for k in _PARAMS if k in entry}
         elif self.table == "crashes":
             kind, targets = ("crash" if self.event == "apply" else "restart"), [entry["agent"]]
             params = {"warm": entry.get("warm", True)} if self.event == "end" else {}
@@ -81,10 +100,14 @@ class Event:
             kind, targets, params = entry["kind"], list(entry["targets"]), dict(entry["params"])
         else:
             kind, targets = entry["kind"], [entry["agent"]]
-            params = {"bias": entry["bias"]} if "bias" in entry else {}
+            params = {k: entry[k] for k in _PARAMS if k in entry}
         t = float(f"{self.t:.12g}")  # for reading; the entry keeps the exact t_k the runtime compares
         out = {"wall": wall, "t": t, "step": self.step, "event": self.event, "kind": kind,
                "targets": targets, "params": params, "source": self.source, "id": self.id, "table": self.table}
+        end = entry.get("restart" if self.table == "crashes" else "end")
+        if self.event == "apply" and isinstance(end, int | float) and not isinstance(end, bool) \
+                and math.isfinite(end):
+            out["end"] = float(f"{end:.12g}")  # given with its end (a timed command, a script, chaos)
         if self.table == "network":
             out["level"] = "network"
         return out
@@ -126,6 +149,7 @@ class FaultDesk:
         self._records: list[_Record] = []
         self._next_id = 0
         self._due_from: float | None = None  # the first step at which due() has something (None: not known)
+        self._for_steps = 0  # during a timed request: its duration [steps]
         for table, entries in scenario.fault_tables().items():
             for entry in entries:
                 self._add(table, entry, "scenario")
@@ -187,6 +211,7 @@ class FaultDesk:
         handler = getattr(self, f"_op_{op.replace('-', '_')}", None)
         if handler is None:
             raise Refused(f"unknown request {op!r}")
+        self._for_steps = self._duration(op, args.get("for"))
         t = self.base.time(step)
         before = self._snapshot()
         try:
@@ -198,9 +223,21 @@ class FaultDesk:
         except ScenarioError as exc:
             self._restore(before)
             raise Refused(str(exc)) from exc
+        finally:
+            self._for_steps = 0
         if events or self._records_changed(before):
             self.version += 1
         return Applied(step, events)
+
+    def _duration(self, op: str, value: Any) -> int:
+        """``for`` [s] as whole steps (at least one; 0: none given)."""
+        if value is None:
+            return 0
+        if op not in TIMED_OPS:
+            raise Refused(f"{op} takes no duration: only a request that applies a fault ends by itself")
+        if isinstance(value, bool) or not isinstance(value, int | float) or not (math.isfinite(value) and value > 0):
+            raise Refused(f"duration {value!r} is not a number of seconds > 0")
+        return max(1, round(value / self.base.dt))
 
     def _records_changed(self, before: tuple[list[_Record], int]) -> bool:
         return [(r.id, r.entry) for r in before[0]] != [(r.id, r.entry) for r in self._records]
@@ -224,6 +261,9 @@ class FaultDesk:
         return r
 
     def _apply(self, table: str, entry: dict[str, Any], step: int, t: float, source: str) -> Event:
+        if self._for_steps:  # a timed request: its end goes in with it, and comes by itself (due())
+            end = self.base.time(step + self._for_steps)
+            entry = {**entry, "restart": end, "warm": True} if table == "crashes" else {**entry, "end": end}
         r = self._add(table, entry, source)
         r.recorded.add("apply")
         return Event(r.id, "apply", source, table, dict(r.entry), step, t)
@@ -289,6 +329,14 @@ class FaultDesk:
         if isinstance(m, bool) or not isinstance(m, int) or not 1 <= m <= MAX_LIVE_DELAY_STEPS:
             raise Refused(f"delay {m!r} is not a whole number of steps in 1..{MAX_LIVE_DELAY_STEPS}")
         return [self._apply("faults", self._link_fault(args, t, "delay", steps=m), step, t, source)]
+
+    def _op_burst(self, args: dict[str, Any], step: int, t: float, source: str) -> list[Event]:
+        params = {k: args[k] for k in BURST_KEYS if k in args}  # the scenario's checks name a bad one
+        return [self._apply("faults", self._link_fault(args, t, "burst", **params), step, t, source)]
+
+    def _op_jitter(self, args: dict[str, Any], step: int, t: float, source: str) -> list[Event]:
+        return [self._apply("faults", self._link_fault(args, t, "jitter", max_ms=args.get("max_ms")), step, t,
+                            source)]
 
     def _op_restore(self, args: dict[str, Any], step: int, t: float, source: str) -> list[Event]:
         link = undirected(self._link(args))
@@ -366,16 +414,36 @@ class FaultDesk:
         entry = {"agent": i, "kind": "bias", "start": t, "bias": [float(v) for v in bias]}
         return [self._apply("actuator_faults", entry, step, t, source)]
 
+    # -- sensor faults and lies
+    def _robot_fault(self, args: dict[str, Any], step: int, t: float, source: str, kind: str,
+                     **params: Any) -> list[Event]:
+        i = self._robot(args.get("robot"))
+        entry = {"agent": i, "kind": kind, "start": t, **{k: v for k, v in params.items() if v is not None}}
+        return [self._apply("robot_faults", entry, step, t, source)]  # the scenario's checks name a bad value
+
+    def _op_sensor(self, args: dict[str, Any], step: int, t: float, source: str) -> list[Event]:
+        return self._robot_fault(args, step, t, source, "sensor_bias", bias=args.get("bias"))
+
+    def _op_drift(self, args: dict[str, Any], step: int, t: float, source: str) -> list[Event]:
+        return self._robot_fault(args, step, t, source, "sensor_drift", rate=args.get("rate"))
+
+    def _op_noise(self, args: dict[str, Any], step: int, t: float, source: str) -> list[Event]:
+        return self._robot_fault(args, step, t, source, "noise_burst", std=args.get("std"))
+
+    def _op_lie(self, args: dict[str, Any], step: int, t: float, source: str) -> list[Event]:
+        return self._robot_fault(args, step, t, source, "lie", offset=args.get("offset"), blocks=args.get("blocks"))
+
     def _op_release(self, args: dict[str, Any], step: int, t: float, source: str) -> list[Event]:
         i = self._robot(args.get("robot"))
-        open_ = [r for r in self._open("actuator_faults", t) if r.source != "scenario" and r.entry["agent"] == i]
+        open_ = [r for table in ("actuator_faults", "robot_faults") for r in self._open(table, t)
+                 if r.source != "scenario" and r.entry["agent"] == i]
         if not open_:
-            raise Refused(f"no panel actuator fault is in force on robot {i}")
+            raise Refused(f"no panel actuator fault, sensor fault or lie is in force on robot {i}")
         return [self._end(r, step, t, source) for r in open_]
 
     def _op_heal(self, args: dict[str, Any], step: int, t: float, source: str) -> list[Event]:
         events = []
-        for table in ("faults", "actuator_faults"):
+        for table in ("faults", "actuator_faults", "robot_faults"):
             events += [self._end(r, step, t, source) for r in self._open(table, t) if r.source != "scenario"]
         events += [self._end(r, step, t, source, warm=True) for r in self._open("crashes", t)
                    if r.source != "scenario"]

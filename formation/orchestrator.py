@@ -618,6 +618,9 @@ class Orchestrator:
             return self._record_network(args)
         if op not in PANEL_OPS:
             return wire.encode_reply(False, reason=f"unknown request {op!r}")
+        if op == "jitter" and self.opts.clock == "sim":
+            return wire.encode_reply(False, reason="jitter is real time only: a lockstep run delivers every "
+                                                   "message at its step")
         step = self.apply_step()
         if step > self.sc.n_steps and op != "schedule":
             return wire.encode_reply(False, reason=f"the run ends at step {self.sc.n_steps}; nothing left to change")

@@ -14,12 +14,16 @@ options may come before or after the command.
 
 - one-shot commands (exit 0 when acknowledged, 1 with one line when refused):
   ``drop A B``, ``restore A B``, ``loss A B P``, ``delay A B STEPS``,
-  ``partition 1,2 3,4,5``, ``isolate I``, ``heal``, ``kill I``,
-  ``restart I [--cold]``, ``stuck I``, ``bias I BX BY ...``, ``release I``,
-  ``status``, ``wait-step K``;
-- ``--script FILE.toml``: ``[[faults]]``, ``[[crashes]]`` and
-  ``[[actuator_faults]]`` in the scenario's own schema, times counted from the
-  run's start, each submitted as a scheduled fault;
+  ``burst A B G2B B2G``, ``jitter A B MS``, ``partition 1,2 3,4,5``,
+  ``isolate I``, ``heal``, ``kill I``, ``restart I [--cold]``, ``stuck I``,
+  ``bias I BX BY ...``, ``sensor I BX BY ...``, ``drift I RX RY ...``,
+  ``noise I STD``, ``lie I OX OY ... [--blocks 1,2]``, ``release I``,
+  ``status``, ``wait-step K``; every one that applies a fault takes
+  ``--for S`` (it ends by itself S seconds of run time later);
+- ``--script FILE.toml``: ``[[faults]]``, ``[[crashes]]``,
+  ``[[actuator_faults]]`` and ``[[robot_faults]]`` in the scenario's own
+  schema, times counted from the run's start, each submitted as a scheduled
+  fault;
 - ``chaos``: a seeded random fault schedule, one fault at a time, each healed
   before the next, everything healed at the end (Jepsen's nemesis);
 - no command: the live terminal panel (:mod:`formation.panel_tui`).
@@ -59,12 +63,18 @@ __all__ = ["CHAOS_KINDS", "chaos_schedule", "cli", "format_status"]
 
 
 def chaos_schedule(*, seed: int, start: float, interval: float, duration: float, kinds: list[str],
-                   links: list[tuple[int, int]], n_agents: int, dt: float) -> list[tuple[str, dict[str, Any]]]:
+                   links: list[tuple[int, int]], n_agents: int, dt: float,
+                   dim: int = 2) -> list[tuple[str, dict[str, Any]]]:
     """A seeded fault schedule: ``(table, entry)`` in the scenario's schema, one fault per ``interval``.
 
     Each fault lasts 70 % of its interval (healed before the next starts);
     the last one ends by ``start + duration``. Times are run times [s],
-    rounded to the step ``dt``.
+    rounded to the step ``dt``. The magnitudes drawn (:data:`CHAOS_KINDS`):
+    loss p 0.2-0.6, delay 1-5 steps, burst p_good_to_bad 0.05-0.2 and
+    p_bad_to_good 0.2-0.5 (loss 0 / 1), jitter up to 10-50 ms, a bias or a
+    sensor offset of 0.02-0.06 m/s or 0.05-0.2 m, a drift of 0.005-0.02 m/s,
+    a noise burst of 0.02-0.1 m, a lie of 0.1-0.3 m on the liar's own block
+    (each vector in a random direction of the ``dim`` coordinates).
     """
     rng = random.Random(seed)
     out: list[tuple[str, dict[str, Any]]] = []
@@ -97,13 +107,44 @@ def chaos_schedule(*, seed: int, start: float, interval: float, duration: float,
                     out.append(("faults", {"link": [a, b], "kind": "drop", "start": t0, "end": t1}))
         elif kind == "kill":
             out.append(("crashes", {"agent": rng.randint(1, n_agents), "at": t0, "restart": t1, "warm": True}))
+        elif kind == "burst":
+            a, b = rng.choice(links)
+            out.append(("faults", {"link": [a, b], "kind": "burst", "p_good_to_bad": round(rng.uniform(0.05, 0.2), 3),
+                                   "p_bad_to_good": round(rng.uniform(0.2, 0.5), 3), "start": t0, "end": t1}))
+        elif kind == "jitter":
+            a, b = rng.choice(links)
+            out.append(("faults", {"link": [a, b], "kind": "jitter", "max_ms": float(rng.randint(10, 50)),
+                                   "start": t0, "end": t1}))
+        elif kind in ("stuck", "bias"):
+            entry: dict[str, Any] = {"agent": rng.randint(1, n_agents), "kind": kind, "start": t0, "end": t1}
+            if kind == "bias":
+                entry["bias"] = _direction(rng, dim, rng.uniform(0.02, 0.06))
+            out.append(("actuator_faults", entry))
+        elif kind in _CHAOS_ROBOT_FAULTS:
+            table_kind, key, low, high = _CHAOS_ROBOT_FAULTS[kind]
+            i = rng.randint(1, n_agents)
+            size = rng.uniform(low, high)
+            value: Any = round(size, 4) if key == "std" else _direction(rng, dim, size)
+            out.append(("robot_faults", {"agent": i, "kind": table_kind, key: value, "start": t0, "end": t1}))
         else:
-            raise PanelError(f"unknown chaos kind {kind!r} (drop, loss, delay, partition, kill)")
+            raise PanelError(f"unknown chaos kind {kind!r} ({', '.join(CHAOS_KINDS)})")
         k += 1
     return out
 
 
-CHAOS_KINDS = ("drop", "loss", "delay", "partition", "kill")
+def _direction(rng: random.Random, dim: int, size: float) -> list[float]:
+    """A vector of length ``size`` in a random direction (rounded to 0.1 mm)."""
+    v = [rng.gauss(0.0, 1.0) for _ in range(dim)]
+    norm = sum(c * c for c in v) ** 0.5 or 1.0
+    return [round(size * c / norm, 4) for c in v]
+
+
+#: Chaos's sensor faults and lies: (the robot_faults kind, its key, the magnitude's range).
+_CHAOS_ROBOT_FAULTS = {"sensor": ("sensor_bias", "bias", 0.05, 0.2), "drift": ("sensor_drift", "rate", 0.005, 0.02),
+                       "noise": ("noise_burst", "std", 0.02, 0.1), "lie": ("lie", "offset", 0.1, 0.3)}
+
+CHAOS_KINDS = ("drop", "loss", "delay", "partition", "kill", "burst", "jitter", "stuck", "bias", "sensor", "drift",
+               "noise", "lie")
 
 
 # --------------------------------------------------------------------------- command line
@@ -113,7 +154,9 @@ def _acknowledge(reply: dict[str, Any], what: str) -> None:
     if not reply["ok"]:
         raise PanelError(f"refused: {reply.get('reason', 'no reason given')}")
     events = (reply.get("data") or {}).get("events", [])
-    click.echo(f"{what}: acknowledged, takes effect at step {reply.get('step')} "
+    ends = sorted({e["end"] for e in events if isinstance(e, dict) and isinstance(e.get("end"), int | float)})
+    until = f", ends by itself at t = {ends[0]:g} s" if ends else ""
+    click.echo(f"{what}: acknowledged, takes effect at step {reply.get('step')}{until} "
                f"({len(events)} fault event{'s' if len(events) != 1 else ''})")
 
 
@@ -141,8 +184,14 @@ def _client(ctx: click.Context) -> AbstractContextManager[PanelClient]:
     return connect(net, run_dir, ctx.obj["timeout"], ctx.obj["identity"])
 
 
-def _send(ctx: click.Context, op: str, what: str, **args: Any) -> None:
+def _send(ctx: click.Context, op: str, what: str, *, for_s: float | None = None, **args: Any) -> None:
+    if for_s is not None:
+        args["for"] = for_s
+        what = f"{what} --for {for_s:g}"
     if ctx.obj["backend"] == "docker":
+        if for_s is not None and op in NETWORK_OPS:
+            raise PanelError(f"{what}: --for needs the zenoh backend (on the real network a fault ends with "
+                             "restore, heal, restart or unpause)")
         if op in NETWORK_OPS:
             _send_docker(ctx, op, what, args)
             return
@@ -285,8 +334,8 @@ def _own_options_first(group: click.Group, args: list[str]) -> list[str]:
               help="The run's directory: namespace and endpoint from its run.json (default: the run under runs/ "
                    "started last that is still running).")
 @click.option("--script", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
-              help="Play the [[faults]], [[crashes]] and [[actuator_faults]] of this TOML file "
-                   "(the scenario's schema, times from the run's start).")
+              help="Play the [[faults]], [[crashes]], [[actuator_faults]] and [[robot_faults]] of this TOML "
+                   "file (the scenario's schema, times from the run's start).")
 @click.option("--timeout", type=click.FloatRange(min=0.0, min_open=True), default=REQUEST_TIMEOUT_S,
               show_default=True, help="Longest wait for the run and for each answer [s].")
 @click.option("--backend", type=click.Choice(["zenoh", "docker"]), default="zenoh", show_default=True,
@@ -345,7 +394,7 @@ def _play_script(ctx: click.Context, script: Path) -> None:
             raise PanelError(str(exc)) from exc
         entries = [(table, entry) for table in wire.FAULT_TABLES for entry in doc.get(table, [])]
         if not entries:
-            raise PanelError(f"{script}: no [[faults]], [[crashes]] or [[actuator_faults]] to play")
+            raise PanelError(f"{script}: no [[faults]], [[crashes]], [[actuator_faults]] or [[robot_faults]] to play")
         _submit(client, entries, "script", str(script))
 
 
@@ -362,17 +411,24 @@ NUMBERS = {"ignore_unknown_options": True}
 ROBOT_ID = click.IntRange(min=1)
 
 
-def _link_cmd(name: str, op: str, help_text: str) -> None:
-    @cli.command(name, help=help_text, context_settings=NUMBERS)
+#: ``--for S`` on every command that applies a fault.
+FOR_S = click.option("--for", "for_s", type=click.FloatRange(min=0.0, min_open=True), default=None, metavar="S",
+                     help="End the fault by itself S seconds of run time after it starts (at least one step); "
+                          "the record says when.")
+
+
+def _link_cmd(name: str, op: str, help_text: str, timed: bool) -> None:
     @click.argument("a", type=ROBOT_ID)
     @click.argument("b", type=ROBOT_ID)
     @click.pass_context
-    def command(ctx: click.Context, a: int, b: int) -> None:
-        _send(ctx, op, f"{name} {a} {b}", a=a, b=b)
+    def command(ctx: click.Context, a: int, b: int, for_s: float | None = None) -> None:
+        _send(ctx, op, f"{name} {a} {b}", a=a, b=b, for_s=for_s)
+
+    cli.command(name, help=help_text, context_settings=NUMBERS)(FOR_S(command) if timed else command)
 
 
-_link_cmd("drop", "drop", "Drop link A-B: nothing crosses, both directions, until restore or heal.")
-_link_cmd("restore", "restore", "End every panel fault on link A-B.")
+_link_cmd("drop", "drop", "Drop link A-B: nothing crosses, both directions, until restore or heal (or --for).", True)
+_link_cmd("restore", "restore", "End every panel fault on link A-B.", False)
 
 
 @cli.command("loss", help="Lose each message on link A-B with probability P (seeded, as in a scenario).",
@@ -380,9 +436,40 @@ _link_cmd("restore", "restore", "End every panel fault on link A-B.")
 @click.argument("a", type=ROBOT_ID)
 @click.argument("b", type=ROBOT_ID)
 @click.argument("p", type=click.FloatRange(0.0, 1.0))
+@FOR_S
 @click.pass_context
-def loss_cmd(ctx: click.Context, a: int, b: int, p: float) -> None:
-    _send(ctx, "loss", f"loss {a} {b} {p:g}", a=a, b=b, p=p)
+def loss_cmd(ctx: click.Context, a: int, b: int, p: float, for_s: float | None) -> None:
+    _send(ctx, "loss", f"loss {a} {b} {p:g}", a=a, b=b, p=p, for_s=for_s)
+
+
+@cli.command("burst", help="Bursty loss on link A-B: a two-state (Gilbert-Elliott) chain per direction that goes "
+                           "bad with probability G2B per step and good again with B2G; a message is lost with "
+                           "--loss-bad in the bad state (default 1) and --loss-good in the good one (default 0).",
+             short_help="Bursty (Gilbert-Elliott) loss on link A-B.", context_settings=NUMBERS)
+@click.argument("a", type=ROBOT_ID)
+@click.argument("b", type=ROBOT_ID)
+@click.argument("g2b", type=click.FloatRange(0.0, 1.0))
+@click.argument("b2g", type=click.FloatRange(0.0, 1.0))
+@click.option("--loss-good", type=click.FloatRange(0.0, 1.0), default=0.0, show_default=True)
+@click.option("--loss-bad", type=click.FloatRange(0.0, 1.0), default=1.0, show_default=True)
+@FOR_S
+@click.pass_context
+def burst_cmd(ctx: click.Context, a: int, b: int, g2b: float, b2g: float, loss_good: float, loss_bad: float,
+              for_s: float | None) -> None:
+    _send(ctx, "burst", f"burst {a} {b} {g2b:g} {b2g:g}", a=a, b=b, p_good_to_bad=g2b, p_bad_to_good=b2g,
+          loss_good=loss_good, loss_bad=loss_bad, for_s=for_s)
+
+
+@cli.command("jitter", help="Real time: each message on link A-B is taken a seeded uniform 0..MS ms after it "
+                            "arrived (a lockstep run refuses it: it delivers every message at its step).",
+             short_help="Real time: up to MS ms of extra delay per message on A-B.", context_settings=NUMBERS)
+@click.argument("a", type=ROBOT_ID)
+@click.argument("b", type=ROBOT_ID)
+@click.argument("max_ms", type=click.FloatRange(min=0.0, min_open=True), metavar="MS")
+@FOR_S
+@click.pass_context
+def jitter_cmd(ctx: click.Context, a: int, b: int, max_ms: float, for_s: float | None) -> None:
+    _send(ctx, "jitter", f"jitter {a} {b} {max_ms:g}", a=a, b=b, max_ms=max_ms, for_s=for_s)
 
 
 @cli.command("delay", help="Delay link A-B by STEPS steps: it carries the estimates of STEPS steps before.",
@@ -390,43 +477,98 @@ def loss_cmd(ctx: click.Context, a: int, b: int, p: float) -> None:
 @click.argument("a", type=ROBOT_ID)
 @click.argument("b", type=ROBOT_ID)
 @click.argument("steps", type=click.IntRange(min=1))
+@FOR_S
 @click.pass_context
-def delay_cmd(ctx: click.Context, a: int, b: int, steps: int) -> None:
-    _send(ctx, "delay", f"delay {a} {b} {steps}", a=a, b=b, steps=steps)
+def delay_cmd(ctx: click.Context, a: int, b: int, steps: int, for_s: float | None) -> None:
+    _send(ctx, "delay", f"delay {a} {b} {steps}", a=a, b=b, steps=steps, for_s=for_s)
 
 
 @cli.command("partition", help="Drop every link between the groups, for instance `partition 1,2 3,4,5` "
                                "(robots not listed form one more group).",
              short_help="Drop every link between groups of robots: partition 1,2 3,4,5.")
 @click.argument("groups", nargs=-1, required=True)
+@FOR_S
 @click.pass_context
-def partition_cmd(ctx: click.Context, groups: tuple[str, ...]) -> None:
-    _send(ctx, "partition", f"partition {' '.join(groups)}", groups=parse_groups(groups))
+def partition_cmd(ctx: click.Context, groups: tuple[str, ...], for_s: float | None) -> None:
+    _send(ctx, "partition", f"partition {' '.join(groups)}", groups=parse_groups(groups), for_s=for_s)
 
 
-def _robot_cmd(name: str, help_text: str) -> None:
-    @cli.command(name, help=help_text, context_settings=NUMBERS)
+def _robot_cmd(name: str, help_text: str, timed: bool) -> None:
     @click.argument("robot", type=ROBOT_ID, metavar="I")
     @click.pass_context
-    def command(ctx: click.Context, robot: int) -> None:
-        _send(ctx, name, f"{name} {robot}", robot=robot)
+    def command(ctx: click.Context, robot: int, for_s: float | None = None) -> None:
+        _send(ctx, name, f"{name} {robot}", robot=robot, for_s=for_s)
+
+    cli.command(name, help=help_text, context_settings=NUMBERS)(FOR_S(command) if timed else command)
 
 
 @cli.command("isolate", help="Drop every link of robot I (TARGET); with --backend docker, TARGET may also be "
                              "world or orchestrator: its container is cut from every other.")
 @click.argument("target")
+@FOR_S
 @click.pass_context
-def isolate_cmd(ctx: click.Context, target: str) -> None:
+def isolate_cmd(ctx: click.Context, target: str, for_s: float | None) -> None:
     chosen = _target(target)
     if isinstance(chosen, str) and ctx.obj["backend"] != "docker":
         raise PanelError(f"isolate {target}: only a robot id can be isolated without --backend docker "
                          "(the world and the orchestrator are isolated in their containers' network)")
-    _send(ctx, "isolate", f"isolate {target}", robot=chosen)
+    _send(ctx, "isolate", f"isolate {target}", robot=chosen, for_s=for_s)
 
 
-_robot_cmd("kill", "Crash robot I: it is down from the coming step (its process is SIGKILLed).")
-_robot_cmd("stuck", "Stick robot I's actuators: its applied input is 0 (its observer does not know).")
-_robot_cmd("release", "End the panel's actuator faults on robot I.")
+_robot_cmd("kill", "Crash robot I: it is down from the coming step (its process is SIGKILLed); with --for it "
+                   "restarts warm S seconds later.", True)
+_robot_cmd("stuck", "Stick robot I's actuators: its applied input is 0 (its observer does not know).", True)
+_robot_cmd("release", "End the panel's actuator faults, sensor faults and lies on robot I.", False)
+
+
+def _vector_cmd(name: str, op: str, key: str, metavar: str, help_text: str, short: str) -> None:
+    @click.argument("robot", type=ROBOT_ID, metavar="I")
+    @click.argument("vector", type=float, nargs=-1, required=True, metavar=metavar)
+    @FOR_S
+    @click.pass_context
+    def command(ctx: click.Context, robot: int, vector: tuple[float, ...], for_s: float | None,
+                blocks: str | None = None) -> None:
+        args: dict[str, Any] = {"robot": robot, key: list(vector)}
+        what = f"{name} {robot} {' '.join(f'{v:g}' for v in vector)}"
+        if blocks is not None:
+            args["blocks"] = _robot_list(blocks)
+            what += f" --blocks {blocks}"
+        _send(ctx, op, what, for_s=for_s, **args)
+
+    if op == "lie":
+        command = click.option("--blocks", default=None, metavar="1,2,...",
+                               help="The robots whose blocks of the published estimate carry the offset "
+                                    "(default: the liar's own).")(command)
+    cli.command(name, help=help_text, short_help=short, context_settings=NUMBERS)(command)
+
+
+def _robot_list(text: str) -> list[int]:
+    try:
+        return [int(v) for v in text.split(",") if v.strip()]
+    except ValueError as exc:
+        raise click.BadParameter(f"{text!r} is not a comma-separated list of robot ids",
+                                 param_hint="--blocks") from exc
+
+
+_vector_cmd("sensor", "sensor", "bias", "BX BY ...",
+            "Put robot I's measured position off by BX BY ... [m] (a sensor bias: its observer sees it, the "
+            "world's truth does not).", "Offset robot I's measured position [m].")
+_vector_cmd("drift", "drift", "rate", "RX RY ...",
+            "Let robot I's measured position drift by RX RY ... [m/s] times the time since the fault began.",
+            "Drift robot I's measured position [m/s].")
+_vector_cmd("lie", "lie", "offset", "OX OY ...",
+            "Robot I publishes its estimate plus OX OY ... [m] on its own block (or on --blocks): a lying "
+            "robot; its own observer and controller are unchanged.", "Robot I publishes a lie [m].")
+
+
+@cli.command("noise", help="More Gaussian noise on robot I's measured position: STD [m] per coordinate (seeded).",
+             context_settings=NUMBERS)
+@click.argument("robot", type=ROBOT_ID, metavar="I")
+@click.argument("std", type=click.FloatRange(min=0.0, min_open=True))
+@FOR_S
+@click.pass_context
+def noise_cmd(ctx: click.Context, robot: int, std: float, for_s: float | None) -> None:
+    _send(ctx, "noise", f"noise {robot} {std:g}", robot=robot, std=std, for_s=for_s)
 
 
 def _target(text: str) -> int | str:
@@ -468,9 +610,11 @@ def restart_cmd(ctx: click.Context, robot: int, cold: bool) -> None:
              short_help="Add a bias [m/s] to robot I's applied input.", context_settings=NUMBERS)
 @click.argument("robot", type=ROBOT_ID, metavar="I")
 @click.argument("bias", type=float, nargs=-1, required=True, metavar="BX BY ...")
+@FOR_S
 @click.pass_context
-def bias_cmd(ctx: click.Context, robot: int, bias: tuple[float, ...]) -> None:
-    _send(ctx, "bias", f"bias {robot} {' '.join(f'{b:g}' for b in bias)}", robot=robot, bias=list(bias))
+def bias_cmd(ctx: click.Context, robot: int, bias: tuple[float, ...], for_s: float | None) -> None:
+    _send(ctx, "bias", f"bias {robot} {' '.join(f'{b:g}' for b in bias)}", robot=robot, bias=list(bias),
+          for_s=for_s)
 
 
 @cli.command("heal", help="End every panel fault, and restart (warm) every robot a panel killed.")
@@ -509,7 +653,7 @@ def wait_step_cmd(ctx: click.Context, step: int) -> None:
 @click.option("--interval", type=click.FloatRange(min=0.0, min_open=True), default=5.0, show_default=True,
               help="Seconds of run time between two faults; each lasts 70 % of it.")
 @click.option("--kinds", default="drop,partition,delay,kill", show_default=True,
-              help=f"Comma-separated fault kinds among {', '.join(CHAOS_KINDS)}.")
+              help=f"Comma-separated fault kinds among {', '.join(CHAOS_KINDS)} (jitter: real time only).")
 @click.option("--duration", type=click.FloatRange(min=0.0, min_open=True), required=True,
               help="Seconds of run time the chaos lasts, from the coming step.")
 @click.pass_context
@@ -524,8 +668,10 @@ def chaos_cmd(ctx: click.Context, seed: int, interval: float, kinds: str, durati
         dt, links, n_agents = doc["dt"], [(link["a"], link["b"]) for link in doc["links"]], len(doc["robots"])
         # past the steps the orchestrator may permit before the request lands (lockstep), 0.5 s ahead (real time)
         start = (doc["permit"] + 2 * doc["permit_window"]) * dt if doc["clock"] == "sim" else doc["t"] + 0.5
+        if "jitter" in chosen and doc["clock"] == "sim":
+            raise PanelError("chaos kind jitter is real time only: a lockstep run delivers every message at its step")
         entries = chaos_schedule(seed=seed, start=start, interval=interval, duration=duration, kinds=chosen,
-                                 links=links, n_agents=n_agents, dt=dt)
+                                 links=links, n_agents=n_agents, dt=dt, dim=int(doc.get("dim", 2)))
         if not entries:
             raise PanelError(f"--duration {duration:g} s holds no whole --interval of {interval:g} s")
         _submit(client, entries, "chaos", f"chaos (seed {seed})")

@@ -280,12 +280,18 @@ def fault_lines(doc: dict[str, Any], width: int | None = None) -> list[str]:
 def describe_fault(table: str, entry: dict[str, Any]) -> str:
     """``drop 1-2 from 4.95 s``, ``crash 3 17-24.35 s``, ``loss 2-3 p=0.4 60-70 s``."""
     if "link" in entry:
-        extra = f" p={entry['p']:g}" if "p" in entry else f" {entry['steps']} steps" if "steps" in entry else ""
+        extra = (f" p={entry['p']:g}" if "p" in entry else f" {entry['steps']} steps" if "steps" in entry
+                 else f" up to {entry['max_ms']:g} ms" if "max_ms" in entry
+                 else f" g2b={entry['p_good_to_bad']:g} b2g={entry['p_bad_to_good']:g}" if "p_good_to_bad" in entry
+                 else "")
         what = f"{entry['kind']} {entry['link'][0]}-{entry['link'][1]}{extra}"
     elif table == "crashes":
         what = f"crash {entry['agent']}"
     else:
-        what = f"{entry['kind']} {entry['agent']}"
+        vector = next((entry[k] for k in ("bias", "rate", "offset") if k in entry), None)
+        extra = (f" [{', '.join(f'{v:g}' for v in vector)}]" if isinstance(vector, list)
+                 else f" std={entry['std']:g}" if "std" in entry else "")
+        what = f"{entry['kind']} {entry['agent']}{extra}"
     start = entry.get("start", entry.get("at"))
     end = entry.get("end", entry.get("restart"))
     return f"{what} {start:.4g}-{end:.4g} s" if end is not None else f"{what} from {start:.4g} s"

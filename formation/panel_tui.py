@@ -24,6 +24,7 @@ the table.
 
 from __future__ import annotations
 
+import math
 import queue
 import shlex
 import threading
@@ -38,6 +39,7 @@ from textual.containers import Horizontal, Vertical
 from textual.message import Message
 from textual.widgets import DataTable, Footer, Header, Input, RichLog, Static
 
+from formation.faultdesk import TIMED_OPS
 from formation.panel_client import PanelClient, PanelError, RunEnd, fault_lines, isolated_text, parse_groups, rejections
 
 __all__ = ["PanelApp", "parse_command", "run_tui"]
@@ -54,8 +56,10 @@ SIDE_MIN_COLUMNS, SIDE_MAX_COLUMNS = 30, 58
 #: Below this many columns the matrix and the faults go under the robot table.
 WIDE_MIN_COLUMNS = 120
 
-USAGE = ("drop A B | restore A B | loss A B P | delay A B STEPS | partition 1,2 3,4 | isolate I | heal | "
-         "kill I | restart I [--cold] | stuck I | bias I BX BY.. | release I")
+USAGE = ("drop A B | restore A B | loss A B P | delay A B STEPS | burst A B G2B B2G | jitter A B MS | "
+         "partition 1,2 3,4 | isolate I | heal | kill I | restart I [--cold] | stuck I | bias I BX BY.. | "
+         "sensor I BX BY.. | drift I RX RY.. | noise I STD | lie I OX OY.. [--blocks 1,2] | release I; "
+         "a fault ends by itself with --for S")
 #: The command line's placeholder, the longest that fits.
 PLACEHOLDERS = (USAGE,
                 "drop A B | loss A B P | delay A B N | partition 1,2 3,4 | isolate I | kill I | restart I | "
@@ -85,6 +89,41 @@ def parse_command(text: str) -> tuple[str, dict[str, Any], str]:
     if not words:
         raise ValueError("empty command")
     op, rest = words[0], words[1:]
+    for_s, rest = _take_option(op, rest, "--for")
+    if for_s is None:
+        return _parse_words(op, rest)
+    if op not in TIMED_OPS:
+        raise ValueError(f"{op} takes no --for: only a command that applies a fault ends by itself")
+    try:
+        seconds = float(for_s)
+    except ValueError as exc:
+        raise ValueError(f"--for {for_s}: not a number of seconds") from exc
+    if not (math.isfinite(seconds) and seconds > 0):
+        raise ValueError(f"--for {for_s}: must be a number of seconds > 0")
+    op, args, label = _parse_words(op, rest)
+    return op, {**args, "for": seconds}, f"{label} --for {seconds:g}"
+
+
+def _take_option(op: str, words: list[str], name: str) -> tuple[str | None, list[str]]:
+    """``--name V`` (or ``--name=V``) taken out of ``words``: (V or None, the other words)."""
+    for k, w in enumerate(words):
+        if w == name:
+            if k + 1 >= len(words):
+                raise ValueError(f"{op}: {name} needs a value")
+            return words[k + 1], words[:k] + words[k + 2:]
+        if w.startswith(name + "="):
+            return w.split("=", 1)[1], words[:k] + words[k + 1:]
+    return None, words
+
+
+def _numbers(op: str, words: list[str]) -> list[float]:
+    try:
+        return [float(v) for v in words]
+    except ValueError as exc:
+        raise ValueError(f"{op}: {' '.join(words)} are not numbers") from exc
+
+
+def _parse_words(op: str, rest: list[str]) -> tuple[str, dict[str, Any], str]:
 
     def ints(count: int) -> list[int]:
         if len(rest) != count:
@@ -131,6 +170,47 @@ def parse_command(text: str) -> tuple[str, dict[str, Any], str]:
         except ValueError as exc:
             raise ValueError(f"bias: {' '.join(rest)} are not numbers") from exc
         return op, {"robot": i, "bias": bias}, f"bias {i} {' '.join(f'{b:g}' for b in bias)}"
+    if op in ("sensor", "drift", "lie"):
+        blocks, rest = _take_option(op, rest, "--blocks") if op == "lie" else (None, rest)
+        if len(rest) < 2:
+            raise ValueError(f"{op} takes I and one number per coordinate")
+        try:
+            i = int(rest[0])
+        except ValueError as exc:
+            raise ValueError(f"{op}: {rest[0]} is not a robot id") from exc
+        vector = _numbers(op, rest[1:])
+        key = {"sensor": "bias", "drift": "rate", "lie": "offset"}[op]
+        args: dict[str, Any] = {"robot": i, key: vector}
+        label = f"{op} {i} {' '.join(f'{v:g}' for v in vector)}"
+        if blocks is not None:
+            try:
+                args["blocks"] = [int(v) for v in blocks.split(",") if v.strip()]
+            except ValueError as exc:
+                raise ValueError(f"lie: --blocks {blocks} is not a list of robot ids") from exc
+            label += f" --blocks {blocks}"
+        return op, args, label
+    if op == "noise":
+        if len(rest) != 2:
+            raise ValueError("noise takes I STD")
+        try:
+            i = int(rest[0])
+        except ValueError as exc:
+            raise ValueError(f"noise: {rest[0]} is not a robot id") from exc
+        (std,) = _numbers(op, rest[1:])
+        return op, {"robot": i, "std": std}, f"noise {i} {std:g}"
+    if op in ("burst", "jitter"):
+        want = 4 if op == "burst" else 3
+        if len(rest) != want:
+            raise ValueError("burst takes A B G2B B2G" if op == "burst" else "jitter takes A B MS")
+        try:
+            a, b = int(rest[0]), int(rest[1])
+        except ValueError as exc:
+            raise ValueError(f"{op}: {rest[0]} {rest[1]} are not robot ids") from exc
+        values = _numbers(op, rest[2:])
+        if op == "burst":
+            return op, {"a": a, "b": b, "p_good_to_bad": values[0], "p_bad_to_good": values[1]}, \
+                f"burst {a} {b} {values[0]:g} {values[1]:g}"
+        return op, {"a": a, "b": b, "max_ms": values[0]}, f"jitter {a} {b} {values[0]:g}"
     if op == "heal":
         if rest:
             raise ValueError("heal takes nothing")

@@ -261,6 +261,25 @@ def test_chaos_schedules_are_seeded_one_at_a_time_and_healed() -> None:
                           links=links, n_agents=4, dt=0.05) != a
 
 
+def test_chaos_draws_every_fault_kind_in_the_scenarios_schema() -> None:
+    from experiment.scenario import check_fault_tables
+    from formation.panel import CHAOS_KINDS
+
+    links = [(1, 2), (2, 3), (3, 4), (1, 4)]
+    for kind in CHAOS_KINDS:
+        entries = chaos_schedule(seed=5, start=1.0, interval=2.0, duration=8.0, kinds=[kind], links=links,
+                                 n_agents=4, dt=0.05, dim=2)
+        assert len(entries) >= 4, kind
+        doc: dict[str, list] = {}
+        for table, entry in entries:
+            doc.setdefault(table, []).append(entry)
+        check_fault_tables(doc, f"chaos {kind}", 4, 2)  # every entry valid, as the desk will check it
+    old = chaos_schedule(seed=3, start=10.0, interval=5.0, duration=30.0, kinds=["drop", "kill", "delay"],
+                         links=links, n_agents=4, dt=0.05)
+    assert old == chaos_schedule(seed=3, start=10.0, interval=5.0, duration=30.0, kinds=["drop", "kill", "delay"],
+                                 links=links, n_agents=4, dt=0.05, dim=3)  # the old kinds' draws are unchanged
+
+
 def test_the_panel_command_line_parses_every_fault() -> None:
     assert parse_command("drop 1 2") == ("drop", {"a": 1, "b": 2}, "drop 1 2")
     assert parse_command("partition 1,2 3,4") == ("partition", {"groups": [[1, 2], [3, 4]]}, "partition 1,2 3,4")
@@ -268,7 +287,16 @@ def test_the_panel_command_line_parses_every_fault() -> None:
     assert parse_command("bias 2 0.1 -0.2")[1] == {"robot": 2, "bias": [0.1, -0.2]}
     assert parse_command("loss 1 2 0.3")[1] == {"a": 1, "b": 2, "p": 0.3}
     assert parse_command("delay 1 2 4")[1] == {"a": 1, "b": 2, "steps": 4}
-    for bad, why in [("drop 1", "takes 2 robot ids"), ("fly 1", "unknown command 'fly'"),
+    assert parse_command("drop 1 2 --for 5") == ("drop", {"a": 1, "b": 2, "for": 5.0}, "drop 1 2 --for 5")
+    assert parse_command("sensor 2 0.1 0")[1] == {"robot": 2, "bias": [0.1, 0.0]}
+    assert parse_command("drift 2 0.01 0 --for 3")[1] == {"robot": 2, "rate": [0.01, 0.0], "for": 3.0}
+    assert parse_command("noise 1 0.05")[1] == {"robot": 1, "std": 0.05}
+    assert parse_command("lie 3 0.2 0 --blocks 3,1")[1] == {"robot": 3, "offset": [0.2, 0.0], "blocks": [3, 1]}
+    assert parse_command("burst 1 2 0.1 0.4")[1] == {"a": 1, "b": 2, "p_good_to_bad": 0.1, "p_bad_to_good": 0.4}
+    assert parse_command("jitter 1 2 20")[1] == {"a": 1, "b": 2, "max_ms": 20.0}
+    for bad, why in [("heal --for 2", "heal takes no --for"), ("kill 1 --for soon", "not a number of seconds"),
+                     ("noise 1", "noise takes I STD"), ("lie 1 0.1 --blocks x", "not a list of robot ids"),
+                     ("drop 1", "takes 2 robot ids"), ("fly 1", "unknown command 'fly'"),
                      ("kill x", "are not robot ids"), ("", "empty command")]:
         with pytest.raises(ValueError, match=why):
             parse_command(bad)
@@ -346,3 +374,37 @@ def test_a_network_fault_is_recorded_as_the_docker_backend_reads_it() -> None:
     line = Event(1000001, "apply", "panel", "network", entry, 200, 200 * 0.05).record(1.7e9)
     assert line == {"wall": 1.7e9, "t": 10.0, "step": 200, "event": "apply", "kind": "isolate", "targets": [3],
                     "params": {"p": 0.2}, "source": "panel", "id": 1000001, "table": "network", "level": "network"}
+
+
+@pytest.mark.timeout(240)
+def test_timed_commands_and_the_new_fault_kinds_end_by_themselves_and_replay(
+        launch: Callable[..., FormationProcess], tmp_path: Path) -> None:
+    proc, _, out = start_run(launch, tmp_path, duration=200.0)
+    for args in (["sensor", 2, 0.05, 0, "--for", 3], ["burst", 1, 2, 0.1, 0.4, "--for", 5],
+                 ["lie", 3, 0.1, 0, "--blocks", "3,1", "--for", 2]):
+        r = panel(out, *args)
+        assert r.returncode == 0 and "ends by itself at t = " in r.stdout, (args, r.stdout, r.stderr)
+    r = panel(out, "jitter", 1, 2, 20)
+    assert r.returncode == 1 and r.stderr.strip().splitlines() == [
+        "Error: refused: jitter is real time only: a lockstep run delivers every message at its step"], r.stderr
+    r = panel(out, "heal", "--for", 3)
+    assert r.returncode == 2 and "No such option '--for'" in r.stderr, r.stderr
+    with connect(NetOptions(), out) as client:
+        for op, args in (("noise", {"robot": 4, "std": 0.05}), ("drift", {"robot": 1, "rate": [0.01, 0.0]}),
+                         ("kill", {"robot": 3}), ("stuck", {"robot": 1}), ("bias", {"robot": 2, "bias": [0.03, 0.0]}),
+                         ("delay", {"a": 2, "b": 3, "steps": 3}), ("isolate", {"robot": 4})):
+            reply = client.request(op, **args, **{"for": 1.5})
+            assert reply["ok"], (op, reply)
+    assert proc.wait(180) == 0, proc.describe()
+    lines = [json.loads(line) for line in (out / "faults.jsonl").read_text().splitlines()]
+    applied = [f for f in lines if f["event"] == "apply"]
+    ends = {f["id"]: f for f in lines if f["event"] == "end"}
+    assert {f["kind"] for f in applied} >= {"sensor_bias", "burst", "lie", "noise_burst", "sensor_drift", "crash",
+                                           "stuck", "bias", "delay", "drop"}
+    for f in applied:  # each says its end, and its end came by itself at that time
+        assert f["id"] in ends and abs(ends[f["id"]]["t"] - f["end"]) < 1e-9, (f, ends.get(f["id"]))
+    lie = next(f for f in applied if f["kind"] == "lie")
+    assert lie["params"] == {"offset": [0.1, 0.0], "blocks": [3, 1]} and lie["end"] - lie["t"] == pytest.approx(2.0)
+    replay = load(out / "replay.toml")
+    assert len(replay.robot_faults) == 4 and len(replay.schedule.crashes) == 1
+    assert_replay_reproduces(out)
