@@ -1117,6 +1117,8 @@ def describe_partial(orch: Orchestrator) -> str:
     o, sc, out = orch.outcome, orch.sc, orch.out
     if o.summary is None:
         return f"no results written ({o.note})" if o.note else "no results written"
-    t = o.summary["partial"]["t"]
     what = "trace.npz, summary.json" + (" and figures" if orch.opts.figures else "")
-    return f"reached step {o.last_step} of {sc.n_steps} (t = {t:g} s): partial {what} in {out}"
+    partial = o.summary.get("partial")
+    if not isinstance(partial, dict):  # stopped after the last step, e.g. while it wrote its Foxglove export
+        return f"every one of its {sc.n_steps} steps was done: {what} in {out}"
+    return f"reached step {o.last_step} of {sc.n_steps} (t = {partial['t']:g} s): partial {what} in {out}"

@@ -311,3 +311,19 @@ def test_sim_and_run_both_have_a_default_out() -> None:
     defaults = {name: next(p.default for p in main.commands[name].params if p.name == "out")
                 for name in ("sim", "run")}
     assert defaults == {"sim": Path("runs/sim"), "run": Path("runs/latest")}, defaults
+
+
+def test_a_run_stopped_after_its_last_step_is_described_without_a_traceback(tmp_path: Path) -> None:
+    """A SIGTERM while a completed run writes its Foxglove export: the summary has no ``partial`` entry."""
+    import types
+
+    from formation.orchestrator import describe_partial
+
+    sc = types.SimpleNamespace(n_steps=600)
+    orch = types.SimpleNamespace(outcome=types.SimpleNamespace(summary={"final": {}}, last_step=600, note=None),
+                                 sc=sc, out=tmp_path, opts=types.SimpleNamespace(figures=True))
+    assert describe_partial(orch) == f"every one of its 600 steps was done: trace.npz, summary.json and figures " \
+                                     f"in {tmp_path}"
+    orch.outcome.summary = {"partial": {"t": 4.95}}
+    orch.outcome.last_step = 99
+    assert describe_partial(orch).startswith("reached step 99 of 600 (t = 4.95 s): partial")
