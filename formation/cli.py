@@ -482,8 +482,13 @@ def image(base: str | None, tag: str) -> None:
 @click.option("--foxglove", type=click.IntRange(1, 65535), default=None, metavar="PORT",
               help="Serve the live Foxglove view from the orchestrator's container, published on the host at "
                    "127.0.0.1:PORT.")
+@click.option("--no-figures", is_flag=True, help="The orchestrator skips the PNG figures (`formation plot OUT` "
+                                                 "draws them later).")
+@click.option("--no-export", is_flag=True, help="The orchestrator skips OUT/foxglove.mcap (`formation export OUT` "
+                                                "writes it later).")
 def compose(scenario: str, out: Path, clock: str, robot: str | None, namespace: str, image_tag: str,
-            output: Path | None, secure: Path | None, foxglove: int | None) -> None:
+            output: Path | None, secure: Path | None, foxglove: int | None, no_figures: bool,
+            no_export: bool) -> None:
     """A compose file that runs SCENARIO as separate containers: the orchestrator (--spawn none), the world,
     one robot per container, and the panel under the `panel` profile.
 
@@ -505,7 +510,9 @@ def compose(scenario: str, out: Path, clock: str, robot: str | None, namespace: 
             except ValueError as exc:
                 raise click.BadParameter(str(exc), param_hint="--secure") from None
     text, n_containers = compose_file_text(scenario, sc.n_agents, out, clock=clock, robot=robot, image=image_tag,
-                                           namespace=namespace, output=output, secure=secure, foxglove=foxglove)
+                                           namespace=namespace, output=output, secure=secure, foxglove=foxglove,
+                                           extra_run_args=[*(["--no-figures"] if no_figures else []),
+                                                           *(["--no-export"] if no_export else [])])
     if output is None:
         click.echo(text, nl=False)
     else:

@@ -359,7 +359,8 @@ def compose_doc(scenario: str, n_agents: int, out: str, *, clock: str = "real", 
 
 def compose_file_text(scenario: str, n_agents: int, out: Path, *, clock: str = "real", robot: str | None = None,
                       image: str = IMAGE, namespace: str = "formation", output: Path | None = None,
-                      secure: Path | None = None, foxglove: int | None = None) -> tuple[str, int]:
+                      secure: Path | None = None, foxglove: int | None = None,
+                      extra_run_args: Sequence[str] = ()) -> tuple[str, int]:
     """What ``formation compose`` writes, and how many containers it runs (the panel not counted).
 
     ``scenario`` is a built-in name or a file (mounted read-only into every
@@ -379,8 +380,9 @@ def compose_file_text(scenario: str, n_agents: int, out: Path, *, clock: str = "
         inside, mount = f"/scenario/{Path(scenario).name}", rel(Path(scenario))
     doc = compose_doc(inside, n_agents, rel(out), clock=clock, robot=robot, image=image,
                       namespace=namespace, scenario_mount=mount, secure=rel(secure) if secure else None,
-                      foxglove=foxglove)
+                      foxglove=foxglove, extra_run_args=extra_run_args)
     args = [scenario, "--out", str(out), "--clock", clock, *(["--robot", robot] if robot else []),
+            *extra_run_args,
             *(["--namespace", namespace] if namespace != "formation" else []),
             *(["--secure", str(secure)] if secure else []),
             *(["--foxglove", str(foxglove)] if foxglove is not None else []),

@@ -164,12 +164,14 @@ def deploy(tmp_path: Path) -> Iterator[callable]:
     made: list[Deployment] = []
 
     def make(scenario: str | Path, *, clock: str, robot: str | None = None, secure: Path | None = None,
-             foxglove: int | None = None) -> Deployment:
+             foxglove: int | None = None, figures: bool = False) -> Deployment:
         project = f"{PROJECT_PREFIX}{uuid.uuid4().hex[:8]}"
         out = tmp_path / "out"
         compose_file = tmp_path / "compose.yml"
         args = ["compose", scenario, "--out", out, "--clock", clock, "--namespace", project, "-o", compose_file,
                 "--image", TEST_IMAGE]
+        if not figures:  # the figures and the Foxglove export cost the orchestrator's container ~10-20 s
+            args += ["--no-figures", "--no-export"]
         if robot:
             args += ["--robot", robot]
         if secure:
@@ -270,7 +272,7 @@ def test_a_lockstep_team_holds_while_a_robot_is_cut_off_and_still_equals_the_sim
     """Robot 3's container cut from everyone for 35 s in lockstep (longer than the lease, the step timeout and
     the orchestrator's 30 s without a tick): the team holds at the step, resumes at the heal, and the run is
     still `formation sim DIR/replay.toml` to 1e-9."""
-    d = deploy(paper_for(tmp_path, 200.0), clock="sim", robot="point")  # 4000 steps
+    d = deploy(paper_for(tmp_path, 120.0), clock="sim", robot="point")  # 2400 steps
     d.start()
     d.wait_step(300)
     r = d.panel("isolate", 3)
@@ -278,7 +280,7 @@ def test_a_lockstep_team_holds_while_a_robot_is_cut_off_and_still_equals_the_sim
     cut = network_records(d)[-1]
     d.hold_until(cut["wall"] + 5.0)  # two leases: whoever waits for robot 3 has lost sight of it
     held = d.step()
-    assert held < 4000, "the run ended before the cut: make the scenario longer"
+    assert held < 2400, "the run ended before the cut: make the scenario longer"
     d.hold_until(cut["wall"] + 35.0)
     assert d.step() == held  # nobody went on without robot 3
     r = d.panel("heal")
@@ -311,10 +313,12 @@ def test_a_secure_lockstep_run_across_containers_equals_the_simulator(deploy, tm
     r = formation("certs", certs, "paper", *(a for h in ("orchestrator", "world", "robot-1", "robot-2", "robot-3",
                                                           "robot-4", "robot-5") for a in ("--host", h)))
     assert r.returncode == 0, r.stderr
-    d = deploy("paper", clock="sim", robot="point", secure=certs)
+    d = deploy("paper", clock="sim", robot="point", secure=certs, figures=True)
     compose = d.compose_file.read_text()
     assert '"--secure", "/certs"' in compose and "tls/orchestrator:7447" in compose and "tcp/" not in compose
     _run_equals_the_simulator(d)
+    # the orchestrator's container draws the figures and writes the Foxglove export into OUT on the host
+    assert all((d.out / name).is_file() for name in ("errors.png", "fig3_paths.png", "foxglove.mcap"))
     run = json.loads((d.out / "run.json").read_text())
     assert run["secure"] == "/certs" and run["endpoint"] == "tls/0.0.0.0:7447"
 

@@ -71,8 +71,10 @@ def assert_replay_equals_run(out: Path) -> dict:
     return summary
 
 
+# Between them the two tests below run every action: a stuck robot (from the panel) where the team acts on it,
+# a biased one (from the scenario) where it only reports or compensates (a lockstep run each: ~20 s).
 @pytest.mark.timeout(240)
-@pytest.mark.parametrize("action", ["report", "exclude", "accommodate"])
+@pytest.mark.parametrize("action", ["exclude", "accommodate"])
 def test_lockstep_equals_the_simulator_with_a_stuck_robot_from_the_panel(
         launch: Callable[..., FormationProcess], tmp_path: Path, action: str) -> None:
     scenario = paper_file(tmp_path / "paper.toml", duration=45.0)
@@ -96,17 +98,15 @@ def test_lockstep_equals_the_simulator_with_a_stuck_robot_from_the_panel(
     lines = [json.loads(line) for line in (out / "fdi.jsonl").read_text().splitlines()]
     assert {(d["robot"], d["target"]) for d in lines if d["event"] == "isolated"} == \
         {(o, t) for o, t, _ in fdi["isolations"]}
-    if action == "report":
-        assert fdi["excluded"] == {}
-    else:  # exclude, or accommodate giving up on a robot that cannot move
-        assert set(fdi["excluded"]) == {"3"}
-        assert summary["final"]["formation_error"] < 0.01
+    # exclude, or accommodate giving up on a robot that cannot move
+    assert set(fdi["excluded"]) == {"3"}
+    assert summary["final"]["formation_error"] < 0.01
     logs = (out / "logs" / "agent_2.log").read_text()
     assert "fdi: isolated robot 3 at step" in logs
 
 
 @pytest.mark.timeout(240)
-@pytest.mark.parametrize("action", ["report", "exclude", "accommodate"])
+@pytest.mark.parametrize("action", ["report", "accommodate"])
 def test_lockstep_equals_the_simulator_with_a_biased_robot(launch: Callable[..., FormationProcess],
                                                             tmp_path: Path, action: str) -> None:
     scenario = paper_file(tmp_path / "paper.toml", duration=60.0,  # the compensation settles in ~30 s
@@ -118,8 +118,9 @@ def test_lockstep_equals_the_simulator_with_a_biased_robot(launch: Callable[...,
     summary = assert_replay_equals_run(out)
     fdi = summary["fdi"]
     assert {t for _, t, _ in fdi["isolations"]} == {3}, fdi["isolations"]
+    assert fdi["excluded"] == {}
     if action == "accommodate":  # it compensates its own bias: nobody drops it
-        assert fdi["excluded"] == {} and "3" in fdi["compensation"]
+        assert "3" in fdi["compensation"]
         assert summary["final"]["formation_error"] < 0.01
 
 

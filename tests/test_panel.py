@@ -82,20 +82,56 @@ def assert_replay_reproduces(out: Path) -> None:
     assert run_summary["settling_time"] == sim_summary["settling_time"]
 
 
-@pytest.mark.timeout(240)
+@pytest.mark.timeout(300)
 def test_a_lockstep_run_driven_by_panel_commands_is_reproduced_by_its_replay(
         launch: Callable[..., FormationProcess], tmp_path: Path) -> None:
-    # 12000 steps: the commands land well before the end, also when 15 panel processes take ~3 s each on a loaded
-    # machine while the run goes at ~170 steps/s (8000 steps were not always enough)
-    proc, _, out = start_run(launch, tmp_path, duration=600.0)
-    for args in (["drop", 1, 2], ["wait-step", 600], ["restore", 1, 2], ["partition", "1,2", "3,4"],
-                 ["wait-step", 1200], ["heal"], ["kill", 3], ["wait-step", 1600], ["restart", 3],
-                 ["delay", 2, 3, 4], ["loss", 3, 4, 0.5], ["stuck", 1], ["wait-step", 2200], ["release", 1],
-                 ["heal"]):
+    """Every kind of live fault, one-shot and timed, from panel processes (the CLI) and from a panel session of
+    the test's own (PanelClient: cheaper than a process per command), in one lockstep run: each is on the record
+    with its end, and ``formation sim DIR/replay.toml`` reproduces the run."""
+    # 9000 steps: the commands land well before the end, also on a loaded machine (~3 s per panel process; on a
+    # quiet 2-core machine the last one lands at step ~4700 of a run going ~150 steps/s)
+    proc, _, out = start_run(launch, tmp_path, duration=450.0)
+
+    def cli(*args: object) -> str:
         r = panel(out, *args)
         assert r.returncode == 0, (args, r.stdout, r.stderr)
         if args[0] != "wait-step":
             assert "acknowledged, takes effect at step" in r.stdout, r.stdout
+        return r.stdout
+
+    with connect(NetOptions(), out) as client:
+        def request(op: str, **args: object) -> None:
+            reply = client.request(op, **args)
+            assert reply["ok"], (op, args, reply)
+
+        cli("drop", 1, 2)
+        client.wait_step(600, 120.0)
+        request("restore", a=1, b=2)
+        cli("partition", "1,2", "3,4")
+        client.wait_step(1200, 120.0)
+        request("heal")
+        cli("kill", 3)
+        client.wait_step(1600, 120.0)
+        cli("restart", 3)
+        request("delay", a=2, b=3, steps=4)
+        cli("loss", 3, 4, 0.5)
+        request("stuck", robot=1)
+        client.wait_step(2200, 120.0)
+        request("release", robot=1)
+        request("heal")
+        # timed, and the new kinds: each ends by itself
+        for args in (["sensor", 2, 0.05, 0, "--for", 3], ["burst", 1, 2, 0.1, 0.4, "--for", 5],
+                     ["lie", 3, 0.1, 0, "--blocks", "3,1", "--for", 2]):
+            assert "ends by itself at t = " in cli(*args), args
+        r = panel(out, "jitter", 1, 2, 20)
+        assert r.returncode == 1 and r.stderr.strip().splitlines() == [
+            "Error: refused: jitter is real time only: a lockstep run delivers every message at its step"], r.stderr
+        r = panel(out, "heal", "--for", 3)
+        assert r.returncode == 2 and "No such option '--for'" in r.stderr, r.stderr
+        for op, args in (("noise", {"robot": 4, "std": 0.05}), ("drift", {"robot": 1, "rate": [0.01, 0.0]}),
+                         ("kill", {"robot": 3}), ("stuck", {"robot": 1}), ("bias", {"robot": 2, "bias": [0.03, 0.0]}),
+                         ("delay", {"a": 2, "b": 3, "steps": 3}), ("isolate", {"robot": 4})):
+            request(op, **args, **{"for": 1.5})
     assert proc.wait(180) == 0, proc.describe()
 
     lines = [json.loads(line) for line in (out / "faults.jsonl").read_text().splitlines()]
@@ -105,17 +141,26 @@ def test_a_lockstep_run_driven_by_panel_commands_is_reproduced_by_its_replay(
         assert expected in kinds, (expected, kinds)
     assert all(f["source"] == "panel" for f in lines)
     assert all(set(f) >= {"wall", "t", "step", "kind", "targets", "params", "source"} for f in lines)
+    # the timed ones say their end, and it came by itself at that time
+    ends = {f["id"]: f for f in lines if f["event"] == "end"}
+    timed = [f for f in lines if f["event"] == "apply" and "end" in f]
+    assert {f["kind"] for f in timed} == {"sensor_bias", "burst", "lie", "noise_burst", "sensor_drift", "crash",
+                                          "stuck", "bias", "delay", "drop"}, timed
+    for f in timed:
+        assert f["id"] in ends and abs(ends[f["id"]]["t"] - f["end"]) < 1e-9, (f, ends.get(f["id"]))
+    lie = next(f for f in timed if f["kind"] == "lie")
+    assert lie["params"] == {"offset": [0.1, 0.0], "blocks": [3, 1]} and lie["end"] - lie["t"] == pytest.approx(2.0)
     # the orchestrator names the crash's step as the record does (not the tick it saw it at)
     crash = next(f for f in lines if f["kind"] == "crash")
     assert f"robot 3 crashed at step {crash['step']} (" in proc.stderr(), proc.stderr()
     # times written for people: 26.4, not 26.400000000000002 (and the replay below still reproduces the run)
     noisy = re.findall(r"= (\d+\.\d{10,})$", (out / "replay.toml").read_text(), re.M)
     assert not noisy, noisy
-    # robot 3 really died (SIGKILL) and a fresh process joined at its restart step
-    assert (out / "logs" / "agent_3.restart1.log").is_file()
-    assert "warm restart at step" in (out / "logs" / "agent_3.restart1.log").read_text()
+    # robot 3 really died (SIGKILL) and a fresh process joined at its restart step, twice
+    for k in (1, 2):
+        assert "warm restart at step" in (out / "logs" / f"agent_3.restart{k}.log").read_text()
     replay = load(out / "replay.toml")
-    assert len(replay.schedule.crashes) == 1 and replay.schedule.crashes[0].agent == 3
+    assert [c.agent for c in replay.schedule.crashes] == [3, 3] and len(replay.robot_faults) == 4
     assert_replay_reproduces(out)
 
 
@@ -375,36 +420,3 @@ def test_a_network_fault_is_recorded_as_the_docker_backend_reads_it() -> None:
     assert line == {"wall": 1.7e9, "t": 10.0, "step": 200, "event": "apply", "kind": "isolate", "targets": [3],
                     "params": {"p": 0.2}, "source": "panel", "id": 1000001, "table": "network", "level": "network"}
 
-
-@pytest.mark.timeout(240)
-def test_timed_commands_and_the_new_fault_kinds_end_by_themselves_and_replay(
-        launch: Callable[..., FormationProcess], tmp_path: Path) -> None:
-    proc, _, out = start_run(launch, tmp_path, duration=200.0)
-    for args in (["sensor", 2, 0.05, 0, "--for", 3], ["burst", 1, 2, 0.1, 0.4, "--for", 5],
-                 ["lie", 3, 0.1, 0, "--blocks", "3,1", "--for", 2]):
-        r = panel(out, *args)
-        assert r.returncode == 0 and "ends by itself at t = " in r.stdout, (args, r.stdout, r.stderr)
-    r = panel(out, "jitter", 1, 2, 20)
-    assert r.returncode == 1 and r.stderr.strip().splitlines() == [
-        "Error: refused: jitter is real time only: a lockstep run delivers every message at its step"], r.stderr
-    r = panel(out, "heal", "--for", 3)
-    assert r.returncode == 2 and "No such option '--for'" in r.stderr, r.stderr
-    with connect(NetOptions(), out) as client:
-        for op, args in (("noise", {"robot": 4, "std": 0.05}), ("drift", {"robot": 1, "rate": [0.01, 0.0]}),
-                         ("kill", {"robot": 3}), ("stuck", {"robot": 1}), ("bias", {"robot": 2, "bias": [0.03, 0.0]}),
-                         ("delay", {"a": 2, "b": 3, "steps": 3}), ("isolate", {"robot": 4})):
-            reply = client.request(op, **args, **{"for": 1.5})
-            assert reply["ok"], (op, reply)
-    assert proc.wait(180) == 0, proc.describe()
-    lines = [json.loads(line) for line in (out / "faults.jsonl").read_text().splitlines()]
-    applied = [f for f in lines if f["event"] == "apply"]
-    ends = {f["id"]: f for f in lines if f["event"] == "end"}
-    assert {f["kind"] for f in applied} >= {"sensor_bias", "burst", "lie", "noise_burst", "sensor_drift", "crash",
-                                           "stuck", "bias", "delay", "drop"}
-    for f in applied:  # each says its end, and its end came by itself at that time
-        assert f["id"] in ends and abs(ends[f["id"]]["t"] - f["end"]) < 1e-9, (f, ends.get(f["id"]))
-    lie = next(f for f in applied if f["kind"] == "lie")
-    assert lie["params"] == {"offset": [0.1, 0.0], "blocks": [3, 1]} and lie["end"] - lie["t"] == pytest.approx(2.0)
-    replay = load(out / "replay.toml")
-    assert len(replay.robot_faults) == 4 and len(replay.schedule.crashes) == 1
-    assert_replay_reproduces(out)
