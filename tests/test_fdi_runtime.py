@@ -147,10 +147,13 @@ def test_in_real_time_the_team_names_a_stuck_unicycle_and_re_forms_without_it(
     iso = fdi["isolations"]
     assert all(step >= fault_step for _, _, step in iso), iso  # nobody isolates anyone before the fault
     assert {t for _, t, _ in iso} == {3}, iso
-    first = {o: step for o, t, step in reversed(iso)}
+    # each robot names robot 3 by isolating it, or by excluding it once another's isolation reached it (a robot
+    # the flood reaches first has nothing left to isolate)
+    events = [json.loads(line) for line in (out / "fdi.jsonl").read_text().splitlines()]
     sc = load("paper")
-    named = {o for o, step in first.items() if (step - fault_step) * sc.dt <= 10.0}
-    assert named >= {1, 2, 4, 5}, (named, iso)
+    named = {e["robot"] for e in events if e["target"] == 3 and e["event"] in ("isolated", "excluded")
+             and (e["step"] - fault_step) * sc.dt <= 10.0}
+    assert named >= {1, 2, 4, 5}, (named, events)
     assert "3" in fdi["excluded"]
     for key in ("estimation_error", "centroid_error", "formation_error"):
         assert summary["final"][key] < 0.05, (key, summary["final"])
