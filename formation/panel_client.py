@@ -287,11 +287,8 @@ def describe_fault(table: str, entry: dict[str, Any]) -> str:
         what = f"{entry['kind']} {entry['link'][0]}-{entry['link'][1]}{extra}"
     elif table == "crashes":
         what = f"crash {entry['agent']}"
-    else:
-        vector = next((entry[k] for k in ("bias", "rate", "offset") if k in entry), None)
-        extra = (f" [{', '.join(f'{v:g}' for v in vector)}]" if isinstance(vector, list)
-                 else f" std={entry['std']:g}" if "std" in entry else "")
-        what = f"{entry['kind']} {entry['agent']}{extra}"
+    else:  # a robot's fault by kind alone: its vector is in `status --json` (the pane stays narrow)
+        what = f"{entry['kind']} {entry['agent']}"
     start = entry.get("start", entry.get("at"))
     end = entry.get("end", entry.get("restart"))
     return f"{what} {start:.4g}-{end:.4g} s" if end is not None else f"{what} from {start:.4g} s"
