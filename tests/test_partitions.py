@@ -145,7 +145,10 @@ def test_a_lockstep_team_holds_while_a_robot_is_silent_and_still_equals_the_simu
     np.testing.assert_allclose(got.x, ref.x, rtol=0, atol=1e-9)
     np.testing.assert_allclose(got.xhat, ref.xhat, rtol=0, atol=1e-9)
     world = (out / "logs" / "world.log").read_text()
-    assert "holding at step" in world and "robot 2 (no sign of it)" in world, world
+    # the hold is said, and that robot 2 is out of sight: in the hold's line when its token had gone by then
+    # (the lease, 2 s, and the step timeout, 2 s, race), else in a line of its own
+    assert "holding at step" in world, world
+    assert "robot 2 (no sign of it)" in world or "no sign of robot 2 since step" in world, world
     assert "goes on after" in world, world
     statuses = json.loads((out / "status.json").read_text())
     assert all(s["counters"]["missing"] == 0 for s in statuses.values()), statuses
