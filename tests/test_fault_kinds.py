@@ -140,6 +140,7 @@ def test_the_new_tables_round_trip_through_replay() -> None:
     assert [w["kind"] for w in summ["windows"]] == ["lie", "burst"]
 
 
+@pytest.mark.beside
 @pytest.mark.e2e
 @pytest.mark.timeout(240)
 def test_lockstep_with_every_new_fault_equals_the_simulator(launch: Callable[..., FormationProcess],

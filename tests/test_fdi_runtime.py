@@ -73,6 +73,7 @@ def assert_replay_equals_run(out: Path) -> dict:
 
 # Between them the two tests below run every action: a stuck robot (from the panel) where the team acts on it,
 # a biased one (from the scenario) where it only reports or compensates (a lockstep run each: ~20 s).
+@pytest.mark.beside
 @pytest.mark.timeout(240)
 @pytest.mark.parametrize("action", ["exclude", "accommodate"])
 def test_lockstep_equals_the_simulator_with_a_stuck_robot_from_the_panel(
@@ -105,6 +106,7 @@ def test_lockstep_equals_the_simulator_with_a_stuck_robot_from_the_panel(
     assert "fdi: isolated robot 3 at step" in logs
 
 
+@pytest.mark.beside
 @pytest.mark.timeout(240)
 @pytest.mark.parametrize("action", ["report", "accommodate"])
 def test_lockstep_equals_the_simulator_with_a_biased_robot(launch: Callable[..., FormationProcess],

@@ -118,6 +118,7 @@ def test_lockstep_equals_reference_simulator_with_switches_drops_and_loss(tmp_pa
     assert all(v["counters"]["missing"] == 0 for v in status.values())
 
 
+@pytest.mark.beside
 @pytest.mark.timeout(240)
 def test_lockstep_equals_reference_simulator_on_the_paper_scenario(tmp_path: Path) -> None:
     formation_run("paper", tmp_path / "run", "--clock", "sim", "--robot", "point")

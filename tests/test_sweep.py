@@ -116,6 +116,7 @@ def test_an_interrupted_sweep_resumes_to_the_same_rows(tmp_path: Path) -> None:
         sw.sweep(str(spec), tmp_path / "cut", sets, [1, 2, 3], jobs=1)
 
 
+@pytest.mark.beside
 @pytest.mark.e2e
 @pytest.mark.timeout(300)
 def test_lockstep_cases_are_the_real_processes_and_equal_the_simulator(tmp_path: Path) -> None:
