@@ -89,6 +89,9 @@ REAL_TIME_RESTART_S = 1.5
 #: After the world's last step, how long the robots' done tokens are waited for before the run
 #: ends without them (state completed, with a ``degraded`` entry naming them) [s].
 END_GRACE_S = 10.0
+#: Lockstep: how long the orchestrator asks a process back from a partition for what the recorder missed [s]
+#: (no permits are granted meanwhile, so the steps asked for stay in the process's history).
+REFETCH_S = 10.0
 #: A network fault's record may say when it was in place (``wall``) at most this far from now [s].
 RECORD_WALL_SLACK_S = 600.0
 #: Lockstep: (Unix time, step) of the ticks the monitor saw, to place a network fault's time at a step.
@@ -510,6 +513,7 @@ class Orchestrator:
         scenario_q = session.declare_queryable(keys.scenario_key(ns), self._on_scenario_query)
         alive = self.alive_watch = TokenWatch(session, keys.token_pattern(ns, "alive"))
         self.presence = Presence(alive, {keys.token_key(ns, "alive", r): keys.role_label(r) for r in self._roles()})
+        self._refetching: dict[str, tuple[int, int, float]] = {}  # label -> (next step, fetched, give up at)
         ready = TokenWatch(session, keys.token_pattern(ns, "ready"))
         done = TokenWatch(session, keys.token_pattern(ns, "done"))
         try:
@@ -933,13 +937,16 @@ class Orchestrator:
                     held = False
                 self.last_step, last_change = step, now
                 self._tick_walls.append((time.time(), step))
-            if self.opts.clock == "sim" and self.permit - max(self.last_step, 0) < PERMIT_LOW:
+            if self.opts.clock == "sim" and self.permit - max(self.last_step, 0) < PERMIT_LOW \
+                    and not self._refetching:
                 self._grant(max(self.last_step, 0) + PERMIT_WINDOW)
             self._serve_panel()
             self._carry_out()
             if self._fdi_sub is not None:
                 self._take_fdi()
             self._report_presence()
+            if self._refetching:
+                self._refetch_pending()
             missing = done.wait_for(self._want_done(), poll)
             if not missing:
                 return []
@@ -991,39 +998,73 @@ class Orchestrator:
         permit window of steps, never reached the recording; the world keeps
         its truth and a robot its estimates for a while
         (``world.node.TRUTH_HISTORY_STEPS``, ``agents.node.OWN_HISTORY_STEPS``).
-        The steps after the newest recorded one are asked for until one is
-        not held (the process has not put it yet: it will come live).
+        The gap starts after the newest message recorded when the process came
+        back and ends at the newest the process holds; it is asked for
+        (:meth:`_refetch_pending`) at every poll for up to :data:`REFETCH_S`,
+        since the process's token is often back before its queryable is
+        reachable, and no permits are granted meanwhile.
         """
-        n, ns = self.sc.n_agents, self.ns
-        i = None if label == keys.role_label(keys.WORLD_ROLE) else int(label.split()[1])
-        key = keys.truth_key(ns) if i is None else keys.estimate_key(ns, i)
-
-        def step_of(payload: bytes) -> int:
-            if i is None:
-                return wire.decode(payload, kind="truth", n_agents=n)["step"]
-            return wire.decode_estimate(payload, sender=i, n_agents=n, dim=self.sc.dim).step
-
+        key = self._refetch_key(label)
         newest = self.zrec.latest(key)
         try:
-            step = step_of(newest) + 1 if newest is not None else 0
+            start = self._refetch_step(label, newest) + 1 if newest is not None else 0
         except wire.MessageError:
             return
-        fetched = 0
-        while step <= self.sc.n_steps:
-            selector = keys.truth_selector(ns, step) if i is None else keys.estimate_selector(ns, i, step)
-            payload = next((r.ok.payload.to_bytes() for r in self.session.get(selector, timeout=0.5)
-                            if r.ok is not None), None)
+        self._refetching[label] = (start, 0, time.monotonic() + REFETCH_S)
+        self._refetch_pending()
+
+    def _refetch_key(self, label: str) -> str:
+        i = None if label == keys.role_label(keys.WORLD_ROLE) else int(label.split()[1])
+        return keys.truth_key(self.ns) if i is None else keys.estimate_key(self.ns, i)
+
+    def _refetch_step(self, label: str, payload: bytes) -> int:
+        n = self.sc.n_agents
+        if label == keys.role_label(keys.WORLD_ROLE):
+            return wire.decode(payload, kind="truth", n_agents=n)["step"]
+        return wire.decode_estimate(payload, sender=int(label.split()[1]), n_agents=n, dim=self.sc.dim).step
+
+    def _refetch_pending(self) -> None:
+        """One attempt at every gap still open (:meth:`_refetch`): the process's newest message says it is
+        reachable and how far it got; every step from the gap's start to there is asked for once."""
+        for label, (start, _, deadline) in list(self._refetching.items()):
+            key = self._refetch_key(label)
+            i = None if label == keys.role_label(keys.WORLD_ROLE) else int(label.split()[1])
+            newest = next((r.ok.payload.to_bytes() for r in self.session.get(key, timeout=0.5)
+                           if r.ok is not None), None)
+            if newest is None:  # not reachable yet (its token is back before its queryable)
+                if time.monotonic() > deadline:
+                    del self._refetching[label]
+                    print(f"orchestrator: {label} did not answer for its messages from step {start} on, which the "
+                          f"partition kept from the recording (asked for {REFETCH_S:g} s): the trace lacks them",
+                          file=sys.stderr, flush=True)
+                continue
+            del self._refetching[label]
             try:
-                if payload is None or step_of(payload) != step:
-                    break
+                last = self._refetch_step(label, newest)
             except wire.MessageError:
-                break
-            self.zrec.record_fetched(key, payload)
-            fetched += 1
-            step += 1
-        if fetched:
-            print(f"orchestrator: recorded {fetched} message{'s' if fetched != 1 else ''} of {label} that the "
-                  "partition had kept from the recording", file=sys.stderr, flush=True)
+                continue
+            fetched, lost = 0, []
+            for step in range(start, min(last, self.sc.n_steps) + 1):
+                selector = keys.truth_selector(self.ns, step) if i is None else \
+                    keys.estimate_selector(self.ns, i, step)
+                payload = next((r.ok.payload.to_bytes() for r in self.session.get(selector, timeout=0.5)
+                                if r.ok is not None), None)
+                try:
+                    if payload is None or self._refetch_step(label, payload) != step:
+                        lost.append(step)
+                        continue
+                except wire.MessageError:
+                    lost.append(step)
+                    continue
+                self.zrec.record_fetched(key, payload)  # a step the live stream also had is ignored on replay
+                fetched += 1
+            if fetched:
+                print(f"orchestrator: recorded {fetched} message{'s' if fetched != 1 else ''} of {label} that the "
+                      "partition had kept from the recording", file=sys.stderr, flush=True)
+            if lost:
+                print(f"orchestrator: {label} no longer held {len(lost)} of its messages the partition kept from "
+                      f"the recording (steps {lost[0]}-{lost[-1]}): the trace lacks them", file=sys.stderr,
+                      flush=True)
 
     def _absent_text(self) -> str:
         """Whom the orchestrator has no sign of now, and since when, for a log line."""

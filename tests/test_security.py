@@ -208,6 +208,11 @@ def test_a_forged_put_or_token_is_denied_and_the_own_ones_arrive(certs: Path) ->
             keys.token_pattern(ns, "alive"),
             lambda s: tokens.append(str(s.key_expr)) if s.kind == zenoh.SampleKind.PUT else None, history=True)
         wait_until(lambda: len(list(a1.info.peers_zid())) == 2, 10.0, what="both peers linked")
+        for j, peer in ((2, a2), (3, a3)):  # the routes are in place (a put before its sender knows of the
+            # subscription goes nowhere, and on a loaded machine that takes a while): each one's own arrives
+            wait_until(lambda j=j, peer=peer: peer.put(keys.estimate_key(ns, j), b"warm")
+                       or (keys.estimate_key(ns, j), b"warm") in got, 10.0, interval=0.2,
+                       what=f"agent-{j}'s own estimate at agent-1")
         a3.put(keys.estimate_key(ns, 2), b"forged by agent-3")
         held = [a3.liveliness().declare_token(keys.token_key(ns, "alive", keys.agent_role(r))) for r in (2, 3)]
         a2.put(keys.estimate_key(ns, 2), b"real")
@@ -217,7 +222,8 @@ def test_a_forged_put_or_token_is_denied_and_the_own_ones_arrive(certs: Path) ->
         for entity in [*subs, watch, *held]:
             entity.undeclare()
     # a3's forgery, sent before a2's real estimate on the same key, never arrived (senders are not ordered)
-    assert sorted(got) == [(keys.estimate_key(ns, 2), b"real"), (keys.estimate_key(ns, 3), b"last")]
+    assert sorted(g for g in got if g[1] != b"warm") == [(keys.estimate_key(ns, 2), b"real"),
+                                                          (keys.estimate_key(ns, 3), b"last")]
     assert tokens == [keys.token_key(ns, "alive", keys.agent_role(3))]
 
 

@@ -132,11 +132,13 @@ class WorldNode(Node):
     @staticmethod
     def _replay_handler(key: str, sent: dict[int, bytes]):  # noqa: ANN205
         def on_query(query: zenoh.Query) -> None:
+            """``?step=k``: what was put at step k if it is still held; no parameter: the newest."""
+            text = query.parameters.get("step")
             try:
-                step = int(query.parameters.get("step"))
+                step = max(sent, default=None) if text is None else int(text)
             except (TypeError, ValueError):
                 return
-            payload = sent.get(step)
+            payload = sent.get(step) if step is not None else None
             if payload is not None:
                 query.reply(key, payload)
 
