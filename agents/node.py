@@ -215,7 +215,6 @@ class Agent(Node):
         self.subscribe(keys.pose_key(ns, self.i), "pose", wire.DEFAULT_MAX_BYTES)
         if self.avoidance:
             self.subscribe(keys.proximity_key(ns, self.i), "proximity", wire.DEFAULT_MAX_BYTES)
-        self.queryable(keys.status_key(ns, self.i), self._on_status_query)
         self.queryable(keys.estimate_key(ns, self.i), self._on_estimate_query)
         if opts.clock == "sim":  # a command lost to a partition: the world asks for it (real time: the next)
             self.queryable(keys.cmd_key(ns, self.i), self._on_cmd_query)
@@ -226,6 +225,8 @@ class Agent(Node):
         # declared before our alive token (bus.node).
         self.set_subscriptions(self._senders(self._state(opts.join_step or 0), self.i))
         self._auto_warm: bool | None = None  # a restart's warm flag when joining on our own
+        # last: a status query may come the moment it is declared (a panel polling as the robot starts)
+        self.queryable(keys.status_key(ns, self.i), self._on_status_query)
 
     # ------------------------------------------------------------------ subscriptions
     def set_subscriptions(self, senders: Iterable[int]) -> None:
