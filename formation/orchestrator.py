@@ -513,7 +513,7 @@ class Orchestrator:
         scenario_q = session.declare_queryable(keys.scenario_key(ns), self._on_scenario_query)
         alive = self.alive_watch = TokenWatch(session, keys.token_pattern(ns, "alive"))
         self.presence = Presence(alive, {keys.token_key(ns, "alive", r): keys.role_label(r) for r in self._roles()})
-        self._refetching: dict[str, tuple[int, int, float]] = {}  # label -> (next step, fetched, give up at)
+        self._refetching: dict[str, tuple[int, float]] = {}  # label -> (the gap's first step, give up at)
         ready = TokenWatch(session, keys.token_pattern(ns, "ready"))
         done = TokenWatch(session, keys.token_pattern(ns, "done"))
         try:
@@ -1004,33 +1004,43 @@ class Orchestrator:
         since the process's token is often back before its queryable is
         reachable, and no permits are granted meanwhile.
         """
-        key = self._refetch_key(label)
-        newest = self.zrec.latest(key)
+        newest = self.zrec.latest(self._refetch_key(label))
         try:
             start = self._refetch_step(label, newest) + 1 if newest is not None else 0
         except wire.MessageError:
             return
-        self._refetching[label] = (start, 0, time.monotonic() + REFETCH_S)
+        self._refetching[label] = (start, time.monotonic() + REFETCH_S)
         self._refetch_pending()
 
-    def _refetch_key(self, label: str) -> str:
-        i = None if label == keys.role_label(keys.WORLD_ROLE) else int(label.split()[1])
-        return keys.truth_key(self.ns) if i is None else keys.estimate_key(self.ns, i)
+    @staticmethod
+    def _refetch_robot(label: str) -> int | None:
+        """The robot id of a process label (``robot 3``); None for the world."""
+        return None if label == keys.role_label(keys.WORLD_ROLE) else int(label.split()[1])
+
+    def _refetch_key(self, label: str, step: int | None = None) -> str:
+        """The key a process puts on, or (``step``) the selector of its message of that step."""
+        i = self._refetch_robot(label)
+        if step is None:
+            return keys.truth_key(self.ns) if i is None else keys.estimate_key(self.ns, i)
+        return keys.truth_selector(self.ns, step) if i is None else keys.estimate_selector(self.ns, i, step)
+
+    def _first_reply(self, selector: str) -> bytes | None:
+        """The payload of the first good reply to ``selector`` within 0.5 s, if any."""
+        return next((r.ok.payload.to_bytes() for r in self.session.get(selector, timeout=0.5) if r.ok is not None),
+                    None)
 
     def _refetch_step(self, label: str, payload: bytes) -> int:
-        n = self.sc.n_agents
-        if label == keys.role_label(keys.WORLD_ROLE):
+        n, i = self.sc.n_agents, self._refetch_robot(label)
+        if i is None:
             return wire.decode(payload, kind="truth", n_agents=n)["step"]
-        return wire.decode_estimate(payload, sender=int(label.split()[1]), n_agents=n, dim=self.sc.dim).step
+        return wire.decode_estimate(payload, sender=i, n_agents=n, dim=self.sc.dim).step
 
     def _refetch_pending(self) -> None:
         """One attempt at every gap still open (:meth:`_refetch`): the process's newest message says it is
         reachable and how far it got; every step from the gap's start to there is asked for once."""
-        for label, (start, _, deadline) in list(self._refetching.items()):
+        for label, (start, deadline) in list(self._refetching.items()):
             key = self._refetch_key(label)
-            i = None if label == keys.role_label(keys.WORLD_ROLE) else int(label.split()[1])
-            newest = next((r.ok.payload.to_bytes() for r in self.session.get(key, timeout=0.5)
-                           if r.ok is not None), None)
+            newest = self._first_reply(key)
             if newest is None:  # not reachable yet (its token is back before its queryable)
                 if time.monotonic() > deadline:
                     del self._refetching[label]
@@ -1045,10 +1055,7 @@ class Orchestrator:
                 continue
             fetched, lost = 0, []
             for step in range(start, min(last, self.sc.n_steps) + 1):
-                selector = keys.truth_selector(self.ns, step) if i is None else \
-                    keys.estimate_selector(self.ns, i, step)
-                payload = next((r.ok.payload.to_bytes() for r in self.session.get(selector, timeout=0.5)
-                                if r.ok is not None), None)
+                payload = self._first_reply(self._refetch_key(label, step))
                 try:
                     if payload is None or self._refetch_step(label, payload) != step:
                         lost.append(step)
