@@ -543,11 +543,12 @@ def _vector_cmd(name: str, op: str, key: str, metavar: str, help_text: str, shor
 
 
 def _robot_list(text: str) -> list[int]:
+    """``--blocks 1,3`` -> ``[1, 3]`` (one group of :func:`parse_groups`)."""
     try:
-        return [int(v) for v in text.split(",") if v.strip()]
-    except ValueError as exc:
-        raise click.BadParameter(f"{text!r} is not a comma-separated list of robot ids",
-                                 param_hint="--blocks") from exc
+        return parse_groups((text,))[0]
+    except click.BadParameter as exc:
+        exc.param_hint = "--blocks"
+        raise
 
 
 _vector_cmd("sensor", "sensor", "bias", "BX BY ...",
