@@ -206,10 +206,10 @@ def watch_foxglove(port: int) -> int:
     return asyncio.run(watch())
 
 
-def assert_converged(d: Deployment, limit: float = 0.02) -> dict:
+def assert_converged(d: Deployment, limit: float = 0.02, what: str = "") -> dict:
     summary = d.results()
     for key, value in summary["final"].items():
-        assert value is not None and value < limit, (key, summary["final"])
+        assert value is not None and value < limit, (key, summary["final"], what)
     return summary
 
 
@@ -399,7 +399,9 @@ def test_isolations_of_60_and_30_s_end_with_everyone_back_and_the_run_complete(d
 def test_a_robot_killed_while_its_neighbour_is_cut_off_is_started_again_and_joins(deploy, tmp_path: Path) -> None:
     """Robot 3 isolated; robot 2 (its neighbour) killed and started again meanwhile: robot 2 joins without
     robot 3 (absent: treated as down), robot 3 rejoins at the heal, the team converges."""
-    d = deploy(paper_for(tmp_path, 80.0), clock="real")
+    # 100 s: the errors peak at ~5 m while robot 2 is down and robot 3 cut off, and take ~30 s after the heal
+    # to fall below 2 cm; the heal waits on a container start, which took up to ~20 s more under CI's load.
+    d = deploy(paper_for(tmp_path, 100.0), clock="real")
     d.start()
     d.wait_step(200)  # t = 10 s
     assert d.panel("isolate", 3).returncode == 0
@@ -421,7 +423,7 @@ def test_a_robot_killed_while_its_neighbour_is_cut_off_is_started_again_and_join
     assert "the run has already started; joining it at step" in log and "warm restart at step" in log, log
     assert "joining without robot 3" in log, log  # absent, not a reason to leave
     assert "error" not in log.split("--- pid ")[2], log
-    assert_converged(d)
+    assert_converged(d, what=f"healed at t = {network_records(d)[-1]['t']} s")
     assert [(f["event"], f["kind"]) for f in network_records(d)] == [
         ("apply", "isolate"), ("apply", "crash"), ("end", "restart"), ("end", "heal")]
 
