@@ -53,13 +53,20 @@ class TokenWatch:
             return self._left_at.get(key)
 
     def wait_for(self, keys: Iterable[str], timeout: float,
-                 abort: Callable[[], bool] | None = None) -> set[str]:
-        """Wait until every key is alive; returns the missing ones (empty on success)."""
+                 abort: Callable[[], bool] | None = None, progress: bool = False) -> set[str]:
+        """Wait until every key is alive; returns the missing ones (empty on success).
+
+        ``progress``: the timeout counts from the last key that came, not from the call (peers that start one
+        after another on a loaded machine are all waited for; one that never comes is given up ``timeout``
+        after the others)."""
         want = set(keys)
         deadline = time.monotonic() + timeout
+        left = len(want) + 1
         with self._cond:
             while True:
                 missing = want - self.alive
+                if progress and len(missing) < left:
+                    left, deadline = len(missing), time.monotonic() + timeout
                 remaining = deadline - time.monotonic()
                 if not missing or remaining <= 0 or (abort is not None and abort()):
                     return missing

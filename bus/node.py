@@ -155,7 +155,8 @@ class NodeOptions:
         Lockstep: a wait for a message of the current step longer than this is said in the log (a hold:
         the wait goes on until the message comes or the schedule takes its sender out) [s].
     startup_timeout : float
-        Longest wait for the peers, the start command, and for ``stop`` after the last step [s].
+        Longest wait for the peers (from the last that came), the start command (from when the orchestrator,
+        which times the start-up itself, was last seen), and for ``stop`` after the last step [s].
     parent_pid : int or None
         The process that spawned this one; the node stops when it is gone.
     join_step : int or None
@@ -629,13 +630,15 @@ class Node:
                   flush=True)
 
     def _wait_alive(self, roles: Iterable[str], timeout: float) -> None:
+        """Every one of ``roles`` alive; the timeout counts from the last that came (progress)."""
         want = {keys.token_key(self.ns, "alive", role) for role in roles}
-        missing = self.alive.wait_for(want, timeout, abort=self.parent.gone)
+        missing = self.alive.wait_for(want, timeout, abort=self.parent.gone, progress=True)
         self.check_parent()
         if missing:
             ordered = sorted((keys.role_of_token(self.ns, k) for k in missing), key=keys.role_order)
             names = ", ".join(keys.role_label(r) for r in ordered)
-            raise NodeError(f"no sign of {names} after {timeout:g} s (namespace {self.ns!r})")
+            late = "" if len(missing) == len(want) else " since the last peer that came"
+            raise NodeError(f"no sign of {names} after {timeout:g} s{late} (namespace {self.ns!r})")
 
     def handshake(self) -> None:
         """Wait for every peer's alive token, declare ready, wait for ``start``.
@@ -662,7 +665,12 @@ class Node:
         self._wait_alive(self.peers(), timeout)
         self.declare_token("ready")
         deadline = time.monotonic() + timeout
+        orchestrator = keys.token_key(self.ns, "alive", keys.ORCHESTRATOR_ROLE)
         while self.start is None or not self.ready_to_start():
+            if self.start is None and orchestrator in self.alive:
+                # It is still gathering the team (N processes starting on few cores take a while) and times
+                # that itself, from the last process that came; this one gives up `timeout` after it went.
+                deadline = time.monotonic() + timeout
             if time.monotonic() > deadline:
                 what = "no start command" if self.start is None else self.waiting_for()
                 raise NodeError(f"{what} after {timeout:g} s")

@@ -320,8 +320,9 @@ def export(run_dir: Path, out: Path | None, png: Path | None) -> None:
               help="Real time: staleness limit of estimates [s] (default 3 dt).")
 @click.option("--startup-timeout", type=click.FloatRange(min=0.0, min_open=True), default=30.0,
               show_default=True,
-              help="Longest wait for every process to come alive and get ready [s]; the error names the "
-                   "ones missing.")
+              help="Longest wait for the next process to come alive and get ready, counted from the last "
+                   "one that did (not from the launch: 100 robots on 2 cores start without it) [s]; the "
+                   "error names the ones missing.")
 @click.option("--links", type=click.Choice(["mesh", "neighbours"]), default="mesh", show_default=True,
               help="mesh: gossip links every pair of processes (any peer joining at the orchestrator's "
                    "endpoint reaches every robot); neighbours: each robot links only to the orchestrator, "

@@ -331,19 +331,26 @@ class Orchestrator:
         return [keys.WORLD_ROLE, *(keys.agent_role(i) for i in range(1, self.sc.n_agents + 1))]
 
     def _wait_tokens(self, watch: TokenWatch, state: str, what: str, timeout: float) -> None:
+        """Wait until every process has declared ``state``. The timeout counts from the last one that did
+        (progress), not from the launch: N processes that start one after another on few cores all get there,
+        and one that never does is named ``timeout`` after the others."""
         want = {keys.token_key(self.ns, state, role) for role in self._roles()}
         deadline = time.monotonic() + timeout
+        left = len(want) + 1
         while True:
             missing = watch.wait_for(want, 0.2)
             if not missing:
                 return
+            if len(missing) < left:
+                left, deadline = len(missing), time.monotonic() + timeout
             self.check_children()
             self._serve_status()  # a panel watching the start-up sees it (requests wait for the run)
             if time.monotonic() > deadline:
                 tls = ("; in a secure run a process whose TLS handshake fails (a certificate of another CA, "
                        "a tcp/ endpoint) is retried silently and never comes alive: check its certificate"
                        if self.net.secure is not None else "")
-                raise RunError(f"{role_names(self.ns, missing)} did not {what} within {timeout:g} s "
+                since = "of the launch" if left == len(want) else "of the last process that did"
+                raise RunError(f"{role_names(self.ns, missing)} did not {what} within {timeout:g} s {since} "
                                f"(see the logs in {self.out / 'logs'}){tls}")
 
     # ------------------------------------------------------------------ run

@@ -22,13 +22,17 @@ import pytest
 from e2e_helpers import (
     FormationProcess,
     free_endpoint,
+    listening_peer,
     reference_trace,
     run_cli,
     scenario_doc,
+    wait_for_tokens,
     wait_until,
     write_scenario,
 )
 
+from bus import keys
+from bus.liveliness import TokenWatch
 from bus.node import ORPHAN_MARGIN_S, orphan_timeout
 from experiment.scenario import load
 from formation.sim import Trace
@@ -142,6 +146,48 @@ def test_a_robot_started_again_joins_the_running_team(launch: Callable[..., Form
     assert "the run has already started; joining it at step" in err and "warm restart at step" in err, err
     status = json.loads((tmp_path / "run" / "status.json").read_text())
     assert status["2"]["last_step"] == status["1"]["last_step"] >= 199  # it ran to the end with the others
+
+
+def staggered_team(launch: Callable[..., FormationProcess], endpoint: str, ns: str, robots: range,
+                   gap_s: float) -> float:
+    """The world and ``robots`` started one after another, each ``gap_s`` after the one before came alive (a
+    machine slow to start N processes); returns the monotonic time the last one came alive."""
+    with listening_peer(ns) as (session, watcher):
+        watch = TokenWatch(session, keys.token_pattern(ns, "alive"))
+        common = ["--connect", endpoint, "--connect", watcher, "--namespace", ns, "--clock", "sim"]
+        roles = [(keys.WORLD_ROLE, ["world"]), *((keys.agent_role(i), ["agent", "--id", str(i)]) for i in robots)]
+        for n, (role, argv) in enumerate(roles):
+            proc = launch([*argv, *common], name=role.replace("/", ""))
+            wait_for_tokens(watch, [keys.token_key(ns, "alive", role)], 60.0, proc)
+            came = time.monotonic()
+            if n < len(roles) - 1:
+                time.sleep(gap_s)  # the gap is the test's input: a slow start, shorter than the timeout
+        watch.close()
+    return came
+
+
+@pytest.mark.timeout(180)
+def test_the_startup_timeout_counts_from_the_last_process_that_came(
+        launch: Callable[..., FormationProcess], tmp_path: Path) -> None:
+    """Five processes 1.5 s apart (9 s or more in all) start under a 6 s timeout; a sixth that never comes is
+    named 6 s after the last that did."""
+    scenario = write_scenario(tmp_path / "s.toml", scenario_doc(duration=2.0))
+    endpoint, ns = free_endpoint(), f"m{uuid.uuid4().hex[:8]}"
+    orch = orchestrator(launch, tmp_path, scenario, endpoint, ns, "sim", "--startup-timeout", "6")
+    launched = time.monotonic()
+    staggered_team(launch, endpoint, ns, range(1, N + 1), 1.5)
+    assert time.monotonic() - launched > 6.0 + 1.5
+    assert orch.wait(120) == 0, orch.describe()
+
+    endpoint, ns = free_endpoint(), f"m{uuid.uuid4().hex[:8]}"
+    orch = orchestrator(launch, tmp_path / "b", scenario, endpoint, ns, "sim", "--startup-timeout", "6")
+    last = staggered_team(launch, endpoint, ns, range(1, N), 1.5)  # robot N never comes
+    assert orch.wait(60) == 1, orch.describe()
+    failed = time.monotonic()
+    err = orch.stderr()
+    assert f"robot {N} did not come alive within 6 s of the last process that did" in err, err
+    assert "Traceback" not in err, err
+    assert 6.0 <= failed - last < 6.0 + 10.0, failed - last
 
 
 def test_formation_help_lists_the_spawn_option() -> None:
