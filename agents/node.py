@@ -264,7 +264,7 @@ class Agent(Node):
                 {"received": c.received, "rejected": dict(self.rejected), "stale": c.stale,
                  "missing": c.missing, "lost": c.lost, "deadline_missed": c.deadline_missed,
                  "queried": c.queried, "down": c.down},
-                q, self._fdi_status(),
+                q, self._fdi_status(), self.periods.doc() if self.options.clock == "real" else None,
             )
 
     def _fdi_status(self) -> dict[str, object] | None:
@@ -806,6 +806,7 @@ class Agent(Node):
                 last_pose = self.pose.latest()
             if last_pose is None:
                 self.counters.missing += 1
+                self.note_periods(late_slots, 1)
                 k += 1
                 continue
             if self.det is not None:
@@ -819,6 +820,7 @@ class Agent(Node):
             late_end = time.time() > slot + 0.5 * dt
             if late_end:
                 self.counters.deadline_missed += 1
+            self.note_periods(late_slots + late_end, 0 if late_end else 1)
 
     def _jittered_step(self, j: int, newest: int, max_ms: float, now: float) -> int | None:
         """Real time, a jittery link: the newest estimate of j that arrived at least its jitter ago

@@ -71,6 +71,7 @@ from bus import keys, security, wire
 from bus.liveliness import Presence, TokenWatch
 from bus.mailbox import Mailbox, Message
 from bus.net import NetOptions, closing, local_endpoint, open_session
+from bus.overload import MissedPeriods, overload_line
 from experiment.scenario import Scenario, ScenarioError, TopologyWarning, load, loads
 
 __all__ = [
@@ -303,6 +304,19 @@ class Node:
         self._orphan: tuple[float, float] | None = None  # the orchestrator lost: (when, the timeout then)
         self._presence: Presence | None = None  # the peers' tokens, once the run started (run())
         self._held: int | None = None  # lockstep: the step a hold was reported at (:meth:`holding`)
+        self.periods = MissedPeriods(scenario.dt)  # real time: the loop's missed periods (:meth:`note_periods`)
+
+    def note_periods(self, missed: int, kept: int = 1) -> None:
+        """Real time, once a pass of the loop: the periods it missed and kept. One line in the log when the
+        share missed over the last 2 s passes 5 % (:mod:`bus.overload`), one when a whole window is clean."""
+        change = self.periods.add(missed, kept)
+        if change == "over":
+            load = os.getloadavg() if hasattr(os, "getloadavg") else None
+            print(f"{overload_line(self.label, self.periods.window_share, load, os.cpu_count())} "
+                  f"(step {self.step})", file=sys.stderr, flush=True)
+        elif change == "under":
+            print(f"{self.label}: keeps its periods again at step {self.step} ({self.periods.missed} of "
+                  f"{self.periods.periods} missed so far)", file=sys.stderr, flush=True)
 
     # ------------------------------------------------------------------ declarations
     def subscribe(self, key: str, source: str, max_bytes: int) -> zenoh.Subscriber:

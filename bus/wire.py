@@ -183,12 +183,13 @@ _OPTIONAL: Final[dict[str, frozenset[str]]] = {
     "estimate": frozenset({"fdi"}),
     "fdi": frozenset({"fhat"}),
     "control": frozenset({"t", "step", "reason", "params"}),
-    "status": frozenset({"latency_us", "fdi"}),
+    "status": frozenset({"latency_us", "fdi", "overload"}),
     "reply": frozenset({"reason", "step", "data"}),
 }
 _COUNTERS: Final = frozenset({"received", "rejected", "stale", "missing"})
 _COUNTERS_OPTIONAL: Final = frozenset({"lost", "deadline_missed", "queried", "down"})
 _LATENCY_KEYS: Final = frozenset({"p50", "p99"})
+_OVERLOAD_KEYS: Final = frozenset({"periods", "missed", "window_share", "worst"})
 _ESTIMATE_FIELDS: Final = _REQUIRED["estimate"]
 
 # msgpack limits of an estimate besides the bin: field names are <= 8 chars,
@@ -806,6 +807,15 @@ def _validate_status(obj: dict[str, Any], n_agents: int | None) -> None:
         obj["latency_us"] = {q: _float(f"latency_us.{q}", lat[q]) for q in sorted(_LATENCY_KEYS)}
     if "fdi" in obj:
         obj["fdi"] = _validate_status_fdi(obj["fdi"], n_agents)
+    if "overload" in obj:
+        over = obj["overload"]
+        if type(over) is not dict or over.keys() != _OVERLOAD_KEYS:
+            raise MessageError("field", f"overload: expected {sorted(_OVERLOAD_KEYS)}, got {_describe(over)}")
+        for name in ("periods", "missed"):
+            _int(f"overload.{name}", over[name], 0)
+        for name in ("window_share", "worst"):
+            if not 0.0 <= _float(f"overload.{name}", over[name]) <= 1.0:
+                raise MessageError("field", f"overload.{name} = {over[name]!r}: a share, in [0, 1]")
     rejected = counters["rejected"]
     if type(rejected) is not dict:
         raise MessageError("field", f"counters.rejected: expected map, got {_describe(rejected)}")
@@ -1129,6 +1139,7 @@ def encode_status(
     counters: Mapping[str, Any],
     latency_us: Mapping[str, float] | None = None,
     fdi: Mapping[str, Any] | None = None,
+    overload: Mapping[str, Any] | None = None,
 ) -> bytes:
     """Encode robot `robot_id`'s status reply.
 
@@ -1158,4 +1169,8 @@ def encode_status(
         msg["fdi"] = {"isolated": [_index(j, "fdi.isolated") for j in fdi["isolated"]],
                       "excluded": [_index(j, "fdi.excluded") for j in fdi["excluded"]],
                       "fhat": None if fdi.get("fhat") is None else [float(v) for v in fdi["fhat"]]}
+    if overload is not None:
+        msg["overload"] = {"periods": _index(overload["periods"], "overload.periods"),
+                           "missed": _index(overload["missed"], "overload.missed"),
+                           "window_share": float(overload["window_share"]), "worst": float(overload["worst"])}
     return _pack(msg)

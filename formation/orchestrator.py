@@ -57,6 +57,8 @@ from bus import keys, security, wire
 from bus.liveliness import Presence, TokenWatch
 from bus.net import NetOptions, closing, listen_port, local_endpoint, open_session
 from bus.node import HOLD_QUERY_S, orphan_timeout, scenario_digest
+from bus.overload import SHARE as OVERLOAD_SHARE
+from bus.overload import overload_entry
 from bus.recording import Recorder, ZenohRecorder
 from experiment.scenario import BUILTIN, dumps, load
 from formation import results
@@ -92,6 +94,9 @@ END_GRACE_S = 10.0
 #: Lockstep: how long the orchestrator asks a process back from a partition for what the recorder missed [s]
 #: (no permits are granted meanwhile, so the steps asked for stay in the process's history).
 REFETCH_S = 10.0
+#: Real time: how often the orchestrator asks the robots and the world how many periods they miss [s]
+#: (without waiting in its loop; a warning line the first time one is past bus.overload.SHARE).
+OVERLOAD_POLL_S = 2.0
 #: A network fault's record may say when it was in place (``wall``) at most this far from now [s].
 RECORD_WALL_SLACK_S = 600.0
 #: Lockstep: (Unix time, step) of the ticks the monitor saw, to place a network fault's time at a step.
@@ -222,6 +227,13 @@ class Orchestrator:
         self.presence: Presence | None = None  # which of them the orchestrator has lost sight of, since when
         self.degraded: list[dict[str, Any]] = []  # what was missing when the run ended at its last step
         self._tick_walls: deque[tuple[float, int]] = deque(maxlen=TICK_HISTORY)  # (wall, step) as ticks came
+        # Real time, overload (_watch_overload): the world's newest status and its round in flight, whether
+        # the warning was said, and the verdict of the run (summary.json's "overloaded").
+        self._world_live: dict[str, Any] | None = None
+        self._world_round: tuple[zenoh.handlers.Handler[zenoh.Reply], float] | None = None
+        self._world_at = -math.inf
+        self._overload_said = False
+        self.overloaded: dict[str, Any] | None = None
 
     # ------------------------------------------------------------------ children
     def _child_args(self) -> list[str]:
@@ -378,7 +390,7 @@ class Orchestrator:
 
     def _end_info(self) -> dict[str, Any]:
         return {"restarts": {str(i): n for i, n in sorted(self.restarts.items())}, "deaths": self.deaths,
-                "degraded": self.degraded,
+                "degraded": self.degraded, "overloaded": self.overloaded,
                 "schedule_version": self.desk.version, "faults": len(self.desk.records()),
                 "world": self.world_status}
 
@@ -419,7 +431,7 @@ class Orchestrator:
             info = {**self.run_info, "state": "completed", "wall_time": round(wall, 3), **self._end_info(),
                     "status": status}
             summ, _ = results.write_results(self.out, self.desk.scenario, self.ns, wall_time=wall,
-                                            run_info=info, draw=self.opts.figures)
+                                            run_info=info, draw=self.opts.figures, overloaded=self.overloaded)
         self.outcome = Outcome("completed", summ, self.sc.n_steps)
         self._export()  # after the session: processes on other hosts need not wait for it
         return summ
@@ -535,6 +547,7 @@ class Orchestrator:
             status = self._query_status(session)
             results.write_json(self.out / "status.json", status)
             self.world_status = self._query_world(session)
+            self._judge_overload(status)
         finally:
             self.stopping = True
             ending = sys.exc_info()[1]
@@ -952,6 +965,8 @@ class Orchestrator:
             if self._fdi_sub is not None:
                 self._take_fdi()
             self._report_presence()
+            if self.opts.clock == "real":
+                self._watch_overload()
             if self._refetching:
                 self._refetch_pending()
             missing = done.wait_for(self._want_done(), poll)
@@ -969,6 +984,57 @@ class Orchestrator:
             limit = orphan_timeout(sc, self.last_step, self.opts.orphan_timeout)
             if quiet > limit:
                 raise RunError(self._stall_message(quiet, limit))
+
+    def _watch_overload(self) -> None:
+        """Real time: every :data:`OVERLOAD_POLL_S`, the robots' and the world's status, without waiting in the
+        loop; one warning line the first time any of them missed more than ``bus.overload.SHARE`` of its
+        periods over its last window (they each log one line of their own too)."""
+        now = time.monotonic()
+        if self._status_round is not None or now - self._status_at >= OVERLOAD_POLL_S:
+            self._poll_robot_status()
+        if self._world_round is None and now - self._world_at >= OVERLOAD_POLL_S:
+            handler = self.session.get(keys.world_status_key(self.ns), timeout=STATUS_QUERY_S,
+                                       handler=zenoh.handlers.FifoChannel(4))
+            self._world_round = (handler, now)
+        elif self._world_round is not None:
+            handler, started = self._world_round
+            try:
+                while (reply := handler.try_recv()) is not None:
+                    if reply.ok is not None:
+                        with contextlib.suppress(wire.MessageError):
+                            self._world_live = wire.decode(reply.ok.payload.to_bytes(), kind="reply").get("data")
+            except zenoh.ZError:  # the round is over
+                self._world_round, self._world_at = None, started
+        if self._overload_said:
+            return
+        shares = {f"robot {rid}": st["overload"]["window_share"] for rid, st in self.robot_status.items()
+                  if isinstance(st.get("overload"), dict)}
+        if isinstance(self._world_live, dict) and isinstance(self._world_live.get("overload"), dict):
+            shares["world"] = self._world_live["overload"].get("window_share", 0.0)
+        over = {label: v for label, v in shares.items() if isinstance(v, float) and v > OVERLOAD_SHARE}
+        if over:
+            self._overload_said = True
+            ordered = sorted(over.items(), key=lambda kv: (kv[0] != "world", int(kv[0].split()[-1])
+                                                           if kv[0] != "world" else 0))
+            print(f"orchestrator: warning: the machine does not keep up at step {max(self.last_step, 0)}: "
+                  + ", ".join(f"{label} missed {100 * v:.0f} %" for label, v in ordered)
+                  + f" of its periods over the last 2 s ({_machine_load()}); the results measure the machine, "
+                  "not only the team (README, \"When the machine cannot keep up\")", file=sys.stderr, flush=True)
+
+    def _judge_overload(self, status: dict[str, Any]) -> None:
+        """Real time, at the end: ``overloaded`` from every process's final counts, said once more if so."""
+        if self.opts.clock != "real":
+            return
+        docs: dict[str, Any] = {f"robot {rid}": st.get("overload") for rid, st in status.items()}
+        docs["world"] = (self.world_status or {}).get("overload")
+        self.overloaded = overload_entry({k: v for k, v in docs.items() if isinstance(v, dict)})
+        if self.overloaded is not None:
+            w = self.overloaded["worst"]
+            print(f"orchestrator: warning: overloaded run: {100 * self.overloaded['missed_share']:.1f} % of all "
+                  f"periods missed, worst {w['process']} ({100 * w['window_share']:.0f} % over 2 s; "
+                  f"{', '.join(self.overloaded['processes'])} past 5 %; {_machine_load()}): "
+                  "summary.json says so and the figures are titled so; run it in lockstep (--clock sim), with a "
+                  "larger dt, fewer robots, --links neighbours or on more cores", file=sys.stderr, flush=True)
 
     def _world_tick(self) -> int | None:
         """The newest step the world has put (one before the step its status says it is at), if it answers."""
@@ -1132,6 +1198,11 @@ class Orchestrator:
             return {}
         msg.pop("v"), msg.pop("kind")
         return {str(msg["id"]): msg}
+
+
+def _machine_load() -> str:
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    return f"load average {load:.1f} on {os.cpu_count()} cores"
 
 
 def run(scenario_spec: str, out: Path, opts: RunOptions, net: NetOptions,

@@ -128,14 +128,20 @@ def figure_windows(scenario: Scenario) -> list[tuple[float, float, str]]:
 
 
 def partial_note(summary: dict[str, Any], run_info: dict[str, Any] | None) -> str | None:
-    """What the figures of a run that did not complete say in their titles (None for a complete one)."""
+    """What the figures of a run say in their titles: that it did not complete, that the machine did not keep
+    up (``overloaded``), or both; None for a complete run that kept its periods."""
+    notes = []
     partial = summary.get("partial")
-    if not isinstance(partial, dict):
-        return None
-    state = (run_info or {}).get("state")
-    how = "failed" if state == "failed" else "was interrupted"
-    return (f"the run {how} at step {partial.get('last_step')} of {partial.get('n_steps')}, "
-            f"t = {partial.get('t')} s: these figures end there")
+    if isinstance(partial, dict):
+        state = (run_info or {}).get("state")
+        how = "failed" if state == "failed" else "was interrupted"
+        notes.append(f"the run {how} at step {partial.get('last_step')} of {partial.get('n_steps')}, "
+                     f"t = {partial.get('t')} s: these figures end there")
+    over = summary.get("overloaded")
+    if isinstance(over, dict) and isinstance(over.get("worst"), dict):
+        notes.append(f"OVERLOADED: {100 * float(over.get('missed_share', 0.0)):.0f} % of the periods missed "
+                     f"(worst {over['worst'].get('process')}): the machine did not keep up")
+    return "; ".join(notes) or None
 
 
 def write_fdi(out: Path, scenario: Scenario, events: list, compensation: dict[int, list[float]]) -> dict[str, Any]:
@@ -186,14 +192,16 @@ def read_fdi_jsonl(path: Path) -> list:
 
 
 def write_results(out: Path, scenario: Scenario, namespace: str, *, wall_time: float,
-                  run_info: dict[str, Any], draw: bool = True,
-                  partial: bool | None = False) -> tuple[dict[str, Any], dict[str, Any]]:
+                  run_info: dict[str, Any], draw: bool = True, partial: bool | None = False,
+                  overloaded: dict[str, Any] | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
     """``trace.npz``, ``summary.json``, ``run.json`` and the figures from ``DIR/recording.mcap``.
 
     With ``partial`` (an interrupted run; ``None``: whether the recording
     stops before the last step) the trace ends at the last step the recording
     holds and ``summary.json`` gets a ``partial`` entry saying how far the run
-    got. Returns the summary and the recording's statistics.
+    got. ``overloaded`` (real time: :func:`bus.overload.overload_entry`) goes into the summary, also when
+    None (a run that kept its periods), and into the figures' titles. Returns the summary and the
+    recording's statistics.
 
     Raises
     ------
@@ -218,6 +226,8 @@ def write_results(out: Path, scenario: Scenario, namespace: str, *, wall_time: f
     windows = fault_windows_entry(scenario, trace)
     if windows:
         extra["windows"] = windows
+    if run_info.get("clock") == "real":
+        extra["overloaded"] = overloaded if overloaded is not None else run_info.get("overloaded")
     summ = scenario_summary(scenario, trace, wall_time, **extra)
     write_json(out / "summary.json", summ)
     write_json(out / "run.json", {**run_info, "recording": stats,

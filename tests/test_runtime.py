@@ -174,14 +174,46 @@ robot = "point"
 @pytest.mark.timeout(120)
 def test_short_real_time_run_converges(tmp_path: Path) -> None:
     spec = write(tmp_path, SHORT_REAL_TIME.format(duration=12.0, switch=""))
-    formation_run(spec, tmp_path / "run", "--clock", "real")
-    final = json.loads((tmp_path / "run" / "summary.json").read_text())["final"]
+    proc = formation_run(spec, tmp_path / "run", "--clock", "real")
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    final = summary["final"]
     assert final["estimation_error"] < 0.02
     assert final["centroid_error"] < 0.02
     assert final["formation_error"] < 0.02
     status = json.loads((tmp_path / "run" / "status.json").read_text())
     for robot in status.values():
         assert robot["counters"]["received"] > 0.9 * 2 * 12.0 / 0.05
+        assert robot["overload"]["periods"] >= 240 and robot["overload"]["worst"] <= 0.05, robot
+    # it kept its periods: no flag, no warning
+    assert "overloaded" in summary and summary["overloaded"] is None, summary
+    assert json.loads((tmp_path / "run" / "run.json").read_text())["overloaded"] is None
+    assert "overloaded" not in proc.stderr and "does not keep up" not in proc.stderr, proc.stderr
+
+
+@pytest.mark.timeout(120)
+def test_a_run_the_machine_cannot_keep_up_with_says_so(tmp_path: Path) -> None:
+    """500 Hz with 4 robots, a world and a recorder on this machine: every process misses most of its periods;
+    each logs one line, the orchestrator warns during the run and at the end, and the results carry the flag."""
+    spec = write(tmp_path, SHORT_REAL_TIME.format(duration=3.0, switch="").replace("dt = 0.05", "dt = 0.002"))
+    out = tmp_path / "run"
+    proc = formation_run(spec, out, "--clock", "real")
+    err = proc.stderr
+    assert err.count("orchestrator: warning: the machine does not keep up at step ") == 1, err
+    assert err.count("orchestrator: warning: overloaded run: ") == 1, err
+    assert "Traceback" not in err, err
+    summary = json.loads((out / "summary.json").read_text())
+    over = summary["overloaded"]
+    assert over is not None and over["missed_share"] > 0.05 and over["worst"]["window_share"] > 0.05, over
+    assert over["worst"]["process"] in over["processes"], over
+    assert json.loads((out / "run.json").read_text())["overloaded"] == over
+    logs = {p.name: p.read_text() for p in (out / "logs").glob("*.log")}
+    flagged = [name for name, text in logs.items() if ": overloaded: missed " in text]
+    assert flagged, logs
+    for name in flagged:
+        assert logs[name].count(": overloaded: missed ") <= logs[name].count("keeps its periods again") + 1, name
+    # `formation plot` titles the figures so (partial_note: the note drawn above each figure)
+    from formation.results import partial_note
+    assert "OVERLOADED" in (partial_note(summary, None) or "")
 
 
 def _statuses(session: zenoh.Session, ns: str) -> dict[int, dict]:

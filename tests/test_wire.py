@@ -189,6 +189,19 @@ def test_estimate_via_generic_decode() -> None:
                 "counters": {"received": 10, "rejected": {"sender": 1}, "stale": 0, "missing": 2},
             },
         ),
+        (
+            encode_status(1, [2], [], 7, {"received": 1, "rejected": {}, "stale": 0, "missing": 0},
+                          overload={"periods": 40, "missed": 3, "window_share": 0.075, "worst": 0.1}),
+            {
+                "kind": "status",
+                "id": 1,
+                "neighbours": [2],
+                "subscriptions": [],
+                "last_step": 7,
+                "counters": {"received": 1, "rejected": {}, "stale": 0, "missing": 0},
+                "overload": {"periods": 40, "missed": 3, "window_share": 0.075, "worst": 0.1},
+            },
+        ),
     ],
     ids=lambda x: x["kind"] if isinstance(x, dict) else "",
 )
@@ -434,6 +447,10 @@ def test_encoders_reject_invalid_messages() -> None:
         (lambda: encode_control("pause"), "field"),
         (lambda: encode_control("start", params={"x": [1]}), "field"),  # type: ignore[dict-item]
         (lambda: encode_status(1, [], [], 0, {"received": 0}), "field"),
+        (lambda: encode_status(1, [], [], 0, {"received": 0, "rejected": {}, "stale": 0, "missing": 0},
+                               overload={"periods": 4, "missed": 1, "window_share": 1.5, "worst": 0.0}), "field"),
+        (lambda: encode_status(1, [], [], 0, {"received": 0, "rejected": {}, "stale": 0, "missing": 0},
+                               overload={"periods": -1, "missed": 0, "window_share": 0.0, "worst": 0.0}), "field"),
         (
             lambda: encode_status(1, [], [], 0, {"received": 0, "rejected": {}, "stale": 0, "missing": 0, "x": 1}),
             "field",

@@ -282,6 +282,8 @@ class WorldNode(Node):
             self.sleep_until(t0 + k * dt)
             self.take_commands()
             self.publish(k)
+            late = time.time() > t0 + (k + 0.5) * dt  # the tick went out past half its period
+            self.note_periods(int(late), int(not late))
             if k == sc.n_steps:
                 break
             now = time.monotonic()
@@ -299,7 +301,11 @@ class WorldNode(Node):
         query.reply(keys.world_status_key(self.ns), wire.encode_reply(True, step=self.step, data=self.counters()))
 
     def counters(self) -> dict[str, object]:
-        return {"queried_commands": self.queried, "watchdog_stops": self.watchdog, "rejected": dict(self.rejected)}
+        out: dict[str, object] = {"queried_commands": self.queried, "watchdog_stops": self.watchdog,
+                                  "rejected": dict(self.rejected)}
+        if self.opts.clock == "real":
+            out["overload"] = self.periods.doc()
+        return out
 
     def report(self) -> str:
         return f"queried commands {self.queried}, watchdog stops {self.watchdog}, rejected {dict(self.rejected)}"
