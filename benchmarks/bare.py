@@ -6,8 +6,13 @@ orchestrator) receives every one of them. This program does exactly that with
 the same keys, the same payload sizes, the same session configuration
 (``bus.net.make_config``: peer mode, loopback, the same links and lease) and
 the same congestion control (BLOCK in lockstep, DROP in real time), but no
-maths, no validation, no recording to disk: each subscriber callback puts the
-payload into a ``queue.SimpleQueue`` and the main thread takes it out. What
+maths, no validation, no recording to disk. How a sample reaches the main
+thread is ``--inbox``: ``callback`` (the default, the runtime's design) runs a
+Python callback per sample that puts it into a ``queue.SimpleQueue``;
+``ring`` gives every key a Zenoh ``RingChannel`` and runs no Python per sample:
+the main thread blocks on one key's ring for each message it awaits (lockstep)
+or drains every ring once a period (real time), and the recorder polls its
+ring every 2 ms. ``bench_runtime.py`` takes the faster of the two as the bound. What
 the runtime does on top of this is its own cost; the ratio of the two is the
 figure that survives a change of machine (``bench_runtime.py`` runs both in
 one invocation).
@@ -33,6 +38,7 @@ Run one pattern by hand::
 
     python benchmarks/bare.py --n 5 --steps 1000 --clock sim
     python benchmarks/bare.py --n 20 --steps 400 --clock real --links neighbours
+    python benchmarks/bare.py --n 20 --steps 400 --clock sim --inbox ring
 """
 
 from __future__ import annotations
@@ -94,10 +100,42 @@ def _percentiles(samples: Sequence[float]) -> dict[str, float] | None:
 
 
 DIRECT = os.environ.get("BARE_DIRECT") == "1"  # experiment: callbacks on Zenoh's own thread (indirect=False)
+INBOXES = ("callback", "ring")  # how samples reach the main thread (module docstring)
+RING_DEPTH = 64  # --inbox ring: the newest samples Zenoh keeps per key (as the runtime's mailbox)
 
 
 def _cb(f: Any) -> Any:
     return zenoh.handlers.Callback(f, indirect=False) if DIRECT else f
+
+
+class Rings:
+    """``--inbox ring``: one Zenoh ring per key and no Python per sample; the main thread takes them.
+
+    ``take(key)`` blocks on one key's ring (lockstep: one wake-up per awaited message, the GIL released while
+    it waits); ``drain()`` empties every ring without waiting (real time: once a period)."""
+
+    def __init__(self, session: zenoh.Session, keys_: Sequence[str], depth: int = RING_DEPTH) -> None:
+        self.subs = {k: session.declare_subscriber(k, zenoh.handlers.RingChannel(depth)) for k in keys_}
+
+    @staticmethod
+    def _item(sample: zenoh.Sample) -> tuple[str, bytes, bytes | None, int]:
+        att = sample.attachment
+        return (str(sample.key_expr), sample.payload.to_bytes(), None if att is None else att.to_bytes(),
+                time.time_ns())
+
+    def take(self, key: str) -> tuple[str, bytes, bytes | None, int]:
+        return self._item(self.subs[key].handler.recv())
+
+    def drain(self) -> list[tuple[str, bytes, bytes | None, int]]:
+        out = []
+        for sub in self.subs.values():
+            while (sample := sub.handler.try_recv()) is not None:
+                out.append(self._item(sample))
+        return out
+
+    def undeclare(self) -> None:
+        for sub in self.subs.values():
+            sub.undeclare()
 
 
 class Inbox:
@@ -163,8 +201,10 @@ def world(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
     poses = [session.declare_publisher(keys.pose_key(ns, i), congestion_control=cc) for i in range(1, n + 1)]
     truth = session.declare_publisher(keys.truth_key(ns), congestion_control=cc)
     tick = session.declare_publisher(keys.tick_key(ns), congestion_control=cc)
+    cmd_keys = [keys.cmd_key(ns, i) for i in range(1, n + 1)]
     inbox = Inbox()
-    subs = [session.declare_subscriber(keys.cmd_key(ns, i), _cb(inbox)) for i in range(1, n + 1)]
+    rings = Rings(session, cmd_keys) if args.inbox == "ring" else None
+    subs = [] if rings else [session.declare_subscriber(k, _cb(inbox)) for k in cmd_keys]
     control = Control(session, ns, "world", [f"agent/{i}" for i in range(1, n + 1)])
     start = control.start()
     t0 = start["t0"]
@@ -172,6 +212,8 @@ def world(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
     for k in range(steps + 1):
         if args.clock == "real":
             _sleep_until(t0 + k * args.dt)
+            if rings:
+                got += len(rings.drain())
             while True:  # what the robots sent since the last tick (the runtime takes the newest per robot)
                 try:
                     inbox.q.get_nowait()
@@ -185,6 +227,12 @@ def world(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
         tick.put(_payload(k, args.tick_bytes))
         if k == steps or args.clock == "real":
             continue
+        if rings:
+            for key in cmd_keys:  # in order on each key: take until this step's
+                while _step_of(rings.take(key)[1]) < k:
+                    pass
+                got += 1
+            continue
         need = n
         while need:
             _key, payload, _att, _t = inbox.q.get(timeout=WAIT_TIMEOUT_S)
@@ -193,6 +241,8 @@ def world(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
                 got += 1
     control.wait_stop()
     del subs
+    if rings:
+        rings.undeclare()
     return {"role": "world", "commands": got, **_cpu()}
 
 
@@ -203,8 +253,9 @@ def robot(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
     est = session.declare_publisher(keys.estimate_key(ns, me), congestion_control=cc)
     inbox = Inbox()
     pose_key = keys.pose_key(ns, me)
-    subs = [session.declare_subscriber(pose_key, _cb(inbox))]
-    subs += [session.declare_subscriber(keys.estimate_key(ns, j), _cb(inbox)) for j in args.neighbours]
+    wanted = [pose_key, *(keys.estimate_key(ns, j) for j in args.neighbours)]
+    rings = Rings(session, wanted) if args.inbox == "ring" else None
+    subs = [] if rings else [session.declare_subscriber(k, _cb(inbox)) for k in wanted]
     control = Control(session, ns, f"agent/{me}", ["world", *(f"agent/{j}" for j in args.neighbours)])
     start = control.start()
     t0 = start["t0"]
@@ -219,7 +270,18 @@ def robot(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
     def put_estimate(k: int) -> None:
         est.put(_payload(k, args.estimate_bytes), attachment=STEP.pack(time.time_ns()))
 
-    if args.clock == "sim":
+    if args.clock == "sim" and rings:
+        put_estimate(0)
+        for k in range(steps):
+            for key in wanted:  # each key in order: take until this step's (one wake-up per awaited message)
+                while True:
+                    item = rings.take(key)
+                    take(item)
+                    if _step_of(item[1]) >= k:
+                        break
+            cmd.put(_payload(k, args.cmd_bytes))
+            put_estimate(k + 1)
+    elif args.clock == "sim":
         put_estimate(0)
         early: dict[int, int] = {}  # messages of a later step, counted ahead
         for k in range(steps):
@@ -245,6 +307,9 @@ def robot(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
                 missed += late
                 k = min(k + late, steps - 1)
                 slot = t0 + (k + phase) * args.dt
+            if rings:
+                for item in rings.drain():
+                    take(item)
             while True:
                 try:
                     take(inbox.q.get_nowait())
@@ -257,6 +322,8 @@ def robot(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
             k += 1
     control.wait_stop()
     del subs
+    if rings:
+        rings.undeclare()
     return {"role": f"robot {me}", "latency_us": _percentiles(latencies), "deadline_missed": missed,
             "received_estimates": len(latencies), **_cpu()}
 
@@ -266,7 +333,21 @@ def recorder(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]
     inbox = Inbox()
     # --record world: what a design with a local record per process would leave on the network (the
     # recorder hears the world's tick and truth only; each process would append its own puts to a file)
-    sub = session.declare_subscriber(f"{ns}/**" if args.record == "all" else f"{ns}/world/*", inbox)
+    pattern = f"{ns}/**" if args.record == "all" else f"{ns}/world/*"
+    ring = args.inbox == "ring"
+    sub = session.declare_subscriber(pattern, zenoh.handlers.RingChannel(16384) if ring else inbox)
+
+    def get(timeout: float) -> tuple[str, bytes, bytes | None, int]:
+        """The next sample: from the queue, or (--inbox ring) polled from Zenoh's ring every 2 ms."""
+        if not ring:
+            return inbox.q.get(timeout=timeout)
+        end = time.monotonic() + timeout
+        while (sample := sub.handler.try_recv()) is None:
+            if time.monotonic() > end:
+                raise queue.Empty
+            time.sleep(0.002)
+        return Rings._item(sample)
+
     ready: set[str] = set()
     all_ready = threading.Event()
 
@@ -288,8 +369,7 @@ def recorder(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]
     deadline = time.monotonic() + args.timeout
     while len(ticks) < args.steps + 1:
         try:  # a stalled pattern (a robot gave up after WAIT_TIMEOUT_S) ends the recording too
-            key, payload, _att, recv_ns = inbox.q.get(
-                timeout=min(3 * WAIT_TIMEOUT_S, max(0.0, deadline - time.monotonic())))
+            key, payload, _att, recv_ns = get(min(3 * WAIT_TIMEOUT_S, max(0.0, deadline - time.monotonic())))
         except queue.Empty:
             break
         deliveries += 1
@@ -299,7 +379,7 @@ def recorder(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]
     time.sleep(0.2)  # the last commands and estimates, still on their way, are counted too
     while True:
         try:
-            inbox.q.get_nowait()
+            get(0.0)
             deliveries += 1
         except queue.Empty:
             break
@@ -324,6 +404,7 @@ def child_main(argv: Sequence[str]) -> int:
     p.add_argument("--no-gossip", action="store_true")
     p.add_argument("--timeout", type=float, default=600.0)
     p.add_argument("--record", choices=("all", "world"), default="all")
+    p.add_argument("--inbox", choices=INBOXES, default="callback")
     for name in ("pose", "truth", "tick", "cmd", "estimate"):
         p.add_argument(f"--{name}-bytes", type=int, default=64)
     args = p.parse_args(argv)
@@ -377,13 +458,13 @@ class BareResult:
 
 def run_bare(n_agents: int, steps: int, clock: str, neighbours: Mapping[int, Sequence[int]], *,
              dt: float = 0.05, links: str = "mesh", ns: str | None = None, timeout_s: float = 600.0,
-             dim: int = 2, record: str = "all") -> BareResult:
+             dim: int = 2, record: str = "all", inbox: str = "callback") -> BareResult:
     """Run the pattern once (recorder, world, N robots, each its own process); collect their exit lines."""
     ns = ns or f"bare-{os.getpid()}-{time.monotonic_ns()}"
     res = BareResult(n_agents, clock, steps)
     sizes = message_sizes(n_agents, dim)
     common = ["--ns", ns, "--n", str(n_agents), "--steps", str(steps), "--clock", clock, "--dt", str(dt),
-              "--timeout", str(timeout_s), "--record", record,
+              "--timeout", str(timeout_s), "--record", record, "--inbox", inbox,
               *(a for k, v in sizes.items() for a in (f"--{k}-bytes", str(v)))]
     taken: set[int] = set()
 
@@ -461,10 +542,14 @@ def main() -> int:
     p.add_argument("--record", choices=("all", "world"), default="all",
                    help="the recorder hears every put (as formation run's does), or only the world's tick and "
                         "truth (what a local record per process would leave on the network)")
+    p.add_argument("--inbox", choices=INBOXES, default="callback",
+                   help="callback: each sample through a Python callback into a queue (as formation run's "
+                        "mailbox); ring: a Zenoh ring per key, taken on the main thread, no Python per sample")
     args = p.parse_args()
     if args.n < 2 or args.steps < 1:
         p.error(f"--n must be >= 2 (a ring) and --steps >= 1, got --n {args.n} --steps {args.steps}")
-    res = run_bare(args.n, args.steps, args.clock, ring_neighbours(args.n), links=args.links, record=args.record)
+    res = run_bare(args.n, args.steps, args.clock, ring_neighbours(args.n), links=args.links, record=args.record,
+                   inbox=args.inbox)
     if not res.ok:
         print(f"bare pattern failed: {res.error}", file=sys.stderr)
         return 1

@@ -34,7 +34,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -44,7 +44,7 @@ if __package__ in (None, ""):  # run as a script: make the repository root impor
 
 import zenoh  # noqa: E402
 
-from benchmarks.bare import BareResult, run_bare  # noqa: E402
+from benchmarks.bare import INBOXES, BareResult, ring_neighbours, run_bare  # noqa: E402
 from benchmarks.bench_core import machine_header  # noqa: E402
 from benchmarks.bench_core import ring_scenario_text as core_ring_text  # noqa: E402
 from bus import keys, security  # noqa: E402
@@ -290,8 +290,9 @@ class RunResult:
     final: dict[str, float] | None = None
     ref_final: dict[str, float] | None = None
     cpu_per_s: dict[str, float] = field(default_factory=dict)  # role -> CPU s per s, first to last tick
-    bare: BareResult | None = None  # the bare-Zenoh pattern of the same case, run just before
+    bare: BareResult | None = None  # the bare-Zenoh pattern of the same case, run just before: the best inbox
     bare_cpu_per_s: dict[str, float] = field(default_factory=dict)
+    bare_by_inbox: dict[str, tuple[BareResult, dict[str, float]]] = field(default_factory=dict)
 
     @property
     def run_s(self) -> float:
@@ -607,17 +608,37 @@ def startup_table(rows: Sequence[RunResult], child_start: tuple[float, float] | 
     return out
 
 
+def _bare_better(a: tuple[BareResult, dict[str, float]], b: tuple[BareResult, dict[str, float]], clock: str) -> bool:
+    """Whether bare run ``a`` is a better bound than ``b``: it worked and, in lockstep, ran more steps/s; in real
+    time, missed fewer periods (to 0.1 %), then spent less robot CPU per second."""
+    (ra, ca), (rb, cb) = a, b
+    if ra.ok != rb.ok:
+        return ra.ok
+    if clock == "sim":
+        return ra.steps_per_s > rb.steps_per_s
+    ma, mb = _bare_missed_pct(ra) or 0.0, _bare_missed_pct(rb) or 0.0
+    if abs(ma - mb) >= 0.1:
+        return ma < mb
+    return (_robot_cpu_ms(ca) or math.inf) < (_robot_cpu_ms(cb) or math.inf)
+
+
 def run_bare_case(res: RunResult, sc: scenario_mod.Scenario, clock: str, ns: str, timeout_s: float) -> None:
-    """The bare pattern of ``res``'s case (same N, steps, clock, graph, links), run just before it."""
+    """The bare pattern of ``res``'s case (same N, steps, clock, graph, links), run just before it with each
+    inbox (``bare.py --inbox``); the better of the two is the bound, both are kept."""
     state = sc.schedule.state_at(0.0)
     neighbours = {i: sorted(state.senders(i)) for i in range(1, sc.n_agents + 1)}
-    procs = ProcCpu(ns)
-    with procs:
-        bare = run_bare(sc.n_agents, sc.n_steps, clock, neighbours, dt=sc.dt, links=LINKS, ns=ns,
-                        timeout_s=timeout_s, dim=sc.dim)
-    res.bare = bare
-    if len(bare.ticks) > 1:
-        res.bare_cpu_per_s = procs.per_second(bare.ticks[0], bare.ticks[-1])
+    best: tuple[BareResult, dict[str, float]] | None = None
+    for inbox in INBOXES:
+        procs = ProcCpu(f"{ns}/{inbox}")
+        with procs:
+            bare = run_bare(sc.n_agents, sc.n_steps, clock, neighbours, dt=sc.dt, links=LINKS, ns=f"{ns}/{inbox}",
+                            timeout_s=timeout_s, dim=sc.dim, inbox=inbox)
+        cpu = procs.per_second(bare.ticks[0], bare.ticks[-1]) if len(bare.ticks) > 1 else {}
+        res.bare_by_inbox[inbox] = (bare, cpu)
+        if best is None or _bare_better((bare, cpu), best, clock):
+            best = (bare, cpu)
+    assert best is not None
+    res.bare, res.bare_cpu_per_s = best
 
 
 def _ratio(a: float | None, b: float | None) -> float | None:
@@ -657,14 +678,16 @@ def bound_tables(lockstep: Sequence[RunResult], realtime: Sequence[RunResult]) -
     out = [f"## Against the bare-Zenoh bound (`benchmarks/bare.py`, the same message pattern, links "
            f"`{LINKS}`, run just before each case)", "",
            "Lockstep, point robots:", "",
-           "| case | N | steps | bare steps/s | runtime steps/s | ratio | CPU ms per step, all processes: bare | "
-           "runtime | bare result |",
+           "| case | N | steps | bare steps/s: callback / ring inbox | runtime steps/s | ratio to the better | "
+           "CPU ms per step, all processes: bare | runtime | bare result |",
            "|---|---:|---:|---:|---:|---:|---:|---:|---|"]
     for r in lockstep:
         b = r.bare
         if b is None:
             continue
-        out.append(f"| {r.label} | {r.n_agents} | {r.steps} | {_f(b.steps_per_s, ',.0f')} | "
+        each = " / ".join(_f(r.bare_by_inbox[i][0].steps_per_s, ',.0f') if i in r.bare_by_inbox else "-"
+                          for i in INBOXES)
+        out.append(f"| {r.label} | {r.n_agents} | {r.steps} | {each} | "
                    f"{_f(r.steps_per_s, ',.0f')} | {_f(_ratio(r.steps_per_s, b.steps_per_s))} | "
                    f"{_f(_all_cpu_ms_per_step(r.bare_cpu_per_s, b.steps_per_s))} | "
                    f"{_f(_all_cpu_ms_per_step(r.cpu_per_s, r.steps_per_s))} | "
@@ -678,6 +701,9 @@ def bound_tables(lockstep: Sequence[RunResult], realtime: Sequence[RunResult]) -
         out.append("")
     out += [f"Real time at {1 / DT_S:g} Hz, point robots (CPU per second between the first and the last tick, "
             "from `/proc`; latency and misses as `status.json` counts them):", "",
+            "The bare columns are its better inbox (fewer missed periods, then less robot CPU): "
+            + ", ".join(f"N = {r.n_agents}: {next((i for i, v in r.bare_by_inbox.items() if v[0] is r.bare), '-')}"
+                        for r in realtime if r.bare is not None) + ".", "",
             "| N | robot CPU ms/s (median): bare | runtime | ratio | world ms/s: bare / runtime | "
             "recorder / orchestrator ms/s | latency p50 ms: bare / runtime | p99 ms (median robot): bare | "
             "runtime | ratio | missed %: bare / runtime | longest tick gap ms: bare / runtime |",
@@ -759,6 +785,136 @@ def child_start_cost() -> tuple[float, float] | None:
         if best is None or wall < best[0]:
             best = (wall, cpu)
     return best
+
+
+# ----------------------------------------------------------------------------- scale
+SCALE_S = 20.0  # each try: a ring at 20 Hz for this long
+SCALE_START = 10
+SCALE_CAP = 400
+SCALE_RESOLUTION = 0.05  # the bisection stops when the bracket is narrower than this share of its low end
+TARGET_SCALE_RATIO = 0.8
+
+
+@dataclass
+class ScaleTry:
+    who: str  # "bare (ring inbox)", "runtime"
+    n_agents: int
+    holds: bool
+    missed_pct: float | None
+    max_gap_ms: float | None
+    ticks: int
+    steps: int
+    note: str = ""
+
+
+def _holds(ok: bool, missed: float | None, gap: float | None, ticks: int, steps: int) -> bool:
+    """The scale criterion: it ran, < 1 % of the robots' periods missed, every tick recorded, no gap > 2 dt."""
+    return (ok and missed is not None and missed < TARGET_RT_MISSED_PCT and ticks == steps + 1
+            and gap is not None and gap <= 2e3 * DT_S)
+
+
+def bare_scale_try(n: int, tag: str) -> ScaleTry:
+    """The bare pattern of a ring of n at 20 Hz, neighbour links: with the ring inbox, then (if that one does not
+    hold) with the callback inbox. It holds if either does (the bound is the best bare pattern)."""
+    steps = int(round(SCALE_S / DT_S))
+    last: ScaleTry | None = None
+    for inbox in ("ring", "callback"):
+        b = run_bare(n, steps, "real", ring_neighbours(n), dt=DT_S, links="neighbours", ns=f"{tag}/{n}/{inbox}",
+                     timeout_s=_timeout_real(n), inbox=inbox)
+        missed, gap = _bare_missed_pct(b), _max_gap_ms(b.ticks)
+        last = ScaleTry(f"bare ({inbox} inbox)", n, _holds(b.ok, missed, gap, len(b.ticks), steps), missed, gap,
+                        len(b.ticks), steps, "" if b.ok else b.error[:80])
+        if last.holds:
+            break
+    assert last is not None
+    return last
+
+
+def runtime_scale_try(n: int, tmp: Path, tag: str) -> ScaleTry:
+    """``formation run --clock real --robot point --links neighbours`` on a ring of n at 20 Hz."""
+    path = tmp / f"scale_ring{n}.toml"
+    path.write_text(ring_scenario_text(n, SCALE_S))
+    sc = scenario_mod.load(path)
+    r = run_once(f"ring {n}", str(path), sc, "real", tmp / f"scale_run_{n}", _timeout_real(n), f"{tag}/{n}",
+                 watch=False, extra=["--links", "neighbours", "--no-export"])
+    shutil.rmtree(tmp / f"scale_run_{n}", ignore_errors=True)
+    missed, gap = _missed_pct(r), _max_gap_ms(r.ticks)
+    return ScaleTry("runtime", n, _holds(r.ok, missed, gap, len(r.ticks), r.steps), missed, gap, len(r.ticks),
+                    r.steps, r.brief[:80])
+
+
+def _timeout_real(n: int) -> float:
+    return 120.0 + 1.0 * n + 1.5 * SCALE_S  # start-up (~0.5 s of CPU a child on 2 cores) + the run
+
+
+def bisect_nmax(trial: Callable[[int], ScaleTry], start: int = SCALE_START,
+                cap: int = SCALE_CAP) -> tuple[int | None, list[ScaleTry]]:
+    """The largest N that holds, by doubling from ``start`` and bisecting to ``SCALE_RESOLUTION``; every try.
+    None when ``start`` itself does not hold. Assumes that holding is monotone in N."""
+    tried: list[ScaleTry] = []
+
+    def holds(n: int) -> bool:
+        got = trial(n)
+        tried.append(got)
+        print(f"<!-- scale: {got.who} N = {n}: {'holds' if got.holds else 'does not hold'} (missed "
+              f"{_f(got.missed_pct)} %, longest tick gap {_f(got.max_gap_ms, '.0f')} ms) -->", file=sys.stderr,
+              flush=True)
+        return got.holds
+
+    if not holds(start):
+        return None, tried
+    lo, hi = start, None
+    while hi is None:
+        nxt = min(cap, 2 * lo)
+        if nxt == lo:
+            return lo, tried
+        if holds(nxt):
+            lo = nxt
+        else:
+            hi = nxt
+    while hi - lo > max(1, int(lo * SCALE_RESOLUTION)):
+        mid = (lo + hi) // 2
+        if holds(mid):
+            lo = mid
+        else:
+            hi = mid
+    return lo, tried
+
+
+def scale_tables(bare: tuple[int | None, list[ScaleTry]], runtime: tuple[int | None, list[ScaleTry]]) -> list[str]:
+    out = [f"## Scale: the largest ring that holds {1 / DT_S:g} Hz for {SCALE_S:g} s (point robots, links "
+           "`neighbours`)", "",
+           f"Holds: < {TARGET_RT_MISSED_PCT:g} % of the robots' periods missed, every tick recorded and no tick gap "
+           f"over 2 dt. The bare pattern holds if either inbox does (ring tried first).", "",
+           "| pattern | N | missed % | longest tick gap ms | ticks recorded | holds |",
+           "|---|---:|---:|---:|---:|---|"]
+    for t in [*bare[1], *runtime[1]]:
+        note = f" ({_cell(t.note)})" if t.note else ""
+        out.append(f"| {t.who} | {t.n_agents} | {_f(t.missed_pct)} | {_f(t.max_gap_ms, '.0f')} | "
+                   f"{t.ticks} of {t.steps + 1} | {'yes' if t.holds else 'no'}{note} |")
+    nb, nr = bare[0], runtime[0]
+    ratio = _ratio(float(nr) if nr is not None else None, float(nb) if nb is not None else None)
+    out += ["", f"- N_max: bare {nb if nb is not None else f'< {SCALE_START}'}, runtime "
+            f"{nr if nr is not None else f'< {SCALE_START}'} (each to within {100 * SCALE_RESOLUTION:g} %)",
+            f"- Target: runtime N_max >= {TARGET_SCALE_RATIO:g} x bare N_max: "
+            f"{_verdict(ratio is not None and ratio >= TARGET_SCALE_RATIO)} ({_f(ratio)} x)", ""]
+    return out
+
+
+def scale_main() -> int:
+    lines = ["# zenoh-formation runtime benchmarks: scale", "", *machine_header()]
+    print("\n".join(lines), flush=True)
+    tmp = Path(tempfile.mkdtemp(prefix="bench_scale_"))
+    tag = f"bench-scale-{os.getpid()}"
+    try:
+        bare = bisect_nmax(lambda n: bare_scale_try(n, f"{tag}/bare"))
+        runtime = bisect_nmax(lambda n: runtime_scale_try(n, tmp, f"{tag}/rt"))
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    load = " / ".join(f"{v:.2f}" for v in os.getloadavg())
+    print("\n".join([*scale_tables(bare, runtime), f"Load average (1/5/15 min) at the end: {load}.", ""]),
+          flush=True)
+    return 0
 
 
 # ----------------------------------------------------------------------------- main
@@ -853,6 +1009,11 @@ if __name__ == "__main__":
     parser.add_argument("--only", choices=("sim", "real"), default=None, help="only the lockstep or real-time runs")
     parser.add_argument("--no-bound", action="store_true",
                         help="skip the bare-Zenoh pattern that runs before each case (benchmarks/bare.py)")
+    parser.add_argument("--scale", action="store_true",
+                        help="only the scale target: bisect the largest ring that holds 20 Hz, bare and runtime "
+                             "(long: about 20 tries of 20 s and more)")
     args = parser.parse_args()
+    if args.scale:
+        sys.exit(scale_main())
     LINKS = args.links
     sys.exit(main(quick=args.quick, sizes=args.sizes, keep=args.keep, only=args.only, bound=not args.no_bound))
