@@ -212,9 +212,13 @@ class Agent(Node):
         self.pub_est = self.publisher(keys.estimate_key(ns, self.i))
         self.pub_cmd = self.publisher(keys.cmd_key(ns, self.i))
         self.pub_fdi = self.publisher(keys.fdi_key(ns, self.i)) if self.det is not None else None
-        self.subscribe(keys.pose_key(ns, self.i), "pose", wire.DEFAULT_MAX_BYTES)
+        # Real time: the keys the loop reads once a period are polled rings, no Python per message
+        # (Node.subscribe); lockstep waits on each message, so a callback wakes it.
+        self._polled_keys = opts.clock == "real"
+        self.subscribe(keys.pose_key(ns, self.i), "pose", wire.DEFAULT_MAX_BYTES, polled=self._polled_keys)
         if self.avoidance:
-            self.subscribe(keys.proximity_key(ns, self.i), "proximity", wire.DEFAULT_MAX_BYTES)
+            self.subscribe(keys.proximity_key(ns, self.i), "proximity", wire.DEFAULT_MAX_BYTES,
+                           polled=self._polled_keys)
         self.queryable(keys.estimate_key(ns, self.i), self._on_estimate_query)
         if opts.clock == "sim":  # a command lost to a partition: the world asks for it (real time: the next)
             self.queryable(keys.cmd_key(ns, self.i), self._on_cmd_query)
@@ -239,7 +243,8 @@ class Agent(Node):
         for j in set(self.est_subs) - want:
             self.unsubscribe(self.est_subs.pop(j))
         for j in sorted(want - set(self.est_subs)):
-            self.est_subs[j] = self.subscribe(keys.estimate_key(self.ns, j), f"est/{j}", self.est_limit)
+            self.est_subs[j] = self.subscribe(keys.estimate_key(self.ns, j), f"est/{j}", self.est_limit,
+                                              polled=self._polled_keys)
         with self._status_lock:
             self.neighbours = tuple(sorted(want))
 

@@ -69,7 +69,7 @@ import zenoh
 
 from bus import keys, security, wire
 from bus.liveliness import Presence, TokenWatch
-from bus.mailbox import Mailbox, Message
+from bus.mailbox import MAILBOX_DEPTH, Mailbox, Message
 from bus.net import NetOptions, closing, local_endpoint, open_session
 from bus.overload import MissedPeriods, overload_line
 from experiment.scenario import Scenario, ScenarioError, TopologyWarning, load, loads
@@ -293,6 +293,8 @@ class Node:
         self.congestion = (zenoh.CongestionControl.BLOCK if options.clock == "sim"
                            else zenoh.CongestionControl.DROP)
         self._entities: list[Any] = []  # undeclared by close(), newest first
+        # subscribe(polled=True): id(subscriber) -> (source, its Zenoh ring, max bytes), taken by process_mail
+        self._polled: dict[int, tuple[str, zenoh.handlers.Handler[zenoh.Sample], int]] = {}
         self.subscribe(keys.control_key(namespace), "control", CONTROL_MAX_BYTES)
         self.subscribe(keys.schedule_key(namespace), "schedule", wire.DEFAULT_MAX_BYTES)
         # Every peer's alive token, for the whole run: the handshake waits on it,
@@ -319,9 +321,18 @@ class Node:
                   f"{self.periods.periods} missed so far)", file=sys.stderr, flush=True)
 
     # ------------------------------------------------------------------ declarations
-    def subscribe(self, key: str, source: str, max_bytes: int) -> zenoh.Subscriber:
-        """A subscriber whose samples go to the mailbox queue ``source`` (larger ones are counted, not queued)."""
-        sub = self.session.declare_subscriber(key, self.mailbox.handler(source, max_bytes))
+    def subscribe(self, key: str, source: str, max_bytes: int, polled: bool = False) -> zenoh.Subscriber:
+        """A subscriber whose samples go to the mailbox queue ``source`` (larger ones are counted, not queued).
+
+        ``polled``: no Python callback at all; Zenoh keeps the newest :data:`bus.mailbox.MAILBOX_DEPTH` samples
+        in a ring and :meth:`process_mail` takes them as messages of ``source``, stamped with the time it took
+        them (what the loop sees). For keys a real-time loop reads once a period anyway: no wake-up per
+        message; a wait for such a source (``wanted``) becomes a poll at its timeout."""
+        if polled:
+            sub = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(MAILBOX_DEPTH))
+            self._polled[id(sub)] = (source, sub.handler, max_bytes)
+        else:
+            sub = self.session.declare_subscriber(key, self.mailbox.handler(source, max_bytes))
         self._entities.append(sub)
         return sub
 
@@ -335,6 +346,7 @@ class Node:
 
     def unsubscribe(self, sub: zenoh.Subscriber) -> None:
         self._entities.remove(sub)
+        self._polled.pop(id(sub), None)
         sub.undeclare()
 
     def publisher(self, key: str) -> zenoh.Publisher:
@@ -394,13 +406,33 @@ class Node:
         if self.mailbox.oversize:
             for source, count in self.mailbox.take_oversize().items():
                 self.rejected[f"{self.reason_prefix(source)}too_large"] += count
-        for m in self.mailbox.drain():
+        messages = self.mailbox.drain()
+        if self._polled:
+            messages += self._take_polled()
+        for m in messages:
             if m.source == "control":
                 self._on_control(m.payload)
             elif m.source == "schedule":
                 self._on_schedule(m.payload)
             else:
                 self.on_message(m)
+
+    def _take_polled(self) -> list[Message]:
+        """Everything the polled subscribers' rings hold, oldest first per key, stamped now; the same size
+        check as a mailbox callback's (a larger one is counted ``too_large``, never copied)."""
+        out: list[Message] = []
+        put = zenoh.SampleKind.PUT
+        now = time.time_ns()
+        for source, handler, max_bytes in list(self._polled.values()):
+            while (sample := handler.try_recv()) is not None:
+                if sample.kind != put:
+                    continue
+                if len(sample.payload) > max_bytes:
+                    self.rejected[f"{self.reason_prefix(source)}too_large"] += 1
+                    continue
+                att = sample.attachment
+                out.append(Message(source, sample.payload.to_bytes(), now, att.to_bytes() if att is not None else None))
+        return out
 
     def _on_control(self, payload: bytes) -> None:
         try:

@@ -33,9 +33,11 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import random
 import sys
 import tomllib
+from collections.abc import Mapping, Sequence
 from contextlib import AbstractContextManager
 from dataclasses import replace
 from pathlib import Path
@@ -63,8 +65,8 @@ __all__ = ["CHAOS_KINDS", "chaos_schedule", "cli", "format_status"]
 
 
 def chaos_schedule(*, seed: int, start: float, interval: float, duration: float, kinds: list[str],
-                   links: list[tuple[int, int]], n_agents: int, dt: float,
-                   dim: int = 2) -> list[tuple[str, dict[str, Any]]]:
+                   links: list[tuple[int, int]], n_agents: int, dt: float, dim: int = 2,
+                   down: Mapping[int, Sequence[tuple[float, float]]] | None = None) -> list[tuple[str, dict[str, Any]]]:
     """A seeded fault schedule: ``(table, entry)`` in the scenario's schema, one fault per ``interval``.
 
     Each fault lasts 70 % of its interval (healed before the next starts);
@@ -75,8 +77,16 @@ def chaos_schedule(*, seed: int, start: float, interval: float, duration: float,
     sensor offset of 0.02-0.06 m/s or 0.05-0.2 m, a drift of 0.005-0.02 m/s,
     a noise burst of 0.02-0.1 m, a lie of 0.1-0.3 m on the liar's own block
     (each vector in a random direction of the ``dim`` coordinates).
+
+    ``down``: per robot, the ``(at, restart)`` of crashes already scheduled. A kill drawn for a robot that is down
+    then goes to the next robot up (cyclically), or is left out when none is; the draws are the same either way,
+    so a seed's other faults do not change.
     """
     rng = random.Random(seed)
+    down = down or {}
+
+    def up_throughout(i: int, t0: float, t1: float) -> bool:
+        return all(t1 <= at or restart <= t0 for at, restart in down.get(i, ()))
     out: list[tuple[str, dict[str, Any]]] = []
 
     def on_grid(t: float) -> float:
@@ -106,7 +116,10 @@ def chaos_schedule(*, seed: int, start: float, interval: float, duration: float,
                 if (a in group) != (b in group):
                     out.append(("faults", {"link": [a, b], "kind": "drop", "start": t0, "end": t1}))
         elif kind == "kill":
-            out.append(("crashes", {"agent": rng.randint(1, n_agents), "at": t0, "restart": t1, "warm": True}))
+            i = rng.randint(1, n_agents)
+            free = [j for j in (*range(i, n_agents + 1), *range(1, i)) if up_throughout(j, t0, t1)]
+            if free:
+                out.append(("crashes", {"agent": free[0], "at": t0, "restart": t1, "warm": True}))
         elif kind == "burst":
             a, b = rng.choice(links)
             out.append(("faults", {"link": [a, b], "kind": "burst", "p_good_to_bad": round(rng.uniform(0.05, 0.2), 3),
@@ -671,8 +684,15 @@ def chaos_cmd(ctx: click.Context, seed: int, interval: float, kinds: str, durati
         start = (doc["permit"] + 2 * doc["permit_window"]) * dt if doc["clock"] == "sim" else doc["t"] + 0.5
         if "jitter" in chosen and doc["clock"] == "sim":
             raise PanelError("chaos kind jitter is real time only: a lockstep run delivers every message at its step")
+        down: dict[int, list[tuple[float, float]]] = {}  # crashes already scheduled: chaos kills someone else
+        for record in doc.get("faults", []):
+            entry = record.get("entry", {})
+            if record.get("table") == "crashes" and isinstance(entry.get("agent"), int):
+                restart = entry.get("restart")
+                down.setdefault(entry["agent"], []).append(
+                    (float(entry.get("at", 0.0)), math.inf if restart is None else float(restart)))
         entries = chaos_schedule(seed=seed, start=start, interval=interval, duration=duration, kinds=chosen,
-                                 links=links, n_agents=n_agents, dt=dt, dim=int(doc.get("dim", 2)))
+                                 links=links, n_agents=n_agents, dt=dt, dim=int(doc.get("dim", 2)), down=down)
         if not entries:
             raise PanelError(f"--duration {duration:g} s holds no whole --interval of {interval:g} s")
         _submit(client, entries, "chaos", f"chaos (seed {seed})")

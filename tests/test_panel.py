@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import html
 import json
+import math
 import os
 import re
 import signal
@@ -304,6 +305,44 @@ def test_chaos_schedules_are_seeded_one_at_a_time_and_healed() -> None:
     assert max(end for _, end in windows) <= 40.0  # healed by the end
     assert chaos_schedule(seed=4, start=10.0, interval=5.0, duration=30.0, kinds=["drop", "kill", "delay"],
                           links=links, n_agents=4, dt=0.05) != a
+
+
+def test_chaos_kills_a_robot_that_is_up_rather_than_one_already_scheduled_down() -> None:
+    """A kill drawn for a robot a script already crashes at that time goes to the next robot up; the seed's
+    other faults are the same (found when a script's crash and chaos's kill overlapped and the desk refused it)."""
+    links = [(1, 2), (2, 3), (3, 4), (1, 4)]
+    free = chaos_schedule(seed=3, start=10.0, interval=5.0, duration=30.0, kinds=["drop", "kill", "delay"],
+                          links=links, n_agents=4, dt=0.05)
+    kills = [e for table, e in free if table == "crashes"]
+    assert kills
+    first = kills[0]
+    busy = {first["agent"]: [(first["at"] - 1.0, first["at"] + 0.5)]}
+    moved = chaos_schedule(seed=3, start=10.0, interval=5.0, duration=30.0, kinds=["drop", "kill", "delay"],
+                           links=links, n_agents=4, dt=0.05, down=busy)
+    again = [e for table, e in moved if table == "crashes"]
+    assert again[0] == {**first, "agent": first["agent"] % 4 + 1} and again[1:] == kills[1:]
+    assert [x for x in moved if x[0] != "crashes"] == [x for x in free if x[0] != "crashes"]
+    everyone = {i: [(0.0, math.inf)] for i in range(1, 5)}  # all down for good: no kill at all
+    assert not [t for t, _ in chaos_schedule(seed=3, start=10.0, interval=5.0, duration=30.0,
+                                             kinds=["drop", "kill", "delay"], links=links, n_agents=4, dt=0.05,
+                                             down=everyone) if t == "crashes"]
+    # the script's crash and chaos together make a valid scenario (the unmoved kill does not)
+    from experiment.scenario import ScenarioError, dumps, loads
+    from experiment.scenario import load as load_scenario
+
+    ring = [(1, 2), (2, 3), (3, 4), (4, 5), (1, 5)]  # the paper's
+    script = {"agent": 5, "at": 9.0, "restart": 11.0}  # seed 1 kills robot 5 at 10 s
+    for down, ok in (({5: [(9.0, 11.0)]}, True), (None, False)):
+        doc = load_scenario("paper").to_doc()
+        doc["crashes"] = [dict(script)]
+        for table, entry in chaos_schedule(seed=1, start=10.0, interval=5.0, duration=30.0, kinds=["kill"],
+                                           links=ring, n_agents=5, dt=0.05, down=down):
+            doc.setdefault(table, []).append(entry)
+        if ok:
+            loads(dumps(doc))
+        else:
+            with pytest.raises(ScenarioError, match="crashes of robot 5 overlap"):
+                loads(dumps(doc))
 
 
 def test_chaos_draws_every_fault_kind_in_the_scenarios_schema() -> None:
