@@ -901,14 +901,15 @@ def scale_tables(bare: tuple[int | None, list[ScaleTry]], runtime: tuple[int | N
     return out
 
 
-def scale_main() -> int:
+def scale_main(sides: Sequence[str] = ("bare", "runtime")) -> int:
     lines = ["# zenoh-formation runtime benchmarks: scale", "", *machine_header()]
     print("\n".join(lines), flush=True)
     tmp = Path(tempfile.mkdtemp(prefix="bench_scale_"))
     tag = f"bench-scale-{os.getpid()}"
+    none: tuple[int | None, list[ScaleTry]] = (None, [])
     try:
-        bare = bisect_nmax(lambda n: bare_scale_try(n, f"{tag}/bare"))
-        runtime = bisect_nmax(lambda n: runtime_scale_try(n, tmp, f"{tag}/rt"))
+        bare = bisect_nmax(lambda n: bare_scale_try(n, f"{tag}/bare")) if "bare" in sides else none
+        runtime = bisect_nmax(lambda n: runtime_scale_try(n, tmp, f"{tag}/rt")) if "runtime" in sides else none
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     load = " / ".join(f"{v:.2f}" for v in os.getloadavg())
@@ -1012,8 +1013,10 @@ if __name__ == "__main__":
     parser.add_argument("--scale", action="store_true",
                         help="only the scale target: bisect the largest ring that holds 20 Hz, bare and runtime "
                              "(long: about 20 tries of 20 s and more)")
+    parser.add_argument("--scale-side", choices=("bare", "runtime"), default=None,
+                        help="with --scale: bisect only this side (e.g. the runtime of another checkout)")
     args = parser.parse_args()
     if args.scale:
-        sys.exit(scale_main())
+        sys.exit(scale_main((args.scale_side,) if args.scale_side else ("bare", "runtime")))
     LINKS = args.links
     sys.exit(main(quick=args.quick, sizes=args.sizes, keep=args.keep, only=args.only, bound=not args.no_bound))
