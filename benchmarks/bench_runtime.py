@@ -818,14 +818,17 @@ def bare_scale_try(n: int, tag: str) -> ScaleTry:
     hold) with the callback inbox. It holds if either does (the bound is the best bare pattern)."""
     steps = int(round(SCALE_S / DT_S))
     last: ScaleTry | None = None
+    before = ""
     for inbox in ("ring", "callback"):
         b = run_bare(n, steps, "real", ring_neighbours(n), dt=DT_S, links="neighbours", ns=f"{tag}/{n}/{inbox}",
                      timeout_s=_timeout_real(n), inbox=inbox)
         missed, gap = _bare_missed_pct(b), _max_gap_ms(b.ticks)
+        note = "; ".join(x for x in (before, "" if b.ok else b.error[:80]) if x)
         last = ScaleTry(f"bare ({inbox} inbox)", n, _holds(b.ok, missed, gap, len(b.ticks), steps), missed, gap,
-                        len(b.ticks), steps, "" if b.ok else b.error[:80])
+                        len(b.ticks), steps, note)
         if last.holds:
             break
+        before = f"ring inbox: missed {_f(missed)} %, longest gap {_f(gap, '.0f')} ms, {len(b.ticks)} ticks"
     assert last is not None
     return last
 
@@ -894,8 +897,13 @@ def scale_tables(bare: tuple[int | None, list[ScaleTry]], runtime: tuple[int | N
                    f"{t.ticks} of {t.steps + 1} | {'yes' if t.holds else 'no'}{note} |")
     nb, nr = bare[0], runtime[0]
     ratio = _ratio(float(nr) if nr is not None else None, float(nb) if nb is not None else None)
-    out += ["", f"- N_max: bare {nb if nb is not None else f'< {SCALE_START}'}, runtime "
-            f"{nr if nr is not None else f'< {SCALE_START}'} (each to within {100 * SCALE_RESOLUTION:g} %)",
+
+    def said(side: tuple[int | None, list[ScaleTry]]) -> str:
+        if not side[1]:
+            return "not measured"
+        return str(side[0]) if side[0] is not None else f"< {SCALE_START}"
+
+    out += ["", f"- N_max: bare {said(bare)}, runtime {said(runtime)} (each to within {100 * SCALE_RESOLUTION:g} %)",
             f"- Target: runtime N_max >= {TARGET_SCALE_RATIO:g} x bare N_max: "
             f"{_verdict(ratio is not None and ratio >= TARGET_SCALE_RATIO)} ({_f(ratio)} x)", ""]
     return out
