@@ -980,7 +980,7 @@ def main(quick: bool = False, sizes: Sequence[int] | None = None, keep: bool = F
         if bound:
             run_bare_case(holder, sc, clock, f"{tag}/{k}/bare", timeout)
         res = run_once(label, spec, sc, clock, tmp / f"run{k}_{clock}_{sc.n_agents}", timeout, f"{tag}/{k}")
-        res.bare, res.bare_cpu_per_s = holder.bare, holder.bare_cpu_per_s
+        res.bare, res.bare_cpu_per_s, res.bare_by_inbox = holder.bare, holder.bare_cpu_per_s, holder.bare_by_inbox
         (lockstep if clock == "sim" else realtime).append(res)
 
     child = child_start_cost()
