@@ -544,7 +544,8 @@ def main() -> int:
                         "truth (what a local record per process would leave on the network)")
     p.add_argument("--inbox", choices=INBOXES, default="callback",
                    help="callback: each sample through a Python callback into a queue (as formation run's "
-                        "mailbox); ring: a Zenoh ring per key, taken on the main thread, no Python per sample")
+                        "lockstep robots); ring: a Zenoh ring per key, taken on the main thread, no Python per "
+                        "sample (as its real-time robots)")
     args = p.parse_args()
     if args.n < 2 or args.steps < 1:
         p.error(f"--n must be >= 2 (a ring) and --steps >= 1, got --n {args.n} --steps {args.steps}")
