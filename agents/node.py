@@ -757,6 +757,7 @@ class Agent(Node):
         k = k0
         last_pose: np.ndarray | None = None
         late_end = False  # the step before ended past half its period
+        joining = k0 > 0  # a joiner's first slots went by while it joined: counted, not the machine's overload
         while k < K:
             slot = t0 + (k + self.phase) * dt
             self.sleep_until(slot)
@@ -765,6 +766,8 @@ class Agent(Node):
             if late_slots > 0:  # we fell behind: skip to the current slot
                 self.counters.deadline_missed += late_slots
                 k = min(k + late_slots, K - 1)
+            skipped = 0 if joining else late_slots  # what bus.overload counts as missed
+            joining = False
             with self._status_lock:
                 self.step = k
             sc = self.sc  # the schedule in force may have changed
@@ -811,7 +814,7 @@ class Agent(Node):
                 last_pose = self.pose.latest()
             if last_pose is None:
                 self.counters.missing += 1
-                self.note_periods(late_slots, 1)
+                self.note_periods(skipped, 1)
                 k += 1
                 continue
             if self.det is not None:
@@ -825,7 +828,7 @@ class Agent(Node):
             late_end = time.time() > slot + 0.5 * dt
             if late_end:
                 self.counters.deadline_missed += 1
-            self.note_periods(late_slots + late_end, 0 if late_end else 1)
+            self.note_periods(skipped + late_end, 0 if late_end else 1)
 
     def _jittered_step(self, j: int, newest: int, max_ms: float, now: float) -> int | None:
         """Real time, a jittery link: the newest estimate of j that arrived at least its jitter ago
