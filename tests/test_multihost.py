@@ -146,7 +146,7 @@ def test_a_robot_started_again_joins_the_running_team(launch: Callable[..., Form
     assert "the run has already started; joining it at step" in err and "warm restart at step" in err, err
     status = json.loads((tmp_path / "run" / "status.json").read_text())
     assert status["2"]["last_step"] == status["1"]["last_step"] >= 199  # it ran to the end with the others
-    # the slots that went by while it joined are not the machine's overload
+    # a joiner is not flagged overloaded (here it joins within a slot; a longer join skip is not counted either)
     assert status["2"]["overload"]["worst"] <= 0.05, status["2"]
 
 
