@@ -321,28 +321,21 @@ class Node:
                   f"{self.periods.periods} missed so far)", file=sys.stderr, flush=True)
 
     # ------------------------------------------------------------------ declarations
-    def subscribe(self, key: str, source: str, max_bytes: int, polled: bool = False) -> zenoh.Subscriber:
+    def subscribe(self, key: str, source: str, max_bytes: int, polled: bool = False,
+                  depth: int = MAILBOX_DEPTH) -> zenoh.Subscriber:
         """A subscriber whose samples go to the mailbox queue ``source`` (larger ones are counted, not queued).
 
-        ``polled``: no Python callback at all; Zenoh keeps the newest :data:`bus.mailbox.MAILBOX_DEPTH` samples
-        in a ring and :meth:`process_mail` takes them as messages of ``source``, stamped with the time it took
-        them (what the loop sees). For keys a real-time loop reads once a period anyway: no wake-up per
+        ``polled``: no Python callback at all; Zenoh keeps the newest ``depth`` samples in a ring and
+        :meth:`process_mail` takes them as messages of ``source``, stamped with the time it took them (what
+        the loop sees). For keys a real-time loop reads once a period anyway: no wake-up per
         message; a wait for such a source (``wanted``) becomes a poll at its timeout."""
         if polled:
-            sub = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(MAILBOX_DEPTH))
+            sub = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(depth))
             self._polled[id(sub)] = (source, sub.handler, max_bytes)
         else:
             sub = self.session.declare_subscriber(key, self.mailbox.handler(source, max_bytes))
         self._entities.append(sub)
         return sub
-
-    def subscribe_polled(self, key: str, capacity: int) -> zenoh.handlers.Handler[zenoh.Sample]:
-        """A subscriber with no Python thread behind it: Zenoh keeps its newest ``capacity`` samples and
-        the node takes them from the returned handler (``try_recv``) at its own pace. For keys the loop
-        reads once a period anyway: N such keys cost no thread wake-ups per message."""
-        sub = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
-        self._entities.append(sub)
-        return sub.handler
 
     def unsubscribe(self, sub: zenoh.Subscriber) -> None:
         self._entities.remove(sub)

@@ -102,12 +102,9 @@ class WorldNode(Node):
         # commands once a period: they wait in Zenoh's queue, with no Python
         # thread woken per command (at N = 100, 2,000 a second that fought the
         # loop for the interpreter lock); lockstep waits for them in the mailbox.
-        self._cmd_handlers: list[tuple[int, zenoh.handlers.Handler[zenoh.Sample]]] = []
         for i in range(1, self.n + 1):
-            if opts.clock == "real":
-                self._cmd_handlers.append((i, self.subscribe_polled(keys.cmd_key(ns, i), CMD_QUEUE)))
-            else:
-                self.subscribe(keys.cmd_key(ns, i), f"cmd/{i}", wire.CMD_MAX_BYTES)
+            self.subscribe(keys.cmd_key(ns, i), f"cmd/{i}", wire.CMD_MAX_BYTES, polled=opts.clock == "real",
+                           depth=CMD_QUEUE)
         self.pub_pose = [self.publisher(keys.pose_key(ns, i)) for i in range(1, self.n + 1)]
         # The "laser" serves the robots' collision avoidance; with avoidance off
         # nobody reads it, and each message costs every step.
@@ -165,19 +162,6 @@ class WorldNode(Node):
             self.rejected["step_ahead"] += 1
             return
         self.cmd_time[i] = time.monotonic()
-
-    def take_commands(self) -> None:
-        """Real time: every command queued since the last period, in order per robot."""
-        put = zenoh.SampleKind.PUT
-        for i, handler in self._cmd_handlers:
-            while (sample := handler.try_recv()) is not None:
-                if sample.kind != put:
-                    continue
-                payload = sample.payload
-                if len(payload) > wire.CMD_MAX_BYTES:
-                    self.rejected["too_large"] += 1
-                    continue
-                self._on_cmd(i, payload.to_bytes())
 
     # ------------------------------------------------------------------ publishing
     def publish(self, k: int) -> None:
@@ -279,8 +263,7 @@ class WorldNode(Node):
         max_age = 3 * dt if self.opts.cmd_timeout is None else self.opts.cmd_timeout
         for k in range(sc.n_steps + 1):
             self.step = k
-            self.sleep_until(t0 + k * dt)
-            self.take_commands()
+            self.sleep_until(t0 + k * dt)  # takes the commands queued since the last period (polled)
             self.publish(k)
             late = time.time() > t0 + (k + 0.5) * dt  # the tick went out past half its period
             self.note_periods(int(late), int(not late))
