@@ -54,7 +54,8 @@ from typing import Any
 from experiment.scenario import BURST_KEYS, FAULT_TABLES, Scenario, ScenarioError
 from topology.schedule import first_step, undirected
 
-__all__ = ["MAX_LIVE_DELAY_STEPS", "PANEL_OPS", "TIMED_OPS", "Applied", "Event", "FaultDesk", "Refused", "phase"]
+__all__ = ["MAX_LIVE_DELAY_STEPS", "PANEL_OPS", "TIMED_OPS", "Applied", "Event", "FaultDesk", "Refused", "entry_times",
+           "phase"]
 
 #: The requests that apply a fault, and so take ``for`` (a duration [s] after which it ends by itself).
 TIMED_OPS = frozenset({"drop", "loss", "delay", "burst", "jitter", "partition", "isolate", "kill", "stuck", "bias",
@@ -182,7 +183,7 @@ class FaultDesk:
             return []  # the common case: the monitor asks at every poll
         out = []
         for r in self._records:
-            start, end = _times(r.table, r.entry)
+            start, end = entry_times(r.table, r.entry)
             for event, t in (("apply", start), ("end", end)):
                 if event not in r.recorded and math.isfinite(t) and first_step(t, self.base.dt) <= step:
                     r.recorded.add(event)
@@ -191,7 +192,7 @@ class FaultDesk:
         return sorted(out, key=lambda e: (e.step, e.id, e.event != "apply"))
 
     def _pending_steps(self, r: _Record) -> list[int]:
-        start, end = _times(r.table, r.entry)
+        start, end = entry_times(r.table, r.entry)
         return [first_step(t, self.base.dt) for event, t in (("apply", start), ("end", end))
                 if event not in r.recorded and math.isfinite(t)]
 
@@ -269,7 +270,7 @@ class FaultDesk:
         return Event(r.id, "apply", source, table, dict(r.entry), step, t)
 
     def _end(self, r: _Record, step: int, t: float, source: str, **extra: Any) -> Event:
-        start, _ = _times(r.table, r.entry)
+        start, _ = entry_times(r.table, r.entry)
         if t <= start:  # it began at this very step: it ends one step later
             step = first_step(start, self.base.dt) + 1
             t = self.base.time(step)
@@ -285,7 +286,7 @@ class FaultDesk:
         for r in self._records:
             if r.table != table or (source is not None and r.source != source):
                 continue
-            start, end = _times(table, r.entry)
+            start, end = entry_times(table, r.entry)
             if start <= t < end:
                 out.append(r)
         return out
@@ -448,9 +449,9 @@ class FaultDesk:
         events += [self._end(r, step, t, source, warm=True) for r in self._open("crashes", t)
                    if r.source != "scenario"]
         # entries a panel scheduled to start later are cancelled: after heal nothing of the panel's remains
-        for r in [r for r in self._records if r.source != "scenario" and _times(r.table, r.entry)[0] > t]:
+        for r in [r for r in self._records if r.source != "scenario" and entry_times(r.table, r.entry)[0] > t]:
             self._records.remove(r)
-            start, _ = _times(r.table, r.entry)
+            start, _ = entry_times(r.table, r.entry)
             events.append(Event(r.id, "end", source, r.table, {**r.entry, "cancelled": True},
                                 first_step(start, self.base.dt), start))
         return events
@@ -470,7 +471,7 @@ class FaultDesk:
             table, entry = pair
             if table not in FAULT_TABLES or not isinstance(entry, dict):
                 raise Refused(f"entry {k}: a scheduled fault needs a table ({', '.join(FAULT_TABLES)}) and an entry")
-            start, _ = _times(table, entry)
+            start, _ = entry_times(table, entry)
             if not start >= t:
                 raise Refused(f"{table} entry {k} starts at t = {start:g} s, before the first step still open "
                               f"to changes (t = {t:g} s, step {step})")
@@ -480,11 +481,11 @@ class FaultDesk:
 
 def phase(table: str, entry: dict[str, Any], t: float) -> str:
     """Where an entry of ``table`` stands at run time ``t`` [s]: ``"in force"``, ``"scheduled"`` or ``"ended"``."""
-    start, end = _times(table, entry)
+    start, end = entry_times(table, entry)
     return "scheduled" if t < start else "in force" if t < end else "ended"
 
 
-def _times(table: str, entry: dict[str, Any]) -> tuple[float, float]:
+def entry_times(table: str, entry: dict[str, Any]) -> tuple[float, float]:
     """(start, end) of an entry of ``table`` [s]; end ``inf`` when open."""
     if table == "crashes":
         start, end = entry.get("at"), entry.get("restart", math.inf)

@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import math
 import random
 import sys
 import tomllib
@@ -48,6 +47,7 @@ import click
 from bus import security, wire
 from bus.net import NetOptions, zenoh_options
 from experiment.scenario import ScenarioError, check_fault_tables
+from formation.faultdesk import Refused, entry_times
 from formation.panel_client import (
     REQUEST_TIMEOUT_S,
     PanelClient,
@@ -688,9 +688,8 @@ def chaos_cmd(ctx: click.Context, seed: int, interval: float, kinds: str, durati
         for record in doc.get("faults", []):
             entry = record.get("entry", {})
             if record.get("table") == "crashes" and isinstance(entry.get("agent"), int):
-                restart = entry.get("restart")
-                down.setdefault(entry["agent"], []).append(
-                    (float(entry.get("at", 0.0)), math.inf if restart is None else float(restart)))
+                with contextlib.suppress(Refused):
+                    down.setdefault(entry["agent"], []).append(entry_times("crashes", entry))
         entries = chaos_schedule(seed=seed, start=start, interval=interval, duration=duration, kinds=chosen,
                                  links=links, n_agents=n_agents, dt=dt, dim=int(doc.get("dim", 2)), down=down)
         if not entries:
