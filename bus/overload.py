@@ -15,7 +15,7 @@ from collections import deque
 from collections.abc import Mapping
 from typing import Any
 
-__all__ = ["SHARE", "WINDOW_S", "MissedPeriods", "overload_entry", "overload_line"]
+__all__ = ["SHARE", "WINDOW_S", "MissedPeriods", "label_order", "overload_entry", "overload_line"]
 
 #: A process that missed more than this share of its periods over a window of WINDOW_S is overloaded.
 SHARE = 0.05
@@ -96,7 +96,7 @@ def overload_entry(docs: Mapping[str, Mapping[str, Any] | None]) -> dict[str, An
         return None
     periods = sum(d["periods"] for d in known.values())
     missed = sum(d["missed"] for d in known.values())
-    over = sorted((label for label, d in known.items() if d["worst"] > SHARE), key=_label_order)
+    over = sorted((label for label, d in known.items() if d["worst"] > SHARE), key=label_order)
     label, d = worst
     return {"missed_share": round(missed / periods, 4) if periods else 0.0,
             "worst": {"process": label, "missed_share": round(d["missed"] / d["periods"], 4) if d["periods"] else 0.0,
@@ -104,6 +104,7 @@ def overload_entry(docs: Mapping[str, Mapping[str, Any] | None]) -> dict[str, An
             "processes": over}
 
 
-def _label_order(label: str) -> tuple[int, int]:
+def label_order(label: str) -> tuple[int, int]:
+    """Sort key of process labels: the world, then the robots by id (``"robot 10"`` after ``"robot 2"``)."""
     head, _, tail = label.partition(" ")
     return (0, 0) if head == "world" else (1, int(tail) if tail.isdigit() else 0)

@@ -58,7 +58,7 @@ from bus.liveliness import Presence, TokenWatch
 from bus.net import NetOptions, closing, listen_port, local_endpoint, open_session
 from bus.node import HOLD_QUERY_S, orphan_timeout, scenario_digest
 from bus.overload import SHARE as OVERLOAD_SHARE
-from bus.overload import overload_entry
+from bus.overload import label_order, overload_entry
 from bus.recording import Recorder, ZenohRecorder
 from experiment.scenario import BUILTIN, dumps, load
 from formation import results
@@ -397,12 +397,8 @@ class Orchestrator:
     def _query_world(self, session: zenoh.Session) -> dict[str, Any] | None:
         """The world's counters (missing commands, motor-watchdog stops, rejections), or None if it did not answer."""
         for reply in session.get(keys.world_status_key(self.ns), timeout=3.0):
-            if reply.ok is None:
-                continue
-            try:
-                return wire.decode(reply.ok.payload.to_bytes(), kind="reply").get("data")
-            except wire.MessageError:
-                continue
+            if (data := _reply_data(reply)) is not None:
+                return data
         return None
 
     def run(self) -> dict[str, Any]:
@@ -431,7 +427,7 @@ class Orchestrator:
             info = {**self.run_info, "state": "completed", "wall_time": round(wall, 3), **self._end_info(),
                     "status": status}
             summ, _ = results.write_results(self.out, self.desk.scenario, self.ns, wall_time=wall,
-                                            run_info=info, draw=self.opts.figures, overloaded=self.overloaded)
+                                            run_info=info, draw=self.opts.figures)
         self.outcome = Outcome("completed", summ, self.sc.n_steps)
         self._export()  # after the session: processes on other hosts need not wait for it
         return summ
@@ -1000,9 +996,7 @@ class Orchestrator:
             handler, started = self._world_round
             try:
                 while (reply := handler.try_recv()) is not None:
-                    if reply.ok is not None:
-                        with contextlib.suppress(wire.MessageError):
-                            self._world_live = wire.decode(reply.ok.payload.to_bytes(), kind="reply").get("data")
+                    self._world_live = _reply_data(reply) or self._world_live
             except zenoh.ZError:  # the round is over
                 self._world_round, self._world_at = None, started
         if self._overload_said:
@@ -1014,8 +1008,7 @@ class Orchestrator:
         over = {label: v for label, v in shares.items() if isinstance(v, float) and v > OVERLOAD_SHARE}
         if over:
             self._overload_said = True
-            ordered = sorted(over.items(), key=lambda kv: (kv[0] != "world", int(kv[0].split()[-1])
-                                                           if kv[0] != "world" else 0))
+            ordered = sorted(over.items(), key=lambda kv: label_order(kv[0]))
             print(f"orchestrator: warning: the machine does not keep up at step {max(self.last_step, 0)}: "
                   + ", ".join(f"{label} missed {100 * v:.0f} %" for label, v in ordered)
                   + f" of its periods over the last 2 s ({_machine_load()}); the results measure the machine, "
@@ -1198,6 +1191,17 @@ class Orchestrator:
             return {}
         msg.pop("v"), msg.pop("kind")
         return {str(msg["id"]): msg}
+
+
+def _reply_data(reply: zenoh.Reply) -> dict[str, Any] | None:
+    """The ``data`` of a well-formed ``reply`` (the world's status), else None."""
+    if reply.ok is None:
+        return None
+    try:
+        data = wire.decode(reply.ok.payload.to_bytes(), kind="reply").get("data")
+    except wire.MessageError:
+        return None
+    return data if isinstance(data, dict) else None
 
 
 def _machine_load() -> str:

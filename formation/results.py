@@ -192,16 +192,16 @@ def read_fdi_jsonl(path: Path) -> list:
 
 
 def write_results(out: Path, scenario: Scenario, namespace: str, *, wall_time: float,
-                  run_info: dict[str, Any], draw: bool = True, partial: bool | None = False,
-                  overloaded: dict[str, Any] | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
+                  run_info: dict[str, Any], draw: bool = True,
+                  partial: bool | None = False) -> tuple[dict[str, Any], dict[str, Any]]:
     """``trace.npz``, ``summary.json``, ``run.json`` and the figures from ``DIR/recording.mcap``.
 
     With ``partial`` (an interrupted run; ``None``: whether the recording
     stops before the last step) the trace ends at the last step the recording
     holds and ``summary.json`` gets a ``partial`` entry saying how far the run
-    got. ``overloaded`` (real time: :func:`bus.overload.overload_entry`) goes into the summary, also when
-    None (a run that kept its periods), and into the figures' titles. Returns the summary and the
-    recording's statistics.
+    got. A real-time run's ``run_info["overloaded"]`` (:func:`bus.overload.overload_entry`) goes into the
+    summary, also when None (a run that kept its periods), and into the figures' titles. Returns the summary
+    and the recording's statistics.
 
     Raises
     ------
@@ -227,7 +227,7 @@ def write_results(out: Path, scenario: Scenario, namespace: str, *, wall_time: f
     if windows:
         extra["windows"] = windows
     if run_info.get("clock") == "real":
-        extra["overloaded"] = overloaded if overloaded is not None else run_info.get("overloaded")
+        extra["overloaded"] = run_info.get("overloaded")
     summ = scenario_summary(scenario, trace, wall_time, **extra)
     write_json(out / "summary.json", summ)
     write_json(out / "run.json", {**run_info, "recording": stats,
