@@ -42,7 +42,7 @@ from typing import IO, Literal
 
 import zenoh
 from mcap.exceptions import EndOfFile, InvalidMagic
-from mcap.records import Channel, Message
+from mcap.records import Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
 from mcap.well_known import MessageEncoding
 from mcap.writer import CompressionType, Writer
@@ -77,6 +77,10 @@ _COMPRESSION = {
     "none": CompressionType.NONE,
 }
 _UINT32_MASK = 0xFFFF_FFFF
+# An MCAP Message record: opcode, record length, then channel id, sequence, log and publish time, data.
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")
+_MESSAGE_OPCODE = 0x05
+_MESSAGE_FIELDS = 2 + 4 + 8 + 8
 
 
 class RecorderClosedError(RuntimeError):
@@ -104,6 +108,11 @@ class Recorder:
         Compression of each chunk.
     chunk_size : int, optional
         Bytes after which a chunk is closed even before the next periodic flush.
+    chunked : bool, optional
+        False: no chunks and no compression; each message is handed to the OS
+        as it is recorded (one ``write``), so a SIGKILL loses none. What a
+        process's local record of its own messages uses (:mod:`bus.records`):
+        a few messages a step, where a chunk per flush would cost more.
 
     Raises
     ------
@@ -124,6 +133,7 @@ class Recorder:
         flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S,
         compression: Literal["zstd", "lz4", "none"] = "zstd",
         chunk_size: int = 1024 * 1024,
+        chunked: bool = True,
     ) -> None:
         if not flush_interval_s > 0:
             raise ValueError(f"flush_interval_s must be > 0, got {flush_interval_s!r}")
@@ -142,6 +152,10 @@ class Recorder:
                 self._file,
                 chunk_size=chunk_size,
                 compression=_COMPRESSION[compression],
+                use_chunking=chunked,
+                # unchunked: record() writes each message record itself (below), which the writer's
+                # statistics would not count; readers take the messages from the data section
+                use_statistics=chunked,
             )
             self._writer.start(profile="", library=LIBRARY)
             self._file.flush()
@@ -153,11 +167,13 @@ class Recorder:
         self._count = 0
         self._flushed_count = 0
         self._closed = False
+        self.chunked = chunked
         self._stop_flusher = threading.Event()
         self._flusher = threading.Thread(
             target=self._flush_periodically, name="recorder-flush", daemon=True
         )
-        self._flusher.start()
+        if chunked:  # unchunked: every message reaches the OS as it is recorded (record())
+            self._flusher.start()
 
     # -- context manager
     def __enter__(self) -> Recorder:
@@ -237,16 +253,32 @@ class Recorder:
                 )
                 self._channels[key] = channel_id
                 self._sequences[channel_id] = 0
+                if not self.chunked:  # the writer keeps an unchunked Channel record until its next write
+                    self._writer._Writer__flush()  # type: ignore[attr-defined]  # noqa: SLF001
             sequence = self._sequences[channel_id]
             self._sequences[channel_id] = (sequence + 1) & _UINT32_MASK
-            self._writer.add_message(
-                channel_id=channel_id,
-                log_time=log_time_ns,
-                data=bytes(payload),
-                publish_time=publish_time_ns,
-                sequence=sequence,
-            )
+            if self.chunked:
+                self._writer.add_message(
+                    channel_id=channel_id,
+                    log_time=log_time_ns,
+                    data=bytes(payload),
+                    publish_time=publish_time_ns,
+                    sequence=sequence,
+                )
+            else:  # the MCAP Message record as the writer would build it, in one write (a third of its cost)
+                self._file.write(_MESSAGE_HEAD.pack(_MESSAGE_OPCODE, _MESSAGE_FIELDS + len(payload), channel_id,
+                                                    sequence, log_time_ns, publish_time_ns) + payload)
+                self._file.flush()
+                self._flushed_count = self._count + 1
             self._count += 1
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        """Append an MCAP metadata record (``name``, string to string); readers of messages skip it."""
+        with self._lock:
+            if self._closed:
+                raise RecorderClosedError(f"recorder for {self.path} is closed")
+            self._writer.add_metadata(name, data)
+            self._file.flush()
 
     def flush(self) -> None:
         """Write the chunk in progress and flush the file buffer to the OS now."""
@@ -352,6 +384,8 @@ class RecordingReader(Iterator[RecordedMessage]):
         self.path = os.fspath(path)
         self.truncated = False
         self.skipped_bytes = 0
+        #: The file's metadata records seen so far, ``(name, data)``, in file order.
+        self.metadata: list[tuple[str, dict[str, str]]] = []
         self._messages = self._generate()
 
     def __iter__(self) -> RecordingReader:
@@ -397,6 +431,8 @@ class RecordingReader(Iterator[RecordedMessage]):
                                 f"{record.channel_id}"
                             )
                         yield RecordedMessage(topic, record.data, record.log_time)
+                    elif isinstance(record, Metadata):
+                        self.metadata.append((record.name, dict(record.metadata)))
                 # The stream ends only after the footer and the closing magic.
                 return
             except InvalidMagic as exc:
