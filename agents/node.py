@@ -890,7 +890,7 @@ def main(spec: str | None, robot: str | None, opts: AgentOptions, net: NetOption
 def cli(scenario: str | None, robot_id: int, clock: str, robot: str | None, step_timeout: float,
         max_age: float | None, phase: float | None, startup_timeout: float, parent_pid: int | None,
         join_step: int | None, cold: bool, log_file: str | None, orphan_timeout: float | None,
-        **net_kwargs: object) -> None:
+        record_dir: str | None, **net_kwargs: object) -> None:
     """One robot process: its own Zenoh peer, observer (11) and controller (17).
 
     SCENARIO is a built-in name or a TOML file; without it the robot takes the
@@ -909,5 +909,5 @@ def cli(scenario: str | None, robot_id: int, clock: str, robot: str | None, step
                                  param_hint="--join-step")
     opts = AgentOptions(robot_id=robot_id, clock=clock, step_timeout=step_timeout, max_age=max_age,
                         startup_timeout=startup_timeout, phase=phase, parent_pid=parent_pid,
-                        join_step=join_step, warm=not cold, orphan_timeout=orphan_timeout)
+                        join_step=join_step, warm=not cold, orphan_timeout=orphan_timeout, record_dir=record_dir)
     sys.exit(main(scenario, robot, opts, NetOptions.from_click(net_kwargs)))

@@ -27,6 +27,8 @@ key                                    content
                                        scenario (text, sha256, robot model)
 ``<ns>/run/*``                         the orchestrator's queryable for
                                        processes joining a running team
+``<ns>/record/<role>``                 a process's local record of what it
+                                       published (queryable, at the end)
 ``<ns>/<state>/<role>``                liveliness tokens: state ``alive``,
                                        ``ready`` or ``done``; role
                                        ``agent/<i>``, ``world``,
@@ -54,6 +56,7 @@ __all__ = [
     "cmd_selector",
     "control_key",
     "estimate_key",
+    "estimate_pattern",
     "estimate_selector",
     "faults_key",
     "fdi_key",
@@ -65,6 +68,8 @@ __all__ = [
     "pose_selector",
     "proximity_key",
     "proximity_selector",
+    "record_key",
+    "record_pattern",
     "role_label",
     "role_order",
     "RUN_ITEMS",
@@ -162,6 +167,11 @@ def _ns(ns: str) -> str:
 def estimate_key(ns: str, i: int) -> str:
     """Robot `i`'s estimate: ``<ns>/agent/<i>/estimate``."""
     return f"{_ns(ns)}/agent/{_robot(i)}/estimate"
+
+
+def estimate_pattern(ns: str) -> str:
+    """Every robot's estimate (key expression of a query for each robot's newest): ``<ns>/agent/*/estimate``."""
+    return f"{_ns(ns)}/agent/*/estimate"
 
 
 def estimate_selector(ns: str, i: int, step: int) -> str:
@@ -302,6 +312,16 @@ def control_key(ns: str) -> str:
 def all_key(ns: str) -> str:
     """Every key of the namespace: ``<ns>/**``."""
     return f"{_ns(ns)}/**"
+
+
+def record_key(ns: str, role: str) -> str:
+    """The queryable serving a process's local record (``bus.records``): ``<ns>/record/<role>``."""
+    return f"{_ns(ns)}/record/{role}"
+
+
+def record_pattern(ns: str) -> str:
+    """Every process's record queryable: ``<ns>/record/**``."""
+    return f"{_ns(ns)}/record/**"
 
 
 # --------------------------------------------------------------------------- liveliness

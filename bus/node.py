@@ -62,6 +62,7 @@ import warnings
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import Any, Literal
 
 import click
@@ -72,6 +73,8 @@ from bus.liveliness import Presence, TokenWatch
 from bus.mailbox import MAILBOX_DEPTH, Mailbox, Message
 from bus.net import NetOptions, closing, local_endpoint, open_session
 from bus.overload import MissedPeriods, overload_line
+from bus.recording import Recorder
+from bus.records import RecordedPublisher, RecordServer, counters_metadata, default_record_dir, open_record
 from experiment.scenario import Scenario, ScenarioError, TopologyWarning, load, loads
 
 __all__ = [
@@ -168,6 +171,9 @@ class NodeOptions:
     orphan_timeout : float or None
         With no parent process: leave once the orchestrator has been gone this long [s]; None: the
         orchestrator's (its start command carries it), else :func:`orphan_timeout`'s default.
+    record_dir : str or None
+        Where the node writes its local record of what it publishes (:mod:`bus.records`); None: a
+        directory of the run under the system's temporary directory, served to the orchestrator.
     """
 
     clock: Clock = "real"
@@ -177,6 +183,7 @@ class NodeOptions:
     join_step: int | None = None
     warm: bool = True
     orphan_timeout: float | None = None
+    record_dir: str | None = None
 
     def __post_init__(self) -> None:
         if self.clock not in ("sim", "real"):
@@ -307,6 +314,8 @@ class Node:
         self._presence: Presence | None = None  # the peers' tokens, once the run started (run())
         self._held: int | None = None  # lockstep: the step a hold was reported at (:meth:`holding`)
         self.periods = MissedPeriods(scenario.dt)  # real time: the loop's missed periods (:meth:`note_periods`)
+        self.record: Recorder | None = None  # what this node publishes, from the start on (:meth:`open_record`)
+        self._record_server: RecordServer | None = None
 
     def note_periods(self, missed: int, kept: int = 1) -> None:
         """Real time, once a pass of the loop: the periods it missed and kept. One line in the log when the
@@ -342,11 +351,37 @@ class Node:
         self._polled.pop(id(sub), None)
         sub.undeclare()
 
-    def publisher(self, key: str) -> zenoh.Publisher:
-        """A publisher whose congestion control follows the clock: BLOCK in lockstep, DROP in real time."""
-        pub = self.session.declare_publisher(key, congestion_control=self.congestion)
+    def publisher(self, key: str) -> RecordedPublisher:
+        """A publisher whose congestion control follows the clock (BLOCK in lockstep, DROP in real time) and
+        whose every put also goes to the node's local record (:mod:`bus.records`)."""
+        pub = RecordedPublisher(self.session.declare_publisher(key, congestion_control=self.congestion), key,
+                                lambda: self.record)
         self._entities.append(pub)
         return pub
+
+    def open_record(self) -> None:
+        """Start the local record (once the run's start is known: its directory is the run's) and serve it."""
+        if self.record is not None or self.start is None:
+            return
+        given = self.options.record_dir
+        directory = Path(given) if given is not None else default_record_dir(self.ns, float(self.start["t"]))
+        self.record = open_record(directory, self.role)
+        self._record_server = RecordServer(directory, self.role, self.ns)
+        self.queryable(self._record_server.key, self._record_server.on_query)
+
+    def finish_record(self) -> None:
+        """Close the local record with the node's counters (idempotent); it is then served as complete."""
+        rec = self.record
+        if rec is None or rec.closed:
+            return
+        try:
+            rec.add_metadata("counters", counters_metadata(
+                {"report": self.report(), "rejected": dict(self.rejected), "step": self.step}))
+        except Exception:  # noqa: BLE001 - the counters are a courtesy; the messages are what matters
+            pass
+        rec.close()
+        if self._record_server is not None:
+            self._record_server.set_open(False)
 
     def queryable(self, key: str, handler: Callable[[zenoh.Query], None]) -> zenoh.Queryable:
         q = self.session.declare_queryable(key, handler)
@@ -594,6 +629,7 @@ class Node:
             self.handshake()
         else:
             self.join()
+        self.open_record()
         others = [r for r in self.peers() if r != keys.ORCHESTRATOR_ROLE]  # the orchestrator: check_parent
         self._presence = Presence(self.alive, {keys.token_key(self.ns, "alive", r): keys.role_label(r)
                                                for r in others})
@@ -950,6 +986,7 @@ def run_node(label: str, net: NetOptions, make_node: Callable[[zenoh.Session], N
         except StopRun as exc:
             print(f"{label}: {exc}", file=sys.stderr)
             if exc.requested and node is not None and node.parent.parent_pid is None:
+                node.finish_record()  # complete now: the orchestrator fetches it while we wait for it to go
                 node.outlive_orchestrator()
         except NodeError as exc:
             print(f"{label}: error: {exc}", file=sys.stderr)
@@ -961,6 +998,7 @@ def run_node(label: str, net: NetOptions, make_node: Callable[[zenoh.Session], N
             if node is not None:
                 if node.start is not None:  # counters mean something once the run started
                     print(f"{label}: {node.report()}; {cpu_report()}", file=sys.stderr, flush=True)
+                node.finish_record()
                 node.close()
     return code
 
@@ -991,6 +1029,9 @@ def child_options(func: Callable[..., Any]) -> Callable[..., Any]:
                      help="With --join-step: start from the scenario's initial estimate, not a neighbour's."),
         click.option("--log-file", type=click.Path(dir_okay=False), default=None,
                      help="Also write this process's log to this file (in a container: beside the results)."),
+        click.option("--record-dir", type=click.Path(file_okay=False), default=None,
+                     help="Write this process's record of what it publishes here (default: a directory of the "
+                          "run under the system's temporary directory); the orchestrator fetches it at the end."),
         click.option("--orphan-timeout", type=click.FloatRange(min=0.0, min_open=True), default=None,
                      help="With no parent process: leave once the orchestrator has been out of sight this long "
                           "[s] (default: the orchestrator's, else the time left in the scenario + "

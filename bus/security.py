@@ -26,14 +26,17 @@ identity        may
 ==============  ===========================================================
 orchestrator    put ``schedule``, ``control``, ``faults``; serve ``run/*``,
                 ``scenario``, ``panel``, ``status``; subscribe to everything
-                (the recorder); query every status, the estimates and the
-                world's truth (what the recorder missed in a partition)
+                (it takes the ticks, the truth, FDI events and, for a
+                live view, the estimates); query every status, the
+                estimates, the world's truth and every process's
+                ``record/<role>`` (the records, at the end)
 world           put ``world/**``; serve ``world/pose/*``, ``world/proximity/*``,
-                ``world/truth``, ``world/status``; subscribe to and query every ``cmd``
+                ``world/truth``, ``world/status``, ``record/world``; subscribe to and query every ``cmd``
 agent-i         put ``agent/i/estimate`` (taken only by the robots that ever
                 receive from i), ``agent/i/cmd`` (the world) and
                 ``agent/i/fdi`` (the orchestrator and observers); serve
-                ``agent/i/estimate``, ``agent/i/cmd``, ``agent/i/status``; subscribe to and
+                ``agent/i/estimate``, ``agent/i/cmd``, ``agent/i/status``,
+                ``record/agent/i``; subscribe to and
                 query the estimates it ever receives, its own pose and
                 proximity
 panel           query ``panel``, ``status`` and ``scenario`` on the orchestrator
@@ -239,7 +242,8 @@ def acl(identity: str, namespace: str, receivers: Mapping[int, frozenset[int]]) 
               (("put",), [keys.schedule_key(ns), keys.control_key(ns)]),
               (serve, [keys.run_key(ns), keys.scenario_key(ns)]),
               (("declare_subscriber",), [everything]),
-              (("query",), [me_estimate, keys.status_key(ns, i), keys.status_pattern(ns)]))
+              (("query",), [me_estimate, keys.estimate_pattern(ns), keys.status_key(ns, i), keys.status_pattern(ns),
+                            keys.record_key(ns, keys.agent_role(i))]))
         allow(OBSERVER, watch, (("declare_subscriber",), [everything]),
               (("query",), [keys.status_key(ns, i), keys.status_pattern(ns)]))
         allow(PANEL, watch)
@@ -252,18 +256,18 @@ def acl(identity: str, namespace: str, receivers: Mapping[int, frozenset[int]]) 
               (("put",), [keys.schedule_key(ns), keys.control_key(ns)]),
               (serve, [keys.run_key(ns), keys.scenario_key(ns)]),
               (("declare_subscriber",), [everything]),
-              (("query",), [keys.world_status_key(ns), keys.truth_key(ns)]))
+              (("query",), [keys.world_status_key(ns), keys.truth_key(ns), keys.record_key(ns, keys.WORLD_ROLE)]))
         allow(OBSERVER, watch, (("declare_subscriber",), [everything]), (("query",), [keys.world_status_key(ns)]))
         allow(PANEL, watch)
     elif identity == ORCHESTRATOR:
         for i in receivers:
             allow(agent_identity(i), watch, own_tokens(agent_identity(i)),
                   (("put", *serve), [keys.estimate_key(ns, i), keys.cmd_key(ns, i), keys.status_key(ns, i),
-                                     keys.fdi_key(ns, i)]),
+                                     keys.fdi_key(ns, i), keys.record_key(ns, keys.agent_role(i))]),
                   (("query",), [keys.run_key(ns), keys.scenario_key(ns)]),
                   (("declare_subscriber",), [keys.schedule_key(ns), keys.control_key(ns)]))
         allow(WORLD, watch, own_tokens(WORLD),
-              (("put", *serve), [keys.world_pattern(ns)]),
+              (("put", *serve), [keys.world_pattern(ns), keys.record_key(ns, keys.WORLD_ROLE)]),
               (("query",), [keys.run_key(ns), keys.scenario_key(ns)]),
               (("declare_subscriber",), [keys.schedule_key(ns), keys.control_key(ns)]))
         allow(PANEL, watch, (("query",), [keys.panel_key(ns), keys.orchestrator_status_key(ns),

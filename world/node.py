@@ -309,7 +309,7 @@ def main(spec: str | None, robot: str | None, opts: WorldOptions, net: NetOption
 @zenoh_options
 def cli(scenario: str | None, clock: str, robot: str | None, step_timeout: float, startup_timeout: float,
         parent_pid: int | None, join_step: int | None, cold: bool, log_file: str | None,
-        orphan_timeout: float | None, **net_kwargs: object) -> None:
+        orphan_timeout: float | None, record_dir: str | None, **net_kwargs: object) -> None:
     """The world process: pymunk bodies, noisy poses, the lockstep clock.
 
     SCENARIO is a built-in name or a TOML file; without it the world takes the
@@ -322,5 +322,5 @@ def cli(scenario: str | None, clock: str, robot: str | None, step_timeout: float
                                  param_hint="--join-step/--cold")
     load_child_scenario(scenario, robot)  # a bad file fails here, before any session
     opts = WorldOptions(clock=clock, step_timeout=step_timeout, startup_timeout=startup_timeout,
-                        parent_pid=parent_pid, orphan_timeout=orphan_timeout)
+                        parent_pid=parent_pid, orphan_timeout=orphan_timeout, record_dir=record_dir)
     sys.exit(main(scenario, robot, opts, NetOptions.from_click(net_kwargs)))
