@@ -253,6 +253,8 @@ def plot(run_dir: Path) -> None:
             n_steps = info.get("n_steps", "?")
             how = (f"reached step {info['last_step']} of {n_steps}" if "partial" in summ
                    else f"complete, {n_steps} steps")
+            for line in info.get("records_cut", ()):
+                click.echo(line)
             cut = "; the recording was cut short" if info["recording"].get("truncated") else ""
             click.echo(f"rebuilt trace.npz, summary.json and figures from {run_dir / 'recording.mcap'} "
                        f"(the run {how}{cut})")
@@ -265,6 +267,40 @@ def plot(run_dir: Path) -> None:
             click.echo(p)
     except (OutDirError, ScenarioError) as exc:
         raise click.ClickException(str(exc)) from exc
+
+
+@main.command()
+@click.argument("run_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.argument("files", nargs=-1, type=click.Path(exists=True, dir_okay=False, path_type=Path))
+def merge(run_dir: Path, files: tuple[Path, ...]) -> None:
+    """Merge a run's records into RUN_DIR/recording.mcap and rebuild its results.
+
+    Every process of a run writes what it publishes to its own record; the
+    orchestrator merges RUN_DIR/records at the end. FILES are records it could
+    not fetch (their host was gone): copy each from where its process ran (its
+    --record-dir, else formation-records/ in that host's temporary directory)
+    and name it here; it is copied into RUN_DIR/records and merged with the others.
+    """
+    from bus.recording import InvalidRecordingError
+    from bus.records import is_record_name, record_files
+    from formation.results import OutDirError, merge_dir_records, rebuild
+
+    for path in files:
+        if not is_record_name(path.name):
+            raise click.BadParameter(f"{path.name} is not a record's name (world.mcap, agent-3.mcap, "
+                                     "agent-3.1.mcap, orchestrator.mcap)", param_hint="FILES")
+    try:
+        cut = merge_dir_records(run_dir, files)
+        if not (run_dir / "recording.mcap").is_file():
+            raise click.ClickException(f"{run_dir}/records holds no record and no FILES were given: nothing to merge")
+        for line in cut:
+            click.echo(line)
+        summ, info = rebuild(run_dir, merged=True)
+    except (InvalidRecordingError, OutDirError) as exc:
+        raise click.ClickException(str(exc)) from exc
+    how = f"reached step {info['last_step']}" if "partial" in summ else "complete"
+    click.echo(f"merged {len(record_files(run_dir / 'records'))} records into {run_dir / 'recording.mcap'} and "
+               f"rebuilt trace.npz, summary.json and figures (the run {how})")
 
 
 @main.command()
@@ -487,9 +523,14 @@ def image(base: str | None, tag: str) -> None:
                                                  "draws them later).")
 @click.option("--no-export", is_flag=True, help="The orchestrator skips OUT/foxglove.mcap (`formation export OUT` "
                                                 "writes it later).")
+@click.option("--swarm", is_flag=True, help="A stack file for `docker stack deploy` instead: an overlay network, "
+                                            "services placed by node labels, no restart policy (README, "
+                                            "\"A Docker swarm\").")
+@click.option("--panel-port", type=click.IntRange(1, 65535), default=7447, show_default=True,
+              help="With --swarm: the port the orchestrator publishes its Zenoh endpoint on, on its node.")
 def compose(scenario: str, out: Path, clock: str, robot: str | None, namespace: str, image_tag: str,
             output: Path | None, secure: Path | None, foxglove: int | None, no_figures: bool,
-            no_export: bool) -> None:
+            no_export: bool, swarm: bool, panel_port: int) -> None:
     """A compose file that runs SCENARIO as separate containers: the orchestrator (--spawn none), the world,
     one robot per container, and the panel under the `panel` profile.
 
@@ -502,6 +543,14 @@ def compose(scenario: str, out: Path, clock: str, robot: str | None, namespace: 
     from formation.containers import compose_file_text
 
     sc = _load(scenario, robot)
+    if swarm and secure is not None:
+        raise click.BadParameter("a swarm stack has no secure mode yet (each node would need its services' "
+                                 "keys); use a compose file", param_hint="--secure")
+    if swarm and foxglove is not None:
+        raise click.BadParameter("a swarm stack cannot publish the live view on the host's loopback only; use "
+                                 "a compose file", param_hint="--foxglove")
+    if not swarm and panel_port != 7447:
+        raise click.BadParameter("only a swarm stack publishes the orchestrator's port", param_hint="--panel-port")
     if secure is not None:
         from bus.security import TlsIdentity, identities
 
@@ -513,12 +562,15 @@ def compose(scenario: str, out: Path, clock: str, robot: str | None, namespace: 
     text, n_containers = compose_file_text(scenario, sc.n_agents, out, clock=clock, robot=robot, image=image_tag,
                                            namespace=namespace, output=output, secure=secure, foxglove=foxglove,
                                            extra_run_args=[*(["--no-figures"] if no_figures else []),
-                                                           *(["--no-export"] if no_export else [])])
+                                                           *(["--no-export"] if no_export else [])],
+                                           swarm=swarm, panel_port=panel_port)
+    if swarm:
+        out.mkdir(parents=True, exist_ok=True)  # a stack's bind mount must exist on the orchestrator's node
     if output is None:
         click.echo(text, nl=False)
     else:
         output.write_text(text)
-        click.echo(f"wrote {output}: {n_containers} containers (and the panel)")
+        click.echo(f"wrote {output}: {n_containers} {'services' if swarm else 'containers (and the panel)'}")
 
 
 @main.command()

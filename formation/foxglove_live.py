@@ -14,9 +14,11 @@ It must not slow the run down:
 
 * It has no Zenoh subscriber of its own and runs no Python on Zenoh's threads:
   a daemon thread of its own wakes ``rate_hz`` times a second and reads the
-  newest payloads through ``latest(key)`` (``ZenohRecorder.latest``, a dict
-  look-up): the truth (``keys.truth_key``) and every robot's estimate
-  (``keys.estimate_key``). What arrived between two ticks is never looked at.
+  newest payloads through ``latest(key)`` (``bus.feed.LatestFeed.latest``: a
+  Zenoh ring of one per key): the truth (``keys.truth_key``) and every robot's
+  estimate (``keys.estimate_key``). What arrived between two ticks is never
+  looked at. The orchestrator subscribes to the estimates only while a client
+  shows a channel drawn from them (``want_estimates``).
 * A tick whose payloads are all the same objects as the previous tick's is
   skipped (``stats["dropped"]``); a tick with no client subscribed to any
   channel decodes nothing (``stats["idle"]``). A message is built only for a
@@ -151,8 +153,8 @@ class LiveView:
     namespace : str
         The run's Zenoh namespace (the keys are built with :mod:`bus.keys`).
     latest : callable
-        ``latest(key) -> bytes | None``: the newest payload recorded on a key
-        (``ZenohRecorder.latest``). Called from the view's thread only.
+        ``latest(key) -> bytes | None``: the newest payload put on a key
+        (``bus.feed.LatestFeed.latest``). Called from the view's thread only.
     schedule : callable, optional
         ``schedule() -> Scenario``: the scenario with the fault tables in force
         (the orchestrator's ``desk.scenario``); the link states and the down
@@ -162,6 +164,9 @@ class LiveView:
         free port (:attr:`port` tells which).
     rate_hz : float
         Ticks per second (> 0).
+    want_estimates : callable, optional
+        ``want_estimates(on)``: called from the view's thread when a client starts (True) or stops (False)
+        showing a channel drawn from the estimates, so the caller subscribes to them only meanwhile.
 
     Call :meth:`start` once, :meth:`stop` when the run ends (idempotent),
     :meth:`add_fault` for each ``faults.jsonl`` record. :attr:`stats` counts
@@ -170,7 +175,7 @@ class LiveView:
 
     def __init__(self, scenario: Scenario, namespace: str, latest: Callable[[str], bytes | None],
                  schedule: Callable[[], Scenario] | None = None, *, host: str = "127.0.0.1", port: int = 8765,
-                 rate_hz: float = 10.0) -> None:
+                 rate_hz: float = 10.0, want_estimates: Callable[[bool], None] | None = None) -> None:
         if not (isinstance(rate_hz, int | float) and math.isfinite(rate_hz) and rate_hz > 0):
             raise ValueError(f"rate_hz must be a finite number > 0; got {rate_hz!r}")
         if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
@@ -183,6 +188,8 @@ class LiveView:
         self.rate_hz = float(rate_hz)
         self._latest = latest
         self._schedule = schedule
+        self._want_estimates = want_estimates
+        self._estimates_wanted = False
         n = scenario.n_agents
         self._n, self._dim = n, scenario.dim
         self._unicycle = scenario.world.robot == "unicycle"  # headings matter (point robots carry zeros)
@@ -192,6 +199,8 @@ class LiveView:
         self._path = scenario.desired(scenario.times()[exported_steps(scenario.n_steps + 1)]).sigma1
         self._topics = [ROBOTS_TOPIC, *(estimate_topic(i) for i in range(1, n + 1)), DESIRED_TOPIC, LINKS_TOPIC,
                         ERRORS_TOPIC, FAULTS_TOPIC]
+        # The channels drawn from the robots' estimates (the errors' estimation error, the FDI residuals too)
+        self._estimate_topics = frozenset({*(estimate_topic(i) for i in range(1, n + 1)), ERRORS_TOPIC, FDI_TOPIC})
         # Fault detection: the robots' z from their newest estimates on /fdi, their events on /fdi/events
         # (queued by add_fdi, as faults are) and who is isolated or excluded on the scene.
         self._fdi_on = scenario.fdi is not None
@@ -382,6 +391,11 @@ class LiveView:
             self._log_fdi_events(FDI_EVENTS_TOPIC in subscribed, FDI_EVENTS_TOPIC in fresh)
             self._served(fresh, {FDI_EVENTS_TOPIC})
 
+        if self._want_estimates is not None:  # the estimates reach the orchestrator only while shown
+            need = bool(subscribed & self._estimate_topics)
+            if need != self._estimates_wanted:
+                self._estimates_wanted = need
+                self._want_estimates(need)
         truth = self._latest(self._truth_key)
         estimates = [self._latest(k) for k in self._estimate_keys]
         changed = truth is not self._last_truth or any(

@@ -5,9 +5,13 @@ Floor 5 (the application): the one module of ``formation/`` that opens a Zenoh s
 Every child is a separate OS process (``subprocess``, never ``fork``: a forked
 Zenoh session hangs) with its own Zenoh session, connected to the
 orchestrator's listening endpoint; gossip scouting then links the peers
-pairwise. The orchestrator records every message on ``<ns>/**`` to
-``DIR/recording.mcap`` as it goes, starts the run with ``<ns>/control``, and
-afterwards rebuilds ``trace.npz`` and ``summary.json`` from the recording alone.
+pairwise. Every process records what it publishes (:mod:`bus.records`): the
+children spawned here under ``DIR/records``, processes elsewhere where they run
+(fetched over Zenoh at the end); the orchestrator records its own control,
+schedule and fault messages, listens only to what it needs while the run goes
+(ticks, FDI events, the truth; estimates only for a live view that shows
+them), merges the records into ``DIR/recording.mcap`` at the end, and
+rebuilds ``trace.npz`` and ``summary.json`` from that recording alone.
 
 It is the single owner of the run's faults (:class:`formation.faultdesk.FaultDesk`):
 it publishes the fault tables in force on ``<ns>/schedule`` (the scenario's,
@@ -46,6 +50,7 @@ import sys
 import time
 from collections import deque
 from collections.abc import Callable, Iterable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
@@ -54,12 +59,14 @@ import numpy as np
 import zenoh
 
 from bus import keys, security, wire
+from bus.feed import LatestFeed
 from bus.liveliness import Presence, TokenWatch
 from bus.net import NetOptions, closing, listen_port, local_endpoint, open_session
 from bus.node import HOLD_QUERY_S, orphan_timeout, scenario_digest
 from bus.overload import SHARE as OVERLOAD_SHARE
 from bus.overload import label_order, overload_entry
-from bus.recording import Recorder, ZenohRecorder
+from bus.recording import Recorder
+from bus.records import RECORDS_DIR, RecordedPublisher, fetch_record, open_record, record_files, record_stem
 from experiment.scenario import BUILTIN, dumps, load
 from formation import results
 from formation.faultdesk import PANEL_OPS, Event, FaultDesk, Refused
@@ -91,9 +98,6 @@ REAL_TIME_RESTART_S = 1.5
 #: After the world's last step, how long the robots' done tokens are waited for before the run
 #: ends without them (state completed, with a ``degraded`` entry naming them) [s].
 END_GRACE_S = 10.0
-#: Lockstep: how long the orchestrator asks a process back from a partition for what the recorder missed [s]
-#: (no permits are granted meanwhile, so the steps asked for stay in the process's history).
-REFETCH_S = 10.0
 #: Real time: how often the orchestrator asks the robots and the world how many periods they miss [s]
 #: (without waiting in its loop; a warning line the first time one is past bus.overload.SHARE).
 OVERLOAD_POLL_S = 2.0
@@ -234,11 +238,15 @@ class Orchestrator:
         self._world_at = -math.inf
         self._overload_said = False
         self.overloaded: dict[str, Any] | None = None
+        self.record: Recorder | None = None  # DIR/records/orchestrator.mcap: its control, schedule and faults
+        self.feed: LatestFeed | None = None  # the thin live stream (newest truth; estimates for a live view)
+        self._estimate_round: zenoh.handlers.Handler[zenoh.Reply] | None = None  # with a status round
 
     # ------------------------------------------------------------------ children
     def _child_args(self) -> list[str]:
         args = [self.spec, "--clock", self.opts.clock, "--step-timeout", str(self.opts.step_timeout),
-                "--startup-timeout", str(self.opts.startup_timeout), "--parent-pid", str(os.getpid())]
+                "--startup-timeout", str(self.opts.startup_timeout), "--parent-pid", str(os.getpid()),
+                "--record-dir", str(self.out / RECORDS_DIR)]
         if self.opts.robot is not None:
             args += ["--robot", self.opts.robot]
         return args
@@ -481,22 +489,26 @@ class Orchestrator:
             raise RunError(f"cannot open the orchestrator's Zenoh session: {exc}") from exc
         self.run_info["endpoint"] = listen[0]
         results.write_json(self.out / "run.json", self.run_info)
-        recorder = Recorder(self.out / "recording.mcap")
+        self.record = open_record(self.out / RECORDS_DIR, keys.ORCHESTRATOR_ROLE)  # its own messages
         self._faults_log = open(self.out / "faults.jsonl", "a")  # noqa: SIM115 - closed in finally
         stack.enter_context(closing(session, "run"))
         self.session = session
-        zrec = self.zrec = ZenohRecorder(session, keys.all_key(ns), recorder)
-        zrec.start()
+        # The thin live stream: the truth for the panel's errors, the estimates only while a live view shows them.
+        feed = self.feed = LatestFeed(session)
+        feed.want([keys.truth_key(ns)], True)
+        estimate_keys = [keys.estimate_key(ns, i) for i in range(1, self.sc.n_agents + 1)]
         self.live = None
         if self.opts.foxglove is not None:
             from formation.foxglove_live import LiveView
 
             host, port = self.opts.foxglove
-            self.live = LiveView(self.sc, ns, zrec.latest, schedule=lambda: self.desk.scenario, host=host, port=port)
+            self.live = LiveView(self.sc, ns, feed.latest, schedule=lambda: self.desk.scenario, host=host, port=port,
+                                 want_estimates=lambda on: feed.want(estimate_keys, on))
             try:
                 self.live.start()
             except RuntimeError as exc:
-                zrec.stop()
+                feed.close()
+                self.record.close()
                 raise RunError(str(exc)) from exc
             self.run_info["foxglove"] = self.live.url
             print(f"orchestrator: Foxglove live view on {self.live.url} (open it in Foxglove: "
@@ -504,13 +516,17 @@ class Orchestrator:
         # held until the session closes (run() keeps it open past the results)
         self._alive_token = session.liveliness().declare_token(keys.token_key(ns, "alive", keys.ORCHESTRATOR_ROLE))
         block = zenoh.CongestionControl.BLOCK
-        self.pub_ctl = session.declare_publisher(keys.control_key(ns), congestion_control=block)
-        self.pub_schedule = session.declare_publisher(keys.schedule_key(ns), congestion_control=block)
-        self.pub_faults = session.declare_publisher(keys.faults_key(ns), congestion_control=block)
+
+        def recorded(key: str) -> RecordedPublisher:
+            return RecordedPublisher(session.declare_publisher(key, congestion_control=block), key,
+                                     lambda: self.record)
+        self.pub_ctl = recorded(keys.control_key(ns))
+        self.pub_schedule = recorded(keys.schedule_key(ns))
+        self.pub_faults = recorded(keys.faults_key(ns))
         # Progress needs only the newest tick: a native ring of one, polled by the
-        # monitor, runs no Python per tick (the recorder has every one).
+        # monitor, runs no Python per tick (the world's record has every one).
         tick_sub = session.declare_subscriber(keys.tick_key(ns), zenoh.handlers.RingChannel(1))
-        # The robots' FDI events, for the terminal and the live view (the recorder has them for the results).
+        # The robots' FDI events, for the terminal and the live view (their records have them for the results).
         self._fdi_sub = (session.declare_subscriber(keys.fdi_pattern(ns), zenoh.handlers.RingChannel(1024))
                          if self.sc.fdi is not None else None)
         self._fdi_named: set[tuple[str, int]] = set()
@@ -528,7 +544,6 @@ class Orchestrator:
         scenario_q = session.declare_queryable(keys.scenario_key(ns), self._on_scenario_query)
         alive = self.alive_watch = TokenWatch(session, keys.token_pattern(ns, "alive"))
         self.presence = Presence(alive, {keys.token_key(ns, "alive", r): keys.role_label(r) for r in self._roles()})
-        self._refetching: dict[str, tuple[int, float]] = {}  # label -> (the gap's first step, give up at)
         ready = TokenWatch(session, keys.token_pattern(ns, "ready"))
         done = TokenWatch(session, keys.token_pattern(ns, "done"))
         try:
@@ -564,10 +579,53 @@ class Orchestrator:
                     entity.undeclare()  # the alive token stays: see run()
             if self.live is not None:
                 self.live.stop()
-            zrec.stop()
+            feed.close()
             self._faults_log.close()
             self._write_replay()
+            self._collect_records()
         return status
+
+    # ------------------------------------------------------------------ records
+    def _remote_roles(self) -> list[str]:
+        """Roles whose processes ran elsewhere (--spawn none, containers) and keep their records there: those
+        whose alive token was seen (one that never came has no record), once the run started (a process opens
+        its record at the start)."""
+        if self.opts.spawn == "local" or self.alive_watch is None or self.t0 is None:
+            return []
+        watch = self.alive_watch
+        seen = watch.alive | set(watch.left)
+        return [r for r in self._roles() if keys.token_key(self.ns, "alive", r) in seen]
+
+    def _collect_records(self) -> None:
+        """The end: fetch the records kept elsewhere, close our own, merge all into ``DIR/recording.mcap``.
+
+        A record that cannot be fetched is named with the command that merges it later; a record cut
+        short (a killed process) is merged up to its last whole message, and said."""
+        records = self.out / RECORDS_DIR
+        missing: list[str] = []
+        roles = self._remote_roles()
+        with ThreadPoolExecutor(max_workers=max(1, min(16, len(roles)))) as pool:  # each may wait for its process
+            fetched = list(pool.map(lambda r: fetch_record(self.session, self.ns, r, records), roles))
+        for role, (_, why) in zip(roles, fetched, strict=True):
+            label = keys.role_label(role)
+            if why is not None:
+                have = bool(record_files(records, record_stem(role)))
+                missing.append(role)
+                print(f"orchestrator: {label}'s record {'is incomplete' if have else 'was not fetched'} ({why}); "
+                      f"copy its {record_stem(role)}*.mcap from where it ran (its --record-dir, else "
+                      f"formation-records/ in its temporary directory) and run `formation merge {self.out} "
+                      "FILE...`", file=sys.stderr, flush=True)
+        if self.record is not None:
+            self.record.close()
+        from formation.results import merge_dir_records
+
+        try:
+            for line in merge_dir_records(self.out):
+                print(f"orchestrator: {line}", file=sys.stderr, flush=True)
+        except (OSError, ValueError) as exc:
+            print(f"orchestrator: merging the records failed ({type(exc).__name__}: {exc}); "
+                  f"`formation merge {self.out}` tries again", file=sys.stderr, flush=True)
+        self.run_info["records_missing"] = [keys.role_label(r) for r in missing]
 
     # ------------------------------------------------------------------ faults
     def _on_scenario_query(self, query: zenoh.Query) -> None:
@@ -694,10 +752,14 @@ class Orchestrator:
     def _poll_robot_status(self) -> bool:
         """One round of the robots' status, without waiting: start it, or take what has come; True once done."""
         if self._status_round is None:
+            depth = max(64, 2 * self.sc.n_agents)
             handler = self.session.get(keys.status_pattern(self.ns), target=zenoh.QueryTarget.ALL,
-                                       timeout=STATUS_QUERY_S,
-                                       handler=zenoh.handlers.FifoChannel(max(64, 2 * self.sc.n_agents)))
+                                       timeout=STATUS_QUERY_S, handler=zenoh.handlers.FifoChannel(depth))
             self._status_round = (handler, time.monotonic(), {})
+            # The robots' newest estimates for the panel's errors, once a round (not streamed: N^2 bytes a step)
+            self._estimate_round = self.session.get(keys.estimate_pattern(self.ns), target=zenoh.QueryTarget.ALL,
+                                                    timeout=STATUS_QUERY_S, handler=zenoh.handlers.FifoChannel(depth))
+        self._take_estimates()
         handler, started, got = self._status_round
         try:
             while (reply := handler.try_recv()) is not None:
@@ -708,6 +770,18 @@ class Orchestrator:
             self._status_round, self._status_at = None, started
             return True
         return False
+
+    def _take_estimates(self) -> None:
+        """The estimate answers of the round in flight, into the feed (unless a live view streams them)."""
+        handler, feed = self._estimate_round, self.feed
+        if handler is None or feed is None:
+            return
+        try:
+            while (reply := handler.try_recv()) is not None:
+                if reply.ok is not None and not feed.subscribed(key := str(reply.ok.key_expr)):
+                    feed.note(key, reply.ok.payload.to_bytes())
+        except zenoh.ZError:  # every robot answered, or the round timed out
+            self._estimate_round = None
 
     def _salvage_status(self, session: zenoh.Session) -> None:
         """An interrupted or failed run: ``status.json`` with what the robots still up answer now, and
@@ -794,9 +868,11 @@ class Orchestrator:
                 "faults": [r for r in self.desk.records()], "version": self.desk.version}
 
     def _live_errors(self) -> dict[int, float]:
-        """Each robot's newest estimate against the world's newest truth [m] (from the recorder's live view)."""
+        """Each robot's newest estimate against the world's newest truth [m]: the truth from the thin live
+        stream, the estimates from the live view's subscriptions or else the last status round's query."""
         sc = self.sc
-        truth = self.zrec.latest(keys.truth_key(self.ns))
+        feed = self.feed
+        truth = feed.latest(keys.truth_key(self.ns)) if feed is not None else None
         if truth is None:
             return {}
         try:
@@ -805,7 +881,7 @@ class Orchestrator:
             return {}
         out = {}
         for i in range(1, sc.n_agents + 1):
-            payload = self.zrec.latest(keys.estimate_key(self.ns, i))
+            payload = feed.latest(keys.estimate_key(self.ns, i))
             if payload is None:
                 continue
             try:
@@ -953,8 +1029,7 @@ class Orchestrator:
                     held = False
                 self.last_step, last_change = step, now
                 self._tick_walls.append((time.time(), step))
-            if self.opts.clock == "sim" and self.permit - max(self.last_step, 0) < PERMIT_LOW \
-                    and not self._refetching:
+            if self.opts.clock == "sim" and self.permit - max(self.last_step, 0) < PERMIT_LOW:
                 self._grant(max(self.last_step, 0) + PERMIT_WINDOW)
             self._serve_panel()
             self._carry_out()
@@ -963,8 +1038,6 @@ class Orchestrator:
             self._report_presence()
             if self.opts.clock == "real":
                 self._watch_overload()
-            if self._refetching:
-                self._refetch_pending()
             missing = done.wait_for(self._want_done(), poll)
             if not missing:
                 return []
@@ -1054,90 +1127,6 @@ class Orchestrator:
         for label, went, away in back:
             print(f"orchestrator: {label} back at step {k} after {away:.1f} s (gone since step {went})",
                   file=sys.stderr, flush=True)
-            if self.opts.clock == "sim":
-                self._refetch(label)
-
-    def _refetch(self, label: str) -> None:
-        """Lockstep: ask a process back in sight for what it put while the recorder could not hear it.
-
-        What was in flight when the link was cut, and in lockstep up to the
-        permit window of steps, never reached the recording; the world keeps
-        its truth and a robot its estimates for a while
-        (``world.node.TRUTH_HISTORY_STEPS``, ``agents.node.OWN_HISTORY_STEPS``).
-        The gap starts after the newest message recorded when the process came
-        back and ends at the newest the process holds; it is asked for
-        (:meth:`_refetch_pending`) at every poll for up to :data:`REFETCH_S`,
-        since the process's token is often back before its queryable is
-        reachable, and no permits are granted meanwhile.
-        """
-        newest = self.zrec.latest(self._refetch_key(label))
-        try:
-            start = self._refetch_step(label, newest) + 1 if newest is not None else 0
-        except wire.MessageError:
-            return
-        self._refetching[label] = (start, time.monotonic() + REFETCH_S)
-        self._refetch_pending()
-
-    @staticmethod
-    def _refetch_robot(label: str) -> int | None:
-        """The robot id of a process label (``robot 3``); None for the world."""
-        return None if label == keys.role_label(keys.WORLD_ROLE) else int(label.split()[1])
-
-    def _refetch_key(self, label: str, step: int | None = None) -> str:
-        """The key a process puts on, or (``step``) the selector of its message of that step."""
-        i = self._refetch_robot(label)
-        if step is None:
-            return keys.truth_key(self.ns) if i is None else keys.estimate_key(self.ns, i)
-        return keys.truth_selector(self.ns, step) if i is None else keys.estimate_selector(self.ns, i, step)
-
-    def _first_reply(self, selector: str) -> bytes | None:
-        """The payload of the first good reply to ``selector`` within 0.5 s, if any."""
-        return next((r.ok.payload.to_bytes() for r in self.session.get(selector, timeout=0.5) if r.ok is not None),
-                    None)
-
-    def _refetch_step(self, label: str, payload: bytes) -> int:
-        n, i = self.sc.n_agents, self._refetch_robot(label)
-        if i is None:
-            return wire.decode(payload, kind="truth", n_agents=n)["step"]
-        return wire.decode_estimate(payload, sender=i, n_agents=n, dim=self.sc.dim).step
-
-    def _refetch_pending(self) -> None:
-        """One attempt at every gap still open (:meth:`_refetch`): the process's newest message says it is
-        reachable and how far it got; every step from the gap's start to there is asked for once."""
-        for label, (start, deadline) in list(self._refetching.items()):
-            key = self._refetch_key(label)
-            newest = self._first_reply(key)
-            if newest is None:  # not reachable yet (its token is back before its queryable)
-                if time.monotonic() > deadline:
-                    del self._refetching[label]
-                    print(f"orchestrator: {label} did not answer for its messages from step {start} on, which the "
-                          f"partition kept from the recording (asked for {REFETCH_S:g} s): the trace lacks them",
-                          file=sys.stderr, flush=True)
-                continue
-            del self._refetching[label]
-            try:
-                last = self._refetch_step(label, newest)
-            except wire.MessageError:
-                continue
-            fetched, lost = 0, []
-            for step in range(start, min(last, self.sc.n_steps) + 1):
-                payload = self._first_reply(self._refetch_key(label, step))
-                try:
-                    if payload is None or self._refetch_step(label, payload) != step:
-                        lost.append(step)
-                        continue
-                except wire.MessageError:
-                    lost.append(step)
-                    continue
-                self.zrec.record_fetched(key, payload)  # a step the live stream also had is ignored on replay
-                fetched += 1
-            if fetched:
-                print(f"orchestrator: recorded {fetched} message{'s' if fetched != 1 else ''} of {label} that the "
-                      "partition had kept from the recording", file=sys.stderr, flush=True)
-            if lost:
-                print(f"orchestrator: {label} no longer held {len(lost)} of its messages the partition kept from "
-                      f"the recording (steps {lost[0]}-{lost[-1]}): the trace lacks them", file=sys.stderr,
-                      flush=True)
 
     def _absent_text(self) -> str:
         """Whom the orchestrator has no sign of now, and since when, for a log line."""

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -42,6 +43,7 @@ FDI_FIGURE = "fig5_residuals.png"
 #: Every name ``formation sim`` and ``formation run`` write into their directory.
 KNOWN_OUTPUTS = frozenset({
     "summary.json", "trace.npz", "status.json", "run.json", "recording.mcap", "scenario.toml", "logs",
+    "records", ".recording.mcap.merging",
     "faults.jsonl", "fdi.jsonl", "replay.toml", "foxglove.mcap", "foxglove.mcap.tmp", *FIGURE_FILES,
     FDI_FIGURE,
     # what write_json leaves if it is killed between writing and renaming
@@ -238,6 +240,24 @@ def write_results(out: Path, scenario: Scenario, namespace: str, *, wall_time: f
     return summ, stats
 
 
+def merge_dir_records(out: Path, extra: Iterable[Path] = ()) -> list[str]:
+    """``DIR/recording.mcap`` from every record in ``DIR/records`` (and ``extra`` files, copied there
+    first); returns one line per record cut short (a killed process). Nothing to merge: nothing written."""
+    from bus.records import RECORDS_DIR, merge_records, record_files
+
+    records = out / RECORDS_DIR
+    for path in extra:
+        records.mkdir(exist_ok=True)
+        if path.resolve().parent != records.resolve():
+            shutil.copyfile(path, records / path.name)
+    sources = record_files(records)
+    if not sources:
+        return []
+    merged = merge_records(sources, out / "recording.mcap")
+    return [f"{m.path.name} was cut short (its process was killed): merged up to its last whole message, "
+            f"{m.messages} messages" for m in merged if m.truncated]
+
+
 def load_dir_scenario(out: Path, run_info: dict[str, Any] | None = None) -> Scenario:
     """The scenario of a run or sim directory with every fault it applied: ``replay.toml``, else ``scenario.toml``."""
     path = out / "replay.toml"
@@ -249,12 +269,15 @@ def load_dir_scenario(out: Path, run_info: dict[str, Any] | None = None) -> Scen
     return loads(path.read_text(), str(path), robot if robot in ("unicycle", "point") else None)
 
 
-def rebuild(out: Path, draw: bool = True) -> tuple[dict[str, Any], dict[str, Any]]:
+def rebuild(out: Path, draw: bool = True, merged: bool = False) -> tuple[dict[str, Any], dict[str, Any]]:
     """Results of a run that never wrote them (interrupted, crashed, orchestrator killed).
 
     Reads ``run.json`` (namespace, robot model), ``scenario.toml`` and
     whatever ``recording.mcap`` holds, also a file cut short without its
-    summary section. Returns the summary and the updated run info.
+    summary section; with no ``recording.mcap`` (the orchestrator was killed
+    before it merged), the records of ``DIR/records`` are merged first
+    (``records_cut`` in the returned info: one line per record cut short).
+    Returns the summary and the updated run info.
 
     Raises
     ------
@@ -262,6 +285,9 @@ def rebuild(out: Path, draw: bool = True) -> tuple[dict[str, Any], dict[str, Any
         If ``out`` is not a run directory, or the recording holds no step.
     """
     run_info = read_json(out / "run.json") if (out / "run.json").is_file() else None
+    cut: list[str] = []
+    if run_info is not None and not (out / "recording.mcap").is_file():
+        cut = merge_dir_records(out)  # the orchestrator was killed before it merged the processes' records
     if run_info is None or not (out / "recording.mcap").is_file():
         raise OutDirError(f"{out}: no trace.npz, and no recording.mcap with run.json to rebuild it from "
                           "(is it a sim or run directory?)")
@@ -270,8 +296,10 @@ def rebuild(out: Path, draw: bool = True) -> tuple[dict[str, Any], dict[str, Any
     if not isinstance(namespace, str):
         raise OutDirError(f"{out}/run.json: no namespace")
     info = {**run_info, "rebuilt": True}
+    if merged:
+        info["records_missing"] = []  # `formation merge` brought in what the orchestrator could not fetch
     if info.get("state") in ("running", None):
         info["state"] = "interrupted"  # the orchestrator never wrote its end
     summ, stats = write_results(out, scenario, namespace, wall_time=float(run_info.get("wall_time", 0.0)),
                                 run_info=info, draw=draw, partial=None)
-    return summ, {**info, "recording": stats, "last_step": stats["last_step"]}
+    return summ, {**info, "recording": stats, "last_step": stats["last_step"], "records_cut": cut}

@@ -29,6 +29,7 @@ import websockets
 from e2e_helpers import free_tcp_port, reference_trace, scenario_doc, wait_until, write_scenario
 from test_foxglove_live import SUBPROTOCOLS, Client
 
+from bus import wire
 from bus.recording import read_recording
 from experiment.scenario import dumps
 from experiment.scenario import load as load_scenario
@@ -393,6 +394,17 @@ def test_isolations_of_60_and_30_s_end_with_everyone_back_and_the_run_complete(d
              "orchestrator": first_after(d, heals[2]["wall"], "/agent/1/estimate")}
     print(f"first recorded message after each heal [s]: {after}; everyone up in the status [s]: {rejoin}")
     assert all(v is not None and v < 30.0 for v in after.values()), after
+    # nothing is lost to the partition: robot 3 recorded its own estimates while cut off (its container's
+    # record, fetched over Zenoh at the end), so the merged recording has nearly every step of those 60 s
+    cut3 = next(f for f in network_records(d) if f["event"] == "apply" and f["targets"] == [3])
+    steps = {wire.decode_estimate(m.payload, sender=3, n_agents=5, dim=2).step
+             for m in read_recording(d.out / "recording.mcap") if m.key.endswith("/agent/3/estimate")}
+    window = range(cut3["step"], heals[0]["step"])
+    held = sum(1 for k in window if k in steps)
+    print(f"robot 3's estimates recorded during its isolation: {held} of {len(window)} steps")
+    assert held >= 0.95 * len(window), (held, len(window))
+    assert sorted(p.name for p in (d.out / "records").iterdir()) == [
+        *(f"agent-{i}.mcap" for i in range(1, 6)), "orchestrator.mcap", "world.mcap"]
 
 
 @pytest.mark.timeout(600)
@@ -426,6 +438,9 @@ def test_a_robot_killed_while_its_neighbour_is_cut_off_is_started_again_and_join
     assert_converged(d, what=f"healed at t = {network_records(d)[-1]['t']} s")
     assert [(f["event"], f["kind"]) for f in network_records(d)] == [
         ("apply", "isolate"), ("apply", "crash"), ("end", "restart"), ("end", "heal")]
+    # robot 2's container kept the record of its first life (killed) beside its second's: both fetched
+    records = sorted(p.name for p in (d.out / "records").iterdir())
+    assert "agent-2.mcap" in records and "agent-2.1.mcap" in records, records
 
 
 @pytest.mark.timeout(600)

@@ -34,6 +34,7 @@ from e2e_helpers import (
 from bus import keys
 from bus.liveliness import TokenWatch
 from bus.node import ORPHAN_MARGIN_S, orphan_timeout
+from bus.records import merge_records
 from experiment.scenario import load
 from formation.sim import Trace
 
@@ -77,6 +78,10 @@ def test_spawn_none_serves_the_scenario_and_hand_started_processes_equal_the_sim
     got, ref = Trace.load(tmp_path / "run" / "trace.npz"), reference_trace(scenario)
     np.testing.assert_allclose(got.x, ref.x, rtol=0, atol=1e-9)
     np.testing.assert_allclose(got.xhat, ref.xhat, rtol=0, atol=1e-9)
+    # no shared disk: each process kept its record where it ran and the orchestrator fetched it over Zenoh
+    assert sorted(p.name for p in (tmp_path / "run" / "records").iterdir()) == [
+        *(f"agent-{i}.mcap" for i in range(1, N + 1)), "orchestrator.mcap", "world.mcap"]
+    assert "was not fetched" not in orch.stderr() and "is incomplete" not in orch.stderr(), orch.stderr()
 
 
 @pytest.mark.timeout(120)
@@ -146,6 +151,10 @@ def test_a_robot_started_again_joins_the_running_team(launch: Callable[..., Form
     assert "the run has already started; joining it at step" in err and "warm restart at step" in err, err
     status = json.loads((tmp_path / "run" / "status.json").read_text())
     assert status["2"]["last_step"] == status["1"]["last_step"] >= 199  # it ran to the end with the others
+    # both lives of robot 2 kept a record (the killed one's cut where it died); the second served both
+    lives = {m.path.name: m.messages for m in merge_records(
+        [tmp_path / "run" / "records" / f for f in ("agent-2.mcap", "agent-2.1.mcap")], tmp_path / "two.mcap")}
+    assert lives["agent-2.mcap"] > 0 and lives["agent-2.1.mcap"] > 0, lives
     # a joiner is not flagged overloaded (here it joins within a slot; a longer join skip is not counted either)
     assert status["2"]["overload"]["worst"] <= 0.05, status["2"]
 

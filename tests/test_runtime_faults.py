@@ -84,18 +84,19 @@ def world_log(out: Path) -> tuple[int, Counter[str]]:
 # --------------------------------------------------------------------------- a hostile peer
 
 class Nemesis:
-    """A foreign peer that publishes on a run's keys; its start/stop go into the run's recording.
+    """A foreign peer that publishes on a run's keys; it notes the ticks it saw when it started and stopped.
 
     Publishers use ``DROP`` congestion control, so the garbage never blocks us.
-    The markers are JSON on ``<ns>/nemesis``: the orchestrator records every key
-    of the namespace, so the fault window sits in the same log as the data
-    (checked afterwards against the world's ``truth`` messages).
+    The run's recording holds only what the team's own processes published (each
+    records its own puts), never a foreign peer's: the fault window is taken from
+    the ticks the nemesis saw (:attr:`marks`).
     """
 
     def __init__(self, session: zenoh.Session, ns: str) -> None:
         self.session, self.ns = session, ns
         self._pubs: dict[str, zenoh.Publisher] = {}
         self.sent: Counter[str] = Counter()
+        self.marks: dict[str, dict[str, Any]] = {}
 
     def put(self, key: str, payload: bytes) -> None:
         pub = self._pubs.get(key)
@@ -106,6 +107,7 @@ class Nemesis:
         self.sent[key] += 1
 
     def mark(self, event: str, **info: Any) -> None:
+        self.marks[event] = info
         self.put(f"{self.ns}/nemesis", json.dumps({"event": event, **info}).encode())
 
     def close(self) -> None:
@@ -205,8 +207,8 @@ def attack_run(launch: Callable[..., FormationProcess], tmp_path: Path, scenario
     have. The attack starts once every robot's and the world's token is seen
     (and, if `start_at_tick` >= 0, that tick), goes on every `pace` s until the
     world's last tick, and is framed by ``garbage start`` / ``garbage stop``
-    markers in the recording. Returns the finished process, its output
-    directory and its namespace.
+    markers (:attr:`Nemesis.marks`). Returns the finished process, its output
+    directory and its namespace; the marks are in ``DIR/../nemesis.json``.
     """
     ns, out = unique_ns("g"), tmp_path / "run"
     with listening_peer(ns) as (session, endpoint):
@@ -231,6 +233,7 @@ def attack_run(launch: Callable[..., FormationProcess], tmp_path: Path, scenario
                 except subprocess.TimeoutExpired:
                     pass
             nemesis.mark("garbage stop", tick=ticks.step, rounds=rounds)
+            (tmp_path / "nemesis.json").write_text(json.dumps(nemesis.marks))
             proc.wait(120)
         finally:
             for token in intruders:
@@ -241,16 +244,10 @@ def attack_run(launch: Callable[..., FormationProcess], tmp_path: Path, scenario
     return proc, out, ns
 
 
-def truth_steps_between(recording: Path, ns: str, start: str, stop: str) -> list[int]:
-    """Steps of the world's truth messages recorded between two nemesis markers."""
-    steps, inside = [], False
-    for m in read_recording(recording):
-        if m.key == f"{ns}/nemesis":
-            event = json.loads(m.payload)["event"]
-            inside = event == start if event in (start, stop) else inside
-        elif inside and m.key == keys.truth_key(ns):
-            steps.append(wire.decode(m.payload, kind="truth")["step"])
-    return steps
+def steps_under_attack(out: Path) -> int:
+    """How many ticks went by between the nemesis's start and stop marks (``attack_run``)."""
+    marks = json.loads((out.parent / "nemesis.json").read_text())
+    return marks["garbage stop"]["tick"] - marks["garbage start"]["tick"]
 
 
 @pytest.mark.e2e
@@ -277,8 +274,8 @@ def test_garbage_from_a_foreign_peer_is_rejected_and_changes_nothing(
     assert_same_as_reference(out, scenario)
 
     # The garbage overlapped the run: most of its steps lie inside the fault window.
-    inside = truth_steps_between(out / "recording.mcap", ns, "garbage start", "garbage stop")
-    assert len(inside) > n_steps // 2, f"only {len(inside)} steps ran under garbage"
+    inside = steps_under_attack(out)
+    assert inside > n_steps // 2, f"only {inside} steps ran under garbage"
 
     status = read_status(out)
     assert sorted(status) == [str(i) for i in range(1, N + 1)]
@@ -295,8 +292,10 @@ def test_garbage_from_a_foreign_peer_is_rejected_and_changes_nothing(
     for reason in ("decode", "kind", "field", "shape", "nonfinite", "id_range"):
         assert world_rejected[reason] > 0, f"no command rejected as {reason!r}: {dict(world_rejected)}"
 
-    # The recorder kept the garbage; the replay skipped it.
-    assert read_json(out / "run.json")["recording"].get("bad_estimate", 0) > 0
+    # The recording holds the team's own messages only (each process records what it puts): no garbage in it.
+    recording = read_json(out / "run.json")["recording"]
+    assert recording.get("bad_estimate", 0) == 0 and recording.get("bad_truth", 0) == 0, recording
+    assert not any(m.key.endswith("/nemesis") for m in read_recording(out / "recording.mcap"))
 
 
 @pytest.mark.e2e

@@ -150,17 +150,21 @@ def test_a_killed_orchestrator_leaves_a_recording_that_plot_rebuilds(
     proc.proc.send_signal(signal.SIGKILL)
     proc.wait(10)
     assert not still_running(children, timeout=15.0), "children outlived their killed parent"
-    assert not (out / "trace.npz").exists()
-    reader = read_recording(out / "recording.mcap")
+    assert not (out / "trace.npz").exists() and not (out / "recording.mcap").exists()  # it never merged
+    # every process's own record is there: the orchestrator's cut short by the SIGKILL (no summary section),
+    # the children's closed when they saw their parent gone
+    reader = read_recording(out / "records" / "orchestrator.mcap")
     assert sum(1 for _ in reader) > 0 and reader.truncated, "a SIGKILL leaves no MCAP summary section"
+    world = read_recording(out / "records" / "world.mcap")
+    assert sum(1 for _ in world) > 100 and not world.truncated
 
     r = run_cli(["plot", out], timeout=60)
     assert r.returncode == 0, r.stderr
     summary = json.loads((out / "summary.json").read_text())
     last = summary["partial"]["last_step"]
-    # a SIGKILL loses what the recorder had not flushed yet (bus.recording: up to its 0.2 s flush interval)
-    assert 1 <= last < 2400, summary
-    assert f"reached step {last} of 2400" in r.stdout and "cut short" in r.stdout, r.stdout
+    assert 100 <= last < 2400, summary  # the records lose nothing that was published
+    assert f"reached step {last} of 2400" in r.stdout, r.stdout
+    assert "orchestrator.mcap was cut short" in r.stdout, r.stdout
     assert Trace.load(out / "trace.npz").x.shape[0] == last + 1
     assert (out / "errors.png").is_file()
     # the figures say the run did not complete, and where they end (also when drawn again)
