@@ -63,6 +63,7 @@ __all__ = [
     "compose_doc",
     "docker_problem",
     "dump_yaml",
+    "stack_doc",
 ]
 
 #: The image every service runs.
@@ -357,20 +358,64 @@ def compose_doc(scenario: str, n_agents: int, out: str, *, clock: str = "real", 
     return {"services": services, "networks": {"formation": {}}}
 
 
+#: Node labels a swarm stack places by (``formation compose --swarm``): each role runs on a node labelled so.
+SWARM_LABELS = {"orchestrator": "formation.orchestrator", "world": "formation.world", "robot": "formation.robot"}
+#: The host port a stack's orchestrator publishes its Zenoh endpoint on (host mode), for the panel.
+SWARM_PANEL_PORT = 7447
+
+
+def stack_doc(scenario: str, n_agents: int, out: str, *, clock: str = "real", robot: str | None = None,
+              image: str = IMAGE, namespace: str = "formation", scenario_mount: str | None = None,
+              extra_run_args: Sequence[str] = (), panel_port: int = SWARM_PANEL_PORT) -> dict[str, Any]:
+    """The stack document of a run for ``docker stack deploy``: :func:`compose_doc`'s services on an overlay
+    network, each placed on a node with its role's label (:data:`SWARM_LABELS`), with no restart (the
+    orchestrator supervises) and DNS round robin (no virtual IP between peers).
+
+    Only the orchestrator mounts ``out`` (on its node, an absolute path); the world and the robots keep
+    their records and logs in their containers: the records come back over Zenoh at the end
+    (:mod:`bus.records`), the logs through ``docker service logs``. The orchestrator publishes its Zenoh
+    endpoint on its node's port ``panel_port`` (host mode), where a panel on that node connects. The
+    scheduler spreads the robots over the labelled nodes (each robot is a service of one task; docker
+    places a task on the eligible node running the fewest).
+    """
+    doc = compose_doc(scenario, n_agents, out, clock=clock, robot=robot, image=image, namespace=namespace,
+                      scenario_mount=scenario_mount, extra_run_args=extra_run_args)
+    services = doc["services"]
+    del services["panel"]  # the panel connects from a node: `formation panel --connect tcp/127.0.0.1:PORT`
+    for name, svc in services.items():
+        svc.pop("depends_on", None)
+        role = name if name in ("orchestrator", "world") else "robot"
+        svc["deploy"] = {"endpoint_mode": "dnsrr", "restart_policy": {"condition": "none"},
+                         "placement": {"constraints": [f"node.labels.{SWARM_LABELS[role]} == true"]}}
+        if name != "orchestrator":
+            svc.pop("volumes", None)
+            command = svc["command"]
+            k = command.index("--log-file")
+            del command[k:k + 2]  # their log is the container's output (docker service logs)
+    services["orchestrator"]["ports"] = [{"target": PORT, "published": panel_port, "protocol": "tcp",
+                                          "mode": "host"}]
+    return {"version": "3.8", "services": services,
+            "networks": {"formation": {"driver": "overlay", "attachable": True}}}
+
+
 def compose_file_text(scenario: str, n_agents: int, out: Path, *, clock: str = "real", robot: str | None = None,
                       image: str = IMAGE, namespace: str = "formation", output: Path | None = None,
                       secure: Path | None = None, foxglove: int | None = None,
-                      extra_run_args: Sequence[str] = ()) -> tuple[str, int]:
+                      extra_run_args: Sequence[str] = (), swarm: bool = False,
+                      panel_port: int = SWARM_PANEL_PORT) -> tuple[str, int]:
     """What ``formation compose`` writes, and how many containers it runs (the panel not counted).
 
     ``scenario`` is a built-in name or a file (mounted read-only into every
     container); ``out`` and the file are written relative to ``output``'s
     folder (the working directory when ``output`` is None), so the compose
-    file works from wherever it lies. The header names the command that wrote it.
+    file works from wherever it lies. The header names the command that wrote it. ``swarm``: the stack file
+    of :func:`stack_doc` instead, with absolute host paths (a stack's bind mounts are paths on the node).
     """
     base = output.resolve().parent if output is not None else Path.cwd()
 
     def rel(path: Path) -> str:
+        if swarm:
+            return str(path.resolve())
         text = os.path.relpath(path.resolve(), base)
         return text if text.startswith("..") or text.startswith("/") else "./" + text
 
@@ -378,16 +423,33 @@ def compose_file_text(scenario: str, n_agents: int, out: Path, *, clock: str = "
         inside, mount = scenario, None
     else:
         inside, mount = f"/scenario/{Path(scenario).name}", rel(Path(scenario))
-    doc = compose_doc(inside, n_agents, rel(out), clock=clock, robot=robot, image=image,
-                      namespace=namespace, scenario_mount=mount, secure=rel(secure) if secure else None,
-                      foxglove=foxglove, extra_run_args=extra_run_args)
+    if swarm:
+        doc = stack_doc(inside, n_agents, rel(out), clock=clock, robot=robot, image=image, namespace=namespace,
+                        scenario_mount=mount, extra_run_args=extra_run_args, panel_port=panel_port)
+    else:
+        doc = compose_doc(inside, n_agents, rel(out), clock=clock, robot=robot, image=image,
+                          namespace=namespace, scenario_mount=mount, secure=rel(secure) if secure else None,
+                          foxglove=foxglove, extra_run_args=extra_run_args)
     args = [scenario, "--out", str(out), "--clock", clock, *(["--robot", robot] if robot else []),
             *extra_run_args,
             *(["--namespace", namespace] if namespace != "formation" else []),
             *(["--secure", str(secure)] if secure else []),
             *(["--foxglove", str(foxglove)] if foxglove is not None else []),
             *(["--image", image] if image != IMAGE else []),
+            *(["--swarm"] if swarm else []),
+            *(["--panel-port", str(panel_port)] if swarm and panel_port != SWARM_PANEL_PORT else []),
             *(["-o", str(output)] if output is not None else [])]
+    if swarm:
+        labels = " ".join(f"--label-add {v}=true" for v in SWARM_LABELS.values())
+        text = (f"# Written by `formation compose {' '.join(args)}`; regenerate it rather than edit it.\n"
+                "# A stack for `docker stack deploy -c THIS_FILE STACK` on a swarm whose nodes carry the labels\n"
+                f"# (docker node update {labels} NODE); the image must be on every node that runs a service.\n"
+                f"# The orchestrator writes the results to {rel(out)} on its node; the records come back over\n"
+                "# Zenoh. Faults: formation panel --backend docker --project STACK --connect "
+                f"tcp/127.0.0.1:{panel_port} ...\n"
+                "# on the orchestrator's node. `docker stack rm STACK` when it is done.\n"
+                + dump_yaml(doc) + "\n")
+        return text, len(doc["services"])
     text = (f"# Written by `formation compose {' '.join(args)}`; regenerate it rather than edit it.\n"
             "# Build the image first: `formation image`. Then: docker-compose up (or docker compose up);\n"
             "# every container leaves once the orchestrator has written the results to the volume.\n"
@@ -507,6 +569,10 @@ class DockerBackend:
         if self._containers is None:
             ids = _run([docker(), "ps", "-a", "-q", "--filter", f"label=com.docker.compose.project={self.project}"],
                        timeout=60).stdout.decode().split()
+            stack = not ids  # a swarm stack of that name (`docker stack deploy`): its tasks' containers
+            if stack:
+                ids = _run([docker(), "ps", "-a", "-q", "--filter",
+                            f"label=com.docker.stack.namespace={self.project}"], timeout=60).stdout.decode().split()
             found: dict[str, Container] = {}
             if ids:
                 proc = _run([docker(), "inspect", *ids], timeout=60, what="docker inspect")
@@ -515,7 +581,10 @@ class DockerBackend:
                 except ValueError as exc:
                     raise ContainerError(f"docker inspect: not JSON ({exc})") from exc
                 for d in docs:
-                    service = (d.get("Config", {}).get("Labels") or {}).get("com.docker.compose.service")
+                    labels = d.get("Config", {}).get("Labels") or {}
+                    service = labels.get("com.docker.compose.service")
+                    if stack:  # <stack>_<service>, on this node (a panel acts on the containers of its own node)
+                        service = labels.get("com.docker.swarm.service.name", "").removeprefix(f"{self.project}_")
                     if not service or service in found and found[service].state == "running":
                         continue  # one container per service; a running one wins over an old one-off
                     state = d.get("State", {})
