@@ -84,7 +84,6 @@ __all__ = [
     "token_key",
     "token_pattern",
     "truth_key",
-    "truth_selector",
     "validate_namespace",
     "world_pattern",
     "world_status_key",
@@ -235,11 +234,6 @@ def proximity_selector(ns: str, i: int, step: int) -> str:
 def truth_key(ns: str) -> str:
     """The world's true state each step (for the recording): ``<ns>/world/truth``."""
     return f"{_ns(ns)}/world/truth"
-
-
-def truth_selector(ns: str, step: int) -> str:
-    """Query for the world's true state of `step` (lockstep; its queryable): ``<ns>/world/truth?step=<k>``."""
-    return f"{truth_key(ns)}?step={operator.index(step)}"
 
 
 def world_pattern(ns: str) -> str:

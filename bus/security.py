@@ -28,10 +28,10 @@ orchestrator    put ``schedule``, ``control``, ``faults``; serve ``run/*``,
                 ``scenario``, ``panel``, ``status``; subscribe to everything
                 (it takes the ticks, the truth, FDI events and, for a
                 live view, the estimates); query every status, the
-                estimates, the world's truth and every process's
-                ``record/<role>`` (the records, at the end)
+                estimates and every process's ``record/<role>`` (the
+                records, at the end)
 world           put ``world/**``; serve ``world/pose/*``, ``world/proximity/*``,
-                ``world/truth``, ``world/status``, ``record/world``; subscribe to and query every ``cmd``
+                ``world/status``, ``record/world``; subscribe to and query every ``cmd``
 agent-i         put ``agent/i/estimate`` (taken only by the robots that ever
                 receive from i), ``agent/i/cmd`` (the world) and
                 ``agent/i/fdi`` (the orchestrator and observers); serve
@@ -256,7 +256,7 @@ def acl(identity: str, namespace: str, receivers: Mapping[int, frozenset[int]]) 
               (("put",), [keys.schedule_key(ns), keys.control_key(ns)]),
               (serve, [keys.run_key(ns), keys.scenario_key(ns)]),
               (("declare_subscriber",), [everything]),
-              (("query",), [keys.world_status_key(ns), keys.truth_key(ns), keys.record_key(ns, keys.WORLD_ROLE)]))
+              (("query",), [keys.world_status_key(ns), keys.record_key(ns, keys.WORLD_ROLE)]))
         allow(OBSERVER, watch, (("declare_subscriber",), [everything]), (("query",), [keys.world_status_key(ns)]))
         allow(PANEL, watch)
     elif identity == ORCHESTRATOR:

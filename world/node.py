@@ -72,10 +72,6 @@ class WorldOptions(NodeOptions):
 
 #: Steps of poses and proximity readings the world keeps for its queryables.
 HISTORY_STEPS = 8
-#: Steps of true states the world keeps for its truth queryable: what a recorder cut off by a
-#: partition asks for again when it is back (in lockstep the team may run up to the orchestrator's
-#: permit window, 50 steps, past the newest tick the orchestrator saw).
-TRUTH_HISTORY_STEPS = 64
 #: Real time: commands of one robot Zenoh keeps between two periods (the newest; one comes a period).
 CMD_QUEUE = 16
 #: Lockstep: ask a robot's queryable for a command still missing after this long [s].
@@ -117,9 +113,6 @@ class WorldNode(Node):
         # step -> encoded message, per robot, for the queryables
         self.sent_pose: dict[int, dict[int, bytes]] = {i: {} for i in range(1, self.n + 1)}
         self.sent_prox: dict[int, dict[int, bytes]] = {i: {} for i in range(1, self.n + 1)}
-        self.sent_truth: dict[int, bytes] = {}  # lockstep: for the recorder's queries after a partition
-        if opts.clock == "sim":
-            self.queryable(keys.truth_key(ns), self._replay_handler(keys.truth_key(ns), self.sent_truth))
         for i in range(1, self.n + 1):
             self.queryable(keys.pose_key(ns, i), self._replay_handler(keys.pose_key(ns, i), self.sent_pose[i]))
             if self.proximity_on:
@@ -186,12 +179,8 @@ class WorldNode(Node):
             if self.proximity_on:
                 self.sent_prox[i][k] = out[self.n + i - 1][1]
                 self.sent_prox[i].pop(k - HISTORY_STEPS, None)
-        truth = wire.encode_truth(k, t, x, theta)
-        self.pub_truth.put(truth)
+        self.pub_truth.put(wire.encode_truth(k, t, x, theta))
         self.pub_tick.put(wire.encode_tick(k, t))
-        if self.options.clock == "sim":
-            self.sent_truth[k] = truth
-            self.sent_truth.pop(k - TRUTH_HISTORY_STEPS, None)
 
     # ------------------------------------------------------------------ loops
     def loop(self) -> None:
