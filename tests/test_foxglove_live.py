@@ -43,7 +43,7 @@ def paper() -> Scenario:
 
 
 class Cache:
-    """A fake ``ZenohRecorder.latest``: the newest payload per key, written by the test."""
+    """A fake ``LatestFeed.latest``: the newest payload per key, written by the test."""
 
     def __init__(self) -> None:
         self.data: dict[str, bytes] = {}
@@ -249,7 +249,8 @@ def test_new_subscribers_get_the_path_estimates_and_fault_history(paper: Scenari
     cache = Cache()
     x, est = team_step(sc, 3, np.random.default_rng(1), range(1, sc.n_agents + 1))
     put_step(cache, sc, 3, x, est)
-    view = LiveView(sc, NS, cache.latest, port=0, rate_hz=50.0)
+    wants: list[bool] = []  # what the orchestrator is asked: subscribe to the estimates, or drop them
+    view = LiveView(sc, NS, cache.latest, port=0, rate_hz=50.0, want_estimates=wants.append)
     view.add_fault({"t": 0.1, "step": 2, "event": "apply", "kind": "drop", "targets": [1, 2], "params": {},
                     "source": "scenario", "id": 1, "table": "faults"})
     view.start()
@@ -282,6 +283,8 @@ def test_new_subscribers_get_the_path_estimates_and_fault_history(paper: Scenari
                 # Unsubscribing calls the listener too (the SDK logs an error when it cannot).
                 await ws.send(json.dumps({"op": "unsubscribe", "subscriptionIds": [1, 2, 3]}))
                 wait_until(lambda: not any(ch.has_sinks() for _, ch in view._channels), "the unsubscriptions")
+                # the estimates were wanted while an estimate channel was shown, and only then
+                wait_until(lambda: wants == [True, False], "the estimates dropped again")
 
         with caplog.at_level(logging.ERROR):
             asyncio.run(session())

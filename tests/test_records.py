@@ -12,6 +12,7 @@ import subprocess
 import sys
 import textwrap
 import threading
+import time
 import uuid
 from collections import defaultdict
 from pathlib import Path
@@ -165,3 +166,35 @@ def test_the_merged_recording_of_a_lockstep_run_holds_what_a_central_recorder_he
         assert len(merged[key]) == len(want[key]), (key, len(merged[key]), len(want[key]))
         assert merged[key] == want[key], key  # byte-identical, in the order they were put
     assert sum(map(len, want.values())) > 10_000
+
+
+@pytest.mark.timeout(30)
+def test_the_thin_feed_takes_only_the_keys_wanted_and_keeps_the_newest() -> None:
+    from bus.feed import LatestFeed
+
+    ns = f"r{uuid.uuid4().hex[:8]}"
+    endpoint = local_endpoint(free_tcp_port())
+    with open_session(NetOptions(namespace=ns, listen=(endpoint,))) as pub_side, \
+            open_session(NetOptions(namespace=ns, connect=(endpoint,))) as orch:
+        feed = LatestFeed(orch)
+        a, b = f"{ns}/a", f"{ns}/b"
+        feed.want([a], True)
+        pubs = {k: pub_side.declare_publisher(k) for k in (a, b)}
+        for k in range(1, 6):
+            pubs[a].put(bytes([k]))
+            pubs[b].put(bytes([k]))
+        wait_for = time.monotonic() + 10
+        while feed.latest(a) != b"\x05" and time.monotonic() < wait_for:
+            time.sleep(0.01)
+        assert feed.latest(a) == b"\x05" and feed.latest(b) is None  # b was never wanted
+        first = feed.latest(a)
+        assert feed.latest(a) is first  # nothing new: the same object (the live view compares identity)
+        feed.want([a], False)
+        pubs[a].put(b"\x09")
+        time.sleep(0.2)
+        assert feed.latest(a) == b"\x05" and not feed.subscribed(a)  # dropped: keeps its newest
+        feed.note(b, b"\x07")
+        assert feed.latest(b) == b"\x07"
+        feed.close()
+        for p in pubs.values():
+            p.undeclare()
