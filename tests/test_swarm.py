@@ -64,11 +64,12 @@ def test_a_lockstep_stack_on_a_swarm_equals_the_simulator_through_a_cut_and_fetc
         swarm_node: str, tmp_path: Path) -> None:
     """The paper in lockstep, point robots, one service per process on the swarm's overlay network; robot 3's
     container cut from everyone by the docker panel for 8 s mid-run, then healed: the team holds and resumes,
-    and the trace equals `formation sim DIR/replay.toml` to 1e-9. Every process's record came back over Zenoh."""
+    and the trace equals `formation sim DIR/replay.toml` to 1e-9. Every process's record came back over Zenoh.
+    (200 s of the paper, 4000 steps: lockstep runs ~200 steps/s here, and a panel takes ~2 s to start.)"""
     stack = f"{PROJECT_PREFIX}{uuid.uuid4().hex[:8]}"
     doc = load_scenario("paper").to_doc()
-    doc["duration"] = 40.0
-    scenario = tmp_path / "paper_40s.toml"
+    doc["duration"] = 200.0
+    scenario = tmp_path / "paper_200s.toml"
     scenario.write_text(dumps(doc))
     out, stack_file, port = tmp_path / "out", tmp_path / "stack.yml", free_port()
     r = formation("compose", scenario, "--swarm", "--out", out, "--clock", "sim", "--robot", "point",
@@ -90,13 +91,14 @@ def test_a_lockstep_stack_on_a_swarm_equals_the_simulator_through_a_cut_and_fetc
     deployed = _docker("stack", "deploy", "-c", str(stack_file), stack, timeout=300)
     try:
         assert deployed.returncode == 0, deployed.stderr
-        wait_until(lambda: (step() or -1) >= 100, 240.0, interval=1.0, what="the stack's run at step 100")
+        wait_until(lambda: panel(*connect, "wait-step", 200).returncode == 0, 240.0, interval=1.0,
+                   what="the stack's run at step 200")
         r = panel("--backend", "docker", "--project", stack, *connect, "isolate", "3")
         assert r.returncode == 0 and "in place at step" in r.stdout, (r.stdout, r.stderr)
         cut = time.time()
         wait_until(lambda: time.time() > cut + 8.0, 30.0, interval=0.5, what="8 s of the cut")
         held = step()
-        assert held is not None and held < 800, held
+        assert held is not None and held < 4000, held
         r = panel("--backend", "docker", "--project", stack, *connect, "heal")
         assert r.returncode == 0, r.stderr
 
