@@ -185,7 +185,9 @@ class ProcCpu(_Sampler):
                 kind = next((a for a in ("agent", "agents", "world", "run") if a in argv), "?")  # -m agents, -m world
             role = {"agent": f"robot {ident}", "agents": f"robot {ident}", "robot": f"robot {ident}",
                     "run": "orchestrator"}.get(kind, kind)
-        self._roles[pid] = role
+            self._roles[pid] = role
+        # not one of ours (yet): not cached, a process read between its fork and its exec still shows its
+        # parent's command line
         return role
 
     def _read(self) -> dict[str, int]:

@@ -310,6 +310,8 @@ class Orchestrator:
 
     def check_children(self) -> None:
         """A child that ended: expected (killed by a crash), supervised (restarted), or the run fails."""
+        if not _a_child_ended():
+            return  # one syscall instead of a poll of each of N + 1 children (4 ms at N = 100, 20 times a second)
         for name, c in list(self.children.items()):
             rc = c.proc.poll()
             if rc is None or self.stopping:
@@ -1180,6 +1182,17 @@ class Orchestrator:
             return {}
         msg.pop("v"), msg.pop("kind")
         return {str(msg["id"]): msg}
+
+
+def _a_child_ended() -> bool:
+    """Whether any child process of ours has ended and not been reaped (``waitid`` with ``WNOWAIT``: the
+    child stays for its ``Popen.poll``)."""
+    try:
+        return os.waitid(os.P_ALL, 0, os.WEXITED | os.WNOHANG | os.WNOWAIT) is not None
+    except ChildProcessError:
+        return False  # no child at all
+    except OSError:
+        return True  # cannot tell: poll them all
 
 
 def _reply_data(reply: zenoh.Reply) -> dict[str, Any] | None:
