@@ -365,7 +365,10 @@ class Node:
             return
         given = self.options.record_dir
         directory = Path(given) if given is not None else default_record_dir(self.ns, float(self.start["t"]))
-        self.record = open_record(directory, self.role)
+        try:
+            self.record = open_record(directory, self.role)
+        except OSError as exc:
+            raise NodeError(f"cannot write its record in {directory}: {exc.strerror or exc}") from exc
         self._record_server = RecordServer(directory, self.role, self.ns)
         self.queryable(self._record_server.key, self._record_server.on_query)
 

@@ -139,7 +139,7 @@ class RecordedPublisher:
         else:
             self._pub.put(payload, attachment=attachment)
         rec = self._record()
-        if rec is not None:
+        if rec is not None and not rec.closed:  # closed: the process is ending (nothing it puts then counts)
             rec.record(self.key, payload)
 
     def undeclare(self) -> None:
