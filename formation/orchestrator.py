@@ -735,7 +735,7 @@ class Orchestrator:
         while (query := self.status_q.try_recv()) is not None:
             self._status_waiting.append(query)
         if self._status_waiting and (time.monotonic() - self._status_at <= STATUS_FRESH_S
-                                     or self._poll_robot_status()):
+                                     or self._poll_robot_status(estimates=True)):
             self._answer_status()
 
     def _answer_status(self) -> None:
@@ -751,16 +751,20 @@ class Orchestrator:
             query.drop()
         self._status_waiting.clear()
 
-    def _poll_robot_status(self) -> bool:
-        """One round of the robots' status, without waiting: start it, or take what has come; True once done."""
+    def _poll_robot_status(self, estimates: bool = False) -> bool:
+        """One round of the robots' status, without waiting: start it, or take what has come; True once done.
+
+        ``estimates``: the round also asks for every robot's newest estimate (a panel's live errors); the
+        overload watch does not, so an unwatched run sends no estimates to the orchestrator at all."""
         if self._status_round is None:
             depth = max(64, 2 * self.sc.n_agents)
             handler = self.session.get(keys.status_pattern(self.ns), target=zenoh.QueryTarget.ALL,
                                        timeout=STATUS_QUERY_S, handler=zenoh.handlers.FifoChannel(depth))
             self._status_round = (handler, time.monotonic(), {})
-            # The robots' newest estimates for the panel's errors, once a round (not streamed: N^2 bytes a step)
-            self._estimate_round = self.session.get(keys.estimate_pattern(self.ns), target=zenoh.QueryTarget.ALL,
-                                                    timeout=STATUS_QUERY_S, handler=zenoh.handlers.FifoChannel(depth))
+            if estimates:  # the robots' newest estimates for a panel's errors (not streamed: N^2 bytes a step)
+                self._estimate_round = self.session.get(keys.estimate_pattern(self.ns),
+                                                        target=zenoh.QueryTarget.ALL, timeout=STATUS_QUERY_S,
+                                                        handler=zenoh.handlers.FifoChannel(depth))
         self._take_estimates()
         handler, started, got = self._status_round
         try:

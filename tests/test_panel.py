@@ -107,6 +107,13 @@ def test_a_lockstep_run_driven_by_panel_commands_is_reproduced_by_its_replay(
 
         cli("drop", 1, 2)
         client.wait_step(600, 120.0)
+        # the status's live errors: the truth from the orchestrator's thin stream, each robot's newest estimate
+        # asked for with the status round (nobody streams the estimates to the orchestrator)
+        def errors() -> dict[str, object] | None:
+            robots = client.status()["robots"]
+            got = {rid: r["error"] for rid, r in robots.items()}
+            return got if all(isinstance(v, float) and v >= 0 for v in got.values()) else None
+        assert len(wait_until(errors, 30.0, interval=0.2, what="every robot's live error")) >= 4
         request("restore", a=1, b=2)
         cli("partition", "1,2", "3,4")
         client.wait_step(1200, 120.0)
