@@ -83,10 +83,14 @@ QUERY_AFTER_S = 0.25
 # besides the delays of the schedule (steps): a live delay may start at any step
 # (formation.faultdesk.MAX_LIVE_DELAY_STEPS) and needs the estimates of k - m.
 HISTORY_STEPS = 24
-# Own estimates and commands kept for the queryables (steps): also what a recorder cut off by a
-# partition asks for again when it is back, and in lockstep the team may run up to the orchestrator's
-# permit window (50 steps) ahead of the newest tick it saw.
+# Own estimates and commands kept for the queryables (steps): what a neighbour or the world asks for
+# again after a partition; in lockstep the team may run up to the orchestrator's permit window (50 steps)
+# ahead of the newest tick it saw.
 OWN_HISTORY_STEPS = 64
+#: Real time: how long a restarted robot asks its warm source for its newest estimate before it starts cold
+#: [s]. One query of 0.5 s was too short on a loaded 2-core machine with containers (a container test saw a
+#: cold restart although the source was up and answering).
+WARM_QUERY_S = 3.0
 LATENCY_WINDOW = 4096
 
 _SEND_TIME = struct.Struct("<q")
@@ -709,8 +713,9 @@ class Agent(Node):
         return fresh
 
     def _warm_from(self, j: int, step: int | None) -> np.ndarray | None:
-        """Robot j's estimate of ``step`` (lockstep: wait for it) or its newest (real time)."""
-        deadline = time.monotonic() + self.options.startup_timeout
+        """Robot j's estimate of ``step`` (lockstep: wait for it) or its newest (real time: asked for during
+        :data:`WARM_QUERY_S` at most)."""
+        deadline = time.monotonic() + (self.options.startup_timeout if step is not None else WARM_QUERY_S)
         selector = keys.estimate_selector(self.ns, j, step) if step is not None else keys.estimate_key(self.ns, j)
         self._warm_knowledge: tuple[tuple[int, int], ...] = ()
         while True:
@@ -731,8 +736,12 @@ class Agent(Node):
                     if est.fdi is not None:
                         self._warm_knowledge = tuple((target - 1, effect) for target, effect in est.fdi.excl)
                     return est.array.copy()
-            if step is None or time.monotonic() > deadline:
-                return None  # real time: no answer now; cold it is
+            if time.monotonic() > deadline:
+                return None  # no answer: cold it is
+            if step is None:
+                if not self.robot_alive(j):
+                    return None  # the source went meanwhile
+                continue  # real time: ask again (each get waits up to 0.5 s)
             self.wait_mail(0.05, {f"est/{j}": 1})
 
     def _pose_of(self, k: int) -> np.ndarray:
