@@ -180,12 +180,12 @@ def test_the_thin_feed_takes_only_the_keys_wanted_and_keeps_the_newest() -> None
         a, b = f"{ns}/a", f"{ns}/b"
         feed.want([a], True)
         pubs = {k: pub_side.declare_publisher(k) for k in (a, b)}
-        for k in range(1, 6):
-            pubs[a].put(bytes([k]))
-            pubs[b].put(bytes([k]))
         wait_for = time.monotonic() + 10
-        while feed.latest(a) != b"\x05" and time.monotonic() < wait_for:
-            time.sleep(0.01)
+        while feed.latest(a) != b"\x05" and time.monotonic() < wait_for:  # until the subscription is known there
+            for k in range(1, 6):
+                pubs[a].put(bytes([k]))
+                pubs[b].put(bytes([k]))
+            time.sleep(0.02)
         assert feed.latest(a) == b"\x05" and feed.latest(b) is None  # b was never wanted
         first = feed.latest(a)
         assert feed.latest(a) is first  # nothing new: the same object (the live view compares identity)
