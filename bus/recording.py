@@ -549,7 +549,6 @@ class ZenohRecorder:
         self._recorded = 0
         self._deletes_skipped = 0
         self._counts: dict[str, int] = {}
-        self._latest: dict[str, bytes] = {}
         self._error: BaseException | None = None
         self._stopped = False
         self._poll_s = float(poll_interval_s)
@@ -576,23 +575,6 @@ class ZenohRecorder:
     def deletes_skipped(self) -> int:
         """Number of DELETE samples seen and not recorded."""
         return self._deletes_skipped
-
-    def latest(self, key: str) -> bytes | None:
-        """The newest payload recorded on ``key`` (a live view for free: no second subscriber)."""
-        return self._latest.get(key)
-
-    def record_fetched(self, key: str, payload: bytes) -> None:
-        """Record a message the subscription missed and a query fetched afterwards (a partition's loss).
-
-        It goes into the file now, after newer messages of its key; the
-        replay places it by its step (:class:`formation.replay.SenderSteps`).
-        ``latest`` keeps the newest message of the key.
-        """
-        self.recorder.record(key, payload)
-        with self._cond:
-            self._recorded += 1
-            self._counts[key] = self._counts.get(key, 0) + 1
-            self._cond.notify_all()
 
     def counts(self) -> dict[str, int]:
         """Return a snapshot of the number of samples recorded per key."""
@@ -653,7 +635,6 @@ class ZenohRecorder:
                 )
                 payload = sample.payload.to_bytes()
                 self.recorder.record(key, payload, log_time_ns, publish_time_ns)
-                self._latest[key] = payload
                 with self._cond:
                     self._recorded += 1
                     self._counts[key] = self._counts.get(key, 0) + 1
