@@ -369,7 +369,14 @@ def stack_doc(scenario: str, n_agents: int, out: str, *, clock: str = "real", ro
               extra_run_args: Sequence[str] = (), panel_port: int = SWARM_PANEL_PORT) -> dict[str, Any]:
     """The stack document of a run for ``docker stack deploy``: :func:`compose_doc`'s services on an overlay
     network, each placed on a node with its role's label (:data:`SWARM_LABELS`), with no restart (the
-    orchestrator supervises) and DNS round robin (no virtual IP between peers).
+    orchestrator supervises), DNS round robin (no virtual IP between peers) and gossip off.
+
+    Gossip off: every pair of processes already has one configured link (each service connects to every
+    service listed before it), and that link is the one Zenoh dials again after the lease closed it. With
+    gossip on, the pairs also dial each other through the locators gossip hands out, and on the swarm's
+    overlay network a robot cut off for longer than the lease then came back with its TCP link to the world
+    established but nothing crossing it (no liveliness token, no command, no pose: the team held at the cut's
+    step until the orphan timeout), in 2 of 3 tries of an 8 s cut; with gossip off, in none of 9.
 
     Only the orchestrator mounts ``out`` (on its node, an absolute path); the world and the robots keep
     their records and logs in their containers: the records come back over Zenoh at the end
@@ -387,9 +394,10 @@ def stack_doc(scenario: str, n_agents: int, out: str, *, clock: str = "real", ro
         role = name if name in ("orchestrator", "world") else "robot"
         svc["deploy"] = {"endpoint_mode": "dnsrr", "restart_policy": {"condition": "none"},
                          "placement": {"constraints": [f"node.labels.{SWARM_LABELS[role]} == true"]}}
+        command = svc["command"]
+        command.insert(command.index("--listen"), "--no-gossip")
         if name != "orchestrator":
             svc.pop("volumes", None)
-            command = svc["command"]
             k = command.index("--log-file")
             del command[k:k + 2]  # their log is the container's output (docker service logs)
     services["orchestrator"]["ports"] = [{"target": PORT, "published": panel_port, "protocol": "tcp",

@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import subprocess
+import time
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
@@ -23,13 +24,15 @@ from test_docker import PROJECT_PREFIX, TEST_IMAGE, docker_ready, formation  # n
 
 from experiment.scenario import dumps
 from experiment.scenario import load as load_scenario
-from formation.containers import SWARM_LABELS, DockerBackend, docker
+from formation.containers import SWARM_LABELS, docker
 from formation.sim import Trace
 from formation.sim import run as simulate
 
 pytestmark = pytest.mark.docker
 
 REQUIRED = os.environ.get("FORMATION_REQUIRE_DOCKER") == "1"
+#: How long robot 3 is cut off [s]: four leases (its links close after one and are dialled again at the heal).
+CUT_S = 8.0
 
 
 def _docker(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess[str]:
@@ -62,11 +65,11 @@ def free_port() -> int:
 def test_a_lockstep_stack_on_a_swarm_equals_the_simulator_through_a_cut_and_fetches_every_record(
         swarm_node: str, tmp_path: Path) -> None:
     """The paper in lockstep, point robots, one service per process on the swarm's overlay network; robot 3's
-    container cut from everyone by the docker panel mid-run, then healed: the run goes on and the trace equals
-    `formation sim DIR/replay.toml` to 1e-9. Every process's record came back over Zenoh.
-    (200 s of the paper, 4000 steps: lockstep runs ~200 steps/s here, and a panel takes ~2 s to start.) The cut
-    is shorter than the lease (2 s): once in CI a cut of 8 s, which closes the links, did not heal on the swarm
-    (the team held at the cut's step until the orphan timeout); README, "A Docker swarm"."""
+    container cut from everyone by the docker panel mid-run for 8 s, four leases (the orchestrator loses robot
+    3's token: its links are closed), then healed: the team holds, its links are dialled again,
+    the run goes on and the trace equals `formation sim DIR/replay.toml` to 1e-9. Every process's record came
+    back over Zenoh. (200 s of the paper, 4000 steps: lockstep runs ~200 steps/s here.) With gossip on, such a
+    cut left robot 3 and the world apart for good in 2 of 3 tries: the stack turns gossip off."""
     stack = f"{PROJECT_PREFIX}{uuid.uuid4().hex[:8]}"
     doc = load_scenario("paper").to_doc()
     doc["duration"] = 200.0
@@ -80,6 +83,7 @@ def test_a_lockstep_stack_on_a_swarm_equals_the_simulator_through_a_cut_and_fetc
     text = stack_file.read_text()
     assert '"node.labels.formation.robot == true"' in text and 'condition: "none"' in text
     assert 'driver: "overlay"' in text and 'mode: "host"' in text
+    assert text.count('"--no-gossip"') == 7  # every service: one configured link per pair, no gossip
     connect = ["--connect", f"tcp/127.0.0.1:{port}", "--namespace", stack]
 
     def panel(*args: object) -> subprocess.CompletedProcess[str]:
@@ -92,8 +96,18 @@ def test_a_lockstep_stack_on_a_swarm_equals_the_simulator_through_a_cut_and_fetc
                    what="the stack's run at step 200")
         r = panel("--backend", "docker", "--project", stack, *connect, "isolate", "3")
         assert r.returncode == 0 and "in place at step" in r.stdout, (r.stdout, r.stderr)
-        # healed from here at once (a panel process takes ~2 s to start: the cut would outlast the lease)
-        DockerBackend(stack).heal(["orchestrator", "world", 1, 2, 3, 4, 5])
+        cut = time.monotonic()
+
+        def robot_3_lost() -> bool:  # the lease closed its links to the orchestrator
+            got = panel(*connect, "status", "--json")
+            return got.returncode == 0 and json.loads(got.stdout)["robots"]["3"]["alive"] is False
+        wait_until(robot_3_lost, 60.0, interval=0.5, what="the orchestrator to lose robot 3 behind the cut")
+        # the cut lasts CUT_S in all (the fault's length, as in the one that once did not heal)
+        wait_until(lambda: time.monotonic() > cut + CUT_S, CUT_S + 5.0, interval=0.2, what=f"{CUT_S:g} s of the cut")
+        held = panel(*connect, "status", "--json")
+        assert held.returncode == 0 and json.loads(held.stdout)["step"] < 4000, held.stdout
+        r = panel("--backend", "docker", "--project", stack, *connect, "heal")
+        assert r.returncode == 0, (r.stdout, r.stderr)
 
         def finished() -> bool:
             run = out / "run.json"
@@ -108,8 +122,10 @@ def test_a_lockstep_stack_on_a_swarm_equals_the_simulator_through_a_cut_and_fetc
             *(f"agent-{i}.mcap" for i in range(1, 6)), "orchestrator.mcap", "world.mcap"]
         faults = [json.loads(line) for line in (out / "faults.jsonl").read_text().splitlines()]
         network = [f for f in faults if f.get("level") == "network"]
-        assert [(f["event"], f["kind"], f["targets"]) for f in network] == [("apply", "isolate", [3])], faults
-        assert network[0]["step"] >= 200, network  # in place mid-run, on the run's record
+        assert [(f["event"], f["kind"]) for f in network] == [("apply", "isolate"), ("end", "heal")], faults
+        assert network[0]["targets"] == [3] and network[0]["step"] >= 200, network  # mid-run, on the record
+        world_log = _docker("service", "logs", f"{stack}_world")
+        assert "no sign of robot 3" in world_log.stdout + world_log.stderr  # the links closed: a real redial
     finally:
         _docker("stack", "rm", stack, timeout=120)
         # the stack's network goes once its tasks are gone
