@@ -55,7 +55,7 @@ from agents.avoidance import AVOIDANCE_GAIN, AVOIDANCE_THRESHOLD_M, repulsive_ve
 from agents.controller import Desired
 from agents.fdi import ArmClock, Detector, FdiEvent, all_up, residual
 from agents.observer import agent_step, excluding_step, observer_controller_step, sum_neighbours
-from bus import keys, security, wire
+from bus import keys, phases, security, wire
 from bus.mailbox import Message, StepBuffer
 from bus.net import NetOptions, install_sigterm_handler, zenoh_options
 from bus.node import (
@@ -92,6 +92,10 @@ OWN_HISTORY_STEPS = 64
 #: cold restart although the source was up and answering).
 WARM_QUERY_S = 3.0
 LATENCY_WINDOW = 4096
+#: Real time, FORMATION_PHASES=1: the phases of a period, in order (bus.phases): the sleep's system call and
+#: the mail (draining the rings, decoding and checking each message), picking the inputs, the step of (11)
+#: and (17), the command's encoding and put, the estimate's, and the overload window.
+REALTIME_PHASES = ("wake+mail", "inputs", "step", "cmd", "estimate", "rest")
 
 _SEND_TIME = struct.Struct("<q")
 
@@ -211,6 +215,7 @@ class Agent(Node):
         self._arrival: dict[int, dict[int, int]] = {}  # neighbour -> step -> arrival [ns], for jittery links
         self._jitter_links = any(f.kind == "jitter" for f in scenario.schedule.faults)
         self.fdi_held = 0  # real time: steps at which judging was held for it
+        self.phases: phases.Phases | None = None  # real time with FORMATION_PHASES=1: CPU per phase (bus.phases)
         self._warm_knowledge: tuple[tuple[int, int], ...] = ()
 
         self.pub_est = self.publisher(keys.estimate_key(ns, self.i))
@@ -767,9 +772,12 @@ class Agent(Node):
         last_pose: np.ndarray | None = None
         late_end = False  # the step before ended past half its period
         joining = k0 > 0  # a joiner's first slots went by while it joined: counted, not the machine's overload
+        ph = self.phases = phases.from_env(REALTIME_PHASES)  # None unless FORMATION_PHASES=1 (bus.phases)
         while k < K:
             slot = t0 + (k + self.phase) * dt
             self.sleep_until(slot)
+            if ph is not None:
+                ph.mark("wake+mail")
             now = time.time()
             late_slots = int((now - slot) // dt)
             if late_slots > 0:  # we fell behind: skip to the current slot
@@ -821,6 +829,8 @@ class Agent(Node):
                 got[j], sources[j] = box[s], s
             if self.pose:
                 last_pose = self.pose.latest()
+            if ph is not None:
+                ph.mark("inputs")
             if last_pose is None:
                 self.counters.missing += 1
                 self.note_periods(skipped, 1)
@@ -830,14 +840,23 @@ class Agent(Node):
                 self._note_trouble(k, late_slots > 0 or self.counters.stale + self.counters.missing > left_out
                                    or not self.pose or self.pose.latest_step() < k - 1 or late_end)
             xhat, u = self.advance(k, xhat, got, sources, last_pose, dt * (1 + max(late_slots, 0)))
+            if ph is not None:
+                ph.mark("step")
             seen = self.proximity.latest_step() if self.proximity else -1
             self.pub_cmd.put(wire.encode_cmd(i, k, sc.time(k), self.command(u, seen)))
+            if ph is not None:
+                ph.mark("cmd")
             k += 1
             self.publish_estimate(k, xhat)
+            if ph is not None:
+                ph.mark("estimate")
             late_end = time.time() > slot + 0.5 * dt
             if late_end:
                 self.counters.deadline_missed += 1
             self.note_periods(skipped + late_end, 0 if late_end else 1)
+            if ph is not None:
+                ph.mark("rest")
+                ph.period()
 
     def _jittered_step(self, j: int, newest: int, max_ms: float, now: float) -> int | None:
         """Real time, a jittery link: the newest estimate of j that arrived at least its jitter ago
@@ -868,7 +887,8 @@ class Agent(Node):
 
     def report(self) -> str:
         held = f", fdi judging held {self.fdi_held} times" if self.det is not None and self.fdi_held else ""
-        return f"step {self.step}, counters {self.counters.__dict__}, rejected {dict(self.rejected)}{held}"
+        phased = f"; {self.phases.line()}" if self.phases is not None else ""
+        return f"step {self.step}, counters {self.counters.__dict__}, rejected {dict(self.rejected)}{held}{phased}"
 
 
 def main(spec: str | None, robot: str | None, opts: AgentOptions, net: NetOptions) -> int:
