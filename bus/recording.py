@@ -83,6 +83,10 @@ _MESSAGE_OPCODE = 0x05
 _MESSAGE_FIELDS = 2 + 4 + 8 + 8
 
 
+#: The 8 bytes every MCAP file starts (and a complete one ends) with.
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
 class RecorderClosedError(RuntimeError):
     """Raised by :meth:`Recorder.record` after the recorder was closed."""
 

@@ -11,12 +11,14 @@ recording into ``trace.npz``, ``summary.json`` and the figures.
 
 from __future__ import annotations
 
+import filecmp
 import json
 import shutil
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
+from bus.recording import MCAP_MAGIC
 from experiment.scenario import Scenario, loads
 from formation.metrics import on_grid
 from formation.replay import trace_from_recording
@@ -246,10 +248,22 @@ def merge_dir_records(out: Path, extra: Iterable[Path] = ()) -> list[str]:
     from bus.records import RECORDS_DIR, merge_records, record_files
 
     records = out / RECORDS_DIR
+    extra = [p for p in extra if p.resolve().parent != records.resolve()]
+    for path in extra:  # all checked before any is copied: a bad one changes nothing
+        try:
+            with open(path, "rb") as f:
+                head = f.read(len(MCAP_MAGIC))
+        except OSError as exc:
+            raise OutDirError(f"{path}: cannot read it ({exc.strerror or exc})") from exc
+        if head != MCAP_MAGIC:
+            raise OutDirError(f"{path}: not an MCAP file (it does not start with the MCAP magic); nothing merged")
+        there = records / path.name
+        if there.exists() and not filecmp.cmp(path, there, shallow=False):
+            raise OutDirError(f"{there} exists and differs from {path}: move one of them aside (a record is "
+                              "never overwritten); nothing merged")
     for path in extra:
         records.mkdir(exist_ok=True)
-        if path.resolve().parent != records.resolve():
-            shutil.copyfile(path, records / path.name)
+        shutil.copyfile(path, records / path.name)
     sources = record_files(records)
     if not sources:
         return []

@@ -33,7 +33,7 @@ from bus.records import (
     record_files,
     record_stem,
 )
-from formation.results import merge_dir_records
+from formation.results import OutDirError, merge_dir_records
 
 
 def test_a_role_s_lives_get_their_own_files_in_the_order_they_began(tmp_path: Path) -> None:
@@ -103,6 +103,31 @@ def test_merge_dir_records_copies_extra_files_in_and_names_the_cut_ones(tmp_path
     assert sorted(m.key for m in read_recording(tmp_path / "recording.mcap")) == ["ns/agent/2/estimate",
                                                                                  "ns/world/tick"]
     cut.close()
+
+
+def test_merge_dir_records_refuses_a_file_that_is_no_mcap_or_would_overwrite_a_record(tmp_path: Path) -> None:
+    """Nothing is lost to a wrong FILE: every one is checked before any is copied, and none replaces a record."""
+    records = tmp_path / "records"
+    records.mkdir()
+    with Recorder(records / "agent-9.mcap", chunked=False) as rec:
+        rec.record("ns/agent/9/estimate", b"\x09")
+    before = (records / "agent-9.mcap").read_bytes()
+    far = tmp_path / "elsewhere"
+    far.mkdir()
+    with Recorder(far / "world.mcap", chunked=False) as rec:
+        rec.record("ns/world/tick", b"\x01")
+    (far / "agent-9.mcap").write_bytes(b"garbage, not an MCAP file")
+    with pytest.raises(OutDirError, match=r"agent-9.mcap: not an MCAP file"):
+        merge_dir_records(tmp_path, [far / "world.mcap", far / "agent-9.mcap"])
+    assert (records / "agent-9.mcap").read_bytes() == before and not (records / "world.mcap").exists()
+    with Recorder(far / "agent-9.mcap", chunked=False) as rec:  # a valid record of another run, same name
+        rec.record("ns/agent/9/estimate", b"\x99")
+    with pytest.raises(OutDirError, match=r"exists and differs .* never overwritten"):
+        merge_dir_records(tmp_path, [far / "agent-9.mcap"])
+    assert (records / "agent-9.mcap").read_bytes() == before and not (tmp_path / "recording.mcap").exists()
+    (far / "agent-9.mcap").write_bytes(before)  # the same record copied again: merged as before
+    merge_dir_records(tmp_path, [far / "world.mcap", far / "agent-9.mcap"])
+    assert sorted(m.payload for m in read_recording(tmp_path / "recording.mcap")) == [b"\x01", b"\x09"]
 
 
 @pytest.mark.timeout(60)
