@@ -32,6 +32,7 @@ still writes its record (the fetcher asks again).
 
 from __future__ import annotations
 
+import functools
 import heapq
 import json
 import os
@@ -84,6 +85,7 @@ def record_stem(role: str) -> str:
 _ANY_RECORD = re.compile(r"[a-z]+(-[0-9]+)?(\.[0-9]+)?\.mcap")
 
 
+@functools.lru_cache(maxsize=256)
 def _name_re(stem: str) -> re.Pattern[str]:
     return re.compile(rf"{re.escape(stem)}(\.[0-9]+)?\.mcap")
 

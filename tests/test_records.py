@@ -19,7 +19,7 @@ from pathlib import Path
 
 import msgpack
 import pytest
-from e2e_helpers import listening_peer, run_args, run_cli
+from e2e_helpers import listening_peer, run_args, run_cli, wait_until
 
 from bus import keys
 from bus.net import NetOptions, free_tcp_port, local_endpoint, open_session
@@ -202,21 +202,23 @@ def test_the_thin_feed_takes_only_the_keys_wanted_and_keeps_the_newest() -> None
     with open_session(NetOptions(namespace=ns, listen=(endpoint,))) as pub_side, \
             open_session(NetOptions(namespace=ns, connect=(endpoint,))) as orch:
         feed = LatestFeed(orch)
-        a, b = f"{ns}/a", f"{ns}/b"
-        feed.want([a], True)
-        pubs = {k: pub_side.declare_publisher(k) for k in (a, b)}
+        a, b, c = f"{ns}/a", f"{ns}/b", f"{ns}/c"
+        feed.want([a, c], True)
+        pubs = {k: pub_side.declare_publisher(k) for k in (a, b, c)}
         wait_for = time.monotonic() + 10
-        while feed.latest(a) != b"\x05" and time.monotonic() < wait_for:  # until the subscription is known there
-            for k in range(1, 6):
+        while (feed.latest(a) != b"\x05" or feed.latest(c) is None) and time.monotonic() < wait_for:
+            for k in range(1, 6):  # until the subscriptions are known on the publishing side
                 pubs[a].put(bytes([k]))
                 pubs[b].put(bytes([k]))
+            pubs[c].put(b"\x00")
             time.sleep(0.02)
         assert feed.latest(a) == b"\x05" and feed.latest(b) is None  # b was never wanted
         first = feed.latest(a)
         assert feed.latest(a) is first  # nothing new: the same object (the live view compares identity)
         feed.want([a], False)
         pubs[a].put(b"\x09")
-        time.sleep(0.2)
+        pubs[c].put(b"\x0a")  # after it on the same link: once c's arrived, a's would have too
+        wait_until(lambda: feed.latest(c) == b"\x0a", 10.0, interval=0.01, what="the marker on c")
         assert feed.latest(a) == b"\x05" and not feed.subscribed(a)  # dropped: keeps its newest
         feed.note(b, b"\x07")
         assert feed.latest(b) == b"\x07"
