@@ -403,6 +403,9 @@ def test_isolations_of_60_and_30_s_end_with_everyone_back_and_the_run_complete(d
     held = sum(1 for k in window if k in steps)
     print(f"robot 3's estimates recorded during its isolation: {held} of {len(window)} steps")
     assert held >= 0.95 * len(window), (held, len(window))
+    published = {wire.decode_estimate(m.payload, sender=3, n_agents=5, dim=2).step  # its own record: all it put
+                 for m in read_recording(d.out / "records" / "agent-3.mcap") if m.key.endswith("/agent/3/estimate")}
+    assert {k for k in published if k in window} <= steps  # every one it published while cut off is merged
     assert sorted(p.name for p in (d.out / "records").iterdir()) == [
         *(f"agent-{i}.mcap" for i in range(1, 6)), "orchestrator.mcap", "world.mcap"]
 
