@@ -1,6 +1,6 @@
 """Where a real-time loop's period goes: the CPU time of the loop's own thread, per phase (opt-in).
 
-Set ``FORMATION_PHASES=1`` in the environment of ``formation run`` (its
+Floor 3 (plumbing), no Zenoh: set ``FORMATION_PHASES=1`` in the environment of ``formation run`` (its
 children inherit it) and each real-time robot's last log line (its counters) carries them::
 
     robot 3: step 600, counters {...}, ...; phases over 600 periods, CPU of the loop's thread a period [us]:
