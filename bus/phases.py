@@ -28,8 +28,8 @@ UNIT: Final = "CPU of the loop's thread a period [us]"
 class Phases:
     """Accumulates the thread's CPU time between consecutive :meth:`mark` calls, per phase name.
 
-    :meth:`mark` charges the time since the previous mark (or :meth:`start`) to ``name``; :meth:`period`
-    counts one period. The first period begins at :meth:`start`.
+    :meth:`mark` charges the time since the previous mark (the first: since the object was made) to
+    ``name``; :meth:`period` counts one period.
     """
 
     def __init__(self, names: Sequence[str]) -> None:
@@ -38,9 +38,6 @@ class Phases:
         self.names = tuple(names)
         self.cpu_s = dict.fromkeys(self.names, 0.0)
         self.periods = 0
-        self._last = time.thread_time()
-
-    def start(self) -> None:
         self._last = time.thread_time()
 
     def mark(self, name: str) -> None:

@@ -45,7 +45,7 @@ from mcap.exceptions import EndOfFile, InvalidMagic
 from mcap.records import Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
 from mcap.well_known import MessageEncoding
-from mcap.writer import CompressionType, Writer
+from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
 __all__ = [
     "DEFAULT_CAPACITY",
@@ -83,8 +83,8 @@ _MESSAGE_OPCODE = 0x05
 _MESSAGE_FIELDS = 2 + 4 + 8 + 8
 
 
-#: The 8 bytes every MCAP file starts (and a complete one ends) with.
-MCAP_MAGIC = b"\x89MCAP0\r\n"
+#: The 8 bytes every MCAP file starts (and a complete one ends) with (the mcap writer's own constant).
+MCAP_MAGIC = MCAP0_MAGIC
 
 
 class RecorderClosedError(RuntimeError):

@@ -261,8 +261,9 @@ def merge_dir_records(out: Path, extra: Iterable[Path] = ()) -> list[str]:
         if there.exists() and not filecmp.cmp(path, there, shallow=False):
             raise OutDirError(f"{there} exists and differs from {path}: move one of them aside (a record is "
                               "never overwritten); nothing merged")
-    for path in extra:
+    if extra:
         records.mkdir(exist_ok=True)
+    for path in extra:
         shutil.copyfile(path, records / path.name)
     sources = record_files(records)
     if not sources:
