@@ -743,11 +743,9 @@ class Agent(Node):
                     return est.array.copy()
             if time.monotonic() > deadline:
                 return None  # no answer: cold it is
-            if step is None:
-                if not self.robot_alive(j):
-                    return None  # the source went meanwhile
-                continue  # real time: ask again (each get waits up to 0.5 s)
-            self.wait_mail(0.05, {f"est/{j}": 1})
+            if step is None and not self.robot_alive(j):
+                return None  # real time: the source went meanwhile
+            self.wait_mail(0.05, {f"est/{j}": 1})  # then ask again (a get with no queryable returns at once)
 
     def _pose_of(self, k: int) -> np.ndarray:
         deadline = time.monotonic() + self.options.startup_timeout
