@@ -397,14 +397,15 @@ def test_isolations_of_60_and_30_s_end_with_everyone_back_and_the_run_complete(d
     # nothing is lost to the partition: robot 3 recorded its own estimates while cut off (its container's
     # record, fetched over Zenoh at the end), so the merged recording has nearly every step of those 60 s
     cut3 = next(f for f in network_records(d) if f["event"] == "apply" and f["targets"] == [3])
-    steps = {wire.decode_estimate(m.payload, sender=3, n_agents=5, dim=2).step
-             for m in read_recording(d.out / "recording.mcap") if m.key.endswith("/agent/3/estimate")}
+    def robot_3_steps(path: Path) -> set[int]:
+        return {wire.decode_estimate(m.payload, sender=3, n_agents=5, dim=2).step
+                for m in read_recording(path) if m.key.endswith("/agent/3/estimate")}
+    steps = robot_3_steps(d.out / "recording.mcap")
     window = range(cut3["step"], heals[0]["step"])
     held = sum(1 for k in window if k in steps)
     print(f"robot 3's estimates recorded during its isolation: {held} of {len(window)} steps")
     assert held >= 0.95 * len(window), (held, len(window))
-    published = {wire.decode_estimate(m.payload, sender=3, n_agents=5, dim=2).step  # its own record: all it put
-                 for m in read_recording(d.out / "records" / "agent-3.mcap") if m.key.endswith("/agent/3/estimate")}
+    published = robot_3_steps(d.out / "records" / "agent-3.mcap")  # its own record: all it put
     assert {k for k in published if k in window} <= steps  # every one it published while cut off is merged
     assert sorted(p.name for p in (d.out / "records").iterdir()) == [
         *(f"agent-{i}.mcap" for i in range(1, 6)), "orchestrator.mcap", "world.mcap"]
