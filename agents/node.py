@@ -543,11 +543,13 @@ class Agent(Node):
             self.wait_permit(k + 1)
             self._enter_step(k + 1)
             # The command and the next estimate go out back to back: puts in a
-            # burst share Zenoh's wake-ups of its sending thread.
-            self.pub_cmd.put(cmd)
+            # burst share Zenoh's wake-ups of its sending thread, and one write
+            # of the record (unless the robot parks in between).
+            down = self._down(k + 1)
+            self.pub_cmd.put(cmd, more=not down)
             self.sent_cmds[k] = cmd
             self.sent_cmds.pop(k - OWN_HISTORY_STEPS, None)
-            if self._down(k + 1):
+            if down:
                 self.park(k + 1)
             self.publish_estimate(k + 1, xhat)
 
@@ -841,7 +843,8 @@ class Agent(Node):
             if ph is not None:
                 ph.mark("step")
             seen = self.proximity.latest_step() if self.proximity else -1
-            self.pub_cmd.put(wire.encode_cmd(i, k, sc.time(k), self.command(u, seen)))
+            # more: the estimate's record write below hands both to the OS
+            self.pub_cmd.put(wire.encode_cmd(i, k, sc.time(k), self.command(u, seen)), more=True)
             if ph is not None:
                 ph.mark("cmd")
             k += 1

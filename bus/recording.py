@@ -214,6 +214,7 @@ class Recorder:
         payload: bytes,
         log_time_ns: int | None = None,
         publish_time_ns: int | None = None,
+        flush: bool = True,
     ) -> None:
         """Append one message.
 
@@ -227,6 +228,10 @@ class Recorder:
             Receive time in ns since the Unix epoch; :func:`time.time_ns` if omitted.
         publish_time_ns : int, optional
             Publish time in ns; ``log_time_ns`` if omitted.
+        flush : bool, optional
+            Unchunked: hand the file's buffer to the OS now (the default). False when another record of the
+            same burst follows at once (a robot's command before its estimate, a world tick's poses before
+            its tick): the burst then reaches the OS with its last message, one system call for all.
 
         Raises
         ------
@@ -272,8 +277,9 @@ class Recorder:
             else:  # the MCAP Message record as the writer would build it, in one write (a third of its cost)
                 self._file.write(_MESSAGE_HEAD.pack(_MESSAGE_OPCODE, _MESSAGE_FIELDS + len(payload), channel_id,
                                                     sequence, log_time_ns, publish_time_ns) + payload)
-                self._file.flush()
-                self._flushed_count = self._count + 1
+                if flush:
+                    self._file.flush()
+                    self._flushed_count = self._count + 1
             self._count += 1
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:

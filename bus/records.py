@@ -6,9 +6,10 @@ fault messages) each append what they put to their own MCAP file,
 ``<record dir>/<stem>.mcap`` (:func:`record_stem`: ``agent-3``, ``world``,
 ``orchestrator``), with the key as the channel, the bytes as published and
 the put's wall time as log time (:class:`RecordedPublisher`). The file is
-unchunked and every message reaches the OS as it is put
+unchunked and every message reaches the OS as it is put, a burst of puts
+(a robot's command and estimate, a world tick's messages) with its last one
 (:class:`bus.recording.Recorder` with ``chunked=False``), so a SIGKILLed
-process loses nothing it published; its record only lacks the footer, and
+process loses nothing it published before it waited again; its record only lacks the footer, and
 :func:`bus.recording.read_recording` reads it to its last whole message. A
 process started again in the same directory writes ``<stem>.1.mcap``,
 ``<stem>.2.mcap``, ...: each life keeps its own file.
@@ -135,14 +136,16 @@ class RecordedPublisher:
     def __init__(self, pub: zenoh.Publisher, key: str, record: Callable[[], Recorder | None]) -> None:
         self._pub, self.key, self._record = pub, key, record
 
-    def put(self, payload: bytes, *, attachment: bytes | None = None) -> None:
+    def put(self, payload: bytes, *, attachment: bytes | None = None, more: bool = False) -> None:
+        """Put ``payload`` and record it. ``more``: another put of the same burst follows at once (before any
+        wait), whose record write hands both to the OS (:meth:`bus.recording.Recorder.record`, ``flush``)."""
         if attachment is None:
             self._pub.put(payload)
         else:
             self._pub.put(payload, attachment=attachment)
         rec = self._record()
         if rec is not None and not rec.closed:  # closed: the process is ending (nothing it puts then counts)
-            rec.record(self.key, payload)
+            rec.record(self.key, payload, flush=not more)
 
     def undeclare(self) -> None:
         self._pub.undeclare()

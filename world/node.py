@@ -172,14 +172,14 @@ class WorldNode(Node):
             seen = self.world.proximity(sc.world.sensing_radius)
             out += [(self.pub_prox[i], wire.encode_proximity(i + 1, k, t, seen[i])) for i in range(self.n)]
         for pub, payload in out:
-            pub.put(payload)
+            pub.put(payload, more=True)  # the tick's record write (last) hands the tick's messages to the OS
         for i in range(1, self.n + 1):
             self.sent_pose[i][k] = out[i - 1][1]
             self.sent_pose[i].pop(k - HISTORY_STEPS, None)
             if self.proximity_on:
                 self.sent_prox[i][k] = out[self.n + i - 1][1]
                 self.sent_prox[i].pop(k - HISTORY_STEPS, None)
-        self.pub_truth.put(wire.encode_truth(k, t, x, theta))
+        self.pub_truth.put(wire.encode_truth(k, t, x, theta), more=True)
         self.pub_tick.put(wire.encode_tick(k, t))
 
     # ------------------------------------------------------------------ loops
