@@ -224,7 +224,8 @@ class Agent(Node):
         # Real time: the keys the loop reads once a period are polled rings, no Python per message
         # (Node.subscribe); lockstep waits on each message, so a callback wakes it.
         self._polled_keys = opts.clock == "real"
-        self.subscribe(keys.pose_key(ns, self.i), "pose", wire.DEFAULT_MAX_BYTES, polled=self._polled_keys)
+        self.subscribe(keys.pose_key(ns, self.i), "pose", wire.DEFAULT_MAX_BYTES, polled=self._polled_keys,
+                       take=self._on_pose if self._polled_keys else None)
         if self.avoidance:
             self.subscribe(keys.proximity_key(ns, self.i), "proximity", wire.DEFAULT_MAX_BYTES,
                            polled=self._polled_keys)
@@ -253,7 +254,9 @@ class Agent(Node):
             self.unsubscribe(self.est_subs.pop(j))
         for j in sorted(want - set(self.est_subs)):
             self.est_subs[j] = self.subscribe(keys.estimate_key(self.ns, j), f"est/{j}", self.est_limit,
-                                              polled=self._polled_keys)
+                                              polled=self._polled_keys,
+                                              take=functools.partial(self._on_estimate, j) if self._polled_keys
+                                              else None)
         with self._status_lock:
             self.neighbours = tuple(sorted(want))
 
@@ -328,7 +331,7 @@ class Agent(Node):
         if m.source.startswith("est/"):
             self._on_estimate(int(m.source[4:]), m.payload, m.recv_ns, m.attachment)
         elif m.source == "pose":
-            self._on_pose(m.payload)
+            self._on_pose(m.payload, m.recv_ns, m.attachment)
         elif m.source == "proximity":
             self._on_proximity(m.payload)
 
@@ -374,7 +377,8 @@ class Agent(Node):
         if attachment is not None and len(attachment) == _SEND_TIME.size:
             self.latency_us.append((recv_ns - _SEND_TIME.unpack(attachment)[0]) / 1e3)
 
-    def _on_pose(self, payload: bytes) -> None:
+    def _on_pose(self, payload: bytes, recv_ns: int = 0, attachment: bytes | None = None) -> None:
+        """The world's pose of this robot (``recv_ns`` and ``attachment`` unused: a polled key's ``take``)."""
         try:
             msg = wire.decode_pose(payload, sender=self.i, n_agents=self.sc.n_agents, dim=self.sc.dim)
         except wire.MessageError as exc:

@@ -300,8 +300,9 @@ class Node:
         self.congestion = (zenoh.CongestionControl.BLOCK if options.clock == "sim"
                            else zenoh.CongestionControl.DROP)
         self._entities: list[Any] = []  # undeclared by close(), newest first
-        # subscribe(polled=True): id(subscriber) -> (source, its Zenoh ring, max bytes), taken by process_mail
-        self._polled: dict[int, tuple[str, zenoh.handlers.Handler[zenoh.Sample], int]] = {}
+        # subscribe(polled=True): id(subscriber) -> (source, its Zenoh ring, max bytes, take), by process_mail
+        self._polled: dict[int, tuple[str, zenoh.handlers.Handler[zenoh.Sample], int,
+                                      Callable[[bytes, int, bytes | None], None] | None]] = {}
         self.subscribe(keys.control_key(namespace), "control", CONTROL_MAX_BYTES)
         self.subscribe(keys.schedule_key(namespace), "schedule", wire.DEFAULT_MAX_BYTES)
         # Every peer's alive token, for the whole run: the handshake waits on it,
@@ -331,16 +332,19 @@ class Node:
 
     # ------------------------------------------------------------------ declarations
     def subscribe(self, key: str, source: str, max_bytes: int, polled: bool = False,
-                  depth: int = MAILBOX_DEPTH) -> zenoh.Subscriber:
+                  depth: int = MAILBOX_DEPTH, take: Callable[[bytes, int, bytes | None], None] | None = None
+                  ) -> zenoh.Subscriber:
         """A subscriber whose samples go to the mailbox queue ``source`` (larger ones are counted, not queued).
 
         ``polled``: no Python callback at all; Zenoh keeps the newest ``depth`` samples in a ring and
         :meth:`process_mail` takes them as messages of ``source``, stamped with the time it took them (what
         the loop sees). For keys a real-time loop reads once a period anyway: no wake-up per
-        message; a wait for such a source (``wanted``) becomes a poll at its timeout."""
+        message; a wait for such a source (``wanted``) becomes a poll at its timeout. ``take`` (polled
+        only): :meth:`process_mail` hands each sample's payload, that time [ns] and its attachment to it
+        directly instead of making a :class:`Message` for :meth:`on_message`."""
         if polled:
             sub = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(depth))
-            self._polled[id(sub)] = (source, sub.handler, max_bytes)
+            self._polled[id(sub)] = (source, sub.handler, max_bytes, take)
         else:
             sub = self.session.declare_subscriber(key, self.mailbox.handler(source, max_bytes))
         self._entities.append(sub)
@@ -437,32 +441,37 @@ class Node:
         if self.mailbox.oversize:
             for source, count in self.mailbox.take_oversize().items():
                 self.rejected[f"{self.reason_prefix(source)}too_large"] += count
-        messages = self.mailbox.drain()
-        if self._polled:
-            messages += self._take_polled()
-        for m in messages:
+        for m in self.mailbox.drain():
             if m.source == "control":
                 self._on_control(m.payload)
             elif m.source == "schedule":
                 self._on_schedule(m.payload)
             else:
                 self.on_message(m)
+        if self._polled:  # after the callbacks' mail (control and schedule among it)
+            for m in self._take_polled():
+                self.on_message(m)
 
     def _take_polled(self) -> list[Message]:
         """Everything the polled subscribers' rings hold, oldest first per key, stamped now; the same size
-        check as a mailbox callback's (a larger one is counted ``too_large``, never copied)."""
+        check as a mailbox callback's (a larger one is counted ``too_large``, never copied). A subscription
+        with a ``take`` gets its samples handed to it here; the others' come back as messages."""
         out: list[Message] = []
         put = zenoh.SampleKind.PUT
         now = time.time_ns()
-        for source, handler, max_bytes in list(self._polled.values()):
+        for source, handler, max_bytes, take in tuple(self._polled.values()):
             while (sample := handler.try_recv()) is not None:
                 if sample.kind != put:
                     continue
-                if len(sample.payload) > max_bytes:
+                payload = sample.payload
+                if len(payload) > max_bytes:
                     self.rejected[f"{self.reason_prefix(source)}too_large"] += 1
                     continue
                 att = sample.attachment
-                out.append(Message(source, sample.payload.to_bytes(), now, att.to_bytes() if att is not None else None))
+                if take is not None:
+                    take(payload.to_bytes(), now, att.to_bytes() if att is not None else None)
+                else:
+                    out.append(Message(source, payload.to_bytes(), now, att.to_bytes() if att is not None else None))
         return out
 
     def _on_control(self, payload: bytes) -> None:

@@ -63,10 +63,10 @@ unpacks with tight msgpack limits, so a hostile payload costs little memory.
 
 from __future__ import annotations
 
+import functools
 import math
 import operator
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass
 from typing import Any, Final, NamedTuple
 
 import msgpack
@@ -191,6 +191,7 @@ _COUNTERS_OPTIONAL: Final = frozenset({"lost", "deadline_missed", "queried", "do
 _LATENCY_KEYS: Final = frozenset({"p50", "p99"})
 _OVERLOAD_KEYS: Final = frozenset({"periods", "missed", "window_share", "worst"})
 _ESTIMATE_FIELDS: Final = _REQUIRED["estimate"]
+_ESTIMATE_FIELDS_FDI: Final = _ESTIMATE_FIELDS | {"fdi"}
 
 # msgpack limits of an estimate besides the bin: field names are <= 8 chars,
 # the only array is `shape`, the map has 8 entries. Some slack so that an extra
@@ -220,9 +221,9 @@ class MessageError(ValueError):
         return f"{self.reason}: {self.detail}" if self.detail else self.reason
 
 
-@dataclass(frozen=True, slots=True)
-class Estimate:
-    """A decoded estimate message.
+class Estimate(NamedTuple):
+    """A decoded estimate message (a named tuple: a robot makes one per neighbour per period, and a tuple
+    costs a third of a frozen dataclass).
 
     Attributes
     ----------
@@ -382,6 +383,9 @@ def estimate_max_bytes(n_agents: int, dim: int, fdi: bool = True) -> int:
     return 8 * n_agents * dim + ESTIMATE_OVERHEAD_BYTES + (_fdi_extra(n_agents, dim) if fdi else 0)
 
 
+_estimate_limit: Final = functools.lru_cache(maxsize=64)(estimate_max_bytes)  # decode_estimate's default, once
+
+
 _I64: Final = np.dtype("<i8")
 
 
@@ -521,7 +525,31 @@ def decode_estimate(
     TypeError
         If `payload` is not bytes-like (a bug in the caller, not a bad message).
     """
-    limit = estimate_max_bytes(n_agents, dim) if max_bytes is None else max_bytes
+    limit = _estimate_limit(n_agents, dim) if max_bytes is None else max_bytes
+    # The short path: a well-formed estimate passes inline checks, a handful of calls in all (a robot decodes
+    # one per neighbour per period). It accepts a subset of what the checks below accept; anything else
+    # goes through them, so the verdict and the reason are theirs either way.
+    if type(payload) is bytes and len(payload) <= limit:
+        try:
+            obj = msgpack.unpackb(payload, raw=False, strict_map_key=True, max_bin_len=limit,
+                                  max_str_len=_EST_MAX_STR, max_array_len=_EST_MAX_ARRAY,
+                                  max_map_len=_EST_MAX_MAP, max_ext_len=0)
+        except Exception:  # noqa: BLE001 - the checks below say what it is
+            obj = None
+        if type(obj) is dict and ((fields := obj.keys()) == _ESTIMATE_FIELDS or fields == _ESTIMATE_FIELDS_FDI):
+            v, rid, step, t, epoch, shape, data = (obj["v"], obj["id"], obj["step"], obj["t"], obj["epoch"],
+                                                   obj["shape"], obj["data"])
+            if (type(v) is int and v == SCHEMA_VERSION and obj["kind"] == "estimate"
+                    and type(rid) is int and rid == sender and 1 <= rid <= n_agents
+                    and type(step) is int and step >= 0 and (last_step is None or step >= last_step)
+                    and type(epoch) is int and epoch >= 0 and type(t) is float and math.isfinite(t)
+                    and type(shape) is list and len(shape) == 2 and type(shape[0]) is int
+                    and type(shape[1]) is int and shape[0] == n_agents and shape[1] == dim
+                    and type(data) is bytes and len(data) == 8 * n_agents * dim):
+                arr = np.frombuffer(data, dtype=_F64)
+                if np.count_nonzero(np.isfinite(arr)) == arr.size:
+                    fdi = _decode_estimate_fdi(obj["fdi"], n_agents, dim) if "fdi" in obj else None
+                    return Estimate(rid, step, t, epoch, arr.reshape(n_agents, dim), fdi)
     _size_check(payload, limit)
     obj = _unpack(payload, limit, max_str=_EST_MAX_STR, max_array=_EST_MAX_ARRAY, max_map=_EST_MAX_MAP)
     _header(obj, "estimate")
@@ -577,8 +605,17 @@ def _finite_floats(value: object, dim: int) -> bool:
 def _decode_stamped(payload: bytes, kind: str, vector: str, scalars: tuple[str, ...], *, sender: int,
                     n_agents: int, dim: int, max_bytes: int) -> dict[str, Any]:
     """Decode a ``cmd`` or ``pose`` on robot `sender`'s key: `vector` has `dim` floats, `scalars` are floats."""
-    _size_check(payload, max_bytes)
-    obj = _unpack(payload, max_bytes, max_str=max_bytes, max_array=max_bytes, max_map=max_bytes // 2)
+    obj = None
+    if type(payload) is bytes and len(payload) <= max_bytes:  # _size_check and _unpack, inline
+        try:
+            obj = msgpack.unpackb(payload, raw=False, strict_map_key=True, max_bin_len=max_bytes,
+                                  max_str_len=max_bytes, max_array_len=max_bytes, max_map_len=max_bytes // 2,
+                                  max_ext_len=0)
+        except Exception:  # noqa: BLE001 - _unpack below says what it is
+            obj = None
+    if obj is None:
+        _size_check(payload, max_bytes)
+        obj = _unpack(payload, max_bytes, max_str=max_bytes, max_array=max_bytes, max_map=max_bytes // 2)
     if (type(obj) is dict and obj.keys() == _REQUIRED[kind] and type(obj["v"]) is int
             and obj["v"] == SCHEMA_VERSION and obj["kind"] == kind and type(obj["id"]) is int
             and obj["id"] == sender and 1 <= sender <= n_agents and type(obj["step"]) is int and obj["step"] >= 0

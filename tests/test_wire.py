@@ -720,6 +720,46 @@ def test_fast_decoders_agree_with_the_generic_one(kind: str, mutation: tuple[str
         assert got == expected, (obj, payload[:20])
 
 
+_GOOD_ESTIMATE = {"v": 1, "kind": "estimate", "id": 2, "step": 7, "t": 0.35, "epoch": 0, "shape": [N, DIM],
+                  "data": np.arange(N * DIM, dtype="<f8").tobytes()}
+_ESTIMATE_MUTATIONS: list[tuple[str, Any]] = [
+    ("v", 2), ("v", True), ("v", 1.0), ("kind", "cmd"), ("kind", None), ("kind", b"estimate"), ("id", 3),
+    ("id", 0), ("id", N + 1), ("id", True), ("id", 2.0), ("step", -1), ("step", True), ("step", 1.5),
+    ("step", 5), ("t", 1), ("t", float("nan")), ("t", "0"), ("t", float("inf")), ("epoch", -1),
+    ("epoch", True), ("epoch", 0.0), ("shape", [N, DIM + 1]), ("shape", [N - 1, DIM]), ("shape", [True, DIM]),
+    ("shape", [float(N), DIM]), ("shape", [N]), ("shape", (N, DIM)), ("shape", None),
+    ("data", b"\x00" * (8 * N * DIM - 8)), ("data", "x" * (8 * N * DIM)), ("data", [0.0] * (N * DIM)),
+    ("data", np.full(N * DIM, np.inf).tobytes()), ("data", np.r_[np.nan, np.zeros(N * DIM - 1)].tobytes()),
+    ("data", np.full(N * DIM, 1e308).tobytes()), ("extra", 1), ("fdi", None), ("fdi", {"z": b"", "excl": b""}),
+    ("fdi", {"z": np.zeros(N).tobytes(), "excl": b""}), ("fdi", {"z": np.full(N, -1.0).tobytes(), "excl": b""}),
+]
+
+
+@pytest.mark.parametrize("mutation", [*_ESTIMATE_MUTATIONS, ("drop", "t"), ("drop", "v"), ("drop", "data"),
+                                      ("drop", "shape")], ids=repr)
+def test_the_estimate_short_path_agrees_with_the_checks(mutation: tuple[str, Any]) -> None:
+    """decode_estimate's inline checks accept a subset of what its checks accept: the verdict (and the
+    reason) is the checks' for every payload. A bytearray payload skips the short path."""
+    obj = dict(_GOOD_ESTIMATE)
+    field, value = mutation
+    if field == "drop":
+        obj.pop(value, None)
+    else:
+        obj[field] = value
+    limit = wire.estimate_max_bytes(N, DIM)
+    payloads = [msgpack.packb(obj, use_bin_type=True), b"\xc1", msgpack.packb([1, 2]), b"x" * (limit + 1)]
+    for payload in payloads:
+        outcomes = []
+        for as_given in (payload, bytearray(payload)):
+            try:
+                est = wire.decode_estimate(as_given, sender=2, n_agents=N, dim=DIM, last_step=6)
+                outcomes.append((est.id, est.step, est.t, est.epoch, est.array.tolist(),
+                                 None if est.fdi is None else (est.fdi.z.tolist(), est.fdi.excl)))
+            except MessageError as exc:
+                outcomes.append(exc.reason)
+        assert outcomes[0] == outcomes[1], (mutation, payload[:20])
+
+
 def test_encode_poses_is_every_encode_pose() -> None:
     pos, theta = X * 3.0, np.linspace(-3.0, 3.0, N)
     assert wire.encode_poses(4, 0.2, pos, theta) == [encode_pose(i + 1, 4, 0.2, pos[i], float(theta[i]))
