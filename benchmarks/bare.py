@@ -6,7 +6,7 @@ orchestrator) receives every one of them. This program does exactly that with
 the same keys, the same payload sizes, the same session configuration
 (``bus.net.make_config``: peer mode, loopback, the same links and lease) and
 the same congestion control (BLOCK in lockstep, DROP in real time), but no
-maths, no validation, no recording to disk. How a sample reaches the main
+maths, no validation, no recording to disk (``--work core`` adds those back: below). How a sample reaches the main
 thread is ``--inbox``: ``callback`` (the default, the runtime's design) runs a
 Python callback per sample that puts it into a ``queue.SimpleQueue``;
 ``ring`` gives every key a Zenoh ``RingChannel`` and runs no Python per sample:
@@ -34,11 +34,24 @@ up to the real message's size; estimates carry the runtime's 8-byte send-time
 attachment and receivers turn it into latency samples the same way. At exit
 every process prints one JSON line (CPU, peak RSS, latencies, misses).
 
+``--work core``: the same pattern doing the work a step needs and nothing of the
+runtime around it. The payloads are real messages; each robot decodes its
+neighbours' estimates and its pose with ``bus.wire``, steps
+:func:`agents.observer.agent_step`, encodes its command and estimate and writes
+both to its own unchunked MCAP record (``bus.recording.Recorder``, one flush
+for the two); the world decodes the commands, steps the point bodies
+(``world.physics.World``), adds the sensor noise and encodes and records its
+poses, truth and tick. What the runtime spends beyond this pattern is its own
+machinery (schedules, faults, liveliness, status, the overload watch); what
+this pattern spends beyond the plain one is the work itself, on the same
+machine.
+
 Run one pattern by hand::
 
     python benchmarks/bare.py --n 5 --steps 1000 --clock sim
     python benchmarks/bare.py --n 20 --steps 400 --clock real --links neighbours
     python benchmarks/bare.py --n 20 --steps 400 --clock sim --inbox ring
+    python benchmarks/bare.py --n 20 --steps 400 --clock real --links neighbours --inbox ring --work core
 """
 
 from __future__ import annotations
@@ -194,6 +207,107 @@ def _sleep_until(t: float) -> None:
         time.sleep(left)
 
 
+# ----------------------------------------------------------------------------- --work core
+WORKS = ("none", "core")
+
+
+def _work_scenario(n: int, steps: int, dt: float) -> Any:
+    """The ring of ``bench_runtime.py`` (point robots, the paper's gains), as long as the pattern."""
+    import math
+
+    from benchmarks.bench_core import ring_scenario_text
+    from experiment.scenario import loads
+
+    radius = 0.6 / (2.0 * math.sin(math.pi / n))  # bench_runtime.NEIGHBOUR_GAP_M apart on the circle
+    text = ring_scenario_text(n, (steps + 1) * dt, radius, radius, f"bare-work-{n}")
+    return loads(text.replace("dt = 0.05", f"dt = {dt!r}"), "bare --work core")
+
+
+class RobotWork:
+    """``--work core``, one robot: decode what arrives, step, encode and record what it puts."""
+
+    def __init__(self, args: argparse.Namespace, record_dir: Path) -> None:
+        import numpy as np
+
+        from agents.observer import agent_step
+        from bus import wire
+        from bus.recording import Recorder
+
+        self.np, self.wire, self.agent_step = np, wire, agent_step
+        self.sc = sc = _work_scenario(args.n, args.steps, args.dt)
+        self.n, self.dim, self.me, self.idx = sc.n_agents, sc.dim, args.id, args.id - 1
+        self.xhat = sc.initial_estimate_array()[self.idx]
+        self.desired = sc.desired(sc.times())
+        self.sender = {keys.estimate_key(args.ns, j): j for j in args.neighbours}
+        self.latest: dict[int, Any] = {}  # neighbour -> its newest estimate array
+        self.last_step: dict[int, int] = {}
+        self.pos = sc.initial_positions[self.idx]
+        self.cmd_key, self.est_key = keys.cmd_key(args.ns, args.id), keys.estimate_key(args.ns, args.id)
+        self.record = Recorder(record_dir / f"agent-{args.id}.mcap", chunked=False)
+
+    def take(self, key: str, payload: bytes) -> int:
+        """Decode and check one message as a robot does; its step."""
+        j = self.sender.get(key)
+        if j is None:  # the pose
+            msg = self.wire.decode_pose(payload, sender=self.me, n_agents=self.n, dim=self.dim)
+            self.pos = self.np.asarray(msg["pos"], dtype=self.np.float64)
+            return int(msg["step"])
+        est = self.wire.decode_estimate(payload, sender=j, n_agents=self.n, dim=self.dim,
+                                        last_step=self.last_step.get(j))
+        self.latest[j], self.last_step[j] = est.array, est.step
+        return est.step
+
+    def estimate(self, k: int) -> bytes:
+        return self.wire.encode_estimate(self.me, k, self.sc.time(k), 0, self.xhat)
+
+    def step(self, k: int) -> tuple[bytes, bytes]:
+        """Step k with what arrived: the command of k and the estimate of k + 1."""
+        got = [self.latest[j] for j in sorted(self.latest)]
+        self.xhat, u = self.agent_step(self.xhat, got, self.idx, self.pos, self.desired.at(k), self.sc.gains,
+                                       self.sc.dt)
+        return self.wire.encode_cmd(self.me, k, self.sc.time(k), u), self.estimate(k + 1)
+
+    def close(self) -> None:
+        self.record.close()
+
+
+class WorldWork:
+    """``--work core``, the world: decode the commands, step the point bodies, encode and record a tick."""
+
+    def __init__(self, args: argparse.Namespace, record_dir: Path) -> None:
+        import numpy as np
+
+        from bus import wire
+        from bus.recording import Recorder
+        from world.physics import World
+
+        self.np, self.wire = np, wire
+        self.sc = sc = _work_scenario(args.n, args.steps, args.dt)
+        self.n = sc.n_agents
+        self.world = World(sc.initial_positions, robot="point", initial_headings=np.zeros(self.n), dim=sc.dim)
+        self.robot = {keys.cmd_key(args.ns, i): i for i in range(1, self.n + 1)}
+        self.u = np.zeros((self.n, sc.dim))
+        self.record = Recorder(record_dir / "world.mcap", chunked=False)
+
+    def take(self, key: str, payload: bytes) -> int:
+        i = self.robot[key]
+        msg = self.wire.decode_cmd(payload, sender=i, n_agents=self.n, dim=self.sc.dim)
+        self.u[i - 1] = msg["u"]
+        return int(msg["step"])
+
+    def tick(self, k: int) -> tuple[list[bytes], bytes, bytes]:
+        """Step k's poses, truth and tick (after the bodies moved with the commands of k - 1)."""
+        if k > 0:
+            self.world.step(self.u, self.sc.dt)
+        sc, t = self.sc, self.sc.time(k)
+        x, theta = self.world.positions(), self.world.headings()
+        return (self.wire.encode_poses(k, t, sc.measured(x, k), theta), self.wire.encode_truth(k, t, x, theta),
+                self.wire.encode_tick(k, t))
+
+    def close(self) -> None:
+        self.record.close()
+
+
 # ----------------------------------------------------------------------------- the processes
 def world(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
     ns, n, steps = args.ns, args.n, args.steps
@@ -205,44 +319,68 @@ def world(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
     inbox = Inbox()
     rings = Rings(session, cmd_keys) if args.inbox == "ring" else None
     subs = [] if rings else [session.declare_subscriber(k, _cb(inbox)) for k in cmd_keys]
+    work = WorldWork(args, Path(args.record_dir)) if args.work == "core" else None
     control = Control(session, ns, "world", [f"agent/{i}" for i in range(1, n + 1)])
     start = control.start()
     t0 = start["t0"]
     got = 0
+
+    def step_of(key: str, payload: bytes) -> int:
+        return _step_of(payload) if work is None else work.take(key, payload)
+
+    def publish(k: int) -> None:
+        if work is None:
+            pose = _payload(k, args.pose_bytes)
+            for p in poses:
+                p.put(pose)
+            truth.put(_payload(k, args.truth_bytes))
+            tick.put(_payload(k, args.tick_bytes))
+            return
+        each, truth_msg, tick_msg = work.tick(k)
+        rec = work.record
+        for i, (p, payload) in enumerate(zip(poses, each, strict=True)):
+            p.put(payload)
+            rec.record(keys.pose_key(ns, i + 1), payload, flush=False)
+        truth.put(truth_msg)
+        rec.record(keys.truth_key(ns), truth_msg, flush=False)
+        tick.put(tick_msg)
+        rec.record(keys.tick_key(ns), tick_msg)
+
     for k in range(steps + 1):
         if args.clock == "real":
             _sleep_until(t0 + k * args.dt)
             if rings:
-                got += len(rings.drain())
+                for key, payload, _att, _t in rings.drain():
+                    step_of(key, payload)
+                    got += 1
             while True:  # what the robots sent since the last tick (the runtime takes the newest per robot)
                 try:
-                    inbox.q.get_nowait()
+                    key, payload, _att, _t = inbox.q.get_nowait()
+                    step_of(key, payload)
                     got += 1
                 except queue.Empty:
                     break
-        pose = _payload(k, args.pose_bytes)
-        for p in poses:
-            p.put(pose)
-        truth.put(_payload(k, args.truth_bytes))
-        tick.put(_payload(k, args.tick_bytes))
+        publish(k)
         if k == steps or args.clock == "real":
             continue
         if rings:
             for key in cmd_keys:  # in order on each key: take until this step's
-                while _step_of(rings.take(key)[1]) < k:
+                while step_of(key, rings.take(key)[1]) < k:
                     pass
                 got += 1
             continue
         need = n
         while need:
-            _key, payload, _att, _t = inbox.q.get(timeout=WAIT_TIMEOUT_S)
-            if _step_of(payload) == k:
+            key, payload, _att, _t = inbox.q.get(timeout=WAIT_TIMEOUT_S)
+            if step_of(key, payload) == k:
                 need -= 1
                 got += 1
     control.wait_stop()
     del subs
     if rings:
         rings.undeclare()
+    if work is not None:
+        work.close()
     return {"role": "world", "commands": got, **_cpu()}
 
 
@@ -256,46 +394,58 @@ def robot(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
     wanted = [pose_key, *(keys.estimate_key(ns, j) for j in args.neighbours)]
     rings = Rings(session, wanted) if args.inbox == "ring" else None
     subs = [] if rings else [session.declare_subscriber(k, _cb(inbox)) for k in wanted]
+    work = RobotWork(args, Path(args.record_dir)) if args.work == "core" else None
     control = Control(session, ns, f"agent/{me}", ["world", *(f"agent/{j}" for j in args.neighbours)])
     start = control.start()
     t0 = start["t0"]
     latencies: list[float] = []
     missed = 0
 
-    def take(item: tuple[str, bytes, bytes | None, int]) -> None:
-        key, _payload_, att, recv_ns = item
+    def take(item: tuple[str, bytes, bytes | None, int]) -> int:
+        """Note the latency of an estimate; the message's step (--work core: decoded and checked)."""
+        key, payload, att, recv_ns = item
         if key != pose_key and att is not None and len(att) == 8:
             latencies.append((recv_ns - STEP.unpack(att)[0]) / 1e3)
+        return _step_of(payload) if work is None else work.take(key, payload)
 
-    def put_estimate(k: int) -> None:
-        est.put(_payload(k, args.estimate_bytes), attachment=STEP.pack(time.time_ns()))
+    def put_estimate(k: int, payload: bytes | None = None) -> None:
+        if work is None:
+            est.put(_payload(k, args.estimate_bytes), attachment=STEP.pack(time.time_ns()))
+            return
+        payload = work.estimate(k) if payload is None else payload
+        est.put(payload, attachment=STEP.pack(time.time_ns()))
+        work.record.record(work.est_key, payload)
+
+    def put_step(k: int) -> None:
+        """Command k and estimate k + 1, back to back (--work core: stepped, encoded, recorded)."""
+        if work is None:
+            cmd.put(_payload(k, args.cmd_bytes))
+            put_estimate(k + 1)
+            return
+        cmd_msg, est_msg = work.step(k)
+        cmd.put(cmd_msg)
+        work.record.record(work.cmd_key, cmd_msg, flush=False)  # the estimate's record write flushes both
+        put_estimate(k + 1, est_msg)
 
     if args.clock == "sim" and rings:
         put_estimate(0)
         for k in range(steps):
             for key in wanted:  # each key in order: take until this step's (one wake-up per awaited message)
-                while True:
-                    item = rings.take(key)
-                    take(item)
-                    if _step_of(item[1]) >= k:
-                        break
-            cmd.put(_payload(k, args.cmd_bytes))
-            put_estimate(k + 1)
+                while take(rings.take(key)) < k:
+                    pass
+            put_step(k)
     elif args.clock == "sim":
         put_estimate(0)
         early: dict[int, int] = {}  # messages of a later step, counted ahead
         for k in range(steps):
             need = 1 + len(args.neighbours) - early.pop(k, 0)
             while need:
-                item = inbox.q.get(timeout=WAIT_TIMEOUT_S)
-                take(item)
-                s = _step_of(item[1])
+                s = take(inbox.q.get(timeout=WAIT_TIMEOUT_S))
                 if s == k:
                     need -= 1
                 elif s > k:
                     early[s] = early.get(s, 0) + 1
-            cmd.put(_payload(k, args.cmd_bytes))
-            put_estimate(k + 1)
+            put_step(k)
     else:
         phase = args.phase
         k = 0
@@ -315,8 +465,7 @@ def robot(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
                     take(inbox.q.get_nowait())
                 except queue.Empty:
                     break
-            cmd.put(_payload(k, args.cmd_bytes))
-            put_estimate(k + 1)
+            put_step(k)
             if time.time() > slot + 0.5 * args.dt:
                 missed += 1
             k += 1
@@ -324,6 +473,8 @@ def robot(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
     del subs
     if rings:
         rings.undeclare()
+    if work is not None:
+        work.close()
     return {"role": f"robot {me}", "latency_us": _percentiles(latencies), "deadline_missed": missed,
             "received_estimates": len(latencies), **_cpu()}
 
@@ -405,6 +556,8 @@ def child_main(argv: Sequence[str]) -> int:
     p.add_argument("--timeout", type=float, default=600.0)
     p.add_argument("--record", choices=("all", "world"), default="all")
     p.add_argument("--inbox", choices=INBOXES, default="callback")
+    p.add_argument("--work", choices=WORKS, default="none")
+    p.add_argument("--record-dir", default=".")
     for name in ("pose", "truth", "tick", "cmd", "estimate"):
         p.add_argument(f"--{name}-bytes", type=int, default=64)
     args = p.parse_args(argv)
@@ -458,13 +611,14 @@ class BareResult:
 
 def run_bare(n_agents: int, steps: int, clock: str, neighbours: Mapping[int, Sequence[int]], *,
              dt: float = 0.05, links: str = "mesh", ns: str | None = None, timeout_s: float = 600.0,
-             dim: int = 2, record: str = "all", inbox: str = "callback") -> BareResult:
-    """Run the pattern once (recorder, world, N robots, each its own process); collect their exit lines."""
+             dim: int = 2, record: str = "all", inbox: str = "callback", work: str = "none") -> BareResult:
+    """Run the pattern once (recorder, world, N robots, each its own process); collect their exit lines.
+    ``work``: ``"core"`` for the pattern that also does a step's work (module docstring)."""
     ns = ns or f"bare-{os.getpid()}-{time.monotonic_ns()}"
     res = BareResult(n_agents, clock, steps)
     sizes = message_sizes(n_agents, dim)
     common = ["--ns", ns, "--n", str(n_agents), "--steps", str(steps), "--clock", clock, "--dt", str(dt),
-              "--timeout", str(timeout_s), "--record", record, "--inbox", inbox,
+              "--timeout", str(timeout_s), "--record", record, "--inbox", inbox, "--work", work,
               *(a for k, v in sizes.items() for a in (f"--{k}-bytes", str(v)))]
     taken: set[int] = set()
 
@@ -498,7 +652,7 @@ def run_bare(n_agents: int, steps: int, clock: str, neighbours: Mapping[int, Seq
                              "--phase", str(default_phase(i, n_agents))]
                 out = open(Path(tmp) / f"{role}.out", "w+b")  # noqa: SIM115 - closed below
                 proc = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--child", *argv, *common,
-                                         *extra], cwd=REPO, stdout=out, stderr=subprocess.STDOUT,
+                                         *extra, "--record-dir", tmp], cwd=REPO, stdout=out, stderr=subprocess.STDOUT,
                                         stdin=subprocess.DEVNULL)
                 procs.append((role, proc, out))
             deadline = time.monotonic() + timeout_s
@@ -546,11 +700,14 @@ def main() -> int:
                    help="callback: each sample through a Python callback into a queue (as formation run's "
                         "lockstep robots); ring: a Zenoh ring per key, taken on the main thread, no Python per "
                         "sample (as its real-time robots)")
+    p.add_argument("--work", choices=WORKS, default="none",
+                   help="none: the message pattern alone; core: each process also decodes, steps, encodes and "
+                        "records what a step needs (module docstring)")
     args = p.parse_args()
     if args.n < 2 or args.steps < 1:
         p.error(f"--n must be >= 2 (a ring) and --steps >= 1, got --n {args.n} --steps {args.steps}")
     res = run_bare(args.n, args.steps, args.clock, ring_neighbours(args.n), links=args.links, record=args.record,
-                   inbox=args.inbox)
+                   inbox=args.inbox, work=args.work)
     if not res.ok:
         print(f"bare pattern failed: {res.error}", file=sys.stderr)
         return 1

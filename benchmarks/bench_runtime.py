@@ -295,6 +295,7 @@ class RunResult:
     bare: BareResult | None = None  # the bare-Zenoh pattern of the same case, run just before: the best inbox
     bare_cpu_per_s: dict[str, float] = field(default_factory=dict)
     bare_by_inbox: dict[str, tuple[BareResult, dict[str, float]]] = field(default_factory=dict)
+    bare_work: tuple[BareResult, dict[str, float]] | None = None  # the better inbox again, with --work core
 
     @property
     def run_s(self) -> float:
@@ -641,6 +642,12 @@ def run_bare_case(res: RunResult, sc: scenario_mod.Scenario, clock: str, ns: str
             best = (bare, cpu)
     assert best is not None
     res.bare, res.bare_cpu_per_s = best
+    inbox = next(i for i, v in res.bare_by_inbox.items() if v[0] is best[0])
+    procs = ProcCpu(f"{ns}/{inbox}-work")
+    with procs:
+        bare = run_bare(sc.n_agents, sc.n_steps, clock, neighbours, dt=sc.dt, links=LINKS, ns=f"{ns}/{inbox}-work",
+                        timeout_s=timeout_s, dim=sc.dim, inbox=inbox, work="core")
+    res.bare_work = (bare, procs.per_second(bare.ticks[0], bare.ticks[-1]) if len(bare.ticks) > 1 else {})
 
 
 def _ratio(a: float | None, b: float | None) -> float | None:
@@ -681,20 +688,27 @@ def bound_tables(lockstep: Sequence[RunResult], realtime: Sequence[RunResult]) -
            f"`{LINKS}`, run just before each case)", "",
            "Lockstep, point robots:", "",
            "| case | N | steps | bare steps/s: callback / ring inbox | runtime steps/s | ratio to the better | "
-           "CPU ms per step, all processes: bare | runtime | bare result |",
-           "|---|---:|---:|---:|---:|---:|---:|---:|---|"]
+           "bare + the work steps/s | runtime / (bare + the work) | "
+           "CPU ms per step, all processes: bare | bare + the work | runtime | bare result |",
+           "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
     for r in lockstep:
         b = r.bare
         if b is None:
             continue
         each = " / ".join(_f(r.bare_by_inbox[i][0].steps_per_s, ',.0f') if i in r.bare_by_inbox else "-"
                           for i in INBOXES)
+        w, wcpu = r.bare_work if r.bare_work is not None else (None, {})
+        w_sps = w.steps_per_s if w is not None and w.ok else None
         out.append(f"| {r.label} | {r.n_agents} | {r.steps} | {each} | "
                    f"{_f(r.steps_per_s, ',.0f')} | {_f(_ratio(r.steps_per_s, b.steps_per_s))} | "
+                   f"{_f(w_sps, ',.0f')} | {_f(_ratio(r.steps_per_s, w_sps))} | "
                    f"{_f(_all_cpu_ms_per_step(r.bare_cpu_per_s, b.steps_per_s))} | "
+                   f"{_f(_all_cpu_ms_per_step(wcpu, w_sps) if w_sps else None)} | "
                    f"{_f(_all_cpu_ms_per_step(r.cpu_per_s, r.steps_per_s))} | "
                    f"{'ok' if b.ok else _cell('FAILED: ' + b.error)} |")
-    out.append("")
+    out += ["", "\"Bare + the work\" is `bare.py --work core` with the better inbox: the same pattern decoding, "
+            "stepping, encoding and recording what a step needs, without the runtime around it (the paper case's "
+            "runtime also runs its fault detection, which that pattern does not).", ""]
     paper = next((r for r in lockstep if r.label == "paper" and r.bare is not None), None)
     if paper is not None:
         ratio = _ratio(paper.steps_per_s, paper.bare.steps_per_s)
@@ -706,10 +720,11 @@ def bound_tables(lockstep: Sequence[RunResult], realtime: Sequence[RunResult]) -
             "The bare columns are its better inbox (fewer missed periods, then less robot CPU): "
             + ", ".join(f"N = {r.n_agents}: {next((i for i, v in r.bare_by_inbox.items() if v[0] is r.bare), '-')}"
                         for r in realtime if r.bare is not None) + ".", "",
-            "| N | robot CPU ms/s (median): bare | runtime | ratio | world ms/s: bare / runtime | "
+            "| N | robot CPU ms/s (median): bare | bare + the work | runtime | ratio | runtime / (bare + the work) | "
+            "world ms/s: bare / bare + the work / runtime | "
             "recorder / orchestrator ms/s | latency p50 ms: bare / runtime | p99 ms (median robot): bare | "
             "runtime | ratio | missed %: bare / runtime | longest tick gap ms: bare / runtime |",
-            "|---:|---:|---:|---:|---|---|---|---:|---:|---:|---|---|"]
+            "|---:|---:|---:|---:|---:|---:|---|---|---|---:|---:|---:|---|---|"]
     for r in realtime:
         b = r.bare
         if b is None:
@@ -719,11 +734,15 @@ def bound_tables(lockstep: Sequence[RunResult], realtime: Sequence[RunResult]) -
         p50, p99 = _latencies_ms(r)
         rp50 = statistics.median(p50) if p50 else None
         rp99 = statistics.median(p99) if p99 else None
+        wcpu = r.bare_work[1] if r.bare_work is not None and r.bare_work[0].ok else {}
+        wc = _robot_cpu_ms(wcpu)
         world = f"{_f(1e3 * r.bare_cpu_per_s.get('world', math.nan), '.1f')} / " \
+                f"{_f(1e3 * wcpu.get('world', math.nan), '.1f')} / " \
                 f"{_f(1e3 * r.cpu_per_s.get('world', math.nan), '.1f')}"
         rec = f"{_f(1e3 * r.bare_cpu_per_s.get('recorder', math.nan), '.1f')} / " \
               f"{_f(1e3 * r.cpu_per_s.get('orchestrator', math.nan), '.1f')}"
-        out.append(f"| {r.n_agents} | {_f(bc, '.1f')} | {_f(rc, '.1f')} | {_f(_ratio(rc, bc))} | {world} | {rec} | "
+        out.append(f"| {r.n_agents} | {_f(bc, '.1f')} | {_f(wc, '.1f')} | {_f(rc, '.1f')} | {_f(_ratio(rc, bc))} | "
+                   f"{_f(_ratio(rc, wc))} | {world} | {rec} | "
                    f"{_f(bp50)} / {_f(rp50)} | {_f(bp99)} | {_f(rp99)} | {_f(_ratio(rp99, bp99))} | "
                    f"{_f(_bare_missed_pct(b))} / {_f(_missed_pct(r))} | "
                    f"{_f(_max_gap_ms(b.ticks), '.0f')} / {_f(_max_gap_ms(r.ticks), '.0f')} |")
@@ -815,18 +834,20 @@ def _holds(ok: bool, missed: float | None, gap: float | None, ticks: int, steps:
             and gap is not None and gap <= 2e3 * DT_S)
 
 
-def bare_scale_try(n: int, tag: str) -> ScaleTry:
+def bare_scale_try(n: int, tag: str, work: str = "none") -> ScaleTry:
     """The bare pattern of a ring of n at 20 Hz, neighbour links: with the ring inbox, then (if that one does not
-    hold) with the callback inbox. It holds if either does (the bound is the best bare pattern)."""
+    hold) with the callback inbox. It holds if either does (the bound is the best bare pattern). ``work``:
+    ``bare.py --work`` (``"core"``: the pattern doing a step's work, without the runtime)."""
     steps = int(round(SCALE_S / DT_S))
     last: ScaleTry | None = None
     before = ""
     for inbox in ("ring", "callback"):
         b = run_bare(n, steps, "real", ring_neighbours(n), dt=DT_S, links="neighbours", ns=f"{tag}/{n}/{inbox}",
-                     timeout_s=_timeout_real(n), inbox=inbox)
+                     timeout_s=_timeout_real(n), inbox=inbox, work=work)
         missed, gap = _bare_missed_pct(b), _max_gap_ms(b.ticks)
         note = "; ".join(x for x in (before, "" if b.ok else b.error[:80]) if x)
-        last = ScaleTry(f"bare ({inbox} inbox)", n, _holds(b.ok, missed, gap, len(b.ticks), steps), missed, gap,
+        who = f"bare{' + the work' if work != 'none' else ''} ({inbox} inbox)"
+        last = ScaleTry(who, n, _holds(b.ok, missed, gap, len(b.ticks), steps), missed, gap,
                         len(b.ticks), steps, note)
         if last.holds:
             break
@@ -886,14 +907,15 @@ def bisect_nmax(trial: Callable[[int], ScaleTry], start: int = SCALE_START,
     return lo, tried
 
 
-def scale_tables(bare: tuple[int | None, list[ScaleTry]], runtime: tuple[int | None, list[ScaleTry]]) -> list[str]:
+def scale_tables(bare: tuple[int | None, list[ScaleTry]], runtime: tuple[int | None, list[ScaleTry]],
+                 work: tuple[int | None, list[ScaleTry]] = (None, [])) -> list[str]:
     out = [f"## Scale: the largest ring that holds {1 / DT_S:g} Hz for {SCALE_S:g} s (point robots, links "
            "`neighbours`)", "",
            f"Holds: < {TARGET_RT_MISSED_PCT:g} % of the robots' periods missed, every tick recorded and no tick gap "
            f"over 2 dt. The bare pattern holds if either inbox does (ring tried first).", "",
            "| pattern | N | missed % | longest tick gap ms | ticks recorded | holds |",
            "|---|---:|---:|---:|---:|---|"]
-    for t in [*bare[1], *runtime[1]]:
+    for t in [*bare[1], *work[1], *runtime[1]]:
         note = f" ({_cell(t.note)})" if t.note else ""
         out.append(f"| {t.who} | {t.n_agents} | {_f(t.missed_pct)} | {_f(t.max_gap_ms, '.0f')} | "
                    f"{t.ticks} of {t.steps + 1} | {'yes' if t.holds else 'no'}{note} |")
@@ -905,13 +927,21 @@ def scale_tables(bare: tuple[int | None, list[ScaleTry]], runtime: tuple[int | N
             return "not measured"
         return str(side[0]) if side[0] is not None else f"< {SCALE_START}"
 
-    out += ["", f"- N_max: bare {said(bare)}, runtime {said(runtime)} (each to within {100 * SCALE_RESOLUTION:g} %)",
+    out += ["", f"- N_max: bare {said(bare)}, bare + the work {said(work)}, runtime {said(runtime)} (each to within "
+            f"{100 * SCALE_RESOLUTION:g} %)",
             f"- Target: runtime N_max >= {TARGET_SCALE_RATIO:g} x bare N_max: "
-            f"{_verdict(ratio is not None and ratio >= TARGET_SCALE_RATIO)} ({_f(ratio)} x)", ""]
+            f"{_verdict(ratio is not None and ratio >= TARGET_SCALE_RATIO)} ({_f(ratio)} x)"]
+    nw = work[0]
+    if work[1]:
+        to_work = _ratio(float(nr) if nr is not None else None, float(nw) if nw is not None else None)
+        of_bare = _ratio(float(nw) if nw is not None else None, float(nb) if nb is not None else None)
+        out.append(f"- Bare + the work (`bare.py --work core`) against bare: {_f(of_bare)} x; the runtime against "
+                   f"bare + the work: {_f(to_work)} x")
+    out.append("")
     return out
 
 
-def scale_main(sides: Sequence[str] = ("bare", "runtime")) -> int:
+def scale_main(sides: Sequence[str] = ("bare", "bare-work", "runtime")) -> int:
     lines = ["# zenoh-formation runtime benchmarks: scale", "", *machine_header()]
     print("\n".join(lines), flush=True)
     tmp = Path(tempfile.mkdtemp(prefix="bench_scale_"))
@@ -919,11 +949,13 @@ def scale_main(sides: Sequence[str] = ("bare", "runtime")) -> int:
     none: tuple[int | None, list[ScaleTry]] = (None, [])
     try:
         bare = bisect_nmax(lambda n: bare_scale_try(n, f"{tag}/bare")) if "bare" in sides else none
+        work = (bisect_nmax(lambda n: bare_scale_try(n, f"{tag}/work", work="core")) if "bare-work" in sides
+                else none)
         runtime = bisect_nmax(lambda n: runtime_scale_try(n, tmp, f"{tag}/rt")) if "runtime" in sides else none
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     load = " / ".join(f"{v:.2f}" for v in os.getloadavg())
-    print("\n".join([*scale_tables(bare, runtime), f"Load average (1/5/15 min) at the end: {load}.", ""]),
+    print("\n".join([*scale_tables(bare, runtime, work), f"Load average (1/5/15 min) at the end: {load}.", ""]),
           flush=True)
     return 0
 
@@ -983,6 +1015,7 @@ def main(quick: bool = False, sizes: Sequence[int] | None = None, keep: bool = F
             run_bare_case(holder, sc, clock, f"{tag}/{k}/bare", timeout)
         res = run_once(label, spec, sc, clock, tmp / f"run{k}_{clock}_{sc.n_agents}", timeout, f"{tag}/{k}")
         res.bare, res.bare_cpu_per_s, res.bare_by_inbox = holder.bare, holder.bare_cpu_per_s, holder.bare_by_inbox
+        res.bare_work = holder.bare_work
         (lockstep if clock == "sim" else realtime).append(res)
 
     child = child_start_cost()
@@ -1023,10 +1056,10 @@ if __name__ == "__main__":
     parser.add_argument("--scale", action="store_true",
                         help="only the scale target: bisect the largest ring that holds 20 Hz, bare and runtime "
                              "(long: about 20 tries of 20 s and more)")
-    parser.add_argument("--scale-side", choices=("bare", "runtime"), default=None,
+    parser.add_argument("--scale-side", choices=("bare", "bare-work", "runtime"), default=None,
                         help="with --scale: bisect only this side (e.g. the runtime of another checkout)")
     args = parser.parse_args()
     if args.scale:
-        sys.exit(scale_main((args.scale_side,) if args.scale_side else ("bare", "runtime")))
+        sys.exit(scale_main((args.scale_side,) if args.scale_side else ("bare", "bare-work", "runtime")))
     LINKS = args.links
     sys.exit(main(quick=args.quick, sizes=args.sizes, keep=args.keep, only=args.only, bound=not args.no_bound))
