@@ -192,9 +192,11 @@ def test_short_real_time_run_converges(tmp_path: Path) -> None:
 
 @pytest.mark.timeout(120)
 def test_a_run_the_machine_cannot_keep_up_with_says_so(tmp_path: Path) -> None:
-    """500 Hz with 4 robots, a world and a recorder on this machine: every process misses most of its periods;
-    each logs one line, the orchestrator warns during the run and at the end, and the results carry the flag."""
-    spec = write(tmp_path, SHORT_REAL_TIME.format(duration=3.0, switch="").replace("dt = 0.05", "dt = 0.002"))
+    """2 kHz with 4 robots, a world and a recorder on 2 cores: a period (0.5 ms) is shorter than a robot's loop
+    takes (0.6-1 ms of CPU here; 500 Hz no longer overloaded a runtime that got faster), so every process
+    misses many of its periods; each logs one line, the orchestrator warns during the run and at the end, and
+    the results carry the flag."""
+    spec = write(tmp_path, SHORT_REAL_TIME.format(duration=3.0, switch="").replace("dt = 0.05", "dt = 0.0005"))
     out = tmp_path / "run"
     proc = formation_run(spec, out, "--clock", "real")
     err = proc.stderr
