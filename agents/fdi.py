@@ -172,7 +172,7 @@ def residual(estimate: FloatArray, neighbour_sum: FloatArray, n_neighbours: int 
     -------
     ndarray, shape like ``estimate`` (a fresh array)
     """
-    if np.ndim(index) == 0:
+    if type(index) is int or np.ndim(index) == 0:  # a robot's own int: no numpy call to tell
         out = estimate * float(n_neighbours)
         np.subtract(neighbour_sum, out, out=out)
         out *= ko

@@ -360,17 +360,21 @@ class Agent(Node):
             self.rejected["step_ahead"] += 1
             return
         self.counters.received += 1
+        # Both windows below are pruned once they hold twice what a step reads (steps older than the
+        # buffer's keep are never read again): a pass over them per message cost more than the rest of it.
         if self._jitter_links:  # real time, a jittery link: when each estimate arrived
             arrived = self._arrival.setdefault(j, {})
             arrived[est.step] = recv_ns
-            for old in [s for s in arrived if s < self.step - box.keep]:
-                del arrived[old]
+            if len(arrived) > 2 * (box.keep + wire.MAX_STEP_AHEAD):
+                for old in [s for s in arrived if s < self.step - box.keep]:
+                    del arrived[old]
         if self.det is not None:
             carried = self._carried.setdefault(j, {})
-            carried[est.step] = (() if est.fdi is None else
+            carried[est.step] = (() if est.fdi is None or not est.fdi.excl else
                                  tuple((target - 1, effect) for target, effect in est.fdi.excl))
-            for old in [s for s in carried if s < self.step - box.keep]:
-                del carried[old]
+            if len(carried) > 2 * (box.keep + wire.MAX_STEP_AHEAD):
+                for old in [s for s in carried if s < self.step - box.keep]:
+                    del carried[old]
         if est.step >= self.last_step.get(j, -1):
             self.last_step[j] = est.step
             self.inbox_t[j] = est.t

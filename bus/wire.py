@@ -393,7 +393,7 @@ def _encode_estimate_fdi(fdi: EstimateFdi, n_agents: int, dim: int) -> dict[str,
     z = np.ascontiguousarray(fdi.z, dtype=_F64)
     if z.shape != (n_agents,):
         raise MessageError("shape", f"fdi.z must have {n_agents} values, got shape {z.shape}")
-    out = {"z": z.tobytes(), "excl": np.asarray(fdi.excl, dtype=_I64).reshape(-1, 2).tobytes()}
+    out = {"z": z.tobytes(), "excl": np.asarray(fdi.excl, dtype=_I64).reshape(-1, 2).tobytes() if fdi.excl else b""}
     if fdi.fhat is not None:
         fhat = np.ascontiguousarray(fdi.fhat, dtype=_F64)
         if fhat.shape != (dim,):
@@ -414,21 +414,25 @@ def _decode_estimate_fdi(value: object, n_agents: int, dim: int) -> EstimateFdi:
     if len(excl) % 16 or len(excl) > 16 * n_agents:
         raise MessageError("shape", f"fdi.excl has {len(excl)} bytes, not pairs of int64 for at most N robots")
     zs = np.frombuffer(z, dtype=_F64)
-    if not (np.isfinite(zs).all() and (zs >= 0).all()):
+    # count_nonzero of a comparison: a third of ndarray.all()'s cost (every robot decodes one per neighbour)
+    if np.count_nonzero(np.isfinite(zs)) != n_agents or np.count_nonzero(zs >= 0) != n_agents:
         raise MessageError("nonfinite", "fdi.z must hold finite values >= 0")
-    pairs = np.frombuffer(excl, dtype=_I64).reshape(-1, 2)
-    if pairs.size and not ((pairs[:, 0] >= 1).all() and (pairs[:, 0] <= n_agents).all()):
-        raise MessageError("id_range", f"fdi.excl names a robot outside 1..{n_agents}")
-    if pairs.size and ((pairs[:, 1] < 0).any() or np.unique(pairs[:, 0]).size != pairs.shape[0]):
-        raise MessageError("field", "fdi.excl: steps must be >= 0 and each robot named once")
+    known: tuple[tuple[int, int], ...] = ()
+    if excl:  # most estimates carry no exclusion
+        pairs = np.frombuffer(excl, dtype=_I64).reshape(-1, 2)
+        if not ((pairs[:, 0] >= 1).all() and (pairs[:, 0] <= n_agents).all()):
+            raise MessageError("id_range", f"fdi.excl names a robot outside 1..{n_agents}")
+        if (pairs[:, 1] < 0).any() or np.unique(pairs[:, 0]).size != pairs.shape[0]:
+            raise MessageError("field", "fdi.excl: steps must be >= 0 and each robot named once")
+        known = tuple((a, b) for a, b in pairs.tolist())
     comp = None
     if fhat is not None:
         if len(fhat) != 8 * dim:
             raise MessageError("shape", f"fdi.fhat has {len(fhat)} bytes, expected {8 * dim}")
         comp = np.frombuffer(fhat, dtype=_F64)
-        if not np.isfinite(comp).all():
+        if np.count_nonzero(np.isfinite(comp)) != dim:
             raise MessageError("nonfinite", "fdi.fhat contains NaN or inf")
-    return EstimateFdi(zs, tuple((int(a), int(b)) for a, b in pairs.tolist()), comp)
+    return EstimateFdi(zs, known, comp)
 
 
 def encode_estimate(robot_id: int, step: int, t: float, epoch: int, estimate: np.ndarray,
@@ -465,17 +469,24 @@ def encode_estimate(robot_id: int, step: int, t: float, epoch: int, estimate: np
     if arr.ndim != 2 or arr.shape[0] < 1 or arr.shape[1] < 1:
         raise MessageError("shape", f"estimate must be (N, n) with N, n >= 1, got {arr.shape}")
     n_agents, dim = arr.shape
+    if not (type(robot_id) is int and type(step) is int and type(t) is float and type(epoch) is int
+            and 1 <= robot_id <= n_agents and step >= 0 and epoch >= 0 and math.isfinite(t)):
+        # anything but plain in-range ints and a finite float: converted and checked with the reasons
+        robot_id = _robot("id", _index(robot_id, "id"), n_agents)
+        step = _int("step", _index(step, "step"), 0)
+        t = _float("t", _num(t, "t"))
+        epoch = _int("epoch", _index(epoch, "epoch"), 0)
     msg = {
         "v": SCHEMA_VERSION,
         "kind": "estimate",
-        "id": _robot("id", _index(robot_id, "id"), n_agents),
-        "step": _int("step", _index(step, "step"), 0),
-        "t": _float("t", _num(t, "t")),
-        "epoch": _int("epoch", _index(epoch, "epoch"), 0),
-        "shape": [int(n_agents), int(dim)],
+        "id": robot_id,
+        "step": step,
+        "t": t,
+        "epoch": epoch,
+        "shape": [n_agents, dim],
         "data": arr.tobytes(),
     }
-    if not np.isfinite(arr).all():
+    if np.count_nonzero(np.isfinite(arr)) != arr.size:
         raise MessageError("nonfinite", "estimate contains NaN or inf")
     if fdi is not None:
         msg["fdi"] = _encode_estimate_fdi(fdi, n_agents, dim)
@@ -999,6 +1010,9 @@ def _pack(msg: dict[str, Any]) -> bytes:
 
 def _stamp(robot_id: object, step: object, t: object) -> tuple[int, int, float]:
     """An encoder's id (>= 1), step (>= 0) and finite t, with the decoders' reasons."""
+    if (type(robot_id) is int and type(step) is int and type(t) is float and robot_id >= 1 and step >= 0
+            and math.isfinite(t)):
+        return robot_id, step, t  # what every caller passes: no conversion to make
     rid, k, tf = _index(robot_id, "id"), _index(step, "step"), _num(t, "t")
     if rid < 1:
         raise MessageError("id_range", f"id = {rid} not in >= 1")
