@@ -50,6 +50,13 @@ class MissedPeriods:
     def add(self, missed: int, kept: int = 1) -> str | None:
         """One pass of the loop: ``missed`` periods missed, ``kept`` kept. Returns ``"over"`` when the window's
         share first passes ``share``, ``"under"`` when a whole window is back within it, else None."""
+        window = self._window
+        if not missed and kept == 1 and not self.over and len(window) == self.size:
+            # the common pass: in a full window a kept period cannot raise the share (worst already has it)
+            self._in_window -= window[0]
+            window.append(0)
+            self.periods += 1
+            return None
         for _ in range(min(missed, self.size)):
             self._push(1)
         for _ in range(kept):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import random
+
 import pytest
 
 from bus.overload import SHARE, WINDOW_S, MissedPeriods, overload_entry, overload_line
@@ -39,6 +41,31 @@ def test_a_skip_longer_than_the_window_fills_it_and_counts_every_period() -> Non
     m = MissedPeriods(0.05)
     assert m.add(1000, 0) == "over"
     assert m.missed == m.periods == 1000 and m.window_share == 1.0
+
+
+def test_every_pass_agrees_with_a_plain_sliding_window() -> None:
+    """The kept-period short path of add() changes nothing: share, worst and what it says, pass by pass, against
+    a window recomputed from the whole history each time."""
+    rng = random.Random(7)
+    m = MissedPeriods(0.05)
+    history: list[int] = []
+    worst, over = 0.0, False
+    for _ in range(3000):
+        missed, kept = rng.choice([(0, 1)] * 12 + [(1, 0), (2, 0), (1, 1), (0, 2), (50, 1)])
+        history += [1] * missed + [0] * kept
+        said = m.add(missed, kept)
+        window = history[-m.size:]
+        expected = None
+        if len(window) == m.size:
+            share = sum(window) / m.size
+            worst = max(worst, share)
+            if not over and share > SHARE:
+                over, expected = True, "over"
+            elif over and share == 0:
+                over, expected = False, "under"
+        assert said == expected
+        assert m.window_share == pytest.approx(sum(window) / len(window))
+        assert m.worst == pytest.approx(worst) and m.periods == len(history)
 
 
 def test_the_verdict_names_the_worst_process_and_is_none_for_a_clean_run() -> None:
