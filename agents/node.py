@@ -361,7 +361,7 @@ class Agent(Node):
             return
         self.counters.received += 1
         # Both windows below are pruned once they hold twice what a step reads (steps older than the
-        # buffer's keep are never read again): a pass over them per message cost more than the rest of it.
+        # buffer's keep are never read again), not on every message: that pass was a tenth of this method.
         if self._jitter_links:  # real time, a jittery link: when each estimate arrived
             arrived = self._arrival.setdefault(j, {})
             arrived[est.step] = recv_ns

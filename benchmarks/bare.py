@@ -220,7 +220,9 @@ def _work_scenario(n: int, steps: int, dt: float) -> Any:
 
     radius = 0.6 / (2.0 * math.sin(math.pi / n))  # bench_runtime.NEIGHBOUR_GAP_M apart on the circle
     text = ring_scenario_text(n, (steps + 1) * dt, radius, radius, f"bare-work-{n}")
-    return loads(text.replace("dt = 0.05", f"dt = {dt!r}"), "bare --work core")
+    if "dt = 0.05\n" not in text:
+        raise RuntimeError("bench_core.ring_scenario_text no longer writes `dt = 0.05`: update _work_scenario")
+    return loads(text.replace("dt = 0.05\n", f"dt = {dt!r}\n"), "bare --work core")
 
 
 class RobotWork:
@@ -320,6 +322,7 @@ def world(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
     rings = Rings(session, cmd_keys) if args.inbox == "ring" else None
     subs = [] if rings else [session.declare_subscriber(k, _cb(inbox)) for k in cmd_keys]
     work = WorldWork(args, Path(args.record_dir)) if args.work == "core" else None
+    pose_keys = [keys.pose_key(ns, i) for i in range(1, n + 1)]
     control = Control(session, ns, "world", [f"agent/{i}" for i in range(1, n + 1)])
     start = control.start()
     t0 = start["t0"]
@@ -338,9 +341,9 @@ def world(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
             return
         each, truth_msg, tick_msg = work.tick(k)
         rec = work.record
-        for i, (p, payload) in enumerate(zip(poses, each, strict=True)):
+        for p, key, payload in zip(poses, pose_keys, each, strict=True):
             p.put(payload)
-            rec.record(keys.pose_key(ns, i + 1), payload, flush=False)
+            rec.record(key, payload, flush=False)
         truth.put(truth_msg)
         rec.record(keys.truth_key(ns), truth_msg, flush=False)
         tick.put(tick_msg)

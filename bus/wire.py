@@ -222,8 +222,8 @@ class MessageError(ValueError):
 
 
 class Estimate(NamedTuple):
-    """A decoded estimate message (a named tuple: a robot makes one per neighbour per period, and a tuple
-    costs a third of a frozen dataclass).
+    """A decoded estimate message (a named tuple: a robot makes one per neighbour per period, for a fraction
+    of a frozen dataclass's cost).
 
     Attributes
     ----------
