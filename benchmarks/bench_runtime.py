@@ -630,24 +630,24 @@ def run_bare_case(res: RunResult, sc: scenario_mod.Scenario, clock: str, ns: str
     inbox (``bare.py --inbox``); the better of the two is the bound, both are kept."""
     state = sc.schedule.state_at(0.0)
     neighbours = {i: sorted(state.senders(i)) for i in range(1, sc.n_agents + 1)}
-    best: tuple[BareResult, dict[str, float]] | None = None
-    for inbox in INBOXES:
-        procs = ProcCpu(f"{ns}/{inbox}")
+
+    def measured(inbox: str, work: str, tag: str) -> tuple[BareResult, dict[str, float]]:
+        """One bare run and its processes' CPU per second between its first and last tick."""
+        procs = ProcCpu(f"{ns}/{tag}")
         with procs:
-            bare = run_bare(sc.n_agents, sc.n_steps, clock, neighbours, dt=sc.dt, links=LINKS, ns=f"{ns}/{inbox}",
-                            timeout_s=timeout_s, dim=sc.dim, inbox=inbox)
-        cpu = procs.per_second(bare.ticks[0], bare.ticks[-1]) if len(bare.ticks) > 1 else {}
-        res.bare_by_inbox[inbox] = (bare, cpu)
-        if best is None or _bare_better((bare, cpu), best, clock):
-            best = (bare, cpu)
+            bare = run_bare(sc.n_agents, sc.n_steps, clock, neighbours, dt=sc.dt, links=LINKS, ns=f"{ns}/{tag}",
+                            timeout_s=timeout_s, dim=sc.dim, inbox=inbox, work=work)
+        return bare, procs.per_second(bare.ticks[0], bare.ticks[-1]) if len(bare.ticks) > 1 else {}
+
+    best: tuple[BareResult, dict[str, float]] | None = None
+    best_inbox = INBOXES[0]
+    for inbox in INBOXES:
+        got = res.bare_by_inbox[inbox] = measured(inbox, "none", inbox)
+        if best is None or _bare_better(got, best, clock):
+            best, best_inbox = got, inbox
     assert best is not None
     res.bare, res.bare_cpu_per_s = best
-    inbox = next(i for i, v in res.bare_by_inbox.items() if v[0] is best[0])
-    procs = ProcCpu(f"{ns}/{inbox}-work")
-    with procs:
-        bare = run_bare(sc.n_agents, sc.n_steps, clock, neighbours, dt=sc.dt, links=LINKS, ns=f"{ns}/{inbox}-work",
-                        timeout_s=timeout_s, dim=sc.dim, inbox=inbox, work="core")
-    res.bare_work = (bare, procs.per_second(bare.ticks[0], bare.ticks[-1]) if len(bare.ticks) > 1 else {})
+    res.bare_work = measured(best_inbox, "core", f"{best_inbox}-work")
 
 
 def _ratio(a: float | None, b: float | None) -> float | None:
