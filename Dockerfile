@@ -1,6 +1,6 @@
 # One image for every role of a run: orchestrator, world, robot, panel.
 #
-# Built by `formation image` (formation/containers.py), which puts this file and
+# Built by `formation image` (formation/deploy/containers.py), which puts this file and
 # a wheelhouse of the project and its dependencies (`pip wheel`, built on the
 # host) in a build context, so the build needs no registry: pip installs with
 # --no-index from the wheelhouse. BASE is any image with Python 3.11 and venv:

@@ -12,6 +12,7 @@ returns offsets :math:`p_i(t)` from the centroid and their derivatives, shape
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -288,3 +289,39 @@ def desired(centroid: CentroidPath, formation: Formation, t: ArrayLike) -> Desir
     s1, s1_dot = centroid(t)
     p, p_dot = formation(t)
     return Desired(s1, s1_dot, np.diff(p, axis=-2), np.diff(p_dot, axis=-2), p, p_dot)
+
+
+def team_segments(team: np.ndarray | None, steps: int) -> list[tuple[int, int, np.ndarray | None]]:
+    """``(start, end, members)`` of every run of steps with the same team (members None: everyone)."""
+    if team is None:
+        return [(0, steps, None)]
+    team = team[:steps]
+    change = np.flatnonzero((team[1:] != team[:-1]).any(axis=1)) + 1
+    bounds = [0, *change.tolist(), steps]
+    return [(a, b, team[a]) for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]
+
+
+def team_sigma2(p: FloatArray, members: np.ndarray | None) -> FloatArray:
+    """Consecutive differences of positions ``p`` (T, N, n) over the team's robots in id order,
+    padded with NaN to N-1 rows: the formation task of the team."""
+    if members is None or members.all():
+        return np.diff(p, axis=1)
+    out = np.full((p.shape[0], p.shape[1] - 1, p.shape[2]), np.nan)
+    part = np.diff(p[:, members], axis=1)
+    out[:, : part.shape[1]] = part
+    return out
+
+
+def team_desired_sigma2(desired_team: Callable[[FloatArray, frozenset[int]], Desired], t: FloatArray,
+                        team: np.ndarray, dim: int) -> FloatArray:
+    """The desired formation task of the team at every t_k (:func:`team_sigma2` of the re-planned offsets).
+
+    ``team`` is ``(K+1, N)`` bool, who is in the team at each step; ``desired_team(t, excluded)`` the
+    references re-planned without the ``excluded`` robots (``experiment.scenario.Scenario.desired_team``).
+    """
+    out = np.empty((t.size, team.shape[1] - 1, dim))
+    for a, b, members in team_segments(team, t.size):
+        excluded = frozenset() if members is None else frozenset(np.flatnonzero(~members).tolist())
+        offsets = desired_team(t[a:b], excluded).offsets
+        out[a:b] = team_sigma2(offsets, members)
+    return out

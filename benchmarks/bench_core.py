@@ -37,7 +37,7 @@ from agents.references import CirclePath, OffsetFormation, circle_offsets, desir
 from agents.tasks import FloatArray  # noqa: E402
 from benchmarks._dense import DenseAgentStep  # noqa: E402
 from experiment import scenario as scenario_mod  # noqa: E402
-from formation.sim import simulate  # noqa: E402
+from formation.sim.simulator import simulate  # noqa: E402
 
 DIM = 2
 DT_S = 0.05
@@ -330,7 +330,7 @@ def bench_simulator(cases: Sequence[tuple[str, scenario_mod.Scenario]], reps: in
 
 def sim_table(rows: Sequence[SimRow], reps: int) -> list[str]:
     out = [
-        f"## Reference simulator wall time (formation.sim.simulate, dt = {DT_S} s, {reps} repetitions)",
+        f"## Reference simulator wall time (formation.sim.simulator.simulate, dt = {DT_S} s, {reps} repetitions)",
         "",
         "| scenario | N | steps | min s | median s | steps/s |",
         "|---|---:|---:|---:|---:|---:|",

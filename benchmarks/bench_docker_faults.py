@@ -12,7 +12,7 @@ outlasts the measurements), starts its 7 containers (orchestrator, world,
 robots 1-5), waits until the run goes, and then times, ``--repeats`` times
 each, on the loaded machine the running team makes:
 
-- the library calls of :class:`formation.containers.DockerBackend`, from the
+- the library calls of :class:`formation.deploy.containers.DockerBackend`, from the
   call to its return (every rule in place in every namespace): ``isolate``
   robot 3 from everyone (7 namespaces), ``heal`` (7 namespaces), ``isolate``
   the world;
@@ -44,7 +44,7 @@ if __package__ in (None, ""):  # run as a script: make the repository root impor
 
 from benchmarks.bench_core import machine_header  # noqa: E402
 from experiment.scenario import dumps, load  # noqa: E402
-from formation.containers import DockerBackend, compose_command, compose_file_text, docker_problem  # noqa: E402
+from formation.deploy.containers import DockerBackend, compose_command, compose_file_text, docker_problem  # noqa: E402
 
 DURATION_S = 600.0
 EVERYONE: list[int | str] = ["orchestrator", "world", 1, 2, 3, 4, 5]

@@ -43,7 +43,7 @@ from benchmarks.bench_core import machine_header  # noqa: E402
 from benchmarks.bench_runtime import RunResult, _timeout, run_once  # noqa: E402
 from experiment import scenario as scenario_mod  # noqa: E402
 from experiment.scenario import dumps, parse  # noqa: E402
-from formation import sim  # noqa: E402
+from formation.sim import simulator as sim  # noqa: E402
 
 SIZES = (5, 20, 100, 1000)
 

@@ -51,7 +51,7 @@ from bus import keys, security  # noqa: E402
 from bus.net import NetOptions, free_tcp_port, local_endpoint, open_session  # noqa: E402
 from bus.recording import read_recording  # noqa: E402
 from experiment import scenario as scenario_mod  # noqa: E402
-from formation.sim import run as sim_run  # noqa: E402
+from formation.sim.simulator import run as sim_run  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 DT_S = 0.05

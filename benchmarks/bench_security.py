@@ -38,7 +38,7 @@ from benchmarks.bench_runtime import (  # noqa: E402
     run_once,
 )
 from experiment import scenario as scenario_mod  # noqa: E402
-from formation.certs import mint  # noqa: E402
+from formation.deploy.certs import mint  # noqa: E402
 
 LOCKSTEP_STEPS = 1000
 REALTIME_S = 20.0

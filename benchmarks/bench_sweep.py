@@ -26,7 +26,7 @@ if __package__ in (None, ""):  # run as a script: make the repository root impor
 
 from benchmarks.bench_core import machine_header  # noqa: E402
 from experiment.scenario import dumps, load  # noqa: E402
-from formation import sweep as sw  # noqa: E402
+from formation.studies import sweep as sw  # noqa: E402
 
 
 def main(cases: int) -> int:

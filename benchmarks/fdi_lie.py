@@ -9,7 +9,7 @@ t = 18 s on, while its own observer keeps the truth it computes; nothing else
 changes. This is not a fault the detector is built for (the scheme assumes
 every robot reports its estimate honestly: an actuator fault is what it
 isolates), so the table shows whom it names instead, and when. The loop is
-the reference simulator's (``formation.sim.SimFdi``, the paper's scenario and
+the reference simulator's (``formation.sim.simulator.SimFdi``, the paper's scenario and
 its ``[fdi]`` table, ``report``), with the neighbour sums taken over what the
 robots publish.
 """
@@ -27,7 +27,7 @@ import numpy as np  # noqa: E402
 from agents.observer import neighbour_sum_graph  # noqa: E402
 from benchmarks.bench_core import machine_header  # noqa: E402
 from experiment import scenario as scenario_mod  # noqa: E402
-from formation.sim import SimFdi  # noqa: E402
+from formation.sim.simulator import SimFdi  # noqa: E402
 
 LIE_FROM_S = 18.0
 

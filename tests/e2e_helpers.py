@@ -41,8 +41,8 @@ from bus import keys, wire
 from bus.liveliness import TokenWatch
 from bus.net import NetOptions, free_tcp_port, local_endpoint, open_session
 from experiment.scenario import dumps, load
-from formation.sim import Trace
-from formation.sim import run as simulate_run
+from formation.sim.simulator import Trace
+from formation.sim.simulator import run as simulate_run
 
 # --------------------------------------------------------------------------- scenarios
 

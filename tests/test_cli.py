@@ -20,7 +20,7 @@ from e2e_helpers import scenario_doc, to_toml, write_scenario
 from experiment.scenario import ScenarioError, parse
 from formation.cli import main
 from formation.progress import Progress
-from formation.results import KNOWN_OUTPUTS, OutDirError, prepare_out_dir
+from formation.results.rundir import KNOWN_OUTPUTS, OutDirError, prepare_out_dir
 
 
 def invoke(*args: object) -> tuple[int, str, str]:
@@ -258,7 +258,7 @@ def test_the_panels_options_may_follow_its_command_and_numbers_are_values(tmp_pa
 
 
 def test_a_panel_without_run_finds_the_newest_running_run(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from formation.panel_client import find_run
+    from formation.panel.client import find_run
 
     monkeypatch.chdir(tmp_path)
     assert find_run() == Path("runs/latest")  # nothing: its error says so
@@ -273,7 +273,7 @@ def test_a_panel_without_run_finds_the_newest_running_run(tmp_path: Path, monkey
 
 
 def test_the_docker_backends_project_is_the_folders_name_as_compose_names_it(tmp_path: Path) -> None:
-    from formation.containers import ContainerError, default_project
+    from formation.deploy.containers import ContainerError, default_project
 
     (tmp_path / "My Proj.2").mkdir()
     assert default_project(tmp_path / "My Proj.2") == "myproj2"
@@ -317,7 +317,7 @@ def test_a_run_stopped_after_its_last_step_is_described_without_a_traceback(tmp_
     """A SIGTERM while a completed run writes its Foxglove export: the summary has no ``partial`` entry."""
     import types
 
-    from formation.orchestrator import describe_partial
+    from formation.runtime.orchestrator import describe_partial
 
     sc = types.SimpleNamespace(n_steps=600)
     orch = types.SimpleNamespace(outcome=types.SimpleNamespace(summary={"final": {}}, last_step=600, note=None),

@@ -15,7 +15,7 @@ import yaml
 from click.testing import CliRunner
 
 from formation.cli import main
-from formation.containers import (
+from formation.deploy.containers import (
     IMAGE,
     ContainerError,
     DockerBackend,

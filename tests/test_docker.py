@@ -33,7 +33,7 @@ from bus import wire
 from bus.recording import read_recording
 from experiment.scenario import dumps
 from experiment.scenario import load as load_scenario
-from formation.containers import (
+from formation.deploy.containers import (
     IMAGE,
     ContainerError,
     DockerBackend,
@@ -42,8 +42,8 @@ from formation.containers import (
     docker_problem,
     image_exists,
 )
-from formation.sim import Trace
-from formation.sim import run as simulate
+from formation.sim.simulator import Trace
+from formation.sim.simulator import run as simulate
 
 pytestmark = pytest.mark.docker
 
@@ -515,7 +515,7 @@ def test_a_rebuilt_image_removes_the_one_it_replaced(tmp_path: Path) -> None:
     """`formation image` left each earlier build as a 733 MB <none> image; now the one it retags goes."""
     import tarfile
 
-    from formation.containers import image_id, remove_replaced
+    from formation.deploy.containers import image_id, remove_replaced
 
     tag = f"w20-replaced-{uuid.uuid4().hex[:8]}:latest"
 

@@ -18,7 +18,7 @@ from e2e_helpers import FormationProcess
 from agents.node import Agent
 from bus.mailbox import StepBuffer
 from experiment.scenario import ScenarioError, dumps, load, parse
-from formation.sim import Trace, run_fdi, simulate
+from formation.sim.simulator import Trace, run_fdi, simulate
 from topology.graph import Graph
 from topology.schedule import LinkFault, Schedule, burst_lost, jitter_s
 

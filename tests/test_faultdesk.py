@@ -8,7 +8,7 @@ import pytest
 from e2e_helpers import scenario_doc
 
 from experiment.scenario import parse
-from formation.faultdesk import FaultDesk
+from formation.faults.desk import FaultDesk
 
 pytestmark = pytest.mark.filterwarnings("ignore::experiment.scenario.TopologyWarning")
 
@@ -125,7 +125,7 @@ def test_release_and_heal_end_sensor_faults_and_lies_too() -> None:
 ])
 def test_a_bad_request_is_refused_naming_what_is_wrong_and_changes_nothing(op: str, args: dict,
                                                                            reason: str) -> None:
-    from formation.faultdesk import Refused
+    from formation.faults.desk import Refused
 
     d = desk()
     with pytest.raises(Refused, match=reason):

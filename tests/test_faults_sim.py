@@ -26,7 +26,7 @@ import pytest
 from agents.controller import input_estimates
 from agents.observer import consensus_sum, observer_rate
 from experiment.scenario import Scenario, ScenarioError, parse
-from formation.sim import simulate
+from formation.sim.simulator import simulate
 from topology import crng
 from topology.schedule import undirected
 

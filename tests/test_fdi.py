@@ -19,7 +19,7 @@ from agents.fdi import ACTIONS, ArmClock, Detector, FdiParams, arm_time, block_n
 from agents.observer import excluding_step, observer_controller_step
 from agents.references import CirclePath, OffsetFormation, StaticPoint, circle_offsets, desired
 from experiment.scenario import ScenarioError, load, parse
-from formation import sim
+from formation.sim import simulator as sim
 from topology.graph import Graph
 from topology.schedule import Crash, Schedule
 

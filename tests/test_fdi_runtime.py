@@ -21,8 +21,8 @@ from e2e_helpers import FormationProcess, read_json, wait_until
 
 from bus.net import NetOptions
 from experiment.scenario import dumps, load
-from formation.panel_client import connect
-from formation.sim import Trace, run_fdi
+from formation.panel.client import connect
+from formation.sim.simulator import Trace, run_fdi
 
 pytestmark = [pytest.mark.e2e, pytest.mark.filterwarnings("ignore::experiment.scenario.TopologyWarning")]
 

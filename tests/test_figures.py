@@ -14,8 +14,8 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
 from experiment.scenario import parse
-from formation import figures
-from formation.sim import Trace, simulate
+from formation.results import figures
+from formation.sim.simulator import Trace, simulate
 
 Doc = Callable[..., dict[str, Any]]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -318,7 +318,7 @@ def test_instant_windows_are_lines() -> None:
 
 
 def test_the_results_module_names_every_figure_file() -> None:
-    from formation.results import FIGURE_FILES
+    from formation.results.rundir import FIGURE_FILES
 
     assert tuple(FIGURE_FILES) == tuple(figures.FIGURES)
 
@@ -355,7 +355,7 @@ def test_a_fault_kind_has_one_colour_in_every_run_and_the_legend_names_its_targe
 
 
 def test_the_results_windows_name_their_link_or_robot(scenario_doc: Doc) -> None:
-    from formation.results import figure_windows
+    from formation.results.rundir import figure_windows
 
     sc = parse(scenario_doc(faults=[{"link": [1, 2], "kind": "delay", "steps": 2, "start": 1.0, "end": 2.0}],
                             crashes=[{"agent": 3, "at": 2.0, "restart": 3.0}],
@@ -364,7 +364,7 @@ def test_the_results_windows_name_their_link_or_robot(scenario_doc: Doc) -> None
 
 
 def test_the_figures_of_an_interrupted_run_say_so_in_their_titles(tmp_path: Path) -> None:
-    from formation.results import partial_note
+    from formation.results.rundir import partial_note
 
     summary = {"partial": {"last_step": 300, "n_steps": 1200, "t": 15.0}}
     note = partial_note(summary, {"state": "interrupted"})
@@ -382,8 +382,8 @@ def test_export_png_draws_the_instants_around_the_first_fault(tmp_path: Path, sc
     from click.testing import CliRunner
     from e2e_helpers import write_scenario
 
-    from formation import foxglove
     from formation.cli import main
+    from formation.foxglove import export as foxglove
 
     doc = scenario_doc(duration=5.0, faults=[{"link": [1, 2], "kind": "drop", "start": 2.0, "end": 3.0}],
                        crashes=[{"agent": 3, "at": 4.0}])

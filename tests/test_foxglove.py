@@ -1,4 +1,4 @@
-"""``formation.foxglove``: the Foxglove channels of a run or sim directory, and the checker that reads them back.
+"""``formation.foxglove.export``: the Foxglove channels of a run or sim directory, and the checker that reads them back.
 
 Directories are built in-process as ``formation sim`` builds them (trace.npz,
 summary.json, scenario.toml), plus hand-written faults.jsonl and status.json
@@ -20,9 +20,9 @@ from mcap.well_known import SchemaEncoding
 from mcap.writer import Writer
 
 from experiment.scenario import Scenario, dumps, load, loads
-from formation import foxglove as fx
-from formation.results import OutDirError, figure_windows, write_json, write_scenario
-from formation.sim import Trace, run
+from formation.foxglove import export as fx
+from formation.results.rundir import OutDirError, figure_windows, write_json, write_scenario
+from formation.sim.simulator import Trace, run
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENE_TOPICS = ("/world/robots", "/desired", "/links")

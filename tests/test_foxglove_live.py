@@ -1,4 +1,4 @@
-"""formation/foxglove_live.py: a LiveView fed real wire messages, read by a Foxglove WebSocket client.
+"""formation/foxglove/live.py: a LiveView fed real wire messages, read by a Foxglove WebSocket client.
 
 The client is the ``websockets`` package speaking the Foxglove WebSocket
 protocol (serverInfo, advertise, subscribe, binary message data). Every wait
@@ -26,8 +26,8 @@ from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
 from bus import keys, wire
 from experiment.scenario import Scenario, load, loads
-from formation import foxglove as fx
-from formation.foxglove_live import MAX_ESTIMATE_ENTITIES_PER_TICK, LiveView
+from formation.foxglove import export as fx
+from formation.foxglove.live import MAX_ESTIMATE_ENTITIES_PER_TICK, LiveView
 
 NS = "test/live"
 # foxglove-sdk's server names the protocol foxglove.sdk.v1 (the same protocol as foxglove.websocket.v1, renamed;

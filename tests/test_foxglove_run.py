@@ -14,7 +14,7 @@ import websockets
 from e2e_helpers import free_tcp_port, run_cli, scenario_doc, start_formation, wait_until, write_scenario
 from test_foxglove_live import DEADLINE_S, SUBPROTOCOLS, Client, protobuf_class
 
-from formation import foxglove as fx
+from formation.foxglove import export as fx
 
 pytestmark = pytest.mark.e2e
 

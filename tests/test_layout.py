@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import ast
 import re
+import tomllib
 from functools import cache
 from pathlib import Path
 
@@ -137,6 +138,27 @@ def test_no_import_cycle() -> None:
     for m, targets in module_graph.items():
         unit_graph.setdefault(unit(m), set()).update(unit(t) for t in targets if unit(t) != unit(m))
     assert cycle(unit_graph) is None, f"package cycle: {' -> '.join(cycle(unit_graph))}"
+
+
+def test_the_linter_names_every_process_and_every_pure_module_of_agents_and_world() -> None:
+    """``lint-imports`` (pyproject.toml) says floor 4 by name: its lists must be this file's ``PROCESSES`` and
+    every other module of agents/ and world/, so that a new module there is checked too."""
+    contracts = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlinter"]["contracts"]
+    forbidden = next(c for c in contracts if c["type"] == "forbidden")
+    assert set(forbidden["forbidden_modules"]) == PROCESSES
+    pure = {m for m in modules() if m.split(".")[0] in ("agents", "world") and m not in PROCESSES
+            and m not in ("agents", "world")}
+    missing = pure - set(forbidden["source_modules"])
+    assert not missing, f"pure modules not in the linter's forbidden contract: {sorted(missing)}"
+
+
+def test_every_room_of_formation_says_what_it_may_import() -> None:
+    rooms = [m for m in modules() if m.count(".") == 1 and m.startswith("formation.")
+             and modules()[m].name == "__init__.py"]
+    assert len(rooms) >= 8
+    for room in rooms:
+        doc = (ast.get_docstring(tree(room)) or "").lower()
+        assert "may import" in doc, f"{room}: its docstring does not say what it may import"
 
 
 @pytest.mark.parametrize("module", sorted(m for m in modules() if m != "bus.keys"))

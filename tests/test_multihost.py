@@ -36,7 +36,7 @@ from bus.liveliness import TokenWatch
 from bus.node import ORPHAN_MARGIN_S, orphan_timeout
 from bus.records import merge_records
 from experiment.scenario import load
-from formation.sim import Trace
+from formation.sim.simulator import Trace
 
 pytestmark = pytest.mark.e2e
 

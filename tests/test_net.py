@@ -1,4 +1,4 @@
-"""Tests of formation.net with real Zenoh sessions on 127.0.0.1 (multicast off)."""
+"""Tests of bus.net with real Zenoh sessions on 127.0.0.1 (multicast off)."""
 
 from __future__ import annotations
 
@@ -427,7 +427,7 @@ def test_neighbour_links_give_every_child_its_own_port(tmp_path: Path) -> None:
     """101 random draws below the ephemeral range repeat a port about one time in five: none may repeat."""
     from e2e_helpers import write_scenario
 
-    from formation.orchestrator import Orchestrator, RunOptions
+    from formation.runtime.orchestrator import Orchestrator, RunOptions
 
     n = 100
     ring = {"edges": [[i, i % n + 1] for i in range(1, n + 1)]}

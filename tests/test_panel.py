@@ -34,10 +34,10 @@ from e2e_helpers import (
 from bus.net import NetOptions
 from bus.node import utc_time
 from experiment.scenario import load
-from formation.panel import chaos_schedule
-from formation.panel_client import PanelClient, PanelError, connect
-from formation.panel_tui import PanelApp, parse_command
-from formation.sim import Trace, simulate
+from formation.panel.client import PanelClient, PanelError, connect
+from formation.panel.commands import chaos_schedule
+from formation.panel.tui import PanelApp, parse_command
+from formation.sim.simulator import Trace, simulate
 
 pytestmark = [pytest.mark.e2e, pytest.mark.filterwarnings("ignore::experiment.scenario.TopologyWarning")]
 
@@ -354,7 +354,7 @@ def test_chaos_kills_a_robot_that_is_up_rather_than_one_already_scheduled_down()
 
 def test_chaos_draws_every_fault_kind_in_the_scenarios_schema() -> None:
     from experiment.scenario import check_fault_tables
-    from formation.panel import CHAOS_KINDS
+    from formation.panel.commands import CHAOS_KINDS
 
     links = [(1, 2), (2, 3), (3, 4), (1, 4)]
     for kind in CHAOS_KINDS:
@@ -459,7 +459,7 @@ def test_the_panel_without_a_run_fails_in_one_line(tmp_path: Path) -> None:
 
 def test_a_network_fault_is_recorded_as_the_docker_backend_reads_it() -> None:
     """``--backend docker`` faults go on the record like the schedule's, with their targets and level."""
-    from formation.faultdesk import Event
+    from formation.faults.desk import Event
 
     entry = {"kind": "isolate", "targets": [3], "params": {"p": 0.2}, "level": "network"}
     line = Event(1000001, "apply", "panel", "network", entry, 200, 200 * 0.05).record(1.7e9)

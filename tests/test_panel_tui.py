@@ -1,6 +1,6 @@
 """The live panel (textual) against a fake orchestrator: responsive, honest about pending and ended, fits 80x24.
 
-A transport fake (``FakeClient``, the shape of :class:`formation.panel_client.PanelClient`)
+A transport fake (``FakeClient``, the shape of :class:`formation.panel.client.PanelClient`)
 stands in for the run, so that these tests can hold a status query or a
 request as long as they like and see what the panel does meanwhile. The
 panel against a real run is in ``test_panel.py``.
@@ -20,8 +20,8 @@ import pytest
 from rich.text import Text
 from textual.widgets import DataTable, Input, RichLog, Static
 
-from formation.panel_client import PanelError, RunEnd
-from formation.panel_tui import COLUMNS, PanelApp
+from formation.panel.client import PanelError, RunEnd
+from formation.panel.tui import COLUMNS, PanelApp
 
 pytestmark = pytest.mark.timeout(60)
 

@@ -24,8 +24,8 @@ import pytest
 from e2e_helpers import FormationProcess, cmdline, run_cli, scenario_doc, wait_until, write_scenario
 
 from experiment.scenario import dumps, load
-from formation.sim import Trace
-from formation.sim import run as simulate
+from formation.sim.simulator import Trace
+from formation.sim.simulator import run as simulate
 
 pytestmark = [pytest.mark.e2e, pytest.mark.filterwarnings("ignore::experiment.scenario.TopologyWarning")]
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from experiment.scenario import load
-from formation.sim import run
+from formation.sim.simulator import run
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCS = [ROOT / "README.md", ROOT / "benchmarks" / "README.md", *sorted((ROOT / "docs").glob("*.md"))]

@@ -1,4 +1,4 @@
-"""Tests for formation.recording: MCAP round trip, killed writer, Zenoh adapter."""
+"""Tests for bus.recording: MCAP round trip, killed writer, Zenoh adapter."""
 
 from __future__ import annotations
 

@@ -33,7 +33,7 @@ from bus.records import (
     record_files,
     record_stem,
 )
-from formation.results import OutDirError, merge_dir_records
+from formation.results.rundir import OutDirError, merge_dir_records
 
 
 def test_a_role_s_lives_get_their_own_files_in_the_order_they_began(tmp_path: Path) -> None:

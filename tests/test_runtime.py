@@ -18,7 +18,7 @@ import zenoh
 from bus import keys, wire
 from bus.net import NetOptions, free_tcp_port, local_endpoint, open_session
 from experiment.scenario import load
-from formation.sim import Trace, simulate
+from formation.sim.simulator import Trace, simulate
 
 pytestmark = pytest.mark.e2e
 
@@ -214,7 +214,7 @@ def test_a_run_the_machine_cannot_keep_up_with_says_so(tmp_path: Path) -> None:
     for name in flagged:
         assert logs[name].count(": overloaded: missed ") <= logs[name].count("keeps its periods again") + 1, name
     # `formation plot` titles the figures so (partial_note: the note drawn above each figure)
-    from formation.results import partial_note
+    from formation.results.rundir import partial_note
     assert "OVERLOADED" in (partial_note(summary, None) or "")
 
 

@@ -4,7 +4,7 @@ Every test runs the real CLI as OS processes on loopback. A test that needs to
 see the run from inside joins its Zenoh network with a peer of its own
 (:func:`e2e_helpers.listening_peer`, which the run dials from its start)
 and waits on liveliness tokens and ticks, never on a sleep. Lockstep runs of point robots equal the reference simulator
-exactly, so "the result is unchanged" is checked against ``formation.sim``.
+exactly, so "the result is unchanged" is checked against ``formation.sim.simulator``.
 """
 
 from __future__ import annotations
@@ -51,8 +51,8 @@ from bus import keys, wire
 from bus.liveliness import TokenWatch
 from bus.recording import keys_in, read_recording
 from experiment.scenario import load as load_scenario
-from formation.metrics import formation_error
-from formation.sim import Trace
+from formation.results.metrics import formation_error
+from formation.sim.simulator import Trace
 
 STARTUP_S = 40.0  # spawning 5-6 Python processes on 2 busy cores
 N = 4

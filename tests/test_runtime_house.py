@@ -28,7 +28,7 @@ from e2e_helpers import (
 from test_figures import png_title
 
 from bus.recording import read_recording
-from formation.sim import Trace
+from formation.sim.simulator import Trace
 
 pytestmark = pytest.mark.e2e
 
@@ -80,7 +80,7 @@ def test_point_robots_in_3d_run_in_real_time(tmp_path: Path) -> None:
     assert trace.x.shape == (61, 4, 3) and np.isfinite(trace.x).all()
     assert trace.formation_error[-1] < 0.5 * trace.formation_error[0]
     assert (out / "fig3_paths.png").is_file()
-    from formation.foxglove import check
+    from formation.foxglove.export import check
 
     assert check(out / "foxglove.mcap")["/world/robots"] == 61  # written by the run, every message decodes
 

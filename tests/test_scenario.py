@@ -13,7 +13,7 @@ import pytest
 
 from agents.references import Waypoints
 from experiment.scenario import ScenarioError, TopologyWarning, dumps, load, loads, parse
-from formation import sim
+from formation.sim import simulator as sim
 from topology.generators import ring
 from topology.schedule import LinkFault
 

@@ -44,8 +44,8 @@ from e2e_helpers import (
 from bus import keys, security, wire
 from bus.net import NetOptions, local_endpoint, open_session
 from experiment.scenario import dumps, load, loads
-from formation.certs import CertError, expiry, mint
-from formation.sim import Trace
+from formation.deploy.certs import CertError, expiry, mint
+from formation.sim.simulator import Trace
 
 NS_PREFIX = "sec"
 

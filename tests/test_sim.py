@@ -18,7 +18,8 @@ from agents.controller import Desired, Gains, control_input
 from agents.observer import agent_step, consensus_sum, consensus_sum_graph, observer_rate, team_step
 from agents.tasks import j2_dense
 from experiment.scenario import Scenario, load, loads, parse
-from formation import metrics, sim
+from formation.results import metrics
+from formation.sim import simulator as sim
 from topology.generators import line, random_connected, ring, star
 from topology.schedule import Schedule
 

@@ -24,9 +24,9 @@ from test_docker import PROJECT_PREFIX, TEST_IMAGE, docker_ready, formation  # n
 
 from experiment.scenario import dumps
 from experiment.scenario import load as load_scenario
-from formation.containers import SWARM_LABELS, docker
-from formation.sim import Trace
-from formation.sim import run as simulate
+from formation.deploy.containers import SWARM_LABELS, docker
+from formation.sim.simulator import Trace
+from formation.sim.simulator import run as simulate
 
 pytestmark = pytest.mark.docker
 

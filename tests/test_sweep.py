@@ -11,7 +11,7 @@ import pytest
 from e2e_helpers import run_cli
 
 from experiment.scenario import dumps, load
-from formation import sweep as sw
+from formation.studies import sweep as sw
 
 pytestmark = pytest.mark.filterwarnings("ignore::experiment.scenario.TopologyWarning")
 

@@ -22,8 +22,6 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -31,58 +29,17 @@ import numpy as np
 from agents.controller import Desired, centralized_input
 from agents.fdi import ArmClock, Detector, FdiEvent, residual
 from agents.observer import excluding_step, neighbour_sum_graph, observer_controller_step
+from agents.references import team_desired_sigma2
 from agents.tasks import FloatArray
 from experiment.scenario import Scenario
-from formation import metrics
-from formation.detection import fdi_summary
-from formation.recovery import fault_free_twin, fault_windows, window_report
-from topology.graph import ko_bound
+from formation.results import metrics
+from formation.results.detection import fdi_summary
+from formation.results.recovery import fault_free_twin, windows_entry
+from formation.results.trace import Trace, scenario_summary
 from topology.schedule import Schedule
 
 # Estimates kept in the trace at most (floats): beyond this xhat is decimated in time.
 XHAT_BUDGET_FLOATS = 20_000_000
-
-
-@dataclass
-class Trace:
-    """A run, as written to ``trace.npz``.
-
-    ``xhat`` holds every ``xhat_stride``-th step (``xhat_step`` lists which), so a
-    very large run stays within :data:`XHAT_BUDGET_FLOATS` floats; every other
-    array holds all of t_0 .. t_K.
-    """
-
-    t: FloatArray
-    x: FloatArray
-    xhat: FloatArray
-    xhat_step: np.ndarray
-    estimation_error: FloatArray
-    centroid_error: FloatArray
-    formation_error: FloatArray
-    sigma1_d: FloatArray
-    sigma2_d: FloatArray
-    #: (K+1, N) bool: who is in the team at each step (None: everyone, always). With robots excluded
-    #: (fault accommodation) ``sigma2_d`` is the team's formation, NaN-padded (``metrics.team_sigma2``).
-    team: np.ndarray | None = None
-    #: (M, N, N): ``[m, i, j]`` robot i's z of robot j at step ``xhat_step[m]`` (fault detection on; else None).
-    fdi_z: FloatArray | None = None
-
-    @property
-    def errors(self) -> dict[str, FloatArray]:
-        return {
-            "estimation_error": self.estimation_error,
-            "centroid_error": self.centroid_error,
-            "formation_error": self.formation_error,
-        }
-
-    def save(self, path: str | Path) -> None:
-        np.savez_compressed(path, **{k: v for k, v in self.__dict__.items() if v is not None})
-
-    @classmethod
-    def load(cls, path: str | Path) -> Trace:
-        with np.load(path) as data:
-            return cls(**{k: data[k] for k in cls.__dataclass_fields__ if k in data})
-
 
 def xhat_stride(scenario: Scenario) -> int:
     per_step = scenario.n_agents**2 * scenario.dim
@@ -223,7 +180,7 @@ def _simulate(scenario: Scenario, centralized: bool, progress: Callable[[int], N
         sigma2_d = des.sigma2
         cen, form = metrics.centroid_error(x, des), metrics.formation_error(x, des)
     else:
-        sigma2_d = team_desired_sigma2(scenario, t, team)
+        sigma2_d = team_desired_sigma2(scenario.desired_team, t, team, scenario.dim)
         errs = metrics.team_errors(x, np.zeros((K + 1, n, n, d)), des.sigma1, sigma2_d, team)
         cen, form = errs["centroid_error"], errs["formation_error"]
     return Trace(
@@ -231,16 +188,6 @@ def _simulate(scenario: Scenario, centralized: bool, progress: Callable[[int], N
         estimation_error=est_err, centroid_error=cen, formation_error=form,
         sigma1_d=des.sigma1, sigma2_d=sigma2_d, team=team, fdi_z=z_keep,
     ), fdi
-
-
-def team_desired_sigma2(scenario: Scenario, t: FloatArray, team: np.ndarray) -> FloatArray:
-    """The desired formation task of the team at every t_k (``metrics.team_sigma2`` of the re-planned offsets)."""
-    out = np.empty((t.size, scenario.n_agents - 1, scenario.dim))
-    for a, b, members in metrics.team_segments(team, t.size):
-        excluded = frozenset() if members is None else frozenset(np.flatnonzero(~members).tolist())
-        offsets = scenario.desired_team(t[a:b], excluded).offsets
-        out[a:b] = metrics.team_sigma2(offsets, members)
-    return out
 
 
 class SimFdi:
@@ -403,19 +350,6 @@ def _delayed_sums(xhat: FloatArray, now: FloatArray, late: list[tuple[int, int, 
     return sums, deg
 
 
-def scenario_summary(scenario: Scenario, trace: Trace, wall_time: float,
-                     **extra: Any) -> dict[str, Any]:
-    """``summary.json`` for a trace of ``scenario``."""
-    g = scenario.schedule.initial
-    lam = g.lambda_m()
-    return metrics.summary(
-        scenario.name, scenario.n_agents, scenario.dim, scenario.duration, scenario.dt,
-        scenario.tolerance, lam,
-        ko_bound(lam, scenario.n_agents, scenario.gains.k1c, scenario.gains.k2c),
-        trace.t, trace.errors, wall_time, **extra,
-    )
-
-
 def run(scenario: Scenario, centralized: bool = False,
         progress: Callable[[int], None] | None = None) -> tuple[Trace, dict[str, Any]]:
     """Simulate and summarize; the summary's ``wall_time`` is the simulation's [s]."""
@@ -438,13 +372,14 @@ def run_fdi(scenario: Scenario, centralized: bool = False, progress: Callable[[i
     return trace, scenario_summary(scenario, trace, wall, **extra), fdi
 
 
+def twin_formation(scenario: Scenario) -> FloatArray:
+    """The formation error at every t_k of the fault-free twin of ``scenario`` (:func:`formation.results.recovery.
+    fault_free_twin`) run by the reference simulator: what a fault window's extra formation error is measured over."""
+    return _simulate(fault_free_twin(scenario), False, None)[0].formation_error
+
+
 def fault_windows_entry(scenario: Scenario, trace: Trace, twin: bool = True) -> list[dict[str, Any]]:
-    """``summary.json``'s ``windows`` (:mod:`formation.recovery`): per fault window its peak errors, recovery
-    time and, with ``twin``, the extra formation error over the fault-free reference run of the same seed."""
-    if not fault_windows(scenario):
-        return []
-    twin_formation = None
-    if twin:
-        twin_trace, _ = _simulate(fault_free_twin(scenario), False, None)
-        twin_formation = twin_trace.formation_error[: trace.t.size]
-    return window_report(scenario, trace.t, trace.errors, twin_formation)
+    """``summary.json``'s ``windows`` (:mod:`formation.results.recovery`): per fault window its peak errors,
+    recovery time and, with ``twin``, the extra formation error over the fault-free reference run of the same
+    seed."""
+    return windows_entry(scenario, trace.t, trace.errors, twin_formation if twin else None)

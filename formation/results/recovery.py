@@ -20,16 +20,17 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
 from agents.tasks import FloatArray
 from experiment.scenario import FAULT_TABLES, Scenario, dumps, parse
-from formation.metrics import on_grid
+from formation.results.metrics import on_grid
 from topology.schedule import first_step
 
-__all__ = ["fault_free_twin", "fault_windows", "window_report"]
+__all__ = ["fault_free_twin", "fault_windows", "window_report", "windows_entry"]
 
 
 def fault_windows(scenario: Scenario) -> list[dict[str, Any]]:
@@ -85,6 +86,20 @@ def window_report(scenario: Scenario, t: FloatArray, errors: dict[str, FloatArra
             entry["extra_formation_integral"] = float(np.nansum(extra) * dt)
         out.append(entry)
     return out
+
+
+def windows_entry(scenario: Scenario, t: FloatArray, errors: dict[str, FloatArray],
+                  twin_formation: Callable[[Scenario], FloatArray] | None) -> list[dict[str, Any]]:
+    """``summary.json``'s ``windows`` for a trace over times ``t`` ([] without a fault window).
+
+    ``twin_formation(scenario)`` is the formation error at every t_k of the scenario's fault-free twin
+    (:func:`fault_free_twin`); the caller hands it in (:func:`formation.sim.simulator.twin_formation`) so that
+    writing results needs no simulator here. None: no ``extra_formation_integral``.
+    """
+    if not fault_windows(scenario):
+        return []
+    twin = None if twin_formation is None else twin_formation(scenario)[: t.size]
+    return window_report(scenario, t, errors, twin)
 
 
 def _nanmax(v: FloatArray) -> float | None:

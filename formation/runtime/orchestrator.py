@@ -1,6 +1,7 @@
 """``formation run``: spawn the world and N robot processes, record the run, write its results.
 
-Floor 5 (the application): the one module of ``formation/`` that opens a Zenoh session.
+Floor 5 (the application), :mod:`formation.runtime`: one of the two modules of ``formation/`` that open a
+Zenoh session (the other is the panel's client, :mod:`formation.panel.client`).
 
 Every child is a separate OS process (``subprocess``, never ``fork``: a forked
 Zenoh session hangs) with its own Zenoh session, connected to the
@@ -13,7 +14,7 @@ schedule and fault messages, listens only to what it needs while the run goes
 them), merges the records into ``DIR/recording.mcap`` at the end, and
 rebuilds ``trace.npz`` and ``summary.json`` from that recording alone.
 
-It is the single owner of the run's faults (:class:`formation.faultdesk.FaultDesk`):
+It is the single owner of the run's faults (:class:`formation.faults.desk.FaultDesk`):
 it publishes the fault tables in force on ``<ns>/schedule`` (the scenario's,
 then each change a panel, a script, chaos or the supervisor makes), every
 applied fault on ``<ns>/faults`` and in ``DIR/faults.jsonl``, and keeps
@@ -31,7 +32,7 @@ stop fails the run: its name, exit code and the tail of its log are reported,
 the others are stopped. Ctrl-C / SIGTERM stops every child (SIGTERM, then
 SIGKILL after a grace period) and closes the recording. Either way the
 results are then rebuilt from what the recording holds, up to the step the run
-reached (:func:`formation.results.write_results`); after a SIGKILL of the
+reached (:func:`formation.results.rundir.write_results`); after a SIGKILL of the
 orchestrator itself ``formation plot DIR`` does the same. Children also watch
 their parent's pid, so even a SIGKILLed orchestrator leaves no orphan.
 """
@@ -68,9 +69,10 @@ from bus.overload import label_order, overload_entry
 from bus.recording import Recorder
 from bus.records import RECORDS_DIR, RecordedPublisher, fetch_record, open_record, record_files, record_stem
 from experiment.scenario import BUILTIN, dumps, load
-from formation import results
-from formation.faultdesk import PANEL_OPS, Event, FaultDesk, Refused
-from formation.results import OutDirError
+from formation.faults.desk import PANEL_OPS, Event, FaultDesk, Refused
+from formation.results import rundir as results
+from formation.results.rundir import OutDirError
+from formation.sim.simulator import twin_formation
 from topology.schedule import first_step
 
 __all__ = ["Orchestrator", "Outcome", "RunError", "RunOptions", "describe_partial", "role_names", "run"]
@@ -437,7 +439,7 @@ class Orchestrator:
             info = {**self.run_info, "state": "completed", "wall_time": round(wall, 3), **self._end_info(),
                     "status": status}
             summ, _ = results.write_results(self.out, self.desk.scenario, self.ns, wall_time=wall,
-                                            run_info=info, draw=self.opts.figures)
+                                            run_info=info, twin=twin_formation, draw=self.opts.figures)
         self.outcome = Outcome("completed", summ, self.sc.n_steps)
         self._export()  # after the session: processes on other hosts need not wait for it
         return summ
@@ -448,7 +450,7 @@ class Orchestrator:
         if not self.opts.export:
             return
         try:
-            from formation.foxglove import export
+            from formation.foxglove.export import export
 
             export(self.out)
         except KeyboardInterrupt:
@@ -464,7 +466,8 @@ class Orchestrator:
         info = {**self.run_info, "state": state, "wall_time": round(wall, 3), "error": error, **self._end_info()}
         try:
             summ, stats = results.write_results(self.out, self.desk.scenario, self.ns, wall_time=wall,
-                                                run_info=info, draw=self.opts.figures, partial=True)
+                                                run_info=info, twin=twin_formation, draw=self.opts.figures,
+                                                partial=True)
         except OutDirError as why:  # nothing recorded yet
             results.write_json(self.out / "run.json", {**info, "last_step": -1})
             return Outcome(state, None, -1, error, str(why))
@@ -501,7 +504,7 @@ class Orchestrator:
         estimate_keys = [keys.estimate_key(ns, i) for i in range(1, self.sc.n_agents + 1)]
         self.live = None
         if self.opts.foxglove is not None:
-            from formation.foxglove_live import LiveView
+            from formation.foxglove.live import LiveView
 
             host, port = self.opts.foxglove
             self.live = LiveView(self.sc, ns, feed.latest, schedule=lambda: self.desk.scenario, host=host, port=port,
@@ -619,7 +622,7 @@ class Orchestrator:
                       "FILE...`", file=sys.stderr, flush=True)
         if self.record is not None:
             self.record.close()
-        from formation.results import merge_dir_records
+        from formation.results.rundir import merge_dir_records
 
         try:
             for line in merge_dir_records(self.out):

@@ -1,9 +1,9 @@
 """Fault detection and isolation as a run reports it: ``summary.json``'s ``fdi`` and ``fdi.jsonl``.
 
 Floor 5 (the application). The detector itself is :mod:`agents.fdi` (floor 1);
-the simulator runs it in :class:`formation.sim.SimFdi`, a robot process in
+the simulator runs it in :class:`formation.sim.simulator.SimFdi`, a robot process in
 ``agents.node``. Here its events become what a user reads;
-:mod:`formation.calibrate` runs the fault-free references behind ``formation
+:mod:`formation.studies.calibrate` runs the fault-free references behind ``formation
 check`` and ``formation calibrate``.
 """
 
@@ -17,7 +17,7 @@ from typing import Any
 
 from agents.fdi import FdiEvent
 from experiment.scenario import Scenario
-from formation.metrics import on_grid
+from formation.results.metrics import on_grid
 from topology.schedule import first_step
 
 __all__ = ["fdi_summary", "write_fdi_jsonl"]

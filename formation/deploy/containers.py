@@ -233,7 +233,7 @@ def choose_base(base: str | None, log: Callable[[str], None] = print) -> str:
 
 def project_root() -> Path:
     """The repository this package runs from (it holds the Dockerfile and pyproject.toml)."""
-    root = Path(__file__).resolve().parent.parent
+    root = Path(__file__).resolve().parents[2]
     if not (root / "Dockerfile").is_file() or not (root / "pyproject.toml").is_file():
         raise ContainerError(f"{root}: no Dockerfile and pyproject.toml here: build the image from a "
                              "clone of the repository (pip install -e .)")

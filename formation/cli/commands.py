@@ -46,7 +46,7 @@ def _load(spec: str, robot: str | None = None, fdi: str | None = None) -> Scenar
 
 
 def _prepare(out: Path, sc: Scenario) -> None:
-    from formation.results import OutDirError, prepare_out_dir, write_scenario
+    from formation.results.rundir import OutDirError, prepare_out_dir, write_scenario
 
     try:
         prepare_out_dir(out)
@@ -113,7 +113,7 @@ def check(scenario: str, fdi: str | None, seeds: int) -> None:
 
 def _list_fault_windows(sc: Scenario) -> None:
     """Every fault window of the schedule, with its kind (the ones ``summary.json``'s ``windows`` reports on)."""
-    from formation.recovery import fault_windows
+    from formation.results.recovery import fault_windows
 
     rows = fault_windows(sc)
     if not rows:
@@ -145,7 +145,7 @@ def _check_fdi(sc: Scenario, seeds: int) -> None:
     if sc.fdi is None:
         click.echo("\nfault detection: off (an [fdi] table in the scenario, or --fdi ACTION, turns it on)")
         return
-    from formation.calibrate import reference_floors
+    from formation.studies.calibrate import reference_floors
 
     click.echo(f"\nfault detection ([fdi]): {_fdi_settings(sc)}")
     rep = reference_floors(sc, [sc.seed + k for k in range(seeds)])
@@ -171,8 +171,8 @@ def _check_fdi(sc: Scenario, seeds: int) -> None:
 def sim(scenario: str, out: Path, centralized: bool, fdi: str | None, no_figures: bool) -> None:
     """Run the reference simulator; write summary.json, trace.npz and the figures."""
     from formation.progress import Progress
-    from formation.results import draw_figures, write_json
-    from formation.sim import run_fdi
+    from formation.results.rundir import draw_figures, write_json
+    from formation.sim.simulator import run_fdi
 
     sc = _load(scenario, fdi=fdi)
     if centralized and sc.fdi is not None:
@@ -189,7 +189,7 @@ def sim(scenario: str, out: Path, centralized: bool, fdi: str | None, no_figures
     write_json(out / "summary.json", summ)
     events = None
     if detector is not None:
-        from formation.detection import write_fdi_jsonl
+        from formation.results.detection import write_fdi_jsonl
 
         events = detector.events
         write_fdi_jsonl(out / "fdi.jsonl", sc, events)
@@ -243,13 +243,14 @@ def plot(run_dir: Path) -> None:
     A run that never wrote its results (interrupted, crashed, orchestrator
     killed) gets them rebuilt from whatever its recording.mcap holds.
     """
-    from formation.results import OutDirError, draw_figures, load_dir_scenario, partial_note, read_json, rebuild
-    from formation.sim import Trace
+    from formation.results.rundir import OutDirError, draw_figures, load_dir_scenario, partial_note, read_json, rebuild
+    from formation.results.trace import Trace
+    from formation.sim.simulator import twin_formation
 
     trace_path = run_dir / "trace.npz"
     try:
         if not trace_path.is_file():
-            summ, info = rebuild(run_dir)
+            summ, info = rebuild(run_dir, twin=twin_formation)
             n_steps = info.get("n_steps", "?")
             how = (f"reached step {info['last_step']} of {n_steps}" if "partial" in summ
                    else f"complete, {n_steps} steps")
@@ -283,7 +284,8 @@ def merge(run_dir: Path, files: tuple[Path, ...]) -> None:
     """
     from bus.recording import InvalidRecordingError
     from bus.records import is_record_name, record_files
-    from formation.results import OutDirError, merge_dir_records, rebuild
+    from formation.results.rundir import OutDirError, merge_dir_records, rebuild
+    from formation.sim.simulator import twin_formation
 
     for path in files:
         if not is_record_name(path.name):
@@ -295,7 +297,7 @@ def merge(run_dir: Path, files: tuple[Path, ...]) -> None:
             raise click.ClickException(f"{run_dir}/records holds no record and no FILES were given: nothing to merge")
         for line in cut:
             click.echo(line)
-        summ, info = rebuild(run_dir, merged=True)
+        summ, info = rebuild(run_dir, merged=True, twin=twin_formation)
     except (InvalidRecordingError, OutDirError) as exc:
         raise click.ClickException(str(exc)) from exc
     how = f"reached step {info['last_step']}" if "partial" in summ else "complete"
@@ -317,9 +319,9 @@ def export(run_dir: Path, out: Path | None, png: Path | None) -> None:
     a schema (protobuf foxglove.* messages, or JSON with a JSON schema), and
     every message is decoded back before the command says it is done.
     """
-    from formation.foxglove import check
-    from formation.foxglove import export as export_run
-    from formation.results import OutDirError
+    from formation.foxglove.export import check
+    from formation.foxglove.export import export as export_run
+    from formation.results.rundir import OutDirError
 
     try:
         path = export_run(run_dir, out)
@@ -329,8 +331,8 @@ def export(run_dir: Path, out: Path | None, png: Path | None) -> None:
     click.echo(f"wrote {path}: {sum(counts.values())} messages on {len(counts)} channels, every one decoded "
                "with its schema")
     if png is not None:
-        from formation.foxglove import draw_scene, fault_instants
-        from formation.results import load_dir_scenario, read_json
+        from formation.foxglove.export import draw_scene, fault_instants
+        from formation.results.rundir import load_dir_scenario, read_json
 
         try:
             info = read_json(run_dir / "run.json") if (run_dir / "run.json").is_file() else None
@@ -395,9 +397,9 @@ def run_cmd(scenario: str, out: Path, clock: str, robot: str | None, step_timeou
     from bus.node import tee_stderr
 
     tee_stderr(log_file)
-    from formation.orchestrator import RunError, RunOptions, describe_partial, run
     from formation.progress import Progress
-    from formation.results import OutDirError
+    from formation.results.rundir import OutDirError
+    from formation.runtime.orchestrator import RunError, RunOptions, describe_partial, run
 
     _load(scenario, robot, fdi)  # report scenario errors and topology warnings before spawning anything
     opts = RunOptions(clock=clock, robot=robot, step_timeout=step_timeout, startup_timeout=startup_timeout,
@@ -467,7 +469,7 @@ def certs(directory: Path, scenario: str, hosts: tuple[str, ...], days: int, for
             raise click.BadParameter(str(exc), param_hint="--show-acl/--namespace") from None
         click.echo(json.dumps(doc, indent=2))
         return
-    from formation.certs import CertError, mint, unignored_in_git
+    from formation.deploy.certs import CertError, mint, unignored_in_git
 
     try:
         minted = mint(directory, sc.n_agents, hosts=hosts, days=days, force=force, ca_key=ca_key)
@@ -491,7 +493,7 @@ def certs(directory: Path, scenario: str, hosts: tuple[str, ...], days: int, for
 @click.option("--tag", default="zenoh-formation:latest", show_default=True, help="The image's tag.")
 def image(base: str | None, tag: str) -> None:
     """Build the one image of every role (orchestrator, world, robot, panel) with no registry needed."""
-    from formation.containers import ContainerError, build_image
+    from formation.deploy.containers import ContainerError, build_image
 
     try:
         built = build_image(base, tag, log=lambda line: click.echo(line, err=True))
@@ -540,7 +542,7 @@ def compose(scenario: str, out: Path, clock: str, robot: str | None, namespace: 
     results. (Not --abort-on-container-exit: a robot container killed on purpose
     would end the whole run.)
     """
-    from formation.containers import compose_file_text
+    from formation.deploy.containers import compose_file_text
 
     sc = _load(scenario, robot)
     if swarm and secure is not None:
@@ -597,9 +599,9 @@ def calibrate(scenario: str, clock: str, robot: str | None, runs: int, margin: f
     for a team (and, with --clock real, for its real timing)."""
     import dataclasses
 
-    from formation.calibrate import calibrate as run_calibration
-    from formation.calibrate import suggest_table, table_text
-    from formation.orchestrator import RunError
+    from formation.runtime.orchestrator import RunError
+    from formation.studies.calibrate import calibrate as run_calibration
+    from formation.studies.calibrate import suggest_table, table_text
 
     sc = _load(scenario, robot, fdi="report")
     if arm_after is not None:
@@ -660,7 +662,7 @@ def sweep_cmd(scenario: str | None, out: Path | None, seeds: str | None, sets: t
     An interrupted sweep keeps what finished; the same command resumes it.
     """
     from formation.progress import Progress
-    from formation.sweep import SweepError, parse_seeds, parse_set, report, sweep
+    from formation.studies.sweep import SweepError, parse_seeds, parse_set, report, sweep
 
     try:
         if report_dir is not None:
@@ -714,7 +716,7 @@ def _host_port(text: str | None) -> tuple[str, int] | None:
 
 def _register_processes() -> None:
     from agents.node import cli as agent_cli
-    from formation.panel import cli as panel_cli
+    from formation.panel.commands import cli as panel_cli
     from world.node import cli as world_cli
 
     main.add_command(agent_cli, "agent")

@@ -1,8 +1,8 @@
 """The panel's side of the conversation with a run's orchestrator: find the run, send requests.
 
 Floor 5 (the application). Used by the one-shot commands and scripts of
-``formation panel`` (:mod:`formation.panel`) and by the live terminal panel
-(:mod:`formation.panel_tui`). It talks only to the orchestrator's
+``formation panel`` (:mod:`formation.panel.commands`) and by the live terminal panel
+(:mod:`formation.panel.tui`). It talks only to the orchestrator's
 ``<ns>/panel`` queryable.
 """
 
@@ -23,7 +23,7 @@ from bus import keys, security, wire
 from bus.liveliness import TokenWatch
 from bus.net import NetOptions, closing, open_session
 from bus.node import CONTROL_MAX_BYTES, NodeError, node_access
-from formation.faultdesk import phase
+from formation.faults.desk import phase
 
 __all__ = ["REQUEST_TIMEOUT_S", "PanelClient", "PanelError", "RunEnd", "connect", "describe_fault", "fault_lines",
            "find_run", "isolated_text", "parse_groups", "rejections"]

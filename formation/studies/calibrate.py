@@ -80,7 +80,7 @@ def floors_from_z(z: np.ndarray, steps: np.ndarray, params: FdiParams, arm_step:
 
 def reference_floors(scenario: Scenario, seeds: Sequence[int]) -> FloorReport:
     """Fault-free reference simulations (:func:`fault_free`) over ``seeds``: the floors after arming."""
-    from formation.sim import simulate_fdi
+    from formation.sim.simulator import simulate_fdi
 
     own = other = zmax = 0.0
     bad = []
@@ -127,7 +127,7 @@ def calibrate(scenario: Scenario, *, clock: str = "sim", robot: str | None = Non
     lockstep and "real" in real time (``formation run``), each in a directory
     under ``out``.
     """
-    from formation.sim import simulate_fdi
+    from formation.sim.simulator import simulate_fdi
 
     base = scenario.seed
     model = robot or scenario.world.robot
@@ -161,8 +161,8 @@ def _runtime_run(sc: Scenario, clock: str, robot: str | None, out: Any, k: int) 
     from pathlib import Path
 
     from bus.net import NetOptions
-    from formation.orchestrator import RunOptions, run
-    from formation.replay import trace_from_recording
+    from formation.results.replay import trace_from_recording
+    from formation.runtime.orchestrator import RunOptions, run
 
     root = Path(out)
     root.mkdir(parents=True, exist_ok=True)

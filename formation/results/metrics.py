@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from agents.controller import Desired
+from agents.references import team_segments, team_sigma2
 from agents.tasks import FloatArray, positions_of_tasks
 
 
@@ -44,27 +45,6 @@ def team_from_exclusions(n_steps: int, n_agents: int, excluded: dict[int, int]) 
     for robot, step in excluded.items():
         team[max(step, 0):, robot - 1] = False
     return team
-
-
-def team_segments(team: np.ndarray | None, steps: int) -> list[tuple[int, int, np.ndarray | None]]:
-    """``(start, end, members)`` of every run of steps with the same team (members None: everyone)."""
-    if team is None:
-        return [(0, steps, None)]
-    team = team[:steps]
-    change = np.flatnonzero((team[1:] != team[:-1]).any(axis=1)) + 1
-    bounds = [0, *change.tolist(), steps]
-    return [(a, b, team[a]) for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]
-
-
-def team_sigma2(p: FloatArray, members: np.ndarray | None) -> FloatArray:
-    """Consecutive differences of positions ``p`` (T, N, n) over the team's robots in id order,
-    padded with NaN to N-1 rows: the formation task of the team."""
-    if members is None or members.all():
-        return np.diff(p, axis=1)
-    out = np.full((p.shape[0], p.shape[1] - 1, p.shape[2]), np.nan)
-    part = np.diff(p[:, members], axis=1)
-    out[:, : part.shape[1]] = part
-    return out
 
 
 def desired_positions(sigma1_d: FloatArray, sigma2_d: FloatArray, team: np.ndarray | None = None) -> FloatArray:

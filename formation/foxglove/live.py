@@ -3,7 +3,7 @@
 Floor 5 (the application): the recorder's cache of newest payloads in, Foxglove messages out.
 
 :class:`LiveView` serves, while ``formation run`` runs, the channels that
-:func:`formation.foxglove.export` writes after it (see that module for their
+:func:`formation.foxglove.export.export` writes after it (see that module for their
 content and conventions): ``/world/robots``, ``/robots/<i>/estimate``,
 ``/desired``, ``/links``, ``/errors`` and ``/faults``, with the same schemas
 (Foxglove's protobuf ``SceneUpdate`` and ``Log``, JSON ``formation.Errors``)
@@ -70,8 +70,7 @@ from foxglove.channels import LogChannel, SceneUpdateChannel
 from agents.tasks import positions_of_tasks
 from bus import keys, wire
 from experiment.scenario import Scenario
-from formation import metrics
-from formation.foxglove import (
+from formation.foxglove.export import (
     DESIRED_TOPIC,
     ERRORS_SCHEMA,
     ERRORS_TOPIC,
@@ -93,6 +92,7 @@ from formation.foxglove import (
     fdi_json,
     fdi_log,
 )
+from formation.results import metrics
 
 __all__ = ["MAX_ESTIMATE_ENTITIES_PER_TICK", "MAX_FAULTS_PER_TICK", "MAX_FAULT_HISTORY", "LiveView"]
 

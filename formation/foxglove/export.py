@@ -53,7 +53,7 @@ topic                         schema (encoding)           content
                               (protobuf)                  its step's time (name ``faults``, file
                                                           ``faults.jsonl``, its line number); without
                                                           ``faults.jsonl``, the scenario's own fault
-                                                          windows (those :func:`formation.results.
+                                                          windows (those :func:`formation.results.rundir.
                                                           figure_windows` shades) at their start and
                                                           end (file ``scenario``).
 ``/robots/<i>/counters``      ``formation.RobotCounters`` with ``DIR/status.json`` only: robot i's final
@@ -142,9 +142,9 @@ from mcap.reader import make_reader
 from bus import wire
 from bus.recording import read_recording
 from experiment.scenario import Scenario
-from formation.metrics import desired_positions as metrics_desired_positions
-from formation.results import OutDirError, figure_windows, load_dir_scenario, read_fdi_jsonl, read_json
-from formation.sim import Trace
+from formation.results.metrics import desired_positions as metrics_desired_positions
+from formation.results.rundir import OutDirError, figure_windows, load_dir_scenario, read_fdi_jsonl, read_json
+from formation.results.trace import Trace
 from topology.schedule import LinkState
 from world.motion import ROBOT_RADIUS_M
 
@@ -212,7 +212,7 @@ LINK_PIXELS = 3.0
 PATH_PIXELS = 2.0
 SPOKE_PIXELS = 1.0
 
-# matplotlib's tab10, so the picture and Foxglove agree with formation/figures.py's colours.
+# matplotlib's tab10, so the picture and Foxglove agree with formation/results/figures.py's colours.
 _TAB10 = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f",
           "#bcbd22", "#17becf")
 
@@ -509,7 +509,7 @@ def _params(kind: str, p: float | None = None, steps: int | None = None) -> str:
 def scenario_fault_events(scenario: Scenario) -> list[tuple[float, str]]:
     """``(t, text)`` of the start and end of every window of the scenario's own schedule.
 
-    The windows are those :func:`formation.results.figure_windows` shades
+    The windows are those :func:`formation.results.rundir.figure_windows` shades
     (topology switches, link faults, actuator faults, crashes), with their
     details; an end is logged only if it falls within the run.
     """
@@ -771,7 +771,7 @@ def export(run_dir: Path, out: Path | None = None) -> Path:
 
     Raises
     ------
-    formation.results.OutDirError
+    formation.results.rundir.OutDirError
         If ``run_dir`` has no trace or scenario, or a file in it is malformed.
     """
     run_dir = Path(run_dir)

@@ -13,12 +13,13 @@ from typing import Any
 import numpy as np
 
 from agents.fdi import FdiEvent
+from agents.references import team_desired_sigma2
 from bus import wire
 from bus.keys import parse_agent_key, truth_key
 from bus.recording import read_recording
 from experiment.scenario import Scenario
-from formation import metrics
-from formation.sim import Trace, team_desired_sigma2
+from formation.results import metrics
+from formation.results.trace import Trace
 
 
 @dataclass
@@ -39,7 +40,7 @@ class RecordedFdi:
 
 def trace_from_recording(path: str | Path, scenario: Scenario, namespace: str, *,
                          truncate: bool = False) -> tuple[Trace, dict[str, Any], RecordedFdi | None]:
-    """Rebuild a :class:`~formation.sim.Trace` from a recording.
+    """Rebuild a :class:`~formation.results.trace.Trace` from a recording.
 
     ``x[k]`` is the world's true state of step k; ``xhat[k, i]`` robot i's
     estimate of step k. A step with no message (real-time runs, a killed run)
@@ -136,7 +137,7 @@ def trace_from_recording(path: str | Path, scenario: Scenario, namespace: str, *
     if fdi is not None:
         fdi.events.sort(key=lambda e: (e.step, e.observer, e.target, e.event))
         team = metrics.team_from_exclusions(t.size - 1, n, fdi.excluded_steps())
-    sigma2_d = des.sigma2 if team is None else team_desired_sigma2(scenario, t, team)
+    sigma2_d = des.sigma2 if team is None else team_desired_sigma2(scenario.desired_team, t, team, scenario.dim)
     errors = metrics.team_errors(x, xhat, des.sigma1, sigma2_d, team)
     trace = Trace(
         t=t, x=x, xhat=xhat, xhat_step=np.arange(t.size), **errors,

@@ -4,11 +4,11 @@ Floor 5 (the application). The panel is a Zenoh peer of its own that talks
 only to the orchestrator, the single owner of a run's faults: each request
 goes to the orchestrator's ``<ns>/panel`` queryable, which acknowledges it
 (with the step it takes effect at) or refuses it with a reason
-(:mod:`formation.faultdesk`). The panel never talks to the robots.
+(:mod:`formation.faults.desk`). The panel never talks to the robots.
 
 Finding the run: ``--run DIR`` reads the namespace and the orchestrator's
 endpoint from ``DIR/run.json`` (default: the run under ``runs/`` started last
-that is still running, :func:`formation.panel_client.find_run`);
+that is still running, :func:`formation.panel.client.find_run`);
 ``--connect ENDPOINT`` and ``--namespace NS`` name them directly. The panel's
 options may come before or after the command.
 
@@ -26,7 +26,7 @@ options may come before or after the command.
   fault;
 - ``chaos``: a seeded random fault schedule, one fault at a time, each healed
   before the next, everything healed at the end (Jepsen's nemesis);
-- no command: the live terminal panel (:mod:`formation.panel_tui`).
+- no command: the live terminal panel (:mod:`formation.panel.tui`).
 """
 
 from __future__ import annotations
@@ -47,8 +47,8 @@ import click
 from bus import security, wire
 from bus.net import NetOptions, zenoh_options
 from experiment.scenario import ScenarioError, check_fault_tables
-from formation.faultdesk import Refused, entry_times
-from formation.panel_client import (
+from formation.faults.desk import Refused, entry_times
+from formation.panel.client import (
     REQUEST_TIMEOUT_S,
     PanelClient,
     PanelError,
@@ -184,7 +184,7 @@ def _client(ctx: click.Context) -> AbstractContextManager[PanelClient]:
     container's own 0.0.0.0); else ``--run DIR`` or the newest running run under runs/."""
     net, run_dir = ctx.obj["net"], ctx.obj["run"]
     if ctx.obj["backend"] == "docker" and not net.connect:
-        from formation.containers import PORT, ContainerError, DockerBackend
+        from formation.deploy.containers import PORT, ContainerError, DockerBackend
 
         if run_dir is not None and (run_dir / "run.json").is_file():  # the namespace it ran in
             with contextlib.suppress(OSError, ValueError):
@@ -224,7 +224,7 @@ def _send_docker(ctx: click.Context, op: str, what: str, args: dict[str, Any]) -
     namespace (the fault's true start or end); the orchestrator turns it into
     the step the run was at then, which is printed.
     """
-    from formation.containers import ContainerError, DockerBackend
+    from formation.deploy.containers import ContainerError, DockerBackend
 
     backend = DockerBackend(ctx.obj["project"])
     try:
@@ -372,7 +372,7 @@ def cli(ctx: click.Context, run_dir: Path | None, script: Path | None, timeout: 
     """
     ctx.ensure_object(dict)
     if backend == "docker" and not project:
-        from formation.containers import ContainerError, default_project
+        from formation.deploy.containers import ContainerError, default_project
 
         try:
             project = default_project(Path.cwd())
@@ -387,7 +387,7 @@ def cli(ctx: click.Context, run_dir: Path | None, script: Path | None, timeout: 
     if script is not None:
         _play_script(ctx, script)
         return
-    from formation.panel_tui import run_tui
+    from formation.panel.tui import run_tui
 
     with _client(ctx) as client:
         run_tui(client)

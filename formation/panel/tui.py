@@ -39,8 +39,8 @@ from textual.containers import Horizontal, Vertical
 from textual.message import Message
 from textual.widgets import DataTable, Footer, Header, Input, RichLog, Static
 
-from formation.faultdesk import TIMED_OPS
-from formation.panel_client import PanelClient, PanelError, RunEnd, fault_lines, isolated_text, parse_groups, rejections
+from formation.faults.desk import TIMED_OPS
+from formation.panel.client import PanelClient, PanelError, RunEnd, fault_lines, isolated_text, parse_groups, rejections
 
 __all__ = ["PanelApp", "parse_command", "run_tui"]
 

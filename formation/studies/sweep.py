@@ -275,7 +275,7 @@ def run_case(case: dict[str, Any]) -> dict[str, Any]:
     start = time.perf_counter()
     try:
         if case["clock"] == "sim":
-            from formation.sim import run_fdi
+            from formation.sim.simulator import run_fdi
 
             _, summary, _ = run_fdi(parse(case["doc"], case["source"]))
         else:

@@ -14,15 +14,17 @@ from __future__ import annotations
 import filecmp
 import json
 import shutil
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
+from agents.tasks import FloatArray
 from bus.recording import MCAP_MAGIC
 from experiment.scenario import Scenario, loads
-from formation.metrics import on_grid
-from formation.replay import trace_from_recording
-from formation.sim import Trace, fault_windows_entry, scenario_summary
+from formation.results.metrics import on_grid
+from formation.results.recovery import windows_entry
+from formation.results.replay import trace_from_recording
+from formation.results.trace import Trace, scenario_summary
 
 __all__ = [
     "KNOWN_OUTPUTS",
@@ -36,10 +38,10 @@ __all__ = [
     "write_results",
 ]
 
-#: The figure files (``formation.figures.FIGURES``, not imported here: matplotlib is
+#: The figure files (``formation.results.figures.FIGURES``, not imported here: matplotlib is
 #: large, and the orchestrator forks every process of a run from its own image).
 FIGURE_FILES = ("fig2_estimates.png", "fig3_paths.png", "fig4_task_errors.png", "errors.png")
-#: Drawn when the run had fault detection on (``formation.figures.fig5_residuals``).
+#: Drawn when the run had fault detection on (``formation.results.figures.fig5_residuals``).
 FDI_FIGURE = "fig5_residuals.png"
 
 #: Every name ``formation sim`` and ``formation run`` write into their directory.
@@ -149,8 +151,8 @@ def partial_note(summary: dict[str, Any], run_info: dict[str, Any] | None) -> st
 
 
 def write_fdi(out: Path, scenario: Scenario, events: list, compensation: dict[int, list[float]]) -> dict[str, Any]:
-    """``DIR/fdi.jsonl`` and the ``fdi`` entry of ``summary.json`` (:mod:`formation.detection`)."""
-    from formation.detection import fdi_summary, write_fdi_jsonl
+    """``DIR/fdi.jsonl`` and the ``fdi`` entry of ``summary.json`` (:mod:`formation.results.detection`)."""
+    from formation.results.detection import fdi_summary, write_fdi_jsonl
 
     write_fdi_jsonl(out / "fdi.jsonl", scenario, events)
     return fdi_summary(scenario, events, compensation)
@@ -158,12 +160,12 @@ def write_fdi(out: Path, scenario: Scenario, events: list, compensation: dict[in
 
 def draw_figures(trace: Trace, out: Path, scenario: Scenario | None, tolerance: float | None, *,
                  fdi_events: list | None = None, note: str | None = None) -> list[Path]:
-    from formation import figures
+    from formation.results import figures
 
     windows = figure_windows(scenario) if scenario is not None else []
     recoveries = []
     if scenario is not None and scenario.n_agents == trace.x.shape[1]:
-        from formation.recovery import window_report
+        from formation.results.recovery import window_report
 
         recoveries = [w["end"] + w["recovery_s"] for w in window_report(scenario, trace.t, trace.errors)
                       if w["recovery_s"] is not None]
@@ -196,9 +198,13 @@ def read_fdi_jsonl(path: Path) -> list:
 
 
 def write_results(out: Path, scenario: Scenario, namespace: str, *, wall_time: float,
-                  run_info: dict[str, Any], draw: bool = True,
+                  run_info: dict[str, Any], twin: Callable[[Scenario], FloatArray] | None, draw: bool = True,
                   partial: bool | None = False) -> tuple[dict[str, Any], dict[str, Any]]:
     """``trace.npz``, ``summary.json``, ``run.json`` and the figures from ``DIR/recording.mcap``.
+
+    ``twin`` gives the formation error of the scenario's fault-free twin for the fault windows' extra
+    formation error (:func:`formation.results.recovery.windows_entry`): the caller, above the simulator,
+    hands in :func:`formation.sim.simulator.twin_formation`.
 
     With ``partial`` (an interrupted run; ``None``: whether the recording
     stops before the last step) the trace ends at the last step the recording
@@ -227,7 +233,7 @@ def write_results(out: Path, scenario: Scenario, namespace: str, *, wall_time: f
     trace.save(out / "trace.npz")
     if fdi is not None:
         extra["fdi"] = write_fdi(out, scenario, fdi.events, fdi.compensation)
-    windows = fault_windows_entry(scenario, trace)
+    windows = windows_entry(scenario, trace.t, trace.errors, twin)
     if windows:
         extra["windows"] = windows
     if run_info.get("clock") == "real":
@@ -284,8 +290,11 @@ def load_dir_scenario(out: Path, run_info: dict[str, Any] | None = None) -> Scen
     return loads(path.read_text(), str(path), robot if robot in ("unicycle", "point") else None)
 
 
-def rebuild(out: Path, draw: bool = True, merged: bool = False) -> tuple[dict[str, Any], dict[str, Any]]:
+def rebuild(out: Path, draw: bool = True, merged: bool = False, *,
+            twin: Callable[[Scenario], FloatArray] | None) -> tuple[dict[str, Any], dict[str, Any]]:
     """Results of a run that never wrote them (interrupted, crashed, orchestrator killed).
+
+    ``twin``: as for :func:`write_results`.
 
     Reads ``run.json`` (namespace, robot model), ``scenario.toml`` and
     whatever ``recording.mcap`` holds, also a file cut short without its
@@ -316,5 +325,5 @@ def rebuild(out: Path, draw: bool = True, merged: bool = False) -> tuple[dict[st
     if info.get("state") in ("running", None):
         info["state"] = "interrupted"  # the orchestrator never wrote its end
     summ, stats = write_results(out, scenario, namespace, wall_time=float(run_info.get("wall_time", 0.0)),
-                                run_info=info, draw=draw, partial=None)
+                                run_info=info, twin=twin, draw=draw, partial=None)
     return summ, {**info, "recording": stats, "last_step": stats["last_step"], "records_cut": cut}

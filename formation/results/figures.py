@@ -42,8 +42,8 @@ from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 
-from formation.metrics import desired_positions, task_deviations  # noqa: E402
-from formation.sim import Trace  # noqa: E402
+from formation.results.metrics import desired_positions, task_deviations  # noqa: E402
+from formation.results.trace import Trace  # noqa: E402
 
 # Fig. 2 draws one row per robot; past this many robots only the first ones are drawn.
 FIG2_MAX_ROBOTS = 10
