@@ -323,5 +323,7 @@ def team_desired_sigma2(desired_team: Callable[[FloatArray, frozenset[int]], Des
     for a, b, members in team_segments(team, t.size):
         excluded = frozenset() if members is None else frozenset(np.flatnonzero(~members).tolist())
         offsets = desired_team(t[a:b], excluded).offsets
+        if offsets is None:
+            raise ValueError("desired_team gave references without the robots' offsets: no team formation")
         out[a:b] = team_sigma2(offsets, members)
     return out
