@@ -240,7 +240,7 @@ def absent_in_log(text: str) -> set[str]:
 
 
 def compose_status(d: Deployment) -> dict[str, str]:
-    """`docker-compose run --rm panel status` (the README's command; -T: the test has no terminal): each
+    """`docker-compose run --rm panel status` (docs/deployment.md's command; -T: the test has no terminal): each
     robot's state."""
     r = d.compose("run", "--rm", "-T", "panel", "status", timeout=120)
     out = r.stdout.decode(errors="replace")
@@ -335,9 +335,9 @@ def test_isolations_of_60_and_30_s_end_with_everyone_back_and_the_run_complete(d
     d = deploy(paper_for(tmp_path, 200.0), clock="real")
     d.start()
     d.wait_step(100)  # t = 5 s
-    # the panel inside the network, as the README writes it: every robot that runs is up
+    # the panel inside the network, as docs/deployment.md writes it: every robot that runs is up
     assert compose_status(d) == dict.fromkeys("12345", "up")
-    # and from the host, as the README says: from the compose file's folder the project is the folder's name,
+    # and from the host, as docs/deployment.md says: from the compose file's folder the project is the folder's name,
     # and the panel finds the orchestrator's container without --run
     folder = d.compose_file.parent / d.project
     folder.mkdir()

@@ -129,7 +129,7 @@ def test_lockstep_equals_the_simulator_with_a_biased_robot(launch: Callable[...,
 @pytest.mark.timeout(240)
 def test_in_real_time_the_team_names_a_stuck_unicycle_and_re_forms_without_it(
         launch: Callable[..., FormationProcess], tmp_path: Path) -> None:
-    """The paper's experiment as the README runs it (five unicycles, real time), ``--fdi exclude``, robot 3
+    """The paper's experiment as docs/fdi.md runs it (five unicycles, real time), ``--fdi exclude``, robot 3
     stuck from the panel at about 18 s, while the team still moves along the U: every other robot names
     robot 3 within 10 s, nobody names anyone before, and the four re-form."""
     out = tmp_path / "run"

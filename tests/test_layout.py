@@ -1,7 +1,7 @@
 """The floors stay true: walk every module's imports (``ast``) and check the layering.
 
 Floor 1 (pure maths, no I/O) < 2 (the experiment) < 3 (the contract and
-plumbing) < 4 (the processes) < 5 (the application); README "Architecture".
+plumbing) < 4 (the processes) < 5 (the application); docs/architecture.md.
 A module may import its own floor or a lower one, never a higher one. A new
 module must be given a floor here (the test fails until it is), and its
 docstring must name it.

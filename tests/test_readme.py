@@ -1,7 +1,8 @@
-"""The README and docs/ stay true: their numbers come from the commands they show, their paths exist.
+"""The README, CHANGELOG.md and docs/ stay true: their numbers come from the commands they show, their paths exist.
 
 A fresh clone must hold everything the README, docs/ and the code's
-docstrings point to, and nothing may point outside the repository.
+docstrings point to, and nothing may point outside the repository. The
+paper's results table lives on docs/scenarios.md.
 """
 
 from __future__ import annotations
@@ -15,7 +16,9 @@ from experiment.scenario import load
 from formation.sim import run
 
 ROOT = Path(__file__).resolve().parent.parent
-DOCS = [ROOT / "README.md", ROOT / "benchmarks" / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+DOCS = [ROOT / "README.md", ROOT / "CHANGELOG.md", ROOT / "benchmarks" / "README.md",
+        *sorted((ROOT / "docs").glob("*.md"))]
+SCENARIOS_PAGE = ROOT / "docs" / "scenarios.md"
 CODE = [p for pkg in ("agents", "world", "topology", "experiment", "bus", "formation", "benchmarks", "tests")
         for p in sorted((ROOT / pkg).rglob("*.py"))]
 
@@ -29,7 +32,7 @@ def _row(readme: str, command: str) -> list[str]:
         cells = [c.strip() for c in line.strip().strip("|").split("|")]
         if cells and cells[0] == f"`{command}`":
             return cells
-    raise AssertionError(f"README has no table row for `{command}`")
+    raise AssertionError(f"docs/scenarios.md has no table row for `{command}`")
 
 
 def _mm(cell: str) -> float:
@@ -40,12 +43,12 @@ def _mm(cell: str) -> float:
 
 @pytest.mark.parametrize(("command", "centralized"), [("formation sim --out runs/sim", False),
                                                       ("formation sim --centralized --out runs/central", True)])
-def test_the_readme_sim_rows_are_what_the_commands_print(command: str, centralized: bool) -> None:
-    cells = _row((ROOT / "README.md").read_text(), command)
+def test_the_scenarios_page_sim_rows_are_what_the_commands_print(command: str, centralized: bool) -> None:
+    cells = _row(SCENARIOS_PAGE.read_text(), command)
     _, summ = run(load("paper"), centralized=centralized)
     final = summ["final"]
     for cell, name in zip(cells[1:4], ("estimation_error", "centroid_error", "formation_error"), strict=True):
-        # the README gives three significant digits, as `formation sim` prints them
+        # the page gives three significant digits, as `formation sim` prints them
         assert float(f"{final[name]:.3g}") == pytest.approx(_mm(cell)), (name, cell, final[name])
     settled = [None if v == "never" else float(v) for v in cells[4].removesuffix(" s").split(" / ")]
     assert settled == [summ["settling_time"][k] for k in ("estimation", "centroid", "formation")], cells[4]

@@ -117,7 +117,7 @@ def test_certs_warns_when_its_private_keys_would_show_in_git_status(tmp_path: Pa
     repo = tmp_path / "clone"
     repo.mkdir()
     subprocess.run(["git", "init", "-q", str(repo)], check=True, timeout=30)
-    r = run_cli(["certs", "certs/"], cwd=repo)  # as the README says, in a fresh clone
+    r = run_cli(["certs", "certs/"], cwd=repo)  # as docs/security.md says, in a fresh clone
     assert r.returncode == 0, r.stderr
     assert r.stderr.strip().splitlines() == [
         f"warning: certs is in the git work tree {repo} and git does not ignore it: its private keys would show "
@@ -127,7 +127,7 @@ def test_certs_warns_when_its_private_keys_would_show_in_git_status(tmp_path: Pa
     assert r.returncode == 0 and r.stderr == "", r.stderr
     r = run_cli(["certs", tmp_path / "outside"], cwd=tmp_path)  # not in any work tree: nothing to say
     assert r.returncode == 0 and r.stderr == "", r.stderr
-    # and this repository ignores the README's certs/ itself
+    # and this repository ignores docs/security.md's certs/ itself
     ours = Path(__file__).resolve().parent.parent
     assert subprocess.run(["git", "-C", str(ours), "check-ignore", "-q", "certs/panel.key"], timeout=30).returncode == 0
 
@@ -436,7 +436,7 @@ def _intruder_configs(plain: str, tls: str, other_ca: Path) -> list[tuple[str, z
 def test_the_panel_needs_the_panel_identity(certs: Path, other_ca: Path, tmp_path: Path) -> None:
     scenario = write_scenario(tmp_path / "s.toml", scenario_doc(duration=30.0))
     ns = f"{NS_PREFIX}{uuid.uuid4().hex[:6]}"
-    run_dir = tmp_path / "runs" / "secure"  # as the README's example: --out runs/secure, then a panel with no --run
+    run_dir = tmp_path / "runs" / "secure"  # docs/security.md's example: --out runs/secure, then a panel with no --run
     proc = start_formation(run_args(scenario, run_dir, clock="real", namespace=ns, extra=["--secure", certs]),
                            tmp_path / "proc")
     robot_host = tmp_path / "robot-host"  # what a robot's host holds: no panel identity
@@ -462,7 +462,7 @@ def test_the_panel_needs_the_panel_identity(certs: Path, other_ca: Path, tmp_pat
         r = run_cli(["panel", "--run", run_dir, "--secure", other_ca, "--timeout", "3", "status"])
         assert r.returncode == 1 and len(r.stderr.strip().splitlines()) == 1, r.stderr
         assert "comes from the run's CA" in r.stderr and "SCENARIO" not in r.stderr, r.stderr
-        # the README's `formation panel --secure certs/ drop 1 2` finds the newest running run under runs/,
+        # docs/security.md's `formation panel --secure certs/ drop 1 2` finds the newest running run under runs/,
         # and the panel's options may come after the command
         r = run_cli(["panel", "drop", "1", "2", "--secure", certs], cwd=tmp_path)
         assert r.returncode == 0 and "drop 1 2: acknowledged" in r.stdout, r.stderr
