@@ -45,7 +45,7 @@ from __future__ import annotations
 import bisect
 import functools
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -445,7 +445,3 @@ def grid_time(t: float, dt: float) -> float:
         if first_step(short, dt) == k:
             return short
     return t
-
-
-def fault_links(faults: Iterable[LinkFault]) -> set[Link]:
-    return {undirected(f.link) for f in faults}
