@@ -56,6 +56,7 @@ from agents.controller import Desired
 from agents.fdi import ArmClock, Detector, FdiEvent, all_up, residual
 from agents.observer import agent_step, excluding_step, observer_controller_step, sum_neighbours
 from bus import keys, phases, security, wire
+from bus.lockstep import QUERY_AFTER_S, hold_step
 from bus.mailbox import Message, StepBuffer
 from bus.net import NetOptions, install_sigterm_handler, zenoh_options
 from bus.node import (
@@ -77,8 +78,6 @@ from topology.schedule import LinkState, first_step, jitter_s, undirected
 # Lockstep: subscribe to a new neighbour this many steps before its link
 # starts, so the declaration has reached it before it publishes that step.
 SUBSCRIBE_LOOKAHEAD_STEPS = 5
-# Lockstep: ask a neighbour's queryable for a step still missing after this long [s].
-QUERY_AFTER_S = 0.25
 # Own encoded estimates kept for the queryable, and neighbours' estimates kept
 # besides the delays of the schedule (steps): a live delay may start at any step
 # (formation.faultdesk.MAX_LIVE_DELAY_STEPS) and needs the estimates of k - m.
@@ -634,40 +633,37 @@ class Agent(Node):
         Lockstep leaves a neighbour out only when the schedule says so: one
         whose estimate does not come (cut off, its token gone, restarting,
         slow) is waited for, and asked for again on its queryable, however
-        long that takes (:meth:`bus.node.Node.holding` says so in the log).
+        long that takes (:func:`bus.lockstep.hold_step`; :meth:`bus.node.Node.holding` says so in the log).
         A crash the supervisor records for a robot that died arrives as a new
         schedule, which takes it out.
         """
         restarting = set(self.sc.schedule.restarts(k, self.sc.dt)) & set(expected)
-        start = time.monotonic()
-        next_query = start + QUERY_AFTER_S
-        version = self.schedule_version
-        # No process_mail() first: the wait below returns at once when the
-        # messages are already queued, and one decoding pass per step is
-        # cheaper than two.
-        while True:
-            if self.schedule_version != version:  # the supervisor's crash of a robot that died
-                version = self.schedule_version
-                down = self._state(k).down
-                for j in [j for j in expected if j in down]:
-                    del expected[j]
-                    self.counters.down += 1
+        got: dict[int, np.ndarray] = {}
+
+        def rescheduled() -> None:  # the supervisor's crash of a robot that died
+            down = self._state(k).down
+            for j in [j for j in expected if j in down]:
+                del expected[j]
+                self.counters.down += 1
+
+        def ready() -> bool:
+            nonlocal got
             ok, got = self._have(k, expected)
-            if ok:
-                self.resumed(k, time.monotonic() - start)
-                return got
-            now = time.monotonic()
-            self.holding(k, now - start, lambda got=got: self._lacking(k, expected, got))
-            if now >= next_query:
-                self._query_missing(k, {j: src for j, src in expected.items() if j not in got})
-                next_query = time.monotonic() + (QUERY_AFTER_S if restarting else HOLD_QUERY_S)
-                continue
-            wanted = {f"est/{j}": 1 for j in expected if j not in got}
+            return ok
+
+        def wanted() -> dict[str, int]:
+            mail = {f"est/{j}": 1 for j in expected if j not in got}
             if k not in self.pose:
-                wanted["pose"] = 1
+                mail["pose"] = 1
             if self.avoidance and k not in self.proximity:
-                wanted["proximity"] = 1
-            self.wait_mail(max(next_query - now, 0.001), wanted)
+                mail["proximity"] = 1
+            return mail
+
+        hold_step(self, k, ready=ready, lacking=lambda: self._lacking(k, expected, got),
+                  ask=lambda: self._query_missing(k, {j: src for j, src in expected.items() if j not in got}),
+                  wanted=wanted, requery_s=QUERY_AFTER_S if restarting else HOLD_QUERY_S,
+                  rescheduled=rescheduled, version=self.schedule_version)
+        return got
 
     def _lacking(self, k: int, expected: dict[int, int], got: dict[int, np.ndarray]) -> str:
         """What step k still lacks, for the hold's log line."""
@@ -721,9 +717,7 @@ class Agent(Node):
                 print(f"{self.label}: warm restart at step {k} from robot {source}'s estimate",
                       file=sys.stderr, flush=True)
                 return estimate
-        fresh = np.zeros((sc.n_agents, sc.dim))
-        if sc.initial_estimates == "own":
-            fresh[self.idx] = self._pose_of(k)
+        fresh = sc.cold_estimate(self.i, lambda: self._pose_of(k))
         print(f"{self.label}: cold restart at step {k}", file=sys.stderr, flush=True)
         return fresh
 

@@ -72,6 +72,8 @@ from typing import Any, Final, NamedTuple
 import msgpack
 import numpy as np
 
+from experiment.scenario import FAULT_TABLES  # the tables of a fault schedule: the scenario's schema owns them
+
 __all__ = [
     "CMD_MAX_BYTES",
     "DEFAULT_MAX_BYTES",
@@ -115,9 +117,6 @@ KINDS: Final = ("estimate", "cmd", "pose", "proximity", "tick", "schedule", "fau
 
 #: The events of an ``fdi`` message (``agents.fdi.EVENTS``).
 FDI_EVENTS: Final = ("isolated", "excluded", "compensating", "recovered")
-
-#: The tables of a fault schedule (``experiment.scenario.FAULT_TABLES``).
-FAULT_TABLES: Final = ("faults", "crashes", "actuator_faults", "robot_faults")
 
 #: The tables a ``fault`` record may name: a schedule's, and ``network`` for a fault a panel applied to the
 #: real network or containers (``formation panel --backend docker``), recorded but not scheduled.

@@ -18,6 +18,7 @@ import math
 import re
 import tomllib
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -248,6 +249,18 @@ class Scenario:
         if self.initial_estimates == "own":
             xhat[np.arange(n), np.arange(n)] = self.initial_positions
         return xhat
+
+    def cold_estimate(self, agent: int, own_position: Callable[[], FloatArray]) -> FloatArray:
+        """(N, n): robot ``agent``'s (1-based) estimate after a cold restart: the initial rule again, its own
+        block its measured position under ``"own"``.
+
+        ``own_position`` is called only under ``"own"``: a robot process may have to wait for its pose.
+        The simulator and the robot process both restart through here.
+        """
+        fresh = np.zeros((self.n_agents, self.dim))
+        if self.initial_estimates == "own":
+            fresh[agent - 1] = own_position()
+        return fresh
 
     def applied_inputs(self, commands: FloatArray, t: float) -> FloatArray:
         """The inputs the bodies get: actuator faults act here only (the observers never see them),

@@ -356,10 +356,7 @@ def restart_estimate(scenario: Scenario, agent: int, warm: bool, step: int, esti
     source = scenario.schedule.warm_source(agent, step, scenario.dt) if warm else None
     if source is not None:
         return estimates[source - 1].copy()
-    fresh = np.zeros((scenario.n_agents, scenario.dim))
-    if scenario.initial_estimates == "own":
-        fresh[agent - 1] = measured[agent - 1]
-    return fresh
+    return scenario.cold_estimate(agent, lambda: measured[agent - 1])
 
 
 def _restart(scenario: Scenario, xhat: FloatArray, y: FloatArray, k: int, fdi: SimFdi | None = None) -> None:

@@ -41,6 +41,7 @@ import numpy as np
 import zenoh
 
 from bus import keys, security, wire
+from bus.lockstep import hold_step
 from bus.mailbox import Message, StepBuffer
 from bus.net import NetOptions, install_sigterm_handler, zenoh_options
 from bus.node import (
@@ -74,8 +75,6 @@ class WorldOptions(NodeOptions):
 HISTORY_STEPS = 8
 #: Real time: commands of one robot Zenoh keeps between two periods (the newest; one comes a period).
 CMD_QUEUE = 16
-#: Lockstep: ask a robot's queryable for a command still missing after this long [s].
-QUERY_AFTER_S = 0.25
 
 
 class WorldNode(Node):
@@ -215,26 +214,24 @@ class WorldNode(Node):
         (a crash, also one the supervisor records for a robot that died)
         takes a robot out.
         """
-        start = time.monotonic()
-        next_query = start + QUERY_AFTER_S
-        version = -1
-        while True:
-            if self.schedule_version != version:
-                version = self.schedule_version
-                down = self.sc.schedule.state_at(self.sc.time(k)).down
-                up = [i for i in self.cmds if i not in down]
+        up: list[int] = []  # the robots the schedule has up (rescheduled: from the first pass on)
+        waiting: list[int] = []
+
+        def rescheduled() -> None:
+            nonlocal up
+            down = self.sc.schedule.state_at(self.sc.time(k)).down
+            up = [i for i in self.cmds if i not in down]
+
+        def ready() -> bool:
+            nonlocal waiting
             waiting = [i for i in up if k not in self.cmds[i]]
-            if not waiting:
-                self.resumed(k, time.monotonic() - start)
-                return
-            now = time.monotonic()
-            self.holding(k, now - start, lambda waiting=waiting: "waiting for the command of " + ", ".join(
-                f"robot {i}" + ("" if self.robot_alive(i) else " (no sign of it)") for i in waiting))
-            if now >= next_query:
-                self._query_commands(k, waiting)
-                next_query = time.monotonic() + HOLD_QUERY_S
-                continue
-            self.wait_mail(max(next_query - now, 0.001), {f"cmd/{i}": 1 for i in waiting})
+            return not waiting
+
+        hold_step(self, k, ready=ready,
+                  lacking=lambda: "waiting for the command of " + ", ".join(
+                      f"robot {i}" + ("" if self.robot_alive(i) else " (no sign of it)") for i in waiting),
+                  ask=lambda: self._query_commands(k, waiting), wanted=lambda: {f"cmd/{i}": 1 for i in waiting},
+                  requery_s=HOLD_QUERY_S, rescheduled=rescheduled, version=-1)
 
     def _query_commands(self, k: int, robots: list[int]) -> None:
         """Ask the robots' queryables for their commands of step k (those not heard of yet)."""
