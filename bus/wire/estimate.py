@@ -1,0 +1,344 @@
+"""The ``estimate`` message (floor 3): a robot's estimate of every robot, and its optional ``fdi`` field.
+
+The hot path and the security boundary (any peer can publish on a robot's key): :func:`decode_estimate`
+checks the payload size before unpacking and unpacks with tight msgpack limits, so a hostile payload costs
+little memory, and takes a well-formed estimate on a short path of inline checks. Every name that path uses
+is imported into this module, so it costs no attribute lookup per message.
+
+It may import the standard library, msgpack, numpy and :mod:`bus.wire._base`.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import Any, Final, NamedTuple
+
+import msgpack
+import numpy as np
+
+from bus.wire._base import (
+    _F64,
+    _I64,
+    _REQUIRED,
+    SCHEMA_VERSION,
+    MessageError,
+    _check_fields,
+    _describe,
+    _float,
+    _header,
+    _index,
+    _int,
+    _num,
+    _robot,
+    _size_check,
+    _unpack,
+)
+
+#: Upper bound of an estimate's bytes besides its data (the map, field names,
+#: ints, the float and the bin header take ~60 B; the rest is slack).
+ESTIMATE_OVERHEAD_BYTES: Final = 256
+
+
+#: What an estimate's optional ``fdi`` field may add: z (8 N), exclusions (16 N), fhat (8 n) and the map.
+def _fdi_extra(n_agents: int, dim: int) -> int:
+    return 24 * n_agents + 8 * dim + 64
+
+
+_ESTIMATE_FIELDS: Final = _REQUIRED["estimate"]
+
+_ESTIMATE_FIELDS_FDI: Final = _ESTIMATE_FIELDS | {"fdi"}
+
+
+# msgpack limits of an estimate besides the bin: field names are <= 8 chars,
+# the only array is `shape`, the map has 8 entries. Some slack so that an extra
+# field is reported as "field" rather than "decode".
+_EST_MAX_STR: Final = 64
+
+_EST_MAX_ARRAY: Final = 16
+
+_EST_MAX_MAP: Final = 16
+
+
+class Estimate(NamedTuple):
+    """A decoded estimate message (a named tuple: a robot makes one per neighbour per period, for a fraction
+    of a frozen dataclass's cost).
+
+    Attributes
+    ----------
+    id : int
+        Sender robot id, 1-based.
+    step : int
+        Sender's step counter.
+    t : float
+        Sender's time [s].
+    epoch : int
+        Topology epoch the sender was in.
+    array : numpy.ndarray
+        Shape (N, n), float64. A **read-only view** of the received bytes (no
+        copy); call ``.copy()`` to get a writable array.
+    """
+
+    id: int
+    step: int
+    t: float
+    epoch: int
+    array: np.ndarray
+    fdi: EstimateFdi | None = None
+
+
+class EstimateFdi(NamedTuple):
+    """The optional ``fdi`` field of an estimate (``agents.fdi``): what the sender's detector holds.
+
+    Attributes
+    ----------
+    z : numpy.ndarray
+        (N,) the sender's z of every robot at the step before the estimate's (read-only).
+    excl : tuple of (int, int)
+        The exclusions it knows: (robot, 1-based; effect step), by robot.
+    fhat : numpy.ndarray or None
+        (n,) its compensation of its own fault [m/s], when it compensates.
+    """
+
+    z: np.ndarray
+    excl: tuple[tuple[int, int], ...] = ()
+    fhat: np.ndarray | None = None
+
+
+def estimate_max_bytes(n_agents: int, dim: int, fdi: bool = True) -> int:
+    """Default size limit of an estimate: ``8 N n + ESTIMATE_OVERHEAD_BYTES``, plus ``24 N + 8 n + 64`` for
+    the optional ``fdi`` field unless ``fdi`` is False (a robot of a run without FDI expects none)."""
+    return 8 * n_agents * dim + ESTIMATE_OVERHEAD_BYTES + (_fdi_extra(n_agents, dim) if fdi else 0)
+
+
+_estimate_limit: Final = functools.lru_cache(maxsize=64)(estimate_max_bytes)  # decode_estimate's default, once
+
+
+def _encode_estimate_fdi(fdi: EstimateFdi, n_agents: int, dim: int) -> dict[str, bytes]:
+    z = np.ascontiguousarray(fdi.z, dtype=_F64)
+    if z.shape != (n_agents,):
+        raise MessageError("shape", f"fdi.z must have {n_agents} values, got shape {z.shape}")
+    out = {"z": z.tobytes(), "excl": np.asarray(fdi.excl, dtype=_I64).reshape(-1, 2).tobytes() if fdi.excl else b""}
+    if fdi.fhat is not None:
+        fhat = np.ascontiguousarray(fdi.fhat, dtype=_F64)
+        if fhat.shape != (dim,):
+            raise MessageError("shape", f"fdi.fhat must have {dim} values, got shape {fhat.shape}")
+        out["fhat"] = fhat.tobytes()
+    return out
+
+
+def _decode_estimate_fdi(value: object, n_agents: int, dim: int) -> EstimateFdi:
+    """An estimate's ``fdi`` field, checked: z finite and >= 0, exclusions of robots 1..N at steps >= 0."""
+    if type(value) is not dict or not {"z", "excl"} <= value.keys() <= {"z", "excl", "fhat"}:
+        raise MessageError("field", f"fdi: expected a map of z, excl and optionally fhat, got {_describe(value)}")
+    z, excl, fhat = value["z"], value["excl"], value.get("fhat")
+    if type(z) is not bytes or type(excl) is not bytes or (fhat is not None and type(fhat) is not bytes):
+        raise MessageError("field", "fdi: z, excl and fhat must be bin")
+    if len(z) != 8 * n_agents:
+        raise MessageError("shape", f"fdi.z has {len(z)} bytes, expected {8 * n_agents}")
+    if len(excl) % 16 or len(excl) > 16 * n_agents:
+        raise MessageError("shape", f"fdi.excl has {len(excl)} bytes, not pairs of int64 for at most N robots")
+    zs = np.frombuffer(z, dtype=_F64)
+    # count_nonzero of a comparison: a third of ndarray.all()'s cost (every robot decodes one per neighbour)
+    if np.count_nonzero(np.isfinite(zs)) != n_agents or np.count_nonzero(zs >= 0) != n_agents:
+        raise MessageError("nonfinite", "fdi.z must hold finite values >= 0")
+    known: tuple[tuple[int, int], ...] = ()
+    if excl:  # most estimates carry no exclusion
+        pairs = np.frombuffer(excl, dtype=_I64).reshape(-1, 2)
+        if not ((pairs[:, 0] >= 1).all() and (pairs[:, 0] <= n_agents).all()):
+            raise MessageError("id_range", f"fdi.excl names a robot outside 1..{n_agents}")
+        if (pairs[:, 1] < 0).any() or np.unique(pairs[:, 0]).size != pairs.shape[0]:
+            raise MessageError("field", "fdi.excl: steps must be >= 0 and each robot named once")
+        known = tuple((a, b) for a, b in pairs.tolist())
+    comp = None
+    if fhat is not None:
+        if len(fhat) != 8 * dim:
+            raise MessageError("shape", f"fdi.fhat has {len(fhat)} bytes, expected {8 * dim}")
+        comp = np.frombuffer(fhat, dtype=_F64)
+        if np.count_nonzero(np.isfinite(comp)) != dim:
+            raise MessageError("nonfinite", "fdi.fhat contains NaN or inf")
+    return EstimateFdi(zs, known, comp)
+
+
+def encode_estimate(robot_id: int, step: int, t: float, epoch: int, estimate: np.ndarray,
+                    fdi: EstimateFdi | None = None) -> bytes:
+    """Encode robot `robot_id`'s estimate of all N agents.
+
+    Parameters
+    ----------
+    robot_id : int
+        Sender, 1-based.
+    step : int
+        Step counter, >= 0.
+    t : float
+        Time [s].
+    epoch : int
+        Topology epoch, >= 0.
+    estimate : numpy.ndarray
+        Shape (N, n), converted to float64.
+    fdi : EstimateFdi, optional
+        The sender's FDI state (a run with fault detection on).
+
+    Returns
+    -------
+    bytes
+        The msgpack message.
+
+    Raises
+    ------
+    MessageError
+        If an argument would make the message invalid (reason ``"field"``,
+        ``"id_range"``, ``"shape"`` or ``"nonfinite"``).
+    """
+    arr = np.ascontiguousarray(estimate, dtype=_F64)
+    if arr.ndim != 2 or arr.shape[0] < 1 or arr.shape[1] < 1:
+        raise MessageError("shape", f"estimate must be (N, n) with N, n >= 1, got {arr.shape}")
+    n_agents, dim = arr.shape
+    if not (type(robot_id) is int and type(step) is int and type(t) is float and type(epoch) is int
+            and 1 <= robot_id <= n_agents and step >= 0 and epoch >= 0 and math.isfinite(t)):
+        # anything but plain in-range ints and a finite float: converted and checked with the reasons
+        robot_id = _robot("id", _index(robot_id, "id"), n_agents)
+        step = _int("step", _index(step, "step"), 0)
+        t = _float("t", _num(t, "t"))
+        epoch = _int("epoch", _index(epoch, "epoch"), 0)
+    msg = {
+        "v": SCHEMA_VERSION,
+        "kind": "estimate",
+        "id": robot_id,
+        "step": step,
+        "t": t,
+        "epoch": epoch,
+        "shape": [n_agents, dim],
+        "data": arr.tobytes(),
+    }
+    if np.count_nonzero(np.isfinite(arr)) != arr.size:
+        raise MessageError("nonfinite", "estimate contains NaN or inf")
+    if fdi is not None:
+        msg["fdi"] = _encode_estimate_fdi(fdi, n_agents, dim)
+        _decode_estimate_fdi(msg["fdi"], n_agents, dim)  # never emit what a receiver rejects
+    return msgpack.packb(msg, use_bin_type=True)
+
+
+def decode_estimate(
+    payload: bytes,
+    *,
+    sender: int,
+    n_agents: int,
+    dim: int,
+    last_step: int | None = None,
+    max_bytes: int | None = None,
+) -> Estimate:
+    """Decode and validate an estimate received on robot `sender`'s key.
+
+    Checks run in this order, cheapest first: size (before unpacking),
+    ``decode``, ``schema``, ``kind``, ``field`` (names and types of all fields),
+    ``id_range``, ``sender``, ``shape``, ``step_backwards``, ``nonfinite``
+    (``t`` and the data).
+
+    Parameters
+    ----------
+    payload : bytes
+        Received bytes (``sample.payload.to_bytes()``).
+    sender : int
+        Robot id implied by the key the sample arrived on.
+    n_agents, dim : int
+        Expected shape (N, n) of the estimate.
+    last_step : int or None
+        Step of the last accepted estimate from `sender`; a smaller step is
+        rejected, an equal one (a duplicate) is accepted.
+    max_bytes : int or None
+        Size limit; default :func:`estimate_max_bytes` ``(n_agents, dim)``.
+
+    Returns
+    -------
+    Estimate
+        With ``array`` a read-only (N, n) float64 view of the payload.
+
+    Raises
+    ------
+    MessageError
+        With ``reason`` one of :data:`REASONS`.
+    TypeError
+        If `payload` is not bytes-like (a bug in the caller, not a bad message).
+    """
+    limit = _estimate_limit(n_agents, dim) if max_bytes is None else max_bytes
+    # The short path: a well-formed estimate passes inline checks, a handful of calls in all (a robot decodes
+    # one per neighbour per period). It accepts a subset of what the checks below accept; anything else
+    # goes through them, so the verdict and the reason are theirs either way.
+    if type(payload) is bytes and len(payload) <= limit:
+        try:
+            obj = msgpack.unpackb(payload, raw=False, strict_map_key=True, max_bin_len=limit,
+                                  max_str_len=_EST_MAX_STR, max_array_len=_EST_MAX_ARRAY,
+                                  max_map_len=_EST_MAX_MAP, max_ext_len=0)
+        except Exception:  # noqa: BLE001 - the checks below say what it is
+            obj = None
+        if type(obj) is dict and ((fields := obj.keys()) == _ESTIMATE_FIELDS or fields == _ESTIMATE_FIELDS_FDI):
+            v, rid, step, t, epoch, shape, data = (obj["v"], obj["id"], obj["step"], obj["t"], obj["epoch"],
+                                                   obj["shape"], obj["data"])
+            if (type(v) is int and v == SCHEMA_VERSION and obj["kind"] == "estimate"
+                    and type(rid) is int and rid == sender and 1 <= rid <= n_agents
+                    and type(step) is int and step >= 0 and (last_step is None or step >= last_step)
+                    and type(epoch) is int and epoch >= 0 and type(t) is float and math.isfinite(t)
+                    and type(shape) is list and len(shape) == 2 and type(shape[0]) is int
+                    and type(shape[1]) is int and shape[0] == n_agents and shape[1] == dim
+                    and type(data) is bytes and len(data) == 8 * n_agents * dim):
+                arr = np.frombuffer(data, dtype=_F64)
+                if np.count_nonzero(np.isfinite(arr)) == arr.size:
+                    fdi = _decode_estimate_fdi(obj["fdi"], n_agents, dim) if "fdi" in obj else None
+                    return Estimate(rid, step, t, epoch, arr.reshape(n_agents, dim), fdi)
+    _size_check(payload, limit)
+    obj = _unpack(payload, limit, max_str=_EST_MAX_STR, max_array=_EST_MAX_ARRAY, max_map=_EST_MAX_MAP)
+    _header(obj, "estimate")
+    if obj.keys() != _ESTIMATE_FIELDS:
+        _check_fields("estimate", obj)
+    rid, step, t, epoch = obj["id"], obj["step"], obj["t"], obj["epoch"]
+    shape, data = obj["shape"], obj["data"]
+    if type(rid) is not int:
+        raise MessageError("field", f"id: expected int, got {_describe(rid)}")
+    _int("step", step, 0)
+    _int("epoch", epoch, 0)
+    if type(t) is not float:
+        t = _float("t", t)  # an int is accepted; anything else raises "field"
+    if type(shape) is not list or len(shape) != 2 or any(type(x) is not int for x in shape):
+        raise MessageError("field", f"shape: expected [int, int], got {_describe(shape)}")
+    if type(data) is not bytes:
+        raise MessageError("field", f"data: expected bin, got {type(data).__name__}")
+    if not 1 <= rid <= n_agents:
+        raise MessageError("id_range", f"id = {rid} not in 1..{n_agents}")
+    if rid != sender:
+        raise MessageError("sender", f"id = {rid} on robot {sender}'s key")
+    if shape[0] != n_agents or shape[1] != dim:
+        raise MessageError("shape", f"shape = {shape}, expected [{n_agents}, {dim}]")
+    if len(data) != 8 * n_agents * dim:
+        raise MessageError("shape", f"data has {len(data)} bytes, expected {8 * n_agents * dim}")
+    if last_step is not None and step < last_step:
+        raise MessageError("step_backwards", f"step {step} < last step {last_step}")
+    if not math.isfinite(t):
+        raise MessageError("nonfinite", f"t = {t}")
+    arr = np.frombuffer(data, dtype=_F64).reshape(n_agents, dim)
+    # Not `math.isfinite(arr.sum())`: the sum of large finite values overflows
+    # (a false rejection, and a RuntimeWarning).
+    if not np.isfinite(arr).all():
+        raise MessageError("nonfinite", "estimate contains NaN or inf")
+    fdi = _decode_estimate_fdi(obj["fdi"], n_agents, dim) if "fdi" in obj else None
+    return Estimate(id=rid, step=step, t=t, epoch=epoch, array=arr, fdi=fdi)
+
+
+def _validate_estimate(obj: dict[str, Any], n_agents: int | None) -> None:
+    _int("step", obj["step"], 0)
+    _int("epoch", obj["epoch"], 0)
+    obj["t"] = _float("t", obj["t"])
+    shape = obj["shape"]
+    if type(shape) is not list or len(shape) != 2 or any(type(x) is not int for x in shape):
+        raise MessageError("field", f"shape: expected [int, int], got {_describe(shape)}")
+    if shape[0] < 1 or shape[1] < 1 or (n_agents is not None and shape[0] != n_agents):
+        raise MessageError("shape", f"shape = {shape}")
+    data = obj["data"]
+    if type(data) is not bytes:
+        raise MessageError("field", f"data: expected bin, got {type(data).__name__}")
+    if len(data) != 8 * shape[0] * shape[1]:
+        raise MessageError("shape", f"data has {len(data)} bytes for shape {shape}")
+    if not np.isfinite(np.frombuffer(data, dtype=_F64)).all():
+        raise MessageError("nonfinite", "estimate contains NaN or inf")
+    if "fdi" in obj:
+        _decode_estimate_fdi(obj["fdi"], shape[0], shape[1])

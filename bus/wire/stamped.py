@@ -1,0 +1,236 @@
+"""The other per-step messages (floor 3): ``cmd``, ``pose``, ``proximity``, ``tick`` and ``truth``.
+
+A well-formed ``cmd`` or ``pose`` is taken on a short path of inline checks; anything else (and only then)
+goes through the generic validation, which names the problem. The short path accepts a subset of what the
+generic one accepts, so the verdict and the reason are the generic decoder's either way. The hot encoders
+(cmd, pose, tick, truth, every step) check their fields inline, with the decoders' rules and reasons,
+instead of building the map and running the generic validation on it: tests/test_wire.py decodes what
+they emit.
+
+It may import the standard library, msgpack, numpy and :mod:`bus.wire._base`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any, Final
+
+import msgpack
+import numpy as np
+
+from bus.wire._base import (
+    _F64,
+    _REQUIRED,
+    DEFAULT_MAX_BYTES,
+    SCHEMA_VERSION,
+    MessageError,
+    _checked,
+    _describe,
+    _float,
+    _floats,
+    _header,
+    _index,
+    _list,
+    _num,
+    _pack,
+    _robot,
+    _size_check,
+    _stamp,
+    _unpack,
+    _validate_stamp,
+    _vector,
+)
+
+#: A command is a map of 6 fields and n floats: a few hundred bytes at most.
+CMD_MAX_BYTES: Final = 4096
+
+
+def _validate_cmd(obj: dict[str, Any], n_agents: int | None) -> None:
+    _validate_stamp(obj)
+    obj["u"] = _floats("u", obj["u"])
+
+
+def _validate_pose(obj: dict[str, Any], n_agents: int | None) -> None:
+    _validate_stamp(obj)
+    obj["pos"] = _floats("pos", obj["pos"])
+    obj["theta"] = _float("theta", obj["theta"])
+
+
+def _validate_tick(obj: dict[str, Any], n_agents: int | None) -> None:
+    _validate_stamp(obj)
+
+
+def _validate_proximity(obj: dict[str, Any], n_agents: int | None) -> None:
+    _validate_stamp(obj)
+    others = []
+    for k, item in enumerate(_list("others", obj["others"])):
+        entry = _list(f"others[{k}]", item)
+        if len(entry) != 3:
+            raise MessageError("field", f"others[{k}]: expected [j, dx, dy]")
+        j = _robot(f"others[{k}][0]", entry[0], n_agents)
+        if j == obj["id"]:
+            raise MessageError("field", f"others[{k}]: robot {j} sees itself")
+        others.append([j, _float(f"others[{k}][1]", entry[1]), _float(f"others[{k}][2]", entry[2])])
+    obj["others"] = others
+
+
+def _finite_floats(value: object, dim: int) -> bool:
+    return (type(value) is list and len(value) == dim and all(type(x) is float for x in value)
+            and all(map(math.isfinite, value)))
+
+
+def _decode_stamped(payload: bytes, kind: str, vector: str, scalars: tuple[str, ...], *, sender: int,
+                    n_agents: int, dim: int, max_bytes: int) -> dict[str, Any]:
+    """Decode a ``cmd`` or ``pose`` on robot `sender`'s key: `vector` has `dim` floats, `scalars` are floats."""
+    obj = None
+    if type(payload) is bytes and len(payload) <= max_bytes:  # _size_check and _unpack, inline
+        try:
+            obj = msgpack.unpackb(payload, raw=False, strict_map_key=True, max_bin_len=max_bytes,
+                                  max_str_len=max_bytes, max_array_len=max_bytes, max_map_len=max_bytes // 2,
+                                  max_ext_len=0)
+        except Exception:  # noqa: BLE001 - _unpack below says what it is
+            obj = None
+    if obj is None:
+        _size_check(payload, max_bytes)
+        obj = _unpack(payload, max_bytes, max_str=max_bytes, max_array=max_bytes, max_map=max_bytes // 2)
+    if (type(obj) is dict and obj.keys() == _REQUIRED[kind] and type(obj["v"]) is int
+            and obj["v"] == SCHEMA_VERSION and obj["kind"] == kind and type(obj["id"]) is int
+            and obj["id"] == sender and 1 <= sender <= n_agents and type(obj["step"]) is int and obj["step"] >= 0
+            and type(obj["t"]) is float and math.isfinite(obj["t"]) and _finite_floats(obj[vector], dim)
+            and all(type(obj[f]) is float and math.isfinite(obj[f]) for f in scalars)):
+        return obj
+    # The generic path: it names the problem.
+    _header(obj, kind)
+    _checked(obj, kind, n_agents, _validate_cmd if kind == "cmd" else _validate_pose)
+    if obj["id"] != sender:
+        raise MessageError("sender", f"id = {obj['id']} on robot {sender}'s key")
+    if len(obj[vector]) != dim:
+        raise MessageError("shape", f"{vector} has {len(obj[vector])} entries, expected {dim}")
+    return obj
+
+
+def decode_cmd(payload: bytes, *, sender: int, n_agents: int, dim: int,
+               max_bytes: int = CMD_MAX_BYTES) -> dict[str, Any]:
+    """A command received on robot `sender`'s key: :func:`decode` (kind ``cmd``) plus ``len(u) == dim``.
+
+    Raises
+    ------
+    MessageError
+        As :func:`decode`; ``"shape"`` when ``u`` has not ``dim`` components.
+    """
+    return _decode_stamped(payload, "cmd", "u", (), sender=sender, n_agents=n_agents, dim=dim, max_bytes=max_bytes)
+
+
+def decode_pose(payload: bytes, *, sender: int, n_agents: int, dim: int,
+                max_bytes: int = DEFAULT_MAX_BYTES) -> dict[str, Any]:
+    """A pose received on robot `sender`'s key: :func:`decode` (kind ``pose``) plus ``len(pos) == dim``.
+
+    Raises
+    ------
+    MessageError
+        As :func:`decode`; ``"shape"`` when ``pos`` has not ``dim`` coordinates.
+    """
+    return _decode_stamped(payload, "pose", "pos", ("theta",), sender=sender, n_agents=n_agents, dim=dim,
+                           max_bytes=max_bytes)
+
+
+def encode_cmd(robot_id: int, step: int, t: float, u: Sequence[float] | np.ndarray) -> bytes:
+    """Encode the velocity command `u` (n floats) robot `robot_id` applied at `step`."""
+    rid, k, tf = _stamp(robot_id, step, t)
+    return msgpack.packb({"v": SCHEMA_VERSION, "kind": "cmd", "id": rid, "step": k, "t": tf, "u": _vector("u", u)},
+                         use_bin_type=True)
+
+
+def encode_pose(robot_id: int, step: int, t: float, pos: Sequence[float] | np.ndarray, theta: float) -> bytes:
+    """Encode robot `robot_id`'s measured position `pos` [m] and heading `theta` [rad]."""
+    rid, k, tf = _stamp(robot_id, step, t)
+    th = _num(theta, "theta")
+    if not math.isfinite(th):
+        raise MessageError("nonfinite", f"theta = {th}")
+    return msgpack.packb({"v": SCHEMA_VERSION, "kind": "pose", "id": rid, "step": k, "t": tf,
+                          "pos": _vector("pos", pos), "theta": th}, use_bin_type=True)
+
+
+def encode_poses(step: int, t: float, positions: np.ndarray, theta: np.ndarray) -> list[bytes]:
+    """Every robot's pose of one step at once: ``[encode_pose(i, step, t, positions[i-1], theta[i-1]), ...]``.
+
+    The same bytes as N calls of :func:`encode_pose`, with one finiteness check
+    and one conversion of the arrays instead of N.
+    """
+    pos = np.asarray(positions, dtype=_F64)
+    th = np.asarray(theta, dtype=_F64)
+    if pos.ndim != 2 or pos.shape[1] < 1 or th.shape != (pos.shape[0],):
+        raise MessageError("shape", f"positions {pos.shape} and theta {th.shape} do not match")
+    _, k, tf = _stamp(1, step, t)
+    if not (np.isfinite(pos).all() and np.isfinite(th).all()):
+        raise MessageError("nonfinite", "a pose contains NaN or inf")
+    pack = msgpack.packb
+    return [pack({"v": SCHEMA_VERSION, "kind": "pose", "id": i, "step": k, "t": tf, "pos": p, "theta": h},
+                 use_bin_type=True)
+            for i, (p, h) in enumerate(zip(pos.tolist(), th.tolist(), strict=True), start=1)]
+
+
+def encode_proximity(robot_id: int, step: int, t: float, others: Iterable[Sequence[float]]) -> bytes:
+    """Encode the robots robot `robot_id` senses: ``others`` = ``[(j, dx, dy), ...]`` [m]."""
+    rows = []
+    for row in others:
+        j, dx, dy = row
+        rows.append([_index(j, "others.j"), _num(dx, "others.dx"), _num(dy, "others.dy")])
+    return _pack(
+        {
+            "v": SCHEMA_VERSION,
+            "kind": "proximity",
+            "id": _index(robot_id, "id"),
+            "step": _index(step, "step"),
+            "t": _num(t, "t"),
+            "others": rows,
+        },
+        _validate_proximity,
+    )
+
+
+def encode_tick(step: int, t: float) -> bytes:
+    """Encode the world clock's tick `step` at time `t` [s]."""
+    _, k, tf = _stamp(1, step, t)
+    return msgpack.packb({"v": SCHEMA_VERSION, "kind": "tick", "step": k, "t": tf}, use_bin_type=True)
+
+
+def _validate_truth(obj: dict[str, Any], n_agents: int | None) -> None:
+    _validate_stamp(obj)
+    shape = obj["shape"]
+    if type(shape) is not list or len(shape) != 2 or any(type(x) is not int for x in shape):
+        raise MessageError("field", f"shape: expected [int, int], got {_describe(shape)}")
+    if shape[0] < 1 or shape[1] < 1 or (n_agents is not None and shape[0] != n_agents):
+        raise MessageError("shape", f"shape = {shape}")
+    for name, count in (("data", shape[0] * shape[1]), ("theta", shape[0])):
+        value = obj[name]
+        if type(value) is not bytes:
+            raise MessageError("field", f"{name}: expected bin, got {type(value).__name__}")
+        if len(value) != 8 * count:
+            raise MessageError("shape", f"{name} has {len(value)} bytes, expected {8 * count}")
+        if not np.isfinite(np.frombuffer(value, dtype=_F64)).all():
+            raise MessageError("nonfinite", f"truth {name} contains NaN or inf")
+
+
+def truth_arrays(msg: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """Positions (N, n) and headings (N,) of a decoded ``truth`` message (read-only views)."""
+    n_agents, dim = msg["shape"]
+    return (np.frombuffer(msg["data"], dtype=_F64).reshape(n_agents, dim),
+            np.frombuffer(msg["theta"], dtype=_F64))
+
+
+def encode_truth(step: int, t: float, positions: np.ndarray, theta: np.ndarray) -> bytes:
+    """Encode the world's true state at `step`: positions (N, n) [m] and headings (N,) [rad]."""
+    pos = np.ascontiguousarray(positions, dtype=_F64)
+    th = np.ascontiguousarray(theta, dtype=_F64)
+    if pos.ndim != 2 or pos.shape[0] < 1 or pos.shape[1] < 1 or th.shape != (pos.shape[0],):
+        raise MessageError("shape", f"positions {pos.shape} and theta {th.shape} do not match")
+    _, k, tf = _stamp(1, step, t)
+    if not np.isfinite(pos).all():
+        raise MessageError("nonfinite", "truth data contains NaN or inf")
+    if not np.isfinite(th).all():
+        raise MessageError("nonfinite", "truth theta contains NaN or inf")
+    return msgpack.packb({"v": SCHEMA_VERSION, "kind": "truth", "step": k, "t": tf,
+                          "shape": [int(pos.shape[0]), int(pos.shape[1])], "data": pos.tobytes(),
+                          "theta": th.tobytes()}, use_bin_type=True)
