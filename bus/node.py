@@ -48,37 +48,52 @@ SIGTERM end a node normally (:class:`StopRun`, exit code 0, or 143 for
 SIGTERM). An expected failure (:class:`NodeError`: a peer never came at
 start-up, no start command) ends it with one line naming the cause and exit
 code 1. Only a bug prints a traceback.
+
+This module holds the node (:class:`Node`, :func:`run_node`); what a node is
+given (:mod:`bus.options`), what it needs before it exists (:mod:`bus.bootstrap`)
+and the rest of a process's plumbing (:mod:`bus.process`) have their own
+modules, whose names are importable from here too.
 """
 
 from __future__ import annotations
 
-import contextlib
-import hashlib
 import os
-import resource
 import sys
 import time
-import warnings
 from collections import Counter
-from collections.abc import Callable, Iterable, Iterator
-from dataclasses import dataclass, replace
+from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
-import click
 import zenoh
 
-from bus import keys, security, wire
+from bus import keys, wire
+from bus.bootstrap import fetch_scenario, node_access, resolve_scenario, scenario_digest
 from bus.liveliness import Presence, TokenWatch
 from bus.mailbox import MAILBOX_DEPTH, Mailbox, Message
-from bus.net import NetOptions, closing, local_endpoint, open_session
+from bus.net import NetOptions, closing, open_session
+from bus.options import ORPHAN_MARGIN_S, Clock, NodeOptions, child_options, load_child_scenario, orphan_timeout
 from bus.overload import MissedPeriods, overload_line
+from bus.process import (
+    NodeError,
+    ParentWatch,
+    StopRun,
+    clean_warnings,
+    cpu_report,
+    lower_priority,
+    peak_rss_mib,
+    tee_stderr,
+    utc_time,
+)
 from bus.recording import Recorder
 from bus.records import RecordedPublisher, RecordServer, counters_metadata, default_record_dir, open_record
-from experiment.scenario import Scenario, ScenarioError, TopologyWarning, load, loads
+from experiment.scenario import Scenario, ScenarioError
 
+# The names of bus.bootstrap, bus.options and bus.process are re-exported: a process imports its node's
+# whole vocabulary from here, as it did when this module held it all.
 __all__ = [
     "CONTROL_MAX_BYTES",
+    "HOLD_QUERY_S",
     "ORPHAN_MARGIN_S",
     "Clock",
     "Node",
@@ -92,7 +107,9 @@ __all__ = [
     "fetch_scenario",
     "load_child_scenario",
     "lower_priority",
+    "node_access",
     "orphan_timeout",
+    "peak_rss_mib",
     "resolve_scenario",
     "run_node",
     "scenario_digest",
@@ -100,16 +117,12 @@ __all__ = [
     "utc_time",
 ]
 
-Clock = Literal["sim", "real"]
-
 #: Size limit of a control message (start carries a few parameters).
 CONTROL_MAX_BYTES = 65536
 
 #: After ``stop``, a node with no parent waits at most this long for the orchestrator to leave [s].
 STOP_WAIT_S = 60.0
 
-#: The orphan timeout's margin beyond the time left in the scenario [s] (:func:`orphan_timeout`).
-ORPHAN_MARGIN_S = 60.0
 #: Lockstep: while a step's messages do not come, ask for them again this often [s] (a partition
 #: longer than the lease loses what was in flight; the senders keep it for their queryables).
 HOLD_QUERY_S = 1.0
@@ -118,137 +131,6 @@ HOLD_QUERY_S = 1.0
 #: the orchestrator and one other peer (a warm start's source) are enough.
 JOIN_PEERS_WAIT_S = 5.0
 JOIN_PEERS_QUICK_S = 1.0
-
-
-def orphan_timeout(sc: Scenario, step: int, given: float | None = None) -> float:
-    """How long a process waits for a peer it lost before it gives up on it [s]: ``given``, else the time
-    left in the scenario after ``step`` plus :data:`ORPHAN_MARGIN_S`.
-
-    A node with no parent process (on another host, in a container) leaves
-    once the orchestrator's alive token has been gone this long; the
-    orchestrator fails the run once no tick has come for this long. By
-    default it outlasts the run, so a partition of any length within the run
-    ends with everyone still there (``docs/protocol.md``, "Partitions").
-    """
-    if given is not None:
-        return given
-    return max(sc.n_steps - max(step, 0), 0) * sc.dt + ORPHAN_MARGIN_S
-
-
-class StopRun(Exception):
-    """A node was told to stop, or its parent is gone: a normal end."""
-
-    def __init__(self, message: str, *, requested: bool = False) -> None:
-        super().__init__(message)
-        self.requested = requested  # the orchestrator said stop (rather than going away)
-
-
-class NodeError(RuntimeError):
-    """An expected failure of a node, reported in one line (exit code 1)."""
-
-
-@dataclass(frozen=True, kw_only=True)
-class NodeOptions:
-    """Settings every node has.
-
-    Parameters
-    ----------
-    clock : {"sim", "real"}
-        ``sim``: lockstep, deterministic; ``real``: fixed-rate loops on the wall clock.
-    step_timeout : float
-        Lockstep: a wait for a message of the current step longer than this is said in the log (a hold:
-        the wait goes on until the message comes or the schedule takes its sender out) [s].
-    startup_timeout : float
-        Longest wait for the peers (from the last that came), the start command (from when the orchestrator,
-        which times the start-up itself, was last seen), and for ``stop`` after the last step [s].
-    parent_pid : int or None
-        The process that spawned this one; the node stops when it is gone.
-    join_step : int or None
-        A restarted process: join the running team at this step (lockstep; in
-        real time at the current step) instead of waiting for the start.
-    warm : bool
-        With ``join_step``: start from a neighbour's estimate (else the scenario's initial rule).
-    orphan_timeout : float or None
-        With no parent process: leave once the orchestrator has been gone this long [s]; None: the
-        orchestrator's (its start command carries it), else :func:`orphan_timeout`'s default.
-    record_dir : str or None
-        Where the node writes its local record of what it publishes (:mod:`bus.records`); None: a
-        directory of the run under the system's temporary directory, served to the orchestrator.
-    """
-
-    clock: Clock = "real"
-    step_timeout: float = 2.0
-    startup_timeout: float = 30.0
-    parent_pid: int | None = None
-    join_step: int | None = None
-    warm: bool = True
-    orphan_timeout: float | None = None
-    record_dir: str | None = None
-
-    def __post_init__(self) -> None:
-        if self.clock not in ("sim", "real"):
-            raise ValueError(f"clock must be 'sim' or 'real'; got {self.clock!r}")
-        for name in ("step_timeout", "startup_timeout"):
-            value = getattr(self, name)
-            if not value > 0:
-                raise ValueError(f"{name} must be > 0 s; got {value!r}")
-        if self.orphan_timeout is not None and not self.orphan_timeout > 0:
-            raise ValueError(f"orphan_timeout must be > 0 s; got {self.orphan_timeout!r}")
-
-
-class ParentWatch:
-    """Notices when the process that spawned us is gone (so a SIGKILLed orchestrator leaves no orphans)."""
-
-    def __init__(self, parent_pid: int | None) -> None:
-        self.parent_pid = parent_pid
-
-    def gone(self) -> bool:
-        return self.parent_pid is not None and os.getppid() != self.parent_pid
-
-
-def peak_rss_mib() -> float:
-    """This process's peak resident set size [MiB], since its program started.
-
-    ``VmHWM`` of ``/proc/self/status``. Not ``getrusage().ru_maxrss``: Linux
-    carries that across ``exec``, so a child would report its parent's size
-    at the fork if the parent was larger.
-    """
-    try:
-        with open("/proc/self/status") as fh:
-            for line in fh:
-                if line.startswith("VmHWM:"):
-                    return int(line.split()[1]) / 1024
-    except (OSError, ValueError, IndexError):
-        pass
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-
-
-def lower_priority(nice: int) -> None:
-    """Run this process at ``nice`` (0..19) against the others of the machine, before any thread starts.
-
-    Linux's scheduler shares the CPU between *autogroups* (one per session:
-    the orchestrator starts every child in its own), so a plain ``nice`` only
-    orders threads inside the process; the autogroup's nice
-    (``/proc/self/autogroup``) is what ranks it against the world and the
-    orchestrator. Both are set; either may be unavailable (no autogroups, a
-    container's read-only /proc), which changes nothing else.
-    """
-    try:
-        with open("/proc/self/autogroup", "w") as fh:
-            fh.write(str(nice))
-    except OSError:
-        pass
-    try:
-        os.setpriority(os.PRIO_PROCESS, 0, max(nice, os.getpriority(os.PRIO_PROCESS, 0)))
-    except OSError:
-        pass
-
-
-def cpu_report() -> str:
-    """This process's CPU time and peak RSS, for the end of its log."""
-    ru = resource.getrusage(resource.RUSAGE_SELF)
-    return (f"cpu user {ru.ru_utime:.2f} s, sys {ru.ru_stime:.2f} s (main thread {time.thread_time():.2f} s), "
-            f"max rss {peak_rss_mib():.1f} MiB")
 
 
 class Node:
@@ -802,170 +684,6 @@ class Node:
                 pass  # already gone with the session
 
 
-class _Tee:
-    """A text stream that writes to two: stderr and a log file."""
-
-    def __init__(self, first: Any, second: Any) -> None:
-        self.first, self.second = first, second
-
-    def write(self, text: str) -> int:
-        self.first.write(text)
-        self.second.write(text)
-        return len(text)
-
-    def flush(self) -> None:
-        self.first.flush()
-        self.second.flush()
-
-    def isatty(self) -> bool:
-        return False
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self.first, name)
-
-
-def tee_stderr(path: str | os.PathLike[str] | None) -> None:
-    """Also write everything this process prints on stderr to ``path`` (appended; its folder created).
-
-    For processes whose stderr is not kept (a container's): their log lands beside the run's results.
-    """
-    if path is None:
-        return
-    target = os.fspath(path)
-    os.makedirs(os.path.dirname(target) or ".", exist_ok=True)
-    # Appended: a container started again (a restart) keeps its earlier process's lines; each process's
-    # lines start with this one, and once it knows its run, with the run's start (Node._on_control).
-    log = open(target, "a", buffering=1)  # noqa: SIM115 - lives as long as the process
-    log.write(f"--- pid {os.getpid()}, started {utc_time(time.time())}\n")
-    sys.stderr = _Tee(sys.stderr, log)
-
-
-@contextlib.contextmanager
-def clean_warnings() -> Iterator[None]:
-    """Every warning while a command runs as one line, ``warning: ...``, each message once.
-
-    Not Python's ``file.py:641: TopologyWarning: ...`` and the source line: a
-    scenario loaded twice (``run`` checks it, then the orchestrator loads it)
-    warns once. Every ``formation`` command runs in it, and so do the robot and
-    world processes ``formation run`` spawns (``python -m agents``, ``python -m world``).
-    """
-    shown: set[str] = set()
-
-    def show(message, category, filename, lineno, file=None, line=None):  # noqa: ANN001
-        text = str(message)
-        if text not in shown:
-            shown.add(text)
-            click.secho(f"warning: {text}", fg="yellow", err=True)
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("always", TopologyWarning)  # each window's own warning, every time it is loaded
-        warnings.showwarning = show
-        yield
-
-
-def utc_time(t: float) -> str:
-    """A Unix time as ``2026-12-15T10:02:03.250Z``."""
-    return time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(t)) + f".{int(t * 1000) % 1000:03d}Z"
-
-
-def scenario_digest(text: str) -> str:
-    """The sha256 of a scenario's text: how processes on other hosts agree they run the same scenario."""
-    return hashlib.sha256(text.encode()).hexdigest()
-
-
-def fetch_scenario(session: zenoh.Session, namespace: str, timeout: float, *, have_file: bool = False,
-                   secure: bool = False) -> dict[str, Any]:
-    """The scenario the orchestrator serves on ``<ns>/scenario``: ``{"text", "sha256", "robot", "source"}``.
-
-    Raises
-    ------
-    NodeError
-        When no orchestrator answers within ``timeout`` or the answer is malformed.
-    """
-    deadline = time.monotonic() + timeout
-    while True:
-        for reply in session.get(keys.scenario_key(namespace), timeout=min(2.0, timeout)):
-            if reply.ok is None:
-                continue
-            try:
-                data = wire.decode(reply.ok.payload.to_bytes(), kind="reply").get("data") or {}
-            except wire.MessageError as exc:
-                raise NodeError(f"the orchestrator's scenario is not a valid reply: {exc}") from exc
-            if not all(isinstance(data.get(k), str) for k in ("text", "sha256", "source")):
-                raise NodeError("the orchestrator's scenario reply lacks text, sha256 or source")
-            if scenario_digest(data["text"]) != data["sha256"]:
-                raise NodeError("the orchestrator's scenario does not match its own sha256")
-            return data
-        if time.monotonic() > deadline:
-            hint = "" if have_file else "; give SCENARIO, or --connect to the orchestrator"
-            if secure:
-                hint += ("; in a secure run a TLS handshake that fails is retried silently: check that the "
-                         "endpoint is tls/ and that this identity's certificate comes from the run's CA")
-            raise NodeError(f"no sign of the orchestrator after {timeout:g} s (nothing answered on "
-                            f"{keys.scenario_key(namespace)}{hint})")
-        time.sleep(0.2)
-
-
-def resolve_scenario(session: zenoh.Session, namespace: str, spec: str | None, robot: str | None,
-                     timeout: float) -> Scenario:
-    """A node's scenario: fetched from the orchestrator (``spec`` None), or ``spec`` checked against it.
-
-    Raises
-    ------
-    NodeError
-        When none is served, it does not parse, or ``spec`` differs from the orchestrator's.
-    """
-    served = fetch_scenario(session, namespace, timeout, have_file=spec is not None)
-    try:
-        if spec is None:
-            model = robot or (served.get("robot") if served.get("robot") in ("unicycle", "point") else None)
-            return loads(served["text"], f"{served['source']} (from the orchestrator)", model)
-        sc = load(spec, robot=robot)
-    except ScenarioError as exc:
-        raise NodeError(str(exc)) from exc
-    mine = scenario_digest(sc.text)
-    if mine != served["sha256"]:
-        raise NodeError(f"{spec} is not the scenario the orchestrator runs (sha256 {mine[:12]}... here, "
-                        f"{served['sha256'][:12]}... there); give no SCENARIO to take the orchestrator's")
-    return sc
-
-
-def node_access(net: NetOptions, identity: str, spec: str | None, robot: str | None, timeout: float,
-                label: str, *, takes_scenario: bool = True) -> dict[str, Any] | None:
-    """A secure node's access-control list (None when the run is not secure).
-
-    The list comes from the scenario: the given file, or (no SCENARIO) the
-    orchestrator's, fetched first over a session that may only ask for it
-    (:func:`bus.security.bootstrap_acl`). ``takes_scenario`` False (the
-    panel): a fetch that fails does not suggest giving a SCENARIO.
-
-    Raises
-    ------
-    NodeError
-        When the file does not load, or the scenario cannot be fetched.
-    """
-    if net.secure is None:
-        return None
-    if spec is not None:
-        try:
-            sc = load(spec, robot=robot)
-        except ScenarioError as exc:
-            raise NodeError(str(exc)) from exc
-    else:
-        boot_net = replace(net, listen=(local_endpoint(0, net.scheme),), gossip=False)
-        try:
-            boot = open_session(boot_net, identity=identity, access=security.bootstrap_acl(net.namespace))
-        except (ValueError, zenoh.ZError) as exc:
-            raise NodeError(f"cannot open the Zenoh session: {exc}") from exc
-        with closing(boot, label):
-            served = fetch_scenario(boot, net.namespace, timeout, have_file=not takes_scenario, secure=True)
-        try:
-            sc = loads(served["text"], f"{served['source']} (from the orchestrator)", robot)
-        except ScenarioError as exc:
-            raise NodeError(str(exc)) from exc
-    return security.acl(identity, net.namespace, security.receivers(sc))
-
-
 def run_node(label: str, net: NetOptions, make_node: Callable[[zenoh.Session], Node], *, identity: str,
              spec: str | None = None, robot: str | None = None, timeout: float = 30.0) -> int:
     """A node process's life: first log line, session, run, report, close; returns the exit code.
@@ -1013,53 +731,3 @@ def run_node(label: str, net: NetOptions, make_node: Callable[[zenoh.Session], N
                 node.finish_record()
                 node.close()
     return code
-
-
-# --------------------------------------------------------------------------- command line
-
-
-def child_options(func: Callable[..., Any]) -> Callable[..., Any]:
-    """The command-line options every node (robot, world) shares, besides the Zenoh ones."""
-    options = [
-        click.argument("scenario", required=False, default=None),
-        click.option("--clock", type=click.Choice(["sim", "real"]), default="real", show_default=True,
-                     help="sim: lockstep, deterministic; real: wall-clock fixed-rate loops (as `formation run`)."),
-        click.option("--robot", type=click.Choice(["unicycle", "point"]), default=None,
-                     help="Robot model (overrides the scenario's [world] robot and its defaults)."),
-        click.option("--step-timeout", type=click.FloatRange(min=0.0, min_open=True), default=2.0,
-                     show_default=True, help="Lockstep: a wait for the current step's messages longer than this "
-                                             "is said in the log (the wait goes on) [s]."),
-        click.option("--startup-timeout", type=click.FloatRange(min=0.0, min_open=True), default=30.0,
-                     show_default=True,
-                     help="Longest wait for the other processes and the start command, and for stop "
-                          "after the last step [s]."),
-        click.option("--parent-pid", type=int, default=None, hidden=True),
-        click.option("--join-step", type=click.IntRange(min=0), default=None,
-                     help="Join a running team (a restarted process) at this step instead of waiting for "
-                          "the start: lockstep joins at that step, real time at the current one."),
-        click.option("--cold", is_flag=True,
-                     help="With --join-step: start from the scenario's initial estimate, not a neighbour's."),
-        click.option("--log-file", type=click.Path(dir_okay=False), default=None,
-                     help="Also write this process's log to this file (in a container: beside the results)."),
-        click.option("--record-dir", type=click.Path(file_okay=False), default=None,
-                     help="Write this process's record of what it publishes here (default: a directory of the "
-                          "run under the system's temporary directory); the orchestrator fetches it at the end."),
-        click.option("--orphan-timeout", type=click.FloatRange(min=0.0, min_open=True), default=None,
-                     help="With no parent process: leave once the orchestrator has been out of sight this long "
-                          "[s] (default: the orchestrator's, else the time left in the scenario + "
-                          f"{ORPHAN_MARGIN_S:g} s, so a partition never makes a process leave)."),
-    ]
-    for option in reversed(options):
-        func = option(func)
-    return func
-
-
-def load_child_scenario(spec: str | None, robot: str | None) -> Scenario | None:
-    """A node's scenario file, with the command line's robot override, read before anything opens (None:
-    it will come from the orchestrator); errors become one-line click errors."""
-    if spec is None:
-        return None
-    try:
-        return load(spec, robot=robot)
-    except ScenarioError as exc:
-        raise click.ClickException(str(exc)) from exc

@@ -1,0 +1,154 @@
+"""What a node process needs besides the node (floor 3, plumbing): how it ends (:class:`StopRun`, a normal end;
+:class:`NodeError`, an expected failure in one line), its parent watch, its priority, its CPU and memory report,
+its log (a copy of stderr in a file, warnings as one line each, UTC times).
+
+It may import the standard library, click and ``experiment.scenario`` (its warning class).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import resource
+import sys
+import time
+import warnings
+from collections.abc import Iterator
+from typing import Any
+
+import click
+
+from experiment.scenario import TopologyWarning
+
+
+class StopRun(Exception):
+    """A node was told to stop, or its parent is gone: a normal end."""
+
+    def __init__(self, message: str, *, requested: bool = False) -> None:
+        super().__init__(message)
+        self.requested = requested  # the orchestrator said stop (rather than going away)
+
+
+class NodeError(RuntimeError):
+    """An expected failure of a node, reported in one line (exit code 1)."""
+
+
+class ParentWatch:
+    """Notices when the process that spawned us is gone (so a SIGKILLed orchestrator leaves no orphans)."""
+
+    def __init__(self, parent_pid: int | None) -> None:
+        self.parent_pid = parent_pid
+
+    def gone(self) -> bool:
+        return self.parent_pid is not None and os.getppid() != self.parent_pid
+
+
+def peak_rss_mib() -> float:
+    """This process's peak resident set size [MiB], since its program started.
+
+    ``VmHWM`` of ``/proc/self/status``. Not ``getrusage().ru_maxrss``: Linux
+    carries that across ``exec``, so a child would report its parent's size
+    at the fork if the parent was larger.
+    """
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def lower_priority(nice: int) -> None:
+    """Run this process at ``nice`` (0..19) against the others of the machine, before any thread starts.
+
+    Linux's scheduler shares the CPU between *autogroups* (one per session:
+    the orchestrator starts every child in its own), so a plain ``nice`` only
+    orders threads inside the process; the autogroup's nice
+    (``/proc/self/autogroup``) is what ranks it against the world and the
+    orchestrator. Both are set; either may be unavailable (no autogroups, a
+    container's read-only /proc), which changes nothing else.
+    """
+    try:
+        with open("/proc/self/autogroup", "w") as fh:
+            fh.write(str(nice))
+    except OSError:
+        pass
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, max(nice, os.getpriority(os.PRIO_PROCESS, 0)))
+    except OSError:
+        pass
+
+
+def cpu_report() -> str:
+    """This process's CPU time and peak RSS, for the end of its log."""
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return (f"cpu user {ru.ru_utime:.2f} s, sys {ru.ru_stime:.2f} s (main thread {time.thread_time():.2f} s), "
+            f"max rss {peak_rss_mib():.1f} MiB")
+
+
+class _Tee:
+    """A text stream that writes to two: stderr and a log file."""
+
+    def __init__(self, first: Any, second: Any) -> None:
+        self.first, self.second = first, second
+
+    def write(self, text: str) -> int:
+        self.first.write(text)
+        self.second.write(text)
+        return len(text)
+
+    def flush(self) -> None:
+        self.first.flush()
+        self.second.flush()
+
+    def isatty(self) -> bool:
+        return False
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.first, name)
+
+
+def tee_stderr(path: str | os.PathLike[str] | None) -> None:
+    """Also write everything this process prints on stderr to ``path`` (appended; its folder created).
+
+    For processes whose stderr is not kept (a container's): their log lands beside the run's results.
+    """
+    if path is None:
+        return
+    target = os.fspath(path)
+    os.makedirs(os.path.dirname(target) or ".", exist_ok=True)
+    # Appended: a container started again (a restart) keeps its earlier process's lines; each process's
+    # lines start with this one, and once it knows its run, with the run's start (Node._on_control).
+    log = open(target, "a", buffering=1)  # noqa: SIM115 - lives as long as the process
+    log.write(f"--- pid {os.getpid()}, started {utc_time(time.time())}\n")
+    sys.stderr = _Tee(sys.stderr, log)
+
+
+@contextlib.contextmanager
+def clean_warnings() -> Iterator[None]:
+    """Every warning while a command runs as one line, ``warning: ...``, each message once.
+
+    Not Python's ``file.py:641: TopologyWarning: ...`` and the source line: a
+    scenario loaded twice (``run`` checks it, then the orchestrator loads it)
+    warns once. Every ``formation`` command runs in it, and so do the robot and
+    world processes ``formation run`` spawns (``python -m agents``, ``python -m world``).
+    """
+    shown: set[str] = set()
+
+    def show(message, category, filename, lineno, file=None, line=None):  # noqa: ANN001
+        text = str(message)
+        if text not in shown:
+            shown.add(text)
+            click.secho(f"warning: {text}", fg="yellow", err=True)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", TopologyWarning)  # each window's own warning, every time it is loaded
+        warnings.showwarning = show
+        yield
+
+
+def utc_time(t: float) -> str:
+    """A Unix time as ``2026-12-15T10:02:03.250Z``."""
+    return time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(t)) + f".{int(t * 1000) % 1000:03d}Z"
