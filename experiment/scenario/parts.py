@@ -1,0 +1,132 @@
+"""The parts of a scenario besides its maths (floor 2): its errors and warning, its fault entries (actuator and
+robot faults; link faults and crashes are ``topology.schedule``'s), its world's settings, and the names of its
+fault tables.
+
+It may import numpy and the pure floor (``agents``, ``topology``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from agents.tasks import FloatArray
+from topology.crng import STREAM_SENSOR_NOISE, normal
+from topology.schedule import LinkState
+
+ROBOT_MODELS = ("unicycle", "point")
+
+
+class ScenarioError(ValueError):
+    """A scenario file is malformed: names the file and the key."""
+
+
+class TopologyWarning(UserWarning):
+    """A topology in the schedule breaks the paper's condition (Remark 6.1)."""
+
+
+@dataclass(frozen=True)
+class ActuatorFault:
+    """A fault on robot ``agent``'s applied input while ``start <= t < end`` [s]."""
+
+    agent: int
+    start: float
+    end: float
+    kind: Literal["stuck", "bias"]
+    bias: tuple[float, ...] = ()
+
+    def active(self, t: float) -> bool:
+        return self.start <= t < self.end
+
+    def apply(self, u: FloatArray) -> FloatArray:
+        """The applied input of the faulty robot, from its commanded input ``u`` (n,)."""
+        if self.kind == "stuck":
+            return np.zeros_like(u)
+        return u + np.asarray(self.bias)
+
+
+ROBOT_FAULT_KINDS = ("sensor_bias", "sensor_drift", "noise_burst", "lie")
+
+
+@dataclass(frozen=True)
+class RobotFault:
+    """A fault of robot ``agent`` besides its actuators, while ``start <= t < end`` [s].
+
+    ``sensor_bias``: its measured position is off by ``vector`` [m];
+    ``sensor_drift``: off by ``vector`` [m/s] times the time since ``start``;
+    ``noise_burst``: more Gaussian noise, ``std`` [m] per coordinate (counter-based,
+    as the scenario's own noise); the robot's observer sees these, the truth
+    does not. ``lie``: the estimate it publishes is off by ``vector`` [m] on
+    the blocks of the robots ``blocks``; its own estimate is not.
+    """
+
+    agent: int
+    start: float
+    end: float
+    kind: Literal["sensor_bias", "sensor_drift", "noise_burst", "lie"]
+    vector: tuple[float, ...] = ()
+    std: float = 0.0
+    blocks: tuple[int, ...] = ()
+
+    def active(self, t: float) -> bool:
+        return self.start <= t < self.end
+
+    def measurement_offset(self, t: float, step: int, seed: int, dim: int) -> FloatArray:
+        """What a sensor fault adds to the robot's measured position at ``t`` = t_step [m]."""
+        if self.kind == "sensor_bias":
+            return np.asarray(self.vector)
+        if self.kind == "sensor_drift":
+            return np.asarray(self.vector) * (t - self.start)
+        return self.std * normal(seed, STREAM_SENSOR_NOISE, self.agent, step, np.arange(dim))
+
+
+@dataclass(frozen=True)
+class WorldSpec:
+    """``[world]``: the physics model used by ``formation run`` (not by ``formation sim``)."""
+
+    robot: Literal["unicycle", "point"] = "unicycle"
+    avoidance: bool | None = None  # default: on for unicycle, off for point
+    avoidance_threshold: float | None = None  # [m]; None: the module default
+    sensing_radius: float = 0.6  # [m] proximity ("laser") range
+    substeps: int = 10
+    collisions: bool | None = None  # default: on for unicycle, off for point
+    initial_heading: float = 0.0  # [rad] of every robot at t = 0
+
+    @property
+    def avoidance_on(self) -> bool:
+        return self.robot == "unicycle" if self.avoidance is None else self.avoidance
+
+
+#: The tables of a scenario that schedule faults, in the order they are parsed.
+FAULT_TABLES = ("faults", "crashes", "actuator_faults", "robot_faults")
+
+
+#: The keys of a bursty link fault, in ``LinkFault.burst``'s order.
+BURST_KEYS = ("p_good_to_bad", "p_bad_to_good", "loss_good", "loss_bad")
+
+
+#: The key of each robot fault's vector.
+_ROBOT_FAULT_VECTOR = {"sensor_bias": "bias", "sensor_drift": "rate", "lie": "offset"}
+
+
+def describe_window(start: float, end: float, state: LinkState, duration: float) -> str:
+    """``"the undirected graph in force from t = 5 to 8 s (links dropped: [1, 2])"``."""
+    kind = "directed" if state.graph.directed else "undirected"
+    until = "the end" if end >= duration else f"{end:g} s"
+    text = f"the {kind} graph in force from t = {start:g} s to {until}"
+    notes = []
+    if state.dropped:
+        notes.append("links dropped: " + ", ".join(f"[{a}, {b}]" for a, b in sorted(state.dropped)))
+    if state.loss:
+        notes.append("lossy: " + ", ".join(f"[{a}, {b}] p = {p:g}" for (a, b), p in state.loss))
+    if state.delays:
+        notes.append("delayed: " + ", ".join(f"{a} -> {b} by {m} step{'s' if m > 1 else ''}"
+                                             for (a, b), m in state.delays))
+    if state.bursts:
+        notes.append("bursty loss: " + ", ".join(f"[{a}, {b}]" for (a, b), _ in state.bursts))
+    if state.jitter:
+        notes.append("jitter: " + ", ".join(f"[{a}, {b}] up to {m:g} ms" for (a, b), m in state.jitter))
+    if state.down:
+        notes.append("down: " + ", ".join(f"robot {i}" for i in sorted(state.down)))
+    return text + (f" ({'; '.join(notes)})" if notes else "")
