@@ -493,7 +493,8 @@ def wait_for_subscribers(publisher: zenoh.Publisher, *, timeout: float) -> bool:
             matched.set()
 
     with publisher.declare_matching_listener(on_status):
-        if publisher.matching_status.matching:
+        # zenoh's stub types matching_status as bool; it is a MatchingStatus (zenoh-python 1.x)
+        if publisher.matching_status.matching:  # type: ignore[attr-defined]
             return True
         return matched.wait(timeout)
 

@@ -224,6 +224,7 @@ class Node:
         message; a wait for such a source (``wanted``) becomes a poll at its timeout. ``take`` (polled
         only): :meth:`process_mail` hands each sample's payload, that time [ns] and its attachment to it
         directly instead of making a :class:`Message` for :meth:`on_message`."""
+        sub: zenoh.Subscriber[Any]
         if polled:
             sub = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(depth))
             self._polled[id(sub)] = (source, sub.handler, max_bytes, take)
@@ -572,8 +573,9 @@ class Node:
                                 f"after {timeout:g} s")
             self.wait_mail(0.2)
         self._join_peers()
-        if self.options.clock == "real":
-            self.step = max(self.step, int((time.time() - float(self.start["t"])) // self.sc.dt))
+        start = self.start  # set: query_run said the run started
+        if self.options.clock == "real" and start is not None:
+            self.step = max(self.step, int((time.time() - float(start["t"])) // self.sc.dt))
         self.declare_token("ready")
 
     def _join_peers(self) -> None:

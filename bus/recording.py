@@ -35,7 +35,7 @@ import os
 import struct
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Generator, Iterator
 from dataclasses import dataclass
 from types import TracebackType
 from typing import IO, Literal
@@ -419,7 +419,7 @@ class RecordingReader(Iterator[RecordedMessage]):
         """Stop iterating and close the file."""
         self._messages.close()
 
-    def _generate(self) -> Iterator[RecordedMessage]:
+    def _generate(self) -> Generator[RecordedMessage, None, None]:
         topics: dict[int, str] = {}
         with open(self.path, "rb") as raw:
             size = os.fstat(raw.fileno()).st_size

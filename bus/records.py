@@ -242,7 +242,7 @@ def fetch_record(session: zenoh.Session, namespace: str, role: str, dest: Path,
             while offset < size:
                 chunk = _ask(session, f"{key}?file={name};offset={offset}", CHUNK_QUERY_S)
                 data = chunk.get("data") if chunk is not None else None
-                if not isinstance(data, bytes) or chunk.get("offset") != offset or not data:
+                if chunk is None or not isinstance(data, bytes) or chunk.get("offset") != offset or not data:
                     break
                 fh.write(data)
                 offset += len(data)

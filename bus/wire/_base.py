@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import operator
 from collections.abc import Callable, Sequence
-from typing import Any, Final
+from typing import Any, Final, SupportsIndex, cast
 
 import msgpack
 import numpy as np
@@ -217,7 +217,7 @@ def _index(value: object, name: str) -> int:
     if isinstance(value, bool):
         raise MessageError("field", f"{name}: expected int, got bool")
     try:
-        return operator.index(value)  # accepts numpy integers
+        return operator.index(cast(SupportsIndex, value))  # accepts numpy integers; raises for the rest
     except TypeError:
         raise MessageError("field", f"{name}: expected int, got {_describe(value)}") from None
 

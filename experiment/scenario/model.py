@@ -25,7 +25,7 @@ from agents.fdi import ACTIONS as FDI_ACTIONS
 from agents.fdi import FdiParams
 from agents.references import (
     CentroidPath,
-    Formation,
+    OffsetFormation,
     desired,
 )
 from agents.tasks import FloatArray
@@ -51,6 +51,7 @@ from experiment.scenario.parts import (
     TopologyWarning,
     WorldSpec,
     describe_window,
+    is_robot_model,
 )
 from experiment.scenario.writer import dumps
 from topology.graph import GraphError
@@ -78,7 +79,7 @@ class Scenario:
     gains: Gains
     schedule: Schedule
     centroid: CentroidPath
-    formation: Formation
+    formation: OffsetFormation
     initial_positions: FloatArray
     initial_estimates: Literal["zero", "own"]
     position_std: float
@@ -103,7 +104,7 @@ class Scenario:
         return step * self.dt
 
     def times(self) -> FloatArray:
-        return np.arange(self.n_steps + 1) * self.dt
+        return np.arange(self.n_steps + 1, dtype=np.float64) * self.dt
 
     def desired(self, t: float | FloatArray) -> Desired:
         return desired(self.centroid, self.formation, t)
@@ -373,10 +374,10 @@ def parse(data: dict[str, Any], source: str = "<memory>", robot: str | None = No
     w = top.sub("world")
     # Unicycles live on the plane: the default robot follows the dimension.
     robot = w.get("robot", "unicycle" if dim == 2 else "point", str)
-    if robot not in ROBOT_MODELS:
+    if not is_robot_model(robot):
         raise w.err("robot", f"must be one of {', '.join(ROBOT_MODELS)}; got {robot!r}")
     if robot_override is not None:
-        if robot_override not in ROBOT_MODELS:
+        if not is_robot_model(robot_override):
             raise ScenarioError(f"robot model must be one of {', '.join(ROBOT_MODELS)}; got {robot_override!r}")
         robot = robot_override
     world = WorldSpec(

@@ -10,7 +10,8 @@ from __future__ import annotations
 import difflib
 import math
 import re
-from typing import Any
+from types import EllipsisType
+from typing import Any, Literal, overload
 
 import numpy as np
 
@@ -20,7 +21,6 @@ from agents.fdi import FdiParams, default_horizon, diameter_steps
 from agents.references import (
     CentroidPath,
     CirclePath,
-    Formation,
     OffsetFormation,
     StaticPoint,
     Waypoints,
@@ -115,8 +115,17 @@ class _Table:
                 raise self.err(key, f"must be of type {_typename(kind)}; got {value!r}")
         return value
 
-    def number(self, key: str, default: Any = ..., positive: bool = False,
-               nonneg: bool = False) -> float:
+    @overload
+    def number(self, key: str, default: float | EllipsisType = ..., positive: bool = ...,
+               nonneg: bool = ...) -> float: ...
+
+    @overload
+    def number(self, key: str, default: None, positive: bool = ..., nonneg: bool = ...) -> float | None: ...
+
+    def number(self, key: str, default: float | EllipsisType | None = ..., positive: bool = False,
+               nonneg: bool = False) -> float | None:
+        """The number ``key`` as a float (checked finite, and > 0 or >= 0 if asked); ``default`` when absent
+        (None: it may be absent)."""
         value = self.get(key, default, (int, float))
         if value is None:
             return value
@@ -137,7 +146,16 @@ class _Table:
             return _Table({}, self._name(key), self.source)
         return _Table(self.data[key], self._name(key), self.source)
 
-    def array(self, key: str, default: Any = ..., shape: tuple[int | None, ...] | None = None):
+    @overload
+    def array(self, key: str, default: None, shape: tuple[int | None, ...] | None = None) -> FloatArray | None: ...
+
+    @overload
+    def array(self, key: str, default: Any = ..., shape: tuple[int | None, ...] | None = None) -> FloatArray: ...
+
+    def array(self, key: str, default: Any = ..., shape: tuple[int | None, ...] | None = None
+              ) -> FloatArray | None:
+        """The array ``key`` as float64 (checked finite, of ``shape`` with None for any length); ``default``
+        when absent (None: it may be absent)."""
         value = self.get(key, default)
         if value is None:
             return None
@@ -201,7 +219,7 @@ def _centroid(t: _Table, dim: int) -> CentroidPath:
     return path
 
 
-def _formation(t: _Table, n_agents: int, dim: int) -> Formation:
+def _formation(t: _Table, n_agents: int, dim: int) -> OffsetFormation:
     kind = t.get("kind", kind=str)
     radius = None
     if kind == "offsets":
@@ -230,7 +248,7 @@ def _formation(t: _Table, n_agents: int, dim: int) -> Formation:
     return formation
 
 
-def _initial(t: _Table, n_agents: int, dim: int, seed: int) -> tuple[FloatArray, str]:
+def _initial(t: _Table, n_agents: int, dim: int, seed: int) -> tuple[FloatArray, Literal["zero", "own"]]:
     if t.has("positions") and t.has("random_box"):
         raise t.err("positions", "and 'random_box' are exclusive; give one")
     if t.has("positions"):
@@ -250,7 +268,8 @@ def _initial(t: _Table, n_agents: int, dim: int, seed: int) -> tuple[FloatArray,
 
 
 def _int(table: _Table, key: str, default: Any = ...) -> int:
-    return table.get(key, default, int)
+    value: int = table.get(key, default, int)
+    return value
 
 
 def _robot_id(table: _Table, key: str, n_agents: int) -> int:
@@ -395,7 +414,7 @@ def _robot_fault(ft: _Table, n_agents: int, dim: int) -> RobotFault:
             raise ft.err("blocks", f"names a robot twice: {given!r}")
         blocks = tuple(given)
     ft.done()
-    return RobotFault(agent, start, end, kind, vector, std, blocks)  # type: ignore[arg-type]
+    return RobotFault(agent, start, end, kind, vector, std, blocks)
 
 
 def parse_fault_tables(top: _Table, n_agents: int, dim: int

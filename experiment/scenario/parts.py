@@ -7,7 +7,7 @@ It may import numpy and the pure floor (``agents``, ``topology``).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, TypeGuard
 
 import numpy as np
 
@@ -15,7 +15,14 @@ from agents.tasks import FloatArray
 from topology.crng import STREAM_SENSOR_NOISE, normal
 from topology.schedule import LinkState
 
-ROBOT_MODELS = ("unicycle", "point")
+#: The robot models of ``[world] robot`` (and ``--robot``).
+RobotModel = Literal["unicycle", "point"]
+ROBOT_MODELS: tuple[RobotModel, ...] = ("unicycle", "point")
+
+
+def is_robot_model(value: object) -> TypeGuard[RobotModel]:
+    """Whether ``value`` names a robot model (:data:`ROBOT_MODELS`)."""
+    return value in ROBOT_MODELS
 
 
 class ScenarioError(ValueError):
@@ -43,7 +50,7 @@ class ActuatorFault:
         """The applied input of the faulty robot, from its commanded input ``u`` (n,)."""
         if self.kind == "stuck":
             return np.zeros_like(u)
-        return u + np.asarray(self.bias)
+        return u + np.asarray(self.bias, dtype=np.float64)
 
 
 ROBOT_FAULT_KINDS = ("sensor_bias", "sensor_drift", "noise_burst", "lie")
@@ -77,7 +84,7 @@ class RobotFault:
         if self.kind == "sensor_bias":
             return np.asarray(self.vector)
         if self.kind == "sensor_drift":
-            return np.asarray(self.vector) * (t - self.start)
+            return np.asarray(self.vector, dtype=np.float64) * (t - self.start)
         return self.std * normal(seed, STREAM_SENSOR_NOISE, self.agent, step, np.arange(dim))
 
 
@@ -85,7 +92,7 @@ class RobotFault:
 class WorldSpec:
     """``[world]``: the physics model used by ``formation run`` (not by ``formation sim``)."""
 
-    robot: Literal["unicycle", "point"] = "unicycle"
+    robot: RobotModel = "unicycle"
     avoidance: bool | None = None  # default: on for unicycle, off for point
     avoidance_threshold: float | None = None  # [m]; None: the module default
     sensing_radius: float = 0.6  # [m] proximity ("laser") range
