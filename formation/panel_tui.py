@@ -317,6 +317,22 @@ class Answered(Message):
         self.label, self.text = label, text
 
 
+class RobotTable(DataTable):  # type: ignore[type-arg]
+    """The robot table: its keys act on the robot its cursor is on (only while it has the focus)."""
+
+    BINDINGS = [
+        Binding("h", "app.heal", "heal"),
+        Binding("k", "app.robot('kill')", "kill"),
+        Binding("r", "app.robot('restart')", "restart"),
+        Binding("i", "app.robot('isolate')", "isolate"),
+        Binding("t", "app.robot('stuck')", "stick"),
+        Binding("u", "app.robot('release')", "release"),
+        Binding("colon", "app.command", "cmd"),
+        Binding("question_mark", "app.help", "help"),
+        Binding("q", "app.quit", "quit"),
+    ]
+
+
 class PanelApp(App[None]):
     """The live panel of one run (see the module docstring)."""
 
@@ -338,17 +354,10 @@ class PanelApp(App[None]):
     PanelApp.narrow #faults { width: 1fr; height: auto; }
     PanelApp.narrow #log { height: 1fr; min-height: 3; }
     """
+    # The keys that act on a robot live on the table (RobotTable): typed into the command line, a letter is
+    # a letter, never a fault. Escape leaves the command line for the table.
     BINDINGS = [
-        Binding("h", "heal", "heal"),
-        Binding("k", "robot('kill')", "kill"),
-        Binding("r", "robot('restart')", "restart"),
-        Binding("i", "robot('isolate')", "isolate"),
-        Binding("t", "robot('stuck')", "stick"),
-        Binding("u", "robot('release')", "release"),
-        Binding("colon", "command", "cmd"),
-        Binding("question_mark", "help", "help"),
-        Binding("escape", "table", "back to the table", show=False),
-        Binding("q", "quit", "quit"),
+        Binding("escape", "table", "robot table"),
     ]
 
     def __init__(self, client: PanelClient, refresh_s: float = REFRESH_S) -> None:
@@ -372,7 +381,7 @@ class PanelApp(App[None]):
         yield Header()
         with Horizontal(id="columns"):
             with Vertical(id="main"):
-                yield DataTable(id="robots", cursor_type="row", zebra_stripes=True)
+                yield RobotTable(id="robots", cursor_type="row", zebra_stripes=True)
                 yield Static("", id="hidden")
             with Vertical(id="side"):
                 yield Static("", id="matrix")
@@ -383,9 +392,11 @@ class PanelApp(App[None]):
 
     def on_mount(self) -> None:
         self._layout_for(self.size.width)
+        self.query_one("#command", Input).focus()  # what a user types first is a command, never a hotkey
         # once laid out: a line written before wraps at a width of its own
-        self.call_after_refresh(self.log_line, "[b]connected[/b]; type a command (help lists them), or select a "
-                                               "robot: k r i t u")
+        self.call_after_refresh(self.log_line, "[b]connected[/b]; type a command (help lists them); Escape goes "
+                                               "to the robot table, whose keys k r i t u act on the selected "
+                                               "robot (: comes back here)")
         for target in (self._poll_status, self._send_requests):
             thread = threading.Thread(target=target, name=f"panel-{target.__name__}", daemon=True)
             thread.start()
@@ -632,8 +643,8 @@ class PanelApp(App[None]):
 
     def action_help(self) -> None:
         self.log_line("commands: " + USAGE.replace(" | ", ", "))
-        self.log_line("keys on the selected robot: k kill, r restart, i isolate, t stick, u release; h heals all, "
-                      ": types a command, q quits")
+        self.log_line("keys in the robot table (Escape goes there), on the selected robot: k kill, r restart, "
+                      "i isolate, t stick, u release; h heals all, : types a command, q quits")
 
 
 def run_tui(client: PanelClient) -> None:
