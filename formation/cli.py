@@ -176,8 +176,13 @@ def sim(scenario: str, out: Path, centralized: bool, fdi: str | None, no_figures
 
     sc = _load(scenario, fdi=fdi)
     if centralized and sc.fdi is not None:
-        raise click.UsageError("--centralized runs no observer, so there is nothing to detect faults with; "
-                               "drop --fdi (or the scenario's [fdi] table)")
+        if fdi is not None:  # asked for on the command line: the two contradict each other
+            raise click.UsageError("--centralized runs no observer, so there is nothing to detect faults with; "
+                                   "drop --fdi")
+        # the scenario's [fdi] table (the built-in one has it): the baseline simply runs without it
+        click.echo("--centralized: fault detection off (the baseline runs no observer; the scenario's [fdi] "
+                   "table is left out)", err=True)
+        sc = sc.with_fdi("off")
     _prepare(out, sc)
     try:
         with Progress(f"sim {sc.name}", sc.n_steps) as bar:
@@ -426,6 +431,9 @@ def run_cmd(scenario: str, out: Path, clock: str, robot: str | None, step_timeou
         what = f"; {describe_partial(orch)}" if orch is not None and orch.outcome is not None else ""
         click.echo(f"interrupted: every process stopped, recording closed{what}", err=True)
         sys.exit(130 if isinstance(exc, KeyboardInterrupt) else exc.code)
+    # The orchestrator takes one tick per pass and stops at the robots' done tokens: the last tick (or a few)
+    # may still be queued then (a --fdi exclude run ended at 1199/1200). The recording has the last step.
+    bar.update(max(orch.outcome.last_step - bar.done, 0))
     bar.close()
     _print_summary(orch.outcome.summary, out, figures=not no_figures,
                    foxglove=(out / "foxglove.mcap").is_file() and not no_export)

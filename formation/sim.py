@@ -173,17 +173,18 @@ def _simulate(scenario: Scenario, centralized: bool, progress: Callable[[int], N
         # What every robot publishes (a lying robot's estimate is off on the blocks it lies about): what its
         # neighbours sum and what the trace holds, as a run's recording does. Its own estimate is not changed.
         pub = scenario.published_all(xhat, k) if lies else xhat
-        diff = pub - x[k]
-        members = fdi.members if fdi is not None else None
-        if members is not None:
-            diff = diff[:, members]  # the team's blocks; its robots below
-        per_robot = np.einsum("ijk,ijk->i", diff, diff)
-        if down:
-            per_robot[down] = -np.inf  # left out of the error while down
-        if members is not None:
-            per_robot = per_robot[members]
-        worst = per_robot.max(initial=-np.inf)
-        est_err[k] = np.sqrt(worst) if worst >= 0 else np.nan
+        if stride > 1:  # xhat decimated: the error of every step now (else from the kept xhat below)
+            diff = pub - x[k]
+            members = fdi.members if fdi is not None else None
+            if members is not None:
+                diff = diff[:, members]  # the team's blocks; its robots below
+            per_robot = np.einsum("ijk,ijk->i", diff, diff)
+            if down:
+                per_robot[down] = -np.inf  # left out of the error while down
+            if members is not None:
+                per_robot = per_robot[members]
+            worst = per_robot.max(initial=-np.inf)
+            est_err[k] = np.sqrt(worst) if worst >= 0 else np.nan
         if k % stride == 0:
             xhat_keep[k // stride] = pub
             if down:
@@ -226,6 +227,11 @@ def _simulate(scenario: Scenario, centralized: bool, progress: Callable[[int], N
         sigma2_d = team_desired_sigma2(scenario, t, team)
         errs = metrics.team_errors(x, np.zeros((K + 1, n, n, d)), des.sigma1, sigma2_d, team)
         cen, form = errs["centroid_error"], errs["formation_error"]
+    if stride == 1:
+        # Every step's xhat kept (down robots NaN): the error series by the very function a lockstep run's
+        # recording goes through (replay), so that the two agree to the bit as x and xhat do; summed per step
+        # above, the squares add up in another order and differ in the last bit (4e-16).
+        est_err = metrics.team_errors(x, xhat_keep, des.sigma1, sigma2_d, team)["estimation_error"]
     return Trace(
         t=t, x=x, xhat=xhat_keep, xhat_step=xhat_step,
         estimation_error=est_err, centroid_error=cen, formation_error=form,
@@ -447,4 +453,7 @@ def fault_windows_entry(scenario: Scenario, trace: Trace, twin: bool = True) -> 
     if twin:
         twin_trace, _ = _simulate(fault_free_twin(scenario), False, None)
         twin_formation = twin_trace.formation_error[: trace.t.size]
-    return window_report(scenario, trace.t, trace.errors, twin_formation)
+    # Times as faults.jsonl writes them (faultdesk: 12 significant digits): a panel's fault starts at the exact
+    # t_k = k dt, 5.1000000000000005, which the log and replay.toml read as 5.1.
+    return [{**w, **{key: float(f"{w[key]:.12g}") for key in ("start", "end") if isinstance(w[key], float)}}
+            for w in window_report(scenario, trace.t, trace.errors, twin_formation)]
