@@ -21,7 +21,7 @@ import numpy as np
 from agents.fdi import FdiParams
 from experiment.scenario import Scenario, dumps, parse
 
-__all__ = ["Calibration", "FloorReport", "calibrate", "fault_free", "floors_from_z", "reference_floors",
+__all__ = ["Calibration", "FloorReport", "calibrate", "fault_free", "floors_from_z", "method", "reference_floors",
            "suggest_table", "table_text"]
 
 
@@ -118,22 +118,33 @@ class Calibration:
         return own, other
 
 
+def method(scenario: Scenario, *, clock: str = "sim", robot: str | None = None, runtime: bool = False) -> str:
+    """What :func:`calibrate` runs, in words: the reference simulator, or lockstep or real-time runtime runs."""
+    if clock == "sim" and not runtime:
+        model = scenario.world.robot if robot is None else robot
+        other = f"; --runtime runs the scenario's {model} robots" if model != "point" else ""
+        return f"reference simulator (point robots: what a lockstep run of them gives{other})"
+    return f"{'lockstep' if clock == 'sim' else 'real-time'} runs of the runtime ({robot or scenario.world.robot} " \
+           "robots)"
+
+
 def calibrate(scenario: Scenario, *, clock: str = "sim", robot: str | None = None, runs: int = 3,
-              out: Any = None, progress: Any = None) -> Calibration:
+              out: Any = None, progress: Any = None, runtime: bool = False) -> Calibration:
     """``runs`` fault-free runs of ``scenario`` (seeds ``seed``, ``seed + 1``, ...) with FDI reporting.
 
-    ``clock`` "sim" with point robots is the reference simulator (a lockstep
-    run of point robots equals it); "sim" with unicycles runs the runtime in
-    lockstep and "real" in real time (``formation run``), each in a directory
-    under ``out``.
+    ``clock`` "sim" is the reference simulator (point robots; a lockstep run
+    of them equals it) unless ``runtime``: then the runtime in lockstep with
+    the scenario's (or ``robot``'s) model; "real" runs the runtime in real time
+    (``formation run``). Runtime runs go each in a directory under ``out``.
     """
     from formation.sim import simulate_fdi
 
     base = scenario.seed
-    model = robot or scenario.world.robot
     results = []
-    if clock == "sim" and model == "point":
-        how = "reference simulator (what a lockstep run of point robots gives)"
+    how = method(scenario, clock=clock, robot=robot, runtime=runtime)
+    if clock == "sim" and not runtime:
+        if robot not in (None, "point"):
+            raise ValueError(f"the reference simulator runs point robots, not {robot}: ask for the runtime")
         for k in range(runs):
             sc = fault_free(scenario, base + k)
             trace, fdi = simulate_fdi(sc)
@@ -141,7 +152,6 @@ def calibrate(scenario: Scenario, *, clock: str = "sim", robot: str | None = Non
             if progress is not None:
                 progress(k + 1, runs)
         return Calibration(fault_free(scenario, base), how, results)
-    how = f"{'lockstep' if clock == 'sim' else 'real-time'} runs of the runtime ({model} robots)"
     for k in range(runs):
         sc = fault_free(scenario, base + k)
         trace, events = _runtime_run(sc, clock, robot, out, k)

@@ -584,10 +584,14 @@ def compose(scenario: str, out: Path, clock: str, robot: str | None, namespace: 
 @main.command()
 @SCENARIO
 @click.option("--clock", type=click.Choice(["sim", "real"]), default="sim", show_default=True,
-              help="sim: lockstep (point robots: the reference simulator, which a lockstep run equals); real: "
-                   "real-time runs of the runtime, as `formation run`.")
+              help="sim: the reference simulator (point robots; a lockstep run of them equals it), or with "
+                   "--runtime lockstep runs of the runtime; real: real-time runs of the runtime, as `formation run`.")
+@click.option("--runtime", is_flag=True,
+              help="With --clock sim: lockstep runs of the runtime (the scenario's robot model, e.g. unicycles) "
+                   "instead of the reference simulator; slower (~17 s a run of the paper's scenario).")
 @click.option("--robot", type=click.Choice(["unicycle", "point"]), default=None,
-              help="Robot model (default: the scenario's [world] robot).")
+              help="Robot model of the runtime runs (default: the scenario's [world] robot; the reference "
+                   "simulator runs point robots).")
 @click.option("--runs", type=click.IntRange(min=1), default=3, show_default=True,
               help="Fault-free runs, with seeds from the scenario's seed up.")
 @click.option("--margin", type=click.FloatRange(min=1.0), default=1.5, show_default=True,
@@ -598,23 +602,36 @@ def compose(scenario: str, out: Path, clock: str, robot: str | None, namespace: 
               show_default=True, help="Where the runtime runs go (not used by the reference simulator).")
 @click.option("-o", "output", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write the suggested [fdi] table to this file.")
-def calibrate(scenario: str, clock: str, robot: str | None, runs: int, margin: float, arm_after: float | None,
-              out: Path, output: Path | None) -> None:
+def calibrate(scenario: str, clock: str, runtime: bool, robot: str | None, runs: int, margin: float,
+              arm_after: float | None, out: Path, output: Path | None) -> None:
     """Fault-free runs of SCENARIO with fault detection reporting, and an [fdi] table whose thresholds stand
     MARGIN times above the largest filtered residual they showed after arming: how to set the thresholds
     for a team (and, with --clock real, for its real timing)."""
     import dataclasses
+    import time
 
     from formation.calibrate import calibrate as run_calibration
-    from formation.calibrate import suggest_table, table_text
+    from formation.calibrate import method, suggest_table, table_text
     from formation.orchestrator import RunError
 
-    sc = _load(scenario, robot, fdi="report")
+    if clock == "sim" and not runtime and robot not in (None, "point"):
+        raise click.UsageError(f"the reference simulator runs point robots; give --runtime for lockstep runs of "
+                               f"{robot} robots (or --clock real)")
+    sc = _load(scenario, None if clock == "sim" and not runtime else robot, fdi="report")
     if arm_after is not None:
         sc = dataclasses.replace(sc, fdi=dataclasses.replace(sc.fdi, arm_after=arm_after))
+    how = method(sc, clock=clock, robot=robot, runtime=runtime)
+    click.echo(f"calibrating {sc.name}: {runs} fault-free run(s), {how}", err=True)
+    last = [time.monotonic()]
+
+    def progress(k: int, n: int) -> None:  # one line per run: a runtime run takes a while
+        now = time.monotonic()
+        click.echo(f"  fault-free run {k} of {n} (seed {sc.seed + k - 1}) done in {now - last[0]:.1f} s", err=True)
+        last[0] = now
+
     try:
-        cal = run_calibration(sc, clock=clock, robot=robot, runs=runs, out=out,
-                              progress=lambda k, n: click.echo(f"  fault-free run {k} of {n} done", err=True))
+        cal = run_calibration(sc, clock=clock, robot=robot, runs=runs, out=out, progress=progress,
+                              runtime=runtime)
     except RunError as exc:
         raise click.ClickException(f"a calibration run failed: {exc}") from exc
     p = sc.fdi

@@ -39,7 +39,8 @@ from typing import Any
 
 from experiment.scenario import ScenarioError, dumps, parse, read_text
 
-__all__ = ["Case", "SweepError", "SweepResult", "expand", "parse_seeds", "parse_set", "report", "run_case", "sweep"]
+__all__ = ["Case", "SweepError", "SweepResult", "build_figure", "expand", "parse_seeds", "parse_set", "report",
+           "run_case", "sweep", "unit"]
 
 CLOCKS = ("sim", "lockstep")
 #: The metrics sweep.png and the report show, when present (flattened summary columns).
@@ -441,7 +442,7 @@ def sweep(spec: str, out: Path, sets: Sequence[SetSpec], seeds: Sequence[int] | 
         rows = [done_rows[c.id] for c in cases if c.id in done_rows]
         write_csv(out / "sweep.csv", rows, [s.key for s in sets])
     if figures and rows:
-        draw(out / "sweep.png", rows, [s.key for s in sets])
+        draw(out / "sweep.png", rows, [s.key for s in sets], Path(spec).stem if spec.endswith(".toml") else spec)
     return SweepResult(out, cases, ran, len(cases) - len(pending), rows, engine.name)
 
 
@@ -528,8 +529,32 @@ def _number(v: Any) -> float | None:
     return x if math.isfinite(x) else None
 
 
-def draw(path: Path, rows: Sequence[dict[str, Any]], swept: Sequence[str]) -> Path:
+def unit(metric: str) -> str:
+    """The unit of a metric column: m for an error, s for a time (a recovery, a detection delay), else ""."""
+    if metric.endswith("_error"):
+        return "m"
+    if metric.endswith("_s") or metric.endswith(".first") or ".detection_delay_s" in metric:
+        return "s"
+    return ""
+
+
+def _with_unit(metric: str) -> str:
+    return f"{metric} [{unit(metric)}]" if unit(metric) else metric
+
+
+#: Type sizes of sweep.png [pt]: tick labels readable when the PNG is shown at its size.
+TICK_PT, LABEL_PT, TITLE_PT = 9, 10, 11
+
+
+def draw(path: Path, rows: Sequence[dict[str, Any]], swept: Sequence[str], scenario: str | None = None) -> Path:
     """``sweep.png``: a box plot of each metric against each swept key (against the seed when none is swept)."""
+    fig = build_figure(rows, swept, scenario)
+    fig.savefig(path, dpi=100)
+    return path
+
+
+def build_figure(rows: Sequence[dict[str, Any]], swept: Sequence[str], scenario: str | None = None) -> Any:
+    """The figure of :func:`draw`, titled with the scenario's name and what was swept."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -551,16 +576,20 @@ def draw(path: Path, rows: Sequence[dict[str, Any]], swept: Sequence[str]) -> Pa
                 ax.plot(range(1, len(values) + 1), [d[0] if d else float("nan") for d in data], "o")
             else:
                 ax.boxplot([d if d else [float("nan")] for d in data])
-            ax.set_xticks(range(1, len(values) + 1), values, rotation=30, fontsize=7)
-            ax.set_xlabel(key, fontsize=8)
-            ax.set_ylabel(metric, fontsize=8)
+            ax.set_xticks(range(1, len(values) + 1), values, rotation=30)
+            ax.tick_params(labelsize=TICK_PT)
+            ax.set_xlabel(key, fontsize=LABEL_PT)
+            ax.set_ylabel(_with_unit(metric), fontsize=LABEL_PT)
             flat = [x for d in data for x in d]
             if flat and min(flat) > 0 and max(flat) / min(flat) > 20:
                 ax.set_yscale("log")
             ax.grid(True, alpha=0.3)
-    fig.suptitle(f"sweep: {len(rows)} cases", fontsize=9)
-    fig.savefig(path, dpi=100)
-    return path
+    seeds = len({str(row.get("seed")) for row in rows})
+    what = " x ".join(swept) if swept else "seeds"
+    fig.suptitle(f"sweep of {scenario or 'the scenario'}: {what}"
+                 + (f" ({seeds} seed{'s' if seeds != 1 else ''} each)" if swept else "")
+                 + f", {len(rows)} cases; boxes: median, quartiles, whiskers 1.5 IQR", fontsize=TITLE_PT)
+    return fig
 
 
 def _sort_key(v: str) -> tuple[int, float | str]:
@@ -578,10 +607,12 @@ def report(out: Path) -> str:
     swept = [s["key"] for s in grid.get("set", [])] or ["seed"]
     ok = [r for r in rows if r.get("status") == "ok"]
     metrics = _metrics(ok)
-    lines = [f"# Sweep of {grid.get('scenario')} ({len(rows)} cases, {len(ok)} ok, clock {grid.get('clock')})", ""]
+    lines = [f"# Sweep of {grid.get('scenario')} ({len(rows)} cases, {len(ok)} ok, clock {grid.get('clock')})", "",
+             "Each cell: the median (p10, p90) of the metric over the cases with that value; errors in m, "
+             "times in s.", ""]
     for key in swept:
         values = sorted({r.get(key, "") for r in ok}, key=_sort_key)
-        lines += [f"## {key}", "", "| " + " | ".join([key, "cases", *metrics]) + " |",
+        lines += [f"## {key}", "", "| " + " | ".join([key, "cases", *map(_with_unit, metrics)]) + " |",
                   "|" + "---|" * (len(metrics) + 2)]
         for v in values:
             sel = [r for r in ok if r.get(key) == v]
