@@ -467,6 +467,8 @@ def draw_all(trace: Trace, out: str | Path, tolerance: float | None = None, *,
 #: Fig. 5 draws every robot up to this many; beyond, the robots someone isolated (at most FIG5_MAX_PANELS).
 FIG5_ALL_ROBOTS = 6
 FIG5_MAX_PANELS = 8
+#: The shade of Fig. 5's time before fault detection arms.
+UNARMED_COLOUR = "0.88"
 _EVENT_MARKERS = {"isolated": ("v", "k"), "excluded": ("X", "tab:red"), "compensating": ("P", "tab:green"),
                   "recovered": ("o", "tab:blue")}
 
@@ -491,7 +493,13 @@ def build_fig5_residuals(trace: Trace, params: Any, events: Sequence[Any] = (), 
     cmap = matplotlib.colormaps["tab10" if n_agents <= 10 else "tab20"]
     kw = _line_kw(len(th))
     shade_handles: list[Artist] = []
+    # Before it arms the detector judges nobody: the observer's transient puts z above 1 there, harmlessly.
+    arm_step = int(np.searchsorted(trace.t, params.arm_after - 1e-9))
+    arm_t = float(trace.t[min(arm_step, len(trace.t) - 1)])
+    unarmed = arm_t > float(trace.t[0])
     for ax, target in zip(axes, targets, strict=True):
+        if unarmed:
+            ax.axvspan(float(trace.t[0]), arm_t, color=UNARMED_COLOUR, lw=0, zorder=0, gid="unarmed")
         for i in range(n_agents):
             own = i == target - 1
             ax.plot(th, np.maximum(z[:, i, target - 1], 1e-3), color=cmap(i % cmap.N), lw=1.4 if own else 0.8,
@@ -511,6 +519,11 @@ def build_fig5_residuals(trace: Trace, params: Any, events: Sequence[Any] = (), 
     marks = [Line2D([], [], ls="none", marker=m, color=c, label=name) for name, (m, c) in _EVENT_MARKERS.items()
              if any(e.event == name for e in events)]
     extra = [Line2D([], [], color="k", lw=0.8, ls=":", label="threshold (z = 1)")]
+    if unarmed:
+        extra.append(Patch(facecolor=UNARMED_COLOUR, label=f"not armed (before {params.arm_after:g} s): "
+                                                            "nobody isolated"))
+        axes[0].text(float(trace.t[0]), 0.03, " not armed", transform=axes[0].get_xaxis_transform(), va="bottom",
+                     ha="left", fontsize=8, color="0.3", gid="unarmed-label")
     axes[0].legend(handles=handles + extra + marks + shade_handles, fontsize=7, loc="upper left",
                    bbox_to_anchor=(1.01, 1.0))
     fig.suptitle(f"Fig. 5: fault-detection residuals, z = |filtered residual| / threshold "
