@@ -194,7 +194,13 @@ def _client(ctx: click.Context) -> AbstractContextManager[PanelClient]:
         except ContainerError as exc:
             raise PanelError(str(exc)) from exc
         net, run_dir = replace(net, connect=(f"{net.scheme}/{address}:{PORT}",)), None
-    return connect(net, run_dir, ctx.obj["timeout"], ctx.obj["identity"])
+    return connect(net, run_dir, ctx.obj["timeout"], ctx.obj["identity"], say=_say_on_a_terminal)
+
+
+def _say_on_a_terminal(text: str) -> None:
+    """A line of progress (what the panel waits for) on a terminal; a script's stderr keeps only the outcome."""
+    if sys.stderr.isatty():
+        click.echo(text, err=True)
 
 
 def _send(ctx: click.Context, op: str, what: str, *, for_s: float | None = None, **args: Any) -> None:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -26,7 +26,7 @@ from bus.node import CONTROL_MAX_BYTES, NodeError, node_access
 from formation.faultdesk import phase
 
 __all__ = ["REQUEST_TIMEOUT_S", "PanelClient", "PanelError", "RunEnd", "connect", "describe_fault", "fault_lines",
-           "find_run", "isolated_text", "parse_groups", "rejections"]
+           "find_run", "isolated_text", "parse_groups", "rejections", "wait_for_run"]
 
 
 #: How long a one-shot command waits for the orchestrator to answer [s].
@@ -167,6 +167,37 @@ def find_run(runs: Path = Path("runs")) -> Path:
     return max(running)[1] if running else latest
 
 
+class _NotUpYet(PanelError):
+    """The run is not up yet (no run.json, no endpoint in it, no run under runs/ running): it may come."""
+
+
+#: Seconds between two looks at run.json while a panel waits for its run to come up.
+RUN_POLL_S = 0.1
+
+
+def wait_for_run(run_dir: Path | None, net: NetOptions, timeout: float,
+                 say: Callable[[str], None] | None = None) -> NetOptions:
+    """The panel's network options (:func:`_run_target`), waiting up to ``timeout`` [s] for the run to come up.
+
+    A panel started beside its run (``formation run ... &`` then ``formation panel wait-step K``) may look
+    before the run has written its run.json, or its endpoint: it waits, and ``say`` is told once what for.
+    A run that has ended (``--run DIR``) or is secure fails at once; on the timeout, the error of the last look.
+    """
+    deadline = time.monotonic() + timeout
+    said = False
+    while True:
+        try:
+            return _run_target(run_dir, net)
+        except _NotUpYet as exc:
+            if time.monotonic() + RUN_POLL_S > deadline:
+                raise PanelError(str(exc)) from exc.__cause__
+            if not said and say is not None:
+                where = f"{run_dir}/run.json" if run_dir is not None else "a running run under runs/"
+                say(f"waiting up to {timeout:g} s for the run to come up ({where})")
+                said = True
+        time.sleep(RUN_POLL_S)
+
+
 def _run_target(run_dir: Path | None, net: NetOptions) -> NetOptions:
     """The panel's network options: the run's namespace and the orchestrator's endpoint."""
     if net.connect:
@@ -178,29 +209,31 @@ def _run_target(run_dir: Path | None, net: NetOptions) -> NetOptions:
         info = json.loads(info_path.read_text())
     except (OSError, ValueError) as exc:
         where = "no run under runs/ is running, and " if found else ""
-        raise PanelError(f"{where}{info_path}: cannot read it ({exc}); give --run DIR of a running "
-                         "`formation run`, or --connect ENDPOINT and --namespace") from exc
+        raise _NotUpYet(f"{where}{info_path}: cannot read it ({exc}); give --run DIR of a running "
+                        "`formation run`, or --connect ENDPOINT and --namespace") from exc
     if info.get("state") != "running":
-        raise PanelError(f"{run_dir}: the run is not running (state {info.get('state')!r})")
+        # found by looking under runs/, an earlier run's directory: the one asked for may not have started yet
+        error = _NotUpYet if found else PanelError
+        raise error(f"{run_dir}: the run is not running (state {info.get('state')!r})")
     if info.get("secure") and net.secure is None:
         raise PanelError(f"{run_dir}: the run is secure: give --secure DIR, a directory holding ca.pem and "
                          "the panel's identity (panel.pem, panel.key)")
     endpoint, namespace = info.get("endpoint"), info.get("namespace")
     if not isinstance(endpoint, str) or not isinstance(namespace, str):
-        raise PanelError(f"{info_path}: no endpoint or namespace yet (the run is starting; try again)")
+        raise _NotUpYet(f"{info_path}: no endpoint or namespace yet (the run is starting; try again)")
     return replace(net, namespace=namespace, connect=(endpoint,), gossip=False)
 
 
 @contextmanager
 def connect(net: NetOptions, run_dir: Path | None = None, timeout: float = REQUEST_TIMEOUT_S,
-            identity: str = security.PANEL) -> Iterator[PanelClient]:
+            identity: str = security.PANEL, say: Callable[[str], None] | None = None) -> Iterator[PanelClient]:
     """A session joined to the run, once its orchestrator is seen; yields a :class:`PanelClient`.
 
-    In a secure run the session holds ``identity`` (``panel``, or ``observer``:
-    status only) and its access-control list, built from the scenario the
-    orchestrator serves.
+    A run not up yet is waited for, within ``timeout`` (:func:`wait_for_run`, which tells ``say``). In a
+    secure run the session holds ``identity`` (``panel``, or ``observer``: status only) and its
+    access-control list, built from the scenario the orchestrator serves.
     """
-    target = _run_target(run_dir, net)
+    target = wait_for_run(run_dir, net, timeout, say)
     try:
         access = node_access(target, identity, None, None, timeout, "panel", takes_scenario=False)
         session = open_session(target, identity=identity, access=access)
