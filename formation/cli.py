@@ -588,7 +588,7 @@ def compose(scenario: str, out: Path, clock: str, robot: str | None, namespace: 
                    "--runtime lockstep runs of the runtime; real: real-time runs of the runtime, as `formation run`.")
 @click.option("--runtime", is_flag=True,
               help="With --clock sim: lockstep runs of the runtime (the scenario's robot model, e.g. unicycles) "
-                   "instead of the reference simulator; slower (~17 s a run of the paper's scenario).")
+                   "instead of the reference simulator; much slower (processes, Zenoh).")
 @click.option("--robot", type=click.Choice(["unicycle", "point"]), default=None,
               help="Robot model of the runtime runs (default: the scenario's [world] robot; the reference "
                    "simulator runs point robots).")
@@ -617,7 +617,7 @@ def calibrate(scenario: str, clock: str, runtime: bool, robot: str | None, runs:
     if clock == "sim" and not runtime and robot not in (None, "point"):
         raise click.UsageError(f"the reference simulator runs point robots; give --runtime for lockstep runs of "
                                f"{robot} robots (or --clock real)")
-    sc = _load(scenario, None if clock == "sim" and not runtime else robot, fdi="report")
+    sc = _load(scenario, robot, fdi="report")
     if arm_after is not None:
         sc = dataclasses.replace(sc, fdi=dataclasses.replace(sc.fdi, arm_after=arm_after))
     how = method(sc, clock=clock, robot=robot, runtime=runtime)
