@@ -525,7 +525,8 @@ class PanelApp(App[None]):
     # ------------------------------------------------------------------ showing
     def _showing(self) -> bool:
         """Whether the widgets are there (a thread's message may land while the app closes)."""
-        return bool(self.query("#log"))
+        # every pane _show touches: closing removes them one by one, the log is not always the first to go
+        return all(self.query(f"#{name}") for name in ("log", "robots", "hidden", "side", "matrix", "faults"))
 
     def _update_header(self) -> None:
         if self.ended is not None:
