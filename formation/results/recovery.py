@@ -99,7 +99,10 @@ def windows_entry(scenario: Scenario, t: FloatArray, errors: dict[str, FloatArra
     if not fault_windows(scenario):
         return []
     twin = None if twin_formation is None else twin_formation(scenario)[: t.size]
-    return window_report(scenario, t, errors, twin)
+    # Times as faults.jsonl writes them (the fault desk: 12 significant digits): a panel's fault starts at the
+    # exact t_k = k dt, 5.1000000000000005, which the log and replay.toml read as 5.1.
+    return [{**w, **{key: float(f"{w[key]:.12g}") for key in ("start", "end") if isinstance(w[key], float)}}
+            for w in window_report(scenario, t, errors, twin)]
 
 
 def _nanmax(v: FloatArray) -> float | None:
