@@ -54,6 +54,16 @@ compensates, :math:`\hat f_i \mathrel{+}= g\,dt\,\bar r_{ii}` clipped to
 isolated another robot j announces j's exclusion only if j still stands out
 ``give_up`` seconds later, and otherwise records j recovered.
 
+The step
+--------
+At every step k with FDI on, a robot process and the reference simulator do
+the same, in this order: merge the exclusions carried by the estimates that
+cross at k (:meth:`Detector.merge`, by the caller, which knows what crossed),
+bring those due into force (:meth:`Detector.enter`), then
+:func:`agent_fdi_step` (one robot) or :func:`team_fdi_step` (every robot at
+once): the residual, the detector, the step of (11) and (17) with the robot's
+team, and the command less its compensation.
+
 Robot ids are 0-based in arrays and here, 1-based in :class:`FdiEvent` (what
 users and messages see).
 """
@@ -62,12 +72,14 @@ from __future__ import annotations
 
 import bisect
 import math
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Literal, NamedTuple
 
 import numpy as np
 
+from agents.controller import Desired, Gains
+from agents.observer import excluding_step, observer_controller_step
 from agents.tasks import FloatArray
 from topology.schedule import Schedule, first_step
 
@@ -511,6 +523,118 @@ class Detector:
 
 def _event_order(e: FdiEvent) -> tuple[int, int, int]:
     return (e.step, e.observer, e.target)
+
+
+# ---------------------------------------------------------------------- the step (module docstring)
+#: Per-row judging masks of a robot process (R = 1), built once: the step allocates none.
+_JUDGING = (np.array([False]), np.array([True]))
+
+#: ``team_desired(excluded, k)``: the desired tasks at step k of the team without ``excluded`` (0-based).
+TeamDesired = Callable[[frozenset[int], int], Desired]
+
+
+def agent_fdi_step(det: Detector, k: int, estimate: FloatArray, neighbour_sum: FloatArray, n_neighbours: int,
+                   index: int, measured: FloatArray, desired: Desired, team_desired: TeamDesired, gains: Gains,
+                   dt: float, up: np.ndarray, judging: bool) -> tuple[FloatArray, FloatArray, list[FdiEvent]]:
+    """One robot's step k after :meth:`Detector.enter`: its detector (R = 1), then (11) and (17) with its team.
+
+    The one-robot form of :func:`team_fdi_step` (the same operations on the
+    same values, so a lockstep run equals ``formation sim``).
+
+    Parameters
+    ----------
+    det : Detector
+        This robot's (one row).
+    estimate, neighbour_sum : ndarray (N, n)
+        Its estimate and the sum of the neighbour estimates that crossed (:func:`agents.observer.sum_neighbours`;
+        scratch, scaled in place).
+    n_neighbours, index : int
+        How many crossed; the robot's 0-based id.
+    measured : ndarray (n,)
+    desired : Desired
+        The desired tasks at step k of the whole team.
+    team_desired : callable
+        ``team_desired(excluded, k)``: the desired tasks at step k of the team without ``excluded`` (0-based).
+    up : ndarray (N,) bool
+        The robots up at k.
+    judging : bool
+        Whether it may isolate at k (:class:`ArmClock`).
+
+    Returns
+    -------
+    next_estimate : ndarray (N, n)
+    command : ndarray (n,)
+        Less its compensation; 0 once it is excluded itself (it parks).
+    events : list of FdiEvent
+        The detector's.
+    """
+    r = residual(estimate, neighbour_sum, n_neighbours, index, measured, gains.ko)
+    events = det.judge(k, r[None], up, _JUDGING[judging])
+    excluded = det.excluded_set(0)
+    if excluded:
+        team = np.ones(det.n, dtype=bool)
+        team[sorted(excluded)] = False
+        nxt, u = excluding_step(estimate, r, index, team, team_desired(excluded, k), gains, dt)
+    else:
+        nxt, u = observer_controller_step(estimate, neighbour_sum, n_neighbours, index, measured, desired, gains, dt)
+    if index in excluded:
+        u = np.zeros_like(u)  # out of the team: it parks
+    else:
+        off = det.command_offset(0)
+        if off is not None:
+            u = u - off
+    return nxt, u, events
+
+
+def team_fdi_step(det: Detector, k: int, estimates: FloatArray, sums: FloatArray, deg: np.ndarray,
+                  measured: FloatArray, desired: Desired, team_desired: TeamDesired, gains: Gains, dt: float,
+                  up: np.ndarray, judging: np.ndarray) -> tuple[FloatArray, FloatArray, list[FdiEvent]]:
+    """Every robot's :func:`agent_fdi_step` at once (the reference simulator's; row i is robot i).
+
+    The robots that leave the same robots out step together
+    (:func:`agents.observer.excluding_step` for a team short of someone); a
+    down robot's detector is frozen (``up`` is also the active rows).
+
+    Parameters
+    ----------
+    det : Detector
+        One row per robot, ``observers`` 0 .. N - 1.
+    estimates, sums : ndarray (N, N, n)
+        Every robot's estimate and the sums of the neighbour estimates that crossed (scratch).
+    deg : int ndarray (N,)
+    measured : ndarray (N, n)
+    judging : ndarray (N,) bool
+
+    Returns
+    -------
+    next_estimates : ndarray (N, N, n)
+    commands : ndarray (N, n)
+    events : list of FdiEvent
+    """
+    n = det.n
+    rows = np.arange(n)
+    r = residual(estimates, sums, deg, rows, measured, gains.ko)
+    events = det.judge(k, r, up, judging, up)
+    if not det.excluded.any():
+        nxt, u = observer_controller_step(estimates, sums, deg, rows, measured, desired, gains, dt)
+    else:
+        nxt, u = np.empty_like(estimates), np.empty((n, estimates.shape[-1]))
+        views: dict[frozenset[int], list[int]] = {}
+        for i in range(n):
+            views.setdefault(det.excluded_set(i), []).append(i)
+        for excluded, group in views.items():
+            g = np.asarray(group)
+            if not excluded:
+                nxt[g], u[g] = observer_controller_step(estimates[g], sums[g], deg[g], g, measured[g], desired,
+                                                        gains, dt)
+                continue
+            team = np.ones(n, dtype=bool)
+            team[sorted(excluded)] = False
+            nxt[g], u[g] = excluding_step(estimates[g], r[g], g, team, team_desired(excluded, k), gains, dt)
+    comp = det.compensating & ~det.excluded[rows, det.obs]  # an excluded robot parks: command 0
+    if comp.any():
+        u = u - np.where(comp[:, None], det.fhat, 0.0)
+    return nxt, u, events
 
 
 def diameter_steps(schedule: Schedule) -> int:

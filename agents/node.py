@@ -53,8 +53,8 @@ import zenoh
 
 from agents.avoidance import AVOIDANCE_GAIN, AVOIDANCE_THRESHOLD_M, repulsive_velocity
 from agents.controller import Desired
-from agents.fdi import ArmClock, Detector, FdiEvent, all_up, residual
-from agents.observer import agent_step, excluding_step, observer_controller_step, sum_neighbours
+from agents.fdi import ArmClock, Detector, FdiEvent, agent_fdi_step, all_up
+from agents.observer import agent_step, sum_neighbours
 from bus import keys, phases, security, wire
 from bus.mailbox import Message, StepBuffer
 from bus.net import NetOptions, install_sigterm_handler, zenoh_options
@@ -154,9 +154,6 @@ def default_phase(robot_id: int, n_agents: int) -> float:
     spread over the period instead of N processes waking at once, and every command still
     reaches the world before its next tick."""
     return 0.1 + 0.7 * (robot_id - 1) / max(n_agents - 1, 1)
-
-
-_TRUE, _FALSE = np.array([True]), np.array([False])
 
 
 @functools.lru_cache(maxsize=64)
@@ -565,11 +562,9 @@ class Agent(Node):
                 pose: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """Step k of (11) and (17) with the neighbour estimates ``got`` (of the steps ``sources``).
 
-        Without FDI, :func:`agents.observer.agent_step`. With it, in the order
-        of :class:`formation.sim.SimFdi`: merge the exclusions the estimates
-        carry, bring those due into force, run the detector on the innovation,
-        then step with this robot's team and command less its compensation (0
-        once it is excluded itself).
+        Without FDI, :func:`agents.observer.agent_step`. With it, the step
+        order of :mod:`agents.fdi`: merge the exclusions the estimates carry,
+        bring those due into force, then :func:`agents.fdi.agent_fdi_step`.
         """
         neighbours = [got[j] for j in sorted(got)]
         det, sc = self.det, self.sc
@@ -580,26 +575,12 @@ class Agent(Node):
             if carried:
                 det.merge(0, carried)
         events = det.enter(k)
-        total = sum_neighbours(xhat, neighbours)
-        gains = sc.gains
-        r = residual(xhat, total, len(neighbours), self.idx, pose, gains.ko)
         judging = k >= self._quiet_until and self.arm.judging(k, sc.fdi.arm_after, self._start_step)
-        events += det.judge(k, r[None], _up_mask(self._state(k)), _TRUE if judging else _FALSE)
+        nxt, u, judged = agent_fdi_step(det, k, xhat, sum_neighbours(xhat, neighbours), len(neighbours), self.idx,
+                                        pose, self.desired(k), self.desired_team, sc.gains, dt,
+                                        _up_mask(self._state(k)), judging)
+        events += judged
         self._z_prev = det.z[0]  # a fresh array each step (Detector._judge_one)
-        excluded = det.excluded_set(0)
-        if excluded:
-            team = np.ones(sc.n_agents, dtype=bool)
-            team[sorted(excluded)] = False
-            nxt, u = excluding_step(xhat, r, self.idx, team, self.desired_team(excluded, k), gains, dt)
-        else:
-            nxt, u = observer_controller_step(xhat, total, len(neighbours), self.idx, pose, self.desired(k),
-                                              gains, dt)
-        if self.idx in excluded:
-            u = np.zeros_like(u)  # out of the team: it parks
-        else:
-            off = det.command_offset(0)
-            if off is not None:
-                u = u - off
         if events:
             self.report_fdi(events)
         return nxt, u

@@ -6,7 +6,7 @@ A script that prints Markdown tables, not a test::
     python benchmarks/bench_fdi.py --repeats 1   # one pair
 
 1. One robot's step in a process (``agents.node.Agent.advance`` without its
-   Zenoh: the neighbour sum, the residual, the detector, the fused step) against
+   Zenoh: :func:`agents.fdi.agent_fdi_step` after ``Detector.enter``) against
    the plain step (``agents.observer.agent_step``), N = 5 .. 1000 robots on a
    ring, n = 2: best of 7 repeats of 2,000 steps.
 2. The reference simulator on the paper's scenario, ``[fdi]`` off, ``report``
@@ -28,6 +28,7 @@ import statistics
 import sys
 import tempfile
 import timeit
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -36,13 +37,13 @@ if __package__ in (None, ""):  # run as a script: make the repository root impor
 
 import numpy as np  # noqa: E402
 
-from agents.controller import Gains  # noqa: E402
-from agents.fdi import ArmClock, Detector, all_up, residual  # noqa: E402
-from agents.observer import agent_step, observer_controller_step, sum_neighbours  # noqa: E402
+from agents.controller import Desired, Gains  # noqa: E402
+from agents.fdi import ArmClock, Detector, agent_fdi_step, all_up  # noqa: E402
+from agents.observer import agent_step, sum_neighbours  # noqa: E402
 from benchmarks.bench_core import machine_header  # noqa: E402
 from benchmarks.bench_runtime import RunResult, _timeout, run_once  # noqa: E402
 from experiment import scenario as scenario_mod  # noqa: E402
-from experiment.scenario import dumps, parse  # noqa: E402
+from experiment.scenario import Scenario, dumps, parse  # noqa: E402
 from formation import sim  # noqa: E402
 
 SIZES = (5, 20, 100, 1000)
@@ -52,18 +53,16 @@ def _best_us(fn: object, number: int = 2000, repeat: int = 7) -> float:
     return min(timeit.repeat(fn, number=number, repeat=repeat)) / number * 1e6  # type: ignore[arg-type]
 
 
-def _fdi_step(x: np.ndarray, nb: list[np.ndarray], y: np.ndarray, des: object, gains: Gains, sc: object,
-              det: Detector, arm: ArmClock, up: np.ndarray) -> object:
-    """What ``Agent.advance`` computes at a step with FDI on (no exclusions), as a callable."""
+def _fdi_step(x: np.ndarray, nb: list[np.ndarray], y: np.ndarray, des: Desired, gains: Gains, sc: Scenario,
+              det: Detector, arm: ArmClock, up: np.ndarray) -> Callable[[], object]:
+    """What ``Agent.advance`` computes at a step with FDI on (no exclusions, nothing carried), as a callable."""
     k = [0]
 
     def step() -> None:
         k[0] += 1
         det.enter(k[0])
-        total = sum_neighbours(x, nb)
-        r = residual(x, total, 2, 0, y, gains.ko)
-        det.judge(k[0], r[None], up, np.array([arm.judging(k[0], sc.fdi.arm_after)]))
-        observer_controller_step(x, total, 2, 0, y, des, gains, sc.dt)
+        agent_fdi_step(det, k[0], x, sum_neighbours(x, nb), len(nb), 0, y, des, lambda _ex, _k: des, gains, sc.dt,
+                       up, arm.judging(k[0], sc.fdi.arm_after))
 
     return step
 

@@ -29,8 +29,8 @@ from typing import Any
 import numpy as np
 
 from agents.controller import Desired, centralized_input
-from agents.fdi import ArmClock, Detector, FdiEvent, residual
-from agents.observer import excluding_step, neighbour_sum_graph, observer_controller_step
+from agents.fdi import ArmClock, Detector, FdiEvent, team_fdi_step
+from agents.observer import neighbour_sum_graph, observer_controller_step
 from agents.tasks import FloatArray
 from experiment.scenario import Scenario
 from formation import metrics
@@ -246,12 +246,10 @@ def team_desired_sigma2(scenario: Scenario, t: FloatArray, team: np.ndarray) -> 
 class SimFdi:
     """Every robot's fault detection in the reference simulator: what each robot process does, batched.
 
-    The same :class:`agents.fdi.Detector` methods as a robot process, in the
-    same order at every step k (``docs/equations.md``): the exclusions carried
-    by the estimates that cross at k are merged, those due come into force,
-    the innovation goes through the detector, and the observer-controller step
-    runs with each robot's team (:func:`agents.observer.excluding_step` for a robot
-    that excludes someone), the command less its compensation.
+    The step order of :mod:`agents.fdi`, as a robot process runs it
+    (``docs/equations.md``): :meth:`begin` merges the exclusions carried by
+    the estimates that cross at k and brings those due into force;
+    :meth:`step` is :func:`agents.fdi.team_fdi_step`.
     """
 
     def __init__(self, scenario: Scenario) -> None:
@@ -299,31 +297,12 @@ class SimFdi:
 
     def step(self, k: int, xhat: FloatArray, sums: FloatArray, deg: np.ndarray, y: FloatArray, dk: Desired,
              up: np.ndarray) -> tuple[FloatArray, FloatArray]:
-        """Step k after the errors: the detector, then every robot's observer-controller step."""
-        sc, det = self.sc, self.det
-        n = det.n
-        rows = np.arange(n)
-        r = residual(xhat, sums, deg, rows, y, sc.gains.ko)
+        """Step k after the errors: :func:`agents.fdi.team_fdi_step` (the detector, every robot's step)."""
+        sc = self.sc
         self._judging[:] = self.arm.judging(k, self.params.arm_after)
-        self.events += det.judge(k, r, up, self._judging, up)
-        if not det.excluded.any():
-            nxt, u = observer_controller_step(xhat, sums, deg, rows, y, dk, sc.gains, sc.dt)
-        else:
-            nxt, u = np.empty_like(xhat), np.empty((n, sc.dim))
-            views: dict[frozenset[int], list[int]] = {}
-            for i in range(n):
-                views.setdefault(det.excluded_set(i), []).append(i)
-            for excluded, group in views.items():
-                g = np.asarray(group)
-                if not excluded:
-                    nxt[g], u[g] = observer_controller_step(xhat[g], sums[g], deg[g], g, y[g], dk, sc.gains, sc.dt)
-                    continue
-                team = np.ones(n, dtype=bool)
-                team[sorted(excluded)] = False
-                nxt[g], u[g] = excluding_step(xhat[g], r[g], g, team, self.desired(excluded, k), sc.gains, sc.dt)
-        comp = det.compensating & ~det.excluded[rows, det.obs]  # an excluded robot parks: command 0
-        if comp.any():
-            u = u - np.where(comp[:, None], det.fhat, 0.0)
+        nxt, u, events = team_fdi_step(self.det, k, xhat, sums, deg, y, dk, self.desired, sc.gains, sc.dt, up,
+                                       self._judging)
+        self.events += events
         return nxt, u
 
     def desired(self, excluded: frozenset[int], k: int) -> Desired:
