@@ -48,10 +48,10 @@ machine.
 
 Run one pattern by hand::
 
-    python benchmarks/bare.py --n 5 --steps 1000 --clock sim
-    python benchmarks/bare.py --n 20 --steps 400 --clock real --links neighbours
-    python benchmarks/bare.py --n 20 --steps 400 --clock sim --inbox ring
-    python benchmarks/bare.py --n 20 --steps 400 --clock real --links neighbours --inbox ring --work core
+    python -m benchmarks.bare --n 5 --steps 1000 --clock sim
+    python -m benchmarks.bare --n 20 --steps 400 --clock real --links neighbours
+    python -m benchmarks.bare --n 20 --steps 400 --clock sim --inbox ring
+    python -m benchmarks.bare --n 20 --steps 400 --clock real --links neighbours --inbox ring --work core
 """
 
 from __future__ import annotations
@@ -73,15 +73,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-if __package__ in (None, ""):  # run as a script: make the repository root importable
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import zenoh
 
-import zenoh  # noqa: E402
-
-from agents.node import default_phase  # noqa: E402  (the runtime's real-time phases)
-from bus import keys  # noqa: E402
-from bus.net import NetOptions, listen_port, local_endpoint, open_session  # noqa: E402
-from bus.node import peak_rss_mib  # noqa: E402
+from agents.node import default_phase  # the runtime's real-time phases
+from benchmarks._common import ring_neighbours
+from bus import keys
+from bus.net import NetOptions, listen_port, local_endpoint, open_session
+from bus.node import peak_rss_mib
 
 REPO = Path(__file__).resolve().parent.parent
 STEP = struct.Struct("<q")
@@ -215,13 +213,13 @@ def _work_scenario(n: int, steps: int, dt: float) -> Any:
     """The ring of ``bench_runtime.py`` (point robots, the paper's gains), as long as the pattern."""
     import math
 
-    from benchmarks.bench_core import ring_scenario_text
+    from benchmarks._common import ring_scenario_text
     from experiment.scenario import loads
 
     radius = 0.6 / (2.0 * math.sin(math.pi / n))  # bench_runtime.NEIGHBOUR_GAP_M apart on the circle
     text = ring_scenario_text(n, (steps + 1) * dt, radius, radius, f"bare-work-{n}")
     if "dt = 0.05\n" not in text:
-        raise RuntimeError("bench_core.ring_scenario_text no longer writes `dt = 0.05`: update _work_scenario")
+        raise RuntimeError("_common.ring_scenario_text no longer writes `dt = 0.05`: update _work_scenario")
     return loads(text.replace("dt = 0.05\n", f"dt = {dt!r}\n"), "bare --work core")
 
 
@@ -229,21 +227,16 @@ class RobotWork:
     """``--work core``, one robot: decode what arrives, step, encode and record what it puts."""
 
     def __init__(self, args: argparse.Namespace, record_dir: Path) -> None:
-        import numpy as np
-
-        from agents.observer import agent_step
-        from bus import wire
+        from benchmarks._common import RobotStepWork
         from bus.recording import Recorder
 
-        self.np, self.wire, self.agent_step = np, wire, agent_step
-        self.sc = sc = _work_scenario(args.n, args.steps, args.dt)
-        self.n, self.dim, self.me, self.idx = sc.n_agents, sc.dim, args.id, args.id - 1
-        self.xhat = sc.initial_estimate_array()[self.idx]
-        self.desired = sc.desired(sc.times())
+        sc = _work_scenario(args.n, args.steps, args.dt)
+        self.work = RobotStepWork(sc, args.id)
+        self.xhat = sc.initial_estimate_array()[args.id - 1]
         self.sender = {keys.estimate_key(args.ns, j): j for j in args.neighbours}
         self.latest: dict[int, Any] = {}  # neighbour -> its newest estimate array
         self.last_step: dict[int, int] = {}
-        self.pos = sc.initial_positions[self.idx]
+        self.pos = sc.initial_positions[args.id - 1]
         self.cmd_key, self.est_key = keys.cmd_key(args.ns, args.id), keys.estimate_key(args.ns, args.id)
         self.record = Recorder(record_dir / f"agent-{args.id}.mcap", chunked=False)
 
@@ -251,23 +244,20 @@ class RobotWork:
         """Decode and check one message as a robot does; its step."""
         j = self.sender.get(key)
         if j is None:  # the pose
-            msg = self.wire.decode_pose(payload, sender=self.me, n_agents=self.n, dim=self.dim)
-            self.pos = self.np.asarray(msg["pos"], dtype=self.np.float64)
-            return int(msg["step"])
-        est = self.wire.decode_estimate(payload, sender=j, n_agents=self.n, dim=self.dim,
-                                        last_step=self.last_step.get(j))
+            step, self.pos = self.work.decode_pose(payload)
+            return step
+        est = self.work.decode_estimate(j, payload, last_step=self.last_step.get(j))
         self.latest[j], self.last_step[j] = est.array, est.step
         return est.step
 
     def estimate(self, k: int) -> bytes:
-        return self.wire.encode_estimate(self.me, k, self.sc.time(k), 0, self.xhat)
+        return self.work.encode_estimate(k, self.xhat)
 
     def step(self, k: int) -> tuple[bytes, bytes]:
         """Step k with what arrived: the command of k and the estimate of k + 1."""
         got = [self.latest[j] for j in sorted(self.latest)]
-        self.xhat, u = self.agent_step(self.xhat, got, self.idx, self.pos, self.desired.at(k), self.sc.gains,
-                                       self.sc.dt)
-        return self.wire.encode_cmd(self.me, k, self.sc.time(k), u), self.estimate(k + 1)
+        self.xhat, u = self.work.step(self.xhat, got, self.pos, self.work.desired(k))
+        return self.work.encode_cmd(k, u), self.estimate(k + 1)
 
     def close(self) -> None:
         self.record.close()
@@ -654,7 +644,7 @@ def run_bare(n_agents: int, steps: int, clock: str, neighbours: Mapping[int, Seq
                     extra = ["--neighbours", ",".join(map(str, neighbours[i])),
                              "--phase", str(default_phase(i, n_agents))]
                 out = open(Path(tmp) / f"{role}.out", "w+b")  # noqa: SIM115 - closed below
-                proc = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--child", *argv, *common,
+                proc = subprocess.Popen([sys.executable, "-m", "benchmarks.bare", "--child", *argv, *common,
                                          *extra, "--record-dir", tmp], cwd=REPO, stdout=out, stderr=subprocess.STDOUT,
                                         stdin=subprocess.DEVNULL)
                 procs.append((role, proc, out))
@@ -684,10 +674,6 @@ def run_bare(n_agents: int, steps: int, clock: str, neighbours: Mapping[int, Seq
     if res.ok and len(res.ticks) != steps + 1:
         res.ok, res.error = False, f"the recorder saw {len(res.ticks)} of {steps + 1} ticks"
     return res
-
-
-def ring_neighbours(n: int) -> dict[int, list[int]]:
-    return {i: sorted({(i - 2) % n + 1, i % n + 1}) for i in range(1, n + 1)}
 
 
 def main() -> int:

@@ -2,7 +2,7 @@
 
 A script that prints Markdown, not a test::
 
-    python benchmarks/bench_ab.py --n 45 --rounds 3 --repo before=../old-checkout --repo after=.
+    python -m benchmarks.bench_ab --n 45 --rounds 3 --repo before=../old-checkout --repo after=.
 
 One bisection of ``bench_runtime.py --scale`` tries each N once, and a 20 s
 try on a shared 2-core machine is noisy (the same code held N = 40 and then
@@ -24,11 +24,8 @@ import sys
 import tempfile
 from pathlib import Path
 
-if __package__ in (None, ""):
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from benchmarks import bench_runtime as br  # noqa: E402
-from benchmarks.bench_core import machine_header  # noqa: E402
+from benchmarks import bench_runtime as br
+from benchmarks._common import fmt, machine_header
 
 
 def _checkout(text: str) -> tuple[str, Path]:
@@ -69,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
                 got = br.runtime_scale_try(args.n, tmp, f"ab{r}{label}")
                 tries[label].append(got)
                 print(f"<!-- round {r + 1} {label}: {'holds' if got.holds else 'does not hold'} (missed "
-                      f"{br._f(got.missed_pct)} %, longest tick gap {br._f(got.max_gap_ms, '.0f')} ms) -->",
+                      f"{fmt(got.missed_pct)} %, longest tick gap {fmt(got.max_gap_ms, '.0f')} ms) -->",
                       file=sys.stderr, flush=True)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -78,8 +75,8 @@ def main(argv: list[str] | None = None) -> int:
     print("| checkout | missed % per try | longest tick gap ms | holds |")
     print("|---|---|---|---:|")
     for label, got in tries.items():
-        missed = ", ".join(br._f(t.missed_pct) for t in got)
-        gaps = ", ".join(br._f(t.max_gap_ms, ".0f") for t in got)
+        missed = ", ".join(fmt(t.missed_pct) for t in got)
+        gaps = ", ".join(fmt(t.max_gap_ms, ".0f") for t in got)
         print(f"| {label} ({repos[label]}) | {missed} | {gaps} | {sum(t.holds for t in got)} of {len(got)} |")
     return 0
 

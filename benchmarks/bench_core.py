@@ -2,9 +2,9 @@
 
 A script that prints Markdown tables, not a test::
 
-    python benchmarks/bench_core.py            # full run (about a minute)
-    python benchmarks/bench_core.py --quick    # smoke run (a few seconds)
-    python benchmarks/bench_core.py --profile  # also cProfile the N = 100 simulation
+    python -m benchmarks.bench_core            # full run (about a minute)
+    python -m benchmarks.bench_core --quick    # smoke run (a few seconds)
+    python -m benchmarks.bench_core --profile  # also cProfile the N = 100 simulation
 
 See ``benchmarks/README.md`` for what each column means.
 """
@@ -13,35 +13,26 @@ from __future__ import annotations
 
 import argparse
 import cProfile
-import ctypes
 import io
 import math
-import os
-import platform
 import pstats
 import statistics
 import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
-if __package__ in (None, ""):  # run as a script: make the repository root importable
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from agents.controller import Desired
+from agents.observer import agent_step
+from agents.references import CirclePath, OffsetFormation, circle_offsets, desired
+from agents.tasks import FloatArray
+from benchmarks._common import DIM, DT_S, GAINS, machine_header, ring_scenario_text
+from benchmarks._dense import DenseAgentStep
+from experiment import scenario as scenario_mod
+from formation.sim import simulate
 
-from agents.controller import Desired, Gains  # noqa: E402
-from agents.observer import agent_step  # noqa: E402
-from agents.references import CirclePath, OffsetFormation, circle_offsets, desired  # noqa: E402
-from agents.tasks import FloatArray  # noqa: E402
-from benchmarks._dense import DenseAgentStep  # noqa: E402
-from experiment import scenario as scenario_mod  # noqa: E402
-from formation.sim import simulate  # noqa: E402
-
-DIM = 2
-DT_S = 0.05
-GAINS = Gains(ko=0.6, k1c=0.5, k2c=0.5)  # the paper's experiment
 AGREEMENT_TOL = 1e-9  # max |fast - dense| allowed before timing
 
 FULL_SIZES = (5, 10, 20, 50, 100, 200, 500, 1000)
@@ -57,81 +48,6 @@ TARGET_SIM_S = 3.0
 
 class BenchmarkError(RuntimeError):
     """The fast and dense implementations disagree: the timings would be meaningless."""
-
-
-# ----------------------------------------------------------------------------- machine
-def _cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
-def _openblas_runtime() -> dict[str, str]:
-    """Core type and thread count reported by the OpenBLAS that numpy has loaded, if any."""
-    path = None
-    try:
-        with open("/proc/self/maps", encoding="utf-8") as f:
-            for line in f:
-                if "openblas" in line.lower() and ".so" in line:
-                    path = line.split()[-1]
-                    break
-    except OSError:
-        return {}
-    if path is None:
-        return {}
-    try:
-        lib = ctypes.CDLL(path)
-    except OSError:
-        return {}
-    out: dict[str, str] = {}
-    for prefix, suffix in (("scipy_openblas", "64_"), ("openblas", "")):
-        try:
-            core = getattr(lib, f"{prefix}_get_corename{suffix}")
-            threads = getattr(lib, f"{prefix}_get_num_threads{suffix}")
-        except AttributeError:
-            continue
-        core.restype = ctypes.c_char_p
-        threads.restype = ctypes.c_int
-        out["core"] = core().decode()
-        out["threads"] = str(threads())
-        break
-    return out
-
-
-def _blas() -> str:
-    try:
-        config = np.show_config(mode="dicts")
-        blas = config["Build Dependencies"]["blas"]
-        text = f"{blas.get('name', '?')} {blas.get('version', '')}".strip()
-    except (TypeError, KeyError, AttributeError):
-        text = "unknown (numpy.show_config gave no dict)"
-    runtime = _openblas_runtime()
-    if runtime:
-        text += f" (runtime core {runtime['core']}, {runtime['threads']} threads)"
-    return text
-
-
-def machine_header() -> list[str]:
-    """Markdown lines describing the machine the numbers come from."""
-    load = " / ".join(f"{v:.2f}" for v in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
-    env = {k: os.environ.get(k, "(unset)") for k in ("OPENBLAS_CORETYPE", "OPENBLAS_NUM_THREADS",
-                                                       "OMP_NUM_THREADS")}
-    return [
-        "## Machine",
-        "",
-        f"- CPU: {_cpu_model()}",
-        f"- cores (os.cpu_count()): {os.cpu_count()}",
-        f"- load average (1/5/15 min) at start: {load}",
-        f"- Python {platform.python_version()} ({platform.python_implementation()}), numpy {np.__version__}",
-        f"- BLAS: {_blas()}",
-        "- " + ", ".join(f"{k}={v}" for k, v in env.items()),
-        "",
-    ]
 
 
 # ----------------------------------------------------------------------------- timing
@@ -255,44 +171,6 @@ def step_table(rows: Sequence[StepRow]) -> list[str]:
 
 
 # ----------------------------------------------------------------------------- simulator
-def ring_scenario_text(n_agents: int, duration_s: float, radius_m: float, box_half_m: float,
-                       name: str) -> str:
-    """TOML of a ring 1-2-...-N-1 of point robots: static centroid at 0, circle formation of
-    ``radius_m``, starts drawn in the box [-box_half_m, box_half_m]^2, the paper's gains."""
-    edges = [[i, i % n_agents + 1] for i in range(1, n_agents + 1)]
-    return f"""
-name = "{name}"
-n_agents = {n_agents}
-dim = {DIM}
-duration = {duration_s}
-dt = {DT_S}
-seed = 1
-
-[gains]
-ko = {GAINS.ko}
-k1c = {GAINS.k1c}
-k2c = {GAINS.k2c}
-
-[topology]
-directed = false
-edges = {edges}
-
-[centroid]
-kind = "static"
-point = [0.0, 0.0]
-
-[formation]
-kind = "circle"
-radius = {radius_m:.6f}
-
-[initial]
-random_box = [[{-box_half_m:.6f}, {-box_half_m:.6f}], [{box_half_m:.6f}, {box_half_m:.6f}]]
-
-[world]
-robot = "point"
-"""
-
-
 def ring_scenario(n_agents: int, duration_s: float = 300.0) -> scenario_mod.Scenario:
     """Ring 1-2-...-N-1, static centroid, circle formation, robots in a random box."""
     radius_m = max(0.3, 0.05 * n_agents)  # keep neighbours ~0.3 m apart

@@ -2,8 +2,8 @@
 
 A script that prints a Markdown table, not a test::
 
-    python benchmarks/bench_docker_faults.py                  # 5 repetitions (about 3 minutes)
-    python benchmarks/bench_docker_faults.py --repeats 3 --project mybench
+    python -m benchmarks.bench_docker_faults                  # 5 repetitions (about 3 minutes)
+    python -m benchmarks.bench_docker_faults --repeats 3 --project mybench
 
 It needs docker, docker-compose (or ``docker compose``), the image
 (``formation image``) and root (the rules go in with ``nsenter -n``). It writes
@@ -39,12 +39,9 @@ import uuid
 from collections.abc import Callable
 from pathlib import Path
 
-if __package__ in (None, ""):  # run as a script: make the repository root importable
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from benchmarks.bench_core import machine_header  # noqa: E402
-from experiment.scenario import dumps, load  # noqa: E402
-from formation.containers import DockerBackend, compose_command, compose_file_text, docker_problem  # noqa: E402
+from benchmarks._common import machine_header
+from experiment.scenario import dumps, load
+from formation.containers import DockerBackend, compose_command, compose_file_text, docker_problem
 
 DURATION_S = 600.0
 EVERYONE: list[int | str] = ["orchestrator", "world", 1, 2, 3, 4, 5]

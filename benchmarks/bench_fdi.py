@@ -2,8 +2,8 @@
 
 A script that prints Markdown tables, not a test::
 
-    python benchmarks/bench_fdi.py               # 3 pairs of runs per case (about 6 minutes)
-    python benchmarks/bench_fdi.py --repeats 1   # one pair
+    python -m benchmarks.bench_fdi               # 3 pairs of runs per case (about 6 minutes)
+    python -m benchmarks.bench_fdi --repeats 1   # one pair
 
 1. One robot's step in a process (``agents.node.Agent.advance`` without its
    Zenoh: :func:`agents.fdi.agent_fdi_step` after ``Detector.enter``) against
@@ -32,19 +32,16 @@ from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
-if __package__ in (None, ""):  # run as a script: make the repository root importable
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from agents.controller import Desired, Gains  # noqa: E402
-from agents.fdi import ArmClock, Detector, agent_fdi_step, all_up  # noqa: E402
-from agents.observer import agent_step, sum_neighbours  # noqa: E402
-from benchmarks.bench_core import machine_header  # noqa: E402
-from benchmarks.bench_runtime import RunResult, _timeout, run_once  # noqa: E402
-from experiment import scenario as scenario_mod  # noqa: E402
-from experiment.scenario import Scenario, dumps, parse  # noqa: E402
-from formation import sim  # noqa: E402
+from agents.controller import Desired, Gains
+from agents.fdi import ArmClock, Detector, agent_fdi_step, all_up
+from agents.observer import agent_step, sum_neighbours
+from benchmarks._common import machine_header, ring_edges
+from benchmarks.bench_runtime import RunResult, run_once, run_timeout
+from experiment import scenario as scenario_mod
+from experiment.scenario import Scenario, dumps, parse
+from formation import sim
 
 SIZES = (5, 20, 100, 1000)
 
@@ -74,7 +71,7 @@ def step_table() -> list[str]:
     rng = np.random.default_rng(0)
     for n in SIZES:
         doc = copy.deepcopy(scenario_mod.load("paper").raw)
-        doc.update(n_agents=n, topology={"edges": [[i, i % n + 1] for i in range(1, n + 1)]},
+        doc.update(n_agents=n, topology={"edges": ring_edges(n)},
                    initial={"random_box": [[0.0, 0.0], [3.0, 3.0]]})
         doc["fdi"].pop("horizon")  # the default follows the ring's diameter
         sc = parse(doc, f"ring {n}")
@@ -139,7 +136,7 @@ def runtime_tables(repeats: int) -> tuple[list[str], list[str]]:
                     out = tmp / f"{clock}_{k}_{fdi}"
                     print(f"<!-- paper, {clock} clock, fdi {fdi}, repeat {k + 1}, load {os.getloadavg()[0]:.2f} -->",
                           file=sys.stderr, flush=True)
-                    r = run_once("paper", str(spec), sc, clock, out, _timeout(sc, clock),
+                    r = run_once("paper", str(spec), sc, clock, out, run_timeout(sc, clock),
                                  f"bench-fdi-{os.getpid()}/{clock}{k}{fdi}")
                     if not r.ok:
                         failures.append(f"{clock} repeat {k + 1}, fdi {fdi}: {r.brief}")

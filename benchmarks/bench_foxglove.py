@@ -2,8 +2,8 @@
 
 A script that prints Markdown tables, not a test::
 
-    python benchmarks/bench_foxglove.py               # 3 pairs of each (about 6 minutes)
-    python benchmarks/bench_foxglove.py --repeats 1   # one pair of each
+    python -m benchmarks.bench_foxglove               # 3 pairs of each (about 6 minutes)
+    python -m benchmarks.bench_foxglove --repeats 1   # one pair of each
 
 Two cases, the paper's scenario with point robots: lockstep (steps/s) and
 real time at 20 Hz (estimate latency p50/p99 over every robot, missed
@@ -25,24 +25,19 @@ import json
 import math
 import os
 import shutil
-import statistics
 import sys
 import tempfile
 import threading
 import time
-from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
-if __package__ in (None, ""):  # run as a script: make the repository root importable
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import websockets
 
-import websockets  # noqa: E402
-
-from benchmarks.bench_core import machine_header  # noqa: E402
-from benchmarks.bench_runtime import RunResult, _latencies_ms, _missed_pct, _timeout, run_once  # noqa: E402
-from bus.net import free_tcp_port  # noqa: E402
-from experiment import scenario as scenario_mod  # noqa: E402
+from benchmarks._common import machine_header, median, spread
+from benchmarks.bench_runtime import RunResult, latencies_ms, missed_pct, run_once, run_timeout
+from bus.net import free_tcp_port
+from experiment import scenario as scenario_mod
 
 SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
 CONNECT_DEADLINE_S = 60.0
@@ -95,19 +90,6 @@ class Watcher:
             pass  # the run ended and took the server with it
 
 
-def _median(values: Sequence[float]) -> float:
-    values = [v for v in values if v is not None and not math.isnan(v)]
-    return statistics.median(values) if values else math.nan
-
-
-def _spread(values: Sequence[float], fmt: str) -> str:
-    values = [v for v in values if v is not None and not math.isnan(v)]
-    if not values:
-        return "-"
-    med = format(statistics.median(values), fmt)
-    return med if len(values) == 1 else f"{med} ({format(min(values), fmt)}-{format(max(values), fmt)})"
-
-
 def orchestrator_cpu_s(r: RunResult) -> float:
     return r.tree_cpu_s - sum(p.cpu_s for p in r.procs)
 
@@ -134,13 +116,13 @@ def main(repeats: int) -> int:
                       f"load {os.getloadavg()[0]:.2f} -->", file=sys.stderr, flush=True)
                 if watcher is not None:
                     with watcher:
-                        r = run_once("paper", "paper", sc, clock, out, _timeout(sc, clock),
+                        r = run_once("paper", "paper", sc, clock, out, run_timeout(sc, clock),
                                      f"bench-fx-{os.getpid()}/{clock}{k}{int(live)}", extra=extra)
                     watched.setdefault((clock, live), []).append(watcher)
                     if watcher.error:
                         failures.append(f"{clock} repeat {k + 1}: {watcher.error}")
                 else:
-                    r = run_once("paper", "paper", sc, clock, out, _timeout(sc, clock),
+                    r = run_once("paper", "paper", sc, clock, out, run_timeout(sc, clock),
                                  f"bench-fx-{os.getpid()}/{clock}{k}{int(live)}")
                 if not r.ok:
                     failures.append(f"{clock} repeat {k + 1}, live {live}: {r.brief}")
@@ -152,11 +134,11 @@ def main(repeats: int) -> int:
     for live in (False, True):
         rs = rows.get(("sim", live), [])
         ws = watched.get(("sim", live), [])
-        client = (f"{ws[0].channels}, {_spread([w.messages for w in ws], '.0f')}" if ws else "-")
+        client = (f"{ws[0].channels}, {spread([w.messages for w in ws], '.0f')}" if ws else "-")
         lines.append(f"| {'on, 1 client' if live else 'off'} | {len(rs)} | "
-                     f"{_spread([r.steps_per_s for r in rs], '.0f')} | "
-                     f"{_spread([orchestrator_cpu_s(r) for r in rs], '.2f')} | {client} |")
-    off, on = (_median([r.steps_per_s for r in rows.get(("sim", v), [])]) for v in (False, True))
+                     f"{spread([r.steps_per_s for r in rs], '.0f')} | "
+                     f"{spread([orchestrator_cpu_s(r) for r in rs], '.2f')} | {client} |")
+    off, on = (median([r.steps_per_s for r in rows.get(("sim", v), [])]) for v in (False, True))
     lines += ["", f"Ratio on / off of the median steps/s: {on / off:.3f}." if off and not math.isnan(on) else ""]
     lines += ["", "### Real time at 20 Hz (`formation run --clock real`, paper, point robots, 60 s)", "",
               "| live view | runs | estimate latency p50 [ms] | p99 [ms] | missed deadlines [%] | "
@@ -164,12 +146,12 @@ def main(repeats: int) -> int:
     for live in (False, True):
         rs = rows.get(("real", live), [])
         ws = watched.get(("real", live), [])
-        p50 = [_median(_latencies_ms(r)[0]) for r in rs]
-        p99 = [max(_latencies_ms(r)[1], default=math.nan) for r in rs]
-        client = (f"{ws[0].channels}, {_spread([w.messages for w in ws], '.0f')}" if ws else "-")
-        lines.append(f"| {'on, 1 client' if live else 'off'} | {len(rs)} | {_spread(p50, '.2f')} | "
-                     f"{_spread(p99, '.2f')} | {_spread([_missed_pct(r) for r in rs], '.2f')} | "
-                     f"{_spread([orchestrator_cpu_s(r) for r in rs], '.2f')} | {client} |")
+        p50 = [median(latencies_ms(r)[0]) for r in rs]
+        p99 = [max(latencies_ms(r)[1], default=math.nan) for r in rs]
+        client = (f"{ws[0].channels}, {spread([w.messages for w in ws], '.0f')}" if ws else "-")
+        lines.append(f"| {'on, 1 client' if live else 'off'} | {len(rs)} | {spread(p50, '.2f')} | "
+                     f"{spread(p99, '.2f')} | {spread([missed_pct(r) for r in rs], '.2f')} | "
+                     f"{spread([orchestrator_cpu_s(r) for r in rs], '.2f')} | {client} |")
     lines += ["", "p50 is the median over robots of each robot's p50; p99 the worst robot's p99.", ""]
     if failures:
         lines += ["Failures:", *(f"- {f}" for f in failures), ""]

@@ -2,8 +2,8 @@
 
 A script that prints Markdown, not a test::
 
-    python benchmarks/bench_phases.py                 # a ring of 20 at 20 Hz for 30 s
-    python benchmarks/bench_phases.py --n 50 --duration 20
+    python -m benchmarks.bench_phases                 # a ring of 20 at 20 Hz for 30 s
+    python -m benchmarks.bench_phases --n 50 --duration 20
 
 One ``formation run --clock real --robot point --links neighbours`` of the ring
 of ``bench_runtime.py`` with ``FORMATION_PHASES=1`` (:mod:`bus.phases`): every
@@ -29,17 +29,13 @@ import uuid
 from collections.abc import Callable
 from pathlib import Path
 
-if __package__ in (None, ""):
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from agents.node import REALTIME_PHASES  # noqa: E402
-from agents.observer import agent_step  # noqa: E402
-from benchmarks import bench_runtime as br  # noqa: E402
-from benchmarks.bench_core import machine_header  # noqa: E402
-from bus import phases, wire  # noqa: E402
-from experiment import scenario as scenario_mod  # noqa: E402
+from agents.node import REALTIME_PHASES
+from benchmarks import bench_runtime as br
+from benchmarks._common import RobotStepWork, fmt, machine_header, ring_neighbours, runtime_ring_text
+from bus import phases, wire
+from experiment import scenario as scenario_mod
 
 
 def hot_us(fn: Callable[[], object], batch: int = 500, repeats: int = 5) -> float:
@@ -57,25 +53,25 @@ def hot_phases(sc: scenario_mod.Scenario, robot: int = 1) -> dict[str, float]:
     """What robot ``robot``'s period does, hot: decode its two neighbours' estimates and its pose ("mail"),
     the step, and the encoding of its command and estimate (the puts and the record writes left out)."""
     n, dim, idx = sc.n_agents, sc.dim, robot - 1
+    work = RobotStepWork(sc, robot)
     rng = np.random.default_rng(0)
     xhat = rng.random((n, dim))
-    left, right = (robot - 2) % n + 1, robot % n + 1
-    est = {j: wire.encode_estimate(j, 10, 0.5, 0, rng.random((n, dim)), None) for j in (left, right)}
+    est = {j: wire.encode_estimate(j, 10, 0.5, 0, rng.random((n, dim)), None) for j in ring_neighbours(n)[robot]}
     pose = wire.encode_poses(10, 0.5, rng.random((n, dim)), np.zeros(n))[idx]
-    desired = sc.desired(sc.times()).at(10)
-    got = [wire.decode_estimate(est[j], sender=j, n_agents=n, dim=dim).array for j in (left, right)]
-    measured = np.asarray(wire.decode_pose(pose, sender=robot, n_agents=n, dim=dim)["pos"])
+    desired = work.desired(10)
+    got = [work.decode_estimate(j, payload).array for j, payload in est.items()]
+    _, measured = work.decode_pose(pose)
 
     def mail() -> None:
         for j, payload in est.items():
-            wire.decode_estimate(payload, sender=j, n_agents=n, dim=dim, last_step=9)
-        wire.decode_pose(pose, sender=robot, n_agents=n, dim=dim)
+            work.decode_estimate(j, payload, last_step=9)
+        work.decode_pose(pose)
 
-    _, u = agent_step(xhat, got, idx, measured, desired, sc.gains, sc.dt)
+    _, u = work.step(xhat, got, measured, desired)
     return {"mail": hot_us(mail),
-            "step": hot_us(lambda: agent_step(xhat, got, idx, measured, desired, sc.gains, sc.dt)),
-            "cmd": hot_us(lambda: wire.encode_cmd(robot, 10, 0.5, u)),
-            "estimate": hot_us(lambda: wire.encode_estimate(robot, 11, 0.55, 0, xhat, None))}
+            "step": hot_us(lambda: work.step(xhat, got, measured, desired)),
+            "cmd": hot_us(lambda: work.encode_cmd(10, u)),
+            "estimate": hot_us(lambda: work.encode_estimate(11, xhat))}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -89,10 +85,10 @@ def main(argv: list[str] | None = None) -> int:
           flush=True)
     tmp = Path(tempfile.mkdtemp(prefix="bench_phases_"))
     path = tmp / f"ring{args.n}.toml"
-    path.write_text(br.ring_scenario_text(args.n, args.duration))
+    path.write_text(runtime_ring_text(args.n, args.duration))
     sc = scenario_mod.load(path)
     os.environ[phases.ENV] = "1"  # the run's children inherit it
-    r = br.run_once(f"ring {args.n}", str(path), sc, "real", tmp / "run", br._timeout_real(args.n),
+    r = br.run_once(f"ring {args.n}", str(path), sc, "real", tmp / "run", br.realtime_timeout(args.n),
                     f"phases/{uuid.uuid4().hex[:8]}", watch=False, extra=["--links", "neighbours", "--no-export"])
     per_robot: list[dict[str, float]] = []
     for log in sorted((tmp / "run" / "logs").glob("agent_*.log")):
@@ -105,10 +101,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\nno robot logged its phases ({r.brief or r.error[:200]}); the run is in {tmp / 'run'}")
         return 1
     hot = hot_phases(sc)
-    missed = br._missed_pct(r)
+    missed = br.missed_pct(r)
     print(f"\nRing of {args.n} at {1 / br.DT_S:g} Hz for {args.duration:g} s, point robots, links `neighbours`: "
           f"{len(per_robot)} robots, {statistics.median(p['periods'] for p in per_robot):.0f} periods each "
-          f"(median), {br._f(missed)} % of the periods missed.\n")
+          f"(median), {fmt(missed)} % of the periods missed.\n")
     print("| phase | in the run, us a period (median of the robots) | range | hot, us | run / hot |")
     print("|---|---:|---:|---:|---:|")
     hot_of = {"wake+mail": hot["mail"], "step": hot["step"], "cmd": hot["cmd"], "estimate": hot["estimate"]}

@@ -2,9 +2,9 @@
 
 A script that prints Markdown, not a test::
 
-    python benchmarks/bench_records.py                      # N = 5, 20, 50, 100, lockstep, then 20 Hz at N = 50
-    python benchmarks/bench_records.py --sizes 5,20 --realtime none
-    python benchmarks/bench_records.py --repo ../old-checkout  # the same figures of another checkout (before/after)
+    python -m benchmarks.bench_records                      # N = 5, 20, 50, 100, lockstep, then 20 Hz at N = 50
+    python -m benchmarks.bench_records --sizes 5,20 --realtime none
+    python -m benchmarks.bench_records --repo ../old-checkout  # the same figures of another checkout (before/after)
 
 Each case is one ``formation run`` of the ring scenario of ``bench_runtime.py``
 (point robots, ``--links neighbours``), started the same way
@@ -35,15 +35,12 @@ import time
 import uuid
 from pathlib import Path
 
-if __package__ in (None, ""):
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from benchmarks import bench_runtime as br  # noqa: E402
-from benchmarks.bench_core import machine_header  # noqa: E402
-from bus import keys  # noqa: E402
-from bus.recording import read_recording  # noqa: E402
-from bus.records import merge_records, record_files  # noqa: E402
-from experiment import scenario as scenario_mod  # noqa: E402
+from benchmarks import bench_runtime as br
+from benchmarks._common import cell, fmt, machine_header, runtime_ring_text
+from bus import keys
+from bus.recording import read_recording
+from bus.records import merge_records, record_files
+from experiment import scenario as scenario_mod
 
 SIZES = (5, 20, 50, 100)
 LOCKSTEP_STEPS = 1000  # N <= 20 (a run of a few seconds: the CPU is sampled every 0.2 s)
@@ -83,22 +80,22 @@ def merge_time(run_dir: Path) -> float | None:
 def case(n: int, clock: str, tmp: Path, label: str) -> list[str]:
     steps = LOCKSTEP_STEPS if n <= 20 else LOCKSTEP_STEPS_LARGE
     duration = (steps * br.DT_S) if clock == "sim" else REALTIME_S
-    text = br.ring_scenario_text(n, duration)
+    text = runtime_ring_text(n, duration)
     path = tmp / f"ring{n}-{clock}.toml"
     path.write_text(text)
     sc = scenario_mod.load(str(path))
     ns = f"bench{uuid.uuid4().hex[:8]}"
     out = tmp / f"run-{n}-{clock}"
-    res = br.run_once(f"ring {n}", str(path), sc, clock, out, br._timeout(sc, clock), ns, watch=False)
+    res = br.run_once(f"ring {n}", str(path), sc, clock, out, br.run_timeout(sc, clock), ns, watch=False)
     if not res.ok:
-        return [f"| {label} | {n} | {clock} | failed: {br._cell(res.brief)} | | | | | |"]
+        return [f"| {label} | {n} | {clock} | failed: {cell(res.brief)} | | | | | |"]
     rate, rule = ingress(out, ns)
     orch = res.cpu_per_s.get("orchestrator", math.nan)
     sps = res.steps_per_s
     merge = merge_time(out)
-    missed = br._missed_pct(res) if clock == "real" else None
+    missed = br.missed_pct(res) if clock == "real" else None
     return [f"| {label} | {n} | {clock} | {rate / 1e3:.1f} | {rule} | {1e3 * orch / sps:.2f} | {1e3 * orch:.0f} | "
-            f"{sps:.1f} | {br._f(missed)} | {br._f(merge, '.2f')} |"]
+            f"{sps:.1f} | {fmt(missed)} | {fmt(merge, '.2f')} |"]
 
 
 def main() -> int:

@@ -2,9 +2,9 @@
 
 A script that prints Markdown tables, not a test::
 
-    python benchmarks/bench_runtime.py                 # full run (several minutes)
-    python benchmarks/bench_runtime.py --quick         # smoke run: N = 5 only (+ paper), short (< 30 s)
-    python benchmarks/bench_runtime.py --sizes 5,20    # other sizes (lockstep and real time)
+    python -m benchmarks.bench_runtime                 # full run (several minutes)
+    python -m benchmarks.bench_runtime --quick         # smoke run: N = 5 only (+ paper), short (< 30 s)
+    python -m benchmarks.bench_runtime --sizes 5,20    # other sizes (lockstep and real time)
 
 Every configuration runs ``formation run`` once as a child process, on a
 generated ring scenario (point robots, static centroid, circle formation,
@@ -39,23 +39,16 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-if __package__ in (None, ""):  # run as a script: make the repository root importable
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import zenoh
 
-import zenoh  # noqa: E402
-
-from benchmarks.bare import INBOXES, BareResult, ring_neighbours, run_bare  # noqa: E402
-from benchmarks.bench_core import machine_header  # noqa: E402
-from benchmarks.bench_core import ring_scenario_text as core_ring_text  # noqa: E402
-from bus import keys, security  # noqa: E402
-from bus.net import NetOptions, free_tcp_port, local_endpoint, open_session  # noqa: E402
-from bus.recording import read_recording  # noqa: E402
-from experiment import scenario as scenario_mod  # noqa: E402
-from formation.sim import run as sim_run  # noqa: E402
-
-REPO = Path(__file__).resolve().parent.parent
-DT_S = 0.05
-NEIGHBOUR_GAP_M = 0.6  # chord between ring neighbours on the formation circle (> 0.5 m)
+from benchmarks._common import DT_S, REPO, cell, fmt, machine_header, ring_neighbours, runtime_ring_text
+from benchmarks.bare import INBOXES, BareResult, run_bare
+from bus import keys, security
+from bus.net import NetOptions, free_tcp_port, local_endpoint, open_session
+from bus.procstat import cmdline, machine_jiffies, pids, proc_stat
+from bus.recording import read_recording
+from experiment import scenario as scenario_mod
+from formation.sim import run as sim_run
 
 FULL_LOCKSTEP_SIZES = (5, 20, 50, 100)
 FULL_REALTIME_SIZES = (5, 20, 50, 100)
@@ -80,13 +73,6 @@ STOP_GRACE_S = 15.0
 ERROR_TAIL_LINES = 15
 
 _CPU_RE = re.compile(r"cpu user ([\d.]+) s, sys ([\d.]+) s \(main thread ([\d.]+) s\), max rss ([\d.]+) MiB")
-
-
-# ----------------------------------------------------------------------------- scenarios
-def ring_scenario_text(n_agents: int, duration_s: float) -> str:
-    """Ring 1-2-...-N-1, point robots, static centroid, circle with neighbours NEIGHBOUR_GAP_M apart."""
-    radius = NEIGHBOUR_GAP_M / (2.0 * math.sin(math.pi / n_agents))
-    return core_ring_text(n_agents, duration_s, radius, radius, f"bench-rt-ring-{n_agents}")
 
 
 # ----------------------------------------------------------------------------- machine load
@@ -135,14 +121,7 @@ class CpuSampler(_Sampler):
         super().__init__(interval_s, "cpu-sampler")  # samples: (busy jiffies, total jiffies)
 
     def _read(self) -> tuple[int, int] | None:
-        try:
-            with open("/proc/stat", encoding="ascii") as f:
-                fields = [int(v) for v in f.readline().split()[1:]]
-        except (OSError, ValueError):
-            return None
-        idle = fields[3] + (fields[4] if len(fields) > 4 else 0)  # idle + iowait
-        total = sum(fields[:8])  # guest time is already counted in user
-        return total - idle, total
+        return machine_jiffies()
 
     def busy_pct(self, start_ns: int, end_ns: int) -> float | None:
         """Busy share of all cores between the samples nearest ``start_ns`` and ``end_ns`` [%]."""
@@ -171,11 +150,7 @@ class ProcCpu(_Sampler):
     def _role(self, pid: int) -> str | None:
         if pid in self._roles:
             return self._roles[pid]
-        try:
-            with open(f"/proc/{pid}/cmdline", "rb") as f:
-                argv = f.read().decode(errors="replace").split("\0")
-        except OSError:
-            return None
+        argv = cmdline(pid)
         role = None
         if any(a in ("--namespace", "--ns") and b == self.ns for a, b in zip(argv, argv[1:], strict=False)):
             ident = argv[argv.index("--id") + 1] if "--id" in argv else None
@@ -192,18 +167,13 @@ class ProcCpu(_Sampler):
 
     def _read(self) -> dict[str, int]:
         out: dict[str, int] = {}
-        for name in os.listdir("/proc"):
-            if not name.isdigit():
-                continue
-            role = self._role(int(name))
+        for pid in pids():
+            role = self._role(pid)
             if role is None:
                 continue
-            try:
-                with open(f"/proc/{name}/stat", "rb") as f:
-                    fields = f.read().rsplit(b")", 1)[1].split()
-            except (OSError, IndexError):
-                continue
-            out[role] = out.get(role, 0) + int(fields[11]) + int(fields[12])  # utime, stime
+            st = proc_stat(pid)
+            if st is not None:
+                out[role] = out.get(role, 0) + st.utime + st.stime
         return out
 
     def per_second(self, start_ns: int, end_ns: int) -> dict[str, float]:
@@ -431,10 +401,6 @@ def run_once(label: str, scenario: str, sc: scenario_mod.Scenario, clock: str, o
 
 
 # ----------------------------------------------------------------------------- formatting
-def _f(v: float | None, fmt: str = ".2f", none: str = "-") -> str:
-    return none if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, fmt)
-
-
 def _errors(final: dict[str, float] | None) -> str:
     if not final:
         return "-"
@@ -442,14 +408,10 @@ def _errors(final: dict[str, float] | None) -> str:
     return " / ".join("n/a" if v is None else f"{v:.1e}" for v in vals)
 
 
-def _cell(text: str) -> str:
-    return text.replace("|", "\\|").replace("\n", " ")
-
-
 def _state(r: RunResult) -> str:
     if r.ok:
         return "ok"
-    return _cell(f"**FAILED** ({r.brief or 'see Failures'})")
+    return cell(f"**FAILED** ({r.brief or 'see Failures'})")
 
 
 def _verdict(ok: bool) -> str:
@@ -460,13 +422,13 @@ def _counter_sum(r: RunResult, name: str) -> int:
     return sum(int(s.get("counters", {}).get(name, 0)) for s in r.status.values())
 
 
-def _latencies_ms(r: RunResult) -> tuple[list[float], list[float]]:
+def latencies_ms(r: RunResult) -> tuple[list[float], list[float]]:
     p50 = [s["latency_us"]["p50"] / 1e3 for s in r.status.values() if s.get("latency_us")]
     p99 = [s["latency_us"]["p99"] / 1e3 for s in r.status.values() if s.get("latency_us")]
     return p50, p99
 
 
-def _missed_pct(r: RunResult) -> float | None:
+def missed_pct(r: RunResult) -> float | None:
     if not r.status:
         return None
     return 100.0 * _counter_sum(r, "deadline_missed") / (r.n_agents * r.steps)
@@ -487,9 +449,9 @@ def lockstep_table(rows: Sequence[RunResult]) -> list[str]:
     ]
     for r in rows:
         sps = r.steps_per_s
-        out.append(f"| {r.label} | {r.n_agents} | {r.steps} | {len(r.ticks)} | {_f(r.wall_s, '.1f')} | "
-                   f"{_f(r.run_s, '.2f')} | {_f(sps, ',.0f')} | {_f(sps * DT_S, '.1f')}x | "
-                   f"{_f(r.busy_pct, '.0f')} | {_counter_sum(r, 'missing') if r.status else '-'} | "
+        out.append(f"| {r.label} | {r.n_agents} | {r.steps} | {len(r.ticks)} | {fmt(r.wall_s, '.1f')} | "
+                   f"{fmt(r.run_s, '.2f')} | {fmt(sps, ',.0f')} | {fmt(sps * DT_S, '.1f')}x | "
+                   f"{fmt(r.busy_pct, '.0f')} | {_counter_sum(r, 'missing') if r.status else '-'} | "
                    f"{_errors(r.final)} | {_errors(r.ref_final)} | {_state(r)} |")
     out.append("")
     paper = next((r for r in rows if r.label == "paper"), None)
@@ -499,7 +461,7 @@ def lockstep_table(rows: Sequence[RunResult]) -> list[str]:
         sps = paper.steps_per_s
         ok = paper.ok and not math.isnan(sps) and sps >= TARGET_PAPER_STEPS_PER_S
         out.append(f"- Target: paper scenario (`--robot point`) >= {TARGET_PAPER_STEPS_PER_S:g} steps/s "
-                   f"(20x real time): {_verdict(ok)} ({_f(sps, ',.0f')} steps/s)")
+                   f"(20x real time): {_verdict(ok)} ({fmt(sps, ',.0f')} steps/s)")
     out.append("")
     return out
 
@@ -519,33 +481,33 @@ def realtime_table(rows: Sequence[RunResult]) -> list[str]:
         "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---|---|---|",
     ]
     for r in rows:
-        p50, p99 = _latencies_ms(r)
-        missed = _missed_pct(r)
+        p50, p99 = latencies_ms(r)
+        missed = missed_pct(r)
         missed_txt = "-" if missed is None else f"{_counter_sum(r, 'deadline_missed')} ({missed:.2f} %)"
         periods = _periods_ms(r.ticks)
         period = f"{statistics.median(periods):.1f} / {max(periods):.1f}" if periods else "-"
         have = bool(r.status)
         out.append(
             f"| {r.n_agents} | {r.steps} | {len(r.ticks)} | {missed_txt} | "
-            f"{_f(statistics.median(p50) if p50 else None)} | {_f(statistics.median(p99) if p99 else None)} | "
-            f"{_f(max(p99) if p99 else None)} | {_counter_sum(r, 'stale') if have else '-'} | "
+            f"{fmt(statistics.median(p50) if p50 else None)} | {fmt(statistics.median(p99) if p99 else None)} | "
+            f"{fmt(max(p99) if p99 else None)} | {_counter_sum(r, 'stale') if have else '-'} | "
             f"{_counter_sum(r, 'missing') if have else '-'} | {_counter_sum(r, 'lost') if have else '-'} | "
-            f"{period} | {_f(r.busy_pct, '.0f')} | {_errors(r.final)} | {_errors(r.ref_final)} | {_state(r)} |")
+            f"{period} | {fmt(r.busy_pct, '.0f')} | {_errors(r.final)} | {_errors(r.ref_final)} | {_state(r)} |")
     out.append("")
     at = next((r for r in rows if r.n_agents == TARGET_RT_N), None)
     if at is None:
         out.append(f"- Targets at N = {TARGET_RT_N}: not measured in this run.")
     else:
-        missed = _missed_pct(at)
-        _, p99 = _latencies_ms(at)
+        missed = missed_pct(at)
+        _, p99 = latencies_ms(at)
         worst = max(p99) if p99 else None
         med = statistics.median(p99) if p99 else None
         out.append(f"- Target: N = {TARGET_RT_N} at {1 / DT_S:g} Hz with < {TARGET_RT_MISSED_PCT:g} % missed "
                    f"deadlines: {_verdict(at.ok and missed is not None and missed < TARGET_RT_MISSED_PCT)} "
-                   f"({_f(missed)} %)")
+                   f"({fmt(missed)} %)")
         out.append(f"- Target: p99 estimate latency < {TARGET_RT_P99_MS:g} ms at N = {TARGET_RT_N}: "
-                   f"worst robot {_verdict(worst is not None and worst < TARGET_RT_P99_MS)} ({_f(worst)} ms); "
-                   f"median robot {_verdict(med is not None and med < TARGET_RT_P99_MS)} ({_f(med)} ms)")
+                   f"worst robot {_verdict(worst is not None and worst < TARGET_RT_P99_MS)} ({fmt(worst)} ms); "
+                   f"median robot {_verdict(med is not None and med < TARGET_RT_P99_MS)} ({fmt(med)} ms)")
     out.append("")
     return out
 
@@ -572,11 +534,11 @@ def resource_table(rows: Sequence[RunResult]) -> list[str]:
             rss_txt = cpu_txt = "-"
         children_cpu = sum(p.cpu_s for p in r.procs)
         orch = r.tree_cpu_s - children_cpu if r.procs and len(r.procs) == r.n_agents + 1 else math.nan
-        world_rss = _f(world.rss_mib if world else None, ".1f")
-        world_cpu = _f(world.cpu_s if world else None)
+        world_rss = fmt(world.rss_mib if world else None, ".1f")
+        world_cpu = fmt(world.cpu_s if world else None)
         out.append(f"| {r.label} ({r.clock}) | {r.n_agents} | {rss_txt} | {world_rss} | {cpu_txt} | "
-                   f"{world_cpu} | {_f(orch)} | {_f(r.tree_cpu_s, '.1f')} / {_f(r.wall_s, '.1f')} = "
-                   f"{_f(r.tree_cpu_s / r.wall_s, '.2f')} cores |")
+                   f"{world_cpu} | {fmt(orch)} | {fmt(r.tree_cpu_s, '.1f')} / {fmt(r.wall_s, '.1f')} = "
+                   f"{fmt(r.tree_cpu_s / r.wall_s, '.2f')} cores |")
     out.append("")
     if worst_mib is None:
         out.append(f"- Target: robot process peak RSS <= {TARGET_RSS_MB:g} MB: not measured.")
@@ -598,8 +560,8 @@ def startup_table(rows: Sequence[RunResult], child_start: tuple[float, float] | 
     ]
     for r in rows:
         gap = (r.first_tick_s - r.all_ready_s) if r.first_tick_s is not None and r.all_ready_s is not None else None
-        out.append(f"| {r.label} | {r.n_agents} | {r.clock} | {_f(r.first_alive_s)} | {_f(r.all_alive_s)} | "
-                   f"{_f(r.all_ready_s)} | {_f(r.first_tick_s)} | {_f(gap)} |")
+        out.append(f"| {r.label} | {r.n_agents} | {r.clock} | {fmt(r.first_alive_s)} | {fmt(r.all_alive_s)} | "
+                   f"{fmt(r.all_ready_s)} | {fmt(r.first_tick_s)} | {fmt(gap)} |")
     out.append("")
     out.append("- Real-time runs start 0.5 s after the start command by design (`t0 = now + 0.5`).")
     if child_start is not None:
@@ -695,17 +657,17 @@ def bound_tables(lockstep: Sequence[RunResult], realtime: Sequence[RunResult]) -
         b = r.bare
         if b is None:
             continue
-        each = " / ".join(_f(r.bare_by_inbox[i][0].steps_per_s, ',.0f') if i in r.bare_by_inbox else "-"
+        each = " / ".join(fmt(r.bare_by_inbox[i][0].steps_per_s, ',.0f') if i in r.bare_by_inbox else "-"
                           for i in INBOXES)
         w, wcpu = r.bare_work if r.bare_work is not None else (None, {})
         w_sps = w.steps_per_s if w is not None and w.ok else None
         out.append(f"| {r.label} | {r.n_agents} | {r.steps} | {each} | "
-                   f"{_f(r.steps_per_s, ',.0f')} | {_f(_ratio(r.steps_per_s, b.steps_per_s))} | "
-                   f"{_f(w_sps, ',.0f')} | {_f(_ratio(r.steps_per_s, w_sps))} | "
-                   f"{_f(_all_cpu_ms_per_step(r.bare_cpu_per_s, b.steps_per_s))} | "
-                   f"{_f(_all_cpu_ms_per_step(wcpu, w_sps) if w_sps else None)} | "
-                   f"{_f(_all_cpu_ms_per_step(r.cpu_per_s, r.steps_per_s))} | "
-                   f"{'ok' if b.ok else _cell('FAILED: ' + b.error)} |")
+                   f"{fmt(r.steps_per_s, ',.0f')} | {fmt(_ratio(r.steps_per_s, b.steps_per_s))} | "
+                   f"{fmt(w_sps, ',.0f')} | {fmt(_ratio(r.steps_per_s, w_sps))} | "
+                   f"{fmt(_all_cpu_ms_per_step(r.bare_cpu_per_s, b.steps_per_s))} | "
+                   f"{fmt(_all_cpu_ms_per_step(wcpu, w_sps) if w_sps else None)} | "
+                   f"{fmt(_all_cpu_ms_per_step(r.cpu_per_s, r.steps_per_s))} | "
+                   f"{'ok' if b.ok else cell('FAILED: ' + b.error)} |")
     out += ["", "\"Bare + the work\" is `bare.py --work core` with the better inbox: the same pattern decoding, "
             "stepping, encoding and recording what a step needs, without the runtime around it (the paper case's "
             "runtime also runs its fault detection, which that pattern does not).", ""]
@@ -713,7 +675,7 @@ def bound_tables(lockstep: Sequence[RunResult], realtime: Sequence[RunResult]) -
     if paper is not None:
         ratio = _ratio(paper.steps_per_s, paper.bare.steps_per_s)
         out.append(f"- Target: paper scenario >= {TARGET_BOUND_LOCKSTEP:g} x the bound: "
-                   f"{_verdict(ratio is not None and ratio >= TARGET_BOUND_LOCKSTEP)} ({_f(ratio)} x)")
+                   f"{_verdict(ratio is not None and ratio >= TARGET_BOUND_LOCKSTEP)} ({fmt(ratio)} x)")
         out.append("")
     out += [f"Real time at {1 / DT_S:g} Hz, point robots (CPU per second between the first and the last tick, "
             "from `/proc`; latency and misses as `status.json` counts them):", "",
@@ -731,47 +693,47 @@ def bound_tables(lockstep: Sequence[RunResult], realtime: Sequence[RunResult]) -
             continue
         bc, rc = _robot_cpu_ms(r.bare_cpu_per_s), _robot_cpu_ms(r.cpu_per_s)
         bp50, bp99 = _bare_latency_ms(b)
-        p50, p99 = _latencies_ms(r)
+        p50, p99 = latencies_ms(r)
         rp50 = statistics.median(p50) if p50 else None
         rp99 = statistics.median(p99) if p99 else None
         wcpu = r.bare_work[1] if r.bare_work is not None and r.bare_work[0].ok else {}
         wc = _robot_cpu_ms(wcpu)
-        world = f"{_f(1e3 * r.bare_cpu_per_s.get('world', math.nan), '.1f')} / " \
-                f"{_f(1e3 * wcpu.get('world', math.nan), '.1f')} / " \
-                f"{_f(1e3 * r.cpu_per_s.get('world', math.nan), '.1f')}"
-        rec = f"{_f(1e3 * r.bare_cpu_per_s.get('recorder', math.nan), '.1f')} / " \
-              f"{_f(1e3 * r.cpu_per_s.get('orchestrator', math.nan), '.1f')}"
-        out.append(f"| {r.n_agents} | {_f(bc, '.1f')} | {_f(wc, '.1f')} | {_f(rc, '.1f')} | {_f(_ratio(rc, bc))} | "
-                   f"{_f(_ratio(rc, wc))} | {world} | {rec} | "
-                   f"{_f(bp50)} / {_f(rp50)} | {_f(bp99)} | {_f(rp99)} | {_f(_ratio(rp99, bp99))} | "
-                   f"{_f(_bare_missed_pct(b))} / {_f(_missed_pct(r))} | "
-                   f"{_f(_max_gap_ms(b.ticks), '.0f')} / {_f(_max_gap_ms(r.ticks), '.0f')} |")
+        world = f"{fmt(1e3 * r.bare_cpu_per_s.get('world', math.nan), '.1f')} / " \
+                f"{fmt(1e3 * wcpu.get('world', math.nan), '.1f')} / " \
+                f"{fmt(1e3 * r.cpu_per_s.get('world', math.nan), '.1f')}"
+        rec = f"{fmt(1e3 * r.bare_cpu_per_s.get('recorder', math.nan), '.1f')} / " \
+              f"{fmt(1e3 * r.cpu_per_s.get('orchestrator', math.nan), '.1f')}"
+        out.append(f"| {r.n_agents} | {fmt(bc, '.1f')} | {fmt(wc, '.1f')} | {fmt(rc, '.1f')} | {fmt(_ratio(rc, bc))} | "
+                   f"{fmt(_ratio(rc, wc))} | {world} | {rec} | "
+                   f"{fmt(bp50)} / {fmt(rp50)} | {fmt(bp99)} | {fmt(rp99)} | {fmt(_ratio(rp99, bp99))} | "
+                   f"{fmt(_bare_missed_pct(b))} / {fmt(missed_pct(r))} | "
+                   f"{fmt(_max_gap_ms(b.ticks), '.0f')} / {fmt(_max_gap_ms(r.ticks), '.0f')} |")
     out.append("")
     for r in [*lockstep, *realtime]:
         if r.bare is not None and not r.bare.ok:
-            out.append(f"- The bare pattern of {r.label} ({r.clock}) failed: {_cell(r.bare.error)}")
+            out.append(f"- The bare pattern of {r.label} ({r.clock}) failed: {cell(r.bare.error)}")
     for r in realtime:
         if r.bare is None:
             continue
         ratio = _ratio(_robot_cpu_ms(r.cpu_per_s), _robot_cpu_ms(r.bare_cpu_per_s))
-        missed = _missed_pct(r)
+        missed = missed_pct(r)
         if missed is not None and missed >= 1.0 and ratio is not None and ratio <= TARGET_BOUND_ROBOT_CPU:
             # Robots that skip periods do less work per second: a low ratio then says nothing.
             out.append(f"- Target: N = {r.n_agents}, robot CPU <= {TARGET_BOUND_ROBOT_CPU:g} x bare: **not judged** "
-                       f"({_f(ratio)} x, but the robots skipped {_f(missed)} % of their periods)")
+                       f"({fmt(ratio)} x, but the robots skipped {fmt(missed)} % of their periods)")
             continue
         out.append(f"- Target: N = {r.n_agents}, robot CPU <= {TARGET_BOUND_ROBOT_CPU:g} x bare: "
-                   f"{_verdict(ratio is not None and ratio <= TARGET_BOUND_ROBOT_CPU)} ({_f(ratio)} x)")
+                   f"{_verdict(ratio is not None and ratio <= TARGET_BOUND_ROBOT_CPU)} ({fmt(ratio)} x)")
     at = next((r for r in realtime if r.n_agents == TARGET_BOUND_N and r.bare is not None), None)
     if at is not None:
-        missed, gap = _missed_pct(at), _max_gap_ms(at.ticks)
-        _, p99 = _latencies_ms(at)
+        missed, gap = missed_pct(at), _max_gap_ms(at.ticks)
+        _, p99 = latencies_ms(at)
         ratio = _ratio(statistics.median(p99) if p99 else None, _bare_latency_ms(at.bare)[1])
         out.append(f"- Target: N = {TARGET_BOUND_N}: < 1 % missed deadlines "
-                   f"{_verdict(missed is not None and missed < 1.0)} ({_f(missed)} %); no tick gap over 2 dt "
-                   f"{_verdict(gap is not None and gap <= 2e3 * DT_S)} ({_f(gap, '.0f')} ms); p99 <= "
+                   f"{_verdict(missed is not None and missed < 1.0)} ({fmt(missed)} %); no tick gap over 2 dt "
+                   f"{_verdict(gap is not None and gap <= 2e3 * DT_S)} ({fmt(gap, '.0f')} ms); p99 <= "
                    f"{TARGET_BOUND_P99:g} x bare {_verdict(ratio is not None and ratio <= TARGET_BOUND_P99)} "
-                   f"({_f(ratio)} x)")
+                   f"({fmt(ratio)} x)")
         if len(at.ticks) < at.steps + 1:  # the tick gap is then over the ticks the recording holds
             out.append(f"- At N = {TARGET_BOUND_N} the recording holds {len(at.ticks)} of the {at.steps + 1} ticks "
                        "(the world fell behind, or the recorder's channel dropped the oldest)")
@@ -843,7 +805,7 @@ def bare_scale_try(n: int, tag: str, work: str = "none") -> ScaleTry:
     before = ""
     for inbox in ("ring", "callback"):
         b = run_bare(n, steps, "real", ring_neighbours(n), dt=DT_S, links="neighbours", ns=f"{tag}/{n}/{inbox}",
-                     timeout_s=_timeout_real(n), inbox=inbox, work=work)
+                     timeout_s=realtime_timeout(n), inbox=inbox, work=work)
         missed, gap = _bare_missed_pct(b), _max_gap_ms(b.ticks)
         note = "; ".join(x for x in (before, "" if b.ok else b.error[:80]) if x)
         who = f"bare{' + the work' if work != 'none' else ''} ({inbox} inbox)"
@@ -851,7 +813,7 @@ def bare_scale_try(n: int, tag: str, work: str = "none") -> ScaleTry:
                         len(b.ticks), steps, note)
         if last.holds:
             break
-        before = f"ring inbox: missed {_f(missed)} %, longest gap {_f(gap, '.0f')} ms, {len(b.ticks)} ticks"
+        before = f"ring inbox: missed {fmt(missed)} %, longest gap {fmt(gap, '.0f')} ms, {len(b.ticks)} ticks"
     assert last is not None
     return last
 
@@ -859,17 +821,17 @@ def bare_scale_try(n: int, tag: str, work: str = "none") -> ScaleTry:
 def runtime_scale_try(n: int, tmp: Path, tag: str) -> ScaleTry:
     """``formation run --clock real --robot point --links neighbours`` on a ring of n at 20 Hz."""
     path = tmp / f"scale_ring{n}.toml"
-    path.write_text(ring_scenario_text(n, SCALE_S))
+    path.write_text(runtime_ring_text(n, SCALE_S))
     sc = scenario_mod.load(path)
-    r = run_once(f"ring {n}", str(path), sc, "real", tmp / f"scale_run_{n}", _timeout_real(n), f"{tag}/{n}",
+    r = run_once(f"ring {n}", str(path), sc, "real", tmp / f"scale_run_{n}", realtime_timeout(n), f"{tag}/{n}",
                  watch=False, extra=["--links", "neighbours", "--no-export"])
     shutil.rmtree(tmp / f"scale_run_{n}", ignore_errors=True)
-    missed, gap = _missed_pct(r), _max_gap_ms(r.ticks)
+    missed, gap = missed_pct(r), _max_gap_ms(r.ticks)
     return ScaleTry("runtime", n, _holds(r.ok, missed, gap, len(r.ticks), r.steps), missed, gap, len(r.ticks),
                     r.steps, r.brief[:80])
 
 
-def _timeout_real(n: int) -> float:
+def realtime_timeout(n: int) -> float:
     return 120.0 + 1.0 * n + 1.5 * SCALE_S  # start-up (~0.5 s of CPU a child on 2 cores) + the run
 
 
@@ -883,7 +845,7 @@ def bisect_nmax(trial: Callable[[int], ScaleTry], start: int = SCALE_START,
         got = trial(n)
         tried.append(got)
         print(f"<!-- scale: {got.who} N = {n}: {'holds' if got.holds else 'does not hold'} (missed "
-              f"{_f(got.missed_pct)} %, longest tick gap {_f(got.max_gap_ms, '.0f')} ms) -->", file=sys.stderr,
+              f"{fmt(got.missed_pct)} %, longest tick gap {fmt(got.max_gap_ms, '.0f')} ms) -->", file=sys.stderr,
               flush=True)
         return got.holds
 
@@ -916,8 +878,8 @@ def scale_tables(bare: tuple[int | None, list[ScaleTry]], runtime: tuple[int | N
            "| pattern | N | missed % | longest tick gap ms | ticks recorded | holds |",
            "|---|---:|---:|---:|---:|---|"]
     for t in [*bare[1], *work[1], *runtime[1]]:
-        note = f" ({_cell(t.note)})" if t.note else ""
-        out.append(f"| {t.who} | {t.n_agents} | {_f(t.missed_pct)} | {_f(t.max_gap_ms, '.0f')} | "
+        note = f" ({cell(t.note)})" if t.note else ""
+        out.append(f"| {t.who} | {t.n_agents} | {fmt(t.missed_pct)} | {fmt(t.max_gap_ms, '.0f')} | "
                    f"{t.ticks} of {t.steps + 1} | {'yes' if t.holds else 'no'}{note} |")
     nb, nr = bare[0], runtime[0]
     ratio = _ratio(float(nr) if nr is not None else None, float(nb) if nb is not None else None)
@@ -930,13 +892,13 @@ def scale_tables(bare: tuple[int | None, list[ScaleTry]], runtime: tuple[int | N
     out += ["", f"- N_max: bare {said(bare)}, bare + the work {said(work)}, runtime {said(runtime)} (each to within "
             f"{100 * SCALE_RESOLUTION:g} %)",
             f"- Target: runtime N_max >= {TARGET_SCALE_RATIO:g} x bare N_max: "
-            f"{_verdict(ratio is not None and ratio >= TARGET_SCALE_RATIO)} ({_f(ratio)} x)"]
+            f"{_verdict(ratio is not None and ratio >= TARGET_SCALE_RATIO)} ({fmt(ratio)} x)"]
     nw = work[0]
     if work[1]:
         to_work = _ratio(float(nr) if nr is not None else None, float(nw) if nw is not None else None)
         of_bare = _ratio(float(nw) if nw is not None else None, float(nb) if nb is not None else None)
-        out.append(f"- Bare + the work (`bare.py --work core`) against bare: {_f(of_bare)} x; the runtime against "
-                   f"bare + the work: {_f(to_work)} x")
+        out.append(f"- Bare + the work (`bare.py --work core`) against bare: {fmt(of_bare)} x; the runtime against "
+                   f"bare + the work: {fmt(to_work)} x")
     out.append("")
     return out
 
@@ -961,7 +923,7 @@ def scale_main(sides: Sequence[str] = ("bare", "bare-work", "runtime")) -> int:
 
 
 # ----------------------------------------------------------------------------- main
-def _timeout(sc: scenario_mod.Scenario, clock: str) -> float:
+def run_timeout(sc: scenario_mod.Scenario, clock: str) -> float:
     # lockstep: start-up + K steps at no less than 10 steps/s; real time: start-up + duration
     return 120.0 + (sc.n_steps / 10.0 if clock == "sim" else sc.duration * 1.5)
 
@@ -992,19 +954,19 @@ def main(quick: bool = False, sizes: Sequence[int] | None = None, keep: bool = F
         realtime_sizes = ()
     for n in lockstep_sizes:
         path = tmp / f"ring{n}_sim.toml"
-        path.write_text(ring_scenario_text(n, (steps if quick or n <= 20 else LOCKSTEP_STEPS_LARGE) * DT_S))
+        path.write_text(runtime_ring_text(n, (steps if quick or n <= 20 else LOCKSTEP_STEPS_LARGE) * DT_S))
         specs[str(path)] = scenario_mod.load(path)
-        cases.append((f"ring {n}", "sim", str(path), _timeout(specs[str(path)], "sim")))
+        cases.append((f"ring {n}", "sim", str(path), run_timeout(specs[str(path)], "sim")))
     # The paper scenario (N = 5, 1200 steps) carries the lockstep target: run in every mode.
     if only != "real":
         paper = scenario_mod.load("paper")
         specs["paper"] = replace(paper, world=replace(paper.world, robot="point"))
-        cases.append(("paper", "sim", "paper", _timeout(specs["paper"], "sim")))
+        cases.append(("paper", "sim", "paper", run_timeout(specs["paper"], "sim")))
     for n in realtime_sizes:
         path = tmp / f"ring{n}_real.toml"
-        path.write_text(ring_scenario_text(n, rt_s))
+        path.write_text(runtime_ring_text(n, rt_s))
         specs[str(path)] = scenario_mod.load(path)
-        cases.append((f"ring {n}", "real", str(path), _timeout(specs[str(path)], "real")))
+        cases.append((f"ring {n}", "real", str(path), run_timeout(specs[str(path)], "real")))
 
     for k, (label, clock, spec, timeout) in enumerate(cases):
         sc = specs[spec]

@@ -2,8 +2,8 @@
 
 A script that prints Markdown tables, not a test::
 
-    python benchmarks/bench_security.py                # N = 5 and 20, 2 pairs each (about 5 minutes)
-    python benchmarks/bench_security.py --repeats 1 --sizes 5
+    python -m benchmarks.bench_security                # N = 5 and 20, 2 pairs each (about 5 minutes)
+    python -m benchmarks.bench_security --repeats 1 --sizes 5
 
 Every case runs the ring scenario of ``bench_runtime`` (point robots, dt =
 0.05 s) once with ``--secure DIR`` (mutual TLS, every process its own
@@ -23,22 +23,17 @@ import sys
 import tempfile
 from pathlib import Path
 
-if __package__ in (None, ""):  # run as a script: make the repository root importable
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from benchmarks.bench_core import machine_header  # noqa: E402
-from benchmarks.bench_foxglove import _median, _spread  # noqa: E402
-from benchmarks.bench_runtime import (  # noqa: E402
+from benchmarks._common import machine_header, median, runtime_ring_text, spread
+from benchmarks.bench_runtime import (
     DT_S,
     RunResult,
-    _latencies_ms,
-    _missed_pct,
-    _timeout,
-    ring_scenario_text,
+    latencies_ms,
+    missed_pct,
     run_once,
+    run_timeout,
 )
-from experiment import scenario as scenario_mod  # noqa: E402
-from formation.certs import mint  # noqa: E402
+from experiment import scenario as scenario_mod
+from formation.certs import mint
 
 LOCKSTEP_STEPS = 1000
 REALTIME_S = 20.0
@@ -53,7 +48,7 @@ def main(sizes: list[int], repeats: int) -> int:
     for clock, seconds in (("sim", LOCKSTEP_STEPS * DT_S), ("real", REALTIME_S)):
         for n in sizes:
             path = tmp / f"ring{n}_{clock}.toml"
-            path.write_text(ring_scenario_text(n, seconds))
+            path.write_text(runtime_ring_text(n, seconds))
             sc = scenario_mod.load(path)
             certs = tmp / f"certs{n}"
             if not certs.exists():
@@ -63,7 +58,7 @@ def main(sizes: list[int], repeats: int) -> int:
                     label = f"ring {n} {clock} {'tls' if tls else 'tcp'} #{k + 1}"
                     print(f"<!-- {label}, load {os.getloadavg()[0]:.2f} -->", file=sys.stderr, flush=True)
                     r = run_once(label, str(path), sc, clock, tmp / label.replace(" ", "_").replace("#", ""),
-                                 _timeout(sc, clock), f"bench-sec-{os.getpid()}/{clock}{n}{k}{int(tls)}",
+                                 run_timeout(sc, clock), f"bench-sec-{os.getpid()}/{clock}{n}{k}{int(tls)}",
                                  extra=["--secure", str(certs)] if tls else [])
                     if not r.ok:
                         failures.append(f"{label}: {r.brief}")
@@ -75,22 +70,22 @@ def main(sizes: list[int], repeats: int) -> int:
         med = {}
         for tls in (False, True):
             rs = rows.get(("sim", n, tls), [])
-            med[tls] = _median([r.steps_per_s for r in rs])
+            med[tls] = median([r.steps_per_s for r in rs])
             ratio = f"{med[True] / med[False]:.3f}" if tls and med[False] and not math.isnan(med[True]) else ""
             lines.append(f"| {n} | {'TLS + ACL' if tls else 'TCP'} | {len(rs)} | "
-                         f"{_spread([r.steps_per_s for r in rs], '.0f')} | {ratio} |")
+                         f"{spread([r.steps_per_s for r in rs], '.0f')} | {ratio} |")
     lines += ["", f"### Real time at 20 Hz (`formation run --clock real`, ring, point robots, {REALTIME_S:g} s)", "",
               "| N | links | runs | estimate latency p50 [ms] | p99 [ms] | missed deadlines [%] | "
               "CPU of the tree [% of a core] |", "|---|---|---|---|---|---|---|"]
     for n in sizes:
         for tls in (False, True):
             rs = rows.get(("real", n, tls), [])
-            p50 = [_median(_latencies_ms(r)[0]) for r in rs]
-            p99 = [max(_latencies_ms(r)[1], default=math.nan) for r in rs]
+            p50 = [median(latencies_ms(r)[0]) for r in rs]
+            p99 = [max(latencies_ms(r)[1], default=math.nan) for r in rs]
             cpu = [100.0 * r.tree_cpu_s / r.wall_s for r in rs]
-            lines.append(f"| {n} | {'TLS + ACL' if tls else 'TCP'} | {len(rs)} | {_spread(p50, '.2f')} | "
-                         f"{_spread(p99, '.2f')} | {_spread([_missed_pct(r) for r in rs], '.2f')} | "
-                         f"{_spread(cpu, '.0f')} |")
+            lines.append(f"| {n} | {'TLS + ACL' if tls else 'TCP'} | {len(rs)} | {spread(p50, '.2f')} | "
+                         f"{spread(p99, '.2f')} | {spread([missed_pct(r) for r in rs], '.2f')} | "
+                         f"{spread(cpu, '.0f')} |")
     lines += ["", "p50 is the median over robots of each robot's p50; p99 the worst robot's p99; the tree's CPU "
               "is the orchestrator's and every child's, over the wall time from launch to exit.", ""]
     if failures:

@@ -2,8 +2,8 @@
 
 A script that prints a Markdown table, not a test::
 
-    python benchmarks/bench_sweep.py            # 8 cases of the paper's experiment per engine
-    python benchmarks/bench_sweep.py --cases 4
+    python -m benchmarks.bench_sweep            # 8 cases of the paper's experiment per engine
+    python -m benchmarks.bench_sweep --cases 4
 
 The cases are the paper's scenario (reference simulator, its [fdi] reporting,
 a link drop and robot 3 stuck, so the twin and the fault windows are computed
@@ -21,12 +21,9 @@ import tempfile
 import time
 from pathlib import Path
 
-if __package__ in (None, ""):  # run as a script: make the repository root importable
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from benchmarks.bench_core import machine_header  # noqa: E402
-from experiment.scenario import dumps, load  # noqa: E402
-from formation import sweep as sw  # noqa: E402
+from benchmarks._common import machine_header
+from experiment.scenario import dumps, load
+from formation import sweep as sw
 
 
 def main(cases: int) -> int:

@@ -17,8 +17,8 @@ the first: the CPU time is charged to the woken thread, so it appears in every
 process's CPU per second. A bare-Zenoh robot (``benchmarks/bare.py``) pays the
 same per wake-up for far less work. Prints a Markdown table::
 
-    python benchmarks/bench_wake.py            # about 30 s
-    python benchmarks/bench_wake.py --quick    # a few seconds
+    python -m benchmarks.bench_wake            # about 30 s
+    python -m benchmarks.bench_wake --quick    # a few seconds
 """
 
 from __future__ import annotations
@@ -28,19 +28,12 @@ import multiprocessing as mp
 import os
 import platform
 import statistics
-import sys
 import time
 from collections.abc import Callable
-from pathlib import Path
 
-import numpy as np
-
-if __package__ in (None, ""):  # run as a script: make the repository root importable
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from agents.observer import agent_step  # noqa: E402
-from bus import wire  # noqa: E402
-from experiment.scenario import load  # noqa: E402
+from benchmarks._common import RobotStepWork
+from bus import wire
+from experiment.scenario import load
 
 SLEEP_S = 0.05  # one period at 20 Hz
 
@@ -48,19 +41,18 @@ SLEEP_S = 0.05  # one period at 20 Hz
 def robot_step() -> Callable[[], None]:
     """One step of robot 1 of the paper's scenario (point robots), on messages encoded once."""
     sc = load("paper", robot="point")
-    n, d = sc.n_agents, sc.dim
+    work = RobotStepWork(sc, 1)
     xhat = sc.initial_estimate_array()[0]
-    desired = sc.desired(sc.times()).at(5)
-    estimates = [wire.encode_estimate(j, 5, sc.time(5), 0, xhat) for j in (2, 5)]
+    desired = work.desired(5)
+    estimates = [(j, wire.encode_estimate(j, 5, sc.time(5), 0, xhat)) for j in (2, 5)]
     pose = wire.encode_pose(1, 5, sc.time(5), [1.0, 2.0], 0.3)
 
     def step() -> None:
-        nbrs = [wire.decode_estimate(p, sender=j, n_agents=n, dim=d, last_step=4).array
-                for j, p in zip((2, 5), estimates, strict=True)]
-        pos = np.asarray(wire.decode_pose(pose, sender=1, n_agents=n, dim=d)["pos"], dtype=np.float64)
-        nxt, u = agent_step(xhat, nbrs, 0, pos, desired, sc.gains, sc.dt)
-        wire.encode_cmd(1, 5, sc.time(5), u)
-        wire.encode_estimate(1, 6, sc.time(6), 0, nxt)
+        nbrs = [work.decode_estimate(j, p, last_step=4).array for j, p in estimates]
+        _, pos = work.decode_pose(pose)
+        nxt, u = work.step(xhat, nbrs, pos, desired)
+        work.encode_cmd(5, u)
+        work.encode_estimate(6, nxt)
 
     return step
 

@@ -2,7 +2,7 @@
 
 A script that prints a Markdown table, not a test::
 
-    python benchmarks/fdi_lie.py
+    python -m benchmarks.fdi_lie
 
 A lying robot L publishes its estimate plus an offset on chosen blocks from
 t = 18 s on, while its own observer keeps the truth it computes; nothing else
@@ -17,17 +17,13 @@ robots publish.
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
-if __package__ in (None, ""):  # run as a script: make the repository root importable
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from agents.observer import neighbour_sum_graph  # noqa: E402
-from benchmarks.bench_core import machine_header  # noqa: E402
-from experiment import scenario as scenario_mod  # noqa: E402
-from formation.sim import SimFdi  # noqa: E402
+from agents.observer import neighbour_sum_graph
+from benchmarks._common import machine_header
+from experiment import scenario as scenario_mod
+from formation.sim import SimFdi
 
 LIE_FROM_S = 18.0
 

@@ -40,6 +40,7 @@ import zenoh
 from bus import keys, wire
 from bus.liveliness import TokenWatch
 from bus.net import NetOptions, free_tcp_port, local_endpoint, open_session
+from bus.procstat import ProcStat, all_processes, cmdline, proc_stat
 from experiment.scenario import dumps, load
 from formation.sim import Trace
 from formation.sim import run as simulate_run
@@ -244,40 +245,7 @@ def wait_until(condition: Callable[[], Any], timeout: float, *, interval: float 
 
 # --------------------------------------------------------------------------- /proc
 
-@dataclass(frozen=True)
-class ProcStat:
-    """The fields of ``/proc/<pid>/stat`` we use; ``starttime`` tells a reused pid apart."""
-
-    pid: int
-    comm: str
-    state: str
-    ppid: int
-    pgid: int
-    sid: int
-    starttime: int
-
-
-def proc_stat(pid: int) -> ProcStat | None:
-    """``/proc/<pid>/stat`` parsed, or None if there is no such process."""
-    try:
-        text = Path(f"/proc/{pid}/stat").read_text()
-    except (FileNotFoundError, ProcessLookupError, PermissionError):
-        return None
-    # comm may hold spaces and parentheses: it ends at the last ')'.
-    left, right = text.index("("), text.rindex(")")
-    rest = text[right + 2:].split()
-    return ProcStat(pid=pid, comm=text[left + 1:right], state=rest[0], ppid=int(rest[1]),
-                    pgid=int(rest[2]), sid=int(rest[3]), starttime=int(rest[19]))
-
-
-def all_processes() -> list[ProcStat]:
-    out = []
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            st = proc_stat(int(entry))
-            if st is not None:
-                out.append(st)
-    return out
+# ProcStat, proc_stat, all_processes and cmdline: bus.procstat (the benchmarks read /proc through it too).
 
 
 def descendants(pid: int) -> list[ProcStat]:
@@ -291,15 +259,6 @@ def descendants(pid: int) -> list[ProcStat]:
             out.append(child)
             todo.append(child.pid)
     return out
-
-
-def cmdline(pid: int) -> list[str]:
-    """The process's argv ([] if it is gone or a zombie)."""
-    try:
-        raw = Path(f"/proc/{pid}/cmdline").read_bytes()
-    except (FileNotFoundError, ProcessLookupError, PermissionError):
-        return []
-    return [a.decode(errors="replace") for a in raw.split(b"\0") if a]
 
 
 def processes_with_arg(*values: str) -> list[ProcStat]:
