@@ -122,7 +122,7 @@ def repulsive_velocity(
         return np.zeros(2)
     rc, dc = r[close], d[close]
     magnitude = k * (1.0 / dc - 1.0 / rho)
-    v = -np.sum((magnitude / dc)[:, None] * rc, axis=0)
+    v: NDArray[np.float64] = -np.sum((magnitude / dc)[:, None] * rc, axis=0)
     speed = float(np.hypot(v[0], v[1]))
     if speed > vmax:
         v *= vmax / speed

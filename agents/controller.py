@@ -39,10 +39,11 @@ class Desired(NamedTuple):
 
     def at(self, k: int) -> Desired:
         """Instant ``k`` of a batch evaluated over many times."""
-        if self.offsets is None:
+        offsets, offsets_dot = self.offsets, self.offsets_dot
+        if offsets is None or offsets_dot is None:  # they come as a pair
             return Desired(self.sigma1[k], self.sigma1_dot[k], self.sigma2[k], self.sigma2_dot[k])
         return Desired(self.sigma1[k], self.sigma1_dot[k], self.sigma2[k], self.sigma2_dot[k],
-                       self.offsets[k], self.offsets_dot[k])
+                       offsets[k], offsets_dot[k])
 
 
 @dataclass(frozen=True)
@@ -66,8 +67,9 @@ def formation_feedforward(desired: Desired, gains: Gains) -> FloatArray:
     With offsets given, :math:`W = \dot p + k_{2,c} p` (``docs/equations.md``: :math:`J_2^\dagger J_2 p = p`
     for mean-free p); otherwise (35)-(37) by cumulative sum.
     """
-    if desired.offsets is not None:
-        return desired.offsets_dot + gains.k2c * desired.offsets
+    offsets, offsets_dot = desired.offsets, desired.offsets_dot
+    if offsets is not None and offsets_dot is not None:  # they come as a pair
+        return offsets_dot + gains.k2c * offsets
     return j2_pinv_apply(desired.sigma2_dot + gains.k2c * desired.sigma2)
 
 
@@ -99,7 +101,7 @@ def input_estimates(estimate: ArrayLike, desired: Desired, gains: Gains) -> Floa
     m = sigma1(estimate)
     k2c = gains.k2c
     shift = desired.sigma1_dot + gains.k1c * (desired.sigma1 - m) + k2c * m  # (..., n)
-    out = estimate * -k2c
+    out: FloatArray = estimate * -k2c
     out += formation_feedforward(desired, gains)
     out += shift[..., None, :]
     return out
@@ -109,12 +111,14 @@ def control_input(estimate: ArrayLike, index: int, desired: Desired, gains: Gain
     """Robot ``index`` (0-based)'s own command (17)-(19) from its estimate, shape (n,) [m/s]."""
     estimate = np.asarray(estimate, dtype=np.float64)
     m = sigma1(estimate)
-    if desired.offsets is not None:
-        w = desired.offsets_dot[index] + gains.k2c * desired.offsets[index]
+    offsets, offsets_dot = desired.offsets, desired.offsets_dot
+    if offsets is not None and offsets_dot is not None:  # they come as a pair
+        w = offsets_dot[index] + gains.k2c * offsets[index]
     else:
         w = j2_pinv_row(desired.sigma2_dot + gains.k2c * desired.sigma2, index)
-    return (desired.sigma1_dot + gains.k1c * (desired.sigma1 - m)
-            + w - gains.k2c * (estimate[..., index, :] - m))
+    u: FloatArray = (desired.sigma1_dot + gains.k1c * (desired.sigma1 - m)
+                     + w - gains.k2c * (estimate[..., index, :] - m))
+    return u
 
 
 def centralized_input(x: ArrayLike, desired: Desired, gains: Gains) -> FloatArray:

@@ -515,7 +515,7 @@ class Detector:
         """``accommodate``: what row ``row``'s robot subtracts from its command (None: nothing)."""
         return self.fhat[row] if self.compensating[row] else None
 
-    def _event(self, k: int, row: int, event: str, target: int) -> FdiEvent:
+    def _event(self, k: int, row: int | np.integer, event: str, target: int) -> FdiEvent:
         fhat = tuple(self.fhat[row].tolist()) if event == "compensating" else ()
         return FdiEvent(k, int(self.obs[row]) + 1, event, int(target) + 1, float(self.z[row, target]),
                         float(self.z[row, target] * self.theta[row, target]), fhat)

@@ -46,6 +46,7 @@ import time
 from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass
+from typing import Literal
 
 import click
 import numpy as np
@@ -312,9 +313,12 @@ class Agent(Node):
 
     def _on_cmd_query(self, query: zenoh.Query) -> None:
         """``?step=k``: our command of step k if we still hold it (lockstep)."""
+        raw = query.parameters.get("step")
+        if raw is None:
+            return
         try:
-            step = int(query.parameters.get("step"))
-        except (TypeError, ValueError):
+            step = int(raw)
+        except ValueError:
             return
         payload = self.sent_cmds.get(step)
         if payload is not None:
@@ -575,6 +579,7 @@ class Agent(Node):
             if carried:
                 det.merge(0, carried)
         events = det.enter(k)
+        assert self.arm is not None and sc.fdi is not None  # set with the detector
         judging = k >= self._quiet_until and self.arm.judging(k, sc.fdi.arm_after, self._start_step)
         nxt, u, judged = agent_fdi_step(det, k, xhat, sum_neighbours(xhat, neighbours), len(neighbours), self.idx,
                                         pose, self.desired(k), self.desired_team, sc.gains, dt,
@@ -594,6 +599,7 @@ class Agent(Node):
 
     def report_fdi(self, events: list[FdiEvent]) -> None:
         """Each event on ``<ns>/agent/<i>/fdi`` (for the record, the panel and the live view), and a log line."""
+        assert self.pub_fdi is not None  # declared with the detector
         for e in events:
             self.pub_fdi.put(wire.encode_fdi(self.i, e.step, self.sc.time(e.step), e.event, e.target, e.z,
                                              e.residual, e.fhat or None))
@@ -679,6 +685,7 @@ class Agent(Node):
 
     # ------------------------------------------------------------------ restarts
     def _current_step(self) -> int:
+        assert self.start is not None  # real time: only after the start
         return max(int((time.time() - float(self.start["t"])) // self.sc.dt), 0)
 
     def _restart_estimate(self, k: int) -> np.ndarray:
@@ -713,7 +720,7 @@ class Agent(Node):
         :data:`WARM_QUERY_S` at most)."""
         deadline = time.monotonic() + (self.options.startup_timeout if step is not None else WARM_QUERY_S)
         selector = keys.estimate_selector(self.ns, j, step) if step is not None else keys.estimate_key(self.ns, j)
-        self._warm_knowledge: tuple[tuple[int, int], ...] = ()
+        self._warm_knowledge = ()
         while True:
             if step is not None and j in self.inbox and step in self.inbox[j]:
                 self._warm_knowledge = self._carried.get(j, {}).get(step, ())
@@ -754,6 +761,7 @@ class Agent(Node):
 
     def run_realtime(self, xhat: np.ndarray, k0: int = 0) -> None:
         sc, i, seed, dt = self.sc, self.i, self.sc.seed, self.sc.dt
+        assert self.start is not None  # the loop runs after the start
         t0 = float(self.start["t"])
         K = sc.n_steps
         self.publish_estimate(k0, xhat)
@@ -799,10 +807,11 @@ class Agent(Node):
                 s = box.latest_step()
                 sent_t = self.inbox_t[j]
                 if state.jitter and (jit := state.jitter_ms(j, i)):
-                    s = self._jittered_step(j, s, jit, now)
-                    if s is None:
+                    jittered = self._jittered_step(j, s, jit, now)
+                    if jittered is None:
                         self.counters.missing += 1
                         continue
+                    s = jittered
                     sent_t = sc.time(s)
                 if not plain and not state.delivered(j, i, s, seed):
                     self.counters.lost += 1
@@ -869,10 +878,12 @@ class Agent(Node):
         window = self._trouble
         window.append(troubled)
         self._troubled += troubled
-        if len(window) > window.maxlen - 1:
+        if len(window) > (window.maxlen or 0) - 1:  # the window is built with a maxlen
             self._troubled -= window[0]
         if self._troubled > OVERLOAD_SHARE * len(window):
-            self._quiet_until = max(self._quiet_until, k + int(math.ceil(2 * self.sc.fdi.filter / self.sc.dt)))
+            fdi = self.sc.fdi
+            assert fdi is not None  # only a robot with a detector notes trouble
+            self._quiet_until = max(self._quiet_until, k + int(math.ceil(2 * fdi.filter / self.sc.dt)))
             self.fdi_held += 1
 
     def report(self) -> str:
@@ -906,7 +917,7 @@ def main(spec: str | None, robot: str | None, opts: AgentOptions, net: NetOption
               help="Real time: when the robot acts after the world's tick, as a fraction of dt "
                    "(default: spread over 0.1..0.8 by robot id, so robots do not all wake at once).")
 @zenoh_options
-def cli(scenario: str | None, robot_id: int, clock: str, robot: str | None, step_timeout: float,
+def cli(scenario: str | None, robot_id: int, clock: Literal["sim", "real"], robot: str | None, step_timeout: float,
         max_age: float | None, phase: float | None, startup_timeout: float, parent_pid: int | None,
         join_step: int | None, cold: bool, log_file: str | None, orphan_timeout: float | None,
         record_dir: str | None, **net_kwargs: object) -> None:

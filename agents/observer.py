@@ -26,10 +26,11 @@ its row of the simulator's.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
+from typing import cast
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from agents.controller import Desired, Gains, formation_feedforward
 from agents.tasks import FloatArray, mean_weights, row_tiling
@@ -100,13 +101,14 @@ def neighbour_sum_graph(estimates: FloatArray, adjacency: FloatArray) -> tuple[F
 def consensus_sum_graph(estimates: FloatArray, adjacency: FloatArray) -> FloatArray:
     r"""The neighbour sum of (11) for every robot at once: :math:`-(L \otimes I_{Nn})\hat x^\star` (14)."""
     sums, deg = neighbour_sum_graph(estimates, adjacency)
-    return sums - deg[:, None, None] * estimates
+    out: FloatArray = sums - deg[:, None, None] * estimates
+    return out
 
 
 def observer_rate(
     estimate: FloatArray,
     consensus: FloatArray,
-    index: int | FloatArray,
+    index: int | NDArray[np.intp],
     measured: FloatArray,
     uhat: FloatArray,
     ko: float,
@@ -184,7 +186,7 @@ def observer_controller_step(
         The owner's own component of (20), i.e. (17) [m/s].
     """
     if isinstance(index, _INTEGER):
-        return _one_robot_step(estimate, neighbour_sum, n_neighbours, int(index), measured, desired,
+        return _one_robot_step(estimate, neighbour_sum, cast(int, n_neighbours), int(index), measured, desired,
                                gains, dt)
     ko, k1c, k2c = gains.ko, gains.k1c, gains.k2c
     n_agents = estimate.shape[-2]
@@ -223,7 +225,7 @@ def _add_on_every_row(out: FloatArray, v: FloatArray) -> None:
 
 
 def _floats(v: ArrayLike) -> list[float]:
-    return v.tolist() if isinstance(v, np.ndarray) else [float(a) for a in v]
+    return v.tolist() if isinstance(v, np.ndarray) else [float(a) for a in cast("Iterable[float]", v)]
 
 
 def _one_robot_step(
@@ -360,7 +362,8 @@ def sum_neighbours(estimate: FloatArray, neighbours: Sequence[FloatArray] | Floa
     if len(neighbours) == 0:
         return np.zeros_like(estimate)
     if isinstance(neighbours, np.ndarray):
-        return neighbours.sum(axis=0)
+        total: FloatArray = neighbours.sum(axis=0)
+        return total
     if len(neighbours) == 1:
         return neighbours[0].copy()
     total = neighbours[0] + neighbours[1]

@@ -47,7 +47,8 @@ def sigma1(x: ArrayLike) -> FloatArray:
     n_agents = x.shape[-2]
     # A product with ones: numpy's axis=-2 reduction with a short last axis is
     # an order of magnitude slower, einsum a few times slower.
-    return (ones(n_agents) @ x) / n_agents
+    m: FloatArray = (ones(n_agents) @ x) / n_agents
+    return m
 
 
 @functools.lru_cache(maxsize=64)
@@ -75,7 +76,7 @@ def row_tiling(n: int, dim: int) -> FloatArray:
     product does it several times faster than a broadcast ``x + v[..., None, :]``,
     whose inner loop is only ``dim`` long.
     """
-    out = np.kron(np.ones((1, n)), np.eye(dim))
+    out: FloatArray = np.kron(np.ones((1, n)), np.eye(dim)).astype(np.float64, copy=False)
     out.setflags(write=False)
     return out
 
@@ -114,10 +115,11 @@ def j2_pinv_apply(v: ArrayLike) -> FloatArray:
     v = np.asarray(v, dtype=np.float64)
     if v.ndim < 2 or v.shape[-2] < 1:
         raise ShapeError(f"v must have shape (..., N-1, n) with N >= 2; got {v.shape}")
-    y = np.empty(v.shape[:-2] + (v.shape[-2] + 1, v.shape[-1]))
+    y: FloatArray = np.empty(v.shape[:-2] + (v.shape[-2] + 1, v.shape[-1]))
     y[..., 0, :] = 0.0
     np.cumsum(v, axis=-2, out=y[..., 1:, :])
-    y -= (ones(y.shape[-2]) @ y / y.shape[-2])[..., None, :]
+    mean: FloatArray = ones(y.shape[-2]) @ y / y.shape[-2]
+    y -= mean[..., None, :]
     return y
 
 
@@ -145,7 +147,7 @@ def j2_dense(n_agents: int, dim: int) -> FloatArray:
     idx = np.arange(n_agents - 1)
     d[idx, idx] = -1.0
     d[idx, idx + 1] = 1.0
-    return np.kron(d, np.eye(dim))
+    return np.kron(d, np.eye(dim)).astype(np.float64, copy=False)
 
 
 def j2_pinv_dense(n_agents: int, dim: int) -> FloatArray:
@@ -153,4 +155,4 @@ def j2_pinv_dense(n_agents: int, dim: int) -> FloatArray:
     i = np.arange(1, n_agents + 1)[:, None]
     k = np.arange(1, n_agents)[None, :]
     c = np.where(k < i, k / n_agents, -(n_agents - k) / n_agents)
-    return np.kron(c, np.eye(dim))
+    return np.kron(c, np.eye(dim)).astype(np.float64, copy=False)

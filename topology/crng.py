@@ -36,7 +36,7 @@ def _mix(z: NDArray[np.uint64]) -> NDArray[np.uint64]:
 def hash_keys(*keys: ArrayLike) -> NDArray[np.uint64]:
     """Hash integer keys (broadcast together) to uint64."""
     with np.errstate(over="ignore"):
-        h = np.uint64(0x2545F4914F6CDD1D)
+        h: NDArray[np.uint64] | np.uint64 = np.uint64(0x2545F4914F6CDD1D)
         for k in keys:
             k64 = np.asarray(k, dtype=np.int64).astype(np.uint64)
             h = _mix(h ^ (k64 + _GOLD + (h << np.uint64(6)) + (h >> np.uint64(2))))

@@ -114,7 +114,8 @@ class Graph:
     def laplacian(self) -> NDArray[np.float64]:
         """``L = diag(A 1) - A`` (in-degree Laplacian)."""
         a = self.adjacency()
-        return np.diag(a.sum(axis=1)) - a
+        lap: NDArray[np.float64] = np.diag(a.sum(axis=1)) - a
+        return lap
 
     def neighbours(self, robot: int) -> tuple[int, ...]:
         """1-based ids robot ``robot`` receives from, sorted."""

@@ -35,6 +35,7 @@ from __future__ import annotations
 import sys
 import time
 from dataclasses import dataclass
+from typing import Literal
 
 import click
 import numpy as np
@@ -248,6 +249,7 @@ class WorldNode(Node):
 
     def run_realtime(self) -> None:
         sc, dt = self.sc, self.sc.dt
+        assert self.start is not None  # the loop runs after the start
         t0 = float(self.start["t"])
         max_age = 3 * dt if self.opts.cmd_timeout is None else self.opts.cmd_timeout
         for k in range(sc.n_steps + 1):
@@ -296,8 +298,8 @@ def main(spec: str | None, robot: str | None, opts: WorldOptions, net: NetOption
 @click.command("world")
 @child_options
 @zenoh_options
-def cli(scenario: str | None, clock: str, robot: str | None, step_timeout: float, startup_timeout: float,
-        parent_pid: int | None, join_step: int | None, cold: bool, log_file: str | None,
+def cli(scenario: str | None, clock: Literal["sim", "real"], robot: str | None, step_timeout: float,
+        startup_timeout: float, parent_pid: int | None, join_step: int | None, cold: bool, log_file: str | None,
         orphan_timeout: float | None, record_dir: str | None, **net_kwargs: object) -> None:
     """The world process: pymunk bodies, noisy poses, the lockstep clock.
 

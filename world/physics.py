@@ -159,7 +159,7 @@ class World:
                 raise ValueError("initial_headings must be finite (no NaN or inf)")
 
         self._robot: RobotModel = robot
-        self._n = n
+        self._n: int = n
         self._dim = int(dim)
         self._substeps = int(substeps)
         self._collisions = bool(robot == "unicycle" if collisions is None else collisions)

@@ -44,7 +44,8 @@ def measured_positions(x: NDArray[np.float64], step: int, *, seed: int, std: flo
     if std == 0.0:
         return x
     block = _noise_block(int(seed), x.shape[0], x.shape[1], float(std), step // NOISE_BLOCK_STEPS)
-    return x + block[step % NOISE_BLOCK_STEPS]
+    noisy: NDArray[np.float64] = x + block[step % NOISE_BLOCK_STEPS]
+    return noisy
 
 
 @functools.lru_cache(maxsize=2)
