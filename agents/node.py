@@ -46,6 +46,7 @@ import time
 from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass
+from typing import Literal
 
 import click
 import numpy as np
@@ -53,8 +54,8 @@ import zenoh
 
 from agents.avoidance import AVOIDANCE_GAIN, AVOIDANCE_THRESHOLD_M, repulsive_velocity
 from agents.controller import Desired
-from agents.fdi import ArmClock, Detector, FdiEvent, all_up, residual
-from agents.observer import agent_step, excluding_step, observer_controller_step, sum_neighbours
+from agents.fdi import ArmClock, Detector, FdiEvent, agent_fdi_step, all_up
+from agents.observer import agent_step, sum_neighbours
 from bus import keys, phases, security, wire
 from bus.lockstep import QUERY_AFTER_S, hold_step
 from bus.mailbox import Message, StepBuffer
@@ -153,9 +154,6 @@ def default_phase(robot_id: int, n_agents: int) -> float:
     spread over the period instead of N processes waking at once, and every command still
     reaches the world before its next tick."""
     return 0.1 + 0.7 * (robot_id - 1) / max(n_agents - 1, 1)
-
-
-_TRUE, _FALSE = np.array([True]), np.array([False])
 
 
 @functools.lru_cache(maxsize=64)
@@ -314,9 +312,12 @@ class Agent(Node):
 
     def _on_cmd_query(self, query: zenoh.Query) -> None:
         """``?step=k``: our command of step k if we still hold it (lockstep)."""
+        raw = query.parameters.get("step")
+        if raw is None:
+            return
         try:
-            step = int(query.parameters.get("step"))
-        except (TypeError, ValueError):
+            step = int(raw)
+        except ValueError:
             return
         payload = self.sent_cmds.get(step)
         if payload is not None:
@@ -564,11 +565,9 @@ class Agent(Node):
                 pose: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """Step k of (11) and (17) with the neighbour estimates ``got`` (of the steps ``sources``).
 
-        Without FDI, :func:`agents.observer.agent_step`. With it, in the order
-        of :class:`formation.sim.SimFdi`: merge the exclusions the estimates
-        carry, bring those due into force, run the detector on the innovation,
-        then step with this robot's team and command less its compensation (0
-        once it is excluded itself).
+        Without FDI, :func:`agents.observer.agent_step`. With it, the step
+        order of :mod:`agents.fdi`: merge the exclusions the estimates carry,
+        bring those due into force, then :func:`agents.fdi.agent_fdi_step`.
         """
         neighbours = [got[j] for j in sorted(got)]
         det, sc = self.det, self.sc
@@ -579,26 +578,13 @@ class Agent(Node):
             if carried:
                 det.merge(0, carried)
         events = det.enter(k)
-        total = sum_neighbours(xhat, neighbours)
-        gains = sc.gains
-        r = residual(xhat, total, len(neighbours), self.idx, pose, gains.ko)
+        assert self.arm is not None and sc.fdi is not None  # set with the detector
         judging = k >= self._quiet_until and self.arm.judging(k, sc.fdi.arm_after, self._start_step)
-        events += det.judge(k, r[None], _up_mask(self._state(k)), _TRUE if judging else _FALSE)
+        nxt, u, judged = agent_fdi_step(det, k, xhat, sum_neighbours(xhat, neighbours), len(neighbours), self.idx,
+                                        pose, self.desired(k), self.desired_team, sc.gains, dt,
+                                        _up_mask(self._state(k)), judging)
+        events += judged
         self._z_prev = det.z[0]  # a fresh array each step (Detector._judge_one)
-        excluded = det.excluded_set(0)
-        if excluded:
-            team = np.ones(sc.n_agents, dtype=bool)
-            team[sorted(excluded)] = False
-            nxt, u = excluding_step(xhat, r, self.idx, team, self.desired_team(excluded, k), gains, dt)
-        else:
-            nxt, u = observer_controller_step(xhat, total, len(neighbours), self.idx, pose, self.desired(k),
-                                              gains, dt)
-        if self.idx in excluded:
-            u = np.zeros_like(u)  # out of the team: it parks
-        else:
-            off = det.command_offset(0)
-            if off is not None:
-                u = u - off
         if events:
             self.report_fdi(events)
         return nxt, u
@@ -612,6 +598,7 @@ class Agent(Node):
 
     def report_fdi(self, events: list[FdiEvent]) -> None:
         """Each event on ``<ns>/agent/<i>/fdi`` (for the record, the panel and the live view), and a log line."""
+        assert self.pub_fdi is not None  # declared with the detector
         for e in events:
             self.pub_fdi.put(wire.encode_fdi(self.i, e.step, self.sc.time(e.step), e.event, e.target, e.z,
                                              e.residual, e.fhat or None))
@@ -694,6 +681,7 @@ class Agent(Node):
 
     # ------------------------------------------------------------------ restarts
     def _current_step(self) -> int:
+        assert self.start is not None  # real time: only after the start
         return max(int((time.time() - float(self.start["t"])) // self.sc.dt), 0)
 
     def _restart_estimate(self, k: int) -> np.ndarray:
@@ -726,7 +714,7 @@ class Agent(Node):
         :data:`WARM_QUERY_S` at most)."""
         deadline = time.monotonic() + (self.options.startup_timeout if step is not None else WARM_QUERY_S)
         selector = keys.estimate_selector(self.ns, j, step) if step is not None else keys.estimate_key(self.ns, j)
-        self._warm_knowledge: tuple[tuple[int, int], ...] = ()
+        self._warm_knowledge = ()
         while True:
             if step is not None and j in self.inbox and step in self.inbox[j]:
                 self._warm_knowledge = self._carried.get(j, {}).get(step, ())
@@ -767,6 +755,7 @@ class Agent(Node):
 
     def run_realtime(self, xhat: np.ndarray, k0: int = 0) -> None:
         sc, i, seed, dt = self.sc, self.i, self.sc.seed, self.sc.dt
+        assert self.start is not None  # the loop runs after the start
         t0 = float(self.start["t"])
         K = sc.n_steps
         self.publish_estimate(k0, xhat)
@@ -812,10 +801,11 @@ class Agent(Node):
                 s = box.latest_step()
                 sent_t = self.inbox_t[j]
                 if state.jitter and (jit := state.jitter_ms(j, i)):
-                    s = self._jittered_step(j, s, jit, now)
-                    if s is None:
+                    jittered = self._jittered_step(j, s, jit, now)
+                    if jittered is None:
                         self.counters.missing += 1
                         continue
+                    s = jittered
                     sent_t = sc.time(s)
                 if not plain and not state.delivered(j, i, s, seed):
                     self.counters.lost += 1
@@ -882,10 +872,12 @@ class Agent(Node):
         window = self._trouble
         window.append(troubled)
         self._troubled += troubled
-        if len(window) > window.maxlen - 1:
+        if len(window) > (window.maxlen or 0) - 1:  # the window is built with a maxlen
             self._troubled -= window[0]
         if self._troubled > OVERLOAD_SHARE * len(window):
-            self._quiet_until = max(self._quiet_until, k + int(math.ceil(2 * self.sc.fdi.filter / self.sc.dt)))
+            fdi = self.sc.fdi
+            assert fdi is not None  # only a robot with a detector notes trouble
+            self._quiet_until = max(self._quiet_until, k + int(math.ceil(2 * fdi.filter / self.sc.dt)))
             self.fdi_held += 1
 
     def report(self) -> str:
@@ -919,7 +911,7 @@ def main(spec: str | None, robot: str | None, opts: AgentOptions, net: NetOption
               help="Real time: when the robot acts after the world's tick, as a fraction of dt "
                    "(default: spread over 0.1..0.8 by robot id, so robots do not all wake at once).")
 @zenoh_options
-def cli(scenario: str | None, robot_id: int, clock: str, robot: str | None, step_timeout: float,
+def cli(scenario: str | None, robot_id: int, clock: Literal["sim", "real"], robot: str | None, step_timeout: float,
         max_age: float | None, phase: float | None, startup_timeout: float, parent_pid: int | None,
         join_step: int | None, cold: bool, log_file: str | None, orphan_timeout: float | None,
         record_dir: str | None, **net_kwargs: object) -> None:
