@@ -17,7 +17,7 @@ The plumbing (how a process uses it):
   :mod:`bus.process` (how a process ends, its parent watch, priority, report and log);
 - :mod:`bus.lockstep`: the lockstep wait at a step, with its re-queries;
 - :mod:`bus.query`: query rounds (started and polled without waiting) and blocking asks, with their replies;
-- :mod:`bus.procstat`: a process's and the machine's CPU, memory, threads and files from ``/proc``;
+- :mod:`bus.procstat`: ``/proc`` read without psutil (a process's stat and command line, the machine's CPU counters);
 - :mod:`bus.overload`: whether a real-time loop keeps its periods;
 - :mod:`bus.phases`: where a real-time loop's period goes (opt-in CPU time per phase);
 - :mod:`bus.feed`: the newest message of a few keys, subscribed only while someone looks;
