@@ -1,4 +1,5 @@
-"""Tests of formation.net with real Zenoh sessions on 127.0.0.1 (multicast off)."""
+"""bus.net: Zenoh configurations from flags and files, the shared click options, and real sessions on
+127.0.0.1 (multicast off): peers that exchange, gossip and close on SIGTERM."""
 
 from __future__ import annotations
 

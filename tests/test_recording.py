@@ -1,4 +1,4 @@
-"""Tests for formation.recording: MCAP round trip, killed writer, Zenoh adapter."""
+"""bus.recording: the MCAP round trip, a SIGKILLed writer, the Zenoh adapter (ZenohRecorder)."""
 
 from __future__ import annotations
 
