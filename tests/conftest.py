@@ -1,29 +1,12 @@
-"""Shared fixtures: a small valid scenario document to mutate; ``launch`` for end-to-end tests."""
+"""Shared fixtures: ``launch`` for end-to-end tests. Shared functions are in :mod:`e2e_helpers`."""
 
 from __future__ import annotations
 
-import copy
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
 
 import pytest
-from e2e_helpers import SMALL_SCENARIO, FormationProcess, start_formation
-
-# The end-to-end tests' small scenario, noise off: the unit tests mutate it.
-_BASE: dict[str, Any] = {k: v for k, v in SMALL_SCENARIO.items() if k != "noise"}
-
-
-@pytest.fixture
-def scenario_doc() -> Callable[..., dict[str, Any]]:
-    """``make(**top_level_overrides)``: a fresh, valid scenario document (4 robots on a ring)."""
-
-    def make(**overrides: Any) -> dict[str, Any]:
-        doc = copy.deepcopy(_BASE)
-        doc.update(copy.deepcopy(overrides))
-        return doc
-
-    return make
+from e2e_helpers import FormationProcess, start_formation
 
 
 @pytest.fixture

@@ -2,11 +2,15 @@
 
 Nothing here is a test. The pieces:
 
-* scenarios: :func:`scenario_doc` (a small valid document), :func:`to_toml`,
-  :func:`write_scenario`;
+* scenarios: :func:`scenario_doc` (a small valid document) and
+  :func:`noiseless_doc` (the same without its ``[noise]`` table), :func:`to_toml`,
+  :func:`write_scenario`; :func:`paper_with` (the paper's experiment with other
+  tables, for the unit tests of the simulator);
 * processes: :func:`start_formation` runs ``python -m formation ...`` in its own
   process group with stdout/stderr in files (no pipe to fill up), returning a
-  :class:`FormationProcess`; :func:`run_cli` runs a short command to completion;
+  :class:`FormationProcess`; :func:`run_cli` runs a short command to completion,
+  :func:`run_panel` a ``formation panel`` command against a run; :func:`unique_ns`
+  names a run's namespace (runs of parallel tests never share one);
 * results: :func:`read_json`, :func:`read_status` (``status.json`` or
   ``run.json["status"]``), :func:`rejections`, :func:`reference_trace`;
 * ``/proc`` without psutil: :func:`proc_stat`, :func:`descendants`,
@@ -21,6 +25,7 @@ Nothing here is a test. The pieces:
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import signal
@@ -28,6 +33,7 @@ import subprocess
 import sys
 import threading
 import time
+import uuid
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
@@ -40,7 +46,7 @@ import zenoh
 from bus import keys, wire
 from bus.liveliness import TokenWatch
 from bus.net import NetOptions, free_tcp_port, local_endpoint, open_session
-from experiment.scenario import dumps, load
+from experiment.scenario import Scenario, dumps, load, parse
 from formation.sim import Trace
 from formation.sim import run as simulate_run
 
@@ -72,6 +78,35 @@ def scenario_doc(**overrides: Any) -> dict[str, Any]:
     doc = json.loads(json.dumps(SMALL_SCENARIO))  # deep copy
     doc.update(json.loads(json.dumps(overrides)))
     return doc
+
+
+_NOISELESS: dict[str, Any] = {k: v for k, v in SMALL_SCENARIO.items() if k != "noise"}
+
+
+def noiseless_doc(**overrides: Any) -> dict[str, Any]:
+    """:func:`scenario_doc` without its ``[noise]`` table (the parser's default: no noise); what the
+    tests of the scenario parser mutate."""
+    doc = copy.deepcopy(_NOISELESS)
+    doc.update(copy.deepcopy(overrides))
+    return doc
+
+
+def paper_with(action: str | None = None, actuator: list[dict[str, Any]] | None = None,
+               **doc_overrides: Any) -> Scenario:
+    """The paper's experiment with ``actuator`` faults, its [fdi] table's action set (None: FDI off).
+
+    Top-level keys in `doc_overrides` replace the paper's (a table replaces the
+    whole table).
+    """
+    doc = copy.deepcopy(load("paper").raw)
+    doc.update(copy.deepcopy(doc_overrides))
+    if actuator is not None:
+        doc["actuator_faults"] = actuator
+    if action is None:
+        doc.pop("fdi", None)
+    else:
+        doc.setdefault("fdi", {})["action"] = action
+    return parse(doc, "<test>")
 
 
 to_toml = dumps
@@ -175,6 +210,16 @@ def run_cli(args: Sequence[str], *, timeout: float = 60.0, cwd: Path | None = No
     """Run ``python -m formation ARGS`` to completion; text stdout and stderr captured."""
     return subprocess.run([*FORMATION, *map(str, args)], capture_output=True, text=True,
                           timeout=timeout, cwd=cwd, stdin=subprocess.DEVNULL, start_new_session=True)
+
+
+def run_panel(out: Path, *args: object, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
+    """``formation panel --run OUT ARGS`` to completion (see :func:`run_cli`)."""
+    return run_cli(["panel", "--run", out, *args], timeout=timeout)
+
+
+def unique_ns(prefix: str) -> str:
+    """A namespace of its own for one run: `prefix` and 8 random hex digits."""
+    return f"{prefix}{uuid.uuid4().hex[:8]}"
 
 
 def run_args(scenario: Path | str, out: Path, *, clock: str = "sim", robot: str | None = "point",

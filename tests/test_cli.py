@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from e2e_helpers import scenario_doc, to_toml, write_scenario
+from e2e_helpers import noiseless_doc, scenario_doc, to_toml, write_scenario
 
 from experiment.scenario import ScenarioError, parse
 from formation.cli import main
@@ -59,8 +59,8 @@ def test_processes_default_to_the_same_clock_as_run() -> None:
 # --------------------------------------------------------------------------- scenarios in other dimensions
 
 @pytest.mark.parametrize("dim", [1, 3])
-def test_the_default_robot_follows_the_dimension(scenario_doc, dim: int) -> None:
-    doc = scenario_doc(dim=dim, centroid={"kind": "static", "point": [1.0] * dim},
+def test_the_default_robot_follows_the_dimension(dim: int) -> None:
+    doc = noiseless_doc(dim=dim, centroid={"kind": "static", "point": [1.0] * dim},
                        formation={"kind": "offsets", "offsets": [[float(i)] * dim for i in range(4)]},
                        initial={"positions": [[float(i), 0.5] + [0.0] * (dim - 2) if dim > 1 else [float(i)]
                                               for i in range(4)]})

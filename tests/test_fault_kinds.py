@@ -13,11 +13,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from e2e_helpers import FormationProcess
+from e2e_helpers import FormationProcess, paper_with
 
 from agents.node import Agent
 from bus.mailbox import StepBuffer
-from experiment.scenario import ScenarioError, dumps, load, parse
+from experiment.scenario import ScenarioError, dumps, load
 from formation.sim import Trace, run_fdi, simulate
 from topology.graph import Graph
 from topology.schedule import LinkFault, Schedule, burst_lost, jitter_s
@@ -65,13 +65,6 @@ def test_jitter_is_a_bounded_pure_delay_and_the_robot_takes_an_estimate_only_aft
         assert arrived[s] + jitter_s(3, 1, 2, s, 40.0) * 1e9 > now * 1e9
     assert arrived[got] + jitter_s(3, 1, 2, got, 40.0) * 1e9 <= now * 1e9
     assert Agent._jittered_step(fake, 1, 14, 40.0, 0.0) is None
-
-
-def paper_with(**tables) -> object:
-    doc = copy.deepcopy(load("paper").raw)
-    doc.pop("fdi")
-    doc.update(tables)
-    return parse(doc, "<test>")
 
 
 def test_sensor_faults_are_seen_by_the_observers_not_by_the_truth() -> None:

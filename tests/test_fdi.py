@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from e2e_helpers import noiseless_doc, paper_with
 
 from agents.controller import Gains, input_estimates
 from agents.fdi import ACTIONS, ArmClock, Detector, FdiParams, arm_time, block_norms, diameter_steps, residual
@@ -335,8 +336,8 @@ def test_the_diameter_follows_the_direction_information_flows() -> None:
 # --------------------------------------------------------------------------- the scenario's [fdi] table
 
 
-def test_the_fdi_table_is_validated_like_the_rest(scenario_doc) -> None:
-    doc = scenario_doc(fdi={"action": "exclude", "threshold_own": 0.02})
+def test_the_fdi_table_is_validated_like_the_rest() -> None:
+    doc = noiseless_doc(fdi={"action": "exclude", "threshold_own": 0.02})
     sc = parse(doc, "s.toml")
     assert sc.fdi.action == "exclude" and sc.fdi.threshold_own == 0.02
     assert sc.fdi.horizon >= diameter_steps(sc.schedule)
@@ -348,29 +349,15 @@ def test_the_fdi_table_is_validated_like_the_rest(scenario_doc) -> None:
                         ({"dominance": 0.9}, "'fdi.dominance' must be >= 1"),
                         ({"persistence": 2.5}, "'fdi.persistence' must be of type int")]:
         with pytest.raises(ScenarioError, match=text):
-            parse(scenario_doc(fdi=table), "s.toml")
-    assert parse(scenario_doc(), "s.toml").fdi is None
-    on = parse(scenario_doc(), "s.toml").with_fdi("accommodate")
+            parse(noiseless_doc(fdi=table), "s.toml")
+    assert parse(noiseless_doc(), "s.toml").fdi is None
+    on = parse(noiseless_doc(), "s.toml").with_fdi("accommodate")
     assert on.fdi.action == "accommodate" and "[fdi]" in on.text
     with pytest.raises(ScenarioError, match="fdi action"):
-        parse(scenario_doc(), "s.toml").with_fdi("nope")
+        parse(noiseless_doc(), "s.toml").with_fdi("nope")
 
 
 # --------------------------------------------------------------------------- the simulator
-
-
-def paper_with(action: str | None = None, actuator: list[dict] | None = None, **doc_overrides: Any):
-    """The paper's experiment with ``actuator`` faults, its [fdi] table's action set (None: FDI off)."""
-    sc = load("paper")
-    doc = copy.deepcopy(sc.raw)
-    doc.update(copy.deepcopy(doc_overrides))
-    if actuator is not None:
-        doc["actuator_faults"] = actuator
-    if action is None:
-        doc.pop("fdi", None)
-    if action is not None:
-        doc.setdefault("fdi", {})["action"] = action
-    return parse(doc, "<test>")
 
 
 STUCK = [{"agent": 3, "start": 18.0, "kind": "stuck"}]

@@ -14,7 +14,6 @@ import logging
 import math
 import socket
 import struct
-import threading
 import time
 from collections.abc import Callable
 from typing import Any
@@ -22,6 +21,7 @@ from typing import Any
 import numpy as np
 import pytest
 import websockets
+from e2e_helpers import wait_until
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
 from bus import keys, wire
@@ -124,15 +124,6 @@ class Client:
             assert frame[0] == MESSAGE_DATA, f"unexpected binary opcode {frame[0]:#x}"
             sub, log_time = struct.unpack_from("<IQ", frame, 1)
             return self._sub_topic[sub], log_time, frame[13:]
-
-
-def wait_until(cond: Callable[[], bool], what: str) -> None:
-    """Poll ``cond`` every 10 ms until it holds; fail after DEADLINE_S."""
-    deadline = time.monotonic() + DEADLINE_S
-    tick = threading.Event()
-    while not cond():
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        tick.wait(0.01)
 
 
 def expected_estimation_error(x: np.ndarray, est: dict[int, np.ndarray], skip: set[int]) -> float:
@@ -282,9 +273,11 @@ def test_new_subscribers_get_the_path_estimates_and_fault_history(paper: Scenari
                         np.testing.assert_allclose([(p.x, p.y) for p in spheres], est[4], rtol=1e-12)
                 # Unsubscribing calls the listener too (the SDK logs an error when it cannot).
                 await ws.send(json.dumps({"op": "unsubscribe", "subscriptionIds": [1, 2, 3]}))
-                wait_until(lambda: not any(ch.has_sinks() for _, ch in view._channels), "the unsubscriptions")
+                wait_until(lambda: not any(ch.has_sinks() for _, ch in view._channels),
+                           DEADLINE_S, interval=0.01, what="the unsubscriptions")
                 # the estimates were wanted while an estimate channel was shown, and only then
-                wait_until(lambda: wants == [True, False], "the estimates dropped again")
+                wait_until(lambda: wants == [True, False],
+                           DEADLINE_S, interval=0.01, what="the estimates dropped again")
 
         with caplog.at_level(logging.ERROR):
             asyncio.run(session())
@@ -301,7 +294,7 @@ def test_without_a_client_nothing_is_built_and_unchanged_ticks_are_dropped(paper
     view = LiveView(paper, NS, cache.latest, port=0, rate_hz=100.0)
     view.start()
     try:
-        wait_until(lambda: view.stats["dropped"] >= 3, "unchanged ticks")
+        wait_until(lambda: view.stats["dropped"] >= 3, DEADLINE_S, interval=0.01, what="unchanged ticks")
         stats = view.stats
         assert stats["idle"] >= 1  # the first tick saw new data but nobody to send it to
         assert sum(stats["messages"].values()) == 0
@@ -390,7 +383,8 @@ random_box = [[-3.0, -3.0], [3.0, 3.0]]
                 await client.subscribe(*topics)
                 scene_update = protobuf_class(client.channels[fx.estimate_topic(1)])
                 # Subscribed before the data: only the budget spreads the first sends over ticks.
-                wait_until(lambda: all(view._channels[i][1].has_sinks() for i in range(1, n + 1)), "subscriptions")
+                wait_until(lambda: all(view._channels[i][1].has_sinks() for i in range(1, n + 1)),
+                           DEADLINE_S, interval=0.01, what="subscriptions")
                 put_step(cache, sc, 0, x, est)
                 left = set(topics)
                 deadline = time.monotonic() + DEADLINE_S

@@ -5,13 +5,20 @@ from __future__ import annotations
 import asyncio
 import json
 import time
-import uuid
 from pathlib import Path
 
 import numpy as np
 import pytest
 import websockets
-from e2e_helpers import free_tcp_port, run_cli, scenario_doc, start_formation, wait_until, write_scenario
+from e2e_helpers import (
+    free_tcp_port,
+    run_cli,
+    scenario_doc,
+    start_formation,
+    unique_ns,
+    wait_until,
+    write_scenario,
+)
 from test_foxglove_live import DEADLINE_S, SUBPROTOCOLS, Client, protobuf_class
 
 from formation import foxglove as fx
@@ -25,7 +32,7 @@ def test_a_running_team_streams_to_a_foxglove_client_and_exports_afterwards(tmp_
     port = free_tcp_port()
     out = tmp_path / "run"
     proc = start_formation(["run", scenario, "--out", out, "--clock", "real", "--no-figures", "--namespace",
-                            f"f{uuid.uuid4().hex[:8]}", "--foxglove", f"127.0.0.1:{port}"], tmp_path / "proc")
+                            unique_ns("f"), "--foxglove", f"127.0.0.1:{port}"], tmp_path / "proc")
     try:
         wait_until(lambda: "Foxglove live view on ws://127.0.0.1:" in proc.stderr(), 40.0, interval=0.1,
                    what="the live view")
@@ -71,7 +78,7 @@ def test_an_exported_unicycle_run_shows_every_true_heading(tmp_path: Path) -> No
     scenario = write_scenario(tmp_path / "s.toml", scenario_doc(duration=3.0, world={"robot": "unicycle"}))
     out = tmp_path / "run"
     r = run_cli(["run", scenario, "--out", out, "--clock", "sim", "--no-figures", "--namespace",
-                 f"h{uuid.uuid4().hex[:8]}"], timeout=90)
+                 unique_ns("h")], timeout=90)
     assert r.returncode == 0, r.stderr
     assert "foxglove.mcap (open it in Foxglove)" in r.stdout, r.stdout
     truth = {}

@@ -13,7 +13,6 @@ import signal
 import subprocess
 import sys
 import time
-import uuid
 from collections.abc import Callable
 from pathlib import Path
 
@@ -26,6 +25,7 @@ from e2e_helpers import (
     reference_trace,
     run_cli,
     scenario_doc,
+    unique_ns,
     wait_for_tokens,
     wait_until,
     write_scenario,
@@ -65,7 +65,7 @@ def orchestrator(launch: Callable[..., FormationProcess], tmp_path: Path, scenar
 def test_spawn_none_serves_the_scenario_and_hand_started_processes_equal_the_simulator(
         launch: Callable[..., FormationProcess], tmp_path: Path) -> None:
     scenario = write_scenario(tmp_path / "s.toml", scenario_doc(duration=4.0))
-    endpoint, ns = free_endpoint(), f"m{uuid.uuid4().hex[:8]}"
+    endpoint, ns = free_endpoint(), unique_ns("m")
     orch = orchestrator(launch, tmp_path, scenario, endpoint, ns, "sim")
     wait_until(lambda: "spawning nothing" in orch.stderr(), 30.0, what="the orchestrator's announcement")
     err = orch.stderr()
@@ -89,7 +89,7 @@ def test_a_process_with_another_scenario_is_refused_in_one_line(
         launch: Callable[..., FormationProcess], tmp_path: Path) -> None:
     scenario = write_scenario(tmp_path / "s.toml", scenario_doc(duration=4.0))
     other = write_scenario(tmp_path / "other.toml", scenario_doc(duration=5.0))
-    endpoint, ns = free_endpoint(), f"m{uuid.uuid4().hex[:8]}"
+    endpoint, ns = free_endpoint(), unique_ns("m")
     orch = orchestrator(launch, tmp_path, scenario, endpoint, ns, "sim", "--startup-timeout", "60")
     wait_until(lambda: "spawning nothing" in orch.stderr(), 30.0, what="the orchestrator's announcement")
     r = run_cli(["agent", "--id", "1", other, "--connect", endpoint, "--namespace", ns], timeout=60)
@@ -104,7 +104,7 @@ def test_a_process_with_another_scenario_is_refused_in_one_line(
 def test_processes_without_a_parent_leave_only_after_the_orphan_timeout(
         launch: Callable[..., FormationProcess], tmp_path: Path) -> None:
     scenario = write_scenario(tmp_path / "s.toml", scenario_doc(duration=300.0))
-    endpoint, ns = free_endpoint(), f"m{uuid.uuid4().hex[:8]}"
+    endpoint, ns = free_endpoint(), unique_ns("m")
     # the processes have no --orphan-timeout of their own: the orchestrator's start command carries its
     orch = orchestrator(launch, tmp_path, scenario, endpoint, ns, "real", "--orphan-timeout", "6")
     procs = team(launch, endpoint, ns, "real")
@@ -132,7 +132,7 @@ def test_the_orphan_timeout_outlasts_the_run_unless_given() -> None:
 def test_a_robot_started_again_joins_the_running_team(launch: Callable[..., FormationProcess],
                                                        tmp_path: Path) -> None:
     scenario = write_scenario(tmp_path / "s.toml", scenario_doc(duration=10.0))
-    endpoint, ns = free_endpoint(), f"m{uuid.uuid4().hex[:8]}"
+    endpoint, ns = free_endpoint(), unique_ns("m")
     orch = orchestrator(launch, tmp_path, scenario, endpoint, ns, "real")
     procs = team(launch, endpoint, ns, "real")
     wait_until(lambda: "run (real clock): step" in orch.stderr() or None, 60.0, interval=0.2, what="the run going")
@@ -183,14 +183,14 @@ def test_the_startup_timeout_counts_from_the_last_process_that_came(
     """Five processes 1.5 s apart (9 s or more in all) start under a 6 s timeout; a sixth that never comes is
     named 6 s after the last that did."""
     scenario = write_scenario(tmp_path / "s.toml", scenario_doc(duration=2.0))
-    endpoint, ns = free_endpoint(), f"m{uuid.uuid4().hex[:8]}"
+    endpoint, ns = free_endpoint(), unique_ns("m")
     orch = orchestrator(launch, tmp_path, scenario, endpoint, ns, "sim", "--startup-timeout", "6")
     launched = time.monotonic()
     staggered_team(launch, endpoint, ns, range(1, N + 1), 1.5)
     assert time.monotonic() - launched > 6.0 + 1.5
     assert orch.wait(120) == 0, orch.describe()
 
-    endpoint, ns = free_endpoint(), f"m{uuid.uuid4().hex[:8]}"
+    endpoint, ns = free_endpoint(), unique_ns("m")
     orch = orchestrator(launch, tmp_path / "b", scenario, endpoint, ns, "sim", "--startup-timeout", "6")
     last = staggered_team(launch, endpoint, ns, range(1, N), 1.5)  # robot N never comes
     assert orch.wait(60) == 1, orch.describe()

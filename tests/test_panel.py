@@ -16,7 +16,6 @@ import math
 import os
 import re
 import signal
-import uuid
 from collections.abc import Callable
 from pathlib import Path
 
@@ -26,7 +25,9 @@ from e2e_helpers import (
     FormationProcess,
     cmdline,
     run_cli,
+    run_panel,
     scenario_doc,
+    unique_ns,
     wait_until,
     write_scenario,
 )
@@ -47,24 +48,16 @@ N = 4
 
 
 
-def unique_ns(tag: str) -> str:
-    return f"p{tag}{uuid.uuid4().hex[:8]}"
-
-
 def start_run(launch: Callable[..., FormationProcess], tmp_path: Path, *, duration: float, clock: str = "sim",
               extra: list[str] = (), **overrides: object) -> tuple[FormationProcess, Path, Path]:
     scenario = write_scenario(tmp_path / "s.toml", scenario_doc(duration=duration, **overrides))
     out = tmp_path / "run"
     proc = launch(["run", scenario, "--out", out, "--clock", clock, "--no-figures", "--no-export", "--namespace",
-                   unique_ns(clock), *extra])
+                   unique_ns(f"p{clock}"), *extra])
     # The run is reachable once run.json names its endpoint and its orchestrator answers.
     wait_until(lambda: json.loads((out / "run.json").read_text()).get("endpoint")
                if (out / "run.json").is_file() else None, STARTUP_S, what="run.json with the endpoint")
     return proc, scenario, out
-
-
-def panel(out: Path, *args: object, timeout: float = 60.0):
-    return run_cli(["panel", "--run", out, *args], timeout=timeout)
 
 
 def assert_replay_reproduces(out: Path) -> None:
@@ -94,7 +87,7 @@ def test_a_lockstep_run_driven_by_panel_commands_is_reproduced_by_its_replay(
     proc, _, out = start_run(launch, tmp_path, duration=450.0)
 
     def cli(*args: object) -> str:
-        r = panel(out, *args)
+        r = run_panel(out, *args)
         assert r.returncode == 0, (args, r.stdout, r.stderr)
         if args[0] != "wait-step":
             assert "acknowledged, takes effect at step" in r.stdout, r.stdout
@@ -131,10 +124,10 @@ def test_a_lockstep_run_driven_by_panel_commands_is_reproduced_by_its_replay(
         for args in (["sensor", 2, 0.05, 0, "--for", 3], ["burst", 1, 2, 0.1, 0.4, "--for", 5],
                      ["lie", 3, 0.1, 0, "--blocks", "3,1", "--for", 2]):
             assert "ends by itself at t = " in cli(*args), args
-        r = panel(out, "jitter", 1, 2, 20)
+        r = run_panel(out, "jitter", 1, 2, 20)
         assert r.returncode == 1 and r.stderr.strip().splitlines() == [
             "Error: refused: jitter is real time only: a lockstep run delivers every message at its step"], r.stderr
-        r = panel(out, "heal", "--for", 3)
+        r = run_panel(out, "heal", "--for", 3)
         assert r.returncode == 2 and "No such option '--for'" in r.stderr, r.stderr
         for op, args in (("noise", {"robot": 4, "std": 0.05}), ("drift", {"robot": 1, "rate": [0.01, 0.0]}),
                          ("kill", {"robot": 3}), ("stuck", {"robot": 1}), ("bias", {"robot": 2, "bias": [0.03, 0.0]}),
@@ -186,7 +179,7 @@ def test_scheduled_crashes_with_warm_and_cold_restarts_equal_the_simulator(tmp_p
     scenario = write_scenario(tmp_path / "s.toml", doc)
     out = tmp_path / "run"
     r = run_cli(["run", scenario, "--out", out, "--clock", "sim", "--no-figures", "--no-export", "--namespace",
-                 unique_ns("c")],
+                 unique_ns("pc")],
                 timeout=150)
     assert r.returncode == 0, r.stderr
     got, ref = Trace.load(out / "trace.npz"), simulate(load(scenario))
@@ -249,15 +242,15 @@ def test_refused_requests_say_why_in_one_line(launch: Callable[..., FormationPro
                          (["restart", 2], "robot 2 is not down"),
                          (["restore", 1, 2], "no panel fault is in force on link 1-2"),
                          (["bias", 1, 0.1], "a bias needs 2 finite numbers")]:
-        r = panel(out, *args)
+        r = run_panel(out, *args)
         assert r.returncode == 1, (args, r.stdout, r.stderr)
         lines = r.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("Error: refused: ") and reason in lines[0], (args, lines)
-    r = panel(tmp_path / "nowhere", "status")
+    r = run_panel(tmp_path / "nowhere", "status")
     assert r.returncode == 1 and "run.json" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
     proc.proc.send_signal(signal.SIGINT)
     assert proc.wait(60) == 130
-    r = panel(out, "status")
+    r = run_panel(out, "status")
     assert r.returncode == 1 and "not running" in r.stderr, r.stderr
 
 
@@ -269,19 +262,19 @@ def test_scripts_and_chaos_are_scheduled_and_replayable(launch: Callable[..., Fo
     script.write_text('[[faults]]\nlink = [2, 3]\nkind = "loss"\np = 0.4\nstart = 60.0\nend = 70.0\n\n'
                       '[[crashes]]\nagent = 4\nat = 72.0\nrestart = 75.0\nwarm = false\n\n'
                       '[[actuator_faults]]\nagent = 1\nkind = "bias"\nbias = [0.05, 0.0]\nstart = 76.0\nend = 80.0\n')
-    r = panel(out, "--script", script)
+    r = run_panel(out, "--script", script)
     assert r.returncode == 0 and "3 faults scheduled" in r.stdout, (r.stdout, r.stderr)
     typo = tmp_path / "typo.toml"  # a misspelt required key is the unknown key it is, in the script's own terms
     typo.write_text('[[crashes]]\nagnet = 4\nat = 90.0\n')
-    r = panel(out, "--script", typo)
+    r = run_panel(out, "--script", typo)
     assert r.returncode == 1 and r.stderr.strip().splitlines() == [
         f"Error: {typo}: unknown key 'crashes[0].agnet' (did you mean 'agent'?)"], r.stderr
-    r = panel(out, "chaos", "--seed", 7, "--interval", 5, "--duration", 40, "--kinds", "drop,partition,delay,kill")
+    r = run_panel(out, "chaos", "--seed", 7, "--interval", 5, "--duration", 40, "--kinds", "drop,partition,delay,kill")
     assert r.returncode == 0 and "faults scheduled" in r.stdout, (r.stdout, r.stderr)
     # a fault in the past is refused with its reason
     late = tmp_path / "late.toml"
     late.write_text('[[faults]]\nlink = [1, 2]\nkind = "drop"\nstart = 0.5\n')
-    r = panel(out, "--script", late)
+    r = run_panel(out, "--script", late)
     assert r.returncode == 1 and "before the first step still open to changes" in r.stderr, r.stderr
     assert proc.wait(180) == 0, proc.describe()
     recorded = [json.loads(line) for line in (out / "faults.jsonl").read_text().splitlines()]

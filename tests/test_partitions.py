@@ -15,13 +15,20 @@ import json
 import os
 import signal
 import time
-import uuid
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pytest
-from e2e_helpers import FormationProcess, cmdline, run_cli, scenario_doc, wait_until, write_scenario
+from e2e_helpers import (
+    FormationProcess,
+    cmdline,
+    run_panel,
+    scenario_doc,
+    unique_ns,
+    wait_until,
+    write_scenario,
+)
 
 from experiment.scenario import dumps, load
 from formation.sim import Trace
@@ -36,21 +43,14 @@ def start(launch: Callable[..., FormationProcess], tmp_path: Path, scenario: Pat
           *extra: str) -> tuple[FormationProcess, Path]:
     out = tmp_path / "run"
     proc = launch(["run", scenario, "--out", out, "--clock", clock, "--no-figures", "--robot", "point",
-                   "--namespace", f"w{uuid.uuid4().hex[:8]}", *extra])
+                   "--namespace", unique_ns("w"), *extra])
     wait_until(lambda: proc.poll() is None and (out / "run.json").is_file()
                and json.loads((out / "run.json").read_text()).get("endpoint"), STARTUP_S, what="the run's endpoint")
     return proc, out
 
 
-def panel(out: Path, *args: object) -> dict:
-    """A panel command (exit 0 asserted)."""
-    r = run_cli(["panel", "--run", out, *args], timeout=120)
-    assert r.returncode == 0, (args, r.stdout, r.stderr)
-    return {"stdout": r.stdout}
-
-
 def status(out: Path) -> dict:
-    r = run_cli(["panel", "--run", out, "status", "--json"], timeout=60)
+    r = run_panel(out, "status", "--json")
     assert r.returncode == 0, r.stderr
     return json.loads(r.stdout)
 
@@ -87,7 +87,8 @@ def test_an_isolation_and_a_partition_of_40_s_in_real_time_end_with_everyone_bac
     proc, out = start(launch, tmp_path, paper(tmp_path, 125.0), "real")
     wait_step(proc, out, 40)
     for command, seconds in ((["isolate", 3], 40.0), (["partition", "1,2", "3,4,5"], 40.0)):
-        panel(out, *command)
+        r = run_panel(out, *command, timeout=120)
+        assert r.returncode == 0, (command, r.stdout, r.stderr)
         began = time.monotonic()
         cut = status(out)
         dropped = [f"{link['a']}-{link['b']}" for link in cut["links"] if link["state"] == "dropped"]
@@ -96,7 +97,8 @@ def test_an_isolation_and_a_partition_of_40_s_in_real_time_end_with_everyone_bac
             assert proc.poll() is None, proc.describe()
             return time.monotonic() - since >= length
         wait_until(lasted, seconds + 30, interval=0.5, what=f"{seconds:g} s of {command[0]}")
-        panel(out, "heal")
+        r = run_panel(out, "heal", timeout=120)
+        assert r.returncode == 0, ("heal", r.stdout, r.stderr)
         healed = status(out)["step"]
 
         def back(after: int = healed) -> bool:

@@ -13,13 +13,18 @@ import sys
 import textwrap
 import threading
 import time
-import uuid
 from collections import defaultdict
 from pathlib import Path
 
 import msgpack
 import pytest
-from e2e_helpers import listening_peer, run_args, run_cli, wait_until
+from e2e_helpers import (
+    listening_peer,
+    run_args,
+    run_cli,
+    unique_ns,
+    wait_until,
+)
 
 from bus import keys
 from bus.net import NetOptions, free_tcp_port, local_endpoint, open_session
@@ -132,7 +137,7 @@ def test_merge_dir_records_refuses_a_file_that_is_no_mcap_or_would_overwrite_a_r
 
 @pytest.mark.timeout(60)
 def test_a_record_is_fetched_over_zenoh_in_chunks_once_closed(tmp_path: Path) -> None:
-    ns = f"r{uuid.uuid4().hex[:8]}"
+    ns = unique_ns("r")
     where, dest = tmp_path / "robot-host", tmp_path / "run" / "records"
     first = open_record(where, "agent/2")  # an earlier life, killed
     first.record("x", b"a")
@@ -168,7 +173,7 @@ def test_a_record_is_fetched_over_zenoh_in_chunks_once_closed(tmp_path: Path) ->
 @pytest.mark.timeout(240)
 def test_the_merged_recording_of_a_lockstep_run_holds_what_a_central_recorder_heard(tmp_path: Path) -> None:
     """Fault-free lockstep paper run; a peer of the test records <ns>/** as the orchestrator used to."""
-    ns = f"r{uuid.uuid4().hex[:8]}"
+    ns = unique_ns("r")
     central = tmp_path / "central.mcap"
     with listening_peer(ns) as (session, endpoint):
         zrec = ZenohRecorder(session, keys.all_key(ns), Recorder(central), channel="fifo")
@@ -197,7 +202,7 @@ def test_the_merged_recording_of_a_lockstep_run_holds_what_a_central_recorder_he
 def test_the_thin_feed_takes_only_the_keys_wanted_and_keeps_the_newest() -> None:
     from bus.feed import LatestFeed
 
-    ns = f"r{uuid.uuid4().hex[:8]}"
+    ns = unique_ns("r")
     endpoint = local_endpoint(free_tcp_port())
     with open_session(NetOptions(namespace=ns, listen=(endpoint,))) as pub_side, \
             open_session(NetOptions(namespace=ns, connect=(endpoint,))) as orch:

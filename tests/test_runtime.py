@@ -8,12 +8,12 @@ import os
 import subprocess
 import sys
 import time
-import uuid
 from pathlib import Path
 
 import numpy as np
 import pytest
 import zenoh
+from e2e_helpers import unique_ns
 
 from bus import keys, wire
 from bus.net import NetOptions, free_tcp_port, local_endpoint, open_session
@@ -89,7 +89,7 @@ robot = "point"
 
 def formation_run(scenario: str, out: Path, *args: str, timeout: float = 240) -> subprocess.CompletedProcess:
     cmd = [sys.executable, "-m", "formation", "run", scenario, "--out", str(out), "--no-figures", "--no-export",
-           "--namespace", f"t{uuid.uuid4().hex[:8]}", *args]
+           "--namespace", unique_ns("t"), *args]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, start_new_session=True)
     assert proc.returncode == 0, f"formation run failed ({proc.returncode}):\n{proc.stderr[-3000:]}"
     return proc
@@ -231,7 +231,7 @@ def _statuses(session: zenoh.Session, ns: str) -> dict[int, dict]:
 def test_status_lists_exactly_the_neighbour_keys_before_and_after_a_switch(tmp_path: Path) -> None:
     switch = "[[topology.switch]]\nat = 4.0\nedges = [[1, 2], [1, 3], [1, 4]]"
     spec = write(tmp_path, SHORT_REAL_TIME.format(duration=8.0, switch=switch))
-    ns = f"t{uuid.uuid4().hex[:8]}"
+    ns = unique_ns("t")
     port = free_tcp_port()
     cmd = [sys.executable, "-m", "formation", "run", spec, "--out", str(tmp_path / "run"), "--no-figures",
            "--no-export", "--clock", "real", "--namespace", ns, "--listen", local_endpoint(port)]

@@ -17,7 +17,6 @@ import re
 import signal
 import subprocess
 import time
-import uuid
 from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
@@ -43,6 +42,7 @@ from e2e_helpers import (
     run_cli,
     scenario_doc,
     still_running,
+    unique_ns,
     wait_for_tokens,
     write_scenario,
 )
@@ -59,10 +59,6 @@ N = 4
 DIM = 2
 
 
-
-
-def unique_ns(tag: str) -> str:
-    return f"t{tag}{uuid.uuid4().hex[:8]}"
 
 
 def assert_same_as_reference(out: Path, scenario: Path) -> None:
@@ -210,7 +206,7 @@ def attack_run(launch: Callable[..., FormationProcess], tmp_path: Path, scenario
     markers (:attr:`Nemesis.marks`). Returns the finished process, its output
     directory and its namespace; the marks are in ``DIR/../nemesis.json``.
     """
-    ns, out = unique_ns("g"), tmp_path / "run"
+    ns, out = unique_ns("tg"), tmp_path / "run"
     with listening_peer(ns) as (session, endpoint):
         watch = TokenWatch(session, keys.token_pattern(ns, "alive"))
         ticks = TickWatch(session, ns)
@@ -374,7 +370,7 @@ def test_two_runs_in_one_zenoh_network_do_not_interfere(launch: Callable[..., Fo
     sc_a = write_scenario(tmp_path / "a", duration=30.0, seed=3)
     sc_b = write_scenario(tmp_path / "b", duration=30.0, seed=11,
                           initial={"positions": [[0.5, 0.0], [1.5, 0.2], [1.8, 1.9], [0.1, 1.4]]})
-    ns_a, ns_b = unique_ns("a"), unique_ns("b")
+    ns_a, ns_b = unique_ns("ta"), unique_ns("tb")
     ep_a, ep_b = free_endpoint(), free_endpoint()
     out_a, out_b = tmp_path / "a" / "run", tmp_path / "b" / "run"
     # A peer that only run A dials (it dials nobody itself) sees B's robots: the
@@ -407,7 +403,7 @@ def start_and_wait_running(launch: Callable[..., FormationProcess], tmp_path: Pa
                            duration: float) -> tuple[FormationProcess, str, Path, list]:
     """Start a run; return once its world ticks and every child is alive, with the children listed."""
     scenario = write_scenario(tmp_path, duration=duration)
-    ns, out = unique_ns(clock), tmp_path / "run"
+    ns, out = unique_ns(f"t{clock}"), tmp_path / "run"
     with listening_peer(ns) as (session, endpoint):
         watch = TokenWatch(session, keys.token_pattern(ns, "alive"))
         ticks = TickWatch(session, ns)

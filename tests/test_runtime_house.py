@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import signal
-import uuid
 from collections.abc import Callable
 from pathlib import Path
 
@@ -23,6 +22,7 @@ from e2e_helpers import (
     run_cli,
     scenario_doc,
     still_running,
+    unique_ns,
     write_scenario,
 )
 from test_figures import png_title
@@ -35,10 +35,6 @@ pytestmark = pytest.mark.e2e
 STARTUP_S = 40.0
 
 
-
-
-def unique_ns(tag: str) -> str:
-    return f"h{tag}{uuid.uuid4().hex[:8]}"
 
 
 def scenario_in(dim: int, **overrides: object) -> dict:
@@ -60,7 +56,7 @@ def scenario_in(dim: int, **overrides: object) -> dict:
 def test_point_robots_off_the_plane_run_in_lockstep_and_equal_the_simulator(tmp_path: Path, dim: int) -> None:
     scenario = write_scenario(tmp_path / "s.toml", scenario_in(dim))
     out = tmp_path / "run"
-    r = run_cli([*run_args(scenario, out, robot=None, namespace=unique_ns("d"))], timeout=150)
+    r = run_cli([*run_args(scenario, out, robot=None, namespace=unique_ns("hd"))], timeout=150)
     assert r.returncode == 0, r.stderr
     got, ref = Trace.load(out / "trace.npz"), reference_trace(scenario, robot=None)
     assert got.x.shape == ref.x.shape == (101, 4, dim)
@@ -74,7 +70,7 @@ def test_point_robots_off_the_plane_run_in_lockstep_and_equal_the_simulator(tmp_
 def test_point_robots_in_3d_run_in_real_time(tmp_path: Path) -> None:
     scenario = write_scenario(tmp_path / "s.toml", scenario_in(3, duration=3.0))
     out = tmp_path / "run"
-    r = run_cli(["run", scenario, "--out", out, "--clock", "real", "--namespace", unique_ns("r")], timeout=100)
+    r = run_cli(["run", scenario, "--out", out, "--clock", "real", "--namespace", unique_ns("hr")], timeout=100)
     assert r.returncode == 0, r.stderr
     trace = Trace.load(out / "trace.npz")
     assert trace.x.shape == (61, 4, 3) and np.isfinite(trace.x).all()
@@ -119,7 +115,7 @@ def _start_long_run(launch: Callable[..., FormationProcess], tmp_path: Path, ns:
 @pytest.mark.timeout(120)
 def test_an_interrupted_run_leaves_partial_results_and_says_how_far_it_got(
         launch: Callable[..., FormationProcess], tmp_path: Path) -> None:
-    proc, out = _start_long_run(launch, tmp_path, unique_ns("i"), until_step=100)
+    proc, out = _start_long_run(launch, tmp_path, unique_ns("hi"), until_step=100)
     proc.proc.send_signal(signal.SIGINT)
     assert proc.wait(60) == 130, proc.describe()
     err = proc.stderr()
@@ -145,7 +141,7 @@ def test_an_interrupted_run_leaves_partial_results_and_says_how_far_it_got(
 @pytest.mark.timeout(120)
 def test_a_killed_orchestrator_leaves_a_recording_that_plot_rebuilds(
         launch: Callable[..., FormationProcess], tmp_path: Path) -> None:
-    proc, out = _start_long_run(launch, tmp_path, unique_ns("k"), until_step=100)
+    proc, out = _start_long_run(launch, tmp_path, unique_ns("hk"), until_step=100)
     children = proc.descendants()
     proc.proc.send_signal(signal.SIGKILL)
     proc.wait(10)
@@ -179,12 +175,12 @@ def test_a_killed_orchestrator_leaves_a_recording_that_plot_rebuilds(
 def test_a_failed_rerun_leaves_nothing_of_the_earlier_run(tmp_path: Path) -> None:
     scenario = write_scenario(tmp_path / "s.toml", scenario_doc(duration=1.0))
     out = tmp_path / "run"
-    r = run_cli(["run", scenario, "--out", out, "--clock", "sim", "--namespace", unique_ns("a")], timeout=100)
+    r = run_cli(["run", scenario, "--out", out, "--clock", "sim", "--namespace", unique_ns("ha")], timeout=100)
     assert r.returncode == 0, r.stderr
     assert (out / "fig3_paths.png").is_file() and (out / "summary.json").is_file()
 
     # the same directory again, with a start-up that cannot succeed
-    r = run_cli(["run", scenario, "--out", out, "--clock", "sim", "--namespace", unique_ns("b"),
+    r = run_cli(["run", scenario, "--out", out, "--clock", "sim", "--namespace", unique_ns("hb"),
                  "--startup-timeout", "0.01"], timeout=100)
     assert r.returncode == 1, r.stderr
     assert "did not come alive within 0.01 s" in r.stderr and "robot 1" in r.stderr, r.stderr
@@ -200,7 +196,7 @@ def test_a_failed_rerun_leaves_nothing_of_the_earlier_run(tmp_path: Path) -> Non
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("command", [["agent", "--id", "2"], ["world"]], ids=["agent", "world"])
 def test_a_lone_process_that_times_out_says_why_in_one_line(command: list[str]) -> None:
-    ns = unique_ns("l")
+    ns = unique_ns("hl")
     r = run_cli([*command, "paper", "--namespace", ns, "--startup-timeout", "1"], timeout=40)
     assert r.returncode == 1, r.stderr
     assert "Traceback" not in r.stderr, r.stderr
@@ -220,7 +216,7 @@ def test_a_listen_port_in_use_is_one_line(tmp_path: Path) -> None:
         taken.bind(("127.0.0.1", 0))
         taken.listen()
         port = taken.getsockname()[1]
-        r = run_cli(["run", "paper", "--clock", "sim", "--out", tmp_path / "run", "--namespace", unique_ns("p"),
+        r = run_cli(["run", "paper", "--clock", "sim", "--out", tmp_path / "run", "--namespace", unique_ns("hp"),
                      "--listen", f"tcp/127.0.0.1:{port}"], timeout=40)
     assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
     first = r.stderr.strip().splitlines()[0]

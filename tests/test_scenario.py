@@ -4,20 +4,18 @@ from __future__ import annotations
 
 import re
 import warnings
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+from e2e_helpers import noiseless_doc
 
 from agents.references import Waypoints
 from experiment.scenario import ScenarioError, TopologyWarning, dumps, load, loads, parse
 from formation import sim
 from topology.generators import ring
 from topology.schedule import LinkFault
-
-Doc = Callable[..., dict[str, Any]]
 
 
 def test_paper_scenario() -> None:
@@ -34,8 +32,8 @@ def test_paper_scenario() -> None:
     assert load().raw == sc.raw
 
 
-def test_parse_fields(scenario_doc: Doc) -> None:
-    doc = scenario_doc(
+def test_parse_fields() -> None:
+    doc = noiseless_doc(
         faults=[{"link": [2, 1], "kind": "drop", "start": 1.0, "end": 2.0},
                 {"link": [3, 4], "kind": "loss", "start": 0.5, "p": 0.25}],
         actuator_faults=[{"agent": 2, "kind": "bias", "start": 1.0, "end": 3.0, "bias": [0.1, -0.2]}],
@@ -58,21 +56,21 @@ def test_parse_fields(scenario_doc: Doc) -> None:
     np.testing.assert_array_equal(xhat, 0.0)
 
 
-def test_actuator_fault_without_end_lasts_to_the_end(scenario_doc: Doc) -> None:
-    sc = parse(scenario_doc(actuator_faults=[{"agent": 1, "kind": "stuck", "start": 2.0}]))
+def test_actuator_fault_without_end_lasts_to_the_end() -> None:
+    sc = parse(noiseless_doc(actuator_faults=[{"agent": 1, "kind": "stuck", "start": 2.0}]))
     (f,) = sc.actuator_faults
     assert f.end == float("inf") and f.active(1e9) and not f.active(1.99)
     with pytest.raises(ScenarioError, match=r"'actuator_faults\[0\]\.end' must be finite"):
-        parse(scenario_doc(actuator_faults=[{"agent": 1, "kind": "stuck", "start": 2.0, "end": float("inf")}]))
+        parse(noiseless_doc(actuator_faults=[{"agent": 1, "kind": "stuck", "start": 2.0, "end": float("inf")}]))
 
 
-def test_random_box_is_seeded(scenario_doc: Doc) -> None:
-    doc = scenario_doc(initial={"random_box": [[0.0, 1.0], [2.0, 3.0]]})
+def test_random_box_is_seeded() -> None:
+    doc = noiseless_doc(initial={"random_box": [[0.0, 1.0], [2.0, 3.0]]})
     a, b = parse(doc), parse(doc)
     np.testing.assert_array_equal(a.initial_positions, b.initial_positions)
     assert a.initial_positions.shape == (4, 2)
     assert np.all(a.initial_positions >= [0.0, 1.0]) and np.all(a.initial_positions <= [2.0, 3.0])
-    c = parse(scenario_doc(initial={"random_box": [[0.0, 1.0], [2.0, 3.0]]}, seed=4))
+    c = parse(noiseless_doc(initial={"random_box": [[0.0, 1.0], [2.0, 3.0]]}, seed=4))
     assert not np.array_equal(a.initial_positions, c.initial_positions)
 
 
@@ -136,8 +134,8 @@ BAD: list[tuple[str, Any, str]] = [
 
 
 @pytest.mark.parametrize(("key", "value", "message"), BAD, ids=[f"{k}={v!r}"[:40] for k, v, _ in BAD])
-def test_bad_input_names_key_and_source(scenario_doc: Doc, key: str, value: Any, message: str) -> None:
-    doc = scenario_doc()
+def test_bad_input_names_key_and_source(key: str, value: Any, message: str) -> None:
+    doc = noiseless_doc()
     if key.startswith("noise."):
         doc["noise"] = {}
     _set(doc, key, value)
@@ -145,12 +143,12 @@ def test_bad_input_names_key_and_source(scenario_doc: Doc, key: str, value: Any,
         parse(doc, "bad.toml")
 
 
-def test_missing_required_table(scenario_doc: Doc) -> None:
-    doc = scenario_doc()
+def test_missing_required_table() -> None:
+    doc = noiseless_doc()
     del doc["gains"]
     with pytest.raises(ScenarioError, match=r"x\.toml: 'gains' table is required"):
         parse(doc, "x.toml")
-    doc = scenario_doc()
+    doc = noiseless_doc()
     del doc["gains"]["k2c"]
     with pytest.raises(ScenarioError, match=r"x\.toml: 'gains\.k2c' is required"):
         parse(doc, "x.toml")
@@ -192,39 +190,39 @@ def _still_runs(sc) -> None:
     assert np.all(np.isfinite(trace.x)) and np.all(np.isfinite(trace.estimation_error))
 
 
-def test_warning_disconnected_at_start(scenario_doc: Doc) -> None:
-    doc = scenario_doc(topology={"edges": [[1, 2], [3, 4]]})
+def test_warning_disconnected_at_start() -> None:
+    doc = noiseless_doc(topology={"edges": [[1, 2], [3, 4]]})
     sc = _parse_warning(
         doc, r"warn\.toml: the undirected graph in force from t = 0 s to the end is not connected.*Remark 6\.1")
     _still_runs(sc)
 
 
-def test_warning_disconnected_at_switch(scenario_doc: Doc) -> None:
-    doc = scenario_doc()
+def test_warning_disconnected_at_switch() -> None:
+    doc = noiseless_doc()
     doc["topology"]["switch"] = [{"at": 2.5, "edges": [[1, 2], [3, 4]]}, {"at": 4.0, "edges": [[1, 2], [2, 3], [3, 4]]}]
     sc = _parse_warning(doc, r"undirected graph in force from t = 2\.5 s to 4 s is not connected.*Remark 6\.1")
     _still_runs(sc)
 
 
-def test_warning_directed_unbalanced_at_start(scenario_doc: Doc) -> None:
-    doc = scenario_doc(topology={"directed": True, "edges": [[1, 2], [2, 3], [3, 4]]})
+def test_warning_directed_unbalanced_at_start() -> None:
+    doc = noiseless_doc(topology={"directed": True, "edges": [[1, 2], [2, 3], [3, 4]]})
     sc = _parse_warning(
         doc, r"directed graph in force from t = 0 s to the end is not strongly connected and not balanced.*Remark 6\.1")
     _still_runs(sc)
-    doc = scenario_doc(topology={"directed": True, "edges": [[1, 2], [2, 3], [3, 4], [4, 1], [1, 3]]})
+    doc = noiseless_doc(topology={"directed": True, "edges": [[1, 2], [2, 3], [3, 4], [4, 1], [1, 3]]})
     sc = _parse_warning(doc, r"directed graph in force from t = 0 s to the end is not balanced.*Remark 6\.1")
     _still_runs(sc)
 
 
-def test_warning_directed_unbalanced_at_switch(scenario_doc: Doc) -> None:
-    doc = scenario_doc(topology={"directed": True, "edges": [[1, 2], [2, 3], [3, 4], [4, 1]],
+def test_warning_directed_unbalanced_at_switch() -> None:
+    doc = noiseless_doc(topology={"directed": True, "edges": [[1, 2], [2, 3], [3, 4], [4, 1]],
                                  "switch": [{"at": 1.5, "edges": [[1, 2], [2, 3], [3, 4], [4, 1], [2, 4]]}]})
     sc = _parse_warning(doc, r"directed graph in force from t = 1\.5 s to the end is not balanced.*Remark 6\.1")
     _still_runs(sc)
 
 
-def test_no_warning_for_good_topologies(scenario_doc: Doc) -> None:
-    docs = [scenario_doc(), scenario_doc(topology={"directed": True, "edges": [[1, 2], [2, 3], [3, 4], [4, 1]]})]
+def test_no_warning_for_good_topologies() -> None:
+    docs = [noiseless_doc(), noiseless_doc(topology={"directed": True, "edges": [[1, 2], [2, 3], [3, 4], [4, 1]]})]
     docs[0]["topology"]["switch"] = [{"at": 1.0, "edges": [[1, 2], [2, 3], [3, 4]]}]
     with warnings.catch_warnings():
         warnings.simplefilter("error", TopologyWarning)
@@ -246,8 +244,8 @@ TYPOS: list[tuple[str, str, str]] = [
 
 @pytest.mark.parametrize(("key", "typo", "message"), TYPOS, ids=[t for _, t, _ in TYPOS])
 def test_a_misspelt_required_key_is_the_unknown_key_with_the_nearest_valid_name(
-        scenario_doc: Doc, key: str, typo: str, message: str) -> None:
-    doc = scenario_doc()
+        key: str, typo: str, message: str) -> None:
+    doc = noiseless_doc()
     *heads, last = key.split(".")
     table = doc
     for h in heads:
@@ -258,13 +256,13 @@ def test_a_misspelt_required_key_is_the_unknown_key_with_the_nearest_valid_name(
     assert str(err.value) == f"typo.toml: {message}"
 
 
-def test_a_missing_key_beside_a_valid_one_is_still_missing(scenario_doc: Doc) -> None:
+def test_a_missing_key_beside_a_valid_one_is_still_missing() -> None:
     # k2c reads like k1c, but it is a valid key: k1c is what is missing
-    doc = scenario_doc()
+    doc = noiseless_doc()
     del doc["gains"]["k1c"]
     with pytest.raises(ScenarioError, match=r"^x\.toml: 'gains\.k1c' is required$"):
         parse(doc, "x.toml")
-    doc = scenario_doc()
+    doc = noiseless_doc()
     doc["gains"]["kx"] = 1.0  # nothing it could stand for: the nearest name, if any, is not made up
     with pytest.raises(ScenarioError, match=r"^x\.toml: unknown key 'gains\.kx'$"):
         parse(doc, "x.toml")
@@ -283,8 +281,8 @@ def test_a_script_misspelling_names_its_own_entry() -> None:
 
 
 @pytest.mark.filterwarnings("ignore::experiment.scenario.TopologyWarning")
-def test_replay_times_are_written_short_and_act_at_the_same_steps(scenario_doc: Doc) -> None:
-    sc = parse(scenario_doc(duration=60.0))
+def test_replay_times_are_written_short_and_act_at_the_same_steps() -> None:
+    sc = parse(noiseless_doc(duration=60.0))
     k_start, k_end = 528, 981  # 528 x 0.05 = 26.400000000000002
     sc = sc.with_fault_tables({"faults": [{"link": [1, 2], "kind": "drop", "start": k_start * sc.dt,
                                            "end": k_end * sc.dt}],

@@ -17,7 +17,6 @@ import shutil
 import stat
 import subprocess
 import threading
-import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -37,6 +36,7 @@ from e2e_helpers import (
     run_cli,
     scenario_doc,
     start_formation,
+    unique_ns,
     wait_until,
     write_scenario,
 )
@@ -190,7 +190,7 @@ def _secure(name: str, certs: Path, ns: str, receivers: dict, *, listen: str | N
 
 
 def test_a_forged_put_or_token_is_denied_and_the_own_ones_arrive(certs: Path) -> None:
-    ns = f"{NS_PREFIX}{uuid.uuid4().hex[:6]}"
+    ns = unique_ns(NS_PREFIX)
     receivers = security.receivers_from_links(4, [(1, 2), (2, 1), (1, 3), (3, 1)])
     endpoint = local_endpoint(free_tcp_port(), "tls")
     got: list[tuple[str, bytes]] = []
@@ -317,7 +317,7 @@ def _equals_sim(out: Path, scenario: Path) -> None:
 def test_a_compromised_robot_is_denied_everything_it_forges_and_the_lockstep_run_equals_the_simulator(
         certs: Path, tmp_path: Path) -> None:
     scenario = _attack_scenario(tmp_path)
-    ns = f"{NS_PREFIX}{uuid.uuid4().hex[:6]}"
+    ns = unique_ns(NS_PREFIX)
     with attacker_session(ns, certs) as (session, endpoint), \
             Attacker(ns, load(scenario).n_steps, session) as attack:
         proc = _run(tmp_path, scenario, ns, ["--secure", certs, "--connect", endpoint])
@@ -340,7 +340,7 @@ def test_a_compromised_robot_is_denied_everything_it_forges_and_the_lockstep_run
 @pytest.mark.timeout(180)
 def test_the_same_attack_without_secure_changes_the_run(tmp_path: Path) -> None:
     scenario = _attack_scenario(tmp_path)
-    ns = f"{NS_PREFIX}{uuid.uuid4().hex[:6]}"
+    ns = unique_ns(NS_PREFIX)
     with attacker_session(ns, None) as (session, endpoint), Attacker(ns, load(scenario).n_steps, session) as attack:
         proc = _run(tmp_path, scenario, ns, ["--connect", endpoint])
         try:
@@ -361,7 +361,7 @@ def test_the_same_attack_without_secure_changes_the_run(tmp_path: Path) -> None:
 @pytest.mark.timeout(180)
 def test_peers_without_the_runs_certificate_cannot_join(certs: Path, other_ca: Path, tmp_path: Path) -> None:
     scenario = write_scenario(tmp_path / "s.toml", scenario_doc(duration=40.0))
-    ns = f"{NS_PREFIX}{uuid.uuid4().hex[:6]}"
+    ns = unique_ns(NS_PREFIX)
     port = free_tcp_port()
     listen = local_endpoint(port, "tls")
     observer_net = NetOptions(namespace=ns, connect=(listen,), secure=str(certs))
@@ -435,7 +435,7 @@ def _intruder_configs(plain: str, tls: str, other_ca: Path) -> list[tuple[str, z
 @pytest.mark.timeout(180)
 def test_the_panel_needs_the_panel_identity(certs: Path, other_ca: Path, tmp_path: Path) -> None:
     scenario = write_scenario(tmp_path / "s.toml", scenario_doc(duration=30.0))
-    ns = f"{NS_PREFIX}{uuid.uuid4().hex[:6]}"
+    ns = unique_ns(NS_PREFIX)
     run_dir = tmp_path / "runs" / "secure"  # as the README's example: --out runs/secure, then a panel with no --run
     proc = start_formation(run_args(scenario, run_dir, clock="real", namespace=ns, extra=["--secure", certs]),
                            tmp_path / "proc")
