@@ -61,9 +61,9 @@ def test_processes_default_to_the_same_clock_as_run() -> None:
 @pytest.mark.parametrize("dim", [1, 3])
 def test_the_default_robot_follows_the_dimension(dim: int) -> None:
     doc = noiseless_doc(dim=dim, centroid={"kind": "static", "point": [1.0] * dim},
-                       formation={"kind": "offsets", "offsets": [[float(i)] * dim for i in range(4)]},
-                       initial={"positions": [[float(i), 0.5] + [0.0] * (dim - 2) if dim > 1 else [float(i)]
-                                              for i in range(4)]})
+                        formation={"kind": "offsets", "offsets": [[float(i)] * dim for i in range(4)]},
+                        initial={"positions": [[float(i), 0.5] + [0.0] * (dim - 2) if dim > 1 else [float(i)]
+                                               for i in range(4)]})
     doc.pop("world")
     sc = parse(doc, "dim.toml")
     assert sc.world.robot == "point" and not sc.world.avoidance_on and not sc.world.collisions

@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from e2e_helpers import noiseless_doc
 from matplotlib.figure import Figure
 from matplotlib.image import imread
 from matplotlib.lines import Line2D
@@ -17,7 +18,6 @@ from experiment.scenario import parse
 from formation import figures
 from formation.sim import Trace, simulate
 
-Doc = Callable[..., dict[str, Any]]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
@@ -134,10 +134,10 @@ def test_decimated_estimates_are_drawn_at_their_times() -> None:
 
 @pytest.mark.parametrize("name", figures.FIGURES)
 @pytest.mark.parametrize("dim", [1, 3])
-def test_simulated_offsets_scenario_draws(tmp_path: Path, scenario_doc: Doc, dim: int, name: str) -> None:
+def test_simulated_offsets_scenario_draws(tmp_path: Path, dim: int, name: str) -> None:
     """A real simulation (1 s, 4 robots on a ring) of an arbitrary "offsets" formation in 1-D and 3-D."""
     rows = [[0.0, 0.0, 0.0], [1.0, 0.2, 0.1], [0.3, 1.1, -0.2], [-0.4, 0.5, 0.6]]
-    doc = scenario_doc(
+    doc = noiseless_doc(
         dim=dim, duration=1.0,
         centroid={"kind": "static", "point": [1.0] * dim},
         formation={"kind": "offsets", "offsets": [r[:dim] for r in rows]},
@@ -354,12 +354,12 @@ def test_a_fault_kind_has_one_colour_in_every_run_and_the_legend_names_its_targe
     assert labels == ["1-2", "3", "3-4"], labels
 
 
-def test_the_results_windows_name_their_link_or_robot(scenario_doc: Doc) -> None:
+def test_the_results_windows_name_their_link_or_robot() -> None:
     from formation.results import figure_windows
 
-    sc = parse(scenario_doc(faults=[{"link": [1, 2], "kind": "delay", "steps": 2, "start": 1.0, "end": 2.0}],
-                            crashes=[{"agent": 3, "at": 2.0, "restart": 3.0}],
-                            actuator_faults=[{"agent": 4, "kind": "stuck", "start": 0.5}]))
+    sc = parse(noiseless_doc(faults=[{"link": [1, 2], "kind": "delay", "steps": 2, "start": 1.0, "end": 2.0}],
+                             crashes=[{"agent": 3, "at": 2.0, "restart": 3.0}],
+                             actuator_faults=[{"agent": 4, "kind": "stuck", "start": 0.5}]))
     assert sorted(w[2] for w in figure_windows(sc)) == ["actuator stuck: 4", "link delay: 1-2", "robot down: 3"]
 
 
@@ -377,7 +377,7 @@ def test_the_figures_of_an_interrupted_run_say_so_in_their_titles(tmp_path: Path
 
 
 @pytest.mark.filterwarnings("ignore::experiment.scenario.TopologyWarning")
-def test_export_png_draws_the_instants_around_the_first_fault(tmp_path: Path, scenario_doc: Doc,
+def test_export_png_draws_the_instants_around_the_first_fault(tmp_path: Path,
                                                              monkeypatch: pytest.MonkeyPatch) -> None:
     from click.testing import CliRunner
     from e2e_helpers import write_scenario
@@ -385,8 +385,8 @@ def test_export_png_draws_the_instants_around_the_first_fault(tmp_path: Path, sc
     from formation import foxglove
     from formation.cli import main
 
-    doc = scenario_doc(duration=5.0, faults=[{"link": [1, 2], "kind": "drop", "start": 2.0, "end": 3.0}],
-                       crashes=[{"agent": 3, "at": 4.0}])
+    doc = noiseless_doc(duration=5.0, faults=[{"link": [1, 2], "kind": "drop", "start": 2.0, "end": 3.0}],
+                        crashes=[{"agent": 3, "at": 4.0}])
     scenario = write_scenario(tmp_path / "s.toml", doc)
     assert CliRunner().invoke(main, ["sim", str(scenario), "--out", str(tmp_path / "s"), "--no-figures"]).exit_code == 0
     drawn: dict[str, Any] = {}
@@ -395,6 +395,6 @@ def test_export_png_draws_the_instants_around_the_first_fault(tmp_path: Path, sc
     assert r.exit_code == 0, r.output
     assert drawn["times_s"] == [1.5, 2.5, 3.5], drawn
     assert drawn["captions"] == ["just before link drop 1-2", "during link drop 1-2", "just after link drop 1-2"]
-    assert foxglove.fault_instants(parse(scenario_doc(crashes=[{"agent": 2, "at": 4.0}]))) == (
+    assert foxglove.fault_instants(parse(noiseless_doc(crashes=[{"agent": 2, "at": 4.0}]))) == (
         [3.5, 4.5, 5.0], ["just before robot 2 down", "during robot 2 down", "the end, robot 2 down still on"])
-    assert foxglove.fault_instants(parse(scenario_doc())) is None  # no fault: the start, middle and end
+    assert foxglove.fault_instants(parse(noiseless_doc())) is None  # no fault: the start, middle and end

@@ -216,7 +216,7 @@ def test_warning_directed_unbalanced_at_start() -> None:
 
 def test_warning_directed_unbalanced_at_switch() -> None:
     doc = noiseless_doc(topology={"directed": True, "edges": [[1, 2], [2, 3], [3, 4], [4, 1]],
-                                 "switch": [{"at": 1.5, "edges": [[1, 2], [2, 3], [3, 4], [4, 1], [2, 4]]}]})
+                                  "switch": [{"at": 1.5, "edges": [[1, 2], [2, 3], [3, 4], [4, 1], [2, 4]]}]})
     sc = _parse_warning(doc, r"directed graph in force from t = 1\.5 s to the end is not balanced.*Remark 6\.1")
     _still_runs(sc)
 

@@ -5,12 +5,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+from e2e_helpers import noiseless_doc
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -21,8 +21,6 @@ from experiment.scenario import Scenario, load, loads, parse
 from formation import metrics, sim
 from topology.generators import line, random_connected, ring, star
 from topology.schedule import Schedule
-
-Doc = Callable[..., dict[str, Any]]
 
 SUMMARY_KEYS = {"scenario", "n_agents", "dim", "duration", "dt", "tolerance", "lambda_m", "ko_bound",
                 "final", "settling_time", "wall_time"}
@@ -167,9 +165,9 @@ def test_noise_free_closed_loop_converges(n: int, p: float, seed: int, ko: float
 
 # ------------------------------------------------------------------ centralized baseline
 @pytest.mark.parametrize("dim", [2, 3])
-def test_centralized_baseline_decays_at_k_lc(scenario_doc: Doc, dim: int) -> None:
+def test_centralized_baseline_decays_at_k_lc(dim: int) -> None:
     k1c, k2c, dt = 0.4, 1.1, 0.01
-    doc = scenario_doc(dt=dt, duration=8.0, dim=dim, gains={"ko": 0.5, "k1c": k1c, "k2c": k2c})
+    doc = noiseless_doc(dt=dt, duration=8.0, dim=dim, gains={"ko": 0.5, "k1c": k1c, "k2c": k2c})
     doc["centroid"]["point"] = [1.0, 1.0, 0.5][:dim]
     doc["initial"] = {"random_box": [[-2.0] * dim, [3.0] * dim]}
     if dim == 3:
@@ -278,9 +276,9 @@ def test_summary_final_nan_is_none() -> None:
     assert set(doc) == SUMMARY_KEYS | {"extra_key"}
 
 
-def test_simulation_is_deterministic(scenario_doc: Doc) -> None:
-    doc = scenario_doc(noise={"position_std": 0.01},
-                       faults=[{"link": [1, 2], "kind": "loss", "start": 0.0, "p": 0.5}])
+def test_simulation_is_deterministic() -> None:
+    doc = noiseless_doc(noise={"position_std": 0.01},
+                        faults=[{"link": [1, 2], "kind": "loss", "start": 0.0, "p": 0.5}])
     a, b = sim.simulate(parse(doc)), sim.simulate(parse(doc))
     for key, value in a.__dict__.items():
         np.testing.assert_array_equal(getattr(b, key), value)
@@ -289,10 +287,10 @@ def test_simulation_is_deterministic(scenario_doc: Doc) -> None:
 
 
 # --------------------------------------------------------------- switching and link faults
-def _ring_doc(scenario_doc: Doc, n: int = 5, duration: float = 60.0, **extra: Any) -> dict[str, Any]:
-    doc = scenario_doc(n_agents=n, duration=duration, dt=0.05, gains={"ko": 1.0, "k1c": 0.6, "k2c": 0.6},
-                       topology={"edges": [list(e) for e in ring(n).edges]},
-                       initial={"random_box": [[0.0, 0.0], [3.0, 3.0]]}, **extra)
+def _ring_doc(n: int = 5, duration: float = 60.0, **extra: Any) -> dict[str, Any]:
+    doc = noiseless_doc(n_agents=n, duration=duration, dt=0.05, gains={"ko": 1.0, "k1c": 0.6, "k2c": 0.6},
+                        topology={"edges": [list(e) for e in ring(n).edges]},
+                        initial={"random_box": [[0.0, 0.0], [3.0, 3.0]]}, **extra)
     doc["centroid"] = {"kind": "waypoints", "points": [[1.0, 1.0], [2.0, 1.5]], "cruise_speed": 0.2, "accel": 0.1}
     return doc
 
@@ -363,8 +361,8 @@ def test_switching_among_connected_graphs_converges() -> None:
 
 
 @pytest.mark.timeout(30)
-def test_drop_window_and_loss_still_converge(scenario_doc: Doc) -> None:
-    doc = _ring_doc(scenario_doc, faults=[
+def test_drop_window_and_loss_still_converge() -> None:
+    doc = _ring_doc(faults=[
         {"link": [1, 2], "kind": "drop", "start": 1.0, "end": 15.0},
         {"link": [3, 4], "kind": "loss", "start": 0.0, "p": 0.6},
         {"link": [4, 5], "kind": "loss", "start": 5.0, "end": 30.0, "p": 0.3},
@@ -373,7 +371,7 @@ def test_drop_window_and_loss_still_converge(scenario_doc: Doc) -> None:
     trace = sim.simulate(sc)
     _assert_converged(trace)
     # the faults really changed the run
-    clean = sim.simulate(parse(_ring_doc(scenario_doc)))
+    clean = sim.simulate(parse(_ring_doc()))
     assert not np.allclose(clean.xhat[40], trace.xhat[40])
 
 
@@ -385,8 +383,8 @@ def _commands(sc: Scenario, trace: sim.Trace) -> np.ndarray:
                      for k in range(sc.n_steps)])
 
 
-def test_stuck_actuator(scenario_doc: Doc) -> None:
-    doc = scenario_doc(duration=4.0, actuator_faults=[{"agent": 2, "kind": "stuck", "start": 1.0, "end": 2.5}])
+def test_stuck_actuator() -> None:
+    doc = noiseless_doc(duration=4.0, actuator_faults=[{"agent": 2, "kind": "stuck", "start": 1.0, "end": 2.5}])
     sc = parse(doc)
     trace = sim.simulate(sc)
     cmds = _commands(sc, trace)
@@ -402,10 +400,10 @@ def test_stuck_actuator(scenario_doc: Doc) -> None:
     assert np.all(np.abs(np.diff(trace.xhat, axis=0)[window]).max(axis=(1, 2, 3)) > 0)
 
 
-def test_bias_actuator(scenario_doc: Doc) -> None:
+def test_bias_actuator() -> None:
     bias = [0.05, -0.02]
-    doc = scenario_doc(duration=4.0, actuator_faults=[{"agent": 3, "kind": "bias", "start": 0.5, "end": 3.0,
-                                                       "bias": bias}])
+    doc = noiseless_doc(duration=4.0, actuator_faults=[{"agent": 3, "kind": "bias", "start": 0.5, "end": 3.0,
+                                                        "bias": bias}])
     sc = parse(doc)
     trace = sim.simulate(sc)
     cmds = _commands(sc, trace)
@@ -418,8 +416,8 @@ def test_bias_actuator(scenario_doc: Doc) -> None:
 
 # ---------------------------------------------------------------------------- dimension 3
 @pytest.mark.timeout(30)
-def test_dimension_3_converges(scenario_doc: Doc) -> None:
-    doc = scenario_doc(
+def test_dimension_3_converges() -> None:
+    doc = noiseless_doc(
         n_agents=5, dim=3, duration=50.0, dt=0.05, gains={"ko": 1.0, "k1c": 0.6, "k2c": 0.6},
         topology={"edges": [list(e) for e in random_connected(5, 0.2, 1).edges]},
         centroid={"kind": "waypoints", "points": [[0.0, 0.0, 0.0], [1.0, 0.5, 1.0]], "cruise_speed": 0.2,
