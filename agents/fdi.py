@@ -152,6 +152,19 @@ class FdiEvent(NamedTuple):
     residual: float  # the target's filtered residual norm [m/s]
     fhat: tuple[float, ...] = ()  # "compensating": the compensation then [m/s]
 
+    def phrase(self) -> str:
+        """What the observer did, for its own log line: ``isolated robot 3`` (KeyError for an unknown event)."""
+        return {"isolated": f"isolated robot {self.target}", "excluded": f"excludes robot {self.target} from the team",
+                "compensating": "compensates its own fault", "recovered": f"robot {self.target} recovered"}[self.event]
+
+    def sentence(self) -> str:
+        """The event as one sentence (Foxglove's ``/fdi/events``, exported and live)."""
+        o, t = self.observer, self.target
+        what = {"isolated": f"robot {o} isolates robot {t}", "excluded": f"robot {o} excludes robot {t} from the team",
+                "compensating": f"robot {o} compensates its own fault",
+                "recovered": f"robot {o}: robot {t} recovered"}.get(self.event, f"{self.event} {t}")
+        return f"{what} (z = {self.z:.2f}, filtered residual {self.residual:.4f} m/s, step {self.step})"
+
 
 def residual(estimate: FloatArray, neighbour_sum: FloatArray, n_neighbours: int | np.ndarray,
              index: int | np.ndarray, measured: FloatArray, ko: float) -> FloatArray:

@@ -616,9 +616,7 @@ class Agent(Node):
         for e in events:
             self.pub_fdi.put(wire.encode_fdi(self.i, e.step, self.sc.time(e.step), e.event, e.target, e.z,
                                              e.residual, e.fhat or None))
-            what = {"isolated": f"isolated robot {e.target}", "excluded": f"excludes robot {e.target} from the team",
-                    "compensating": "compensates its own fault", "recovered": f"robot {e.target} recovered"}[e.event]
-            print(f"{self.label}: fdi: {what} at step {e.step} (t = {self.sc.time(e.step):.2f} s, z = {e.z:.2f})",
+            print(f"{self.label}: fdi: {e.phrase()} at step {e.step} (t = {self.sc.time(e.step):.2f} s, z = {e.z:.2f})",
                   file=sys.stderr, flush=True)
 
     def _have(self, k: int, expected: dict[int, int]) -> tuple[bool, dict[int, np.ndarray]]:
