@@ -64,6 +64,7 @@ __all__ = [
     "orchestrator_status_key",
     "panel_key",
     "parse_agent_key",
+    "parse_truth_key",
     "pose_key",
     "pose_selector",
     "proximity_key",
@@ -441,3 +442,29 @@ def parse_agent_key(key: str) -> tuple[str, int, str]:
     except ValueError as exc:
         raise ValueError(f"key {key!r}: {exc}") from None
     return ns, _parse_id(id_text, key), kind
+
+
+def parse_truth_key(key: str) -> str:
+    """The namespace of a :func:`truth_key`.
+
+    Raises
+    ------
+    ValueError
+        If `key` is not ``<ns>/world/truth`` with a valid namespace.
+
+    Examples
+    --------
+    >>> parse_truth_key("lab/run1/world/truth")
+    'lab/run1'
+    """
+    if not isinstance(key, str):
+        raise ValueError(f"key must be a str, got {type(key).__name__}")
+    tail = "/world/truth"
+    if not key.endswith(tail):
+        raise ValueError(f"key {key!r} is not a world truth key")
+    ns = key[: -len(tail)]
+    try:
+        validate_namespace(ns)
+    except ValueError as exc:
+        raise ValueError(f"key {key!r}: {exc}") from None
+    return ns

@@ -1,11 +1,15 @@
 """From a run's ``recording.mcap`` to the same ``trace.npz`` and ``summary.json`` as ``formation sim``.
 
-Floor 5 (the application).
+Floor 5 (the application). :class:`RunMessages` is the one reader of a run's
+recording: its keys are told apart by :mod:`bus.keys`' parse functions and
+its payloads checked by :mod:`bus.wire`; :func:`trace_from_recording` and the
+Foxglove export (a unicycle's headings) read through it.
 """
 
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -15,11 +19,62 @@ import numpy as np
 from agents.fdi import FdiEvent
 from agents.references import team_desired_sigma2
 from bus import wire
-from bus.keys import parse_agent_key, truth_key
+from bus.keys import parse_agent_key, parse_truth_key, validate_namespace
 from bus.recording import read_recording
 from experiment.scenario import Scenario
 from formation.results import metrics
 from formation.results.trace import Trace
+
+
+class RunMessages:
+    """The world's truth, the robots' estimates and their FDI events in a recording, decoded, in file order.
+
+    Iterating yields ``(kind, robot, message)`` for every message of the
+    ``kinds`` asked for: ``("truth", 0, dict)`` (:func:`bus.wire.decode`,
+    kind ``truth``) on ``<namespace>/world/truth`` (any namespace when
+    ``namespace`` is None), ``("estimate", i, Estimate)``
+    (:func:`bus.wire.decode_estimate`) and ``("fdi", i, dict)`` on robot i's
+    keys; ``message`` is None when the payload fails validation. Other keys
+    are skipped. :attr:`truncated` is set once the iteration is over.
+    """
+
+    def __init__(self, path: str | Path, n_agents: int, dim: int, namespace: str | None = None,
+                 kinds: tuple[str, ...] = ("truth", "estimate", "fdi")) -> None:
+        self.path, self.n_agents, self.dim, self.namespace, self.kinds = path, n_agents, dim, namespace, kinds
+        self.truncated = False
+
+    def __iter__(self) -> Iterator[tuple[str, int, Any]]:
+        reader = read_recording(self.path)
+        n, d = self.n_agents, self.dim
+        for m in reader:
+            ns, i, kind = _route(m.key)
+            if kind not in self.kinds:
+                continue
+            try:
+                if kind == "truth":
+                    if self.namespace is not None and ns != self.namespace:
+                        continue
+                    yield kind, 0, wire.decode(m.payload, kind="truth", n_agents=n)
+                elif kind == "estimate":
+                    yield kind, i, wire.decode_estimate(m.payload, sender=i, n_agents=n, dim=d)
+                else:
+                    yield kind, i, wire.decode(m.payload, kind="fdi", sender=i, n_agents=n)
+            except wire.MessageError:
+                yield kind, i, None
+        self.truncated = bool(getattr(reader, "truncated", False))
+
+
+def _route(key: str) -> tuple[str, int, str]:
+    """``(ns, robot, kind)`` of a recorded key (robot 0 and kind ``truth`` for the world's truth; kind ``""``
+    for a key of no robot nor of the truth)."""
+    try:
+        return parse_agent_key(key)
+    except ValueError:
+        pass
+    try:
+        return parse_truth_key(key), 0, "truth"
+    except ValueError:
+        return "", 0, ""
 
 
 @dataclass
@@ -63,30 +118,26 @@ def trace_from_recording(path: str | Path, scenario: Scenario, namespace: str, *
     x = np.full((K + 1, n, d), np.nan)
     xhat = np.full((K + 1, n, n, d), np.nan)
     stats: Counter[str] = Counter()
-    truth = truth_key(namespace)
     steps = {i: SenderSteps() for i in range(1, n + 1)}
     last_step = -1
     fdi = RecordedFdi() if scenario.fdi is not None else None
     z = np.full((K + 1, n, n), np.nan) if fdi is not None else None
-    reader = read_recording(path)
-    for m in reader:
-        if m.key == truth:
-            try:
-                msg = wire.decode(m.payload, kind="truth", n_agents=n)
-            except wire.MessageError:
+    kinds = ("truth", "estimate", "fdi") if fdi is not None else ("truth", "estimate")
+    reader = RunMessages(path, n, d, validate_namespace(namespace), kinds)
+    for kind, i, msg in reader:
+        if kind == "truth":
+            if msg is None:
                 stats["bad_truth"] += 1
                 continue
             if msg["step"] <= K:
                 x[msg["step"]] = wire.truth_arrays(msg)[0]
                 stats["truth"] += 1
                 last_step = max(last_step, msg["step"])
-        elif m.key.endswith("/estimate"):
-            try:
-                _, i, _ = parse_agent_key(m.key)
-                est = wire.decode_estimate(m.payload, sender=i, n_agents=n, dim=d)
-            except (ValueError, wire.MessageError):
+        elif kind == "estimate":
+            if msg is None:
                 stats["bad_estimate"] += 1
                 continue
+            est = msg
             accepted = steps[i].accept(est.step, est.array)
             if not accepted:
                 stats["bad_estimate"] += 1
@@ -98,17 +149,14 @@ def trace_from_recording(path: str | Path, scenario: Scenario, namespace: str, *
                 z[est.step - 1, i - 1] = est.fdi.z
                 if est.fdi.fhat is not None:
                     fdi.compensation[i] = est.fdi.fhat.tolist()
-        elif fdi is not None and m.key.endswith("/fdi"):
-            try:
-                _, i, _ = parse_agent_key(m.key)
-                msg = wire.decode(m.payload, kind="fdi", sender=i, n_agents=n)
-            except (ValueError, wire.MessageError):
+        elif fdi is not None:
+            if msg is None:
                 stats["bad_fdi"] += 1
                 continue
             fdi.events.append(FdiEvent(msg["step"], i, msg["event"], msg["target"], msg["z"], msg["residual"],
                                        tuple(msg.get("fhat", ()))))
             stats["fdi"] += 1
-    stats["truncated"] = int(getattr(reader, "truncated", False))
+    stats["truncated"] = int(reader.truncated)
     stats["last_step"] = last_step
     if truncate:
         end = max(last_step, 0) + 1
