@@ -24,6 +24,7 @@ from bus.liveliness import TokenWatch
 from bus.net import NetOptions, closing, open_session
 from bus.node import CONTROL_MAX_BYTES, NodeError, node_access
 from formation.faults.desk import phase
+from formation.faults.texts import describe_fault  # the panel's name for it too (its __all__)
 
 __all__ = ["REQUEST_TIMEOUT_S", "PanelClient", "PanelError", "RunEnd", "connect", "describe_fault", "fault_lines",
            "find_run", "isolated_text", "parse_groups", "rejections"]
@@ -275,20 +276,3 @@ def fault_lines(doc: dict[str, Any], width: int | None = None) -> list[str]:
     if width is None:
         return lines
     return [line if len(line) <= width else line[:max(width - 1, 1)] + "…" for line in lines]
-
-
-def describe_fault(table: str, entry: dict[str, Any]) -> str:
-    """``drop 1-2 from 4.95 s``, ``crash 3 17-24.35 s``, ``loss 2-3 p=0.4 60-70 s``."""
-    if "link" in entry:
-        extra = (f" p={entry['p']:g}" if "p" in entry else f" {entry['steps']} steps" if "steps" in entry
-                 else f" up to {entry['max_ms']:g} ms" if "max_ms" in entry
-                 else f" g2b={entry['p_good_to_bad']:g} b2g={entry['p_bad_to_good']:g}" if "p_good_to_bad" in entry
-                 else "")
-        what = f"{entry['kind']} {entry['link'][0]}-{entry['link'][1]}{extra}"
-    elif table == "crashes":
-        what = f"crash {entry['agent']}"
-    else:  # a robot's fault by kind alone: its vector is in `status --json` (the pane stays narrow)
-        what = f"{entry['kind']} {entry['agent']}"
-    start = entry.get("start", entry.get("at"))
-    end = entry.get("end", entry.get("restart"))
-    return f"{what} {start:.4g}-{end:.4g} s" if end is not None else f"{what} from {start:.4g} s"

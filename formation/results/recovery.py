@@ -1,9 +1,12 @@
 """What each fault window cost: the peak errors in it, the time to recover after it, the extra formation error.
 
 Floor 5 (the application): pure numpy on a trace's error series and the
-scenario's fault tables. ``summary.json`` gets one entry per window of the
-schedule (``"windows"``, README "Outputs"): link faults, crashes (the robot
-down), actuator faults and robot faults (sensors, lies), in the order of their starts.
+scenario's fault tables; the one walk of those tables is here
+(:func:`schedule_windows`: typed windows, which ``summary.json`` reports on,
+the figures shade and the Foxglove export logs). ``summary.json`` gets one
+entry per window of the schedule (``"windows"``, README "Outputs"): link
+faults, crashes (the robot down), actuator faults and robot faults (sensors,
+lies), in the order of their starts.
 
 * ``peak``: the largest of each error series over the steps of the window
   ``start <= t_k < end``.
@@ -20,7 +23,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -30,33 +34,92 @@ from experiment.scenario import FAULT_TABLES, Scenario, dumps, parse
 from formation.results.metrics import on_grid
 from topology.schedule import first_step
 
-__all__ = ["fault_free_twin", "fault_windows", "window_report", "windows_entry"]
+__all__ = ["FaultWindow", "fault_free_twin", "fault_windows", "figure_windows", "scenario_without", "schedule_windows",
+           "window_report", "windows_entry"]
+
+
+@dataclass(frozen=True)
+class FaultWindow:
+    """One window of a scenario's fault tables: ``table``'s entry on ``targets`` while ``start <= t < end`` [s].
+
+    ``end`` is the schedule's own (``inf``: to the end, and it may lie past the
+    run's end); ``targets`` the link ``(a, b)`` of a link fault, else ``(robot,)``.
+    ``params`` is what the entry adds to its kind, for its sentence
+    (:mod:`formation.faults.texts`): ``p`` (loss), ``steps`` (delay), ``bias``
+    (actuator bias), ``warm`` (crash), ``std`` (noise burst), ``vector`` (the
+    other robot faults).
+    """
+
+    table: str
+    kind: str
+    targets: tuple[int, ...]
+    start: float
+    end: float
+    params: dict[str, Any] = field(default_factory=dict)
+
+
+def schedule_windows(scenario: Scenario) -> list[FaultWindow]:
+    """Every window of the scenario's four fault tables (:data:`experiment.scenario.FAULT_TABLES`), one walk.
+
+    In the order of the tables (link faults, actuator faults, crashes, robot faults), each table in its
+    entries' order: the order the figures shade them in.
+    """
+    out: list[FaultWindow] = []
+    for f in scenario.schedule.faults:
+        link_params = {"p": f.p} if f.kind == "loss" else {"steps": f.steps} if f.kind == "delay" else {}
+        out.append(FaultWindow("faults", f.kind, (int(f.link[0]), int(f.link[1])), f.start, f.end, link_params))
+    for a in scenario.actuator_faults:
+        bias = {"bias": [float(v) for v in a.bias]} if a.kind == "bias" else {}
+        out.append(FaultWindow("actuator_faults", a.kind, (a.agent,), a.start, a.end, bias))
+    for c in scenario.schedule.crashes:
+        out.append(FaultWindow("crashes", "crash", (c.agent,), c.at, c.restart, {"warm": c.warm}))
+    for r in scenario.robot_faults:
+        what = {"std": r.std} if r.kind == "noise_burst" else {"vector": [float(v) for v in r.vector]}
+        out.append(FaultWindow("robot_faults", r.kind, (r.agent,), r.start, r.end, what))
+    return out
 
 
 def fault_windows(scenario: Scenario) -> list[dict[str, Any]]:
     """Every fault window of the schedule, ``{"table", "kind", "targets", "start", "end"}`` (end None: to the end),
     sorted by start."""
-    out: list[dict[str, Any]] = []
-    for f in scenario.schedule.faults:
-        out.append({"table": "faults", "kind": f.kind, "targets": list(f.link), "start": f.start, "end": f.end})
-    for c in scenario.schedule.crashes:
-        out.append({"table": "crashes", "kind": "crash", "targets": [c.agent], "start": c.at, "end": c.restart})
-    for a in scenario.actuator_faults:
-        out.append({"table": "actuator_faults", "kind": a.kind, "targets": [a.agent], "start": a.start,
-                    "end": a.end})
-    for r in scenario.robot_faults:
-        out.append({"table": "robot_faults", "kind": r.kind, "targets": [r.agent], "start": r.start, "end": r.end})
-    for w in out:
-        if not math.isfinite(w["end"]) or w["end"] >= scenario.duration:
-            w["end"] = None
+    out = [{"table": w.table, "kind": w.kind, "targets": list(w.targets), "start": w.start,
+            "end": None if not math.isfinite(w.end) or w.end >= scenario.duration else w.end}
+           for w in schedule_windows(scenario)]
     return sorted(out, key=lambda w: (w["start"], w["table"]))
+
+
+def figure_windows(scenario: Scenario) -> list[tuple[float, float, str]]:
+    """The windows the figures shade, each ``"KIND: TARGET"``: topology switches (instants), link faults
+    (``"link drop: 1-2"``), actuator faults (``"actuator stuck: 3"``), crashes (``"robot down: 3"``) and robot
+    faults (``"sensor bias: 2"``, ``"lie: 3"``)."""
+    end = scenario.duration
+    out: list[tuple[float, float, str]] = [(sw.at, sw.at, "switch") for sw in scenario.schedule.switches]
+    for w in schedule_windows(scenario):
+        if w.table == "faults":
+            label = f"link {w.kind}: {w.targets[0]}-{w.targets[1]}"
+        elif w.table == "actuator_faults":
+            label = f"actuator {w.kind}: {w.targets[0]}"
+        elif w.table == "crashes":
+            label = f"robot down: {w.targets[0]}"
+        else:
+            label = f"{w.kind.replace('_', ' ')}: {w.targets[0]}"
+        out.append((w.start, min(w.end, end), label))
+    return out
+
+
+def scenario_without(scenario: Scenario, tables: Iterable[str], **changes: Any) -> Scenario:
+    """The scenario with the top-level ``tables`` removed and the keys ``changes`` set, parsed again (its
+    ``text`` the new TOML): the fault-free twin, a calibration's fault-free reference."""
+    drop = frozenset(tables)
+    doc = {k: v for k, v in scenario.raw.items() if k not in drop}
+    doc.update(changes)
+    out = parse(doc, scenario.source, scenario.world.robot)
+    return dataclasses.replace(out, text=dumps(doc))
 
 
 def fault_free_twin(scenario: Scenario) -> Scenario:
     """The scenario with every fault table removed: the same robots, graph, switches, noise and seed."""
-    doc = {k: v for k, v in scenario.raw.items() if k not in FAULT_TABLES}
-    twin = parse(doc, scenario.source, scenario.world.robot)
-    return dataclasses.replace(twin, text=dumps(doc))
+    return scenario_without(scenario, FAULT_TABLES)
 
 
 def window_report(scenario: Scenario, t: FloatArray, errors: dict[str, FloatArray],

@@ -19,7 +19,8 @@ from typing import Any
 import numpy as np
 
 from agents.fdi import FdiParams
-from experiment.scenario import Scenario, dumps, parse
+from experiment.scenario import Scenario, dumps
+from formation.results.recovery import scenario_without
 
 __all__ = ["Calibration", "FloorReport", "calibrate", "fault_free", "floors_from_z", "reference_floors",
            "suggest_table", "table_text"]
@@ -30,16 +31,9 @@ __all__ = ["Calibration", "FloorReport", "calibrate", "fault_free", "floors_from
 def fault_free(scenario: Scenario, seed: int | None = None, action: str = "report") -> Scenario:
     """The scenario with its actuator faults, robot faults and crashes removed (link faults and switches kept),
     FDI on in ``action`` mode, and another ``seed`` if given: what a false alarm would have to come from."""
-    doc = dict(scenario.raw)
-    for table in ("actuator_faults", "robot_faults", "crashes"):
-        doc.pop(table, None)
-    table = dict(doc.get("fdi") or {})
-    table["action"] = action
-    doc["fdi"] = table
-    if seed is not None:
-        doc["seed"] = seed
-    out = parse(doc, scenario.source, scenario.world.robot)
-    return dataclasses.replace(out, text=dumps(doc))
+    fdi = {**(scenario.raw.get("fdi") or {}), "action": action}
+    seeded = {} if seed is None else {"seed": seed}
+    return scenario_without(scenario, ("actuator_faults", "robot_faults", "crashes"), fdi=fdi, **seeded)
 
 
 @dataclass
