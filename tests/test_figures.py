@@ -355,7 +355,7 @@ def test_a_fault_kind_has_one_colour_in_every_run_and_the_legend_names_its_targe
 
 
 def test_the_results_windows_name_their_link_or_robot(scenario_doc: Doc) -> None:
-    from formation.results.rundir import figure_windows
+    from formation.results.recovery import figure_windows
 
     sc = parse(scenario_doc(faults=[{"link": [1, 2], "kind": "delay", "steps": 2, "start": 1.0, "end": 2.0}],
                             crashes=[{"agent": 3, "at": 2.0, "restart": 3.0}],

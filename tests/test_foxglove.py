@@ -21,7 +21,8 @@ from mcap.writer import Writer
 
 from experiment.scenario import Scenario, dumps, load, loads
 from formation.foxglove import export as fx
-from formation.results.rundir import OutDirError, figure_windows, write_json, write_scenario
+from formation.results.recovery import figure_windows
+from formation.results.rundir import OutDirError, write_json, write_scenario
 from formation.sim.simulator import Trace, run
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -70,7 +70,9 @@ from foxglove.channels import LogChannel, SceneUpdateChannel
 from agents.tasks import positions_of_tasks
 from bus import keys, wire
 from experiment.scenario import Scenario
-from formation.foxglove.export import (
+from formation.faults.log import record_time
+from formation.faults.texts import record_text
+from formation.foxglove.channels import (
     DESIRED_TOPIC,
     ERRORS_SCHEMA,
     ERRORS_TOPIC,
@@ -80,18 +82,17 @@ from formation.foxglove.export import (
     FDI_TOPIC,
     LINKS_TOPIC,
     ROBOTS_TOPIC,
-    _fault_text,
     _ns,
-    _Scene,
     _stamp,
     errors_json,
     estimate_topic,
     exported_steps,
     fault_log,
-    fdi_event_text,
     fdi_json,
     fdi_log,
+    fold_fdi_flag,
 )
+from formation.foxglove.scene import Scene
 from formation.results import metrics
 
 __all__ = ["MAX_ESTIMATE_ENTITIES_PER_TICK", "MAX_FAULTS_PER_TICK", "MAX_FAULT_HISTORY", "LiveView"]
@@ -195,7 +196,7 @@ class LiveView:
         self._unicycle = scenario.world.robot == "unicycle"  # headings matter (point robots carry zeros)
         self._truth_key = keys.truth_key(namespace)
         self._estimate_keys = [keys.estimate_key(namespace, i) for i in range(1, n + 1)]
-        self._scene = _Scene(scenario, scenario.dim)
+        self._scene = Scene(scenario, scenario.dim)
         self._path = scenario.desired(scenario.times()[exported_steps(scenario.n_steps + 1)]).sigma1
         self._topics = [ROBOTS_TOPIC, *(estimate_topic(i) for i in range(1, n + 1)), DESIRED_TOPIC, LINKS_TOPIC,
                         ERRORS_TOPIC, FAULTS_TOPIC]
@@ -528,14 +529,9 @@ class LiveView:
                 self._log(self._fdi_events_ch, FDI_EVENTS_TOPIC, fdi_log(ns, text, line), ns)
         for _ in range(min(len(self._fdi_events), MAX_FAULTS_PER_TICK)):
             e = self._fdi_events.popleft()
-            if e.event == "excluded":
-                self._flags[e.target] = "excluded"
-            elif e.event == "isolated":
-                self._flags.setdefault(e.target, "isolated")
-            elif e.event == "recovered" and self._flags.get(e.target) == "isolated":
-                del self._flags[e.target]
+            fold_fdi_flag(self._flags, e)
             ns = _ns(self.scenario.time(e.step))
-            text = fdi_event_text(e)
+            text = e.sentence()
             self._fdi_history.append((ns, text, len(self._fdi_history) + 1))
             if subscribed:
                 self._log(self._fdi_events_ch, FDI_EVENTS_TOPIC, fdi_log(ns, text, len(self._fdi_history)), ns)
@@ -548,14 +544,8 @@ class LiveView:
             rec = self._faults.popleft()
             self._fault_lines += 1
             try:
-                step = rec.get("step")
-                if isinstance(step, int) and not isinstance(step, bool):
-                    t = self.scenario.time(step)
-                else:
-                    t = float(rec["t"])
-                if not math.isfinite(t) or t < 0:
-                    raise ValueError(f"bad time {t!r}")
-                text = _fault_text(rec)
+                t = record_time(rec, self.scenario)
+                text = record_text(rec)
             except (AttributeError, KeyError, TypeError, ValueError):
                 self._counts["faults_rejected"] += 1
                 continue
