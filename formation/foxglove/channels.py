@@ -17,8 +17,8 @@ from foxglove.messages import Log, LogLevel, Timestamp
 
 __all__ = [
     "COUNTERS_SCHEMA", "DESIRED_TOPIC", "ERRORS_SCHEMA", "ERRORS_TOPIC", "FAULTS_TOPIC", "FDI_EVENTS_TOPIC",
-    "FDI_SCHEMA", "FDI_TOPIC", "FRAME", "LINKS_TOPIC", "MAX_STEPS", "OUTPUT", "ROBOTS_TOPIC", "errors_json",
-    "estimate_topic", "exported_steps", "fault_log", "fdi_flags", "fdi_json", "fdi_log", "fold_fdi_flag",
+    "FDI_SCHEMA", "FDI_TOPIC", "FRAME", "LINKS_TOPIC", "OUTPUT", "ROBOTS_TOPIC", "errors_json",
+    "estimate_topic", "fault_log", "fdi_flags", "fdi_json", "fdi_log", "fold_fdi_flag",
 ]
 
 #: The file :func:`formation.foxglove.export.export` writes into the run directory by default.
@@ -34,8 +34,6 @@ ERRORS_TOPIC = "/errors"
 FAULTS_TOPIC = "/faults"
 FDI_TOPIC = "/fdi"
 FDI_EVENTS_TOPIC = "/fdi/events"
-#: At most this many steps (plus the last one) are exported.
-MAX_STEPS = 2000
 
 _NUMBER_OR_NULL = {"type": ["number", "null"]}
 #: JSON schema of ``/errors``.
@@ -95,23 +93,6 @@ FDI_SCHEMA: dict[str, Any] = {
 }
 
 
-def exported_steps(n_points: int, max_steps: int | None = None) -> np.ndarray:
-    """The steps of a trace of ``n_points`` steps that :func:`export` writes: every s-th, and the last.
-
-    s = ceil(n_points / max_steps) (default :data:`MAX_STEPS`), so at most
-    ``max_steps + 1`` steps.
-    """
-    max_steps = MAX_STEPS if max_steps is None else max_steps
-    if max_steps < 1:
-        raise ValueError(f"max_steps must be >= 1; got {max_steps}")
-    if n_points < 1:
-        return np.zeros(0, dtype=np.int64)
-    stride = max(1, math.ceil(n_points / max_steps))
-    steps = np.arange(0, n_points, stride, dtype=np.int64)
-    if steps[-1] != n_points - 1:
-        steps = np.append(steps, n_points - 1)
-    return steps
-
 def estimate_topic(i: int) -> str:
     """The topic of robot ``i``'s estimate of everyone (1-based): ``/robots/<i>/estimate``."""
     return f"/robots/{int(i)}/estimate"
@@ -123,6 +104,7 @@ def _ns(t: float) -> int:
 
 def _stamp(ns: int) -> Timestamp:
     return Timestamp(ns // 1_000_000_000, ns % 1_000_000_000)
+
 
 def _finite_json(value: Any) -> Any:
     """``value`` with every non-finite float replaced by None (JSON has no NaN)."""
@@ -140,6 +122,7 @@ def _finite_json(value: Any) -> Any:
 def _json_bytes(doc: dict[str, Any]) -> bytes:
     return json.dumps(_finite_json(doc), allow_nan=False, separators=(",", ":")).encode()
 
+
 def errors_json(t: float, estimation: float, centroid: float, formation: float) -> bytes:
     """One ``/errors`` message (:data:`ERRORS_SCHEMA`); a non-finite error becomes null."""
     return _json_bytes({"t": float(t), "estimation_error": float(estimation), "centroid_error": float(centroid),
@@ -156,6 +139,7 @@ def fdi_json(t: float, z: np.ndarray, isolated: Iterable[int], excluded: Iterabl
     rows = np.asarray(z, dtype=np.float64).tolist()
     return _json_bytes({"t": float(t), "observers": [{"robot": i + 1, "z": row} for i, row in enumerate(rows)],
                         "isolated": sorted(isolated), "excluded": sorted(excluded)})
+
 
 def fdi_log(ns: int, text: str, line: int) -> Log:
     """One ``/fdi/events`` message: a WARNING log named ``fdi`` at ``ns`` [ns]."""

@@ -136,7 +136,6 @@ from formation.foxglove.channels import (
     FDI_TOPIC,
     FRAME,
     LINKS_TOPIC,
-    MAX_STEPS,
     OUTPUT,
     ROBOTS_TOPIC,
     _json_bytes,
@@ -144,7 +143,6 @@ from formation.foxglove.channels import (
     _stamp,
     errors_json,
     estimate_topic,
-    exported_steps,
     fault_log,
     fdi_flags,
     fdi_json,
@@ -194,6 +192,28 @@ __all__ = [
     "robot_colour",
     "scenario_fault_events",
 ]
+
+
+#: At most this many steps (plus the last one) are exported.
+MAX_STEPS = 2000
+
+
+def exported_steps(n_points: int, max_steps: int | None = None) -> np.ndarray:
+    """The steps of a trace of ``n_points`` steps that :func:`export` writes: every s-th, and the last.
+
+    s = ceil(n_points / max_steps) (default :data:`MAX_STEPS`), so at most
+    ``max_steps + 1`` steps.
+    """
+    max_steps = MAX_STEPS if max_steps is None else max_steps
+    if max_steps < 1:
+        raise ValueError(f"max_steps must be >= 1; got {max_steps}")
+    if n_points < 1:
+        return np.zeros(0, dtype=np.int64)
+    stride = max(1, math.ceil(n_points / max_steps))
+    steps = np.arange(0, n_points, stride, dtype=np.int64)
+    if steps[-1] != n_points - 1:
+        steps = np.append(steps, n_points - 1)
+    return steps
 
 
 def _faults_from_jsonl(path: Path, scenario: Scenario) -> list[tuple[int, str, int]]:

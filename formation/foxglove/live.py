@@ -86,12 +86,12 @@ from formation.foxglove.channels import (
     _stamp,
     errors_json,
     estimate_topic,
-    exported_steps,
     fault_log,
     fdi_json,
     fdi_log,
     fold_fdi_flag,
 )
+from formation.foxglove.export import exported_steps
 from formation.foxglove.scene import Scene
 from formation.results import metrics
 

@@ -79,6 +79,7 @@ def robot_colour(i: int, n_agents: int) -> tuple[float, float, float]:
         return (int(h[1:3], 16) / 255, int(h[3:5], 16) / 255, int(h[5:7], 16) / 255)
     return colorsys.hsv_to_rgb((i - 1) / n_agents, 0.75, 0.95)
 
+
 def link_states(state: LinkState) -> dict[tuple[int, int], str]:
     """The state of every link of the graph in force, as ``/links`` colours it.
 
@@ -101,6 +102,7 @@ def link_states(state: LinkState) -> dict[tuple[int, int], str]:
             what = "up"
         out[(a, b)] = what
     return out
+
 
 def _xyz(p: np.ndarray, lift: float) -> np.ndarray:
     """(..., n) positions as (..., 3) scene points (module docstring, Frames)."""
@@ -130,9 +132,11 @@ def _pose_at(x: float, y: float, z: float) -> Pose:
 def _color(rgb: Sequence[float], a: float) -> Color:
     return Color(r=float(rgb[0]), g=float(rgb[1]), b=float(rgb[2]), a=float(a))
 
+
 def desired_positions(trace: Trace) -> np.ndarray:
     """(K+1, N, n): the desired place of every robot, sigma1_d plus the mean-free offsets of sigma2_d."""
     return metrics_desired_positions(trace.sigma1_d, trace.sigma2_d, trace.team)
+
 
 class Scene:
     """Builds the SceneUpdates of one team (positions in, foxglove messages out): the export's and the live view's.
