@@ -195,7 +195,7 @@ def test_fig3_desired_formation_is_not_joined_in_id_order(dim: int) -> None:
     """Markers at each desired position, labelled with the robot id, spokes from the desired centroid."""
     trace = make_trace(n_agents=4, dim=dim)
     left = figures.build_fig3_paths(trace).axes[0]
-    des = figures._desired_positions(trace)
+    des = trace.desired_positions()
     markers = [ln for ln in left.lines if ln.get_label() == "t = 0.0 s"]
     assert len(markers) == 1
     assert markers[0].get_linestyle() == "None"
@@ -355,7 +355,7 @@ def test_a_fault_kind_has_one_colour_in_every_run_and_the_legend_names_its_targe
 
 
 def test_the_results_windows_name_their_link_or_robot() -> None:
-    from formation.results.rundir import figure_windows
+    from formation.results.recovery import figure_windows
 
     sc = parse(noiseless_doc(faults=[{"link": [1, 2], "kind": "delay", "steps": 2, "start": 1.0, "end": 2.0}],
                              crashes=[{"agent": 3, "at": 2.0, "restart": 3.0}],

@@ -42,7 +42,7 @@ from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 
-from formation.results.metrics import desired_positions, task_deviations  # noqa: E402
+from formation.results.metrics import task_deviations  # noqa: E402
 from formation.results.trace import Trace  # noqa: E402
 
 # Fig. 2 draws one row per robot; past this many robots only the first ones are drawn.
@@ -88,12 +88,6 @@ def _estimates(trace: Trace) -> tuple[np.ndarray, np.ndarray]:
 def _line_kw(points: int) -> dict[str, Any]:
     """Markers on lines too short to show as lines."""
     return {"marker": ".", "ms": 3} if points < 3 else {}
-
-
-def _desired_positions(trace: Trace) -> np.ndarray:
-    """(K+1, N, n): every robot's desired place, sigma1_d plus the mean-free offsets of sigma2_d
-    (NaN for a robot excluded from the team)."""
-    return desired_positions(trace.sigma1_d, trace.sigma2_d, trace.team)
 
 
 def _snapshot_steps(trace: Trace) -> list[int]:
@@ -235,7 +229,7 @@ def fig2_estimates(trace: Trace, path: str | Path, *, note: str | None = None) -
 # --------------------------------------------------------------------------- Fig. 3
 def _draw_desired(ax: Axes, trace: Trace, mode: str) -> None:
     """Desired centroid path, and at a few times each robot's desired position with spokes from the centroid."""
-    des = _desired_positions(trace)
+    des = trace.desired_positions()
     n_agents = des.shape[1]
     d = 1 if mode == "time" else (2 if mode == "plane" else 3)
     s1 = trace.sigma1_d

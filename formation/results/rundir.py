@@ -22,7 +22,7 @@ from agents.tasks import FloatArray
 from bus.recording import MCAP_MAGIC
 from experiment.scenario import Scenario, loads
 from formation.results.metrics import on_grid
-from formation.results.recovery import windows_entry
+from formation.results.recovery import figure_windows, windows_entry  # figure_windows: named here too
 from formation.results.replay import trace_from_recording
 from formation.results.trace import Trace, scenario_summary
 
@@ -114,23 +114,6 @@ def write_scenario(out: Path, scenario: Scenario) -> None:
     """``DIR/scenario.toml``: the exact text the run or sim was given (for :func:`rebuild` and replays)."""
     if scenario.text:
         (out / "scenario.toml").write_text(scenario.text)
-
-
-def figure_windows(scenario: Scenario) -> list[tuple[float, float, str]]:
-    """The windows the figures shade, each ``"KIND: TARGET"``: topology switches (instants), link faults
-    (``"link drop: 1-2"``), actuator faults (``"actuator stuck: 3"``), crashes (``"robot down: 3"``) and robot
-    faults (``"sensor bias: 2"``, ``"lie: 3"``)."""
-    end = scenario.duration
-    out: list[tuple[float, float, str]] = [(sw.at, sw.at, "switch") for sw in scenario.schedule.switches]
-    for f in scenario.schedule.faults:
-        out.append((f.start, min(f.end, end), f"link {f.kind}: {f.link[0]}-{f.link[1]}"))
-    for f in scenario.actuator_faults:
-        out.append((f.start, min(f.end, end), f"actuator {f.kind}: {f.agent}"))
-    for c in scenario.schedule.crashes:
-        out.append((c.at, min(c.restart, end), f"robot down: {c.agent}"))
-    for r in scenario.robot_faults:
-        out.append((r.start, min(r.end, end), f"{r.kind.replace('_', ' ')}: {r.agent}"))
-    return out
 
 
 def partial_note(summary: dict[str, Any], run_info: dict[str, Any] | None) -> str | None:

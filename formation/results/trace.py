@@ -51,6 +51,11 @@ class Trace:
             "formation_error": self.formation_error,
         }
 
+    def desired_positions(self) -> FloatArray:
+        """(K+1, N, n): every robot's desired place, sigma1_d plus the mean-free offsets of sigma2_d (NaN for a
+        robot excluded from the team): what the figures and Foxglove draw."""
+        return metrics.desired_positions(self.sigma1_d, self.sigma2_d, self.team)
+
     def save(self, path: str | Path) -> None:
         np.savez_compressed(path, **{k: v for k, v in self.__dict__.items() if v is not None})
 
