@@ -2,7 +2,7 @@
 
 Floor 5 (the application), the lowest rank of ``formation/``: ``trace`` (the
 :class:`~formation.results.trace.Trace` and ``summary.json``), ``metrics``,
-``figures``, ``recovery`` (fault windows and what each cost), ``detection`` (the
+``figures``, ``recovery`` (the one walk of the fault tables into windows, and what each cost), ``detection`` (the
 FDI report), ``replay`` (a recording back into a trace) and ``rundir`` (the
 ``DIR`` of ``formation sim`` / ``run``, and results rebuilt from a recording).
 
