@@ -68,7 +68,7 @@ from typing import Any, Literal
 import click
 import zenoh
 
-from bus import keys, security, wire
+from bus import keys, query, security, wire
 from bus.liveliness import Presence, TokenWatch
 from bus.mailbox import MAILBOX_DEPTH, Mailbox, Message
 from bus.net import NetOptions, closing, local_endpoint, open_session
@@ -884,11 +884,9 @@ def fetch_scenario(session: zenoh.Session, namespace: str, timeout: float, *, ha
     """
     deadline = time.monotonic() + timeout
     while True:
-        for reply in session.get(keys.scenario_key(namespace), timeout=min(2.0, timeout)):
-            if reply.ok is None:
-                continue
+        for answer in query.ask(session, keys.scenario_key(namespace), timeout=min(2.0, timeout)):
             try:
-                data = wire.decode(reply.ok.payload.to_bytes(), kind="reply").get("data") or {}
+                data = query.decode(answer, "reply").get("data") or {}
             except wire.MessageError as exc:
                 raise NodeError(f"the orchestrator's scenario is not a valid reply: {exc}") from exc
             if not all(isinstance(data.get(k), str) for k in ("text", "sha256", "source")):

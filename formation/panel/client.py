@@ -19,7 +19,7 @@ from typing import Any
 import click
 import zenoh
 
-from bus import keys, security, wire
+from bus import keys, query, security, wire
 from bus.liveliness import TokenWatch
 from bus.net import NetOptions, closing, open_session
 from bus.node import CONTROL_MAX_BYTES, NodeError, node_access
@@ -130,11 +130,9 @@ class PanelClient:
              ) -> dict[str, Any]:
         """The orchestrator's decoded reply on ``key``; one-line errors name ``what`` was asked."""
         timeout = self.timeout if timeout is None else timeout
-        for reply in self.session.get(key, payload=payload, timeout=timeout):
-            if reply.ok is None:
-                continue
+        for answer in query.ask(self.session, key, payload=payload, timeout=timeout):
             try:
-                return wire.decode(reply.ok.payload.to_bytes(), kind="reply")
+                return query.decode(answer, "reply")
             except wire.MessageError as exc:
                 raise PanelError(f"the orchestrator's {what} is not a reply: {exc}") from exc
         raise PanelError(f"no answer from the orchestrator on {key} within {timeout:g} s "

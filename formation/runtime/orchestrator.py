@@ -64,8 +64,9 @@ from bus.feed import LatestFeed
 from bus.liveliness import Presence, TokenWatch
 from bus.net import NetOptions, closing, listen_port, local_endpoint, open_session
 from bus.node import HOLD_QUERY_S, orphan_timeout, scenario_digest
-from bus.overload import SHARE as OVERLOAD_SHARE
+from bus.overload import SHARE as OVERLOAD_FLAG_SHARE
 from bus.overload import label_order, overload_entry
+from bus.query import Round, ask, decoded
 from bus.recording import Recorder
 from bus.records import RECORDS_DIR, RecordedPublisher, fetch_record, open_record, record_files, record_stem
 from experiment.scenario import BUILTIN, dumps, load
@@ -224,7 +225,7 @@ class Orchestrator:
         # Robots' status for panels (_poll_robot_status): the newest answer of each, the round in flight.
         self.robot_status: dict[str, dict[str, Any]] = {}
         self._status_came: dict[str, float] = {}  # monotonic time of each robot's newest answer
-        self._status_round: tuple[zenoh.handlers.Handler[zenoh.Reply], float, dict[str, Any]] | None = None
+        self._status_round: tuple[Round, dict[str, Any]] | None = None
         self._status_at = -math.inf  # monotonic time the newest complete round started
         self._status_waiting: list[zenoh.Query] = []  # status queries answered when a round completes
         self._network_serial = 10**6  # ids of network faults (recorded only), apart from the desk's
@@ -236,13 +237,13 @@ class Orchestrator:
         # Real time, overload (_watch_overload): the world's newest status and its round in flight, whether
         # the warning was said, and the verdict of the run (summary.json's "overloaded").
         self._world_live: dict[str, Any] | None = None
-        self._world_round: tuple[zenoh.handlers.Handler[zenoh.Reply], float] | None = None
+        self._world_round: Round | None = None
         self._world_at = -math.inf
         self._overload_said = False
         self.overloaded: dict[str, Any] | None = None
         self.record: Recorder | None = None  # DIR/records/orchestrator.mcap: its control, schedule and faults
         self.feed: LatestFeed | None = None  # the thin live stream (newest truth; estimates for a live view)
-        self._estimate_round: zenoh.handlers.Handler[zenoh.Reply] | None = None  # with a status round
+        self._estimate_round: Round | None = None  # with a status round
 
     # ------------------------------------------------------------------ children
     def _child_args(self) -> list[str]:
@@ -408,8 +409,8 @@ class Orchestrator:
 
     def _query_world(self, session: zenoh.Session) -> dict[str, Any] | None:
         """The world's counters (missing commands, motor-watchdog stops, rejections), or None if it did not answer."""
-        for reply in session.get(keys.world_status_key(self.ns), timeout=3.0):
-            if (data := _reply_data(reply)) is not None:
+        for answer in ask(session, keys.world_status_key(self.ns), timeout=3.0):
+            if (data := _reply_data(answer)) is not None:
                 return data
         return None
 
@@ -761,35 +762,31 @@ class Orchestrator:
         overload watch does not, so an unwatched run sends no estimates to the orchestrator at all."""
         if self._status_round is None:
             depth = max(64, 2 * self.sc.n_agents)
-            handler = self.session.get(keys.status_pattern(self.ns), target=zenoh.QueryTarget.ALL,
-                                       timeout=STATUS_QUERY_S, handler=zenoh.handlers.FifoChannel(depth))
-            self._status_round = (handler, time.monotonic(), {})
+            self._status_round = (Round(self.session, keys.status_pattern(self.ns), target=zenoh.QueryTarget.ALL,
+                                        timeout=STATUS_QUERY_S, depth=depth), {})
             if estimates:  # the robots' newest estimates for a panel's errors (not streamed: N^2 bytes a step)
-                self._estimate_round = self.session.get(keys.estimate_pattern(self.ns),
-                                                        target=zenoh.QueryTarget.ALL, timeout=STATUS_QUERY_S,
-                                                        handler=zenoh.handlers.FifoChannel(depth))
+                self._estimate_round = Round(self.session, keys.estimate_pattern(self.ns),
+                                             target=zenoh.QueryTarget.ALL, timeout=STATUS_QUERY_S, depth=depth)
         self._take_estimates()
-        handler, started, got = self._status_round
-        try:
-            while (reply := handler.try_recv()) is not None:
-                got.update(self._status_of(reply))
-        except zenoh.ZError:  # the channel closed: every robot answered, or the round timed out
+        rnd, got = self._status_round
+        for answer in rnd.take():
+            got.update(self._status_of(answer))
+        if rnd.done:  # every robot answered, or the round timed out
             self.robot_status.update(got)
             self._status_came.update(dict.fromkeys(got, time.monotonic()))
-            self._status_round, self._status_at = None, started
+            self._status_round, self._status_at = None, rnd.started
             return True
         return False
 
     def _take_estimates(self) -> None:
         """The estimate answers of the round in flight, into the feed (unless a live view streams them)."""
-        handler, feed = self._estimate_round, self.feed
-        if handler is None or feed is None:
+        rnd, feed = self._estimate_round, self.feed
+        if rnd is None or feed is None:
             return
-        try:
-            while (reply := handler.try_recv()) is not None:
-                if reply.ok is not None and not feed.subscribed(key := str(reply.ok.key_expr)):
-                    feed.note(key, reply.ok.payload.to_bytes())
-        except zenoh.ZError:  # every robot answered, or the round timed out
+        for answer in rnd.take():
+            if not feed.subscribed(key := str(answer.key_expr)):
+                feed.note(key, answer.payload.to_bytes())
+        if rnd.done:  # every robot answered, or the round timed out
             self._estimate_round = None
 
     def _salvage_status(self, session: zenoh.Session) -> None:
@@ -1071,23 +1068,19 @@ class Orchestrator:
         if self._status_round is not None or now - self._status_at >= OVERLOAD_POLL_S:
             self._poll_robot_status()
         if self._world_round is None and now - self._world_at >= OVERLOAD_POLL_S:
-            handler = self.session.get(keys.world_status_key(self.ns), timeout=STATUS_QUERY_S,
-                                       handler=zenoh.handlers.FifoChannel(4))
-            self._world_round = (handler, now)
-        elif self._world_round is not None:
-            handler, started = self._world_round
-            try:
-                while (reply := handler.try_recv()) is not None:
-                    self._world_live = _reply_data(reply) or self._world_live
-            except zenoh.ZError:  # the round is over
-                self._world_round, self._world_at = None, started
+            self._world_round = Round(self.session, keys.world_status_key(self.ns), timeout=STATUS_QUERY_S, depth=4)
+        elif (rnd := self._world_round) is not None:
+            for answer in rnd.take():
+                self._world_live = _reply_data(answer) or self._world_live
+            if rnd.done:
+                self._world_round, self._world_at = None, rnd.started
         if self._overload_said:
             return
         shares = {f"robot {rid}": st["overload"]["window_share"] for rid, st in self.robot_status.items()
                   if isinstance(st.get("overload"), dict)}
         if isinstance(self._world_live, dict) and isinstance(self._world_live.get("overload"), dict):
             shares["world"] = self._world_live["overload"].get("window_share", 0.0)
-        over = {label: v for label, v in shares.items() if isinstance(v, float) and v > OVERLOAD_SHARE}
+        over = {label: v for label, v in shares.items() if isinstance(v, float) and v > OVERLOAD_FLAG_SHARE}
         if over:
             self._overload_said = True
             ordered = sorted(over.items(), key=lambda kv: label_order(kv[0]))
@@ -1113,13 +1106,10 @@ class Orchestrator:
 
     def _world_tick(self) -> int | None:
         """The newest step the world has put (one before the step its status says it is at), if it answers."""
-        for reply in self.session.get(keys.world_status_key(self.ns), timeout=0.5):
-            if reply.ok is None:
+        for answer in ask(self.session, keys.world_status_key(self.ns), timeout=0.5):
+            if (msg := decoded(answer, "reply")) is None:
                 continue
-            try:
-                step = wire.decode(reply.ok.payload.to_bytes(), kind="reply").get("step")
-            except wire.MessageError:
-                continue
+            step = msg.get("step")
             if isinstance(step, int) and not isinstance(step, bool):
                 return step - 1
         return None
@@ -1175,17 +1165,13 @@ class Orchestrator:
 
     def _query_status(self, session: zenoh.Session, timeout: float = 3.0) -> dict[str, Any]:
         out: dict[str, Any] = {}
-        for reply in session.get(keys.status_pattern(self.ns), target=zenoh.QueryTarget.ALL, timeout=timeout):
-            out.update(self._status_of(reply))
+        for answer in ask(session, keys.status_pattern(self.ns), target=zenoh.QueryTarget.ALL, timeout=timeout):
+            out.update(self._status_of(answer))
         return dict(sorted(out.items(), key=lambda kv: int(kv[0])))
 
-    def _status_of(self, reply: zenoh.Reply) -> dict[str, Any]:
-        """``{"<id>": status}`` of one robot's status answer ({} for an error or a malformed one)."""
-        if reply.ok is None:
-            return {}
-        try:
-            msg = wire.decode(reply.ok.payload.to_bytes(), kind="status", n_agents=self.sc.n_agents)
-        except wire.MessageError:
+    def _status_of(self, answer: zenoh.Sample) -> dict[str, Any]:
+        """``{"<id>": status}`` of one robot's status answer ({} for a malformed one)."""
+        if (msg := decoded(answer, "status", n_agents=self.sc.n_agents)) is None:
             return {}
         msg.pop("v"), msg.pop("kind")
         return {str(msg["id"]): msg}
@@ -1202,14 +1188,10 @@ def _a_child_ended() -> bool:
         return True  # cannot tell: poll them all
 
 
-def _reply_data(reply: zenoh.Reply) -> dict[str, Any] | None:
-    """The ``data`` of a well-formed ``reply`` (the world's status), else None."""
-    if reply.ok is None:
-        return None
-    try:
-        data = wire.decode(reply.ok.payload.to_bytes(), kind="reply").get("data")
-    except wire.MessageError:
-        return None
+def _reply_data(answer: zenoh.Sample) -> dict[str, Any] | None:
+    """The ``data`` of a well-formed reply (the world's status), else None."""
+    msg = decoded(answer, "reply")
+    data = msg.get("data") if msg is not None else None
     return data if isinstance(data, dict) else None
 
 
