@@ -112,7 +112,7 @@ ROBOT_NICE = 15
 #: pose) more than this share of the last OVERLOAD_WINDOW_S does not judge (Agent._note_trouble). Measured at
 #: 20 Hz on 2 cores: at a load average of 12 (55 % of the periods missed) the residuals rose in every block
 #: and every robot isolated healthy robots; at 6-9 (15-25 % missed) they stayed clean.
-OVERLOAD_SHARE = 0.3
+FDI_TROUBLE_SHARE = 0.3
 OVERLOAD_WINDOW_S = 2.0
 
 
@@ -882,7 +882,7 @@ class Agent(Node):
     def _note_trouble(self, k: int, troubled: bool) -> None:
         """Real time: whether this step ran late (a skipped slot, or the step before ended past half its period),
         left a neighbour's estimate out as stale or missing, or had only an old pose. When more than
-        :data:`OVERLOAD_SHARE` of the last :data:`OVERLOAD_WINDOW_S` of steps were, the machine is overloaded:
+        :data:`FDI_TROUBLE_SHARE` of the last :data:`OVERLOAD_WINDOW_S` of steps were, the machine is overloaded:
         the residual then measures the machine, not the team, and the robot does not judge until two filter
         time constants after (``docs/protocol.md``, "Fault detection"). Lockstep never gets here."""
         window = self._trouble
@@ -890,7 +890,7 @@ class Agent(Node):
         self._troubled += troubled
         if len(window) > window.maxlen - 1:
             self._troubled -= window[0]
-        if self._troubled > OVERLOAD_SHARE * len(window):
+        if self._troubled > FDI_TROUBLE_SHARE * len(window):
             self._quiet_until = max(self._quiet_until, k + int(math.ceil(2 * self.sc.fdi.filter / self.sc.dt)))
             self.fdi_held += 1
 

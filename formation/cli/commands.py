@@ -17,6 +17,7 @@ import click
 from bus.net import NetOptions, zenoh_options
 from bus.node import clean_warnings
 from experiment.scenario import Scenario, ScenarioError, describe_window, load
+from formation.deploy.containers import FOXGLOVE_PORT, SWARM_PANEL_PORT
 from topology.graph import ko_bound, satisfies_bound
 
 SCENARIO = click.argument("scenario", required=False, default="paper")
@@ -377,8 +378,9 @@ def export(run_dir: Path, out: Path | None, png: Path | None) -> None:
 @click.option("--log-file", type=click.Path(dir_okay=False), default=None,
               help="Also write the orchestrator's log to this file (in a container: beside the results).")
 @click.option("--foxglove", "foxglove", default=None, metavar="[HOST:]PORT", is_flag=False,
-              flag_value="127.0.0.1:8765",
-              help="Serve a live Foxglove WebSocket view of the run (default 127.0.0.1:8765 when given alone).")
+              flag_value=f"127.0.0.1:{FOXGLOVE_PORT}",
+              help=f"Serve a live Foxglove WebSocket view of the run (default 127.0.0.1:{FOXGLOVE_PORT} when given "
+                   "alone).")
 @FDI_OPTION
 @click.option("--orphan-timeout", type=click.FloatRange(min=0.0, min_open=True), default=None,
               help="How long a process cut off from the others waits for them [s]: a process with no parent "
@@ -528,7 +530,7 @@ def image(base: str | None, tag: str) -> None:
 @click.option("--swarm", is_flag=True, help="A stack file for `docker stack deploy` instead: an overlay network, "
                                             "services placed by node labels, no restart policy (README, "
                                             "\"A Docker swarm\").")
-@click.option("--panel-port", type=click.IntRange(1, 65535), default=7447, show_default=True,
+@click.option("--panel-port", type=click.IntRange(1, 65535), default=SWARM_PANEL_PORT, show_default=True,
               help="With --swarm: the port the orchestrator publishes its Zenoh endpoint on, on its node.")
 def compose(scenario: str, out: Path, clock: str, robot: str | None, namespace: str, image_tag: str,
             output: Path | None, secure: Path | None, foxglove: int | None, no_figures: bool,
@@ -551,7 +553,7 @@ def compose(scenario: str, out: Path, clock: str, robot: str | None, namespace: 
     if swarm and foxglove is not None:
         raise click.BadParameter("a swarm stack cannot publish the live view on the host's loopback only; use "
                                  "a compose file", param_hint="--foxglove")
-    if not swarm and panel_port != 7447:
+    if not swarm and panel_port != SWARM_PANEL_PORT:
         raise click.BadParameter("only a swarm stack publishes the orchestrator's port", param_hint="--panel-port")
     if secure is not None:
         from bus.security import TlsIdentity, identities

@@ -74,7 +74,8 @@ BASE_IMAGE = "zenoh-formation-base:bookworm"
 REGISTRY_BASE = "python:3.11-slim-bookworm"
 #: Every process listens on this port inside its own container.
 PORT = 7447
-#: The live Foxglove view's port inside the orchestrator's container (``formation compose --foxglove``).
+#: The live Foxglove view's port: on loopback for ``formation run --foxglove`` given alone, inside the
+#: orchestrator's container for ``formation compose --foxglove``.
 FOXGLOVE_PORT = 8765
 #: The iptables chain the network faults live in, in each container's namespace.
 CHAIN = "FORMATION"
@@ -360,8 +361,9 @@ def compose_doc(scenario: str, n_agents: int, out: str, *, clock: str = "real", 
 
 #: Node labels a swarm stack places by (``formation compose --swarm``): each role runs on a node labelled so.
 SWARM_LABELS = {"orchestrator": "formation.orchestrator", "world": "formation.world", "robot": "formation.robot"}
-#: The host port a stack's orchestrator publishes its Zenoh endpoint on (host mode), for the panel.
-SWARM_PANEL_PORT = 7447
+#: The host port a stack's orchestrator publishes its Zenoh endpoint on (host mode), for the panel: by
+#: default the one it listens on inside its container.
+SWARM_PANEL_PORT = PORT
 
 
 def stack_doc(scenario: str, n_agents: int, out: str, *, clock: str = "real", robot: str | None = None,
