@@ -1,0 +1,258 @@
+"""The run's child processes: spawn the world and the robots, check on them, supervise, carry out crashes, stop.
+
+Floor 5 (the application), :mod:`formation.runtime`.
+
+Every child is a separate OS process (``subprocess``, never ``fork``: a forked Zenoh session hangs) in a
+session of its own, writing its log under ``DIR/logs``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bus.net import NetOptions, listen_port, local_endpoint
+from bus.records import RECORDS_DIR
+from formation.faults.desk import Event, Refused
+from formation.runtime.state import RunError, RunState
+from topology.schedule import first_step
+
+__all__ = ["Child", "Children", "a_child_ended", "spawn", "stop_children"]
+
+LOG_TAIL_LINES = 25
+STOP_GRACE_S = 5.0
+#: Real time: a robot that died on its own is down this long before its restart [s]
+#: (about what a new robot process takes to start and join on a busy 2-core machine).
+REAL_TIME_RESTART_S = 1.5
+
+
+@dataclass
+class Child:
+    name: str
+    proc: subprocess.Popen
+    log: Path
+    killed: bool = False  # SIGKILLed by the orchestrator (a crash of the schedule): not a failure
+    since: float = 0.0  # [s] the restart it was spawned for (0: the start); crashes before it are not its own
+
+    def tail(self, lines: int = LOG_TAIL_LINES) -> str:
+        try:
+            text = self.log.read_text(errors="replace").splitlines()
+        except OSError:
+            return "(no log)"
+        return "\n".join(text[-lines:]) if text else "(log empty)"
+
+
+def spawn(name: str, args: list[str], log: Path) -> Child:
+    # A robot's or the world's arrays are N x n: BLAS threads would only add
+    # threads to start and wake in each of N + 1 processes.
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env.setdefault("OPENBLAS_NUM_THREADS", "1")
+    with open(log, "wb") as fh:
+        proc = subprocess.Popen(args, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                env=env, start_new_session=True)
+    return Child(name, proc, log)
+
+
+def stop_children(children: list[Child], grace: float = STOP_GRACE_S) -> None:
+    """Children were told to stop: give them ``grace`` seconds, then SIGTERM, then SIGKILL."""
+    deadline = time.monotonic() + grace
+    for c in children:
+        try:
+            c.proc.wait(max(deadline - time.monotonic(), 0.05))
+        except subprocess.TimeoutExpired:
+            pass
+    for c in children:
+        if c.proc.poll() is None:
+            c.proc.terminate()
+    for c in children:
+        try:
+            c.proc.wait(3.0)
+        except subprocess.TimeoutExpired:
+            c.proc.kill()
+            c.proc.wait()
+
+
+def a_child_ended() -> bool:
+    """Whether any child process of ours has ended and not been reaped (``waitid`` with ``WNOWAIT``: the
+    child stays for its ``Popen.poll``)."""
+    try:
+        return os.waitid(os.P_ALL, 0, os.WEXITED | os.WNOHANG | os.WNOWAIT) is not None
+    except ChildProcessError:
+        return False  # no child at all
+    except OSError:
+        return True  # cannot tell: poll them all
+
+
+class Children:
+    """The world's and the robots' processes of one run, and the supervisor's count of who died.
+
+    ``publish`` puts a change of the fault desk on the schedule and the faults log (the fault bridge): the
+    supervisor's restart is a fault like any other.
+    """
+
+    def __init__(self, run: RunState, publish: Callable[[list[Event]], None]) -> None:
+        self.run = run
+        self.publish = publish
+        self.children: dict[str, Child] = {}  # by name: "world", "robot 1", ...
+        self.gone: list[Child] = []  # processes that ended during the run (crashed, killed)
+        self.restarts: dict[int, int] = {}
+        self.deaths: list[dict[str, Any]] = []  # robots that died on their own
+        self.spawned_for: set[tuple[int, float]] = set()  # (robot, restart time) already spawned
+        self.nets: dict[str, NetOptions] = {}
+
+    def child_args(self) -> list[str]:
+        run, opts = self.run, self.run.opts
+        args = [run.spec, "--clock", opts.clock, "--step-timeout", str(opts.step_timeout),
+                "--startup-timeout", str(opts.startup_timeout), "--parent-pid", str(os.getpid()),
+                "--record-dir", str(run.out / RECORDS_DIR)]
+        if opts.robot is not None:
+            args += ["--robot", opts.robot]
+        return args
+
+    def child_nets(self, endpoint: str) -> dict[str, NetOptions]:
+        """Each child's network options: ``"world"`` and ``"1"`` .. ``"N"``.
+
+        ``mesh``: every child connects to the orchestrator's endpoint and gossip
+        links all peers pairwise. ``neighbours``: every child listens on its own
+        port and connects to the orchestrator, the world and the neighbours it
+        ever has in the schedule (the lower id dials), with gossip off, so a
+        process keeps N_i + 2 links instead of N + 1.
+        """
+        net, sc = self.run.net, self.run.sc
+        extra = tuple(net.connect)
+        if self.run.opts.links == "mesh":
+            child = net.for_child([endpoint, *extra])
+            return {"world": child, **{str(i): child for i in range(1, sc.n_agents + 1)}}
+        n = sc.n_agents
+        taken: set[int] = set()  # every child gets its own port (random draws repeat: see listen_port)
+        tail = endpoint.rsplit(":", 1)[-1]
+        if tail.isdigit():
+            taken.add(int(tail))
+        ports = {}
+        for name in ["world", *map(str, range(1, n + 1))]:
+            port = listen_port(taken)
+            taken.add(port)
+            ports[name] = local_endpoint(port, net.scheme)
+        peers: dict[int, set[int]] = {i: set() for i in range(1, n + 1)}
+        for _, g in sc.schedule.graphs():
+            for a, b in g.links():
+                peers[min(a, b)].add(max(a, b))
+        nets = {"world": replace(net, listen=(ports["world"],), connect=(endpoint, *extra), gossip=False)}
+        for i in range(1, n + 1):
+            dial = (endpoint, ports["world"], *(ports[str(j)] for j in sorted(peers[i])), *extra)
+            nets[str(i)] = replace(net, listen=(ports[str(i)],), connect=dial, gossip=False)
+        return nets
+
+    def spawn_robot(self, i: int, *, join_step: int | None = None, warm: bool = True) -> None:
+        # `python -m agents` is `formation agent` without the rest of the CLI's imports
+        # (the world's pymunk, the panel): N processes start faster.
+        base = [sys.executable, "-m", "agents"]
+        extra = ["--id", str(i)]
+        if self.run.opts.max_age is not None:
+            extra += ["--max-age", str(self.run.opts.max_age)]
+        logs = self.run.out / "logs"
+        log = logs / f"agent_{i}.log"
+        if join_step is not None:
+            extra += ["--join-step", str(join_step)] + ([] if warm else ["--cold"])
+            n = sum(1 for c in self.gone if c.name == f"robot {i}")  # the processes of robot i before this one
+            log = logs / f"agent_{i}.restart{n}.log"
+        self.children[f"robot {i}"] = spawn(
+            f"robot {i}", base + [*self.child_args(), *extra, *self.nets[str(i)].to_args()], log)
+
+    def spawn_all(self, endpoint: str) -> None:
+        logs = self.run.out / "logs"
+        logs.mkdir(parents=True, exist_ok=True)
+        self.nets = self.child_nets(endpoint)
+        self.children["world"] = spawn(
+            "world", [sys.executable, "-m", "world", *self.child_args(), *self.nets["world"].to_args()],
+            logs / "world.log")
+        for i in range(1, self.run.sc.n_agents + 1):
+            self.spawn_robot(i)
+
+    def check(self) -> None:
+        """A child that ended: expected (killed by a crash), supervised (restarted), or the run fails."""
+        if not a_child_ended():
+            return  # one syscall instead of a poll of each of N + 1 children (4 ms at N = 100, 20 times a second)
+        opts = self.run.opts
+        for name, c in list(self.children.items()):
+            rc = c.proc.poll()
+            if rc is None or self.run.stopping:
+                continue
+            del self.children[name]
+            self.gone.append(c)
+            if c.killed:
+                continue
+            robot = int(name.split()[1]) if name.startswith("robot ") else None
+            if (robot is not None and opts.restart == "on-failure"
+                    and self.restarts.get(robot, 0) < opts.max_restarts and self.supervise(robot, rc)):
+                continue
+            raise RunError(f"{c.name} (pid {c.proc.pid}) exited with code {rc} before the run "
+                           f"ended; last lines of {c.log}:\n{c.tail()}")
+
+    def supervise(self, i: int, rc: int) -> bool:
+        """Robot i died on its own: down from the step it was noticed at, restarted warm."""
+        run = self.run
+        noticed = max(run.last_step, 0)
+        if run.opts.clock == "sim":  # the team waits for the new process at the restart step
+            restart = max(run.permit, noticed) + 1
+        else:  # the new process joins when it is up: give it the time a process takes to start
+            restart = noticed + math.ceil(REAL_TIME_RESTART_S / run.sc.dt)
+        if restart >= run.sc.n_steps:
+            return False
+        try:
+            applied = run.desk.request("crashed", {"robot": i, "at_step": noticed}, step=restart,
+                                       source="supervisor")
+        except Refused:
+            return False
+        self.restarts[i] = self.restarts.get(i, 0) + 1
+        self.deaths.append({"robot": i, "exit_code": rc, "step": noticed, "restart_step": restart,
+                            "wall": time.time()})
+        print(f"supervisor: robot {i} exited with code {rc} at step {noticed}; restarting it warm at step "
+              f"{restart} ({self.restarts[i]} of {run.opts.max_restarts})", file=sys.stderr, flush=True)
+        self.publish(applied.events)
+        return True
+
+    def carry_out(self) -> None:
+        """Process-level faults at the newest tick: SIGKILL robots the schedule takes down, spawn restarts.
+
+        Judged by crash times, not by the state at the tick: a short crash may
+        be over by the time the monitor looks (the team then waits at the
+        restart step for the new process).
+        """
+        sc = self.run.desk.scenario
+        k = max(self.run.last_step, 0)
+        t = sc.time(k)
+        # Nothing to kill or restart without crashes (the common case: the monitor runs this every poll).
+        for i in range(1, sc.n_agents + 1) if sc.schedule.crashes else ():
+            child = self.children.get(f"robot {i}")
+            crashes = [c for c in sc.schedule.crashes if c.agent == i and c.at <= t]
+            own = [c.at for c in crashes if c.at >= child.since] if child is not None else []
+            if own and not child.killed:
+                child.killed = True
+                child.proc.kill()
+                at = first_step(max(own), sc.dt)  # the crash's own step, as faults.jsonl has it
+                late = f", seen at the tick of step {k}" if k != at else ""
+                print(f"orchestrator: robot {i} crashed at step {at} (SIGKILL, pid {child.proc.pid}{late})",
+                      file=sys.stderr, flush=True)
+            if child is not None or self.run.opts.spawn != "local":
+                continue  # a restart waits until the old process is gone; --spawn none starts none
+            for c in crashes:
+                if not np.isfinite(c.restart) or (i, c.at) in self.spawned_for:
+                    continue
+                join = first_step(c.restart, sc.dt)
+                self.spawned_for.add((i, c.at))
+                if join < sc.n_steps:
+                    self.spawn_robot(i, join_step=join, warm=c.warm)
+                    self.children[f"robot {i}"].since = c.restart
+                    print(f"orchestrator: robot {i} restarts {'warm' if c.warm else 'cold'} at step {join} "
+                          f"(pid {self.children[f'robot {i}'].proc.pid})", file=sys.stderr, flush=True)
+                break
