@@ -60,10 +60,16 @@ class OutDirError(ValueError):
 
 
 def write_json(path: Path, doc: dict[str, Any]) -> None:
-    """Write ``doc`` to ``path`` atomically: a reader (a panel reading run.json) sees the old or the new file."""
+    """Write ``doc`` to ``path`` atomically: a reader (a panel reading run.json) sees the old or the new file.
+
+    The temporary file never outlives the call, whatever ends it (a second Ctrl-C, a full disk)."""
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=2) + "\n")
-    tmp.replace(path)
+    try:
+        tmp.write_text(json.dumps(doc, indent=2) + "\n")
+        tmp.replace(path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def read_json(path: Path) -> dict[str, Any]:

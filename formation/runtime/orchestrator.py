@@ -51,7 +51,7 @@ import time
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import zenoh
 
@@ -60,6 +60,7 @@ from bus.feed import LatestFeed
 from bus.liveliness import TokenWatch
 from bus.net import NetOptions, closing, listen_port, local_endpoint, open_session
 from bus.node import HOLD_QUERY_S, orphan_timeout, scenario_digest
+from bus.recording import Recorder
 from bus.records import RECORDS_DIR, RecordedPublisher, open_record
 from experiment.scenario import BUILTIN, load
 from formation.faults.desk import FaultDesk
@@ -128,7 +129,7 @@ class Orchestrator:
         self.outcome: Outcome | None = None
         self.world_status: dict[str, Any] | None = None  # the world's counters, queried after the run
         self.degraded: list[dict[str, Any]] = []  # what was missing when the run ended at its last step
-        self.record = None  # DIR/records/orchestrator.mcap: its control, schedule and faults
+        self.record: Recorder | None = None  # DIR/records/orchestrator.mcap: its control, schedule and faults
         self.feed: LatestFeed | None = None  # the thin live stream (newest truth; estimates for a live view)
         self.bridge = FaultBridge(self.state, lambda: self.status_doc())
         self.procs = Children(self.state, self.bridge.publish_changes)
@@ -246,7 +247,7 @@ class Orchestrator:
             try:
                 status = self._run_processes(stack)
             except BaseException as exc:
-                state = "failed" if isinstance(exc, RunError) else "interrupted"
+                state: Literal["failed", "interrupted"] = "failed" if isinstance(exc, RunError) else "interrupted"
                 self.outcome = lifecycle.salvage(self.state, state, time.perf_counter() - started, exc,
                                                  self.run_info, self._end_info())
                 raise
@@ -345,6 +346,10 @@ class Orchestrator:
         finally:
             self.state.stopping = True
             ending = sys.exc_info()[1]
+            # Ctrl-C: stopping takes seconds (the robots' last answers, their records, the results): say so at once
+            said = _say if isinstance(ending, KeyboardInterrupt) else _quiet
+            said(f"stopping: asking the robots for their records, writing the results up to step "
+                 f"{max(self.last_step, 0)} ...")
             if ending is not None:
                 self.status.salvage_status(session, self.run_info)
             self.status.park_all()  # what it has: a panel waiting is answered, not left to time out
@@ -354,6 +359,7 @@ class Orchestrator:
             except zenoh.ZError:
                 pass
             stop_children([*self.children.values()])
+            said("stopping: every process stopped; merging the records ...")
             for w in (alive, ready, done):
                 w.close()
             for entity in (tick_sub, panel_q, status_q, run_q, scenario_q, fdi_sub):
@@ -365,6 +371,7 @@ class Orchestrator:
             faults_log.close()
             self.bridge.write_replay()
             lifecycle.collect_records(session, self.state, self.watch.remote_roles(), self.record, self.run_info)
+            said("stopping: records merged; writing the results ...")
         return status
 
     def _monitor(self, ticks: zenoh.handlers.Handler[zenoh.Sample], done: TokenWatch) -> list[dict[str, Any]]:
@@ -439,6 +446,14 @@ class Orchestrator:
             limit = orphan_timeout(sc, run.last_step, self.opts.orphan_timeout)
             if quiet > limit:
                 raise RunError(self.watch.stall_message(quiet, limit))
+
+
+def _say(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+def _quiet(_line: str) -> None:
+    pass
 
 
 def run(scenario_spec: str, out: Path, opts: RunOptions, net: NetOptions,
