@@ -46,6 +46,7 @@ import time
 from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass
+from typing import Literal
 
 import click
 import numpy as np
@@ -53,9 +54,10 @@ import zenoh
 
 from agents.avoidance import AVOIDANCE_GAIN, AVOIDANCE_THRESHOLD_M, repulsive_velocity
 from agents.controller import Desired
-from agents.fdi import ArmClock, Detector, FdiEvent, all_up, residual
-from agents.observer import agent_step, excluding_step, observer_controller_step, sum_neighbours
+from agents.fdi import ArmClock, Detector, FdiEvent, agent_fdi_step, all_up
+from agents.observer import agent_step, sum_neighbours
 from bus import keys, phases, security, wire
+from bus.lockstep import QUERY_AFTER_S, hold_step
 from bus.mailbox import Message, StepBuffer
 from bus.net import NetOptions, install_sigterm_handler, zenoh_options
 from bus.node import (
@@ -77,8 +79,6 @@ from topology.schedule import LinkState, first_step, jitter_s, undirected
 # Lockstep: subscribe to a new neighbour this many steps before its link
 # starts, so the declaration has reached it before it publishes that step.
 SUBSCRIBE_LOOKAHEAD_STEPS = 5
-# Lockstep: ask a neighbour's queryable for a step still missing after this long [s].
-QUERY_AFTER_S = 0.25
 # Own encoded estimates kept for the queryable, and neighbours' estimates kept
 # besides the delays of the schedule (steps): a live delay may start at any step
 # (formation.faultdesk.MAX_LIVE_DELAY_STEPS) and needs the estimates of k - m.
@@ -154,9 +154,6 @@ def default_phase(robot_id: int, n_agents: int) -> float:
     spread over the period instead of N processes waking at once, and every command still
     reaches the world before its next tick."""
     return 0.1 + 0.7 * (robot_id - 1) / max(n_agents - 1, 1)
-
-
-_TRUE, _FALSE = np.array([True]), np.array([False])
 
 
 @functools.lru_cache(maxsize=64)
@@ -315,9 +312,12 @@ class Agent(Node):
 
     def _on_cmd_query(self, query: zenoh.Query) -> None:
         """``?step=k``: our command of step k if we still hold it (lockstep)."""
+        raw = query.parameters.get("step")
+        if raw is None:
+            return
         try:
-            step = int(query.parameters.get("step"))
-        except (TypeError, ValueError):
+            step = int(raw)
+        except ValueError:
             return
         payload = self.sent_cmds.get(step)
         if payload is not None:
@@ -565,11 +565,9 @@ class Agent(Node):
                 pose: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """Step k of (11) and (17) with the neighbour estimates ``got`` (of the steps ``sources``).
 
-        Without FDI, :func:`agents.observer.agent_step`. With it, in the order
-        of :class:`formation.sim.SimFdi`: merge the exclusions the estimates
-        carry, bring those due into force, run the detector on the innovation,
-        then step with this robot's team and command less its compensation (0
-        once it is excluded itself).
+        Without FDI, :func:`agents.observer.agent_step`. With it, the step
+        order of :mod:`agents.fdi`: merge the exclusions the estimates carry,
+        bring those due into force, then :func:`agents.fdi.agent_fdi_step`.
         """
         neighbours = [got[j] for j in sorted(got)]
         det, sc = self.det, self.sc
@@ -580,26 +578,13 @@ class Agent(Node):
             if carried:
                 det.merge(0, carried)
         events = det.enter(k)
-        total = sum_neighbours(xhat, neighbours)
-        gains = sc.gains
-        r = residual(xhat, total, len(neighbours), self.idx, pose, gains.ko)
+        assert self.arm is not None and sc.fdi is not None  # set with the detector
         judging = k >= self._quiet_until and self.arm.judging(k, sc.fdi.arm_after, self._start_step)
-        events += det.judge(k, r[None], _up_mask(self._state(k)), _TRUE if judging else _FALSE)
+        nxt, u, judged = agent_fdi_step(det, k, xhat, sum_neighbours(xhat, neighbours), len(neighbours), self.idx,
+                                        pose, self.desired(k), self.desired_team, sc.gains, dt,
+                                        _up_mask(self._state(k)), judging)
+        events += judged
         self._z_prev = det.z[0]  # a fresh array each step (Detector._judge_one)
-        excluded = det.excluded_set(0)
-        if excluded:
-            team = np.ones(sc.n_agents, dtype=bool)
-            team[sorted(excluded)] = False
-            nxt, u = excluding_step(xhat, r, self.idx, team, self.desired_team(excluded, k), gains, dt)
-        else:
-            nxt, u = observer_controller_step(xhat, total, len(neighbours), self.idx, pose, self.desired(k),
-                                              gains, dt)
-        if self.idx in excluded:
-            u = np.zeros_like(u)  # out of the team: it parks
-        else:
-            off = det.command_offset(0)
-            if off is not None:
-                u = u - off
         if events:
             self.report_fdi(events)
         return nxt, u
@@ -613,6 +598,7 @@ class Agent(Node):
 
     def report_fdi(self, events: list[FdiEvent]) -> None:
         """Each event on ``<ns>/agent/<i>/fdi`` (for the record, the panel and the live view), and a log line."""
+        assert self.pub_fdi is not None  # declared with the detector
         for e in events:
             self.pub_fdi.put(wire.encode_fdi(self.i, e.step, self.sc.time(e.step), e.event, e.target, e.z,
                                              e.residual, e.fhat or None))
@@ -634,40 +620,37 @@ class Agent(Node):
         Lockstep leaves a neighbour out only when the schedule says so: one
         whose estimate does not come (cut off, its token gone, restarting,
         slow) is waited for, and asked for again on its queryable, however
-        long that takes (:meth:`bus.node.Node.holding` says so in the log).
+        long that takes (:func:`bus.lockstep.hold_step`; :meth:`bus.node.Node.holding` says so in the log).
         A crash the supervisor records for a robot that died arrives as a new
         schedule, which takes it out.
         """
         restarting = set(self.sc.schedule.restarts(k, self.sc.dt)) & set(expected)
-        start = time.monotonic()
-        next_query = start + QUERY_AFTER_S
-        version = self.schedule_version
-        # No process_mail() first: the wait below returns at once when the
-        # messages are already queued, and one decoding pass per step is
-        # cheaper than two.
-        while True:
-            if self.schedule_version != version:  # the supervisor's crash of a robot that died
-                version = self.schedule_version
-                down = self._state(k).down
-                for j in [j for j in expected if j in down]:
-                    del expected[j]
-                    self.counters.down += 1
+        got: dict[int, np.ndarray] = {}
+
+        def rescheduled() -> None:  # the supervisor's crash of a robot that died
+            down = self._state(k).down
+            for j in [j for j in expected if j in down]:
+                del expected[j]
+                self.counters.down += 1
+
+        def ready() -> bool:
+            nonlocal got
             ok, got = self._have(k, expected)
-            if ok:
-                self.resumed(k, time.monotonic() - start)
-                return got
-            now = time.monotonic()
-            self.holding(k, now - start, lambda got=got: self._lacking(k, expected, got))
-            if now >= next_query:
-                self._query_missing(k, {j: src for j, src in expected.items() if j not in got})
-                next_query = time.monotonic() + (QUERY_AFTER_S if restarting else HOLD_QUERY_S)
-                continue
-            wanted = {f"est/{j}": 1 for j in expected if j not in got}
+            return ok
+
+        def wanted() -> dict[str, int]:
+            mail = {f"est/{j}": 1 for j in expected if j not in got}
             if k not in self.pose:
-                wanted["pose"] = 1
+                mail["pose"] = 1
             if self.avoidance and k not in self.proximity:
-                wanted["proximity"] = 1
-            self.wait_mail(max(next_query - now, 0.001), wanted)
+                mail["proximity"] = 1
+            return mail
+
+        hold_step(self, k, ready=ready, lacking=lambda: self._lacking(k, expected, got),
+                  ask=lambda: self._query_missing(k, {j: src for j, src in expected.items() if j not in got}),
+                  wanted=wanted, requery_s=QUERY_AFTER_S if restarting else HOLD_QUERY_S,
+                  rescheduled=rescheduled, version=self.schedule_version)
+        return got
 
     def _lacking(self, k: int, expected: dict[int, int], got: dict[int, np.ndarray]) -> str:
         """What step k still lacks, for the hold's log line."""
@@ -698,6 +681,7 @@ class Agent(Node):
 
     # ------------------------------------------------------------------ restarts
     def _current_step(self) -> int:
+        assert self.start is not None  # real time: only after the start
         return max(int((time.time() - float(self.start["t"])) // self.sc.dt), 0)
 
     def _restart_estimate(self, k: int) -> np.ndarray:
@@ -721,9 +705,7 @@ class Agent(Node):
                 print(f"{self.label}: warm restart at step {k} from robot {source}'s estimate",
                       file=sys.stderr, flush=True)
                 return estimate
-        fresh = np.zeros((sc.n_agents, sc.dim))
-        if sc.initial_estimates == "own":
-            fresh[self.idx] = self._pose_of(k)
+        fresh = sc.cold_estimate(self.i, lambda: self._pose_of(k))
         print(f"{self.label}: cold restart at step {k}", file=sys.stderr, flush=True)
         return fresh
 
@@ -732,7 +714,7 @@ class Agent(Node):
         :data:`WARM_QUERY_S` at most)."""
         deadline = time.monotonic() + (self.options.startup_timeout if step is not None else WARM_QUERY_S)
         selector = keys.estimate_selector(self.ns, j, step) if step is not None else keys.estimate_key(self.ns, j)
-        self._warm_knowledge: tuple[tuple[int, int], ...] = ()
+        self._warm_knowledge = ()
         while True:
             if step is not None and j in self.inbox and step in self.inbox[j]:
                 self._warm_knowledge = self._carried.get(j, {}).get(step, ())
@@ -773,6 +755,7 @@ class Agent(Node):
 
     def run_realtime(self, xhat: np.ndarray, k0: int = 0) -> None:
         sc, i, seed, dt = self.sc, self.i, self.sc.seed, self.sc.dt
+        assert self.start is not None  # the loop runs after the start
         t0 = float(self.start["t"])
         K = sc.n_steps
         self.publish_estimate(k0, xhat)
@@ -818,10 +801,11 @@ class Agent(Node):
                 s = box.latest_step()
                 sent_t = self.inbox_t[j]
                 if state.jitter and (jit := state.jitter_ms(j, i)):
-                    s = self._jittered_step(j, s, jit, now)
-                    if s is None:
+                    jittered = self._jittered_step(j, s, jit, now)
+                    if jittered is None:
                         self.counters.missing += 1
                         continue
+                    s = jittered
                     sent_t = sc.time(s)
                 if not plain and not state.delivered(j, i, s, seed):
                     self.counters.lost += 1
@@ -888,10 +872,12 @@ class Agent(Node):
         window = self._trouble
         window.append(troubled)
         self._troubled += troubled
-        if len(window) > window.maxlen - 1:
+        if len(window) > (window.maxlen or 0) - 1:  # the window is built with a maxlen
             self._troubled -= window[0]
         if self._troubled > FDI_TROUBLE_SHARE * len(window):
-            self._quiet_until = max(self._quiet_until, k + int(math.ceil(2 * self.sc.fdi.filter / self.sc.dt)))
+            fdi = self.sc.fdi
+            assert fdi is not None  # only a robot with a detector notes trouble
+            self._quiet_until = max(self._quiet_until, k + int(math.ceil(2 * fdi.filter / self.sc.dt)))
             self.fdi_held += 1
 
     def report(self) -> str:
@@ -925,7 +911,7 @@ def main(spec: str | None, robot: str | None, opts: AgentOptions, net: NetOption
               help="Real time: when the robot acts after the world's tick, as a fraction of dt "
                    "(default: spread over 0.1..0.8 by robot id, so robots do not all wake at once).")
 @zenoh_options
-def cli(scenario: str | None, robot_id: int, clock: str, robot: str | None, step_timeout: float,
+def cli(scenario: str | None, robot_id: int, clock: Literal["sim", "real"], robot: str | None, step_timeout: float,
         max_age: float | None, phase: float | None, startup_timeout: float, parent_pid: int | None,
         join_step: int | None, cold: bool, log_file: str | None, orphan_timeout: float | None,
         record_dir: str | None, **net_kwargs: object) -> None:

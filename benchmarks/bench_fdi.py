@@ -2,11 +2,11 @@
 
 A script that prints Markdown tables, not a test::
 
-    python benchmarks/bench_fdi.py               # 3 pairs of runs per case (about 6 minutes)
-    python benchmarks/bench_fdi.py --repeats 1   # one pair
+    python -m benchmarks.bench_fdi               # 3 pairs of runs per case (about 6 minutes)
+    python -m benchmarks.bench_fdi --repeats 1   # one pair
 
 1. One robot's step in a process (``agents.node.Agent.advance`` without its
-   Zenoh: the neighbour sum, the residual, the detector, the fused step) against
+   Zenoh: :func:`agents.fdi.agent_fdi_step` after ``Detector.enter``) against
    the plain step (``agents.observer.agent_step``), N = 5 .. 1000 robots on a
    ring, n = 2: best of 7 repeats of 2,000 steps.
 2. The reference simulator on the paper's scenario, ``[fdi]`` off, ``report``
@@ -28,22 +28,20 @@ import statistics
 import sys
 import tempfile
 import timeit
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
-if __package__ in (None, ""):  # run as a script: make the repository root importable
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from agents.controller import Gains  # noqa: E402
-from agents.fdi import ArmClock, Detector, all_up, residual  # noqa: E402
-from agents.observer import agent_step, observer_controller_step, sum_neighbours  # noqa: E402
-from benchmarks.bench_core import machine_header  # noqa: E402
-from benchmarks.bench_runtime import RunResult, _timeout, run_once  # noqa: E402
-from experiment import scenario as scenario_mod  # noqa: E402
-from experiment.scenario import dumps, parse  # noqa: E402
-from formation.sim import simulator as sim  # noqa: E402
+from agents.controller import Desired, Gains
+from agents.fdi import ArmClock, Detector, agent_fdi_step, all_up
+from agents.observer import agent_step, sum_neighbours
+from benchmarks._common import machine_header, ring_edges
+from benchmarks.bench_runtime import RunResult, run_once, run_timeout
+from experiment import scenario as scenario_mod
+from experiment.scenario import Scenario, dumps, parse
+from formation.sim import simulator as sim
 
 SIZES = (5, 20, 100, 1000)
 
@@ -52,18 +50,16 @@ def _best_us(fn: object, number: int = 2000, repeat: int = 7) -> float:
     return min(timeit.repeat(fn, number=number, repeat=repeat)) / number * 1e6  # type: ignore[arg-type]
 
 
-def _fdi_step(x: np.ndarray, nb: list[np.ndarray], y: np.ndarray, des: object, gains: Gains, sc: object,
-              det: Detector, arm: ArmClock, up: np.ndarray) -> object:
-    """What ``Agent.advance`` computes at a step with FDI on (no exclusions), as a callable."""
+def _fdi_step(x: np.ndarray, nb: list[np.ndarray], y: np.ndarray, des: Desired, gains: Gains, sc: Scenario,
+              det: Detector, arm: ArmClock, up: np.ndarray) -> Callable[[], object]:
+    """What ``Agent.advance`` computes at a step with FDI on (no exclusions, nothing carried), as a callable."""
     k = [0]
 
     def step() -> None:
         k[0] += 1
         det.enter(k[0])
-        total = sum_neighbours(x, nb)
-        r = residual(x, total, 2, 0, y, gains.ko)
-        det.judge(k[0], r[None], up, np.array([arm.judging(k[0], sc.fdi.arm_after)]))
-        observer_controller_step(x, total, 2, 0, y, des, gains, sc.dt)
+        agent_fdi_step(det, k[0], x, sum_neighbours(x, nb), len(nb), 0, y, des, lambda _ex, _k: des, gains, sc.dt,
+                       up, arm.judging(k[0], sc.fdi.arm_after))
 
     return step
 
@@ -75,7 +71,7 @@ def step_table() -> list[str]:
     rng = np.random.default_rng(0)
     for n in SIZES:
         doc = copy.deepcopy(scenario_mod.load("paper").raw)
-        doc.update(n_agents=n, topology={"edges": [[i, i % n + 1] for i in range(1, n + 1)]},
+        doc.update(n_agents=n, topology={"edges": ring_edges(n)},
                    initial={"random_box": [[0.0, 0.0], [3.0, 3.0]]})
         doc["fdi"].pop("horizon")  # the default follows the ring's diameter
         sc = parse(doc, f"ring {n}")
@@ -140,7 +136,7 @@ def runtime_tables(repeats: int) -> tuple[list[str], list[str]]:
                     out = tmp / f"{clock}_{k}_{fdi}"
                     print(f"<!-- paper, {clock} clock, fdi {fdi}, repeat {k + 1}, load {os.getloadavg()[0]:.2f} -->",
                           file=sys.stderr, flush=True)
-                    r = run_once("paper", str(spec), sc, clock, out, _timeout(sc, clock),
+                    r = run_once("paper", str(spec), sc, clock, out, run_timeout(sc, clock),
                                  f"bench-fdi-{os.getpid()}/{clock}{k}{fdi}")
                     if not r.ok:
                         failures.append(f"{clock} repeat {k + 1}, fdi {fdi}: {r.brief}")

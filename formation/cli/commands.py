@@ -177,8 +177,13 @@ def sim(scenario: str, out: Path, centralized: bool, fdi: str | None, no_figures
 
     sc = _load(scenario, fdi=fdi)
     if centralized and sc.fdi is not None:
-        raise click.UsageError("--centralized runs no observer, so there is nothing to detect faults with; "
-                               "drop --fdi (or the scenario's [fdi] table)")
+        if fdi is not None:  # asked for on the command line: the two contradict each other
+            raise click.UsageError("--centralized runs no observer, so there is nothing to detect faults with; "
+                                   "drop --fdi")
+        # the scenario's [fdi] table (the built-in one has it): the baseline simply runs without it
+        click.echo("--centralized: fault detection off (the baseline runs no observer; the scenario's [fdi] "
+                   "table is left out)", err=True)
+        sc = sc.with_fdi("off")
     _prepare(out, sc)
     try:
         with Progress(f"sim {sc.name}", sc.n_steps) as bar:
@@ -430,6 +435,9 @@ def run_cmd(scenario: str, out: Path, clock: str, robot: str | None, step_timeou
         what = f"; {describe_partial(orch)}" if orch is not None and orch.outcome is not None else ""
         click.echo(f"interrupted: every process stopped, recording closed{what}", err=True)
         sys.exit(130 if isinstance(exc, KeyboardInterrupt) else exc.code)
+    # The orchestrator takes one tick per pass and stops at the robots' done tokens: the last tick (or a few)
+    # may still be queued then (a --fdi exclude run ended at 1199/1200). The recording has the last step.
+    bar.update(max(orch.outcome.last_step - bar.done, 0))
     bar.close()
     _print_summary(orch.outcome.summary, out, figures=not no_figures,
                    foxglove=(out / "foxglove.mcap").is_file() and not no_export)
@@ -580,10 +588,14 @@ def compose(scenario: str, out: Path, clock: str, robot: str | None, namespace: 
 @main.command()
 @SCENARIO
 @click.option("--clock", type=click.Choice(["sim", "real"]), default="sim", show_default=True,
-              help="sim: lockstep (point robots: the reference simulator, which a lockstep run equals); real: "
-                   "real-time runs of the runtime, as `formation run`.")
+              help="sim: the reference simulator (point robots; a lockstep run of them equals it), or with "
+                   "--runtime lockstep runs of the runtime; real: real-time runs of the runtime, as `formation run`.")
+@click.option("--runtime", is_flag=True,
+              help="With --clock sim: lockstep runs of the runtime (the scenario's robot model, e.g. unicycles) "
+                   "instead of the reference simulator; much slower (processes, Zenoh).")
 @click.option("--robot", type=click.Choice(["unicycle", "point"]), default=None,
-              help="Robot model (default: the scenario's [world] robot).")
+              help="Robot model of the runtime runs (default: the scenario's [world] robot; the reference "
+                   "simulator runs point robots).")
 @click.option("--runs", type=click.IntRange(min=1), default=3, show_default=True,
               help="Fault-free runs, with seeds from the scenario's seed up.")
 @click.option("--margin", type=click.FloatRange(min=1.0), default=1.5, show_default=True,
@@ -594,23 +606,36 @@ def compose(scenario: str, out: Path, clock: str, robot: str | None, namespace: 
               show_default=True, help="Where the runtime runs go (not used by the reference simulator).")
 @click.option("-o", "output", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write the suggested [fdi] table to this file.")
-def calibrate(scenario: str, clock: str, robot: str | None, runs: int, margin: float, arm_after: float | None,
-              out: Path, output: Path | None) -> None:
+def calibrate(scenario: str, clock: str, runtime: bool, robot: str | None, runs: int, margin: float,
+              arm_after: float | None, out: Path, output: Path | None) -> None:
     """Fault-free runs of SCENARIO with fault detection reporting, and an [fdi] table whose thresholds stand
     MARGIN times above the largest filtered residual they showed after arming: how to set the thresholds
     for a team (and, with --clock real, for its real timing)."""
     import dataclasses
+    import time
 
     from formation.runtime.orchestrator import RunError
     from formation.studies.calibrate import calibrate as run_calibration
-    from formation.studies.calibrate import suggest_table, table_text
+    from formation.studies.calibrate import method, suggest_table, table_text
 
+    if clock == "sim" and not runtime and robot not in (None, "point"):
+        raise click.UsageError(f"the reference simulator runs point robots; give --runtime for lockstep runs of "
+                               f"{robot} robots (or --clock real)")
     sc = _load(scenario, robot, fdi="report")
     if arm_after is not None:
         sc = dataclasses.replace(sc, fdi=dataclasses.replace(sc.fdi, arm_after=arm_after))
+    how = method(sc, clock=clock, robot=robot, runtime=runtime)
+    click.echo(f"calibrating {sc.name}: {runs} fault-free run(s), {how}", err=True)
+    last = [time.monotonic()]
+
+    def progress(k: int, n: int) -> None:  # one line per run: a runtime run takes a while
+        now = time.monotonic()
+        click.echo(f"  fault-free run {k} of {n} (seed {sc.seed + k - 1}) done in {now - last[0]:.1f} s", err=True)
+        last[0] = now
+
     try:
-        cal = run_calibration(sc, clock=clock, robot=robot, runs=runs, out=out,
-                              progress=lambda k, n: click.echo(f"  fault-free run {k} of {n} done", err=True))
+        cal = run_calibration(sc, clock=clock, robot=robot, runs=runs, out=out, progress=progress,
+                              runtime=runtime)
     except RunError as exc:
         raise click.ClickException(f"a calibration run failed: {exc}") from exc
     p = sc.fdi

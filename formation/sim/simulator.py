@@ -27,8 +27,8 @@ from typing import Any
 import numpy as np
 
 from agents.controller import Desired, centralized_input
-from agents.fdi import ArmClock, Detector, FdiEvent, residual
-from agents.observer import excluding_step, neighbour_sum_graph, observer_controller_step
+from agents.fdi import ArmClock, Detector, FdiEvent, team_fdi_step
+from agents.observer import neighbour_sum_graph, observer_controller_step
 from agents.references import team_desired_sigma2
 from agents.tasks import FloatArray
 from experiment.scenario import Scenario
@@ -130,17 +130,18 @@ def _simulate(scenario: Scenario, centralized: bool, progress: Callable[[int], N
         # What every robot publishes (a lying robot's estimate is off on the blocks it lies about): what its
         # neighbours sum and what the trace holds, as a run's recording does. Its own estimate is not changed.
         pub = scenario.published_all(xhat, k) if lies else xhat
-        diff = pub - x[k]
-        members = fdi.members if fdi is not None else None
-        if members is not None:
-            diff = diff[:, members]  # the team's blocks; its robots below
-        per_robot = np.einsum("ijk,ijk->i", diff, diff)
-        if down:
-            per_robot[down] = -np.inf  # left out of the error while down
-        if members is not None:
-            per_robot = per_robot[members]
-        worst = per_robot.max(initial=-np.inf)
-        est_err[k] = np.sqrt(worst) if worst >= 0 else np.nan
+        if stride > 1:  # xhat decimated: the error of every step now (else from the kept xhat below)
+            diff = pub - x[k]
+            members = fdi.members if fdi is not None else None
+            if members is not None:
+                diff = diff[:, members]  # the team's blocks; its robots below
+            per_robot = np.einsum("ijk,ijk->i", diff, diff)
+            if down:
+                per_robot[down] = -np.inf  # left out of the error while down
+            if members is not None:
+                per_robot = per_robot[members]
+            worst = per_robot.max(initial=-np.inf)
+            est_err[k] = np.sqrt(worst) if worst >= 0 else np.nan
         if k % stride == 0:
             xhat_keep[k // stride] = pub
             if down:
@@ -183,6 +184,11 @@ def _simulate(scenario: Scenario, centralized: bool, progress: Callable[[int], N
         sigma2_d = team_desired_sigma2(scenario.desired_team, t, team, scenario.dim)
         errs = metrics.team_errors(x, np.zeros((K + 1, n, n, d)), des.sigma1, sigma2_d, team)
         cen, form = errs["centroid_error"], errs["formation_error"]
+    if stride == 1:
+        # Every step's xhat kept (down robots NaN): the error series by the very function a lockstep run's
+        # recording goes through (replay), so that the two agree to the bit as x and xhat do; summed per step
+        # above, the squares add up in another order and differ in the last bit (4e-16).
+        est_err = metrics.team_errors(x, xhat_keep, des.sigma1, sigma2_d, team)["estimation_error"]
     return Trace(
         t=t, x=x, xhat=xhat_keep, xhat_step=xhat_step,
         estimation_error=est_err, centroid_error=cen, formation_error=form,
@@ -193,12 +199,10 @@ def _simulate(scenario: Scenario, centralized: bool, progress: Callable[[int], N
 class SimFdi:
     """Every robot's fault detection in the reference simulator: what each robot process does, batched.
 
-    The same :class:`agents.fdi.Detector` methods as a robot process, in the
-    same order at every step k (``docs/equations.md``): the exclusions carried
-    by the estimates that cross at k are merged, those due come into force,
-    the innovation goes through the detector, and the observer-controller step
-    runs with each robot's team (:func:`agents.observer.excluding_step` for a robot
-    that excludes someone), the command less its compensation.
+    The step order of :mod:`agents.fdi`, as a robot process runs it
+    (``docs/equations.md``): :meth:`begin` merges the exclusions carried by
+    the estimates that cross at k and brings those due into force;
+    :meth:`step` is :func:`agents.fdi.team_fdi_step`.
     """
 
     def __init__(self, scenario: Scenario) -> None:
@@ -246,31 +250,12 @@ class SimFdi:
 
     def step(self, k: int, xhat: FloatArray, sums: FloatArray, deg: np.ndarray, y: FloatArray, dk: Desired,
              up: np.ndarray) -> tuple[FloatArray, FloatArray]:
-        """Step k after the errors: the detector, then every robot's observer-controller step."""
-        sc, det = self.sc, self.det
-        n = det.n
-        rows = np.arange(n)
-        r = residual(xhat, sums, deg, rows, y, sc.gains.ko)
+        """Step k after the errors: :func:`agents.fdi.team_fdi_step` (the detector, every robot's step)."""
+        sc = self.sc
         self._judging[:] = self.arm.judging(k, self.params.arm_after)
-        self.events += det.judge(k, r, up, self._judging, up)
-        if not det.excluded.any():
-            nxt, u = observer_controller_step(xhat, sums, deg, rows, y, dk, sc.gains, sc.dt)
-        else:
-            nxt, u = np.empty_like(xhat), np.empty((n, sc.dim))
-            views: dict[frozenset[int], list[int]] = {}
-            for i in range(n):
-                views.setdefault(det.excluded_set(i), []).append(i)
-            for excluded, group in views.items():
-                g = np.asarray(group)
-                if not excluded:
-                    nxt[g], u[g] = observer_controller_step(xhat[g], sums[g], deg[g], g, y[g], dk, sc.gains, sc.dt)
-                    continue
-                team = np.ones(n, dtype=bool)
-                team[sorted(excluded)] = False
-                nxt[g], u[g] = excluding_step(xhat[g], r[g], g, team, self.desired(excluded, k), sc.gains, sc.dt)
-        comp = det.compensating & ~det.excluded[rows, det.obs]  # an excluded robot parks: command 0
-        if comp.any():
-            u = u - np.where(comp[:, None], det.fhat, 0.0)
+        nxt, u, events = team_fdi_step(self.det, k, xhat, sums, deg, y, dk, self.desired, sc.gains, sc.dt, up,
+                                       self._judging)
+        self.events += events
         return nxt, u
 
     def desired(self, excluded: frozenset[int], k: int) -> Desired:
@@ -303,10 +288,7 @@ def restart_estimate(scenario: Scenario, agent: int, warm: bool, step: int, esti
     source = scenario.schedule.warm_source(agent, step, scenario.dt) if warm else None
     if source is not None:
         return estimates[source - 1].copy()
-    fresh = np.zeros((scenario.n_agents, scenario.dim))
-    if scenario.initial_estimates == "own":
-        fresh[agent - 1] = measured[agent - 1]
-    return fresh
+    return scenario.cold_estimate(agent, lambda: measured[agent - 1])
 
 
 def _restart(scenario: Scenario, xhat: FloatArray, y: FloatArray, k: int, fdi: SimFdi | None = None) -> None:
