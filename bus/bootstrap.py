@@ -3,7 +3,7 @@ against the orchestrator's, or the orchestrator's own, :func:`resolve_scenario`)
 access-control list (:func:`node_access`).
 
 It may import the standard library, Zenoh, :mod:`bus.keys`, :mod:`bus.net`, :mod:`bus.process`,
-:mod:`bus.security`, :mod:`bus.wire` and ``experiment.scenario``.
+:mod:`bus.query`, :mod:`bus.security`, :mod:`bus.wire` and ``experiment.scenario``.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from typing import Any
 
 import zenoh
 
-from bus import keys, security, wire
+from bus import keys, query, security, wire
 from bus.net import NetOptions, closing, local_endpoint, open_session
 from bus.process import NodeError
 from experiment.scenario import Scenario, ScenarioError, load, loads
@@ -37,11 +37,9 @@ def fetch_scenario(session: zenoh.Session, namespace: str, timeout: float, *, ha
     """
     deadline = time.monotonic() + timeout
     while True:
-        for reply in session.get(keys.scenario_key(namespace), timeout=min(2.0, timeout)):
-            if reply.ok is None:
-                continue
+        for answer in query.ask(session, keys.scenario_key(namespace), timeout=min(2.0, timeout)):
             try:
-                data = wire.decode(reply.ok.payload.to_bytes(), kind="reply").get("data") or {}
+                data = query.decode(answer, "reply").get("data") or {}
             except wire.MessageError as exc:
                 raise NodeError(f"the orchestrator's scenario is not a valid reply: {exc}") from exc
             if not all(isinstance(data.get(k), str) for k in ("text", "sha256", "source")):
