@@ -11,10 +11,11 @@ recording into ``trace.npz``, ``summary.json`` and the figures.
 
 from __future__ import annotations
 
+import contextlib
 import filecmp
 import json
 import shutil
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -59,17 +60,25 @@ class OutDirError(ValueError):
     """The output directory cannot be used (it holds files this project did not write, or is a file)."""
 
 
-def write_json(path: Path, doc: dict[str, Any]) -> None:
-    """Write ``doc`` to ``path`` atomically: a reader (a panel reading run.json) sees the old or the new file.
-
-    The temporary file never outlives the call, whatever ends it (a second Ctrl-C, a full disk)."""
+@contextlib.contextmanager
+def atomic_file(path: Path) -> Iterator[Path]:
+    """A temporary path beside ``path`` to write, put in its place when the block ends: a reader (a panel
+    reading run.json) sees the old or the new file. The temporary file never outlives the block, whatever
+    ends it (a second Ctrl-C, a full disk)."""
     tmp = path.with_name(path.name + ".tmp")
     try:
-        tmp.write_text(json.dumps(doc, indent=2) + "\n")
+        yield tmp
         tmp.replace(path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def write_json(path: Path, doc: dict[str, Any], *, indent: int = 2,
+               default: Callable[[Any], Any] | None = None) -> None:
+    """Write ``doc`` to ``path`` atomically (:func:`atomic_file`)."""
+    with atomic_file(path) as tmp:
+        tmp.write_text(json.dumps(doc, indent=indent, default=default) + "\n")
 
 
 def read_json(path: Path) -> dict[str, Any]:

@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from experiment.scenario import ScenarioError, dumps, parse, read_text
+from formation.results.rundir import atomic_file, write_json
 
 __all__ = ["Case", "SweepError", "SweepResult", "build_figure", "expand", "parse_seeds", "parse_set", "report",
            "run_case", "sweep", "unit"]
@@ -476,9 +477,7 @@ def _read_case(out: Path, case_id: str) -> dict[str, Any] | None:
 
 
 def _write_json(path: Path, doc: dict[str, Any]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=1, default=str) + "\n")
-    tmp.replace(path)
+    write_json(path, doc, indent=1, default=str)  # a sweep's files as they always were: indent 1, str() for the rest
 
 
 def columns(rows: Sequence[dict[str, Any]], swept: Sequence[str]) -> list[str]:
@@ -494,13 +493,11 @@ def columns(rows: Sequence[dict[str, Any]], swept: Sequence[str]) -> list[str]:
 
 def write_csv(path: Path, rows: Sequence[dict[str, Any]], swept: Sequence[str]) -> None:
     cols = columns(rows, swept)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="") as fh:
+    with atomic_file(path) as tmp, open(tmp, "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=cols, extrasaction="ignore")
         w.writeheader()
         for row in rows:
             w.writerow({k: ("" if row.get(k) is None else row.get(k)) for k in cols})
-    tmp.replace(path)
 
 
 def read_csv(path: Path) -> list[dict[str, str]]:
