@@ -31,14 +31,19 @@ U_PATH_ACCEL_M_S2 = 0.1  # not given in the paper; 2.2 s ramps
 
 
 class CentroidPath(Protocol):
-    dim: int
+    # read-only, so that the frozen dataclasses below (whose ``dim`` is a property) are CentroidPaths
+    @property
+    def dim(self) -> int: ...
 
     def __call__(self, t: ArrayLike) -> tuple[FloatArray, FloatArray]: ...
 
 
 class Formation(Protocol):
-    n_agents: int
-    dim: int
+    @property
+    def n_agents(self) -> int: ...
+
+    @property
+    def dim(self) -> int: ...
 
     def __call__(self, t: ArrayLike) -> tuple[FloatArray, FloatArray]: ...
 
