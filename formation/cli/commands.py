@@ -10,7 +10,7 @@ import json
 import os
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import click
 
@@ -18,6 +18,11 @@ from bus.net import NetOptions, zenoh_options
 from bus.node import clean_warnings
 from experiment.scenario import Scenario, ScenarioError, describe_window, load
 from topology.graph import ko_bound, satisfies_bound
+
+if TYPE_CHECKING:
+    from agents.fdi import FdiParams
+    from bus.options import Clock
+    from world.physics import RobotModel
 
 SCENARIO = click.argument("scenario", required=False, default="paper")
 FDI_ACTIONS = ("report", "exclude", "accommodate")
@@ -128,10 +133,9 @@ def _list_fault_windows(sc: Scenario) -> None:
         click.echo(f"  {w['start']:g} s to {until}: {what[w['table']]} {targets} {table}{w['kind']}")
 
 
-def _fdi_settings(sc: Scenario) -> str:
+def _fdi_settings(sc: Scenario, p: FdiParams) -> str:
     from agents.fdi import diameter_steps
 
-    p = sc.fdi
     return (f"action {p.action}; filter {p.filter:g} s; thresholds own {p.threshold_own:g} m/s, others "
             f"{p.threshold_other:g} m/s; persistence {p.persistence} steps ({p.persistence * sc.dt:g} s); "
             f"dominance {p.dominance:g}; armed {p.arm_after:g} s after the start and after every restart; "
@@ -147,7 +151,7 @@ def _check_fdi(sc: Scenario, seeds: int) -> None:
         return
     from formation.studies.calibrate import reference_floors
 
-    click.echo(f"\nfault detection ([fdi]): {_fdi_settings(sc)}")
+    click.echo(f"\nfault detection ([fdi]): {_fdi_settings(sc, sc.fdi)}")
     rep = reference_floors(sc, [sc.seed + k for k in range(seeds)])
     seeds_text = ", ".join(str(sc.seed + k) for k in range(seeds))
     click.echo(f"  fault-free reference simulations (actuator faults, robot faults and crashes removed; seeds "
@@ -203,7 +207,7 @@ def sim(scenario: str, out: Path, centralized: bool, fdi: str | None, no_figures
     _print_summary(summ, out, figures=not no_figures)
 
 
-def _print_summary(summ: dict, out: Path, figures: bool, foxglove: bool = False) -> None:
+def _print_summary(summ: dict[str, Any], out: Path, figures: bool, foxglove: bool = False) -> None:
     f, s = summ["final"], summ["settling_time"]
 
     def fmt(v: float | None) -> str:
@@ -265,11 +269,11 @@ def plot(run_dir: Path) -> None:
             click.echo(f"rebuilt trace.npz, summary.json and figures from {run_dir / 'recording.mcap'} "
                        f"(the run {how}{cut})")
             return
-        info = read_json(run_dir / "run.json") if (run_dir / "run.json").is_file() else None
-        sc = load_dir_scenario(run_dir, info) if (run_dir / "scenario.toml").is_file() else None
+        run_info = read_json(run_dir / "run.json") if (run_dir / "run.json").is_file() else None
+        sc = load_dir_scenario(run_dir, run_info) if (run_dir / "scenario.toml").is_file() else None
         summ = read_json(run_dir / "summary.json") if (run_dir / "summary.json").is_file() else {}
         tol = sc.tolerance if sc is not None else summ.get("tolerance")
-        for p in draw_figures(Trace.load(trace_path), run_dir, sc, tol, note=partial_note(summ, info)):
+        for p in draw_figures(Trace.load(trace_path), run_dir, sc, tol, note=partial_note(summ, run_info)):
             click.echo(p)
     except (OutDirError, ScenarioError) as exc:
         raise click.ClickException(str(exc)) from exc
@@ -394,9 +398,10 @@ def export(run_dir: Path, out: Path | None, png: Path | None) -> None:
 @click.option("--no-export", is_flag=True,
               help="Skip DIR/foxglove.mcap (the run as Foxglove decodes it; `formation export DIR` writes it later).")
 @zenoh_options
-def run_cmd(scenario: str, out: Path, clock: str, robot: str | None, step_timeout: float,
-            max_age: float | None, startup_timeout: float, links: str, restart: str, max_restarts: int,
-            spawn: str, log_file: str | None, foxglove: str | None, fdi: str | None,
+def run_cmd(scenario: str, out: Path, clock: Clock, robot: RobotModel | None,
+            step_timeout: float, max_age: float | None, startup_timeout: float, links: Literal["mesh", "neighbours"],
+            restart: Literal["never", "on-failure"], max_restarts: int, spawn: Literal["local", "none"],
+            log_file: str | None, foxglove: str | None, fdi: Literal["report", "exclude", "accommodate", "off"] | None,
             orphan_timeout: float | None, no_figures: bool, no_export: bool, **net_kwargs: object) -> None:
     """Run SCENARIO as a distributed system: a world process and one process per robot over Zenoh."""
     from bus.node import tee_stderr
@@ -429,15 +434,17 @@ def run_cmd(scenario: str, out: Path, clock: str, robot: str | None, step_timeou
         sys.exit(1)
     except (KeyboardInterrupt, SystemExit) as exc:
         bar.close()
-        orch = getattr(exc, "orchestrator", None)
-        what = f"; {describe_partial(orch)}" if orch is not None and orch.outcome is not None else ""
+        stopped = getattr(exc, "orchestrator", None)
+        what = f"; {describe_partial(stopped)}" if stopped is not None and stopped.outcome is not None else ""
         click.echo(f"interrupted: every process stopped, recording closed{what}", err=True)
         sys.exit(130 if isinstance(exc, KeyboardInterrupt) else exc.code)
     # The orchestrator takes one tick per pass and stops at the robots' done tokens: the last tick (or a few)
     # may still be queued then (a --fdi exclude run ended at 1199/1200). The recording has the last step.
-    bar.update(max(orch.outcome.last_step - bar.done, 0))
+    outcome = orch.outcome
+    assert outcome is not None and outcome.summary is not None  # run() returns only once a run's results are written
+    bar.update(max(outcome.last_step - bar.done, 0))
     bar.close()
-    _print_summary(orch.outcome.summary, out, figures=not no_figures,
+    _print_summary(outcome.summary, out, figures=not no_figures,
                    foxglove=(out / "foxglove.mcap").is_file() and not no_export)
 
 
@@ -604,7 +611,7 @@ def compose(scenario: str, out: Path, clock: str, robot: str | None, namespace: 
               show_default=True, help="Where the runtime runs go (not used by the reference simulator).")
 @click.option("-o", "output", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write the suggested [fdi] table to this file.")
-def calibrate(scenario: str, clock: str, runtime: bool, robot: str | None, runs: int, margin: float,
+def calibrate(scenario: str, clock: Clock, runtime: bool, robot: RobotModel | None, runs: int, margin: float,
               arm_after: float | None, out: Path, output: Path | None) -> None:
     """Fault-free runs of SCENARIO with fault detection reporting, and an [fdi] table whose thresholds stand
     MARGIN times above the largest filtered residual they showed after arming: how to set the thresholds
@@ -620,8 +627,11 @@ def calibrate(scenario: str, clock: str, runtime: bool, robot: str | None, runs:
         raise click.UsageError(f"the reference simulator runs point robots; give --runtime for lockstep runs of "
                                f"{robot} robots (or --clock real)")
     sc = _load(scenario, robot, fdi="report")
+    p = sc.fdi
+    assert p is not None  # fdi="report": _load turned fault detection on
     if arm_after is not None:
-        sc = dataclasses.replace(sc, fdi=dataclasses.replace(sc.fdi, arm_after=arm_after))
+        p = dataclasses.replace(p, arm_after=arm_after)
+        sc = dataclasses.replace(sc, fdi=p)
     how = method(sc, clock=clock, robot=robot, runtime=runtime)
     click.echo(f"calibrating {sc.name}: {runs} fault-free run(s), {how}", err=True)
     last = [time.monotonic()]
@@ -636,7 +646,6 @@ def calibrate(scenario: str, clock: str, runtime: bool, robot: str | None, runs:
                               runtime=runtime)
     except RunError as exc:
         raise click.ClickException(f"a calibration run failed: {exc}") from exc
-    p = sc.fdi
     click.echo(f"calibration of {sc.name}: {runs} fault-free run(s), {cal.how}; [fdi] armed after "
                f"{p.arm_after:g} s, filter {p.filter:g} s")
     for seed, _z, _steps, iso in cal.runs:

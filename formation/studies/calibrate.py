@@ -14,12 +14,18 @@ import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from agents.fdi import FdiParams
 from experiment.scenario import Scenario, dumps, parse
+
+if TYPE_CHECKING:
+    from bus.options import Clock
+    from formation.results.trace import Trace
+    from formation.sim.simulator import SimFdi
+    from world.physics import RobotModel
 
 __all__ = ["Calibration", "FloorReport", "calibrate", "fault_free", "floors_from_z", "method", "reference_floors",
            "suggest_table", "table_text"]
@@ -31,8 +37,8 @@ def fault_free(scenario: Scenario, seed: int | None = None, action: str = "repor
     """The scenario with its actuator faults, robot faults and crashes removed (link faults and switches kept),
     FDI on in ``action`` mode, and another ``seed`` if given: what a false alarm would have to come from."""
     doc = dict(scenario.raw)
-    for table in ("actuator_faults", "robot_faults", "crashes"):
-        doc.pop(table, None)
+    for name in ("actuator_faults", "robot_faults", "crashes"):
+        doc.pop(name, None)
     table = dict(doc.get("fdi") or {})
     table["action"] = action
     doc["fdi"] = table
@@ -40,6 +46,23 @@ def fault_free(scenario: Scenario, seed: int | None = None, action: str = "repor
         doc["seed"] = seed
     out = parse(doc, scenario.source, scenario.world.robot)
     return dataclasses.replace(out, text=dumps(doc))
+
+
+def _params(scenario: Scenario) -> FdiParams:
+    """The ``[fdi]`` table of a scenario to calibrate (one from :func:`fault_free` always has one)."""
+    if scenario.fdi is None:
+        raise ValueError(f"scenario {scenario.name!r} has no [fdi] table: nothing to calibrate")
+    return scenario.fdi
+
+
+def _reference_run(sc: Scenario) -> tuple[np.ndarray, np.ndarray, SimFdi]:
+    """The reference simulator's run of a :func:`fault_free` scenario: z (M, N, N), their steps, the detectors."""
+    from formation.sim.simulator import simulate_fdi
+
+    trace, fdi = simulate_fdi(sc)
+    # the simulator runs the detectors and keeps z whenever [fdi] is on, as fault_free makes it
+    assert fdi is not None and trace.fdi_z is not None
+    return trace.fdi_z, trace.xhat_step, fdi
 
 
 @dataclass
@@ -80,17 +103,15 @@ def floors_from_z(z: np.ndarray, steps: np.ndarray, params: FdiParams, arm_step:
 
 def reference_floors(scenario: Scenario, seeds: Sequence[int]) -> FloorReport:
     """Fault-free reference simulations (:func:`fault_free`) over ``seeds``: the floors after arming."""
-    from formation.sim.simulator import simulate_fdi
-
     own = other = zmax = 0.0
     bad = []
     params = None
     for seed in seeds:
         sc = fault_free(scenario, seed)
-        params = sc.fdi
-        trace, fdi = simulate_fdi(sc)
+        params = _params(sc)
+        z, steps, fdi = _reference_run(sc)
         arm = int(math.ceil(params.arm_after / sc.dt - 1e-9))
-        o, x, zm = floors_from_z(trace.fdi_z, trace.xhat_step, params, arm)
+        o, x, zm = floors_from_z(z, steps, params, arm)
         own, other, zmax = max(own, o), max(other, x), max(zmax, zm)
         iso = [[e.observer, e.target, e.step] for e in fdi.events if e.event == "isolated"]
         if iso:
@@ -109,7 +130,7 @@ class Calibration:
 
     def floors(self, arm_after: float) -> tuple[float, float]:
         """The largest own-block and other-block filtered residual after ``arm_after`` over every run [m/s]."""
-        p, dt = self.scenario.fdi, self.scenario.dt
+        p, dt = _params(self.scenario), self.scenario.dt
         arm = int(math.ceil(arm_after / dt - 1e-9))
         own = other = 0.0
         for _, z, steps, _ in self.runs:
@@ -118,7 +139,7 @@ class Calibration:
         return own, other
 
 
-def method(scenario: Scenario, *, clock: str = "sim", robot: str | None = None, runtime: bool = False) -> str:
+def method(scenario: Scenario, *, clock: Clock = "sim", robot: RobotModel | None = None, runtime: bool = False) -> str:
     """What :func:`calibrate` runs, in words: the reference simulator, or lockstep or real-time runtime runs."""
     if clock == "sim" and not runtime:
         model = scenario.world.robot if robot is None else robot
@@ -128,7 +149,7 @@ def method(scenario: Scenario, *, clock: str = "sim", robot: str | None = None, 
            "robots)"
 
 
-def calibrate(scenario: Scenario, *, clock: str = "sim", robot: str | None = None, runs: int = 3,
+def calibrate(scenario: Scenario, *, clock: Clock = "sim", robot: RobotModel | None = None, runs: int = 3,
               out: Any = None, progress: Any = None, runtime: bool = False) -> Calibration:
     """``runs`` fault-free runs of ``scenario`` (seeds ``seed``, ``seed + 1``, ...) with FDI reporting.
 
@@ -137,8 +158,6 @@ def calibrate(scenario: Scenario, *, clock: str = "sim", robot: str | None = Non
     the scenario's (or ``robot``'s) model; "real" runs the runtime in real time
     (``formation run``). Runtime runs go each in a directory under ``out``.
     """
-    from formation.sim.simulator import simulate_fdi
-
     base = scenario.seed
     results = []
     how = method(scenario, clock=clock, robot=robot, runtime=runtime)
@@ -147,14 +166,16 @@ def calibrate(scenario: Scenario, *, clock: str = "sim", robot: str | None = Non
             raise ValueError(f"the reference simulator runs point robots, not {robot}: ask for the runtime")
         for k in range(runs):
             sc = fault_free(scenario, base + k)
-            trace, fdi = simulate_fdi(sc)
-            results.append((sc.seed, trace.fdi_z, trace.xhat_step, _isolations(fdi.events)))
+            z, steps, fdi = _reference_run(sc)
+            results.append((sc.seed, z, steps, _isolations(fdi.events)))
             if progress is not None:
                 progress(k + 1, runs)
         return Calibration(fault_free(scenario, base), how, results)
     for k in range(runs):
         sc = fault_free(scenario, base + k)
         trace, events = _runtime_run(sc, clock, robot, out, k)
+        if trace.fdi_z is None:
+            raise ValueError(f"the fault-free run {k + 1} recorded no fault detection residuals")
         results.append((sc.seed, trace.fdi_z, trace.xhat_step, _isolations(events)))
         if progress is not None:
             progress(k + 1, runs)
@@ -165,7 +186,7 @@ def _isolations(events: Sequence[Any]) -> list[list[int]]:
     return [[e.observer, e.target, e.step] for e in events if e.event == "isolated"]
 
 
-def _runtime_run(sc: Scenario, clock: str, robot: str | None, out: Any, k: int) -> tuple[Any, list[Any]]:
+def _runtime_run(sc: Scenario, clock: Clock, robot: RobotModel | None, out: Any, k: int) -> tuple[Trace, list[Any]]:
     """One fault-free ``formation run`` of ``sc`` (its file written beside the run's directory)."""
     import os
     from pathlib import Path
@@ -180,7 +201,7 @@ def _runtime_run(sc: Scenario, clock: str, robot: str | None, out: Any, k: int) 
     spec.write_text(sc.text)
     run_dir = root / f"run-{k + 1}"
     ns = f"calibrate{os.getpid()}x{k}"
-    opts = RunOptions(clock=clock, robot=robot, figures=False)  # type: ignore[arg-type]
+    opts = RunOptions(clock=clock, robot=robot, figures=False)
     orch = run(str(spec), run_dir, opts, NetOptions(namespace=ns))
     trace, _, fdi = trace_from_recording(run_dir / "recording.mcap", orch.desk.scenario, ns)
     return trace, fdi.events if fdi is not None else []
