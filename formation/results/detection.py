@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +35,7 @@ def _fault_window(scenario: Scenario, f: Any) -> tuple[int, float]:
 
 
 def fdi_summary(scenario: Scenario, events: Sequence[FdiEvent],
-                compensation: dict[int, Sequence[float]]) -> dict[str, Any]:
+                compensation: Mapping[int, Sequence[float]]) -> dict[str, Any]:
     """``summary.json``'s ``fdi`` entry (README, "Detecting faults").
 
     ``isolations`` [[observer, target, step], ...] in step order (observers

@@ -29,18 +29,18 @@ import math
 import zlib
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import matplotlib
 
 matplotlib.use("Agg")
-import mpl_toolkits.mplot3d  # noqa: E402, F401  (registers projection="3d")
 import numpy as np  # noqa: E402
 from matplotlib.artist import Artist  # noqa: E402
 from matplotlib.axes import Axes  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
+from mpl_toolkits.mplot3d import Axes3D  # noqa: E402  (its import registers projection="3d")
 
 from formation.results.metrics import desired_positions, task_deviations  # noqa: E402
 from formation.results.trace import Trace  # noqa: E402
@@ -258,8 +258,8 @@ def _draw_desired(ax: Axes, trace: Trace, mode: str) -> None:
         ax.plot(*([v] for v in centre), "+", color=colour, ms=7)
         if n_agents <= ID_LABEL_MAX_ROBOTS:
             for i in range(n_agents):
-                if d == 3:
-                    ax.text(*pts[i], f" {i + 1}", color=colour, fontsize=7)
+                if d == 3:  # "space": the axes were made with projection="3d"
+                    cast(Axes3D, ax).text(*pts[i], f" {i + 1}", color=colour, fontsize=7)
                 else:
                     ax.annotate(str(i + 1), pts[i], xytext=(3, 3), textcoords="offset points",
                                 color=colour, fontsize=7)
@@ -346,9 +346,10 @@ def build_fig3_paths(trace: Trace, estimator: int = 1) -> Figure:
         if mode == "plane":
             ax.axis("equal")
         elif mode == "space":
-            ax.set_zlabel("z [m]")
-            ax.set_aspect("equal")
-            ax.set_box_aspect(None, zoom=0.9)  # room for the z label
+            ax3 = cast(Axes3D, ax)  # made with projection="3d" above
+            ax3.set_zlabel("z [m]")
+            ax3.set_aspect("equal")
+            ax3.set_box_aspect(None, zoom=0.9)  # room for the z label
     return fig
 
 
@@ -479,7 +480,7 @@ def build_fig5_residuals(trace: Trace, params: Any, events: Sequence[Any] = (), 
     fault windows shaded, each observer's isolations (and exclusions, compensations, recoveries) marked."""
     if trace.fdi_z is None:
         raise ValueError("the trace holds no fault-detection residuals (the run had no [fdi])")
-    th, z = _estimates_z(trace)
+    th, z = _estimates_z(trace, trace.fdi_z)
     n_agents = z.shape[1]
     isolated = sorted({e.target for e in events if e.event == "isolated"})
     if n_agents <= FIG5_ALL_ROBOTS:
@@ -518,7 +519,7 @@ def build_fig5_residuals(trace: Trace, params: Any, events: Sequence[Any] = (), 
     handles, _ = axes[0].get_legend_handles_labels()
     marks = [Line2D([], [], ls="none", marker=m, color=c, label=name) for name, (m, c) in _EVENT_MARKERS.items()
              if any(e.event == name for e in events)]
-    extra = [Line2D([], [], color="k", lw=0.8, ls=":", label="threshold (z = 1)")]
+    extra: list[Artist] = [Line2D([], [], color="k", lw=0.8, ls=":", label="threshold (z = 1)")]
     if unarmed:
         extra.append(Patch(facecolor=UNARMED_COLOUR, label=f"not armed (before {params.arm_after:g} s): "
                                                             "nobody isolated"))
@@ -532,10 +533,11 @@ def build_fig5_residuals(trace: Trace, params: Any, events: Sequence[Any] = (), 
     return fig
 
 
-def _estimates_z(trace: Trace) -> tuple[np.ndarray, np.ndarray]:
-    m = min(len(trace.fdi_z), len(np.atleast_1d(trace.xhat_step)))
+def _estimates_z(trace: Trace, fdi_z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The times and z of ``fdi_z`` (the trace's, known to be there)."""
+    m = min(len(fdi_z), len(np.atleast_1d(trace.xhat_step)))
     steps = np.clip(np.asarray(np.atleast_1d(trace.xhat_step)[:m], dtype=np.int64), 0, len(trace.t) - 1)
-    return trace.t[steps], trace.fdi_z[:m]
+    return trace.t[steps], fdi_z[:m]
 
 
 def fig5_residuals(trace: Trace, path: str | Path, params: Any, events: Sequence[Any] = (), *,

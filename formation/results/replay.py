@@ -94,7 +94,7 @@ def trace_from_recording(path: str | Path, scenario: Scenario, namespace: str, *
                 if step <= K:
                     xhat[step, i - 1] = array
                     stats["estimate"] += 1
-            if fdi is not None and est.fdi is not None and accepted and 1 <= est.step <= K + 1:
+            if fdi is not None and z is not None and est.fdi is not None and accepted and 1 <= est.step <= K + 1:
                 z[est.step - 1, i - 1] = est.fdi.z
                 if est.fdi.fhat is not None:
                     fdi.compensation[i] = est.fdi.fhat.tolist()

@@ -18,6 +18,7 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
+from agents.fdi import FdiEvent
 from agents.tasks import FloatArray
 from bus.recording import MCAP_MAGIC
 from experiment.scenario import Scenario, loads
@@ -124,8 +125,8 @@ def figure_windows(scenario: Scenario) -> list[tuple[float, float, str]]:
     out: list[tuple[float, float, str]] = [(sw.at, sw.at, "switch") for sw in scenario.schedule.switches]
     for f in scenario.schedule.faults:
         out.append((f.start, min(f.end, end), f"link {f.kind}: {f.link[0]}-{f.link[1]}"))
-    for f in scenario.actuator_faults:
-        out.append((f.start, min(f.end, end), f"actuator {f.kind}: {f.agent}"))
+    for a in scenario.actuator_faults:
+        out.append((a.start, min(a.end, end), f"actuator {a.kind}: {a.agent}"))
     for c in scenario.schedule.crashes:
         out.append((c.at, min(c.restart, end), f"robot down: {c.agent}"))
     for r in scenario.robot_faults:
@@ -150,7 +151,8 @@ def partial_note(summary: dict[str, Any], run_info: dict[str, Any] | None) -> st
     return "; ".join(notes) or None
 
 
-def write_fdi(out: Path, scenario: Scenario, events: list, compensation: dict[int, list[float]]) -> dict[str, Any]:
+def write_fdi(out: Path, scenario: Scenario, events: list[FdiEvent],
+              compensation: dict[int, list[float]]) -> dict[str, Any]:
     """``DIR/fdi.jsonl`` and the ``fdi`` entry of ``summary.json`` (:mod:`formation.results.detection`)."""
     from formation.results.detection import fdi_summary, write_fdi_jsonl
 

@@ -147,7 +147,7 @@ def _simulate(scenario: Scenario, centralized: bool, progress: Callable[[int], N
             if down:
                 xhat_keep[k // stride, down] = np.nan
         if k == K:
-            if fdi is not None and k % stride == 0:
+            if fdi is not None and z_keep is not None and k % stride == 0:  # z_keep is kept with fdi
                 z_keep[k // stride] = fdi.det.z
             break
         dk = des.at(k)
@@ -165,7 +165,7 @@ def _simulate(scenario: Scenario, centralized: bool, progress: Callable[[int], N
                 nxt, u = observer_controller_step(xhat, sums, deg, rows, y, dk, gains, dt)
             else:
                 nxt, u = fdi.step(k, xhat, sums, deg, y, dk, up)
-                if k % stride == 0:
+                if z_keep is not None and k % stride == 0:
                     z_keep[k // stride] = fdi.det.z
             if down:
                 nxt[down] = xhat[down]  # a crashed robot's estimate does not move
@@ -206,13 +206,16 @@ class SimFdi:
     """
 
     def __init__(self, scenario: Scenario) -> None:
+        if scenario.fdi is None:
+            raise ValueError(f"scenario {scenario.name!r} has no [fdi] table: no detector to run")
         self.sc = scenario
         self.params = p = scenario.fdi
         n = scenario.n_agents
         self.det = Detector(p, n, scenario.dim, range(n), scenario.dt)
         self.arm = ArmClock(scenario.schedule, scenario.dt)
         self.events: list[FdiEvent] = []
-        self._carried_history: dict[int, list[tuple[tuple[int, int], ...]]] = {}
+        # None: no robot carried anything at that step
+        self._carried_history: dict[int, list[tuple[tuple[int, int], ...]] | None] = {}
         self._desired: dict[frozenset[int], Desired] = {}
         self._excluded_at: dict[int, int] = {}  # target (0-based) -> the first step any robot excluded it
         self.members: np.ndarray | None = None  # the team of the error metrics at this step (None: everyone)
@@ -271,7 +274,7 @@ class SimFdi:
 
     def compensation(self) -> dict[int, list[float]]:
         """``{robot (1-based): its compensation at the end}`` of the robots that compensate."""
-        return {i + 1: self.det.fhat[i].tolist() for i in np.flatnonzero(self.det.compensating)}
+        return {i + 1: self.det.fhat[i].tolist() for i in np.flatnonzero(self.det.compensating).tolist()}
 
     def team(self, n_steps: int) -> np.ndarray | None:
         return metrics.team_from_exclusions(n_steps, self.det.n, self.excluded_steps())
