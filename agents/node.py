@@ -44,7 +44,7 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Literal
 
@@ -669,7 +669,7 @@ class Agent(Node):
                 if reply.ok is not None:
                     self.counters.queried += 1
                     self._on_estimate(j, reply.ok.payload.to_bytes(), time.time_ns(), None, asked=src)
-        asks = []
+        asks: list[tuple[str, Callable[[bytes], None]]] = []
         if k not in self.pose:
             asks.append((keys.pose_selector(self.ns, self.i, k), self._on_pose))
         if self.avoidance and k not in self.proximity:

@@ -204,6 +204,7 @@ def build_base(tag: str = BASE_IMAGE, log: Callable[[str], None] = print) -> str
         _run(["debootstrap", "--variant=minbase", "--include=python3,python3-venv,iptables,iproute2",
               "bookworm", str(rootfs), mirror], timeout=1800, what="debootstrap")
         tar = subprocess.Popen(["tar", "-C", str(rootfs), "-c", "."], stdout=subprocess.PIPE)
+        assert tar.stdout is not None  # stdout=PIPE
         try:
             imported = subprocess.run([docker(), "import", "-", tag], stdin=tar.stdout, capture_output=True,
                                       timeout=600)

@@ -238,7 +238,8 @@ def _send_docker(ctx: click.Context, op: str, what: str, args: dict[str, Any]) -
         robots = sorted(int(s.split("-", 1)[1]) for s in present if s.startswith("robot-"))
         running = set(backend.services())
         # the peers of a cut: the processes' containers that run (a killed one has no namespace to change)
-        everyone: list[int | str] = [t for t in ["orchestrator", "world", *robots] if backend.service(t) in running]
+        processes: list[int | str] = ["orchestrator", "world", *robots]
+        everyone = [t for t in processes if backend.service(t) in running]
         event, kind, targets, params = "apply", op, [], {}
         if op in ("drop", "restore", "loss"):
             a, b = args["a"], args["b"]
@@ -274,6 +275,8 @@ def _send_docker(ctx: click.Context, op: str, what: str, args: dict[str, Any]) -
             event, targets = "end", everyone
         else:  # kill, restart, pause, unpause
             target = args.get("robot", args.get("target"))
+            if target is None:
+                raise PanelError(f"{what}: names no robot or container")
             verb = {"kill": "kill", "restart": "start", "pause": "pause", "unpause": "unpause"}[op]
             change = backend.docker(verb, target)
             event = "end" if op in ("restart", "unpause") else "apply"

@@ -624,7 +624,9 @@ class PanelApp(App[None]):
         table = self.query_one("#robots", DataTable)
         if table.row_count == 0 or table.cursor_row is None:
             return None
-        return int(table.coordinate_to_cell_key(table.cursor_coordinate).row_key.value)
+        rid = table.coordinate_to_cell_key(table.cursor_coordinate).row_key.value
+        assert rid is not None  # every row is added with its robot id as its key
+        return int(rid)
 
     def action_robot(self, op: str) -> None:
         robot = self.selected_robot()
