@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Iterable
+from typing import Any
 
 import zenoh
 
@@ -25,7 +26,7 @@ class LatestFeed:
 
     def __init__(self, session: zenoh.Session) -> None:
         self._session = session
-        self._subs: dict[str, zenoh.Subscriber] = {}
+        self._subs: dict[str, zenoh.Subscriber[Any]] = {}
         self._latest: dict[str, bytes] = {}
         self._lock = threading.Lock()
         self._closed = False

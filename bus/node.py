@@ -215,7 +215,7 @@ class Node:
     # ------------------------------------------------------------------ declarations
     def subscribe(self, key: str, source: str, max_bytes: int, polled: bool = False,
                   depth: int = MAILBOX_DEPTH, take: Callable[[bytes, int, bytes | None], None] | None = None
-                  ) -> zenoh.Subscriber:
+                  ) -> zenoh.Subscriber[Any]:
         """A subscriber whose samples go to the mailbox queue ``source`` (larger ones are counted, not queued).
 
         ``polled``: no Python callback at all; Zenoh keeps the newest ``depth`` samples in a ring and
@@ -233,7 +233,7 @@ class Node:
         self._entities.append(sub)
         return sub
 
-    def unsubscribe(self, sub: zenoh.Subscriber) -> None:
+    def unsubscribe(self, sub: zenoh.Subscriber[Any]) -> None:
         self._entities.remove(sub)
         self._polled.pop(id(sub), None)
         sub.undeclare()
@@ -273,7 +273,7 @@ class Node:
         if self._record_server is not None:
             self._record_server.set_open(False)
 
-    def queryable(self, key: str, handler: Callable[[zenoh.Query], None]) -> zenoh.Queryable:
+    def queryable(self, key: str, handler: Callable[[zenoh.Query], None]) -> zenoh.Queryable[None]:
         q = self.session.declare_queryable(key, handler)
         self._entities.append(q)
         return q

@@ -14,7 +14,7 @@ import sys
 import time
 import warnings
 from collections.abc import Iterator
-from typing import Any
+from typing import Any, TextIO
 
 import click
 
@@ -137,7 +137,8 @@ def clean_warnings() -> Iterator[None]:
     """
     shown: set[str] = set()
 
-    def show(message, category, filename, lineno, file=None, line=None):  # noqa: ANN001
+    def show(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+             file: TextIO | None = None, line: str | None = None) -> None:
         text = str(message)
         if text not in shown:
             shown.add(text)

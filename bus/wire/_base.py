@@ -15,7 +15,8 @@ from typing import Any, Final, SupportsIndex, cast
 import msgpack
 import numpy as np
 
-from experiment.scenario import FAULT_TABLES  # the tables of a fault schedule: the scenario's schema owns them
+# the tables of a fault schedule: the scenario's schema owns them; re-exported (`as`) for the codecs beside this
+from experiment.scenario import FAULT_TABLES as FAULT_TABLES
 
 SCHEMA_VERSION: Final = 1
 
