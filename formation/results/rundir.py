@@ -19,6 +19,7 @@ from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
+from agents.fdi import FdiEvent
 from agents.tasks import FloatArray
 from bus.recording import MCAP_MAGIC
 from experiment.scenario import Scenario, loads
@@ -148,7 +149,8 @@ def partial_note(summary: dict[str, Any], run_info: dict[str, Any] | None) -> st
     return "; ".join(notes) or None
 
 
-def write_fdi(out: Path, scenario: Scenario, events: list, compensation: dict[int, list[float]]) -> dict[str, Any]:
+def write_fdi(out: Path, scenario: Scenario, events: list[FdiEvent],
+              compensation: dict[int, list[float]]) -> dict[str, Any]:
     """``DIR/fdi.jsonl`` and the ``fdi`` entry of ``summary.json`` (:mod:`formation.results.detection`)."""
     from formation.results.detection import fdi_summary, write_fdi_jsonl
 

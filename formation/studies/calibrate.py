@@ -14,13 +14,19 @@ import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from agents.fdi import FdiParams
 from experiment.scenario import Scenario, dumps
 from formation.results.recovery import scenario_without
+
+if TYPE_CHECKING:
+    from bus.options import Clock
+    from formation.results.trace import Trace
+    from formation.sim.simulator import SimFdi
+    from world.physics import RobotModel
 
 __all__ = ["Calibration", "FloorReport", "calibrate", "fault_free", "floors_from_z", "method", "reference_floors",
            "suggest_table", "table_text"]
@@ -34,6 +40,23 @@ def fault_free(scenario: Scenario, seed: int | None = None, action: str = "repor
     fdi = {**(scenario.raw.get("fdi") or {}), "action": action}
     seeded = {} if seed is None else {"seed": seed}
     return scenario_without(scenario, ("actuator_faults", "robot_faults", "crashes"), fdi=fdi, **seeded)
+
+
+def _params(scenario: Scenario) -> FdiParams:
+    """The ``[fdi]`` table of a scenario to calibrate (one from :func:`fault_free` always has one)."""
+    if scenario.fdi is None:
+        raise ValueError(f"scenario {scenario.name!r} has no [fdi] table: nothing to calibrate")
+    return scenario.fdi
+
+
+def _reference_run(sc: Scenario) -> tuple[np.ndarray, np.ndarray, SimFdi]:
+    """The reference simulator's run of a :func:`fault_free` scenario: z (M, N, N), their steps, the detectors."""
+    from formation.sim.simulator import simulate_fdi
+
+    trace, fdi = simulate_fdi(sc)
+    # the simulator runs the detectors and keeps z whenever [fdi] is on, as fault_free makes it
+    assert fdi is not None and trace.fdi_z is not None
+    return trace.fdi_z, trace.xhat_step, fdi
 
 
 @dataclass
@@ -74,17 +97,15 @@ def floors_from_z(z: np.ndarray, steps: np.ndarray, params: FdiParams, arm_step:
 
 def reference_floors(scenario: Scenario, seeds: Sequence[int]) -> FloorReport:
     """Fault-free reference simulations (:func:`fault_free`) over ``seeds``: the floors after arming."""
-    from formation.sim.simulator import simulate_fdi
-
     own = other = zmax = 0.0
     bad = []
     params = None
     for seed in seeds:
         sc = fault_free(scenario, seed)
-        params = sc.fdi
-        trace, fdi = simulate_fdi(sc)
+        params = _params(sc)
+        z, steps, fdi = _reference_run(sc)
         arm = int(math.ceil(params.arm_after / sc.dt - 1e-9))
-        o, x, zm = floors_from_z(trace.fdi_z, trace.xhat_step, params, arm)
+        o, x, zm = floors_from_z(z, steps, params, arm)
         own, other, zmax = max(own, o), max(other, x), max(zmax, zm)
         iso = [[e.observer, e.target, e.step] for e in fdi.events if e.event == "isolated"]
         if iso:
@@ -103,7 +124,7 @@ class Calibration:
 
     def floors(self, arm_after: float) -> tuple[float, float]:
         """The largest own-block and other-block filtered residual after ``arm_after`` over every run [m/s]."""
-        p, dt = self.scenario.fdi, self.scenario.dt
+        p, dt = _params(self.scenario), self.scenario.dt
         arm = int(math.ceil(arm_after / dt - 1e-9))
         own = other = 0.0
         for _, z, steps, _ in self.runs:
@@ -112,7 +133,7 @@ class Calibration:
         return own, other
 
 
-def method(scenario: Scenario, *, clock: str = "sim", robot: str | None = None, runtime: bool = False) -> str:
+def method(scenario: Scenario, *, clock: Clock = "sim", robot: RobotModel | None = None, runtime: bool = False) -> str:
     """What :func:`calibrate` runs, in words: the reference simulator, or lockstep or real-time runtime runs."""
     if clock == "sim" and not runtime:
         model = scenario.world.robot if robot is None else robot
@@ -122,7 +143,7 @@ def method(scenario: Scenario, *, clock: str = "sim", robot: str | None = None, 
            "robots)"
 
 
-def calibrate(scenario: Scenario, *, clock: str = "sim", robot: str | None = None, runs: int = 3,
+def calibrate(scenario: Scenario, *, clock: Clock = "sim", robot: RobotModel | None = None, runs: int = 3,
               out: Any = None, progress: Any = None, runtime: bool = False) -> Calibration:
     """``runs`` fault-free runs of ``scenario`` (seeds ``seed``, ``seed + 1``, ...) with FDI reporting.
 
@@ -131,8 +152,6 @@ def calibrate(scenario: Scenario, *, clock: str = "sim", robot: str | None = Non
     the scenario's (or ``robot``'s) model; "real" runs the runtime in real time
     (``formation run``). Runtime runs go each in a directory under ``out``.
     """
-    from formation.sim.simulator import simulate_fdi
-
     base = scenario.seed
     results = []
     how = method(scenario, clock=clock, robot=robot, runtime=runtime)
@@ -141,14 +160,16 @@ def calibrate(scenario: Scenario, *, clock: str = "sim", robot: str | None = Non
             raise ValueError(f"the reference simulator runs point robots, not {robot}: ask for the runtime")
         for k in range(runs):
             sc = fault_free(scenario, base + k)
-            trace, fdi = simulate_fdi(sc)
-            results.append((sc.seed, trace.fdi_z, trace.xhat_step, _isolations(fdi.events)))
+            z, steps, fdi = _reference_run(sc)
+            results.append((sc.seed, z, steps, _isolations(fdi.events)))
             if progress is not None:
                 progress(k + 1, runs)
         return Calibration(fault_free(scenario, base), how, results)
     for k in range(runs):
         sc = fault_free(scenario, base + k)
         trace, events = _runtime_run(sc, clock, robot, out, k)
+        if trace.fdi_z is None:
+            raise ValueError(f"the fault-free run {k + 1} recorded no fault detection residuals")
         results.append((sc.seed, trace.fdi_z, trace.xhat_step, _isolations(events)))
         if progress is not None:
             progress(k + 1, runs)
@@ -159,7 +180,7 @@ def _isolations(events: Sequence[Any]) -> list[list[int]]:
     return [[e.observer, e.target, e.step] for e in events if e.event == "isolated"]
 
 
-def _runtime_run(sc: Scenario, clock: str, robot: str | None, out: Any, k: int) -> tuple[Any, list[Any]]:
+def _runtime_run(sc: Scenario, clock: Clock, robot: RobotModel | None, out: Any, k: int) -> tuple[Trace, list[Any]]:
     """One fault-free ``formation run`` of ``sc`` (its file written beside the run's directory)."""
     import os
     from pathlib import Path
@@ -174,7 +195,7 @@ def _runtime_run(sc: Scenario, clock: str, robot: str | None, out: Any, k: int) 
     spec.write_text(sc.text)
     run_dir = root / f"run-{k + 1}"
     ns = f"calibrate{os.getpid()}x{k}"
-    opts = RunOptions(clock=clock, robot=robot, figures=False)  # type: ignore[arg-type]
+    opts = RunOptions(clock=clock, robot=robot, figures=False)
     orch = run(str(spec), run_dir, opts, NetOptions(namespace=ns))
     trace, _, fdi = trace_from_recording(run_dir / "recording.mcap", orch.desk.scenario, ns)
     return trace, fdi.events if fdi is not None else []
