@@ -351,10 +351,10 @@ def _write(path: Path, run_dir: Path, scenario: Scenario, trace: Trace,
         links_ch = SceneUpdateChannel(LINKS_TOPIC, context=ctx)
         errors_ch = foxglove.Channel(ERRORS_TOPIC, schema=ERRORS_SCHEMA, message_encoding="json", context=ctx)
         faults_ch = LogChannel(FAULTS_TOPIC, context=ctx)
-        fdi_on = trace.fdi_z is not None and scenario.fdi is not None
+        fdi_z = trace.fdi_z if scenario.fdi is not None else None  # None: no fault detection to show
         fdi_ch = (foxglove.Channel(FDI_TOPIC, schema=FDI_SCHEMA, message_encoding="json", context=ctx)
-                  if fdi_on else None)
-        fdi_events_ch = LogChannel(FDI_EVENTS_TOPIC, context=ctx) if fdi_on and fdi_events else None
+                  if fdi_z is not None else None)
+        fdi_events_ch = LogChannel(FDI_EVENTS_TOPIC, context=ctx) if fdi_z is not None and fdi_events else None
         pending_fdi = iter(enumerate(sorted(fdi_events, key=lambda e: e.step), 1))
         next_fdi = next(pending_fdi, None)
         pending = iter(faults)
@@ -367,12 +367,12 @@ def _write(path: Path, run_dir: Path, scenario: Scenario, trace: Trace,
                 faults_ch.log(fault_log(ns, text, file, line), log_time=ns)
                 next_fault = next(pending, None)
 
-        def log_fdi(until_step: float) -> None:
+        def log_fdi(events_ch: LogChannel, until_step: float) -> None:
             nonlocal next_fdi
             while next_fdi is not None and next_fdi[1].step <= until_step:
                 line, e = next_fdi
                 t_ns = _ns(scenario.time(e.step))
-                fdi_events_ch.log(fdi_log(t_ns, e.sentence(), line), log_time=t_ns)
+                events_ch.log(fdi_log(t_ns, e.sentence(), line), log_time=t_ns)
                 next_fdi = next(pending_fdi, None)
 
         ns = 0
@@ -382,14 +382,14 @@ def _write(path: Path, run_dir: Path, scenario: Scenario, trace: Trace,
             stamp = _stamp(ns)
             log_faults(ns)
             state = scenario.schedule.state_at(scenario.time(k))
-            flags = fdi_flags(fdi_events, k) if fdi_on else None
+            flags = fdi_flags(fdi_events, k) if fdi_z is not None else None
             robots_ch.log(scene.robots(trace.x[k], state.down, stamp,
                                        None if headings is None else headings[k], flags), log_time=ns)
             m = int(np.searchsorted(xhat_step, k, side="right")) - 1
-            if fdi_ch is not None:
+            if fdi_ch is not None and fdi_z is not None and flags is not None:  # the three come together
                 if fdi_events_ch is not None:
-                    log_fdi(k)
-                fdi_ch.log(fdi_json(trace.t[k], trace.fdi_z[max(m, 0)],
+                    log_fdi(fdi_events_ch, k)
+                fdi_ch.log(fdi_json(trace.t[k], fdi_z[max(m, 0)],
                                     [j for j, f in flags.items() if f == "isolated"],
                                     [j for j, f in flags.items() if f == "excluded"]), log_time=ns)
             for i in range(n):
@@ -401,7 +401,7 @@ def _write(path: Path, run_dir: Path, scenario: Scenario, trace: Trace,
                                       errors["formation_error"][k]), log_time=ns)
         log_faults(math.inf)
         if fdi_events_ch is not None:
-            log_fdi(math.inf)
+            log_fdi(fdi_events_ch, math.inf)
 
         if status is not None:
             for key, robot in sorted(status.items(), key=lambda kv: int(kv[0]) if str(kv[0]).isdigit() else 0):

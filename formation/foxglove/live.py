@@ -66,7 +66,9 @@ from typing import Any
 import foxglove
 import numpy as np
 from foxglove.channels import LogChannel, SceneUpdateChannel
+from foxglove.websocket import ChannelView, Client, ServerListener
 
+from agents.controller import Desired
 from agents.tasks import positions_of_tasks
 from bus import keys, wire
 from experiment.scenario import Scenario
@@ -127,20 +129,34 @@ def _listening(host: str, port: int) -> bool:
     return False
 
 
-class _Listener:
+def _team_offsets(des: Desired) -> np.ndarray:
+    """The offsets (N, n) of a re-planned team's desired tasks.
+
+    Raises
+    ------
+    RuntimeError
+        If ``des`` has none (:meth:`experiment.scenario.Scenario.desired_team` always gives them).
+    """
+    if des.offsets is None:
+        raise RuntimeError("the re-planned team's desired tasks carry no offsets (Scenario.desired_team gives them)")
+    return des.offsets
+
+
+class _Listener(ServerListener):
     """foxglove-sdk's server listener: notes new subscriptions (called on the SDK's threads: no other work).
 
     An unsubscription needs no note: a channel nobody subscribes to has no sink and is not served
-    (but the SDK calls ``on_unsubscribe`` and logs an error when it is missing).
+    (but the SDK calls ``on_unsubscribe`` and logs an error when it is missing). The protocol's other
+    callbacks keep its do-nothing defaults: the server advertises no capability that would call them.
     """
 
     def __init__(self, view: LiveView) -> None:
         self._view = view
 
-    def on_subscribe(self, client: Any, channel: Any) -> None:
+    def on_subscribe(self, client: Client, channel: ChannelView) -> None:
         self._view._subscribed(str(channel.topic))
 
-    def on_unsubscribe(self, client: Any, channel: Any) -> None:
+    def on_unsubscribe(self, client: Client, channel: ChannelView) -> None:
         pass
 
 
@@ -436,13 +452,13 @@ class LiveView:
             if DESIRED_TOPIC in data_topics:
                 path = self._path if DESIRED_TOPIC in fresh else None
                 places = positions_of_tasks(des.sigma1, des.sigma2) if members is None else \
-                    np.where(members[:, None], des.sigma1 + des.offsets, np.nan)
+                    np.where(members[:, None], des.sigma1 + _team_offsets(des), np.nan)
                 self._log(self._desired_ch, DESIRED_TOPIC, scene.desired(des.sigma1, places, stamp, path), ns)
             if ERRORS_TOPIC in data_topics:
                 team = range(self._n) if members is None else np.flatnonzero(members)
                 live = [a for i, a in enumerate(arrays) if a is not None and (i + 1) not in down and i in team]
                 est_err = (max(float(np.linalg.norm(a[team] - x[team])) for a in live) if live else math.nan)
-                s2 = des.sigma2 if members is None else metrics.team_sigma2(des.offsets[None], members)[0]
+                s2 = des.sigma2 if members is None else metrics.team_sigma2(_team_offsets(des)[None], members)[0]
                 errs = metrics.team_errors(x[None], np.zeros((1, self._n, self._n, self._dim)), des.sigma1[None],
                                            s2[None], None if members is None else members[None])
                 self._log(self._errors_ch, ERRORS_TOPIC, errors_json(t, est_err, float(errs["centroid_error"][0]),

@@ -200,24 +200,29 @@ class Scene:
                                   font_size=14.0, scale_invariant=True, color=self.text_colour, text=text)
             colour = self.faint_body_colour[i - 1] if is_down else self.body_colour[i - 1]
             pose = _pose_at(px, py, pz)
+            # A body is a sphere in 3-D, a cylinder standing on the ground in the plane (None: no such primitive).
+            spheres: list[SpherePrimitive] | None = None
+            cylinders: list[CylinderPrimitive] | None = None
+            arrows: list[ArrowPrimitive] | None = None
             if self.dim >= 3:
-                body = {"spheres": [SpherePrimitive(pose=pose, size=self._body_size, color=colour)]}
+                spheres = [SpherePrimitive(pose=pose, size=self._body_size, color=colour)]
             else:
-                body = {"cylinders": [CylinderPrimitive(pose=pose, size=self._body_size, bottom_scale=1.0,
-                                                        top_scale=1.0, color=colour)]}
+                cylinders = [CylinderPrimitive(pose=pose, size=self._body_size, bottom_scale=1.0, top_scale=1.0,
+                                               color=colour)]
             if flag is not None:
                 ring = CylinderPrimitive(pose=_pose_at(px, py, pz - 0.45 * BODY_HEIGHT_M), size=self._ring_size,
                                          bottom_scale=1.0, top_scale=1.0, color=self._flag_colour)
-                body.setdefault("cylinders", []).append(ring)
+                cylinders = [*(cylinders or []), ring]
             if heads is not None and math.isfinite(heads[i - 1]):
                 h = 0.5 * heads[i - 1]  # the heading as a rotation about z: the arrow's +x points along it
-                body["arrows"] = [ArrowPrimitive(
+                arrows = [ArrowPrimitive(
                     pose=Pose(position=Vector3(x=px, y=py, z=pz + 0.5 * BODY_HEIGHT_M),
                               orientation=Quaternion(x=0.0, y=0.0, z=math.sin(h), w=math.cos(h))),
                     shaft_length=HEADING_SHAFT_M, shaft_diameter=0.012, head_length=0.03, head_diameter=0.03,
                     color=self.text_colour)]
             entities.append(SceneEntity(timestamp=stamp, frame_id=FRAME, id=eid, texts=[label],
-                                        metadata=[self._robot_meta[i - 1], self._down_meta[is_down]], **body))
+                                        metadata=[self._robot_meta[i - 1], self._down_meta[is_down]],
+                                        spheres=spheres, cylinders=cylinders, arrows=arrows))
         return SceneUpdate(deletions=deletions, entities=entities)
 
     def estimate(self, xhat_i: np.ndarray | None, stamp: Timestamp) -> SceneUpdate:

@@ -18,6 +18,7 @@ import sys
 import time
 from collections import deque
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import IO, Any
 
 import zenoh
@@ -29,7 +30,7 @@ from formation.faults.desk import PANEL_OPS, Event, Refused
 from formation.runtime.state import RunState
 from topology.schedule import first_step
 
-__all__ = ["FaultBridge", "PERMIT_LOW", "PERMIT_WINDOW", "REAL_TIME_LEAD_STEPS"]
+__all__ = ["FaultBridge", "Outlets", "PERMIT_LOW", "PERMIT_WINDOW", "REAL_TIME_LEAD_STEPS"]
 
 #: Lockstep: steps the orchestrator permits ahead of the newest tick, and how
 #: few it lets remain before it permits more. A live request takes effect just
@@ -44,6 +45,17 @@ RECORD_WALL_SLACK_S = 600.0
 TICK_HISTORY = 4096
 
 
+@dataclass(frozen=True)
+class Outlets:
+    """Where the bridge puts the desk's changes: the ``<ns>/control``, ``<ns>/schedule`` and ``<ns>/faults``
+    publishers, and ``DIR/faults.jsonl``."""
+
+    ctl: RecordedPublisher
+    schedule: RecordedPublisher
+    faults: RecordedPublisher
+    faults_log: IO[str]
+
+
 class FaultBridge:
     """The desk's changes published and recorded; panel requests served. ``status_doc`` answers ``status``.
 
@@ -54,10 +66,7 @@ class FaultBridge:
     def __init__(self, run: RunState, status_doc: Callable[[], dict[str, Any]]) -> None:
         self.run = run
         self.status_doc = status_doc
-        self.pub_ctl: RecordedPublisher | None = None
-        self.pub_schedule: RecordedPublisher | None = None
-        self.pub_faults: RecordedPublisher | None = None
-        self.faults_log: IO[str] | None = None
+        self._outlets: Outlets | None = None
         self.live: Any = None  # formation.foxglove.live.LiveView, when the run serves one
         self.panel_q: Any = None  # the <ns>/panel queryable's ring
         self.fdi_sub: Any = None  # the robots' FDI events (a ring), when the scenario detects faults
@@ -68,8 +77,22 @@ class FaultBridge:
 
     def open(self, pub_ctl: RecordedPublisher, pub_schedule: RecordedPublisher, pub_faults: RecordedPublisher,
              faults_log: IO[str], live: Any, panel_q: Any, fdi_sub: Any) -> None:
-        self.pub_ctl, self.pub_schedule, self.pub_faults = pub_ctl, pub_schedule, pub_faults
-        self.faults_log, self.live, self.panel_q, self.fdi_sub = faults_log, live, panel_q, fdi_sub
+        self._outlets = Outlets(pub_ctl, pub_schedule, pub_faults, faults_log)
+        self.live, self.panel_q, self.fdi_sub = live, panel_q, fdi_sub
+
+    @property
+    def outlets(self) -> Outlets:
+        """The publishers and the faults log (:meth:`open`).
+
+        Raises
+        ------
+        RuntimeError
+            Before :meth:`open`: nothing can be published before the orchestrator's session is open.
+        """
+        if self._outlets is None:
+            raise RuntimeError("the fault bridge is not open yet: its publishers and faults log come with the "
+                               "orchestrator's session (FaultBridge.open)")
+        return self._outlets
 
     # ------------------------------------------------------------------ out: the desk's changes
     def write_replay(self) -> None:
@@ -84,7 +107,7 @@ class FaultBridge:
     def publish_schedule(self) -> None:
         payload = wire.encode_schedule(self.run.desk.version, self.run.desk.tables())
         self.run_replies["schedule"] = payload
-        self.pub_schedule.put(payload)
+        self.outlets.schedule.put(payload)
         self.write_replay()
 
     def grant(self, step: int) -> None:
@@ -93,7 +116,7 @@ class FaultBridge:
         # permit back until it has that version (the two travel on separate keys).
         payload = wire.encode_control("permit", step=step, params={"schedule": self.run.desk.version})
         self.run_replies["permit"] = payload
-        self.pub_ctl.put(payload)
+        self.outlets.ctl.put(payload)
 
     def start(self) -> None:
         """The schedule, the first permit (lockstep) and the start, which fixes the run's t0."""
@@ -109,17 +132,18 @@ class FaultBridge:
             params["orphan_timeout"] = run.opts.orphan_timeout
         start = wire.encode_control("start", t=run.t0, params=params)
         self.run_replies["start"] = start
-        self.pub_ctl.put(start)
+        self.outlets.ctl.put(start)
 
     def record(self, events: list[Event], wall: float | None = None) -> None:
         wall = time.time() if wall is None else wall
+        out = self.outlets
         for e in events:
-            self.pub_faults.put(wire.encode_fault(e.id, e.event, e.source, e.table, e.entry, e.step, e.t, wall))
+            out.faults.put(wire.encode_fault(e.id, e.event, e.source, e.table, e.entry, e.step, e.t, wall))
             record = e.record(wall)
-            self.faults_log.write(json.dumps(record) + "\n")
+            out.faults_log.write(json.dumps(record) + "\n")
             if self.live is not None:
                 self.live.add_fault(record)
-        self.faults_log.flush()
+        out.faults_log.flush()
 
     def publish_changes(self, events: list[Event]) -> None:
         if events:

@@ -236,7 +236,7 @@ class Children:
             child = self.children.get(f"robot {i}")
             crashes = [c for c in sc.schedule.crashes if c.agent == i and c.at <= t]
             own = [c.at for c in crashes if c.at >= child.since] if child is not None else []
-            if own and not child.killed:
+            if child is not None and own and not child.killed:
                 child.killed = True
                 child.proc.kill()
                 at = first_step(max(own), sc.dt)  # the crash's own step, as faults.jsonl has it

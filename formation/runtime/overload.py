@@ -54,7 +54,8 @@ class OverloadWatch:
         if status.status_round is not None or now - status.status_at >= OVERLOAD_POLL_S:
             status.poll_robot_status()
         if self.world_round is None and now - self.world_at >= OVERLOAD_POLL_S:
-            self.world_round = Round(run.session, keys.world_status_key(run.ns), timeout=STATUS_QUERY_S, depth=4)
+            self.world_round = Round(run.require_session(), keys.world_status_key(run.ns), timeout=STATUS_QUERY_S,
+                                     depth=4)
         elif (rnd := self.world_round) is not None:
             for answer in rnd.take():
                 self.world_live = reply_data(answer) or self.world_live

@@ -77,3 +77,15 @@ class RunState:
     @property
     def ns(self) -> str:
         return self.net.namespace
+
+    def require_session(self) -> zenoh.Session:
+        """The orchestrator's session; a part that asks before the orchestrator opened it is a bug.
+
+        Raises
+        ------
+        RuntimeError
+            If the session is not open yet.
+        """
+        if self.session is None:
+            raise RuntimeError("the orchestrator's Zenoh session is not open yet (Orchestrator.run opens it)")
+        return self.session

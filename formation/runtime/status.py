@@ -116,11 +116,11 @@ class StatusRounds:
         overload watch does not, so an unwatched run sends no estimates to the orchestrator at all."""
         run = self.run
         if self.status_round is None:
-            depth = max(64, 2 * run.sc.n_agents)
-            self.status_round = (Round(run.session, keys.status_pattern(run.ns), target=zenoh.QueryTarget.ALL,
+            session, depth = run.require_session(), max(64, 2 * run.sc.n_agents)
+            self.status_round = (Round(session, keys.status_pattern(run.ns), target=zenoh.QueryTarget.ALL,
                                        timeout=STATUS_QUERY_S, depth=depth), {})
             if estimates:  # the robots' newest estimates for a panel's errors (not streamed: N^2 bytes a step)
-                self.estimate_round = Round(run.session, keys.estimate_pattern(run.ns),
+                self.estimate_round = Round(session, keys.estimate_pattern(run.ns),
                                             target=zenoh.QueryTarget.ALL, timeout=STATUS_QUERY_S, depth=depth)
         self.take_estimates()
         rnd, got = self.status_round
@@ -219,7 +219,9 @@ class StatusRounds:
         stream, the estimates from the live view's subscriptions or else the last status round's query."""
         sc, ns = self.run.sc, self.run.ns
         feed = self.feed()
-        truth = feed.latest(keys.truth_key(ns)) if feed is not None else None
+        if feed is None:
+            return {}
+        truth = feed.latest(keys.truth_key(ns))
         if truth is None:
             return {}
         try:
