@@ -66,7 +66,8 @@ def _repeated(field: FieldDescriptor) -> bool:
     flag = getattr(field, "is_repeated", None)
     if flag is not None:
         return bool(flag)
-    return field.label == FieldDescriptor.LABEL_REPEATED  # protobuf < 5.29
+    # protobuf < 5.29 has no is_repeated but a label; 7.x (and its stubs, types-protobuf) has no label
+    return getattr(field, "label", None) == FieldDescriptor.LABEL_REPEATED
 
 
 def _non_finite(msg: Message, where: str = "") -> str | None:
