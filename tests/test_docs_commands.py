@@ -6,9 +6,11 @@ written (its options, their values and the panel's own options after the
 command, as the panel group moves them), so a renamed or removed flag, a
 wrong choice or a missing argument fails here. The ones that need no running
 team, no network and no docker are also run as written, in a fresh working
-directory; the rest are run as written by the end-to-end tests named in
-``RUN_ELSEWHERE`` (which this test checks exist), or say why they cannot be
-run on one machine (other hosts' addresses, a swarm node's paths).
+directory; the manual's panel sessions (and the README's first command) are
+typed as written against a real run by ``tests/test_docs_sessions.py``; every
+other one names the test that runs it with this machine's addresses or its own
+names, and why not as written (other hosts' addresses, a swarm node's paths,
+a sweep of minutes). A command shown nowhere in these lists fails the test.
 """
 
 from __future__ import annotations
@@ -56,13 +58,39 @@ RUN_HERE = {
     "formation certs certs/ paper",
 }
 
-# Run as written (same words) by an end-to-end test, or not runnable on one machine, and why.
+# Pages whose every command tests/test_docs_sessions.py types as written against a real run (the README's first
+# command is that run in the fault panel's session).
+SESSION_PAGES = {"docs/faults.md", "docs/fdi.md"}
+SESSION_COMMANDS = {"formation run --out runs/paper"}
+
+# The rest: where the same command runs (with this machine's addresses or a test's own names), and why not as
+# written here.
 RUN_ELSEWHERE = {
-    "formation image": "tests/test_docker.py (.ci/run builds the image with it)",
-    "formation run --out runs/paper": "the README's first command; tests/test_runtime.py runs the paper in real time",
+    "formation image": "tests/test_docker.py: .ci/run builds the image with it before the container tests",
+    "formation panel --backend docker --project w19bench isolate 3":
+        "tests/test_docker.py: the same on its own compose project (w19bench is the benchmark's)",
+    "formation panel --backend docker --project w19bench heal":
+        "tests/test_docker.py: the same on its own compose project (w19bench is the benchmark's)",
+    "formation run paper --spawn none --listen tcp/0.0.0.0:7447 --out runs/two-hosts":
+        "tests/test_multihost.py: two hosts' commands on loopback endpoints (A and B are other machines)",
+    "formation world --connect tcp/A:7447 --listen tcp/0.0.0.0:7448":
+        "tests/test_multihost.py: two hosts' commands on loopback endpoints (A and B are other machines)",
+    "formation merge runs/two-hosts agent-4.mcap":
+        "tests/test_multihost.py: a record copied from the other host, merged (tests/test_records.py too)",
     "formation compose paper --swarm --out /srv/runs/paper --clock sim --robot point -o stack.yml":
-        "writes /srv/runs/paper on the machine (a swarm node's path); tests/test_swarm.py deploys such a stack",
+        "tests/test_swarm.py: deploys such a stack (this one writes /srv/runs/paper, a swarm node's path)",
+    "formation panel --backend docker --project paper --connect tcp/127.0.0.1:7447 isolate 3":
+        "tests/test_swarm.py: the docker panel on a swarm node, against the stack it deployed",
+    "formation run paper --secure certs/ --out runs/secure":
+        "tests/test_security.py: the page's example with the test's own certificates and namespace",
+    "formation panel --secure certs/ drop 1 2":
+        "tests/test_security.py: the page's example with the test's own certificates and namespace",
+    "formation sweep paper --out runs/ko --seeds 1-20 --set gains.ko=0.4,0.6,0.8 --set noise.position_std=0.01,0.02":
+        "tests/test_sweep.py: the same flags on a small grid (these 120 cases take minutes)",
+    "formation sweep --report runs/ko": "tests/test_sweep.py: --report on the sweep it ran",
 }
+# The hosts' robots: one entry for all five (their words differ only in ids and ports).
+AGENT_ON_HOSTS = re.compile(r"^formation agent --id [1-5] (--connect tcp/[AB]:\d+ )+--listen tcp/0\.0\.0\.0:\d+$")
 
 
 def _rest(ctx: click.Context) -> list[str]:
@@ -115,10 +143,16 @@ def test_a_shown_command_that_needs_no_team_runs_as_written(command: str, tmp_pa
     assert "Traceback" not in proc.stderr, proc.stderr
 
 
+def test_every_shown_command_is_run_somewhere() -> None:
+    unaccounted = [(page, c) for page, c in COMMANDS
+                   if c not in RUN_HERE and c not in RUN_ELSEWHERE and c not in SESSION_COMMANDS
+                   and page not in SESSION_PAGES and not AGENT_ON_HOSTS.match(c)]
+    assert not unaccounted, f"say where these run as written (RUN_HERE, RUN_ELSEWHERE): {unaccounted}"
+
+
 def test_every_command_said_to_run_elsewhere_is_still_shown_and_its_test_exists() -> None:
     shown = {c for _, c in COMMANDS}
     for command, where in RUN_ELSEWHERE.items():
         assert command in shown, f"`{command}` is no longer shown: drop it from RUN_ELSEWHERE"
-        test_file = where.split()[0] if where.startswith("tests/") else re.search(r"tests/\S+\.py", where)
-        path = test_file if isinstance(test_file, str) else (test_file.group(0) if test_file else None)
-        assert path is None or (ROOT / path).is_file(), f"{where}: no such test file"
+        assert (ROOT / where.split(":")[0]).is_file(), f"{where}: no such test file"
+    assert SESSION_COMMANDS <= shown and SESSION_PAGES <= {page for page, _ in COMMANDS}
