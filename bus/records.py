@@ -54,6 +54,7 @@ from bus.recording import RecordedMessage, Recorder, read_recording
 
 __all__ = [
     "CHUNK_BYTES",
+    "FETCH_LIVE_WAIT_S",
     "FETCH_WAIT_S",
     "MergedSource",
     "RECORDS_DIR",
@@ -73,6 +74,12 @@ __all__ = [
 CHUNK_BYTES = 256 * 1024
 #: How long the orchestrator asks a process for its record while it is still open or not yet reachable [s].
 FETCH_WAIT_S = 10.0
+#: ... and a process that was still up when the run stopped: it serves its record while it waits for the
+#: orchestrator to leave (``bus.node.STOP_WAIT_S``, 60 s), so it is asked for nearly as long, through a lossy
+#: or briefly cut link (a reply lost is asked for again, from where the copy got) [s].
+FETCH_LIVE_WAIT_S = 50.0
+#: A fetch still waiting says so this often [s].
+FETCH_PROGRESS_S = 5.0
 #: How long one chunk query may take [s].
 CHUNK_QUERY_S = 5.0
 RECORDS_DIR = "records"
@@ -203,24 +210,41 @@ def _ask(session: zenoh.Session, selector: str, timeout: float) -> dict[str, Any
 
 
 def fetch_record(session: zenoh.Session, namespace: str, role: str, dest: Path,
-                 wait: float = FETCH_WAIT_S, stop: Callable[[], bool] | None = None) -> tuple[list[Path], str | None]:
+                 wait: float = FETCH_WAIT_S, stop: Callable[[], bool] | None = None,
+                 say: Callable[[str], None] | None = None) -> tuple[list[Path], str | None]:
     """Copy ``role``'s record files from its process into ``dest``; returns the files written and, if the
     fetch failed or stayed incomplete, why (one phrase).
 
-    The listing is asked for until it says the record is closed, for at most ``wait`` seconds; a file
-    already in ``dest`` with the same size is not fetched again."""
+    The listing is asked for until it says the record is closed, and a chunk whose answer does not come is
+    asked for again from the same offset, for at most ``wait`` seconds in all; a file already in ``dest``
+    with the same size is not fetched again. ``say`` hears, every :data:`FETCH_PROGRESS_S` while the fetch
+    is still waiting, what it waits for."""
     key = keys.record_key(namespace, role)
-    deadline = time.monotonic() + wait
+    started = time.monotonic()
+    deadline = started + wait
+    next_say = started + FETCH_PROGRESS_S
+
+    def waited(what: str) -> bool:
+        """Whether to ask again (time left, not stopped); says what it waits for now and then."""
+        nonlocal next_say
+        now = time.monotonic()
+        if now > deadline or (stop is not None and stop()):
+            return False
+        if say is not None and now >= next_say:
+            say(f"{what}: asking again ({now - started:.0f} s of {wait:.0f} s)")
+            next_say = now + FETCH_PROGRESS_S
+        time.sleep(0.1)
+        return True
+
     listing: dict[str, Any] | None = None
     while True:
         listing = _ask(session, key, min(2.0, max(wait, 0.1)))
         if listing is not None and not listing.get("open"):
             break
-        if time.monotonic() > deadline or (stop is not None and stop()):
+        if not waited("no listing yet" if listing is None else "its record is still open"):
             if listing is None:
                 return [], "no answer"
             break  # still open: take what it has (cut at the time of asking)
-        time.sleep(0.1)
     files = listing.get("files")
     if not isinstance(files, list):
         return [], "a malformed listing"
@@ -243,6 +267,8 @@ def fetch_record(session: zenoh.Session, namespace: str, role: str, dest: Path,
                 chunk = _ask(session, f"{key}?file={name};offset={offset}", CHUNK_QUERY_S)
                 data = chunk.get("data") if chunk is not None else None
                 if chunk is None or not isinstance(data, bytes) or chunk.get("offset") != offset or not data:
+                    if chunk is None and waited(f"{name} at byte {offset} of {size}"):
+                        continue  # no answer (a lost reply, a link cut for a moment): ask again from here
                     break
                 fh.write(data)
                 offset += len(data)

@@ -449,7 +449,10 @@ def test_a_robot_killed_while_its_neighbour_is_cut_off_is_started_again_and_join
 
 @pytest.mark.timeout(600)
 def test_the_world_paused_for_2_s_crashes_no_robot(deploy, tmp_path: Path) -> None:
-    scenario = write_scenario(tmp_path / "s.toml", scenario_doc(duration=20.0))
+    # 25 s: the pause (at step 100, 5 s in) sets the team back about its length, so the run ends some 18 s
+    # after the unpause, when the simulator's team is at 0.003-0.006 m; at 20 s the final formation error
+    # sat at the bound (0.0517 against 0.05 once in CI): the team had not had time to converge, not a fault.
+    scenario = write_scenario(tmp_path / "s.toml", scenario_doc(duration=25.0))
     port = free_tcp_port()
     d = deploy(scenario, clock="real", foxglove=port)
     d.start()

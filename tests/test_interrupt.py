@@ -47,15 +47,18 @@ def test_ctrl_c_says_at_once_what_it_does_and_how_far_it_got(
     proc, out = _start_real_time_run(launch, tmp_path, figures=False)
     sent = time.monotonic()
     proc.proc.send_signal(signal.SIGINT)
-    wait_until(lambda: "stopping: asking the robots for their records" in proc.stderr(), SAID_WITHIN_S,
+    wait_until(lambda: "asking the robots for their records" in proc.stderr(), SAID_WITHIN_S,
                what="the stopping line")
     assert time.monotonic() - sent < SAID_WITHIN_S
     assert proc.wait(60) == 130, proc.describe()
     err = proc.stderr()
-    said = re.search(r"stopping: asking the robots for their records, writing the results up to step (\d+) \.\.\.",
+    said = re.search(r"stopping at step (\d+): asking the robots for their records, then writing the results \.\.\.",
                      err)
-    assert said is not None and int(said.group(1)) >= 40, err
-    lines = ["stopping: asking the robots", "stopping: every process stopped; merging the records ...",
+    # the test's own watch saw tick 40; the orchestrator's newest may trail it by the tick in flight
+    assert said is not None and int(said.group(1)) >= 39, err
+    reached = re.search(r"reached step (\d+) of", err)
+    assert reached is not None and int(reached.group(1)) >= int(said.group(1)), err
+    lines = ["asking the robots for their records", "stopping: every process stopped; merging the records ...",
              "stopping: records merged; writing the results ...", "partial trace.npz, summary.json"]
     at = [err.find(line) for line in lines]
     assert all(i >= 0 for i in at) and at == sorted(at), err  # progress in the order it happens

@@ -136,6 +136,55 @@ def test_merge_dir_records_refuses_a_file_that_is_no_mcap_or_would_overwrite_a_r
 
 
 @pytest.mark.timeout(60)
+def test_a_chunk_whose_answer_is_lost_is_asked_for_again_from_where_the_copy_got(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A lossy link (20 % loss on a robot's container) loses a reply now and then: the fetch asks for that
+    chunk again, within its wait, instead of giving the record up (which left a run's estimation error
+    reported from four robots of five)."""
+    import bus.records as records_mod
+
+    monkeypatch.setattr(records_mod, "CHUNK_QUERY_S", 0.3)
+    ns = unique_ns("r")
+    where, dest = tmp_path / "robot-host", tmp_path / "run" / "records"
+    rec = open_record(where, "agent/2")
+    payload = bytes(range(256)) * 16
+    for _ in range((3 * CHUNK_BYTES) // len(payload)):  # several chunks
+        rec.record(keys.estimate_key(ns, 2), payload)
+    rec.close()
+    server = RecordServer(where, "agent/2", ns)
+    server.set_open(False)
+    asked: list[str] = []
+
+    def lossy(query: object) -> None:  # the first answer to each chunk is lost; listings always come
+        selector = str(query.selector)  # type: ignore[attr-defined]
+        if "offset=" in selector and selector not in asked:
+            asked.append(selector)
+            return
+        server.on_query(query)  # type: ignore[arg-type]
+
+    said: list[str] = []
+    endpoint = local_endpoint(free_tcp_port())
+    with open_session(NetOptions(namespace=ns, listen=(endpoint,))) as robot, \
+            open_session(NetOptions(namespace=ns, connect=(endpoint,))) as orch:
+        q = robot.declare_queryable(server.key, lossy)
+        got, why = fetch_record(orch, ns, "agent/2", dest, wait=20, say=said.append)
+        q.undeclare()
+    assert why is None, why
+    assert [p.read_bytes() for p in got] == [(where / "agent-2.mcap").read_bytes()]
+    assert len(asked) >= 2  # each chunk's first ask went unanswered, and was asked again
+    with pytest.MonkeyPatch.context() as quiet:  # with too short a wait it still gives up, and says where
+        quiet.setattr(records_mod, "CHUNK_QUERY_S", 0.3)
+        asked.clear()
+        (dest / "agent-2.mcap").unlink()
+        with open_session(NetOptions(namespace=ns, listen=(endpoint,))) as robot, \
+                open_session(NetOptions(namespace=ns, connect=(endpoint,))) as orch:
+            q = robot.declare_queryable(server.key, lossy)
+            got, why = fetch_record(orch, ns, "agent/2", dest, wait=0.1)
+            q.undeclare()
+    assert got == [] and why is not None and why.startswith("agent-2.mcap stopped at byte 0 of"), why
+
+
+@pytest.mark.timeout(60)
 def test_a_record_is_fetched_over_zenoh_in_chunks_once_closed(tmp_path: Path) -> None:
     ns = unique_ns("r")
     where, dest = tmp_path / "robot-host", tmp_path / "run" / "records"

@@ -21,7 +21,7 @@ import zenoh
 
 from bus import keys
 from bus.recording import Recorder
-from bus.records import RECORDS_DIR, fetch_record, record_files, record_stem
+from bus.records import FETCH_LIVE_WAIT_S, FETCH_WAIT_S, RECORDS_DIR, fetch_record, record_files, record_stem
 from formation.results import rundir as results
 from formation.results.rundir import OutDirError
 from formation.runtime.state import Outcome, RunError, RunOptions, RunState
@@ -92,17 +92,28 @@ def salvage(run: RunState, state: Literal["interrupted", "failed"], wall: float,
 
 
 def collect_records(session: zenoh.Session, run: RunState, remote_roles: list[str], record: Recorder | None,
-                    run_info: dict[str, Any]) -> None:
+                    run_info: dict[str, Any], up_at_stop: frozenset[str] = frozenset()) -> None:
     """The end: fetch the records kept elsewhere, close our own, merge all into ``DIR/recording.mcap``.
 
-    A record that cannot be fetched is named with the command that merges it later; a record cut
-    short (a killed process) is merged up to its last whole message, and said."""
+    A process that was up when the run stopped (``up_at_stop``) serves its record while it waits for the
+    orchestrator to leave, so it is asked for nearly that long (:data:`bus.records.FETCH_LIVE_WAIT_S`),
+    saying so every few seconds; the others for :data:`bus.records.FETCH_WAIT_S`. A record that cannot be
+    fetched is named with the command that merges it later; a record cut short (a killed process) is
+    merged up to its last whole message, and said."""
     out = run.out
     records = out / RECORDS_DIR
     missing: list[str] = []
     roles = remote_roles
+
+    def fetch(role: str) -> tuple[list[Path], str | None]:
+        label = keys.role_label(role)
+        wait = FETCH_LIVE_WAIT_S if role in up_at_stop else FETCH_WAIT_S
+        return fetch_record(session, run.ns, role, records, wait=wait,
+                            say=lambda what: print(f"orchestrator: {label}'s record: {what}", file=sys.stderr,
+                                                   flush=True))
+
     with ThreadPoolExecutor(max_workers=max(1, min(16, len(roles)))) as pool:  # each may wait for its process
-        fetched = list(pool.map(lambda r: fetch_record(session, run.ns, r, records), roles))
+        fetched = list(pool.map(fetch, roles))
     for role, (_, why) in zip(roles, fetched, strict=True):
         label = keys.role_label(role)
         if why is not None:

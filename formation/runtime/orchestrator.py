@@ -348,8 +348,10 @@ class Orchestrator:
             ending = sys.exc_info()[1]
             # Ctrl-C: stopping takes seconds (the robots' last answers, their records, the results): say so at once
             said = _say if isinstance(ending, KeyboardInterrupt) else _quiet
-            said(f"stopping: asking the robots for their records, writing the results up to step "
-                 f"{max(self.last_step, 0)} ...")
+            # The newest tick seen here: the records may hold a step more (a tick in flight), which the results
+            # then reach and the last line says.
+            said(f"stopping at step {max(self.last_step, 0)}: asking the robots for their records, then writing "
+                 "the results ...")
             if ending is not None:
                 self.status.salvage_status(session, self.run_info)
             self.status.park_all()  # what it has: a panel waiting is answered, not left to time out
@@ -360,6 +362,7 @@ class Orchestrator:
                 pass
             stop_children([*self.children.values()])
             said("stopping: every process stopped; merging the records ...")
+            up_at_stop = frozenset(r for r in self.watch.roles() if self.watch.is_alive(r))
             for w in (alive, ready, done):
                 w.close()
             for entity in (tick_sub, panel_q, status_q, run_q, scenario_q, fdi_sub):
@@ -370,7 +373,8 @@ class Orchestrator:
             feed.close()
             faults_log.close()
             self.bridge.write_replay()
-            lifecycle.collect_records(session, self.state, self.watch.remote_roles(), self.record, self.run_info)
+            lifecycle.collect_records(session, self.state, self.watch.remote_roles(), self.record, self.run_info,
+                                      up_at_stop)
             said("stopping: records merged; writing the results ...")
         return status
 
