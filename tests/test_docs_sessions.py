@@ -119,19 +119,25 @@ def finish(run: subprocess.Popen[str], timeout: float) -> str:
     return out
 
 
+def play_against(run_command: str, steps: list[tuple[str, list[str]]], cwd: Path) -> str:
+    """Start ``run_command`` (the team), type ``steps`` against it, wait for it to end; returns its output."""
+    run = start(run_command, cwd)
+    try:
+        wrong = play(steps, cwd, run)
+    finally:
+        out = finish(run, 300)
+    assert not wrong, "\n".join(wrong)
+    assert run.returncode == 0, out[-2000:]
+    return out
+
+
 @pytest.mark.timeout(420)
 def test_the_fault_panel_session_of_the_manual_runs_as_written(tmp_path: Path) -> None:
     steps = session("docs/faults.md", "formation panel partition 1,2 3,4,5")
     # "`formation run` in one terminal": the README's first command, the paper's experiment in real time.
     first = readme_first_command()
     assert first == "formation run --out runs/paper", first
-    run = start(first, tmp_path)
-    try:
-        wrong = play(steps, tmp_path, run)
-    finally:
-        out = finish(run, 300)
-    assert not wrong, "\n".join(wrong)
-    assert run.returncode == 0, out[-2000:]
+    play_against(first, steps, tmp_path)
     assert (tmp_path / "runs" / "paper" / "summary.json").is_file()
 
 
@@ -140,15 +146,10 @@ def test_the_fault_detection_session_of_the_manual_runs_as_written(tmp_path: Pat
     steps = session("docs/fdi.md", "formation run --fdi exclude --out runs/fdi &")
     background = [command for command, _ in steps if command.rstrip().endswith("&")]
     assert background == ["formation run --fdi exclude --out runs/fdi &"], background
-    run = start(background[0].rstrip().removesuffix("&").strip(), tmp_path)
-    try:
-        wrong = play(steps, tmp_path, run)
-    finally:
-        out = finish(run, 300)
-    assert not wrong, "\n".join(wrong)
-    assert run.returncode == 0, out[-2000:]
+    out = play_against(background[0].rstrip().removesuffix("&").strip(), steps, tmp_path)
     # After the page's "...": what the run itself printed at its end (the FDI lines, the final errors).
-    shown = next(lines for command, lines in steps if command == background[0] or "stuck 3" in command)
-    tail = shown[shown.index("...") + 1:] if "..." in shown else []
+    shown = next(lines for _, lines in steps if "..." in lines)
+    tail = shown[shown.index("...") + 1:]
+    assert tail, shown
     missing = [line for line in tail if not printed(line, out)]
     assert not missing, f"the run printed {out[-3000:]!r}; the page shows {missing}"
