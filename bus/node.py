@@ -670,10 +670,32 @@ class Node:
         The orchestrator writes the results after it said stop; a container
         runtime that stops everything when one container ends (``docker compose
         up --abort-on-container-exit``) must see the orchestrator end first.
+        A record not yet fetched is served longer: until it is (the orchestrator asks again through a lossy or
+        briefly cut link), or until the orchestrator has been gone for the orphan timeout (:meth:`orphan_limit`;
+        it may come back), and the log says which.
         """
         key = keys.token_key(self.ns, "alive", keys.ORCHESTRATOR_ROLE)
-        deadline = time.monotonic() + timeout
-        while key in self.alive and time.monotonic() < deadline:
+        server = self._record_server
+        started = time.monotonic()
+        limit = max(timeout, self.orphan_limit())
+        if server is not None and not server.fetched():
+            print(f"{self.label}: serving its record on {server.key} until the orchestrator has fetched it, or for "
+                  f"at most {limit:.0f} s (the orphan timeout)", file=sys.stderr, flush=True)
+        gone: float | None = None
+        while True:
+            now = time.monotonic()
+            fetched = server is None or server.fetched()
+            here = key in self.alive
+            gone = None if here else (now if gone is None else gone)
+            if fetched and (not here or now - started >= timeout):
+                if server is not None:
+                    print(f"{self.label}: its record was fetched", file=sys.stderr, flush=True)
+                break
+            if not fetched and (now - started >= limit or (gone is not None and now - gone >= self.orphan_limit())):
+                print(f"{self.label}: its record was not fetched (the orphan timeout is over): it stays in "
+                      f"{server.directory if server is not None else '?'} for `formation merge`", file=sys.stderr,
+                      flush=True)
+                break
             time.sleep(0.05)
 
     def close(self) -> None:

@@ -161,7 +161,8 @@ class RecordedPublisher:
 class RecordServer:
     """Serve one role's record files of a directory on ``<ns>/record/<role>`` (module docstring).
 
-    :meth:`set_open` says whether the newest life's record is still being written.
+    :meth:`set_open` says whether the newest life's record is still being written; :meth:`fetched` whether,
+    once closed, every file has been read to its end by a query (the orchestrator has it all).
     The callback reads files only when asked (at the end of a run)."""
 
     def __init__(self, directory: Path, role: str, namespace: str) -> None:
@@ -169,10 +170,22 @@ class RecordServer:
         self.key = keys.record_key(namespace, role)
         self._open = True
         self._lock = threading.Lock()
+        self._served: dict[str, int] = {}  # file -> its size when a reply reached its end, the record closed
 
     def set_open(self, is_open: bool) -> None:
         with self._lock:
             self._open = is_open
+
+    def fetched(self) -> bool:
+        """Whether the record is closed and each of its files was served to its end at its present size."""
+        with self._lock:
+            if self._open:
+                return False
+            try:
+                files = [(p.name, p.stat().st_size) for p in record_files(self.directory, self.stem)]
+            except OSError:
+                return False
+            return all(self._served.get(name) == size for name, size in files)
 
     def on_query(self, query: zenoh.Query) -> None:
         name = query.parameters.get("file")
@@ -191,6 +204,10 @@ class RecordServer:
                     fh.seek(max(offset, 0))
                     data = fh.read(CHUNK_BYTES)
                 reply = {"name": name, "offset": offset, "data": data, "size": size}
+                if max(offset, 0) + len(data) >= size:
+                    with self._lock:
+                        if not self._open:
+                            self._served[name] = size
         except (OSError, ValueError):
             return
         query.reply(self.key, msgpack.packb(reply, use_bin_type=True))

@@ -26,6 +26,8 @@ if TYPE_CHECKING:
     from world.physics import RobotModel
 
 SCENARIO = click.argument("scenario", required=False, default="paper")
+#: ``formation run``'s exit status for a run that completed with a process's record missing (docs/outputs.md).
+EXIT_INCOMPLETE = 3
 FDI_ACTIONS = ("report", "exclude", "accommodate")
 FDI_OPTION = click.option(
     "--fdi", type=click.Choice([*FDI_ACTIONS, "off"]), default=None,
@@ -226,6 +228,13 @@ def _print_summary(summ: dict[str, Any], out: Path, figures: bool, foxglove: boo
     what = ["summary.json", "trace.npz", *(["figures"] if figures else []),
             *(["foxglove.mcap (open it in Foxglove)"] if foxglove else [])]
     click.echo(f"wrote {', '.join(what[:-1])} and {what[-1]} to {out} ({summ['wall_time']:.2f} s)")
+    incomplete = summ.get("incomplete")
+    if isinstance(incomplete, dict):  # the last line: a record missing or short is never taken for a whole run
+        from formation.results.rundir import incomplete_line
+
+        fix = (f"; `formation merge {out} FILE...` with the missing records completes them"
+               if incomplete.get("records_missing") else "")
+        click.echo(f"{incomplete_line(summ)}{fix}")
 
 
 def _fdi_line(fdi: dict, dt: float) -> str:
@@ -269,6 +278,7 @@ def plot(run_dir: Path) -> None:
             cut = "; the recording was cut short" if info["recording"].get("truncated") else ""
             click.echo(f"rebuilt trace.npz, summary.json and figures from {run_dir / 'recording.mcap'} "
                        f"(the run {how}{cut})")
+            _say_incomplete(summ)
             return
         run_info = read_json(run_dir / "run.json") if (run_dir / "run.json").is_file() else None
         sc = load_dir_scenario(run_dir, run_info) if (run_dir / "scenario.toml").is_file() else None
@@ -313,6 +323,16 @@ def merge(run_dir: Path, files: tuple[Path, ...]) -> None:
     how = f"reached step {info['last_step']}" if "partial" in summ else "complete"
     click.echo(f"merged {len(record_files(run_dir / 'records'))} records into {run_dir / 'recording.mcap'} and "
                f"rebuilt trace.npz, summary.json and figures (the run {how})")
+    _say_incomplete(summ)
+
+
+def _say_incomplete(summ: dict[str, Any]) -> None:
+    """The ``incomplete: ...`` line of rebuilt results whose records are not all there (nothing otherwise)."""
+    from formation.results.rundir import incomplete_line
+
+    line = incomplete_line(summ)
+    if line is not None:
+        click.echo(line)
 
 
 @main.command()
@@ -399,12 +419,16 @@ def export(run_dir: Path, out: Path | None, png: Path | None) -> None:
 @click.option("--no-figures", is_flag=True, help="Skip the PNG figures.")
 @click.option("--no-export", is_flag=True,
               help="Skip DIR/foxglove.mcap (the run as Foxglove decodes it; `formation export DIR` writes it later).")
+@click.option("--allow-incomplete", is_flag=True,
+              help=f"Exit 0 for a completed run although a process's record is missing (it could not be fetched); "
+                   f"without it such a run writes everything, says so and exits {EXIT_INCOMPLETE}.")
 @zenoh_options
 def run_cmd(scenario: str, out: Path, clock: Clock, robot: RobotModel | None,
             step_timeout: float, max_age: float | None, startup_timeout: float, links: Literal["mesh", "neighbours"],
             restart: Literal["never", "on-failure"], max_restarts: int, spawn: Literal["local", "none"],
             log_file: str | None, foxglove: str | None, fdi: Literal["report", "exclude", "accommodate", "off"] | None,
-            orphan_timeout: float | None, no_figures: bool, no_export: bool, **net_kwargs: object) -> None:
+            orphan_timeout: float | None, no_figures: bool, no_export: bool, allow_incomplete: bool,
+            **net_kwargs: object) -> None:
     """Run SCENARIO as a distributed system: a world process and one process per robot over Zenoh."""
     from bus.node import tee_stderr
 
@@ -448,6 +472,11 @@ def run_cmd(scenario: str, out: Path, clock: Clock, robot: RobotModel | None,
     bar.close()
     _print_summary(outcome.summary, out, figures=not no_figures,
                    foxglove=(out / "foxglove.mcap").is_file() and not no_export)
+    incomplete = outcome.summary.get("incomplete")
+    if isinstance(incomplete, dict) and incomplete.get("records_missing") and not allow_incomplete:
+        click.echo(f"exit status {EXIT_INCOMPLETE}: the run completed but {incomplete.get('note')} "
+                   "(--allow-incomplete exits 0)", err=True)
+        sys.exit(EXIT_INCOMPLETE)  # a script or CI never takes it for a clean result
 
 
 @main.command()

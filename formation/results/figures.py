@@ -452,7 +452,9 @@ def draw_all(trace: Trace, out: str | Path, tolerance: float | None = None, *,
     paths = [out / name for name in FIGURES]
     extra: dict[str, Any] = {"note": note} if note else {}
     fig2_estimates(trace, paths[0], **extra)
-    fig3_paths(trace, paths[1], **extra)
+    # robot 1's estimates, or those of the first robot whose estimates are recorded (a record missing: all NaN)
+    recorded = [i for i in range(trace.xhat.shape[1]) if not np.isnan(trace.xhat[:, i]).all()]
+    fig3_paths(trace, paths[1], estimator=recorded[0] + 1 if recorded else 1, **extra)
     fig4_task_errors(trace, paths[2], windows=windows, **extra)
     error_norms(trace, paths[3], tolerance, windows=windows, recoveries=recoveries, **extra)
     return paths

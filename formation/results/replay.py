@@ -93,9 +93,62 @@ class RecordedFdi:
         return dict(sorted(out.items()))
 
 
+@dataclass(frozen=True)
+class Coverage:
+    """Which robots' estimates a recording holds, and up to which step (what ``summary.json``'s
+    ``incomplete`` entry says, :meth:`entry`).
+
+    ``last``: robot -> its last recorded estimate step (-1: none). ``missing``: robots the schedule had up
+    that left no estimate at all. ``short``: robot -> its last step, for a robot whose estimates end before
+    the recording's last step (the run completed) while the schedule had it up then: a record cut short,
+    not a crash the fault log explains (a robot down by the schedule at the end is not short; a crash and
+    restart leaves a gap, not an early end). ``over``: the robots the estimation error is taken over
+    (every robot but the missing ones; a short one up to its last step).
+    """
+
+    last: dict[int, int]
+    missing: tuple[int, ...] = ()
+    short: dict[int, int] = field(default_factory=dict)
+
+    @property
+    def over(self) -> list[int]:
+        return [i for i in sorted(self.last) if i not in self.missing]
+
+    @property
+    def whole(self) -> bool:
+        return not self.missing and not self.short
+
+
+def coverage(scenario: Scenario, last: dict[int, int], last_step: int) -> Coverage:
+    """:class:`Coverage` of a recording whose robots' last estimate steps are ``last`` and whose world's truth
+    ends at ``last_step``. Short records are judged only when the recording reaches the run's last step (an
+    interrupted run ends at different steps for each process)."""
+    sched = scenario.schedule
+    down_end = sched.state_at(scenario.time(max(last_step, 0))).down if sched.crashes else frozenset()
+
+    def ever_up(i: int) -> bool:
+        if not sched.crashes:
+            return True
+        return any(i not in sched.state_at(scenario.time(k)).down for k in range(max(last_step, 0) + 1))
+
+    missing = tuple(i for i, s in sorted(last.items()) if s < 0 and last_step >= 0 and ever_up(i))
+    short: dict[int, int] = {}
+    if last_step >= scenario.n_steps:
+        short = {i: s for i, s in sorted(last.items()) if 0 <= s < last_step and i not in down_end}
+    return Coverage(dict(last), missing, short)
+
+
 def trace_from_recording(path: str | Path, scenario: Scenario, namespace: str, *,
                          truncate: bool = False) -> tuple[Trace, dict[str, Any], RecordedFdi | None]:
-    """Rebuild a :class:`~formation.results.trace.Trace` from a recording.
+    """Rebuild a :class:`~formation.results.trace.Trace` from a recording (:func:`read_run`, every robot's
+    estimates taken as they are: a robot with none holds its initial estimate)."""
+    trace, stats, fdi, _ = read_run(path, scenario, namespace, truncate=truncate, over_recorded=False)
+    return trace, stats, fdi
+
+
+def read_run(path: str | Path, scenario: Scenario, namespace: str, *, truncate: bool = False,
+             over_recorded: bool = True) -> tuple[Trace, dict[str, Any], RecordedFdi | None, Coverage]:
+    """Rebuild a :class:`~formation.results.trace.Trace` from a recording, and say whose estimates it holds.
 
     ``x[k]`` is the world's true state of step k; ``xhat[k, i]`` robot i's
     estimate of step k. A step with no message (real-time runs, a killed run)
@@ -113,6 +166,12 @@ def trace_from_recording(path: str | Path, scenario: Scenario, namespace: str, *
     estimates: the estimate of step k holds the z of step k - 1), its FDI
     events (``<ns>/agent/<i>/fdi``) and compensations; the errors are then over
     the team (robots excluded from the step they were first excluded).
+
+    With ``over_recorded`` the estimation error is over the robots whose
+    estimates are recorded (:class:`Coverage`): a robot with no estimate is
+    NaN throughout, a short one NaN after its last step (left out of the
+    maximum, :func:`metrics.estimation_error`), instead of a held estimate
+    that never moved. A whole recording gives the same trace either way.
     """
     n, d, K = scenario.n_agents, scenario.dim, scenario.n_steps
     x = np.full((K + 1, n, d), np.nan)
@@ -158,6 +217,7 @@ def trace_from_recording(path: str | Path, scenario: Scenario, namespace: str, *
             stats["fdi"] += 1
     stats["truncated"] = int(reader.truncated)
     stats["last_step"] = last_step
+    cover = coverage(scenario, {i: min(max(s.seen, default=-1), K) for i, s in steps.items()}, last_step)
     if truncate:
         end = max(last_step, 0) + 1
         x, xhat = x[:end], xhat[:end]
@@ -179,6 +239,11 @@ def trace_from_recording(path: str | Path, scenario: Scenario, namespace: str, *
             down = scenario.schedule.state_at(scenario.time(k)).down
             for i in down:
                 xhat[k, i - 1] = np.nan
+    if over_recorded:  # the estimates that are not there are not held (the error is over the others)
+        for i in cover.missing:
+            xhat[:, i - 1] = np.nan
+        for i, s in cover.short.items():
+            xhat[s + 1:, i - 1] = np.nan
     t = scenario.times()[: x.shape[0]]
     des = scenario.desired(t)
     team = None
@@ -191,7 +256,7 @@ def trace_from_recording(path: str | Path, scenario: Scenario, namespace: str, *
         t=t, x=x, xhat=xhat, xhat_step=np.arange(t.size), **errors,
         sigma1_d=des.sigma1, sigma2_d=sigma2_d, team=team, fdi_z=z,
     )
-    return trace, dict(stats), fdi
+    return trace, dict(stats), fdi, cover
 
 
 #: A recorded estimate older than its sender's newest may fill a hole this many steps back (a message

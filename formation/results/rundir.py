@@ -25,13 +25,15 @@ from bus.recording import MCAP_MAGIC
 from experiment.scenario import Scenario, loads
 from formation.results.metrics import on_grid
 from formation.results.recovery import figure_windows, windows_entry  # figure_windows: named here too
-from formation.results.replay import trace_from_recording
+from formation.results.replay import Coverage, read_run
 from formation.results.trace import Trace, scenario_summary
 
 __all__ = [
     "KNOWN_OUTPUTS",
     "OutDirError",
     "figure_windows",
+    "incomplete_entry",
+    "incomplete_line",
     "partial_note",
     "prepare_out_dir",
     "read_json",
@@ -132,9 +134,34 @@ def write_scenario(out: Path, scenario: Scenario) -> None:
         (out / "scenario.toml").write_text(scenario.text)
 
 
+def incomplete_entry(cover: Coverage, records_missing: Iterable[str], n_steps: int) -> dict[str, Any] | None:
+    """``summary.json``'s and ``run.json``'s ``incomplete`` entry: whose record is missing (``records_missing``,
+    the orchestrator's, with every robot the recording holds no estimate of), whose ends early and where, and
+    the robots the estimation error is over; None for a run whose records all came."""
+    missing = list(dict.fromkeys([*records_missing, *(f"robot {i}" for i in cover.missing)]))
+    if not missing and not cover.short:
+        return None
+    short = {f"robot {i}": s for i, s in cover.short.items()}
+    notes = [f"{label}'s record missing" for label in missing if label not in short]
+    notes += [f"{label}'s record ends at step {s} of {n_steps}" for label, s in short.items()]
+    return {"records_missing": missing, "records_short": short, "estimation_over": cover.over,
+            "note": "; ".join(notes)}
+
+
+def incomplete_line(summary: dict[str, Any]) -> str | None:
+    """``incomplete: robot 2's record missing (the estimation error is over robots 1, 3, 4)``, or None."""
+    entry = summary.get("incomplete")
+    if not isinstance(entry, dict):
+        return None
+    over = entry.get("estimation_over") or []
+    return (f"incomplete: {entry.get('note')} (the estimation error is over robot{'s' if len(over) != 1 else ''} "
+            f"{', '.join(map(str, over)) or 'none'})")
+
+
 def partial_note(summary: dict[str, Any], run_info: dict[str, Any] | None) -> str | None:
-    """What the figures of a run say in their titles: that it did not complete, that the machine did not keep
-    up (``overloaded``), or both; None for a complete run that kept its periods."""
+    """What the figures of a run say in their titles: that it did not complete, that a record is missing or
+    short (``incomplete``), that the machine did not keep up (``overloaded``); None for a complete run whose
+    records all came and that kept its periods."""
     notes = []
     partial = summary.get("partial")
     if isinstance(partial, dict):
@@ -142,6 +169,9 @@ def partial_note(summary: dict[str, Any], run_info: dict[str, Any] | None) -> st
         how = "failed" if state == "failed" else "was interrupted"
         notes.append(f"the run {how} at step {partial.get('last_step')} of {partial.get('n_steps')}, "
                      f"t = {partial.get('t')} s: these figures end there")
+    line = incomplete_line(summary)
+    if line is not None:
+        notes.append(line)
     over = summary.get("overloaded")
     if isinstance(over, dict) and isinstance(over.get("worst"), dict):
         notes.append(f"OVERLOADED: {100 * float(over.get('missed_share', 0.0)):.0f} % of the periods missed "
@@ -213,6 +243,11 @@ def write_results(out: Path, scenario: Scenario, namespace: str, *, wall_time: f
     summary, also when None (a run that kept its periods), and into the figures' titles. Returns the summary
     and the recording's statistics.
 
+    A record missing (``run_info["records_missing"]``, or a robot the recording holds no estimate of) or
+    cut short puts an ``incomplete`` entry (:func:`incomplete_entry`) into both files and the figures'
+    titles; the estimation error is then over the robots whose estimates are there
+    (:func:`formation.results.replay.read_run`).
+
     Raises
     ------
     OutDirError
@@ -220,8 +255,7 @@ def write_results(out: Path, scenario: Scenario, namespace: str, *, wall_time: f
     """
     if not (out / "recording.mcap").is_file():
         raise OutDirError(f"{out}: no recording.mcap")
-    trace, stats, fdi = trace_from_recording(out / "recording.mcap", scenario, namespace,
-                                             truncate=partial is not False)
+    trace, stats, fdi, cover = read_run(out / "recording.mcap", scenario, namespace, truncate=partial is not False)
     if partial is None:
         partial = stats["last_step"] < scenario.n_steps
     extra: dict[str, Any] = {}
@@ -230,6 +264,10 @@ def write_results(out: Path, scenario: Scenario, namespace: str, *, wall_time: f
             raise OutDirError(f"{out}/recording.mcap holds no step of the run: nothing to rebuild")
         extra["partial"] = {"last_step": stats["last_step"], "n_steps": scenario.n_steps,
                             "t": on_grid(float(trace.t[-1]), scenario.dt)}
+    missing = run_info.get("records_missing")
+    incomplete = incomplete_entry(cover, missing if isinstance(missing, list) else [], scenario.n_steps)
+    if incomplete is not None:
+        extra["incomplete"] = incomplete
     trace.save(out / "trace.npz")
     if fdi is not None:
         extra["fdi"] = write_fdi(out, scenario, fdi.events, fdi.compensation)
@@ -240,8 +278,8 @@ def write_results(out: Path, scenario: Scenario, namespace: str, *, wall_time: f
         extra["overloaded"] = run_info.get("overloaded")
     summ = scenario_summary(scenario, trace, wall_time, **extra)
     write_json(out / "summary.json", summ)
-    write_json(out / "run.json", {**run_info, "recording": stats,
-                                  "last_step": stats["last_step"], "completed": not partial})
+    write_json(out / "run.json", {**run_info, "recording": stats, "last_step": stats["last_step"],
+                                  "completed": not partial, "incomplete": incomplete})
     if draw:
         draw_figures(trace, out, scenario, scenario.tolerance,
                      fdi_events=fdi.events if fdi is not None else None, note=partial_note(summ, run_info))
@@ -320,10 +358,20 @@ def rebuild(out: Path, draw: bool = True, merged: bool = False, *,
     if not isinstance(namespace, str):
         raise OutDirError(f"{out}/run.json: no namespace")
     info = {**run_info, "rebuilt": True}
-    if merged:
-        info["records_missing"] = []  # `formation merge` brought in what the orchestrator could not fetch
+    if merged:  # `formation merge` brought in what the orchestrator could not fetch: what is still not there
+        from bus.records import RECORDS_DIR, record_files
+
+        before = info.get("records_missing")
+        info["records_missing"] = [label for label in (before if isinstance(before, list) else [])
+                                   if not record_files(out / RECORDS_DIR, _label_stem(str(label)))]
     if info.get("state") in ("running", None):
         info["state"] = "interrupted"  # the orchestrator never wrote its end
     summ, stats = write_results(out, scenario, namespace, wall_time=float(run_info.get("wall_time", 0.0)),
                                 run_info=info, twin=twin, draw=draw, partial=None)
     return summ, {**info, "recording": stats, "last_step": stats["last_step"], "records_cut": cut}
+
+
+def _label_stem(label: str) -> str:
+    """A record's file stem from how a process is named (``robot 3`` -> ``agent-3``, ``world`` as it is)."""
+    kind, _, rest = label.partition(" ")
+    return f"agent-{rest}" if kind == "robot" and rest.isdigit() else label
