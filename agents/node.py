@@ -46,7 +46,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import click
 import numpy as np
@@ -206,6 +206,7 @@ class Agent(Node):
         self._desired_team: dict[frozenset[int], Desired] = {}
         self._start_step = 0  # where this process (re)started: its detector arms from there
         self._z_prev = np.zeros(n)  # the z of the step before the estimate being published
+        self._frozen: dict[Any, np.ndarray] = {}  # a frozen lie's blocks from its first step (Scenario.published)
         self._quiet_until = 0  # real time: no judging before this step (an overloaded stretch: _note_trouble)
         self._trouble: deque[bool] = deque(maxlen=max(2, int(round(OVERLOAD_WINDOW_S / scenario.dt))) + 1)
         self._troubled = 0
@@ -407,7 +408,7 @@ class Agent(Node):
         if self.det is not None:
             fdi = wire.EstimateFdi(self._z_prev, tuple((target + 1, effect) for target, effect in self.det.carried(0)),
                                    self.det.command_offset(0))
-        sent = self.sc.published(xhat, self.i, step) if self.sc.robot_faults else xhat  # a lie (robot_faults)
+        sent = self.sc.published(xhat, self.i, step, self._frozen) if self.sc.robot_faults else xhat  # a lie
         payload = wire.encode_estimate(self.i, step, self.sc.time(step), self.epoch, sent, fdi)
         self.history[step] = payload
         self.history.pop(step - OWN_HISTORY_STEPS - self.sc.schedule.max_delay, None)

@@ -23,6 +23,7 @@ STREAM_BURST_STATE = 3  # the Gilbert-Elliott chain of a bursty link: its state 
 STREAM_BURST_LOSS = 4  # ... and the loss drawn in its state
 STREAM_SENSOR_NOISE = 5  # a noise burst on a robot's measured position
 STREAM_JITTER = 6  # real time: a message's extra delay on a jittery link
+STREAM_LIE_NOISE = 7  # a lie of mode "noise": what a liar adds to the blocks it publishes
 
 
 def _mix(z: NDArray[np.uint64]) -> NDArray[np.uint64]:

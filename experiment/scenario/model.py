@@ -155,25 +155,38 @@ class Scenario:
         t = self.time(step)
         return [f for f in self.robot_faults if f.kind == "lie" and f.active(t)]
 
-    def published(self, estimate: FloatArray, agent: int, step: int) -> FloatArray:
-        """What robot ``agent`` (1-based) publishes at ``step``: its estimate, off on the blocks it lies about."""
+    def published(self, estimate: FloatArray, agent: int, step: int,
+                  frozen: dict[RobotFault, FloatArray] | None = None) -> FloatArray:
+        """What robot ``agent`` (1-based) publishes at ``step``: its estimate, changed on the blocks it lies about
+        (:meth:`RobotFault.lie_rows`; ``frozen`` is the caller's memory of its ``frozen`` lies)."""
         lies = [f for f in self.lies(step) if f.agent == agent] if self.robot_faults else []
         if not lies:
             return estimate
         out = np.array(estimate, dtype=np.float64)
+        t = self.time(step)
         for f in lies:
-            out[[b - 1 for b in f.blocks]] += np.asarray(f.vector)
+            f.lie_rows(out, estimate, t, step, self.seed, frozen)
         return out
 
-    def published_all(self, estimates: FloatArray, step: int) -> FloatArray:
+    def published_all(self, estimates: FloatArray, step: int,
+                      frozen: dict[RobotFault, FloatArray] | None = None) -> FloatArray:
         """Every robot's published estimate at ``step`` (N, N, n): ``estimates`` itself when nobody lies."""
         lies = self.lies(step) if self.robot_faults else []
         if not lies:
             return estimates
         out = estimates.copy()
+        t = self.time(step)
         for f in lies:
-            out[f.agent - 1, [b - 1 for b in f.blocks]] += np.asarray(f.vector)
+            f.lie_rows(out[f.agent - 1], estimates[f.agent - 1], t, step, self.seed, frozen)
         return out
+
+    def false_accusations(self, step: int) -> list[tuple[int, int]]:
+        """``(liar, accused)`` (1-based) of the lies that announce accusations at ``step``: their first step."""
+        if not self.robot_faults:
+            return []
+        t, before = self.time(step), self.time(step - 1)
+        return [(f.agent, a) for f in self.robot_faults if f.kind == "lie" and f.accuse
+                and f.active(t) and (step == 0 or not f.active(before)) for a in f.accuse]
 
     def initial_estimate_array(self) -> FloatArray:
         """(N, N, n): every robot's starting estimate (zeros, or each knowing its own position)."""
@@ -267,12 +280,18 @@ class Scenario:
         for r in self.robot_faults:
             entry = {"agent": r.agent, "kind": r.kind, "start": r.start}
             finite(entry, "end", r.end)
-            if r.kind == "noise_burst":
+            if r.kind == "noise_burst" or (r.kind == "lie" and r.mode == "noise"):
                 entry["std"] = r.std
-            else:
+            elif r.kind != "lie":
                 entry[_ROBOT_FAULT_VECTOR[r.kind]] = [float(v) for v in r.vector]
+            elif r.mode in ("offset", "drift"):
+                entry["offset" if r.mode == "offset" else "rate"] = [float(v) for v in r.vector]
             if r.kind == "lie":
+                if r.mode != "offset":
+                    entry["mode"] = r.mode
                 entry["blocks"] = list(r.blocks)
+                if r.accuse:
+                    entry["accuse"] = list(r.accuse)
             robot.append(entry)
         return {"faults": faults, "crashes": crashes, "actuator_faults": actuator, "robot_faults": robot}
 

@@ -32,6 +32,7 @@ from experiment.scenario.parts import (
     _ROBOT_FAULT_VECTOR,
     BURST_KEYS,
     FAULT_TABLES,
+    LIE_MODES,
     ROBOT_FAULT_KINDS,
     ActuatorFault,
     RobotFault,
@@ -59,7 +60,8 @@ TABLE_KEYS: dict[str, frozenset[str]] = {
                            "loss_good", "loss_bad", "max_ms"}),
     "crashes[]": frozenset({"agent", "at", "restart", "warm"}),
     "actuator_faults[]": frozenset({"agent", "kind", "start", "end", "bias"}),
-    "robot_faults[]": frozenset({"agent", "kind", "start", "end", "bias", "rate", "std", "offset", "blocks"}),
+    "robot_faults[]": frozenset({"agent", "kind", "start", "end", "bias", "rate", "std", "offset", "blocks",
+                                     "mode", "accuse"}),
     "fdi": frozenset({"action", "filter", "threshold_own", "threshold_other", "persistence", "dominance",
                       "arm_after", "give_up", "compensation_gain", "max_compensation", "horizon"}),
 }
@@ -389,6 +391,23 @@ def _fdi(t: _Table, dt: float, schedule: Schedule, gains: Gains, position_std: f
     return FdiParams(**values)
 
 
+def _robot_ids(ft: _Table, key: str, given: Any, n_agents: int) -> tuple[int, ...]:
+    """A non-empty list of distinct robot ids under ``key``."""
+    if not isinstance(given, list) or not given or not all(isinstance(b, int) and not isinstance(b, bool)
+                                                            for b in given):
+        raise ft.err(key, f"must be a non-empty list of robot ids; got {given!r}")
+    for b in given:
+        if not 1 <= b <= n_agents:
+            raise ft.err(key, f"names robot {b}, which does not exist (robots are 1..{n_agents})")
+    if len(set(given)) != len(given):
+        raise ft.err(key, f"names a robot twice: {given!r}")
+    return tuple(given)
+
+
+#: The key of each lie mode's parameter (``frozen`` and ``accuse`` take none).
+_LIE_PARAM = {"offset": "offset", "drift": "rate", "noise": "std"}
+
+
 def _robot_fault(ft: _Table, n_agents: int, dim: int) -> RobotFault:
     agent = _robot_id(ft, "agent", n_agents)
     start = ft.number("start", nonneg=True)
@@ -399,22 +418,37 @@ def _robot_fault(ft: _Table, n_agents: int, dim: int) -> RobotFault:
     vector: tuple[float, ...] = ()
     std = 0.0
     blocks: tuple[int, ...] = ()
+    mode = "offset"
+    accuse: tuple[int, ...] = ()
     if kind == "noise_burst":
         std = ft.number("std", positive=True)
-    else:
+    elif kind != "lie":
         vector = tuple(ft.array(_ROBOT_FAULT_VECTOR[kind], shape=(dim,)))
-    if kind == "lie":
-        given = ft.get("blocks", [agent], list)
-        if not given or not all(isinstance(b, int) and not isinstance(b, bool) for b in given):
-            raise ft.err("blocks", f"must be a non-empty list of robot ids; got {given!r}")
-        for b in given:
-            if not 1 <= b <= n_agents:
-                raise ft.err("blocks", f"names robot {b}, which does not exist (robots are 1..{n_agents})")
-        if len(set(given)) != len(given):
-            raise ft.err("blocks", f"names a robot twice: {given!r}")
-        blocks = tuple(given)
+    else:
+        mode = ft.get("mode", "offset", str)
+        if mode not in LIE_MODES:
+            raise ft.err("mode", f"must be one of {', '.join(repr(m) for m in LIE_MODES)}; got {mode!r}")
+        for m, key in _LIE_PARAM.items():
+            if m != mode and key in ft.data:
+                raise ft.err(key, f"is not a key of a lie of mode {mode!r} (it takes "
+                                  f"{repr(_LIE_PARAM[mode]) if mode in _LIE_PARAM else 'no parameter'})")
+        if mode == "noise":
+            std = ft.number("std", positive=True)
+        elif mode in ("offset", "drift"):
+            vector = tuple(ft.array(_LIE_PARAM[mode], shape=(dim,)))
+        given = ft.get("blocks", [agent])
+        if given == "all":
+            blocks = tuple(range(1, n_agents + 1))
+        elif isinstance(given, str):
+            raise ft.err("blocks", f"must be a non-empty list of robot ids or \"all\"; got {given!r}")
+        else:
+            blocks = _robot_ids(ft, "blocks", given, n_agents)
+        if "accuse" in ft.data or mode == "accuse":
+            accuse = _robot_ids(ft, "accuse", ft.get("accuse"), n_agents)
+            if agent in accuse:
+                raise ft.err("accuse", f"names the liar itself (robot {agent}): a robot does not accuse itself")
     ft.done()
-    return RobotFault(agent, start, end, kind, vector, std, blocks)
+    return RobotFault(agent, start, end, kind, vector, std, blocks, mode, accuse)  # type: ignore[arg-type]
 
 
 def parse_fault_tables(top: _Table, n_agents: int, dim: int

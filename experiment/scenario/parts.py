@@ -12,7 +12,7 @@ from typing import Literal, TypeGuard
 import numpy as np
 
 from agents.tasks import FloatArray
-from topology.crng import STREAM_SENSOR_NOISE, normal
+from topology.crng import STREAM_LIE_NOISE, STREAM_SENSOR_NOISE, normal
 from topology.schedule import LinkState
 
 #: The robot models of ``[world] robot`` (and ``--robot``).
@@ -55,6 +55,9 @@ class ActuatorFault:
 
 ROBOT_FAULT_KINDS = ("sensor_bias", "sensor_drift", "noise_burst", "lie")
 
+#: How a lie changes what the liar publishes (``[[robot_faults]] kind = "lie"``, key ``mode``).
+LIE_MODES = ("offset", "drift", "noise", "frozen", "accuse")
+
 
 @dataclass(frozen=True)
 class RobotFault:
@@ -66,6 +69,16 @@ class RobotFault:
     as the scenario's own noise); the robot's observer sees these, the truth
     does not. ``lie``: the estimate it publishes is off by ``vector`` [m] on
     the blocks of the robots ``blocks``; its own estimate is not.
+
+    A lie's ``mode`` says how the published blocks ``blocks`` (its own unless
+    told; ``blocks = "all"`` is every block) differ from its estimate:
+    ``offset``: plus ``vector`` [m]; ``drift``: plus ``vector`` [m/s] times
+    the time since ``start``; ``noise``: plus Gaussian noise, ``std`` [m] per
+    coordinate (counter-based, the scenario's seed: the simulator and a robot
+    process draw the same); ``frozen``: those blocks of the estimate of its
+    first step in force, kept; ``accuse``: none (it only accuses). Any lie may
+    also announce false accusations of the robots ``accuse`` at its first
+    step (:mod:`agents.accuse`).
     """
 
     agent: int
@@ -75,9 +88,35 @@ class RobotFault:
     vector: tuple[float, ...] = ()
     std: float = 0.0
     blocks: tuple[int, ...] = ()
+    mode: Literal["offset", "drift", "noise", "frozen", "accuse"] = "offset"
+    accuse: tuple[int, ...] = ()
 
     def active(self, t: float) -> bool:
         return self.start <= t < self.end
+
+    def lie_rows(self, published: FloatArray, estimate: FloatArray, t: float, step: int, seed: int,
+                 frozen: dict[RobotFault, FloatArray] | None) -> None:
+        """A lie in force at ``t`` = t_step: the liar's ``published`` (N, n) rows of ``blocks``, in place.
+
+        ``estimate`` is what its observer computed; ``frozen`` keeps a ``frozen`` lie's blocks from its
+        first step (None: the blocks of this step, as on a first step).
+        """
+        rows = [b - 1 for b in self.blocks]
+        if self.mode == "offset":
+            published[rows] += np.asarray(self.vector)
+        elif self.mode == "drift":
+            published[rows] += np.asarray(self.vector, dtype=np.float64) * (t - self.start)
+        elif self.mode == "noise":
+            dim = published.shape[-1]
+            keys = (np.asarray(rows)[:, None] * dim + np.arange(dim)[None, :])
+            published[rows] += self.std * normal(seed, STREAM_LIE_NOISE, self.agent, step, keys)
+        elif self.mode == "frozen":
+            kept = frozen.get(self) if frozen is not None else None
+            if kept is None:
+                kept = np.array(estimate[rows], dtype=np.float64)
+                if frozen is not None:
+                    frozen[self] = kept
+            published[rows] = kept
 
     def measurement_offset(self, t: float, step: int, seed: int, dim: int) -> FloatArray:
         """What a sensor fault adds to the robot's measured position at ``t`` = t_step [m]."""

@@ -107,6 +107,7 @@ def _simulate(scenario: Scenario, centralized: bool, progress: Callable[[int], N
     z_keep = np.zeros((xhat_step.size, n, n)) if fdi is not None else None
     up = np.ones(n, dtype=bool)
     lies = any(f.kind == "lie" for f in scenario.robot_faults)
+    frozen: dict[Any, FloatArray] = {}  # a frozen lie's blocks, from its first step (as a robot process keeps them)
 
     for k in range(K + 1):
         y = scenario.measured(x[k], k)
@@ -116,7 +117,7 @@ def _simulate(scenario: Scenario, centralized: bool, progress: Callable[[int], N
             up[:] = True
             up[down] = False
         if crashes and k > 0:
-            _restart(scenario, xhat, y, k, fdi)
+            _restart(scenario, xhat, y, k, fdi, frozen)
         if centralized:
             xhat = np.broadcast_to(y, (n, n, d))
         else:
@@ -129,7 +130,7 @@ def _simulate(scenario: Scenario, centralized: bool, progress: Callable[[int], N
                 fdi.begin(k, now, late, up)
         # What every robot publishes (a lying robot's estimate is off on the blocks it lies about): what its
         # neighbours sum and what the trace holds, as a run's recording does. Its own estimate is not changed.
-        pub = scenario.published_all(xhat, k) if lies else xhat
+        pub = scenario.published_all(xhat, k, frozen) if lies else xhat
         if stride > 1:  # xhat decimated: the error of every step now (else from the kept xhat below)
             diff = pub - x[k]
             members = fdi.members if fdi is not None else None
@@ -294,13 +295,14 @@ def restart_estimate(scenario: Scenario, agent: int, warm: bool, step: int, esti
     return scenario.cold_estimate(agent, lambda: measured[agent - 1])
 
 
-def _restart(scenario: Scenario, xhat: FloatArray, y: FloatArray, k: int, fdi: SimFdi | None = None) -> None:
+def _restart(scenario: Scenario, xhat: FloatArray, y: FloatArray, k: int, fdi: SimFdi | None = None,
+             frozen: dict[Any, FloatArray] | None = None) -> None:
     """Every restart of step k, in place; all read the estimates as they were (sources never restart).
 
     With FDI the restarted robot's detector starts afresh, knowing the exclusions its warm source knew.
     """
     restarting = scenario.schedule.restarts(k, scenario.dt)
-    published = scenario.published_all(xhat, k)  # a warm start takes what its source publishes
+    published = scenario.published_all(xhat, k, frozen)  # a warm start takes what its source publishes
     fresh = {i: restart_estimate(scenario, i, warm, k, published, y) for i, warm in restarting.items()}
     if fdi is not None:
         for i, warm in restarting.items():
