@@ -1,0 +1,265 @@
+"""Accusations and the blocklist against lying robots: who is blocklisted, how fast, and the errors after.
+
+A script that prints Markdown tables, not a test::
+
+    python -m benchmarks.resilience_eval            # the sweep (a few minutes on 2 cores)
+    python -m benchmarks.resilience_eval --quick    # one seed, fewer sizes
+
+The loop is the reference simulator's (point robots, the scenario's noise),
+with the neighbour sums taken over what the robots publish: the liars apply
+their lies (``Scenario.published_all``, the ``[[robot_faults]] kind = "lie"``
+of each case) and announce their false accusations; every robot runs
+:class:`agents.accuse.Accuser` (its own row) and leaves the robots it has
+blocklisted out of its observer sum and out of its team (the formation
+re-planned as ``[fdi] action = "exclude"`` does, :func:`agents.observer.excluding_step`).
+
+Two teams: the paper's (a ring of 5) and a dense one (a ring of 7 with chords
+of two: 4 neighbours each). Per case: whether an honest robot was ever
+blocklisted (target: never), the liar's blocklisting delay per honest robot
+after the lie's start (target: within 5 s above s_min, ``docs/resilience.md``),
+and the honest team's final errors against the re-planned formation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import sys
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agents.accuse import NO_EXCUSE, AccuseEvent, AccuseParams, Accuser, default_params, hops
+from agents.controller import Desired
+from agents.fdi import ArmClock, residual
+from agents.observer import excluding_step, neighbour_sum_graph, observer_controller_step
+from agents.references import team_desired_sigma2
+from benchmarks._common import machine_header
+from experiment import scenario as scenario_mod
+from experiment.scenario import Scenario
+from formation.results import metrics
+
+LIE_FROM_S = 21.0  # the team still moves along its path (it ends near 24 s): a frozen estimate lies
+DURATION_S = 60.0
+
+
+def dense_doc() -> dict:
+    """A ring of 7 with chords of two (4 neighbours each) on the paper's path and gains."""
+    doc = copy.deepcopy(scenario_mod.load("paper").raw)
+    n = 7
+    edges = [[i, i % n + 1] for i in range(1, n + 1)] + [[i, (i + 1) % n + 1] for i in range(1, n + 1)]
+    doc.update(name="ring7_chords", n_agents=n)
+    doc["topology"] = {"directed": False, "edges": edges}
+    doc["formation"] = {"kind": "circle", "radius": 0.7}
+    doc["initial"] = {"positions": [[0.4 + 0.4 * i, 0.9 if i % 2 == 0 else 0.7] for i in range(n)],
+                      "estimates": "zero"}
+    doc.pop("fdi", None)
+    return doc
+
+
+def team_doc(team: str) -> dict:
+    if team == "ring5":
+        doc = copy.deepcopy(scenario_mod.load("paper").raw)
+        doc.pop("fdi", None)
+        return doc
+    return dense_doc()
+
+
+@dataclass
+class CaseResult:
+    team: str
+    kind: str
+    size: float
+    liar: int
+    seed: int
+    honest_blocklisted: list[int]  # honest robots blocklisted by anyone
+    delays: dict[int, float | None]  # honest robot (1-based) -> liar's blocklisting delay after the lie's start [s]
+    accusations_before_lie: int  # accusations made after arming and before the lie starts
+    est_err: float
+    form_err: float
+    events: list[AccuseEvent] = field(default_factory=list)
+
+
+def lie_entry(kind: str, size: float, liar: int, n: int, start: float, dim: int = 2) -> dict:
+    """The ``[[robot_faults]]`` entry of a lie kind of ``size`` [m] (a rate: [m/s] over 5 s; a noise: its std)."""
+    e: dict = {"agent": liar, "start": start, "kind": "lie"}
+    far = (liar - 1 + n // 2) % n + 1  # the robot opposite on the ring
+    vec = [size] + [0.0] * (dim - 1)
+    if kind == "own":
+        e["offset"] = vec
+    elif kind == "neighbour":
+        e.update(offset=vec, blocks=[liar % n + 1])
+    elif kind == "far":
+        e.update(offset=vec, blocks=[far])
+    elif kind == "all":
+        e.update(offset=vec, blocks="all")
+    elif kind == "frozen":
+        e.update(mode="frozen", blocks="all")
+    elif kind == "drift":
+        e.update(mode="drift", rate=[size / 5.0] + [0.0] * (dim - 1))
+    elif kind == "noise":
+        e.update(mode="noise", std=size)
+    elif kind == "accuse":  # a liar that only accuses its two neighbours
+        e.update(mode="accuse", accuse=[(liar - 2) % n + 1, liar % n + 1])
+    elif kind == "own+accuse":  # lies on its own block and accuses the relays
+        e.update(offset=vec, accuse=[(liar - 2) % n + 1, liar % n + 1])
+    elif kind == "on-off":  # its own block for 2 s, then truthful
+        e.update(offset=vec, end=start + 2.0)
+    else:
+        raise ValueError(f"unknown lie kind {kind!r}")
+    return e
+
+
+def build(team: str, lies: list[dict], seed: int, duration: float = DURATION_S) -> Scenario:
+    doc = team_doc(team)
+    doc.update(seed=seed, duration=duration)
+    if lies:
+        doc["robot_faults"] = lies
+    return scenario_mod.parse(doc, f"<{team}>", "point")
+
+
+def run_case(sc: Scenario, params: AccuseParams | None = None, lie_start: float = LIE_FROM_S
+             ) -> tuple[list[AccuseEvent], np.ndarray, np.ndarray, Accuser]:
+    """The closed loop with every robot accusing and blocklisting; (events, positions, estimates, state)."""
+    n, d, K, dt = sc.n_agents, sc.dim, sc.n_steps, sc.dt
+    t = sc.times()
+    des = sc.desired(t)
+    p = params or default_params(sc.schedule, dt, sc.position_std)
+    acc = Accuser(p, n, d, range(n), dt, hops(sc.schedule))
+    arm = ArmClock(sc.schedule, dt)
+    x = sc.initial_positions.copy()
+    xhat = sc.initial_estimate_array()
+    frozen: dict = {}
+    rows = np.arange(n)
+    teams: dict[frozenset[int], object] = {}
+    events: list[AccuseEvent] = []
+    judging = np.zeros(n, dtype=bool)
+    for k in range(K):
+        y = sc.measured(x, k)
+        adjacency = sc.schedule.state_at(t[k]).adjacency(k, sc.seed)
+        pub = sc.published_all(xhat, k, frozen)
+        carried = [acc.carried(j) for j in range(n)]
+        excuses = [acc.excuse(j) for j in range(n)]
+        recv, send = np.nonzero(adjacency)
+        for i, j in zip(recv.tolist(), send.tolist(), strict=True):
+            if carried[j] and not acc.blocked[i, j]:
+                acc.merge(i, carried[j], k)
+        for liar, accused in sc.false_accusations(k):
+            acc.announce(liar - 1, accused - 1, k)
+        events += acc.enter(k)
+        live = adjacency * ~acc.blocked  # a robot leaves out the senders it has blocklisted
+        crossing = live > 0
+        judging[:] = arm.judging(k, p.arm_after)
+        events += acc.observe(k, pub, xhat, y, crossing,
+                              [excuses[j] if crossing[:, j].any() else NO_EXCUSE for j in range(n)], judging)
+        sums, deg = neighbour_sum_graph(pub, live)
+        dk = des.at(k)
+        if not acc.blocked.any():
+            xhat, u = observer_controller_step(xhat, sums, deg, rows, y, dk, sc.gains, dt)
+        else:
+            nxt, u = np.empty_like(xhat), np.empty((n, d))
+            views: dict[frozenset[int], list[int]] = {}
+            for i in range(n):
+                views.setdefault(acc.blocked_set(i), []).append(i)
+            for out, group in views.items():
+                g = np.asarray(group)
+                if not out:
+                    nxt[g], u[g] = observer_controller_step(xhat[g], sums[g], deg[g], g, y[g], dk, sc.gains, dt)
+                    continue
+                if out not in teams:
+                    teams[out] = sc.desired_team(t, out)
+                team = np.ones(n, dtype=bool)
+                team[sorted(out)] = False
+                r = residual(xhat[g], sums[g], deg[g], g, y[g], sc.gains.ko)
+                got = teams[out]
+                assert isinstance(got, Desired)
+                nxt[g], u[g] = excluding_step(xhat[g], r, g, team, got.at(k), sc.gains, dt)
+            xhat = nxt
+        x = x + dt * sc.applied_inputs(u, t[k])
+    return events, x, xhat, acc
+
+
+def final_errors(sc: Scenario, x: np.ndarray, xhat: np.ndarray, out: set[int]) -> tuple[float, float]:
+    """Estimation and formation errors at the end over the robots not in ``out`` (1-based), against the
+    formation re-planned without them."""
+    n = sc.n_agents
+    team = np.ones((1, n), dtype=bool)
+    team[0, [i - 1 for i in out]] = False
+    tk = sc.times()[-1:]
+    d = sc.desired_team(tk, frozenset(i - 1 for i in out))
+    s2 = team_desired_sigma2(sc.desired_team, tk, team, sc.dim)
+    errs = metrics.team_errors(x[None], xhat[None], d.sigma1, s2, None if team.all() else team)
+    return float(errs["estimation_error"][0]), float(errs["formation_error"][0])
+
+
+def evaluate(team: str, kind: str, size: float, liar: int, seed: int,
+             params: AccuseParams | None = None) -> CaseResult:
+    base = build(team, [], seed)
+    lies = [] if kind == "none" else [lie_entry(kind, size, liar, base.n_agents, LIE_FROM_S)]
+    sc = build(team, lies, seed)
+    events, x, xhat, acc = run_case(sc, params)
+    liars = {liar} if lies else set()
+    dt = sc.dt
+    p = params or default_params(sc.schedule, dt, sc.position_std)
+    honest = [i for i in range(1, sc.n_agents + 1) if i not in liars]
+    bl = [e for e in events if e.event == "blocklisted"]
+    wrongly = sorted({e.target for e in bl if e.target not in liars})
+    lie_step = int(round(LIE_FROM_S / dt))
+    delays: dict[int, float | None] = {}
+    for i in honest:
+        got = [e.step for e in bl if e.observer == i and e.target in liars]
+        delays[i] = (min(got) - lie_step) * dt if got else None
+    before = sum(1 for e in events if e.event == "accused" and e.step * dt >= p.arm_after and e.step < lie_step)
+    # the honest team: without the liars every honest robot blocklisted (else the whole team, as it still is)
+    out = {j for j in liars if all(acc.blocked[i - 1, j - 1] for i in honest)}
+    est, form = final_errors(sc, x, xhat, out)
+    return CaseResult(team, kind, size, liar, seed, wrongly, delays, before, est, form, events)
+
+
+KINDS = ("own", "neighbour", "far", "all", "frozen", "drift", "noise", "accuse", "own+accuse", "on-off")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="one seed, sizes 0.03, 0.1, 0.3")
+    args = ap.parse_args(argv)
+    sizes = (0.03, 0.1, 0.3) if args.quick else (0.01, 0.03, 0.1, 0.3, 1.0)
+    seeds = (1,) if args.quick else (1, 2)
+    liars = {"ring5": (3,) if args.quick else (1, 3), "ring7": (4,) if args.quick else (1, 4)}
+    lines = ["# Accusations and the blocklist against a liar", "", *machine_header(), "",
+             f"Lie from t = {LIE_FROM_S:g} s of {DURATION_S:g} s; point robots, 1 cm noise; defaults of "
+             "`agents.accuse.default_params`. Delay: the liar's blocklisting after the lie's start, per honest "
+             "robot (min / max over them; `-`: not blocklisted by all). Errors: final, over the honest robots, "
+             "against the re-planned formation.", "",
+             "| team | lie | size [m] | liar | seeds | honest blocklisted | liar blocklisted by all (cases) | "
+             "delay [s] min / max | est. error [m] max | form. error [m] max |",
+             "|---|---|---:|---:|---:|---|---:|---|---:|---:|"]
+    false_any = 0
+    for team in ("ring5", "ring7"):
+        r0 = [evaluate(team, "none", 0.0, 1, s) for s in seeds]
+        pre = sum(r.accusations_before_lie for r in r0) + sum(
+            1 for r in r0 for e in r.events if e.event == "accused" and e.step * 0.05 >= 20.0)
+        lines.append(f"| {team} | none | - | - | {len(seeds)} | "
+                     f"{sorted({i for r in r0 for i in r.honest_blocklisted}) or 'none'} | - | "
+                     f"accusations after arming: {pre} | {max(r.est_err for r in r0):.4f} | "
+                     f"{max(r.form_err for r in r0):.4f} |")
+        for kind in KINDS:
+            for size in (sizes if kind not in ("frozen", "accuse") else (0.0,)):
+                for liar in liars[team]:
+                    rs = [evaluate(team, kind, size, liar, s) for s in seeds]
+                    wrong = sorted({i for r in rs for i in r.honest_blocklisted})
+                    false_any += bool(wrong)
+                    full = [r for r in rs if all(v is not None for v in r.delays.values())]
+                    ds = [v for r in full for v in r.delays.values() if v is not None]
+                    delay = f"{min(ds):.2f} / {max(ds):.2f}" if ds else "-"
+                    lines.append(f"| {team} | {kind} | {size:g} | {liar} | {len(rs)} | {wrong or 'none'} | "
+                                 f"{len(full)}/{len(rs)} | {delay} | {max(r.est_err for r in rs):.4f} | "
+                                 f"{max(r.form_err for r in rs):.4f} |")
+                    print(lines[-1], file=sys.stderr, flush=True)
+    lines += ["", f"Cases with an honest robot blocklisted: {false_any}."]
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
