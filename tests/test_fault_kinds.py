@@ -147,7 +147,13 @@ def test_lockstep_with_every_new_fault_equals_the_simulator(launch: Callable[...
                            {"agent": 4, "start": 30.0, "end": 40.0, "kind": "noise_burst", "std": 0.05},
                            {"agent": 5, "start": 30.0, "kind": "sensor_drift", "rate": [0.002, 0.0]},
                            {"agent": 3, "start": 35.0, "end": 44.0, "kind": "lie", "offset": [0.05, 0.0],
-                            "blocks": [3, 1]}]
+                            "blocks": [3, 1]},
+                           # the other lie kinds: a frozen estimate, a drift of every block, noise (seeded)
+                           {"agent": 2, "start": 41.0, "end": 44.0, "kind": "lie", "mode": "frozen", "blocks": "all"},
+                           {"agent": 5, "start": 41.0, "kind": "lie", "mode": "drift", "rate": [0.01, 0.0],
+                            "blocks": "all"},
+                           {"agent": 4, "start": 41.0, "kind": "lie", "mode": "noise", "std": 0.02,
+                            "blocks": [4, 5], "accuse": [3]}]
     doc["crashes"] = [{"agent": 1, "at": 38.0, "restart": 40.0}]  # a warm restart while robot 3 lies
     scenario = tmp_path / "kinds.toml"
     scenario.write_text(dumps(doc))
