@@ -55,7 +55,7 @@ import zenoh
 from agents.avoidance import AVOIDANCE_GAIN, AVOIDANCE_THRESHOLD_M, repulsive_velocity
 from agents.controller import Desired
 from agents.fdi import ArmClock, Detector, FdiEvent, agent_fdi_step, all_up
-from agents.observer import agent_step, sum_neighbours
+from agents.observer import agent_step, sum_neighbours, trimmed_agent_step, trimmed_consensus_one
 from bus import keys, phases, security, wire
 from bus.lockstep import QUERY_AFTER_S, hold_step
 from bus.mailbox import Message, StepBuffer
@@ -202,6 +202,10 @@ class Agent(Node):
         self.det = (Detector(scenario.fdi, n, scenario.dim, [self.idx], scenario.dt)
                     if scenario.fdi is not None else None)
         self.arm = ArmClock(scenario.schedule, scenario.dt) if self.det is not None else None
+        # [resilience] trimmed or both: F of the W-MSR consensus term (agents.observer.trimmed_consensus)
+        res = scenario.resilience
+        self.trim: int | None = res.f if res is not None and res.trimmed else None
+        self.anchor = res is not None and res.anchor
         self._carried: dict[int, dict[int, tuple[tuple[int, int], ...]]] = {}
         self._desired_team: dict[frozenset[int], Desired] = {}
         self._start_step = 0  # where this process (re)started: its detector arms from there
@@ -571,7 +575,11 @@ class Agent(Node):
         """
         neighbours = [got[j] for j in sorted(got)]
         det, sc = self.det, self.sc
+        trim = self.trim
         if det is None:
+            if trim is not None:  # [resilience] trimmed: the W-MSR term, as the simulator's
+                return trimmed_agent_step(xhat, neighbours, [j - 1 for j in sorted(got)], self.idx, pose,
+                                          self.desired(k), sc.gains, dt, trim, self.anchor)
             return agent_step(xhat, neighbours, self.idx, pose, self.desired(k), sc.gains, dt)
         for j in sorted(got):
             carried = self._carried.get(j, {}).get(sources[j])
@@ -580,7 +588,12 @@ class Agent(Node):
         events = det.enter(k)
         assert self.arm is not None and sc.fdi is not None  # set with the detector
         judging = k >= self._quiet_until and self.arm.judging(k, sc.fdi.arm_after, self._start_step)
-        nxt, u, judged = agent_fdi_step(det, k, xhat, sum_neighbours(xhat, neighbours), len(neighbours), self.idx,
+        if trim is None:
+            total, count = sum_neighbours(xhat, neighbours), len(neighbours)
+        else:  # the trimmed sum of differences, no neighbour counted (agents.observer.trimmed_agent_step)
+            total, count = (trimmed_consensus_one(xhat, neighbours, [j - 1 for j in sorted(got)], trim, self.anchor),
+                            0)
+        nxt, u, judged = agent_fdi_step(det, k, xhat, total, count, self.idx,
                                         pose, self.desired(k), self.desired_team, sc.gains, dt,
                                         _up_mask(self._state(k)), judging)
         events += judged

@@ -423,3 +423,157 @@ def excluding_step(
     if np.ndim(index) == 0:
         return nxt, uhat[index].copy()
     return nxt, uhat[np.arange(np.shape(index)[0]), index]
+
+
+def neighbour_stack(
+    estimates: FloatArray,
+    adjacency: FloatArray,
+    extra: Sequence[tuple[int, int, FloatArray]] = (),
+) -> tuple[FloatArray, NDArray[np.intp]]:
+    r"""Every robot's received neighbour estimates side by side, for :func:`trimmed_consensus`.
+
+    Parameters
+    ----------
+    estimates : ndarray, shape (N, N, n)
+        What every robot publishes at this step.
+    adjacency : ndarray, shape (N, N)
+        ``a_ij = 1`` if robot i receives robot j's estimate of this step.
+    extra : sequence of (receiver, sender, estimate (N, n))
+        Further estimates a robot receives (0-based ids): a delayed link's older estimate.
+
+    Returns
+    -------
+    stack : ndarray, shape (N, D, N, n)
+        Slot k of robot i holds its k-th received estimate; D is the largest number received, and the
+        slots past a robot's own count hold +inf (never kept).
+    senders : int ndarray, shape (N, D)
+        The 0-based sender of each slot, -1 past a robot's count.
+    """
+    n_agents = estimates.shape[0]
+    recv, send = np.nonzero(adjacency)
+    deg = np.bincount(recv, minlength=n_agents)
+    slot = np.arange(recv.size) - np.repeat(np.cumsum(deg) - deg, deg)
+    count = deg.copy()
+    extra_slot = []
+    for receiver, _sender, _est in extra:
+        extra_slot.append(int(count[receiver]))
+        count[receiver] += 1
+    width = int(count.max(initial=0))
+    stack = np.full((n_agents, width) + estimates.shape[1:], np.inf)
+    senders = np.full((n_agents, width), -1, dtype=np.intp)
+    stack[recv, slot] = estimates[send]
+    senders[recv, slot] = send
+    for (receiver, sender, est), k in zip(extra, extra_slot, strict=True):
+        stack[receiver, k] = est
+        senders[receiver, k] = sender
+    return stack, senders
+
+
+def trimmed_consensus(own: FloatArray, stack: FloatArray, senders: NDArray[np.intp], f: int,
+                      anchor: bool = False) -> FloatArray:
+    r"""The consensus term of (11) with W-MSR trimming, for R robots at once, shape (R, N, n).
+
+    For every component (robot i's estimate of robot b's coordinate c), of the
+    values its neighbours sent, the ``f`` largest *above* its own value and the
+    ``f`` smallest *below* it are left out (all of them when fewer are there;
+    LeBlanc, Zhang, Koutsoukos, Sundaram, IEEE JSAC 31(4), 2013), and the rest enter as in (11):
+
+    .. math::
+        c^i_{b} = \sum_{j \in K^i_b} ({}^j\hat x_b - {}^i\hat x_b)
+
+    with :math:`K^i_b` the senders kept. The term is the sum of the kept
+    differences, so its weight grows with the number kept (at most the degree:
+    forward Euler's ``dt ko d < 1`` is as stable as the plain observer's);
+    the measurement term of (11) is untouched.
+
+    With ``anchor``, robot b's value of its own block (when b is a neighbour)
+    is never trimmed nor counted among the values trimmed, and is added after
+    the kept ones: the one value tied to a measurement always gets through,
+    which converges much faster from the paper's zero start, but lets a lie
+    on the liar's own block through (``docs/resilience.md``).
+
+    The values are sorted before they are summed, in ascending order: the sum
+    does not depend on the order the estimates arrived in, so a robot process
+    (one row, its neighbours in any order) and the simulator (every row, slots
+    padded with +inf) get the same bits.
+
+    Parameters
+    ----------
+    own : ndarray, shape (R, N, n)
+        Each robot's own estimate.
+    stack : ndarray, shape (R, D, N, n)
+        The received estimates (:func:`neighbour_stack`); unused slots +inf.
+    senders : int ndarray, shape (R, D)
+        Each slot's 0-based sender; -1 for an unused slot.
+    f : int
+        F, the number of liars to tolerate (>= 0; 0 is the plain consensus sum, in sorted order).
+    anchor : bool
+        Never trim an owner's value of its own block.
+
+    Returns
+    -------
+    ndarray, shape (R, N, n), a fresh array
+    """
+    n_rows, width = senders.shape
+    out = np.zeros_like(own)
+    if width == 0:
+        return out
+    n_agents = own.shape[1]
+    valid = np.repeat((senders >= 0).sum(axis=1)[:, None], n_agents, axis=1)  # (R, N): values to trim among
+    if anchor:
+        blocks = np.arange(n_agents)
+        owner = senders[:, :, None] == blocks[None, None, :]  # (R, D, N): slot k carries block b's owner
+        has_owner = owner.any(axis=1)  # (R, N)
+        # The owner's own-block value, set aside: never sorted, never trimmed.
+        kept = stack[np.arange(n_rows)[:, None], owner.argmax(axis=1), blocks[None, :]]  # (R, N, n)
+        values = np.where(owner[..., None], np.inf, stack)
+        valid -= has_owner
+    else:
+        values = stack.copy()
+    values.sort(axis=1)
+    below = (values < own[:, None]).sum(axis=1)  # (R, N, n)
+    above = valid[..., None] - (values <= own[:, None]).sum(axis=1)
+    lo = np.minimum(below, f)
+    hi = valid[..., None] - np.minimum(above, f)  # keep slots lo <= k < hi
+    for k in range(width):
+        keep = (lo <= k) & (k < hi)
+        out += np.where(keep, values[:, k] - own, 0.0)
+    if anchor:
+        out += np.where(has_owner[..., None], kept - own, 0.0)
+    return out
+
+
+def trimmed_consensus_one(own: FloatArray, neighbours: Sequence[FloatArray], senders: Sequence[int],
+                          f: int, anchor: bool = False) -> FloatArray:
+    """:func:`trimmed_consensus` for one robot: its estimate (N, n), the estimates that arrived and their
+    0-based senders (any order); shape (N, n). What a robot process runs."""
+    if len(neighbours) == 0:
+        return np.zeros_like(own)
+    stack = np.stack(neighbours)[None]
+    out: FloatArray = trimmed_consensus(own[None], stack, np.asarray([senders], dtype=np.intp), f, anchor)[0]
+    return out
+
+
+def trimmed_agent_step(
+    estimate: ArrayLike,
+    neighbours: Sequence[FloatArray],
+    senders: Sequence[int],
+    index: int,
+    measured: ArrayLike,
+    desired: Desired,
+    gains: Gains,
+    dt: float,
+    f: int,
+    anchor: bool = False,
+) -> tuple[FloatArray, FloatArray]:
+    """:func:`agent_step` with the W-MSR consensus term (:func:`trimmed_consensus_one`; ``senders`` are the
+    0-based ids of ``neighbours``): what a robot process runs under ``[resilience] mode = "trimmed"``.
+
+    The fused step takes the trimmed sum of differences as its neighbour term with no neighbour counted
+    (d = 0 in :func:`observer_controller_step`'s regrouping), so it is ``x + dt * observer_rate(...)`` with
+    the trimmed term in place of the plain one.
+    """
+    estimate = np.asarray(estimate, dtype=np.float64)
+    term = trimmed_consensus_one(estimate, neighbours, senders, f, anchor)
+    return _one_robot_step(estimate, term, 0, int(index), measured, desired, gains, dt)
+

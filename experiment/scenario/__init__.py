@@ -19,14 +19,16 @@ checked reading of every table), :mod:`~experiment.scenario.model` (the
 
 from __future__ import annotations
 
-from experiment.scenario.model import BUILTIN, Scenario, load, loads, parse, read_text
+from experiment.scenario.model import BUILTIN, Scenario, load, loads, parse, read_text, with_resilience_mode
 from experiment.scenario.parser import TABLE_KEYS, check_fault_tables, fdi_defaults, parse_fault_tables
 from experiment.scenario.parts import (
     BURST_KEYS,
     FAULT_TABLES,
+    RESILIENCE_MODES,
     ROBOT_FAULT_KINDS,
     ROBOT_MODELS,
     ActuatorFault,
+    Resilience,
     RobotFault,
     ScenarioError,
     TopologyWarning,
@@ -39,10 +41,12 @@ __all__ = [
     "BUILTIN",
     "BURST_KEYS",
     "FAULT_TABLES",
+    "RESILIENCE_MODES",
     "ROBOT_FAULT_KINDS",
     "ROBOT_MODELS",
     "TABLE_KEYS",
     "ActuatorFault",
+    "Resilience",
     "RobotFault",
     "Scenario",
     "ScenarioError",
@@ -57,4 +61,5 @@ __all__ = [
     "parse",
     "parse_fault_tables",
     "read_text",
+    "with_resilience_mode",
 ]

@@ -36,6 +36,7 @@ from experiment.scenario.parser import (
     _formation,
     _initial,
     _int,
+    _resilience,
     _Table,
     check_fault_tables,
     parse_fault_tables,
@@ -44,8 +45,10 @@ from experiment.scenario.parts import (
     _ROBOT_FAULT_VECTOR,
     BURST_KEYS,
     FAULT_TABLES,
+    RESILIENCE_MODES,
     ROBOT_MODELS,
     ActuatorFault,
+    Resilience,
     RobotFault,
     ScenarioError,
     TopologyWarning,
@@ -58,7 +61,7 @@ from topology.graph import GraphError
 from topology.schedule import LinkState, Schedule, Switch, grid_time
 from world.sensing import measured_positions
 
-BUILTIN = ("paper",)
+BUILTIN = ("paper", "dense")
 
 
 #: The keys of the fault tables' entries that hold times [s].
@@ -89,6 +92,8 @@ class Scenario:
     fdi: FdiParams | None = None
     #: Sensor faults and lies (``[[robot_faults]]``).
     robot_faults: tuple[RobotFault, ...] = ()
+    #: Standing up to lying robots (``[resilience]``); None: off.
+    resilience: Resilience | None = None
     source: str = "<memory>"
     raw: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
     #: The TOML text it was parsed from ("" when built from a document).
@@ -132,6 +137,13 @@ class Scenario:
             table = dict(doc.get("fdi", {})) if isinstance(doc.get("fdi"), dict) else {}
             table["action"] = action
             doc["fdi"] = table
+        out = parse(doc, self.source, self.world.robot)
+        return dataclasses.replace(out, text=dumps(doc))
+
+    def with_resilience(self, mode: str) -> Scenario:
+        """The same scenario with ``[resilience] mode`` set (the table's other keys kept), or with ``"off"``
+        without its ``[resilience]``: what ``--resilience MODE`` runs. Its text is the document written out."""
+        doc = with_resilience_mode(self.raw, mode)
         out = parse(doc, self.source, self.world.robot)
         return dataclasses.replace(out, text=dumps(doc))
 
@@ -317,6 +329,27 @@ class Scenario:
         return out
 
 
+def with_resilience_mode(doc: dict[str, Any], mode: str) -> dict[str, Any]:
+    """A copy of the scenario document ``doc`` with ``[resilience] mode`` set to ``mode`` (its other keys
+    kept), or without its ``[resilience]`` for ``"off"``: what ``--resilience`` does to a scenario or a sweep.
+
+    Raises
+    ------
+    ScenarioError
+        For a mode that is none of :data:`~experiment.scenario.parts.RESILIENCE_MODES` or ``"off"``.
+    """
+    if mode not in (*RESILIENCE_MODES, "off"):
+        raise ScenarioError(f"resilience mode must be one of {', '.join(RESILIENCE_MODES)} or off; got {mode!r}")
+    out = dict(doc)
+    if mode == "off":
+        out.pop("resilience", None)
+    else:
+        table = dict(out["resilience"]) if isinstance(out.get("resilience"), dict) else {}
+        table["mode"] = mode
+        out["resilience"] = table
+    return out
+
+
 def parse(data: dict[str, Any], source: str = "<memory>", robot: str | None = None) -> Scenario:
     """Validate a scenario given as a parsed TOML document.
 
@@ -406,13 +439,14 @@ def parse(data: dict[str, Any], source: str = "<memory>", robot: str | None = No
     except GraphError as exc:
         raise ScenarioError(f"{source}: {exc}") from exc
     fdi = _fdi(top.sub("fdi"), dt, schedule, gains, position_std) if "fdi" in data else None
+    resilience = _resilience(top.sub("resilience"), n_agents) if "resilience" in data else None
     top.done()
     scenario = Scenario(
         name=name, n_agents=n_agents, dim=dim, duration=duration, dt=dt, seed=seed,
         tolerance=tolerance, gains=gains, schedule=schedule, centroid=centroid,
         formation=formation, initial_positions=positions, initial_estimates=estimates,
         position_std=position_std, actuator_faults=tuple(actuator), world=world, fdi=fdi,
-        robot_faults=tuple(robot_faults), source=source, raw=data,
+        robot_faults=tuple(robot_faults), resilience=resilience, source=source, raw=data,
     )
     for msg in scenario.check_topologies():
         warnings.warn(msg, TopologyWarning, stacklevel=2)

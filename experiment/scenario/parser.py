@@ -32,8 +32,10 @@ from experiment.scenario.parts import (
     _ROBOT_FAULT_VECTOR,
     BURST_KEYS,
     FAULT_TABLES,
+    RESILIENCE_MODES,
     ROBOT_FAULT_KINDS,
     ActuatorFault,
+    Resilience,
     RobotFault,
     ScenarioError,
 )
@@ -45,7 +47,7 @@ from topology.schedule import LINK_FAULT_KINDS, Crash, LinkFault, Schedule
 TABLE_KEYS: dict[str, frozenset[str]] = {
     "": frozenset({"name", "n_agents", "dim", "duration", "dt", "seed", "tolerance", "gains", "topology",
                    "centroid", "formation", "initial", "noise", "faults", "crashes", "actuator_faults",
-                   "robot_faults", "world", "fdi"}),
+                   "robot_faults", "world", "fdi", "resilience"}),
     "gains": frozenset({"ko", "k1c", "k2c"}),
     "topology": frozenset({"directed", "edges", "switch"}),
     "topology.switch[]": frozenset({"at", "edges"}),
@@ -62,6 +64,7 @@ TABLE_KEYS: dict[str, frozenset[str]] = {
     "robot_faults[]": frozenset({"agent", "kind", "start", "end", "bias", "rate", "std", "offset", "blocks"}),
     "fdi": frozenset({"action", "filter", "threshold_own", "threshold_other", "persistence", "dominance",
                       "arm_after", "give_up", "compensation_gain", "max_compensation", "horizon"}),
+    "resilience": frozenset({"mode", "f", "anchor", "threshold", "persistence_s"}),
 }
 
 
@@ -387,6 +390,25 @@ def _fdi(t: _Table, dt: float, schedule: Schedule, gains: Gains, position_std: f
                                f"({diameter_steps(schedule)} hops): an exclusion must reach every robot first")
     t.done()
     return FdiParams(**values)
+
+
+def _resilience(t: _Table, n_agents: int) -> Resilience:
+    """``[resilience]``: ``mode`` (required), ``f`` (an integer >= 0 with 2 f < N: the honest robots are a
+    majority), ``anchor`` (the trimmed observer's), and the blocklist's detector settings, None when left out
+    (computed where they are used)."""
+    mode = t.get("mode", kind=str)
+    if mode not in RESILIENCE_MODES:
+        raise t.err("mode", f"must be one of {', '.join(repr(m) for m in RESILIENCE_MODES)}; got {mode!r}")
+    f = _int(t, "f", 1)
+    if f < 0:
+        raise t.err("f", f"must be an integer >= 0; got {f}")
+    if 2 * f >= n_agents:
+        raise t.err("f", f"({f}) must be below half the team (N = {n_agents}): the honest robots must be a majority")
+    anchor = t.get("anchor", False, bool)
+    threshold = t.number("threshold", None, positive=True)
+    persistence_s = t.number("persistence_s", None, positive=True)
+    t.done()
+    return Resilience(mode, f, anchor, threshold, persistence_s)
 
 
 def _robot_fault(ft: _Table, n_agents: int, dim: int) -> RobotFault:

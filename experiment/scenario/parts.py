@@ -137,3 +137,37 @@ def describe_window(start: float, end: float, state: LinkState, duration: float)
     if state.down:
         notes.append("down: " + ", ".join(f"robot {i}" for i in sorted(state.down)))
     return text + (f" ({'; '.join(notes)})" if notes else "")
+
+
+#: The modes of ``[resilience] mode`` (and ``--resilience``).
+RESILIENCE_MODES = ("blocklist", "trimmed", "both")
+
+
+@dataclass(frozen=True)
+class Resilience:
+    """``[resilience]``: how the team stands up to at most ``f`` robots that lie (``docs/resilience.md``).
+
+    ``mode``: ``"trimmed"``, the W-MSR consensus term in every observer
+    (:func:`agents.observer.trimmed_consensus`); ``"blocklist"``, accusations
+    and a quorum of ``f + 1`` accusers; ``"both"``. ``threshold`` [m] and
+    ``persistence_s`` [s] are the accusation detector's (the blocklist mode's;
+    None: computed from the noise and the step). ``anchor``: the trimmed
+    observer never trims an owner's value of its own block
+    (:func:`agents.observer.trimmed_consensus`).
+    """
+
+    mode: Literal["blocklist", "trimmed", "both"]
+    f: int = 1
+    anchor: bool = False
+    threshold: float | None = None
+    persistence_s: float | None = None
+
+    @property
+    def trimmed(self) -> bool:
+        """Whether the observer's consensus term is trimmed (mode ``trimmed`` or ``both``)."""
+        return self.mode in ("trimmed", "both")
+
+    @property
+    def blocklist(self) -> bool:
+        """Whether accusations and the blocklist run (mode ``blocklist`` or ``both``)."""
+        return self.mode in ("blocklist", "both")

@@ -18,7 +18,7 @@ from bus.net import NetOptions, zenoh_options
 from bus.node import clean_warnings
 from experiment.scenario import Scenario, ScenarioError, describe_window, load
 from formation.deploy.containers import FOXGLOVE_PORT, SWARM_PANEL_PORT
-from topology.graph import ko_bound, satisfies_bound
+from topology.graph import Graph, ko_bound, satisfies_bound
 
 if TYPE_CHECKING:
     from agents.fdi import FdiParams
@@ -34,6 +34,12 @@ FDI_OPTION = click.option(
          "own fault, one that cannot is excluded), from the scenario's [fdi] table or its defaults; off: none "
          "(default: as the scenario says; the built-in paper scenario reports).")
 
+RESILIENCE_OPTION = click.option(
+    "--resilience", type=click.Choice(["blocklist", "trimmed", "both", "off"]), default=None,
+    help="Standing up to at most F robots that lie (docs/resilience.md): trimmed, the W-MSR observer; "
+         "blocklist, accusations and a blocklist; both; off: neither (default: as the scenario's [resilience] "
+         "table says, off without one; its other keys are kept).")
+
 
 class _Main(click.Group):
     """The ``formation`` group: every command's warnings are printed by :func:`clean_warnings`."""
@@ -43,10 +49,11 @@ class _Main(click.Group):
             return super().invoke(ctx)
 
 
-def _load(spec: str, robot: str | None = None, fdi: str | None = None) -> Scenario:
+def _load(spec: str, robot: str | None = None, fdi: str | None = None, resilience: str | None = None) -> Scenario:
     try:
         sc = load(spec, robot=robot)
-        return sc.with_fdi(fdi) if fdi is not None else sc
+        sc = sc.with_fdi(fdi) if fdi is not None else sc
+        return sc.with_resilience(resilience) if resilience is not None else sc
     except ScenarioError as exc:
         raise click.ClickException(str(exc)) from exc
 
@@ -73,13 +80,15 @@ def main() -> None:
 @main.command()
 @SCENARIO
 @FDI_OPTION
+@RESILIENCE_OPTION
 @click.option("--seeds", type=click.IntRange(min=1), default=3, show_default=True,
               help="With fault detection: fault-free reference simulations to judge its thresholds by.")
-def check(scenario: str, fdi: str | None, seeds: int) -> None:
+def check(scenario: str, fdi: str | None, resilience: str | None, seeds: int) -> None:
     """The graph in force in every window of the schedule (switches and link faults): the paper's
     conditions (Remark 6.1), lambda_m, the bound (33); with fault detection, its settings and how far
-    fault-free runs stay below its thresholds."""
-    sc = _load(scenario, fdi=fdi)
+    fault-free runs stay below its thresholds; with resilience, the graph's r-robustness and whether it
+    stays connected without any F robots."""
+    sc = _load(scenario, fdi=fdi, resilience=resilience)
     g = sc.gains
     click.echo(f"scenario {sc.name}: N = {sc.n_agents}, n = {sc.dim}, "
                f"ko = {g.ko:g}, k1c = {g.k1c:g}, k2c = {g.k2c:g}; {sc.n_steps} steps of {sc.dt:g} s")
@@ -109,12 +118,41 @@ def check(scenario: str, fdi: str | None, seeds: int) -> None:
         else:
             click.echo("  bound (33):         none (lambda_m <= 0: the Lyapunov argument does not apply)")
         click.echo(f"  slowest decay rate of the estimation error: {graph.slowest_decay_rate(g.ko):.6g} 1/s")
+        _check_resilience(sc, graph)
     n_faults, n_switches, n_crashes = len(sc.schedule.faults), len(sc.schedule.switches), len(sc.schedule.crashes)
     if n_faults or n_switches or n_crashes:
         click.echo(f"\n{n_switches} topology switch(es), {n_faults} link fault(s), {n_crashes} crash(es): "
                    f"{len(windows)} window(s)")
     _list_fault_windows(sc)
     _check_fdi(sc, seeds)
+
+
+def _check_resilience(sc: Scenario, graph: Graph) -> None:
+    """Per window, with ``[resilience]``: the graph's r, the trimmed observer's condition ((2F+1)-robust)
+    and the blocklist's (connected without any F robots); ``topology.robustness``."""
+    from topology.robustness import MAX_EXACT, connected_without_any, robustness
+
+    res = sc.resilience
+    if res is None:
+        return
+    f = res.f
+    if graph.n_agents <= MAX_EXACT:
+        r = robustness(graph)
+        click.echo(f"  r-robustness:       {r} (exact)")
+        if res.trimmed:
+            click.echo(f"  trimmed (F = {f}):    {2 * f + 1}-robust " + (
+                "holds" if r >= 2 * f + 1 else "does NOT hold (W-MSR's guarantee needs it)"))
+    else:
+        click.echo(f"  r-robustness:       not computed (more than {MAX_EXACT} robots: 2^N sets)")
+    if res.blocklist:
+        try:
+            ok, cut = connected_without_any(graph, f)
+        except ValueError as exc:
+            click.echo(f"  blocklist (F = {f}):  not checked ({exc})")
+            return
+        where = "" if ok or not cut else f" (without robot{'s' if len(cut) > 1 else ''} {', '.join(map(str, cut))})"
+        click.echo(f"  blocklist (F = {f}):  connected without any {f} robot{'s' if f != 1 else ''}: "
+                   + ("yes" if ok else f"NO{where}"))
 
 
 def _list_fault_windows(sc: Scenario) -> None:
@@ -172,14 +210,16 @@ def _check_fdi(sc: Scenario, seeds: int) -> None:
               help="Output directory: created, or cleared if it holds an earlier sim or run.")
 @click.option("--centralized", is_flag=True, help="Run the centralized baseline (7)-(8) instead.")
 @FDI_OPTION
+@RESILIENCE_OPTION
 @click.option("--no-figures", is_flag=True, help="Skip the PNG figures.")
-def sim(scenario: str, out: Path, centralized: bool, fdi: str | None, no_figures: bool) -> None:
+def sim(scenario: str, out: Path, centralized: bool, fdi: str | None, resilience: str | None,
+        no_figures: bool) -> None:
     """Run the reference simulator; write summary.json, trace.npz and the figures."""
     from formation.progress import Progress
     from formation.results.rundir import draw_figures, write_json
     from formation.sim.simulator import run_fdi
 
-    sc = _load(scenario, fdi=fdi)
+    sc = _load(scenario, fdi=fdi, resilience=resilience)
     if centralized and sc.fdi is not None:
         if fdi is not None:  # asked for on the command line: the two contradict each other
             raise click.UsageError("--centralized runs no observer, so there is nothing to detect faults with; "
@@ -391,6 +431,7 @@ def export(run_dir: Path, out: Path | None, png: Path | None) -> None:
               help=f"Serve a live Foxglove WebSocket view of the run (default 127.0.0.1:{FOXGLOVE_PORT} when given "
                    "alone).")
 @FDI_OPTION
+@RESILIENCE_OPTION
 @click.option("--orphan-timeout", type=click.FloatRange(min=0.0, min_open=True), default=None,
               help="How long a process cut off from the others waits for them [s]: a process with no parent "
                    "leaves once the orchestrator has been out of sight this long, and the run fails once no tick "
@@ -404,6 +445,7 @@ def run_cmd(scenario: str, out: Path, clock: Clock, robot: RobotModel | None,
             step_timeout: float, max_age: float | None, startup_timeout: float, links: Literal["mesh", "neighbours"],
             restart: Literal["never", "on-failure"], max_restarts: int, spawn: Literal["local", "none"],
             log_file: str | None, foxglove: str | None, fdi: Literal["report", "exclude", "accommodate", "off"] | None,
+            resilience: Literal["blocklist", "trimmed", "both", "off"] | None,
             orphan_timeout: float | None, no_figures: bool, no_export: bool, **net_kwargs: object) -> None:
     """Run SCENARIO as a distributed system: a world process and one process per robot over Zenoh."""
     from bus.node import tee_stderr
@@ -413,10 +455,11 @@ def run_cmd(scenario: str, out: Path, clock: Clock, robot: RobotModel | None,
     from formation.results.rundir import OutDirError
     from formation.runtime.orchestrator import RunError, RunOptions, describe_partial, run
 
-    _load(scenario, robot, fdi)  # report scenario errors and topology warnings before spawning anything
+    _load(scenario, robot, fdi, resilience)  # report scenario errors and topology warnings before spawning anything
     opts = RunOptions(clock=clock, robot=robot, step_timeout=step_timeout, startup_timeout=startup_timeout,
                       max_age=max_age, figures=not no_figures, links=links, restart=restart,
                       max_restarts=max_restarts, spawn=spawn, foxglove=_host_port(foxglove), fdi=fdi,
+                      resilience=resilience,
                       orphan_timeout=orphan_timeout, export=not no_export)
     bar = Progress(f"run ({clock} clock)")
 
@@ -689,9 +732,11 @@ def calibrate(scenario: str, clock: Clock, runtime: bool, robot: RobotModel | No
               help="Run the cases on this Dask distributed cluster instead (pip install -e '.[sweep]').")
 @click.option("--report", "report_dir", type=click.Path(exists=True, file_okay=False, path_type=Path),
               default=None, help="Print a sweep directory's table (median, p10, p90 per value) and exit.")
+@RESILIENCE_OPTION
 @click.option("--no-figures", is_flag=True, help="Skip sweep.png.")
 def sweep_cmd(scenario: str | None, out: Path | None, seeds: str | None, sets: tuple[str, ...], clock: str,
-              jobs: int, scheduler: str | None, report_dir: Path | None, no_figures: bool) -> None:
+              jobs: int, scheduler: str | None, report_dir: Path | None, resilience: str | None,
+              no_figures: bool) -> None:
     """Run SCENARIO over seeds and parameter values (the cartesian product of every --set, times --seeds),
     on a local process pool or a Dask cluster; write DIR/sweep.csv, sweep.json and sweep.png.
 
@@ -707,7 +752,7 @@ def sweep_cmd(scenario: str | None, out: Path | None, seeds: str | None, sets: t
         if out is None:
             raise click.UsageError("give --out DIR (or --report DIR)")
         spec = scenario or "paper"
-        sc = _load(spec)
+        sc = _load(spec, resilience=resilience)
         specs = [parse_set(text) for text in sets]
         seed_list = parse_seeds(seeds, sc.seed)
         bar = Progress(f"sweep {sc.name}", None)
@@ -718,7 +763,7 @@ def sweep_cmd(scenario: str | None, out: Path | None, seeds: str | None, sets: t
 
         try:
             result = sweep(spec, out, specs, seed_list, clock=clock, jobs=jobs, scheduler=scheduler,
-                           figures=not no_figures, progress=progress)
+                           figures=not no_figures, progress=progress, resilience=resilience)
         except KeyboardInterrupt:
             bar.close()
             click.echo(f"interrupted: the finished cases are in {out}/cases and {out}/sweep.csv; the same command "

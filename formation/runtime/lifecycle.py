@@ -36,7 +36,7 @@ def begin(run: RunState) -> dict[str, Any]:
     # --spawn none: the processes (containers) write their own logs into DIR/logs, maybe already
     results.prepare_out_dir(run.out, keep=frozenset({"logs"}) if opts.spawn == "none" else frozenset())
     results.write_scenario(run.out, sc)
-    if opts.fdi is not None:  # the children run the scenario written to DIR/scenario.toml
+    if opts.fdi is not None or opts.resilience is not None:  # the children run DIR/scenario.toml
         run.spec = str((run.out / "scenario.toml").resolve())
     run_info = {
         "state": "running", "scenario": sc.name, "clock": opts.clock, "robot": sc.world.robot,
@@ -45,6 +45,7 @@ def begin(run: RunState) -> dict[str, Any]:
         "command": sys.argv, "orchestrator_pid": os.getpid(), "restart_policy": opts.restart,
         "secure": os.path.abspath(run.net.secure) if run.net.secure is not None else None,
         "fdi": sc.fdi.action if sc.fdi is not None else None,
+        "resilience": sc.resilience.mode if sc.resilience is not None else None,
     }
     results.write_json(run.out / "run.json", run_info)
     return run_info

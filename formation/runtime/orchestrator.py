@@ -122,6 +122,8 @@ class Orchestrator:
         sc = load(scenario_spec, robot=opts.robot)
         if opts.fdi is not None:  # the children run the scenario written to DIR/scenario.toml (lifecycle.begin)
             sc = sc.with_fdi(opts.fdi)
+        if opts.resilience is not None:  # the same (lifecycle.begin)
+            sc = sc.with_resilience(opts.resilience)
         spec = scenario_spec if scenario_spec in BUILTIN else str(Path(scenario_spec).resolve())
         self.state = RunState(sc=sc, out=Path(out), opts=opts, net=net, spec=spec, desk=FaultDesk(sc))
         self.progress = progress

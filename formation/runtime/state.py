@@ -43,6 +43,7 @@ class RunOptions:
     spawn: Literal["local", "none"] = "local"
     foxglove: tuple[str, int] | None = None  # (host, port) of the live Foxglove WebSocket view
     fdi: Literal["report", "exclude", "accommodate", "off"] | None = None  # --fdi: [fdi] action set, or removed
+    resilience: Literal["blocklist", "trimmed", "both", "off"] | None = None  # --resilience: mode set, or removed
     orphan_timeout: float | None = None  # [s] see bus.node.orphan_timeout; None: its default
     export: bool = True  # write DIR/foxglove.mcap with the results (what Foxglove decodes)
 
@@ -66,7 +67,7 @@ class RunState:
     out: Path
     opts: RunOptions
     net: NetOptions
-    spec: str  # what the children are given as the scenario (DIR/scenario.toml once --fdi rewrote it)
+    spec: str  # what the children are given as the scenario (DIR/scenario.toml once --fdi or --resilience rewrote it)
     desk: FaultDesk
     last_step: int = -1  # the newest tick seen
     permit: int = -1  # lockstep: the step the team may run to

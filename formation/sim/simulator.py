@@ -28,7 +28,7 @@ import numpy as np
 
 from agents.controller import Desired, centralized_input
 from agents.fdi import ArmClock, Detector, FdiEvent, team_fdi_step
-from agents.observer import neighbour_sum_graph, observer_controller_step
+from agents.observer import neighbour_stack, neighbour_sum_graph, observer_controller_step, trimmed_consensus
 from agents.references import team_desired_sigma2
 from agents.tasks import FloatArray
 from experiment.scenario import Scenario
@@ -72,6 +72,10 @@ def simulate(
     (:meth:`topology.schedule.Schedule.warm_source`) or, cold or without a
     source, the scenario's initial rule.
 
+    With ``[resilience]`` in mode ``trimmed`` or ``both`` every observer's consensus term is W-MSR's
+    (:func:`agents.observer.trimmed_consensus` over :func:`agents.observer.neighbour_stack`, fed to the
+    fused step with no neighbour counted, as a robot process's :func:`agents.observer.trimmed_agent_step`).
+
     With ``[fdi]`` every robot runs :class:`agents.fdi.Detector` on its
     innovation, as a robot process does (:class:`SimFdi`); its events are in
     :attr:`SimFdi.events` of the trace's ``fdi`` attribute.
@@ -107,6 +111,9 @@ def _simulate(scenario: Scenario, centralized: bool, progress: Callable[[int], N
     z_keep = np.zeros((xhat_step.size, n, n)) if fdi is not None else None
     up = np.ones(n, dtype=bool)
     lies = any(f.kind == "lie" for f in scenario.robot_faults)
+    res = scenario.resilience
+    trim = res.f if res is not None and res.trimmed and not centralized else None  # W-MSR's F, or plain sums
+    anchor = res is not None and res.anchor
 
     for k in range(K + 1):
         y = scenario.measured(x[k], k)
@@ -157,7 +164,10 @@ def _simulate(scenario: Scenario, centralized: bool, progress: Callable[[int], N
             if max_delay:
                 history[k] = pub.copy()
                 history.pop(k - max_delay - 1, None)
-            if late or state.delays:
+            if trim is not None:  # the W-MSR term, no neighbour counted (agents.observer.trimmed_agent_step)
+                stack, senders = neighbour_stack(pub, now, [(r, j, history[src][j]) for r, j, src in late])
+                sums, deg = trimmed_consensus(xhat, stack, senders, trim, anchor), np.zeros(n, dtype=np.intp)
+            elif late or state.delays:
                 sums, deg = _delayed_sums(pub, now, late, history)
             else:
                 sums, deg = neighbour_sum_graph(pub, adjacency)

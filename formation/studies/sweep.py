@@ -37,7 +37,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from experiment.scenario import ScenarioError, dumps, parse, read_text
+from experiment.scenario import ScenarioError, dumps, parse, read_text, with_resilience_mode
 from formation.results.rundir import atomic_file, write_json
 
 __all__ = ["Case", "SweepError", "SweepResult", "build_figure", "expand", "parse_seeds", "parse_set", "report",
@@ -398,8 +398,11 @@ def _grid_doc(spec: str, text: str, sets: Sequence[SetSpec], seeds: Sequence[int
 
 def sweep(spec: str, out: Path, sets: Sequence[SetSpec], seeds: Sequence[int] | None = None, *, clock: str = "sim",
           jobs: int = 1, scheduler: str | None = None, figures: bool = True,
-          progress: Callable[[int, int], None] | None = None) -> SweepResult:
+          progress: Callable[[int, int], None] | None = None, resilience: str | None = None) -> SweepResult:
     """Run every case of the grid not already in ``out`` (module docstring).
+
+    ``resilience`` (``--resilience``): every case with ``[resilience] mode`` set to it, or ``"off"``
+    without its ``[resilience]`` (:func:`experiment.scenario.with_resilience_mode`); the grid records it.
 
     ``progress(done, total)`` is called as cases finish. On Ctrl-C the cases
     that finished stay written (``cases/*.json``, ``sweep.csv``) and the
@@ -416,11 +419,15 @@ def sweep(spec: str, out: Path, sets: Sequence[SetSpec], seeds: Sequence[int] | 
     try:
         text, source = read_text(spec)
         base = tomllib.loads(text)
+        if resilience is not None:
+            base = with_resilience_mode(base, resilience)
     except (ScenarioError, tomllib.TOMLDecodeError) as exc:
         raise SweepError(str(exc)) from None
     seeds = list(seeds) if seeds is not None else [int(base.get("seed", 0))]
     cases = expand(base, sets, seeds, source)
     grid = _grid_doc(spec, text, sets, seeds, clock)
+    if resilience is not None:  # only when given: a sweep directory of before resumes as it was
+        grid["resilience"] = resilience
     out = Path(out)
     _prepare(out, grid, text)
     done_rows = {c.id: row for c in cases if (row := _read_case(out, c.id)) is not None}
