@@ -34,6 +34,7 @@ nav:
       - Scenario files: scenarios.md
       - Faults and the panel: faults.md
       - Fault detection: fdi.md
+      - Resilience: resilience.md
       - Sweeps: sweeps.md
       - Foxglove: foxglove.md
   - Running it apart:

@@ -56,6 +56,7 @@ COMMANDS = shown_commands()
 # Run as written here (no team, no network, no docker): each writes only into the working directory.
 RUN_HERE = {
     "formation certs certs/ paper",
+    "formation check dense",
 }
 
 # Pages whose every command tests/test_docs_sessions.py types as written against a real run (the README's first
@@ -88,6 +89,8 @@ RUN_ELSEWHERE = {
     "formation sweep paper --out runs/ko --seeds 1-20 --set gains.ko=0.4,0.6,0.8 --set noise.position_std=0.01,0.02":
         "tests/test_sweep.py: the same flags on a small grid (these 120 cases take minutes)",
     "formation sweep --report runs/ko": "tests/test_sweep.py: --report on the sweep it ran",
+    "formation sim dense --resilience off --out runs/dense-off":
+        "benchmarks/bench_resilience.py: the dense scenario with resilience off, lies and not (a minute of sim)",
 }
 # The hosts' robots: one entry for all five (their words differ only in ids and ports).
 AGENT_ON_HOSTS = re.compile(r"^formation agent --id [1-5] (--connect tcp/[AB]:\d+ )+--listen tcp/0\.0\.0\.0:\d+$")

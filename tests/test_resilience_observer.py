@@ -60,7 +60,7 @@ def test_fewer_than_f_values_on_a_side_are_all_left_out_and_values_equal_to_the_
     assert got[0, 0] == (2.0 - 1.0) + (3.0 - 1.0)
 
 
-def test_f_zero_is_the_plain_consensus_sum_and_a_liar_cannot_pull_an_honest_robot_beyond_its_honest_neighbours() -> None:
+def test_f_zero_is_the_plain_sum_and_a_liar_cannot_pull_beyond_the_honest_neighbours() -> None:
     rng = np.random.default_rng(3)
     own = rng.normal(size=(4, 2))
     nbs = [rng.normal(size=(4, 2)) for _ in range(5)]
