@@ -34,7 +34,7 @@ nav:
       - Scenario files: scenarios.md
       - Faults and the panel: faults.md
       - Fault detection: fdi.md
-      - Resilience to lies: resilience.md
+      - Resilience: resilience.md
       - Sweeps: sweeps.md
       - Foxglove: foxglove.md
   - Running it apart:
