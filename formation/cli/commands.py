@@ -23,6 +23,7 @@ from topology.graph import ko_bound, satisfies_bound
 if TYPE_CHECKING:
     from agents.fdi import FdiParams
     from bus.options import Clock
+    from formation.results.owner import DirBusy
     from world.physics import RobotModel
 
 SCENARIO = click.argument("scenario", required=False, default="paper")
@@ -51,9 +52,22 @@ def _load(spec: str, robot: str | None = None, fdi: str | None = None) -> Scenar
         raise click.ClickException(str(exc)) from exc
 
 
+def _own(out: Path, command: str) -> None:
+    """Hold OUT's lock until the command ends (:mod:`formation.results.owner`): a directory another process
+    writes (a live run) is refused in one line naming it."""
+    from formation.results.owner import hold
+    from formation.results.rundir import OutDirError
+
+    try:
+        click.get_current_context().with_resource(hold(out, command))
+    except OutDirError as exc:
+        raise click.ClickException(str(exc)) from exc
+
+
 def _prepare(out: Path, sc: Scenario) -> None:
     from formation.results.rundir import OutDirError, prepare_out_dir, write_scenario
 
+    _own(out, "sim")  # held while the sim writes: two sims into one directory are one too many
     try:
         prepare_out_dir(out)
     except OutDirError as exc:
@@ -247,15 +261,29 @@ def _fdi_line(fdi: dict, dt: float) -> str:
 
 @main.command()
 @click.argument("run_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
-def plot(run_dir: Path) -> None:
+@click.option("--into", "into", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="A live run only: where its snapshot goes (default: a new directory in the temporary "
+                   "directory, named in the line printed).")
+def plot(run_dir: Path, into: Path | None) -> None:
     """Redraw the figures of a `formation sim` or `formation run` directory.
 
     A run that never wrote its results (interrupted, crashed, orchestrator
-    killed) gets them rebuilt from whatever its recording.mcap holds.
+    killed) gets them rebuilt from whatever its recording.mcap holds. A run
+    still going is left untouched: a snapshot of what it has recorded so far
+    is drawn into another directory (--into).
     """
+    from formation.results.owner import DirBusy, hold
     from formation.results.rundir import OutDirError, draw_figures, load_dir_scenario, partial_note, read_json, rebuild
     from formation.results.trace import Trace
     from formation.sim.simulator import twin_formation
+
+    try:
+        click.get_current_context().with_resource(hold(run_dir, "plot"))
+    except DirBusy as busy:
+        _plot_live(run_dir, into, busy)
+        return
+    except OutDirError as exc:
+        raise click.ClickException(str(exc)) from exc
 
     trace_path = run_dir / "trace.npz"
     try:
@@ -280,6 +308,30 @@ def plot(run_dir: Path) -> None:
         raise click.ClickException(str(exc)) from exc
 
 
+def _plot_live(run_dir: Path, into: Path | None, busy: DirBusy) -> None:
+    """``formation plot`` on a live run: a snapshot drawn elsewhere (:func:`formation.results.owner.snapshot`)."""
+    import shutil
+    import tempfile
+
+    from formation.results.owner import describe, snapshot
+    from formation.results.rundir import OutDirError
+    from formation.sim.simulator import twin_formation
+
+    who = (f"orchestrator pid {busy.pid}" if busy.holder.get("command") == "run" and busy.pid is not None
+           else describe(busy.holder))
+    made = into is None
+    target = Path(tempfile.mkdtemp(prefix=f"{run_dir.resolve().name}-peek-")) if into is None else into
+    try:
+        _summ, info = snapshot(run_dir, target, twin=twin_formation)
+    except (OutDirError, ScenarioError) as exc:
+        if made:
+            shutil.rmtree(target, ignore_errors=True)
+        raise click.ClickException(f"{run_dir} is live ({who}): no snapshot drawn ({exc}); the run's files "
+                                   "are untouched") from exc
+    click.echo(f"{run_dir} is live ({who}): drew a snapshot from step {info['last_step']} of "
+               f"{info.get('n_steps', '?')} into {target}; the run's files are untouched")
+
+
 @main.command()
 @click.argument("run_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.argument("files", nargs=-1, type=click.Path(exists=True, dir_okay=False, path_type=Path))
@@ -297,6 +349,7 @@ def merge(run_dir: Path, files: tuple[Path, ...]) -> None:
     from formation.results.rundir import OutDirError, merge_dir_records, rebuild
     from formation.sim.simulator import twin_formation
 
+    _own(run_dir, "merge")  # never into a live run: its orchestrator merges and rebuilds it at its end
     for path in files:
         if not is_record_name(path.name):
             raise click.BadParameter(f"{path.name} is not a record's name (world.mcap, agent-3.mcap, "
@@ -333,6 +386,7 @@ def export(run_dir: Path, out: Path | None, png: Path | None) -> None:
     from formation.foxglove.export import export as export_run
     from formation.results.rundir import OutDirError
 
+    _own(run_dir, "export")  # a live run has no trace.npz until its end, and its files change while read
     try:
         path = export_run(run_dir, out)
         counts = check(path)

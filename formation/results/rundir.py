@@ -54,6 +54,8 @@ KNOWN_OUTPUTS = frozenset({
     FDI_FIGURE,
     # what write_json leaves if it is killed between writing and renaming
     "summary.json.tmp", "run.json.tmp", "status.json.tmp",
+    # the lock of the directory's live writer (formation.results.owner.LOCK_NAME): never cleared here
+    ".lock",
 })
 
 
@@ -108,16 +110,21 @@ def prepare_out_dir(out: Path, keep: frozenset[str] = frozenset()) -> None:
 
 
 def _prepare(out: Path, keep: frozenset[str]) -> None:
+    from formation.results.owner import LOCK_NAME, DirBusy, holder
+
     if out.exists() and not out.is_dir():
         raise OutDirError(f"{out} is a file, not a directory")
     if out.is_dir():
+        busy = holder(out)  # another process writes it (this one may hold it: it is about to write)
+        if busy is not None:
+            raise DirBusy(out, busy)
         foreign = sorted(p.name for p in out.iterdir() if p.name not in KNOWN_OUTPUTS)
         if foreign:
             shown = ", ".join(foreign[:5]) + (", ..." if len(foreign) > 5 else "")
             raise OutDirError(f"{out} holds files that formation did not write ({shown}); "
                               "give a new or empty --out directory")
         for p in out.iterdir():
-            if p.name in keep:
+            if p.name in keep or p.name == LOCK_NAME:
                 continue
             if p.is_dir() and not p.is_symlink():
                 shutil.rmtree(p)
@@ -139,7 +146,8 @@ def partial_note(summary: dict[str, Any], run_info: dict[str, Any] | None) -> st
     partial = summary.get("partial")
     if isinstance(partial, dict):
         state = (run_info or {}).get("state")
-        how = "failed" if state == "failed" else "was interrupted"
+        how = ("failed" if state == "failed" else "was live (a snapshot)" if state == "snapshot"
+               else "was interrupted")
         notes.append(f"the run {how} at step {partial.get('last_step')} of {partial.get('n_steps')}, "
                      f"t = {partial.get('t')} s: these figures end there")
     over = summary.get("overloaded")

@@ -31,7 +31,8 @@ reaches the crash step, and a fresh process (``--join-step``) for a restart.
 With ``--restart on-failure`` it supervises the robots: one that dies on its
 own is restarted warm, at most ``--max-restarts`` times.
 
-Before it spawns anything it writes ``DIR/scenario.toml`` and a first
+For the whole run it holds ``DIR/.lock`` (:mod:`formation.results.owner`): no other command writes into
+the directory of a live run. Before it spawns anything it writes ``DIR/scenario.toml`` and a first
 ``DIR/run.json`` (``state: running``). A child that exits before it is told to
 stop fails the run: its name, exit code and the tail of its log are reported,
 the others are stopped. Ctrl-C / SIGTERM stops every child (SIGTERM, then
@@ -64,6 +65,7 @@ from bus.recording import Recorder
 from bus.records import RECORDS_DIR, RecordedPublisher, open_record
 from experiment.scenario import BUILTIN, load
 from formation.faults.desk import FaultDesk
+from formation.results import owner
 from formation.results import rundir as results
 from formation.runtime import lifecycle
 from formation.runtime.bridge import (
@@ -236,7 +238,15 @@ class Orchestrator:
             The run failed; :attr:`outcome` says how far it got.
         KeyboardInterrupt, SystemExit
             Interrupted (Ctrl-C, SIGTERM); partial results were written first when possible.
+        formation.results.owner.DirBusy
+            Another process writes the directory (a live run); nothing is written.
         """
+        # DIR/.lock from before the directory is cleared to after its last file: no other command writes into
+        # a live run (formation.results.owner); the kernel releases it if this process is killed.
+        with owner.hold(self.out, "run"):
+            return self._run()
+
+    def _run(self) -> dict[str, Any]:
         self.run_info = lifecycle.begin(self.state)
         self.bridge.write_replay()
         started = time.perf_counter()
