@@ -319,6 +319,9 @@ def _plot_live(run_dir: Path, into: Path | None, busy: DirBusy) -> None:
 
     who = (f"orchestrator pid {busy.pid}" if busy.holder.get("command") == "run" and busy.pid is not None
            else describe(busy.holder))
+    if busy.holder.get("command") != "run":
+        raise click.ClickException(f"{run_dir} is live ({who}): no snapshot drawn (only a run records as it goes; "
+                                   "the others write at their end); its files are untouched")
     made = into is None
     target = Path(tempfile.mkdtemp(prefix=f"{run_dir.resolve().name}-peek-")) if into is None else into
     try:

@@ -146,9 +146,9 @@ def partial_note(summary: dict[str, Any], run_info: dict[str, Any] | None) -> st
     partial = summary.get("partial")
     if isinstance(partial, dict):
         state = (run_info or {}).get("state")
-        how = ("failed" if state == "failed" else "was live (a snapshot)" if state == "snapshot"
-               else "was interrupted")
-        notes.append(f"the run {how} at step {partial.get('last_step')} of {partial.get('n_steps')}, "
+        how = ("a snapshot of the live run" if state == "snapshot"
+               else "the run failed" if state == "failed" else "the run was interrupted")
+        notes.append(f"{how} at step {partial.get('last_step')} of {partial.get('n_steps')}, "
                      f"t = {partial.get('t')} s: these figures end there")
     over = summary.get("overloaded")
     if isinstance(over, dict) and isinstance(over.get("worst"), dict):
