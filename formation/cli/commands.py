@@ -313,7 +313,8 @@ def _plot_live(run_dir: Path, into: Path | None, busy: DirBusy) -> None:
     import shutil
     import tempfile
 
-    from formation.results.owner import describe, snapshot
+    from formation.results.owner import describe
+    from formation.results.peek import snapshot
     from formation.results.rundir import OutDirError
     from formation.sim.simulator import twin_formation
 

@@ -3,8 +3,9 @@
 Floor 5 (the application), the lowest rank of ``formation/``: ``trace`` (the
 :class:`~formation.results.trace.Trace` and ``summary.json``), ``metrics``,
 ``figures``, ``recovery`` (the one walk of the fault tables into windows, and what each cost), ``detection`` (the
-FDI report), ``replay`` (a recording back into a trace) and ``rundir`` (the
-``DIR`` of ``formation sim`` / ``run``, and results rebuilt from a recording).
+FDI report), ``replay`` (a recording back into a trace), ``rundir`` (the
+``DIR`` of ``formation sim`` / ``run``, and results rebuilt from a recording), ``owner`` (``DIR/.lock``:
+nothing writes into a live run's directory) and ``peek`` (a live run's snapshot, drawn elsewhere).
 
 May import: floors 1-3 (agents, world, topology, experiment, bus); no other room
 of ``formation/``. Writing results needs no simulator: the fault-free twin's

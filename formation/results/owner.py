@@ -1,4 +1,4 @@
-"""Who owns a run or sim directory: a lock its writer holds for as long as it writes, and a live run's snapshot.
+"""Who owns a run or sim directory: a lock its writer holds for as long as it writes.
 
 Floor 5 (the application), :mod:`formation.results`. Every command that writes into a run or sim directory
 takes ``DIR/.lock`` first (:func:`hold`): ``formation run``'s orchestrator from before it clears the directory
@@ -10,7 +10,7 @@ included, so a stale ``.lock`` file blocks nobody (and a holder that ends well r
 A second writer is refused with one line naming the holder (:class:`DirBusy`). ``formation plot DIR`` on a
 live run writes nothing into ``DIR``: it copies what the run has written so far (its run.json, its scenario
 and the records its processes append to) to a place of its own and draws the figures there
-(:func:`snapshot`).
+(:func:`formation.results.peek.snapshot`).
 
 Not the orchestrator's pid in ``run.json``: a pid is reused once its process is gone, and a run in a
 container has a pid of its container's namespace, while an ``flock`` on the bind-mounted directory is seen
@@ -24,29 +24,28 @@ import datetime
 import fcntl
 import json
 import os
-import shutil
 import socket
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from agents.tasks import FloatArray
-from experiment.scenario import Scenario, ScenarioError, loads
-from formation.results.rundir import OutDirError, prepare_out_dir, read_json, rebuild
-
-__all__ = ["LOCK_NAME", "SNAPSHOT_STATE", "DirBusy", "hold", "holder", "snapshot"]
+__all__ = ["LOCK_NAME", "DirBusy", "OutDirError", "describe", "hold", "holder"]
 
 #: The lock file of a run or sim directory (in ``formation.results.rundir.KNOWN_OUTPUTS``).
 LOCK_NAME = ".lock"
-#: ``run.json``'s state in a snapshot of a live run (:func:`snapshot`).
-SNAPSHOT_STATE = "snapshot"
 #: How long a lock held with no holder's line in it yet (its holder is writing it) is waited for [s].
 _NAMELESS_WAIT_S = 1.0
 
 #: The directories this process holds, by resolved path: the lock and how many :func:`hold` blocks are open.
 _HELD: dict[str, list[int]] = {}
+
+
+class OutDirError(ValueError):
+    """The output directory cannot be used (it holds files this project did not write, is a file, or is live).
+
+    Defined here, below :mod:`formation.results.rundir` (which names it too), so that :class:`DirBusy` is one."""
 
 
 class DirBusy(OutDirError):
@@ -192,56 +191,3 @@ def hold(out: Path, command: str) -> Iterator[None]:
         if _HELD[key][1] == 0:
             del _HELD[key]
             _release(out, fd)
-
-
-def _replay_text(run_dir: Path) -> str | None:
-    """``replay.toml``'s text when it parses (the orchestrator rewrites it at every live fault)."""
-    path = run_dir / "replay.toml"
-    try:
-        text = path.read_text()
-        loads(text, str(path))
-    except (OSError, ScenarioError, ValueError):
-        return None
-    return text
-
-
-def snapshot(run_dir: Path, into: Path, *, twin: Callable[[Scenario], FloatArray] | None
-             ) -> tuple[dict[str, Any], dict[str, Any]]:
-    """Results and figures of a live run as far as it got, in ``into``; ``run_dir`` is only read.
-
-    Copies ``run.json`` (its state then ``snapshot``), ``scenario.toml``, ``replay.toml`` (when it parses)
-    and the records in ``run_dir/records`` (each up to its last whole message) into ``into`` and rebuilds
-    there (:func:`formation.results.rundir.rebuild`). Returns the summary and the run info, as ``rebuild``.
-
-    Raises
-    ------
-    OutDirError
-        ``into`` is inside ``run_dir``, holds other files, or is live itself; or there is nothing to draw
-        yet (no run.json, no step recorded).
-    """
-    from bus.records import RECORDS_DIR, record_files
-
-    src, dst = run_dir.resolve(), into.resolve()
-    if dst == src or src in dst.parents:
-        raise OutDirError(f"{into} is inside {run_dir}: a snapshot of a live run is drawn elsewhere")
-    if not (run_dir / "run.json").is_file():
-        raise OutDirError(f"{run_dir}: no run.json yet (the run is starting): nothing to draw")
-    with hold(into, "plot"):
-        prepare_out_dir(into)
-        info = read_json(run_dir / "run.json")
-        info.update(state=SNAPSHOT_STATE, snapshot_of=str(src),
-                    snapshot_taken=datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"))
-        (into / "run.json").write_text(json.dumps(info, indent=2) + "\n")
-        if (run_dir / "scenario.toml").is_file():
-            shutil.copyfile(run_dir / "scenario.toml", into / "scenario.toml")
-        replay = _replay_text(run_dir)
-        if replay is not None:
-            (into / "replay.toml").write_text(replay)
-        (into / RECORDS_DIR).mkdir()
-        for path in record_files(run_dir / RECORDS_DIR):
-            with contextlib.suppress(FileNotFoundError):
-                shutil.copyfile(path, into / RECORDS_DIR / path.name)
-        if not record_files(into / RECORDS_DIR):
-            raise OutDirError(f"{run_dir}/records holds no record yet (the processes of a run spawned "
-                              "elsewhere keep theirs until the end): nothing to draw")
-        return rebuild(into, twin=twin)

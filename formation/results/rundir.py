@@ -24,6 +24,7 @@ from agents.tasks import FloatArray
 from bus.recording import MCAP_MAGIC
 from experiment.scenario import Scenario, loads
 from formation.results.metrics import on_grid
+from formation.results.owner import LOCK_NAME, DirBusy, OutDirError, holder
 from formation.results.recovery import figure_windows, windows_entry  # figure_windows: named here too
 from formation.results.replay import trace_from_recording
 from formation.results.trace import Trace, scenario_summary
@@ -57,10 +58,6 @@ KNOWN_OUTPUTS = frozenset({
     # the lock of the directory's live writer (formation.results.owner.LOCK_NAME): never cleared here
     ".lock",
 })
-
-
-class OutDirError(ValueError):
-    """The output directory cannot be used (it holds files this project did not write, or is a file)."""
 
 
 @contextlib.contextmanager
@@ -102,6 +99,9 @@ def prepare_out_dir(out: Path, keep: frozenset[str] = frozenset()) -> None:
     OutDirError
         If ``out`` is a file, or holds anything that is not an output of this
         project (nothing is deleted then).
+    formation.results.owner.DirBusy
+        If another process holds ``out``'s lock (a live run; nothing is deleted). ``DIR/.lock`` itself
+        is never cleared: the caller may hold it.
     """
     try:
         _prepare(out, keep)
@@ -110,8 +110,6 @@ def prepare_out_dir(out: Path, keep: frozenset[str] = frozenset()) -> None:
 
 
 def _prepare(out: Path, keep: frozenset[str]) -> None:
-    from formation.results.owner import LOCK_NAME, DirBusy, holder
-
     if out.exists() and not out.is_dir():
         raise OutDirError(f"{out} is a file, not a directory")
     if out.is_dir():
