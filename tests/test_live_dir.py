@@ -197,7 +197,8 @@ def test_commands_on_a_live_run_leave_it_alone_and_it_equals_an_untouched_run(
         r = run_cli(["plot", out, "--into", out / "peek"], timeout=60)
         assert r.returncode == 1 and "is inside" in r.stderr and "untouched" in r.stderr, r.stderr
 
-        for args in (["merge", out], ["export", out], ["sim", scenario, "--out", out],
+        for args in (["merge", out], ["export", out], ["export", out, "--out", tmp_path / "elsewhere.mcap"],
+                     ["sim", scenario, "--out", out],
                      run_args(scenario, out, namespace=unique_ns("live"))):
             _one_line_refusal(run_cli(args, timeout=60), out, proc.pid)
 
@@ -209,7 +210,7 @@ def test_commands_on_a_live_run_leave_it_alone_and_it_equals_an_untouched_run(
     finally:
         os.kill(robot, signal.SIGCONT)
     assert proc.wait(120) == 0, proc.describe()
-    assert not (out / LOCK_NAME).exists()
+    assert not (out / LOCK_NAME).exists() and not (tmp_path / "elsewhere.mcap").exists()
     assert json.loads((out / "run.json").read_text())["state"] == "completed"
 
     untouched = tmp_path / "untouched"

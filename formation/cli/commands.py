@@ -52,13 +52,19 @@ def _load(spec: str, robot: str | None = None, fdi: str | None = None) -> Scenar
         raise click.ClickException(str(exc)) from exc
 
 
-def _own(out: Path, command: str) -> None:
+def _own(out: Path, command: str, *, reads_only: bool = False) -> None:
     """Hold OUT's lock until the command ends (:mod:`formation.results.owner`): a directory another process
-    writes (a live run) is refused in one line naming it."""
-    from formation.results.owner import hold
+    writes (a live run) is refused in one line naming it. ``reads_only``: only that check (nothing is
+    written into OUT, which may be read-only)."""
+    from formation.results.owner import DirBusy, hold, holder
     from formation.results.rundir import OutDirError
 
     try:
+        if reads_only:
+            busy = holder(out)
+            if busy is not None:
+                raise DirBusy(out, busy, command)
+            return
         click.get_current_context().with_resource(hold(out, command))
     except OutDirError as exc:
         raise click.ClickException(str(exc)) from exc
@@ -390,7 +396,8 @@ def export(run_dir: Path, out: Path | None, png: Path | None) -> None:
     from formation.foxglove.export import export as export_run
     from formation.results.rundir import OutDirError
 
-    _own(run_dir, "export")  # a live run has no trace.npz until its end, and its files change while read
+    # never from a live run, whatever --out: it has no trace.npz until its end, and its files change while read
+    _own(run_dir, "export", reads_only=out is not None and run_dir.resolve() not in out.resolve().parents)
     try:
         path = export_run(run_dir, out)
         counts = check(path)
