@@ -24,6 +24,7 @@ from agents.tasks import FloatArray
 from bus.recording import MCAP_MAGIC
 from experiment.scenario import Scenario, loads
 from formation.results.metrics import on_grid
+from formation.results.owner import LOCK_NAME, DirBusy, OutDirError, holder
 from formation.results.recovery import figure_windows, windows_entry  # figure_windows: named here too
 from formation.results.replay import Coverage, read_run
 from formation.results.trace import Trace, scenario_summary
@@ -56,11 +57,9 @@ KNOWN_OUTPUTS = frozenset({
     FDI_FIGURE,
     # what write_json leaves if it is killed between writing and renaming
     "summary.json.tmp", "run.json.tmp", "status.json.tmp",
+    # the lock of the directory's live writer (formation.results.owner.LOCK_NAME): never cleared here
+    ".lock",
 })
-
-
-class OutDirError(ValueError):
-    """The output directory cannot be used (it holds files this project did not write, or is a file)."""
 
 
 @contextlib.contextmanager
@@ -102,6 +101,9 @@ def prepare_out_dir(out: Path, keep: frozenset[str] = frozenset()) -> None:
     OutDirError
         If ``out`` is a file, or holds anything that is not an output of this
         project (nothing is deleted then).
+    formation.results.owner.DirBusy
+        If another process holds ``out``'s lock (a live run; nothing is deleted). ``DIR/.lock`` itself
+        is never cleared: the caller may hold it.
     """
     try:
         _prepare(out, keep)
@@ -113,13 +115,16 @@ def _prepare(out: Path, keep: frozenset[str]) -> None:
     if out.exists() and not out.is_dir():
         raise OutDirError(f"{out} is a file, not a directory")
     if out.is_dir():
+        busy = holder(out)  # another process writes it (this one may hold it: it is about to write)
+        if busy is not None:
+            raise DirBusy(out, busy)
         foreign = sorted(p.name for p in out.iterdir() if p.name not in KNOWN_OUTPUTS)
         if foreign:
             shown = ", ".join(foreign[:5]) + (", ..." if len(foreign) > 5 else "")
             raise OutDirError(f"{out} holds files that formation did not write ({shown}); "
                               "give a new or empty --out directory")
         for p in out.iterdir():
-            if p.name in keep:
+            if p.name in keep or p.name == LOCK_NAME:
                 continue
             if p.is_dir() and not p.is_symlink():
                 shutil.rmtree(p)
@@ -166,8 +171,9 @@ def partial_note(summary: dict[str, Any], run_info: dict[str, Any] | None) -> st
     partial = summary.get("partial")
     if isinstance(partial, dict):
         state = (run_info or {}).get("state")
-        how = "failed" if state == "failed" else "was interrupted"
-        notes.append(f"the run {how} at step {partial.get('last_step')} of {partial.get('n_steps')}, "
+        how = ("a snapshot of the live run" if state == "snapshot"
+               else "the run failed" if state == "failed" else "the run was interrupted")
+        notes.append(f"{how} at step {partial.get('last_step')} of {partial.get('n_steps')}, "
                      f"t = {partial.get('t')} s: these figures end there")
     line = incomplete_line(summary)
     if line is not None:
