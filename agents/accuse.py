@@ -78,6 +78,7 @@ Robot ids are 0-based here, 1-based in :class:`AccuseEvent`.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -166,6 +167,19 @@ def default_params(schedule: Schedule, dt: float, position_std: float, f: int = 
                         threshold_other=max(0.02, 2.0 * position_std), dominance=2.0,
                         persistence=max(1, int(round(0.5 / dt))), arm_after=20.0,
                         horizon=2 * diameter_steps(schedule) + 4 + slack, slack=slack, settle=5.0)
+
+
+def params_for(schedule: Schedule, dt: float, position_std: float, f: int = 1, threshold: float | None = None,
+               persistence_s: float | None = None) -> AccuseParams:
+    """The settings of a scenario's ``[resilience]`` table: :func:`default_params`, with ``threshold`` [m] (the
+    other blocks' theta; the own block's is 1.5 times it, the defaults' ratio) and ``persistence_s`` [s] where
+    given. The simulator and every robot process call this, so they run the same detector."""
+    p = default_params(schedule, dt, position_std, f)
+    if threshold is not None:
+        p = dataclasses.replace(p, threshold_own=1.5 * threshold, threshold_other=threshold)
+    if persistence_s is not None:
+        p = dataclasses.replace(p, persistence=max(1, int(round(persistence_s / dt))))
+    return p
 
 
 def hops(schedule: Schedule) -> np.ndarray:
@@ -258,6 +272,18 @@ class Accuser:
         self._excuse: list[Excuse] = [NO_EXCUSE for _ in range(r)]
         self.quiet_until = np.zeros(r, dtype=np.int64)  # no judging before this step (settle)
         self.settle_steps = int(round(params.settle / dt))
+
+    def reset(self, row: int) -> None:
+        """Row ``row``'s robot restarts: a fresh detector that knows no accusation (a new process)."""
+        self.vbar[row] = 0.0
+        self.z[row] = 0.0
+        self.streak[row] = 0
+        self.accused[row] = False
+        self.blocked[row] = False
+        self.knowledge[row] = {}
+        self.blocklist[row] = {}
+        self._excuse[row] = NO_EXCUSE
+        self.quiet_until[row] = 0
 
     # ------------------------------------------------------------------ what an estimate carries
     def carried(self, row: int) -> tuple[tuple[int, int, int], ...]:

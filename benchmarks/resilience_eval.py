@@ -5,13 +5,13 @@ A script that prints Markdown tables, not a test::
     python -m benchmarks.resilience_eval            # the sweep (a few minutes on 2 cores)
     python -m benchmarks.resilience_eval --quick    # one seed, fewer sizes
 
-The loop is the reference simulator's (point robots, the scenario's noise),
-with the neighbour sums taken over what the robots publish: the liars apply
-their lies (``Scenario.published_all``, the ``[[robot_faults]] kind = "lie"``
-of each case) and announce their false accusations; every robot runs
+Every case is ``formation sim`` of its scenario with ``[resilience] mode =
+"blocklist"`` (:class:`formation.sim.simulator.SimBlocklist`, point robots, the
+scenario's noise): the liars apply their lies (the ``[[robot_faults]] kind =
+"lie"`` of each case) and announce their false accusations; every robot runs
 :class:`agents.accuse.Accuser` (its own row) and leaves the robots it has
 blocklisted out of its observer sum and out of its team (the formation
-re-planned as ``[fdi] action = "exclude"`` does, :func:`agents.observer.excluding_step`).
+re-planned as ``[fdi] action = "exclude"`` does).
 
 Two teams: the paper's (a ring of 5) and a dense one (a ring of 7 with chords
 of two: 4 neighbours each). Per case: whether an honest robot was ever
@@ -29,15 +29,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agents.accuse import NO_EXCUSE, AccuseEvent, AccuseParams, Accuser, default_params, hops
-from agents.controller import Desired
-from agents.fdi import ArmClock, residual
-from agents.observer import excluding_step, neighbour_sum_graph, observer_controller_step
+from agents.accuse import AccuseEvent, Accuser, default_params
 from agents.references import team_desired_sigma2
 from benchmarks._common import machine_header
 from experiment import scenario as scenario_mod
 from experiment.scenario import Scenario
 from formation.results import metrics
+from formation.sim.simulator import simulate_resilience
 
 LIE_FROM_S = 21.0  # the team still moves along its path (it ends near 24 s): a frozen estimate lies
 DURATION_S = 60.0
@@ -110,73 +108,22 @@ def lie_entry(kind: str, size: float, liar: int, n: int, start: float, dim: int 
     return e
 
 
-def build(team: str, lies: list[dict], seed: int, duration: float = DURATION_S) -> Scenario:
+def build(team: str, lies: list[dict], seed: int, duration: float = DURATION_S,
+          resilience: dict | None = None) -> Scenario:
+    """The case's scenario: the team, its lies, ``[resilience]`` (mode blocklist unless given)."""
     doc = team_doc(team)
-    doc.update(seed=seed, duration=duration)
+    doc.update(seed=seed, duration=duration, resilience=resilience or {"mode": "blocklist"})
     if lies:
         doc["robot_faults"] = lies
     return scenario_mod.parse(doc, f"<{team}>", "point")
 
 
-def run_case(sc: Scenario, params: AccuseParams | None = None, lie_start: float = LIE_FROM_S
-             ) -> tuple[list[AccuseEvent], np.ndarray, np.ndarray, Accuser]:
-    """The closed loop with every robot accusing and blocklisting; (events, positions, estimates, state)."""
-    n, d, K, dt = sc.n_agents, sc.dim, sc.n_steps, sc.dt
-    t = sc.times()
-    des = sc.desired(t)
-    p = params or default_params(sc.schedule, dt, sc.position_std)
-    acc = Accuser(p, n, d, range(n), dt, hops(sc.schedule))
-    arm = ArmClock(sc.schedule, dt)
-    x = sc.initial_positions.copy()
-    xhat = sc.initial_estimate_array()
-    frozen: dict = {}
-    rows = np.arange(n)
-    teams: dict[frozenset[int], object] = {}
-    events: list[AccuseEvent] = []
-    judging = np.zeros(n, dtype=bool)
-    for k in range(K):
-        y = sc.measured(x, k)
-        adjacency = sc.schedule.state_at(t[k]).adjacency(k, sc.seed)
-        pub = sc.published_all(xhat, k, frozen)
-        carried = [acc.carried(j) for j in range(n)]
-        excuses = [acc.excuse(j) for j in range(n)]
-        recv, send = np.nonzero(adjacency)
-        for i, j in zip(recv.tolist(), send.tolist(), strict=True):
-            if carried[j] and not acc.blocked[i, j]:
-                acc.merge(i, carried[j], k)
-        for liar, accused in sc.false_accusations(k):
-            acc.announce(liar - 1, accused - 1, k)
-        events += acc.enter(k)
-        live = adjacency * ~acc.blocked  # a robot leaves out the senders it has blocklisted
-        crossing = live > 0
-        judging[:] = arm.judging(k, p.arm_after)
-        events += acc.observe(k, pub, xhat, y, crossing,
-                              [excuses[j] if crossing[:, j].any() else NO_EXCUSE for j in range(n)], judging)
-        sums, deg = neighbour_sum_graph(pub, live)
-        dk = des.at(k)
-        if not acc.blocked.any():
-            xhat, u = observer_controller_step(xhat, sums, deg, rows, y, dk, sc.gains, dt)
-        else:
-            nxt, u = np.empty_like(xhat), np.empty((n, d))
-            views: dict[frozenset[int], list[int]] = {}
-            for i in range(n):
-                views.setdefault(acc.blocked_set(i), []).append(i)
-            for out, group in views.items():
-                g = np.asarray(group)
-                if not out:
-                    nxt[g], u[g] = observer_controller_step(xhat[g], sums[g], deg[g], g, y[g], dk, sc.gains, dt)
-                    continue
-                if out not in teams:
-                    teams[out] = sc.desired_team(t, out)
-                team = np.ones(n, dtype=bool)
-                team[sorted(out)] = False
-                r = residual(xhat[g], sums[g], deg[g], g, y[g], sc.gains.ko)
-                got = teams[out]
-                assert isinstance(got, Desired)
-                nxt[g], u[g] = excluding_step(xhat[g], r, g, team, got.at(k), sc.gains, dt)
-            xhat = nxt
-        x = x + dt * sc.applied_inputs(u, t[k])
-    return events, x, xhat, acc
+def run_case(sc: Scenario) -> tuple[list[AccuseEvent], np.ndarray, np.ndarray, Accuser]:
+    """The closed loop with every robot accusing and blocklisting: ``formation sim`` of the case
+    (:class:`formation.sim.simulator.SimBlocklist`); (events, final positions, final published estimates, state)."""
+    trace, blk = simulate_resilience(sc)
+    assert blk is not None  # build() asks for the blocklist
+    return blk.events, trace.x[-1], trace.xhat[-1], blk.acc
 
 
 def final_errors(sc: Scenario, x: np.ndarray, xhat: np.ndarray, out: set[int]) -> tuple[float, float]:
@@ -192,15 +139,14 @@ def final_errors(sc: Scenario, x: np.ndarray, xhat: np.ndarray, out: set[int]) -
     return float(errs["estimation_error"][0]), float(errs["formation_error"][0])
 
 
-def evaluate(team: str, kind: str, size: float, liar: int, seed: int,
-             params: AccuseParams | None = None) -> CaseResult:
+def evaluate(team: str, kind: str, size: float, liar: int, seed: int) -> CaseResult:
     base = build(team, [], seed)
     lies = [] if kind == "none" else [lie_entry(kind, size, liar, base.n_agents, LIE_FROM_S)]
     sc = build(team, lies, seed)
-    events, x, xhat, acc = run_case(sc, params)
+    events, x, xhat, acc = run_case(sc)
     liars = {liar} if lies else set()
     dt = sc.dt
-    p = params or default_params(sc.schedule, dt, sc.position_std)
+    p = default_params(sc.schedule, dt, sc.position_std)
     honest = [i for i in range(1, sc.n_agents + 1) if i not in liars]
     bl = [e for e in events if e.event == "blocklisted"]
     wrongly = sorted({e.target for e in bl if e.target not in liars})

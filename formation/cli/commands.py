@@ -52,13 +52,22 @@ class _Main(click.Group):
             return super().invoke(ctx)
 
 
-def _load(spec: str, robot: str | None = None, fdi: str | None = None, resilience: str | None = None) -> Scenario:
+def _load(spec: str, robot: str | None = None, fdi: str | None = None, resilience: str | None = None,
+          runs: bool = False) -> Scenario:
+    """The scenario of a command, its flags applied; ``runs``: one that sim or run will run (refused in one line
+    if its tables do not run together)."""
     try:
         sc = load(spec, robot=robot)
         sc = sc.with_fdi(fdi) if fdi is not None else sc
-        return sc.with_resilience(resilience) if resilience is not None else sc
+        sc = sc.with_resilience(resilience) if resilience is not None else sc
     except ScenarioError as exc:
         raise click.ClickException(str(exc)) from exc
+    res = sc.resilience
+    if runs and res is not None and res.blocklist and sc.fdi is not None:
+        raise click.ClickException(f"{sc.source}: 'resilience.mode' {res.mode!r} and the [fdi] table do not run "
+                                   "together yet (each re-plans the team on its own): give --fdi off, or "
+                                   "--resilience trimmed")
+    return sc
 
 
 def _own(out: Path, command: str, *, reads_only: bool = False) -> None:
@@ -241,7 +250,7 @@ def sim(scenario: str, out: Path, centralized: bool, fdi: str | None, resilience
     from formation.results.rundir import draw_figures, write_json
     from formation.sim.simulator import run_fdi
 
-    sc = _load(scenario, fdi=fdi, resilience=resilience)
+    sc = _load(scenario, fdi=fdi, resilience=resilience, runs=not centralized)
     if centralized and sc.fdi is not None:
         if fdi is not None:  # asked for on the command line: the two contradict each other
             raise click.UsageError("--centralized runs no observer, so there is nothing to detect faults with; "
@@ -544,7 +553,7 @@ def run_cmd(scenario: str, out: Path, clock: Clock, robot: RobotModel | None,
     from formation.results.rundir import OutDirError
     from formation.runtime.orchestrator import RunError, RunOptions, describe_partial, run
 
-    _load(scenario, robot, fdi, resilience)  # report scenario errors and topology warnings before spawning anything
+    _load(scenario, robot, fdi, resilience, runs=True)  # scenario errors and topology warnings before spawning
     opts = RunOptions(clock=clock, robot=robot, step_timeout=step_timeout, startup_timeout=startup_timeout,
                       max_age=max_age, figures=not no_figures, links=links, restart=restart,
                       max_restarts=max_restarts, spawn=spawn, foxglove=_host_port(foxglove), fdi=fdi,

@@ -26,9 +26,16 @@ from typing import Any
 
 import numpy as np
 
+from agents.accuse import NO_EXCUSE, AccuseEvent, Accuser, hops, params_for
 from agents.controller import Desired, centralized_input
-from agents.fdi import ArmClock, Detector, FdiEvent, team_fdi_step
-from agents.observer import neighbour_stack, neighbour_sum_graph, observer_controller_step, trimmed_consensus
+from agents.fdi import ArmClock, Detector, FdiEvent, residual, team_fdi_step
+from agents.observer import (
+    excluding_step,
+    neighbour_stack,
+    neighbour_sum_graph,
+    observer_controller_step,
+    trimmed_consensus,
+)
 from agents.references import team_desired_sigma2
 from agents.tasks import FloatArray
 from experiment.scenario import Scenario
@@ -76,11 +83,24 @@ def simulate(
     (:func:`agents.observer.trimmed_consensus` over :func:`agents.observer.neighbour_stack`, fed to the
     fused step with no neighbour counted, as a robot process's :func:`agents.observer.trimmed_agent_step`).
 
+    With ``[resilience]`` in mode ``blocklist`` or ``both`` every robot runs its row of
+    :class:`agents.accuse.Accuser` on what its neighbours publish, as a robot process does
+    (:class:`SimBlocklist`): a robot leaves the senders it has blocklisted out of its observer sum and out of
+    its team, re-planned as ``[fdi] action = "exclude"`` re-plans it.
+
     With ``[fdi]`` every robot runs :class:`agents.fdi.Detector` on its
     innovation, as a robot process does (:class:`SimFdi`); its events are in
     :attr:`SimFdi.events` of the trace's ``fdi`` attribute.
     """
     return _simulate(scenario, centralized, progress)[0]
+
+
+def simulate_resilience(scenario: Scenario, progress: Callable[[int], None] | None = None
+                        ) -> tuple[Trace, SimBlocklist | None]:
+    """:func:`simulate`, and every robot's accusations and blocklist (None unless ``[resilience]`` asks for the
+    blocklist)."""
+    trace, _, blk = _run(scenario, False, progress)
+    return trace, blk
 
 
 def simulate_fdi(scenario: Scenario, progress: Callable[[int], None] | None = None) -> tuple[Trace, SimFdi | None]:
@@ -90,6 +110,12 @@ def simulate_fdi(scenario: Scenario, progress: Callable[[int], None] | None = No
 
 def _simulate(scenario: Scenario, centralized: bool, progress: Callable[[int], None] | None
               ) -> tuple[Trace, SimFdi | None]:
+    trace, fdi, _ = _run(scenario, centralized, progress)
+    return trace, fdi
+
+
+def _run(scenario: Scenario, centralized: bool, progress: Callable[[int], None] | None
+         ) -> tuple[Trace, SimFdi | None, SimBlocklist | None]:
     n, d, K, dt = scenario.n_agents, scenario.dim, scenario.n_steps, scenario.dt
     t = scenario.times()
     des = scenario.desired(t)
@@ -115,7 +141,7 @@ def _simulate(scenario: Scenario, centralized: bool, progress: Callable[[int], N
     res = scenario.resilience
     trim = res.f if res is not None and res.trimmed and not centralized else None  # W-MSR's F, or plain sums
     anchor = res is not None and res.anchor
-
+    blk = SimBlocklist(scenario) if res is not None and res.blocklist and not centralized else None
     for k in range(K + 1):
         y = scenario.measured(x[k], k)
         state = sched.state_at(t[k])
@@ -124,7 +150,7 @@ def _simulate(scenario: Scenario, centralized: bool, progress: Callable[[int], N
             up[:] = True
             up[down] = False
         if crashes and k > 0:
-            _restart(scenario, xhat, y, k, fdi, frozen)
+            _restart(scenario, xhat, y, k, fdi, frozen, blk)
         if centralized:
             xhat = np.broadcast_to(y, (n, n, d))
         else:
@@ -135,12 +161,14 @@ def _simulate(scenario: Scenario, centralized: bool, progress: Callable[[int], N
                 now, late = adjacency, []
             if fdi is not None:
                 fdi.begin(k, now, late, up)
+            if blk is not None:
+                blk.begin(k, now)
         # What every robot publishes (a lying robot's estimate is off on the blocks it lies about): what its
         # neighbours sum and what the trace holds, as a run's recording does. Its own estimate is not changed.
         pub = scenario.published_all(xhat, k, frozen) if lies else xhat
         if stride > 1:  # xhat decimated: the error of every step now (else from the kept xhat below)
             diff = pub - x[k]
-            members = fdi.members if fdi is not None else None
+            members = fdi.members if fdi is not None else blk.members if blk is not None else None
             if members is not None:
                 diff = diff[:, members]  # the team's blocks; its robots below
             per_robot = np.einsum("ijk,ijk->i", diff, diff)
@@ -165,14 +193,21 @@ def _simulate(scenario: Scenario, centralized: bool, progress: Callable[[int], N
             if max_delay:
                 history[k] = pub.copy()
                 history.pop(k - max_delay - 1, None)
+            links = adjacency
+            if blk is not None:  # judge what crossed, then leave the blocklisted senders out
+                now, late = blk.observe(k, pub, xhat, y, now, late, up)
+                if blk.acc.blocked.any():
+                    links = now
             if trim is not None:  # the W-MSR term, no neighbour counted (agents.observer.trimmed_agent_step)
                 stack, senders = neighbour_stack(pub, now, [(r, j, history[src][j]) for r, j, src in late])
                 sums, deg = trimmed_consensus(xhat, stack, senders, trim, anchor), np.zeros(n, dtype=np.intp)
             elif late or state.delays:
                 sums, deg = _delayed_sums(pub, now, late, history)
             else:
-                sums, deg = neighbour_sum_graph(pub, adjacency)
-            if fdi is None:
+                sums, deg = neighbour_sum_graph(pub, links)
+            if blk is not None and blk.acc.blocked.any():
+                nxt, u = blk.step(k, xhat, sums, deg, y, dk)
+            elif fdi is None:
                 nxt, u = observer_controller_step(xhat, sums, deg, rows, y, dk, gains, dt)
             else:
                 nxt, u = fdi.step(k, xhat, sums, deg, y, dk, up)
@@ -187,7 +222,7 @@ def _simulate(scenario: Scenario, centralized: bool, progress: Callable[[int], N
 
     if progress is not None:
         progress(K - (K // report_every) * report_every)
-    team = fdi.team(K) if fdi is not None else None
+    team = fdi.team(K) if fdi is not None else blk.team(K) if blk is not None else None
     if team is None:
         sigma2_d = des.sigma2
         cen, form = metrics.centroid_error(x, des), metrics.formation_error(x, des)
@@ -204,7 +239,7 @@ def _simulate(scenario: Scenario, centralized: bool, progress: Callable[[int], N
         t=t, x=x, xhat=xhat_keep, xhat_step=xhat_step,
         estimation_error=est_err, centroid_error=cen, formation_error=form,
         sigma1_d=des.sigma1, sigma2_d=sigma2_d, team=team, fdi_z=z_keep,
-    ), fdi
+    ), fdi, blk
 
 
 class SimFdi:
@@ -291,6 +326,112 @@ class SimFdi:
         return metrics.team_from_exclusions(n_steps, self.det.n, self.excluded_steps())
 
 
+class SimBlocklist:
+    """Every robot's accusations and blocklist in the reference simulator: what each robot process does, batched.
+
+    The step order of :mod:`agents.accuse`, as a robot process runs it: :meth:`begin` merges the accusations
+    carried by the estimates of step k that cross (a delayed link's older estimate is neither merged nor
+    judged, in a robot process too), announces the liars' false accusations and brings due blocklistings into
+    force; :meth:`observe` runs the detector on what crossed and returns the links less the senders each robot
+    has blocklisted; :meth:`step` is the observer and controller of the robots that blocklist someone, over
+    their team (:func:`agents.observer.excluding_step`).
+    """
+
+    def __init__(self, scenario: Scenario) -> None:
+        res = scenario.resilience
+        if res is None or not res.blocklist:
+            raise ValueError(f"scenario {scenario.name!r} has no [resilience] blocklist: no accusations to run")
+        self.sc = scenario
+        n = scenario.n_agents
+        self.params = p = params_for(scenario.schedule, scenario.dt, scenario.position_std, res.f, res.threshold,
+                                     res.persistence_s)
+        self.acc = Accuser(p, n, scenario.dim, range(n), scenario.dt, hops(scenario.schedule))
+        self.arm = ArmClock(scenario.schedule, scenario.dt)
+        self.events: list[AccuseEvent] = []
+        self._desired: dict[frozenset[int], Desired] = {}
+        self._blocked_at: dict[int, int] = {}  # target (0-based) -> the first step any robot blocklisted it
+        self.members: np.ndarray | None = None  # the team of the error metrics at this step (None: everyone)
+        self._judging = np.zeros(n, dtype=bool)
+        self._excuses = [NO_EXCUSE] * n
+
+    def restart(self, agent: int) -> None:
+        """Robot ``agent`` (1-based) restarts: a fresh row, as a fresh robot process has."""
+        self.acc.reset(agent - 1)
+
+    def begin(self, k: int, now: FloatArray) -> None:
+        """Step k before the errors: merge what the estimates of k that cross carry (from the senders not
+        blocklisted), the liars' false accusations, the blocklistings due."""
+        acc, n = self.acc, self.acc.n
+        carried = [acc.carried(j) for j in range(n)]
+        self._excuses = [acc.excuse(j) for j in range(n)]  # what every estimate of k carries
+        if any(carried):
+            recv, send = np.nonzero(now)
+            for i, j in zip(recv.tolist(), send.tolist(), strict=True):
+                if carried[j] and not acc.blocked[i, j]:
+                    acc.merge(i, carried[j], k)
+        for liar, accused in self.sc.false_accusations(k):
+            acc.announce(liar - 1, accused - 1, k)
+        for e in acc.enter(k):
+            self.events.append(e)
+            self._blocked_at.setdefault(e.target - 1, e.step)
+        if self._blocked_at:
+            members = np.ones(n, dtype=bool)
+            members[list(self._blocked_at)] = False
+            self.members = members
+
+    def observe(self, k: int, pub: FloatArray, xhat: FloatArray, y: FloatArray, now: FloatArray,
+                late: list[tuple[int, int, int]], up: np.ndarray) -> tuple[FloatArray, list[tuple[int, int, int]]]:
+        """Step k's detector on the estimates of k that crossed; the links ``now`` and ``late`` less the senders
+        each robot has blocklisted."""
+        acc = self.acc
+        live = now * ~acc.blocked if acc.blocked.any() else now
+        crossing = live > 0
+        self._judging[:] = self.arm.judging(k, self.params.arm_after)
+        self._judging &= up
+        sent = crossing.any(axis=0)
+        self.events += acc.observe(k, pub, xhat, y, crossing,
+                                   [self._excuses[j] if sent[j] else NO_EXCUSE for j in range(acc.n)],
+                                   self._judging)
+        if late and acc.blocked.any():
+            late = [(r, j, src) for r, j, src in late if not acc.blocked[r, j]]
+        return live, late
+
+    def step(self, k: int, xhat: FloatArray, sums: FloatArray, deg: np.ndarray, y: FloatArray, dk: Desired
+             ) -> tuple[FloatArray, FloatArray]:
+        """Step k of (11) and (17) of every robot: over its team, the robots it has not blocklisted (the rows
+        grouped by what they left out; the same operations on the same values as a robot process's)."""
+        sc, acc = self.sc, self.acc
+        n = acc.n
+        nxt, u = np.empty_like(xhat), np.empty((n, sc.dim))
+        views: dict[frozenset[int], list[int]] = {}
+        for i in range(n):
+            views.setdefault(acc.blocked_set(i), []).append(i)
+        for out, group in views.items():
+            g = np.asarray(group, dtype=np.intp)
+            if not out:
+                nxt[g], u[g] = observer_controller_step(xhat[g], sums[g], deg[g], g, y[g], dk, sc.gains, sc.dt)
+                continue
+            team = np.ones(n, dtype=bool)
+            team[sorted(out)] = False
+            r = residual(xhat[g], sums[g], deg[g], g, y[g], sc.gains.ko)
+            nxt[g], u[g] = excluding_step(xhat[g], r, g, team, self.desired(out, k), sc.gains, sc.dt)
+        return nxt, u
+
+    def desired(self, excluded: frozenset[int], k: int) -> Desired:
+        """The desired tasks at step k of a team that leaves ``excluded`` out (cached over every step)."""
+        got = self._desired.get(excluded)
+        if got is None:
+            got = self._desired[excluded] = self.sc.desired_team(self.sc.times(), excluded)
+        return got.at(k)
+
+    def blocklisted_steps(self) -> dict[int, int]:
+        """``{robot (1-based): the first step any robot blocklisted it}``."""
+        return {j + 1: s for j, s in sorted(self._blocked_at.items())}
+
+    def team(self, n_steps: int) -> np.ndarray | None:
+        return metrics.team_from_exclusions(n_steps, self.acc.n, self.blocklisted_steps())
+
+
 def restart_estimate(scenario: Scenario, agent: int, warm: bool, step: int, estimates: FloatArray,
                      measured: FloatArray) -> FloatArray:
     """Robot ``agent``'s estimate at its restart ``step`` (1-based id), shape (N, n).
@@ -306,7 +447,7 @@ def restart_estimate(scenario: Scenario, agent: int, warm: bool, step: int, esti
 
 
 def _restart(scenario: Scenario, xhat: FloatArray, y: FloatArray, k: int, fdi: SimFdi | None = None,
-             frozen: dict[Any, FloatArray] | None = None) -> None:
+             frozen: dict[Any, FloatArray] | None = None, blk: SimBlocklist | None = None) -> None:
     """Every restart of step k, in place; all read the estimates as they were (sources never restart).
 
     With FDI the restarted robot's detector starts afresh, knowing the exclusions its warm source knew.
@@ -317,6 +458,9 @@ def _restart(scenario: Scenario, xhat: FloatArray, y: FloatArray, k: int, fdi: S
     if fdi is not None:
         for i, warm in restarting.items():
             fdi.restart(i, scenario.schedule.warm_source(i, k, scenario.dt) if warm else None)
+    if blk is not None:
+        for i in restarting:
+            blk.restart(i)
     for i, estimate in fresh.items():
         xhat[i - 1] = estimate
 
