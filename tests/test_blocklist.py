@@ -1,0 +1,64 @@
+"""``[resilience] mode = "blocklist"`` in ``formation sim`` (formation.sim.simulator.SimBlocklist) and its results.
+
+The paper's team (a ring of 5, its [fdi] table left out: the two do not run together yet), lies from
+:mod:`experiment.scenario`'s ``kind = "lie"``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from e2e_helpers import paper_with
+
+from formation.sim.simulator import simulate, simulate_resilience
+
+LIE_AT = 21.0  # the team still moves (its path ends near 24 s)
+
+
+def ring5(lies: list[dict] | None = None, mode: str = "blocklist", duration: float = 40.0, **res: object):
+    return paper_with(None, duration=duration, robot_faults=lies or [], resilience={"mode": mode, **res})
+
+
+def test_an_offset_lie_of_20_cm_is_blocklisted_by_every_honest_robot_within_5_s_and_nobody_honest_is() -> None:
+    sc = ring5([{"agent": 3, "start": LIE_AT, "kind": "lie", "offset": [0.2, 0.0]}])
+    trace, blk = simulate_resilience(sc)
+    assert blk is not None
+    bl = [e for e in blk.events if e.event == "blocklisted"]
+    assert {e.target for e in bl} == {3}  # nobody honest
+    lie_step = round(LIE_AT / sc.dt)
+    by = {e.observer: e.step for e in bl}
+    assert set(by) >= {1, 2, 4, 5}
+    assert all((by[i] - lie_step) * sc.dt <= 5.0 for i in (1, 2, 4, 5))
+    assert len({by[i] for i in (1, 2, 4, 5)}) == 1  # the same effect step at every honest robot
+    # the accusers are the liar's neighbours; the relays one hop further accuse nobody
+    assert sorted((e.observer, e.target) for e in blk.events if e.event == "accused") == [(2, 3), (4, 3)]
+    # from the effect step the liar is out of the team: the errors are the honest robots', re-planned
+    assert trace.team is not None and not trace.team[-1, 2] and trace.team[-1, [0, 1, 3, 4]].all()
+    assert trace.formation_error[-1] < sc.tolerance
+
+
+def test_a_liar_accusing_honest_robots_blocklists_nobody_honest() -> None:
+    sc = ring5([{"agent": 3, "start": LIE_AT, "kind": "lie", "offset": [0.2, 0.0], "accuse": [2, 4]}])
+    _, blk = simulate_resilience(sc)
+    assert blk is not None
+    assert {e.target for e in blk.events if e.event == "blocklisted"} == {3}
+    assert blk.acc.knowledge[0][(2, 1)] == round(LIE_AT / sc.dt)  # its false accusations flooded, no quorum
+
+
+def test_without_lies_the_blocklist_accuses_nobody_and_the_run_is_bit_for_bit_the_plain_one() -> None:
+    sc = ring5(duration=60.0)
+    trace, blk = simulate_resilience(sc)
+    assert blk is not None and blk.events == []
+    plain = simulate(paper_with(None, duration=60.0))
+    for name in ("x", "xhat", "estimation_error", "formation_error", "centroid_error"):
+        assert np.array_equal(getattr(trace, name), getattr(plain, name), equal_nan=True), name
+    assert trace.team is None
+
+
+def test_the_table_sets_the_detector() -> None:
+    _, blk = simulate_resilience(ring5(duration=1.0, threshold=0.04, persistence_s=1.0))
+    assert blk is not None
+    p = blk.params
+    assert (p.threshold_other, p.threshold_own, p.persistence) == (0.04, pytest.approx(0.06), 20)
+    _, none = simulate_resilience(ring5(mode="trimmed", duration=1.0))
+    assert none is None
