@@ -52,10 +52,17 @@ import click
 import numpy as np
 import zenoh
 
+from agents.accuse import NO_EXCUSE, AccuseEvent, Accuser, Excuse, hops, params_for
 from agents.avoidance import AVOIDANCE_GAIN, AVOIDANCE_THRESHOLD_M, repulsive_velocity
 from agents.controller import Desired
-from agents.fdi import ArmClock, Detector, FdiEvent, agent_fdi_step, all_up
-from agents.observer import agent_step, sum_neighbours, trimmed_agent_step, trimmed_consensus_one
+from agents.fdi import ArmClock, Detector, FdiEvent, agent_fdi_step, all_up, residual
+from agents.observer import (
+    agent_step,
+    excluding_step,
+    sum_neighbours,
+    trimmed_agent_step,
+    trimmed_consensus_one,
+)
 from bus import keys, phases, security, wire
 from bus.lockstep import QUERY_AFTER_S, hold_step
 from bus.mailbox import Message, StepBuffer
@@ -181,7 +188,11 @@ class Agent(Node):
         self.phase = default_phase(self.i, n) if opts.phase is None else opts.phase
         self.counters = Counters()
         self.latency_us: deque[float] = deque(maxlen=LATENCY_WINDOW)
-        self.est_limit = wire.estimate_max_bytes(n, scenario.dim, fdi=scenario.fdi is not None)
+        res = scenario.resilience
+        blocklist = res is not None and res.blocklist
+        if blocklist and scenario.fdi is not None:
+            raise ValueError("'resilience.mode' blocklist and the [fdi] table do not run together yet")
+        self.est_limit = wire.estimate_max_bytes(n, scenario.dim, fdi=scenario.fdi is not None, res=blocklist)
         # per neighbour: step -> estimate array, and the last accepted step
         self.inbox: dict[int, StepBuffer] = {}
         self.inbox_t: dict[int, float] = {}
@@ -202,8 +213,14 @@ class Agent(Node):
         self.det = (Detector(scenario.fdi, n, scenario.dim, [self.idx], scenario.dt)
                     if scenario.fdi is not None else None)
         self.arm = ArmClock(scenario.schedule, scenario.dt) if self.det is not None else None
+        # [resilience] blocklist or both: this robot's row of the accusation detector (agents.accuse), and what
+        # its neighbours' estimates carried (neighbour -> step -> their accusations and top scores)
+        self.acc = (Accuser(params_for(scenario.schedule, scenario.dt, scenario.position_std, res.f, res.threshold,
+                                       res.persistence_s), n, scenario.dim, [self.idx], scenario.dt,
+                            hops(scenario.schedule)) if res is not None and blocklist else None)
+        self.acc_arm = ArmClock(scenario.schedule, scenario.dt) if self.acc is not None else None
+        self._res_in: dict[int, dict[int, wire.EstimateRes | None]] = {}
         # [resilience] trimmed or both: F of the W-MSR consensus term (agents.observer.trimmed_consensus)
-        res = scenario.resilience
         self.trim: int | None = res.f if res is not None and res.trimmed else None
         self.anchor = res is not None and res.anchor
         self._carried: dict[int, dict[int, tuple[tuple[int, int], ...]]] = {}
@@ -222,7 +239,8 @@ class Agent(Node):
 
         self.pub_est = self.publisher(keys.estimate_key(ns, self.i))
         self.pub_cmd = self.publisher(keys.cmd_key(ns, self.i))
-        self.pub_fdi = self.publisher(keys.fdi_key(ns, self.i)) if self.det is not None else None
+        self.pub_fdi = (self.publisher(keys.fdi_key(ns, self.i)) if self.det is not None or self.acc is not None
+                        else None)
         # Real time: the keys the loop reads once a period are polled rings, no Python per message
         # (Node.subscribe); lockstep waits on each message, so a callback wakes it.
         self._polled_keys = opts.clock == "real"
@@ -380,6 +398,12 @@ class Agent(Node):
             if len(carried) > 2 * (box.keep + wire.MAX_STEP_AHEAD):
                 for old in [s for s in carried if s < self.step - box.keep]:
                     del carried[old]
+        if self.acc is not None:  # what an estimate of step s carries is merged and judged at step s only
+            res_in = self._res_in.setdefault(j, {})
+            res_in[est.step] = est.res
+            if len(res_in) > 2 * (box.keep + wire.MAX_STEP_AHEAD):
+                for old in [s for s in res_in if s < self.step - box.keep]:
+                    del res_in[old]
         if est.step >= self.last_step.get(j, -1):
             self.last_step[j] = est.step
             self.inbox_t[j] = est.t
@@ -412,8 +436,13 @@ class Agent(Node):
         if self.det is not None:
             fdi = wire.EstimateFdi(self._z_prev, tuple((target + 1, effect) for target, effect in self.det.carried(0)),
                                    self.det.command_offset(0))
+        res = None
+        if self.acc is not None:  # its accusations (1-based) and its two largest scores (0: none)
+            (a1, z1), (a2, z2) = self.acc.excuse(0)
+            res = wire.EstimateRes(tuple((a + 1, v + 1, s) for a, v, s in self.acc.carried(0)),
+                                   ((a1 + 1, z1), (a2 + 1, z2)))
         sent = self.sc.published(xhat, self.i, step, self._frozen) if self.sc.robot_faults else xhat  # a lie
-        payload = wire.encode_estimate(self.i, step, self.sc.time(step), self.epoch, sent, fdi)
+        payload = wire.encode_estimate(self.i, step, self.sc.time(step), self.epoch, sent, fdi, res)
         self.history[step] = payload
         self.history.pop(step - OWN_HISTORY_STEPS - self.sc.schedule.max_delay, None)
         self.pub_est.put(payload, attachment=_SEND_TIME.pack(time.time_ns()))
@@ -574,6 +603,8 @@ class Agent(Node):
         order of :mod:`agents.fdi`: merge the exclusions the estimates carry,
         bring those due into force, then :func:`agents.fdi.agent_fdi_step`.
         """
+        if self.acc is not None:
+            return self._advance_blocklist(k, xhat, got, sources, pose, dt)
         neighbours = [got[j] for j in sorted(got)]
         det, sc = self.det, self.sc
         trim = self.trim
@@ -602,6 +633,68 @@ class Agent(Node):
         if events:
             self.report_fdi(events)
         return nxt, u
+
+    def _advance_blocklist(self, k: int, xhat: np.ndarray, got: dict[int, np.ndarray], sources: dict[int, int],
+                           pose: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """Step k with ``[resilience]`` blocklist: the order of :mod:`agents.accuse` as the simulator runs it
+        (:class:`formation.sim.simulator.SimBlocklist`): merge what the estimates of k that crossed carry, the
+        liar's own false accusations, the blocklistings due, the detector on those estimates; then (11) and (17)
+        without the senders blocklisted, over the team without them (re-planned as ``exclude`` does)."""
+        acc, sc = self.acc, self.sc
+        assert acc is not None and self.acc_arm is not None  # set together
+        n, d = sc.n_agents, sc.dim
+        fresh = [j for j in sorted(got) if sources[j] == k]  # a delayed link's older estimate is not judged
+        carried = {j: self._res_in.get(j, {}).get(k) for j in fresh}
+        for j in fresh:
+            r = carried[j]
+            if r is not None and r.acc and not acc.blocked[0, j - 1]:
+                acc.merge(0, [(a - 1, v - 1, s) for a, v, s in r.acc], k)
+        for liar, accused in sc.false_accusations(k):
+            if liar == self.i:
+                acc.announce(0, accused - 1, k)
+        events = acc.enter(k)
+        published = np.zeros((n, n, d))
+        crossing = np.zeros((1, n), dtype=bool)
+        excuses: list[Excuse] = [NO_EXCUSE] * n
+        for j in fresh:
+            if acc.blocked[0, j - 1]:
+                continue
+            published[j - 1] = got[j]
+            crossing[0, j - 1] = True
+            r = carried[j]
+            if r is not None:
+                (a1, z1), (a2, z2) = r.top
+                excuses[j - 1] = ((a1 - 1, z1), (a2 - 1, z2))
+        judging = np.array([self.acc_arm.judging(k, acc.params.arm_after, self._start_step)])
+        events += acc.observe(k, published, xhat[None], pose[None], crossing, excuses, judging)
+        if events:
+            self.report_accusations(events)
+        blocked = acc.blocked_set(0)
+        keep = [j for j in sorted(got) if j - 1 not in blocked]
+        neighbours = [got[j] for j in keep]
+        trim = self.trim
+        if not blocked:
+            if trim is not None:
+                return trimmed_agent_step(xhat, neighbours, [j - 1 for j in keep], self.idx, pose, self.desired(k),
+                                          sc.gains, dt, trim, self.anchor)
+            return agent_step(xhat, neighbours, self.idx, pose, self.desired(k), sc.gains, dt)
+        if trim is None:
+            total, count = sum_neighbours(xhat, neighbours), len(neighbours)
+        else:
+            total, count = trimmed_consensus_one(xhat, neighbours, [j - 1 for j in keep], trim, self.anchor), 0
+        team = np.ones(n, dtype=bool)
+        team[sorted(blocked)] = False
+        r = residual(xhat, total, count, self.idx, pose, sc.gains.ko)
+        return excluding_step(xhat, r, self.idx, team, self.desired_team(blocked, k), sc.gains, dt)
+
+    def report_accusations(self, events: list[AccuseEvent]) -> None:
+        """Each accusation or blocklisting on ``<ns>/agent/<i>/fdi`` (an ``fdi`` message of event ``accused`` or
+        ``blocklisted``: for the record, the panel and the live view), and a log line."""
+        assert self.pub_fdi is not None  # declared with the accuser
+        for e in events:
+            self.pub_fdi.put(wire.encode_fdi(self.i, e.step, self.sc.time(e.step), e.event, e.target, e.z, 0.0))
+            print(f"{self.label}: resilience: {e.event} robot {e.target} at step {e.step} "
+                  f"(t = {self.sc.time(e.step):.2f} s, z = {e.z:.2f})", file=sys.stderr, flush=True)
 
     def desired_team(self, excluded: frozenset[int], k: int) -> Desired:
         """The desired tasks at step k of the team without ``excluded`` (re-planned once per team)."""

@@ -6,11 +6,17 @@ The paper's team (a ring of 5, its [fdi] table left out: the two do not run toge
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
-from e2e_helpers import paper_with
+from e2e_helpers import paper_with, unique_ns
 
-from formation.sim.simulator import simulate, simulate_resilience
+from experiment.scenario import dumps, load
+from formation.sim.simulator import Trace, run, simulate, simulate_resilience
 
 LIE_AT = 21.0  # the team still moves (its path ends near 24 s)
 
@@ -62,3 +68,33 @@ def test_the_table_sets_the_detector() -> None:
     assert (p.threshold_other, p.threshold_own, p.persistence) == (0.04, pytest.approx(0.06), 20)
     _, none = simulate_resilience(ring5(mode="trimmed", duration=1.0))
     assert none is None
+
+
+@pytest.mark.beside
+@pytest.mark.timeout(300)
+def test_lockstep_equals_the_simulator_bit_for_bit_with_the_blocklist(tmp_path: Path) -> None:
+    # robot 3 lies on its own block and accuses both relays; robot 5 accuses robot 1 later (a second liar that
+    # only accuses: still no quorum against an honest robot)
+    lies = [{"agent": 3, "start": LIE_AT, "kind": "lie", "offset": [0.2, 0.0], "accuse": [2, 4]},
+            {"agent": 5, "start": 22.0, "kind": "lie", "mode": "accuse", "accuse": [1]}]
+    sc = ring5(lies, duration=26.0)
+    spec = tmp_path / "lie.toml"
+    spec.write_text(dumps(sc.raw))
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "formation", "run", str(spec), "--out", str(out), "--clock", "sim",
+           "--robot", "point", "--no-figures", "--no-export", "--namespace", unique_ns("blk")]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=280, start_new_session=True)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    ref, blk = simulate_resilience(load(out / "replay.toml"))
+    assert blk is not None and {e.target for e in blk.events if e.event == "blocklisted"} == {3}
+    got = Trace.load(out / "trace.npz")
+    np.testing.assert_array_equal(got.x, ref.x)
+    np.testing.assert_array_equal(got.xhat, ref.xhat)
+    np.testing.assert_array_equal(got.formation_error, ref.formation_error)
+    summ = json.loads((out / "summary.json").read_text())["resilience"]
+    _, sim_summ = run(load(out / "replay.toml"))
+    assert summ == sim_summ["resilience"]
+    assert summ["blocklisted"] == {"3": blk.blocklisted_steps()[3]} and summ["false_blocklisted"] == []
+    lines = [json.loads(line) for line in (out / "resilience.jsonl").read_text().splitlines()]
+    assert sorted((e["step"], e["robot"], e["event"], e["target"]) for e in lines) == sorted(
+        (e.step, e.observer, e.event, e.target) for e in blk.events)

@@ -732,6 +732,11 @@ _ESTIMATE_MUTATIONS: list[tuple[str, Any]] = [
     ("data", np.full(N * DIM, np.inf).tobytes()), ("data", np.r_[np.nan, np.zeros(N * DIM - 1)].tobytes()),
     ("data", np.full(N * DIM, 1e308).tobytes()), ("extra", 1), ("fdi", None), ("fdi", {"z": b"", "excl": b""}),
     ("fdi", {"z": np.zeros(N).tobytes(), "excl": b""}), ("fdi", {"z": np.full(N, -1.0).tobytes(), "excl": b""}),
+    ("res", None), ("res", {"acc": b"", "tid": np.zeros(2, "<i8").tobytes(), "tz": np.zeros(2).tobytes()}),
+    ("res", {"acc": np.array([[1, 3, 7]], "<i8").tobytes(), "tid": np.array([3, 0], "<i8").tobytes(),
+             "tz": np.array([2.5, 0.0]).tobytes()}),
+    ("res", {"acc": np.array([[1, 1, 7]], "<i8").tobytes(), "tid": np.zeros(2, "<i8").tobytes(),
+             "tz": np.zeros(2).tobytes()}),
 ]
 
 
@@ -754,7 +759,7 @@ def test_the_estimate_short_path_agrees_with_the_checks(mutation: tuple[str, Any
             try:
                 est = wire.decode_estimate(as_given, sender=2, n_agents=N, dim=DIM, last_step=6)
                 outcomes.append((est.id, est.step, est.t, est.epoch, est.array.tolist(),
-                                 None if est.fdi is None else (est.fdi.z.tolist(), est.fdi.excl)))
+                                 None if est.fdi is None else (est.fdi.z.tolist(), est.fdi.excl), est.res))
             except MessageError as exc:
                 outcomes.append(exc.reason)
         assert outcomes[0] == outcomes[1], (mutation, payload[:20])
@@ -797,3 +802,49 @@ def test_hot_encoders_emit_what_the_decoders_accept() -> None:
         with pytest.raises(MessageError) as info:
             make()
         assert info.value.reason == reason, info.value
+
+
+_NO_TOP = ((0, 0.0), (0, 0.0))
+
+
+def test_an_estimate_carries_accusations_and_top_scores_and_a_bad_one_is_named() -> None:
+    res = wire.EstimateRes(((1, 3, 40), (2, 3, 41), (3, 2, 39)), ((3, 4.5), (1, 0.25)))
+    payload = wire.encode_estimate(2, 42, 2.1, 0, X, res=res)
+    limit = wire.estimate_max_bytes(N, DIM, fdi=False, res=True)
+    assert len(payload) <= limit
+    est = wire.decode_estimate(payload, sender=2, n_agents=N, dim=DIM, max_bytes=limit)
+    assert est.res == res and est.fdi is None
+    both = wire.encode_estimate(2, 42, 2.1, 0, X, wire.EstimateFdi(np.zeros(N)), wire.EstimateRes((), _NO_TOP))
+    got = wire.decode_estimate(both, sender=2, n_agents=N, dim=DIM, max_bytes=limit + 1000)
+    assert got.res == wire.EstimateRes((), _NO_TOP) and got.fdi is not None
+    # every pair of robots once: the most an estimate carries fits the limit
+    every = tuple((a, v, 7) for a in range(1, N + 1) for v in range(1, N + 1) if a != v)
+    assert len(wire.encode_estimate(2, 42, 2.1, 0, X, res=wire.EstimateRes(every, _NO_TOP))) <= limit
+    bad = [(((0, 3, 1),), _NO_TOP, "id_range", "res.acc names a robot outside 1..5"),
+           (((1, N + 1, 1),), _NO_TOP, "id_range", "res.acc names a robot outside 1..5"),
+           (((2, 2, 1),), _NO_TOP, "field", "res.acc: a robot accuses itself"),
+           (((2, 3, -1),), _NO_TOP, "field", "res.acc: steps must be >= 0"),
+           (((2, 3, 1), (2, 3, 4)), _NO_TOP, "field", "res.acc: each (accuser, accused) pair must be named once"),
+           ((), ((N + 1, 1.0), (0, 0.0)), "id_range", "res.tid names a robot outside 0..5 (0: none)"),
+           ((), ((1, -1.0), (0, 0.0)), "nonfinite", "res.tz must hold finite values >= 0"),
+           ((), ((1, float("nan")), (0, 0.0)), "nonfinite", "res.tz must hold finite values >= 0")]
+    for acc, top, reason, detail in bad:
+        with pytest.raises(MessageError) as info:  # never emitted
+            wire.encode_estimate(2, 42, 2.1, 0, X, res=wire.EstimateRes(acc, top))
+        assert (info.value.reason, str(info.value)) == (reason, f"{reason}: {detail}")
+        obj = msgpack.unpackb(wire.encode_estimate(2, 42, 2.1, 0, X, res=wire.EstimateRes((), _NO_TOP)))
+        (i1, z1), (i2, z2) = top
+        obj["res"] = {"acc": np.asarray(acc, "<i8").reshape(-1, 3).tobytes(),
+                      "tid": np.asarray([i1, i2], "<i8").tobytes(), "tz": np.asarray([z1, z2]).tobytes()}
+        with pytest.raises(MessageError) as info:  # and refused when received
+            wire.decode_estimate(msgpack.packb(obj, use_bin_type=True), sender=2, n_agents=N, dim=DIM,
+                                 max_bytes=limit)
+        assert info.value.reason == reason and detail in str(info.value)
+    obj = msgpack.unpackb(payload)
+    for value, detail in [({"acc": b""}, "res: expected a map of acc, tid and tz"),
+                          ({"acc": "x", "tid": b"", "tz": b""}, "res: acc, tid and tz must be bin"),
+                          ({"acc": b"\x00" * 23, "tid": b"\x00" * 16, "tz": b"\x00" * 16}, "res.acc has 23 bytes")]:
+        obj["res"] = value
+        with pytest.raises(MessageError, match=re.escape(detail)):
+            wire.decode_estimate(msgpack.packb(obj, use_bin_type=True), sender=2, n_agents=N, dim=DIM,
+                                 max_bytes=limit)

@@ -27,7 +27,11 @@ estimate      ``id`` int (1-based robot), ``step`` int >= 0, ``t`` float [s],
               ``fdi`` {``z`` bytes (N float64 >= 0: the sender's z of every
               robot at the step before), ``excl`` bytes (int64 pairs
               [robot, effect step]: the exclusions it knows), and optionally
-              ``fhat`` bytes (n float64: its own compensation [m/s])}
+              ``fhat`` bytes (n float64: its own compensation [m/s])};
+              optional ``res`` {``acc`` bytes (int64 triples [accuser,
+              accused, step]: the accusations it knows), ``tid`` bytes
+              (2 int64: the senders of its two largest scores, 0: none),
+              ``tz`` bytes (2 float64 >= 0: those scores)}
 fdi           ``id``, ``step``, ``t``, ``event`` "isolated" | "excluded" |
               "compensating" | "recovered", ``target`` int (robot), ``z``
               float >= 0, ``residual`` float >= 0 [m/s]; optional ``fhat``
@@ -98,6 +102,7 @@ from bus.wire.estimate import (
     ESTIMATE_OVERHEAD_BYTES,
     Estimate,
     EstimateFdi,
+    EstimateRes,
     decode_estimate,
     encode_estimate,
     estimate_max_bytes,
@@ -128,6 +133,7 @@ __all__ = [
     "SCHEMA_VERSION",
     "Estimate",
     "EstimateFdi",
+    "EstimateRes",
     "FDI_EVENTS",
     "MessageError",
     "decode",

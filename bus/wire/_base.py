@@ -24,8 +24,8 @@ KINDS: Final = ("estimate", "cmd", "pose", "proximity", "tick", "schedule", "fau
                 "request", "reply", "fdi")
 
 
-#: The events of an ``fdi`` message (``agents.fdi.EVENTS``).
-FDI_EVENTS: Final = ("isolated", "excluded", "compensating", "recovered")
+#: The events of an ``fdi`` message (``agents.fdi.EVENTS``, then ``agents.accuse.EVENTS``).
+FDI_EVENTS: Final = ("isolated", "excluded", "compensating", "recovered", "accused", "blocklisted")
 
 
 #: The tables a ``fault`` record may name: a schedule's, and ``network`` for a fault a panel applied to the
@@ -83,7 +83,7 @@ _REQUIRED: Final[dict[str, frozenset[str]]] = {
 }
 
 _OPTIONAL: Final[dict[str, frozenset[str]]] = {
-    "estimate": frozenset({"fdi"}),
+    "estimate": frozenset({"fdi", "res"}),
     "fdi": frozenset({"fhat"}),
     "control": frozenset({"t", "step", "reason", "params"}),
     "status": frozenset({"latency_us", "fdi", "overload"}),

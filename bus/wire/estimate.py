@@ -1,4 +1,4 @@
-"""The ``estimate`` message (floor 3): a robot's estimate of every robot, and its optional ``fdi`` field.
+"""The ``estimate`` message (floor 3): a robot's estimate of every robot, and its optional ``fdi`` and ``res`` fields.
 
 The hot path and the security boundary (any peer can publish on a robot's key): :func:`decode_estimate`
 checks the payload size before unpacking and unpacks with tight msgpack limits, so a hostile payload costs
@@ -49,6 +49,16 @@ _ESTIMATE_FIELDS: Final = _REQUIRED["estimate"]
 
 _ESTIMATE_FIELDS_FDI: Final = _ESTIMATE_FIELDS | {"fdi"}
 
+_ESTIMATE_FIELDS_RES: Final = _ESTIMATE_FIELDS | {"res"}
+
+_ESTIMATE_FIELDS_BOTH: Final = _ESTIMATE_FIELDS | {"fdi", "res"}
+
+
+#: What an estimate's optional ``res`` field may add: every (accuser, accused) pair once (24 N (N - 1)), the two
+#: top scores (32) and the map.
+def _res_extra(n_agents: int) -> int:
+    return 24 * n_agents * (n_agents - 1) + 32 + 64
+
 
 # msgpack limits of an estimate besides the bin: field names are <= 8 chars,
 # the only array is `shape`, the map has 8 entries. Some slack so that an extra
@@ -85,6 +95,7 @@ class Estimate(NamedTuple):
     epoch: int
     array: np.ndarray
     fdi: EstimateFdi | None = None
+    res: EstimateRes | None = None
 
 
 class EstimateFdi(NamedTuple):
@@ -105,10 +116,29 @@ class EstimateFdi(NamedTuple):
     fhat: np.ndarray | None = None
 
 
-def estimate_max_bytes(n_agents: int, dim: int, fdi: bool = True) -> int:
+class EstimateRes(NamedTuple):
+    """The optional ``res`` field of an estimate (``agents.accuse``, ``[resilience]`` blocklist): what the
+    sender's accusation detector holds.
+
+    Attributes
+    ----------
+    acc : tuple of (int, int, int)
+        The accusations it knows, (accuser, accused, step), 1-based robots, sorted: its own (accuser = the
+        sender) and those it carries on (a flood, as the exclusions of ``fdi``).
+    top : ((int, float), (int, float))
+        Its two largest scores with their senders (1-based; 0: none), of the step before the estimate's.
+    """
+
+    acc: tuple[tuple[int, int, int], ...] = ()
+    top: tuple[tuple[int, float], tuple[int, float]] = ((0, 0.0), (0, 0.0))
+
+
+def estimate_max_bytes(n_agents: int, dim: int, fdi: bool = True, res: bool = False) -> int:
     """Default size limit of an estimate: ``8 N n + ESTIMATE_OVERHEAD_BYTES``, plus ``24 N + 8 n + 64`` for
-    the optional ``fdi`` field unless ``fdi`` is False (a robot of a run without FDI expects none)."""
-    return 8 * n_agents * dim + ESTIMATE_OVERHEAD_BYTES + (_fdi_extra(n_agents, dim) if fdi else 0)
+    the optional ``fdi`` field unless ``fdi`` is False (a robot of a run without FDI expects none), plus
+    ``24 N (N - 1) + 96`` for the optional ``res`` field with ``res`` (a robot of a run with the blocklist)."""
+    return (8 * n_agents * dim + ESTIMATE_OVERHEAD_BYTES + (_fdi_extra(n_agents, dim) if fdi else 0)
+            + (_res_extra(n_agents) if res else 0))
 
 
 _estimate_limit: Final = functools.lru_cache(maxsize=64)(estimate_max_bytes)  # decode_estimate's default, once
@@ -160,8 +190,51 @@ def _decode_estimate_fdi(value: object, n_agents: int, dim: int) -> EstimateFdi:
     return EstimateFdi(zs, known, comp)
 
 
+def _encode_estimate_res(res: EstimateRes) -> dict[str, bytes]:
+    (i1, z1), (i2, z2) = res.top
+    acc = np.asarray(res.acc, dtype=_I64).reshape(-1, 3).tobytes() if res.acc else b""
+    return {"acc": acc, "tid": np.asarray([i1, i2], dtype=_I64).tobytes(),
+            "tz": np.asarray([z1, z2], dtype=_F64).tobytes()}
+
+
+def _decode_estimate_res(value: object, n_agents: int) -> EstimateRes:
+    """An estimate's ``res`` field, checked: accusations of robots 1..N by another robot at steps >= 0, each pair
+    once; the top scores' senders in 0..N, their scores finite and >= 0."""
+    if type(value) is not dict or value.keys() != {"acc", "tid", "tz"}:
+        raise MessageError("field", f"res: expected a map of acc, tid and tz, got {_describe(value)}")
+    acc, tid, tz = value["acc"], value["tid"], value["tz"]
+    if type(acc) is not bytes or type(tid) is not bytes or type(tz) is not bytes:
+        raise MessageError("field", "res: acc, tid and tz must be bin")
+    if len(acc) % 24 or len(acc) > 24 * n_agents * (n_agents - 1):
+        raise MessageError("shape", f"res.acc has {len(acc)} bytes, not int64 triples for at most N (N - 1) pairs")
+    if len(tid) != 16 or len(tz) != 16:
+        raise MessageError("shape", f"res.tid and res.tz must hold 2 values each; got {len(tid)} and {len(tz)} bytes")
+    ids = np.frombuffer(tid, dtype=_I64)
+    if not ((ids >= 0).all() and (ids <= n_agents).all()):
+        raise MessageError("id_range", f"res.tid names a robot outside 0..{n_agents} (0: none)")
+    zs = np.frombuffer(tz, dtype=_F64)
+    if np.count_nonzero(np.isfinite(zs)) != 2 or np.count_nonzero(zs >= 0) != 2:
+        raise MessageError("nonfinite", "res.tz must hold finite values >= 0")
+    known: tuple[tuple[int, int, int], ...] = ()
+    if acc:  # most estimates carry no accusation
+        rows = np.frombuffer(acc, dtype=_I64).reshape(-1, 3)
+        who = rows[:, :2]
+        if not ((who >= 1).all() and (who <= n_agents).all()):
+            raise MessageError("id_range", f"res.acc names a robot outside 1..{n_agents}")
+        if (rows[:, 0] == rows[:, 1]).any():
+            raise MessageError("field", "res.acc: a robot accuses itself")
+        if (rows[:, 2] < 0).any():
+            raise MessageError("field", "res.acc: steps must be >= 0")
+        if np.unique(rows[:, 0] * (n_agents + 1) + rows[:, 1]).size != rows.shape[0]:
+            raise MessageError("field", "res.acc: each (accuser, accused) pair must be named once")
+        known = tuple((a, v, s) for a, v, s in rows.tolist())
+    a1, a2 = ids.tolist()
+    s1, s2 = zs.tolist()
+    return EstimateRes(known, ((a1, s1), (a2, s2)))
+
+
 def encode_estimate(robot_id: int, step: int, t: float, epoch: int, estimate: np.ndarray,
-                    fdi: EstimateFdi | None = None) -> bytes:
+                    fdi: EstimateFdi | None = None, res: EstimateRes | None = None) -> bytes:
     """Encode robot `robot_id`'s estimate of all N agents.
 
     Parameters
@@ -178,6 +251,8 @@ def encode_estimate(robot_id: int, step: int, t: float, epoch: int, estimate: np
         Shape (N, n), converted to float64.
     fdi : EstimateFdi, optional
         The sender's FDI state (a run with fault detection on).
+    res : EstimateRes, optional
+        The sender's accusations and top scores (a run with the blocklist on).
 
     Returns
     -------
@@ -216,6 +291,9 @@ def encode_estimate(robot_id: int, step: int, t: float, epoch: int, estimate: np
     if fdi is not None:
         msg["fdi"] = _encode_estimate_fdi(fdi, n_agents, dim)
         _decode_estimate_fdi(msg["fdi"], n_agents, dim)  # never emit what a receiver rejects
+    if res is not None:
+        msg["res"] = _encode_estimate_res(res)
+        _decode_estimate_res(msg["res"], n_agents)  # never emit what a receiver rejects
     return msgpack.packb(msg, use_bin_type=True)
 
 
@@ -233,7 +311,7 @@ def decode_estimate(
     Checks run in this order, cheapest first: size (before unpacking),
     ``decode``, ``schema``, ``kind``, ``field`` (names and types of all fields),
     ``id_range``, ``sender``, ``shape``, ``step_backwards``, ``nonfinite``
-    (``t`` and the data).
+    (``t`` and the data), then the optional ``fdi`` and ``res`` fields (each names what is wrong).
 
     Parameters
     ----------
@@ -272,7 +350,8 @@ def decode_estimate(
                                   max_map_len=_EST_MAX_MAP, max_ext_len=0)
         except Exception:  # noqa: BLE001 - the checks below say what it is
             obj = None
-        if type(obj) is dict and ((fields := obj.keys()) == _ESTIMATE_FIELDS or fields == _ESTIMATE_FIELDS_FDI):
+        if type(obj) is dict and ((fields := obj.keys()) == _ESTIMATE_FIELDS or fields == _ESTIMATE_FIELDS_FDI
+                                  or fields == _ESTIMATE_FIELDS_RES or fields == _ESTIMATE_FIELDS_BOTH):
             v, rid, step, t, epoch, shape, data = (obj["v"], obj["id"], obj["step"], obj["t"], obj["epoch"],
                                                    obj["shape"], obj["data"])
             if (type(v) is int and v == SCHEMA_VERSION and obj["kind"] == "estimate"
@@ -285,7 +364,8 @@ def decode_estimate(
                 arr = np.frombuffer(data, dtype=_F64)
                 if np.count_nonzero(np.isfinite(arr)) == arr.size:
                     fdi = _decode_estimate_fdi(obj["fdi"], n_agents, dim) if "fdi" in obj else None
-                    return Estimate(rid, step, t, epoch, arr.reshape(n_agents, dim), fdi)
+                    res = _decode_estimate_res(obj["res"], n_agents) if "res" in obj else None
+                    return Estimate(rid, step, t, epoch, arr.reshape(n_agents, dim), fdi, res)
     _size_check(payload, limit)
     obj = _unpack(payload, limit, max_str=_EST_MAX_STR, max_array=_EST_MAX_ARRAY, max_map=_EST_MAX_MAP)
     _header(obj, "estimate")
@@ -321,7 +401,8 @@ def decode_estimate(
     if not np.isfinite(arr).all():
         raise MessageError("nonfinite", "estimate contains NaN or inf")
     fdi = _decode_estimate_fdi(obj["fdi"], n_agents, dim) if "fdi" in obj else None
-    return Estimate(id=rid, step=step, t=t, epoch=epoch, array=arr, fdi=fdi)
+    res = _decode_estimate_res(obj["res"], n_agents) if "res" in obj else None
+    return Estimate(id=rid, step=step, t=t, epoch=epoch, array=arr, fdi=fdi, res=res)
 
 
 def _validate_estimate(obj: dict[str, Any], n_agents: int | None) -> None:
@@ -342,3 +423,5 @@ def _validate_estimate(obj: dict[str, Any], n_agents: int | None) -> None:
         raise MessageError("nonfinite", "estimate contains NaN or inf")
     if "fdi" in obj:
         _decode_estimate_fdi(obj["fdi"], shape[0], shape[1])
+    if "res" in obj:
+        _decode_estimate_res(obj["res"], shape[0])

@@ -248,7 +248,7 @@ def sim(scenario: str, out: Path, centralized: bool, fdi: str | None, resilience
     """Run the reference simulator; write summary.json, trace.npz and the figures."""
     from formation.progress import Progress
     from formation.results.rundir import draw_figures, write_json
-    from formation.sim.simulator import run_fdi
+    from formation.sim.simulator import run_all
 
     sc = _load(scenario, fdi=fdi, resilience=resilience, runs=not centralized)
     if centralized and sc.fdi is not None:
@@ -262,7 +262,7 @@ def sim(scenario: str, out: Path, centralized: bool, fdi: str | None, resilience
     _prepare(out, sc)
     try:
         with Progress(f"sim {sc.name}", sc.n_steps) as bar:
-            trace, summ, detector = run_fdi(sc, centralized=centralized, progress=bar.update)
+            trace, summ, detector, blk = run_all(sc, centralized=centralized, progress=bar.update)
     except KeyboardInterrupt:
         click.echo(f"interrupted after {bar.done} of {sc.n_steps} steps: nothing written", err=True)
         sys.exit(130)
@@ -274,6 +274,10 @@ def sim(scenario: str, out: Path, centralized: bool, fdi: str | None, resilience
 
         events = detector.events
         write_fdi_jsonl(out / "fdi.jsonl", sc, events)
+    if blk is not None:
+        from formation.results.trace import write_resilience_jsonl
+
+        write_resilience_jsonl(out / "resilience.jsonl", sc, blk.events)
     if not no_figures:
         draw_figures(trace, out, sc, sc.tolerance, fdi_events=events)
     _print_summary(summ, out, figures=not no_figures)
@@ -294,6 +298,15 @@ def _print_summary(summ: dict[str, Any], out: Path, figures: bool, foxglove: boo
                f"centroid {fmt(s['centroid'])}, formation {fmt(s['formation'])}")
     if summ.get("fdi") is not None:
         click.echo(_fdi_line(summ["fdi"], summ["dt"]))
+    res = summ.get("resilience")
+    if isinstance(res, dict):
+        listed = "; ".join(f"robot {v} blocklisted at step {k} (t = {k * summ['dt']:.2f} s)"
+                           for v, k in res.get("blocklisted", {}).items()) or "nobody blocklisted"
+        wrong = res.get("false_blocklisted") or []
+        click.echo(f"resilience ({res.get('mode')}, F = {res.get('f')}): {len(res.get('accusations', []))} "
+                   f"accusations; {listed}"
+                   + (f"; HONEST robots blocklisted: {wrong}" if wrong else "")
+                   + " (resilience.jsonl)")
     what = ["summary.json", "trace.npz", *(["figures"] if figures else []),
             *(["foxglove.mcap (open it in Foxglove)"] if foxglove else [])]
     click.echo(f"wrote {', '.join(what[:-1])} and {what[-1]} to {out} ({summ['wall_time']:.2f} s)")

@@ -84,11 +84,12 @@ class RecordedFdi:
     events: list[FdiEvent] = field(default_factory=list)
     compensation: dict[int, list[float]] = field(default_factory=dict)  # robot -> its newest fhat [m/s]
 
-    def excluded_steps(self) -> dict[int, int]:
-        """``{robot: the first step any robot excluded it}`` (the team of the error metrics)."""
+    def excluded_steps(self, event: str = "excluded") -> dict[int, int]:
+        """``{robot: the first step any robot excluded it}`` (the team of the error metrics); ``event``
+        ``"blocklisted"``: the first step any robot blocklisted it (``[resilience]`` blocklist)."""
         out: dict[int, int] = {}
         for e in self.events:
-            if e.event == "excluded" and e.step < out.get(e.target, e.step + 1):
+            if e.event == event and e.step < out.get(e.target, e.step + 1):
                 out[e.target] = e.step
         return dict(sorted(out.items()))
 
@@ -167,6 +168,11 @@ def read_run(path: str | Path, scenario: Scenario, namespace: str, *, truncate: 
     events (``<ns>/agent/<i>/fdi``) and compensations; the errors are then over
     the team (robots excluded from the step they were first excluded).
 
+    With the blocklist (``[resilience]`` mode blocklist or both), also every robot's accusations and
+    blocklistings (``fdi`` messages of events ``accused`` and ``blocklisted``) in the returned events; the
+    errors are then over the robots not blocklisted (from the step any robot first blocklisted them), as the
+    simulator's.
+
     With ``over_recorded`` the estimation error is over the robots whose
     estimates are recorded (:class:`Coverage`): a robot with no estimate is
     NaN throughout, a short one NaN after its last step (left out of the
@@ -179,8 +185,10 @@ def read_run(path: str | Path, scenario: Scenario, namespace: str, *, truncate: 
     stats: Counter[str] = Counter()
     steps = {i: SenderSteps() for i in range(1, n + 1)}
     last_step = -1
-    fdi = RecordedFdi() if scenario.fdi is not None else None
-    z = np.full((K + 1, n, n), np.nan) if fdi is not None else None
+    blocklist = scenario.resilience is not None and scenario.resilience.blocklist
+    # the blocklist's accusations come as fdi messages too (events "accused" and "blocklisted")
+    fdi = RecordedFdi() if scenario.fdi is not None or blocklist else None
+    z = np.full((K + 1, n, n), np.nan) if scenario.fdi is not None else None
     kinds = ("truth", "estimate", "fdi") if fdi is not None else ("truth", "estimate")
     reader = RunMessages(path, n, d, validate_namespace(namespace), kinds)
     for kind, i, msg in reader:
@@ -249,7 +257,8 @@ def read_run(path: str | Path, scenario: Scenario, namespace: str, *, truncate: 
     team = None
     if fdi is not None:
         fdi.events.sort(key=lambda e: (e.step, e.observer, e.target, e.event))
-        team = metrics.team_from_exclusions(t.size - 1, n, fdi.excluded_steps())
+        team = metrics.team_from_exclusions(t.size - 1, n, fdi.excluded_steps("blocklisted" if blocklist
+                                                                              else "excluded"))
     sigma2_d = des.sigma2 if team is None else team_desired_sigma2(scenario.desired_team, t, team, scenario.dim)
     errors = metrics.team_errors(x, xhat, des.sigma1, sigma2_d, team)
     trace = Trace(

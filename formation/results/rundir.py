@@ -53,7 +53,7 @@ FDI_FIGURE = "fig5_residuals.png"
 KNOWN_OUTPUTS = frozenset({
     "summary.json", "trace.npz", "status.json", "run.json", "recording.mcap", "scenario.toml", "logs",
     "records", ".recording.mcap.merging",
-    "faults.jsonl", "fdi.jsonl", "replay.toml", "foxglove.mcap", "foxglove.mcap.tmp", *FIGURE_FILES,
+    "faults.jsonl", "fdi.jsonl", "resilience.jsonl", "replay.toml", "foxglove.mcap", "foxglove.mcap.tmp", *FIGURE_FILES,
     FDI_FIGURE,
     # what write_json leaves if it is killed between writing and renaming
     "summary.json.tmp", "run.json.tmp", "status.json.tmp",
@@ -275,8 +275,17 @@ def write_results(out: Path, scenario: Scenario, namespace: str, *, wall_time: f
     if incomplete is not None:
         extra["incomplete"] = incomplete
     trace.save(out / "trace.npz")
+    res_events: list = []
     if fdi is not None:
-        extra["fdi"] = write_fdi(out, scenario, fdi.events, fdi.compensation)
+        from formation.results.trace import RESILIENCE_EVENTS, resilience_entry, write_resilience_jsonl
+
+        res_events = [e for e in fdi.events if e.event in RESILIENCE_EVENTS]
+        if scenario.resilience is not None and scenario.resilience.blocklist:
+            write_resilience_jsonl(out / "resilience.jsonl", scenario, res_events)
+            extra["resilience"] = resilience_entry(scenario, res_events)
+        if scenario.fdi is not None:
+            fdi.events = [e for e in fdi.events if e.event not in RESILIENCE_EVENTS]
+            extra["fdi"] = write_fdi(out, scenario, fdi.events, fdi.compensation)
     windows = windows_entry(scenario, trace.t, trace.errors, twin)
     if windows:
         extra["windows"] = windows
@@ -288,7 +297,8 @@ def write_results(out: Path, scenario: Scenario, namespace: str, *, wall_time: f
                                   "completed": not partial, "incomplete": incomplete})
     if draw:
         draw_figures(trace, out, scenario, scenario.tolerance,
-                     fdi_events=fdi.events if fdi is not None else None, note=partial_note(summ, run_info))
+                     fdi_events=fdi.events if fdi is not None and scenario.fdi is not None else None,
+                     note=partial_note(summ, run_info))
     return summ, stats
 
 

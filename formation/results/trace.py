@@ -76,3 +76,62 @@ def scenario_summary(scenario: Scenario, trace: Trace, wall_time: float,
         ko_bound(lam, scenario.n_agents, scenario.gains.k1c, scenario.gains.k2c),
         trace.t, trace.errors, wall_time, **extra,
     )
+
+
+#: The events of the blocklist (``agents.accuse.EVENTS``), as ``resilience.jsonl`` and a run's ``fdi`` messages
+#: name them.
+RESILIENCE_EVENTS = ("accused", "blocklisted")
+
+
+def resilience_entry(scenario: Scenario, events: list[Any]) -> dict[str, Any]:
+    """``summary.json``'s ``resilience`` (``[resilience]`` blocklist): from every robot's events (``step``,
+    ``observer``, ``event``, ``target``; 1-based robots, as :class:`agents.accuse.AccuseEvent`).
+
+    ``accusations``: ``[accuser, accused, step]`` in step order, the detectors' and the lies' false ones
+    (announced at their first step in force); ``blocklisted``: ``{"<id>": the first step any robot blocklisted
+    it}`` (in lockstep every honest robot's, the same step); ``false_blocklisted``: those that no lie of the
+    scenario makes a liar; ``detection_delay_s``: per lie (in the order of ``[[robot_faults]]``), from its start
+    to the step from which every robot but the liars has blocklisted it (None: not every one did).
+    """
+    res = scenario.resilience
+    assert res is not None  # asked for with the table
+    liars = sorted({f.agent for f in scenario.robot_faults if f.kind == "lie"})
+    acc = {(e.observer, e.target, e.step) for e in events if e.event == "accused"}
+    for f in scenario.robot_faults:  # a lie's false accusations, at its first step in force
+        if f.kind == "lie" and f.accuse:
+            first = next((k for k in range(scenario.n_steps + 1) if f.active(scenario.time(k))), None)
+            if first is not None:
+                acc |= {(f.agent, a, first) for a in f.accuse}
+    first_by: dict[int, int] = {}
+    per_robot: dict[int, dict[int, int]] = {}  # target -> observer -> step
+    for e in events:
+        if e.event == "blocklisted":
+            first_by[e.target] = min(first_by.get(e.target, e.step), e.step)
+            per_robot.setdefault(e.target, {}).setdefault(e.observer, e.step)
+    honest = [i for i in range(1, scenario.n_agents + 1) if i not in liars]
+    delays = []
+    for f in scenario.robot_faults:
+        if f.kind != "lie":
+            continue
+        start = next((k for k in range(scenario.n_steps + 1) if scenario.time(k) >= f.start), scenario.n_steps)
+        by = per_robot.get(f.agent, {})
+        delay = (round((max(by[i] for i in honest) - start) * scenario.dt, 6)
+                 if honest and all(i in by for i in honest) else None)
+        delays.append({"agent": f.agent, "start": f.start, "delay_s": delay})
+    return {"mode": res.mode, "f": res.f,
+            "accusations": [[a, v, s] for a, v, s in sorted(acc, key=lambda t: (t[2], t[0], t[1]))],
+            "blocklisted": {str(v): s for v, s in sorted(first_by.items())},
+            "false_blocklisted": sorted(v for v in first_by if v not in liars),
+            "detection_delay_s": delays}
+
+
+def write_resilience_jsonl(path: Path, scenario: Scenario, events: list[Any]) -> None:
+    """``DIR/resilience.jsonl``: one line per accusation or blocklisting ``{t, step, robot, event, target, z}``
+    (``robot`` the one that accused or blocklisted), in step order."""
+    import json
+
+    order = sorted(events, key=lambda e: (e.step, e.observer, e.target, e.event))
+    with open(path, "w") as f:
+        for e in order:
+            f.write(json.dumps({"t": scenario.time(e.step), "step": e.step, "robot": e.observer, "event": e.event,
+                                "target": e.target, "z": e.z}) + "\n")

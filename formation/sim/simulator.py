@@ -42,7 +42,7 @@ from experiment.scenario import Scenario
 from formation.results import metrics
 from formation.results.detection import fdi_summary
 from formation.results.recovery import fault_free_twin, windows_entry
-from formation.results.trace import Trace, scenario_summary
+from formation.results.trace import Trace, resilience_entry, scenario_summary
 from topology.schedule import Schedule
 
 # Estimates kept in the trace at most (floats): beyond this xhat is decimated in time.
@@ -501,16 +501,26 @@ def run(scenario: Scenario, centralized: bool = False,
 def run_fdi(scenario: Scenario, centralized: bool = False, progress: Callable[[int], None] | None = None
             ) -> tuple[Trace, dict[str, Any], SimFdi | None]:
     """:func:`run`, and the robots' fault detection (None without ``[fdi]``); the summary holds its ``fdi``."""
+    trace, summ, fdi, _ = run_all(scenario, centralized, progress)
+    return trace, summ, fdi
+
+
+def run_all(scenario: Scenario, centralized: bool = False, progress: Callable[[int], None] | None = None
+            ) -> tuple[Trace, dict[str, Any], SimFdi | None, SimBlocklist | None]:
+    """:func:`run_fdi`, and the robots' accusations and blocklist (None unless ``[resilience]`` asks for the
+    blocklist); the summary holds its ``resilience`` (:func:`formation.results.trace.resilience_entry`)."""
     start = time.perf_counter()
-    trace, fdi = _simulate(scenario, centralized, progress)
+    trace, fdi, blk = _run(scenario, centralized, progress)
     wall = time.perf_counter() - start
     extra: dict[str, Any] = {}
     if fdi is not None:
         extra["fdi"] = fdi_summary(scenario, fdi.events, fdi.compensation())
+    if blk is not None:
+        extra["resilience"] = resilience_entry(scenario, blk.events)
     windows = fault_windows_entry(scenario, trace, twin=not centralized)
     if windows:
         extra["windows"] = windows
-    return trace, scenario_summary(scenario, trace, wall, **extra), fdi
+    return trace, scenario_summary(scenario, trace, wall, **extra), fdi, blk
 
 
 def twin_formation(scenario: Scenario) -> FloatArray:
