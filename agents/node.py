@@ -684,8 +684,8 @@ class Agent(Node):
             total, count = trimmed_consensus_one(xhat, neighbours, [j - 1 for j in keep], trim, self.anchor), 0
         team = np.ones(n, dtype=bool)
         team[sorted(blocked)] = False
-        r = residual(xhat, total, count, self.idx, pose, sc.gains.ko)
-        return excluding_step(xhat, r, self.idx, team, self.desired_team(blocked, k), sc.gains, dt)
+        innovation = residual(xhat, total, count, self.idx, pose, sc.gains.ko)
+        return excluding_step(xhat, innovation, self.idx, team, self.desired_team(blocked, k), sc.gains, dt)
 
     def report_accusations(self, events: list[AccuseEvent]) -> None:
         """Each accusation or blocklisting on ``<ns>/agent/<i>/fdi`` (an ``fdi`` message of event ``accused`` or

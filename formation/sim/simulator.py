@@ -388,7 +388,7 @@ class SimBlocklist:
         crossing = live > 0
         self._judging[:] = self.arm.judging(k, self.params.arm_after)
         self._judging &= up
-        sent = crossing.any(axis=0)
+        sent: np.ndarray = np.asarray(crossing.any(axis=0))
         self.events += acc.observe(k, pub, xhat, y, crossing,
                                    [self._excuses[j] if sent[j] else NO_EXCUSE for j in range(acc.n)],
                                    self._judging)
