@@ -98,3 +98,55 @@ def test_lockstep_equals_the_simulator_bit_for_bit_with_the_blocklist(tmp_path: 
     lines = [json.loads(line) for line in (out / "resilience.jsonl").read_text().splitlines()]
     assert sorted((e["step"], e["robot"], e["event"], e["target"]) for e in lines) == sorted(
         (e.step, e.observer, e.event, e.target) for e in blk.events)
+
+
+def test_formation_sim_with_the_blocklist_writes_its_results_and_refuses_it_beside_fdi(tmp_path: Path) -> None:
+    from click.testing import CliRunner
+
+    from formation.cli.commands import main
+
+    refused = CliRunner().invoke(main, ["sim", "paper", "--resilience", "blocklist", "--out", str(tmp_path / "no"),
+                                        "--no-figures"])
+    assert refused.exit_code == 1 and refused.exception is not None and not (tmp_path / "no").exists()
+    assert refused.output.strip().splitlines() == [
+        "Error: <builtin:paper>: 'resilience.mode' 'blocklist' and the [fdi] table do not run together yet (each "
+        "re-plans the team on its own): give --fdi off, or --resilience trimmed"]
+    spec = tmp_path / "lie.toml"
+    spec.write_text(dumps(ring5([{"agent": 3, "start": LIE_AT, "kind": "lie", "offset": [0.2, 0.0]}],
+                                mode="trimmed", duration=30.0).raw))
+    out = tmp_path / "sim"
+    done = CliRunner().invoke(main, ["sim", str(spec), "--resilience", "blocklist", "--out", str(out), "--no-figures"],
+                              catch_exceptions=False)
+    assert done.exit_code == 0, done.output
+    assert "resilience (blocklist, F = 1): 2 accusations; robot 3 blocklisted at step 440 (t = 22.00 s)" in done.output
+    summ = json.loads((out / "summary.json").read_text())["resilience"]
+    assert summ["blocklisted"] == {"3": 440} and summ["false_blocklisted"] == []
+    assert summ["accusations"] == [[2, 3, 430], [4, 3, 430]]
+    assert summ["detection_delay_s"] == [{"agent": 3, "start": LIE_AT, "delay_s": 1.0}]
+    events = [json.loads(line) for line in (out / "resilience.jsonl").read_text().splitlines()]
+    assert [(e["robot"], e["event"]) for e in events[:2]] == [(2, "accused"), (4, "accused")]
+    assert len(events) == 2 + 5  # and every robot blocklists robot 3, itself included
+
+
+def test_a_sweep_with_the_blocklist_has_its_results_as_columns(tmp_path: Path) -> None:
+    from click.testing import CliRunner
+
+    from formation.cli.commands import main
+
+    spec = tmp_path / "ring5-lie.toml"  # docs/resilience.md's: the paper without [fdi], robot 3 lying from 21 s
+    doc = dict(ring5([{"agent": 3, "start": 21.0, "kind": "lie", "offset": [0.1, 0.0], "blocks": [3],
+                       "accuse": [2, 4]}], mode="trimmed", duration=60.0).raw)
+    spec.write_text(dumps(doc))
+    out = tmp_path / "sweep"
+    done = CliRunner().invoke(main, ["sweep", str(spec), "--resilience", "blocklist", "--seeds", "1", "--set",
+                                     "robot_faults[0].offset=[0.01,0.0],[0.1,0.0]", "--set",
+                                     'robot_faults[0].blocks=[3],"all"', "--jobs", "1", "--out", str(out)],
+                              catch_exceptions=False)
+    assert done.exit_code == 0, done.output
+    import csv
+
+    rows = list(csv.DictReader((out / "sweep.csv").open()))
+    assert len(rows) == 4 and all(r["status"] == "ok" for r in rows)
+    assert all(r["resilience.false_blocklisted.count"] == "0" for r in rows)
+    big = [r for r in rows if r["robot_faults[0].offset"] == "[0.1, 0.0]"]
+    assert all(float(r["resilience.detection_delay_s[0].delay_s"]) <= 5.0 for r in big)

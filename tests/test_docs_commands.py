@@ -67,6 +67,10 @@ SESSION_COMMANDS = {"formation run --out runs/paper"}
 # The rest: where the same command runs (with this machine's addresses or a test's own names), and why not as
 # written here.
 RUN_ELSEWHERE = {
+    "formation sweep ring5-lie.toml --resilience blocklist --seeds 1-3 --set "
+    "'robot_faults[0].offset=[0.01,0.0],[0.03,0.0],[0.1,0.0],[0.3,0.0]' --set "
+    "'robot_faults[0].blocks=[3],[5],\"all\"' --out runs/sweep-lie":
+        "tests/test_blocklist.py: the same sweep of the same scenario, one seed, two sizes and two blocks",
     "formation image": "tests/test_docker.py: .ci/run builds the image with it before the container tests",
     "formation panel --backend docker --project w19bench isolate 3":
         "tests/test_docker.py: the same on its own compose project (w19bench is the benchmark's)",
