@@ -52,13 +52,22 @@ class _Main(click.Group):
             return super().invoke(ctx)
 
 
-def _load(spec: str, robot: str | None = None, fdi: str | None = None, resilience: str | None = None) -> Scenario:
+def _load(spec: str, robot: str | None = None, fdi: str | None = None, resilience: str | None = None,
+          runs: bool = False) -> Scenario:
+    """The scenario of a command, its flags applied; ``runs``: one that sim or run will run (refused in one line
+    if its tables do not run together)."""
     try:
         sc = load(spec, robot=robot)
         sc = sc.with_fdi(fdi) if fdi is not None else sc
-        return sc.with_resilience(resilience) if resilience is not None else sc
+        sc = sc.with_resilience(resilience) if resilience is not None else sc
     except ScenarioError as exc:
         raise click.ClickException(str(exc)) from exc
+    res = sc.resilience
+    if runs and res is not None and res.blocklist and sc.fdi is not None:
+        raise click.ClickException(f"{sc.source}: 'resilience.mode' {res.mode!r} and the [fdi] table do not run "
+                                   "together yet (each re-plans the team on its own): give --fdi off, or "
+                                   "--resilience trimmed")
+    return sc
 
 
 def _own(out: Path, command: str, *, reads_only: bool = False) -> None:
@@ -239,9 +248,9 @@ def sim(scenario: str, out: Path, centralized: bool, fdi: str | None, resilience
     """Run the reference simulator; write summary.json, trace.npz and the figures."""
     from formation.progress import Progress
     from formation.results.rundir import draw_figures, write_json
-    from formation.sim.simulator import run_fdi
+    from formation.sim.simulator import run_all
 
-    sc = _load(scenario, fdi=fdi, resilience=resilience)
+    sc = _load(scenario, fdi=fdi, resilience=resilience, runs=not centralized)
     if centralized and sc.fdi is not None:
         if fdi is not None:  # asked for on the command line: the two contradict each other
             raise click.UsageError("--centralized runs no observer, so there is nothing to detect faults with; "
@@ -253,7 +262,7 @@ def sim(scenario: str, out: Path, centralized: bool, fdi: str | None, resilience
     _prepare(out, sc)
     try:
         with Progress(f"sim {sc.name}", sc.n_steps) as bar:
-            trace, summ, detector = run_fdi(sc, centralized=centralized, progress=bar.update)
+            trace, summ, detector, blk = run_all(sc, centralized=centralized, progress=bar.update)
     except KeyboardInterrupt:
         click.echo(f"interrupted after {bar.done} of {sc.n_steps} steps: nothing written", err=True)
         sys.exit(130)
@@ -265,6 +274,10 @@ def sim(scenario: str, out: Path, centralized: bool, fdi: str | None, resilience
 
         events = detector.events
         write_fdi_jsonl(out / "fdi.jsonl", sc, events)
+    if blk is not None:
+        from formation.results.trace import write_resilience_jsonl
+
+        write_resilience_jsonl(out / "resilience.jsonl", sc, blk.events)
     if not no_figures:
         draw_figures(trace, out, sc, sc.tolerance, fdi_events=events)
     _print_summary(summ, out, figures=not no_figures)
@@ -285,6 +298,15 @@ def _print_summary(summ: dict[str, Any], out: Path, figures: bool, foxglove: boo
                f"centroid {fmt(s['centroid'])}, formation {fmt(s['formation'])}")
     if summ.get("fdi") is not None:
         click.echo(_fdi_line(summ["fdi"], summ["dt"]))
+    res = summ.get("resilience")
+    if isinstance(res, dict):
+        listed = "; ".join(f"robot {v} blocklisted at step {k} (t = {k * summ['dt']:.2f} s)"
+                           for v, k in res.get("blocklisted", {}).items()) or "nobody blocklisted"
+        wrong = res.get("false_blocklisted") or []
+        click.echo(f"resilience ({res.get('mode')}, F = {res.get('f')}): {len(res.get('accusations', []))} "
+                   f"accusations; {listed}"
+                   + (f"; HONEST robots blocklisted: {wrong}" if wrong else "")
+                   + " (resilience.jsonl)")
     what = ["summary.json", "trace.npz", *(["figures"] if figures else []),
             *(["foxglove.mcap (open it in Foxglove)"] if foxglove else [])]
     click.echo(f"wrote {', '.join(what[:-1])} and {what[-1]} to {out} ({summ['wall_time']:.2f} s)")
@@ -544,7 +566,7 @@ def run_cmd(scenario: str, out: Path, clock: Clock, robot: RobotModel | None,
     from formation.results.rundir import OutDirError
     from formation.runtime.orchestrator import RunError, RunOptions, describe_partial, run
 
-    _load(scenario, robot, fdi, resilience)  # report scenario errors and topology warnings before spawning anything
+    _load(scenario, robot, fdi, resilience, runs=True)  # scenario errors and topology warnings before spawning
     opts = RunOptions(clock=clock, robot=robot, step_timeout=step_timeout, startup_timeout=startup_timeout,
                       max_age=max_age, figures=not no_figures, links=links, restart=restart,
                       max_restarts=max_restarts, spawn=spawn, foxglove=_host_port(foxglove), fdi=fdi,
