@@ -202,8 +202,9 @@ class Node:
 
     def note_periods(self, missed: int, kept: int = 1) -> None:
         """Real time, once a pass of the loop: the periods it missed and kept. One line in the log when the
-        share missed over the last 2 s passes 5 % (:mod:`bus.overload`), one when a whole window is clean."""
-        change = self.periods.add(missed, kept)
+        share missed over the last 2 s passes 5 % (:mod:`bus.overload`), one when a whole window is clean. The
+        pass ran :attr:`step` (where the misses were: ``bus.overload.split_missed``)."""
+        change = self.periods.add(missed, kept, self.step)
         if change == "over":
             load = os.getloadavg() if hasattr(os, "getloadavg") else None
             print(f"{overload_line(self.label, self.periods.window_share, load, os.cpu_count())} "

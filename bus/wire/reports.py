@@ -37,6 +37,11 @@ _LATENCY_KEYS: Final = frozenset({"p50", "p99"})
 
 _OVERLOAD_KEYS: Final = frozenset({"periods", "missed", "window_share", "worst"})
 
+_OVERLOAD_OPTIONAL: Final = frozenset({"runs", "span"})  # where it missed (bus.overload.MissedPeriods.doc)
+
+#: The most stretches of missed steps a status's ``overload.runs`` may list (bus.overload.MAX_RUNS).
+_OVERLOAD_MAX_RUNS: Final = 512
+
 
 def _validate_fdi(obj: dict[str, Any], n_agents: int | None) -> None:
     _validate_stamp(obj)
@@ -98,10 +103,27 @@ def _validate_status(obj: dict[str, Any], n_agents: int | None) -> None:
         obj["fdi"] = _validate_status_fdi(obj["fdi"], n_agents)
     if "overload" in obj:
         over = obj["overload"]
-        if type(over) is not dict or over.keys() != _OVERLOAD_KEYS:
-            raise MessageError("field", f"overload: expected {sorted(_OVERLOAD_KEYS)}, got {_describe(over)}")
+        if type(over) is not dict or not _OVERLOAD_KEYS <= over.keys() <= _OVERLOAD_KEYS | _OVERLOAD_OPTIONAL \
+                or len(_OVERLOAD_OPTIONAL & over.keys()) == 1:
+            raise MessageError("field", f"overload: expected {sorted(_OVERLOAD_KEYS)} (and both of "
+                                        f"{sorted(_OVERLOAD_OPTIONAL)}), got {_describe(over)}")
         for name in ("periods", "missed"):
             _int(f"overload.{name}", over[name], 0)
+        if "runs" in over:
+            runs = _list("overload.runs", over["runs"])
+            if len(runs) > _OVERLOAD_MAX_RUNS:
+                raise MessageError("field", f"overload.runs: {len(runs)} stretches, at most {_OVERLOAD_MAX_RUNS}")
+            for k, run in enumerate(runs):
+                if type(run) is not list or len(run) != 2:
+                    raise MessageError("field", f"overload.runs[{k}]: expected [first step, count], got "
+                                                f"{_describe(run)}")
+                _int(f"overload.runs[{k}][0]", run[0], 0)
+                _int(f"overload.runs[{k}][1]", run[1], 1)
+            span = _list("overload.span", over["span"])
+            if len(span) != 2:
+                raise MessageError("field", f"overload.span: expected [first step, newest step], got {span!r}")
+            _int("overload.span[0]", span[0], 0)
+            _int("overload.span[1]", span[1], 0)
         for name in ("window_share", "worst"):
             if not 0.0 <= _float(f"overload.{name}", over[name]) <= 1.0:
                 raise MessageError("field", f"overload.{name} = {over[name]!r}: a share, in [0, 1]")
@@ -153,7 +175,11 @@ def encode_status(
                       "excluded": [_index(j, "fdi.excluded") for j in fdi["excluded"]],
                       "fhat": None if fdi.get("fhat") is None else [float(v) for v in fdi["fhat"]]}
     if overload is not None:
-        msg["overload"] = {"periods": _index(overload["periods"], "overload.periods"),
-                           "missed": _index(overload["missed"], "overload.missed"),
-                           "window_share": float(overload["window_share"]), "worst": float(overload["worst"])}
+        over: dict[str, Any] = {"periods": _index(overload["periods"], "overload.periods"),
+                                "missed": _index(overload["missed"], "overload.missed"),
+                                "window_share": float(overload["window_share"]), "worst": float(overload["worst"])}
+        if "runs" in overload and "span" in overload:
+            over["runs"] = [[_index(v, "overload.runs") for v in r] for r in overload["runs"]]
+            over["span"] = [_index(v, "overload.span") for v in overload["span"]]
+        msg["overload"] = over
     return _pack(msg, _validate_status)
