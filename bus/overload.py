@@ -184,7 +184,8 @@ def split_missed(doc: Mapping[str, Any], spans: Sequence[FaultSpan], dt: float, 
     rest = missed[~inside].astype(np.int64)
     size = max(2, int(round(window_s / dt)))
     if rest.size >= size:
-        sums = np.convolve(rest, np.ones(size, dtype=np.int64), mode="valid")
+        c = np.concatenate(([0], np.cumsum(rest)))
+        sums = c[size:] - c[:-size]  # the missed of every full window of the rest
         worst, share = float(sums.max()) / size, float(sums[-1]) / size
     else:  # less than a window left: judged as one window, the steps it lacks kept
         worst, share = float(rest.sum()) / size, float(rest.sum()) / rest.size if rest.size else 0.0
