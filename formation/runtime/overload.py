@@ -106,7 +106,6 @@ class OverloadWatch:
         self.faults_path = run.out / "faults.jsonl"
         self.spans: dict[str, list[FaultSpan]] = {}  # each process's fault windows so far (process_spans)
         self._faults_size = -1
-        self._spans_at = -float("inf")
         self._rest: dict[str, tuple[Any, Any, float]] = {}  # label -> (its doc, the spans, the rest's share)
 
     def read_spans(self) -> dict[str, list[FaultSpan]]:
@@ -154,15 +153,16 @@ class OverloadWatch:
                 self.world_round, self.world_at = None, rnd.started
         if self.said:
             return
-        if now - self._spans_at >= 0.5:  # the faults applied so far: a paused process's misses are the pause's
-            self._spans_at = now
-            self.read_spans()
         docs = {f"robot {rid}": st["overload"] for rid, st in status.robot_status.items()
                 if isinstance(st.get("overload"), dict)}
         if isinstance(self.world_live, dict) and isinstance(self.world_live.get("overload"), dict):
             docs["world"] = self.world_live["overload"]
         shares = {label: self._share(label, doc) for label, doc in docs.items()}
         over = {label: v for label, v in shares.items() if isinstance(v, float) and v > OVERLOAD_FLAG_SHARE}
+        if over:  # before a warning, the faults applied up to now (a pause's; a stat when none came)
+            self.read_spans()
+            over = {label: v for label in over if isinstance(v := self._share(label, docs[label]), float)
+                    and v > OVERLOAD_FLAG_SHARE}
         if over:
             self.said = True
             ordered = sorted(over.items(), key=lambda kv: label_order(kv[0]))
