@@ -200,6 +200,35 @@ def test_the_fault_windows_of_each_process_from_the_records() -> None:
         "robot 3", "robot 3", "world", None, None, None]
 
 
+def test_the_live_warning_leaves_out_a_paused_robot_s_periods_and_names_a_starved_one(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The watch's decision on the statuses it has (stubs for the run and its status rounds: no Zenoh)."""
+    from types import SimpleNamespace
+
+    from formation.runtime.overload import OverloadWatch
+
+    sc = SimpleNamespace(dt=DT, time=lambda k: k * DT)
+    run = SimpleNamespace(out=tmp_path, sc=sc, last_step=300, opts=SimpleNamespace(clock="real"))
+    paused = steps(0, 260, set(range(201, 241)))  # robot 2 just back from 2 s paused at step 201
+    status = SimpleNamespace(status_round=None, status_at=time.monotonic(), poll_robot_status=lambda: None,
+                             robot_status={1: {"overload": steps(0, 260, set())}, 2: {"overload": paused}})
+
+    def watch() -> str:
+        w = OverloadWatch(run, status)  # type: ignore[arg-type]
+        w.world_at = time.monotonic()  # no world round (it needs a session)
+        w.watch()
+        return capsys.readouterr().err
+
+    assert "robot 2 missed 50 %" in watch()  # no pause on the record: the machine's, as before
+    (tmp_path / "faults.jsonl").write_text(
+        json.dumps({"wall": 0.0, "t": 10.05, "step": 201, "event": "apply", "kind": "pause", "targets": [2],
+                    "params": {}, "source": "panel", "id": 1000001, "table": "network", "level": "network"}) + "\n")
+    assert watch() == ""  # on the record (not yet ended): the pause's
+    status.robot_status[3] = {"overload": steps(0, 260, set(range(230, 250)))}  # robot 3 starved meanwhile
+    said = watch()
+    assert "robot 3 missed 50 %" in said and "robot 2" not in said, said
+
+
 # --------------------------------------------------------------------------- real time, end to end
 
 FAST = """
