@@ -300,6 +300,14 @@ class Accuser:
         if key not in self.knowledge[row]:
             self.knowledge[row][key] = k
 
+    def forge(self, row: int, accuser: int, accused: int, k: int) -> None:
+        """Row ``row`` (a liar) makes up the accusation (accuser, accused, k) in another robot's name and carries
+        it on. Whether a receiver takes it is the shell's to decide: where accusations are signed, it has no
+        valid signature and is dropped before :meth:`merge` (``docs/resilience.md``)."""
+        key = (int(accuser), int(accused))
+        if key not in self.knowledge[row]:
+            self.knowledge[row][key] = k
+
     # ------------------------------------------------------------------ the blocklist
     def merge(self, row: int, carried: Iterable[tuple[int, int, int]], k: int) -> None:
         """Row ``row`` takes the accusations an estimate that crossed at k carried, those fresh enough."""

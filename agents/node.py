@@ -46,6 +46,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Literal
 
 import click
@@ -177,7 +178,8 @@ def _up_mask(state: LinkState) -> np.ndarray:
 class Agent(Node):
     """One robot's Zenoh adapter around :func:`agents.observer.agent_step`."""
 
-    def __init__(self, session: zenoh.Session, scenario: Scenario, opts: AgentOptions, ns: str) -> None:
+    def __init__(self, session: zenoh.Session, scenario: Scenario, opts: AgentOptions, ns: str,
+                 secure: str | None = None) -> None:
         n = scenario.n_agents
         if not 1 <= opts.robot_id <= n:
             raise ValueError(f"robot id {opts.robot_id}: the scenario has robots 1..{n}")
@@ -192,7 +194,11 @@ class Agent(Node):
         blocklist = res is not None and res.blocklist
         if blocklist and scenario.fdi is not None:
             raise ValueError("'resilience.mode' blocklist and the [fdi] table do not run together yet")
-        self.est_limit = wire.estimate_max_bytes(n, scenario.dim, fdi=scenario.fdi is not None, res=blocklist)
+        if blocklist and res is not None and res.authenticated and secure is None:
+            raise ValueError("'resilience.authenticated' is what --secure gives (signed accusations): run with "
+                             "--secure, or leave the key out")
+        self.est_limit = wire.estimate_max_bytes(n, scenario.dim, fdi=scenario.fdi is not None, res=blocklist,
+                                                 signed=secure is not None)
         # per neighbour: step -> estimate array, and the last accepted step
         self.inbox: dict[int, StepBuffer] = {}
         self.inbox_t: dict[int, float] = {}
@@ -220,6 +226,20 @@ class Agent(Node):
                             hops(scenario.schedule)) if res is not None and blocklist else None)
         self.acc_arm = ArmClock(scenario.schedule, scenario.dt) if self.acc is not None else None
         self._res_in: dict[int, dict[int, wire.EstimateRes | None]] = {}
+        # --secure with the blocklist: this robot signs the accusations it originates and checks those it is
+        # carried (bus.security); the signatures it holds, (accuser, accused, step) 1-based -> r || s
+        self.signer: security.AccusationSigner | None = None
+        self.verifier: security.AccusationVerifier | None = None
+        self._sigs: dict[tuple[int, int, int], bytes] = {}
+        self._refused: set[tuple[int, int, int]] = set()  # carried accusations refused (logged once each)
+        self._secure_dir = Path(secure) if secure is not None else None
+        if self.acc is not None and secure is not None:
+            me = security.TlsIdentity(Path(secure), security.agent_identity(self.i))
+            self.signer = security.AccusationSigner(me, ns)
+            self.verifier = security.AccusationVerifier(me.ca, ns)
+            if self.verifier.add(self.i, self.signer.certificate) is not None:
+                raise ValueError(f"--secure {secure}: {me.certificate.name} is not the CA's certificate of "
+                                 f"{me.name}")
         # [resilience] trimmed or both: F of the W-MSR consensus term (agents.observer.trimmed_consensus)
         self.trim: int | None = res.f if res is not None and res.trimmed else None
         self.anchor = res is not None and res.anchor
@@ -439,13 +459,68 @@ class Agent(Node):
         res = None
         if self.acc is not None:  # its accusations (1-based) and its two largest scores (0: none)
             (a1, z1), (a2, z2) = self.acc.excuse(0)
-            res = wire.EstimateRes(tuple((a + 1, v + 1, s) for a, v, s in self.acc.carried(0)),
-                                   ((a1 + 1, z1), (a2 + 1, z2)))
+            acc = tuple((a + 1, v + 1, s) for a, v, s in self.acc.carried(0))
+            res = wire.EstimateRes(acc, ((a1 + 1, z1), (a2 + 1, z2)))
+            if self.signer is not None and acc:
+                res = res._replace(sig=tuple(self._signature(t) for t in acc),
+                                   certs=tuple((a, self._certificate(a)) for a in sorted({t[0] for t in acc})))
         sent = self.sc.published(xhat, self.i, step, self._frozen) if self.sc.robot_faults else xhat  # a lie
         payload = wire.encode_estimate(self.i, step, self.sc.time(step), self.epoch, sent, fdi, res)
         self.history[step] = payload
         self.history.pop(step - OWN_HISTORY_STEPS - self.sc.schedule.max_delay, None)
         self.pub_est.put(payload, attachment=_SEND_TIME.pack(time.time_ns()))
+
+    def _signature(self, t: tuple[int, int, int]) -> bytes:
+        """The signature carried with accusation ``t``: the accuser's, as received, or this robot's own, made once.
+        Only a liar holds an accusation of another accuser it did not receive (``forge``): it signs that with
+        its own key, which is all it can do."""
+        sig = self._sigs.get(t)
+        if sig is None:
+            assert self.signer is not None
+            sig = self._sigs[t] = self.signer.sign(*t)
+        return sig
+
+    def _certificate(self, robot: int) -> bytes:
+        """The certificate carried for accuser ``robot``: the one taken from the estimates (or this robot's own);
+        a forger without it carries the accuser's certificate from the certs directory where it can read it
+        (a loopback run), else its own."""
+        assert self.verifier is not None and self.signer is not None
+        der = self.verifier.certificate(robot)
+        if der is not None:
+            return der
+        pem = self._secure_dir / f"{security.agent_identity(robot)}.pem" if self._secure_dir else None
+        if pem is not None and pem.is_file():
+            from cryptography import x509  # only a forger gets here
+            from cryptography.hazmat.primitives import serialization
+            return x509.load_pem_x509_certificate(pem.read_bytes()).public_bytes(serialization.Encoding.DER)
+        return self.signer.certificate
+
+    def _authentic(self, sender: int, r: wire.EstimateRes) -> list[tuple[int, int, int]]:
+        """The accusations of ``r`` (from ``sender``) whose accuser's signature checks; the others are dropped and
+        logged once each. A pair this robot already knows is not checked again (Accuser.merge skips it), as the
+        simulator's :meth:`formation.sim.simulator.SimBlocklist._authentic`."""
+        assert self.verifier is not None and self.acc is not None
+        known = self.acc.knowledge[0]
+        certs = dict(r.certs)
+        out = []
+        for m, t in enumerate(r.acc):
+            a, v, s = t
+            if (a - 1, v - 1) in known or t in self._refused:
+                continue
+            sig = r.sig[m] if r.sig else None
+            if sig is not None and self._sigs.get(t) == sig:
+                out.append(t)
+                continue
+            reason = self.verifier.check(a, v, s, sig, certs.get(a))
+            if reason is None:
+                self._sigs.setdefault(t, sig)  # type: ignore[arg-type]  # checked: not None
+                out.append(t)
+                continue
+            self._refused.add(t)
+            self.rejected["accusation_refused"] += 1
+            print(f"{self.label}: resilience: refused the accusation of robot {v} by robot {a} at step {s} "
+                  f"carried by robot {sender}: {reason}", file=sys.stderr, flush=True)
+        return out
 
     def command(self, u: np.ndarray, step: int) -> np.ndarray:
         if self.avoidance and self.sc.dim == 2:
@@ -648,10 +723,14 @@ class Agent(Node):
         for j in fresh:
             r = carried[j]
             if r is not None and r.acc and not acc.blocked[0, j - 1]:
-                acc.merge(0, [(a - 1, v - 1, s) for a, v, s in r.acc], k)
+                taken = r.acc if self.verifier is None else self._authentic(j, r)
+                acc.merge(0, [(a - 1, v - 1, s) for a, v, s in taken], k)
         for liar, accused in sc.false_accusations(k):
             if liar == self.i:
                 acc.announce(0, accused - 1, k)
+        for liar, accuser, accused in sc.forged_accusations(k):
+            if liar == self.i:
+                acc.forge(0, accuser - 1, accused - 1, k)
         events = acc.enter(k)
         published = np.zeros((n, n, d))
         crossing = np.zeros((1, n), dtype=bool)
@@ -1001,7 +1080,7 @@ def main(spec: str | None, robot: str | None, opts: AgentOptions, net: NetOption
         sc = resolve_scenario(session, net.namespace, spec, robot, opts.startup_timeout)
         if not 1 <= opts.robot_id <= sc.n_agents:
             raise NodeError(f"robot {opts.robot_id} does not exist (robots are 1..{sc.n_agents})")
-        return Agent(session, sc, opts, net.namespace)
+        return Agent(session, sc, opts, net.namespace, secure=net.secure)
 
     return run_node(f"robot {opts.robot_id}", net, make, identity=security.agent_identity(opts.robot_id),
                     spec=spec, robot=robot, timeout=opts.startup_timeout)

@@ -47,21 +47,43 @@ observer        subscribe to everything; query ``status``, ``scenario``,
 Every identity but the panel and the observer declares liveliness tokens,
 each only under its own role (``alive/agent/3`` only from ``agent-3``); anyone
 of the run may watch the tokens. Keys are written ``<ns>/...``.
+
+Carried accusations (``[resilience]`` blocklist): the access-control list
+binds an estimate to its sender, not what the estimate carries on for other
+robots. Every robot signs the accusations it originates with the private key
+of its identity (:class:`AccusationSigner`, over (namespace, accuser, accused,
+step)); the signatures travel with the accusations and the accusers'
+certificates in the estimate's ``res`` field, and every receiver checks them
+against the CA (:class:`AccusationVerifier`) before the pure detector sees
+them: a liar cannot make up an accusation in an honest robot's name.
 """
 
 from __future__ import annotations
 
+import datetime as dt
+import hashlib
 import os
+import struct
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final
+
+from cryptography import x509
+from cryptography.exceptions import InvalidSignature
+from cryptography.hazmat.primitives import hashes, serialization
+from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.hazmat.primitives.asymmetric.utils import decode_dss_signature, encode_dss_signature
+from cryptography.x509.oid import NameOID
 
 from bus import keys
 from experiment.scenario import Scenario
 
 __all__ = [
     "OBSERVER",
+    "AccusationSigner",
+    "AccusationVerifier",
+    "accusation_message",
     "ORCHESTRATOR",
     "PANEL",
     "WORLD",
@@ -292,3 +314,115 @@ def acl(identity: str, namespace: str, receivers: Mapping[int, frozenset[int]]) 
     subjects = [{"id": s, "cert_common_names": [s]} for s in names]
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
+
+
+# ---------------------------------------------------------------------- signed accusations
+
+#: What a robot signs for its accusation of ``accused`` at ``step`` (1-based ids): a domain tag, the run's
+#: namespace (a signature of another run is worth nothing here) and the three numbers.
+_ACCUSATION_TAG: Final = b"zenoh-formation accusation v1\0"
+
+_ECDSA: Final = ec.ECDSA(hashes.SHA256())
+
+
+def accusation_message(namespace: str, accuser: int, accused: int, step: int) -> bytes:
+    """The bytes robot ``accuser`` signs for its accusation (accuser, accused, step) in run ``namespace``."""
+    return _ACCUSATION_TAG + namespace.encode() + b"\0" + struct.pack(">qqq", accuser, accused, step)
+
+
+class AccusationSigner:
+    """Signs a robot's own accusations with the private key of its ``--secure`` identity (ECDSA P-256)."""
+
+    def __init__(self, identity: TlsIdentity, namespace: str) -> None:
+        identity.check()
+        key = serialization.load_pem_private_key(identity.key.read_bytes(), password=None)
+        if not isinstance(key, ec.EllipticCurvePrivateKey) or not isinstance(key.curve, ec.SECP256R1):
+            raise SecurityError(f"--secure {identity.directory}: {identity.key.name} is not an ECDSA P-256 key "
+                                "(mint the directory with `formation certs`)")
+        self._key, self.namespace = key, namespace
+        self.certificate = x509.load_pem_x509_certificate(identity.certificate.read_bytes()).public_bytes(
+            serialization.Encoding.DER)
+
+    def sign(self, accuser: int, accused: int, step: int) -> bytes:
+        """The 64-byte signature (r || s) of (accuser, accused, step)."""
+        der = self._key.sign(accusation_message(self.namespace, accuser, accused, step), _ECDSA)
+        r, s = decode_dss_signature(der)
+        return r.to_bytes(32, "big") + s.to_bytes(32, "big")
+
+
+class AccusationVerifier:
+    """Checks carried accusations: the accuser's certificate against the run's CA, then the signature.
+
+    A certificate is taken for robot a when the CA signed it, its common name is ``agent-a`` and it is valid
+    now; it is checked once (kept by robot, a different one is checked again). :meth:`check` returns None for
+    a good signature, else the reason in a few words (what a robot logs once).
+    """
+
+    def __init__(self, ca: Path, namespace: str) -> None:
+        try:
+            self._ca = x509.load_pem_x509_certificate(ca.read_bytes())
+        except (OSError, ValueError) as exc:
+            raise SecurityError(f"--secure {ca.parent}: {ca.name} is not a readable CA certificate ({exc})") from None
+        self.namespace = namespace
+        self._keys: dict[int, tuple[bytes, ec.EllipticCurvePublicKey]] = {}  # robot -> its certificate, key
+        self._bad_certs: dict[bytes, str] = {}  # sha256 of a refused certificate -> why
+
+    def certificate(self, robot: int) -> bytes | None:
+        """Robot ``robot``'s certificate (DER) once one was taken, else None."""
+        got = self._keys.get(robot)
+        return None if got is None else got[0]
+
+    def add(self, robot: int, der: bytes) -> str | None:
+        """Take ``der`` as robot ``robot``'s certificate if the CA signed it for ``agent-<robot>``; the reason
+        if not."""
+        have = self._keys.get(robot)
+        if have is not None and have[0] == der:
+            return None
+        digest = hashlib.sha256(der).digest()
+        if digest in self._bad_certs:
+            return self._bad_certs[digest]
+        reason = self._check_certificate(robot, der)
+        if reason is not None:
+            self._bad_certs[digest] = reason
+        return reason
+
+    def _check_certificate(self, robot: int, der: bytes) -> str | None:
+        try:
+            cert = x509.load_der_x509_certificate(der)
+        except ValueError:
+            return f"robot {robot}'s certificate does not parse"
+        try:
+            cert.verify_directly_issued_by(self._ca)
+        except (ValueError, TypeError, InvalidSignature):
+            return f"robot {robot}'s certificate is not signed by the run's CA"
+        names = [a.value for a in cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)]
+        if names != [agent_identity(robot)]:
+            return f"the certificate carried for robot {robot} is {', '.join(map(str, names)) or 'unnamed'}'s"
+        now = dt.datetime.now(dt.UTC)
+        if not cert.not_valid_before_utc <= now <= cert.not_valid_after_utc:
+            return f"robot {robot}'s certificate is not valid now"
+        key = cert.public_key()
+        if not isinstance(key, ec.EllipticCurvePublicKey):
+            return f"robot {robot}'s certificate has no ECDSA key"
+        self._keys[robot] = (der, key)
+        return None
+
+    def check(self, accuser: int, accused: int, step: int, sig: bytes | None, der: bytes | None) -> str | None:
+        """None if ``sig`` is ``accuser``'s signature of (accuser, accused, step), checked with ``der`` (the
+        certificate the estimate carried for it) or the one taken before; else why not."""
+        if not sig:
+            return "unsigned"
+        if der is not None:
+            reason = self.add(accuser, der)
+            if reason is not None and accuser not in self._keys:
+                return reason
+        got = self._keys.get(accuser)
+        if got is None:
+            return f"no certificate of robot {accuser} carried"
+        r, s = int.from_bytes(sig[:32], "big"), int.from_bytes(sig[32:], "big")
+        try:
+            got[1].verify(encode_dss_signature(r, s), accusation_message(self.namespace, accuser, accused, step),
+                          _ECDSA)
+        except InvalidSignature:
+            return f"bad signature (not robot {accuser}'s key)"
+        return None

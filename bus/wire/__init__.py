@@ -99,6 +99,7 @@ from bus.wire.estimate import (
     _ESTIMATE_FIELDS as _ESTIMATE_FIELDS,  # the field set a property test draws from
 )
 from bus.wire.estimate import (
+    ACCUSATION_SIG_BYTES,
     ESTIMATE_OVERHEAD_BYTES,
     Estimate,
     EstimateFdi,
@@ -134,6 +135,7 @@ __all__ = [
     "Estimate",
     "EstimateFdi",
     "EstimateRes",
+    "ACCUSATION_SIG_BYTES",
     "FDI_EVENTS",
     "MessageError",
     "decode",

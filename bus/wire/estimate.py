@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import functools
 import math
+import struct
 from typing import Any, Final, NamedTuple
 
 import msgpack
@@ -127,18 +128,39 @@ class EstimateRes(NamedTuple):
         sender) and those it carries on (a flood, as the exclusions of ``fdi``).
     top : ((int, float), (int, float))
         Its two largest scores with their senders (1-based; 0: none), of the step before the estimate's.
+    sig : tuple of bytes
+        Under ``--secure``: each accusation's signature by its accuser, in ``acc``'s order
+        (:data:`ACCUSATION_SIG_BYTES` each, ECDSA P-256 r || s; ``bus.security.AccusationSigner``); empty: unsigned.
+    certs : tuple of (int, bytes)
+        Under ``--secure``: the accusers' certificates (1-based robot, DER), one per accuser of ``acc``, so that a
+        receiver anywhere in the team can check a signature against the CA (``bus.security.AccusationVerifier``).
     """
 
     acc: tuple[tuple[int, int, int], ...] = ()
     top: tuple[tuple[int, float], tuple[int, float]] = ((0, 0.0), (0, 0.0))
+    sig: tuple[bytes, ...] = ()
+    certs: tuple[tuple[int, bytes], ...] = ()
 
 
-def estimate_max_bytes(n_agents: int, dim: int, fdi: bool = True, res: bool = False) -> int:
+#: One accusation's signature on the wire: ECDSA P-256's r and s, 32 bytes each, big-endian.
+ACCUSATION_SIG_BYTES: Final = 64
+
+#: The largest certificate an estimate may carry for an accuser (DER) [bytes]; ``formation certs`` mints ~0.6 kB.
+MAX_CERT_BYTES: Final = 2048
+
+
+def estimate_max_bytes(n_agents: int, dim: int, fdi: bool = True, res: bool = False, signed: bool = False) -> int:
     """Default size limit of an estimate: ``8 N n + ESTIMATE_OVERHEAD_BYTES``, plus ``24 N + 8 n + 64`` for
     the optional ``fdi`` field unless ``fdi`` is False (a robot of a run without FDI expects none), plus
-    ``24 N (N - 1) + 96`` for the optional ``res`` field with ``res`` (a robot of a run with the blocklist)."""
+    ``24 N (N - 1) + 96`` for the optional ``res`` field with ``res`` (a robot of a run with the blocklist),
+    plus ``64 N (N - 1) + N (4 + MAX_CERT_BYTES) + 32`` for its signatures and certificates with ``signed``
+    (``--secure``)."""
     return (8 * n_agents * dim + ESTIMATE_OVERHEAD_BYTES + (_fdi_extra(n_agents, dim) if fdi else 0)
-            + (_res_extra(n_agents) if res else 0))
+            + (_res_extra(n_agents) if res else 0) + (_sig_extra(n_agents) if res and signed else 0))
+
+
+def _sig_extra(n_agents: int) -> int:
+    return ACCUSATION_SIG_BYTES * n_agents * (n_agents - 1) + n_agents * (4 + MAX_CERT_BYTES) + 32
 
 
 _estimate_limit: Final = functools.lru_cache(maxsize=64)(estimate_max_bytes)  # decode_estimate's default, once
@@ -193,18 +215,44 @@ def _decode_estimate_fdi(value: object, n_agents: int, dim: int) -> EstimateFdi:
 def _encode_estimate_res(res: EstimateRes) -> dict[str, bytes]:
     (i1, z1), (i2, z2) = res.top
     acc = np.asarray(res.acc, dtype=_I64).reshape(-1, 3).tobytes() if res.acc else b""
-    return {"acc": acc, "tid": np.asarray([i1, i2], dtype=_I64).tobytes(),
-            "tz": np.asarray([z1, z2], dtype=_F64).tobytes()}
+    out = {"acc": acc, "tid": np.asarray([i1, i2], dtype=_I64).tobytes(),
+           "tz": np.asarray([z1, z2], dtype=_F64).tobytes()}
+    if res.sig:
+        out["sig"] = b"".join(res.sig)
+    if res.certs:  # records: robot (uint16 BE), length (uint16 BE), DER
+        out["cert"] = b"".join(struct.pack(">HH", robot, len(der)) + der for robot, der in res.certs)
+    return out
+
+
+def _decode_certs(blob: bytes, n_agents: int) -> tuple[tuple[int, bytes], ...]:
+    """``res.cert``: (robot, DER) records, robots 1..N each once, each certificate at most MAX_CERT_BYTES."""
+    out: list[tuple[int, bytes]] = []
+    at = 0
+    while at < len(blob):
+        if len(blob) - at < 4:
+            raise MessageError("shape", f"res.cert: a record header is cut at byte {at}")
+        robot, size = struct.unpack_from(">HH", blob, at)
+        if not 1 <= robot <= n_agents:
+            raise MessageError("id_range", f"res.cert names a robot outside 1..{n_agents}")
+        if not 0 < size <= MAX_CERT_BYTES or at + 4 + size > len(blob):
+            raise MessageError("shape", f"res.cert: robot {robot}'s certificate has a bad length ({size} bytes)")
+        out.append((robot, blob[at + 4:at + 4 + size]))
+        at += 4 + size
+    if len({r for r, _ in out}) != len(out):
+        raise MessageError("field", "res.cert: each robot's certificate must be carried once")
+    return tuple(out)
 
 
 def _decode_estimate_res(value: object, n_agents: int) -> EstimateRes:
     """An estimate's ``res`` field, checked: accusations of robots 1..N by another robot at steps >= 0, each pair
     once; the top scores' senders in 0..N, their scores finite and >= 0."""
-    if type(value) is not dict or value.keys() != {"acc", "tid", "tz"}:
-        raise MessageError("field", f"res: expected a map of acc, tid and tz, got {_describe(value)}")
+    if type(value) is not dict or not {"acc", "tid", "tz"} <= value.keys() <= {"acc", "tid", "tz", "sig", "cert"}:
+        raise MessageError("field", f"res: expected a map of acc, tid and tz (and optionally sig and cert), "
+                                    f"got {_describe(value)}")
     acc, tid, tz = value["acc"], value["tid"], value["tz"]
-    if type(acc) is not bytes or type(tid) is not bytes or type(tz) is not bytes:
-        raise MessageError("field", "res: acc, tid and tz must be bin")
+    sig, cert = value.get("sig", b""), value.get("cert", b"")
+    if any(type(b) is not bytes for b in (acc, tid, tz, sig, cert)):
+        raise MessageError("field", "res: acc, tid and tz must be bin (and sig and cert)")
     if len(acc) % 24 or len(acc) > 24 * n_agents * (n_agents - 1):
         raise MessageError("shape", f"res.acc has {len(acc)} bytes, not int64 triples for at most N (N - 1) pairs")
     if len(tid) != 16 or len(tz) != 16:
@@ -228,9 +276,17 @@ def _decode_estimate_res(value: object, n_agents: int) -> EstimateRes:
         if np.unique(rows[:, 0] * (n_agents + 1) + rows[:, 1]).size != rows.shape[0]:
             raise MessageError("field", "res.acc: each (accuser, accused) pair must be named once")
         known = tuple((a, v, s) for a, v, s in rows.tolist())
+    sigs: tuple[bytes, ...] = ()
+    if "sig" in value:
+        if len(sig) != ACCUSATION_SIG_BYTES * len(known):
+            raise MessageError("shape", f"res.sig has {len(sig)} bytes, expected {ACCUSATION_SIG_BYTES} per "
+                                        f"accusation ({len(known)} accusations: {ACCUSATION_SIG_BYTES * len(known)})")
+        w = ACCUSATION_SIG_BYTES
+        sigs = tuple(sig[w * m:w * (m + 1)] for m in range(len(known)))
+    certs = _decode_certs(cert, n_agents) if cert else ()
     a1, a2 = ids.tolist()
     s1, s2 = zs.tolist()
-    return EstimateRes(known, ((a1, s1), (a2, s2)))
+    return EstimateRes(known, ((a1, s1), (a2, s2)), sigs, certs)
 
 
 def encode_estimate(robot_id: int, step: int, t: float, epoch: int, estimate: np.ndarray,

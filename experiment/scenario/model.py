@@ -200,6 +200,15 @@ class Scenario:
         return [(f.agent, a) for f in self.robot_faults if f.kind == "lie" and f.accuse
                 and f.active(t) and (step == 0 or not f.active(before)) for a in f.accuse]
 
+    def forged_accusations(self, step: int) -> list[tuple[int, int, int]]:
+        """``(liar, accuser, accused)`` (1-based) of the lies that make up accusations in other robots' names at
+        ``step`` (``forge``): their first step, as :meth:`false_accusations`."""
+        if not self.robot_faults:
+            return []
+        t, before = self.time(step), self.time(step - 1)
+        return [(f.agent, a, v) for f in self.robot_faults if f.kind == "lie" and f.forge
+                and f.active(t) and (step == 0 or not f.active(before)) for a, v in f.forge]
+
     def initial_estimate_array(self) -> FloatArray:
         """(N, N, n): every robot's starting estimate (zeros, or each knowing its own position)."""
         n, d = self.n_agents, self.dim
@@ -304,6 +313,8 @@ class Scenario:
                 entry["blocks"] = list(r.blocks)
                 if r.accuse:
                     entry["accuse"] = list(r.accuse)
+                if r.forge:
+                    entry["forge"] = [list(p) for p in r.forge]
             robot.append(entry)
         return {"faults": faults, "crashes": crashes, "actuator_faults": actuator, "robot_faults": robot}
 

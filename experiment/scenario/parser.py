@@ -63,10 +63,10 @@ TABLE_KEYS: dict[str, frozenset[str]] = {
     "crashes[]": frozenset({"agent", "at", "restart", "warm"}),
     "actuator_faults[]": frozenset({"agent", "kind", "start", "end", "bias"}),
     "robot_faults[]": frozenset({"agent", "kind", "start", "end", "bias", "rate", "std", "offset", "blocks",
-                                     "mode", "accuse"}),
+                                     "mode", "accuse", "forge"}),
     "fdi": frozenset({"action", "filter", "threshold_own", "threshold_other", "persistence", "dominance",
                       "arm_after", "give_up", "compensation_gain", "max_compensation", "horizon"}),
-    "resilience": frozenset({"mode", "f", "anchor", "threshold", "persistence_s"}),
+    "resilience": frozenset({"mode", "f", "anchor", "threshold", "persistence_s", "authenticated"}),
 }
 
 
@@ -426,8 +426,9 @@ def _resilience(t: _Table, n_agents: int) -> Resilience:
     anchor = t.get("anchor", False, bool)
     threshold = t.number("threshold", None, positive=True)
     persistence_s = t.number("persistence_s", None, positive=True)
+    authenticated = t.get("authenticated", False, bool)
     t.done()
-    return Resilience(mode, f, anchor, threshold, persistence_s)
+    return Resilience(mode, f, anchor, threshold, persistence_s, authenticated)
 
 
 def _robot_fault(ft: _Table, n_agents: int, dim: int) -> RobotFault:
@@ -442,6 +443,7 @@ def _robot_fault(ft: _Table, n_agents: int, dim: int) -> RobotFault:
     blocks: tuple[int, ...] = ()
     mode = "offset"
     accuse: tuple[int, ...] = ()
+    forge: tuple[tuple[int, int], ...] = ()
     if kind == "noise_burst":
         std = ft.number("std", positive=True)
     elif kind != "lie":
@@ -465,12 +467,37 @@ def _robot_fault(ft: _Table, n_agents: int, dim: int) -> RobotFault:
             raise ft.err("blocks", f"must be a non-empty list of robot ids or \"all\"; got {given!r}")
         else:
             blocks = _robot_ids(ft, "blocks", given, n_agents)
-        if "accuse" in ft.data or mode == "accuse":
+        if "forge" in ft.data:
+            forge = _forged(ft, ft.get("forge"), agent, n_agents)
+        if "accuse" in ft.data or (mode == "accuse" and not forge):
             accuse = _robot_ids(ft, "accuse", ft.get("accuse"), n_agents)
             if agent in accuse:
                 raise ft.err("accuse", f"names the liar itself (robot {agent}): a robot does not accuse itself")
     ft.done()
-    return RobotFault(agent, start, end, kind, vector, std, blocks, mode, accuse)  # type: ignore[arg-type]
+    return RobotFault(agent, start, end, kind, vector, std, blocks, mode, accuse,  # type: ignore[arg-type]
+                      forge)
+
+
+def _forged(ft: _Table, given: Any, liar: int, n_agents: int) -> tuple[tuple[int, int], ...]:
+    """A lie's ``forge``: a non-empty list of distinct [accuser, accused] pairs of robot ids, the accuser another
+    robot than the liar (its own accusations are ``accuse``) and than the accused."""
+    def pair(p: Any) -> bool:
+        return (isinstance(p, list) and len(p) == 2
+                and all(isinstance(b, int) and not isinstance(b, bool) for b in p))
+    if not isinstance(given, list) or not given or not all(pair(p) for p in given):
+        raise ft.err("forge", f"must be a non-empty list of [accuser, accused] pairs of robot ids; got {given!r}")
+    for a, v in given:
+        for b in (a, v):
+            if not 1 <= b <= n_agents:
+                raise ft.err("forge", f"names robot {b}, which does not exist (robots are 1..{n_agents})")
+        if a == liar:
+            raise ft.err("forge", f"names the liar itself (robot {liar}) as an accuser: its own accusations "
+                                  "are 'accuse'")
+        if a == v:
+            raise ft.err("forge", f"has robot {a} accuse itself: a robot does not accuse itself")
+    if len({(a, v) for a, v in given}) != len(given):
+        raise ft.err("forge", f"names a pair twice: {given!r}")
+    return tuple((a, v) for a, v in given)
 
 
 def parse_fault_tables(top: _Table, n_agents: int, dim: int

@@ -78,7 +78,10 @@ class RobotFault:
     process draw the same); ``frozen``: those blocks of the estimate of its
     first step in force, kept; ``accuse``: none (it only accuses). Any lie may
     also announce false accusations of the robots ``accuse`` at its first
-    step (:mod:`agents.accuse`).
+    step (:mod:`agents.accuse`), and carry on *forged* ones, ``forge``:
+    (accuser, accused) pairs in other robots' names, made up at its first step
+    (dropped by every receiver when accusations are authenticated:
+    ``[resilience] authenticated``, what ``--secure`` gives).
     """
 
     agent: int
@@ -90,6 +93,7 @@ class RobotFault:
     blocks: tuple[int, ...] = ()
     mode: Literal["offset", "drift", "noise", "frozen", "accuse"] = "offset"
     accuse: tuple[int, ...] = ()
+    forge: tuple[tuple[int, int], ...] = ()
 
     def active(self, t: float) -> bool:
         return self.start <= t < self.end
@@ -192,7 +196,10 @@ class Resilience:
     ``persistence_s`` [s] are the accusation detector's (the blocklist mode's;
     None: computed from the noise and the step). ``anchor``: the trimmed
     observer never trims an owner's value of its own block
-    (:func:`agents.observer.trimmed_consensus`).
+    (:func:`agents.observer.trimmed_consensus`). ``authenticated``: carried
+    accusations are signed by their accusers and checked by every receiver
+    (what ``--secure`` gives a robot process); ``formation sim`` then drops a
+    liar's forged ones (``[[robot_faults]] forge``), as the robots do.
     """
 
     mode: Literal["blocklist", "trimmed", "both"]
@@ -200,6 +207,7 @@ class Resilience:
     anchor: bool = False
     threshold: float | None = None
     persistence_s: float | None = None
+    authenticated: bool = False
 
     @property
     def trimmed(self) -> bool:

@@ -353,6 +353,11 @@ class SimBlocklist:
         self.members: np.ndarray | None = None  # the team of the error metrics at this step (None: everyone)
         self._judging = np.zeros(n, dtype=bool)
         self._excuses = [NO_EXCUSE] * n
+        # [resilience] authenticated (what --secure gives a robot process): a carried accusation is taken only
+        # if its accuser announced it (a signature only the accuser's key makes); a forged one is refused
+        self.authenticated = res.authenticated
+        self.genuine: set[tuple[int, int, int]] = set()  # (accuser, accused, step), 0-based: those announced
+        self.refused: set[tuple[int, int, int, int]] = set()  # (receiver, accuser, accused, step): forgeries dropped
 
     def restart(self, agent: int) -> None:
         """Robot ``agent`` (1-based) restarts: a fresh row, as a fresh robot process has."""
@@ -368,9 +373,12 @@ class SimBlocklist:
             recv, send = np.nonzero(now)
             for i, j in zip(recv.tolist(), send.tolist(), strict=True):
                 if carried[j] and not acc.blocked[i, j]:
-                    acc.merge(i, carried[j], k)
+                    acc.merge(i, self._authentic(i, carried[j]) if self.authenticated else carried[j], k)
         for liar, accused in self.sc.false_accusations(k):
             acc.announce(liar - 1, accused - 1, k)
+            self._announced(liar - 1, accused - 1)
+        for liar, accuser, accused in self.sc.forged_accusations(k):
+            acc.forge(liar - 1, accuser - 1, accused - 1, k)
         for e in acc.enter(k):
             self.events.append(e)
             self._blocked_at.setdefault(e.target - 1, e.step)
@@ -378,6 +386,26 @@ class SimBlocklist:
             members = np.ones(n, dtype=bool)
             members[list(self._blocked_at)] = False
             self.members = members
+
+    def _announced(self, accuser: int, accused: int) -> None:
+        """``accuser`` announced its accusation of ``accused``: the one its signature covers."""
+        self.genuine.add((accuser, accused, self.acc.knowledge[accuser][(accuser, accused)]))
+
+    def _authentic(self, receiver: int, carried: tuple[tuple[int, int, int], ...]) -> list[tuple[int, int, int]]:
+        """What ``receiver`` takes of an estimate's accusations when they are signed: those their accuser announced
+        (a robot process verifies the accuser's signature, ``bus.security.AccusationVerifier``); a receiver that
+        already knows the pair does not check it again (:meth:`agents.accuse.Accuser.merge` skips it), as a
+        robot process."""
+        known = self.acc.knowledge[receiver]
+        out = []
+        for t in carried:
+            if (t[0], t[1]) in known:
+                continue
+            if t in self.genuine:
+                out.append(t)
+            else:
+                self.refused.add((receiver, *t))
+        return out
 
     def observe(self, k: int, pub: FloatArray, xhat: FloatArray, y: FloatArray, now: FloatArray,
                 late: list[tuple[int, int, int]], up: np.ndarray) -> tuple[FloatArray, list[tuple[int, int, int]]]:
@@ -389,9 +417,11 @@ class SimBlocklist:
         self._judging[:] = self.arm.judging(k, self.params.arm_after)
         self._judging &= up
         sent: np.ndarray = np.asarray(crossing.any(axis=0))
-        self.events += acc.observe(k, pub, xhat, y, crossing,
-                                   [self._excuses[j] if sent[j] else NO_EXCUSE for j in range(acc.n)],
-                                   self._judging)
+        fired = acc.observe(k, pub, xhat, y, crossing, [self._excuses[j] if sent[j] else NO_EXCUSE
+                                                        for j in range(acc.n)], self._judging)
+        for e in fired:
+            self._announced(e.observer - 1, e.target - 1)
+        self.events += fired
         if late and acc.blocked.any():
             late = [(r, j, src) for r, j, src in late if not acc.blocked[r, j]]
         return live, late
