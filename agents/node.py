@@ -195,7 +195,7 @@ class Agent(Node):
         if blocklist and scenario.fdi is not None:
             raise ValueError("'resilience.mode' blocklist and the [fdi] table do not run together yet")
         if blocklist and res is not None and res.authenticated and secure is None:
-            raise ValueError("'resilience.authenticated' is what --secure gives (signed accusations): run with "
+            raise NodeError("'resilience.authenticated' is what --secure gives (signed accusations): run with "
                              "--secure, or leave the key out")
         self.est_limit = wire.estimate_max_bytes(n, scenario.dim, fdi=scenario.fdi is not None, res=blocklist,
                                                  signed=secure is not None)
@@ -388,7 +388,7 @@ class Agent(Node):
         """
         n, d = self.sc.n_agents, self.sc.dim
         try:
-            est = wire.decode_estimate(payload, sender=j, n_agents=n, dim=d,
+            est = wire.decode_estimate(payload, sender=j, n_agents=n, dim=d, max_bytes=self.est_limit,
                                        last_step=self.last_step.get(j) if asked is None else None)
             if asked is not None and est.step != asked:
                 raise wire.MessageError("field", f"asked for step {asked}, got {est.step}")
@@ -908,7 +908,7 @@ class Agent(Node):
                     continue
                 try:
                     est = wire.decode_estimate(reply.ok.payload.to_bytes(), sender=j, n_agents=self.sc.n_agents,
-                                               dim=self.sc.dim)
+                                               dim=self.sc.dim, max_bytes=self.est_limit)
                 except wire.MessageError as exc:
                     self.rejected[exc.reason] += 1
                     continue

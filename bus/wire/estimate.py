@@ -381,7 +381,9 @@ def decode_estimate(
         Step of the last accepted estimate from `sender`; a smaller step is
         rejected, an equal one (a duplicate) is accepted.
     max_bytes : int or None
-        Size limit; default :func:`estimate_max_bytes` ``(n_agents, dim)``.
+        Size limit; default :func:`estimate_max_bytes` ``(n_agents, dim, fdi=True, res=True, signed=True)``, the
+        largest estimate any run sends (what a reader that does not know the run's tables takes: the
+        orchestrator, the replay, the live view; a robot passes its own run's limit).
 
     Returns
     -------
@@ -395,7 +397,7 @@ def decode_estimate(
     TypeError
         If `payload` is not bytes-like (a bug in the caller, not a bad message).
     """
-    limit = _estimate_limit(n_agents, dim) if max_bytes is None else max_bytes
+    limit = _estimate_limit(n_agents, dim, True, True, True) if max_bytes is None else max_bytes
     # The short path: a well-formed estimate passes inline checks, a handful of calls in all (a robot decodes
     # one per neighbour per period). It accepts a subset of what the checks below accept; anything else
     # goes through them, so the verdict and the reason are theirs either way.
