@@ -166,8 +166,8 @@ def test_under_secure_a_forging_liar_blocklists_nobody_honest_and_lockstep_equal
     events = [json.loads(line) for line in (out / "resilience.jsonl").read_text().splitlines()]
     honest = {(e["robot"], e["target"]) for e in events if e["event"] == "blocklisted" and e["robot"] != 3}
     assert honest == {(1, 3), (2, 3), (4, 3), (5, 3)}  # nobody honest blocklisted by an honest robot
-    # (the liar's own row takes its forgery, so the summary, which counts every robot's view, names robot 4)
-    assert summ["false_blocklisted"] == [4] and set(summ["blocklisted"]) == {"3", "4"}
+    # the liar's own row takes its forgery; the summary counts the honest robots' views only
+    assert summ["false_blocklisted"] == [] and set(summ["blocklisted"]) == {"3"}
     logs = {i: (out / "logs" / f"agent_{i}.log").read_text() for i in range(1, 6)}
     for i in (2, 4):  # the liar's neighbours refused the forgery, once each
         line = "resilience: refused the accusation of robot 4 by robot 2 at step 420 carried by robot 3: " \

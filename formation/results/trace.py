@@ -88,8 +88,9 @@ def resilience_entry(scenario: Scenario, events: list[Any]) -> dict[str, Any]:
     ``observer``, ``event``, ``target``; 1-based robots, as :class:`agents.accuse.AccuseEvent`).
 
     ``accusations``: ``[accuser, accused, step]`` in step order, the detectors' and the lies' false ones
-    (announced at their first step in force); ``blocklisted``: ``{"<id>": the first step any robot blocklisted
-    it}`` (in lockstep every honest robot's, the same step); ``false_blocklisted``: those that no lie of the
+    (announced at their first step in force); ``blocklisted``: ``{"<id>": the first step any honest robot
+    blocklisted it}`` (in lockstep every honest robot's, the same step; what a liar's own view blocklists is not
+    the team's: a forging liar takes its own forgery); ``false_blocklisted``: those that no lie of the
     scenario makes a liar; ``detection_delay_s``: per lie (in the order of ``[[robot_faults]]``), from its start
     to the step from which every robot but the liars has blocklisted it (None: not every one did).
     """
@@ -105,7 +106,7 @@ def resilience_entry(scenario: Scenario, events: list[Any]) -> dict[str, Any]:
     first_by: dict[int, int] = {}
     per_robot: dict[int, dict[int, int]] = {}  # target -> observer -> step
     for e in events:
-        if e.event == "blocklisted":
+        if e.event == "blocklisted" and e.observer not in liars:
             first_by[e.target] = min(first_by.get(e.target, e.step), e.step)
             per_robot.setdefault(e.target, {}).setdefault(e.observer, e.step)
     honest = [i for i in range(1, scenario.n_agents + 1) if i not in liars]
