@@ -195,3 +195,21 @@ def test_without_secure_lockstep_takes_the_forgery_as_the_simulator_does(tmp_pat
     summ = json.loads((out / "summary.json").read_text())["resilience"]
     assert summ == run(load(out / "replay.toml"))[1]["resilience"]
     assert "4" in summ["blocklisted"] and 4 in summ["false_blocklisted"]  # the attack works without --secure
+
+
+@pytest.mark.parametrize("authenticated, secure, says", [
+    (True, False, "'resilience.authenticated' is what --secure gives"),
+    (False, True, "add that key so that the run and its replay agree"),
+])
+def test_formation_run_refuses_authenticated_and_secure_that_disagree_before_it_spawns(
+        certs: Path, tmp_path: Path, authenticated: bool, secure: bool, says: str) -> None:
+    spec = tmp_path / "forge.toml"
+    spec.write_text(dumps(ring5([FORGER], duration=24.0, authenticated=authenticated).raw))
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "formation", "run", str(spec), "--out", str(out), "--clock", "sim",
+           "--robot", "point", "--namespace", unique_ns("disagree"), *(["--secure", str(certs)] if secure else [])]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 1, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and says in lines[0], proc.stderr
+    assert not (out / "logs").exists()  # refused before anything was spawned

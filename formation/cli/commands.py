@@ -500,6 +500,22 @@ def export(run_dir: Path, out: Path | None, png: Path | None) -> None:
         click.echo(f"wrote {draw_scene(path, png, title=run_dir.resolve().name, times_s=times, captions=captions)}")
 
 
+def _check_authenticated(sc: Scenario, secure: bool) -> None:
+    """The simulator's ``[resilience] authenticated`` and the run's ``--secure`` must agree where it matters: the
+    robots of a secure run refuse forged accusations, those of a run without it cannot check one, and
+    ``formation sim DIR/replay.toml`` must do what the run did."""
+    res = sc.resilience
+    if res is None or not res.blocklist:
+        return
+    if res.authenticated and not secure:
+        raise click.ClickException("'resilience.authenticated' is what --secure gives (signed accusations): run with "
+                                   "--secure DIR (see `formation certs`), or drop the key")
+    if secure and not res.authenticated and any(f.kind == "lie" and f.forge for f in sc.robot_faults):
+        raise click.ClickException("under --secure the robots refuse the forged accusations of this scenario's lie "
+                                   "(robot_faults[].forge), which `formation sim` takes without [resilience] "
+                                   "authenticated = true: add that key so that the run and its replay agree")
+
+
 @main.command("run")
 @SCENARIO
 @click.option("--out", "out", type=click.Path(path_type=Path), default=Path("runs/latest"),
@@ -566,7 +582,8 @@ def run_cmd(scenario: str, out: Path, clock: Clock, robot: RobotModel | None,
     from formation.results.rundir import OutDirError
     from formation.runtime.orchestrator import RunError, RunOptions, describe_partial, run
 
-    _load(scenario, robot, fdi, resilience, runs=True)  # scenario errors and topology warnings before spawning
+    sc = _load(scenario, robot, fdi, resilience, runs=True)  # scenario errors and topology warnings before spawning
+    _check_authenticated(sc, secure=net_kwargs.get("secure") is not None)
     opts = RunOptions(clock=clock, robot=robot, step_timeout=step_timeout, startup_timeout=startup_timeout,
                       max_age=max_age, figures=not no_figures, links=links, restart=restart,
                       max_restarts=max_restarts, spawn=spawn, foxglove=_host_port(foxglove), fdi=fdi,
