@@ -432,7 +432,9 @@ class FaultDesk:
         return self._robot_fault(args, step, t, source, "noise_burst", std=args.get("std"))
 
     def _op_lie(self, args: dict[str, Any], step: int, t: float, source: str) -> list[Event]:
-        return self._robot_fault(args, step, t, source, "lie", offset=args.get("offset"), blocks=args.get("blocks"))
+        return self._robot_fault(args, step, t, source, "lie", mode=args.get("mode"), offset=args.get("offset"),
+                                 rate=args.get("rate"), std=args.get("std"), blocks=args.get("blocks"),
+                                 accuse=args.get("accuse"), forge=args.get("forge"))
 
     def _op_release(self, args: dict[str, Any], step: int, t: float, source: str) -> list[Event]:
         i = self._robot(args.get("robot"))

@@ -146,21 +146,34 @@ def fdi_log(ns: int, text: str, line: int) -> Log:
     return Log(timestamp=_stamp(ns), level=LogLevel.Warning, message=text, name="fdi", file="fdi.jsonl", line=line)
 
 
-def fold_fdi_flag(flags: dict[int, str], e: Any) -> None:
-    """Update ``{robot: "isolated" | "excluded"}`` with one FDI event (an exclusion stays; a recovery ends an
-    isolation), in place: the live view folds its events one by one, :func:`fdi_flags` a run's."""
+def fold_fdi_flag(flags: dict[int, str], e: Any, blockers: dict[int, set[int]] | None = None,
+                  quorum: int = 1) -> None:
+    """Update ``{robot: "isolated" | "excluded" | "blocklisted"}`` with one FDI event (an exclusion stays; a
+    recovery ends an isolation), in place: the live view folds its events one by one, :func:`fdi_flags` a run's.
+
+    A ``"blocklisted"`` event (``[resilience]`` blocklist, ``agents.accuse``) is noted in ``blockers``
+    (target -> the robots that blocklisted it); the target is flagged ``"blocklisted"`` once ``quorum``
+    distinct robots have (F + 1: then at least one honest robot has, so a liar's own view never flags an
+    honest robot). An ``"accused"`` event flags nothing."""
     if e.event == "excluded":
         flags[e.target] = "excluded"
     elif e.event == "isolated":
         flags.setdefault(e.target, "isolated")
     elif e.event == "recovered" and flags.get(e.target) == "isolated":
         del flags[e.target]
+    elif e.event == "blocklisted" and blockers is not None:
+        by = blockers.setdefault(e.target, set())
+        by.add(e.observer)
+        if len(by) >= quorum:
+            flags[e.target] = "blocklisted"
 
 
-def fdi_flags(events: Iterable[Any], step: int) -> dict[int, str]:
-    """``{robot: "isolated" | "excluded"}`` for the robots someone isolated or excluded at or before ``step``."""
+def fdi_flags(events: Iterable[Any], step: int, quorum: int = 1) -> dict[int, str]:
+    """``{robot: "isolated" | "excluded" | "blocklisted"}`` for the robots someone isolated or excluded, or
+    ``quorum`` robots blocklisted (:func:`fold_fdi_flag`), at or before ``step``."""
     flags: dict[int, str] = {}
+    blockers: dict[int, set[int]] = {}
     for e in events:
         if e.step <= step:
-            fold_fdi_flag(flags, e)
+            fold_fdi_flag(flags, e, blockers, quorum)
     return flags

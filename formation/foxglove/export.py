@@ -72,7 +72,9 @@ topic                         schema (encoding)           content
                                                           and who is isolated (by anyone) or excluded
                                                           so far. On ``/world/robots`` such a robot gets
                                                           a red ring and "isolated"/"excluded" in its
-                                                          label.
+                                                          label (a robot blocklisted by F + 1 robots,
+                                                          ``[resilience]`` blocklist: "blocklisted",
+                                                          from ``resilience.jsonl``).
 ``/fdi/events``               ``foxglove.Log``            one WARNING log per line of ``fdi.jsonl``
                               (protobuf)                  (isolated, excluded, compensating,
                                                           recovered) at its step's time.
@@ -153,7 +155,7 @@ from formation.foxglove.preview import FAULT_MARGIN_S, draw_scene, fault_instant
 from formation.foxglove.scene import LINK_COLOURS, PLANAR_Z, Scene, desired_positions, link_states, robot_colour
 from formation.results.recovery import schedule_windows
 from formation.results.replay import RunMessages
-from formation.results.rundir import OutDirError, load_dir_scenario, read_fdi_jsonl, read_json
+from formation.results.rundir import OutDirError, load_dir_scenario, read_fdi_jsonl, read_json, read_resilience_jsonl
 from formation.results.trace import Trace
 
 __all__ = [
@@ -319,6 +321,9 @@ def export(run_dir: Path, out: Path | None = None) -> Path:
         faults = [(_ns(t), text, "scenario", 0) for t, text in scenario_fault_events(scenario)]
     status = read_json(run_dir / "status.json") if (run_dir / "status.json").is_file() else None
     fdi_events = read_fdi_jsonl(run_dir / "fdi.jsonl") if scenario.fdi is not None else []
+    res = scenario.resilience
+    if res is not None and res.blocklist:  # the blocklist's events: a blocklisted robot gets the red ring too
+        fdi_events = read_resilience_jsonl(run_dir / "resilience.jsonl")
 
     tmp = out.with_name(out.name + ".tmp")
     tmp.unlink(missing_ok=True)
@@ -352,6 +357,9 @@ def _write(path: Path, run_dir: Path, scenario: Scenario, trace: Trace,
         errors_ch = foxglove.Channel(ERRORS_TOPIC, schema=ERRORS_SCHEMA, message_encoding="json", context=ctx)
         faults_ch = LogChannel(FAULTS_TOPIC, context=ctx)
         fdi_z = trace.fdi_z if scenario.fdi is not None else None  # None: no fault detection to show
+        res = scenario.resilience
+        blocklist = res is not None and res.blocklist
+        quorum = res.f + 1 if res is not None else 1  # F + 1 robots blocklisted it: at least one honest one
         fdi_ch = (foxglove.Channel(FDI_TOPIC, schema=FDI_SCHEMA, message_encoding="json", context=ctx)
                   if fdi_z is not None else None)
         fdi_events_ch = LogChannel(FDI_EVENTS_TOPIC, context=ctx) if fdi_z is not None and fdi_events else None
@@ -382,7 +390,7 @@ def _write(path: Path, run_dir: Path, scenario: Scenario, trace: Trace,
             stamp = _stamp(ns)
             log_faults(ns)
             state = scenario.schedule.state_at(scenario.time(k))
-            flags = fdi_flags(fdi_events, k) if fdi_z is not None else None
+            flags = fdi_flags(fdi_events, k, quorum) if fdi_z is not None or blocklist else None
             robots_ch.log(scene.robots(trace.x[k], state.down, stamp,
                                        None if headings is None else headings[k], flags), log_time=ns)
             m = int(np.searchsorted(xhat_step, k, side="right")) - 1

@@ -223,6 +223,12 @@ class LiveView:
         self._fdi_on = scenario.fdi is not None
         if self._fdi_on:
             self._topics += [FDI_TOPIC, FDI_EVENTS_TOPIC]
+        # [resilience] blocklist: the robots' "blocklisted" events (add_fdi) give the scene's red ring once F + 1
+        # robots blocklisted a robot (formation.foxglove.channels.fold_fdi_flag); no /fdi channels of their own
+        res = scenario.resilience
+        self._blocklist_on = res is not None and res.blocklist
+        self._quorum = res.f + 1 if res is not None else 1
+        self._blockers: dict[int, set[int]] = {}
         self._fdi_events: deque[Any] = deque()
         self._fdi_history: deque[tuple[int, str, int]] = deque(maxlen=MAX_FAULT_HISTORY)
         self._flags: dict[int, str] = {}
@@ -330,7 +336,7 @@ class LiveView:
 
     def add_fdi(self, event: Any) -> None:
         """Queue one FDI event (``agents.fdi.FdiEvent``) for ``/fdi/events`` and the scene (cheap)."""
-        if not self._stopped and self._fdi_on:
+        if not self._stopped and (self._fdi_on or self._blocklist_on):
             self._fdi_events.append(event)
 
     @property
@@ -407,6 +413,9 @@ class LiveView:
         if self._fdi_on:
             self._log_fdi_events(FDI_EVENTS_TOPIC in subscribed, FDI_EVENTS_TOPIC in fresh)
             self._served(fresh, {FDI_EVENTS_TOPIC})
+        elif self._blocklist_on:
+            for _ in range(min(len(self._fdi_events), MAX_FAULTS_PER_TICK)):
+                fold_fdi_flag(self._flags, self._fdi_events.popleft(), self._blockers, self._quorum)
 
         if self._want_estimates is not None:  # the estimates reach the orchestrator only while shown
             need = bool(subscribed & self._estimate_topics)
@@ -437,7 +446,7 @@ class LiveView:
         arrays = [self._decode_estimate(i, p) for i, p in enumerate(estimates)]
 
         scene = self._scene
-        flags = self._flags if self._fdi_on else None
+        flags = self._flags if self._fdi_on or self._blocklist_on else None
         excluded = frozenset(j - 1 for j, f in self._flags.items() if f == "excluded")
         if ROBOTS_TOPIC in data_topics:
             self._log(self._robots_ch, ROBOTS_TOPIC,

@@ -112,8 +112,11 @@ def draw_scene(mcap_path: str | os.PathLike[str], png: str | os.PathLike[str], *
             best = msg
         return best
 
-    def body(e: Any) -> Any:
-        return (list(e.cylinders) + list(e.spheres))[0]
+    def body(e: Any) -> Any:  # a sphere in 3-D, the first cylinder in the plane
+        return e.spheres[0] if len(e.spheres) else e.cylinders[0]
+
+    def rings(e: Any) -> list[Any]:  # the red ring of a robot isolated, excluded or blocklisted: the other cylinders
+        return list(e.cylinders) if len(e.spheres) else list(e.cylinders)[1:]
 
     def segments(line: Any) -> np.ndarray:
         return np.array([[p.x, p.y] for p in line.points]).reshape(-1, 2, 2)
@@ -162,6 +165,9 @@ def draw_scene(mcap_path: str | os.PathLike[str], png: str | os.PathLike[str], *
             p = prim.pose.position
             ax.add_patch(Circle((p.x, p.y), prim.size.x / 2, facecolor=(prim.color.r, prim.color.g, prim.color.b),
                                 alpha=prim.color.a, edgecolor="white", lw=0.8, zorder=4))
+            for ring in rings(e):
+                ax.add_patch(Circle((p.x, p.y), ring.size.x / 2, facecolor="none", lw=2.4, zorder=4,
+                                    edgecolor=(ring.color.r, ring.color.g, ring.color.b), gid="flag-ring"))
             for arrow in e.arrows:  # a unicycle's heading
                 q = arrow.pose.orientation
                 th = 2.0 * math.atan2(q.z, q.w)

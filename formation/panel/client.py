@@ -27,7 +27,7 @@ from formation.faults.desk import phase
 from formation.faults.texts import describe_fault  # the panel's name for it too (its __all__)
 
 __all__ = ["REQUEST_TIMEOUT_S", "PanelClient", "PanelError", "RunEnd", "connect", "describe_fault", "fault_lines",
-           "find_run", "isolated_text", "parse_groups", "rejections", "wait_for_run"]
+           "find_run", "isolated_text", "lie_args", "parse_groups", "rejections", "shows_isolated", "wait_for_run"]
 
 
 #: How long a one-shot command waits for the orchestrator to answer [s].
@@ -270,12 +270,86 @@ def parse_groups(groups: tuple[str, ...]) -> list[list[int]]:
     return out
 
 
+#: The panel's lie modes (``[[robot_faults]] kind = "lie"``'s ``mode``, docs/resilience.md "Lie kinds") and the
+#: key each one's numbers go to (frozen and accuse take none).
+LIE_MODES = ("offset", "drift", "noise", "frozen", "accuse")
+LIE_VALUES = {"offset": "offset", "drift": "rate", "noise": "std"}
+
+
+def lie_args(robot: int, values: list[float], mode: str = "offset", blocks: str | None = None,
+             accuse: str | None = None, forge: str | None = None) -> tuple[dict[str, Any], str]:
+    """The ``lie`` request's arguments and its label from the command's words: ``values`` the offset or rate
+    (one number per coordinate) or the std (one number), none for ``frozen`` and ``accuse``; ``blocks``
+    ``"1,2"`` or ``"all"``; ``accuse`` ``"2,4"``; ``forge`` ``"2:4,5:1"`` (accuser:accused pairs). The desk
+    checks the rest as the scenario's parser does (one line naming ``robot_faults[i].KEY``).
+
+    Raises
+    ------
+    ValueError
+        With one line naming the option that is malformed.
+    """
+    if mode not in LIE_MODES:
+        raise ValueError(f"lie: --mode {mode} is not one of {', '.join(LIE_MODES)}")
+    args: dict[str, Any] = {"robot": robot}
+    label = f"lie {robot}"
+    if mode != "offset":
+        args["mode"] = mode
+    key = LIE_VALUES.get(mode)
+    if key is None:
+        if values:
+            raise ValueError(f"lie --mode {mode} takes no numbers; got {' '.join(f'{v:g}' for v in values)}")
+    elif key == "std":
+        if len(values) != 1:
+            raise ValueError(f"lie --mode noise takes one STD [m]; got {len(values)} numbers")
+        args["std"] = values[0]
+    elif not values:
+        raise ValueError(f"lie --mode {mode} takes one number per coordinate ({key})")
+    else:
+        args[key] = list(values)
+    label += "".join(f" {v:g}" for v in values) + ("" if mode == "offset" else f" --mode {mode}")
+    if blocks is not None:
+        if blocks.strip() == "all":
+            args["blocks"] = "all"
+        else:
+            try:
+                args["blocks"] = [int(v) for v in blocks.split(",") if v.strip()]
+            except ValueError as exc:
+                raise ValueError(f"lie: --blocks {blocks} is not a list of robot ids nor all") from exc
+        label += f" --blocks {blocks}"
+    if accuse is not None:
+        try:
+            args["accuse"] = [int(v) for v in accuse.split(",") if v.strip()]
+        except ValueError as exc:
+            raise ValueError(f"lie: --accuse {accuse} is not a list of robot ids") from exc
+        label += f" --accuse {accuse}"
+    if forge is not None:
+        try:
+            args["forge"] = [[int(a), int(v)] for a, v in (p.split(":") for p in forge.split(",") if p.strip())]
+        except ValueError as exc:
+            raise ValueError(f"lie: --forge {forge} is not a list of ACCUSER:ACCUSED robot id pairs") from exc
+        label += f" --forge {forge}"
+    if mode == "accuse" and "accuse" not in args and "forge" not in args:
+        raise ValueError("lie --mode accuse needs --accuse or --forge")
+    return args, label
+
+
+def shows_isolated(doc: dict[str, Any]) -> bool:
+    """Whether the status has an ``isolated`` column: fault detection on, or ``[resilience]`` blocklist."""
+    res = doc.get("resilience") or {}
+    return bool(doc.get("fdi")) or res.get("mode") in ("blocklist", "both")
+
+
 def isolated_text(robot: dict[str, Any]) -> str:
-    """A robot's fault-detection state for the panel: ``excluded``, ``by 1,2,4`` (who isolated it) or ``-``."""
+    """A robot's fault-detection state for the panel: ``excluded``, ``by 1,2,4`` (who isolated it) or ``-``;
+    with ``[resilience]`` blocklist, ``blocklisted by 2,4,5`` (who blocklisted it), else ``accused by 2,4``
+    (who accused it)."""
     if robot.get("excluded"):
         return "excluded"
-    by = robot.get("isolated_by") or []
-    return f"by {','.join(map(str, by))}" if by else "-"
+    for key, what in (("blocklisted_by", "blocklisted by "), ("accused_by", "accused by "), ("isolated_by", "by ")):
+        by = robot.get(key) or []
+        if by:
+            return what + ",".join(map(str, by))
+    return "-"
 
 
 def rejections(counters: dict[str, Any]) -> tuple[int, int]:

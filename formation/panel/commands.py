@@ -49,14 +49,17 @@ from bus.net import NetOptions, zenoh_options
 from experiment.scenario import ScenarioError, check_fault_tables
 from formation.faults.desk import Refused, entry_times
 from formation.panel.client import (
+    LIE_MODES,
     REQUEST_TIMEOUT_S,
     PanelClient,
     PanelError,
     connect,
     fault_lines,
     isolated_text,
+    lie_args,
     parse_groups,
     rejections,
+    shows_isolated,
 )
 
 __all__ = ["CHAOS_KINDS", "chaos_schedule", "cli", "format_status"]
@@ -548,29 +551,12 @@ def _vector_cmd(name: str, op: str, key: str, metavar: str, help_text: str, shor
     @click.argument("vector", type=float, nargs=-1, required=True, metavar=metavar)
     @FOR_S
     @click.pass_context
-    def command(ctx: click.Context, robot: int, vector: tuple[float, ...], for_s: float | None,
-                blocks: str | None = None) -> None:
+    def command(ctx: click.Context, robot: int, vector: tuple[float, ...], for_s: float | None) -> None:
         args: dict[str, Any] = {"robot": robot, key: list(vector)}
         what = f"{name} {robot} {' '.join(f'{v:g}' for v in vector)}"
-        if blocks is not None:
-            args["blocks"] = _robot_list(blocks)
-            what += f" --blocks {blocks}"
         _send(ctx, op, what, for_s=for_s, **args)
 
-    if op == "lie":
-        command = click.option("--blocks", default=None, metavar="1,2,...",
-                               help="The robots whose blocks of the published estimate carry the offset "
-                                    "(default: the liar's own).")(command)
     cli.command(name, help=help_text, short_help=short, context_settings=NUMBERS)(command)
-
-
-def _robot_list(text: str) -> list[int]:
-    """``--blocks 1,3`` -> ``[1, 3]`` (one group of :func:`parse_groups`)."""
-    try:
-        return parse_groups((text,))[0]
-    except click.BadParameter as exc:
-        exc.param_hint = "--blocks"
-        raise
 
 
 _vector_cmd("sensor", "sensor", "bias", "BX BY ...",
@@ -579,9 +565,33 @@ _vector_cmd("sensor", "sensor", "bias", "BX BY ...",
 _vector_cmd("drift", "drift", "rate", "RX RY ...",
             "Let robot I's measured position drift by RX RY ... [m/s] times the time since the fault began.",
             "Drift robot I's measured position [m/s].")
-_vector_cmd("lie", "lie", "offset", "OX OY ...",
-            "Robot I publishes its estimate plus OX OY ... [m] on its own block (or on --blocks): a lying "
-            "robot; its own observer and controller are unchanged.", "Robot I publishes a lie [m].")
+
+
+@cli.command("lie", help="Robot I publishes a lie on its own block (or on --blocks): --mode offset (the default), "
+                         "its estimate plus V = OX OY ... [m]; drift, plus V = RX RY ... [m/s] times the time since "
+                         "it began; noise, plus Gaussian noise of V = STD [m] (seeded); frozen, those blocks as "
+                         "they were at its first step (no V); accuse, nothing changed (no V). Any mode may add "
+                         "--accuse (false accusations by the liar) and --forge (accusations made up in other robots' "
+                         "names). Its own observer and controller are unchanged (docs/resilience.md, Lie kinds).",
+             short_help="Robot I publishes a lie [m].", context_settings=NUMBERS)
+@click.argument("robot", type=ROBOT_ID, metavar="I")
+@click.argument("values", type=float, nargs=-1, metavar="[V ...]")
+@click.option("--mode", type=click.Choice(LIE_MODES), default="offset", show_default=True,
+              help="What the liar publishes on its blocks.")
+@click.option("--blocks", default=None, metavar="1,2,...|all",
+              help="The robots whose blocks of the published estimate carry the lie (default: the liar's own).")
+@click.option("--accuse", default=None, metavar="2,4", help="False accusations of these robots, at its first step.")
+@click.option("--forge", default=None, metavar="A:V,...",
+              help="Accusations made up in other robots' names: robot A accuses robot V, at its first step.")
+@FOR_S
+@click.pass_context
+def lie_cmd(ctx: click.Context, robot: int, values: tuple[float, ...], mode: str, blocks: str | None,
+            accuse: str | None, forge: str | None, for_s: float | None) -> None:
+    try:
+        args, what = lie_args(robot, list(values), mode, blocks, accuse, forge)
+    except ValueError as exc:
+        raise click.UsageError(str(exc)) from exc
+    _send(ctx, "lie", what, for_s=for_s, **args)
 
 
 @cli.command("noise", help="More Gaussian noise on robot I's measured position: STD [m] per coordinate (seeded).",
@@ -712,7 +722,7 @@ def format_status(doc: dict[str, Any]) -> list[str]:
              f"schedule version {doc['version']})", "",
              f"{'robot':>5} {'state':<6} {'step':>6} {'neighbours':<12} {'recv':>7} {'miss':>5} {'stale':>5} "
              f"{'lost':>5} {'down':>5} {'ahead':>5} {'invalid':>7} {'p50 ms':>7} {'p99 ms':>7} {'error m':>8}"
-             + ("  isolated" if doc.get("fdi") else "")]
+             + ("  isolated" if shows_isolated(doc) else "")]
     for rid, r in doc["robots"].items():
         c = r.get("counters", {})
         lat = r.get("latency_us") or {}
@@ -727,7 +737,7 @@ def format_status(doc: dict[str, Any]) -> list[str]:
             f"{c.get('missing', '-')!s:>5} {c.get('stale', '-')!s:>5} {c.get('lost', '-')!s:>5} "
             f"{c.get('down', '-')!s:>5} {ahead!s:>5} {invalid!s:>7} "
             f"{lat.get('p50', 0) / 1e3 if lat else 0:>7.2f} {lat.get('p99', 0) / 1e3 if lat else 0:>7.2f} "
-            f"{'-' if err is None else f'{err:.4f}':>8}" + (f"  {isolated_text(r)}" if doc.get("fdi") else ""))
+            f"{'-' if err is None else f'{err:.4f}':>8}" + (f"  {isolated_text(r)}" if shows_isolated(doc) else ""))
     lines += ["", "links: " + ", ".join(f"{link['a']}-{link['b']} {link['state']}" for link in doc["links"])]
     return lines + fault_lines(doc)
 

@@ -40,7 +40,17 @@ from textual.message import Message
 from textual.widgets import DataTable, Footer, Header, Input, RichLog, Static
 
 from formation.faults.desk import TIMED_OPS
-from formation.panel.client import PanelClient, PanelError, RunEnd, fault_lines, isolated_text, parse_groups, rejections
+from formation.panel.client import (
+    PanelClient,
+    PanelError,
+    RunEnd,
+    fault_lines,
+    isolated_text,
+    lie_args,
+    parse_groups,
+    rejections,
+    shows_isolated,
+)
 
 __all__ = ["PanelApp", "parse_command", "run_tui"]
 
@@ -58,7 +68,8 @@ WIDE_MIN_COLUMNS = 120
 
 USAGE = ("drop A B | restore A B | loss A B P | delay A B STEPS | burst A B G2B B2G | jitter A B MS | "
          "partition 1,2 3,4 | isolate I | heal | kill I | restart I [--cold] | stuck I | bias I BX BY.. | "
-         "sensor I BX BY.. | drift I RX RY.. | noise I STD | lie I OX OY.. [--blocks 1,2] | release I; "
+         "sensor I BX BY.. | drift I RX RY.. | noise I STD | "
+         "lie I [V..] [--mode drift|noise|frozen|accuse] [--blocks 1,2|all] [--accuse 2,4] [--forge A:V] | release I; "
          "a fault ends by itself with --for S")
 #: The command line's placeholder, the longest that fits.
 PLACEHOLDERS = (USAGE,
@@ -170,8 +181,19 @@ def _parse_words(op: str, rest: list[str]) -> tuple[str, dict[str, Any], str]:
         except ValueError as exc:
             raise ValueError(f"bias: {' '.join(rest)} are not numbers") from exc
         return op, {"robot": i, "bias": bias}, f"bias {i} {' '.join(f'{b:g}' for b in bias)}"
-    if op in ("sensor", "drift", "lie"):
-        blocks, rest = _take_option(op, rest, "--blocks") if op == "lie" else (None, rest)
+    if op == "lie":
+        options: dict[str, str | None] = {}
+        for name in ("--mode", "--blocks", "--accuse", "--forge"):
+            options[name], rest = _take_option(op, rest, name)
+        if not rest:
+            raise ValueError("lie takes I [V ...] [--mode MODE] [--blocks 1,2|all] [--accuse 2,4] [--forge A:V,...]")
+        try:
+            i = int(rest[0])
+        except ValueError as exc:
+            raise ValueError(f"lie: {rest[0]} is not a robot id") from exc
+        return (op, *lie_args(i, _numbers(op, rest[1:]), options["--mode"] or "offset", options["--blocks"],
+                              options["--accuse"], options["--forge"]))
+    if op in ("sensor", "drift"):
         if len(rest) < 2:
             raise ValueError(f"{op} takes I and one number per coordinate")
         try:
@@ -179,16 +201,8 @@ def _parse_words(op: str, rest: list[str]) -> tuple[str, dict[str, Any], str]:
         except ValueError as exc:
             raise ValueError(f"{op}: {rest[0]} is not a robot id") from exc
         vector = _numbers(op, rest[1:])
-        key = {"sensor": "bias", "drift": "rate", "lie": "offset"}[op]
-        args: dict[str, Any] = {"robot": i, key: vector}
-        label = f"{op} {i} {' '.join(f'{v:g}' for v in vector)}"
-        if blocks is not None:
-            try:
-                args["blocks"] = [int(v) for v in blocks.split(",") if v.strip()]
-            except ValueError as exc:
-                raise ValueError(f"lie: --blocks {blocks} is not a list of robot ids") from exc
-            label += f" --blocks {blocks}"
-        return op, args, label
+        key = {"sensor": "bias", "drift": "rate"}[op]
+        return op, {"robot": i, key: vector}, f"{op} {i} {' '.join(f'{v:g}' for v in vector)}"
     if op == "noise":
         if len(rest) != 2:
             raise ValueError("noise takes I STD")
@@ -264,16 +278,17 @@ def robot_cells(doc: dict[str, Any]) -> list[tuple[str, dict[str, str | Text]]]:
             "ahead": str(ahead), "invalid": str(invalid),
             "p50 ms": f"{lat['p50'] / 1e3:.2f}" if lat else "-", "p99 ms": f"{lat['p99'] / 1e3:.2f}" if lat else "-",
             "err m": "-" if err is None else f"{err:.4f}"}
-        if doc.get("fdi"):  # fault detection on: who isolated this robot, or whether the team excluded it
+        if shows_isolated(doc):  # fault detection or the blocklist on: who isolated (or blocklisted, accused)
+            # this robot, or whether the team excluded it
             cells["isolated"] = Text(isolated_text(r), style="bold red" if r.get("isolated_by") or r.get("excluded")
-                                     else "")
+                                     or r.get("blocklisted_by") else "yellow" if r.get("accused_by") else "")
         rows.append((rid, cells))
     return rows
 
 
 def fitting_columns(rows: list[tuple[str, dict[str, Any]]], width: int, padding: int = 1) -> list[str]:
     """The columns (in table order) that fit ``width`` cells, dropping the least needed first; only those the
-    rows have (``isolated`` only with fault detection)."""
+    rows have (``isolated`` only with fault detection or the blocklist)."""
     present = [(h, p) for h, p in COLUMNS if not rows or all(h in cells for _, cells in rows)]
     need = {h: max([len(h), *(len(str(cells[h])) for _, cells in rows)]) + 2 * padding for h, _ in present}
     chosen: set[str] = set()

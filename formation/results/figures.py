@@ -541,3 +541,81 @@ def fig5_residuals(trace: Trace, path: str | Path, params: Any, events: Sequence
     """Save :func:`build_fig5_residuals` as PNG; returns the path (``note``: see :func:`draw_all`)."""
     _save(build_fig5_residuals(trace, params, events, windows=windows), path, note)
     return Path(path)
+
+
+# --------------------------------------------------------------------------- Fig. 6 (the blocklist)
+#: Fig. 6's marks: an accusation (the accuser's colour) and a blocklisting.
+_ACCUSE_MARKERS = {"accused": ("^", "tab:orange"), "blocklisted": ("X", "tab:red")}
+
+
+def build_fig6_accusations(trace: Trace, scenario: Any, events: Sequence[Any] = (), *,
+                           windows: Sequence[Window] = ()) -> Figure:
+    """The blocklist (``[resilience]`` blocklist, ``agents.accuse``): top, who accused and who blocklisted whom
+    over time (one row per accused robot; each mark at its step, edged in the colour of the robot that
+    accused or blocklisted, an accusation labelled with its score z); below, every robot's estimation error
+    ||^i xhat - x|| (the liars' dashed), the lies' windows shaded. The scores themselves are not in the trace:
+    only the ones at the accusations (``resilience.jsonl``'s ``z``)."""
+    n = int(trace.x.shape[1])
+    liars = sorted({f.agent for f in getattr(scenario, "robot_faults", ()) if f.kind == "lie"})
+    res = scenario.resilience
+    cmap = matplotlib.colormaps["tab10" if n <= 10 else "tab20"]
+    fig = Figure(figsize=(9.5, 6.0), layout="constrained")
+    ax_ev, ax_err = fig.subplots(2, 1, sharex=True, height_ratios=[1.0, 1.4])
+    targets = sorted({e.target for e in events if e.event in _ACCUSE_MARKERS})
+    row = {t: k for k, t in enumerate(targets)}
+    t_end = len(trace.t) - 1
+    for e in events:
+        if e.event not in _ACCUSE_MARKERS:
+            continue
+        marker, colour = _ACCUSE_MARKERS[e.event]
+        # the observers of one target side by side within its row, so that simultaneous marks stay apart
+        y = row[e.target] + 0.6 * ((e.observer - 0.5) / n - 0.5)
+        t = float(trace.t[min(e.step, t_end)])
+        ax_ev.plot([t], [y], marker, color=colour, mec=cmap((e.observer - 1) % cmap.N), mew=1.5, ms=8, ls="none",
+                   gid=f"{e.event}-{e.observer}-{e.target}")
+        if e.event == "accused":
+            ax_ev.annotate(f"{e.observer}: z {e.z:.1f}", (t, y), xytext=(4, 2), textcoords="offset points",
+                           fontsize=6, color="0.3")
+    ax_ev.set_yticks(range(len(targets)), [f"robot {t}" + (" (liar)" if t in liars else "") for t in targets])
+    ax_ev.set_ylim(-0.6, max(len(targets), 1) - 0.4)
+    if not targets:
+        ax_ev.text(0.5, 0.5, "nobody accused", transform=ax_ev.transAxes, ha="center", va="center", color="0.4")
+    ax_ev.set_ylabel("accused")
+    ax_ev.grid(True, axis="x", alpha=0.3)
+    shade_handles = _shade(ax_ev, trace, windows)
+    _shade(ax_err, trace, windows, mark=False)
+    m = min(len(trace.xhat), len(np.atleast_1d(trace.xhat_step)))
+    steps = np.clip(np.asarray(np.atleast_1d(trace.xhat_step)[:m], dtype=np.int64), 0, t_end)
+    th = trace.t[steps]
+    err = np.linalg.norm(trace.xhat[:m] - trace.x[steps][:, None, :, :], axis=(2, 3))  # (m, N)
+    kw = _line_kw(len(th))
+    for i in range(n):
+        liar = i + 1 in liars
+        ax_err.plot(th, np.maximum(err[:, i], 1e-5), color=cmap(i % cmap.N), lw=0.8 if liar else 1.1,
+                    ls="--" if liar else "-", label=f"robot {i + 1}" + (" (liar)" if liar else ""), **kw)
+    for e in events:
+        if e.event == "blocklisted":
+            ax_err.axvline(float(trace.t[min(e.step, t_end)]), color="tab:red", lw=0.6, ls=":")
+    ax_err.set_yscale("log")
+    ax_err.set_ylabel("estimation error [m]")
+    ax_err.set_xlabel("t [s]")
+    ax_err.grid(True, which="both", alpha=0.3)
+    marks = [Line2D([], [], ls="none", marker=mk, color=c, label=name) for name, (mk, c) in _ACCUSE_MARKERS.items()
+             if any(e.event == name for e in events)]
+    handles, _ = ax_err.get_legend_handles_labels()
+    ax_ev.legend(handles=marks + shade_handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    ax_err.legend(handles=handles + [Line2D([], [], color="tab:red", lw=0.6, ls=":", label="a blocklisting")],
+                  fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    n_acc = sum(e.event == "accused" for e in events)
+    blocked = sorted({e.target for e in events if e.event == "blocklisted"})
+    f = res.f if res is not None else 1
+    fig.suptitle(f"Fig. 6: accusations and the blocklist (F = {f}): {n_acc} accusation{'s' if n_acc != 1 else ''}, "
+                 f"blocklisted: {', '.join(map(str, blocked)) or 'nobody'}", fontsize=9)
+    return fig
+
+
+def fig6_accusations(trace: Trace, path: str | Path, scenario: Any, events: Sequence[Any] = (), *,
+                     windows: Sequence[Window] = (), note: str | None = None) -> Path:
+    """Save :func:`build_fig6_accusations` as PNG; returns the path (``note``: see :func:`draw_all`)."""
+    _save(build_fig6_accusations(trace, scenario, events, windows=windows), path, note)
+    return Path(path)

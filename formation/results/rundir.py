@@ -48,13 +48,15 @@ __all__ = [
 FIGURE_FILES = ("fig2_estimates.png", "fig3_paths.png", "fig4_task_errors.png", "errors.png")
 #: Drawn when the run had fault detection on (``formation.results.figures.fig5_residuals``).
 FDI_FIGURE = "fig5_residuals.png"
+#: Drawn when the run had the blocklist on (``formation.results.figures.fig6_accusations``).
+RESILIENCE_FIGURE = "fig6_accusations.png"
 
 #: Every name ``formation sim`` and ``formation run`` write into their directory.
 KNOWN_OUTPUTS = frozenset({
     "summary.json", "trace.npz", "status.json", "run.json", "recording.mcap", "scenario.toml", "logs",
     "records", ".recording.mcap.merging",
     "faults.jsonl", "fdi.jsonl", "resilience.jsonl", "replay.toml", "foxglove.mcap", "foxglove.mcap.tmp", *FIGURE_FILES,
-    FDI_FIGURE,
+    FDI_FIGURE, RESILIENCE_FIGURE,
     # what write_json leaves if it is killed between writing and renaming
     "summary.json.tmp", "run.json.tmp", "status.json.tmp",
     # the lock of the directory's live writer (formation.results.owner.LOCK_NAME): never cleared here
@@ -211,6 +213,11 @@ def draw_figures(trace: Trace, out: Path, scenario: Scenario | None, tolerance: 
             fdi_events = read_fdi_jsonl(out / "fdi.jsonl")
         paths.append(figures.fig5_residuals(trace, out / FDI_FIGURE, scenario.fdi, fdi_events, windows=windows,
                                             note=note))
+    res = scenario.resilience if scenario is not None else None
+    if scenario is not None and res is not None and res.blocklist and scenario.n_agents == trace.x.shape[1]:
+        paths.append(figures.fig6_accusations(trace, out / RESILIENCE_FIGURE, scenario,
+                                              read_resilience_jsonl(out / "resilience.jsonl"), windows=windows,
+                                              note=note))
     return paths
 
 
@@ -229,6 +236,26 @@ def read_fdi_jsonl(path: Path) -> list:
             out.append(FdiEvent(int(d["step"]), int(d["robot"]), str(d["event"]), int(d["target"]),
                                 float(d["z"]), float(d["residual"]), tuple(d.get("fhat", ()))))
         except (ValueError, KeyError, TypeError):
+            continue
+    return out
+
+
+def read_resilience_jsonl(path: Path) -> list:
+    """The events of a ``resilience.jsonl`` as ``agents.accuse.AccuseEvent`` (none when it is missing or
+    unreadable: the figure and the export then show no marks; a malformed line is skipped)."""
+    from agents.accuse import AccuseEvent
+
+    try:
+        lines = path.read_text().splitlines()
+    except OSError:
+        return []
+    out = []
+    for line in lines:
+        try:
+            d = json.loads(line)
+            out.append(AccuseEvent(int(d["step"]), int(d["robot"]), str(d["event"]), int(d["target"]),
+                                   float(d.get("z", 0.0))))
+        except (ValueError, KeyError, TypeError, AttributeError):
             continue
     return out
 

@@ -250,6 +250,9 @@ class FaultBridge:
                          tuple(msg.get("fhat", ())))
             if self.live is not None:
                 self.live.add_fdi(e)
+            if e.event in ("accused", "blocklisted"):  # [resilience] blocklist: who names whom, for the status
+                seen = (self.run.accused if e.event == "accused" else self.run.blocklisted).setdefault(e.target, {})
+                seen[i] = min(seen.get(i, e.step), e.step)
             if e.event in ("isolated", "excluded") and (e.event, e.target) not in self.fdi_named:
                 self.fdi_named.add((e.event, e.target))
                 what = "isolated robot" if e.event == "isolated" else "excludes robot"

@@ -322,8 +322,10 @@ class Orchestrator:
         # monitor, runs no Python per tick (the world's record has every one).
         tick_sub = session.declare_subscriber(keys.tick_key(ns), zenoh.handlers.RingChannel(1))
         # The robots' FDI events, for the terminal and the live view (their records have them for the results).
+        # With [resilience] blocklist their accusations and blocklistings too (the panel's isolated column).
+        res = self.sc.resilience
         fdi_sub = (session.declare_subscriber(keys.fdi_pattern(ns), zenoh.handlers.RingChannel(1024))
-                   if self.sc.fdi is not None else None)
+                   if self.sc.fdi is not None or (res is not None and res.blocklist) else None)
         # Panel requests wait in a ring for the monitor loop (callbacks do no work; a
         # ring never blocks Zenoh's network thread, a flood of requests only drops the oldest).
         panel_q = session.declare_queryable(keys.panel_key(ns), zenoh.handlers.RingChannel(64))

@@ -9,7 +9,7 @@ values the monitor loop moves on (the newest step, the permit, the start) that t
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -74,6 +74,10 @@ class RunState:
     t0: float | None = None  # the start (Unix time), once the run started
     stopping: bool = False  # the children were told to stop: one that ends is no failure
     session: zenoh.Session | None = None  # the orchestrator's, once open
+    # [resilience] blocklist, from the robots' fdi events: target -> {robot: step} of its accusations (the
+    # earliest per accuser) and of its blocklistings (formation.runtime.bridge.take_fdi; the panel's status)
+    accused: dict[int, dict[int, int]] = field(default_factory=dict)
+    blocklisted: dict[int, dict[int, int]] = field(default_factory=dict)
 
     @property
     def ns(self) -> str:

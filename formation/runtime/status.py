@@ -209,8 +209,14 @@ class StatusRounds:
                                                  if j in (robots[str(i)].get("fdi") or {}).get("isolated", ())]
                 robots[str(j)]["excluded"] = any(j in (robots[str(i)].get("fdi") or {}).get("excluded", ())
                                                  for i in range(1, sc.n_agents + 1))
+        res = sc.resilience
+        if res is not None and res.blocklist:  # who accused and who blocklisted whom (the robots' fdi events)
+            for j in range(1, sc.n_agents + 1):
+                robots[str(j)]["accused_by"] = sorted(run.accused.get(j, {}))
+                robots[str(j)]["blocklisted_by"] = sorted(run.blocklisted.get(j, {}))
         return {"step": step, "n_steps": sc.n_steps, "permit": run.permit, "permit_window": PERMIT_WINDOW,
                 "clock": run.opts.clock, "fdi": sc.fdi.action if sc.fdi is not None else None,
+                "resilience": {"mode": res.mode, "f": res.f} if res is not None else None,
                 "t": sc.time(step), "dt": sc.dt, "dim": sc.dim, "robots": robots, "links": links,
                 "faults": [r for r in run.desk.records()], "version": run.desk.version}
 
