@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import functools
 import math
+import os
 import struct
 import sys
 import threading
@@ -73,6 +74,7 @@ from bus.node import (
     run_node,
     tee_stderr,
 )
+from bus.process import freeze_heap
 from experiment.scenario import Scenario
 from topology.schedule import LinkState, first_step, jitter_s, undirected
 
@@ -99,14 +101,38 @@ REALTIME_PHASES = ("wake+mail", "inputs", "step", "cmd", "estimate", "rest")
 
 _SEND_TIME = struct.Struct("<q")
 
-#: Real time: a robot spawned by the orchestrator (``--parent-pid``, so beside the world and the
-#: recorder on one machine) runs at this nice (:func:`bus.node.lower_priority`): when N robots want
-#: more CPU than the machine has, the world's clock and the recording keep their pace and the robots
-#: fall behind (missed deadlines, counted) instead of starving both. Measured at N = 100, 20 Hz on 2
-#: cores: with equal shares the world got ~4 % of a core and published 348 of 601 ticks; at nice 15,
-#: all 601 on time. Not in lockstep, where the world waits for the robots anyway (ring 20 measured
-#: 107 -> 60 steps/s with it).
-ROBOT_NICE = 15
+#: Linux's CFS weight of each nice value 0..19 (kernel/sched/core.c, ``sched_prio_to_weight``): a runnable
+#: task's share of a contended core is its weight over the sum of the runnable weights.
+CFS_WEIGHT = (1024, 820, 655, 526, 423, 335, 272, 215, 172, 137, 110, 87, 70, 56, 45, 36, 29, 23, 18, 15)
+#: The world's CPU per robot in real time at 20 Hz [core share] (``docs/performance.md``: 112 ms/s at N = 50).
+WORLD_SHARE_PER_ROBOT = 0.0022
+#: How much more CPU than it uses the world is guaranteed when every robot wants the CPU at once.
+WORLD_HEADROOM = 1.5
+#: The robots' nice never goes past this (the old fixed nice, which kept the world's ticks at N = 100).
+MAX_ROBOT_NICE = 15
+
+
+def robot_nice(n_agents: int, cores: int | None) -> int:
+    """Real time: the nice (0..:data:`MAX_ROBOT_NICE`) of a robot spawned by the orchestrator, beside the world.
+
+    The world keeps the clock, so it must win the CPU when the robots want more than the machine has; the
+    robots must not lose it to anything else (the orchestrator's bursts, the machine's other processes).
+    The least nice that still guarantees the world (nice 0) :data:`WORLD_HEADROOM` x its share when all
+    ``n_agents`` robots are runnable on ``cores`` cores: ``cores * w0 / (w0 + N * w(nice)) >= headroom *
+    WORLD_SHARE_PER_ROBOT * N``. On 2 cores: nice 0 up to N = 20, 5 at N = 40, 7 at 50, 14 at 100.
+
+    Measured on 2 cores (``docs/performance.md``, 2026-12-20 and 2026-12-24): a fixed nice 15 made every
+    robot lose each contended slice to any nice-0 process (3.5 % of a core against one busy process, about
+    what a robot's period needs), so runs with an outside load of 1.7-3.0 missed periods in bursts; at
+    N = 50 nice 15 missed 4.5-7.3 % of the periods, nice 5 0.3-1.2 %; at nice 0 the world fell behind.
+    """
+    cores = max(cores or 1, 1)
+    need = WORLD_HEADROOM * WORLD_SHARE_PER_ROBOT * n_agents  # of one core
+    w0 = CFS_WEIGHT[0]
+    for nice in range(MAX_ROBOT_NICE + 1):
+        if cores * w0 / (w0 + n_agents * CFS_WEIGHT[nice]) >= need:
+            return nice
+    return MAX_ROBOT_NICE
 
 #: Real time, fault detection: a robot whose steps were troubled (late, a neighbour left out as stale, an old
 #: pose) more than this share of the last OVERLOAD_WINDOW_S does not judge (Agent._note_trouble). Measured at
@@ -154,6 +180,16 @@ def default_phase(robot_id: int, n_agents: int) -> float:
     spread over the period instead of N processes waking at once, and every command still
     reaches the world before its next tick."""
     return 0.1 + 0.7 * (robot_id - 1) / max(n_agents - 1, 1)
+
+
+def catch_up(k: int, slot: float, now: float, dt: float, n_steps: int) -> tuple[int, int]:
+    """Real time, at the wake of step ``k`` (its slot at wall time ``slot``, the clock at ``now``): the step to
+    run and how many slots went by unrun. A robot that woke late runs one step, at the newest slot that has
+    begun (never past the last step), and drops the ones between: no backlog, whatever it missed."""
+    late = int((now - slot) // dt)
+    if late <= 0:
+        return k, 0
+    return min(k + late, n_steps - 1), late
 
 
 @functools.lru_cache(maxsize=64)
@@ -212,6 +248,7 @@ class Agent(Node):
         self._arrival: dict[int, dict[int, int]] = {}  # neighbour -> step -> arrival [ns], for jittery links
         self._jitter_links = any(f.kind == "jitter" for f in scenario.schedule.faults)
         self.fdi_held = 0  # real time: steps at which judging was held for it
+        self.shed = 0  # real time: samples dropped undecoded by a late robot (_shed_backlog)
         self.phases: phases.Phases | None = None  # real time with FORMATION_PHASES=1: CPU per phase (bus.phases)
         self._warm_knowledge: tuple[tuple[int, int], ...] = ()
 
@@ -477,6 +514,7 @@ class Agent(Node):
         return self._desired.at(step)
 
     def loop(self) -> None:
+        freeze_heap()  # start-up's objects out of the collector's way (bus.process.freeze_heap)
         if self.join_step is None:
             k0, xhat = 0, self.sc.initial_estimate_array()[self.idx]
         else:
@@ -762,16 +800,19 @@ class Agent(Node):
         late_end = False  # the step before ended past half its period
         joining = k0 > 0  # a joiner's first slots went by while it joined: counted, not the machine's overload
         ph = self.phases = phases.from_env(REALTIME_PHASES)  # None unless FORMATION_PHASES=1 (bus.phases)
+        shed_ok = False  # the step before read only each neighbour's newest estimate (no delay, loss, jitter, ...)
         while k < K:
             slot = t0 + (k + self.phase) * dt
+            if shed_ok and time.time() - slot >= dt:  # a whole period late already: shed the rings' backlog
+                self._shed_backlog()
             self.sleep_until(slot)
             if ph is not None:
                 ph.mark("wake+mail")
             now = time.time()
-            late_slots = int((now - slot) // dt)
-            if late_slots > 0:  # we fell behind: skip to the current slot
+            k, late_slots = catch_up(k, slot, now, dt, K)
+            if late_slots > 0:  # we fell behind: one step at the current slot, the ones between dropped
                 self.counters.deadline_missed += late_slots
-                k = min(k + late_slots, K - 1)
+                slot = t0 + (k + self.phase) * dt  # the slot of the step that runs: its end is judged against it
             skipped = 0 if joining else late_slots  # what bus.overload counts as missed
             joining = False
             with self._status_lock:
@@ -785,6 +826,7 @@ class Agent(Node):
             self.set_subscriptions(senders)
             t_now = now - t0
             plain = not (state.down or state.loss or state.delays or state.bursts)  # every link delivers, undelayed
+            shed_ok = plain and not state.jitter  # the newest estimate of each neighbour is all this step reads
             left_out = self.counters.stale + self.counters.missing
             got: dict[int, np.ndarray] = {}
             sources: dict[int, int] = {}
@@ -849,6 +891,30 @@ class Agent(Node):
                 ph.mark("rest")
                 ph.period()
 
+    def _shed_backlog(self) -> None:
+        """Real time, a robot a whole period late before it wakes: of each polled ring (the pose, each
+        neighbour's estimate) only the newest sample is taken; the older ones are dropped without being
+        decoded (counted ``shed`` in the log's last line). A late robot then does less work than an on-time
+        one instead of more: it reads the newest of everything, which is all a plain step reads
+        (:meth:`run_realtime` sheds only after such a step)."""
+        put = zenoh.SampleKind.PUT
+        now = time.time_ns()
+        for source, handler, max_bytes, take in tuple(self._polled.values()):
+            if take is None:
+                continue  # not read by its newest alone (the proximity ring, the mailbox's messages)
+            newest = None
+            while (sample := handler.try_recv()) is not None:
+                if sample.kind == put:
+                    self.shed += newest is not None
+                    newest = sample
+            if newest is None:
+                continue
+            if len(newest.payload) > max_bytes:
+                self.rejected[f"{self.reason_prefix(source)}too_large"] += 1
+                continue
+            att = newest.attachment
+            take(newest.payload.to_bytes(), now, att.to_bytes() if att is not None else None)
+
     def _jittered_step(self, j: int, newest: int, max_ms: float, now: float) -> int | None:
         """Real time, a jittery link: the newest estimate of j that arrived at least its jitter ago
         (``topology.schedule.jitter_s``), or None."""
@@ -881,7 +947,9 @@ class Agent(Node):
     def report(self) -> str:
         held = f", fdi judging held {self.fdi_held} times" if self.det is not None and self.fdi_held else ""
         phased = f"; {self.phases.line()}" if self.phases is not None else ""
-        return f"step {self.step}, counters {self.counters.__dict__}, rejected {dict(self.rejected)}{held}{phased}"
+        shed = f", shed {self.shed} samples of a backlog" if self.shed else ""
+        return (f"step {self.step}, counters {self.counters.__dict__}, rejected {dict(self.rejected)}{held}{shed}"
+                f"{phased}")
 
 
 def main(spec: str | None, robot: str | None, opts: AgentOptions, net: NetOptions) -> int:
@@ -920,9 +988,10 @@ def cli(scenario: str | None, robot_id: int, clock: Literal["sim", "real"], robo
     """
     install_sigterm_handler()
     tee_stderr(log_file)
-    if parent_pid is not None and clock == "real":  # lockstep has no deadline: the world waits for us
-        lower_priority(ROBOT_NICE)
     sc = load_child_scenario(scenario, robot)  # a bad file or id fails here, before any session
+    if parent_pid is not None and clock == "real":  # lockstep has no deadline: the world waits for us
+        # before any thread starts (the orchestrator always gives the scenario; without it, the old fixed nice)
+        lower_priority(robot_nice(sc.n_agents, os.cpu_count()) if sc is not None else MAX_ROBOT_NICE)
     if sc is not None and not 1 <= robot_id <= sc.n_agents:
         raise click.BadParameter(f"robot {robot_id} does not exist (robots are 1..{sc.n_agents})",
                                  param_hint="--id")

@@ -8,6 +8,7 @@ It may import the standard library, click and ``experiment.scenario`` (its warni
 from __future__ import annotations
 
 import contextlib
+import gc
 import os
 import resource
 import sys
@@ -79,6 +80,18 @@ def lower_priority(nice: int) -> None:
         os.setpriority(os.PRIO_PROCESS, 0, max(nice, os.getpriority(os.PRIO_PROCESS, 0)))
     except OSError:
         pass
+
+
+def freeze_heap() -> None:
+    """Once start-up is over, before the loop: collect once, then move every object alive to the permanent
+    generation (``gc.freeze``), which no collection scans again.
+
+    A process's heap after its imports (numpy, Zenoh, msgpack, the scenario) holds some 10^5 objects that
+    live as long as it does; an automatic collection of the oldest generation walks them all, a pause of
+    several ms in the middle of some period. The loop's own garbage (a period's dicts and tuples) is still
+    collected as before."""
+    gc.collect()
+    gc.freeze()
 
 
 def cpu_report() -> str:

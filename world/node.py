@@ -55,6 +55,7 @@ from bus.node import (
     run_node,
     tee_stderr,
 )
+from bus.process import freeze_heap
 from experiment.scenario import Scenario
 from world.physics import World
 
@@ -184,6 +185,7 @@ class WorldNode(Node):
 
     # ------------------------------------------------------------------ loops
     def loop(self) -> None:
+        freeze_heap()  # start-up's objects out of the collector's way (bus.process.freeze_heap)
         if self.options.clock == "sim":
             self.run_lockstep()
         else:
