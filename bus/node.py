@@ -67,7 +67,7 @@ from typing import Any
 
 import zenoh
 
-from bus import keys, wire
+from bus import keys, procstat, wire
 from bus.bootstrap import fetch_scenario, node_access, resolve_scenario, scenario_digest
 from bus.liveliness import Presence, TokenWatch
 from bus.mailbox import MAILBOX_DEPTH, Mailbox, Message
@@ -197,6 +197,7 @@ class Node:
         self._presence: Presence | None = None  # the peers' tokens, once the run started (run())
         self._held: int | None = None  # lockstep: the step a hold was reported at (:meth:`holding`)
         self.periods = MissedPeriods(scenario.dt)  # real time: the loop's missed periods (:meth:`note_periods`)
+        self._steal_mark: tuple[int, int] | None = None  # the machine's steal counters at the last overload line
         self.record: Recorder | None = None  # what this node publishes, from the start on (:meth:`open_record`)
         self._record_server: RecordServer | None = None
 
@@ -204,9 +205,13 @@ class Node:
         """Real time, once a pass of the loop: the periods it missed and kept. One line in the log when the
         share missed over the last 2 s passes 5 % (:mod:`bus.overload`), one when a whole window is clean."""
         change = self.periods.add(missed, kept)
+        if self._steal_mark is None:  # the loop's first pass: steal is counted from here
+            self._steal_mark = procstat.machine_steal() or (0, 0)
         if change == "over":
             load = os.getloadavg() if hasattr(os, "getloadavg") else None
-            print(f"{overload_line(self.label, self.periods.window_share, load, os.cpu_count())} "
+            now = procstat.machine_steal()
+            steal, self._steal_mark = procstat.steal_share(self._steal_mark, now), now or (0, 0)
+            print(f"{overload_line(self.label, self.periods.window_share, load, os.cpu_count(), steal)} "
                   f"(step {self.step})", file=sys.stderr, flush=True)
         elif change == "under":
             print(f"{self.label}: keeps its periods again at step {self.step} ({self.periods.missed} of "

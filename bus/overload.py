@@ -86,9 +86,14 @@ class MissedPeriods:
                 "worst": round(self.worst, 4)}
 
 
-def overload_line(label: str, share: float, load: tuple[float, float, float] | None, cores: int | None) -> str:
-    """The one line a process logs when it passes :data:`SHARE`."""
-    machine = f" (load average {load[0]:.1f} on {cores} cores)" if load is not None else ""
+def overload_line(label: str, share: float, load: tuple[float, float, float] | None, cores: int | None,
+                  steal: float | None = None) -> str:
+    """The one line a process logs when it passes :data:`SHARE`; ``steal``: the share of the machine's CPU time
+    its hypervisor took meanwhile (``/proc/stat``'s steal column, :func:`bus.procstat.steal_share`), where the
+    kernel reports it."""
+    said = ([f"load average {load[0]:.1f} on {cores} cores"] if load is not None else []) + (
+        [f"CPU steal {100 * steal:.0f} %"] if steal is not None else [])
+    machine = f" ({', '.join(said)})" if said else ""
     return (f"{label}: overloaded: missed {100 * share:.0f} % of its periods over the last {WINDOW_S:g} s"
             f"{machine}; the machine does not keep up")
 
