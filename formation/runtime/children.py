@@ -13,8 +13,9 @@ import os
 import subprocess
 import sys
 import time
+from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +31,13 @@ __all__ = ["Child", "Children", "a_child_ended", "spawn", "stop_children"]
 
 LOG_TAIL_LINES = 25
 STOP_GRACE_S = 5.0
+#: Start-up: at most this many children per core are starting at once (spawned, their session not yet open);
+#: the next are spawned as those get there (:meth:`Children.spawn_next`). 101 interpreters launched at once on
+#: 2 cores share them evenly, so none had imported enough to come alive 30 s after the launch; in waves the
+#: first are alive within a second or two and the start-up timeout counts progress from there.
+STARTING_PER_CORE = 2
+#: A child starting for longer than this no longer holds the next back [s] (one stuck in its imports).
+STARTING_HOLD_S = 10.0
 #: Real time: a robot that died on its own is down this long before its restart [s]
 #: (about what a new robot process takes to start and join on a busy 2-core machine).
 REAL_TIME_RESTART_S = 1.5
@@ -42,6 +50,17 @@ class Child:
     log: Path
     killed: bool = False  # SIGKILLed by the orchestrator (a crash of the schedule): not a failure
     since: float = 0.0  # [s] the restart it was spawned for (0: the start); crashes before it are not its own
+    spawned: float = field(default_factory=time.monotonic)  # when (monotonic): start-up waves
+
+    def starting(self) -> bool:
+        """Whether it is still in its interpreter's start-up: alive, one thread (its Zenoh session, which
+        starts Zenoh's threads, not yet open), for less than :data:`STARTING_HOLD_S`."""
+        if self.proc.poll() is not None or time.monotonic() - self.spawned > STARTING_HOLD_S:
+            return False
+        try:
+            return len(os.listdir(f"/proc/{self.proc.pid}/task")) <= 1
+        except OSError:
+            return False  # no /proc (not Linux) or gone: do not hold the others back
 
     def tail(self, lines: int = LOG_TAIL_LINES) -> str:
         try:
@@ -108,6 +127,9 @@ class Children:
         self.deaths: list[dict[str, Any]] = []  # robots that died on their own
         self.spawned_for: set[tuple[int, float]] = set()  # (robot, restart time) already spawned
         self.nets: dict[str, NetOptions] = {}
+        self.pending: deque[int] = deque()  # start-up: robots not spawned yet (:meth:`spawn_next`)
+        self.wave = STARTING_PER_CORE * max(os.cpu_count() or 1, 1)
+        self._starting: list[Child] = []  # start-up: the children of the last wave that may still be starting
 
     def child_args(self) -> list[str]:
         run, opts = self.run, self.run.opts
@@ -175,11 +197,26 @@ class Children:
         self.children["world"] = spawn(
             "world", [sys.executable, "-m", "world", *self.child_args(), *self.nets["world"].to_args()],
             logs / "world.log")
-        for i in range(1, self.run.sc.n_agents + 1):
+        self.pending = deque(range(1, self.run.sc.n_agents + 1))
+        self._starting = [self.children["world"]]
+        self.spawn_next()
+
+    def spawn_next(self) -> None:
+        """Start-up: spawn robots until :attr:`wave` children are starting at once (:meth:`Child.starting`),
+        the world first; :meth:`check` calls it until every robot is spawned. A child that is no longer
+        starting stays so (Zenoh's threads live as long as its session): only the last wave is read."""
+        if not self.pending:
+            return
+        self._starting = [c for c in self._starting if c.starting()]
+        while self.pending and len(self._starting) < self.wave:
+            i = self.pending.popleft()
             self.spawn_robot(i)
+            self._starting.append(self.children[f"robot {i}"])
 
     def check(self) -> None:
-        """A child that ended: expected (killed by a crash), supervised (restarted), or the run fails."""
+        """A child that ended: expected (killed by a crash), supervised (restarted), or the run fails; at
+        start-up, the next robots (:meth:`spawn_next`)."""
+        self.spawn_next()
         if not a_child_ended():
             return  # one syscall instead of a poll of each of N + 1 children (4 ms at N = 100, 20 times a second)
         opts = self.run.opts
