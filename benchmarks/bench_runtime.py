@@ -41,7 +41,7 @@ from typing import Any
 
 import zenoh
 
-from benchmarks._common import DT_S, REPO, cell, fmt, machine_header, ring_neighbours, runtime_ring_text
+from benchmarks._common import DT_S, REPO, cell, fmt, machine_header, ring_neighbours, runtime_ring_text, spread
 from benchmarks.bare import INBOXES, BareResult, run_bare
 from bus import keys, security
 from bus.net import NetOptions, free_tcp_port, local_endpoint, open_session
@@ -327,8 +327,9 @@ def _stop(proc: subprocess.Popen) -> None:
 
 
 def run_once(label: str, scenario: str, sc: scenario_mod.Scenario, clock: str, out: Path, timeout_s: float,
-             ns: str, watch: bool = True, extra: Sequence[str] = ()) -> RunResult:
-    """``formation run SCENARIO --clock CLOCK --no-figures [EXTRA...]`` with a timeout; collect what it left."""
+             ns: str, watch: bool = True, extra: Sequence[str] = (), repo: Path = REPO) -> RunResult:
+    """``formation run SCENARIO --clock CLOCK --no-figures [EXTRA...]`` with a timeout; collect what it left.
+    ``repo``: the checkout to run (its working directory: ``python -m`` takes its packages from there)."""
     res = RunResult(label, sc.n_agents, clock, sc.n_steps)
     out.parent.mkdir(parents=True, exist_ok=True)
     secure = extra[list(extra).index("--secure") + 1] if "--secure" in extra else None
@@ -346,7 +347,7 @@ def run_once(label: str, scenario: str, sc: scenario_mod.Scenario, clock: str, o
         with open(stdout, "wb") as fo, open(stderr, "wb") as fe, sampler, procs:
             launch_ns = time.time_ns()
             start = time.perf_counter()
-            proc = subprocess.Popen(args, cwd=REPO, stdout=fo, stderr=fe, stdin=subprocess.DEVNULL,
+            proc = subprocess.Popen(args, cwd=repo, stdout=fo, stderr=fe, stdin=subprocess.DEVNULL,
                                     env=dict(os.environ, PYTHONUNBUFFERED="1"))
             try:
                 rc = proc.wait(timeout_s)
@@ -923,6 +924,85 @@ def scale_main(sides: Sequence[str] = ("bare", "bare-work", "runtime")) -> int:
 
 
 # ----------------------------------------------------------------------------- main
+# ----------------------------------------------------------------------------- A/B: periods and start-up
+AB_S = 10.0  # each real-time try of the A/B: a ring at 20 Hz for this long (start-up is timed on the same run)
+
+
+@dataclass
+class AbTry:
+    side: str  # "this" or "other"
+    n_agents: int
+    load: float  # the 1-min load average when the try started
+    ok: bool
+    all_ready_s: float | None
+    first_alive_s: float | None
+    missed_pct: float | None
+    max_gap_ms: float | None
+    flagged: bool | None  # summary.json's overloaded entry is set
+    brief: str = ""
+
+
+def ab_try(side: str, repo: Path, spec: str, sc: scenario_mod.Scenario, out: Path, tag: str,
+           paper: bool = False) -> AbTry:
+    load = os.getloadavg()[0]
+    label = "paper" if paper else f"ring {sc.n_agents}"
+    extra = () if paper else ("--links", "neighbours")
+    res = run_once(label, spec, sc, "real", out, run_timeout(sc, "real") + 2.0 * sc.n_agents, tag, extra=extra,
+                   repo=repo)
+    try:
+        flagged: bool | None = json.loads((out / "summary.json").read_text()).get("overloaded") is not None
+    except (OSError, ValueError):
+        flagged = None
+    shutil.rmtree(out, ignore_errors=True)
+    return AbTry(side, sc.n_agents, load, res.ok, res.all_ready_s, res.first_alive_s, missed_pct(res),
+                 _max_gap_ms(res.ticks), flagged, res.brief)
+
+
+def ab_main(other: Path, sizes: Sequence[int], tries: int, duration_s: float, paper: bool) -> int:
+    """This checkout against ``other`` (e.g. a worktree of main), real time: each N (and the paper scenario with
+    ``paper``) ``tries`` times per side, the sides interleaved and their order swapped every round; every try
+    is printed with the load average it started at, then the medians."""
+    print("\n".join(["# zenoh-formation runtime A/B (real time)", "", *machine_header()]), flush=True)
+    print(f"this: {REPO}; other: {other}; {tries} tries per side and case, {duration_s:g} s rings at 20 Hz, "
+          "links neighbours; the paper scenario with its own links", flush=True)
+    tmp = Path(tempfile.mkdtemp(prefix="bench_ab_rt_"))
+    cases: list[tuple[str, str, scenario_mod.Scenario, bool]] = []
+    for n in sizes:
+        path = tmp / f"ring{n}.toml"
+        path.write_text(runtime_ring_text(n, duration_s))
+        cases.append((f"ring {n}", str(path), scenario_mod.load(path), False))
+    if paper:
+        cases.append(("paper", "paper", scenario_mod.load("paper"), True))
+    rows: list[AbTry] = []
+    header = ("| case | side | try | load (1 min) | all ready s | first alive s | missed % | longest tick gap ms "
+              "| flagged | note |")
+    print(header + "\n|---|---|---:|---:|---:|---:|---:|---:|---|---|", flush=True)
+    for label, spec, sc, is_paper in cases:
+        for t in range(tries):
+            order = [("this", REPO), ("other", other)]
+            for side, repo in order if t % 2 == 0 else order[::-1]:
+                r = ab_try(side, repo, spec, sc, tmp / f"{label.replace(' ', '')}_{side}_{t}",
+                           f"bench-ab-{os.getpid()}/{len(rows)}", paper=is_paper)
+                rows.append(r)
+                print(f"| {label} | {side} | {t + 1} | {r.load:.2f} | {fmt(r.all_ready_s)} | {fmt(r.first_alive_s)} "
+                      f"| {fmt(r.missed_pct)} | {fmt(r.max_gap_ms, '.0f')} | "
+                      f"{'-' if r.flagged is None else 'yes' if r.flagged else 'no'} | {cell(r.brief[:80])} |",
+                      flush=True)
+    print("\n| case | side | runs ok | all ready s, median (min-max) | missed %, median (min-max) | flagged | "
+          "load averages |\n|---|---|---:|---|---|---:|---|")
+    for label, _spec, sc, is_paper in cases:
+        for side in ("this", "other"):
+            mine = [r for r in rows if r.side == side and r.n_agents == sc.n_agents
+                    and (label == "paper") == is_paper]
+            print(f"| {label} | {side} | {sum(r.ok for r in mine)} of {len(mine)} | "
+                  f"{spread([r.all_ready_s for r in mine], '.2f')} | {spread([r.missed_pct for r in mine], '.2f')} | "
+                  f"{sum(bool(r.flagged) for r in mine)} of {len(mine)} | "
+                  f"{', '.join(f'{r.load:.1f}' for r in mine)} |")
+    print(f"\nLoad average (1/5/15 min) at the end: {' / '.join(f'{v:.2f}' for v in os.getloadavg())}.", flush=True)
+    shutil.rmtree(tmp, ignore_errors=True)
+    return 0
+
+
 def run_timeout(sc: scenario_mod.Scenario, clock: str) -> float:
     # lockstep: start-up + K steps at no less than 10 steps/s; real time: start-up + duration
     return 120.0 + (sc.n_steps / 10.0 if clock == "sim" else sc.duration * 1.5)
@@ -1020,7 +1100,15 @@ if __name__ == "__main__":
                              "(long: about 20 tries of 20 s and more)")
     parser.add_argument("--scale-side", choices=("bare", "bare-work", "runtime"), default=None,
                         help="with --scale: bisect only this side (e.g. the runtime of another checkout)")
+    parser.add_argument("--ab", type=Path, default=None, metavar="CHECKOUT",
+                        help="real time, this checkout against CHECKOUT (e.g. a worktree of main), interleaved: "
+                             "start-up to all ready, missed periods and the overload flag of each try")
+    parser.add_argument("--tries", type=int, default=3, help="with --ab: tries per side and case")
+    parser.add_argument("--duration", type=float, default=AB_S, help="with --ab: each ring's duration [s]")
+    parser.add_argument("--paper", action="store_true", help="with --ab: the paper scenario too (60 s a try)")
     args = parser.parse_args()
+    if args.ab is not None:
+        sys.exit(ab_main(args.ab.resolve(), args.sizes or [10], args.tries, args.duration, args.paper))
     if args.scale:
         sys.exit(scale_main((args.scale_side,) if args.scale_side else ("bare", "bare-work", "runtime")))
     LINKS = args.links
