@@ -34,8 +34,10 @@ STOP_GRACE_S = 5.0
 #: Start-up: at most this many children per core are starting at once (spawned, their session not yet open);
 #: the next are spawned as those get there (:meth:`Children.spawn_next`). 101 interpreters launched at once on
 #: 2 cores share them evenly, so none had imported enough to come alive 30 s after the launch; in waves the
-#: first are alive within a second or two and the start-up timeout counts progress from there.
-STARTING_PER_CORE = 2
+#: first are alive within a second or two and the start-up timeout counts progress from there. Measured on
+#: 2 cores beside other load (``docs/performance.md``, 2026-12-24), N = 100, launch to all ready: 12-15 s at
+#: once (first alive after 6-8 s), 20-21 s with 2 per core, 12-16 s with 4 (first alive after 1.0-1.3 s).
+STARTING_PER_CORE = 4
 #: A child starting for longer than this no longer holds the next back [s] (one stuck in its imports).
 STARTING_HOLD_S = 10.0
 #: Real time: a robot that died on its own is down this long before its restart [s]
