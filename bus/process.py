@@ -86,10 +86,10 @@ def freeze_heap() -> None:
     """Once start-up is over, before the loop: collect once, then move every object alive to the permanent
     generation (``gc.freeze``), which no collection scans again.
 
-    A process's heap after its imports (numpy, Zenoh, msgpack, the scenario) holds some 10^5 objects that
-    live as long as it does; an automatic collection of the oldest generation walks them all, a pause of
-    several ms in the middle of some period. The loop's own garbage (a period's dicts and tuples) is still
-    collected as before."""
+    A process's heap after its imports (numpy, Zenoh, msgpack, the scenario) holds some 3 x 10^4 objects
+    that live as long as it does; an automatic collection of the oldest generation walks them all, a pause
+    of 4 ms hot on the 2-core VM (``docs/performance.md``, 2026-12-24), in the middle of some period. The
+    loop's own garbage (a period's dicts and tuples) is still collected as before."""
     gc.collect()
     gc.freeze()
 
