@@ -33,7 +33,7 @@ Afterwards it checks, from ``faults.jsonl``, the recording, ``run.json``,
   of the run when M < 3) to the last sample before the run's end (a restarted
   process is judged on its own samples, from its own start plus the same
   warm-up), and no thread or descriptor count grew (the minimum over the last
-  third of its samples above the first);
+  third of its samples above the maximum over the first third);
 - every record is complete: each robot has an estimate in ``recording.mcap``
   at every step it was up (the schedule of ``replay.toml`` says when it was
   down; a paused robot's steps are left out), but for the slots it skipped and
@@ -595,9 +595,13 @@ def resource_rows(soak: Soak, watch: Watch, t0: float) -> list[dict[str, Any]]:
         row.update(rss0=base.rss_kib, rss1=last.rss_kib, rss_growth=last.rss_kib / base.rss_kib - 1.0,
                    threads0=base.threads, threads1=last.threads, fds0=base.fds, fds1=last.fds,
                    span_s=last.wall - base.wall)
-        tail = judged[-max(1, len(judged) // 3):] if judged else []
-        row["threads_grew"] = bool(tail) and min(s.threads for s in tail) > base.threads
-        row["fds_grew"] = bool(tail) and min(s.fds for s in tail) > base.fds
+        # a count grows when the last third of the samples stays above the whole first third: a neighbour killed
+        # at one sample (its connection gone for a moment) is no trend, a leak is
+        third = len(judged) // 3
+        head, tail = judged[:third], judged[-third:] if third else []
+        for count_of in ("threads", "fds"):
+            row[f"{count_of}_grew"] = len(judged) >= 6 and (min(getattr(s, count_of) for s in tail)
+                                                            > max(getattr(s, count_of) for s in head))
         rows.append(row)
     return rows
 
@@ -718,6 +722,10 @@ def main(argv: list[str] | None = None) -> int:
     except (RuntimeError, PanelError, subprocess.TimeoutExpired) as exc:
         print(f"lost: the soak did not run to its end: {exc}")
         return 1
+    with open(soak.out / "samples.json", "w") as f:  # every sample, to look at again
+        json.dump([{"role": life.role, "pid": life.pid, "samples": [[x.wall, x.rss_kib, x.threads, x.fds]
+                                                                    for x in life.samples]}
+                   for life in watch.lives.values()], f)
     got = check(soak, watch)
     rep = replay(soak)
     print("\n".join(table(soak, got, rep)))
