@@ -33,7 +33,7 @@ Afterwards it checks, from ``faults.jsonl``, the recording, ``run.json``,
   of the run when M < 3) to the last sample before the run's end (a restarted
   process is judged on its own samples, from its own start plus the same
   warm-up), and no thread or descriptor count grew (the minimum over the last
-  third of its samples above the maximum over the first third);
+  third of its judged samples above every sample up to the first third's end);
 - every record is complete: each robot has an estimate in ``recording.mcap``
   at every step it was up (the schedule of ``replay.toml`` says when it was
   down; a paused robot's steps are left out), but for the slots it skipped and
@@ -59,6 +59,7 @@ import json
 import math
 import os
 import random
+import shutil
 import signal
 import subprocess
 import sys
@@ -595,10 +596,12 @@ def resource_rows(soak: Soak, watch: Watch, t0: float) -> list[dict[str, Any]]:
         row.update(rss0=base.rss_kib, rss1=last.rss_kib, rss_growth=last.rss_kib / base.rss_kib - 1.0,
                    threads0=base.threads, threads1=last.threads, fds0=base.fds, fds1=last.fds,
                    span_s=last.wall - base.wall)
-        # a count grows when the last third of the samples stays above the whole first third: a neighbour killed
-        # at one sample (its connection gone for a moment) is no trend, a leak is
+        # a count grows when the last third of the judged samples stays above every sample before the end of
+        # their first third, its warm-up's too: the connections a process holds step between a few levels as
+        # neighbours are killed and come back (a world's fds went 39, 41, 37, 39 and ended at 41), a leak climbs
         third = len(judged) // 3
-        head, tail = judged[:third], judged[-third:] if third else []
+        head = [s for s in inside if third and s.wall <= judged[third - 1].wall]
+        tail = judged[-third:] if third else []
         for count_of in ("threads", "fds"):
             row[f"{count_of}_grew"] = len(judged) >= 6 and (min(getattr(s, count_of) for s in tail)
                                                             > max(getattr(s, count_of) for s in head))
@@ -699,6 +702,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=None, help="a new or empty folder (default: a temporary one)")
     p.add_argument("--kinds", default=",".join(CHAOS_KINDS), help="chaos's kinds (default: all)")
     p.add_argument("--interval", type=float, default=INTERVAL_S, help="seconds between two chaos faults")
+    p.add_argument("--recheck", type=Path, default=None, metavar="OUT",
+                   help="check a finished soak's folder again (its soak.json and run), without running it")
     args = p.parse_args(argv)
     # chaos partitions the team: replay.toml's graph is disconnected then, which is the point here
     warnings.filterwarnings("ignore", category=TopologyWarning)
@@ -708,6 +713,8 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--kinds: unknown kind(s) {bad}; choose among {', '.join(CHAOS_KINDS)}")
     if args.minutes <= 0:
         p.error("--minutes must be > 0")
+    if args.recheck is not None:
+        return recheck(args.recheck)
     out = args.out if args.out is not None else Path(tempfile.mkdtemp(prefix="soak-"))
     if out.exists() and any(out.iterdir()):
         p.error(f"--out {out}: not empty")
@@ -722,10 +729,38 @@ def main(argv: list[str] | None = None) -> int:
     except (RuntimeError, PanelError, subprocess.TimeoutExpired) as exc:
         print(f"lost: the soak did not run to its end: {exc}")
         return 1
-    with open(soak.out / "samples.json", "w") as f:  # every sample, to look at again
-        json.dump([{"role": life.role, "pid": life.pid, "samples": [[x.wall, x.rss_kib, x.threads, x.fds]
-                                                                    for x in life.samples]}
-                   for life in watch.lives.values()], f)
+    save(soak, watch)
+    return report(soak, watch)
+
+
+def save(soak: Soak, watch: Watch) -> None:
+    """``OUT/soak.json``: what the checks read besides the run's own files (``--recheck OUT`` reads it back)."""
+    doc = {"minutes": soak.minutes, "team": soak.team, "seed": soak.seed, "kinds": soak.kinds,
+           "interval": soak.interval, "ns": soak.ns, "rc": soak.rc, "pauses": soak.pauses, "notes": soak.notes,
+           "missed": watch.missed,
+           "lives": [{"role": life.role, "pid": life.pid,
+                      "samples": [[x.wall, x.rss_kib, x.threads, x.fds] for x in life.samples]}
+                     for life in watch.lives.values()]}
+    (soak.out / "soak.json").write_text(json.dumps(doc))
+
+
+def recheck(out: Path) -> int:
+    """The checks, the replay and the table again, from a finished soak's folder."""
+    doc = json.loads((out / "soak.json").read_text())
+    soak = Soak(doc["minutes"], doc["team"], doc["seed"], out.resolve(), doc["kinds"], doc["interval"],
+                ns=doc["ns"], rc=doc["rc"], pauses=doc["pauses"], notes=doc["notes"])
+    watch = Watch(soak.ns)
+    watch.missed.update({k: [tuple(v) for v in series] for k, series in doc["missed"].items()})
+    for k, life in enumerate(doc["lives"]):
+        watch.lives[(life["pid"], k)] = Life(life["role"], life["pid"], [Sample(*v) for v in life["samples"]])
+    for name in ("lockstep", "sim"):
+        with contextlib.suppress(FileNotFoundError):
+            shutil.rmtree(out / name)
+    return report(soak, watch)
+
+
+def report(soak: Soak, watch: Watch) -> int:
+    """Check, replay, print the table and what was lost; the exit code."""
     got = check(soak, watch)
     rep = replay(soak)
     print("\n".join(table(soak, got, rep)))
