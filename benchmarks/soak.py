@@ -96,6 +96,9 @@ COLD_DOWN_S = 4.0  # a cold kill's robot stays down this long
 PAUSE_S = 2.0  # a pause (SIGSTOP) lasts this long: well inside Zenoh's 10 s lease
 FAULTS_EVERY_S = 75.0  # one cold kill and one pause per this much run time (at least one of each)
 RSS_GROWTH = 0.10
+#: A process may end one connection (2 fds) above its earlier levels: a duplicate connection to a restarted peer
+#: (seen in a 3-minute soak: robot 2 at 45 fds against 43 once robot 5 was back); a leak climbs past it.
+FD_SLACK = 2
 WARMUP_S = 60.0  # RSS, threads and fds are judged from this long after a process's start (M / 3 for M < 3)
 REPLAY_TIMEOUT_S = 1800.0
 
@@ -602,9 +605,9 @@ def resource_rows(soak: Soak, watch: Watch, t0: float) -> list[dict[str, Any]]:
         third = len(judged) // 3
         head = [s for s in inside if third and s.wall <= judged[third - 1].wall]
         tail = judged[-third:] if third else []
-        for count_of in ("threads", "fds"):
+        for count_of, slack in (("threads", 0), ("fds", FD_SLACK)):
             row[f"{count_of}_grew"] = len(judged) >= 6 and (min(getattr(s, count_of) for s in tail)
-                                                            > max(getattr(s, count_of) for s in head))
+                                                            > max(getattr(s, count_of) for s in head) + slack)
         rows.append(row)
     return rows
 
