@@ -33,7 +33,8 @@ Afterwards it checks, from ``faults.jsonl``, the recording, ``run.json``,
   of the run when M < 3) to the last sample before the run's end (a restarted
   process is judged on its own samples, from its own start plus the same
   warm-up), and no thread or descriptor count grew (the minimum over the last
-  third of its judged samples above every sample up to the first third's end);
+  third of its judged samples above every sample up to the first third's end,
+  by more than one connection, ``FD_SLACK``, for the descriptors);
 - every record is complete: each robot has an estimate in ``recording.mcap``
   at every step it was up (the schedule of ``replay.toml`` says when it was
   down; a paused robot's steps are left out), but for the slots it skipped and
