@@ -82,7 +82,7 @@ from bus.node import (
     run_node,
     tee_stderr,
 )
-from bus.process import freeze_heap
+from bus.process import drop_before, freeze_heap
 from experiment.scenario import Scenario
 from topology.schedule import LinkState, first_step, jitter_s, undirected
 
@@ -504,7 +504,7 @@ class Agent(Node):
         sent = self.sc.published(xhat, self.i, step, self._frozen) if self.sc.robot_faults else xhat  # a lie
         payload = wire.encode_estimate(self.i, step, self.sc.time(step), self.epoch, sent, fdi, res)
         self.history[step] = payload
-        self.history.pop(step - OWN_HISTORY_STEPS - self.sc.schedule.max_delay, None)
+        drop_before(self.history, step - OWN_HISTORY_STEPS - self.sc.schedule.max_delay + 1)
         self.pub_est.put(payload, attachment=_SEND_TIME.pack(time.time_ns()))
 
     def _signature(self, t: tuple[int, int, int]) -> bytes:
@@ -703,7 +703,7 @@ class Agent(Node):
             down = self._down(k + 1)
             self.pub_cmd.put(cmd, more=not down)
             self.sent_cmds[k] = cmd
-            self.sent_cmds.pop(k - OWN_HISTORY_STEPS, None)
+            drop_before(self.sent_cmds, k - OWN_HISTORY_STEPS + 1)
             if down:
                 self.park(k + 1)
             self.publish_estimate(k + 1, xhat)

@@ -94,6 +94,18 @@ def freeze_heap() -> None:
     gc.freeze()
 
 
+
+def drop_before(history: dict[int, Any], lowest: int) -> None:
+    """Forget every entry of ``history`` (a step -> message dict filled in step order) whose step is below
+    ``lowest``. Popping the one step that just fell out of the window, as the robots and the world did, leaves
+    behind every step a real-time process skipped (a late wake runs the newest slot), so a long run's history
+    grew with its skipped slots (the 30-minute soak, benchmarks/soak.py)."""
+    while history:
+        first = next(iter(history))
+        if first >= lowest:
+            return
+        del history[first]
+
 def cpu_report() -> str:
     """This process's CPU time and peak RSS, for the end of its log."""
     ru = resource.getrusage(resource.RUSAGE_SELF)

@@ -198,3 +198,15 @@ def test_thirty_robots_start_in_waves_within_the_startup_timeout(tmp_path: Path)
     assert len(status) == 30 and all(s["last_step"] >= 30 for s in status.values()), status
     logs = out / "logs"
     assert all((logs / f"agent_{i}.log").read_text().count(" step ") >= 1 for i in range(1, 31))
+
+
+def test_a_history_forgets_every_step_below_its_window_also_the_skipped_ones() -> None:
+    from bus.process import drop_before
+
+    history = {k: f"m{k}" for k in (1, 2, 4, 7, 8, 11)}  # a real-time process skipped 3, 5, 6, 9, 10
+    drop_before(history, 8)
+    assert list(history) == [8, 11]
+    drop_before(history, 8)  # nothing below: nothing dropped
+    assert list(history) == [8, 11]
+    drop_before(history, 100)
+    assert history == {}

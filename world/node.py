@@ -55,7 +55,7 @@ from bus.node import (
     run_node,
     tee_stderr,
 )
-from bus.process import freeze_heap
+from bus.process import drop_before, freeze_heap
 from experiment.scenario import Scenario
 from world.physics import World
 
@@ -176,10 +176,10 @@ class WorldNode(Node):
             pub.put(payload, more=True)  # the tick's record write (last) hands the tick's messages to the OS
         for i in range(1, self.n + 1):
             self.sent_pose[i][k] = out[i - 1][1]
-            self.sent_pose[i].pop(k - HISTORY_STEPS, None)
+            drop_before(self.sent_pose[i], k - HISTORY_STEPS + 1)
             if self.proximity_on:
                 self.sent_prox[i][k] = out[self.n + i - 1][1]
-                self.sent_prox[i].pop(k - HISTORY_STEPS, None)
+                drop_before(self.sent_prox[i], k - HISTORY_STEPS + 1)
         self.pub_truth.put(wire.encode_truth(k, t, x, theta), more=True)
         self.pub_tick.put(wire.encode_tick(k, t))
 
