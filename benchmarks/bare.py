@@ -206,7 +206,7 @@ def _sleep_until(t: float) -> None:
 
 
 # ----------------------------------------------------------------------------- --work core
-WORKS = ("none", "core")
+WORKS = ("none", "core", "fast")
 
 
 def _work_scenario(n: int, steps: int, dt: float) -> Any:
@@ -263,6 +263,46 @@ class RobotWork:
         self.record.close()
 
 
+class FastRobotWork:
+    """``--work fast``, one robot: the payloads taken are kept as they came; :meth:`step` decodes, checks,
+    steps and encodes in one call (:class:`benchmarks._kernel.FastRobot`), the records as ``--work core``."""
+
+    def __init__(self, args: argparse.Namespace, record_dir: Path) -> None:
+        from benchmarks._kernel import FastRobot, step_of
+        from bus.recording import Recorder
+
+        self.kernel = FastRobot(_work_scenario(args.n, args.steps, args.dt), args.id, args.neighbours)
+        self.step_of = step_of
+        self.slot = {keys.estimate_key(args.ns, j): s for s, j in enumerate(self.kernel.neighbours)}
+        self.pose: bytes | None = None
+        self.arrived: list[bytes | None] = [None] * len(self.slot)
+        self.cmd_key, self.est_key = keys.cmd_key(args.ns, args.id), keys.estimate_key(args.ns, args.id)
+        self.record = Recorder(record_dir / f"agent-{args.id}.mcap", chunked=False)
+
+    def take(self, key: str, payload: bytes) -> int:
+        """Keep one message for the period's call; its step (read, not yet checked)."""
+        s = self.slot.get(key)
+        if s is None:
+            self.pose = payload
+        else:
+            self.arrived[s] = payload
+        return self.step_of(payload)
+
+    def estimate(self, k: int) -> bytes:
+        return self.kernel.estimate(k)
+
+    def step(self, k: int) -> tuple[bytes, bytes]:
+        arrived = self.arrived
+        out = self.kernel.period(k, self.pose, arrived)
+        self.pose = None
+        for s in range(len(arrived)):
+            arrived[s] = None
+        return out
+
+    def close(self) -> None:
+        self.record.close()
+
+
 class WorldWork:
     """``--work core``, the world: decode the commands, step the point bodies, encode and record a tick."""
 
@@ -300,6 +340,26 @@ class WorldWork:
         self.record.close()
 
 
+class FastWorldWork(WorldWork):
+    """``--work fast``, the world: the commands and poses in the fixed layout (:class:`benchmarks._kernel.FastWorld`);
+    the bodies, the noise and the records as ``--work core``."""
+
+    def __init__(self, args: argparse.Namespace, record_dir: Path) -> None:
+        from benchmarks._kernel import FastWorld
+
+        super().__init__(args, record_dir)
+        self.fast = FastWorld(self.sc)
+
+    def take(self, key: str, payload: bytes) -> int:
+        return self.fast.command_in(self.robot[key], payload)
+
+    def tick(self, k: int) -> tuple[list[bytes], bytes, bytes]:
+        if k > 0:
+            self.world.step(self.fast.commands(), self.sc.dt)
+        x, theta = self.world.positions(), self.world.headings()
+        return self.fast.encode(k, self.sc.measured(x, k), x, theta)
+
+
 # ----------------------------------------------------------------------------- the processes
 def world(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
     ns, n, steps = args.ns, args.n, args.steps
@@ -311,7 +371,8 @@ def world(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
     inbox = Inbox()
     rings = Rings(session, cmd_keys) if args.inbox == "ring" else None
     subs = [] if rings else [session.declare_subscriber(k, _cb(inbox)) for k in cmd_keys]
-    work = WorldWork(args, Path(args.record_dir)) if args.work == "core" else None
+    work = {"core": WorldWork, "fast": FastWorldWork}[args.work](args, Path(args.record_dir)) if args.work != "none" \
+        else None
     pose_keys = [keys.pose_key(ns, i) for i in range(1, n + 1)]
     control = Control(session, ns, "world", [f"agent/{i}" for i in range(1, n + 1)])
     start = control.start()
@@ -387,7 +448,9 @@ def robot(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
     wanted = [pose_key, *(keys.estimate_key(ns, j) for j in args.neighbours)]
     rings = Rings(session, wanted) if args.inbox == "ring" else None
     subs = [] if rings else [session.declare_subscriber(k, _cb(inbox)) for k in wanted]
-    work = RobotWork(args, Path(args.record_dir)) if args.work == "core" else None
+    work: RobotWork | FastRobotWork | None = None
+    if args.work != "none":
+        work = {"core": RobotWork, "fast": FastRobotWork}[args.work](args, Path(args.record_dir))
     control = Control(session, ns, f"agent/{me}", ["world", *(f"agent/{j}" for j in args.neighbours)])
     start = control.start()
     t0 = start["t0"]

@@ -1,0 +1,127 @@
+"""``bare.py --work fast`` computes the bits of ``--work core`` (benchmarks/_kernel.py), and refuses what it should.
+
+Fast: no processes, no Zenoh; the kernel's period against :class:`benchmarks._common.RobotStepWork` on random
+estimates and poses, message by message.
+"""
+
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+import pytest
+
+from benchmarks import _kernel as kn
+from benchmarks._common import RobotStepWork
+from benchmarks.bare import _work_scenario
+from bus import wire
+from bus.wire import MessageError
+
+DT = 0.05
+
+
+def _core_period(work: RobotStepWork, latest: dict[int, np.ndarray], xhat: np.ndarray, k: int,
+                 pos: list[float], arrived: dict[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """What ``bare.py --work core``'s robot does with the messages of one period: decode, step, encode."""
+    n = work.n
+    for j, arr in arrived.items():
+        payload = wire.encode_estimate(j, k, work.sc.time(k), 0, arr)
+        latest[j] = work.decode_estimate(j, payload).array
+    _, y = work.decode_pose(wire.encode_pose(work.robot, k, work.sc.time(k), pos, 0.25))
+    got = [latest[j] for j in sorted(latest)]
+    nxt, u = work.step(xhat, got, y, work.desired(k))
+    cmd = wire.decode_cmd(work.encode_cmd(k, u), sender=work.robot, n_agents=n, dim=2)["u"]
+    est = wire.decode_estimate(work.encode_estimate(k + 1, nxt), sender=work.robot, n_agents=n, dim=2).array
+    return est, np.asarray(cmd)
+
+
+@pytest.mark.parametrize(("n", "robot", "neighbours"), [(5, 1, [2, 5]), (20, 7, [6, 8]), (12, 4, [1, 3, 9]),
+                                                         (6, 2, [])])
+def test_fast_period_gives_the_bits_of_core(n: int, robot: int, neighbours: list[int]) -> None:
+    steps = 40
+    sc = _work_scenario(n, steps, DT)
+    rng = np.random.default_rng(robot * 100 + n)
+    work, fast = RobotStepWork(sc, robot), kn.FastRobot(sc, robot, neighbours)
+    xhat = sc.initial_estimate_array()[robot - 1]
+    assert fast.estimate(0) == kn.encode_estimate(robot, 0, 0.0, xhat)
+    latest: dict[int, np.ndarray] = {}
+    for k in range(steps):
+        # some periods a neighbour's estimate does not come: both go on with its newest (none before the first)
+        arrived = {j: rng.normal(scale=10.0 ** rng.integers(-3, 4), size=(n, 2))
+                   for j in neighbours if k < 2 or rng.random() < 0.7}
+        pos = rng.normal(size=2).tolist()
+        est_core, u_core = _core_period(work, latest, xhat, k, pos, arrived)
+        xhat = est_core.copy()
+        t = sc.time(k)
+        cmd, est = fast.period(k, kn.POSE.pack(kn.VERSION, kn.KIND_POSE, 0, robot, k, t, *pos, 0.25),
+                               [kn.encode_estimate(j, k, t, arrived[j]) if j in arrived else None
+                                for j in sorted(neighbours)])
+        v, kind, _e, rid, step, t_cmd, ux, uy = kn.CMD.unpack(cmd)
+        assert (v, kind, rid, step, t_cmd) == (kn.VERSION, kn.KIND_CMD, robot, k, t)
+        assert np.array([ux, uy]).tobytes() == u_core.tobytes(), f"command of step {k}"
+        assert est[kn.HEAD.size + 8:] == est_core.tobytes(), f"estimate of step {k + 1}"
+        assert kn.step_of(est) == k + 1
+
+
+def _fast(n: int = 5) -> tuple[kn.FastRobot, np.ndarray]:
+    sc = _work_scenario(n, 10, DT)
+    return kn.FastRobot(sc, 1, [2, n]), np.zeros((n, 2))
+
+
+@pytest.mark.parametrize(("mutate", "reason"), [
+    (lambda p: p[:-8], "shape"),
+    (lambda p: bytes([0x88]) + p[1:], "schema"),  # a msgpack map's first byte
+    (lambda p: p[:1] + bytes([kn.KIND_CMD]) + p[2:], "kind"),
+    (lambda p: p[:4] + struct.pack("<I", 3) + p[8:], "sender"),
+    (lambda p: p[:-8] + struct.pack("<d", float("nan")), "nonfinite"),
+    (lambda p: p[:16] + struct.pack("<d", float("inf")) + p[24:], "nonfinite"),  # the time is in the block
+])
+def test_fast_estimate_refused(mutate, reason: str) -> None:  # noqa: ANN001 - a lambda
+    fast, x = _fast()
+    good = kn.encode_estimate(2, 3, 0.15, x)
+    with pytest.raises(MessageError) as err:
+        fast.period(3, None, [mutate(good), None])
+    assert err.value.reason == reason
+    assert "robot 2" in str(err.value) or reason in ("schema", "kind")
+
+
+def test_fast_estimate_step_backwards_refused() -> None:
+    fast, x = _fast()
+    fast.period(3, None, [kn.encode_estimate(2, 5, 0.25, x), None])
+    with pytest.raises(MessageError) as err:
+        fast.period(4, None, [kn.encode_estimate(2, 4, 0.2, x), None])
+    assert err.value.reason == "step_backwards"
+
+
+def test_fast_pose_refused() -> None:
+    fast, _ = _fast()
+    with pytest.raises(MessageError) as err:
+        fast.period(0, kn.POSE.pack(kn.VERSION, kn.KIND_POSE, 0, 1, 0, 0.0, 1.0, float("inf"), 0.0), [None, None])
+    assert err.value.reason == "nonfinite"
+    with pytest.raises(MessageError) as err:
+        fast.period(0, kn.POSE.pack(kn.VERSION, kn.KIND_POSE, 0, 2, 0, 0.0, 1.0, 2.0, 0.0), [None, None])
+    assert err.value.reason == "sender"
+
+
+def test_fast_world_round_trip() -> None:
+    n = 6
+    sc = _work_scenario(n, 10, DT)
+    world = kn.FastWorld(sc)
+    rng = np.random.default_rng(3)
+    u = rng.normal(size=(n, 2))
+    for i in range(1, n + 1):
+        assert world.command_in(i, kn.CMD.pack(kn.VERSION, kn.KIND_CMD, 0, i, 4, 0.2, *u[i - 1])) == 4
+    assert world.commands().tobytes() == u.tobytes()
+    with pytest.raises(MessageError) as err:
+        world.command_in(2, kn.CMD.pack(kn.VERSION, kn.KIND_CMD, 0, 2, 4, 0.2, float("nan"), 0.0))
+    assert err.value.reason == "nonfinite"
+    y, x, th = rng.normal(size=(n, 2)), rng.normal(size=(n, 2)), rng.normal(size=n)
+    poses, truth, tick = world.encode(4, y, x, th)
+    assert len(poses) == n and len(truth) == kn.TICK.size + 8 * 3 * n and kn.step_of(tick) == 4
+    for i, p in enumerate(poses, start=1):
+        v, kind, _e, rid, step, t, px, py, pth = kn.POSE.unpack(p)
+        assert (v, kind, rid, step, t) == (kn.VERSION, kn.KIND_POSE, i, 4, sc.time(4))
+        assert [px, py, pth] == [*y[i - 1].tolist(), th[i - 1]]
+    y[2, 1] = np.nan
+    with pytest.raises(MessageError):
+        world.encode(5, y, x, th)
