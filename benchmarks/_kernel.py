@@ -31,7 +31,7 @@ from __future__ import annotations
 import math
 import struct
 from collections.abc import Sequence
-from typing import Final
+from typing import Final, cast
 
 import numpy as np
 
@@ -175,7 +175,7 @@ class FastRobot:
             if payload is not None:
                 self._estimate_in(s, payload)
         # the neighbour sum, in increasing id (agents.observer.sum_neighbours)
-        got = self.latest if self.full else [b for b in self.latest if b is not None]
+        got = cast("list[np.ndarray]", self.latest if self.full else [b for b in self.latest if b is not None])
         d, total = len(got), self.sum_block
         if d == 0:
             total.fill(0.0)

@@ -58,6 +58,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import queue
 import resource
@@ -206,7 +207,7 @@ def _sleep_until(t: float) -> None:
 
 
 # ----------------------------------------------------------------------------- --work core
-WORKS = ("none", "core", "fast")
+WORKS = ("none", "record", "core", "fast")
 
 
 def _work_scenario(n: int, steps: int, dt: float) -> Any:
@@ -303,6 +304,30 @@ class FastRobotWork:
         self.record.close()
 
 
+class RecordRobotWork:
+    """``--work record``, one robot: the plain pattern's payloads, recorded as ``--work core`` records its own
+    (no decoding, no step, no encoding): the floor a cheaper decode + step + encode can approach."""
+
+    def __init__(self, args: argparse.Namespace, record_dir: Path) -> None:
+        from bus.recording import Recorder
+
+        self.cmd_bytes, self.est_bytes = args.cmd_bytes, args.estimate_bytes
+        self.cmd_key, self.est_key = keys.cmd_key(args.ns, args.id), keys.estimate_key(args.ns, args.id)
+        self.record = Recorder(record_dir / f"agent-{args.id}.mcap", chunked=False)
+
+    def take(self, key: str, payload: bytes) -> int:
+        return _step_of(payload)
+
+    def estimate(self, k: int) -> bytes:
+        return _payload(k, self.est_bytes)
+
+    def step(self, k: int) -> tuple[bytes, bytes]:
+        return _payload(k, self.cmd_bytes), _payload(k + 1, self.est_bytes)
+
+    def close(self) -> None:
+        self.record.close()
+
+
 class WorldWork:
     """``--work core``, the world: decode the commands, step the point bodies, encode and record a tick."""
 
@@ -360,6 +385,26 @@ class FastWorldWork(WorldWork):
         return self.fast.encode(k, self.sc.measured(x, k), x, theta)
 
 
+class RecordWorldWork:
+    """``--work record``, the world: the plain pattern's payloads, recorded as ``--work core`` records them."""
+
+    def __init__(self, args: argparse.Namespace, record_dir: Path) -> None:
+        from bus.recording import Recorder
+
+        self.args = args
+        self.record = Recorder(record_dir / "world.mcap", chunked=False)
+
+    def take(self, key: str, payload: bytes) -> int:
+        return _step_of(payload)
+
+    def tick(self, k: int) -> tuple[list[bytes], bytes, bytes]:
+        a = self.args
+        return [_payload(k, a.pose_bytes)] * a.n, _payload(k, a.truth_bytes), _payload(k, a.tick_bytes)
+
+    def close(self) -> None:
+        self.record.close()
+
+
 # ----------------------------------------------------------------------------- the processes
 def world(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
     ns, n, steps = args.ns, args.n, args.steps
@@ -371,8 +416,10 @@ def world(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
     inbox = Inbox()
     rings = Rings(session, cmd_keys) if args.inbox == "ring" else None
     subs = [] if rings else [session.declare_subscriber(k, _cb(inbox)) for k in cmd_keys]
-    work = {"core": WorldWork, "fast": FastWorldWork}[args.work](args, Path(args.record_dir)) if args.work != "none" \
-        else None
+    work: WorldWork | RecordWorldWork | None = None
+    if args.work != "none":
+        work = {"record": RecordWorldWork, "core": WorldWork, "fast": FastWorldWork}[args.work](args,
+                                                                                               Path(args.record_dir))
     pose_keys = [keys.pose_key(ns, i) for i in range(1, n + 1)]
     control = Control(session, ns, "world", [f"agent/{i}" for i in range(1, n + 1)])
     start = control.start()
@@ -448,9 +495,10 @@ def robot(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
     wanted = [pose_key, *(keys.estimate_key(ns, j) for j in args.neighbours)]
     rings = Rings(session, wanted) if args.inbox == "ring" else None
     subs = [] if rings else [session.declare_subscriber(k, _cb(inbox)) for k in wanted]
-    work: RobotWork | FastRobotWork | None = None
+    work: RobotWork | FastRobotWork | RecordRobotWork | None = None
     if args.work != "none":
-        work = {"core": RobotWork, "fast": FastRobotWork}[args.work](args, Path(args.record_dir))
+        work = {"record": RecordRobotWork, "core": RobotWork, "fast": FastRobotWork}[args.work](
+            args, Path(args.record_dir))
     control = Control(session, ns, f"agent/{me}", ["world", *(f"agent/{j}" for j in args.neighbours)])
     start = control.start()
     t0 = start["t0"]
@@ -739,7 +787,131 @@ def run_bare(n_agents: int, steps: int, clock: str, neighbours: Mapping[int, Seq
     return res
 
 
+# ----------------------------------------------------------------------------- --ab: bare, core and fast, interleaved
+AB_WORKS = ("none", "record", "core", "fast")
+AB_LABEL = {"none": "bare", "record": "bare + records", "core": "core", "fast": "fast"}
+
+
+def _period_costs(n: int, reps: int = 300) -> dict[str, tuple[float, float]]:
+    """One robot's period of work (decode two estimates and a pose, step, encode command and estimate) in this
+    process, ``--work core`` against ``--work fast``: us hot (back to back) and cold (after a pass over 32 MB)."""
+    import numpy as np
+
+    from benchmarks import _kernel as kn
+    from benchmarks._common import RobotStepWork
+    from bus import wire
+
+    sc = _work_scenario(n, reps + 1, 0.05)
+    rng = np.random.default_rng(1)
+    nb, me = sorted({2, n}), 1
+    arrays = {j: rng.normal(size=(n, 2)) for j in nb}
+    evict = np.zeros(4 << 20)
+    out: dict[str, tuple[float, float]] = {}
+    for work in ("core", "fast"):
+        if work == "core":
+            core, xs = RobotStepWork(sc, me), [sc.initial_estimate_array()[0]]
+            msgs = [[wire.encode_pose(me, k, sc.time(k), [0.1, 0.2], 0.0),
+                     *(wire.encode_estimate(j, k, sc.time(k), 0, arrays[j]) for j in nb)] for k in range(reps)]
+
+            def period(k: int, m: list[bytes], core: RobotStepWork = core, xs: list[Any] = xs) -> None:
+                _, pos = core.decode_pose(m[0])
+                got = [core.decode_estimate(j, p).array for j, p in zip(nb, m[1:], strict=True)]
+                xs[0], u = core.step(xs[0], got, pos, core.desired(k))
+                core.encode_cmd(k, u)
+                core.encode_estimate(k + 1, xs[0])
+        else:
+            fast = kn.FastRobot(sc, me, nb)
+            msgs = [[kn.POSE.pack(kn.VERSION, kn.KIND_POSE, 0, me, k, sc.time(k), 0.1, 0.2, 0.0),
+                     *(kn.encode_estimate(j, k, sc.time(k), arrays[j]) for j in nb)] for k in range(reps)]
+
+            def period(k: int, m: list[bytes], fast: kn.FastRobot = fast) -> None:
+                fast.period(k, m[0], m[1:])
+        hot: list[float] = []
+        cold: list[float] = []
+        for k in range(reps):  # every 10th period after a pass over 32 MB, the others back to back
+            if k % 10 == 0:
+                evict += 1.0
+            t0 = time.perf_counter()
+            period(k, msgs[k])
+            (cold if k % 10 == 0 else hot).append(time.perf_counter() - t0)
+        out[work] = (statistics.median(hot) * 1e6, statistics.median(cold) * 1e6)
+    return out
+
+
+def ab_main(tries: int, rt_seconds: float, sizes: Sequence[int]) -> int:
+    """``--ab``: the plain pattern, ``--work core`` and ``--work fast`` interleaved in one invocation (the order
+    rotated every try): lockstep steps/s and CPU per step at each ring size, and at 20 Hz each robot's CPU per
+    period (from ``/proc``, between the first and the last tick); every try printed, then the medians."""
+    from benchmarks._common import machine_header
+    from benchmarks.bench_runtime import ProcCpu
+
+    print("\n".join(["# bare.py --ab: the work itself (issue 30, target 3)", "", *machine_header()]), flush=True)
+    print("| clock | N | try | pattern | steps/s | all processes CPU ms a step | robot CPU ms a period (median) | "
+          "world CPU ms a period | missed % | load avg 1 min |")
+    print("|---|---:|---:|---|---:|---:|---:|---:|---:|---:|")
+    got: dict[tuple[str, int, str], list[dict[str, float]]] = {}
+    tag = f"bare-ab-{os.getpid()}"
+    for t in range(tries):
+        for clock in ("sim", "real"):
+            for n in sizes:
+                steps = (600 if n <= 5 else 200) if clock == "sim" else int(round(rt_seconds / 0.05))
+                order = AB_WORKS[t % len(AB_WORKS):] + AB_WORKS[:t % len(AB_WORKS)]
+                for work in order:
+                    ns = f"{tag}/{t}/{clock}/{n}/{work}"
+                    procs = ProcCpu(ns)
+                    with procs:
+                        r = run_bare(n, steps, clock, ring_neighbours(n), links="neighbours", ns=ns, inbox="ring",
+                                     work=work)
+                    cpu = procs.per_second(r.ticks[0], r.ticks[-1]) if len(r.ticks) > 1 else {}
+                    rate = r.steps_per_s if clock == "sim" else 20.0
+                    robots = [v for k, v in cpu.items() if k.startswith("robot")]
+                    row = {"steps_s": r.steps_per_s if r.ok else math.nan,
+                           "all_ms": 1e3 * sum(cpu.values()) / rate if cpu else math.nan,
+                           "robot_ms": 1e3 * statistics.median(robots) / rate if robots else math.nan,
+                           "world_ms": 1e3 * cpu.get("world", math.nan) / rate,
+                           "missed": (100.0 * sum(x["deadline_missed"] for x in r.robots()) / (n * steps)
+                                      if r.robots() else math.nan),
+                           "load": os.getloadavg()[0]}
+                    got.setdefault((clock, n, work), []).append(row)
+                    print(f"| {clock} | {n} | {t + 1} | {AB_LABEL[work]}{'' if r.ok else ' (failed: ' + r.error + ')'}"
+                          f" | {row['steps_s']:,.0f} | {row['all_ms']:.2f} | {row['robot_ms']:.3f} | "
+                          f"{row['world_ms']:.3f} | {row['missed']:.2f} | {row['load']:.1f} |", flush=True)
+
+    def med(clock: str, n: int, work: str, key: str) -> float:
+        vals = [v[key] for v in got.get((clock, n, work), []) if not math.isnan(v[key])]
+        return statistics.median(vals) if vals else math.nan
+
+    print("\nMedians of the tries (core / bare and fast / bare: lockstep steps/s, target >= 0.8; robot CPU, "
+          "target <= 1.2):\n")
+    print("| clock | N | figure | bare | bare + records | core | fast | records / bare | core / bare | fast / bare | "
+          "fast / core |")
+    print("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for clock, key, what in (("sim", "steps_s", "steps/s"), ("sim", "all_ms", "all CPU ms a step"),
+                             ("sim", "robot_ms", "robot CPU ms a step"), ("real", "robot_ms", "robot CPU ms a period"),
+                             ("real", "world_ms", "world CPU ms a period"), ("real", "missed", "missed %")):
+        for n in sizes:
+            b, r, c, f = (med(clock, n, w, key) for w in AB_WORKS)
+            ratios = " | ".join(f"{x / y if y else math.nan:.2f}" for x, y in ((r, b), (c, b), (f, b), (f, c)))
+            print(f"| {clock} | {n} | {what} | {b:.3f} | {r:.3f} | {c:.3f} | {f:.3f} | {ratios} |")
+    print("\nOne robot's period of work in this process, us (two estimates, a pose, the step, two encodes):\n")
+    print("| N | core hot | fast hot | core cold | fast cold |")
+    print("|---:|---:|---:|---:|---:|")
+    for n in sizes:
+        pc = _period_costs(n)
+        print(f"| {n} | {pc['core'][0]:.1f} | {pc['fast'][0]:.1f} | {pc['core'][1]:.1f} | {pc['fast'][1]:.1f} |")
+    print(f"\nLoad average (1/5/15 min) at the end: {' / '.join(f'{v:.2f}' for v in os.getloadavg())}.", flush=True)
+    return 0
+
+
 def main() -> int:
+    if "--ab" in sys.argv:
+        q = argparse.ArgumentParser(description="bare, --work core and --work fast interleaved: a table")
+        q.add_argument("--ab", action="store_true")
+        q.add_argument("--tries", type=int, default=3)
+        q.add_argument("--rt-seconds", type=float, default=20.0)
+        q.add_argument("--sizes", type=lambda s: [int(v) for v in s.split(",")], default=[5, 20])
+        a = q.parse_args()
+        return ab_main(a.tries, a.rt_seconds, a.sizes)
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--n", type=int, default=5)
     p.add_argument("--steps", type=int, default=1000)
