@@ -46,12 +46,20 @@ machinery (schedules, faults, liveliness, status, the overload watch); what
 this pattern spends beyond the plain one is the work itself, on the same
 machine.
 
+``--work fast``: the work of ``--work core`` with a fixed binary layout for every per-step message, preallocated
+buffers and one call for a robot's decode + step + encode (:mod:`benchmarks._kernel`, a prototype: the same bits
+as ``--work core``, ``tests/test_bare_work.py``). ``--work record``: the plain payloads, recorded as ``--work
+core`` records them, and nothing else: the floor a cheaper decode + step + encode can approach. ``--ab`` runs
+the plain pattern, ``record``, ``core`` and ``fast`` interleaved in one invocation and prints a table
+(``docs/performance.md``, "The work itself: a prototype").
+
 Run one pattern by hand::
 
     python -m benchmarks.bare --n 5 --steps 1000 --clock sim
     python -m benchmarks.bare --n 20 --steps 400 --clock real --links neighbours
     python -m benchmarks.bare --n 20 --steps 400 --clock sim --inbox ring
     python -m benchmarks.bare --n 20 --steps 400 --clock real --links neighbours --inbox ring --work core
+    python -m benchmarks.bare --ab --tries 3 --rt-seconds 20 --sizes 5,20
 """
 
 from __future__ import annotations
@@ -207,7 +215,22 @@ def _sleep_until(t: float) -> None:
 
 
 # ----------------------------------------------------------------------------- --work core
-WORKS = ("none", "record", "core", "fast")
+WORKS = ("none", "record", "core", "fast", "cy")
+KERNEL_DIR_ENV = "BARE_KERNEL_DIR"  # --work cy: where `python -m benchmarks._kernel_build DIR` put _kernel_cy
+
+
+def _compiled_kernel() -> Any:
+    """The compiled ``_kernel_cy`` module (``--work cy``), from ``$BARE_KERNEL_DIR``, or None."""
+    where = os.environ.get(KERNEL_DIR_ENV)
+    if not where:
+        return None
+    if where not in sys.path:
+        sys.path.insert(0, where)
+    try:
+        import _kernel_cy  # type: ignore[import-not-found]
+    except ImportError:
+        return None
+    return _kernel_cy
 
 
 def _work_scenario(n: int, steps: int, dt: float) -> Any:
@@ -272,7 +295,15 @@ class FastRobotWork:
         from benchmarks._kernel import FastRobot, step_of
         from bus.recording import Recorder
 
-        self.kernel = FastRobot(_work_scenario(args.n, args.steps, args.dt), args.id, args.neighbours)
+        sc = _work_scenario(args.n, args.steps, args.dt)
+        if args.work == "cy":
+            compiled = _compiled_kernel()
+            if compiled is None:
+                raise SystemExit(f"bare --work cy: no _kernel_cy in ${KERNEL_DIR_ENV} "
+                                 f"({os.environ.get(KERNEL_DIR_ENV, 'unset')}): python -m benchmarks._kernel_build DIR")
+            self.kernel = compiled.CyRobot(sc, args.id, args.neighbours)
+        else:
+            self.kernel = FastRobot(sc, args.id, args.neighbours)
         self.step_of = step_of
         self.slot = {keys.estimate_key(args.ns, j): s for s, j in enumerate(self.kernel.neighbours)}
         self.pose: bytes | None = None
@@ -418,8 +449,8 @@ def world(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
     subs = [] if rings else [session.declare_subscriber(k, _cb(inbox)) for k in cmd_keys]
     work: WorldWork | RecordWorldWork | None = None
     if args.work != "none":
-        work = {"record": RecordWorldWork, "core": WorldWork, "fast": FastWorldWork}[args.work](args,
-                                                                                               Path(args.record_dir))
+        work = {"record": RecordWorldWork, "core": WorldWork, "fast": FastWorldWork, "cy": FastWorldWork}[args.work](
+            args, Path(args.record_dir))
     pose_keys = [keys.pose_key(ns, i) for i in range(1, n + 1)]
     control = Control(session, ns, "world", [f"agent/{i}" for i in range(1, n + 1)])
     start = control.start()
@@ -497,7 +528,7 @@ def robot(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
     subs = [] if rings else [session.declare_subscriber(k, _cb(inbox)) for k in wanted]
     work: RobotWork | FastRobotWork | RecordRobotWork | None = None
     if args.work != "none":
-        work = {"record": RecordRobotWork, "core": RobotWork, "fast": FastRobotWork}[args.work](
+        work = {"record": RecordRobotWork, "core": RobotWork, "fast": FastRobotWork, "cy": FastRobotWork}[args.work](
             args, Path(args.record_dir))
     control = Control(session, ns, f"agent/{me}", ["world", *(f"agent/{j}" for j in args.neighbours)])
     start = control.start()
@@ -718,6 +749,10 @@ def run_bare(n_agents: int, steps: int, clock: str, neighbours: Mapping[int, Seq
              dim: int = 2, record: str = "all", inbox: str = "callback", work: str = "none") -> BareResult:
     """Run the pattern once (recorder, world, N robots, each its own process); collect their exit lines.
     ``work``: ``"core"`` for the pattern that also does a step's work (module docstring)."""
+    if work == "cy" and _compiled_kernel() is None:  # each child would fail alone, the others wait for it
+        raise ValueError(f"--work cy: no compiled _kernel_cy in ${KERNEL_DIR_ENV} "
+                         f"({os.environ.get(KERNEL_DIR_ENV, 'unset')}); build it with "
+                         "`python -m benchmarks._kernel_build DIR`")
     ns = ns or f"bare-{os.getpid()}-{time.monotonic_ns()}"
     res = BareResult(n_agents, clock, steps)
     sizes = message_sizes(n_agents, dim)
@@ -788,8 +823,7 @@ def run_bare(n_agents: int, steps: int, clock: str, neighbours: Mapping[int, Seq
 
 
 # ----------------------------------------------------------------------------- --ab: bare, core and fast, interleaved
-AB_WORKS = ("none", "record", "core", "fast")
-AB_LABEL = {"none": "bare", "record": "bare + records", "core": "core", "fast": "fast"}
+AB_LABEL = {"none": "bare", "record": "bare + records", "core": "core", "fast": "fast", "cy": "cy"}
 
 
 def _period_costs(n: int, reps: int = 300) -> dict[str, tuple[float, float]]:
@@ -807,7 +841,8 @@ def _period_costs(n: int, reps: int = 300) -> dict[str, tuple[float, float]]:
     arrays = {j: rng.normal(size=(n, 2)) for j in nb}
     evict = np.zeros(4 << 20)
     out: dict[str, tuple[float, float]] = {}
-    for work in ("core", "fast"):
+    compiled = _compiled_kernel()
+    for work in ("core", "fast", *(("cy",) if compiled is not None else ())):
         if work == "core":
             core, xs = RobotStepWork(sc, me), [sc.initial_estimate_array()[0]]
             msgs = [[wire.encode_pose(me, k, sc.time(k), [0.1, 0.2], 0.0),
@@ -820,7 +855,7 @@ def _period_costs(n: int, reps: int = 300) -> dict[str, tuple[float, float]]:
                 core.encode_cmd(k, u)
                 core.encode_estimate(k + 1, xs[0])
         else:
-            fast = kn.FastRobot(sc, me, nb)
+            fast = kn.FastRobot(sc, me, nb) if work == "fast" else compiled.CyRobot(sc, me, nb)
             msgs = [[kn.POSE.pack(kn.VERSION, kn.KIND_POSE, 0, me, k, sc.time(k), 0.1, 0.2, 0.0),
                      *(kn.encode_estimate(j, k, sc.time(k), arrays[j]) for j in nb)] for k in range(reps)]
 
@@ -838,7 +873,7 @@ def _period_costs(n: int, reps: int = 300) -> dict[str, tuple[float, float]]:
     return out
 
 
-def ab_main(tries: int, rt_seconds: float, sizes: Sequence[int]) -> int:
+def ab_main(tries: int, rt_seconds: float, sizes: Sequence[int], works: Sequence[str]) -> int:
     """``--ab``: the plain pattern, ``--work core`` and ``--work fast`` interleaved in one invocation (the order
     rotated every try): lockstep steps/s and CPU per step at each ring size, and at 20 Hz each robot's CPU per
     period (from ``/proc``, between the first and the last tick); every try printed, then the medians."""
@@ -855,7 +890,7 @@ def ab_main(tries: int, rt_seconds: float, sizes: Sequence[int]) -> int:
         for clock in ("sim", "real"):
             for n in sizes:
                 steps = (600 if n <= 5 else 200) if clock == "sim" else int(round(rt_seconds / 0.05))
-                order = AB_WORKS[t % len(AB_WORKS):] + AB_WORKS[:t % len(AB_WORKS)]
+                order = [*works[t % len(works):], *works[:t % len(works)]]
                 for work in order:
                     ns = f"{tag}/{t}/{clock}/{n}/{work}"
                     procs = ProcCpu(ns)
@@ -883,22 +918,22 @@ def ab_main(tries: int, rt_seconds: float, sizes: Sequence[int]) -> int:
 
     print("\nMedians of the tries (core / bare and fast / bare: lockstep steps/s, target >= 0.8; robot CPU, "
           "target <= 1.2):\n")
-    print("| clock | N | figure | bare | bare + records | core | fast | records / bare | core / bare | fast / bare | "
-          "fast / core |")
-    print("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print(f"| clock | N | figure | {' | '.join(AB_LABEL[w] for w in works)} | "
+          f"{' | '.join(f'{AB_LABEL[w]} / bare' for w in works[1:])} |")
+    print(f"|---|---:|---|{'---:|' * (2 * len(works) - 1)}")
     for clock, key, what in (("sim", "steps_s", "steps/s"), ("sim", "all_ms", "all CPU ms a step"),
                              ("sim", "robot_ms", "robot CPU ms a step"), ("real", "robot_ms", "robot CPU ms a period"),
                              ("real", "world_ms", "world CPU ms a period"), ("real", "missed", "missed %")):
         for n in sizes:
-            b, r, c, f = (med(clock, n, w, key) for w in AB_WORKS)
-            ratios = " | ".join(f"{x / y if y else math.nan:.2f}" for x, y in ((r, b), (c, b), (f, b), (f, c)))
-            print(f"| {clock} | {n} | {what} | {b:.3f} | {r:.3f} | {c:.3f} | {f:.3f} | {ratios} |")
+            vals = [med(clock, n, w, key) for w in works]
+            ratios = " | ".join(f"{v / vals[0] if vals[0] else math.nan:.2f}" for v in vals[1:])
+            print(f"| {clock} | {n} | {what} | {' | '.join(f'{v:.3f}' for v in vals)} | {ratios} |")
     print("\nOne robot's period of work in this process, us (two estimates, a pose, the step, two encodes):\n")
-    print("| N | core hot | fast hot | core cold | fast cold |")
-    print("|---:|---:|---:|---:|---:|")
+    print("| N | pattern | hot | cold |")
+    print("|---:|---|---:|---:|")
     for n in sizes:
-        pc = _period_costs(n)
-        print(f"| {n} | {pc['core'][0]:.1f} | {pc['fast'][0]:.1f} | {pc['core'][1]:.1f} | {pc['fast'][1]:.1f} |")
+        for w, (hot, cold) in _period_costs(n).items():
+            print(f"| {n} | {w} | {hot:.1f} | {cold:.1f} |")
     print(f"\nLoad average (1/5/15 min) at the end: {' / '.join(f'{v:.2f}' for v in os.getloadavg())}.", flush=True)
     return 0
 
@@ -911,7 +946,8 @@ def main() -> int:
         q.add_argument("--rt-seconds", type=float, default=20.0)
         q.add_argument("--sizes", type=lambda s: [int(v) for v in s.split(",")], default=[5, 20])
         a = q.parse_args()
-        return ab_main(a.tries, a.rt_seconds, a.sizes)
+        works = ["none", "record", "core", "fast"] + (["cy"] if _compiled_kernel() is not None else [])
+        return ab_main(a.tries, a.rt_seconds, a.sizes, works)
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--n", type=int, default=5)
     p.add_argument("--steps", type=int, default=1000)
@@ -926,12 +962,16 @@ def main() -> int:
                         "sample (as its real-time robots)")
     p.add_argument("--work", choices=WORKS, default="none",
                    help="none: the message pattern alone; core: each process also decodes, steps, encodes and "
-                        "records what a step needs (module docstring)")
+                        "records what a step needs; fast: the same work, fixed binary layout and one call; record: "
+                        "the plain payloads recorded (module docstring)")
     args = p.parse_args()
     if args.n < 2 or args.steps < 1:
         p.error(f"--n must be >= 2 (a ring) and --steps >= 1, got --n {args.n} --steps {args.steps}")
-    res = run_bare(args.n, args.steps, args.clock, ring_neighbours(args.n), links=args.links, record=args.record,
-                   inbox=args.inbox, work=args.work)
+    try:
+        res = run_bare(args.n, args.steps, args.clock, ring_neighbours(args.n), links=args.links,
+                       record=args.record, inbox=args.inbox, work=args.work)
+    except ValueError as e:
+        p.error(str(e))
     if not res.ok:
         print(f"bare pattern failed: {res.error}", file=sys.stderr)
         return 1

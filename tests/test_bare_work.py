@@ -125,3 +125,54 @@ def test_fast_world_round_trip() -> None:
     y[2, 1] = np.nan
     with pytest.raises(MessageError):
         world.encode(5, y, x, th)
+
+
+@pytest.fixture(scope="module")
+def cy_kernel(tmp_path_factory: pytest.TempPathFactory):  # noqa: ANN201 - the compiled module
+    """``benchmarks/_kernel_cy.pyx`` built from source (skipped where Cython is not installed)."""
+    pytest.importorskip("Cython")
+    import importlib
+    import sys
+
+    from benchmarks._kernel_build import build
+
+    out = build(tmp_path_factory.mktemp("kernel_cy"))
+    sys.path.insert(0, str(out))
+    try:
+        yield importlib.import_module("_kernel_cy")
+    finally:
+        sys.path.remove(str(out))
+        sys.modules.pop("_kernel_cy", None)
+
+
+@pytest.mark.timeout(240)
+@pytest.mark.parametrize(("n", "robot", "neighbours"), [(5, 1, [2, 5]), (20, 7, [6, 8]), (12, 4, [1, 3, 9]),
+                                                         (6, 2, [])])
+def test_compiled_period_gives_the_bits_of_fast(cy_kernel, n: int, robot: int,  # noqa: ANN001
+                                                neighbours: list[int]) -> None:
+    steps = 40
+    sc = _work_scenario(n, steps, DT)
+    rng = np.random.default_rng(robot * 7 + n)
+    fast, cy = kn.FastRobot(sc, robot, neighbours), cy_kernel.CyRobot(sc, robot, neighbours)
+    assert cy.estimate(0) == fast.estimate(0)
+    for k in range(steps):
+        t = sc.time(k)
+        pose = kn.POSE.pack(kn.VERSION, kn.KIND_POSE, 0, robot, k, t, *rng.normal(size=2).tolist(), 0.25)
+        ests = [kn.encode_estimate(j, k, t, rng.normal(scale=10.0 ** rng.integers(-3, 4), size=(n, 2)))
+                if k < 2 or rng.random() < 0.7 else None for j in sorted(neighbours)]
+        assert cy.period(k, pose, ests) == fast.period(k, pose, ests), f"step {k}"
+
+
+def test_compiled_period_refuses_as_fast(cy_kernel) -> None:  # noqa: ANN001
+    sc = _work_scenario(5, 10, DT)
+    cy = cy_kernel.CyRobot(sc, 1, [2, 5])
+    good = kn.encode_estimate(2, 3, 0.15, np.zeros((5, 2)))
+    for bad, reason in ((good[:-8], "shape"), (good[:-8] + struct.pack("<d", float("nan")), "nonfinite"),
+                        (good[:4] + struct.pack("<I", 3) + good[8:], "sender")):
+        with pytest.raises(MessageError) as err:
+            cy.period(3, None, [bad, None])
+        assert err.value.reason == reason
+    cy.period(3, None, [good, None])
+    with pytest.raises(MessageError) as err:
+        cy.period(4, None, [kn.encode_estimate(2, 2, 0.1, np.zeros((5, 2))), None])
+    assert err.value.reason == "step_backwards"
