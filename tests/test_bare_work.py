@@ -7,14 +7,17 @@ estimates and poses, message by message.
 from __future__ import annotations
 
 import struct
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from benchmarks import _kernel as kn
+from benchmarks import bare
 from benchmarks._common import RobotStepWork
 from benchmarks.bare import _work_scenario
-from bus import wire
+from bus import keys, wire
+from bus.recording import read_recording
 from bus.wire import MessageError
 
 DT = 0.05
@@ -176,3 +179,53 @@ def test_compiled_period_refuses_as_fast(cy_kernel) -> None:  # noqa: ANN001
     with pytest.raises(MessageError) as err:
         cy.period(4, None, [kn.encode_estimate(2, 2, 0.1, np.zeros((5, 2))), None])
     assert err.value.reason == "step_backwards"
+
+
+class _Kept:
+    """A TemporaryDirectory stand-in that keeps the pattern's records in the test's own directory."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def __enter__(self) -> str:
+        return str(self.path)
+
+    def __exit__(self, *exc: object) -> None:
+        return None
+
+
+@pytest.mark.e2e
+def test_lockstep_fast_records_the_estimates_of_core(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Real processes and Zenoh: a lockstep run of ``--work fast`` puts, step for step, the estimates and
+    commands that ``--work core`` puts (their float blocks, bit for bit), and the world's poses alike."""
+    n, steps = 3, 20
+    blocks: dict[str, dict[str, list[bytes]]] = {}
+    for work in ("core", "fast"):
+        out = tmp_path / work
+        out.mkdir()
+        monkeypatch.setattr(bare.tempfile, "TemporaryDirectory", lambda prefix="", out=out: _Kept(out))
+        ns = f"test-bare-work-{work}"
+        res = bare.run_bare(n, steps, "sim", bare.ring_neighbours(n), links="neighbours", inbox="ring", work=work,
+                            timeout_s=90.0, ns=ns)
+        assert res.ok, res.error
+        got: dict[str, list[bytes]] = {}
+        for i in range(1, n + 1):
+            for m in read_recording(out / f"agent-{i}.mcap"):
+                if m.key == keys.estimate_key(ns, i):
+                    arr = (wire.decode_estimate(m.payload, sender=i, n_agents=n, dim=2).array if work == "core"
+                           else np.frombuffer(m.payload, dtype=np.float64, offset=kn.HEAD.size + 8))
+                    got.setdefault(f"estimate {i}", []).append(arr.tobytes())
+                elif m.key == keys.cmd_key(ns, i):
+                    u = (wire.decode_cmd(m.payload, sender=i, n_agents=n, dim=2)["u"] if work == "core"
+                         else list(kn.CMD.unpack(m.payload)[6:]))
+                    got.setdefault(f"command {i}", []).append(np.asarray(u).tobytes())
+        for m in read_recording(out / "world.mcap"):
+            if m.key == keys.pose_key(ns, 1):
+                pos = (wire.decode_pose(m.payload, sender=1, n_agents=n, dim=2)["pos"] if work == "core"
+                       else list(kn.POSE.unpack(m.payload)[6:8]))
+                got.setdefault("pose 1", []).append(np.asarray(pos).tobytes())
+        blocks[work] = got
+    assert blocks["core"].keys() == blocks["fast"].keys() and len(blocks["core"]) == 2 * n + 1
+    for what, seq in blocks["core"].items():
+        assert len(seq) == steps + (what.startswith("estimate") or what.startswith("pose"))
+        assert blocks["fast"][what] == seq, what
