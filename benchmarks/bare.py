@@ -873,7 +873,8 @@ def _period_costs(n: int, reps: int = 300) -> dict[str, tuple[float, float]]:
     return out
 
 
-def ab_main(tries: int, rt_seconds: float, sizes: Sequence[int], works: Sequence[str]) -> int:
+def ab_main(tries: int, rt_seconds: float, sizes: Sequence[int], works: Sequence[str],
+            real_sizes: Sequence[int] | None = None) -> int:
     """``--ab``: the plain pattern, ``--work core`` and ``--work fast`` interleaved in one invocation (the order
     rotated every try): lockstep steps/s and CPU per step at each ring size, and at 20 Hz each robot's CPU per
     period (from ``/proc``, between the first and the last tick); every try printed, then the medians."""
@@ -882,13 +883,13 @@ def ab_main(tries: int, rt_seconds: float, sizes: Sequence[int], works: Sequence
 
     print("\n".join(["# bare.py --ab: the work itself (issue 30, target 3)", "", *machine_header()]), flush=True)
     print("| clock | N | try | pattern | steps/s | all processes CPU ms a step | robot CPU ms a period (median) | "
-          "world CPU ms a period | missed % | load avg 1 min |")
-    print("|---|---:|---:|---|---:|---:|---:|---:|---:|---:|")
+          "(mean) | world CPU ms a period | missed % | load avg 1 min |")
+    print("|---|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|")
     got: dict[tuple[str, int, str], list[dict[str, float]]] = {}
     tag = f"bare-ab-{os.getpid()}"
     for t in range(tries):
         for clock in ("sim", "real"):
-            for n in sizes:
+            for n in (sizes if clock == "sim" or real_sizes is None else real_sizes):
                 steps = (600 if n <= 5 else 200) if clock == "sim" else int(round(rt_seconds / 0.05))
                 order = [*works[t % len(works):], *works[:t % len(works)]]
                 for work in order:
@@ -903,6 +904,9 @@ def ab_main(tries: int, rt_seconds: float, sizes: Sequence[int], works: Sequence
                     row = {"steps_s": r.steps_per_s if r.ok else math.nan,
                            "all_ms": 1e3 * sum(cpu.values()) / rate if cpu else math.nan,
                            "robot_ms": 1e3 * statistics.median(robots) / rate if robots else math.nan,
+                           # the mean too: /proc counts 10 ms ticks, so over 10 s one robot's figure moves in
+                           # steps of 0.05 ms a period and the median keeps that step
+                           "robot_mean_ms": 1e3 * statistics.fmean(robots) / rate if robots else math.nan,
                            "world_ms": 1e3 * cpu.get("world", math.nan) / rate,
                            "missed": (100.0 * sum(x["deadline_missed"] for x in r.robots()) / (n * steps)
                                       if r.robots() else math.nan),
@@ -910,6 +914,7 @@ def ab_main(tries: int, rt_seconds: float, sizes: Sequence[int], works: Sequence
                     got.setdefault((clock, n, work), []).append(row)
                     print(f"| {clock} | {n} | {t + 1} | {AB_LABEL[work]}{'' if r.ok else ' (failed: ' + r.error + ')'}"
                           f" | {row['steps_s']:,.0f} | {row['all_ms']:.2f} | {row['robot_ms']:.3f} | "
+                          f"{row['robot_mean_ms']:.3f} | "
                           f"{row['world_ms']:.3f} | {row['missed']:.2f} | {row['load']:.1f} |", flush=True)
 
     def med(clock: str, n: int, work: str, key: str) -> float:
@@ -921,10 +926,14 @@ def ab_main(tries: int, rt_seconds: float, sizes: Sequence[int], works: Sequence
     print(f"| clock | N | figure | {' | '.join(AB_LABEL[w] for w in works)} | "
           f"{' | '.join(f'{AB_LABEL[w]} / bare' for w in works[1:])} |")
     print(f"|---|---:|---|{'---:|' * (2 * len(works) - 1)}")
+    def each(clock: str) -> Sequence[int]:
+        return sizes if clock == "sim" or real_sizes is None else real_sizes
+
     for clock, key, what in (("sim", "steps_s", "steps/s"), ("sim", "all_ms", "all CPU ms a step"),
                              ("sim", "robot_ms", "robot CPU ms a step"), ("real", "robot_ms", "robot CPU ms a period"),
+                             ("real", "robot_mean_ms", "robot CPU ms a period (mean over robots)"),
                              ("real", "world_ms", "world CPU ms a period"), ("real", "missed", "missed %")):
-        for n in sizes:
+        for n in each(clock):
             vals = [med(clock, n, w, key) for w in works]
             ratios = " | ".join(f"{v / vals[0] if vals[0] else math.nan:.2f}" for v in vals[1:])
             print(f"| {clock} | {n} | {what} | {' | '.join(f'{v:.3f}' for v in vals)} | {ratios} |")
@@ -944,10 +953,13 @@ def main() -> int:
         q.add_argument("--ab", action="store_true")
         q.add_argument("--tries", type=int, default=3)
         q.add_argument("--rt-seconds", type=float, default=20.0)
-        q.add_argument("--sizes", type=lambda s: [int(v) for v in s.split(",")], default=[5, 20])
+        q.add_argument("--sizes", type=lambda s: [int(v) for v in s.split(",") if v], default=[5, 20],
+                       help="ring sizes, lockstep (and real time unless --real-sizes)")
+        q.add_argument("--real-sizes", type=lambda s: [int(v) for v in s.split(",") if v], default=None,
+                       help="ring sizes at 20 Hz, e.g. around N_max (default: --sizes)")
         a = q.parse_args()
         works = ["none", "record", "core", "fast"] + (["cy"] if _compiled_kernel() is not None else [])
-        return ab_main(a.tries, a.rt_seconds, a.sizes, works)
+        return ab_main(a.tries, a.rt_seconds, a.sizes, works, a.real_sizes)
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--n", type=int, default=5)
     p.add_argument("--steps", type=int, default=1000)
