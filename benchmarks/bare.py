@@ -46,18 +46,27 @@ machinery (schedules, faults, liveliness, status, the overload watch); what
 this pattern spends beyond the plain one is the work itself, on the same
 machine.
 
+``--work fast``: the work of ``--work core`` with a fixed binary layout for every per-step message, preallocated
+buffers and one call for a robot's decode + step + encode (:mod:`benchmarks._kernel`, a prototype: the same bits
+as ``--work core``, ``tests/test_bare_work.py``). ``--work record``: the plain payloads, recorded as ``--work
+core`` records them, and nothing else: the floor a cheaper decode + step + encode can approach. ``--ab`` runs
+the plain pattern, ``record``, ``core`` and ``fast`` interleaved in one invocation and prints a table
+(``docs/performance.md``, "The work itself: a prototype").
+
 Run one pattern by hand::
 
     python -m benchmarks.bare --n 5 --steps 1000 --clock sim
     python -m benchmarks.bare --n 20 --steps 400 --clock real --links neighbours
     python -m benchmarks.bare --n 20 --steps 400 --clock sim --inbox ring
     python -m benchmarks.bare --n 20 --steps 400 --clock real --links neighbours --inbox ring --work core
+    python -m benchmarks.bare --ab --tries 3 --rt-seconds 20 --sizes 5,20
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import queue
 import resource
@@ -206,7 +215,22 @@ def _sleep_until(t: float) -> None:
 
 
 # ----------------------------------------------------------------------------- --work core
-WORKS = ("none", "core")
+WORKS = ("none", "record", "core", "fast", "cy")
+KERNEL_DIR_ENV = "BARE_KERNEL_DIR"  # --work cy: where `python -m benchmarks._kernel_build DIR` put _kernel_cy
+
+
+def _compiled_kernel() -> Any:
+    """The compiled ``_kernel_cy`` module (``--work cy``), from ``$BARE_KERNEL_DIR``, or None."""
+    where = os.environ.get(KERNEL_DIR_ENV)
+    if not where:
+        return None
+    if where not in sys.path:
+        sys.path.insert(0, where)
+    try:
+        import _kernel_cy  # type: ignore[import-not-found]
+    except ImportError:
+        return None
+    return _kernel_cy
 
 
 def _work_scenario(n: int, steps: int, dt: float) -> Any:
@@ -263,6 +287,78 @@ class RobotWork:
         self.record.close()
 
 
+class FastRobotWork:
+    """``--work fast``, one robot: the payloads taken are kept as they came; :meth:`step` decodes, checks,
+    steps and encodes in one call (:class:`benchmarks._kernel.FastRobot`), the records as ``--work core``."""
+
+    def __init__(self, args: argparse.Namespace, record_dir: Path) -> None:
+        from benchmarks._kernel import FastRobot, step_of
+        from bus.recording import Recorder
+
+        sc = _work_scenario(args.n, args.steps, args.dt)
+        if args.work == "cy":
+            compiled = _compiled_kernel()
+            if compiled is None:
+                raise SystemExit(f"bare --work cy: no _kernel_cy in ${KERNEL_DIR_ENV} "
+                                 f"({os.environ.get(KERNEL_DIR_ENV, 'unset')}): python -m benchmarks._kernel_build DIR")
+            self.kernel = compiled.CyRobot(sc, args.id, args.neighbours)
+        else:
+            self.kernel = FastRobot(sc, args.id, args.neighbours)
+        self.step_of = step_of
+        self.slot = {keys.estimate_key(args.ns, j): s for s, j in enumerate(self.kernel.neighbours)}
+        self.pose: bytes | None = None
+        self.arrived: list[bytes | None] = [None] * len(self.slot)
+        self.cmd_key, self.est_key = keys.cmd_key(args.ns, args.id), keys.estimate_key(args.ns, args.id)
+        self.record = Recorder(record_dir / f"agent-{args.id}.mcap", chunked=False)
+
+    def take(self, key: str, payload: bytes) -> int:
+        """Keep one message for the period's call; its step (read, not yet checked)."""
+        s = self.slot.get(key)
+        if s is None:
+            self.pose = payload
+        else:
+            self.arrived[s] = payload
+        return self.step_of(payload)
+
+    def estimate(self, k: int) -> bytes:
+        return self.kernel.estimate(k)
+
+    def step(self, k: int) -> tuple[bytes, bytes]:
+        arrived = self.arrived
+        out = self.kernel.period(k, self.pose, arrived)
+        self.pose = None
+        for s in range(len(arrived)):
+            arrived[s] = None
+        return out
+
+    def close(self) -> None:
+        self.record.close()
+
+
+class RecordRobotWork:
+    """``--work record``, one robot: the plain pattern's payloads, recorded as ``--work core`` records its own
+    (no decoding, no step, no encoding): the floor a cheaper decode + step + encode can approach."""
+
+    def __init__(self, args: argparse.Namespace, record_dir: Path) -> None:
+        from bus.recording import Recorder
+
+        self.cmd_bytes, self.est_bytes = args.cmd_bytes, args.estimate_bytes
+        self.cmd_key, self.est_key = keys.cmd_key(args.ns, args.id), keys.estimate_key(args.ns, args.id)
+        self.record = Recorder(record_dir / f"agent-{args.id}.mcap", chunked=False)
+
+    def take(self, key: str, payload: bytes) -> int:
+        return _step_of(payload)
+
+    def estimate(self, k: int) -> bytes:
+        return _payload(k, self.est_bytes)
+
+    def step(self, k: int) -> tuple[bytes, bytes]:
+        return _payload(k, self.cmd_bytes), _payload(k + 1, self.est_bytes)
+
+    def close(self) -> None:
+        self.record.close()
+
+
 class WorldWork:
     """``--work core``, the world: decode the commands, step the point bodies, encode and record a tick."""
 
@@ -300,6 +396,46 @@ class WorldWork:
         self.record.close()
 
 
+class FastWorldWork(WorldWork):
+    """``--work fast``, the world: the commands and poses in the fixed layout (:class:`benchmarks._kernel.FastWorld`);
+    the bodies, the noise and the records as ``--work core``."""
+
+    def __init__(self, args: argparse.Namespace, record_dir: Path) -> None:
+        from benchmarks._kernel import FastWorld
+
+        super().__init__(args, record_dir)
+        self.fast = FastWorld(self.sc)
+
+    def take(self, key: str, payload: bytes) -> int:
+        return self.fast.command_in(self.robot[key], payload)
+
+    def tick(self, k: int) -> tuple[list[bytes], bytes, bytes]:
+        if k > 0:
+            self.world.step(self.fast.commands(), self.sc.dt)
+        x, theta = self.world.positions(), self.world.headings()
+        return self.fast.encode(k, self.sc.measured(x, k), x, theta)
+
+
+class RecordWorldWork:
+    """``--work record``, the world: the plain pattern's payloads, recorded as ``--work core`` records them."""
+
+    def __init__(self, args: argparse.Namespace, record_dir: Path) -> None:
+        from bus.recording import Recorder
+
+        self.args = args
+        self.record = Recorder(record_dir / "world.mcap", chunked=False)
+
+    def take(self, key: str, payload: bytes) -> int:
+        return _step_of(payload)
+
+    def tick(self, k: int) -> tuple[list[bytes], bytes, bytes]:
+        a = self.args
+        return [_payload(k, a.pose_bytes)] * a.n, _payload(k, a.truth_bytes), _payload(k, a.tick_bytes)
+
+    def close(self) -> None:
+        self.record.close()
+
+
 # ----------------------------------------------------------------------------- the processes
 def world(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
     ns, n, steps = args.ns, args.n, args.steps
@@ -311,7 +447,10 @@ def world(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
     inbox = Inbox()
     rings = Rings(session, cmd_keys) if args.inbox == "ring" else None
     subs = [] if rings else [session.declare_subscriber(k, _cb(inbox)) for k in cmd_keys]
-    work = WorldWork(args, Path(args.record_dir)) if args.work == "core" else None
+    work: WorldWork | RecordWorldWork | None = None
+    if args.work != "none":
+        work = {"record": RecordWorldWork, "core": WorldWork, "fast": FastWorldWork, "cy": FastWorldWork}[args.work](
+            args, Path(args.record_dir))
     pose_keys = [keys.pose_key(ns, i) for i in range(1, n + 1)]
     control = Control(session, ns, "world", [f"agent/{i}" for i in range(1, n + 1)])
     start = control.start()
@@ -387,7 +526,10 @@ def robot(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
     wanted = [pose_key, *(keys.estimate_key(ns, j) for j in args.neighbours)]
     rings = Rings(session, wanted) if args.inbox == "ring" else None
     subs = [] if rings else [session.declare_subscriber(k, _cb(inbox)) for k in wanted]
-    work = RobotWork(args, Path(args.record_dir)) if args.work == "core" else None
+    work: RobotWork | FastRobotWork | RecordRobotWork | None = None
+    if args.work != "none":
+        work = {"record": RecordRobotWork, "core": RobotWork, "fast": FastRobotWork, "cy": FastRobotWork}[args.work](
+            args, Path(args.record_dir))
     control = Control(session, ns, f"agent/{me}", ["world", *(f"agent/{j}" for j in args.neighbours)])
     start = control.start()
     t0 = start["t0"]
@@ -607,6 +749,10 @@ def run_bare(n_agents: int, steps: int, clock: str, neighbours: Mapping[int, Seq
              dim: int = 2, record: str = "all", inbox: str = "callback", work: str = "none") -> BareResult:
     """Run the pattern once (recorder, world, N robots, each its own process); collect their exit lines.
     ``work``: ``"core"`` for the pattern that also does a step's work (module docstring)."""
+    if work == "cy" and _compiled_kernel() is None:  # each child would fail alone, the others wait for it
+        raise ValueError(f"--work cy: no compiled _kernel_cy in ${KERNEL_DIR_ENV} "
+                         f"({os.environ.get(KERNEL_DIR_ENV, 'unset')}); build it with "
+                         "`python -m benchmarks._kernel_build DIR`")
     ns = ns or f"bare-{os.getpid()}-{time.monotonic_ns()}"
     res = BareResult(n_agents, clock, steps)
     sizes = message_sizes(n_agents, dim)
@@ -676,7 +822,144 @@ def run_bare(n_agents: int, steps: int, clock: str, neighbours: Mapping[int, Seq
     return res
 
 
+# ----------------------------------------------------------------------------- --ab: bare, core and fast, interleaved
+AB_LABEL = {"none": "bare", "record": "bare + records", "core": "core", "fast": "fast", "cy": "cy"}
+
+
+def _period_costs(n: int, reps: int = 300) -> dict[str, tuple[float, float]]:
+    """One robot's period of work (decode two estimates and a pose, step, encode command and estimate) in this
+    process, ``--work core`` against ``--work fast``: us hot (back to back) and cold (after a pass over 32 MB)."""
+    import numpy as np
+
+    from benchmarks import _kernel as kn
+    from benchmarks._common import RobotStepWork
+    from bus import wire
+
+    sc = _work_scenario(n, reps + 1, 0.05)
+    rng = np.random.default_rng(1)
+    nb, me = sorted({2, n}), 1
+    arrays = {j: rng.normal(size=(n, 2)) for j in nb}
+    evict = np.zeros(4 << 20)
+    out: dict[str, tuple[float, float]] = {}
+    compiled = _compiled_kernel()
+    for work in ("core", "fast", *(("cy",) if compiled is not None else ())):
+        if work == "core":
+            core, xs = RobotStepWork(sc, me), [sc.initial_estimate_array()[0]]
+            msgs = [[wire.encode_pose(me, k, sc.time(k), [0.1, 0.2], 0.0),
+                     *(wire.encode_estimate(j, k, sc.time(k), 0, arrays[j]) for j in nb)] for k in range(reps)]
+
+            def period(k: int, m: list[bytes], core: RobotStepWork = core, xs: list[Any] = xs) -> None:
+                _, pos = core.decode_pose(m[0])
+                got = [core.decode_estimate(j, p).array for j, p in zip(nb, m[1:], strict=True)]
+                xs[0], u = core.step(xs[0], got, pos, core.desired(k))
+                core.encode_cmd(k, u)
+                core.encode_estimate(k + 1, xs[0])
+        else:
+            fast = kn.FastRobot(sc, me, nb) if work == "fast" else compiled.CyRobot(sc, me, nb)
+            msgs = [[kn.POSE.pack(kn.VERSION, kn.KIND_POSE, 0, me, k, sc.time(k), 0.1, 0.2, 0.0),
+                     *(kn.encode_estimate(j, k, sc.time(k), arrays[j]) for j in nb)] for k in range(reps)]
+
+            def period(k: int, m: list[bytes], fast: kn.FastRobot = fast) -> None:
+                fast.period(k, m[0], m[1:])
+        hot: list[float] = []
+        cold: list[float] = []
+        for k in range(reps):  # every 10th period after a pass over 32 MB, the others back to back
+            if k % 10 == 0:
+                evict += 1.0
+            t0 = time.perf_counter()
+            period(k, msgs[k])
+            (cold if k % 10 == 0 else hot).append(time.perf_counter() - t0)
+        out[work] = (statistics.median(hot) * 1e6, statistics.median(cold) * 1e6)
+    return out
+
+
+def ab_main(tries: int, rt_seconds: float, sizes: Sequence[int], works: Sequence[str],
+            real_sizes: Sequence[int] | None = None) -> int:
+    """``--ab``: the plain pattern, ``--work core`` and ``--work fast`` interleaved in one invocation (the order
+    rotated every try): lockstep steps/s and CPU per step at each ring size, and at 20 Hz each robot's CPU per
+    period (from ``/proc``, between the first and the last tick); every try printed, then the medians."""
+    from benchmarks._common import machine_header
+    from benchmarks.bench_runtime import ProcCpu
+
+    print("\n".join(["# bare.py --ab: the work itself (issue 30, target 3)", "", *machine_header()]), flush=True)
+    print("| clock | N | try | pattern | steps/s | all processes CPU ms a step | robot CPU ms a period (median) | "
+          "(mean) | world CPU ms a period | missed % | load avg 1 min |")
+    print("|---|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|")
+    got: dict[tuple[str, int, str], list[dict[str, float]]] = {}
+    tag = f"bare-ab-{os.getpid()}"
+    for t in range(tries):
+        for clock in ("sim", "real"):
+            for n in (sizes if clock == "sim" or real_sizes is None else real_sizes):
+                steps = (600 if n <= 5 else 200) if clock == "sim" else int(round(rt_seconds / 0.05))
+                order = [*works[t % len(works):], *works[:t % len(works)]]
+                for work in order:
+                    ns = f"{tag}/{t}/{clock}/{n}/{work}"
+                    procs = ProcCpu(ns)
+                    with procs:
+                        r = run_bare(n, steps, clock, ring_neighbours(n), links="neighbours", ns=ns, inbox="ring",
+                                     work=work)
+                    cpu = procs.per_second(r.ticks[0], r.ticks[-1]) if len(r.ticks) > 1 else {}
+                    rate = r.steps_per_s if clock == "sim" else 20.0
+                    robots = [v for k, v in cpu.items() if k.startswith("robot")]
+                    row = {"steps_s": r.steps_per_s if r.ok else math.nan,
+                           "all_ms": 1e3 * sum(cpu.values()) / rate if cpu else math.nan,
+                           "robot_ms": 1e3 * statistics.median(robots) / rate if robots else math.nan,
+                           # the mean too: /proc counts 10 ms ticks, so over 10 s one robot's figure moves in
+                           # steps of 0.05 ms a period and the median keeps that step
+                           "robot_mean_ms": 1e3 * statistics.fmean(robots) / rate if robots else math.nan,
+                           "world_ms": 1e3 * cpu.get("world", math.nan) / rate,
+                           "missed": (100.0 * sum(x["deadline_missed"] for x in r.robots()) / (n * steps)
+                                      if r.robots() else math.nan),
+                           "load": os.getloadavg()[0]}
+                    got.setdefault((clock, n, work), []).append(row)
+                    print(f"| {clock} | {n} | {t + 1} | {AB_LABEL[work]}{'' if r.ok else ' (failed: ' + r.error + ')'}"
+                          f" | {row['steps_s']:,.0f} | {row['all_ms']:.2f} | {row['robot_ms']:.3f} | "
+                          f"{row['robot_mean_ms']:.3f} | "
+                          f"{row['world_ms']:.3f} | {row['missed']:.2f} | {row['load']:.1f} |", flush=True)
+
+    def med(clock: str, n: int, work: str, key: str) -> float:
+        vals = [v[key] for v in got.get((clock, n, work), []) if not math.isnan(v[key])]
+        return statistics.median(vals) if vals else math.nan
+
+    print("\nMedians of the tries (core / bare and fast / bare: lockstep steps/s, target >= 0.8; robot CPU, "
+          "target <= 1.2):\n")
+    print(f"| clock | N | figure | {' | '.join(AB_LABEL[w] for w in works)} | "
+          f"{' | '.join(f'{AB_LABEL[w]} / bare' for w in works[1:])} |")
+    print(f"|---|---:|---|{'---:|' * (2 * len(works) - 1)}")
+    def each(clock: str) -> Sequence[int]:
+        return sizes if clock == "sim" or real_sizes is None else real_sizes
+
+    for clock, key, what in (("sim", "steps_s", "steps/s"), ("sim", "all_ms", "all CPU ms a step"),
+                             ("sim", "robot_ms", "robot CPU ms a step"), ("real", "robot_ms", "robot CPU ms a period"),
+                             ("real", "robot_mean_ms", "robot CPU ms a period (mean over robots)"),
+                             ("real", "world_ms", "world CPU ms a period"), ("real", "missed", "missed %")):
+        for n in each(clock):
+            vals = [med(clock, n, w, key) for w in works]
+            ratios = " | ".join(f"{v / vals[0] if vals[0] else math.nan:.2f}" for v in vals[1:])
+            print(f"| {clock} | {n} | {what} | {' | '.join(f'{v:.3f}' for v in vals)} | {ratios} |")
+    print("\nOne robot's period of work in this process, us (two estimates, a pose, the step, two encodes):\n")
+    print("| N | pattern | hot | cold |")
+    print("|---:|---|---:|---:|")
+    for n in sizes:
+        for w, (hot, cold) in _period_costs(n).items():
+            print(f"| {n} | {w} | {hot:.1f} | {cold:.1f} |")
+    print(f"\nLoad average (1/5/15 min) at the end: {' / '.join(f'{v:.2f}' for v in os.getloadavg())}.", flush=True)
+    return 0
+
+
 def main() -> int:
+    if "--ab" in sys.argv:
+        q = argparse.ArgumentParser(description="bare, --work core and --work fast interleaved: a table")
+        q.add_argument("--ab", action="store_true")
+        q.add_argument("--tries", type=int, default=3)
+        q.add_argument("--rt-seconds", type=float, default=20.0)
+        q.add_argument("--sizes", type=lambda s: [int(v) for v in s.split(",") if v], default=[5, 20],
+                       help="ring sizes, lockstep (and real time unless --real-sizes)")
+        q.add_argument("--real-sizes", type=lambda s: [int(v) for v in s.split(",") if v], default=None,
+                       help="ring sizes at 20 Hz, e.g. around N_max (default: --sizes)")
+        a = q.parse_args()
+        works = ["none", "record", "core", "fast"] + (["cy"] if _compiled_kernel() is not None else [])
+        return ab_main(a.tries, a.rt_seconds, a.sizes, works, a.real_sizes)
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--n", type=int, default=5)
     p.add_argument("--steps", type=int, default=1000)
@@ -691,12 +974,16 @@ def main() -> int:
                         "sample (as its real-time robots)")
     p.add_argument("--work", choices=WORKS, default="none",
                    help="none: the message pattern alone; core: each process also decodes, steps, encodes and "
-                        "records what a step needs (module docstring)")
+                        "records what a step needs; fast: the same work, fixed binary layout and one call; record: "
+                        "the plain payloads recorded (module docstring)")
     args = p.parse_args()
     if args.n < 2 or args.steps < 1:
         p.error(f"--n must be >= 2 (a ring) and --steps >= 1, got --n {args.n} --steps {args.steps}")
-    res = run_bare(args.n, args.steps, args.clock, ring_neighbours(args.n), links=args.links, record=args.record,
-                   inbox=args.inbox, work=args.work)
+    try:
+        res = run_bare(args.n, args.steps, args.clock, ring_neighbours(args.n), links=args.links,
+                       record=args.record, inbox=args.inbox, work=args.work)
+    except ValueError as e:
+        p.error(str(e))
     if not res.ok:
         print(f"bare pattern failed: {res.error}", file=sys.stderr)
         return 1
