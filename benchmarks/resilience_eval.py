@@ -13,8 +13,8 @@ scenario's noise): the liars apply their lies (the ``[[robot_faults]] kind =
 blocklisted out of its observer sum and out of its team (the formation
 re-planned as ``[fdi] action = "exclude"`` does).
 
-Two teams: the paper's (a ring of 5) and a dense one (a ring of 7 with chords
-of two: 4 neighbours each). Per case: whether an honest robot was ever
+Three teams: the paper's (a ring of 5), a ring of 7 with chords of two (4
+neighbours each) and the built-in ``dense`` (8 robots, 6 neighbours each). Per case: whether an honest robot was ever
 blocklisted (target: never), the liar's blocklisting delay per honest robot
 after the lie's start (target: within 5 s above s_min, ``docs/resilience.md``),
 and the honest team's final errors against the re-planned formation.
@@ -56,9 +56,12 @@ def dense_doc() -> dict:
 
 
 def team_doc(team: str) -> dict:
-    if team == "ring5":
-        doc = copy.deepcopy(scenario_mod.load("paper").raw)
+    """``ring5``: the paper's team; ``ring7``: :func:`dense_doc`; ``dense``: the built-in ``dense`` scenario
+    (8 robots, 3-robust), its trimmed observer left out (the case sets ``[resilience]``)."""
+    if team in ("ring5", "dense"):
+        doc = copy.deepcopy(scenario_mod.load("paper" if team == "ring5" else "dense").raw)
         doc.pop("fdi", None)
+        doc.pop("resilience", None)
         return doc
     return dense_doc()
 
@@ -168,10 +171,17 @@ KINDS = ("own", "neighbour", "far", "all", "frozen", "drift", "noise", "accuse",
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="one seed, sizes 0.03, 0.1, 0.3")
+    ap.add_argument("--teams", default="ring5,ring7,dense",
+                    help="comma-separated: ring5 (the paper's), ring7 (chords of two), dense (the built-in)")
     args = ap.parse_args(argv)
+    teams = [t for t in args.teams.split(",") if t]
+    bad = [t for t in teams if t not in ("ring5", "ring7", "dense")]
+    if bad:
+        ap.error(f"--teams: unknown team {bad[0]!r} (ring5, ring7, dense)")
     sizes = (0.03, 0.1, 0.3) if args.quick else (0.01, 0.03, 0.1, 0.3, 1.0)
     seeds = (1,) if args.quick else (1, 2)
-    liars = {"ring5": (3,) if args.quick else (1, 3), "ring7": (4,) if args.quick else (1, 4)}
+    liars = {"ring5": (3,) if args.quick else (1, 3), "ring7": (4,) if args.quick else (1, 4),
+             "dense": (4,) if args.quick else (1, 4)}
     lines = ["# Accusations and the blocklist against a liar", "", *machine_header(), "",
              f"Lie from t = {LIE_FROM_S:g} s of {DURATION_S:g} s; point robots, 1 cm noise; defaults of "
              "`agents.accuse.default_params`. Delay: the liar's blocklisting after the lie's start, per honest "
@@ -181,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
              "delay [s] min / max | est. error [m] max | form. error [m] max |",
              "|---|---|---:|---:|---:|---|---:|---|---:|---:|"]
     false_any = 0
-    for team in ("ring5", "ring7"):
+    for team in teams:
         r0 = [evaluate(team, "none", 0.0, 1, s) for s in seeds]
         pre = sum(r.accusations_before_lie for r in r0) + sum(
             1 for r in r0 for e in r.events if e.event == "accused" and e.step * 0.05 >= 20.0)
