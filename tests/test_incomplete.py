@@ -76,11 +76,16 @@ def test_a_whole_recording_reads_the_same_either_way_and_an_interrupted_one_is_n
 
 # --------------------------------------------------------------------------- real lockstep runs
 
-def _run(launch: Callable[..., FormationProcess], tmp_path: Path, name: str, *extra: str) -> tuple[
-        FormationProcess, Path]:
-    scenario = tmp_path / "s.toml"
+#: Long enough in lockstep (600 steps) that a test takes a record out of DIR/records before the run ends and
+#: merges, also on a loaded machine (4 s, 80 steps, once ended first).
+LONG_DOC = scenario_doc(duration=30.0, gains={"ko": 8.0, "k1c": 3.0, "k2c": 3.0})
+
+
+def _run(launch: Callable[..., FormationProcess], tmp_path: Path, name: str, *extra: str,
+         doc: dict | None = None) -> tuple[FormationProcess, Path]:
+    scenario = tmp_path / ("s.toml" if doc is None else "s-long.toml")
     if not scenario.is_file():
-        write_scenario(scenario, RUN_DOC)
+        write_scenario(scenario, RUN_DOC if doc is None else doc)
     out = tmp_path / name
     return launch(run_args(scenario, out, namespace=unique_ns("inc"), extra=extra), name=name), out
 
@@ -152,9 +157,9 @@ def _lose_robot_2s_record(out: Path, keep: Path) -> None:
 @pytest.mark.timeout(120)
 def test_a_completed_run_with_a_record_missing_exits_3_unless_allowed(
         launch: Callable[..., FormationProcess], tmp_path: Path) -> None:
-    strict, strict_out = _run(launch, tmp_path, "strict")
-    allowed, allowed_out = _run(launch, tmp_path, "allowed", "--allow-incomplete")
+    strict, strict_out = _run(launch, tmp_path, "strict", doc=LONG_DOC)
     _lose_robot_2s_record(strict_out, tmp_path / "strict-far" / "agent-2.mcap")
+    allowed, allowed_out = _run(launch, tmp_path, "allowed", "--allow-incomplete", doc=LONG_DOC)
     _lose_robot_2s_record(allowed_out, tmp_path / "allowed-far" / "agent-2.mcap")
     assert strict.wait(90) == 3, strict.describe()
     assert allowed.wait(90) == 0, allowed.describe()

@@ -172,13 +172,17 @@ def test_a_chunk_whose_answer_is_lost_is_asked_for_again_from_where_the_copy_got
     assert why is None, why
     assert [p.read_bytes() for p in got] == [(where / "agent-2.mcap").read_bytes()]
     assert len(asked) >= 2  # each chunk's first ask went unanswered, and was asked again
+
+    def deaf(query: object) -> None:  # no chunk is ever answered (listings are): where the copy got is byte 0,
+        if "offset=" not in str(query.selector):  # type: ignore[attr-defined]  # whatever the machine's speed
+            server.on_query(query)  # type: ignore[arg-type]
+
     with pytest.MonkeyPatch.context() as quiet:  # with too short a wait it still gives up, and says where
         quiet.setattr(records_mod, "CHUNK_QUERY_S", 0.3)
-        asked.clear()
         (dest / "agent-2.mcap").unlink()
         with open_session(NetOptions(namespace=ns, listen=(endpoint,))) as robot, \
                 open_session(NetOptions(namespace=ns, connect=(endpoint,))) as orch:
-            q = robot.declare_queryable(server.key, lossy)
+            q = robot.declare_queryable(server.key, deaf)
             got, why = fetch_record(orch, ns, "agent/2", dest, wait=0.1)
             q.undeclare()
     assert got == [] and why is not None and why.startswith("agent-2.mcap stopped at byte 0 of"), why
