@@ -242,6 +242,16 @@ def _run(scenario: Scenario, centralized: bool, progress: Callable[[int], None] 
     ), fdi, blk
 
 
+def _team_desired(sc: Scenario, cache: dict[frozenset[int], Desired], excluded: frozenset[int], k: int
+                  ) -> Desired:
+    """The desired tasks at step k of a team that leaves ``excluded`` out, re-planned once over every step and
+    kept in ``cache`` (the one home of what :class:`SimFdi` and :class:`SimBlocklist` exclude)."""
+    got = cache.get(excluded)
+    if got is None:
+        got = cache[excluded] = sc.desired_team(sc.times(), excluded)
+    return got.at(k)
+
+
 class SimFdi:
     """Every robot's fault detection in the reference simulator: what each robot process does, batched.
 
@@ -308,11 +318,8 @@ class SimFdi:
         return nxt, u
 
     def desired(self, excluded: frozenset[int], k: int) -> Desired:
-        """The desired tasks at step k of a team that leaves ``excluded`` out (cached over every step)."""
-        got = self._desired.get(excluded)
-        if got is None:
-            got = self._desired[excluded] = self.sc.desired_team(self.sc.times(), excluded)
-        return got.at(k)
+        """The desired tasks at step k of a team that leaves ``excluded`` out (:func:`_team_desired`)."""
+        return _team_desired(self.sc, self._desired, excluded, k)
 
     def excluded_steps(self) -> dict[int, int]:
         """``{robot (1-based): the first step any robot excluded it}``."""
@@ -448,11 +455,8 @@ class SimBlocklist:
         return nxt, u
 
     def desired(self, excluded: frozenset[int], k: int) -> Desired:
-        """The desired tasks at step k of a team that leaves ``excluded`` out (cached over every step)."""
-        got = self._desired.get(excluded)
-        if got is None:
-            got = self._desired[excluded] = self.sc.desired_team(self.sc.times(), excluded)
-        return got.at(k)
+        """The desired tasks at step k of a team that leaves ``excluded`` out (:func:`_team_desired`)."""
+        return _team_desired(self.sc, self._desired, excluded, k)
 
     def blocklisted_steps(self) -> dict[int, int]:
         """``{robot (1-based): the first step any robot blocklisted it}``."""
