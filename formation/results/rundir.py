@@ -221,10 +221,9 @@ def draw_figures(trace: Trace, out: Path, scenario: Scenario | None, tolerance: 
     return paths
 
 
-def read_fdi_jsonl(path: Path) -> list:
-    """The events of a ``fdi.jsonl`` (none when it is missing or unreadable: the figure then shows no marks)."""
-    from agents.fdi import FdiEvent
-
+def _jsonl_events(path: Path, event: Callable[[dict[str, Any]], Any]) -> list:
+    """``event(line)`` of every line of a JSON-lines file that makes one (none when the file is missing or
+    unreadable; a malformed line is skipped)."""
     try:
         lines = path.read_text().splitlines()
     except OSError:
@@ -232,12 +231,18 @@ def read_fdi_jsonl(path: Path) -> list:
     out = []
     for line in lines:
         try:
-            d = json.loads(line)
-            out.append(FdiEvent(int(d["step"]), int(d["robot"]), str(d["event"]), int(d["target"]),
-                                float(d["z"]), float(d["residual"]), tuple(d.get("fhat", ()))))
-        except (ValueError, KeyError, TypeError):
+            out.append(event(json.loads(line)))
+        except (ValueError, KeyError, TypeError, AttributeError):
             continue
     return out
+
+
+def read_fdi_jsonl(path: Path) -> list:
+    """The events of a ``fdi.jsonl`` (none when it is missing or unreadable: the figure then shows no marks)."""
+    from agents.fdi import FdiEvent
+
+    return _jsonl_events(path, lambda d: FdiEvent(int(d["step"]), int(d["robot"]), str(d["event"]), int(d["target"]),
+                                                  float(d["z"]), float(d["residual"]), tuple(d.get("fhat", ()))))
 
 
 def read_resilience_jsonl(path: Path) -> list:
@@ -245,19 +250,8 @@ def read_resilience_jsonl(path: Path) -> list:
     unreadable: the figure and the export then show no marks; a malformed line is skipped)."""
     from agents.accuse import AccuseEvent
 
-    try:
-        lines = path.read_text().splitlines()
-    except OSError:
-        return []
-    out = []
-    for line in lines:
-        try:
-            d = json.loads(line)
-            out.append(AccuseEvent(int(d["step"]), int(d["robot"]), str(d["event"]), int(d["target"]),
-                                   float(d.get("z", 0.0))))
-        except (ValueError, KeyError, TypeError, AttributeError):
-            continue
-    return out
+    return _jsonl_events(path, lambda d: AccuseEvent(int(d["step"]), int(d["robot"]), str(d["event"]),
+                                                     int(d["target"]), float(d.get("z", 0.0))))
 
 
 def write_results(out: Path, scenario: Scenario, namespace: str, *, wall_time: float,
