@@ -59,8 +59,21 @@ class Watch:
             print(f"orchestrator: no sign of {', '.join(gone)} since step {k} (t = {self.run.sc.time(k):g} s)",
                   file=sys.stderr, flush=True)
         for label, went, away in back:
-            print(f"orchestrator: {label} back at step {k} after {away:.1f} s (gone since step {went})",
-                  file=sys.stderr, flush=True)
+            print(f"orchestrator: {label} back at step {k} after {away:.1f} s (gone since step {went})"
+                  f"{self._rejoin_text(label, k)}", file=sys.stderr, flush=True)
+
+    def _rejoin_text(self, label: str, k: int) -> str:
+        """For a restarted robot whose process came back before the schedule lets it rejoin (a crash window's
+        restart is spawned early, to be ready at its step): when it rejoins. Empty otherwise."""
+        sc, desk = self.run.sc, self.run.desk
+        robot = next((i for i in range(1, sc.n_agents + 1) if keys.role_label(keys.agent_role(i)) == label), None)
+        if robot is None or robot not in desk.down_at(k):
+            return ""
+        rejoin = next((s for s in range(k + 1, sc.n_steps + 1) if robot not in desk.down_at(s)), None)
+        if rejoin is None:
+            return "; its process is up, but the schedule keeps it down to the end"
+        return (f"; its process is up, and it rejoins the team at step {rejoin} (t = {sc.time(rejoin):g} s), "
+                "as scheduled")
 
     def absent_text(self) -> str:
         """Whom the orchestrator has no sign of now, and since when, for a log line."""
