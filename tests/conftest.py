@@ -2,11 +2,19 @@
 
 from __future__ import annotations
 
+import signal
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
 from e2e_helpers import FormationProcess, start_formation
+
+# A shell starts a background job (`.ci/run ... &` from a script) with SIGINT ignored, and an ignored signal
+# stays ignored across exec: every `formation` the tests start would then ignore the Ctrl-C that the interrupt
+# tests send, as a background job should. The tests stand for a user at a terminal, so their children start
+# with SIGINT at its default (a handler, unlike SIG_IGN, is reset by exec).
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture
