@@ -73,6 +73,20 @@ bring due blocklistings into force (:meth:`Accuser.enter`), then
 :meth:`Accuser.observe` with what crossed; its next estimate carries
 :meth:`Accuser.carried` (its accusations) and :meth:`Accuser.excuse`.
 
+A restart
+---------
+A robot that restarts at step k (:meth:`Accuser.reset` with k) knows no accusation, and the team's are older
+than the freshness rule lets in. For ``horizon`` steps it *catches up*: it takes the accusations its neighbours
+carry whatever their age, and :meth:`Accuser.enter` brings the quorums it then knows into force in the order of
+their effect steps (an accuser blocklisted no longer counting after), so that it blocklists what the team did,
+by the same quorum of F + 1 accusers: a liar, one accuser, cannot blocklist anyone by lying to it.
+
+Beside fault detection
+----------------------
+With an ``[fdi]`` table too, a robot steps over the team without the robots it has excluded (FDI) or
+blocklisted, re-planned over the union (:func:`agent_fdi_blocklist_step`, :func:`team_fdi_blocklist_step`);
+with nobody blocklisted that is :func:`agents.fdi.agent_fdi_step` itself.
+
 Robot ids are 0-based here, 1-based in :class:`AccuseEvent`.
 """
 
@@ -86,7 +100,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from agents.fdi import block_norms
+from agents.controller import Desired, Gains
+from agents.fdi import Detector, FdiEvent, TeamDesired, agent_fdi_step, block_norms, residual, team_fdi_step
+from agents.observer import excluding_step, observer_controller_step
 from agents.tasks import FloatArray
 from topology.schedule import Schedule
 
@@ -271,10 +287,16 @@ class Accuser:
         self.blocklist: list[dict[int, int]] = [{} for _ in range(r)]
         self._excuse: list[Excuse] = [NO_EXCUSE for _ in range(r)]
         self.quiet_until = np.zeros(r, dtype=np.int64)  # no judging before this step (settle)
+        self.catch_up_until = np.full(r, -1, dtype=np.int64)  # a restarted row takes old accusations before this
         self.settle_steps = int(round(params.settle / dt))
 
-    def reset(self, row: int) -> None:
-        """Row ``row``'s robot restarts: a fresh detector that knows no accusation (a new process)."""
+    def reset(self, row: int, k: int | None = None) -> None:
+        """Row ``row``'s robot restarts: a fresh detector that knows no accusation (a new process).
+
+        With ``k``, its restart step: for ``horizon`` steps from k it *catches up*, taking the accusations its
+        neighbours carry whatever their age (:meth:`merge`), so that it learns the blocklist the team reached
+        while it was down, by the same quorum of F + 1 accusers (:meth:`enter`)."""
+        self.catch_up_until[row] = -1 if k is None else k + self.params.horizon
         self.vbar[row] = 0.0
         self.z[row] = 0.0
         self.streak[row] = 0
@@ -310,38 +332,54 @@ class Accuser:
 
     # ------------------------------------------------------------------ the blocklist
     def merge(self, row: int, carried: Iterable[tuple[int, int, int]], k: int) -> None:
-        """Row ``row`` takes the accusations an estimate that crossed at k carried, those fresh enough."""
+        """Row ``row`` takes the accusations an estimate that crossed at k carried, those fresh enough (no older
+        than the hops from their accuser plus ``slack``); a row catching up after its restart (:meth:`reset`)
+        takes them whatever their age, as long as they are not from the future."""
         known = self.knowledge[row]
         me = int(self.obs[row])
+        catching_up = k < self.catch_up_until[row]
         for a, v, s in carried:
             if (a, v) in known or a == v or not (0 <= a < self.n and 0 <= v < self.n):
                 continue
-            if 0 <= k - s <= self.hop[a, me] + self.params.slack:
+            if 0 <= k - s <= self.hop[a, me] + self.params.slack or (catching_up and 0 <= k - s):
                 known[(a, v)] = s
 
     def enter(self, k: int) -> list[AccuseEvent]:
-        """Step k: quorums known give effect steps; those due come into force ("blocklisted" events)."""
+        """Step k: quorums known give effect steps; those due come into force ("blocklisted" events).
+
+        The blocklistings due are brought into force in the order of their effect steps, the quorums counted
+        again after each (an accuser blocklisted no longer counts): a row catching up after a restart, which
+        learns at once what the team learnt over time, blocklists what the team did, and not an honest robot
+        that a liar accused before it was blocklisted and an honest one after. A quorum whose effect step has
+        not come is kept (its effect step then stands); in a running team every quorum is learnt before its
+        effect step, so this is the rule of one pass."""
         p = self.params
         events = []
         for row in self.rows:
             known = self.knowledge[row]
             if not known:
                 continue
-            steps: dict[int, list[int]] = {}
-            for (a, v), s in known.items():
-                if not self.blocked[row, a]:
-                    steps.setdefault(v, []).append(s)
             plan = self.blocklist[row]
-            for v, ss in steps.items():
-                if len(ss) >= p.f + 1:
-                    effect = sorted(ss)[p.f] + p.horizon
-                    if effect < plan.get(v, effect + 1):
-                        plan[v] = effect
-            for v, effect in sorted(plan.items()):
-                if effect <= k and not self.blocked[row, v]:
+            while True:
+                steps: dict[int, list[int]] = {}
+                for (a, v), s in known.items():
+                    if not self.blocked[row, a]:
+                        steps.setdefault(v, []).append(s)
+                quorum = {v: sorted(ss)[p.f] + p.horizon for v, ss in steps.items() if len(ss) >= p.f + 1}
+                due = {v: min(e, plan.get(v, e)) for v, e in quorum.items() if min(e, plan.get(v, e)) <= k}
+                due.update((v, e) for v, e in plan.items() if e <= k and v not in due)
+                due = {v: e for v, e in due.items() if not self.blocked[row, v]}
+                if not due:
+                    break
+                first = min(due.values())
+                for v in sorted(v for v, e in due.items() if e == first):
+                    plan[v] = first
                     self.blocked[row, v] = True
                     self.quiet_until[row] = k + self.settle_steps
                     events.append(AccuseEvent(k, int(self.obs[row]) + 1, "blocklisted", v + 1))
+            for v, effect in quorum.items():  # the quorums of the blocklist as it now stands, for later steps
+                if effect < plan.get(v, effect + 1):
+                    plan[v] = effect
         return events
 
     def blocked_set(self, row: int) -> frozenset[int]:
@@ -409,3 +447,72 @@ class Accuser:
             self._excuse[row] = ((a1 if z[row, a1] > 0 else -1, float(z[row, a1])),
                                  (a2 if a2 >= 0 and z[row, a2] > 0 else -1, float(z[row, a2]) if a2 >= 0 else 0.0))
         return events
+
+
+# ---------------------------------------------------------------------- beside [fdi]
+def agent_fdi_blocklist_step(det: Detector, blocked: frozenset[int], k: int, estimate: FloatArray,
+                             neighbour_sum: FloatArray, n_neighbours: int, index: int, measured: FloatArray,
+                             desired: Desired, team_desired: TeamDesired, gains: Gains, dt: float, up: np.ndarray,
+                             judging: bool) -> tuple[FloatArray, FloatArray, list[FdiEvent]]:
+    """One robot's step k with fault detection and the blocklist: :func:`agents.fdi.agent_fdi_step` over the team
+    without the robots it has excluded (FDI) *or* blocklisted (``blocked``, 0-based, in force).
+
+    ``neighbour_sum`` and ``n_neighbours`` are over the senders not blocklisted (the caller leaves them out). The
+    detector judges as in :func:`agents.fdi.agent_fdi_step`; the team is the robots in neither set, re-planned
+    by ``team_desired`` of their union (the one function both re-plan with); a robot in it parks (command 0);
+    otherwise the command is less its FDI compensation. With nobody blocklisted this is
+    :func:`agents.fdi.agent_fdi_step` itself. The one-robot form of :func:`team_fdi_blocklist_step`.
+    """
+    if not blocked:
+        return agent_fdi_step(det, k, estimate, neighbour_sum, n_neighbours, index, measured, desired, team_desired,
+                              gains, dt, up, judging)
+    r = residual(estimate, neighbour_sum, n_neighbours, index, measured, gains.ko)
+    events = det.judge(k, r[None], up, np.array([judging]))
+    out = det.excluded_set(0) | blocked
+    team = np.ones(det.n, dtype=bool)
+    team[sorted(out)] = False
+    nxt, u = excluding_step(estimate, r, index, team, team_desired(out, k), gains, dt)
+    if index in out:
+        u = np.zeros_like(u)  # out of the team: it parks
+    else:
+        off = det.command_offset(0)
+        if off is not None:
+            u = u - off
+    return nxt, u, events
+
+
+def team_fdi_blocklist_step(det: Detector, blocked: np.ndarray, k: int, estimates: FloatArray, sums: FloatArray,
+                            deg: np.ndarray, measured: FloatArray, desired: Desired, team_desired: TeamDesired,
+                            gains: Gains, dt: float, up: np.ndarray, judging: np.ndarray
+                            ) -> tuple[FloatArray, FloatArray, list[FdiEvent]]:
+    """Every robot's :func:`agent_fdi_blocklist_step` at once (the reference simulator's; row i is robot i).
+
+    ``blocked`` (N, N) bool: the blocklistings in force (:attr:`Accuser.blocked`). The rows that leave the same
+    robots out (excluded or blocklisted) step together; with nobody blocklisted this is
+    :func:`agents.fdi.team_fdi_step` itself.
+    """
+    if not blocked.any():
+        return team_fdi_step(det, k, estimates, sums, deg, measured, desired, team_desired, gains, dt, up, judging)
+    n = det.n
+    rows = np.arange(n)
+    r = residual(estimates, sums, deg, rows, measured, gains.ko)
+    events = det.judge(k, r, up, judging, up)
+    nxt, u = np.empty_like(estimates), np.empty((n, estimates.shape[-1]))
+    views: dict[frozenset[int], list[int]] = {}
+    for i in range(n):
+        views.setdefault(det.excluded_set(i) | frozenset(np.flatnonzero(blocked[i]).tolist()), []).append(i)
+    for out, group in views.items():
+        g = np.asarray(group, dtype=np.intp)
+        if not out:
+            nxt[g], u[g] = observer_controller_step(estimates[g], sums[g], deg[g], g, measured[g], desired, gains, dt)
+            continue
+        team = np.ones(n, dtype=bool)
+        team[sorted(out)] = False
+        nxt[g], u[g] = excluding_step(estimates[g], r[g], g, team, team_desired(out, k), gains, dt)
+    gone = det.excluded[rows, det.obs] | blocked[rows, det.obs]  # out of its own team: it parks, command 0
+    if gone.any():
+        u[gone] = 0.0
+    comp = det.compensating & ~gone
+    if comp.any():
+        u = u - np.where(comp[:, None], det.fhat, 0.0)
+    return nxt, u, events

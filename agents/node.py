@@ -54,7 +54,7 @@ import click
 import numpy as np
 import zenoh
 
-from agents.accuse import NO_EXCUSE, AccuseEvent, Accuser, Excuse, hops, params_for
+from agents.accuse import NO_EXCUSE, AccuseEvent, Accuser, Excuse, agent_fdi_blocklist_step, hops, params_for
 from agents.avoidance import AVOIDANCE_GAIN, AVOIDANCE_THRESHOLD_M, repulsive_velocity
 from agents.controller import Desired
 from agents.fdi import ArmClock, Detector, FdiEvent, agent_fdi_step, all_up, residual
@@ -228,8 +228,6 @@ class Agent(Node):
         self.latency_us: deque[float] = deque(maxlen=LATENCY_WINDOW)
         res = scenario.resilience
         blocklist = res is not None and res.blocklist
-        if blocklist and scenario.fdi is not None:
-            raise ValueError("'resilience.mode' blocklist and the [fdi] table do not run together yet")
         if blocklist and res is not None and res.authenticated and secure is None:
             raise NodeError("'resilience.authenticated' is what --secure gives (signed accusations): run with "
                              "--secure, or leave the key out")
@@ -631,6 +629,8 @@ class Agent(Node):
             if self.options.clock == "real":  # at its restart step, or now if that has passed
                 k0 = max(k0, self._current_step() + 1)
             xhat = self._restart_estimate(k0)
+            if self.acc is not None:  # catches up on the team's accusations (agents.accuse.Accuser.reset)
+                self.acc.reset(0, k0)
         self._start_step = k0
         if self.options.clock == "sim":
             self.run_lockstep(xhat, k0)
@@ -753,9 +753,16 @@ class Agent(Node):
         (:class:`formation.sim.simulator.SimBlocklist`): merge what the estimates of k that crossed carry, the
         liar's own false accusations, the blocklistings due, the detector on those estimates; then (11) and (17)
         without the senders blocklisted, over the team without them (re-planned as ``exclude`` does)."""
-        acc, sc = self.acc, self.sc
+        acc, sc, det = self.acc, self.sc, self.det
         assert acc is not None and self.acc_arm is not None  # set together
         n, d = sc.n_agents, sc.dim
+        fdi_events: list[FdiEvent] = []
+        if det is not None:  # [fdi] beside: the exclusions first (none from a sender blocklisted before k)
+            for j in sorted(got):
+                excl = self._carried.get(j, {}).get(sources[j])
+                if excl and not acc.blocked[0, j - 1]:
+                    det.merge(0, excl)
+            fdi_events = det.enter(k)
         fresh = [j for j in sorted(got) if sources[j] == k]  # a delayed link's older estimate is not judged
         carried = {j: self._res_in.get(j, {}).get(k) for j in fresh}
         for j in fresh:
@@ -790,6 +797,8 @@ class Agent(Node):
         keep = [j for j in sorted(got) if j - 1 not in blocked]
         neighbours = [got[j] for j in keep]
         trim = self.trim
+        if det is not None:  # the FDI step over the team without the robots excluded or blocklisted
+            return self._fdi_blocklist_step(k, xhat, neighbours, keep, blocked, pose, dt, fdi_events)
         if not blocked:
             if trim is not None:
                 return trimmed_agent_step(xhat, neighbours, [j - 1 for j in keep], self.idx, pose, self.desired(k),
@@ -803,6 +812,27 @@ class Agent(Node):
         team[sorted(blocked)] = False
         innovation = residual(xhat, total, count, self.idx, pose, sc.gains.ko)
         return excluding_step(xhat, innovation, self.idx, team, self.desired_team(blocked, k), sc.gains, dt)
+
+    def _fdi_blocklist_step(self, k: int, xhat: np.ndarray, neighbours: list[np.ndarray], keep: list[int],
+                            blocked: frozenset[int], pose: np.ndarray, dt: float, events: list[FdiEvent]
+                            ) -> tuple[np.ndarray, np.ndarray]:
+        """Step k with ``[fdi]`` beside the blocklist: :func:`agents.accuse.agent_fdi_blocklist_step` on the
+        senders not blocklisted (``keep``), as :meth:`advance` runs :func:`agents.fdi.agent_fdi_step`."""
+        det, sc = self.det, self.sc
+        assert det is not None and self.arm is not None and sc.fdi is not None  # set with the detector
+        judging = k >= self._quiet_until and self.arm.judging(k, sc.fdi.arm_after, self._start_step)
+        if self.trim is None:
+            total, count = sum_neighbours(xhat, neighbours), len(neighbours)
+        else:
+            total, count = trimmed_consensus_one(xhat, neighbours, [j - 1 for j in keep], self.trim, self.anchor), 0
+        nxt, u, judged = agent_fdi_blocklist_step(det, blocked, k, xhat, total, count, self.idx, pose,
+                                                  self.desired(k), self.desired_team, sc.gains, dt,
+                                                  _up_mask(self._state(k)), judging)
+        events += judged
+        self._z_prev = det.z[0]
+        if events:
+            self.report_fdi(events)
+        return nxt, u
 
     def report_accusations(self, events: list[AccuseEvent]) -> None:
         """Each accusation or blocklisting on ``<ns>/agent/<i>/fdi`` (an ``fdi`` message of event ``accused`` or

@@ -1,6 +1,6 @@
 """``[resilience] mode = "blocklist"`` in ``formation sim`` (formation.sim.simulator.SimBlocklist) and its results.
 
-The paper's team (a ring of 5, its [fdi] table left out: the two do not run together yet), lies from
+The paper's team (a ring of 5, its [fdi] table left out; the two together: tests/test_resil_fdi.py), lies from
 :mod:`experiment.scenario`'s ``kind = "lie"``.
 """
 
@@ -100,17 +100,18 @@ def test_lockstep_equals_the_simulator_bit_for_bit_with_the_blocklist(tmp_path: 
         (e.step, e.observer, e.event, e.target) for e in blk.events)
 
 
-def test_formation_sim_with_the_blocklist_writes_its_results_and_refuses_it_beside_fdi(tmp_path: Path) -> None:
+def test_formation_sim_with_the_blocklist_writes_its_results_and_runs_it_beside_fdi(tmp_path: Path) -> None:
     from click.testing import CliRunner
 
     from formation.cli.commands import main
 
-    refused = CliRunner().invoke(main, ["sim", "paper", "--resilience", "blocklist", "--out", str(tmp_path / "no"),
-                                        "--no-figures"])
-    assert refused.exit_code == 1 and refused.exception is not None and not (tmp_path / "no").exists()
-    assert refused.output.strip().splitlines() == [
-        "Error: <builtin:paper>: 'resilience.mode' 'blocklist' and the [fdi] table do not run together yet (each "
-        "re-plans the team on its own): give --fdi off, or --resilience trimmed"]
+    beside = CliRunner().invoke(main, ["sim", "paper", "--resilience", "blocklist", "--out", str(tmp_path / "fdi"),
+                                       "--no-figures"], catch_exceptions=False)
+    assert beside.exit_code == 0, beside.output
+    assert "resilience (blocklist, F = 1): 0 accusations; nobody blocklisted" in beside.output
+    both = json.loads((tmp_path / "fdi" / "summary.json").read_text())
+    assert both["fdi"]["action"] == "report" and both["resilience"]["blocklisted"] == {}
+    assert (tmp_path / "fdi" / "fdi.jsonl").is_file() and (tmp_path / "fdi" / "resilience.jsonl").is_file()
     spec = tmp_path / "lie.toml"
     spec.write_text(dumps(ring5([{"agent": 3, "start": LIE_AT, "kind": "lie", "offset": [0.2, 0.0]}],
                                 mode="trimmed", duration=30.0).raw))

@@ -54,19 +54,14 @@ class _Main(click.Group):
 
 def _load(spec: str, robot: str | None = None, fdi: str | None = None, resilience: str | None = None,
           runs: bool = False) -> Scenario:
-    """The scenario of a command, its flags applied; ``runs``: one that sim or run will run (refused in one line
-    if its tables do not run together)."""
+    """The scenario of a command, its flags applied; ``runs``: one that sim or run will run (every table runs
+    beside every other: the blocklist beside ``[fdi]`` too, docs/resilience.md)."""
     try:
         sc = load(spec, robot=robot)
         sc = sc.with_fdi(fdi) if fdi is not None else sc
         sc = sc.with_resilience(resilience) if resilience is not None else sc
     except ScenarioError as exc:
         raise click.ClickException(str(exc)) from exc
-    res = sc.resilience
-    if runs and res is not None and res.blocklist and sc.fdi is not None:
-        raise click.ClickException(f"{sc.source}: 'resilience.mode' {res.mode!r} and the [fdi] table do not run "
-                                   "together yet (each re-plans the team on its own): give --fdi off, or "
-                                   "--resilience trimmed")
     return sc
 
 

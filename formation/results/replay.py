@@ -171,7 +171,7 @@ def read_run(path: str | Path, scenario: Scenario, namespace: str, *, truncate: 
     With the blocklist (``[resilience]`` mode blocklist or both), also every robot's accusations and
     blocklistings (``fdi`` messages of events ``accused`` and ``blocklisted``) in the returned events; the
     errors are then over the robots not blocklisted (from the step any robot first blocklisted them), as the
-    simulator's.
+    simulator's; with both, over the robots neither excluded nor blocklisted (from the earlier step).
 
     With ``over_recorded`` the estimation error is over the robots whose
     estimates are recorded (:class:`Coverage`): a robot with no estimate is
@@ -257,8 +257,10 @@ def read_run(path: str | Path, scenario: Scenario, namespace: str, *, truncate: 
     team = None
     if fdi is not None:
         fdi.events.sort(key=lambda e: (e.step, e.observer, e.target, e.event))
-        team = metrics.team_from_exclusions(t.size - 1, n, fdi.excluded_steps("blocklisted" if blocklist
-                                                                              else "excluded"))
+        out = fdi.excluded_steps("excluded")  # out of the team: excluded (FDI) or blocklisted, the earlier
+        for v, at in fdi.excluded_steps("blocklisted").items():
+            out[v] = min(at, out.get(v, at))
+        team = metrics.team_from_exclusions(t.size - 1, n, dict(sorted(out.items())))
     sigma2_d = des.sigma2 if team is None else team_desired_sigma2(scenario.desired_team, t, team, scenario.dim)
     errors = metrics.team_errors(x, xhat, des.sigma1, sigma2_d, team)
     trace = Trace(

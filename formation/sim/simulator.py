@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.accuse import NO_EXCUSE, AccuseEvent, Accuser, hops, params_for
+from agents.accuse import NO_EXCUSE, AccuseEvent, Accuser, hops, params_for, team_fdi_blocklist_step
 from agents.controller import Desired, centralized_input
 from agents.fdi import ArmClock, Detector, FdiEvent, residual, team_fdi_step
 from agents.observer import (
@@ -159,8 +159,9 @@ def _run(scenario: Scenario, centralized: bool, progress: Callable[[int], None] 
                 now, late = _delayed_links(sched, adjacency, k, dt, seed)
             else:
                 now, late = adjacency, []
-            if fdi is not None:
-                fdi.begin(k, now, late, up)
+            if fdi is not None:  # what a blocklisted sender's estimate carries is left out, its exclusions too
+                fdi_now, fdi_late = blk.live(now, late) if blk is not None else (now, late)
+                fdi.begin(k, fdi_now, fdi_late, up)
             if blk is not None:
                 blk.begin(k, now)
         # What every robot publishes (a lying robot's estimate is off on the blocks it lies about): what its
@@ -168,7 +169,7 @@ def _run(scenario: Scenario, centralized: bool, progress: Callable[[int], None] 
         pub = scenario.published_all(xhat, k, frozen) if lies else xhat
         if stride > 1:  # xhat decimated: the error of every step now (else from the kept xhat below)
             diff = pub - x[k]
-            members = fdi.members if fdi is not None else blk.members if blk is not None else None
+            members = _members(fdi, blk)
             if members is not None:
                 diff = diff[:, members]  # the team's blocks; its robots below
             per_robot = np.einsum("ijk,ijk->i", diff, diff)
@@ -205,14 +206,15 @@ def _run(scenario: Scenario, centralized: bool, progress: Callable[[int], None] 
                 sums, deg = _delayed_sums(pub, now, late, history)
             else:
                 sums, deg = neighbour_sum_graph(pub, links)
-            if blk is not None and blk.acc.blocked.any():
-                nxt, u = blk.step(k, xhat, sums, deg, y, dk)
-            elif fdi is None:
-                nxt, u = observer_controller_step(xhat, sums, deg, rows, y, dk, gains, dt)
-            else:
-                nxt, u = fdi.step(k, xhat, sums, deg, y, dk, up)
+            blocked = blk.acc.blocked if blk is not None and blk.acc.blocked.any() else None
+            if fdi is not None:  # beside the blocklist: over the team without either's robots
+                nxt, u = fdi.step(k, xhat, sums, deg, y, dk, up, blocked)
                 if z_keep is not None and k % stride == 0:
                     z_keep[k // stride] = fdi.det.z
+            elif blk is not None and blocked is not None:
+                nxt, u = blk.step(k, xhat, sums, deg, y, dk)
+            else:
+                nxt, u = observer_controller_step(xhat, sums, deg, rows, y, dk, gains, dt)
             if down:
                 nxt[down] = xhat[down]  # a crashed robot's estimate does not move
             xhat = nxt
@@ -222,7 +224,7 @@ def _run(scenario: Scenario, centralized: bool, progress: Callable[[int], None] 
 
     if progress is not None:
         progress(K - (K // report_every) * report_every)
-    team = fdi.team(K) if fdi is not None else blk.team(K) if blk is not None else None
+    team = _team(fdi, blk, K)
     if team is None:
         sigma2_d = des.sigma2
         cen, form = metrics.centroid_error(x, des), metrics.formation_error(x, des)
@@ -240,6 +242,23 @@ def _run(scenario: Scenario, centralized: bool, progress: Callable[[int], None] 
         estimation_error=est_err, centroid_error=cen, formation_error=form,
         sigma1_d=des.sigma1, sigma2_d=sigma2_d, team=team, fdi_z=z_keep,
     ), fdi, blk
+
+
+def _members(fdi: SimFdi | None, blk: SimBlocklist | None) -> np.ndarray | None:
+    """The team of the error metrics at this step: the robots nobody has excluded (FDI) nor blocklisted (None:
+    everyone)."""
+    a = fdi.members if fdi is not None else None
+    b = blk.members if blk is not None else None
+    return a if b is None else b if a is None else a & b
+
+
+def _team(fdi: SimFdi | None, blk: SimBlocklist | None, n_steps: int) -> np.ndarray | None:
+    """Who is in the team at each step: out from the first step any robot excluded or blocklisted it."""
+    out = dict(fdi.excluded_steps()) if fdi is not None else {}
+    for v, s in (blk.blocklisted_steps() if blk is not None else {}).items():
+        out[v] = min(s, out.get(v, s))
+    n = fdi.det.n if fdi is not None else blk.acc.n if blk is not None else 0
+    return metrics.team_from_exclusions(n_steps, n, dict(sorted(out.items())))
 
 
 def _team_desired(sc: Scenario, cache: dict[frozenset[int], Desired], excluded: frozenset[int], k: int
@@ -308,12 +327,18 @@ class SimFdi:
             self.members = members
 
     def step(self, k: int, xhat: FloatArray, sums: FloatArray, deg: np.ndarray, y: FloatArray, dk: Desired,
-             up: np.ndarray) -> tuple[FloatArray, FloatArray]:
-        """Step k after the errors: :func:`agents.fdi.team_fdi_step` (the detector, every robot's step)."""
+             up: np.ndarray, blocked: np.ndarray | None = None) -> tuple[FloatArray, FloatArray]:
+        """Step k after the errors: :func:`agents.fdi.team_fdi_step` (the detector, every robot's step); with
+        ``blocked`` (the blocklistings in force, :class:`SimBlocklist`), :func:`agents.accuse.team_fdi_blocklist_step`
+        over the team without the robots excluded or blocklisted."""
         sc = self.sc
         self._judging[:] = self.arm.judging(k, self.params.arm_after)
-        nxt, u, events = team_fdi_step(self.det, k, xhat, sums, deg, y, dk, self.desired, sc.gains, sc.dt, up,
-                                       self._judging)
+        if blocked is not None:
+            nxt, u, events = team_fdi_blocklist_step(self.det, blocked, k, xhat, sums, deg, y, dk, self.desired,
+                                                     sc.gains, sc.dt, up, self._judging)
+        else:
+            nxt, u, events = team_fdi_step(self.det, k, xhat, sums, deg, y, dk, self.desired, sc.gains, sc.dt, up,
+                                           self._judging)
         self.events += events
         return nxt, u
 
@@ -366,9 +391,19 @@ class SimBlocklist:
         self.genuine: set[tuple[int, int, int]] = set()  # (accuser, accused, step), 0-based: those announced
         self.refused: set[tuple[int, int, int, int]] = set()  # (receiver, accuser, accused, step): forgeries dropped
 
-    def restart(self, agent: int) -> None:
-        """Robot ``agent`` (1-based) restarts: a fresh row, as a fresh robot process has."""
-        self.acc.reset(agent - 1)
+    def restart(self, agent: int, k: int) -> None:
+        """Robot ``agent`` (1-based) restarts at step k: a fresh row, as a fresh robot process has, that catches
+        up on the accusations its neighbours carry (:meth:`agents.accuse.Accuser.reset`)."""
+        self.acc.reset(agent - 1, k)
+
+    def live(self, now: FloatArray, late: list[tuple[int, int, int]]
+             ) -> tuple[FloatArray, list[tuple[int, int, int]]]:
+        """The links ``now`` and ``late`` less the senders each robot has blocklisted (in force before this step's
+        :meth:`begin`): what FDI beside the blocklist merges exclusions from."""
+        acc = self.acc
+        if not acc.blocked.any():
+            return now, late
+        return now * ~acc.blocked, [(r, j, src) for r, j, src in late if not acc.blocked[r, j]]
 
     def begin(self, k: int, now: FloatArray) -> None:
         """Step k before the errors: merge what the estimates of k that cross carry (from the senders not
@@ -494,7 +529,7 @@ def _restart(scenario: Scenario, xhat: FloatArray, y: FloatArray, k: int, fdi: S
             fdi.restart(i, scenario.schedule.warm_source(i, k, scenario.dt) if warm else None)
     if blk is not None:
         for i in restarting:
-            blk.restart(i)
+            blk.restart(i, k)
     for i, estimate in fresh.items():
         xhat[i - 1] = estimate
 
