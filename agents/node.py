@@ -494,6 +494,8 @@ class Agent(Node):
         res = None
         if self.acc is not None:  # its accusations (1-based) and its two largest scores (0: none)
             (a1, z1), (a2, z2) = self.acc.excuse(0)
+            if self.sc.robot_faults:  # a liar lying about its scores (excuse): Scenario.claimed_scores
+                (a1, z1), (a2, z2) = self.sc.claimed_scores(self.i, step) or ((a1, z1), (a2, z2))
             acc = tuple((a + 1, v + 1, s) for a, v, s in self.acc.carried(0))
             res = wire.EstimateRes(acc, ((a1 + 1, z1), (a2 + 1, z2)))
             if self.signer is not None and acc:

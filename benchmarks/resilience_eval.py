@@ -39,6 +39,7 @@ from formation.sim.simulator import simulate_resilience
 
 LIE_FROM_S = 21.0  # the team still moves along its path (it ends near 24 s): a frozen estimate lies
 DURATION_S = 60.0
+EXCUSE = 10.0  # the score a liar lying about its own scores claims (``excuse``): far above any honest one
 
 
 def dense_doc() -> dict:
@@ -106,6 +107,10 @@ def lie_entry(kind: str, size: float, liar: int, n: int, start: float, dim: int 
         e.update(offset=vec, accuse=[(liar - 2) % n + 1, liar % n + 1])
     elif kind == "on-off":  # its own block for 2 s, then truthful
         e.update(offset=vec, end=start + 2.0)
+    elif kind == "own+excuse":  # lies on its own block and about its own scores (claims 10 for two others)
+        e.update(offset=vec, excuse=EXCUSE)
+    elif kind == "all+excuse":
+        e.update(offset=vec, blocks="all", excuse=EXCUSE)
     else:
         raise ValueError(f"unknown lie kind {kind!r}")
     return e
@@ -166,6 +171,8 @@ def evaluate(team: str, kind: str, size: float, liar: int, seed: int) -> CaseRes
 
 
 KINDS = ("own", "neighbour", "far", "all", "frozen", "drift", "noise", "accuse", "own+accuse", "on-off")
+#: Run only when asked (``--kinds``): a liar that also lies about its own scores, the relay test's input.
+EXTRA_KINDS = ("own+excuse", "all+excuse")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -173,7 +180,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="one seed, sizes 0.03, 0.1, 0.3")
     ap.add_argument("--teams", default="ring5,ring7,dense",
                     help="comma-separated: ring5 (the paper's), ring7 (chords of two), dense (the built-in)")
+    ap.add_argument("--kinds", default=",".join(KINDS),
+                    help=f"comma-separated lie kinds (default: {', '.join(KINDS)}; also {', '.join(EXTRA_KINDS)})")
     args = ap.parse_args(argv)
+    kinds = [k for k in args.kinds.split(",") if k]
+    unknown = [k for k in kinds if k not in KINDS + EXTRA_KINDS]
+    if unknown:
+        ap.error(f"--kinds: unknown lie kind {unknown[0]!r} ({', '.join(KINDS + EXTRA_KINDS)})")
     teams = [t for t in args.teams.split(",") if t]
     bad = [t for t in teams if t not in ("ring5", "ring7", "dense")]
     if bad:
@@ -199,7 +212,7 @@ def main(argv: list[str] | None = None) -> int:
                      f"{sorted({i for r in r0 for i in r.honest_blocklisted}) or 'none'} | - | "
                      f"accusations after arming: {pre} | {max(r.est_err for r in r0):.4f} | "
                      f"{max(r.form_err for r in r0):.4f} |")
-        for kind in KINDS:
+        for kind in kinds:
             for size in (sizes if kind not in ("frozen", "accuse") else (0.0,)):
                 for liar in liars[team]:
                     rs = [evaluate(team, kind, size, liar, s) for s in seeds]

@@ -209,6 +209,19 @@ class Scenario:
         return [(f.agent, a, v) for f in self.robot_faults if f.kind == "lie" and f.forge
                 and f.active(t) and (step == 0 or not f.active(before)) for a, v in f.forge]
 
+    def claimed_scores(self, agent: int, step: int) -> tuple[tuple[int, float], tuple[int, float]] | None:
+        """What robot ``agent`` (1-based) carries as its two largest scores at ``step`` when a lie in force then
+        has it lie about them (``excuse``): ``((a, z), (b, z))``, a and b (0-based) the two lowest-numbered robots
+        other than itself; None when it reports its own (its detector's)."""
+        if not self.robot_faults:
+            return None
+        t = self.time(step)
+        for f in self.robot_faults:
+            if f.kind == "lie" and f.agent == agent and f.excuse is not None and f.active(t):
+                a, b = [j for j in range(self.n_agents) if j != agent - 1][:2]
+                return ((a, f.excuse), (b, f.excuse))
+        return None
+
     def initial_estimate_array(self) -> FloatArray:
         """(N, N, n): every robot's starting estimate (zeros, or each knowing its own position)."""
         n, d = self.n_agents, self.dim
@@ -315,6 +328,8 @@ class Scenario:
                     entry["accuse"] = list(r.accuse)
                 if r.forge:
                     entry["forge"] = [list(p) for p in r.forge]
+                if r.excuse is not None:
+                    entry["excuse"] = r.excuse
             robot.append(entry)
         return {"faults": faults, "crashes": crashes, "actuator_faults": actuator, "robot_faults": robot}
 

@@ -63,7 +63,7 @@ TABLE_KEYS: dict[str, frozenset[str]] = {
     "crashes[]": frozenset({"agent", "at", "restart", "warm"}),
     "actuator_faults[]": frozenset({"agent", "kind", "start", "end", "bias"}),
     "robot_faults[]": frozenset({"agent", "kind", "start", "end", "bias", "rate", "std", "offset", "blocks",
-                                     "mode", "accuse", "forge"}),
+                                     "mode", "accuse", "forge", "excuse"}),
     "fdi": frozenset({"action", "filter", "threshold_own", "threshold_other", "persistence", "dominance",
                       "arm_after", "give_up", "compensation_gain", "max_compensation", "horizon"}),
     "resilience": frozenset({"mode", "f", "anchor", "threshold", "persistence_s", "authenticated"}),
@@ -444,6 +444,7 @@ def _robot_fault(ft: _Table, n_agents: int, dim: int) -> RobotFault:
     mode = "offset"
     accuse: tuple[int, ...] = ()
     forge: tuple[tuple[int, int], ...] = ()
+    excuse: float | None = None
     if kind == "noise_burst":
         std = ft.number("std", positive=True)
     elif kind != "lie":
@@ -473,9 +474,13 @@ def _robot_fault(ft: _Table, n_agents: int, dim: int) -> RobotFault:
             accuse = _robot_ids(ft, "accuse", ft.get("accuse"), n_agents)
             if agent in accuse:
                 raise ft.err("accuse", f"names the liar itself (robot {agent}): a robot does not accuse itself")
+        if "excuse" in ft.data:
+            excuse = ft.number("excuse", positive=True)
+            if n_agents < 3:
+                raise ft.err("excuse", f"needs two robots besides the liar to claim scores for (N = {n_agents})")
     ft.done()
     return RobotFault(agent, start, end, kind, vector, std, blocks, mode, accuse,  # type: ignore[arg-type]
-                      forge)
+                      forge, excuse)
 
 
 def _forged(ft: _Table, given: Any, liar: int, n_agents: int) -> tuple[tuple[int, int], ...]:

@@ -81,7 +81,11 @@ class RobotFault:
     step (:mod:`agents.accuse`), and carry on *forged* ones, ``forge``:
     (accuser, accused) pairs in other robots' names, made up at its first step
     (dropped by every receiver when accusations are authenticated:
-    ``[resilience] authenticated``, what ``--secure`` gives).
+    ``[resilience] authenticated``, what ``--secure`` gives). With ``excuse``
+    (a score, > 0) it also lies about its own scores while in force: the two
+    largest its estimates carry (the input of the receivers' relay test,
+    :mod:`agents.accuse`) are ``excuse`` each, for the two lowest-numbered
+    robots other than itself, so that every receiver sees it excused.
     """
 
     agent: int
@@ -94,6 +98,7 @@ class RobotFault:
     mode: Literal["offset", "drift", "noise", "frozen", "accuse"] = "offset"
     accuse: tuple[int, ...] = ()
     forge: tuple[tuple[int, int], ...] = ()
+    excuse: float | None = None
 
     def active(self, t: float) -> bool:
         return self.start <= t < self.end

@@ -411,6 +411,10 @@ class SimBlocklist:
         acc, n = self.acc, self.acc.n
         carried = [acc.carried(j) for j in range(n)]
         self._excuses = [acc.excuse(j) for j in range(n)]  # what every estimate of k carries
+        for j in range(n) if self.sc.robot_faults else ():  # a liar lying about its scores (excuse)
+            claimed = self.sc.claimed_scores(j + 1, k)
+            if claimed is not None:
+                self._excuses[j] = claimed
         if any(carried):
             recv, send = np.nonzero(now)
             for i, j in zip(recv.tolist(), send.tolist(), strict=True):
