@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from agents.controller import Desired, Gains
+from agents.fdi import FdiEvent
 from agents.observer import agent_step
 from agents.tasks import FloatArray
 from bus import wire
@@ -226,3 +227,62 @@ class RobotStepWork:
 
     def encode_estimate(self, k: int, xhat: FloatArray) -> bytes:
         return wire.encode_estimate(self.robot, k, self.sc.time(k), 0, xhat)
+
+
+class RobotFdiStepWork(RobotStepWork):
+    """:class:`RobotStepWork` with the robot's fault detection, as a robot of the runtime runs it (``bare.py --work
+    core-fdi``): its one-row :class:`agents.fdi.Detector`, the exclusions its neighbours' estimates carry merged
+    before the step, :func:`agents.fdi.agent_fdi_step`, and its own estimate encoded with the ``fdi`` field (the
+    detector's z of the step before, the exclusions it knows, its compensation). The order of
+    ``agents.node.Agent.advance`` and ``publish_estimate`` on a schedule where every robot is up all along.
+    The scenario must have an ``[fdi]`` table.
+    """
+
+    def __init__(self, sc: scenario_mod.Scenario, robot: int) -> None:
+        from agents.fdi import ArmClock, Detector
+
+        if sc.fdi is None:
+            raise ValueError("RobotFdiStepWork: the scenario has no [fdi] table")
+        super().__init__(sc, robot)
+        self.fdi = sc.fdi
+        self.det = Detector(sc.fdi, self.n, self.dim, [self.idx], sc.dt)
+        self.arm = ArmClock(sc.schedule, sc.dt)
+        self.z_prev: FloatArray = np.zeros(self.n)  # the z of the step before the estimate being published
+        self.events: list[FdiEvent] = []  # every detector event, in order (the runtime publishes and logs each)
+        self._team: dict[frozenset[int], Desired] = {}
+
+    def desired_team(self, excluded: frozenset[int], k: int) -> Desired:
+        got = self._team.get(excluded)
+        if got is None:
+            got = self._team[excluded] = self.sc.desired_team(self.sc.times(), excluded)
+        return got.at(k)
+
+    @staticmethod
+    def carried(est: wire.Estimate) -> tuple[tuple[int, int], ...]:
+        """The exclusions an estimate carries, 0-based (as ``agents.node`` keeps them)."""
+        return () if est.fdi is None or not est.fdi.excl else tuple((t - 1, e) for t, e in est.fdi.excl)
+
+    def fdi_step(self, k: int, xhat: FloatArray, got: Sequence[FloatArray],
+                 carried: Sequence[tuple[tuple[int, int], ...]], pos: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Step k with the neighbour estimates ``got`` (by sender id) and what each carried: the next estimate and
+        the command."""
+        from agents.fdi import agent_fdi_step, all_up
+        from agents.observer import sum_neighbours
+
+        det = self.det
+        for c in carried:
+            if c:
+                det.merge(0, c)
+        events = det.enter(k)
+        judging = self.arm.judging(k, self.fdi.arm_after, 0)
+        nxt, u, judged = agent_fdi_step(det, k, xhat, sum_neighbours(xhat, got), len(got), self.idx, pos,
+                                        self.desired(k), self.desired_team, self.sc.gains, self.sc.dt,
+                                        all_up(self.n), judging)
+        self.events += events + judged
+        self.z_prev = det.z[0]
+        return nxt, u
+
+    def encode_estimate(self, k: int, xhat: FloatArray) -> bytes:
+        fdi = wire.EstimateFdi(self.z_prev, tuple((t + 1, e) for t, e in self.det.carried(0)),
+                               self.det.command_offset(0))
+        return wire.encode_estimate(self.robot, k, self.sc.time(k), 0, xhat, fdi)

@@ -46,6 +46,10 @@ machinery (schedules, faults, liveliness, status, the overload watch); what
 this pattern spends beyond the plain one is the work itself, on the same
 machine.
 
+``--work core-fdi``: ``--work core`` and each robot's fault detection as the runtime runs it (the built-in paper
+scenario's ``[fdi]`` table; :class:`benchmarks._common.RobotFdiStepWork`): the work pattern for a runtime that
+reports faults (``bench_runtime.py --targets``, the paper with FDI).
+
 ``--work fast``: the work of ``--work core`` with a fixed binary layout for every per-step message, preallocated
 buffers and one call for a robot's decode + step + encode (:mod:`benchmarks._kernel`, a prototype: the same bits
 as ``--work core``, ``tests/test_bare_work.py``). ``--work record``: the plain payloads, recorded as ``--work
@@ -215,7 +219,7 @@ def _sleep_until(t: float) -> None:
 
 
 # ----------------------------------------------------------------------------- --work core
-WORKS = ("none", "record", "core", "fast", "cy")
+WORKS = ("none", "record", "core", "core-fdi", "fast", "cy")
 KERNEL_DIR_ENV = "BARE_KERNEL_DIR"  # --work cy: where `python -m benchmarks._kernel_build DIR` put _kernel_cy
 
 
@@ -233,12 +237,17 @@ def _compiled_kernel() -> Any:
     return _kernel_cy
 
 
-def _work_scenario(n: int, steps: int, dt: float) -> Any:
-    """The ring of ``bench_runtime.py`` (point robots, the paper's gains), as long as the pattern."""
+def _work_scenario(n: int, steps: int, dt: float, fdi: bool = False) -> Any:
+    """The ring of ``bench_runtime.py`` (point robots, the paper's gains), as long as the pattern; ``fdi``: with
+    the built-in paper scenario's ``[fdi]`` table (``--work core-fdi``)."""
     import math
+    from dataclasses import replace
 
     from benchmarks._common import ring_scenario_text
-    from experiment.scenario import loads
+    from experiment.scenario import load, loads
+
+    if fdi:
+        return replace(_work_scenario(n, steps, dt), fdi=load("paper").fdi)
 
     radius = 0.6 / (2.0 * math.sin(math.pi / n))  # bench_runtime.NEIGHBOUR_GAP_M apart on the circle
     text = ring_scenario_text(n, (steps + 1) * dt, radius, radius, f"bare-work-{n}")
@@ -248,14 +257,18 @@ def _work_scenario(n: int, steps: int, dt: float) -> Any:
 
 
 class RobotWork:
-    """``--work core``, one robot: decode what arrives, step, encode and record what it puts."""
+    """``--work core``, one robot: decode what arrives, step, encode and record what it puts. ``--work core-fdi``:
+    its fault detection too (:class:`benchmarks._common.RobotFdiStepWork`)."""
 
     def __init__(self, args: argparse.Namespace, record_dir: Path) -> None:
-        from benchmarks._common import RobotStepWork
+        from benchmarks._common import RobotFdiStepWork, RobotStepWork
         from bus.recording import Recorder
 
-        sc = _work_scenario(args.n, args.steps, args.dt)
-        self.work = RobotStepWork(sc, args.id)
+        fdi = args.work == "core-fdi"
+        sc = _work_scenario(args.n, args.steps, args.dt, fdi=fdi)
+        self.work = RobotFdiStepWork(sc, args.id) if fdi else RobotStepWork(sc, args.id)
+        self.fdi = self.work if isinstance(self.work, RobotFdiStepWork) else None
+        self.carried: dict[int, tuple[tuple[int, int], ...]] = {}  # neighbour -> what its newest estimate carries
         self.xhat = sc.initial_estimate_array()[args.id - 1]
         self.sender = {keys.estimate_key(args.ns, j): j for j in args.neighbours}
         self.latest: dict[int, Any] = {}  # neighbour -> its newest estimate array
@@ -272,6 +285,8 @@ class RobotWork:
             return step
         est = self.work.decode_estimate(j, payload, last_step=self.last_step.get(j))
         self.latest[j], self.last_step[j] = est.array, est.step
+        if self.fdi is not None:
+            self.carried[j] = self.fdi.carried(est)
         return est.step
 
     def estimate(self, k: int) -> bytes:
@@ -280,7 +295,11 @@ class RobotWork:
     def step(self, k: int) -> tuple[bytes, bytes]:
         """Step k with what arrived: the command of k and the estimate of k + 1."""
         got = [self.latest[j] for j in sorted(self.latest)]
-        self.xhat, u = self.work.step(self.xhat, got, self.pos, self.work.desired(k))
+        if self.fdi is not None:
+            self.xhat, u = self.fdi.fdi_step(k, self.xhat, got, [self.carried.get(j, ()) for j in sorted(self.latest)],
+                                             self.pos)
+        else:
+            self.xhat, u = self.work.step(self.xhat, got, self.pos, self.work.desired(k))
         return self.work.encode_cmd(k, u), self.estimate(k + 1)
 
     def close(self) -> None:
@@ -449,7 +468,8 @@ def world(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
     subs = [] if rings else [session.declare_subscriber(k, _cb(inbox)) for k in cmd_keys]
     work: WorldWork | RecordWorldWork | None = None
     if args.work != "none":
-        work = {"record": RecordWorldWork, "core": WorldWork, "fast": FastWorldWork, "cy": FastWorldWork}[args.work](
+        work = {"record": RecordWorldWork, "core": WorldWork, "core-fdi": WorldWork, "fast": FastWorldWork,
+                "cy": FastWorldWork}[args.work](
             args, Path(args.record_dir))
     pose_keys = [keys.pose_key(ns, i) for i in range(1, n + 1)]
     control = Control(session, ns, "world", [f"agent/{i}" for i in range(1, n + 1)])
@@ -528,7 +548,8 @@ def robot(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
     subs = [] if rings else [session.declare_subscriber(k, _cb(inbox)) for k in wanted]
     work: RobotWork | FastRobotWork | RecordRobotWork | None = None
     if args.work != "none":
-        work = {"record": RecordRobotWork, "core": RobotWork, "fast": FastRobotWork, "cy": FastRobotWork}[args.work](
+        work = {"record": RecordRobotWork, "core": RobotWork, "core-fdi": RobotWork, "fast": FastRobotWork,
+                "cy": FastRobotWork}[args.work](
             args, Path(args.record_dir))
     control = Control(session, ns, f"agent/{me}", ["world", *(f"agent/{j}" for j in args.neighbours)])
     start = control.start()
@@ -823,7 +844,8 @@ def run_bare(n_agents: int, steps: int, clock: str, neighbours: Mapping[int, Seq
 
 
 # ----------------------------------------------------------------------------- --ab: bare, core and fast, interleaved
-AB_LABEL = {"none": "bare", "record": "bare + records", "core": "core", "fast": "fast", "cy": "cy"}
+AB_LABEL = {"none": "bare", "record": "bare + records", "core": "core", "core-fdi": "core + fdi", "fast": "fast",
+            "cy": "cy"}
 
 
 def _period_costs(n: int, reps: int = 300) -> dict[str, tuple[float, float]]:
@@ -974,7 +996,8 @@ def main() -> int:
                         "sample (as its real-time robots)")
     p.add_argument("--work", choices=WORKS, default="none",
                    help="none: the message pattern alone; core: each process also decodes, steps, encodes and "
-                        "records what a step needs; fast: the same work, fixed binary layout and one call; record: "
+                        "records what a step needs; core-fdi: core and the robots' fault detection (the paper's "
+                        "[fdi] table); fast: the same work as core, fixed binary layout and one call; record: "
                         "the plain payloads recorded (module docstring)")
     args = p.parse_args()
     if args.n < 2 or args.steps < 1:

@@ -45,7 +45,7 @@ from benchmarks._common import DT_S, REPO, cell, fmt, machine_header, ring_neigh
 from benchmarks.bare import INBOXES, BareResult, run_bare
 from bus import keys, security
 from bus.net import NetOptions, free_tcp_port, local_endpoint, open_session
-from bus.procstat import cmdline, machine_jiffies, pids, proc_stat
+from bus.procstat import cmdline, machine_jiffies, machine_steal, pids, proc_stat, steal_share
 from bus.recording import read_recording
 from experiment import scenario as scenario_mod
 from formation.sim.simulator import run as sim_run
@@ -327,17 +327,26 @@ def _stop(proc: subprocess.Popen) -> None:
 
 
 def run_once(label: str, scenario: str, sc: scenario_mod.Scenario, clock: str, out: Path, timeout_s: float,
-             ns: str, watch: bool = True, extra: Sequence[str] = (), repo: Path = REPO) -> RunResult:
-    """``formation run SCENARIO --clock CLOCK --no-figures [EXTRA...]`` with a timeout; collect what it left.
-    ``repo``: the checkout to run (its working directory: ``python -m`` takes its packages from there)."""
+             ns: str, watch: bool = True, extra: Sequence[str] = (), repo: Path = REPO, *, links: str | None = None,
+             defaults: bool = False, reference: bool = True) -> RunResult:
+    """``formation run SCENARIO --clock CLOCK --robot point --no-figures --links LINKS [EXTRA...]`` with a timeout;
+    collect what it left. ``repo``: the checkout to run (its working directory: ``python -m`` takes its packages
+    from there). ``links``: ``--links`` (default: the module's LINKS). ``defaults``: ``formation run SCENARIO --out
+    DIR --namespace NS [EXTRA...]`` and nothing else (real time, the scenario's robot, figures: what a user's
+    first run does). ``reference``: also run the reference simulator for the errors column."""
     res = RunResult(label, sc.n_agents, clock, sc.n_steps)
     out.parent.mkdir(parents=True, exist_ok=True)
     secure = extra[list(extra).index("--secure") + 1] if "--secure" in extra else None
     watcher = TokenClock(ns, secure, sc) if watch else None
     sampler = CpuSampler()
     procs = ProcCpu(ns)
-    args = [sys.executable, "-m", "formation", "run", scenario, "--clock", clock, "--robot", "point",
-            "--no-figures", "--out", str(out), "--namespace", ns, "--links", LINKS, *extra]
+    if defaults:
+        if clock != "real":
+            raise ValueError("run_once(defaults=True) runs formation run's default clock, real")
+        args = [sys.executable, "-m", "formation", "run", scenario, "--out", str(out), "--namespace", ns, *extra]
+    else:
+        args = [sys.executable, "-m", "formation", "run", scenario, "--clock", clock, "--robot", "point",
+                "--no-figures", "--out", str(out), "--namespace", ns, "--links", links or LINKS, *extra]
     if watcher is not None:
         args += ["--connect", watcher.endpoint]
     # beside the run directory: formation run refuses a directory holding files it did not write
@@ -393,6 +402,8 @@ def run_once(label: str, scenario: str, sc: scenario_mod.Scenario, clock: str, o
             continue
         setattr(res, attr, doc if attr == "status" else doc.get("final"))
     res.procs = _proc_stats(out / "logs")
+    if not reference:
+        return res
     try:
         res.ref_final = sim_run(sc)[1]["final"]
     except Exception as exc:  # noqa: BLE001 - a sanity column must not stop the benchmark
@@ -595,12 +606,8 @@ def run_bare_case(res: RunResult, sc: scenario_mod.Scenario, clock: str, ns: str
     neighbours = {i: sorted(state.senders(i)) for i in range(1, sc.n_agents + 1)}
 
     def measured(inbox: str, work: str, tag: str) -> tuple[BareResult, dict[str, float]]:
-        """One bare run and its processes' CPU per second between its first and last tick."""
-        procs = ProcCpu(f"{ns}/{tag}")
-        with procs:
-            bare = run_bare(sc.n_agents, sc.n_steps, clock, neighbours, dt=sc.dt, links=LINKS, ns=f"{ns}/{tag}",
-                            timeout_s=timeout_s, dim=sc.dim, inbox=inbox, work=work)
-        return bare, procs.per_second(bare.ticks[0], bare.ticks[-1]) if len(bare.ticks) > 1 else {}
+        return bare_measured(sc.n_agents, sc.n_steps, clock, neighbours, f"{ns}/{tag}", timeout_s, inbox=inbox,
+                             work=work, dt=sc.dt, dim=sc.dim)
 
     best: tuple[BareResult, dict[str, float]] | None = None
     best_inbox = INBOXES[0]
@@ -611,6 +618,18 @@ def run_bare_case(res: RunResult, sc: scenario_mod.Scenario, clock: str, ns: str
     assert best is not None
     res.bare, res.bare_cpu_per_s = best
     res.bare_work = measured(best_inbox, "core", f"{best_inbox}-work")
+
+
+def bare_measured(n: int, steps: int, clock: str, neighbours: dict[int, list[int]], ns: str, timeout_s: float, *,
+                  inbox: str = "ring", work: str = "none", dt: float = DT_S, dim: int = 2,
+                  links: str | None = None) -> tuple[BareResult, dict[str, float]]:
+    """One bare run (``bare.py``) and its processes' CPU per second between its first and last tick (``/proc``,
+    the same way as a runtime run's)."""
+    procs = ProcCpu(ns)
+    with procs:
+        bare = run_bare(n, steps, clock, neighbours, dt=dt, links=links or LINKS, ns=ns, timeout_s=timeout_s,
+                        dim=dim, inbox=inbox, work=work)
+    return bare, procs.per_second(bare.ticks[0], bare.ticks[-1]) if len(bare.ticks) > 1 else {}
 
 
 def _ratio(a: float | None, b: float | None) -> float | None:
@@ -797,19 +816,21 @@ def _holds(ok: bool, missed: float | None, gap: float | None, ticks: int, steps:
             and gap is not None and gap <= 2e3 * DT_S)
 
 
-def bare_scale_try(n: int, tag: str, work: str = "none") -> ScaleTry:
+def bare_scale_try(n: int, tag: str, work: str = "none", seconds: float = SCALE_S,
+                   inboxes: Sequence[str] = ("ring", "callback")) -> ScaleTry:
     """The bare pattern of a ring of n at 20 Hz, neighbour links: with the ring inbox, then (if that one does not
     hold) with the callback inbox. It holds if either does (the bound is the best bare pattern). ``work``:
-    ``bare.py --work`` (``"core"``: the pattern doing a step's work, without the runtime)."""
-    steps = int(round(SCALE_S / DT_S))
+    ``bare.py --work`` (``"core"``: the pattern doing a step's work, without the runtime); ``seconds``: the
+    try's length; ``inboxes``: the inboxes to try, in order."""
+    steps = int(round(seconds / DT_S))
     last: ScaleTry | None = None
     before = ""
-    for inbox in ("ring", "callback"):
+    for inbox in inboxes:
         b = run_bare(n, steps, "real", ring_neighbours(n), dt=DT_S, links="neighbours", ns=f"{tag}/{n}/{inbox}",
-                     timeout_s=realtime_timeout(n), inbox=inbox, work=work)
+                     timeout_s=realtime_timeout(n, seconds), inbox=inbox, work=work)
         missed, gap = _bare_missed_pct(b), _max_gap_ms(b.ticks)
         note = "; ".join(x for x in (before, "" if b.ok else b.error[:80]) if x)
-        who = f"bare{' + the work' if work != 'none' else ''} ({inbox} inbox)"
+        who = f"bare{'' if work == 'none' else ' + the work' if work == 'core' else f' --work {work}'} ({inbox} inbox)"
         last = ScaleTry(who, n, _holds(b.ok, missed, gap, len(b.ticks), steps), missed, gap,
                         len(b.ticks), steps, note)
         if last.holds:
@@ -819,21 +840,79 @@ def bare_scale_try(n: int, tag: str, work: str = "none") -> ScaleTry:
     return last
 
 
-def runtime_scale_try(n: int, tmp: Path, tag: str) -> ScaleTry:
+def runtime_scale_try(n: int, tmp: Path, tag: str, seconds: float = SCALE_S) -> ScaleTry:
     """``formation run --clock real --robot point --links neighbours`` on a ring of n at 20 Hz."""
     path = tmp / f"scale_ring{n}.toml"
-    path.write_text(runtime_ring_text(n, SCALE_S))
+    path.write_text(runtime_ring_text(n, seconds))
     sc = scenario_mod.load(path)
-    r = run_once(f"ring {n}", str(path), sc, "real", tmp / f"scale_run_{n}", realtime_timeout(n), f"{tag}/{n}",
-                 watch=False, extra=["--links", "neighbours", "--no-export"])
+    r = run_once(f"ring {n}", str(path), sc, "real", tmp / f"scale_run_{n}", realtime_timeout(n, seconds),
+                 f"{tag}/{n}", watch=False, extra=["--no-export"], links="neighbours", reference=False)
     shutil.rmtree(tmp / f"scale_run_{n}", ignore_errors=True)
     missed, gap = missed_pct(r), _max_gap_ms(r.ticks)
     return ScaleTry("runtime", n, _holds(r.ok, missed, gap, len(r.ticks), r.steps), missed, gap, len(r.ticks),
                     r.steps, r.brief[:80])
 
 
-def realtime_timeout(n: int) -> float:
-    return 120.0 + 1.0 * n + 1.5 * SCALE_S  # start-up (~0.5 s of CPU a child on 2 cores) + the run
+def realtime_timeout(n: int, seconds: float = SCALE_S) -> float:
+    return 120.0 + 1.0 * n + 1.5 * seconds  # start-up (~0.5 s of CPU a child on 2 cores) + the run
+
+
+class Bisection:
+    """The search of :func:`bisect_nmax` one try at a time, so that several patterns' searches can interleave:
+    :meth:`next_n` is the next size to try (None once done), :meth:`record` its outcome. Doubling from ``start``
+    (at most ``cap``), then bisecting until the bracket is at most ``resolution`` of its low end (and 1)."""
+
+    def __init__(self, start: int = SCALE_START, cap: int = SCALE_CAP, resolution: float = SCALE_RESOLUTION) -> None:
+        self.start, self.cap, self.resolution = start, cap, resolution
+        self.lo: int | None = None  # the largest size that held
+        self.hi: int | None = None  # the smallest size that did not
+        self.started = False
+        self.done = False
+        self.stopped = ""  # why it stopped before its resolution (the budget), if it did
+
+    def next_n(self) -> int | None:
+        if self.done:
+            return None
+        if not self.started:
+            return self.start
+        assert self.lo is not None  # a failed start is done
+        if self.hi is None:
+            nxt = min(self.cap, 2 * self.lo)
+            if nxt != self.lo:
+                return nxt
+        elif self.hi - self.lo > max(1, int(self.lo * self.resolution)):
+            return (self.lo + self.hi) // 2
+        self.done = True
+        return None
+
+    def record(self, n: int, holds: bool) -> None:
+        if not self.started:
+            self.started = True
+            if not holds:
+                self.hi, self.done = n, True
+                return
+        if holds:
+            self.lo = n
+        else:
+            self.hi = n
+
+    def stop(self, why: str) -> None:
+        self.done, self.stopped = True, why
+
+    @property
+    def n_max(self) -> int | None:
+        return self.lo
+
+    def precision(self) -> str:
+        """What the result says: the bracket it ended with."""
+        if not self.started:
+            return "not measured" + (f" ({self.stopped})" if self.stopped else "")
+        early = f"; stopped early: {self.stopped}" if self.stopped else ""
+        if self.lo is None:
+            return f"< {self.start} (the first size, {self.start}, did not hold)"
+        if self.hi is None:
+            return f">= {self.lo} (held at every size tried, up to {self.lo}){early}"
+        return f"{self.lo} <= N_max < {self.hi} (to {100.0 * (self.hi - self.lo) / self.lo:.0f} %){early}"
 
 
 def bisect_nmax(trial: Callable[[int], ScaleTry], start: int = SCALE_START,
@@ -841,33 +920,15 @@ def bisect_nmax(trial: Callable[[int], ScaleTry], start: int = SCALE_START,
     """The largest N that holds, by doubling from ``start`` and bisecting to ``SCALE_RESOLUTION``; every try.
     None when ``start`` itself does not hold. Assumes that holding is monotone in N."""
     tried: list[ScaleTry] = []
-
-    def holds(n: int) -> bool:
+    search = Bisection(start, cap, SCALE_RESOLUTION)
+    while (n := search.next_n()) is not None:
         got = trial(n)
         tried.append(got)
         print(f"<!-- scale: {got.who} N = {n}: {'holds' if got.holds else 'does not hold'} (missed "
               f"{fmt(got.missed_pct)} %, longest tick gap {fmt(got.max_gap_ms, '.0f')} ms) -->", file=sys.stderr,
               flush=True)
-        return got.holds
-
-    if not holds(start):
-        return None, tried
-    lo, hi = start, None
-    while hi is None:
-        nxt = min(cap, 2 * lo)
-        if nxt == lo:
-            return lo, tried
-        if holds(nxt):
-            lo = nxt
-        else:
-            hi = nxt
-    while hi - lo > max(1, int(lo * SCALE_RESOLUTION)):
-        mid = (lo + hi) // 2
-        if holds(mid):
-            lo = mid
-        else:
-            hi = mid
-    return lo, tried
+        search.record(n, got.holds)
+    return search.n_max, tried
 
 
 def scale_tables(bare: tuple[int | None, list[ScaleTry]], runtime: tuple[int | None, list[ScaleTry]],
@@ -1074,6 +1135,648 @@ def main(quick: bool = False, sizes: Sequence[int] | None = None, keep: bool = F
     return 0
 
 
+# ----------------------------------------------------------------------------- --targets: issue 30 in one invocation
+# Pure part first (the table and the verdicts: tests/test_bench_targets.py), then the driver.
+LOAD_QUIET_PER_CORE = 2.5  # a run counts for target 1 when its 1-min load average stayed below this x the cores
+TARGET_PAPER_MISSED_PCT = 0.1
+TARGET_RING10_MISSED_PCT = 0.5
+TARGET_RUNTIME_OF_WORK = 0.8  # lockstep and N_max: the runtime >= this x bare + the work
+TARGET_WORK_OF_BARE = 0.8  # lockstep and N_max: bare + the work >= this x bare
+TARGET_CPU_RATIO = 1.2  # robot CPU a period at 20 Hz: runtime <= this x bare + the work, the work <= this x bare
+TARGET_STARTUP_N = 100
+
+
+@dataclass
+class Target:
+    """One row of the targets table: a figure (the median of its tries) against a bound.
+
+    ``kind``: ``"ratio"``, the figure over another pattern's (``against``, also a median) must be ``op`` ``limit``;
+    ``"abs"``, the figure itself must be ``op`` ``limit``; ``"info"``, no bound (printed, never judged).
+    """
+
+    section: str
+    name: str
+    unit: str
+    values: list[float]  # the tries' figures
+    kind: str = "abs"
+    op: str = "<"
+    limit: float = math.nan
+    against: list[float] = field(default_factory=list)
+    against_name: str = ""
+    note: str = ""
+
+    @property
+    def measured(self) -> float | None:
+        vals = [v for v in self.values if v is not None and not math.isnan(v)]
+        return statistics.median(vals) if vals else None
+
+    @property
+    def reference(self) -> float | None:
+        vals = [v for v in self.against if v is not None and not math.isnan(v)]
+        return statistics.median(vals) if vals else None
+
+    @property
+    def ratio(self) -> float | None:
+        return _ratio(self.measured, self.reference) if self.kind == "ratio" else None
+
+    def met(self) -> bool | None:
+        """Whether the bound holds; None when it cannot be judged (not measured, or no bound)."""
+        if self.kind == "info":
+            return None
+        got = self.ratio if self.kind == "ratio" else self.measured
+        if self.kind == "ratio" and self.measured is not None and self.reference == 0:
+            got = 1.0 if self.measured == 0 else math.inf  # 0 / 0: as good as the reference
+        if got is None:
+            return None
+        return {"<": got < self.limit, "<=": got <= self.limit, ">=": got >= self.limit, ">": got > self.limit,
+                "==": got == self.limit}[self.op]
+
+    def bound_text(self) -> str:
+        if self.kind == "info":
+            return "-"
+        if self.kind == "abs":
+            return f"{self.op} {self.limit:g} {self.unit}".strip()
+        ref = self.reference
+        at = f" = {fmt(self.limit * ref, '.3g')} {self.unit}".rstrip() if ref is not None else ""
+        return f"{self.op} {self.limit:g} x {self.against_name} ({fmt(ref, '.3g')}){at}"
+
+
+def targets_table(rows: Sequence[Target]) -> list[str]:
+    """The Markdown table: target | measured (median of tries) | bound | ratio | met?"""
+    out = ["| § | target | measured (median of tries) | tries | bound | ratio | met? |",
+           "|---|---|---:|---:|---|---:|---|"]
+    for t in rows:
+        met = t.met()
+        verdict = "-" if met is None and t.kind == "info" else "not measured" if met is None else _verdict(met)
+        n = len([v for v in t.values if v is not None and not math.isnan(v)])
+        note = f" ({cell(t.note)})" if t.note else ""
+        out.append(f"| {t.section} | {cell(t.name)}{note} | {fmt(t.measured, '.3g')} {t.unit} | {n} | "
+                   f"{cell(t.bound_text())} | {fmt(t.ratio)} | {verdict} |")
+    return out
+
+
+def quiet_runs(loads: Sequence[float | None], cores: int) -> list[bool]:
+    """Which runs count for target 1: their highest 1-min load average during the run below 2.5 x the cores."""
+    return [v is not None and v < LOAD_QUIET_PER_CORE * cores for v in loads]
+
+
+def counted_missed(missed: Sequence[float | None], flagged: Sequence[bool | None],
+                   loads: Sequence[float | None], cores: int) -> tuple[list[float], int, int]:
+    """The missed shares of the runs that count, how many of those were flagged, and how many count."""
+    quiet = quiet_runs(loads, cores)
+    kept = [m for m, q in zip(missed, quiet, strict=True) if q and m is not None]
+    flags = sum(bool(f) for f, q, m in zip(flagged, quiet, missed, strict=True) if q and m is not None)
+    return kept, flags, len(kept)
+
+
+def half_of(n: int | None, low: int = 3) -> int | None:
+    return None if n is None else max(low, n // 2)
+
+
+# ----------------------------------------------------------------------------- --targets: the plan and its budget
+@dataclass
+class TargetPlan:
+    """What ``--targets`` measures; :func:`target_plan` gives the full and the ``--quick`` ones."""
+
+    tries: int = 3
+    paper_runs: int = 10
+    paper_s: float | None = None  # None: the built-in paper scenario as it is (60 s); else a copy this long
+    ring10_s: float = 20.0
+    lockstep: tuple[tuple[int, int], ...] = ((5, 1000), (20, 300))  # (N, steps)
+    paper_lockstep_s: float | None = None  # None: the built-in paper scenario (1200 steps)
+    cpu_s: float = 10.0
+    cpu_sizes: tuple[int, ...] = (5, 20)  # and the runtime's N_max / 2
+    scale_s: float = 10.0
+    scale_start: int = 20
+    scale_cap: int = 160
+    scale_resolution: float = 0.125
+    past_factor: float = 1.5
+    startup_sizes: tuple[int, ...] = (100, 50, 20, 5)
+    startup_s: float = 2.0
+    fast: bool = True  # bare.py --work fast beside bare + the work (the prototype's layout)
+
+
+def target_plan(quick: bool, tries: int, paper_runs: int) -> TargetPlan:
+    if not quick:
+        return TargetPlan(tries=tries, paper_runs=paper_runs)
+    return TargetPlan(tries=1, paper_runs=1, paper_s=4.0, ring10_s=3.0, lockstep=((5, 100),), paper_lockstep_s=5.0,
+                      cpu_s=3.0, cpu_sizes=(5,), scale_s=3.0, scale_start=4, scale_cap=8, scale_resolution=1.0,
+                      startup_sizes=(10, 5), startup_s=1.0)
+
+
+class Budget:
+    """The invocation's wall-time budget: estimates a try's time a priori, corrects the estimate by what the
+    tries of the same kind took (measured / estimated, the median), and says what would overrun."""
+
+    def __init__(self, minutes: float) -> None:
+        self.start = time.monotonic()
+        self.total_s = 60.0 * minutes
+        self.factor: dict[str, list[float]] = {}
+        self.dropped: list[str] = []
+
+    def elapsed(self) -> float:
+        return time.monotonic() - self.start
+
+    def left(self, share: float = 1.0) -> float:
+        """Seconds left until ``share`` of the budget has passed."""
+        return share * self.total_s - self.elapsed()
+
+    @staticmethod
+    def prior(kind: str, n: int, length: float) -> float:
+        """A priori seconds of one try (2-core VM): start-up grows with N; ``length`` is seconds (real time) or
+        steps (lockstep)."""
+        if kind == "paper":
+            return 8.0 + length + 12.0  # start-up, the run, figures, export and the merge of the records
+        if kind == "runtime-real":
+            return 4.0 + 0.22 * n + length + 3.0
+        if kind == "runtime-sim":
+            return 4.0 + 0.22 * n + length / (2000.0 / n) + 3.0
+        if kind == "bare-real":
+            return 1.5 + 0.18 * n + length + 1.0
+        return 1.5 + 0.18 * n + length / (5000.0 / n) + 1.0  # bare-sim
+
+    def estimate(self, kind: str, n: int, length: float) -> float:
+        got = self.factor.get(kind)
+        return self.prior(kind, n, length) * (statistics.median(got) if got else 1.0)
+
+    def note(self, kind: str, n: int, length: float, took_s: float) -> None:
+        self.factor.setdefault(kind, []).append(took_s / self.prior(kind, n, length))
+
+    def drop(self, what: str) -> None:
+        self.dropped.append(what)
+        print(f"<!-- budget: dropped {what} ({self.elapsed() / 60:.1f} of {self.total_s / 60:.0f} min gone) -->",
+              flush=True)
+
+
+class LoadSampler(_Sampler):
+    """The machine's 1-min load average and CPU steal counters (``/proc/stat``), every second."""
+
+    def __init__(self, interval_s: float = 1.0) -> None:
+        super().__init__(interval_s, "load-sampler")
+
+    def _read(self) -> tuple[float, tuple[int, int] | None]:
+        return os.getloadavg()[0], machine_steal()
+
+    def summary(self) -> tuple[float | None, float | None]:
+        """The highest 1-min load average seen, and the steal share over the whole sampling [%]."""
+        if not self.samples:
+            return None, None
+        load = max(s[1][0] for s in self.samples)
+        share = steal_share(self.samples[0][1][1], self.samples[-1][1][1])
+        return load, None if share is None else 100.0 * share
+
+
+@dataclass
+class TargetTry:
+    """One try of ``--targets``, as printed when it finishes."""
+
+    part: str  # "paper", "ring10", "scale", "lockstep", "cpu", "past", "startup"
+    case: str
+    pattern: str  # "bare", "bare + work", "bare + work + fdi", "fast", "runtime"
+    n: int
+    round: int
+    ok: bool
+    wall_s: float
+    load_start: float
+    load_max: float | None
+    steal_pct: float | None
+    steps_s: float | None = None
+    missed_pct: float | None = None
+    max_gap_ms: float | None = None
+    robot_ms: float | None = None  # robot CPU a period at 20 Hz (mean over the robots), or a step in lockstep
+    flagged: bool | None = None
+    all_ready_s: float | None = None
+    first_alive_s: float | None = None
+    holds: bool | None = None
+    note: str = ""
+
+
+TRY_HEADER = ("| # | part | case | pattern | N | round | ok | steps/s | missed % | longest tick gap ms | "
+              "robot CPU ms a period | flagged | all ready s | load 1 min: start / max | steal % | wall s | note |")
+
+
+def try_line(k: int, t: TargetTry) -> str:
+    flag = "-" if t.flagged is None else "yes" if t.flagged else "no"
+    holds = "" if t.holds is None else (" holds" if t.holds else " does not hold")
+    return (f"| {k} | {t.part} | {t.case} | {t.pattern} | {t.n} | {t.round} | {'ok' if t.ok else 'FAILED'}{holds} | "
+            f"{fmt(t.steps_s, ',.0f')} | {fmt(t.missed_pct)} | {fmt(t.max_gap_ms, '.0f')} | {fmt(t.robot_ms, '.3f')} | "
+            f"{flag} | {fmt(t.all_ready_s)} | {t.load_start:.2f} / {fmt(t.load_max)} | {fmt(t.steal_pct, '.1f')} | "
+            f"{t.wall_s:.0f} | {cell(t.note[:100])} |")
+
+
+def _mean_robot_ms(cpu: dict[str, float], per_s: float) -> float | None:
+    """A robot's CPU per period (per step) [ms], the mean over the robots (``/proc`` counts 10 ms ticks: over a
+    short run one robot's figure moves in coarse steps, the mean less)."""
+    vals = [v for k, v in cpu.items() if k.startswith("robot")]
+    return 1e3 * statistics.fmean(vals) / per_s if vals and per_s > 0 else None
+
+
+def _paper_text(duration_s: float) -> str:
+    """The built-in paper scenario, ``duration_s`` long (``--quick``)."""
+    text = (REPO / "experiment" / "scenarios" / "paper.toml").read_text()
+    if "duration = 60.0\n" not in text:
+        raise RuntimeError("experiment/scenarios/paper.toml no longer says `duration = 60.0`: update _paper_text")
+    return text.replace("duration = 60.0\n", f"duration = {duration_s}\n")
+
+
+class TargetRunner:
+    """Runs the tries of ``--targets``, prints each as it finishes, keeps them."""
+
+    def __init__(self, plan: TargetPlan, budget: Budget, tmp: Path) -> None:
+        self.plan, self.budget, self.tmp = plan, budget, tmp
+        self.tries: list[TargetTry] = []
+        self.tag = f"bench-targets-{os.getpid()}"
+        self._specs: dict[tuple[int, float], tuple[str, scenario_mod.Scenario]] = {}
+
+    def ring(self, n: int, seconds: float) -> tuple[str, scenario_mod.Scenario]:
+        key = (n, seconds)
+        if key not in self._specs:
+            path = self.tmp / f"ring{n}_{seconds:g}s.toml"
+            path.write_text(runtime_ring_text(n, seconds))
+            self._specs[key] = (str(path), scenario_mod.load(path))
+        return self._specs[key]
+
+    def paper(self, seconds: float | None, point: bool) -> tuple[str, scenario_mod.Scenario]:
+        if seconds is None:
+            spec = "paper"
+        else:
+            path = self.tmp / f"paper_{seconds:g}s.toml"
+            path.write_text(_paper_text(seconds))
+            spec = str(path)
+        sc = scenario_mod.load(spec)
+        return spec, replace(sc, world=replace(sc.world, robot="point")) if point else sc
+
+    def _go(self, t_kind: str, n: int, length: float, fn: Callable[[], TargetTry]) -> TargetTry:
+        load0 = os.getloadavg()[0]
+        start = time.monotonic()
+        with LoadSampler() as ls:
+            got = fn()
+        got.wall_s = time.monotonic() - start
+        got.load_start = load0
+        got.load_max, got.steal_pct = ls.summary()
+        self.budget.note(t_kind, n, length, got.wall_s)
+        self.tries.append(got)
+        print(try_line(len(self.tries), got), flush=True)
+        return got
+
+    # -- the runtime
+    def runtime_real(self, part: str, case: str, n: int, seconds: float, rnd: int, *, watch: bool = False,
+                     default_links: bool = False) -> TargetTry:
+        spec, sc = self.ring(n, seconds)
+        k = len(self.tries)
+        out = self.tmp / f"t{k}"
+
+        def go() -> TargetTry:
+            r = run_once(case, spec, sc, "real", out, realtime_timeout(n, seconds), f"{self.tag}/{k}", watch=watch,
+                         extra=["--no-export"], links="mesh" if default_links else "neighbours", reference=False)
+            flagged = _flagged(out, r)
+            shutil.rmtree(out, ignore_errors=True)
+            return TargetTry(part, case, "runtime", n, rnd, r.ok, 0.0, 0.0, None, None,
+                             missed_pct=missed_pct(r), max_gap_ms=_max_gap_ms(r.ticks),
+                             robot_ms=_mean_robot_ms(r.cpu_per_s, 1.0 / DT_S), flagged=flagged,
+                             all_ready_s=r.all_ready_s, first_alive_s=r.first_alive_s, note=r.brief,
+                             holds=_holds(r.ok, missed_pct(r), _max_gap_ms(r.ticks), len(r.ticks), r.steps))
+        return self._go("runtime-real", n, seconds, go)
+
+    def paper_default(self, rnd: int) -> TargetTry:
+        spec, sc = self.paper(self.plan.paper_s, point=False)
+        k = len(self.tries)
+        out = self.tmp / f"t{k}"
+
+        def go() -> TargetTry:
+            r = run_once("paper", spec, sc, "real", out, run_timeout(sc, "real") + 60.0, f"{self.tag}/{k}",
+                         watch=False, defaults=True, reference=False)
+            flagged = _flagged(out, r)
+            shutil.rmtree(out, ignore_errors=True)
+            return TargetTry("paper", "formation run (defaults)", "runtime", sc.n_agents, rnd, r.ok, 0.0, 0.0, None,
+                             None, missed_pct=missed_pct(r), max_gap_ms=_max_gap_ms(r.ticks), flagged=flagged,
+                             note=r.brief)
+        return self._go("paper", sc.n_agents, sc.duration, go)
+
+    def runtime_sim(self, case: str, spec: str, sc: scenario_mod.Scenario, rnd: int) -> TargetTry:
+        k = len(self.tries)
+        out = self.tmp / f"t{k}"
+
+        def go() -> TargetTry:
+            r = run_once(case, spec, sc, "sim", out, run_timeout(sc, "sim"), f"{self.tag}/{k}", watch=False,
+                         extra=["--no-export"], links="neighbours", reference=False)
+            shutil.rmtree(out, ignore_errors=True)
+            sps = r.steps_per_s if r.ok else None
+            return TargetTry("lockstep", case, "runtime", sc.n_agents, rnd, r.ok, 0.0, 0.0, None, None,
+                             steps_s=sps, robot_ms=_mean_robot_ms(r.cpu_per_s, sps) if sps else None, note=r.brief)
+        return self._go("runtime-sim", sc.n_agents, sc.n_steps, go)
+
+    # -- the bare patterns
+    def bare(self, part: str, case: str, n: int, clock: str, length: float, work: str, rnd: int) -> TargetTry:
+        """``length``: seconds (real time) or steps (lockstep)."""
+        steps = int(round(length / DT_S)) if clock == "real" else int(length)
+        k = len(self.tries)
+        label = {"none": "bare", "core": "bare + work", "core-fdi": "bare + work + fdi", "fast": "fast"}[work]
+
+        def go() -> TargetTry:
+            b, cpu = bare_measured(n, steps, clock, ring_neighbours(n), f"{self.tag}/{k}",
+                                   realtime_timeout(n, length if clock == "real" else steps * DT_S),
+                                   inbox="ring", work=work, links="neighbours")
+            per_s = 1.0 / DT_S if clock == "real" else b.steps_per_s
+            missed, gap = _bare_missed_pct(b), _max_gap_ms(b.ticks)
+            return TargetTry(part, case, label, n, rnd, b.ok, 0.0, 0.0, None, None,
+                             steps_s=b.steps_per_s if b.ok and clock == "sim" else None,
+                             missed_pct=missed if clock == "real" else None,
+                             max_gap_ms=gap if clock == "real" else None,
+                             robot_ms=_mean_robot_ms(cpu, per_s) if b.ok else None, note=b.error,
+                             holds=_holds(b.ok, missed, gap, len(b.ticks), steps) if clock == "real" else None)
+        return self._go(f"bare-{clock}", n, length, go)
+
+
+def _flagged(out: Path, r: RunResult) -> bool | None:
+    """Whether the run's summary says the machine did not keep up (``overloaded`` with a worst process)."""
+    try:
+        over = json.loads((out / "summary.json").read_text()).get("overloaded")
+    except (OSError, ValueError):
+        return None if not r.ok else False
+    return over is not None and over.get("worst") is not None
+
+
+SCALE_SIDES = (("bare", "none"), ("bare + work", "core"), ("runtime", "runtime"), ("fast", "fast"))
+
+
+def targets_main(plan: TargetPlan, budget_min: float) -> int:
+    budget = Budget(budget_min)
+    cores = os.cpu_count() or 1
+    print("\n".join([f"# zenoh-formation: issue 30's targets in one invocation (budget {budget_min:g} min)", "",
+                     *machine_header()]), flush=True)
+    print(f"Plan: {plan.paper_runs} default paper runs and {plan.tries} rings of 10 ({plan.ring10_s:g} s) first; then "
+          f"N_max at 20 Hz ({plan.scale_s:g} s tries, doubling from {plan.scale_start} to at most {plan.scale_cap}, "
+          f"bisected to {100 * plan.scale_resolution:g} %), the patterns interleaved; then {plan.tries} rounds of "
+          "lockstep, 20 Hz robot CPU, past N_max and start-up, the patterns' order swapped every round. Bare patterns "
+          "use the ring inbox; every pattern links `neighbours` except the default runs (paper, start-up).\n",
+          flush=True)
+    print(TRY_HEADER + "\n|" + "---|" * TRY_HEADER.count(" | ") + "---|", flush=True)
+    tmp = Path(tempfile.mkdtemp(prefix="bench_targets_"))
+    run = TargetRunner(plan, budget, tmp)
+    sides = [s for s in SCALE_SIDES if plan.fast or s[1] != "fast"]
+    searches = {name: Bisection(plan.scale_start, plan.scale_cap, plan.scale_resolution) for name, _ in sides}
+    try:
+        _targets_periods(run, plan, budget)
+        _targets_scale(run, plan, budget, searches)
+        _targets_rounds(run, plan, budget, searches)
+    except KeyboardInterrupt:
+        print("<!-- interrupted: the tables below hold the tries so far -->", flush=True)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    rows = target_rows(run.tries, searches, plan, cores)
+    out = ["", *medians_table(run.tries), *scale_summary(searches), "## Targets (issue 30)", "",
+           *targets_table(rows), "",
+           f"- Medians of the tries; a ratio is of the two patterns' medians (tries interleaved). Paper runs count "
+           f"for target 1 when their 1-min load average stayed below {LOAD_QUIET_PER_CORE:g} x {cores} cores.",
+           f"- Dropped for the budget: {'; '.join(budget.dropped) if budget.dropped else 'nothing'}.",
+           f"- Wall time: {budget.elapsed() / 60:.1f} min of {budget_min:g}. Load average (1/5/15 min) at the end: "
+           f"{' / '.join(f'{v:.2f}' for v in os.getloadavg())}.", ""]
+    print("\n".join(out), flush=True)
+    return 0
+
+
+def _targets_periods(run: TargetRunner, plan: TargetPlan, budget: Budget) -> None:
+    """Target 1 first, while nothing of this invocation has loaded the machine yet: the default paper runs and
+    the rings of 10, interleaved (a ring after every third paper run)."""
+    share = 0.45  # of the whole budget, at most (at least 3 paper runs when there are that many)
+    rings = 0
+    for k in range(plan.paper_runs):
+        est = budget.estimate("paper", 5, plan.paper_s or 60.0)
+        if k >= min(3, plan.paper_runs) and budget.left(share) < est:
+            budget.drop(f"paper runs {k + 1}-{plan.paper_runs} (each about {est:.0f} s)")
+            break
+        run.paper_default(k + 1)
+        if (k % 3 == 2 or k == plan.paper_runs - 1) and rings < plan.tries:
+            rings += 1
+            run.runtime_real("ring10", "ring 10, 20 Hz", 10, plan.ring10_s, rings)
+    while rings < plan.tries:
+        rings += 1
+        run.runtime_real("ring10", "ring 10, 20 Hz", 10, plan.ring10_s, rings)
+
+
+def _targets_scale(run: TargetRunner, plan: TargetPlan, budget: Budget, searches: dict[str, Bisection]) -> None:
+    """N_max at 20 Hz of every pattern (``searches``: name -> its search, in :data:`SCALE_SIDES`), the searches
+    interleaved (one size of each in turn, the order swapped every turn), until 62 % of the budget is gone
+    (fast's search stops first, at 50 %)."""
+    sides = [s for s in SCALE_SIDES if s[0] in searches]
+    turn = 0
+    while any(not s.done for s in searches.values()):
+        order = sides if turn % 2 == 0 else sides[::-1]
+        turn += 1
+        for name, work in order:
+            search = searches[name]
+            n = search.next_n()
+            if n is None:
+                continue
+            kind = "runtime-real" if work == "runtime" else "bare-real"
+            est = budget.estimate(kind, n, plan.scale_s)
+            if budget.left(0.50 if work == "fast" else 0.62) < est:
+                search.stop(f"the budget, before N = {n} (about {est:.0f} s)")
+                budget.drop(f"N_max search of {name} from N = {n} on")
+                continue
+            if work == "runtime":
+                got = run.runtime_real("scale", f"ring {n}, 20 Hz", n, plan.scale_s, turn)
+            else:
+                got = run.bare("scale", f"ring {n}, 20 Hz", n, "real", plan.scale_s, work, turn)
+            search.record(n, bool(got.holds))
+
+
+@dataclass
+class Item:
+    """One try of a round: its kind for the budget (:meth:`Budget.prior`), N, length, pattern and the call."""
+
+    kind: str
+    n: int
+    length: float
+    pattern: str
+    call: Callable[[int], TargetTry]
+
+
+def _targets_rounds(run: TargetRunner, plan: TargetPlan, budget: Budget, searches: dict[str, Bisection]) -> None:
+    """Targets 2-4, ``plan.tries`` rounds; in each, every case with its patterns in an order swapped every round.
+    Before each round the cases that would overrun the budget are dropped from the lowest priority up."""
+    n_max = searches.get("runtime", Bisection()).n_max
+    cpu_sizes = list(dict.fromkeys([*plan.cpu_sizes, *([half] if (half := half_of(n_max)) else [])]))
+    past = int(round(plan.past_factor * n_max)) if n_max else None
+    patterns = ["none", "core", *(["fast"] if plan.fast else []), "runtime"]
+    paper_spec, paper_sc = run.paper(plan.paper_lockstep_s, point=True)
+    # (priority, label, items): the higher the priority number, the sooner dropped
+    cases: list[tuple[int, str, list[Item]]] = []
+
+    def lockstep_ring(n: int, steps: int) -> list[Item]:
+        spec, sc = run.ring(n, steps * DT_S)
+        out: list[Item] = []
+        for w in patterns:
+            if w == "runtime":
+                out.append(Item("runtime-sim", n, sc.n_steps, w,
+                                lambda r, spec=spec, sc=sc, n=n: run.runtime_sim(f"ring {n}", spec, sc, r)))
+            else:
+                out.append(Item("bare-sim", n, sc.n_steps, w, lambda r, n=n, w=w, k=sc.n_steps:
+                                run.bare("lockstep", f"ring {n}", n, "sim", k, w, r)))
+        return out
+
+    def cpu(n: int, who: Sequence[str], part: str) -> list[Item]:
+        out: list[Item] = []
+        for w in who:
+            if w == "runtime":
+                out.append(Item("runtime-real", n, plan.cpu_s, w, lambda r, n=n: run.runtime_real(
+                    part, f"ring {n}, 20 Hz", n, plan.cpu_s, r)))
+            else:
+                out.append(Item("bare-real", n, plan.cpu_s, w, lambda r, n=n, w=w: run.bare(
+                    part, f"ring {n}, 20 Hz", n, "real", plan.cpu_s, w, r)))
+        return out
+
+    for prio, (n, steps) in enumerate(plan.lockstep):
+        cases.append((10 + prio, f"lockstep ring {n}", lockstep_ring(n, steps)))
+    k_paper = paper_sc.n_steps
+    cases.append((12, "lockstep paper with FDI", [
+        Item("bare-sim", 5, k_paper, "none",
+             lambda r: run.bare("lockstep", "paper + fdi", 5, "sim", k_paper, "none", r)),
+        Item("bare-sim", 5, k_paper, "core-fdi",
+             lambda r: run.bare("lockstep", "paper + fdi", 5, "sim", k_paper, "core-fdi", r)),
+        Item("runtime-sim", 5, k_paper, "runtime", lambda r: run.runtime_sim("paper + fdi", paper_spec, paper_sc, r))]))
+    for prio, n in enumerate(cpu_sizes):
+        cases.append((20 + prio, f"20 Hz robot CPU, N = {n}", cpu(n, patterns, "cpu")))
+    if past:
+        cases.append((30, f"past N_max, N = {past}", cpu(past, ["core", "runtime"], "past")))
+    for prio, n in enumerate(plan.startup_sizes):
+        spec_n = n
+
+        def startup(r: int, n: int = spec_n) -> TargetTry:
+            return run.runtime_real("startup", f"start-up, N = {n}", n, plan.startup_s, r, watch=True,
+                                    default_links=True)
+        cases.append((40 + prio, f"start-up N = {n}", [Item("runtime-real", n, plan.startup_s, "runtime", startup)]))
+
+    def cost(items: Sequence[Item]) -> float:
+        return sum(budget.estimate(i.kind, i.n, i.length) for i in items)
+
+    for rnd in range(1, plan.tries + 1):
+        todo = sorted(cases, key=lambda c: c[0])
+        left = budget.left()
+        if sum(cost(c[2]) for c in todo) > left and any(i.pattern == "fast" for c in todo for i in c[2]):
+            # the prototype's tries go first
+            fast = sum(cost([i for i in c[2] if i.pattern == "fast"]) for c in todo)
+            todo = [(p, label, [i for i in items if i.pattern != "fast"]) for p, label, items in todo]
+            budget.drop(f"round {rnd}: the fast pattern's tries (about {fast:.0f} s)")
+        while todo and sum(cost(c[2]) for c in todo) > left:
+            _, label, items = todo.pop()  # the lowest priority
+            budget.drop(f"round {rnd}: {label} (about {cost(items):.0f} s)")
+        for _, label, items in todo:
+            for item in items if rnd % 2 == 1 else items[::-1]:
+                if budget.left() < budget.estimate(item.kind, item.n, item.length):
+                    budget.drop(f"round {rnd}: the {item.pattern} try of {label}")
+                    continue
+                item.call(rnd)
+
+
+def _tries(tries: Sequence[TargetTry], part: str, pattern: str, case: str | None = None,
+           n: int | None = None) -> list[TargetTry]:
+    return [t for t in tries if t.part == part and t.pattern == pattern and (case is None or t.case == case)
+            and (n is None or t.n == n)]
+
+
+def _vals(tries: Sequence[TargetTry], attr: str) -> list[float]:
+    return [v for t in tries if (v := getattr(t, attr)) is not None and not math.isnan(v)]
+
+
+def target_rows(tries: Sequence[TargetTry], searches: dict[str, Bisection], plan: TargetPlan,
+                cores: int) -> list[Target]:
+    """The targets of issue 30 from the tries (pure: tests/test_bench_targets.py)."""
+    rows: list[Target] = []
+    paper = _tries(tries, "paper", "runtime")
+    loads = [t.load_max for t in paper]
+    kept, flags, counted = counted_missed([t.missed_pct for t in paper], [t.flagged for t in paper], loads, cores)
+    note = f"{counted} of {len(paper)} runs counted (load below {LOAD_QUIET_PER_CORE:g} x {cores} cores)"
+    rows.append(Target("1", "paper run (`formation run`, defaults): missed periods", "%", kept, "abs", "<",
+                       TARGET_PAPER_MISSED_PCT, note=note + (f", worst {max(kept):.2f} %" if kept else "")))
+    rows.append(Target("1", "paper run: runs flagged overloaded, of those counted", "runs",
+                       [float(flags)] if counted else [], "abs", "==", 0.0,
+                       note=f"{flags} of {counted}; all runs: {sum(bool(t.flagged) for t in paper)} of {len(paper)}"))
+    rows.append(Target("1", "ring of 10 at 20 Hz: missed periods", "%",
+                       _vals(_tries(tries, "ring10", "runtime"), "missed_pct"), "abs", "<", TARGET_RING10_MISSED_PCT))
+
+    def lock(case: str, pattern: str) -> list[float]:
+        return _vals(_tries(tries, "lockstep", pattern, case), "steps_s")
+
+    work_of = {"paper + fdi": "bare + work + fdi"}
+    cases = [*(f"ring {n}" for n, _ in plan.lockstep), "paper + fdi"]
+    for case in cases:
+        work = work_of.get(case, "bare + work")
+        rows.append(Target("2", f"lockstep {case}: runtime steps/s", "steps/s", lock(case, "runtime"), "ratio", ">=",
+                           TARGET_RUNTIME_OF_WORK, lock(case, work), work))
+    n_max = {name: s.n_max for name, s in searches.items()}
+
+    def nm(name: str) -> list[float]:
+        v = n_max.get(name)
+        return [float(v)] if v is not None else []
+
+    rows.append(Target("2", "N_max at 20 Hz: runtime", "robots", nm("runtime"), "ratio", ">=", TARGET_RUNTIME_OF_WORK,
+                       nm("bare + work"), "bare + work", note=searches["runtime"].precision() if "runtime" in searches
+                       else "not measured"))
+    cpu_ns = sorted({t.n for t in tries if t.part == "cpu"})
+    for n in cpu_ns:
+        rows.append(Target("2", f"robot CPU a period at 20 Hz, N = {n}: runtime", "ms",
+                           _vals(_tries(tries, "cpu", "runtime", n=n), "robot_ms"), "ratio", "<=", TARGET_CPU_RATIO,
+                           _vals(_tries(tries, "cpu", "bare + work", n=n), "robot_ms"), "bare + work"))
+    for n in sorted({t.n for t in tries if t.part == "past"}):
+        rows.append(Target("2", f"past N_max (N = {n}): runtime's missed share", "%",
+                           _vals(_tries(tries, "past", "runtime", n=n), "missed_pct"), "ratio", "<=", 1.0,
+                           _vals(_tries(tries, "past", "bare + work", n=n), "missed_pct"), "bare + work",
+                           note="a ratio of 0 / 0 is not judged"))
+    for who in ("bare + work", "fast"):
+        if who == "fast" and not any(t.pattern == "fast" for t in tries):
+            continue
+        for case in cases[:-1]:
+            rows.append(Target("3", f"lockstep {case}: {who} steps/s", "steps/s", lock(case, who), "ratio", ">=",
+                               TARGET_WORK_OF_BARE, lock(case, "bare"), "bare"))
+        if who in searches or who == "bare + work":
+            rows.append(Target("3", f"N_max at 20 Hz: {who}", "robots", nm(who), "ratio", ">=", TARGET_WORK_OF_BARE,
+                               nm("bare"), "bare", note=searches[who].precision() if who in searches else ""))
+        for n in cpu_ns:
+            rows.append(Target("3", f"robot CPU a period at 20 Hz, N = {n}: {who}", "ms",
+                               _vals(_tries(tries, "cpu", who, n=n), "robot_ms"), "ratio", "<=", TARGET_CPU_RATIO,
+                               _vals(_tries(tries, "cpu", "bare", n=n), "robot_ms"), "bare"))
+    for n in sorted({t.n for t in tries if t.part == "startup"}, reverse=True):
+        got = _tries(tries, "startup", "runtime", n=n)
+        started = sum(t.ok and t.all_ready_s is not None for t in got)
+        rows.append(Target("4", f"start-up to all ready, N = {n} (default flags)", "s", _vals(got, "all_ready_s"),
+                           "info", note=f"started {started} of {len(got)}"))
+        if n == TARGET_STARTUP_N:
+            rows.append(Target("4", f"N = {n}: runs that started, of the tries", "runs", [float(started)] if got
+                               else [], "abs", "==", float(len(got)), note="every try must start"))
+    return rows
+
+
+def medians_table(tries: Sequence[TargetTry]) -> list[str]:
+    """Per case and pattern: the median (min-max) of its tries' figures."""
+    out = ["## Medians of the tries", "",
+           "| part | case | pattern | tries ok | steps/s | missed % | robot CPU ms a period | all ready s | "
+           "load 1 min max |", "|---|---|---|---:|---|---|---|---|---|"]
+    keys_: list[tuple[str, str, str]] = list(dict.fromkeys((t.part, t.case, t.pattern) for t in tries
+                                                           if t.part != "scale"))
+    for part, case, pattern in keys_:
+        got = _tries(tries, part, pattern, case)
+        out.append(f"| {part} | {case} | {pattern} | {sum(t.ok for t in got)} of {len(got)} | "
+                   f"{spread(_vals(got, 'steps_s'), ',.0f')} | {spread(_vals(got, 'missed_pct'), '.2f')} | "
+                   f"{spread(_vals(got, 'robot_ms'), '.3f')} | {spread(_vals(got, 'all_ready_s'), '.2f')} | "
+                   f"{spread(_vals(got, 'load_max'), '.1f')} |")
+    out.append("")
+    return out
+
+
+def scale_summary(searches: dict[str, Bisection]) -> list[str]:
+    if not searches:
+        return []
+    out = ["## N_max at 20 Hz (one try per size: < 1 % missed, every tick, no tick gap over 2 dt)", "",
+           "| pattern | N_max | what the search says |", "|---|---:|---|"]
+    for name, s in searches.items():
+        out.append(f"| {name} | {fmt(float(s.n_max) if s.n_max is not None else None, '.0f')} | "
+                   f"{cell(s.precision())} |")
+    out.append("")
+    return out
+
+
 def _sizes(text: str) -> list[int]:
     try:
         out = [int(v) for v in text.split(",") if v.strip()]
@@ -1103,10 +1806,22 @@ if __name__ == "__main__":
     parser.add_argument("--ab", type=Path, default=None, metavar="CHECKOUT",
                         help="real time, this checkout against CHECKOUT (e.g. a worktree of main), interleaved: "
                              "start-up to all ready, missed periods and the overload flag of each try")
-    parser.add_argument("--tries", type=int, default=3, help="with --ab: tries per side and case")
+    parser.add_argument("--tries", type=int, default=3, help="with --ab or --targets: tries per side and case")
     parser.add_argument("--duration", type=float, default=AB_S, help="with --ab: each ring's duration [s]")
     parser.add_argument("--paper", action="store_true", help="with --ab: the paper scenario too (60 s a try)")
+    parser.add_argument("--targets", action="store_true",
+                        help="issue 30's targets in one invocation: the default paper run, rings, lockstep, N_max, "
+                             "robot CPU, past N_max and start-up, bare / bare + the work / runtime interleaved, a "
+                             "table of target, measured, bound, ratio, met (benchmarks/README.md)")
+    parser.add_argument("--paper-runs", type=int, default=10, help="with --targets: default paper runs (target 1)")
+    parser.add_argument("--budget-min", type=float, default=40.0,
+                        help="with --targets: the wall-time budget; what would overrun is dropped and said [min]")
     args = parser.parse_args()
+    if args.targets:
+        if args.tries < 1 or args.paper_runs < 1 or args.budget_min <= 0:
+            parser.error("--tries and --paper-runs must be >= 1 and --budget-min > 0")
+        budget_min = min(args.budget_min, 2.8) if args.quick else args.budget_min
+        sys.exit(targets_main(target_plan(args.quick, args.tries, args.paper_runs), budget_min))
     if args.ab is not None:
         sys.exit(ab_main(args.ab.resolve(), args.sizes or [10], args.tries, args.duration, args.paper))
     if args.scale:

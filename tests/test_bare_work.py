@@ -14,11 +14,12 @@ import pytest
 
 from benchmarks import _kernel as kn
 from benchmarks import bare
-from benchmarks._common import RobotStepWork
+from benchmarks._common import RobotFdiStepWork, RobotStepWork
 from benchmarks.bare import _work_scenario
 from bus import keys, wire
 from bus.recording import read_recording
 from bus.wire import MessageError
+from experiment.scenario import load
 
 DT = 0.05
 
@@ -229,3 +230,67 @@ def test_lockstep_fast_records_the_estimates_of_core(tmp_path: Path, monkeypatch
     for what, seq in blocks["core"].items():
         assert len(seq) == steps + (what.startswith("estimate") or what.startswith("pose"))
         assert blocks["fast"][what] == seq, what
+
+
+def _fdi_work(n: int, robot: int, steps: int) -> tuple[RobotStepWork, RobotFdiStepWork]:
+    plain, fdi = _work_scenario(n, steps, DT), _work_scenario(n, steps, DT, fdi=True)
+    assert plain.fdi is None and fdi.fdi is not None and fdi.fdi == load("paper").fdi
+    return RobotStepWork(plain, robot), RobotFdiStepWork(fdi, robot)
+
+
+def test_core_fdi_gives_the_bits_of_core_and_carries_the_detector() -> None:
+    """``--work core-fdi``: where nothing is excluded (no fault, before and after arming) the step gives core's
+    bits, and the estimate it encodes carries the detector's z of the step before, as a runtime robot's does."""
+    n, robot, nb, steps = 5, 1, [2, 5], 460  # arm_after 20 s: judging from step 400
+    core, fdi = _fdi_work(n, robot, steps)
+    rng = np.random.default_rng(5)
+    x_core = x_fdi = core.sc.initial_estimate_array()[robot - 1]
+    first = wire.decode_estimate(fdi.encode_estimate(0, x_fdi), sender=robot, n_agents=n, dim=2)
+    assert first.fdi is not None and not first.fdi.z.any() and first.fdi.excl == ()
+    truth = rng.normal(size=(n, 2))
+    for k in range(steps):
+        got = [truth + rng.normal(scale=1e-3, size=(n, 2)) for _ in nb]  # neighbours that agree: no fault
+        pos = truth[robot - 1] + rng.normal(scale=1e-3, size=2)
+        x_core, u_core = core.step(x_core, got, pos, core.desired(k))
+        x_fdi, u_fdi = fdi.fdi_step(k, x_fdi, got, [(), ()], pos)
+        assert x_fdi.tobytes() == x_core.tobytes() and u_fdi.tobytes() == u_core.tobytes(), f"step {k}"
+        assert fdi.z_prev is fdi.det.z[0]
+        msg = wire.decode_estimate(fdi.encode_estimate(k + 1, x_fdi), sender=robot, n_agents=n, dim=2)
+        assert msg.fdi is not None and msg.fdi.z.tobytes() == fdi.det.z[0].tobytes()
+    assert fdi.events == [] and fdi.det.z[0].any()
+
+
+def test_core_fdi_isolates_a_neighbour_that_lies_and_merges_what_estimates_carry() -> None:
+    """The detector decides: after arming, a neighbour whose estimate of its own block is off by 0.5 m is
+    isolated (an event naming it); an exclusion an estimate carries is merged and sent on."""
+    n, robot, steps = 5, 1, 520
+    _, fdi = _fdi_work(n, robot, steps)
+    rng = np.random.default_rng(9)
+    x = fdi.sc.initial_estimate_array()[robot - 1]
+    truth = rng.normal(size=(n, 2))
+    for k in range(steps):
+        liar = truth.copy()
+        if k >= 300:
+            liar[4] += 0.5  # robot 5 lies about itself
+        got = [truth + rng.normal(scale=1e-4, size=(n, 2)), liar]  # from robots 2 and 5
+        x, _u = fdi.fdi_step(k, x, got, [(), ()], truth[robot - 1])
+    assert any(e.event == "isolated" and e.target == 5 and e.observer == robot for e in fdi.events), fdi.events
+    assert all(e.step >= 400 for e in fdi.events)  # not before arming
+    carried = ((2, steps + 60),)  # robot 3 (0-based 2) excluded from a later step on, as a neighbour heard it
+    fdi.fdi_step(steps, x, [truth, truth], [carried, ()], truth[robot - 1])
+    msg = wire.decode_estimate(fdi.encode_estimate(steps + 1, x), sender=robot, n_agents=n, dim=2)
+    assert msg.fdi is not None and (3, steps + 60) in msg.fdi.excl
+
+
+@pytest.mark.e2e
+def test_lockstep_core_fdi_runs_and_records_fdi_estimates(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Real processes: ``--work core-fdi`` runs in lockstep, and the estimates its robots record carry the fdi field."""
+    n, steps = 3, 20
+    monkeypatch.setattr(bare.tempfile, "TemporaryDirectory", lambda prefix="": _Kept(tmp_path))
+    ns = "test-bare-work-core-fdi"
+    res = bare.run_bare(n, steps, "sim", bare.ring_neighbours(n), links="neighbours", inbox="ring", work="core-fdi",
+                        timeout_s=90.0, ns=ns)
+    assert res.ok, res.error
+    ests = [wire.decode_estimate(m.payload, sender=2, n_agents=n, dim=2)
+            for m in read_recording(tmp_path / "agent-2.mcap") if m.key == keys.estimate_key(ns, 2)]
+    assert len(ests) == steps + 1 and all(e.fdi is not None for e in ests)
