@@ -1254,14 +1254,15 @@ class TargetPlan:
     startup_sizes: tuple[int, ...] = (100, 50, 20, 5)
     startup_s: float = 2.0
     fast: bool = True  # bare.py --work fast beside bare + the work (the prototype's layout)
+    scale_fast: bool = False  # and its N_max search (off: some 3 minutes the budget gives to the rounds instead)
 
 
 def target_plan(quick: bool, tries: int, paper_runs: int) -> TargetPlan:
     if not quick:
         return TargetPlan(tries=tries, paper_runs=paper_runs)
     return TargetPlan(tries=1, paper_runs=1, paper_s=4.0, ring10_s=3.0, lockstep=((5, 100),), paper_lockstep_s=5.0,
-                      cpu_s=3.0, cpu_sizes=(5,), scale_s=3.0, scale_start=4, scale_cap=8, scale_resolution=1.0,
-                      startup_sizes=(10, 5), startup_s=1.0)
+                      cpu_s=3.0, cpu_sizes=(), scale_s=3.0, scale_start=4, scale_cap=4, scale_resolution=1.0,
+                      startup_sizes=(6,), startup_s=1.0)
 
 
 class Budget:
@@ -1286,7 +1287,7 @@ class Budget:
         """A priori seconds of one try (2-core VM): start-up grows with N; ``length`` is seconds (real time) or
         steps (lockstep)."""
         if kind == "paper":
-            return 8.0 + length + 12.0  # start-up, the run, figures, export and the merge of the records
+            return 5.0 + length + 5.0  # start-up, the run, figures, export and the merge of the records
         if kind == "runtime-real":
             return 4.0 + 0.22 * n + length + 3.0
         if kind == "runtime-sim":
@@ -1406,11 +1407,18 @@ class TargetRunner:
         sc = scenario_mod.load(spec)
         return spec, replace(sc, world=replace(sc.world, robot="point")) if point else sc
 
-    def _go(self, t_kind: str, n: int, length: float, fn: Callable[[], TargetTry]) -> TargetTry:
+    def _go(self, t_kind: str, n: int, length: float, fn: Callable[[], TargetTry],
+            who: tuple[str, str, str, int]) -> TargetTry:
+        """Run one try (``who``: its part, case, pattern and round, for a try that raised), time it, print it."""
         load0 = os.getloadavg()[0]
         start = time.monotonic()
         with LoadSampler() as ls:
-            got = fn()
+            try:
+                got = fn()
+            except Exception as exc:  # noqa: BLE001 - one broken try must not lose the invocation's table
+                part, case, pattern, rnd = who
+                got = TargetTry(part, case, pattern, n, rnd, False, 0.0, 0.0, None, None,
+                                note=f"{type(exc).__name__}: {exc}")
         got.wall_s = time.monotonic() - start
         got.load_start = load0
         got.load_max, got.steal_pct = ls.summary()
@@ -1436,7 +1444,7 @@ class TargetRunner:
                              robot_ms=_mean_robot_ms(r.cpu_per_s, 1.0 / DT_S), flagged=flagged,
                              all_ready_s=r.all_ready_s, first_alive_s=r.first_alive_s, note=r.brief,
                              holds=_holds(r.ok, missed_pct(r), _max_gap_ms(r.ticks), len(r.ticks), r.steps))
-        return self._go("runtime-real", n, seconds, go)
+        return self._go("runtime-real", n, seconds, go, (part, case, "runtime", rnd))
 
     def paper_default(self, rnd: int) -> TargetTry:
         spec, sc = self.paper(self.plan.paper_s, point=False)
@@ -1451,7 +1459,7 @@ class TargetRunner:
             return TargetTry("paper", "formation run (defaults)", "runtime", sc.n_agents, rnd, r.ok, 0.0, 0.0, None,
                              None, missed_pct=missed_pct(r), max_gap_ms=_max_gap_ms(r.ticks), flagged=flagged,
                              note=r.brief)
-        return self._go("paper", sc.n_agents, sc.duration, go)
+        return self._go("paper", sc.n_agents, sc.duration, go, ("paper", "formation run (defaults)", "runtime", rnd))
 
     def runtime_sim(self, case: str, spec: str, sc: scenario_mod.Scenario, rnd: int) -> TargetTry:
         k = len(self.tries)
@@ -1464,7 +1472,7 @@ class TargetRunner:
             sps = r.steps_per_s if r.ok else None
             return TargetTry("lockstep", case, "runtime", sc.n_agents, rnd, r.ok, 0.0, 0.0, None, None,
                              steps_s=sps, robot_ms=_mean_robot_ms(r.cpu_per_s, sps) if sps else None, note=r.brief)
-        return self._go("runtime-sim", sc.n_agents, sc.n_steps, go)
+        return self._go("runtime-sim", sc.n_agents, sc.n_steps, go, ("lockstep", case, "runtime", rnd))
 
     # -- the bare patterns
     def bare(self, part: str, case: str, n: int, clock: str, length: float, work: str, rnd: int) -> TargetTry:
@@ -1485,7 +1493,7 @@ class TargetRunner:
                              max_gap_ms=gap if clock == "real" else None,
                              robot_ms=_mean_robot_ms(cpu, per_s) if b.ok else None, note=b.error,
                              holds=_holds(b.ok, missed, gap, len(b.ticks), steps) if clock == "real" else None)
-        return self._go(f"bare-{clock}", n, length, go)
+        return self._go(f"bare-{clock}", n, length, go, (part, case, label, rnd))
 
 
 def _flagged(out: Path, r: RunResult) -> bool | None:
@@ -1514,7 +1522,7 @@ def targets_main(plan: TargetPlan, budget_min: float) -> int:
     print(TRY_HEADER + "\n|" + "---|" * TRY_HEADER.count(" | ") + "---|", flush=True)
     tmp = Path(tempfile.mkdtemp(prefix="bench_targets_"))
     run = TargetRunner(plan, budget, tmp)
-    sides = [s for s in SCALE_SIDES if plan.fast or s[1] != "fast"]
+    sides = [s for s in SCALE_SIDES if (plan.fast and plan.scale_fast) or s[1] != "fast"]
     searches = {name: Bisection(plan.scale_start, plan.scale_cap, plan.scale_resolution) for name, _ in sides}
     try:
         _targets_periods(run, plan, budget)
@@ -1558,7 +1566,7 @@ def _targets_periods(run: TargetRunner, plan: TargetPlan, budget: Budget) -> Non
 def _targets_scale(run: TargetRunner, plan: TargetPlan, budget: Budget, searches: dict[str, Bisection]) -> None:
     """N_max at 20 Hz of every pattern (``searches``: name -> its search, in :data:`SCALE_SIDES`), the searches
     interleaved (one size of each in turn, the order swapped every turn), until 62 % of the budget is gone
-    (fast's search stops first, at 50 %)."""
+    (fast's search, when it is on, stops first, at 50 %)."""
     sides = [s for s in SCALE_SIDES if s[0] in searches]
     turn = 0
     while any(not s.done for s in searches.values()):
@@ -1723,7 +1731,7 @@ def target_rows(tries: Sequence[TargetTry], searches: dict[str, Bisection], plan
         rows.append(Target("2", f"past N_max (N = {n}): runtime's missed share", "%",
                            _vals(_tries(tries, "past", "runtime", n=n), "missed_pct"), "ratio", "<=", 1.0,
                            _vals(_tries(tries, "past", "bare + work", n=n), "missed_pct"), "bare + work",
-                           note="a ratio of 0 / 0 is not judged"))
+                           note="0 % against 0 % counts as met"))
     for who in ("bare + work", "fast"):
         if who == "fast" and not any(t.pattern == "fast" for t in tries):
             continue

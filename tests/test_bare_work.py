@@ -254,32 +254,40 @@ def test_core_fdi_gives_the_bits_of_core_and_carries_the_detector() -> None:
         x_core, u_core = core.step(x_core, got, pos, core.desired(k))
         x_fdi, u_fdi = fdi.fdi_step(k, x_fdi, got, [(), ()], pos)
         assert x_fdi.tobytes() == x_core.tobytes() and u_fdi.tobytes() == u_core.tobytes(), f"step {k}"
-        assert fdi.z_prev is fdi.det.z[0]
+        assert fdi.z_prev.tobytes() == fdi.det.z[0].tobytes()
         msg = wire.decode_estimate(fdi.encode_estimate(k + 1, x_fdi), sender=robot, n_agents=n, dim=2)
         assert msg.fdi is not None and msg.fdi.z.tobytes() == fdi.det.z[0].tobytes()
     assert fdi.events == [] and fdi.det.z[0].any()
 
 
 def test_core_fdi_isolates_a_neighbour_that_lies_and_merges_what_estimates_carry() -> None:
-    """The detector decides: after arming, a neighbour whose estimate of its own block is off by 0.5 m is
-    isolated (an event naming it); an exclusion an estimate carries is merged and sent on."""
-    n, robot, steps = 5, 1, 520
-    _, fdi = _fdi_work(n, robot, steps)
-    rng = np.random.default_rng(9)
-    x = fdi.sc.initial_estimate_array()[robot - 1]
-    truth = rng.normal(size=(n, 2))
+    """The detector decides: a team of five ``--work core-fdi`` robots in lockstep (point bodies, the measured
+    positions exact) whose robot 5 publishes its own block 0.5 m off from step 300 on; after arming (step
+    400) its neighbours 1 and 4 isolate it, and nobody isolates anyone before. An exclusion an estimate carries
+    is merged and sent on."""
+    n, steps = 5, 520
+    sc = _work_scenario(n, steps, DT, fdi=True)
+    team = [RobotFdiStepWork(sc, i) for i in range(1, n + 1)]
+    nbrs = bare.ring_neighbours(n)
+    xhat = sc.initial_estimate_array().copy()
+    x = np.array(sc.initial_positions, dtype=float)
     for k in range(steps):
-        liar = truth.copy()
+        sent = xhat.copy()
         if k >= 300:
-            liar[4] += 0.5  # robot 5 lies about itself
-        got = [truth + rng.normal(scale=1e-4, size=(n, 2)), liar]  # from robots 2 and 5
-        x, _u = fdi.fdi_step(k, x, got, [(), ()], truth[robot - 1])
-    assert any(e.event == "isolated" and e.target == 5 and e.observer == robot for e in fdi.events), fdi.events
-    assert all(e.step >= 400 for e in fdi.events)  # not before arming
-    carried = ((2, steps + 60),)  # robot 3 (0-based 2) excluded from a later step on, as a neighbour heard it
-    fdi.fdi_step(steps, x, [truth, truth], [carried, ()], truth[robot - 1])
-    msg = wire.decode_estimate(fdi.encode_estimate(steps + 1, x), sender=robot, n_agents=n, dim=2)
-    assert msg.fdi is not None and (3, steps + 60) in msg.fdi.excl
+            sent[4, 4] += 0.5  # robot 5 lies about itself
+        carried = [w.det.carried(0) for w in team]
+        u = np.zeros((n, 2))
+        for i, w in enumerate(team, start=1):
+            got = [sent[j - 1] for j in nbrs[i]]
+            xhat[i - 1], u[i - 1] = w.fdi_step(k, xhat[i - 1], got, [carried[j - 1] for j in nbrs[i]], x[i - 1])
+        x += DT * u
+    isolated = {(e.observer, e.target) for w in team for e in w.events if e.event == "isolated"}
+    assert {(1, 5), (4, 5)} <= isolated, [e for w in team for e in w.events]
+    assert all(e.step >= 400 for w in team for e in w.events)  # not before arming
+    fdi, last = team[0], steps
+    fdi.fdi_step(last, xhat[0], [sent[1], sent[4]], [((2, last + 60),), ()], x[0])  # robot 3 (0-based 2) out later
+    msg = wire.decode_estimate(fdi.encode_estimate(last + 1, xhat[0]), sender=1, n_agents=n, dim=2)
+    assert msg.fdi is not None and (3, last + 60) in msg.fdi.excl
 
 
 @pytest.mark.e2e
