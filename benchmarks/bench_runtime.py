@@ -1274,6 +1274,7 @@ class Budget:
         self.total_s = 60.0 * minutes
         self.factor: dict[str, list[float]] = {}
         self.dropped: list[str] = []
+        self.notes: list[str] = []  # what the plan left out for another reason than the budget
 
     def elapsed(self) -> float:
         return time.monotonic() - self.start
@@ -1538,6 +1539,7 @@ def targets_main(plan: TargetPlan, budget_min: float) -> int:
            f"- Medians of the tries; a ratio is of the two patterns' medians (tries interleaved). Paper runs count "
            f"for target 1 when their 1-min load average stayed below {LOAD_QUIET_PER_CORE:g} x {cores} cores.",
            f"- Dropped for the budget: {'; '.join(budget.dropped) if budget.dropped else 'nothing'}.",
+           *(f"- {note}." for note in budget.notes),
            f"- Wall time: {budget.elapsed() / 60:.1f} min of {budget_min:g}. Load average (1/5/15 min) at the end: "
            f"{' / '.join(f'{v:.2f}' for v in os.getloadavg())}.", ""]
     print("\n".join(out), flush=True)
@@ -1605,7 +1607,15 @@ def _targets_rounds(run: TargetRunner, plan: TargetPlan, budget: Budget, searche
     """Targets 2-4, ``plan.tries`` rounds; in each, every case with its patterns in an order swapped every round.
     Before each round the cases that would overrun the budget are dropped from the lowest priority up."""
     n_max = searches.get("runtime", Bisection()).n_max
-    cpu_sizes = list(dict.fromkeys([*plan.cpu_sizes, *([half] if (half := half_of(n_max)) else [])]))
+    cpu_sizes = list(plan.cpu_sizes)
+    half = half_of(n_max)
+    near = next((n for n in cpu_sizes if half is not None and abs(half - n) <= 0.2 * n), None)
+    if half is not None and near is None:
+        cpu_sizes.append(half)
+    elif half is not None:  # the same load as a size measured anyway: its tries stand for it
+        budget.notes.append(f"robot CPU at N_max / 2 = {half} not measured: within 20 % of N = {near}, which "
+                            "stands for it")
+        print(f"<!-- {budget.notes[-1]} -->", flush=True)
     past = int(round(plan.past_factor * n_max)) if n_max else None
     patterns = ["none", "core", *(["fast"] if plan.fast else []), "runtime"]
     paper_spec, paper_sc = run.paper(plan.paper_lockstep_s, point=True)
