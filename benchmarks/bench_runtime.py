@@ -5,6 +5,8 @@ A script that prints Markdown tables, not a test::
     python -m benchmarks.bench_runtime                 # full run (several minutes)
     python -m benchmarks.bench_runtime --quick         # smoke run: N = 5 only (+ paper), short (< 30 s)
     python -m benchmarks.bench_runtime --sizes 5,20    # other sizes (lockstep and real time)
+    python -m benchmarks.bench_runtime --targets       # issue 30's targets in one invocation (<= 40 min)
+    python -m benchmarks.bench_runtime --targets --quick   # its smoke (< 3 min)
 
 Every configuration runs ``formation run`` once as a child process, on a
 generated ring scenario (point robots, static centroid, circle formation,
