@@ -1457,11 +1457,11 @@ class TargetRunner:
         def go() -> TargetTry:
             r = run_once("paper", spec, sc, "real", out, run_timeout(sc, "real") + 60.0, f"{self.tag}/{k}",
                          watch=False, defaults=True, reference=False)
-            flagged = _flagged(out, r)
+            flagged, why = _overload(out, r)
             shutil.rmtree(out, ignore_errors=True)
             return TargetTry("paper", "formation run (defaults)", "runtime", sc.n_agents, rnd, r.ok, 0.0, 0.0, None,
                              None, missed_pct=missed_pct(r), max_gap_ms=_max_gap_ms(r.ticks), flagged=flagged,
-                             note=r.brief)
+                             robot_ms=_mean_robot_ms(r.cpu_per_s, 1.0 / DT_S), note=r.brief or why)
         return self._go("paper", sc.n_agents, sc.duration, go, ("paper", "formation run (defaults)", "runtime", rnd))
 
     def runtime_sim(self, case: str, spec: str, sc: scenario_mod.Scenario, rnd: int) -> TargetTry:
@@ -1501,11 +1501,20 @@ class TargetRunner:
 
 def _flagged(out: Path, r: RunResult) -> bool | None:
     """Whether the run's summary says the machine did not keep up (``overloaded`` with a worst process)."""
+    return _overload(out, r)[0]
+
+
+def _overload(out: Path, r: RunResult) -> tuple[bool | None, str]:
+    """:func:`_flagged`, and a few words on the flag: its worst process and that one's missed share."""
     try:
         over = json.loads((out / "summary.json").read_text()).get("overloaded")
     except (OSError, ValueError):
-        return None if not r.ok else False
-    return over is not None and over.get("worst") is not None
+        return (None if not r.ok else False), ""
+    if over is None or over.get("worst") is None:
+        return False, ""
+    worst = over["worst"]
+    return True, (f"overloaded: worst {worst.get('process')} ({100 * worst.get('missed_share', 0.0):.2f} % missed, "
+                  f"{100 * worst.get('window_share', 0.0):.0f} % in its worst window)")
 
 
 SCALE_SIDES = (("bare", "none"), ("bare + work", "core"), ("runtime", "runtime"), ("fast", "fast"))
@@ -1542,6 +1551,9 @@ def targets_main(plan: TargetPlan, budget_min: float) -> int:
            f"for target 1 when their 1-min load average stayed below {LOAD_QUIET_PER_CORE:g} x {cores} cores.",
            f"- Dropped for the budget: {'; '.join(budget.dropped) if budget.dropped else 'nothing'}.",
            *(f"- {note}." for note in budget.notes),
+           "- The budget's estimates, what the tries took over the a-priori figure (median): " + (", ".join(
+               f"{kind} {statistics.median(v):.2f} x ({len(v)})" for kind, v in sorted(budget.factor.items()))
+               or "none") + ".",
            f"- Wall time: {budget.elapsed() / 60:.1f} min of {budget_min:g}. Load average (1/5/15 min) at the end: "
            f"{' / '.join(f'{v:.2f}' for v in os.getloadavg())}.", ""]
     print("\n".join(out), flush=True)

@@ -132,3 +132,20 @@ def test_target_rows_from_tries() -> None:
     assert rows[("3", "lockstep ring 5: fast steps/s")].met() is True  # 0.85 x
     started = rows[("4", "N = 100: runs that started, of the tries")]
     assert started.values == [1.0] and started.limit == 2.0 and started.met() is False
+
+
+def test_overload_flag_read_from_the_summary(tmp_path) -> None:  # noqa: ANN001 - pytest's tmp_path
+    import json
+
+    r = br.RunResult("paper", 5, "real", 1200, ok=True)
+    assert br._overload(tmp_path, r) == (False, "")  # a run that worked but left no summary: not flagged
+    assert br._overload(tmp_path, br.RunResult("paper", 5, "real", 1200))[0] is None  # failed: not known
+    (tmp_path / "summary.json").write_text(json.dumps({"overloaded": None}))
+    assert br._overload(tmp_path, r) == (False, "")
+    (tmp_path / "summary.json").write_text(json.dumps({"overloaded": {"missed_share": 0.01, "worst": None,
+                                                                      "processes": [], "fault_missed": {}}}))
+    assert br._overload(tmp_path, r)[0] is False  # only a fault's misses
+    (tmp_path / "summary.json").write_text(json.dumps({"overloaded": {"missed_share": 0.0019, "worst": {
+        "process": "robot 1", "missed_share": 0.0094, "window_share": 0.1}, "processes": ["robot 1"]}}))
+    flagged, why = br._overload(tmp_path, r)
+    assert flagged is True and why == "overloaded: worst robot 1 (0.94 % missed, 10 % in its worst window)"
