@@ -14,11 +14,12 @@ import pytest
 
 from benchmarks import _kernel as kn
 from benchmarks import bare
-from benchmarks._common import RobotStepWork
+from benchmarks._common import RobotFdiStepWork, RobotStepWork
 from benchmarks.bare import _work_scenario
 from bus import keys, wire
 from bus.recording import read_recording
 from bus.wire import MessageError
+from experiment.scenario import load
 
 DT = 0.05
 
@@ -229,3 +230,75 @@ def test_lockstep_fast_records_the_estimates_of_core(tmp_path: Path, monkeypatch
     for what, seq in blocks["core"].items():
         assert len(seq) == steps + (what.startswith("estimate") or what.startswith("pose"))
         assert blocks["fast"][what] == seq, what
+
+
+def _fdi_work(n: int, robot: int, steps: int) -> tuple[RobotStepWork, RobotFdiStepWork]:
+    plain, fdi = _work_scenario(n, steps, DT), _work_scenario(n, steps, DT, fdi=True)
+    assert plain.fdi is None and fdi.fdi is not None and fdi.fdi == load("paper").fdi
+    return RobotStepWork(plain, robot), RobotFdiStepWork(fdi, robot)
+
+
+def test_core_fdi_gives_the_bits_of_core_and_carries_the_detector() -> None:
+    """``--work core-fdi``: where nothing is excluded (no fault, before and after arming) the step gives core's
+    bits, and the estimate it encodes carries the detector's z of the step before, as a runtime robot's does."""
+    n, robot, nb, steps = 5, 1, [2, 5], 460  # arm_after 20 s: judging from step 400
+    core, fdi = _fdi_work(n, robot, steps)
+    rng = np.random.default_rng(5)
+    x_core = x_fdi = core.sc.initial_estimate_array()[robot - 1]
+    first = wire.decode_estimate(fdi.encode_estimate(0, x_fdi), sender=robot, n_agents=n, dim=2)
+    assert first.fdi is not None and not first.fdi.z.any() and first.fdi.excl == ()
+    truth = rng.normal(size=(n, 2))
+    for k in range(steps):
+        got = [truth + rng.normal(scale=1e-3, size=(n, 2)) for _ in nb]  # neighbours that agree: no fault
+        pos = truth[robot - 1] + rng.normal(scale=1e-3, size=2)
+        x_core, u_core = core.step(x_core, got, pos, core.desired(k))
+        x_fdi, u_fdi = fdi.fdi_step(k, x_fdi, got, [(), ()], pos)
+        assert x_fdi.tobytes() == x_core.tobytes() and u_fdi.tobytes() == u_core.tobytes(), f"step {k}"
+        assert fdi.z_prev.tobytes() == fdi.det.z[0].tobytes()
+        msg = wire.decode_estimate(fdi.encode_estimate(k + 1, x_fdi), sender=robot, n_agents=n, dim=2)
+        assert msg.fdi is not None and msg.fdi.z.tobytes() == fdi.det.z[0].tobytes()
+    assert fdi.events == [] and fdi.det.z[0].any()
+
+
+def test_core_fdi_isolates_a_neighbour_that_lies_and_merges_what_estimates_carry() -> None:
+    """The detector decides: a team of five ``--work core-fdi`` robots in lockstep (point bodies, the measured
+    positions exact) whose robot 5 publishes its own block 0.5 m off from step 300 on; after arming (step
+    400) its neighbours 1 and 4 isolate it, and nobody isolates anyone before. An exclusion an estimate carries
+    is merged and sent on."""
+    n, steps = 5, 520
+    sc = _work_scenario(n, steps, DT, fdi=True)
+    team = [RobotFdiStepWork(sc, i) for i in range(1, n + 1)]
+    nbrs = bare.ring_neighbours(n)
+    xhat = sc.initial_estimate_array().copy()
+    x = np.array(sc.initial_positions, dtype=float)
+    for k in range(steps):
+        sent = xhat.copy()
+        if k >= 300:
+            sent[4, 4] += 0.5  # robot 5 lies about itself
+        carried = [w.det.carried(0) for w in team]
+        u = np.zeros((n, 2))
+        for i, w in enumerate(team, start=1):
+            got = [sent[j - 1] for j in nbrs[i]]
+            xhat[i - 1], u[i - 1] = w.fdi_step(k, xhat[i - 1], got, [carried[j - 1] for j in nbrs[i]], x[i - 1])
+        x += DT * u
+    isolated = {(e.observer, e.target) for w in team for e in w.events if e.event == "isolated"}
+    assert {(1, 5), (4, 5)} <= isolated, [e for w in team for e in w.events]
+    assert all(e.step >= 400 for w in team for e in w.events)  # not before arming
+    fdi, last = team[0], steps
+    fdi.fdi_step(last, xhat[0], [sent[1], sent[4]], [((2, last + 60),), ()], x[0])  # robot 3 (0-based 2) out later
+    msg = wire.decode_estimate(fdi.encode_estimate(last + 1, xhat[0]), sender=1, n_agents=n, dim=2)
+    assert msg.fdi is not None and (3, last + 60) in msg.fdi.excl
+
+
+@pytest.mark.e2e
+def test_lockstep_core_fdi_runs_and_records_fdi_estimates(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Real processes: ``--work core-fdi`` runs in lockstep, and the estimates its robots record carry the fdi field."""
+    n, steps = 3, 20
+    monkeypatch.setattr(bare.tempfile, "TemporaryDirectory", lambda prefix="": _Kept(tmp_path))
+    ns = "test-bare-work-core-fdi"
+    res = bare.run_bare(n, steps, "sim", bare.ring_neighbours(n), links="neighbours", inbox="ring", work="core-fdi",
+                        timeout_s=90.0, ns=ns)
+    assert res.ok, res.error
+    ests = [wire.decode_estimate(m.payload, sender=2, n_agents=n, dim=2)
+            for m in read_recording(tmp_path / "agent-2.mcap") if m.key == keys.estimate_key(ns, 2)]
+    assert len(ests) == steps + 1 and all(e.fdi is not None for e in ests)
