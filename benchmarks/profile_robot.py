@@ -1,0 +1,344 @@
+"""Where a runtime robot's period goes, and what it costs against another checkout and the work pattern: tables.
+
+A script that prints Markdown, not a test::
+
+    python -m benchmarks.profile_robot --profile --n 20          # cProfile robot 1's loop, lockstep and 20 Hz
+    python -m benchmarks.profile_robot --ab /work/main --tries 3 # robot CPU a step: this, the other, bare + work
+
+Both modes run ``formation run --robot point --links neighbours`` on the ring of
+``bench_runtime.py`` with a ``sitecustomize`` module put first on
+``PYTHONPATH`` (written to a scratch directory, so no code of the runtime
+changes): when a robot process imports ``agents.node`` it wraps
+``Agent.loop`` and, when the loop ends, writes one JSON line with the CPU the
+loop took (the whole process, Zenoh's threads included, from
+``getrusage``; the loop's own thread, from :func:`time.thread_time`) and the
+steps it ran. Start-up, the handshake and the linger are left out, on every
+checkout alike (``Agent.loop`` is the same entry point in each).
+
+``--profile``: robot ``--robot`` (default 1) also runs its loop under
+:mod:`cProfile`; the table groups the functions' own time into the parts of a
+period (wake, mail, decode, step, encode, put, record, ...), per period, and
+lists the functions with the most own time (the thread's CPU time, not the wall:
+a wait costs its system calls only). cProfile adds a fixed cost to every
+Python call, so read the shares, and the unprofiled CPU a period beside
+them. ``--robot world`` profiles the world instead.
+
+``--ab OTHER``: each try runs, in a rotated order, this checkout, ``OTHER``
+and ``bare.py --work core`` (ring inboxes) on the same case (lockstep ring 5
+and ring 20, 20 Hz ring 5 and ring 20); robot CPU a step is the loop's CPU
+over its steps (the runtimes) or the process's CPU between the first and the
+last tick over the steps (bare), the median over the robots. Every try is
+printed, then the medians.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pstats
+import shutil
+import statistics
+import sys
+import tempfile
+import textwrap
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from benchmarks import bench_runtime as br
+from benchmarks._common import fmt, machine_header, runtime_ring_text
+from benchmarks.bare import run_bare
+from experiment import scenario as scenario_mod
+
+ENV_DIR = "PROFILE_ROBOT_DIR"  # where each robot writes robot-<id>.json (and, profiled, robot-<id>.prof)
+ENV_PROFILE = "PROFILE_ROBOT_ID"  # the robot whose loop runs under cProfile ("" none)
+
+SITECUSTOMIZE = textwrap.dedent('''
+    """benchmarks/profile_robot.py's hook: a robot's Agent.loop, timed (and one robot's profiled)."""
+    import importlib.abc
+    import importlib.util
+    import os
+    import sys
+
+    def _argv():
+        try:
+            with open("/proc/self/cmdline", "rb") as fh:
+                return fh.read().decode(errors="replace").split("\\0")
+        except OSError:
+            return list(sys.argv)
+
+    _A = _argv()
+    _DIR = os.environ.get("{env_dir}")
+    _WORLD = "world" in _A[1:3]  # python -m world
+    _ID = ("world" if _WORLD else
+           _A[_A.index("--id") + 1] if "--id" in _A and _A.index("--id") + 1 < len(_A) else None)
+    _MODULE, _CLASS = ("world.node", "WorldNode") if _WORLD else ("agents.node", "Agent")
+
+    def _patch(module):
+        import json
+        import resource
+        import time
+        agent = getattr(module, _CLASS)
+        orig = agent.loop
+
+        def loop(self):
+            prof = None
+            if os.environ.get("{env_profile}") == _ID:
+                import cProfile
+                prof = cProfile.Profile(time.thread_time)  # the thread's CPU, not the wall: a wait costs nothing
+            k0 = self.step
+            ru0 = resource.getrusage(resource.RUSAGE_SELF)
+            th0, w0 = time.thread_time(), time.perf_counter()
+            if prof is not None:
+                prof.enable()
+            try:
+                orig(self)
+            finally:
+                if prof is not None:
+                    prof.disable()
+                th1, w1 = time.thread_time(), time.perf_counter()
+                ru1 = resource.getrusage(resource.RUSAGE_SELF)
+                doc = {{"id": _ID, "steps": self.step - k0, "clock": self.options.clock,
+                        "cpu_s": (ru1.ru_utime + ru1.ru_stime) - (ru0.ru_utime + ru0.ru_stime),
+                        "thread_s": th1 - th0, "wall_s": w1 - w0, "profiled": prof is not None}}
+                with open(os.path.join(_DIR, "robot-%s.json" % _ID), "w") as fh:
+                    json.dump(doc, fh)
+                if prof is not None:
+                    prof.dump_stats(os.path.join(_DIR, "robot-%s.prof" % _ID))
+
+        agent.loop = loop
+
+    class _Hook(importlib.abc.MetaPathFinder):
+        def find_spec(self, name, path, target=None):
+            if name != _MODULE:
+                return None
+            sys.meta_path.remove(self)
+            spec = importlib.util.find_spec(name)
+            if spec is None or spec.loader is None:
+                return spec
+            run = spec.loader.exec_module
+
+            def exec_module(module):
+                run(module)
+                _patch(module)
+
+            spec.loader.exec_module = exec_module
+            return spec
+
+    if _DIR and _ID is not None and (_WORLD or any(a in ("agents", "agent") for a in _A[1:3])):
+        sys.meta_path.insert(0, _Hook())
+''')
+
+#: A function's part of a period, by its file and name (the first rule that matches wins).
+PARTS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("wake (sleep, event wait)", ("time.sleep", "method 'wait' of '_thread", "threading.py:wait",
+                                  "sleep_until")),
+    ("step (11) and (17)", ("agents/observer.py", "agents/controller.py", "agents/tasks.py", "numpy",
+                            "method 'dot'", "matmul", "built-in method numpy")),
+    ("decode and check", ("bus/wire", "msgpack", "unpackb")),
+    ("encode", ("packb", "encode_")),
+    ("record write", ("bus/recording.py", "bus/records.py", "method 'write'", "method 'flush'")),
+    ("put (Zenoh)", ("method 'put'",)),
+    ("mail (rings, mailbox, process_mail)", ("bus/mailbox.py", "try_recv", "to_bytes", "process_mail",
+                                             "_take_polled", "wait_mail", "bus/lockstep.py")),
+    ("schedule, inputs (state, senders, expected)", ("topology/", "_state", "_senders", "_expected",
+                                                    "_enter_step", "_down", "set_subscriptions", "_have")),
+    ("liveliness, parent, presence", ("bus/liveliness.py", "check_parent", "report_presence", "robot_alive",
+                                      "getppid", "bus/process.py")),
+    ("overload, phases", ("bus/overload.py", "bus/phases.py", "note_periods", "procstat")),
+    ("the loop itself (agents/node.py)", ("agents/node.py",)),
+)
+
+
+def part_of(func: tuple[str, int, str]) -> str:
+    file, line, name = func
+    text = f"{file}:{line}({name})" if file != "~" else name
+    for part, needles in PARTS:
+        if any(n in text for n in needles):
+            return part
+    return "other"
+
+
+def _env(scratch: Path, out: Path, profile: str | None) -> dict[str, str]:
+    hook = scratch / "hook"
+    hook.mkdir(parents=True, exist_ok=True)
+    (hook / "sitecustomize.py").write_text(SITECUSTOMIZE.format(env_dir=ENV_DIR, env_profile=ENV_PROFILE))
+    out.mkdir(parents=True, exist_ok=True)
+    env = {ENV_DIR: str(out), ENV_PROFILE: "" if profile is None else profile,
+           "PYTHONPATH": os.pathsep.join([str(hook), *filter(None, [os.environ.get("PYTHONPATH")])])}
+    return env
+
+
+def _ring(scratch: Path, n: int, duration_s: float) -> tuple[str, scenario_mod.Scenario]:
+    path = scratch / f"ring{n}-{duration_s:g}.toml"
+    path.write_text(runtime_ring_text(n, duration_s))
+    return str(path), scenario_mod.load(path)
+
+
+def runtime_try(repo: Path, scratch: Path, n: int, clock: str, duration_s: float, tag: str,
+                profile: str | None = None) -> tuple[br.RunResult, list[dict[str, Any]], Path]:
+    """One ``formation run`` of ``repo`` with the hook; the run, each robot's loop doc, the docs' directory."""
+    spec, sc = _ring(scratch, n, duration_s)
+    docs = scratch / f"docs-{tag}"
+    saved = dict(os.environ)
+    os.environ.update(_env(scratch, docs, profile))
+    try:
+        res = br.run_once(f"ring {n}", spec, sc, clock, scratch / f"run-{tag}", br.run_timeout(sc, clock) + 2.0 * n,
+                          f"profile-robot-{os.getpid()}/{tag}", watch=False, repo=repo)
+    finally:
+        os.environ.clear()
+        os.environ.update(saved)
+    shutil.rmtree(scratch / f"run-{tag}", ignore_errors=True)
+    got = [json.loads(p.read_text()) for p in sorted(docs.glob("robot-*.json"))]
+    return res, [d for d in got if d["id"] != "world"], docs
+
+
+def _per_step_ms(docs: Sequence[dict[str, Any]], key: str) -> float | None:
+    vals = [1e3 * d[key] / d["steps"] for d in docs if d.get("steps") and not d.get("profiled")]
+    return statistics.median(vals) if vals else None
+
+
+# ----------------------------------------------------------------------------- --profile
+def profile_main(repo: Path, n: int, robot: str, lockstep_s: float, realtime_s: float, top: int) -> int:
+    print("\n".join(["# zenoh-formation: one runtime robot's period, profiled", "", *machine_header()]), flush=True)
+    scratch = Path(tempfile.mkdtemp(prefix="profile_robot_"))
+    br.LINKS = "neighbours"
+    try:
+        for clock, duration in (("sim", lockstep_s), ("real", realtime_s)):
+            res, docs, where = runtime_try(repo, scratch, n, clock, duration, f"{clock}", profile=robot)
+            mine = next((d for d in docs if d["id"] == robot), None)
+            prof = where / f"robot-{robot}.prof"
+            name = "lockstep" if clock == "sim" else "20 Hz"
+            if robot == "world":
+                world = where / "robot-world.json"
+                mine = json.loads(world.read_text()) if world.is_file() else None
+            if not res.ok or mine is None or not prof.is_file():
+                print(f"\n{name}: the run failed ({res.brief or 'no profile'})", flush=True)
+                continue
+            steps = max(mine["steps"], 1)
+            st = pstats.Stats(str(prof))
+            raw: dict[Any, Any] = st.stats  # type: ignore[attr-defined]  # func -> (cc, nc, tt, ct, callers)
+            parts: dict[str, float] = {}
+            for func, (_cc, _nc, tt, _ct, _callers) in raw.items():
+                parts[part_of(func)] = parts.get(part_of(func), 0.0) + tt
+            total = sum(parts.values())
+            others = [d for d in docs if d["id"] != robot]
+            who = "the world" if robot == "world" else f"robot {robot}"
+            print(f"\n## {name}, ring of {n}, {who} ({repo}): {steps} steps\n\nUnprofiled robots' loop CPU a step "
+                  f"(median): process {fmt(_per_step_ms(others, 'cpu_s'), '.3f')} ms, loop thread "
+                  f"{fmt(_per_step_ms(others, 'thread_s'), '.3f')} ms; the profiled process's loop thread "
+                  f"{1e3 * mine['thread_s'] / steps:.3f} ms (cProfile's own cost included).\n")
+            print("| part of a period | us a period (profiled) | share |\n|---|---:|---:|")
+            for part, tt in sorted(parts.items(), key=lambda kv: -kv[1]):
+                print(f"| {part} | {1e6 * tt / steps:.1f} | {100 * tt / total:.0f} % |")
+            print(f"| **all** | **{1e6 * total / steps:.1f}** | |\n")
+            print("| function (own time) | calls a period | us a period | part |\n|---|---:|---:|---|")
+            for func, (_cc, nc, tt, _ct, _callers) in sorted(raw.items(), key=lambda kv: -kv[1][2])[:top]:
+                file, line, fn = func
+                label = fn if file == "~" else f"{Path(file).parent.name}/{Path(file).name}:{line} {fn}"
+                print(f"| `{label.replace('|', '/')}` | {nc / steps:.2f} | {1e6 * tt / steps:.1f} | {part_of(func)} |")
+            print("", flush=True)
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    return 0
+
+
+# ----------------------------------------------------------------------------- --ab
+CASES = (("sim", 5), ("sim", 20), ("real", 5), ("real", 20))
+
+
+def _bare_try(n: int, clock: str, sc: scenario_mod.Scenario, tag: str) -> tuple[float | None, float | None, bool]:
+    """``bare.py --work core`` (ring inboxes) of the case: robot CPU ms a step (median), steps/s, ok."""
+    state = sc.schedule.state_at(0.0)
+    neighbours = {i: sorted(state.senders(i)) for i in range(1, n + 1)}
+    procs = br.ProcCpu(tag)
+    with procs:
+        bare = run_bare(n, sc.n_steps, clock, neighbours, dt=sc.dt, links="neighbours", ns=tag,
+                        timeout_s=br.run_timeout(sc, clock), dim=sc.dim, inbox="ring", work="core")
+    if len(bare.ticks) < 2:
+        return None, None, bare.ok
+    cpu = procs.per_second(bare.ticks[0], bare.ticks[-1])
+    robots = [v for k, v in cpu.items() if k.startswith("robot")]
+    per_s = bare.steps_per_s
+    return (1e3 * statistics.median(robots) / per_s if robots and per_s > 0 else None), per_s, bare.ok
+
+
+def ab_main(other: Path, tries: int, lockstep_steps: dict[int, int], realtime_s: float, bare: bool) -> int:
+    print("\n".join(["# zenoh-formation: robot CPU a step, this checkout against another and bare + the work", "",
+                     *machine_header()]), flush=True)
+    print(f"this: {br.REPO}; other: {other}; {tries} tries; lockstep steps {lockstep_steps}; 20 Hz for "
+          f"{realtime_s:g} s; ring, links neighbours, point robots\n", flush=True)
+    scratch = Path(tempfile.mkdtemp(prefix="profile_robot_ab_"))
+    br.LINKS = "neighbours"
+    sides = ["this", "other", *(["bare+work"] if bare else [])]
+    rows: list[dict[str, Any]] = []
+    print("| case | side | try | load (1 min) | ok | steps/s | robot CPU ms a step: process | loop thread |\n"
+          "|---|---|---:|---:|---|---:|---:|---:|", flush=True)
+    try:
+        for t in range(tries):
+            for clock, n in CASES:
+                duration = lockstep_steps[n] * br.DT_S if clock == "sim" else realtime_s
+                spec, sc = _ring(scratch, n, duration)
+                order = sides[t % len(sides):] + sides[:t % len(sides)]
+                for side in order:
+                    load = os.getloadavg()[0]
+                    tag = f"{side.replace('+', '')}-{clock}{n}-{t}"
+                    if side == "bare+work":
+                        cpu, per_s, ok = _bare_try(n, clock, sc, f"profile-robot-{os.getpid()}/{tag}")
+                        thread = None
+                    else:
+                        res, docs, _ = runtime_try(br.REPO if side == "this" else other, scratch, n, clock,
+                                                   duration, tag)
+                        ok, per_s = res.ok, res.steps_per_s
+                        cpu, thread = _per_step_ms(docs, "cpu_s"), _per_step_ms(docs, "thread_s")
+                    case = f"{'lockstep' if clock == 'sim' else '20 Hz'} ring {n}"
+                    rows.append({"case": case, "side": side, "cpu": cpu, "thread": thread, "per_s": per_s, "ok": ok})
+                    print(f"| {case} | {side} | {t + 1} | {load:.2f} | {'yes' if ok else 'NO'} | {fmt(per_s, '.0f')} "
+                          f"| {fmt(cpu, '.3f')} | {fmt(thread, '.3f')} |", flush=True)
+                    time.sleep(1.0)
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+
+    def med(case: str, side: str, key: str) -> float | None:
+        vals = [r[key] for r in rows if r["case"] == case and r["side"] == side and r[key] is not None]
+        return statistics.median(vals) if vals else None
+
+    print("\n| case, median of the tries | robot CPU ms a step: this | other | bare + work | this / other | "
+          "this / (bare + work) | other / (bare + work) | steps/s: this / other / bare + work |\n"
+          "|---|---:|---:|---:|---:|---:|---:|---|")
+    for clock, n in CASES:
+        case = f"{'lockstep' if clock == 'sim' else '20 Hz'} ring {n}"
+        a, b, w = med(case, "this", "cpu"), med(case, "other", "cpu"), med(case, "bare+work", "cpu")
+        print(f"| {case} | {fmt(a, '.3f')} | {fmt(b, '.3f')} | {fmt(w, '.3f')} | {fmt(br._ratio(a, b))} "
+              f"| {fmt(br._ratio(a, w))} | {fmt(br._ratio(b, w))} | "
+              + " / ".join(fmt(med(case, s, 'per_s'), '.0f') for s in ("this", "other", "bare+work")) + " |")
+    print(f"\nLoad average (1/5/15 min) at the end: {' / '.join(f'{v:.2f}' for v in os.getloadavg())}.", flush=True)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--profile", action="store_true", help="cProfile one robot's loop (lockstep, then 20 Hz)")
+    ap.add_argument("--ab", type=Path, default=None, metavar="CHECKOUT", help="robot CPU a step against CHECKOUT")
+    ap.add_argument("--repo", type=Path, default=br.REPO, help="--profile: the checkout to run (default this one)")
+    ap.add_argument("--n", type=int, default=20, help="--profile: robots in the ring")
+    ap.add_argument("--robot", default="1", help="--profile: the robot profiled (an id, or world)")
+    ap.add_argument("--lockstep-s", type=float, default=20.0, help="--profile: simulated seconds in lockstep")
+    ap.add_argument("--realtime-s", type=float, default=15.0, help="20 Hz runs' duration [s]")
+    ap.add_argument("--top", type=int, default=30, help="--profile: functions listed")
+    ap.add_argument("--tries", type=int, default=3, help="--ab: tries of each side and case")
+    ap.add_argument("--no-bare", action="store_true", help="--ab: without bare.py --work core")
+    args = ap.parse_args(argv)
+    if args.ab is not None:
+        if not (args.ab / "formation" / "__main__.py").is_file():
+            ap.error(f"--ab {args.ab}: not a zenoh-formation checkout")
+        return ab_main(args.ab.resolve(), args.tries, {5: 1000, 20: 300}, args.realtime_s, not args.no_bare)
+    if args.robot != "world" and not (args.robot.isdigit() and 1 <= int(args.robot) <= args.n):
+        ap.error(f"--robot {args.robot}: the ring has robots 1..{args.n} (or: world)")
+    return profile_main(args.repo.resolve(), args.n, args.robot, args.lockstep_s, args.realtime_s, args.top)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
