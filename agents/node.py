@@ -310,6 +310,10 @@ class Agent(Node):
         if opts.clock == "sim":  # a command lost to a partition: the world asks for it (real time: the next)
             self.queryable(keys.cmd_key(ns, self.i), self._on_cmd_query)
         self.est_subs: dict[int, zenoh.Subscriber] = {}
+        self._est_source: dict[int, str] = {}  # neighbour -> its mailbox source ("est/<j>"), made once
+        self._est_sender: dict[str, int] = {}  # ... and back
+        self._senders_memo: tuple[LinkState | None, tuple[int, ...]] = (None, ())  # _sorted_senders' last state
+        self._max_delay = scenario.schedule.max_delay  # of the schedule in force (on_schedule)
         self._entered_states: tuple[LinkState, LinkState] | None = None  # _enter_step's last two states
         self._subscribed: frozenset[int] | None = None
         # Subscribe to the neighbours of the first step right away, so they are
@@ -330,12 +334,30 @@ class Agent(Node):
         for j in set(self.est_subs) - want:
             self.unsubscribe(self.est_subs.pop(j))
         for j in sorted(want - set(self.est_subs)):
-            self.est_subs[j] = self.subscribe(keys.estimate_key(self.ns, j), f"est/{j}", self.est_limit,
+            self.est_subs[j] = self.subscribe(keys.estimate_key(self.ns, j), self._source_of(j), self.est_limit,
                                               polled=self._polled_keys,
                                               take=functools.partial(self._on_estimate, j) if self._polled_keys
                                               else None)
         with self._status_lock:
             self.neighbours = tuple(sorted(want))
+
+    def _source_of(self, j: int) -> str:
+        """Neighbour j's mailbox source, ``est/<j>`` (made once: the lockstep wait names it every step)."""
+        source = self._est_source.get(j)
+        if source is None:
+            source = self._est_source[j] = f"est/{j}"
+            self._est_sender[source] = j
+        return source
+
+    def _sorted_senders(self, state: LinkState) -> tuple[int, ...]:
+        """:meth:`_senders` of ``state`` in order, kept for the last state asked (the loops ask every step, and
+        the state changes only with the schedule's epochs: a link state is immutable, so its identity will do)."""
+        memo = self._senders_memo
+        if memo[0] is state:
+            return memo[1]
+        got = tuple(sorted(self._senders(state, self.i)))
+        self._senders_memo = (state, got)
+        return got
 
     def subscribed_keys(self) -> list[str]:
         return sorted(keys.estimate_key(self.ns, j) for j in self.est_subs)
@@ -408,7 +430,10 @@ class Agent(Node):
         return "" if source.startswith("est/") else f"{source}_"
 
     def on_message(self, m: Message) -> None:
-        if m.source.startswith("est/"):
+        j = self._est_sender.get(m.source)
+        if j is not None:
+            self._on_estimate(j, m.payload, m.recv_ns, m.attachment)
+        elif m.source.startswith("est/"):
             self._on_estimate(int(m.source[4:]), m.payload, m.recv_ns, m.attachment)
         elif m.source == "pose":
             self._on_pose(m.payload, m.recv_ns, m.attachment)
@@ -434,8 +459,7 @@ class Agent(Node):
             return
         box = self.inbox.get(j)
         if box is None:
-            box = self.inbox[j] = StepBuffer(wire.MAX_STEP_AHEAD, keep=max(self.sc.schedule.max_delay,
-                                                                           HISTORY_STEPS) + 2)
+            box = self.inbox[j] = StepBuffer(wire.MAX_STEP_AHEAD, keep=max(self._max_delay, HISTORY_STEPS) + 2)
         if not box.put(est.step, est.array, self.step):
             self.rejected["step_ahead"] += 1
             return
@@ -504,7 +528,7 @@ class Agent(Node):
         sent = self.sc.published(xhat, self.i, step, self._frozen) if self.sc.robot_faults else xhat  # a lie
         payload = wire.encode_estimate(self.i, step, self.sc.time(step), self.epoch, sent, fdi, res)
         self.history[step] = payload
-        drop_before(self.history, step - OWN_HISTORY_STEPS - self.sc.schedule.max_delay + 1)
+        drop_before(self.history, step - OWN_HISTORY_STEPS - self._max_delay + 1)
         self.pub_est.put(payload, attachment=_SEND_TIME.pack(time.time_ns()))
 
     def _signature(self, t: tuple[int, int, int]) -> bytes:
@@ -611,7 +635,8 @@ class Agent(Node):
             self.query_run()
 
     def on_schedule(self) -> None:
-        keep = max(self.sc.schedule.max_delay, HISTORY_STEPS) + 2  # a delayed link needs the estimates of k - m
+        self._max_delay = self.sc.schedule.max_delay
+        keep = max(self._max_delay, HISTORY_STEPS) + 2  # a delayed link needs the estimates of k - m
         for box in self.inbox.values():
             box.keep = keep
         if self.det is not None:
@@ -651,8 +676,8 @@ class Agent(Node):
             self.wait_mail(0.5)
         raise StopRun(f"down from step {k} by the schedule, and nobody stopped this process")
 
-    def _enter_step(self, k: int) -> None:
-        """Step k: subscriptions for it and a few steps ahead."""
+    def _enter_step(self, k: int) -> LinkState:
+        """Step k: subscriptions for it and a few steps ahead; the link state of step k."""
         sc = self.sc
         with self._status_lock:
             self.step = k
@@ -663,15 +688,20 @@ class Agent(Node):
         if last is None or state is not last[0] or ahead is not last[1]:  # a link state (immutable) changed
             self._entered_states = (state, ahead)
             self.set_subscriptions(self._senders(state, self.i) | self._senders(ahead, self.i))
+        return state
 
-    def _expected(self, k: int) -> dict[int, int]:
-        """Neighbour -> the step of its estimate that crosses to us at step k (the schedule's rule)."""
-        sc, state = self.sc, self._state(k)
+    def _expected(self, k: int, state: LinkState | None = None) -> dict[int, int]:
+        """Neighbour -> the step of its estimate that crosses to us at step k (the schedule's rule); ``state``:
+        step k's link state, if the caller has it."""
+        sc = self.sc
+        if state is None:
+            state = self._state(k)
+        senders = self._sorted_senders(state)
         if not (state.down or state.loss or state.delays or state.bursts):
             # Nothing is down, lost or delayed: every neighbour's estimate of k crosses.
-            return dict.fromkeys(sorted(self._senders(state, self.i)), k)
+            return dict.fromkeys(senders, k)
         out = {}
-        for j in sorted(self._senders(state, self.i)):
+        for j in senders:
             if j in state.down:
                 self.counters.down += 1
                 continue
@@ -686,21 +716,22 @@ class Agent(Node):
         sc, i = self.sc, self.i
         K = sc.n_steps
         self.wait_permit(k0)
-        self._enter_step(k0)
-        if self._down(k0):
+        state = self._enter_step(k0)
+        if i in state.down:
             self.park(k0)
         self.publish_estimate(k0, xhat)
         for k in range(k0, K):
-            expected = self._expected(k)
+            # step k's link state, taken after its permit (no mail is read between _enter_step and here)
+            expected = self._expected(k, state)
             got = self._wait_step(k, expected)
             xhat, u = self.advance(k, xhat, got, expected, self.pose[k], sc.dt)
             cmd = wire.encode_cmd(i, k, sc.time(k), self.command(u, k))
             self.wait_permit(k + 1)
-            self._enter_step(k + 1)
+            state = self._enter_step(k + 1)
             # The command and the next estimate go out back to back: puts in a
             # burst share Zenoh's wake-ups of its sending thread, and one write
             # of the record (unless the robot parks in between).
-            down = self._down(k + 1)
+            down = i in state.down
             self.pub_cmd.put(cmd, more=not down)
             self.sent_cmds[k] = cmd
             drop_before(self.sent_cmds, k - OWN_HISTORY_STEPS + 1)
@@ -830,8 +861,13 @@ class Agent(Node):
                   file=sys.stderr, flush=True)
 
     def _have(self, k: int, expected: dict[int, int]) -> tuple[bool, dict[int, np.ndarray]]:
-        got = {j: self.inbox[j][src] for j, src in expected.items() if j in self.inbox and src in self.inbox[j]}
-        ok = k in self.pose and len(got) == len(expected)
+        inbox = self.inbox
+        got: dict[int, np.ndarray] = {}
+        for j, src in expected.items():
+            box = inbox.get(j)
+            if box is not None and src in box.items:
+                got[j] = box.items[src]
+        ok = len(got) == len(expected) and k in self.pose
         if ok and self.avoidance:
             ok = k in self.proximity
         return ok, got
@@ -846,7 +882,8 @@ class Agent(Node):
         A crash the supervisor records for a robot that died arrives as a new
         schedule, which takes it out.
         """
-        restarting = set(self.sc.schedule.restarts(k, self.sc.dt)) & set(expected)
+        restarts = self.sc.schedule.restarts(k, self.sc.dt)  # {} but at a restart step
+        restarting = bool(restarts) and any(j in restarts for j in expected)
         got: dict[int, np.ndarray] = {}
 
         def rescheduled() -> None:  # the supervisor's crash of a robot that died
@@ -861,7 +898,7 @@ class Agent(Node):
             return ok
 
         def wanted() -> dict[str, int]:
-            mail = {f"est/{j}": 1 for j in expected if j not in got}
+            mail = {self._source_of(j): 1 for j in expected if j not in got}
             if k not in self.pose:
                 mail["pose"] = 1
             if self.avoidance and k not in self.proximity:
@@ -987,6 +1024,7 @@ class Agent(Node):
         joining = k0 > 0  # a joiner's first slots went by while it joined: counted, not the machine's overload
         ph = self.phases = phases.from_env(REALTIME_PHASES)  # None unless FORMATION_PHASES=1 (bus.phases)
         shed_ok = False  # the step before read only each neighbour's newest estimate (no delay, loss, jitter, ...)
+        subscribed: LinkState | None = None  # the link state whose senders the subscriptions are for
         while k < K:
             slot = t0 + (k + self.phase) * dt
             if shed_ok and time.time() - slot >= dt:  # a whole period late already: shed the rings' backlog
@@ -1008,15 +1046,17 @@ class Agent(Node):
             if i in state.down:
                 self.park(k)
             self.epoch = state.epoch
-            senders = self._senders(state, i)
-            self.set_subscriptions(senders)
+            senders = self._sorted_senders(state)
+            if state is not subscribed:  # a link state is immutable: its senders change only with it
+                subscribed = state
+                self.set_subscriptions(senders)
             t_now = now - t0
             plain = not (state.down or state.loss or state.delays or state.bursts)  # every link delivers, undelayed
             shed_ok = plain and not state.jitter  # the newest estimate of each neighbour is all this step reads
             left_out = self.counters.stale + self.counters.missing
             got: dict[int, np.ndarray] = {}
             sources: dict[int, int] = {}
-            for j in sorted(senders):
+            for j in senders:
                 if j in state.down or not self.robot_alive(j):
                     self.counters.down += 1
                     continue

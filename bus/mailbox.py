@@ -8,6 +8,7 @@ thread.
 
 from __future__ import annotations
 
+import operator
 import threading
 import time
 from collections import Counter, deque
@@ -33,8 +34,36 @@ class Message:
     attachment: bytes | None
 
 
-def _arrival(m: Message) -> int:
-    return m.recv_ns
+_arrival = operator.attrgetter("recv_ns")  # a message's arrival time (a sort key with no Python call per message)
+
+
+class _Wake:
+    """A wake-up flag for the one thread that waits on a mailbox, on a bare lock (held: not set).
+
+    What :class:`threading.Event` does here, in C calls only: ``Event.set`` and ``Event.wait`` run the Python
+    code of :class:`threading.Condition` on every wake-up, on both threads (the callback's and the waiter's), at
+    every lockstep step of every process. :meth:`wait` consumes the flag; the mailbox clears it before it arms
+    anyway. A lock may be released by any thread (``threading.Lock``).
+    """
+
+    __slots__ = ("_lock",)
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._lock.acquire()
+
+    def set(self) -> None:
+        try:
+            self._lock.release()
+        except RuntimeError:  # already set
+            pass
+
+    def clear(self) -> None:
+        self._lock.acquire(False)
+
+    def wait(self, timeout: float) -> bool:
+        """Until set or ``timeout`` [s] passed (>= 0); whether it was set."""
+        return self._lock.acquire(True, timeout)
 
 
 class Mailbox:
@@ -57,28 +86,32 @@ class Mailbox:
         self.urgent = frozenset(urgent)
         self._queues: dict[str, deque[Message]] = {}
         self._ready: Callable[[], bool] | None = None
-        self._event = threading.Event()
+        self._event = _Wake()
         self.oversize: Counter[str] = Counter()
 
     def _queue(self, source: str) -> deque[Message]:
-        return self._queues.setdefault(source, deque(maxlen=self.depth))
+        q = self._queues.get(source)
+        if q is None:  # not setdefault: that would build a deque on every call (each wait, for each source)
+            q = self._queues[source] = deque(maxlen=self.depth)
+        return q
 
     def handler(self, source: str, max_bytes: int) -> Callable[[zenoh.Sample], None]:
         q = self._queue(source)
         urgent = source in self.urgent
+        put, now_ns, event = zenoh.SampleKind.PUT, time.time_ns, self._event
 
-        def on_sample(sample: zenoh.Sample) -> None:
-            if sample.kind != zenoh.SampleKind.PUT:
+        def on_sample(sample: zenoh.Sample) -> None:  # on Zenoh's thread, with the GIL: as little as it can
+            if sample.kind != put:
                 return
-            if len(sample.payload) > max_bytes:
+            payload = sample.payload
+            if len(payload) > max_bytes:
                 self.oversize[source] += 1
                 return
             att = sample.attachment
-            q.append(Message(source, sample.payload.to_bytes(), time.time_ns(),
-                             att.to_bytes() if att is not None else None))
+            q.append(Message(source, payload.to_bytes(), now_ns(), att.to_bytes() if att is not None else None))
             ready = self._ready
             if urgent or (ready is not None and ready()):
-                self._event.set()
+                event.set()
 
         return on_sample
 
@@ -114,8 +147,11 @@ class Mailbox:
         if wanted:
             queues = [(self._queue(src), n) for src, n in wanted.items()]
 
-            def ready() -> bool:
-                return all(len(q) >= n for q, n in queues)
+            def ready() -> bool:  # called by every callback while armed: a plain loop, no generator
+                for q, n in queues:
+                    if len(q) < n:
+                        return False
+                return True
         else:
             queues_all = self._queues
 
@@ -138,21 +174,33 @@ class StepBuffer:
 
     A step more than ``ahead`` past the owner's is refused (a real peer is never
     that far ahead; a forged one must not push real data out), and pruning is
-    relative to the owner's step, never to what arrived.
+    relative to the owner's step, never to what arrived. The newest step is kept
+    as the values come (:meth:`latest` and :meth:`latest_step` are read every
+    period, for every neighbour: no pass over the window).
     """
+
+    __slots__ = ("ahead", "items", "keep", "newest")
 
     def __init__(self, ahead: int, keep: int = 2) -> None:
         self.ahead, self.keep = ahead, keep
         self.items: dict[int, Any] = {}
+        self.newest: int | None = None  # the largest step held (None: empty)
 
     def put(self, step: int, value: Any, current: int) -> bool:
         """Store ``value`` for ``step``; False (nothing stored) if it is too far ahead."""
         if step > current + self.ahead:
             return False
-        self.items[step] = value
-        if len(self.items) > self.ahead + self.keep + 1:
-            for old in [s for s in self.items if s < current - self.keep]:
-                del self.items[old]
+        items = self.items
+        items[step] = value
+        newest = self.newest
+        if newest is None or step > newest:
+            self.newest = newest = step
+        if len(items) > self.ahead + self.keep + 1:
+            low = current - self.keep
+            for old in [s for s in items if s < low]:
+                del items[old]
+            if newest < low:  # the newest went with the old ones: the window is empty
+                self.newest = max(items) if items else None
         return True
 
     def __contains__(self, step: int) -> bool:
@@ -165,7 +213,13 @@ class StepBuffer:
         return bool(self.items)
 
     def latest(self) -> Any:
-        return self.items[max(self.items)]
+        newest = self.newest
+        if newest is None:
+            raise ValueError("latest() of an empty StepBuffer")
+        return self.items[newest]
 
     def latest_step(self) -> int:
-        return max(self.items)
+        newest = self.newest
+        if newest is None:
+            raise ValueError("latest_step() of an empty StepBuffer")
+        return newest

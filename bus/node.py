@@ -185,6 +185,8 @@ class Node:
         # subscribe(polled=True): id(subscriber) -> (source, its Zenoh ring, max bytes, take), by process_mail
         self._polled: dict[int, tuple[str, zenoh.handlers.Handler[zenoh.Sample], int,
                                       Callable[[bytes, int, bytes | None], None] | None]] = {}
+        self._polled_now: tuple[tuple[str, zenoh.handlers.Handler[zenoh.Sample], int,
+                                      Callable[[bytes, int, bytes | None], None] | None], ...] = ()  # its values
         self.subscribe(keys.control_key(namespace), "control", CONTROL_MAX_BYTES)
         self.subscribe(keys.schedule_key(namespace), "schedule", wire.DEFAULT_MAX_BYTES)
         # Every peer's alive token, for the whole run: the handshake waits on it,
@@ -234,6 +236,7 @@ class Node:
         if polled:
             sub = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(depth))
             self._polled[id(sub)] = (source, sub.handler, max_bytes, take)
+            self._polled_now = tuple(self._polled.values())
         else:
             sub = self.session.declare_subscriber(key, self.mailbox.handler(source, max_bytes))
         self._entities.append(sub)
@@ -241,7 +244,8 @@ class Node:
 
     def unsubscribe(self, sub: zenoh.Subscriber[Any]) -> None:
         self._entities.remove(sub)
-        self._polled.pop(id(sub), None)
+        if self._polled.pop(id(sub), None) is not None:
+            self._polled_now = tuple(self._polled.values())
         sub.undeclare()
 
     def publisher(self, key: str) -> RecordedPublisher:
@@ -348,7 +352,7 @@ class Node:
         out: list[Message] = []
         put = zenoh.SampleKind.PUT
         now = time.time_ns()
-        for source, handler, max_bytes, take in tuple(self._polled.values()):
+        for source, handler, max_bytes, take in self._polled_now:  # a take may (un)subscribe: a snapshot
             while (sample := handler.try_recv()) is not None:
                 if sample.kind != put:
                     continue

@@ -282,6 +282,34 @@ class Recorder:
                     self._flushed_count = self._count + 1
             self._count += 1
 
+    def append(self, key: str, payload: bytes, flush: bool = True) -> None:
+        """:meth:`record` for a caller that made ``key`` and ``payload`` itself and logs them now (a process's
+        own puts, :class:`bus.records.RecordedPublisher`): the same record, without the argument checks, which
+        every put of a period paid. Unchunked, a known channel; anything else goes through :meth:`record`.
+
+        Raises
+        ------
+        RecorderClosedError
+            If the recorder was closed.
+        """
+        channel_id = self._channels.get(key)
+        if channel_id is None or self.chunked:
+            self.record(key, payload, flush=flush)
+            return
+        now = time.time_ns()
+        with self._lock:
+            if self._closed:
+                raise RecorderClosedError(f"recorder for {self.path} is closed")
+            sequences = self._sequences
+            sequence = sequences[channel_id]
+            sequences[channel_id] = (sequence + 1) & _UINT32_MASK
+            self._file.write(_MESSAGE_HEAD.pack(_MESSAGE_OPCODE, _MESSAGE_FIELDS + len(payload), channel_id,
+                                                sequence, now, now) + payload)
+            if flush:
+                self._file.flush()
+                self._flushed_count = self._count + 1
+            self._count += 1
+
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         """Append an MCAP metadata record (``name``, string to string); readers of messages skip it."""
         with self._lock:

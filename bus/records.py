@@ -152,7 +152,7 @@ class RecordedPublisher:
             self._pub.put(payload, attachment=attachment)
         rec = self._record()
         if rec is not None and not rec.closed:  # closed: the process is ending (nothing it puts then counts)
-            rec.record(self.key, payload, flush=not more)
+            rec.append(self.key, payload, flush=not more)
 
     def undeclare(self) -> None:
         self._pub.undeclare()
