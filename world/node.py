@@ -99,8 +99,10 @@ class WorldNode(Node):
         # commands once a period: they wait in Zenoh's queue, with no Python
         # thread woken per command (at N = 100, 2,000 a second that fought the
         # loop for the interpreter lock); lockstep waits for them in the mailbox.
+        self._cmd_source = {i: f"cmd/{i}" for i in range(1, self.n + 1)}  # robot -> its mailbox source
+        self._cmd_sender = {source: i for i, source in self._cmd_source.items()}
         for i in range(1, self.n + 1):
-            self.subscribe(keys.cmd_key(ns, i), f"cmd/{i}", wire.CMD_MAX_BYTES, polled=opts.clock == "real",
+            self.subscribe(keys.cmd_key(ns, i), self._cmd_source[i], wire.CMD_MAX_BYTES, polled=opts.clock == "real",
                            depth=CMD_QUEUE)
         self.pub_pose = [self.publisher(keys.pose_key(ns, i)) for i in range(1, self.n + 1)]
         # The "laser" serves the robots' collision avoidance; with avoidance off
@@ -111,17 +113,18 @@ class WorldNode(Node):
         self.pub_truth = self.publisher(keys.truth_key(ns))
         self.pub_tick = self.publisher(keys.tick_key(ns))
         self.queryable(keys.world_status_key(ns), self._on_status_query)
-        # step -> encoded message, per robot, for the queryables
-        self.sent_pose: dict[int, dict[int, bytes]] = {i: {} for i in range(1, self.n + 1)}
-        self.sent_prox: dict[int, dict[int, bytes]] = {i: {} for i in range(1, self.n + 1)}
+        # step -> every robot's encoded message of that step (robot i's at i - 1), for the queryables: one entry
+        # a step, not one per robot (N dict writes and N prunes a step)
+        self.sent_pose: dict[int, list[bytes]] = {}
+        self.sent_prox: dict[int, list[bytes]] = {}
         for i in range(1, self.n + 1):
-            self.queryable(keys.pose_key(ns, i), self._replay_handler(keys.pose_key(ns, i), self.sent_pose[i]))
+            self.queryable(keys.pose_key(ns, i), self._replay_handler(keys.pose_key(ns, i), self.sent_pose, i - 1))
             if self.proximity_on:
                 self.queryable(keys.proximity_key(ns, i),
-                               self._replay_handler(keys.proximity_key(ns, i), self.sent_prox[i]))
+                               self._replay_handler(keys.proximity_key(ns, i), self.sent_prox, i - 1))
 
     @staticmethod
-    def _replay_handler(key: str, sent: dict[int, bytes]):  # noqa: ANN205
+    def _replay_handler(key: str, sent: dict[int, list[bytes]], index: int):  # noqa: ANN205
         def on_query(query: zenoh.Query) -> None:
             """``?step=k``: what was put at step k if it is still held; no parameter: the newest."""
             text = query.parameters.get("step")
@@ -129,9 +132,9 @@ class WorldNode(Node):
                 step = max(sent, default=None) if text is None else int(text)
             except (TypeError, ValueError):
                 return
-            payload = sent.get(step) if step is not None else None
-            if payload is not None:
-                query.reply(key, payload)
+            payloads = sent.get(step) if step is not None else None
+            if payloads is not None:
+                query.reply(key, payloads[index])
 
         return on_query
 
@@ -143,8 +146,9 @@ class WorldNode(Node):
         return "" if source.startswith("cmd/") else f"{source}_"
 
     def on_message(self, m: Message) -> None:
-        if m.source.startswith("cmd/"):
-            self._on_cmd(int(m.source[4:]), m.payload)
+        i = self._cmd_sender.get(m.source)
+        if i is not None:
+            self._on_cmd(i, m.payload)
 
     def _on_cmd(self, i: int, payload: bytes) -> None:
         try:
@@ -174,12 +178,12 @@ class WorldNode(Node):
             out += [(self.pub_prox[i], wire.encode_proximity(i + 1, k, t, seen[i])) for i in range(self.n)]
         for pub, payload in out:
             pub.put(payload, more=True)  # the tick's record write (last) hands the tick's messages to the OS
-        for i in range(1, self.n + 1):
-            self.sent_pose[i][k] = out[i - 1][1]
-            drop_before(self.sent_pose[i], k - HISTORY_STEPS + 1)
-            if self.proximity_on:
-                self.sent_prox[i][k] = out[self.n + i - 1][1]
-                drop_before(self.sent_prox[i], k - HISTORY_STEPS + 1)
+        n = self.n
+        self.sent_pose[k] = [payload for _, payload in out[:n]]
+        drop_before(self.sent_pose, k - HISTORY_STEPS + 1)
+        if self.proximity_on:
+            self.sent_prox[k] = [payload for _, payload in out[n:]]
+            drop_before(self.sent_prox, k - HISTORY_STEPS + 1)
         self.pub_truth.put(wire.encode_truth(k, t, x, theta), more=True)
         self.pub_tick.put(wire.encode_tick(k, t))
 
@@ -225,15 +229,17 @@ class WorldNode(Node):
             down = self.sc.schedule.state_at(self.sc.time(k)).down
             up = [i for i in self.cmds if i not in down]
 
+        cmds, source = self.cmds, self._cmd_source
+
         def ready() -> bool:
             nonlocal waiting
-            waiting = [i for i in up if k not in self.cmds[i]]
+            waiting = [i for i in up if k not in cmds[i].items]
             return not waiting
 
         hold_step(self, k, ready=ready,
                   lacking=lambda: "waiting for the command of " + ", ".join(
                       f"robot {i}" + ("" if self.robot_alive(i) else " (no sign of it)") for i in waiting),
-                  ask=lambda: self._query_commands(k, waiting), wanted=lambda: {f"cmd/{i}": 1 for i in waiting},
+                  ask=lambda: self._query_commands(k, waiting), wanted=lambda: {source[i]: 1 for i in waiting},
                   requery_s=HOLD_QUERY_S, rescheduled=rescheduled, version=-1)
 
     def _query_commands(self, k: int, robots: list[int]) -> None:
