@@ -8,12 +8,13 @@ A script that prints Markdown, not a test::
 Both modes run ``formation run --robot point --links neighbours`` on the ring of
 ``bench_runtime.py`` with a ``sitecustomize`` module put first on
 ``PYTHONPATH`` (written to a scratch directory, so no code of the runtime
-changes): when a robot process imports ``agents.node`` it wraps
-``Agent.loop`` and, when the loop ends, writes one JSON line with the CPU the
-loop took (the whole process, Zenoh's threads included, from
-``getrusage``; the loop's own thread, from :func:`time.thread_time`) and the
-steps it ran. Start-up, the handshake and the linger are left out, on every
-checkout alike (``Agent.loop`` is the same entry point in each).
+changes): when a robot process imports ``agents.node`` (the world:
+``world.node``) it wraps its step loop (``run_lockstep`` and ``run_realtime``)
+and, when the loop ends, writes one JSON line with the CPU the loop took (the
+whole process, Zenoh's threads included, from ``getrusage``; the loop's own
+thread, from :func:`time.thread_time`) and the steps it ran. Start-up, the
+handshake, the heap's freeze before the loop and the linger are left out, on
+every checkout alike (the two loops are the same entry points in each).
 
 ``--profile``: robot ``--robot`` (default 1) also runs its loop under
 :mod:`cProfile`; the table groups the functions' own time into the parts of a
@@ -56,7 +57,7 @@ ENV_DIR = "PROFILE_ROBOT_DIR"  # where each robot writes robot-<id>.json (and, p
 ENV_PROFILE = "PROFILE_ROBOT_ID"  # the robot whose loop runs under cProfile ("" none)
 
 SITECUSTOMIZE = textwrap.dedent('''
-    """benchmarks/profile_robot.py's hook: a robot's Agent.loop, timed (and one robot's profiled)."""
+    """benchmarks/profile_robot.py's hook: a robot's (or the world's) step loop, timed (and one process's profiled)."""
     import importlib.abc
     import importlib.util
     import os
@@ -77,30 +78,54 @@ SITECUSTOMIZE = textwrap.dedent('''
     _MODULE, _CLASS = ("world.node", "WorldNode") if _WORLD else ("agents.node", "Agent")
 
     def _patch(module):
+        agent = getattr(module, _CLASS)
+        for name in ("run_lockstep", "run_realtime"):
+            setattr(agent, name, _timed(getattr(agent, name)))
+
+    def _threads():
+        """thread id -> (name, utime + stime [clock ticks]) of every thread of this process."""
+        out = {{}}
+        base = "/proc/self/task"
+        for tid in os.listdir(base):
+            try:
+                with open(os.path.join(base, tid, "stat")) as fh:
+                    text = fh.read()
+            except OSError:
+                continue
+            name = text[text.index("(") + 1:text.rindex(")")]
+            fields = text[text.rindex(")") + 2:].split()
+            out[tid] = (name, int(fields[11]) + int(fields[12]))
+        return out
+
+    def _timed(orig):
         import json
         import resource
         import time
-        agent = getattr(module, _CLASS)
-        orig = agent.loop
 
-        def loop(self):
+        def loop(self, *args):
             prof = None
             if os.environ.get("{env_profile}") == _ID:
                 import cProfile
                 prof = cProfile.Profile(time.thread_time)  # the thread's CPU, not the wall: a wait costs nothing
             k0 = self.step
+            t0 = _threads()
             ru0 = resource.getrusage(resource.RUSAGE_SELF)
             th0, w0 = time.thread_time(), time.perf_counter()
             if prof is not None:
                 prof.enable()
             try:
-                orig(self)
+                orig(self, *args)
             finally:
                 if prof is not None:
                     prof.disable()
                 th1, w1 = time.thread_time(), time.perf_counter()
                 ru1 = resource.getrusage(resource.RUSAGE_SELF)
-                doc = {{"id": _ID, "steps": self.step - k0, "clock": self.options.clock,
+                t1, hz, main = _threads(), os.sysconf("SC_CLK_TCK"), str(os.getpid())
+                by_name = {{}}
+                for tid, (name, ticks) in t1.items():
+                    label = "main" if tid == main else name
+                    by_name[label] = by_name.get(label, 0.0) + (ticks - t0.get(tid, (name, 0))[1]) / hz
+                doc = {{"id": _ID, "threads_s": by_name, "steps": self.step - k0, "clock": self.options.clock,
                         "cpu_s": (ru1.ru_utime + ru1.ru_stime) - (ru0.ru_utime + ru0.ru_stime),
                         "thread_s": th1 - th0, "wall_s": w1 - w0, "profiled": prof is not None}}
                 with open(os.path.join(_DIR, "robot-%s.json" % _ID), "w") as fh:
@@ -108,7 +133,7 @@ SITECUSTOMIZE = textwrap.dedent('''
                 if prof is not None:
                     prof.dump_stats(os.path.join(_DIR, "robot-%s.prof" % _ID))
 
-        agent.loop = loop
+        return loop
 
     class _Hook(importlib.abc.MetaPathFinder):
         def find_spec(self, name, path, target=None):
@@ -200,6 +225,21 @@ def _per_step_ms(docs: Sequence[dict[str, Any]], key: str) -> float | None:
     return statistics.median(vals) if vals else None
 
 
+def thread_table(docs: Sequence[dict[str, Any]]) -> list[str]:
+    """The unprofiled processes' CPU a step per thread name (``/proc/self/task``, clock ticks: coarse), median."""
+    docs = [d for d in docs if d.get("steps") and not d.get("profiled") and d.get("threads_s")]
+    names = sorted({name for d in docs for name in d["threads_s"]}, key=lambda n: (n != "main", n))
+    out = ["| thread (by name; main: the loop's) | us a step, median over the processes |", "|---|---:|"]
+    total = 0.0
+    for name in names:
+        v = statistics.median(1e6 * d["threads_s"].get(name, 0.0) / d["steps"] for d in docs)
+        total += v
+        if v > 0:
+            out.append(f"| {name} | {v:.0f} |")
+    out.append(f"| **sum of the medians** | **{total:.0f}** |")
+    return out
+
+
 # ----------------------------------------------------------------------------- --profile
 def profile_main(repo: Path, n: int, robot: str, lockstep_s: float, realtime_s: float, top: int) -> int:
     print("\n".join(["# zenoh-formation: one runtime robot's period, profiled", "", *machine_header()]), flush=True)
@@ -230,6 +270,7 @@ def profile_main(repo: Path, n: int, robot: str, lockstep_s: float, realtime_s: 
                   f"(median): process {fmt(_per_step_ms(others, 'cpu_s'), '.3f')} ms, loop thread "
                   f"{fmt(_per_step_ms(others, 'thread_s'), '.3f')} ms; the profiled process's loop thread "
                   f"{1e3 * mine['thread_s'] / steps:.3f} ms (cProfile's own cost included).\n")
+            print("\n".join([*thread_table(others), ""]))
             print("| part of a period | us a period (profiled) | share |\n|---|---:|---:|")
             for part, tt in sorted(parts.items(), key=lambda kv: -kv[1]):
                 print(f"| {part} | {1e6 * tt / steps:.1f} | {100 * tt / total:.0f} % |")
