@@ -241,12 +241,15 @@ def thread_table(docs: Sequence[dict[str, Any]]) -> list[str]:
 
 
 # ----------------------------------------------------------------------------- --profile
-def profile_main(repo: Path, n: int, robot: str, lockstep_s: float, realtime_s: float, top: int) -> int:
+def profile_main(repo: Path, n: int, robot: str, lockstep_s: float, realtime_s: float, top: int,
+                 only: str | None = None, keep: Path | None = None) -> int:
     print("\n".join(["# zenoh-formation: one runtime robot's period, profiled", "", *machine_header()]), flush=True)
     scratch = Path(tempfile.mkdtemp(prefix="profile_robot_"))
     br.LINKS = "neighbours"
     try:
         for clock, duration in (("sim", lockstep_s), ("real", realtime_s)):
+            if only is not None and clock != only:
+                continue
             res, docs, where = runtime_try(repo, scratch, n, clock, duration, f"{clock}", profile=robot)
             mine = next((d for d in docs if d["id"] == robot), None)
             prof = where / f"robot-{robot}.prof"
@@ -258,11 +261,17 @@ def profile_main(repo: Path, n: int, robot: str, lockstep_s: float, realtime_s: 
                 print(f"\n{name}: the run failed ({res.brief or 'no profile'})", flush=True)
                 continue
             steps = max(mine["steps"], 1)
+            if keep is not None:
+                keep.mkdir(parents=True, exist_ok=True)
+                shutil.copy(prof, keep / f"{clock}-{robot}.prof")
             st = pstats.Stats(str(prof))
             raw: dict[Any, Any] = st.stats  # type: ignore[attr-defined]  # func -> (cc, nc, tt, ct, callers)
             parts: dict[str, float] = {}
-            for func, (_cc, _nc, tt, _ct, _callers) in raw.items():
-                parts[part_of(func)] = parts.get(part_of(func), 0.0) + tt
+            calls: dict[str, int] = {}
+            for func, (_cc, nc, tt, _ct, _callers) in raw.items():
+                part = part_of(func)
+                parts[part] = parts.get(part, 0.0) + tt
+                calls[part] = calls.get(part, 0) + nc
             total = sum(parts.values())
             others = [d for d in docs if d["id"] != robot]
             who = "the world" if robot == "world" else f"robot {robot}"
@@ -271,10 +280,11 @@ def profile_main(repo: Path, n: int, robot: str, lockstep_s: float, realtime_s: 
                   f"{fmt(_per_step_ms(others, 'thread_s'), '.3f')} ms; the profiled process's loop thread "
                   f"{1e3 * mine['thread_s'] / steps:.3f} ms (cProfile's own cost included).\n")
             print("\n".join([*thread_table(others), ""]))
-            print("| part of a period | us a period (profiled) | share |\n|---|---:|---:|")
+            print("| part of a period | us a period (profiled) | share | calls a period (Python and C functions) |\n"
+                  "|---|---:|---:|---:|")
             for part, tt in sorted(parts.items(), key=lambda kv: -kv[1]):
-                print(f"| {part} | {1e6 * tt / steps:.1f} | {100 * tt / total:.0f} % |")
-            print(f"| **all** | **{1e6 * total / steps:.1f}** | |\n")
+                print(f"| {part} | {1e6 * tt / steps:.1f} | {100 * tt / total:.0f} % | {calls[part] / steps:.1f} |")
+            print(f"| **all** | **{1e6 * total / steps:.1f}** | | **{sum(calls.values()) / steps:.1f}** |\n")
             print("| function (own time) | calls a period | us a period | part |\n|---|---:|---:|---|")
             for func, (_cc, nc, tt, _ct, _callers) in sorted(raw.items(), key=lambda kv: -kv[1][2])[:top]:
                 file, line, fn = func
@@ -369,6 +379,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lockstep-s", type=float, default=20.0, help="--profile: simulated seconds in lockstep")
     ap.add_argument("--realtime-s", type=float, default=15.0, help="20 Hz runs' duration [s]")
     ap.add_argument("--top", type=int, default=30, help="--profile: functions listed")
+    ap.add_argument("--only", choices=("sim", "real"), default=None, help="--profile: one clock only")
+    ap.add_argument("--keep", type=Path, default=None, help="--profile: copy the cProfile files into this directory")
     ap.add_argument("--tries", type=int, default=3, help="--ab: tries of each side and case")
     ap.add_argument("--no-bare", action="store_true", help="--ab: without bare.py --work core")
     args = ap.parse_args(argv)
@@ -378,7 +390,8 @@ def main(argv: list[str] | None = None) -> int:
         return ab_main(args.ab.resolve(), args.tries, {5: 1000, 20: 300}, args.realtime_s, not args.no_bare)
     if args.robot != "world" and not (args.robot.isdigit() and 1 <= int(args.robot) <= args.n):
         ap.error(f"--robot {args.robot}: the ring has robots 1..{args.n} (or: world)")
-    return profile_main(args.repo.resolve(), args.n, args.robot, args.lockstep_s, args.realtime_s, args.top)
+    return profile_main(args.repo.resolve(), args.n, args.robot, args.lockstep_s, args.realtime_s, args.top,
+                        args.only, args.keep)
 
 
 if __name__ == "__main__":
