@@ -1132,7 +1132,7 @@ class Agent(Node):
             if self.det is not None:
                 self._note_trouble(k, late_slots > 0 or self.counters.stale + self.counters.missing > left_out
                                    or not self.pose or self.pose.latest_step() < k - 1 or late_end)
-            if not self.pose or k - self.pose.latest_step() > self.blind_steps:
+            if k - self.pose.latest_step() > self.blind_steps:
                 # The world has been silent longer than max_age (frozen, cut off): hold the estimate and stop, as
                 # the world's motor watchdog stops a body whose commands went stale. Stepping on the old pose
                 # would integrate motion that does not happen and send commands the world then applies in its
