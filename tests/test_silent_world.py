@@ -5,13 +5,8 @@ Before the robots held, they stepped on the newest pose the whole time: their es
 did not happen, and the world, catching up on the periods it missed back to back, applied their commands after
 the fact. A 4 s freeze raised the formation error from 0.40 to 0.57 m and cost the team 7 s; the container
 test that pauses the world for 2 s ended at 0.052-0.057 m against its 0.05 bound when the machine was slow to
-unpause it. Two things were wrong, and each is checked here:
-
-- the robots: one whose newest pose is older than ``max_age`` now holds its estimate and sends zero
-  (``blind`` in its counters), so the team is frozen with the world and goes on from where it was;
-- the world: a command taken as the freeze ended was fresh by the clock and was applied to every period the
-  world then ran back to back (the bodies went on for 80 steps at the speed of one old command); a command is
-  now stale by its step too.
+unpause it. Now a robot whose newest pose is older than ``max_age`` holds its estimate and sends zero
+(``blind`` in its counters), so the team is frozen with the world and goes on from where it was.
 
 The freeze is a SIGSTOP of the world's process for 4 s, past the moment the orchestrator loses sight of the
 world (its liveliness lease runs out: an event, and longer than any ``max_age``).

@@ -32,7 +32,6 @@ for one (``<ns>/world/pose/<i>?step=k``: a restarted robot that joined late).
 
 from __future__ import annotations
 
-import math
 import sys
 import time
 from dataclasses import dataclass
@@ -258,10 +257,6 @@ class WorldNode(Node):
         assert self.start is not None  # the loop runs after the start
         t0 = float(self.start["t"])
         max_age = 3 * dt if self.opts.cmd_timeout is None else self.opts.cmd_timeout
-        # A command is stale by its step too: after a freeze the world runs the periods it missed back to back,
-        # and a command taken as the freeze ended (fresh by the clock) was applied to all of them (a 4 s freeze
-        # moved the bodies 80 steps on one old command).
-        max_age_steps = max(1, math.ceil(max_age / dt - 1e-9))
         for k in range(sc.n_steps + 1):
             self.step = k
             self.sleep_until(t0 + k * dt)  # takes the commands queued since the last period (polled)
@@ -273,7 +268,7 @@ class WorldNode(Node):
             now = time.monotonic()
             u = np.zeros((self.n, sc.dim))
             for i, box in self.cmds.items():
-                if box and now - self.cmd_time[i] <= max_age and k - box.latest_step() <= max_age_steps:
+                if box and now - self.cmd_time[i] <= max_age:
                     u[i - 1] = box.latest()
                     self._stale.discard(i)
                 elif box and i not in self._stale:  # the motor watchdog stops this body
