@@ -181,7 +181,6 @@ class Counters:
     deadline_missed: int = 0
     queried: int = 0
     down: int = 0
-    blind: int = 0  # real time: steps held because the newest pose was older than max_age (the world silent)
 
 
 def default_phase(robot_id: int, n_agents: int) -> float:
@@ -224,8 +223,6 @@ class Agent(Node):
         self.sc, self.opts = scenario, opts
         self.i, self.idx = opts.robot_id, opts.robot_id - 1
         self.max_age = 3 * scenario.dt if opts.max_age is None else opts.max_age
-        #: Real time: a pose this many steps older than the step is too old to act on (held, counted ``blind``).
-        self.blind_steps = max(1, math.ceil(self.max_age / scenario.dt - 1e-9))
         self.phase = default_phase(self.i, n) if opts.phase is None else opts.phase
         self.counters = Counters()
         self.latency_us: deque[float] = deque(maxlen=LATENCY_WINDOW)
@@ -380,7 +377,7 @@ class Agent(Node):
                 self.i, self.neighbours, self.subscribed_keys(), self.step,
                 {"received": c.received, "rejected": dict(self.rejected), "stale": c.stale,
                  "missing": c.missing, "lost": c.lost, "deadline_missed": c.deadline_missed,
-                 "queried": c.queried, "down": c.down, "blind": c.blind},
+                 "queried": c.queried, "down": c.down},
                 q, self._fdi_status(), self.periods.doc() if self.options.clock == "real" else None,
             )
 
@@ -1132,15 +1129,7 @@ class Agent(Node):
             if self.det is not None:
                 self._note_trouble(k, late_slots > 0 or self.counters.stale + self.counters.missing > left_out
                                    or not self.pose or self.pose.latest_step() < k - 1 or late_end)
-            if k - self.pose.latest_step() > self.blind_steps:
-                # The world has been silent longer than max_age (frozen, cut off): hold the estimate and stop, as
-                # the world's motor watchdog stops a body whose commands went stale. Stepping on the old pose
-                # would integrate motion that does not happen and send commands the world then applies in its
-                # catch-up burst: a 4 s freeze set the team back 7 s, not 4 (docs/protocol.md, real time).
-                self.counters.blind += 1
-                u = np.zeros(sc.dim)
-            else:
-                xhat, u = self.advance(k, xhat, got, sources, last_pose, dt * (1 + max(late_slots, 0)))
+            xhat, u = self.advance(k, xhat, got, sources, last_pose, dt * (1 + max(late_slots, 0)))
             if ph is not None:
                 ph.mark("step")
             seen = self.proximity.latest_step() if self.proximity else -1
