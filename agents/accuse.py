@@ -101,7 +101,16 @@ from typing import NamedTuple
 import numpy as np
 
 from agents.controller import Desired, Gains
-from agents.fdi import Detector, FdiEvent, TeamDesired, agent_fdi_step, block_norms, residual, team_fdi_step
+from agents.fdi import (
+    Detector,
+    FdiEvent,
+    TeamDesired,
+    agent_fdi_step,
+    block_norms,
+    own_command,
+    residual,
+    team_fdi_step,
+)
 from agents.observer import excluding_step, observer_controller_step
 from agents.tasks import FloatArray
 from topology.schedule import Schedule
@@ -472,13 +481,7 @@ def agent_fdi_blocklist_step(det: Detector, blocked: frozenset[int], k: int, est
     team = np.ones(det.n, dtype=bool)
     team[sorted(out)] = False
     nxt, u = excluding_step(estimate, r, index, team, team_desired(out, k), gains, dt)
-    if index in out:
-        u = np.zeros_like(u)  # out of the team: it parks
-    else:
-        off = det.command_offset(0)
-        if off is not None:
-            u = u - off
-    return nxt, u, events
+    return nxt, own_command(det, index, out, u), events
 
 
 def team_fdi_blocklist_step(det: Detector, blocked: np.ndarray, k: int, estimates: FloatArray, sums: FloatArray,

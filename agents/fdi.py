@@ -590,13 +590,16 @@ def agent_fdi_step(det: Detector, k: int, estimate: FloatArray, neighbour_sum: F
         nxt, u = excluding_step(estimate, r, index, team, team_desired(excluded, k), gains, dt)
     else:
         nxt, u = observer_controller_step(estimate, neighbour_sum, n_neighbours, index, measured, desired, gains, dt)
-    if index in excluded:
-        u = np.zeros_like(u)  # out of the team: it parks
-    else:
-        off = det.command_offset(0)
-        if off is not None:
-            u = u - off
-    return nxt, u, events
+    return nxt, own_command(det, index, excluded, u), events
+
+
+def own_command(det: Detector, index: int, out: frozenset[int] | set[int], u: FloatArray) -> FloatArray:
+    """Robot ``index``'s command from its controller's ``u``: 0 once it is out of its own team (``out``, 0-based:
+    it parks), else ``u`` less its compensation (the detector's ``command_offset``)."""
+    if index in out:
+        return np.zeros_like(u)
+    off = det.command_offset(0)
+    return u if off is None else u - off
 
 
 def team_fdi_step(det: Detector, k: int, estimates: FloatArray, sums: FloatArray, deg: np.ndarray,
