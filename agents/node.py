@@ -181,6 +181,7 @@ class Counters:
     deadline_missed: int = 0
     queried: int = 0
     down: int = 0
+    blind: int = 0  # real time: steps held because the newest pose was older than max_age (the world silent)
 
 
 def default_phase(robot_id: int, n_agents: int) -> float:
@@ -223,6 +224,10 @@ class Agent(Node):
         self.sc, self.opts = scenario, opts
         self.i, self.idx = opts.robot_id, opts.robot_id - 1
         self.max_age = 3 * scenario.dt if opts.max_age is None else opts.max_age
+        #: Real time: a pose this many steps older than the step, with no newer one arriving for ``max_age``
+        #: seconds, means the world has gone silent (held, counted ``blind``).
+        self.blind_steps = max(1, math.ceil(self.max_age / scenario.dt - 1e-9))
+        self.pose_arrived = 0.0  # monotonic time a pose newer than all before it arrived
         self.phase = default_phase(self.i, n) if opts.phase is None else opts.phase
         self.counters = Counters()
         self.latency_us: deque[float] = deque(maxlen=LATENCY_WINDOW)
@@ -377,7 +382,7 @@ class Agent(Node):
                 self.i, self.neighbours, self.subscribed_keys(), self.step,
                 {"received": c.received, "rejected": dict(self.rejected), "stale": c.stale,
                  "missing": c.missing, "lost": c.lost, "deadline_missed": c.deadline_missed,
-                 "queried": c.queried, "down": c.down},
+                 "queried": c.queried, "down": c.down, "blind": c.blind},
                 q, self._fdi_status(), self.periods.doc() if self.options.clock == "real" else None,
             )
 
@@ -496,8 +501,12 @@ class Agent(Node):
         except wire.MessageError as exc:
             self.rejected[f"pose_{exc.reason}"] += 1
             return
+        newest = self.pose.newest
+        newer = newest is None or msg["step"] > newest
         if not self.pose.put(msg["step"], np.asarray(msg["pos"], dtype=np.float64), self.step):
             self.rejected["pose_step_ahead"] += 1
+        elif newer:
+            self.pose_arrived = time.monotonic()
 
     def _on_proximity(self, payload: bytes) -> None:
         try:
@@ -1129,7 +1138,19 @@ class Agent(Node):
             if self.det is not None:
                 self._note_trouble(k, late_slots > 0 or self.counters.stale + self.counters.missing > left_out
                                    or not self.pose or self.pose.latest_step() < k - 1 or late_end)
-            xhat, u = self.advance(k, xhat, got, sources, last_pose, dt * (1 + max(late_slots, 0)))
+            if ((not self.pose or k - self.pose.latest_step() > self.blind_steps)
+                    and time.monotonic() - self.pose_arrived > self.max_age):
+                # The world has been silent longer than max_age (frozen, cut off): no newer pose has arrived for
+                # that long. Hold the estimate and stop, as the world's motor watchdog stops a body whose commands
+                # went stale. Stepping on the old pose would integrate motion that does not happen and send
+                # commands the world then applies in its catch-up burst: a 4 s freeze set the team back 7 s, not
+                # 4 (docs/protocol.md, real time). Silence is judged by arrival, not by the pose's step alone: a
+                # world whose poses come every period but some steps late (a slow link after a heal) is not
+                # silent, and holding then stranded a restarted robot in the container tests.
+                self.counters.blind += 1
+                u = np.zeros(sc.dim)
+            else:
+                xhat, u = self.advance(k, xhat, got, sources, last_pose, dt * (1 + max(late_slots, 0)))
             if ph is not None:
                 ph.mark("step")
             seen = self.proximity.latest_step() if self.proximity else -1

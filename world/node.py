@@ -32,6 +32,7 @@ for one (``<ns>/world/pose/<i>?step=k``: a restarted robot that joined late).
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 from dataclasses import dataclass
@@ -94,6 +95,7 @@ class WorldNode(Node):
         self._stale: set[int] = set()
         self.cmds = {i: StepBuffer(wire.MAX_STEP_AHEAD) for i in range(1, self.n + 1)}
         self.cmd_time: dict[int, float] = {}
+        self.cmd_arrived_step: dict[int, int] = {}  # the world's step when each robot's newest command arrived
         # One subscriber per robot, so the key a command came on is known and
         # checked against the id inside it. In real time the loop takes the
         # commands once a period: they wait in Zenoh's queue, with no Python
@@ -160,6 +162,7 @@ class WorldNode(Node):
             self.rejected["step_ahead"] += 1
             return
         self.cmd_time[i] = time.monotonic()
+        self.cmd_arrived_step[i] = self.step
 
     # ------------------------------------------------------------------ publishing
     def publish(self, k: int) -> None:
@@ -257,6 +260,12 @@ class WorldNode(Node):
         assert self.start is not None  # the loop runs after the start
         t0 = float(self.start["t"])
         max_age = 3 * dt if self.opts.cmd_timeout is None else self.opts.cmd_timeout
+        # A command is stale by the world's steps too, counted from the step at which it arrived: after a freeze
+        # the world runs the periods it missed back to back, and a command taken as the freeze ended (fresh by
+        # the clock) was applied to all of them (a 4 s freeze moved the bodies 80 steps on one old command). Not
+        # by the command's own step: a robot whose commands come every period but some steps late (a slow link
+        # after a heal) is not silent, and its body must not be stopped.
+        max_age_steps = max(1, math.ceil(max_age / dt - 1e-9))
         for k in range(sc.n_steps + 1):
             self.step = k
             self.sleep_until(t0 + k * dt)  # takes the commands queued since the last period (polled)
@@ -268,7 +277,7 @@ class WorldNode(Node):
             now = time.monotonic()
             u = np.zeros((self.n, sc.dim))
             for i, box in self.cmds.items():
-                if box and now - self.cmd_time[i] <= max_age:
+                if box and now - self.cmd_time[i] <= max_age and k - self.cmd_arrived_step[i] <= max_age_steps:
                     u[i - 1] = box.latest()
                     self._stale.discard(i)
                 elif box and i not in self._stale:  # the motor watchdog stops this body

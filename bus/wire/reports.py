@@ -31,7 +31,7 @@ from bus.wire._base import (
 
 _COUNTERS: Final = frozenset({"received", "rejected", "stale", "missing"})
 
-_COUNTERS_OPTIONAL: Final = frozenset({"lost", "deadline_missed", "queried", "down"})
+_COUNTERS_OPTIONAL: Final = frozenset({"lost", "deadline_missed", "queried", "down", "blind"})
 
 _LATENCY_KEYS: Final = frozenset({"p50", "p99"})
 
