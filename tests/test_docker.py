@@ -471,6 +471,7 @@ def test_the_world_paused_for_2_s_crashes_no_robot(deploy, tmp_path: Path) -> No
     for i in range(1, 5):
         log = (d.out / "logs" / f"agent_{i}.log").read_text()
         assert log.count("--- pid ") == 1 and "Traceback" not in log, log
+    print(f"final errors after the world's 2 s pause: {d.results()['final']}")
     assert d.results()["final"]["formation_error"] < 0.05
 
 
