@@ -57,7 +57,7 @@ from collections.abc import Callable, Collection, Iterable, Iterator, Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
 from types import FrameType
-from typing import Any, Final, TypeVar
+from typing import Any, Final, Literal, TypeVar
 
 import click
 import zenoh
@@ -68,6 +68,7 @@ from bus.security import SecurityError, TlsIdentity
 __all__ = [
     "DEFAULT_LISTEN",
     "LEASE_MS",
+    "MESH_MAX_ROBOTS",
     "NET_OPTION_NAMES",
     "NetOptions",
     "closing",
@@ -77,6 +78,7 @@ __all__ = [
     "local_endpoint",
     "make_config",
     "open_session",
+    "resolve_links",
     "wait_for_peers",
     "wait_for_subscribers",
     "zenoh_options",
@@ -93,10 +95,27 @@ DEFAULT_LISTEN: Final = ("tcp/127.0.0.1:0",)
 #: host, a partition) is noticed within 1.5-2 s; Zenoh's default is 10 s.
 LEASE_MS: Final = 2000
 
+#: ``formation run --links auto`` (the default) links the processes as a ``mesh`` up to this many robots and
+#: ``neighbours`` above. In a mesh every one of the N + 2 processes holds a link to every other (gossip dials
+#: them); while N + 1 interpreters start on few cores, links whose keep-alives came later than the lease (2 s,
+#: :data:`LEASE_MS`) were closed, gossip does not dial a lost pair again, and robots waited for a
+#: neighbour's alive token that never came. Measured on 2 cores (``docs/performance.md``, 2026-12-24, third
+#: session): rings of 50 started, 60, 70 and 100 did not; the margin covers a busier or slower machine. The
+#: choice depends on N only, not on the machine, so a scenario links the same way everywhere.
+MESH_MAX_ROBOTS = 40
+
 #: Keyword names :func:`zenoh_options` adds to a click command.
 NET_OPTION_NAMES: Final = ("namespace", "listen", "connect", "zenoh_config", "gossip", "secure")
 
 F = TypeVar("F", bound=Callable[..., Any])
+
+
+def resolve_links(links: Literal["auto", "mesh", "neighbours"], n_agents: int) -> Literal["mesh", "neighbours"]:
+    """``--links``: ``auto`` is ``mesh`` up to :data:`MESH_MAX_ROBOTS` robots, ``neighbours`` above; the other two
+    are taken as they are."""
+    if links == "auto":
+        return "mesh" if n_agents <= MESH_MAX_ROBOTS else "neighbours"
+    return links
 
 
 def _endpoints(name: str, values: Iterable[str]) -> tuple[str, ...]:

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import click
 
-from bus.net import NetOptions, zenoh_options
+from bus.net import MESH_MAX_ROBOTS, NetOptions, resolve_links, zenoh_options
 from bus.node import clean_warnings
 from experiment.scenario import Scenario, ScenarioError, describe_window, load
 from formation.deploy.containers import FOXGLOVE_PORT, SWARM_PANEL_PORT
@@ -529,10 +529,12 @@ def _check_authenticated(sc: Scenario, secure: bool) -> None:
               help="Longest wait for the next process to come alive and get ready, counted from the last "
                    "one that did (not from the launch: 100 robots on 2 cores start without it) [s]; the "
                    "error names the ones missing.")
-@click.option("--links", type=click.Choice(["mesh", "neighbours"]), default="mesh", show_default=True,
+@click.option("--links", type=click.Choice(["auto", "mesh", "neighbours"]), default="auto", show_default=True,
               help="mesh: gossip links every pair of processes (any peer joining at the orchestrator's "
                    "endpoint reaches every robot); neighbours: each robot links only to the orchestrator, "
-                   "the world and its neighbours, gossip off (scales further: use it for large teams).")
+                   "the world and its neighbours, gossip off (scales further); auto: mesh up to "
+                   f"{MESH_MAX_ROBOTS} robots, neighbours above (a mesh of 60 robots did not start on 2 cores: "
+                   "links lost while the processes started are not dialled again).")
 @click.option("--restart", "restart", type=click.Choice(["never", "on-failure"]), default="never",
               show_default=True,
               help="on-failure: a robot process that dies on its own (kill -9 from outside, an exception) is "
@@ -563,7 +565,8 @@ def _check_authenticated(sc: Scenario, secure: bool) -> None:
                    f"without it such a run writes everything, says so and exits {EXIT_INCOMPLETE}.")
 @zenoh_options
 def run_cmd(scenario: str, out: Path, clock: Clock, robot: RobotModel | None,
-            step_timeout: float, max_age: float | None, startup_timeout: float, links: Literal["mesh", "neighbours"],
+            step_timeout: float, max_age: float | None, startup_timeout: float,
+            links: Literal["auto", "mesh", "neighbours"],
             restart: Literal["never", "on-failure"], max_restarts: int, spawn: Literal["local", "none"],
             log_file: str | None, foxglove: str | None, fdi: Literal["report", "exclude", "accommodate", "off"] | None,
             resilience: Literal["blocklist", "trimmed", "both", "off"] | None,
@@ -580,7 +583,7 @@ def run_cmd(scenario: str, out: Path, clock: Clock, robot: RobotModel | None,
     sc = _load(scenario, robot, fdi, resilience, runs=True)  # scenario errors and topology warnings before spawning
     _check_authenticated(sc, secure=net_kwargs.get("secure") is not None)
     opts = RunOptions(clock=clock, robot=robot, step_timeout=step_timeout, startup_timeout=startup_timeout,
-                      max_age=max_age, figures=not no_figures, links=links, restart=restart,
+                      max_age=max_age, figures=not no_figures, links=resolve_links(links, sc.n_agents), restart=restart,
                       max_restarts=max_restarts, spawn=spawn, foxglove=_host_port(foxglove), fdi=fdi,
                       resilience=resilience,
                       orphan_timeout=orphan_timeout, export=not no_export)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import subprocess
 import sys
 import time
@@ -20,14 +21,16 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import zenoh
 
-from bus.net import NetOptions, listen_port, local_endpoint
+from bus import keys
+from bus.net import MESH_MAX_ROBOTS, NetOptions, listen_port, local_endpoint
 from bus.records import RECORDS_DIR
 from formation.faults.desk import Event, Refused
 from formation.runtime.state import RunError, RunState
 from topology.schedule import first_step
 
-__all__ = ["Child", "Children", "a_child_ended", "spawn", "stop_children"]
+__all__ = ["Child", "Children", "a_child_ended", "mesh_failure", "spawn", "stop_children"]
 
 LOG_TAIL_LINES = 25
 STOP_GRACE_S = 5.0
@@ -70,6 +73,51 @@ class Child:
         except OSError:
             return "(no log)"
         return "\n".join(text[-lines:]) if text else "(log empty)"
+
+
+#: A node's start-up error when peers' alive tokens never came (:meth:`bus.node.Node._wait_alive`).
+_NO_SIGN = re.compile(r": error: no sign of (?P<names>.+?) after [0-9.]+ s")
+_ROLE_LABEL = re.compile(r"robot (\d+)|world|orchestrator")
+
+
+def _roles(names: str) -> list[str]:
+    """``"world, robot 2"`` -> their roles."""
+    out = []
+    for m in _ROLE_LABEL.finditer(names):
+        out.append(keys.agent_role(int(m.group(1))) if m.group(1) else
+                   keys.WORLD_ROLE if m.group(0) == "world" else keys.ORCHESTRATOR_ROLE)
+    return out
+
+
+def mesh_failure(run: RunState, child: Child, seen: set[str] | None = None) -> str | None:
+    """The cause, in one line, when ``child`` gave up at start-up in a ``mesh`` run because peers' alive tokens
+    never reached it although the orchestrator sees them (alive, so not missing: the link between the two is).
+    None for any other failure. ``seen``: the alive-token keys the orchestrator sees (None: ask its session)."""
+    if run.opts.links != "mesh" or run.t0 is not None:
+        return None
+    found = _NO_SIGN.search(child.tail())
+    if found is None:
+        return None
+    missing = _roles(found.group("names"))
+    want = {keys.token_key(run.ns, "alive", r) for r in missing}
+    if seen is None:
+        seen = {keys.token_key(run.ns, "alive", keys.ORCHESTRATOR_ROLE)}  # its own
+        if run.session is not None:
+            try:
+                for reply in run.session.liveliness().get(keys.token_pattern(run.ns, "alive"), timeout=1.0):
+                    if reply.ok is not None:
+                        seen.add(str(reply.ok.key_expr))
+            except zenoh.ZError:
+                return None
+    there = [r for r in missing if keys.token_key(run.ns, "alive", r) in seen]
+    if not want or len(there) < len(want):
+        return None  # some never came alive at all: not a lost link
+    n = run.sc.n_agents
+    return (f"{child.name} never saw {', '.join(keys.role_label(r) for r in there)}, which the orchestrator sees: "
+            f"with --links mesh all {n + 2} processes link pairwise, and on {os.cpu_count() or 1} cores links "
+            f"were lost while {n + 1} processes started (their keep-alives came later than the lease) and gossip "
+            f"does not dial them again. Run with --links neighbours (the default, --links auto, picks it above "
+            f"{MESH_MAX_ROBOTS} robots)")
 
 
 def spawn(name: str, args: list[str], log: Path) -> Child:
@@ -234,7 +282,9 @@ class Children:
             if (robot is not None and opts.restart == "on-failure"
                     and self.restarts.get(robot, 0) < opts.max_restarts and self.supervise(robot, rc)):
                 continue
-            raise RunError(f"{c.name} (pid {c.proc.pid}) exited with code {rc} before the run "
+            cause = mesh_failure(self.run, c) if rc != 0 else None
+            raise RunError(("" if cause is None else cause + "\n")
+                           + f"{c.name} (pid {c.proc.pid}) exited with code {rc} before the run "
                            f"ended; last lines of {c.log}:\n{c.tail()}")
 
     def supervise(self, i: int, rc: int) -> bool:
