@@ -7,6 +7,7 @@ A script that prints Markdown tables, not a test::
     python -m benchmarks.bench_runtime --sizes 5,20    # other sizes (lockstep and real time)
     python -m benchmarks.bench_runtime --targets       # issue 30's targets in one invocation (<= 40 min)
     python -m benchmarks.bench_runtime --targets --quick   # its smoke (< 3 min)
+    python -m benchmarks.bench_runtime --startup       # launch to all alive / ready, N = 5, 20, 50, 100, default flags
 
 Every configuration runs ``formation run`` once as a child process, on a
 generated ring scenario (point robots, static centroid, circle formation,
@@ -1066,6 +1067,54 @@ def ab_main(other: Path, sizes: Sequence[int], tries: int, duration_s: float, pa
     return 0
 
 
+STARTUP_SIZES = (5, 20, 50, 100)
+STARTUP_S = 2.0  # each start-up try runs a real-time ring this long once it started
+
+
+def startup_main(sizes: Sequence[int], tries: int, links: str) -> int:
+    """Start-up with ``formation run --links LINKS`` (``auto``: the default flags), real time: rings of each size
+    ``tries`` times, the sizes interleaved round by round; every try printed (the links it took from
+    ``run.json``, launch to the first process, to every one alive, to every one ready), then the medians."""
+    print("\n".join(["# zenoh-formation start-up (real time)", "", *machine_header()]), flush=True)
+    print(f"formation run --links {links}, rings of {STARTUP_S:g} s at 20 Hz, point robots; {tries} tries a size, "
+          "the sizes interleaved; seconds from launching `formation run`", flush=True)
+    tmp = Path(tempfile.mkdtemp(prefix="bench_startup_"))
+    specs = {}
+    for n in sizes:
+        path = tmp / f"ring{n}.toml"
+        path.write_text(runtime_ring_text(n, STARTUP_S))
+        specs[n] = (str(path), scenario_mod.load(path))
+    rows: list[tuple[int, str, float, RunResult]] = []
+    print("\n| N | try | links | load (1 min) | started | first alive | all alive | all ready | note |\n"
+          "|---:|---:|---|---:|---|---:|---:|---:|---|", flush=True)
+    for t in range(tries):
+        for n in sizes:
+            spec, sc = specs[n]
+            out = tmp / f"ring{n}_{t}"
+            load = os.getloadavg()[0]
+            r = run_once(f"ring {n}", spec, sc, "real", out, realtime_timeout(n, STARTUP_S),
+                         f"bench-startup-{os.getpid()}/{n}/{t}", extra=["--no-export"], links=links, reference=False)
+            try:
+                took = str(json.loads((out / "run.json").read_text()).get("links", "?"))
+            except (OSError, ValueError):
+                took = "?"
+            rows.append((n, took, load, r))
+            print(f"| {n} | {t + 1} | {took} | {load:.1f} | {'yes' if r.ok else 'no'} | {fmt(r.first_alive_s)} | "
+                  f"{fmt(r.all_alive_s)} | {fmt(r.all_ready_s)} | {cell(r.brief[:160])} |", flush=True)
+            shutil.rmtree(out, ignore_errors=True)
+    print("\n| N | links | started | launch to all alive s, median (min-max) | launch to all ready s | "
+          "first alive s | load averages |\n|---:|---|---|---|---|---|---|")
+    for n in sizes:
+        mine = [(took, load, r) for m, took, load, r in rows if m == n]
+        ok = [r for _, _, r in mine if r.ok]
+        print(f"| {n} | {', '.join(sorted({took for took, _, _ in mine}))} | {len(ok)} of {len(mine)} | "
+              f"{spread([r.all_alive_s for r in ok], '.2f')} | {spread([r.all_ready_s for r in ok], '.2f')} | "
+              f"{spread([r.first_alive_s for r in ok], '.2f')} | {', '.join(f'{load:.1f}' for _, load, _ in mine)} |")
+    print(f"\nLoad average (1/5/15 min) at the end: {' / '.join(f'{v:.2f}' for v in os.getloadavg())}.", flush=True)
+    shutil.rmtree(tmp, ignore_errors=True)
+    return 0
+
+
 def run_timeout(sc: scenario_mod.Scenario, clock: str) -> float:
     # lockstep: start-up + K steps at no less than 10 steps/s; real time: start-up + duration
     return 120.0 + (sc.n_steps / 10.0 if clock == "sim" else sc.duration * 1.5)
@@ -1439,7 +1488,7 @@ class TargetRunner:
 
         def go() -> TargetTry:
             r = run_once(case, spec, sc, "real", out, realtime_timeout(n, seconds), f"{self.tag}/{k}", watch=watch,
-                         extra=["--no-export"], links="mesh" if default_links else "neighbours", reference=False)
+                         extra=["--no-export"], links="auto" if default_links else "neighbours", reference=False)
             flagged = _flagged(out, r)
             shutil.rmtree(out, ignore_errors=True)
             return TargetTry(part, case, "runtime", n, rnd, r.ok, 0.0, 0.0, None, None,
@@ -1825,8 +1874,12 @@ if __name__ == "__main__":
     parser.add_argument("--sizes", type=_sizes, default=None,
                         help="robot counts for both the lockstep and the real-time runs, e.g. 5,20,50")
     parser.add_argument("--keep", action="store_true", help="keep the run directories (printed at the end)")
-    parser.add_argument("--links", choices=("mesh", "neighbours"), default="mesh",
-                        help="formation run --links: gossip full mesh or neighbour links only")
+    parser.add_argument("--links", choices=("auto", "mesh", "neighbours"), default=None,
+                        help="formation run --links: gossip full mesh, neighbour links only, or auto (mesh up to "
+                             "bus.net.MESH_MAX_ROBOTS robots); default mesh, with --startup auto (the default flags)")
+    parser.add_argument("--startup", action="store_true",
+                        help="only start-up: launch to all alive and all ready, with --sizes (default 5,20,50,100) "
+                             "and --tries, the default flags unless --links")
     parser.add_argument("--only", choices=("sim", "real"), default=None, help="only the lockstep or real-time runs")
     parser.add_argument("--no-bound", action="store_true",
                         help="skip the bare-Zenoh pattern that runs before each case (benchmarks/bare.py)")
@@ -1856,7 +1909,11 @@ if __name__ == "__main__":
         sys.exit(targets_main(target_plan(args.quick, args.tries, args.paper_runs), budget_min))
     if args.ab is not None:
         sys.exit(ab_main(args.ab.resolve(), args.sizes or [10], args.tries, args.duration, args.paper))
+    if args.startup:
+        if args.tries < 1:
+            parser.error("--tries must be >= 1")
+        sys.exit(startup_main(args.sizes or STARTUP_SIZES, args.tries, args.links or "auto"))
     if args.scale:
         sys.exit(scale_main((args.scale_side,) if args.scale_side else ("bare", "bare-work", "runtime")))
-    LINKS = args.links
+    LINKS = args.links or "mesh"
     sys.exit(main(quick=args.quick, sizes=args.sizes, keep=args.keep, only=args.only, bound=not args.no_bound))

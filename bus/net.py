@@ -98,8 +98,9 @@ LEASE_MS: Final = 2000
 #: ``formation run --links auto`` (the default) links the processes as a ``mesh`` up to this many robots and
 #: ``neighbours`` above. In a mesh every one of the N + 2 processes holds a link to every other (gossip dials
 #: them); while N + 1 interpreters start on few cores, links whose keep-alives came later than the lease (2 s,
-#: :data:`LEASE_MS`) were closed, gossip does not dial a lost pair again, and robots waited for a
-#: neighbour's alive token that never came. Measured on 2 cores (``docs/performance.md``, 2026-12-24, third
+#: :data:`LEASE_MS`) were closed (thousands of them in a ring of 100), gossip had not dialled the lost pairs
+#: again 30 s later, and robots gave up waiting for a neighbour's alive token. A 10 s lease let a mesh of 60
+#: start (once) but not one of 100. Measured on 2 cores (``docs/performance.md``, 2026-12-24, third
 #: session): rings of 50 started, 60, 70 and 100 did not; the margin covers a busier or slower machine. The
 #: choice depends on N only, not on the machine, so a scenario links the same way everywhere.
 MESH_MAX_ROBOTS = 40

@@ -60,7 +60,8 @@ def _alive(*roles: str) -> set[str]:
     return {keys.token_key(NS, "alive", r) for r in roles}
 
 
-LOST = f"robot 1: error: no sign of world, robot 2, robot 100 after 30 s since the last peer that came (namespace '{NS}')"
+LOST = (f"robot 1: error: no sign of world, robot 2, robot 100 after 30 s since the last peer that came "
+        f"(namespace '{NS}')")
 
 
 def test_a_robot_that_never_saw_peers_the_orchestrator_sees_is_named_with_the_lost_mesh_link(tmp_path: Path) -> None:

@@ -116,7 +116,7 @@ def mesh_failure(run: RunState, child: Child, seen: set[str] | None = None) -> s
     return (f"{child.name} never saw {', '.join(keys.role_label(r) for r in there)}, which the orchestrator sees: "
             f"with --links mesh all {n + 2} processes link pairwise, and on {os.cpu_count() or 1} cores links "
             f"were lost while {n + 1} processes started (their keep-alives came later than the lease) and gossip "
-            f"does not dial them again. Run with --links neighbours (the default, --links auto, picks it above "
+            f"did not dial them again in time. Run with --links neighbours (the default, --links auto, picks it above "
             f"{MESH_MAX_ROBOTS} robots)")
 
 
