@@ -534,7 +534,7 @@ def _check_authenticated(sc: Scenario, secure: bool) -> None:
                    "endpoint reaches every robot); neighbours: each robot links only to the orchestrator, "
                    "the world and its neighbours, gossip off (scales further); auto: mesh up to "
                    f"{MESH_MAX_ROBOTS} robots, neighbours above (a mesh of 60 robots did not start on 2 cores: "
-                   "links lost while the processes started are not dialled again).")
+                   "links lost while the processes started were not dialled again in time).")
 @click.option("--restart", "restart", type=click.Choice(["never", "on-failure"]), default="never",
               show_default=True,
               help="on-failure: a robot process that dies on its own (kill -9 from outside, an exception) is "
