@@ -304,11 +304,21 @@ class Detector:
     knowledge : list of dict
         Per row, the exclusions it knows: target (0-based) -> effect step.
         Every estimate a robot publishes carries its row (:meth:`carried`).
+        With a ``quorum``: the exclusions that have one (recounted by :meth:`enter`).
+    claims : list of dict
+        With a ``quorum``: per row, the announcements it knows, (announcer, target) -> effect step
+        (0-based); every estimate carries them instead of ``knowledge``.
     fhat : ndarray (R, n)
         ``accommodate``: each robot's compensation of its own fault [m/s].
+    quorum : int or None
+        None (the default): one announcement excludes, as the module says. An int F (``[resilience]`` with
+        the blocklist): an exclusion takes effect only once F + 1 distinct announcers not blocklisted
+        announced it, at the (F+1)-th earliest of their effect steps (:meth:`enter`), so F liars alone
+        exclude nobody.
     """
 
-    def __init__(self, params: FdiParams, n_agents: int, dim: int, observers: Sequence[int], dt: float) -> None:
+    def __init__(self, params: FdiParams, n_agents: int, dim: int, observers: Sequence[int], dt: float,
+                 quorum: int | None = None) -> None:
         self.params, self.n, self.dim, self.dt = params, n_agents, dim, dt
         self.obs = np.asarray(observers, dtype=np.intp)
         r = self.obs.size
@@ -326,12 +336,15 @@ class Detector:
         self.fhat = np.zeros((r, dim))
         self.compensating = np.zeros(r, dtype=bool)
         self.knowledge: list[dict[int, int]] = [{} for _ in range(r)]
+        self.quorum = quorum
+        self.claims: list[dict[tuple[int, int], int]] = [{} for _ in range(r)]
         self.pending: list[dict[int, int]] = [{} for _ in range(r)]  # target -> step of its give-up check
         self._flagged = False  # whether any row has isolated or excluded anyone (else every up robot is a candidate)
 
     # ------------------------------------------------------------------ lifecycle
-    def reset(self, row: int, knowledge: Mapping[int, int] | None = None) -> None:
-        """Row ``row``'s robot (re)starts: a fresh detector, knowing ``knowledge`` (a warm source's)."""
+    def reset(self, row: int, knowledge: Mapping[int, int] | Iterable[tuple[int, ...]] | None = None) -> None:
+        """Row ``row``'s robot (re)starts: a fresh detector, knowing ``knowledge`` (a warm source's: its
+        exclusions, target -> effect step, or its :meth:`carried`)."""
         self.rbar[row] = 0.0
         self.z[row] = 0.0
         self.streak[row] = 0
@@ -340,23 +353,68 @@ class Detector:
         self.excluded[row] = False
         self.fhat[row] = 0.0
         self.compensating[row] = False
-        self.knowledge[row] = dict(knowledge or {})
+        self.knowledge[row] = {}
+        self.claims[row] = {}
         self.pending[row] = {}
+        if knowledge:
+            self.merge(row, knowledge.items() if isinstance(knowledge, Mapping) else knowledge)
 
     # ------------------------------------------------------------------ exclusions
-    def merge(self, row: int, carried: Iterable[tuple[int, int]]) -> None:
-        """Exclusions carried by a neighbour's estimate (target 0-based, effect step): the earliest wins."""
+    def merge(self, row: int, carried: Iterable[tuple[int, ...]]) -> None:
+        """Exclusions carried by a neighbour's estimate (target 0-based, effect step): the earliest wins.
+
+        With a ``quorum`` the estimate carries announcements, (announcer, target, effect step), 0-based; per
+        (announcer, target) the earliest wins, and :meth:`enter` counts them."""
+        if self.quorum is not None:
+            claims = self.claims[row]
+            for a, target, step in carried:
+                if 0 <= a < self.n and 0 <= target < self.n and step < claims.get((a, target), step + 1):
+                    claims[(a, target)] = step
+            return
         known = self.knowledge[row]
         for target, step in carried:
             if step < known.get(target, step + 1):
                 known[target] = step
 
-    def carried(self, row: int) -> tuple[tuple[int, int], ...]:
-        """What row ``row``'s next estimate carries: its exclusions, by target."""
+    def carried(self, row: int) -> tuple[tuple[int, ...], ...]:
+        """What row ``row``'s next estimate carries: its exclusions, by target; with a ``quorum`` its
+        announcements, (announcer, target, effect step), sorted."""
+        if self.quorum is not None:
+            return tuple(sorted((a, v, e) for (a, v), e in self.claims[row].items()))
         return tuple(sorted(self.knowledge[row].items()))
 
-    def enter(self, k: int, active: np.ndarray | None = None) -> list[FdiEvent]:
-        """Step k: every exclusion known with an effect step <= k comes into force ("excluded" events)."""
+    def announce(self, k: int, row: int, target: int) -> None:
+        """Row ``row`` announces the exclusion of ``target`` (0-based) at step k, effect k + ``horizon``:
+        what its isolation does with ``exclude`` (and a liar's false announcement, ``false_fdi``)."""
+        self._announce(k, row, target)
+
+    def _count(self, blocked: np.ndarray | None) -> None:
+        """With a ``quorum``: every row's ``knowledge`` from its announcements: per target, the (F+1)-th
+        earliest effect step of the distinct announcers it has not blocklisted (``blocked`` (R, N) bool),
+        where F + 1 announced it. An exclusion in force stays in force."""
+        f = self.quorum
+        assert f is not None
+        for row in self.rows:
+            steps: dict[int, list[int]] = {}
+            for (a, v), e in self.claims[row].items():
+                if blocked is None or not blocked[row, a]:
+                    steps.setdefault(v, []).append(e)
+            known = {v: sorted(es)[f] for v, es in steps.items() if len(es) > f}
+            for v, e in self.knowledge[row].items():
+                if self.excluded[row, v]:
+                    known[v] = e
+            self.knowledge[row] = known
+
+    def enter(self, k: int, active: np.ndarray | None = None, blocked: np.ndarray | None = None
+              ) -> list[FdiEvent]:
+        """Step k: every exclusion known with an effect step <= k comes into force ("excluded" events).
+
+        With a ``quorum``, the announcements are counted first (the announcers in ``blocked``, (R, N) bool, the
+        blocklistings in force at each row, not counted)."""
+        if self.quorum is not None:
+            if not any(self.claims):
+                return []
+            self._count(blocked)
         if not any(self.knowledge):
             return []
         events = []
@@ -375,8 +433,13 @@ class Detector:
         return frozenset(np.flatnonzero(self.excluded[row]).tolist())
 
     def _announce(self, k: int, row: int, target: int) -> None:
-        known = self.knowledge[row]
         effect = k + self.params.horizon
+        if self.quorum is not None:
+            claims, key = self.claims[row], (int(self.obs[row]), int(target))
+            if effect < claims.get(key, effect + 1):
+                claims[key] = effect
+            return
+        known = self.knowledge[row]
         if effect < known.get(target, effect + 1):
             known[target] = effect
 

@@ -200,6 +200,25 @@ def catch_up(k: int, slot: float, now: float, dt: float, n_steps: int) -> tuple[
     return min(k + late, n_steps - 1), late
 
 
+def _exclusions_in(fdi: wire.EstimateFdi | None) -> tuple[tuple[int, ...], ...]:
+    """What an estimate's ``fdi`` carries for :meth:`agents.fdi.Detector.merge`, 0-based: its exclusions
+    (target, effect step), or with the quorum its announcements (announcer, target, effect step)."""
+    if fdi is None:
+        return ()
+    if fdi.claims:
+        return tuple((a - 1, v - 1, e) for a, v, e in fdi.claims)
+    return tuple((target - 1, effect) for target, effect in fdi.excl) if fdi.excl else ()
+
+
+def _exclusions_out(z: np.ndarray, det: Detector) -> wire.EstimateFdi:
+    """The ``fdi`` field of the estimate a robot publishes: its z, what its detector carries (1-based) and its
+    compensation."""
+    if det.quorum is not None:
+        return wire.EstimateFdi(z, (), det.command_offset(0), tuple((a + 1, v + 1, e) for a, v, e in det.carried(0)))
+    return wire.EstimateFdi(z, tuple((target + 1, effect) for target, effect in det.carried(0)),
+                            det.command_offset(0))
+
+
 @functools.lru_cache(maxsize=64)
 def _up_mask(state: LinkState) -> np.ndarray:
     """(N,) bool: the robots up in a link state (read-only; one per state)."""
@@ -250,7 +269,9 @@ class Agent(Node):
         self._desired = scenario.desired(scenario.times())
         # Fault detection (agents.fdi): this robot's detector, the exclusions its neighbours' estimates
         # carried (neighbour -> step -> exclusions), and the re-planned tasks of each team it saw.
-        self.det = (Detector(scenario.fdi, n, scenario.dim, [self.idx], scenario.dt)
+        # with the blocklist, an exclusion takes F + 1 announcers (agents.fdi.Detector's quorum)
+        self.det = (Detector(scenario.fdi, n, scenario.dim, [self.idx], scenario.dt,
+                             res.f if res is not None and blocklist else None)
                     if scenario.fdi is not None else None)
         self.arm = ArmClock(scenario.schedule, scenario.dt) if self.det is not None else None
         # [resilience] blocklist or both: this robot's row of the accusation detector (agents.accuse), and what
@@ -277,7 +298,7 @@ class Agent(Node):
         # [resilience] trimmed or both: F of the W-MSR consensus term (agents.observer.trimmed_consensus)
         self.trim: int | None = res.f if res is not None and res.trimmed else None
         self.anchor = res is not None and res.anchor
-        self._carried: dict[int, dict[int, tuple[tuple[int, int], ...]]] = {}
+        self._carried: dict[int, dict[int, tuple[tuple[int, ...], ...]]] = {}
         self._desired_team: dict[frozenset[int], Desired] = {}
         self._start_step = 0  # where this process (re)started: its detector arms from there
         self._z_prev = np.zeros(n)  # the z of the step before the estimate being published
@@ -290,7 +311,7 @@ class Agent(Node):
         self.fdi_held = 0  # real time: steps at which judging was held for it
         self.shed = 0  # real time: samples dropped undecoded by a late robot (_shed_backlog)
         self.phases: phases.Phases | None = None  # real time with FORMATION_PHASES=1: CPU per phase (bus.phases)
-        self._warm_knowledge: tuple[tuple[int, int], ...] = ()
+        self._warm_knowledge: tuple[tuple[int, ...], ...] = ()
 
         self.pub_est = self.publisher(keys.estimate_key(ns, self.i))
         self.pub_cmd = self.publisher(keys.cmd_key(ns, self.i))
@@ -472,8 +493,7 @@ class Agent(Node):
                     del arrived[old]
         if self.det is not None:
             carried = self._carried.setdefault(j, {})
-            carried[est.step] = (() if est.fdi is None or not est.fdi.excl else
-                                 tuple((target - 1, effect) for target, effect in est.fdi.excl))
+            carried[est.step] = _exclusions_in(est.fdi)
             if len(carried) > 2 * (box.keep + wire.MAX_STEP_AHEAD):
                 for old in [s for s in carried if s < self.step - box.keep]:
                     del carried[old]
@@ -513,8 +533,7 @@ class Agent(Node):
     def publish_estimate(self, step: int, xhat: np.ndarray) -> None:
         fdi = None
         if self.det is not None:
-            fdi = wire.EstimateFdi(self._z_prev, tuple((target + 1, effect) for target, effect in self.det.carried(0)),
-                                   self.det.command_offset(0))
+            fdi = _exclusions_out(self._z_prev, self.det)
         res = None
         if self.acc is not None:  # its accusations (1-based) and its two largest scores (0: none)
             (a1, z1), (a2, z2) = self.acc.excuse(0)
@@ -763,6 +782,7 @@ class Agent(Node):
             carried = self._carried.get(j, {}).get(sources[j])
             if carried:
                 det.merge(0, carried)
+        self._false_exclusions(k)
         events = det.enter(k)
         assert self.arm is not None and sc.fdi is not None  # set with the detector
         judging = k >= self._quiet_until and self.arm.judging(k, sc.fdi.arm_after, self._start_step)
@@ -795,7 +815,8 @@ class Agent(Node):
                 excl = self._carried.get(j, {}).get(sources[j])
                 if excl and not acc.blocked[0, j - 1]:
                     det.merge(0, excl)
-            fdi_events = det.enter(k)
+            self._false_exclusions(k)
+            fdi_events = det.enter(k, blocked=acc.blocked)
         fresh = [j for j in sorted(got) if sources[j] == k]  # a delayed link's older estimate is not judged
         carried = {j: self._res_in.get(j, {}).get(k) for j in fresh}
         for j in fresh:
@@ -845,6 +866,13 @@ class Agent(Node):
         team[sorted(blocked)] = False
         innovation = residual(xhat, total, count, self.idx, pose, sc.gains.ko)
         return excluding_step(xhat, innovation, self.idx, team, self.desired_team(blocked, k), sc.gains, dt)
+
+    def _false_exclusions(self, k: int) -> None:
+        """A liar's false FDI announcements at k (``false_fdi``), where the simulator makes them (SimFdi.begin)."""
+        if self.sc.robot_faults and self.det is not None:
+            for liar, target in self.sc.false_exclusions(k):
+                if liar == self.i:
+                    self.det.announce(k, 0, target - 1)
 
     def _fdi_blocklist_step(self, k: int, xhat: np.ndarray, neighbours: list[np.ndarray], keep: list[int],
                             blocked: frozenset[int], pose: np.ndarray, dt: float, events: list[FdiEvent]
@@ -1022,7 +1050,7 @@ class Agent(Node):
                 if step is None or est.step == step:
                     self.counters.queried += 1
                     if est.fdi is not None:
-                        self._warm_knowledge = tuple((target - 1, effect) for target, effect in est.fdi.excl)
+                        self._warm_knowledge = _exclusions_in(est.fdi)
                     return est.array.copy()
             if time.monotonic() > deadline:
                 return None  # no answer: cold it is

@@ -41,9 +41,10 @@ from bus.wire._base import (
 ESTIMATE_OVERHEAD_BYTES: Final = 256
 
 
-#: What an estimate's optional ``fdi`` field may add: z (8 N), exclusions (16 N), fhat (8 n) and the map.
+#: What an estimate's optional ``fdi`` field may add: z (8 N), exclusions (16 N) or announcements (24 N (N - 1)),
+#: fhat (8 n) and the map.
 def _fdi_extra(n_agents: int, dim: int) -> int:
-    return 24 * n_agents + 8 * dim + 64
+    return 8 * n_agents + max(16 * n_agents, 24 * n_agents * (n_agents - 1)) + 8 * dim + 72
 
 
 _ESTIMATE_FIELDS: Final = _REQUIRED["estimate"]
@@ -110,11 +111,16 @@ class EstimateFdi(NamedTuple):
         The exclusions it knows: (robot, 1-based; effect step), by robot.
     fhat : numpy.ndarray or None
         (n,) its compensation of its own fault [m/s], when it compensates.
+    claims : tuple of (int, int, int)
+        With ``[resilience]``'s blocklist (an exclusion then takes F + 1 announcers, ``agents.fdi``): the
+        announcements it knows, (announcer, robot, effect step), 1-based, each (announcer, robot) once, sorted
+        (``excl`` is then empty).
     """
 
     z: np.ndarray
     excl: tuple[tuple[int, int], ...] = ()
     fhat: np.ndarray | None = None
+    claims: tuple[tuple[int, int, int], ...] = ()
 
 
 class EstimateRes(NamedTuple):
@@ -176,13 +182,16 @@ def _encode_estimate_fdi(fdi: EstimateFdi, n_agents: int, dim: int) -> dict[str,
         if fhat.shape != (dim,):
             raise MessageError("shape", f"fdi.fhat must have {dim} values, got shape {fhat.shape}")
         out["fhat"] = fhat.tobytes()
+    if fdi.claims:
+        out["exq"] = np.asarray(fdi.claims, dtype=_I64).reshape(-1, 3).tobytes()
     return out
 
 
 def _decode_estimate_fdi(value: object, n_agents: int, dim: int) -> EstimateFdi:
     """An estimate's ``fdi`` field, checked: z finite and >= 0, exclusions of robots 1..N at steps >= 0."""
-    if type(value) is not dict or not {"z", "excl"} <= value.keys() <= {"z", "excl", "fhat"}:
-        raise MessageError("field", f"fdi: expected a map of z, excl and optionally fhat, got {_describe(value)}")
+    if type(value) is not dict or not {"z", "excl"} <= value.keys() <= {"z", "excl", "fhat", "exq"}:
+        raise MessageError("field", f"fdi: expected a map of z, excl and optionally fhat and exq, got "
+                                    f"{_describe(value)}")
     z, excl, fhat = value["z"], value["excl"], value.get("fhat")
     if type(z) is not bytes or type(excl) is not bytes or (fhat is not None and type(fhat) is not bytes):
         raise MessageError("field", "fdi: z, excl and fhat must be bin")
@@ -209,7 +218,18 @@ def _decode_estimate_fdi(value: object, n_agents: int, dim: int) -> EstimateFdi:
         comp = np.frombuffer(fhat, dtype=_F64)
         if np.count_nonzero(np.isfinite(comp)) != dim:
             raise MessageError("nonfinite", "fdi.fhat contains NaN or inf")
-    return EstimateFdi(zs, known, comp)
+    claims: tuple[tuple[int, int, int], ...] = ()
+    exq = value.get("exq")
+    if exq is not None:  # the announcements of a team with the quorum (agents.fdi)
+        if type(exq) is not bytes or len(exq) % 24 or len(exq) > 24 * n_agents * max(1, n_agents - 1):
+            raise MessageError("shape", "fdi.exq must be bin of int64 triples for at most N (N - 1) pairs")
+        triples = np.frombuffer(exq, dtype=_I64).reshape(-1, 3)
+        if triples.size and not ((triples[:, :2] >= 1).all() and (triples[:, :2] <= n_agents).all()):
+            raise MessageError("id_range", f"fdi.exq names a robot outside 1..{n_agents}")
+        if (triples[:, 2] < 0).any() or len({(a, v) for a, v, _ in triples.tolist()}) != triples.shape[0]:
+            raise MessageError("field", "fdi.exq: steps must be >= 0 and each (announcer, robot) pair named once")
+        claims = tuple((a, v, e) for a, v, e in triples.tolist())
+    return EstimateFdi(zs, known, comp, claims)
 
 
 def _encode_estimate_res(res: EstimateRes) -> dict[str, bytes]:

@@ -200,6 +200,15 @@ class Scenario:
         return [(f.agent, a) for f in self.robot_faults if f.kind == "lie" and f.accuse
                 and f.active(t) and (step == 0 or not f.active(before)) for a in f.accuse]
 
+    def false_exclusions(self, step: int) -> list[tuple[int, int]]:
+        """``(liar, target)`` (1-based) of the lies that announce FDI exclusions at ``step`` (``false_fdi``): their
+        first step, as :meth:`false_accusations`."""
+        if not self.robot_faults:
+            return []
+        t, before = self.time(step), self.time(step - 1)
+        return [(f.agent, v) for f in self.robot_faults if f.kind == "lie" and f.false_fdi
+                and f.active(t) and (step == 0 or not f.active(before)) for v in f.false_fdi]
+
     def forged_accusations(self, step: int) -> list[tuple[int, int, int]]:
         """``(liar, accuser, accused)`` (1-based) of the lies that make up accusations in other robots' names at
         ``step`` (``forge``): their first step, as :meth:`false_accusations`."""
@@ -330,6 +339,8 @@ class Scenario:
                     entry["forge"] = [list(p) for p in r.forge]
                 if r.excuse is not None:
                     entry["excuse"] = r.excuse
+                if r.false_fdi:
+                    entry["false_fdi"] = list(r.false_fdi)
             robot.append(entry)
         return {"faults": faults, "crashes": crashes, "actuator_faults": actuator, "robot_faults": robot}
 

@@ -63,7 +63,7 @@ TABLE_KEYS: dict[str, frozenset[str]] = {
     "crashes[]": frozenset({"agent", "at", "restart", "warm"}),
     "actuator_faults[]": frozenset({"agent", "kind", "start", "end", "bias"}),
     "robot_faults[]": frozenset({"agent", "kind", "start", "end", "bias", "rate", "std", "offset", "blocks",
-                                     "mode", "accuse", "forge", "excuse"}),
+                                     "mode", "accuse", "forge", "excuse", "false_fdi"}),
     "fdi": frozenset({"action", "filter", "threshold_own", "threshold_other", "persistence", "dominance",
                       "arm_after", "give_up", "compensation_gain", "max_compensation", "horizon"}),
     "resilience": frozenset({"mode", "f", "anchor", "threshold", "persistence_s", "authenticated"}),
@@ -445,6 +445,7 @@ def _robot_fault(ft: _Table, n_agents: int, dim: int) -> RobotFault:
     accuse: tuple[int, ...] = ()
     forge: tuple[tuple[int, int], ...] = ()
     excuse: float | None = None
+    false_fdi: tuple[int, ...] = ()
     if kind == "noise_burst":
         std = ft.number("std", positive=True)
     elif kind != "lie":
@@ -470,7 +471,14 @@ def _robot_fault(ft: _Table, n_agents: int, dim: int) -> RobotFault:
             blocks = _robot_ids(ft, "blocks", given, n_agents)
         if "forge" in ft.data:
             forge = _forged(ft, ft.get("forge"), agent, n_agents)
-        if "accuse" in ft.data or (mode == "accuse" and not forge):
+        if "false_fdi" in ft.data:
+            given_fdi = ft.get("false_fdi")
+            false_fdi = _robot_ids(ft, "false_fdi", [given_fdi] if isinstance(given_fdi, int) else given_fdi,
+                                   n_agents)
+            if agent in false_fdi:
+                raise ft.err("false_fdi", f"names the liar itself (robot {agent}): it announces another robot's "
+                                          "exclusion")
+        if "accuse" in ft.data or (mode == "accuse" and not forge and not false_fdi):
             accuse = _robot_ids(ft, "accuse", ft.get("accuse"), n_agents)
             if agent in accuse:
                 raise ft.err("accuse", f"names the liar itself (robot {agent}): a robot does not accuse itself")
@@ -480,7 +488,7 @@ def _robot_fault(ft: _Table, n_agents: int, dim: int) -> RobotFault:
                 raise ft.err("excuse", f"needs two robots besides the liar to claim scores for (N = {n_agents})")
     ft.done()
     return RobotFault(agent, start, end, kind, vector, std, blocks, mode, accuse,  # type: ignore[arg-type]
-                      forge, excuse)
+                      forge, excuse, false_fdi)
 
 
 def _forged(ft: _Table, given: Any, liar: int, n_agents: int) -> tuple[tuple[int, int], ...]:

@@ -85,7 +85,10 @@ class RobotFault:
     (a score, > 0) it also lies about its own scores while in force: the two
     largest its estimates carry (the input of the receivers' relay test,
     :mod:`agents.accuse`) are ``excuse`` each, for the two lowest-numbered
-    robots other than itself, so that every receiver sees it excused.
+    robots other than itself, so that every receiver sees it excused. With
+    ``false_fdi`` (robot ids) it announces, at its first step, the FDI
+    exclusion of those robots (:mod:`agents.fdi`, with ``[fdi]`` only), as if
+    its detector had isolated them.
     """
 
     agent: int
@@ -99,6 +102,7 @@ class RobotFault:
     accuse: tuple[int, ...] = ()
     forge: tuple[tuple[int, int], ...] = ()
     excuse: float | None = None
+    false_fdi: tuple[int, ...] = ()
 
     def active(self, t: float) -> bool:
         return self.start <= t < self.end

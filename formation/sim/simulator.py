@@ -161,7 +161,7 @@ def _run(scenario: Scenario, centralized: bool, progress: Callable[[int], None] 
                 now, late = adjacency, []
             if fdi is not None:  # what a blocklisted sender's estimate carries is left out, its exclusions too
                 fdi_now, fdi_late = blk.live(now, late) if blk is not None else (now, late)
-                fdi.begin(k, fdi_now, fdi_late, up)
+                fdi.begin(k, fdi_now, fdi_late, up, blk.acc.blocked if blk is not None else None)
             if blk is not None:
                 blk.begin(k, now)
         # What every robot publishes (a lying robot's estimate is off on the blocks it lies about): what its
@@ -271,6 +271,14 @@ def _team_desired(sc: Scenario, cache: dict[frozenset[int], Desired], excluded: 
     return got.at(k)
 
 
+def fdi_quorum(scenario: Scenario) -> int | None:
+    """The quorum of the FDI exclusions (:class:`agents.fdi.Detector`'s ``quorum``): F with ``[resilience]``'s
+    blocklist (``mode = "blocklist"`` or ``"both"``), so that F liars announcing exclusions exclude nobody; None
+    (one announcement excludes) otherwise."""
+    res = scenario.resilience
+    return res.f if res is not None and res.blocklist else None
+
+
 class SimFdi:
     """Every robot's fault detection in the reference simulator: what each robot process does, batched.
 
@@ -286,11 +294,11 @@ class SimFdi:
         self.sc = scenario
         self.params = p = scenario.fdi
         n = scenario.n_agents
-        self.det = Detector(p, n, scenario.dim, range(n), scenario.dt)
+        self.det = Detector(p, n, scenario.dim, range(n), scenario.dt, fdi_quorum(scenario))
         self.arm = ArmClock(scenario.schedule, scenario.dt)
         self.events: list[FdiEvent] = []
         # None: no robot carried anything at that step
-        self._carried_history: dict[int, list[tuple[tuple[int, int], ...]] | None] = {}
+        self._carried_history: dict[int, list[tuple[tuple[int, ...], ...]] | None] = {}
         self._desired: dict[frozenset[int], Desired] = {}
         self._excluded_at: dict[int, int] = {}  # target (0-based) -> the first step any robot excluded it
         self.members: np.ndarray | None = None  # the team of the error metrics at this step (None: everyone)
@@ -298,14 +306,17 @@ class SimFdi:
 
     def restart(self, agent: int, source: int | None) -> None:
         """Robot ``agent`` (1-based) restarts: a fresh detector, knowing what its warm source knew."""
-        knowledge = dict(self.det.knowledge[source - 1]) if source is not None else {}
-        self.det.reset(agent - 1, knowledge)
+        self.det.reset(agent - 1, self.det.carried(source - 1) if source is not None else None)
 
-    def begin(self, k: int, adjacency: FloatArray, late: list[tuple[int, int, int]], up: np.ndarray) -> None:
-        """Step k before the errors: merge what the crossing estimates carry, bring due exclusions into force."""
+    def begin(self, k: int, adjacency: FloatArray, late: list[tuple[int, int, int]], up: np.ndarray,
+              blocked: np.ndarray | None = None) -> None:
+        """Step k before the errors: merge what the crossing estimates carry, a liar's false announcements
+        (``false_fdi``), bring due exclusions into force (with the quorum, counted over the announcers not in
+        ``blocked``, the blocklistings in force before k)."""
         det = self.det
         max_delay = self.sc.schedule.max_delay
-        carried = [det.carried(j) for j in range(det.n)] if any(det.knowledge) else None
+        carried = ([det.carried(j) for j in range(det.n)]
+                   if any(det.claims if det.quorum is not None else det.knowledge) else None)
         if max_delay:
             self._carried_history[k] = carried
             self._carried_history.pop(k - max_delay - 1, None)
@@ -318,7 +329,10 @@ class SimFdi:
             old = self._carried_history.get(source)
             if old is not None and old[sender]:
                 det.merge(receiver, old[sender])
-        for e in det.enter(k, up):
+        for liar, target in self.sc.false_exclusions(k):
+            if up[liar - 1]:
+                det.announce(k, liar - 1, target - 1)
+        for e in det.enter(k, up, blocked):
             self.events.append(e)
             self._excluded_at.setdefault(e.target - 1, e.step)
         if self._excluded_at:
