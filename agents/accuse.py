@@ -85,7 +85,9 @@ Beside fault detection
 ----------------------
 With an ``[fdi]`` table too, a robot steps over the team without the robots it has excluded (FDI) or
 blocklisted, re-planned over the union (:func:`agent_fdi_blocklist_step`, :func:`team_fdi_blocklist_step`);
-with nobody blocklisted that is :func:`agents.fdi.agent_fdi_step` itself.
+with nobody blocklisted that is :func:`agents.fdi.agent_fdi_step` itself. Its detector then has the quorum
+(:class:`agents.fdi.Detector` ``quorum`` = F): an exclusion takes F + 1 announcers, the blocklisted ones not
+counted (the caller passes :attr:`Accuser.blocked` to :meth:`agents.fdi.Detector.enter`).
 
 Robot ids are 0-based here, 1-based in :class:`AccuseEvent`.
 """

@@ -156,8 +156,9 @@ MAX_CERT_BYTES: Final = 2048
 
 
 def estimate_max_bytes(n_agents: int, dim: int, fdi: bool = True, res: bool = False, signed: bool = False) -> int:
-    """Default size limit of an estimate: ``8 N n + ESTIMATE_OVERHEAD_BYTES``, plus ``24 N + 8 n + 64`` for
-    the optional ``fdi`` field unless ``fdi`` is False (a robot of a run without FDI expects none), plus
+    """Default size limit of an estimate: ``8 N n + ESTIMATE_OVERHEAD_BYTES``, plus
+    ``8 N + max(16 N, 24 N (N - 1)) + 8 n + 72`` for the optional ``fdi`` field (its exclusions, or with the
+    quorum its announcements) unless ``fdi`` is False (a robot of a run without FDI expects none), plus
     ``24 N (N - 1) + 96`` for the optional ``res`` field with ``res`` (a robot of a run with the blocklist),
     plus ``64 N (N - 1) + N (4 + MAX_CERT_BYTES) + 32`` for its signatures and certificates with ``signed``
     (``--secure``)."""
