@@ -571,8 +571,9 @@ _vector_cmd("drift", "drift", "rate", "RX RY ...",
                          "its estimate plus V = OX OY ... [m]; drift, plus V = RX RY ... [m/s] times the time since "
                          "it began; noise, plus Gaussian noise of V = STD [m] (seeded); frozen, those blocks as "
                          "they were at its first step (no V); accuse, nothing changed (no V). Any mode may add "
-                         "--accuse (false accusations by the liar) and --forge (accusations made up in other robots' "
-                         "names). Its own observer and controller are unchanged (docs/resilience.md, Lie kinds).",
+                         "--accuse (false accusations by the liar), --forge (accusations made up in other robots' "
+                         "names), --excuse (it lies about its own scores too) and --false-fdi (FDI exclusions it "
+                         "announces). Its own observer and controller are unchanged (docs/resilience.md, Lie kinds).",
              short_help="Robot I publishes a lie [m].", context_settings=NUMBERS)
 @click.argument("robot", type=ROBOT_ID, metavar="I")
 @click.argument("values", type=float, nargs=-1, metavar="[V ...]")
@@ -583,12 +584,19 @@ _vector_cmd("drift", "drift", "rate", "RX RY ...",
 @click.option("--accuse", default=None, metavar="2,4", help="False accusations of these robots, at its first step.")
 @click.option("--forge", default=None, metavar="A:V,...",
               help="Accusations made up in other robots' names: robot A accuses robot V, at its first step.")
+@click.option("--excuse", type=click.FloatRange(min=0.0, min_open=True), default=None, metavar="SCORE",
+              help="While in force it also lies about its own scores: it claims SCORE (> 0) for two other senders, "
+                   "so that the receivers' relay test excuses it.")
+@click.option("--false-fdi", "false_fdi", default=None, metavar="1,2",
+              help="With [fdi]: it announces the FDI exclusion of these robots at its first step (with the "
+                   "blocklist on, an exclusion takes F + 1 announcers: it alone excludes nobody).")
 @FOR_S
 @click.pass_context
 def lie_cmd(ctx: click.Context, robot: int, values: tuple[float, ...], mode: str, blocks: str | None,
-            accuse: str | None, forge: str | None, for_s: float | None) -> None:
+            accuse: str | None, forge: str | None, excuse: float | None, false_fdi: str | None,
+            for_s: float | None) -> None:
     try:
-        args, what = lie_args(robot, list(values), mode, blocks, accuse, forge)
+        args, what = lie_args(robot, list(values), mode, blocks, accuse, forge, excuse, false_fdi)
     except ValueError as exc:
         raise click.UsageError(str(exc)) from exc
     _send(ctx, "lie", what, for_s=for_s, **args)

@@ -69,7 +69,8 @@ WIDE_MIN_COLUMNS = 120
 USAGE = ("drop A B | restore A B | loss A B P | delay A B STEPS | burst A B G2B B2G | jitter A B MS | "
          "partition 1,2 3,4 | isolate I | heal | kill I | restart I [--cold] | stuck I | bias I BX BY.. | "
          "sensor I BX BY.. | drift I RX RY.. | noise I STD | "
-         "lie I [V..] [--mode drift|noise|frozen|accuse] [--blocks 1,2|all] [--accuse 2,4] [--forge A:V] | release I; "
+         "lie I [V..] [--mode drift|noise|frozen|accuse] [--blocks 1,2|all] [--accuse 2,4] [--forge A:V] "
+         "[--excuse Z] [--false-fdi 1] | release I; "
          "a fault ends by itself with --for S")
 #: The command line's placeholder, the longest that fits.
 PLACEHOLDERS = (USAGE,
@@ -183,16 +184,22 @@ def _parse_words(op: str, rest: list[str]) -> tuple[str, dict[str, Any], str]:
         return op, {"robot": i, "bias": bias}, f"bias {i} {' '.join(f'{b:g}' for b in bias)}"
     if op == "lie":
         options: dict[str, str | None] = {}
-        for name in ("--mode", "--blocks", "--accuse", "--forge"):
+        for name in ("--mode", "--blocks", "--accuse", "--forge", "--excuse", "--false-fdi"):
             options[name], rest = _take_option(op, rest, name)
         if not rest:
-            raise ValueError("lie takes I [V ...] [--mode MODE] [--blocks 1,2|all] [--accuse 2,4] [--forge A:V,...]")
+            raise ValueError("lie takes I [V ...] [--mode MODE] [--blocks 1,2|all] [--accuse 2,4] [--forge A:V,...] "
+                             "[--excuse Z] [--false-fdi 1,2]")
+        excuse = options["--excuse"]
+        try:
+            score = None if excuse is None else float(excuse)
+        except ValueError as exc:
+            raise ValueError(f"lie: --excuse {excuse} is not a number") from exc
         try:
             i = int(rest[0])
         except ValueError as exc:
             raise ValueError(f"lie: {rest[0]} is not a robot id") from exc
         return (op, *lie_args(i, _numbers(op, rest[1:]), options["--mode"] or "offset", options["--blocks"],
-                              options["--accuse"], options["--forge"]))
+                              options["--accuse"], options["--forge"], score, options["--false-fdi"]))
     if op in ("sensor", "drift"):
         if len(rest) < 2:
             raise ValueError(f"{op} takes I and one number per coordinate")
