@@ -9,6 +9,7 @@ for bit.
 from __future__ import annotations
 
 import copy
+import json
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +20,7 @@ from test_resil_fdi import assert_lockstep_is_the_simulator, events, lockstep, p
 from agents.fdi import Detector
 from bus import wire
 from experiment.scenario import Scenario, ScenarioError, dumps, load, parse
-from formation.sim.simulator import run_all
+from formation.sim.simulator import Trace, run_all
 
 LIE_AT, LIE_STEP = 21.0, 420
 #: robot 3 lies by 0.2 m on its own block (so that the blocklist names it) and announces robot 1's exclusion
@@ -137,9 +138,6 @@ def test_lockstep_equals_the_simulator_with_a_false_announcement(tmp_path: Path,
     out = lockstep(false_fdi(28.0, resilience), tmp_path, f"false-fdi-{resilience}")
     ref, sim_summ, fdi, _ = run_all(load(out / "replay.toml"))
     if resilience is None:
-        import json
-
-        from formation.sim.simulator import Trace
         got = Trace.load(out / "trace.npz")
         for name in ("x", "xhat", "estimation_error", "formation_error", "fdi_z"):
             np.testing.assert_array_equal(getattr(got, name), getattr(ref, name), err_msg=name)
@@ -149,3 +147,43 @@ def test_lockstep_equals_the_simulator_with_a_false_announcement(tmp_path: Path,
     summ, _, _ = assert_lockstep_is_the_simulator(out)
     blocklisted, excluded, _ = events(summ)
     assert blocklisted == {3} and 1 not in excluded and summ["resilience"]["false_blocklisted"] == []
+
+
+def stuck_and_restart(duration: float, warm: bool) -> Scenario:
+    """``--fdi exclude`` and the blocklist: robot 1 stuck from 20.5 s (excluded at 25.45 s), robot 4 down from 26 s
+    to 27 s."""
+    return paper(duration, fdi="exclude", actuator_faults=STUCK,
+                 crashes=[{"agent": 4, "at": 26.0, "restart": 27.0, "warm": warm}])
+
+
+@pytest.mark.parametrize("warm", [True, False])
+def test_a_restarted_robot_excludes_the_faulty_one_again_by_the_quorum(warm: bool) -> None:
+    _, summ, fdi, _ = run_all(stuck_and_restart(32.0, warm))
+    assert fdi is not None
+    assert summ["fdi"]["excluded"] == {"1": 509}
+    assert [x for x in exclusions(fdi) if x[2] == 1] == [(509, o, 1) for o in range(1, 6)] + [(540, 4, 1)]
+    assert fdi.det.excluded[:, 0].all() and fdi.det.excluded.sum() == 5
+
+
+@pytest.mark.beside
+@pytest.mark.timeout(300)
+def test_lockstep_equals_the_simulator_with_an_actuator_fault_a_restart_and_the_quorum(tmp_path: Path) -> None:
+    """The trace, the errors and the summary's FDI and blocklist are the simulator's, bit for bit. The FDI z
+    recorded for robot 4 from the step before its crash until its restart (519-539) is not compared: the
+    recording's differs there without the quorum too (what a down robot's z is, a gap of the recording at a
+    crash, not of the detector)."""
+    out = lockstep(stuck_and_restart(29.0, warm=False), tmp_path, "stuck-restart")
+    ref, sim_summ, fdi, _ = run_all(load(out / "replay.toml"))
+    got = Trace.load(out / "trace.npz")
+    for name in ("x", "xhat", "estimation_error", "formation_error", "centroid_error"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(ref, name), err_msg=name)
+    assert got.fdi_z is not None and ref.fdi_z is not None
+    down = np.zeros(ref.fdi_z.shape[:2], dtype=bool)
+    down[519:540, 3] = True
+    np.testing.assert_array_equal(got.fdi_z[~down], ref.fdi_z[~down])
+    summ = json.loads((out / "summary.json").read_text())
+    assert summ["resilience"] == sim_summ["resilience"]
+    for key in ("isolations", "excluded", "false_isolations"):
+        assert summ["fdi"][key] == sim_summ["fdi"][key], key
+    assert summ["fdi"]["excluded"] == {"1": 509} and (540, 4, 1) in exclusions(fdi)
+    assert "excludes robot 1 from the team at step 540" in (out / "logs" / "agent_4.restart1.log").read_text()
