@@ -145,6 +145,9 @@ class AccuseParams:
         Steps from the quorum's (F+1)-th accusation to the blocklist's effect.
     slack : int
         Steps an accusation may be later than its hops (lost messages).
+    grace : float or None
+        How long a sender's excuse (test 3) holds when it alone keeps the sender from standing out and
+        nobody but the sender accused the robot it names [s]; None: for ever (the excuse always trusted).
     """
 
     f: int = 1
@@ -157,6 +160,7 @@ class AccuseParams:
     horizon: int = 10
     slack: int = 2
     settle: float = 5.0
+    grace: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("filter", "threshold_own", "threshold_other"):
@@ -169,10 +173,18 @@ class AccuseParams:
                 raise ValueError(f"accusation {name} must be a finite number >= 0; got {value!r}")
         if not (math.isfinite(self.dominance) and self.dominance >= 1):
             raise ValueError(f"accusation dominance must be a finite number >= 1; got {self.dominance!r}")
+        if self.grace is not None and not (math.isfinite(self.grace) and self.grace >= 0):
+            raise ValueError(f"accusation grace must be a finite number >= 0 or None; got {self.grace!r}")
         for name, low in (("f", 0), ("persistence", 1), ("horizon", 1), ("slack", 0)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
                 raise ValueError(f"accusation {name} must be an integer >= {low}; got {value!r}")
+
+
+#: The ``grace`` of an excuse that :func:`default_params` gives [s] (:class:`AccuseParams`): None, the excuse
+#: always trusted. 2.0 catches a liar that lies about its scores (``excuse``) but also blocklists an honest
+#: robot whose actuators stick (``docs/resilience.md``, "An excuse must be backed"): an experiment, off.
+GRACE_S: float | None = None
 
 
 def default_params(schedule: Schedule, dt: float, position_std: float, f: int = 1) -> AccuseParams:
@@ -193,7 +205,8 @@ def default_params(schedule: Schedule, dt: float, position_std: float, f: int = 
     return AccuseParams(f=f, filter=0.5, threshold_own=max(0.03, 3.0 * position_std),
                         threshold_other=max(0.02, 2.0 * position_std), dominance=2.0,
                         persistence=max(1, int(round(0.5 / dt))), arm_after=20.0,
-                        horizon=2 * diameter_steps(schedule) + 4 + slack, slack=slack, settle=5.0)
+                        horizon=2 * diameter_steps(schedule) + 4 + slack, slack=slack, settle=5.0,
+                        grace=GRACE_S)
 
 
 def params_for(schedule: Schedule, dt: float, position_std: float, f: int = 1, threshold: float | None = None,
@@ -300,6 +313,8 @@ class Accuser:
         self.quiet_until = np.zeros(r, dtype=np.int64)  # no judging before this step (settle)
         self.catch_up_until = np.full(r, -1, dtype=np.int64)  # a restarted row takes old accusations before this
         self.settle_steps = int(round(params.settle / dt))
+        self.excused = np.zeros((r, n_agents), dtype=np.int64)  # steps in a row a sender was held by test 3 alone
+        self.grace_steps = None if params.grace is None else int(round(params.grace / dt))
 
     def reset(self, row: int, k: int | None = None) -> None:
         """Row ``row``'s robot restarts: a fresh detector that knows no accusation (a new process).
@@ -317,6 +332,7 @@ class Accuser:
         self.blocklist[row] = {}
         self._excuse[row] = NO_EXCUSE
         self.quiet_until[row] = 0
+        self.excused[row] = 0
 
     # ------------------------------------------------------------------ what an estimate carries
     def carried(self, row: int) -> tuple[tuple[int, int, int], ...]:
@@ -393,6 +409,16 @@ class Accuser:
                     plan[v] = effect
         return events
 
+    def _backed(self, row: int, sender: int, named: int) -> bool:
+        """Whether ``sender``'s excuse, naming ``named``, is backed at row ``row``: ``named`` blocklisted there,
+        or accused by a robot other than ``sender`` (the sender's own accusation backs nothing: a liar would
+        back its excuse by accusing the robot it names)."""
+        if not 0 <= named < self.n:
+            return False
+        if self.blocked[row, named]:
+            return True
+        return any(v == named and a != sender for a, v in self.knowledge[row])
+
     def blocked_set(self, row: int) -> frozenset[int]:
         return frozenset(np.flatnonzero(self.blocked[row]).tolist())
 
@@ -440,12 +466,20 @@ class Accuser:
         other = np.where(np.arange(self.n)[None, :] == order[:, :1], top2[:, None], top1[:, None])
         # 3. the sender's own report, for a sender other than this row's robot
         exr = np.zeros((r, self.n))
-        for j, ((a1, z1), (_a2, z2)) in enumerate(excuses):
+        named = np.full((r, self.n), -1, dtype=np.intp)  # the sender each excuse names, for each row
+        for j, ((a1, z1), (a2, z2)) in enumerate(excuses):
             for row in self.rows:
-                exr[row, j] = z2 if a1 == own[row] else z1
+                exr[row, j], named[row, j] = (z2, a2) if a1 == own[row] else (z1, a1)
         # one sender alone cannot be told from the robot's own error: at least two
-        stands = (cross & (cross.sum(axis=1) >= 2)[:, None] & (z > 1.0) & (z >= p.dominance * other)
-                  & (z >= p.dominance * exr))
+        stands = cross & (cross.sum(axis=1) >= 2)[:, None] & (z > 1.0) & (z >= p.dominance * other)
+        relayed = z >= p.dominance * exr
+        if self.grace_steps is not None:  # an excuse nobody else backs holds for ``grace`` only
+            held = stands & ~relayed
+            self.excused = np.where(held, self.excused + 1, 0)
+            for row, j in zip(*np.nonzero(held & (self.excused > self.grace_steps)), strict=True):
+                if not self._backed(int(row), int(j), int(named[row, j])):
+                    relayed[row, j] = True
+        stands &= relayed
         self.streak = np.where(stands, self.streak + 1, 0)
         fire = stands & (judging & (k >= self.quiet_until))[:, None] & (self.streak >= p.persistence) & ~self.accused
         events = []

@@ -182,7 +182,16 @@ def main(argv: list[str] | None = None) -> int:
                     help="comma-separated: ring5 (the paper's), ring7 (chords of two), dense (the built-in)")
     ap.add_argument("--kinds", default=",".join(KINDS),
                     help=f"comma-separated lie kinds (default: {', '.join(KINDS)}; also {', '.join(EXTRA_KINDS)})")
+    ap.add_argument("--grace", type=float, default=None, metavar="S",
+                    help="an excuse (test 3) holds S seconds unless another robot backs it "
+                         "(agents.accuse.GRACE_S; default: for ever)")
     args = ap.parse_args(argv)
+    if args.grace is not None:
+        if not args.grace >= 0:
+            ap.error(f"--grace: must be a number of seconds >= 0; got {args.grace}")
+        import agents.accuse
+
+        agents.accuse.GRACE_S = args.grace  # what default_params gives every robot of every case
     kinds = [k for k in args.kinds.split(",") if k]
     unknown = [k for k in kinds if k not in KINDS + EXTRA_KINDS]
     if unknown:
@@ -197,7 +206,8 @@ def main(argv: list[str] | None = None) -> int:
              "dense": (4,) if args.quick else (1, 4)}
     lines = ["# Accusations and the blocklist against a liar", "", *machine_header(), "",
              f"Lie from t = {LIE_FROM_S:g} s of {DURATION_S:g} s; point robots, 1 cm noise; defaults of "
-             "`agents.accuse.default_params`. Delay: the liar's blocklisting after the lie's start, per honest "
+             f"`agents.accuse.default_params`{'' if args.grace is None else f', grace {args.grace:g} s'}. "
+             "Delay: the liar's blocklisting after the lie's start, per honest "
              "robot (min / max over them; `-`: not blocklisted by all). Errors: final, over the honest robots, "
              "against the re-planned formation.", "",
              "| team | lie | size [m] | liar | seeds | honest blocklisted | liar blocklisted by all (cases) | "

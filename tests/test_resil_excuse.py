@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from e2e_helpers import unique_ns
 
+from agents import accuse
 from experiment.scenario import ScenarioError, dumps, load, parse
 from formation.sim.simulator import Trace, simulate_resilience
 
@@ -65,3 +66,38 @@ def test_lockstep_equals_the_simulator_with_a_liar_lying_about_its_scores(tmp_pa
     np.testing.assert_array_equal(got.xhat, ref.xhat)
     assert blk is not None and [e for e in blk.events if e.event == "blocklisted"] == []
     assert not (out / "resilience.jsonl").read_text().strip()
+
+
+# --------------------------------------------------------------------------- the grace experiment (off by default)
+@pytest.fixture
+def grace(monkeypatch: pytest.MonkeyPatch) -> None:
+    """An excuse holds 2 s unless another robot backs it (agents.accuse.GRACE_S; default_params reads it)."""
+    monkeypatch.setattr(accuse, "GRACE_S", 2.0)
+
+
+@pytest.mark.usefixtures("grace")
+def test_with_a_grace_the_excused_liar_is_blocklisted_and_nobody_honest() -> None:
+    _, blk = simulate_resilience(ring5({**LIE, "excuse": 10.0}))
+    assert blk is not None
+    # the excuse names robots 1 and 2, whom nobody else accuses: it holds 2 s, then robots 2 and 4 accuse the liar
+    accused = sorted((e.step, e.observer) for e in blk.events if e.event == "accused")
+    assert [o for _, o in accused] == [2, 4] and all(s > 420 + 40 for s, _ in accused)
+    assert {(e.observer, e.target, e.step) for e in blk.events if e.event == "blocklisted"} == {
+        (o, 3, 480) for o in range(1, 6)}
+    # accusing the robots it names does not back its own excuse
+    _, both = simulate_resilience(ring5({**LIE, "excuse": 10.0, "accuse": [1, 2]}))
+    assert both is not None
+    assert {(e.observer, e.target) for e in both.events if e.event == "blocklisted"} == {(o, 3) for o in range(1, 6)}
+
+
+@pytest.mark.usefixtures("grace")
+def test_with_a_grace_a_stuck_honest_robot_is_blocklisted_which_is_why_it_is_off() -> None:
+    doc = copy.deepcopy(load("paper").raw)
+    doc.pop("fdi")
+    doc.update(duration=30.0, actuator_faults=[{"agent": 1, "start": 20.5, "kind": "stuck"}],
+               resilience={"mode": "blocklist"})
+    _, blk = simulate_resilience(parse(doc, "<stuck>"))
+    assert blk is not None and blk.blocklisted_steps() == {1: 499}
+    accuse.GRACE_S = None  # the default: the stuck robot's excuse is trusted
+    _, off = simulate_resilience(parse(doc, "<stuck>"))
+    assert off is not None and off.blocklisted_steps() == {} and off.events == []
