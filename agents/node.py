@@ -826,7 +826,7 @@ class Agent(Node):
                     det.merge(0, excl)
             self._false_exclusions(k)
             fdi_events = det.enter(k, blocked=acc.blocked)
-        fresh = [j for j in sorted(got) if sources[j] == k]  # a delayed link's older estimate is not judged
+        fresh = self._judged(k, got, sources)
         carried = {j: self._res_in.get(j, {}).get(k) for j in fresh}
         for j in fresh:
             r = carried[j]
@@ -846,7 +846,7 @@ class Agent(Node):
         for j in fresh:
             if acc.blocked[0, j - 1]:
                 continue
-            published[j - 1] = got[j]
+            published[j - 1] = fresh[j]
             crossing[0, j - 1] = True
             r = carried[j]
             if r is not None:
@@ -875,6 +875,22 @@ class Agent(Node):
         team[sorted(blocked)] = False
         innovation = residual(xhat, total, count, self.idx, pose, sc.gains.ko)
         return excluding_step(xhat, innovation, self.idx, team, self.desired_team(blocked, k), sc.gains, dt)
+
+    def _judged(self, k: int, got: dict[int, np.ndarray], sources: dict[int, int]) -> dict[int, np.ndarray]:
+        """The senders' estimates of step k that the accusation detector judges at k (sender -> estimate).
+
+        Those used at k, of step k: a delayed link's older estimate is not judged. In real time a sender whose
+        slot comes before this robot's has already published its estimate of k + 1 when this robot steps k, and
+        that newest one is what the observer uses; its estimate of k, a slot old and still in the inbox, is
+        the one judged against this robot's own of k. Judging only the estimates used at k left in real time
+        each robot one judged sender or none (the phases order the slots by id), and no liar was ever accused.
+        """
+        fresh = {j: got[j] for j in sorted(got) if sources[j] == k}
+        if self.options.clock == "real":
+            for j in sorted(got):
+                if sources[j] > k and k in (box := self.inbox[j]):
+                    fresh[j] = box[k]
+        return dict(sorted(fresh.items()))
 
     def _false_exclusions(self, k: int) -> None:
         """A liar's false FDI announcements at k (``false_fdi``), where the simulator makes them (SimFdi.begin)."""
