@@ -168,19 +168,18 @@ def test_a_restarted_robot_excludes_the_faulty_one_again_by_the_quorum(warm: boo
 @pytest.mark.beside
 @pytest.mark.timeout(300)
 def test_lockstep_equals_the_simulator_with_an_actuator_fault_a_restart_and_the_quorum(tmp_path: Path) -> None:
-    """The trace, the errors and the summary's FDI and blocklist are the simulator's, bit for bit. The FDI z
-    recorded for robot 4 from the step before its crash until its restart (519-539) is not compared: the
-    recording's differs there without the quorum too (what a down robot's z is, a gap of the recording at a
-    crash, not of the detector)."""
+    """The trace, the errors, every robot's FDI z at every step and the summary's FDI and blocklist are the
+    simulator's, bit for bit. Robot 4's z is NaN in both from the step before its crash until its restart
+    (519-539): no record holds it (``formation.results.trace.z_unrecorded``)."""
     out = lockstep(stuck_and_restart(29.0, warm=False), tmp_path, "stuck-restart")
     ref, sim_summ, fdi, _ = run_all(load(out / "replay.toml"))
     got = Trace.load(out / "trace.npz")
     for name in ("x", "xhat", "estimation_error", "formation_error", "centroid_error"):
         np.testing.assert_array_equal(getattr(got, name), getattr(ref, name), err_msg=name)
     assert got.fdi_z is not None and ref.fdi_z is not None
-    down = np.zeros(ref.fdi_z.shape[:2], dtype=bool)
-    down[519:540, 3] = True
-    np.testing.assert_array_equal(got.fdi_z[~down], ref.fdi_z[~down])
+    np.testing.assert_array_equal(got.fdi_z, ref.fdi_z)
+    gap = np.isnan(ref.fdi_z).any(axis=2)
+    assert np.isnan(ref.fdi_z[519:540, 3]).all() and gap.sum() == 540 - 519
     summ = json.loads((out / "summary.json").read_text())
     assert summ["resilience"] == sim_summ["resilience"]
     for key in ("isolations", "excluded", "false_isolations"):

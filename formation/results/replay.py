@@ -23,7 +23,7 @@ from bus.keys import parse_agent_key, parse_truth_key, validate_namespace
 from bus.recording import read_recording
 from experiment.scenario import Scenario
 from formation.results import metrics
-from formation.results.trace import Trace
+from formation.results.trace import Trace, z_unrecorded
 
 
 class RunMessages:
@@ -164,7 +164,8 @@ def read_run(path: str | Path, scenario: Scenario, namespace: str, *, truncate: 
     an interrupted run's recording holds, without steps it never reached.
 
     With fault detection on (``[fdi]``), also every robot's z (carried by its
-    estimates: the estimate of step k holds the z of step k - 1), its FDI
+    estimates: the estimate of step k holds the z of step k - 1; NaN at the steps a robot was down and the
+    step before, whose estimate it never sent: :func:`~formation.results.trace.z_unrecorded`), its FDI
     events (``<ns>/agent/<i>/fdi``) and compensations; the errors are then over
     the team (robots excluded from the step they were first excluded).
 
@@ -247,6 +248,8 @@ def read_run(path: str | Path, scenario: Scenario, namespace: str, *, truncate: 
             down = scenario.schedule.state_at(scenario.time(k)).down
             for i in down:
                 xhat[k, i - 1] = np.nan
+        if z is not None:  # nor a z, nor the z of the step before (its estimate never sent: it parked)
+            z[z_unrecorded(scenario, np.arange(z.shape[0]))] = np.nan
     if over_recorded:  # the estimates that are not there are not held (the error is over the others)
         for i in cover.missing:
             xhat[:, i - 1] = np.nan

@@ -40,7 +40,8 @@ class Trace:
     #: (K+1, N) bool: who is in the team at each step (None: everyone, always). With robots excluded
     #: (fault accommodation) ``sigma2_d`` is the team's formation, NaN-padded (``metrics.team_sigma2``).
     team: np.ndarray | None = None
-    #: (M, N, N): ``[m, i, j]`` robot i's z of robot j at step ``xhat_step[m]`` (fault detection on; else None).
+    #: (M, N, N): ``[m, i, j]`` robot i's z of robot j at step ``xhat_step[m]`` (fault detection on; else None);
+    #: NaN where no record holds it, around a crash (:func:`z_unrecorded`).
     fdi_z: FloatArray | None = None
 
     @property
@@ -63,6 +64,22 @@ class Trace:
     def load(cls, path: str | Path) -> Trace:
         with np.load(path) as data:
             return cls(**{k: data[k] for k in cls.__dataclass_fields__ if k in data})
+
+
+def z_unrecorded(scenario: Scenario, steps: np.ndarray) -> np.ndarray:
+    """(len(steps), N) bool: where robot i's z of a step is in no record, NaN in ``fdi_z`` (the simulator's trace
+    as a recording's). The robot was down at that step (its detector did not run: no z, as its estimate is NaN
+    then), or down at the next one: the z of step k travels in the estimate of step k + 1 (docs/protocol.md,
+    "Fault detection"), which a robot that parks at k + 1 never sends. So a crash at step c with a restart at r
+    leaves z out at steps c - 1 .. r - 1; the restart step's z is the fresh detector's."""
+    steps = np.asarray(steps, dtype=np.int64)
+    out = np.zeros((steps.size, scenario.n_agents), dtype=bool)
+    K = scenario.n_steps
+    for c in scenario.schedule.crashes:
+        for m, k in enumerate(steps.tolist()):
+            if c.down(scenario.time(k)) or (k < K and c.down(scenario.time(k + 1))):
+                out[m, c.agent - 1] = True
+    return out
 
 
 def scenario_summary(scenario: Scenario, trace: Trace, wall_time: float,

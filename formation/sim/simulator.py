@@ -42,7 +42,7 @@ from experiment.scenario import Scenario
 from formation.results import metrics
 from formation.results.detection import fdi_summary
 from formation.results.recovery import fault_free_twin, windows_entry
-from formation.results.trace import Trace, resilience_entry, scenario_summary
+from formation.results.trace import Trace, resilience_entry, scenario_summary, z_unrecorded
 from topology.schedule import Schedule
 
 # Estimates kept in the trace at most (floats): beyond this xhat is decimated in time.
@@ -224,6 +224,8 @@ def _run(scenario: Scenario, centralized: bool, progress: Callable[[int], None] 
 
     if progress is not None:
         progress(K - (K // report_every) * report_every)
+    if z_keep is not None and crashes:  # a down robot's z, and the z its parked robot never sent: none
+        z_keep[z_unrecorded(scenario, xhat_step)] = np.nan
     team = _team(fdi, blk, K)
     if team is None:
         sigma2_d = des.sigma2
