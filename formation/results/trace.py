@@ -74,11 +74,10 @@ def z_unrecorded(scenario: Scenario, steps: np.ndarray) -> np.ndarray:
     leaves z out at steps c - 1 .. r - 1; the restart step's z is the fresh detector's."""
     steps = np.asarray(steps, dtype=np.int64)
     out = np.zeros((steps.size, scenario.n_agents), dtype=bool)
-    K = scenario.n_steps
-    for c in scenario.schedule.crashes:
-        for m, k in enumerate(steps.tolist()):
-            if c.down(scenario.time(k)) or (k < K and c.down(scenario.time(k + 1))):
-                out[m, c.agent - 1] = True
+    now, nxt = steps * scenario.dt, (steps + 1) * scenario.dt  # t_k as Scenario.time computes it
+    before_end = steps < scenario.n_steps
+    for c in scenario.schedule.crashes:  # Crash.down, over every step at once
+        out[:, c.agent - 1] |= ((c.at <= now) & (now < c.restart)) | (before_end & (c.at <= nxt) & (nxt < c.restart))
     return out
 
 
