@@ -391,6 +391,26 @@ class Detector:
         what its isolation does with ``exclude`` (and a liar's false announcement, ``false_fdi``)."""
         self._announce(k, row, target)
 
+    def forge(self, k: int, row: int, announcer: int, target: int) -> None:
+        """Row ``row`` (a liar) makes up ``announcer``'s announcement of the exclusion of ``target`` (0-based) at
+        step k, effect k + ``horizon`` (``forge_fdi``); without a ``quorum`` an announcement has no announcer, so
+        it is row's own (:meth:`announce`). Whether a receiver takes it is the shell's to decide: where
+        announcements are signed, it has no valid signature and is dropped before :meth:`merge`
+        (``docs/resilience.md``)."""
+        if self.quorum is None:
+            self._announce(k, row, target)
+            return
+        effect, claims = k + self.params.horizon, self.claims[row]
+        key = (int(announcer), int(target))
+        if effect < claims.get(key, effect + 1):
+            claims[key] = effect
+
+    def own_claims(self, row: int) -> list[tuple[int, int, int]]:
+        """With a ``quorum``: row ``row``'s own announcements, (announcer, target, effect step), 0-based: those its
+        signature covers (a robot signs what it announces, :meth:`announce`)."""
+        me = int(self.obs[row])
+        return [(a, v, e) for (a, v), e in self.claims[row].items() if a == me]
+
     def _count(self, blocked: np.ndarray | None) -> None:
         """With a ``quorum``: every row's ``knowledge`` from its announcements: per target, the (F+1)-th
         earliest effect step of the distinct announcers it has not blocklisted (``blocked`` (R, N) bool),

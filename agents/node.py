@@ -292,6 +292,11 @@ class Agent(Node):
         self.verifier: security.AccusationVerifier | None = None
         self._sigs: dict[tuple[int, int, int], bytes] = {}
         self._refused: set[tuple[int, int, int]] = set()  # carried accusations refused (logged once each)
+        # the same for the FDI announcements of the quorum: (announcer, target, effect) 1-based -> r || s, the
+        # refused ones, and what the estimates carried (neighbour -> step -> their fdi field)
+        self._exsigs: dict[tuple[int, int, int], bytes] = {}
+        self._ex_refused: set[tuple[int, int, int]] = set()
+        self._fdi_in: dict[int, dict[int, wire.EstimateFdi]] = {}
         self._secure_dir = Path(secure) if secure is not None else None
         if self.acc is not None and secure is not None:
             me = security.TlsIdentity(Path(secure), security.agent_identity(self.i))
@@ -499,9 +504,12 @@ class Agent(Node):
         if self.det is not None:
             carried = self._carried.setdefault(j, {})
             carried[est.step] = _exclusions_in(est.fdi)
+            if self.verifier is not None and est.fdi is not None and est.fdi.claims:  # signed announcements
+                self._fdi_in.setdefault(j, {})[est.step] = est.fdi
             if len(carried) > 2 * (box.keep + wire.MAX_STEP_AHEAD):
                 for old in [s for s in carried if s < self.step - box.keep]:
                     del carried[old]
+                    self._fdi_in.get(j, {}).pop(old, None)
         if self.acc is not None:  # what an estimate of step s carries is merged and judged at step s only
             res_in = self._res_in.setdefault(j, {})
             res_in[est.step] = est.res
@@ -543,6 +551,9 @@ class Agent(Node):
         fdi = None
         if self.det is not None:
             fdi = _exclusions_out(self._z_prev, self.det)
+            if self.signer is not None and fdi.claims:  # --secure: each announcement with its announcer's signature
+                fdi = fdi._replace(sig=tuple(self._ex_signature(t) for t in fdi.claims),
+                                   certs=tuple((a, self._certificate(a)) for a in sorted({t[0] for t in fdi.claims})))
         res = None
         if self.acc is not None:  # its accusations (1-based) and its two largest scores (0: none)
             (a1, z1), (a2, z2) = self.acc.excuse(0)
@@ -568,6 +579,43 @@ class Agent(Node):
             assert self.signer is not None
             sig = self._sigs[t] = self.signer.sign(*t)
         return sig
+
+    def _ex_signature(self, t: tuple[int, int, int]) -> bytes:
+        """The signature carried with FDI announcement ``t`` (1-based): the announcer's, as received, or this
+        robot's own, made once (a forger's made-up one, ``forge_fdi``, with its own key: all it can do)."""
+        sig = self._exsigs.get(t)
+        if sig is None:
+            assert self.signer is not None
+            sig = self._exsigs[t] = self.signer.sign(*t, what="announcement")
+        return sig
+
+    def _authentic_claims(self, sender: int, fdi: wire.EstimateFdi) -> list[tuple[int, int, int]]:
+        """The announcements of ``fdi`` (from ``sender``, 0-based for the detector) whose announcer's signature
+        checks; the others are dropped, counted (``rejected["announcement_refused"]``) and logged once each. One
+        that would not change what this robot knows is not checked, as the simulator's
+        :meth:`formation.sim.simulator.SimFdi._authentic`."""
+        assert self.verifier is not None and self.det is not None
+        known = self.det.claims[0]
+        certs = dict(fdi.certs)
+        out = []
+        for m, t in enumerate(fdi.claims):
+            a, v, e = t
+            if known.get((a - 1, v - 1), e + 1) <= e or t in self._ex_refused:
+                continue
+            sig = fdi.sig[m] if fdi.sig else None
+            if sig is not None and self._exsigs.get(t) == sig:
+                out.append((a - 1, v - 1, e))
+                continue
+            reason = self.verifier.check(a, v, e, sig, certs.get(a), what="announcement")
+            if reason is None:
+                self._exsigs.setdefault(t, sig)  # type: ignore[arg-type]  # checked: not None
+                out.append((a - 1, v - 1, e))
+                continue
+            self._ex_refused.add(t)
+            self.rejected["announcement_refused"] += 1
+            print(f"{self.label}: resilience: refused the announcement of robot {v}'s exclusion (effect step {e}) "
+                  f"by robot {a} carried by robot {sender}: {reason}", file=sys.stderr, flush=True)
+        return out
 
     def _certificate(self, robot: int) -> bytes:
         """The certificate carried for accuser ``robot``: the one taken from the estimates (or this robot's own);
@@ -823,6 +871,9 @@ class Agent(Node):
             for j in sorted(got):
                 excl = self._carried.get(j, {}).get(sources[j])
                 if excl and not acc.blocked[0, j - 1]:
+                    if self.verifier is not None and det.quorum is not None:  # --secure: signed announcements
+                        signed = self._fdi_in.get(j, {}).get(sources[j])
+                        excl = tuple(self._authentic_claims(j, signed)) if signed is not None else ()
                     det.merge(0, excl)
             self._false_exclusions(k)
             fdi_events = det.enter(k, blocked=acc.blocked)
@@ -882,6 +933,9 @@ class Agent(Node):
             for liar, target in self.sc.false_exclusions(k):
                 if liar == self.i:
                     self.det.announce(k, 0, target - 1)
+            for liar, announcer, target in self.sc.forged_exclusions(k):  # forge_fdi: in other robots' names
+                if liar == self.i:
+                    self.det.forge(k, 0, announcer - 1, target - 1)
 
     def _fdi_blocklist_step(self, k: int, xhat: np.ndarray, neighbours: list[np.ndarray], keep: list[int],
                             blocked: frozenset[int], pose: np.ndarray, dt: float, events: list[FdiEvent]

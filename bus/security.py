@@ -55,7 +55,11 @@ of its identity (:class:`AccusationSigner`, over (namespace, accuser, accused,
 step)); the signatures travel with the accusations and the accusers'
 certificates in the estimate's ``res`` field, and every receiver checks them
 against the CA (:class:`AccusationVerifier`) before the pure detector sees
-them: a liar cannot make up an accusation in an honest robot's name.
+them: a liar cannot make up an accusation in an honest robot's name. The FDI
+announcements of a team with the quorum (``agents.fdi``) are signed and
+checked the same way, with the same keys, under another tag (their
+signatures and announcers' certificates travel in the estimate's ``fdi``
+field).
 """
 
 from __future__ import annotations
@@ -325,9 +329,17 @@ _ACCUSATION_TAG: Final = b"zenoh-formation accusation v1\0"
 _ECDSA: Final = ec.ECDSA(hashes.SHA256())
 
 
-def accusation_message(namespace: str, accuser: int, accused: int, step: int) -> bytes:
-    """The bytes robot ``accuser`` signs for its accusation (accuser, accused, step) in run ``namespace``."""
-    return _ACCUSATION_TAG + namespace.encode() + b"\0" + struct.pack(">qqq", accuser, accused, step)
+#: What a robot signs for its FDI announcement of ``target``'s exclusion with effect step ``effect``
+#: (``agents.fdi``, with the quorum): another tag, so that no accusation's signature passes for an announcement.
+_ANNOUNCEMENT_TAG: Final = b"zenoh-formation fdi announcement v1\0"
+
+_TAGS: Final = {"accusation": _ACCUSATION_TAG, "announcement": _ANNOUNCEMENT_TAG}
+
+
+def accusation_message(namespace: str, accuser: int, accused: int, step: int, what: str = "accusation") -> bytes:
+    """The bytes robot ``accuser`` signs for its accusation (accuser, accused, step) in run ``namespace``; with
+    ``what = "announcement"``, for its FDI announcement (announcer, target, effect step)."""
+    return _TAGS[what] + namespace.encode() + b"\0" + struct.pack(">qqq", accuser, accused, step)
 
 
 class AccusationSigner:
@@ -343,9 +355,10 @@ class AccusationSigner:
         self.certificate = x509.load_pem_x509_certificate(identity.certificate.read_bytes()).public_bytes(
             serialization.Encoding.DER)
 
-    def sign(self, accuser: int, accused: int, step: int) -> bytes:
-        """The 64-byte signature (r || s) of (accuser, accused, step)."""
-        der = self._key.sign(accusation_message(self.namespace, accuser, accused, step), _ECDSA)
+    def sign(self, accuser: int, accused: int, step: int, what: str = "accusation") -> bytes:
+        """The 64-byte signature (r || s) of (accuser, accused, step); ``what = "announcement"``: of an FDI
+        announcement (announcer, target, effect step), with the same key."""
+        der = self._key.sign(accusation_message(self.namespace, accuser, accused, step, what), _ECDSA)
         r, s = decode_dss_signature(der)
         return r.to_bytes(32, "big") + s.to_bytes(32, "big")
 
@@ -407,9 +420,11 @@ class AccusationVerifier:
         self._keys[robot] = (der, key)
         return None
 
-    def check(self, accuser: int, accused: int, step: int, sig: bytes | None, der: bytes | None) -> str | None:
+    def check(self, accuser: int, accused: int, step: int, sig: bytes | None, der: bytes | None,
+              what: str = "accusation") -> str | None:
         """None if ``sig`` is ``accuser``'s signature of (accuser, accused, step), checked with ``der`` (the
-        certificate the estimate carried for it) or the one taken before; else why not."""
+        certificate the estimate carried for it) or the one taken before; else why not. ``what =
+        "announcement"``: of an FDI announcement (announcer, target, effect step)."""
         if not sig:
             return "unsigned"
         if der is not None:
@@ -421,8 +436,8 @@ class AccusationVerifier:
             return f"no certificate of robot {accuser} carried"
         r, s = int.from_bytes(sig[:32], "big"), int.from_bytes(sig[32:], "big")
         try:
-            got[1].verify(encode_dss_signature(r, s), accusation_message(self.namespace, accuser, accused, step),
-                          _ECDSA)
+            got[1].verify(encode_dss_signature(r, s),
+                          accusation_message(self.namespace, accuser, accused, step, what), _ECDSA)
         except InvalidSignature:
             return f"bad signature (not robot {accuser}'s key)"
         return None

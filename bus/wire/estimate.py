@@ -49,6 +49,8 @@ def _fdi_extra(n_agents: int, dim: int) -> int:
 
 _ESTIMATE_FIELDS: Final = _REQUIRED["estimate"]
 
+_FDI_KEYS: Final = frozenset({"z", "excl", "fhat", "exq", "exs", "exc"})
+
 _ESTIMATE_FIELDS_FDI: Final = _ESTIMATE_FIELDS | {"fdi"}
 
 _ESTIMATE_FIELDS_RES: Final = _ESTIMATE_FIELDS | {"res"}
@@ -115,12 +117,21 @@ class EstimateFdi(NamedTuple):
         With ``[resilience]``'s blocklist (an exclusion then takes F + 1 announcers, ``agents.fdi``): the
         announcements it knows, (announcer, robot, effect step), 1-based, each (announcer, robot) once, sorted
         (``excl`` is then empty).
+    sig : tuple of bytes
+        Under ``--secure`` with the quorum: each announcement's signature by its announcer, in ``claims``' order
+        (:data:`ACCUSATION_SIG_BYTES` each, the accusations' keys under another tag:
+        ``bus.security.AccusationSigner.sign(..., what="announcement")``); on the wire ``exs``; empty: unsigned.
+    certs : tuple of (int, bytes)
+        Under ``--secure`` with the quorum: the announcers' certificates (1-based robot, DER), one per announcer
+        of ``claims``; on the wire ``exc``, the records of ``res.cert``.
     """
 
     z: np.ndarray
     excl: tuple[tuple[int, int], ...] = ()
     fhat: np.ndarray | None = None
     claims: tuple[tuple[int, int, int], ...] = ()
+    sig: tuple[bytes, ...] = ()
+    certs: tuple[tuple[int, bytes], ...] = ()
 
 
 class EstimateRes(NamedTuple):
@@ -161,9 +172,11 @@ def estimate_max_bytes(n_agents: int, dim: int, fdi: bool = True, res: bool = Fa
     quorum its announcements) unless ``fdi`` is False (a robot of a run without FDI expects none), plus
     ``24 N (N - 1) + 96`` for the optional ``res`` field with ``res`` (a robot of a run with the blocklist),
     plus ``64 N (N - 1) + N (4 + MAX_CERT_BYTES) + 32`` for its signatures and certificates with ``signed``
-    (``--secure``)."""
+    (``--secure``), and as much again for the signed announcements of ``fdi`` with ``fdi``, ``res`` and
+    ``signed`` (the quorum is on with the blocklist)."""
     return (8 * n_agents * dim + ESTIMATE_OVERHEAD_BYTES + (_fdi_extra(n_agents, dim) if fdi else 0)
-            + (_res_extra(n_agents) if res else 0) + (_sig_extra(n_agents) if res and signed else 0))
+            + (_res_extra(n_agents) if res else 0) + (_sig_extra(n_agents) if res and signed else 0)
+            + (_sig_extra(n_agents) if fdi and res and signed else 0))
 
 
 def _sig_extra(n_agents: int) -> int:
@@ -185,13 +198,17 @@ def _encode_estimate_fdi(fdi: EstimateFdi, n_agents: int, dim: int) -> dict[str,
         out["fhat"] = fhat.tobytes()
     if fdi.claims:
         out["exq"] = np.asarray(fdi.claims, dtype=_I64).reshape(-1, 3).tobytes()
+    if fdi.sig:
+        out["exs"] = b"".join(fdi.sig)
+    if fdi.certs:
+        out["exc"] = _encode_certs(fdi.certs)
     return out
 
 
 def _decode_estimate_fdi(value: object, n_agents: int, dim: int) -> EstimateFdi:
     """An estimate's ``fdi`` field, checked: z finite and >= 0, exclusions of robots 1..N at steps >= 0."""
-    if type(value) is not dict or not {"z", "excl"} <= value.keys() <= {"z", "excl", "fhat", "exq"}:
-        raise MessageError("field", f"fdi: expected a map of z, excl and optionally fhat and exq, got "
+    if type(value) is not dict or not {"z", "excl"} <= value.keys() <= _FDI_KEYS:
+        raise MessageError("field", f"fdi: expected a map of z, excl and optionally fhat, exq, exs and exc, got "
                                     f"{_describe(value)}")
     z, excl, fhat = value["z"], value["excl"], value.get("fhat")
     if type(z) is not bytes or type(excl) is not bytes or (fhat is not None and type(fhat) is not bytes):
@@ -230,7 +247,20 @@ def _decode_estimate_fdi(value: object, n_agents: int, dim: int) -> EstimateFdi:
         if (triples[:, 2] < 0).any() or len({(a, v) for a, v, _ in triples.tolist()}) != triples.shape[0]:
             raise MessageError("field", "fdi.exq: steps must be >= 0 and each (announcer, robot) pair named once")
         claims = tuple((a, v, e) for a, v, e in triples.tolist())
-    return EstimateFdi(zs, known, comp, claims)
+    sigs: tuple[bytes, ...] = ()
+    certs: tuple[tuple[int, bytes], ...] = ()
+    if "exs" in value or "exc" in value:  # --secure: the announcers' signatures and certificates
+        exs, exc = value.get("exs", b""), value.get("exc", b"")
+        if type(exs) is not bytes or type(exc) is not bytes:
+            raise MessageError("field", "fdi: exs and exc must be bin")
+        if "exs" in value:
+            w = ACCUSATION_SIG_BYTES
+            if len(exs) != w * len(claims):
+                raise MessageError("shape", f"fdi.exs has {len(exs)} bytes, expected {w} per announcement "
+                                            f"({len(claims)} announcements: {w * len(claims)})")
+            sigs = tuple(exs[w * m:w * (m + 1)] for m in range(len(claims)))
+        certs = _decode_certs(exc, n_agents, "fdi.exc") if exc else ()
+    return EstimateFdi(zs, known, comp, claims, sigs, certs)
 
 
 def _encode_estimate_res(res: EstimateRes) -> dict[str, bytes]:
@@ -240,27 +270,33 @@ def _encode_estimate_res(res: EstimateRes) -> dict[str, bytes]:
            "tz": np.asarray([z1, z2], dtype=_F64).tobytes()}
     if res.sig:
         out["sig"] = b"".join(res.sig)
-    if res.certs:  # records: robot (uint16 BE), length (uint16 BE), DER
-        out["cert"] = b"".join(struct.pack(">HH", robot, len(der)) + der for robot, der in res.certs)
+    if res.certs:
+        out["cert"] = _encode_certs(res.certs)
     return out
 
 
-def _decode_certs(blob: bytes, n_agents: int) -> tuple[tuple[int, bytes], ...]:
-    """``res.cert``: (robot, DER) records, robots 1..N each once, each certificate at most MAX_CERT_BYTES."""
+def _encode_certs(certs: tuple[tuple[int, bytes], ...]) -> bytes:
+    """Records: robot (uint16 BE), length (uint16 BE), DER."""
+    return b"".join(struct.pack(">HH", robot, len(der)) + der for robot, der in certs)
+
+
+def _decode_certs(blob: bytes, n_agents: int, name: str = "res.cert") -> tuple[tuple[int, bytes], ...]:
+    """``res.cert`` (or ``fdi.exc``, ``name``): (robot, DER) records, robots 1..N each once, each certificate at
+    most MAX_CERT_BYTES."""
     out: list[tuple[int, bytes]] = []
     at = 0
     while at < len(blob):
         if len(blob) - at < 4:
-            raise MessageError("shape", f"res.cert: a record header is cut at byte {at}")
+            raise MessageError("shape", f"{name}: a record header is cut at byte {at}")
         robot, size = struct.unpack_from(">HH", blob, at)
         if not 1 <= robot <= n_agents:
-            raise MessageError("id_range", f"res.cert names a robot outside 1..{n_agents}")
+            raise MessageError("id_range", f"{name} names a robot outside 1..{n_agents}")
         if not 0 < size <= MAX_CERT_BYTES or at + 4 + size > len(blob):
-            raise MessageError("shape", f"res.cert: robot {robot}'s certificate has a bad length ({size} bytes)")
+            raise MessageError("shape", f"{name}: robot {robot}'s certificate has a bad length ({size} bytes)")
         out.append((robot, blob[at + 4:at + 4 + size]))
         at += 4 + size
     if len({r for r, _ in out}) != len(out):
-        raise MessageError("field", "res.cert: each robot's certificate must be carried once")
+        raise MessageError("field", f"{name}: each robot's certificate must be carried once")
     return tuple(out)
 
 

@@ -218,6 +218,23 @@ class Scenario:
         return [(f.agent, a, v) for f in self.robot_faults if f.kind == "lie" and f.forge
                 and f.active(t) and (step == 0 or not f.active(before)) for a, v in f.forge]
 
+    def forged_exclusions(self, step: int) -> list[tuple[int, int, int]]:
+        """``(liar, announcer, target)`` (1-based) of the FDI announcements the lies make up in other robots'
+        names at ``step`` (``forge_fdi``): at their first step, as :meth:`false_accusations`, F + 1 announcers
+        per target (F of ``[resilience]``, 1 without it), the lowest-numbered robots other than the liar and
+        the target."""
+        if not self.robot_faults:
+            return []
+        t, before = self.time(step), self.time(step - 1)
+        quorum = (self.resilience.f if self.resilience is not None else 1) + 1
+        out = []
+        for f in self.robot_faults:
+            if f.kind == "lie" and f.forge_fdi and f.active(t) and (step == 0 or not f.active(before)):
+                for v in f.forge_fdi:
+                    names = [a for a in range(1, self.n_agents + 1) if a not in (f.agent, v)][:quorum]
+                    out += [(f.agent, a, v) for a in names]
+        return out
+
     def claimed_scores(self, agent: int, step: int) -> tuple[tuple[int, float], tuple[int, float]] | None:
         """What robot ``agent`` (1-based) carries as its two largest scores at ``step`` when a lie in force then
         has it lie about them (``excuse``): ``((a, z), (b, z))``, a and b (0-based) the two lowest-numbered robots
@@ -341,6 +358,8 @@ class Scenario:
                     entry["excuse"] = r.excuse
                 if r.false_fdi:
                     entry["false_fdi"] = list(r.false_fdi)
+                if r.forge_fdi:
+                    entry["forge_fdi"] = list(r.forge_fdi)
             robot.append(entry)
         return {"faults": faults, "crashes": crashes, "actuator_faults": actuator, "robot_faults": robot}
 

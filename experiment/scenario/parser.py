@@ -63,7 +63,8 @@ TABLE_KEYS: dict[str, frozenset[str]] = {
     "crashes[]": frozenset({"agent", "at", "restart", "warm"}),
     "actuator_faults[]": frozenset({"agent", "kind", "start", "end", "bias"}),
     "robot_faults[]": frozenset({"agent", "kind", "start", "end", "bias", "rate", "std", "offset", "blocks",
-                                     "mode", "accuse", "forge", "excuse", "false_fdi"}),
+                                     "mode", "accuse", "forge", "excuse", "false_fdi",
+                                     "forge_fdi"}),
     "fdi": frozenset({"action", "filter", "threshold_own", "threshold_other", "persistence", "dominance",
                       "arm_after", "give_up", "compensation_gain", "max_compensation", "horizon"}),
     "resilience": frozenset({"mode", "f", "anchor", "threshold", "persistence_s", "authenticated"}),
@@ -446,6 +447,7 @@ def _robot_fault(ft: _Table, n_agents: int, dim: int) -> RobotFault:
     forge: tuple[tuple[int, int], ...] = ()
     excuse: float | None = None
     false_fdi: tuple[int, ...] = ()
+    forge_fdi: tuple[int, ...] = ()
     if kind == "noise_burst":
         std = ft.number("std", positive=True)
     elif kind != "lie":
@@ -478,7 +480,17 @@ def _robot_fault(ft: _Table, n_agents: int, dim: int) -> RobotFault:
             if agent in false_fdi:
                 raise ft.err("false_fdi", f"names the liar itself (robot {agent}): it announces another robot's "
                                           "exclusion")
-        if "accuse" in ft.data or (mode == "accuse" and not forge and not false_fdi):
+        if "forge_fdi" in ft.data:
+            given_ff = ft.get("forge_fdi")
+            forge_fdi = _robot_ids(ft, "forge_fdi", [given_ff] if isinstance(given_ff, int) else given_ff,
+                                   n_agents)
+            if agent in forge_fdi:
+                raise ft.err("forge_fdi", f"names the liar itself (robot {agent}): it forges announcements of "
+                                          "another robot's exclusion")
+            if n_agents < 3:
+                raise ft.err("forge_fdi", f"needs a robot besides the liar and the target to forge an announcer "
+                                          f"(N = {n_agents})")
+        if "accuse" in ft.data or (mode == "accuse" and not forge and not false_fdi and not forge_fdi):
             accuse = _robot_ids(ft, "accuse", ft.get("accuse"), n_agents)
             if agent in accuse:
                 raise ft.err("accuse", f"names the liar itself (robot {agent}): a robot does not accuse itself")
@@ -488,7 +500,7 @@ def _robot_fault(ft: _Table, n_agents: int, dim: int) -> RobotFault:
                 raise ft.err("excuse", f"needs two robots besides the liar to claim scores for (N = {n_agents})")
     ft.done()
     return RobotFault(agent, start, end, kind, vector, std, blocks, mode, accuse,  # type: ignore[arg-type]
-                      forge, excuse, false_fdi)
+                      forge, excuse, false_fdi, forge_fdi)
 
 
 def _forged(ft: _Table, given: Any, liar: int, n_agents: int) -> tuple[tuple[int, int], ...]:

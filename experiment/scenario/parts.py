@@ -88,7 +88,13 @@ class RobotFault:
     robots other than itself, so that every receiver sees it excused. With
     ``false_fdi`` (robot ids) it announces, at its first step, the FDI
     exclusion of those robots (:mod:`agents.fdi`, with ``[fdi]`` only), as if
-    its detector had isolated them.
+    its detector had isolated them. With ``forge_fdi`` (robot ids) it carries
+    on, from its first step, *forged* FDI announcements of those robots'
+    exclusion in other robots' names: F + 1 of them (``[resilience] f``, 1
+    without the table), the lowest-numbered robots other than itself and the
+    target (:meth:`Scenario.forged_exclusions`), enough for the quorum where
+    announcements are not authenticated (dropped by every receiver where they
+    are, as forged accusations).
     """
 
     agent: int
@@ -103,6 +109,7 @@ class RobotFault:
     forge: tuple[tuple[int, int], ...] = ()
     excuse: float | None = None
     false_fdi: tuple[int, ...] = ()
+    forge_fdi: tuple[int, ...] = ()
 
     def active(self, t: float) -> bool:
         return self.start <= t < self.end

@@ -303,6 +303,13 @@ class SimFdi:
         self._excluded_at: dict[int, int] = {}  # target (0-based) -> the first step any robot excluded it
         self.members: np.ndarray | None = None  # the team of the error metrics at this step (None: everyone)
         self._judging = np.zeros(n, dtype=bool)
+        # with the quorum and [resilience] authenticated (what --secure gives a robot process): a carried
+        # announcement is taken only if its announcer made it (a signature only the announcer's key makes, as
+        # SimBlocklist's accusations); a forged one (forge_fdi) is refused
+        res = scenario.resilience
+        self.authenticated = self.det.quorum is not None and res is not None and res.authenticated
+        self.genuine: set[tuple[int, int, int]] = set()  # (announcer, target, effect step), 0-based: those made
+        self.refused: set[tuple[int, int, int, int]] = set()  # (receiver, announcer, target, effect): dropped
 
     def restart(self, agent: int, source: int | None) -> None:
         """Robot ``agent`` (1-based) restarts: a fresh detector, knowing what its warm source knew."""
@@ -317,6 +324,10 @@ class SimFdi:
         max_delay = self.sc.schedule.max_delay
         carried = ([det.carried(j) for j in range(det.n)]
                    if any(det.claims if det.quorum is not None else det.knowledge) else None)
+        take = self._authentic if self.authenticated else None
+        if take is not None and carried is not None:  # what each robot signed in the estimate it publishes at k
+            for j in range(det.n):
+                self.genuine.update(det.own_claims(j))
         if max_delay:
             self._carried_history[k] = carried
             self._carried_history.pop(k - max_delay - 1, None)
@@ -324,14 +335,17 @@ class SimFdi:
             recv, send = np.nonzero(adjacency)
             for i, j in zip(recv.tolist(), send.tolist(), strict=True):
                 if carried[j]:
-                    det.merge(i, carried[j])
+                    det.merge(i, carried[j] if take is None else take(i, carried[j]))
         for receiver, sender, source in late:
             old = self._carried_history.get(source)
             if old is not None and old[sender]:
-                det.merge(receiver, old[sender])
+                det.merge(receiver, old[sender] if take is None else take(receiver, old[sender]))
         for liar, target in self.sc.false_exclusions(k):
             if up[liar - 1]:
                 det.announce(k, liar - 1, target - 1)
+        for liar, announcer, target in self.sc.forged_exclusions(k):
+            if up[liar - 1]:
+                det.forge(k, liar - 1, announcer - 1, target - 1)
         for e in det.enter(k, up, blocked):
             self.events.append(e)
             self._excluded_at.setdefault(e.target - 1, e.step)
@@ -339,6 +353,23 @@ class SimFdi:
             members = np.ones(det.n, dtype=bool)
             members[list(self._excluded_at)] = False
             self.members = members
+
+    def _authentic(self, receiver: int, carried: tuple[tuple[int, ...], ...]) -> list[tuple[int, ...]]:
+        """What ``receiver`` takes of an estimate's announcements when they are signed: those their announcer made
+        (a robot process verifies the announcer's signature, ``bus.security.AccusationVerifier``); one that would
+        not change what the receiver knows (:meth:`agents.fdi.Detector.merge` keeps the earliest) is not
+        checked, as a robot process."""
+        known = self.det.claims[receiver]
+        out = []
+        for t in carried:
+            a, v, e = t
+            if known.get((a, v), e + 1) <= e:
+                continue
+            if t in self.genuine:
+                out.append(t)
+            else:
+                self.refused.add((receiver, a, v, e))
+        return out
 
     def step(self, k: int, xhat: FloatArray, sums: FloatArray, deg: np.ndarray, y: FloatArray, dk: Desired,
              up: np.ndarray, blocked: np.ndarray | None = None) -> tuple[FloatArray, FloatArray]:
