@@ -10,7 +10,6 @@ DIR/replay.toml`` bit for bit.
 from __future__ import annotations
 
 import copy
-import json
 import subprocess
 import sys
 from pathlib import Path

@@ -360,7 +360,7 @@ class SimFdi:
         not change what the receiver knows (:meth:`agents.fdi.Detector.merge` keeps the earliest) is not
         checked, as a robot process."""
         known = self.det.claims[receiver]
-        out = []
+        out: list[tuple[int, ...]] = []
         for t in carried:
             a, v, e = t
             if known.get((a, v), e + 1) <= e:
