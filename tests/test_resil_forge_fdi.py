@@ -206,3 +206,18 @@ def test_under_secure_lockstep_drops_the_forgeries_and_equals_the_simulator(cert
     assert rejections(read_status(out))["announcement_refused"] == 4
     got = Trace.load(out / "trace.npz")
     assert got.team is not None and not got.team[-1][2]
+
+
+@pytest.mark.e2e
+@pytest.mark.beside
+@pytest.mark.timeout(300)
+def test_under_secure_genuine_signed_announcements_exclude_a_stuck_robot_as_the_simulator_does(
+        certs: Path, tmp_path: Path) -> None:
+    """Every robot isolates the stuck robot 1 and signs its announcement; every receiver checks and takes them:
+    the quorum's exclusion at the simulator's step, nothing refused."""
+    sc = paper(26.0, True, [])
+    sc = parse({**copy.deepcopy(sc.raw), "actuator_faults": [{"agent": 1, "start": 20.5, "kind": "stuck"}]}, "<t>")
+    out = run_lockstep(sc, tmp_path, "stuck-sig", "--secure", str(certs))
+    summ, _, _ = assert_lockstep_is_the_simulator(out)
+    assert summ["fdi"]["excluded"] == {"1": 509}
+    assert "announcement_refused" not in rejections(read_status(out))
