@@ -51,7 +51,10 @@ effect step every robot that knows it (j included) leaves j out of the team
 (:meth:`Detector.enter`). With a ``quorum`` F (``[resilience]``'s blocklist
 on, ``docs/resilience.md``) the announcements flood with their announcers and
 an exclusion takes F + 1 distinct announcers not blocklisted, at the (F+1)-th
-earliest of their effect steps: F lying announcers exclude nobody. ``accommodate``: a robot that isolates *itself*
+earliest of their effect steps: F lying announcers exclude nobody (under
+``--secure`` each announcement is signed by its announcer and checked by every
+receiver before :meth:`Detector.merge`, so a liar cannot make one up in an
+honest robot's name, :meth:`Detector.forge`). ``accommodate``: a robot that isolates *itself*
 compensates, :math:`\hat f_i \mathrel{+}= g\,dt\,\bar r_{ii}` clipped to
 ``max_compensation``, and commands :math:`{}^i\hat u_i - \hat f_i`; a robot that
 isolated another robot j announces j's exclusion only if j still stands out

@@ -322,6 +322,7 @@ class Agent(Node):
         self.shed = 0  # real time: samples dropped undecoded by a late robot (_shed_backlog)
         self.phases: phases.Phases | None = None  # real time with FORMATION_PHASES=1: CPU per phase (bus.phases)
         self._warm_knowledge: tuple[tuple[int, ...], ...] = ()
+        self._warm_fdi: wire.EstimateFdi | None = None  # --secure: the warm source's signed announcements
 
         self.pub_est = self.publisher(keys.estimate_key(ns, self.i))
         self.pub_cmd = self.publisher(keys.cmd_key(ns, self.i))
@@ -1083,7 +1084,11 @@ class Agent(Node):
             estimate = self._warm_from(source, k if self.options.clock == "sim" else None)
             if estimate is not None:
                 if self.det is not None:  # and the exclusions it knew (agents.fdi: a warm restart's knowledge)
-                    self.det.merge(0, self._warm_knowledge)
+                    signed = self._warm_fdi
+                    if self.verifier is not None and self.det.quorum is not None:  # --secure: checked as carried
+                        self.det.merge(0, self._authentic_claims(source, signed) if signed is not None else ())
+                    else:
+                        self.det.merge(0, self._warm_knowledge)
                 print(f"{self.label}: warm restart at step {k} from robot {source}'s estimate",
                       file=sys.stderr, flush=True)
                 return estimate
@@ -1097,9 +1102,11 @@ class Agent(Node):
         deadline = time.monotonic() + (self.options.startup_timeout if step is not None else WARM_QUERY_S)
         selector = keys.estimate_selector(self.ns, j, step) if step is not None else keys.estimate_key(self.ns, j)
         self._warm_knowledge = ()
+        self._warm_fdi = None
         while True:
             if step is not None and j in self.inbox and step in self.inbox[j]:
                 self._warm_knowledge = self._carried.get(j, {}).get(step, ())
+                self._warm_fdi = self._fdi_in.get(j, {}).get(step)
                 return self.inbox[j][step].copy()
             for reply in self.session.get(selector, timeout=0.5):
                 if reply.ok is None:
@@ -1114,6 +1121,7 @@ class Agent(Node):
                     self.counters.queried += 1
                     if est.fdi is not None:
                         self._warm_knowledge = _exclusions_in(est.fdi)
+                        self._warm_fdi = est.fdi
                     return est.array.copy()
             if time.monotonic() > deadline:
                 return None  # no answer: cold it is

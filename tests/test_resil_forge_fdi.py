@@ -221,3 +221,24 @@ def test_under_secure_genuine_signed_announcements_exclude_a_stuck_robot_as_the_
     summ, _, _ = assert_lockstep_is_the_simulator(out)
     assert summ["fdi"]["excluded"] == {"1": 509}
     assert "announcement_refused" not in rejections(read_status(out))
+
+
+@pytest.mark.e2e
+@pytest.mark.beside
+@pytest.mark.timeout(300)
+def test_under_secure_a_warm_restart_checks_its_sources_announcements_as_the_simulator_does(
+        certs: Path, tmp_path: Path) -> None:
+    """Robot 1 stuck, robot 4 down from 26 s to 27 s and restarted warm: it takes its source's signed
+    announcements (checked) and excludes robot 1 again at its restart step, as ``formation sim`` does."""
+    doc = copy.deepcopy(paper(29.0, True, []).raw)
+    doc.update(actuator_faults=[{"agent": 1, "start": 20.5, "kind": "stuck"}],
+               crashes=[{"agent": 4, "at": 26.0, "restart": 27.0, "warm": True}])
+    out = run_lockstep(parse(doc, "<t>"), tmp_path, "warm-sig", "--secure", str(certs))
+    ref, sim_summ, fdi, _ = run_all(load(out / "replay.toml"))
+    got = Trace.load(out / "trace.npz")
+    for name in ("x", "xhat", "estimation_error", "formation_error"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(ref, name), err_msg=name)
+    assert fdi is not None and (540, 4, 1) in {(e.step, e.observer, e.target) for e in fdi.events
+                                               if e.event == "excluded"}
+    assert "excludes robot 1 from the team at step 540" in (out / "logs" / "agent_4.restart1.log").read_text()
+    assert "announcement_refused" not in rejections(read_status(out))

@@ -312,7 +312,13 @@ class SimFdi:
         self.refused: set[tuple[int, int, int, int]] = set()  # (receiver, announcer, target, effect): dropped
 
     def restart(self, agent: int, source: int | None) -> None:
-        """Robot ``agent`` (1-based) restarts: a fresh detector, knowing what its warm source knew."""
+        """Robot ``agent`` (1-based) restarts: a fresh detector, knowing what its warm source knew (with signed
+        announcements, what of it checks, as a robot process checks its warm source's estimate)."""
+        if source is not None and self.authenticated:
+            self.det.reset(agent - 1)
+            self.genuine.update(t for j in range(self.det.n) for t in self.det.own_claims(j))
+            self.det.merge(agent - 1, self._authentic(agent - 1, self.det.carried(source - 1)))
+            return
         self.det.reset(agent - 1, self.det.carried(source - 1) if source is not None else None)
 
     def begin(self, k: int, adjacency: FloatArray, late: list[tuple[int, int, int]], up: np.ndarray,
