@@ -51,7 +51,10 @@ effect step every robot that knows it (j included) leaves j out of the team
 (:meth:`Detector.enter`). With a ``quorum`` F (``[resilience]``'s blocklist
 on, ``docs/resilience.md``) the announcements flood with their announcers and
 an exclusion takes F + 1 distinct announcers not blocklisted, at the (F+1)-th
-earliest of their effect steps: F lying announcers exclude nobody. ``accommodate``: a robot that isolates *itself*
+earliest of their effect steps: F lying announcers exclude nobody (under
+``--secure`` each announcement is signed by its announcer and checked by every
+receiver before :meth:`Detector.merge`, so a liar cannot make one up in an
+honest robot's name, :meth:`Detector.forge`). ``accommodate``: a robot that isolates *itself*
 compensates, :math:`\hat f_i \mathrel{+}= g\,dt\,\bar r_{ii}` clipped to
 ``max_compensation``, and commands :math:`{}^i\hat u_i - \hat f_i`; a robot that
 isolated another robot j announces j's exclusion only if j still stands out
@@ -390,6 +393,26 @@ class Detector:
         """Row ``row`` announces the exclusion of ``target`` (0-based) at step k, effect k + ``horizon``:
         what its isolation does with ``exclude`` (and a liar's false announcement, ``false_fdi``)."""
         self._announce(k, row, target)
+
+    def forge(self, k: int, row: int, announcer: int, target: int) -> None:
+        """Row ``row`` (a liar) makes up ``announcer``'s announcement of the exclusion of ``target`` (0-based) at
+        step k, effect k + ``horizon`` (``forge_fdi``); without a ``quorum`` an announcement has no announcer, so
+        it is row's own (:meth:`announce`). Whether a receiver takes it is the shell's to decide: where
+        announcements are signed, it has no valid signature and is dropped before :meth:`merge`
+        (``docs/resilience.md``)."""
+        if self.quorum is None:
+            self._announce(k, row, target)
+            return
+        effect, claims = k + self.params.horizon, self.claims[row]
+        key = (int(announcer), int(target))
+        if effect < claims.get(key, effect + 1):
+            claims[key] = effect
+
+    def own_claims(self, row: int) -> list[tuple[int, int, int]]:
+        """With a ``quorum``: row ``row``'s own announcements, (announcer, target, effect step), 0-based: those its
+        signature covers (a robot signs what it announces, :meth:`announce`)."""
+        me = int(self.obs[row])
+        return [(a, v, e) for (a, v), e in self.claims[row].items() if a == me]
 
     def _count(self, blocked: np.ndarray | None) -> None:
         """With a ``quorum``: every row's ``knowledge`` from its announcements: per target, the (F+1)-th
