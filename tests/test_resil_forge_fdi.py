@@ -242,3 +242,17 @@ def test_under_secure_a_warm_restart_checks_its_sources_announcements_as_the_sim
                                                if e.event == "excluded"}
     assert "excludes robot 1 from the team at step 540" in (out / "logs" / "agent_4.restart1.log").read_text()
     assert "announcement_refused" not in rejections(read_status(out))
+
+
+def test_a_secure_run_without_authenticated_refuses_a_forging_lie_in_one_line() -> None:
+    """Under --secure the robots drop forged announcements that `formation sim` takes without ``authenticated``:
+    the run and its replay would differ, so `formation run` refuses, as it does for forged accusations."""
+    import click
+
+    from formation.cli.commands import _check_authenticated
+
+    with pytest.raises(click.ClickException) as info:
+        _check_authenticated(paper(30.0, False), secure=True)
+    assert "robot_faults[].forge_fdi" in info.value.message and "authenticated = true" in info.value.message
+    _check_authenticated(paper(30.0, True), secure=True)  # signed: the run and the simulator agree
+    _check_authenticated(paper(30.0, False), secure=False)

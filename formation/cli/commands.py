@@ -505,10 +505,15 @@ def _check_authenticated(sc: Scenario, secure: bool) -> None:
     if res.authenticated and not secure:
         raise click.ClickException("'resilience.authenticated' is what --secure gives (signed accusations): run with "
                                    "--secure DIR (see `formation certs`), or drop the key")
-    if secure and not res.authenticated and any(f.kind == "lie" and f.forge for f in sc.robot_faults):
-        raise click.ClickException("under --secure the robots refuse the forged accusations of this scenario's lie "
-                                   "(robot_faults[].forge), which `formation sim` takes without [resilience] "
-                                   "authenticated = true: add that key so that the run and its replay agree")
+    if secure and not res.authenticated:
+        for f in sc.robot_faults:
+            if f.kind == "lie" and (f.forge or f.forge_fdi):
+                what = "accusations" if f.forge else "FDI announcements"
+                key = "forge" if f.forge else "forge_fdi"
+                raise click.ClickException(
+                    f"under --secure the robots refuse the forged {what} of this scenario's lie "
+                    f"(robot_faults[].{key}), which `formation sim` takes without [resilience] "
+                    "authenticated = true: add that key so that the run and its replay agree")
 
 
 @main.command("run")
