@@ -27,6 +27,7 @@ def ring5(fdi: str | None = None, duration: float = 26.0):
     ("lie 3 0.2 0 --excuse 10", {"offset": [0.2, 0.0], "excuse": 10.0}, None),
     ("lie 3 0.2 0 --false-fdi 1", {"offset": [0.2, 0.0], "false_fdi": [1]}, "exclude"),
     ("lie 3 --mode accuse --false-fdi 1,2", {"mode": "accuse", "false_fdi": [1, 2]}, "exclude"),
+    ("lie 3 0.2 0 --forge-fdi 1", {"offset": [0.2, 0.0], "forge_fdi": [1]}, "exclude"),
 ])
 def test_a_live_excuse_or_false_fdi_goes_into_replay_toml_and_formation_sim_of_it_is_the_run(
         words: str, entry: dict[str, Any], fdi: str | None) -> None:
@@ -47,6 +48,9 @@ def test_a_live_excuse_or_false_fdi_goes_into_replay_toml_and_formation_sim_of_i
 def test_a_bad_excuse_or_false_fdi_is_one_line_naming_what_is_wrong() -> None:
     with pytest.raises(ValueError, match="--false-fdi x"):
         lie_args(3, [0.1, 0.0], false_fdi="x")
+    with pytest.raises(ValueError, match="--forge-fdi x"):
+        lie_args(3, [0.1, 0.0], forge_fdi="x")
+    assert lie_args(3, [], "accuse", forge_fdi="1")[0] == {"robot": 3, "mode": "accuse", "forge_fdi": [1]}
     with pytest.raises(ValueError, match="--excuse ten"):
         parse_command("lie 3 0.1 0 --excuse ten")
     assert lie_args(3, [], "accuse", false_fdi="1")[0] == {"robot": 3, "mode": "accuse", "false_fdi": [1]}
@@ -65,5 +69,10 @@ def test_the_panel_lie_command_has_the_flags_and_sends_them(monkeypatch: pytest.
     assert done.exit_code == 0, done.output
     assert sent == [("lie", "lie 3 0.2 0 --excuse 10 --false-fdi 1",
                      {"robot": 3, "offset": [0.2, 0.0], "excuse": 10.0, "false_fdi": [1]})]
+    assert "--forge-fdi 1,2" in help_text
+    sent.clear()
+    done = CliRunner().invoke(commands.cli, ["lie", "3", "0.2", "0", "--forge-fdi", "1"])
+    assert done.exit_code == 0, done.output
+    assert sent == [("lie", "lie 3 0.2 0 --forge-fdi 1", {"robot": 3, "offset": [0.2, 0.0], "forge_fdi": [1]})]
     bad = CliRunner().invoke(commands.cli, ["lie", "3", "0.2", "0", "--excuse", "0"])
     assert bad.exit_code == 2 and "--excuse" in bad.output

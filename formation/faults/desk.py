@@ -435,7 +435,7 @@ class FaultDesk:
         return self._robot_fault(args, step, t, source, "lie", mode=args.get("mode"), offset=args.get("offset"),
                                  rate=args.get("rate"), std=args.get("std"), blocks=args.get("blocks"),
                                  accuse=args.get("accuse"), forge=args.get("forge"), excuse=args.get("excuse"),
-                                 false_fdi=args.get("false_fdi"))
+                                 false_fdi=args.get("false_fdi"), forge_fdi=args.get("forge_fdi"))
 
     def _op_release(self, args: dict[str, Any], step: int, t: float, source: str) -> list[Event]:
         i = self._robot(args.get("robot"))

@@ -278,11 +278,12 @@ LIE_VALUES = {"offset": "offset", "drift": "rate", "noise": "std"}
 
 def lie_args(robot: int, values: list[float], mode: str = "offset", blocks: str | None = None,
              accuse: str | None = None, forge: str | None = None, excuse: float | None = None,
-             false_fdi: str | None = None) -> tuple[dict[str, Any], str]:
+             false_fdi: str | None = None, forge_fdi: str | None = None) -> tuple[dict[str, Any], str]:
     """The ``lie`` request's arguments and its label from the command's words: ``values`` the offset or rate
     (one number per coordinate) or the std (one number), none for ``frozen`` and ``accuse``; ``blocks``
     ``"1,2"`` or ``"all"``; ``accuse`` ``"2,4"``; ``forge`` ``"2:4,5:1"`` (accuser:accused pairs); ``excuse``
-    the score it claims for itself; ``false_fdi`` ``"1,2"`` (FDI exclusions it announces). The desk
+    the score it claims for itself; ``false_fdi`` ``"1,2"`` (FDI exclusions it announces); ``forge_fdi``
+    ``"1"`` (FDI exclusions it makes up in F + 1 other robots' names). The desk
     checks the rest as the scenario's parser does (one line naming ``robot_faults[i].KEY``).
 
     Raises
@@ -339,8 +340,14 @@ def lie_args(robot: int, values: list[float], mode: str = "offset", blocks: str 
         except ValueError as exc:
             raise ValueError(f"lie: --false-fdi {false_fdi} is not a list of robot ids") from exc
         label += f" --false-fdi {false_fdi}"
-    if mode == "accuse" and not {"accuse", "forge", "false_fdi"} & args.keys():
-        raise ValueError("lie --mode accuse needs --accuse or --forge (or --false-fdi)")
+    if forge_fdi is not None:
+        try:
+            args["forge_fdi"] = [int(v) for v in forge_fdi.split(",") if v.strip()]
+        except ValueError as exc:
+            raise ValueError(f"lie: --forge-fdi {forge_fdi} is not a list of robot ids") from exc
+        label += f" --forge-fdi {forge_fdi}"
+    if mode == "accuse" and not {"accuse", "forge", "false_fdi", "forge_fdi"} & args.keys():
+        raise ValueError("lie --mode accuse needs --accuse or --forge (or --false-fdi, --forge-fdi)")
     return args, label
 
 

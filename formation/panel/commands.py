@@ -572,8 +572,9 @@ _vector_cmd("drift", "drift", "rate", "RX RY ...",
                          "it began; noise, plus Gaussian noise of V = STD [m] (seeded); frozen, those blocks as "
                          "they were at its first step (no V); accuse, nothing changed (no V). Any mode may add "
                          "--accuse (false accusations by the liar), --forge (accusations made up in other robots' "
-                         "names), --excuse (it lies about its own scores too) and --false-fdi (FDI exclusions it "
-                         "announces). Its own observer and controller are unchanged (docs/resilience.md, Lie kinds).",
+                         "names), --excuse (it lies about its own scores too), --false-fdi (FDI exclusions it "
+                         "announces) and --forge-fdi (FDI exclusions made up in other robots' names). Its own "
+                         "observer and controller are unchanged (docs/resilience.md, Lie kinds).",
              short_help="Robot I publishes a lie [m].", context_settings=NUMBERS)
 @click.argument("robot", type=ROBOT_ID, metavar="I")
 @click.argument("values", type=float, nargs=-1, metavar="[V ...]")
@@ -590,13 +591,17 @@ _vector_cmd("drift", "drift", "rate", "RX RY ...",
 @click.option("--false-fdi", "false_fdi", default=None, metavar="1,2",
               help="With [fdi]: it announces the FDI exclusion of these robots at its first step (with the "
                    "blocklist on, an exclusion takes F + 1 announcers: it alone excludes nobody).")
+@click.option("--forge-fdi", "forge_fdi", default=None, metavar="1,2",
+              help="With [fdi]: it carries announcements of these robots' FDI exclusion made up in F + 1 other "
+                   "robots' names, at its first step (refused by the robots under --secure with [resilience] "
+                   "authenticated = true: the announcements are signed).")
 @FOR_S
 @click.pass_context
 def lie_cmd(ctx: click.Context, robot: int, values: tuple[float, ...], mode: str, blocks: str | None,
             accuse: str | None, forge: str | None, excuse: float | None, false_fdi: str | None,
-            for_s: float | None) -> None:
+            forge_fdi: str | None, for_s: float | None) -> None:
     try:
-        args, what = lie_args(robot, list(values), mode, blocks, accuse, forge, excuse, false_fdi)
+        args, what = lie_args(robot, list(values), mode, blocks, accuse, forge, excuse, false_fdi, forge_fdi)
     except ValueError as exc:
         raise click.UsageError(str(exc)) from exc
     _send(ctx, "lie", what, for_s=for_s, **args)

@@ -184,11 +184,11 @@ def _parse_words(op: str, rest: list[str]) -> tuple[str, dict[str, Any], str]:
         return op, {"robot": i, "bias": bias}, f"bias {i} {' '.join(f'{b:g}' for b in bias)}"
     if op == "lie":
         options: dict[str, str | None] = {}
-        for name in ("--mode", "--blocks", "--accuse", "--forge", "--excuse", "--false-fdi"):
+        for name in ("--mode", "--blocks", "--accuse", "--forge", "--excuse", "--false-fdi", "--forge-fdi"):
             options[name], rest = _take_option(op, rest, name)
         if not rest:
             raise ValueError("lie takes I [V ...] [--mode MODE] [--blocks 1,2|all] [--accuse 2,4] [--forge A:V,...] "
-                             "[--excuse Z] [--false-fdi 1,2]")
+                             "[--excuse Z] [--false-fdi 1,2] [--forge-fdi 1]")
         excuse = options["--excuse"]
         try:
             score = None if excuse is None else float(excuse)
@@ -199,7 +199,8 @@ def _parse_words(op: str, rest: list[str]) -> tuple[str, dict[str, Any], str]:
         except ValueError as exc:
             raise ValueError(f"lie: {rest[0]} is not a robot id") from exc
         return (op, *lie_args(i, _numbers(op, rest[1:]), options["--mode"] or "offset", options["--blocks"],
-                              options["--accuse"], options["--forge"], score, options["--false-fdi"]))
+                              options["--accuse"], options["--forge"], score, options["--false-fdi"],
+                              options["--forge-fdi"]))
     if op in ("sensor", "drift"):
         if len(rest) < 2:
             raise ValueError(f"{op} takes I and one number per coordinate")
