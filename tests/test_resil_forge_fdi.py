@@ -10,15 +10,13 @@ DIR/replay.toml`` bit for bit.
 from __future__ import annotations
 
 import copy
-import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
-from e2e_helpers import read_status, rejections, unique_ns
-from test_resil_fdi import assert_lockstep_is_the_simulator
+from e2e_helpers import read_status, rejections
+from test_resil_fdi import assert_lockstep_is_the_simulator, lockstep
 
 from bus import wire
 from bus.security import AccusationSigner, AccusationVerifier, TlsIdentity
@@ -168,21 +166,10 @@ def test_the_size_limit_holds_for_every_announcement_signed_and_a_bigger_estimat
 
 
 # --------------------------------------------------------------------------- lockstep
-def run_lockstep(sc: Scenario, tmp_path: Path, tag: str, *flags: str) -> Path:
-    spec = tmp_path / f"{tag}.toml"
-    spec.write_text(dumps(sc.raw))
-    out = tmp_path / tag
-    cmd = [sys.executable, "-m", "formation", "run", str(spec), "--out", str(out), "--clock", "sim",
-           "--robot", "point", "--no-figures", "--no-export", "--namespace", unique_ns(tag), *flags]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=280, start_new_session=True)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    return out
-
-
 @pytest.mark.beside
 @pytest.mark.timeout(300)
 def test_without_signatures_lockstep_excludes_the_honest_robot_as_the_simulator_does(tmp_path: Path) -> None:
-    out = run_lockstep(paper(26.0, False), tmp_path, "forge-fdi")
+    out = lockstep(paper(26.0, False), tmp_path, "forge-fdi")
     summ, _, _ = assert_lockstep_is_the_simulator(out)
     assert summ["fdi"]["excluded"]["1"] == 480  # the attack works in the robot processes too
 
@@ -191,7 +178,7 @@ def test_without_signatures_lockstep_excludes_the_honest_robot_as_the_simulator_
 @pytest.mark.beside
 @pytest.mark.timeout(300)
 def test_under_secure_lockstep_drops_the_forgeries_and_equals_the_simulator(certs: Path, tmp_path: Path) -> None:
-    out = run_lockstep(paper(26.0, True), tmp_path, "forge-fdi-sig", "--secure", str(certs))
+    out = lockstep(paper(26.0, True), tmp_path, "forge-fdi-sig", "--secure", str(certs))
     summ, _, _ = assert_lockstep_is_the_simulator(out)
     _, _, fdi, _ = run_all(load(out / "replay.toml"))
     assert fdi is not None and all(t == 3 for o, t in excluded_by(fdi) if o != 3)
@@ -217,7 +204,7 @@ def test_under_secure_genuine_signed_announcements_exclude_a_stuck_robot_as_the_
     the quorum's exclusion at the simulator's step, nothing refused."""
     sc = paper(26.0, True, [])
     sc = parse({**copy.deepcopy(sc.raw), "actuator_faults": [{"agent": 1, "start": 20.5, "kind": "stuck"}]}, "<t>")
-    out = run_lockstep(sc, tmp_path, "stuck-sig", "--secure", str(certs))
+    out = lockstep(sc, tmp_path, "stuck-sig", "--secure", str(certs))
     summ, _, _ = assert_lockstep_is_the_simulator(out)
     assert summ["fdi"]["excluded"] == {"1": 509}
     assert "announcement_refused" not in rejections(read_status(out))
@@ -233,7 +220,7 @@ def test_under_secure_a_warm_restart_checks_its_sources_announcements_as_the_sim
     doc = copy.deepcopy(paper(29.0, True, []).raw)
     doc.update(actuator_faults=[{"agent": 1, "start": 20.5, "kind": "stuck"}],
                crashes=[{"agent": 4, "at": 26.0, "restart": 27.0, "warm": True}])
-    out = run_lockstep(parse(doc, "<t>"), tmp_path, "warm-sig", "--secure", str(certs))
+    out = lockstep(parse(doc, "<t>"), tmp_path, "warm-sig", "--secure", str(certs))
     ref, sim_summ, fdi, _ = run_all(load(out / "replay.toml"))
     got = Trace.load(out / "trace.npz")
     for name in ("x", "xhat", "estimation_error", "formation_error"):

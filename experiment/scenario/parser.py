@@ -408,6 +408,16 @@ def _robot_ids(ft: _Table, key: str, given: Any, n_agents: int) -> tuple[int, ..
     return tuple(given)
 
 
+def _others(ft: _Table, key: str, liar: int, n_agents: int, does: str) -> tuple[int, ...]:
+    """A lie's robot id or list of ids under ``key`` (``false_fdi``, ``forge_fdi``), the liar not among them
+    (``does``: what the key makes the liar do, for the error)."""
+    given = ft.get(key)
+    ids = _robot_ids(ft, key, [given] if isinstance(given, int) and not isinstance(given, bool) else given, n_agents)
+    if liar in ids:
+        raise ft.err(key, f"names the liar itself (robot {liar}): it {does}")
+    return ids
+
+
 #: The key of each lie mode's parameter (``frozen`` and ``accuse`` take none).
 _LIE_PARAM = {"offset": "offset", "drift": "rate", "noise": "std"}
 
@@ -474,19 +484,9 @@ def _robot_fault(ft: _Table, n_agents: int, dim: int) -> RobotFault:
         if "forge" in ft.data:
             forge = _forged(ft, ft.get("forge"), agent, n_agents)
         if "false_fdi" in ft.data:
-            given_fdi = ft.get("false_fdi")
-            false_fdi = _robot_ids(ft, "false_fdi", [given_fdi] if isinstance(given_fdi, int) else given_fdi,
-                                   n_agents)
-            if agent in false_fdi:
-                raise ft.err("false_fdi", f"names the liar itself (robot {agent}): it announces another robot's "
-                                          "exclusion")
+            false_fdi = _others(ft, "false_fdi", agent, n_agents, "announces another robot's exclusion")
         if "forge_fdi" in ft.data:
-            given_ff = ft.get("forge_fdi")
-            forge_fdi = _robot_ids(ft, "forge_fdi", [given_ff] if isinstance(given_ff, int) else given_ff,
-                                   n_agents)
-            if agent in forge_fdi:
-                raise ft.err("forge_fdi", f"names the liar itself (robot {agent}): it forges announcements of "
-                                          "another robot's exclusion")
+            forge_fdi = _others(ft, "forge_fdi", agent, n_agents, "forges announcements of another robot's exclusion")
             if n_agents < 3:
                 raise ft.err("forge_fdi", f"needs a robot besides the liar and the target to forge an announcer "
                                           f"(N = {n_agents})")

@@ -320,10 +320,7 @@ def lie_args(robot: int, values: list[float], mode: str = "offset", blocks: str 
                 raise ValueError(f"lie: --blocks {blocks} is not a list of robot ids nor all") from exc
         label += f" --blocks {blocks}"
     if accuse is not None:
-        try:
-            args["accuse"] = [int(v) for v in accuse.split(",") if v.strip()]
-        except ValueError as exc:
-            raise ValueError(f"lie: --accuse {accuse} is not a list of robot ids") from exc
+        args["accuse"] = _ids("--accuse", accuse)
         label += f" --accuse {accuse}"
     if forge is not None:
         try:
@@ -335,20 +332,22 @@ def lie_args(robot: int, values: list[float], mode: str = "offset", blocks: str 
         args["excuse"] = float(excuse)
         label += f" --excuse {excuse:g}"
     if false_fdi is not None:
-        try:
-            args["false_fdi"] = [int(v) for v in false_fdi.split(",") if v.strip()]
-        except ValueError as exc:
-            raise ValueError(f"lie: --false-fdi {false_fdi} is not a list of robot ids") from exc
+        args["false_fdi"] = _ids("--false-fdi", false_fdi)
         label += f" --false-fdi {false_fdi}"
     if forge_fdi is not None:
-        try:
-            args["forge_fdi"] = [int(v) for v in forge_fdi.split(",") if v.strip()]
-        except ValueError as exc:
-            raise ValueError(f"lie: --forge-fdi {forge_fdi} is not a list of robot ids") from exc
+        args["forge_fdi"] = _ids("--forge-fdi", forge_fdi)
         label += f" --forge-fdi {forge_fdi}"
     if mode == "accuse" and not {"accuse", "forge", "false_fdi", "forge_fdi"} & args.keys():
         raise ValueError("lie --mode accuse needs --accuse or --forge (or --false-fdi, --forge-fdi)")
     return args, label
+
+
+def _ids(option: str, words: str) -> list[int]:
+    """``lie``'s ``"2,4"`` under ``option`` as robot ids (the desk checks that they exist)."""
+    try:
+        return [int(v) for v in words.split(",") if v.strip()]
+    except ValueError as exc:
+        raise ValueError(f"lie: {option} {words} is not a list of robot ids") from exc
 
 
 def shows_isolated(doc: dict[str, Any]) -> bool:
