@@ -45,7 +45,7 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -595,27 +595,42 @@ class Agent(Node):
         checks; the others are dropped, counted (``rejected["announcement_refused"]``) and logged once each. One
         that would not change what this robot knows is not checked, as the simulator's
         :meth:`formation.sim.simulator.SimFdi._authentic`."""
-        assert self.verifier is not None and self.det is not None
+        assert self.det is not None
         known = self.det.claims[0]
-        certs = dict(fdi.certs)
+        taken = self._signed(sender, fdi.claims, fdi.sig, fdi.certs, "announcement", self._exsigs, self._ex_refused,
+                             lambda a, v, e: known.get((a - 1, v - 1), e + 1) <= e,
+                             lambda a, v, e: f"the announcement of robot {v}'s exclusion (effect step {e}) "
+                                             f"by robot {a}")
+        return [(a - 1, v - 1, e) for a, v, e in taken]
+
+    def _signed(self, sender: int, items: Sequence[tuple[int, int, int]], sigs: Sequence[bytes] | None,
+                certs: Iterable[tuple[int, bytes]], what: str, cache: dict[tuple[int, int, int], bytes],
+                refused: set[tuple[int, int, int]], known: Callable[[int, int, int], bool],
+                describe: Callable[[int, int, int], str]) -> list[tuple[int, int, int]]:
+        """Of ``items`` (1-based (signer, target, step) with their signatures ``sigs``, carried by ``sender``),
+        those whose signer's signature checks (``what``: "accusation" or "announcement", the signing tag); one
+        ``known`` already or refused before is skipped, one whose signature is ``cache``'s is taken unchecked.
+        A refused one is counted (``rejected["<what>_refused"]``) and logged once (``describe``)."""
+        assert self.verifier is not None
+        certificates = dict(certs)
         out = []
-        for m, t in enumerate(fdi.claims):
-            a, v, e = t
-            if known.get((a - 1, v - 1), e + 1) <= e or t in self._ex_refused:
+        for m, t in enumerate(items):
+            a, v, s = t
+            if known(a, v, s) or t in refused:
                 continue
-            sig = fdi.sig[m] if fdi.sig else None
-            if sig is not None and self._exsigs.get(t) == sig:
-                out.append((a - 1, v - 1, e))
+            sig = sigs[m] if sigs else None
+            if sig is not None and cache.get(t) == sig:
+                out.append(t)
                 continue
-            reason = self.verifier.check(a, v, e, sig, certs.get(a), what="announcement")
+            reason = self.verifier.check(a, v, s, sig, certificates.get(a), what=what)
             if reason is None:
-                self._exsigs.setdefault(t, sig)  # type: ignore[arg-type]  # checked: not None
-                out.append((a - 1, v - 1, e))
+                cache.setdefault(t, sig)  # type: ignore[arg-type]  # checked: not None
+                out.append(t)
                 continue
-            self._ex_refused.add(t)
-            self.rejected["announcement_refused"] += 1
-            print(f"{self.label}: resilience: refused the announcement of robot {v}'s exclusion (effect step {e}) "
-                  f"by robot {a} carried by robot {sender}: {reason}", file=sys.stderr, flush=True)
+            refused.add(t)
+            self.rejected[f"{what}_refused"] += 1
+            print(f"{self.label}: resilience: refused {describe(a, v, s)} carried by robot {sender}: {reason}",
+                  file=sys.stderr, flush=True)
         return out
 
     def _certificate(self, robot: int) -> bytes:
@@ -637,28 +652,11 @@ class Agent(Node):
         """The accusations of ``r`` (from ``sender``) whose accuser's signature checks; the others are dropped and
         logged once each. A pair this robot already knows is not checked again (Accuser.merge skips it), as the
         simulator's :meth:`formation.sim.simulator.SimBlocklist._authentic`."""
-        assert self.verifier is not None and self.acc is not None
+        assert self.acc is not None
         known = self.acc.knowledge[0]
-        certs = dict(r.certs)
-        out = []
-        for m, t in enumerate(r.acc):
-            a, v, s = t
-            if (a - 1, v - 1) in known or t in self._refused:
-                continue
-            sig = r.sig[m] if r.sig else None
-            if sig is not None and self._sigs.get(t) == sig:
-                out.append(t)
-                continue
-            reason = self.verifier.check(a, v, s, sig, certs.get(a))
-            if reason is None:
-                self._sigs.setdefault(t, sig)  # type: ignore[arg-type]  # checked: not None
-                out.append(t)
-                continue
-            self._refused.add(t)
-            self.rejected["accusation_refused"] += 1
-            print(f"{self.label}: resilience: refused the accusation of robot {v} by robot {a} at step {s} "
-                  f"carried by robot {sender}: {reason}", file=sys.stderr, flush=True)
-        return out
+        return self._signed(sender, r.acc, r.sig, r.certs, "accusation", self._sigs, self._refused,
+                            lambda a, v, s: (a - 1, v - 1) in known,
+                            lambda a, v, s: f"the accusation of robot {v} by robot {a} at step {s}")
 
     def command(self, u: np.ndarray, step: int) -> np.ndarray:
         if self.avoidance and self.sc.dim == 2:
