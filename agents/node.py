@@ -275,8 +275,7 @@ class Agent(Node):
         # Fault detection (agents.fdi): this robot's detector, the exclusions its neighbours' estimates
         # carried (neighbour -> step -> exclusions), and the re-planned tasks of each team it saw.
         # with the blocklist, an exclusion takes F + 1 announcers (agents.fdi.Detector's quorum)
-        self.det = (Detector(scenario.fdi, n, scenario.dim, [self.idx], scenario.dt,
-                             res.f if res is not None and blocklist else None)
+        self.det = (Detector(scenario.fdi, n, scenario.dim, [self.idx], scenario.dt, scenario.fdi_quorum)
                     if scenario.fdi is not None else None)
         self.arm = ArmClock(scenario.schedule, scenario.dt) if self.det is not None else None
         # [resilience] blocklist or both: this robot's row of the accusation detector (agents.accuse), and what
@@ -935,12 +934,14 @@ class Agent(Node):
         the one judged against this robot's own of k. Judging only the estimates used at k left in real time
         each robot one judged sender or none (the phases order the slots by id), and no liar was ever accused.
         """
-        fresh = {j: got[j] for j in sorted(got) if sources[j] == k}
-        if self.options.clock == "real":
-            for j in sorted(got):
-                if sources[j] > k and k in (box := self.inbox[j]):
-                    fresh[j] = box[k]
-        return dict(sorted(fresh.items()))
+        real = self.options.clock == "real"
+        judged = {}
+        for j in sorted(got):
+            if sources[j] == k:
+                judged[j] = got[j]
+            elif real and sources[j] > k and k in (box := self.inbox[j]):
+                judged[j] = box[k]
+        return judged
 
     def _false_exclusions(self, k: int) -> None:
         """A liar's false FDI announcements at k (``false_fdi``), where the simulator makes them (SimFdi.begin)."""

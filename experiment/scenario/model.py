@@ -104,6 +104,14 @@ class Scenario:
         """K = round(duration / dt); the trace holds t_0 .. t_K."""
         return int(round(self.duration / self.dt))
 
+    @property
+    def fdi_quorum(self) -> int | None:
+        """The quorum of the FDI exclusions (``agents.fdi.Detector``'s ``quorum``), the same in the simulator and
+        every robot process: F with ``[resilience]``'s blocklist (``mode = "blocklist"`` or ``"both"``), so that F
+        liars announcing exclusions exclude nobody; None (one announcement excludes) otherwise."""
+        res = self.resilience
+        return res.f if res is not None and res.blocklist else None
+
     def time(self, step: int) -> float:
         """t_k = k dt, computed the same way everywhere."""
         return step * self.dt

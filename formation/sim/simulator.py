@@ -273,14 +273,6 @@ def _team_desired(sc: Scenario, cache: dict[frozenset[int], Desired], excluded: 
     return got.at(k)
 
 
-def fdi_quorum(scenario: Scenario) -> int | None:
-    """The quorum of the FDI exclusions (:class:`agents.fdi.Detector`'s ``quorum``): F with ``[resilience]``'s
-    blocklist (``mode = "blocklist"`` or ``"both"``), so that F liars announcing exclusions exclude nobody; None
-    (one announcement excludes) otherwise."""
-    res = scenario.resilience
-    return res.f if res is not None and res.blocklist else None
-
-
 class SimFdi:
     """Every robot's fault detection in the reference simulator: what each robot process does, batched.
 
@@ -296,7 +288,7 @@ class SimFdi:
         self.sc = scenario
         self.params = p = scenario.fdi
         n = scenario.n_agents
-        self.det = Detector(p, n, scenario.dim, range(n), scenario.dt, fdi_quorum(scenario))
+        self.det = Detector(p, n, scenario.dim, range(n), scenario.dt, scenario.fdi_quorum)
         self.arm = ArmClock(scenario.schedule, scenario.dt)
         self.events: list[FdiEvent] = []
         # None: no robot carried anything at that step
