@@ -16,7 +16,7 @@ from click.testing import CliRunner
 from e2e_helpers import paper_with
 
 from agents.accuse import AccuseEvent
-from experiment.scenario import dumps, loads
+from experiment.scenario import Scenario, dumps, loads
 from formation.faults.desk import FaultDesk, Refused
 from formation.foxglove import export as fx
 from formation.foxglove.channels import fdi_flags, fold_fdi_flag
@@ -100,6 +100,18 @@ def test_the_panel_names_who_accused_and_who_blocklisted_a_robot() -> None:
     assert str(cells["3"]["isolated"]) == "blocklisted by 1,2,4,5" and cells["3"]["isolated"].style == "bold red"
 
 
+def replay_of_live_lie(desk: FaultDesk, words: str, entry: dict) -> Scenario:
+    """The panel's ``words`` (a lie of robot 3) applied by ``desk`` at step 420 (t = 21 s), and the scenario
+    ``replay.toml`` would hold: its one lie carries ``entry``'s keys and the start."""
+    op, args, label = parse_command(words)
+    assert op == "lie" and label.startswith("lie 3")
+    desk.request(op, args, step=420)
+    replay = loads(dumps(desk.scenario.to_doc()))
+    (lie,) = replay.to_doc()["robot_faults"]
+    assert {k: v for k, v in lie.items() if k in entry} == entry and lie["start"] == pytest.approx(21.0)
+    return replay
+
+
 @pytest.mark.parametrize(("words", "entry"), [
     ("lie 3 0.2 0", {"offset": [0.2, 0.0]}),
     ("lie 3 0.05 0 --mode drift --blocks all", {"mode": "drift", "rate": [0.05, 0.0], "blocks": [1, 2, 3, 4, 5]}),
@@ -112,12 +124,7 @@ def test_a_live_lie_of_every_mode_goes_into_replay_toml_and_formation_sim_of_it_
         words: str, entry: dict) -> None:
     sc = ring5(duration=24.0)
     desk = FaultDesk(sc)
-    op, args, label = parse_command(words)
-    assert op == "lie" and label.startswith("lie 3")
-    desk.request(op, args, step=420)
-    replay = loads(dumps(desk.scenario.to_doc()))
-    (lie,) = replay.to_doc()["robot_faults"]
-    assert {k: v for k, v in lie.items() if k in entry} == entry and lie["start"] == pytest.approx(21.0)
+    replay = replay_of_live_lie(desk, words, entry)
     got, want = simulate(replay), simulate(desk.scenario)
     assert np.array_equal(got.xhat, want.xhat) and np.array_equal(got.x, want.x)
 

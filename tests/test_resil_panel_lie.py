@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 from e2e_helpers import paper_with
+from test_display_blocklist import replay_of_live_lie
 
-from experiment.scenario import dumps, loads
 from formation.faults.desk import FaultDesk, Refused
 from formation.panel import commands
 from formation.panel.client import lie_args
@@ -32,12 +32,7 @@ def ring5(fdi: str | None = None, duration: float = 26.0):
 def test_a_live_excuse_or_false_fdi_goes_into_replay_toml_and_formation_sim_of_it_is_the_run(
         words: str, entry: dict[str, Any], fdi: str | None) -> None:
     desk = FaultDesk(ring5(fdi))
-    op, args, label = parse_command(words)
-    assert op == "lie" and label.startswith("lie 3")
-    desk.request(op, args, step=420)
-    replay = loads(dumps(desk.scenario.to_doc()))
-    (lie,) = replay.to_doc()["robot_faults"]
-    assert {k: v for k, v in lie.items() if k in entry} == entry and lie["start"] == pytest.approx(21.0)
+    replay = replay_of_live_lie(desk, words, entry)
     got, want = run_all(replay), run_all(desk.scenario)
     assert np.array_equal(got[0].xhat, want[0].xhat) and np.array_equal(got[0].x, want[0].x)
     assert got[1].get("resilience") == want[1].get("resilience") and got[1].get("fdi") == want[1].get("fdi")
