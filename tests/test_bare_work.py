@@ -195,6 +195,7 @@ class _Kept:
         return None
 
 
+@pytest.mark.beside
 @pytest.mark.e2e
 def test_lockstep_fast_records_the_estimates_of_core(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """Real processes and Zenoh: a lockstep run of ``--work fast`` puts, step for step, the estimates and

@@ -76,6 +76,7 @@ def assert_replay_reproduces(out: Path) -> None:
     assert run_summary["settling_time"] == sim_summary["settling_time"]
 
 
+@pytest.mark.beside
 @pytest.mark.timeout(300)
 def test_a_lockstep_run_driven_by_panel_commands_is_reproduced_by_its_replay(
         launch: Callable[..., FormationProcess], tmp_path: Path) -> None:
@@ -170,6 +171,7 @@ CRASHES = [{"agent": 3, "at": 1.0, "restart": 2.0},
            {"agent": 4, "at": 4.0}]
 
 
+@pytest.mark.beside
 @pytest.mark.timeout(180)
 @pytest.mark.parametrize("estimates", ["zero", "own"])
 def test_scheduled_crashes_with_warm_and_cold_restarts_equal_the_simulator(tmp_path: Path, estimates: str) -> None:

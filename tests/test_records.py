@@ -222,6 +222,7 @@ def test_a_record_is_fetched_over_zenoh_in_chunks_once_closed(tmp_path: Path) ->
     assert sum(1 for _ in read_recording(dest / "agent-2.1.mcap")) == (3 * CHUNK_BYTES) // len(payload)
 
 
+@pytest.mark.beside
 @pytest.mark.e2e
 @pytest.mark.timeout(240)
 def test_the_merged_recording_of_a_lockstep_run_holds_what_a_central_recorder_heard(tmp_path: Path) -> None:

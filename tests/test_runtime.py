@@ -133,6 +133,7 @@ def test_lockstep_equals_reference_simulator_on_the_paper_scenario(tmp_path: Pat
     assert summary["fdi"]["isolations"] == [] and summary["fdi"]["action"] == "report"
 
 
+@pytest.mark.beside
 @pytest.mark.timeout(240)
 def test_paper_scenario_with_unicycles_and_1cm_noise_converges_in_lockstep(tmp_path: Path) -> None:
     sc = load("paper")
