@@ -181,13 +181,19 @@ class AccuseParams:
                 raise ValueError(f"accusation {name} must be an integer >= {low}; got {value!r}")
 
 
-#: The ``grace`` of an excuse that :func:`default_params` gives [s] (:class:`AccuseParams`): None, the excuse
-#: always trusted. 2.0 catches a liar that lies about its scores (``excuse``) but also blocklists an honest
-#: robot whose actuators stick (``docs/resilience.md``, "An excuse must be backed"): an experiment, off.
+#: The ``grace`` of an excuse that :func:`default_params` gives without fault detection [s]
+#: (:class:`AccuseParams`): None, the excuse always trusted. Without ``[fdi]`` a robot whose actuators stick
+#: reports large scores for its neighbours as an excused liar does, and nothing tells the two apart: 2.0 there
+#: would blocklist the stuck robot (``docs/resilience.md``, "An excuse must be backed").
 GRACE_S: float | None = None
 
+#: The ``grace`` :func:`default_params` gives beside ``[fdi]`` [s]: the robots a robot's FDI detector isolates
+#: back an excuse (:meth:`Accuser._backed`), so a stuck robot's is kept and a liar's that nobody backs holds 2 s.
+GRACE_FDI_S: float | None = 2.0
 
-def default_params(schedule: Schedule, dt: float, position_std: float, f: int = 1) -> AccuseParams:
+
+def default_params(schedule: Schedule, dt: float, position_std: float, f: int = 1, fdi: bool = False
+                   ) -> AccuseParams:
     """The defaults, computed: thresholds over the noise the filter leaves, a horizon over the flood's time.
 
     With tau = 0.5 s the filter leaves about :math:`\\sqrt{\\alpha/2}` of the
@@ -197,7 +203,7 @@ def default_params(schedule: Schedule, dt: float, position_std: float, f: int = 
     fault-free lag of the estimates (calibrated on the paper's team, in
     ``docs/resilience.md``). The horizon is 2 D + 4 + slack steps (D the
     schedule's largest diameter): every accusation of a quorum reaches every
-    robot first.
+    robot first. ``grace`` is :data:`GRACE_FDI_S` with fault detection beside (``fdi``), else :data:`GRACE_S`.
     """
     from agents.fdi import diameter_steps  # the same diameter as the exclusions' horizon
 
@@ -206,15 +212,16 @@ def default_params(schedule: Schedule, dt: float, position_std: float, f: int = 
                         threshold_other=max(0.02, 2.0 * position_std), dominance=2.0,
                         persistence=max(1, int(round(0.5 / dt))), arm_after=20.0,
                         horizon=2 * diameter_steps(schedule) + 4 + slack, slack=slack, settle=5.0,
-                        grace=GRACE_S)
+                        grace=GRACE_FDI_S if fdi else GRACE_S)
 
 
 def params_for(schedule: Schedule, dt: float, position_std: float, f: int = 1, threshold: float | None = None,
-               persistence_s: float | None = None) -> AccuseParams:
+               persistence_s: float | None = None, fdi: bool = False) -> AccuseParams:
     """The settings of a scenario's ``[resilience]`` table: :func:`default_params`, with ``threshold`` [m] (the
     other blocks' theta; the own block's is 1.5 times it, the defaults' ratio) and ``persistence_s`` [s] where
-    given. The simulator and every robot process call this, so they run the same detector."""
-    p = default_params(schedule, dt, position_std, f)
+    given; ``fdi``: the scenario has an ``[fdi]`` table (the grace of an excuse). The simulator and every robot
+    process call this, so they run the same detector."""
+    p = default_params(schedule, dt, position_std, f, fdi)
     if threshold is not None:
         p = dataclasses.replace(p, threshold_own=1.5 * threshold, threshold_other=threshold)
     if persistence_s is not None:
@@ -409,10 +416,15 @@ class Accuser:
                     plan[v] = effect
         return events
 
-    def _backed(self, row: int, sender: int, named: int) -> bool:
+    def _backed(self, row: int, sender: int, named: int, faulty: np.ndarray | None = None) -> bool:
         """Whether ``sender``'s excuse, naming ``named``, is backed at row ``row``: ``named`` blocklisted there,
         or accused by a robot other than ``sender`` (the sender's own accusation backs nothing: a liar would
-        back its excuse by accusing the robot it names)."""
+        back its excuse by accusing the robot it names); or, with fault detection beside (``faulty``, the
+        robots row's own FDI detector has isolated), ``sender`` or ``named`` isolated there: a robot whose
+        actuators fail honestly reports large scores for its neighbours (they estimate it where its commands
+        would have taken it), and its neighbours' relays do for it; that is a fault, not a lie."""
+        if faulty is not None and (faulty[row, sender] or (0 <= named < self.n and faulty[row, named])):
+            return True
         if not 0 <= named < self.n:
             return False
         if self.blocked[row, named]:
@@ -424,7 +436,8 @@ class Accuser:
 
     # ------------------------------------------------------------------ the detector
     def observe(self, k: int, published: FloatArray, estimates: FloatArray, measured: FloatArray,
-                crossing: np.ndarray, excuses: Sequence[Excuse], judging: np.ndarray) -> list[AccuseEvent]:
+                crossing: np.ndarray, excuses: Sequence[Excuse], judging: np.ndarray,
+                faulty: np.ndarray | None = None) -> list[AccuseEvent]:
         """Step k of the detector: filter, scores, the three tests, persistence, accusations.
 
         Parameters
@@ -441,6 +454,9 @@ class Accuser:
             What each sender's estimate carried (:meth:`excuse`; NO_EXCUSE for those that did not cross).
         judging : ndarray (R,) bool
             Whether each row may accuse at k.
+        faulty : ndarray (R, N) bool, optional
+            With ``[fdi]`` beside: the robots each row's FDI detector has isolated or excluded (as it stands
+            before its judging of step k), which back an excuse (:meth:`_backed`).
 
         Returns
         -------
@@ -477,7 +493,7 @@ class Accuser:
             held = stands & ~relayed
             self.excused = np.where(held, self.excused + 1, 0)
             for row, j in zip(*np.nonzero(held & (self.excused > self.grace_steps)), strict=True):
-                if not self._backed(int(row), int(j), int(named[row, j])):
+                if not self._backed(int(row), int(j), int(named[row, j]), faulty):
                     relayed[row, j] = True
         stands &= relayed
         self.streak = np.where(stands, self.streak + 1, 0)

@@ -281,8 +281,8 @@ class Agent(Node):
         # [resilience] blocklist or both: this robot's row of the accusation detector (agents.accuse), and what
         # its neighbours' estimates carried (neighbour -> step -> their accusations and top scores)
         self.acc = (Accuser(params_for(scenario.schedule, scenario.dt, scenario.position_std, res.f, res.threshold,
-                                       res.persistence_s), n, scenario.dim, [self.idx], scenario.dt,
-                            hops(scenario.schedule)) if res is not None and blocklist else None)
+                                       res.persistence_s, scenario.fdi is not None), n, scenario.dim, [self.idx],
+                            scenario.dt, hops(scenario.schedule)) if res is not None and blocklist else None)
         self.acc_arm = ArmClock(scenario.schedule, scenario.dt) if self.acc is not None else None
         self._res_in: dict[int, dict[int, wire.EstimateRes | None]] = {}
         # --secure with the blocklist: this robot signs the accusations it originates and checks those it is
@@ -902,7 +902,8 @@ class Agent(Node):
                 (a1, z1), (a2, z2) = r.top
                 excuses[j - 1] = ((a1 - 1, z1), (a2 - 1, z2))
         judging = np.array([self.acc_arm.judging(k, acc.params.arm_after, self._start_step)])
-        events += acc.observe(k, published, xhat[None], pose[None], crossing, excuses, judging)
+        faulty = det.isolated | det.excluded if det is not None else None  # FDI's isolations back an excuse
+        events += acc.observe(k, published, xhat[None], pose[None], crossing, excuses, judging, faulty)
         if events:
             self.report_accusations(events)
         blocked = acc.blocked_set(0)

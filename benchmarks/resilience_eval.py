@@ -56,15 +56,23 @@ def dense_doc() -> dict:
     return doc
 
 
+#: ``--fdi ACTION``: every team gets the paper's ``[fdi]`` table with that action (None: no fault detection).
+FDI_ACTION: str | None = None
+
+
 def team_doc(team: str) -> dict:
     """``ring5``: the paper's team; ``ring7``: :func:`dense_doc`; ``dense``: the built-in ``dense`` scenario
-    (8 robots, 3-robust), its trimmed observer left out (the case sets ``[resilience]``)."""
+    (8 robots, 3-robust), its trimmed observer left out (the case sets ``[resilience]``). With
+    :data:`FDI_ACTION`, the paper's ``[fdi]`` table with that action."""
     if team in ("ring5", "dense"):
         doc = copy.deepcopy(scenario_mod.load("paper" if team == "ring5" else "dense").raw)
         doc.pop("fdi", None)
         doc.pop("resilience", None)
-        return doc
-    return dense_doc()
+    else:
+        doc = dense_doc()
+    if FDI_ACTION is not None:
+        doc["fdi"] = {**copy.deepcopy(scenario_mod.load("paper").raw["fdi"]), "action": FDI_ACTION}
+    return doc
 
 
 @dataclass
@@ -116,13 +124,20 @@ def lie_entry(kind: str, size: float, liar: int, n: int, start: float, dim: int 
     return e
 
 
+#: The ``stuck`` case: no liar; robot ``liar`` (honest) has its actuators stuck from this time [s].
+STUCK_FROM_S = 20.5
+
+
 def build(team: str, lies: list[dict], seed: int, duration: float = DURATION_S,
-          resilience: dict | None = None) -> Scenario:
-    """The case's scenario: the team, its lies, ``[resilience]`` (mode blocklist unless given)."""
+          resilience: dict | None = None, stuck: int | None = None) -> Scenario:
+    """The case's scenario: the team, its lies, ``[resilience]`` (mode blocklist unless given), and the robot
+    ``stuck`` (an honest one) with its actuators stuck from :data:`STUCK_FROM_S`."""
     doc = team_doc(team)
     doc.update(seed=seed, duration=duration, resilience=resilience or {"mode": "blocklist"})
     if lies:
         doc["robot_faults"] = lies
+    if stuck is not None:
+        doc["actuator_faults"] = [{"agent": stuck, "start": STUCK_FROM_S, "kind": "stuck"}]
     return scenario_mod.parse(doc, f"<{team}>", "point")
 
 
@@ -149,8 +164,8 @@ def final_errors(sc: Scenario, x: np.ndarray, xhat: np.ndarray, out: set[int]) -
 
 def evaluate(team: str, kind: str, size: float, liar: int, seed: int) -> CaseResult:
     base = build(team, [], seed)
-    lies = [] if kind == "none" else [lie_entry(kind, size, liar, base.n_agents, LIE_FROM_S)]
-    sc = build(team, lies, seed)
+    lies = [] if kind in ("none", "stuck") else [lie_entry(kind, size, liar, base.n_agents, LIE_FROM_S)]
+    sc = build(team, lies, seed, stuck=liar if kind == "stuck" else None)
     events, x, xhat, acc = run_case(sc)
     liars = {liar} if lies else set()
     dt = sc.dt
@@ -170,7 +185,8 @@ def evaluate(team: str, kind: str, size: float, liar: int, seed: int) -> CaseRes
     return CaseResult(team, kind, size, liar, seed, wrongly, delays, before, est, form, events)
 
 
-KINDS = ("own", "neighbour", "far", "all", "frozen", "drift", "noise", "accuse", "own+accuse", "on-off")
+#: ``stuck``: no lie; the robot of the "liar" column is honest, its actuators stuck (it must not be blocklisted).
+KINDS = ("own", "neighbour", "far", "all", "frozen", "drift", "noise", "accuse", "own+accuse", "on-off", "stuck")
 #: Run only when asked (``--kinds``): a liar that also lies about its own scores, the relay test's input.
 EXTRA_KINDS = ("own+excuse", "all+excuse")
 
@@ -183,15 +199,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--kinds", default=",".join(KINDS),
                     help=f"comma-separated lie kinds (default: {', '.join(KINDS)}; also {', '.join(EXTRA_KINDS)})")
     ap.add_argument("--grace", type=float, default=None, metavar="S",
-                    help="an excuse (test 3) holds S seconds unless another robot backs it "
-                         "(agents.accuse.GRACE_S; default: for ever)")
+                    help="an excuse (test 3) holds S seconds unless another robot backs it, with or without [fdi] "
+                         "(agents.accuse.GRACE_S, GRACE_FDI_S; default: for ever without [fdi], 2 s with it)")
+    ap.add_argument("--fdi", choices=("report", "exclude"), default=None,
+                    help="every team with the paper's [fdi] table and this action (default: no fault detection)")
     args = ap.parse_args(argv)
+    global FDI_ACTION
+    FDI_ACTION = args.fdi
     if args.grace is not None:
         if not args.grace >= 0:
             ap.error(f"--grace: must be a number of seconds >= 0; got {args.grace}")
         import agents.accuse
 
-        agents.accuse.GRACE_S = args.grace  # what default_params gives every robot of every case
+        agents.accuse.GRACE_S = agents.accuse.GRACE_FDI_S = args.grace  # default_params gives every robot
     kinds = [k for k in args.kinds.split(",") if k]
     unknown = [k for k in kinds if k not in KINDS + EXTRA_KINDS]
     if unknown:
@@ -206,7 +226,9 @@ def main(argv: list[str] | None = None) -> int:
              "dense": (4,) if args.quick else (1, 4)}
     lines = ["# Accusations and the blocklist against a liar", "", *machine_header(), "",
              f"Lie from t = {LIE_FROM_S:g} s of {DURATION_S:g} s; point robots, 1 cm noise; defaults of "
-             f"`agents.accuse.default_params`{'' if args.grace is None else f', grace {args.grace:g} s'}. "
+             f"`agents.accuse.default_params`{'' if args.grace is None else f', grace {args.grace:g} s'}"
+             f"{'' if args.fdi is None else f', the paper [fdi] table (action {args.fdi})'}. "
+             f"`stuck`: no liar, the robot of the liar column honest with stuck actuators from {STUCK_FROM_S:g} s. "
              "Delay: the liar's blocklisting after the lie's start, per honest "
              "robot (min / max over them; `-`: not blocklisted by all). Errors: final, over the honest robots, "
              "against the re-planned formation.", "",
@@ -223,7 +245,7 @@ def main(argv: list[str] | None = None) -> int:
                      f"accusations after arming: {pre} | {max(r.est_err for r in r0):.4f} | "
                      f"{max(r.form_err for r in r0):.4f} |")
         for kind in kinds:
-            for size in (sizes if kind not in ("frozen", "accuse") else (0.0,)):
+            for size in (sizes if kind not in ("frozen", "accuse", "stuck") else (0.0,)):
                 for liar in liars[team]:
                     rs = [evaluate(team, kind, size, liar, s) for s in seeds]
                     wrong = sorted({i for r in rs for i in r.honest_blocklisted})
@@ -232,7 +254,8 @@ def main(argv: list[str] | None = None) -> int:
                     ds = [v for r in full for v in r.delays.values() if v is not None]
                     delay = f"{min(ds):.2f} / {max(ds):.2f}" if ds else "-"
                     lines.append(f"| {team} | {kind} | {size:g} | {liar} | {len(rs)} | {wrong or 'none'} | "
-                                 f"{len(full)}/{len(rs)} | {delay} | {max(r.est_err for r in rs):.4f} | "
+                                 f"{'-' if kind == 'stuck' else f'{len(full)}/{len(rs)}'} | {delay} | "
+                                 f"{max(r.est_err for r in rs):.4f} | "
                                  f"{max(r.form_err for r in rs):.4f} |")
                     print(lines[-1], file=sys.stderr, flush=True)
     lines += ["", f"Cases with an honest robot blocklisted: {false_any}."]

@@ -196,7 +196,8 @@ def _run(scenario: Scenario, centralized: bool, progress: Callable[[int], None] 
                 history.pop(k - max_delay - 1, None)
             links = adjacency
             if blk is not None:  # judge what crossed, then leave the blocklisted senders out
-                now, late = blk.observe(k, pub, xhat, y, now, late, up)
+                now, late = blk.observe(k, pub, xhat, y, now, late, up,
+                                        fdi.det.isolated | fdi.det.excluded if fdi is not None else None)
                 if blk.acc.blocked.any():
                     links = now
             if trim is not None:  # the W-MSR term, no neighbour counted (agents.observer.trimmed_agent_step)
@@ -421,7 +422,7 @@ class SimBlocklist:
         self.sc = scenario
         n = scenario.n_agents
         self.params = p = params_for(scenario.schedule, scenario.dt, scenario.position_std, res.f, res.threshold,
-                                     res.persistence_s)
+                                     res.persistence_s, scenario.fdi is not None)
         self.acc = Accuser(p, n, scenario.dim, range(n), scenario.dt, hops(scenario.schedule))
         self.arm = ArmClock(scenario.schedule, scenario.dt)
         self.events: list[AccuseEvent] = []
@@ -499,9 +500,11 @@ class SimBlocklist:
         return out
 
     def observe(self, k: int, pub: FloatArray, xhat: FloatArray, y: FloatArray, now: FloatArray,
-                late: list[tuple[int, int, int]], up: np.ndarray) -> tuple[FloatArray, list[tuple[int, int, int]]]:
+                late: list[tuple[int, int, int]], up: np.ndarray, faulty: np.ndarray | None = None
+                ) -> tuple[FloatArray, list[tuple[int, int, int]]]:
         """Step k's detector on the estimates of k that crossed; the links ``now`` and ``late`` less the senders
-        each robot has blocklisted."""
+        each robot has blocklisted. ``faulty``: with ``[fdi]`` beside, the robots each robot's FDI detector has
+        isolated or excluded (:meth:`agents.accuse.Accuser.observe`)."""
         acc = self.acc
         live = now * ~acc.blocked if acc.blocked.any() else now
         crossing = live > 0
@@ -509,7 +512,7 @@ class SimBlocklist:
         self._judging &= up
         sent: np.ndarray = np.asarray(crossing.any(axis=0))
         fired = acc.observe(k, pub, xhat, y, crossing, [self._excuses[j] if sent[j] else NO_EXCUSE
-                                                        for j in range(acc.n)], self._judging)
+                                                        for j in range(acc.n)], self._judging, faulty)
         for e in fired:
             self._announced(e.observer - 1, e.target - 1)
         self.events += fired
