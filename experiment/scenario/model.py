@@ -112,6 +112,13 @@ class Scenario:
         res = self.resilience
         return res.f if res is not None and res.blocklist else None
 
+    @property
+    def liars(self) -> frozenset[int]:
+        """The robots (1-based) that a ``[[robot_faults]] kind = "lie"`` makes liars. What the team's summaries
+        report (``fdi.excluded``, ``resilience.blocklisted``, the team of the error metrics) is the view of the
+        other robots: a liar's own view may take its own forgeries."""
+        return frozenset(f.agent for f in self.robot_faults if f.kind == "lie")
+
     def time(self, step: int) -> float:
         """t_k = k dt, computed the same way everywhere."""
         return step * self.dt

@@ -40,7 +40,10 @@ def fdi_summary(scenario: Scenario, events: Sequence[FdiEvent],
 
     ``isolations`` [[observer, target, step], ...] in step order (observers
     ascending within a step); ``excluded`` {target: the step its exclusion took
-    effect}; ``recovered`` {target: [[observer, step], ...]}; ``compensation``
+    effect}, the first step a robot that is not a liar (:attr:`Scenario.liars`)
+    excluded it: the team's view (a liar's own view may take its own forgeries);
+    with liars, ``excluded_any`` the same over every robot, the liars' views
+    included; ``recovered`` {target: [[observer, step], ...]}; ``compensation``
     {robot: fhat [m/s]}; ``detection_delay_s`` per actuator fault of the
     schedule (scenario and panel alike): each observer's delay from the fault's
     start to its first isolation of the faulty robot (null: never);
@@ -48,11 +51,15 @@ def fdi_summary(scenario: Scenario, events: Sequence[FdiEvent],
     """
     dt = scenario.dt
     iso = sorted((e for e in events if e.event == "isolated"), key=lambda e: (e.step, e.observer, e.target))
+    liars = scenario.liars
     excluded: dict[str, int] = {}
+    excluded_any: dict[str, int] = {}
     recovered: dict[str, list[list[int]]] = {}
     for e in sorted(events, key=lambda e: (e.step, e.observer)):
         if e.event == "excluded":
-            excluded.setdefault(str(e.target), e.step)
+            excluded_any.setdefault(str(e.target), e.step)
+            if e.observer not in liars:
+                excluded.setdefault(str(e.target), e.step)
         elif e.event == "recovered":
             recovered.setdefault(str(e.target), []).append([e.observer, e.step])
     delays = []
@@ -72,6 +79,7 @@ def fdi_summary(scenario: Scenario, events: Sequence[FdiEvent],
         "action": scenario.fdi.action if scenario.fdi is not None else None,
         "isolations": [[e.observer, e.target, e.step] for e in iso],
         "excluded": excluded,
+        **({"excluded_any": excluded_any} if liars else {}),
         "recovered": recovered,
         "compensation": {str(i): [float(v) for v in c] for i, c in sorted(compensation.items())},
         "detection_delay_s": delays,

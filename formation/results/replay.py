@@ -9,7 +9,7 @@ Foxglove export (a unicycle's headings) read through it.
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -84,12 +84,13 @@ class RecordedFdi:
     events: list[FdiEvent] = field(default_factory=list)
     compensation: dict[int, list[float]] = field(default_factory=dict)  # robot -> its newest fhat [m/s]
 
-    def excluded_steps(self, event: str = "excluded") -> dict[int, int]:
-        """``{robot: the first step any robot excluded it}`` (the team of the error metrics); ``event``
-        ``"blocklisted"``: the first step any robot blocklisted it (``[resilience]`` blocklist)."""
+    def excluded_steps(self, event: str = "excluded", liars: Iterable[int] = ()) -> dict[int, int]:
+        """``{robot: the first step any robot but the ``liars`` excluded it}`` (the team of the error metrics);
+        ``event`` ``"blocklisted"``: the first step any of them blocklisted it (``[resilience]`` blocklist)."""
         out: dict[int, int] = {}
+        skip = frozenset(liars)
         for e in self.events:
-            if e.event == event and e.step < out.get(e.target, e.step + 1):
+            if e.event == event and e.observer not in skip and e.step < out.get(e.target, e.step + 1):
                 out[e.target] = e.step
         return dict(sorted(out.items()))
 
@@ -260,8 +261,9 @@ def read_run(path: str | Path, scenario: Scenario, namespace: str, *, truncate: 
     team = None
     if fdi is not None:
         fdi.events.sort(key=lambda e: (e.step, e.observer, e.target, e.event))
-        out = fdi.excluded_steps("excluded")  # out of the team: excluded (FDI) or blocklisted, the earlier
-        for v, at in fdi.excluded_steps("blocklisted").items():
+        # out of the team: excluded (FDI) or blocklisted by an honest robot, the earlier (a liar's view is its own)
+        out = fdi.excluded_steps("excluded", scenario.liars)
+        for v, at in fdi.excluded_steps("blocklisted", scenario.liars).items():
             out[v] = min(at, out.get(v, at))
         team = metrics.team_from_exclusions(t.size - 1, n, dict(sorted(out.items())))
     sigma2_d = des.sigma2 if team is None else team_desired_sigma2(scenario.desired_team, t, team, scenario.dim)

@@ -256,7 +256,8 @@ def _members(fdi: SimFdi | None, blk: SimBlocklist | None) -> np.ndarray | None:
 
 
 def _team(fdi: SimFdi | None, blk: SimBlocklist | None, n_steps: int) -> np.ndarray | None:
-    """Who is in the team at each step: out from the first step any robot excluded or blocklisted it."""
+    """Who is in the team at each step: out from the first step any honest robot (not a liar,
+    :attr:`experiment.scenario.Scenario.liars`) excluded or blocklisted it."""
     out = dict(fdi.excluded_steps()) if fdi is not None else {}
     for v, s in (blk.blocklisted_steps() if blk is not None else {}).items():
         out[v] = min(s, out.get(v, s))
@@ -295,7 +296,8 @@ class SimFdi:
         # None: no robot carried anything at that step
         self._carried_history: dict[int, list[tuple[tuple[int, ...], ...]] | None] = {}
         self._desired: dict[frozenset[int], Desired] = {}
-        self._excluded_at: dict[int, int] = {}  # target (0-based) -> the first step any robot excluded it
+        self._excluded_at: dict[int, int] = {}  # target (0-based) -> the first step any honest robot excluded it
+        self._liars = frozenset(scenario.liars)  # 1-based: their own views are not the team's
         self.members: np.ndarray | None = None  # the team of the error metrics at this step (None: everyone)
         self._judging = np.zeros(n, dtype=bool)
         # with the quorum and [resilience] authenticated (what --secure gives a robot process): a carried
@@ -349,7 +351,8 @@ class SimFdi:
                 det.forge(k, liar - 1, announcer - 1, target - 1)
         for e in det.enter(k, up, blocked):
             self.events.append(e)
-            self._excluded_at.setdefault(e.target - 1, e.step)
+            if e.observer not in self._liars:
+                self._excluded_at.setdefault(e.target - 1, e.step)
         if self._excluded_at:
             members = np.ones(det.n, dtype=bool)
             members[list(self._excluded_at)] = False
@@ -393,7 +396,7 @@ class SimFdi:
         return _team_desired(self.sc, self._desired, excluded, k)
 
     def excluded_steps(self) -> dict[int, int]:
-        """``{robot (1-based): the first step any robot excluded it}``."""
+        """``{robot (1-based): the first step any honest robot (not a liar) excluded it}``."""
         return {j + 1: s for j, s in sorted(self._excluded_at.items())}
 
     def compensation(self) -> dict[int, list[float]]:
@@ -427,7 +430,8 @@ class SimBlocklist:
         self.arm = ArmClock(scenario.schedule, scenario.dt)
         self.events: list[AccuseEvent] = []
         self._desired: dict[frozenset[int], Desired] = {}
-        self._blocked_at: dict[int, int] = {}  # target (0-based) -> the first step any robot blocklisted it
+        self._blocked_at: dict[int, int] = {}  # target (0-based) -> the first step any honest robot blocklisted it
+        self._liars = frozenset(scenario.liars)  # 1-based: their own views are not the team's
         self.members: np.ndarray | None = None  # the team of the error metrics at this step (None: everyone)
         self._judging = np.zeros(n, dtype=bool)
         self._excuses = [NO_EXCUSE] * n
@@ -473,7 +477,8 @@ class SimBlocklist:
             acc.forge(liar - 1, accuser - 1, accused - 1, k)
         for e in acc.enter(k):
             self.events.append(e)
-            self._blocked_at.setdefault(e.target - 1, e.step)
+            if e.observer not in self._liars:
+                self._blocked_at.setdefault(e.target - 1, e.step)
         if self._blocked_at:
             members = np.ones(n, dtype=bool)
             members[list(self._blocked_at)] = False
@@ -546,7 +551,7 @@ class SimBlocklist:
         return _team_desired(self.sc, self._desired, excluded, k)
 
     def blocklisted_steps(self) -> dict[int, int]:
-        """``{robot (1-based): the first step any robot blocklisted it}``."""
+        """``{robot (1-based): the first step any honest robot (not a liar) blocklisted it}``."""
         return {j + 1: s for j, s in sorted(self._blocked_at.items())}
 
     def team(self, n_steps: int) -> np.ndarray | None:
