@@ -221,6 +221,14 @@ def _exclusions_out(z: np.ndarray, det: Detector) -> wire.EstimateFdi:
 
 
 @functools.lru_cache(maxsize=64)
+def _announcer_certs(claims: Iterable[tuple[int, int, int]], res: wire.EstimateRes | None) -> list[int]:
+    """The announcers (1-based, sorted) whose certificates an estimate's ``fdi`` field carries under ``--secure``:
+    those of ``claims`` that its ``res`` field does not carry already as accusers (each certificate once an
+    estimate; a receiver checks an announcement with the certificates of both fields)."""
+    in_res = {a for a, _ in res.certs} if res is not None else set()
+    return sorted({t[0] for t in claims} - in_res)
+
+
 def _up_mask(state: LinkState) -> np.ndarray:
     """(N,) bool: the robots up in a link state (read-only; one per state)."""
     if not state.down:
@@ -322,6 +330,7 @@ class Agent(Node):
         self.phases: phases.Phases | None = None  # real time with FORMATION_PHASES=1: CPU per phase (bus.phases)
         self._warm_knowledge: tuple[tuple[int, ...], ...] = ()
         self._warm_fdi: wire.EstimateFdi | None = None  # --secure: the warm source's signed announcements
+        self._warm_res: wire.EstimateRes | None = None  # ... and its accusations' certificates, which they may use
 
         self.pub_est = self.publisher(keys.estimate_key(ns, self.i))
         self.pub_cmd = self.publisher(keys.cmd_key(ns, self.i))
@@ -548,12 +557,6 @@ class Agent(Node):
 
     # ------------------------------------------------------------------ publishing
     def publish_estimate(self, step: int, xhat: np.ndarray) -> None:
-        fdi = None
-        if self.det is not None:
-            fdi = _exclusions_out(self._z_prev, self.det)
-            if self.signer is not None and fdi.claims:  # --secure: each announcement with its announcer's signature
-                fdi = fdi._replace(sig=tuple(self._ex_signature(t) for t in fdi.claims),
-                                   certs=tuple((a, self._certificate(a)) for a in sorted({t[0] for t in fdi.claims})))
         res = None
         if self.acc is not None:  # its accusations (1-based) and its two largest scores (0: none)
             (a1, z1), (a2, z2) = self.acc.excuse(0)
@@ -564,6 +567,12 @@ class Agent(Node):
             if self.signer is not None and acc:
                 res = res._replace(sig=tuple(self._signature(t) for t in acc),
                                    certs=tuple((a, self._certificate(a)) for a in sorted({t[0] for t in acc})))
+        fdi = None
+        if self.det is not None:
+            fdi = _exclusions_out(self._z_prev, self.det)
+            if self.signer is not None and fdi.claims:  # --secure: each announcement with its announcer's signature
+                fdi = fdi._replace(sig=tuple(self._ex_signature(t) for t in fdi.claims),
+                                   certs=tuple((a, self._certificate(a)) for a in _announcer_certs(fdi.claims, res)))
         sent = self.sc.published(xhat, self.i, step, self._frozen) if self.sc.robot_faults else xhat  # a lie
         payload = wire.encode_estimate(self.i, step, self.sc.time(step), self.epoch, sent, fdi, res)
         self.history[step] = payload
@@ -589,14 +598,17 @@ class Agent(Node):
             sig = self._exsigs[t] = self.signer.sign(*t, what="announcement")
         return sig
 
-    def _authentic_claims(self, sender: int, fdi: wire.EstimateFdi) -> list[tuple[int, int, int]]:
+    def _authentic_claims(self, sender: int, fdi: wire.EstimateFdi, res: wire.EstimateRes | None = None
+                          ) -> list[tuple[int, int, int]]:
         """The announcements of ``fdi`` (from ``sender``, 0-based for the detector) whose announcer's signature
         checks; the others are dropped, counted (``rejected["announcement_refused"]``) and logged once each. One
         that would not change what this robot knows is not checked, as the simulator's
-        :meth:`formation.sim.simulator.SimFdi._authentic`."""
+        :meth:`formation.sim.simulator.SimFdi._authentic`. The certificates are those of ``fdi`` and of ``res``,
+        the same estimate's accusations (an announcer that accuses too has its certificate there only)."""
         assert self.det is not None
         known = self.det.claims[0]
-        taken = self._signed(sender, fdi.claims, fdi.sig, fdi.certs, "announcement", self._exsigs, self._ex_refused,
+        certs = (*fdi.certs, *(res.certs if res is not None else ()))
+        taken = self._signed(sender, fdi.claims, fdi.sig, certs, "announcement", self._exsigs, self._ex_refused,
                              lambda a, v, e: known.get((a - 1, v - 1), e + 1) <= e,
                              lambda a, v, e: f"the announcement of robot {v}'s exclusion (effect step {e}) "
                                              f"by robot {a}")
@@ -871,7 +883,8 @@ class Agent(Node):
                 if excl and not acc.blocked[0, j - 1]:
                     if self.verifier is not None and det.quorum is not None:  # --secure: signed announcements
                         signed = self._fdi_in.get(j, {}).get(sources[j])
-                        excl = tuple(self._authentic_claims(j, signed)) if signed is not None else ()
+                        excl = (tuple(self._authentic_claims(j, signed, self._res_in.get(j, {}).get(sources[j])))
+                                if signed is not None else ())
                     det.merge(0, excl)
             self._false_exclusions(k)
             fdi_events = det.enter(k, blocked=acc.blocked)
@@ -1102,7 +1115,8 @@ class Agent(Node):
                 if self.det is not None:  # and the exclusions it knew (agents.fdi: a warm restart's knowledge)
                     signed = self._warm_fdi
                     if self.verifier is not None and self.det.quorum is not None:  # --secure: checked as carried
-                        self.det.merge(0, self._authentic_claims(source, signed) if signed is not None else ())
+                        self.det.merge(0, self._authentic_claims(source, signed, self._warm_res)
+                                       if signed is not None else ())
                     else:
                         self.det.merge(0, self._warm_knowledge)
                 print(f"{self.label}: warm restart at step {k} from robot {source}'s estimate",
@@ -1119,10 +1133,12 @@ class Agent(Node):
         selector = keys.estimate_selector(self.ns, j, step) if step is not None else keys.estimate_key(self.ns, j)
         self._warm_knowledge = ()
         self._warm_fdi = None
+        self._warm_res = None
         while True:
             if step is not None and j in self.inbox and step in self.inbox[j]:
                 self._warm_knowledge = self._carried.get(j, {}).get(step, ())
                 self._warm_fdi = self._fdi_in.get(j, {}).get(step)
+                self._warm_res = self._res_in.get(j, {}).get(step)
                 return self.inbox[j][step].copy()
             for reply in self.session.get(selector, timeout=0.5):
                 if reply.ok is None:
@@ -1138,6 +1154,7 @@ class Agent(Node):
                     if est.fdi is not None:
                         self._warm_knowledge = _exclusions_in(est.fdi)
                         self._warm_fdi = est.fdi
+                        self._warm_res = est.res
                     return est.array.copy()
             if time.monotonic() > deadline:
                 return None  # no answer: cold it is
