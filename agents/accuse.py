@@ -37,6 +37,10 @@ Sender j stands out at robot i at step k iff
    the relay. A liar whose observer is the honest one reports its true,
    small disagreements and is accused by its neighbours while the lie is new.
 
+An excuse (test 3) that alone has kept j from standing out for ``grace`` seconds holds only if something backs
+it (:meth:`Accuser._backed`): the robot it names accused by a robot other than j or blocklisted, or, beside
+``[fdi]``, j or that robot isolated by i's own FDI detector (a stuck robot's honest excuse is a fault's).
+
 A sender that stands out ``persistence`` steps in a row while robot i judges
 (``arm_after`` after the start and any restart, :class:`agents.fdi.ArmClock`,
 and ``settle`` after a blocklisting came into force at i)
@@ -147,7 +151,9 @@ class AccuseParams:
         Steps an accusation may be later than its hops (lost messages).
     grace : float or None
         How long a sender's excuse (test 3) holds when it alone keeps the sender from standing out and
-        nobody but the sender accused the robot it names [s]; None: for ever (the excuse always trusted).
+        nothing backs it (:meth:`Accuser._backed`: the robot it names accused by another robot or blocklisted;
+        beside ``[fdi]``, the sender or that robot isolated by the row's own FDI detector) [s]; None: for ever
+        (the excuse always trusted). :func:`default_params`: 2 s beside ``[fdi]``, None without.
     """
 
     f: int = 1

@@ -21,10 +21,10 @@ arming as the detector has them; s_min is the smallest s for which F + 1 honest 
 enough that the quorum's effect step (the second accusation plus ``horizon``) comes within 5 s of the lie's start.
 No run of this script accuses anyone (persistence is set out of reach): the accusations are predicted.
 
-The closed-form reading (the table's columns): the liar stands out at its neighbour i once s G > 1 with
-G = max_t max_b |D_ij,b| / theta_b, and dominates i's honest senders once s (G - rho H) > rho E, with H their
-response and E their fault-free score at the same time: s_min ~ max(1/G, rho E / (G - rho H)). A team whose honest
-senders share the lie quickly (many neighbours each: H near G / rho) needs a large lie.
+The table's columns: G = max_b |D_ij,b| / theta_b at the liar's neighbour i and the step where it peaks (the
+liar's score per metre of lie: it stands out once s G > 1, so s_min >= 1/G), H the largest of i's other senders'
+at that step and E their fault-free score then. Dominance (s G >= rho (s H + E), roughly) is what lifts s_min above
+1/G: by the most where the fault-free disagreement E is large (the dense team's estimates still converge at 21 s).
 """
 
 from __future__ import annotations
@@ -166,16 +166,14 @@ def main(argv: list[str] | None = None) -> int:
              f"response to a {PROBE_M:g} m lie (noise-free) on the fault-free run. G, H, E at the liar's "
              "neighbours over the 5 s after the lie's start (per metre of lie, per threshold; E fault-free). "
              "Measured: resilience_eval's grid (0.01, 0.03, 0.1, 0.3, 1 m).", "",
-             "| team | lie | liar | G [1/m] | H [1/m] | E | 1/G [m] | rho E/(G - rho H) [m] | s_min derived [m] | "
-             "s_min measured [m] |", "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
-    rho = accuse.AccuseParams().dominance
+             "| team | lie | liar | G [1/m] | H [1/m] | E | 1/G [m] | s_min derived [m] | s_min measured [m] |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
     for team in [t for t in args.teams.split(",") if t]:
         for kind in [k for k in args.kinds.split(",") if k]:
             for liar in LIARS[team]:
                 found, g, h, e = s_min(team, kind, liar)
-                closed = rho * e / (g - rho * h) if g > rho * h else float("inf")
                 lines.append(f"| {team} | {kind} | {liar} | {g:.1f} | {h:.1f} | {e:.2f} | {1 / g:.3f} | "
-                             f"{closed:.3f} | {'> 3' if found is None else f'{found:.3f}'} | "
+                             f"{'> 3' if found is None else f'{found:.3f}'} | "
                              f"{MEASURED.get((team, kind), float('nan')):g} |")
                 print(lines[-1], file=sys.stderr, flush=True)
     print("\n".join(lines))

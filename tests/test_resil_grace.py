@@ -88,7 +88,9 @@ def test_beside_fdi_an_excused_liar_on_its_own_block_is_fdis_to_name() -> None:
 @pytest.mark.timeout(300)
 def test_lockstep_equals_the_simulator_with_the_grace_beside_fdi(tmp_path: Path) -> None:
     """Robot 1 stuck and robot 3 lying on every block about its scores too: the FDI isolations that back an
-    excuse are each robot process's own detector's, as the simulator's."""
+    excuse are each robot process's own detector's, as the simulator's. Nobody accuses the stuck robot; robot 4
+    accuses the liar once the grace is over, robot 2 (beside the stuck robot, whose disagreement dominates
+    there) does not, so the liar is not blocklisted in this run."""
     sc = paper(26.0, actuator_faults=[STUCK], robot_faults=[{**EXCUSED, "blocks": "all"}])
     spec = tmp_path / "grace.toml"
     spec.write_text(dumps(sc.raw))
@@ -101,6 +103,7 @@ def test_lockstep_equals_the_simulator_with_the_grace_beside_fdi(tmp_path: Path)
     got = Trace.load(out / "trace.npz")
     np.testing.assert_array_equal(got.x, ref.x)
     np.testing.assert_array_equal(got.xhat, ref.xhat)
-    assert blk is not None and set(blk.blocklisted_steps()) == {3}
+    assert blk is not None and blk.blocklisted_steps() == {}
+    assert [(e.observer, e.event, e.target, e.step) for e in blk.events] == [(4, "accused", 3, 470)]
     lines = (out / "resilience.jsonl").read_text().splitlines()
-    assert sum('"blocklisted"' in line for line in lines) == sum(e.event == "blocklisted" for e in blk.events)
+    assert len(lines) == 1 and '"accused"' in lines[0] and '"robot": 4' in lines[0], lines
