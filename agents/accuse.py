@@ -193,8 +193,10 @@ class AccuseParams:
 #: would blocklist the stuck robot (``docs/resilience.md``, "An excuse must be backed").
 GRACE_S: float | None = None
 
-#: The ``grace`` :func:`default_params` gives beside ``[fdi]`` [s]: the robots a robot's FDI detector isolates
-#: back an excuse (:meth:`Accuser._backed`), so a stuck robot's is kept and a liar's that nobody backs holds 2 s.
+#: The ``grace`` :func:`default_params` gives beside ``[fdi]`` with the plain observer [s]: the robots a robot's
+#: FDI detector isolates back an excuse (:meth:`Accuser._backed`), so a stuck robot's is kept and a liar's that
+#: nobody backs holds 2 s. Not with the trimmed observer: W-MSR hides a stuck robot from its neighbours'
+#: residuals (only it isolates itself), and the grace would blocklist it.
 GRACE_FDI_S: float | None = 2.0
 
 
@@ -225,8 +227,10 @@ def params_for(schedule: Schedule, dt: float, position_std: float, f: int = 1, t
                persistence_s: float | None = None, fdi: bool = False) -> AccuseParams:
     """The settings of a scenario's ``[resilience]`` table: :func:`default_params`, with ``threshold`` [m] (the
     other blocks' theta; the own block's is 1.5 times it, the defaults' ratio) and ``persistence_s`` [s] where
-    given; ``fdi``: the scenario has an ``[fdi]`` table (the grace of an excuse). The simulator and every robot
-    process call this, so they run the same detector."""
+    given; ``fdi``: the scenario has an ``[fdi]`` table and the plain observer (not ``trimmed``), whose
+    neighbours' residuals see a stuck robot (the grace of an excuse: with W-MSR only the stuck robot itself
+    isolates itself, so nothing would back its excuse). The simulator and every robot process call this, so they
+    run the same detector."""
     p = default_params(schedule, dt, position_std, f, fdi)
     if threshold is not None:
         p = dataclasses.replace(p, threshold_own=1.5 * threshold, threshold_other=threshold)

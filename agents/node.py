@@ -289,7 +289,8 @@ class Agent(Node):
         # [resilience] blocklist or both: this robot's row of the accusation detector (agents.accuse), and what
         # its neighbours' estimates carried (neighbour -> step -> their accusations and top scores)
         self.acc = (Accuser(params_for(scenario.schedule, scenario.dt, scenario.position_std, res.f, res.threshold,
-                                       res.persistence_s, scenario.fdi is not None), n, scenario.dim, [self.idx],
+                                       res.persistence_s, scenario.fdi is not None and not res.trimmed), n,
+                                     scenario.dim, [self.idx],
                             scenario.dt, hops(scenario.schedule)) if res is not None and blocklist else None)
         self.acc_arm = ArmClock(scenario.schedule, scenario.dt) if self.acc is not None else None
         self._res_in: dict[int, dict[int, wire.EstimateRes | None]] = {}

@@ -50,6 +50,19 @@ def test_beside_fdi_a_stuck_honest_robot_is_never_accused(action: str) -> None:
     assert {(o, t) for o, t, _ in summ["fdi"]["isolations"]} >= {(2, 1), (5, 1)}
 
 
+def test_with_the_trimmed_observer_beside_the_grace_is_off_and_a_stuck_robot_is_never_accused() -> None:
+    """W-MSR hides robot 1's fault from its neighbours' residuals (only robot 1 isolates itself, step 432), so no
+    isolation could back its excuse: with the grace, robots 2 and 5 would accuse it (479, 489) and every robot
+    blocklist it at 499; the grace is off with ``mode = "both"``."""
+    doc = copy.deepcopy(paper().raw)
+    doc.update(actuator_faults=[STUCK], resilience={"mode": "both"})
+    sc = parse(doc, "<both>")
+    assert sc.resilience is not None and sc.resilience.trimmed
+    _, summ, fdi, blk = run_all(sc)
+    assert blk is not None and blk.params.grace is None and blk.events == []
+    assert {(o, t) for o, t, _ in summ["fdi"]["isolations"]} == {(1, 1)}
+
+
 def test_without_the_isolations_backing_it_the_stuck_robot_would_be_blocklisted(
         monkeypatch: pytest.MonkeyPatch) -> None:
     """The rule the test above checks, removed: the grace alone blocklists the stuck robot."""

@@ -425,7 +425,7 @@ class SimBlocklist:
         self.sc = scenario
         n = scenario.n_agents
         self.params = p = params_for(scenario.schedule, scenario.dt, scenario.position_std, res.f, res.threshold,
-                                     res.persistence_s, scenario.fdi is not None)
+                                     res.persistence_s, scenario.fdi is not None and not res.trimmed)
         self.acc = Accuser(p, n, scenario.dim, range(n), scenario.dt, hops(scenario.schedule))
         self.arm = ArmClock(scenario.schedule, scenario.dt)
         self.events: list[AccuseEvent] = []
