@@ -878,6 +878,7 @@ class Agent(Node):
         assert acc is not None and self.acc_arm is not None  # set together
         n, d = sc.n_agents, sc.dim
         fdi_events: list[FdiEvent] = []
+        held = False
         if det is not None:  # [fdi] beside: the exclusions first (none from a sender blocklisted before k)
             for j in sorted(got):
                 excl = self._carried.get(j, {}).get(sources[j])
@@ -888,7 +889,10 @@ class Agent(Node):
                                 if signed is not None else ())
                     det.merge(0, excl)
             self._false_exclusions(k)
-            fdi_events = det.enter(k, blocked=acc.blocked)
+            # restarted at k: its announcements count once it has caught up on the blocklist (below), or a liar
+            # the team blocklisted before its announcement's effect step would count for it alone
+            held = self.join_step is not None and k == self._start_step
+            fdi_events = [] if held else det.enter(k, blocked=acc.blocked)
         fresh = self._judged(k, got, sources)
         carried = {j: self._res_in.get(j, {}).get(k) for j in fresh}
         for j in fresh:
@@ -903,6 +907,8 @@ class Agent(Node):
             if liar == self.i:
                 acc.forge(0, accuser - 1, accused - 1, k)
         events = acc.enter(k)
+        if det is not None and held:
+            fdi_events = det.enter(k, blocked=acc.blocked)
         published = np.zeros((n, n, d))
         crossing = np.zeros((1, n), dtype=bool)
         excuses: list[Excuse] = [NO_EXCUSE] * n

@@ -159,11 +159,16 @@ def _run(scenario: Scenario, centralized: bool, progress: Callable[[int], None] 
                 now, late = _delayed_links(sched, adjacency, k, dt, seed)
             else:
                 now, late = adjacency, []
+            # with the quorum, a robot restarting at k counts its announcements once it has caught up on the
+            # blocklist (SimFdi.begin's hold, then enter_held), as a robot process does (Agent._advance_blocklist)
+            held = _restarting(sched, k, dt, n) if fdi is not None and blk is not None and crashes else None
             if fdi is not None:  # what a blocklisted sender's estimate carries is left out, its exclusions too
                 fdi_now, fdi_late = blk.live(now, late) if blk is not None else (now, late)
-                fdi.begin(k, fdi_now, fdi_late, up, blk.acc.blocked if blk is not None else None)
+                fdi.begin(k, fdi_now, fdi_late, up, blk.acc.blocked if blk is not None else None, held)
             if blk is not None:
                 blk.begin(k, now)
+                if fdi is not None and held is not None:
+                    fdi.enter_held(k, held, up, blk.acc.blocked)
         # What every robot publishes (a lying robot's estimate is off on the blocks it lies about): what its
         # neighbours sum and what the trace holds, as a run's recording does. Its own estimate is not changed.
         pub = scenario.published_all(xhat, k, frozen) if lies else xhat
@@ -247,6 +252,16 @@ def _run(scenario: Scenario, centralized: bool, progress: Callable[[int], None] 
     ), fdi, blk
 
 
+def _restarting(sched: Schedule, k: int, dt: float, n: int) -> np.ndarray | None:
+    """(N,) bool: the robots that restart at step k (None: none)."""
+    restarting = sched.restarts(k, dt)
+    if not restarting:
+        return None
+    held = np.zeros(n, dtype=bool)
+    held[[i - 1 for i in restarting]] = True
+    return held
+
+
 def _members(fdi: SimFdi | None, blk: SimBlocklist | None) -> np.ndarray | None:
     """The team of the error metrics at this step: the robots nobody has excluded (FDI) nor blocklisted (None:
     everyone)."""
@@ -319,10 +334,11 @@ class SimFdi:
         self.det.reset(agent - 1, self.det.carried(source - 1) if source is not None else None)
 
     def begin(self, k: int, adjacency: FloatArray, late: list[tuple[int, int, int]], up: np.ndarray,
-              blocked: np.ndarray | None = None) -> None:
+              blocked: np.ndarray | None = None, held: np.ndarray | None = None) -> None:
         """Step k before the errors: merge what the crossing estimates carry, a liar's false announcements
         (``false_fdi``), bring due exclusions into force (with the quorum, counted over the announcers not in
-        ``blocked``, the blocklistings in force before k)."""
+        ``blocked``, the blocklistings in force before k). The rows ``held`` (robots restarting at k, with the
+        blocklist) bring theirs into force after their blocklist has caught up (:meth:`enter_held`)."""
         det = self.det
         max_delay = self.sc.schedule.max_delay
         carried = ([det.carried(j) for j in range(det.n)]
@@ -349,12 +365,21 @@ class SimFdi:
         for liar, announcer, target in self.sc.forged_exclusions(k):
             if up[liar - 1]:
                 det.forge(k, liar - 1, announcer - 1, target - 1)
-        for e in det.enter(k, up, blocked):
+        self._entered(det.enter(k, up if held is None else up & ~held, blocked))
+
+    def enter_held(self, k: int, held: np.ndarray, up: np.ndarray, blocked: np.ndarray) -> None:
+        """Step k, after the blocklist's: the rows ``held`` (restarting at k) bring their exclusions into force,
+        counted over the announcers not in ``blocked`` (their blocklist caught up at k: a liar the team
+        blocklisted before its announcement's effect step counts no more for them than for the team)."""
+        self._entered(self.det.enter(k, up & held, blocked))
+
+    def _entered(self, events: list[FdiEvent]) -> None:
+        for e in events:
             self.events.append(e)
             if e.observer not in self._liars:
                 self._excluded_at.setdefault(e.target - 1, e.step)
         if self._excluded_at:
-            members = np.ones(det.n, dtype=bool)
+            members = np.ones(self.det.n, dtype=bool)
             members[list(self._excluded_at)] = False
             self.members = members
 
