@@ -221,6 +221,14 @@ def _exclusions_out(z: np.ndarray, det: Detector) -> wire.EstimateFdi:
 
 
 @functools.lru_cache(maxsize=64)
+def _announcer_certs(claims: Iterable[tuple[int, int, int]], res: wire.EstimateRes | None) -> list[int]:
+    """The announcers (1-based, sorted) whose certificates an estimate's ``fdi`` field carries under ``--secure``:
+    those of ``claims`` that its ``res`` field does not carry already as accusers (each certificate once an
+    estimate; a receiver checks an announcement with the certificates of both fields)."""
+    in_res = {a for a, _ in res.certs} if res is not None else set()
+    return sorted({t[0] for t in claims} - in_res)
+
+
 def _up_mask(state: LinkState) -> np.ndarray:
     """(N,) bool: the robots up in a link state (read-only; one per state)."""
     if not state.down:
@@ -281,8 +289,9 @@ class Agent(Node):
         # [resilience] blocklist or both: this robot's row of the accusation detector (agents.accuse), and what
         # its neighbours' estimates carried (neighbour -> step -> their accusations and top scores)
         self.acc = (Accuser(params_for(scenario.schedule, scenario.dt, scenario.position_std, res.f, res.threshold,
-                                       res.persistence_s), n, scenario.dim, [self.idx], scenario.dt,
-                            hops(scenario.schedule)) if res is not None and blocklist else None)
+                                       res.persistence_s, scenario.fdi is not None and not res.trimmed), n,
+                                     scenario.dim, [self.idx],
+                            scenario.dt, hops(scenario.schedule)) if res is not None and blocklist else None)
         self.acc_arm = ArmClock(scenario.schedule, scenario.dt) if self.acc is not None else None
         self._res_in: dict[int, dict[int, wire.EstimateRes | None]] = {}
         # --secure with the blocklist: this robot signs the accusations it originates and checks those it is
@@ -322,6 +331,7 @@ class Agent(Node):
         self.phases: phases.Phases | None = None  # real time with FORMATION_PHASES=1: CPU per phase (bus.phases)
         self._warm_knowledge: tuple[tuple[int, ...], ...] = ()
         self._warm_fdi: wire.EstimateFdi | None = None  # --secure: the warm source's signed announcements
+        self._warm_res: wire.EstimateRes | None = None  # ... and its accusations' certificates, which they may use
 
         self.pub_est = self.publisher(keys.estimate_key(ns, self.i))
         self.pub_cmd = self.publisher(keys.cmd_key(ns, self.i))
@@ -548,12 +558,6 @@ class Agent(Node):
 
     # ------------------------------------------------------------------ publishing
     def publish_estimate(self, step: int, xhat: np.ndarray) -> None:
-        fdi = None
-        if self.det is not None:
-            fdi = _exclusions_out(self._z_prev, self.det)
-            if self.signer is not None and fdi.claims:  # --secure: each announcement with its announcer's signature
-                fdi = fdi._replace(sig=tuple(self._ex_signature(t) for t in fdi.claims),
-                                   certs=tuple((a, self._certificate(a)) for a in sorted({t[0] for t in fdi.claims})))
         res = None
         if self.acc is not None:  # its accusations (1-based) and its two largest scores (0: none)
             (a1, z1), (a2, z2) = self.acc.excuse(0)
@@ -564,6 +568,12 @@ class Agent(Node):
             if self.signer is not None and acc:
                 res = res._replace(sig=tuple(self._signature(t) for t in acc),
                                    certs=tuple((a, self._certificate(a)) for a in sorted({t[0] for t in acc})))
+        fdi = None
+        if self.det is not None:
+            fdi = _exclusions_out(self._z_prev, self.det)
+            if self.signer is not None and fdi.claims:  # --secure: each announcement with its announcer's signature
+                fdi = fdi._replace(sig=tuple(self._ex_signature(t) for t in fdi.claims),
+                                   certs=tuple((a, self._certificate(a)) for a in _announcer_certs(fdi.claims, res)))
         sent = self.sc.published(xhat, self.i, step, self._frozen) if self.sc.robot_faults else xhat  # a lie
         payload = wire.encode_estimate(self.i, step, self.sc.time(step), self.epoch, sent, fdi, res)
         self.history[step] = payload
@@ -589,14 +599,17 @@ class Agent(Node):
             sig = self._exsigs[t] = self.signer.sign(*t, what="announcement")
         return sig
 
-    def _authentic_claims(self, sender: int, fdi: wire.EstimateFdi) -> list[tuple[int, int, int]]:
+    def _authentic_claims(self, sender: int, fdi: wire.EstimateFdi, res: wire.EstimateRes | None = None
+                          ) -> list[tuple[int, int, int]]:
         """The announcements of ``fdi`` (from ``sender``, 0-based for the detector) whose announcer's signature
         checks; the others are dropped, counted (``rejected["announcement_refused"]``) and logged once each. One
         that would not change what this robot knows is not checked, as the simulator's
-        :meth:`formation.sim.simulator.SimFdi._authentic`."""
+        :meth:`formation.sim.simulator.SimFdi._authentic`. The certificates are those of ``fdi`` and of ``res``,
+        the same estimate's accusations (an announcer that accuses too has its certificate there only)."""
         assert self.det is not None
         known = self.det.claims[0]
-        taken = self._signed(sender, fdi.claims, fdi.sig, fdi.certs, "announcement", self._exsigs, self._ex_refused,
+        certs = (*fdi.certs, *(res.certs if res is not None else ()))
+        taken = self._signed(sender, fdi.claims, fdi.sig, certs, "announcement", self._exsigs, self._ex_refused,
                              lambda a, v, e: known.get((a - 1, v - 1), e + 1) <= e,
                              lambda a, v, e: f"the announcement of robot {v}'s exclusion (effect step {e}) "
                                              f"by robot {a}")
@@ -865,16 +878,21 @@ class Agent(Node):
         assert acc is not None and self.acc_arm is not None  # set together
         n, d = sc.n_agents, sc.dim
         fdi_events: list[FdiEvent] = []
+        held = False
         if det is not None:  # [fdi] beside: the exclusions first (none from a sender blocklisted before k)
             for j in sorted(got):
                 excl = self._carried.get(j, {}).get(sources[j])
                 if excl and not acc.blocked[0, j - 1]:
                     if self.verifier is not None and det.quorum is not None:  # --secure: signed announcements
                         signed = self._fdi_in.get(j, {}).get(sources[j])
-                        excl = tuple(self._authentic_claims(j, signed)) if signed is not None else ()
+                        excl = (tuple(self._authentic_claims(j, signed, self._res_in.get(j, {}).get(sources[j])))
+                                if signed is not None else ())
                     det.merge(0, excl)
             self._false_exclusions(k)
-            fdi_events = det.enter(k, blocked=acc.blocked)
+            # restarted at k: its announcements count once it has caught up on the blocklist (below), or a liar
+            # the team blocklisted before its announcement's effect step would count for it alone
+            held = self.join_step is not None and k == self._start_step
+            fdi_events = [] if held else det.enter(k, blocked=acc.blocked)
         fresh = self._judged(k, got, sources)
         carried = {j: self._res_in.get(j, {}).get(k) for j in fresh}
         for j in fresh:
@@ -889,6 +907,8 @@ class Agent(Node):
             if liar == self.i:
                 acc.forge(0, accuser - 1, accused - 1, k)
         events = acc.enter(k)
+        if det is not None and held:
+            fdi_events = det.enter(k, blocked=acc.blocked)
         published = np.zeros((n, n, d))
         crossing = np.zeros((1, n), dtype=bool)
         excuses: list[Excuse] = [NO_EXCUSE] * n
@@ -902,7 +922,8 @@ class Agent(Node):
                 (a1, z1), (a2, z2) = r.top
                 excuses[j - 1] = ((a1 - 1, z1), (a2 - 1, z2))
         judging = np.array([self.acc_arm.judging(k, acc.params.arm_after, self._start_step)])
-        events += acc.observe(k, published, xhat[None], pose[None], crossing, excuses, judging)
+        faulty = det.isolated | det.excluded if det is not None else None  # FDI's isolations back an excuse
+        events += acc.observe(k, published, xhat[None], pose[None], crossing, excuses, judging, faulty)
         if events:
             self.report_accusations(events)
         blocked = acc.blocked_set(0)
@@ -1101,7 +1122,8 @@ class Agent(Node):
                 if self.det is not None:  # and the exclusions it knew (agents.fdi: a warm restart's knowledge)
                     signed = self._warm_fdi
                     if self.verifier is not None and self.det.quorum is not None:  # --secure: checked as carried
-                        self.det.merge(0, self._authentic_claims(source, signed) if signed is not None else ())
+                        self.det.merge(0, self._authentic_claims(source, signed, self._warm_res)
+                                       if signed is not None else ())
                     else:
                         self.det.merge(0, self._warm_knowledge)
                 print(f"{self.label}: warm restart at step {k} from robot {source}'s estimate",
@@ -1118,10 +1140,12 @@ class Agent(Node):
         selector = keys.estimate_selector(self.ns, j, step) if step is not None else keys.estimate_key(self.ns, j)
         self._warm_knowledge = ()
         self._warm_fdi = None
+        self._warm_res = None
         while True:
             if step is not None and j in self.inbox and step in self.inbox[j]:
                 self._warm_knowledge = self._carried.get(j, {}).get(step, ())
                 self._warm_fdi = self._fdi_in.get(j, {}).get(step)
+                self._warm_res = self._res_in.get(j, {}).get(step)
                 return self.inbox[j][step].copy()
             for reply in self.session.get(selector, timeout=0.5):
                 if reply.ok is None:
@@ -1137,6 +1161,7 @@ class Agent(Node):
                     if est.fdi is not None:
                         self._warm_knowledge = _exclusions_in(est.fdi)
                         self._warm_fdi = est.fdi
+                        self._warm_res = est.res
                     return est.array.copy()
             if time.monotonic() > deadline:
                 return None  # no answer: cold it is

@@ -159,11 +159,16 @@ def _run(scenario: Scenario, centralized: bool, progress: Callable[[int], None] 
                 now, late = _delayed_links(sched, adjacency, k, dt, seed)
             else:
                 now, late = adjacency, []
+            # with the quorum, a robot restarting at k counts its announcements once it has caught up on the
+            # blocklist (SimFdi.begin's hold, then enter_held), as a robot process does (Agent._advance_blocklist)
+            held = _restarting(sched, k, dt, n) if fdi is not None and blk is not None and crashes else None
             if fdi is not None:  # what a blocklisted sender's estimate carries is left out, its exclusions too
                 fdi_now, fdi_late = blk.live(now, late) if blk is not None else (now, late)
-                fdi.begin(k, fdi_now, fdi_late, up, blk.acc.blocked if blk is not None else None)
+                fdi.begin(k, fdi_now, fdi_late, up, blk.acc.blocked if blk is not None else None, held)
             if blk is not None:
                 blk.begin(k, now)
+                if fdi is not None and held is not None:
+                    fdi.enter_held(k, held, up, blk.acc.blocked)
         # What every robot publishes (a lying robot's estimate is off on the blocks it lies about): what its
         # neighbours sum and what the trace holds, as a run's recording does. Its own estimate is not changed.
         pub = scenario.published_all(xhat, k, frozen) if lies else xhat
@@ -196,7 +201,8 @@ def _run(scenario: Scenario, centralized: bool, progress: Callable[[int], None] 
                 history.pop(k - max_delay - 1, None)
             links = adjacency
             if blk is not None:  # judge what crossed, then leave the blocklisted senders out
-                now, late = blk.observe(k, pub, xhat, y, now, late, up)
+                now, late = blk.observe(k, pub, xhat, y, now, late, up,
+                                        fdi.det.isolated | fdi.det.excluded if fdi is not None else None)
                 if blk.acc.blocked.any():
                     links = now
             if trim is not None:  # the W-MSR term, no neighbour counted (agents.observer.trimmed_agent_step)
@@ -246,6 +252,16 @@ def _run(scenario: Scenario, centralized: bool, progress: Callable[[int], None] 
     ), fdi, blk
 
 
+def _restarting(sched: Schedule, k: int, dt: float, n: int) -> np.ndarray | None:
+    """(N,) bool: the robots that restart at step k (None: none)."""
+    restarting = sched.restarts(k, dt)
+    if not restarting:
+        return None
+    held = np.zeros(n, dtype=bool)
+    held[[i - 1 for i in restarting]] = True
+    return held
+
+
 def _members(fdi: SimFdi | None, blk: SimBlocklist | None) -> np.ndarray | None:
     """The team of the error metrics at this step: the robots nobody has excluded (FDI) nor blocklisted (None:
     everyone)."""
@@ -255,7 +271,8 @@ def _members(fdi: SimFdi | None, blk: SimBlocklist | None) -> np.ndarray | None:
 
 
 def _team(fdi: SimFdi | None, blk: SimBlocklist | None, n_steps: int) -> np.ndarray | None:
-    """Who is in the team at each step: out from the first step any robot excluded or blocklisted it."""
+    """Who is in the team at each step: out from the first step any honest robot (not a liar,
+    :attr:`experiment.scenario.Scenario.liars`) excluded or blocklisted it."""
     out = dict(fdi.excluded_steps()) if fdi is not None else {}
     for v, s in (blk.blocklisted_steps() if blk is not None else {}).items():
         out[v] = min(s, out.get(v, s))
@@ -294,7 +311,8 @@ class SimFdi:
         # None: no robot carried anything at that step
         self._carried_history: dict[int, list[tuple[tuple[int, ...], ...]] | None] = {}
         self._desired: dict[frozenset[int], Desired] = {}
-        self._excluded_at: dict[int, int] = {}  # target (0-based) -> the first step any robot excluded it
+        self._excluded_at: dict[int, int] = {}  # target (0-based) -> the first step any honest robot excluded it
+        self._liars = frozenset(scenario.liars)  # 1-based: their own views are not the team's
         self.members: np.ndarray | None = None  # the team of the error metrics at this step (None: everyone)
         self._judging = np.zeros(n, dtype=bool)
         # with the quorum and [resilience] authenticated (what --secure gives a robot process): a carried
@@ -316,10 +334,11 @@ class SimFdi:
         self.det.reset(agent - 1, self.det.carried(source - 1) if source is not None else None)
 
     def begin(self, k: int, adjacency: FloatArray, late: list[tuple[int, int, int]], up: np.ndarray,
-              blocked: np.ndarray | None = None) -> None:
+              blocked: np.ndarray | None = None, held: np.ndarray | None = None) -> None:
         """Step k before the errors: merge what the crossing estimates carry, a liar's false announcements
         (``false_fdi``), bring due exclusions into force (with the quorum, counted over the announcers not in
-        ``blocked``, the blocklistings in force before k)."""
+        ``blocked``, the blocklistings in force before k). The rows ``held`` (robots restarting at k, with the
+        blocklist) bring theirs into force after their blocklist has caught up (:meth:`enter_held`)."""
         det = self.det
         max_delay = self.sc.schedule.max_delay
         carried = ([det.carried(j) for j in range(det.n)]
@@ -346,11 +365,21 @@ class SimFdi:
         for liar, announcer, target in self.sc.forged_exclusions(k):
             if up[liar - 1]:
                 det.forge(k, liar - 1, announcer - 1, target - 1)
-        for e in det.enter(k, up, blocked):
+        self._entered(det.enter(k, up if held is None else up & ~held, blocked))
+
+    def enter_held(self, k: int, held: np.ndarray, up: np.ndarray, blocked: np.ndarray) -> None:
+        """Step k, after the blocklist's: the rows ``held`` (restarting at k) bring their exclusions into force,
+        counted over the announcers not in ``blocked`` (their blocklist caught up at k: a liar the team
+        blocklisted before its announcement's effect step counts no more for them than for the team)."""
+        self._entered(self.det.enter(k, up & held, blocked))
+
+    def _entered(self, events: list[FdiEvent]) -> None:
+        for e in events:
             self.events.append(e)
-            self._excluded_at.setdefault(e.target - 1, e.step)
+            if e.observer not in self._liars:
+                self._excluded_at.setdefault(e.target - 1, e.step)
         if self._excluded_at:
-            members = np.ones(det.n, dtype=bool)
+            members = np.ones(self.det.n, dtype=bool)
             members[list(self._excluded_at)] = False
             self.members = members
 
@@ -392,7 +421,7 @@ class SimFdi:
         return _team_desired(self.sc, self._desired, excluded, k)
 
     def excluded_steps(self) -> dict[int, int]:
-        """``{robot (1-based): the first step any robot excluded it}``."""
+        """``{robot (1-based): the first step any honest robot (not a liar) excluded it}``."""
         return {j + 1: s for j, s in sorted(self._excluded_at.items())}
 
     def compensation(self) -> dict[int, list[float]]:
@@ -421,12 +450,13 @@ class SimBlocklist:
         self.sc = scenario
         n = scenario.n_agents
         self.params = p = params_for(scenario.schedule, scenario.dt, scenario.position_std, res.f, res.threshold,
-                                     res.persistence_s)
+                                     res.persistence_s, scenario.fdi is not None and not res.trimmed)
         self.acc = Accuser(p, n, scenario.dim, range(n), scenario.dt, hops(scenario.schedule))
         self.arm = ArmClock(scenario.schedule, scenario.dt)
         self.events: list[AccuseEvent] = []
         self._desired: dict[frozenset[int], Desired] = {}
-        self._blocked_at: dict[int, int] = {}  # target (0-based) -> the first step any robot blocklisted it
+        self._blocked_at: dict[int, int] = {}  # target (0-based) -> the first step any honest robot blocklisted it
+        self._liars = frozenset(scenario.liars)  # 1-based: their own views are not the team's
         self.members: np.ndarray | None = None  # the team of the error metrics at this step (None: everyone)
         self._judging = np.zeros(n, dtype=bool)
         self._excuses = [NO_EXCUSE] * n
@@ -472,7 +502,8 @@ class SimBlocklist:
             acc.forge(liar - 1, accuser - 1, accused - 1, k)
         for e in acc.enter(k):
             self.events.append(e)
-            self._blocked_at.setdefault(e.target - 1, e.step)
+            if e.observer not in self._liars:
+                self._blocked_at.setdefault(e.target - 1, e.step)
         if self._blocked_at:
             members = np.ones(n, dtype=bool)
             members[list(self._blocked_at)] = False
@@ -499,9 +530,11 @@ class SimBlocklist:
         return out
 
     def observe(self, k: int, pub: FloatArray, xhat: FloatArray, y: FloatArray, now: FloatArray,
-                late: list[tuple[int, int, int]], up: np.ndarray) -> tuple[FloatArray, list[tuple[int, int, int]]]:
+                late: list[tuple[int, int, int]], up: np.ndarray, faulty: np.ndarray | None = None
+                ) -> tuple[FloatArray, list[tuple[int, int, int]]]:
         """Step k's detector on the estimates of k that crossed; the links ``now`` and ``late`` less the senders
-        each robot has blocklisted."""
+        each robot has blocklisted. ``faulty``: with ``[fdi]`` beside, the robots each robot's FDI detector has
+        isolated or excluded (:meth:`agents.accuse.Accuser.observe`)."""
         acc = self.acc
         live = now * ~acc.blocked if acc.blocked.any() else now
         crossing = live > 0
@@ -509,7 +542,7 @@ class SimBlocklist:
         self._judging &= up
         sent: np.ndarray = np.asarray(crossing.any(axis=0))
         fired = acc.observe(k, pub, xhat, y, crossing, [self._excuses[j] if sent[j] else NO_EXCUSE
-                                                        for j in range(acc.n)], self._judging)
+                                                        for j in range(acc.n)], self._judging, faulty)
         for e in fired:
             self._announced(e.observer - 1, e.target - 1)
         self.events += fired
@@ -543,7 +576,7 @@ class SimBlocklist:
         return _team_desired(self.sc, self._desired, excluded, k)
 
     def blocklisted_steps(self) -> dict[int, int]:
-        """``{robot (1-based): the first step any robot blocklisted it}``."""
+        """``{robot (1-based): the first step any honest robot (not a liar) blocklisted it}``."""
         return {j + 1: s for j, s in sorted(self._blocked_at.items())}
 
     def team(self, n_steps: int) -> np.ndarray | None:
