@@ -32,7 +32,7 @@ from typing import cast
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from agents.controller import Desired, Gains, formation_feedforward
+from agents.controller import Desired, Gains, formation_feedforward, step_terms
 from agents.tasks import FloatArray, mean_weights, row_tiling
 
 
@@ -191,16 +191,16 @@ def observer_controller_step(
     ko, k1c, k2c = gains.ko, gains.k1c, gains.k2c
     n_agents = estimate.shape[-2]
     m = mean_weights(n_agents) @ estimate  # sigma1 (3), without re-validating the shape
+    terms = step_terms(desired, gains, dt)  # W, dt W and s1d' + k1c s1d: rows of a table, read only
     # s = s1d' + k1c (s1d - m) + k2c m, with one small operation fewer
-    shift = (desired.sigma1_dot + k1c * desired.sigma1) + (k2c - k1c) * m  # (R, n)
-    feed = formation_feedforward(desired, gains)  # W (N, n), a fresh array
+    shift = terms.base + (k2c - k1c) * m  # (R, n)
+    feed = terms.feed  # W (N, n)
     rows = np.arange(np.shape(index)[0])
     own = estimate[rows, index, :]
     command = (feed[index] + shift) - k2c * own
     deg = np.asarray(n_neighbours, dtype=np.float64)
     nxt = estimate * (1.0 - dt * (ko * deg + k2c))[..., None, None]
-    feed *= dt
-    nxt += feed
+    nxt += terms.feed_dt
     _add_on_every_row(nxt, dt * shift)
     neighbour_sum *= dt * ko  # the caller's scratch sum, not an input estimate
     nxt += neighbour_sum
@@ -249,34 +249,31 @@ def _one_robot_step(
     """
     ko, k1c, k2c = gains.ko, gains.k1c, gains.k2c
     n_agents, dim = estimate.shape
-    feed = formation_feedforward(desired, gains)  # W (N, n), a fresh array
+    terms = step_terms(desired, gains, dt)  # W, dt W and s1d' + k1c s1d: rows of a table, read only
     nxt = estimate * (1.0 - dt * (ko * n_neighbours + k2c))
     c = dt * ko
     kk = k2c - k1c
     if dim == 2 and nxt.flags.c_contiguous:
         mx, my = (mean_weights(n_agents) @ estimate).tolist()  # sigma1 (3)
-        sdx, sdy = _floats(desired.sigma1_dot)
-        s1x, s1y = _floats(desired.sigma1)
-        shx, shy = (sdx + k1c * s1x) + kk * mx, (sdy + k1c * s1y) + kk * my
-        wx, wy = feed[index].tolist()
+        bx, by = terms.base.tolist()
+        shx, shy = bx + kk * mx, by + kk * my
+        wx, wy = terms.feed[index].tolist()
         ox, oy = estimate[index].tolist()
         command = np.array([(wx + shx) - k2c * ox, (wy + shy) - k2c * oy])
-        feed *= dt
-        nxt += feed
+        nxt += terms.feed_dt
         rows = nxt.view(np.complex128)  # (N, 1): row j is x_j + i y_j
         rows += complex(dt * shx, dt * shy)
         neighbour_sum *= c  # the caller's scratch sum, not an input estimate
         nxt += neighbour_sum
         yx, yy = _floats(measured)
-        rows[index, 0] += complex(c * (yx - ox), c * (yy - oy))
+        # the own row's complex addition in Python: the same two float additions as numpy's
+        rows[index, 0] = rows.item(index) + complex(c * (yx - ox), c * (yy - oy))
         return nxt, command
     m = (mean_weights(n_agents) @ estimate).tolist()
-    shift = [(sd + k1c * s1) + kk * mi
-             for sd, s1, mi in zip(_floats(desired.sigma1_dot), _floats(desired.sigma1), m, strict=True)]
+    shift = [b + kk * mi for b, mi in zip(terms.base.tolist(), m, strict=True)]
     own = estimate[index].tolist()
-    command = np.array([(w + s) - k2c * o for w, s, o in zip(feed[index].tolist(), shift, own, strict=True)])
-    feed *= dt
-    nxt += feed
+    command = np.array([(w + s) - k2c * o for w, s, o in zip(terms.feed[index].tolist(), shift, own, strict=True)])
+    nxt += terms.feed_dt
     _add_on_every_row(nxt, np.array([dt * s for s in shift]))
     neighbour_sum *= c
     nxt += neighbour_sum
