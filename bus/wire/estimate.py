@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import functools
 import math
+import re
 import struct
 from typing import Any, Final, NamedTuple
 
@@ -72,6 +73,42 @@ _EST_MAX_STR: Final = 64
 _EST_MAX_ARRAY: Final = 16
 
 _EST_MAX_MAP: Final = 16
+
+
+# A msgpack uint (what msgpack packs an int >= 0 as): fixint, or uint 8, 16, 32 or 64.
+_UINT: Final = rb"([\x00-\x7f]|\xcc.|\xcd..|\xce.{4}|\xcf.{8})"
+
+_BE_F64: Final = struct.Struct(">d")
+
+
+@functools.lru_cache(maxsize=1024)
+def _canonical(sender: int, n_agents: int, dim: int) -> re.Pattern[bytes]:
+    """The bytes :func:`encode_estimate` makes of a plain estimate (no ``fdi``, no ``res``) of robot ``sender``
+    of shape (N, n), up to the data: the map of the 8 fields in its order, with the step, t and epoch as groups.
+    A payload that matches and has exactly 8 N n bytes after it unpacks to a map :func:`decode_estimate`'s
+    checks see as well-formed in every field but the values they check for range (its short path)."""
+    data_head = msgpack.packb(bytes(8 * n_agents * dim), use_bin_type=True)[:-8 * n_agents * dim]
+    return re.compile(
+        re.escape(b"\x88\xa1v" + msgpack.packb(SCHEMA_VERSION) + b"\xa4kind\xa8estimate\xa2id"
+                  + msgpack.packb(sender) + b"\xa4step") + _UINT + rb"\xa1t\xcb(.{8})\xa5epoch" + _UINT
+        + re.escape(b"\xa5shape" + msgpack.packb([n_agents, dim]) + b"\xa4data" + data_head), re.DOTALL)
+
+
+@functools.lru_cache(maxsize=1024)
+def _canonical_parts(robot_id: int, n_agents: int, dim: int) -> tuple[bytes, bytes]:
+    """What :func:`encode_estimate` writes of a plain estimate before its step, and between its epoch and its
+    data: the bytes ``msgpack.packb`` makes of those fields (tests/test_wire.py checks the whole message)."""
+    head = b"\x88\xa1v" + msgpack.packb(SCHEMA_VERSION) + b"\xa4kind\xa8estimate\xa2id" + msgpack.packb(robot_id)
+    data_head = msgpack.packb(bytes(8 * n_agents * dim), use_bin_type=True)[:-8 * n_agents * dim]
+    return head + b"\xa4step", b"\xa5shape" + msgpack.packb([n_agents, dim]) + b"\xa4data" + data_head
+
+
+_PACK_UINT: Final = msgpack.Packer().pack  # an int >= 0 as msgpack.packb packs it, without a Packer a call
+
+
+def _uint(b: bytes) -> int:
+    """The value of a msgpack uint matched by :data:`_UINT`."""
+    return b[0] if len(b) == 1 else int.from_bytes(b[1:], "big")
 
 
 class Estimate(NamedTuple):
@@ -389,6 +426,12 @@ def encode_estimate(robot_id: int, step: int, t: float, epoch: int, estimate: np
         step = _int("step", _index(step, "step"), 0)
         t = _float("t", _num(t, "t"))
         epoch = _int("epoch", _index(epoch, "epoch"), 0)
+    if fdi is None and res is None:  # a plain estimate: msgpack's bytes of the map, written by parts
+        if np.count_nonzero(np.isfinite(arr)) != arr.size:
+            raise MessageError("nonfinite", "estimate contains NaN or inf")
+        head, shape_head = _canonical_parts(robot_id, n_agents, dim)
+        return b"".join((head, _PACK_UINT(step), b"\xa1t\xcb", _BE_F64.pack(t), b"\xa5epoch", _PACK_UINT(epoch),
+                         shape_head, arr.tobytes()))
     msg = {
         "v": SCHEMA_VERSION,
         "kind": "estimate",
@@ -455,6 +498,18 @@ def decode_estimate(
         If `payload` is not bytes-like (a bug in the caller, not a bad message).
     """
     limit = _estimate_limit(n_agents, dim, True, True, True) if max_bytes is None else max_bytes
+    # The shortest path: the bytes this module's encoder makes of a plain estimate, matched in one call; only
+    # the values are checked (the ranges, the step, finiteness), as the short path below checks them.
+    if (type(payload) is bytes and len(payload) <= limit and type(sender) is int and type(n_agents) is int
+            and type(dim) is int and 1 <= sender <= n_agents):
+        m = _canonical(sender, n_agents, dim).match(payload)
+        if m is not None and len(payload) - m.end() == 8 * n_agents * dim:
+            kb, tb, eb = m.groups()
+            step, t = _uint(kb), _BE_F64.unpack(tb)[0]
+            if (last_step is None or step >= last_step) and math.isfinite(t):
+                arr = np.frombuffer(payload, dtype=_F64, offset=m.end())
+                if np.count_nonzero(np.isfinite(arr)) == arr.size:
+                    return Estimate(sender, step, t, _uint(eb), arr.reshape(n_agents, dim))
     # The short path: a well-formed estimate passes inline checks, a handful of calls in all (a robot decodes
     # one per neighbour per period). It accepts a subset of what the checks below accept; anything else
     # goes through them, so the verdict and the reason are theirs either way.

@@ -12,7 +12,10 @@ It may import the standard library, msgpack, numpy and :mod:`bus.wire._base`.
 
 from __future__ import annotations
 
+import functools
 import math
+import re
+import struct
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any, Final
 
@@ -80,9 +83,44 @@ def _finite_floats(value: object, dim: int) -> bool:
             and all(map(math.isfinite, value)))
 
 
+# A msgpack uint (what msgpack packs an int >= 0 as): fixint, or uint 8, 16, 32 or 64.
+_UINT: Final = rb"([\x00-\x7f]|\xcc.|\xcd..|\xce.{4}|\xcf.{8})"
+
+
+@functools.lru_cache(maxsize=1024)
+def _canonical(kind: str, sender: int, dim: int) -> tuple[re.Pattern[bytes], struct.Struct]:
+    """The bytes :func:`encode_cmd` or :func:`encode_pose` make for robot ``sender`` with ``dim`` components,
+    the step a group and the floats (t, the vector, theta) one group; and the struct that unpacks that group.
+    A payload that matches in full unpacks to a map whose every field :func:`_decode_stamped`'s checks see
+    as well-formed but for the floats' finiteness, which is then all there is left to check."""
+    vector = b"\xa1u" if kind == "cmd" else b"\xa3pos"
+    tail = b"" if kind == "cmd" else b"\xa5theta\xcb"
+    head = (bytes([0x86 if kind == "cmd" else 0x87]) + b"\xa1v" + msgpack.packb(SCHEMA_VERSION) + b"\xa4kind"
+            + msgpack.packb(kind) + b"\xa2id" + msgpack.packb(sender) + b"\xa4step")
+    floats = rb"\xa1t\xcb.{8}" + re.escape(vector + msgpack.packb([0] * dim)[:-dim]) + rb"(?:\xcb.{8})" * dim
+    pattern = re.escape(head) + _UINT + b"(" + floats + re.escape(tail) + (rb".{8}" if tail else b"") + rb")\Z"
+    fmt = ">3xd" + f"{len(vector) + len(msgpack.packb([0] * dim)) - dim}x" + "xd" * dim + ("7xd" if tail else "")
+    return re.compile(pattern, re.DOTALL), struct.Struct(fmt)
+
+
 def _decode_stamped(payload: bytes, kind: str, vector: str, scalars: tuple[str, ...], *, sender: int,
                     n_agents: int, dim: int, max_bytes: int) -> dict[str, Any]:
     """Decode a ``cmd`` or ``pose`` on robot `sender`'s key: `vector` has `dim` floats, `scalars` are floats."""
+    # The shortest path: the bytes this module's encoders make, matched in one call; only finiteness is left.
+    if (type(payload) is bytes and len(payload) <= max_bytes and type(sender) is int and type(dim) is int
+            and type(n_agents) is int and 1 <= sender <= n_agents and dim >= 1):
+        pattern, layout = _canonical(kind, sender, dim)
+        m = pattern.match(payload)
+        if m is not None:
+            kb, fb = m.groups()
+            values = layout.unpack(fb)
+            if math.isfinite(sum(values)):  # all finite (or one sum overflows: then the path below decides)
+                step = kb[0] if len(kb) == 1 else int.from_bytes(kb[1:], "big")
+                if kind == "cmd":
+                    return {"v": SCHEMA_VERSION, "kind": kind, "id": sender, "step": step, "t": values[0],
+                            "u": list(values[1:])}
+                return {"v": SCHEMA_VERSION, "kind": kind, "id": sender, "step": step, "t": values[0],
+                        "pos": list(values[1:-1]), "theta": values[-1]}
     obj = None
     if type(payload) is bytes and len(payload) <= max_bytes:  # _size_check and _unpack, inline
         try:
@@ -135,11 +173,28 @@ def decode_pose(payload: bytes, *, sender: int, n_agents: int, dim: int,
                            max_bytes=max_bytes)
 
 
+@functools.lru_cache(maxsize=1024)
+def _cmd_parts(robot_id: int, dim: int) -> tuple[bytes, bytes, struct.Struct]:
+    """What :func:`encode_cmd` writes before the step, between t and the floats of u, and the layout of what
+    follows the step: the bytes ``msgpack.packb`` makes of the map (tests/test_wire.py checks the whole
+    message)."""
+    head = b"\x86\xa1v" + msgpack.packb(SCHEMA_VERSION) + b"\xa4kind\xa3cmd\xa2id" + msgpack.packb(robot_id)
+    mid = b"\xa1u" + msgpack.packb([0] * dim)[:-dim]
+    return head + b"\xa4step", mid, struct.Struct(f">3sd{len(mid)}s" + "Bd" * dim)
+
+
+_PACK_UINT: Final = msgpack.Packer().pack  # an int >= 0 as msgpack.packb packs it, without a Packer a call
+
+
 def encode_cmd(robot_id: int, step: int, t: float, u: Sequence[float] | np.ndarray) -> bytes:
     """Encode the velocity command `u` (n floats) robot `robot_id` applied at `step`."""
     rid, k, tf = _stamp(robot_id, step, t)
-    return msgpack.packb({"v": SCHEMA_VERSION, "kind": "cmd", "id": rid, "step": k, "t": tf, "u": _vector("u", u)},
-                         use_bin_type=True)
+    values = _vector("u", u)
+    head, mid, layout = _cmd_parts(rid, len(values))
+    items: list[object] = [b"\xa1t\xcb", tf, mid]
+    for v in values:
+        items += (0xCB, v)
+    return head + _PACK_UINT(k) + layout.pack(*items)
 
 
 def encode_pose(robot_id: int, step: int, t: float, pos: Sequence[float] | np.ndarray, theta: float) -> bytes:
