@@ -128,7 +128,9 @@ _BLOCKS: dict[int, tuple[weakref.ref[FloatArray], _Block]] = {}
 
 
 def _forget(key: int) -> Callable[[object], None]:
-    return lambda _ref: _BLOCKS.pop(key, None)
+    def forget(_ref: object) -> None:
+        _BLOCKS.pop(key, None)
+    return forget
 
 
 def step_terms(desired: Desired, gains: Gains, dt: float) -> StepTerms:

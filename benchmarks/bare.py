@@ -472,6 +472,7 @@ def world(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
                 "cy": FastWorldWork}[args.work](
             args, Path(args.record_dir))
     pose_keys = [keys.pose_key(ns, i) for i in range(1, n + 1)]
+    truth_key, tick_key = keys.truth_key(ns), keys.tick_key(ns)
     control = Control(session, ns, "world", [f"agent/{i}" for i in range(1, n + 1)])
     start = control.start()
     t0 = start["t0"]
@@ -492,11 +493,11 @@ def world(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
         rec = work.record
         for p, key, payload in zip(poses, pose_keys, each, strict=True):
             p.put(payload)
-            rec.record(key, payload, flush=False)
+            rec.append(key, payload, flush=False)
         truth.put(truth_msg)
-        rec.record(keys.truth_key(ns), truth_msg, flush=False)
+        rec.append(truth_key, truth_msg, flush=False)
         tick.put(tick_msg)
-        rec.record(keys.tick_key(ns), tick_msg)
+        rec.append(tick_key, tick_msg)
 
     for k in range(steps + 1):
         if args.clock == "real":
@@ -570,7 +571,7 @@ def robot(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
             return
         payload = work.estimate(k) if payload is None else payload
         est.put(payload, attachment=STEP.pack(time.time_ns()))
-        work.record.record(work.est_key, payload)
+        work.record.append(work.est_key, payload)
 
     def put_step(k: int) -> None:
         """Command k and estimate k + 1, back to back (--work core: stepped, encoded, recorded)."""
@@ -580,7 +581,7 @@ def robot(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
             return
         cmd_msg, est_msg = work.step(k)
         cmd.put(cmd_msg)
-        work.record.record(work.cmd_key, cmd_msg, flush=False)  # the estimate's record write flushes both
+        work.record.append(work.cmd_key, cmd_msg, flush=False)  # the estimate's record write flushes both
         put_estimate(k + 1, est_msg)
 
     if args.clock == "sim" and rings:
@@ -767,9 +768,11 @@ class BareResult:
 
 def run_bare(n_agents: int, steps: int, clock: str, neighbours: Mapping[int, Sequence[int]], *,
              dt: float = 0.05, links: str = "mesh", ns: str | None = None, timeout_s: float = 600.0,
-             dim: int = 2, record: str = "all", inbox: str = "callback", work: str = "none") -> BareResult:
+             dim: int = 2, record: str = "all", inbox: str = "callback", work: str = "none",
+             repo: Path = REPO) -> BareResult:
     """Run the pattern once (recorder, world, N robots, each its own process); collect their exit lines.
-    ``work``: ``"core"`` for the pattern that also does a step's work (module docstring)."""
+    ``work``: ``"core"`` for the pattern that also does a step's work (module docstring). ``repo``: the checkout
+    whose ``benchmarks.bare`` and project the children run (``--ab --base``: another commit's)."""
     if work == "cy" and _compiled_kernel() is None:  # each child would fail alone, the others wait for it
         raise ValueError(f"--work cy: no compiled _kernel_cy in ${KERNEL_DIR_ENV} "
                          f"({os.environ.get(KERNEL_DIR_ENV, 'unset')}); build it with "
@@ -812,7 +815,7 @@ def run_bare(n_agents: int, steps: int, clock: str, neighbours: Mapping[int, Seq
                              "--phase", str(default_phase(i, n_agents))]
                 out = open(Path(tmp) / f"{role}.out", "w+b")  # noqa: SIM115 - closed below
                 proc = subprocess.Popen([sys.executable, "-m", "benchmarks.bare", "--child", *argv, *common,
-                                         *extra, "--record-dir", tmp], cwd=REPO, stdout=out, stderr=subprocess.STDOUT,
+                                         *extra, "--record-dir", tmp], cwd=repo, stdout=out, stderr=subprocess.STDOUT,
                                         stdin=subprocess.DEVNULL)
                 procs.append((role, proc, out))
             deadline = time.monotonic() + timeout_s
@@ -895,11 +898,26 @@ def _period_costs(n: int, reps: int = 300) -> dict[str, tuple[float, float]]:
     return out
 
 
+def _label(work: str) -> str:
+    """A pattern's name in the tables; ``WORK@base``: ``--work WORK`` run from the ``--base`` checkout."""
+    name, _, where = work.partition("@")
+    return AB_LABEL[name] + (" (base)" if where else "")
+
+
+def _base_period_costs(base: Path, n: int) -> dict[str, tuple[float, float]]:
+    """:func:`_period_costs` of the ``--base`` checkout, in a process of its own there."""
+    code = ("import json, sys; from benchmarks.bare import _period_costs; "
+            f"print(json.dumps(_period_costs({int(n)})))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=base, capture_output=True, text=True, check=True)
+    return {k: (v[0], v[1]) for k, v in json.loads(out.stdout.strip().splitlines()[-1]).items()}
+
+
 def ab_main(tries: int, rt_seconds: float, sizes: Sequence[int], works: Sequence[str],
-            real_sizes: Sequence[int] | None = None) -> int:
+            real_sizes: Sequence[int] | None = None, base: Path | None = None) -> int:
     """``--ab``: the plain pattern, ``--work core`` and ``--work fast`` interleaved in one invocation (the order
     rotated every try): lockstep steps/s and CPU per step at each ring size, and at 20 Hz each robot's CPU per
-    period (from ``/proc``, between the first and the last tick); every try printed, then the medians."""
+    period (from ``/proc``, between the first and the last tick); every try printed, then the medians.
+    ``base``: a checkout of another commit; a pattern ``WORK@base`` runs its children from there."""
     from benchmarks._common import machine_header
     from benchmarks.bench_runtime import ProcCpu
 
@@ -917,9 +935,10 @@ def ab_main(tries: int, rt_seconds: float, sizes: Sequence[int], works: Sequence
                 for work in order:
                     ns = f"{tag}/{t}/{clock}/{n}/{work}"
                     procs = ProcCpu(ns)
+                    name, _, where = work.partition("@")
                     with procs:
                         r = run_bare(n, steps, clock, ring_neighbours(n), links="neighbours", ns=ns, inbox="ring",
-                                     work=work)
+                                     work=name, repo=base if where and base is not None else REPO)
                     cpu = procs.per_second(r.ticks[0], r.ticks[-1]) if len(r.ticks) > 1 else {}
                     rate = r.steps_per_s if clock == "sim" else 20.0
                     robots = [v for k, v in cpu.items() if k.startswith("robot")]
@@ -934,7 +953,7 @@ def ab_main(tries: int, rt_seconds: float, sizes: Sequence[int], works: Sequence
                                       if r.robots() else math.nan),
                            "load": os.getloadavg()[0]}
                     got.setdefault((clock, n, work), []).append(row)
-                    print(f"| {clock} | {n} | {t + 1} | {AB_LABEL[work]}{'' if r.ok else ' (failed: ' + r.error + ')'}"
+                    print(f"| {clock} | {n} | {t + 1} | {_label(work)}{'' if r.ok else ' (failed: ' + r.error + ')'}"
                           f" | {row['steps_s']:,.0f} | {row['all_ms']:.2f} | {row['robot_ms']:.3f} | "
                           f"{row['robot_mean_ms']:.3f} | "
                           f"{row['world_ms']:.3f} | {row['missed']:.2f} | {row['load']:.1f} |", flush=True)
@@ -945,8 +964,8 @@ def ab_main(tries: int, rt_seconds: float, sizes: Sequence[int], works: Sequence
 
     print("\nMedians of the tries (core / bare and fast / bare: lockstep steps/s, target >= 0.8; robot CPU, "
           "target <= 1.2):\n")
-    print(f"| clock | N | figure | {' | '.join(AB_LABEL[w] for w in works)} | "
-          f"{' | '.join(f'{AB_LABEL[w]} / bare' for w in works[1:])} |")
+    print(f"| clock | N | figure | {' | '.join(_label(w) for w in works)} | "
+          f"{' | '.join(f'{_label(w)} / bare' for w in works[1:])} |")
     print(f"|---|---:|---|{'---:|' * (2 * len(works) - 1)}")
     def each(clock: str) -> Sequence[int]:
         return sizes if clock == "sim" or real_sizes is None else real_sizes
@@ -963,8 +982,12 @@ def ab_main(tries: int, rt_seconds: float, sizes: Sequence[int], works: Sequence
     print("| N | pattern | hot | cold |")
     print("|---:|---|---:|---:|")
     for n in sizes:
-        for w, (hot, cold) in _period_costs(n).items():
-            print(f"| {n} | {w} | {hot:.1f} | {cold:.1f} |")
+        for _ in range(3 if base is not None else 1):  # with a base: the two in turn, three times each
+            for w, (hot, cold) in _period_costs(n).items():
+                print(f"| {n} | {w} | {hot:.1f} | {cold:.1f} |")
+            if base is not None:
+                for w, (hot, cold) in _base_period_costs(base, n).items():
+                    print(f"| {n} | {w} (base) | {hot:.1f} | {cold:.1f} |", flush=True)
     print(f"\nLoad average (1/5/15 min) at the end: {' / '.join(f'{v:.2f}' for v in os.getloadavg())}.", flush=True)
     return 0
 
@@ -979,9 +1002,20 @@ def main() -> int:
                        help="ring sizes, lockstep (and real time unless --real-sizes)")
         q.add_argument("--real-sizes", type=lambda s: [int(v) for v in s.split(",") if v], default=None,
                        help="ring sizes at 20 Hz, e.g. around N_max (default: --sizes)")
+        q.add_argument("--base", type=Path, default=None,
+                       help="a checkout of another commit (e.g. `git worktree add /tmp/base main`): the patterns "
+                            "WORK@base of --works run their children from there")
+        q.add_argument("--works", type=lambda s: [w for w in s.split(",") if w], default=None,
+                       help="the patterns, in order, the first the reference (default: none,record,core,fast and "
+                            "cy when built; with --base: none,record,core,core@base)")
         a = q.parse_args()
-        works = ["none", "record", "core", "fast"] + (["cy"] if _compiled_kernel() is not None else [])
-        return ab_main(a.tries, a.rt_seconds, a.sizes, works, a.real_sizes)
+        works = a.works or (["none", "record", "core", "core@base"] if a.base is not None else
+                            ["none", "record", "core", "fast"] + (["cy"] if _compiled_kernel() is not None else []))
+        for w in works:
+            name, _, where = w.partition("@")
+            if name not in AB_LABEL or where not in ("", "base") or (where and a.base is None):
+                q.error(f"--works: {w!r} is not a pattern ({', '.join(AB_LABEL)}, each optionally @base with --base)")
+        return ab_main(a.tries, a.rt_seconds, a.sizes, works, a.real_sizes, a.base)
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--n", type=int, default=5)
     p.add_argument("--steps", type=int, default=1000)

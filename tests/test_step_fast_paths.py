@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from agents.controller import Desired, Gains, _Instant, formation_feedforward, step_terms
-from agents.observer import agent_step, observer_controller_step, sum_neighbours, team_step
+from agents.observer import agent_step, sum_neighbours, team_step
 from agents.tasks import mean_weights
 from bus import wire
 from experiment.scenario import load
@@ -213,3 +213,15 @@ def test_a_command_or_a_pose_on_the_byte_path_is_refused_as_the_checks_refuse_it
         assert e.value.reason == reason, (msg, e.value)
     huge = msgpack.packb({"v": 1, "kind": "cmd", "id": 2, "step": 3, "t": 0.5, "u": [1e308, 1e308]})
     assert wire.decode_cmd(huge, sender=2, n_agents=5, dim=2)["u"] == [1e308, 1e308]  # the sum overflows: kept
+
+
+@pytest.mark.parametrize(("n", "dim"), [(1, 1), (5, 2), (20, 2), (7, 3)])
+def test_a_ticks_poses_are_msgpacks_maps(n: int, dim: int) -> None:
+    rng = np.random.default_rng(n)
+    for step in (0, 5, 300, 2**40):
+        x, th = rng.normal(size=(n, dim)), rng.normal(size=n)
+        got = wire.encode_poses(step, 0.05 * step, x, th)
+        assert got == [msgpack.packb({"v": 1, "kind": "pose", "id": i + 1, "step": step, "t": 0.05 * step,
+                                      "pos": x[i].tolist(), "theta": float(th[i])}, use_bin_type=True)
+                       for i in range(n)]
+        assert got == [wire.encode_pose(i + 1, step, 0.05 * step, x[i], th[i]) for i in range(n)]

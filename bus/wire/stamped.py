@@ -220,10 +220,43 @@ def encode_poses(step: int, t: float, positions: np.ndarray, theta: np.ndarray) 
     _, k, tf = _stamp(1, step, t)
     if not (np.isfinite(pos).all() and np.isfinite(th).all()):
         raise MessageError("nonfinite", "a pose contains NaN or inf")
-    pack = msgpack.packb
-    return [pack({"v": SCHEMA_VERSION, "kind": "pose", "id": i, "step": k, "t": tf, "pos": p, "theta": h},
-                 use_bin_type=True)
-            for i, (p, h) in enumerate(zip(pos.tolist(), th.tolist(), strict=True), start=1)]
+    n_agents, dim = pos.shape
+    heads, layout = _pose_parts(n_agents, dim)
+    common = b"\xa4step" + _PACK_UINT(k) + b"\xa1t\xcb" + _BE_F64.pack(tf)
+    pack, mid, tail = layout.pack, _POSE_MID[dim], b"\xa5theta\xcb"
+    if dim == 2:
+        return [head + common + pack(mid, 0xCB, x, 0xCB, y, tail, h)
+                for head, (x, y), h in zip(heads, pos.tolist(), th.tolist(), strict=True)]
+    out = []
+    for head, p, h in zip(heads, pos.tolist(), th.tolist(), strict=True):
+        items: list[object] = [mid]
+        for v in p:
+            items += (0xCB, v)
+        out.append(head + common + pack(*items, tail, h))
+    return out
+
+
+_BE_F64: Final = struct.Struct(">d")
+
+
+class _PoseMid(dict[int, bytes]):
+    """``pos`` and the array header of ``dim`` floats, by ``dim``."""
+
+    def __missing__(self, dim: int) -> bytes:
+        got = self[dim] = b"\xa3pos" + msgpack.packb([0] * dim)[:-dim]
+        return got
+
+
+_POSE_MID: Final = _PoseMid()
+
+
+@functools.lru_cache(maxsize=64)
+def _pose_parts(n_agents: int, dim: int) -> tuple[list[bytes], struct.Struct]:
+    """What :func:`encode_poses` writes of robot i's pose before its step, for every robot, and the layout of
+    the pose's position and heading: the bytes ``msgpack.packb`` makes of the map (tests check the message)."""
+    heads = [b"\x87\xa1v" + msgpack.packb(SCHEMA_VERSION) + b"\xa4kind\xa4pose\xa2id" + msgpack.packb(i)
+             for i in range(1, n_agents + 1)]
+    return heads, struct.Struct(f">{len(_POSE_MID[dim])}s" + "Bd" * dim + "7sd")
 
 
 def encode_proximity(robot_id: int, step: int, t: float, others: Iterable[Sequence[float]]) -> bytes:
