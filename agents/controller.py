@@ -8,10 +8,8 @@ The desired task values and their derivatives at one instant are passed in as a
 
 from __future__ import annotations
 
-import weakref
-from collections.abc import Callable
 from dataclasses import dataclass
-from typing import NamedTuple, cast
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -40,26 +38,12 @@ class Desired(NamedTuple):
     offsets_dot: FloatArray | None = None
 
     def at(self, k: int) -> Desired:
-        """Instant ``k`` of a batch evaluated over many times.
-
-        With offsets, the instant also knows its batch and ``k`` (:class:`_Instant`), so that a step can
-        take the feedforward of :func:`step_terms` from a table computed for a block of steps at once
-        instead of computing it every step."""
+        """Instant ``k`` of a batch evaluated over many times."""
         offsets, offsets_dot = self.offsets, self.offsets_dot
         if offsets is None or offsets_dot is None:  # they come as a pair
             return Desired(self.sigma1[k], self.sigma1_dot[k], self.sigma2[k], self.sigma2_dot[k])
-        inst = _Instant(self.sigma1[k], self.sigma1_dot[k], self.sigma2[k], self.sigma2_dot[k],
-                        offsets[k], offsets_dot[k])
-        inst.batch, inst.k = self, k
-        return inst
-
-
-class _Instant(Desired):
-    """An instant of a batch (:meth:`Desired.at`): the same tuple, and the batch and the step it was taken
-    from (attributes, not fields: it unpacks, compares and replaces as a plain :class:`Desired`)."""
-
-    batch: Desired
-    k: int
+        return Desired(self.sigma1[k], self.sigma1_dot[k], self.sigma2[k], self.sigma2_dot[k],
+                       offsets[k], offsets_dot[k])
 
 
 @dataclass(frozen=True)
@@ -87,86 +71,6 @@ def formation_feedforward(desired: Desired, gains: Gains) -> FloatArray:
     if offsets is not None and offsets_dot is not None:  # they come as a pair
         return offsets_dot + gains.k2c * offsets
     return j2_pinv_apply(desired.sigma2_dot + gains.k2c * desired.sigma2)
-
-
-#: Steps of a batch whose feedforward :func:`step_terms` computes at once (a table of 2 x 64 x N x n floats).
-_BLOCK = 64
-
-
-class StepTerms(NamedTuple):
-    r"""What a step of (11) and (20) takes from the desired tasks at one instant, for given gains and dt.
-
-    Attributes
-    ----------
-    feed : ndarray, shape (N, n)
-        :math:`W` of :func:`formation_feedforward`. **Read-only use**: it may be a row of a shared table.
-    feed_dt : ndarray, shape (N, n)
-        ``feed * dt``, the same bits (read-only use, as ``feed``).
-    base : ndarray, shape (n,)
-        :math:`\dot\sigma_{1,d} + k_{1,c}\sigma_{1,d}` (read-only use).
-    """
-
-    feed: FloatArray
-    feed_dt: FloatArray
-    base: FloatArray
-
-
-class _Block(NamedTuple):
-    gains: Gains
-    dt: float
-    start: int
-    stop: int
-    feed: FloatArray
-    feed_dt: FloatArray
-    base: FloatArray
-
-
-# The newest block of each batch (a robot or the simulator steps through its batch in order), by the id of
-# the batch's offsets array, held weakly with it: the entry goes with the array, and an id reused by another
-# array is not taken for it.
-_BLOCKS: dict[int, tuple[weakref.ref[FloatArray], _Block]] = {}
-
-
-def _forget(key: int) -> Callable[[object], None]:
-    def forget(_ref: object) -> None:
-        _BLOCKS.pop(key, None)
-    return forget
-
-
-def step_terms(desired: Desired, gains: Gains, dt: float) -> StepTerms:
-    r""":math:`W`, :math:`dt\,W` and :math:`\dot\sigma_{1,d} + k_{1,c}\sigma_{1,d}` at one instant.
-
-    For an instant of a batch with offsets (:meth:`Desired.at`, what the simulator and every robot process
-    step with), the rows of a table computed once for :data:`_BLOCK` steps of the batch: each element is the
-    same operations on the same values as one instant's (elementwise, no reduction), so the same bits, for a
-    fraction of the calls. Otherwise computed for the instant. The arrays are for reading only.
-    """
-    if type(desired) is _Instant and desired.k >= 0:
-        k, offsets = desired.k, desired.batch.offsets
-        entry = _BLOCKS.get(id(offsets))
-        if entry is not None and entry[0]() is offsets:
-            got = entry[1]
-            if got.gains is gains and got.dt == dt and got.start <= k < got.stop:
-                j = k - got.start
-                return StepTerms(got.feed[j], got.feed_dt[j], got.base[j])
-        key = id(offsets)
-        got = _block(desired.batch, k - k % _BLOCK, gains, dt)
-        _BLOCKS[key] = (weakref.ref(cast(FloatArray, offsets), _forget(key)), got)
-        j = k - got.start
-        return StepTerms(got.feed[j], got.feed_dt[j], got.base[j])
-    feed = formation_feedforward(desired, gains)
-    return StepTerms(feed, feed * dt, desired.sigma1_dot + gains.k1c * desired.sigma1)
-
-
-def _block(batch: Desired, start: int, gains: Gains, dt: float) -> _Block:
-    """:data:`_BLOCK` steps of a batch with offsets from ``start``: :func:`formation_feedforward`, times dt,
-    and the centroid term, each computed as for one instant, over the block at once."""
-    window = slice(start, start + _BLOCK)
-    offsets, offsets_dot = batch.offsets, batch.offsets_dot
-    assert offsets is not None and offsets_dot is not None  # an _Instant's batch has offsets
-    feed = offsets_dot[window] + gains.k2c * offsets[window]
-    return _Block(gains, dt, start, start + feed.shape[0], feed, feed * dt,
-                  batch.sigma1_dot[window] + gains.k1c * batch.sigma1[window])
 
 
 def input_estimates(estimate: ArrayLike, desired: Desired, gains: Gains) -> FloatArray:

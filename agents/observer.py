@@ -32,7 +32,7 @@ from typing import cast
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from agents.controller import Desired, Gains, formation_feedforward, step_terms
+from agents.controller import Desired, Gains, formation_feedforward
 from agents.tasks import FloatArray, mean_weights, row_tiling
 
 
@@ -191,16 +191,16 @@ def observer_controller_step(
     ko, k1c, k2c = gains.ko, gains.k1c, gains.k2c
     n_agents = estimate.shape[-2]
     m = mean_weights(n_agents) @ estimate  # sigma1 (3), without re-validating the shape
-    terms = step_terms(desired, gains, dt)  # W, dt W and s1d' + k1c s1d: rows of a table, read only
     # s = s1d' + k1c (s1d - m) + k2c m, with one small operation fewer
-    shift = terms.base + (k2c - k1c) * m  # (R, n)
-    feed = terms.feed  # W (N, n)
+    shift = (desired.sigma1_dot + k1c * desired.sigma1) + (k2c - k1c) * m  # (R, n)
+    feed = formation_feedforward(desired, gains)  # W (N, n), a fresh array
     rows = np.arange(np.shape(index)[0])
     own = estimate[rows, index, :]
     command = (feed[index] + shift) - k2c * own
     deg = np.asarray(n_neighbours, dtype=np.float64)
     nxt = estimate * (1.0 - dt * (ko * deg + k2c))[..., None, None]
-    nxt += terms.feed_dt
+    feed *= dt
+    nxt += feed
     _add_on_every_row(nxt, dt * shift)
     neighbour_sum *= dt * ko  # the caller's scratch sum, not an input estimate
     nxt += neighbour_sum
@@ -249,31 +249,34 @@ def _one_robot_step(
     """
     ko, k1c, k2c = gains.ko, gains.k1c, gains.k2c
     n_agents, dim = estimate.shape
-    terms = step_terms(desired, gains, dt)  # W, dt W and s1d' + k1c s1d: rows of a table, read only
+    feed = formation_feedforward(desired, gains)  # W (N, n), a fresh array
     nxt = estimate * (1.0 - dt * (ko * n_neighbours + k2c))
     c = dt * ko
     kk = k2c - k1c
     if dim == 2 and nxt.flags.c_contiguous:
         mx, my = (mean_weights(n_agents) @ estimate).tolist()  # sigma1 (3)
-        bx, by = terms.base.tolist()
-        shx, shy = bx + kk * mx, by + kk * my
-        wx, wy = terms.feed[index].tolist()
+        sdx, sdy = _floats(desired.sigma1_dot)
+        s1x, s1y = _floats(desired.sigma1)
+        shx, shy = (sdx + k1c * s1x) + kk * mx, (sdy + k1c * s1y) + kk * my
+        wx, wy = feed[index].tolist()
         ox, oy = estimate[index].tolist()
         command = np.array([(wx + shx) - k2c * ox, (wy + shy) - k2c * oy])
-        nxt += terms.feed_dt
+        feed *= dt
+        nxt += feed
         rows = nxt.view(np.complex128)  # (N, 1): row j is x_j + i y_j
         rows += complex(dt * shx, dt * shy)
         neighbour_sum *= c  # the caller's scratch sum, not an input estimate
         nxt += neighbour_sum
         yx, yy = _floats(measured)
-        # the own row's complex addition in Python: the same two float additions as numpy's
-        rows[index, 0] = rows.item(index) + complex(c * (yx - ox), c * (yy - oy))
+        rows[index, 0] += complex(c * (yx - ox), c * (yy - oy))
         return nxt, command
     m = (mean_weights(n_agents) @ estimate).tolist()
-    shift = [b + kk * mi for b, mi in zip(terms.base.tolist(), m, strict=True)]
+    shift = [(sd + k1c * s1) + kk * mi
+             for sd, s1, mi in zip(_floats(desired.sigma1_dot), _floats(desired.sigma1), m, strict=True)]
     own = estimate[index].tolist()
-    command = np.array([(w + s) - k2c * o for w, s, o in zip(terms.feed[index].tolist(), shift, own, strict=True)])
-    nxt += terms.feed_dt
+    command = np.array([(w + s) - k2c * o for w, s, o in zip(feed[index].tolist(), shift, own, strict=True)])
+    feed *= dt
+    nxt += feed
     _add_on_every_row(nxt, np.array([dt * s for s in shift]))
     neighbour_sum *= c
     nxt += neighbour_sum
@@ -321,8 +324,69 @@ def agent_step(
         :math:`u_i(t_k, {}^i\hat x_k)` [m/s].
     """
     estimate = np.asarray(estimate, dtype=np.float64)
+    offsets, offsets_dot = desired.offsets, desired.offsets_dot
+    if (estimate.shape[-1] == 2 and estimate.ndim == 2 and estimate.shape[0] <= _FLOAT_ROWS and offsets is not None
+            and offsets_dot is not None and not isinstance(neighbours, np.ndarray)):
+        return _planar_step_floats(estimate, neighbours, int(index), measured, desired, offsets, offsets_dot,
+                                   gains, dt)
     total = sum_neighbours(estimate, neighbours)
     return _one_robot_step(estimate, total, len(neighbours), int(index), measured, desired, gains, dt)
+
+
+#: Up to this many robots a planar robot's step is done in Python floats (:func:`_planar_step_floats`).
+_FLOAT_ROWS = 12
+
+
+def _planar_step_floats(
+    estimate: FloatArray,
+    neighbours: Sequence[FloatArray],
+    index: int,
+    measured: ArrayLike,
+    desired: Desired,
+    offsets: FloatArray,
+    offsets_dot: FloatArray,
+    gains: Gains,
+    dt: float,
+) -> tuple[FloatArray, FloatArray]:
+    """:func:`agent_step` for a planar robot of a small team, the estimate's rows as Python floats: the
+    operations of :func:`_one_robot_step` on every element in the same order (the neighbour sum as
+    :func:`sum_neighbours` adds it, W as :func:`agents.controller.formation_feedforward` computes it), so the
+    same bits, with no numpy arithmetic but sigma1's product.
+
+    A robot's period is spent mostly on what it touches for the first time since the period before (at 20 Hz,
+    on a machine that runs other processes in between, every period starts with cold caches): each distinct
+    numpy operation costs its first touch, a Python loop over a few rows only the interpreter's. Beyond
+    :data:`_FLOAT_ROWS` rows the numpy path is cheaper.
+    """
+    ko, k1c, k2c = gains.ko, gains.k1c, gains.k2c
+    n_agents = estimate.shape[0]
+    rows = estimate.tolist()
+    decay = 1.0 - dt * (ko * len(neighbours) + k2c)
+    c = dt * ko
+    kk = k2c - k1c
+    mx, my = (mean_weights(n_agents) @ estimate).tolist()  # sigma1 (3)
+    sdx, sdy = _floats(desired.sigma1_dot)
+    s1x, s1y = _floats(desired.sigma1)
+    shx, shy = (sdx + k1c * s1x) + kk * mx, (sdy + k1c * s1y) + kk * my
+    dshx, dshy = dt * shx, dt * shy
+    p, pd = offsets.tolist(), offsets_dot.tolist()
+    if len(neighbours) == 0:
+        sums = [[0.0, 0.0]] * n_agents
+    else:
+        sums = neighbours[0].tolist()
+        for nb in neighbours[1:]:
+            sums = [[sx + bx, sy + by] for (sx, sy), (bx, by) in zip(sums, nb.tolist(), strict=True)]
+    nxt = [[(((ex * decay) + ((vx + k2c * px) * dt)) + dshx) + sx * c,
+            (((ey * decay) + ((vy + k2c * py) * dt)) + dshy) + sy * c]
+           for (ex, ey), (px, py), (vx, vy), (sx, sy) in zip(rows, p, pd, sums, strict=True)]
+    ox, oy = rows[index]
+    wx, wy = pd[index][0] + k2c * p[index][0], pd[index][1] + k2c * p[index][1]
+    command = np.array([(wx + shx) - k2c * ox, (wy + shy) - k2c * oy])
+    yx, yy = _floats(measured)
+    own = nxt[index]
+    own[0] += c * (yx - ox)
+    own[1] += c * (yy - oy)
+    return np.array(nxt), command
 
 
 def team_step(

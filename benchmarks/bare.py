@@ -220,6 +220,7 @@ def _sleep_until(t: float) -> None:
 
 # ----------------------------------------------------------------------------- --work core
 WORKS = ("none", "record", "core", "core-fdi", "fast", "cy")
+PHASES_ENV = "BARE_PHASES"  # set: a real-time robot's exit line has its main thread's CPU a period, by phase
 KERNEL_DIR_ENV = "BARE_KERNEL_DIR"  # --work cy: where `python -m benchmarks._kernel_build DIR` put _kernel_cy
 
 
@@ -584,6 +585,7 @@ def robot(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
         work.record.append(work.cmd_key, cmd_msg, flush=False)  # the estimate's record write flushes both
         put_estimate(k + 1, est_msg)
 
+    phases: list[tuple[int, int]] | None = None
     if args.clock == "sim" and rings:
         put_estimate(0)
         for k in range(steps):
@@ -605,6 +607,8 @@ def robot(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
             put_step(k)
     else:
         phase = args.phase
+        # $BARE_PHASES set: the main thread's CPU a period in taking what arrived and in putting the step
+        phases = [] if os.environ.get(PHASES_ENV) else None
         k = 0
         while k < steps:
             slot = t0 + (k + phase) * args.dt
@@ -614,6 +618,7 @@ def robot(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
                 missed += late
                 k = min(k + late, steps - 1)
                 slot = t0 + (k + phase) * args.dt
+            c0 = time.thread_time_ns() if phases is not None else 0
             if rings:
                 for item in rings.drain():
                     take(item)
@@ -622,7 +627,10 @@ def robot(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
                     take(inbox.q.get_nowait())
                 except queue.Empty:
                     break
+            c1 = time.thread_time_ns() if phases is not None else 0
             put_step(k)
+            if phases is not None:
+                phases.append((c1 - c0, time.thread_time_ns() - c1))
             if time.time() > slot + 0.5 * args.dt:
                 missed += 1
             k += 1
@@ -632,8 +640,12 @@ def robot(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:
         rings.undeclare()
     if work is not None:
         work.close()
-    return {"role": f"robot {me}", "latency_us": _percentiles(latencies), "deadline_missed": missed,
-            "received_estimates": len(latencies), **_cpu()}
+    out = {"role": f"robot {me}", "latency_us": _percentiles(latencies), "deadline_missed": missed,
+           "received_estimates": len(latencies), **_cpu()}
+    if phases:
+        out["phases_us"] = {"take": statistics.fmean(a for a, _ in phases) / 1e3,
+                            "step_put": statistics.fmean(b for _, b in phases) / 1e3, "periods": len(phases)}
+    return out
 
 
 def recorder(args: argparse.Namespace, session: zenoh.Session) -> dict[str, Any]:

@@ -14,6 +14,7 @@ import functools
 import math
 import re
 import struct
+import sys
 from typing import Any, Final, NamedTuple
 
 import msgpack
@@ -79,6 +80,8 @@ _EST_MAX_MAP: Final = 16
 _UINT: Final = rb"([\x00-\x7f]|\xcc.|\xcd..|\xce.{4}|\xcf.{8})"
 
 _BE_F64: Final = struct.Struct(">d")
+
+_LITTLE: Final = sys.byteorder == "little"  # a memoryview cast to "d" reads the wire's little-endian floats
 
 
 @functools.lru_cache(maxsize=1024)
@@ -427,11 +430,13 @@ def encode_estimate(robot_id: int, step: int, t: float, epoch: int, estimate: np
         t = _float("t", _num(t, "t"))
         epoch = _int("epoch", _index(epoch, "epoch"), 0)
     if fdi is None and res is None:  # a plain estimate: msgpack's bytes of the map, written by parts
-        if np.count_nonzero(np.isfinite(arr)) != arr.size:
-            raise MessageError("nonfinite", "estimate contains NaN or inf")
+        data = arr.tobytes()
+        if (not (_LITTLE and math.isfinite(sum(memoryview(data).cast("d"))))
+                and np.count_nonzero(np.isfinite(arr)) != arr.size):
+            raise MessageError("nonfinite", "estimate contains NaN or inf")  # (a finite sum may overflow)
         head, shape_head = _canonical_parts(robot_id, n_agents, dim)
         return b"".join((head, _PACK_UINT(step), b"\xa1t\xcb", _BE_F64.pack(t), b"\xa5epoch", _PACK_UINT(epoch),
-                         shape_head, arr.tobytes()))
+                         shape_head, data))
     msg = {
         "v": SCHEMA_VERSION,
         "kind": "estimate",
@@ -506,10 +511,12 @@ def decode_estimate(
         if m is not None and len(payload) - m.end() == 8 * n_agents * dim:
             kb, tb, eb = m.groups()
             step, t = _uint(kb), _BE_F64.unpack(tb)[0]
-            if (last_step is None or step >= last_step) and math.isfinite(t):
-                arr = np.frombuffer(payload, dtype=_F64, offset=m.end())
-                if np.count_nonzero(np.isfinite(arr)) == arr.size:
-                    return Estimate(sender, step, t, _uint(eb), arr.reshape(n_agents, dim))
+            # finite t and data: their sum is (or it overflows, and the checks below decide); summed as
+            # Python floats, no numpy call: what a period touches for the first time is what it costs
+            if ((last_step is None or step >= last_step) and _LITTLE
+                    and math.isfinite(t + sum(memoryview(payload)[m.end():].cast("d")))):
+                return Estimate(sender, step, t, _uint(eb),
+                                np.ndarray((n_agents, dim), dtype=_F64, buffer=payload, offset=m.end()))
     # The short path: a well-formed estimate passes inline checks, a handful of calls in all (a robot decodes
     # one per neighbour per period). It accepts a subset of what the checks below accept; anything else
     # goes through them, so the verdict and the reason are theirs either way.
