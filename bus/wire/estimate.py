@@ -85,15 +85,16 @@ _LITTLE: Final = sys.byteorder == "little"  # a memoryview cast to "d" reads the
 
 
 @functools.lru_cache(maxsize=1024)
-def _canonical(sender: int, n_agents: int, dim: int) -> re.Pattern[bytes]:
-    """The bytes :func:`encode_estimate` makes of a plain estimate (no ``fdi``, no ``res``) of robot ``sender``
-    of shape (N, n), up to the data: the map of the 8 fields in its order, with the step, t and epoch as groups.
+def _canonical(n_agents: int, dim: int) -> re.Pattern[bytes]:
+    """The bytes :func:`encode_estimate` makes of a plain estimate (no ``fdi``, no ``res``) of shape (N, n), up
+    to the data: the map of the 8 fields in its order, with the id, the step, t and the epoch as groups (one
+    pattern for every sender: a period touches one).
     A payload that matches and has exactly 8 N n bytes after it unpacks to a map :func:`decode_estimate`'s
     checks see as well-formed in every field but the values they check for range (its short path)."""
     data_head = msgpack.packb(bytes(8 * n_agents * dim), use_bin_type=True)[:-8 * n_agents * dim]
     return re.compile(
-        re.escape(b"\x88\xa1v" + msgpack.packb(SCHEMA_VERSION) + b"\xa4kind\xa8estimate\xa2id"
-                  + msgpack.packb(sender) + b"\xa4step") + _UINT + rb"\xa1t\xcb(.{8})\xa5epoch" + _UINT
+        re.escape(b"\x88\xa1v" + msgpack.packb(SCHEMA_VERSION) + b"\xa4kind\xa8estimate\xa2id") + _UINT
+        + rb"\xa4step" + _UINT + rb"\xa1t\xcb(.{8})\xa5epoch" + _UINT
         + re.escape(b"\xa5shape" + msgpack.packb([n_agents, dim]) + b"\xa4data" + data_head), re.DOTALL)
 
 
@@ -507,13 +508,13 @@ def decode_estimate(
     # the values are checked (the ranges, the step, finiteness), as the short path below checks them.
     if (type(payload) is bytes and len(payload) <= limit and type(sender) is int and type(n_agents) is int
             and type(dim) is int and 1 <= sender <= n_agents):
-        m = _canonical(sender, n_agents, dim).match(payload)
+        m = _canonical(n_agents, dim).match(payload)
         if m is not None and len(payload) - m.end() == 8 * n_agents * dim:
-            kb, tb, eb = m.groups()
+            ib, kb, tb, eb = m.groups()
             step, t = _uint(kb), _BE_F64.unpack(tb)[0]
             # finite t and data: their sum is (or it overflows, and the checks below decide); summed as
             # Python floats, no numpy call: what a period touches for the first time is what it costs
-            if ((last_step is None or step >= last_step) and _LITTLE
+            if (_uint(ib) == sender and (last_step is None or step >= last_step) and _LITTLE
                     and math.isfinite(t + sum(memoryview(payload)[m.end():].cast("d")))):
                 return Estimate(sender, step, t, _uint(eb),
                                 np.ndarray((n_agents, dim), dtype=_F64, buffer=payload, offset=m.end()))

@@ -88,17 +88,18 @@ _UINT: Final = rb"([\x00-\x7f]|\xcc.|\xcd..|\xce.{4}|\xcf.{8})"
 
 
 @functools.lru_cache(maxsize=1024)
-def _canonical(kind: str, sender: int, dim: int) -> tuple[re.Pattern[bytes], struct.Struct]:
-    """The bytes :func:`encode_cmd` or :func:`encode_pose` make for robot ``sender`` with ``dim`` components,
-    the step a group and the floats (t, the vector, theta) one group; and the struct that unpacks that group.
+def _canonical(kind: str, dim: int) -> tuple[re.Pattern[bytes], struct.Struct]:
+    """The bytes :func:`encode_cmd` or :func:`encode_pose` make with ``dim`` components, the id and the step a
+    group each and the floats (t, the vector, theta) one group; and the struct that unpacks that group.
     A payload that matches in full unpacks to a map whose every field :func:`_decode_stamped`'s checks see
     as well-formed but for the floats' finiteness, which is then all there is left to check."""
     vector = b"\xa1u" if kind == "cmd" else b"\xa3pos"
     tail = b"" if kind == "cmd" else b"\xa5theta\xcb"
     head = (bytes([0x86 if kind == "cmd" else 0x87]) + b"\xa1v" + msgpack.packb(SCHEMA_VERSION) + b"\xa4kind"
-            + msgpack.packb(kind) + b"\xa2id" + msgpack.packb(sender) + b"\xa4step")
+            + msgpack.packb(kind) + b"\xa2id")
     floats = rb"\xa1t\xcb.{8}" + re.escape(vector + msgpack.packb([0] * dim)[:-dim]) + rb"(?:\xcb.{8})" * dim
-    pattern = re.escape(head) + _UINT + b"(" + floats + re.escape(tail) + (rb".{8}" if tail else b"") + rb")\Z"
+    pattern = (re.escape(head) + _UINT + rb"\xa4step" + _UINT + b"(" + floats + re.escape(tail)
+               + (rb".{8}" if tail else b"") + rb")\Z")
     fmt = ">3xd" + f"{len(vector) + len(msgpack.packb([0] * dim)) - dim}x" + "xd" * dim + ("7xd" if tail else "")
     return re.compile(pattern, re.DOTALL), struct.Struct(fmt)
 
@@ -109,12 +110,13 @@ def _decode_stamped(payload: bytes, kind: str, vector: str, scalars: tuple[str, 
     # The shortest path: the bytes this module's encoders make, matched in one call; only finiteness is left.
     if (type(payload) is bytes and len(payload) <= max_bytes and type(sender) is int and type(dim) is int
             and type(n_agents) is int and 1 <= sender <= n_agents and dim >= 1):
-        pattern, layout = _canonical(kind, sender, dim)
+        pattern, layout = _canonical(kind, dim)
         m = pattern.match(payload)
         if m is not None:
-            kb, fb = m.groups()
+            ib, kb, fb = m.groups()
             values = layout.unpack(fb)
-            if math.isfinite(sum(values)):  # all finite (or one sum overflows: then the path below decides)
+            rid = ib[0] if len(ib) == 1 else int.from_bytes(ib[1:], "big")
+            if rid == sender and math.isfinite(sum(values)):  # all finite (or the sum overflows: see below)
                 step = kb[0] if len(kb) == 1 else int.from_bytes(kb[1:], "big")
                 if kind == "cmd":
                     return {"v": SCHEMA_VERSION, "kind": kind, "id": sender, "step": step, "t": values[0],
