@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import pstats
 import shutil
@@ -51,6 +52,7 @@ from typing import Any
 from benchmarks import bench_runtime as br
 from benchmarks._common import fmt, machine_header, runtime_ring_text
 from benchmarks.bare import run_bare
+from bus import keys
 from experiment import scenario as scenario_mod
 
 ENV_DIR = "PROFILE_ROBOT_DIR"  # where each robot writes robot-<id>.json (and, profiled, robot-<id>.prof)
@@ -369,6 +371,223 @@ def ab_main(other: Path, tries: int, lockstep_steps: dict[int, int], realtime_s:
     return 0
 
 
+# ----------------------------------------------------------------------------- --where
+class TaskSampler(br._Sampler):
+    """Every thread of every process of one run (``bench_runtime.ProcCpu``'s roles), sampled: CPU (utime +
+    stime, clock ticks), the scheduler's run and run-queue wait time (``/proc/<pid>/task/<tid>/schedstat``, ns)
+    and context switches (voluntary + involuntary, ``.../status``), by (role, thread); and each role's nice."""
+
+    def __init__(self, ns: str, interval_s: float = 2.0) -> None:
+        super().__init__(interval_s, "task-sampler")
+        self.roles = br.ProcCpu(ns)
+        self.nice: dict[str, int] = {}
+
+    @staticmethod
+    def _task(pid: int, tid: str) -> tuple[str, list[int]] | None:
+        base = f"/proc/{pid}/task/{tid}"
+        try:
+            with open(f"{base}/stat") as fh:
+                text = fh.read()
+            with open(f"{base}/schedstat") as fh:
+                run_ns, wait_ns, _slices = (int(v) for v in fh.read().split())
+            vol = inv = 0
+            with open(f"{base}/status") as fh:
+                for line in fh:
+                    if line.startswith("voluntary_ctxt_switches"):
+                        vol = int(line.split()[1])
+                    elif line.startswith("nonvoluntary_ctxt_switches"):
+                        inv = int(line.split()[1])
+        except (OSError, ValueError):
+            return None
+        name = text[text.index("(") + 1:text.rindex(")")]
+        f = text[text.rindex(")") + 2:].split()
+        return name, [int(f[11]) + int(f[12]), run_ns, wait_ns, vol, inv, int(f[16])]
+
+    def _read(self) -> dict[tuple[str, str], list[int]]:
+        out: dict[tuple[str, str], list[int]] = {}
+        for pid in br.pids():
+            role = self.roles._role(pid)
+            if role is None:
+                continue
+            try:
+                tids = os.listdir(f"/proc/{pid}/task")
+            except OSError:
+                continue
+            for tid in tids:
+                got = self._task(pid, tid)
+                if got is None:
+                    continue
+                name, vals = got
+                label = "main" if tid == str(pid) else name.rstrip("0123456789-")  # rx-0, rx-1: one label
+                self.nice[role] = vals[5]
+                acc = out.setdefault((role, label), [0, 0, 0, 0, 0, 0])
+                for k in range(5):
+                    acc[k] += vals[k]
+        return out
+
+    def per_period(self, start_ns: int, end_ns: int, dt: float) -> dict[tuple[str, str], list[float]]:
+        """(role kind, thread) -> [CPU ms, run ms, run-queue wait ms, voluntary, involuntary switches] a period,
+        per process of the kind (robots: the mean robot), between the samples nearest inside the span."""
+        got = self.between(start_ns, end_ns)
+        if got is None:
+            return {}
+        a, b, span = got
+        periods, hz = span / dt, os.sysconf("SC_CLK_TCK")
+        out: dict[tuple[str, str], list[float]] = {}
+        count: dict[str, set[str]] = {}
+        for (role, label), vb in b.items():
+            va = a.get((role, label))
+            if va is None:
+                continue
+            kind = "robot" if role.startswith("robot") else role
+            count.setdefault(kind, set()).add(role)
+            d = [1e3 * (vb[0] - va[0]) / hz, (vb[1] - va[1]) / 1e6, (vb[2] - va[2]) / 1e6, vb[3] - va[3],
+                 vb[4] - va[4]]
+            acc = out.setdefault((kind, label), [0.0] * 5)
+            for k in range(5):
+                acc[k] += d[k] / periods
+        for (kind, _label), acc in out.items():
+            for k in range(5):
+                acc[k] /= len(count[kind])
+        return out
+
+
+def _put_lateness(recording: Path, ns: str, sc: scenario_mod.Scenario, t0: float,
+                  steps: set[tuple[int, int]]) -> list[float]:
+    """The runtime: each command's put (its record time) after its robot's slot, in periods; ``steps`` gets the
+    (robot, step) of each command."""
+    from agents.node import default_phase
+    from bus import wire
+    from bus.recording import read_recording
+
+    robot_of = {keys.cmd_key(ns, i): i for i in range(1, sc.n_agents + 1)}
+    out = []
+    for m in read_recording(recording):
+        i = robot_of.get(m.key)
+        if i is None:
+            continue
+        try:
+            k = wire.decode_cmd(m.payload, sender=i, n_agents=sc.n_agents, dim=sc.dim)["step"]
+        except wire.MessageError:
+            continue
+        slot = t0 + (k + default_phase(i, sc.n_agents)) * sc.dt
+        out.append((m.log_time_ns / 1e9 - slot) / sc.dt)
+        steps.add((i, k))
+    return out
+
+
+def _quantiles(vals: Sequence[float]) -> str:
+    if not vals:
+        return "-"
+    s = sorted(vals)
+    q = [s[min(len(s) - 1, int(p * len(s)))] for p in (0.5, 0.9, 0.99, 0.999)]
+    return " / ".join(f"{v:.3f}" for v in q) + f" (max {s[-1]:.2f})"
+
+
+def where_try(pattern: str, n: int, seconds: float, scratch: Path, tag: str, repo: Path) -> dict[str, Any]:
+    """One 20 Hz ring of n, --links neighbours: ``runtime`` or ``other`` (``formation run`` of ``repo``) or ``work``
+    (``bare.py --work core``, ring inboxes); its missed share, ticks, and the task sampler's table."""
+    ns = f"where-{os.getpid()}/{tag}"
+    sampler = TaskSampler(ns)
+    load = os.getloadavg()[0]
+    doc: dict[str, Any] = {"pattern": pattern, "n": n, "load": load}
+    if pattern == "work":
+        steps = int(round(seconds / br.DT_S))
+        with sampler:
+            b = run_bare(n, steps, "real", br.ring_neighbours(n), dt=br.DT_S, links="neighbours", ns=ns,
+                         timeout_s=br.realtime_timeout(n, seconds), inbox="ring", work="core")
+        ticks, ok, missed = b.ticks, b.ok, br._bare_missed_pct(b)
+        doc["late"] = []
+    else:
+        spec, sc = _ring(scratch, n, seconds)
+        out = scratch / f"run-{tag}"
+        with sampler:
+            r = br.run_once(f"ring {n}", spec, sc, "real", out, br.realtime_timeout(n, seconds), ns, watch=False,
+                            extra=["--no-export"], repo=repo, links="neighbours", reference=False)
+        ticks, ok, missed = r.ticks, r.ok, br.missed_pct(r)
+        try:
+            t0 = float(json.loads((out / "run.json").read_text())["t0"])
+            ran: set[tuple[int, int]] = set()
+            doc["late"] = _put_lateness(out / "recording.mcap", ns, sc, t0, ran)
+            # the steps no command was put for (skipped slots), by tenth of the run
+            tenth = max(sc.n_steps // 10, 1)
+            doc["skipped"] = [sum((i, k) not in ran for i in range(1, n + 1) for k in range(b * tenth, (b + 1) * tenth))
+                              for b in range(10)]
+        except (OSError, ValueError, KeyError, TypeError):
+            doc["late"] = []
+        doc["world_overload"] = ((r.status or {}).get("world") or {}) if isinstance(r.status, dict) else {}
+        shutil.rmtree(out, ignore_errors=True)
+    gaps = [b - a for a, b in zip(ticks, ticks[1:], strict=False)]
+    doc.update(ok=ok, missed=missed, ticks=len(ticks), gap=br._max_gap_ms(ticks), nice=dict(sampler.nice),
+               gap_at=gaps.index(max(gaps)) + 1 if gaps else None,
+               gaps_over=sum(g > 2e9 * br.DT_S for g in gaps))
+    # leave the first 2 s (start-up's tail) out
+    doc["table"] = sampler.per_period(ticks[0] + int(2e9), ticks[-1], br.DT_S) if len(ticks) > 2 else {}
+    return doc
+
+
+def where_main(sizes: Sequence[int], tries: int, seconds: float, repo: Path, other: Path | None = None,
+               work: bool = True) -> int:
+    """Runtime against bare + the work at 20 Hz: missed share, CPU and wake-ups by process and thread, lateness.
+    ``other``: a second checkout's runtime too (pattern ``other``); every try rotates the patterns' order."""
+    print("\n".join(["# zenoh-formation: where a 20 Hz ring's time goes, runtime against bare + the work", "",
+                     *machine_header()]), flush=True)
+    scratch = Path(tempfile.mkdtemp(prefix="profile_where_"))
+    docs: list[dict[str, Any]] = []
+    sides = {"runtime": repo, **({"other": other} if other is not None else {}), **({"work": repo} if work else {})}
+    names = list(sides)
+    print(f"runtime: {repo}" + (f"; other: {other}" if other is not None else "") + f"; {tries} tries of "
+          f"{seconds:g} s a size and pattern\n", flush=True)
+    try:
+        for t in range(tries):
+            for n in sizes:
+                for pattern in names[t % len(names):] + names[:t % len(names)]:
+                    d = where_try(pattern, n, seconds, scratch, f"{pattern}{n}-{t}", sides[pattern])
+                    docs.append(d)
+                    nice = sorted({v for k, v in d["nice"].items() if k.startswith("robot")})
+                    print(f"\n### {pattern}, ring {n}, try {t + 1}: load {d['load']:.1f}, ok {d['ok']}, missed "
+                          f"{fmt(d['missed'])} %, ticks {d['ticks']}, longest tick gap {fmt(d['gap'], '.0f')} ms "
+                          f"(before tick {d['gap_at']}; {d['gaps_over']} gaps over 2 dt), "
+                          f"robots' nice {nice}, others' "
+                          f"{ {k: v for k, v in d['nice'].items() if not k.startswith('robot')} }", flush=True)
+                    if d["late"]:
+                        print(f"\ncommand put after its slot, periods: p50 / p90 / p99 / p99.9 "
+                              f"{_quantiles(d['late'])}; past 0.5: {sum(v > 0.5 for v in d['late'])} of "
+                              f"{len(d['late'])}; steps without a command, by tenth of the run: "
+                              f"{d.get('skipped')}", flush=True)
+                    print("\n| process | thread | CPU ms a period | run ms | run-queue wait ms | voluntary switches | "
+                          "involuntary |\n|---|---|---:|---:|---:|---:|---:|")
+                    for (kind, label), v in sorted(d["table"].items()):
+                        if v[0] or v[1] > 0.01 or v[3] + v[4] > 0.05:
+                            print(f"| {kind} | {label} | {v[0]:.3f} | {v[1]:.3f} | {v[2]:.3f} | {v[3]:.2f} | "
+                                  f"{v[4]:.2f} |")
+                    sys.stdout.flush()
+                    time.sleep(2.0)
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    print("\n## Medians\n\n| N | pattern | missed % per try (load) | median missed % | robot run ms a period | "
+          "robot wait ms a period | robot switches a period | world run ms | orchestrator/recorder run ms |\n"
+          "|---|---|---|---:|---:|---:|---:|---:|---:|")
+    for n in sizes:
+        for pattern in names:
+            mine = [d for d in docs if d["n"] == n and d["pattern"] == pattern]
+
+            def tot(d: dict[str, Any], kind: str, col: int) -> float:
+                return sum(v[col] for (k, _l), v in d["table"].items() if k == kind)
+
+            def med(vals: list[float]) -> str:
+                return fmt(statistics.median(vals), ".3f") if vals else "-"
+
+            boss = "recorder" if pattern == "work" else "orchestrator"
+            per_try = ", ".join(f"{fmt(d['missed'])} ({d['load']:.1f})" for d in mine)
+            print(f"| {n} | {pattern} | {per_try} | "
+                  f"{fmt(statistics.median([d['missed'] for d in mine if d['missed'] is not None] or [math.nan]))} | "
+                  f"{med([tot(d, 'robot', 1) for d in mine])} | {med([tot(d, 'robot', 2) for d in mine])} | "
+                  f"{med([tot(d, 'robot', 3) + tot(d, 'robot', 4) for d in mine])} | "
+                  f"{med([tot(d, 'world', 1) for d in mine])} | {med([tot(d, boss, 1) for d in mine])} |")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--profile", action="store_true", help="cProfile one robot's loop (lockstep, then 20 Hz)")
@@ -383,7 +602,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--keep", type=Path, default=None, help="--profile: copy the cProfile files into this directory")
     ap.add_argument("--tries", type=int, default=3, help="--ab: tries of each side and case")
     ap.add_argument("--no-bare", action="store_true", help="--ab: without bare.py --work core")
+    ap.add_argument("--other", type=Path, default=None, help="--where: another checkout's runtime too")
+    ap.add_argument("--where", default=None, metavar="SIZES", help="rings of these sizes at 20 Hz (e.g. 60,90): "
+                    "the runtime against bare + the work, CPU, run-queue wait and switches by process and thread")
     args = ap.parse_args(argv)
+    if args.where is not None:
+        return where_main([int(v) for v in args.where.split(",")], args.tries, args.realtime_s, args.repo.resolve(),
+                          args.other.resolve() if args.other is not None else None, not args.no_bare)
     if args.ab is not None:
         if not (args.ab / "formation" / "__main__.py").is_file():
             ap.error(f"--ab {args.ab}: not a zenoh-formation checkout")
