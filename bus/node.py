@@ -80,6 +80,7 @@ from bus.process import (
     StopRun,
     clean_warnings,
     cpu_report,
+    freeze_heap,
     lower_priority,
     peak_rss_mib,
     tee_stderr,
@@ -644,6 +645,11 @@ class Node:
             self.declare_token("ready")
             return
         self._wait_alive(self.peers(), timeout)
+        # Start-up's objects out of the collector's way now, not after the start: the start reaches every
+        # process at once, half a second before the first slot, and N full collections then (a loop's
+        # freeze_heap) took the first second's periods of 60 robots on 2 cores (docs/performance.md,
+        # "issue 30 §2"). The loop's own call then finds little left to collect.
+        freeze_heap()
         self.declare_token("ready")
         deadline = time.monotonic() + timeout
         orchestrator = keys.token_key(self.ns, "alive", keys.ORCHESTRATOR_ROLE)
