@@ -142,6 +142,30 @@ def robot_nice(n_agents: int, cores: int | None) -> int:
             return nice
     return MAX_ROBOT_NICE
 
+#: A robot's CPU a period at 20 Hz, its Zenoh threads included [s] (docs/performance.md, "issue 30 §2": 0.9-1.0
+#: ms at N = 45 and 60 on the 2-core VM, the runtime and the work pattern alike).
+ROBOT_CPU_A_PERIOD_S = 1.0e-3
+#: The nice of a spawned robot while the robots together want less than the machine has (spawned_robot_nice).
+FITTING_ROBOT_NICE = 3
+
+
+def spawned_robot_nice(n_agents: int, cores: int | None, dt: float) -> int:
+    """Real time: the nice a robot spawned by the orchestrator runs at.
+
+    :func:`robot_nice` guarantees the world its share when all ``n_agents`` robots are runnable at once, which
+    happens only when they together want more CPU than the machine has (``n_agents`` x
+    :data:`ROBOT_CPU_A_PERIOD_S` a period of ``dt`` against ``cores``). Below that the robots' phases spread
+    their work over the period, a few are runnable at any time, and the higher nice only made every robot
+    lose its slices to the world's Zenoh threads, the orchestrator and any other process of the machine:
+    measured at N = 60 on 2 cores (docs/performance.md, "issue 30 §2"), nice 9 (robot_nice) missed 63 % of
+    the periods, nice 3 0.1 % with every tick within 2 dt, nice 0 0.8 % with two tick gaps past 2 dt. So
+    :data:`FITTING_ROBOT_NICE` at most while the robots fit, :func:`robot_nice` once they do not.
+    """
+    nice = robot_nice(n_agents, cores)
+    if n_agents * ROBOT_CPU_A_PERIOD_S < max(cores or 1, 1) * dt:
+        return min(nice, FITTING_ROBOT_NICE)
+    return nice
+
 #: Real time, fault detection: a robot whose steps were troubled (late, a neighbour left out as stale, an old
 #: pose) more than this share of the last OVERLOAD_WINDOW_S does not judge (Agent._note_trouble). Measured at
 #: 20 Hz on 2 cores: at a load average of 12 (55 % of the periods missed) the residuals rose in every block
@@ -1375,7 +1399,7 @@ def cli(scenario: str | None, robot_id: int, clock: Literal["sim", "real"], robo
     sc = load_child_scenario(scenario, robot)  # a bad file or id fails here, before any session
     if parent_pid is not None and clock == "real":  # lockstep has no deadline: the world waits for us
         # before any thread starts (the orchestrator always gives the scenario; without it, the old fixed nice)
-        lower_priority(robot_nice(sc.n_agents, os.cpu_count()) if sc is not None else MAX_ROBOT_NICE)
+        lower_priority(spawned_robot_nice(sc.n_agents, os.cpu_count(), sc.dt) if sc is not None else MAX_ROBOT_NICE)
     if sc is not None and not 1 <= robot_id <= sc.n_agents:
         raise click.BadParameter(f"robot {robot_id} does not exist (robots are 1..{sc.n_agents})",
                                  param_hint="--id")

@@ -1,0 +1,42 @@
+"""The nice a spawned real-time robot runs at (agents.node.spawned_robot_nice): issue 30 §2."""
+
+from __future__ import annotations
+
+from agents.node import (
+    FITTING_ROBOT_NICE,
+    MAX_ROBOT_NICE,
+    ROBOT_CPU_A_PERIOD_S,
+    robot_nice,
+    spawned_robot_nice,
+)
+
+
+def test_robots_that_fit_the_machine_are_niced_no_more_than_the_fitting_nice() -> None:
+    """At N = 60 on 2 cores at 20 Hz the robots want 1.2 of the 2 cores: robot_nice's 9 cost them 63 % of their
+    periods (docs/performance.md, issue 30 §2), FITTING_ROBOT_NICE 0.1 %."""
+    assert robot_nice(60, 2) == 9
+    assert spawned_robot_nice(60, 2, 0.05) == FITTING_ROBOT_NICE
+    for n in range(1, 100):
+        assert spawned_robot_nice(n, 2, 0.05) == min(robot_nice(n, 2), FITTING_ROBOT_NICE)
+
+
+def test_few_robots_keep_the_machines_own_priority() -> None:
+    assert [spawned_robot_nice(n, 2, 0.05) for n in (1, 5, 10, 20)] == [0, 0, 0, 0]
+
+
+def test_robots_that_want_more_than_the_machine_has_keep_the_worlds_guarantee() -> None:
+    """Then every robot is runnable at once, robot_nice's assumption: the world keeps its share."""
+    for n in (100, 120, 200):
+        assert n * ROBOT_CPU_A_PERIOD_S >= 2 * 0.05
+        assert spawned_robot_nice(n, 2, 0.05) == robot_nice(n, 2)
+    assert spawned_robot_nice(200, 2, 0.05) == MAX_ROBOT_NICE
+    # a shorter period: the robots want the machine sooner
+    assert spawned_robot_nice(60, 2, 0.02) == robot_nice(60, 2)
+    # more cores: they fit longer
+    assert spawned_robot_nice(100, 8, 0.05) == min(robot_nice(100, 8), FITTING_ROBOT_NICE)
+    assert spawned_robot_nice(50, None, 0.05) == spawned_robot_nice(50, 1, 0.05)
+
+
+def test_the_nice_never_falls_as_n_grows() -> None:
+    niced = [spawned_robot_nice(n, 2, 0.05) for n in range(1, 201)]
+    assert niced == sorted(niced)
