@@ -4,6 +4,7 @@ A script that prints Markdown, not a test::
 
     python -m benchmarks.profile_robot --profile --n 20          # cProfile robot 1's loop, lockstep and 20 Hz
     python -m benchmarks.profile_robot --ab /work/main --tries 3 # robot CPU a step: this, the other, bare + work
+    python -m benchmarks.profile_robot --where 60,90 --tries 3 --other /work/main  # where a 20 Hz ring's time goes
 
 Both modes run ``formation run --robot point --links neighbours`` on the ring of
 ``bench_runtime.py`` with a ``sitecustomize`` module put first on
@@ -30,6 +31,16 @@ and ring 20, 20 Hz ring 5 and ring 20); robot CPU a step is the loop's CPU
 over its steps (the runtimes) or the process's CPU between the first and the
 last tick over the steps (bare), the median over the robots. Every try is
 printed, then the medians.
+
+``--where SIZES``: 20 Hz rings of these sizes, ``--links neighbours``, this
+checkout's runtime, ``--other``'s and ``bare.py --work core`` (ring inboxes),
+interleaved and rotated every try. Every thread of every process of a run is
+sampled from ``/proc/<pid>/task/*`` (CPU, the scheduler's run and run-queue
+wait time from ``schedstat``, voluntary and involuntary switches) and printed
+per period (robots: the mean robot), from 2 s after the first tick to the last;
+for a runtime, every command's put (its record time) against its robot's slot,
+and the steps no command was put for, by tenth of the run (``docs/performance.md``,
+issue 30 §2).
 """
 
 from __future__ import annotations
@@ -505,6 +516,7 @@ def where_try(pattern: str, n: int, seconds: float, scratch: Path, tag: str, rep
             r = br.run_once(f"ring {n}", spec, sc, "real", out, br.realtime_timeout(n, seconds), ns, watch=False,
                             extra=["--no-export"], repo=repo, links="neighbours", reference=False)
         ticks, ok, missed = r.ticks, r.ok, br.missed_pct(r)
+        doc["why"] = r.brief
         try:
             t0 = float(json.loads((out / "run.json").read_text())["t0"])
             ran: set[tuple[int, int]] = set()
@@ -548,7 +560,8 @@ def where_main(sizes: Sequence[int], tries: int, seconds: float, repo: Path, oth
                     print(f"\n### {pattern}, ring {n}, try {t + 1}: load {d['load']:.1f}, ok {d['ok']}, missed "
                           f"{fmt(d['missed'])} %, ticks {d['ticks']}, longest tick gap {fmt(d['gap'], '.0f')} ms "
                           f"(before tick {d['gap_at']}; {d['gaps_over']} gaps over 2 dt), "
-                          f"robots' nice {nice}, others' "
+                          + (f"failed: {d.get('why')}; " if not d["ok"] and d.get("why") else "")
+                          + f"robots' nice {nice}, others' "
                           f"{ {k: v for k, v in d['nice'].items() if not k.startswith('robot')} }", flush=True)
                     if d["late"]:
                         print(f"\ncommand put after its slot, periods: p50 / p90 / p99 / p99.9 "
