@@ -142,8 +142,8 @@ def robot_nice(n_agents: int, cores: int | None) -> int:
             return nice
     return MAX_ROBOT_NICE
 
-#: A robot's CPU a period at 20 Hz, its Zenoh threads included [s] (docs/performance.md, "issue 30 §2": 0.9-1.0
-#: ms at N = 45 and 60 on the 2-core VM, the runtime and the work pattern alike).
+#: A robot's CPU a period at 20 Hz, its Zenoh threads included [s] (docs/performance.md, "issue 30 §2": 0.9-1.1
+#: ms at N = 45-60 on the 2-core VM; the work pattern's 1.09 at N = 45).
 ROBOT_CPU_A_PERIOD_S = 1.0e-3
 #: The nice of a spawned robot while the robots together want less than the machine has (spawned_robot_nice).
 FITTING_ROBOT_NICE = 3
