@@ -147,6 +147,10 @@ def robot_nice(n_agents: int, cores: int | None) -> int:
 ROBOT_CPU_A_PERIOD_S = 1.0e-3
 #: The nice of a spawned robot while the robots together want less than the machine has (spawned_robot_nice).
 FITTING_ROBOT_NICE = 3
+#: The share of the cores the robots may want and still count as fitting (spawned_robot_nice): measured on 2
+#: cores at 20 Hz (docs/performance.md, "issue 30 §2"), N = 60 (0.6 of the cores) at nice 3 kept every tick
+#: within 2 dt in a quiet try, N = 80 (0.8) let the world fall 31-40 ticks behind under other load.
+FITTING_SHARE = 0.65
 
 
 def spawned_robot_nice(n_agents: int, cores: int | None, dt: float) -> int:
@@ -159,10 +163,11 @@ def spawned_robot_nice(n_agents: int, cores: int | None, dt: float) -> int:
     lose its slices to the world's Zenoh threads, the orchestrator and any other process of the machine:
     measured at N = 60 on 2 cores (docs/performance.md, "issue 30 §2"), nice 9 (robot_nice) missed 63 % of
     the periods, nice 3 0.1 % with every tick within 2 dt, nice 0 0.8 % with two tick gaps past 2 dt. So
-    :data:`FITTING_ROBOT_NICE` at most while the robots fit, :func:`robot_nice` once they do not.
+    :data:`FITTING_ROBOT_NICE` at most while the robots want less than :data:`FITTING_SHARE` of the cores
+    (on 2 cores at 20 Hz: N <= 64), :func:`robot_nice` beyond (at N = 80 nice 3 let the world fall behind).
     """
     nice = robot_nice(n_agents, cores)
-    if n_agents * ROBOT_CPU_A_PERIOD_S < max(cores or 1, 1) * dt:
+    if n_agents * ROBOT_CPU_A_PERIOD_S < FITTING_SHARE * max(cores or 1, 1) * dt:
         return min(nice, FITTING_ROBOT_NICE)
     return nice
 

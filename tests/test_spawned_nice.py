@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from agents.node import (
     FITTING_ROBOT_NICE,
+    FITTING_SHARE,
     MAX_ROBOT_NICE,
     ROBOT_CPU_A_PERIOD_S,
     robot_nice,
@@ -16,8 +17,16 @@ def test_robots_that_fit_the_machine_are_niced_no_more_than_the_fitting_nice() -
     periods (docs/performance.md, issue 30 §2), FITTING_ROBOT_NICE 0.1 %."""
     assert robot_nice(60, 2) == 9
     assert spawned_robot_nice(60, 2, 0.05) == FITTING_ROBOT_NICE
-    for n in range(1, 100):
+    for n in range(1, 65):
         assert spawned_robot_nice(n, 2, 0.05) == min(robot_nice(n, 2), FITTING_ROBOT_NICE)
+
+
+def test_robots_that_want_most_of_the_machine_leave_the_world_its_guarantee() -> None:
+    """Past FITTING_SHARE of the cores (N = 65 on 2 cores at 20 Hz) robot_nice again: at N = 80 nice 3 let the
+    world fall 31-40 ticks behind under other load."""
+    assert 64 * ROBOT_CPU_A_PERIOD_S < FITTING_SHARE * 2 * 0.05 <= 65 * ROBOT_CPU_A_PERIOD_S
+    for n in range(65, 100):
+        assert spawned_robot_nice(n, 2, 0.05) == robot_nice(n, 2) > FITTING_ROBOT_NICE
 
 
 def test_few_robots_keep_the_machines_own_priority() -> None:
@@ -27,7 +36,7 @@ def test_few_robots_keep_the_machines_own_priority() -> None:
 def test_robots_that_want_more_than_the_machine_has_keep_the_worlds_guarantee() -> None:
     """Then every robot is runnable at once, robot_nice's assumption: the world keeps its share."""
     for n in (100, 120, 200):
-        assert n * ROBOT_CPU_A_PERIOD_S >= 2 * 0.05
+        assert n * ROBOT_CPU_A_PERIOD_S >= FITTING_SHARE * 2 * 0.05
         assert spawned_robot_nice(n, 2, 0.05) == robot_nice(n, 2)
     assert spawned_robot_nice(200, 2, 0.05) == MAX_ROBOT_NICE
     # a shorter period: the robots want the machine sooner
