@@ -33,6 +33,21 @@ def test_auto_is_mesh_up_to_the_threshold_and_neighbours_above_it() -> None:
         assert resolve_links("neighbours", n) == "neighbours"
 
 
+def test_a_programmatic_run_resolves_auto_as_the_command_does(tmp_path: Path) -> None:
+    """RunOptions' default is ``auto`` too: a caller of the Orchestrator (formation.studies, a script) gets a
+    mesh for the paper and neighbour links for a ring above MESH_MAX_ROBOTS, as ``formation run`` does."""
+    from bus.net import NetOptions
+    from formation.runtime.orchestrator import Orchestrator
+    from formation.runtime.state import RunOptions
+
+    assert RunOptions().links == "auto"
+    assert Orchestrator("paper", tmp_path / "a", RunOptions(), NetOptions()).state.opts.links == "mesh"
+    big = tmp_path / "ring.toml"
+    big.write_text(ring_text(MESH_MAX_ROBOTS + 1, 2.0))
+    assert Orchestrator(str(big), tmp_path / "b", RunOptions(), NetOptions()).state.opts.links == "neighbours"
+    assert Orchestrator(str(big), tmp_path / "c", RunOptions(links="mesh"), NetOptions()).state.opts.links == "mesh"
+
+
 def test_the_threshold_is_below_the_smallest_ring_measured_not_to_start_as_a_mesh() -> None:
     assert MESH_MAX_ROBOTS < 60  # docs/performance.md, 2026-12-24 (third session): 60, 70 and 100 failed
 

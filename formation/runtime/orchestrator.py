@@ -59,7 +59,7 @@ import zenoh
 from bus import keys, security, wire
 from bus.feed import LatestFeed
 from bus.liveliness import TokenWatch
-from bus.net import NetOptions, closing, listen_port, local_endpoint, open_session
+from bus.net import NetOptions, closing, listen_port, local_endpoint, open_session, resolve_links
 from bus.node import HOLD_QUERY_S, orphan_timeout, scenario_digest
 from bus.recording import Recorder
 from bus.records import RECORDS_DIR, RecordedPublisher, open_record
@@ -127,6 +127,7 @@ class Orchestrator:
         if opts.resilience is not None:  # the same (lifecycle.begin)
             sc = sc.with_resilience(opts.resilience)
         spec = scenario_spec if scenario_spec in BUILTIN else str(Path(scenario_spec).resolve())
+        opts = replace(opts, links=resolve_links(opts.links, sc.n_agents))  # what `formation run` does too
         self.state = RunState(sc=sc, out=Path(out), opts=opts, net=net, spec=spec, desk=FaultDesk(sc))
         self.progress = progress
         self.run_info: dict[str, Any] = {}

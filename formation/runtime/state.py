@@ -37,7 +37,7 @@ class RunOptions:
     max_age: float | None = None
     figures: bool = True
     stall_timeout: float = 30.0  # no new tick for this long: say the run holds, and for whom [s]
-    links: Literal["mesh", "neighbours"] = "mesh"
+    links: Literal["auto", "mesh", "neighbours"] = "auto"  # auto: bus.net.resolve_links, by the scenario's N
     restart: Literal["never", "on-failure"] = "never"
     max_restarts: int = 3
     spawn: Literal["local", "none"] = "local"
