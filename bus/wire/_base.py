@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import operator
+import struct
 from collections.abc import Callable, Sequence
 from typing import Any, Final, SupportsIndex, cast
 
@@ -307,3 +308,17 @@ def _pack(msg: dict[str, Any], validate: Validator) -> bytes:
     what a decoder would reject."""
     _checked(msg, msg["kind"], None, validate)
     return msgpack.packb(msg, use_bin_type=True)
+
+
+# The byte-level paths of the plain estimate, the command and the pose (bus.wire.estimate, bus.wire.stamped):
+#: A msgpack uint (what msgpack packs an int >= 0 as): fixint, or uint 8, 16, 32 or 64, as a regex group.
+_UINT: Final = rb"([\x00-\x7f]|\xcc.|\xcd..|\xce.{4}|\xcf.{8})"
+#: msgpack's float 64 (after its 0xcb marker): big-endian.
+_BE_F64: Final = struct.Struct(">d")
+#: An int >= 0 as msgpack.packb packs it, without a Packer a call.
+_PACK_UINT: Final = msgpack.Packer().pack
+
+
+def _uint(b: bytes) -> int:
+    """The value of a msgpack uint matched by :data:`_UINT`."""
+    return b[0] if len(b) == 1 else int.from_bytes(b[1:], "big")

@@ -21,9 +21,12 @@ import msgpack
 import numpy as np
 
 from bus.wire._base import (
+    _BE_F64,
     _F64,
     _I64,
+    _PACK_UINT,
     _REQUIRED,
+    _UINT,
     SCHEMA_VERSION,
     MessageError,
     _check_fields,
@@ -35,6 +38,7 @@ from bus.wire._base import (
     _num,
     _robot,
     _size_check,
+    _uint,
     _unpack,
 )
 
@@ -76,11 +80,6 @@ _EST_MAX_ARRAY: Final = 16
 _EST_MAX_MAP: Final = 16
 
 
-# A msgpack uint (what msgpack packs an int >= 0 as): fixint, or uint 8, 16, 32 or 64.
-_UINT: Final = rb"([\x00-\x7f]|\xcc.|\xcd..|\xce.{4}|\xcf.{8})"
-
-_BE_F64: Final = struct.Struct(">d")
-
 _LITTLE: Final = sys.byteorder == "little"  # a memoryview cast to "d" reads the wire's little-endian floats
 
 
@@ -105,14 +104,6 @@ def _canonical_parts(robot_id: int, n_agents: int, dim: int) -> tuple[bytes, byt
     head = b"\x88\xa1v" + msgpack.packb(SCHEMA_VERSION) + b"\xa4kind\xa8estimate\xa2id" + msgpack.packb(robot_id)
     data_head = msgpack.packb(bytes(8 * n_agents * dim), use_bin_type=True)[:-8 * n_agents * dim]
     return head + b"\xa4step", b"\xa5shape" + msgpack.packb([n_agents, dim]) + b"\xa4data" + data_head
-
-
-_PACK_UINT: Final = msgpack.Packer().pack  # an int >= 0 as msgpack.packb packs it, without a Packer a call
-
-
-def _uint(b: bytes) -> int:
-    """The value of a msgpack uint matched by :data:`_UINT`."""
-    return b[0] if len(b) == 1 else int.from_bytes(b[1:], "big")
 
 
 class Estimate(NamedTuple):

@@ -23,8 +23,11 @@ import msgpack
 import numpy as np
 
 from bus.wire._base import (
+    _BE_F64,
     _F64,
+    _PACK_UINT,
     _REQUIRED,
+    _UINT,
     DEFAULT_MAX_BYTES,
     SCHEMA_VERSION,
     MessageError,
@@ -40,6 +43,7 @@ from bus.wire._base import (
     _robot,
     _size_check,
     _stamp,
+    _uint,
     _unpack,
     _validate_stamp,
     _vector,
@@ -83,10 +87,6 @@ def _finite_floats(value: object, dim: int) -> bool:
             and all(map(math.isfinite, value)))
 
 
-# A msgpack uint (what msgpack packs an int >= 0 as): fixint, or uint 8, 16, 32 or 64.
-_UINT: Final = rb"([\x00-\x7f]|\xcc.|\xcd..|\xce.{4}|\xcf.{8})"
-
-
 @functools.lru_cache(maxsize=1024)
 def _canonical(kind: str, dim: int) -> tuple[re.Pattern[bytes], struct.Struct]:
     """The bytes :func:`encode_cmd` or :func:`encode_pose` make with ``dim`` components, the id and the step a
@@ -115,9 +115,8 @@ def _decode_stamped(payload: bytes, kind: str, vector: str, scalars: tuple[str, 
         if m is not None:
             ib, kb, fb = m.groups()
             values = layout.unpack(fb)
-            rid = ib[0] if len(ib) == 1 else int.from_bytes(ib[1:], "big")
-            if rid == sender and math.isfinite(sum(values)):  # all finite (or the sum overflows: see below)
-                step = kb[0] if len(kb) == 1 else int.from_bytes(kb[1:], "big")
+            if _uint(ib) == sender and math.isfinite(sum(values)):  # all finite (or the sum overflows: see below)
+                step = _uint(kb)
                 if kind == "cmd":
                     return {"v": SCHEMA_VERSION, "kind": kind, "id": sender, "step": step, "t": values[0],
                             "u": list(values[1:])}
@@ -185,9 +184,6 @@ def _cmd_parts(robot_id: int, dim: int) -> tuple[bytes, bytes, struct.Struct]:
     return head + b"\xa4step", mid, struct.Struct(f">3sd{len(mid)}s" + "Bd" * dim)
 
 
-_PACK_UINT: Final = msgpack.Packer().pack  # an int >= 0 as msgpack.packb packs it, without a Packer a call
-
-
 def encode_cmd(robot_id: int, step: int, t: float, u: Sequence[float] | np.ndarray) -> bytes:
     """Encode the velocity command `u` (n floats) robot `robot_id` applied at `step`."""
     rid, k, tf = _stamp(robot_id, step, t)
@@ -236,9 +232,6 @@ def encode_poses(step: int, t: float, positions: np.ndarray, theta: np.ndarray) 
             items += (0xCB, v)
         out.append(head + common + pack(*items, tail, h))
     return out
-
-
-_BE_F64: Final = struct.Struct(">d")
 
 
 class _PoseMid(dict[int, bytes]):
