@@ -523,7 +523,7 @@ class Agent(Node):
             if asked is not None and est.step != asked:
                 raise wire.MessageError("field", f"asked for step {asked}, got {est.step}")
         except wire.MessageError as exc:
-            self.rejected[exc.reason] += 1
+            self.reject(exc.reason, f"robot {j}'s estimate key" if asked is None else f"robot {j}'s queryable", exc)
             return
         box = self.inbox.get(j)
         if box is None:
@@ -566,7 +566,7 @@ class Agent(Node):
         try:
             msg = wire.decode_pose(payload, sender=self.i, n_agents=self.sc.n_agents, dim=self.sc.dim)
         except wire.MessageError as exc:
-            self.rejected[f"pose_{exc.reason}"] += 1
+            self.reject(f"pose_{exc.reason}", "its pose key", exc)
             return
         newest = self.pose.newest
         newer = newest is None or msg["step"] > newest
@@ -579,7 +579,7 @@ class Agent(Node):
         try:
             msg = wire.decode(payload, kind="proximity", sender=self.i, n_agents=self.sc.n_agents)
         except wire.MessageError as exc:
-            self.rejected[f"proximity_{exc.reason}"] += 1
+            self.reject(f"proximity_{exc.reason}", "its proximity key", exc)
             return
         rel = np.asarray([o[1:] for o in msg["others"]], dtype=np.float64).reshape(-1, 2)
         if not self.proximity.put(msg["step"], rel, self.step):
@@ -1183,7 +1183,7 @@ class Agent(Node):
                     est = wire.decode_estimate(reply.ok.payload.to_bytes(), sender=j, n_agents=self.sc.n_agents,
                                                dim=self.sc.dim, max_bytes=self.est_limit)
                 except wire.MessageError as exc:
-                    self.rejected[exc.reason] += 1
+                    self.reject(exc.reason, f"robot {j}'s queryable", exc)
                     continue
                 if step is None or est.step == step:
                     self.counters.queried += 1

@@ -319,6 +319,12 @@ class Node:
         """Prefix of the rejection reasons of a mailbox source (``"pose_"`` for ``pose``)."""
         return f"{source}_"
 
+    def describe_source(self, source: str) -> str:
+        """A mailbox source in a log line: ``"robot 3's command key"`` for ``cmd/3``, ``"the pose key"``."""
+        kind, _, robot = source.partition("/")
+        name = {"cmd": "command", "est": "estimate"}.get(kind, kind)
+        return f"robot {robot}'s {name} key" if robot else f"the {name} key"
+
     def describe(self) -> str:
         """The second line of the node's log: what it runs."""
         sc = self.base
@@ -330,11 +336,24 @@ class Node:
         return f"step {self.step}, rejected {dict(self.rejected)}"
 
     # ------------------------------------------------------------------ mail
+    def reject(self, reason: str, where: str, exc: Exception | None = None, count: int = 1) -> None:
+        """Count a dropped message under ``reason``; the first malformed one of each reason is also said in the
+        log with what was wrong and where it came from (``where``: the key's source), so that a count in the
+        last line always has a cause above it. An old step (``step_backwards``) is the network's reordering,
+        not bad input: counted only."""
+        first = reason not in self.rejected
+        self.rejected[reason] += count
+        if first and exc is not None and getattr(exc, "reason", None) != "step_backwards":
+            detail = getattr(exc, "detail", "") or exc
+            print(f"{self.label}: dropped a message from {where} ({reason}): {detail} (at step {self.step}; "
+                  f"the next ones of this reason are only counted)", file=sys.stderr, flush=True)
+
     def process_mail(self) -> None:
         """Decode and validate everything received; bad messages are counted and dropped."""
         if self.mailbox.oversize:
             for source, count in self.mailbox.take_oversize().items():
-                self.rejected[f"{self.reason_prefix(source)}too_large"] += count
+                self.reject(f"{self.reason_prefix(source)}too_large", self.describe_source(source),
+                            wire.MessageError("too_large", "over the size limit of its key"), count)
         for m in self.mailbox.drain():
             if m.source == "control":
                 self._on_control(m.payload)
@@ -359,7 +378,8 @@ class Node:
                     continue
                 payload = sample.payload
                 if len(payload) > max_bytes:
-                    self.rejected[f"{self.reason_prefix(source)}too_large"] += 1
+                    self.reject(f"{self.reason_prefix(source)}too_large", self.describe_source(source),
+                                wire.MessageError("too_large", f"{len(payload)} bytes > limit {max_bytes}"))
                     continue
                 att = sample.attachment
                 if take is not None:
@@ -372,7 +392,7 @@ class Node:
         try:
             msg = wire.decode(payload, kind="control", max_bytes=CONTROL_MAX_BYTES)
         except wire.MessageError as exc:
-            self.rejected[f"control_{exc.reason}"] += 1
+            self.reject(f"control_{exc.reason}", "the control key", exc)
             return
         if msg["cmd"] == "start":
             if self.start is None and isinstance(msg.get("t"), int | float):
@@ -393,7 +413,7 @@ class Node:
         try:
             msg = wire.decode(payload, kind="schedule")
         except wire.MessageError as exc:
-            self.rejected[f"schedule_{exc.reason}"] += 1
+            self.reject(f"schedule_{exc.reason}", "the schedule key", exc)
             return
         if msg["version"] <= self.schedule_version:
             return  # an old or repeated version

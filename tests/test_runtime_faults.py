@@ -313,6 +313,12 @@ def test_garbage_commands_in_real_time_are_rejected_by_the_world(
     _, world_rejected = world_log(out)
     for reason in ("decode", "kind", "field", "shape", "nonfinite", "id_range", "too_large"):
         assert world_rejected[reason] > 0, f"no command rejected as {reason!r}: {dict(world_rejected)}"
+    # the first malformed command of each reason is said once in the log, with its key and what was wrong
+    said = re.findall(r"world: dropped a message from robot \d+'s command key \((\w+)\): (.+) \(at step \d+; "
+                      r"the next ones of this reason are only counted\)", (out / "logs" / "world.log").read_text())
+    reasons = [r for r, _ in said]
+    assert sorted(reasons) == sorted(set(reasons)) and set(reasons) == set(world_rejected), (said, world_rejected)
+    assert all(detail for _, detail in said), said
     # The good commands still drove the bodies: the run ends where the simulator does.
     sc = load_scenario(str(scenario), robot="point")
     ref = formation_error(reference_trace(scenario).x, sc.desired(sc.times()))[-1]

@@ -156,7 +156,7 @@ class WorldNode(Node):
         try:
             msg = wire.decode_cmd(payload, sender=i, n_agents=self.n, dim=self.sc.dim)
         except wire.MessageError as exc:
-            self.rejected[exc.reason] += 1
+            self.reject(exc.reason, self.describe_source(f"cmd/{i}"), exc)
             return
         if not self.cmds[i].put(msg["step"], np.asarray(msg["u"], dtype=np.float64), self.step):
             self.rejected["step_ahead"] += 1
