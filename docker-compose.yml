@@ -7,48 +7,48 @@
 services:
   orchestrator:
     image: "zenoh-formation:latest"
-    command: ["run", "paper", "--spawn", "none", "--listen", "tcp/0.0.0.0:7447", "--out", "/results", "--namespace", "formation", "--clock", "real", "--log-file", "/results/logs/orchestrator.log"]
+    command: ["run", "paper", "--spawn", "none", "--listen", "tcp/0.0.0.0:7447", "--out", "/results", "--namespace", "formation", "--clock", "real", "--no-gossip", "--log-file", "/results/logs/orchestrator.log"]
     networks: ["formation"]
     volumes: ["./runs/compose:/results"]
   world:
     image: "zenoh-formation:latest"
-    command: ["world", "--connect", "tcp/orchestrator:7447", "--listen", "tcp/0.0.0.0:7447", "--namespace", "formation", "--clock", "real", "--log-file", "/results/logs/world.log"]
+    command: ["world", "--connect", "tcp/orchestrator:7447", "--listen", "tcp/0.0.0.0:7447", "--namespace", "formation", "--clock", "real", "--no-gossip", "--log-file", "/results/logs/world.log"]
     networks: ["formation"]
     volumes: ["./runs/compose:/results"]
     depends_on: ["orchestrator"]
   robot-1:
     image: "zenoh-formation:latest"
-    command: ["agent", "--id", "1", "--connect", "tcp/orchestrator:7447", "--connect", "tcp/world:7447", "--listen", "tcp/0.0.0.0:7447", "--namespace", "formation", "--clock", "real", "--log-file", "/results/logs/agent_1.log"]
+    command: ["agent", "--id", "1", "--connect", "tcp/orchestrator:7447", "--connect", "tcp/world:7447", "--listen", "tcp/0.0.0.0:7447", "--namespace", "formation", "--clock", "real", "--no-gossip", "--log-file", "/results/logs/agent_1.log"]
     networks: ["formation"]
     volumes: ["./runs/compose:/results"]
     depends_on: ["orchestrator"]
   robot-2:
     image: "zenoh-formation:latest"
-    command: ["agent", "--id", "2", "--connect", "tcp/orchestrator:7447", "--connect", "tcp/world:7447", "--connect", "tcp/robot-1:7447", "--listen", "tcp/0.0.0.0:7447", "--namespace", "formation", "--clock", "real", "--log-file", "/results/logs/agent_2.log"]
+    command: ["agent", "--id", "2", "--connect", "tcp/orchestrator:7447", "--connect", "tcp/world:7447", "--connect", "tcp/robot-1:7447", "--listen", "tcp/0.0.0.0:7447", "--namespace", "formation", "--clock", "real", "--no-gossip", "--log-file", "/results/logs/agent_2.log"]
     networks: ["formation"]
     volumes: ["./runs/compose:/results"]
     depends_on: ["orchestrator"]
   robot-3:
     image: "zenoh-formation:latest"
-    command: ["agent", "--id", "3", "--connect", "tcp/orchestrator:7447", "--connect", "tcp/world:7447", "--connect", "tcp/robot-1:7447", "--connect", "tcp/robot-2:7447", "--listen", "tcp/0.0.0.0:7447", "--namespace", "formation", "--clock", "real", "--log-file", "/results/logs/agent_3.log"]
+    command: ["agent", "--id", "3", "--connect", "tcp/orchestrator:7447", "--connect", "tcp/world:7447", "--connect", "tcp/robot-1:7447", "--connect", "tcp/robot-2:7447", "--listen", "tcp/0.0.0.0:7447", "--namespace", "formation", "--clock", "real", "--no-gossip", "--log-file", "/results/logs/agent_3.log"]
     networks: ["formation"]
     volumes: ["./runs/compose:/results"]
     depends_on: ["orchestrator"]
   robot-4:
     image: "zenoh-formation:latest"
-    command: ["agent", "--id", "4", "--connect", "tcp/orchestrator:7447", "--connect", "tcp/world:7447", "--connect", "tcp/robot-1:7447", "--connect", "tcp/robot-2:7447", "--connect", "tcp/robot-3:7447", "--listen", "tcp/0.0.0.0:7447", "--namespace", "formation", "--clock", "real", "--log-file", "/results/logs/agent_4.log"]
+    command: ["agent", "--id", "4", "--connect", "tcp/orchestrator:7447", "--connect", "tcp/world:7447", "--connect", "tcp/robot-1:7447", "--connect", "tcp/robot-2:7447", "--connect", "tcp/robot-3:7447", "--listen", "tcp/0.0.0.0:7447", "--namespace", "formation", "--clock", "real", "--no-gossip", "--log-file", "/results/logs/agent_4.log"]
     networks: ["formation"]
     volumes: ["./runs/compose:/results"]
     depends_on: ["orchestrator"]
   robot-5:
     image: "zenoh-formation:latest"
-    command: ["agent", "--id", "5", "--connect", "tcp/orchestrator:7447", "--connect", "tcp/world:7447", "--connect", "tcp/robot-1:7447", "--connect", "tcp/robot-2:7447", "--connect", "tcp/robot-3:7447", "--connect", "tcp/robot-4:7447", "--listen", "tcp/0.0.0.0:7447", "--namespace", "formation", "--clock", "real", "--log-file", "/results/logs/agent_5.log"]
+    command: ["agent", "--id", "5", "--connect", "tcp/orchestrator:7447", "--connect", "tcp/world:7447", "--connect", "tcp/robot-1:7447", "--connect", "tcp/robot-2:7447", "--connect", "tcp/robot-3:7447", "--connect", "tcp/robot-4:7447", "--listen", "tcp/0.0.0.0:7447", "--namespace", "formation", "--clock", "real", "--no-gossip", "--log-file", "/results/logs/agent_5.log"]
     networks: ["formation"]
     volumes: ["./runs/compose:/results"]
     depends_on: ["orchestrator"]
   panel:
     image: "zenoh-formation:latest"
-    entrypoint: ["formation", "panel", "--connect", "tcp/orchestrator:7447", "--namespace", "formation"]
+    entrypoint: ["formation", "panel", "--connect", "tcp/orchestrator:7447", "--namespace", "formation", "--no-gossip"]
     networks: ["formation"]
     volumes: []
     depends_on: ["orchestrator"]

@@ -75,7 +75,10 @@ def test_the_compose_document_has_one_container_per_process_and_reads_back_as_ya
     # `docker-compose run --rm panel status` appends `status` to the panel's entrypoint (no command of its own)
     assert "command" not in services["panel"]
     assert services["panel"]["entrypoint"] == ["formation", "panel", "--connect", "tcp/orchestrator:7447",
-                                               "--namespace", "formation"]
+                                               "--namespace", "formation", "--no-gossip"]
+    # gossip off everywhere: those configured links are the only ones (a second, gossiped one to a peer could
+    # come back from a long cut with nothing crossing it)
+    assert all(svc["command"].count("--no-gossip") == 1 for name, svc in services.items() if name != "panel")
     assert doc["networks"] == {"formation": {}}
 
 

@@ -301,7 +301,14 @@ def compose_doc(scenario: str, n_agents: int, out: str, *, clock: str = "real", 
         loopback only (``127.0.0.1:PORT``).
     """
     scheme = "tls" if secure else "tcp"
-    net = ["--namespace", namespace, "--clock", clock, *(["--secure", "/certs"] if secure else [])]
+    # Gossip off: each pair of processes has one configured link (connect() below), the one Zenoh dials again
+    # after a fault closed it. With gossip on, the pairs also dial each other through the locators gossip hands
+    # out, and a robot cut off for longer than the lease could come back with a link to the world that nothing
+    # crossed (docs/deployment.md, "Gossip off"): on a swarm's overlay network in 2 of 3 cuts by hand. On the
+    # compose bridge, one CI run of tests/test_docker.py (robot 3 cut off for 15 s while its neighbour was
+    # killed and started again) ended with the team 4 m out of formation, the symptom of such a link. The
+    # panel talks to the orchestrator only, so a link to it is all it needs.
+    net = ["--namespace", namespace, "--clock", clock, "--no-gossip", *(["--secure", "/certs"] if secure else [])]
     results = f"{out}:/results"
 
     def certs(identity: str) -> list[str]:
@@ -351,7 +358,8 @@ def compose_doc(scenario: str, n_agents: int, out: str, *, clock: str = "real", 
     panel = service([], "panel", volumes=[])
     del panel["command"]
     panel = {"image": image, "entrypoint": ["formation", "panel", "--connect", f"{scheme}/orchestrator:{PORT}",
-                                            "--namespace", namespace, *(["--secure", "/certs"] if secure else [])],
+                                            "--namespace", namespace, "--no-gossip",
+                                            *(["--secure", "/certs"] if secure else [])],
              **panel}
     panel["profiles"] = ["panel"]
     panel["stdin_open"] = True
@@ -372,7 +380,7 @@ def stack_doc(scenario: str, n_agents: int, out: str, *, clock: str = "real", ro
               extra_run_args: Sequence[str] = (), panel_port: int = SWARM_PANEL_PORT) -> dict[str, Any]:
     """The stack document of a run for ``docker stack deploy``: :func:`compose_doc`'s services on an overlay
     network, each placed on a node with its role's label (:data:`SWARM_LABELS`), with no restart (the
-    orchestrator supervises), DNS round robin (no virtual IP between peers) and gossip off.
+    orchestrator supervises) and DNS round robin (no virtual IP between peers); gossip is off as in compose.
 
     Gossip off: every pair of processes already has one configured link (each service connects to every
     service listed before it), and that link is the one Zenoh dials again after the lease closed it. With
@@ -398,7 +406,6 @@ def stack_doc(scenario: str, n_agents: int, out: str, *, clock: str = "real", ro
         svc["deploy"] = {"endpoint_mode": "dnsrr", "restart_policy": {"condition": "none"},
                          "placement": {"constraints": [f"node.labels.{SWARM_LABELS[role]} == true"]}}
         command = svc["command"]
-        command.insert(command.index("--listen"), "--no-gossip")
         if name != "orchestrator":
             svc.pop("volumes", None)
             k = command.index("--log-file")
