@@ -210,8 +210,27 @@ def watch_foxglove(port: int) -> int:
 def assert_converged(d: Deployment, limit: float = 0.02, what: str = "") -> dict:
     summary = d.results()
     for key, value in summary["final"].items():
-        assert value is not None and value < limit, (key, summary["final"], what)
+        assert value is not None and value < limit, (key, summary["final"], what, diagnosis(d))
     return summary
+
+
+def diagnosis(d: Deployment) -> str:
+    """What a failed convergence needs for its cause, since CI keeps no run directory: per robot, how far its
+    estimate of the team and of itself is from the truth at the end and every 10 s, and every log's end."""
+    lines = []
+    try:
+        z = np.load(d.out / "trace.npz")
+        x, xhat, t = z["x"], z["xhat"], z["t"]
+        for k in [*range(0, len(t), max(1, int(round(10.0 / (t[1] - t[0]))))), len(t) - 1]:
+            team = np.linalg.norm(xhat[k] - x[k][None], axis=(1, 2))
+            own = [np.linalg.norm(xhat[k, i, i] - x[k, i]) for i in range(x.shape[1])]
+            lines.append(f"t = {t[k]:g} s: |xhat_i - x| {np.round(team, 3).tolist()}, own block "
+                         f"{np.round(own, 3).tolist()}, positions {np.round(x[k], 2).tolist()}")
+    except (OSError, KeyError, ValueError, IndexError) as exc:
+        lines.append(f"no trace: {exc}")
+    for log in sorted((d.out / "logs").glob("*.log")):
+        lines += [f"--- {log.name}", *log.read_text(errors="replace").splitlines()[-14:]]
+    return "\n".join(lines)
 
 
 def network_records(d: Deployment) -> list[dict]:
@@ -267,6 +286,7 @@ def _run_equals_the_simulator(d) -> None:
     np.testing.assert_allclose(got.xhat, ref.xhat, rtol=0, atol=1e-9)
 
 
+@pytest.mark.lane2
 @pytest.mark.timeout(600)
 def test_a_lockstep_team_holds_while_a_robot_is_cut_off_and_still_equals_the_simulator(deploy,
                                                                                      tmp_path: Path) -> None:
@@ -308,6 +328,7 @@ def test_a_lockstep_team_holds_while_a_robot_is_cut_off_and_still_equals_the_sim
         assert text.count("--- pid ") == 1 and "Traceback" not in text and "error" not in text, text
 
 
+@pytest.mark.lane2
 @pytest.mark.timeout(600)
 def test_a_secure_lockstep_run_across_containers_equals_the_simulator(deploy, tmp_path: Path) -> None:
     certs = tmp_path / "certs"
@@ -411,6 +432,7 @@ def test_isolations_of_60_and_30_s_end_with_everyone_back_and_the_run_complete(d
         *(f"agent-{i}.mcap" for i in range(1, 6)), "orchestrator.mcap", "world.mcap"]
 
 
+@pytest.mark.lane2
 @pytest.mark.timeout(600)
 def test_a_robot_killed_while_its_neighbour_is_cut_off_is_started_again_and_joins(deploy, tmp_path: Path) -> None:
     """Robot 3 isolated; robot 2 (its neighbour) killed and started again meanwhile: robot 2 joins without
@@ -447,6 +469,7 @@ def test_a_robot_killed_while_its_neighbour_is_cut_off_is_started_again_and_join
     assert "agent-2.mcap" in records and "agent-2.1.mcap" in records, records
 
 
+@pytest.mark.lane2
 @pytest.mark.timeout(600)
 def test_the_world_paused_for_2_s_crashes_no_robot(deploy, tmp_path: Path) -> None:
     # 25 s: the pause (at step 100, 5 s in) sets the team back about its length, so the run ends some 18 s
@@ -475,6 +498,7 @@ def test_the_world_paused_for_2_s_crashes_no_robot(deploy, tmp_path: Path) -> No
     assert d.results()["final"]["formation_error"] < 0.05
 
 
+@pytest.mark.lane2
 @pytest.mark.timeout(600)
 def test_20_percent_packet_loss_on_one_robot_completes_and_converges(deploy) -> None:
     d = deploy("paper", clock="real")
