@@ -78,6 +78,7 @@ from bus.node import (
     child_options,
     load_child_scenario,
     lower_priority,
+    may_raise_priority,
     resolve_scenario,
     run_node,
     tee_stderr,
@@ -153,8 +154,14 @@ FITTING_ROBOT_NICE = 3
 FITTING_SHARE = 0.65
 
 
-def spawned_robot_nice(n_agents: int, cores: int | None, dt: float) -> int:
+def spawned_robot_nice(n_agents: int, cores: int | None, dt: float, *, world_above: bool = False) -> int:
     """Real time: the nice a robot spawned by the orchestrator runs at.
+
+    ``world_above``: the world runs below nice 0 (``world.node.WORLD_NICE``, where the machine lets the
+    processes raise their priority: :func:`bus.process.may_raise_priority`), so it wins the CPU whenever it
+    wants it and no robot need give way to it: every robot at nice 0, on a par with the machine's other
+    programs, at every N. Measured on 2 cores at 20 Hz (docs/performance.md, "the world above the robots").
+    Otherwise the world is guaranteed its share by niceing the robots, as follows.
 
     :func:`robot_nice` guarantees the world its share when all ``n_agents`` robots are runnable at once, which
     happens only when they together want more CPU than the machine has (``n_agents`` x
@@ -166,6 +173,8 @@ def spawned_robot_nice(n_agents: int, cores: int | None, dt: float) -> int:
     :data:`FITTING_ROBOT_NICE` at most while the robots want less than :data:`FITTING_SHARE` of the cores
     (on 2 cores at 20 Hz: N <= 64), :func:`robot_nice` beyond (at N = 80 nice 3 let the world fall behind).
     """
+    if world_above:
+        return 0
     nice = robot_nice(n_agents, cores)
     if n_agents * ROBOT_CPU_A_PERIOD_S < FITTING_SHARE * max(cores or 1, 1) * dt:
         return min(nice, FITTING_ROBOT_NICE)
@@ -1429,7 +1438,8 @@ def cli(scenario: str | None, robot_id: int, clock: Literal["sim", "real"], robo
     sc = load_child_scenario(scenario, robot)  # a bad file or id fails here, before any session
     if parent_pid is not None and clock == "real":  # lockstep has no deadline: the world waits for us
         # before any thread starts (the orchestrator always gives the scenario; without it, the old fixed nice)
-        lower_priority(spawned_robot_nice(sc.n_agents, os.cpu_count(), sc.dt) if sc is not None else MAX_ROBOT_NICE)
+        lower_priority(spawned_robot_nice(sc.n_agents, os.cpu_count(), sc.dt, world_above=may_raise_priority())
+                       if sc is not None else MAX_ROBOT_NICE)
     if sc is not None and not 1 <= robot_id <= sc.n_agents:
         raise click.BadParameter(f"robot {robot_id} does not exist (robots are 1..{sc.n_agents})",
                                  param_hint="--id")

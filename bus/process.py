@@ -82,6 +82,55 @@ def lower_priority(nice: int) -> None:
         pass
 
 
+#: CAP_SYS_NICE's bit in a capability set (linux/capability.h): it lets a process run below nice 0.
+CAP_SYS_NICE = 23
+
+
+def may_raise_priority(status: str | None = None) -> bool:
+    """Whether this process may run below nice 0: it holds ``CAP_SYS_NICE`` (root outside a container; a
+    container's root has it only if given ``--cap-add SYS_NICE``), or its ``RLIMIT_NICE`` allows it.
+
+    ``status``: the text of ``/proc/self/status`` (read when None). Every process an orchestrator spawns has
+    its credentials, so the world and the robots answer this alike."""
+    if status is None:
+        try:
+            with open("/proc/self/status") as fh:
+                status = fh.read()
+        except OSError:
+            status = ""
+    for line in status.splitlines():
+        if line.startswith("CapEff:"):
+            try:
+                if int(line.split()[1], 16) >> CAP_SYS_NICE & 1:
+                    return True
+            except (IndexError, ValueError):
+                pass
+    try:
+        soft, _ = resource.getrlimit(resource.RLIMIT_NICE)  # the lowest nice allowed is 20 - soft
+    except (AttributeError, OSError, ValueError):
+        return False
+    return soft == resource.RLIM_INFINITY or soft > 20
+
+
+def raise_priority(nice: int) -> bool:
+    """Run this process at ``nice`` (below 0) against the others of the machine, before any thread starts:
+    the autogroup's nice (what ranks it against the other sessions, :func:`lower_priority`) and its own.
+    Whether both took (False: not allowed, nothing changed that matters)."""
+    raised = True
+    try:
+        with open("/proc/self/autogroup", "w") as fh:
+            fh.write(str(nice))
+    except FileNotFoundError:
+        pass  # no autogroups: the process's own nice is all there is
+    except OSError:
+        raised = False
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
+    except OSError:
+        raised = False
+    return raised
+
+
 def freeze_heap() -> None:
     """Once start-up is over, before the loop: collect once, then move every object alive to the permanent
     generation (``gc.freeze``), which no collection scans again.

@@ -17,6 +17,7 @@ from e2e_helpers import unique_ns
 
 from bus import keys, wire
 from bus.net import NetOptions, free_tcp_port, local_endpoint, open_session
+from bus.process import may_raise_priority
 from experiment.scenario import load
 from formation.sim.simulator import Trace, simulate
 
@@ -189,6 +190,9 @@ def test_short_real_time_run_converges(tmp_path: Path) -> None:
     assert "overloaded" in summary and summary["overloaded"] is None, summary
     assert json.loads((tmp_path / "run" / "run.json").read_text())["overloaded"] is None
     assert "overloaded" not in proc.stderr and "does not keep up" not in proc.stderr, proc.stderr
+    # where the machine lets its processes raise their priority (root: CI), the world ran above the robots
+    world = (tmp_path / "run" / "logs" / "world.log").read_text()
+    assert ("world: nice -10, above the robots" in world) == may_raise_priority(), world
 
 
 @pytest.mark.timeout(120)

@@ -49,3 +49,28 @@ def test_robots_that_want_more_than_the_machine_has_keep_the_worlds_guarantee() 
 def test_the_nice_never_falls_as_n_grows() -> None:
     niced = [spawned_robot_nice(n, 2, 0.05) for n in range(1, 201)]
     assert niced == sorted(niced)
+
+
+def test_with_the_world_above_them_every_robot_keeps_nice_0() -> None:
+    """Where the world runs at world.node.WORLD_NICE (the machine lets its processes raise their priority), no
+    robot need give way to it, at any N."""
+    assert all(spawned_robot_nice(n, cores, dt, world_above=True) == 0
+               for n in (1, 5, 60, 65, 90, 120, 200) for cores in (1, 2, 8, None) for dt in (0.02, 0.05))
+    assert spawned_robot_nice(90, 2, 0.05, world_above=False) == robot_nice(90, 2) > 0
+
+
+def test_who_may_raise_its_priority_is_read_from_its_capabilities(monkeypatch) -> None:
+    """CAP_SYS_NICE in the effective set (root outside a container), else RLIMIT_NICE above 20."""
+    import resource
+
+    from bus.process import CAP_SYS_NICE, may_raise_priority
+
+    monkeypatch.setattr(resource, "getrlimit", lambda which: (0, 0))
+    with_cap = f"Name:\tpython\nCapEff:\t{1 << CAP_SYS_NICE | 0x3:016x}\n"
+    without = f"Name:\tpython\nCapEff:\t{((1 << 41) - 1) & ~(1 << CAP_SYS_NICE):016x}\n"  # root in a container
+    assert may_raise_priority(with_cap) and not may_raise_priority(without)
+    assert not may_raise_priority("") and not may_raise_priority("CapEff:\tzz\n")
+    monkeypatch.setattr(resource, "getrlimit", lambda which: (30, 30))  # nice down to -10 allowed
+    assert may_raise_priority(without)
+    monkeypatch.setattr(resource, "getrlimit", lambda which: (20, 20))  # down to 0 only
+    assert not may_raise_priority(without)

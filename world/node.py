@@ -52,6 +52,8 @@ from bus.node import (
     NodeOptions,
     child_options,
     load_child_scenario,
+    may_raise_priority,
+    raise_priority,
     resolve_scenario,
     run_node,
     tee_stderr,
@@ -78,6 +80,11 @@ class WorldOptions(NodeOptions):
 HISTORY_STEPS = 8
 #: Real time: commands of one robot Zenoh keeps between two periods (the newest; one comes a period).
 CMD_QUEUE = 16
+#: Real time, spawned by an orchestrator on a machine that lets its processes raise their priority
+#: (bus.process.may_raise_priority: root, CAP_SYS_NICE): the world's nice, above every robot's 0. The world keeps
+#: the clock; without it the robots had to be niced to leave the world its share, which cost them their periods
+#: (docs/performance.md, "the world above the robots").
+WORLD_NICE = -10
 
 
 class WorldNode(Node):
@@ -325,6 +332,10 @@ def cli(scenario: str | None, clock: Literal["sim", "real"], robot: str | None, 
     if join_step is not None or cold:
         raise click.BadParameter("the world cannot join a running team: it starts with it",
                                  param_hint="--join-step/--cold")
+    if parent_pid is not None and clock == "real" and may_raise_priority() and raise_priority(WORLD_NICE):
+        # before any thread starts; its robots see the same permission and stay at nice 0
+        # (agents.node.spawned_robot_nice)
+        print(f"world: nice {WORLD_NICE}, above the robots (the world keeps the clock)", file=sys.stderr, flush=True)
     load_child_scenario(scenario, robot)  # a bad file fails here, before any session
     opts = WorldOptions(clock=clock, step_timeout=step_timeout, startup_timeout=startup_timeout,
                         parent_pid=parent_pid, orphan_timeout=orphan_timeout, record_dir=record_dir)
