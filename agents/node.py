@@ -532,7 +532,8 @@ class Agent(Node):
             if asked is not None and est.step != asked:
                 raise wire.MessageError("field", f"asked for step {asked}, got {est.step}")
         except wire.MessageError as exc:
-            self.reject(exc.reason, f"robot {j}'s estimate key" if asked is None else f"robot {j}'s queryable", exc)
+            where = self.describe_source(self._source_of(j)) if asked is None else f"robot {j}'s queryable"
+            self.reject(exc.reason, where, exc)
             return
         box = self.inbox.get(j)
         if box is None:
@@ -575,7 +576,7 @@ class Agent(Node):
         try:
             msg = wire.decode_pose(payload, sender=self.i, n_agents=self.sc.n_agents, dim=self.sc.dim)
         except wire.MessageError as exc:
-            self.reject(f"pose_{exc.reason}", "its pose key", exc)
+            self.reject(f"pose_{exc.reason}", self.describe_source("pose"), exc)
             return
         newest = self.pose.newest
         newer = newest is None or msg["step"] > newest
@@ -588,7 +589,7 @@ class Agent(Node):
         try:
             msg = wire.decode(payload, kind="proximity", sender=self.i, n_agents=self.sc.n_agents)
         except wire.MessageError as exc:
-            self.reject(f"proximity_{exc.reason}", "its proximity key", exc)
+            self.reject(f"proximity_{exc.reason}", self.describe_source("proximity"), exc)
             return
         rel = np.asarray([o[1:] for o in msg["others"]], dtype=np.float64).reshape(-1, 2)
         if not self.proximity.put(msg["step"], rel, self.step):
@@ -1356,8 +1357,7 @@ class Agent(Node):
                     newest = sample
             if newest is None:
                 continue
-            if len(newest.payload) > max_bytes:
-                self.rejected[f"{self.reason_prefix(source)}too_large"] += 1
+            if self.oversize(source, len(newest.payload), max_bytes):
                 continue
             att = newest.attachment
             take(newest.payload.to_bytes(), now, att.to_bytes() if att is not None else None)

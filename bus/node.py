@@ -340,17 +340,25 @@ class Node:
         return f"step {self.step}, rejected {dict(self.rejected)}"
 
     # ------------------------------------------------------------------ mail
-    def reject(self, reason: str, where: str, exc: Exception | None = None, count: int = 1) -> None:
+    def reject(self, reason: str, where: str, exc: wire.MessageError | None = None, count: int = 1) -> None:
         """Count a dropped message under ``reason``; the first malformed one of each reason is also said in the
         log with what was wrong and where it came from (``where``: the key's source), so that a count in the
         last line always has a cause above it. An old step (``step_backwards``) is the network's reordering,
         not bad input: counted only."""
         first = reason not in self.rejected
         self.rejected[reason] += count
-        if first and exc is not None and getattr(exc, "reason", None) != "step_backwards":
-            detail = getattr(exc, "detail", "") or exc
-            print(f"{self.label}: dropped a message from {where} ({reason}): {detail} (at step {self.step}; "
+        if first and exc is not None and exc.reason != "step_backwards":
+            print(f"{self.label}: dropped a message from {where} ({reason}): {exc.detail or exc} (at step {self.step}; "
                   f"the next ones of this reason are only counted)", file=sys.stderr, flush=True)
+
+    def oversize(self, source: str, size: int, max_bytes: int) -> bool:
+        """Whether a polled sample of ``size`` bytes from ``source`` is over its key's limit (then rejected
+        ``too_large``, never copied)."""
+        if size <= max_bytes:
+            return False
+        self.reject(f"{self.reason_prefix(source)}too_large", self.describe_source(source),
+                    wire.MessageError("too_large", f"{size} bytes > limit {max_bytes}"))
+        return True
 
     def process_mail(self) -> None:
         """Decode and validate everything received; bad messages are counted and dropped."""
@@ -381,9 +389,7 @@ class Node:
                 if sample.kind != put:
                     continue
                 payload = sample.payload
-                if len(payload) > max_bytes:
-                    self.reject(f"{self.reason_prefix(source)}too_large", self.describe_source(source),
-                                wire.MessageError("too_large", f"{len(payload)} bytes > limit {max_bytes}"))
+                if self.oversize(source, len(payload), max_bytes):
                     continue
                 att = sample.attachment
                 if take is not None:
@@ -396,7 +402,7 @@ class Node:
         try:
             msg = wire.decode(payload, kind="control", max_bytes=CONTROL_MAX_BYTES)
         except wire.MessageError as exc:
-            self.reject(f"control_{exc.reason}", "the control key", exc)
+            self.reject(f"control_{exc.reason}", self.describe_source("control"), exc)
             return
         if msg["cmd"] == "start":
             if self.start is None and isinstance(msg.get("t"), int | float):
@@ -417,7 +423,7 @@ class Node:
         try:
             msg = wire.decode(payload, kind="schedule")
         except wire.MessageError as exc:
-            self.reject(f"schedule_{exc.reason}", "the schedule key", exc)
+            self.reject(f"schedule_{exc.reason}", self.describe_source("schedule"), exc)
             return
         if msg["version"] <= self.schedule_version:
             return  # an old or repeated version

@@ -72,14 +72,28 @@ def lower_priority(nice: int) -> None:
     container's read-only /proc), which changes nothing else.
     """
     try:
-        with open("/proc/self/autogroup", "w") as fh:
-            fh.write(str(nice))
+        own = max(nice, os.getpriority(os.PRIO_PROCESS, 0))
     except OSError:
-        pass
+        own = nice
+    _renice(nice, own)
+
+
+def _renice(autogroup: int, own: int) -> bool:
+    """Set this process's autogroup's nice (``/proc/self/autogroup``) and its own; whether both took (a kernel
+    without autogroups counts as taken: the process's own nice is all there is)."""
+    took = True
     try:
-        os.setpriority(os.PRIO_PROCESS, 0, max(nice, os.getpriority(os.PRIO_PROCESS, 0)))
-    except OSError:
+        with open("/proc/self/autogroup", "w") as fh:
+            fh.write(str(autogroup))
+    except FileNotFoundError:
         pass
+    except OSError:
+        took = False
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, own)
+    except OSError:
+        took = False
+    return took
 
 
 #: CAP_SYS_NICE's bit in a capability set (linux/capability.h): it lets a process run below nice 0.
@@ -116,19 +130,7 @@ def raise_priority(nice: int) -> bool:
     """Run this process at ``nice`` (below 0) against the others of the machine, before any thread starts:
     the autogroup's nice (what ranks it against the other sessions, :func:`lower_priority`) and its own.
     Whether both took (False: not allowed, nothing changed that matters)."""
-    raised = True
-    try:
-        with open("/proc/self/autogroup", "w") as fh:
-            fh.write(str(nice))
-    except FileNotFoundError:
-        pass  # no autogroups: the process's own nice is all there is
-    except OSError:
-        raised = False
-    try:
-        os.setpriority(os.PRIO_PROCESS, 0, nice)
-    except OSError:
-        raised = False
-    return raised
+    return _renice(nice, nice)
 
 
 def freeze_heap() -> None:

@@ -133,6 +133,7 @@ def test_a_late_robot_takes_only_the_newest_sample_of_each_ring() -> None:
         4: ("proximity", _Ring([sample(b"q1"), sample(b"q2")]), 100, None),  # no take: left for the mail
     }
     agent.shed, agent.rejected = 0, Counter()
+    agent.label, agent.step = "robot 1", 7  # the first too large one is said in the log
     agent._shed_backlog()
     assert taken == [("pose", b"p3"), ("est/2", b"e2")]
     assert agent.shed == 2 + 1 + 1
