@@ -1357,7 +1357,7 @@ class Agent(Node):
                     newest = sample
             if newest is None:
                 continue
-            if self.oversize(source, len(newest.payload), max_bytes):
+            if len(newest.payload) > max_bytes and self.oversize(source, len(newest.payload), max_bytes):
                 continue
             att = newest.attachment
             take(newest.payload.to_bytes(), now, att.to_bytes() if att is not None else None)

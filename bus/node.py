@@ -353,7 +353,8 @@ class Node:
 
     def oversize(self, source: str, size: int, max_bytes: int) -> bool:
         """Whether a polled sample of ``size`` bytes from ``source`` is over its key's limit (then rejected
-        ``too_large``, never copied)."""
+        ``too_large``, never copied). The per-sample loops compare the size inline and call this only for a
+        sample over the limit (a call a sample cost 54 ns against the comparison's 20)."""
         if size <= max_bytes:
             return False
         self.reject(f"{self.reason_prefix(source)}too_large", self.describe_source(source),
@@ -389,7 +390,7 @@ class Node:
                 if sample.kind != put:
                     continue
                 payload = sample.payload
-                if self.oversize(source, len(payload), max_bytes):
+                if len(payload) > max_bytes and self.oversize(source, len(payload), max_bytes):
                     continue
                 att = sample.attachment
                 if take is not None:
