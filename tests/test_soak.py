@@ -5,11 +5,10 @@ chaos`` (every kind), cold kills from a panel script and SIGSTOP pauses; the
 soak checks afterwards, from the run's history, that every killed robot came
 back, that no process grew (RSS, threads, descriptors), that every record is
 complete and that the lockstep run of ``replay.toml`` equals ``formation sim``
-of it bit for bit. Marked ``e2e`` and ``rt_beside``: it runs in real time, but
-its checks do not hang on the machine's speed (a slot a robot skipped on a
-loaded machine is counted as a missed deadline, not as a loss), so ``tests/run``
-runs it beside the container tests rather than in the phase of the real-time
-tests that need the machine to themselves.
+of it bit for bit. Marked ``e2e`` and not ``beside``: it runs in real time and
+needs the machine to itself. Its checks do not hang on the machine's speed: a
+slot a robot skipped on a loaded machine is counted as a missed deadline, not
+as a loss.
 """
 
 from __future__ import annotations
@@ -21,7 +20,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-pytestmark = [pytest.mark.e2e, pytest.mark.rt_beside]
+pytestmark = pytest.mark.e2e
 
 
 @pytest.mark.timeout(480)
