@@ -16,7 +16,7 @@ from test_realtime import ring_text
 from bus import keys
 from bus.net import MESH_MAX_ROBOTS, resolve_links
 from formation.cli import main
-from formation.runtime.children import Child, mesh_failure
+from formation.runtime.children import Child, mesh_failure, spawn_order
 
 pytestmark = pytest.mark.timeout(30)
 
@@ -114,3 +114,20 @@ def test_a_ring_of_60_starts_with_the_default_flags(tmp_path: Path) -> None:
     assert info["state"] == "completed" and info["links"] == "neighbours"
     status = json.loads((out / "status.json").read_text())
     assert len(status) == 60 and all(s["last_step"] >= 1 for s in status.values()), status
+
+
+def test_robots_are_spawned_breadth_first_so_neighbours_start_together() -> None:
+    """A robot's wait for its neighbours counts from the last of them that came: in id order a ring's robot 1
+    (first wave) waited for robot N (last wave) and gave up at N = 120 on a slow VM."""
+    ring = [(i, i % 6 + 1) for i in range(1, 7)]
+    assert spawn_order(6, ring) == [1, 2, 6, 3, 5, 4]
+    n = 120
+    big = [(i, i % n + 1) for i in range(1, n + 1)]
+    order = spawn_order(n, big)
+    assert sorted(order) == list(range(1, n + 1))
+    place = {robot: k for k, robot in enumerate(order)}
+    spread = max(max(place[a], place[b]) - min(place[a], place[b]) for a, b in big)
+    assert spread <= 2, spread  # in id order: 119 (robots 1 and 120)
+    # either direction of a link counts, and robots no link reaches come after, the lowest first
+    assert spawn_order(6, [(2, 1), (5, 4), (4, 6)]) == [1, 2, 3, 4, 5, 6]
+    assert spawn_order(3, []) == [1, 2, 3]

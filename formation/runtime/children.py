@@ -15,7 +15,7 @@ import subprocess
 import sys
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -30,7 +30,7 @@ from formation.faults.desk import Event, Refused
 from formation.runtime.state import RunError, RunState
 from topology.schedule import first_step
 
-__all__ = ["Child", "Children", "a_child_ended", "mesh_failure", "spawn", "stop_children"]
+__all__ = ["Child", "Children", "a_child_ended", "mesh_failure", "spawn", "spawn_order", "stop_children"]
 
 LOG_TAIL_LINES = 25
 STOP_GRACE_S = 5.0
@@ -46,6 +46,36 @@ STARTING_HOLD_S = 10.0
 #: Real time: a robot that died on its own is down this long before its restart [s]
 #: (about what a new robot process takes to start and join on a busy 2-core machine).
 REAL_TIME_RESTART_S = 1.5
+
+
+def spawn_order(n_agents: int, links: Iterable[tuple[int, int]]) -> list[int]:
+    """The order robots ``1..n_agents`` are spawned in at start-up: breadth first over ``links`` (every link the
+    schedule ever has, either way) from robot 1, neighbours in increasing id; a robot no link reaches starts the
+    next search, the lowest first.
+
+    A robot waits for its neighbours' alive tokens with a timeout counted from the last of them that came
+    (:meth:`bus.node.Node.handshake`), so its neighbours must not come one wave after another: in id order, a
+    ring's robot 1 (first wave) waited for robot N (last wave), and at N = 120 on a slow 2-core VM it gave up
+    30 s after robot 2 came, while the team was still starting. Breadth first, a robot's neighbours are spawned
+    within a few places of each other on a ring or a chain (1, 2, N, 3, N - 1, ...)."""
+    near: dict[int, set[int]] = {i: set() for i in range(1, n_agents + 1)}
+    for a, b in links:
+        near[a].add(b)
+        near[b].add(a)
+    order: list[int] = []
+    seen: set[int] = set()
+    for root in range(1, n_agents + 1):
+        if root in seen:
+            continue
+        seen.add(root)
+        queue = deque([root])
+        while queue:
+            i = queue.popleft()
+            order.append(i)
+            for j in sorted(near[i] - seen):
+                seen.add(j)
+                queue.append(j)
+    return order
 
 
 @dataclass
@@ -247,7 +277,8 @@ class Children:
         self.children["world"] = spawn(
             "world", [sys.executable, "-m", "world", *self.child_args(), *self.nets["world"].to_args()],
             logs / "world.log")
-        self.pending = deque(range(1, self.run.sc.n_agents + 1))
+        sc = self.run.sc
+        self.pending = deque(spawn_order(sc.n_agents, (link for _, g in sc.schedule.graphs() for link in g.links())))
         self._starting = [self.children["world"]]
         self.spawn_next()
 
