@@ -61,7 +61,6 @@ from agents.fdi import ArmClock, Detector, FdiEvent, agent_fdi_step, all_up, res
 from agents.observer import (
     agent_step,
     excluding_step,
-    longest_step_slots,
     sum_neighbours,
     trimmed_agent_step,
     trimmed_consensus_one,
@@ -293,9 +292,6 @@ class Agent(Node):
         #: Real time: a pose this many steps older than the step, with no newer one arriving for ``max_age``
         #: seconds, means the world has gone silent (held, counted ``blind``).
         self.blind_steps = max(1, math.ceil(self.max_age / scenario.dt - 1e-9))
-        #: Real time: the most slots one step spans when the robot woke late (forward Euler over more diverges)
-        self.longest_step = longest_step_slots(
-            scenario.dt, scenario.gains, max(len(g.neighbours(self.i)) for _, g in scenario.schedule.graphs()))
         self.pose_arrived = 0.0  # monotonic time a pose newer than all before it arrived
         self.phase = default_phase(self.i, n) if opts.phase is None else opts.phase
         self.counters = Counters()
@@ -1323,8 +1319,7 @@ class Agent(Node):
                 self.counters.blind += 1
                 u = np.zeros(sc.dim)
             else:
-                xhat, u = self.advance(k, xhat, got, sources, last_pose,
-                                       dt * min(1 + max(late_slots, 0), self.longest_step))
+                xhat, u = self.advance(k, xhat, got, sources, last_pose, dt * (1 + max(late_slots, 0)))
             if ph is not None:
                 ph.mark("step")
             seen = self.proximity.latest_step() if self.proximity else -1

@@ -26,7 +26,6 @@ its row of the simulator's.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterable, Sequence
 from typing import cast
 
@@ -284,21 +283,6 @@ def _one_robot_step(
     own_row = nxt[index]
     own_row += [c * (y - o) for y, o in zip(_floats(measured), own, strict=True)]
     return nxt, command
-
-
-def longest_step_slots(dt: float, gains: Gains, degree: int) -> int:
-    r"""How many periods of ``dt`` one forward-Euler step of (11) and (17) may span: the largest m >= 1 with
-    :math:`m\,dt\,(k_o(2d + 1) + k_{1,c} + k_{2,c}) \le 1`, ``degree`` d the most senders the robot has.
-
-    A real-time robot that woke late runs one step over the slots it skipped (no backlog). Over a span h the
-    step multiplies each mode of the error by :math:`1 - h\lambda`, with every :math:`\lambda` of the
-    observer's and controller's coupling at most :math:`k_o(2d + 1) + k_{1,c} + k_{2,c}` (Gershgorin); past
-    :math:`h\lambda = 2` the step diverges. An overloaded ring of 120 whose robots skipped about 12 slots a
-    step ended with an estimation error of 142 m (``docs/performance.md``); spans capped here keep every
-    factor in [0, 1): a robot far behind then integrates less than the time that went by, and its
-    measurement and its neighbours correct the rest."""
-    rate = gains.ko * (2 * degree + 1) + gains.k1c + gains.k2c
-    return max(1, math.floor(1.0 / (dt * rate) + 1e-9))
 
 
 def agent_step(

@@ -10,16 +10,13 @@ from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
-import numpy as np
 import pytest
 import zenoh
 from e2e_helpers import run_cli, unique_ns
 
 from agents.node import CFS_WEIGHT, MAX_ROBOT_NICE, WORLD_HEADROOM, WORLD_SHARE_PER_ROBOT, Agent, catch_up, robot_nice
-from agents.observer import agent_step, longest_step_slots
 from bus.overload import overload_line
 from bus.procstat import machine_steal, steal_share
-from experiment import scenario as scenario_mod
 from formation.runtime import children as children_mod
 from formation.runtime.children import Children
 
@@ -214,34 +211,3 @@ def test_a_history_forgets_every_step_below_its_window_also_the_skipped_ones() -
     assert list(history) == [8, 11]
     drop_before(history, 100)
     assert history == {}
-
-
-def _late_team_error(span_slots: int, steps: int = 60) -> float:
-    """The paper's team, every robot stepping (11) and (17) once over ``span_slots`` periods each time (as a
-    robot that keeps waking that late does), perfect bodies and sensors: its largest estimation error."""
-    sc = scenario_mod.load("paper")
-    n, dt = sc.n_agents, sc.dt
-    graph = sc.schedule.initial
-    des = sc.desired(sc.times())
-    x = np.array(sc.initial_positions, dtype=float)
-    est = np.array(sc.initial_estimate_array(), dtype=float)
-    h = dt * span_slots
-    for s in range(steps):
-        d = des.at(min(s * span_slots, sc.n_steps - 1))
-        out = [agent_step(est[i], [est[j - 1] for j in graph.neighbours(i + 1)], i, x[i], d, sc.gains, h)
-               for i in range(n)]
-        est = np.array([e for e, _ in out])
-        x = x + h * np.array([u for _, u in out])
-    return float(max(np.abs(est[i] - x).max() for i in range(n)))
-
-
-def test_a_late_robot_steps_over_at_most_the_slots_forward_euler_stands() -> None:
-    """A robot that woke late runs one step over the slots it skipped, but over no more than
-    ``longest_step_slots``: past twice that the step diverges (an overloaded ring of 120 ended 142 m off)."""
-    sc = scenario_mod.load("paper")
-    m = longest_step_slots(sc.dt, sc.gains, 2)
-    assert m == 5  # 5 dt (0.6 (2 x 2 + 1) + 0.5 + 0.5) = 1.0
-    assert longest_step_slots(sc.dt, sc.gains, 6) == 2  # the dense team's 6 senders
-    assert longest_step_slots(1.0, sc.gains, 2) == 1  # never below one slot
-    assert _late_team_error(m) < 1.0  # bounded at the cap (the first estimates start at 0: metres off at first)
-    assert _late_team_error(3 * m) > 1e3  # what an uncapped step of 15 slots does
