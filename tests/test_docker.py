@@ -115,6 +115,14 @@ class Deployment:
     def log(self) -> str:
         return self.compose_file.with_suffix(".up.log").read_text(errors="replace")
 
+    def ended(self) -> str:
+        """Why a deployment's run did not end well, for an assertion: every orchestrator line about an error, a
+        record or the run's state (the containers' last lines come after them, past any tail), then the
+        log's tail."""
+        said = [line for line in self.log().splitlines() if "orchestrator" in line
+                and any(w in line for w in ("error", "record", "incomplete", "exit status", "warning", "failed"))]
+        return "\n".join([*said[-30:], "--- the log's tail:", self.log()[-2000:]])
+
     def panel(self, *args: object, docker: bool = True) -> subprocess.CompletedProcess[str]:
         backend = ["--backend", "docker", "--project", self.project] if docker else []
         return formation("panel", *backend, "--connect", f"tcp/{self.orchestrator}:7447", "--namespace",
@@ -279,7 +287,7 @@ def first_after(d: Deployment, wall: float, key_end: str) -> float | None:
 def _run_equals_the_simulator(d) -> None:
     """Start the paper's lockstep deployment; its trace equals `formation sim` of the paper to 1e-9."""
     d.start()
-    assert d.wait(400) == 0, d.log()[-3000:]
+    assert d.wait(400) == 0, d.ended()
     got = Trace.load(d.out / "trace.npz")
     ref = reference_trace("paper", robot="point")
     np.testing.assert_allclose(got.x, ref.x, rtol=0, atol=1e-9)
@@ -308,7 +316,7 @@ def test_a_lockstep_team_holds_while_a_robot_is_cut_off_and_still_equals_the_sim
     assert r.returncode == 0, r.stderr
     heal = network_records(d)[-1]
     d.wait_step(held + 100, timeout=120.0)
-    assert d.wait(400) == 0, d.log()[-3000:]
+    assert d.wait(400) == 0, d.ended()
     print(f"lockstep: held at step {held} for {heal['wall'] - cut['wall']:.1f} s; the next tick recorded "
           f"{first_after(d, heal['wall'], '/world/tick'):.1f} s after the heal")
     run = json.loads((d.out / "run.json").read_text())
@@ -396,7 +404,7 @@ def test_isolations_of_60_and_30_s_end_with_everyone_back_and_the_run_complete(d
         print(f"isolated {target} for {heal['wall'] - cut['wall']:.1f} s (steps {cut['step']}-{heal['step']}); "
               f"the orchestrator saw everyone back {back:.1f} s after the heal")
         assert heal["step"] < 3800, "the machine is too slow for this timeline: make the scenario longer"
-    assert d.wait(600) == 0, d.log()[-3000:]
+    assert d.wait(600) == 0, d.ended()
     run = json.loads((d.out / "run.json").read_text())
     assert run["state"] == "completed" and run["degraded"] == [], run
     summary = assert_converged(d)
@@ -453,7 +461,7 @@ def test_a_robot_killed_while_its_neighbour_is_cut_off_is_started_again_and_join
     wait_until(lambda: d.going() or "warm restart at step" in log.read_text(), 60.0, interval=0.5,
                what="robot 2 joined")
     assert d.panel("heal").returncode == 0
-    assert d.wait(400) == 0, d.log()[-3000:]
+    assert d.wait(400) == 0, d.ended()
     log = (d.out / "logs" / "agent_2.log").read_text()
     assert log.count("--- pid ") == 2, log  # two processes of robot 2, one after the other
     runs = re.findall(r"--- the run started at (\S+) ", log)
@@ -490,7 +498,7 @@ def test_the_world_paused_for_2_s_crashes_no_robot(deploy, tmp_path: Path) -> No
         steps.append(d.step())
     assert len(steps) >= 2 and steps[-1] - steps[0] <= 1, steps  # at most the tick in flight
     assert d.panel("unpause", "world").returncode == 0
-    assert d.wait(300) == 0, d.log()[-3000:]
+    assert d.wait(300) == 0, d.ended()
     for i in range(1, 5):
         log = (d.out / "logs" / f"agent_{i}.log").read_text()
         assert log.count("--- pid ") == 1 and "Traceback" not in log, log
@@ -506,7 +514,7 @@ def test_20_percent_packet_loss_on_one_robot_completes_and_converges(deploy) -> 
     d.wait_step(20)
     r = d.panel("lossy", 2, 0.2)
     assert r.returncode == 0, r.stderr
-    assert d.wait(300) == 0, d.log()[-3000:]
+    assert d.wait(300) == 0, d.ended()
     print(f"final errors with 20 % loss on robot 2's container: {d.results()['final']}")
     assert_converged(d)
     status = json.loads((d.out / "status.json").read_text())
@@ -531,7 +539,7 @@ def test_a_link_cut_for_longer_than_the_lease_is_dialled_again(deploy, tmp_path:
         d.step()
     backend.uncut("world", 2)
     healed_at = d.step()
-    assert d.wait(300) == 0, d.log()[-3000:]
+    assert d.wait(300) == 0, d.ended()
     x = Trace.load(d.out / "trace.npz").x[:, 1]  # robot 2's path
     moved = [float(np.linalg.norm(x[k + 20] - x[k])) for k in range(healed_at, len(x) - 20, 20)]
     assert max(moved[:10]) > 0.01, (cut_at, healed_at, moved)  # it drives again within ~10 s of the heal
